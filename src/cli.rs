@@ -1,0 +1,212 @@
+//! The command line: argument parsing (clap derive) and dispatch to the library's stages.
+//!
+//! This is the only module besides `main` that uses `anyhow`: library errors are typed and
+//! are turned into messages here. Exit codes: 0 all good, 1 finished with failures (some tiles
+//! failed), 2 fatal (bad input, bad config, a subcommand not built yet).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+
+use crate::config::Config;
+
+/// Exit code of a run that finished but with failures.
+pub const EXIT_PARTIAL: u8 = 1;
+/// Exit code of a fatal error.
+pub const EXIT_FATAL: u8 = 2;
+
+/// City-scale scene change detection from two point clouds (Yew & Lee, ICRA 2021).
+///
+/// citydiff warps the "after" cloud onto the "before" cloud with a non-rigid Gaussian-RBF
+/// registration, compares them, and writes the points that disappeared (blue) and appeared
+/// (red), with the changed regions, as PLY, LAS and GeoJSON.
+#[derive(Debug, Parser)]
+#[command(name = "citydiff", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// More log output (-v info, -vv debug, -vvv trace).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+
+    /// A TOML configuration file layered over the defaults (see `citydiff dump-config`).
+    #[arg(long, global = true, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Show what a point cloud file, a COLMAP model or a tile store holds.
+    Inspect(InspectArgs),
+    /// Print the effective configuration (defaults < --config file) as commented TOML.
+    DumpConfig,
+    /// Generate a synthetic city: two COLMAP traversals with ground truth.
+    Synth(SynthArgs),
+    /// Score a change result (or a baseline) against synthetic ground truth.
+    Eval(EvalArgs),
+    /// Cut both epochs into overlapping geo tiles in a memory-mapped store.
+    Ingest(NotBuiltArgs),
+    /// Register the after epoch onto the before epoch, tile by tile.
+    Register(NotBuiltArgs),
+    /// Compare the registered epochs tile by tile.
+    Compare(NotBuiltArgs),
+    /// Stitch per-tile results into one city-wide change layer.
+    Stitch(NotBuiltArgs),
+    /// Run the whole job: ingest, register, compare, stitch, write outputs.
+    Detect(NotBuiltArgs),
+    /// Generate a small synthetic city, detect its changes and score them.
+    Demo(NotBuiltArgs),
+}
+
+/// Arguments of a subcommand that a later milestone builds.
+#[derive(Debug, Args)]
+pub struct NotBuiltArgs {
+    /// Arguments of the future subcommand (accepted and ignored for now).
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    pub rest: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// A point cloud file (PLY, LAS, LAZ, PCD, XYZ/CSV), a COLMAP model folder, a folder or a
+    /// glob of tiles.
+    pub path: PathBuf,
+    /// CRS to assume when the input carries none, e.g. EPSG:32648.
+    #[arg(long)]
+    pub crs: Option<String>,
+    /// Column names for header-less XYZ text, e.g. x,y,z,red,green,blue.
+    #[arg(long, value_delimiter = ',')]
+    pub columns: Option<Vec<String>>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output folder (must not exist, or be empty).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Random seed; the same seed gives identical files.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// City size in street blocks (x, y).
+    #[arg(long, num_args = 2, value_names = ["NX", "NY"], conflicts_with = "area_km2")]
+    pub blocks: Option<Vec<u32>>,
+    /// City size as an area, square kilometres.
+    #[arg(long)]
+    pub area_km2: Option<f64>,
+    /// District style.
+    #[arg(long, value_enum, default_value = "business")]
+    pub style: SynthStyle,
+    /// Feature density factor (1 = default).
+    #[arg(long)]
+    pub density: Option<f64>,
+    /// Drift scale factor (0 = no misalignment, 1 = default magnitudes).
+    #[arg(long)]
+    pub drift: Option<f64>,
+    /// Distance between images along a drive, metres (paper: 0.6).
+    #[arg(long)]
+    pub image_spacing_m: Option<f64>,
+    /// Write COLMAP text models instead of binary.
+    #[arg(long)]
+    pub text: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SynthStyle {
+    Business,
+    Residential,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The synthetic city folder (from `citydiff synth`).
+    #[arg(long)]
+    pub truth: PathBuf,
+    /// The result folder holding changes.ply (from `citydiff detect`).
+    #[arg(long, required_unless_present = "baseline")]
+    pub result: Option<PathBuf>,
+    /// Score a baseline instead of a result: plain C2C, or C2C after undoing the true drift.
+    #[arg(long, value_enum)]
+    pub baseline: Option<BaselineKind>,
+    /// Where a baseline writes its changes.ply and eval.json (default: TRUTH/baseline-KIND).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum BaselineKind {
+    C2c,
+    Oracle,
+}
+
+/// Parses the command line, runs it, and maps the outcome to an exit code.
+pub fn run() -> ExitCode {
+    let cli = Cli::parse();
+    match dispatch(&cli) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("citydiff: error: {e:#}");
+            ExitCode::from(EXIT_FATAL)
+        }
+    }
+}
+
+fn load_config(cli: &Cli) -> anyhow::Result<Config> {
+    match &cli.config {
+        Some(p) => Ok(Config::load(p)?),
+        None => Ok(Config::default()),
+    }
+}
+
+fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
+    let config = load_config(cli)?;
+    match &cli.command {
+        Command::DumpConfig => {
+            print!("{}", config.to_commented_toml());
+            Ok(0)
+        }
+        Command::Inspect(a) => inspect(a, &config),
+        Command::Synth(_) => not_built("synth", "the synthetic city (issue 3)"),
+        Command::Eval(_) => not_built("eval", "the evaluation (issue 3)"),
+        Command::Ingest(_) => not_built("ingest", "the tile store (issue 4)"),
+        Command::Register(_) => not_built("register", "the registration (issue 5)"),
+        Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
+        Command::Stitch(_) => not_built("stitch", "the pipeline (issue 7)"),
+        Command::Detect(_) => not_built("detect", "the pipeline (issue 7)"),
+        Command::Demo(_) => not_built("demo", "the pipeline (issue 7)"),
+    }
+}
+
+fn not_built(name: &str, milestone: &str) -> anyhow::Result<u8> {
+    eprintln!("citydiff: `{name}` is not built yet (it arrives with {milestone})");
+    Ok(EXIT_FATAL)
+}
+
+fn read_options(crs: Option<&str>, columns: Option<&[String]>, config: &Config) -> anyhow::Result<crate::io::ReadOptions> {
+    let crs_text = crs.map(str::to_string).or_else(|| (!config.input.crs.is_empty()).then(|| config.input.crs.clone()));
+    let crs = match crs_text {
+        Some(t) => Some(crate::crs::Crs::parse(&t).with_context(|| format!("--crs {t}"))?),
+        None => None,
+    };
+    Ok(crate::io::ReadOptions {
+        xyz_columns: columns.map(|c| c.to_vec()),
+        crs,
+        force_crs: false,
+    })
+}
+
+fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
+    let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
+    let report = crate::inspect::inspect_path(&a.path, &opts, config.input.chunk_points)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{report}");
+    }
+    Ok(0)
+}

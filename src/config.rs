@@ -1,0 +1,489 @@
+//! Configuration: every parameter of every stage, with its unit and default.
+//!
+//! Layers, lowest first: the defaults here (`Default` is their one source, taken from the
+//! paper's Table I where it gives a value), a TOML file (`--config F`), then command-line
+//! flags. `citydiff dump-config` prints the effective configuration as TOML, and a test keeps
+//! `config/default.toml` equal to the dump of the defaults, comments included.
+//!
+//! Every struct denies unknown fields, so a misspelt key is an error naming the key and the
+//! line instead of a silently ignored setting.
+//!
+//! ```
+//! let cfg = citydiff::config::Config::from_toml_str("[compare]\ntau_cd_m = 1.5\n", "inline").unwrap();
+//! assert_eq!(cfg.compare.tau_cd_m, 1.5);
+//! assert_eq!(cfg.register.basis_points, 36);
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+/// Errors of loading or checking a configuration.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("config {path}: {msg}")]
+    Parse { path: PathBuf, msg: String },
+    #[error("config {origin}: {field} = {value}: {msg}")]
+    Invalid {
+        origin: String,
+        field: &'static str,
+        value: String,
+        msg: String,
+    },
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub input: InputConfig,
+    pub tiling: TilingConfig,
+    pub register: RegisterConfig,
+    pub compare: CompareConfig,
+    pub eval: EvalConfig,
+    pub pipeline: PipelineConfig,
+}
+
+/// How inputs are read.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InputConfig {
+    /// CRS of inputs that carry none, e.g. "EPSG:32648"; empty = none.
+    pub crs: String,
+    /// Points per read chunk.
+    pub chunk_points: usize,
+}
+
+/// The shared tile grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TilingConfig {
+    /// Side of a square tile's core, metres.
+    pub tile_size_m: f64,
+    /// Buffer around each tile's core, metres; below half a tile and at least the largest
+    /// neighbourhood radius of the later stages.
+    pub buffer_m: f64,
+    /// Grid origin (x, y) in the projected CRS, metres.
+    pub origin_m: [f64; 2],
+}
+
+/// The optimiser of the non-rigid registration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Optimizer {
+    /// The paper: a PointNet predicts the warp, its weights trained with Adam.
+    Pointnet,
+    /// The paper's baseline: the warp parameters optimised directly with Adam.
+    Direct,
+    /// Gauss-Newton / Levenberg-Marquardt on the warp parameters.
+    Fast,
+}
+
+/// Non-rigid RBF registration (paper section IV-A).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RegisterConfig {
+    /// Number of Gaussian RBF basis points per tile, K (a square number: a √K x √K grid).
+    pub basis_points: usize,
+    /// Clamp of the squared Chamfer distance, δ_reg, square metres.
+    pub delta_reg_m2: f64,
+    /// Weight of the regulariser, λ_reg.
+    pub lambda_reg: f64,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Optimisation steps per tile.
+    pub steps: usize,
+    /// Which optimiser.
+    pub optimizer: Optimizer,
+    /// Points per epoch per tile given to the optimiser (a deterministic subsample).
+    pub point_budget: usize,
+    /// Largest rigid offset the pre-alignment searches, metres.
+    pub max_rigid_offset_m: f64,
+}
+
+/// Change detection (paper section IV-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CompareConfig {
+    /// Subsampling track length τ_ss: the stable subset keeps points seen by at least this
+    /// many images.
+    pub tau_ss: u32,
+    /// Clamp of the change response, δ_cd, metres.
+    pub delta_cd_m: f64,
+    /// Neighbours of the kNN mean filter, k.
+    pub mean_filter_k: usize,
+    /// Minimum filtered response for a change, τ_cd, metres.
+    pub tau_cd_m: f64,
+    /// Largest angle between the normals of matched points, degrees.
+    pub normal_angle_deg: f64,
+    /// Neighbours for PCA normals.
+    pub normal_k: usize,
+    /// Remove ground points before comparing.
+    pub remove_ground: bool,
+    /// Radius of the isolated-point test, metres.
+    pub isolated_radius_m: f64,
+    /// Changed neighbours needed within `isolated_radius_m` to keep a changed point.
+    pub isolated_min_neighbors: usize,
+    /// Keep a changed point only if a camera of the other traversal sees its place.
+    pub fov_check: bool,
+    /// Largest camera-to-point distance of the field-of-view check, metres.
+    pub fov_range_m: f64,
+    /// Radius for growing changed points back with the full cloud, metres.
+    pub repopulate_radius_m: f64,
+}
+
+/// Evaluation against truth (paper section V-B).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Changed points farther than this from a camera are not projected, metres.
+    pub range_m: f64,
+    /// Radius of the disc drawn for each projected point, pixels.
+    pub disc_radius_px: f64,
+    /// Fraction of an object's points that must be flagged for it to count as found.
+    pub object_found_fraction: f64,
+}
+
+/// The tile pipeline.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Worker threads; 0 = all cores.
+    pub threads: usize,
+    /// Peak memory the run aims to stay under, bytes.
+    pub memory_budget_bytes: u64,
+    /// Capacity of each bounded channel between stages, tiles.
+    pub channel_capacity: usize,
+}
+
+impl Default for InputConfig {
+    fn default() -> Self {
+        InputConfig {
+            crs: String::new(),
+            chunk_points: crate::io::DEFAULT_CHUNK_POINTS,
+        }
+    }
+}
+
+impl Default for TilingConfig {
+    fn default() -> Self {
+        TilingConfig {
+            tile_size_m: 150.0,
+            buffer_m: 30.0,
+            origin_m: [0.0, 0.0],
+        }
+    }
+}
+
+impl Default for RegisterConfig {
+    fn default() -> Self {
+        RegisterConfig {
+            basis_points: 36,
+            delta_reg_m2: 10.0,
+            lambda_reg: 0.01,
+            learning_rate: 5e-4,
+            steps: 1500,
+            optimizer: Optimizer::Pointnet,
+            point_budget: 20_000,
+            max_rigid_offset_m: 5.0,
+        }
+    }
+}
+
+impl Default for CompareConfig {
+    fn default() -> Self {
+        CompareConfig {
+            tau_ss: 7,
+            delta_cd_m: 10.0,
+            mean_filter_k: 7,
+            tau_cd_m: 2.0,
+            normal_angle_deg: 40.0,
+            normal_k: 10,
+            remove_ground: true,
+            isolated_radius_m: 2.0,
+            isolated_min_neighbors: 3,
+            fov_check: true,
+            fov_range_m: 100.0,
+            repopulate_radius_m: 0.5,
+        }
+    }
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            range_m: 100.0,
+            disc_radius_px: 20.0,
+            object_found_fraction: 0.3,
+        }
+    }
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig {
+            threads: 0,
+            memory_budget_bytes: 2 << 30,
+            channel_capacity: 4,
+        }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            input: InputConfig::default(),
+            tiling: TilingConfig::default(),
+            register: RegisterConfig::default(),
+            compare: CompareConfig::default(),
+            eval: EvalConfig::default(),
+            pipeline: PipelineConfig::default(),
+        }
+    }
+}
+
+/// Unit and meaning of each key, written as comments by [`Config::to_commented_toml`].
+/// The `config_doc_covers_every_key` test keeps this list complete.
+const KEY_DOCS: &[(&str, &str)] = &[
+    ("input.crs", "CRS of inputs that carry none, e.g. \"EPSG:32648\"; empty = none"),
+    ("input.chunk_points", "points per read chunk"),
+    ("tiling.tile_size_m", "side of a tile's core, metres"),
+    (
+        "tiling.buffer_m",
+        "buffer around each core, metres (< tile_size_m / 2, >= largest neighbourhood radius)",
+    ),
+    ("tiling.origin_m", "grid origin (x, y) in the projected CRS, metres"),
+    ("register.basis_points", "Gaussian RBF basis points per tile, K (Table I: 36)"),
+    ("register.delta_reg_m2", "clamp of the squared Chamfer distance, square metres (Table I: 10)"),
+    ("register.lambda_reg", "regulariser weight (Table I: 0.01)"),
+    ("register.learning_rate", "Adam learning rate (paper: 5e-4)"),
+    ("register.steps", "optimisation steps per tile"),
+    ("register.optimizer", "\"pointnet\" (paper), \"direct\" (paper's baseline) or \"fast\""),
+    ("register.point_budget", "points per epoch per tile given to the optimiser"),
+    ("register.max_rigid_offset_m", "largest rigid offset the pre-alignment searches, metres"),
+    ("compare.tau_ss", "subsampling track length: stable points have at least this many images (Table I: 7)"),
+    ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
+    ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7)"),
+    ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
+    ("compare.normal_angle_deg", "largest angle between matched normals, degrees (paper: 40)"),
+    ("compare.normal_k", "neighbours for PCA normals"),
+    ("compare.remove_ground", "remove ground points before comparing"),
+    ("compare.isolated_radius_m", "radius of the isolated-point test, metres"),
+    ("compare.isolated_min_neighbors", "changed neighbours needed within isolated_radius_m"),
+    ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
+    ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check, metres"),
+    ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
+    ("eval.range_m", "changed points farther than this from the camera are not projected, metres (paper: 100)"),
+    ("eval.disc_radius_px", "radius of the disc drawn per projected point, pixels (paper: 20)"),
+    ("eval.object_found_fraction", "fraction of an object's points flagged for it to count as found"),
+    ("pipeline.threads", "worker threads; 0 = all cores"),
+    ("pipeline.memory_budget_bytes", "peak memory the run aims to stay under, bytes"),
+    ("pipeline.channel_capacity", "capacity of each bounded channel between stages, tiles"),
+];
+
+impl Config {
+    /// Parses a TOML document; `origin` names it in errors.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.into(),
+            msg: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    /// Loads a TOML file over the defaults.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let bytes = std::fs::read(path).map_err(|source| ConfigError::Read {
+            path: path.into(),
+            source,
+        })?;
+        let text = String::from_utf8(bytes).map_err(|e| ConfigError::Parse {
+            path: path.into(),
+            msg: format!("not UTF-8 at byte {}", e.utf8_error().valid_up_to()),
+        })?;
+        Config::from_toml_str(&text, &path.display().to_string())
+    }
+
+    /// Checks ranges that the types cannot express.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |field: &'static str, value: String, msg: &str| {
+            Err(ConfigError::Invalid {
+                origin: origin.into(),
+                field,
+                value,
+                msg: msg.into(),
+            })
+        };
+        let t = &self.tiling;
+        if !(t.tile_size_m.is_finite() && t.tile_size_m > 0.0) {
+            return bad("tiling.tile_size_m", t.tile_size_m.to_string(), "must be a positive number of metres");
+        }
+        if !(t.buffer_m.is_finite() && t.buffer_m >= 0.0 && t.buffer_m < t.tile_size_m / 2.0) {
+            return bad(
+                "tiling.buffer_m",
+                t.buffer_m.to_string(),
+                "must be at least 0 and below half of tiling.tile_size_m",
+            );
+        }
+        let r = &self.register;
+        let side = (r.basis_points as f64).sqrt().round() as usize;
+        if r.basis_points == 0 || side * side != r.basis_points {
+            return bad("register.basis_points", r.basis_points.to_string(), "must be a square number (a grid), e.g. 36");
+        }
+        if !(r.delta_reg_m2 > 0.0) {
+            return bad("register.delta_reg_m2", r.delta_reg_m2.to_string(), "must be positive");
+        }
+        if !(r.lambda_reg >= 0.0) {
+            return bad("register.lambda_reg", r.lambda_reg.to_string(), "must be at least 0");
+        }
+        if !(r.learning_rate > 0.0 && r.learning_rate.is_finite()) {
+            return bad("register.learning_rate", r.learning_rate.to_string(), "must be positive");
+        }
+        if r.point_budget < 16 {
+            return bad("register.point_budget", r.point_budget.to_string(), "must be at least 16");
+        }
+        let c = &self.compare;
+        if !(c.delta_cd_m > 0.0) {
+            return bad("compare.delta_cd_m", c.delta_cd_m.to_string(), "must be positive");
+        }
+        if !(c.tau_cd_m > 0.0 && c.tau_cd_m <= c.delta_cd_m) {
+            return bad("compare.tau_cd_m", c.tau_cd_m.to_string(), "must be positive and at most compare.delta_cd_m");
+        }
+        if !(c.normal_angle_deg > 0.0 && c.normal_angle_deg <= 90.0) {
+            return bad("compare.normal_angle_deg", c.normal_angle_deg.to_string(), "must be in (0, 90] degrees");
+        }
+        if c.normal_k < 3 {
+            return bad("compare.normal_k", c.normal_k.to_string(), "must be at least 3 (a plane needs 3 points)");
+        }
+        if self.input.chunk_points == 0 {
+            return bad("input.chunk_points", "0".into(), "must be positive");
+        }
+        if self.pipeline.channel_capacity == 0 {
+            return bad("pipeline.channel_capacity", "0".into(), "must be positive (channels are bounded)");
+        }
+        let e = &self.eval;
+        if !(e.object_found_fraction > 0.0 && e.object_found_fraction <= 1.0) {
+            return bad("eval.object_found_fraction", e.object_found_fraction.to_string(), "must be in (0, 1]");
+        }
+        if !self.input.crs.is_empty() {
+            if let Err(err) = crate::crs::Crs::parse(&self.input.crs) {
+                return bad("input.crs", format!("{:?}", self.input.crs), &err.to_string());
+            }
+        }
+        Ok(())
+    }
+
+    /// The configuration as TOML with a comment line (unit and meaning) above every key.
+    pub fn to_commented_toml(&self) -> String {
+        let plain = toml::to_string(self).expect("config serialises");
+        let mut out = String::from(
+            "# citydiff configuration: every parameter with its unit.\n\
+             # Defaults from Yew & Lee (ICRA 2021), Table I, where the paper gives one.\n\
+             # Layers: these defaults < a file given with --config < command-line flags.\n",
+        );
+        let mut section = String::new();
+        for line in plain.lines() {
+            let trimmed = line.trim();
+            if let Some(name) = trimmed.strip_prefix('[').and_then(|s| s.strip_suffix(']')) {
+                section = name.to_string();
+                out.push('\n');
+                out.push_str(line);
+                out.push('\n');
+                continue;
+            }
+            if let Some((key, _)) = trimmed.split_once(" = ") {
+                let full = format!("{section}.{key}");
+                if let Some((_, doc)) = KEY_DOCS.iter().find(|(k, _)| *k == full) {
+                    out.push_str("# ");
+                    out.push_str(doc);
+                    out.push('\n');
+                }
+            }
+            if !trimmed.is_empty() {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_toml_matches_dump() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml");
+        let on_disk = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(
+            on_disk,
+            Config::default().to_commented_toml(),
+            "config/default.toml is stale: regenerate it with `citydiff dump-config > config/default.toml`"
+        );
+        assert_eq!(Config::load(&path).unwrap(), Config::default());
+    }
+
+    #[test]
+    fn config_doc_covers_every_key() {
+        let dump = Config::default().to_commented_toml();
+        let mut section = String::new();
+        let mut prev = "";
+        for line in dump.lines() {
+            if let Some(s) = line.strip_prefix('[').and_then(|s| s.strip_suffix(']')) {
+                section = s.into();
+            } else if let Some((key, _)) = line.split_once(" = ") {
+                assert!(prev.starts_with("# "), "key {section}.{key} has no doc comment");
+            }
+            prev = line;
+        }
+    }
+
+    #[test]
+    fn table_one_defaults() {
+        let c = Config::default();
+        assert_eq!(c.register.basis_points, 36);
+        assert_eq!(c.register.delta_reg_m2, 10.0);
+        assert_eq!(c.register.lambda_reg, 0.01);
+        assert_eq!(c.register.learning_rate, 5e-4);
+        assert_eq!(c.compare.tau_ss, 7);
+        assert_eq!(c.compare.delta_cd_m, 10.0);
+        assert_eq!(c.compare.mean_filter_k, 7);
+        assert_eq!(c.compare.tau_cd_m, 2.0);
+        assert_eq!(c.compare.normal_angle_deg, 40.0);
+        assert_eq!(c.eval.range_m, 100.0);
+        assert_eq!(c.eval.disc_radius_px, 20.0);
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let err = Config::from_toml_str("[compare]\ntau_cdd_m = 1.0\n", "x.toml").unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("tau_cdd_m") && msg.contains("x.toml"), "{msg}");
+        let err = Config::from_toml_str("[nope]\n", "x.toml").unwrap_err();
+        assert!(err.to_string().contains("nope"));
+    }
+
+    #[test]
+    fn invalid_values_are_named() {
+        for (text, field) in [
+            ("[tiling]\nbuffer_m = 80.0\n", "tiling.buffer_m"),
+            ("[register]\nbasis_points = 35\n", "register.basis_points"),
+            ("[compare]\ntau_cd_m = -1.0\n", "compare.tau_cd_m"),
+            ("[compare]\nnormal_angle_deg = 120.0\n", "compare.normal_angle_deg"),
+            ("[input]\ncrs = \"EPSG:nonsense\"\n", "input.crs"),
+        ] {
+            let err = Config::from_toml_str(text, "t.toml").unwrap_err().to_string();
+            assert!(err.contains(field), "{text}: {err}");
+        }
+        let err = Config::from_toml_str("[compare]\ntau_ss = \"seven\"\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("tau_ss"), "{err}");
+    }
+}

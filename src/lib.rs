@@ -1,0 +1,15 @@
+//! citydiff: city-scale scene change detection from two point clouds (Yew & Lee, ICRA 2021).
+//!
+//! See `ARCHITECTURE.md` for the data flow. Modules, in data-flow order:
+//! [`io`] (readers and writers), [`cloud`] and [`sfm`]/[`camera`] (the data model),
+//! [`crs`] (coordinate systems), [`config`] (parameters), [`cli`] (the command line).
+pub mod camera;
+pub mod cli;
+pub mod cloud;
+pub mod config;
+pub mod crs;
+pub mod inspect;
+pub mod io;
+pub mod sfm;
+pub mod eval;
+pub mod synth;

@@ -1,0 +1,1 @@
+//! The synthetic city generator. Placeholder being implemented.

@@ -1,0 +1,192 @@
+//! Table-driven bad-input test: every corrupt input given to `citydiff inspect` must give a
+//! clear message naming the file, a non-zero exit, and never a panic.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+}
+
+/// Copies a COLMAP text model into `dir` and applies `edit` to one of its files.
+fn colmap_txt_with(dir: &Path, file: &str, edit: impl Fn(String) -> String) -> PathBuf {
+    let src = fixture("colmap-maupertuis");
+    let model = dir.join(format!("model-{}", file.replace('.', "-")));
+    std::fs::create_dir_all(&model).unwrap();
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        let text = std::fs::read_to_string(src.join(f)).unwrap();
+        let text = if f == file { edit(text) } else { text };
+        std::fs::write(model.join(f), text).unwrap();
+    }
+    model
+}
+
+fn ply_binary(count_in_header: usize, points: &[[f32; 3]]) -> Vec<u8> {
+    let mut v = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {count_in_header}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    .into_bytes();
+    for p in points {
+        for c in p {
+            v.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    v
+}
+
+struct Case {
+    name: &'static str,
+    /// The path given to `inspect` (file or folder).
+    path: PathBuf,
+    /// A fragment the message must contain besides the file name (lowercase match).
+    expect: &'static str,
+}
+
+fn cases(dir: &Path) -> Vec<Case> {
+    let mut v = Vec::new();
+    let mut file = |name: &'static str, fname: &str, bytes: Vec<u8>, expect: &'static str| {
+        let p = dir.join(fname);
+        std::fs::write(&p, bytes).unwrap();
+        Case { name, path: p, expect }
+    };
+    let pts: Vec<[f32; 3]> = (0..10).map(|i| [i as f32, 2.0, 3.0]).collect();
+    v.push(file("truncated ply", "truncated.ply", ply_binary(10, &pts[..5]), "truncat"));
+    v.push(file("wrong ply magic", "magic.ply", b"plx\nformat ascii 1.0\nend_header\n".to_vec(), "ply"));
+    v.push(file(
+        "ply header lies about the count",
+        "lies.ply",
+        ply_binary(1_000_000_000, &pts),
+        "",
+    ));
+    v.push(file(
+        "NaN coordinate",
+        "nan.ply",
+        b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\nnan 0 0\n".to_vec(),
+        "non-finite",
+    ));
+    v.push(file("inf coordinate", "inf.xyz", b"1 2 3\n4 inf 6\n".to_vec(), "non-finite"));
+    v.push(file("empty ply", "empty.ply", Vec::new(), "empty"));
+    v.push(file("empty las", "empty.las", Vec::new(), "empty"));
+    v.push(file("empty pcd", "empty.pcd", Vec::new(), "empty"));
+    v.push(file("empty xyz", "empty.xyz", Vec::new(), "empty"));
+    v.push(file(
+        "unknown ply type",
+        "type.ply",
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float128 x\nend_header\n1\n".to_vec(),
+        "float128",
+    ));
+    v.push(file(
+        "non-utf8 ply header",
+        "utf8.ply",
+        b"ply\nformat ascii 1.0\ncomment \xff\xfe\nelement vertex 0\nend_header\n".to_vec(),
+        "utf",
+    ));
+    v.push(file("non-utf8 xyz", "utf8.xyz", b"1 2 3\n\xff\xfe 2 3\n".to_vec(), "utf"));
+    v.push(file(
+        "pcd header lies",
+        "lies.pcd",
+        b"# .PCD v0.7\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1000000\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1000000\nDATA binary\n\0\0\0\0".to_vec(),
+        "",
+    ));
+
+    let las = std::fs::read(fixture("las/1.2-with-color.las")).unwrap();
+    let mut absurd = las.clone();
+    absurd[131..139].copy_from_slice(&0.0f64.to_le_bytes()); // X scale factor
+    v.push(file("las with zero scale", "scale0.las", absurd, "scale"));
+    let mut absurd = las.clone();
+    absurd[139..147].copy_from_slice(&1e12f64.to_le_bytes()); // Y scale factor
+    v.push(file("las with absurd scale", "scale-big.las", absurd, "scale"));
+    let mut magic = las.clone();
+    magic[0..4].copy_from_slice(b"LASX");
+    v.push(file("las wrong magic", "magic.las", magic, ""));
+    v.push(file("truncated las", "truncated.las", las[..las.len() / 2].to_vec(), ""));
+    let laz = std::fs::read(fixture("las/autzen_trim.laz")).unwrap();
+    v.push(file("truncated laz", "truncated.laz", laz[..laz.len() / 3].to_vec(), ""));
+
+    // COLMAP: a track that names an image that does not exist.
+    let model = colmap_txt_with(dir, "points3D.txt", |text| {
+        let mut out = String::new();
+        let mut done = false;
+        for line in text.lines() {
+            if !done && !line.starts_with('#') && !line.trim().is_empty() {
+                let mut f: Vec<&str> = line.split_whitespace().collect();
+                f[8] = "999999"; // first track element's IMAGE_ID
+                out.push_str(&f.join(" "));
+                done = true;
+            } else {
+                out.push_str(line);
+            }
+            out.push('\n');
+        }
+        out
+    });
+    v.push(Case {
+        name: "colmap track names a missing image",
+        path: model,
+        expect: "999999",
+    });
+    let model = colmap_txt_with(dir, "cameras.txt", |text| text.replace("SIMPLE_PINHOLE", "NO_SUCH_MODEL"));
+    v.push(Case {
+        name: "colmap unknown camera model",
+        path: model,
+        expect: "no_such_model",
+    });
+    // COLMAP binary: points3D.bin truncated in the middle of a track.
+    let bin = dir.join("truncated-bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    for f in ["cameras.bin", "images.bin", "points3D.bin"] {
+        let bytes = std::fs::read(fixture("colmap-lund/bin").join(f)).unwrap();
+        let bytes = if f == "points3D.bin" { bytes[..bytes.len() / 2 + 3].to_vec() } else { bytes };
+        std::fs::write(bin.join(f), bytes).unwrap();
+    }
+    v.push(Case {
+        name: "colmap binary truncated",
+        path: bin,
+        expect: "truncat",
+    });
+    v
+}
+
+#[test]
+fn every_bad_input_fails_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut failures = Vec::new();
+    for case in cases(dir.path()) {
+        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .arg("inspect")
+            .arg(&case.path)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        let name = case.path.file_name().unwrap().to_string_lossy().to_string();
+        let lower = stderr.to_lowercase();
+        if out.status.success() {
+            failures.push(format!("{}: exited 0", case.name));
+        } else if out.status.code() != Some(2) {
+            failures.push(format!("{}: exit code {:?}, want 2: {stderr}", case.name, out.status.code()));
+        } else if lower.contains("panicked") {
+            failures.push(format!("{}: panicked: {stderr}", case.name));
+        } else if !stderr.contains(&name) {
+            failures.push(format!("{}: message does not name {name}: {stderr}", case.name));
+        } else if !lower.contains(case.expect) {
+            failures.push(format!("{}: message lacks {:?}: {stderr}", case.name, case.expect));
+        }
+    }
+    assert!(failures.is_empty(), "bad-input failures:\n{}", failures.join("\n"));
+}
+
+#[test]
+fn good_inputs_still_pass() {
+    for rel in ["las/1.2-with-color.las", "colmap-lund/bin", "colmap-lund/txt", "colmap-maupertuis"] {
+        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .arg("inspect")
+            .arg(fixture(rel))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{rel}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
