@@ -197,6 +197,7 @@ fn read_options(crs: Option<&str>, columns: Option<&[String]>, config: &Config) 
         xyz_columns: columns.map(|c| c.to_vec()),
         crs,
         force_crs: false,
+        target_crs: None,
     })
 }
 

@@ -439,6 +439,8 @@ mod tests {
         for line in dump.lines() {
             if let Some(s) = line.strip_prefix('[').and_then(|s| s.strip_suffix(']')) {
                 section = s.into();
+            } else if line.starts_with('#') {
+                // a comment
             } else if let Some((key, _)) = line.split_once(" = ") {
                 assert!(prev.starts_with("# "), "key {section}.{key} has no doc comment");
             }

@@ -1756,7 +1756,7 @@ impl Transformer {
         match &self.engine {
             Engine::Identity => {}
             Engine::Rust(e) => e
-                .run(pts)
+                .run_parallel(pts)
                 .map_err(|(index, msg)| self.transform_err(index, msg))?,
             #[cfg(feature = "proj")]
             Engine::Proj(e) => e
@@ -1827,6 +1827,27 @@ impl RustEngine {
             src_geographic,
             dst_geographic,
         })
+    }
+
+    /// Points per parallel work item.
+    const PAR_CHUNK: usize = 1 << 15;
+
+    /// [`RustEngine::run`] over chunks on the rayon pool for large inputs; the error names the
+    /// first failing point.
+    fn run_parallel(&self, pts: &mut [[f64; 3]]) -> Result<(), (usize, String)> {
+        use rayon::prelude::*;
+        if pts.len() < 2 * Self::PAR_CHUNK {
+            return self.run(pts);
+        }
+        let results: Vec<Result<(), (usize, String)>> = pts
+            .par_chunks_mut(Self::PAR_CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                self.run(chunk)
+                    .map_err(|(i, msg)| (c * Self::PAR_CHUNK + i, msg))
+            })
+            .collect();
+        results.into_iter().collect()
     }
 
     fn run(&self, pts: &mut [[f64; 3]]) -> Result<(), (usize, String)> {

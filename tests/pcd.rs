@@ -451,13 +451,10 @@ fn viewpoint_is_reported_not_applied_and_padding_skipped() {
         ],
         rows,
     );
-    pcd.viewpoint = "10 20 30 0.7071068 0 0 0.7071068";
+    pcd.viewpoint = "10 20 30 0.5 0 0 0.5";
     let p = write(dir.path(), "v.pcd", &pcd.encode(Data::Binary));
     let (r, c) = read_direct(&p, 10);
-    assert_eq!(
-        r.viewpoint(),
-        [10.0, 20.0, 30.0, 0.7071068, 0.0, 0.0, 0.7071068]
-    );
+    assert_eq!(r.viewpoint(), [10.0, 20.0, 30.0, 0.5, 0.0, 0.0, 0.5]);
     assert!(
         r.info().encoding.contains("not applied"),
         "{}",
@@ -546,13 +543,7 @@ fn bad_inputs_give_errors_that_name_the_place() {
         .replacen("WIDTH 500", "WIDTH 5000000000", 1);
     let e = read_err(&path_of("points.pcd", liar.as_bytes()));
     assert!(
-        matches!(
-            e,
-            IoError::Parse {
-                at: Location::Line(10),
-                ..
-            }
-        ),
+        matches!(e, IoError::Truncated { .. }) && e.to_string().contains("(line 10)"),
         "{e:?}"
     );
     // WIDTH x HEIGHT differs from POINTS.

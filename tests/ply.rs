@@ -303,7 +303,7 @@ fn every_scalar_type_is_read_and_extras_keep_their_type() {
         ("int32", ScalarType::I32, -3.0),
         ("uint32", ScalarType::U32, 3.0),
         ("float32", ScalarType::F32, -0.5),
-        ("float64", ScalarType::F64, 123456789.123456789),
+        ("float64", ScalarType::F64, 123456789.125),
     ];
     let names: Vec<String> = (0..types.len())
         .map(|i| format!("s{i}_{}", types[i].0))
@@ -341,7 +341,8 @@ fn every_scalar_type_is_read_and_extras_keep_their_type() {
 #[test]
 fn colour_names_and_scalings() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: Vec<(Vec<(&str, &str)>, Vec<f64>, [u8; 3])> = vec![
+    type Case<'a> = (Vec<(&'a str, &'a str)>, Vec<f64>, [u8; 3]);
+    let cases: Vec<Case> = vec![
         (
             vec![("uchar", "r"), ("uchar", "g"), ("uchar", "b")],
             vec![1.0, 2.0, 3.0],
@@ -762,13 +763,7 @@ fn bad_inputs_give_errors_that_name_the_place() {
     let e = open_err(&path_of("liar.ply", liar.as_bytes()));
     assert!(e.to_string().contains("999999999999999"), "{e}");
     assert!(
-        matches!(
-            e,
-            IoError::Parse {
-                at: Location::Line(7),
-                ..
-            }
-        ),
+        matches!(e, IoError::Truncated { .. }) && e.to_string().contains("(line 7)"),
         "{e:?}"
     );
 

@@ -79,11 +79,16 @@ pub fn nearest_distances(queries: &[[f64; 3]], reference: &[[f64; 3]], origin: [
     }
     let rel = |p: &[f64; 3]| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
     let pts: Vec<[f64; 3]> = reference.iter().map(rel).collect();
+    let t0 = std::time::Instant::now();
     let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&pts);
-    queries
+    eprintln!("build {:?}", t0.elapsed());
+    let t0 = std::time::Instant::now();
+    let r = queries
         .par_iter()
         .map(|q| tree.nearest_one::<SquaredEuclidean>(&rel(q)).distance.sqrt())
-        .collect()
+        .collect();
+    eprintln!("query {:?}", t0.elapsed());
+    r
 }
 
 /// C2C changes between `before` and `after` (both in the before frame) at threshold

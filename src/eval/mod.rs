@@ -212,14 +212,11 @@ pub fn run_baseline(
 ) -> Result<EvalReport, EvalError> {
     opts.validate()?;
     let truth = Truth::read(truth_root)?;
-    let t0 = std::time::Instant::now();
     let (before, mut after) = baseline::read_models(truth_root)?;
-    eprintln!("read {:?}", t0.elapsed());
     if kind == Baseline::Oracle {
         baseline::undo_drift(&mut after, truth.epoch(Epoch::After), &truth_root.join("after"))?;
     }
     let changes = baseline::c2c_changes(&before, &after, opts.tau_cd_m);
-    eprintln!("c2c {:?}", t0.elapsed());
     std::fs::create_dir_all(out_dir).map_err(|source| IoError::Write {
         path: out_dir.into(),
         source,
@@ -235,7 +232,6 @@ pub fn run_baseline(
     ];
     crate::io::ply::write_ply(&out_dir.join(REGISTERED_FILE), &after, &props, &[])?;
     let method = format!("baseline {}", kind.name());
-    eprintln!("write {:?}", t0.elapsed());
     evaluate_changes(&truth, truth_root, out_dir, &changes, &method, opts)
 }
 

@@ -420,7 +420,7 @@ impl ColmapPointReader {
             let info = CloudInfo {
                 path: dir.to_path_buf(),
                 format: Format::ColmapBinary,
-                encoding: "COLMAP binary model (points3D.bin)".into(),
+                encoding: "points3D.bin, little-endian".into(),
                 point_count: Some(count),
                 bounds: None,
                 crs: None,
@@ -445,7 +445,7 @@ impl ColmapPointReader {
         let info = CloudInfo {
             path: dir.to_path_buf(),
             format: Format::ColmapText,
-            encoding: "COLMAP text model (points3D.txt)".into(),
+            encoding: "points3D.txt".into(),
             point_count: Some(count),
             bounds: None,
             crs: None,

@@ -443,7 +443,7 @@ fn read_vlrs<R: Read + Seek>(
             if pos + 60 > file_len {
                 return Err(ctx.truncated(
                     file_len,
-                    format!("EVLR {i} of {n} should start at byte {pos}"),
+                    format!("EVLR {i} of {n} (expected from byte {pos}) missing"),
                 ));
             }
             let mut head = [0u8; 60];
@@ -455,7 +455,7 @@ fn read_vlrs<R: Read + Seek>(
             let Some(end) = end else {
                 return Err(ctx.truncated(
                     file_len,
-                    format!("EVLR {i} ({user_id:?} {record_id}) at byte {pos} announces {len} bytes"),
+                    format!("EVLR {i} ({user_id:?} {record_id}) from byte {pos} announces {len} bytes"),
                 ));
             };
             if wanted(&user_id, record_id) && len <= MAX_WKT_BYTES {
@@ -715,6 +715,8 @@ pub struct LasReader {
     next_index: u64,
     /// The colour rule, decided on the first raw chunk.
     color_shift: Option<bool>,
+    /// Set when LAZ decoding failed; the decompressor cannot continue.
+    failed: Option<String>,
 }
 
 impl LasReader {
@@ -838,6 +840,7 @@ impl LasReader {
             loaded: 0,
             next_index: 0,
             color_shift: None,
+            failed: None,
         })
     }
 
@@ -853,6 +856,12 @@ impl LasReader {
 
     /// Loads the next raw chunk; false at the end of the points.
     fn refill(&mut self) -> Result<bool, IoError> {
+        if let Some(msg) = &self.failed {
+            return Err(IoError::Las {
+                path: self.info.path.clone(),
+                msg: format!("reader failed earlier: {msg}"),
+            });
+        }
         let remaining = self.header.point_count - self.loaded;
         if remaining == 0 {
             return Ok(false);
@@ -881,24 +890,39 @@ impl LasReader {
                 })?;
             }
             Source::Laz(d) => {
-                d.decompress_many(&mut self.raw).map_err(|e| {
-                    if e.kind() == std::io::ErrorKind::UnexpectedEof {
-                        IoError::Truncated {
+                let points = format!("points {}..{}", self.loaded, self.loaded + n as u64);
+                // The laz decoders may panic on corrupt chunk data (index and debug
+                // assertions); turn that into an error instead of taking the process down.
+                // The decompressor is unusable afterwards, so the reader stays failed.
+                let raw = &mut self.raw;
+                let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    d.decompress_many(raw)
+                }));
+                let err = match result {
+                    Ok(Ok(())) => None,
+                    Ok(Err(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                        Some(IoError::Truncated {
                             path: path.clone(),
-                            at: Location::Field(format!("LAZ point {}", self.loaded)),
-                            what: "compressed point data cut short".into(),
-                        }
-                    } else {
-                        IoError::Las {
-                            path: path.clone(),
-                            msg: format!(
-                                "LAZ decompression failed in points {}..{}: {e}",
-                                self.loaded,
-                                self.loaded + n as u64
+                            at: Location::Field(format!("LAZ {points}")),
+                            what: format!(
+                                "compressed point data ends before the {} points the header announces",
+                                self.header.point_count
                             ),
-                        }
+                        })
                     }
-                })?;
+                    Ok(Err(e)) => Some(IoError::Las {
+                        path: path.clone(),
+                        msg: format!("LAZ decompression failed in {points}: {e}"),
+                    }),
+                    Err(_) => Some(IoError::Las {
+                        path: path.clone(),
+                        msg: format!("corrupt LAZ data in {points} (the decoder gave up)"),
+                    }),
+                };
+                if let Some(e) = err {
+                    self.failed = Some(e.to_string());
+                    return Err(e);
+                }
             }
         }
         self.loaded += n as u64;
@@ -1049,7 +1073,7 @@ fn open_laz(
             if table_at.saturating_add(8) > file_len {
                 return Err(ctx.truncated(
                     file_len,
-                    format!("LAZ chunk table should be at byte {table_at}"),
+                    format!("LAZ chunk table (expected from byte {table_at}) missing"),
                 ));
             }
             let mut t8 = [0u8; 8];

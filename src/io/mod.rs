@@ -126,6 +126,8 @@ pub enum IoError {
         #[from]
         source: crate::crs::CrsError,
     },
+    #[error("input has no CRS, so it cannot be reprojected to {to} (give its CRS with --crs EPSG:NNNN): {path}")]
+    NoCrs { path: PathBuf, to: String },
     #[error("files of one cloud differ: {msg} ({path})")]
     Mismatch { path: PathBuf, msg: String },
 }
@@ -188,6 +190,8 @@ pub struct ReadOptions {
     pub crs: Option<Crs>,
     /// Override the CRS found in the file.
     pub force_crs: bool,
+    /// Reproject points into this CRS while reading (refused when the input's CRS is unknown).
+    pub target_crs: Option<Crs>,
 }
 
 /// A streaming point reader.
@@ -220,11 +224,32 @@ pub fn open(path: &Path, opts: &ReadOptions) -> Result<Box<dyn PointReader>, IoE
         open_file(path, opts)?
     };
     let mut info = inner.info().clone();
+    if info.crs.is_none() && matches!(info.format, Format::ColmapBinary | Format::ColmapText) {
+        info.crs = read_crs_sidecar(path)?;
+    }
     apply_crs_options(&mut info, opts);
+    let reproject = match (&opts.target_crs, &info.crs) {
+        (None, _) => None,
+        (Some(to), Some(from)) if from.same_as(to) => None,
+        (Some(to), Some(from)) => {
+            // Fail now, not at the first chunk, when no transform exists.
+            crate::crs::Transformer::new(from, to)?;
+            let r = Some((from.clone(), to.clone()));
+            info.crs = Some(to.clone());
+            r
+        }
+        (Some(to), None) => {
+            return Err(IoError::NoCrs {
+                path: path.into(),
+                to: to.to_string(),
+            })
+        }
+    };
     Ok(Box::new(FiniteCheck {
         inner,
         info,
         next_index: 0,
+        reproject,
     }))
 }
 
@@ -321,6 +346,33 @@ fn open_many(
     Ok(Box::new(MultiReader::open(files, path, opts)?))
 }
 
+/// Name of the sidecar file that gives a COLMAP model folder its CRS (one line, e.g.
+/// `EPSG:32648` or a WKT). COLMAP itself has no notion of a CRS.
+pub const CRS_SIDECAR: &str = "crs.txt";
+
+/// Reads `dir/crs.txt` when present.
+pub fn read_crs_sidecar(dir: &Path) -> Result<Option<Crs>, IoError> {
+    let p = dir.join(CRS_SIDECAR);
+    if !p.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&p).map_err(|source| IoError::Open {
+        path: p.clone(),
+        source,
+    })?;
+    let text = String::from_utf8(bytes).map_err(|e| IoError::Parse {
+        path: p.clone(),
+        at: Location::Byte(e.utf8_error().valid_up_to() as u64),
+        msg: "not UTF-8".into(),
+    })?;
+    let crs = Crs::parse(text.trim()).map_err(|e| IoError::Parse {
+        path: p.clone(),
+        at: Location::Line(1),
+        msg: e.to_string(),
+    })?;
+    Ok(Some(crs))
+}
+
 fn apply_crs_options(info: &mut CloudInfo, opts: &ReadOptions) {
     if let Some(crs) = &opts.crs {
         if opts.force_crs || info.crs.is_none() {
@@ -339,6 +391,7 @@ pub struct MultiReader {
     next_file: usize,
     id_base: u64,
     id_in_file: u64,
+    offset_ids: bool,
 }
 
 impl MultiReader {
@@ -406,6 +459,7 @@ impl MultiReader {
             next_file: 0,
             id_base: 0,
             id_in_file: 0,
+            offset_ids: true,
         })
     }
 }
@@ -422,10 +476,13 @@ impl PointReader for MultiReader {
                     buf.reset_to(&self.info.schema);
                     return Ok(0);
                 }
-                self.current = Some(open_file(&self.files[self.next_file], &self.opts)?);
+                let file = &self.files[self.next_file];
+                self.current = Some(open_file(file, &self.opts)?);
                 self.next_file += 1;
                 self.id_base += self.id_in_file;
                 self.id_in_file = 0;
+                // A file that stores its own point ids keeps them.
+                self.offset_ids = !(detect_format(file)? == Format::Ply && ply::has_point_id(file)?);
             }
             let r = self.current.as_mut().unwrap();
             let n = r.read_chunk(buf, max_points)?;
@@ -434,8 +491,10 @@ impl PointReader for MultiReader {
                 continue;
             }
             // Readers number points 0.. within their file; continue the count across files.
-            for id in &mut buf.point_id {
-                *id += self.id_base;
+            if self.offset_ids {
+                for id in &mut buf.point_id {
+                    *id += self.id_base;
+                }
             }
             self.id_in_file += n as u64;
             return Ok(n);
@@ -443,12 +502,15 @@ impl PointReader for MultiReader {
     }
 }
 
-/// Wraps a reader, refuses non-finite coordinates, and carries the info with the CRS
-/// options applied.
+/// Wraps a reader, refuses non-finite coordinates, carries the info with the CRS options
+/// applied, and reprojects chunks when a target CRS was asked for.
 struct FiniteCheck {
     inner: Box<dyn PointReader>,
     info: CloudInfo,
     next_index: u64,
+    /// (from, to). The transformer is built per chunk: PROJ handles are not `Send`, and
+    /// building one costs far less than transforming a chunk.
+    reproject: Option<(Crs, Crs)>,
 }
 
 impl PointReader for FiniteCheck {
@@ -464,6 +526,15 @@ impl PointReader for FiniteCheck {
                 index: self.next_index + i as u64,
                 value: format!("{:?}", buf.xyz[i]),
             });
+        }
+        if let Some((from, to)) = &self.reproject {
+            crate::crs::Transformer::new(from, to)?
+                .transform(&mut buf.xyz)
+                .map_err(|e| IoError::Parse {
+                    path: self.info.path.clone(),
+                    at: Location::Field(format!("point {}", self.next_index)),
+                    msg: e.to_string(),
+                })?;
         }
         self.next_index += n as u64;
         Ok(n)
@@ -485,7 +556,9 @@ where
         _ => PathBuf::from("."),
     };
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp.{}", std::process::id()));
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.tmp.{}.{seq}", std::process::id()));
     let result = (|| {
         let f = File::create(&tmp)?;
         let mut w = BufWriter::with_capacity(1 << 20, f);

@@ -480,12 +480,12 @@ impl PcdReader {
         let data_start = lines.consumed();
         let remaining = file_len.saturating_sub(data_start);
         let lie = |need: u128, what: &str| {
-            IoError::Parse {
+            IoError::Truncated {
             path: path.into(),
-            at: Location::Line(h.points_line),
-            msg: format!(
-                "pcd header announces {} points, which need {what}{need} bytes, but only {remaining} bytes follow the header",
-                h.points
+            at: Location::Byte(file_len),
+            what: format!(
+                "the header announces {} points (line {}), which need {what}{need} bytes, but only {remaining} bytes follow the header",
+                h.points, h.points_line
             ),
         }
         };

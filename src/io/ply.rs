@@ -921,7 +921,8 @@ fn vertex_columns(el: &ElementDecl, path: &Path) -> Result<Vec<Column>, IoError>
             }
         }
     }
-    let triples: [([&[&str]; 3], fn(usize) -> Dest); 2] = [
+    type Triple<'a> = ([&'a [&'a str]; 3], fn(usize) -> Dest);
+    let triples: [Triple; 2] = [
         (
             [
                 &["red", "r", "diffuse_red"],
@@ -1053,11 +1054,12 @@ impl PlyReader {
 
         // A header that promises more than the file holds fails here, before any allocation.
         let lie = |need: u128| {
-            IoError::Parse {
+            IoError::Truncated {
             path: path.into(),
-            at: Location::Line(vertex.line),
-            msg: format!(
-                "ply header announces {count} vertices, which need at least {need} bytes, but only {remaining} bytes follow the header"
+            at: Location::Byte(file_len),
+            what: format!(
+                "the header announces {count} vertices (line {}), which need at least {need} bytes, but only {remaining} bytes follow the header",
+                vertex.line
             ),
         }
         };
@@ -1848,7 +1850,7 @@ pub fn write_ply(
 /// w.write_chunk(&chunk)?;
 /// w.write_chunk(&chunk)?;
 /// assert_eq!(w.finish()?, 2);
-/// # Ok::<(), citydiff::io::IoError>(())
+/// # Ok::<(), Box<dyn std::error::Error>>(())
 /// ```
 pub struct PlyWriter {
     path: PathBuf,

@@ -425,7 +425,7 @@ impl Scene {
         let profile = profile_for(style);
         let hw = profile.half_width();
         let (nbx, nby) = Self::block_counts(params);
-        let mut line = |n: u32, rng: &mut SynthRng| {
+        let line = |n: u32, rng: &mut SynthRng| {
             let mut v = vec![0.0f64];
             for _ in 0..n {
                 let block = rng.range(80.0, 120.0);
