@@ -171,8 +171,8 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
             Ok(0)
         }
         Command::Inspect(a) => inspect(a, &config),
-        Command::Synth(_) => not_built("synth", "the synthetic city (issue 3)"),
-        Command::Eval(_) => not_built("eval", "the evaluation (issue 3)"),
+        Command::Synth(a) => synth(a, cli.verbose),
+        Command::Eval(a) => eval(a, &config),
         Command::Ingest(_) => not_built("ingest", "the tile store (issue 4)"),
         Command::Register(_) => not_built("register", "the registration (issue 5)"),
         Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
@@ -180,6 +180,85 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Detect(_) => not_built("detect", "the pipeline (issue 7)"),
         Command::Demo(_) => not_built("demo", "the pipeline (issue 7)"),
     }
+}
+
+fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
+    use crate::synth::{ModelFormat, Style, SynthParams};
+    let mut p = SynthParams {
+        seed: a.seed,
+        style: match a.style {
+            SynthStyle::Business => Style::Business,
+            SynthStyle::Residential => Style::Residential,
+        },
+        area_km2: a.area_km2,
+        model_format: if a.text { ModelFormat::Text } else { ModelFormat::Binary },
+        ..SynthParams::default()
+    };
+    if let Some(b) = &a.blocks {
+        p.blocks_x = b[0];
+        p.blocks_y = b[1];
+    }
+    if let Some(d) = a.density {
+        p.density = d;
+    }
+    if let Some(d) = a.drift {
+        p.drift_scale = d;
+    }
+    if let Some(s) = a.image_spacing_m {
+        p.image_spacing_m = s;
+    }
+    if a.out.exists() && std::fs::read_dir(&a.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        anyhow::bail!(
+            "output folder {} exists and is not empty; choose another --out or remove it",
+            a.out.display()
+        );
+    }
+    let t0 = std::time::Instant::now();
+    let mut progress = |line: &str| {
+        if verbose > 0 {
+            eprintln!("synth: {line}");
+        }
+    };
+    let summary = crate::synth::generate(&p, &a.out, &mut progress)?;
+    for e in &summary.epochs {
+        let changed: u64 = e.changed_points_by_kind.values().sum();
+        eprintln!(
+            "synth: {}: {} images, {} points (mean track length {:.2}), {} changed points {:?}",
+            e.epoch, e.images, e.points, e.mean_track_length, changed, e.changed_points_by_kind
+        );
+    }
+    eprintln!(
+        "synth: {:.2} km2 city ({} x {} blocks) written to {} in {:.1} s",
+        summary.area_km2,
+        summary.blocks[0],
+        summary.blocks[1],
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(0)
+}
+
+fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
+    use crate::eval::{self, Baseline, EvalOptions};
+    let opts = EvalOptions::from_config(config);
+    let (report, out_dir) = match (a.baseline, &a.result) {
+        (Some(kind), _) => {
+            let (kind, name) = match kind {
+                BaselineKind::C2c => (Baseline::C2c, "c2c"),
+                BaselineKind::Oracle => (Baseline::Oracle, "oracle"),
+            };
+            let out = a.out.clone().unwrap_or_else(|| a.truth.join(format!("baseline-{name}")));
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            (eval::run_baseline(&a.truth, kind, &out, &opts)?, out)
+        }
+        (None, Some(result)) => (eval::evaluate(&a.truth, result, &opts)?, a.out.clone().unwrap_or_else(|| result.clone())),
+        (None, None) => anyhow::bail!("give --result OUT_DIR or --baseline c2c|oracle"),
+    };
+    let json = out_dir.join(eval::REPORT_FILE);
+    report.write_json(&json)?;
+    print!("{report}");
+    eprintln!("eval: scores written to {}", json.display());
+    Ok(0)
 }
 
 fn not_built(name: &str, milestone: &str) -> anyhow::Result<u8> {

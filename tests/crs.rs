@@ -345,7 +345,8 @@ fn out_of_domain_points_fail_with_their_index() {
     }
 }
 
-/// 1M points UTM 48N -> WGS 84; run with
+/// 1M points UTM 48N -> WGS 84, best of 5, sequential (slices below the parallel threshold)
+/// and whole (parallel on the rayon pool); run with
 /// `cargo test --release --test crs -- --ignored --nocapture transform_speed`.
 #[test]
 #[ignore]
@@ -353,12 +354,81 @@ fn transform_speed() {
     let t = Transformer::new(&Crs::parse("EPSG:32648").unwrap(), &Crs::parse("EPSG:4326").unwrap())
         .unwrap();
     let n = 1_000_000;
-    let mut pts: Vec<[f64; 3]> = (0..n)
-        .map(|i| [360_000.0 + (i % 1000) as f64 * 20.0, 130_000.0 + (i / 1000) as f64 * 20.0, 5.0])
-        .collect();
-    let t0 = std::time::Instant::now();
-    t.transform(&mut pts).unwrap();
-    let dt = t0.elapsed();
-    println!("1M points EPSG:32648 -> EPSG:4326: {:.3} s", dt.as_secs_f64());
-    assert!(pts[0][0] > 103.0 && pts[0][0] < 104.0);
+    let fresh = || -> Vec<[f64; 3]> {
+        (0..n)
+            .map(|i| [360_000.0 + (i % 1000) as f64 * 20.0, 130_000.0 + (i / 1000) as f64 * 20.0, 5.0])
+            .collect()
+    };
+    let best = |whole: bool| {
+        (0..5)
+            .map(|_| {
+                let mut pts = fresh();
+                let t0 = std::time::Instant::now();
+                if whole {
+                    t.transform(&mut pts).unwrap();
+                } else {
+                    for c in pts.chunks_mut(50_000) {
+                        t.transform(c).unwrap();
+                    }
+                }
+                let dt = t0.elapsed().as_secs_f64();
+                assert!(pts[0][0] > 103.0 && pts[0][0] < 104.0);
+                dt
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let (seq, par) = (best(false), best(true));
+    println!("1M points EPSG:32648 -> EPSG:4326: sequential {seq:.3} s, parallel {par:.3} s");
+}
+
+// Same as compound_wkt_keeps_horizontal_code_and_vertical_feet, with the codes removed and the
+// false easting moved by 100 km so that no EPSG entry matches: the definition comes from the
+// WKT parameters (pure Rust) or the WKT itself (PROJ).
+#[test]
+fn compound_wkt_without_codes_transforms() {
+    let wkt = BMX_WKT
+        .replace(r#",AUTHORITY["EPSG","2991"]"#, "")
+        .replace(r#",AUTHORITY["EPSG","6360"]"#, "")
+        .replace(r#"PARAMETER["false_easting",400000]"#, r#"PARAMETER["false_easting",500000]"#);
+    let c = Crs::from_wkt(&wkt).unwrap();
+    assert_eq!((c.epsg, c.vertical_epsg), (None, None));
+    assert!((c.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12);
+    let t = Transformer::new(&c, &Crs::parse("EPSG:4269").unwrap()).unwrap();
+    let p = t.transform_point([294490.0, 259240.0, 10.0]).unwrap();
+    assert!((p[0] - -123.0656274702438).abs() < DEG && (p[1] - 44.05443985055768).abs() < DEG, "{p:?}");
+    assert!((p[2] - 10.0 * US_SURVEY_FOOT_M).abs() < 1e-9);
+}
+
+#[test]
+fn compound_table_entries_split_into_components() {
+    // EPSG:5698 is RGF93 / Lambert-93 + NGF-IGN69 height.
+    let c = Crs::parse("EPSG:5698").unwrap();
+    assert_eq!((c.epsg, c.vertical_epsg), (Some(2154), Some(5720)));
+    assert_eq!(c.vertical_unit_m, 1.0);
+    assert!(c.same_as(&Crs::parse("EPSG:2154+5720").unwrap()));
+    assert!(c.same_as(&Crs::parse("EPSG:2154").unwrap()), "an unknown vertical is compatible");
+}
+
+// pyproj: EPSG:9794 (RGF93 v2b / Lambert-93, not in the built-in table) -> EPSG:4326,
+// (770500, 6277550) -> (3.8727772177479087, 43.593499829280304)
+#[test]
+fn codes_outside_the_table() {
+    let r = Crs::parse("EPSG:9794");
+    #[cfg(not(feature = "proj"))]
+    {
+        let e = r.unwrap_err();
+        assert!(matches!(e, CrsError::UnknownEpsg { code: 9794 }), "{e}");
+        assert!(e.to_string().contains("--features proj"));
+    }
+    #[cfg(feature = "proj")]
+    {
+        let c = r.unwrap();
+        assert_eq!(c.epsg, Some(9794));
+        assert_eq!(c.kind, CrsKind::Projected);
+        let t = Transformer::new(&c, &Crs::parse("EPSG:4326").unwrap()).unwrap();
+        let p = t.transform_point([770500.0, 6277550.0, 0.0]).unwrap();
+        assert!((p[0] - 3.8727772177479087).abs() < DEG && (p[1] - 43.593499829280304).abs() < DEG);
+        let v = Crs::parse("EPSG:6647").unwrap();
+        assert_eq!((v.kind, v.vertical_epsg), (CrsKind::Vertical, Some(6647)));
+    }
 }

@@ -63,7 +63,10 @@ fn write_colmap_model(dir: &Path, points: &[(u64, [f64; 3])]) {
     .unwrap();
     let mut images = String::from("# Image list with two lines of data per image:\n");
     for image_id in 1..=2u32 {
-        images += &format!("{image_id} 1 0 0 0 0 0 {} 1 img{image_id}.jpg\n", image_id as f64);
+        images += &format!(
+            "{image_id} 1 0 0 0 0 0 {} 1 img{image_id}.jpg\n",
+            image_id as f64
+        );
         let obs: Vec<String> = points
             .iter()
             .enumerate()
@@ -75,7 +78,10 @@ fn write_colmap_model(dir: &Path, points: &[(u64, [f64; 3])]) {
     fs::write(dir.join("images.txt"), images).unwrap();
     let mut pts = String::from("# 3D point list with one line of data per point:\n");
     for (k, (id, p)) in points.iter().enumerate() {
-        pts += &format!("{id} {} {} {} 128 128 128 0.5 1 {k} 2 {k}\n", p[0], p[1], p[2]);
+        pts += &format!(
+            "{id} {} {} {} 128 128 128 0.5 1 {k} 2 {k}\n",
+            p[0], p[1], p[2]
+        );
     }
     fs::write(dir.join("points3D.txt"), pts).unwrap();
     fs::write(dir.join("crs.txt"), "EPSG:32648\n").unwrap();
@@ -98,7 +104,11 @@ fn approx(a: Option<f64>, b: f64) {
 }
 
 fn flags(set: &ChangeSet) -> Vec<(Epoch, u64, ChangeKind)> {
-    let mut v: Vec<_> = set.points.iter().map(|p| (p.epoch, p.point_id, p.change)).collect();
+    let mut v: Vec<_> = set
+        .points
+        .iter()
+        .map(|p| (p.epoch, p.point_id, p.change))
+        .collect();
     v.sort_by_key(|&(e, id, _)| (e, id));
     v
 }
@@ -161,8 +171,8 @@ fn point_metrics_on_ten_point_truth() {
             cp(Before, 1, Disappeared, z),
             cp(Before, 2, Disappeared, z),
             cp(Before, 3, Disappeared, z),
-            cp(Before, 3, Disappeared, z), // a repeat: counted once
-            cp(Before, 5, Appeared, z),    // false positive with the other epoch's code
+            cp(Before, 3, Disappeared, z),  // a repeat: counted once
+            cp(Before, 5, Appeared, z),     // false positive with the other epoch's code
             cp(Before, 10, Disappeared, z), // ground: left out
             cp(After, 99, Appeared, z),     // not in the truth
         ],
@@ -171,9 +181,19 @@ fn point_metrics_on_ten_point_truth() {
 
     let s = &r.predictions;
     assert_eq!((s.total, s.per_epoch), (7, [6, 1]));
-    assert_eq!((s.unknown_ids, s.duplicates, s.on_ground, s.wrong_change_code), (1, 1, 1, 1));
+    assert_eq!(
+        (
+            s.unknown_ids,
+            s.duplicates,
+            s.on_ground,
+            s.wrong_change_code
+        ),
+        (1, 1, 1, 1)
+    );
     assert!(
-        r.warnings.iter().any(|w| w.contains("changes.ply") && w.contains("vertex 6") && w.contains("99")),
+        r.warnings
+            .iter()
+            .any(|w| w.contains("changes.ply") && w.contains("vertex 6") && w.contains("99")),
         "{:?}",
         r.warnings
     );
@@ -210,12 +230,31 @@ fn point_metrics_on_ten_point_truth() {
     // Objects: the building (3 of 4 flagged) found, the vehicle (0 of 2) not, the crane has
     // no points.
     let obj = &r.points.objects;
-    assert_eq!((obj.overall.changed, obj.overall.found, obj.overall.without_points), (2, 1, 1));
-    let kind = |name: &str| obj.per_kind.iter().find(|k| k.kind.name() == name).unwrap().counts;
+    assert_eq!(
+        (
+            obj.overall.changed,
+            obj.overall.found,
+            obj.overall.without_points
+        ),
+        (2, 1, 1)
+    );
+    let kind = |name: &str| {
+        obj.per_kind
+            .iter()
+            .find(|k| k.kind.name() == name)
+            .unwrap()
+            .counts
+    };
     assert_eq!((kind("building").changed, kind("building").found), (1, 1));
-    assert_eq!((kind("building").points, kind("building").points_flagged), (4, 3));
+    assert_eq!(
+        (kind("building").points, kind("building").points_flagged),
+        (4, 3)
+    );
     assert_eq!((kind("vehicle").changed, kind("vehicle").found), (1, 0));
-    assert_eq!((kind("crane").changed, kind("crane").without_points), (0, 1));
+    assert_eq!(
+        (kind("crane").changed, kind("crane").without_points),
+        (0, 1)
+    );
     assert_eq!(kind("tree"), Default::default());
     assert_eq!(obj.objects.len(), 2);
     assert!(r.image.is_none() && r.registration.is_none());
@@ -224,13 +263,19 @@ fn point_metrics_on_ten_point_truth() {
     // The report serialises and prints.
     let json = serde_json::to_value(&r).unwrap();
     assert_eq!(json["points"]["epochs"][0]["scores"]["confusion"]["fn"], 1);
-    assert_eq!(json["points"]["epochs"][1]["scores"]["precision"], serde_json::Value::Null);
+    assert_eq!(
+        json["points"]["epochs"][1]["scores"]["precision"],
+        serde_json::Value::Null
+    );
     let out = result.join("eval.json");
     r.write_json(&out).unwrap();
     let back: serde_json::Value = serde_json::from_slice(&fs::read(&out).unwrap()).unwrap();
     assert_eq!(back, json);
     let table = r.to_string();
-    assert!(table.contains("IoU change") && table.contains("0.600") && table.contains("building"), "{table}");
+    assert!(
+        table.contains("IoU change") && table.contains("0.600") && table.contains("building"),
+        "{table}"
+    );
 }
 
 /// Objects of 10 points with 3 and 2 flagged: 30 % is found, 20 % is not; with the
@@ -249,16 +294,28 @@ fn object_found_threshold_edges() {
     }
     write_truth_csv(&t.join("points_before.csv"), &before);
     write_truth_csv(&t.join("points_after.csv"), &[]);
-    write_objects(&t, &[(1, "crane", "before", true), (2, "barrier", "before", true)]);
+    write_objects(
+        &t,
+        &[(1, "crane", "before", true), (2, "barrier", "before", true)],
+    );
     let result = tmp.path().join("result");
     let z = [E0, N0, 0.0];
     let flagged = [1, 2, 3, 11, 12];
     write_result(
         &result,
-        flagged.iter().map(|&id| cp(Epoch::Before, id, ChangeKind::Disappeared, z)).collect(),
+        flagged
+            .iter()
+            .map(|&id| cp(Epoch::Before, id, ChangeKind::Disappeared, z))
+            .collect(),
     );
     let r = evaluate(&root, &result, &EvalOptions::default()).unwrap();
-    let found: Vec<(i64, bool)> = r.points.objects.objects.iter().map(|o| (o.id, o.found)).collect();
+    let found: Vec<(i64, bool)> = r
+        .points
+        .objects
+        .objects
+        .iter()
+        .map(|o| (o.id, o.found))
+        .collect();
     assert_eq!(found, vec![(1, true), (2, false)]);
     let opts = EvalOptions {
         object_found_fraction: 0.2,
@@ -324,12 +381,19 @@ fn mask_truth(root: &Path, before_mask_height: u32) -> [f64; 3] {
         let [tx, ty, tz] = pose.tvec;
         format!("{id} {qw:.17} {qx:.17} {qy:.17} {qz:.17} {tx:.17} {ty:.17} {tz:.17} 1 {name}\n\n")
     };
-    fs::write(cams.join("images.txt"), line(1, "b0.jpg") + &line(2, "a0.jpg")).unwrap();
+    fs::write(
+        cams.join("images.txt"),
+        line(1, "b0.jpg") + &line(2, "a0.jpg"),
+    )
+    .unwrap();
     fs::write(cams.join("points3D.txt"), "").unwrap();
     // Before: changed in columns 50..60, rows 30..50; after: nothing changed.
-    write_mask(&t.join("masks/p0_before.png"), 100, before_mask_height, |col, row| {
-        (50..60).contains(&col) && (30..50).contains(&row)
-    });
+    write_mask(
+        &t.join("masks/p0_before.png"),
+        100,
+        before_mask_height,
+        |col, row| (50..60).contains(&col) && (30..50).contains(&row),
+    );
     write_mask(&t.join("masks/p0_after.png"), 100, 80, |_, _| false);
     fs::write(
         t.join("masks/pairs.json"),
@@ -367,7 +431,10 @@ fn image_protocol_disc_overlap() {
     };
     let r = evaluate(&root, &result, &opts).unwrap();
     let im = r.image.expect("image scores");
-    assert_eq!((im.pairs, im.images, im.pixels, im.points_drawn), (1, 2, 16_000, 1));
+    assert_eq!(
+        (im.pairs, im.images, im.pixels, im.points_drawn),
+        (1, 2, 16_000, 1)
+    );
     let k = im.scores.confusion;
     assert_eq!((k.tp, k.fp, k.fn_, k.tn), (16, 16, 184, 7784 + 8000));
     approx(im.scores.iou_change, 16.0 / 216.0);
@@ -391,8 +458,13 @@ fn mask_of_the_wrong_size_is_refused() {
     mask_truth(&root, 79);
     let result = tmp.path().join("result");
     write_result(&result, vec![]);
-    let msg = evaluate(&root, &result, &EvalOptions::default()).unwrap_err().to_string();
-    assert!(msg.contains("p0_before.png") && msg.contains("100 x 79"), "{msg}");
+    let msg = evaluate(&root, &result, &EvalOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("p0_before.png") && msg.contains("100 x 79"),
+        "{msg}"
+    );
 }
 
 // ---------------------------------------------------------------------------------------
@@ -444,21 +516,33 @@ fn changes_ply_header_bytes_and_round_trip() {
     assert!(bytes.starts_with(EXPECTED_HEADER.as_bytes()));
     assert_eq!(bytes.len(), EXPECTED_HEADER.len() + 3 * 41);
     let rec = &bytes[EXPECTED_HEADER.len()..EXPECTED_HEADER.len() + 41];
-    assert_eq!(f64::from_le_bytes(rec[0..8].try_into().unwrap()), E0 + 0.001);
+    assert_eq!(
+        f64::from_le_bytes(rec[0..8].try_into().unwrap()),
+        E0 + 0.001
+    );
     assert_eq!(f64::from_le_bytes(rec[16..24].try_into().unwrap()), -3.25);
     assert_eq!(rec[24], 0);
-    assert_eq!(u32::from_le_bytes(rec[25..29].try_into().unwrap()), 4_000_000_000);
+    assert_eq!(
+        u32::from_le_bytes(rec[25..29].try_into().unwrap()),
+        4_000_000_000
+    );
     assert_eq!(rec[29], 1);
     assert_eq!(f32::from_le_bytes(rec[30..34].try_into().unwrap()), 7.125);
     assert_eq!(i32::from_le_bytes(rec[34..38].try_into().unwrap()), 12);
     assert_eq!(&rec[38..41], &[0, 0, 255]);
     let rec2 = &bytes[EXPECTED_HEADER.len() + 41..EXPECTED_HEADER.len() + 82];
-    assert_eq!((rec2[24], rec2[29], &rec2[38..41]), (1, 2, &[255u8, 0, 0][..]));
+    assert_eq!(
+        (rec2[24], rec2[29], &rec2[38..41]),
+        (1, 2, &[255u8, 0, 0][..])
+    );
 
     let back = read_changes_ply(&path).unwrap();
     assert_eq!(back.len(), 3);
     for (a, b) in back.points.iter().zip(&set.points) {
-        assert_eq!((a.xyz, a.epoch, a.point_id, a.change, a.region), (b.xyz, b.epoch, b.point_id, b.change, b.region));
+        assert_eq!(
+            (a.xyz, a.epoch, a.point_id, a.change, a.region),
+            (b.xyz, b.epoch, b.point_id, b.change, b.region)
+        );
         assert_eq!(a.response_m.to_bits(), b.response_m.to_bits());
     }
     // An empty result is a valid file.
@@ -473,7 +557,10 @@ fn changes_ply_refuses_bad_points() {
     let mut set = sample_set();
     set.points[1].point_id = 1 << 32;
     let msg = write_changes_ply(&path, &set).unwrap_err().to_string();
-    assert!(msg.contains("point_id") && msg.contains("changes.ply"), "{msg}");
+    assert!(
+        msg.contains("point_id") && msg.contains("changes.ply"),
+        "{msg}"
+    );
     assert!(!path.exists());
     let mut set = sample_set();
     set.points[2].xyz[1] = f64::NAN;
@@ -493,22 +580,36 @@ fn changes_ply_reader_checks_properties_and_values() {
     let set = read_changes_ply(&path).unwrap();
     assert_eq!(
         flags(&set),
-        vec![(Epoch::Before, 5, ChangeKind::Disappeared), (Epoch::After, 6, ChangeKind::Appeared)]
+        vec![
+            (Epoch::Before, 5, ChangeKind::Disappeared),
+            (Epoch::After, 6, ChangeKind::Appeared)
+        ]
     );
     assert_eq!(set.points[0].region, -1);
     assert!(set.points[0].response_m.is_nan());
     // Bad values name the vertex.
     fs::write(&path, head(full, 2) + "1 2 3 1 5 0\n4 5 6 2 6 3\n").unwrap();
     let msg = read_changes_ply(&path).unwrap_err().to_string();
-    assert!(msg.contains("epoch") && msg.contains("vertex 1") && msg.contains("changes.ply"), "{msg}");
+    assert!(
+        msg.contains("epoch") && msg.contains("vertex 1") && msg.contains("changes.ply"),
+        "{msg}"
+    );
     fs::write(&path, head(full, 1) + "1 2 3 0 5 0\n").unwrap();
     let msg = read_changes_ply(&path).unwrap_err().to_string();
     assert!(msg.contains("change") && msg.contains("vertex 0"), "{msg}");
     // Missing properties.
-    fs::write(&path, head("property uchar change\nproperty uchar epoch\n", 1) + "1 2 3 1 0\n").unwrap();
+    fs::write(
+        &path,
+        head("property uchar change\nproperty uchar epoch\n", 1) + "1 2 3 1 0\n",
+    )
+    .unwrap();
     let msg = read_changes_ply(&path).unwrap_err().to_string();
     assert!(msg.contains("point_id"), "{msg}");
-    fs::write(&path, head("property uint point_id\nproperty uchar epoch\n", 1) + "1 2 3 1 0\n").unwrap();
+    fs::write(
+        &path,
+        head("property uint point_id\nproperty uchar epoch\n", 1) + "1 2 3 1 0\n",
+    )
+    .unwrap();
     let msg = read_changes_ply(&path).unwrap_err().to_string();
     assert!(msg.contains("\"change\""), "{msg}");
 }
@@ -542,7 +643,8 @@ fn drift_city(root: &Path) {
         (7, at(10.0, 10.0)),
     ];
     let drift = |p: [f64; 3]| [p[0] + 3.0, p[1], p[2]];
-    let after_stored: Vec<(u64, [f64; 3])> = after_true.iter().map(|&(id, p)| (id, drift(p))).collect();
+    let after_stored: Vec<(u64, [f64; 3])> =
+        after_true.iter().map(|&(id, p)| (id, drift(p))).collect();
     write_colmap_model(&root.join("before"), &before);
     write_colmap_model(&root.join("after"), &after_stored);
     let t = root.join("truth");
@@ -554,8 +656,14 @@ fn drift_city(root: &Path) {
             _ => (id, 0, "ground", true, false, p),
         }
     };
-    write_truth_csv(&t.join("points_before.csv"), &before.iter().map(row).collect::<Vec<_>>());
-    write_truth_csv(&t.join("points_after.csv"), &after_true.iter().map(row).collect::<Vec<_>>());
+    write_truth_csv(
+        &t.join("points_before.csv"),
+        &before.iter().map(row).collect::<Vec<_>>(),
+    );
+    write_truth_csv(
+        &t.join("points_after.csv"),
+        &after_true.iter().map(row).collect::<Vec<_>>(),
+    );
     write_objects(
         &t,
         &[
@@ -591,10 +699,18 @@ fn c2c_baseline_flags_drift_and_changes() {
             (After, 7, Appeared),
         ]
     );
-    let u0 = set.points.iter().find(|p| p.epoch == Before && p.point_id == 10).unwrap();
+    let u0 = set
+        .points
+        .iter()
+        .find(|p| p.epoch == Before && p.point_id == 10)
+        .unwrap();
     assert_eq!((u0.response_m, u0.xyz), (3.0, [E0, N0, 0.0]));
     // c2c writes the after points where it compared them: drifted.
-    let a = set.points.iter().find(|p| p.epoch == After && p.point_id == 6).unwrap();
+    let a = set
+        .points
+        .iter()
+        .find(|p| p.epoch == After && p.point_id == 6)
+        .unwrap();
     assert_eq!(a.xyz, [E0 + 3.0, N0 + 20.0, 0.0]);
     assert_eq!(r.method, "baseline c2c");
     assert_eq!(r.predictions.on_ground, 2);
@@ -623,7 +739,11 @@ fn oracle_baseline_sees_only_real_changes() {
     use Epoch::*;
     assert_eq!(
         flags(&set),
-        vec![(Before, 20, Disappeared), (Before, 21, Disappeared), (After, 6, Appeared)]
+        vec![
+            (Before, 20, Disappeared),
+            (Before, 21, Disappeared),
+            (After, 6, Appeared)
+        ]
     );
     // The appeared point is written at its true position (the before frame).
     let a = set.points.iter().find(|p| p.epoch == After).unwrap();
@@ -668,14 +788,21 @@ fn registration_errors_by_hand() {
     assert_eq!((reg.points, reg.unknown_ids, reg.missing), (3, 1, 3));
     approx(reg.rms_m, (25.0f64 / 3.0).sqrt());
     approx(reg.max_m, 4.0);
-    assert!(r.warnings.iter().any(|w| w.contains(REGISTERED_FILE)), "{:?}", r.warnings);
+    assert!(
+        r.warnings.iter().any(|w| w.contains(REGISTERED_FILE)),
+        "{:?}",
+        r.warnings
+    );
 }
 
 // ---------------------------------------------------------------------------------------
 // Bad inputs
 
 fn eval_err(root: &Path, result: &Path) -> String {
-    format!("{}", evaluate(root, result, &EvalOptions::default()).unwrap_err())
+    format!(
+        "{}",
+        evaluate(root, result, &EvalOptions::default()).unwrap_err()
+    )
 }
 
 #[test]
@@ -700,7 +827,10 @@ fn bad_inputs_name_the_file() {
     let bad = good.replacen("vehicle", "vehicle,extra", 1);
     fs::write(&csv, &bad).unwrap();
     let msg = eval_err(&root, &result);
-    assert!(msg.contains("points_after.csv") && msg.contains("line 2"), "{msg}");
+    assert!(
+        msg.contains("points_after.csv") && msg.contains("line 2"),
+        "{msg}"
+    );
     fs::write(&csv, &good).unwrap();
 
     // A missing truth file.
@@ -711,9 +841,16 @@ fn bad_inputs_name_the_file() {
 
     // A corrupt objects.json.
     let objects = root.join("truth/objects.json");
-    fs::write(&objects, "{\"objects\": [ {\"id\": 1, \"kind\": \"spaceship\"").unwrap();
+    fs::write(
+        &objects,
+        "{\"objects\": [ {\"id\": 1, \"kind\": \"spaceship\"",
+    )
+    .unwrap();
     let msg = eval_err(&root, &result);
-    assert!(msg.contains("objects.json") && msg.contains("line 1"), "{msg}");
+    assert!(
+        msg.contains("objects.json") && msg.contains("line 1"),
+        "{msg}"
+    );
 
     // A truncated changes.ply.
     ten_point_truth(&root);
@@ -728,7 +865,13 @@ fn bad_inputs_name_the_file() {
     write_changes_ply(&changes, &sample_set()).unwrap();
     let r: EvalReport = evaluate(&root, &result, &EvalOptions::default()).unwrap();
     assert_eq!(r.predictions.unknown_ids, 3);
-    assert!(r.warnings.iter().any(|w| w.contains("changes.ply") && w.contains("vertex 0")), "{:?}", r.warnings);
+    assert!(
+        r.warnings
+            .iter()
+            .any(|w| w.contains("changes.ply") && w.contains("vertex 0")),
+        "{:?}",
+        r.warnings
+    );
 }
 
 /// Speed on a city-sized input (release build):
@@ -742,7 +885,10 @@ fn eval_speed() {
     use citydiff::sfm::{Image, Observation, Point3D, SfmModel, TrackElement};
     use std::io::Write;
     use std::time::Instant;
-    let n: usize = std::env::var("CITYDIFF_EVAL_POINTS").ok().and_then(|v| v.parse().ok()).unwrap_or(2_000_000);
+    let n: usize = std::env::var("CITYDIFF_EVAL_POINTS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2_000_000);
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("city");
     let t = root.join("truth");
@@ -757,26 +903,83 @@ fn eval_speed() {
     let t0 = Instant::now();
     let mut changes = Vec::new();
     for (epoch, name) in [(Epoch::Before, "before"), (Epoch::After, "after")] {
-        let mut w = std::io::BufWriter::new(fs::File::create(t.join(format!("points_{name}.csv"))).unwrap());
-        writeln!(w, "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z").unwrap();
+        let mut w = std::io::BufWriter::new(
+            fs::File::create(t.join(format!("points_{name}.csv"))).unwrap(),
+        );
+        writeln!(
+            w,
+            "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z"
+        )
+        .unwrap();
         let mut model = SfmModel::default();
-        model.cameras.insert(1, Camera { id: 1, model: CameraModel::Pinhole, width: 2464, height: 2056, params: vec![1000.0, 1000.0, 1232.0, 1028.0] });
+        model.cameras.insert(
+            1,
+            Camera {
+                id: 1,
+                model: CameraModel::Pinhole,
+                width: 2464,
+                height: 2056,
+                params: vec![1000.0, 1000.0, 1232.0, 1028.0],
+            },
+        );
         for id in 1..=2u32 {
-            model.images.insert(id, Image { id, pose: Pose::identity(), camera_id: 1, name: format!("{name}{id}.jpg"), points2d: Vec::with_capacity(n) });
+            model.images.insert(
+                id,
+                Image {
+                    id,
+                    pose: Pose::identity(),
+                    camera_id: 1,
+                    name: format!("{name}{id}.jpg"),
+                    points2d: Vec::with_capacity(n),
+                },
+            );
         }
         for id in 1..=n as u64 {
             let p = [E0 + 1000.0 * rnd(), N0 + 1000.0 * rnd(), 30.0 * rnd()];
             let ground = rnd() < 0.3;
             let changed = !ground && rnd() < 0.1;
-            writeln!(w, "{id},{},building,{},{},{:.3},{:.3},{:.3}", id / 100, u8::from(ground), u8::from(changed), p[0], p[1], p[2]).unwrap();
+            writeln!(
+                w,
+                "{id},{},building,{},{},{:.3},{:.3},{:.3}",
+                id / 100,
+                u8::from(ground),
+                u8::from(changed),
+                p[0],
+                p[1],
+                p[2]
+            )
+            .unwrap();
             if changed || rnd() < 0.02 {
                 changes.push(cp(epoch, id, epoch.expected_change(), p));
             }
             let k = model.images[&1].points2d.len() as u32;
             for img in 1..=2u32 {
-                model.images.get_mut(&img).unwrap().points2d.push(Observation { xy: [1.0, 1.0], point3d_id: Some(id) });
+                model
+                    .images
+                    .get_mut(&img)
+                    .unwrap()
+                    .points2d
+                    .push(Observation {
+                        xy: [1.0, 1.0],
+                        point3d_id: Some(id),
+                    });
             }
-            model.points.push(Point3D { id, xyz: p, rgb: [0; 3], error: 0.5, track: vec![TrackElement { image_id: 1, point2d_idx: k }, TrackElement { image_id: 2, point2d_idx: k }] });
+            model.points.push(Point3D {
+                id,
+                xyz: p,
+                rgb: [0; 3],
+                error: 0.5,
+                track: vec![
+                    TrackElement {
+                        image_id: 1,
+                        point2d_idx: k,
+                    },
+                    TrackElement {
+                        image_id: 2,
+                        point2d_idx: k,
+                    },
+                ],
+            });
         }
         colmap::write_model_binary(&model, &root.join(name)).unwrap();
     }
@@ -784,7 +987,11 @@ fn eval_speed() {
     // 10 pairs of 2464 x 2056 masks, cameras looking north from the city's south edge.
     let cams = t.join("mask_cameras");
     fs::create_dir_all(&cams).unwrap();
-    fs::write(cams.join("cameras.txt"), "1 SIMPLE_RADIAL 2464 2056 1200 1232 1028 -0.05\n").unwrap();
+    fs::write(
+        cams.join("cameras.txt"),
+        "1 SIMPLE_RADIAL 2464 2056 1200 1232 1028 -0.05\n",
+    )
+    .unwrap();
     let mut images = String::new();
     let mut pairs = Vec::new();
     for k in 0..10u32 {
@@ -792,19 +999,34 @@ fn eval_speed() {
         let [qw, qx, qy, qz] = pose.qvec;
         let [tx, ty, tz] = pose.tvec;
         for (j, name) in [(0, "b"), (1, "a")] {
-            images += &format!("{} {qw} {qx} {qy} {qz} {tx} {ty} {tz} 1 {name}{k}.jpg\n\n", 2 * k + j + 1);
-            write_mask(&t.join(format!("masks/{k}_{name}.png")), 2464, 2056, |c, r| (c / 300 + r / 300) % 3 == 0);
+            images += &format!(
+                "{} {qw} {qx} {qy} {qz} {tx} {ty} {tz} 1 {name}{k}.jpg\n\n",
+                2 * k + j + 1
+            );
+            write_mask(
+                &t.join(format!("masks/{k}_{name}.png")),
+                2464,
+                2056,
+                |c, r| (c / 300 + r / 300) % 3 == 0,
+            );
         }
         pairs.push(serde_json::json!({"before_image": format!("b{k}.jpg"), "after_image": format!("a{k}.jpg"),
             "before_mask": format!("masks/{k}_b.png"), "after_mask": format!("masks/{k}_a.png")}));
     }
     fs::write(cams.join("images.txt"), images).unwrap();
     fs::write(cams.join("points3D.txt"), "").unwrap();
-    fs::write(t.join("masks/pairs.json"), serde_json::json!({"pairs": pairs}).to_string()).unwrap();
+    fs::write(
+        t.join("masks/pairs.json"),
+        serde_json::json!({"pairs": pairs}).to_string(),
+    )
+    .unwrap();
     let result = tmp.path().join("result");
     let nchanges = changes.len();
     write_result(&result, changes);
-    println!("setup: {n} points per epoch, {nchanges} changes, {:.1} s", t0.elapsed().as_secs_f64());
+    println!(
+        "setup: {n} points per epoch, {nchanges} changes, {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
 
     let t1 = Instant::now();
     let r = evaluate(&root, &result, &EvalOptions::default()).unwrap();
@@ -818,6 +1040,60 @@ fn eval_speed() {
         im.scores.miou.unwrap()
     );
     let t2 = Instant::now();
-    let r = run_baseline(&root, Baseline::C2c, &tmp.path().join("c2c"), &EvalOptions::default()).unwrap();
-    println!("c2c baseline: {:.2} s ({} changed points)", t2.elapsed().as_secs_f64(), r.predictions.total);
+    let r = run_baseline(
+        &root,
+        Baseline::C2c,
+        &tmp.path().join("c2c"),
+        &EvalOptions::default(),
+    )
+    .unwrap();
+    println!(
+        "c2c baseline: {:.2} s ({} changed points)",
+        t2.elapsed().as_secs_f64(),
+        r.predictions.total
+    );
+}
+
+/// Both baselines on a city from `citydiff::synth` (the real producer of the truth layout):
+/// the oracle, which knows the drift, must beat plain C2C, and every part of the report must
+/// be filled. `SYNTH_BLOCKS="NX NY"` sets the size; `--nocapture` prints the tables.
+#[test]
+fn baselines_on_a_generated_city() {
+    use citydiff::synth::{generate, Style, SynthParams};
+    let blocks: Vec<u32> = std::env::var("SYNTH_BLOCKS")
+        .ok()
+        .map(|v| {
+            v.split_whitespace()
+                .filter_map(|s| s.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    let params = SynthParams {
+        seed: 3,
+        blocks_x: blocks.first().copied().unwrap_or(1),
+        blocks_y: blocks.get(1).copied().unwrap_or(1),
+        style: Style::Business,
+        mask_pairs: 2,
+        density: 0.5,
+        ..SynthParams::default()
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("city");
+    generate(&params, &root, &mut |_| {}).expect("generate");
+    let opts = EvalOptions::default();
+    let c2c = run_baseline(&root, Baseline::C2c, &tmp.path().join("c2c"), &opts).unwrap();
+    let oracle = run_baseline(&root, Baseline::Oracle, &tmp.path().join("oracle"), &opts).unwrap();
+    println!("{c2c}\n{oracle}");
+    for r in [&c2c, &oracle] {
+        assert_eq!(r.predictions.unknown_ids, 0, "{:?}", r.warnings);
+        assert!(r
+            .image
+            .as_ref()
+            .is_some_and(|im| im.images > 0 && im.scores.miou.is_some()));
+        assert!(r.points.objects.overall.changed > 0);
+    }
+    assert!(oracle.points.miou.unwrap() > c2c.points.miou.unwrap());
+    let reg = oracle.registration.unwrap();
+    assert!(reg.registered.rms_m.unwrap() < 1e-6);
+    assert!(reg.unregistered.unwrap().rms_m.unwrap() > 0.1);
 }

@@ -57,7 +57,11 @@ pub(crate) fn read_models(root: &Path) -> Result<(Cloud, Cloud), EvalError> {
 }
 
 /// Replaces the positions of `after` by their true positions from `truth`.
-pub(crate) fn undo_drift(after: &mut Cloud, truth: &EpochTruth, model: &Path) -> Result<(), EvalError> {
+pub(crate) fn undo_drift(
+    after: &mut Cloud,
+    truth: &EpochTruth,
+    model: &Path,
+) -> Result<(), EvalError> {
     for (p, &id) in after.xyz.iter_mut().zip(&after.point_id) {
         let i = truth.index_of(id).ok_or_else(|| EvalError::Inconsistent {
             path: truth.path.clone(),
@@ -73,22 +77,25 @@ pub(crate) fn undo_drift(after: &mut Cloud, truth: &EpochTruth, model: &Path) ->
 
 /// Distance from each of `queries` to its nearest neighbour in `reference`, metres;
 /// infinite when `reference` is empty. Positions are taken relative to `origin`.
-pub fn nearest_distances(queries: &[[f64; 3]], reference: &[[f64; 3]], origin: [f64; 3]) -> Vec<f64> {
+pub fn nearest_distances(
+    queries: &[[f64; 3]],
+    reference: &[[f64; 3]],
+    origin: [f64; 3],
+) -> Vec<f64> {
     if reference.is_empty() {
         return vec![f64::INFINITY; queries.len()];
     }
     let rel = |p: &[f64; 3]| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
     let pts: Vec<[f64; 3]> = reference.iter().map(rel).collect();
-    let t0 = std::time::Instant::now();
     let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&pts);
-    eprintln!("build {:?}", t0.elapsed());
-    let t0 = std::time::Instant::now();
-    let r = queries
+    queries
         .par_iter()
-        .map(|q| tree.nearest_one::<SquaredEuclidean>(&rel(q)).distance.sqrt())
-        .collect();
-    eprintln!("query {:?}", t0.elapsed());
-    r
+        .map(|q| {
+            tree.nearest_one::<SquaredEuclidean>(&rel(q))
+                .distance
+                .sqrt()
+        })
+        .collect()
 }
 
 /// C2C changes between `before` and `after` (both in the before frame) at threshold

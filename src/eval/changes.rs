@@ -278,11 +278,13 @@ fn vertex_has_property(path: &Path, name: &str) -> Result<bool, IoError> {
     let mut in_vertex = false;
     loop {
         line.clear();
-        let n = r.read_until(b'\n', &mut line).map_err(|source| IoError::Read {
-            path: path.into(),
-            at: Location::Field("header".into()),
-            source,
-        })?;
+        let n = r
+            .read_until(b'\n', &mut line)
+            .map_err(|source| IoError::Read {
+                path: path.into(),
+                at: Location::Field("header".into()),
+                source,
+            })?;
         if n == 0 {
             return Ok(false);
         }
@@ -291,10 +293,8 @@ fn vertex_has_property(path: &Path, name: &str) -> Result<bool, IoError> {
         match words.next() {
             Some("end_header") => return Ok(false),
             Some("element") => in_vertex = words.next() == Some("vertex"),
-            Some("property") if in_vertex => {
-                if words.last() == Some(name) {
-                    return Ok(true);
-                }
+            Some("property") if in_vertex && text.split_ascii_whitespace().last() == Some(name) => {
+                return Ok(true)
             }
             _ => {}
         }
@@ -309,7 +309,11 @@ fn decode_chunk(path: &Path, c: &Cloud, base: u64, set: &mut ChangeSet) -> Resul
         msg,
     };
     let (Some(epoch), Some(change)) = (field("epoch"), field("change")) else {
-        return Err(bad(0, "epoch", "change result lacks epoch or change".into()));
+        return Err(bad(
+            0,
+            "epoch",
+            "change result lacks epoch or change".into(),
+        ));
     };
     let response = field("response");
     let region = field("region");
@@ -323,8 +327,16 @@ fn decode_chunk(path: &Path, c: &Cloud, base: u64, set: &mut ChangeSet) -> Resul
             .and_then(ChangeKind::from_code)
             .ok_or_else(|| bad(i, "change", format!("change {k} is neither 1 nor 2")))?;
         let region = match region.and_then(|r| r.get(i)) {
-            Some(&r) if r.fract() == 0.0 && r >= i32::MIN as f64 && r <= i32::MAX as f64 => r as i32,
-            Some(&r) => return Err(bad(i, "region", format!("region {r} is not a 32-bit integer"))),
+            Some(&r) if r.fract() == 0.0 && r >= i32::MIN as f64 && r <= i32::MAX as f64 => {
+                r as i32
+            }
+            Some(&r) => {
+                return Err(bad(
+                    i,
+                    "region",
+                    format!("region {r} is not a 32-bit integer"),
+                ))
+            }
             None => -1,
         };
         let (Some(&xyz), Some(&point_id)) = (c.xyz.get(i), c.point_id.get(i)) else {
@@ -335,7 +347,9 @@ fn decode_chunk(path: &Path, c: &Cloud, base: u64, set: &mut ChangeSet) -> Resul
             epoch,
             point_id,
             change,
-            response_m: response.and_then(|r| r.get(i)).map_or(f32::NAN, |&r| r as f32),
+            response_m: response
+                .and_then(|r| r.get(i))
+                .map_or(f32::NAN, |&r| r as f32),
             region,
         });
     }

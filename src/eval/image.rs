@@ -41,7 +41,8 @@ pub struct ImageReport {
     pub images: u64,
     /// Pixels in all evaluated images.
     pub pixels: u64,
-    /// Changed points drawn, over all images (a point can be drawn in several).
+    /// Changed points whose disc touches the image, summed over images (a point can be drawn
+    /// in several).
     pub points_drawn: u64,
     /// One confusion over all pixels.
     pub scores: ClassScores,
@@ -67,18 +68,20 @@ impl ChangeMap {
     }
 
     /// Marks the filled disc of radius `radius_px` around (u, v) (see the module docs for
-    /// the pixel convention), clipped to the image.
-    pub fn draw_disc(&mut self, u: f64, v: f64, radius_px: f64) {
+    /// the pixel convention), clipped to the image. Returns whether any pixel of the image
+    /// lies in the disc.
+    pub fn draw_disc(&mut self, u: f64, v: f64, radius_px: f64) -> bool {
         if !(u.is_finite() && v.is_finite() && radius_px >= 0.0) || self.width == 0 {
-            return;
+            return false;
         }
         let r2 = radius_px * radius_px;
         let row_lo = (v - radius_px - 0.5).ceil().max(0.0);
         let row_hi = (v + radius_px - 0.5).floor().min(self.height as f64 - 1.0);
         if row_lo > row_hi {
-            return;
+            return false;
         }
         let w_max = self.width as f64 - 1.0;
+        let mut touched = false;
         for row in row_lo as usize..=row_hi as usize {
             let dy = row as f64 + 0.5 - v;
             let h2 = r2 - dy * dy;
@@ -93,7 +96,9 @@ impl ChangeMap {
             }
             let start = row * self.width;
             self.pixels[start + lo as usize..=start + hi as usize].fill(1);
+            touched = true;
         }
+        touched
     }
 
     /// Number of changed pixels.
@@ -148,11 +153,7 @@ pub fn read_mask_png(path: &Path, width: u64, height: u64) -> Result<ChangeMap, 
     let channels = match color {
         png::ColorType::Grayscale => 1,
         png::ColorType::GrayscaleAlpha => 2,
-        other => {
-            return Err(bad(format!(
-                "mask must be a grey image, found {other:?}"
-            )))
-        }
+        other => return Err(bad(format!("mask must be a grey image, found {other:?}"))),
     };
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let frame = reader
@@ -175,7 +176,8 @@ pub fn read_mask_png(path: &Path, width: u64, height: u64) -> Result<ChangeMap, 
 }
 
 /// Draws the points of `changes` with change `kind` into a map of `camera`'s size, as seen
-/// from `image` (see the module docs). Returns the map and the number of points drawn.
+/// from `image` (see the module docs). Returns the map and the number of points whose disc
+/// touches the image.
 pub fn render_changes(
     changes: &ChangeSet,
     kind: ChangeKind,
@@ -197,8 +199,7 @@ pub fn render_changes(
             continue;
         }
         if let Some([u, v]) = camera.project(pc) {
-            map.draw_disc(u, v, opts.disc_radius_px);
-            drawn += 1;
+            drawn += u64::from(map.draw_disc(u, v, opts.disc_radius_px));
         }
     }
     (map, drawn)
@@ -227,26 +228,43 @@ pub(crate) fn score_images(
         });
     }
     let model: SfmModel = crate::io::colmap::read_model(&cams_dir)?;
-    let by_name: std::collections::HashMap<&str, &Image> =
-        model.images.values().map(|i| (i.name.as_str(), i)).collect();
+    let by_name: std::collections::HashMap<&str, &Image> = model
+        .images
+        .values()
+        .map(|i| (i.name.as_str(), i))
+        .collect();
     let pairs_path = truth.pairs_path();
     let mut jobs = Vec::with_capacity(pairs.len() * 2);
     for (n, pair) in pairs.iter().enumerate() {
         for (name, mask, kind) in [
-            (&pair.before_image, &pair.before_mask, ChangeKind::Disappeared),
+            (
+                &pair.before_image,
+                &pair.before_mask,
+                ChangeKind::Disappeared,
+            ),
             (&pair.after_image, &pair.after_mask, ChangeKind::Appeared),
         ] {
-            let image = by_name.get(name.as_str()).copied().ok_or_else(|| EvalError::Json {
-                path: pairs_path.clone(),
-                msg: format!(
-                    "pair {n} names the image {name:?}, which {} does not hold",
-                    cams_dir.display()
-                ),
-            })?;
-            let camera = model.cameras.get(&image.camera_id).ok_or_else(|| EvalError::Inconsistent {
-                path: cams_dir.clone(),
-                msg: format!("image {name:?} names the missing camera {}", image.camera_id),
-            })?;
+            let image = by_name
+                .get(name.as_str())
+                .copied()
+                .ok_or_else(|| EvalError::Json {
+                    path: pairs_path.clone(),
+                    msg: format!(
+                        "pair {n} names the image {name:?}, which {} does not hold",
+                        cams_dir.display()
+                    ),
+                })?;
+            let camera =
+                model
+                    .cameras
+                    .get(&image.camera_id)
+                    .ok_or_else(|| EvalError::Inconsistent {
+                        path: cams_dir.clone(),
+                        msg: format!(
+                            "image {name:?} names the missing camera {}",
+                            image.camera_id
+                        ),
+                    })?;
             jobs.push(Job {
                 image,
                 camera,
@@ -300,13 +318,17 @@ mod tests {
         assert_eq!(m.count(), 8);
         // Entirely outside, radius zero on a centre, non-finite: 0, 1, 0.
         let mut m = ChangeMap::new(20, 20);
-        m.draw_disc(-10.0, 5.0, 3.0);
+        assert!(!m.draw_disc(-10.0, 5.0, 3.0));
         assert_eq!(m.count(), 0);
-        m.draw_disc(4.5, 4.5, 0.0);
+        // Just outside: the nearest pixel centre (0.5, 5.5) is 3.01 px away.
+        assert!(!m.draw_disc(-2.51, 5.5, 3.0));
+        assert!(m.draw_disc(-2.49, 5.5, 3.0));
         assert_eq!(m.count(), 1);
+        assert!(m.draw_disc(4.5, 4.5, 0.0));
+        assert_eq!(m.count(), 2);
         assert_eq!(m.pixels[4 * 20 + 4], 1);
-        m.draw_disc(f64::NAN, 4.0, 3.0);
-        assert_eq!(m.count(), 1);
+        assert!(!m.draw_disc(f64::NAN, 4.0, 3.0));
+        assert_eq!(m.count(), 2);
     }
 
     #[test]

@@ -101,16 +101,35 @@ impl EvalOptions {
             })
         };
         if !(self.range_m.is_finite() && self.range_m > 0.0) {
-            return bad("range_m", self.range_m, "must be a positive number of metres");
+            return bad(
+                "range_m",
+                self.range_m,
+                "must be a positive number of metres",
+            );
         }
-        if !(self.disc_radius_px.is_finite() && self.disc_radius_px >= 0.0 && self.disc_radius_px <= 1e4) {
-            return bad("disc_radius_px", self.disc_radius_px, "must be in [0, 10000] pixels");
+        if !(self.disc_radius_px.is_finite()
+            && self.disc_radius_px >= 0.0
+            && self.disc_radius_px <= 1e4)
+        {
+            return bad(
+                "disc_radius_px",
+                self.disc_radius_px,
+                "must be in [0, 10000] pixels",
+            );
         }
         if !(self.tau_cd_m.is_finite() && self.tau_cd_m > 0.0) {
-            return bad("tau_cd_m", self.tau_cd_m, "must be a positive number of metres");
+            return bad(
+                "tau_cd_m",
+                self.tau_cd_m,
+                "must be a positive number of metres",
+            );
         }
         if !(self.object_found_fraction > 0.0 && self.object_found_fraction <= 1.0) {
-            return bad("object_found_fraction", self.object_found_fraction, "must be in (0, 1]");
+            return bad(
+                "object_found_fraction",
+                self.object_found_fraction,
+                "must be in (0, 1]",
+            );
         }
         Ok(())
     }
@@ -134,7 +153,11 @@ pub enum EvalError {
         source: std::io::Error,
     },
     #[error("{msg} at line {line} of {path}")]
-    Csv { path: PathBuf, line: u64, msg: String },
+    Csv {
+        path: PathBuf,
+        line: u64,
+        msg: String,
+    },
     #[error("{msg} in {path}")]
     Json { path: PathBuf, msg: String },
     #[error("mask {path}: {msg}")]
@@ -186,7 +209,11 @@ impl EvalReport {
 /// Reads `truth_root/truth/`, `result_dir/changes.ply`, the masks and their poses, and, when
 /// present, `result_dir/after_registered.ply` with the after model `truth_root/after` for the
 /// unregistered reference. Writes nothing.
-pub fn evaluate(truth_root: &Path, result_dir: &Path, opts: &EvalOptions) -> Result<EvalReport, EvalError> {
+pub fn evaluate(
+    truth_root: &Path,
+    result_dir: &Path,
+    opts: &EvalOptions,
+) -> Result<EvalReport, EvalError> {
     opts.validate()?;
     let truth = Truth::read(truth_root)?;
     let changes_path = result_dir.join(CHANGES_FILE);
@@ -214,7 +241,11 @@ pub fn run_baseline(
     let truth = Truth::read(truth_root)?;
     let (before, mut after) = baseline::read_models(truth_root)?;
     if kind == Baseline::Oracle {
-        baseline::undo_drift(&mut after, truth.epoch(Epoch::After), &truth_root.join("after"))?;
+        baseline::undo_drift(
+            &mut after,
+            truth.epoch(Epoch::After),
+            &truth_root.join("after"),
+        )?;
     }
     let changes = baseline::c2c_changes(&before, &after, opts.tau_cd_m);
     std::fs::create_dir_all(out_dir).map_err(|source| IoError::Write {
@@ -319,7 +350,11 @@ impl fmt::Display for EvalReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let p = &self.points;
         let [b, a] = &p.epochs;
-        writeln!(f, "evaluation of {} ({}) against {}", self.result, self.method, self.truth)?;
+        writeln!(
+            f,
+            "evaluation of {} ({}) against {}",
+            self.result, self.method, self.truth
+        )?;
         writeln!(
             f,
             "changed points in result: {} ({} before, {} after)",
@@ -327,10 +362,23 @@ impl fmt::Display for EvalReport {
         )?;
         writeln!(f)?;
         writeln!(f, "point level (non-ground points)      before      after")?;
-        writeln!(f, "  points                         {:>10} {:>10}", b.points, a.points)?;
-        writeln!(f, "  changed in truth               {:>10} {:>10}", b.changed, a.changed)?;
-        writeln!(f, "  flagged by result              {:>10} {:>10}", b.flagged, a.flagged)?;
-        let rows: [(&str, fn(&ClassScores) -> Option<f64>); 6] = [
+        writeln!(
+            f,
+            "  points                         {:>10} {:>10}",
+            b.points, a.points
+        )?;
+        writeln!(
+            f,
+            "  changed in truth               {:>10} {:>10}",
+            b.changed, a.changed
+        )?;
+        writeln!(
+            f,
+            "  flagged by result              {:>10} {:>10}",
+            b.flagged, a.flagged
+        )?;
+        type Row = (&'static str, fn(&ClassScores) -> Option<f64>);
+        let rows: [Row; 6] = [
             ("IoU change", |s| s.iou_change),
             ("IoU no change", |s| s.iou_no_change),
             ("mIoU", |s| s.miou),
@@ -339,7 +387,12 @@ impl fmt::Display for EvalReport {
             ("F1 change", |s| s.f1),
         ];
         for (name, get) in rows {
-            writeln!(f, "  {name:<30} {:>10} {:>10}", S(get(&b.scores)), S(get(&a.scores)))?;
+            writeln!(
+                f,
+                "  {name:<30} {:>10} {:>10}",
+                S(get(&b.scores)),
+                S(get(&a.scores))
+            )?;
         }
         writeln!(
             f,
@@ -385,7 +438,11 @@ impl fmt::Display for EvalReport {
                 writeln!(
                     f,
                     "image level ({} pairs, {} images, {} px; {:.0} m range, {:.0} px discs)",
-                    im.pairs, im.images, im.pixels, self.options.range_m, self.options.disc_radius_px
+                    im.pairs,
+                    im.images,
+                    im.pixels,
+                    self.options.range_m,
+                    self.options.disc_radius_px
                 )?;
                 let s = &im.scores;
                 writeln!(
@@ -401,9 +458,18 @@ impl fmt::Display for EvalReport {
         }
         if let Some(r) = &self.registration {
             writeln!(f)?;
-            writeln!(f, "registration (after cloud, non-ground)   points     RMS m     max m")?;
+            writeln!(
+                f,
+                "registration (after cloud, non-ground)   points     RMS m     max m"
+            )?;
             let row = |f: &mut fmt::Formatter<'_>, name: &str, e: &registration::ErrorStats| {
-                writeln!(f, "  {name:<36} {:>8} {:>9} {:>9}", e.points, S(e.rms_m), S(e.max_m))
+                writeln!(
+                    f,
+                    "  {name:<36} {:>8} {:>9} {:>9}",
+                    e.points,
+                    S(e.rms_m),
+                    S(e.max_m)
+                )
             };
             row(f, "registered", &r.registered)?;
             if let Some(u) = &r.unregistered {

@@ -10,7 +10,7 @@
 use serde::Serialize;
 
 use super::changes::{ChangeSet, Epoch};
-use super::truth::{ObjectKind, Truth};
+use super::truth::{ObjectKind, Truth, REPORT_KINDS};
 
 /// A binary confusion matrix; the positive class is "changed".
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -293,15 +293,13 @@ pub(crate) fn score_points(
         ));
     }
 
-    let mut epochs = Vec::with_capacity(2);
-    let mut own_conf = [Confusion::default(); 2];
-    for epoch in Epoch::BOTH {
+    let mut score_epoch = |epoch: Epoch| {
         let e = epoch.index();
         let t = &truth.epochs[e];
         let mut conf = Confusion::default();
+        let mut own_conf = Confusion::default();
         let (mut points, mut changed, mut flagged) = (0u64, 0u64, 0u64);
-        for i in 0..t.len() {
-            let f = flags[e][i];
+        for (i, &f) in flags[e].iter().enumerate() {
             if t.ground[i] {
                 if f & FLAGGED != 0 {
                     stats.on_ground += 1;
@@ -312,28 +310,30 @@ pub(crate) fn score_points(
             changed += u64::from(t.changed[i]);
             flagged += u64::from(f & FLAGGED != 0);
             conf.add(t.changed[i], f & FLAGGED != 0);
-            own_conf[e].add(t.changed[i], f & OWN_CODE != 0);
+            own_conf.add(t.changed[i], f & OWN_CODE != 0);
         }
-        epochs.push(EpochScores {
+        EpochScores {
             epoch,
             points,
             changed,
             flagged,
             scores: conf.scores(),
-            f1_own_change: own_conf[e].f1(),
-        });
-    }
-    let [before, after]: [EpochScores; 2] = match epochs.try_into() {
-        Ok(a) => a,
-        Err(_) => unreachable!("two epochs"),
+            f1_own_change: own_conf.f1(),
+        }
     };
+    let before = score_epoch(Epoch::Before);
+    let after = score_epoch(Epoch::After);
     let miou = mean_defined(&[
         before.scores.iou_change,
         before.scores.iou_no_change,
         after.scores.iou_change,
         after.scores.iou_no_change,
     ]);
-    let overall = before.scores.confusion.merged(&after.scores.confusion).scores();
+    let overall = before
+        .scores
+        .confusion
+        .merged(&after.scores.confusion)
+        .scores();
     let objects = score_objects(truth, &flags, found_fraction);
     let report = PointReport {
         f1_disappeared: before.f1_own_change,
@@ -359,7 +359,7 @@ fn score_objects(truth: &Truth, flags: &[Vec<u8>; 2], found_fraction: f64) -> Ob
     for epoch in Epoch::BOTH {
         let e = epoch.index();
         let t = &truth.epochs[e];
-        for i in 0..t.len() {
+        for (i, &f) in flags[e].iter().enumerate() {
             if t.ground[i] || !t.changed[i] || t.kind[i] == ObjectKind::Ground {
                 continue;
             }
@@ -367,11 +367,11 @@ fn score_objects(truth: &Truth, flags: &[Vec<u8>; 2], found_fraction: f64) -> Ob
                 .entry((epoch, t.object_id[i]))
                 .or_insert((t.kind[i], 0, 0));
             entry.1 += 1;
-            entry.2 += u64::from(flags[e][i] & FLAGGED != 0);
+            entry.2 += u64::from(f & FLAGGED != 0);
         }
     }
-    let kind_slot = |k: ObjectKind| ObjectKind::OBJECTS.iter().position(|&o| o == k);
-    let mut per_kind: Vec<KindCounts> = ObjectKind::OBJECTS
+    let kind_slot = |k: ObjectKind| REPORT_KINDS.iter().position(|&o| o == k);
+    let mut per_kind: Vec<KindCounts> = REPORT_KINDS
         .iter()
         .map(|&kind| KindCounts {
             kind,
@@ -443,7 +443,12 @@ mod tests {
 
     #[test]
     fn confusion_scores() {
-        let c = Confusion { tp: 3, fp: 1, fn_: 1, tn: 4 };
+        let c = Confusion {
+            tp: 3,
+            fp: 1,
+            fn_: 1,
+            tn: 4,
+        };
         assert_eq!(c.iou_change(), Some(0.6));
         assert!((c.iou_no_change().unwrap() - 4.0 / 6.0).abs() < 1e-15);
         assert_eq!(c.precision(), Some(0.75));
@@ -451,9 +456,15 @@ mod tests {
         assert_eq!(c.f1(), Some(0.75));
         assert!((c.miou().unwrap() - (0.6 + 4.0 / 6.0) / 2.0).abs() < 1e-15);
         let empty = Confusion::default();
-        assert_eq!((empty.iou_change(), empty.f1(), empty.miou()), (None, None, None));
+        assert_eq!(
+            (empty.iou_change(), empty.f1(), empty.miou()),
+            (None, None, None)
+        );
         // All negatives: IoU(change) undefined, mIoU is IoU(no change).
-        let neg = Confusion { tn: 5, ..Default::default() };
+        let neg = Confusion {
+            tn: 5,
+            ..Default::default()
+        };
         assert_eq!(neg.miou(), Some(1.0));
         assert_eq!(c.merged(&neg).tn, 9);
         assert_eq!(mean_defined(&[Some(1.0), None, Some(0.0)]), Some(0.5));

@@ -13,52 +13,26 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::{EvalError, Epoch};
+use super::{Epoch, EvalError};
 
 /// The truth sub-folder of a synthetic city.
 pub const TRUTH_DIR: &str = "truth";
 
-/// What a truth point lies on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ObjectKind {
-    Ground,
-    Building,
-    Crane,
-    Vehicle,
-    Barrier,
-    Tree,
-}
+pub use crate::synth::ObjectKind;
 
-impl ObjectKind {
-    /// The kinds whose changed objects are counted, in report order.
-    pub const OBJECTS: [ObjectKind; 5] = [
-        ObjectKind::Building,
-        ObjectKind::Crane,
-        ObjectKind::Vehicle,
-        ObjectKind::Barrier,
-        ObjectKind::Tree,
-    ];
+/// The kinds whose changed objects are counted, in report order.
+pub const REPORT_KINDS: [ObjectKind; 5] = [
+    ObjectKind::Building,
+    ObjectKind::Crane,
+    ObjectKind::Vehicle,
+    ObjectKind::Barrier,
+    ObjectKind::Tree,
+];
 
-    /// The lowercase name used in the truth files.
-    pub fn name(self) -> &'static str {
-        match self {
-            ObjectKind::Ground => "ground",
-            ObjectKind::Building => "building",
-            ObjectKind::Crane => "crane",
-            ObjectKind::Vehicle => "vehicle",
-            ObjectKind::Barrier => "barrier",
-            ObjectKind::Tree => "tree",
-        }
-    }
-
-    /// Parses a lowercase kind name.
-    pub fn from_name(s: &str) -> Option<ObjectKind> {
-        [ObjectKind::Ground]
-            .into_iter()
-            .chain(ObjectKind::OBJECTS)
-            .find(|k| k.name() == s)
-    }
+fn kind_from_name<'de, D: serde::Deserializer<'de>>(d: D) -> Result<ObjectKind, D::Error> {
+    let name = String::deserialize(d)?;
+    ObjectKind::from_name(&name)
+        .ok_or_else(|| serde::de::Error::custom(format!("unknown object kind {name:?}")))
 }
 
 /// The truth of one epoch's points, as columns sorted by strictly increasing id.
@@ -146,7 +120,10 @@ impl EpochTruth {
         if !missing.is_empty() {
             return Err(csv(
                 1,
-                format!("header lacks the columns {} (found {header:?})", missing.join(", ")),
+                format!(
+                    "header lacks the columns {} (found {header:?})",
+                    missing.join(", ")
+                ),
             ));
         }
         let ncols = names.len();
@@ -169,8 +146,12 @@ impl EpochTruth {
             if bytes.iter().all(|b| b.is_ascii_whitespace()) {
                 continue;
             }
-            let text = std::str::from_utf8(bytes)
-                .map_err(|e| csv(line_no, format!("not UTF-8 at byte {} of the line", e.valid_up_to())))?;
+            let text = std::str::from_utf8(bytes).map_err(|e| {
+                csv(
+                    line_no,
+                    format!("not UTF-8 at byte {} of the line", e.valid_up_to()),
+                )
+            })?;
             let mut fields = [""; 8];
             let mut n = 0usize;
             for s in text.split(',') {
@@ -183,9 +164,12 @@ impl EpochTruth {
                 return Err(csv(line_no, format!("{n} fields, the header has {ncols}")));
             }
             let get = |k: usize| fields[k];
-            let id: u64 = get(0)
-                .parse()
-                .map_err(|_| csv(line_no, format!("point3d_id {:?} is not an unsigned integer", get(0))))?;
+            let id: u64 = get(0).parse().map_err(|_| {
+                csv(
+                    line_no,
+                    format!("point3d_id {:?} is not an unsigned integer", get(0)),
+                )
+            })?;
             let object_id: i64 = get(1)
                 .parse()
                 .map_err(|_| csv(line_no, format!("object_id {:?} is not an integer", get(1))))?;
@@ -205,7 +189,12 @@ impl EpochTruth {
                     .parse::<f64>()
                     .ok()
                     .filter(|v| v.is_finite())
-                    .ok_or_else(|| csv(line_no, format!("{} {s:?} is not a finite number", COLS[5 + j])))?;
+                    .ok_or_else(|| {
+                        csv(
+                            line_no,
+                            format!("{} {s:?} is not a finite number", COLS[5 + j]),
+                        )
+                    })?;
             }
             if let Some(&last) = t.ids.last() {
                 if id <= last {
@@ -244,6 +233,7 @@ pub enum ObjectEpochs {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ObjectRecord {
     pub id: i64,
+    #[serde(deserialize_with = "kind_from_name")]
     pub kind: ObjectKind,
     pub epochs: ObjectEpochs,
     pub changed: bool,
@@ -375,7 +365,8 @@ mod tests {
     #[test]
     fn reads_rows_and_tolerates_crlf_and_column_order() {
         let t = parse(
-            format!("{HEADER}1,7,building,0,1,370000.5,143000.25,12\r\n3,0,ground,1,0,1,2,3\n\n").as_bytes(),
+            format!("{HEADER}1,7,building,0,1,370000.5,143000.25,12\r\n3,0,ground,1,0,1,2,3\n\n")
+                .as_bytes(),
         )
         .unwrap();
         assert_eq!(t.ids, vec![1, 3]);
@@ -387,7 +378,10 @@ mod tests {
         assert_eq!(t.index_of(2), None);
         let t = parse(b"true_z,true_y,true_x,changed,ground,kind,object_id,point3d_id,extra\n3,2,1,0,0,tree,5,9,x\n")
             .unwrap();
-        assert_eq!((t.ids[0], t.object_id[0], t.true_xyz[0]), (9, 5, [1.0, 2.0, 3.0]));
+        assert_eq!(
+            (t.ids[0], t.object_id[0], t.true_xyz[0]),
+            (9, 5, [1.0, 2.0, 3.0])
+        );
     }
 
     #[test]
@@ -395,20 +389,43 @@ mod tests {
         let cases: [(Vec<u8>, &str); 9] = [
             (b"".to_vec(), "line 1"),
             (b"point3d_id,object_id\n".to_vec(), "true_x"),
-            (format!("{HEADER}1,7,building,0,1,1,2,3\n2,7,building,0,1,abc,2,3\n").into_bytes(), "line 3"),
-            (format!("{HEADER}1,7,building,0,1,1,2\n").into_bytes(), "7 fields"),
-            (format!("{HEADER}1,7,house,0,1,1,2,3\n").into_bytes(), "unknown kind"),
-            (format!("{HEADER}1,7,building,2,1,1,2,3\n").into_bytes(), "ground"),
-            (format!("{HEADER}2,7,building,0,1,1,2,3\n2,7,building,0,1,1,2,3\n").into_bytes(), "sorted"),
-            (format!("{HEADER}1,7,building,0,1,nan,2,3\n").into_bytes(), "finite"),
-            ([HEADER.as_bytes(), b"1,7,build\xffing,0,1,1,2,3\n"].concat(), "UTF-8"),
+            (
+                format!("{HEADER}1,7,building,0,1,1,2,3\n2,7,building,0,1,abc,2,3\n").into_bytes(),
+                "line 3",
+            ),
+            (
+                format!("{HEADER}1,7,building,0,1,1,2\n").into_bytes(),
+                "7 fields",
+            ),
+            (
+                format!("{HEADER}1,7,house,0,1,1,2,3\n").into_bytes(),
+                "unknown kind",
+            ),
+            (
+                format!("{HEADER}1,7,building,2,1,1,2,3\n").into_bytes(),
+                "ground",
+            ),
+            (
+                format!("{HEADER}2,7,building,0,1,1,2,3\n2,7,building,0,1,1,2,3\n").into_bytes(),
+                "sorted",
+            ),
+            (
+                format!("{HEADER}1,7,building,0,1,nan,2,3\n").into_bytes(),
+                "finite",
+            ),
+            (
+                [HEADER.as_bytes(), b"1,7,build\xffing,0,1,1,2,3\n"].concat(),
+                "UTF-8",
+            ),
         ];
         for (body, want) in cases {
             let msg = err_text(&body);
             assert!(msg.contains(want), "{msg:?} lacks {want:?}");
             assert!(msg.contains("points_before.csv"), "{msg:?} lacks the file");
         }
-        let msg = err_text(format!("{HEADER}1,7,building,0,1,1,2,3\n2,7,building,0,1,abc,2,3\n").as_bytes());
+        let msg = err_text(
+            format!("{HEADER}1,7,building,0,1,1,2,3\n2,7,building,0,1,abc,2,3\n").as_bytes(),
+        );
         assert!(msg.contains("line 3") && msg.contains("true_x"), "{msg}");
     }
 }

@@ -173,6 +173,55 @@ pub fn write_model_text(model: &SfmModel, dir: &Path) -> Result<(), IoError> {
     write_atomic(&dir.join(POINTS_TXT), |w| write_points_text(model, w))
 }
 
+/// Reads the cameras and the images' poses of the model in `dir` (binary if `cameras.bin` and
+/// `images.bin` exist, else text), without keypoints: every image's `points2d` is empty and
+/// `points3D` is not read. Binary keypoints are skipped without being decoded, so memory is
+/// proportional to the number of images, not keypoints (text keypoints are parsed one image at
+/// a time and dropped). Used by the tile store, which needs the poses of city-sized models.
+pub fn read_cameras_and_poses(
+    dir: &Path,
+) -> Result<(BTreeMap<u32, Camera>, BTreeMap<u32, Image>), IoError> {
+    if dir.join(CAMERAS_BIN).is_file() && dir.join(IMAGES_BIN).is_file() {
+        let cameras = read_cameras_binary(&dir.join(CAMERAS_BIN))?;
+        let path = dir.join(IMAGES_BIN);
+        let mut src = BinSource::open(&path)?;
+        let count = src.u64("image count")?;
+        src.check_count(count, IMAGE_MIN, "images")?;
+        let mut images = BTreeMap::new();
+        for i in 0..count {
+            let head = read_image_head(&mut src, i)?;
+            if !cameras.contains_key(&head.camera_id) {
+                return Err(src.parse_err(
+                    head.at + 60,
+                    format!(
+                        "image {} names camera {}, which is not in {CAMERAS_BIN}",
+                        head.id, head.camera_id
+                    ),
+                ));
+            }
+            src.skip(head.keypoints * KEYPOINT as u64, "keypoints")?;
+            let image = Image {
+                id: head.id,
+                pose: head.pose,
+                camera_id: head.camera_id,
+                name: head.name,
+                points2d: Vec::new(),
+            };
+            if images.insert(head.id, image).is_some() {
+                return Err(src.parse_err(head.at, format!("duplicate image id {}", head.id)));
+            }
+        }
+        src.expect_end("the last image")?;
+        return Ok((cameras, images));
+    }
+    let cameras = read_cameras_text(&dir.join(CAMERAS_TXT))?;
+    let mut images = read_images_text(&dir.join(IMAGES_TXT), &cameras)?;
+    for image in images.values_mut() {
+        image.points2d = Vec::new();
+    }
+    Ok((cameras, images))
+}
+
 // ---------------------------------------------------------------------------------------
 // Summary
 

@@ -66,6 +66,9 @@ pub const RAW_CHUNK_POINTS: usize = 1 << 16;
 /// Largest WKT accepted from a VLR or EVLR (bytes); larger ones are ignored.
 const MAX_WKT_BYTES: u64 = 1 << 20;
 
+/// Points per compressed byte beyond which a LAZ count without chunk table is refused.
+const MAX_LAZ_POINTS_PER_BYTE: u64 = 64;
+
 /// Largest scale factor accepted (units per integer step).
 const MAX_SCALE: f64 = 1e3;
 
@@ -1053,7 +1056,10 @@ fn open_laz(
         )));
     }
     let data_start = h.offset_to_point_data;
-    let chunked = laz_vlr.chunk_size() != 0;
+    // The compressor type is the VLR's first u16: 0 none, 1 point-wise (no chunks), 2 and 3
+    // chunked.
+    let chunked = vlr.data.len() >= 2 && le_u16(&vlr.data, 0) >= 2;
+    let mut verified = false;
     if chunked && h.point_count > 0 {
         // The chunk table offset is the first 8 bytes of the point data (or the file's last 8
         // bytes when a streaming writer could not seek back).
@@ -1104,7 +1110,20 @@ fn open_laz(
                     ),
                 ));
             }
+            verified = true;
         }
+    }
+    // Without a chunk table, bound the count by the compressed size (LAZ needs well over
+    // 1/64 byte per point), so that a lying header cannot size buffers.
+    let data_bytes = file_len - data_start;
+    if !verified && h.point_count > data_bytes.saturating_mul(MAX_LAZ_POINTS_PER_BYTE) {
+        return Err(ctx.field(
+            "number of point records",
+            format!(
+                "header announces {} points but {data_bytes} bytes of LAZ data cannot hold them",
+                h.point_count
+            ),
+        ));
     }
     r.seek(SeekFrom::Start(data_start))
         .map_err(|e| ctx.read(data_start, e))?;

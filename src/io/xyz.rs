@@ -1,13 +1,657 @@
-//! Placeholder being implemented.
-use std::path::Path;
-use super::{CloudInfo, IoError, PointReader};
-use crate::cloud::Cloud;
+//! XYZ / CSV / TXT / PTS text point clouds: a streaming, line-by-line reader.
+//!
+//! Where it sits: [`crate::io::open`] picks [`XyzReader`] for `.xyz`, `.csv`, `.txt` and `.pts`
+//! files; it fills the caller's [`Cloud`] chunk by chunk, reading one line at a time into a
+//! reused buffer, so memory stays flat whatever the file size.
+//!
+//! # Layout
+//!
+//! * **Delimiter**, detected on the first data line: `;` if present (then a decimal comma is
+//!   accepted too), else `,`, else tab, else runs of spaces.
+//! * **Comments**: lines starting with `#` or `//`; blank lines are skipped.
+//! * **Columns**, in this order of precedence: the caller's `columns` spec; a header line (the
+//!   first non-comment line, when any of its fields is not a number, or a comment line just
+//!   before the data that names x, y and z, as CloudCompare's `//X,Y,Z,R,G,B`); otherwise by
+//!   column count: 3 `x y z`, 4 `x y z intensity`, 6 `x y z r g b`, 7 `x y z intensity r g b`
+//!   (the PTS layout), 9 `x y z r g b nx ny nz`, other counts `x y z` and extras `col4`....
+//! * **Names** (case-insensitive): `x`/`east`/`easting`, `y`/`north`/`northing`,
+//!   `z`/`elevation`/`height`/`altitude`; `r`/`red`, `g`/`green`, `b`/`blue` (0–255);
+//!   `nx`/`ny`/`nz` (or `normal_x`...); `intensity`/`i` (0–65535); `classification`/`class`;
+//!   `track_len`/`track_length`; `point_id`/`id`; `gps_time`/`time`; `_` or `skip` to ignore a
+//!   column; anything else becomes an extra field of type F64.
+//! * **PTS**: a first line holding a single integer (the point count) is skipped, and in a
+//!   `.pts` file intensity in Leica's -2048..2047 range is mapped to 0..65535 (`(v + 2048) * 16`).
+//!
+//! Errors name the file, the line and the column: a wrong number of fields, a field that is
+//! not a number, a value out of range for its column, a non-finite coordinate, non-UTF-8
+//! text, or a line longer than [`MAX_LINE_BYTES`].
+//!
+//! ```no_run
+//! use citydiff::io::{xyz::XyzReader, PointReader};
+//! let cols: Vec<String> = ["x", "y", "z", "_", "classification"].map(String::from).to_vec();
+//! let mut r = XyzReader::open(std::path::Path::new("points.txt"), Some(&cols))?;
+//! let mut chunk = citydiff::cloud::Cloud::default();
+//! while r.read_chunk(&mut chunk, 1 << 16)? > 0 { /* ... */ }
+//! # Ok::<(), citydiff::io::IoError>(())
+//! ```
 
-pub struct XyzReader { info: CloudInfo }
-impl XyzReader {
-    pub fn open(path: &Path, _columns: Option<&[String]>) -> Result<Self, IoError> { Err(IoError::Unsupported { path: path.into(), what: "xyz (not built yet)".into() }) }
+use std::fs::File;
+use std::io::{BufRead, BufReader, Read};
+use std::path::{Path, PathBuf};
+
+use super::{CloudInfo, Format, IoError, Location, PointReader};
+use crate::cloud::{Cloud, ScalarType, Schema};
+
+/// Longest line accepted, in bytes (a binary file without newlines fails here, not in memory).
+pub const MAX_LINE_BYTES: usize = 1 << 20;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Delim {
+    Semicolon,
+    Comma,
+    Tab,
+    Space,
 }
+
+impl Delim {
+    fn detect(line: &str) -> Delim {
+        if line.contains(';') {
+            Delim::Semicolon
+        } else if line.contains(',') {
+            Delim::Comma
+        } else if line.contains('\t') {
+            Delim::Tab
+        } else {
+            Delim::Space
+        }
+    }
+
+    fn describe(self) -> &'static str {
+        match self {
+            Delim::Semicolon => "semicolon-separated",
+            Delim::Comma => "comma-separated",
+            Delim::Tab => "tab-separated",
+            Delim::Space => "space-separated",
+        }
+    }
+
+    /// Calls `f` on each trimmed field; stops early when `f` returns an error.
+    fn for_each<'a, E>(
+        self,
+        line: &'a str,
+        mut f: impl FnMut(&'a str) -> Result<(), E>,
+    ) -> Result<(), E> {
+        match self {
+            Delim::Space => line.split_ascii_whitespace().try_for_each(f),
+            Delim::Semicolon => line.split(';').try_for_each(|t| f(t.trim())),
+            Delim::Comma => line.split(',').try_for_each(|t| f(t.trim())),
+            Delim::Tab => line.split('\t').try_for_each(|t| f(t.trim())),
+        }
+    }
+
+    fn split(self, line: &str) -> Vec<&str> {
+        let mut v = Vec::new();
+        let _ = self.for_each(line, |t| {
+            v.push(t);
+            Ok::<(), ()>(())
+        });
+        v
+    }
+}
+
+/// What one input column holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Col {
+    X,
+    Y,
+    Z,
+    R,
+    G,
+    B,
+    Nx,
+    Ny,
+    Nz,
+    Intensity,
+    Classification,
+    TrackLen,
+    PointId,
+    GpsTime,
+    Extra(usize),
+    Skip,
+}
+
+fn clean_name(s: &str) -> String {
+    s.trim()
+        .trim_start_matches("//")
+        .trim_start_matches('#')
+        .trim()
+        .trim_matches(['"', '\''])
+        .trim()
+        .to_string()
+}
+
+/// The column a name denotes (`None`: an extra field).
+fn known_column(name: &str) -> Option<Col> {
+    Some(match name.to_ascii_lowercase().as_str() {
+        "x" | "east" | "easting" => Col::X,
+        "y" | "north" | "northing" => Col::Y,
+        "z" | "elevation" | "height" | "altitude" | "alt" => Col::Z,
+        "r" | "red" => Col::R,
+        "g" | "green" => Col::G,
+        "b" | "blue" => Col::B,
+        "nx" | "normal_x" | "normalx" | "n_x" => Col::Nx,
+        "ny" | "normal_y" | "normaly" | "n_y" => Col::Ny,
+        "nz" | "normal_z" | "normalz" | "n_z" => Col::Nz,
+        "intensity" | "i" => Col::Intensity,
+        "classification" | "class" => Col::Classification,
+        "track_len" | "track_length" | "tracklen" => Col::TrackLen,
+        "point_id" | "id" | "pointid" | "point3d_id" => Col::PointId,
+        "gps_time" | "gpstime" | "time" => Col::GpsTime,
+        "_" | "skip" | "-" => Col::Skip,
+        _ => return None,
+    })
+}
+
+/// The default column names for a file without header or spec.
+fn default_columns(n: usize) -> Vec<String> {
+    let base: &[&str] = match n {
+        3 => &["x", "y", "z"],
+        4 => &["x", "y", "z", "intensity"],
+        6 => &["x", "y", "z", "r", "g", "b"],
+        7 => &["x", "y", "z", "intensity", "r", "g", "b"],
+        9 => &["x", "y", "z", "r", "g", "b", "nx", "ny", "nz"],
+        _ => &["x", "y", "z"],
+    };
+    let mut v: Vec<String> = base.iter().map(|s| s.to_string()).collect();
+    for k in v.len()..n {
+        v.push(format!("col{}", k + 1));
+    }
+    v
+}
+
+/// Streaming XYZ/CSV reader. See the module docs for the accepted layouts.
+pub struct XyzReader {
+    info: CloudInfo,
+    reader: BufReader<File>,
+    line: Vec<u8>,
+    line_no: u64,
+    delim: Delim,
+    cols: Vec<Col>,
+    names: Vec<String>,
+    /// The first data line, read by `open` to detect the layout, not yet handed out.
+    pending: Option<(u64, String)>,
+    next_id: u64,
+    pts_intensity: bool,
+    done: bool,
+}
+
+/// One line from the reader: `None` at the end of the file.
+fn next_line<'a>(
+    reader: &mut BufReader<File>,
+    buf: &'a mut Vec<u8>,
+    line_no: &mut u64,
+    path: &Path,
+) -> Result<Option<&'a str>, IoError> {
+    buf.clear();
+    let n = reader
+        .by_ref()
+        .take(MAX_LINE_BYTES as u64 + 1)
+        .read_until(b'\n', buf)
+        .map_err(|source| IoError::Read {
+            path: path.into(),
+            at: Location::Line(*line_no + 1),
+            source,
+        })?;
+    if n == 0 {
+        return Ok(None);
+    }
+    *line_no += 1;
+    if buf.len() > MAX_LINE_BYTES && buf.last() != Some(&b'\n') {
+        return Err(IoError::Parse {
+            path: path.into(),
+            at: Location::Line(*line_no),
+            msg: format!("line longer than {MAX_LINE_BYTES} bytes (not a text point cloud?)"),
+        });
+    }
+    while matches!(buf.last(), Some(b'\n' | b'\r')) {
+        buf.pop();
+    }
+    match std::str::from_utf8(buf) {
+        Ok(s) => Ok(Some(s)),
+        Err(e) => Err(IoError::Parse {
+            path: path.into(),
+            at: Location::Line(*line_no),
+            msg: format!(
+                "not valid UTF-8 text (byte {} of the line)",
+                e.valid_up_to() + 1
+            ),
+        }),
+    }
+}
+
+fn is_comment(t: &str) -> bool {
+    t.starts_with('#') || t.starts_with("//")
+}
+
+impl XyzReader {
+    /// Opens a text point cloud; `columns` names the columns of a file without header (or
+    /// overrides its header). Fails with [`IoError::Empty`] when the file has no data line.
+    pub fn open(path: &Path, columns: Option<&[String]>) -> Result<Self, IoError> {
+        let file = File::open(path).map_err(|source| IoError::Open {
+            path: path.into(),
+            source,
+        })?;
+        let mut reader = BufReader::with_capacity(1 << 20, file);
+        let mut line = Vec::new();
+        let mut line_no = 0u64;
+        let is_pts = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("pts"));
+        let perr = |line: u64, msg: String| IoError::Parse {
+            path: path.into(),
+            at: Location::Line(line),
+            msg,
+        };
+
+        // Find the header (if any) and the first data line.
+        let mut comment_header: Option<(u64, String)> = None;
+        let mut header: Option<(u64, String)> = None;
+        let mut first: Option<(u64, String)> = None;
+        let mut seen_content = false;
+        while let Some(l) = next_line(&mut reader, &mut line, &mut line_no, path)? {
+            let t = l.trim();
+            if t.is_empty() {
+                continue;
+            }
+            if is_comment(t) {
+                if !seen_content {
+                    comment_header = Some((line_no, t.to_string()));
+                }
+                continue;
+            }
+            let d = Delim::detect(t);
+            let fields = d.split(t);
+            let numeric = fields.iter().all(|f| parse_num(f, d).is_some());
+            if !seen_content && fields.len() == 1 && numeric && t.bytes().all(|b| b.is_ascii_digit()) {
+                // PTS point count line.
+                seen_content = true;
+                continue;
+            }
+            if !numeric && header.is_none() && first.is_none() {
+                header = Some((line_no, t.to_string()));
+                seen_content = true;
+                continue;
+            }
+            first = Some((line_no, t.to_string()));
+            break;
+        }
+        let Some((first_no, first_line)) = first else {
+            return Err(IoError::Empty { path: path.into() });
+        };
+        let delim = Delim::detect(&first_line);
+        let n_fields = delim.split(&first_line).len();
+
+        let split_names = |text: &str| -> Vec<String> {
+            let mut v: Vec<String> = delim.split(text).iter().map(|s| clean_name(s)).collect();
+            if v.len() != n_fields {
+                // Headers are sometimes delimited differently from the data.
+                v = Delim::detect(text)
+                    .split(text)
+                    .iter()
+                    .map(|s| clean_name(s))
+                    .collect();
+            }
+            v.retain(|s| !s.is_empty());
+            v
+        };
+        let (names, source): (Vec<String>, String) = if let Some(spec) = columns {
+            (spec.iter().map(|s| clean_name(s)).collect(), "given columns".into())
+        } else if let Some((no, h)) = &header {
+            let v = split_names(h);
+            if v.len() != n_fields {
+                return Err(perr(
+                    *no,
+                    format!(
+                        "header names {} columns but line {first_no} has {n_fields} fields",
+                        v.len()
+                    ),
+                ));
+            }
+            (v, "header line".into())
+        } else if let Some((_, h)) = comment_header.as_ref().filter(|(_, h)| {
+            let v = split_names(&h[if h.starts_with("//") { 2 } else { 1 }..]);
+            v.len() == n_fields
+                && ["x", "y", "z"]
+                    .iter()
+                    .all(|k| v.iter().any(|n| known_column(n) == known_column(k)))
+        }) {
+            let body = &h[if h.starts_with("//") { 2 } else { 1 }..];
+            (split_names(body), "comment header".into())
+        } else {
+            if n_fields < 3 {
+                return Err(perr(
+                    first_no,
+                    format!("{n_fields} field(s) on the first data line; x, y and z need 3"),
+                ));
+            }
+            (default_columns(n_fields), format!("default for {n_fields} columns"))
+        };
+        if names.len() != n_fields {
+            return Err(perr(
+                first_no,
+                format!(
+                    "{} column names given but the first data line has {n_fields} fields",
+                    names.len()
+                ),
+            ));
+        }
+
+        // Columns and schema.
+        let mut schema = Schema::default();
+        let mut cols = Vec::with_capacity(names.len());
+        for name in &names {
+            let col = match known_column(name) {
+                Some(c) => c,
+                None => {
+                    if schema.extra.iter().any(|(n, _)| n == name) {
+                        return Err(perr(first_no, format!("column {name:?} appears twice")));
+                    }
+                    schema.extra.push((name.clone(), ScalarType::F64));
+                    Col::Extra(schema.extra.len() - 1)
+                }
+            };
+            if col != Col::Skip && !matches!(col, Col::Extra(_)) && cols.contains(&col) {
+                return Err(perr(first_no, format!("column {name:?} appears twice")));
+            }
+            cols.push(col);
+        }
+        let has = |c: Col| cols.contains(&c);
+        for (c, n) in [(Col::X, "x"), (Col::Y, "y"), (Col::Z, "z")] {
+            if !has(c) {
+                return Err(perr(first_no, format!("no {n} column among {names:?}")));
+            }
+        }
+        let rgb = [Col::R, Col::G, Col::B].map(has);
+        if rgb.iter().any(|b| *b) && !rgb.iter().all(|b| *b) {
+            return Err(perr(first_no, "colour needs all of r, g and b columns".into()));
+        }
+        let nrm = [Col::Nx, Col::Ny, Col::Nz].map(has);
+        if nrm.iter().any(|b| *b) && !nrm.iter().all(|b| *b) {
+            return Err(perr(first_no, "normals need all of nx, ny and nz columns".into()));
+        }
+        schema.color = rgb[0];
+        schema.normal = nrm[0];
+        schema.intensity = has(Col::Intensity);
+        schema.classification = has(Col::Classification);
+        schema.track_len = has(Col::TrackLen);
+        schema.gps_time = has(Col::GpsTime);
+
+        let info = CloudInfo {
+            path: path.into(),
+            format: Format::Xyz,
+            encoding: format!("text, {}, columns {} ({source})", delim.describe(), names.join(" ")),
+            point_count: None,
+            bounds: None,
+            crs: None,
+            schema,
+            files: vec![PathBuf::from(path)],
+        };
+        Ok(XyzReader {
+            info,
+            reader,
+            line,
+            line_no,
+            delim,
+            cols,
+            names,
+            pending: Some((first_no, first_line)),
+            next_id: 0,
+            pts_intensity: is_pts,
+            done: false,
+        })
+    }
+
+    /// Parses one data line onto `buf`.
+    fn push_line(&self, buf: &mut Cloud, text: &str, line_no: u64) -> Result<(), IoError> {
+        let path = &self.info.path;
+        let err = |msg: String| IoError::Parse {
+            path: path.clone(),
+            at: Location::Line(line_no),
+            msg,
+        };
+        let mut xyz = [0.0f64; 3];
+        let mut rgb = [0u8; 3];
+        let mut nrm = [0f32; 3];
+        let mut id = None;
+        let n_cols = self.cols.len();
+        let mut k = 0usize;
+        self.delim.for_each(text, |tok| {
+            let Some(col) = self.cols.get(k).copied() else {
+                k += 1;
+                return Ok(());
+            };
+            let at = k;
+            k += 1;
+            if col == Col::Skip {
+                return Ok(());
+            }
+            let v = parse_num(tok, self.delim).ok_or_else(|| {
+                err(format!(
+                    "column {} ({:?}): cannot parse {:?} as a number",
+                    at + 1,
+                    self.names[at],
+                    shorten(tok)
+                ))
+            })?;
+            let range = |lo: f64, hi: f64, what: &str| {
+                if v.is_finite() && v >= lo && v <= hi {
+                    Ok(v)
+                } else {
+                    Err(err(format!(
+                        "column {} ({:?}): {what} {v} out of range {lo}..{hi}",
+                        at + 1,
+                        self.names[at]
+                    )))
+                }
+            };
+            match col {
+                Col::X | Col::Y | Col::Z => {
+                    if !v.is_finite() {
+                        return Err(err(format!(
+                            "column {} ({:?}): non-finite coordinate {v}",
+                            at + 1,
+                            self.names[at]
+                        )));
+                    }
+                    xyz[match col {
+                        Col::X => 0,
+                        Col::Y => 1,
+                        _ => 2,
+                    }] = v;
+                }
+                Col::R | Col::G | Col::B => {
+                    let c = range(0.0, 255.0, "colour")?.round() as u8;
+                    rgb[match col {
+                        Col::R => 0,
+                        Col::G => 1,
+                        _ => 2,
+                    }] = c;
+                }
+                Col::Nx | Col::Ny | Col::Nz => {
+                    nrm[match col {
+                        Col::Nx => 0,
+                        Col::Ny => 1,
+                        _ => 2,
+                    }] = range(f64::MIN, f64::MAX, "normal")? as f32;
+                }
+                Col::Intensity => {
+                    let val = if self.pts_intensity {
+                        ((range(-2048.0, 2047.0, "PTS intensity")? + 2048.0) * 16.0).round() as u16
+                    } else {
+                        range(0.0, 65535.0, "intensity")?.round() as u16
+                    };
+                    if let Some(c) = buf.intensity.as_mut() {
+                        c.push(val);
+                    }
+                }
+                Col::Classification => {
+                    let c = range(0.0, 255.0, "classification")?.round() as u8;
+                    if let Some(col) = buf.classification.as_mut() {
+                        col.push(c);
+                    }
+                }
+                Col::TrackLen => {
+                    let t = range(0.0, f64::from(u32::MAX), "track length")?.round() as u32;
+                    if let Some(col) = buf.track_len.as_mut() {
+                        col.push(t);
+                    }
+                }
+                Col::PointId => {
+                    let p = range(0.0, 9_007_199_254_740_992.0, "point id")?;
+                    if p.fract() != 0.0 {
+                        return Err(err(format!(
+                            "column {} ({:?}): point id {v} is not an integer",
+                            at + 1,
+                            self.names[at]
+                        )));
+                    }
+                    id = Some(p as u64);
+                }
+                Col::GpsTime => {
+                    let g = range(f64::MIN, f64::MAX, "GPS time")?;
+                    if let Some(col) = buf.gps_time.as_mut() {
+                        col.push(g);
+                    }
+                }
+                Col::Extra(e) => buf.extra[e].values.push(v),
+                Col::Skip => {}
+            }
+            Ok(())
+        })
+        .inspect_err(|_| Self::rollback(buf))?;
+        if k != n_cols {
+            Self::rollback(buf);
+            return Err(err(format!("expected {n_cols} fields, found {k}")));
+        }
+        buf.xyz.push(xyz);
+        buf.point_id.push(id.unwrap_or(self.next_id));
+        if let Some(c) = buf.color.as_mut() {
+            c.push(rgb);
+        }
+        if let Some(c) = buf.normal.as_mut() {
+            c.push(nrm);
+        }
+        Ok(())
+    }
+
+    /// Drops the partial values of a failed line, so that `buf` stays consistent.
+    fn rollback(buf: &mut Cloud) {
+        let n = buf.xyz.len();
+        fn cut<T>(c: &mut Option<Vec<T>>, n: usize) {
+            if let Some(v) = c {
+                v.truncate(n);
+            }
+        }
+        cut(&mut buf.intensity, n);
+        cut(&mut buf.classification, n);
+        cut(&mut buf.track_len, n);
+        cut(&mut buf.gps_time, n);
+        for f in &mut buf.extra {
+            f.values.truncate(n);
+        }
+    }
+}
+
+/// Parses a number; with `;` as delimiter a decimal comma is accepted too.
+fn parse_num(tok: &str, delim: Delim) -> Option<f64> {
+    match tok.parse::<f64>() {
+        Ok(v) => Some(v),
+        Err(_) if delim == Delim::Semicolon && tok.contains(',') => {
+            tok.replace(',', ".").parse().ok()
+        }
+        Err(_) => None,
+    }
+}
+
+fn shorten(s: &str) -> String {
+    if s.len() <= 40 {
+        return s.to_string();
+    }
+    let mut end = 37;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &s[..end])
+}
+
 impl PointReader for XyzReader {
-    fn info(&self) -> &CloudInfo { &self.info }
-    fn read_chunk(&mut self, _buf: &mut Cloud, _max: usize) -> Result<usize, IoError> { Ok(0) }
+    fn info(&self) -> &CloudInfo {
+        &self.info
+    }
+
+    fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {
+        buf.reset_to(&self.info.schema);
+        if max_points == 0 {
+            return Ok(0);
+        }
+        if let Some((no, text)) = self.pending.take() {
+            self.push_line(buf, &text, no)?;
+            self.next_id += 1;
+        }
+        while buf.len() < max_points && !self.done {
+            let mut line = std::mem::take(&mut self.line);
+            let got = next_line(&mut self.reader, &mut line, &mut self.line_no, &self.info.path);
+            let result = match got {
+                Ok(None) => {
+                    self.done = true;
+                    Ok(())
+                }
+                Ok(Some(l)) => {
+                    let t = l.trim();
+                    if t.is_empty() || is_comment(t) {
+                        Ok(())
+                    } else {
+                        let r = self.push_line(buf, t, self.line_no);
+                        if r.is_ok() {
+                            self.next_id += 1;
+                        }
+                        r
+                    }
+                }
+                Err(e) => Err(e),
+            };
+            self.line = line;
+            result?;
+        }
+        Ok(buf.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn delimiters_are_detected() {
+        assert_eq!(Delim::detect("1;2;3"), Delim::Semicolon);
+        assert_eq!(Delim::detect("1, 2, 3"), Delim::Comma);
+        assert_eq!(Delim::detect("1\t2\t3"), Delim::Tab);
+        assert_eq!(Delim::detect("1  2 3"), Delim::Space);
+        assert_eq!(Delim::Space.split(" 1  2\t3 "), vec!["1", "2", "3"]);
+        assert_eq!(Delim::Comma.split("1, 2 ,3"), vec!["1", "2", "3"]);
+        assert_eq!(parse_num("1,5", Delim::Semicolon), Some(1.5));
+        assert_eq!(parse_num("1,5", Delim::Comma), None);
+    }
+
+    #[test]
+    fn names_map_to_columns() {
+        assert_eq!(known_column("X"), Some(Col::X));
+        assert_eq!(known_column("Red"), Some(Col::R));
+        assert_eq!(known_column("normal_z"), Some(Col::Nz));
+        assert_eq!(known_column("track_len"), Some(Col::TrackLen));
+        assert_eq!(known_column("m3c2_distance"), None);
+        assert_eq!(clean_name("//X"), "X");
+        assert_eq!(clean_name(" \"Intensity\" "), "Intensity");
+        assert_eq!(default_columns(5), vec!["x", "y", "z", "col4", "col5"]);
+    }
 }

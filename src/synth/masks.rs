@@ -265,3 +265,66 @@ mod tests {
         assert_eq!(wrong, 0);
     }
 }
+
+#[cfg(test)]
+mod debug_render {
+    use super::*;
+    use crate::synth::{SynthParams, Style};
+    use crate::synth::scene::WorldFrame;
+    use crate::synth::drift::DriftField;
+    use crate::synth::traverse::rig_cameras;
+
+    /// Writes a false-colour label image of one view to /tmp/synth_view_E_N.png (visual check).
+    #[test]
+    #[ignore]
+    fn render_labels() {
+        let style: Style = std::env::var("SYNTH_STYLE").unwrap_or("business".into()).parse().unwrap();
+        let params = SynthParams { blocks_x: 2, blocks_y: 2, style, ..SynthParams::default() };
+        let scene = Scene::build(&params);
+        let world = WorldFrame { origin: params.origin_m, bearing_rad: 0.0 };
+        let trav = Traversal::build_both(&scene, &params, &world, &DriftField::zero());
+        let cams = rig_cameras();
+        let views: Vec<usize> = std::env::var("SYNTH_VIEWS").unwrap_or("100 101 800 1501".into()).split_whitespace().map(|s| s.parse().unwrap()).collect();
+        for e in [Epoch::Before, Epoch::After] {
+            let grid = Grid::build(&scene, e);
+            for &vi in &views {
+                let v = &trav[e.index()].views[vi];
+                let cam = &cams[v.cam as usize];
+                let (w, h) = (cam.width as usize / 4, cam.height as usize / 4);
+                let mut rgb = vec![0u8; w * h * 3];
+                for y in 0..h {
+                    for x in 0..w {
+                        let ray = cam.unproject([x as f64 * 4.0 + 2.0, y as f64 * 4.0 + 2.0]).unwrap();
+                        let d = v.dir_to_local(ray);
+                        let tg = if d[2] < 0.0 { -v.c[2] / d[2] } else { f64::INFINITY };
+                        let c: [u8; 3] = match grid.first_hit(&scene.prims, v.c, d, 300f64.min(tg)) {
+                            Some(hit) => {
+                                let o = &scene.objects[scene.prims[hit.prim as usize].object as usize];
+                                let shade = (1.0 - (hit.t / 120.0).min(0.7)) as f32;
+                                let base = if o.changed() { [255u8, 0, 255] } else { o.rgb };
+                                base.map(|b| (b as f32 * shade) as u8)
+                            }
+                            None if tg.is_finite() => {
+                                let p = [v.c[0] + tg * d[0], v.c[1] + tg * d[1]];
+                                match scene.ground_surface(p[0], p[1]) {
+                                    crate::synth::scene::Surface::Road => [60, 60, 60],
+                                    crate::synth::scene::Surface::Marking => [250, 250, 250],
+                                    crate::synth::scene::Surface::Pavement => [150, 150, 140],
+                                    _ => [70, 110, 50],
+                                }
+                            }
+                            None => [140, 180, 230],
+                        };
+                        rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].copy_from_slice(&c);
+                    }
+                }
+                let mut out = Vec::new();
+                let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+                enc.set_color(png::ColorType::Rgb);
+                enc.set_depth(png::BitDepth::Eight);
+                enc.write_header().unwrap().write_image_data(&rgb).unwrap();
+                std::fs::write(format!("/tmp/synth_view_{}_{vi}.png", e.name()), out).unwrap();
+            }
+        }
+    }
+}

@@ -328,11 +328,16 @@ pub fn generate(params: &SynthParams, out: &Path, progress: &mut dyn FnMut(&str)
             density: params.density,
         };
         let items = sampler.items();
-        let recs: Vec<Vec<sfm::PointRec>> = items
-            .par_iter()
-            .map_init(Scratch::default, |scr, item| sampler.sample(item, scr))
-            .collect();
-        let (model, rows) = assemble(&scene, trav, &cameras, recs);
+        let mut asm = Assembler::new(trav);
+        // Items in chunks, so that only one chunk's points wait for assembly at a time.
+        for chunk in items.chunks(ITEMS_PER_CHUNK) {
+            let recs: Vec<Vec<sfm::PointRec>> = chunk
+                .par_iter()
+                .map_init(Scratch::default, |scr, item| sampler.sample(item, scr))
+                .collect();
+            asm.add(&scene, recs);
+        }
+        let (model, rows) = asm.finish(&cameras);
         let summary = epoch_summary(epoch, &model, &rows);
         progress(&format!(
             "{}: {} points, {} images, mean track {:.2}",
@@ -446,62 +451,77 @@ impl OutDirs {
     }
 }
 
-/// Builds an epoch's COLMAP model and truth rows from the sampled points (in item order).
-fn assemble(scene: &Scene, trav: &Traversal, cameras: &[crate::camera::Camera; 2], recs: Vec<Vec<sfm::PointRec>>) -> (SfmModel, Vec<TruthRow>) {
-    let mut images: Vec<Image> = trav
-        .views
-        .iter()
-        .enumerate()
-        .map(|(i, v)| Image {
-            id: i as u32 + 1,
-            pose: v.pose_stored,
-            camera_id: v.cam as u32 + 1,
-            name: trav.image_name(i),
-            points2d: Vec::new(),
-        })
-        .collect();
-    let total: usize = recs.iter().map(Vec::len).sum();
-    let mut points = Vec::with_capacity(total);
-    let mut rows = Vec::with_capacity(total);
-    for item in recs {
-        for r in item {
-            let id = points.len() as u64 + 1;
-            let mut track = Vec::with_capacity(r.obs.len());
-            for &(view, xy) in &r.obs {
-                let img = &mut images[view as usize];
-                track.push(TrackElement {
-                    image_id: img.id,
-                    point2d_idx: img.points2d.len() as u32,
+/// Work items sampled in parallel before their points are assembled.
+const ITEMS_PER_CHUNK: usize = 2048;
+
+/// Builds an epoch's COLMAP model and truth rows from the sampled points, in item order.
+struct Assembler {
+    images: Vec<Image>,
+    points: Vec<Point3D>,
+    rows: Vec<TruthRow>,
+}
+
+impl Assembler {
+    fn new(trav: &Traversal) -> Self {
+        let images = trav
+            .views
+            .iter()
+            .enumerate()
+            .map(|(i, v)| Image {
+                id: i as u32 + 1,
+                pose: v.pose_stored,
+                camera_id: v.cam as u32 + 1,
+                name: trav.image_name(i),
+                points2d: Vec::new(),
+            })
+            .collect();
+        Assembler { images, points: Vec::new(), rows: Vec::new() }
+    }
+
+    fn add(&mut self, scene: &Scene, recs: Vec<Vec<sfm::PointRec>>) {
+        for item in recs {
+            for r in item {
+                let id = self.points.len() as u64 + 1;
+                let mut track = Vec::with_capacity(r.obs.len());
+                for &(view, xy) in &r.obs {
+                    let img = &mut self.images[view as usize];
+                    track.push(TrackElement {
+                        image_id: img.id,
+                        point2d_idx: img.points2d.len() as u32,
+                    });
+                    img.points2d.push(Observation { xy, point3d_id: Some(id) });
+                }
+                let obj = &scene.objects[r.object as usize];
+                self.rows.push(TruthRow {
+                    point3d_id: id,
+                    object_id: obj.id,
+                    kind: obj.kind.name(),
+                    ground: obj.kind == ObjectKind::Ground,
+                    changed: obj.changed(),
+                    true_xyz: r.xyz_true,
                 });
-                img.points2d.push(Observation { xy, point3d_id: Some(id) });
+                self.points.push(Point3D {
+                    id,
+                    xyz: r.xyz_stored,
+                    rgb: r.rgb,
+                    error: r.error_px,
+                    track,
+                });
             }
-            let obj = &scene.objects[r.object as usize];
-            rows.push(TruthRow {
-                point3d_id: id,
-                object_id: obj.id,
-                kind: obj.kind.name(),
-                ground: obj.kind == ObjectKind::Ground,
-                changed: obj.changed(),
-                true_xyz: r.xyz_true,
-            });
-            points.push(Point3D {
-                id,
-                xyz: r.xyz_stored,
-                rgb: r.rgb,
-                error: r.error_px,
-                track,
-            });
         }
     }
-    let mut model = SfmModel::default();
-    for c in cameras {
-        model.cameras.insert(c.id, c.clone());
+
+    fn finish(self, cameras: &[crate::camera::Camera; 2]) -> (SfmModel, Vec<TruthRow>) {
+        let mut model = SfmModel::default();
+        for c in cameras {
+            model.cameras.insert(c.id, c.clone());
+        }
+        for img in self.images {
+            model.images.insert(img.id, img);
+        }
+        model.points = self.points;
+        (model, self.rows)
     }
-    for img in images {
-        model.images.insert(img.id, img);
-    }
-    model.points = points;
-    (model, rows)
 }
 
 fn epoch_summary(epoch: Epoch, model: &SfmModel, rows: &[TruthRow]) -> EpochSummary {

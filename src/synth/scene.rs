@@ -917,9 +917,12 @@ impl Scene {
                 }
                 // Roadworks: a run of barriers in the strip.
                 let mut blocked = vec![false; slots.len()];
-                if slots.len() > 4 && rng.chance(0.22) {
-                    let len_slots = 2 + rng.below(4) as usize;
-                    let start = rng.below((slots.len() - len_slots) as u64) as usize;
+                let len_slots = 2 + rng.below(4) as usize;
+                let works = slots.len() > 6 && rng.chance(0.22);
+                let start = rng.below((slots.len().saturating_sub(len_slots)) as u64) as usize;
+                // A run of consecutive slots only (the slot list skips the crossings).
+                let contiguous = works && slots[start + len_slots - 1] - slots[start] < (len_slots - 1) as f64 * SLOT_M + 1e-6;
+                if contiguous {
                     let (a0, a1) = (slots[start] - 0.5 * SLOT_M + 0.5, slots[start + len_slots - 1] + 0.5 * SLOT_M - 0.5);
                     let u = rng.unit();
                     let (presence, change) = if u < 0.3 {

@@ -65,17 +65,17 @@ pub(crate) fn surface_params(s: Surface) -> SurfaceParams {
         extra_noise_m,
     };
     match s {
-        Surface::Building | Surface::Facade => p(0.5, 0.9, 11.0, 40.0, 80.0, true, 0.0),
-        Surface::PlainWall => p(0.07, 0.65, 7.0, 30.0, 60.0, false, 0.0),
-        Surface::Road => p(0.02, 0.55, 6.0, 14.0, 25.0, false, 0.01),
-        Surface::Marking => p(2.0, 0.8, 9.0, 16.0, 30.0, true, 0.0),
-        Surface::Pavement => p(0.07, 0.6, 6.0, 14.0, 25.0, false, 0.01),
-        Surface::Yard => p(0.05, 0.5, 5.0, 14.0, 30.0, false, 0.02),
-        Surface::Vehicle => p(1.0, 0.9, 11.0, 30.0, 50.0, true, 0.0),
-        Surface::Foliage => p(0.7, 0.65, 6.0, 25.0, 50.0, false, 0.15),
-        Surface::Bark => p(0.4, 0.8, 10.0, 25.0, 40.0, true, 0.0),
-        Surface::Barrier => p(0.9, 0.85, 11.0, 25.0, 45.0, true, 0.0),
-        Surface::Crane => p(0.45, 0.7, 10.0, 45.0, 100.0, true, 0.0),
+        Surface::Building | Surface::Facade => p(1.6, 0.9, 11.0, 40.0, 80.0, true, 0.0),
+        Surface::PlainWall => p(0.2, 0.65, 7.0, 30.0, 60.0, false, 0.0),
+        Surface::Road => p(0.1, 0.55, 6.0, 14.0, 25.0, false, 0.01),
+        Surface::Marking => p(5.0, 0.8, 9.0, 16.0, 30.0, true, 0.0),
+        Surface::Pavement => p(0.3, 0.6, 6.0, 14.0, 25.0, false, 0.01),
+        Surface::Yard => p(0.2, 0.5, 5.0, 14.0, 30.0, false, 0.02),
+        Surface::Vehicle => p(3.0, 0.9, 11.0, 30.0, 50.0, true, 0.0),
+        Surface::Foliage => p(2.0, 0.65, 6.0, 25.0, 50.0, false, 0.15),
+        Surface::Bark => p(1.0, 0.8, 10.0, 25.0, 40.0, true, 0.0),
+        Surface::Barrier => p(2.5, 0.85, 11.0, 25.0, 45.0, true, 0.0),
+        Surface::Crane => p(1.5, 0.7, 10.0, 45.0, 100.0, true, 0.0),
     }
 }
 

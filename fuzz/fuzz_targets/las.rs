@@ -1,0 +1,27 @@
+//! LAS and LAZ: the input is a `.las` file (LAZ when its header says so), read by
+//! `LasReader` chunk by chunk and through `io::open`.
+#![no_main]
+
+use citydiff::io::las::LasReader;
+use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, seed_init};
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(
+    init: { seed_init(citydiff_fuzz::las_seeds); },
+    |data: &[u8]| {
+        let path = scratch_file("input.las", data);
+        let seed = data.len() as u8;
+        let direct = LasReader::open(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|mut r| {
+                let _ = (r.version(), r.scale_offset());
+                drain(&mut r, seed)
+            });
+        let opened = drain_open(&path, seed.wrapping_add(1));
+        citydiff_fuzz::report("direct", &direct);
+        citydiff_fuzz::report("io::open", &opened);
+        if let (Ok(a), Ok(b)) = (&direct, &opened) {
+            assert_same_points(a, b, "LasReader vs io::open");
+        }
+    }
+);

@@ -1,0 +1,28 @@
+//! PCD: the input is a `.pcd` file, read by `PcdReader` chunk by chunk and through `io::open`.
+#![no_main]
+
+use citydiff::io::pcd::PcdReader;
+use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, seed_init};
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(
+    init: { seed_init(citydiff_fuzz::pcd_seeds); },
+    |data: &[u8]| {
+        let path = scratch_file("input.pcd", data);
+        let seed = data.len() as u8;
+        let direct = PcdReader::open(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|mut r| {
+                let _ = (r.viewpoint(), r.dimensions());
+                let out = drain(&mut r, seed);
+                let _ = r.dropped_points();
+                out
+            });
+        let opened = drain_open(&path, seed.wrapping_add(1));
+        citydiff_fuzz::report("direct", &direct);
+        citydiff_fuzz::report("io::open", &opened);
+        if let (Ok(a), Ok(b)) = (&direct, &opened) {
+            assert_same_points(a, b, "PcdReader vs io::open");
+        }
+    }
+);

@@ -1,0 +1,1277 @@
+//! Streaming ingest: two inputs in, one tile store out, in bounded memory.
+//!
+//! The first stage after the readers. Each epoch is read chunk by chunk through
+//! [`crate::io::open`] on a reader thread, while this thread places every point on the grid
+//! ([`Grid::place`]) and appends a fixed-size record to its owner tile and to every neighbour
+//! whose buffer holds it. Records go into 256 KiB blocks from a pool whose size is fixed by the
+//! memory budget; when the pool is used up, the tiles holding the most blocks are spilled
+//! (appended to per-tile spill files) and their blocks reused. A finalise pass (rayon over
+//! tiles) then streams each tile's spilled and in-memory records into its columnar file,
+//! writing each column's core and buffer parts at their places and hashing them on the way.
+//!
+//! # Memory
+//!
+//! What ingest allocates is bounded by the budget whatever the input size: the block pool
+//! (about 60 % of the budget), at most four chunks in flight between the reader and the
+//! placer (sized to an eighth of the budget), and a few MiB of scratch per finalise thread.
+//! The rest is headroom for the readers' own buffers, the camera poses and the program.
+//! Spilled bytes live in the page cache, which the kernel can drop, not in the process.
+//!
+//! # Safety of data
+//!
+//! Everything is built in `STORE.tmp-<pid>` beside the store; the manifest is written last
+//! (atomically), then the folder is renamed into place. An existing store is refused unless
+//! `force`, and then replaced only once the new one is complete. Inputs are only read, and an
+//! input inside the store folder is refused. Tile files are not `fsync`ed one by one (that
+//! would cost the throughput); a store cut short by a power loss fails its checksums on open
+//! and says to re-run the ingest.
+//!
+//! # Determinism
+//!
+//! Points are placed by one thread in input order, and each tile's file depends only on its
+//! own records, so the store's bytes do not depend on the number of threads.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt;
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::Serialize;
+use xxhash_rust::xxh3::{xxh3_64, Xxh3};
+
+use super::cameras::reproject_images;
+use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
+use super::{
+    tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError,
+    TileEntry, MANIFEST,
+};
+use crate::cloud::{Aabb, Cloud, Schema};
+use crate::config::Config;
+use crate::crs::{Crs, CrsKind};
+use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
+use crate::sfm::SfmModel;
+use crate::tiling::{morton_order, neighbourhood_radii, Grid, Membership, Radius, TileId};
+
+/// The smallest memory budget ingest accepts.
+pub const MIN_BUDGET_BYTES: u64 = 64 << 20;
+/// Bytes of one staged point record.
+const REC: usize = 36;
+/// Records per staging block (about 256 KiB).
+const BLOCK_RECORDS: usize = 7281;
+const BLOCK_BYTES: usize = REC * BLOCK_RECORDS;
+/// Memory set aside for the program, the readers' buffers and the camera poses.
+const BASE_BYTES: u64 = 24 << 20;
+/// Scratch of one finalise thread: the read buffer and the column buffers.
+const FINALISE_READ_BYTES: usize = 4 * BLOCK_BYTES;
+const FINALISE_FLUSH_BYTES: usize = 128 << 10;
+const FINALISE_THREAD_BYTES: u64 = (FINALISE_READ_BYTES + 14 * 2 * FINALISE_FLUSH_BYTES) as u64;
+/// Chunks alive at once between the reader and the placer.
+const CHUNKS_IN_FLIGHT: u64 = 4;
+/// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
+const MAX_Z_EXTENT: f64 = 4096.0;
+
+/// What ingest is asked to do.
+#[derive(Debug, Clone)]
+pub struct IngestOptions {
+    /// The store folder to create.
+    pub store: PathBuf,
+    /// Tile size, metres.
+    pub tile_size_m: f64,
+    /// Buffer, metres.
+    pub buffer_m: f64,
+    /// Grid origin (x, y), metres.
+    pub origin_m: [f64; 2],
+    /// Neighbourhood radii the buffer must cover ([`neighbourhood_radii`]).
+    pub radii: Vec<Radius>,
+    /// CRS for inputs that carry none (`--crs`).
+    pub crs: Option<Crs>,
+    /// Column names for header-less XYZ text.
+    pub xyz_columns: Option<Vec<String>>,
+    /// Peak memory to stay under, bytes.
+    pub memory_budget_bytes: u64,
+    /// Replace an existing store.
+    pub force: bool,
+    /// Largest chunk read at once, points (made smaller for small budgets).
+    pub chunk_points: usize,
+    /// Range of the camera index, metres (the field-of-view check's range).
+    pub camera_range_m: f64,
+    /// Caps the block pool below what the budget gives, bytes (to leave room for other work,
+    /// or to exercise spilling in tests). `None`: what the budget gives.
+    pub staging_limit_bytes: Option<u64>,
+}
+
+impl IngestOptions {
+    /// Options from a configuration: `[tiling]`, the radii of `[compare]` and `[register]`,
+    /// `input.crs`, `input.chunk_points`, `pipeline.memory_budget_bytes` and
+    /// `compare.fov_range_m`. The grid and buffer are checked here (in metres) and again once
+    /// the CRS unit is known.
+    pub fn from_config(cfg: &Config, store: &Path) -> Result<Self, StoreError> {
+        let t = &cfg.tiling;
+        let radii = neighbourhood_radii(cfg);
+        Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, 1.0)?.validate_buffer(&radii)?;
+        let crs = if cfg.input.crs.is_empty() {
+            None
+        } else {
+            Some(Crs::parse(&cfg.input.crs).map_err(|e| StoreError::Crs {
+                msg: format!("input.crs: {e}"),
+            })?)
+        };
+        Ok(IngestOptions {
+            store: store.to_path_buf(),
+            tile_size_m: t.tile_size_m,
+            buffer_m: t.buffer_m,
+            origin_m: t.origin_m,
+            radii,
+            crs,
+            xyz_columns: None,
+            memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
+            force: false,
+            chunk_points: cfg.input.chunk_points,
+            camera_range_m: cfg.compare.fov_range_m,
+            staging_limit_bytes: None,
+        })
+    }
+
+    /// The defaults of [`Config::default`] for the store `store`.
+    pub fn new(store: &Path) -> Self {
+        let cfg = Config::default();
+        let t = &cfg.tiling;
+        IngestOptions {
+            store: store.to_path_buf(),
+            tile_size_m: t.tile_size_m,
+            buffer_m: t.buffer_m,
+            origin_m: t.origin_m,
+            radii: neighbourhood_radii(&cfg),
+            crs: None,
+            xyz_columns: None,
+            memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
+            force: false,
+            chunk_points: cfg.input.chunk_points,
+            camera_range_m: cfg.compare.fov_range_m,
+            staging_limit_bytes: None,
+        }
+    }
+}
+
+/// Progress events, for a progress bar. Called from the calling thread while reading and
+/// from rayon workers while finalising.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum IngestProgress {
+    /// Points of an epoch read so far, and the total where the header gives it.
+    Reading {
+        epoch: Epoch,
+        points: u64,
+        total: Option<u64>,
+    },
+    /// One more tile file written.
+    Finalised { done: usize, total: usize },
+}
+
+/// What one epoch brought.
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochReport {
+    pub epoch: Epoch,
+    pub source: PathBuf,
+    pub format: String,
+    pub input_count: u64,
+    pub core_points: u64,
+    pub buffer_points: u64,
+    /// Tiles with at least one core point of this epoch.
+    pub tiles_with_points: usize,
+    /// The input's CRS, where it was reprojected into the store's.
+    pub reprojected_from: Option<String>,
+    pub cameras: usize,
+    pub images: usize,
+    pub dropped_attributes: Vec<String>,
+    /// xy extent of the input, `None` when empty.
+    pub bounds: Option<Aabb>,
+}
+
+/// What ingest did.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestReport {
+    pub store: PathBuf,
+    pub crs: Option<String>,
+    pub grid: Grid,
+    pub epochs: Vec<EpochReport>,
+    /// Tiles in the store.
+    pub tiles: usize,
+    /// Tiles with core points in the before epoch only, in the after epoch only.
+    pub tiles_before_only: usize,
+    pub tiles_after_only: usize,
+    /// Tiles that would have held buffer points only (no core point in either epoch); they
+    /// own nothing and are not stored.
+    pub buffer_only_tiles_dropped: usize,
+    /// Bytes and times spilled to disk.
+    pub spilled_bytes: u64,
+    pub spill_events: u64,
+    /// The block pool's size and its peak use, bytes.
+    pub staging_budget_bytes: u64,
+    pub peak_staged_bytes: u64,
+    /// Bytes of the tile files.
+    pub store_bytes: u64,
+    pub elapsed_s: f64,
+    /// Input points (both epochs) per second of wall time.
+    pub points_per_s: f64,
+    pub warnings: Vec<String>,
+}
+
+impl fmt::Display for IngestReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "store      {}", self.store.display())?;
+        writeln!(f, "crs        {}", self.crs.as_deref().unwrap_or("none"))?;
+        writeln!(
+            f,
+            "grid       {} m tiles, {} m buffer, origin ({}, {})",
+            self.grid.tile_size_m(),
+            self.grid.buffer_m(),
+            self.grid.origin[0],
+            self.grid.origin[1]
+        )?;
+        for e in &self.epochs {
+            writeln!(
+                f,
+                "{:<10} {} points from {} ({}), {} tiles with points, {} buffer copies{}{}",
+                e.epoch.to_string(),
+                e.input_count,
+                e.source.display(),
+                e.format,
+                e.tiles_with_points,
+                e.buffer_points,
+                e.reprojected_from
+                    .as_ref()
+                    .map(|c| format!(", reprojected from {c}"))
+                    .unwrap_or_default(),
+                if e.images > 0 {
+                    format!(", {} cameras, {} images", e.cameras, e.images)
+                } else {
+                    String::new()
+                }
+            )?;
+        }
+        writeln!(
+            f,
+            "tiles      {} ({} before only, {} after only, {} buffer-only dropped)",
+            self.tiles, self.tiles_before_only, self.tiles_after_only, self.buffer_only_tiles_dropped
+        )?;
+        writeln!(
+            f,
+            "memory     staging {:.0} MiB of which {:.0} MiB used at peak, {:.0} MiB spilled in {} events",
+            self.staging_budget_bytes as f64 / 1048576.0,
+            self.peak_staged_bytes as f64 / 1048576.0,
+            self.spilled_bytes as f64 / 1048576.0,
+            self.spill_events
+        )?;
+        writeln!(
+            f,
+            "speed      {:.2} s, {:.1} M points/s, {:.0} MiB written",
+            self.elapsed_s,
+            self.points_per_s / 1e6,
+            self.store_bytes as f64 / 1048576.0
+        )?;
+        for w in &self.warnings {
+            writeln!(f, "warning    {w}")?;
+        }
+        Ok(())
+    }
+}
+
+/// Ingests `before` and `after` (any input [`crate::io::open`] reads) into the store
+/// `opts.store`. See the module docs.
+///
+/// The after epoch is reprojected into the before epoch's CRS when their CRSs differ; an input
+/// without a CRS takes `opts.crs`; ingest refuses when only one epoch has a CRS. Tiles with
+/// points in one epoch only, and inputs that do not overlap, are reported in the warnings.
+pub fn ingest(
+    before: &Path,
+    after: &Path,
+    opts: &IngestOptions,
+    progress: &(dyn Fn(&IngestProgress) + Sync),
+) -> Result<IngestReport, StoreError> {
+    let t0 = Instant::now();
+    if opts.memory_budget_bytes < MIN_BUDGET_BYTES {
+        return Err(StoreError::Budget {
+            budget_bytes: opts.memory_budget_bytes,
+            min_bytes: MIN_BUDGET_BYTES,
+        });
+    }
+    Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?.validate_buffer(&opts.radii)?;
+    let store = opts.store.clone();
+    if store.exists() {
+        if !opts.force {
+            return Err(StoreError::Exists { path: store });
+        }
+        let empty_dir = std::fs::read_dir(&store).is_ok_and(|mut d| d.next().is_none());
+        if !(store.join(MANIFEST).is_file() || empty_dir) {
+            return Err(StoreError::NotAStore { path: store });
+        }
+    }
+    let (readers, store_crs, reprojected) = open_inputs(before, after, opts)?;
+    let unit_m = store_crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
+    let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
+    grid.validate_buffer(&opts.radii)?;
+    refuse_inputs_in_store(&readers, &store)?;
+
+    let tmp = temp_dir_for(&store)?;
+    let result = (|| -> Result<(IngestReport, u64), StoreError> {
+        let built = build(&tmp, readers, &grid, store_crs.as_ref(), &reprojected, opts, progress)?;
+        move_into_place(&tmp, &store)?;
+        Ok(built)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    let (mut report, points) = result?;
+    report.elapsed_s = t0.elapsed().as_secs_f64();
+    report.points_per_s = points as f64 / report.elapsed_s.max(1e-9);
+    Ok(report)
+}
+
+/// Opens both inputs with the CRS rules of [`ingest`]; returns the readers, the store's CRS
+/// and, per epoch, the CRS it was reprojected from.
+#[allow(clippy::type_complexity)]
+fn open_inputs(
+    before: &Path,
+    after: &Path,
+    opts: &IngestOptions,
+) -> Result<([(PathBuf, Box<dyn PointReader>); 2], Option<Crs>, [Option<Crs>; 2]), StoreError> {
+    let read = ReadOptions {
+        xyz_columns: opts.xyz_columns.clone(),
+        crs: opts.crs.clone(),
+        ..Default::default()
+    };
+    let input = |epoch: Epoch| move |source: io::IoError| StoreError::Input { epoch, source };
+    let rb = io::open(before, &read).map_err(input(Epoch::Before))?;
+    let ra = io::open(after, &read).map_err(input(Epoch::After))?;
+    let (cb, ca) = (rb.info().crs.clone(), ra.info().crs.clone());
+    let (ra, crs, from) = match (&cb, &ca) {
+        (None, None) => (ra, None, None),
+        (Some(b), Some(a)) if b.same_as(a) => (ra, cb.clone(), None),
+        (Some(b), Some(a)) => {
+            drop(ra);
+            let r = io::open(
+                after,
+                &ReadOptions {
+                    target_crs: Some(b.clone()),
+                    ..read.clone()
+                },
+            )
+            .map_err(input(Epoch::After))?;
+            (r, cb.clone(), Some(a.clone()))
+        }
+        (Some(c), None) | (None, Some(c)) => {
+            let (has, lacks) = if cb.is_some() {
+                (Epoch::Before, Epoch::After)
+            } else {
+                (Epoch::After, Epoch::Before)
+            };
+            return Err(StoreError::Crs {
+                msg: format!(
+                    "the {has} epoch is in {c} but the {lacks} epoch has no CRS: give the {lacks} epoch's CRS with \
+                     --crs EPSG:NNNN (it applies to inputs without one), or add a crs.txt to a COLMAP model folder"
+                ),
+            });
+        }
+    };
+    if let Some(c) = &crs {
+        if matches!(c.kind, CrsKind::Geographic | CrsKind::Geocentric) {
+            return Err(StoreError::Crs {
+                msg: format!(
+                    "the inputs are in {c}, which is not a projected CRS: tiles need planar coordinates \
+                     (metres or feet); reproject the inputs first (e.g. to their UTM zone)"
+                ),
+            });
+        }
+    }
+    Ok(([(before.to_path_buf(), rb), (after.to_path_buf(), ra)], crs, [None, from]))
+}
+
+/// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
+fn refuse_inputs_in_store(
+    readers: &[(PathBuf, Box<dyn PointReader>); 2],
+    store: &Path,
+) -> Result<(), StoreError> {
+    let Ok(store_c) = store.canonicalize() else {
+        return Ok(()); // the store does not exist yet: nothing of it can be replaced
+    };
+    for (source, r) in readers {
+        let mut paths = r.info().files.clone();
+        paths.push(source.clone());
+        for p in paths {
+            if let Ok(c) = p.canonicalize() {
+                if c.starts_with(&store_c) {
+                    return Err(StoreError::InputInStore {
+                        input: p,
+                        store: store.to_path_buf(),
+                    });
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Name prefix of the temporary folders of a store.
+fn temp_prefix(store: &Path) -> String {
+    let name = store
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "store".into());
+    format!("{name}.tmp-")
+}
+
+/// Temporary folders left beside `store` by interrupted ingests.
+pub(crate) fn stale_temp_dirs(store: &Path) -> Vec<PathBuf> {
+    let parent = match store.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let prefix = temp_prefix(store);
+    let mut v: Vec<PathBuf> = std::fs::read_dir(&parent)
+        .map(|rd| {
+            rd.filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+/// Creates `STORE.tmp-<pid>` (replacing a leftover of the same pid).
+fn temp_dir_for(store: &Path) -> Result<PathBuf, StoreError> {
+    if store.file_name().is_none() {
+        return Err(StoreError::io(
+            "create the store",
+            store,
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, "the store path needs a folder name"),
+        ));
+    }
+    let parent = match store.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(|e| StoreError::io("create the folder", &parent, e))?;
+    let tmp = parent.join(format!("{}{}", temp_prefix(store), std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| StoreError::io("remove the stale folder", &tmp, e))?;
+    }
+    for d in [tmp.clone(), tmp.join("spill"), tmp.join("before"), tmp.join("after")] {
+        std::fs::create_dir(&d).map_err(|e| StoreError::io("create the folder", &d, e))?;
+    }
+    Ok(tmp)
+}
+
+/// Renames the finished `tmp` to `store`, replacing an existing store only now.
+fn move_into_place(tmp: &Path, store: &Path) -> Result<(), StoreError> {
+    if !store.exists() {
+        return std::fs::rename(tmp, store).map_err(|e| StoreError::io("rename the new store to", store, e));
+    }
+    let name = store.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let old = store.with_file_name(format!("{name}.old-{}", std::process::id()));
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(|e| StoreError::io("remove", &old, e))?;
+    }
+    std::fs::rename(store, &old).map_err(|e| StoreError::io("move the old store aside to", &old, e))?;
+    if let Err(e) = std::fs::rename(tmp, store) {
+        let _ = std::fs::rename(&old, store);
+        return Err(StoreError::io("rename the new store to", store, e));
+    }
+    let removed = if old.is_dir() {
+        std::fs::remove_dir_all(&old)
+    } else {
+        std::fs::remove_file(&old)
+    };
+    removed.map_err(|e| StoreError::io("remove the replaced store", &old, e))
+}
+
+/// Bytes of one point of a chunk with `schema` (the reader's columns).
+fn chunk_bytes_per_point(s: &Schema) -> u64 {
+    24 + 8
+        + 3 * u64::from(s.color)
+        + 12 * u64::from(s.normal)
+        + 4 * u64::from(s.track_len)
+        + 2 * u64::from(s.intensity)
+        + u64::from(s.classification)
+        + 8 * u64::from(s.gps_time)
+        + 8 * s.extra.len() as u64
+}
+
+/// Builds the whole store in `tmp`; returns the report and the number of input points.
+fn build(
+    tmp: &Path,
+    readers: [(PathBuf, Box<dyn PointReader>); 2],
+    grid: &Grid,
+    crs: Option<&Crs>,
+    reprojected: &[Option<Crs>; 2],
+    opts: &IngestOptions,
+    progress: &(dyn Fn(&IngestProgress) + Sync),
+) -> Result<(IngestReport, u64), StoreError> {
+    let threads = rayon::current_num_threads().max(1) as u64;
+    let budget = opts.memory_budget_bytes;
+    let bpp = readers
+        .iter()
+        .map(|(_, r)| chunk_bytes_per_point(&r.info().schema))
+        .max()
+        .unwrap_or(64);
+    let chunk_points = (budget / 8 / CHUNKS_IN_FLIGHT / bpp)
+        .clamp(4096, opts.chunk_points.max(4096) as u64) as usize;
+    let reserved = BASE_BYTES
+        + CHUNKS_IN_FLIGHT * chunk_points as u64 * bpp
+        + threads * FINALISE_THREAD_BYTES
+        + budget / 8;
+    let staging = budget
+        .saturating_sub(reserved)
+        .min(opts.staging_limit_bytes.unwrap_or(u64::MAX))
+        .max(4 * BLOCK_BYTES as u64);
+    let mut stager = Stager::new(staging, tmp.join("spill"));
+
+    let mut infos: Vec<(PathBuf, CloudInfo, u64, Aabb)> = Vec::new();
+    for (k, (source, reader)) in readers.into_iter().enumerate() {
+        let epoch = Epoch::ALL[k];
+        let info = reader.info().clone();
+        let (count, bounds) = stream_epoch(reader, epoch, grid, &mut stager, chunk_points, progress)?;
+        infos.push((source, info, count, bounds));
+    }
+    let spilled_bytes = stager.spilled_bytes;
+    let spill_events = stager.spill_events;
+    let peak = stager.peak_blocks as u64 * BLOCK_BYTES as u64;
+    let staging_budget = stager.blocks_max as u64 * BLOCK_BYTES as u64;
+
+    // Group the staged tiles; drop those that own nothing in either epoch.
+    let mut by_tile: BTreeMap<TileId, [Option<TileStage>; 2]> = BTreeMap::new();
+    for t in stager.tiles.drain(..) {
+        let (e, id) = (t.epoch.index(), t.id);
+        by_tile.entry(id).or_insert([None, None])[e] = Some(t);
+    }
+    stager.free.clear();
+    let before_n = by_tile.len();
+    by_tile.retain(|_, s| s.iter().flatten().any(|t| t.core > 0));
+    let dropped = before_n - by_tile.len();
+    let mut order: Vec<TileId> = by_tile.keys().copied().collect();
+    morton_order(&mut order);
+    let columns: [Columns; 2] = [
+        Columns::from_schema(&infos[0].1.schema),
+        Columns::from_schema(&infos[1].1.schema),
+    ];
+    let mut jobs: Vec<Job> = Vec::with_capacity(order.len() * 2);
+    for id in &order {
+        let Some(stages) = by_tile.remove(id) else { continue };
+        for (e, s) in stages.into_iter().enumerate() {
+            jobs.push(Job {
+                epoch: Epoch::ALL[e],
+                id: *id,
+                stage: s,
+            });
+        }
+    }
+    let total = jobs.len();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let entries: Vec<TileEntry> = jobs
+        .into_par_iter()
+        .map_init(Scratch::new, |scratch, job| {
+            let e = finalise_tile(tmp, grid, columns[job.epoch.index()], job, scratch)?;
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            progress(&IngestProgress::Finalised { done: d, total });
+            Ok(e)
+        })
+        .collect::<Result<Vec<_>, StoreError>>()?;
+    let _ = std::fs::remove_dir_all(tmp.join("spill"));
+
+    // Per-epoch manifests and reports.
+    let mut epochs = Vec::new();
+    let mut reports = Vec::new();
+    let mut warnings = Vec::new();
+    let mut iter = entries.into_iter();
+    let mut per_epoch: [Vec<TileEntry>; 2] = [Vec::new(), Vec::new()];
+    for _ in &order {
+        for list in per_epoch.iter_mut() {
+            if let Some(e) = iter.next() {
+                list.push(e);
+            }
+        }
+    }
+    let store_bytes: u64 = per_epoch.iter().flatten().map(|t| t.byte_size).sum();
+    let mut total_points = 0;
+    for (k, (source, info, count, bounds)) in infos.into_iter().enumerate() {
+        let epoch = Epoch::ALL[k];
+        total_points += count;
+        let tiles = std::mem::take(&mut per_epoch[k]);
+        let cameras = if matches!(info.format, Format::ColmapBinary | Format::ColmapText) {
+            Some(store_cameras(tmp, epoch, &info.path, reprojected[k].as_ref(), crs)?)
+        } else {
+            None
+        };
+        let s = &info.schema;
+        let mut dropped_attrs: Vec<String> = Vec::new();
+        if s.normal {
+            dropped_attrs.push("normal".into());
+        }
+        if s.gps_time {
+            dropped_attrs.push("gps_time".into());
+        }
+        dropped_attrs.extend(s.extra.iter().map(|(n, _)| n.clone()));
+        if count == 0 {
+            warnings.push(format!("the {epoch} epoch ({}) has no points", source.display()));
+        }
+        for t in &tiles {
+            if let Some(b) = t.point_bounds {
+                if b.max[2] - b.min[2] > MAX_Z_EXTENT {
+                    warnings.push(format!(
+                        "tile {} of the {epoch} epoch spans {:.0} units in z: positions there are coarser than 0.25 mm",
+                        t.id,
+                        b.max[2] - b.min[2]
+                    ));
+                }
+            }
+        }
+        reports.push(EpochReport {
+            epoch,
+            source: source.clone(),
+            format: info.format.to_string(),
+            input_count: count,
+            core_points: tiles.iter().map(|t| t.core_count).sum(),
+            buffer_points: tiles.iter().map(|t| t.buffer_count).sum(),
+            tiles_with_points: tiles.iter().filter(|t| t.core_count > 0).count(),
+            reprojected_from: reprojected[k].as_ref().map(|c| c.to_string()),
+            cameras: cameras.as_ref().map_or(0, |c| c.cameras),
+            images: cameras.as_ref().map_or(0, |c| c.images),
+            dropped_attributes: dropped_attrs.clone(),
+            bounds: (!bounds.is_empty()).then_some(bounds),
+        });
+        epochs.push(EpochManifest {
+            epoch,
+            source,
+            files: info.files.clone(),
+            format: info.format.to_string(),
+            reprojected_from: reprojected[k].as_ref().map(crs_text),
+            input_count: count,
+            columns: columns[k],
+            dropped_attributes: dropped_attrs,
+            cameras,
+            tiles,
+        });
+    }
+    let core = |e: usize, i: usize| epochs[e].tiles[i].core_count;
+    let n = order.len();
+    let before_only: Vec<TileId> = (0..n).filter(|&i| core(0, i) > 0 && core(1, i) == 0).map(|i| order[i]).collect();
+    let after_only: Vec<TileId> = (0..n).filter(|&i| core(0, i) == 0 && core(1, i) > 0).map(|i| order[i]).collect();
+    for (list, which) in [(&before_only, "before"), (&after_only, "after")] {
+        if !list.is_empty() {
+            let shown: Vec<String> = list.iter().take(8).map(|t| t.to_string()).collect();
+            warnings.push(format!(
+                "{} tiles have core points in the {which} epoch only: {}{}",
+                list.len(),
+                shown.join(", "),
+                if list.len() > 8 { ", ..." } else { "" }
+            ));
+        }
+    }
+    if let (Some(b), Some(a)) = (&reports[0].bounds, &reports[1].bounds) {
+        if !b.intersects_xy(a) {
+            warnings.push(format!(
+                "the epochs do not overlap: before spans x {:.1}..{:.1}, y {:.1}..{:.1}; after spans x {:.1}..{:.1}, \
+                 y {:.1}..{:.1} (check their CRSs)",
+                b.min[0], b.max[0], b.min[1], b.max[1], a.min[0], a.max[0], a.min[1], a.max[1]
+            ));
+        }
+    }
+    if crs.is_none() {
+        warnings.push("the inputs have no CRS: the store's coordinates are the inputs' own".into());
+    } else if let Some(c) = crs {
+        if (c.horizontal_unit_m - 1.0).abs() > 1e-12 {
+            warnings.push(format!(
+                "the CRS unit is {} m: the grid was scaled to it, positions stay in CRS units",
+                c.horizontal_unit_m
+            ));
+        }
+        if (c.vertical_unit_m - c.horizontal_unit_m).abs() > 1e-12 {
+            warnings.push(format!(
+                "z is in units of {} m, x and y in units of {} m",
+                c.vertical_unit_m, c.horizontal_unit_m
+            ));
+        }
+    }
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        created_by: format!("citydiff {}", env!("CARGO_PKG_VERSION")),
+        crs: crs.map(crs_text),
+        crs_name: crs.map(|c| c.to_string()),
+        grid: *grid,
+        camera_range_m: opts.camera_range_m,
+        epochs,
+        warnings: warnings.clone(),
+    };
+    let json = serde_json::to_vec_pretty(&manifest).map_err(|e| {
+        StoreError::io("serialise the manifest for", tmp, std::io::Error::other(e))
+    })?;
+    let mpath = tmp.join(MANIFEST);
+    io::write_atomic(&mpath, |w| w.write_all(&json)).map_err(|e| match e {
+        io::IoError::Write { path, source } => StoreError::io("write", &path, source),
+        other => StoreError::io("write", &mpath, std::io::Error::other(other.to_string())),
+    })?;
+    let report = IngestReport {
+        store: opts.store.clone(),
+        crs: crs.map(|c| c.to_string()),
+        grid: *grid,
+        epochs: reports,
+        tiles: n,
+        tiles_before_only: before_only.len(),
+        tiles_after_only: after_only.len(),
+        buffer_only_tiles_dropped: dropped,
+        spilled_bytes,
+        spill_events,
+        staging_budget_bytes: staging_budget,
+        peak_staged_bytes: peak,
+        store_bytes,
+        elapsed_s: 0.0,
+        points_per_s: 0.0,
+        warnings,
+    };
+    Ok((report, total_points))
+}
+
+/// A CRS as [`Crs::parse`] reads it back: the EPSG code(s) where known, else the WKT, else
+/// the PROJ.4 string.
+pub(crate) fn crs_text(c: &Crs) -> String {
+    match (c.epsg, c.vertical_epsg) {
+        (Some(h), Some(v)) => format!("EPSG:{h}+{v}"),
+        (Some(h), None) => format!("EPSG:{h}"),
+        _ => c
+            .wkt
+            .clone()
+            .or_else(|| c.proj4.clone())
+            .unwrap_or_else(|| c.to_string()),
+    }
+}
+
+/// Reads the cameras and poses of a COLMAP input, reprojects them like its points, and
+/// writes them into the store as a COLMAP binary model without points.
+fn store_cameras(
+    tmp: &Path,
+    epoch: Epoch,
+    model_dir: &Path,
+    from: Option<&Crs>,
+    to: Option<&Crs>,
+) -> Result<CamerasEntry, StoreError> {
+    let input = |source| StoreError::Input { epoch, source };
+    let (cameras, mut images) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
+    if let (Some(from), Some(to)) = (from, to) {
+        reproject_images(&mut images, from, to).map_err(|e| input(e.into()))?;
+    }
+    let rel = format!("{}/cameras", epoch.dir_name());
+    let dir = tmp.join(&rel);
+    let (nc, ni) = (cameras.len(), images.len());
+    let model = SfmModel {
+        cameras,
+        images,
+        points: Vec::new(),
+    };
+    io::colmap::write_model_binary(&model, &dir).map_err(input)?;
+    let mut files = Vec::new();
+    for name in ["cameras.bin", "images.bin", "points3D.bin"] {
+        let p = dir.join(name);
+        let bytes = std::fs::read(&p).map_err(|e| StoreError::io("read back", &p, e))?;
+        files.push(FileEntry {
+            name: name.into(),
+            byte_size: bytes.len() as u64,
+            checksum: format::checksum_text(xxh3_64(&bytes)),
+        });
+    }
+    Ok(CamerasEntry {
+        dir: rel,
+        files,
+        cameras: nc,
+        images: ni,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// Placing points
+
+/// Reads one epoch on a reader thread and stages its points; returns the count and bounds.
+fn stream_epoch(
+    reader: Box<dyn PointReader>,
+    epoch: Epoch,
+    grid: &Grid,
+    stager: &mut Stager,
+    chunk_points: usize,
+    progress: &(dyn Fn(&IngestProgress) + Sync),
+) -> Result<(u64, Aabb), StoreError> {
+    let total = reader.info().point_count;
+    let schema = reader.info().schema.clone();
+    let path = reader.info().path.clone();
+    let mut count = 0u64;
+    let mut bounds = Aabb::empty();
+    std::thread::scope(|s| -> Result<(), StoreError> {
+        // Bounded both ways: at most CHUNKS_IN_FLIGHT chunks exist at once.
+        let (tx, rx) = crossbeam::channel::bounded::<Result<Cloud, io::IoError>>(1);
+        let (back_tx, back_rx) = crossbeam::channel::bounded::<Cloud>(2);
+        s.spawn(move || {
+            let mut reader = reader;
+            loop {
+                let mut buf = back_rx.try_recv().unwrap_or_default();
+                match reader.read_chunk(&mut buf, chunk_points) {
+                    Ok(0) => break,
+                    Ok(_) => {
+                        if tx.send(Ok(buf)).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e));
+                        break;
+                    }
+                }
+            }
+        });
+        let mut placer = Placer::new(epoch, grid, &schema);
+        for msg in rx.iter() {
+            let chunk = msg.map_err(|source| StoreError::Input { epoch, source })?;
+            placer.place_chunk(&chunk, stager, count, &path)?;
+            for p in &chunk.xyz {
+                bounds.extend(*p);
+            }
+            count += chunk.len() as u64;
+            progress(&IngestProgress::Reading {
+                epoch,
+                points: count,
+                total,
+            });
+            let _ = back_tx.try_send(chunk);
+        }
+        Ok(())
+    })?;
+    Ok((count, bounds))
+}
+
+/// Entries of the tile cache of [`Placer`].
+const CACHE: usize = 64;
+
+/// Places the points of one epoch: tile lookups with a small direct-mapped cache.
+struct Placer<'a> {
+    epoch: Epoch,
+    grid: &'a Grid,
+    schema: Schema,
+    cache: [(TileId, u32); CACHE],
+}
+
+impl<'a> Placer<'a> {
+    fn new(epoch: Epoch, grid: &'a Grid, schema: &Schema) -> Self {
+        Placer {
+            epoch,
+            grid,
+            schema: schema.clone(),
+            cache: [(TileId::new(i32::MIN, i32::MIN), u32::MAX); CACHE],
+        }
+    }
+
+    #[inline]
+    fn slot(&mut self, id: TileId, stager: &mut Stager) -> u32 {
+        let h = (id.ix as u32).wrapping_mul(0x9e37_79b1) ^ (id.iy as u32).wrapping_mul(0x85eb_ca77);
+        let k = (h >> 26) as usize % CACHE;
+        let (cid, slot) = self.cache[k];
+        if cid == id && slot != u32::MAX {
+            return slot;
+        }
+        let slot = stager.slot(self.epoch, id, self.grid);
+        self.cache[k] = (id, slot);
+        slot
+    }
+
+    fn place_chunk(
+        &mut self,
+        chunk: &Cloud,
+        stager: &mut Stager,
+        first_index: u64,
+        path: &Path,
+    ) -> Result<(), StoreError> {
+        if chunk.schema() != self.schema || !chunk.is_consistent() {
+            return Err(StoreError::Input {
+                epoch: self.epoch,
+                source: io::IoError::Mismatch {
+                    path: path.to_path_buf(),
+                    msg: "a chunk's columns differ from the header's".into(),
+                },
+            });
+        }
+        let color = chunk.color.as_deref();
+        let track = chunk.track_len.as_deref();
+        let intensity = chunk.intensity.as_deref();
+        let class = chunk.classification.as_deref();
+        let mut rec = [0u8; REC];
+        for (i, p) in chunk.xyz.iter().enumerate() {
+            let placement = self.grid.place(p[0], p[1]).map_err(|e| StoreError::Input {
+                epoch: self.epoch,
+                source: io::IoError::Parse {
+                    path: path.to_path_buf(),
+                    at: io::Location::Field(format!("point {}", first_index + i as u64)),
+                    msg: e.to_string(),
+                },
+            })?;
+            rec[8..16].copy_from_slice(&p[2].to_le_bytes());
+            rec[16..24].copy_from_slice(&chunk.point_id[i].to_le_bytes());
+            if let Some(t) = track {
+                rec[24..28].copy_from_slice(&t[i].to_le_bytes());
+            }
+            if let Some(v) = intensity {
+                rec[28..30].copy_from_slice(&v[i].to_le_bytes());
+            }
+            if let Some(c) = color {
+                rec[30..33].copy_from_slice(&c[i]);
+            }
+            if let Some(c) = class {
+                rec[33] = c[i];
+            }
+            let owner = placement.owner;
+            let slot = self.slot(owner, stager);
+            stager.push(slot, &mut rec, p, Membership::Core, true)?;
+            for &n in placement.neighbours() {
+                let slot = self.slot(n, stager);
+                let m = Membership::Buffer {
+                    owner_dx: (owner.ix - n.ix) as i8,
+                    owner_dy: (owner.iy - n.iy) as i8,
+                };
+                stager.push(slot, &mut rec, p, m, false)?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The staged records of one tile of one epoch.
+struct TileStage {
+    epoch: Epoch,
+    id: TileId,
+    /// The core's min corner, the x, y origin of local positions.
+    origin: [f64; 2],
+    blocks: Vec<Vec<u8>>,
+    /// Bytes already in the spill file.
+    spilled: u64,
+    core: u64,
+    buffer: u64,
+    bounds: Aabb,
+}
+
+impl TileStage {
+    fn spill_path(&self, dir: &Path) -> PathBuf {
+        dir.join(format!("{}_{}_{}.spill", self.epoch.dir_name(), self.id.ix, self.id.iy))
+    }
+}
+
+/// The block pool and every tile's staged records.
+struct Stager {
+    tiles: Vec<TileStage>,
+    lookup: HashMap<(Epoch, TileId), u32>,
+    free: Vec<Vec<u8>>,
+    blocks_live: usize,
+    blocks_max: usize,
+    peak_blocks: usize,
+    spill_dir: PathBuf,
+    spilled_bytes: u64,
+    spill_events: u64,
+}
+
+impl Stager {
+    fn new(staging_bytes: u64, spill_dir: PathBuf) -> Self {
+        Stager {
+            tiles: Vec::new(),
+            lookup: HashMap::new(),
+            free: Vec::new(),
+            blocks_live: 0,
+            blocks_max: (staging_bytes / BLOCK_BYTES as u64).max(4) as usize,
+            peak_blocks: 0,
+            spill_dir,
+            spilled_bytes: 0,
+            spill_events: 0,
+        }
+    }
+
+    fn slot(&mut self, epoch: Epoch, id: TileId, grid: &Grid) -> u32 {
+        if let Some(&s) = self.lookup.get(&(epoch, id)) {
+            return s;
+        }
+        let s = self.tiles.len() as u32;
+        self.tiles.push(TileStage {
+            epoch,
+            id,
+            origin: grid.core_min(id),
+            blocks: Vec::new(),
+            spilled: 0,
+            core: 0,
+            buffer: 0,
+            bounds: Aabb::empty(),
+        });
+        self.lookup.insert((epoch, id), s);
+        s
+    }
+
+    /// Completes `rec` for tile `slot` (local x, y and membership) and appends it.
+    #[inline]
+    fn push(
+        &mut self,
+        slot: u32,
+        rec: &mut [u8; REC],
+        p: &[f64; 3],
+        m: Membership,
+        core: bool,
+    ) -> Result<(), StoreError> {
+        let t = &mut self.tiles[slot as usize];
+        rec[0..4].copy_from_slice(&((p[0] - t.origin[0]) as f32).to_le_bytes());
+        rec[4..8].copy_from_slice(&((p[1] - t.origin[1]) as f32).to_le_bytes());
+        rec[34] = m.code();
+        if core {
+            t.core += 1;
+        } else {
+            t.buffer += 1;
+        }
+        t.bounds.extend(*p);
+        if let Some(b) = t.blocks.last_mut() {
+            if b.len() + REC <= BLOCK_BYTES {
+                b.extend_from_slice(rec);
+                return Ok(());
+            }
+        }
+        let mut block = self.take_block()?;
+        block.extend_from_slice(rec);
+        self.tiles[slot as usize].blocks.push(block);
+        Ok(())
+    }
+
+    fn take_block(&mut self) -> Result<Vec<u8>, StoreError> {
+        if let Some(b) = self.free.pop() {
+            return Ok(b);
+        }
+        if self.blocks_live < self.blocks_max {
+            self.blocks_live += 1;
+            self.peak_blocks = self.peak_blocks.max(self.blocks_live);
+            return Ok(Vec::with_capacity(BLOCK_BYTES));
+        }
+        self.spill()?;
+        self.free.pop().ok_or_else(|| {
+            StoreError::io(
+                "spill into",
+                &self.spill_dir,
+                std::io::Error::other("no staging block could be freed"),
+            )
+        })
+    }
+
+    /// Appends the blocks of the tiles holding the most blocks to their spill files until a
+    /// quarter of the pool is free.
+    fn spill(&mut self) -> Result<(), StoreError> {
+        self.spill_events += 1;
+        let mut order: Vec<usize> = (0..self.tiles.len()).filter(|&i| !self.tiles[i].blocks.is_empty()).collect();
+        order.sort_by_key(|&i| (std::cmp::Reverse(self.tiles[i].blocks.len()), i));
+        let want = (self.blocks_max / 4).max(1);
+        for i in order {
+            if self.free.len() >= want {
+                break;
+            }
+            let t = &mut self.tiles[i];
+            let path = t.spill_path(&self.spill_dir);
+            let mut f = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .map_err(|e| StoreError::io("open the spill file", &path, e))?;
+            for mut b in t.blocks.drain(..) {
+                f.write_all(&b).map_err(|e| StoreError::io("write the spill file", &path, e))?;
+                t.spilled += b.len() as u64;
+                self.spilled_bytes += b.len() as u64;
+                b.clear();
+                self.free.push(b);
+            }
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Finalising tiles
+
+/// One tile file to write; `stage` is `None` for an epoch without points there.
+struct Job {
+    epoch: Epoch,
+    id: TileId,
+    stage: Option<TileStage>,
+}
+
+/// Per-thread buffers of the finalise pass.
+struct Scratch {
+    read: Vec<u8>,
+    /// Per column, core part then buffer part: bytes waiting to be written.
+    out: Vec<Vec<u8>>,
+}
+
+impl Scratch {
+    fn new() -> Self {
+        Scratch {
+            read: vec![0; FINALISE_READ_BYTES],
+            out: (0..2 * format::COLUMNS)
+                .map(|_| Vec::with_capacity(FINALISE_FLUSH_BYTES + 16))
+                .collect(),
+        }
+    }
+}
+
+/// A column part being written: where the next bytes go, and the hash so far.
+struct Part {
+    at: u64,
+    hash: Xxh3,
+}
+
+fn write_at(file: &File, buf: &[u8], at: u64) -> std::io::Result<()> {
+    #[cfg(unix)]
+    {
+        std::os::unix::fs::FileExt::write_all_at(file, buf, at)
+    }
+    #[cfg(not(unix))]
+    {
+        use std::io::Seek;
+        let mut f = file;
+        f.seek(std::io::SeekFrom::Start(at))?;
+        f.write_all(buf)
+    }
+}
+
+fn finalise_tile(
+    tmp: &Path,
+    grid: &Grid,
+    columns: Columns,
+    job: Job,
+    scratch: &mut Scratch,
+) -> Result<TileEntry, StoreError> {
+    let Job { epoch, id, stage } = job;
+    let (core, buffer, bounds) = stage
+        .as_ref()
+        .map_or((0, 0, Aabb::empty()), |s| (s.core, s.buffer, s.bounds));
+    let n = core + buffer;
+    let z0 = if n > 0 { bounds.min[2].floor() } else { 0.0 };
+    let [ox, oy] = grid.core_min(id);
+    let name = tile_file_name(id);
+    let path = tmp.join(epoch.dir_name()).join(&name);
+    let werr = |e| StoreError::io("write the tile file", &path, e);
+    let (slots, file_len) = layout(n, columns).ok_or_else(|| {
+        werr(std::io::Error::other(format!("{n} points overflow the tile layout")))
+    })?;
+    let file = File::create(&path).map_err(werr)?;
+    file.set_len(file_len).map_err(werr)?;
+    let mut parts: Vec<Part> = Vec::with_capacity(2 * format::COLUMNS);
+    for col in Column::ALL {
+        let (off, _) = slots[col as usize];
+        parts.push(Part { at: off, hash: Xxh3::new() });
+        parts.push(Part {
+            at: off + core * col.width(),
+            hash: Xxh3::new(),
+        });
+    }
+    for o in scratch.out.iter_mut() {
+        o.clear();
+    }
+    let present: [bool; format::COLUMNS] = Column::ALL.map(|c| columns.has(c));
+    let flush = |k: usize, out: &mut Vec<u8>, parts: &mut [Part]| -> std::io::Result<()> {
+        if !out.is_empty() {
+            write_at(&file, out, parts[k].at)?;
+            parts[k].hash.update(out);
+            parts[k].at += out.len() as u64;
+            out.clear();
+        }
+        Ok(())
+    };
+    let emit = |recs: &[u8], out: &mut [Vec<u8>], parts: &mut [Part]| -> std::io::Result<()> {
+        for r in recs.chunks_exact(REC) {
+            let seg = usize::from(r[34] != Membership::CORE_CODE);
+            let z = f64::from_le_bytes(r[8..16].try_into().unwrap_or([0; 8]));
+            let zl = ((z - z0) as f32).to_le_bytes();
+            let cols: [&[u8]; format::COLUMNS] = [
+                &r[0..8],
+                &r[16..24],
+                &r[34..35],
+                &r[30..33],
+                &r[24..28],
+                &r[28..30],
+                &r[33..34],
+            ];
+            for (c, bytes) in cols.iter().enumerate() {
+                if !present[c] {
+                    continue;
+                }
+                let k = 2 * c + seg;
+                out[k].extend_from_slice(bytes);
+                if c == 0 {
+                    out[k].extend_from_slice(&zl);
+                }
+                if out[k].len() >= FINALISE_FLUSH_BYTES {
+                    flush(k, &mut out[k], parts)?;
+                }
+            }
+        }
+        Ok(())
+    };
+    if let Some(stage) = &stage {
+        if stage.spilled > 0 {
+            let sp = stage.spill_path(&tmp.join("spill"));
+            let mut f = File::open(&sp).map_err(|e| StoreError::io("read the spill file", &sp, e))?;
+            let mut left = stage.spilled;
+            while left > 0 {
+                let want = (left as usize).min(scratch.read.len());
+                let buf = &mut scratch.read[..want];
+                f.read_exact(buf).map_err(|e| StoreError::io("read the spill file", &sp, e))?;
+                emit(buf, &mut scratch.out, &mut parts).map_err(werr)?;
+                left -= want as u64;
+            }
+            drop(f);
+            let _ = std::fs::remove_file(&sp);
+        }
+        for b in &stage.blocks {
+            emit(b, &mut scratch.out, &mut parts).map_err(werr)?;
+        }
+    }
+    drop(stage); // the tile's blocks go back to the allocator now
+    for (k, out) in scratch.out.iter_mut().enumerate() {
+        flush(k, out, &mut parts).map_err(werr)?;
+    }
+    let mut digests = [0u64; format::COLUMNS];
+    for (c, d) in digests.iter_mut().enumerate() {
+        if present[c] {
+            *d = column_digest(parts[2 * c].hash.digest(), parts[2 * c + 1].hash.digest());
+        }
+    }
+    let header = Header {
+        version: FORMAT_VERSION,
+        epoch: epoch.index() as u8,
+        columns,
+        ix: id.ix,
+        iy: id.iy,
+        points: n,
+        core_points: core,
+        origin: [ox, oy, z0],
+        slots,
+        digests,
+    };
+    let head = header.encode();
+    write_at(&file, &head, 0).map_err(werr)?;
+    let (zmin, zmax) = if n > 0 { (bounds.min[2], bounds.max[2]) } else { (0.0, 0.0) };
+    let with_z = |mut b: Aabb| {
+        b.min[2] = zmin;
+        b.max[2] = zmax;
+        b
+    };
+    Ok(TileEntry {
+        id,
+        core_count: core,
+        buffer_count: buffer,
+        core_bounds: with_z(grid.core_bounds(id)),
+        buffered_bounds: with_z(grid.buffered_bounds(id)),
+        point_bounds: (n > 0).then_some(bounds),
+        file: name,
+        byte_size: file_len,
+        checksum: format::checksum_text(Header::checksum(&head)),
+    })
+}

@@ -1,0 +1,37 @@
+//! Read-only memory maps of tile files: the only `unsafe` code of citydiff.
+//!
+//! [`crate::store::Store::tile`] maps a tile file here, then checks its header, size and
+//! checksums before any column is viewed. Columns are viewed through `bytemuck`'s checked
+//! casts, so no other code needs `unsafe`.
+#![allow(unsafe_code)]
+
+use std::fs::File;
+use std::path::Path;
+
+use memmap2::Mmap;
+
+/// Maps `file` (opened read-only from `path`) into memory, read-only.
+///
+/// # Contract
+///
+/// A mapped file that another process truncates or rewrites while the map lives can change
+/// the mapped bytes under safe code, or end the process with `SIGBUS`. The store's files are
+/// written once, into a temporary directory that is renamed into place, and never modified in
+/// place by citydiff (a re-ingest with `--force` builds a new directory and replaces the old
+/// one, whose files stay intact while mapped). Users must not edit store files by hand while
+/// citydiff runs; this is the same contract as ripgrep's `--mmap`.
+pub(crate) fn map_read_only(file: &File, path: &Path) -> std::io::Result<Mmap> {
+    let len = file.metadata()?.len();
+    if len == 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("{} is empty", path.display()),
+        ));
+    }
+    // SAFETY: the map is read-only (`Mmap`, not `MmapMut`), so citydiff never writes through
+    // it, and store files are never modified in place (see the contract above): the bytes
+    // stay valid and unchanged for the map's lifetime. The file is not empty (mapping zero
+    // bytes is an error on some platforms). Every read of the bytes is bounds-checked by
+    // slice indexing, and the header and checksums are verified before columns are viewed.
+    unsafe { Mmap::map(file) }
+}

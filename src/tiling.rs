@@ -1,0 +1,645 @@
+//! The shared tile grid: which tile owns a point, which neighbours hold a copy of it, and the
+//! order tiles are visited in.
+//!
+//! Ingest ([`crate::store::ingest`]) cuts both epochs on one [`Grid`]; every later stage
+//! (registration, comparison, stitching) works on one tile at a time and keeps only the results
+//! for the tile's *core* points. This follows the PDAL splitter (core bounds and buffered bounds
+//! kept apart, a buffer of half a tile or more rejected) and the lidR catalog (every point tagged
+//! core or buffer, results cropped to the core before merging).
+//!
+//! # Geometry
+//!
+//! The grid is anchored at `origin` in the projected CRS. Tile `(ix, iy)` has the half-open
+//! core `[ox + ix·s, ox + (ix+1)·s) × [oy + iy·s, oy + (iy+1)·s)` (`s` = tile size) and the
+//! buffered bounds, the core grown by `buffer` on every side. Membership is decided in grid
+//! units, `u = (x − ox) / s`, so that it is exact and consistent:
+//!
+//! * the owner of a point is `(floor(u), floor(v))`: every point has exactly one;
+//! * tile `i` holds a point in its buffered bounds iff `i − b ≤ u < (i + 1) + b` (same in `v`),
+//!   with `b = buffer / s < 1/2`, so a point is copied into at most three neighbours.
+//!
+//! A copy carries a [`Membership`] tag: `Core` in its owner, `Buffer` with the owner's
+//! direction in each neighbour, so a tile knows where each of its buffer points belongs.
+//!
+//! # Units
+//!
+//! All lengths of a [`Grid`] are in the CRS's horizontal unit (metres for metric CRSs);
+//! [`Grid::unit_m`] is the number of metres per unit and the constructors take metres. The
+//! neighbourhood radii of the later stages are in metres ([`neighbourhood_radii`]).
+//!
+//! # Order
+//!
+//! [`morton_order`] sorts tiles along a Z-order curve over their indices, so that tiles next
+//! to each other in the order are next to each other on the ground (their files and their
+//! cameras are read together).
+//!
+//! ```
+//! use citydiff::tiling::{Grid, Membership, TileId};
+//! let grid = Grid::new([0.0, 0.0], 100.0, 10.0, 1.0)?;
+//! let p = grid.place(205.0, 95.0)?; // near the top edge of tile (2, 0)
+//! assert_eq!(p.owner, TileId::new(2, 0));
+//! assert_eq!(p.neighbours(), &[TileId::new(2, 1)]);
+//! let m = Membership::Buffer { owner_dx: 0, owner_dy: -1 };
+//! assert_eq!(m.owner_of(TileId::new(2, 1)), TileId::new(2, 0));
+//! # Ok::<(), citydiff::tiling::TilingError>(())
+//! ```
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::Aabb;
+use crate::config::Config;
+
+/// Largest extent of a buffered tile, in CRS units, that keeps `f32` tile-local positions at
+/// 0.25 mm resolution or better (2^12 units; see [`crate::store`] for the bound).
+pub const MAX_BUFFERED_EXTENT: f64 = 4096.0;
+
+/// Errors of building a grid or placing a point on it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum TilingError {
+    #[error("tile size {tile_size_m} m must be a positive, finite number of metres")]
+    TileSize { tile_size_m: f64 },
+    #[error(
+        "buffer {buffer_m} m must be at least 0 and below half a tile ({half_m} m): lower --buffer-m or raise --tile-size-m"
+    )]
+    BufferTooLarge { buffer_m: f64, half_m: f64 },
+    #[error(
+        "buffer {buffer_m} m is below {name} = {radius_m} m, the largest neighbourhood radius of the later stages: \
+         raise --buffer-m to at least {radius_m} (and --tile-size-m above twice that) or lower {name}"
+    )]
+    BufferTooSmall {
+        buffer_m: f64,
+        radius_m: f64,
+        name: String,
+    },
+    #[error(
+        "a buffered tile of {extent} CRS units is too large for millimetre positions in 32-bit floats \
+         (at most {MAX_BUFFERED_EXTENT}): lower --tile-size-m"
+    )]
+    TooLarge { extent: f64 },
+    #[error("grid origin {origin:?} and unit {unit_m} m must be finite (unit positive)")]
+    Origin { origin: [f64; 2], unit_m: f64 },
+    #[error("point ({x}, {y}) is too far from the grid origin for a 32-bit tile index")]
+    OutOfRange { x: f64, y: f64 },
+}
+
+/// A tile's column and row on the grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct TileId {
+    pub ix: i32,
+    pub iy: i32,
+}
+
+impl TileId {
+    pub const fn new(ix: i32, iy: i32) -> Self {
+        TileId { ix, iy }
+    }
+
+    /// The tile `dx` columns and `dy` rows away (saturating at the index range).
+    pub fn offset(self, dx: i32, dy: i32) -> TileId {
+        TileId::new(self.ix.saturating_add(dx), self.iy.saturating_add(dy))
+    }
+}
+
+impl fmt::Display for TileId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}_{}", self.ix, self.iy)
+    }
+}
+
+/// Where a copy of a point sits in a tile: in its owner's core, or in the buffer of a
+/// neighbour (with the owner's direction from that neighbour, each -1, 0 or 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Membership {
+    Core,
+    Buffer { owner_dx: i8, owner_dy: i8 },
+}
+
+impl Membership {
+    /// The code of a core point in the store's membership column.
+    pub const CORE_CODE: u8 = 0;
+
+    /// The store's one-byte code: 0 for `Core`, 1..=8 for the eight owner directions.
+    pub fn code(self) -> u8 {
+        match self {
+            Membership::Core => 0,
+            Membership::Buffer { owner_dx, owner_dy } => {
+                let k = ((owner_dy.clamp(-1, 1) + 1) * 3 + (owner_dx.clamp(-1, 1) + 1)) as u8;
+                if k < 4 {
+                    k + 1
+                } else {
+                    k
+                }
+            }
+        }
+    }
+
+    /// The membership of a code, `None` for codes above 8.
+    pub fn from_code(code: u8) -> Option<Self> {
+        let k = match code {
+            0 => return Some(Membership::Core),
+            1..=4 => code - 1,
+            5..=8 => code,
+            _ => return None,
+        } as i8;
+        Some(Membership::Buffer {
+            owner_dx: k % 3 - 1,
+            owner_dy: k / 3 - 1,
+        })
+    }
+
+    pub fn is_core(self) -> bool {
+        self == Membership::Core
+    }
+
+    /// The tile that owns a point with this membership in `tile`.
+    pub fn owner_of(self, tile: TileId) -> TileId {
+        match self {
+            Membership::Core => tile,
+            Membership::Buffer { owner_dx, owner_dy } => {
+                tile.offset(i32::from(owner_dx), i32::from(owner_dy))
+            }
+        }
+    }
+}
+
+/// Where one point goes: its owner and the (at most three) neighbours whose buffer holds it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    pub owner: TileId,
+    neighbours: [TileId; 8],
+    count: u8,
+}
+
+impl Placement {
+    /// Tiles other than the owner whose buffered bounds contain the point, row by row.
+    pub fn neighbours(&self) -> &[TileId] {
+        &self.neighbours[..self.count as usize]
+    }
+}
+
+/// A square tile grid shared by both epochs. See the module docs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Grid {
+    /// Corner of tile (0, 0), CRS units.
+    pub origin: [f64; 2],
+    /// Side of a tile's core, CRS units.
+    pub tile_size: f64,
+    /// Buffer around each core, CRS units.
+    pub buffer: f64,
+    /// Metres per CRS unit (1 for metric CRSs).
+    pub unit_m: f64,
+}
+
+impl Grid {
+    /// A grid from metres, for a CRS whose unit is `unit_m` metres. Checks that the buffer is
+    /// below half a tile and that a buffered tile keeps `f32` positions precise.
+    pub fn new(
+        origin_m: [f64; 2],
+        tile_size_m: f64,
+        buffer_m: f64,
+        unit_m: f64,
+    ) -> Result<Grid, TilingError> {
+        if !(unit_m.is_finite() && unit_m > 0.0 && origin_m.iter().all(|v| v.is_finite())) {
+            return Err(TilingError::Origin {
+                origin: origin_m,
+                unit_m,
+            });
+        }
+        if !(tile_size_m.is_finite() && tile_size_m > 0.0) {
+            return Err(TilingError::TileSize { tile_size_m });
+        }
+        if !(buffer_m.is_finite() && buffer_m >= 0.0 && buffer_m < tile_size_m / 2.0) {
+            return Err(TilingError::BufferTooLarge {
+                buffer_m,
+                half_m: tile_size_m / 2.0,
+            });
+        }
+        let grid = Grid {
+            origin: [origin_m[0] / unit_m, origin_m[1] / unit_m],
+            tile_size: tile_size_m / unit_m,
+            buffer: buffer_m / unit_m,
+            unit_m,
+        };
+        grid.check()?;
+        Ok(grid)
+    }
+
+    /// The grid of a configuration's `[tiling]` section, for a CRS unit of `unit_m` metres,
+    /// with the buffer checked against every neighbourhood radius of the configuration.
+    pub fn from_config(cfg: &Config, unit_m: f64) -> Result<Grid, TilingError> {
+        let t = &cfg.tiling;
+        let grid = Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, unit_m)?;
+        grid.validate_buffer(&neighbourhood_radii(cfg))?;
+        Ok(grid)
+    }
+
+    /// Checks the invariants of a grid read back from a manifest.
+    pub fn check(&self) -> Result<(), TilingError> {
+        if !(self.unit_m.is_finite()
+            && self.unit_m > 0.0
+            && self.origin.iter().all(|v| v.is_finite()))
+        {
+            return Err(TilingError::Origin {
+                origin: self.origin,
+                unit_m: self.unit_m,
+            });
+        }
+        if !(self.tile_size.is_finite() && self.tile_size > 0.0) {
+            return Err(TilingError::TileSize {
+                tile_size_m: self.tile_size * self.unit_m,
+            });
+        }
+        if !(self.buffer.is_finite() && self.buffer >= 0.0 && self.buffer < self.tile_size / 2.0) {
+            return Err(TilingError::BufferTooLarge {
+                buffer_m: self.buffer * self.unit_m,
+                half_m: self.tile_size * self.unit_m / 2.0,
+            });
+        }
+        let extent = self.tile_size + 2.0 * self.buffer;
+        if extent > MAX_BUFFERED_EXTENT {
+            return Err(TilingError::TooLarge { extent });
+        }
+        Ok(())
+    }
+
+    /// Tile size in metres.
+    pub fn tile_size_m(&self) -> f64 {
+        self.tile_size * self.unit_m
+    }
+
+    /// Buffer in metres.
+    pub fn buffer_m(&self) -> f64 {
+        self.buffer * self.unit_m
+    }
+
+    /// Checks that the buffer covers every radius of `radii` (metres); the error names the
+    /// largest radius it misses.
+    pub fn validate_buffer(&self, radii: &[Radius]) -> Result<(), TilingError> {
+        let buffer_m = self.buffer_m();
+        let worst = radii
+            .iter()
+            .filter(|r| !(r.radius_m <= buffer_m))
+            .max_by(|a, b| a.radius_m.total_cmp(&b.radius_m));
+        match worst {
+            Some(r) => Err(TilingError::BufferTooSmall {
+                buffer_m,
+                radius_m: r.radius_m,
+                name: r.name.clone(),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// `(x − ox) / s`, `(y − oy) / s`: a position in grid units.
+    #[inline]
+    fn grid_units(&self, x: f64, y: f64) -> (f64, f64) {
+        (
+            (x - self.origin[0]) / self.tile_size,
+            (y - self.origin[1]) / self.tile_size,
+        )
+    }
+
+    #[inline]
+    fn buffer_fraction(&self) -> f64 {
+        self.buffer / self.tile_size
+    }
+
+    /// The tile whose core holds `(x, y)`.
+    #[inline]
+    pub fn tile_of(&self, x: f64, y: f64) -> Result<TileId, TilingError> {
+        let (u, v) = self.grid_units(x, y);
+        match (index(u), index(v)) {
+            (Some(ix), Some(iy)) => Ok(TileId::new(ix, iy)),
+            _ => Err(TilingError::OutOfRange { x, y }),
+        }
+    }
+
+    /// Whether `(x, y)` lies in the core of `tile` (the owner test).
+    pub fn core_contains(&self, tile: TileId, x: f64, y: f64) -> bool {
+        self.tile_of(x, y) == Ok(tile)
+    }
+
+    /// Whether `(x, y)` lies in the buffered bounds of `tile` (core included).
+    #[inline]
+    pub fn buffered_contains(&self, tile: TileId, x: f64, y: f64) -> bool {
+        let (u, v) = self.grid_units(x, y);
+        let b = self.buffer_fraction();
+        in_range(u, tile.ix, b) && in_range(v, tile.iy, b)
+    }
+
+    /// The owner of `(x, y)` and the neighbours whose buffer holds it.
+    #[inline]
+    pub fn place(&self, x: f64, y: f64) -> Result<Placement, TilingError> {
+        let (u, v) = self.grid_units(x, y);
+        let (Some(ix), Some(iy)) = (index(u), index(v)) else {
+            return Err(TilingError::OutOfRange { x, y });
+        };
+        let b = self.buffer_fraction();
+        let owner = TileId::new(ix, iy);
+        let xs = side_range(u, ix, b);
+        let ys = side_range(v, iy, b);
+        let mut p = Placement {
+            owner,
+            neighbours: [owner; 8],
+            count: 0,
+        };
+        if xs == (0, 0) && ys == (0, 0) {
+            return Ok(p);
+        }
+        for dy in ys.0..=ys.1 {
+            for dx in xs.0..=xs.1 {
+                if dx == 0 && dy == 0 {
+                    continue;
+                }
+                p.neighbours[p.count as usize] = owner.offset(dx, dy);
+                p.count += 1;
+            }
+        }
+        Ok(p)
+    }
+
+    /// The min corner of `tile`'s core, CRS units: the tile's position origin in the store.
+    #[inline]
+    pub fn core_min(&self, tile: TileId) -> [f64; 2] {
+        [
+            self.origin[0] + f64::from(tile.ix) * self.tile_size,
+            self.origin[1] + f64::from(tile.iy) * self.tile_size,
+        ]
+    }
+
+    /// The core of `tile` as a box (z unbounded), CRS units.
+    pub fn core_bounds(&self, tile: TileId) -> Aabb {
+        let [x0, y0] = self.core_min(tile);
+        let x1 = self.origin[0] + (f64::from(tile.ix) + 1.0) * self.tile_size;
+        let y1 = self.origin[1] + (f64::from(tile.iy) + 1.0) * self.tile_size;
+        Aabb {
+            min: [x0, y0, f64::NEG_INFINITY],
+            max: [x1, y1, f64::INFINITY],
+        }
+    }
+
+    /// The buffered bounds of `tile` as a box (z unbounded), CRS units.
+    pub fn buffered_bounds(&self, tile: TileId) -> Aabb {
+        let mut b = self.core_bounds(tile);
+        for k in 0..2 {
+            b.min[k] -= self.buffer;
+            b.max[k] += self.buffer;
+        }
+        b
+    }
+
+    /// Every tile whose buffered bounds meet the xy footprint of `b` (CRS units).
+    pub fn tiles_overlapping(&self, b: &Aabb) -> Vec<TileId> {
+        let lo = self.grid_units(b.min[0] - self.buffer, b.min[1] - self.buffer);
+        let hi = self.grid_units(b.max[0] + self.buffer, b.max[1] + self.buffer);
+        let clamp = |v: f64| v.floor().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
+        let (x0, y0, x1, y1) = (clamp(lo.0), clamp(lo.1), clamp(hi.0), clamp(hi.1));
+        let mut out = Vec::new();
+        if b.is_empty() || i64::from(x1) - i64::from(x0) > 4096 || i64::from(y1) - i64::from(y0) > 4096
+        {
+            return out;
+        }
+        for iy in y0..=y1 {
+            for ix in x0..=x1 {
+                out.push(TileId::new(ix, iy));
+            }
+        }
+        out
+    }
+}
+
+/// `floor(u)` as a tile index, `None` outside the `i32` range (or for NaN).
+#[inline]
+fn index(u: f64) -> Option<i32> {
+    let f = u.floor();
+    (f >= f64::from(i32::MIN) && f <= f64::from(i32::MAX)).then_some(f as i32)
+}
+
+/// Whether grid coordinate `u` lies in the buffered range of index `i`:
+/// `i − b ≤ u < (i + 1) + b`.
+#[inline]
+fn in_range(u: f64, i: i32, b: f64) -> bool {
+    u >= f64::from(i) - b && u < (f64::from(i) + 1.0) + b
+}
+
+/// Which neighbours along one axis hold a point owned by index `i`: `(-1 or 0, 0 or 1)`.
+/// Uses exactly the test of [`in_range`], so placement and containment agree.
+#[inline]
+fn side_range(u: f64, i: i32, b: f64) -> (i32, i32) {
+    let lo = if i > i32::MIN && in_range(u, i - 1, b) { -1 } else { 0 };
+    let hi = if i < i32::MAX && in_range(u, i + 1, b) { 1 } else { 0 };
+    (lo, hi)
+}
+
+/// A neighbourhood radius of a later stage, metres, with the configuration key(s) it comes from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Radius {
+    pub name: String,
+    pub radius_m: f64,
+}
+
+/// Every neighbourhood radius the later stages use, metres: the buffer must cover the
+/// largest, so that a tile's core points see all their neighbours within their tile.
+///
+/// * `compare.delta_cd_m`: the comparison's nearest-neighbour clamp;
+/// * `compare.isolated_radius_m`: the isolated-point filter;
+/// * `compare.repopulate_radius_m`: growing changes back with the full cloud;
+/// * `sqrt(register.delta_reg_m2)`: the registration's Chamfer clamp;
+/// * the registration context, `register.max_rigid_offset_m + sqrt(register.delta_reg_m2)`:
+///   a point may move by the largest rigid offset and still needs its clamp neighbourhood.
+pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
+    let c = &cfg.compare;
+    let r = &cfg.register;
+    let reg = r.delta_reg_m2.max(0.0).sqrt();
+    vec![
+        Radius {
+            name: "compare.delta_cd_m".into(),
+            radius_m: c.delta_cd_m,
+        },
+        Radius {
+            name: "compare.isolated_radius_m".into(),
+            radius_m: c.isolated_radius_m,
+        },
+        Radius {
+            name: "compare.repopulate_radius_m".into(),
+            radius_m: c.repopulate_radius_m,
+        },
+        Radius {
+            name: "sqrt(register.delta_reg_m2)".into(),
+            radius_m: reg,
+        },
+        Radius {
+            name: "register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the registration context)".into(),
+            radius_m: r.max_rigid_offset_m + reg,
+        },
+    ]
+}
+
+/// Interleaves the bits of `x` (even bits) and `y` (odd bits): the Z-order key.
+pub fn morton_key(x: u32, y: u32) -> u64 {
+    fn spread(v: u32) -> u64 {
+        let mut v = u64::from(v);
+        v = (v | (v << 16)) & 0x0000_ffff_0000_ffff;
+        v = (v | (v << 8)) & 0x00ff_00ff_00ff_00ff;
+        v = (v | (v << 4)) & 0x0f0f_0f0f_0f0f_0f0f;
+        v = (v | (v << 2)) & 0x3333_3333_3333_3333;
+        v = (v | (v << 1)) & 0x5555_5555_5555_5555;
+        v
+    }
+    spread(x) | (spread(y) << 1)
+}
+
+/// Sorts tiles along the Z-order curve of their indices relative to the smallest ones (so
+/// that negative indices do not jump across the curve), ties broken by id. Deterministic.
+pub fn morton_order(tiles: &mut [TileId]) {
+    let Some(min_x) = tiles.iter().map(|t| t.ix).min() else {
+        return;
+    };
+    let min_y = tiles.iter().map(|t| t.iy).min().unwrap_or(0);
+    let key = |t: &TileId| {
+        let dx = (i64::from(t.ix) - i64::from(min_x)) as u32;
+        let dy = (i64::from(t.iy) - i64::from(min_y)) as u32;
+        (morton_key(dx, dy), *t)
+    };
+    tiles.sort_by_key(key);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn membership_codes_round_trip() {
+        assert_eq!(Membership::Core.code(), 0);
+        let mut seen = std::collections::BTreeSet::new();
+        for dy in -1..=1i8 {
+            for dx in -1..=1i8 {
+                if dx == 0 && dy == 0 {
+                    continue;
+                }
+                let m = Membership::Buffer {
+                    owner_dx: dx,
+                    owner_dy: dy,
+                };
+                let c = m.code();
+                assert!((1..=8).contains(&c));
+                assert!(seen.insert(c));
+                assert_eq!(Membership::from_code(c), Some(m));
+                assert_eq!(m.owner_of(TileId::new(5, 5)), TileId::new(5 + dx as i32, 5 + dy as i32));
+            }
+        }
+        assert_eq!(Membership::from_code(9), None);
+        assert_eq!(Membership::from_code(0), Some(Membership::Core));
+    }
+
+    #[test]
+    fn buffer_is_validated() {
+        assert!(matches!(
+            Grid::new([0.0; 2], 100.0, 50.0, 1.0),
+            Err(TilingError::BufferTooLarge { .. })
+        ));
+        assert!(matches!(
+            Grid::new([0.0; 2], 0.0, 0.0, 1.0),
+            Err(TilingError::TileSize { .. })
+        ));
+        assert!(matches!(
+            Grid::new([0.0; 2], 5000.0, 10.0, 1.0),
+            Err(TilingError::TooLarge { .. })
+        ));
+        let cfg = Config::default();
+        let g = Grid::from_config(&cfg, 1.0).unwrap();
+        assert_eq!(g.tile_size, 150.0);
+        let small = Grid::new([0.0; 2], 150.0, 9.0, 1.0).unwrap();
+        let err = small.validate_buffer(&neighbourhood_radii(&cfg)).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("compare.delta_cd_m") && msg.contains("--buffer-m"), "{msg}");
+        // The registration context is the largest radius when the rigid offset is large.
+        let mut cfg2 = cfg.clone();
+        cfg2.register.max_rigid_offset_m = 20.0;
+        let err = Grid::new([0.0; 2], 150.0, 15.0, 1.0)
+            .unwrap()
+            .validate_buffer(&neighbourhood_radii(&cfg2))
+            .unwrap_err();
+        assert!(err.to_string().contains("registration context"), "{err}");
+    }
+
+    #[test]
+    fn feet_grid_is_scaled() {
+        let g = Grid::new([0.0; 2], 150.0, 30.0, 0.3048).unwrap();
+        assert!((g.tile_size - 492.126).abs() < 1e-3);
+        assert!((g.buffer_m() - 30.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn placement_at_edges_and_corners() {
+        let g = Grid::new([1000.0, -500.0], 100.0, 10.0, 1.0).unwrap();
+        // Exactly on a grid line belongs to the upper tile.
+        let p = g.place(1100.0, -450.0).unwrap();
+        assert_eq!(p.owner, TileId::new(1, 0));
+        assert_eq!(p.neighbours(), &[TileId::new(0, 0)]);
+        // Near a corner: three neighbours.
+        let p = g.place(1195.0, -405.0).unwrap();
+        assert_eq!(p.owner, TileId::new(1, 0));
+        assert_eq!(
+            p.neighbours(),
+            &[TileId::new(2, 0), TileId::new(1, 1), TileId::new(2, 1)]
+        );
+        // In the middle: none.
+        assert!(g.place(1150.0, -450.0).unwrap().neighbours().is_empty());
+        assert!(g.place(f64::NAN, 0.0).is_err());
+        assert!(g.place(1e300, 0.0).is_err());
+    }
+
+    #[test]
+    fn morton_is_local() {
+        let mut t: Vec<TileId> = (-2..2).flat_map(|y| (-2..2).map(move |x| TileId::new(x, y))).collect();
+        morton_order(&mut t);
+        assert_eq!(&t[..4], &[TileId::new(-2, -2), TileId::new(-1, -2), TileId::new(-2, -1), TileId::new(-1, -1)]);
+        assert_eq!(morton_key(3, 0), 0b0101);
+        assert_eq!(morton_key(0, 1), 0b10);
+    }
+
+    proptest! {
+        #[test]
+        fn owner_is_unique_and_buffer_symmetric(
+            x in -1000.0f64..1000.0, y in -1000.0f64..1000.0,
+            ox in -50.0f64..50.0, tile in 10.0f64..200.0, bfrac in 0.0f64..0.49,
+            snap in 0u8..4,
+        ) {
+            let g = Grid::new([ox, 0.0], tile, tile * bfrac, 1.0).unwrap();
+            // Snap some points exactly onto grid lines, where off-by-one errors live.
+            let x = if snap == 0 { ox + (x / tile).round() * tile } else { x };
+            let y = if snap == 1 { (y / tile).round() * tile + g.buffer } else { y };
+            let p = g.place(x, y).unwrap();
+            let owner = p.owner;
+            let mut owners = 0;
+            for dy in -2..=2 {
+                for dx in -2..=2 {
+                    let t = owner.offset(dx, dy);
+                    if g.core_contains(t, x, y) {
+                        owners += 1;
+                        prop_assert_eq!(t, owner);
+                    }
+                    let holds = g.buffered_contains(t, x, y);
+                    let listed = t == owner || p.neighbours().contains(&t);
+                    prop_assert_eq!(holds, listed, "tile {} point ({}, {})", t, x, y);
+                    if listed && t != owner {
+                        // The membership tag recorded there leads back to the owner.
+                        let m = Membership::Buffer {
+                            owner_dx: (owner.ix - t.ix) as i8,
+                            owner_dy: (owner.iy - t.iy) as i8,
+                        };
+                        prop_assert_eq!(Membership::from_code(m.code()).unwrap().owner_of(t), owner);
+                    }
+                }
+            }
+            prop_assert_eq!(owners, 1);
+            prop_assert!(g.buffered_contains(owner, x, y));
+            prop_assert!(p.neighbours().len() <= 3);
+        }
+    }
+}

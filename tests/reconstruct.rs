@@ -1,0 +1,191 @@
+//! `citydiff::reconstruct` end to end on the 29 Lund street photos (tests/fixtures/lund-images):
+//! COLMAP features, spatial matching, mapping with the fixed EXIF focal length, and
+//! geo-registration to the photos' EXIF GPS.
+//!
+//! Needs the `colmap` binary (tools/install-colmap.sh installs Debian's 3.8; CI runs it).
+//! Without it the COLMAP test prints `SKIPPED: colmap not installed` and returns; set
+//! `CITYDIFF_REQUIRE_COLMAP=1` to make that a failure instead.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use citydiff::crs::{Crs, Transformer};
+use citydiff::io::{self, colmap};
+use citydiff::reconstruct::colmap_runner::Colmap;
+use citydiff::reconstruct::{poses, reconstruct, ReconstructError, ReconstructOptions};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lund-images")
+}
+
+/// COLMAP, or `None` after saying loudly that the test is skipped.
+fn colmap_or_skip(test: &str) -> Option<Colmap> {
+    match Colmap::locate(None) {
+        Ok(c) => Some(c),
+        Err(e) => {
+            if std::env::var_os("CITYDIFF_REQUIRE_COLMAP").is_some_and(|v| v != "0") {
+                panic!("{test}: COLMAP required (CITYDIFF_REQUIRE_COLMAP) but: {e}");
+            }
+            eprintln!("SKIPPED: colmap not installed ({test}): {e}");
+            None
+        }
+    }
+}
+
+#[test]
+fn lund_photos_register_and_fit_exif_gps() {
+    let Some(found) = colmap_or_skip("lund_photos_register_and_fit_exif_gps") else {
+        return;
+    };
+    eprintln!("using COLMAP {} at {}", found.version, found.path.display());
+    let out = tempfile::tempdir().unwrap();
+    let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
+    // The reference model's settings (shared/data/colmap-lund/SOURCE.md): EXIF FocalLength
+    // 4.3 mm on the iPhone 4S's 4.54 mm sensor = 970 px, fixed.
+    opts.sensor_width_mm = Some(4.54);
+    // Phone GPS (10 m accuracy) and 2-16 m between photos: 60 m reaches the pairs that
+    // carry this forward-walking sequence (the paper's vehicle shot every 0.6 m: 20 m).
+    opts.max_match_distance_m = 60.0;
+    opts.max_image_size_px = 1024;
+    opts.num_threads = Some(2);
+    let start = Instant::now();
+    let report =
+        reconstruct(&opts, &mut |msg| eprintln!("  {msg}")).unwrap_or_else(|e| panic!("{e}"));
+    let wall_s = start.elapsed().as_secs_f64();
+    eprintln!("{report}");
+    eprintln!("wall time {wall_s:.1} s");
+
+    // Most images registered, a real point cloud.
+    assert_eq!(report.images_total, 29);
+    assert_eq!(report.images_with_position, 29);
+    assert!(
+        report.images_registered >= 25,
+        "only {} of 29 registered",
+        report.images_registered
+    );
+    assert!(report.points >= 500, "only {} points", report.points);
+    assert!(report.mean_reproj_error_px > 0.0 && report.mean_reproj_error_px < 2.0);
+    assert!(report.track_length_hist.len() > 3);
+    assert_eq!(report.crs, "EPSG:32633");
+    assert_eq!(
+        report.camera.prior_focal_length_px.map(|f| f.round()),
+        Some(970.0)
+    );
+    assert!(report.camera.focal_fixed);
+    // Phone-GPS accuracy (the reference model fits with a mean of about 4 m).
+    let g = &report.georef;
+    assert!(
+        g.residual_mean_m < 10.0,
+        "mean residual {} m",
+        g.residual_mean_m
+    );
+    assert!(
+        g.horizontal_mean_m < 8.0,
+        "horizontal residual {} m",
+        g.horizontal_mean_m
+    );
+    assert!(
+        (5.0..40.0).contains(&g.transform.scale),
+        "scale {}",
+        g.transform.scale
+    );
+
+    // The written model: COLMAP binary in UTM 33N metres, with crs.txt, as inspect reads it.
+    let model_dir = out.path().join("model");
+    let model = colmap::read_model(&model_dir).unwrap();
+    assert_eq!(model.images.len(), report.images_registered);
+    assert_eq!(model.points.len(), report.points);
+    let crs = io::read_crs_sidecar(&model_dir).unwrap().unwrap();
+    assert_eq!(crs.epsg, Some(32633));
+    let inspected =
+        citydiff::inspect::inspect_path(&model_dir, &Default::default(), 65_536).unwrap();
+    assert_eq!(inspected.point_count as usize, report.points);
+    assert!(
+        inspected
+            .crs
+            .as_deref()
+            .is_some_and(|c| c.contains("32633")),
+        "{:?}",
+        inspected.crs
+    );
+
+    // Independent check of the fit: each camera centre against its photo's EXIF GPS,
+    // projected here rather than by the code under test.
+    let to_utm = Transformer::new(&Crs::parse("EPSG:4326").unwrap(), &crs).unwrap();
+    let mut dists = Vec::new();
+    for img in model.images.values() {
+        let exif = poses::read_exif(&fixtures().join(&img.name))
+            .unwrap()
+            .unwrap();
+        let gps = to_utm.transform_point(exif.gps.unwrap()).unwrap();
+        let c = img.pose.center();
+        let d =
+            ((c[0] - gps[0]).powi(2) + (c[1] - gps[1]).powi(2) + (c[2] - gps[2]).powi(2)).sqrt();
+        dists.push(d);
+    }
+    let mean = dists.iter().sum::<f64>() / dists.len() as f64;
+    assert!(
+        (mean - g.residual_mean_m).abs() < 1e-6,
+        "{mean} vs {}",
+        g.residual_mean_m
+    );
+    assert!(mean < 10.0);
+    // The points lie around the street, not scattered by a wrong scale.
+    let b = inspected.bounds.unwrap();
+    let centre = to_utm.transform_point([13.1949, 55.6989, 35.0]).unwrap();
+    for k in 0..2 {
+        assert!(
+            b.min[k] > centre[k] - 2000.0 && b.max[k] < centre[k] + 2000.0,
+            "bounds {b:?}"
+        );
+    }
+
+    // The report on disk is the one returned.
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("reconstruct_report.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        json["images_registered"].as_u64(),
+        Some(report.images_registered as u64)
+    );
+    assert_eq!(
+        json["georef"]["per_image"].as_array().map(|a| a.len()),
+        Some(g.pairs)
+    );
+    assert!(out.path().join("colmap/colmap.log").is_file());
+}
+
+#[test]
+fn missing_colmap_is_a_clear_error() {
+    let out = tempfile::tempdir().unwrap();
+    let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
+    opts.colmap_bin = Some(PathBuf::from("/nonexistent/bin/colmap"));
+    let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
+    assert!(matches!(e, ReconstructError::ColmapMissing { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("apt-get install colmap") && msg.contains("/nonexistent/bin/colmap"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn bad_options_and_inputs_are_refused_before_colmap_runs() {
+    let out = tempfile::tempdir().unwrap();
+    let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
+    opts.max_match_distance_m = -1.0;
+    let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            ReconstructError::BadOption {
+                name: "max_match_distance_m",
+                ..
+            }
+        ),
+        "{e}"
+    );
+    let opts = ReconstructOptions::new(out.path().join("no-such-dir"), out.path().to_path_buf());
+    let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
+    assert!(e.to_string().contains("no-such-dir"), "{e}");
+}

@@ -1,0 +1,678 @@
+//! The tile store and streaming ingest, end to end: properties of the tiling on ingested
+//! stores, round trips, corrupt stores, `--force`, determinism across thread counts, CRS
+//! handling, cameras, inspect, and the real Montpellier LiDAR HD tiles.
+//!
+//! Synthetic two-epoch inputs are generated here (two clouds with an offset), written as PLY.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use citydiff::cloud::{Cloud, Schema};
+use citydiff::crs::{Crs, Transformer};
+use citydiff::io::{self, ply};
+use citydiff::store::{
+    density_png, ingest, inspect_store, parse_bytes, Epoch, IngestOptions, IngestReport, Store,
+    StoreError,
+};
+use citydiff::tiling::{Grid, Membership, TileId};
+use proptest::prelude::*;
+
+fn fixture(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+}
+
+/// A deterministic generator (xorshift).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// `n` points with every stored attribute, spread over `extent_m` square from `min`.
+fn synth_cloud(n: usize, seed: u64, min: [f64; 3], extent_m: f64) -> Cloud {
+    let schema = Schema {
+        color: true,
+        track_len: true,
+        intensity: true,
+        classification: true,
+        ..Default::default()
+    };
+    let mut c = Cloud::with_schema(&schema, n);
+    let mut r = Rng(seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1);
+    for i in 0..n {
+        let p = [
+            min[0] + r.unit() * extent_m,
+            min[1] + r.unit() * extent_m,
+            min[2] + r.unit() * 30.0,
+        ];
+        c.xyz.push(p);
+        c.point_id.push(i as u64);
+        let v = r.next();
+        c.color.as_mut().unwrap().push([v as u8, (v >> 8) as u8, (v >> 16) as u8]);
+        c.track_len.as_mut().unwrap().push(2 + (v >> 24) as u32 % 20);
+        c.intensity.as_mut().unwrap().push((v >> 32) as u16);
+        c.classification.as_mut().unwrap().push((v >> 48) as u8 % 20);
+    }
+    c
+}
+
+fn shifted(c: &Cloud, d: [f64; 3]) -> Cloud {
+    let mut o = c.clone();
+    for p in &mut o.xyz {
+        for k in 0..3 {
+            p[k] += d[k];
+        }
+    }
+    o
+}
+
+fn write_ply(path: &Path, c: &Cloud, crs: Option<&str>) {
+    let comments: Vec<String> = crs
+        .map(|s| ply::crs_comment(&Crs::parse(s).unwrap()).unwrap())
+        .into_iter()
+        .collect();
+    ply::write_ply(path, c, &ply::default_properties(&c.schema()), &comments).unwrap();
+}
+
+/// Options for small test stores: 50 m tiles, 10 m buffers, no stage radii to cover.
+fn opts(store: &Path) -> IngestOptions {
+    let mut o = IngestOptions::new(store);
+    o.tile_size_m = 50.0;
+    o.buffer_m = 10.0;
+    o.radii = Vec::new();
+    o.memory_budget_bytes = 64 << 20;
+    o
+}
+
+fn run(before: &Path, after: &Path, o: &IngestOptions) -> Result<IngestReport, StoreError> {
+    ingest(before, after, o, &|_| {})
+}
+
+/// Two epochs 4 m apart over 120 m (3 x 3 tiles of 50 m), as PLY in `dir`.
+fn two_epochs(dir: &Path, n: usize) -> (PathBuf, PathBuf, Cloud, Cloud) {
+    let b = synth_cloud(n, 1, [500_010.0, 4_000_010.0, 40.0], 120.0);
+    let a = shifted(&synth_cloud(n, 2, [500_010.0, 4_000_010.0, 40.0], 120.0), [4.0, -3.0, 0.5]);
+    let (pb, pa) = (dir.join("before.ply"), dir.join("after.ply"));
+    write_ply(&pb, &b, Some("EPSG:32631"));
+    write_ply(&pa, &a, Some("EPSG:32631"));
+    (pb, pa, b, a)
+}
+
+/// Every point of an epoch as (tile, membership, id, world position, attributes).
+struct Copy {
+    tile: TileId,
+    membership: Membership,
+    id: u64,
+    pos: [f64; 3],
+    attrs: ([u8; 3], u32, u16, u8),
+}
+
+fn copies(store: &Store, epoch: Epoch) -> Vec<Copy> {
+    let mut v = Vec::new();
+    for &t in store.tiles() {
+        let view = store.tile(epoch, t).unwrap();
+        for i in 0..view.len() {
+            v.push(Copy {
+                tile: t,
+                membership: view.membership_of(i),
+                id: view.point_id()[i],
+                pos: view.position(i),
+                attrs: (
+                    view.color().map_or([0; 3], |c| c[i]),
+                    view.track_len().map_or(0, |c| c[i]),
+                    view.intensity().map_or(0, |c| c[i]),
+                    view.classification().map_or(0, |c| c[i]),
+                ),
+            });
+        }
+    }
+    v
+}
+
+/// The tiling properties on a store built from `input`: each point is the core point of
+/// exactly one tile (its owner), buffer membership is symmetric, core counts add up, and
+/// core points round-trip (positions within 0.1 mm, attributes exact).
+fn check_store_against(store: &Store, epoch: Epoch, input: &Cloud) {
+    let grid = store.grid();
+    let all = copies(store, epoch);
+    let by_id: HashMap<u64, usize> = input.point_id.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+    let mut core_seen = vec![0u32; input.len()];
+    let mut buffer_set: std::collections::HashSet<(TileId, u64)> = Default::default();
+    for c in &all {
+        let i = by_id[&c.id];
+        let p = input.xyz[i];
+        let owner = grid.tile_of(p[0], p[1]).unwrap();
+        assert!(grid.buffered_contains(c.tile, p[0], p[1]), "point {} outside tile {}", c.id, c.tile);
+        match c.membership {
+            Membership::Core => {
+                core_seen[i] += 1;
+                assert_eq!(c.tile, owner, "point {} is core in {} but owned by {owner}", c.id, c.tile);
+                for k in 0..3 {
+                    assert!((c.pos[k] - p[k]).abs() < 1e-4, "point {} axis {k}: {} vs {}", c.id, c.pos[k], p[k]);
+                }
+                let want = (
+                    input.color.as_ref().map_or([0; 3], |v| v[i]),
+                    input.track_len.as_ref().map_or(0, |v| v[i]),
+                    input.intensity.as_ref().map_or(0, |v| v[i]),
+                    input.classification.as_ref().map_or(0, |v| v[i]),
+                );
+                assert_eq!(c.attrs, want, "point {}", c.id);
+            }
+            m => {
+                assert_ne!(c.tile, owner, "a buffer copy in its own owner");
+                assert_eq!(m.owner_of(c.tile), owner, "point {} in {}: wrong owner tag", c.id, c.tile);
+                buffer_set.insert((c.tile, c.id));
+            }
+        }
+    }
+    assert!(core_seen.iter().all(|&n| n == 1), "a point is core in {} tiles", core_seen.iter().max().unwrap());
+    // Symmetry, the other way: every tile of the store whose buffer holds a point has it.
+    let tiles: std::collections::HashSet<TileId> = store.tiles().iter().copied().collect();
+    for (i, p) in input.xyz.iter().enumerate() {
+        let owner = grid.tile_of(p[0], p[1]).unwrap();
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let t = owner.offset(dx, dy);
+                if t != owner && tiles.contains(&t) && grid.buffered_contains(t, p[0], p[1]) {
+                    assert!(buffer_set.contains(&(t, input.point_id[i])), "point {i} missing from the buffer of {t}");
+                }
+            }
+        }
+    }
+    let core_total: u64 = store.tiles().iter().map(|&t| store.tile_entry(epoch, t).unwrap().core_count).sum();
+    assert_eq!(core_total, input.len() as u64);
+    assert_eq!(store.manifest().epochs[epoch.index()].input_count, input.len() as u64);
+}
+
+#[test]
+fn round_trip_and_tiling_properties() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, b, a) = two_epochs(dir.path(), 20_000);
+    let store_dir = dir.path().join("city.store");
+    let report = run(&pb, &pa, &opts(&store_dir)).unwrap();
+    assert_eq!(report.epochs[0].input_count, 20_000);
+    assert!(report.warnings.iter().all(|w| !w.contains("overlap")), "{:?}", report.warnings);
+    let store = Store::open(&store_dir).unwrap();
+    assert_eq!(store.crs().unwrap().epsg, Some(32631));
+    assert!(store.tiles().len() >= 9);
+    check_store_against(&store, Epoch::Before, &b);
+    check_store_against(&store, Epoch::After, &a);
+    // Points in a tile keep input order within core and within buffer.
+    let view = store.tile(Epoch::Before, store.tiles()[0]).unwrap();
+    let ids = view.point_id();
+    assert!(ids[view.core_range()].windows(2).all(|w| w[0] < w[1]));
+    assert!(ids[view.buffer_range()].windows(2).all(|w| w[0] < w[1]));
+    // to_cloud gives the same points as the views.
+    let cloud = view.to_cloud();
+    assert_eq!(cloud.len(), view.len());
+    assert_eq!(cloud.xyz[0], view.position(0));
+    assert_eq!(cloud.classification.as_ref().unwrap()[..], view.classification().unwrap()[..]);
+    // Origins are the core corners.
+    let o = view.origin();
+    let c = store.grid().core_min(view.id());
+    assert_eq!([o[0], o[1]], c);
+}
+
+#[test]
+fn precision_at_utm_magnitudes() {
+    // UTM south northings reach 10^7 m: a global f32 would be 1 m coarse there.
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = synth_cloud(5_000, 3, [699_800.0, 9_999_800.0, 2_000.0], 190.0);
+    c.xyz.push([699_999.999_9, 9_999_999.999_9, 2_029.999_9]);
+    c.point_id.push(5_000);
+    for col in [c.color.as_mut().unwrap()] {
+        col.push([1, 2, 3]);
+    }
+    c.track_len.as_mut().unwrap().push(3);
+    c.intensity.as_mut().unwrap().push(4);
+    c.classification.as_mut().unwrap().push(5);
+    let p = dir.path().join("utm.ply");
+    write_ply(&p, &c, Some("EPSG:32731"));
+    let mut o = opts(&dir.path().join("s"));
+    o.tile_size_m = 150.0;
+    o.buffer_m = 30.0;
+    run(&p, &p, &o).unwrap();
+    let store = Store::open(&dir.path().join("s")).unwrap();
+    let mut worst: f64 = 0.0;
+    let by_id: HashMap<u64, [f64; 3]> = c.point_id.iter().copied().zip(c.xyz.iter().copied()).collect();
+    for cp in copies(&store, Epoch::Before) {
+        let want = by_id[&cp.id];
+        for k in 0..3 {
+            worst = worst.max((cp.pos[k] - want[k]).abs());
+        }
+    }
+    // The documented bound for 150 m tiles with 30 m buffers: 2^-24 * 210 m = 0.013 mm.
+    assert!(worst < 1.3e-5, "worst error {worst} m");
+}
+
+#[test]
+fn one_thread_and_two_give_identical_bytes_with_spilling() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, _, _) = two_epochs(dir.path(), 60_000);
+    let mut reports = Vec::new();
+    for threads in [1, 2] {
+        let store = dir.path().join(format!("s{threads}"));
+        let mut o = opts(&store);
+        o.staging_limit_bytes = Some(1 << 20); // four blocks: spill often
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        reports.push(pool.install(|| run(&pb, &pa, &o)).unwrap());
+    }
+    assert!(reports[0].spill_events > 10 && reports[0].spilled_bytes > 0, "{}", reports[0]);
+    let files = |root: &Path| -> BTreeMap<PathBuf, Vec<u8>> {
+        let mut m = BTreeMap::new();
+        let mut stack = vec![root.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    stack.push(p);
+                } else {
+                    m.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                }
+            }
+        }
+        m
+    };
+    let (f1, f2) = (files(&dir.path().join("s1")), files(&dir.path().join("s2")));
+    assert!(f1.len() > 10);
+    assert_eq!(f1.keys().collect::<Vec<_>>(), f2.keys().collect::<Vec<_>>());
+    for (k, v) in &f1 {
+        assert!(v == &f2[k], "{} differs between 1 and 2 threads", k.display());
+    }
+    assert!(!f1.keys().any(|k| k.to_string_lossy().contains("spill")), "spill files left");
+    // A store built with spilling holds the same points as one without.
+    let store = Store::open(&dir.path().join("s1")).unwrap();
+    let b = io::read_all(&pb, &Default::default()).unwrap().1;
+    check_store_against(&store, Epoch::Before, &b);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(12))]
+    #[test]
+    fn ingested_tiling_properties(
+        pts in prop::collection::vec((0.0f64..160.0, 0.0f64..160.0, 0u8..4), 1..300),
+        tile in 20.0f64..60.0,
+        bfrac in 0.0f64..0.45,
+        ox in -30.0f64..30.0,
+    ) {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Cloud::default();
+        for (i, (x, y, snap)) in pts.iter().enumerate() {
+            // Some points exactly on core edges and buffer edges.
+            let x = match snap {
+                0 => ox + (x / tile).round() * tile,
+                1 => ox + (x / tile).round() * tile - tile * bfrac,
+                _ => *x,
+            };
+            c.push_xyz([300_000.0 + x, 5_000_000.0 + y, 1.0], i as u64);
+        }
+        let p = dir.path().join("p.ply");
+        write_ply(&p, &c, None);
+        let mut o = opts(&dir.path().join("s"));
+        o.tile_size_m = tile;
+        o.buffer_m = tile * bfrac;
+        o.origin_m = [300_000.0 + ox, 0.0];
+        run(&p, &p, &o).unwrap();
+        let store = Store::open(&dir.path().join("s")).unwrap();
+        check_store_against(&store, Epoch::Before, &c);
+        check_store_against(&store, Epoch::After, &c);
+    }
+}
+
+#[test]
+fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, _, _) = two_epochs(dir.path(), 3_000);
+    let make = |name: &str| {
+        let s = dir.path().join(name);
+        run(&pb, &pa, &opts(&s)).unwrap();
+        let store = Store::open(&s).unwrap();
+        let t = *store.tiles().iter().max_by_key(|&&t| store.tile_entry(Epoch::Before, t).unwrap().core_count).unwrap();
+        (s.clone(), store.tile_path(Epoch::Before, t), t)
+    };
+    let says = |e: StoreError, file: &Path, what: &str| {
+        let msg = e.to_string();
+        assert!(msg.contains(&file.display().to_string()), "no file in: {msg}");
+        assert!(msg.contains("--force") || msg.contains("re-run"), "no fix in: {msg}");
+        assert!(msg.contains(what), "expected {what:?} in: {msg}");
+    };
+
+    // Truncated tile: refused at open (size against the manifest) and by tile().
+    let (s, f, t) = make("trunc");
+    let opened = Store::open(&s).unwrap();
+    let len = std::fs::metadata(&f).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&f).unwrap().set_len(len - 7).unwrap();
+    says(opened.tile(Epoch::Before, t).unwrap_err(), &f, "truncated");
+    says(Store::open(&s).unwrap_err(), &f, "truncated");
+
+    // A flipped byte in a column: the column checksum; in the header: the header checksum.
+    let (s, f, t) = make("flip");
+    let mut bytes = std::fs::read(&f).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x10;
+    std::fs::write(&f, &bytes).unwrap();
+    says(Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(), &f, "checksum mismatch in column");
+    bytes[last] ^= 0x10;
+    bytes[40] ^= 1; // the core count
+    std::fs::write(&f, &bytes).unwrap();
+    says(Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(), &f, "header checksum");
+
+    // Another format version in the manifest.
+    let (s, _, _) = make("version");
+    let m = s.join("manifest.json");
+    let text = std::fs::read_to_string(&m).unwrap().replacen("\"format_version\": 1", "\"format_version\": 99", 1);
+    std::fs::write(&m, text).unwrap();
+    says(Store::open(&s).unwrap_err(), &m, "format version 99");
+
+    // A garbled manifest.
+    let (s, _, _) = make("garbled");
+    let m = s.join("manifest.json");
+    std::fs::write(&m, b"{\"format_version\": 1, \"grid\": 3}").unwrap();
+    says(Store::open(&s).unwrap_err(), &m, "corrupt store manifest");
+
+    // Missing manifest.
+    let (s, _, _) = make("nomanifest");
+    std::fs::remove_file(s.join("manifest.json")).unwrap();
+    says(Store::open(&s).unwrap_err(), &s, "no manifest.json");
+
+    // A missing tile file.
+    let (s, f, _) = make("missing");
+    std::fs::remove_file(&f).unwrap();
+    says(Store::open(&s).unwrap_err(), &f, "missing");
+
+    // An incomplete temporary folder of an interrupted ingest.
+    let gone = dir.path().join("gone.store");
+    let tmp = dir.path().join("gone.store.tmp-4242");
+    std::fs::create_dir_all(tmp.join("before")).unwrap();
+    std::fs::write(tmp.join("before/tile_0_0.cdt"), b"partial").unwrap();
+    let e = Store::open(&gone).unwrap_err().to_string();
+    assert!(e.contains("gone.store.tmp-4242") && e.contains("interrupted"), "{e}");
+    says(Store::open(&tmp).unwrap_err(), &tmp, "interrupted");
+}
+
+#[test]
+fn force_semantics_and_inputs_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, _, _) = two_epochs(dir.path(), 2_000);
+    let input_bytes = (std::fs::read(&pb).unwrap(), std::fs::read(&pa).unwrap());
+    let s = dir.path().join("s");
+    run(&pb, &pa, &opts(&s)).unwrap();
+    let first = std::fs::read(s.join("manifest.json")).unwrap();
+    // Without --force an existing store is refused and left as it was.
+    let e = run(&pb, &pb, &opts(&s)).unwrap_err();
+    assert!(matches!(e, StoreError::Exists { .. }) && e.to_string().contains("--force"), "{e}");
+    assert_eq!(std::fs::read(s.join("manifest.json")).unwrap(), first);
+    // With --force it is replaced by the new one, and nothing is left beside it.
+    let mut o = opts(&s);
+    o.force = true;
+    run(&pb, &pb, &o).unwrap();
+    let store = Store::open(&s).unwrap();
+    assert_eq!(store.manifest().epochs[1].source, pb);
+    let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(names.iter().all(|n| !n.contains(".tmp-") && !n.contains(".old-")), "{names:?}");
+    // A failed ingest with --force (NaN input) keeps the old store.
+    let nan = dir.path().join("nan.ply");
+    let mut c = synth_cloud(10, 5, [500_000.0, 4_000_000.0, 0.0], 10.0);
+    c.xyz[7][1] = f64::NAN;
+    write_ply(&nan, &c, Some("EPSG:32631"));
+    let e = run(&pb, &nan, &o).unwrap_err().to_string();
+    assert!(e.contains("nan.ply") && e.contains("after"), "{e}");
+    assert!(Store::open(&s).is_ok());
+    let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(names.iter().all(|n| !n.contains(".tmp-")), "{names:?}");
+    // --force never replaces a folder that is not a store, nor one that holds an input.
+    let other = dir.path().join("photos");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(other.join("keep.jpg"), b"x").unwrap();
+    let e = run(&pb, &pa, &IngestOptions { store: other.clone(), ..o.clone() }).unwrap_err();
+    assert!(matches!(e, StoreError::NotAStore { .. }), "{e}");
+    assert!(other.join("keep.jpg").is_file());
+    let inside = s.join("before.ply");
+    std::fs::copy(&pb, &inside).unwrap();
+    let e = run(&inside, &pa, &o).unwrap_err();
+    assert!(matches!(e, StoreError::InputInStore { .. }), "{e}");
+    assert!(inside.is_file());
+    assert_eq!((std::fs::read(&pb).unwrap(), std::fs::read(&pa).unwrap()), input_bytes);
+}
+
+#[test]
+fn crs_rules() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = synth_cloud(3_000, 7, [770_500.0, 6_277_550.0, 40.0], 140.0);
+    let pb = dir.path().join("b.ply");
+    write_ply(&pb, &b, Some("EPSG:2154"));
+    let bare = dir.path().join("bare.ply");
+    write_ply(&bare, &b, None);
+    // Only one side has a CRS: refused, saying how to fix it.
+    let e = run(&pb, &bare, &opts(&dir.path().join("s1"))).unwrap_err().to_string();
+    assert!(e.contains("--crs") && e.contains("after epoch has no CRS"), "{e}");
+    // --crs fills the missing one.
+    let mut o = opts(&dir.path().join("s2"));
+    o.crs = Some(Crs::parse("EPSG:2154").unwrap());
+    run(&pb, &bare, &o).unwrap();
+    // Different CRSs: the after epoch is reprojected into the before epoch's.
+    let t = Transformer::new(&Crs::parse("EPSG:2154").unwrap(), &Crs::parse("EPSG:4326").unwrap()).unwrap();
+    let mut a = b.clone();
+    t.transform(&mut a.xyz).unwrap();
+    let pa = dir.path().join("a_wgs84.ply");
+    write_ply(&pa, &a, Some("EPSG:4326"));
+    let s3 = dir.path().join("s3");
+    let r = run(&pb, &pa, &opts(&s3)).unwrap();
+    assert!(r.epochs[1].reprojected_from.as_deref().unwrap_or("").contains("4326"), "{r}");
+    let store = Store::open(&s3).unwrap();
+    assert_eq!(store.manifest().crs.as_deref(), Some("EPSG:2154"));
+    let after: HashMap<u64, [f64; 3]> = copies(&store, Epoch::After)
+        .into_iter()
+        .filter(|c| c.membership.is_core())
+        .map(|c| (c.id, c.pos))
+        .collect();
+    for (i, p) in b.xyz.iter().enumerate() {
+        let q = after[&(i as u64)];
+        assert!((p[0] - q[0]).abs() < 1e-3 && (p[1] - q[1]).abs() < 1e-3, "{p:?} vs {q:?}");
+    }
+    // A geographic CRS on both sides cannot be tiled.
+    let e = run(&pa, &pa, &opts(&dir.path().join("s4"))).unwrap_err().to_string();
+    assert!(e.contains("not a projected CRS"), "{e}");
+}
+
+#[test]
+fn non_overlapping_and_one_epoch_tiles_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = synth_cloud(2_000, 8, [500_000.0, 4_000_000.0, 0.0], 60.0);
+    let a = synth_cloud(2_000, 9, [502_000.0, 4_000_000.0, 0.0], 60.0);
+    let (pb, pa) = (dir.path().join("b.ply"), dir.path().join("a.ply"));
+    write_ply(&pb, &b, Some("EPSG:32631"));
+    write_ply(&pa, &a, Some("EPSG:32631"));
+    let s = dir.path().join("s");
+    let r = run(&pb, &pa, &opts(&s)).unwrap();
+    assert!(r.warnings.iter().any(|w| w.contains("do not overlap")), "{r}");
+    assert!(r.tiles_before_only > 0 && r.tiles_after_only > 0);
+    assert_eq!(r.tiles, r.tiles_before_only + r.tiles_after_only);
+    let store = Store::open(&s).unwrap();
+    for &t in store.tiles() {
+        let (vb, va) = (store.tile(Epoch::Before, t).unwrap(), store.tile(Epoch::After, t).unwrap());
+        assert!(vb.is_empty() != va.is_empty(), "tile {t} should hold one epoch");
+        assert!(va.to_cloud().len() == va.len());
+    }
+    let summary = inspect_store(&s).unwrap();
+    let text = summary.to_string();
+    assert!(text.contains("before only") && text.contains("after only"), "{text}");
+    assert!(serde_json::to_string(&summary).unwrap().contains("\"tiles\""));
+}
+
+#[test]
+fn inspect_and_density_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, _, _) = two_epochs(dir.path(), 5_000);
+    let s = dir.path().join("s");
+    run(&pb, &pa, &opts(&s)).unwrap();
+    let summary = inspect_store(&s).unwrap();
+    assert_eq!(summary.epochs[0].core_points, 5_000);
+    assert_eq!(summary.tiles.iter().map(|t| t.after[0]).sum::<u64>(), 5_000);
+    assert!(summary.warnings.is_empty(), "{:?}", summary.warnings);
+    let text = summary.to_string();
+    assert!(text.contains("50 m tiles, 10 m buffer") && text.contains("EPSG:32631"), "{text}");
+    let store = Store::open(&s).unwrap();
+    let png_path = dir.path().join("density.png");
+    let d = density_png(&store, &png_path).unwrap();
+    let decoder = png::Decoder::new(std::fs::File::open(&png_path).unwrap());
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!((info.width, info.height), (d.width_px, d.height_px));
+    assert!(d.width_px > 100 && d.max_count > 0);
+    let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks(3).collect();
+    assert!(px.iter().any(|p| p[0] > 0 && p[1] > 0), "overlap pixels");
+    // The epochs are 4 m apart: somewhere only one of them is (cyan or red).
+    assert!(px.iter().any(|p| p[0] == 0 && p[1] > 60) && px.iter().any(|p| p[0] > 60 && p[1] == 0));
+}
+
+#[test]
+fn colmap_inputs_bring_their_cameras() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("s");
+    let mut o = opts(&s);
+    o.tile_size_m = 5.0;
+    o.buffer_m = 1.0;
+    let r = run(&fixture("colmap-lund/bin"), &fixture("colmap-lund/txt"), &o).unwrap();
+    assert_eq!((r.epochs[0].cameras, r.epochs[0].images), (1, 29), "{r}");
+    assert_eq!(r.epochs[1].images, 29);
+    assert_eq!(r.epochs[0].dropped_attributes, vec!["error".to_string()]);
+    assert!(r.warnings.iter().any(|w| w.contains("no CRS")));
+    let store = Store::open(&s).unwrap();
+    assert_eq!(store.cameras(Epoch::Before).images.len(), 29);
+    let model = io::colmap::read_model(&fixture("colmap-lund/bin")).unwrap();
+    let first = &store.cameras(Epoch::Before).images[0];
+    assert_eq!(first.pose, model.images.values().next().unwrap().pose);
+    assert!(first.points2d.is_empty());
+    // Every tile with points is seen by some image of the traversal that made the points.
+    let mut seen_tiles = 0;
+    for &t in store.tiles() {
+        let seeing = store.cameras_seeing(Epoch::After, t).unwrap();
+        seen_tiles += usize::from(!seeing.is_empty());
+        for im in seeing {
+            assert!(store.cameras(Epoch::After).camera_of(im).is_some());
+        }
+    }
+    assert!(seen_tiles * 2 >= store.tiles().len(), "{seen_tiles} of {}", store.tiles().len());
+    assert!(store.cameras_seeing(Epoch::After, TileId::new(1000, 1000)).is_err());
+    // Track lengths and colours survive.
+    check_store_against(&store, Epoch::Before, &io::read_all(&fixture("colmap-lund/bin"), &Default::default()).unwrap().1);
+    // A damaged camera file is refused.
+    let cam = s.join("after/cameras/images.bin");
+    let mut bytes = std::fs::read(&cam).unwrap();
+    bytes[20] ^= 1;
+    std::fs::write(&cam, bytes).unwrap();
+    let e = Store::open(&s).unwrap_err().to_string();
+    assert!(e.contains("images.bin") && e.contains("checksum") && e.contains("--force"), "{e}");
+}
+
+#[test]
+fn buffer_is_checked_against_the_stage_radii() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pb, pa, _, _) = two_epochs(dir.path(), 100);
+    let mut o = IngestOptions::new(&dir.path().join("s"));
+    o.buffer_m = 5.0;
+    let e = run(&pb, &pa, &o).unwrap_err().to_string();
+    assert!(e.contains("compare.delta_cd_m") && e.contains("--buffer-m"), "{e}");
+    o.buffer_m = 80.0;
+    let e = run(&pb, &pa, &o).unwrap_err().to_string();
+    assert!(e.contains("half a tile"), "{e}");
+    o.buffer_m = 30.0;
+    o.memory_budget_bytes = 1 << 20;
+    let e = run(&pb, &pa, &o).unwrap_err().to_string();
+    assert!(e.contains("--memory-budget"), "{e}");
+    assert_eq!(parse_bytes("256MiB").unwrap(), 256 << 20);
+}
+
+/// The six IGN LiDAR HD tiles of central Montpellier (thinned copies, see the fixture's
+/// PROVENANCE.md) read as one cloud, against the one full tile as the other epoch.
+#[test]
+fn montpellier_lidar_hd_tiles() {
+    let six = fixture("montpellier-lidarhd");
+    let full = fixture("las/test_data_77050_627760_LA93_IGN69.laz");
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("mtp");
+    let r = ingest(&six, &full, &IngestOptions::new(&s), &|_| {}).unwrap();
+    let (nb, na) = (r.epochs[0].input_count, r.epochs[1].input_count);
+    assert_eq!(na, 56_035);
+    assert!(nb > 20_000, "{nb}");
+    let store = Store::open(&s).unwrap();
+    assert_eq!(store.crs().unwrap().epsg, Some(2154));
+    for e in Epoch::ALL {
+        let core: u64 = store.tiles().iter().map(|&t| store.tile(e, t).unwrap().core_len() as u64).sum();
+        assert_eq!(core, [nb, na][e.index()], "{e}");
+    }
+    // Real coordinates: every core point lies in its tile's core, classes are LiDAR HD's.
+    let grid: Grid = *store.grid();
+    for &t in store.tiles() {
+        let v = store.tile(Epoch::Before, t).unwrap();
+        for i in v.core_range().step_by(97) {
+            let p = v.position(i);
+            assert!(grid.core_contains(t, p[0], p[1]));
+        }
+        if let Some(c) = v.classification() {
+            assert!(c.iter().all(|&k| [1, 2, 3, 4, 5, 6, 9, 17, 64, 65, 66, 67].contains(&k) || k < 70));
+        }
+    }
+    check_store_against(&store, Epoch::After, &io::read_all(&full, &Default::default()).unwrap().1);
+}
+
+/// The same on the six full tiles from the shared data folder (not run by default: tests do
+/// not read the shared folder). `CITYDIFF_MONTPELLIER_DIR=../shared/data/montpellier-lidarhd
+/// cargo test --release --test store montpellier_full -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn montpellier_full_tiles() {
+    let Ok(src) = std::env::var("CITYDIFF_MONTPELLIER_DIR") else {
+        panic!("set CITYDIFF_MONTPELLIER_DIR");
+    };
+    let src = PathBuf::from(src);
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("mtp");
+    let r = ingest(&src, &src, &IngestOptions::new(&s), &|_| {}).unwrap();
+    println!("{r}");
+    let input = io::read_all(&src, &Default::default()).unwrap().1;
+    let store = Store::open(&s).unwrap();
+    check_store_against(&store, Epoch::Before, &input);
+    for e in Epoch::ALL {
+        let core: u64 = store.tiles().iter().map(|&t| store.tile(e, t).unwrap().core_len() as u64).sum();
+        assert_eq!(core, input.len() as u64);
+    }
+    println!("{}", inspect_store(&s).unwrap());
+}
+
+/// Regenerates `tests/fixtures/montpellier-lidarhd/` from the shared data: every 8th point of
+/// each of the six tiles, written by citydiff's LAS writer as LAZ. Not run by default.
+/// `CITYDIFF_MONTPELLIER_DIR=../shared/data/montpellier-lidarhd cargo test --test store
+/// regenerate_montpellier_fixture -- --ignored`
+#[test]
+#[ignore]
+fn regenerate_montpellier_fixture() {
+    let src = PathBuf::from(std::env::var("CITYDIFF_MONTPELLIER_DIR").expect("set CITYDIFF_MONTPELLIER_DIR"));
+    let out = fixture("montpellier-lidarhd");
+    std::fs::create_dir_all(&out).unwrap();
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&src)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "laz"))
+        .collect();
+    names.sort();
+    for p in names {
+        let (info, c) = io::read_all(&p, &Default::default()).unwrap();
+        let mut thin = Cloud::with_schema(&c.schema(), c.len() / 8 + 1);
+        for i in (0..c.len()).step_by(8) {
+            thin.push_from(&c, i);
+        }
+        let dst = out.join(p.file_name().unwrap());
+        io::las::write_las(&dst, &thin, info.crs.as_ref(), &Default::default()).unwrap();
+        println!("{} -> {} points", dst.display(), thin.len());
+    }
+}
