@@ -42,8 +42,28 @@ fn main() {
                     f => panic!("unknown flag {f}"),
                 }
             }
-            match ingest(Path::new(before), Path::new(after), &o, &|_| {}) {
+            let t0 = std::time::Instant::now();
+            let last = std::sync::Mutex::new(String::new());
+            let timing = std::env::var_os("INGEST_TIMING").is_some();
+            let progress = |p: &citydiff::store::IngestProgress| {
+                if !timing {
+                    return;
+                }
+                let phase = match p {
+                    citydiff::store::IngestProgress::Reading { epoch, .. } => format!("reading {epoch}"),
+                    _ => "finalising".to_string(),
+                };
+                let mut l = last.lock().unwrap();
+                if *l != phase {
+                    eprintln!("{:8.3} s  {phase}", t0.elapsed().as_secs_f64());
+                    *l = phase;
+                }
+            };
+            match ingest(Path::new(before), Path::new(after), &o, &progress) {
                 Ok(r) => {
+                    if timing {
+                        eprintln!("{:8.3} s  done", t0.elapsed().as_secs_f64());
+                    }
                     print!("{r}");
                     let s = inspect_store(Path::new(store)).unwrap();
                     println!("verified {} tiles, {:.0} MiB", s.tiles.len(), s.store_bytes as f64 / 1048576.0);

@@ -58,7 +58,7 @@ pub enum Command {
     /// Run the whole job: ingest, register, compare, stitch, write outputs.
     Detect(NotBuiltArgs),
     /// Generate a small synthetic city, detect its changes and score them.
-    Demo(NotBuiltArgs),
+    Demo(DemoArgs),
 }
 
 /// Arguments of a subcommand that a later milestone builds.
@@ -67,6 +67,16 @@ pub struct NotBuiltArgs {
     /// Arguments of the future subcommand (accepted and ignored for now).
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     pub rest: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Output folder. An existing folder is replaced only if an earlier demo made it.
+    #[arg(long, default_value = "citydiff-demo")]
+    pub out: PathBuf,
+    /// Random seed of the synthetic city.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 #[derive(Debug, Args)]
@@ -178,7 +188,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
         Command::Stitch(_) => not_built("stitch", "the pipeline (issue 7)"),
         Command::Detect(_) => not_built("detect", "the pipeline (issue 7)"),
-        Command::Demo(_) => not_built("demo", "the pipeline (issue 7)"),
+        Command::Demo(a) => demo(a, &config),
     }
 }
 
@@ -258,6 +268,59 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
     report.write_json(&json)?;
     print!("{report}");
     eprintln!("eval: scores written to {}", json.display());
+    Ok(0)
+}
+
+/// The README's first command: a small synthetic city, then every detection method built so
+/// far, scored by `eval`. Until registration and comparison land (issues 5 and 6) these are
+/// the two baselines the method must clear.
+fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
+    use crate::eval::{self, Baseline, EvalOptions};
+    let out = &a.out;
+    if out.exists() {
+        let ours = out.join("city").join("synth.json").is_file();
+        let empty = std::fs::read_dir(out).map(|mut d| d.next().is_none()).unwrap_or(false);
+        anyhow::ensure!(
+            ours || empty,
+            "{} exists and was not made by `citydiff demo`; choose another --out",
+            out.display()
+        );
+        if ours {
+            std::fs::remove_dir_all(out).with_context(|| format!("cannot replace {}", out.display()))?;
+        }
+    }
+    let city = out.join("city");
+    let t0 = std::time::Instant::now();
+    let params = crate::synth::SynthParams {
+        seed: a.seed,
+        ..crate::synth::SynthParams::default()
+    };
+    eprintln!("demo: generating a {}x{} block synthetic city (seed {}) in {}", params.blocks_x, params.blocks_y, a.seed, city.display());
+    let summary = crate::synth::generate(&params, &city, &mut |_| {})?;
+    for e in &summary.epochs {
+        eprintln!("demo:   {}: {} images, {} points", e.epoch, e.images, e.points);
+    }
+    let opts = EvalOptions::from_config(config);
+    let mut lines = Vec::new();
+    for (kind, name, what) in [
+        (Baseline::C2c, "c2c", "plain cloud-to-cloud distance, no registration"),
+        (Baseline::Oracle, "oracle", "cloud-to-cloud after undoing the true drift"),
+    ] {
+        let dir = out.join(format!("baseline-{name}"));
+        std::fs::create_dir_all(&dir)?;
+        let report = eval::run_baseline(&city, kind, &dir, &opts)?;
+        report.write_json(&dir.join(eval::REPORT_FILE))?;
+        println!("== {name}: {what}\n{report}");
+        lines.push(format!("  {name:<8} results and eval.json in {}", dir.display()));
+    }
+    println!(
+        "demo: finished in {:.1} s. Registration and comparison (the paper's method) arrive with the next\n\
+         milestones; these baselines are the floor it must clear.",
+        t0.elapsed().as_secs_f64()
+    );
+    for l in lines {
+        println!("{l}");
+    }
     Ok(0)
 }
 

@@ -23,7 +23,12 @@ fn check(from: &str, to: &str, input: [f64; 3], want: [f64; 3], tol_xy: f64) {
             (got[k] - want[k]).abs()
         );
     }
-    assert!((got[2] - want[2]).abs() < MM, "{from} -> {to}: z {} vs {}", got[2], want[2]);
+    assert!(
+        (got[2] - want[2]).abs() < MM,
+        "{from} -> {to}: z {} vs {}",
+        got[2],
+        want[2]
+    );
 }
 
 // pyproj: EPSG:32648 -> EPSG:4326, (370000, 143000, 10) -> (103.83150850651822, 1.293492891001687, 10)
@@ -120,7 +125,10 @@ fn oregon_lambert_international_feet() {
     );
     let c = Crs::parse("EPSG:2994").unwrap();
     assert_eq!(c.horizontal_unit_m, 0.3048);
-    assert_eq!(c.vertical_unit_m, 0.3048, "z follows the horizontal unit without a vertical CRS");
+    assert_eq!(
+        c.vertical_unit_m, 0.3048,
+        "z follows the horizontal unit without a vertical CRS"
+    );
 }
 
 // NAD83(HARN) -> WGS 84: pyproj applies a ~1 m transformation and gives
@@ -128,8 +136,11 @@ fn oregon_lambert_international_feet() {
 // table's null +towgs84 shift and agrees with the EPSG:4152 values instead (documented).
 #[test]
 fn oregon_to_wgs84_datum_behaviour() {
-    let t = Transformer::new(&Crs::parse("EPSG:2994").unwrap(), &Crs::parse("EPSG:4326").unwrap())
-        .unwrap();
+    let t = Transformer::new(
+        &Crs::parse("EPSG:2994").unwrap(),
+        &Crs::parse("EPSG:4326").unwrap(),
+    )
+    .unwrap();
     let p = t.transform_point([636500.0, 849200.0, 0.0]).unwrap();
     #[cfg(not(feature = "proj"))]
     {
@@ -153,7 +164,10 @@ fn wkt_without_code_is_identified_and_transforms() {
     assert!(c.epsg_identified);
     assert_eq!(c.kind, CrsKind::Projected);
     assert_eq!(c.horizontal_unit_m, 0.3048);
-    assert_eq!(c.name.as_deref(), Some("NAD_1983_HARN_Lambert_Conformal_Conic"));
+    assert_eq!(
+        c.name.as_deref(),
+        Some("NAD_1983_HARN_Lambert_Conformal_Conic")
+    );
     let t = Transformer::new(&c, &Crs::parse("EPSG:4152").unwrap()).unwrap();
     let p = t.transform_point([636500.0, 849200.0, 0.0]).unwrap();
     assert!((p[0] - -123.0715180026359).abs() < DEG && (p[1] - 44.0506697931114).abs() < DEG);
@@ -166,7 +180,10 @@ fn wkt_parameters_give_a_pure_rust_definition_when_nothing_matches() {
     let c = Crs::from_wkt(&wkt).unwrap();
     assert_eq!(c.epsg, None);
     let def = c.proj4.as_deref().unwrap();
-    assert!(def.contains("+proj=lcc") && def.contains("+to_meter=0.3048"), "{def}");
+    assert!(
+        def.contains("+proj=lcc") && def.contains("+to_meter=0.3048"),
+        "{def}"
+    );
     let t = Transformer::new(&c, &Crs::parse("EPSG:4152").unwrap()).unwrap();
     // Shifting the false easting by (1312335.958005249 - 1e6) ft moves x by the same amount.
     let p = t
@@ -187,7 +204,10 @@ fn compound_wkt_keeps_horizontal_code_and_vertical_feet() {
     assert!(!c.epsg_identified);
     assert_eq!(c.horizontal_unit_m, 1.0);
     assert!((c.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12);
-    assert_eq!(c.to_string(), "EPSG:2991+6360 (NAD83 / Oregon LCC (m) + NAVD88 height (ftUS))");
+    assert_eq!(
+        c.to_string(),
+        "EPSG:2991+6360 (NAD83 / Oregon LCC (m) + NAVD88 height (ftUS))"
+    );
     let t = Transformer::new(&c, &Crs::parse("EPSG:4269").unwrap()).unwrap();
     let p = t.transform_point([194490.0, 259240.0, 100.0]).unwrap();
     assert!((p[0] - -123.0656274702438).abs() < DEG && (p[1] - 44.05443985055768).abs() < DEG);
@@ -215,7 +235,13 @@ fn wkt2_with_id_and_axis_units() {
 
 #[test]
 fn parse_accepts_the_documented_forms() {
-    for s in ["EPSG:2154", "epsg:2154", " Epsg:2154 ", "urn:ogc:def:crs:EPSG::2154", "2154"] {
+    for s in [
+        "EPSG:2154",
+        "epsg:2154",
+        " Epsg:2154 ",
+        "urn:ogc:def:crs:EPSG::2154",
+        "2154",
+    ] {
         let c = Crs::parse(s).unwrap();
         assert_eq!(c.epsg, Some(2154), "{s}");
         assert_eq!(c.name.as_deref(), Some("RGF93 / Lambert-93"), "{s}");
@@ -224,7 +250,10 @@ fn parse_accepts_the_documented_forms() {
     let p = Crs::parse("+proj=utm +zone=48 +datum=WGS84 +units=m +no_defs").unwrap();
     assert_eq!(p.epsg, Some(32648));
     assert!(p.same_as(&Crs::parse("EPSG:32648").unwrap()));
-    let ft = Crs::parse("+proj=tmerc +lat_0=0 +lon_0=9 +k=1 +x_0=0 +y_0=0 +ellps=intl +units=us-ft +vunits=m").unwrap();
+    let ft = Crs::parse(
+        "+proj=tmerc +lat_0=0 +lon_0=9 +k=1 +x_0=0 +y_0=0 +ellps=intl +units=us-ft +vunits=m",
+    )
+    .unwrap();
     assert!((ft.horizontal_unit_m - US_SURVEY_FOOT_M).abs() < 1e-15);
     assert_eq!(ft.vertical_unit_m, 1.0);
     let geo = Crs::parse("EPSG:4326").unwrap();
@@ -242,7 +271,15 @@ fn parse_errors_are_clear() {
         assert!(msg.contains("EPSG:999999") && msg.contains("proj"), "{msg}");
     }
     let _ = e;
-    for bad in ["", "EPSG:", "EPSG:abc", "NOT_A_CRS", "PROJCS[\"x\"", "+proj=nonsense", "EPSG:2154+2154"] {
+    for bad in [
+        "",
+        "EPSG:",
+        "EPSG:abc",
+        "NOT_A_CRS",
+        "PROJCS[\"x\"",
+        "+proj=nonsense",
+        "EPSG:2154+2154",
+    ] {
         let e = Crs::parse(bad);
         assert!(e.is_err(), "{bad:?} should fail");
         assert!(!e.unwrap_err().to_string().is_empty());
@@ -257,7 +294,10 @@ fn unknown_code_without_definition_cannot_transform() {
     #[cfg(not(feature = "proj"))]
     {
         let err = Transformer::new(&c, &Crs::from_epsg(4326)).err().unwrap();
-        assert!(matches!(err, CrsError::UnknownEpsg { code: 999_999 }), "{err}");
+        assert!(
+            matches!(err, CrsError::UnknownEpsg { code: 999_999 }),
+            "{err}"
+        );
     }
 }
 
@@ -269,10 +309,20 @@ fn geotiff_user_defined_keys_identify_the_code() {
         1, 1, 0, 21, 1024, 0, 1, 1, 1025, 0, 1, 1, 1026, 34737, 38, 0, 2048, 0, 1, 32767, 2049,
         34737, 60, 38, 2050, 0, 1, 6152, 2054, 0, 1, 9102, 2057, 34736, 1, 7, 2059, 34736, 1, 6,
         2061, 34736, 1, 8, 3059, 0, 1, 1, 3072, 0, 1, 32767, 3074, 0, 1, 32767, 3075, 0, 1, 8,
-        3076, 0, 1, 9002, 3078, 34736, 1, 2, 3079, 34736, 1, 3, 3084, 34736, 1, 1, 3085, 34736,
-        1, 0, 3086, 34736, 1, 4, 3087, 34736, 1, 5, 0, 0, 0, 0,
+        3076, 0, 1, 9002, 3078, 34736, 1, 2, 3079, 34736, 1, 3, 3084, 34736, 1, 1, 3085, 34736, 1,
+        0, 3086, 34736, 1, 4, 3087, 34736, 1, 5, 0, 0, 0, 0,
     ];
-    let doubles = [41.75, -120.5, 43.0, 45.5, 1312335.958005249, 0.0, 298.257222101, 6378137.0, 0.0];
+    let doubles = [
+        41.75,
+        -120.5,
+        43.0,
+        45.5,
+        1312335.958005249,
+        0.0,
+        298.257222101,
+        6378137.0,
+        0.0,
+    ];
     let ascii = "NAD_1983_HARN_Lambert_Conformal_Conic|GCS Name = GCS_North_American_1983_HARN|Primem = Greenwich||\0";
     let c = Crs::from_geotiff_keys(&keys, &doubles, ascii).unwrap();
     assert_eq!(c.epsg, Some(2994));
@@ -288,7 +338,9 @@ fn geotiff_user_defined_keys_identify_the_code() {
 #[test]
 fn geotiff_epsg_and_vertical_keys() {
     // ProjectedCSType 32648, VerticalCSType 6360, VerticalUnits 9003 (US survey foot).
-    let keys = [1, 1, 0, 4, 1024, 0, 1, 1, 3072, 0, 1, 32648, 4096, 0, 1, 6360, 4099, 0, 1, 9003];
+    let keys = [
+        1, 1, 0, 4, 1024, 0, 1, 1, 3072, 0, 1, 32648, 4096, 0, 1, 6360, 4099, 0, 1, 9003,
+    ];
     let c = Crs::from_geotiff_keys(&keys, &[], "").unwrap();
     assert_eq!(c.epsg, Some(32648));
     assert_eq!(c.horizontal_unit_m, 1.0);
@@ -302,7 +354,10 @@ fn geotiff_epsg_and_vertical_keys() {
     // State plane in US survey feet by code: NAD83 / California zone 3 (ftUS), EPSG:2227.
     let keys = [1, 1, 0, 2, 1024, 0, 1, 1, 3072, 0, 1, 2227];
     let s = Crs::from_geotiff_keys(&keys, &[], "").unwrap();
-    assert!((s.horizontal_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12, "{s:?}");
+    assert!(
+        (s.horizontal_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12,
+        "{s:?}"
+    );
 }
 
 #[test]
@@ -310,14 +365,19 @@ fn reproject_to_common_rule() {
     let a = Crs::parse("EPSG:2154").unwrap();
     let b = Crs::parse("EPSG:4326").unwrap();
     assert!(reproject_to_common(None, None).unwrap().is_none());
-    assert!(reproject_to_common(Some(&a), Some(&a.clone())).unwrap().is_none());
+    assert!(reproject_to_common(Some(&a), Some(&a.clone()))
+        .unwrap()
+        .is_none());
     let t = reproject_to_common(Some(&a), Some(&b)).unwrap().unwrap();
     // The second input (WGS 84) goes into the first one's CRS (Lambert-93).
     let p = t.transform_point([3.8737, 43.5935, 0.0]).unwrap();
     assert!((p[0] - 770574.5359877506).abs() < MM && (p[1] - 6277550.843295265).abs() < MM);
     let e = reproject_to_common(Some(&a), None).err().unwrap();
     assert!(e.to_string().contains("second input has no CRS"), "{e}");
-    assert!(matches!(reproject_to_common(None, Some(&b)), Err(CrsError::Missing { which: "first" })));
+    assert!(matches!(
+        reproject_to_common(None, Some(&b)),
+        Err(CrsError::Missing { which: "first" })
+    ));
 }
 
 #[test]
@@ -334,8 +394,11 @@ fn identity_and_unit_only_transforms() {
 
 #[test]
 fn out_of_domain_points_fail_with_their_index() {
-    let t = Transformer::new(&Crs::parse("EPSG:4326").unwrap(), &Crs::parse("EPSG:32648").unwrap())
-        .unwrap();
+    let t = Transformer::new(
+        &Crs::parse("EPSG:4326").unwrap(),
+        &Crs::parse("EPSG:32648").unwrap(),
+    )
+    .unwrap();
     let mut pts = [[103.0, 1.0, 0.0], [103.0, 95.0, 0.0]];
     match t.transform(&mut pts) {
         Err(CrsError::Transform { index, .. }) => assert_eq!(index, 1),
@@ -351,12 +414,21 @@ fn out_of_domain_points_fail_with_their_index() {
 #[test]
 #[ignore]
 fn transform_speed() {
-    let t = Transformer::new(&Crs::parse("EPSG:32648").unwrap(), &Crs::parse("EPSG:4326").unwrap())
-        .unwrap();
+    let t = Transformer::new(
+        &Crs::parse("EPSG:32648").unwrap(),
+        &Crs::parse("EPSG:4326").unwrap(),
+    )
+    .unwrap();
     let n = 1_000_000;
     let fresh = || -> Vec<[f64; 3]> {
         (0..n)
-            .map(|i| [360_000.0 + (i % 1000) as f64 * 20.0, 130_000.0 + (i / 1000) as f64 * 20.0, 5.0])
+            .map(|i| {
+                [
+                    360_000.0 + (i % 1000) as f64 * 20.0,
+                    130_000.0 + (i / 1000) as f64 * 20.0,
+                    5.0,
+                ]
+            })
             .collect()
     };
     let best = |whole: bool| {
@@ -389,13 +461,19 @@ fn compound_wkt_without_codes_transforms() {
     let wkt = BMX_WKT
         .replace(r#",AUTHORITY["EPSG","2991"]"#, "")
         .replace(r#",AUTHORITY["EPSG","6360"]"#, "")
-        .replace(r#"PARAMETER["false_easting",400000]"#, r#"PARAMETER["false_easting",500000]"#);
+        .replace(
+            r#"PARAMETER["false_easting",400000]"#,
+            r#"PARAMETER["false_easting",500000]"#,
+        );
     let c = Crs::from_wkt(&wkt).unwrap();
     assert_eq!((c.epsg, c.vertical_epsg), (None, None));
     assert!((c.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12);
     let t = Transformer::new(&c, &Crs::parse("EPSG:4269").unwrap()).unwrap();
     let p = t.transform_point([294490.0, 259240.0, 10.0]).unwrap();
-    assert!((p[0] - -123.0656274702438).abs() < DEG && (p[1] - 44.05443985055768).abs() < DEG, "{p:?}");
+    assert!(
+        (p[0] - -123.0656274702438).abs() < DEG && (p[1] - 44.05443985055768).abs() < DEG,
+        "{p:?}"
+    );
     assert!((p[2] - 10.0 * US_SURVEY_FOOT_M).abs() < 1e-9);
 }
 
@@ -406,7 +484,10 @@ fn compound_table_entries_split_into_components() {
     assert_eq!((c.epsg, c.vertical_epsg), (Some(2154), Some(5720)));
     assert_eq!(c.vertical_unit_m, 1.0);
     assert!(c.same_as(&Crs::parse("EPSG:2154+5720").unwrap()));
-    assert!(c.same_as(&Crs::parse("EPSG:2154").unwrap()), "an unknown vertical is compatible");
+    assert!(
+        c.same_as(&Crs::parse("EPSG:2154").unwrap()),
+        "an unknown vertical is compatible"
+    );
 }
 
 // pyproj: EPSG:9794 (RGF93 v2b / Lambert-93, not in the built-in table) -> EPSG:4326,

@@ -48,7 +48,11 @@ fn every_fixture_matches_the_las_crate() {
         assert_eq!(cloud.len() as u64, count, "{name}");
         assert_eq!(
             info.format,
-            if name.ends_with(".laz") { Format::Laz } else { Format::Las }
+            if name.ends_with(".laz") {
+                Format::Laz
+            } else {
+                Format::Las
+            }
         );
 
         let mut oracle = las::Reader::from_path(&path).unwrap();
@@ -78,7 +82,13 @@ fn every_fixture_matches_the_las_crate() {
             assert_eq!(nret.values[i], f64::from(p.number_of_returns));
             assert_eq!(psid.values[i], f64::from(p.point_source_id));
             if let Some(c) = p.color {
-                let conv = |v: u16| if any_16bit { (v >> 8) as u8 } else { v.min(255) as u8 };
+                let conv = |v: u16| {
+                    if any_16bit {
+                        (v >> 8) as u8
+                    } else {
+                        v.min(255) as u8
+                    }
+                };
                 assert_eq!(
                     cloud.color.as_ref().unwrap()[i],
                     [conv(c.red), conv(c.green), conv(c.blue)]
@@ -91,8 +101,8 @@ fn every_fixture_matches_the_las_crate() {
         let b = info.bounds.unwrap();
         let eps = 1e-6;
         for p in &cloud.xyz {
-            for k in 0..3 {
-                assert!(p[k] >= b.min[k] - eps && p[k] <= b.max[k] + eps, "{name}");
+            for (k, v) in p.iter().enumerate() {
+                assert!(*v >= b.min[k] - eps && *v <= b.max[k] + eps, "{name}");
             }
         }
     }
@@ -107,7 +117,11 @@ fn headers_give_encoding_and_crs() {
     let crs = mtp.crs.unwrap();
     assert_eq!(crs.epsg, Some(2154));
     assert_eq!(crs.horizontal_unit_m, 1.0);
-    assert!(mtp.schema.extra.iter().any(|(n, t)| n == "nir" && *t == ScalarType::U16));
+    assert!(mtp
+        .schema
+        .extra
+        .iter()
+        .any(|(n, t)| n == "nir" && *t == ScalarType::U16));
 
     let autzen = info("autzen_trim.laz");
     assert_eq!(autzen.encoding, "LAS 1.2 point format 3 (LAZ)");
@@ -122,7 +136,11 @@ fn headers_give_encoding_and_crs() {
         let i = info(n);
         assert_eq!(i.encoding, "LAS 1.4 point format 7");
         let crs = i.crs.unwrap();
-        assert_eq!((crs.epsg, crs.vertical_epsg), (Some(2991), Some(6360)), "{n}");
+        assert_eq!(
+            (crs.epsg, crs.vertical_epsg),
+            (Some(2991), Some(6360)),
+            "{n}"
+        );
         assert_eq!(crs.horizontal_unit_m, 1.0);
         assert!((crs.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-12);
     }
@@ -171,10 +189,20 @@ fn sample_cloud(n: usize) -> Cloud {
     let mut c = Cloud::with_schema(&schema, n);
     for i in 0..n {
         let f = i as f64;
-        c.xyz.push([770_500.0 + f * 0.123_456_7, 6_277_550.0 - f * 0.071, 20.0 + (f * 0.37).sin()]);
+        c.xyz.push([
+            770_500.0 + f * 0.123_456_7,
+            6_277_550.0 - f * 0.071,
+            20.0 + (f * 0.37).sin(),
+        ]);
         c.point_id.push(1000 + 3 * i as u64);
-        c.color.as_mut().unwrap().push([(i % 256) as u8, (i * 7 % 256) as u8, 255]);
-        c.normal.as_mut().unwrap().push([0.6, -0.8, (f * 0.01).cos() as f32]);
+        c.color
+            .as_mut()
+            .unwrap()
+            .push([(i % 256) as u8, (i * 7 % 256) as u8, 255]);
+        c.normal
+            .as_mut()
+            .unwrap()
+            .push([0.6, -0.8, (f * 0.01).cos() as f32]);
         c.track_len.as_mut().unwrap().push(2 + (i % 40) as u32);
         c.intensity.as_mut().unwrap().push((i * 97 % 65536) as u16);
         c.classification.as_mut().unwrap().push((i % 20) as u8);
@@ -229,15 +257,31 @@ fn write_then_read_gives_the_same_cloud_las_and_laz() {
         let (info, back) = read_all(&path, 50_000).unwrap();
         assert_eq!(
             info.format,
-            if name.ends_with(".laz") { Format::Laz } else { Format::Las }
+            if name.ends_with(".laz") {
+                Format::Laz
+            } else {
+                Format::Las
+            }
         );
-        assert_eq!(info.encoding.split(" (").next().unwrap().split(',').next().unwrap(), "LAS 1.4 point format 7");
+        assert_eq!(
+            info.encoding
+                .split(" (")
+                .next()
+                .unwrap()
+                .split(',')
+                .next()
+                .unwrap(),
+            "LAS 1.4 point format 7"
+        );
         assert_eq!(info.crs.as_ref().unwrap().epsg, Some(2154));
         assert!(info.crs.as_ref().unwrap().same_as(&crs));
         let r = LasReader::open(&path).unwrap();
         let (scale, offset) = r.scale_offset();
         assert_eq!(scale, [1e-4; 3]);
-        assert_eq!(offset, [770_500.0, 6_277_550.0 - 69_999.0 * 0.071, 19.0].map(f64::floor));
+        assert_eq!(
+            offset,
+            [770_500.0, 6_277_550.0 - 69_999.0 * 0.071, 19.0].map(f64::floor)
+        );
         assert_round_trip(&cloud, &back, 1e-4);
         // The las crate reads our files too, with the same positions.
         let mut oracle = las::Reader::from_path(&path).unwrap();
@@ -288,8 +332,13 @@ fn real_laz_round_trips_and_geographic_gets_a_fine_scale() {
     geo.push_xyz([103.831_508_506_5, 1.293_492_891, 10.0], 0);
     geo.push_xyz([103.852_578_537, 1.317_734_41, 12.5], 1);
     let p = dir.path().join("geo.las");
-    write_las(&p, &geo, Some(&Crs::parse("EPSG:4326").unwrap()), &LasWriteOptions::default())
-        .unwrap();
+    write_las(
+        &p,
+        &geo,
+        Some(&Crs::parse("EPSG:4326").unwrap()),
+        &LasWriteOptions::default(),
+    )
+    .unwrap();
     let r = LasReader::open(&p).unwrap();
     assert_eq!(r.scale_offset().0, [1e-9, 1e-9, 1e-4]);
     let (_, back) = read_all(&p, 10).unwrap();
@@ -314,7 +363,10 @@ fn writer_refuses_bad_clouds_and_keeps_no_partial_file() {
     };
     let e = write_las(&path, &c, None, &opts).unwrap_err();
     assert!(e.to_string().contains("does not fit"), "{e}");
-    assert!(std::fs::read_dir(dir.path()).unwrap().next().is_none(), "no file left behind");
+    assert!(
+        std::fs::read_dir(dir.path()).unwrap().next().is_none(),
+        "no file left behind"
+    );
 }
 
 // ----------------------------------------------------------------------------------------------
@@ -345,7 +397,10 @@ fn open_and_read(path: &Path) -> Result<u64, IoError> {
 fn expect_err(path: &Path, needles: &[&str]) -> IoError {
     let e = open_and_read(path).expect_err("should fail");
     let msg = e.to_string();
-    assert!(msg.contains(&path.display().to_string()), "message names the file: {msg}");
+    assert!(
+        msg.contains(&path.display().to_string()),
+        "message names the file: {msg}"
+    );
     for n in needles {
         assert!(msg.contains(n), "{msg:?} should contain {n:?}");
     }
@@ -355,11 +410,21 @@ fn expect_err(path: &Path, needles: &[&str]) -> IoError {
 #[test]
 fn wrong_magic_and_empty_and_short_files() {
     let dir = tempfile::tempdir().unwrap();
-    let p = patched(dir.path(), "1.2-with-color.las", "magic.las", |b| b[..4].copy_from_slice(b"LASX"));
-    assert!(matches!(expect_err(&p, &["not a LAS"]), IoError::BadMagic { .. }));
+    let p = patched(dir.path(), "1.2-with-color.las", "magic.las", |b| {
+        b[..4].copy_from_slice(b"LASX")
+    });
+    assert!(matches!(
+        expect_err(&p, &["not a LAS"]),
+        IoError::BadMagic { .. }
+    ));
     let p = patched(dir.path(), "1.2-with-color.las", "empty.las", |b| b.clear());
-    assert!(matches!(expect_err(&p, &["truncated"]), IoError::Truncated { .. }));
-    let p = patched(dir.path(), "1.2-with-color.las", "short.las", |b| b.truncate(100));
+    assert!(matches!(
+        expect_err(&p, &["truncated"]),
+        IoError::Truncated { .. }
+    ));
+    let p = patched(dir.path(), "1.2-with-color.las", "short.las", |b| {
+        b.truncate(100)
+    });
     expect_err(&p, &["truncated", "227"]);
     let p = patched(dir.path(), "1.2-with-color.las", "ply.las", |b| {
         b.clear();
@@ -372,7 +437,9 @@ fn wrong_magic_and_empty_and_short_files() {
 fn truncated_files() {
     let dir = tempfile::tempdir().unwrap();
     // LAS cut in the middle of the points: the header count no longer fits the file.
-    let p = patched(dir.path(), "1.2-with-color.las", "cut.las", |b| b.truncate(20_000));
+    let p = patched(dir.path(), "1.2-with-color.las", "cut.las", |b| {
+        b.truncate(20_000)
+    });
     expect_err(&p, &["truncated", "1065 points", "byte 20000"]);
     // LAZ cut in half: the chunk table is gone.
     let p = patched(dir.path(), "autzen_trim.laz", "cut.laz", |b| {
@@ -388,7 +455,9 @@ fn truncated_files() {
     let r = open_and_read(&p);
     assert!(r.is_err() || r.unwrap() == 110_000);
     // LAS 1.4 cut inside the VLRs.
-    let p = patched(dir.path(), "autzen-bmx-2010.las", "cut14.las", |b| b.truncate(600));
+    let p = patched(dir.path(), "autzen-bmx-2010.las", "cut14.las", |b| {
+        b.truncate(600)
+    });
     expect_err(&p, &[]);
 }
 
@@ -429,9 +498,12 @@ fn header_counts_that_lie() {
     });
     expect_err(&p, &["announces"]);
     // LAZ 1.4 count beyond what the chunk table holds.
-    let p = patched(dir.path(), "test_data_77050_627760_LA93_IGN69.laz", "count.laz", |b| {
-        b[247..255].copy_from_slice(&560_350u64.to_le_bytes())
-    });
+    let p = patched(
+        dir.path(),
+        "test_data_77050_627760_LA93_IGN69.laz",
+        "count.laz",
+        |b| b[247..255].copy_from_slice(&560_350u64.to_le_bytes()),
+    );
     expect_err(&p, &["560350 points", "chunk table"]);
     // LAZ 1.2 legacy count a little too high (inside the last fixed-size chunk): an error while
     // decoding, never a panic or silent garbage past the data.
@@ -491,11 +563,20 @@ fn laz_speed() {
     );
     let mut s = 12345u64;
     for i in 0..n {
-        s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        s = s
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         let j = (s >> 33) as f64 / (1u64 << 31) as f64;
-        c.xyz.push([500_000.0 + (i % 2000) as f64 * 0.05 + j, 4_000_000.0 + (i / 2000) as f64 * 0.05, 30.0 + 5.0 * j]);
+        c.xyz.push([
+            500_000.0 + (i % 2000) as f64 * 0.05 + j,
+            4_000_000.0 + (i / 2000) as f64 * 0.05,
+            30.0 + 5.0 * j,
+        ]);
         c.point_id.push(i as u64);
-        c.color.as_mut().unwrap().push([(s >> 8) as u8, (s >> 16) as u8, (s >> 24) as u8]);
+        c.color
+            .as_mut()
+            .unwrap()
+            .push([(s >> 8) as u8, (s >> 16) as u8, (s >> 24) as u8]);
         c.intensity.as_mut().unwrap().push((s >> 40) as u16);
         c.classification.as_mut().unwrap().push((i % 7) as u8);
         c.gps_time.as_mut().unwrap().push(1e5 + i as f64 * 1e-5);
@@ -537,5 +618,8 @@ fn laz_speed() {
         n as f64 / theirs / 1e6,
         ours / theirs
     );
-    assert!(ours < 1.5 * theirs, "LAZ decoding slower than 1.5x the las crate");
+    assert!(
+        ours < 1.5 * theirs,
+        "LAZ decoding slower than 1.5x the las crate"
+    );
 }

@@ -38,14 +38,18 @@ fn lund_photos_register_and_fit_exif_gps() {
         return;
     };
     eprintln!("using COLMAP {} at {}", found.version, found.path.display());
-    let out = tempfile::tempdir().unwrap();
-    let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
+    let tmp = tempfile::tempdir().unwrap();
+    // CITYDIFF_KEEP_TEST_OUT=DIR keeps the output for a look.
+    let out_dir =
+        std::env::var_os("CITYDIFF_KEEP_TEST_OUT").map_or(tmp.path().to_path_buf(), PathBuf::from);
+    let mut opts = ReconstructOptions::new(fixtures(), out_dir.clone());
     // The reference model's settings (shared/data/colmap-lund/SOURCE.md): EXIF FocalLength
     // 4.3 mm on the iPhone 4S's 4.54 mm sensor = 970 px, fixed.
     opts.sensor_width_mm = Some(4.54);
-    // Phone GPS (10 m accuracy) and 2-16 m between photos: 60 m reaches the pairs that
-    // carry this forward-walking sequence (the paper's vehicle shot every 0.6 m: 20 m).
-    opts.max_match_distance_m = 60.0;
+    // Phone GPS (10 m accuracy) and 2-16 m between photos of a forward walk: pairs within
+    // 20 m (the paper's vehicle shot every 0.6 m) chain into a bent model; the whole 180 m
+    // street (all 406 pairs, as the reference model) keeps its scale.
+    opts.max_match_distance_m = 250.0;
     opts.max_image_size_px = 1024;
     opts.num_threads = Some(2);
     let start = Instant::now();
@@ -91,7 +95,7 @@ fn lund_photos_register_and_fit_exif_gps() {
     );
 
     // The written model: COLMAP binary in UTM 33N metres, with crs.txt, as inspect reads it.
-    let model_dir = out.path().join("model");
+    let model_dir = out_dir.join("model");
     let model = colmap::read_model(&model_dir).unwrap();
     assert_eq!(model.images.len(), report.images_registered);
     assert_eq!(model.points.len(), report.points);
@@ -142,7 +146,7 @@ fn lund_photos_register_and_fit_exif_gps() {
 
     // The report on disk is the one returned.
     let json: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.path().join("reconstruct_report.json")).unwrap())
+        serde_json::from_slice(&std::fs::read(out_dir.join("reconstruct_report.json")).unwrap())
             .unwrap();
     assert_eq!(
         json["images_registered"].as_u64(),
@@ -152,7 +156,7 @@ fn lund_photos_register_and_fit_exif_gps() {
         json["georef"]["per_image"].as_array().map(|a| a.len()),
         Some(g.pairs)
     );
-    assert!(out.path().join("colmap/colmap.log").is_file());
+    assert!(out_dir.join("colmap/colmap.log").is_file());
 }
 
 #[test]

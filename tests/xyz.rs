@@ -74,7 +74,11 @@ fn defaults_by_column_count() {
 #[test]
 fn semicolons_with_decimal_commas_tabs_comments_and_crlf() {
     let dir = tempfile::tempdir().unwrap();
-    let p = write(dir.path(), "eu.csv", "x;y;z\r\n1,5;2,25;3\r\n# note\r\n\r\n4;5;6,125\r\n");
+    let p = write(
+        dir.path(),
+        "eu.csv",
+        "x;y;z\r\n1,5;2,25;3\r\n# note\r\n\r\n4;5;6,125\r\n",
+    );
     let (info, c) = read(&p, None, 10).unwrap();
     assert_eq!(c.xyz, vec![[1.5, 2.25, 3.0], [4.0, 5.0, 6.125]]);
     assert!(info.encoding.contains("semicolon"));
@@ -85,15 +89,38 @@ fn semicolons_with_decimal_commas_tabs_comments_and_crlf() {
         "// exported by CloudCompare\n//X,Y,Z,R,G,B,Nx,Ny,Nz\n1,2,3,4,5,6,1,0,0\n",
     );
     let (info, c) = read(&p, None, 10).unwrap();
-    assert!(info.encoding.contains("comment header"), "{}", info.encoding);
+    assert!(
+        info.encoding.contains("comment header"),
+        "{}",
+        info.encoding
+    );
     assert_eq!(c.color.unwrap(), vec![[4, 5, 6]]);
     assert_eq!(c.normal.unwrap(), vec![[1.0, 0.0, 0.0]]);
 }
 
 #[test]
+fn sixteen_bit_colour_is_detected_on_the_first_lines() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(
+        dir.path(),
+        "c16.txt",
+        "x y z r g b\n1 2 3 100 200 65535\n4 5 6 41728 256 0\n",
+    );
+    let (_, c) = read(&p, None, 1).unwrap();
+    assert_eq!(c.color.unwrap(), vec![[0, 0, 255], [163, 1, 0]]);
+    let p = write(dir.path(), "c8.txt", "x y z r g b\n1 2 3 100 200 255\n");
+    let (_, c) = read(&p, None, 1).unwrap();
+    assert_eq!(c.color.unwrap(), vec![[100, 200, 255]]);
+}
+
+#[test]
 fn pts_count_line_and_intensity() {
     let dir = tempfile::tempdir().unwrap();
-    let p = write(dir.path(), "scan.pts", "2\n1 2 3 -2048 10 20 30\n4 5 6 2047 1 2 3\n");
+    let p = write(
+        dir.path(),
+        "scan.pts",
+        "2\n1 2 3 -2048 10 20 30\n4 5 6 2047 1 2 3\n",
+    );
     let (_, c) = read(&p, None, 10).unwrap();
     assert_eq!(c.len(), 2);
     assert_eq!(c.intensity.unwrap(), vec![0, 65520]);
@@ -150,16 +177,36 @@ fn expect_line_err(text: &[u8], name: &str, line: u64, needles: &[&str]) {
 #[test]
 fn bad_inputs_name_line_and_column() {
     expect_line_err(b"1 2 3\n4 5\n", "a.xyz", 2, &["expected 3 fields, found 2"]);
-    expect_line_err(b"1 2 3\n4 5 6 7\n", "b.xyz", 2, &["expected 3 fields, found 4"]);
-    expect_line_err(b"x,y,z\n1,2,3\n1,abc,3\n", "c.csv", 3, &["column 2", "\"y\"", "abc"]);
-    expect_line_err(b"1 2 3 300 0 0\n", "d.xyz", 1, &["colour 300 out of range"]);
+    expect_line_err(
+        b"1 2 3\n4 5 6 7\n",
+        "b.xyz",
+        2,
+        &["expected 3 fields, found 4"],
+    );
+    expect_line_err(
+        b"x,y,z\n1,2,3\n1,abc,3\n",
+        "c.csv",
+        3,
+        &["column 2", "\"y\"", "abc"],
+    );
+    expect_line_err(
+        b"1 2 3 70000 0 0\n",
+        "d.xyz",
+        1,
+        &["colour 70000 out of range"],
+    );
     expect_line_err(b"1 2 3\n4 5 6\n7 \xff 9\n", "e.xyz", 3, &["UTF-8"]);
     expect_line_err(b"1 2 nan\n", "f.xyz", 1, &["non-finite"]);
     expect_line_err(b"x,y,elev_wrong\n1,2,3\n", "g.csv", 2, &["no z column"]);
     expect_line_err(b"x,y,z,x\n1,2,3,4\n", "h.csv", 2, &["appears twice"]);
     expect_line_err(b"x,y,z,r\n1,2,3,4\n", "i.csv", 2, &["r, g and b"]);
     expect_line_err(b"1 2\n", "j.xyz", 1, &["x, y and z need 3"]);
-    expect_line_err(b"x y z\n1 2 3 -1\n", "k.xyz", 1, &["header names 3 columns"]);
+    expect_line_err(
+        b"x y z\n1 2 3 -1\n",
+        "k.xyz",
+        1,
+        &["header names 3 columns"],
+    );
     let mut long = vec![b'1'; citydiff::io::xyz::MAX_LINE_BYTES + 10];
     long.push(b'\n');
     expect_line_err(&long, "l.xyz", 1, &["longer than"]);
@@ -168,7 +215,11 @@ fn bad_inputs_name_line_and_column() {
 #[test]
 fn empty_and_comment_only_files_are_empty() {
     let dir = tempfile::tempdir().unwrap();
-    for (name, text) in [("e.xyz", ""), ("c.xyz", "# nothing\n// here\n\n"), ("h.csv", "x,y,z\n")] {
+    for (name, text) in [
+        ("e.xyz", ""),
+        ("c.xyz", "# nothing\n// here\n\n"),
+        ("h.csv", "x,y,z\n"),
+    ] {
         let p = write(dir.path(), name, text);
         match XyzReader::open(&p, None) {
             Err(IoError::Empty { path }) => assert_eq!(path, p),

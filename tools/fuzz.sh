@@ -10,12 +10,15 @@
 # from run to run), run libFuzzer with a 2 GiB memory limit (a header that makes a reader
 # allocate more is a finding) and a 10 s per-input timeout, then print executions, exec/s,
 # coverage and findings per target. Logs: fuzz/artifacts/logs/<target>.log; reproducers:
-# fuzz/artifacts/<target>/ (replay one with `cargo +nightly fuzz run <target> <file>`).
+# fuzz/artifacts/<target>/ (replay one with `cargo +nightly fuzz run <target> <file>`, or the
+# built binary fuzz/target/<host>/release/<target> <file>).
 #
 # Environment: FUZZ_KEEP_GOING=1 runs libFuzzer in fork mode (-fork=1) and keeps going after
 # a crash, to collect several findings in one run. Exit status: 0 if no target found
 # anything, 1 otherwise.
 set -uo pipefail
+# The whole script is one block, so editing this file while it runs cannot derail it.
+{
 cd "$(dirname "$0")/.."
 root=$(pwd)
 
@@ -58,7 +61,10 @@ for t in "${targets[@]}"; do
   fi
   echo "fuzz: $t for ${secs}s (log $log)"
   start=$(date +%s)
-  (cd fuzz && cargo +nightly fuzz run "$t" "$root/fuzz/corpus/$t" -- "${args[@]}") >"$log" 2>&1
+  # The binaries built above are run directly (as `cargo fuzz run` would), so every target
+  # tests the same build even while the crate's sources change.
+  (cd fuzz && "$bin/$t" -artifact_prefix="$root/fuzz/artifacts/$t/" "${args[@]}" \
+    "$root/fuzz/corpus/$t") >"$log" 2>&1
   rc=$?
   took=$(($(date +%s) - start))
   # Final stats when libFuzzer printed them, else the last status line.
@@ -88,3 +94,4 @@ echo "fuzz: $(date -u +%Y-%m-%d), ${secs}s per target"
 printf '%-11s %12s %9s %7s %7s %9s\n' target executions exec/s cov corpus findings
 printf '%s\n' "${rows[@]}"
 exit $found_any
+}

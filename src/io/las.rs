@@ -306,7 +306,9 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
         if !(s.is_finite() && s > 0.0 && s <= MAX_SCALE) {
             return Err(ctx.field(
                 &format!("{} scale factor", axes[k]),
-                format!("absurd scale factor {s:e} (must be positive, finite and at most {MAX_SCALE})"),
+                format!(
+                    "absurd scale factor {s:e} (must be positive, finite and at most {MAX_SCALE})"
+                ),
             ));
         }
         if !offset[k].is_finite() {
@@ -392,7 +394,9 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
 fn wanted(user_id: &str, record_id: u16) -> bool {
     matches!(
         (user_id, record_id),
-        ("LASF_Projection", 2112 | 34735 | 34736 | 34737) | ("LASF_Spec", 4) | ("laszip encoded", 22204)
+        ("LASF_Projection", 2112 | 34735 | 34736 | 34737)
+            | ("LASF_Spec", 4)
+            | ("laszip encoded", 22204)
     )
 }
 
@@ -458,7 +462,9 @@ fn read_vlrs<R: Read + Seek>(
             let Some(end) = end else {
                 return Err(ctx.truncated(
                     file_len,
-                    format!("EVLR {i} ({user_id:?} {record_id}) from byte {pos} announces {len} bytes"),
+                    format!(
+                        "EVLR {i} ({user_id:?} {record_id}) from byte {pos} announces {len} bytes"
+                    ),
                 ));
             };
             if wanted(&user_id, record_id) && len <= MAX_WKT_BYTES {
@@ -678,12 +684,7 @@ fn crs_from_vlrs(vlrs: &[Vlr]) -> Option<Crs> {
         .map(|c| u16::from_le_bytes([c[0], c[1]]))
         .collect();
     let doubles: Vec<f64> = find(34736)
-        .map(|v| {
-            v.data
-                .chunks_exact(8)
-                .map(|c| le_f64(c, 0))
-                .collect()
-        })
+        .map(|v| v.data.chunks_exact(8).map(|c| le_f64(c, 0)).collect())
         .unwrap_or_default();
     let ascii = find(34737)
         .map(|v| String::from_utf8_lossy(&v.data).into_owned())
@@ -759,8 +760,12 @@ impl LasReader {
             ..Default::default()
         };
         schema.extra.push(("return_number".into(), ScalarType::U8));
-        schema.extra.push(("number_of_returns".into(), ScalarType::U8));
-        schema.extra.push(("point_source_id".into(), ScalarType::U16));
+        schema
+            .extra
+            .push(("number_of_returns".into(), ScalarType::U8));
+        schema
+            .extra
+            .push(("point_source_id".into(), ScalarType::U16));
         if header.layout.nir.is_some() {
             schema.extra.push(("nir".into(), ScalarType::U16));
         }
@@ -778,7 +783,12 @@ impl LasReader {
                     schema.track_len = true;
                     Target::TrackLen
                 }
-                "point_id" if !scaled && !slots.iter().any(|s: &ExtraSlot| s.target == Target::PointId) => {
+                "point_id"
+                    if !scaled
+                        && !slots
+                            .iter()
+                            .any(|s: &ExtraSlot| s.target == Target::PointId) =>
+                {
                     Target::PointId
                 }
                 _ => {
@@ -974,7 +984,12 @@ impl LasReader {
                 v.push(le_u16(rec, 12));
             }
             let (ret, nret, class, psid) = if l.legacy {
-                (rec[14] & 0x07, (rec[14] >> 3) & 0x07, rec[15] & 0x1F, le_u16(rec, 18))
+                (
+                    rec[14] & 0x07,
+                    (rec[14] >> 3) & 0x07,
+                    rec[15] & 0x1F,
+                    le_u16(rec, 18),
+                )
             } else {
                 (rec[14] & 0x0F, rec[14] >> 4, rec[16], le_u16(rec, 20))
             };
@@ -1046,8 +1061,8 @@ fn open_laz(
         .iter()
         .find(|v| v.user_id == "laszip encoded" && v.record_id == 22204)
         .ok_or_else(|| las_err("compressed point format but no LASzip VLR".into()))?;
-    let laz_vlr = laz::LazVlr::from_buffer(&vlr.data)
-        .map_err(|e| las_err(format!("bad LASzip VLR: {e}")))?;
+    let laz_vlr =
+        laz::LazVlr::from_buffer(&vlr.data).map_err(|e| las_err(format!("bad LASzip VLR: {e}")))?;
     if laz_vlr.items_size() != h.record_len as u64 {
         return Err(las_err(format!(
             "LASzip items describe {}-byte records but the header says {}",
@@ -1072,7 +1087,9 @@ fn open_laz(
         }
         if table_at <= data_start as i64 {
             if laz_vlr.uses_variable_size_chunks() {
-                return Err(las_err("variable-size LAZ chunks but no chunk table".into()));
+                return Err(las_err(
+                    "variable-size LAZ chunks but no chunk table".into(),
+                ));
             }
         } else {
             let table_at = table_at as u64;
@@ -1089,7 +1106,10 @@ fn open_laz(
             if n_chunks > table_at - data_start {
                 return Err(ctx.field(
                     "LAZ chunk table",
-                    format!("{n_chunks} chunks cannot fit in {} bytes of point data", table_at - data_start),
+                    format!(
+                        "{n_chunks} chunks cannot fit in {} bytes of point data",
+                        table_at - data_start
+                    ),
                 ));
             }
             r.seek(SeekFrom::Start(data_start))
@@ -1127,7 +1147,8 @@ fn open_laz(
     }
     r.seek(SeekFrom::Start(data_start))
         .map_err(|e| ctx.read(data_start, e))?;
-    laz::LasZipDecompressor::new(r, laz_vlr).map_err(|e| las_err(format!("cannot start LAZ decompression: {e}")))
+    laz::LasZipDecompressor::new(r, laz_vlr)
+        .map_err(|e| las_err(format!("cannot start LAZ decompression: {e}")))
 }
 
 impl PointReader for LasReader {
@@ -1322,7 +1343,11 @@ pub fn write_las(
         .enumerate()
         .all(|(i, id)| *id == i as u64);
     if !sequential {
-        wanted.push(("point_id".into(), ScalarType::U64, Source2::PointId(&cloud.point_id)));
+        wanted.push((
+            "point_id".into(),
+            ScalarType::U64,
+            Source2::PointId(&cloud.point_id),
+        ));
     }
     for f in &cloud.extra {
         if !matches!(
@@ -1347,7 +1372,13 @@ pub fn write_las(
     }
     let record_len = at;
     if record_len > usize::from(u16::MAX) {
-        return Err(werr(path, format!("{} extra fields need {record_len}-byte records (the LAS limit is 65535)", fields.len())));
+        return Err(werr(
+            path,
+            format!(
+                "{} extra fields need {record_len}-byte records (the LAS limit is 65535)",
+                fields.len()
+            ),
+        ));
     }
 
     let mut builder = las::Builder::from(las::Version::new(1, 4));
@@ -1397,14 +1428,17 @@ pub fn write_las(
         // `las::Writer` needs an owned, 'static writer: a second handle on the same temporary
         // file (same offset); nothing is written through `w` itself.
         let f = w.get_ref().try_clone()?;
-        let mut lw = las::Writer::new(BufWriter::with_capacity(1 << 20, f), header).map_err(to_io)?;
+        let mut lw =
+            las::Writer::new(BufWriter::with_capacity(1 << 20, f), header).map_err(to_io)?;
         let mut pd = las::PointDataBuilder::new().for_header(lw.header()).build();
         let n = cloud.len();
         let mut start = 0;
         while start < n {
             let m = (n - start).min(RAW_CHUNK_POINTS);
             let bytes = pd.resize_for(m);
-            encode_records(bytes, record_len, cloud, start, m, &scale, &offset, ret, nret, psid, &fields);
+            encode_records(
+                bytes, record_len, cloud, start, m, &scale, &offset, ret, nret, psid, &fields,
+            );
             lw.write_points(&pd).map_err(to_io)?;
             start += m;
         }
@@ -1463,9 +1497,7 @@ fn encode_records(
                 Source2::Field(s) => put_value(rec, f.at, f.ty, s.values[i]),
                 Source2::Normal(n, k) => put_value(rec, f.at, f.ty, f64::from(n[i][*k])),
                 Source2::TrackLen(t) => put_value(rec, f.at, f.ty, f64::from(t[i])),
-                Source2::PointId(ids) => {
-                    rec[f.at..f.at + 8].copy_from_slice(&ids[i].to_le_bytes())
-                }
+                Source2::PointId(ids) => rec[f.at..f.at + 8].copy_from_slice(&ids[i].to_le_bytes()),
             }
         }
     }
@@ -1528,8 +1560,14 @@ mod tests {
         };
         let d = parse_extra_bytes(&data, 12, &ctx).unwrap();
         assert_eq!(d.len(), 2);
-        assert_eq!((d[0].name.as_str(), d[0].ty, d[0].at), ("point_id", ScalarType::U64, 0));
-        assert_eq!((d[1].name.as_str(), d[1].ty, d[1].at), ("err", ScalarType::F32, 8));
+        assert_eq!(
+            (d[0].name.as_str(), d[0].ty, d[0].at),
+            ("point_id", ScalarType::U64, 0)
+        );
+        assert_eq!(
+            (d[1].name.as_str(), d[1].ty, d[1].at),
+            ("err", ScalarType::F32, 8)
+        );
         // Records too short for the descriptors.
         assert!(parse_extra_bytes(&data, 10, &ctx).is_err());
     }

@@ -19,6 +19,10 @@
 //!   `nx`/`ny`/`nz` (or `normal_x`...); `intensity`/`i` (0–65535); `classification`/`class`;
 //!   `track_len`/`track_length`; `point_id`/`id`; `gps_time`/`time`; `_` or `skip` to ignore a
 //!   column; anything else becomes an extra field of type F64.
+//! * **Colour**: 8-bit values are kept; if any r, g or b value in the first
+//!   [`COLOR_SAMPLE_LINES`] data lines exceeds 255 the file is taken as 16-bit (as PDAL's text
+//!   writer produces) and every value is shifted right by 8; otherwise later values above 255
+//!   are clamped. Values above 65535 are errors.
 //! * **PTS**: a first line holding a single integer (the point count) is skipped, and in a
 //!   `.pts` file intensity in Leica's -2048..2047 range is mapped to 0..65535 (`(v + 2048) * 16`).
 //!
@@ -41,6 +45,10 @@ use std::path::{Path, PathBuf};
 
 use super::{CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType, Schema};
+
+/// Data lines sampled at open for the colour rule (at most 4 MiB of text).
+pub const COLOR_SAMPLE_LINES: usize = 4096;
+const COLOR_SAMPLE_BYTES: usize = 4 << 20;
 
 /// Longest line accepted, in bytes (a binary file without newlines fails here, not in memory).
 pub const MAX_LINE_BYTES: usize = 1 << 20;
@@ -179,7 +187,9 @@ pub struct XyzReader {
     cols: Vec<Col>,
     names: Vec<String>,
     /// The first data line, read by `open` to detect the layout, not yet handed out.
-    pending: Option<(u64, String)>,
+    pending: std::collections::VecDeque<(u64, String)>,
+    /// Colours are 16-bit (see the module docs), decided on the first sampled lines.
+    color16: bool,
     next_id: u64,
     pts_intensity: bool,
     done: bool,
@@ -272,7 +282,11 @@ impl XyzReader {
             let d = Delim::detect(t);
             let fields = d.split(t);
             let numeric = fields.iter().all(|f| parse_num(f, d).is_some());
-            if !seen_content && fields.len() == 1 && numeric && t.bytes().all(|b| b.is_ascii_digit()) {
+            if !seen_content
+                && fields.len() == 1
+                && numeric
+                && t.bytes().all(|b| b.is_ascii_digit())
+            {
                 // PTS point count line.
                 seen_content = true;
                 continue;
@@ -305,7 +319,10 @@ impl XyzReader {
             v
         };
         let (names, source): (Vec<String>, String) = if let Some(spec) = columns {
-            (spec.iter().map(|s| clean_name(s)).collect(), "given columns".into())
+            (
+                spec.iter().map(|s| clean_name(s)).collect(),
+                "given columns".into(),
+            )
         } else if let Some((no, h)) = &header {
             let v = split_names(h);
             if v.len() != n_fields {
@@ -334,7 +351,10 @@ impl XyzReader {
                     format!("{n_fields} field(s) on the first data line; x, y and z need 3"),
                 ));
             }
-            (default_columns(n_fields), format!("default for {n_fields} columns"))
+            (
+                default_columns(n_fields),
+                format!("default for {n_fields} columns"),
+            )
         };
         if names.len() != n_fields {
             return Err(perr(
@@ -373,11 +393,17 @@ impl XyzReader {
         }
         let rgb = [Col::R, Col::G, Col::B].map(has);
         if rgb.iter().any(|b| *b) && !rgb.iter().all(|b| *b) {
-            return Err(perr(first_no, "colour needs all of r, g and b columns".into()));
+            return Err(perr(
+                first_no,
+                "colour needs all of r, g and b columns".into(),
+            ));
         }
         let nrm = [Col::Nx, Col::Ny, Col::Nz].map(has);
         if nrm.iter().any(|b| *b) && !nrm.iter().all(|b| *b) {
-            return Err(perr(first_no, "normals need all of nx, ny and nz columns".into()));
+            return Err(perr(
+                first_no,
+                "normals need all of nx, ny and nz columns".into(),
+            ));
         }
         schema.color = rgb[0];
         schema.normal = nrm[0];
@@ -389,13 +415,57 @@ impl XyzReader {
         let info = CloudInfo {
             path: path.into(),
             format: Format::Xyz,
-            encoding: format!("text, {}, columns {} ({source})", delim.describe(), names.join(" ")),
+            encoding: format!(
+                "text, {}, columns {} ({source})",
+                delim.describe(),
+                names.join(" ")
+            ),
             point_count: None,
             bounds: None,
             crs: None,
             schema,
             files: vec![PathBuf::from(path)],
         };
+        let mut pending = std::collections::VecDeque::from([(first_no, first_line)]);
+        let mut done = false;
+        let mut color16 = false;
+        if info.schema.color {
+            // Sample the first lines (bounded) for the colour rule; they are handed out first.
+            let rgb_at: Vec<usize> = (0..cols.len())
+                .filter(|k| matches!(cols[*k], Col::R | Col::G | Col::B))
+                .collect();
+            let over = |l: &str| {
+                let f = delim.split(l);
+                rgb_at.iter().any(|k| {
+                    f.get(*k)
+                        .and_then(|t| parse_num(t, delim))
+                        .is_some_and(|v| v > 255.0)
+                })
+            };
+            let mut bytes = 0usize;
+            loop {
+                if pending.back().is_some_and(|(_, l)| over(l)) {
+                    color16 = true;
+                    break;
+                }
+                if pending.len() >= COLOR_SAMPLE_LINES || bytes >= COLOR_SAMPLE_BYTES {
+                    break;
+                }
+                match next_line(&mut reader, &mut line, &mut line_no, path)? {
+                    None => {
+                        done = true;
+                        break;
+                    }
+                    Some(l) => {
+                        let t = l.trim();
+                        if !t.is_empty() && !is_comment(t) {
+                            bytes += t.len();
+                            pending.push_back((line_no, t.to_string()));
+                        }
+                    }
+                }
+            }
+        }
         Ok(XyzReader {
             info,
             reader,
@@ -404,10 +474,11 @@ impl XyzReader {
             delim,
             cols,
             names,
-            pending: Some((first_no, first_line)),
+            pending,
+            color16,
             next_id: 0,
             pts_intensity: is_pts,
-            done: false,
+            done,
         })
     }
 
@@ -425,110 +496,117 @@ impl XyzReader {
         let mut id = None;
         let n_cols = self.cols.len();
         let mut k = 0usize;
-        self.delim.for_each(text, |tok| {
-            let Some(col) = self.cols.get(k).copied() else {
+        self.delim
+            .for_each(text, |tok| {
+                let Some(col) = self.cols.get(k).copied() else {
+                    k += 1;
+                    return Ok(());
+                };
+                let at = k;
                 k += 1;
-                return Ok(());
-            };
-            let at = k;
-            k += 1;
-            if col == Col::Skip {
-                return Ok(());
-            }
-            let v = parse_num(tok, self.delim).ok_or_else(|| {
-                err(format!(
-                    "column {} ({:?}): cannot parse {:?} as a number",
-                    at + 1,
-                    self.names[at],
-                    shorten(tok)
-                ))
-            })?;
-            let range = |lo: f64, hi: f64, what: &str| {
-                if v.is_finite() && v >= lo && v <= hi {
-                    Ok(v)
-                } else {
-                    Err(err(format!(
-                        "column {} ({:?}): {what} {v} out of range {lo}..{hi}",
+                if col == Col::Skip {
+                    return Ok(());
+                }
+                let v = parse_num(tok, self.delim).ok_or_else(|| {
+                    err(format!(
+                        "column {} ({:?}): cannot parse {:?} as a number",
                         at + 1,
-                        self.names[at]
-                    )))
-                }
-            };
-            match col {
-                Col::X | Col::Y | Col::Z => {
-                    if !v.is_finite() {
-                        return Err(err(format!(
-                            "column {} ({:?}): non-finite coordinate {v}",
-                            at + 1,
-                            self.names[at]
-                        )));
-                    }
-                    xyz[match col {
-                        Col::X => 0,
-                        Col::Y => 1,
-                        _ => 2,
-                    }] = v;
-                }
-                Col::R | Col::G | Col::B => {
-                    let c = range(0.0, 255.0, "colour")?.round() as u8;
-                    rgb[match col {
-                        Col::R => 0,
-                        Col::G => 1,
-                        _ => 2,
-                    }] = c;
-                }
-                Col::Nx | Col::Ny | Col::Nz => {
-                    nrm[match col {
-                        Col::Nx => 0,
-                        Col::Ny => 1,
-                        _ => 2,
-                    }] = range(f64::MIN, f64::MAX, "normal")? as f32;
-                }
-                Col::Intensity => {
-                    let val = if self.pts_intensity {
-                        ((range(-2048.0, 2047.0, "PTS intensity")? + 2048.0) * 16.0).round() as u16
+                        self.names[at],
+                        shorten(tok)
+                    ))
+                })?;
+                let range = |lo: f64, hi: f64, what: &str| {
+                    if v.is_finite() && v >= lo && v <= hi {
+                        Ok(v)
                     } else {
-                        range(0.0, 65535.0, "intensity")?.round() as u16
-                    };
-                    if let Some(c) = buf.intensity.as_mut() {
-                        c.push(val);
-                    }
-                }
-                Col::Classification => {
-                    let c = range(0.0, 255.0, "classification")?.round() as u8;
-                    if let Some(col) = buf.classification.as_mut() {
-                        col.push(c);
-                    }
-                }
-                Col::TrackLen => {
-                    let t = range(0.0, f64::from(u32::MAX), "track length")?.round() as u32;
-                    if let Some(col) = buf.track_len.as_mut() {
-                        col.push(t);
-                    }
-                }
-                Col::PointId => {
-                    let p = range(0.0, 9_007_199_254_740_992.0, "point id")?;
-                    if p.fract() != 0.0 {
-                        return Err(err(format!(
-                            "column {} ({:?}): point id {v} is not an integer",
+                        Err(err(format!(
+                            "column {} ({:?}): {what} {v} out of range {lo}..{hi}",
                             at + 1,
                             self.names[at]
-                        )));
+                        )))
                     }
-                    id = Some(p as u64);
-                }
-                Col::GpsTime => {
-                    let g = range(f64::MIN, f64::MAX, "GPS time")?;
-                    if let Some(col) = buf.gps_time.as_mut() {
-                        col.push(g);
+                };
+                match col {
+                    Col::X | Col::Y | Col::Z => {
+                        if !v.is_finite() {
+                            return Err(err(format!(
+                                "column {} ({:?}): non-finite coordinate {v}",
+                                at + 1,
+                                self.names[at]
+                            )));
+                        }
+                        xyz[match col {
+                            Col::X => 0,
+                            Col::Y => 1,
+                            _ => 2,
+                        }] = v;
                     }
+                    Col::R | Col::G | Col::B => {
+                        let v = range(0.0, 65535.0, "colour")?.round();
+                        let c = if self.color16 {
+                            (v as u16 >> 8) as u8
+                        } else {
+                            v.min(255.0) as u8
+                        };
+                        rgb[match col {
+                            Col::R => 0,
+                            Col::G => 1,
+                            _ => 2,
+                        }] = c;
+                    }
+                    Col::Nx | Col::Ny | Col::Nz => {
+                        nrm[match col {
+                            Col::Nx => 0,
+                            Col::Ny => 1,
+                            _ => 2,
+                        }] = range(f64::MIN, f64::MAX, "normal")? as f32;
+                    }
+                    Col::Intensity => {
+                        let val = if self.pts_intensity {
+                            ((range(-2048.0, 2047.0, "PTS intensity")? + 2048.0) * 16.0).round()
+                                as u16
+                        } else {
+                            range(0.0, 65535.0, "intensity")?.round() as u16
+                        };
+                        if let Some(c) = buf.intensity.as_mut() {
+                            c.push(val);
+                        }
+                    }
+                    Col::Classification => {
+                        let c = range(0.0, 255.0, "classification")?.round() as u8;
+                        if let Some(col) = buf.classification.as_mut() {
+                            col.push(c);
+                        }
+                    }
+                    Col::TrackLen => {
+                        let t = range(0.0, f64::from(u32::MAX), "track length")?.round() as u32;
+                        if let Some(col) = buf.track_len.as_mut() {
+                            col.push(t);
+                        }
+                    }
+                    Col::PointId => {
+                        let p = range(0.0, 9_007_199_254_740_992.0, "point id")?;
+                        if p.fract() != 0.0 {
+                            return Err(err(format!(
+                                "column {} ({:?}): point id {v} is not an integer",
+                                at + 1,
+                                self.names[at]
+                            )));
+                        }
+                        id = Some(p as u64);
+                    }
+                    Col::GpsTime => {
+                        let g = range(f64::MIN, f64::MAX, "GPS time")?;
+                        if let Some(col) = buf.gps_time.as_mut() {
+                            col.push(g);
+                        }
+                    }
+                    Col::Extra(e) => buf.extra[e].values.push(v),
+                    Col::Skip => {}
                 }
-                Col::Extra(e) => buf.extra[e].values.push(v),
-                Col::Skip => {}
-            }
-            Ok(())
-        })
-        .inspect_err(|_| Self::rollback(buf))?;
+                Ok(())
+            })
+            .inspect_err(|_| Self::rollback(buf))?;
         if k != n_cols {
             Self::rollback(buf);
             return Err(err(format!("expected {n_cols} fields, found {k}")));
@@ -594,13 +672,21 @@ impl PointReader for XyzReader {
         if max_points == 0 {
             return Ok(0);
         }
-        if let Some((no, text)) = self.pending.take() {
+        while buf.len() < max_points {
+            let Some((no, text)) = self.pending.pop_front() else {
+                break;
+            };
             self.push_line(buf, &text, no)?;
             self.next_id += 1;
         }
         while buf.len() < max_points && !self.done {
             let mut line = std::mem::take(&mut self.line);
-            let got = next_line(&mut self.reader, &mut line, &mut self.line_no, &self.info.path);
+            let got = next_line(
+                &mut self.reader,
+                &mut line,
+                &mut self.line_no,
+                &self.info.path,
+            );
             let result = match got {
                 Ok(None) => {
                     self.done = true;

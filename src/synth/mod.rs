@@ -157,7 +157,7 @@ impl Default for SynthParams {
             bump_count: None,
             z_drift_m: 0.3,
             model_format: ModelFormat::Binary,
-            mask_pairs: 10,
+            mask_pairs: 20,
             coverage_differences: true,
             origin_m: [370_000.0, 143_000.0, 15.0],
             grid_bearing_deg: 23.0,

@@ -67,12 +67,12 @@ pub(crate) fn surface_params(s: Surface) -> SurfaceParams {
     match s {
         Surface::Building | Surface::Facade => p(1.6, 0.9, 11.0, 40.0, 80.0, true, 0.0),
         Surface::PlainWall => p(0.2, 0.65, 7.0, 30.0, 60.0, false, 0.0),
-        Surface::Road => p(0.1, 0.55, 6.0, 14.0, 25.0, false, 0.01),
-        Surface::Marking => p(5.0, 0.8, 9.0, 16.0, 30.0, true, 0.0),
-        Surface::Pavement => p(0.3, 0.6, 6.0, 14.0, 25.0, false, 0.01),
-        Surface::Yard => p(0.2, 0.5, 5.0, 14.0, 30.0, false, 0.02),
+        Surface::Road => p(0.5, 0.7, 6.0, 18.0, 25.0, false, 0.01),
+        Surface::Marking => p(8.0, 0.85, 9.0, 20.0, 30.0, true, 0.0),
+        Surface::Pavement => p(1.0, 0.7, 6.0, 18.0, 25.0, false, 0.01),
+        Surface::Yard => p(0.6, 0.6, 5.0, 18.0, 30.0, false, 0.02),
         Surface::Vehicle => p(3.0, 0.9, 11.0, 30.0, 50.0, true, 0.0),
-        Surface::Foliage => p(2.0, 0.65, 6.0, 25.0, 50.0, false, 0.15),
+        Surface::Foliage => p(3.0, 0.65, 6.0, 25.0, 50.0, false, 0.15),
         Surface::Bark => p(1.0, 0.8, 10.0, 25.0, 40.0, true, 0.0),
         Surface::Barrier => p(2.5, 0.85, 11.0, 25.0, 45.0, true, 0.0),
         Surface::Crane => p(1.5, 0.7, 10.0, 45.0, 100.0, true, 0.0),
@@ -94,6 +94,8 @@ const AZIMUTH_SLACK_DEG: f64 = 68.0;
 const ELEVATION_SLACK_DEG: f64 = 52.0;
 /// Points seen under a smaller angle than this are not triangulated, degrees.
 const MIN_TRIANGULATION_DEG: f64 = 2.0;
+/// Distance at which a feature's angular window has its nominal median, metres.
+const WINDOW_REF_M: f64 = 15.0;
 /// Pixels a projection must keep from the image border.
 const BORDER_PX: f64 = 2.0;
 
@@ -509,7 +511,10 @@ impl<'a> Sampler<'a> {
         }
         // The feature's matchable window around a reference view.
         let reference = views[rng.below(views.len() as u64) as usize];
-        let window = rng.lognormal(sp.window_deg, 0.75).clamp(1.5, 75.0).to_radians();
+        // Nearer features are matchable over a wider change of viewpoint (they are larger in
+        // the images and better resolved), so nearer surfaces get longer tracks.
+        let near_gain = (WINDOW_REF_M / reference.dist).clamp(0.4, 3.0);
+        let window = (rng.lognormal(sp.window_deg, 0.75) * near_gain).clamp(1.5, 75.0).to_radians();
         let cos_window = window.cos();
         let scale_window = (1.25 + rng.lognormal(0.6, 0.6)).min(6.0);
         for v in views {

@@ -1,0 +1,103 @@
+//! The command line as a user meets it: help, exit codes, dump-config, inspect.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn citydiff(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_citydiff")).args(args).output().unwrap()
+}
+
+fn fixture(rel: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel)
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn clap_definition_is_consistent() {
+    use clap::CommandFactory;
+    citydiff::cli::Cli::command().debug_assert();
+}
+
+#[test]
+fn help_lists_every_subcommand() {
+    let out = citydiff(&["--help"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for sub in [
+        "inspect", "dump-config", "synth", "eval", "ingest", "register", "compare", "stitch", "detect", "demo",
+    ] {
+        assert!(text.contains(sub), "--help lacks {sub}:\n{text}");
+    }
+}
+
+#[test]
+fn subcommands_not_built_yet_say_so_and_exit_2() {
+    for sub in ["register", "compare", "stitch", "detect"] {
+        let out = citydiff(&[sub]);
+        assert_eq!(out.status.code(), Some(2), "{sub}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("not built yet"), "{sub}: {err}");
+    }
+}
+
+#[test]
+fn dump_config_is_config_default_toml() {
+    let out = citydiff(&["dump-config"]);
+    assert!(out.status.success());
+    let on_disk = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml")).unwrap();
+    assert_eq!(String::from_utf8_lossy(&out.stdout), on_disk);
+}
+
+#[test]
+fn a_config_file_layers_over_the_defaults_and_bad_keys_are_fatal() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.toml");
+    std::fs::write(&good, "[compare]\ntau_cd_m = 1.25\n").unwrap();
+    let out = citydiff(&["--config", good.to_str().unwrap(), "dump-config"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("tau_cd_m = 1.25"), "{text}");
+    assert!(text.contains("tau_ss = 7"), "{text}");
+
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[compare]\ntau_cd = 1.25\n").unwrap();
+    let out = citydiff(&["--config", bad.to_str().unwrap(), "dump-config"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("tau_cd"), "{err}");
+}
+
+/// The check: the binary and text Lund models inspect to the same model.
+#[test]
+fn inspect_lund_bin_and_txt_agree() {
+    let strip = |out: Output| -> Vec<String> {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            // Paths and the encoding name differ; everything else must not.
+            .filter(|l| !l.contains("fixtures/colmap-lund") && !l.starts_with("format"))
+            .map(str::to_string)
+            .collect()
+    };
+    let bin = strip(citydiff(&["inspect", &fixture("colmap-lund/bin")]));
+    let txt = strip(citydiff(&["inspect", &fixture("colmap-lund/txt")]));
+    assert_eq!(bin, txt);
+    let text = bin.join("\n");
+    assert!(text.contains("points      1655"), "{text}");
+    assert!(text.contains("29 images"), "{text}");
+
+    let out = citydiff(&["inspect", "--json", &fixture("colmap-lund/bin")]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["point_count"], 1655);
+    assert_eq!(v["model"]["images"], 29);
+}
+
+#[test]
+fn inspect_names_a_missing_path() {
+    let out = citydiff(&["inspect", "/no/such/cloud.ply"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/no/such/cloud.ply"));
+}
