@@ -47,6 +47,8 @@ pub enum Command {
     Synth(SynthArgs),
     /// Score a change result (or a baseline) against synthetic ground truth.
     Eval(EvalArgs),
+    /// Run COLMAP on a drive's images and GNSS poses: a geo-registered sparse model.
+    Reconstruct(Box<ReconstructArgs>),
     /// Cut both epochs into overlapping geo tiles in a memory-mapped store.
     Ingest(NotBuiltArgs),
     /// Register the after epoch onto the before epoch, tile by tile.
@@ -67,6 +69,97 @@ pub struct NotBuiltArgs {
     /// Arguments of the future subcommand (accepted and ignored for now).
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     pub rest: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct ReconstructArgs {
+    /// Folder of the images of one traversal (JPEG/PNG; not searched recursively).
+    #[arg(long)]
+    pub images: PathBuf,
+    /// Pose CSV: image name, time, latitude/longitude/height or easting/northing/height,
+    /// optional roll/pitch/yaw. Without it, the photos' EXIF GPS is used.
+    #[arg(long)]
+    pub poses: Option<PathBuf>,
+    /// CRS of easting/northing in the pose file (default: the working CRS).
+    #[arg(long)]
+    pub poses_crs: Option<String>,
+    /// Output folder: OUT/model (COLMAP, projected metres, with crs.txt) and the report.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Working projected CRS (default: the WGS 84 / UTM zone of the mean longitude).
+    #[arg(long)]
+    pub crs: Option<String>,
+    /// COLMAP camera model.
+    #[arg(long, default_value = "SIMPLE_RADIAL")]
+    pub camera_model: String,
+    /// Focal length in pixels for every image (overrides EXIF).
+    #[arg(long)]
+    pub focal_length_px: Option<f64>,
+    /// Sensor width (long side), millimetres, to turn EXIF FocalLength into pixels.
+    #[arg(long)]
+    pub sensor_width_mm: Option<f64>,
+    /// Refine the focal length in bundle adjustment even when it is known.
+    #[arg(long)]
+    pub refine_focal: bool,
+    /// Which image pairs are matched.
+    #[arg(long, value_enum, default_value = "spatial")]
+    pub matching: MatchingArg,
+    /// Only images this close (horizontal, metres) are matched (the paper: 20).
+    #[arg(long, default_value_t = 20.0)]
+    pub max_match_distance_m: f64,
+    /// At most this many nearest neighbours per image (spatial matching).
+    #[arg(long, default_value_t = 50)]
+    pub max_neighbors: usize,
+    /// Window of sequential matching.
+    #[arg(long, default_value_t = 10)]
+    pub sequential_overlap: usize,
+    /// COLMAP SiftExtraction.max_image_size, pixels.
+    #[arg(long, default_value_t = 3200)]
+    pub max_image_size: u32,
+    /// COLMAP SiftExtraction.max_num_features.
+    #[arg(long, default_value_t = 8192)]
+    pub max_num_features: u32,
+    /// Threads for COLMAP (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// SIFT on the GPU.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub gpu: GpuArg,
+    /// The COLMAP binary (default: $CITYDIFF_COLMAP or `colmap` on PATH).
+    #[arg(long)]
+    pub colmap: Option<PathBuf>,
+    /// Mapper.init_min_tri_angle, degrees (relaxed for forward-moving drives).
+    #[arg(long, default_value_t = 4.0)]
+    pub init_min_tri_angle_deg: f64,
+    /// Mapper.init_min_num_inliers.
+    #[arg(long, default_value_t = 50)]
+    pub init_min_num_inliers: u32,
+    /// Mapper.abs_pose_min_num_inliers.
+    #[arg(long, default_value_t = 15)]
+    pub abs_pose_min_num_inliers: u32,
+    /// How the model is geo-registered to the GNSS positions.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub georef: GeorefArg,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum MatchingArg {
+    Spatial,
+    Sequential,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum GpuArg {
+    Auto,
+    On,
+    Off,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum GeorefArg {
+    Auto,
+    Positions,
+    CameraUp,
 }
 
 #[derive(Debug, Args)]
@@ -156,6 +249,7 @@ pub enum BaselineKind {
 
 /// Parses the command line, runs it, and maps the outcome to an exit code.
 pub fn run() -> ExitCode {
+    install_panic_hook();
     let cli = Cli::parse();
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
@@ -164,6 +258,25 @@ pub fn run() -> ExitCode {
             ExitCode::from(EXIT_FATAL)
         }
     }
+}
+
+/// A panic is a bug in citydiff, never a user's fault: say so briefly and ask for a report.
+/// Panics that a decoder raises on corrupt input are caught by the readers
+/// ([`crate::io::panic_is_expected`]) and reported as input errors instead.
+fn install_panic_hook() {
+    std::panic::set_hook(Box::new(|info| {
+        if crate::io::panic_is_expected() {
+            return;
+        }
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        eprintln!("citydiff: internal error{at}: {msg}\nplease report this with the command line that caused it");
+    }));
 }
 
 fn load_config(cli: &Cli) -> anyhow::Result<Config> {
@@ -183,6 +296,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Inspect(a) => inspect(a, &config),
         Command::Synth(a) => synth(a, cli.verbose),
         Command::Eval(a) => eval(a, &config),
+        Command::Reconstruct(a) => reconstruct(a, cli.verbose),
         Command::Ingest(_) => not_built("ingest", "the tile store (issue 4)"),
         Command::Register(_) => not_built("register", "the registration (issue 5)"),
         Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
@@ -322,6 +436,64 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
         println!("{l}");
     }
     Ok(0)
+}
+
+fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
+    use crate::reconstruct::{georef::GeorefMethod, MatchingMode, ReconstructError, ReconstructOptions};
+    let parse_crs = |s: &Option<String>, flag: &str| -> anyhow::Result<Option<crate::crs::Crs>> {
+        s.as_deref()
+            .map(|t| crate::crs::Crs::parse(t).with_context(|| format!("{flag} {t}")))
+            .transpose()
+    };
+    let mut o = ReconstructOptions::new(a.images.clone(), a.out.clone());
+    o.poses = a.poses.clone();
+    o.poses_crs = parse_crs(&a.poses_crs, "--poses-crs")?;
+    o.crs = parse_crs(&a.crs, "--crs")?;
+    o.camera_model = crate::camera::CameraModel::from_name(&a.camera_model.to_ascii_uppercase())
+        .with_context(|| format!("--camera-model {}: not a COLMAP camera model", a.camera_model))?;
+    o.focal_length_px = a.focal_length_px;
+    o.sensor_width_mm = a.sensor_width_mm;
+    o.refine_focal_length = a.refine_focal;
+    o.matching = match a.matching {
+        MatchingArg::Spatial => MatchingMode::Spatial,
+        MatchingArg::Sequential => MatchingMode::Sequential,
+    };
+    o.max_match_distance_m = a.max_match_distance_m;
+    o.max_neighbors = a.max_neighbors;
+    o.sequential_overlap = a.sequential_overlap;
+    o.max_image_size_px = a.max_image_size;
+    o.max_num_features = a.max_num_features;
+    o.num_threads = a.threads;
+    o.use_gpu = match a.gpu {
+        GpuArg::Auto => None,
+        GpuArg::On => Some(true),
+        GpuArg::Off => Some(false),
+    };
+    o.colmap_bin = a.colmap.clone();
+    o.init_min_tri_angle_deg = a.init_min_tri_angle_deg;
+    o.init_min_num_inliers = a.init_min_num_inliers;
+    o.abs_pose_min_num_inliers = a.abs_pose_min_num_inliers;
+    o.georef.method = match a.georef {
+        GeorefArg::Auto => GeorefMethod::Auto,
+        GeorefArg::Positions => GeorefMethod::Positions,
+        GeorefArg::CameraUp => GeorefMethod::CameraUp,
+    };
+    let mut progress = |line: &str| {
+        if verbose > 0 || std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            eprintln!("reconstruct: {line}");
+        }
+    };
+    match crate::reconstruct::reconstruct(&o, &mut progress) {
+        Ok(report) => {
+            print!("{report}");
+            Ok(0)
+        }
+        Err(e @ ReconstructError::TooFewRegistered { .. }) => {
+            eprintln!("citydiff: {e}");
+            Ok(EXIT_PARTIAL)
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 fn not_built(name: &str, milestone: &str) -> anyhow::Result<u8> {

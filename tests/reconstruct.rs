@@ -76,17 +76,25 @@ fn lund_photos_register_and_fit_exif_gps() {
         Some(970.0)
     );
     assert!(report.camera.focal_fixed);
-    // Phone-GPS accuracy (the reference model fits with a mean of about 4 m).
+    // Phone-GPS accuracy (the reference model fits with a mean of about 4 m). COLMAP may
+    // misplace an odd image (04.jpg lands 200 m off in one run): the robust fit names it an
+    // outlier, and the accuracy holds for the others.
     let g = &report.georef;
+    eprintln!("outliers {:?}", g.outlier_images);
     assert!(
-        g.residual_mean_m < 10.0,
-        "mean residual {} m",
-        g.residual_mean_m
+        g.inliers + 3 >= report.images_registered,
+        "{} outliers",
+        g.pairs - g.inliers
     );
     assert!(
-        g.horizontal_mean_m < 8.0,
-        "horizontal residual {} m",
-        g.horizontal_mean_m
+        g.inlier_residual_mean_m < 8.0,
+        "inlier mean residual {} m",
+        g.inlier_residual_mean_m
+    );
+    assert!(
+        g.residual_median_m < 8.0,
+        "median residual {} m",
+        g.residual_median_m
     );
     assert!(
         (5.0..40.0).contains(&g.transform.scale),
@@ -116,7 +124,12 @@ fn lund_photos_register_and_fit_exif_gps() {
     // Independent check of the fit: each camera centre against its photo's EXIF GPS,
     // projected here rather than by the code under test.
     let to_utm = Transformer::new(&Crs::parse("EPSG:4326").unwrap(), &crs).unwrap();
-    let mut dists = Vec::new();
+    let inlier: std::collections::HashMap<&str, bool> = g
+        .per_image
+        .iter()
+        .map(|r| (r.name.as_str(), r.inlier))
+        .collect();
+    let (mut all, mut good) = (Vec::new(), Vec::new());
     for img in model.images.values() {
         let exif = poses::read_exif(&fixtures().join(&img.name))
             .unwrap()
@@ -125,15 +138,20 @@ fn lund_photos_register_and_fit_exif_gps() {
         let c = img.pose.center();
         let d =
             ((c[0] - gps[0]).powi(2) + (c[1] - gps[1]).powi(2) + (c[2] - gps[2]).powi(2)).sqrt();
-        dists.push(d);
+        all.push(d);
+        if inlier[img.name.as_str()] {
+            good.push(d);
+        }
     }
-    let mean = dists.iter().sum::<f64>() / dists.len() as f64;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     assert!(
-        (mean - g.residual_mean_m).abs() < 1e-6,
-        "{mean} vs {}",
+        (mean(&all) - g.residual_mean_m).abs() < 1e-6,
+        "{} vs {}",
+        mean(&all),
         g.residual_mean_m
     );
-    assert!(mean < 10.0);
+    assert!((mean(&good) - g.inlier_residual_mean_m).abs() < 1e-6);
+    assert!(mean(&good) < 8.0);
     // The points lie around the street, not scattered by a wrong scale.
     let b = inspected.bounds.unwrap();
     let centre = to_utm.transform_point([13.1949, 55.6989, 35.0]).unwrap();

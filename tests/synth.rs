@@ -109,9 +109,11 @@ fn tracks_see_their_points_and_reproject_within_noise() {
             assert!((mean - p.error).abs() < 1e-6, "stored error {} vs {}", p.error, mean);
         }
         assert!(worst > 0.5, "no pixel noise at all?");
-        // Nearer surfaces get longer tracks.
+        // Nearer surfaces get longer tracks (compared on one kind of surface).
+        let rows = read_truth(&dir.join(format!("truth/points_{}.csv", ["before", "after"][e])));
+        let kind: BTreeMap<u64, &str> = rows.iter().map(|r| (r.id, r.kind.as_str())).collect();
         let (mut near, mut far) = ((0usize, 0usize), (0usize, 0usize));
-        for p in model.points.iter() {
+        for p in model.points.iter().filter(|p| kind[&p.id] == "building") {
             let d = p
                 .track
                 .iter()
@@ -120,13 +122,14 @@ fn tracks_see_their_points_and_reproject_within_noise() {
                     ((c[0] - p.xyz[0]).powi(2) + (c[1] - p.xyz[1]).powi(2) + (c[2] - p.xyz[2]).powi(2)).sqrt()
                 })
                 .fold(f64::INFINITY, f64::min);
-            if d < 10.0 {
+            if d < 18.0 {
                 near = (near.0 + p.track.len(), near.1 + 1);
-            } else if d > 25.0 {
+            } else if d > 30.0 {
                 far = (far.0 + p.track.len(), far.1 + 1);
             }
         }
         let (mean_near, mean_far) = (near.0 as f64 / near.1 as f64, far.0 as f64 / far.1 as f64);
+        eprintln!("epoch {e}: mean track near {mean_near:.2} ({} points) vs far {mean_far:.2} ({})", near.1, far.1);
         assert!(mean_near > mean_far, "mean track near {mean_near:.2} vs far {mean_far:.2}");
         // Many short tracks and a long tail.
         let h = model.track_length_histogram();

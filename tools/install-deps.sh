@@ -4,7 +4,7 @@
 # from source). Safe to run again: it installs only what is missing.
 set -euo pipefail
 need=()
-for pkg in cmake g++ pkg-config libsqlite3-dev sqlite3 libclang-dev; do
+for pkg in cmake g++ pkg-config libsqlite3-dev sqlite3; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -908,9 +908,7 @@ impl LasReader {
                 // assertions); turn that into an error instead of taking the process down.
                 // The decompressor is unusable afterwards, so the reader stays failed.
                 let raw = &mut self.raw;
-                let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    d.decompress_many(raw)
-                }));
+                let result = super::catch_quiet(|| d.decompress_many(raw));
                 let err = match result {
                     Ok(Ok(())) => None,
                     Ok(Err(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {

@@ -257,7 +257,9 @@ pub fn open(path: &Path, opts: &ReadOptions) -> Result<Box<dyn PointReader>, IoE
 pub fn read_all(path: &Path, opts: &ReadOptions) -> Result<(CloudInfo, Cloud), IoError> {
     let mut r = open(path, opts)?;
     let info = r.info().clone();
-    let mut all = Cloud::with_schema(&info.schema, info.point_count.unwrap_or(0) as usize);
+    // The header's count is a hint, capped so that a lying header cannot reserve memory.
+    let hint = info.point_count.unwrap_or(0).min(1 << 24) as usize;
+    let mut all = Cloud::with_schema(&info.schema, hint);
     let mut chunk = Cloud::default();
     while r.read_chunk(&mut chunk, DEFAULT_CHUNK_POINTS)? > 0 {
         all.append(&chunk);
@@ -539,6 +541,26 @@ impl PointReader for FiniteCheck {
         self.next_index += n as u64;
         Ok(n)
     }
+}
+
+thread_local! {
+    static PANIC_EXPECTED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f`, turning a panic inside it into `Err` without the panic hook printing anything.
+///
+/// For third-party decoders that panic on corrupt input (the `laz` crate does); their panic is
+/// an input error, reported as such by the caller. Panics elsewhere still reach the hook.
+pub(crate) fn catch_quiet<R>(f: impl FnOnce() -> R) -> std::thread::Result<R> {
+    PANIC_EXPECTED.with(|p| p.set(true));
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    PANIC_EXPECTED.with(|p| p.set(false));
+    r
+}
+
+/// Whether the current thread is inside [`catch_quiet`] (for the CLI's panic hook).
+pub fn panic_is_expected() -> bool {
+    PANIC_EXPECTED.with(|p| p.get())
 }
 
 /// Writes `path` atomically: `write` fills a temporary file beside it, which is flushed,

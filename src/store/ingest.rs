@@ -531,12 +531,12 @@ fn build(
         .max(4 * BLOCK_BYTES as u64);
     let mut stager = Stager::new(staging, tmp.join("spill"));
 
-    let mut infos: Vec<(PathBuf, CloudInfo, u64, Aabb)> = Vec::new();
+    let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
-        let (count, bounds) = stream_epoch(reader, epoch, grid, &mut stager, chunk_points, progress)?;
-        infos.push((source, info, count, bounds));
+        let count = stream_epoch(reader, epoch, grid, &mut stager, chunk_points, progress)?;
+        infos.push((source, info, count));
     }
     let spilled_bytes = stager.spilled_bytes;
     let spill_events = stager.spill_events;
@@ -598,10 +598,14 @@ fn build(
     }
     let store_bytes: u64 = per_epoch.iter().flatten().map(|t| t.byte_size).sum();
     let mut total_points = 0;
-    for (k, (source, info, count, bounds)) in infos.into_iter().enumerate() {
+    for (k, (source, info, count)) in infos.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         total_points += count;
         let tiles = std::mem::take(&mut per_epoch[k]);
+        let bounds = tiles
+            .iter()
+            .filter_map(|t| t.point_bounds)
+            .fold(Aabb::empty(), |a, b| a.union(&b));
         let cameras = if matches!(info.format, Format::ColmapBinary | Format::ColmapText) {
             Some(store_cameras(tmp, epoch, &info.path, reprojected[k].as_ref(), crs)?)
         } else {
@@ -794,7 +798,7 @@ fn store_cameras(
 // ---------------------------------------------------------------------------------------
 // Placing points
 
-/// Reads one epoch on a reader thread and stages its points; returns the count and bounds.
+/// Reads one epoch on a reader thread and stages its points; returns the count.
 fn stream_epoch(
     reader: Box<dyn PointReader>,
     epoch: Epoch,
@@ -802,12 +806,11 @@ fn stream_epoch(
     stager: &mut Stager,
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
-) -> Result<(u64, Aabb), StoreError> {
+) -> Result<u64, StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     let path = reader.info().path.clone();
     let mut count = 0u64;
-    let mut bounds = Aabb::empty();
     std::thread::scope(|s| -> Result<(), StoreError> {
         // Bounded both ways: at most CHUNKS_IN_FLIGHT chunks exist at once.
         let (tx, rx) = crossbeam::channel::bounded::<Result<Cloud, io::IoError>>(1);
@@ -834,9 +837,6 @@ fn stream_epoch(
         for msg in rx.iter() {
             let chunk = msg.map_err(|source| StoreError::Input { epoch, source })?;
             placer.place_chunk(&chunk, stager, count, &path)?;
-            for p in &chunk.xyz {
-                bounds.extend(*p);
-            }
             count += chunk.len() as u64;
             progress(&IngestProgress::Reading {
                 epoch,
@@ -847,18 +847,67 @@ fn stream_epoch(
         }
         Ok(())
     })?;
-    Ok((count, bounds))
+    Ok(count)
 }
 
-/// Entries of the tile cache of [`Placer`].
-const CACHE: usize = 64;
+/// Side of a lookup block, tiles (a power of two).
+const LOOKUP_SIDE: i32 = 64;
+const NO_SLOT: u32 = u32::MAX;
 
-/// Places the points of one epoch: tile lookups with a small direct-mapped cache.
+/// Tile -> stager slot for one epoch: dense 64 x 64 blocks of slots, found through a small
+/// direct-mapped cache in front of a map, so that a lookup is two indexings in the common
+/// case whatever the input order.
+struct Lookup {
+    blocks: Vec<Box<[u32]>>,
+    index: HashMap<(i32, i32), usize>,
+    cache: [((i32, i32), usize); LOOKUP_CACHE],
+}
+
+/// Entries of the block cache of [`Lookup`] (a power of two).
+const LOOKUP_CACHE: usize = 16;
+
+impl Lookup {
+    fn new() -> Self {
+        Lookup {
+            blocks: Vec::new(),
+            index: HashMap::new(),
+            cache: [((i32::MIN, i32::MIN), usize::MAX); LOOKUP_CACHE],
+        }
+    }
+
+    #[inline]
+    fn slot(&mut self, id: TileId, epoch: Epoch, grid: &Grid, stager: &mut Stager) -> u32 {
+        let key = (id.ix >> 6, id.iy >> 6);
+        let at = ((id.iy & (LOOKUP_SIDE - 1)) * LOOKUP_SIDE + (id.ix & (LOOKUP_SIDE - 1))) as usize;
+        let c = (key.0 as usize ^ (key.1 as usize).wrapping_mul(5)) & (LOOKUP_CACHE - 1);
+        let b = if self.cache[c].0 == key {
+            self.cache[c].1
+        } else {
+            let n = self.blocks.len();
+            let b = *self.index.entry(key).or_insert(n);
+            if b == n {
+                self.blocks
+                    .push(vec![NO_SLOT; (LOOKUP_SIDE * LOOKUP_SIDE) as usize].into_boxed_slice());
+            }
+            self.cache[c] = (key, b);
+            b
+        };
+        let s = self.blocks[b][at];
+        if s != NO_SLOT {
+            return s;
+        }
+        let s = stager.new_slot(epoch, id, grid);
+        self.blocks[b][at] = s;
+        s
+    }
+}
+
+/// Places the points of one epoch.
 struct Placer<'a> {
     epoch: Epoch,
     grid: &'a Grid,
     schema: Schema,
-    cache: [(TileId, u32); CACHE],
+    lookup: Lookup,
 }
 
 impl<'a> Placer<'a> {
@@ -867,21 +916,8 @@ impl<'a> Placer<'a> {
             epoch,
             grid,
             schema: schema.clone(),
-            cache: [(TileId::new(i32::MIN, i32::MIN), u32::MAX); CACHE],
+            lookup: Lookup::new(),
         }
-    }
-
-    #[inline]
-    fn slot(&mut self, id: TileId, stager: &mut Stager) -> u32 {
-        let h = (id.ix as u32).wrapping_mul(0x9e37_79b1) ^ (id.iy as u32).wrapping_mul(0x85eb_ca77);
-        let k = (h >> 26) as usize % CACHE;
-        let (cid, slot) = self.cache[k];
-        if cid == id && slot != u32::MAX {
-            return slot;
-        }
-        let slot = stager.slot(self.epoch, id, self.grid);
-        self.cache[k] = (id, slot);
-        slot
     }
 
     fn place_chunk(
@@ -929,15 +965,17 @@ impl<'a> Placer<'a> {
                 rec[33] = c[i];
             }
             let owner = placement.owner;
-            let slot = self.slot(owner, stager);
-            stager.push(slot, &mut rec, p, Membership::Core, true)?;
+            let slot = self.lookup.slot(owner, self.epoch, self.grid, stager);
+            rec[34] = Membership::CORE_CODE;
+            stager.push(slot, &mut rec, p, true)?;
             for &n in placement.neighbours() {
-                let slot = self.slot(n, stager);
-                let m = Membership::Buffer {
+                let slot = self.lookup.slot(n, self.epoch, self.grid, stager);
+                rec[34] = Membership::Buffer {
                     owner_dx: (owner.ix - n.ix) as i8,
                     owner_dy: (owner.iy - n.iy) as i8,
-                };
-                stager.push(slot, &mut rec, p, m, false)?;
+                }
+                .code();
+                stager.push(slot, &mut rec, p, false)?;
             }
         }
         Ok(())
@@ -950,12 +988,16 @@ struct TileStage {
     id: TileId,
     /// The core's min corner, the x, y origin of local positions.
     origin: [f64; 2],
+    /// The block being filled.
+    cur: Vec<u8>,
+    /// Full blocks, oldest first.
     blocks: Vec<Vec<u8>>,
     /// Bytes already in the spill file.
     spilled: u64,
     core: u64,
     buffer: u64,
-    bounds: Aabb,
+    /// Lowest z, the z origin of local positions.
+    zmin: f64,
 }
 
 impl TileStage {
@@ -967,7 +1009,6 @@ impl TileStage {
 /// The block pool and every tile's staged records.
 struct Stager {
     tiles: Vec<TileStage>,
-    lookup: HashMap<(Epoch, TileId), u32>,
     free: Vec<Vec<u8>>,
     blocks_live: usize,
     blocks_max: usize,
@@ -981,7 +1022,6 @@ impl Stager {
     fn new(staging_bytes: u64, spill_dir: PathBuf) -> Self {
         Stager {
             tiles: Vec::new(),
-            lookup: HashMap::new(),
             free: Vec::new(),
             blocks_live: 0,
             blocks_max: (staging_bytes / BLOCK_BYTES as u64).max(4) as usize,
@@ -992,54 +1032,42 @@ impl Stager {
         }
     }
 
-    fn slot(&mut self, epoch: Epoch, id: TileId, grid: &Grid) -> u32 {
-        if let Some(&s) = self.lookup.get(&(epoch, id)) {
-            return s;
-        }
+    fn new_slot(&mut self, epoch: Epoch, id: TileId, grid: &Grid) -> u32 {
         let s = self.tiles.len() as u32;
         self.tiles.push(TileStage {
             epoch,
             id,
             origin: grid.core_min(id),
+            cur: Vec::new(),
             blocks: Vec::new(),
             spilled: 0,
             core: 0,
             buffer: 0,
-            bounds: Aabb::empty(),
+            zmin: f64::INFINITY,
         });
-        self.lookup.insert((epoch, id), s);
         s
     }
 
-    /// Completes `rec` for tile `slot` (local x, y and membership) and appends it.
+    /// Completes `rec` for tile `slot` (local x, y) and appends it.
     #[inline]
-    fn push(
-        &mut self,
-        slot: u32,
-        rec: &mut [u8; REC],
-        p: &[f64; 3],
-        m: Membership,
-        core: bool,
-    ) -> Result<(), StoreError> {
+    fn push(&mut self, slot: u32, rec: &mut [u8; REC], p: &[f64; 3], core: bool) -> Result<(), StoreError> {
         let t = &mut self.tiles[slot as usize];
         rec[0..4].copy_from_slice(&((p[0] - t.origin[0]) as f32).to_le_bytes());
         rec[4..8].copy_from_slice(&((p[1] - t.origin[1]) as f32).to_le_bytes());
-        rec[34] = m.code();
-        if core {
-            t.core += 1;
-        } else {
-            t.buffer += 1;
+        t.core += u64::from(core);
+        t.buffer += u64::from(!core);
+        t.zmin = t.zmin.min(p[2]);
+        if t.cur.len() + REC <= t.cur.capacity() {
+            t.cur.extend_from_slice(rec);
+            return Ok(());
         }
-        t.bounds.extend(*p);
-        if let Some(b) = t.blocks.last_mut() {
-            if b.len() + REC <= BLOCK_BYTES {
-                b.extend_from_slice(rec);
-                return Ok(());
-            }
+        let block = self.take_block()?;
+        let t = &mut self.tiles[slot as usize];
+        let full = std::mem::replace(&mut t.cur, block);
+        if full.capacity() > 0 {
+            t.blocks.push(full);
         }
-        let mut block = self.take_block()?;
-        block.extend_from_slice(rec);
-        self.tiles[slot as usize].blocks.push(block);
+        t.cur.extend_from_slice(rec);
         Ok(())
     }
 
@@ -1066,8 +1094,9 @@ impl Stager {
     /// quarter of the pool is free.
     fn spill(&mut self) -> Result<(), StoreError> {
         self.spill_events += 1;
-        let mut order: Vec<usize> = (0..self.tiles.len()).filter(|&i| !self.tiles[i].blocks.is_empty()).collect();
-        order.sort_by_key(|&i| (std::cmp::Reverse(self.tiles[i].blocks.len()), i));
+        let held = |t: &TileStage| t.blocks.len() + usize::from(t.cur.capacity() > 0);
+        let mut order: Vec<usize> = (0..self.tiles.len()).filter(|&i| held(&self.tiles[i]) > 0).collect();
+        order.sort_by_key(|&i| (std::cmp::Reverse(held(&self.tiles[i])), i));
         let want = (self.blocks_max / 4).max(1);
         for i in order {
             if self.free.len() >= want {
@@ -1080,7 +1109,11 @@ impl Stager {
                 .append(true)
                 .open(&path)
                 .map_err(|e| StoreError::io("open the spill file", &path, e))?;
-            for mut b in t.blocks.drain(..) {
+            let cur = std::mem::take(&mut t.cur);
+            for mut b in t.blocks.drain(..).chain(std::iter::once(cur)) {
+                if b.capacity() == 0 {
+                    continue;
+                }
                 f.write_all(&b).map_err(|e| StoreError::io("write the spill file", &path, e))?;
                 t.spilled += b.len() as u64;
                 self.spilled_bytes += b.len() as u64;
@@ -1148,11 +1181,11 @@ fn finalise_tile(
     scratch: &mut Scratch,
 ) -> Result<TileEntry, StoreError> {
     let Job { epoch, id, stage } = job;
-    let (core, buffer, bounds) = stage
+    let (core, buffer, zmin) = stage
         .as_ref()
-        .map_or((0, 0, Aabb::empty()), |s| (s.core, s.buffer, s.bounds));
+        .map_or((0, 0, 0.0), |s| (s.core, s.buffer, s.zmin));
     let n = core + buffer;
-    let z0 = if n > 0 { bounds.min[2].floor() } else { 0.0 };
+    let z0 = if n > 0 { zmin.floor() } else { 0.0 };
     let [ox, oy] = grid.core_min(id);
     let name = tile_file_name(id);
     let path = tmp.join(epoch.dir_name()).join(&name);
@@ -1184,32 +1217,40 @@ fn finalise_tile(
         }
         Ok(())
     };
-    let emit = |recs: &[u8], out: &mut [Vec<u8>], parts: &mut [Part]| -> std::io::Result<()> {
+    // Local x, y min/max and z min/max of the tile's points.
+    let mut lo = [f32::INFINITY, f32::INFINITY];
+    let mut hi = [f32::NEG_INFINITY, f32::NEG_INFINITY];
+    let mut zr = [f64::INFINITY, f64::NEG_INFINITY];
+    let mut emit = |recs: &[u8], out: &mut [Vec<u8>], parts: &mut [Part]| -> std::io::Result<()> {
         for r in recs.chunks_exact(REC) {
-            let seg = usize::from(r[34] != Membership::CORE_CODE);
-            let z = f64::from_le_bytes(r[8..16].try_into().unwrap_or([0; 8]));
-            let zl = ((z - z0) as f32).to_le_bytes();
-            let cols: [&[u8]; format::COLUMNS] = [
-                &r[0..8],
-                &r[16..24],
-                &r[34..35],
-                &r[30..33],
-                &r[24..28],
-                &r[28..30],
-                &r[33..34],
-            ];
-            for (c, bytes) in cols.iter().enumerate() {
-                if !present[c] {
-                    continue;
-                }
-                let k = 2 * c + seg;
-                out[k].extend_from_slice(bytes);
-                if c == 0 {
-                    out[k].extend_from_slice(&zl);
-                }
-                if out[k].len() >= FINALISE_FLUSH_BYTES {
-                    flush(k, &mut out[k], parts)?;
-                }
+            let k = usize::from(r[34] != Membership::CORE_CODE);
+            let x = f32::from_le_bytes([r[0], r[1], r[2], r[3]]);
+            let y = f32::from_le_bytes([r[4], r[5], r[6], r[7]]);
+            let z = f64::from_le_bytes([r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15]]);
+            lo = [lo[0].min(x), lo[1].min(y)];
+            hi = [hi[0].max(x), hi[1].max(y)];
+            zr = [zr[0].min(z), zr[1].max(z)];
+            let pos = &mut out[k];
+            pos.extend_from_slice(&r[0..8]);
+            pos.extend_from_slice(&((z - z0) as f32).to_le_bytes());
+            out[2 + k].extend_from_slice(&r[16..24]);
+            out[4 + k].push(r[34]);
+            if present[3] {
+                out[6 + k].extend_from_slice(&r[30..33]);
+            }
+            if present[4] {
+                out[8 + k].extend_from_slice(&r[24..28]);
+            }
+            if present[5] {
+                out[10 + k].extend_from_slice(&r[28..30]);
+            }
+            if present[6] {
+                out[12 + k].push(r[33]);
+            }
+        }
+        for (k, o) in out.iter_mut().enumerate() {
+            if o.len() >= FINALISE_FLUSH_BYTES {
+                flush(k, o, parts)?;
             }
         }
         Ok(())
@@ -1229,7 +1270,7 @@ fn finalise_tile(
             drop(f);
             let _ = std::fs::remove_file(&sp);
         }
-        for b in &stage.blocks {
+        for b in stage.blocks.iter().chain(std::iter::once(&stage.cur)) {
             emit(b, &mut scratch.out, &mut parts).map_err(werr)?;
         }
     }
@@ -1257,7 +1298,11 @@ fn finalise_tile(
     };
     let head = header.encode();
     write_at(&file, &head, 0).map_err(werr)?;
-    let (zmin, zmax) = if n > 0 { (bounds.min[2], bounds.max[2]) } else { (0.0, 0.0) };
+    let bounds = Aabb {
+        min: [ox + f64::from(lo[0]), oy + f64::from(lo[1]), zr[0]],
+        max: [ox + f64::from(hi[0]), oy + f64::from(hi[1]), zr[1]],
+    };
+    let (zmin, zmax) = if n > 0 { (zr[0], zr[1]) } else { (0.0, 0.0) };
     let with_z = |mut b: Aabb| {
         b.min[2] = zmin;
         b.max[2] = zmax;

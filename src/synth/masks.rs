@@ -25,7 +25,7 @@ const MIN_CHANGED_SHARE: f64 = 0.002;
 /// Horizontal distance range from the camera to a pair's changed object, metres.
 const PAIR_DIST_M: (f64, f64) = (6.0, 35.0);
 /// Largest distance between the two cameras of a pair, metres.
-const PAIR_BASELINE_M: f64 = 5.0;
+const PAIR_BASELINE_M: f64 = 12.0;
 
 /// A before/after pair of views (indices into each traversal's views).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -274,7 +274,8 @@ mod debug_render {
     use crate::synth::drift::DriftField;
     use crate::synth::traverse::rig_cameras;
 
-    /// Writes a false-colour label image of one view to /tmp/synth_view_E_N.png (visual check).
+    /// Writes false-colour label images of the views named in `SYNTH_NAMES` (image names of the
+    /// default 2 x 2 city) to the temp folder, changed objects in magenta: a visual check.
     #[test]
     #[ignore]
     fn render_labels() {
@@ -284,9 +285,12 @@ mod debug_render {
         let world = WorldFrame { origin: params.origin_m, bearing_rad: 0.0 };
         let trav = Traversal::build_both(&scene, &params, &world, &DriftField::zero());
         let cams = rig_cameras();
-        let views: Vec<usize> = std::env::var("SYNTH_VIEWS").unwrap_or("100 101 800 1501".into()).split_whitespace().map(|s| s.parse().unwrap()).collect();
+        let names = std::env::var("SYNTH_NAMES").unwrap_or_default();
+        let out_dir = std::env::temp_dir();
         for e in [Epoch::Before, Epoch::After] {
             let grid = Grid::build(&scene, e);
+            let t = &trav[e.index()];
+            let views: Vec<usize> = (0..t.views.len()).filter(|&i| names.split_whitespace().any(|n| n == t.image_name(i))).collect();
             for &vi in &views {
                 let v = &trav[e.index()].views[vi];
                 let cam = &cams[v.cam as usize];
@@ -323,7 +327,7 @@ mod debug_render {
                 enc.set_color(png::ColorType::Rgb);
                 enc.set_depth(png::BitDepth::Eight);
                 enc.write_header().unwrap().write_image_data(&rgb).unwrap();
-                std::fs::write(format!("/tmp/synth_view_{}_{vi}.png", e.name()), out).unwrap();
+                std::fs::write(out_dir.join(format!("synth_view_{}.png", t.image_name(vi))), out).unwrap();
             }
         }
     }

@@ -65,13 +65,13 @@ pub(crate) fn surface_params(s: Surface) -> SurfaceParams {
         extra_noise_m,
     };
     match s {
-        Surface::Building | Surface::Facade => p(1.6, 0.9, 11.0, 40.0, 80.0, true, 0.0),
+        Surface::Building | Surface::Facade => p(1.6, 0.9, 13.0, 40.0, 80.0, true, 0.0),
         Surface::PlainWall => p(0.2, 0.65, 7.0, 30.0, 60.0, false, 0.0),
         Surface::Road => p(0.5, 0.7, 6.0, 18.0, 25.0, false, 0.01),
         Surface::Marking => p(8.0, 0.85, 9.0, 20.0, 30.0, true, 0.0),
         Surface::Pavement => p(1.0, 0.7, 6.0, 18.0, 25.0, false, 0.01),
         Surface::Yard => p(0.6, 0.6, 5.0, 18.0, 30.0, false, 0.02),
-        Surface::Vehicle => p(3.0, 0.9, 11.0, 30.0, 50.0, true, 0.0),
+        Surface::Vehicle => p(3.0, 0.9, 13.0, 30.0, 50.0, true, 0.0),
         Surface::Foliage => p(3.0, 0.65, 6.0, 25.0, 50.0, false, 0.15),
         Surface::Bark => p(1.0, 0.8, 10.0, 25.0, 40.0, true, 0.0),
         Surface::Barrier => p(2.5, 0.85, 11.0, 25.0, 45.0, true, 0.0),
@@ -95,7 +95,7 @@ const ELEVATION_SLACK_DEG: f64 = 52.0;
 /// Points seen under a smaller angle than this are not triangulated, degrees.
 const MIN_TRIANGULATION_DEG: f64 = 2.0;
 /// Distance at which a feature's angular window has its nominal median, metres.
-const WINDOW_REF_M: f64 = 15.0;
+const WINDOW_REF_M: f64 = 25.0;
 /// Pixels a projection must keep from the image border.
 const BORDER_PX: f64 = 2.0;
 
