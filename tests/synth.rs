@@ -5,6 +5,8 @@
 //! `SYNTH_BLOCKS="2 2"` or `SYNTH_AREA_KM2=1`, optional `SYNTH_OUT=DIR`, `SYNTH_STYLE`,
 //! `cargo test --release --test synth figures -- --ignored --nocapture`.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -54,7 +56,10 @@ struct TruthRow {
 fn read_truth(path: &Path) -> Vec<TruthRow> {
     let text = std::fs::read_to_string(path).unwrap();
     let mut lines = text.lines();
-    assert_eq!(lines.next().unwrap(), "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z");
+    assert_eq!(
+        lines.next().unwrap(),
+        "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z"
+    );
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
@@ -65,7 +70,11 @@ fn read_truth(path: &Path) -> Vec<TruthRow> {
                 kind: f[2].to_string(),
                 ground: f[3] == "1",
                 changed: f[4] == "1",
-                xyz: [f[5].parse().unwrap(), f[6].parse().unwrap(), f[7].parse().unwrap()],
+                xyz: [
+                    f[5].parse().unwrap(),
+                    f[6].parse().unwrap(),
+                    f[7].parse().unwrap(),
+                ],
             }
         })
         .collect()
@@ -76,14 +85,21 @@ fn read_json(path: &Path) -> serde_json::Value {
 }
 
 fn models(dir: &Path) -> [SfmModel; 2] {
-    [colmap::read_model(&dir.join("before")).unwrap(), colmap::read_model(&dir.join("after")).unwrap()]
+    [
+        colmap::read_model(&dir.join("before")).unwrap(),
+        colmap::read_model(&dir.join("after")).unwrap(),
+    ]
 }
 
 #[test]
 fn tracks_see_their_points_and_reproject_within_noise() {
     let (dir, summary) = city();
     for (e, model) in models(dir).iter().enumerate() {
-        assert!(model.points.len() > 1000, "epoch {e}: {} points", model.points.len());
+        assert!(
+            model.points.len() > 1000,
+            "epoch {e}: {} points",
+            model.points.len()
+        );
         assert_eq!(model.points.len(), summary.epochs[e].points);
         let mut worst: f64 = 0.0;
         for p in &model.points {
@@ -98,15 +114,26 @@ fn tracks_see_their_points_and_reproject_within_noise() {
                 assert!(pc[2] > 0.3, "point {} behind image {}", p.id, img.name);
                 let px = cam.project(pc).unwrap();
                 assert!(cam.in_image(obs.xy), "observation outside the image");
-                assert!(cam.in_image(px) || (px[0] - obs.xy[0]).abs() < 6.0, "projection far outside");
+                assert!(
+                    cam.in_image(px) || (px[0] - obs.xy[0]).abs() < 6.0,
+                    "projection far outside"
+                );
                 let err = (px[0] - obs.xy[0]).hypot(px[1] - obs.xy[1]);
                 // Pixel noise is at most 3 sigma per axis with sigma <= 1.2 px.
-                assert!(err <= 3.0 * 1.2 * 2f64.sqrt() + 1e-6, "reprojection error {err} px");
+                assert!(
+                    err <= 3.0 * 1.2 * 2f64.sqrt() + 1e-6,
+                    "reprojection error {err} px"
+                );
                 worst = worst.max(err);
                 err_sum += err;
             }
             let mean = err_sum / p.track.len() as f64;
-            assert!((mean - p.error).abs() < 1e-6, "stored error {} vs {}", p.error, mean);
+            assert!(
+                (mean - p.error).abs() < 1e-6,
+                "stored error {} vs {}",
+                p.error,
+                mean
+            );
         }
         assert!(worst > 0.5, "no pixel noise at all?");
         // Nearer surfaces get longer tracks (compared on one kind of surface).
@@ -119,7 +146,10 @@ fn tracks_see_their_points_and_reproject_within_noise() {
                 .iter()
                 .map(|t| {
                     let c = model.images[&t.image_id].pose.center();
-                    ((c[0] - p.xyz[0]).powi(2) + (c[1] - p.xyz[1]).powi(2) + (c[2] - p.xyz[2]).powi(2)).sqrt()
+                    ((c[0] - p.xyz[0]).powi(2)
+                        + (c[1] - p.xyz[1]).powi(2)
+                        + (c[2] - p.xyz[2]).powi(2))
+                    .sqrt()
                 })
                 .fold(f64::INFINITY, f64::min);
             if d < 18.0 {
@@ -129,8 +159,14 @@ fn tracks_see_their_points_and_reproject_within_noise() {
             }
         }
         let (mean_near, mean_far) = (near.0 as f64 / near.1 as f64, far.0 as f64 / far.1 as f64);
-        eprintln!("epoch {e}: mean track near {mean_near:.2} ({} points) vs far {mean_far:.2} ({})", near.1, far.1);
-        assert!(mean_near > mean_far, "mean track near {mean_near:.2} vs far {mean_far:.2}");
+        eprintln!(
+            "epoch {e}: mean track near {mean_near:.2} ({} points) vs far {mean_far:.2} ({})",
+            near.1, far.1
+        );
+        assert!(
+            mean_near > mean_far,
+            "mean track near {mean_near:.2} vs far {mean_far:.2}"
+        );
         // Many short tracks and a long tail.
         let h = model.track_length_histogram();
         let short: u64 = h.iter().take(5).sum();
@@ -160,19 +196,30 @@ fn truth_is_consistent_with_objects_and_epochs() {
         let mut model_ids: Vec<u64> = ms[e].points.iter().map(|p| p.id).collect();
         model_ids.sort();
         for (i, r) in rows.iter().enumerate() {
-            assert_eq!(r.id, model_ids[i], "rows sorted by point3d_id, one per point");
+            assert_eq!(
+                r.id, model_ids[i],
+                "rows sorted by point3d_id, one per point"
+            );
             let o = &by_id[&r.object];
             assert_eq!(o["kind"].as_str().unwrap(), r.kind);
             assert_eq!(r.ground, r.kind == "ground");
             let epochs = o["epochs"].as_str().unwrap();
-            assert!(epochs == "both" || epochs == *epoch, "point of a {epochs} object in {epoch}");
+            assert!(
+                epochs == "both" || epochs == *epoch,
+                "point of a {epochs} object in {epoch}"
+            );
             assert_eq!(r.changed, epochs != "both");
             assert_eq!(o["changed"].as_bool().unwrap(), r.changed);
             // The true position lies on the object, up to the reconstruction noise.
             let (lo, hi) = (&o["bbox_min"], &o["bbox_max"]);
             for k in 0..3 {
                 let (a, b) = (lo[k].as_f64().unwrap(), hi[k].as_f64().unwrap());
-                assert!(r.xyz[k] > a - 2.5 && r.xyz[k] < b + 2.5, "point {} off its object {}", r.id, r.object);
+                assert!(
+                    r.xyz[k] > a - 2.5 && r.xyz[k] < b + 2.5,
+                    "point {} off its object {}",
+                    r.id,
+                    r.object
+                );
             }
             if r.changed {
                 *changed_by_kind.entry(r.kind.clone()).or_default() += 1;
@@ -193,7 +240,12 @@ fn after_epoch_is_drifted_by_the_stored_field() {
     let [before, after] = models(dir);
     let rows_b = read_truth(&dir.join("truth/points_before.csv"));
     let rows_a = read_truth(&dir.join("truth/points_after.csv"));
-    let by_id = |m: &SfmModel| m.points.iter().map(|p| (p.id, p.xyz)).collect::<BTreeMap<_, _>>();
+    let by_id = |m: &SfmModel| {
+        m.points
+            .iter()
+            .map(|p| (p.id, p.xyz))
+            .collect::<BTreeMap<_, _>>()
+    };
     let (pb, pa) = (by_id(&before), by_id(&after));
     for r in &rows_b {
         for k in 0..3 {
@@ -204,7 +256,11 @@ fn after_epoch_is_drifted_by_the_stored_field() {
     for r in &rows_a {
         let d = drift.displacement(r.xyz);
         for k in 0..3 {
-            assert!((pa[&r.id][k] - (r.xyz[k] + d[k])).abs() < 2e-3, "after point {} not drifted by the field", r.id);
+            assert!(
+                (pa[&r.id][k] - (r.xyz[k] + d[k])).abs() < 2e-3,
+                "after point {} not drifted by the field",
+                r.id
+            );
         }
         moved = moved.max(d[0].hypot(d[1]));
     }
@@ -213,7 +269,12 @@ fn after_epoch_is_drifted_by_the_stored_field() {
     let p = before.points[0].xyz;
     assert!(p[0] > 360_000.0 && p[0] < 380_000.0 && p[1] > 135_000.0 && p[1] < 151_000.0);
     for e in ["before", "after"] {
-        assert_eq!(std::fs::read_to_string(dir.join(e).join("crs.txt")).unwrap().trim(), "EPSG:32648");
+        assert_eq!(
+            std::fs::read_to_string(dir.join(e).join("crs.txt"))
+                .unwrap()
+                .trim(),
+            "EPSG:32648"
+        );
     }
 }
 
@@ -231,8 +292,14 @@ fn masks_show_changes_from_true_poses() {
     for pair in pairs {
         let mut changed_px = 0;
         for side in ["before", "after"] {
-            let f = std::fs::File::open(dir.join("truth").join(pair[format!("{side}_mask")].as_str().unwrap())).unwrap();
-            let mut reader = png::Decoder::new(std::io::BufReader::new(f)).read_info().unwrap();
+            let f = std::fs::File::open(
+                dir.join("truth")
+                    .join(pair[format!("{side}_mask")].as_str().unwrap()),
+            )
+            .unwrap();
+            let mut reader = png::Decoder::new(std::io::BufReader::new(f))
+                .read_info()
+                .unwrap();
             let mut buf = vec![0u8; reader.output_buffer_size()];
             let info = reader.next_frame(&mut buf).unwrap();
             assert_eq!((info.width, info.height), (2464, 2056));
@@ -240,7 +307,10 @@ fn masks_show_changes_from_true_poses() {
             assert!(buf.iter().all(|&v| v == 0 || v == 255));
             changed_px += buf.iter().filter(|&&v| v == 255).count();
             let name = pair[format!("{side}_image")].as_str().unwrap();
-            assert!(cams.images.values().any(|i| i.name == name), "{name} not in mask_cameras");
+            assert!(
+                cams.images.values().any(|i| i.name == name),
+                "{name} not in mask_cameras"
+            );
         }
         assert!(changed_px > 5000, "pair without change: {pair}");
         // Before images are stored undrifted: their mask pose is their model pose.
@@ -263,7 +333,10 @@ fn all_files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                out.insert(
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -275,8 +348,12 @@ fn same_seed_gives_identical_bytes_whatever_the_threads() {
     let params = small_params(11);
     let run = |name: &str, threads: usize| {
         let dir = out_dir(name);
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-        pool.install(|| generate(&params, &dir, &mut |_| {})).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| generate(&params, &dir, &mut |_| {}))
+            .unwrap();
         dir
     };
     let a = all_files(&run("det-1", 1));
@@ -286,16 +363,26 @@ fn same_seed_gives_identical_bytes_whatever_the_threads() {
     for (k, v) in &a {
         assert!(v == &b[k], "{} differs between thread counts", k.display());
     }
-    let other = SynthParams { seed: 12, ..params.clone() };
+    let other = SynthParams {
+        seed: 12,
+        ..params.clone()
+    };
     let dir = out_dir("det-other");
     generate(&other, &dir, &mut |_| {}).unwrap();
     let c = all_files(&dir);
-    assert_ne!(a[Path::new("before/points3D.bin")], c[Path::new("before/points3D.bin")]);
+    assert_ne!(
+        a[Path::new("before/points3D.bin")],
+        c[Path::new("before/points3D.bin")]
+    );
 }
 
 #[test]
 fn zero_drift_keeps_the_after_epoch_in_the_true_frame_and_text_matches_binary() {
-    let params = SynthParams { drift_scale: 0.0, mask_pairs: 1, ..small_params(5) };
+    let params = SynthParams {
+        drift_scale: 0.0,
+        mask_pairs: 1,
+        ..small_params(5)
+    };
     let dir_bin = out_dir("zero-bin");
     generate(&params, &dir_bin, &mut |_| {}).unwrap();
     let drift = DriftField::load(&dir_bin.join("truth/drift.json")).unwrap();
@@ -321,8 +408,19 @@ fn zero_drift_keeps_the_after_epoch_in_the_true_frame_and_text_matches_binary() 
     assert!(checked > 0);
 
     let dir_txt = out_dir("zero-txt");
-    generate(&SynthParams { model_format: ModelFormat::Text, ..params }, &dir_txt, &mut |_| {}).unwrap();
-    assert!(dir_txt.join("before/points3D.txt").is_file() && !dir_txt.join("before/points3D.bin").is_file());
+    generate(
+        &SynthParams {
+            model_format: ModelFormat::Text,
+            ..params
+        },
+        &dir_txt,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert!(
+        dir_txt.join("before/points3D.txt").is_file()
+            && !dir_txt.join("before/points3D.bin").is_file()
+    );
     let (b, t) = (models(&dir_bin), models(&dir_txt));
     assert_eq!(b[0], t[0]);
     assert_eq!(b[1], t[1]);
@@ -336,27 +434,73 @@ fn zero_drift_keeps_the_after_epoch_in_the_true_frame_and_text_matches_binary() 
 fn bad_parameters_are_refused_by_name() {
     let dir = out_dir("bad");
     for (params, field) in [
-        (SynthParams { blocks_x: 0, ..SynthParams::default() }, "blocks_x"),
-        (SynthParams { image_spacing_m: f64::NAN, ..SynthParams::default() }, "image_spacing_m"),
-        (SynthParams { density: 0.0, ..SynthParams::default() }, "density"),
-        (SynthParams { bump_sigma_m: [100.0, 50.0], ..SynthParams::default() }, "bump_sigma_m"),
-        (SynthParams { area_km2: Some(1e6), ..SynthParams::default() }, "area_km2"),
+        (
+            SynthParams {
+                blocks_x: 0,
+                ..SynthParams::default()
+            },
+            "blocks_x",
+        ),
+        (
+            SynthParams {
+                image_spacing_m: f64::NAN,
+                ..SynthParams::default()
+            },
+            "image_spacing_m",
+        ),
+        (
+            SynthParams {
+                density: 0.0,
+                ..SynthParams::default()
+            },
+            "density",
+        ),
+        (
+            SynthParams {
+                bump_sigma_m: [100.0, 50.0],
+                ..SynthParams::default()
+            },
+            "bump_sigma_m",
+        ),
+        (
+            SynthParams {
+                area_km2: Some(1e6),
+                ..SynthParams::default()
+            },
+            "area_km2",
+        ),
+        (
+            SynthParams {
+                blocks_x: 40,
+                blocks_y: 40,
+                ..SynthParams::default()
+            },
+            "blocks_x",
+        ),
     ] {
-        let e = generate(&params, &dir, &mut |_| {}).unwrap_err().to_string();
+        let e = generate(&params, &dir, &mut |_| {})
+            .unwrap_err()
+            .to_string();
         assert!(e.contains(field), "{e}");
     }
     assert!(!dir.exists(), "nothing written for bad parameters");
     let toml_like: Result<SynthParams, _> = serde_json::from_str("{\"seed\": 3, \"blocks\": 2}");
     assert!(toml_like.is_err(), "unknown fields are refused");
     let p: SynthParams = serde_json::from_str("{\"seed\": 3, \"style\": \"residential\"}").unwrap();
-    assert_eq!((p.seed, p.style, p.image_spacing_m), (3, Style::Residential, 0.6));
+    assert_eq!(
+        (p.seed, p.style, p.image_spacing_m),
+        (3, Style::Residential, 0.6)
+    );
 }
 
 /// Generates a city of any size and prints its figures (see the module docs).
 #[test]
 #[ignore]
 fn figures() {
-    let mut params = SynthParams { seed: 1, ..SynthParams::default() };
+    let mut params = SynthParams {
+        seed: 1,
+        ..SynthParams::default()
+    };
     if let Ok(a) = std::env::var("SYNTH_AREA_KM2") {
         params.area_km2 = Some(a.parse().unwrap());
     }
@@ -374,9 +518,14 @@ fn figures() {
     if let Ok(m) = std::env::var("SYNTH_MASKS") {
         params.mask_pairs = m.parse().unwrap();
     }
-    let dir = std::env::var("SYNTH_OUT").map(PathBuf::from).unwrap_or_else(|_| out_dir("figures"));
+    let dir = std::env::var("SYNTH_OUT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| out_dir("figures"));
     let t0 = std::time::Instant::now();
-    let summary = generate(&params, &dir, &mut |m| eprintln!("[{:7.2}s] {m}", t0.elapsed().as_secs_f64())).unwrap();
+    let summary = generate(&params, &dir, &mut |m| {
+        eprintln!("[{:7.2}s] {m}", t0.elapsed().as_secs_f64())
+    })
+    .unwrap();
     eprintln!("wall {:.2} s", t0.elapsed().as_secs_f64());
     println!("{}", serde_json::to_string_pretty(&summary).unwrap());
 }

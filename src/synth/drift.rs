@@ -79,8 +79,8 @@ impl DriftField {
         let mut d = self.offset_m;
         for b in &self.bumps {
             let w = bump_weight(b, x, y);
-            for k in 0..3 {
-                d[k] += w * b.amplitude_m[k];
+            for (dk, ak) in d.iter_mut().zip(b.amplitude_m) {
+                *dk += w * ak;
             }
         }
         d[2] += self.z_tilt[0] * (x - self.z_tilt_origin[0])
@@ -94,7 +94,11 @@ impl DriftField {
         let mut p = after_xyz;
         for _ in 0..UNDO_ITERATIONS {
             let d = self.displacement(p);
-            p = [after_xyz[0] - d[0], after_xyz[1] - d[1], after_xyz[2] - d[2]];
+            p = [
+                after_xyz[0] - d[0],
+                after_xyz[1] - d[1],
+                after_xyz[2] - d[2],
+            ];
         }
         p
     }
@@ -136,15 +140,27 @@ impl DriftField {
 
     /// Reads `drift.json` as written by `citydiff synth`.
     pub fn load(path: &Path) -> Result<Self, SynthError> {
+        const MAX_BYTES: u64 = 64 << 20;
+        let len = std::fs::metadata(path)
+            .map_err(|source| SynthError::Read {
+                path: path.into(),
+                source,
+            })?
+            .len();
+        if len > MAX_BYTES {
+            return Err(SynthError::BadFile {
+                path: path.into(),
+                msg: format!("drift field of {len} bytes is larger than {MAX_BYTES}"),
+            });
+        }
         let text = std::fs::read_to_string(path).map_err(|source| SynthError::Read {
             path: path.into(),
             source,
         })?;
-        let field: DriftField =
-            serde_json::from_str(&text).map_err(|source| SynthError::Json {
-                path: path.into(),
-                source,
-            })?;
+        let field: DriftField = serde_json::from_str(&text).map_err(|source| SynthError::Json {
+            path: path.into(),
+            source,
+        })?;
         field.validate().map_err(|msg| SynthError::BadFile {
             path: path.into(),
             msg,
@@ -163,7 +179,10 @@ impl DriftField {
                 return Err(format!("bump {i}: non-finite centre or amplitude"));
             }
             if !(b.sigma_m.is_finite() && b.sigma_m > 0.0) {
-                return Err(format!("bump {i}: sigma_m must be positive, got {}", b.sigma_m));
+                return Err(format!(
+                    "bump {i}: sigma_m must be positive, got {}",
+                    b.sigma_m
+                ));
             }
         }
         Ok(())
@@ -318,7 +337,9 @@ mod tests {
         let e = DriftField::load(&path).unwrap_err().to_string();
         assert!(e.contains("sigma_m") && e.contains("drift.json"), "{e}");
 
-        let e = DriftField::load(&dir.path().join("missing.json")).unwrap_err().to_string();
+        let e = DriftField::load(&dir.path().join("missing.json"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing.json"), "{e}");
     }
 

@@ -52,7 +52,11 @@ impl Grid {
             top: vec![f64::NEG_INFINITY; nx * ny],
         };
         let present: Vec<usize> = (0..scene.prims.len())
-            .filter(|&i| scene.objects[scene.prims[i].object as usize].presence.in_epoch(epoch))
+            .filter(|&i| {
+                scene.objects[scene.prims[i].object as usize]
+                    .presence
+                    .in_epoch(epoch)
+            })
             .collect();
         // Two passes (count, then fill) into one flat array.
         let mut counts = vec![0u32; nx * ny];
@@ -109,7 +113,13 @@ impl Grid {
 
     /// Walks the cells the segment `o + t d`, `t` in `[0, t_max]`, passes in xy, in order,
     /// calling `f(cell, t_in, t_out)` until it returns true.
-    fn walk(&self, o: [f64; 3], d: [f64; 3], t_max: f64, mut f: impl FnMut(usize, f64, f64) -> bool) {
+    fn walk(
+        &self,
+        o: [f64; 3],
+        d: [f64; 3],
+        t_max: f64,
+        mut f: impl FnMut(usize, f64, f64) -> bool,
+    ) {
         let gx1 = self.x0 + self.nx as f64 * CELL_M;
         let gy1 = self.y0 + self.ny as f64 * CELL_M;
         // Clip to the grid's xy box.
@@ -136,7 +146,9 @@ impl Grid {
         let mut iy = iy.clamp(0, self.ny as isize - 1);
         let step = |dc: f64| if dc > 0.0 { 1isize } else { -1isize };
         let (sx, sy) = (step(d[0]), step(d[1]));
-        let next_boundary = |i: isize, s: isize, origin: f64| origin + (i + if s > 0 { 1 } else { 0 }) as f64 * CELL_M;
+        let next_boundary = |i: isize, s: isize, origin: f64| {
+            origin + (i + if s > 0 { 1 } else { 0 }) as f64 * CELL_M
+        };
         let mut tx = if d[0].abs() < 1e-300 {
             f64::INFINITY
         } else {
@@ -147,8 +159,16 @@ impl Grid {
         } else {
             (next_boundary(iy, sy, self.y0) - o[1]) / d[1]
         };
-        let dtx = if d[0].abs() < 1e-300 { f64::INFINITY } else { CELL_M / d[0].abs() };
-        let dty = if d[1].abs() < 1e-300 { f64::INFINITY } else { CELL_M / d[1].abs() };
+        let dtx = if d[0].abs() < 1e-300 {
+            f64::INFINITY
+        } else {
+            CELL_M / d[0].abs()
+        };
+        let dty = if d[1].abs() < 1e-300 {
+            f64::INFINITY
+        } else {
+            CELL_M / d[1].abs()
+        };
         let mut t = t0;
         loop {
             let t_out = tx.min(ty).min(t1);
@@ -179,7 +199,14 @@ impl Grid {
     /// Whether anything blocks the open segment from `from` to `to`, except within
     /// `end_margin_m` of `to` (the surface the target lies on). Crane lattices are skipped
     /// when `skip_non_occluders`.
-    pub(crate) fn occluded(&self, prims: &[Prim], from: [f64; 3], to: [f64; 3], end_margin_m: f64, skip_non_occluders: bool) -> bool {
+    pub(crate) fn occluded(
+        &self,
+        prims: &[Prim],
+        from: [f64; 3],
+        to: [f64; 3],
+        end_margin_m: f64,
+        skip_non_occluders: bool,
+    ) -> bool {
         let d = [to[0] - from[0], to[1] - from[1], to[2] - from[2]];
         let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         if len <= end_margin_m {
@@ -207,15 +234,22 @@ impl Grid {
     }
 
     /// The first primitive the ray `o + t d` (`t` in `[0, t_max]`) hits.
-    pub(crate) fn first_hit(&self, prims: &[Prim], o: [f64; 3], d: [f64; 3], t_max: f64) -> Option<Hit> {
+    pub(crate) fn first_hit(
+        &self,
+        prims: &[Prim],
+        o: [f64; 3],
+        d: [f64; 3],
+        t_max: f64,
+    ) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         self.walk(o, d, t_max, |c, t_in, t_out| {
             if self.cell_reachable(c, o, d, t_in, t_out) {
                 let limit = best.map_or(t_max, |b| b.t);
                 for &i in self.cell_items(c) {
                     if let Some(t) = intersect(&prims[i as usize].shape, o, d, 0.0, limit) {
-                        if best.map_or(true, |b| t < b.t) {
-                            best = Some(Hit { t, prim: i });
+                        match best {
+                            Some(b) if b.t <= t => {}
+                            _ => best = Some(Hit { t, prim: i }),
                         }
                     }
                 }
@@ -234,7 +268,9 @@ impl Grid {
             return false;
         }
         let c = iy as usize * self.nx + ix as usize;
-        self.cell_items(c).iter().any(|&i| contains(&prims[i as usize].shape, p))
+        self.cell_items(c)
+            .iter()
+            .any(|&i| contains(&prims[i as usize].shape, p))
     }
 }
 
@@ -243,13 +279,26 @@ fn contains(s: &Shape, p: [f64; 3]) -> bool {
     const TOL: f64 = 0.02;
     match *s {
         Shape::Box { min, max } => {
-            p[0] > min[0] && p[0] < max[0] && p[1] > min[1] && p[1] < max[1] && p[2] >= min[2] - TOL && p[2] <= max[2]
+            p[0] > min[0]
+                && p[0] < max[0]
+                && p[1] > min[1]
+                && p[1] < max[1]
+                && p[2] >= min[2] - TOL
+                && p[2] <= max[2]
         }
-        Shape::Sphere { center: c, radius: r } => {
+        Shape::Sphere {
+            center: c,
+            radius: r,
+        } => {
             let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
             d[0] * d[0] + d[1] * d[1] + d[2] * d[2] < r * r
         }
-        Shape::Cylinder { center: c, radius: r, z_min, z_max } => {
+        Shape::Cylinder {
+            center: c,
+            radius: r,
+            z_min,
+            z_max,
+        } => {
             let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
             dx * dx + dy * dy < r * r && p[2] >= z_min - TOL && p[2] <= z_max
         }
@@ -281,7 +330,10 @@ pub(crate) fn intersect(s: &Shape, o: [f64; 3], d: [f64; 3], t0: f64, t1: f64) -
             }
             Some(lo)
         }
-        Shape::Sphere { center: c, radius: r } => {
+        Shape::Sphere {
+            center: c,
+            radius: r,
+        } => {
             let oc = [o[0] - c[0], o[1] - c[1], o[2] - c[2]];
             let a = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
             let b = oc[0] * d[0] + oc[1] * d[1] + oc[2] * d[2];
@@ -296,7 +348,12 @@ pub(crate) fn intersect(s: &Shape, o: [f64; 3], d: [f64; 3], t0: f64, t1: f64) -
             let hi = tb.min(t1);
             (lo <= hi).then_some(lo)
         }
-        Shape::Cylinder { center: c, radius: r, z_min, z_max } => {
+        Shape::Cylinder {
+            center: c,
+            radius: r,
+            z_min,
+            z_max,
+        } => {
             // Interval inside the infinite cylinder ...
             let (ox, oy) = (o[0] - c[0], o[1] - c[1]);
             let a = d[0] * d[0] + d[1] * d[1];
@@ -337,17 +394,40 @@ mod tests {
 
     #[test]
     fn primitive_intersections() {
-        let b = Shape::Box { min: [0.0, 0.0, 0.0], max: [2.0, 2.0, 2.0] };
-        assert_eq!(intersect(&b, [-1.0, 1.0, 1.0], [1.0, 0.0, 0.0], 0.0, 10.0), Some(1.0));
-        assert_eq!(intersect(&b, [-1.0, 3.0, 1.0], [1.0, 0.0, 0.0], 0.0, 10.0), None);
-        assert_eq!(intersect(&b, [-1.0, 1.0, 1.0], [1.0, 0.0, 0.0], 0.0, 0.5), None);
-        let s = Shape::Sphere { center: [5.0, 0.0, 0.0], radius: 1.0 };
+        let b = Shape::Box {
+            min: [0.0, 0.0, 0.0],
+            max: [2.0, 2.0, 2.0],
+        };
+        assert_eq!(
+            intersect(&b, [-1.0, 1.0, 1.0], [1.0, 0.0, 0.0], 0.0, 10.0),
+            Some(1.0)
+        );
+        assert_eq!(
+            intersect(&b, [-1.0, 3.0, 1.0], [1.0, 0.0, 0.0], 0.0, 10.0),
+            None
+        );
+        assert_eq!(
+            intersect(&b, [-1.0, 1.0, 1.0], [1.0, 0.0, 0.0], 0.0, 0.5),
+            None
+        );
+        let s = Shape::Sphere {
+            center: [5.0, 0.0, 0.0],
+            radius: 1.0,
+        };
         let t = intersect(&s, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.0, 10.0).unwrap();
         assert!((t - 4.0).abs() < 1e-12);
-        let c = Shape::Cylinder { center: [0.0, 5.0], radius: 0.5, z_min: 0.0, z_max: 3.0 };
+        let c = Shape::Cylinder {
+            center: [0.0, 5.0],
+            radius: 0.5,
+            z_min: 0.0,
+            z_max: 3.0,
+        };
         let t = intersect(&c, [0.0, 0.0, 1.0], [0.0, 1.0, 0.0], 0.0, 10.0).unwrap();
         assert!((t - 4.5).abs() < 1e-12);
-        assert_eq!(intersect(&c, [0.0, 0.0, 4.0], [0.0, 1.0, 0.0], 0.0, 10.0), None);
+        assert_eq!(
+            intersect(&c, [0.0, 0.0, 4.0], [0.0, 1.0, 0.0], 0.0, 10.0),
+            None
+        );
         // From above, through the top cap.
         let t = intersect(&c, [0.0, 5.0, 10.0], [0.0, 0.0, -1.0], 0.0, 20.0).unwrap();
         assert!((t - 7.0).abs() < 1e-12);
@@ -356,16 +436,29 @@ mod tests {
     #[test]
     fn grid_queries_agree_with_brute_force() {
         use super::super::{Style, SynthParams};
-        let params = SynthParams { blocks_x: 2, blocks_y: 1, style: Style::Business, ..SynthParams::default() };
+        let params = SynthParams {
+            blocks_x: 2,
+            blocks_y: 1,
+            style: Style::Business,
+            ..SynthParams::default()
+        };
         let scene = Scene::build(&params);
         let grid = Grid::build(&scene, Epoch::Before);
         let present: Vec<usize> = (0..scene.prims.len())
-            .filter(|&i| scene.objects[scene.prims[i].object as usize].presence.in_epoch(Epoch::Before))
+            .filter(|&i| {
+                scene.objects[scene.prims[i].object as usize]
+                    .presence
+                    .in_epoch(Epoch::Before)
+            })
             .collect();
         let mut rng = super::super::rng::SynthRng::new(3, super::super::rng::Purpose::Masks, 9);
         let e = scene.extent;
         for _ in 0..3000 {
-            let o = [rng.range(e.x0, e.x1), rng.range(e.y0, e.y1), rng.range(0.5, 4.0)];
+            let o = [
+                rng.range(e.x0, e.x1),
+                rng.range(e.y0, e.y1),
+                rng.range(0.5, 4.0),
+            ];
             let d = rng.unit_vector();
             let t_max = 120.0;
             let brute = present
@@ -379,10 +472,20 @@ mod tests {
                 (b, f) => panic!("brute {b:?} vs grid {f:?} for ray {o:?} {d:?}"),
             }
             let to = [o[0] + 40.0 * d[0], o[1] + 40.0 * d[1], o[2] + 40.0 * d[2]];
-            let brute_blocked = present
-                .iter()
-                .any(|&i| intersect(&scene.prims[i].shape, o, [to[0] - o[0], to[1] - o[1], to[2] - o[2]], 0.0, 1.0 - 0.02 / 40.0).is_some());
-            assert_eq!(grid.occluded(&scene.prims, o, to, 0.02, false), brute_blocked);
+            let brute_blocked = present.iter().any(|&i| {
+                intersect(
+                    &scene.prims[i].shape,
+                    o,
+                    [to[0] - o[0], to[1] - o[1], to[2] - o[2]],
+                    0.0,
+                    1.0 - 0.02 / 40.0,
+                )
+                .is_some()
+            });
+            assert_eq!(
+                grid.occluded(&scene.prims, o, to, 0.02, false),
+                brute_blocked
+            );
         }
     }
 }

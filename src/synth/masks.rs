@@ -45,14 +45,30 @@ pub(crate) struct Mask {
 
 /// Candidate pairs, in a seeded order, around changed objects: at most `limit`, each image
 /// used once.
-pub(crate) fn candidate_pairs(scene: &Scene, trav: &[Traversal; 2], grids: &[Grid; 2], cameras: &[Camera; 2], seed: u64, limit: usize) -> Vec<PairChoice> {
+pub(crate) fn candidate_pairs(
+    scene: &Scene,
+    trav: &[Traversal; 2],
+    grids: &[Grid; 2],
+    cameras: &[Camera; 2],
+    seed: u64,
+    limit: usize,
+) -> Vec<PairChoice> {
     let mut rng = SynthRng::new(seed, Purpose::Masks, 0);
     let mut changed: Vec<usize> = (0..scene.objects.len())
         .filter(|&i| scene.objects[i].changed() && scene.objects[i].kind != ObjectKind::Ground)
         .collect();
     rng.shuffle(&mut changed);
     // Round-robin over kinds so that small cities still get a mix.
-    let mut by_kind: Vec<Vec<usize>> = ObjectKind::ALL.iter().map(|&k| changed.iter().copied().filter(|&i| scene.objects[i].kind == k).collect()).collect();
+    let mut by_kind: Vec<Vec<usize>> = ObjectKind::ALL
+        .iter()
+        .map(|&k| {
+            changed
+                .iter()
+                .copied()
+                .filter(|&i| scene.objects[i].kind == k)
+                .collect()
+        })
+        .collect();
     let mut order = Vec::with_capacity(changed.len());
     while by_kind.iter().any(|v| !v.is_empty()) {
         for v in by_kind.iter_mut() {
@@ -68,22 +84,68 @@ pub(crate) fn candidate_pairs(scene: &Scene, trav: &[Traversal; 2], grids: &[Gri
             break;
         }
         let obj = &scene.objects[oi];
-        let e = if obj.presence.in_epoch(Epoch::Before) { Epoch::Before } else { Epoch::After };
-        let other = if e == Epoch::Before { Epoch::After } else { Epoch::Before };
+        let e = if obj.presence.in_epoch(Epoch::Before) {
+            Epoch::Before
+        } else {
+            Epoch::After
+        };
+        let other = if e == Epoch::Before {
+            Epoch::After
+        } else {
+            Epoch::Before
+        };
         let b = obj.bounds;
-        let target = [0.5 * (b.min[0] + b.max[0]), 0.5 * (b.min[1] + b.max[1]), (0.5 * (b.min[2] + b.max[2])).clamp(0.8, 12.0)];
-        let Some(vi) = best_view(scene, &trav[e.index()], &grids[e.index()], cameras, oi, target, &used[e.index()]) else { continue };
-        let Some(vo) = matching_view(&trav[e.index()].views[vi], &trav[other.index()], &used[other.index()]) else { continue };
+        let target = [
+            0.5 * (b.min[0] + b.max[0]),
+            0.5 * (b.min[1] + b.max[1]),
+            (0.5 * (b.min[2] + b.max[2])).clamp(0.8, 12.0),
+        ];
+        let Some(vi) = best_view(
+            scene,
+            &trav[e.index()],
+            &grids[e.index()],
+            cameras,
+            oi,
+            target,
+            &used[e.index()],
+        ) else {
+            continue;
+        };
+        let Some(vo) = matching_view(
+            &trav[e.index()].views[vi],
+            &trav[other.index()],
+            &used[other.index()],
+        ) else {
+            continue;
+        };
         used[e.index()].push(vi);
         used[other.index()].push(vo);
-        out.push(if e == Epoch::Before { PairChoice { before: vi, after: vo } } else { PairChoice { before: vo, after: vi } });
+        out.push(if e == Epoch::Before {
+            PairChoice {
+                before: vi,
+                after: vo,
+            }
+        } else {
+            PairChoice {
+                before: vo,
+                after: vi,
+            }
+        });
     }
     out
 }
 
 /// The view of `trav` that sees `target` on object `oi` unoccluded, near the image centre,
 /// at a distance closest to 15 m.
-fn best_view(scene: &Scene, trav: &Traversal, grid: &Grid, cameras: &[Camera; 2], oi: usize, target: [f64; 3], used: &[usize]) -> Option<usize> {
+fn best_view(
+    scene: &Scene,
+    trav: &Traversal,
+    grid: &Grid,
+    cameras: &[Camera; 2],
+    oi: usize,
+    target: [f64; 3],
+    used: &[usize],
+) -> Option<usize> {
     let mut best: Option<(f64, usize)> = None;
     for (i, v) in trav.views.iter().enumerate() {
         let h = (v.c[0] - target[0]).hypot(v.c[1] - target[1]);
@@ -102,7 +164,9 @@ fn best_view(scene: &Scene, trav: &Traversal, grid: &Grid, cameras: &[Camera; 2]
             continue;
         }
         let d = [target[0] - v.c[0], target[1] - v.c[1], target[2] - v.c[2]];
-        let Some(hit) = grid.first_hit(&scene.prims, v.c, d, 1.0) else { continue };
+        let Some(hit) = grid.first_hit(&scene.prims, v.c, d, 1.0) else {
+            continue;
+        };
         if scene.prims[hit.prim as usize].object as usize != oi {
             continue;
         }
@@ -124,8 +188,9 @@ fn matching_view(v: &View, other: &Traversal, used: &[usize]) -> Option<usize> {
         if dot < cos_max {
             continue;
         }
-        if best.map_or(true, |b| b.0 > d) {
-            best = Some((d, i));
+        match best {
+            Some(b) if b.0 <= d => {}
+            _ => best = Some((d, i)),
         }
     }
     best.map(|b| b.1)
@@ -134,11 +199,21 @@ fn matching_view(v: &View, other: &Traversal, used: &[usize]) -> Option<usize> {
 /// Renders the change mask of `view` against the scene of `epoch`.
 pub(crate) fn render(scene: &Scene, grid: &Grid, view: &View, cam: &Camera, epoch: Epoch) -> Mask {
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let changed_obj: Vec<bool> = scene.objects.iter().map(|o| o.presence.in_epoch(epoch) && o.changed()).collect();
+    let changed_obj: Vec<bool> = scene
+        .objects
+        .iter()
+        .map(|o| o.presence.in_epoch(epoch) && o.changed())
+        .collect();
     let value = |x: usize, y: usize| -> u8 {
-        let Some(ray) = cam.unproject([x as f64 + 0.5, y as f64 + 0.5]) else { return 0 };
+        let Some(ray) = cam.unproject([x as f64 + 0.5, y as f64 + 0.5]) else {
+            return 0;
+        };
         let d = view.dir_to_local(ray);
-        let t_ground = if d[2] < 0.0 { -view.c[2] / d[2] } else { f64::INFINITY };
+        let t_ground = if d[2] < 0.0 {
+            -view.c[2] / d[2]
+        } else {
+            f64::INFINITY
+        };
         let t_max = RENDER_RANGE_M.min(t_ground);
         match grid.first_hit(&scene.prims, view.c, d, t_max) {
             Some(hit) if changed_obj[scene.prims[hit.prim as usize].object as usize] => 255,
@@ -157,7 +232,12 @@ pub(crate) fn render(scene: &Scene, grid: &Grid, view: &View, cam: &Camera, epoc
             coarse[j * (nbx + 1) + i] = value(x, y);
         }
     }
-    let mut filler = Filler { w, h, data: &mut data, value: &value };
+    let mut filler = Filler {
+        w,
+        h,
+        data: &mut data,
+        value: &value,
+    };
     for j in 0..nby {
         for i in 0..nbx {
             let c = [
@@ -170,7 +250,12 @@ pub(crate) fn render(scene: &Scene, grid: &Grid, view: &View, cam: &Camera, epoc
         }
     }
     let changed_px = data.iter().filter(|&&v| v != 0).count() as u64;
-    Mask { width: w, height: h, data, changed_px }
+    Mask {
+        width: w,
+        height: h,
+        data,
+        changed_px,
+    }
 }
 
 struct Filler<'a, F: Fn(usize, usize) -> u8> {
@@ -241,7 +326,12 @@ mod tests {
         let mut data = vec![0u8; w * h];
         let nbx = w.div_ceil(BLOCK_PX);
         let nby = h.div_ceil(BLOCK_PX);
-        let mut f = Filler { w, h, data: &mut data, value: &value };
+        let mut f = Filler {
+            w,
+            h,
+            data: &mut data,
+            value: &value,
+        };
         for j in 0..nby {
             for i in 0..nbx {
                 let s = |a: usize, b: usize| f.sample(a, b);
@@ -269,20 +359,31 @@ mod tests {
 #[cfg(test)]
 mod debug_render {
     use super::*;
-    use crate::synth::{SynthParams, Style};
-    use crate::synth::scene::WorldFrame;
     use crate::synth::drift::DriftField;
+    use crate::synth::scene::WorldFrame;
     use crate::synth::traverse::rig_cameras;
+    use crate::synth::{Style, SynthParams};
 
     /// Writes false-colour label images of the views named in `SYNTH_NAMES` (image names of the
     /// default 2 x 2 city) to the temp folder, changed objects in magenta: a visual check.
     #[test]
     #[ignore]
     fn render_labels() {
-        let style: Style = std::env::var("SYNTH_STYLE").unwrap_or("business".into()).parse().unwrap();
-        let params = SynthParams { blocks_x: 2, blocks_y: 2, style, ..SynthParams::default() };
+        let style: Style = std::env::var("SYNTH_STYLE")
+            .unwrap_or("business".into())
+            .parse()
+            .unwrap();
+        let params = SynthParams {
+            blocks_x: 2,
+            blocks_y: 2,
+            style,
+            ..SynthParams::default()
+        };
         let scene = Scene::build(&params);
-        let world = WorldFrame { origin: params.origin_m, bearing_rad: 0.0 };
+        let world = WorldFrame {
+            origin: params.origin_m,
+            bearing_rad: 0.0,
+        };
         let trav = Traversal::build_both(&scene, &params, &world, &DriftField::zero());
         let cams = rig_cameras();
         let names = std::env::var("SYNTH_NAMES").unwrap_or_default();
@@ -290,7 +391,9 @@ mod debug_render {
         for e in [Epoch::Before, Epoch::After] {
             let grid = Grid::build(&scene, e);
             let t = &trav[e.index()];
-            let views: Vec<usize> = (0..t.views.len()).filter(|&i| names.split_whitespace().any(|n| n == t.image_name(i))).collect();
+            let views: Vec<usize> = (0..t.views.len())
+                .filter(|&i| names.split_whitespace().any(|n| n == t.image_name(i)))
+                .collect();
             for &vi in &views {
                 let v = &trav[e.index()].views[vi];
                 let cam = &cams[v.cam as usize];
@@ -298,12 +401,20 @@ mod debug_render {
                 let mut rgb = vec![0u8; w * h * 3];
                 for y in 0..h {
                     for x in 0..w {
-                        let ray = cam.unproject([x as f64 * 4.0 + 2.0, y as f64 * 4.0 + 2.0]).unwrap();
+                        let ray = cam
+                            .unproject([x as f64 * 4.0 + 2.0, y as f64 * 4.0 + 2.0])
+                            .unwrap();
                         let d = v.dir_to_local(ray);
-                        let tg = if d[2] < 0.0 { -v.c[2] / d[2] } else { f64::INFINITY };
-                        let c: [u8; 3] = match grid.first_hit(&scene.prims, v.c, d, 300f64.min(tg)) {
+                        let tg = if d[2] < 0.0 {
+                            -v.c[2] / d[2]
+                        } else {
+                            f64::INFINITY
+                        };
+                        let c: [u8; 3] = match grid.first_hit(&scene.prims, v.c, d, 300f64.min(tg))
+                        {
                             Some(hit) => {
-                                let o = &scene.objects[scene.prims[hit.prim as usize].object as usize];
+                                let o =
+                                    &scene.objects[scene.prims[hit.prim as usize].object as usize];
                                 let shade = (1.0 - (hit.t / 120.0).min(0.7)) as f32;
                                 let base = if o.changed() { [255u8, 0, 255] } else { o.rgb };
                                 base.map(|b| (b as f32 * shade) as u8)
@@ -327,7 +438,11 @@ mod debug_render {
                 enc.set_color(png::ColorType::Rgb);
                 enc.set_depth(png::BitDepth::Eight);
                 enc.write_header().unwrap().write_image_data(&rgb).unwrap();
-                std::fs::write(out_dir.join(format!("synth_view_{}.png", t.image_name(vi))), out).unwrap();
+                std::fs::write(
+                    out_dir.join(format!("synth_view_{}.png", t.image_name(vi))),
+                    out,
+                )
+                .unwrap();
             }
         }
     }

@@ -2,14 +2,14 @@
 //! known misalignment, for testing every later stage (`citydiff synth`).
 //!
 //! The paper's own datasets are not available, so [`generate`] imitates them (sections III
-//! and V of Yew & Lee): a street-grid city ([`scene`]), two drives of a vehicle with a left
-//! and a right wide-angle camera taking an image every 0.6 m ([`traverse`]), SfM-like sparse
+//! and V of Yew & Lee): a street-grid city (`scene`), two drives of a vehicle with a left
+//! and a right wide-angle camera taking an image every 0.6 m (`traverse`), SfM-like sparse
 //! points with tracks, occlusion, depth-dependent noise and independent sampling per epoch
-//! ([`sfm`], ray cast against [`grid`]), changes at the paper's scales (buildings demolished
+//! (`sfm`, ray cast against `grid`), changes at the paper's scales (buildings demolished
 //! and built, cranes put up and taken down, vehicles moved, removed and added, barriers
 //! placed and removed, trees planted and cut), a smooth misalignment of the after epoch
 //! ([`DriftField`], [`drift`]), and ground-truth change masks for a sample of image pairs
-//! ([`masks`]). Every random choice comes from per-item seeded streams ([`rng`]), so a seed
+//! (`masks`). Every random choice comes from per-item seeded streams (`rng`), so a seed
 //! gives identical bytes whatever the thread count.
 //!
 //! # Output (`DIR`), the contract with `citydiff eval`
@@ -28,7 +28,8 @@
 //!   bounds (true frame).
 //! - `truth/drift.json`: the [`DriftField`] (`after = true + displacement(true)`).
 //! - `truth/masks/pairs.json` and `truth/masks/pair_NNN_{before,after}.png`: 8-bit grey change
-//!   masks (255 changed) at camera resolution; `truth/mask_cameras/`: the true poses of the
+//!   masks (255 changed) at camera resolution, rendered from the true poses (mask paths in
+//!   `pairs.json` are relative to `truth/`); `truth/mask_cameras/`: the true poses of the
 //!   masked images as a COLMAP text model.
 //! - `synth.json`: the parameters, the CRS and the statistics ([`SynthSummary`]).
 //!
@@ -44,7 +45,7 @@ pub mod drift;
 pub(crate) mod grid;
 pub(crate) mod masks;
 pub(crate) mod rng;
-pub mod scene;
+pub(crate) mod scene;
 pub(crate) mod sfm;
 pub(crate) mod traverse;
 pub(crate) mod write;
@@ -86,7 +87,9 @@ impl std::str::FromStr for Style {
         match s.to_ascii_lowercase().as_str() {
             "business" => Ok(Style::Business),
             "residential" => Ok(Style::Residential),
-            _ => Err(format!("unknown city style {s:?} (expected business or residential)")),
+            _ => Err(format!(
+                "unknown city style {s:?} (expected business or residential)"
+            )),
         }
     }
 }
@@ -114,7 +117,8 @@ pub struct SynthParams {
     pub style: Style,
     /// Distance driven between two images, metres (the paper: 0.6).
     pub image_spacing_m: f64,
-    /// Factor on every surface's feature density (1 gives about 10 points per m of street).
+    /// Factor on every surface's feature density (1 gives about 110 observations per image
+    /// in a business city, 45 in a residential one).
     pub density: f64,
     /// Factor on the whole drift; 0 gives no misalignment at all.
     pub drift_scale: f64,
@@ -165,9 +169,11 @@ impl Default for SynthParams {
     }
 }
 
-/// Largest blocks per side and area accepted (a bound on memory and time).
+/// Largest blocks per side, blocks in all and area accepted: a bound on memory (about
+/// 600 MB per square kilometre at density 1) and time.
 const MAX_BLOCKS: u32 = 40;
-const MAX_AREA_KM2: f64 = 16.0;
+const MAX_BLOCKS_TOTAL: u32 = 500;
+const MAX_AREA_KM2: f64 = 10.0;
 
 impl SynthParams {
     /// Checks every parameter's range.
@@ -175,7 +181,10 @@ impl SynthParams {
         let bad = |field: &'static str, msg: String| Err(SynthError::InvalidParams { field, msg });
         if let Some(a) = self.area_km2 {
             if !(a.is_finite() && a > 0.0 && a <= MAX_AREA_KM2) {
-                return bad("area_km2", format!("must be in (0, {MAX_AREA_KM2}], got {a}"));
+                return bad(
+                    "area_km2",
+                    format!("must be in (0, {MAX_AREA_KM2}], got {a}"),
+                );
             }
         } else {
             for (field, v) in [("blocks_x", self.blocks_x), ("blocks_y", self.blocks_y)] {
@@ -184,15 +193,36 @@ impl SynthParams {
                 }
             }
         }
+        let (nbx, nby) = Scene::block_counts(self);
+        if nbx.saturating_mul(nby) > MAX_BLOCKS_TOTAL {
+            let field = if self.area_km2.is_some() {
+                "area_km2"
+            } else {
+                "blocks_x"
+            };
+            return bad(
+                field,
+                format!("{nbx} x {nby} blocks is more than {MAX_BLOCKS_TOTAL}"),
+            );
+        }
         let in_range = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
         if !in_range(self.image_spacing_m, 0.2, 10.0) {
-            return bad("image_spacing_m", format!("must be in [0.2, 10] m, got {}", self.image_spacing_m));
+            return bad(
+                "image_spacing_m",
+                format!("must be in [0.2, 10] m, got {}", self.image_spacing_m),
+            );
         }
         if !(in_range(self.density, 0.0, 20.0) && self.density > 0.0) {
-            return bad("density", format!("must be in (0, 20], got {}", self.density));
+            return bad(
+                "density",
+                format!("must be in (0, 20], got {}", self.density),
+            );
         }
         if !in_range(self.drift_scale, 0.0, 20.0) {
-            return bad("drift_scale", format!("must be in [0, 20], got {}", self.drift_scale));
+            return bad(
+                "drift_scale",
+                format!("must be in [0, 20], got {}", self.drift_scale),
+            );
         }
         for (field, r, lo, hi) in [
             ("offset_m", self.offset_m, 0.0, 100.0),
@@ -200,20 +230,35 @@ impl SynthParams {
             ("bump_sigma_m", self.bump_sigma_m, 1.0, 10_000.0),
         ] {
             if !(in_range(r[0], lo, hi) && in_range(r[1], lo, hi) && r[0] <= r[1]) {
-                return bad(field, format!("must be a range [min, max] within [{lo}, {hi}], got {r:?}"));
+                return bad(
+                    field,
+                    format!("must be a range [min, max] within [{lo}, {hi}], got {r:?}"),
+                );
             }
         }
         if self.bump_count.is_some_and(|n| n > 1000) {
-            return bad("bump_count", format!("at most 1000, got {:?}", self.bump_count));
+            return bad(
+                "bump_count",
+                format!("at most 1000, got {:?}", self.bump_count),
+            );
         }
         if !in_range(self.z_drift_m, 0.0, 100.0) {
-            return bad("z_drift_m", format!("must be in [0, 100] m, got {}", self.z_drift_m));
+            return bad(
+                "z_drift_m",
+                format!("must be in [0, 100] m, got {}", self.z_drift_m),
+            );
         }
         if self.mask_pairs > 500 {
-            return bad("mask_pairs", format!("at most 500, got {}", self.mask_pairs));
+            return bad(
+                "mask_pairs",
+                format!("at most 500, got {}", self.mask_pairs),
+            );
         }
         if !self.origin_m.iter().all(|v| v.is_finite() && v.abs() < 1e8) {
-            return bad("origin_m", format!("must be finite, got {:?}", self.origin_m));
+            return bad(
+                "origin_m",
+                format!("must be finite, got {:?}", self.origin_m),
+            );
         }
         if !self.grid_bearing_deg.is_finite() {
             return bad("grid_bearing_deg", "must be finite".into());
@@ -231,13 +276,25 @@ pub enum SynthError {
     #[error(transparent)]
     Io(#[from] IoError),
     #[error("cannot create folder {path}: {source}")]
-    CreateDir { path: PathBuf, source: std::io::Error },
+    CreateDir {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("cannot remove stale output {path}: {source}")]
-    Remove { path: PathBuf, source: std::io::Error },
+    Remove {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("cannot read {path}: {source}")]
-    Read { path: PathBuf, source: std::io::Error },
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("invalid JSON ({source}): {path}")]
-    Json { path: PathBuf, source: serde_json::Error },
+    Json {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
     #[error("{msg}: {path}")]
     BadFile { path: PathBuf, msg: String },
     #[error("cannot encode PNG ({msg}): {path}")]
@@ -288,7 +345,11 @@ pub struct SynthSummary {
 
 /// Generates the synthetic city into `out` (created if missing; files of an earlier run
 /// with the same names are replaced). `progress` gets a line per stage.
-pub fn generate(params: &SynthParams, out: &Path, progress: &mut dyn FnMut(&str)) -> Result<SynthSummary, SynthError> {
+pub fn generate(
+    params: &SynthParams,
+    out: &Path,
+    progress: &mut dyn FnMut(&str),
+) -> Result<SynthSummary, SynthError> {
     params.validate()?;
     let scene = Scene::build(params);
     let (nbx, nby) = Scene::block_counts(params);
@@ -302,7 +363,10 @@ pub fn generate(params: &SynthParams, out: &Path, progress: &mut dyn FnMut(&str)
         bearing_rad: params.grid_bearing_deg.to_radians(),
     };
     let e = scene.extent;
-    let wb = world.bounds_to_world(&crate::cloud::Aabb { min: [e.x0, e.y0, 0.0], max: [e.x1, e.y1, 0.0] });
+    let wb = world.bounds_to_world(&crate::cloud::Aabb {
+        min: [e.x0, e.y0, 0.0],
+        max: [e.x1, e.y1, 0.0],
+    });
     let drift = DriftField::sample(params, [wb.min[0], wb.min[1]], [wb.max[0], wb.max[1]]);
     let travs = Traversal::build_both(&scene, params, &world, &drift);
     let cameras = rig_cameras();
@@ -352,7 +416,10 @@ pub fn generate(params: &SynthParams, out: &Path, progress: &mut dyn FnMut(&str)
             ModelFormat::Text => crate::io::colmap::write_model_text(&model, dir)?,
         }
         write::write_text(&dir.join("crs.txt"), &format!("{CRS}\n"))?;
-        write::write_truth_csv(&dirs.truth.join(format!("points_{}.csv", epoch.name())), &rows)?;
+        write::write_truth_csv(
+            &dirs.truth.join(format!("points_{}.csv", epoch.name())),
+            &rows,
+        )?;
         epochs.push(summary);
     }
 
@@ -363,7 +430,9 @@ pub fn generate(params: &SynthParams, out: &Path, progress: &mut dyn FnMut(&str)
     let mut objects_by_kind: BTreeMap<String, ObjectCounts> = BTreeMap::new();
     let mut changes: BTreeMap<String, u64> = BTreeMap::new();
     for o in &scene.objects {
-        let c = objects_by_kind.entry(o.kind.name().to_string()).or_default();
+        let c = objects_by_kind
+            .entry(o.kind.name().to_string())
+            .or_default();
         match o.presence {
             scene::Presence::Both => c.both += 1,
             scene::Presence::Before => c.before_only += 1,
@@ -422,8 +491,17 @@ impl OutDirs {
             masks: out.join("truth").join("masks"),
             mask_cameras: out.join("truth").join("mask_cameras"),
         };
-        for dir in [&d.model[0], &d.model[1], &d.truth, &d.masks, &d.mask_cameras] {
-            std::fs::create_dir_all(dir).map_err(|source| SynthError::CreateDir { path: dir.clone(), source })?;
+        for dir in [
+            &d.model[0],
+            &d.model[1],
+            &d.truth,
+            &d.masks,
+            &d.mask_cameras,
+        ] {
+            std::fs::create_dir_all(dir).map_err(|source| SynthError::CreateDir {
+                path: dir.clone(),
+                source,
+            })?;
         }
         let mut stale = Vec::new();
         for dir in [&d.model[0], &d.model[1], &d.mask_cameras] {
@@ -433,7 +511,10 @@ impl OutDirs {
                 }
             }
         }
-        let entries = std::fs::read_dir(&d.masks).map_err(|source| SynthError::Read { path: d.masks.clone(), source })?;
+        let entries = std::fs::read_dir(&d.masks).map_err(|source| SynthError::Read {
+            path: d.masks.clone(),
+            source,
+        })?;
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
             if name.starts_with("pair_") && name.ends_with(".png") || name == "pairs.json" {
@@ -475,7 +556,11 @@ impl Assembler {
                 points2d: Vec::new(),
             })
             .collect();
-        Assembler { images, points: Vec::new(), rows: Vec::new() }
+        Assembler {
+            images,
+            points: Vec::new(),
+            rows: Vec::new(),
+        }
     }
 
     fn add(&mut self, scene: &Scene, recs: Vec<Vec<sfm::PointRec>>) {
@@ -489,7 +574,10 @@ impl Assembler {
                         image_id: img.id,
                         point2d_idx: img.points2d.len() as u32,
                     });
-                    img.points2d.push(Observation { xy, point3d_id: Some(id) });
+                    img.points2d.push(Observation {
+                        xy,
+                        point3d_id: Some(id),
+                    });
                 }
                 let obj = &scene.objects[r.object as usize];
                 self.rows.push(TruthRow {
@@ -536,7 +624,9 @@ fn epoch_summary(epoch: Epoch, model: &SfmModel, rows: &[TruthRow]) -> EpochSumm
     for r in rows {
         *points_by_kind.entry(r.kind.to_string()).or_default() += 1;
         if r.changed {
-            *changed_points_by_kind.entry(r.kind.to_string()).or_default() += 1;
+            *changed_points_by_kind
+                .entry(r.kind.to_string())
+                .or_default() += 1;
         }
     }
     let n = model.points.len();
@@ -546,7 +636,11 @@ fn epoch_summary(epoch: Epoch, model: &SfmModel, rows: &[TruthRow]) -> EpochSumm
         points: n,
         observations,
         track_length_histogram: hist,
-        mean_track_length: if n == 0 { 0.0 } else { write::mm(observations as f64 / n as f64) },
+        mean_track_length: if n == 0 {
+            0.0
+        } else {
+            write::mm(observations as f64 / n as f64)
+        },
         points_by_kind,
         changed_points_by_kind,
     }
@@ -588,7 +682,14 @@ fn write_objects(scene: &Scene, world: &WorldFrame, path: &Path) -> Result<(), S
 }
 
 /// Renders and writes the change masks; returns the number of pairs written.
-fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::Camera; 2], params: &SynthParams, dirs: &OutDirs, progress: &mut dyn FnMut(&str)) -> Result<usize, SynthError> {
+fn write_masks(
+    scene: &Scene,
+    travs: &[Traversal; 2],
+    cameras: &[crate::camera::Camera; 2],
+    params: &SynthParams,
+    dirs: &OutDirs,
+    progress: &mut dyn FnMut(&str),
+) -> Result<usize, SynthError> {
     #[derive(Serialize)]
     struct PairEntry {
         before_image: String,
@@ -601,7 +702,10 @@ fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::
         pairs: Vec<PairEntry>,
     }
     let want = params.mask_pairs as usize;
-    let grids = [Grid::build(scene, Epoch::Before), Grid::build(scene, Epoch::After)];
+    let grids = [
+        Grid::build(scene, Epoch::Before),
+        Grid::build(scene, Epoch::After),
+    ];
     let candidates = if want == 0 {
         Vec::new()
     } else {
@@ -622,8 +726,20 @@ fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::
             .map(|pc| {
                 let vb = &travs[0].views[pc.before];
                 let va = &travs[1].views[pc.after];
-                let mb = masks::render(scene, &grids[0], vb, &cameras[vb.cam as usize], Epoch::Before);
-                let ma = masks::render(scene, &grids[1], va, &cameras[va.cam as usize], Epoch::After);
+                let mb = masks::render(
+                    scene,
+                    &grids[0],
+                    vb,
+                    &cameras[vb.cam as usize],
+                    Epoch::Before,
+                );
+                let ma = masks::render(
+                    scene,
+                    &grids[1],
+                    va,
+                    &cameras[va.cam as usize],
+                    Epoch::After,
+                );
                 let keep = masks::informative(&mb) || masks::informative(&ma);
                 if !keep {
                     return Ok((Vec::new(), Vec::new(), false));
@@ -638,7 +754,10 @@ fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::
                 break;
             }
             let k = entries.len();
-            let (pb, pa, keep) = r.map_err(|msg| SynthError::Png { path: dirs.masks.join(format!("pair_{k:03}_before.png")), msg })?;
+            let (pb, pa, keep) = r.map_err(|msg| SynthError::Png {
+                path: dirs.masks.join(format!("pair_{k:03}_before.png")),
+                msg,
+            })?;
             if !keep {
                 continue;
             }
@@ -646,8 +765,14 @@ fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::
             let after_mask = format!("masks/pair_{k:03}_after.png");
             write::write_bytes(&dirs.truth.join(&before_mask), &pb)?;
             write::write_bytes(&dirs.truth.join(&after_mask), &pa)?;
-            let names = [travs[0].image_name(pc.before), travs[1].image_name(pc.after)];
-            for (j, (t, vi)) in [(&travs[0], pc.before), (&travs[1], pc.after)].into_iter().enumerate() {
+            let names = [
+                travs[0].image_name(pc.before),
+                travs[1].image_name(pc.after),
+            ];
+            for (j, (t, vi)) in [(&travs[0], pc.before), (&travs[1], pc.after)]
+                .into_iter()
+                .enumerate()
+            {
                 let v = &t.views[vi];
                 let id = 2 * k as u32 + j as u32 + 1;
                 mask_model.images.insert(
@@ -662,12 +787,20 @@ fn write_masks(scene: &Scene, travs: &[Traversal; 2], cameras: &[crate::camera::
                 );
             }
             let [before_image, after_image] = names;
-            entries.push(PairEntry { before_image, after_image, before_mask, after_mask });
+            entries.push(PairEntry {
+                before_image,
+                after_image,
+                before_mask,
+                after_mask,
+            });
         }
     }
     crate::io::colmap::write_model_text(&mask_model, &dirs.mask_cameras)?;
     let n = entries.len();
-    write::write_json(&dirs.masks.join("pairs.json"), &PairsFile { pairs: entries })?;
+    write::write_json(
+        &dirs.masks.join("pairs.json"),
+        &PairsFile { pairs: entries },
+    )?;
     progress(&format!("masks: {n} image pairs"));
     Ok(n)
 }

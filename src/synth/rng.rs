@@ -170,7 +170,10 @@ mod tests {
         for _ in 0..10_000 {
             counts[r.below(5) as usize] += 1;
         }
-        assert!(counts.iter().all(|&c| (1800..2200).contains(&c)), "{counts:?}");
+        assert!(
+            counts.iter().all(|&c| (1800..2200).contains(&c)),
+            "{counts:?}"
+        );
         let u = r.unit_vector();
         assert!(((u[0] * u[0] + u[1] * u[1] + u[2] * u[2]) - 1.0).abs() < 1e-12);
         assert!((0..1000).all(|_| r.normal_clipped(2.0).abs() <= 6.0));

@@ -168,8 +168,14 @@ pub(crate) enum Surface {
 /// Convex solid primitives, local frame, metres.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) enum Shape {
-    Box { min: [f64; 3], max: [f64; 3] },
-    Sphere { center: [f64; 3], radius: f64 },
+    Box {
+        min: [f64; 3],
+        max: [f64; 3],
+    },
+    Sphere {
+        center: [f64; 3],
+        radius: f64,
+    },
     /// A vertical cylinder.
     Cylinder {
         center: [f64; 2],
@@ -183,9 +189,13 @@ impl Shape {
     pub(crate) fn bounds(&self) -> ([f64; 3], [f64; 3]) {
         match *self {
             Shape::Box { min, max } => (min, max),
-            Shape::Sphere { center: c, radius: r } => {
-                ([c[0] - r, c[1] - r, c[2] - r], [c[0] + r, c[1] + r, c[2] + r])
-            }
+            Shape::Sphere {
+                center: c,
+                radius: r,
+            } => (
+                [c[0] - r, c[1] - r, c[2] - r],
+                [c[0] + r, c[1] + r, c[2] + r],
+            ),
             Shape::Cylinder {
                 center: c,
                 radius: r,
@@ -313,7 +323,7 @@ pub(crate) struct WorldFrame {
 }
 
 impl WorldFrame {
-    pub(crate) fn to_world(&self, p: [f64; 3]) -> [f64; 3] {
+    pub(crate) fn local_to_world(&self, p: [f64; 3]) -> [f64; 3] {
         let (s, c) = self.bearing_rad.sin_cos();
         [
             self.origin[0] + c * p[0] - s * p[1],
@@ -336,7 +346,7 @@ impl WorldFrame {
                 if i & 2 == 0 { b.min[1] } else { b.max[1] },
                 if i & 4 == 0 { b.min[2] } else { b.max[2] },
             ];
-            w.extend(self.to_world(p));
+            w.extend(self.local_to_world(p));
         }
         w
     }
@@ -502,7 +512,13 @@ impl Scene {
         self.extent.area() / 1e6
     }
 
-    fn new_object(&mut self, kind: ObjectKind, presence: Presence, change: Change, rgb: [u8; 3]) -> u32 {
+    fn new_object(
+        &mut self,
+        kind: ObjectKind,
+        presence: Presence,
+        change: Change,
+        rgb: [u8; 3],
+    ) -> u32 {
         let idx = self.objects.len();
         let n = self.prims.len();
         self.objects.push(Object {
@@ -530,7 +546,14 @@ impl Scene {
         self.objects[obj as usize].prims.end = self.prims.len();
     }
 
-    fn push_box(&mut self, obj: u32, min: [f64; 3], max: [f64; 3], surface: Surface, occluder: bool) {
+    fn push_box(
+        &mut self,
+        obj: u32,
+        min: [f64; 3],
+        max: [f64; 3],
+        surface: Surface,
+        occluder: bool,
+    ) {
         self.push_prim(obj, Shape::Box { min, max }, surface, occluder);
     }
 
@@ -577,14 +600,54 @@ impl Scene {
         }
         let e = self.extent;
         let ring = [
-            Rect { x0: x_first - hw, y0: e.y0, x1: x_last + hw, y1: y_first - hw },
-            Rect { x0: x_first - hw, y0: y_last + hw, x1: x_last + hw, y1: e.y1 },
-            Rect { x0: e.x0, y0: y_first - hw, x1: x_first - hw, y1: y_last + hw },
-            Rect { x0: x_last + hw, y0: y_first - hw, x1: e.x1, y1: y_last + hw },
-            Rect { x0: e.x0, y0: e.y0, x1: x_first - hw, y1: y_first - hw },
-            Rect { x0: x_last + hw, y0: e.y0, x1: e.x1, y1: y_first - hw },
-            Rect { x0: e.x0, y0: y_last + hw, x1: x_first - hw, y1: e.y1 },
-            Rect { x0: x_last + hw, y0: y_last + hw, x1: e.x1, y1: e.y1 },
+            Rect {
+                x0: x_first - hw,
+                y0: e.y0,
+                x1: x_last + hw,
+                y1: y_first - hw,
+            },
+            Rect {
+                x0: x_first - hw,
+                y0: y_last + hw,
+                x1: x_last + hw,
+                y1: e.y1,
+            },
+            Rect {
+                x0: e.x0,
+                y0: y_first - hw,
+                x1: x_first - hw,
+                y1: y_last + hw,
+            },
+            Rect {
+                x0: x_last + hw,
+                y0: y_first - hw,
+                x1: e.x1,
+                y1: y_last + hw,
+            },
+            Rect {
+                x0: e.x0,
+                y0: e.y0,
+                x1: x_first - hw,
+                y1: y_first - hw,
+            },
+            Rect {
+                x0: x_last + hw,
+                y0: e.y0,
+                x1: e.x1,
+                y1: y_first - hw,
+            },
+            Rect {
+                x0: e.x0,
+                y0: y_last + hw,
+                x1: x_first - hw,
+                y1: e.y1,
+            },
+            Rect {
+                x0: x_last + hw,
+                y0: y_last + hw,
+                x1: e.x1,
+                y1: e.y1,
+            },
         ];
         for r in ring {
             let o = self.new_object(ObjectKind::Ground, Presence::Both, Change::None, yard_rgb);
@@ -596,7 +659,11 @@ impl Scene {
     pub(crate) fn ground_surface(&self, x: f64, y: f64) -> Surface {
         let p = &self.profile;
         let hw = p.half_width();
-        let near = |v: &[f64], q: f64| v.iter().map(|c| (q - c).abs()).fold(f64::INFINITY, f64::min);
+        let near = |v: &[f64], q: f64| {
+            v.iter()
+                .map(|c| (q - c).abs())
+                .fold(f64::INFINITY, f64::min)
+        };
         let (x_first, x_last) = (self.xs[0], self.xs[self.xs.len() - 1]);
         let (y_first, y_last) = (self.ys[0], self.ys[self.ys.len() - 1]);
         let oy = near(&self.ys, y);
@@ -650,17 +717,65 @@ impl Scene {
                 let (x0, x1) = (self.xs[i] + hw, self.xs[i + 1] - hw);
                 let (y0, y1) = (self.ys[j] + hw, self.ys[j + 1] - hw);
                 let mid = 0.5 * (y0 + y1) + rng.range(-6.0, 6.0);
-                rows.push(Row { along: Axis::X, a0: x0, a1: x1, d0: y0, d1: mid, front_at_d0: true, end_streets: true });
-                rows.push(Row { along: Axis::X, a0: x0, a1: x1, d0: mid, d1: y1, front_at_d0: false, end_streets: true });
+                rows.push(Row {
+                    along: Axis::X,
+                    a0: x0,
+                    a1: x1,
+                    d0: y0,
+                    d1: mid,
+                    front_at_d0: true,
+                    end_streets: true,
+                });
+                rows.push(Row {
+                    along: Axis::X,
+                    a0: x0,
+                    a1: x1,
+                    d0: mid,
+                    d1: y1,
+                    front_at_d0: false,
+                    end_streets: true,
+                });
             }
         }
         let e = self.extent;
         let (x_first, x_last) = (self.xs[0] - hw, self.xs[self.xs.len() - 1] + hw);
         let (y_first, y_last) = (self.ys[0] - hw, self.ys[self.ys.len() - 1] + hw);
-        rows.push(Row { along: Axis::X, a0: x_first, a1: x_last, d0: e.y0, d1: y_first, front_at_d0: false, end_streets: false });
-        rows.push(Row { along: Axis::X, a0: x_first, a1: x_last, d0: y_last, d1: e.y1, front_at_d0: true, end_streets: false });
-        rows.push(Row { along: Axis::Y, a0: y_first, a1: y_last, d0: e.x0, d1: x_first, front_at_d0: false, end_streets: false });
-        rows.push(Row { along: Axis::Y, a0: y_first, a1: y_last, d0: x_last, d1: e.x1, front_at_d0: true, end_streets: false });
+        rows.push(Row {
+            along: Axis::X,
+            a0: x_first,
+            a1: x_last,
+            d0: e.y0,
+            d1: y_first,
+            front_at_d0: false,
+            end_streets: false,
+        });
+        rows.push(Row {
+            along: Axis::X,
+            a0: x_first,
+            a1: x_last,
+            d0: y_last,
+            d1: e.y1,
+            front_at_d0: true,
+            end_streets: false,
+        });
+        rows.push(Row {
+            along: Axis::Y,
+            a0: y_first,
+            a1: y_last,
+            d0: e.x0,
+            d1: x_first,
+            front_at_d0: false,
+            end_streets: false,
+        });
+        rows.push(Row {
+            along: Axis::Y,
+            a0: y_first,
+            a1: y_last,
+            d0: x_last,
+            d1: e.x1,
+            front_at_d0: true,
+            end_streets: false,
+        });
         rows
     }
 
@@ -697,11 +812,23 @@ impl Scene {
                 };
                 let g0 = side(end0, rng);
                 let g1 = side(end1, rng);
-                let setback = if business { rng.range(2.0, 8.0) } else { rng.range(3.0, 7.0) };
+                let setback = if business {
+                    rng.range(2.0, 8.0)
+                } else {
+                    rng.range(3.0, 7.0)
+                };
                 let rear = rng.range(1.5, 4.0);
-                let want = if business { rng.range(14.0, 35.0) } else { rng.range(9.0, 16.0) };
+                let want = if business {
+                    rng.range(14.0, 35.0)
+                } else {
+                    rng.range(9.0, 16.0)
+                };
                 let depth = want.min(row_depth - setback - rear);
-                let (front, inward) = if row.front_at_d0 { (row.d0, 1.0) } else { (row.d1, -1.0) };
+                let (front, inward) = if row.front_at_d0 {
+                    (row.d0, 1.0)
+                } else {
+                    (row.d1, -1.0)
+                };
                 let da = front + inward * setback;
                 let db = front + inward * (setback + depth.max(0.0));
                 let foot = [l0 + g0, l1 - g1, da.min(db), da.max(db)];
@@ -723,7 +850,11 @@ impl Scene {
                     inward,
                     foot,
                     height,
-                    state: if empty { LotState::Empty } else { LotState::Building },
+                    state: if empty {
+                        LotState::Empty
+                    } else {
+                        LotState::Building
+                    },
                     crane: false,
                     yard_tree,
                 });
@@ -753,7 +884,11 @@ impl Scene {
                 let v = (120.0 + 90.0 * shade) as u8;
                 [v, v.saturating_add(6), v.saturating_add(14)]
             } else {
-                [(170.0 + 60.0 * shade) as u8, (150.0 + 50.0 * shade) as u8, (120.0 + 40.0 * shade) as u8]
+                [
+                    (170.0 + 60.0 * shade) as u8,
+                    (150.0 + 50.0 * shade) as u8,
+                    (120.0 + 40.0 * shade) as u8,
+                ]
             };
             let o = self.new_object(ObjectKind::Building, presence, change, rgb);
             let tall = business && lot.height > 45.0 && f1 - f0 > 20.0 && g1 - g0 > 20.0;
@@ -761,8 +896,21 @@ impl Scene {
                 let podium = rng.range(9.0, 15.0);
                 let (lo, hi) = to_box(lot.along, f0, f1, g0, g1, 0.0, podium);
                 self.push_box(o, lo, hi, Surface::Building, true);
-                let inset = [rng.range(2.0, 6.0), rng.range(2.0, 6.0), rng.range(2.0, 6.0), rng.range(2.0, 6.0)];
-                let (lo, hi) = to_box(lot.along, f0 + inset[0], f1 - inset[1], g0 + inset[2], g1 - inset[3], podium, lot.height);
+                let inset = [
+                    rng.range(2.0, 6.0),
+                    rng.range(2.0, 6.0),
+                    rng.range(2.0, 6.0),
+                    rng.range(2.0, 6.0),
+                ];
+                let (lo, hi) = to_box(
+                    lot.along,
+                    f0 + inset[0],
+                    f1 - inset[1],
+                    g0 + inset[2],
+                    g1 - inset[3],
+                    podium,
+                    lot.height,
+                );
                 self.push_box(o, lo, hi, Surface::Building, true);
             } else {
                 let (lo, hi) = to_box(lot.along, f0, f1, g0, g1, 0.0, lot.height);
@@ -781,7 +929,15 @@ impl Scene {
             let o = self.new_object(ObjectKind::Barrier, presence, fence_change, [210, 200, 60]);
             let d_in = lot.front + lot.inward * 0.4;
             let d_out = lot.front + lot.inward * 0.7;
-            let (lo, hi) = to_box(lot.along, lot.l0 + 0.5, lot.l1 - 0.5, d_in.min(d_out), d_in.max(d_out), 0.0, 2.2);
+            let (lo, hi) = to_box(
+                lot.along,
+                lot.l0 + 0.5,
+                lot.l1 - 0.5,
+                d_in.min(d_out),
+                d_in.max(d_out),
+                0.0,
+                2.2,
+            );
             self.push_box(o, lo, hi, Surface::Barrier, true);
             if lot.crane {
                 self.emit_crane(lot, presence, crane_change, rng);
@@ -802,53 +958,120 @@ impl Scene {
         let a = 0.5 * (f0 + f1) + rng.range(-0.2, 0.2) * (f1 - f0);
         let d = 0.5 * (g0 + g1);
         let [cx, cy] = lot.along.join(a, d);
-        let h = if business { rng.range(55.0, 85.0) } else { rng.range(28.0, 42.0) };
-        let jib = if business { rng.range(40.0, 60.0) } else { rng.range(25.0, 40.0) };
+        let h = if business {
+            rng.range(55.0, 85.0)
+        } else {
+            rng.range(28.0, 42.0)
+        };
+        let jib = if business {
+            rng.range(40.0, 60.0)
+        } else {
+            rng.range(25.0, 40.0)
+        };
         let counter = rng.range(11.0, 16.0);
         let o = self.new_object(ObjectKind::Crane, presence, change, [230, 190, 30]);
         let m = 1.0;
-        self.push_box(o, [cx - m, cy - m, 0.0], [cx + m, cy + m, h], Surface::Crane, false);
-        self.push_box(o, [cx - 0.6, cy - 0.6, h + 1.8], [cx + 0.6, cy + 0.6, h + 8.0], Surface::Crane, false);
+        self.push_box(
+            o,
+            [cx - m, cy - m, 0.0],
+            [cx + m, cy + m, h],
+            Surface::Crane,
+            false,
+        );
+        self.push_box(
+            o,
+            [cx - 0.6, cy - 0.6, h + 1.8],
+            [cx + 0.6, cy + 0.6, h + 8.0],
+            Surface::Crane,
+            false,
+        );
         let sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
         let (jz0, jz1) = (h, h + 1.8);
         let along_x = rng.chance(0.5);
         let span = |from: f64, to: f64| (from.min(to), from.max(to));
         if along_x {
             let (a0, a1) = span(cx - sign * counter, cx + sign * jib);
-            self.push_box(o, [a0, cy - 0.8, jz0], [a1, cy + 0.8, jz1], Surface::Crane, false);
+            self.push_box(
+                o,
+                [a0, cy - 0.8, jz0],
+                [a1, cy + 0.8, jz1],
+                Surface::Crane,
+                false,
+            );
             let w = cx - sign * (counter - 2.0);
-            self.push_box(o, [w - 1.5, cy - 1.5, h - 2.5], [w + 1.5, cy + 1.5, h], Surface::Crane, false);
+            self.push_box(
+                o,
+                [w - 1.5, cy - 1.5, h - 2.5],
+                [w + 1.5, cy + 1.5, h],
+                Surface::Crane,
+                false,
+            );
         } else {
             let (a0, a1) = span(cy - sign * counter, cy + sign * jib);
-            self.push_box(o, [cx - 0.8, a0, jz0], [cx + 0.8, a1, jz1], Surface::Crane, false);
+            self.push_box(
+                o,
+                [cx - 0.8, a0, jz0],
+                [cx + 0.8, a1, jz1],
+                Surface::Crane,
+                false,
+            );
             let w = cy - sign * (counter - 2.0);
-            self.push_box(o, [cx - 1.5, w - 1.5, h - 2.5], [cx + 1.5, w + 1.5, h], Surface::Crane, false);
+            self.push_box(
+                o,
+                [cx - 1.5, w - 1.5, h - 2.5],
+                [cx + 1.5, w + 1.5, h],
+                Surface::Crane,
+                false,
+            );
         }
     }
 
-    fn emit_tree(&mut self, xy: [f64; 2], presence: Presence, change: Change, young: bool, rng: &mut SynthRng) {
+    fn emit_tree(
+        &mut self,
+        xy: [f64; 2],
+        presence: Presence,
+        change: Change,
+        young: bool,
+        rng: &mut SynthRng,
+    ) {
         let g = rng.range(0.0, 1.0);
         let o = self.new_object(
             ObjectKind::Tree,
             presence,
             change,
-            [(50.0 + 40.0 * g) as u8, (100.0 + 50.0 * g) as u8, (40.0 + 20.0 * g) as u8],
+            [
+                (50.0 + 40.0 * g) as u8,
+                (100.0 + 50.0 * g) as u8,
+                (40.0 + 20.0 * g) as u8,
+            ],
         );
         let (trunk_r, base, crown_r) = if young {
             (0.08, rng.range(1.6, 2.0), rng.range(0.8, 1.4))
         } else {
-            (rng.range(0.15, 0.3), rng.range(3.0, 4.0), rng.range(2.0, 3.5))
+            (
+                rng.range(0.15, 0.3),
+                rng.range(3.0, 4.0),
+                rng.range(2.0, 3.5),
+            )
         };
         let cz = base + 0.9 * crown_r;
         self.push_prim(
             o,
-            Shape::Cylinder { center: xy, radius: trunk_r, z_min: 0.0, z_max: base + 0.5 * crown_r },
+            Shape::Cylinder {
+                center: xy,
+                radius: trunk_r,
+                z_min: 0.0,
+                z_max: base + 0.5 * crown_r,
+            },
             Surface::Bark,
             true,
         );
         self.push_prim(
             o,
-            Shape::Sphere { center: [xy[0], xy[1], cz], radius: crown_r },
+            Shape::Sphere {
+                center: [xy[0], xy[1], cz],
+                radius: crown_r,
+            },
             Surface::Foliage,
             true,
         );
@@ -921,9 +1144,14 @@ impl Scene {
                 let works = slots.len() > 6 && rng.chance(0.22);
                 let start = rng.below((slots.len().saturating_sub(len_slots)) as u64) as usize;
                 // A run of consecutive slots only (the slot list skips the crossings).
-                let contiguous = works && slots[start + len_slots - 1] - slots[start] < (len_slots - 1) as f64 * SLOT_M + 1e-6;
+                let contiguous = works
+                    && slots[start + len_slots - 1] - slots[start]
+                        < (len_slots - 1) as f64 * SLOT_M + 1e-6;
                 if contiguous {
-                    let (a0, a1) = (slots[start] - 0.5 * SLOT_M + 0.5, slots[start + len_slots - 1] + 0.5 * SLOT_M - 0.5);
+                    let (a0, a1) = (
+                        slots[start] - 0.5 * SLOT_M + 0.5,
+                        slots[start + len_slots - 1] + 0.5 * SLOT_M - 0.5,
+                    );
                     let u = rng.unit();
                     let (presence, change) = if u < 0.3 {
                         (Presence::Both, Change::None)
@@ -935,7 +1163,13 @@ impl Scene {
                     let o = self.new_object(ObjectKind::Barrier, presence, change, [235, 120, 40]);
                     let [x0, y0] = street.axis.join(a0, across - 0.3);
                     let [x1, y1] = street.axis.join(a1, across + 0.3);
-                    self.push_box(o, [x0.min(x1), y0.min(y1), 0.0], [x0.max(x1), y0.max(y1), 0.95], Surface::Barrier, true);
+                    self.push_box(
+                        o,
+                        [x0.min(x1), y0.min(y1), 0.0],
+                        [x0.max(x1), y0.max(y1), 0.95],
+                        Surface::Barrier,
+                        true,
+                    );
                     for b in &mut blocked[start..start + len_slots] {
                         *b = true;
                     }
@@ -965,7 +1199,9 @@ impl Scene {
                         let lo = k.saturating_sub(5);
                         let hi = (k + 6).min(n);
                         let free: Vec<usize> = (lo..hi)
-                            .filter(|&j| j != k && !blocked[j] && before[j].is_none() && !after_taken[j])
+                            .filter(|&j| {
+                                j != k && !blocked[j] && before[j].is_none() && !after_taken[j]
+                            })
                             .collect();
                         if !free.is_empty() {
                             let j = free[rng.below(free.len() as u64) as usize];
@@ -983,22 +1219,51 @@ impl Scene {
                             _ => (Presence::Before, Change::Removed),
                         };
                         let jitter = (rng.range(-0.4, 0.4), rng.range(-0.15, 0.15));
-                        self.emit_vehicle(street, slots[k] + jitter.0, across + jitter.1, dims, presence, change);
+                        self.emit_vehicle(
+                            street,
+                            slots[k] + jitter.0,
+                            across + jitter.1,
+                            dims,
+                            presence,
+                            change,
+                        );
                         if let Some(j) = moved_to {
                             let jitter = (rng.range(-0.4, 0.4), rng.range(-0.15, 0.15));
-                            self.emit_vehicle(street, slots[j] + jitter.0, across + jitter.1, dims, Presence::After, Change::MovedTo);
+                            self.emit_vehicle(
+                                street,
+                                slots[j] + jitter.0,
+                                across + jitter.1,
+                                dims,
+                                Presence::After,
+                                Change::MovedTo,
+                            );
                         }
                     } else if !blocked[k] && !after_taken[k] && rng.chance(0.22) {
                         let dims = VehicleDims::draw(rng);
                         let jitter = (rng.range(-0.4, 0.4), rng.range(-0.15, 0.15));
-                        self.emit_vehicle(street, slots[k] + jitter.0, across + jitter.1, dims, Presence::After, Change::Added);
+                        self.emit_vehicle(
+                            street,
+                            slots[k] + jitter.0,
+                            across + jitter.1,
+                            dims,
+                            Presence::After,
+                            Change::Added,
+                        );
                     }
                 }
             }
         }
     }
 
-    fn emit_vehicle(&mut self, street: &Street, along: f64, across: f64, d: VehicleDims, presence: Presence, change: Change) {
+    fn emit_vehicle(
+        &mut self,
+        street: &Street,
+        along: f64,
+        across: f64,
+        d: VehicleDims,
+        presence: Presence,
+        change: Change,
+    ) {
         let o = self.new_object(ObjectKind::Vehicle, presence, change, d.rgb);
         let bx = |a0: f64, a1: f64, c0: f64, c1: f64, z0: f64, z1: f64| {
             let [x0, y0] = street.axis.join(a0, c0);
@@ -1007,14 +1272,35 @@ impl Scene {
         };
         let (hl, hwid) = (0.5 * d.length, 0.5 * d.width);
         if d.van {
-            let (lo, hi) = bx(along - hl, along + hl, across - hwid, across + hwid, 0.3, d.height);
+            let (lo, hi) = bx(
+                along - hl,
+                along + hl,
+                across - hwid,
+                across + hwid,
+                0.3,
+                d.height,
+            );
             self.push_box(o, lo, hi, Surface::Vehicle, true);
         } else {
-            let (lo, hi) = bx(along - hl, along + hl, across - hwid, across + hwid, 0.25, 0.95);
+            let (lo, hi) = bx(
+                along - hl,
+                along + hl,
+                across - hwid,
+                across + hwid,
+                0.25,
+                0.95,
+            );
             self.push_box(o, lo, hi, Surface::Vehicle, true);
             let cab = 0.27 * d.length;
             let shift = -0.05 * d.length;
-            let (lo, hi) = bx(along + shift - cab, along + shift + cab, across - hwid + 0.08, across + hwid - 0.08, 0.95, d.height);
+            let (lo, hi) = bx(
+                along + shift - cab,
+                along + shift + cab,
+                across - hwid + 0.08,
+                across + hwid - 0.08,
+                0.95,
+                d.height,
+            );
             self.push_box(o, lo, hi, Surface::Vehicle, true);
         }
     }
@@ -1059,9 +1345,21 @@ impl VehicleDims {
         ];
         let rgb = PAINT[rng.below(PAINT.len() as u64) as usize];
         if rng.chance(0.2) {
-            VehicleDims { van: true, length: rng.range(4.8, 5.6), width: rng.range(1.9, 2.05), height: rng.range(1.9, 2.3), rgb }
+            VehicleDims {
+                van: true,
+                length: rng.range(4.8, 5.6),
+                width: rng.range(1.9, 2.05),
+                height: rng.range(1.9, 2.3),
+                rgb,
+            }
         } else {
-            VehicleDims { van: false, length: rng.range(4.1, 4.9), width: rng.range(1.72, 1.9), height: rng.range(1.4, 1.55), rgb }
+            VehicleDims {
+                van: false,
+                length: rng.range(4.1, 4.9),
+                width: rng.range(1.72, 1.9),
+                height: rng.range(1.4, 1.55),
+                rgb,
+            }
         }
     }
 }
@@ -1077,8 +1375,18 @@ fn tree_fate(rng: &mut SynthRng, keep: f64) -> (Presence, Change, bool) {
 
 fn profile_for(style: Style) -> StreetProfile {
     match style {
-        Style::Business => StreetProfile { lanes_per_dir: 2, lane_w: 3.3, park_w: 2.4, pavement_w: 5.0 },
-        Style::Residential => StreetProfile { lanes_per_dir: 1, lane_w: 3.3, park_w: 2.4, pavement_w: 3.5 },
+        Style::Business => StreetProfile {
+            lanes_per_dir: 2,
+            lane_w: 3.3,
+            park_w: 2.4,
+            pavement_w: 5.0,
+        },
+        Style::Residential => StreetProfile {
+            lanes_per_dir: 1,
+            lane_w: 3.3,
+            park_w: 2.4,
+            pavement_w: 3.5,
+        },
     }
 }
 
@@ -1113,7 +1421,9 @@ fn plan_lot_changes(lots: &mut [Lot], style: Style, rng: &mut SynthRng) {
         if lots.iter().any(|l| l.state == want) {
             continue;
         }
-        let candidates: Vec<usize> = (0..lots.len()).filter(|&i| lots[i].state == LotState::Building).collect();
+        let candidates: Vec<usize> = (0..lots.len())
+            .filter(|&i| lots[i].state == LotState::Building)
+            .collect();
         if candidates.is_empty() {
             continue;
         }
@@ -1148,10 +1458,24 @@ mod tests {
         for style in [Style::Business, Style::Residential] {
             let s = small(style);
             for kind in ObjectKind::ALL {
-                assert!(s.objects.iter().any(|o| o.kind == kind), "{style:?} lacks {kind:?}");
+                assert!(
+                    s.objects.iter().any(|o| o.kind == kind),
+                    "{style:?} lacks {kind:?}"
+                );
             }
-            for change in [Change::Demolished, Change::Built, Change::PutUp, Change::TakenDown, Change::Planted, Change::Placed, Change::Removed] {
-                assert!(s.objects.iter().any(|o| o.change == change), "{style:?} lacks {change:?}");
+            for change in [
+                Change::Demolished,
+                Change::Built,
+                Change::PutUp,
+                Change::TakenDown,
+                Change::Planted,
+                Change::Placed,
+                Change::Removed,
+            ] {
+                assert!(
+                    s.objects.iter().any(|o| o.change == change),
+                    "{style:?} lacks {change:?}"
+                );
             }
             // Ids are 1.. in order, bounds are set, changed objects are one-epoch objects.
             for (i, o) in s.objects.iter().enumerate() {
@@ -1169,17 +1493,33 @@ mod tests {
         for o in s.objects.iter().filter(|o| o.kind == ObjectKind::Building) {
             let b = o.bounds;
             for &x in &s.xs {
-                assert!(b.max[0] < x - hw || b.min[0] > x + hw || b.max[1] < s.ys[0] - hw || b.min[1] > s.ys[s.ys.len() - 1] + hw);
+                assert!(
+                    b.max[0] < x - hw
+                        || b.min[0] > x + hw
+                        || b.max[1] < s.ys[0] - hw
+                        || b.min[1] > s.ys[s.ys.len() - 1] + hw
+                );
             }
             for &y in &s.ys {
-                assert!(b.max[1] < y - hw || b.min[1] > y + hw || b.max[0] < s.xs[0] - hw || b.min[0] > s.xs[s.xs.len() - 1] + hw);
+                assert!(
+                    b.max[1] < y - hw
+                        || b.min[1] > y + hw
+                        || b.max[0] < s.xs[0] - hw
+                        || b.min[0] > s.xs[s.xs.len() - 1] + hw
+                );
             }
         }
         // No two buildings of the same epoch overlap.
-        let bs: Vec<&Object> = s.objects.iter().filter(|o| o.kind == ObjectKind::Building).collect();
+        let bs: Vec<&Object> = s
+            .objects
+            .iter()
+            .filter(|o| o.kind == ObjectKind::Building)
+            .collect();
         for (i, a) in bs.iter().enumerate() {
             for b in &bs[i + 1..] {
-                let both = Epoch::BOTH.iter().any(|&e| a.presence.in_epoch(e) && b.presence.in_epoch(e));
+                let both = Epoch::BOTH
+                    .iter()
+                    .any(|&e| a.presence.in_epoch(e) && b.presence.in_epoch(e));
                 if both {
                     let overlap = a.bounds.min[0] < b.bounds.max[0] - 1e-9
                         && b.bounds.min[0] < a.bounds.max[0] - 1e-9
@@ -1197,23 +1537,35 @@ mod tests {
         let y = s.ys[1];
         let x = 0.5 * (s.xs[0] + s.xs[1]) + 1.5; // a dashed-line-free spot mid block
         assert_eq!(s.ground_surface(x, y + 1.6), Surface::Road);
-        assert_eq!(s.ground_surface(x, y + s.profile.kerb_half() + 1.5), Surface::Pavement);
-        assert_eq!(s.ground_surface(x, y + s.profile.half_width() + 10.0), Surface::Yard);
+        assert_eq!(
+            s.ground_surface(x, y + s.profile.kerb_half() + 1.5),
+            Surface::Pavement
+        );
+        assert_eq!(
+            s.ground_surface(x, y + s.profile.half_width() + 10.0),
+            Surface::Yard
+        );
         assert_eq!(s.ground_surface(x, y + 0.02), Surface::Marking);
         assert_eq!(s.ground_surface(s.xs[1] + 0.5, y + 0.5), Surface::Road);
     }
 
     #[test]
     fn area_gives_about_that_many_blocks() {
-        let params = SynthParams { area_km2: Some(1.0), ..SynthParams::default() };
+        let params = SynthParams {
+            area_km2: Some(1.0),
+            ..SynthParams::default()
+        };
         let s = Scene::build(&params);
         assert!((0.7..1.4).contains(&s.area_km2()), "{}", s.area_km2());
     }
 
     #[test]
     fn world_frame_rotates_then_translates() {
-        let w = WorldFrame { origin: [370_000.0, 143_000.0, 15.0], bearing_rad: std::f64::consts::FRAC_PI_2 };
-        let p = w.to_world([10.0, 0.0, 1.0]);
+        let w = WorldFrame {
+            origin: [370_000.0, 143_000.0, 15.0],
+            bearing_rad: std::f64::consts::FRAC_PI_2,
+        };
+        let p = w.local_to_world([10.0, 0.0, 1.0]);
         assert!((p[0] - 370_000.0).abs() < 1e-9 && (p[1] - 143_010.0).abs() < 1e-9 && p[2] == 16.0);
         let r = w.rotation() * nalgebra::Vector3::new(10.0, 0.0, 1.0);
         assert!((r.y - 10.0).abs() < 1e-9);

@@ -55,15 +55,18 @@ pub(crate) struct SurfaceParams {
 
 /// The feature model of each surface class.
 pub(crate) fn surface_params(s: Surface) -> SurfaceParams {
-    let p = |density_m2, p_detect, window_deg, falloff_m, max_range_m, repeatable, extra_noise_m| SurfaceParams {
-        density_m2,
-        p_detect,
-        window_deg,
-        falloff_m,
-        max_range_m,
-        repeatable,
-        extra_noise_m,
-    };
+    let p =
+        |density_m2, p_detect, window_deg, falloff_m, max_range_m, repeatable, extra_noise_m| {
+            SurfaceParams {
+                density_m2,
+                p_detect,
+                window_deg,
+                falloff_m,
+                max_range_m,
+                repeatable,
+                extra_noise_m,
+            }
+        };
     match s {
         Surface::Building | Surface::Facade => p(1.6, 0.9, 13.0, 40.0, 80.0, true, 0.0),
         Surface::PlainWall => p(0.2, 0.65, 7.0, 30.0, 60.0, false, 0.0),
@@ -180,7 +183,11 @@ impl<'a> Sampler<'a> {
                                 x1: (r.x0 + (ix + 1) as f64 * GROUND_TILE_M).min(r.x1),
                                 y1: (r.y0 + (iy + 1) as f64 * GROUND_TILE_M).min(r.y1),
                             };
-                            items.push(Item::Ground { object: i as u32, rect, key: ((o.id as u64) << 24) | tile });
+                            items.push(Item::Ground {
+                                object: i as u32,
+                                rect,
+                                key: ((o.id as u64) << 24) | tile,
+                            });
                             tile += 1;
                         }
                     }
@@ -227,7 +234,10 @@ impl<'a> Sampler<'a> {
                 let e1 = s.axis.join(a1, s.lateral);
                 out.push(NearSeq {
                     seq: i as u32,
-                    ends: [[e0[0], e0[1], CAMERA_HEIGHT_M], [e1[0], e1[1], CAMERA_HEIGHT_M]],
+                    ends: [
+                        [e0[0], e0[1], CAMERA_HEIGHT_M],
+                        [e1[0], e1[1], CAMERA_HEIGHT_M],
+                    ],
                 });
             }
         }
@@ -258,9 +268,19 @@ impl<'a> Sampler<'a> {
         m / PATCH_MAX
     }
 
-    fn sample_object(&self, oi: u32, obj: &Object, rng: &mut SynthRng, scr: &mut Scratch) -> Vec<PointRec> {
+    fn sample_object(
+        &self,
+        oi: u32,
+        obj: &Object,
+        rng: &mut SynthRng,
+        scr: &mut Scratch,
+    ) -> Vec<PointRec> {
         let mut out = Vec::new();
-        let range = obj.prims.clone().map(|i| surface_params(self.scene.prims[i].surface).max_range_m).fold(0.0, f64::max);
+        let range = obj
+            .prims
+            .clone()
+            .map(|i| surface_params(self.scene.prims[i].surface).max_range_m)
+            .fold(0.0, f64::max);
         let mut near = std::mem::take(&mut scr.near);
         self.near_sequences(obj.bounds.min, obj.bounds.max, range, &mut near);
         if near.is_empty() {
@@ -285,12 +305,21 @@ impl<'a> Sampler<'a> {
                         normal[axis] = if positive { 1.0 } else { -1.0 };
                         let plane = if positive { max[axis] } else { min[axis] };
                         // Skip faces that no drive can see (behind them, or roofs above the cameras).
-                        let facing = near.iter().any(|s| s.ends.iter().any(|e| (e[axis] - plane) * normal[axis] > 0.5));
+                        let facing = near.iter().any(|s| {
+                            s.ends
+                                .iter()
+                                .any(|e| (e[axis] - plane) * normal[axis] > 0.5)
+                        });
                         if !facing {
                             continue;
                         }
                         let surface = if prim.surface == Surface::Building {
-                            let u = hash_unit(mix64(self.seed ^ 0x5EED), obj.id as i64, pi as i64, face as i64);
+                            let u = hash_unit(
+                                mix64(self.seed ^ 0x5EED),
+                                obj.id as i64,
+                                pi as i64,
+                                face as i64,
+                            );
                             if u < textured_p {
                                 Surface::Facade
                             } else {
@@ -312,7 +341,9 @@ impl<'a> Sampler<'a> {
                             if !rng.chance(Self::patch_accept(key, p)) {
                                 continue;
                             }
-                            if let Some(rec) = self.try_point(oi, obj, p, normal, &sp, surface, &near, rng, scr) {
+                            if let Some(rec) =
+                                self.try_point(oi, obj, p, normal, &sp, surface, &near, rng, scr)
+                            {
                                 out.push(rec);
                             }
                         }
@@ -325,16 +356,27 @@ impl<'a> Sampler<'a> {
                     let n = self.draw_count(area * sp.density_m2, rng);
                     for _ in 0..n {
                         let u = rng.unit_vector();
-                        let p = [center[0] + radius * u[0], center[1] + radius * u[1], center[2] + radius * u[2]];
+                        let p = [
+                            center[0] + radius * u[0],
+                            center[1] + radius * u[1],
+                            center[2] + radius * u[2],
+                        ];
                         if !rng.chance(Self::patch_accept(key, p)) {
                             continue;
                         }
-                        if let Some(rec) = self.try_point(oi, obj, p, u, &sp, prim.surface, &near, rng, scr) {
+                        if let Some(rec) =
+                            self.try_point(oi, obj, p, u, &sp, prim.surface, &near, rng, scr)
+                        {
                             out.push(rec);
                         }
                     }
                 }
-                Shape::Cylinder { center, radius, z_min, z_max } => {
+                Shape::Cylinder {
+                    center,
+                    radius,
+                    z_min,
+                    z_max,
+                } => {
                     let sp = surface_params(prim.surface);
                     let key = self.patch_key(obj, &sp);
                     let area = std::f64::consts::TAU * radius * (z_max - z_min);
@@ -342,11 +384,25 @@ impl<'a> Sampler<'a> {
                     for _ in 0..n {
                         let a = rng.range(0.0, std::f64::consts::TAU);
                         let (s, c) = a.sin_cos();
-                        let p = [center[0] + radius * c, center[1] + radius * s, rng.range(z_min, z_max)];
+                        let p = [
+                            center[0] + radius * c,
+                            center[1] + radius * s,
+                            rng.range(z_min, z_max),
+                        ];
                         if !rng.chance(Self::patch_accept(key, p)) {
                             continue;
                         }
-                        if let Some(rec) = self.try_point(oi, obj, p, [c, s, 0.0], &sp, prim.surface, &near, rng, scr) {
+                        if let Some(rec) = self.try_point(
+                            oi,
+                            obj,
+                            p,
+                            [c, s, 0.0],
+                            &sp,
+                            prim.surface,
+                            &near,
+                            rng,
+                            scr,
+                        ) {
                             out.push(rec);
                         }
                     }
@@ -357,22 +413,47 @@ impl<'a> Sampler<'a> {
         out
     }
 
-    fn sample_ground(&self, oi: u32, rect: &Rect, rng: &mut SynthRng, scr: &mut Scratch) -> Vec<PointRec> {
+    fn sample_ground(
+        &self,
+        oi: u32,
+        rect: &Rect,
+        rng: &mut SynthRng,
+        scr: &mut Scratch,
+    ) -> Vec<PointRec> {
         let mut out = Vec::new();
         let obj = &self.scene.objects[oi as usize];
-        let max_range = surface_params(Surface::Yard).max_range_m.max(surface_params(Surface::Marking).max_range_m);
+        let max_range = surface_params(Surface::Yard)
+            .max_range_m
+            .max(surface_params(Surface::Marking).max_range_m);
         let mut near = std::mem::take(&mut scr.near);
-        self.near_sequences([rect.x0, rect.y0, 0.0], [rect.x1, rect.y1, 0.0], max_range, &mut near);
+        self.near_sequences(
+            [rect.x0, rect.y0, 0.0],
+            [rect.x1, rect.y1, 0.0],
+            max_range,
+            &mut near,
+        );
         if near.is_empty() {
             scr.near = near;
             return out;
         }
-        let classes = [Surface::Road, Surface::Marking, Surface::Pavement, Surface::Yard];
-        let rho_max = classes.iter().map(|&s| surface_params(s).density_m2).fold(0.0, f64::max);
+        let classes = [
+            Surface::Road,
+            Surface::Marking,
+            Surface::Pavement,
+            Surface::Yard,
+        ];
+        let rho_max = classes
+            .iter()
+            .map(|&s| surface_params(s).density_m2)
+            .fold(0.0, f64::max);
         let n = self.draw_count(rect.area() * rho_max, rng);
         let up = [0.0, 0.0, 1.0];
         for _ in 0..n {
-            let p = [rng.range(rect.x0, rect.x1), rng.range(rect.y0, rect.y1), 0.0];
+            let p = [
+                rng.range(rect.x0, rect.x1),
+                rng.range(rect.y0, rect.y1),
+                0.0,
+            ];
             let surface = self.scene.ground_surface(p[0], p[1]);
             let sp = surface_params(surface);
             let key = self.patch_key(obj, &sp) ^ surface as u64;
@@ -399,7 +480,14 @@ impl<'a> Sampler<'a> {
     }
 
     /// Every image that can see local point `p` with normal `n` (ignoring occlusion).
-    fn gather_views(&self, p: [f64; 3], n: [f64; 3], sp: &SurfaceParams, near: &[NearSeq], out: &mut Vec<CandView>) {
+    fn gather_views(
+        &self,
+        p: [f64; 3],
+        n: [f64; 3],
+        sp: &SurfaceParams,
+        near: &[NearSeq],
+        out: &mut Vec<CandView>,
+    ) {
         out.clear();
         let t = self.trav;
         let r2 = sp.max_range_m * sp.max_range_m;
@@ -414,7 +502,11 @@ impl<'a> Sampler<'a> {
         } else {
             ELEVATION_SLACK_DEG.to_radians() - t.pitch_rad
         };
-        let h_min = if elev < std::f64::consts::FRAC_PI_2 { dz.abs() / elev.tan() } else { 0.0 };
+        let h_min = if elev < std::f64::consts::FRAC_PI_2 {
+            dz.abs() / elev.tan()
+        } else {
+            0.0
+        };
         let h_min2 = h_min * h_min;
         for ns in near {
             let seq = &t.sequences[ns.seq as usize];
@@ -434,7 +526,9 @@ impl<'a> Sampler<'a> {
             }
             let base = (a - seq.s0) * seq.dir;
             let k0 = ((base - hi) / seq.spacing).floor().max(0.0);
-            let k1 = ((base - lo) / seq.spacing).ceil().min(seq.n_frames as f64 - 1.0);
+            let k1 = ((base - lo) / seq.spacing)
+                .ceil()
+                .min(seq.n_frames as f64 - 1.0);
             if k0 > k1 {
                 continue;
             }
@@ -461,11 +555,18 @@ impl<'a> Sampler<'a> {
                     continue;
                 }
                 let cam_model = &self.cameras[v.cam as usize];
-                let Some(px) = cam_model.project(pc) else { continue };
+                let Some(px) = cam_model.project(pc) else {
+                    continue;
+                };
                 if !inside(cam_model, px, BORDER_PX) {
                     continue;
                 }
-                out.push(CandView { view: vi, dist, dir, cos_inc });
+                out.push(CandView {
+                    view: vi,
+                    dist,
+                    dir,
+                    cos_inc,
+                });
             }
         }
     }
@@ -514,11 +615,15 @@ impl<'a> Sampler<'a> {
         // Nearer features are matchable over a wider change of viewpoint (they are larger in
         // the images and better resolved), so nearer surfaces get longer tracks.
         let near_gain = (WINDOW_REF_M / reference.dist).clamp(0.4, 3.0);
-        let window = (rng.lognormal(sp.window_deg, 0.75) * near_gain).clamp(1.5, 75.0).to_radians();
+        let window = (rng.lognormal(sp.window_deg, 0.75) * near_gain)
+            .clamp(1.5, 75.0)
+            .to_radians();
         let cos_window = window.cos();
         let scale_window = (1.25 + rng.lognormal(0.6, 0.6)).min(6.0);
         for v in views {
-            let cos_a = v.dir[0] * reference.dir[0] + v.dir[1] * reference.dir[1] + v.dir[2] * reference.dir[2];
+            let cos_a = v.dir[0] * reference.dir[0]
+                + v.dir[1] * reference.dir[1]
+                + v.dir[2] * reference.dir[2];
             if cos_a < cos_window {
                 continue;
             }
@@ -542,7 +647,10 @@ impl<'a> Sampler<'a> {
         // Triangulation angle (largest angle from either end of the track).
         let (first, last) = (kept[0].dir, kept[kept.len() - 1].dir);
         let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
-        let min_cos = kept.iter().map(|v| dot(v.dir, first).min(dot(v.dir, last))).fold(1.0, f64::min);
+        let min_cos = kept
+            .iter()
+            .map(|v| dot(v.dir, first).min(dot(v.dir, last)))
+            .fold(1.0, f64::min);
         if min_cos > MIN_TRIANGULATION_DEG.to_radians().cos() {
             return None;
         }
@@ -566,18 +674,28 @@ impl<'a> Sampler<'a> {
         let mean_d = mean_d / m;
         let sigma_px = rng.lognormal(0.6, 0.3).clamp(0.3, 1.2);
         let f_px = self.cameras[0].focal_lengths_px().map_or(1130.0, |f| f[0]);
-        let sigma_depth = (1.5 * sigma_px * mean_d * mean_d / (f_px * baseline.max(0.3))).clamp(0.005, 2.0);
+        let sigma_depth =
+            (1.5 * sigma_px * mean_d * mean_d / (f_px * baseline.max(0.3))).clamp(0.005, 2.0);
         let sigma_lat = sigma_px * mean_d / f_px + 0.003;
         let u = super::traverse::normalize([p[0] - mean_c[0], p[1] - mean_c[1], p[2] - mean_c[2]]);
-        let helper = if u[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+        let helper = if u[2].abs() < 0.9 {
+            [0.0, 0.0, 1.0]
+        } else {
+            [1.0, 0.0, 0.0]
+        };
         let e1 = super::traverse::normalize(super::traverse::cross(u, helper));
         let e2 = super::traverse::cross(u, e1);
-        let (nd, n1, n2) = (rng.normal_clipped(sigma_depth), rng.normal_clipped(sigma_lat), rng.normal_clipped(sigma_lat));
+        let (nd, n1, n2) = (
+            rng.normal_clipped(sigma_depth),
+            rng.normal_clipped(sigma_lat),
+            rng.normal_clipped(sigma_lat),
+        );
         let mut q = [0.0; 3];
         for k in 0..3 {
-            q[k] = p[k] + nd * u[k] + n1 * e1[k] + n2 * e2[k] + rng.normal_clipped(sp.extra_noise_m);
+            q[k] =
+                p[k] + nd * u[k] + n1 * e1[k] + n2 * e2[k] + rng.normal_clipped(sp.extra_noise_m);
         }
-        let xyz_true = self.world.to_world(q);
+        let xyz_true = self.world.local_to_world(q);
         let xyz_stored = if self.trav.epoch == Epoch::After {
             let d = self.drift.displacement(xyz_true);
             [xyz_true[0] + d[0], xyz_true[1] + d[1], xyz_true[2] + d[2]]
@@ -605,7 +723,14 @@ impl<'a> Sampler<'a> {
         }
         let error_px = err_sum / obs.len() as f64;
         let rgb = point_colour(obj.rgb, surface, rng);
-        Some(PointRec { object: oi, xyz_true, xyz_stored, rgb, error_px, obs })
+        Some(PointRec {
+            object: oi,
+            xyz_true,
+            xyz_stored,
+            rgb,
+            error_px,
+            obs,
+        })
     }
 }
 
@@ -615,7 +740,10 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// Whether a pixel lies inside the image with `border` pixels to spare.
 fn inside(cam: &Camera, px: [f64; 2], border: f64) -> bool {
-    px[0] >= border && px[1] >= border && px[0] <= cam.width as f64 - border && px[1] <= cam.height as f64 - border
+    px[0] >= border
+        && px[1] >= border
+        && px[0] <= cam.width as f64 - border
+        && px[1] <= cam.height as f64 - border
 }
 
 /// A point's colour: the object's, tinted by the surface class, with some noise.
@@ -624,7 +752,11 @@ fn point_colour(base: [u8; 3], surface: Surface, rng: &mut SynthRng) -> [u8; 3] 
         Surface::Marking => [250.0, 250.0, 245.0],
         Surface::Pavement => [165.0, 162.0, 155.0],
         Surface::Bark => [95.0, 70.0, 50.0],
-        Surface::PlainWall => [base[0] as f64 * 0.9, base[1] as f64 * 0.9, base[2] as f64 * 0.9],
+        Surface::PlainWall => [
+            base[0] as f64 * 0.9,
+            base[1] as f64 * 0.9,
+            base[2] as f64 * 0.9,
+        ],
         _ => [base[0] as f64, base[1] as f64, base[2] as f64],
     };
     let j = rng.range(-18.0, 18.0);

@@ -132,11 +132,19 @@ type Drive = Option<(f64, u32)>;
 
 impl Traversal {
     /// Both traversals of the city.
-    pub(crate) fn build_both(scene: &Scene, params: &SynthParams, world: &WorldFrame, drift: &DriftField) -> [Traversal; 2] {
+    pub(crate) fn build_both(
+        scene: &Scene,
+        params: &SynthParams,
+        world: &WorldFrame,
+        drift: &DriftField,
+    ) -> [Traversal; 2] {
         let mut rng = SynthRng::new(params.seed, Purpose::Traverse, 0);
         let n = scene.streets.len();
         let lanes = scene.profile.lanes_per_dir;
-        let options: Vec<(f64, u32)> = [1.0, -1.0].iter().flat_map(|&d| (0..lanes).map(move |l| (d, l))).collect();
+        let options: Vec<(f64, u32)> = [1.0, -1.0]
+            .iter()
+            .flat_map(|&d| (0..lanes).map(move |l| (d, l)))
+            .collect();
         let mut drives: Vec<[Drive; 2]> = Vec::with_capacity(n);
         for _ in 0..n {
             let a = rng.below(options.len() as u64) as usize;
@@ -173,13 +181,20 @@ impl Traversal {
                 yaw_fwd_rad: yaw[e].to_radians(),
             };
             for (si, street) in scene.streets.iter().enumerate() {
-                let Some((dir, lane)) = drives[si][e] else { continue };
-                let mut srng = SynthRng::new(params.seed, Purpose::Traverse, 1 + (si as u64) * 2 + e as u64);
+                let Some((dir, lane)) = drives[si][e] else {
+                    continue;
+                };
+                let mut srng = SynthRng::new(
+                    params.seed,
+                    Purpose::Traverse,
+                    1 + (si as u64) * 2 + e as u64,
+                );
                 let right_sign = match street.axis {
                     Axis::X => -dir,
                     Axis::Y => dir,
                 };
-                let lateral = street.centre + right_sign * (lane as f64 + 0.5) * scene.profile.lane_w;
+                let lateral =
+                    street.centre + right_sign * (lane as f64 + 0.5) * scene.profile.lane_w;
                 let len = street.to - street.from - 2.0 * STREET_END_M;
                 let start_gap = srng.range(0.0, 4.0);
                 let end_gap = srng.range(0.0, 4.0);
@@ -244,7 +259,7 @@ impl Traversal {
                             r[0][2], r[1][2], r[2][2],
                         );
                         let world_from_cam = world.rotation() * Rotation3::from_matrix_unchecked(m);
-                        let cw = world.to_world(c);
+                        let cw = world.local_to_world(c);
                         let pose_true = Pose::from_center_and_rotation(cw, world_from_cam);
                         let pose_stored = if epoch == Epoch::After {
                             drifted_pose(drift, cw, world_from_cam)
@@ -273,7 +288,13 @@ impl Traversal {
         let v = &self.views[view];
         let street = self.sequences[v.seq as usize].street;
         let cam = if v.cam == 0 { "L" } else { "R" };
-        format!("{}_s{:03}_{}_{:05}.jpg", self.epoch.name(), street, cam, v.frame)
+        format!(
+            "{}_s{:03}_{}_{:05}.jpg",
+            self.epoch.name(),
+            street,
+            cam,
+            v.frame
+        )
     }
 }
 
@@ -284,14 +305,26 @@ fn camera_rows(v: [f64; 3], roll: f64) -> [[f64; 3]; 3] {
     let x = normalize(cross(v, up));
     let y = cross(v, x);
     let (s, c) = roll.sin_cos();
-    let xr = [c * x[0] + s * y[0], c * x[1] + s * y[1], c * x[2] + s * y[2]];
-    let yr = [-s * x[0] + c * y[0], -s * x[1] + c * y[1], -s * x[2] + c * y[2]];
+    let xr = [
+        c * x[0] + s * y[0],
+        c * x[1] + s * y[1],
+        c * x[2] + s * y[2],
+    ];
+    let yr = [
+        -s * x[0] + c * y[0],
+        -s * x[1] + c * y[1],
+        -s * x[2] + c * y[2],
+    ];
     [xr, yr, v]
 }
 
 /// The pose of a camera moved by the drift field: centre displaced, orientation turned by the
 /// field's local rotation.
-pub(crate) fn drifted_pose(drift: &DriftField, center: [f64; 3], world_from_cam: Rotation3<f64>) -> Pose {
+pub(crate) fn drifted_pose(
+    drift: &DriftField,
+    center: [f64; 3],
+    world_from_cam: Rotation3<f64>,
+) -> Pose {
     let d = drift.displacement(center);
     let w = drift.rotation_at(center);
     let turn = Rotation3::new(Vector3::new(w[0], w[1], w[2]));
@@ -326,7 +359,10 @@ mod tests {
             ..SynthParams::default()
         };
         let scene = Scene::build(&params);
-        let world = WorldFrame { origin: params.origin_m, bearing_rad: params.grid_bearing_deg.to_radians() };
+        let world = WorldFrame {
+            origin: params.origin_m,
+            bearing_rad: params.grid_bearing_deg.to_radians(),
+        };
         let trav = Traversal::build_both(&scene, &params, &world, &DriftField::zero());
         (scene, trav)
     }
@@ -352,13 +388,20 @@ mod tests {
             // The stored pose (no drift here) agrees with the local pose through the world frame.
             let v = &t.views[5];
             let cw = v.pose_true.center();
-            let world = WorldFrame { origin: SynthParams::default().origin_m, bearing_rad: SynthParams::default().grid_bearing_deg.to_radians() };
-            let lw = world.to_world(v.c);
+            let world = WorldFrame {
+                origin: SynthParams::default().origin_m,
+                bearing_rad: SynthParams::default().grid_bearing_deg.to_radians(),
+            };
+            let lw = world.local_to_world(v.c);
             for k in 0..3 {
                 assert!((cw[k] - lw[k]).abs() < 1e-6);
             }
-            let p_local = [v.c[0] + 10.0 * v.r[2][0], v.c[1] + 10.0 * v.r[2][1], v.c[2] + 10.0 * v.r[2][2]];
-            let pc = v.pose_true.cam_from_world(world.to_world(p_local));
+            let p_local = [
+                v.c[0] + 10.0 * v.r[2][0],
+                v.c[1] + 10.0 * v.r[2][1],
+                v.c[2] + 10.0 * v.r[2][2],
+            ];
+            let pc = v.pose_true.cam_from_world(world.local_to_world(p_local));
             assert!((pc[2] - 10.0).abs() < 1e-6 && pc[0].abs() < 1e-6 && pc[1].abs() < 1e-6);
         }
         // Different lanes in the two traversals.
@@ -388,7 +431,9 @@ mod tests {
         let r = Rotation3::from_euler_angles(0.1, 0.2, 0.3);
         let p = drifted_pose(&drift, [10.0, 20.0, 2.0], r);
         let c = p.center();
-        assert!((c[0] - 11.0).abs() < 1e-9 && (c[1] - 18.0).abs() < 1e-9 && (c[2] - 2.5).abs() < 1e-9);
+        assert!(
+            (c[0] - 11.0).abs() < 1e-9 && (c[1] - 18.0).abs() < 1e-9 && (c[2] - 2.5).abs() < 1e-9
+        );
         // A pure offset does not turn the camera: a point moved with it projects the same.
         let q = Pose::from_center_and_rotation([10.0, 20.0, 2.0], r);
         let a = q.cam_from_world([15.0, 25.0, 3.0]);

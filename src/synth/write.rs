@@ -24,7 +24,8 @@ pub(crate) struct TruthRow {
 }
 
 /// Header of the truth CSV files.
-pub(crate) const TRUTH_HEADER: &str = "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z";
+pub(crate) const TRUTH_HEADER: &str =
+    "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z";
 
 /// Writes a truth CSV (rows must already be sorted by `point3d_id`).
 pub(crate) fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), SynthError> {
@@ -51,7 +52,10 @@ pub(crate) fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), Synt
 
 /// Writes a value as pretty JSON with a final newline.
 pub(crate) fn write_json<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), SynthError> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| SynthError::Json { path: path.into(), source })?;
+    let text = serde_json::to_string_pretty(value).map_err(|source| SynthError::Json {
+        path: path.into(),
+        source,
+    })?;
     write_atomic(path, |w| {
         w.write_all(text.as_bytes())?;
         w.write_all(b"\n")
@@ -102,8 +106,22 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("t.csv");
         let rows = [
-            TruthRow { point3d_id: 1, object_id: 7, kind: "building", ground: false, changed: true, true_xyz: [370_000.12345, 143_000.5, 20.0] },
-            TruthRow { point3d_id: 2, object_id: 1, kind: "ground", ground: true, changed: false, true_xyz: [1.0, 2.0, 3.0] },
+            TruthRow {
+                point3d_id: 1,
+                object_id: 7,
+                kind: "building",
+                ground: false,
+                changed: true,
+                true_xyz: [370_000.123_45, 143_000.5, 20.0],
+            },
+            TruthRow {
+                point3d_id: 2,
+                object_id: 1,
+                kind: "ground",
+                ground: true,
+                changed: false,
+                true_xyz: [1.0, 2.0, 3.0],
+            },
         ];
         write_truth_csv(&p, &rows).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
@@ -117,7 +135,9 @@ mod tests {
 
     #[test]
     fn png_round_trip() {
-        let data: Vec<u8> = (0..12 * 5).map(|i| if i % 7 == 0 { 255 } else { 0 }).collect();
+        let data: Vec<u8> = (0..12 * 5)
+            .map(|i| if i % 7 == 0 { 255 } else { 0 })
+            .collect();
         let bytes = encode_grey_png(12, 5, &data).unwrap();
         let dec = png::Decoder::new(std::io::Cursor::new(bytes));
         let mut reader = dec.read_info().unwrap();
