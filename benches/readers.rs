@@ -48,7 +48,10 @@ fn make_cloud(n: usize) -> Cloud {
         let z = 5.0 + ((r >> 32) & 0x3fff) as f64 * 0.002;
         c.xyz.push([x, y, z]);
         c.point_id.push(i as u64);
-        c.color.as_mut().unwrap().push([(r >> 40) as u8, (r >> 48) as u8, (r >> 56) as u8]);
+        c.color
+            .as_mut()
+            .unwrap()
+            .push([(r >> 40) as u8, (r >> 48) as u8, (r >> 56) as u8]);
         c.track_len.as_mut().unwrap().push(2 + (r % 11) as u32);
         c.intensity.as_mut().unwrap().push((r >> 20) as u16);
     }
@@ -72,7 +75,8 @@ fn write_colmap_points(dir: &Path, c: &Cloud) {
         w.write_all(&0.5f64.to_le_bytes()).unwrap();
         w.write_all(&5u64.to_le_bytes()).unwrap();
         for k in 0..5u32 {
-            w.write_all(&(1 + (i as u32 + k) % 1000).to_le_bytes()).unwrap();
+            w.write_all(&(1 + (i as u32 + k) % 1000).to_le_bytes())
+                .unwrap();
             w.write_all(&(i as u32).to_le_bytes()).unwrap();
         }
     }
@@ -92,7 +96,8 @@ fn write_pcd_binary(path: &Path, c: &Cloud) {
     for i in 0..c.len() {
         // PCD files hold local coordinates as f32.
         for k in 0..3 {
-            w.write_all(&((c.xyz[i][k] - [370_000.0, 143_000.0, 0.0][k]) as f32).to_le_bytes()).unwrap();
+            w.write_all(&((c.xyz[i][k] - [370_000.0, 143_000.0, 0.0][k]) as f32).to_le_bytes())
+                .unwrap();
         }
         let [r, g, b] = c.color.as_ref().unwrap()[i];
         let packed = ((r as u32) << 16) | ((g as u32) << 8) | b as u32;
@@ -132,7 +137,9 @@ fn las_crate_count(path: &Path) -> usize {
     let mut pd = las::PointDataBuilder::new().for_header(r.header()).build();
     let mut n = 0;
     loop {
-        let k = r.fill_points(io::DEFAULT_CHUNK_POINTS as u64, &mut pd).unwrap();
+        let k = r
+            .fill_points(io::DEFAULT_CHUNK_POINTS as u64, &mut pd)
+            .unwrap();
         if k == 0 {
             return n;
         }
@@ -150,10 +157,28 @@ fn bench_readers(c: &mut Criterion) {
     let cloud = make_cloud(n);
     let p = |name: &str| -> PathBuf { dir.path().join(name) };
 
-    ply::write_ply(&p("cloud.ply"), &cloud, &ply::default_properties(&cloud.schema()), &[]).unwrap();
+    ply::write_ply(
+        &p("cloud.ply"),
+        &cloud,
+        &ply::default_properties(&cloud.schema()),
+        &[],
+    )
+    .unwrap();
     write_colmap_points(&p("colmap"), &cloud);
-    clas::write_las(&p("cloud.las"), &cloud, None, &clas::LasWriteOptions::default()).unwrap();
-    clas::write_las(&p("cloud.laz"), &cloud, None, &clas::LasWriteOptions::default()).unwrap();
+    clas::write_las(
+        &p("cloud.las"),
+        &cloud,
+        None,
+        &clas::LasWriteOptions::default(),
+    )
+    .unwrap();
+    clas::write_las(
+        &p("cloud.laz"),
+        &cloud,
+        None,
+        &clas::LasWriteOptions::default(),
+    )
+    .unwrap();
     write_pcd_binary(&p("cloud.pcd"), &cloud);
     let n_text = (n / 10).max(1000);
     let mut small = Cloud::with_schema(&cloud.schema(), n_text);
@@ -176,7 +201,10 @@ fn bench_readers(c: &mut Criterion) {
         assert_eq!(read_count(&path), n, "{name}");
         g.bench_function(name, |b| b.iter(|| read_count(&path)));
     }
-    for (name, file) in [("las_crate_las", "cloud.las"), ("las_crate_laz", "cloud.laz")] {
+    for (name, file) in [
+        ("las_crate_las", "cloud.las"),
+        ("las_crate_laz", "cloud.laz"),
+    ] {
         let path = p(file);
         g.bench_function(name, |b| b.iter(|| las_crate_count(&path)));
     }

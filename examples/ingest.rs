@@ -37,7 +37,9 @@ fn main() {
             let mut it = rest.iter();
             while let Some(flag) = it.next() {
                 match *flag {
-                    "--budget" => o.memory_budget_bytes = parse_bytes(it.next().expect("size")).unwrap(),
+                    "--budget" => {
+                        o.memory_budget_bytes = parse_bytes(it.next().expect("size")).unwrap()
+                    }
                     "--force" => o.force = true,
                     f => panic!("unknown flag {f}"),
                 }
@@ -50,7 +52,9 @@ fn main() {
                     return;
                 }
                 let phase = match p {
-                    citydiff::store::IngestProgress::Reading { epoch, .. } => format!("reading {epoch}"),
+                    citydiff::store::IngestProgress::Reading { epoch, .. } => {
+                        format!("reading {epoch}")
+                    }
                     _ => "finalising".to_string(),
                 };
                 let mut l = last.lock().unwrap();
@@ -66,7 +70,11 @@ fn main() {
                     }
                     print!("{r}");
                     let s = inspect_store(Path::new(store)).unwrap();
-                    println!("verified {} tiles, {:.0} MiB", s.tiles.len(), s.store_bytes as f64 / 1048576.0);
+                    println!(
+                        "verified {} tiles, {:.0} MiB",
+                        s.tiles.len(),
+                        s.store_bytes as f64 / 1048576.0
+                    );
                 }
                 Err(e) => {
                     eprintln!("error: {e}");

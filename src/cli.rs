@@ -50,7 +50,7 @@ pub enum Command {
     /// Run COLMAP on a drive's images and GNSS poses: a geo-registered sparse model.
     Reconstruct(Box<ReconstructArgs>),
     /// Cut both epochs into overlapping geo tiles in a memory-mapped store.
-    Ingest(NotBuiltArgs),
+    Ingest(IngestArgs),
     /// Register the after epoch onto the before epoch, tile by tile.
     Register(NotBuiltArgs),
     /// Compare the registered epochs tile by tile.
@@ -69,6 +69,37 @@ pub struct NotBuiltArgs {
     /// Arguments of the future subcommand (accepted and ignored for now).
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     pub rest: Vec<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct IngestArgs {
+    /// The before epoch: a COLMAP model folder, LAS/LAZ, PLY, PCD, XYZ, a folder or a glob.
+    #[arg(long)]
+    pub before: PathBuf,
+    /// The after epoch (reprojected into the before epoch's CRS when they differ).
+    #[arg(long)]
+    pub after: PathBuf,
+    /// The store folder to create.
+    #[arg(long)]
+    pub store: PathBuf,
+    /// Side of a tile's core, metres (default: config tiling.tile_size_m).
+    #[arg(long)]
+    pub tile_size_m: Option<f64>,
+    /// Buffer around each core, metres (default: config tiling.buffer_m).
+    #[arg(long)]
+    pub buffer_m: Option<f64>,
+    /// CRS of inputs that carry none, e.g. EPSG:32648.
+    #[arg(long)]
+    pub crs: Option<String>,
+    /// Peak memory to stay under, e.g. 2GiB, 512MiB.
+    #[arg(long)]
+    pub memory_budget: Option<String>,
+    /// Replace an existing store (only once the new one is complete).
+    #[arg(long)]
+    pub force: bool,
+    /// Also write a top-down density map PNG of the store.
+    #[arg(long)]
+    pub density_png: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -186,6 +217,9 @@ pub struct InspectArgs {
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// For a tile store: where to write the density map PNG (default STORE/density.png).
+    #[arg(long)]
+    pub density_png: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -274,7 +308,10 @@ fn install_panic_hook() {
             .map(|s| s.to_string())
             .or_else(|| info.payload().downcast_ref::<String>().cloned())
             .unwrap_or_default();
-        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
         eprintln!("citydiff: internal error{at}: {msg}\nplease report this with the command line that caused it");
     }));
 }
@@ -297,7 +334,7 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Synth(a) => synth(a, cli.verbose),
         Command::Eval(a) => eval(a, &config),
         Command::Reconstruct(a) => reconstruct(a, cli.verbose),
-        Command::Ingest(_) => not_built("ingest", "the tile store (issue 4)"),
+        Command::Ingest(a) => ingest(a, &config),
         Command::Register(_) => not_built("register", "the registration (issue 5)"),
         Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
         Command::Stitch(_) => not_built("stitch", "the pipeline (issue 7)"),
@@ -315,7 +352,11 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
             SynthStyle::Residential => Style::Residential,
         },
         area_km2: a.area_km2,
-        model_format: if a.text { ModelFormat::Text } else { ModelFormat::Binary },
+        model_format: if a.text {
+            ModelFormat::Text
+        } else {
+            ModelFormat::Binary
+        },
         ..SynthParams::default()
     };
     if let Some(b) = &a.blocks {
@@ -331,7 +372,11 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
     if let Some(s) = a.image_spacing_m {
         p.image_spacing_m = s;
     }
-    if a.out.exists() && std::fs::read_dir(&a.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
+    if a.out.exists()
+        && std::fs::read_dir(&a.out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+    {
         anyhow::bail!(
             "output folder {} exists and is not empty; choose another --out or remove it",
             a.out.display()
@@ -371,11 +416,18 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
                 BaselineKind::C2c => (Baseline::C2c, "c2c"),
                 BaselineKind::Oracle => (Baseline::Oracle, "oracle"),
             };
-            let out = a.out.clone().unwrap_or_else(|| a.truth.join(format!("baseline-{name}")));
-            std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+            let out = a
+                .out
+                .clone()
+                .unwrap_or_else(|| a.truth.join(format!("baseline-{name}")));
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("cannot create {}", out.display()))?;
             (eval::run_baseline(&a.truth, kind, &out, &opts)?, out)
         }
-        (None, Some(result)) => (eval::evaluate(&a.truth, result, &opts)?, a.out.clone().unwrap_or_else(|| result.clone())),
+        (None, Some(result)) => (
+            eval::evaluate(&a.truth, result, &opts)?,
+            a.out.clone().unwrap_or_else(|| result.clone()),
+        ),
         (None, None) => anyhow::bail!("give --result OUT_DIR or --baseline c2c|oracle"),
     };
     let json = out_dir.join(eval::REPORT_FILE);
@@ -393,14 +445,17 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
     let out = &a.out;
     if out.exists() {
         let ours = out.join("city").join("synth.json").is_file();
-        let empty = std::fs::read_dir(out).map(|mut d| d.next().is_none()).unwrap_or(false);
+        let empty = std::fs::read_dir(out)
+            .map(|mut d| d.next().is_none())
+            .unwrap_or(false);
         anyhow::ensure!(
             ours || empty,
             "{} exists and was not made by `citydiff demo`; choose another --out",
             out.display()
         );
         if ours {
-            std::fs::remove_dir_all(out).with_context(|| format!("cannot replace {}", out.display()))?;
+            std::fs::remove_dir_all(out)
+                .with_context(|| format!("cannot replace {}", out.display()))?;
         }
     }
     let city = out.join("city");
@@ -409,23 +464,43 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
         seed: a.seed,
         ..crate::synth::SynthParams::default()
     };
-    eprintln!("demo: generating a {}x{} block synthetic city (seed {}) in {}", params.blocks_x, params.blocks_y, a.seed, city.display());
+    eprintln!(
+        "demo: generating a {}x{} block synthetic city (seed {}) in {}",
+        params.blocks_x,
+        params.blocks_y,
+        a.seed,
+        city.display()
+    );
     let summary = crate::synth::generate(&params, &city, &mut |_| {})?;
     for e in &summary.epochs {
-        eprintln!("demo:   {}: {} images, {} points", e.epoch, e.images, e.points);
+        eprintln!(
+            "demo:   {}: {} images, {} points",
+            e.epoch, e.images, e.points
+        );
     }
     let opts = EvalOptions::from_config(config);
     let mut lines = Vec::new();
     for (kind, name, what) in [
-        (Baseline::C2c, "c2c", "plain cloud-to-cloud distance, no registration"),
-        (Baseline::Oracle, "oracle", "cloud-to-cloud after undoing the true drift"),
+        (
+            Baseline::C2c,
+            "c2c",
+            "plain cloud-to-cloud distance, no registration",
+        ),
+        (
+            Baseline::Oracle,
+            "oracle",
+            "cloud-to-cloud after undoing the true drift",
+        ),
     ] {
         let dir = out.join(format!("baseline-{name}"));
         std::fs::create_dir_all(&dir)?;
         let report = eval::run_baseline(&city, kind, &dir, &opts)?;
         report.write_json(&dir.join(eval::REPORT_FILE))?;
         println!("== {name}: {what}\n{report}");
-        lines.push(format!("  {name:<8} results and eval.json in {}", dir.display()));
+        lines.push(format!(
+            "  {name:<8} results and eval.json in {}",
+            dir.display()
+        ));
     }
     println!(
         "demo: finished in {:.1} s. Registration and comparison (the paper's method) arrive with the next\n\
@@ -439,7 +514,9 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
 }
 
 fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
-    use crate::reconstruct::{georef::GeorefMethod, MatchingMode, ReconstructError, ReconstructOptions};
+    use crate::reconstruct::{
+        georef::GeorefMethod, MatchingMode, ReconstructError, ReconstructOptions,
+    };
     let parse_crs = |s: &Option<String>, flag: &str| -> anyhow::Result<Option<crate::crs::Crs>> {
         s.as_deref()
             .map(|t| crate::crs::Crs::parse(t).with_context(|| format!("{flag} {t}")))
@@ -450,7 +527,12 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
     o.poses_crs = parse_crs(&a.poses_crs, "--poses-crs")?;
     o.crs = parse_crs(&a.crs, "--crs")?;
     o.camera_model = crate::camera::CameraModel::from_name(&a.camera_model.to_ascii_uppercase())
-        .with_context(|| format!("--camera-model {}: not a COLMAP camera model", a.camera_model))?;
+        .with_context(|| {
+            format!(
+                "--camera-model {}: not a COLMAP camera model",
+                a.camera_model
+            )
+        })?;
     o.focal_length_px = a.focal_length_px;
     o.sensor_width_mm = a.sensor_width_mm;
     o.refine_focal_length = a.refine_focal;
@@ -496,13 +578,70 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
     }
 }
 
+fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
+    use crate::store::{self, IngestOptions, IngestProgress};
+    let mut cfg = config.clone();
+    if let Some(t) = a.tile_size_m {
+        cfg.tiling.tile_size_m = t;
+    }
+    if let Some(b) = a.buffer_m {
+        cfg.tiling.buffer_m = b;
+    }
+    if let Some(c) = &a.crs {
+        cfg.input.crs = c.clone();
+    }
+    cfg.validate("command line")?;
+    let mut opts = IngestOptions::from_config(&cfg, &a.store)?;
+    if let Some(b) = &a.memory_budget {
+        opts.memory_budget_bytes =
+            store::parse_bytes(b).map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
+    }
+    opts.force = a.force;
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let progress = move |p: &IngestProgress| {
+        if !tty {
+            return;
+        }
+        match p {
+            IngestProgress::Reading {
+                epoch,
+                points,
+                total,
+            } => match total {
+                Some(t) => eprint!("\ringest: reading {epoch:?}: {points}/{t} points   "),
+                None => eprint!("\ringest: reading {epoch:?}: {points} points   "),
+            },
+            IngestProgress::Finalised { done, total } => {
+                eprint!("\ringest: tiles {done}/{total}        ")
+            }
+        }
+    };
+    let report = store::ingest(&a.before, &a.after, &opts, &progress)?;
+    if tty {
+        eprintln!();
+    }
+    print!("{report}");
+    if let Some(png) = &a.density_png {
+        let s = store::Store::open(&a.store)?;
+        store::density_png(&s, png)?;
+        eprintln!("ingest: density map written to {}", png.display());
+    }
+    Ok(0)
+}
+
 fn not_built(name: &str, milestone: &str) -> anyhow::Result<u8> {
     eprintln!("citydiff: `{name}` is not built yet (it arrives with {milestone})");
     Ok(EXIT_FATAL)
 }
 
-fn read_options(crs: Option<&str>, columns: Option<&[String]>, config: &Config) -> anyhow::Result<crate::io::ReadOptions> {
-    let crs_text = crs.map(str::to_string).or_else(|| (!config.input.crs.is_empty()).then(|| config.input.crs.clone()));
+fn read_options(
+    crs: Option<&str>,
+    columns: Option<&[String]>,
+    config: &Config,
+) -> anyhow::Result<crate::io::ReadOptions> {
+    let crs_text = crs
+        .map(str::to_string)
+        .or_else(|| (!config.input.crs.is_empty()).then(|| config.input.crs.clone()));
     let crs = match crs_text {
         Some(t) => Some(crate::crs::Crs::parse(&t).with_context(|| format!("--crs {t}"))?),
         None => None,
@@ -516,6 +655,22 @@ fn read_options(crs: Option<&str>, columns: Option<&[String]>, config: &Config) 
 }
 
 fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
+    if a.path.join(crate::store::MANIFEST).is_file() {
+        let summary = crate::store::inspect_store(&a.path)?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        } else {
+            print!("{summary}");
+            let png = a
+                .density_png
+                .clone()
+                .unwrap_or_else(|| a.path.join("density.png"));
+            let s = crate::store::Store::open(&a.path)?;
+            crate::store::density_png(&s, &png)?;
+            println!("density map: {}", png.display());
+        }
+        return Ok(0);
+    }
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let report = crate::inspect::inspect_path(&a.path, &opts, config.input.chunk_points)?;
     if a.json {

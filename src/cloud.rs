@@ -331,7 +331,9 @@ impl Cloud {
 
     /// Index of the first point with a non-finite coordinate, if any.
     pub fn first_non_finite(&self) -> Option<usize> {
-        self.xyz.iter().position(|p| !p.iter().all(|v| v.is_finite()))
+        self.xyz
+            .iter()
+            .position(|p| !p.iter().all(|v| v.is_finite()))
     }
 
     /// Checks that every column has the same length as `xyz`.

@@ -136,6 +136,58 @@ pub struct CompareConfig {
     pub fov_range_m: f64,
     /// Radius for growing changed points back with the full cloud, metres.
     pub repopulate_radius_m: f64,
+    /// Side of a cell of the ground classifier's grid of minima, metres.
+    pub ground_cell_m: f64,
+    /// Half-width of the ground classifier's opening window, metres.
+    pub ground_window_m: f64,
+    /// Largest height of a ground point above the fitted ground surface, metres.
+    pub ground_height_m: f64,
+    /// Largest tilt of a ground point's normal from vertical, degrees; 90 = no normal test.
+    pub ground_max_tilt_deg: f64,
+    /// How the stable subset's track length is chosen.
+    pub tau_ss_mode: TauSsMode,
+    /// Percentile of the track-length histogram used as τ_ss when `tau_ss_mode = "percentile"`.
+    pub tau_ss_percentile: f64,
+    /// Radius of the local-density test that replaces track lengths for LiDAR, metres.
+    pub stable_density_radius_m: f64,
+    /// Quantile of the neighbour counts a point needs to be stable without track lengths.
+    pub stable_density_quantile: f64,
+    /// Dual thresholding (stable subset against full cloud); off compares full against full.
+    pub dual_threshold: bool,
+    /// Gate the response by the normal angle; off takes the plain nearest neighbour.
+    pub normal_check: bool,
+    /// Nearest neighbours searched for a normal-compatible match, bounded.
+    pub normal_candidates: usize,
+    /// Apply the kNN mean filter to the response.
+    pub mean_filter: bool,
+    /// Remove isolated changed points.
+    pub isolated_removal: bool,
+    /// Grow changed points back with the full cloud.
+    pub repopulate: bool,
+    /// Repopulation also takes ground points (the paper's reading); off keeps ground unchanged.
+    pub repopulate_ground: bool,
+    /// Gated repopulation: grow from the kept points through full-cloud points whose own
+    /// response exceeds τ_cd (a flood fill in hops of `repopulate_radius_m`); off = the paper's
+    /// single pass.
+    pub repopulate_gated: bool,
+    /// Keep a change only where rays of the other traversal pass through its place.
+    pub free_space_check: bool,
+    /// Voxel side of the free-space ray traversal, metres.
+    pub free_space_voxel_m: f64,
+    /// Length of each ray left out before its reconstructed point, metres.
+    pub free_space_margin_m: f64,
+    /// Rays through a point's voxel needed as evidence of absence.
+    pub free_space_min_rays: u32,
+}
+
+/// How τ_ss, the track length of the stable subset, is chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TauSsMode {
+    /// `compare.tau_ss` as given (Table I: 7).
+    Fixed,
+    /// The `compare.tau_ss_percentile`-th percentile of the epoch's track lengths.
+    Percentile,
 }
 
 /// Evaluation against truth (paper section V-B).
@@ -210,7 +262,27 @@ impl Default for CompareConfig {
             isolated_min_neighbors: 3,
             fov_check: true,
             fov_range_m: 100.0,
-            repopulate_radius_m: 0.5,
+            repopulate_radius_m: 1.0,
+            ground_cell_m: 1.0,
+            ground_window_m: 5.0,
+            ground_height_m: 0.25,
+            ground_max_tilt_deg: 50.0,
+            tau_ss_mode: TauSsMode::Fixed,
+            tau_ss_percentile: 50.0,
+            stable_density_radius_m: 0.5,
+            stable_density_quantile: 0.5,
+            dual_threshold: true,
+            normal_check: true,
+            normal_candidates: 16,
+            mean_filter: true,
+            isolated_removal: true,
+            repopulate: true,
+            repopulate_ground: false,
+            repopulate_gated: true,
+            free_space_check: true,
+            free_space_voxel_m: 1.0,
+            free_space_margin_m: 1.0,
+            free_space_min_rays: 1,
         }
     }
 }
@@ -279,6 +351,26 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check, metres"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
+    ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
+    ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),
+    ("compare.ground_height_m", "largest height of a ground point above the ground surface, metres"),
+    ("compare.ground_max_tilt_deg", "largest tilt of a ground point's normal from vertical, degrees; 90 = off"),
+    ("compare.tau_ss_mode", "\"fixed\" (tau_ss) or \"percentile\" (tau_ss_percentile of the track lengths)"),
+    ("compare.tau_ss_percentile", "percentile of the track-length histogram used as tau_ss, 0-100"),
+    ("compare.stable_density_radius_m", "radius of the density test replacing track lengths (LiDAR), metres"),
+    ("compare.stable_density_quantile", "quantile of neighbour counts a point needs to be stable (LiDAR), 0-1"),
+    ("compare.dual_threshold", "stable subset against the full cloud (paper); false = full against full"),
+    ("compare.normal_check", "gate the response by the normal angle (paper)"),
+    ("compare.normal_candidates", "nearest neighbours searched for a normal-compatible match"),
+    ("compare.mean_filter", "apply the kNN mean filter (paper)"),
+    ("compare.isolated_removal", "remove isolated changed points (paper)"),
+    ("compare.repopulate", "grow changes back with the full cloud (paper)"),
+    ("compare.repopulate_ground", "repopulation also labels ground points"),
+    ("compare.repopulate_gated", "grow through full-cloud points whose own response exceeds tau_cd (flood fill); false = paper"),
+    ("compare.free_space_check", "keep a change only where rays of the other traversal cross its place"),
+    ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
+    ("compare.free_space_margin_m", "length of each ray left out before its point, metres"),
+    ("compare.free_space_min_rays", "rays through a point's voxel needed as evidence of absence"),
     ("eval.range_m", "changed points farther than this from the camera are not projected, metres (paper: 100)"),
     ("eval.disc_radius_px", "radius of the disc drawn per projected point, pixels (paper: 20)"),
     ("eval.object_found_fraction", "fraction of an object's points flagged for it to count as found"),
@@ -323,7 +415,11 @@ impl Config {
         };
         let t = &self.tiling;
         if !(t.tile_size_m.is_finite() && t.tile_size_m > 0.0) {
-            return bad("tiling.tile_size_m", t.tile_size_m.to_string(), "must be a positive number of metres");
+            return bad(
+                "tiling.tile_size_m",
+                t.tile_size_m.to_string(),
+                "must be a positive number of metres",
+            );
         }
         if !(t.buffer_m.is_finite() && t.buffer_m >= 0.0 && t.buffer_m < t.tile_size_m / 2.0) {
             return bad(
@@ -335,46 +431,94 @@ impl Config {
         let r = &self.register;
         let side = (r.basis_points as f64).sqrt().round() as usize;
         if r.basis_points == 0 || side * side != r.basis_points {
-            return bad("register.basis_points", r.basis_points.to_string(), "must be a square number (a grid), e.g. 36");
+            return bad(
+                "register.basis_points",
+                r.basis_points.to_string(),
+                "must be a square number (a grid), e.g. 36",
+            );
         }
         if !(r.delta_reg_m2 > 0.0) {
-            return bad("register.delta_reg_m2", r.delta_reg_m2.to_string(), "must be positive");
+            return bad(
+                "register.delta_reg_m2",
+                r.delta_reg_m2.to_string(),
+                "must be positive",
+            );
         }
         if !(r.lambda_reg >= 0.0) {
-            return bad("register.lambda_reg", r.lambda_reg.to_string(), "must be at least 0");
+            return bad(
+                "register.lambda_reg",
+                r.lambda_reg.to_string(),
+                "must be at least 0",
+            );
         }
         if !(r.learning_rate > 0.0 && r.learning_rate.is_finite()) {
-            return bad("register.learning_rate", r.learning_rate.to_string(), "must be positive");
+            return bad(
+                "register.learning_rate",
+                r.learning_rate.to_string(),
+                "must be positive",
+            );
         }
         if r.point_budget < 16 {
-            return bad("register.point_budget", r.point_budget.to_string(), "must be at least 16");
+            return bad(
+                "register.point_budget",
+                r.point_budget.to_string(),
+                "must be at least 16",
+            );
         }
         let c = &self.compare;
         if !(c.delta_cd_m > 0.0) {
-            return bad("compare.delta_cd_m", c.delta_cd_m.to_string(), "must be positive");
+            return bad(
+                "compare.delta_cd_m",
+                c.delta_cd_m.to_string(),
+                "must be positive",
+            );
         }
         if !(c.tau_cd_m > 0.0 && c.tau_cd_m <= c.delta_cd_m) {
-            return bad("compare.tau_cd_m", c.tau_cd_m.to_string(), "must be positive and at most compare.delta_cd_m");
+            return bad(
+                "compare.tau_cd_m",
+                c.tau_cd_m.to_string(),
+                "must be positive and at most compare.delta_cd_m",
+            );
         }
         if !(c.normal_angle_deg > 0.0 && c.normal_angle_deg <= 90.0) {
-            return bad("compare.normal_angle_deg", c.normal_angle_deg.to_string(), "must be in (0, 90] degrees");
+            return bad(
+                "compare.normal_angle_deg",
+                c.normal_angle_deg.to_string(),
+                "must be in (0, 90] degrees",
+            );
         }
         if c.normal_k < 3 {
-            return bad("compare.normal_k", c.normal_k.to_string(), "must be at least 3 (a plane needs 3 points)");
+            return bad(
+                "compare.normal_k",
+                c.normal_k.to_string(),
+                "must be at least 3 (a plane needs 3 points)",
+            );
         }
         if self.input.chunk_points == 0 {
             return bad("input.chunk_points", "0".into(), "must be positive");
         }
         if self.pipeline.channel_capacity == 0 {
-            return bad("pipeline.channel_capacity", "0".into(), "must be positive (channels are bounded)");
+            return bad(
+                "pipeline.channel_capacity",
+                "0".into(),
+                "must be positive (channels are bounded)",
+            );
         }
         let e = &self.eval;
         if !(e.object_found_fraction > 0.0 && e.object_found_fraction <= 1.0) {
-            return bad("eval.object_found_fraction", e.object_found_fraction.to_string(), "must be in (0, 1]");
+            return bad(
+                "eval.object_found_fraction",
+                e.object_found_fraction.to_string(),
+                "must be in (0, 1]",
+            );
         }
         if !self.input.crs.is_empty() {
             if let Err(err) = crate::crs::Crs::parse(&self.input.crs) {
-                return bad("input.crs", format!("{:?}", self.input.crs), &err.to_string());
+                return bad(
+                    "input.crs",
+                    format!("{:?}", self.input.crs),
+                    &err.to_string(),
+                );
             }
         }
         Ok(())
@@ -442,7 +586,10 @@ mod tests {
             } else if line.starts_with('#') {
                 // a comment
             } else if let Some((key, _)) = line.split_once(" = ") {
-                assert!(prev.starts_with("# "), "key {section}.{key} has no doc comment");
+                assert!(
+                    prev.starts_with("# "),
+                    "key {section}.{key} has no doc comment"
+                );
             }
             prev = line;
         }
@@ -479,10 +626,15 @@ mod tests {
             ("[tiling]\nbuffer_m = 80.0\n", "tiling.buffer_m"),
             ("[register]\nbasis_points = 35\n", "register.basis_points"),
             ("[compare]\ntau_cd_m = -1.0\n", "compare.tau_cd_m"),
-            ("[compare]\nnormal_angle_deg = 120.0\n", "compare.normal_angle_deg"),
+            (
+                "[compare]\nnormal_angle_deg = 120.0\n",
+                "compare.normal_angle_deg",
+            ),
             ("[input]\ncrs = \"EPSG:nonsense\"\n", "input.crs"),
         ] {
-            let err = Config::from_toml_str(text, "t.toml").unwrap_err().to_string();
+            let err = Config::from_toml_str(text, "t.toml")
+                .unwrap_err()
+                .to_string();
             assert!(err.contains(field), "{text}: {err}");
         }
         let err = Config::from_toml_str("[compare]\ntau_ss = \"seven\"\n", "t.toml").unwrap_err();

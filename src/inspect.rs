@@ -36,7 +36,11 @@ pub struct InspectReport {
 }
 
 /// Inspects a file, a COLMAP model folder, a folder or a glob of tiles.
-pub fn inspect_path(path: &Path, opts: &ReadOptions, chunk_points: usize) -> Result<InspectReport, IoError> {
+pub fn inspect_path(
+    path: &Path,
+    opts: &ReadOptions,
+    chunk_points: usize,
+) -> Result<InspectReport, IoError> {
     let mut reader = io::open(path, opts)?;
     let info = reader.info().clone();
     let mut chunk = Cloud::default();
@@ -65,10 +69,17 @@ pub fn inspect_path(path: &Path, opts: &ReadOptions, chunk_points: usize) -> Res
         }
     }
     let tracked: u64 = hist.iter().sum();
-    let mean_track_len = (tracked > 0)
-        .then(|| hist.iter().enumerate().map(|(n, c)| n as f64 * *c as f64).sum::<f64>() / tracked as f64);
+    let mean_track_len = (tracked > 0).then(|| {
+        hist.iter()
+            .enumerate()
+            .map(|(n, c)| n as f64 * *c as f64)
+            .sum::<f64>()
+            / tracked as f64
+    });
     let model = if crate::io::colmap::is_model_dir(&info.path) {
-        Some(crate::io::colmap::summarize(&crate::io::colmap::read_model(&info.path)?))
+        Some(crate::io::colmap::summarize(
+            &crate::io::colmap::read_model(&info.path)?,
+        ))
     } else {
         None
     };
@@ -110,8 +121,16 @@ impl fmt::Display for InspectReport {
         }
         writeln!(f)?;
         if let Some(b) = &self.bounds {
-            writeln!(f, "bounds min  {:.3} {:.3} {:.3}", b.min[0], b.min[1], b.min[2])?;
-            writeln!(f, "bounds max  {:.3} {:.3} {:.3}", b.max[0], b.max[1], b.max[2])?;
+            writeln!(
+                f,
+                "bounds min  {:.3} {:.3} {:.3}",
+                b.min[0], b.min[1], b.min[2]
+            )?;
+            writeln!(
+                f,
+                "bounds max  {:.3} {:.3} {:.3}",
+                b.max[0], b.max[1], b.max[2]
+            )?;
             writeln!(
                 f,
                 "extent      {:.3} x {:.3} x {:.3}",
@@ -120,22 +139,42 @@ impl fmt::Display for InspectReport {
                 b.max[2] - b.min[2]
             )?;
         }
-        writeln!(f, "crs         {}", self.crs.as_deref().unwrap_or("none (give one with --crs EPSG:NNNN)"))?;
+        writeln!(
+            f,
+            "crs         {}",
+            self.crs
+                .as_deref()
+                .unwrap_or("none (give one with --crs EPSG:NNNN)")
+        )?;
         writeln!(f, "attributes  {}", self.attributes.join(", "))?;
         if !self.classes.is_empty() {
-            let parts: Vec<String> = self.classes.iter().map(|(k, n)| format!("{k}:{n}")).collect();
+            let parts: Vec<String> = self
+                .classes
+                .iter()
+                .map(|(k, n)| format!("{k}:{n}"))
+                .collect();
             writeln!(f, "classes     {}", parts.join(" "))?;
         }
         if !self.track_histogram.is_empty() {
             writeln!(f, "track length histogram (images per point: points)")?;
             let total: u64 = self.track_histogram.iter().sum();
-            let peak = self.track_histogram.iter().copied().max().unwrap_or(1).max(1);
+            let peak = self
+                .track_histogram
+                .iter()
+                .copied()
+                .max()
+                .unwrap_or(1)
+                .max(1);
             for (n, &c) in self.track_histogram.iter().enumerate() {
                 if c == 0 {
                     continue;
                 }
                 let bar = "#".repeat(((c as f64 / peak as f64) * 40.0).ceil() as usize);
-                writeln!(f, "  {n:>4}: {c:>9} {:>5.1}% {bar}", 100.0 * c as f64 / total as f64)?;
+                writeln!(
+                    f,
+                    "  {n:>4}: {c:>9} {:>5.1}% {bar}",
+                    100.0 * c as f64 / total as f64
+                )?;
             }
             if let Some(m) = self.mean_track_len {
                 writeln!(f, "  mean track length {m:.2}")?;

@@ -6,13 +6,15 @@
 pub mod camera;
 pub mod cli;
 pub mod cloud;
+pub mod compare;
 pub mod config;
 pub mod crs;
+pub mod eval;
 pub mod inspect;
 pub mod io;
 pub mod reconstruct;
+pub mod register;
 pub mod sfm;
 pub mod store;
-pub mod eval;
 pub mod synth;
 pub mod tiling;

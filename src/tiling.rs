@@ -36,7 +36,7 @@
 //! ```
 //! use citydiff::tiling::{Grid, Membership, TileId};
 //! let grid = Grid::new([0.0, 0.0], 100.0, 10.0, 1.0)?;
-//! let p = grid.place(205.0, 95.0)?; // near the top edge of tile (2, 0)
+//! let p = grid.place(250.0, 95.0)?; // near the top edge of tile (2, 0)
 //! assert_eq!(p.owner, TileId::new(2, 0));
 //! assert_eq!(p.neighbours(), &[TileId::new(2, 1)]);
 //! let m = Membership::Buffer { owner_dx: 0, owner_dy: -1 };
@@ -169,7 +169,7 @@ impl Membership {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Placement {
     pub owner: TileId,
-    neighbours: [TileId; 8],
+    neighbours: [TileId; 3],
     count: u8,
 }
 
@@ -177,6 +177,45 @@ impl Placement {
     /// Tiles other than the owner whose buffered bounds contain the point, row by row.
     pub fn neighbours(&self) -> &[TileId] {
         &self.neighbours[..self.count as usize]
+    }
+}
+
+/// A [`Placement`] in five bytes: the owner, and bit 0 / 1 / 2 / 3 set when the neighbour at
+/// x − 1 / x + 1 / y − 1 / y + 1 holds the point in its buffer (the diagonal one then too).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlacementCode {
+    pub owner: TileId,
+    pub sides: u8,
+}
+
+impl PlacementCode {
+    /// The owner and the neighbours, row by row.
+    #[inline]
+    pub fn expand(self) -> Placement {
+        let owner = self.owner;
+        let mut p = Placement {
+            owner,
+            neighbours: [owner; 3],
+            count: 0,
+        };
+        if self.sides == 0 {
+            return p;
+        }
+        let s = self.sides;
+        let xs = (-i32::from(s & 1), i32::from(s >> 1 & 1));
+        let ys = (-i32::from(s >> 2 & 1), i32::from(s >> 3 & 1));
+        // At most one side per axis holds the point (b < 1/2, and rounding is monotonic), so
+        // at most three neighbours.
+        for dy in ys.0..=ys.1 {
+            for dx in xs.0..=xs.1 {
+                if (dx == 0 && dy == 0) || p.count as usize == p.neighbours.len() {
+                    continue;
+                }
+                p.neighbours[p.count as usize] = owner.offset(dx, dy);
+                p.count += 1;
+            }
+        }
+        p
     }
 }
 
@@ -281,7 +320,7 @@ impl Grid {
         let buffer_m = self.buffer_m();
         let worst = radii
             .iter()
-            .filter(|r| !(r.radius_m <= buffer_m))
+            .filter(|r| r.radius_m.is_nan() || r.radius_m > buffer_m)
             .max_by(|a, b| a.radius_m.total_cmp(&b.radius_m));
         match worst {
             Some(r) => Err(TilingError::BufferTooSmall {
@@ -333,32 +372,27 @@ impl Grid {
     /// The owner of `(x, y)` and the neighbours whose buffer holds it.
     #[inline]
     pub fn place(&self, x: f64, y: f64) -> Result<Placement, TilingError> {
+        self.place_code(x, y).map(PlacementCode::expand)
+    }
+
+    /// [`Grid::place`] in compact form: the owner and which sides' neighbours hold the point.
+    #[inline]
+    pub fn place_code(&self, x: f64, y: f64) -> Result<PlacementCode, TilingError> {
         let (u, v) = self.grid_units(x, y);
         let (Some(ix), Some(iy)) = (index(u), index(v)) else {
             return Err(TilingError::OutOfRange { x, y });
         };
         let b = self.buffer_fraction();
-        let owner = TileId::new(ix, iy);
         let xs = side_range(u, ix, b);
         let ys = side_range(v, iy, b);
-        let mut p = Placement {
-            owner,
-            neighbours: [owner; 8],
-            count: 0,
-        };
-        if xs == (0, 0) && ys == (0, 0) {
-            return Ok(p);
-        }
-        for dy in ys.0..=ys.1 {
-            for dx in xs.0..=xs.1 {
-                if dx == 0 && dy == 0 {
-                    continue;
-                }
-                p.neighbours[p.count as usize] = owner.offset(dx, dy);
-                p.count += 1;
-            }
-        }
-        Ok(p)
+        let sides = u8::from(xs.0 < 0)
+            | u8::from(xs.1 > 0) << 1
+            | u8::from(ys.0 < 0) << 2
+            | u8::from(ys.1 > 0) << 3;
+        Ok(PlacementCode {
+            owner: TileId::new(ix, iy),
+            sides,
+        })
     }
 
     /// The min corner of `tile`'s core, CRS units: the tile's position origin in the store.
@@ -398,7 +432,9 @@ impl Grid {
         let clamp = |v: f64| v.floor().clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
         let (x0, y0, x1, y1) = (clamp(lo.0), clamp(lo.1), clamp(hi.0), clamp(hi.1));
         let mut out = Vec::new();
-        if b.is_empty() || i64::from(x1) - i64::from(x0) > 4096 || i64::from(y1) - i64::from(y0) > 4096
+        if b.is_empty()
+            || i64::from(x1) - i64::from(x0) > 4096
+            || i64::from(y1) - i64::from(y0) > 4096
         {
             return out;
         }
@@ -425,12 +461,21 @@ fn in_range(u: f64, i: i32, b: f64) -> bool {
     u >= f64::from(i) - b && u < (f64::from(i) + 1.0) + b
 }
 
-/// Which neighbours along one axis hold a point owned by index `i`: `(-1 or 0, 0 or 1)`.
-/// Uses exactly the test of [`in_range`], so placement and containment agree.
+/// Which neighbours along one axis hold a point owned by index `i`: `(-1 or 0, 0 or 1)`,
+/// never both, since `b < 1/2`. Uses exactly the test of [`in_range`], so placement and
+/// containment agree.
 #[inline]
 fn side_range(u: f64, i: i32, b: f64) -> (i32, i32) {
-    let lo = if i > i32::MIN && in_range(u, i - 1, b) { -1 } else { 0 };
-    let hi = if i < i32::MAX && in_range(u, i + 1, b) { 1 } else { 0 };
+    let lo = if i > i32::MIN && in_range(u, i - 1, b) {
+        -1
+    } else {
+        0
+    };
+    let hi = if i < i32::MAX && in_range(u, i + 1, b) {
+        1
+    } else {
+        0
+    };
     (lo, hi)
 }
 
@@ -529,7 +574,10 @@ mod tests {
                 assert!((1..=8).contains(&c));
                 assert!(seen.insert(c));
                 assert_eq!(Membership::from_code(c), Some(m));
-                assert_eq!(m.owner_of(TileId::new(5, 5)), TileId::new(5 + dx as i32, 5 + dy as i32));
+                assert_eq!(
+                    m.owner_of(TileId::new(5, 5)),
+                    TileId::new(5 + dx as i32, 5 + dy as i32)
+                );
             }
         }
         assert_eq!(Membership::from_code(9), None);
@@ -554,9 +602,14 @@ mod tests {
         let g = Grid::from_config(&cfg, 1.0).unwrap();
         assert_eq!(g.tile_size, 150.0);
         let small = Grid::new([0.0; 2], 150.0, 9.0, 1.0).unwrap();
-        let err = small.validate_buffer(&neighbourhood_radii(&cfg)).unwrap_err();
+        let err = small
+            .validate_buffer(&neighbourhood_radii(&cfg))
+            .unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("compare.delta_cd_m") && msg.contains("--buffer-m"), "{msg}");
+        assert!(
+            msg.contains("compare.delta_cd_m") && msg.contains("--buffer-m"),
+            "{msg}"
+        );
         // The registration context is the largest radius when the rigid offset is large.
         let mut cfg2 = cfg.clone();
         cfg2.register.max_rigid_offset_m = 20.0;
@@ -596,9 +649,19 @@ mod tests {
 
     #[test]
     fn morton_is_local() {
-        let mut t: Vec<TileId> = (-2..2).flat_map(|y| (-2..2).map(move |x| TileId::new(x, y))).collect();
+        let mut t: Vec<TileId> = (-2..2)
+            .flat_map(|y| (-2..2).map(move |x| TileId::new(x, y)))
+            .collect();
         morton_order(&mut t);
-        assert_eq!(&t[..4], &[TileId::new(-2, -2), TileId::new(-1, -2), TileId::new(-2, -1), TileId::new(-1, -1)]);
+        assert_eq!(
+            &t[..4],
+            &[
+                TileId::new(-2, -2),
+                TileId::new(-1, -2),
+                TileId::new(-2, -1),
+                TileId::new(-1, -1)
+            ]
+        );
         assert_eq!(morton_key(3, 0), 0b0101);
         assert_eq!(morton_key(0, 1), 0b10);
     }

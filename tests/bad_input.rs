@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel)
 }
 
 /// Copies a COLMAP text model into `dir` and applies `edit` to one of its files.
@@ -47,11 +49,25 @@ fn cases(dir: &Path) -> Vec<Case> {
     let mut file = |name: &'static str, fname: &str, bytes: Vec<u8>, expect: &'static str| {
         let p = dir.join(fname);
         std::fs::write(&p, bytes).unwrap();
-        Case { name, path: p, expect }
+        Case {
+            name,
+            path: p,
+            expect,
+        }
     };
     let pts: Vec<[f32; 3]> = (0..10).map(|i| [i as f32, 2.0, 3.0]).collect();
-    v.push(file("truncated ply", "truncated.ply", ply_binary(10, &pts[..5]), "truncat"));
-    v.push(file("wrong ply magic", "magic.ply", b"plx\nformat ascii 1.0\nend_header\n".to_vec(), "ply"));
+    v.push(file(
+        "truncated ply",
+        "truncated.ply",
+        ply_binary(10, &pts[..5]),
+        "truncat",
+    ));
+    v.push(file(
+        "wrong ply magic",
+        "magic.ply",
+        b"plx\nformat ascii 1.0\nend_header\n".to_vec(),
+        "ply",
+    ));
     v.push(file(
         "ply header lies about the count",
         "lies.ply",
@@ -64,7 +80,12 @@ fn cases(dir: &Path) -> Vec<Case> {
         b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\nnan 0 0\n".to_vec(),
         "non-finite",
     ));
-    v.push(file("inf coordinate", "inf.xyz", b"1 2 3\n4 inf 6\n".to_vec(), "non-finite"));
+    v.push(file(
+        "inf coordinate",
+        "inf.xyz",
+        b"1 2 3\n4 inf 6\n".to_vec(),
+        "non-finite",
+    ));
     v.push(file("empty ply", "empty.ply", Vec::new(), "empty"));
     v.push(file("empty las", "empty.las", Vec::new(), "empty"));
     v.push(file("empty pcd", "empty.pcd", Vec::new(), "empty"));
@@ -81,7 +102,12 @@ fn cases(dir: &Path) -> Vec<Case> {
         b"ply\nformat ascii 1.0\ncomment \xff\xfe\nelement vertex 0\nend_header\n".to_vec(),
         "utf",
     ));
-    v.push(file("non-utf8 xyz", "utf8.xyz", b"1 2 3\n\xff\xfe 2 3\n".to_vec(), "utf"));
+    v.push(file(
+        "non-utf8 xyz",
+        "utf8.xyz",
+        b"1 2 3\n\xff\xfe 2 3\n".to_vec(),
+        "utf",
+    ));
     v.push(file(
         "pcd header lies",
         "lies.pcd",
@@ -95,13 +121,28 @@ fn cases(dir: &Path) -> Vec<Case> {
     v.push(file("las with zero scale", "scale0.las", absurd, "scale"));
     let mut absurd = las.clone();
     absurd[139..147].copy_from_slice(&1e12f64.to_le_bytes()); // Y scale factor
-    v.push(file("las with absurd scale", "scale-big.las", absurd, "scale"));
+    v.push(file(
+        "las with absurd scale",
+        "scale-big.las",
+        absurd,
+        "scale",
+    ));
     let mut magic = las.clone();
     magic[0..4].copy_from_slice(b"LASX");
     v.push(file("las wrong magic", "magic.las", magic, ""));
-    v.push(file("truncated las", "truncated.las", las[..las.len() / 2].to_vec(), ""));
+    v.push(file(
+        "truncated las",
+        "truncated.las",
+        las[..las.len() / 2].to_vec(),
+        "",
+    ));
     let laz = std::fs::read(fixture("las/autzen_trim.laz")).unwrap();
-    v.push(file("truncated laz", "truncated.laz", laz[..laz.len() / 3].to_vec(), ""));
+    v.push(file(
+        "truncated laz",
+        "truncated.laz",
+        laz[..laz.len() / 3].to_vec(),
+        "",
+    ));
 
     // COLMAP: a track that names an image that does not exist.
     let model = colmap_txt_with(dir, "points3D.txt", |text| {
@@ -125,7 +166,9 @@ fn cases(dir: &Path) -> Vec<Case> {
         path: model,
         expect: "999999",
     });
-    let model = colmap_txt_with(dir, "cameras.txt", |text| text.replace("SIMPLE_PINHOLE", "NO_SUCH_MODEL"));
+    let model = colmap_txt_with(dir, "cameras.txt", |text| {
+        text.replace("SIMPLE_PINHOLE", "NO_SUCH_MODEL")
+    });
     v.push(Case {
         name: "colmap unknown camera model",
         path: model,
@@ -136,7 +179,11 @@ fn cases(dir: &Path) -> Vec<Case> {
     std::fs::create_dir_all(&bin).unwrap();
     for f in ["cameras.bin", "images.bin", "points3D.bin"] {
         let bytes = std::fs::read(fixture("colmap-lund/bin").join(f)).unwrap();
-        let bytes = if f == "points3D.bin" { bytes[..bytes.len() / 2 + 3].to_vec() } else { bytes };
+        let bytes = if f == "points3D.bin" {
+            bytes[..bytes.len() / 2 + 3].to_vec()
+        } else {
+            bytes
+        };
         std::fs::write(bin.join(f), bytes).unwrap();
     }
     v.push(Case {
@@ -163,21 +210,40 @@ fn every_bad_input_fails_cleanly() {
         if out.status.success() {
             failures.push(format!("{}: exited 0", case.name));
         } else if out.status.code() != Some(2) {
-            failures.push(format!("{}: exit code {:?}, want 2: {stderr}", case.name, out.status.code()));
+            failures.push(format!(
+                "{}: exit code {:?}, want 2: {stderr}",
+                case.name,
+                out.status.code()
+            ));
         } else if lower.contains("panicked") {
             failures.push(format!("{}: panicked: {stderr}", case.name));
         } else if !stderr.contains(&name) {
-            failures.push(format!("{}: message does not name {name}: {stderr}", case.name));
+            failures.push(format!(
+                "{}: message does not name {name}: {stderr}",
+                case.name
+            ));
         } else if !lower.contains(case.expect) {
-            failures.push(format!("{}: message lacks {:?}: {stderr}", case.name, case.expect));
+            failures.push(format!(
+                "{}: message lacks {:?}: {stderr}",
+                case.name, case.expect
+            ));
         }
     }
-    assert!(failures.is_empty(), "bad-input failures:\n{}", failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "bad-input failures:\n{}",
+        failures.join("\n")
+    );
 }
 
 #[test]
 fn good_inputs_still_pass() {
-    for rel in ["las/1.2-with-color.las", "colmap-lund/bin", "colmap-lund/txt", "colmap-maupertuis"] {
+    for rel in [
+        "las/1.2-with-color.las",
+        "colmap-lund/bin",
+        "colmap-lund/txt",
+        "colmap-maupertuis",
+    ] {
         let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
             .arg("inspect")
             .arg(fixture(rel))

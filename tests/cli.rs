@@ -4,7 +4,10 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn citydiff(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_citydiff")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn fixture(rel: &str) -> String {
@@ -27,7 +30,16 @@ fn help_lists_every_subcommand() {
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
     for sub in [
-        "inspect", "dump-config", "synth", "eval", "ingest", "register", "compare", "stitch", "detect", "demo",
+        "inspect",
+        "dump-config",
+        "synth",
+        "eval",
+        "ingest",
+        "register",
+        "compare",
+        "stitch",
+        "detect",
+        "demo",
     ] {
         assert!(text.contains(sub), "--help lacks {sub}:\n{text}");
     }
@@ -47,7 +59,9 @@ fn subcommands_not_built_yet_say_so_and_exit_2() {
 fn dump_config_is_config_default_toml() {
     let out = citydiff(&["dump-config"]);
     assert!(out.status.success());
-    let on_disk = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml")).unwrap();
+    let on_disk =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml"))
+            .unwrap();
     assert_eq!(String::from_utf8_lossy(&out.stdout), on_disk);
 }
 
@@ -74,7 +88,11 @@ fn a_config_file_layers_over_the_defaults_and_bad_keys_are_fatal() {
 #[test]
 fn inspect_lund_bin_and_txt_agree() {
     let strip = |out: Output| -> Vec<String> {
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         String::from_utf8_lossy(&out.stdout)
             .lines()
             // Paths and the encoding name differ; everything else must not.

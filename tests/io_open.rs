@@ -10,7 +10,14 @@ use citydiff::io::{self, ply, IoError, ReadOptions};
 fn tile(x0: f64, n: usize) -> Cloud {
     let mut c = Cloud::default();
     for i in 0..n {
-        c.push_xyz([x0 + i as f64 * 0.5, 143_000.0 + i as f64, 10.0 + 0.001 * i as f64], i as u64);
+        c.push_xyz(
+            [
+                x0 + i as f64 * 0.5,
+                143_000.0 + i as f64,
+                10.0 + 0.001 * i as f64,
+            ],
+            i as u64,
+        );
     }
     c
 }
@@ -60,9 +67,21 @@ fn folder_and_glob_read_as_one_cloud_with_continuing_ids() {
 #[test]
 fn files_in_different_crs_are_refused_in_one_cloud() {
     let dir = tempfile::tempdir().unwrap();
-    write_tile(dir.path(), "a.ply", &tile(370_000.0, 3), Some(&Crs::from_epsg(32648)));
-    write_tile(dir.path(), "b.ply", &tile(370_000.0, 3), Some(&Crs::from_epsg(32647)));
-    let err = io::open(dir.path(), &ReadOptions::default()).err().expect("must fail");
+    write_tile(
+        dir.path(),
+        "a.ply",
+        &tile(370_000.0, 3),
+        Some(&Crs::from_epsg(32648)),
+    );
+    write_tile(
+        dir.path(),
+        "b.ply",
+        &tile(370_000.0, 3),
+        Some(&Crs::from_epsg(32647)),
+    );
+    let err = io::open(dir.path(), &ReadOptions::default())
+        .err()
+        .expect("must fail");
     let msg = err.to_string();
     assert!(msg.contains("b.ply") && msg.contains("CRS"), "{msg}");
 }
@@ -103,7 +122,10 @@ fn crs_option_fills_in_and_reprojection_matches_the_transformer() {
         let want = t.transform_point(*p).unwrap();
         assert_eq!(want, *q);
         // Singapore: about 103.8 E, 1.29 N.
-        assert!((q[0] - 103.8).abs() < 0.1 && (q[1] - 1.29).abs() < 0.1, "{q:?}");
+        assert!(
+            (q[0] - 103.8).abs() < 0.1 && (q[1] - 1.29).abs() < 0.1,
+            "{q:?}"
+        );
     }
 }
 
@@ -142,7 +164,10 @@ fn colmap_folder_takes_its_crs_from_the_sidecar() {
     let r = io::open(dir.path(), &ReadOptions::default()).unwrap();
     assert_eq!(r.info().crs.as_ref().unwrap().epsg, Some(32648));
     std::fs::write(dir.path().join(io::CRS_SIDECAR), "EPSG:banana\n").unwrap();
-    let err = io::open(dir.path(), &ReadOptions::default()).err().unwrap().to_string();
+    let err = io::open(dir.path(), &ReadOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("crs.txt") && err.contains("line 1"), "{err}");
 }
 
@@ -154,7 +179,13 @@ fn files_with_their_own_point_ids_keep_them_in_a_folder() {
     let mut b = tile(370_100.0, 2);
     b.point_id = vec![7, 8];
     for (name, c) in [("a.ply", &a), ("b.ply", &b)] {
-        ply::write_ply(&dir.path().join(name), c, &ply::default_properties(&c.schema()), &[]).unwrap();
+        ply::write_ply(
+            &dir.path().join(name),
+            c,
+            &ply::default_properties(&c.schema()),
+            &[],
+        )
+        .unwrap();
     }
     let (_, all) = io::read_all(dir.path(), &ReadOptions::default()).unwrap();
     assert_eq!(all.point_id, vec![100, 101, 102, 7, 8]);

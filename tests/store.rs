@@ -18,7 +18,9 @@ use citydiff::tiling::{Grid, Membership, TileId};
 use proptest::prelude::*;
 
 fn fixture(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel)
 }
 
 /// A deterministic generator (xorshift).
@@ -55,10 +57,19 @@ fn synth_cloud(n: usize, seed: u64, min: [f64; 3], extent_m: f64) -> Cloud {
         c.xyz.push(p);
         c.point_id.push(i as u64);
         let v = r.next();
-        c.color.as_mut().unwrap().push([v as u8, (v >> 8) as u8, (v >> 16) as u8]);
-        c.track_len.as_mut().unwrap().push(2 + (v >> 24) as u32 % 20);
+        c.color
+            .as_mut()
+            .unwrap()
+            .push([v as u8, (v >> 8) as u8, (v >> 16) as u8]);
+        c.track_len
+            .as_mut()
+            .unwrap()
+            .push(2 + (v >> 24) as u32 % 20);
         c.intensity.as_mut().unwrap().push((v >> 32) as u16);
-        c.classification.as_mut().unwrap().push((v >> 48) as u8 % 20);
+        c.classification
+            .as_mut()
+            .unwrap()
+            .push((v >> 48) as u8 % 20);
     }
     c
 }
@@ -98,7 +109,10 @@ fn run(before: &Path, after: &Path, o: &IngestOptions) -> Result<IngestReport, S
 /// Two epochs 4 m apart over 120 m (3 x 3 tiles of 50 m), as PLY in `dir`.
 fn two_epochs(dir: &Path, n: usize) -> (PathBuf, PathBuf, Cloud, Cloud) {
     let b = synth_cloud(n, 1, [500_010.0, 4_000_010.0, 40.0], 120.0);
-    let a = shifted(&synth_cloud(n, 2, [500_010.0, 4_000_010.0, 40.0], 120.0), [4.0, -3.0, 0.5]);
+    let a = shifted(
+        &synth_cloud(n, 2, [500_010.0, 4_000_010.0, 40.0], 120.0),
+        [4.0, -3.0, 0.5],
+    );
     let (pb, pa) = (dir.join("before.ply"), dir.join("after.ply"));
     write_ply(&pb, &b, Some("EPSG:32631"));
     write_ply(&pa, &a, Some("EPSG:32631"));
@@ -142,20 +156,34 @@ fn copies(store: &Store, epoch: Epoch) -> Vec<Copy> {
 fn check_store_against(store: &Store, epoch: Epoch, input: &Cloud) {
     let grid = store.grid();
     let all = copies(store, epoch);
-    let by_id: HashMap<u64, usize> = input.point_id.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+    let by_id: HashMap<u64, usize> = input
+        .point_id
+        .iter()
+        .enumerate()
+        .map(|(i, &id)| (id, i))
+        .collect();
     let mut core_seen = vec![0u32; input.len()];
     let mut buffer_set: std::collections::HashSet<(TileId, u64)> = Default::default();
     for c in &all {
         let i = by_id[&c.id];
         let p = input.xyz[i];
         let owner = grid.tile_of(p[0], p[1]).unwrap();
-        assert!(grid.buffered_contains(c.tile, p[0], p[1]), "point {} outside tile {}", c.id, c.tile);
+        assert!(
+            grid.buffered_contains(c.tile, p[0], p[1]),
+            "point {} outside tile {}",
+            c.id,
+            c.tile
+        );
         match c.membership {
             Membership::Core => {
                 core_seen[i] += 1;
-                assert_eq!(c.tile, owner, "point {} is core in {} but owned by {owner}", c.id, c.tile);
-                for k in 0..3 {
-                    assert!((c.pos[k] - p[k]).abs() < 1e-4, "point {} axis {k}: {} vs {}", c.id, c.pos[k], p[k]);
+                assert_eq!(
+                    c.tile, owner,
+                    "point {} is core in {} but owned by {owner}",
+                    c.id, c.tile
+                );
+                for (k, (a, b)) in c.pos.iter().zip(p).enumerate() {
+                    assert!((a - b).abs() < 1e-4, "point {} axis {k}: {a} vs {b}", c.id);
                 }
                 let want = (
                     input.color.as_ref().map_or([0; 3], |v| v[i]),
@@ -167,12 +195,22 @@ fn check_store_against(store: &Store, epoch: Epoch, input: &Cloud) {
             }
             m => {
                 assert_ne!(c.tile, owner, "a buffer copy in its own owner");
-                assert_eq!(m.owner_of(c.tile), owner, "point {} in {}: wrong owner tag", c.id, c.tile);
+                assert_eq!(
+                    m.owner_of(c.tile),
+                    owner,
+                    "point {} in {}: wrong owner tag",
+                    c.id,
+                    c.tile
+                );
                 buffer_set.insert((c.tile, c.id));
             }
         }
     }
-    assert!(core_seen.iter().all(|&n| n == 1), "a point is core in {} tiles", core_seen.iter().max().unwrap());
+    assert!(
+        core_seen.iter().all(|&n| n == 1),
+        "a point is core in {} tiles",
+        core_seen.iter().max().unwrap()
+    );
     // Symmetry, the other way: every tile of the store whose buffer holds a point has it.
     let tiles: std::collections::HashSet<TileId> = store.tiles().iter().copied().collect();
     for (i, p) in input.xyz.iter().enumerate() {
@@ -181,14 +219,24 @@ fn check_store_against(store: &Store, epoch: Epoch, input: &Cloud) {
             for dx in -1..=1 {
                 let t = owner.offset(dx, dy);
                 if t != owner && tiles.contains(&t) && grid.buffered_contains(t, p[0], p[1]) {
-                    assert!(buffer_set.contains(&(t, input.point_id[i])), "point {i} missing from the buffer of {t}");
+                    assert!(
+                        buffer_set.contains(&(t, input.point_id[i])),
+                        "point {i} missing from the buffer of {t}"
+                    );
                 }
             }
         }
     }
-    let core_total: u64 = store.tiles().iter().map(|&t| store.tile_entry(epoch, t).unwrap().core_count).sum();
+    let core_total: u64 = store
+        .tiles()
+        .iter()
+        .map(|&t| store.tile_entry(epoch, t).unwrap().core_count)
+        .sum();
     assert_eq!(core_total, input.len() as u64);
-    assert_eq!(store.manifest().epochs[epoch.index()].input_count, input.len() as u64);
+    assert_eq!(
+        store.manifest().epochs[epoch.index()].input_count,
+        input.len() as u64
+    );
 }
 
 #[test]
@@ -198,7 +246,11 @@ fn round_trip_and_tiling_properties() {
     let store_dir = dir.path().join("city.store");
     let report = run(&pb, &pa, &opts(&store_dir)).unwrap();
     assert_eq!(report.epochs[0].input_count, 20_000);
-    assert!(report.warnings.iter().all(|w| !w.contains("overlap")), "{:?}", report.warnings);
+    assert!(
+        report.warnings.iter().all(|w| !w.contains("overlap")),
+        "{:?}",
+        report.warnings
+    );
     let store = Store::open(&store_dir).unwrap();
     assert_eq!(store.crs().unwrap().epsg, Some(32631));
     assert!(store.tiles().len() >= 9);
@@ -213,7 +265,10 @@ fn round_trip_and_tiling_properties() {
     let cloud = view.to_cloud();
     assert_eq!(cloud.len(), view.len());
     assert_eq!(cloud.xyz[0], view.position(0));
-    assert_eq!(cloud.classification.as_ref().unwrap()[..], view.classification().unwrap()[..]);
+    assert_eq!(
+        cloud.classification.as_ref().unwrap()[..],
+        view.classification().unwrap()[..]
+    );
     // Origins are the core corners.
     let o = view.origin();
     let c = store.grid().core_min(view.id());
@@ -227,9 +282,7 @@ fn precision_at_utm_magnitudes() {
     let mut c = synth_cloud(5_000, 3, [699_800.0, 9_999_800.0, 2_000.0], 190.0);
     c.xyz.push([699_999.999_9, 9_999_999.999_9, 2_029.999_9]);
     c.point_id.push(5_000);
-    for col in [c.color.as_mut().unwrap()] {
-        col.push([1, 2, 3]);
-    }
+    c.color.as_mut().unwrap().push([1, 2, 3]);
     c.track_len.as_mut().unwrap().push(3);
     c.intensity.as_mut().unwrap().push(4);
     c.classification.as_mut().unwrap().push(5);
@@ -241,11 +294,16 @@ fn precision_at_utm_magnitudes() {
     run(&p, &p, &o).unwrap();
     let store = Store::open(&dir.path().join("s")).unwrap();
     let mut worst: f64 = 0.0;
-    let by_id: HashMap<u64, [f64; 3]> = c.point_id.iter().copied().zip(c.xyz.iter().copied()).collect();
+    let by_id: HashMap<u64, [f64; 3]> = c
+        .point_id
+        .iter()
+        .copied()
+        .zip(c.xyz.iter().copied())
+        .collect();
     for cp in copies(&store, Epoch::Before) {
         let want = by_id[&cp.id];
-        for k in 0..3 {
-            worst = worst.max((cp.pos[k] - want[k]).abs());
+        for (a, b) in cp.pos.iter().zip(want) {
+            worst = worst.max((a - b).abs());
         }
     }
     // The documented bound for 150 m tiles with 30 m buffers: 2^-24 * 210 m = 0.013 mm.
@@ -261,10 +319,17 @@ fn one_thread_and_two_give_identical_bytes_with_spilling() {
         let store = dir.path().join(format!("s{threads}"));
         let mut o = opts(&store);
         o.staging_limit_bytes = Some(1 << 20); // four blocks: spill often
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
         reports.push(pool.install(|| run(&pb, &pa, &o)).unwrap());
     }
-    assert!(reports[0].spill_events > 10 && reports[0].spilled_bytes > 0, "{}", reports[0]);
+    assert!(
+        reports[0].spill_events > 10 && reports[0].spilled_bytes > 0,
+        "{}",
+        reports[0]
+    );
     let files = |root: &Path| -> BTreeMap<PathBuf, Vec<u8>> {
         let mut m = BTreeMap::new();
         let mut stack = vec![root.to_path_buf()];
@@ -274,7 +339,10 @@ fn one_thread_and_two_give_identical_bytes_with_spilling() {
                 if p.is_dir() {
                     stack.push(p);
                 } else {
-                    m.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+                    m.insert(
+                        p.strip_prefix(root).unwrap().to_path_buf(),
+                        std::fs::read(&p).unwrap(),
+                    );
                 }
             }
         }
@@ -284,9 +352,16 @@ fn one_thread_and_two_give_identical_bytes_with_spilling() {
     assert!(f1.len() > 10);
     assert_eq!(f1.keys().collect::<Vec<_>>(), f2.keys().collect::<Vec<_>>());
     for (k, v) in &f1 {
-        assert!(v == &f2[k], "{} differs between 1 and 2 threads", k.display());
+        assert!(
+            v == &f2[k],
+            "{} differs between 1 and 2 threads",
+            k.display()
+        );
     }
-    assert!(!f1.keys().any(|k| k.to_string_lossy().contains("spill")), "spill files left");
+    assert!(
+        !f1.keys().any(|k| k.to_string_lossy().contains("spill")),
+        "spill files left"
+    );
     // A store built with spilling holds the same points as one without.
     let store = Store::open(&dir.path().join("s1")).unwrap();
     let b = io::read_all(&pb, &Default::default()).unwrap().1;
@@ -334,13 +409,23 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
         let s = dir.path().join(name);
         run(&pb, &pa, &opts(&s)).unwrap();
         let store = Store::open(&s).unwrap();
-        let t = *store.tiles().iter().max_by_key(|&&t| store.tile_entry(Epoch::Before, t).unwrap().core_count).unwrap();
+        let t = *store
+            .tiles()
+            .iter()
+            .max_by_key(|&&t| store.tile_entry(Epoch::Before, t).unwrap().core_count)
+            .unwrap();
         (s.clone(), store.tile_path(Epoch::Before, t), t)
     };
     let says = |e: StoreError, file: &Path, what: &str| {
         let msg = e.to_string();
-        assert!(msg.contains(&file.display().to_string()), "no file in: {msg}");
-        assert!(msg.contains("--force") || msg.contains("re-run"), "no fix in: {msg}");
+        assert!(
+            msg.contains(&file.display().to_string()),
+            "no file in: {msg}"
+        );
+        assert!(
+            msg.contains("--force") || msg.contains("re-run"),
+            "no fix in: {msg}"
+        );
         assert!(msg.contains(what), "expected {what:?} in: {msg}");
     };
 
@@ -348,7 +433,12 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     let (s, f, t) = make("trunc");
     let opened = Store::open(&s).unwrap();
     let len = std::fs::metadata(&f).unwrap().len();
-    std::fs::OpenOptions::new().write(true).open(&f).unwrap().set_len(len - 7).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&f)
+        .unwrap()
+        .set_len(len - 7)
+        .unwrap();
     says(opened.tile(Epoch::Before, t).unwrap_err(), &f, "truncated");
     says(Store::open(&s).unwrap_err(), &f, "truncated");
 
@@ -358,16 +448,28 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     let last = bytes.len() - 1;
     bytes[last] ^= 0x10;
     std::fs::write(&f, &bytes).unwrap();
-    says(Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(), &f, "checksum mismatch in column");
+    says(
+        Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "checksum mismatch in column",
+    );
     bytes[last] ^= 0x10;
     bytes[40] ^= 1; // the core count
     std::fs::write(&f, &bytes).unwrap();
-    says(Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(), &f, "header checksum");
+    says(
+        Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "header checksum",
+    );
 
     // Another format version in the manifest.
     let (s, _, _) = make("version");
     let m = s.join("manifest.json");
-    let text = std::fs::read_to_string(&m).unwrap().replacen("\"format_version\": 1", "\"format_version\": 99", 1);
+    let text = std::fs::read_to_string(&m).unwrap().replacen(
+        "\"format_version\": 1",
+        "\"format_version\": 99",
+        1,
+    );
     std::fs::write(&m, text).unwrap();
     says(Store::open(&s).unwrap_err(), &m, "format version 99");
 
@@ -393,7 +495,10 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     std::fs::create_dir_all(tmp.join("before")).unwrap();
     std::fs::write(tmp.join("before/tile_0_0.cdt"), b"partial").unwrap();
     let e = Store::open(&gone).unwrap_err().to_string();
-    assert!(e.contains("gone.store.tmp-4242") && e.contains("interrupted"), "{e}");
+    assert!(
+        e.contains("gone.store.tmp-4242") && e.contains("interrupted"),
+        "{e}"
+    );
     says(Store::open(&tmp).unwrap_err(), &tmp, "interrupted");
 }
 
@@ -407,7 +512,10 @@ fn force_semantics_and_inputs_untouched() {
     let first = std::fs::read(s.join("manifest.json")).unwrap();
     // Without --force an existing store is refused and left as it was.
     let e = run(&pb, &pb, &opts(&s)).unwrap_err();
-    assert!(matches!(e, StoreError::Exists { .. }) && e.to_string().contains("--force"), "{e}");
+    assert!(
+        matches!(e, StoreError::Exists { .. }) && e.to_string().contains("--force"),
+        "{e}"
+    );
     assert_eq!(std::fs::read(s.join("manifest.json")).unwrap(), first);
     // With --force it is replaced by the new one, and nothing is left beside it.
     let mut o = opts(&s);
@@ -415,8 +523,16 @@ fn force_semantics_and_inputs_untouched() {
     run(&pb, &pb, &o).unwrap();
     let store = Store::open(&s).unwrap();
     assert_eq!(store.manifest().epochs[1].source, pb);
-    let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
-    assert!(names.iter().all(|n| !n.contains(".tmp-") && !n.contains(".old-")), "{names:?}");
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        names
+            .iter()
+            .all(|n| !n.contains(".tmp-") && !n.contains(".old-")),
+        "{names:?}"
+    );
     // A failed ingest with --force (NaN input) keeps the old store.
     let nan = dir.path().join("nan.ply");
     let mut c = synth_cloud(10, 5, [500_000.0, 4_000_000.0, 0.0], 10.0);
@@ -425,13 +541,24 @@ fn force_semantics_and_inputs_untouched() {
     let e = run(&pb, &nan, &o).unwrap_err().to_string();
     assert!(e.contains("nan.ply") && e.contains("after"), "{e}");
     assert!(Store::open(&s).is_ok());
-    let names: Vec<String> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     assert!(names.iter().all(|n| !n.contains(".tmp-")), "{names:?}");
     // --force never replaces a folder that is not a store, nor one that holds an input.
     let other = dir.path().join("photos");
     std::fs::create_dir(&other).unwrap();
     std::fs::write(other.join("keep.jpg"), b"x").unwrap();
-    let e = run(&pb, &pa, &IngestOptions { store: other.clone(), ..o.clone() }).unwrap_err();
+    let e = run(
+        &pb,
+        &pa,
+        &IngestOptions {
+            store: other.clone(),
+            ..o.clone()
+        },
+    )
+    .unwrap_err();
     assert!(matches!(e, StoreError::NotAStore { .. }), "{e}");
     assert!(other.join("keep.jpg").is_file());
     let inside = s.join("before.ply");
@@ -439,7 +566,10 @@ fn force_semantics_and_inputs_untouched() {
     let e = run(&inside, &pa, &o).unwrap_err();
     assert!(matches!(e, StoreError::InputInStore { .. }), "{e}");
     assert!(inside.is_file());
-    assert_eq!((std::fs::read(&pb).unwrap(), std::fs::read(&pa).unwrap()), input_bytes);
+    assert_eq!(
+        (std::fs::read(&pb).unwrap(), std::fs::read(&pa).unwrap()),
+        input_bytes
+    );
 }
 
 #[test]
@@ -451,21 +581,37 @@ fn crs_rules() {
     let bare = dir.path().join("bare.ply");
     write_ply(&bare, &b, None);
     // Only one side has a CRS: refused, saying how to fix it.
-    let e = run(&pb, &bare, &opts(&dir.path().join("s1"))).unwrap_err().to_string();
-    assert!(e.contains("--crs") && e.contains("after epoch has no CRS"), "{e}");
+    let e = run(&pb, &bare, &opts(&dir.path().join("s1")))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("--crs") && e.contains("after epoch has no CRS"),
+        "{e}"
+    );
     // --crs fills the missing one.
     let mut o = opts(&dir.path().join("s2"));
     o.crs = Some(Crs::parse("EPSG:2154").unwrap());
     run(&pb, &bare, &o).unwrap();
     // Different CRSs: the after epoch is reprojected into the before epoch's.
-    let t = Transformer::new(&Crs::parse("EPSG:2154").unwrap(), &Crs::parse("EPSG:4326").unwrap()).unwrap();
+    let t = Transformer::new(
+        &Crs::parse("EPSG:2154").unwrap(),
+        &Crs::parse("EPSG:4326").unwrap(),
+    )
+    .unwrap();
     let mut a = b.clone();
     t.transform(&mut a.xyz).unwrap();
     let pa = dir.path().join("a_wgs84.ply");
     write_ply(&pa, &a, Some("EPSG:4326"));
     let s3 = dir.path().join("s3");
     let r = run(&pb, &pa, &opts(&s3)).unwrap();
-    assert!(r.epochs[1].reprojected_from.as_deref().unwrap_or("").contains("4326"), "{r}");
+    assert!(
+        r.epochs[1]
+            .reprojected_from
+            .as_deref()
+            .unwrap_or("")
+            .contains("4326"),
+        "{r}"
+    );
     let store = Store::open(&s3).unwrap();
     assert_eq!(store.manifest().crs.as_deref(), Some("EPSG:2154"));
     let after: HashMap<u64, [f64; 3]> = copies(&store, Epoch::After)
@@ -475,10 +621,15 @@ fn crs_rules() {
         .collect();
     for (i, p) in b.xyz.iter().enumerate() {
         let q = after[&(i as u64)];
-        assert!((p[0] - q[0]).abs() < 1e-3 && (p[1] - q[1]).abs() < 1e-3, "{p:?} vs {q:?}");
+        assert!(
+            (p[0] - q[0]).abs() < 1e-3 && (p[1] - q[1]).abs() < 1e-3,
+            "{p:?} vs {q:?}"
+        );
     }
     // A geographic CRS on both sides cannot be tiled.
-    let e = run(&pa, &pa, &opts(&dir.path().join("s4"))).unwrap_err().to_string();
+    let e = run(&pa, &pa, &opts(&dir.path().join("s4")))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("not a projected CRS"), "{e}");
 }
 
@@ -492,19 +643,33 @@ fn non_overlapping_and_one_epoch_tiles_are_reported() {
     write_ply(&pa, &a, Some("EPSG:32631"));
     let s = dir.path().join("s");
     let r = run(&pb, &pa, &opts(&s)).unwrap();
-    assert!(r.warnings.iter().any(|w| w.contains("do not overlap")), "{r}");
+    assert!(
+        r.warnings.iter().any(|w| w.contains("do not overlap")),
+        "{r}"
+    );
     assert!(r.tiles_before_only > 0 && r.tiles_after_only > 0);
     assert_eq!(r.tiles, r.tiles_before_only + r.tiles_after_only);
     let store = Store::open(&s).unwrap();
     for &t in store.tiles() {
-        let (vb, va) = (store.tile(Epoch::Before, t).unwrap(), store.tile(Epoch::After, t).unwrap());
-        assert!(vb.is_empty() != va.is_empty(), "tile {t} should hold one epoch");
+        let (vb, va) = (
+            store.tile(Epoch::Before, t).unwrap(),
+            store.tile(Epoch::After, t).unwrap(),
+        );
+        assert!(
+            vb.is_empty() != va.is_empty(),
+            "tile {t} should hold one epoch"
+        );
         assert!(va.to_cloud().len() == va.len());
     }
     let summary = inspect_store(&s).unwrap();
     let text = summary.to_string();
-    assert!(text.contains("before only") && text.contains("after only"), "{text}");
-    assert!(serde_json::to_string(&summary).unwrap().contains("\"tiles\""));
+    assert!(
+        text.contains("before only") && text.contains("after only"),
+        "{text}"
+    );
+    assert!(serde_json::to_string(&summary)
+        .unwrap()
+        .contains("\"tiles\""));
 }
 
 #[test]
@@ -518,7 +683,10 @@ fn inspect_and_density_map() {
     assert_eq!(summary.tiles.iter().map(|t| t.after[0]).sum::<u64>(), 5_000);
     assert!(summary.warnings.is_empty(), "{:?}", summary.warnings);
     let text = summary.to_string();
-    assert!(text.contains("50 m tiles, 10 m buffer") && text.contains("EPSG:32631"), "{text}");
+    assert!(
+        text.contains("50 m tiles, 10 m buffer") && text.contains("EPSG:32631"),
+        "{text}"
+    );
     let store = Store::open(&s).unwrap();
     let png_path = dir.path().join("density.png");
     let d = density_png(&store, &png_path).unwrap();
@@ -561,17 +729,32 @@ fn colmap_inputs_bring_their_cameras() {
             assert!(store.cameras(Epoch::After).camera_of(im).is_some());
         }
     }
-    assert!(seen_tiles * 2 >= store.tiles().len(), "{seen_tiles} of {}", store.tiles().len());
-    assert!(store.cameras_seeing(Epoch::After, TileId::new(1000, 1000)).is_err());
+    assert!(
+        seen_tiles * 2 >= store.tiles().len(),
+        "{seen_tiles} of {}",
+        store.tiles().len()
+    );
+    assert!(store
+        .cameras_seeing(Epoch::After, TileId::new(1000, 1000))
+        .is_err());
     // Track lengths and colours survive.
-    check_store_against(&store, Epoch::Before, &io::read_all(&fixture("colmap-lund/bin"), &Default::default()).unwrap().1);
+    check_store_against(
+        &store,
+        Epoch::Before,
+        &io::read_all(&fixture("colmap-lund/bin"), &Default::default())
+            .unwrap()
+            .1,
+    );
     // A damaged camera file is refused.
     let cam = s.join("after/cameras/images.bin");
     let mut bytes = std::fs::read(&cam).unwrap();
     bytes[20] ^= 1;
     std::fs::write(&cam, bytes).unwrap();
     let e = Store::open(&s).unwrap_err().to_string();
-    assert!(e.contains("images.bin") && e.contains("checksum") && e.contains("--force"), "{e}");
+    assert!(
+        e.contains("images.bin") && e.contains("checksum") && e.contains("--force"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -581,7 +764,10 @@ fn buffer_is_checked_against_the_stage_radii() {
     let mut o = IngestOptions::new(&dir.path().join("s"));
     o.buffer_m = 5.0;
     let e = run(&pb, &pa, &o).unwrap_err().to_string();
-    assert!(e.contains("compare.delta_cd_m") && e.contains("--buffer-m"), "{e}");
+    assert!(
+        e.contains("compare.delta_cd_m") && e.contains("--buffer-m"),
+        "{e}"
+    );
     o.buffer_m = 80.0;
     let e = run(&pb, &pa, &o).unwrap_err().to_string();
     assert!(e.contains("half a tile"), "{e}");
@@ -607,7 +793,11 @@ fn montpellier_lidar_hd_tiles() {
     let store = Store::open(&s).unwrap();
     assert_eq!(store.crs().unwrap().epsg, Some(2154));
     for e in Epoch::ALL {
-        let core: u64 = store.tiles().iter().map(|&t| store.tile(e, t).unwrap().core_len() as u64).sum();
+        let core: u64 = store
+            .tiles()
+            .iter()
+            .map(|&t| store.tile(e, t).unwrap().core_len() as u64)
+            .sum();
         assert_eq!(core, [nb, na][e.index()], "{e}");
     }
     // Real coordinates: every core point lies in its tile's core, classes are LiDAR HD's.
@@ -619,10 +809,16 @@ fn montpellier_lidar_hd_tiles() {
             assert!(grid.core_contains(t, p[0], p[1]));
         }
         if let Some(c) = v.classification() {
-            assert!(c.iter().all(|&k| [1, 2, 3, 4, 5, 6, 9, 17, 64, 65, 66, 67].contains(&k) || k < 70));
+            assert!(c
+                .iter()
+                .all(|&k| [1, 2, 3, 4, 5, 6, 9, 17, 64, 65, 66, 67].contains(&k) || k < 70));
         }
     }
-    check_store_against(&store, Epoch::After, &io::read_all(&full, &Default::default()).unwrap().1);
+    check_store_against(
+        &store,
+        Epoch::After,
+        &io::read_all(&full, &Default::default()).unwrap().1,
+    );
 }
 
 /// The same on the six full tiles from the shared data folder (not run by default: tests do
@@ -643,7 +839,11 @@ fn montpellier_full_tiles() {
     let store = Store::open(&s).unwrap();
     check_store_against(&store, Epoch::Before, &input);
     for e in Epoch::ALL {
-        let core: u64 = store.tiles().iter().map(|&t| store.tile(e, t).unwrap().core_len() as u64).sum();
+        let core: u64 = store
+            .tiles()
+            .iter()
+            .map(|&t| store.tile(e, t).unwrap().core_len() as u64)
+            .sum();
         assert_eq!(core, input.len() as u64);
     }
     println!("{}", inspect_store(&s).unwrap());
@@ -656,7 +856,9 @@ fn montpellier_full_tiles() {
 #[test]
 #[ignore]
 fn regenerate_montpellier_fixture() {
-    let src = PathBuf::from(std::env::var("CITYDIFF_MONTPELLIER_DIR").expect("set CITYDIFF_MONTPELLIER_DIR"));
+    let src = PathBuf::from(
+        std::env::var("CITYDIFF_MONTPELLIER_DIR").expect("set CITYDIFF_MONTPELLIER_DIR"),
+    );
     let out = fixture("montpellier-lidarhd");
     std::fs::create_dir_all(&out).unwrap();
     let mut names: Vec<PathBuf> = std::fs::read_dir(&src)
@@ -675,4 +877,32 @@ fn regenerate_montpellier_fixture() {
         io::las::write_las(&dst, &thin, info.crs.as_ref(), &Default::default()).unwrap();
         println!("{} -> {} points", dst.display(), thin.len());
     }
+}
+
+#[test]
+fn colmap_points_without_poses_are_ingested_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("points-only");
+    std::fs::create_dir(&model).unwrap();
+    std::fs::copy(
+        fixture("colmap-lund/bin/points3D.bin"),
+        model.join("points3D.bin"),
+    )
+    .unwrap();
+    let s = dir.path().join("s");
+    let mut o = opts(&s);
+    o.tile_size_m = 5.0;
+    o.buffer_m = 1.0;
+    let r = run(&model, &fixture("colmap-lund/bin"), &o).unwrap();
+    assert_eq!(r.epochs[0].images, 0);
+    assert_eq!(r.epochs[1].images, 29);
+    assert!(
+        r.warnings
+            .iter()
+            .any(|w| w.contains("no cameras and images")),
+        "{r}"
+    );
+    let store = Store::open(&s).unwrap();
+    assert!(store.cameras(Epoch::Before).is_empty());
+    assert_eq!(r.epochs[0].core_points, 1655);
 }

@@ -34,10 +34,19 @@ bin=$root/fuzz/target/$host/release
 echo "fuzz: building ${#targets[@]} targets (cargo +nightly fuzz build)"
 (cd fuzz && cargo +nightly fuzz build) || exit 2
 
+# Removes the scratch folders (/dev/shm/citydiff-fuzz-<pid>) of fuzzer processes that ended.
+clean_scratch() {
+  for d in /dev/shm/citydiff-fuzz-*; do
+    [ -d "$d" ] || continue
+    kill -0 "${d##*-}" 2>/dev/null || rm -rf "$d"
+  done
+}
+
 mkdir -p fuzz/artifacts/logs
 for t in "${targets[@]}"; do
-  CITYDIFF_FUZZ_SEEDS=$root/fuzz/corpus/$t "$bin/$t" -runs=0 2>/dev/null | tail -n 1
+  CITYDIFF_FUZZ_SEEDS=$root/fuzz/corpus/$t "$bin/$t" -runs=0 2>&1 | tail -n 1
 done
+clean_scratch
 
 # Longest input libFuzzer makes: room for many records where the format needs it.
 max_len() {
@@ -63,9 +72,10 @@ for t in "${targets[@]}"; do
   start=$(date +%s)
   # The binaries built above are run directly (as `cargo fuzz run` would), so every target
   # tests the same build even while the crate's sources change.
-  (cd fuzz && "$bin/$t" -artifact_prefix="$root/fuzz/artifacts/$t/" "${args[@]}" \
+  (cd fuzz && exec "$bin/$t" -artifact_prefix="$root/fuzz/artifacts/$t/" "${args[@]}" \
     "$root/fuzz/corpus/$t") >"$log" 2>&1
   rc=$?
+  clean_scratch
   took=$(($(date +%s) - start))
   # Final stats when libFuzzer printed them, else the last status line.
   execs=$(sed -n 's/^stat::number_of_executed_units: *//p' "$log" | tail -n 1)

@@ -54,7 +54,10 @@ fn chunk(first: usize, n: usize, seed: u64, extent_m: f64, shift: [f64; 3]) -> C
         c.xyz.push([x, y, z]);
         c.point_id.push(i as u64);
         let w = r.next();
-        c.color.as_mut().unwrap().push([w as u8, (w >> 8) as u8, (w >> 16) as u8]);
+        c.color
+            .as_mut()
+            .unwrap()
+            .push([w as u8, (w >> 8) as u8, (w >> 16) as u8]);
         c.track_len.as_mut().unwrap().push(TRACK);
         c.intensity.as_mut().unwrap().push((w >> 24) as u16);
     }
@@ -65,11 +68,13 @@ fn chunk(first: usize, n: usize, seed: u64, extent_m: f64, shift: [f64; 3]) -> C
 pub fn write_ply(path: &Path, n: usize, seed: u64, extent_m: f64, shift: [f64; 3]) {
     let first = chunk(0, 0, seed, extent_m, shift);
     let comment = ply::crs_comment(&Crs::from_epsg(32648)).unwrap();
-    let mut w = ply::PlyWriter::create(path, &ply::default_properties(&first.schema()), &[comment]).unwrap();
+    let mut w = ply::PlyWriter::create(path, &ply::default_properties(&first.schema()), &[comment])
+        .unwrap();
     let mut done = 0;
     while done < n {
         let k = CHUNK.min(n - done);
-        w.write_chunk(&chunk(done, k, seed, extent_m, shift)).unwrap();
+        w.write_chunk(&chunk(done, k, seed, extent_m, shift))
+            .unwrap();
         done += k;
     }
     w.finish().unwrap();

@@ -3,12 +3,12 @@
 //! fixture. Reads it whole, streamed and through `io::open`, and round-trips what reads.
 #![no_main]
 
-use citydiff_fuzz::{check_colmap, lund_small_bin, scratch_dir, seed_init, COLMAP_BIN};
+use citydiff_fuzz::{check_colmap, lund_small_bin, scratch_dir, COLMAP_BIN};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(
     init: {
-        seed_init(|| citydiff_fuzz::colmap_seeds(true));
+        citydiff_fuzz::init(|| citydiff_fuzz::colmap_seeds(true));
         lund_small_bin();
     },
     |data: &[u8]| {

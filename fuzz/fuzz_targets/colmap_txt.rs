@@ -3,12 +3,12 @@
 //! fixture. Reads it whole, streamed and through `io::open`, and round-trips what reads.
 #![no_main]
 
-use citydiff_fuzz::{check_colmap, maupertuis_small_txt, scratch_dir, seed_init, COLMAP_TXT};
+use citydiff_fuzz::{check_colmap, maupertuis_small_txt, scratch_dir, COLMAP_TXT};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(
     init: {
-        seed_init(|| citydiff_fuzz::colmap_seeds(false));
+        citydiff_fuzz::init(|| citydiff_fuzz::colmap_seeds(false));
         maupertuis_small_txt();
     },
     |data: &[u8]| {

@@ -3,11 +3,10 @@
 #![no_main]
 
 use citydiff::config::Config;
-use citydiff_fuzz::seed_init;
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(
-    init: { seed_init(citydiff_fuzz::config_seeds); },
+    init: { citydiff_fuzz::init(citydiff_fuzz::config_seeds); },
     |data: &[u8]| {
         let Ok(text) = std::str::from_utf8(data) else {
             return;

@@ -4,11 +4,15 @@
 #![no_main]
 
 use citydiff::crs::{Crs, Transformer};
-use citydiff_fuzz::seed_init;
 use libfuzzer_sys::fuzz_target;
 
 fn exercise(crs: &Crs) {
-    let _ = (crs.to_string(), crs.short_name(), crs.is_geographic(), crs.to_wkt());
+    let _ = (
+        crs.to_string(),
+        crs.short_name(),
+        crs.is_geographic(),
+        crs.to_wkt(),
+    );
     assert!(crs.same_as(crs), "a CRS is not the same as itself: {crs:?}");
     let wgs84 = Crs::from_epsg(4326);
     if let Ok(t) = Transformer::new(crs, &wgs84) {
@@ -18,7 +22,7 @@ fn exercise(crs: &Crs) {
 }
 
 fuzz_target!(
-    init: { seed_init(citydiff_fuzz::crs_seeds); },
+    init: { citydiff_fuzz::init(citydiff_fuzz::crs_seeds); },
     |data: &[u8]| {
         let text = String::from_utf8_lossy(data);
         for parsed in [Crs::parse(&text), Crs::from_wkt(&text), Crs::from_proj4(&text)] {

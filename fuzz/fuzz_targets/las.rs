@@ -1,13 +1,14 @@
 //! LAS and LAZ: the input is a `.las` file (LAZ when its header says so), read by
-//! `LasReader` chunk by chunk and through `io::open`.
+//! `LasReader` chunk by chunk, through `io::open` and through `io::read_all`; the three
+//! must agree.
 #![no_main]
 
 use citydiff::io::las::LasReader;
-use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, seed_init};
+use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, whole};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(
-    init: { seed_init(citydiff_fuzz::las_seeds); },
+    init: { citydiff_fuzz::init(citydiff_fuzz::las_seeds); },
     |data: &[u8]| {
         let path = scratch_file("input.las", data);
         let seed = data.len() as u8;
@@ -18,10 +19,14 @@ fuzz_target!(
                 drain(&mut r, seed)
             });
         let opened = drain_open(&path, seed.wrapping_add(1));
+        let all = whole(&path);
         citydiff_fuzz::report("direct", &direct);
         citydiff_fuzz::report("io::open", &opened);
         if let (Ok(a), Ok(b)) = (&direct, &opened) {
             assert_same_points(a, b, "LasReader vs io::open");
+        }
+        if let (Ok(b), Ok(c)) = (&opened, &all) {
+            assert_same_points(b, c, "io::open vs io::read_all");
         }
     }
 );

@@ -1,12 +1,13 @@
-//! PCD: the input is a `.pcd` file, read by `PcdReader` chunk by chunk and through `io::open`.
+//! PCD: the input is a `.pcd` file, read by `PcdReader` chunk by chunk, through
+//! `io::open` and through `io::read_all`; the three must agree.
 #![no_main]
 
 use citydiff::io::pcd::PcdReader;
-use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, seed_init};
+use citydiff_fuzz::{assert_same_points, drain, drain_open, scratch_file, whole};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(
-    init: { seed_init(citydiff_fuzz::pcd_seeds); },
+    init: { citydiff_fuzz::init(citydiff_fuzz::pcd_seeds); },
     |data: &[u8]| {
         let path = scratch_file("input.pcd", data);
         let seed = data.len() as u8;
@@ -19,10 +20,14 @@ fuzz_target!(
                 out
             });
         let opened = drain_open(&path, seed.wrapping_add(1));
+        let all = whole(&path);
         citydiff_fuzz::report("direct", &direct);
         citydiff_fuzz::report("io::open", &opened);
         if let (Ok(a), Ok(b)) = (&direct, &opened) {
             assert_same_points(a, b, "PcdReader vs io::open");
+        }
+        if let (Ok(b), Ok(c)) = (&opened, &all) {
+            assert_same_points(b, c, "io::open vs io::read_all");
         }
     }
 );

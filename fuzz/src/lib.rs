@@ -4,7 +4,7 @@
 //! `/dev/shm` (one folder per fuzzer process) and opens that. The helpers here drain a reader
 //! through `read_chunk` while checking the chunk contract, build the small COLMAP models the
 //! COLMAP targets use as companions and seeds, and write each target's seed corpus when
-//! `CITYDIFF_FUZZ_SEEDS` names a folder (see [`seed_init`]; `tools/fuzz.sh` does this).
+//! `CITYDIFF_FUZZ_SEEDS` names a folder (see [`init`]; `tools/fuzz.sh` does this).
 
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
@@ -51,23 +51,31 @@ pub fn scratch_file(name: &str, data: &[u8]) -> PathBuf {
 pub fn drain(reader: &mut dyn PointReader, seed: u8) -> Result<Cloud, String> {
     let schema = reader.info().schema.clone();
     let _ = format!("{:?}", reader.info());
-    let mut all = Cloud::default();
+    let mut all = Cloud::with_schema(&schema, 0);
     let mut buf = Cloud::default();
     for k in 0..MAX_CHUNKS {
         let max = CHUNKS[(k + seed as usize) % CHUNKS.len()];
         match reader.read_chunk(&mut buf, max) {
             Ok(0) => {
-                assert!(buf.is_empty(), "read_chunk returned 0 but left {} points", buf.len());
+                assert!(
+                    buf.is_empty(),
+                    "read_chunk returned 0 but left {} points",
+                    buf.len()
+                );
                 return Ok(all);
             }
             Ok(n) => {
-                assert!(n <= max, "read_chunk returned {n} points for max_points {max}");
-                assert_eq!(n, buf.len(), "read_chunk's count differs from the chunk's length");
+                assert!(
+                    n <= max,
+                    "read_chunk returned {n} points for max_points {max}"
+                );
+                assert_eq!(
+                    n,
+                    buf.len(),
+                    "read_chunk's count differs from the chunk's length"
+                );
                 assert!(buf.is_consistent(), "chunk columns have different lengths");
                 assert_eq!(buf.schema(), schema, "chunk columns differ from the schema");
-                if all.is_empty() {
-                    all = Cloud::with_schema(&schema, 0);
-                }
                 all.append(&buf);
             }
             Err(e) => return Err(e.to_string()),
@@ -80,6 +88,14 @@ pub fn drain(reader: &mut dyn PointReader, seed: u8) -> Result<Cloud, String> {
 pub fn drain_open(path: &Path, seed: u8) -> Result<Cloud, String> {
     let mut r = citydiff::io::open(path, &ReadOptions::default()).map_err(|e| e.to_string())?;
     drain(r.as_mut(), seed)
+}
+
+/// Reads `path` whole with [`citydiff::io::read_all`] (which sizes its cloud from the
+/// header's point count, so a count the reader did not check shows up here).
+pub fn whole(path: &Path) -> Result<Cloud, String> {
+    citydiff::io::read_all(path, &ReadOptions::default())
+        .map(|(_, c)| c)
+        .map_err(|e| e.to_string())
 }
 
 /// Asserts two reads of one input gave the same points (coordinates compared bit for bit).
@@ -100,10 +116,23 @@ pub fn assert_same_points(a: &Cloud, b: &Cloud, what: &str) {
 // ---------------------------------------------------------------------------------------
 // Seeds
 
-/// When `CITYDIFF_FUZZ_SEEDS` is set, writes `seeds()` into that folder and exits: the
-/// targets call this from their `init` block, so `tools/fuzz.sh` builds the seed corpus with
-/// the target binary itself (`CITYDIFF_FUZZ_SEEDS=dir cargo fuzz run T -- -runs=0`).
-pub fn seed_init(seeds: impl FnOnce() -> Vec<(String, Vec<u8>)>) {
+/// Start-up of every target, called from its `init` block.
+///
+/// Lets the panics that citydiff itself catches on purpose pass quietly: readers run
+/// third-party decoders that panic on corrupt input (the `laz` crate) inside
+/// `io::catch_quiet`, which turns the panic into an input error. libFuzzer's hook would
+/// abort on them; every other panic still aborts (and is a finding).
+///
+/// Then, when `CITYDIFF_FUZZ_SEEDS` is set, writes `seeds()` into that folder and exits, so
+/// `tools/fuzz.sh` builds the seed corpus with the target binary itself
+/// (`CITYDIFF_FUZZ_SEEDS=dir fuzz/target/<host>/release/T -runs=0`).
+pub fn init(seeds: impl FnOnce() -> Vec<(String, Vec<u8>)>) {
+    let abort_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !citydiff::io::panic_is_expected() {
+            abort_hook(info);
+        }
+    }));
     let Some(dir) = std::env::var_os("CITYDIFF_FUZZ_SEEDS") else {
         return;
     };
@@ -243,12 +272,24 @@ pub fn colmap_seeds(binary: bool) -> Vec<(String, Vec<u8>)> {
     );
     if binary {
         add("lund", lund_small_bin());
-        add("lund-1img", &small_model_files(&cut_model(&lund, 1, 3), true, "s1"));
-        add("maup", &small_model_files(&cut_model(&maup, 2, 5), true, "s2"));
+        add(
+            "lund-1img",
+            &small_model_files(&cut_model(&lund, 1, 3), true, "s1"),
+        );
+        add(
+            "maup",
+            &small_model_files(&cut_model(&maup, 2, 5), true, "s2"),
+        );
     } else {
         add("maup", maupertuis_small_txt());
-        add("maup-1img", &small_model_files(&cut_model(&maup, 1, 3), false, "s1"));
-        add("lund", &small_model_files(&cut_model(&lund, 2, 5), false, "s2"));
+        add(
+            "maup-1img",
+            &small_model_files(&cut_model(&maup, 1, 3), false, "s1"),
+        );
+        add(
+            "lund",
+            &small_model_files(&cut_model(&lund, 2, 5), false, "s2"),
+        );
     }
     seeds
 }
@@ -257,11 +298,26 @@ pub fn colmap_seeds(binary: bool) -> Vec<(String, Vec<u8>)> {
 /// uncompressed and compressed with the `las` crate (header, VLRs and point format kept).
 pub fn las_seeds() -> Vec<(String, Vec<u8>)> {
     const FIXTURES: [(&str, &[u8]); 5] = [
-        ("color12", include_bytes!("../../tests/fixtures/las/1.2-with-color.las")),
-        ("autzen2010", include_bytes!("../../tests/fixtures/las/autzen-bmx-2010.las")),
-        ("autzen2023", include_bytes!("../../tests/fixtures/las/autzen-bmx-2023.las")),
-        ("autzen-trim", include_bytes!("../../tests/fixtures/las/autzen_trim.laz")),
-        ("ign", include_bytes!("../../tests/fixtures/las/test_data_77050_627760_LA93_IGN69.laz")),
+        (
+            "color12",
+            include_bytes!("../../tests/fixtures/las/1.2-with-color.las"),
+        ),
+        (
+            "autzen2010",
+            include_bytes!("../../tests/fixtures/las/autzen-bmx-2010.las"),
+        ),
+        (
+            "autzen2023",
+            include_bytes!("../../tests/fixtures/las/autzen-bmx-2023.las"),
+        ),
+        (
+            "autzen-trim",
+            include_bytes!("../../tests/fixtures/las/autzen_trim.laz"),
+        ),
+        (
+            "ign",
+            include_bytes!("../../tests/fixtures/las/test_data_77050_627760_LA93_IGN69.laz"),
+        ),
     ];
     let mut seeds = Vec::new();
     for (tag, bytes) in FIXTURES {
@@ -349,7 +405,15 @@ pub fn pcd_seeds() -> Vec<(String, Vec<u8>)> {
         .into_bytes()
     };
     let mut seeds = Vec::new();
-    let mut a = head("x y z rgb intensity", "4 4 4 4 4", "F F F F F", "1 1 1 1 1", 3, 1, "ascii");
+    let mut a = head(
+        "x y z rgb intensity",
+        "4 4 4 4 4",
+        "F F F F F",
+        "1 1 1 1 1",
+        3,
+        1,
+        "ascii",
+    );
     a.extend_from_slice(b"0 0 0 4.2108e+06 1\n1.5 -2 3 4.2108e+06 0.5\nnan nan nan 0 0\n");
     seeds.push(("ascii".to_string(), a));
     let mut b = head(
@@ -373,7 +437,15 @@ pub fn pcd_seeds() -> Vec<(String, Vec<u8>)> {
     }
     seeds.push(("binary".into(), b));
     // binary_compressed: field-major (SoA) data, LZF-compressed, behind two u32 sizes.
-    let mut c = head("x y z rgb", "4 4 4 4", "F F F U", "1 1 1 1", 4, 1, "binary_compressed");
+    let mut c = head(
+        "x y z rgb",
+        "4 4 4 4",
+        "F F F U",
+        "1 1 1 1",
+        4,
+        1,
+        "binary_compressed",
+    );
     let mut soa = Vec::new();
     for f in 0..3 {
         for i in 0..4u32 {
@@ -396,7 +468,10 @@ pub fn xyz_seeds() -> Vec<(String, Vec<u8>)> {
     [
         ("plain", "1 2 3\n4 5 6\n7.5 8.25 -9\n"),
         ("header", "x y z intensity\n1 2 3 10\n4 5 6 20\n"),
-        ("csv-rgb", "X,Y,Z,Red,Green,Blue\n500000.1,4000000.2,10,255,128,0\n500001,4000001,11,0,0,0\n"),
+        (
+            "csv-rgb",
+            "X,Y,Z,Red,Green,Blue\n500000.1,4000000.2,10,255,128,0\n500001,4000001,11,0,0,0\n",
+        ),
         ("comment", "# exported\n//X Y Z\n1\t2\t3\n\n4\t5\t6\n"),
         ("pts", "2\n1 2 3 -100 255 255 255\n4 5 6 12 0 0 0\n"),
     ]
@@ -427,8 +502,14 @@ pub fn crs_seeds() -> Vec<(String, Vec<u8>)> {
 pub fn config_seeds() -> Vec<(String, Vec<u8>)> {
     [
         ("default", include_str!("../../config/default.toml")),
-        ("partial", "[register]\nbasis_points = 36\nlambda_reg = 0.01\n\n[compare]\n"),
-        ("input", "[input]\ncrs = \"EPSG:32648\"\nchunk_points = 65536\n"),
+        (
+            "partial",
+            "[register]\nbasis_points = 36\nlambda_reg = 0.01\n\n[compare]\n",
+        ),
+        (
+            "input",
+            "[input]\ncrs = \"EPSG:32648\"\nchunk_points = 65536\n",
+        ),
         ("empty", ""),
     ]
     .into_iter()
@@ -485,9 +566,9 @@ pub fn check_colmap(dir: &Path, binary: bool, seed: u8) {
         eprintln!("io::open: {:?}", opened.as_ref().map(Cloud::len));
     }
     if let Some(m) = &model {
-        let s = streamed.as_ref().unwrap_or_else(|e| {
-            panic!("the model reads but ColmapPointReader fails: {e}")
-        });
+        let s = streamed
+            .as_ref()
+            .unwrap_or_else(|e| panic!("the model reads but ColmapPointReader fails: {e}"));
         assert_model_points(m, s);
         let o = opened
             .as_ref()
@@ -555,16 +636,28 @@ fn round_trip(m: &SfmModel, binary: bool) {
 
 /// Asserts the streamed cloud holds the model's points, in order.
 fn assert_model_points(m: &SfmModel, c: &Cloud) {
-    assert_eq!(m.points.len(), c.len(), "streamed point count differs from the model's");
+    assert_eq!(
+        m.points.len(),
+        c.len(),
+        "streamed point count differs from the model's"
+    );
     for (k, p) in m.points.iter().enumerate() {
-        let same_xyz = p.xyz.iter().zip(&c.xyz[k]).all(|(a, b)| a.to_bits() == b.to_bits());
+        let same_xyz = p
+            .xyz
+            .iter()
+            .zip(&c.xyz[k])
+            .all(|(a, b)| a.to_bits() == b.to_bits());
         assert!(same_xyz, "point {k}: streamed xyz differs");
         assert_eq!(c.point_id[k], p.id, "point {k}: streamed id differs");
         if let Some(col) = &c.color {
             assert_eq!(col[k], p.rgb, "point {k}: streamed colour differs");
         }
         if let Some(tl) = &c.track_len {
-            assert_eq!(tl[k] as usize, p.track.len(), "point {k}: streamed track length differs");
+            assert_eq!(
+                tl[k] as usize,
+                p.track.len(),
+                "point {k}: streamed track length differs"
+            );
         }
     }
 }

@@ -178,6 +178,7 @@ pub fn write_model_text(model: &SfmModel, dir: &Path) -> Result<(), IoError> {
 /// `points3D` is not read. Binary keypoints are skipped without being decoded, so memory is
 /// proportional to the number of images, not keypoints (text keypoints are parsed one image at
 /// a time and dropped). Used by the tile store, which needs the poses of city-sized models.
+#[allow(clippy::type_complexity)]
 pub fn read_cameras_and_poses(
     dir: &Path,
 ) -> Result<(BTreeMap<u32, Camera>, BTreeMap<u32, Image>), IoError> {

@@ -447,7 +447,7 @@ fn read_vlrs<R: Read + Seek>(
     if let Some((start, n)) = h.evlrs {
         let mut pos = start;
         for i in 0..n {
-            if pos + 60 > file_len {
+            if pos.checked_add(60).is_none_or(|e| e > file_len) {
                 return Err(ctx.truncated(
                     file_len,
                     format!("EVLR {i} of {n} (expected from byte {pos}) missing"),

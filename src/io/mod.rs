@@ -308,7 +308,10 @@ fn glob_files(pattern: &str) -> Result<Vec<PathBuf>, IoError> {
         at: Location::Byte(e.pos as u64),
         msg: format!("bad glob pattern: {}", e.msg),
     })?;
-    let mut files: Vec<PathBuf> = paths.filter_map(Result::ok).filter(|p| p.is_file()).collect();
+    let mut files: Vec<PathBuf> = paths
+        .filter_map(Result::ok)
+        .filter(|p| p.is_file())
+        .collect();
     files.sort();
     if files.is_empty() {
         return Err(IoError::NoMatch {
@@ -445,7 +448,11 @@ impl MultiReader {
             encoding: format!(
                 "{} files ({})",
                 files.len(),
-                formats.iter().map(|f| f.to_string()).collect::<Vec<_>>().join(", ")
+                formats
+                    .iter()
+                    .map(|f| f.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
             point_count: count,
             bounds,
@@ -484,7 +491,8 @@ impl PointReader for MultiReader {
                 self.id_base += self.id_in_file;
                 self.id_in_file = 0;
                 // A file that stores its own point ids keeps them.
-                self.offset_ids = !(detect_format(file)? == Format::Ply && ply::has_point_id(file)?);
+                self.offset_ids =
+                    !(detect_format(file)? == Format::Ply && ply::has_point_id(file)?);
             }
             let r = self.current.as_mut().unwrap();
             let n = r.read_chunk(buf, max_points)?;
@@ -577,7 +585,10 @@ where
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let seq = SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let tmp = dir.join(format!(".{name}.tmp.{}.{seq}", std::process::id()));

@@ -103,7 +103,10 @@ impl Frustum {
                 .sum();
             return d2 <= self.range * self.range;
         };
-        let cam: Vec<[f64; 3]> = corners.iter().map(|p| self.pose.cam_from_world(*p)).collect();
+        let cam: Vec<[f64; 3]> = corners
+            .iter()
+            .map(|p| self.pose.cam_from_world(*p))
+            .collect();
         // Inward faces as (normal, offset): n · p + d >= 0 inside.
         let faces: [([f64; 3], f64); 6] = [
             ([1.0, 0.0, -u0], 0.0),
@@ -124,12 +127,17 @@ impl Frustum {
 /// point does not unproject in front of the camera.
 fn field_of_view(camera: &Camera) -> Option<[f64; 4]> {
     let (w, h) = (camera.width as f64, camera.height as f64);
-    let mut fov = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+    let mut fov = [
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for k in 0..=EDGE_SAMPLES {
         let t = k as f64 / EDGE_SAMPLES as f64;
         for px in [[t * w, 0.0], [t * w, h], [0.0, t * h], [w, t * h]] {
             let ray = camera.unproject(px)?;
-            if !(ray[2] > 1e-9) || !ray.iter().all(|v| v.is_finite()) {
+            if !ray.iter().all(|v| v.is_finite()) || ray[2] <= 1e-9 {
                 return None;
             }
             let (u, v) = (ray[0] / ray[2], ray[1] / ray[2]);
@@ -186,7 +194,11 @@ impl EpochCameras {
     pub fn seeing(&self, tile: TileId) -> Vec<&Image> {
         self.index
             .get(&tile)
-            .map(|v| v.iter().filter_map(|&i| self.images.get(i as usize)).collect())
+            .map(|v| {
+                v.iter()
+                    .filter_map(|&i| self.images.get(i as usize))
+                    .collect()
+            })
             .unwrap_or_default()
     }
 
@@ -314,7 +326,11 @@ mod tests {
         }];
         let ec = EpochCameras::build(cams, images, &grid, &tiles, 100.0);
         assert_eq!(ec.seeing(TileId::new(1, 0)).len(), 1);
-        assert_eq!(ec.seeing(TileId::new(0, 0)).len(), 1, "the camera's own tile");
+        assert_eq!(
+            ec.seeing(TileId::new(0, 0)).len(),
+            1,
+            "the camera's own tile"
+        );
         assert!(ec.seeing(TileId::new(-2, 0)).is_empty(), "behind");
         assert!(ec.seeing(TileId::new(3, -2)).is_empty(), "outside the view");
     }

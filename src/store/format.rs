@@ -35,7 +35,9 @@
 use xxhash_rust::xxh3::xxh3_64;
 
 #[cfg(not(target_endian = "little"))]
-compile_error!("the tile store maps little-endian columns directly; big-endian targets are not supported");
+compile_error!(
+    "the tile store maps little-endian columns directly; big-endian targets are not supported"
+);
 
 /// Magic bytes at the start of every tile file.
 pub const MAGIC: &[u8; 8] = b"CDIFTILE";
@@ -251,7 +253,10 @@ impl Header {
             ));
         }
         if le_u32(h, 12) as usize != HEADER_LEN {
-            return Err(format!("header length {} is not {HEADER_LEN}", le_u32(h, 12)));
+            return Err(format!(
+                "header length {} is not {HEADER_LEN}",
+                le_u32(h, 12)
+            ));
         }
         let sum = xxh3_64(&h[..248]);
         if sum != le_u64(h, 248) {
@@ -274,7 +279,9 @@ impl Header {
         let points = le_u64(h, 32);
         let core_points = le_u64(h, 40);
         if core_points > points {
-            return Err(format!("core count {core_points} exceeds point count {points}"));
+            return Err(format!(
+                "core count {core_points} exceeds point count {points}"
+            ));
         }
         let (want, end) = layout(points, columns).ok_or("point count overflows the layout")?;
         if slots != want {
@@ -390,9 +397,15 @@ mod tests {
         assert!(Header::decode(&bad, end).unwrap_err().contains("checksum"));
         let mut v2 = h.clone();
         v2.version = 2;
-        assert!(Header::decode(&v2.encode(), end).unwrap_err().contains("version 2"));
-        assert!(Header::decode(&enc, end - 1).unwrap_err().contains("truncated"));
-        assert!(Header::decode(&enc[..100], end).unwrap_err().contains("truncated"));
+        assert!(Header::decode(&v2.encode(), end)
+            .unwrap_err()
+            .contains("version 2"));
+        assert!(Header::decode(&enc, end - 1)
+            .unwrap_err()
+            .contains("truncated"));
+        assert!(Header::decode(&enc[..100], end)
+            .unwrap_err()
+            .contains("truncated"));
         let mut m = enc;
         m[0] = b'X';
         assert!(Header::decode(&m, end).unwrap_err().contains("magic"));
@@ -400,7 +413,10 @@ mod tests {
 
     #[test]
     fn checksum_text_round_trip() {
-        assert_eq!(parse_checksum(&checksum_text(0xdead_beef)), Some(0xdead_beef));
+        assert_eq!(
+            parse_checksum(&checksum_text(0xdead_beef)),
+            Some(0xdead_beef)
+        );
         assert_eq!(parse_checksum("xxh3:zz"), None);
         assert_eq!(parse_checksum("md5:0000000000000000"), None);
     }

@@ -1,41 +1,49 @@
 //! Streaming ingest: two inputs in, one tile store out, in bounded memory.
 //!
 //! The first stage after the readers. Each epoch is read chunk by chunk through
-//! [`crate::io::open`] on a reader thread, while this thread places every point on the grid
-//! ([`Grid::place`]) and appends a fixed-size record to its owner tile and to every neighbour
-//! whose buffer holds it. Records go into 256 KiB blocks from a pool whose size is fixed by the
-//! memory budget; when the pool is used up, the tiles holding the most blocks are spilled
-//! (appended to per-tile spill files) and their blocks reused. A finalise pass (rayon over
-//! tiles) then streams each tile's spilled and in-memory records into its columnar file,
-//! writing each column's core and buffer parts at their places and hashing them on the way.
+//! [`crate::io::open`] on a reader thread and handed to one placer per core (at most four;
+//! the calling thread is the first). Every placer sees every chunk, places each point on the
+//! grid ([`Grid::place`]) and keeps the copies bound for its own tiles (a checkerboard of the
+//! grid): the owner's core copy and a buffer copy for each neighbour whose buffer holds the
+//! point. It groups a sub-chunk's copies by tile (a counting sort of 4-byte keys) and then
+//! writes each tile's fixed-size records in one sequential run, so that memory is written in
+//! streams rather than scattered. Records go into 256 KiB blocks from a pool whose size is
+//! fixed by the memory budget; when a placer's pool is used up, the tiles holding the most
+//! blocks are spilled (appended to per-tile spill files) and their blocks reused. A finalise
+//! pass (rayon over tiles) then streams each tile's spilled records (through read-only
+//! memory-mapped windows) and in-memory records into its columnar file, writing each column's
+//! core and buffer parts at their places and hashing them on the way.
 //!
 //! # Memory
 //!
 //! What ingest allocates is bounded by the budget whatever the input size: the block pool
-//! (about 60 % of the budget), at most four chunks in flight between the reader and the
-//! placer (sized to an eighth of the budget), and a few MiB of scratch per finalise thread.
-//! The rest is headroom for the readers' own buffers, the camera poses and the program.
-//! Spilled bytes live in the page cache, which the kernel can drop, not in the process.
+//! (60 % of a 256 MiB budget, 73 % of 2 GiB), at most five chunks in flight between the reader
+//! and the placers (an eighth of the budget), and about 8 MiB per finalise thread (a mapped
+//! spill window and the column buffers). The rest is headroom for the readers' own buffers,
+//! the camera poses and the program. Spilled bytes live in the page cache, which the kernel
+//! can drop, not in the process.
 //!
 //! # Safety of data
 //!
 //! Everything is built in `STORE.tmp-<pid>` beside the store; the manifest is written last
 //! (atomically), then the folder is renamed into place. An existing store is refused unless
-//! `force`, and then replaced only once the new one is complete. Inputs are only read, and an
-//! input inside the store folder is refused. Tile files are not `fsync`ed one by one (that
-//! would cost the throughput); a store cut short by a power loss fails its checksums on open
-//! and says to re-run the ingest.
+//! `force` (and a folder that is not a store is refused even then), and then replaced only
+//! once the new one is complete. Inputs are only read, and an input inside the store folder
+//! is refused. Tile files are not `fsync`ed one by one (that would cost the throughput); a
+//! store cut short by a power loss fails its checksums on open and says to re-run the ingest.
 //!
 //! # Determinism
 //!
-//! Points are placed by one thread in input order, and each tile's file depends only on its
-//! own records, so the store's bytes do not depend on the number of threads.
+//! Each tile is staged by one placer, in input order, and its file depends only on its own
+//! records, so the store's bytes do not depend on the number of threads (nor on when spills
+//! happen).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt;
 use std::fs::{File, OpenOptions};
-use std::io::{Read, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -45,15 +53,17 @@ use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 use super::cameras::reproject_images;
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
 use super::{
-    tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError,
-    TileEntry, MANIFEST,
+    tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
+    MANIFEST,
 };
 use crate::cloud::{Aabb, Cloud, Schema};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
 use crate::sfm::SfmModel;
-use crate::tiling::{morton_order, neighbourhood_radii, Grid, Membership, Radius, TileId};
+use crate::tiling::{
+    morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
+};
 
 /// The smallest memory budget ingest accepts.
 pub const MIN_BUDGET_BYTES: u64 = 64 << 20;
@@ -64,12 +74,16 @@ const BLOCK_RECORDS: usize = 7281;
 const BLOCK_BYTES: usize = REC * BLOCK_RECORDS;
 /// Memory set aside for the program, the readers' buffers and the camera poses.
 const BASE_BYTES: u64 = 24 << 20;
-/// Scratch of one finalise thread: the read buffer and the column buffers.
-const FINALISE_READ_BYTES: usize = 4 * BLOCK_BYTES;
+/// Scratch of one finalise thread: a mapped spill window and the column buffers.
 const FINALISE_FLUSH_BYTES: usize = 128 << 10;
-const FINALISE_THREAD_BYTES: u64 = (FINALISE_READ_BYTES + 14 * 2 * FINALISE_FLUSH_BYTES) as u64;
-/// Chunks alive at once between the reader and the placer.
-const CHUNKS_IN_FLIGHT: u64 = 4;
+const FINALISE_THREAD_BYTES: u64 = SPILL_WINDOW_BYTES + 14 * 2 * FINALISE_FLUSH_BYTES as u64;
+/// Chunks alive at once between the reader and the placers.
+const CHUNKS_IN_FLIGHT: u64 = 5;
+/// Most placer threads (each stages the tiles of one class of a checkerboard).
+const MAX_PLACERS: usize = 4;
+/// Bytes of spill file mapped at once in the finalise pass: a whole number of records and of
+/// 64 KiB pages (the largest page granularity of common platforms).
+const SPILL_WINDOW_BYTES: u64 = (REC as u64) * 65536 * 2;
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
 const MAX_Z_EXTENT: f64 = 4096.0;
 
@@ -256,7 +270,10 @@ impl fmt::Display for IngestReport {
         writeln!(
             f,
             "tiles      {} ({} before only, {} after only, {} buffer-only dropped)",
-            self.tiles, self.tiles_before_only, self.tiles_after_only, self.buffer_only_tiles_dropped
+            self.tiles,
+            self.tiles_before_only,
+            self.tiles_after_only,
+            self.buffer_only_tiles_dropped
         )?;
         writeln!(
             f,
@@ -318,7 +335,15 @@ pub fn ingest(
 
     let tmp = temp_dir_for(&store)?;
     let result = (|| -> Result<(IngestReport, u64), StoreError> {
-        let built = build(&tmp, readers, &grid, store_crs.as_ref(), &reprojected, opts, progress)?;
+        let built = build(
+            &tmp,
+            readers,
+            &grid,
+            store_crs.as_ref(),
+            &reprojected,
+            opts,
+            progress,
+        )?;
         move_into_place(&tmp, &store)?;
         Ok(built)
     })();
@@ -338,7 +363,14 @@ fn open_inputs(
     before: &Path,
     after: &Path,
     opts: &IngestOptions,
-) -> Result<([(PathBuf, Box<dyn PointReader>); 2], Option<Crs>, [Option<Crs>; 2]), StoreError> {
+) -> Result<
+    (
+        [(PathBuf, Box<dyn PointReader>); 2],
+        Option<Crs>,
+        [Option<Crs>; 2],
+    ),
+    StoreError,
+> {
     let read = ReadOptions {
         xyz_columns: opts.xyz_columns.clone(),
         crs: opts.crs.clone(),
@@ -387,7 +419,11 @@ fn open_inputs(
             });
         }
     }
-    Ok(([(before.to_path_buf(), rb), (after.to_path_buf(), ra)], crs, [None, from]))
+    Ok((
+        [(before.to_path_buf(), rb), (after.to_path_buf(), ra)],
+        crs,
+        [None, from],
+    ))
 }
 
 /// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
@@ -449,19 +485,29 @@ fn temp_dir_for(store: &Path) -> Result<PathBuf, StoreError> {
         return Err(StoreError::io(
             "create the store",
             store,
-            std::io::Error::new(std::io::ErrorKind::InvalidInput, "the store path needs a folder name"),
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "the store path needs a folder name",
+            ),
         ));
     }
     let parent = match store.parent() {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    std::fs::create_dir_all(&parent).map_err(|e| StoreError::io("create the folder", &parent, e))?;
+    std::fs::create_dir_all(&parent)
+        .map_err(|e| StoreError::io("create the folder", &parent, e))?;
     let tmp = parent.join(format!("{}{}", temp_prefix(store), std::process::id()));
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| StoreError::io("remove the stale folder", &tmp, e))?;
+        std::fs::remove_dir_all(&tmp)
+            .map_err(|e| StoreError::io("remove the stale folder", &tmp, e))?;
     }
-    for d in [tmp.clone(), tmp.join("spill"), tmp.join("before"), tmp.join("after")] {
+    for d in [
+        tmp.clone(),
+        tmp.join("spill"),
+        tmp.join("before"),
+        tmp.join("after"),
+    ] {
         std::fs::create_dir(&d).map_err(|e| StoreError::io("create the folder", &d, e))?;
     }
     Ok(tmp)
@@ -470,14 +516,19 @@ fn temp_dir_for(store: &Path) -> Result<PathBuf, StoreError> {
 /// Renames the finished `tmp` to `store`, replacing an existing store only now.
 fn move_into_place(tmp: &Path, store: &Path) -> Result<(), StoreError> {
     if !store.exists() {
-        return std::fs::rename(tmp, store).map_err(|e| StoreError::io("rename the new store to", store, e));
+        return std::fs::rename(tmp, store)
+            .map_err(|e| StoreError::io("rename the new store to", store, e));
     }
-    let name = store.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = store
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let old = store.with_file_name(format!("{name}.old-{}", std::process::id()));
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(|e| StoreError::io("remove", &old, e))?;
     }
-    std::fs::rename(store, &old).map_err(|e| StoreError::io("move the old store aside to", &old, e))?;
+    std::fs::rename(store, &old)
+        .map_err(|e| StoreError::io("move the old store aside to", &old, e))?;
     if let Err(e) = std::fs::rename(tmp, store) {
         let _ = std::fs::rename(&old, store);
         return Err(StoreError::io("rename the new store to", store, e));
@@ -529,27 +580,34 @@ fn build(
         .saturating_sub(reserved)
         .min(opts.staging_limit_bytes.unwrap_or(u64::MAX))
         .max(4 * BLOCK_BYTES as u64);
-    let mut stager = Stager::new(staging, tmp.join("spill"));
+    let placers = (threads as usize).clamp(1, MAX_PLACERS);
+    let mut stagers: Vec<Stager> = (0..placers)
+        .map(|_| Stager::new(staging / placers as u64, tmp.join("spill")))
+        .collect();
 
     let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
-        let count = stream_epoch(reader, epoch, grid, &mut stager, chunk_points, progress)?;
+        let count = stream_epoch(reader, epoch, grid, &mut stagers, chunk_points, progress)?;
         infos.push((source, info, count));
     }
-    let spilled_bytes = stager.spilled_bytes;
-    let spill_events = stager.spill_events;
-    let peak = stager.peak_blocks as u64 * BLOCK_BYTES as u64;
-    let staging_budget = stager.blocks_max as u64 * BLOCK_BYTES as u64;
+    let spilled_bytes = stagers.iter().map(|s| s.spilled_bytes).sum();
+    let spill_events = stagers.iter().map(|s| s.spill_events).sum();
+    let peak = stagers.iter().map(|s| s.peak_blocks as u64).sum::<u64>() * BLOCK_BYTES as u64;
+    let staging_budget =
+        stagers.iter().map(|s| s.blocks_max as u64).sum::<u64>() * BLOCK_BYTES as u64;
 
     // Group the staged tiles; drop those that own nothing in either epoch.
     let mut by_tile: BTreeMap<TileId, [Option<TileStage>; 2]> = BTreeMap::new();
-    for t in stager.tiles.drain(..) {
-        let (e, id) = (t.epoch.index(), t.id);
-        by_tile.entry(id).or_insert([None, None])[e] = Some(t);
+    for stager in &mut stagers {
+        for t in stager.tiles.drain(..) {
+            let (e, id) = (t.epoch.index(), t.id);
+            by_tile.entry(id).or_insert([None, None])[e] = Some(t);
+        }
+        stager.free.clear();
     }
-    stager.free.clear();
+    drop(stagers);
     let before_n = by_tile.len();
     by_tile.retain(|_, s| s.iter().flatten().any(|t| t.core > 0));
     let dropped = before_n - by_tile.len();
@@ -561,7 +619,9 @@ fn build(
     ];
     let mut jobs: Vec<Job> = Vec::with_capacity(order.len() * 2);
     for id in &order {
-        let Some(stages) = by_tile.remove(id) else { continue };
+        let Some(stages) = by_tile.remove(id) else {
+            continue;
+        };
         for (e, s) in stages.into_iter().enumerate() {
             jobs.push(Job {
                 epoch: Epoch::ALL[e],
@@ -606,8 +666,25 @@ fn build(
             .iter()
             .filter_map(|t| t.point_bounds)
             .fold(Aabb::empty(), |a, b| a.union(&b));
-        let cameras = if matches!(info.format, Format::ColmapBinary | Format::ColmapText) {
-            Some(store_cameras(tmp, epoch, &info.path, reprojected[k].as_ref(), crs)?)
+        let is_model = matches!(info.format, Format::ColmapBinary | Format::ColmapText);
+        let has_poses = ["bin", "txt"].iter().any(|e| {
+            info.path.join(format!("cameras.{e}")).is_file()
+                && info.path.join(format!("images.{e}")).is_file()
+        });
+        if is_model && !has_poses {
+            warnings.push(format!(
+                "the {epoch} model {} has no cameras and images files: the store has no cameras for it",
+                info.path.display()
+            ));
+        }
+        let cameras = if is_model && has_poses {
+            Some(store_cameras(
+                tmp,
+                epoch,
+                &info.path,
+                reprojected[k].as_ref(),
+                crs,
+            )?)
         } else {
             None
         };
@@ -621,7 +698,10 @@ fn build(
         }
         dropped_attrs.extend(s.extra.iter().map(|(n, _)| n.clone()));
         if count == 0 {
-            warnings.push(format!("the {epoch} epoch ({}) has no points", source.display()));
+            warnings.push(format!(
+                "the {epoch} epoch ({}) has no points",
+                source.display()
+            ));
         }
         for t in &tiles {
             if let Some(b) = t.point_bounds {
@@ -663,8 +743,14 @@ fn build(
     }
     let core = |e: usize, i: usize| epochs[e].tiles[i].core_count;
     let n = order.len();
-    let before_only: Vec<TileId> = (0..n).filter(|&i| core(0, i) > 0 && core(1, i) == 0).map(|i| order[i]).collect();
-    let after_only: Vec<TileId> = (0..n).filter(|&i| core(0, i) == 0 && core(1, i) > 0).map(|i| order[i]).collect();
+    let before_only: Vec<TileId> = (0..n)
+        .filter(|&i| core(0, i) > 0 && core(1, i) == 0)
+        .map(|i| order[i])
+        .collect();
+    let after_only: Vec<TileId> = (0..n)
+        .filter(|&i| core(0, i) == 0 && core(1, i) > 0)
+        .map(|i| order[i])
+        .collect();
     for (list, which) in [(&before_only, "before"), (&after_only, "after")] {
         if !list.is_empty() {
             let shown: Vec<String> = list.iter().take(8).map(|t| t.to_string()).collect();
@@ -711,9 +797,8 @@ fn build(
         epochs,
         warnings: warnings.clone(),
     };
-    let json = serde_json::to_vec_pretty(&manifest).map_err(|e| {
-        StoreError::io("serialise the manifest for", tmp, std::io::Error::other(e))
-    })?;
+    let json = serde_json::to_vec_pretty(&manifest)
+        .map_err(|e| StoreError::io("serialise the manifest for", tmp, std::io::Error::other(e)))?;
     let mpath = tmp.join(MANIFEST);
     io::write_atomic(&mpath, |w| w.write_all(&json)).map_err(|e| match e {
         io::IoError::Write { path, source } => StoreError::io("write", &path, source),
@@ -798,58 +883,183 @@ fn store_cameras(
 // ---------------------------------------------------------------------------------------
 // Placing points
 
-/// Reads one epoch on a reader thread and stages its points; returns the count.
+/// Reads one epoch on a reader thread and stages its points with one placer per stager
+/// (this thread runs the first); returns the count. Every placer sees every chunk and stages
+/// the copies that go to its own tiles ([`part_of`]), so each tile gets its records in input
+/// order from one thread.
 fn stream_epoch(
     reader: Box<dyn PointReader>,
     epoch: Epoch,
     grid: &Grid,
-    stager: &mut Stager,
+    stagers: &mut [Stager],
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
 ) -> Result<u64, StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     let path = reader.info().path.clone();
-    let mut count = 0u64;
-    std::thread::scope(|s| -> Result<(), StoreError> {
-        // Bounded both ways: at most CHUNKS_IN_FLIGHT chunks exist at once.
-        let (tx, rx) = crossbeam::channel::bounded::<Result<Cloud, io::IoError>>(1);
-        let (back_tx, back_rx) = crossbeam::channel::bounded::<Cloud>(2);
+    let parts = stagers.len();
+    std::thread::scope(|s| -> Result<u64, StoreError> {
+        // Bounded both ways: each placer's queue holds one chunk, and chunks are recycled.
+        type Msg = Result<Arc<Chunk>, StoreError>;
+        let (txs, rxs): (Vec<_>, Vec<_>) = (0..parts)
+            .map(|_| crossbeam::channel::bounded::<Msg>(1))
+            .unzip();
+        let (back_tx, back_rx) = crossbeam::channel::bounded::<Arc<Chunk>>(2 * parts + 2);
+        let (schema_r, path_r) = (&schema, &path);
         s.spawn(move || {
             let mut reader = reader;
+            let mut first_index = 0u64;
             loop {
-                let mut buf = back_rx.try_recv().unwrap_or_default();
-                match reader.read_chunk(&mut buf, chunk_points) {
+                // A recycled chunk, once every placer has let go of it.
+                let mut buf = Chunk::default();
+                while let Ok(a) = back_rx.try_recv() {
+                    if let Ok(c) = Arc::try_unwrap(a) {
+                        buf = c;
+                        break;
+                    }
+                }
+                let read = reader
+                    .read_chunk(&mut buf.cloud, chunk_points)
+                    .map_err(|source| StoreError::Input { epoch, source })
+                    .and_then(|n| {
+                        buf.place(grid, epoch, schema_r, path_r, first_index)?;
+                        Ok(n)
+                    });
+                match read {
                     Ok(0) => break,
-                    Ok(_) => {
-                        if tx.send(Ok(buf)).is_err() {
+                    Ok(n) => {
+                        first_index += n as u64;
+                        let chunk = Arc::new(buf);
+                        if txs.iter().any(|tx| tx.send(Ok(chunk.clone())).is_err()) {
                             break;
                         }
                     }
                     Err(e) => {
-                        let _ = tx.send(Err(e));
+                        if let Some(tx) = txs.first() {
+                            let _ = tx.send(Err(e));
+                        }
                         break;
                     }
                 }
             }
         });
-        let mut placer = Placer::new(epoch, grid, &schema);
-        for msg in rx.iter() {
-            let chunk = msg.map_err(|source| StoreError::Input { epoch, source })?;
-            placer.place_chunk(&chunk, stager, count, &path)?;
-            count += chunk.len() as u64;
-            progress(&IngestProgress::Reading {
-                epoch,
-                points: count,
-                total,
-            });
-            let _ = back_tx.try_send(chunk);
+        let mut rxs = rxs.into_iter();
+        let rx0 = rxs.next();
+        let (first, rest) = stagers.split_at_mut(1);
+        let mut handles = Vec::new();
+        for (k, (stager, rx)) in rest.iter_mut().zip(rxs).enumerate() {
+            let back = back_tx.clone();
+            handles.push(s.spawn(move || -> Result<(), StoreError> {
+                let mut placer = Placer::new(epoch, grid, k + 1, parts);
+                for msg in rx.iter() {
+                    let Ok(chunk) = msg else { break };
+                    placer.place_chunk(&chunk, stager)?;
+                    let _ = back.try_send(chunk);
+                }
+                Ok(())
+            }));
         }
-        Ok(())
-    })?;
-    Ok(count)
+        let mut placer = Placer::new(epoch, grid, 0, parts);
+        let mut count = 0u64;
+        let mut result = Ok(());
+        if let (Some(stager), Some(rx)) = (first.first_mut(), rx0) {
+            for msg in rx.iter() {
+                let chunk = match msg {
+                    Ok(c) => c,
+                    Err(e) => {
+                        result = Err(e);
+                        break;
+                    }
+                };
+                if let Err(e) = placer.place_chunk(&chunk, stager) {
+                    result = Err(e);
+                    break;
+                }
+                count += chunk.cloud.len() as u64;
+                progress(&IngestProgress::Reading {
+                    epoch,
+                    points: count,
+                    total,
+                });
+                let _ = back_tx.try_send(chunk);
+            }
+        }
+        // Closing this placer's queue stops the reader, which closes the others'.
+        drop(placer);
+        for h in handles {
+            let r = h.join().unwrap_or_else(|_| {
+                Err(StoreError::io(
+                    "stage",
+                    &path,
+                    std::io::Error::other("a placer thread panicked"),
+                ))
+            });
+            if result.is_ok() {
+                result = r;
+            }
+        }
+        result.map(|()| count)
+    })
 }
 
+/// A chunk of points with their placements, computed once on the reader thread.
+#[derive(Default)]
+struct Chunk {
+    cloud: Cloud,
+    codes: Vec<PlacementCode>,
+}
+
+impl Chunk {
+    /// Checks the chunk's columns and places its points.
+    fn place(
+        &mut self,
+        grid: &Grid,
+        epoch: Epoch,
+        schema: &Schema,
+        path: &Path,
+        first_index: u64,
+    ) -> Result<(), StoreError> {
+        let bad = |msg: String| StoreError::Input {
+            epoch,
+            source: io::IoError::Mismatch {
+                path: path.to_path_buf(),
+                msg,
+            },
+        };
+        let c = &self.cloud;
+        if c.schema() != *schema || !c.is_consistent() {
+            return Err(bad("a chunk's columns differ from the header's".into()));
+        }
+        if c.len() >= 1 << 28 {
+            return Err(bad(format!("a chunk of {} points is too large", c.len())));
+        }
+        self.codes.clear();
+        self.codes.reserve(c.len());
+        for (i, p) in c.xyz.iter().enumerate() {
+            let code = grid.place_code(p[0], p[1]).map_err(|e| StoreError::Input {
+                epoch,
+                source: io::IoError::Parse {
+                    path: path.to_path_buf(),
+                    at: io::Location::Field(format!("point {}", first_index + i as u64)),
+                    msg: e.to_string(),
+                },
+            })?;
+            self.codes.push(code);
+        }
+        Ok(())
+    }
+}
+
+/// Which placer stages tile `t`: a checkerboard for two placers.
+#[inline]
+fn part_of(t: TileId, parts: usize) -> usize {
+    (i64::from(t.ix) + 7 * i64::from(t.iy)).rem_euclid(parts as i64) as usize
+}
+
+/// Points placed at once: their columns (about 40 bytes a point) stay in the L2 cache while
+/// their records are gathered tile by tile.
+const SUB_CHUNK: usize = 16 << 10;
 /// Side of a lookup block, tiles (a power of two).
 const LOOKUP_SIDE: i32 = 64;
 const NO_SLOT: u32 = u32::MAX;
@@ -906,77 +1116,115 @@ impl Lookup {
 struct Placer<'a> {
     epoch: Epoch,
     grid: &'a Grid,
-    schema: Schema,
     lookup: Lookup,
+    /// This placer stages the tiles with `part_of(tile, parts) == part`.
+    part: usize,
+    parts: usize,
+    /// Per copy of the chunk: its tile slot, and `point index << 4 | membership code`.
+    copy_slot: Vec<u32>,
+    copy_key: Vec<u32>,
+    /// Copies per slot in this chunk (indexed by slot; zero between chunks).
+    counts: Vec<u32>,
+    /// Slots with copies in this chunk, and where their run starts in `sorted`.
+    touched: Vec<(u32, u32)>,
+    /// The chunk's copy keys grouped by slot, input order within a slot.
+    sorted: Vec<u32>,
 }
 
 impl<'a> Placer<'a> {
-    fn new(epoch: Epoch, grid: &'a Grid, schema: &Schema) -> Self {
+    fn new(epoch: Epoch, grid: &'a Grid, part: usize, parts: usize) -> Self {
         Placer {
             epoch,
             grid,
-            schema: schema.clone(),
             lookup: Lookup::new(),
+            part,
+            parts,
+            copy_slot: Vec::new(),
+            copy_key: Vec::new(),
+            counts: Vec::new(),
+            touched: Vec::new(),
+            sorted: Vec::new(),
         }
     }
 
-    fn place_chunk(
-        &mut self,
-        chunk: &Cloud,
-        stager: &mut Stager,
-        first_index: u64,
-        path: &Path,
-    ) -> Result<(), StoreError> {
-        if chunk.schema() != self.schema || !chunk.is_consistent() {
-            return Err(StoreError::Input {
-                epoch: self.epoch,
-                source: io::IoError::Mismatch {
-                    path: path.to_path_buf(),
-                    msg: "a chunk's columns differ from the header's".into(),
-                },
-            });
+    fn place_chunk(&mut self, chunk: &Chunk, stager: &mut Stager) -> Result<(), StoreError> {
+        // In sub-chunks whose columns stay in the cache while pass 3 gathers from them.
+        let n = chunk.cloud.len().min(chunk.codes.len());
+        let mut lo = 0;
+        while lo < n {
+            let hi = (lo + SUB_CHUNK).min(n);
+            self.place_range(chunk, lo..hi, stager)?;
+            lo = hi;
         }
-        let color = chunk.color.as_deref();
-        let track = chunk.track_len.as_deref();
-        let intensity = chunk.intensity.as_deref();
-        let class = chunk.classification.as_deref();
-        let mut rec = [0u8; REC];
-        for (i, p) in chunk.xyz.iter().enumerate() {
-            let placement = self.grid.place(p[0], p[1]).map_err(|e| StoreError::Input {
-                epoch: self.epoch,
-                source: io::IoError::Parse {
-                    path: path.to_path_buf(),
-                    at: io::Location::Field(format!("point {}", first_index + i as u64)),
-                    msg: e.to_string(),
-                },
-            })?;
-            rec[8..16].copy_from_slice(&p[2].to_le_bytes());
-            rec[16..24].copy_from_slice(&chunk.point_id[i].to_le_bytes());
-            if let Some(t) = track {
-                rec[24..28].copy_from_slice(&t[i].to_le_bytes());
-            }
-            if let Some(v) = intensity {
-                rec[28..30].copy_from_slice(&v[i].to_le_bytes());
-            }
-            if let Some(c) = color {
-                rec[30..33].copy_from_slice(&c[i]);
-            }
-            if let Some(c) = class {
-                rec[33] = c[i];
-            }
+        Ok(())
+    }
+
+    fn place_range(
+        &mut self,
+        chunk: &Chunk,
+        range: std::ops::Range<usize>,
+        stager: &mut Stager,
+    ) -> Result<(), StoreError> {
+        // Pass 1: where each point goes (this placer's tiles only).
+        self.copy_slot.clear();
+        self.copy_key.clear();
+        for i in range {
+            let placement = chunk.codes[i].expand();
             let owner = placement.owner;
-            let slot = self.lookup.slot(owner, self.epoch, self.grid, stager);
-            rec[34] = Membership::CORE_CODE;
-            stager.push(slot, &mut rec, p, true)?;
+            let key = (i as u32) << 4;
+            if part_of(owner, self.parts) == self.part {
+                self.copy_slot
+                    .push(self.lookup.slot(owner, self.epoch, self.grid, stager));
+                self.copy_key.push(key | u32::from(Membership::CORE_CODE));
+            }
             for &n in placement.neighbours() {
-                let slot = self.lookup.slot(n, self.epoch, self.grid, stager);
-                rec[34] = Membership::Buffer {
+                if part_of(n, self.parts) != self.part {
+                    continue;
+                }
+                let code = Membership::Buffer {
                     owner_dx: (owner.ix - n.ix) as i8,
                     owner_dy: (owner.iy - n.iy) as i8,
                 }
                 .code();
-                stager.push(slot, &mut rec, p, false)?;
+                self.copy_slot
+                    .push(self.lookup.slot(n, self.epoch, self.grid, stager));
+                self.copy_key.push(key | u32::from(code));
             }
+        }
+        // Pass 2: group the copies by tile (a counting sort of small keys), so that pass 3
+        // writes each tile's records sequentially instead of scattering them.
+        if self.counts.len() < stager.tiles.len() {
+            self.counts.resize(stager.tiles.len(), 0);
+        }
+        self.touched.clear();
+        for &slot in &self.copy_slot {
+            let c = &mut self.counts[slot as usize];
+            if *c == 0 {
+                self.touched.push((slot, 0));
+            }
+            *c += 1;
+        }
+        let mut at = 0u32;
+        for t in self.touched.iter_mut() {
+            t.1 = at;
+            at += std::mem::replace(&mut self.counts[t.0 as usize], at);
+        }
+        self.sorted.clear();
+        self.sorted.resize(self.copy_key.len(), 0);
+        for (&slot, &key) in self.copy_slot.iter().zip(&self.copy_key) {
+            let c = &mut self.counts[slot as usize];
+            self.sorted[*c as usize] = key;
+            *c += 1;
+        }
+        // Pass 3: each tile's records, built from the chunk's columns.
+        for &(slot, start) in &self.touched {
+            let end = self.counts[slot as usize];
+            self.counts[slot as usize] = 0;
+            stager.push_run(
+                slot,
+                &self.sorted[start as usize..end as usize],
+                &chunk.cloud,
+            )?;
         }
         Ok(())
     }
@@ -1002,7 +1250,12 @@ struct TileStage {
 
 impl TileStage {
     fn spill_path(&self, dir: &Path) -> PathBuf {
-        dir.join(format!("{}_{}_{}.spill", self.epoch.dir_name(), self.id.ix, self.id.iy))
+        dir.join(format!(
+            "{}_{}_{}.spill",
+            self.epoch.dir_name(),
+            self.id.ix,
+            self.id.iy
+        ))
     }
 }
 
@@ -1048,26 +1301,62 @@ impl Stager {
         s
     }
 
-    /// Completes `rec` for tile `slot` (local x, y) and appends it.
-    #[inline]
-    fn push(&mut self, slot: u32, rec: &mut [u8; REC], p: &[f64; 3], core: bool) -> Result<(), StoreError> {
-        let t = &mut self.tiles[slot as usize];
-        rec[0..4].copy_from_slice(&((p[0] - t.origin[0]) as f32).to_le_bytes());
-        rec[4..8].copy_from_slice(&((p[1] - t.origin[1]) as f32).to_le_bytes());
-        t.core += u64::from(core);
-        t.buffer += u64::from(!core);
-        t.zmin = t.zmin.min(p[2]);
-        if t.cur.len() + REC <= t.cur.capacity() {
-            t.cur.extend_from_slice(rec);
-            return Ok(());
+    /// Appends the records of the points `keys` (`index << 4 | membership code`) of `chunk`
+    /// to tile `slot`.
+    fn push_run(&mut self, slot: u32, keys: &[u32], chunk: &Cloud) -> Result<(), StoreError> {
+        let color = chunk.color.as_deref();
+        let track = chunk.track_len.as_deref();
+        let intensity = chunk.intensity.as_deref();
+        let class = chunk.classification.as_deref();
+        let mut keys = keys;
+        while !keys.is_empty() {
+            let t = &mut self.tiles[slot as usize];
+            let room = (t.cur.capacity() - t.cur.len()) / REC;
+            if room == 0 {
+                let block = self.take_block()?;
+                let t = &mut self.tiles[slot as usize];
+                let full = std::mem::replace(&mut t.cur, block);
+                if full.capacity() > 0 {
+                    t.blocks.push(full);
+                }
+                continue;
+            }
+            let k = room.min(keys.len());
+            let (run, rest) = keys.split_at(k);
+            keys = rest;
+            let start = t.cur.len();
+            t.cur.resize(start + k * REC, 0);
+            let [ox, oy] = t.origin;
+            let mut zmin = t.zmin;
+            let mut core = 0u64;
+            for (r, &key) in t.cur[start..].chunks_exact_mut(REC).zip(run) {
+                let i = (key >> 4) as usize;
+                let code = (key & 15) as u8;
+                let p = chunk.xyz[i];
+                r[0..4].copy_from_slice(&((p[0] - ox) as f32).to_le_bytes());
+                r[4..8].copy_from_slice(&((p[1] - oy) as f32).to_le_bytes());
+                r[8..16].copy_from_slice(&p[2].to_le_bytes());
+                r[16..24].copy_from_slice(&chunk.point_id[i].to_le_bytes());
+                if let Some(v) = track {
+                    r[24..28].copy_from_slice(&v[i].to_le_bytes());
+                }
+                if let Some(v) = intensity {
+                    r[28..30].copy_from_slice(&v[i].to_le_bytes());
+                }
+                if let Some(v) = color {
+                    r[30..33].copy_from_slice(&v[i]);
+                }
+                if let Some(v) = class {
+                    r[33] = v[i];
+                }
+                r[34] = code;
+                zmin = zmin.min(p[2]);
+                core += u64::from(code == Membership::CORE_CODE);
+            }
+            t.zmin = zmin;
+            t.core += core;
+            t.buffer += k as u64 - core;
         }
-        let block = self.take_block()?;
-        let t = &mut self.tiles[slot as usize];
-        let full = std::mem::replace(&mut t.cur, block);
-        if full.capacity() > 0 {
-            t.blocks.push(full);
-        }
-        t.cur.extend_from_slice(rec);
         Ok(())
     }
 
@@ -1095,7 +1384,9 @@ impl Stager {
     fn spill(&mut self) -> Result<(), StoreError> {
         self.spill_events += 1;
         let held = |t: &TileStage| t.blocks.len() + usize::from(t.cur.capacity() > 0);
-        let mut order: Vec<usize> = (0..self.tiles.len()).filter(|&i| held(&self.tiles[i]) > 0).collect();
+        let mut order: Vec<usize> = (0..self.tiles.len())
+            .filter(|&i| held(&self.tiles[i]) > 0)
+            .collect();
         order.sort_by_key(|&i| (std::cmp::Reverse(held(&self.tiles[i])), i));
         let want = (self.blocks_max / 4).max(1);
         for i in order {
@@ -1114,7 +1405,8 @@ impl Stager {
                 if b.capacity() == 0 {
                     continue;
                 }
-                f.write_all(&b).map_err(|e| StoreError::io("write the spill file", &path, e))?;
+                f.write_all(&b)
+                    .map_err(|e| StoreError::io("write the spill file", &path, e))?;
                 t.spilled += b.len() as u64;
                 self.spilled_bytes += b.len() as u64;
                 b.clear();
@@ -1137,7 +1429,6 @@ struct Job {
 
 /// Per-thread buffers of the finalise pass.
 struct Scratch {
-    read: Vec<u8>,
     /// Per column, core part then buffer part: bytes waiting to be written.
     out: Vec<Vec<u8>>,
 }
@@ -1145,7 +1436,6 @@ struct Scratch {
 impl Scratch {
     fn new() -> Self {
         Scratch {
-            read: vec![0; FINALISE_READ_BYTES],
             out: (0..2 * format::COLUMNS)
                 .map(|_| Vec::with_capacity(FINALISE_FLUSH_BYTES + 16))
                 .collect(),
@@ -1191,14 +1481,19 @@ fn finalise_tile(
     let path = tmp.join(epoch.dir_name()).join(&name);
     let werr = |e| StoreError::io("write the tile file", &path, e);
     let (slots, file_len) = layout(n, columns).ok_or_else(|| {
-        werr(std::io::Error::other(format!("{n} points overflow the tile layout")))
+        werr(std::io::Error::other(format!(
+            "{n} points overflow the tile layout"
+        )))
     })?;
     let file = File::create(&path).map_err(werr)?;
     file.set_len(file_len).map_err(werr)?;
     let mut parts: Vec<Part> = Vec::with_capacity(2 * format::COLUMNS);
     for col in Column::ALL {
         let (off, _) = slots[col as usize];
-        parts.push(Part { at: off, hash: Xxh3::new() });
+        parts.push(Part {
+            at: off,
+            hash: Xxh3::new(),
+        });
         parts.push(Part {
             at: off + core * col.width(),
             hash: Xxh3::new(),
@@ -1258,14 +1553,15 @@ fn finalise_tile(
     if let Some(stage) = &stage {
         if stage.spilled > 0 {
             let sp = stage.spill_path(&tmp.join("spill"));
-            let mut f = File::open(&sp).map_err(|e| StoreError::io("read the spill file", &sp, e))?;
-            let mut left = stage.spilled;
-            while left > 0 {
-                let want = (left as usize).min(scratch.read.len());
-                let buf = &mut scratch.read[..want];
-                f.read_exact(buf).map_err(|e| StoreError::io("read the spill file", &sp, e))?;
-                emit(buf, &mut scratch.out, &mut parts).map_err(werr)?;
-                left -= want as u64;
+            let f = File::open(&sp).map_err(|e| StoreError::io("read the spill file", &sp, e))?;
+            // Windows of whole records and whole pages, mapped rather than copied.
+            let mut at = 0u64;
+            while at < stage.spilled {
+                let len = (stage.spilled - at).min(SPILL_WINDOW_BYTES) as usize;
+                let window = super::mmap::map_window(&f, &sp, at, len)
+                    .map_err(|e| StoreError::io("map the spill file", &sp, e))?;
+                emit(&window, &mut scratch.out, &mut parts).map_err(werr)?;
+                at += len as u64;
             }
             drop(f);
             let _ = std::fs::remove_file(&sp);

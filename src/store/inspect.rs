@@ -67,7 +67,10 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
         let mut counts = [[0u64; 2]; 2];
         for e in Epoch::ALL {
             let view = store.tile(e, id)?;
-            counts[e.index()] = [view.core_len() as u64, (view.len() - view.core_len()) as u64];
+            counts[e.index()] = [
+                view.core_len() as u64,
+                (view.len() - view.core_len()) as u64,
+            ];
             store_bytes += store.tile_entry(e, id).map_or(0, |t| t.byte_size);
         }
         tiles.push(TileSummary {
@@ -80,7 +83,11 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
     for e in Epoch::ALL {
         let em = &m.epochs[e.index()];
         let c = em.columns;
-        let mut columns = vec!["position".to_string(), "point_id".into(), "membership".into()];
+        let mut columns = vec![
+            "position".to_string(),
+            "point_id".into(),
+            "membership".into(),
+        ];
         for (on, name) in [
             (c.color, "color"),
             (c.track_len, "track_len"),
@@ -133,7 +140,13 @@ const LISTED_TILES: usize = 60;
 
 impl fmt::Display for StoreSummary {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "store      {} (format {}, {})", self.dir.display(), self.format_version, self.created_by)?;
+        writeln!(
+            f,
+            "store      {} (format {}, {})",
+            self.dir.display(),
+            self.format_version,
+            self.created_by
+        )?;
         writeln!(f, "crs        {}", self.crs.as_deref().unwrap_or("none"))?;
         writeln!(
             f,
@@ -169,7 +182,11 @@ impl fmt::Display for StoreSummary {
                 }
             )?;
         }
-        writeln!(f, "{:>14} {:>12} {:>10} {:>12} {:>10}", "tile", "before core", "buffer", "after core", "buffer")?;
+        writeln!(
+            f,
+            "{:>14} {:>12} {:>10} {:>12} {:>10}",
+            "tile", "before core", "buffer", "after core", "buffer"
+        )?;
         for t in self.tiles.iter().take(LISTED_TILES) {
             let flag = match (t.before[0] > 0, t.after[0] > 0) {
                 (true, false) => "  before only",
@@ -187,7 +204,12 @@ impl fmt::Display for StoreSummary {
             )?;
         }
         if self.tiles.len() > LISTED_TILES {
-            writeln!(f, "{:>14} ({} more; --json lists all)", "...", self.tiles.len() - LISTED_TILES)?;
+            writeln!(
+                f,
+                "{:>14} ({} more; --json lists all)",
+                "...",
+                self.tiles.len() - LISTED_TILES
+            )?;
         }
         for w in &self.warnings {
             writeln!(f, "warning    {w}")?;
@@ -220,7 +242,12 @@ pub fn density_png(store: &Store, path: &Path) -> Result<DensityMap, StoreError>
         path: path.to_path_buf(),
         msg,
     };
-    let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+    let (mut x0, mut y0, mut x1, mut y1) = (
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    );
     for &id in tiles {
         let b = grid.core_bounds(id);
         x0 = x0.min(b.min[0]);
@@ -233,7 +260,9 @@ pub fn density_png(store: &Store, path: &Path) -> Result<DensityMap, StoreError>
     }
     let extent = (x1 - x0).max(y1 - y0);
     // Whole pixels per tile, so that the outlines fall on pixel rows.
-    let px_per_tile = (MAX_SIDE_PX * grid.tile_size / extent).floor().clamp(1.0, 512.0);
+    let px_per_tile = (MAX_SIDE_PX * grid.tile_size / extent)
+        .floor()
+        .clamp(1.0, 512.0);
     let pixel = grid.tile_size / px_per_tile;
     let w = ((x1 - x0) / pixel).round().max(1.0) as usize;
     let h = ((y1 - y0) / pixel).round().max(1.0) as usize;
@@ -252,7 +281,12 @@ pub fn density_png(store: &Store, path: &Path) -> Result<DensityMap, StoreError>
             }
         }
     }
-    let max_count = counts.iter().flat_map(|c| c.iter()).copied().max().unwrap_or(0);
+    let max_count = counts
+        .iter()
+        .flat_map(|c| c.iter())
+        .copied()
+        .max()
+        .unwrap_or(0);
     let scale = f64::from(max_count.max(1)).ln_1p();
     let level = |c: u32| -> u8 {
         if c == 0 {
@@ -278,14 +312,19 @@ pub fn density_png(store: &Store, path: &Path) -> Result<DensityMap, StoreError>
             rgb[(row * w + col) * 3..(row * w + col) * 3 + 3].copy_from_slice(&px);
         }
     }
-    let (wu, hu) = (u32::try_from(w).unwrap_or(u32::MAX), u32::try_from(h).unwrap_or(u32::MAX));
+    let (wu, hu) = (
+        u32::try_from(w).unwrap_or(u32::MAX),
+        u32::try_from(h).unwrap_or(u32::MAX),
+    );
     let mut encoded = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut encoded, wu, hu);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header().map_err(|e| png_err(e.to_string()))?;
-        writer.write_image_data(&rgb).map_err(|e| png_err(e.to_string()))?;
+        writer
+            .write_image_data(&rgb)
+            .map_err(|e| png_err(e.to_string()))?;
     }
     crate::io::write_atomic(path, |f| f.write_all(&encoded)).map_err(|e| png_err(e.to_string()))?;
     Ok(DensityMap {

@@ -35,3 +35,45 @@ pub(crate) fn map_read_only(file: &File, path: &Path) -> std::io::Result<Mmap> {
     // slice indexing, and the header and checksums are verified before columns are viewed.
     unsafe { Mmap::map(file) }
 }
+
+/// Maps `len` bytes of `file` from `offset` (a multiple of the page size) read-only, with
+/// the pages read in up front. Used by ingest's finalise pass to read spill files in windows
+/// without copying them (the window's pages leave the process when the map is dropped, so
+/// memory stays bounded by the window size).
+///
+/// # Contract
+///
+/// Spill files live in the temporary folder of one ingest, are written only by that ingest's
+/// placer threads, and are complete (closed, no writer left) before the finalise pass maps
+/// them; nothing truncates them while a window is mapped (each is deleted only after its
+/// tile is written).
+pub(crate) fn map_window(
+    file: &File,
+    path: &Path,
+    offset: u64,
+    len: usize,
+) -> std::io::Result<Mmap> {
+    if len == 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("empty window of {}", path.display()),
+        ));
+    }
+    let end = offset.saturating_add(len as u64);
+    if end > file.metadata()?.len() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::UnexpectedEof,
+            format!("{} is shorter than {end} bytes", path.display()),
+        ));
+    }
+    // SAFETY: read-only map of a spill file that no one writes or truncates while it is mapped
+    // (see the contract above); the window lies within the file (checked just above), so no
+    // access can fault past its end. The bytes are only read through bounds-checked slices.
+    unsafe {
+        memmap2::MmapOptions::new()
+            .offset(offset)
+            .len(len)
+            .populate()
+            .map(file)
+    }
+}

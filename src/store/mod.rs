@@ -162,7 +162,9 @@ pub enum StoreError {
         msg: String,
         fix: String,
     },
-    #[error("store {path} has format version {found}, this citydiff reads version {expected}: {fix}")]
+    #[error(
+        "store {path} has format version {found}, this citydiff reads version {expected}: {fix}"
+    )]
     FormatVersion {
         path: PathBuf,
         found: u64,
@@ -340,7 +342,10 @@ impl Store {
         let bytes = match std::fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let name = dir
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
                 let why = if name.contains(".tmp-") {
                     "an ingest building this folder was interrupted".to_string()
                 } else {
@@ -385,7 +390,10 @@ impl Store {
             msg,
             fix: fix_text(dir, Some(&manifest)),
         };
-        manifest.grid.check().map_err(|e| corrupt(format!("grid: {e}")))?;
+        manifest
+            .grid
+            .check()
+            .map_err(|e| corrupt(format!("grid: {e}")))?;
         let crs = match &manifest.crs {
             None => None,
             Some(s) => Some(Crs::parse(s).map_err(|e| corrupt(format!("crs: {e}")))?),
@@ -394,7 +402,9 @@ impl Store {
             || manifest.epochs[0].epoch != Epoch::Before
             || manifest.epochs[1].epoch != Epoch::After
         {
-            return Err(corrupt("expected the epochs before and after, in that order".into()));
+            return Err(corrupt(
+                "expected the epochs before and after, in that order".into(),
+            ));
         }
         let mut entries: [BTreeMap<TileId, usize>; 2] = [BTreeMap::new(), BTreeMap::new()];
         for e in &manifest.epochs {
@@ -409,7 +419,10 @@ impl Store {
                     )));
                 }
                 if entries[e.epoch.index()].insert(t.id, i).is_some() {
-                    return Err(corrupt(format!("tile {} listed twice in the {} epoch", t.id, e.epoch)));
+                    return Err(corrupt(format!(
+                        "tile {} listed twice in the {} epoch",
+                        t.id, e.epoch
+                    )));
                 }
                 let file = dir.join(e.epoch.dir_name()).join(&t.file);
                 match std::fs::metadata(&file) {
@@ -476,14 +489,18 @@ impl Store {
             }
             let sum = format::checksum_text(xxh3_64(&bytes));
             if sum != f.checksum {
-                return Err(bad(format!("checksum {sum}, the manifest records {}", f.checksum)));
+                return Err(bad(format!(
+                    "checksum {sum}, the manifest records {}",
+                    f.checksum
+                )));
             }
         }
-        let model = crate::io::colmap::read_model(&dir).map_err(|e| StoreError::CorruptCameras {
-            path: dir.clone(),
-            msg: e.to_string(),
-            fix: self.fix(),
-        })?;
+        let model =
+            crate::io::colmap::read_model(&dir).map_err(|e| StoreError::CorruptCameras {
+                path: dir.clone(),
+                msg: e.to_string(),
+                fix: self.fix(),
+            })?;
         // Each tile's box: its buffered rectangle, z over both epochs' points.
         let mut boxes = BTreeMap::new();
         for &id in &self.tiles {
@@ -551,11 +568,13 @@ impl Store {
     /// Maps a tile read-only, after checking its header, size and checksums against the
     /// manifest.
     pub fn tile(&self, epoch: Epoch, id: TileId) -> Result<TileView, StoreError> {
-        let entry = self.tile_entry(epoch, id).ok_or_else(|| StoreError::NoSuchTile {
-            store: self.dir.clone(),
-            epoch,
-            tile: id,
-        })?;
+        let entry = self
+            .tile_entry(epoch, id)
+            .ok_or_else(|| StoreError::NoSuchTile {
+                store: self.dir.clone(),
+                epoch,
+                tile: id,
+            })?;
         let path = self.tile_path(epoch, id);
         let corrupt = |msg: String| StoreError::CorruptTile {
             path: path.clone(),
@@ -573,10 +592,15 @@ impl Store {
                 entry.byte_size
             )));
         }
-        let map = mmap::map_read_only(&file, &path).map_err(|e| corrupt(format!("cannot map it ({e})")))?;
+        let map = mmap::map_read_only(&file, &path)
+            .map_err(|e| corrupt(format!("cannot map it ({e})")))?;
         let header = Header::decode(&map, len).map_err(corrupt)?;
-        let want_sum = format::parse_checksum(&entry.checksum)
-            .ok_or_else(|| corrupt(format!("the manifest's checksum {:?} is malformed", entry.checksum)))?;
+        let want_sum = format::parse_checksum(&entry.checksum).ok_or_else(|| {
+            corrupt(format!(
+                "the manifest's checksum {:?} is malformed",
+                entry.checksum
+            ))
+        })?;
         let mut head = [0u8; HEADER_LEN];
         head.copy_from_slice(&map[..HEADER_LEN]);
         if Header::checksum(&head) != want_sum {
@@ -634,7 +658,11 @@ impl Store {
         if !ok {
             return Err(corrupt("columns are misaligned".into()));
         }
-        if let Some(bad) = view.membership().iter().position(|&m| Membership::from_code(m).is_none()) {
+        if let Some(bad) = view
+            .membership()
+            .iter()
+            .position(|&m| Membership::from_code(m).is_none())
+        {
             return Err(corrupt(format!("point {bad}: invalid membership code")));
         }
         Ok(view)
@@ -693,7 +721,9 @@ impl TileView {
         if len == 0 {
             return empty;
         }
-        self.map.get(off as usize..(off + len) as usize).unwrap_or(empty)
+        self.map
+            .get(off as usize..(off + len) as usize)
+            .unwrap_or(empty)
     }
 
     pub fn epoch(&self) -> Epoch {
@@ -828,7 +858,8 @@ impl TileView {
     pub fn to_cloud_range(&self, range: Range<usize>) -> Cloud {
         let mut c = Cloud::with_schema(&self.schema(), range.len());
         c.xyz.extend(range.clone().map(|i| self.position(i)));
-        c.point_id.extend_from_slice(&self.point_id()[range.clone()]);
+        c.point_id
+            .extend_from_slice(&self.point_id()[range.clone()]);
         if let (Some(dst), Some(src)) = (&mut c.color, self.color()) {
             dst.extend_from_slice(&src[range.clone()]);
         }
@@ -878,7 +909,7 @@ pub fn parse_bytes(s: &str) -> Result<u64, String> {
         }
     };
     let bytes = value * mult;
-    if !(bytes.is_finite() && bytes >= 0.0 && bytes < 1.8e19) {
+    if !(bytes.is_finite() && (0.0..1.8e19).contains(&bytes)) {
         return Err(format!("{s:?} is out of range"));
     }
     Ok(bytes as u64)
@@ -899,7 +930,9 @@ mod tests {
         assert_eq!(parse_bytes("1000"), Ok(1000));
         assert_eq!(parse_bytes("1_000b"), Ok(1000));
         assert!(parse_bytes("lots").unwrap_err().contains("not a size"));
-        assert!(parse_bytes("3 parsecs").unwrap_err().contains("unknown unit"));
+        assert!(parse_bytes("3 parsecs")
+            .unwrap_err()
+            .contains("unknown unit"));
         assert!(parse_bytes("1e30").is_err());
         assert!(parse_bytes("").is_err());
     }

@@ -1,0 +1,219 @@
+//! The per-point stages of the paper's change detection (section IV-B), each a small function
+//! over positions in one local frame: the response with the normal gate, the kNN mean
+//! filter, the threshold with isolated-point removal, and repopulation.
+
+use rayon::prelude::*;
+
+use super::knn::LocalTree;
+use super::normals::compatible;
+
+/// The reference side of the response: the other epoch's points, their tree and normals.
+pub struct Reference<'a> {
+    /// Positions (world).
+    pub xyz: &'a [[f64; 3]],
+    /// Tree over `xyz`.
+    pub tree: &'a LocalTree,
+    /// Unoriented normals of `xyz`, zero where degenerate.
+    pub normal: &'a [[f32; 3]],
+}
+
+/// C(x) = min(δ_cd, distance to the nearest point of `reference` whose normal is within the
+/// angle of x's normal), metres. The search looks at the `candidates` nearest reference
+/// points and takes the first compatible one; none compatible gives δ_cd. `normals = None`
+/// switches the gate off (plain nearest neighbour).
+pub fn response(
+    queries: &[[f64; 3]],
+    query_normals: Option<&[[f32; 3]]>,
+    reference: &Reference<'_>,
+    delta_cd_m: f64,
+    normal_angle_deg: f64,
+    candidates: usize,
+) -> Vec<f32> {
+    let cos_max = normal_angle_deg.to_radians().cos() as f32;
+    let delta_sq = delta_cd_m * delta_cd_m;
+    queries
+        .par_iter()
+        .enumerate()
+        .map(|(i, &q)| {
+            let k = if query_normals.is_some() {
+                candidates.max(1)
+            } else {
+                1
+            };
+            let nb = reference.tree.nearest(q, k);
+            let hit = nb.iter().find(|&&(j, d_sq)| {
+                d_sq > delta_sq
+                    || query_normals
+                        .is_none_or(|qn| compatible(qn[i], reference.normal[j], cos_max))
+            });
+            let d = hit.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt());
+            d.min(delta_cd_m) as f32
+        })
+        .collect()
+}
+
+/// kNN mean filter: each value replaced by the mean over its point and its `k` nearest
+/// neighbours (`tree` over `xyz`, the same points the values belong to).
+pub fn mean_filter(xyz: &[[f64; 3]], tree: &LocalTree, values: &[f32], k: usize) -> Vec<f32> {
+    xyz.par_iter()
+        .map(|&p| {
+            let nb = tree.nearest(p, k + 1);
+            if nb.is_empty() {
+                return 0.0;
+            }
+            let sum: f64 = nb.iter().map(|&(j, _)| values[j] as f64).sum();
+            (sum / nb.len() as f64) as f32
+        })
+        .collect()
+}
+
+/// Isolated-point removal: of the flagged points, keeps those with at least `min_neighbors`
+/// other flagged points within `radius_m`. Returns the new flags.
+pub fn remove_isolated(
+    xyz: &[[f64; 3]],
+    flags: &[bool],
+    radius_m: f64,
+    min_neighbors: usize,
+    origin: [f64; 3],
+) -> Vec<bool> {
+    let idx: Vec<usize> = (0..xyz.len()).filter(|&i| flags[i]).collect();
+    let pts: Vec<[f64; 3]> = idx.iter().map(|&i| xyz[i]).collect();
+    let tree = LocalTree::new(&pts, origin);
+    let keep: Vec<bool> = pts
+        .par_iter()
+        .map(|&p| tree.count_within(p, radius_m).saturating_sub(1) >= min_neighbors)
+        .collect();
+    let mut out = vec![false; xyz.len()];
+    for (&i, &k) in idx.iter().zip(&keep) {
+        out[i] = k;
+    }
+    out
+}
+
+/// Repopulation: every point of `full` within `radius_m` of a seed takes the value of its
+/// nearest seed. Returns, per point of `full`, the index of that seed (None if none).
+pub fn repopulate(
+    full: &[[f64; 3]],
+    seeds: &[[f64; 3]],
+    radius_m: f64,
+    origin: [f64; 3],
+) -> Vec<Option<usize>> {
+    let tree = LocalTree::new(seeds, origin);
+    let r_sq = radius_m * radius_m;
+    full.par_iter()
+        .map(|&p| {
+            tree.nearest(p, 1)
+                .first()
+                .and_then(|&(j, d_sq)| (d_sq <= r_sq).then_some(j))
+        })
+        .collect()
+}
+
+/// Gated repopulation: grows from `seeds` (indices into `full`) through the points of `full`
+/// whose own response exceeds the threshold (`eligible`), hopping at most `radius_m` at a
+/// time, until no point is added (a flood fill; the result is the set of eligible points
+/// connected to a seed, so it does not depend on the visiting order). Returns the labelled
+/// flags, seeds included.
+pub fn grow_gated(
+    full: &[[f64; 3]],
+    seeds: &[usize],
+    eligible: &[bool],
+    radius_m: f64,
+    origin: [f64; 3],
+) -> Vec<bool> {
+    let tree = LocalTree::new(full, origin);
+    let mut on = vec![false; full.len()];
+    let mut frontier: Vec<usize> = Vec::new();
+    for &s in seeds {
+        if !on[s] {
+            on[s] = true;
+            frontier.push(s);
+        }
+    }
+    while !frontier.is_empty() {
+        let found: Vec<Vec<usize>> = frontier
+            .par_iter()
+            .map(|&i| tree.within(full[i], radius_m))
+            .collect();
+        let mut next = Vec::new();
+        for j in found.into_iter().flatten() {
+            if eligible[j] && !on[j] {
+                on[j] = true;
+                next.push(j);
+            }
+        }
+        next.sort_unstable();
+        frontier = next;
+    }
+    on
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plane(z: f64, n: usize, step: f64) -> Vec<[f64; 3]> {
+        let mut v = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                v.push([i as f64 * step, j as f64 * step, z]);
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn response_respects_the_normal_gate() {
+        // Reference: a horizontal plane at z = 0 and a wall x = 10 beside it.
+        let mut r = plane(0.0, 10, 1.0);
+        let mut rn = vec![[0.0f32, 0.0, 1.0]; r.len()];
+        for k in 0..10 {
+            r.push([10.0, 5.0, k as f64]);
+            rn.push([1.0, 0.0, 0.0]);
+        }
+        let tree = LocalTree::new(&r, [0.0; 3]);
+        let reference = Reference {
+            xyz: &r,
+            tree: &tree,
+            normal: &rn,
+        };
+        // A query 0.5 m in front of the wall with a horizontal normal matches the wall; one
+        // with a vertical normal at the same place must find the plane instead (farther).
+        let q = [[9.5, 5.0, 3.0], [9.5, 5.0, 3.0]];
+        let qn = [[1.0f32, 0.0, 0.0], [0.0, 0.0, 1.0]];
+        let c = response(&q, Some(&qn), &reference, 10.0, 40.0, 16);
+        assert!((c[0] - 0.5).abs() < 1e-6, "{c:?}");
+        assert!((c[1] - 9.25f32.sqrt()).abs() < 1e-4, "{c:?}");
+        // No gate: the nearest point.
+        let c = response(&q, None, &reference, 10.0, 40.0, 16);
+        assert!((c[1] - 0.5).abs() < 1e-6);
+        // Clamp at δ_cd.
+        let far = response(&[[100.0, 0.0, 0.0]], None, &reference, 10.0, 40.0, 16);
+        assert_eq!(far[0], 10.0);
+    }
+
+    #[test]
+    fn mean_filter_and_isolated_removal() {
+        let pts: Vec<[f64; 3]> = (0..20).map(|i| [i as f64, 0.0, 0.0]).collect();
+        let tree = LocalTree::new(&pts, [0.0; 3]);
+        let mut v = vec![0.0f32; 20];
+        v[10] = 8.0;
+        let f = mean_filter(&pts, &tree, &v, 7);
+        // The spike is averaged over itself and 7 neighbours.
+        assert!((f[10] - 1.0).abs() < 1e-6, "{f:?}");
+        assert_eq!(f[0], 0.0);
+        let mut flags = vec![false; 20];
+        for i in [2, 3, 4, 5, 15] {
+            flags[i] = true;
+        }
+        let kept = remove_isolated(&pts, &flags, 2.0, 2, [0.0; 3]);
+        assert_eq!(
+            (0..20).filter(|&i| kept[i]).collect::<Vec<_>>(),
+            vec![2, 3, 4, 5],
+            "15 is alone"
+        );
+        let seeds = vec![[3.0, 0.0, 0.0]];
+        let rep = repopulate(&pts, &seeds, 1.5, [0.0; 3]);
+        assert_eq!(rep.iter().filter(|s| s.is_some()).count(), 3);
+    }
+}

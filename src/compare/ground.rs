@@ -1,0 +1,266 @@
+//! Ground classification (issue 6, item 1): ground points take no part in the comparison.
+//!
+//! Street-level SfM and mobile LiDAR see the ground around every object, so the ground is the
+//! lower envelope of the cloud once objects narrower than a window are taken out. The
+//! classifier:
+//!
+//! 1. bins the points into square cells of `cell_m` and keeps each cell's lowest z;
+//! 2. applies a grey-scale *opening* to that grid of minima (erosion then dilation over a
+//!    `(2r+1)^2`-cell window, empty cells ignored): anything narrower than the window
+//!    (vehicles, barriers, poles, people) vanishes from the surface, while a planar slope is
+//!    kept exactly (erosion lowers a ramp by the same amount that dilation raises it again);
+//! 3. smooths the opened surface by a least-squares plane over the `3x3` cell neighbourhood,
+//!    evaluated at the point (so the surface is continuous across cell edges);
+//! 4. labels a point ground when it lies at most `height_m` above that surface.
+//!
+//! The height threshold (0.25 m by default) lies below the sills of vehicles (~0.3 m) and
+//! the feet of barriers sit on the ground only over their first centimetres, so their lower
+//! parts are kept; SfM noise on the road (a few cm) stays well inside it. Objects wider than
+//! the window (buildings) keep their own floor in the surface, which is right: a facade's
+//! lowest points are at ground level anyway.
+
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// Parameters of [`classify_ground`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundParams {
+    /// Side of a grid cell, metres.
+    pub cell_m: f64,
+    /// Half-width of the opening window, metres (objects narrower than twice this vanish).
+    pub window_m: f64,
+    /// Largest height above the fitted surface of a ground point, metres.
+    pub height_m: f64,
+}
+
+impl Default for GroundParams {
+    fn default() -> Self {
+        GroundParams {
+            cell_m: 1.0,
+            window_m: 5.0,
+            height_m: 0.25,
+        }
+    }
+}
+
+/// Ground flags of `points` (world coordinates; x, y in metres of a projected CRS).
+pub fn classify_ground(points: &[[f64; 3]], params: &GroundParams) -> Vec<bool> {
+    let surface = GroundSurface::fit(points, params);
+    points
+        .par_iter()
+        .map(|p| {
+            surface
+                .height_at(p[0], p[1])
+                .is_some_and(|g| p[2] - g <= params.height_m)
+        })
+        .collect()
+}
+
+/// Second test of the ground candidates: a candidate stays ground only if its PCA normal
+/// over its `k` nearest neighbours (in all of `points`) is within `max_tilt_deg` of
+/// vertical, or its neighbourhood is degenerate. This takes the foot of facades, walls and
+/// vehicle sides (vertical surfaces that reach into the height band) out of the ground.
+pub fn refine_by_normals(
+    points: &[[f64; 3]],
+    flags: &mut [bool],
+    k: usize,
+    max_tilt_deg: f64,
+    origin: [f64; 3],
+) {
+    let tree = super::knn::LocalTree::new(points, origin);
+    let cos_min = max_tilt_deg.to_radians().cos();
+    let cand: Vec<usize> = (0..points.len()).filter(|&i| flags[i]).collect();
+    let verdict: Vec<bool> = cand
+        .par_iter()
+        .map(|&i| {
+            let nb = tree.nearest(points[i], k.max(3));
+            let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
+            super::normals::plane_normal(&pts).is_none_or(|n| n[2].abs() >= cos_min)
+        })
+        .collect();
+    for (&i, v) in cand.iter().zip(verdict) {
+        flags[i] = v;
+    }
+}
+
+/// The fitted ground surface: opened cell minima on a grid.
+pub struct GroundSurface {
+    cell_m: f64,
+    origin: [f64; 2],
+    opened: HashMap<(i64, i64), f64>,
+}
+
+impl GroundSurface {
+    /// Fits the surface to `points`.
+    pub fn fit(points: &[[f64; 3]], params: &GroundParams) -> Self {
+        let cell_m = params.cell_m.max(1e-3);
+        let origin = points.first().map_or([0.0; 2], |p| [p[0], p[1]]);
+        let key = |p: &[f64; 3]| {
+            (
+                ((p[0] - origin[0]) / cell_m).floor() as i64,
+                ((p[1] - origin[1]) / cell_m).floor() as i64,
+            )
+        };
+        let mut minima: HashMap<(i64, i64), f64> = HashMap::new();
+        for p in points.iter().filter(|p| p.iter().all(|c| c.is_finite())) {
+            let e = minima.entry(key(p)).or_insert(f64::INFINITY);
+            *e = e.min(p[2]);
+        }
+        let r = (params.window_m / cell_m).round().max(0.0) as i64;
+        let mut cells: Vec<(i64, i64)> = minima.keys().copied().collect();
+        cells.sort_unstable();
+        let filter = |src: &HashMap<(i64, i64), f64>, take_min: bool| -> HashMap<(i64, i64), f64> {
+            // Separable: rows then columns (exact for min/max over a square window).
+            let pass = |src: &HashMap<(i64, i64), f64>, dx: i64, dy: i64| {
+                cells
+                    .par_iter()
+                    .map(|&(cx, cy)| {
+                        let mut v = if take_min {
+                            f64::INFINITY
+                        } else {
+                            f64::NEG_INFINITY
+                        };
+                        for t in -r..=r {
+                            if let Some(&z) = src.get(&(cx + t * dx, cy + t * dy)) {
+                                if z.is_finite() {
+                                    v = if take_min { v.min(z) } else { v.max(z) };
+                                }
+                            }
+                        }
+                        ((cx, cy), v)
+                    })
+                    .collect::<HashMap<_, _>>()
+            };
+            let rows = pass(src, 1, 0);
+            pass(&rows, 0, 1)
+        };
+        let eroded = filter(&minima, true);
+        let mut opened = filter(&eroded, false);
+        // The opening never rises above the data: clamp to each cell's own minimum.
+        for (k, v) in opened.iter_mut() {
+            if let Some(&m) = minima.get(k) {
+                *v = v.min(m);
+            }
+        }
+        GroundSurface {
+            cell_m,
+            origin,
+            opened,
+        }
+    }
+
+    /// Ground height under (x, y): a least-squares plane through the opened minima of the
+    /// 3x3 cells around the point, evaluated at it; `None` far from any data.
+    pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
+        let fx = (x - self.origin[0]) / self.cell_m;
+        let fy = (y - self.origin[1]) / self.cell_m;
+        let (cx, cy) = (fx.floor() as i64, fy.floor() as i64);
+        // Plane z = a + b u + c v in cell-centre coordinates relative to the point.
+        let mut s = [[0.0f64; 3]; 3];
+        let mut t = [0.0f64; 3];
+        let mut n = 0;
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                if let Some(&z) = self.opened.get(&(cx + dx, cy + dy)) {
+                    let u = (cx + dx) as f64 + 0.5 - fx;
+                    let v = (cy + dy) as f64 + 0.5 - fy;
+                    let row = [1.0, u, v];
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            s[a][b] += row[a] * row[b];
+                        }
+                        t[a] += row[a] * z;
+                    }
+                    n += 1;
+                }
+            }
+        }
+        if n == 0 {
+            return None;
+        }
+        let m = nalgebra::Matrix3::from_fn(|a, b| s[a][b]);
+        if n >= 4 {
+            if let Some(sol) = m.lu().solve(&nalgebra::Vector3::from(t)) {
+                if sol[0].is_finite() {
+                    // The plane's value at the point, bounded by the neighbourhood's range
+                    // so that an ill-conditioned fit cannot run away.
+                    let mean = t[0] / s[0][0];
+                    return Some(sol[0].clamp(mean - 2.0 * self.cell_m, mean + 2.0 * self.cell_m));
+                }
+            }
+        }
+        Some(t[0] / s[0][0])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A sloping street (3 % grade) sampled every 0.25 m with a car (box 4.5 x 1.8 x 1.5 m,
+    /// sills at 0.3 m) and a 1 m barrier on it.
+    #[test]
+    fn street_with_a_car_and_a_barrier() {
+        let mut pts = Vec::new();
+        let mut truth = Vec::new();
+        let g = |x: f64, _y: f64| 15.0 + 0.03 * x;
+        let mut h = 12345u64;
+        let mut noise = || {
+            h = h
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((h >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.04
+        };
+        for i in 0..160 {
+            for j in 0..60 {
+                let (x, y) = (370_000.0 + i as f64 * 0.25, 143_000.0 + j as f64 * 0.25);
+                let in_car = (x - 370_018.0).abs() < 2.25 && (y - 143_007.0).abs() < 0.9;
+                if !in_car {
+                    pts.push([x, y, g(x - 370_000.0, y) + noise()]);
+                    truth.push(true);
+                }
+            }
+        }
+        // Car sides and top.
+        for i in 0..=18 {
+            for k in 0..=6 {
+                let x = 370_015.75 + i as f64 * 0.25;
+                let z = g(x - 370_000.0, 0.0) + 0.3 + k as f64 * 0.2;
+                for y in [143_006.1, 143_007.9] {
+                    pts.push([x, y, z]);
+                    truth.push(false);
+                }
+            }
+        }
+        // Barrier along y = 143 012 from x = 10..30 m, 0.05 m above the road to 1 m.
+        for i in 0..80 {
+            for k in 0..8 {
+                let x = 370_010.0 + i as f64 * 0.25;
+                pts.push([x, 143_012.0, g(x - 370_000.0, 0.0) + 0.05 + k as f64 * 0.13]);
+                truth.push(false);
+            }
+        }
+        let flags = classify_ground(&pts, &GroundParams::default());
+        let (mut tp, mut fp, mut fn_) = (0, 0, 0);
+        let mut car_kept = 0;
+        let mut car = 0;
+        for (i, (&f, &t)) in flags.iter().zip(&truth).enumerate() {
+            match (t, f) {
+                (true, true) => tp += 1,
+                (false, true) => fp += 1,
+                (true, false) => fn_ += 1,
+                _ => {}
+            }
+            let p = pts[i];
+            if !t && (p[1] - 143_007.0).abs() < 1.0 {
+                car += 1;
+                car_kept += usize::from(!f);
+            }
+        }
+        let precision = tp as f64 / (tp + fp) as f64;
+        let recall = tp as f64 / (tp + fn_) as f64;
+        assert!(recall > 0.99, "recall {recall}");
+        assert!(precision > 0.98, "precision {precision} ({fp} false)");
+        assert_eq!(car_kept, car, "every car point, sills included, is kept");
+    }
+}

@@ -1,0 +1,792 @@
+//! Change detection (paper section IV-B, issue 6): compares the before cloud with the
+//! registered (warped) after cloud and labels the points that disappeared (before only) and
+//! appeared (after only).
+//!
+//! Sits after registration in the data flow: its inputs are both epochs in the *before*
+//! frame (the after cloud and the after cameras already moved by the warp, see
+//! [`warp_views`]); its output, [`CompareResult`], is written as the public
+//! `changes.ply` by [`CompareResult::to_change_set`] and [`crate::eval::write_changes_ply`].
+//! The unit of work is one tile with its buffer (or a whole small city): every stage works on
+//! positions relative to one local origin, in kd-trees ([`knn::LocalTree`]), with rayon
+//! inside the stages; results do not depend on the thread count.
+//!
+//! The stages, each switchable in [`CompareConfig`] for ablations:
+//!
+//! 1. ground removal ([`ground`]): ground points take no part;
+//! 2. PCA normals ([`normals`]) of the remaining points;
+//! 3. dual thresholding: appeared points are searched among the *stable subset* of the after
+//!    cloud (track length at least τ_ss; fixed or a percentile of the track lengths; for clouds
+//!    without tracks, the points whose neighbour count within `stable_density_radius_m` is at
+//!    least the `stable_density_quantile` of the cloud's counts) against the *full* before
+//!    cloud, and disappeared points the other way round;
+//! 4. the response C(x) = min(δ_cd, distance to the nearest normal-compatible point of the
+//!    other cloud) ([`detect::response`]);
+//! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
+//!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
+//!    (2 m). A changed vehicle's stable subset holds tens of points within 2 m of each other,
+//!    while SfM's outliers and the fringe of a response bump come in ones and twos;
+//! 7. the field-of-view check ([`visibility::in_view`]) and, beyond the paper, the
+//!    free-space check ([`visibility::free_space_hits`]);
+//! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
+//!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
+//!    flood fill: from the kept points through the full non-ground points whose *own*
+//!    response exceeds τ_cd, in hops of `repopulate_radius_m`. 1 m is a few times the spacing
+//!    of the full SfM cloud at street range, so the hops cross the holes the stable subset
+//!    (about a third of the points at τ_ss = 7) leaves; the gate stops the fill at the
+//!    unchanged surfaces an object touches. Ground points are not grown into unless
+//!    `repopulate_ground` (the paper's literal reading) is set.
+//!
+//! Tiles: `core` masks say which points a tile owns; all points serve as context, only owned
+//! points are labelled. A tiled run equals the one-tile run for points farther than the
+//! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss is computed per call, so
+//! a tiled run should compute it once over the whole epoch and pass it as `tau_ss`).
+//!
+//! ```no_run
+//! use citydiff::compare::{compare_clouds, Traversal};
+//! # let (before, after) = (citydiff::cloud::Cloud::default(), citydiff::cloud::Cloud::default());
+//! let cfg = citydiff::config::CompareConfig::default();
+//! let b = Traversal { cloud: &before, views: &[], tracks: None, core: None };
+//! let a = Traversal { cloud: &after, views: &[], tracks: None, core: None };
+//! let result = compare_clouds(&b, &a, &cfg)?;
+//! let changes = result.to_change_set(&before, &after);
+//! # Ok::<(), citydiff::compare::CompareError>(())
+//! ```
+
+pub mod detect;
+pub mod ground;
+pub mod knn;
+pub mod normals;
+pub mod visibility;
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::camera::Camera;
+use crate::cloud::Cloud;
+use crate::config::{CompareConfig, TauSsMode};
+use crate::eval::{ChangeKind, ChangePoint, ChangeSet, Epoch};
+use crate::sfm::Pose;
+
+use detect::Reference;
+use knn::LocalTree;
+
+/// Errors of the comparison.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CompareError {
+    #[error("compare: {epoch} cloud is inconsistent: {msg}")]
+    Input { epoch: &'static str, msg: String },
+    #[error("compare: invalid parameter {field} = {value}: {msg}")]
+    Config {
+        field: &'static str,
+        value: String,
+        msg: String,
+    },
+}
+
+/// One image of a traversal: its camera and pose, in the before frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct View {
+    pub camera: Camera,
+    pub pose: Pose,
+}
+
+/// One epoch as the comparison sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct Traversal<'a> {
+    /// The points, in the before frame (the after cloud warped).
+    pub cloud: &'a Cloud,
+    /// The images of the traversal, in the before frame; empty for inputs without cameras
+    /// (the field-of-view and free-space checks are then skipped with a warning).
+    pub views: &'a [View],
+    /// Per point of `cloud`, the indices into `views` of the images that saw it (COLMAP
+    /// tracks); `None` when unknown (the free-space check is then skipped).
+    pub tracks: Option<&'a [Vec<u32>]>,
+    /// Per point, whether this call owns (labels) it; `None` = owns every point.
+    pub core: Option<&'a [bool]>,
+}
+
+/// Points counted after each stage, for one epoch's changes.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StageCounts {
+    pub points: usize,
+    pub ground: usize,
+    pub degenerate_normals: usize,
+    pub stable: usize,
+    pub tau_ss: Option<u32>,
+    pub above_threshold: usize,
+    pub after_isolated: usize,
+    pub after_fov: usize,
+    pub after_free_space: usize,
+    pub labelled: usize,
+}
+
+/// The result for one epoch.
+#[derive(Debug, Clone, Default)]
+pub struct EpochResult {
+    /// Per point: the change (disappeared for before, appeared for after), `None` for
+    /// unchanged or not owned.
+    pub label: Vec<Option<ChangeKind>>,
+    /// Per point: the filtered response, metres; NaN where not computed.
+    pub response_m: Vec<f32>,
+    /// Per point: classified as ground.
+    pub ground: Vec<bool>,
+    /// Per point: member of the stable subset.
+    pub stable: Vec<bool>,
+    /// Per point: the last stage a stable point passed, for debugging and ablations:
+    /// 0 not stable, 1 responded, 2 above τ_cd, 3 not isolated, 4 in view, 5 free space seen.
+    pub stage: Vec<u8>,
+    pub counts: StageCounts,
+}
+
+/// The result of [`compare_clouds`].
+#[derive(Debug, Clone, Default)]
+pub struct CompareResult {
+    pub before: EpochResult,
+    pub after: EpochResult,
+    /// Skipped checks and other notes for the report.
+    pub warnings: Vec<String>,
+}
+
+impl CompareResult {
+    /// The labelled points as the public change set (after points at their warped position).
+    pub fn to_change_set(&self, before: &Cloud, after: &Cloud) -> ChangeSet {
+        let mut set = ChangeSet::default();
+        for (epoch, res, cloud) in [
+            (Epoch::Before, &self.before, before),
+            (Epoch::After, &self.after, after),
+        ] {
+            for (i, l) in res.label.iter().enumerate() {
+                if let (Some(change), Some(&xyz), Some(&id)) =
+                    (l, cloud.xyz.get(i), cloud.point_id.get(i))
+                {
+                    set.points.push(ChangePoint {
+                        xyz,
+                        epoch,
+                        point_id: id,
+                        change: *change,
+                        response_m: res.response_m[i],
+                        region: -1,
+                    });
+                }
+            }
+        }
+        set
+    }
+}
+
+/// The views moved by a warp: each camera centre c goes to `warp(c)`, orientation kept.
+pub fn warp_views(views: &[View], warp: &dyn Fn([f64; 3]) -> [f64; 3]) -> Vec<View> {
+    views
+        .iter()
+        .map(|v| {
+            let c = v.pose.center();
+            let w = warp(c);
+            View {
+                camera: v.camera.clone(),
+                pose: v.pose.translated([w[0] - c[0], w[1] - c[1], w[2] - c[2]]),
+            }
+        })
+        .collect()
+}
+
+/// Per-epoch preparation shared by both directions.
+struct Prepared {
+    ground: Vec<bool>,
+    /// Non-ground indices (the comparison's points).
+    kept: Vec<usize>,
+    kept_xyz: Vec<[f64; 3]>,
+    tree: LocalTree,
+    normal: Vec<[f32; 3]>,
+    /// Indices into `kept` of the stable subset.
+    stable: Vec<usize>,
+    tau_ss: Option<u32>,
+    degenerate: usize,
+}
+
+/// Compares `before` with `after` (both in the before frame). See the module doc.
+pub fn compare_clouds(
+    before: &Traversal<'_>,
+    after: &Traversal<'_>,
+    cfg: &CompareConfig,
+) -> Result<CompareResult, CompareError> {
+    check_config(cfg)?;
+    check_input("before", before)?;
+    check_input("after", after)?;
+    let origin = before
+        .cloud
+        .bounds()
+        .or_else(|| after.cloud.bounds())
+        .map_or([0.0; 3], |b| b.min);
+    let mut warnings = Vec::new();
+    let pb = prepare(before, cfg, origin, &mut warnings, "before");
+    let pa = prepare(after, cfg, origin, &mut warnings, "after");
+    let res_before = direction(
+        before,
+        &pb,
+        after,
+        &pa,
+        cfg,
+        origin,
+        ChangeKind::Disappeared,
+        &mut warnings,
+    );
+    let res_after = direction(
+        after,
+        &pa,
+        before,
+        &pb,
+        cfg,
+        origin,
+        ChangeKind::Appeared,
+        &mut warnings,
+    );
+    Ok(CompareResult {
+        before: res_before,
+        after: res_after,
+        warnings,
+    })
+}
+
+fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
+    let bad = |field: &'static str, value: String, msg: &str| {
+        Err(CompareError::Config {
+            field,
+            value,
+            msg: msg.into(),
+        })
+    };
+    if !(cfg.delta_cd_m > 0.0 && cfg.delta_cd_m.is_finite()) {
+        return bad("delta_cd_m", cfg.delta_cd_m.to_string(), "must be positive");
+    }
+    if !(cfg.tau_cd_m > 0.0) {
+        return bad("tau_cd_m", cfg.tau_cd_m.to_string(), "must be positive");
+    }
+    if cfg.normal_k < 3 {
+        return bad("normal_k", cfg.normal_k.to_string(), "must be at least 3");
+    }
+    if !(0.0..=100.0).contains(&cfg.tau_ss_percentile) {
+        return bad(
+            "tau_ss_percentile",
+            cfg.tau_ss_percentile.to_string(),
+            "must be in [0, 100]",
+        );
+    }
+    if !(0.0..=1.0).contains(&cfg.stable_density_quantile) {
+        return bad(
+            "stable_density_quantile",
+            cfg.stable_density_quantile.to_string(),
+            "must be in [0, 1]",
+        );
+    }
+    for (field, v) in [
+        ("ground_cell_m", cfg.ground_cell_m),
+        ("free_space_voxel_m", cfg.free_space_voxel_m),
+        ("isolated_radius_m", cfg.isolated_radius_m),
+        ("stable_density_radius_m", cfg.stable_density_radius_m),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return bad(field, v.to_string(), "must be a positive number of metres");
+        }
+    }
+    if cfg.normal_candidates == 0 || cfg.normal_candidates > 1024 {
+        return bad(
+            "normal_candidates",
+            cfg.normal_candidates.to_string(),
+            "must be in 1..=1024",
+        );
+    }
+    Ok(())
+}
+
+fn check_input(epoch: &'static str, t: &Traversal<'_>) -> Result<(), CompareError> {
+    let bad = |msg: String| Err(CompareError::Input { epoch, msg });
+    let n = t.cloud.len();
+    if !t.cloud.is_consistent() {
+        return bad("columns of different lengths".into());
+    }
+    if let Some(i) = t.cloud.first_non_finite() {
+        return bad(format!("point {i} has a non-finite coordinate"));
+    }
+    if let Some(tr) = t.tracks {
+        if tr.len() != n {
+            return bad(format!("{} tracks for {n} points", tr.len()));
+        }
+        if let Some(i) = tr
+            .iter()
+            .position(|tr| tr.iter().any(|&v| v as usize >= t.views.len()))
+        {
+            return bad(format!(
+                "track of point {i} names a view beyond the {} views",
+                t.views.len()
+            ));
+        }
+    }
+    if let Some(c) = t.core {
+        if c.len() != n {
+            return bad(format!("core mask of {} entries for {n} points", c.len()));
+        }
+    }
+    Ok(())
+}
+
+fn prepare(
+    t: &Traversal<'_>,
+    cfg: &CompareConfig,
+    origin: [f64; 3],
+    warnings: &mut Vec<String>,
+    name: &str,
+) -> Prepared {
+    let xyz = &t.cloud.xyz;
+    let ground = if cfg.remove_ground {
+        ground::classify_ground(
+            xyz,
+            &ground::GroundParams {
+                cell_m: cfg.ground_cell_m,
+                window_m: cfg.ground_window_m,
+                height_m: cfg.ground_height_m,
+            },
+        )
+    } else {
+        vec![false; xyz.len()]
+    };
+    let mut ground = ground;
+    if cfg.remove_ground && cfg.ground_max_tilt_deg < 90.0 {
+        ground::refine_by_normals(
+            xyz,
+            &mut ground,
+            cfg.normal_k,
+            cfg.ground_max_tilt_deg,
+            origin,
+        );
+    }
+    let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
+    let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
+    let tree = LocalTree::new(&kept_xyz, origin);
+    let (normal, degen) = if cfg.normal_check {
+        normals::pca_normals(&kept_xyz, &tree, cfg.normal_k)
+    } else {
+        (vec![[0.0; 3]; kept.len()], vec![false; kept.len()])
+    };
+    let degenerate = degen.iter().filter(|&&d| d).count();
+    let (stable, tau_ss) = if !cfg.dual_threshold {
+        ((0..kept.len()).collect(), None)
+    } else if let Some(track) = &t.cloud.track_len {
+        let tau = match cfg.tau_ss_mode {
+            TauSsMode::Fixed => cfg.tau_ss,
+            TauSsMode::Percentile => percentile_u32(track, cfg.tau_ss_percentile),
+        };
+        (
+            (0..kept.len()).filter(|&j| track[kept[j]] >= tau).collect(),
+            Some(tau),
+        )
+    } else {
+        warnings.push(format!(
+            "{name}: no track lengths; stable subset by local density (radius {} m, quantile {})",
+            cfg.stable_density_radius_m, cfg.stable_density_quantile
+        ));
+        let counts: Vec<usize> = kept_xyz
+            .par_iter()
+            .map(|&p| tree.count_within(p, cfg.stable_density_radius_m))
+            .collect();
+        let mut sorted = counts.clone();
+        sorted.sort_unstable();
+        let thr = sorted
+            .get(
+                ((sorted.len().saturating_sub(1)) as f64 * cfg.stable_density_quantile).round()
+                    as usize,
+            )
+            .copied()
+            .unwrap_or(0);
+        (
+            (0..kept.len()).filter(|&j| counts[j] >= thr).collect(),
+            None,
+        )
+    };
+    Prepared {
+        ground,
+        kept,
+        kept_xyz,
+        tree,
+        normal,
+        stable,
+        tau_ss,
+        degenerate,
+    }
+}
+
+/// The `p`-th percentile (0-100, nearest rank) of `values`; 0 when empty.
+pub fn percentile_u32(values: &[u32], p: f64) -> u32 {
+    let mut hist: Vec<u64> = Vec::new();
+    for &v in values {
+        let v = v as usize;
+        if v >= hist.len() {
+            hist.resize(v + 1, 0);
+        }
+        hist[v] += 1;
+    }
+    let n = values.len() as u64;
+    if n == 0 {
+        return 0;
+    }
+    let rank = ((p / 100.0) * n as f64).ceil().max(1.0) as u64;
+    let mut acc = 0;
+    for (v, &c) in hist.iter().enumerate() {
+        acc += c;
+        if acc >= rank {
+            return v as u32;
+        }
+    }
+    (hist.len() - 1) as u32
+}
+
+/// One direction: the changes of `q` (query epoch) against `r` (reference epoch).
+#[allow(clippy::too_many_arguments)]
+fn direction(
+    q: &Traversal<'_>,
+    pq: &Prepared,
+    r: &Traversal<'_>,
+    pr: &Prepared,
+    cfg: &CompareConfig,
+    origin: [f64; 3],
+    kind: ChangeKind,
+    warnings: &mut Vec<String>,
+) -> EpochResult {
+    let n = q.cloud.len();
+    let mut counts = StageCounts {
+        points: n,
+        ground: pq.ground.iter().filter(|&&g| g).count(),
+        degenerate_normals: pq.degenerate,
+        stable: pq.stable.len(),
+        tau_ss: pq.tau_ss,
+        ..StageCounts::default()
+    };
+    // Stable subset of the query epoch (indices into kept).
+    let s_xyz: Vec<[f64; 3]> = pq.stable.iter().map(|&j| pq.kept_xyz[j]).collect();
+    let s_normal: Vec<[f32; 3]> = pq.stable.iter().map(|&j| pq.normal[j]).collect();
+    let reference = Reference {
+        xyz: &pr.kept_xyz,
+        tree: &pr.tree,
+        normal: &pr.normal,
+    };
+    let raw = detect::response(
+        &s_xyz,
+        cfg.normal_check.then_some(&s_normal[..]),
+        &reference,
+        cfg.delta_cd_m,
+        cfg.normal_angle_deg,
+        cfg.normal_candidates,
+    );
+    let filtered = if cfg.mean_filter && cfg.mean_filter_k > 0 {
+        let s_tree = LocalTree::new(&s_xyz, origin);
+        detect::mean_filter(&s_xyz, &s_tree, &raw, cfg.mean_filter_k)
+    } else {
+        raw
+    };
+    let mut flags: Vec<bool> = filtered.iter().map(|&c| c as f64 > cfg.tau_cd_m).collect();
+    counts.above_threshold = flags.iter().filter(|&&f| f).count();
+    if cfg.isolated_removal {
+        flags = detect::remove_isolated(
+            &s_xyz,
+            &flags,
+            cfg.isolated_radius_m,
+            cfg.isolated_min_neighbors,
+            origin,
+        );
+    }
+    counts.after_isolated = flags.iter().filter(|&&f| f).count();
+    let cand: Vec<usize> = (0..s_xyz.len()).filter(|&i| flags[i]).collect();
+    let cand_xyz: Vec<[f64; 3]> = cand.iter().map(|&i| s_xyz[i]).collect();
+    if cfg.fov_check && r.views.is_empty() {
+        warnings.push(format!(
+            "{}: the other traversal has no cameras; field-of-view check skipped",
+            kind_name(kind)
+        ));
+    }
+    let rays: Option<Vec<([f64; 3], [f64; 3])>> = match r.tracks {
+        Some(tracks) if cfg.free_space_check && !r.views.is_empty() => {
+            let centres: Vec<[f64; 3]> = r.views.iter().map(|v| v.pose.center()).collect();
+            Some(
+                tracks
+                    .iter()
+                    .zip(&r.cloud.xyz)
+                    .flat_map(|(tr, &p)| tr.iter().map(move |&v| (v, p)))
+                    .map(|(v, p)| (centres[v as usize], p))
+                    .collect(),
+            )
+        }
+        _ => {
+            if cfg.free_space_check {
+                warnings.push(format!(
+                    "{}: the other traversal has no tracks or cameras; free-space check skipped",
+                    kind_name(kind)
+                ));
+            }
+            None
+        }
+    };
+    let (fov_seen, keep) = check_visibility(&cand_xyz, r, rays.as_deref(), cfg, origin);
+    counts.after_fov = fov_seen
+        .as_ref()
+        .map_or(cand.len(), |f| f.iter().filter(|&&k| k).count());
+    counts.after_free_space = keep.iter().filter(|&&k| k).count();
+    // Labels: the kept stable points, then repopulation from the full cloud.
+    let mut label: Vec<Option<ChangeKind>> = vec![None; n];
+    let mut response_m = vec![f32::NAN; n];
+    for (j, &si) in pq.stable.iter().enumerate() {
+        response_m[pq.kept[si]] = filtered[j];
+    }
+    let mut stage = vec![0u8; n];
+    for (j, &si) in pq.stable.iter().enumerate() {
+        stage[pq.kept[si]] = 1 + u8::from(filtered[j] as f64 > cfg.tau_cd_m);
+    }
+    for &j in &cand {
+        stage[pq.kept[pq.stable[j]]] = 3;
+    }
+    if let Some(fov) = &fov_seen {
+        for (&j, &s) in cand.iter().zip(fov) {
+            if s {
+                stage[pq.kept[pq.stable[j]]] = 4;
+            }
+        }
+    }
+    let seeds: Vec<usize> = (0..cand.len())
+        .filter(|&i| keep[i])
+        .map(|i| cand[i])
+        .collect();
+    if cfg.free_space_check {
+        for &j in &seeds {
+            stage[pq.kept[pq.stable[j]]] = 5;
+        }
+    }
+    for &sj in &seeds {
+        label[pq.kept[pq.stable[sj]]] = Some(kind);
+    }
+    if cfg.repopulate && cfg.repopulate_gated && !seeds.is_empty() {
+        // Full non-ground cloud against the other cloud, no filter: a grown point must itself
+        // be far from the other epoch.
+        let own = detect::response(
+            &pq.kept_xyz,
+            cfg.normal_check.then_some(&pq.normal[..]),
+            &reference,
+            cfg.delta_cd_m,
+            cfg.normal_angle_deg,
+            cfg.normal_candidates,
+        );
+        let eligible: Vec<bool> = own.iter().map(|&c| c as f64 > cfg.tau_cd_m).collect();
+        let seed_kept: Vec<usize> = seeds.iter().map(|&sj| pq.stable[sj]).collect();
+        let on = detect::grow_gated(
+            &pq.kept_xyz,
+            &seed_kept,
+            &eligible,
+            cfg.repopulate_radius_m,
+            origin,
+        );
+        for (j, &o) in on.iter().enumerate() {
+            let i = pq.kept[j];
+            if o && label[i].is_none() {
+                label[i] = Some(kind);
+                response_m[i] = own[j];
+            }
+        }
+    } else if cfg.repopulate && !seeds.is_empty() {
+        let seed_xyz: Vec<[f64; 3]> = seeds.iter().map(|&sj| s_xyz[sj]).collect();
+        let pool: Vec<usize> = if cfg.repopulate_ground {
+            (0..n).collect()
+        } else {
+            pq.kept.clone()
+        };
+        let pool_xyz: Vec<[f64; 3]> = pool.iter().map(|&i| q.cloud.xyz[i]).collect();
+        let near = detect::repopulate(&pool_xyz, &seed_xyz, cfg.repopulate_radius_m, origin);
+        for (&i, s) in pool.iter().zip(near) {
+            if let Some(s) = s {
+                if label[i].is_none() {
+                    label[i] = Some(kind);
+                    response_m[i] = filtered[seeds[s]];
+                }
+            }
+        }
+    }
+    if let Some(core) = q.core {
+        for (l, &c) in label.iter_mut().zip(core) {
+            if !c {
+                *l = None;
+            }
+        }
+    }
+    counts.labelled = label.iter().filter(|l| l.is_some()).count();
+    EpochResult {
+        label,
+        response_m,
+        ground: pq.ground.clone(),
+        stable: {
+            let mut s = vec![false; n];
+            for &j in &pq.stable {
+                s[pq.kept[j]] = true;
+            }
+            s
+        },
+        stage,
+        counts,
+    }
+}
+
+/// The visibility checks of the other traversal `r` for `points`: the field-of-view flags
+/// (`None` when the check is off or impossible) and the final keep flags (field of view, then
+/// free space when `rays` are given).
+fn check_visibility(
+    points: &[[f64; 3]],
+    r: &Traversal<'_>,
+    rays: Option<&[([f64; 3], [f64; 3])]>,
+    cfg: &CompareConfig,
+    origin: [f64; 3],
+) -> (Option<Vec<bool>>, Vec<bool>) {
+    let mut keep = vec![true; points.len()];
+    let mut fov = None;
+    if cfg.fov_check && !r.views.is_empty() {
+        let seen = visibility::in_view(points, r.views, cfg.fov_range_m, origin);
+        keep.clone_from(&seen);
+        fov = Some(seen);
+    }
+    if let Some(rays) = rays {
+        let live: Vec<usize> = (0..points.len()).filter(|&i| keep[i]).collect();
+        let live_xyz: Vec<[f64; 3]> = live.iter().map(|&i| points[i]).collect();
+        let hits = visibility::free_space_hits(
+            &live_xyz,
+            rays,
+            &visibility::FreeSpaceParams {
+                voxel_m: cfg.free_space_voxel_m,
+                margin_m: cfg.free_space_margin_m,
+                max_range_m: cfg.fov_range_m,
+            },
+            origin,
+        );
+        for (&i, h) in live.iter().zip(hits) {
+            keep[i] = h >= cfg.free_space_min_rays;
+        }
+    }
+    (fov, keep)
+}
+
+fn kind_name(k: ChangeKind) -> &'static str {
+    match k {
+        ChangeKind::Disappeared => "disappeared",
+        ChangeKind::Appeared => "appeared",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentile_of_track_lengths() {
+        let v = [2, 2, 3, 3, 3, 4, 5, 7, 9, 12];
+        assert_eq!(percentile_u32(&v, 50.0), 3);
+        assert_eq!(percentile_u32(&v, 70.0), 5);
+        assert_eq!(percentile_u32(&v, 100.0), 12);
+        assert_eq!(percentile_u32(&[], 50.0), 0);
+    }
+
+    /// A LiDAR-like pair without tracks or cameras: a street with a wall, and in the after
+    /// epoch a 2 x 2 x 2 m block of points added. The stable subset falls back to local
+    /// density, the visibility checks are skipped with warnings.
+    #[test]
+    fn lidar_pair_with_a_planted_block() {
+        let mut before = Cloud::default();
+        let mut id = 0;
+        let mut push = |c: &mut Cloud, p: [f64; 3]| {
+            c.push_xyz(p, id);
+            id += 1;
+        };
+        for i in 0..120 {
+            for j in 0..40 {
+                let (x, y) = (370_000.0 + i as f64 * 0.25, 143_000.0 + j as f64 * 0.25);
+                push(&mut before, [x, y, 15.0]);
+            }
+            for k in 0..24 {
+                push(
+                    &mut before,
+                    [
+                        370_000.0 + i as f64 * 0.25,
+                        143_010.0,
+                        15.0 + k as f64 * 0.25,
+                    ],
+                );
+            }
+        }
+        let mut after = before.clone();
+        let n0 = after.len();
+        for i in 0..9 {
+            for j in 0..9 {
+                for k in 0..9 {
+                    if i % 8 == 0 || j % 8 == 0 || k % 8 == 0 {
+                        push(
+                            &mut after,
+                            [
+                                370_014.0 + i as f64 * 0.25,
+                                143_004.0 + j as f64 * 0.25,
+                                15.3 + k as f64 * 0.25,
+                            ],
+                        );
+                    }
+                }
+            }
+        }
+        let b = Traversal {
+            cloud: &before,
+            views: &[],
+            tracks: None,
+            core: None,
+        };
+        let a = Traversal {
+            cloud: &after,
+            views: &[],
+            tracks: None,
+            core: None,
+        };
+        let res = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
+        assert!(
+            res.before.label.iter().all(|l| l.is_none()),
+            "nothing disappeared"
+        );
+        let block = res.after.label[n0..]
+            .iter()
+            .filter(|l| **l == Some(ChangeKind::Appeared))
+            .count();
+        let block_n = after.len() - n0;
+        assert!(
+            block as f64 > 0.8 * block_n as f64,
+            "{block} of {block_n} block points"
+        );
+        assert!(
+            res.after.label[..n0].iter().all(|l| l.is_none()),
+            "street and wall unchanged"
+        );
+        assert!(res.warnings.iter().any(|w| w.contains("local density")));
+        assert!(res
+            .warnings
+            .iter()
+            .any(|w| w.contains("field-of-view check skipped")));
+        // A core mask restricts the labels.
+        let core: Vec<bool> = (0..after.len()).map(|i| i % 2 == 0).collect();
+        let a = Traversal {
+            core: Some(&core),
+            ..a
+        };
+        let res2 = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
+        for i in 0..after.len() {
+            assert_eq!(
+                res2.after.label[i],
+                if core[i] { res.after.label[i] } else { None }
+            );
+        }
+        // Bad input is an error, not a panic.
+        let short = vec![true; 3];
+        let bad = Traversal {
+            core: Some(&short),
+            ..a
+        };
+        assert!(compare_clouds(&b, &bad, &CompareConfig::default()).is_err());
+    }
+}

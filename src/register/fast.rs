@@ -1,0 +1,288 @@
+//! The `fast` solver: a rigid translation pre-alignment, then iteratively re-matched linear
+//! least squares on the RBF weights, coarse to fine.
+//!
+//! With the centres and widths fixed, `T(x) = x + Φ(x) W` is linear in W, so for fixed nearest
+//! neighbour pairs the clamped Chamfer loss (pairs within the clamp) plus an IRLS linearisation
+//! of the regulariser `λ/K Σ ‖w_k‖/σ_k²` is a K x K linear system shared by the three
+//! coordinates (Gauss-Newton is exact here). Each outer iteration re-finds the nearest
+//! neighbours of the warped points (robust re-matching: pairs beyond the clamp δ_reg drop out)
+//! and solves again. Coarse to fine: the first level uses widths twice the grid spacing, the
+//! last the grid spacing itself; each level starts from a least-squares refit of the previous
+//! level's displacement.
+//!
+//! The translation pre-alignment handles offsets beyond the clamp: a grid search of xy
+//! translations within `max_rigid_offset_m` scoring a tight clamped distance, then
+//! translation-only ICP in 3-D with a shrinking inlier radius.
+
+use super::direct::HistoryPoint;
+use super::loss::{nearest_all, ChamferProblem};
+use super::warp::RbfWarp;
+use kiddo::ImmutableKdTree;
+use nalgebra::{DMatrix, DVector};
+use std::time::Instant;
+
+/// Outer (re-matching) iterations per coarse-to-fine level.
+pub const ITERATIONS_PER_LEVEL: usize = 8;
+/// Width of each level's bases in grid spacings, coarse to fine.
+pub const LEVEL_SIGMA_SPACINGS: [f64; 2] = [2.0, 1.0];
+
+/// Ridge on the weights relative to the mean diagonal of the normal matrix: damps bases
+/// with little data (tile corners, empty lots) towards no motion.
+pub const RIDGE_REL: f64 = 0.1;
+
+/// Per-iteration factor of the inlier radius (squared), from δ_reg down to [`INLIER_MIN_M2`].
+pub const INLIER_SHRINK: f64 = 0.7;
+/// Smallest squared inlier radius of the re-matching, m².
+pub const INLIER_MIN_M2: f64 = 1.0;
+
+/// Points of the after set used by the translation grid search.
+const RIGID_SEARCH_POINTS: usize = 3000;
+
+/// A deterministic stride subsample of at most `n` of `pts`.
+fn stride(pts: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
+    let step = pts.len().div_ceil(n.max(1)).max(1);
+    pts.iter().step_by(step).copied().collect()
+}
+
+/// Translation `t` (metres) that moves the after points onto the before points: grid search
+/// on xy within `max_offset_m`, then translation ICP. Returns `[0;3]` when nothing matches.
+pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64) -> [f64; 3] {
+    let tree = prob.before_tree();
+    let sample = stride(&prob.after, RIGID_SEARCH_POINTS);
+    if sample.is_empty() || prob.before.is_empty() {
+        return [0.0; 3];
+    }
+    // Median z offset of xy-near pairs is unknown before xy is; score in 3-D with a clamp wide
+    // enough for the z drift (the synthetic and real z drifts are well under 2 m).
+    let score = |t: [f64; 3], clamp: f64| -> f64 {
+        let q: Vec<[f64; 3]> = sample
+            .iter()
+            .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+            .collect();
+        nearest_all(tree, &q)
+            .iter()
+            .map(|&(_, d2)| d2.min(clamp))
+            .sum::<f64>()
+    };
+    let mut best = ([0.0; 3], score([0.0; 3], 1.0));
+    let step_m = 1.0;
+    let n = (max_offset_m / step_m).floor() as i64;
+    for iy in -n..=n {
+        for ix in -n..=n {
+            let t = [ix as f64 * step_m, iy as f64 * step_m, 0.0];
+            if t[0].hypot(t[1]) > max_offset_m + 1e-9 {
+                continue;
+            }
+            let s = score(t, 1.0);
+            if s < best.1 {
+                best = (t, s);
+            }
+        }
+    }
+    // Translation ICP (after → before pairs), the inlier radius shrinking to 1 m.
+    let mut t = best.0;
+    let mut radius2 = delta_m2.max(1.0);
+    for _ in 0..15 {
+        let q: Vec<[f64; 3]> = sample
+            .iter()
+            .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+            .collect();
+        let nn = nearest_all(tree, &q);
+        let mut sum = [0.0; 3];
+        let mut cnt = 0usize;
+        for (qi, &(i, d2)) in q.iter().zip(&nn) {
+            if d2 < radius2 {
+                let b = prob.before[i];
+                for d in 0..3 {
+                    sum[d] += b[d] - qi[d];
+                }
+                cnt += 1;
+            }
+        }
+        if cnt < 10 {
+            break;
+        }
+        let mut moved = 0.0;
+        for d in 0..3 {
+            let s = sum[d] / cnt as f64;
+            t[d] += s;
+            moved += s * s;
+        }
+        radius2 = (radius2 * 0.6).max(1.0);
+        if moved < 1e-8 && radius2 <= 1.0 {
+            break;
+        }
+    }
+    if t[0].hypot(t[1]) > max_offset_m {
+        let s = max_offset_m / t[0].hypot(t[1]);
+        t[0] *= s;
+        t[1] *= s;
+    }
+    t
+}
+
+fn phis(warp: &RbfWarp, x: [f64; 3], out: &mut Vec<(usize, f64)>) {
+    out.clear();
+    for k in 0..warp.len() {
+        let p = warp.phi(k, x);
+        if p > PHI_MIN {
+            out.push((k, p));
+        }
+    }
+}
+
+/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` over `pairs` of (after index, residual, weight),
+/// accumulated in parallel (upper triangle, mirrored at the end).
+fn normal_equations(
+    warp: &RbfWarp,
+    after: &[[f64; 3]],
+    pairs: &[(usize, [f64; 3], f64)],
+) -> (DMatrix<f64>, [DVector<f64>; 3]) {
+    use rayon::prelude::*;
+    let k = warp.len();
+    let chunk = pairs
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1) * 2)
+        .max(512);
+    let (a, r) = pairs
+        .par_chunks(chunk)
+        .map(|ps| {
+            let mut a = vec![0.0; k * k];
+            let mut r = vec![0.0; 3 * k];
+            let mut phi = Vec::with_capacity(k);
+            for &(j, res, w) in ps {
+                phis(warp, after[j], &mut phi);
+                for (ii, &(ka, pa)) in phi.iter().enumerate() {
+                    let wp = w * pa;
+                    let row = &mut a[ka * k..ka * k + k];
+                    for &(kb, pb) in &phi[ii..] {
+                        row[kb] += wp * pb;
+                    }
+                    for d in 0..3 {
+                        r[3 * ka + d] += wp * res[d];
+                    }
+                }
+            }
+            (a, r)
+        })
+        .reduce(
+            || (vec![0.0; k * k], vec![0.0; 3 * k]),
+            |(mut a, mut r), (b, q)| {
+                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+                r.iter_mut().zip(&q).for_each(|(x, y)| *x += y);
+                (a, r)
+            },
+        );
+    // phis lists bases in increasing index, so only a[k][l] with l >= k is filled.
+    let m = DMatrix::from_fn(
+        k,
+        k,
+        |i, j| if j >= i { a[i * k + j] } else { a[j * k + i] },
+    );
+    let rhs = [0, 1, 2].map(|d| DVector::from_fn(k, |i, _| r[3 * i + d]));
+    (m, rhs)
+}
+
+/// Basis values below this are left out of the normal equations.
+const PHI_MIN: f64 = 1e-8;
+
+/// Solves `(A + diag ρ + ridge) W_d = rhs_d`; keeps `warp.weights` on failure.
+fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &[f64]) {
+    let k = warp.len();
+    let tr = (0..k).map(|i| a[(i, i)]).sum::<f64>() / k.max(1) as f64;
+    for i in 0..k {
+        a[(i, i)] += rho[i] + RIDGE_REL * tr + 1e-12;
+    }
+    if let Some(ch) = a.cholesky() {
+        for d in 0..3 {
+            let x = ch.solve(&rhs[d]);
+            for i in 0..k {
+                warp.weights[i][d] = x[i];
+            }
+        }
+    }
+}
+
+/// Least-squares weights of `warp` reproducing displacements `disp` at `pts`.
+fn refit(warp: &mut RbfWarp, pts: &[[f64; 3]], disp: &[[f64; 3]]) {
+    let k = warp.len();
+    let pairs: Vec<(usize, [f64; 3], f64)> =
+        disp.iter().enumerate().map(|(j, d)| (j, *d, 1.0)).collect();
+    let (a, rhs) = normal_equations(warp, pts, &pairs);
+    solve(warp, a, rhs, &vec![0.0; k]);
+}
+
+/// Runs the fast solver on points already moved by the rigid pre-alignment. `centers` are the
+/// grid centres, `spacing_m` the grid spacing. Returns the warp and one history point per
+/// outer iteration.
+pub fn optimise_fast(
+    prob: &ChamferProblem,
+    centers: &[[f64; 2]],
+    spacing_m: f64,
+) -> (RbfWarp, Vec<HistoryPoint>) {
+    let start = Instant::now();
+    let k = centers.len();
+    let na = prob.after.len().max(1) as f64;
+    let nb = prob.before.len().max(1) as f64;
+    let mut hist = Vec::new();
+    let mut warp = RbfWarp::zero(
+        centers.to_vec(),
+        vec![LEVEL_SIGMA_SPACINGS[0] * spacing_m; k],
+    );
+    let mut step = 0;
+    for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
+        if level > 0 {
+            let disp: Vec<[f64; 3]> = prob.after.iter().map(|&a| warp.displacement(a)).collect();
+            warp.sigmas = vec![sp * spacing_m; k];
+            refit(&mut warp, &prob.after, &disp);
+        }
+        for _ in 0..ITERATIONS_PER_LEVEL {
+            let warped = prob.warped_after(&warp);
+            let wtree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&warped);
+            let a2b = nearest_all(prob.before_tree(), &warped);
+            let b2a = nearest_all(&wtree, &prob.before);
+            // The loss at this iterate, from the same matches.
+            let clamped =
+                |v: &[(usize, f64)]| v.iter().map(|m| m.1.min(prob.delta_m2)).sum::<f64>();
+            let loss = clamped(&a2b) / na + clamped(&b2a) / nb + prob.regulariser(&warp, None);
+            hist.push(HistoryPoint {
+                step,
+                wall_s: start.elapsed().as_secs_f64(),
+                loss,
+            });
+            // Robust re-matching: the inlier radius shrinks from the clamp to INLIER_MIN_M2.
+            let thr = (prob.delta_m2 * INLIER_SHRINK.powi(step as i32))
+                .max(INLIER_MIN_M2.min(prob.delta_m2));
+            step += 1;
+            let mut pairs = Vec::with_capacity(a2b.len() + b2a.len());
+            for (j, &(i, d2)) in a2b.iter().enumerate() {
+                if d2 < thr {
+                    let (x, b) = (prob.after[j], prob.before[i]);
+                    pairs.push((j, [b[0] - x[0], b[1] - x[1], b[2] - x[2]], 1.0 / na));
+                }
+            }
+            for (i, &(j, d2)) in b2a.iter().enumerate() {
+                if d2 < thr {
+                    let (x, b) = (prob.after[j], prob.before[i]);
+                    pairs.push((j, [b[0] - x[0], b[1] - x[1], b[2] - x[2]], 1.0 / nb));
+                }
+            }
+            let (a, rhs) = normal_equations(&warp, &prob.after, &pairs);
+            // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
+            let rho: Vec<f64> = (0..k)
+                .map(|i| {
+                    let w = warp.weights[i];
+                    let n = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(0.01);
+                    prob.lambda / (2.0 * k as f64 * warp.sigmas[i].powi(2) * n)
+                })
+                .collect();
+            solve(&mut warp, a, rhs, &rho);
+        }
+    }
+    hist.push(HistoryPoint {
+        step,
+        wall_s: start.elapsed().as_secs_f64(),
+        loss: prob.evaluate(&warp, None).total(),
+    });
+    (warp, hist)
+}

@@ -1,0 +1,280 @@
+//! The registration loss (paper section IV-A, Table I): clamped bidirectional squared Chamfer
+//! distance between the before points and the warped after points, plus the warp regulariser.
+//!
+//! `L = mean_j min(‖T(a_j) - NN_B(T(a_j))‖², δ) + mean_i min(‖b_i - NN_T(b_i)‖², δ)
+//!      + λ (1/K) Σ_k ‖w_k‖ / σ_k²`
+//!
+//! Nearest neighbours come from kiddo kd-trees: the before tree is built once per
+//! [`ChamferProblem`], the warped-after tree at every evaluation (the warp moves the points).
+//! Gradients are exact for fixed matches: a pair whose squared distance is clamped contributes
+//! nothing, every other pair contributes `2 (y - b)` to its warped after point, which is
+//! back-propagated through the warp. Everything is in tile-local metres.
+
+use super::warp::{RbfWarp, WarpGrad};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+/// One tile's two point sets, with the before tree built once.
+pub struct ChamferProblem {
+    /// Before points, tile-local metres.
+    pub before: Vec<[f64; 3]>,
+    /// After points (unwarped), tile-local metres.
+    pub after: Vec<[f64; 3]>,
+    before_tree: ImmutableKdTree<f64, 3>,
+    /// Clamp δ_reg of each squared distance, m².
+    pub delta_m2: f64,
+    /// Regulariser weight λ_reg.
+    pub lambda: f64,
+}
+
+/// The loss split into its parts.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LossParts {
+    /// Mean clamped squared distance after → before, m².
+    pub after_to_before: f64,
+    /// Mean clamped squared distance before → after, m².
+    pub before_to_after: f64,
+    /// λ (1/K) Σ ‖w_k‖ / σ_k².
+    pub regulariser: f64,
+}
+
+impl LossParts {
+    /// The total loss.
+    pub fn total(&self) -> f64 {
+        self.after_to_before + self.before_to_after + self.regulariser
+    }
+}
+
+/// Nearest neighbour of every query in `tree` (index, squared distance).
+pub(crate) fn nearest_all(
+    tree: &ImmutableKdTree<f64, 3>,
+    queries: &[[f64; 3]],
+) -> Vec<(usize, f64)> {
+    queries
+        .par_iter()
+        .map(|q| {
+            let n = tree.nearest_one::<SquaredEuclidean>(q);
+            (n.item as usize, n.distance)
+        })
+        .collect()
+}
+
+impl ChamferProblem {
+    /// Builds the before tree. Both sets must be non-empty (checked by the caller).
+    pub fn new(before: Vec<[f64; 3]>, after: Vec<[f64; 3]>, delta_m2: f64, lambda: f64) -> Self {
+        let before_tree = ImmutableKdTree::new_from_slice(&before);
+        ChamferProblem {
+            before,
+            after,
+            before_tree,
+            delta_m2,
+            lambda,
+        }
+    }
+
+    /// The before tree (tile-local).
+    pub fn before_tree(&self) -> &ImmutableKdTree<f64, 3> {
+        &self.before_tree
+    }
+
+    /// The after points moved by `warp`.
+    pub fn warped_after(&self, warp: &RbfWarp) -> Vec<[f64; 3]> {
+        self.after.par_iter().map(|&a| warp.apply(a)).collect()
+    }
+
+    /// Regulariser value, adding its gradient into `grad` when given.
+    pub fn regulariser(&self, warp: &RbfWarp, grad: Option<&mut WarpGrad>) -> f64 {
+        let k = warp.len().max(1) as f64;
+        let c = self.lambda / k;
+        let mut r = 0.0;
+        let mut g = grad;
+        for i in 0..warp.len() {
+            let w = warp.weights[i];
+            let n = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+            let s2 = warp.sigmas[i] * warp.sigmas[i];
+            r += c * n / s2;
+            if let Some(g) = g.as_deref_mut() {
+                if n > 0.0 {
+                    for d in 0..3 {
+                        g.weights[i][d] += c * w[d] / (n * s2);
+                    }
+                }
+                g.sigmas[i] += -2.0 * c * n / (s2 * warp.sigmas[i]);
+            }
+        }
+        r
+    }
+
+    /// The loss of `warp`, adding its exact gradient into `grad` when given.
+    pub fn evaluate(&self, warp: &RbfWarp, grad: Option<&mut WarpGrad>) -> LossParts {
+        let warped = self.warped_after(warp);
+        let warped_tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&warped);
+        let na = warped.len().max(1) as f64;
+        let nb = self.before.len().max(1) as f64;
+        let delta = self.delta_m2;
+        // ∂L/∂y_j for every warped after point.
+        let mut dy = vec![[0.0f64; 3]; warped.len()];
+        let a2b = nearest_all(&self.before_tree, &warped);
+        let mut after_to_before = 0.0;
+        for (j, &(i, d2)) in a2b.iter().enumerate() {
+            if d2 < delta {
+                after_to_before += d2;
+                let b = self.before[i];
+                for d in 0..3 {
+                    dy[j][d] += 2.0 * (warped[j][d] - b[d]) / na;
+                }
+            } else {
+                after_to_before += delta;
+            }
+        }
+        let b2a = nearest_all(&warped_tree, &self.before);
+        let mut before_to_after = 0.0;
+        for (i, &(j, d2)) in b2a.iter().enumerate() {
+            if d2 < delta {
+                before_to_after += d2;
+                let b = self.before[i];
+                for d in 0..3 {
+                    dy[j][d] += 2.0 * (warped[j][d] - b[d]) / nb;
+                }
+            } else {
+                before_to_after += delta;
+            }
+        }
+        let mut parts = LossParts {
+            after_to_before: after_to_before / na,
+            before_to_after: before_to_after / nb,
+            regulariser: 0.0,
+        };
+        match grad {
+            Some(grad) => {
+                let k = warp.len();
+                let chunk = self
+                    .after
+                    .len()
+                    .div_ceil(rayon::current_num_threads().max(1) * 4)
+                    .max(256);
+                let g = self
+                    .after
+                    .par_chunks(chunk)
+                    .zip(dy.par_chunks(chunk))
+                    .map(|(a, g)| {
+                        let mut acc = WarpGrad::zeros(k);
+                        for (x, gy) in a.iter().zip(g) {
+                            if gy != &[0.0; 3] {
+                                warp.accumulate_grad(*x, *gy, &mut acc);
+                            }
+                        }
+                        acc
+                    })
+                    .reduce(
+                        || WarpGrad::zeros(k),
+                        |mut a, b| {
+                            a.add(&b);
+                            a
+                        },
+                    );
+                grad.add(&g);
+                parts.regulariser = self.regulariser(warp, Some(grad));
+            }
+            None => parts.regulariser = self.regulariser(warp, None),
+        }
+        parts
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small deterministic point set: a bumpy surface plus a few walls.
+    pub(crate) fn surface(n: usize, seed: u64) -> Vec<[f64; 3]> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let mut next = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64) / ((1u64 << 53) as f64)
+        };
+        (0..n)
+            .map(|_| {
+                let x = next() * 40.0 - 20.0;
+                let y = next() * 40.0 - 20.0;
+                let z = (x * 0.3).sin() * 2.0 + (y * 0.2).cos() * 1.5 + next() * 3.0;
+                [x, y, z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let before = surface(400, 1);
+        let after: Vec<[f64; 3]> = surface(300, 2)
+            .iter()
+            .map(|p| [p[0] + 0.4, p[1] - 0.3, p[2] + 0.2])
+            .collect();
+        let prob = ChamferProblem::new(before, after, 2.0, 0.5);
+        let warp = RbfWarp {
+            centers: vec![[-5.0, -5.0], [6.0, 4.0], [0.0, 8.0]],
+            sigmas: vec![12.0, 9.0, 15.0],
+            weights: vec![[-0.3, 0.2, 0.1], [0.1, -0.2, 0.3], [0.25, 0.05, -0.1]],
+        };
+        let mut grad = WarpGrad::zeros(3);
+        let l0 = prob.evaluate(&warp, Some(&mut grad)).total();
+        assert!(l0 > 0.0);
+        // Small steps keep the matches fixed, where the loss is smooth.
+        let h = 1e-7;
+        let f = |w: &RbfWarp| prob.evaluate(w, None).total();
+        let check = |fd: f64, an: f64, what: &str| {
+            assert!(
+                (fd - an).abs() < 1e-5 * (1.0 + an.abs()),
+                "{what}: fd {fd} analytic {an}"
+            );
+        };
+        for k in 0..3 {
+            for d in 0..3 {
+                let (mut a, mut b) = (warp.clone(), warp.clone());
+                a.weights[k][d] += h;
+                b.weights[k][d] -= h;
+                check((f(&a) - f(&b)) / (2.0 * h), grad.weights[k][d], "w");
+            }
+            for d in 0..2 {
+                let (mut a, mut b) = (warp.clone(), warp.clone());
+                a.centers[k][d] += h;
+                b.centers[k][d] -= h;
+                check((f(&a) - f(&b)) / (2.0 * h), grad.centers[k][d], "c");
+            }
+            let (mut a, mut b) = (warp.clone(), warp.clone());
+            a.sigmas[k] += h;
+            b.sigmas[k] -= h;
+            check((f(&a) - f(&b)) / (2.0 * h), grad.sigmas[k], "sigma");
+        }
+    }
+
+    #[test]
+    fn clamped_pairs_give_the_clamp_and_no_gradient() {
+        let before = vec![[0.0, 0.0, 0.0]];
+        let after = vec![[10.0, 0.0, 0.0]];
+        let prob = ChamferProblem::new(before, after, 4.0, 0.0);
+        let warp = RbfWarp {
+            centers: vec![[10.0, 0.0]],
+            sigmas: vec![5.0],
+            weights: vec![[0.5, 0.0, 0.0]],
+        };
+        let mut g = WarpGrad::zeros(1);
+        let p = prob.evaluate(&warp, Some(&mut g));
+        assert_eq!(p.after_to_before, 4.0);
+        assert_eq!(p.before_to_after, 4.0);
+        assert_eq!(g.weights[0], [0.0; 3]);
+    }
+
+    #[test]
+    fn identical_clouds_have_zero_chamfer() {
+        let pts = surface(200, 3);
+        let prob = ChamferProblem::new(pts.clone(), pts, 10.0, 0.01);
+        let warp = RbfWarp::zero(vec![[0.0, 0.0]], vec![10.0]);
+        let p = prob.evaluate(&warp, None);
+        assert_eq!(p.total(), 0.0);
+    }
+}

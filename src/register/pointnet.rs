@@ -1,0 +1,410 @@
+//! The paper's registration network (section IV-A): a PointNet reads the after tile's points and
+//! outputs the warp parameters θ (6K numbers, see [`super::direct::WarpParams`]); its weights
+//! are trained per tile with Adam (lr 5e-4) on the registration loss.
+//!
+//! Architecture (defaults, [`PointNetSizes::paper`]): a shared per-point MLP 3-64-128-512 with
+//! ReLU after every layer, a max-pool over the points, then fully connected 512-256-6K (ReLU on
+//! the hidden layer, none on the output). The output is added to the zero-warp θ, and the last
+//! layer starts at zero, so training starts from the identity warp. The input is
+//! [`INPUT_POINTS`] after points (a fixed stride subsample), centred on the tile and divided
+//! by half its width. Forward and backward passes are written by hand on nalgebra's gemm (which
+//! runs matrixmultiply's dgemm kernels; f64, so finite-difference checks are tight); the loss gradient ∂L/∂θ comes from
+//! [`super::loss`].
+
+use super::adam::Adam;
+use super::direct::{HistoryPoint, WarpParams};
+use super::loss::ChamferProblem;
+use super::warp::WarpGrad;
+use std::time::Instant;
+
+/// Points the network reads per tile.
+pub const INPUT_POINTS: usize = 1024;
+
+/// Layer widths.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointNetSizes {
+    /// Per-point MLP widths, starting with the input (3).
+    pub point: Vec<usize>,
+    /// Fully connected widths after the max-pool (the first equals `point`'s last), ending with
+    /// the output (6K).
+    pub fc: Vec<usize>,
+}
+
+impl PointNetSizes {
+    /// 3-64-128-512, max-pool, 512-256-6K.
+    pub fn paper(k: usize) -> Self {
+        PointNetSizes {
+            point: vec![3, 64, 128, 512],
+            fc: vec![512, 256, 6 * k],
+        }
+    }
+}
+
+/// One dense layer `Y = X W + b` (W is `inp x out`, row major).
+#[derive(Debug, Clone)]
+struct Linear {
+    inp: usize,
+    out: usize,
+    /// `inp * out` weights then `out` biases.
+    offset: usize,
+}
+
+/// `C (m x n) = A (m x k) · B (k x n)` (+ C when `acc`), all row major; `ta`/`tb`: the slice
+/// holds the operand transposed. Runs on nalgebra's gemm (matrixmultiply's kernels for large
+/// sizes, without `unsafe` here): a row-major `r x c` slice is the column-major `c x r`
+/// transpose, so `Cᵀ = Bᵀ Aᵀ` is computed in nalgebra's layout.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[f64],
+    ta: bool,
+    b: &[f64],
+    tb: bool,
+    c: &mut [f64],
+    acc: bool,
+) {
+    use nalgebra::{DMatrixView, DMatrixViewMut};
+    let beta = if acc { 1.0 } else { 0.0 };
+    let mut cv = DMatrixViewMut::from_slice(&mut c[..m * n], n, m);
+    // Bᵀ (n x k) and Aᵀ (k x m) in column-major.
+    let bt_view = (!tb).then(|| DMatrixView::from_slice(&b[..k * n], n, k));
+    let bt_owned = tb.then(|| DMatrixView::from_slice(&b[..k * n], k, n).transpose());
+    let at_view = (!ta).then(|| DMatrixView::from_slice(&a[..m * k], k, m));
+    let at_owned = ta.then(|| DMatrixView::from_slice(&a[..m * k], m, k).transpose());
+    match (&bt_view, &bt_owned, &at_view, &at_owned) {
+        (Some(l), _, Some(r), _) => cv.gemm(1.0, l, r, beta),
+        (Some(l), _, _, Some(r)) => cv.gemm(1.0, l, r, beta),
+        (_, Some(l), Some(r), _) => cv.gemm(1.0, l, r, beta),
+        (_, Some(l), _, Some(r)) => cv.gemm(1.0, l, r, beta),
+        _ => {}
+    }
+}
+
+/// A PointNet with its weights in one flat vector (for Adam).
+#[derive(Debug, Clone)]
+pub struct PointNet {
+    pub sizes: PointNetSizes,
+    point: Vec<Linear>,
+    fc: Vec<Linear>,
+    /// All weights and biases.
+    pub params: Vec<f64>,
+}
+
+/// Activations kept by the forward pass for the backward pass.
+struct Tape {
+    /// Per-point activations, layer by layer (`n x width`, after ReLU), starting with the input.
+    point_acts: Vec<Vec<f64>>,
+    /// Argmax row of each pooled channel.
+    argmax: Vec<usize>,
+    /// FC activations, starting with the pooled vector (the last is the output).
+    fc_acts: Vec<Vec<f64>>,
+}
+
+impl PointNet {
+    /// He-initialised weights from a fixed seed; the output layer starts at zero.
+    pub fn new(sizes: PointNetSizes, seed: u64) -> Self {
+        let mut off = 0;
+        let mut mk = |w: &[usize]| {
+            w.windows(2)
+                .map(|p| {
+                    let l = Linear {
+                        inp: p[0],
+                        out: p[1],
+                        offset: off,
+                    };
+                    off += p[0] * p[1] + p[1];
+                    l
+                })
+                .collect::<Vec<_>>()
+        };
+        let point = mk(&sizes.point);
+        let fc = mk(&sizes.fc);
+        let mut params = vec![0.0; off];
+        let mut s = seed ^ 0x9E37_79B9_7F4A_7C15;
+        let mut uni = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64) / ((1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let last = fc.len().saturating_sub(1);
+        for (i, l) in point.iter().chain(fc.iter()).enumerate() {
+            let is_out = i == point.len() + last;
+            let scale = if is_out {
+                0.0
+            } else {
+                (6.0 / l.inp as f64).sqrt()
+            };
+            for v in &mut params[l.offset..l.offset + l.inp * l.out] {
+                *v = uni() * scale;
+            }
+        }
+        PointNet {
+            sizes,
+            point,
+            fc,
+            params,
+        }
+    }
+
+    fn dense(&self, l: &Linear, x: &[f64], rows: usize, relu: bool) -> Vec<f64> {
+        let w = &self.params[l.offset..l.offset + l.inp * l.out];
+        let b = &self.params[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out];
+        let mut y = vec![0.0; rows * l.out];
+        for r in 0..rows {
+            y[r * l.out..(r + 1) * l.out].copy_from_slice(b);
+        }
+        gemm(rows, l.inp, l.out, x, false, w, false, &mut y, true);
+        if relu {
+            for v in &mut y {
+                *v = v.max(0.0);
+            }
+        }
+        y
+    }
+
+    fn forward_tape(&self, input: &[[f64; 3]]) -> Tape {
+        let n = input.len();
+        let mut acts = vec![input
+            .iter()
+            .flat_map(|p| p.iter().copied())
+            .collect::<Vec<f64>>()];
+        for l in &self.point {
+            let y = self.dense(l, acts.last().map(|v| v.as_slice()).unwrap_or(&[]), n, true);
+            acts.push(y);
+        }
+        let c = self.sizes.point.last().copied().unwrap_or(0);
+        let h = acts.last().cloned().unwrap_or_default();
+        let mut pooled = vec![f64::NEG_INFINITY; c];
+        let mut argmax = vec![0; c];
+        for r in 0..n {
+            for j in 0..c {
+                if h[r * c + j] > pooled[j] {
+                    pooled[j] = h[r * c + j];
+                    argmax[j] = r;
+                }
+            }
+        }
+        let mut fc_acts = vec![pooled];
+        let last = self.fc.len().saturating_sub(1);
+        for (i, l) in self.fc.iter().enumerate() {
+            let y = self.dense(
+                l,
+                fc_acts.last().map(|v| v.as_slice()).unwrap_or(&[]),
+                1,
+                i != last,
+            );
+            fc_acts.push(y);
+        }
+        Tape {
+            point_acts: acts,
+            argmax,
+            fc_acts,
+        }
+    }
+
+    /// The network output for `input` (normalised points).
+    pub fn forward(&self, input: &[[f64; 3]]) -> Vec<f64> {
+        self.forward_tape(input).fc_acts.pop().unwrap_or_default()
+    }
+
+    /// ∂L/∂params given ∂L/∂output, by back-propagation through the tape.
+    fn backward(&self, tape: &Tape, dout: &[f64]) -> Vec<f64> {
+        let mut grad = vec![0.0; self.params.len()];
+        let n = tape.point_acts[0].len() / 3;
+        let mut dy = dout.to_vec();
+        for i in (0..self.fc.len()).rev() {
+            let l = &self.fc[i];
+            let x = &tape.fc_acts[i];
+            // dW = xᵀ dy, db = dy, dx = dy Wᵀ (then the previous ReLU's mask).
+            gemm(
+                l.inp,
+                1,
+                l.out,
+                x,
+                true,
+                &dy,
+                false,
+                &mut grad[l.offset..l.offset + l.inp * l.out],
+                false,
+            );
+            grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out].copy_from_slice(&dy);
+            let w = &self.params[l.offset..l.offset + l.inp * l.out];
+            let mut dx = vec![0.0; l.inp];
+            gemm(1, l.out, l.inp, &dy, false, w, true, &mut dx, false);
+            if i > 0 {
+                for (d, a) in dx.iter_mut().zip(x) {
+                    if *a <= 0.0 {
+                        *d = 0.0;
+                    }
+                }
+            }
+            dy = dx;
+        }
+        // Max-pool: the pooled gradient goes to the argmax row (pooled values are ReLU outputs).
+        let c = self.sizes.point.last().copied().unwrap_or(0);
+        let mut dh = vec![0.0; n * c];
+        for j in 0..c {
+            dh[tape.argmax[j] * c + j] += dy[j];
+        }
+        for i in (0..self.point.len()).rev() {
+            let l = &self.point[i];
+            let y = &tape.point_acts[i + 1];
+            for (d, a) in dh.iter_mut().zip(y) {
+                if *a <= 0.0 {
+                    *d = 0.0;
+                }
+            }
+            let x = &tape.point_acts[i];
+            gemm(
+                l.inp,
+                n,
+                l.out,
+                x,
+                true,
+                &dh,
+                false,
+                &mut grad[l.offset..l.offset + l.inp * l.out],
+                false,
+            );
+            let gb = &mut grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out];
+            for r in 0..n {
+                for j in 0..l.out {
+                    gb[j] += dh[r * l.out + j];
+                }
+            }
+            if i > 0 {
+                let w = &self.params[l.offset..l.offset + l.inp * l.out];
+                let mut dx = vec![0.0; n * l.inp];
+                gemm(n, l.out, l.inp, &dh, false, w, true, &mut dx, false);
+                dh = dx;
+            }
+        }
+        grad
+    }
+}
+
+/// Normalised network input: a stride subsample of the after points, centred on the tile
+/// centre (z on the mean) and divided by half the tile width.
+pub fn network_input(after: &[[f64; 3]], center: [f64; 2], half_width_m: f64) -> Vec<[f64; 3]> {
+    let step = after.len().div_ceil(INPUT_POINTS).max(1);
+    let zm = after.iter().map(|p| p[2]).sum::<f64>() / after.len().max(1) as f64;
+    let s = 1.0 / half_width_m.max(1e-6);
+    after
+        .iter()
+        .step_by(step)
+        .map(|p| {
+            [
+                (p[0] - center[0]) * s,
+                (p[1] - center[1]) * s,
+                (p[2] - zm) * s,
+            ]
+        })
+        .collect()
+}
+
+/// Trains a fresh network on one tile for `steps` Adam steps; returns the warp of the last
+/// step and the loss history.
+pub fn optimise_pointnet(
+    prob: &ChamferProblem,
+    params: &WarpParams,
+    steps: usize,
+    lr: f64,
+    center: [f64; 2],
+    half_width_m: f64,
+) -> (super::warp::RbfWarp, Vec<HistoryPoint>) {
+    let start = Instant::now();
+    let input = network_input(&prob.after, center, half_width_m);
+    let mut net = PointNet::new(PointNetSizes::paper(params.len()), 1);
+    let theta0 = params.zero_theta();
+    let mut adam = Adam::new(net.params.len(), lr);
+    let mut hist = Vec::with_capacity(steps + 1);
+    let theta_of =
+        |out: &[f64]| -> Vec<f64> { theta0.iter().zip(out).map(|(a, b)| a + b).collect() };
+    for step in 0..steps {
+        let tape = net.forward_tape(&input);
+        let theta = theta_of(tape.fc_acts.last().map(|v| v.as_slice()).unwrap_or(&[]));
+        let warp = params.to_warp(&theta);
+        let mut g = WarpGrad::zeros(params.len());
+        let loss = prob.evaluate(&warp, Some(&mut g)).total();
+        hist.push(HistoryPoint {
+            step,
+            wall_s: start.elapsed().as_secs_f64(),
+            loss,
+        });
+        let dtheta = params.grad_to_theta(&theta, &g);
+        let gw = net.backward(&tape, &dtheta);
+        adam.step(&mut net.params, &gw);
+    }
+    let warp = params.to_warp(&theta_of(&net.forward(&input)));
+    hist.push(HistoryPoint {
+        step: steps,
+        wall_s: start.elapsed().as_secs_f64(),
+        loss: prob.evaluate(&warp, None).total(),
+    });
+    (warp, hist)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        let sizes = PointNetSizes {
+            point: vec![3, 5, 4],
+            fc: vec![4, 6, 3],
+        };
+        let mut net = PointNet::new(sizes, 3);
+        // Non-zero output layer so every path carries gradient.
+        let n = net.params.len();
+        for (i, p) in net.params.iter_mut().enumerate() {
+            *p += 0.1 * ((i as f64) * 0.77).sin();
+        }
+        let input: Vec<[f64; 3]> = (0..7)
+            .map(|i| {
+                let t = i as f64;
+                [(t * 1.3).sin(), (t * 0.7).cos(), 0.3 * t - 1.0]
+            })
+            .collect();
+        let gout = [0.7, -1.1, 0.4];
+        let f = |net: &PointNet| {
+            net.forward(&input)
+                .iter()
+                .zip(&gout)
+                .map(|(a, b)| a * b)
+                .sum::<f64>()
+        };
+        let tape = net.forward_tape(&input);
+        let g = net.backward(&tape, &gout);
+        let h = 1e-6;
+        let mut checked = 0;
+        for i in 0..n {
+            let mut a = net.clone();
+            a.params[i] += h;
+            let mut b = net.clone();
+            b.params[i] -= h;
+            let fd = (f(&a) - f(&b)) / (2.0 * h);
+            assert!(
+                (fd - g[i]).abs() < 1e-6 * (1.0 + fd.abs()),
+                "param {i}: fd {fd} analytic {}",
+                g[i]
+            );
+            checked += (g[i] != 0.0) as usize;
+        }
+        assert!(
+            checked > n / 3,
+            "too few non-zero gradients: {checked} of {n}"
+        );
+    }
+
+    #[test]
+    fn output_starts_at_zero() {
+        let net = PointNet::new(PointNetSizes::paper(4), 1);
+        let out = net.forward(&[[0.1, 0.2, 0.3], [-0.5, 0.4, 0.0]]);
+        assert_eq!(out.len(), 24);
+        assert!(out.iter().all(|v| *v == 0.0));
+    }
+}

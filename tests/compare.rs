@@ -1,0 +1,246 @@
+//! End-to-end tests of `citydiff::compare` on a tiny generated city (1 x 1 block) with the
+//! oracle registration: accuracy well above chance, and tiling independence.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use citydiff::cloud::{Cloud, Schema};
+use citydiff::compare::{compare_clouds, warp_views, Traversal, View};
+use citydiff::config::CompareConfig;
+use citydiff::eval::truth::EpochTruth;
+use citydiff::sfm::SfmModel;
+use citydiff::synth::drift::DriftField;
+use citydiff::synth::{generate, SynthParams};
+
+struct Epoch {
+    cloud: Cloud,
+    views: Vec<View>,
+    tracks: Vec<Vec<u32>>,
+    truth: EpochTruth,
+}
+
+fn load(model: &SfmModel, truth: EpochTruth) -> Epoch {
+    let mut index: HashMap<u32, u32> = HashMap::new();
+    let mut views = Vec::new();
+    for (id, img) in &model.images {
+        let cam = model.cameras.get(&img.camera_id).expect("camera of image");
+        index.insert(*id, views.len() as u32);
+        views.push(View {
+            camera: cam.clone(),
+            pose: img.pose,
+        });
+    }
+    let mut cloud = Cloud::with_schema(
+        &Schema {
+            track_len: true,
+            ..Schema::default()
+        },
+        model.points.len(),
+    );
+    let mut tracks = Vec::new();
+    for p in &model.points {
+        cloud.push_xyz(p.xyz, p.id);
+        cloud.track_len.as_mut().unwrap().push(p.track.len() as u32);
+        let mut t: Vec<u32> = p.track.iter().map(|e| index[&e.image_id]).collect();
+        t.sort_unstable();
+        t.dedup();
+        tracks.push(t);
+    }
+    Epoch {
+        cloud,
+        views,
+        tracks,
+        truth,
+    }
+}
+
+/// Generates the city once per test binary run and loads it with the oracle registration.
+fn city() -> (Epoch, Epoch) {
+    let dir = tempfile::tempdir().unwrap();
+    let params = SynthParams {
+        seed: 5,
+        blocks_x: 1,
+        blocks_y: 1,
+        mask_pairs: 0,
+        ..SynthParams::default()
+    };
+    generate(&params, dir.path(), &mut |_| {}).unwrap();
+    let root = dir.path();
+    let read = |e: &str| citydiff::io::colmap::read_model(&root.join(e)).unwrap();
+    let tb = EpochTruth::read_csv(&root.join("truth/points_before.csv")).unwrap();
+    let ta = EpochTruth::read_csv(&root.join("truth/points_after.csv")).unwrap();
+    let before = load(&read("before"), tb);
+    let mut after = load(&read("after"), ta);
+    for (p, id) in after.cloud.xyz.iter_mut().zip(&after.cloud.point_id) {
+        *p = after.truth.true_xyz[after.truth.index_of(*id).unwrap()];
+    }
+    let drift = DriftField::load(&root.join("truth/drift.json")).unwrap();
+    after.views = warp_views(&after.views, &|c| drift.undo(c));
+    let _ = Path::new("");
+    (before, after)
+}
+
+fn traversal<'a>(e: &'a Epoch, core: Option<&'a [bool]>) -> Traversal<'a> {
+    Traversal {
+        cloud: &e.cloud,
+        views: &e.views,
+        tracks: Some(&e.tracks),
+        core,
+    }
+}
+
+/// Point-level IoU of the changed class over non-ground points.
+fn iou(e: &Epoch, labels: &[Option<citydiff::eval::ChangeKind>]) -> f64 {
+    let (mut tp, mut fp, mut fn_) = (0u64, 0u64, 0u64);
+    for (i, id) in e.cloud.point_id.iter().enumerate() {
+        let t = e.truth.index_of(*id).unwrap();
+        if e.truth.ground[t] {
+            continue;
+        }
+        match (e.truth.changed[t], labels[i].is_some()) {
+            (true, true) => tp += 1,
+            (false, true) => fp += 1,
+            (true, false) => fn_ += 1,
+            _ => {}
+        }
+    }
+    tp as f64 / (tp + fp + fn_).max(1) as f64
+}
+
+#[test]
+fn tiny_city_end_to_end_and_tiling() {
+    let (before, after) = city();
+    let cfg = CompareConfig::default();
+    let res = compare_clouds(&traversal(&before, None), &traversal(&after, None), &cfg).unwrap();
+    let (ib, ia) = (
+        iou(&before, &res.before.label),
+        iou(&after, &res.after.label),
+    );
+    // Plain C2C at 2 m scores an IoU of the changed class of about 0.1-0.2 on such cities.
+    assert!(
+        ib > 0.3 && ia > 0.3,
+        "IoU change before {ib:.3} after {ia:.3}"
+    );
+    // Ground against truth (measured on the 2 x 2 cities: precision 0.96-0.98, recall 0.91-0.95).
+    let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
+    for (e, r) in [(&before, &res.before), (&after, &res.after)] {
+        for (i, id) in e.cloud.point_id.iter().enumerate() {
+            let t = e.truth.index_of(*id).unwrap();
+            match (e.truth.ground[t], r.ground[i]) {
+                (true, true) => tp += 1,
+                (false, true) => fp += 1,
+                (true, false) => fn_ += 1,
+                _ => {}
+            }
+        }
+    }
+    let precision = tp as f64 / (tp + fp).max(1) as f64;
+    let recall = tp as f64 / (tp + fn_).max(1) as f64;
+    assert!(
+        precision > 0.95 && recall > 0.9,
+        "ground precision {precision:.3} recall {recall:.3}"
+    );
+
+    // Tiling: two tiles split at the median x, each with a 30 m buffer as context, labelling
+    // its core only. The free-space rays of a tile come from its own points only, so that
+    // check is tile-independent only with a buffer of fov_range_m; it is off here.
+    let cfg = CompareConfig {
+        free_space_check: false,
+        ..CompareConfig::default()
+    };
+    let whole = compare_clouds(&traversal(&before, None), &traversal(&after, None), &cfg).unwrap();
+    let mut xs: Vec<f64> = before.cloud.xyz.iter().map(|p| p[0]).collect();
+    xs.sort_by(f64::total_cmp);
+    let cut = xs[xs.len() / 2];
+    let buffer_m = 30.0;
+    let mut merged: [Vec<Option<citydiff::eval::ChangeKind>>; 2] = [
+        vec![None; before.cloud.len()],
+        vec![None; after.cloud.len()],
+    ];
+    for side in [0, 1] {
+        let in_core = |x: f64| if side == 0 { x < cut } else { x >= cut };
+        let in_buf = |x: f64| {
+            if side == 0 {
+                x < cut + buffer_m
+            } else {
+                x >= cut - buffer_m
+            }
+        };
+        let sub = |e: &Epoch| {
+            let idx: Vec<usize> = (0..e.cloud.len())
+                .filter(|&i| in_buf(e.cloud.xyz[i][0]))
+                .collect();
+            let mut c = Cloud::with_schema(&e.cloud.schema(), idx.len());
+            for &i in &idx {
+                c.push_from(&e.cloud, i);
+            }
+            let tracks: Vec<Vec<u32>> = idx.iter().map(|&i| e.tracks[i].clone()).collect();
+            let core: Vec<bool> = idx.iter().map(|&i| in_core(e.cloud.xyz[i][0])).collect();
+            (idx, c, tracks, core)
+        };
+        let (ib, cb, trb, coreb) = sub(&before);
+        let (ia, ca, tra, corea) = sub(&after);
+        let tb = Traversal {
+            cloud: &cb,
+            views: &before.views,
+            tracks: Some(&trb),
+            core: Some(&coreb),
+        };
+        let ta = Traversal {
+            cloud: &ca,
+            views: &after.views,
+            tracks: Some(&tra),
+            core: Some(&corea),
+        };
+        let r = compare_clouds(&tb, &ta, &cfg).unwrap();
+        for (k, &i) in ib.iter().enumerate() {
+            if coreb[k] {
+                merged[0][i] = r.before.label[k];
+            }
+        }
+        for (k, &i) in ia.iter().enumerate() {
+            if corea[k] {
+                merged[1][i] = r.after.label[k];
+            }
+        }
+    }
+    // Compare points farther than the buffer from the data's edge.
+    let all: Vec<[f64; 3]> = before
+        .cloud
+        .xyz
+        .iter()
+        .chain(&after.cloud.xyz)
+        .copied()
+        .collect();
+    let (lo, hi) = all
+        .iter()
+        .fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), p| {
+            (
+                [lo[0].min(p[0]), lo[1].min(p[1])],
+                [hi[0].max(p[0]), hi[1].max(p[1])],
+            )
+        });
+    let interior = |p: [f64; 3]| {
+        p[0] > lo[0] + buffer_m
+            && p[0] < hi[0] - buffer_m
+            && p[1] > lo[1] + buffer_m
+            && p[1] < hi[1] - buffer_m
+    };
+    let mut checked = 0;
+    for (e, w, m) in [
+        (&before, &whole.before.label, &merged[0]),
+        (&after, &whole.after.label, &merged[1]),
+    ] {
+        for i in 0..e.cloud.len() {
+            if interior(e.cloud.xyz[i]) {
+                checked += 1;
+                assert_eq!(
+                    w[i], m[i],
+                    "point {} at {:?}",
+                    e.cloud.point_id[i], e.cloud.xyz[i]
+                );
+            }
+        }
+    }
+    assert!(checked > 1000, "{checked} interior points");
+}
