@@ -1078,7 +1078,7 @@ impl Crs {
         }
         let proj4 = kept.join(" ");
         // Validate with the engine, so errors show up at parse time.
-        proj4rs::Proj::from_proj_string(&proj4).map_err(|e| parse_err(s, e.to_string()))?;
+        proj4rs_parse(&proj4).map_err(|e| parse_err(s, e))?;
         let params =
             ProjParams::from_proj4(&proj4).ok_or_else(|| parse_err(s, "missing +proj="))?;
         let kind = kind_of_proj4(&proj4);
@@ -1141,6 +1141,11 @@ impl Crs {
     /// PROJ.4 definition, else by identical WKT), a compatible vertical CRS (equal, or unknown
     /// on one side) and the same units.
     pub fn same_as(&self, other: &Crs) -> bool {
+        // Identical definitions are the same CRS, whatever they lack (a vertical-only CRS has
+        // neither a horizontal code nor a PROJ string: a fuzzer finding).
+        if self == other {
+            return true;
+        }
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * a.abs().max(b.abs()).max(1.0);
         if !close(self.horizontal_unit_m, other.horizontal_unit_m)
             || !close(self.vertical_unit_m, other.vertical_unit_m)
@@ -1703,6 +1708,20 @@ impl<'a> GeoKeys<'a> {
 // Transforms
 // ---------------------------------------------------------------------------------------------
 
+/// proj4rs's parser, guarded: PROJ strings are ASCII (proj4rs slices non-ASCII input at byte
+/// offsets and panics, a fuzzer finding in fuzz/regressions/crs), and any other panic inside it
+/// becomes an error.
+fn proj4rs_parse(def: &str) -> Result<proj4rs::Proj, String> {
+    if !def.is_ascii() {
+        return Err("a PROJ string must be ASCII".into());
+    }
+    match crate::io::catch_quiet(|| proj4rs::Proj::from_proj_string(def)) {
+        Ok(Ok(p)) => Ok(p),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(_) => Err("the PROJ string could not be parsed".into()),
+    }
+}
+
 /// Transforms coordinates from one CRS to another.
 ///
 /// Geographic coordinates are longitude, latitude in degrees (x, y) and height (z); see the
@@ -1865,8 +1884,7 @@ impl RustEngine {
         };
         let make = |crs: &Crs| -> Result<(proj4rs::Proj, bool), CrsError> {
             let def = rust_definition(crs)?;
-            let p = proj4rs::Proj::from_proj_string(def)
-                .map_err(|e| engine_err(format!("{def:?}: {e}")))?;
+            let p = proj4rs_parse(def).map_err(|e| engine_err(format!("{def:?}: {e}")))?;
             let geo = p.is_latlong();
             Ok((p, geo))
         };

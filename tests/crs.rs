@@ -513,3 +513,27 @@ fn codes_outside_the_table() {
         assert_eq!((v.kind, v.vertical_epsg), (CrsKind::Vertical, Some(6647)));
     }
 }
+
+/// Fuzzer finding (fuzz/regressions/crs/proj4rs-dms-char-boundary.txt): proj4rs panicked on a
+/// non-ASCII parameter value.
+#[test]
+fn non_ascii_proj_string_is_an_error_not_a_panic() {
+    let err = citydiff::crs::Crs::parse("+proj=longlat +lon_0=\u{e9}1\"").unwrap_err();
+    assert!(err.to_string().contains("ASCII"), "{err}");
+}
+
+/// Fuzzer finding (fuzz/regressions/crs/same-as-vertical-only.txt): a vertical-only CRS was not
+/// the same as itself.
+#[test]
+fn every_parsed_crs_is_the_same_as_itself() {
+    for text in [
+        "6360",
+        "EPSG:6360",
+        "EPSG:2991+6360",
+        "EPSG:32648",
+        "+proj=utm +zone=48 +datum=WGS84",
+    ] {
+        let c = citydiff::crs::Crs::parse(text).unwrap();
+        assert!(c.same_as(&c), "{text}: {c:?}");
+    }
+}
