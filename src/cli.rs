@@ -281,6 +281,43 @@ pub enum BaselineKind {
     Oracle,
 }
 
+impl BaselineKind {
+    fn baseline(self) -> crate::eval::Baseline {
+        match self {
+            BaselineKind::C2c => crate::eval::Baseline::C2c,
+            BaselineKind::Oracle => crate::eval::Baseline::Oracle,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            BaselineKind::C2c => "c2c",
+            BaselineKind::Oracle => "oracle",
+        }
+    }
+
+    fn description(self) -> &'static str {
+        match self {
+            BaselineKind::C2c => "plain cloud-to-cloud distance, no registration",
+            BaselineKind::Oracle => "cloud-to-cloud after undoing the true drift",
+        }
+    }
+}
+
+/// Runs a baseline on the synthetic city `truth` into `dir` (created), scores it and writes
+/// `dir/eval.json`.
+fn run_baseline_into(
+    truth: &std::path::Path,
+    kind: BaselineKind,
+    dir: &std::path::Path,
+    opts: &crate::eval::EvalOptions,
+) -> anyhow::Result<crate::eval::EvalReport> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let report = crate::eval::run_baseline(truth, kind.baseline(), dir, opts)?;
+    report.write_json(&dir.join(crate::eval::REPORT_FILE))?;
+    Ok(report)
+}
+
 /// Parses the command line, runs it, and maps the outcome to an exit code.
 pub fn run() -> ExitCode {
     install_panic_hook();
@@ -408,30 +445,25 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
 }
 
 fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
-    use crate::eval::{self, Baseline, EvalOptions};
+    use crate::eval::{self, EvalOptions};
     let opts = EvalOptions::from_config(config);
     let (report, out_dir) = match (a.baseline, &a.result) {
         (Some(kind), _) => {
-            let (kind, name) = match kind {
-                BaselineKind::C2c => (Baseline::C2c, "c2c"),
-                BaselineKind::Oracle => (Baseline::Oracle, "oracle"),
-            };
             let out = a
                 .out
                 .clone()
-                .unwrap_or_else(|| a.truth.join(format!("baseline-{name}")));
-            std::fs::create_dir_all(&out)
-                .with_context(|| format!("cannot create {}", out.display()))?;
-            (eval::run_baseline(&a.truth, kind, &out, &opts)?, out)
+                .unwrap_or_else(|| a.truth.join(format!("baseline-{}", kind.name())));
+            (run_baseline_into(&a.truth, kind, &out, &opts)?, out)
         }
-        (None, Some(result)) => (
-            eval::evaluate(&a.truth, result, &opts)?,
-            a.out.clone().unwrap_or_else(|| result.clone()),
-        ),
+        (None, Some(result)) => {
+            let out = a.out.clone().unwrap_or_else(|| result.clone());
+            let report = eval::evaluate(&a.truth, result, &opts)?;
+            report.write_json(&out.join(eval::REPORT_FILE))?;
+            (report, out)
+        }
         (None, None) => anyhow::bail!("give --result OUT_DIR or --baseline c2c|oracle"),
     };
     let json = out_dir.join(eval::REPORT_FILE);
-    report.write_json(&json)?;
     print!("{report}");
     eprintln!("eval: scores written to {}", json.display());
     Ok(0)
@@ -441,7 +473,7 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
 /// far, scored by `eval`. Until registration and comparison land (issues 5 and 6) these are
 /// the two baselines the method must clear.
 fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
-    use crate::eval::{self, Baseline, EvalOptions};
+    use crate::eval::EvalOptions;
     let out = &a.out;
     if out.exists() {
         let ours = out.join("city").join("synth.json").is_file();
@@ -480,25 +512,13 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
     }
     let opts = EvalOptions::from_config(config);
     let mut lines = Vec::new();
-    for (kind, name, what) in [
-        (
-            Baseline::C2c,
-            "c2c",
-            "plain cloud-to-cloud distance, no registration",
-        ),
-        (
-            Baseline::Oracle,
-            "oracle",
-            "cloud-to-cloud after undoing the true drift",
-        ),
-    ] {
-        let dir = out.join(format!("baseline-{name}"));
-        std::fs::create_dir_all(&dir)?;
-        let report = eval::run_baseline(&city, kind, &dir, &opts)?;
-        report.write_json(&dir.join(eval::REPORT_FILE))?;
-        println!("== {name}: {what}\n{report}");
+    for kind in [BaselineKind::C2c, BaselineKind::Oracle] {
+        let dir = out.join(format!("baseline-{}", kind.name()));
+        let report = run_baseline_into(&city, kind, &dir, &opts)?;
+        println!("== {}: {}\n{report}", kind.name(), kind.description());
         lines.push(format!(
-            "  {name:<8} results and eval.json in {}",
+            "  {:<8} results and eval.json in {}",
+            kind.name(),
             dir.display()
         ));
     }

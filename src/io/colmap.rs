@@ -127,7 +127,7 @@ pub fn read_model(dir: &Path) -> Result<SfmModel, IoError> {
 /// Reads `cameras.bin`, `images.bin` and `points3D.bin` from `dir`.
 pub fn read_model_binary(dir: &Path) -> Result<SfmModel, IoError> {
     let cameras = read_cameras_binary(&dir.join(CAMERAS_BIN))?;
-    let images = read_images_binary(&dir.join(IMAGES_BIN), &cameras)?;
+    let images = read_images_binary(&dir.join(IMAGES_BIN), &cameras, true)?;
     let table = ImageTable::from_images(&images);
     let points = read_points_binary(&dir.join(POINTS_BIN), &table)?;
     Ok(SfmModel {
@@ -184,35 +184,7 @@ pub fn read_cameras_and_poses(
 ) -> Result<(BTreeMap<u32, Camera>, BTreeMap<u32, Image>), IoError> {
     if dir.join(CAMERAS_BIN).is_file() && dir.join(IMAGES_BIN).is_file() {
         let cameras = read_cameras_binary(&dir.join(CAMERAS_BIN))?;
-        let path = dir.join(IMAGES_BIN);
-        let mut src = BinSource::open(&path)?;
-        let count = src.u64("image count")?;
-        src.check_count(count, IMAGE_MIN, "images")?;
-        let mut images = BTreeMap::new();
-        for i in 0..count {
-            let head = read_image_head(&mut src, i)?;
-            if !cameras.contains_key(&head.camera_id) {
-                return Err(src.parse_err(
-                    head.at + 60,
-                    format!(
-                        "image {} names camera {}, which is not in {CAMERAS_BIN}",
-                        head.id, head.camera_id
-                    ),
-                ));
-            }
-            src.skip(head.keypoints * KEYPOINT as u64, "keypoints")?;
-            let image = Image {
-                id: head.id,
-                pose: head.pose,
-                camera_id: head.camera_id,
-                name: head.name,
-                points2d: Vec::new(),
-            };
-            if images.insert(head.id, image).is_some() {
-                return Err(src.parse_err(head.at, format!("duplicate image id {}", head.id)));
-            }
-        }
-        src.expect_end("the last image")?;
+        let images = read_images_binary(&dir.join(IMAGES_BIN), &cameras, false)?;
         return Ok((cameras, images));
     }
     let cameras = read_cameras_text(&dir.join(CAMERAS_TXT))?;
@@ -526,6 +498,10 @@ fn point_schema() -> Schema {
 impl PointReader for ColmapPointReader {
     fn info(&self) -> &CloudInfo {
         &self.info
+    }
+
+    fn ids_from_file(&self) -> bool {
+        true
     }
 
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {
@@ -1168,9 +1144,12 @@ fn check_pose(pose: &Pose) -> Result<(), String> {
     Ok(())
 }
 
+/// Reads `images.bin`; without `keep_keypoints` the keypoints are skipped unread (the tile
+/// store needs only the poses of city-sized models).
 fn read_images_binary(
     path: &Path,
     cameras: &BTreeMap<u32, Camera>,
+    keep_keypoints: bool,
 ) -> Result<BTreeMap<u32, Image>, IoError> {
     let mut src = BinSource::open(path)?;
     let count = src.u64("image count")?;
@@ -1187,9 +1166,15 @@ fn read_images_binary(
                 ),
             ));
         }
+        let keypoints = if keep_keypoints {
+            head.keypoints
+        } else {
+            src.skip(head.keypoints * KEYPOINT as u64, "keypoints")?;
+            0
+        };
         // Bounded by the file size (checked in `read_image_head`).
-        let mut points2d = Vec::with_capacity(head.keypoints as usize);
-        let mut left = head.keypoints as usize;
+        let mut points2d = Vec::with_capacity(keypoints as usize);
+        let mut left = keypoints as usize;
         while left > 0 {
             let k = left.min(READ_BUF_BYTES / KEYPOINT);
             let at = src.offset();

@@ -202,6 +202,13 @@ pub trait PointReader: Send {
     /// Clears `buf`, sets its columns to [`CloudInfo::schema`] and reads up to `max_points`
     /// points into it. Returns the number read; 0 means the end of the input.
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError>;
+
+    /// Whether point ids come from the file (a COLMAP `POINT3D_ID`, a PLY `point_id`
+    /// property) rather than being the 0-based index of the point. [`MultiReader`] continues
+    /// index ids across files and keeps ids from the file as they are.
+    fn ids_from_file(&self) -> bool {
+        false
+    }
 }
 
 /// Opens any supported input: a file, a COLMAP model folder, a folder of tiles or a glob.
@@ -486,13 +493,13 @@ impl PointReader for MultiReader {
                     return Ok(0);
                 }
                 let file = &self.files[self.next_file];
-                self.current = Some(open_file(file, &self.opts)?);
+                let reader = open_file(file, &self.opts)?;
+                // A file that stores its own point ids keeps them.
+                self.offset_ids = !reader.ids_from_file();
+                self.current = Some(reader);
                 self.next_file += 1;
                 self.id_base += self.id_in_file;
                 self.id_in_file = 0;
-                // A file that stores its own point ids keeps them.
-                self.offset_ids =
-                    !(detect_format(file)? == Format::Ply && ply::has_point_id(file)?);
             }
             let r = self.current.as_mut().unwrap();
             let n = r.read_chunk(buf, max_points)?;
@@ -526,6 +533,10 @@ struct FiniteCheck {
 impl PointReader for FiniteCheck {
     fn info(&self) -> &CloudInfo {
         &self.info
+    }
+
+    fn ids_from_file(&self) -> bool {
+        self.inner.ids_from_file()
     }
 
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {

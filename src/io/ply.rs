@@ -1309,6 +1309,10 @@ impl PointReader for PlyReader {
         &self.info
     }
 
+    fn ids_from_file(&self) -> bool {
+        self.has_point_id()
+    }
+
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {
         buf.reset_to(&self.info.schema);
         let want = (self.count - self.next).min(max_points as u64) as usize;
