@@ -119,3 +119,51 @@ fn inspect_names_a_missing_path() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/no/such/cloud.ply"));
 }
+
+#[test]
+fn ingest_and_demo_refuse_bad_arguments_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let lund = fixture("colmap-lund/bin");
+    let out = citydiff(&[
+        "ingest",
+        "--before",
+        &lund,
+        "--after",
+        &lund,
+        "--store",
+        store.to_str().unwrap(),
+        "--memory-budget",
+        "lots",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--memory-budget lots"), "{err}");
+    assert!(!store.exists());
+
+    let out = citydiff(&[
+        "ingest",
+        "--before",
+        &lund,
+        "--after",
+        &lund,
+        "--store",
+        store.to_str().unwrap(),
+        "--buffer-m",
+        "500",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("buffer_m"));
+
+    // A folder the demo did not make is never replaced.
+    let foreign = dir.path().join("mine");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("keep.txt"), "user data").unwrap();
+    let out = citydiff(&["demo", "--out", foreign.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not made by `citydiff demo`"));
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("keep.txt")).unwrap(),
+        "user data"
+    );
+}
