@@ -51,24 +51,66 @@ pub enum Command {
     Reconstruct(Box<ReconstructArgs>),
     /// Cut both epochs into overlapping geo tiles in a memory-mapped store.
     Ingest(IngestArgs),
-    /// Register the after epoch onto the before epoch, tile by tile.
-    Register(NotBuiltArgs),
-    /// Compare the registered epochs tile by tile.
-    Compare(NotBuiltArgs),
-    /// Stitch per-tile results into one city-wide change layer.
-    Stitch(NotBuiltArgs),
+    /// Register the after epoch onto the before epoch, tile by tile (a shard of the tiles).
+    Register(StageArgs),
+    /// Compare the registered epochs tile by tile (a shard of the tiles).
+    Compare(StageArgs),
+    /// Stitch per-tile results into one city-wide change layer and write the outputs.
+    Stitch(StitchArgs),
     /// Run the whole job: ingest, register, compare, stitch, write outputs.
-    Detect(NotBuiltArgs),
+    Detect(DetectArgs),
     /// Generate a small synthetic city, detect its changes and score them.
     Demo(DemoArgs),
 }
 
-/// Arguments of a subcommand that a later milestone builds.
 #[derive(Debug, Args)]
-pub struct NotBuiltArgs {
-    /// Arguments of the future subcommand (accepted and ignored for now).
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    pub rest: Vec<String>,
+pub struct DetectArgs {
+    /// The before epoch: a COLMAP model folder (text or binary), LAS/LAZ, PLY, PCD, XYZ, a
+    /// folder or a glob of tiles.
+    #[arg(long)]
+    pub before: PathBuf,
+    /// The after epoch (reprojected into the before epoch's CRS when they differ).
+    #[arg(long)]
+    pub after: PathBuf,
+    /// Output folder: the change layer, the reports, the store and per-tile results. Run
+    /// again on the same folder to resume an interrupted run.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// CRS of inputs that carry none, e.g. EPSG:32648.
+    #[arg(long)]
+    pub crs: Option<String>,
+    /// Worker threads (default: config pipeline.threads; 0 = all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Peak memory to stay under, e.g. 2GiB, 512MiB (default: config).
+    #[arg(long)]
+    pub memory_budget: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct StageArgs {
+    /// The run folder (as for `detect --out`); its store is RUN/store unless --store says.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The tile store (default OUT/store, from `citydiff ingest --store OUT/store`).
+    #[arg(long)]
+    pub store: Option<PathBuf>,
+    /// Process shard I of N (0-based): every N-th tile of the Morton order, from the I-th.
+    #[arg(long, default_value = "0/1")]
+    pub shard: String,
+    /// Worker threads (default: config pipeline.threads; 0 = all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+#[derive(Debug, Args)]
+pub struct StitchArgs {
+    /// The run folder whose tiles every shard has registered and compared.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The tile store (default OUT/store).
+    #[arg(long)]
+    pub store: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -372,10 +414,10 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Eval(a) => eval(a, &config),
         Command::Reconstruct(a) => reconstruct(a, cli.verbose),
         Command::Ingest(a) => ingest(a, &config),
-        Command::Register(_) => not_built("register", "the registration (issue 5)"),
-        Command::Compare(_) => not_built("compare", "the change detection (issue 6)"),
-        Command::Stitch(_) => not_built("stitch", "the pipeline (issue 7)"),
-        Command::Detect(_) => not_built("detect", "the pipeline (issue 7)"),
+        Command::Register(a) => stage(a, &config, cli.verbose, true),
+        Command::Compare(a) => stage(a, &config, cli.verbose, false),
+        Command::Stitch(a) => stitch(a, &config),
+        Command::Detect(a) => detect(a, &config, cli.verbose).map(|(code, _)| code),
         Command::Demo(a) => demo(a, &config),
     }
 }
@@ -649,9 +691,173 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     Ok(0)
 }
 
-fn not_built(name: &str, milestone: &str) -> anyhow::Result<u8> {
-    eprintln!("citydiff: `{name}` is not built yet (it arrives with {milestone})");
-    Ok(EXIT_FATAL)
+/// A progress reporter for the tile stages: an indicatif bar per stage on a terminal, a log
+/// line every tenth of the tiles with `-v`, nothing otherwise.
+fn stage_progress(verbose: u8) -> impl FnMut(crate::pipeline::Progress<'_>) {
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut bar: Option<(String, indicatif::ProgressBar)> = None;
+    move |p: crate::pipeline::Progress<'_>| {
+        if tty {
+            if bar.as_ref().is_none_or(|(s, _)| s != p.stage) {
+                if let Some((_, b)) = bar.take() {
+                    b.finish();
+                }
+                let b = indicatif::ProgressBar::new(p.total as u64);
+                b.set_style(
+                    indicatif::ProgressStyle::with_template(
+                        "{prefix:>9} [{bar:40}] {pos}/{len} tiles {elapsed} (eta {eta})",
+                    )
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+                );
+                b.set_prefix(p.stage.to_string());
+                bar = Some((p.stage.to_string(), b));
+            }
+            if let Some((_, b)) = &bar {
+                b.set_position(p.done as u64);
+                if p.done == p.total {
+                    b.finish();
+                }
+            }
+        } else if verbose > 0 && (p.done == p.total || p.done % (p.total / 10).max(1) == 0) {
+            eprintln!("{}: {}/{} tiles", p.stage, p.done, p.total);
+        }
+    }
+}
+
+fn ingest_progress(p: &crate::store::IngestProgress) {
+    use crate::store::IngestProgress;
+    if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+        return;
+    }
+    match p {
+        IngestProgress::Reading {
+            epoch,
+            points,
+            total,
+        } => match total {
+            Some(t) => eprint!("\r   ingest reading {epoch:?}: {points}/{t} points   "),
+            None => eprint!("\r   ingest reading {epoch:?}: {points} points   "),
+        },
+        IngestProgress::Finalised { done, total } => {
+            eprint!("\r   ingest tiles {done}/{total}                 ");
+            if done == total {
+                eprintln!();
+            }
+        }
+    }
+}
+
+/// Prints failures and maps them to the exit code.
+fn failures_exit(failures: &[String]) -> u8 {
+    for f in failures {
+        eprintln!("citydiff: failed: {f}");
+    }
+    if failures.is_empty() {
+        0
+    } else {
+        EXIT_PARTIAL
+    }
+}
+
+fn detect(
+    a: &DetectArgs,
+    config: &Config,
+    verbose: u8,
+) -> anyhow::Result<(u8, crate::pipeline::DetectReport)> {
+    use crate::pipeline::{self, DetectOptions};
+    let mut cfg = config.clone();
+    if let Some(c) = &a.crs {
+        cfg.input.crs = c.clone();
+    }
+    if let Some(t) = a.threads {
+        cfg.pipeline.threads = t;
+    }
+    if let Some(b) = &a.memory_budget {
+        cfg.pipeline.memory_budget_bytes = crate::store::parse_bytes(b)
+            .map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
+    }
+    cfg.validate("command line")?;
+    let store_dir = pipeline::RunDir::new(&a.out).store();
+    let ingest_opts = crate::store::IngestOptions::from_config(&cfg, &store_dir)?;
+    let opts = DetectOptions {
+        before: a.before.clone(),
+        after: a.after.clone(),
+        out: a.out.clone(),
+        threads: cfg.pipeline.threads,
+        stop_after_tiles: None,
+    };
+    let mut progress = stage_progress(verbose);
+    let report = pipeline::detect(&opts, &cfg, &ingest_opts, &ingest_progress, &mut progress)?;
+    let s = &report.stitch;
+    println!(
+        "detect: {} tiles ({} ok, {} skipped, {} failed); {} disappeared and {} appeared points in {} regions",
+        s.tiles, s.tiles_ok, s.tiles_skipped, s.tiles_failed, s.disappeared_points, s.appeared_points, s.regions
+    );
+    let times: Vec<String> = report
+        .timings
+        .iter()
+        .map(|(k, v)| format!("{k} {v:.1} s"))
+        .collect();
+    println!("detect: {}", times.join(", "));
+    for w in &s.warnings {
+        eprintln!("citydiff: warning: {w}");
+    }
+    println!("detect: report {}", a.out.join("report.html").display());
+    let mut failures: Vec<String> = report
+        .stages
+        .iter()
+        .flat_map(|st| st.failures.clone())
+        .collect();
+    failures.sort();
+    failures.dedup();
+    Ok((failures_exit(&failures), report))
+}
+
+fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow::Result<u8> {
+    use crate::pipeline::{self, RunDir, Shard, StageOptions};
+    let shard = Shard::parse(&a.shard)?;
+    let run = RunDir::new(&a.out);
+    let store_dir = a.store.clone().unwrap_or_else(|| run.store());
+    let store = crate::store::Store::open(&store_dir)?;
+    let opts = StageOptions::new(shard, a.threads.unwrap_or(config.pipeline.threads))?;
+    let mut progress = stage_progress(verbose);
+    let summary = if register {
+        pipeline::register_store(&store, &run, config, &opts, &mut progress)?.0
+    } else {
+        pipeline::compare_store(&store, &run, config, &opts, &mut progress)?.0
+    };
+    println!(
+        "{}: shard {}/{}: {} tiles ({} computed, {} reused; {} ok, {} skipped, {} failed) in {:.1} s",
+        summary.stage,
+        shard.index,
+        shard.count,
+        summary.tiles,
+        summary.computed,
+        summary.reused,
+        summary.ok,
+        summary.skipped,
+        summary.failed,
+        summary.elapsed_s
+    );
+    Ok(failures_exit(&summary.failures))
+}
+
+fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
+    use crate::pipeline::{self, RunDir};
+    let run = RunDir::new(&a.out);
+    let store_dir = a.store.clone().unwrap_or_else(|| run.store());
+    let store = crate::store::Store::open(&store_dir)?;
+    let report = pipeline::stitch(&store, &run, config, &Default::default())?;
+    println!(
+        "stitch: {} tiles; {} disappeared and {} appeared points in {} regions",
+        report.tiles, report.disappeared_points, report.appeared_points, report.regions
+    );
+    for w in &report.warnings {
+        eprintln!("citydiff: warning: {w}");
+    }
+    println!("stitch: report {}", a.out.join("report.html").display());
+    Ok(failures_exit(&report.failures))
 }
 
 fn read_options(

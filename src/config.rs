@@ -83,6 +83,9 @@ pub enum Optimizer {
     Direct,
     /// Gauss-Newton / Levenberg-Marquardt on the warp parameters.
     Fast,
+    /// No registration (the identity warp): the ablation "compare without registering", and
+    /// inputs that are already aligned.
+    None,
 }
 
 /// Non-rigid RBF registration (paper section IV-A).
@@ -170,6 +173,9 @@ pub struct CompareConfig {
     /// response exceeds τ_cd (a flood fill in hops of `repopulate_radius_m`); off = the paper's
     /// single pass.
     pub repopulate_gated: bool,
+    /// Most hops of the gated flood fill (its reach is this times `repopulate_radius_m`; the
+    /// tile buffer must cover it for tiles to agree).
+    pub repopulate_max_hops: u32,
     /// Keep a change only where rays of the other traversal pass through its place.
     pub free_space_check: bool,
     /// Voxel side of the free-space ray traversal, metres.
@@ -212,6 +218,10 @@ pub struct PipelineConfig {
     pub memory_budget_bytes: u64,
     /// Capacity of each bounded channel between stages, tiles.
     pub channel_capacity: usize,
+    /// Changed points of one change type closer than this are one region, metres.
+    pub region_link_m: f64,
+    /// Also write the warped after cloud (`after_registered.ply`).
+    pub write_registered: bool,
 }
 
 impl Default for InputConfig {
@@ -279,6 +289,7 @@ impl Default for CompareConfig {
             repopulate: true,
             repopulate_ground: false,
             repopulate_gated: true,
+            repopulate_max_hops: 10,
             free_space_check: true,
             free_space_voxel_m: 1.0,
             free_space_margin_m: 1.0,
@@ -303,6 +314,8 @@ impl Default for PipelineConfig {
             threads: 0,
             memory_budget_bytes: 2 << 30,
             channel_capacity: 4,
+            region_link_m: 1.5,
+            write_registered: true,
         }
     }
 }
@@ -336,7 +349,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("register.lambda_reg", "regulariser weight (Table I: 0.01)"),
     ("register.learning_rate", "Adam learning rate (paper: 5e-4)"),
     ("register.steps", "optimisation steps per tile"),
-    ("register.optimizer", "\"pointnet\" (paper), \"direct\" (paper's baseline) or \"fast\""),
+    (
+        "register.optimizer",
+        "\"pointnet\" (paper), \"direct\" (paper's baseline), \"fast\" or \"none\" (no registration)",
+    ),
     ("register.point_budget", "points per epoch per tile given to the optimiser"),
     ("register.max_rigid_offset_m", "largest rigid offset the pre-alignment searches, metres"),
     ("compare.tau_ss", "subsampling track length: stable points have at least this many images (Table I: 7)"),
@@ -367,6 +383,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.repopulate", "grow changes back with the full cloud (paper)"),
     ("compare.repopulate_ground", "repopulation also labels ground points"),
     ("compare.repopulate_gated", "grow through full-cloud points whose own response exceeds tau_cd (flood fill); false = paper"),
+    (
+        "compare.repopulate_max_hops",
+        "most hops of the gated fill (reach = hops x repopulate_radius_m)",
+    ),
     ("compare.free_space_check", "keep a change only where rays of the other traversal cross its place"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
     ("compare.free_space_margin_m", "length of each ray left out before its point, metres"),
@@ -377,6 +397,14 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("pipeline.threads", "worker threads; 0 = all cores"),
     ("pipeline.memory_budget_bytes", "peak memory the run aims to stay under, bytes"),
     ("pipeline.channel_capacity", "capacity of each bounded channel between stages, tiles"),
+    (
+        "pipeline.region_link_m",
+        "changed points of one type closer than this form one region, metres",
+    ),
+    (
+        "pipeline.write_registered",
+        "also write the warped after cloud, after_registered.ply",
+    ),
 ];
 
 impl Config {
@@ -502,6 +530,14 @@ impl Config {
                 "pipeline.channel_capacity",
                 "0".into(),
                 "must be positive (channels are bounded)",
+            );
+        }
+        let r = self.pipeline.region_link_m;
+        if !(r > 0.0 && r.is_finite()) {
+            return bad(
+                "pipeline.region_link_m",
+                r.to_string(),
+                "must be a positive number of metres",
             );
         }
         let e = &self.eval;

@@ -12,6 +12,7 @@ pub mod crs;
 pub mod eval;
 pub mod inspect;
 pub mod io;
+pub mod pipeline;
 pub mod reconstruct;
 pub mod register;
 pub mod sfm;

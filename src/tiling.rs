@@ -513,6 +513,14 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
             radius_m: c.repopulate_radius_m,
         },
         Radius {
+            name: "compare.repopulate_radius_m x repopulate_max_hops + delta_cd_m (the gated fill's reach and its seeds' context)".into(),
+            radius_m: if c.repopulate && c.repopulate_gated {
+                c.repopulate_radius_m * f64::from(c.repopulate_max_hops) + c.delta_cd_m
+            } else {
+                0.0
+            },
+        },
+        Radius {
             name: "sqrt(register.delta_reg_m2)".into(),
             radius_m: reg,
         },
@@ -607,7 +615,7 @@ mod tests {
             .unwrap_err();
         let msg = err.to_string();
         assert!(
-            msg.contains("compare.delta_cd_m") && msg.contains("--buffer-m"),
+            msg.contains("repopulate_max_hops") && msg.contains("--buffer-m"),
             "{msg}"
         );
         // The registration context is the largest radius when the rigid offset is large.

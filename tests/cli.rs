@@ -46,13 +46,62 @@ fn help_lists_every_subcommand() {
 }
 
 #[test]
-fn subcommands_not_built_yet_say_so_and_exit_2() {
+fn pipeline_subcommands_refuse_bad_arguments_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().to_str().unwrap();
+    // Without their required arguments: clap's usage error.
     for sub in ["register", "compare", "stitch", "detect"] {
         let out = citydiff(&[sub]);
         assert_eq!(out.status.code(), Some(2), "{sub}");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("not built yet"), "{sub}: {err}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--"), "{sub}");
     }
+    // A run folder without a store names the missing manifest.
+    for sub in ["register", "compare", "stitch"] {
+        let out = citydiff(&[sub, "--out", d]);
+        assert_eq!(out.status.code(), Some(2), "{sub}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("store") && !err.contains("panicked"),
+            "{sub}: {err}"
+        );
+    }
+    // A bad shard.
+    let store = fixture("montpellier-lidarhd");
+    let out = citydiff(&["register", "--out", d, "--store", &store, "--shard", "3/3"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+    // A missing input, and a foreign output folder that detect must not touch.
+    let out = citydiff(&[
+        "detect",
+        "--before",
+        "/nonexistent.ply",
+        "--after",
+        "/nonexistent.ply",
+        "--out",
+        d,
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.ply"));
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
+    let las = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
+    let out = citydiff(&[
+        "detect",
+        "--before",
+        &las,
+        "--after",
+        &las,
+        "--out",
+        foreign.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a citydiff run folder"));
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("keep.txt")).unwrap(),
+        "mine"
+    );
+    assert_eq!(std::fs::read_dir(&foreign).unwrap().count(), 1);
 }
 
 #[test]

@@ -623,3 +623,22 @@ fn laz_speed() {
         "LAZ decoding slower than 1.5x the las crate"
     );
 }
+
+/// A layer size in a LAS 1.4 chunk that exceeds the chunk (the fuzzer's multi-GB allocation)
+/// is refused from the chunk table, before the decoder sizes a buffer from it.
+#[test]
+fn oversized_laz_layer_is_refused_before_decoding() {
+    let dir = tempfile::tempdir().unwrap();
+    let name = "test_data_77050_627760_LA93_IGN69.laz";
+    let p = patched(dir.path(), name, "layer.laz", |b| {
+        let offset_to_points = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
+        let record_len = u16::from_le_bytes(b[105..107].try_into().unwrap()) as usize;
+        // chunk table offset (8), first raw point, point count (4), then the Z layer size
+        // (the second u32 of Point14's nine).
+        let at = offset_to_points + 8 + record_len + 4 + 4;
+        b[at..at + 4].copy_from_slice(&0xF000_0000u32.to_le_bytes());
+    });
+    expect_err(&p, &["LAZ layer sizes", "chunk 0", "layers announce"]);
+    // The untouched file reads in full.
+    assert_eq!(open_and_read(&fixture(name)).unwrap(), 56_035);
+}

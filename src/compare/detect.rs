@@ -111,14 +111,16 @@ pub fn repopulate(
 
 /// Gated repopulation: grows from `seeds` (indices into `full`) through the points of `full`
 /// whose own response exceeds the threshold (`eligible`), hopping at most `radius_m` at a
-/// time, until no point is added (a flood fill; the result is the set of eligible points
-/// connected to a seed, so it does not depend on the visiting order). Returns the labelled
-/// flags, seeds included.
+/// time, for at most `max_hops` hops or until no point is added (a breadth-first flood fill:
+/// the result is the set of eligible points within `max_hops` hops of a seed, so it does not
+/// depend on the visiting order, and its reach is bounded, so a tile's buffer can hold it).
+/// Returns the labelled flags, seeds included.
 pub fn grow_gated(
     full: &[[f64; 3]],
     seeds: &[usize],
     eligible: &[bool],
     radius_m: f64,
+    max_hops: u32,
     origin: [f64; 3],
 ) -> Vec<bool> {
     let tree = LocalTree::new(full, origin);
@@ -130,7 +132,9 @@ pub fn grow_gated(
             frontier.push(s);
         }
     }
-    while !frontier.is_empty() {
+    let mut hops = 0;
+    while !frontier.is_empty() && hops < max_hops {
+        hops += 1;
         let found: Vec<Vec<usize>> = frontier
             .par_iter()
             .map(|&i| tree.within(full[i], radius_m))

@@ -94,7 +94,8 @@ impl GroundSurface {
     /// Fits the surface to `points`.
     pub fn fit(points: &[[f64; 3]], params: &GroundParams) -> Self {
         let cell_m = params.cell_m.max(1e-3);
-        let origin = points.first().map_or([0.0; 2], |p| [p[0], p[1]]);
+        // Cells at world multiples of cell_m, so that overlapping tiles bin alike.
+        let origin = [0.0; 2];
         let key = |p: &[f64; 3]| {
             (
                 ((p[0] - origin[0]) / cell_m).floor() as i64,

@@ -213,11 +213,15 @@ pub fn compare_clouds(
     check_config(cfg)?;
     check_input("before", before)?;
     check_input("after", after)?;
+    // A whole-number origin: positions minus it are exact in f64 (both are multiples of the
+    // positions' ulp), so distances, and their ties, do not depend on which tile computes them.
     let origin = before
         .cloud
         .bounds()
         .or_else(|| after.cloud.bounds())
-        .map_or([0.0; 3], |b| b.min);
+        .map_or([0.0; 3], |b| {
+            [b.min[0].floor(), b.min[1].floor(), b.min[2].floor()]
+        });
     let mut warnings = Vec::new();
     let pb = prepare(before, cfg, origin, &mut warnings, "before");
     let pa = prepare(after, cfg, origin, &mut warnings, "after");
@@ -580,6 +584,7 @@ fn direction(
             &seed_kept,
             &eligible,
             cfg.repopulate_radius_m,
+            cfg.repopulate_max_hops,
             origin,
         );
         for (j, &o) in on.iter().enumerate() {

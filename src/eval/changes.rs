@@ -119,6 +119,14 @@ impl ChangeKind {
         }
     }
 
+    /// The name used in reports and GeoJSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            ChangeKind::Disappeared => "disappeared",
+            ChangeKind::Appeared => "appeared",
+        }
+    }
+
     /// The paper's colour: blue for disappeared, red for appeared.
     pub fn color(self) -> [u8; 3] {
         match self {

@@ -1128,8 +1128,18 @@ fn open_laz(
                     ),
                 ));
             }
+            check_layer_sizes(&mut r, ctx, &laz_vlr, data_start + 8, table.as_ref())?;
             verified = true;
         }
+    }
+    if chunked && !verified && h.point_count > 0 {
+        // No chunk table: the first chunk's layers are bounded by the rest of the file (later
+        // chunks' positions are only known by decoding).
+        let whole = laz::laszip::ChunkTableEntry {
+            point_count: h.point_count,
+            byte_count: file_len.saturating_sub(data_start + 8),
+        };
+        check_layer_sizes(&mut r, ctx, &laz_vlr, data_start + 8, &[whole])?;
     }
     // Without a chunk table, bound the count by the compressed size (LAZ needs well over
     // 1/64 byte per point), so that a lying header cannot size buffers.
@@ -1147,6 +1157,72 @@ fn open_laz(
         .map_err(|e| ctx.read(data_start, e))?;
     laz::LasZipDecompressor::new(r, laz_vlr)
         .map_err(|e| las_err(format!("cannot start LAZ decompression: {e}")))
+}
+
+/// How many u32 layer sizes each item of a layered (LAS 1.4, point formats 6-10) chunk
+/// announces after its first raw point and point count; `None` for point-wise items.
+fn layer_count(item: &laz::LazItem) -> Option<u64> {
+    use laz::LazItemType as T;
+    match item.item_type() {
+        T::Point14 => Some(9),
+        T::RGB14 | T::WavePacket14 => Some(1),
+        T::RGBNIR14 => Some(2),
+        T::Byte14(n) => Some(u64::from(n)),
+        _ => None,
+    }
+}
+
+/// Checks every layered chunk's layer sizes against the chunk's size in the chunk table,
+/// before the decoder sizes its buffers from them (a corrupt size would otherwise ask for
+/// gigabytes). Point-wise (LAS 1.0-1.3 style) items carry no sizes and pass unchecked.
+fn check_layer_sizes(
+    r: &mut BufReader<File>,
+    ctx: &Ctx,
+    laz_vlr: &laz::LazVlr,
+    first_chunk_at: u64,
+    chunks: &[laz::laszip::ChunkTableEntry],
+) -> Result<(), IoError> {
+    let counts: Option<Vec<u64>> = laz_vlr.items().iter().map(layer_count).collect();
+    let Some(counts) = counts else {
+        return Ok(());
+    };
+    let n_sizes: u64 = counts.iter().sum();
+    let head = laz_vlr.items_size() + 4;
+    let mut sizes = vec![0u8; (n_sizes * 4) as usize];
+    let mut at = first_chunk_at;
+    for (k, chunk) in chunks.iter().enumerate() {
+        if chunk.point_count > 0 {
+            let fixed = head + 4 * n_sizes;
+            if chunk.byte_count < fixed {
+                return Err(ctx.field(
+                    "LAZ chunk table",
+                    format!(
+                        "chunk {k} at byte {at} holds {} bytes, less than its {fixed}-byte head",
+                        chunk.byte_count
+                    ),
+                ));
+            }
+            let Some(sizes_at) = at.checked_add(head) else {
+                return Err(ctx.field(
+                    "LAZ chunk table",
+                    format!("chunk {k} starts beyond any file (byte {at})"),
+                ));
+            };
+            read_at(r, ctx, sizes_at, &mut sizes, "LAZ layer sizes")?;
+            let total: u64 = sizes.chunks_exact(4).map(|b| u64::from(le_u32(b, 0))).sum();
+            if total > chunk.byte_count - fixed {
+                return Err(ctx.field(
+                    "LAZ layer sizes",
+                    format!(
+                        "chunk {k} at byte {at}: layers announce {total} bytes but the chunk holds {}",
+                        chunk.byte_count - fixed
+                    ),
+                ));
+            }
+        }
+        at = at.saturating_add(chunk.byte_count);
+    }
+    Ok(())
 }
 
 impl PointReader for LasReader {

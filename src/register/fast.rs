@@ -140,11 +140,9 @@ fn normal_equations(
 ) -> (DMatrix<f64>, [DVector<f64>; 3]) {
     use rayon::prelude::*;
     let k = warp.len();
-    let chunk = pairs
-        .len()
-        .div_ceil(rayon::current_num_threads().max(1) * 2)
-        .max(512);
-    let (a, r) = pairs
+    // Fixed chunks summed in order: the same sums whatever the thread count (determinism).
+    let chunk = 2048;
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = pairs
         .par_chunks(chunk)
         .map(|ps| {
             let mut a = vec![0.0; k * k];
@@ -165,14 +163,15 @@ fn normal_equations(
             }
             (a, r)
         })
-        .reduce(
-            || (vec![0.0; k * k], vec![0.0; 3 * k]),
-            |(mut a, mut r), (b, q)| {
-                a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-                r.iter_mut().zip(&q).for_each(|(x, y)| *x += y);
-                (a, r)
-            },
-        );
+        .collect();
+    let (a, r) = parts.into_iter().fold(
+        (vec![0.0; k * k], vec![0.0; 3 * k]),
+        |(mut a, mut r), (b, q)| {
+            a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
+            r.iter_mut().zip(&q).for_each(|(x, y)| *x += y);
+            (a, r)
+        },
+    );
     // phis lists bases in increasing index, so only a[k][l] with l >= k is filled.
     let m = DMatrix::from_fn(
         k,

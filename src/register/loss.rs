@@ -148,12 +148,9 @@ impl ChamferProblem {
         match grad {
             Some(grad) => {
                 let k = warp.len();
-                let chunk = self
-                    .after
-                    .len()
-                    .div_ceil(rayon::current_num_threads().max(1) * 4)
-                    .max(256);
-                let g = self
+                // Fixed chunks summed in order: the same gradient whatever the thread count.
+                let chunk = 1024;
+                let chunk_grads: Vec<WarpGrad> = self
                     .after
                     .par_chunks(chunk)
                     .zip(dy.par_chunks(chunk))
@@ -166,14 +163,10 @@ impl ChamferProblem {
                         }
                         acc
                     })
-                    .reduce(
-                        || WarpGrad::zeros(k),
-                        |mut a, b| {
-                            a.add(&b);
-                            a
-                        },
-                    );
-                grad.add(&g);
+                    .collect();
+                for g in &chunk_grads {
+                    grad.add(g);
+                }
                 parts.regulariser = self.regulariser(warp, Some(grad));
             }
             None => parts.regulariser = self.regulariser(warp, None),

@@ -259,7 +259,11 @@ pub fn register_tile(
     let prob0 = ChamferProblem::new(b, a, cfg.delta_reg_m2, cfg.lambda_reg);
     let zero = RbfWarp::zero(params.grid.clone(), vec![params.spacing_m; params.len()]);
     let loss_initial = prob0.evaluate(&zero, None).total();
-    let t = fast::rigid_translation(&prob0, cfg.max_rigid_offset_m, cfg.delta_reg_m2);
+    let t = if cfg.optimizer == Optimizer::None {
+        [0.0; 3]
+    } else {
+        fast::rigid_translation(&prob0, cfg.max_rigid_offset_m, cfg.delta_reg_m2)
+    };
     let ChamferProblem { before, after, .. } = prob0;
     let moved: Vec<[f64; 3]> = after
         .iter()
@@ -268,6 +272,7 @@ pub fn register_tile(
     let prob = ChamferProblem::new(before, moved, cfg.delta_reg_m2, cfg.lambda_reg);
     let loss_rigid = prob.evaluate(&zero, None).total();
     let (warp, history) = match cfg.optimizer {
+        Optimizer::None => (zero.clone(), Vec::new()),
         Optimizer::Fast => fast::optimise_fast(&prob, &params.grid, params.spacing_m),
         Optimizer::Direct => direct::optimise_direct(&prob, &params, cfg.steps, cfg.learning_rate),
         Optimizer::Pointnet => {

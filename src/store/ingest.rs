@@ -84,6 +84,18 @@ const MAX_PLACERS: usize = 4;
 /// Bytes of spill file mapped at once in the finalise pass: a whole number of records and of
 /// 64 KiB pages (the largest page granularity of common platforms).
 const SPILL_WINDOW_BYTES: u64 = (REC as u64) * 65536 * 2;
+/// Positions are rounded to multiples of 1 / `POSITION_STEPS_PER_UNIT` (2^-12 units, 0.24 mm)
+/// before they become `f32` offsets from a tile origin that is itself such a multiple: every
+/// offset below 4096 units is then exact in `f32` (24 bits), so a point reads back at the same
+/// world position from every tile that holds it (its owner and the neighbours whose buffer it
+/// is in), and tiled results agree with untiled ones to the last bit.
+pub const POSITION_STEPS_PER_UNIT: f64 = 4096.0;
+
+/// `v` on the store's position grid.
+pub fn quantise(v: f64) -> f64 {
+    (v * POSITION_STEPS_PER_UNIT).round() / POSITION_STEPS_PER_UNIT
+}
+
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
 const MAX_Z_EXTENT: f64 = 4096.0;
 
@@ -1290,7 +1302,7 @@ impl Stager {
         self.tiles.push(TileStage {
             epoch,
             id,
-            origin: grid.core_min(id),
+            origin: grid.core_min(id).map(quantise),
             cur: Vec::new(),
             blocks: Vec::new(),
             spilled: 0,
@@ -1333,6 +1345,7 @@ impl Stager {
                 let i = (key >> 4) as usize;
                 let code = (key & 15) as u8;
                 let p = chunk.xyz[i];
+                let p = [quantise(p[0]), quantise(p[1]), quantise(p[2])];
                 r[0..4].copy_from_slice(&((p[0] - ox) as f32).to_le_bytes());
                 r[4..8].copy_from_slice(&((p[1] - oy) as f32).to_le_bytes());
                 r[8..16].copy_from_slice(&p[2].to_le_bytes());

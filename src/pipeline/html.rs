@@ -1,0 +1,420 @@
+//! `report.html` (issue 7): one self-contained page (PNG maps embedded as base64) with
+//! top-down maps of the before cloud, the registered after cloud, the changes (blue
+//! disappeared, red appeared, over the before cloud in grey) and the warp field as arrows,
+//! the table of regions and the timings.
+//!
+//! Sits at the end of [`super::stitch`]. The maps are rasterised tile by tile from the store
+//! into fixed-size images, so memory does not grow with the city.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::Path;
+
+use super::outputs::RunReport;
+use super::stitch::Region;
+use super::PipelineError;
+use crate::cloud::Aabb;
+use crate::eval::{ChangeKind, ChangeSet};
+use crate::register::WarpField;
+use crate::store::{Epoch, Store};
+
+/// Longest side of a map, pixels.
+pub const MAP_PX: u32 = 900;
+/// Regions listed in the page (the largest first); report.json has all.
+pub const MAX_REGION_ROWS: usize = 300;
+
+/// The rendered maps, PNG bytes.
+pub struct Maps {
+    pub before: Vec<u8>,
+    pub after: Vec<u8>,
+    pub changes: Vec<u8>,
+    pub warp: Vec<u8>,
+    /// World bounds of the maps and metres per pixel.
+    pub bounds: Aabb,
+    pub m_per_px: f64,
+    /// Largest displacement of the field, metres, and the arrows' exaggeration.
+    pub max_displacement_m: f64,
+    pub arrow_scale: f64,
+}
+
+/// An RGB canvas over a world rectangle (y up).
+struct Canvas {
+    w: u32,
+    h: u32,
+    x0: f64,
+    y1: f64,
+    m_per_px: f64,
+    rgb: Vec<u8>,
+}
+
+impl Canvas {
+    fn new(b: &Aabb) -> Canvas {
+        let ex = (b.max[0] - b.min[0]).max(1e-6);
+        let ey = (b.max[1] - b.min[1]).max(1e-6);
+        let m_per_px = ex.max(ey) / f64::from(MAP_PX);
+        let w = ((ex / m_per_px).ceil() as u32).clamp(1, MAP_PX);
+        let h = ((ey / m_per_px).ceil() as u32).clamp(1, MAP_PX);
+        Canvas {
+            w,
+            h,
+            x0: b.min[0],
+            y1: b.max[1],
+            m_per_px,
+            rgb: vec![255; (w * h * 3) as usize],
+        }
+    }
+
+    fn pixel(&self, x: f64, y: f64) -> Option<(u32, u32)> {
+        let px = ((x - self.x0) / self.m_per_px).floor();
+        let py = ((self.y1 - y) / self.m_per_px).floor();
+        (px >= 0.0 && py >= 0.0 && px < f64::from(self.w) && py < f64::from(self.h))
+            .then_some((px as u32, py as u32))
+    }
+
+    fn set(&mut self, px: u32, py: u32, c: [u8; 3]) {
+        let i = ((py * self.w + px) * 3) as usize;
+        self.rgb[i..i + 3].copy_from_slice(&c);
+    }
+
+    /// Grey by point count per pixel (log scale).
+    fn density(&mut self, counts: &[u32]) {
+        let max = counts.iter().copied().max().unwrap_or(0).max(1) as f64;
+        for (i, &c) in counts.iter().enumerate() {
+            if c > 0 {
+                let t = ((c as f64).ln_1p() / max.ln_1p()).clamp(0.0, 1.0);
+                let g = (200.0 - 170.0 * t) as u8;
+                self.rgb[i * 3..i * 3 + 3].copy_from_slice(&[g, g, g]);
+            }
+        }
+    }
+
+    fn line(&mut self, a: [f64; 2], b: [f64; 2], c: [u8; 3]) {
+        let steps = ((b[0] - a[0]).hypot(b[1] - a[1]) / self.m_per_px)
+            .ceil()
+            .max(1.0) as usize;
+        for s in 0..=steps {
+            let t = s as f64 / steps as f64;
+            if let Some((px, py)) = self.pixel(a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])) {
+                self.set(px, py, c);
+            }
+        }
+    }
+
+    fn png(&self) -> Result<Vec<u8>, String> {
+        let mut out = Vec::new();
+        {
+            let mut enc = png::Encoder::new(&mut out, self.w, self.h);
+            enc.set_color(png::ColorType::Rgb);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut w = enc.write_header().map_err(|e| e.to_string())?;
+            w.write_image_data(&self.rgb).map_err(|e| e.to_string())?;
+        }
+        Ok(out)
+    }
+}
+
+/// Point counts per pixel of one epoch's core points (the after epoch moved by `field`).
+fn counts(
+    store: &Store,
+    epoch: Epoch,
+    field: Option<&WarpField>,
+    c: &Canvas,
+    warnings: &mut Vec<String>,
+) -> Vec<u32> {
+    let mut counts = vec![0u32; (c.w * c.h) as usize];
+    for &id in store.tiles() {
+        if store.tile_entry(epoch, id).is_none() {
+            continue;
+        }
+        let view = match store.tile(epoch, id) {
+            Ok(v) => v,
+            Err(e) => {
+                warnings.push(format!("the {epoch} map lacks tile {id}: {e}"));
+                continue;
+            }
+        };
+        for i in view.core_range() {
+            let mut p = view.position(i);
+            if let Some(f) = field {
+                p = f.apply(p);
+            }
+            if let Some((px, py)) = c.pixel(p[0], p[1]) {
+                let k = (py * c.w + px) as usize;
+                counts[k] = counts[k].saturating_add(1);
+            }
+        }
+    }
+    counts
+}
+
+/// Renders the four maps.
+pub fn render_maps(
+    store: &Store,
+    set: &ChangeSet,
+    field: &WarpField,
+    warnings: &mut Vec<String>,
+) -> Result<Maps, PipelineError> {
+    let mut bounds = Aabb::empty();
+    for &id in store.tiles() {
+        let b = store.grid().core_bounds(id);
+        bounds.extend(b.min);
+        bounds.extend(b.max);
+    }
+    if bounds.is_empty() {
+        bounds = Aabb {
+            min: [0.0; 3],
+            max: [1.0; 3],
+        };
+    }
+    let err = |msg: String| PipelineError::Result {
+        path: "report.html".into(),
+        msg,
+    };
+    let mut before = Canvas::new(&bounds);
+    let cb = counts(store, Epoch::Before, None, &before, warnings);
+    before.density(&cb);
+    let mut after = Canvas::new(&bounds);
+    let ca = counts(store, Epoch::After, Some(field), &after, warnings);
+    after.density(&ca);
+    let mut changes = Canvas::new(&bounds);
+    changes.density(&cb);
+    // Disappeared first, appeared on top, each point a 2x2 pixel dot.
+    for kind in [ChangeKind::Disappeared, ChangeKind::Appeared] {
+        for p in set.points.iter().filter(|p| p.change == kind) {
+            if let Some((px, py)) = changes.pixel(p.xyz[0], p.xyz[1]) {
+                for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                    if px + dx < changes.w && py + dy < changes.h {
+                        changes.set(px + dx, py + dy, kind.color());
+                    }
+                }
+            }
+        }
+    }
+    // The warp field sampled on a grid of 8 per tile side, drawn exaggerated so that the
+    // longest arrow is 4 % of the map's side.
+    let mut warp = Canvas::new(&bounds);
+    warp.density(&cb);
+    let step = store.grid().tile_size / 8.0;
+    let mut samples = Vec::new();
+    for &id in store.tiles() {
+        let b = store.grid().core_bounds(id);
+        for j in 0..8 {
+            for i in 0..8 {
+                let p = [
+                    b.min[0] + (i as f64 + 0.5) * step,
+                    b.min[1] + (j as f64 + 0.5) * step,
+                    0.0,
+                ];
+                samples.push((p, field.displacement(p)));
+            }
+        }
+    }
+    let max_d = samples
+        .iter()
+        .map(|(_, d)| d[0].hypot(d[1]))
+        .fold(0.0, f64::max);
+    let side = (bounds.max[0] - bounds.min[0]).max(bounds.max[1] - bounds.min[1]);
+    let scale = if max_d > 1e-9 {
+        0.04 * side / max_d
+    } else {
+        1.0
+    };
+    for (p, d) in &samples {
+        let tip = [p[0] + scale * d[0], p[1] + scale * d[1]];
+        warp.line([p[0], p[1]], tip, [200, 60, 0]);
+        if let Some((px, py)) = warp.pixel(p[0], p[1]) {
+            warp.set(px, py, [0, 0, 0]);
+        }
+    }
+    Ok(Maps {
+        before: before.png().map_err(err)?,
+        after: after.png().map_err(err)?,
+        changes: changes.png().map_err(err)?,
+        warp: warp.png().map_err(err)?,
+        m_per_px: before.m_per_px,
+        bounds,
+        max_displacement_m: max_d,
+        arrow_scale: scale,
+    })
+}
+
+/// Standard base64 (RFC 4648) of `data`.
+pub fn base64(data: &[u8]) -> String {
+    const T: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+    let mut s = String::with_capacity(data.len().div_ceil(3) * 4);
+    for c in data.chunks(3) {
+        let b = [c[0], *c.get(1).unwrap_or(&0), *c.get(2).unwrap_or(&0)];
+        let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
+        for k in 0..4 {
+            if k <= c.len() {
+                s.push(T[((n >> (18 - 6 * k)) & 63) as usize] as char);
+            } else {
+                s.push('=');
+            }
+        }
+    }
+    s
+}
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+}
+
+/// Writes the page.
+pub fn write_report(
+    path: &Path,
+    report: &RunReport<'_>,
+    maps: &Maps,
+    regions: &[Region],
+) -> Result<(), PipelineError> {
+    let s = report.summary;
+    let mut h = String::new();
+    let _ = write!(
+        h,
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>citydiff report</title>\n\
+         <style>body{{font-family:sans-serif;margin:2em;max-width:1900px}}table{{border-collapse:collapse;margin:1em 0}}\
+         td,th{{border:1px solid #ccc;padding:2px 8px;text-align:right}}th{{background:#eee}}td.l,th.l{{text-align:left}}\
+         figure{{display:inline-block;margin:0 1em 1em 0;vertical-align:top}}img{{border:1px solid #999;max-width:900px}}\
+         .warn{{color:#a40}}</style></head><body>\n<h1>citydiff: scene changes</h1>\n"
+    );
+    let _ = writeln!(h, "<table>");
+    let row = |h: &mut String, k: &str, v: String| {
+        let _ = writeln!(
+            h,
+            "<tr><th class=\"l\">{}</th><td class=\"l\">{}</td></tr>",
+            esc(k),
+            esc(&v)
+        );
+    };
+    for (k, p) in &report.inputs {
+        row(&mut h, k, p.display().to_string());
+    }
+    row(
+        &mut h,
+        "CRS",
+        report
+            .crs_name
+            .clone()
+            .unwrap_or_else(|| "none (input coordinates)".into()),
+    );
+    for (e, n) in &report.input_points {
+        row(&mut h, &format!("{e} points"), n.to_string());
+    }
+    row(
+        &mut h,
+        "tiles",
+        format!(
+            "{} ({} ok, {} skipped, {} failed)",
+            s.tiles, s.tiles_ok, s.tiles_skipped, s.tiles_failed
+        ),
+    );
+    row(
+        &mut h,
+        "disappeared points (blue)",
+        s.disappeared_points.to_string(),
+    );
+    row(
+        &mut h,
+        "appeared points (red)",
+        s.appeared_points.to_string(),
+    );
+    row(&mut h, "regions", s.regions.to_string());
+    row(&mut h, "created by", report.created_by.clone());
+    let _ = writeln!(h, "</table>");
+    if !s.warnings.is_empty() || !s.failures.is_empty() {
+        let _ = writeln!(h, "<h2>Warnings and failures</h2><ul>");
+        for w in s.failures.iter().chain(&s.warnings) {
+            let _ = writeln!(h, "<li class=\"warn\">{}</li>", esc(w));
+        }
+        let _ = writeln!(h, "</ul>");
+    }
+    let _ = writeln!(
+        h,
+        "<h2>Maps</h2><p>Top-down, north up, {:.2} m per pixel; x {:.1} to {:.1}, y {:.1} to {:.1}.</p>",
+        maps.m_per_px, maps.bounds.min[0], maps.bounds.max[0], maps.bounds.min[1], maps.bounds.max[1]
+    );
+    for (png, caption) in [
+        (
+            &maps.changes,
+            "Changes: disappeared (blue) and appeared (red) over the before cloud".to_string(),
+        ),
+        (&maps.before, "Before".to_string()),
+        (&maps.after, "After, registered".to_string()),
+        (
+            &maps.warp,
+            format!(
+                "Warp field (arrows {:.0}x exaggerated; largest displacement {:.2} m)",
+                maps.arrow_scale, maps.max_displacement_m
+            ),
+        ),
+    ] {
+        let _ = writeln!(
+            h,
+            "<figure><img alt=\"{0}\" src=\"data:image/png;base64,{1}\"><figcaption>{0}</figcaption></figure>",
+            esc(&caption),
+            base64(png)
+        );
+    }
+    let _ = writeln!(
+        h,
+        "<h2>Timings</h2><table><tr><th class=\"l\">stage</th><th>seconds</th></tr>"
+    );
+    for (k, v) in &report.timings {
+        let _ = writeln!(h, "<tr><td class=\"l\">{}</td><td>{v:.2}</td></tr>", esc(k));
+    }
+    let _ = writeln!(h, "</table>");
+    let mut order: Vec<&Region> = regions.iter().collect();
+    order.sort_by(|a, b| b.points.cmp(&a.points).then(a.id.cmp(&b.id)));
+    let _ = writeln!(
+        h,
+        "<h2>Regions</h2><p>{} regions{}; all are in changes.geojson and report.json.</p>\n\
+         <table><tr><th>id</th><th class=\"l\">change</th><th>points</th><th>area m²</th><th>z min</th><th>z max</th>\
+         <th>centroid x</th><th>centroid y</th><th class=\"l\">tiles</th></tr>",
+        regions.len(),
+        if regions.len() > MAX_REGION_ROWS {
+            format!(", the {MAX_REGION_ROWS} largest shown")
+        } else {
+            String::new()
+        }
+    );
+    for r in order.iter().take(MAX_REGION_ROWS) {
+        let tiles: Vec<String> = r.tiles.iter().map(|t| t.to_string()).collect();
+        let _ = writeln!(
+            h,
+            "<tr><td>{}</td><td class=\"l\">{}</td><td>{}</td><td>{:.1}</td><td>{:.2}</td><td>{:.2}</td><td>{:.2}</td><td>{:.2}</td><td class=\"l\">{}</td></tr>",
+            r.id,
+            r.change.name(),
+            r.points,
+            r.area_m2,
+            r.z_min,
+            r.z_max,
+            r.centroid[0],
+            r.centroid[1],
+            esc(&tiles.join(" "))
+        );
+    }
+    let _ = writeln!(h, "</table></body></html>");
+    crate::io::write_atomic(path, |w| w.write_all(h.as_bytes()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn base64_matches_rfc4648_vectors() {
+        for (i, o) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foob", "Zm9vYg=="),
+            ("fooba", "Zm9vYmE="),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(super::base64(i.as_bytes()), o);
+        }
+    }
+}

@@ -1,0 +1,860 @@
+//! The tile pipeline (issue 7): from a tile store to per-tile warps and per-tile changes, then
+//! one city-wide change layer.
+//!
+//! Sits after ingest ([`crate::store`]) and drives the per-tile stages: [`register_store`] runs
+//! [`crate::register::register_tile`] on every tile, [`compare_store`] warps each tile's after
+//! points by the blended field of the tile's own and its eight neighbours' warps and runs
+//! [`crate::compare::compare_clouds`], and [`stitch`] joins the per-tile results into regions
+//! and writes the outputs ([`outputs`], [`html`]). [`detect`] runs all of it.
+//!
+//! Every stage is a bounded channel pipeline ([`run_tiles`]): one producer sends the tiles in
+//! Morton order with a sequence number into a `crossbeam` channel of `channel_capacity` slots,
+//! `threads` workers load a tile from the memory-mapped store, work on it (rayon inside) and
+//! send the result into a second bounded channel, and the calling thread writes each result
+//! atomically and hands it back in sequence order. A full channel blocks its sender, so at
+//! most `threads + 2 * channel_capacity` tiles are in flight whatever the city's size.
+//! Registration finishes for all tiles (of a shard) before comparison starts, so a tile is
+//! only compared once the warps of its neighbours exist.
+//!
+//! Per-tile results live in `OUT/tiles/` (see [`RunDir`]); a tile whose result file exists is
+//! not computed again, which makes a killed run resumable, and `--shard I/N` picks every N-th
+//! tile of the Morton order, so N machines sharing a filesystem split a city. Tile results do
+//! not depend on the thread count (every parallel sum in the stages uses fixed chunks added in
+//! order), so outputs are byte-identical for any `--threads` and any sharding.
+
+pub mod html;
+pub mod outputs;
+pub mod stitch;
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::Cloud;
+use crate::compare::{compare_clouds, warp_views, StageCounts, Traversal, View};
+use crate::config::Config;
+use crate::eval::ChangeSet;
+use crate::io::IoError;
+use crate::register::{register_tile, TileSpec, TileWarp, WarpField};
+use crate::store::{Epoch, Store, StoreError};
+use crate::tiling::TileId;
+
+pub use stitch::{stitch, Region, StitchOptions, StitchReport};
+
+/// Errors of the pipeline. Per-tile failures are not errors: they are recorded in the tile's
+/// result and the report, and the run goes on.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PipelineError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Io(#[from] IoError),
+    #[error("{path}: {msg}")]
+    Result { path: PathBuf, msg: String },
+    #[error("invalid option {name}: {msg}")]
+    Option { name: &'static str, msg: String },
+    #[error("{stage}: tile {tile} has no {what} result yet ({path}); run `citydiff {what}` on every shard first")]
+    Missing {
+        stage: &'static str,
+        what: &'static str,
+        tile: TileId,
+        path: PathBuf,
+    },
+    #[error("a worker thread of the {0} stage stopped unexpectedly")]
+    Worker(&'static str),
+}
+
+/// Which tiles a process handles: tile `k` of the Morton order belongs to shard `k % count`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    /// Every tile.
+    pub const ALL: Shard = Shard { index: 0, count: 1 };
+
+    /// Parses `I/N` (0 ≤ I < N), the form of Slurm's `$SLURM_ARRAY_TASK_ID/N` and a
+    /// Kubernetes Indexed Job's `$JOB_COMPLETION_INDEX/N`.
+    pub fn parse(s: &str) -> Result<Shard, PipelineError> {
+        let bad = |msg: String| PipelineError::Option {
+            name: "--shard",
+            msg,
+        };
+        let (i, n) = s
+            .split_once('/')
+            .ok_or_else(|| bad(format!("{s:?}: expected I/N, e.g. 0/4")))?;
+        let index: usize = i
+            .trim()
+            .parse()
+            .map_err(|_| bad(format!("{s:?}: {i:?} is not a shard index")))?;
+        let count: usize = n
+            .trim()
+            .parse()
+            .map_err(|_| bad(format!("{s:?}: {n:?} is not a shard count")))?;
+        if count == 0 || index >= count {
+            return Err(bad(format!("{s:?}: need 0 <= I < N")));
+        }
+        Ok(Shard { index, count })
+    }
+
+    /// Whether the tile at position `seq` of the Morton order is this shard's.
+    pub fn owns(&self, seq: usize) -> bool {
+        seq % self.count == self.index
+    }
+}
+
+/// The layout of a run's output folder.
+#[derive(Debug, Clone)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+impl RunDir {
+    pub fn new(root: &Path) -> RunDir {
+        RunDir { root: root.into() }
+    }
+    /// The tile store (`OUT/store`).
+    pub fn store(&self) -> PathBuf {
+        self.root.join("store")
+    }
+    /// Per-tile registration results, `OUT/tiles/register/tile_X_Y.json`.
+    pub fn warp_path(&self, id: TileId) -> PathBuf {
+        self.root
+            .join("tiles/register")
+            .join(format!("tile_{}_{}.json", id.ix, id.iy))
+    }
+    /// Per-tile comparison status, `OUT/tiles/compare/tile_X_Y.json`.
+    pub fn compare_path(&self, id: TileId) -> PathBuf {
+        self.root
+            .join("tiles/compare")
+            .join(format!("tile_{}_{}.json", id.ix, id.iy))
+    }
+    /// Per-tile changed points (the `changes.ply` format, region -1),
+    /// `OUT/tiles/compare/tile_X_Y.ply`.
+    pub fn changes_path(&self, id: TileId) -> PathBuf {
+        self.root
+            .join("tiles/compare")
+            .join(format!("tile_{}_{}.ply", id.ix, id.iy))
+    }
+}
+
+/// How a tile fared in a stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TileState {
+    /// Computed.
+    Ok,
+    /// Nothing to do (an epoch has no points there); not an error.
+    Skipped,
+    /// Failed; the message says why. The rest of the run goes on.
+    Failed,
+}
+
+/// A tile's registration result as stored in `OUT/tiles/register/`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RegisterRecord {
+    pub tile: TileId,
+    pub state: TileState,
+    pub message: Option<String>,
+    /// The warp (its `elapsed_s` zeroed so that the file is reproducible).
+    pub warp: Option<TileWarp>,
+    /// Wall time, seconds (informative).
+    pub elapsed_s: f64,
+}
+
+/// A tile's comparison result as stored in `OUT/tiles/compare/` (the points are in the
+/// `.ply` beside it).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CompareRecord {
+    pub tile: TileId,
+    pub state: TileState,
+    pub message: Option<String>,
+    pub disappeared: usize,
+    pub appeared: usize,
+    pub before_counts: Option<StageCountsRecord>,
+    pub after_counts: Option<StageCountsRecord>,
+    /// Neighbour warps the field of this tile was blended from.
+    pub warps_used: usize,
+    pub warnings: Vec<String>,
+    pub elapsed_s: f64,
+}
+
+/// [`StageCounts`] as stored.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageCountsRecord {
+    pub points: usize,
+    pub ground: usize,
+    pub stable: usize,
+    pub above_threshold: usize,
+    pub after_isolated: usize,
+    pub after_fov: usize,
+    pub after_free_space: usize,
+    pub labelled: usize,
+}
+
+impl From<&StageCounts> for StageCountsRecord {
+    fn from(c: &StageCounts) -> Self {
+        StageCountsRecord {
+            points: c.points,
+            ground: c.ground,
+            stable: c.stable,
+            above_threshold: c.above_threshold,
+            after_isolated: c.after_isolated,
+            after_fov: c.after_fov,
+            after_free_space: c.after_free_space,
+            labelled: c.labelled,
+        }
+    }
+}
+
+/// What a stage did in this process.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StageSummary {
+    pub stage: String,
+    /// Tiles of this shard.
+    pub tiles: usize,
+    /// Tiles computed now.
+    pub computed: usize,
+    /// Tiles whose result existed (a resumed run).
+    pub reused: usize,
+    pub ok: usize,
+    pub skipped: usize,
+    pub failed: usize,
+    /// `tile: message` of each failed tile.
+    pub failures: Vec<String>,
+    pub elapsed_s: f64,
+}
+
+/// Progress of a stage, for a bar.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress<'a> {
+    pub stage: &'a str,
+    pub done: usize,
+    pub total: usize,
+}
+
+/// Knobs of the per-tile stages.
+#[derive(Debug, Clone)]
+pub struct StageOptions {
+    pub shard: Shard,
+    /// Worker threads (0 = all cores); also the size of the rayon pool the work runs in.
+    pub threads: usize,
+    /// Stop (as if killed) after this many tiles were written; for the resumability test.
+    pub stop_after_tiles: Option<usize>,
+    pool: Option<std::sync::Arc<rayon::ThreadPool>>,
+}
+
+impl Default for StageOptions {
+    fn default() -> Self {
+        StageOptions {
+            shard: Shard::ALL,
+            threads: 0,
+            stop_after_tiles: None,
+            pool: None,
+        }
+    }
+}
+
+impl StageOptions {
+    /// Options for `threads` workers (0 = all cores) on `shard`.
+    pub fn new(shard: Shard, threads: usize) -> Result<Self, PipelineError> {
+        let mut o = StageOptions {
+            shard,
+            threads,
+            ..Default::default()
+        };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(o.workers())
+            .thread_name(|i| format!("citydiff-{i}"))
+            .build()
+            .map_err(|e| PipelineError::Option {
+                name: "--threads",
+                msg: format!("cannot start {} threads: {e}", o.workers()),
+            })?;
+        o.pool = Some(std::sync::Arc::new(pool));
+        Ok(o)
+    }
+
+    fn workers(&self) -> usize {
+        if self.threads == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            self.threads
+        }
+    }
+
+    /// Runs `f` in this run's rayon pool (or the global one).
+    fn install<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+        match &self.pool {
+            Some(p) => p.install(f),
+            None => f(),
+        }
+    }
+}
+
+/// The grid's tile as the registration sees it.
+pub fn tile_spec(store: &Store, id: TileId) -> TileSpec {
+    let b = store.grid().core_bounds(id);
+    TileSpec {
+        core_min: [b.min[0], b.min[1]],
+        core_max: [b.max[0], b.max[1]],
+        buffer_m: store.grid().buffer,
+    }
+}
+
+/// The bounded pipeline every stage runs on; see the module docs. `work` runs on the worker
+/// threads, `write` on the calling thread, once per tile, in any order; the returned values
+/// come back in sequence (Morton) order. `skip(id)` says a tile's result exists already.
+fn run_tiles<T: Send>(
+    stage: &'static str,
+    tiles: &[TileId],
+    opts: &StageOptions,
+    capacity: usize,
+    skip: &(dyn Fn(TileId) -> Option<T> + Sync),
+    work: &(dyn Fn(TileId) -> T + Sync),
+    write: &mut dyn FnMut(TileId, &T) -> Result<(), PipelineError>,
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<Vec<(TileId, T, bool)>, PipelineError> {
+    let capacity = capacity.max(1);
+    let total = tiles.len();
+    let (job_tx, job_rx) = crossbeam::channel::bounded::<(usize, TileId)>(capacity);
+    let (res_tx, res_rx) = crossbeam::channel::bounded::<(usize, TileId, T, bool)>(capacity);
+    let stop = AtomicBool::new(false);
+    let mut out: Vec<Option<(TileId, T, bool)>> = (0..total).map(|_| None).collect();
+    let workers = opts.workers().min(total.max(1));
+    let mut failure: Option<PipelineError> = None;
+    std::thread::scope(|s| {
+        let stop = &stop;
+        s.spawn(move || {
+            for (seq, &id) in tiles.iter().enumerate() {
+                if stop.load(Ordering::Relaxed) || job_tx.send((seq, id)).is_err() {
+                    break;
+                }
+            }
+        });
+        for _ in 0..workers {
+            let (job_rx, res_tx) = (job_rx.clone(), res_tx.clone());
+            s.spawn(move || {
+                for (seq, id) in job_rx.iter() {
+                    if stop.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let (value, reused) = match skip(id) {
+                        Some(v) => (v, true),
+                        None => (opts.install(|| work(id)), false),
+                    };
+                    if res_tx.send((seq, id, value, reused)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(res_tx);
+        drop(job_rx);
+        let mut done = 0;
+        let mut written = 0;
+        for (seq, id, value, reused) in res_rx.iter() {
+            if failure.is_none() && !reused {
+                if let Err(e) = write(id, &value) {
+                    failure = Some(e);
+                    stop.store(true, Ordering::Relaxed);
+                }
+                written += 1;
+            }
+            done += 1;
+            progress(Progress { stage, done, total });
+            out[seq] = Some((id, value, reused));
+            if opts.stop_after_tiles.is_some_and(|n| written >= n) && failure.is_none() {
+                failure = Some(PipelineError::Option {
+                    name: "stop_after_tiles",
+                    msg: format!("stopped after {written} tiles, as asked"),
+                });
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let collected: Option<Vec<_>> = out.into_iter().collect();
+    collected.ok_or(PipelineError::Worker(stage))
+}
+
+fn summarise<T>(
+    stage: &str,
+    results: &[(TileId, T, bool)],
+    state: impl Fn(&T) -> (TileState, Option<String>),
+    start: Instant,
+) -> StageSummary {
+    let mut s = StageSummary {
+        stage: stage.into(),
+        tiles: results.len(),
+        ..Default::default()
+    };
+    for (id, r, reused) in results {
+        if *reused {
+            s.reused += 1;
+        } else {
+            s.computed += 1;
+        }
+        match state(r) {
+            (TileState::Ok, _) => s.ok += 1,
+            (TileState::Skipped, _) => s.skipped += 1,
+            (TileState::Failed, msg) => {
+                s.failed += 1;
+                s.failures
+                    .push(format!("tile {id}: {}", msg.unwrap_or_default()));
+            }
+        }
+    }
+    s.elapsed_s = start.elapsed().as_secs_f64();
+    s
+}
+
+/// The tiles of `shard`, in Morton order.
+pub fn shard_tiles(store: &Store, shard: Shard) -> Vec<TileId> {
+    store
+        .tiles()
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| shard.owns(*k))
+        .map(|(_, &t)| t)
+        .collect()
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), PipelineError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|source| IoError::Write {
+            path: dir.into(),
+            source,
+        })?;
+    }
+    let text = serde_json::to_vec_pretty(value).map_err(|e| PipelineError::Result {
+        path: path.into(),
+        msg: e.to_string(),
+    })?;
+    crate::io::write_atomic(path, |w| w.write_all(&text)).map_err(PipelineError::Io)
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineError> {
+    let bytes = std::fs::read(path).map_err(|source| IoError::Read {
+        path: path.into(),
+        at: crate::io::Location::Byte(0),
+        source,
+    })?;
+    serde_json::from_slice(&bytes).map_err(|e| PipelineError::Result {
+        path: path.into(),
+        msg: format!("unreadable tile result ({e}); delete it to recompute the tile"),
+    })
+}
+
+/// A stored result that can be read, or `None` (absent or unreadable: recomputed).
+fn existing<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
+    if path.is_file() {
+        read_json(path).ok()
+    } else {
+        None
+    }
+}
+
+fn tile_points(
+    store: &Store,
+    epoch: Epoch,
+    id: TileId,
+) -> Result<Option<(Cloud, Vec<bool>)>, StoreError> {
+    if store.tile_entry(epoch, id).is_none() {
+        return Ok(None);
+    }
+    let view = store.tile(epoch, id)?;
+    let core = (0..view.len())
+        .map(|i| view.membership_of(i).is_core())
+        .collect();
+    Ok(Some((view.to_cloud(), core)))
+}
+
+fn register_one(store: &Store, id: TileId, cfg: &Config) -> RegisterRecord {
+    let start = Instant::now();
+    let mut rec = RegisterRecord {
+        tile: id,
+        state: TileState::Ok,
+        message: None,
+        warp: None,
+        elapsed_s: 0.0,
+    };
+    let loaded = (|| -> Result<Option<(Cloud, Cloud)>, StoreError> {
+        let b = tile_points(store, Epoch::Before, id)?;
+        let a = tile_points(store, Epoch::After, id)?;
+        Ok(b.zip(a).map(|(b, a)| (b.0, a.0)))
+    })();
+    match loaded {
+        Err(e) => {
+            rec.state = TileState::Failed;
+            rec.message = Some(e.to_string());
+        }
+        Ok(None) => {
+            rec.state = TileState::Skipped;
+            rec.message = Some("only one epoch has points here".into());
+        }
+        Ok(Some((before, after))) => {
+            match register_tile(&before, &after, &tile_spec(store, id), &cfg.register) {
+                Ok(mut w) => {
+                    w.elapsed_s = 0.0;
+                    rec.warp = Some(w);
+                }
+                Err(crate::register::RegisterError::TooFewPoints { epoch, count }) => {
+                    rec.state = TileState::Skipped;
+                    rec.message = Some(format!("too few {epoch} points ({count}) to register"));
+                }
+                Err(e) => {
+                    rec.state = TileState::Failed;
+                    rec.message = Some(e.to_string());
+                }
+            }
+        }
+    }
+    rec.elapsed_s = start.elapsed().as_secs_f64();
+    rec
+}
+
+/// Registers every tile of `opts.shard` that has no result yet; see the module docs.
+pub fn register_store(
+    store: &Store,
+    run: &RunDir,
+    cfg: &Config,
+    opts: &StageOptions,
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<(StageSummary, Vec<RegisterRecord>), PipelineError> {
+    let start = Instant::now();
+    let tiles = shard_tiles(store, opts.shard);
+    let results = run_tiles(
+        "register",
+        &tiles,
+        opts,
+        cfg.pipeline.channel_capacity,
+        &|id| existing::<RegisterRecord>(&run.warp_path(id)).filter(|r| r.tile == id),
+        &|id| register_one(store, id, cfg),
+        &mut |id, rec| write_json(&run.warp_path(id), rec),
+        progress,
+    )?;
+    let summary = summarise(
+        "register",
+        &results,
+        |r| (r.state.clone(), r.message.clone()),
+        start,
+    );
+    Ok((summary, results.into_iter().map(|r| r.1).collect()))
+}
+
+/// The warps of `id` and its eight neighbours that exist (registration results of every
+/// shard must be on disk).
+fn neighbour_warps(
+    store: &Store,
+    run: &RunDir,
+    id: TileId,
+) -> Result<Vec<TileWarp>, PipelineError> {
+    let mut warps = Vec::new();
+    for dy in -1..=1 {
+        for dx in -1..=1 {
+            let n = id.offset(dx, dy);
+            if !store.tiles().contains(&n) {
+                continue;
+            }
+            let path = run.warp_path(n);
+            if !path.is_file() {
+                return Err(PipelineError::Missing {
+                    stage: "compare",
+                    what: "register",
+                    tile: n,
+                    path,
+                });
+            }
+            let rec: RegisterRecord = read_json(&path)?;
+            warps.extend(rec.warp);
+        }
+    }
+    Ok(warps)
+}
+
+/// The views of `epoch` that may see tile `id`.
+fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, StoreError> {
+    if store.tile_entry(epoch, id).is_none() {
+        return Ok(Vec::new());
+    }
+    let cams = store.cameras(epoch);
+    Ok(store
+        .cameras_seeing(epoch, id)?
+        .into_iter()
+        .filter_map(|img| {
+            cams.cameras.get(&img.camera_id).map(|c| View {
+                camera: c.clone(),
+                pose: img.pose,
+            })
+        })
+        .collect())
+}
+
+/// One tile compared: its record and its owned changed points.
+struct Compared {
+    rec: CompareRecord,
+    changes: ChangeSet,
+}
+
+fn compare_one(store: &Store, run: &RunDir, id: TileId, cfg: &Config) -> Compared {
+    let start = Instant::now();
+    let mut rec = CompareRecord {
+        tile: id,
+        state: TileState::Ok,
+        message: None,
+        disappeared: 0,
+        appeared: 0,
+        before_counts: None,
+        after_counts: None,
+        warps_used: 0,
+        warnings: Vec::new(),
+        elapsed_s: 0.0,
+    };
+    let mut changes = ChangeSet::default();
+    let result = (|| -> Result<bool, PipelineError> {
+        let b = tile_points(store, Epoch::Before, id)?;
+        let a = tile_points(store, Epoch::After, id)?;
+        let (Some((before, core_b)), Some((mut after, core_a))) = (b, a) else {
+            return Ok(false);
+        };
+        let warps = neighbour_warps(store, run, id)?;
+        rec.warps_used = warps.len();
+        if warps.is_empty() {
+            rec.warnings
+                .push("no registered neighbour: compared without registration".into());
+        }
+        let field = WarpField::new(warps);
+        for p in &mut after.xyz {
+            *p = field.apply(*p);
+        }
+        let views_b = tile_views(store, Epoch::Before, id)?;
+        let views_a = warp_views(&tile_views(store, Epoch::After, id)?, &|c| field.apply(c));
+        let tb = Traversal {
+            cloud: &before,
+            views: &views_b,
+            tracks: None,
+            core: Some(&core_b),
+        };
+        let ta = Traversal {
+            cloud: &after,
+            views: &views_a,
+            tracks: None,
+            core: Some(&core_a),
+        };
+        let res = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
+            path: run.changes_path(id),
+            msg: e.to_string(),
+        })?;
+        changes = res.to_change_set(&before, &after);
+        rec.before_counts = Some((&res.before.counts).into());
+        rec.after_counts = Some((&res.after.counts).into());
+        rec.warnings.extend(res.warnings);
+        Ok(true)
+    })();
+    match result {
+        Ok(true) => {}
+        Ok(false) => {
+            rec.state = TileState::Skipped;
+            rec.message = Some("only one epoch has points here".into());
+        }
+        Err(e) => {
+            rec.state = TileState::Failed;
+            rec.message = Some(e.to_string());
+        }
+    }
+    for p in &changes.points {
+        match p.epoch {
+            crate::eval::Epoch::Before => rec.disappeared += 1,
+            crate::eval::Epoch::After => rec.appeared += 1,
+        }
+    }
+    rec.elapsed_s = start.elapsed().as_secs_f64();
+    Compared { rec, changes }
+}
+
+/// Compares every tile of `opts.shard` that has no result yet. Needs the registration
+/// results of the tile's neighbours (of every shard).
+pub fn compare_store(
+    store: &Store,
+    run: &RunDir,
+    cfg: &Config,
+    opts: &StageOptions,
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<(StageSummary, Vec<CompareRecord>), PipelineError> {
+    let start = Instant::now();
+    let tiles = shard_tiles(store, opts.shard);
+    // A missing neighbour warp is a usage error (a shard not registered yet), not a tile
+    // failure: check before starting.
+    for &id in &tiles {
+        neighbour_warps(store, run, id)?;
+    }
+    let results = run_tiles(
+        "compare",
+        &tiles,
+        opts,
+        cfg.pipeline.channel_capacity,
+        &|id| {
+            let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| r.tile == id)?;
+            (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(Compared {
+                rec,
+                changes: ChangeSet::default(),
+            })
+        },
+        &|id| compare_one(store, run, id, cfg),
+        &mut |id, c| {
+            // The points first, then the record that says the tile is done.
+            if let Some(dir) = run.changes_path(id).parent() {
+                std::fs::create_dir_all(dir).map_err(|source| IoError::Write {
+                    path: dir.into(),
+                    source,
+                })?;
+            }
+            if c.rec.state == TileState::Ok {
+                crate::eval::write_changes_ply(&run.changes_path(id), &c.changes)?;
+            }
+            write_json(&run.compare_path(id), &c.rec)
+        },
+        progress,
+    )?;
+    let summary = summarise(
+        "compare",
+        &results,
+        |c| (c.rec.state.clone(), c.rec.message.clone()),
+        start,
+    );
+    Ok((summary, results.into_iter().map(|r| r.1.rec).collect()))
+}
+
+/// What `detect` is asked to do.
+#[derive(Debug, Clone)]
+pub struct DetectOptions {
+    pub before: PathBuf,
+    pub after: PathBuf,
+    /// The output folder (created; a folder a different run made is refused).
+    pub out: PathBuf,
+    /// Worker threads, 0 = all cores.
+    pub threads: usize,
+    /// Stop after this many tiles of a stage (the resumability test's "kill").
+    pub stop_after_tiles: Option<usize>,
+}
+
+/// What `detect` did.
+#[derive(Debug, Clone, Serialize)]
+pub struct DetectReport {
+    pub stages: Vec<StageSummary>,
+    pub stitch: StitchReport,
+    pub timings: Vec<(String, f64)>,
+}
+
+/// The marker a run leaves in its folder: what it was run on, so that a resumed run can
+/// check it continues the same job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct RunMarker {
+    created_by: String,
+    before: PathBuf,
+    after: PathBuf,
+    /// The effective configuration, as JSON.
+    config: String,
+}
+
+/// The marker file of a run folder.
+pub const RUN_MARKER: &str = "citydiff-run.json";
+
+fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError> {
+    // Threads, memory and channel sizes do not change results: a resumed run may differ there.
+    let mut same = cfg.clone();
+    same.pipeline.threads = 0;
+    same.pipeline.memory_budget_bytes = 0;
+    same.pipeline.channel_capacity = 0;
+    same.input.chunk_points = 0;
+    let marker = RunMarker {
+        created_by: format!("citydiff {}", env!("CARGO_PKG_VERSION")),
+        before: opts.before.clone(),
+        after: opts.after.clone(),
+        config: serde_json::to_string(&same).unwrap_or_default(),
+    };
+    let path = opts.out.join(RUN_MARKER);
+    if path.is_file() {
+        let old: RunMarker = read_json(&path)?;
+        if old.before != marker.before || old.after != marker.after || old.config != marker.config {
+            return Err(PipelineError::Result {
+                path,
+                msg: "this folder holds a run of other inputs or another configuration; \
+                      choose another --out (or delete the folder to start over)"
+                    .into(),
+            });
+        }
+        return Ok(());
+    }
+    if opts.out.exists() {
+        // Empty, or only what `citydiff ingest --store OUT/store` and the stage subcommands
+        // leave: a run folder begun by hand.
+        let ours = std::fs::read_dir(&opts.out)
+            .map(|d| {
+                d.flatten()
+                    .all(|e| e.file_name() == "store" || e.file_name() == "tiles")
+            })
+            .unwrap_or(false);
+        if !ours {
+            return Err(PipelineError::Result {
+                path: opts.out.clone(),
+                msg: "exists and is not a citydiff run folder; choose another --out".into(),
+            });
+        }
+    }
+    write_json(&path, &marker)
+}
+
+/// Ingest (or reuse the store of an earlier, interrupted run), register, compare and stitch;
+/// see the module docs. `progress` gets ingest and stage events.
+pub fn detect(
+    opts: &DetectOptions,
+    cfg: &Config,
+    ingest_opts: &crate::store::IngestOptions,
+    ingest_progress: &(dyn Fn(&crate::store::IngestProgress) + Sync),
+    progress: &mut dyn FnMut(Progress<'_>),
+) -> Result<DetectReport, PipelineError> {
+    check_run_dir(opts, cfg)?;
+    let run = RunDir::new(&opts.out);
+    let mut timings = Vec::new();
+    let t = Instant::now();
+    let store_dir = run.store();
+    if !store_dir.join(crate::store::MANIFEST).is_file() {
+        let mut io = ingest_opts.clone();
+        io.store = store_dir.clone();
+        crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress)?;
+    }
+    let store = Store::open(&store_dir)?;
+    timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
+    let mut stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
+    stage_opts.stop_after_tiles = opts.stop_after_tiles;
+    let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
+    timings.push(("register".to_string(), reg.elapsed_s));
+    let (cmp, _) = compare_store(&store, &run, cfg, &stage_opts, progress)?;
+    timings.push(("compare".to_string(), cmp.elapsed_s));
+    let stages = vec![reg, cmp];
+    let sopts = StitchOptions {
+        timings: timings.clone(),
+        stages: stages.clone(),
+        inputs: vec![
+            ("before".into(), opts.before.clone()),
+            ("after".into(), opts.after.clone()),
+        ],
+    };
+    let stitch = stitch(&store, &run, cfg, &sopts)?;
+    timings.push(("stitch".to_string(), stitch.elapsed_s));
+    Ok(DetectReport {
+        stages,
+        stitch,
+        timings,
+    })
+}

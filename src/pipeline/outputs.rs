@@ -1,0 +1,305 @@
+//! The files a run leaves in its output folder (issue 7, README "Outputs"): the change layer
+//! as `changes.ply`, `changes.las` and `changes.geojson`, the warp field, the registered
+//! after cloud, and `report.json`.
+//!
+//! Sits at the end of [`super::stitch`]. Every file is written atomically
+//! ([`crate::io::write_atomic`], or the streaming PLY writer's rename), so a folder holds
+//! complete files or none. The data files are byte-identical for the same inputs and config;
+//! `report.json` differs only in its timings.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::stitch::{Region, StitchOptions, StitchReport};
+use super::{
+    CompareRecord, PipelineError, RegisterRecord, StageCountsRecord, StageSummary, TileState,
+};
+use crate::cloud::{Cloud, ScalarField, ScalarType};
+use crate::config::Config;
+use crate::crs::{Crs, Transformer};
+use crate::eval::ChangeSet;
+use crate::io::ply::{default_properties, PlyWriter};
+use crate::register::WarpField;
+use crate::store::{Epoch, Store};
+use crate::tiling::TileId;
+
+/// Writes the change layer, the warp field and (if configured) the registered after cloud
+/// into `dir`; returns the paths written.
+pub fn write_layers(
+    store: &Store,
+    dir: &Path,
+    set: &ChangeSet,
+    regions: &[Region],
+    field: &WarpField,
+    cfg: &Config,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<PathBuf>, PipelineError> {
+    let mut out = Vec::new();
+    let ply = dir.join("changes.ply");
+    crate::eval::write_changes_ply(&ply, set)?;
+    out.push(ply);
+
+    let las = dir.join("changes.las");
+    crate::io::las::write_las(&las, &changes_cloud(set), store.crs(), &Default::default())?;
+    out.push(las);
+
+    let geojson = dir.join("changes.geojson");
+    let text =
+        regions_geojson(regions, store.crs(), warnings).map_err(|msg| PipelineError::Result {
+            path: geojson.clone(),
+            msg,
+        })?;
+    crate::io::write_atomic(&geojson, |w| w.write_all(text.as_bytes()))?;
+    out.push(geojson);
+
+    let warp = dir.join("warp_field.json");
+    let text = serde_json::to_vec(field).map_err(|e| PipelineError::Result {
+        path: warp.clone(),
+        msg: e.to_string(),
+    })?;
+    crate::io::write_atomic(&warp, |w| w.write_all(&text))?;
+    out.push(warp);
+
+    if cfg.pipeline.write_registered {
+        let path = dir.join("after_registered.ply");
+        write_registered(store, field, &path, warnings)?;
+        out.push(path);
+    }
+    Ok(out)
+}
+
+/// The change set as a cloud for LAS: colour, and extra bytes epoch, change, response, region
+/// and point_id.
+fn changes_cloud(set: &ChangeSet) -> Cloud {
+    let n = set.len();
+    let mut c = Cloud::default();
+    let mut color = Vec::with_capacity(n);
+    let field = |name: &str, ty| ScalarField {
+        name: name.into(),
+        ty,
+        values: Vec::with_capacity(n),
+    };
+    let mut fields = [
+        field("epoch", ScalarType::U8),
+        field("change", ScalarType::U8),
+        field("response", ScalarType::F32),
+        field("region", ScalarType::I32),
+    ];
+    for p in &set.points {
+        c.push_xyz(p.xyz, p.point_id);
+        color.push(p.change.color());
+        fields[0].values.push(p.epoch as u8 as f64);
+        fields[1].values.push(p.change.code() as f64);
+        fields[2].values.push(p.response_m as f64);
+        fields[3].values.push(p.region as f64);
+    }
+    c.color = Some(color);
+    c.extra = fields.into();
+    c
+}
+
+/// The regions as a GeoJSON FeatureCollection: EPSG:4326 longitude/latitude (RFC 7946) when
+/// the CRS is known, with the projected CRS named in `crs_projected`; the inputs' own
+/// coordinates (with a warning) when it is not.
+pub fn regions_geojson(
+    regions: &[Region],
+    crs: Option<&Crs>,
+    warnings: &mut Vec<String>,
+) -> Result<String, String> {
+    let to_geo = match crs {
+        Some(c) if !c.is_geographic() => Some(
+            Transformer::new(c, &Crs::from_epsg(4326))
+                .map_err(|e| format!("cannot transform {c} to EPSG:4326: {e}"))?,
+        ),
+        _ => None,
+    };
+    let tr = |p: [f64; 3]| -> Result<[f64; 3], String> {
+        match &to_geo {
+            Some(t) => t.transform_point(p).map_err(|e| format!("{p:?}: {e}")),
+            None => Ok(p),
+        }
+    };
+    let mut features = Vec::with_capacity(regions.len());
+    for r in regions {
+        let z = 0.5 * (r.z_min + r.z_max);
+        let ring: Result<Vec<serde_json::Value>, String> = r
+            .footprint
+            .iter()
+            .map(|q| tr([q[0], q[1], z]).map(|g| serde_json::json!([g[0], g[1]])))
+            .collect();
+        let c = tr(r.centroid)?;
+        features.push(serde_json::json!({
+            "type": "Feature",
+            "id": r.id,
+            "properties": {
+                "id": r.id,
+                "change": r.change.name(),
+                "points": r.points,
+                "area_m2": r.area_m2,
+                "z_min": r.z_min,
+                "z_max": r.z_max,
+                "centroid_x": r.centroid[0],
+                "centroid_y": r.centroid[1],
+                "centroid_z": r.centroid[2],
+                "centroid_lon": to_geo.as_ref().map(|_| c[0]),
+                "centroid_lat": to_geo.as_ref().map(|_| c[1]),
+                "tiles": r.tiles.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
+            },
+            "geometry": {"type": "Polygon", "coordinates": [ring?]},
+        }));
+    }
+    let crs_name = crs.map(|c| c.to_string());
+    if crs.is_none() {
+        warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
+    }
+    let doc = serde_json::json!({
+        "type": "FeatureCollection",
+        "name": "citydiff changes",
+        "crs_projected": crs_name,
+        "coordinates": if to_geo.is_some() { "EPSG:4326 longitude, latitude" } else { "input coordinates" },
+        "features": features,
+    });
+    serde_json::to_string_pretty(&doc).map_err(|e| e.to_string())
+}
+
+/// Streams every after tile's core points, moved by `field`, into one PLY.
+fn write_registered(
+    store: &Store,
+    field: &WarpField,
+    path: &Path,
+    warnings: &mut Vec<String>,
+) -> Result<(), PipelineError> {
+    let mut writer: Option<PlyWriter> = None;
+    for &id in store.tiles() {
+        if store.tile_entry(Epoch::After, id).is_none() {
+            continue;
+        }
+        let view = match store.tile(Epoch::After, id) {
+            Ok(v) => v,
+            Err(e) => {
+                warnings.push(format!("after_registered.ply lacks tile {id}: {e}"));
+                continue;
+            }
+        };
+        let mut cloud = view.to_cloud_range(view.core_range());
+        for p in &mut cloud.xyz {
+            *p = field.apply(*p);
+        }
+        if writer.is_none() {
+            writer = Some(PlyWriter::create(
+                path,
+                &default_properties(&cloud.schema()),
+                &["citydiff: the after epoch warped onto the before epoch".into()],
+            )?);
+        }
+        if let Some(w) = writer.as_mut() {
+            w.write_chunk(&cloud)?;
+        }
+    }
+    match writer {
+        Some(w) => {
+            w.finish()?;
+        }
+        None => {
+            let empty = Cloud::default();
+            crate::io::ply::write_ply(path, &empty, &default_properties(&empty.schema()), &[])?;
+        }
+    }
+    Ok(())
+}
+
+/// One tile's line in the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct TileLine {
+    pub tile: TileId,
+    pub register: TileState,
+    pub register_message: Option<String>,
+    pub register_s: f64,
+    pub loss_initial: Option<f64>,
+    pub loss_final: Option<f64>,
+    pub rigid_offset_m: Option<[f64; 3]>,
+    pub compare: TileState,
+    pub compare_message: Option<String>,
+    pub compare_s: f64,
+    pub disappeared: usize,
+    pub appeared: usize,
+    pub before_counts: Option<StageCountsRecord>,
+    pub after_counts: Option<StageCountsRecord>,
+}
+
+/// `report.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport<'a> {
+    pub created_by: String,
+    pub inputs: Vec<(String, PathBuf)>,
+    pub store: PathBuf,
+    pub crs: Option<String>,
+    pub crs_name: Option<String>,
+    pub input_points: Vec<(Epoch, u64)>,
+    pub parameters: &'a Config,
+    /// Wall time per stage of this process, seconds.
+    pub timings: Vec<(String, f64)>,
+    pub stages: Vec<StageSummary>,
+    pub summary: &'a StitchReport,
+    pub tiles: Vec<TileLine>,
+    pub regions: &'a [Region],
+}
+
+impl<'a> RunReport<'a> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        store: &Store,
+        cfg: &'a Config,
+        opts: &StitchOptions,
+        timings: &[(String, f64)],
+        summary: &'a StitchReport,
+        compare: &[CompareRecord],
+        register: &[RegisterRecord],
+        regions: &'a [Region],
+    ) -> Self {
+        let m = store.manifest();
+        let tiles = compare
+            .iter()
+            .zip(register)
+            .map(|(c, r)| TileLine {
+                tile: c.tile,
+                register: r.state.clone(),
+                register_message: r.message.clone(),
+                register_s: r.elapsed_s,
+                loss_initial: r.warp.as_ref().map(|w| w.loss_initial),
+                loss_final: r.warp.as_ref().map(|w| w.loss_final),
+                rigid_offset_m: r.warp.as_ref().map(|w| w.rigid_offset_m),
+                compare: c.state.clone(),
+                compare_message: c.message.clone(),
+                compare_s: c.elapsed_s,
+                disappeared: c.disappeared,
+                appeared: c.appeared,
+                before_counts: c.before_counts.clone(),
+                after_counts: c.after_counts.clone(),
+            })
+            .collect();
+        RunReport {
+            created_by: format!("citydiff {}", env!("CARGO_PKG_VERSION")),
+            inputs: if opts.inputs.is_empty() {
+                m.epochs
+                    .iter()
+                    .map(|e| (e.epoch.to_string(), e.source.clone()))
+                    .collect()
+            } else {
+                opts.inputs.clone()
+            },
+            store: store.dir().to_path_buf(),
+            crs: m.crs.clone(),
+            crs_name: m.crs_name.clone(),
+            input_points: m.epochs.iter().map(|e| (e.epoch, e.input_count)).collect(),
+            parameters: cfg,
+            timings: timings.to_vec(),
+            stages: opts.stages.clone(),
+            summary,
+            tiles,
+            regions,
+        }
+    }
+}

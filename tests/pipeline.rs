@@ -1,0 +1,438 @@
+//! The whole pipeline through the binary on a synthetic city: determinism across thread
+//! counts, sharding, resuming a killed run, the tiled layer against the one-tile layer, and a
+//! corrupt tile failing alone.
+//!
+//! One 2 x 2 block city (seed 5, about 0.13 km², 11 tiles of 150 m) is generated once per
+//! test binary; registration uses the `fast` optimiser (the PointNet takes minutes per tile).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// The outputs that must be byte-identical between runs (the reports carry timings).
+const DATA_FILES: &[&str] = &[
+    "changes.ply",
+    "changes.las",
+    "changes.geojson",
+    "warp_field.json",
+    "after_registered.ply",
+];
+
+fn citydiff(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(out: Output, what: &str) -> Output {
+    assert!(
+        out.status.success(),
+        "{what}: exit {:?}\n{}\n{}",
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+struct City {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    config: PathBuf,
+    /// A reference `detect --threads 2` run.
+    reference: PathBuf,
+}
+
+fn city() -> &'static City {
+    static CITY: OnceLock<City> = OnceLock::new();
+    CITY.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("city");
+        ok(
+            citydiff(&["synth", "--out", root.to_str().unwrap(), "--seed", "5"]),
+            "synth",
+        );
+        let config = dir.path().join("fast.toml");
+        std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
+        let reference = dir.path().join("reference");
+        let c = City {
+            root,
+            config,
+            reference: reference.clone(),
+            _dir: dir,
+        };
+        ok(
+            detect(&c, &reference, &["--threads", "2"]),
+            "reference detect",
+        );
+        c
+    })
+}
+
+fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "--config".to_string(),
+        c.config.to_string_lossy().into_owned(),
+        "detect".into(),
+        "--before".into(),
+        c.root.join("before").to_string_lossy().into_owned(),
+        "--after".into(),
+        c.root.join("after").to_string_lossy().into_owned(),
+        "--out".into(),
+        out.to_string_lossy().into_owned(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    citydiff(&refs)
+}
+
+fn assert_same_outputs(a: &Path, b: &Path) {
+    for f in DATA_FILES {
+        let x = std::fs::read(a.join(f)).unwrap_or_else(|e| panic!("{}: {e}", a.join(f).display()));
+        let y = std::fs::read(b.join(f)).unwrap_or_else(|e| panic!("{}: {e}", b.join(f).display()));
+        assert!(
+            x == y,
+            "{f} differs between {} and {}",
+            a.display(),
+            b.display()
+        );
+    }
+}
+
+#[test]
+fn detect_writes_every_output_and_finds_changes() {
+    let c = city();
+    let r = &c.reference;
+    for f in DATA_FILES.iter().chain(&["report.json", "report.html"]) {
+        assert!(r.join(f).is_file(), "{f} missing");
+    }
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(r.join("report.json")).unwrap()).unwrap();
+    let s = &report["summary"];
+    assert_eq!(s["tiles_failed"], 0);
+    assert!(s["tiles_ok"].as_u64().unwrap() >= 4, "{s}");
+    assert!(s["disappeared_points"].as_u64().unwrap() > 500, "{s}");
+    assert!(s["appeared_points"].as_u64().unwrap() > 500, "{s}");
+    // The GeoJSON has one feature per region, each a closed ring.
+    let gj: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(r.join("changes.geojson")).unwrap()).unwrap();
+    let features = gj["features"].as_array().unwrap();
+    assert_eq!(features.len() as u64, s["regions"].as_u64().unwrap());
+    for f in features {
+        let ring = f["geometry"]["coordinates"][0].as_array().unwrap();
+        assert!(ring.len() >= 4 && ring.first() == ring.last());
+        assert!(f["properties"]["area_m2"].as_f64().unwrap() > 0.0);
+    }
+    // changes.las holds the same points as changes.ply.
+    let ply = citydiff::eval::read_changes_ply(&r.join("changes.ply")).unwrap();
+    let las = citydiff::io::read_all(&r.join("changes.las"), &Default::default()).unwrap();
+    assert_eq!(las.1.len(), ply.len());
+    let html = std::fs::read_to_string(r.join("report.html")).unwrap();
+    assert_eq!(html.matches("data:image/png;base64,").count(), 4);
+    // And eval scores it well above the plain cloud-to-cloud baseline.
+    let out = ok(
+        citydiff(&[
+            "eval",
+            "--truth",
+            c.root.to_str().unwrap(),
+            "--result",
+            r.to_str().unwrap(),
+        ]),
+        "eval",
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let miou: f64 = text
+        .lines()
+        .find(|l| l.contains("mIoU over both epochs"))
+        .and_then(|l| l.split_whitespace().last())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(miou > 0.6, "mIoU {miou}\n{text}");
+}
+
+#[test]
+fn one_and_two_threads_give_identical_outputs() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let one = dir.path().join("one");
+    ok(detect(c, &one, &["--threads", "1"]), "detect --threads 1");
+    assert_same_outputs(&one, &c.reference);
+}
+
+#[test]
+fn three_shards_and_stitch_equal_one_detect() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = run.to_str().unwrap();
+    let cfg = c.config.to_str().unwrap();
+    ok(
+        citydiff(&[
+            "--config",
+            cfg,
+            "ingest",
+            "--before",
+            c.root.join("before").to_str().unwrap(),
+            "--after",
+            c.root.join("after").to_str().unwrap(),
+            "--store",
+            run.join("store").to_str().unwrap(),
+        ]),
+        "ingest",
+    );
+    // Compare before every shard registered is a usage error naming the missing tile.
+    ok(
+        citydiff(&[
+            "--config", cfg, "register", "--out", run_s, "--shard", "0/3",
+        ]),
+        "register 0/3",
+    );
+    let early = citydiff(&["--config", cfg, "compare", "--out", run_s, "--shard", "0/3"]);
+    assert_eq!(early.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&early.stderr).contains("no register result"));
+    for stage in ["register", "compare"] {
+        for shard in ["0/3", "1/3", "2/3"] {
+            ok(
+                citydiff(&[
+                    "--config",
+                    cfg,
+                    stage,
+                    "--out",
+                    run_s,
+                    "--shard",
+                    shard,
+                    "--threads",
+                    "1",
+                ]),
+                stage,
+            );
+        }
+    }
+    ok(
+        citydiff(&["--config", cfg, "stitch", "--out", run_s]),
+        "stitch",
+    );
+    assert_same_outputs(&run, &c.reference);
+}
+
+#[test]
+fn a_killed_run_resumes_to_identical_outputs() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("killed");
+    let mut args = vec![
+        "--config".to_string(),
+        c.config.to_string_lossy().into_owned(),
+        "detect".into(),
+        "--before".into(),
+        c.root.join("before").to_string_lossy().into_owned(),
+        "--after".into(),
+        c.root.join("after").to_string_lossy().into_owned(),
+        "--out".into(),
+        out.to_string_lossy().into_owned(),
+    ];
+    args.push("--threads".into());
+    args.push("1".into());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it (SIGKILL) once the first tile's registration is on disk.
+    let start = Instant::now();
+    let reg = out.join("tiles/register");
+    let mut killed_mid_run = false;
+    while start.elapsed() < Duration::from_secs(120) {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        if std::fs::read_dir(&reg).is_ok_and(|d| d.count() >= 1) {
+            child.kill().unwrap();
+            killed_mid_run = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let _ = child.wait();
+    if killed_mid_run {
+        assert!(!out.join("changes.ply").exists(), "killed before the end");
+    }
+    let again = ok(detect(c, &out, &["--threads", "1"]), "resumed detect");
+    let _ = again;
+    assert_same_outputs(&out, &c.reference);
+    // A third run reuses every tile.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["summary"]["tiles_failed"], 0);
+    ok(detect(c, &out, &[]), "third detect");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    for st in report["stages"].as_array().unwrap() {
+        assert_eq!(st["computed"], 0, "{st}");
+    }
+    assert_same_outputs(&out, &c.reference);
+    // Another configuration on the same folder is refused, the folder kept.
+    let other = dir.path().join("other.toml");
+    std::fs::write(&other, "[register]\noptimizer = \"none\"\n").unwrap();
+    let refused = citydiff(&[
+        "--config",
+        other.to_str().unwrap(),
+        "detect",
+        "--before",
+        c.root.join("before").to_str().unwrap(),
+        "--after",
+        c.root.join("after").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("another configuration"));
+    assert_same_outputs(&out, &c.reference);
+}
+
+/// Reads changes.ply as (epoch, point id, change) -> region, and the regions as sets.
+fn layer(
+    dir: &Path,
+) -> (
+    std::collections::BTreeSet<(u8, u64, u8)>,
+    std::collections::BTreeSet<Vec<(u8, u64)>>,
+) {
+    let set = citydiff::eval::read_changes_ply(&dir.join("changes.ply")).unwrap();
+    let mut points = std::collections::BTreeSet::new();
+    let mut regions: std::collections::BTreeMap<i32, Vec<(u8, u64)>> = Default::default();
+    for p in &set.points {
+        points.insert((p.epoch as u8, p.point_id, p.change.code()));
+        regions
+            .entry(p.region)
+            .or_default()
+            .push((p.epoch as u8, p.point_id));
+    }
+    let regions = regions
+        .into_values()
+        .map(|mut v| {
+            v.sort();
+            v
+        })
+        .collect();
+    (points, regions)
+}
+
+#[test]
+fn the_tiled_layer_equals_the_one_tile_layer() {
+    // Without registration (the tiles' warps differ from one city-wide warp by design), the
+    // 150 m tiles must give exactly the points and regions of one tile holding the city.
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let tiled_cfg = dir.path().join("tiled.toml");
+    std::fs::write(&tiled_cfg, "[register]\noptimizer = \"none\"\n").unwrap();
+    let one_cfg = dir.path().join("one.toml");
+    std::fs::write(
+        &one_cfg,
+        "[register]\noptimizer = \"none\"\n[tiling]\ntile_size_m = 4000.0\n",
+    )
+    .unwrap();
+    let mut runs = Vec::new();
+    for (name, cfg) in [("tiled", &tiled_cfg), ("one", &one_cfg)] {
+        let out = dir.path().join(name);
+        ok(
+            citydiff(&[
+                "--config",
+                cfg.to_str().unwrap(),
+                "detect",
+                "--before",
+                c.root.join("before").to_str().unwrap(),
+                "--after",
+                c.root.join("after").to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ]),
+            name,
+        );
+        runs.push(out);
+    }
+    let tiles: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(runs[1].join("report.json")).unwrap()).unwrap();
+    assert_eq!(tiles["summary"]["tiles"], 1, "one tile holds the city");
+    let (pa, ra) = layer(&runs[0]);
+    let (pb, rb) = layer(&runs[1]);
+    assert!(pa.len() > 1000);
+    assert!(
+        pa == pb,
+        "changed points: {} tiled, {} one tile, {} only tiled, {} only one tile",
+        pa.len(),
+        pb.len(),
+        pa.difference(&pb).count(),
+        pb.difference(&pa).count()
+    );
+    assert!(
+        ra == rb,
+        "regions: {} tiled, {} one tile",
+        ra.len(),
+        rb.len()
+    );
+    // And regions do cross seams.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(runs[0].join("report.json")).unwrap()).unwrap();
+    let crossing = report["regions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["tiles"].as_array().unwrap().len() > 1)
+        .count();
+    assert!(crossing > 0, "no region crosses a seam");
+}
+
+#[test]
+fn a_corrupt_tile_fails_alone_with_exit_1() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    ok(
+        citydiff(&[
+            "ingest",
+            "--before",
+            c.root.join("before").to_str().unwrap(),
+            "--after",
+            c.root.join("after").to_str().unwrap(),
+            "--store",
+            out.join("store").to_str().unwrap(),
+        ]),
+        "ingest",
+    );
+    // Flip bytes in the middle of one after tile (its checksums no longer match).
+    let after = out.join("store/after");
+    let mut tiles: Vec<PathBuf> = std::fs::read_dir(&after)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".cdt"))
+        .collect();
+    tiles.sort();
+    let victim = tiles[tiles.len() / 2].clone();
+    let mut bytes = std::fs::read(&victim).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&victim, bytes).unwrap();
+    let res = detect(c, &out, &[]);
+    assert_eq!(
+        res.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let err = String::from_utf8_lossy(&res.stderr);
+    let name = victim.file_name().unwrap().to_string_lossy();
+    assert!(
+        err.contains("failed") && err.contains(name.as_ref()),
+        "{err}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert!(report["summary"]["tiles_failed"].as_u64().unwrap() >= 1);
+    assert!(report["summary"]["tiles_ok"].as_u64().unwrap() >= 3);
+    assert!(out.join("changes.ply").is_file());
+}
