@@ -51,6 +51,8 @@ pub enum Command {
     Reconstruct(Box<ReconstructArgs>),
     /// Cut both epochs into overlapping geo tiles in a memory-mapped store.
     Ingest(IngestArgs),
+    /// Convert a point cloud (any readable format) to PLY, LAS or LAZ, keeping its CRS.
+    Convert(ConvertArgs),
     /// Register the after epoch onto the before epoch, tile by tile (a shard of the tiles).
     Register(StageArgs),
     /// Compare the registered epochs tile by tile (a shard of the tiles).
@@ -85,6 +87,23 @@ pub struct DetectArgs {
     /// Peak memory to stay under, e.g. 2GiB, 512MiB (default: config).
     #[arg(long)]
     pub memory_budget: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    /// The input: a COLMAP model folder, LAS/LAZ, PLY, PCD, XYZ, a folder or a glob.
+    pub input: PathBuf,
+    /// The output file: .ply (binary, streamed), .las or .laz (LAS 1.4).
+    pub output: PathBuf,
+    /// CRS of an input that carries none, e.g. EPSG:32648.
+    #[arg(long)]
+    pub crs: Option<String>,
+    /// Column names for header-less XYZ text, e.g. x,y,z,red,green,blue.
+    #[arg(long, value_delimiter = ',')]
+    pub columns: Option<Vec<String>>,
+    /// Replace an existing output file.
+    #[arg(long)]
+    pub force: bool,
 }
 
 #[derive(Debug, Args)]
@@ -243,6 +262,30 @@ pub struct DemoArgs {
     /// Random seed of the synthetic city.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Registration optimiser. The demo uses the fast solver so that it runs in seconds; the
+    /// paper's PointNet (the `detect` default) takes minutes per tile.
+    #[arg(long, value_enum, default_value = "fast")]
+    pub optimizer: OptimizerArg,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum OptimizerArg {
+    Pointnet,
+    Direct,
+    Fast,
+    None,
+}
+
+impl OptimizerArg {
+    fn optimizer(self) -> crate::config::Optimizer {
+        use crate::config::Optimizer as O;
+        match self {
+            OptimizerArg::Pointnet => O::Pointnet,
+            OptimizerArg::Direct => O::Direct,
+            OptimizerArg::Fast => O::Fast,
+            OptimizerArg::None => O::None,
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -414,11 +457,12 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Eval(a) => eval(a, &config),
         Command::Reconstruct(a) => reconstruct(a, cli.verbose),
         Command::Ingest(a) => ingest(a, &config),
+        Command::Convert(a) => convert(a, &config),
         Command::Register(a) => stage(a, &config, cli.verbose, true),
         Command::Compare(a) => stage(a, &config, cli.verbose, false),
         Command::Stitch(a) => stitch(a, &config),
         Command::Detect(a) => detect(a, &config, cli.verbose).map(|(code, _)| code),
-        Command::Demo(a) => demo(a, &config),
+        Command::Demo(a) => demo(a, &config, cli.verbose),
     }
 }
 
@@ -511,10 +555,9 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
     Ok(0)
 }
 
-/// The README's first command: a small synthetic city, then every detection method built so
-/// far, scored by `eval`. Until registration and comparison land (issues 5 and 6) these are
-/// the two baselines the method must clear.
-fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
+/// The README's first command: a small synthetic city, `detect` on it, and `eval`'s scores,
+/// beside the plain cloud-to-cloud baseline.
+fn demo(a: &DemoArgs, config: &Config, verbose: u8) -> anyhow::Result<u8> {
     use crate::eval::EvalOptions;
     let out = &a.out;
     if out.exists() {
@@ -552,27 +595,52 @@ fn demo(a: &DemoArgs, config: &Config) -> anyhow::Result<u8> {
             e.epoch, e.images, e.points
         );
     }
-    let opts = EvalOptions::from_config(config);
-    let mut lines = Vec::new();
-    for kind in [BaselineKind::C2c, BaselineKind::Oracle] {
-        let dir = out.join(format!("baseline-{}", kind.name()));
-        let report = run_baseline_into(&city, kind, &dir, &opts)?;
-        println!("== {}: {}\n{report}", kind.name(), kind.description());
-        lines.push(format!(
-            "  {:<8} results and eval.json in {}",
-            kind.name(),
-            dir.display()
-        ));
-    }
-    println!(
-        "demo: finished in {:.1} s. Registration and comparison (the paper's method) arrive with the next\n\
-         milestones; these baselines are the floor it must clear.",
-        t0.elapsed().as_secs_f64()
+    let mut cfg = config.clone();
+    cfg.register.optimizer = a.optimizer.optimizer();
+    let result = out.join("result");
+    eprintln!(
+        "demo: detect with the {:?} registration into {}",
+        cfg.register.optimizer,
+        result.display()
     );
-    for l in lines {
-        println!("{l}");
-    }
-    Ok(0)
+    let args = DetectArgs {
+        before: city.join("before"),
+        after: city.join("after"),
+        out: result.clone(),
+        crs: None,
+        threads: None,
+        memory_budget: None,
+    };
+    let (code, _) = detect(&args, &cfg, verbose)?;
+    let opts = EvalOptions::from_config(config);
+    let report = crate::eval::evaluate(&city, &result, &opts)?;
+    report.write_json(&result.join(crate::eval::REPORT_FILE))?;
+    println!("== detect (the paper's method)\n{report}");
+    let c2c_dir = out.join("baseline-c2c");
+    let c2c = run_baseline_into(&city, BaselineKind::C2c, &c2c_dir, &opts)?;
+    let line = |r: &crate::eval::EvalReport| {
+        let o = &r.points.objects;
+        format!(
+            "mIoU {:.3}, F1 disappeared {:.3}, F1 appeared {:.3}, objects found {}/{}",
+            r.points.miou.unwrap_or(f64::NAN),
+            r.points.f1_disappeared.unwrap_or(f64::NAN),
+            r.points.f1_appeared.unwrap_or(f64::NAN),
+            o.overall.found,
+            o.overall.changed
+        )
+    };
+    println!("demo: detect        {}", line(&report));
+    println!(
+        "demo: plain C2C     {} ({})",
+        line(&c2c),
+        BaselineKind::C2c.description()
+    );
+    println!(
+        "demo: finished in {:.1} s; open {}",
+        t0.elapsed().as_secs_f64(),
+        result.join("report.html").display()
+    );
+    Ok(code)
 }
 
 fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
@@ -841,6 +909,64 @@ fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow:
         summary.elapsed_s
     );
     Ok(failures_exit(&summary.failures))
+}
+
+fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
+    use crate::io::ply::{default_properties, PlyWriter};
+    let ext = a
+        .output
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
+    anyhow::ensure!(
+        matches!(ext.as_str(), "ply" | "las" | "laz"),
+        "{}: the output must end in .ply, .las or .laz",
+        a.output.display()
+    );
+    anyhow::ensure!(
+        a.force || !a.output.exists(),
+        "{} exists; pass --force to replace it",
+        a.output.display()
+    );
+    let same = std::fs::canonicalize(&a.input).ok() == std::fs::canonicalize(&a.output).ok();
+    anyhow::ensure!(
+        !same,
+        "{}: input and output are the same file",
+        a.output.display()
+    );
+    let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
+    let mut reader = crate::io::open(&a.input, &opts)?;
+    let info = reader.info().clone();
+    let mut chunk = crate::cloud::Cloud::default();
+    let n = if ext == "ply" {
+        // Streamed: one chunk in memory at a time.
+        let comments: Vec<String> = info
+            .crs
+            .as_ref()
+            .and_then(|c| c.epsg)
+            .map(|e| vec![format!("crs EPSG:{e}")])
+            .unwrap_or_default();
+        let mut w = PlyWriter::create(&a.output, &default_properties(&info.schema), &comments)?;
+        while reader.read_chunk(&mut chunk, config.input.chunk_points)? > 0 {
+            w.write_chunk(&chunk)?;
+        }
+        w.finish()?
+    } else {
+        let mut all = crate::cloud::Cloud::with_schema(&info.schema, 0);
+        while reader.read_chunk(&mut chunk, config.input.chunk_points)? > 0 {
+            all.append(&chunk);
+        }
+        crate::io::las::write_las(&a.output, &all, info.crs.as_ref(), &Default::default())?;
+        all.len() as u64
+    };
+    println!(
+        "convert: {} points from {} ({}) to {}",
+        n,
+        a.input.display(),
+        info.format,
+        a.output.display()
+    );
+    Ok(0)
 }
 
 fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {

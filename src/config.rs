@@ -135,9 +135,14 @@ pub struct CompareConfig {
     pub isolated_min_neighbors: usize,
     /// Keep a changed point only if a camera of the other traversal sees its place.
     pub fov_check: bool,
-    /// Largest camera-to-point distance of the field-of-view check, metres.
+    /// Largest camera-to-point distance of the field-of-view check, metres. About the depth to
+    /// which street-level SfM still triangulates surfaces: beyond it, a place inside some
+    /// frustum of the other traversal was still not reconstructable there, so its absence is
+    /// no evidence of a change (50 m; 100 m flagged far facades of streets driven once).
     pub fov_range_m: f64,
-    /// Radius for growing changed points back with the full cloud, metres.
+    /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
+    /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
+    /// stable subset leaves on a vehicle or a facade).
     pub repopulate_radius_m: f64,
     /// Side of a cell of the ground classifier's grid of minima, metres.
     pub ground_cell_m: f64,
@@ -271,8 +276,8 @@ impl Default for CompareConfig {
             isolated_radius_m: 2.0,
             isolated_min_neighbors: 3,
             fov_check: true,
-            fov_range_m: 100.0,
-            repopulate_radius_m: 1.0,
+            fov_range_m: 50.0,
+            repopulate_radius_m: 1.5,
             ground_cell_m: 1.0,
             ground_window_m: 5.0,
             ground_height_m: 0.25,

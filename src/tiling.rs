@@ -620,7 +620,7 @@ mod tests {
         );
         // The registration context is the largest radius when the rigid offset is large.
         let mut cfg2 = cfg.clone();
-        cfg2.register.max_rigid_offset_m = 20.0;
+        cfg2.register.max_rigid_offset_m = 30.0;
         let err = Grid::new([0.0; 2], 150.0, 15.0, 1.0)
             .unwrap()
             .validate_buffer(&neighbourhood_radii(&cfg2))

@@ -19,8 +19,11 @@ pub struct Reference<'a> {
 
 /// C(x) = min(δ_cd, distance to the nearest point of `reference` whose normal is within the
 /// angle of x's normal), metres. The search looks at the `candidates` nearest reference
-/// points and takes the first compatible one; none compatible gives δ_cd. `normals = None`
-/// switches the gate off (plain nearest neighbour).
+/// points and takes the first compatible one; none compatible gives the distance of the
+/// farthest candidate (the nearest compatible point is at least that far; δ_cd would make a
+/// full-strength change of every point with scattered normals around it, foliage or a noisy
+/// facade edge, however close the other epoch's points are). `normals = None` switches the
+/// gate off (plain nearest neighbour).
 pub fn response(
     queries: &[[f64; 3]],
     query_normals: Option<&[[f32; 3]]>,
@@ -46,7 +49,10 @@ pub fn response(
                     || query_normals
                         .is_none_or(|qn| compatible(qn[i], reference.normal[j], cos_max))
             });
-            let d = hit.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt());
+            // None compatible: the bound the search proves (see the doc).
+            let d = hit
+                .or(nb.last())
+                .map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt());
             d.min(delta_cd_m) as f32
         })
         .collect()
@@ -110,25 +116,30 @@ pub fn repopulate(
 }
 
 /// Gated repopulation: grows from `seeds` (indices into `full`) through the points of `full`
-/// whose own response exceeds the threshold (`eligible`), hopping at most `radius_m` at a
-/// time, for at most `max_hops` hops or until no point is added (a breadth-first flood fill:
-/// the result is the set of eligible points within `max_hops` hops of a seed, so it does not
-/// depend on the visiting order, and its reach is bounded, so a tile's buffer can hold it).
-/// Returns the labelled flags, seeds included.
+/// that `eligible` accepts, hopping at most `radius_m` at a time, for at most `max_hops` hops
+/// or until no point is added (a breadth-first flood fill: the result is the set of eligible
+/// points within `max_hops` hops of a seed, so it does not depend on the visiting order, and
+/// its reach is bounded, so a tile's buffer can hold it). `eligible` is asked, once per point
+/// and in sorted batches, only about the points the fill reaches (the test, a response and a
+/// visibility check, is the costly part, and changes touch a small part of a cloud). Returns
+/// the labelled flags, seeds included.
 pub fn grow_gated(
     full: &[[f64; 3]],
     seeds: &[usize],
-    eligible: &[bool],
+    eligible: &(dyn Fn(&[usize]) -> Vec<bool> + Sync),
     radius_m: f64,
     max_hops: u32,
     origin: [f64; 3],
 ) -> Vec<bool> {
+    const UNKNOWN: u8 = 0;
+    const ON: u8 = 1;
+    const REJECTED: u8 = 2;
     let tree = LocalTree::new(full, origin);
-    let mut on = vec![false; full.len()];
+    let mut state = vec![UNKNOWN; full.len()];
     let mut frontier: Vec<usize> = Vec::new();
     for &s in seeds {
-        if !on[s] {
-            on[s] = true;
+        if state[s] != ON {
+            state[s] = ON;
             frontier.push(s);
         }
     }
@@ -139,17 +150,26 @@ pub fn grow_gated(
             .par_iter()
             .map(|&i| tree.within(full[i], radius_m))
             .collect();
+        let mut cand: Vec<usize> = found
+            .into_iter()
+            .flatten()
+            .filter(|&j| state[j] == UNKNOWN)
+            .collect();
+        cand.sort_unstable();
+        cand.dedup();
+        let ok = eligible(&cand);
         let mut next = Vec::new();
-        for j in found.into_iter().flatten() {
-            if eligible[j] && !on[j] {
-                on[j] = true;
+        for (&j, ok) in cand.iter().zip(ok) {
+            if ok {
+                state[j] = ON;
                 next.push(j);
+            } else {
+                state[j] = REJECTED;
             }
         }
-        next.sort_unstable();
         frontier = next;
     }
-    on
+    state.into_iter().map(|s| s == ON).collect()
 }
 
 #[cfg(test)]
@@ -194,6 +214,29 @@ mod tests {
         // Clamp at δ_cd.
         let far = response(&[[100.0, 0.0, 0.0]], None, &reference, 10.0, 40.0, 16);
         assert_eq!(far[0], 10.0);
+    }
+
+    #[test]
+    fn no_compatible_candidate_gives_the_searched_distance_not_delta() {
+        // Reference: 8 points within 0.3 m of the query, all with normals across its own.
+        let r: Vec<[f64; 3]> = (0..8).map(|i| [0.1 * i as f64 - 0.35, 0.2, 0.0]).collect();
+        let rn = vec![[1.0f32, 0.0, 0.0]; r.len()];
+        let tree = LocalTree::new(&r, [0.0; 3]);
+        let reference = Reference {
+            xyz: &r,
+            tree: &tree,
+            normal: &rn,
+        };
+        let c = response(
+            &[[0.0; 3]],
+            Some(&[[0.0, 0.0, 1.0]]),
+            &reference,
+            10.0,
+            40.0,
+            4,
+        );
+        // The 4th nearest is at hypot(0.15, 0.2) = 0.25 m: a lower bound, far below τ_cd.
+        assert!((c[0] - 0.25).abs() < 1e-6, "{c:?}");
     }
 
     #[test]

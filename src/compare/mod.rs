@@ -20,7 +20,8 @@
 //!    least the `stable_density_quantile` of the cloud's counts) against the *full* before
 //!    cloud, and disappeared points the other way round;
 //! 4. the response C(x) = min(δ_cd, distance to the nearest normal-compatible point of the
-//!    other cloud) ([`detect::response`]);
+//!    other cloud) ([`detect::response`]; when none of the `normal_candidates` nearest is
+//!    compatible, the farthest candidate's distance, the bound the search proves);
 //! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
 //!    (2 m). A changed vehicle's stable subset holds tens of points within 2 m of each other,
@@ -30,11 +31,14 @@
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
 //!    flood fill: from the kept points through the full non-ground points whose *own*
-//!    response exceeds τ_cd, in hops of `repopulate_radius_m`. 1 m is a few times the spacing
-//!    of the full SfM cloud at street range, so the hops cross the holes the stable subset
-//!    (about a third of the points at τ_ss = 7) leaves; the gate stops the fill at the
-//!    unchanged surfaces an object touches. Ground points are not grown into unless
-//!    `repopulate_ground` (the paper's literal reading) is set.
+//!    response exceeds τ_cd and that pass the same visibility checks as the seeds, in hops
+//!    of `repopulate_radius_m`. 1.5 m is a few times the spacing of the full SfM cloud at
+//!    street range, so the hops cross the holes the stable subset (about a third of the
+//!    points at τ_ss = 7) leaves; the gate stops the fill at the unchanged surfaces an object
+//!    touches, and the visibility test stops it at the edge of what the other traversal saw
+//!    (without it, a seed at that edge floods the facades the other traversal never
+//!    reconstructed). Ground points are not grown into unless `repopulate_ground` (the
+//!    paper's literal reading) is set.
 //!
 //! Tiles: `core` masks say which points a tile owns; all points serve as context, only owned
 //! points are labelled. A tiled run equals the one-tile run for points farther than the
@@ -567,17 +571,37 @@ fn direction(
         label[pq.kept[pq.stable[sj]]] = Some(kind);
     }
     if cfg.repopulate && cfg.repopulate_gated && !seeds.is_empty() {
-        // Full non-ground cloud against the other cloud, no filter: a grown point must itself
-        // be far from the other epoch.
-        let own = detect::response(
-            &pq.kept_xyz,
-            cfg.normal_check.then_some(&pq.normal[..]),
-            &reference,
-            cfg.delta_cd_m,
-            cfg.normal_angle_deg,
-            cfg.normal_candidates,
-        );
-        let eligible: Vec<bool> = own.iter().map(|&c| c as f64 > cfg.tau_cd_m).collect();
+        // A point the fill reaches must itself be far from the other epoch (its own response
+        // over the full non-ground cloud, no filter) and, like the seeds, pass the visibility
+        // checks, or the fill runs from a seed at the edge of the other traversal's view into
+        // the surfaces that traversal never saw. Both are computed only for reached points.
+        let own_response = |idx: &[usize]| -> Vec<f32> {
+            let xyz: Vec<[f64; 3]> = idx.iter().map(|&j| pq.kept_xyz[j]).collect();
+            let normals: Option<Vec<[f32; 3]>> = cfg
+                .normal_check
+                .then(|| idx.iter().map(|&j| pq.normal[j]).collect());
+            detect::response(
+                &xyz,
+                normals.as_deref(),
+                &reference,
+                cfg.delta_cd_m,
+                cfg.normal_angle_deg,
+                cfg.normal_candidates,
+            )
+        };
+        let eligible = |idx: &[usize]| -> Vec<bool> {
+            let own = own_response(idx);
+            let far: Vec<usize> = (0..idx.len())
+                .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
+                .collect();
+            let far_xyz: Vec<[f64; 3]> = far.iter().map(|&k| pq.kept_xyz[idx[k]]).collect();
+            let (_, seen) = check_visibility(&far_xyz, r, None, cfg, origin);
+            let mut ok = vec![false; idx.len()];
+            for (&k, s) in far.iter().zip(seen) {
+                ok[k] = s;
+            }
+            ok
+        };
         let seed_kept: Vec<usize> = seeds.iter().map(|&sj| pq.stable[sj]).collect();
         let on = detect::grow_gated(
             &pq.kept_xyz,
@@ -587,12 +611,13 @@ fn direction(
             cfg.repopulate_max_hops,
             origin,
         );
-        for (j, &o) in on.iter().enumerate() {
+        let grown: Vec<usize> = (0..on.len())
+            .filter(|&j| on[j] && label[pq.kept[j]].is_none())
+            .collect();
+        for (&j, c) in grown.iter().zip(own_response(&grown)) {
             let i = pq.kept[j];
-            if o && label[i].is_none() {
-                label[i] = Some(kind);
-                response_m[i] = own[j];
-            }
+            label[i] = Some(kind);
+            response_m[i] = c;
         }
     } else if cfg.repopulate && !seeds.is_empty() {
         let seed_xyz: Vec<[f64; 3]> = seeds.iter().map(|&sj| s_xyz[sj]).collect();

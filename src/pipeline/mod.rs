@@ -582,7 +582,7 @@ fn neighbour_warps(
 }
 
 /// The views of `epoch` that may see tile `id`.
-fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, StoreError> {
+pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, StoreError> {
     if store.tile_entry(epoch, id).is_none() {
         return Ok(Vec::new());
     }

@@ -155,14 +155,14 @@ pub fn label_regions(set: &mut ChangeSet, tile_of: &[TileId], link_m: f64) -> Ve
         .enumerate()
         .map(|(id, m)| {
             let pts: Vec<[f64; 3]> = m.iter().map(|&i| set.points[i as usize].xyz).collect();
-            let mut corners = Vec::with_capacity(pts.len() * 4);
+            let mut corners: Vec<[f64; 2]> = Vec::with_capacity(pts.len() * 4);
             let h = FOOTPRINT_HALF_M;
             for p in &pts {
                 for (sx, sy) in [(-h, -h), (h, -h), (h, h), (-h, h)] {
                     corners.push([p[0] + sx, p[1] + sy]);
                 }
             }
-            let hull = convex_hull(&mut corners);
+            let hull = convex_hull(&corners);
             let mut c = [0.0; 3];
             let (mut z_min, mut z_max) = (f64::INFINITY, f64::NEG_INFINITY);
             for p in &pts {
@@ -191,43 +191,22 @@ pub fn label_regions(set: &mut ChangeSet, tile_of: &[TileId], link_m: f64) -> Ve
         .collect()
 }
 
-/// Convex hull (Andrew's monotone chain), counter-clockwise and closed. `pts` is sorted.
-pub fn convex_hull(pts: &mut [[f64; 2]]) -> Vec<[f64; 2]> {
-    pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
-        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-    };
-    let mut hull: Vec<[f64; 2]> = Vec::with_capacity(pts.len() + 1);
-    for pass in 0..2 {
-        let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
-            Box::new(pts.iter())
-        } else {
-            Box::new(pts.iter().rev())
-        };
-        for &p in iter {
-            while hull.len() >= start + 2
-                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
-            {
-                hull.pop();
-            }
-            hull.push(p);
-        }
-        hull.pop();
-    }
-    if let Some(&first) = hull.first() {
-        hull.push(first);
-    }
-    hull
+/// Convex hull (geo's quickhull), counter-clockwise and closed.
+pub fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    use geo::ConvexHull;
+    let mp: geo::MultiPoint<f64> = pts.iter().map(|p| geo::Point::new(p[0], p[1])).collect();
+    let hull = mp.convex_hull();
+    hull.exterior().coords().map(|c| [c.x, c.y]).collect()
 }
 
-/// Area of a closed polygon (shoelace), absolute.
+/// Area of a closed polygon ring, absolute.
 pub fn polygon_area(ring: &[[f64; 2]]) -> f64 {
-    let mut s = 0.0;
-    for w in ring.windows(2) {
-        s += w[0][0] * w[1][1] - w[1][0] * w[0][1];
-    }
-    0.5 * s.abs()
+    use geo::Area;
+    let ls: geo::LineString<f64> = ring
+        .iter()
+        .map(|p| geo::coord! { x: p[0], y: p[1] })
+        .collect();
+    geo::Polygon::new(ls, vec![]).unsigned_area()
 }
 
 /// Stitches every tile's results in `run` into the outputs in `run.root`; see the module docs.
@@ -426,7 +405,7 @@ mod tests {
             [0.5, 0.5],
             [0.2, 0.8],
         ];
-        let h = convex_hull(&mut pts);
+        let h = convex_hull(&pts);
         assert_eq!(h.len(), 5);
         assert!((polygon_area(&h) - 1.0).abs() < 1e-12);
     }

@@ -1,0 +1,98 @@
+//! Per-tile stage speed: registration (each optimiser but the PointNet, whose minutes per tile
+//! are measured by `examples/register_synth.rs`) and comparison of the most populated tile of a
+//! synthetic city, points per second (both epochs, buffer included).
+//!
+//! The city: `citydiff synth` defaults (2 x 2 blocks, seed 1) times `CITYDIFF_BENCH_DENSITY`
+//! (default 1; 10 gives the end-to-end benchmark's density), ingested into 150 m tiles.
+//!
+//! ```text
+//! CITYDIFF_BENCH_DENSITY=10 cargo bench --bench tile_stages
+//! ```
+
+use citydiff::compare::{compare_clouds, Traversal};
+use citydiff::config::{Config, Optimizer};
+use citydiff::pipeline::{tile_spec, tile_views};
+use citydiff::register::register_tile;
+use citydiff::store::{ingest, Epoch, IngestOptions, Store};
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+
+fn bench_tiles(c: &mut Criterion) {
+    let density: f64 = std::env::var("CITYDIFF_BENCH_DENSITY")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1.0);
+    let dir = tempfile::tempdir().unwrap();
+    let city = dir.path().join("city");
+    let params = citydiff::synth::SynthParams {
+        density,
+        ..Default::default()
+    };
+    citydiff::synth::generate(&params, &city, &mut |_| {}).unwrap();
+    let store_dir = dir.path().join("store");
+    let opts = IngestOptions::new(&store_dir);
+    ingest(&city.join("before"), &city.join("after"), &opts, &|_| {}).unwrap();
+    let store = Store::open(&store_dir).unwrap();
+    let id = *store
+        .tiles()
+        .iter()
+        .filter(|&&t| store.tile_entry(Epoch::After, t).is_some())
+        .max_by_key(|&&t| store.tile(Epoch::Before, t).map(|v| v.len()).unwrap_or(0))
+        .unwrap();
+    let before = store.tile(Epoch::Before, id).unwrap().to_cloud();
+    let after = store.tile(Epoch::After, id).unwrap().to_cloud();
+    let n = (before.len() + after.len()) as u64;
+    let spec = tile_spec(&store, id);
+
+    let mut g = c.benchmark_group("tile");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(n));
+    let cfg = Config::default();
+    for (name, opt) in [
+        ("register_fast", Optimizer::Fast),
+        ("register_none", Optimizer::None),
+    ] {
+        let mut rc = cfg.register.clone();
+        rc.optimizer = opt;
+        g.bench_function(name, |b| {
+            b.iter(|| register_tile(&before, &after, &spec, &rc).unwrap())
+        });
+    }
+    let mut rc = cfg.register.clone();
+    rc.optimizer = Optimizer::Direct;
+    rc.steps = 100;
+    g.bench_function("register_direct_100_steps", |b| {
+        b.iter(|| register_tile(&before, &after, &spec, &rc).unwrap())
+    });
+    let core_b: Vec<bool> = {
+        let v = store.tile(Epoch::Before, id).unwrap();
+        (0..v.len()).map(|i| v.membership_of(i).is_core()).collect()
+    };
+    let core_a: Vec<bool> = {
+        let v = store.tile(Epoch::After, id).unwrap();
+        (0..v.len()).map(|i| v.membership_of(i).is_core()).collect()
+    };
+    // Cameras as detect gives them (the after ones unmoved: the bench has no warp).
+    let vb = tile_views(&store, Epoch::Before, id).unwrap();
+    let va = tile_views(&store, Epoch::After, id).unwrap();
+    g.bench_function("compare", |b| {
+        b.iter(|| {
+            let tb = Traversal {
+                cloud: &before,
+                views: &vb,
+                tracks: None,
+                core: Some(&core_b),
+            };
+            let ta = Traversal {
+                cloud: &after,
+                views: &va,
+                tracks: None,
+                core: Some(&core_a),
+            };
+            compare_clouds(&tb, &ta, &cfg.compare).unwrap()
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_tiles);
+criterion_main!(benches);
