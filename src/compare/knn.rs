@@ -44,7 +44,9 @@ impl LocalTree {
             return Vec::new();
         };
         let mut out: Vec<(usize, f64)> = tree
-            .nearest_n::<SquaredEuclidean>(&sub(q, self.origin), k)
+            // Unsorted (a binary heap inside kiddo, far cheaper to fill than its sorted
+            // vector): sorted below, with ties broken by index.
+            .nearest_n_within::<SquaredEuclidean>(&sub(q, self.origin), f64::INFINITY, k, false)
             .into_iter()
             .map(|n| (n.item as usize, n.distance))
             .collect();
