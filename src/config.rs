@@ -71,6 +71,10 @@ pub struct TilingConfig {
     pub buffer_m: f64,
     /// Grid origin (x, y) in the projected CRS, metres.
     pub origin_m: [f64; 2],
+    /// Step of the store's position grid, CRS units: a power of two at most 1 (2^-16 =
+    /// 0.0000152587890625); 0 = the finest step whose offsets are exact in `f32` for the
+    /// buffered tile size. Two stores agree point for point only when they share it.
+    pub position_step: f64,
 }
 
 /// The optimiser of the non-rigid registration.
@@ -244,6 +248,7 @@ impl Default for TilingConfig {
             tile_size_m: 150.0,
             buffer_m: 30.0,
             origin_m: [0.0, 0.0],
+            position_step: 0.0,
         }
     }
 }
@@ -349,6 +354,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "buffer around each core, metres (< tile_size_m / 2, >= largest neighbourhood radius)",
     ),
     ("tiling.origin_m", "grid origin (x, y) in the projected CRS, metres"),
+    (
+        "tiling.position_step",
+        "store position grid step, CRS units, a power of two <= 1; 0 = finest exact in f32",
+    ),
     ("register.basis_points", "Gaussian RBF basis points per tile, K (Table I: 36)"),
     ("register.delta_reg_m2", "clamp of the squared Chamfer distance, square metres (Table I: 10)"),
     ("register.lambda_reg", "regulariser weight (Table I: 0.01)"),
@@ -535,6 +544,14 @@ impl Config {
                 "pipeline.channel_capacity",
                 "0".into(),
                 "must be positive (channels are bounded)",
+            );
+        }
+        let ps = self.tiling.position_step;
+        if !(ps == 0.0 || (ps > 0.0 && ps <= 1.0 && ps.log2().fract() == 0.0)) {
+            return bad(
+                "tiling.position_step",
+                ps.to_string(),
+                "must be 0 (automatic) or a power of two at most 1, e.g. 0.000244140625 (2^-12)",
             );
         }
         let r = self.pipeline.region_link_m;

@@ -304,6 +304,22 @@ impl Grid {
         Ok(())
     }
 
+    /// The store's position grid: the largest power of two `s` with `s × (tile + 2 buffer)`
+    /// at most 2^24, so that every x, y offset in a buffered tile, rounded to a multiple of
+    /// `1 / s` units, is exact in `f32` (150 m tiles with 30 m buffers: 2^16 steps, 15 µm; the
+    /// rounding error is at most half a step). z offsets from the tile's whole-unit floor are
+    /// exact too while the tile's z extent stays below 2^24 / `s` (256 m for those tiles); above,
+    /// `f32` rounds them (within the store's 0.25 mm bound) and only those points may differ by
+    /// a rounding between tiles.
+    pub fn position_steps_per_unit(&self) -> f64 {
+        let extent = (self.tile_size + 2.0 * self.buffer).max(1e-9);
+        let k = ((1u64 << 24) as f64 / extent)
+            .log2()
+            .floor()
+            .clamp(0.0, 40.0);
+        2f64.powi(k as i32)
+    }
+
     /// Tile size in metres.
     pub fn tile_size_m(&self) -> f64 {
         self.tile_size * self.unit_m

@@ -327,11 +327,17 @@ fn the_tiled_layer_equals_the_one_tile_layer() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
     let tiled_cfg = dir.path().join("tiled.toml");
-    std::fs::write(&tiled_cfg, "[register]\noptimizer = \"none\"\n").unwrap();
+    // Both stores on one position grid (2^-12 m, the finest exact in f32 for the big tile):
+    // stores with different grids hold positions that differ by rounding.
+    std::fs::write(
+        &tiled_cfg,
+        "[register]\noptimizer = \"none\"\n[tiling]\nposition_step = 0.000244140625\n",
+    )
+    .unwrap();
     let one_cfg = dir.path().join("one.toml");
     std::fs::write(
         &one_cfg,
-        "[register]\noptimizer = \"none\"\n[tiling]\ntile_size_m = 4000.0\n",
+        "[register]\noptimizer = \"none\"\n[tiling]\ntile_size_m = 4000.0\nposition_step = 0.000244140625\n",
     )
     .unwrap();
     let mut runs = Vec::new();

@@ -765,7 +765,7 @@ fn buffer_is_checked_against_the_stage_radii() {
     o.buffer_m = 5.0;
     let e = run(&pb, &pa, &o).unwrap_err().to_string();
     assert!(
-        e.contains("compare.delta_cd_m") && e.contains("--buffer-m"),
+        e.contains("repopulate_max_hops") && e.contains("--buffer-m"),
         "{e}"
     );
     o.buffer_m = 80.0;

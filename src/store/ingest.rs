@@ -84,16 +84,12 @@ const MAX_PLACERS: usize = 4;
 /// Bytes of spill file mapped at once in the finalise pass: a whole number of records and of
 /// 64 KiB pages (the largest page granularity of common platforms).
 const SPILL_WINDOW_BYTES: u64 = (REC as u64) * 65536 * 2;
-/// Positions are rounded to multiples of 1 / `POSITION_STEPS_PER_UNIT` (2^-12 units, 0.24 mm)
-/// before they become `f32` offsets from a tile origin that is itself such a multiple: every
-/// offset below 4096 units is then exact in `f32` (24 bits), so a point reads back at the same
-/// world position from every tile that holds it (its owner and the neighbours whose buffer it
-/// is in), and tiled results agree with untiled ones to the last bit.
-pub const POSITION_STEPS_PER_UNIT: f64 = 4096.0;
-
-/// `v` on the store's position grid.
-pub fn quantise(v: f64) -> f64 {
-    (v * POSITION_STEPS_PER_UNIT).round() / POSITION_STEPS_PER_UNIT
+/// `v` rounded to a multiple of `1 / steps_per_unit` (see [`Grid::position_steps_per_unit`]):
+/// offsets of such positions from a tile origin on the same grid are exact in `f32`, so a point
+/// reads back at the same world position from every tile that holds it (its owner and the
+/// neighbours whose buffer it is in), and tiled results agree with untiled ones to the bit.
+pub fn quantise(v: f64, steps_per_unit: f64) -> f64 {
+    (v * steps_per_unit).round() / steps_per_unit
 }
 
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
@@ -124,6 +120,9 @@ pub struct IngestOptions {
     pub chunk_points: usize,
     /// Range of the camera index, metres (the field-of-view check's range).
     pub camera_range_m: f64,
+    /// Step of the position grid, CRS units (`tiling.position_step`); 0 = automatic
+    /// ([`Grid::position_steps_per_unit`]).
+    pub position_step: f64,
     /// Caps the block pool below what the budget gives, bytes (to leave room for other work,
     /// or to exercise spilling in tests). `None`: what the budget gives.
     pub staging_limit_bytes: Option<u64>,
@@ -150,6 +149,7 @@ impl IngestOptions {
             tile_size_m: t.tile_size_m,
             buffer_m: t.buffer_m,
             origin_m: t.origin_m,
+            position_step: t.position_step,
             radii,
             crs,
             xyz_columns: None,
@@ -170,6 +170,7 @@ impl IngestOptions {
             tile_size_m: t.tile_size_m,
             buffer_m: t.buffer_m,
             origin_m: t.origin_m,
+            position_step: t.position_step,
             radii: neighbourhood_radii(&cfg),
             crs: None,
             xyz_columns: None,
@@ -593,8 +594,13 @@ fn build(
         .min(opts.staging_limit_bytes.unwrap_or(u64::MAX))
         .max(4 * BLOCK_BYTES as u64);
     let placers = (threads as usize).clamp(1, MAX_PLACERS);
+    let steps_per_unit = if opts.position_step > 0.0 {
+        1.0 / opts.position_step
+    } else {
+        grid.position_steps_per_unit()
+    };
     let mut stagers: Vec<Stager> = (0..placers)
-        .map(|_| Stager::new(staging / placers as u64, tmp.join("spill")))
+        .map(|_| Stager::new(staging / placers as u64, tmp.join("spill"), steps_per_unit))
         .collect();
 
     let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
@@ -1248,6 +1254,8 @@ struct TileStage {
     id: TileId,
     /// The core's min corner, the x, y origin of local positions.
     origin: [f64; 2],
+    /// Positions are rounded to multiples of 1 / this ([`quantise`]).
+    steps_per_unit: f64,
     /// The block being filled.
     cur: Vec<u8>,
     /// Full blocks, oldest first.
@@ -1273,6 +1281,8 @@ impl TileStage {
 
 /// The block pool and every tile's staged records.
 struct Stager {
+    /// The position grid of every tile ([`quantise`]).
+    steps_per_unit: f64,
     tiles: Vec<TileStage>,
     free: Vec<Vec<u8>>,
     blocks_live: usize,
@@ -1284,8 +1294,9 @@ struct Stager {
 }
 
 impl Stager {
-    fn new(staging_bytes: u64, spill_dir: PathBuf) -> Self {
+    fn new(staging_bytes: u64, spill_dir: PathBuf, steps_per_unit: f64) -> Self {
         Stager {
+            steps_per_unit,
             tiles: Vec::new(),
             free: Vec::new(),
             blocks_live: 0,
@@ -1302,7 +1313,8 @@ impl Stager {
         self.tiles.push(TileStage {
             epoch,
             id,
-            origin: grid.core_min(id).map(quantise),
+            origin: grid.core_min(id).map(|v| quantise(v, self.steps_per_unit)),
+            steps_per_unit: self.steps_per_unit,
             cur: Vec::new(),
             blocks: Vec::new(),
             spilled: 0,
@@ -1345,7 +1357,8 @@ impl Stager {
                 let i = (key >> 4) as usize;
                 let code = (key & 15) as u8;
                 let p = chunk.xyz[i];
-                let p = [quantise(p[0]), quantise(p[1]), quantise(p[2])];
+                let q = t.steps_per_unit;
+                let p = [quantise(p[0], q), quantise(p[1], q), quantise(p[2], q)];
                 r[0..4].copy_from_slice(&((p[0] - ox) as f32).to_le_bytes());
                 r[4..8].copy_from_slice(&((p[1] - oy) as f32).to_le_bytes());
                 r[8..16].copy_from_slice(&p[2].to_le_bytes());
