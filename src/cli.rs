@@ -709,7 +709,7 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
 }
 
 fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
-    use crate::store::{self, IngestOptions, IngestProgress};
+    use crate::store::{self, IngestOptions};
     let mut cfg = config.clone();
     if let Some(t) = a.tile_size_m {
         cfg.tiling.tile_size_m = t;
@@ -727,29 +727,8 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
             store::parse_bytes(b).map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
     }
     opts.force = a.force;
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let progress = move |p: &IngestProgress| {
-        if !tty {
-            return;
-        }
-        match p {
-            IngestProgress::Reading {
-                epoch,
-                points,
-                total,
-            } => match total {
-                Some(t) => eprint!("\ringest: reading {epoch:?}: {points}/{t} points   "),
-                None => eprint!("\ringest: reading {epoch:?}: {points} points   "),
-            },
-            IngestProgress::Finalised { done, total } => {
-                eprint!("\ringest: tiles {done}/{total}        ")
-            }
-        }
-    };
+    let progress = ingest_progress;
     let report = store::ingest(&a.before, &a.after, &opts, &progress)?;
-    if tty {
-        eprintln!();
-    }
     print!("{report}");
     if let Some(png) = &a.density_png {
         let s = store::Store::open(&a.store)?;

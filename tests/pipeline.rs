@@ -71,7 +71,8 @@ fn city() -> &'static City {
     })
 }
 
-fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
+/// `citydiff --config CITY_CONFIG detect --before .. --after .. --out OUT EXTRA..`.
+fn detect_args(c: &City, out: &Path, extra: &[&str]) -> Vec<String> {
     let mut args = vec![
         "--config".to_string(),
         c.config.to_string_lossy().into_owned(),
@@ -84,6 +85,11 @@ fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
         out.to_string_lossy().into_owned(),
     ];
     args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
+    let args = detect_args(c, out, extra);
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     citydiff(&refs)
 }
@@ -222,19 +228,7 @@ fn a_killed_run_resumes_to_identical_outputs() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("killed");
-    let mut args = vec![
-        "--config".to_string(),
-        c.config.to_string_lossy().into_owned(),
-        "detect".into(),
-        "--before".into(),
-        c.root.join("before").to_string_lossy().into_owned(),
-        "--after".into(),
-        c.root.join("after").to_string_lossy().into_owned(),
-        "--out".into(),
-        out.to_string_lossy().into_owned(),
-    ];
-    args.push("--threads".into());
-    args.push("1".into());
+    let args = detect_args(c, &out, &["--threads", "1"]);
     let mut child = Command::new(env!("CARGO_BIN_EXE_citydiff"))
         .args(&args)
         .stdout(std::process::Stdio::null())
