@@ -32,7 +32,10 @@ pub struct Maps {
     /// World bounds of the maps and metres per pixel.
     pub bounds: Aabb,
     pub m_per_px: f64,
-    /// Largest displacement of the field, metres, and the arrows' exaggeration.
+    /// Mean displacement of the field over the tiles, metres (x, y, z).
+    pub mean_displacement_m: [f64; 3],
+    /// Largest displacement of the field after the mean is taken off, metres, and the
+    /// arrows' exaggeration.
     pub max_displacement_m: f64,
     pub arrow_scale: f64,
 }
@@ -209,6 +212,17 @@ pub fn render_maps(
             }
         }
     }
+    // The mean displacement (mostly the GNSS offset) is stated, the arrows show what is left:
+    // the non-rigid part, which a uniform offset would otherwise hide.
+    let k = samples.len().max(1) as f64;
+    let mean = samples.iter().fold([0.0; 3], |a, (_, d)| {
+        [a[0] + d[0] / k, a[1] + d[1] / k, a[2] + d[2] / k]
+    });
+    for (_, d) in &mut samples {
+        for i in 0..3 {
+            d[i] -= mean[i];
+        }
+    }
     let max_d = samples
         .iter()
         .map(|(_, d)| d[0].hypot(d[1]))
@@ -234,6 +248,7 @@ pub fn render_maps(
         m_per_px: before.m_per_px,
         bounds,
         max_displacement_m: max_d,
+        mean_displacement_m: mean,
         arrow_scale: scale,
     })
 }
@@ -346,8 +361,12 @@ pub fn write_report(
         (
             &maps.warp,
             format!(
-                "Warp field (arrows {:.0}x exaggerated; largest displacement {:.2} m)",
-                maps.arrow_scale, maps.max_displacement_m
+                "Warp field minus its mean ({:.2}, {:.2}, {:.2}) m: arrows {:.0}x exaggerated, longest {:.2} m",
+                maps.mean_displacement_m[0],
+                maps.mean_displacement_m[1],
+                maps.mean_displacement_m[2],
+                maps.arrow_scale,
+                maps.max_displacement_m
             ),
         ),
     ] {
