@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Installs the system packages that optional parts of citydiff need (Debian/Ubuntu).
-# The default build needs nothing but cargo; these are for `--features proj` (PROJ built
-# from source). Safe to run again: it installs only what is missing.
+# The default build needs cargo and a C compiler (gcc, for the mimalloc allocator); the rest
+# is for `--features proj` (PROJ built from source). Safe to run again: it installs only what
+# is missing.
 set -euo pipefail
 need=()
-for pkg in cmake g++ pkg-config libsqlite3-dev sqlite3; do
+for pkg in gcc cmake g++ pkg-config libsqlite3-dev sqlite3; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
