@@ -832,7 +832,6 @@ fn detect(
         after: a.after.clone(),
         out: a.out.clone(),
         threads: cfg.pipeline.threads,
-        stop_after_tiles: None,
     };
     let mut progress = stage_progress(verbose);
     let report = pipeline::detect(&opts, &cfg, &ingest_opts, &ingest_progress, &mut progress)?;

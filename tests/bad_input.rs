@@ -46,7 +46,7 @@ struct Case {
 
 fn cases(dir: &Path) -> Vec<Case> {
     let mut v = Vec::new();
-    let mut file = |name: &'static str, fname: &str, bytes: Vec<u8>, expect: &'static str| {
+    let file = |name: &'static str, fname: &str, bytes: Vec<u8>, expect: &'static str| {
         let p = dir.join(fname);
         std::fs::write(&p, bytes).unwrap();
         Case {

@@ -71,27 +71,53 @@ fn city() -> &'static City {
     })
 }
 
-/// `citydiff --config CITY_CONFIG detect --before .. --after .. --out OUT EXTRA..`.
-fn detect_args(c: &City, out: &Path, extra: &[&str]) -> Vec<String> {
+/// `citydiff --config CONFIG SUBCOMMAND --before CITY/before --after CITY/after OUT_FLAG OUT
+/// EXTRA..` (`detect --out DIR` or `ingest --store DIR`).
+fn city_args(
+    c: &City,
+    config: &Path,
+    sub: &str,
+    out_flag: &str,
+    out: &Path,
+    extra: &[&str],
+) -> Vec<String> {
     let mut args = vec![
         "--config".to_string(),
-        c.config.to_string_lossy().into_owned(),
-        "detect".into(),
+        config.to_string_lossy().into_owned(),
+        sub.into(),
         "--before".into(),
         c.root.join("before").to_string_lossy().into_owned(),
         "--after".into(),
         c.root.join("after").to_string_lossy().into_owned(),
-        "--out".into(),
+        out_flag.into(),
         out.to_string_lossy().into_owned(),
     ];
     args.extend(extra.iter().map(|s| s.to_string()));
     args
 }
 
-fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
-    let args = detect_args(c, out, extra);
+fn run_args(args: &[String]) -> Output {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     citydiff(&refs)
+}
+
+/// `detect` with the city's configuration.
+fn detect_args(c: &City, out: &Path, extra: &[&str]) -> Vec<String> {
+    city_args(c, &c.config, "detect", "--out", out, extra)
+}
+
+fn detect(c: &City, out: &Path, extra: &[&str]) -> Output {
+    run_args(&detect_args(c, out, extra))
+}
+
+/// `detect` with another configuration file.
+fn detect_with(c: &City, config: &Path, out: &Path) -> Output {
+    run_args(&city_args(c, config, "detect", "--out", out, &[]))
+}
+
+/// `ingest` into `store` with the city's configuration.
+fn ingest(c: &City, store: &Path) -> Output {
+    run_args(&city_args(c, &c.config, "ingest", "--store", store, &[]))
 }
 
 fn assert_same_outputs(a: &Path, b: &Path) {
@@ -174,20 +200,7 @@ fn three_shards_and_stitch_equal_one_detect() {
     let run = dir.path().join("run");
     let run_s = run.to_str().unwrap();
     let cfg = c.config.to_str().unwrap();
-    ok(
-        citydiff(&[
-            "--config",
-            cfg,
-            "ingest",
-            "--before",
-            c.root.join("before").to_str().unwrap(),
-            "--after",
-            c.root.join("after").to_str().unwrap(),
-            "--store",
-            run.join("store").to_str().unwrap(),
-        ]),
-        "ingest",
-    );
+    ok(ingest(c, &run.join("store")), "ingest");
     // Compare before every shard registered is a usage error naming the missing tile.
     ok(
         citydiff(&[
@@ -271,17 +284,7 @@ fn a_killed_run_resumes_to_identical_outputs() {
     // Another configuration on the same folder is refused, the folder kept.
     let other = dir.path().join("other.toml");
     std::fs::write(&other, "[register]\noptimizer = \"none\"\n").unwrap();
-    let refused = citydiff(&[
-        "--config",
-        other.to_str().unwrap(),
-        "detect",
-        "--before",
-        c.root.join("before").to_str().unwrap(),
-        "--after",
-        c.root.join("after").to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let refused = detect_with(c, &other, &out);
     assert_eq!(refused.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&refused.stderr).contains("another configuration"));
     assert_same_outputs(&out, &c.reference);
@@ -337,20 +340,7 @@ fn the_tiled_layer_equals_the_one_tile_layer() {
     let mut runs = Vec::new();
     for (name, cfg) in [("tiled", &tiled_cfg), ("one", &one_cfg)] {
         let out = dir.path().join(name);
-        ok(
-            citydiff(&[
-                "--config",
-                cfg.to_str().unwrap(),
-                "detect",
-                "--before",
-                c.root.join("before").to_str().unwrap(),
-                "--after",
-                c.root.join("after").to_str().unwrap(),
-                "--out",
-                out.to_str().unwrap(),
-            ]),
-            name,
-        );
+        ok(detect_with(c, cfg, &out), name);
         runs.push(out);
     }
     let tiles: serde_json::Value =
@@ -390,18 +380,7 @@ fn a_corrupt_tile_fails_alone_with_exit_1() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    ok(
-        citydiff(&[
-            "ingest",
-            "--before",
-            c.root.join("before").to_str().unwrap(),
-            "--after",
-            c.root.join("after").to_str().unwrap(),
-            "--store",
-            out.join("store").to_str().unwrap(),
-        ]),
-        "ingest",
-    );
+    ok(ingest(c, &out.join("store")), "ingest");
     // Flip bytes in the middle of one after tile (its checksums no longer match).
     let after = out.join("store/after");
     let mut tiles: Vec<PathBuf> = std::fs::read_dir(&after)

@@ -245,8 +245,6 @@ pub struct StageOptions {
     pub shard: Shard,
     /// Worker threads (0 = all cores); also the size of the rayon pool the work runs in.
     pub threads: usize,
-    /// Stop (as if killed) after this many tiles were written; for the resumability test.
-    pub stop_after_tiles: Option<usize>,
     pool: Option<std::sync::Arc<rayon::ThreadPool>>,
 }
 
@@ -255,7 +253,6 @@ impl Default for StageOptions {
         StageOptions {
             shard: Shard::ALL,
             threads: 0,
-            stop_after_tiles: None,
             pool: None,
         }
     }
@@ -358,25 +355,16 @@ fn run_tiles<T: Send>(
         drop(res_tx);
         drop(job_rx);
         let mut done = 0;
-        let mut written = 0;
         for (seq, id, value, reused) in res_rx.iter() {
             if failure.is_none() && !reused {
                 if let Err(e) = write(id, &value) {
                     failure = Some(e);
                     stop.store(true, Ordering::Relaxed);
                 }
-                written += 1;
             }
             done += 1;
             progress(Progress { stage, done, total });
             out[seq] = Some((id, value, reused));
-            if opts.stop_after_tiles.is_some_and(|n| written >= n) && failure.is_none() {
-                failure = Some(PipelineError::Option {
-                    name: "stop_after_tiles",
-                    msg: format!("stopped after {written} tiles, as asked"),
-                });
-                stop.store(true, Ordering::Relaxed);
-            }
         }
     });
     if let Some(e) = failure {
@@ -551,6 +539,32 @@ pub fn register_store(
     Ok((summary, results.into_iter().map(|r| r.1).collect()))
 }
 
+/// The stored result at `path` of the `what` stage for `tile`, which the `stage` stage needs:
+/// an absent file is a usage error (a shard not run yet), not a tile failure.
+fn read_required<T: for<'de> Deserialize<'de>>(
+    path: PathBuf,
+    stage: &'static str,
+    what: &'static str,
+    tile: TileId,
+) -> Result<T, PipelineError> {
+    if !path.is_file() {
+        return Err(PipelineError::Missing {
+            stage,
+            what,
+            tile,
+            path,
+        });
+    }
+    read_json(&path)
+}
+
+/// The tiles of the store among `id` and its eight neighbours.
+fn neighbourhood(store: &Store, id: TileId) -> impl Iterator<Item = TileId> + '_ {
+    (-1..=1)
+        .flat_map(move |dy| (-1..=1).map(move |dx| id.offset(dx, dy)))
+        .filter(|&n| store.has_tile(n))
+}
+
 /// The warps of `id` and its eight neighbours that exist (registration results of every
 /// shard must be on disk).
 fn neighbour_warps(
@@ -559,24 +573,9 @@ fn neighbour_warps(
     id: TileId,
 ) -> Result<Vec<TileWarp>, PipelineError> {
     let mut warps = Vec::new();
-    for dy in -1..=1 {
-        for dx in -1..=1 {
-            let n = id.offset(dx, dy);
-            if !store.tiles().contains(&n) {
-                continue;
-            }
-            let path = run.warp_path(n);
-            if !path.is_file() {
-                return Err(PipelineError::Missing {
-                    stage: "compare",
-                    what: "register",
-                    tile: n,
-                    path,
-                });
-            }
-            let rec: RegisterRecord = read_json(&path)?;
-            warps.extend(rec.warp);
-        }
+    for n in neighbourhood(store, id) {
+        let rec: RegisterRecord = read_required(run.warp_path(n), "compare", "register", n)?;
+        warps.extend(rec.warp);
     }
     Ok(warps)
 }
@@ -693,9 +692,16 @@ pub fn compare_store(
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     // A missing neighbour warp is a usage error (a shard not registered yet), not a tile
-    // failure: check before starting.
+    // failure: check before starting (existence only; the workers read them).
     for &id in &tiles {
-        neighbour_warps(store, run, id)?;
+        if let Some(n) = neighbourhood(store, id).find(|&n| !run.warp_path(n).is_file()) {
+            return Err(PipelineError::Missing {
+                stage: "compare",
+                what: "register",
+                tile: n,
+                path: run.warp_path(n),
+            });
+        }
     }
     let results = run_tiles(
         "compare",
@@ -743,8 +749,6 @@ pub struct DetectOptions {
     pub out: PathBuf,
     /// Worker threads, 0 = all cores.
     pub threads: usize,
-    /// Stop after this many tiles of a stage (the resumability test's "kill").
-    pub stop_after_tiles: Option<usize>,
 }
 
 /// What `detect` did.
@@ -835,8 +839,7 @@ pub fn detect(
     }
     let store = Store::open(&store_dir)?;
     timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
-    let mut stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
-    stage_opts.stop_after_tiles = opts.stop_after_tiles;
+    let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
     timings.push(("register".to_string(), reg.elapsed_s));
     let (cmp, _) = compare_store(&store, &run, cfg, &stage_opts, progress)?;

@@ -18,12 +18,12 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{
-    html, outputs, read_json, CompareRecord, PipelineError, RegisterRecord, RunDir, StageSummary,
-    TileState,
+    html, outputs, read_required, CompareRecord, PipelineError, RegisterRecord, RunDir,
+    StageSummary, TileState,
 };
 use crate::config::Config;
 use crate::eval::{ChangeKind, ChangeSet};
-use crate::register::{TileWarp, WarpField};
+use crate::register::WarpField;
 use crate::store::Store;
 use crate::tiling::TileId;
 
@@ -221,40 +221,19 @@ pub fn stitch(
     let mut set = ChangeSet::default();
     let mut tile_of: Vec<TileId> = Vec::new();
     let mut records: Vec<CompareRecord> = Vec::new();
-    let mut warps: Vec<TileWarp> = Vec::new();
     let mut reg_records: Vec<RegisterRecord> = Vec::new();
     for &id in store.tiles() {
-        let path = run.compare_path(id);
-        if !path.is_file() {
-            return Err(PipelineError::Missing {
-                stage: "stitch",
-                what: "compare",
-                tile: id,
-                path,
-            });
-        }
-        let rec: CompareRecord = read_json(&path)?;
+        let rec: CompareRecord = read_required(run.compare_path(id), "stitch", "compare", id)?;
         if rec.state == TileState::Ok {
             let tile_set = crate::eval::read_changes_ply(&run.changes_path(id))?;
             tile_of.extend(std::iter::repeat_n(id, tile_set.len()));
             set.points.extend(tile_set.points);
         }
         records.push(rec);
-        let wpath = run.warp_path(id);
-        if !wpath.is_file() {
-            return Err(PipelineError::Missing {
-                stage: "stitch",
-                what: "register",
-                tile: id,
-                path: wpath,
-            });
-        }
-        let r: RegisterRecord = read_json(&wpath)?;
-        warps.extend(r.warp.clone());
-        reg_records.push(r);
+        reg_records.push(read_required(run.warp_path(id), "stitch", "register", id)?);
     }
     let regions = label_regions(&mut set, &tile_of, cfg.pipeline.region_link_m);
-    let field = WarpField::new(warps);
+    let field = WarpField::new(reg_records.iter().filter_map(|r| r.warp.clone()).collect());
 
     let mut warnings: Vec<String> = store.manifest().warnings.clone();
     if store.crs().is_none() {
@@ -397,7 +376,7 @@ mod tests {
 
     #[test]
     fn hull_of_a_square_with_inner_points() {
-        let mut pts = vec![
+        let pts = vec![
             [0.0, 0.0],
             [1.0, 0.0],
             [1.0, 1.0],

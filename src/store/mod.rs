@@ -554,6 +554,11 @@ impl Store {
         &self.tiles
     }
 
+    /// Whether `id` is a tile of the store (a map lookup, unlike searching [`Store::tiles`]).
+    pub fn has_tile(&self, id: TileId) -> bool {
+        self.entries.iter().any(|e| e.contains_key(&id))
+    }
+
     /// The manifest entry of a tile.
     pub fn tile_entry(&self, epoch: Epoch, id: TileId) -> Option<&TileEntry> {
         let i = *self.entries[epoch.index()].get(&id)?;
