@@ -906,7 +906,13 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
         "{} exists; pass --force to replace it",
         a.output.display()
     );
-    let same = std::fs::canonicalize(&a.input).ok() == std::fs::canonicalize(&a.output).ok();
+    let same = match (
+        std::fs::canonicalize(&a.input),
+        std::fs::canonicalize(&a.output),
+    ) {
+        (Ok(i), Ok(o)) => i == o,
+        _ => false,
+    };
     anyhow::ensure!(
         !same,
         "{}: input and output are the same file",

@@ -133,6 +133,71 @@ fn a_config_file_layers_over_the_defaults_and_bad_keys_are_fatal() {
     assert!(err.contains("bad.toml") && err.contains("tau_cd"), "{err}");
 }
 
+#[test]
+fn new_pipeline_keys_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, text, field) in [
+        (
+            "step.toml",
+            "[tiling]\nposition_step = 0.3\n",
+            "tiling.position_step",
+        ),
+        (
+            "link.toml",
+            "[pipeline]\nregion_link_m = -1.0\n",
+            "pipeline.region_link_m",
+        ),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        let out = citydiff(&["--config", p.to_str().unwrap(), "dump-config"]);
+        assert_eq!(out.status.code(), Some(2), "{name}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(name) && err.contains(field), "{err}");
+    }
+}
+
+#[test]
+fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    let laz = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
+    for out in ["a.ply", "a.las"] {
+        let res = citydiff(&["convert", &laz, &d(out)]);
+        assert!(
+            res.status.success(),
+            "{}",
+            String::from_utf8_lossy(&res.stderr)
+        );
+        let back = citydiff(&["inspect", &d(out)]);
+        let text = String::from_utf8_lossy(&back.stdout);
+        assert!(
+            text.contains("7005") && text.contains("2154"),
+            "{out}: {text}"
+        );
+    }
+    let fail = |args: &[&str], needle: &str| {
+        let res = citydiff(args);
+        assert_eq!(res.status.code(), Some(2), "{args:?}");
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(err.contains(needle) && !err.contains("panicked"), "{err}");
+    };
+    // An existing output is kept unless --force; a missing input is named; a bad extension.
+    let before = std::fs::read(d("a.ply")).unwrap();
+    fail(&["convert", &laz, &d("a.ply")], "--force");
+    assert_eq!(std::fs::read(d("a.ply")).unwrap(), before);
+    fail(
+        &["convert", "/nonexistent/x.ply", &d("b.ply")],
+        "/nonexistent/x.ply",
+    );
+    fail(&["convert", &laz, &d("b.txt")], ".ply, .las or .laz");
+    fail(
+        &["convert", &d("a.ply"), &d("a.ply"), "--force"],
+        "same file",
+    );
+    assert!(!dir.path().join("b.ply").exists());
+}
+
 /// The check: the binary and text Lund models inspect to the same model.
 #[test]
 fn inspect_lund_bin_and_txt_agree() {
