@@ -306,24 +306,31 @@ pub fn tile_spec(store: &Store, id: TileId) -> TileSpec {
 }
 
 /// The bounded pipeline every stage runs on; see the module docs. `work` runs on the worker
-/// threads, `write` on the calling thread, once per tile, in any order; the returned values
-/// come back in sequence (Morton) order. `skip(id)` says a tile's result exists already.
-fn run_tiles<T: Send>(
+/// threads; `write` on the calling thread, once per computed tile, in any order: it stores the
+/// tile's result and keeps only what the summary needs (`R`), so that a stage never holds
+/// more than the tiles in flight. `skip(id)` gives that summary for a tile whose result
+/// exists already. The summaries come back in sequence (Morton) order, with whether each
+/// tile was reused.
+fn run_tiles<T: Send, R: Send>(
     stage: &'static str,
     tiles: &[TileId],
     opts: &StageOptions,
     capacity: usize,
-    skip: &(dyn Fn(TileId) -> Option<T> + Sync),
+    skip: &(dyn Fn(TileId) -> Option<R> + Sync),
     work: &(dyn Fn(TileId) -> T + Sync),
-    write: &mut dyn FnMut(TileId, &T) -> Result<(), PipelineError>,
+    write: &mut dyn FnMut(TileId, T) -> Result<R, PipelineError>,
     progress: &mut dyn FnMut(Progress<'_>),
-) -> Result<Vec<(TileId, T, bool)>, PipelineError> {
+) -> Result<Vec<(TileId, R, bool)>, PipelineError> {
+    enum Done<T, R> {
+        Computed(T),
+        Reused(R),
+    }
     let capacity = capacity.max(1);
     let total = tiles.len();
     let (job_tx, job_rx) = crossbeam::channel::bounded::<(usize, TileId)>(capacity);
-    let (res_tx, res_rx) = crossbeam::channel::bounded::<(usize, TileId, T, bool)>(capacity);
+    let (res_tx, res_rx) = crossbeam::channel::bounded::<(usize, TileId, Done<T, R>)>(capacity);
     let stop = AtomicBool::new(false);
-    let mut out: Vec<Option<(TileId, T, bool)>> = (0..total).map(|_| None).collect();
+    let mut out: Vec<Option<(TileId, R, bool)>> = (0..total).map(|_| None).collect();
     let workers = opts.workers().min(total.max(1));
     let mut failure: Option<PipelineError> = None;
     std::thread::scope(|s| {
@@ -342,11 +349,11 @@ fn run_tiles<T: Send>(
                     if stop.load(Ordering::Relaxed) {
                         break;
                     }
-                    let (value, reused) = match skip(id) {
-                        Some(v) => (v, true),
-                        None => (opts.install(|| work(id)), false),
+                    let done = match skip(id) {
+                        Some(r) => Done::Reused(r),
+                        None => Done::Computed(opts.install(|| work(id))),
                     };
-                    if res_tx.send((seq, id, value, reused)).is_err() {
+                    if res_tx.send((seq, id, done)).is_err() {
                         break;
                     }
                 }
@@ -355,16 +362,23 @@ fn run_tiles<T: Send>(
         drop(res_tx);
         drop(job_rx);
         let mut done = 0;
-        for (seq, id, value, reused) in res_rx.iter() {
-            if failure.is_none() && !reused {
-                if let Err(e) = write(id, &value) {
+        for (seq, id, result) in res_rx.iter() {
+            if failure.is_some() {
+                continue;
+            }
+            let kept = match result {
+                Done::Reused(r) => Ok((r, true)),
+                Done::Computed(t) => write(id, t).map(|r| (r, false)),
+            };
+            match kept {
+                Ok((r, reused)) => out[seq] = Some((id, r, reused)),
+                Err(e) => {
                     failure = Some(e);
                     stop.store(true, Ordering::Relaxed);
                 }
             }
             done += 1;
             progress(Progress { stage, done, total });
-            out[seq] = Some((id, value, reused));
         }
     });
     if let Some(e) = failure {
@@ -527,7 +541,7 @@ pub fn register_store(
         cfg.pipeline.channel_capacity,
         &|id| existing::<RegisterRecord>(&run.warp_path(id)).filter(|r| r.tile == id),
         &|id| register_one(store, id, cfg),
-        &mut |id, rec| write_json(&run.warp_path(id), rec),
+        &mut |id, rec| write_json(&run.warp_path(id), &rec).map(|_| rec),
         progress,
     )?;
     let summary = summarise(
@@ -710,10 +724,7 @@ pub fn compare_store(
         cfg.pipeline.channel_capacity,
         &|id| {
             let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| r.tile == id)?;
-            (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(Compared {
-                rec,
-                changes: ChangeSet::default(),
-            })
+            (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
         },
         &|id| compare_one(store, run, id, cfg),
         &mut |id, c| {
@@ -727,17 +738,18 @@ pub fn compare_store(
             if c.rec.state == TileState::Ok {
                 crate::eval::write_changes_ply(&run.changes_path(id), &c.changes)?;
             }
-            write_json(&run.compare_path(id), &c.rec)
+            write_json(&run.compare_path(id), &c.rec)?;
+            Ok(c.rec)
         },
         progress,
     )?;
     let summary = summarise(
         "compare",
         &results,
-        |c| (c.rec.state.clone(), c.rec.message.clone()),
+        |r| (r.state.clone(), r.message.clone()),
         start,
     );
-    Ok((summary, results.into_iter().map(|r| r.1.rec).collect()))
+    Ok((summary, results.into_iter().map(|r| r.1).collect()))
 }
 
 /// What `detect` is asked to do.
