@@ -415,3 +415,57 @@ fn a_corrupt_tile_fails_alone_with_exit_1() {
     assert!(report["summary"]["tiles_ok"].as_u64().unwrap() >= 3);
     assert!(out.join("changes.ply").is_file());
 }
+
+/// Inputs without a CRS run in their own coordinates: the GeoJSON says so and the report
+/// warns. (A real LiDAR tile against itself: no changes, no failures.)
+#[test]
+fn inputs_without_a_crs_run_in_their_own_coordinates() {
+    let dir = tempfile::tempdir().unwrap();
+    let laz = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
+    let ply = dir.path().join("tile.ply");
+    ok(
+        citydiff(&["convert", laz.to_str().unwrap(), ply.to_str().unwrap()]),
+        "convert",
+    );
+    // Blank the CRS comment (same length, so the binary body stays in place).
+    let mut bytes = std::fs::read(&ply).unwrap();
+    let at = bytes
+        .windows(11)
+        .position(|w| w == b"comment crs")
+        .expect("a crs comment");
+    bytes[at + 8..at + 11].copy_from_slice(b"xyz");
+    std::fs::write(&ply, bytes).unwrap();
+    let cfg = dir.path().join("none.toml");
+    std::fs::write(&cfg, "[register]\noptimizer = \"none\"\n").unwrap();
+    let out = dir.path().join("run");
+    let p = ply.to_str().unwrap();
+    let res = ok(
+        citydiff(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "detect",
+            "--before",
+            p,
+            "--after",
+            p,
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        "detect",
+    );
+    assert!(String::from_utf8_lossy(&res.stderr).contains("no CRS known"));
+    let gj: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("changes.geojson")).unwrap()).unwrap();
+    assert_eq!(gj["coordinates"], "input coordinates");
+    assert!(gj["crs_projected"].is_null());
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert!(report["crs"].is_null());
+    assert_eq!(report["summary"]["tiles_failed"], 0);
+    assert!(report["summary"]["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|w| w.as_str().unwrap().contains("no CRS known")));
+}
