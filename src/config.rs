@@ -131,6 +131,9 @@ pub struct CompareConfig {
     pub normal_angle_deg: f64,
     /// Neighbours for PCA normals.
     pub normal_k: usize,
+    /// Surface variation λ_min / Σλ above which a neighbourhood has no normal (the gate then
+    /// accepts any neighbour); 1/3 or more: never.
+    pub normal_max_variation: f64,
     /// Remove ground points before comparing.
     pub remove_ground: bool,
     /// Radius of the isolated-point test, metres.
@@ -277,6 +280,7 @@ impl Default for CompareConfig {
             tau_cd_m: 2.0,
             normal_angle_deg: 40.0,
             normal_k: 10,
+            normal_max_variation: 0.1,
             remove_ground: true,
             isolated_radius_m: 2.0,
             isolated_min_neighbors: 3,
@@ -375,6 +379,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
     ("compare.normal_angle_deg", "largest angle between matched normals, degrees (paper: 40)"),
     ("compare.normal_k", "neighbours for PCA normals"),
+    (
+        "compare.normal_max_variation",
+        "surface variation above which a point has no normal (foliage, clutter); 0.34 = never",
+    ),
     ("compare.remove_ground", "remove ground points before comparing"),
     ("compare.isolated_radius_m", "radius of the isolated-point test, metres"),
     ("compare.isolated_min_neighbors", "changed neighbours needed within isolated_radius_m"),

@@ -280,6 +280,13 @@ fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in [0, 100]",
         );
     }
+    if !(cfg.normal_max_variation > 0.0 && cfg.normal_max_variation <= 1.0) {
+        return bad(
+            "normal_max_variation",
+            cfg.normal_max_variation.to_string(),
+            "must be in (0, 1]",
+        );
+    }
     if !(0.0..=1.0).contains(&cfg.stable_density_quantile) {
         return bad(
             "stable_density_quantile",
@@ -372,7 +379,7 @@ fn prepare(
     let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
     let tree = LocalTree::new(&kept_xyz, origin);
     let (normal, degen) = if cfg.normal_check {
-        normals::pca_normals(&kept_xyz, &tree, cfg.normal_k)
+        normals::pca_normals(&kept_xyz, &tree, cfg.normal_k, cfg.normal_max_variation)
     } else {
         (vec![[0.0; 3]; kept.len()], vec![false; kept.len()])
     };

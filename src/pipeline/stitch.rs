@@ -191,6 +191,28 @@ pub fn label_regions(set: &mut ChangeSet, tile_of: &[TileId], link_m: f64) -> Ve
         .collect()
 }
 
+/// The tiles' comparison warnings, each once with the number of tiles that gave it, in the
+/// order they first appear.
+fn tile_warnings<'a>(tiles: impl Iterator<Item = &'a [String]>) -> Vec<String> {
+    let mut order: Vec<&str> = Vec::new();
+    let mut count: HashMap<&str, usize> = HashMap::new();
+    let mut n = 0usize;
+    for ws in tiles {
+        n += 1;
+        for w in ws {
+            let c = count.entry(w.as_str()).or_insert(0);
+            if *c == 0 {
+                order.push(w);
+            }
+            *c += 1;
+        }
+    }
+    order
+        .into_iter()
+        .map(|w| format!("{w} ({} of {n} tiles)", count[w]))
+        .collect()
+}
+
 /// Convex hull (geo's quickhull), counter-clockwise and closed.
 pub fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
     use geo::ConvexHull;
@@ -283,6 +305,9 @@ pub fn stitch(
             ));
         }
     }
+    report
+        .warnings
+        .extend(tile_warnings(records.iter().map(|r| &r.warnings[..])));
 
     let root = &run.root;
     let written = outputs::write_layers(

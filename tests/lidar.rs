@@ -1,0 +1,390 @@
+//! Change detection on real airborne LiDAR without tracks or cameras (issue 6, item 9): the
+//! six Montpellier LiDAR HD tiles (thinned, see `tests/fixtures/montpellier-lidarhd/
+//! PROVENANCE.md`) split into two epochs, with changes planted on the real geometry, run
+//! through `citydiff detect` as LAZ files.
+//!
+//! - The two epochs are two samplings of the same surfaces: the even-numbered points of the
+//!   fixture are the before epoch, the odd-numbered ones the after epoch (as two passes of a
+//!   scanner sample a surface at different places).
+//! - A building is demolished: the after epoch loses the points of one roof (a connected set
+//!   of class-6 cells) and gains ground points over its footprint.
+//! - A block is built on open ground (a 10 m x 10 m x 8 m box: roof and walls), and three
+//!   vehicles are parked (4.5 m x 1.8 m x 1.5 m boxes).
+//!
+//! Without track lengths the stable subset comes from local density, and without cameras the
+//! field-of-view check is skipped with a warning in the report.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use citydiff::cloud::Cloud;
+use citydiff::crs::Crs;
+use citydiff::eval::{read_changes_ply, ChangeKind, Epoch};
+use citydiff::io::{self, las};
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/montpellier-lidarhd")
+}
+
+/// Cells of `CELL_M` on the xy plane.
+const CELL_M: f64 = 2.0;
+
+fn cell(p: [f64; 3]) -> (i64, i64) {
+    (
+        (p[0] / CELL_M).floor() as i64,
+        (p[1] / CELL_M).floor() as i64,
+    )
+}
+
+/// The 8-connected components of a set of cells, largest first (ties by first cell).
+fn components(cells: &BTreeSet<(i64, i64)>) -> Vec<BTreeSet<(i64, i64)>> {
+    let mut seen = BTreeSet::new();
+    let mut out = Vec::new();
+    for &c in cells {
+        if !seen.insert(c) {
+            continue;
+        }
+        let mut comp = BTreeSet::from([c]);
+        let mut stack = vec![c];
+        while let Some((x, y)) = stack.pop() {
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    let n = (x + dx, y + dy);
+                    if cells.contains(&n) && seen.insert(n) {
+                        comp.insert(n);
+                        stack.push(n);
+                    }
+                }
+            }
+        }
+        out.push(comp);
+    }
+    out.sort_by_key(|c| std::cmp::Reverse(c.len()));
+    out
+}
+
+/// Points on the surface of a box (roof and walls; no floor), at `spacing_m`.
+fn box_points(min: [f64; 3], size: [f64; 3], spacing_m: f64) -> Vec<[f64; 3]> {
+    let steps = |len: f64| (len / spacing_m).round().max(1.0) as usize;
+    let (nx, ny, nz) = (steps(size[0]), steps(size[1]), steps(size[2]));
+    let at = |i: usize, n: usize, len: f64| (i as f64 + 0.5) / n as f64 * len;
+    let mut pts = Vec::new();
+    for i in 0..nx {
+        for j in 0..ny {
+            pts.push([
+                min[0] + at(i, nx, size[0]),
+                min[1] + at(j, ny, size[1]),
+                min[2] + size[2],
+            ]);
+        }
+    }
+    for k in 0..nz {
+        let z = min[2] + at(k, nz, size[2]);
+        for i in 0..nx {
+            let x = min[0] + at(i, nx, size[0]);
+            pts.push([x, min[1], z]);
+            pts.push([x, min[1] + size[1], z]);
+        }
+        for j in 0..ny {
+            let y = min[1] + at(j, ny, size[1]);
+            pts.push([min[0], y, z]);
+            pts.push([min[0] + size[0], y, z]);
+        }
+    }
+    pts
+}
+
+/// Appends `pts` to `cloud` with the given class (colour and intensity zero, ids continuing).
+fn push_planted(cloud: &mut Cloud, pts: &[[f64; 3]], class: u8) -> std::ops::Range<usize> {
+    let start = cloud.len();
+    for &p in pts {
+        let id = cloud.len() as u64;
+        cloud.xyz.push(p);
+        cloud.point_id.push(id);
+        if let Some(c) = &mut cloud.color {
+            c.push([128, 128, 128]);
+        }
+        if let Some(c) = &mut cloud.normal {
+            c.push([0.0, 0.0, 1.0]);
+        }
+        if let Some(c) = &mut cloud.intensity {
+            c.push(0);
+        }
+        if let Some(c) = &mut cloud.classification {
+            c.push(class);
+        }
+        if let Some(c) = &mut cloud.gps_time {
+            c.push(0.0);
+        }
+        for f in &mut cloud.extra {
+            f.values.push(0.0);
+        }
+    }
+    assert!(cloud.is_consistent());
+    start..cloud.len()
+}
+
+struct Planted {
+    /// Before-epoch ids of the demolished building's points.
+    demolished: BTreeSet<u64>,
+    /// After-epoch ids of the new block's points.
+    block: BTreeSet<u64>,
+    /// After-epoch ids of each vehicle's points.
+    vehicles: Vec<BTreeSet<u64>>,
+    /// Cells near a change (changed cells and their neighbours within 2 cells), where labels
+    /// of unchanged points are not counted as errors.
+    near_change: BTreeSet<(i64, i64)>,
+}
+
+/// Writes `before.laz` and `after.laz` into `dir` and says what was planted.
+fn make_epochs(dir: &Path) -> Planted {
+    let (info, all) = io::read_all(&fixture(), &io::ReadOptions::default()).unwrap();
+    let crs: Crs = info.crs.clone().expect("the fixture has a CRS");
+    let class = all.classification.clone().expect("classified");
+    let pick = |parity: usize| {
+        let mut c = Cloud::with_schema(&all.schema(), all.len() / 2 + 1);
+        let mut idx = Vec::new();
+        for i in (parity..all.len()).step_by(2) {
+            c.push_from(&all, i);
+            idx.push(i);
+        }
+        for (k, id) in c.point_id.iter_mut().enumerate() {
+            *id = k as u64;
+        }
+        (c, idx)
+    };
+    let (before, before_idx) = pick(0);
+    let (after_full, after_idx) = pick(1);
+
+    // Occupancy of the whole fixture by class.
+    let mut building_cells = BTreeSet::new();
+    let mut other_cells = BTreeSet::new();
+    let mut ground_z: BTreeMap<(i64, i64), Vec<f64>> = BTreeMap::new();
+    for (i, &p) in all.xyz.iter().enumerate() {
+        match class[i] {
+            6 => {
+                building_cells.insert(cell(p));
+            }
+            2 => ground_z.entry(cell(p)).or_default().push(p[2]),
+            // Unclassified and other codes (1, 64): scattered points, street furniture.
+            1 | 64 => {}
+            _ => {
+                other_cells.insert(cell(p));
+            }
+        }
+    }
+    let bounds = all.bounds().unwrap();
+    let inner = |c: (i64, i64), margin_m: f64| {
+        let (x, y) = (c.0 as f64 * CELL_M, c.1 as f64 * CELL_M);
+        x > bounds.min[0] + margin_m
+            && x < bounds.max[0] - margin_m
+            && y > bounds.min[1] + margin_m
+            && y < bounds.max[1] - margin_m
+    };
+    // The demolished building: the largest roof of 40 to 200 cells (160-800 m²; the centre of
+    // Montpellier is built in blocks, most of which reach the edge of the six tiles).
+    let roofs = components(&building_cells);
+    let roof = roofs
+        .iter()
+        .find(|c| (40..=200).contains(&c.len()))
+        .expect("a roof of the wanted size")
+        .clone();
+    // Open ground: cells with ground points and nothing else within 2 cells.
+    let open = |c: (i64, i64)| {
+        (-1..=1).all(|dx| {
+            (-1..=1).all(|dy| {
+                let n = (c.0 + dx, c.1 + dy);
+                !building_cells.contains(&n) && !other_cells.contains(&n)
+            })
+        }) && ground_z.contains_key(&c)
+            && inner(c, 12.0)
+    };
+    let open_cells: Vec<(i64, i64)> = ground_z.keys().copied().filter(|&c| open(c)).collect();
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let ground_at = |c: (i64, i64)| -> f64 {
+        let near: Vec<f64> = (-3..=3)
+            .flat_map(|dx| (-3..=3).map(move |dy| (c.0 + dx, c.1 + dy)))
+            .filter_map(|n| ground_z.get(&n))
+            .flatten()
+            .copied()
+            .collect();
+        median(&near)
+    };
+    // Sites: the block needs a 5 x 5 cell (10 m) square of open cells, vehicles a 3 x 2.
+    let mut used: BTreeSet<(i64, i64)> = roof.clone();
+    let mut site = |w: i64, h: i64| -> (i64, i64) {
+        let set: BTreeSet<(i64, i64)> = open_cells.iter().copied().collect();
+        let c = *open_cells
+            .iter()
+            .find(|&&(x, y)| {
+                (0..w).all(|dx| (0..h).all(|dy| set.contains(&(x + dx, y + dy))))
+                    && (-3..w + 3).all(|dx| (-3..h + 3).all(|dy| !used.contains(&(x + dx, y + dy))))
+            })
+            .expect("an open site");
+        for dx in 0..w {
+            for dy in 0..h {
+                used.insert((c.0 + dx, c.1 + dy));
+            }
+        }
+        c
+    };
+    let block_site = site(5, 5);
+    let vehicle_sites: Vec<(i64, i64)> = (0..3).map(|_| site(3, 2)).collect();
+
+    // The after epoch: without the roof's points, with ground over its footprint.
+    let mut after = Cloud::with_schema(&after_full.schema(), after_full.len());
+    for (k, &i) in after_idx.iter().enumerate() {
+        if !(class[i] == 6 && roof.contains(&cell(all.xyz[i]))) {
+            after.push_from(&after_full, k);
+        }
+    }
+    for (k, id) in after.point_id.iter_mut().enumerate() {
+        *id = k as u64;
+    }
+    let ground: Vec<[f64; 3]> = roof
+        .iter()
+        .flat_map(|&c| {
+            let z = ground_at(c);
+            [(0.5, 0.5), (1.5, 1.5)]
+                .map(|(u, v)| [c.0 as f64 * CELL_M + u, c.1 as f64 * CELL_M + v, z])
+        })
+        .collect();
+    push_planted(&mut after, &ground, 2);
+    let corner = |c: (i64, i64)| [c.0 as f64 * CELL_M, c.1 as f64 * CELL_M, ground_at(c)];
+    let b = corner(block_site);
+    let block = push_planted(&mut after, &box_points(b, [10.0, 10.0, 8.0], 0.8), 6);
+    let vehicles: Vec<std::ops::Range<usize>> = vehicle_sites
+        .iter()
+        .map(|&s| push_planted(&mut after, &box_points(corner(s), [4.5, 1.8, 1.5], 0.35), 1))
+        .collect();
+
+    let demolished: BTreeSet<u64> = before_idx
+        .iter()
+        .enumerate()
+        .filter(|&(_, &i)| class[i] == 6 && roof.contains(&cell(all.xyz[i])))
+        .map(|(k, _)| k as u64)
+        .collect();
+    let mut near_change = BTreeSet::new();
+    for &c in &used {
+        for dx in -2..=2 {
+            for dy in -2..=2 {
+                near_change.insert((c.0 + dx, c.1 + dy));
+            }
+        }
+    }
+    let opts = las::LasWriteOptions::default();
+    las::write_las(&dir.join("before.laz"), &before, Some(&crs), &opts).unwrap();
+    las::write_las(&dir.join("after.laz"), &after, Some(&crs), &opts).unwrap();
+    let ids = |r: std::ops::Range<usize>| r.map(|i| i as u64).collect::<BTreeSet<u64>>();
+    Planted {
+        demolished,
+        block: ids(block),
+        vehicles: vehicles.into_iter().map(ids).collect(),
+        near_change,
+    }
+}
+
+#[test]
+fn planted_changes_on_real_lidar_are_found() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let planted = make_epochs(dir);
+    assert!(
+        planted.demolished.len() > 100,
+        "{}",
+        planted.demolished.len()
+    );
+    let config = dir.join("fast.toml");
+    std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
+    let out = dir.join("run");
+    let path = |p: PathBuf| p.to_string_lossy().into_owned();
+    let res = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args([
+            "--config".to_string(),
+            path(config),
+            "detect".into(),
+            "--before".into(),
+            path(dir.join("before.laz")),
+            "--after".into(),
+            path(dir.join("after.laz")),
+            "--out".into(),
+            path(out.clone()),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "detect: {:?}\n{}",
+        res.status.code(),
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+    assert!(
+        report.contains("no cameras"),
+        "the report warns of the skipped FOV check"
+    );
+    assert!(
+        report.contains("local density"),
+        "the report names the stable subset used"
+    );
+
+    let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
+    let flagged = |epoch: Epoch, kind: ChangeKind| -> BTreeSet<u64> {
+        changes
+            .points
+            .iter()
+            .filter(|p| p.epoch == epoch && p.change == kind)
+            .map(|p| p.point_id)
+            .collect()
+    };
+    let gone = flagged(Epoch::Before, ChangeKind::Disappeared);
+    let new = flagged(Epoch::After, ChangeKind::Appeared);
+    let recall = |truth: &BTreeSet<u64>, got: &BTreeSet<u64>| {
+        truth.intersection(got).count() as f64 / truth.len().max(1) as f64
+    };
+    let r_building = recall(&planted.demolished, &gone);
+    let r_block = recall(&planted.block, &new);
+    let r_vehicles: Vec<f64> = planted.vehicles.iter().map(|v| recall(v, &new)).collect();
+    // Unchanged points flagged anywhere away from the planted changes.
+    let mut false_pos = 0usize;
+    for p in &changes.points {
+        let planted_here = match p.epoch {
+            Epoch::Before => planted.demolished.contains(&p.point_id),
+            Epoch::After => {
+                planted.block.contains(&p.point_id)
+                    || planted.vehicles.iter().any(|v| v.contains(&p.point_id))
+            }
+        };
+        if !planted_here && !planted.near_change.contains(&cell(p.xyz)) {
+            false_pos += 1;
+        }
+    }
+    let total: usize = changes.points.len();
+    eprintln!(
+        "demolished {} pts recall {r_building:.3}; block {} pts recall {r_block:.3}; vehicles {:?}; \
+         flagged {total}, false away from changes {false_pos}",
+        planted.demolished.len(),
+        planted.block.len(),
+        r_vehicles
+    );
+    // Measured (compare.normal_max_variation 0.1): building 0.92, block 0.95, vehicles
+    // 0.66-0.86, 163 of 2447 flagged points false (in sparse canopies and clutter); without
+    // the surface-variation bound 545 of 2959.
+    assert!(
+        r_building >= 0.8,
+        "demolished building recall {r_building:.3}"
+    );
+    assert!(r_block >= 0.8, "new block recall {r_block:.3}");
+    for (k, r) in r_vehicles.iter().enumerate() {
+        assert!(*r >= 0.5, "vehicle {k} recall {r:.3}");
+    }
+    assert!(
+        false_pos * 10 <= total,
+        "{false_pos} of {total} flagged points are false"
+    );
+}
