@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use citydiff::cloud::{Cloud, Schema};
 use citydiff::crs::{Crs, Transformer};
 use citydiff::io::{self, ply};
+use citydiff::store::format::FORMAT_VERSION;
 use citydiff::store::{
     density_png, ingest, inspect_store, parse_bytes, Epoch, IngestOptions, IngestReport, Store,
     StoreError,
@@ -466,7 +467,7 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     let (s, _, _) = make("version");
     let m = s.join("manifest.json");
     let text = std::fs::read_to_string(&m).unwrap().replacen(
-        "\"format_version\": 1",
+        &format!("\"format_version\": {FORMAT_VERSION}"),
         "\"format_version\": 99",
         1,
     );
@@ -476,7 +477,11 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     // A garbled manifest.
     let (s, _, _) = make("garbled");
     let m = s.join("manifest.json");
-    std::fs::write(&m, b"{\"format_version\": 1, \"grid\": 3}").unwrap();
+    std::fs::write(
+        &m,
+        format!("{{\"format_version\": {FORMAT_VERSION}, \"grid\": 3}}"),
+    )
+    .unwrap();
     says(Store::open(&s).unwrap_err(), &m, "corrupt store manifest");
 
     // Missing manifest.
@@ -715,20 +720,26 @@ fn colmap_inputs_bring_their_cameras() {
     assert_eq!(r.epochs[0].dropped_attributes, vec!["error".to_string()]);
     assert!(r.warnings.iter().any(|w| w.contains("no CRS")));
     let store = Store::open(&s).unwrap();
-    assert_eq!(store.cameras(Epoch::Before).images.len(), 29);
+    assert_eq!(store.camera_counts(Epoch::Before), (1, 29));
     let model = io::colmap::read_model(&fixture("colmap-lund/bin")).unwrap();
-    let first = &store.cameras(Epoch::Before).images[0];
-    assert_eq!(first.pose, model.images.values().next().unwrap().pose);
-    assert!(first.points2d.is_empty());
-    // Every tile with points is seen by some image of the traversal that made the points.
+    // Every tile with points is seen by some image of the traversal that made the points,
+    // and the poses are the model's.
     let mut seen_tiles = 0;
+    let mut seen_images = std::collections::BTreeSet::new();
     for &t in store.tiles() {
+        let seeing = store.cameras_seeing(Epoch::Before, t).unwrap();
+        for im in &seeing.images {
+            assert!(seeing.camera_of(im).is_some());
+            assert_eq!(im.pose, model.images[&im.id].pose);
+            seen_images.insert(im.id);
+        }
         let seeing = store.cameras_seeing(Epoch::After, t).unwrap();
         seen_tiles += usize::from(!seeing.is_empty());
-        for im in seeing {
-            assert!(store.cameras(Epoch::After).camera_of(im).is_some());
+        for im in &seeing.images {
+            assert!(seeing.camera_of(im).is_some());
         }
     }
+    assert!(seen_images.len() > 1, "{seen_images:?}");
     assert!(
         seen_tiles * 2 >= store.tiles().len(),
         "{seen_tiles} of {}",
@@ -745,16 +756,28 @@ fn colmap_inputs_bring_their_cameras() {
             .unwrap()
             .1,
     );
-    // A damaged camera file is refused.
-    let cam = s.join("after/cameras/images.bin");
+    // A damaged camera file is refused when it is read, a truncated one at open.
+    let t = *store
+        .tiles()
+        .iter()
+        .find(|&&t| !store.cameras_seeing(Epoch::After, t).unwrap().is_empty())
+        .unwrap();
+    let cam = s.join(format!("after/cameras/tile_{}_{}.cdc", t.ix, t.iy));
     let mut bytes = std::fs::read(&cam).unwrap();
     bytes[20] ^= 1;
-    std::fs::write(&cam, bytes).unwrap();
-    let e = Store::open(&s).unwrap_err().to_string();
+    std::fs::write(&cam, &bytes).unwrap();
+    let e = Store::open(&s)
+        .unwrap()
+        .cameras_seeing(Epoch::After, t)
+        .unwrap_err()
+        .to_string();
     assert!(
-        e.contains("images.bin") && e.contains("checksum") && e.contains("--force"),
+        e.contains(".cdc") && e.contains("checksum") && e.contains("--force"),
         "{e}"
     );
+    std::fs::write(&cam, &bytes[..bytes.len() - 1]).unwrap();
+    let e = Store::open(&s).unwrap_err().to_string();
+    assert!(e.contains(".cdc") && e.contains("bytes"), "{e}");
 }
 
 #[test]
@@ -903,6 +926,10 @@ fn colmap_points_without_poses_are_ingested_with_a_warning() {
         "{r}"
     );
     let store = Store::open(&s).unwrap();
-    assert!(store.cameras(Epoch::Before).is_empty());
+    assert_eq!(store.camera_counts(Epoch::Before), (0, 0));
+    assert!(store
+        .cameras_seeing(Epoch::Before, store.tiles()[0])
+        .unwrap()
+        .is_empty());
     assert_eq!(r.epochs[0].core_points, 1655);
 }

@@ -594,17 +594,17 @@ fn neighbour_warps(
     Ok(warps)
 }
 
-/// The views of `epoch` that may see tile `id`.
+/// The views of `epoch` that may see tile `id` (read from the tile's camera file).
 pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, StoreError> {
     if store.tile_entry(epoch, id).is_none() {
         return Ok(Vec::new());
     }
-    let cams = store.cameras(epoch);
-    Ok(store
-        .cameras_seeing(epoch, id)?
-        .into_iter()
+    let seen = store.cameras_seeing(epoch, id)?;
+    Ok(seen
+        .images
+        .iter()
         .filter_map(|img| {
-            cams.cameras.get(&img.camera_id).map(|c| View {
+            seen.camera_of(img).map(|c| View {
                 camera: c.clone(),
                 pose: img.pose,
             })

@@ -1,10 +1,26 @@
-//! Each epoch's cameras in the store, with a spatial index: which cameras can see a tile.
+//! Each epoch's cameras in the store, one small file per tile: the images that can see it.
 //!
-//! Ingest copies the cameras and image poses of a COLMAP input (no keypoints, no points) into
-//! the store as a small COLMAP binary model (`<epoch>/cameras/`), reprojected like the points
-//! when the epoch is reprojected. [`crate::store::Store::open`] reads them back and builds the
-//! index; the field-of-view check of the comparison asks
-//! [`crate::store::Store::cameras_seeing`] which cameras of the other traversal see a tile.
+//! Ingest reads the cameras and image poses of a COLMAP input (no keypoints, no points),
+//! reprojects them like the points when the epoch is reprojected, and writes for every tile
+//! the intrinsics and poses of the images whose view may meet it
+//! (`<epoch>/cameras/tile_IX_IY.cdc`, [`TileCameras::encode`]). The field-of-view check of the
+//! comparison asks [`crate::store::Store::cameras_seeing`] for one tile's file, so no stage
+//! holds the cameras of the whole city: memory follows the images that see one tile.
+//!
+//! # File layout (little endian)
+//!
+//! | bytes | field |
+//! |---|---|
+//! | 0..8 | magic `CDIFCAMS` |
+//! | 8..12 | format version, `u32` ([`super::format::FORMAT_VERSION`]) |
+//! | 12..16 | camera count, `u32` |
+//! | 16..20 | image count, `u32` |
+//! | 20..24 | zero |
+//! | then per camera | id `u32`, COLMAP model id `i32`, width `u64`, height `u64`, parameter count `u32`, parameters `f64` |
+//! | then per image, 64 bytes | id `u32`, camera id `u32`, `qvec` 4 × `f64`, `tvec` 3 × `f64` (COLMAP `cam_from_world`) |
+//!
+//! Cameras and images are in id order. The manifest records each file's size and XXH3-64
+//! checksum, checked before it is decoded.
 //!
 //! # Visibility test
 //!
@@ -21,26 +37,208 @@ use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
-use crate::camera::Camera;
+use crate::camera::{Camera, CameraModel};
 use crate::cloud::Aabb;
 use crate::crs::{Crs, CrsError, Transformer};
 use crate::sfm::{Image, Pose};
 use crate::tiling::{Grid, TileId};
 
+use super::format::FORMAT_VERSION;
+
+/// Magic bytes at the start of every tile camera file.
+pub const CAMERAS_MAGIC: &[u8; 8] = b"CDIFCAMS";
+/// Extension of tile camera files.
+pub const CAMERAS_EXT: &str = "cdc";
+/// Bytes of the file header.
+const HEAD_LEN: usize = 24;
+/// Bytes of one image record.
+const IMAGE_LEN: usize = 64;
+
 /// Samples per image edge when bounding the field of view.
 const EDGE_SAMPLES: usize = 8;
 
-/// One epoch's cameras and image poses, with the tile index.
-#[derive(Debug, Clone, Default)]
-pub struct EpochCameras {
-    /// Intrinsics by `CAMERA_ID`.
+/// One image as the store keeps it: its id, its camera and its pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImagePose {
+    /// COLMAP's `IMAGE_ID`.
+    pub id: u32,
+    /// COLMAP's `CAMERA_ID`.
+    pub camera_id: u32,
+    pub pose: Pose,
+}
+
+impl From<&Image> for ImagePose {
+    fn from(i: &Image) -> Self {
+        ImagePose {
+            id: i.id,
+            camera_id: i.camera_id,
+            pose: i.pose,
+        }
+    }
+}
+
+/// The images of one epoch that may see one tile, with their cameras.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TileCameras {
+    /// Intrinsics by `CAMERA_ID`: those the images use.
     pub cameras: BTreeMap<u32, Camera>,
-    /// Registered images in id order, keypoints dropped (`points2d` is empty).
-    pub images: Vec<Image>,
-    /// Range of the index, metres along the viewing axis.
-    pub range_m: f64,
-    /// Tile -> indices into `images`, ascending.
-    index: BTreeMap<TileId, Vec<u32>>,
+    /// The images, in id order.
+    pub images: Vec<ImagePose>,
+}
+
+impl TileCameras {
+    /// Whether no image sees the tile (or the epoch has no cameras).
+    pub fn is_empty(&self) -> bool {
+        self.images.is_empty()
+    }
+
+    /// The camera of `image`.
+    pub fn camera_of(&self, image: &ImagePose) -> Option<&Camera> {
+        self.cameras.get(&image.camera_id)
+    }
+
+    /// The file bytes (see the module docs).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(HEAD_LEN + IMAGE_LEN * self.images.len() + 64);
+        out.extend_from_slice(CAMERAS_MAGIC);
+        out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(self.cameras.len() as u32).to_le_bytes());
+        out.extend_from_slice(&(self.images.len() as u32).to_le_bytes());
+        out.extend_from_slice(&0u32.to_le_bytes());
+        for c in self.cameras.values() {
+            out.extend_from_slice(&c.id.to_le_bytes());
+            out.extend_from_slice(&c.model.id().to_le_bytes());
+            out.extend_from_slice(&c.width.to_le_bytes());
+            out.extend_from_slice(&c.height.to_le_bytes());
+            out.extend_from_slice(&(c.params.len() as u32).to_le_bytes());
+            for p in &c.params {
+                out.extend_from_slice(&p.to_le_bytes());
+            }
+        }
+        for i in &self.images {
+            out.extend_from_slice(&i.id.to_le_bytes());
+            out.extend_from_slice(&i.camera_id.to_le_bytes());
+            for v in i.pose.qvec.iter().chain(&i.pose.tvec) {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    /// Reads [`TileCameras::encode`]'s bytes; the error names the byte offset.
+    pub fn decode(bytes: &[u8]) -> Result<TileCameras, String> {
+        let mut r = Cursor { bytes, at: 0 };
+        if r.take(8)? != CAMERAS_MAGIC {
+            return Err("bad magic at byte 0 (not a citydiff camera file)".into());
+        }
+        let version = r.u32()?;
+        if version != FORMAT_VERSION {
+            return Err(format!(
+                "camera file version {version} at byte 8, this citydiff reads version {FORMAT_VERSION}"
+            ));
+        }
+        let (n_cameras, n_images) = (r.u32()? as usize, r.u32()? as usize);
+        r.u32()?;
+        let mut out = TileCameras::default();
+        for _ in 0..n_cameras {
+            let at = r.at;
+            let id = r.u32()?;
+            let model_id = r.i32()?;
+            let model = CameraModel::from_id(model_id)
+                .ok_or_else(|| format!("unknown camera model {model_id} at byte {}", at + 4))?;
+            let (width, height) = (r.u64()?, r.u64()?);
+            let n = r.u32()? as usize;
+            if n != model.num_params() {
+                return Err(format!(
+                    "camera {id} at byte {at}: {n} parameters, model {} takes {}",
+                    model.name(),
+                    model.num_params()
+                ));
+            }
+            let params = (0..n).map(|_| r.f64()).collect::<Result<Vec<_>, _>>()?;
+            let cam = Camera {
+                id,
+                model,
+                width,
+                height,
+                params,
+            };
+            cam.validate()
+                .map_err(|e| format!("camera {id} at byte {at}: {e}"))?;
+            if out.cameras.insert(id, cam).is_some() {
+                return Err(format!("camera {id} listed twice (byte {at})"));
+            }
+        }
+        if r.bytes.len() - r.at != n_images * IMAGE_LEN {
+            return Err(format!(
+                "{} bytes of images after byte {}, {n_images} images need {}",
+                r.bytes.len() - r.at,
+                r.at,
+                n_images * IMAGE_LEN
+            ));
+        }
+        out.images.reserve_exact(n_images);
+        for _ in 0..n_images {
+            let at = r.at;
+            let id = r.u32()?;
+            let camera_id = r.u32()?;
+            let mut v = [0.0; 7];
+            for x in &mut v {
+                *x = r.f64()?;
+            }
+            if !v.iter().all(|x| x.is_finite()) {
+                return Err(format!("image {id} at byte {at}: non-finite pose"));
+            }
+            if !out.cameras.contains_key(&camera_id) {
+                return Err(format!(
+                    "image {id} at byte {at}: camera {camera_id} is not in the file"
+                ));
+            }
+            out.images.push(ImagePose {
+                id,
+                camera_id,
+                pose: Pose {
+                    qvec: [v[0], v[1], v[2], v[3]],
+                    tvec: [v[4], v[5], v[6]],
+                },
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// A little-endian reader over a byte slice that names the offset of a short read.
+struct Cursor<'a> {
+    bytes: &'a [u8],
+    at: usize,
+}
+
+impl<'a> Cursor<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let s = self
+            .bytes
+            .get(self.at..self.at + n)
+            .ok_or_else(|| format!("truncated at byte {} ({} bytes)", self.at, self.bytes.len()))?;
+        self.at += n;
+        Ok(s)
+    }
+    fn array<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        let mut a = [0u8; N];
+        a.copy_from_slice(self.take(N)?);
+        Ok(a)
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        self.array().map(u32::from_le_bytes)
+    }
+    fn i32(&mut self) -> Result<i32, String> {
+        self.array().map(i32::from_le_bytes)
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        self.array().map(u64::from_le_bytes)
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        self.array().map(f64::from_le_bytes)
+    }
 }
 
 /// The view pyramid of one image in world coordinates.
@@ -153,59 +351,50 @@ fn field_of_view(camera: &Camera) -> Option<[f64; 4]> {
     Some([fov[0] - mu, fov[1] + mu, fov[2] - mv, fov[3] + mv])
 }
 
-impl EpochCameras {
-    /// Builds the index of `images` over `tiles` (each with its buffered box).
-    pub fn build(
-        cameras: BTreeMap<u32, Camera>,
-        images: Vec<Image>,
-        grid: &Grid,
-        tiles: &BTreeMap<TileId, Aabb>,
-        range_m: f64,
-    ) -> Self {
-        let mut index: BTreeMap<TileId, Vec<u32>> = BTreeMap::new();
-        let range = range_m / grid.unit_m;
-        for (i, image) in images.iter().enumerate() {
-            let Some(camera) = cameras.get(&image.camera_id) else {
-                continue;
-            };
-            let f = Frustum::new(camera, &image.pose, range);
-            for t in grid.tiles_overlapping(&f.bounds()) {
-                if let Some(b) = tiles.get(&t) {
-                    if f.meets(b) {
-                        index.entry(t).or_default().push(i as u32);
-                    }
+/// Which tiles each image may see: tile -> indices into `images`, ascending. `tiles` gives
+/// each tile's box (see the module docs); images without a camera in `cameras` see nothing.
+pub fn index_images(
+    cameras: &BTreeMap<u32, Camera>,
+    images: &[ImagePose],
+    grid: &Grid,
+    tiles: &BTreeMap<TileId, Aabb>,
+    range_m: f64,
+) -> BTreeMap<TileId, Vec<u32>> {
+    let mut index: BTreeMap<TileId, Vec<u32>> = BTreeMap::new();
+    let range = range_m / grid.unit_m;
+    for (i, image) in images.iter().enumerate() {
+        let Some(camera) = cameras.get(&image.camera_id) else {
+            continue;
+        };
+        let f = Frustum::new(camera, &image.pose, range);
+        for t in grid.tiles_overlapping(&f.bounds()) {
+            if let Some(b) = tiles.get(&t) {
+                if f.meets(b) {
+                    index.entry(t).or_default().push(i as u32);
                 }
             }
         }
-        EpochCameras {
-            cameras,
-            images,
-            range_m,
-            index,
+    }
+    index
+}
+
+/// The [`TileCameras`] of the images `which` (indices into `images`).
+pub fn tile_cameras(
+    cameras: &BTreeMap<u32, Camera>,
+    images: &[ImagePose],
+    which: &[u32],
+) -> TileCameras {
+    let mut out = TileCameras::default();
+    for &i in which {
+        let Some(im) = images.get(i as usize) else {
+            continue;
+        };
+        if let Some(c) = cameras.get(&im.camera_id) {
+            out.cameras.entry(c.id).or_insert_with(|| c.clone());
+            out.images.push(*im);
         }
     }
-
-    /// Whether the epoch has no images (inputs other than COLMAP models).
-    pub fn is_empty(&self) -> bool {
-        self.images.is_empty()
-    }
-
-    /// The images whose view (up to [`EpochCameras::range_m`]) may meet `tile`, in id order.
-    pub fn seeing(&self, tile: TileId) -> Vec<&Image> {
-        self.index
-            .get(&tile)
-            .map(|v| {
-                v.iter()
-                    .filter_map(|&i| self.images.get(i as usize))
-                    .collect()
-            })
-            .unwrap_or_default()
-    }
-
-    /// The camera of `image`.
-    pub fn camera_of(&self, image: &Image) -> Option<&Camera> {
-        self.cameras.get(&image.camera_id)
-    }
+    out
 }
 
 /// Moves image poses from CRS `from` to `to`: the centre is transformed, and the orientation
@@ -317,21 +506,30 @@ mod tests {
         }
         let mut cams = BTreeMap::new();
         cams.insert(1, camera());
-        let images = vec![Image {
+        let images = vec![ImagePose {
             id: 7,
             pose: looking_east([10.0, 10.0, 2.0]),
             camera_id: 1,
-            name: "a.jpg".into(),
-            points2d: vec![],
         }];
-        let ec = EpochCameras::build(cams, images, &grid, &tiles, 100.0);
-        assert_eq!(ec.seeing(TileId::new(1, 0)).len(), 1);
+        let index = index_images(&cams, &images, &grid, &tiles, 100.0);
+        let seeing = |t: TileId| tile_cameras(&cams, &images, index.get(&t).map_or(&[][..], |v| v));
+        assert_eq!(seeing(TileId::new(1, 0)).images.len(), 1);
         assert_eq!(
-            ec.seeing(TileId::new(0, 0)).len(),
+            seeing(TileId::new(0, 0)).images.len(),
             1,
             "the camera's own tile"
         );
-        assert!(ec.seeing(TileId::new(-2, 0)).is_empty(), "behind");
-        assert!(ec.seeing(TileId::new(3, -2)).is_empty(), "outside the view");
+        assert!(seeing(TileId::new(-2, 0)).is_empty(), "behind");
+        assert!(seeing(TileId::new(3, -2)).is_empty(), "outside the view");
+        // The file round-trips, and damage is named with its offset.
+        let tc = seeing(TileId::new(1, 0));
+        let bytes = tc.encode();
+        assert_eq!(TileCameras::decode(&bytes).unwrap(), tc);
+        assert!(TileCameras::decode(&bytes[..bytes.len() - 3])
+            .unwrap_err()
+            .contains("byte"));
+        let mut bad = bytes.clone();
+        bad[8] = 99;
+        assert!(TileCameras::decode(&bad).unwrap_err().contains("version"));
     }
 }

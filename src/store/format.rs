@@ -42,7 +42,7 @@ compile_error!(
 /// Magic bytes at the start of every tile file.
 pub const MAGIC: &[u8; 8] = b"CDIFTILE";
 /// Version of the tile file layout and of the manifest.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 /// Bytes of the header.
 pub const HEADER_LEN: usize = 256;
 /// Number of column slots.
@@ -396,10 +396,10 @@ mod tests {
         bad[33] ^= 1;
         assert!(Header::decode(&bad, end).unwrap_err().contains("checksum"));
         let mut v2 = h.clone();
-        v2.version = 2;
+        v2.version = FORMAT_VERSION + 1;
         assert!(Header::decode(&v2.encode(), end)
             .unwrap_err()
-            .contains("version 2"));
+            .contains(&format!("version {}", FORMAT_VERSION + 1)));
         assert!(Header::decode(&enc, end - 1)
             .unwrap_err()
             .contains("truncated"));

@@ -50,7 +50,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
-use super::cameras::reproject_images;
+use super::cameras::{index_images, reproject_images, tile_cameras, ImagePose, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
@@ -60,7 +60,6 @@ use crate::cloud::{Aabb, Cloud, Schema};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
-use crate::sfm::SfmModel;
 use crate::tiling::{
     morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
 };
@@ -675,11 +674,27 @@ fn build(
         }
     }
     let store_bytes: u64 = per_epoch.iter().flatten().map(|t| t.byte_size).sum();
+    // Each tile's box for the camera index: its buffered rectangle, z over both epochs' points.
+    let mut boxes = BTreeMap::new();
+    for (i, &id) in order.iter().enumerate() {
+        let mut z = Aabb::empty();
+        for list in &per_epoch {
+            if let Some(pb) = list.get(i).and_then(|t| t.point_bounds) {
+                z = z.union(&pb);
+            }
+        }
+        if !z.is_empty() {
+            let mut b = grid.buffered_bounds(id);
+            b.min[2] = z.min[2];
+            b.max[2] = z.max[2];
+            boxes.insert(id, b);
+        }
+    }
     let mut total_points = 0;
     for (k, (source, info, count)) in infos.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         total_points += count;
-        let tiles = std::mem::take(&mut per_epoch[k]);
+        let mut tiles = std::mem::take(&mut per_epoch[k]);
         let bounds = tiles
             .iter()
             .filter_map(|t| t.point_bounds)
@@ -700,8 +715,11 @@ fn build(
                 tmp,
                 epoch,
                 &info.path,
-                reprojected[k].as_ref(),
-                crs,
+                (reprojected[k].as_ref(), crs),
+                grid,
+                &boxes,
+                opts.camera_range_m,
+                &mut tiles,
             )?)
         } else {
             None
@@ -858,42 +876,47 @@ pub(crate) fn crs_text(c: &Crs) -> String {
 }
 
 /// Reads the cameras and poses of a COLMAP input, reprojects them like its points, and
-/// writes them into the store as a COLMAP binary model without points.
+/// writes for each of `tiles` the images that may see it (`boxes`: each tile's box, see
+/// [`super::cameras`]) into the store, recording each file in its tile entry. Holds the
+/// compact poses of the epoch (64 bytes an image) and four bytes per (image, tile) pair.
+#[allow(clippy::too_many_arguments)]
 fn store_cameras(
     tmp: &Path,
     epoch: Epoch,
     model_dir: &Path,
-    from: Option<&Crs>,
-    to: Option<&Crs>,
+    (from, to): (Option<&Crs>, Option<&Crs>),
+    grid: &Grid,
+    boxes: &BTreeMap<TileId, Aabb>,
+    range_m: f64,
+    tiles: &mut [TileEntry],
 ) -> Result<CamerasEntry, StoreError> {
     let input = |source| StoreError::Input { epoch, source };
     let (cameras, mut images) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
     if let (Some(from), Some(to)) = (from, to) {
         reproject_images(&mut images, from, to).map_err(|e| input(e.into()))?;
     }
+    let ni = images.len();
+    let poses: Vec<ImagePose> = images.values().map(ImagePose::from).collect();
+    drop(images);
+    let index = index_images(&cameras, &poses, grid, boxes, range_m);
     let rel = format!("{}/cameras", epoch.dir_name());
     let dir = tmp.join(&rel);
-    let (nc, ni) = (cameras.len(), images.len());
-    let model = SfmModel {
-        cameras,
-        images,
-        points: Vec::new(),
-    };
-    io::colmap::write_model_binary(&model, &dir).map_err(input)?;
-    let mut files = Vec::new();
-    for name in ["cameras.bin", "images.bin", "points3D.bin"] {
-        let p = dir.join(name);
-        let bytes = std::fs::read(&p).map_err(|e| StoreError::io("read back", &p, e))?;
-        files.push(FileEntry {
-            name: name.into(),
+    std::fs::create_dir_all(&dir).map_err(|e| StoreError::io("create", &dir, e))?;
+    for t in tiles.iter_mut() {
+        let which = index.get(&t.id).map_or(&[][..], |v| v.as_slice());
+        let bytes = tile_cameras(&cameras, &poses, which).encode();
+        let name = format!("tile_{}_{}.{CAMERAS_EXT}", t.id.ix, t.id.iy);
+        let path = dir.join(&name);
+        std::fs::write(&path, &bytes).map_err(|e| StoreError::io("write", &path, e))?;
+        t.cameras = Some(FileEntry {
+            name,
             byte_size: bytes.len() as u64,
             checksum: format::checksum_text(xxh3_64(&bytes)),
         });
     }
     Ok(CamerasEntry {
         dir: rel,
-        files,
-        cameras: nc,
+        cameras: cameras.len(),
         images: ni,
     })
 }
@@ -1640,5 +1663,6 @@ fn finalise_tile(
         file: name,
         byte_size: file_len,
         checksum: format::checksum_text(Header::checksum(&head)),
+        cameras: None,
     })
 }

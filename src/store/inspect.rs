@@ -98,7 +98,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
                 columns.push(name.into());
             }
         }
-        let cams = store.cameras(e);
+        let (n_cameras, n_images) = store.camera_counts(e);
         epochs.push(EpochSummary {
             epoch: e,
             source: em.source.clone(),
@@ -107,8 +107,8 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
             core_points: em.tiles.iter().map(|t| t.core_count).sum(),
             buffer_points: em.tiles.iter().map(|t| t.buffer_count).sum(),
             tiles_with_points: em.tiles.iter().filter(|t| t.core_count > 0).count(),
-            cameras: cams.cameras.len(),
-            images: cams.images.len(),
+            cameras: n_cameras,
+            images: n_images,
             columns,
             dropped_attributes: em.dropped_attributes.clone(),
         });

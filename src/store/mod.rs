@@ -11,7 +11,8 @@
 //! ```text
 //! STORE/manifest.json          format version, CRS, grid, per epoch: sources, counts, tiles
 //! STORE/before/tile_IX_IY.cdt  one columnar file per tile (see [`format`])
-//! STORE/before/cameras/        the epoch's cameras and image poses (COLMAP binary, no points)
+//! STORE/before/cameras/tile_IX_IY.cdc  per tile, the cameras and poses of the images that
+//!                              may see it (COLMAP inputs only; see [`cameras`])
 //! STORE/after/...
 //! ```
 //!
@@ -35,8 +36,11 @@
 //! # Verification
 //!
 //! [`Store::open`] checks the manifest (format version, grid, CRS, every file present with its
-//! recorded size, camera checksums). [`Store::tile`] checks the tile's header, its size and
-//! every column's checksum against the header and the manifest before it hands out a view.
+//! recorded size). [`Store::tile`] checks the tile's header, its size and every column's
+//! checksum against the header and the manifest before it hands out a view;
+//! [`Store::cameras_seeing`] checks a tile's camera file against its recorded size and
+//! checksum before it decodes it. Opening a store reads only the manifest, so its memory does
+//! not grow with the number of points or images.
 //! Every error says what is wrong, names the file and says how to fix it.
 //!
 //! ```no_run
@@ -46,7 +50,7 @@
 //!     let before = store.tile(Epoch::Before, id)?;
 //!     let core = &before.positions_local()[before.core_range()];
 //!     let seen_by = store.cameras_seeing(Epoch::After, id)?;
-//!     println!("tile {id}: {} core points, {} after-images see it", core.len(), seen_by.len());
+//!     println!("tile {id}: {} core points, {} after-images see it", core.len(), seen_by.images.len());
 //! }
 //! # Ok::<(), citydiff::store::StoreError>(())
 //! ```
@@ -67,7 +71,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use xxhash_rust::xxh3::xxh3_64;
 
-pub use cameras::EpochCameras;
+pub use cameras::{ImagePose, TileCameras};
 pub use format::Columns;
 pub use ingest::{ingest, IngestOptions, IngestProgress, IngestReport};
 pub use inspect::{density_png, inspect_store, DensityMap, StoreSummary};
@@ -75,7 +79,6 @@ pub use inspect::{density_png, inspect_store, DensityMap, StoreSummary};
 use crate::cloud::{Aabb, Cloud, Schema};
 use crate::crs::Crs;
 use crate::io::IoError;
-use crate::sfm::Image;
 use crate::tiling::{morton_order, Grid, Membership, TileId, TilingError};
 use format::{Column, Header, FORMAT_VERSION, HEADER_LEN};
 
@@ -286,15 +289,18 @@ pub struct TileEntry {
     pub byte_size: u64,
     /// The header checksum, `xxh3:` and 16 hex digits (see [`format`]).
     pub checksum: String,
+    /// The camera file of the tile (inside the epoch's [`CamerasEntry::dir`]), for epochs
+    /// with cameras.
+    pub cameras: Option<FileEntry>,
 }
 
-/// The camera files of one epoch.
+/// The cameras of one epoch: one file per tile ([`TileEntry::cameras`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CamerasEntry {
     /// Folder inside the store, e.g. `before/cameras`.
     pub dir: String,
-    pub files: Vec<FileEntry>,
+    /// Cameras and registered images of the input.
     pub cameras: usize,
     pub images: usize,
 }
@@ -318,13 +324,12 @@ pub struct Store {
     tiles: Vec<TileId>,
     /// Per epoch: tile -> index into the epoch's `tiles`.
     entries: [BTreeMap<TileId, usize>; 2],
-    cameras: [EpochCameras; 2],
 }
 
 impl Store {
     /// Opens the store in `dir` and verifies its manifest: format version, grid, CRS, that
-    /// every tile file exists with its recorded size, and the camera files' checksums.
-    /// Tile contents are verified when a tile is opened ([`Store::tile`]).
+    /// every tile and camera file exists with its recorded size. Contents are verified when
+    /// a tile is opened ([`Store::tile`], [`Store::cameras_seeing`]).
     pub fn open(dir: &Path) -> Result<Store, StoreError> {
         if !dir.is_dir() {
             return Err(StoreError::NotFound {
@@ -425,25 +430,35 @@ impl Store {
                     )));
                 }
                 let file = dir.join(e.epoch.dir_name()).join(&t.file);
-                match std::fs::metadata(&file) {
-                    Ok(m) if m.len() == t.byte_size => {}
-                    Ok(m) => {
-                        return Err(StoreError::CorruptTile {
-                            path: file,
-                            msg: format!(
-                                "{} bytes, the manifest records {} (truncated or overwritten)",
-                                m.len(),
-                                t.byte_size
-                            ),
-                            fix: fix_text(dir, Some(&manifest)),
-                        })
+                check_size(&file, t.byte_size).map_err(|msg| StoreError::CorruptTile {
+                    path: file,
+                    msg,
+                    fix: fix_text(dir, Some(&manifest)),
+                })?;
+                match (&e.cameras, &t.cameras) {
+                    (None, None) => {}
+                    (Some(c), Some(f)) => {
+                        let file = dir.join(&c.dir).join(&f.name);
+                        check_size(&file, f.byte_size).map_err(|msg| {
+                            StoreError::CorruptCameras {
+                                path: file,
+                                msg,
+                                fix: fix_text(dir, Some(&manifest)),
+                            }
+                        })?;
                     }
-                    Err(err) => {
-                        return Err(StoreError::CorruptTile {
-                            path: file,
-                            msg: format!("missing ({err})"),
-                            fix: fix_text(dir, Some(&manifest)),
-                        })
+                    (Some(_), None) | (None, Some(_)) => {
+                        return Err(corrupt(format!(
+                            "tile {} of the {} epoch {} a camera file, the epoch {}",
+                            t.id,
+                            e.epoch,
+                            if t.cameras.is_some() { "has" } else { "lacks" },
+                            if e.cameras.is_some() {
+                                "has cameras"
+                            } else {
+                                "has none"
+                            }
+                        )))
                     }
                 }
             }
@@ -453,78 +468,13 @@ impl Store {
         }
         let mut tiles: Vec<TileId> = entries[0].keys().copied().collect();
         morton_order(&mut tiles);
-        let mut store = Store {
+        Ok(Store {
             dir: dir.to_path_buf(),
             manifest,
             crs,
             tiles,
             entries,
-            cameras: [EpochCameras::default(), EpochCameras::default()],
-        };
-        for epoch in Epoch::ALL {
-            store.cameras[epoch.index()] = store.load_cameras(epoch)?;
-        }
-        Ok(store)
-    }
-
-    fn load_cameras(&self, epoch: Epoch) -> Result<EpochCameras, StoreError> {
-        let Some(entry) = &self.manifest.epochs[epoch.index()].cameras else {
-            return Ok(EpochCameras::default());
-        };
-        let dir = self.dir.join(&entry.dir);
-        for f in &entry.files {
-            let path = dir.join(&f.name);
-            let bad = |msg: String| StoreError::CorruptCameras {
-                path: path.clone(),
-                msg,
-                fix: self.fix(),
-            };
-            let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read it ({e})")))?;
-            if bytes.len() as u64 != f.byte_size {
-                return Err(bad(format!(
-                    "{} bytes, the manifest records {}",
-                    bytes.len(),
-                    f.byte_size
-                )));
-            }
-            let sum = format::checksum_text(xxh3_64(&bytes));
-            if sum != f.checksum {
-                return Err(bad(format!(
-                    "checksum {sum}, the manifest records {}",
-                    f.checksum
-                )));
-            }
-        }
-        let model =
-            crate::io::colmap::read_model(&dir).map_err(|e| StoreError::CorruptCameras {
-                path: dir.clone(),
-                msg: e.to_string(),
-                fix: self.fix(),
-            })?;
-        // Each tile's box: its buffered rectangle, z over both epochs' points.
-        let mut boxes = BTreeMap::new();
-        for &id in &self.tiles {
-            let mut z = Aabb::empty();
-            for e in Epoch::ALL {
-                if let Some(pb) = self.tile_entry(e, id).and_then(|t| t.point_bounds) {
-                    z = z.union(&pb);
-                }
-            }
-            if z.is_empty() {
-                continue;
-            }
-            let mut b = self.manifest.grid.buffered_bounds(id);
-            b.min[2] = z.min[2];
-            b.max[2] = z.max[2];
-            boxes.insert(id, b);
-        }
-        Ok(EpochCameras::build(
-            model.cameras,
-            model.images.into_values().collect(),
-            &self.manifest.grid,
-            &boxes,
-            self.manifest.camera_range_m,
-        ))
+        })
     }
 
     fn fix(&self) -> String {
@@ -673,22 +623,65 @@ impl Store {
         Ok(view)
     }
 
-    /// The cameras and image poses of an epoch (empty for inputs other than COLMAP models).
-    pub fn cameras(&self, epoch: Epoch) -> &EpochCameras {
-        &self.cameras[epoch.index()]
+    /// The number of cameras and images of an epoch (zero for inputs other than COLMAP
+    /// models).
+    pub fn camera_counts(&self, epoch: Epoch) -> (usize, usize) {
+        self.manifest.epochs[epoch.index()]
+            .cameras
+            .as_ref()
+            .map_or((0, 0), |c| (c.cameras, c.images))
     }
 
     /// The images of `epoch` whose view (within the manifest's `camera_range_m`) may meet
-    /// the buffered box of `tile` (see [`cameras`] for the test).
-    pub fn cameras_seeing(&self, epoch: Epoch, tile: TileId) -> Result<Vec<&Image>, StoreError> {
-        if self.tile_entry(epoch, tile).is_none() {
-            return Err(StoreError::NoSuchTile {
+    /// the buffered box of `tile` (see [`cameras`] for the test), with their cameras: read
+    /// from the tile's camera file after checking its size and checksum. Empty for epochs
+    /// without cameras.
+    pub fn cameras_seeing(&self, epoch: Epoch, tile: TileId) -> Result<TileCameras, StoreError> {
+        let entry = self
+            .tile_entry(epoch, tile)
+            .ok_or_else(|| StoreError::NoSuchTile {
                 store: self.dir.clone(),
                 epoch,
                 tile,
-            });
+            })?;
+        let (Some(dir), Some(f)) = (&self.manifest.epochs[epoch.index()].cameras, &entry.cameras)
+        else {
+            return Ok(TileCameras::default());
+        };
+        let path = self.dir.join(&dir.dir).join(&f.name);
+        let bad = |msg: String| StoreError::CorruptCameras {
+            path: path.clone(),
+            msg,
+            fix: self.fix(),
+        };
+        let bytes = std::fs::read(&path).map_err(|e| bad(format!("cannot read it ({e})")))?;
+        if bytes.len() as u64 != f.byte_size {
+            return Err(bad(format!(
+                "{} bytes, the manifest records {}",
+                bytes.len(),
+                f.byte_size
+            )));
         }
-        Ok(self.cameras[epoch.index()].seeing(tile))
+        let sum = format::checksum_text(xxh3_64(&bytes));
+        if sum != f.checksum {
+            return Err(bad(format!(
+                "checksum {sum}, the manifest records {}",
+                f.checksum
+            )));
+        }
+        TileCameras::decode(&bytes).map_err(bad)
+    }
+}
+
+/// Checks that `path` exists with `size` bytes; the message says what is wrong.
+fn check_size(path: &Path, size: u64) -> Result<(), String> {
+    match std::fs::metadata(path) {
+        Ok(m) if m.len() == size => Ok(()),
+        Ok(m) => Err(format!(
+            "{} bytes, the manifest records {size} (truncated or overwritten)",
+            m.len()
+        )),
+        Err(err) => Err(format!("missing ({err})")),
     }
 }
 
