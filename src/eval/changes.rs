@@ -194,31 +194,60 @@ pub fn changes_header(n: usize) -> String {
 /// Fails with [`IoError::Parse`] naming the point if a `point_id` does not fit in the format's
 /// `uint` or a coordinate is not finite; nothing is written then.
 pub fn write_changes_ply(path: &Path, set: &ChangeSet) -> Result<(), IoError> {
-    for (i, p) in set.points.iter().enumerate() {
-        if p.point_id > u64::from(u32::MAX) {
-            return Err(IoError::Parse {
-                path: path.into(),
-                at: Location::Field(format!("point_id of change {i}")),
-                msg: format!("point_id {} does not fit the format's uint", p.point_id),
-            });
-        }
-        if !p.xyz.iter().all(|v| v.is_finite()) {
-            return Err(IoError::NonFinite {
-                path: path.into(),
-                index: i as u64,
-                value: format!("{:?}", p.xyz),
-            });
-        }
-    }
-    io::write_atomic(path, |w| {
-        w.write_all(changes_header(set.points.len()).as_bytes())?;
+    write_changes_ply_with(path, set.len(), |sink| set.points.iter().try_for_each(sink))
+}
+
+/// Writes the `count` points that `fill` hands to its sink, streaming: the bytes are those of
+/// [`write_changes_ply`] on the points in that order. An error of `fill` is returned as is;
+/// a count other than `count` is an error; nothing is left behind on failure.
+pub fn write_changes_ply_with<E: From<IoError>>(
+    path: &Path,
+    count: usize,
+    fill: impl FnOnce(&mut dyn FnMut(&ChangePoint) -> Result<(), IoError>) -> Result<(), E>,
+) -> Result<(), E> {
+    let mut failed: Option<E> = None;
+    let written = io::write_atomic(path, |w| {
+        w.write_all(changes_header(count).as_bytes())?;
         let mut rec = [0u8; CHANGES_VERTEX_BYTES];
-        for p in &set.points {
+        let mut i = 0usize;
+        let mut sink = |p: &ChangePoint| -> Result<(), IoError> {
+            if p.point_id > u64::from(u32::MAX) {
+                return Err(IoError::Parse {
+                    path: path.into(),
+                    at: Location::Field(format!("point_id of change {i}")),
+                    msg: format!("point_id {} does not fit the format's uint", p.point_id),
+                });
+            }
+            if !p.xyz.iter().all(|v| v.is_finite()) {
+                return Err(IoError::NonFinite {
+                    path: path.into(),
+                    index: i as u64,
+                    value: format!("{:?}", p.xyz),
+                });
+            }
             encode_vertex(p, &mut rec);
-            w.write_all(&rec)?;
+            w.write_all(&rec).map_err(|source| IoError::Write {
+                path: path.into(),
+                source,
+            })?;
+            i += 1;
+            Ok(())
+        };
+        if let Err(e) = fill(&mut sink) {
+            failed = Some(e);
+            return Err(std::io::Error::other("stopped"));
+        }
+        if i != count {
+            return Err(std::io::Error::other(format!(
+                "{i} points written, the header says {count}"
+            )));
         }
         Ok(())
-    })
+    });
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    written.map_err(E::from)
 }
 
 fn encode_vertex(p: &ChangePoint, rec: &mut [u8; CHANGES_VERTEX_BYTES]) {

@@ -41,7 +41,8 @@ use serde::{Deserialize, Serialize};
 
 pub use baseline::Baseline;
 pub use changes::{
-    read_changes_ply, write_changes_ply, ChangeKind, ChangePoint, ChangeSet, Epoch, CHANGES_FILE,
+    read_changes_ply, write_changes_ply, write_changes_ply_with, ChangeKind, ChangePoint,
+    ChangeSet, Epoch, CHANGES_FILE,
 };
 pub use image::ImageReport;
 pub use points::{ClassScores, Confusion, PointReport, PredictionStats};

@@ -1264,19 +1264,30 @@ pub struct LasWriteOptions {
     pub compress: Option<bool>,
 }
 
-/// Where a written extra-bytes field takes its values from.
-enum Source2<'a> {
-    Field(&'a ScalarField),
-    Normal(&'a [[f32; 3]], usize),
-    TrackLen(&'a [u32]),
-    PointId(&'a [u64]),
+/// Where a written extra-bytes field takes its values from, in each chunk written.
+enum Source2 {
+    /// `cloud.extra[i]`.
+    Field(usize),
+    /// Component `k` of the normal.
+    Normal(usize),
+    TrackLen,
+    PointId,
 }
 
-struct OutField<'a> {
+struct OutField {
     name: String,
     ty: ScalarType,
     at: usize,
-    src: Source2<'a>,
+    src: Source2,
+}
+
+/// What [`write_las_chunks`] must know of all the points before the first is written.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LasLayerInfo {
+    /// Bounds of every point (offsets and scales follow from them), `None` when empty.
+    pub bounds: Option<Aabb>,
+    /// Whether the point ids are 0, 1, 2, ... in write order (then they are not stored).
+    pub point_ids_sequential: bool,
 }
 
 fn werr(path: &Path, msg: String) -> IoError {
@@ -1362,11 +1373,35 @@ pub fn write_las(
             value: format!("{:?}", cloud.xyz[i]),
         });
     }
+    let info = LasLayerInfo {
+        bounds: cloud.bounds(),
+        point_ids_sequential: cloud
+            .point_id
+            .iter()
+            .enumerate()
+            .all(|(i, id)| *id == i as u64),
+    };
+    write_las_chunks(path, cloud, info, crs, opts, |sink| sink(cloud))
+}
+
+/// Writes the chunks that `fill` hands to its sink as one LAS file, streaming (the bytes are
+/// those of [`write_las`] on the chunks concatenated). Every chunk has the columns of
+/// `template` (only its schema and extra-field names and types are used); `info` describes
+/// all the points. An error of `fill` is returned as is, and nothing is left behind.
+pub fn write_las_chunks<E: From<IoError>>(
+    path: &Path,
+    template: &Cloud,
+    info: LasLayerInfo,
+    crs: Option<&Crs>,
+    opts: &LasWriteOptions,
+    fill: impl FnOnce(&mut dyn FnMut(&Cloud) -> Result<(), IoError>) -> Result<(), E>,
+) -> Result<(), E> {
+    let cloud = template;
     let compress = opts.compress.unwrap_or_else(|| {
         path.extension()
             .is_some_and(|e| e.eq_ignore_ascii_case("laz"))
     });
-    let bounds = cloud.bounds().unwrap_or(Aabb {
+    let bounds = info.bounds.unwrap_or(Aabb {
         min: [0.0; 3],
         max: [0.0; 3],
     });
@@ -1398,37 +1433,24 @@ pub fn write_las(
     // Standard fields first, then extra bytes for what format 6/7 has no field for.
     let has_color = cloud.color.is_some();
     let base_len = if has_color { 36 } else { 30 };
-    let std_u8 = |name: &str| cloud.extra_field(name);
-    let ret = std_u8("return_number");
-    let nret = std_u8("number_of_returns");
-    let psid = std_u8("point_source_id");
     let mut wanted: Vec<(String, ScalarType, Source2)> = Vec::new();
-    if let Some(n) = &cloud.normal {
+    if cloud.normal.is_some() {
         for (k, name) in ["nx", "ny", "nz"].iter().enumerate() {
-            wanted.push((name.to_string(), ScalarType::F32, Source2::Normal(n, k)));
+            wanted.push((name.to_string(), ScalarType::F32, Source2::Normal(k)));
         }
     }
-    if let Some(t) = &cloud.track_len {
-        wanted.push(("track_len".into(), ScalarType::U32, Source2::TrackLen(t)));
+    if cloud.track_len.is_some() {
+        wanted.push(("track_len".into(), ScalarType::U32, Source2::TrackLen));
     }
-    let sequential = cloud
-        .point_id
-        .iter()
-        .enumerate()
-        .all(|(i, id)| *id == i as u64);
-    if !sequential {
-        wanted.push((
-            "point_id".into(),
-            ScalarType::U64,
-            Source2::PointId(&cloud.point_id),
-        ));
+    if !info.point_ids_sequential {
+        wanted.push(("point_id".into(), ScalarType::U64, Source2::PointId));
     }
-    for f in &cloud.extra {
+    for (j, f) in cloud.extra.iter().enumerate() {
         if !matches!(
             f.name.as_str(),
             "return_number" | "number_of_returns" | "point_source_id"
         ) {
-            wanted.push((f.name.clone(), f.ty, Source2::Field(f)));
+            wanted.push((f.name.clone(), f.ty, Source2::Field(j)));
         }
     }
     let mut fields: Vec<OutField> = Vec::with_capacity(wanted.len());
@@ -1452,7 +1474,8 @@ pub fn write_las(
                 "{} extra fields need {record_len}-byte records (the LAS limit is 65535)",
                 fields.len()
             ),
-        ));
+        )
+        .into());
     }
 
     let mut builder = las::Builder::from(las::Version::new(1, 4));
@@ -1488,38 +1511,87 @@ pub fn write_las(
     }
     let mut header = builder
         .into_header()
-        .map_err(|e| werr(path, format!("las header: {e}")))?;
+        .map_err(|e| E::from(werr(path, format!("las header: {e}"))))?;
     if let Some(wkt) = crs.and_then(Crs::to_wkt) {
         let mut bytes = wkt.into_bytes();
         bytes.push(0);
         header
             .set_wkt_crs(bytes)
-            .map_err(|e| werr(path, format!("las CRS VLR: {e}")))?;
+            .map_err(|e| E::from(werr(path, format!("las CRS VLR: {e}"))))?;
     }
 
     let to_io = |e: las::Error| std::io::Error::other(e.to_string());
-    super::write_atomic(path, |w| {
+    let schema = cloud.schema();
+    let extra: Vec<(String, ScalarType)> =
+        cloud.extra.iter().map(|f| (f.name.clone(), f.ty)).collect();
+    let mut failed: Option<E> = None;
+    let written = super::write_atomic(path, |w| {
         // `las::Writer` needs an owned, 'static writer: a second handle on the same temporary
         // file (same offset); nothing is written through `w` itself.
         let f = w.get_ref().try_clone()?;
-        let mut lw =
-            las::Writer::new(BufWriter::with_capacity(1 << 20, f), header).map_err(to_io)?;
-        let mut pd = las::PointDataBuilder::new().for_header(lw.header()).build();
-        let n = cloud.len();
-        let mut start = 0;
-        while start < n {
-            let m = (n - start).min(RAW_CHUNK_POINTS);
-            let bytes = pd.resize_for(m);
-            encode_records(
-                bytes, record_len, cloud, start, m, &scale, &offset, ret, nret, psid, &fields,
+        let lw = las::Writer::new(BufWriter::with_capacity(1 << 20, f), header).map_err(to_io)?;
+        let pd = las::PointDataBuilder::new().for_header(lw.header()).build();
+        let mut lw = Some((lw, pd));
+        let mut sink = |chunk: &Cloud| -> Result<(), IoError> {
+            let fail = |msg: String| werr(path, msg);
+            if !chunk.is_consistent() {
+                return Err(fail("cloud columns have different lengths".into()));
+            }
+            if chunk.schema() != schema
+                || chunk.extra.len() != extra.len()
+                || chunk
+                    .extra
+                    .iter()
+                    .zip(&extra)
+                    .any(|(f, (n, t))| f.name != *n || f.ty != *t)
+            {
+                return Err(fail("a chunk's columns differ from the first's".into()));
+            }
+            if let Some(i) = chunk.first_non_finite() {
+                return Err(IoError::NonFinite {
+                    path: path.into(),
+                    index: i as u64,
+                    value: format!("{:?}", chunk.xyz[i]),
+                });
+            }
+            let Some((lw, pd)) = lw.as_mut() else {
+                return Err(fail("write after a failure".into()));
+            };
+            let std_u8 = |name: &str| chunk.extra_field(name);
+            let (ret, nret, psid) = (
+                std_u8("return_number"),
+                std_u8("number_of_returns"),
+                std_u8("point_source_id"),
             );
-            lw.write_points(&pd).map_err(to_io)?;
-            start += m;
+            let n = chunk.len();
+            let mut start = 0;
+            while start < n {
+                let m = (n - start).min(RAW_CHUNK_POINTS);
+                let bytes = pd.resize_for(m);
+                encode_records(
+                    bytes, record_len, chunk, start, m, &scale, &offset, ret, nret, psid, &fields,
+                );
+                lw.write_points(pd)
+                    .map_err(|e| werr(path, format!("las: {e}")))?;
+                start += m;
+            }
+            Ok(())
+        };
+        if let Err(e) = fill(&mut sink) {
+            failed = Some(e);
+            return Err(std::io::Error::other("stopped"));
         }
+        let Some((mut lw, _)) = lw.take() else {
+            return Err(std::io::Error::other("no writer"));
+        };
         lw.close().map_err(to_io)?;
         let mut inner = lw.into_inner().map_err(to_io)?;
         inner.flush()
-    })
+    });
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    written.map_err(E::from)
 }
 
 /// Encodes points `start..start + m` of `cloud` as format 6/7 records with extra bytes.
@@ -1567,11 +1639,20 @@ fn encode_records(
             }
         }
         for f in fields {
-            match &f.src {
-                Source2::Field(s) => put_value(rec, f.at, f.ty, s.values[i]),
-                Source2::Normal(n, k) => put_value(rec, f.at, f.ty, f64::from(n[i][*k])),
-                Source2::TrackLen(t) => put_value(rec, f.at, f.ty, f64::from(t[i])),
-                Source2::PointId(ids) => rec[f.at..f.at + 8].copy_from_slice(&ids[i].to_le_bytes()),
+            // The sink checked that every chunk has the template's columns.
+            match f.src {
+                Source2::Field(j) => put_value(rec, f.at, f.ty, cloud.extra[j].values[i]),
+                Source2::Normal(k) => {
+                    let n = cloud.normal.as_ref().map_or(0.0, |n| n[i][k]);
+                    put_value(rec, f.at, f.ty, f64::from(n))
+                }
+                Source2::TrackLen => {
+                    let t = cloud.track_len.as_ref().map_or(0, |t| t[i]);
+                    put_value(rec, f.at, f.ty, f64::from(t))
+                }
+                Source2::PointId => {
+                    rec[f.at..f.at + 8].copy_from_slice(&cloud.point_id[i].to_le_bytes())
+                }
             }
         }
     }
@@ -1612,19 +1693,18 @@ mod tests {
 
     #[test]
     fn extra_bytes_descriptors_round_trip() {
-        let ids = vec![5u64, 9];
         let fields = [
             OutField {
                 name: "point_id".into(),
                 ty: ScalarType::U64,
                 at: 30,
-                src: Source2::PointId(&ids),
+                src: Source2::PointId,
             },
             OutField {
                 name: "err".into(),
                 ty: ScalarType::F32,
                 at: 38,
-                src: Source2::PointId(&ids),
+                src: Source2::PointId,
             },
         ];
         let data = extra_bytes_vlr(&fields);

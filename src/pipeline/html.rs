@@ -11,10 +11,10 @@ use std::io::Write as _;
 use std::path::Path;
 
 use super::outputs::RunReport;
-use super::stitch::Region;
+use super::stitch::{ChangeLayer, Region};
 use super::PipelineError;
 use crate::cloud::Aabb;
-use crate::eval::{ChangeKind, ChangeSet};
+use crate::eval::ChangeKind;
 use crate::register::WarpField;
 use crate::store::{Epoch, Store};
 
@@ -153,7 +153,7 @@ fn counts(
 /// Renders the four maps.
 pub fn render_maps(
     store: &Store,
-    set: &ChangeSet,
+    layer: &ChangeLayer,
     field: &WarpField,
     warnings: &mut Vec<String>,
 ) -> Result<Maps, PipelineError> {
@@ -181,17 +181,33 @@ pub fn render_maps(
     after.density(&ca);
     let mut changes = Canvas::new(&bounds);
     changes.density(&cb);
-    // Disappeared first, appeared on top, each point a 2x2 pixel dot.
-    for kind in [ChangeKind::Disappeared, ChangeKind::Appeared] {
-        for p in set.points.iter().filter(|p| p.change == kind) {
+    // Each point a 2x2 pixel dot, appeared on top of disappeared: marks per pixel, streamed
+    // tile by tile, then painted.
+    let mut marks = vec![0u8; (changes.w * changes.h) as usize];
+    layer.for_each_tile(|_, set| {
+        for p in &set.points {
+            let bit = match p.change {
+                ChangeKind::Disappeared => 1,
+                ChangeKind::Appeared => 2,
+            };
             if let Some((px, py)) = changes.pixel(p.xyz[0], p.xyz[1]) {
                 for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
                     if px + dx < changes.w && py + dy < changes.h {
-                        changes.set(px + dx, py + dy, kind.color());
+                        marks[((py + dy) * changes.w + px + dx) as usize] |= bit;
                     }
                 }
             }
         }
+        Ok(())
+    })?;
+    for (i, &m) in marks.iter().enumerate() {
+        let kind = match m {
+            0 => continue,
+            1 => ChangeKind::Disappeared,
+            _ => ChangeKind::Appeared,
+        };
+        let (px, py) = (i as u32 % changes.w, i as u32 / changes.w);
+        changes.set(px, py, kind.color());
     }
     // The warp field sampled on a grid of 8 per tile side, drawn exaggerated so that the
     // longest arrow is 4 % of the map's side.

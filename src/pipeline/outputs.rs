@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::stitch::{Region, StitchOptions, StitchReport};
+use super::stitch::{ChangeLayer, Region, StitchOptions, StitchReport};
 use super::{
     CompareRecord, PipelineError, RegisterRecord, StageCountsRecord, StageSummary, TileState,
 };
@@ -20,6 +20,7 @@ use crate::cloud::{Cloud, ScalarField, ScalarType};
 use crate::config::Config;
 use crate::crs::{Crs, Transformer};
 use crate::eval::ChangeSet;
+use crate::io::las::{write_las_chunks, LasLayerInfo};
 use crate::io::ply::{default_properties, PlyWriter};
 use crate::register::WarpField;
 use crate::store::{Epoch, Store};
@@ -30,27 +31,47 @@ use crate::tiling::TileId;
 pub fn write_layers(
     store: &Store,
     dir: &Path,
-    set: &ChangeSet,
-    regions: &[Region],
+    layer: &ChangeLayer,
     field: &WarpField,
     cfg: &Config,
     warnings: &mut Vec<String>,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     let mut out = Vec::new();
+    // Both point files stream the layer tile by tile.
     let ply = dir.join("changes.ply");
-    crate::eval::write_changes_ply(&ply, set)?;
+    crate::eval::write_changes_ply_with(&ply, layer.points, |sink| {
+        layer.for_each_tile(|_, set| {
+            for p in &set.points {
+                sink(p)?;
+            }
+            Ok(())
+        })
+    })?;
     out.push(ply);
 
     let las = dir.join("changes.las");
-    crate::io::las::write_las(&las, &changes_cloud(set), store.crs(), &Default::default())?;
+    let info = LasLayerInfo {
+        bounds: layer.bounds,
+        point_ids_sequential: layer.point_ids_sequential,
+    };
+    let template = changes_cloud(&ChangeSet::default());
+    write_las_chunks(
+        &las,
+        &template,
+        info,
+        store.crs(),
+        &Default::default(),
+        |sink| layer.for_each_tile(|_, set| Ok(sink(&changes_cloud(set))?)),
+    )?;
     out.push(las);
 
     let geojson = dir.join("changes.geojson");
-    let text =
-        regions_geojson(regions, store.crs(), warnings).map_err(|msg| PipelineError::Result {
+    let text = regions_geojson(&layer.regions, store.crs(), warnings).map_err(|msg| {
+        PipelineError::Result {
             path: geojson.clone(),
             msg,
-        })?;
+        }
+    })?;
     crate::io::write_atomic(&geojson, |w| w.write_all(text.as_bytes()))?;
     out.push(geojson);
 

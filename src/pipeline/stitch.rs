@@ -2,16 +2,29 @@
 //!
 //! Sits at the end of the pipeline, after [`super::compare_store`]. Each changed point was
 //! emitted once, by the tile that owns it (its core holds the point's input position), so
-//! the layer is the concatenation of the tiles' points in Morton order. Regions are then the
+//! the layer is the concatenation of the tiles' points in Morton order. Regions are the
 //! connected components, per change type, of the changed points that lie within
-//! `pipeline.region_link_m` of each other, found over the whole layer at once (a hash grid
-//! and union-find), so a region that crosses a seam is one region. Region ids follow the
-//! order of each region's first point, which makes them reproducible.
+//! `pipeline.region_link_m` of each other, so a region that crosses a seam is one region.
+//! Region ids follow the order of each region's first point in the layer, which makes them
+//! reproducible.
 //!
-//! Memory: the changed points (a small fraction of the city) and the region index; the
-//! full clouds are never loaded (the maps and `after_registered.ply` stream tile by tile).
+//! # Streaming
+//!
+//! [`ChangeLayer::build`] never holds more than one tile's changed points plus seam strips:
+//! it finds each tile's components on its own (a hash grid and union-find), then joins
+//! components across seams using only the points of a tile that lie within `region_link_m`
+//! of a neighbouring tile's points (its strip, kept until the last neighbour after it in
+//! Morton order has been read), in a union-find over the tiles' components. A second pass
+//! folds each region's summary (count, z range, centroid, tiles, and the convex hull merged
+//! from the tiles' partial hulls) in layer order, so the sums are those of one pass over
+//! the whole layer. The writers then stream the layer tile by tile
+//! ([`ChangeLayer::for_each_tile`]).
+//!
+//! Memory: one tile's changed points, the strips of the tiles whose neighbours are still to
+//! come, one `u32` per tile component, and the regions' summaries; the full clouds are never
+//! loaded (the maps and `after_registered.ply` stream tile by tile too).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -21,8 +34,9 @@ use super::{
     html, outputs, read_required, CompareRecord, PipelineError, RegisterRecord, RunDir,
     StageSummary, TileState,
 };
+use crate::cloud::Aabb;
 use crate::config::Config;
-use crate::eval::{ChangeKind, ChangeSet};
+use crate::eval::{ChangeKind, ChangePoint, ChangeSet};
 use crate::register::WarpField;
 use crate::store::Store;
 use crate::tiling::TileId;
@@ -96,107 +110,471 @@ impl Dsu {
     }
 }
 
-/// Assigns `region` to every point of `set` (connected components per change type within
-/// `link_m`) and returns the regions. `tile_of[i]` is the owner tile of point `i`.
-pub fn label_regions(set: &mut ChangeSet, tile_of: &[TileId], link_m: f64) -> Vec<Region> {
-    let n = set.points.len();
-    let cell = |p: [f64; 3]| -> (i64, i64, i64) {
-        (
-            (p[0] / link_m).floor() as i64,
-            (p[1] / link_m).floor() as i64,
-            (p[2] / link_m).floor() as i64,
-        )
-    };
+/// A point's cell in the hash grid of side `link_m`.
+fn cell(p: [f64; 3], link_m: f64) -> (i64, i64, i64) {
+    (
+        (p[0] / link_m).floor() as i64,
+        (p[1] / link_m).floor() as i64,
+        (p[2] / link_m).floor() as i64,
+    )
+}
+
+/// Whether two changed points are linked: the same change type within `link_m`.
+fn linked(p: &ChangePoint, q: &ChangePoint, r2: f64) -> bool {
+    q.change == p.change && (0..3).map(|k| (p.xyz[k] - q.xyz[k]).powi(2)).sum::<f64>() <= r2
+}
+
+/// A hash grid of points (indices into a slice), cell side `link_m`.
+fn hash_grid(points: &[ChangePoint], link_m: f64) -> HashMap<(i64, i64, i64), Vec<u32>> {
     let mut grid: HashMap<(i64, i64, i64), Vec<u32>> = HashMap::new();
-    for (i, p) in set.points.iter().enumerate() {
-        grid.entry(cell(p.xyz)).or_default().push(i as u32);
+    for (i, p) in points.iter().enumerate() {
+        grid.entry(cell(p.xyz, link_m)).or_default().push(i as u32);
     }
-    let mut dsu = Dsu((0..n as u32).collect());
-    let r2 = link_m * link_m;
-    for (i, p) in set.points.iter().enumerate() {
-        let c = cell(p.xyz);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(list) = grid.get(&(c.0 + dx, c.1 + dy, c.2 + dz)) else {
-                        continue;
-                    };
-                    for &j in list {
-                        if (j as usize) <= i {
-                            continue;
-                        }
-                        let q = &set.points[j as usize];
-                        if q.change != p.change {
-                            continue;
-                        }
-                        let d2: f64 = (0..3).map(|k| (p.xyz[k] - q.xyz[k]).powi(2)).sum();
-                        if d2 <= r2 {
-                            dsu.union(i as u32, j);
-                        }
-                    }
+    grid
+}
+
+/// Calls `f` with every point of `grid` in the 27 cells around `p`.
+fn near(
+    grid: &HashMap<(i64, i64, i64), Vec<u32>>,
+    p: [f64; 3],
+    link_m: f64,
+    mut f: impl FnMut(u32),
+) {
+    let c = cell(p, link_m);
+    for dx in -1..=1 {
+        for dy in -1..=1 {
+            for dz in -1..=1 {
+                if let Some(list) = grid.get(&(c.0 + dx, c.1 + dy, c.2 + dz)) {
+                    list.iter().for_each(|&j| f(j));
                 }
             }
         }
     }
-    // Region ids in order of each component's first point.
-    let mut id_of_root: HashMap<u32, u32> = HashMap::new();
-    let mut members: Vec<Vec<u32>> = Vec::new();
-    for i in 0..n as u32 {
-        let root = dsu.find(i);
-        let id = *id_of_root.entry(root).or_insert_with(|| {
-            members.push(Vec::new());
-            (members.len() - 1) as u32
+}
+
+/// The connected components of `points` (same change type, within `link_m`): each point's
+/// component, numbered in order of each component's first point, and their count.
+pub fn components(points: &[ChangePoint], link_m: f64) -> (Vec<u32>, usize) {
+    let n = points.len();
+    let grid = hash_grid(points, link_m);
+    let mut dsu = Dsu((0..n as u32).collect());
+    let r2 = link_m * link_m;
+    for (i, p) in points.iter().enumerate() {
+        near(&grid, p.xyz, link_m, |j| {
+            if (j as usize) > i && linked(p, &points[j as usize], r2) {
+                dsu.union(i as u32, j);
+            }
         });
-        members[id as usize].push(i);
-        set.points[i as usize].region = id as i32;
     }
-    members
-        .iter()
+    let mut number = vec![u32::MAX; n];
+    let mut count = 0u32;
+    let comp = (0..n as u32)
+        .map(|i| {
+            let root = dsu.find(i) as usize;
+            if number[root] == u32::MAX {
+                number[root] = count;
+                count += 1;
+            }
+            number[root]
+        })
+        .collect();
+    (comp, count as usize)
+}
+
+/// A region's summary while the layer is read, in layer order.
+struct RegionAcc {
+    change: ChangeKind,
+    points: usize,
+    sum: [f64; 3],
+    z_min: f64,
+    z_max: f64,
+    /// Hull vertices so far (open ring).
+    hull: Vec<[f64; 2]>,
+    tiles: Vec<TileId>,
+}
+
+impl RegionAcc {
+    fn finish(mut self, id: u32) -> Region {
+        let k = self.points as f64;
+        self.tiles.sort_by_key(|t| (t.iy, t.ix));
+        self.tiles.dedup();
+        let hull = close_ring(self.hull);
+        Region {
+            id,
+            change: self.change,
+            points: self.points,
+            area_m2: polygon_area(&hull),
+            footprint: hull,
+            z_min: self.z_min,
+            z_max: self.z_max,
+            centroid: [self.sum[0] / k, self.sum[1] / k, self.sum[2] / k],
+            tiles: self.tiles,
+        }
+    }
+}
+
+/// The footprint corners of a point (a square of side 2 × [`FOOTPRINT_HALF_M`]).
+fn corners(p: [f64; 3]) -> [[f64; 2]; 4] {
+    let h = FOOTPRINT_HALF_M;
+    [(-h, -h), (h, -h), (h, h), (-h, h)].map(|(sx, sy)| [p[0] + sx, p[1] + sy])
+}
+
+/// Assigns `region` to every point of `set` (connected components per change type within
+/// `link_m`) and returns the regions, all in memory: the one-tile form of
+/// [`ChangeLayer::build`], with the same result. `tile_of[i]` is the owner tile of point `i`.
+pub fn label_regions(set: &mut ChangeSet, tile_of: &[TileId], link_m: f64) -> Vec<Region> {
+    let (comp, count) = components(&set.points, link_m);
+    let mut accs: Vec<Option<RegionAcc>> = (0..count).map(|_| None).collect();
+    let mut corners_of: Vec<Vec<[f64; 2]>> = vec![Vec::new(); count];
+    for (i, p) in set.points.iter_mut().enumerate() {
+        p.region = comp[i] as i32;
+        let r = comp[i] as usize;
+        accumulate(&mut accs[r], p, tile_of[i]);
+        corners_of[r].extend(corners(p.xyz));
+    }
+    accs.into_iter()
+        .zip(corners_of)
         .enumerate()
-        .map(|(id, m)| {
-            let pts: Vec<[f64; 3]> = m.iter().map(|&i| set.points[i as usize].xyz).collect();
-            let mut corners: Vec<[f64; 2]> = Vec::with_capacity(pts.len() * 4);
-            let h = FOOTPRINT_HALF_M;
-            for p in &pts {
-                for (sx, sy) in [(-h, -h), (h, -h), (h, h), (-h, h)] {
-                    corners.push([p[0] + sx, p[1] + sy]);
-                }
-            }
-            let hull = convex_hull(&corners);
-            let mut c = [0.0; 3];
-            let (mut z_min, mut z_max) = (f64::INFINITY, f64::NEG_INFINITY);
-            for p in &pts {
-                for k in 0..3 {
-                    c[k] += p[k];
-                }
-                z_min = z_min.min(p[2]);
-                z_max = z_max.max(p[2]);
-            }
-            let k = pts.len() as f64;
-            let mut tiles: Vec<TileId> = m.iter().map(|&i| tile_of[i as usize]).collect();
-            tiles.sort_by_key(|t| (t.iy, t.ix));
-            tiles.dedup();
-            Region {
-                id: id as u32,
-                change: set.points[m[0] as usize].change,
-                points: pts.len(),
-                area_m2: polygon_area(&hull),
-                footprint: hull,
-                z_min,
-                z_max,
-                centroid: [c[0] / k, c[1] / k, c[2] / k],
-                tiles,
-            }
+        .filter_map(|(id, (acc, c))| {
+            let mut acc = acc?;
+            acc.hull = convex_hull_open(&c);
+            Some(acc.finish(id as u32))
         })
         .collect()
 }
 
-/// Convex hull (geo's quickhull), counter-clockwise and closed.
+/// Adds point `p` of tile `tile` to a region's summary (the hull apart).
+fn accumulate(acc: &mut Option<RegionAcc>, p: &ChangePoint, tile: TileId) {
+    let a = acc.get_or_insert_with(|| RegionAcc {
+        change: p.change,
+        points: 0,
+        sum: [0.0; 3],
+        z_min: f64::INFINITY,
+        z_max: f64::NEG_INFINITY,
+        hull: Vec::new(),
+        tiles: Vec::new(),
+    });
+    a.points += 1;
+    for k in 0..3 {
+        a.sum[k] += p.xyz[k];
+    }
+    a.z_min = a.z_min.min(p.xyz[2]);
+    a.z_max = a.z_max.max(p.xyz[2]);
+    if a.tiles.last() != Some(&tile) {
+        a.tiles.push(tile);
+    }
+}
+
+/// One tile's part of a [`ChangeLayer`].
+struct LayerTile {
+    id: TileId,
+    /// Changed points (0 for tiles that were not compared).
+    points: usize,
+    /// Bounds of the points, `None` when there are none.
+    bounds: Option<Aabb>,
+    /// Tile component -> region id.
+    region_of: Vec<u32>,
+}
+
+/// The city's change layer, streamed from the per-tile results: which tiles hold changed
+/// points, how their components join into regions, and the regions. See the module docs.
+pub struct ChangeLayer {
+    changes: Vec<PathBuf>,
+    tiles: Vec<LayerTile>,
+    link_m: f64,
+    /// Regions in id order.
+    pub regions: Vec<Region>,
+    /// Changed points of the layer.
+    pub points: usize,
+    pub disappeared: usize,
+    pub appeared: usize,
+    /// Bounds of every changed point, `None` when there are none.
+    pub bounds: Option<Aabb>,
+    /// Whether the point ids are 0, 1, 2, ... in layer order (as LAS writing asks).
+    pub point_ids_sequential: bool,
+}
+
+/// A tile's seam strip: its points that may link to a later tile's, with their components.
+struct Strip {
+    points: Vec<ChangePoint>,
+    node: Vec<u32>,
+    grid: HashMap<(i64, i64, i64), Vec<u32>>,
+    /// Partners after this tile in Morton order that are still to be read.
+    left: usize,
+}
+
+/// `b` grown by `d` on every side.
+fn grown(b: &Aabb, d: f64) -> Aabb {
+    Aabb {
+        min: [b.min[0] - d, b.min[1] - d, b.min[2] - d],
+        max: [b.max[0] + d, b.max[1] + d, b.max[2] + d],
+    }
+}
+
+fn contains(b: &Aabb, p: [f64; 3]) -> bool {
+    (0..3).all(|k| p[k] >= b.min[k] && p[k] <= b.max[k])
+}
+
+fn intersects(a: &Aabb, b: &Aabb) -> bool {
+    (0..3).all(|k| a.min[k] <= b.max[k] && b.min[k] <= a.max[k])
+}
+
+impl ChangeLayer {
+    /// Reads the changed points of the tiles of `store` whose comparison succeeded
+    /// (`compared`, Morton order) and finds the regions; see the module docs.
+    pub fn build(
+        store: &Store,
+        run: &RunDir,
+        compared: &[TileId],
+        link_m: f64,
+    ) -> Result<ChangeLayer, PipelineError> {
+        let changes: Vec<PathBuf> = compared.iter().map(|&id| run.changes_path(id)).collect();
+        let mut layer = ChangeLayer {
+            changes,
+            tiles: Vec::with_capacity(compared.len()),
+            link_m,
+            regions: Vec::new(),
+            points: 0,
+            disappeared: 0,
+            appeared: 0,
+            bounds: None,
+            point_ids_sequential: true,
+        };
+        // Pass 0: counts and bounds.
+        let mut all = Aabb::empty();
+        for (k, &id) in compared.iter().enumerate() {
+            let set = crate::eval::read_changes_ply(&layer.changes[k])?;
+            let mut b = Aabb::empty();
+            for p in &set.points {
+                b.extend(p.xyz);
+                layer.point_ids_sequential &= p.point_id == layer.points as u64;
+                layer.points += 1;
+                match p.change {
+                    ChangeKind::Disappeared => layer.disappeared += 1,
+                    ChangeKind::Appeared => layer.appeared += 1,
+                }
+            }
+            all = all.union(&b);
+            layer.tiles.push(LayerTile {
+                id,
+                points: set.len(),
+                bounds: (!b.is_empty()).then_some(b),
+                region_of: Vec::new(),
+            });
+        }
+        layer.bounds = (!all.is_empty()).then_some(all);
+        let partners = layer.partners(store);
+        // Pass 1: components per tile, joined across seams.
+        let r2 = link_m * link_m;
+        let mut dsu = Dsu(Vec::new());
+        let mut base = vec![0u32; layer.tiles.len()];
+        let mut strips: Vec<Option<Strip>> = (0..layer.tiles.len()).map(|_| None).collect();
+        for a in 0..layer.tiles.len() {
+            if layer.tiles[a].bounds.is_none() {
+                continue;
+            }
+            let set = crate::eval::read_changes_ply(&layer.changes[a])?;
+            let (comp, count) = components(&set.points, link_m);
+            base[a] = dsu.0.len() as u32;
+            dsu.0.extend(base[a]..base[a] + count as u32);
+            for &b in partners[a].iter().filter(|&&b| b < a) {
+                let Some(strip) = strips[b].as_mut() else {
+                    continue;
+                };
+                let zone = layer.tiles[b].bounds.map(|bb| grown(&bb, link_m));
+                for (i, p) in set.points.iter().enumerate() {
+                    if !zone.is_some_and(|z| contains(&z, p.xyz)) {
+                        continue;
+                    }
+                    near(&strip.grid, p.xyz, link_m, |j| {
+                        if linked(p, &strip.points[j as usize], r2) {
+                            dsu.union(base[a] + comp[i], strip.node[j as usize]);
+                        }
+                    });
+                }
+                strip.left -= 1;
+                if strip.left == 0 {
+                    strips[b] = None;
+                }
+            }
+            let later: Vec<Aabb> = partners[a]
+                .iter()
+                .filter(|&&c| c > a)
+                .filter_map(|&c| layer.tiles[c].bounds.map(|bc| grown(&bc, link_m)))
+                .collect();
+            if !later.is_empty() {
+                let mut strip = Strip {
+                    points: Vec::new(),
+                    node: Vec::new(),
+                    grid: HashMap::new(),
+                    left: later.len(),
+                };
+                for (i, p) in set.points.iter().enumerate() {
+                    if later.iter().any(|z| contains(z, p.xyz)) {
+                        strip.points.push(*p);
+                        strip.node.push(base[a] + comp[i]);
+                    }
+                }
+                strip.grid = hash_grid(&strip.points, link_m);
+                strips[a] = Some(strip);
+            }
+            layer.tiles[a].region_of = vec![0; count];
+        }
+        // Region ids in order of each region's first point: tiles in Morton order, a tile's
+        // components in order of their first point.
+        let mut id_of_root = vec![u32::MAX; dsu.0.len()];
+        let mut n_regions = 0u32;
+        for a in 0..layer.tiles.len() {
+            for c in 0..layer.tiles[a].region_of.len() {
+                let root = dsu.find(base[a] + c as u32) as usize;
+                if id_of_root[root] == u32::MAX {
+                    id_of_root[root] = n_regions;
+                    n_regions += 1;
+                }
+                layer.tiles[a].region_of[c] = id_of_root[root];
+            }
+        }
+        drop(dsu);
+        drop(id_of_root);
+        // Pass 2: the regions' summaries, in layer order.
+        let mut accs: Vec<Option<RegionAcc>> = (0..n_regions).map(|_| None).collect();
+        layer.for_each_tile(|id, set| {
+            let mut corners_of: BTreeMap<i32, Vec<[f64; 2]>> = BTreeMap::new();
+            for p in &set.points {
+                accumulate(&mut accs[p.region as usize], p, id);
+                corners_of
+                    .entry(p.region)
+                    .or_default()
+                    .extend(corners(p.xyz));
+            }
+            for (r, mut c) in corners_of {
+                if let Some(acc) = accs[r as usize].as_mut() {
+                    c.extend_from_slice(&acc.hull);
+                    acc.hull = convex_hull_open(&c);
+                }
+            }
+            Ok(())
+        })?;
+        layer.regions = accs
+            .into_iter()
+            .enumerate()
+            .filter_map(|(id, acc)| acc.map(|a| a.finish(id as u32)))
+            .collect();
+        Ok(layer)
+    }
+
+    /// For each tile, the tiles whose points may link to its own (their bounds grown by the
+    /// link distance meet), ascending.
+    fn partners(&self, store: &Store) -> Vec<Vec<usize>> {
+        let grid = store.grid();
+        let zone = |t: &LayerTile| t.bounds.map(|b| grown(&b, self.link_m));
+        let mut cells: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
+        for (k, t) in self.tiles.iter().enumerate() {
+            if let Some(z) = zone(t) {
+                for c in grid.tiles_overlapping(&z) {
+                    cells.entry(c).or_default().push(k);
+                }
+            }
+        }
+        self.tiles
+            .iter()
+            .enumerate()
+            .map(|(k, t)| {
+                let Some(z) = zone(t) else {
+                    return Vec::new();
+                };
+                let mut out: Vec<usize> = grid
+                    .tiles_overlapping(&z)
+                    .iter()
+                    .filter_map(|c| cells.get(c))
+                    .flatten()
+                    .copied()
+                    .filter(|&o| o != k && self.tiles[o].bounds.is_some_and(|b| intersects(&z, &b)))
+                    .collect();
+                out.sort_unstable();
+                out.dedup();
+                out
+            })
+            .collect()
+    }
+
+    /// Calls `f` with each tile's changed points, regions set, in layer order (tiles without
+    /// changed points are skipped).
+    pub fn for_each_tile(
+        &self,
+        mut f: impl FnMut(TileId, &ChangeSet) -> Result<(), PipelineError>,
+    ) -> Result<(), PipelineError> {
+        for (k, t) in self.tiles.iter().enumerate() {
+            if t.points == 0 {
+                continue;
+            }
+            let mut set = crate::eval::read_changes_ply(&self.changes[k])?;
+            let (comp, _) = components(&set.points, self.link_m);
+            if set.len() != t.points || comp.iter().any(|&c| c as usize >= t.region_of.len()) {
+                return Err(PipelineError::Result {
+                    path: self.changes[k].clone(),
+                    msg: "changed while stitch was reading it".into(),
+                });
+            }
+            for (p, c) in set.points.iter_mut().zip(comp) {
+                p.region = t.region_of[c as usize] as i32;
+            }
+            f(t.id, &set)?;
+        }
+        Ok(())
+    }
+}
+
+/// Convex hull, counter-clockwise and closed, as geo's quickhull orders it (the ring ends at
+/// the lexicographically smallest vertex), but canonical: exact orientation tests, collinear
+/// points dropped, so the hull of partial hulls is the hull of all the points.
 pub fn convex_hull(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
-    use geo::ConvexHull;
-    let mp: geo::MultiPoint<f64> = pts.iter().map(|p| geo::Point::new(p[0], p[1])).collect();
-    let hull = mp.convex_hull();
-    hull.exterior().coords().map(|c| [c.x, c.y]).collect()
+    close_ring(convex_hull_open(pts))
+}
+
+/// Closes a hull from [`convex_hull_open`]: rotated to end at its first (smallest) vertex,
+/// then the ring's first vertex repeated.
+fn close_ring(open: Vec<[f64; 2]>) -> Vec<[f64; 2]> {
+    if open.is_empty() {
+        return open;
+    }
+    let mut ring: Vec<[f64; 2]> = open[1..].to_vec();
+    ring.push(open[0]);
+    let first = ring[0];
+    ring.push(first);
+    ring
+}
+
+/// The strictly convex hull vertices, counter-clockwise from the lexicographically smallest
+/// (Andrew's monotone chain with robust orientation).
+fn convex_hull_open(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    use geo::kernels::{Kernel, Orientation, RobustKernel};
+    let mut p: Vec<[f64; 2]> = pts.to_vec();
+    p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+    p.dedup();
+    if p.len() < 3 {
+        return p;
+    }
+    let ccw = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {
+        let k = |q: [f64; 2]| geo::coord! { x: q[0], y: q[1] };
+        RobustKernel::orient2d(k(a), k(b), k(c)) == Orientation::CounterClockwise
+    };
+    let mut hull: Vec<[f64; 2]> = Vec::with_capacity(2 * p.len());
+    for &q in &p {
+        while hull.len() >= 2 && !ccw(hull[hull.len() - 2], hull[hull.len() - 1], q) {
+            hull.pop();
+        }
+        hull.push(q);
+    }
+    let lower = hull.len() + 1;
+    for &q in p.iter().rev().skip(1) {
+        while hull.len() >= lower && !ccw(hull[hull.len() - 2], hull[hull.len() - 1], q) {
+            hull.pop();
+        }
+        hull.push(q);
+    }
+    hull.pop();
+    hull
 }
 
 /// Area of a closed polygon ring, absolute.
@@ -218,21 +596,19 @@ pub fn stitch(
     opts: &StitchOptions,
 ) -> Result<StitchReport, PipelineError> {
     let start = Instant::now();
-    let mut set = ChangeSet::default();
-    let mut tile_of: Vec<TileId> = Vec::new();
+    let mut compared: Vec<TileId> = Vec::new();
     let mut records: Vec<CompareRecord> = Vec::new();
     let mut reg_records: Vec<RegisterRecord> = Vec::new();
     for &id in store.tiles() {
         let rec: CompareRecord = read_required(run.compare_path(id), "stitch", "compare", id)?;
         if rec.state == TileState::Ok {
-            let tile_set = crate::eval::read_changes_ply(&run.changes_path(id))?;
-            tile_of.extend(std::iter::repeat_n(id, tile_set.len()));
-            set.points.extend(tile_set.points);
+            compared.push(id);
         }
         records.push(rec);
         reg_records.push(read_required(run.warp_path(id), "stitch", "register", id)?);
     }
-    let regions = label_regions(&mut set, &tile_of, cfg.pipeline.region_link_m);
+    let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
+    let regions = &layer.regions;
     let field = WarpField::new(reg_records.iter().filter_map(|r| r.warp.clone()).collect());
 
     let mut warnings: Vec<String> = store.manifest().warnings.clone();
@@ -249,19 +625,13 @@ pub fn stitch(
         tiles_skipped: 0,
         tiles_failed: 0,
         failures: Vec::new(),
-        disappeared_points: 0,
-        appeared_points: 0,
+        disappeared_points: layer.disappeared,
+        appeared_points: layer.appeared,
         regions: regions.len(),
         outputs: Vec::new(),
         warnings,
         elapsed_s: 0.0,
     };
-    for p in &set.points {
-        match p.change {
-            ChangeKind::Disappeared => report.disappeared_points += 1,
-            ChangeKind::Appeared => report.appeared_points += 1,
-        }
-    }
     for (rec, reg) in records.iter().zip(&reg_records) {
         match rec.state {
             TileState::Ok => report.tiles_ok += 1,
@@ -285,17 +655,9 @@ pub fn stitch(
     }
 
     let root = &run.root;
-    let written = outputs::write_layers(
-        store,
-        root,
-        &set,
-        &regions,
-        &field,
-        cfg,
-        &mut report.warnings,
-    )?;
+    let written = outputs::write_layers(store, root, &layer, &field, cfg, &mut report.warnings)?;
     report.outputs.extend(written);
-    let maps = html::render_maps(store, &set, &field, &mut report.warnings)?;
+    let maps = html::render_maps(store, &layer, &field, &mut report.warnings)?;
     report.elapsed_s = start.elapsed().as_secs_f64();
     let mut timings = opts.timings.clone();
     timings.push(("stitch".into(), report.elapsed_s));
@@ -311,10 +673,10 @@ pub fn stitch(
         &report,
         &records,
         &reg_records,
-        &regions,
+        regions,
     );
     super::write_json(&json_path, &json)?;
-    html::write_report(&html_path, &json, &maps, &regions)?;
+    html::write_report(&html_path, &json, &maps, regions)?;
     Ok(report)
 }
 
@@ -372,6 +734,42 @@ mod tests {
         assert!((regions[1].area_m2 - 0.25).abs() < 1e-9);
         assert_eq!(regions[0].footprint.first(), regions[0].footprint.last());
         assert!((regions[0].centroid[0] - 10.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn hulls_merge_and_match_quickhull() {
+        use geo::ConvexHull;
+        // Footprint corners of random points (many collinear corners): the hull of partial
+        // hulls is the hull of all, and where quickhull keeps no collinear vertex it is the
+        // same ring.
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..50 {
+            let pts: Vec<[f64; 3]> = (0..40)
+                .map(|_| [1000.0 + 20.0 * rnd(), 5000.0 + 20.0 * rnd(), 0.0])
+                .collect();
+            let all: Vec<[f64; 2]> = pts.iter().flat_map(|&p| corners(p)).collect();
+            let whole = convex_hull(&all);
+            let mut partial = convex_hull_open(&all[..60]);
+            partial.extend_from_slice(&all[60..]);
+            assert_eq!(close_ring(convex_hull_open(&partial)), whole);
+            let mp: geo::MultiPoint<f64> =
+                all.iter().map(|p| geo::Point::new(p[0], p[1])).collect();
+            let q: Vec<[f64; 2]> = mp
+                .convex_hull()
+                .exterior()
+                .coords()
+                .map(|c| [c.x, c.y])
+                .collect();
+            if q.len() == whole.len() {
+                assert_eq!(q, whole);
+            }
+        }
     }
 
     #[test]
