@@ -407,6 +407,7 @@ fn run_baseline_into(
 pub fn run() -> ExitCode {
     install_panic_hook();
     let cli = Cli::parse();
+    init_logging(cli.verbose);
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
@@ -414,6 +415,24 @@ pub fn run() -> ExitCode {
             ExitCode::from(EXIT_FATAL)
         }
     }
+}
+
+/// `tracing` events to stderr: warnings and errors always, then info, debug and trace with
+/// `-v`, `-vv`, `-vvv` (stage starts and progress are info, per-tile events debug). Plain
+/// text without colour codes, so the logs of batch runs stay readable.
+fn init_logging(verbose: u8) {
+    let level = match verbose {
+        0 => tracing::Level::WARN,
+        1 => tracing::Level::INFO,
+        2 => tracing::Level::DEBUG,
+        _ => tracing::Level::TRACE,
+    };
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .with_ansi(false)
+        .try_init();
 }
 
 /// A panic is a bug in citydiff, never a user's fault: say so briefly and ask for a report.
@@ -767,7 +786,7 @@ fn stage_progress(verbose: u8) -> impl FnMut(crate::pipeline::Progress<'_>) {
                 }
             }
         } else if verbose > 0 && (p.done == p.total || p.done % (p.total / 10).max(1) == 0) {
-            eprintln!("{}: {}/{} tiles", p.stage, p.done, p.total);
+            tracing::info!(stage = p.stage, done = p.done, total = p.total, "progress");
         }
     }
 }

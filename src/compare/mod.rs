@@ -533,7 +533,7 @@ fn direction(
         _ => {
             if cfg.free_space_check {
                 warnings.push(format!(
-                    "{}: the other traversal has no tracks or cameras; free-space check skipped",
+                    "{}: no camera-to-point rays for the other traversal (per-point image lists are not in the tile store, or it has no cameras); free-space check skipped",
                     kind_name(kind)
                 ));
             }

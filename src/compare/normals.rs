@@ -11,7 +11,6 @@
 //! in airborne LiDAR, where a fitted plane's normal is noise and gating on it would turn
 //! every sparse canopy into a change.
 
-use nalgebra::{Matrix3, SymmetricEigen};
 use rayon::prelude::*;
 
 use super::knn::LocalTree;
@@ -59,29 +58,84 @@ pub fn plane_normal_within(pts: &[[f64; 3]], max_variation: f64) -> Option<[f64;
             c[a] += p[a] / n;
         }
     }
-    let mut m = Matrix3::<f64>::zeros();
+    let mut m = [[0.0f64; 3]; 3];
     for p in pts {
         let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
         for a in 0..3 {
-            for b in 0..3 {
-                m[(a, b)] += d[a] * d[b];
+            for b in a..3 {
+                m[a][b] += d[a] * d[b];
             }
         }
     }
-    let eig = SymmetricEigen::new(m);
-    let mut order = [0usize, 1, 2];
-    order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-    let l_min = eig.eigenvalues[order[0]].max(0.0);
-    let (l_mid, l_max) = (eig.eigenvalues[order[1]], eig.eigenvalues[order[2]]);
+    m[1][0] = m[0][1];
+    m[2][0] = m[0][2];
+    m[2][1] = m[1][2];
+    let [l_min, l_mid, l_max] = sym3_eigenvalues(&m);
+    let l_min = l_min.max(0.0);
     if !(l_max.is_finite() && l_max > 1e-12) || l_mid < LINEAR_RATIO * l_max {
         return None;
     }
     if l_min > max_variation * (l_min + l_mid + l_max) {
         return None;
     }
-    let v = eig.eigenvectors.column(order[0]);
-    let len = v.norm();
-    (len.is_finite() && len > 0.0).then(|| [v[0] / len, v[1] / len, v[2] / len])
+    let v = null_vector(&m, l_min)?;
+    Some(v)
+}
+
+/// Eigenvalues of a symmetric 3 x 3 matrix, ascending, in closed form (the trigonometric
+/// solution of the characteristic cubic, O. K. Smith 1961): no iteration, about a tenth of
+/// the time of a general symmetric eigensolver, and the same on every machine.
+pub fn sym3_eigenvalues(m: &[[f64; 3]; 3]) -> [f64; 3] {
+    let p1 = m[0][1] * m[0][1] + m[0][2] * m[0][2] + m[1][2] * m[1][2];
+    let q = (m[0][0] + m[1][1] + m[2][2]) / 3.0;
+    let d = [m[0][0] - q, m[1][1] - q, m[2][2] - q];
+    let p2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 2.0 * p1;
+    if p2 <= 0.0 || !p2.is_finite() {
+        // A multiple of the identity (or non-finite): the diagonal.
+        let mut e = [m[0][0], m[1][1], m[2][2]];
+        e.sort_by(f64::total_cmp);
+        return e;
+    }
+    let p = (p2 / 6.0).sqrt();
+    // B = (A - qI) / p; r = det(B) / 2, in [-1, 1] up to rounding.
+    let b = |i: usize, j: usize| (m[i][j] - if i == j { q } else { 0.0 }) / p;
+    let det = b(0, 0) * (b(1, 1) * b(2, 2) - b(1, 2) * b(2, 1))
+        - b(0, 1) * (b(1, 0) * b(2, 2) - b(1, 2) * b(2, 0))
+        + b(0, 2) * (b(1, 0) * b(2, 1) - b(1, 1) * b(2, 0));
+    let phi = (det / 2.0).clamp(-1.0, 1.0).acos() / 3.0;
+    let e_max = q + 2.0 * p * phi.cos();
+    let e_min = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let e_mid = 3.0 * q - e_max - e_min;
+    [e_min, e_mid.clamp(e_min, e_max), e_max]
+}
+
+/// A unit vector of the null space of `m - λI` (the eigenvector of a simple eigenvalue λ):
+/// the longest cross product of two of its rows; `None` when every one vanishes (λ is a
+/// multiple root, no unique direction).
+fn null_vector(m: &[[f64; 3]; 3], lambda: f64) -> Option<[f64; 3]> {
+    let r = |i: usize| {
+        let mut row = m[i];
+        row[i] -= lambda;
+        row
+    };
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let norm_sq = |v: [f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    let (r0, r1, r2) = (r(0), r(1), r(2));
+    let mut best = cross(r0, r1);
+    for c in [cross(r0, r2), cross(r1, r2)] {
+        if norm_sq(c) > norm_sq(best) {
+            best = c;
+        }
+    }
+    let len = norm_sq(best).sqrt();
+    let scale = norm_sq(r0).max(norm_sq(r1)).max(norm_sq(r2));
+    (len.is_finite() && len > 1e-12 * scale).then(|| [best[0] / len, best[1] / len, best[2] / len])
 }
 
 /// Whether two unoriented normals are within the angle whose cosine is `cos_max`; a
@@ -128,17 +182,92 @@ mod tests {
         assert!(!compatible([1.0, 0.0, 0.0], [0.0, 0.0, 1.0], 0.766));
     }
 
+    /// The closed-form eigen-decomposition against nalgebra's iterative one on random
+    /// covariances (and the ill-conditioned ones of planes and lines).
+    #[test]
+    fn closed_form_eigen_matches_nalgebra() {
+        use nalgebra::{Matrix3, SymmetricEigen};
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for case in 0..2000 {
+            // Points on a random, more or less flat ellipsoid.
+            let flat = [1.0, 1e-1, 1e-3, 0.0][case % 4];
+            let pts: Vec<[f64; 3]> = (0..12)
+                .map(|_| [10.0 * rnd(), 3.0 * rnd(), flat * rnd()])
+                .collect();
+            let (a, b) = (rnd() * 3.0, rnd() * 3.0);
+            let rot = nalgebra::Rotation3::from_euler_angles(a, b, a - b);
+            let pts: Vec<[f64; 3]> = pts
+                .iter()
+                .map(|p| {
+                    let v = rot * nalgebra::Vector3::new(p[0], p[1], p[2]);
+                    [v[0] + 3.7e5, v[1] + 1.4e5, v[2] + 20.0]
+                })
+                .collect();
+            let mut m = [[0.0; 3]; 3];
+            let mut c = [0.0; 3];
+            for p in &pts {
+                for k in 0..3 {
+                    c[k] += p[k] / pts.len() as f64;
+                }
+            }
+            for p in &pts {
+                for i in 0..3 {
+                    for j in 0..3 {
+                        m[i][j] += (p[i] - c[i]) * (p[j] - c[j]);
+                    }
+                }
+            }
+            let e = sym3_eigenvalues(&m);
+            let mut want: Vec<f64> = SymmetricEigen::new(Matrix3::from_fn(|i, j| m[i][j]))
+                .eigenvalues
+                .iter()
+                .copied()
+                .collect();
+            want.sort_by(f64::total_cmp);
+            for k in 0..3 {
+                assert!(
+                    (e[k] - want[k]).abs() <= 1e-9 * want[2].abs().max(1.0),
+                    "{e:?} {want:?}"
+                );
+            }
+            let got = plane_normal(&pts);
+            if flat == 0.0 || flat == 1e-3 {
+                let n = got.expect("a plane has a normal");
+                let axis = rot * nalgebra::Vector3::z();
+                let dot = (n[0] * axis[0] + n[1] * axis[1] + n[2] * axis[2]).abs();
+                assert!(dot > 0.9999, "case {case}: {n:?} vs {axis:?}");
+            }
+        }
+    }
+
     #[test]
     fn scattered_sets_are_degenerate_only_below_the_bound() {
-        // The 8 corners of a cube and its centre: variation 1/3; a slab 10 x 10 x 1: 0.005.
-        let mut cube = vec![[0.5; 3]];
+        // The corners of a 1.4 x 1.2 x 1 box: variation 1 / 4.4 = 0.23; a slab 10 x 10 x 1:
+        // 0.005. (A cube's is 1/3 with a triple eigenvalue: no direction at all, degenerate.)
+        let mut cube = Vec::new();
         let mut slab = Vec::new();
         for i in 0..8 {
             let c = [(i & 1) as f64, (i >> 1 & 1) as f64, (i >> 2 & 1) as f64];
-            cube.push(c);
+            cube.push([1.4 * c[0], 1.2 * c[1], c[2]]);
             slab.push([10.0 * c[0], 10.0 * c[1], c[2]]);
         }
         assert!(plane_normal(&cube).is_some(), "no bound: some normal");
+        let cube_and_centre: Vec<[f64; 3]> = (0..9)
+            .map(|i| match i {
+                8 => [0.5; 3],
+                _ => [(i & 1) as f64, (i >> 1 & 1) as f64, (i >> 2 & 1) as f64],
+            })
+            .collect();
+        assert!(
+            plane_normal(&cube_and_centre).is_none(),
+            "isotropic: no direction"
+        );
         assert!(plane_normal_within(&cube, 0.2).is_none());
         let n = plane_normal_within(&slab, 0.2).expect("a slab is a surface");
         assert!(n[2].abs() > 0.999, "{n:?}");

@@ -332,6 +332,7 @@ fn run_tiles<T: Send, R: Send>(
     let stop = AtomicBool::new(false);
     let mut out: Vec<Option<(TileId, R, bool)>> = (0..total).map(|_| None).collect();
     let workers = opts.workers().min(total.max(1));
+    tracing::info!(stage, tiles = total, workers, capacity, "stage started");
     let mut failure: Option<PipelineError> = None;
     std::thread::scope(|s| {
         let stop = &stop;
@@ -367,7 +368,10 @@ fn run_tiles<T: Send, R: Send>(
                 continue;
             }
             let kept = match result {
-                Done::Reused(r) => Ok((r, true)),
+                Done::Reused(r) => {
+                    tracing::trace!(stage, tile = %id, seq, "result exists, reused");
+                    Ok((r, true))
+                }
                 Done::Computed(t) => write(id, t).map(|r| (r, false)),
             };
             match kept {
@@ -521,6 +525,21 @@ fn register_one(store: &Store, id: TileId, cfg: &Config) -> RegisterRecord {
         }
     }
     rec.elapsed_s = start.elapsed().as_secs_f64();
+    match (&rec.state, &rec.warp) {
+        (TileState::Ok, Some(w)) => tracing::debug!(
+            tile = %id,
+            loss_initial = w.loss_initial,
+            loss_final = w.loss_final,
+            elapsed_s = rec.elapsed_s,
+            "registered"
+        ),
+        (TileState::Failed, _) => {
+            tracing::warn!(tile = %id, error = rec.message.as_deref().unwrap_or(""), "register failed")
+        }
+        _ => {
+            tracing::debug!(tile = %id, why = rec.message.as_deref().unwrap_or(""), "register skipped")
+        }
+    }
     rec
 }
 
@@ -691,6 +710,22 @@ fn compare_one(store: &Store, run: &RunDir, id: TileId, cfg: &Config) -> Compare
         }
     }
     rec.elapsed_s = start.elapsed().as_secs_f64();
+    match rec.state {
+        TileState::Ok => tracing::debug!(
+            tile = %id,
+            disappeared = rec.disappeared,
+            appeared = rec.appeared,
+            warps = rec.warps_used,
+            elapsed_s = rec.elapsed_s,
+            "compared"
+        ),
+        TileState::Failed => {
+            tracing::warn!(tile = %id, error = rec.message.as_deref().unwrap_or(""), "compare failed")
+        }
+        TileState::Skipped => {
+            tracing::debug!(tile = %id, why = rec.message.as_deref().unwrap_or(""), "compare skipped")
+        }
+    }
     Compared { rec, changes }
 }
 
