@@ -243,26 +243,41 @@ impl PointNet {
             }
             dy = dx;
         }
-        // Max-pool: the pooled gradient goes to the argmax row (pooled values are ReLU outputs).
+        // Max-pool: the pooled gradient goes to the argmax row of each channel (pooled values
+        // are ReLU outputs), so only those rows carry a gradient through the per-point MLP:
+        // the backward pass runs on them alone (exact; a few hundred rows instead of n).
         let c = self.sizes.point.last().copied().unwrap_or(0);
-        let mut dh = vec![0.0; n * c];
+        let mut rows: Vec<usize> = tape.argmax.clone();
+        rows.sort_unstable();
+        rows.dedup();
+        let m = rows.len();
+        let compact = |r: usize| rows.binary_search(&r).unwrap_or(0);
+        let mut dh = vec![0.0; m * c];
         for j in 0..c {
-            dh[tape.argmax[j] * c + j] += dy[j];
+            dh[compact(tape.argmax[j]) * c + j] += dy[j];
         }
+        let gather = |acts: &[f64], width: usize| -> Vec<f64> {
+            let mut out = Vec::with_capacity(m * width);
+            for &r in &rows {
+                out.extend_from_slice(&acts[r * width..(r + 1) * width]);
+            }
+            out
+        };
+        debug_assert!(rows.last().is_none_or(|&r| r < n));
         for i in (0..self.point.len()).rev() {
             let l = &self.point[i];
-            let y = &tape.point_acts[i + 1];
-            for (d, a) in dh.iter_mut().zip(y) {
+            let y = gather(&tape.point_acts[i + 1], l.out);
+            for (d, a) in dh.iter_mut().zip(&y) {
                 if *a <= 0.0 {
                     *d = 0.0;
                 }
             }
-            let x = &tape.point_acts[i];
+            let x = gather(&tape.point_acts[i], l.inp);
             gemm(
                 l.inp,
-                n,
+                m,
                 l.out,
-                x,
+                &x,
                 true,
                 &dh,
                 false,
@@ -270,15 +285,15 @@ impl PointNet {
                 false,
             );
             let gb = &mut grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out];
-            for r in 0..n {
+            for r in 0..m {
                 for j in 0..l.out {
                     gb[j] += dh[r * l.out + j];
                 }
             }
             if i > 0 {
                 let w = &self.params[l.offset..l.offset + l.inp * l.out];
-                let mut dx = vec![0.0; n * l.inp];
-                gemm(n, l.out, l.inp, &dh, false, w, true, &mut dx, false);
+                let mut dx = vec![0.0; m * l.inp];
+                gemm(m, l.out, l.inp, &dh, false, w, true, &mut dx, false);
                 dh = dx;
             }
         }
