@@ -81,12 +81,14 @@ fn bench_tiles(c: &mut Criterion) {
                 views: &vb,
                 tracks: None,
                 core: Some(&core_b),
+                tau_ss: None,
             };
             let ta = Traversal {
                 cloud: &after,
                 views: &va,
                 tracks: None,
                 core: Some(&core_a),
+                tau_ss: None,
             };
             compare_clouds(&tb, &ta, &cfg.compare).unwrap()
         })

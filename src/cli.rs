@@ -120,6 +120,10 @@ pub struct StageArgs {
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// compare only: export tile IX_IY stage by stage to OUT/debug/ (every point with its
+    /// flags, stage, response and label) instead of running the shard.
+    #[arg(long, value_name = "IX_IY")]
+    pub debug_tile: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -886,6 +890,14 @@ fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow:
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;
     let opts = StageOptions::new(shard, a.threads.unwrap_or(config.pipeline.threads))?;
+    if let Some(t) = &a.debug_tile {
+        anyhow::ensure!(!register, "--debug-tile is an option of `compare`");
+        let id = parse_tile_id(t)?;
+        for path in opts.install_pool(|| pipeline::compare_debug(&store, &run, id, config))? {
+            println!("{}", path.display());
+        }
+        return Ok(0);
+    }
     let mut progress = stage_progress(verbose);
     let summary = if register {
         pipeline::register_store(&store, &run, config, &opts, &mut progress)?.0
@@ -906,6 +918,22 @@ fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow:
         summary.elapsed_s
     );
     Ok(failures_exit(&summary.failures))
+}
+
+/// A tile id as `IX_IY` (the store's file names) or `IX,IY`.
+fn parse_tile_id(s: &str) -> anyhow::Result<crate::tiling::TileId> {
+    let (x, y) = s
+        .split_once(['_', ','])
+        .ok_or_else(|| anyhow::anyhow!("--debug-tile {s:?}: expected IX_IY, e.g. 2467_954"))?;
+    let num = |v: &str| {
+        v.trim()
+            .parse::<i32>()
+            .map_err(|e| anyhow::anyhow!("--debug-tile {s:?}: {v:?}: {e}"))
+    };
+    Ok(crate::tiling::TileId {
+        ix: num(x)?,
+        iy: num(y)?,
+    })
 }
 
 fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {

@@ -159,7 +159,10 @@ pub struct CompareConfig {
     pub ground_height_m: f64,
     /// Largest tilt of a ground point's normal from vertical, degrees; 90 = no normal test.
     pub ground_max_tilt_deg: f64,
-    /// How the stable subset's track length is chosen.
+    /// How the stable subset's track length is chosen. Default: the median of the epoch's
+    /// track lengths, not Table I's fixed 7, which suits only the paper's 0.6 m image spacing
+    /// (`tools/ablation.sh spacing`: at 1.2 and 2.4 m spacing a fixed 7 leaves almost no
+    /// stable points, mIoU 0.66 and 0.51 against 0.75 and 0.73 for the median).
     pub tau_ss_mode: TauSsMode,
     /// Percentile of the track-length histogram used as τ_ss when `tau_ss_mode = "percentile"`.
     pub tau_ss_percentile: f64,
@@ -291,7 +294,7 @@ impl Default for CompareConfig {
             ground_window_m: 5.0,
             ground_height_m: 0.25,
             ground_max_tilt_deg: 50.0,
-            tau_ss_mode: TauSsMode::Fixed,
+            tau_ss_mode: TauSsMode::Percentile,
             tau_ss_percentile: 50.0,
             stable_density_radius_m: 0.5,
             stable_density_quantile: 0.5,
@@ -373,7 +376,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ),
     ("register.point_budget", "points per epoch per tile given to the optimiser"),
     ("register.max_rigid_offset_m", "largest rigid offset the pre-alignment searches, metres"),
-    ("compare.tau_ss", "subsampling track length: stable points have at least this many images (Table I: 7)"),
+    ("compare.tau_ss", "subsampling track length when tau_ss_mode = \"fixed\" (Table I: 7)"),
     ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
     ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7)"),
     ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
@@ -393,7 +396,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),
     ("compare.ground_height_m", "largest height of a ground point above the ground surface, metres"),
     ("compare.ground_max_tilt_deg", "largest tilt of a ground point's normal from vertical, degrees; 90 = off"),
-    ("compare.tau_ss_mode", "\"fixed\" (tau_ss) or \"percentile\" (tau_ss_percentile of the track lengths)"),
+    ("compare.tau_ss_mode", "\"percentile\": tau_ss_percentile of the whole epoch's track lengths (default; robust to image spacing) or \"fixed\": tau_ss (the paper)"),
     ("compare.tau_ss_percentile", "percentile of the track-length histogram used as tau_ss, 0-100"),
     ("compare.stable_density_radius_m", "radius of the density test replacing track lengths (LiDAR), metres"),
     ("compare.stable_density_quantile", "quantile of neighbour counts a point needs to be stable (LiDAR), 0-1"),

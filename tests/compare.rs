@@ -86,6 +86,7 @@ fn traversal<'a>(e: &'a Epoch, core: Option<&'a [bool]>) -> Traversal<'a> {
         views: &e.views,
         tracks: Some(&e.tracks),
         core,
+        tau_ss: None,
     }
 }
 
@@ -185,12 +186,14 @@ fn tiny_city_end_to_end_and_tiling() {
             views: &before.views,
             tracks: Some(&trb),
             core: Some(&coreb),
+            tau_ss: None,
         };
         let ta = Traversal {
             cloud: &ca,
             views: &after.views,
             tracks: Some(&tra),
             core: Some(&corea),
+            tau_ss: None,
         };
         let r = compare_clouds(&tb, &ta, &cfg).unwrap();
         for (k, &i) in ib.iter().enumerate() {

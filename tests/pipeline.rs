@@ -469,3 +469,72 @@ fn inputs_without_a_crs_run_in_their_own_coordinates() {
         .iter()
         .any(|w| w.as_str().unwrap().contains("no CRS known")));
 }
+
+/// `compare --debug-tile` exports one tile stage by stage; its labelled core points are the
+/// tile's result.
+#[test]
+fn the_debug_export_of_a_tile_matches_its_result() {
+    let c = city();
+    let r = &c.reference;
+    // The tile with the most appeared points.
+    let mut best: Option<(u64, String, u64)> = None;
+    for e in std::fs::read_dir(r.join("tiles/compare")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "json") {
+            let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+            let (app, dis) = (
+                v["appeared"].as_u64().unwrap(),
+                v["disappeared"].as_u64().unwrap(),
+            );
+            let name = p
+                .file_stem()
+                .unwrap()
+                .to_string_lossy()
+                .replace("tile_", "");
+            if best.as_ref().is_none_or(|b| app > b.0) {
+                best = Some((app, name, dis));
+            }
+        }
+    }
+    let (appeared, tile, disappeared) = best.unwrap();
+    assert!(appeared > 0);
+    let out = ok(
+        citydiff(&[
+            "--config",
+            c.config.to_str().unwrap(),
+            "compare",
+            "--out",
+            r.to_str().unwrap(),
+            "--debug-tile",
+            &tile,
+        ]),
+        "compare --debug-tile",
+    );
+    let listed = String::from_utf8_lossy(&out.stdout).into_owned();
+    for (epoch, want_code, want) in [("before", 1.0, disappeared), ("after", 2.0, appeared)] {
+        let path = r.join(format!("debug/tile_{tile}_{epoch}.ply"));
+        assert!(listed.contains(&*path.to_string_lossy()), "{listed}");
+        let (_, cloud) = citydiff::io::read_all(&path, &Default::default()).unwrap();
+        let col = |n: &str| &cloud.extra_field(n).unwrap().values;
+        let (core, change, stage) = (col("core"), col("change"), col("stage"));
+        let labelled = (0..cloud.len())
+            .filter(|&i| core[i] == 1.0 && change[i] == want_code)
+            .count() as u64;
+        assert_eq!(
+            labelled, want,
+            "{epoch}: labelled core points of tile {tile}"
+        );
+        assert!(stage.iter().all(|&s| s <= 5.0));
+        assert!((0..cloud.len()).all(|i| core[i] == 1.0 || change[i] == 0.0));
+    }
+    // A tile that is not in the store is a clear error.
+    let bad = citydiff(&[
+        "compare",
+        "--out",
+        r.to_str().unwrap(),
+        "--debug-tile",
+        "1_1",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not in the store"));
+}

@@ -49,8 +49,8 @@
 //! use citydiff::compare::{compare_clouds, Traversal};
 //! # let (before, after) = (citydiff::cloud::Cloud::default(), citydiff::cloud::Cloud::default());
 //! let cfg = citydiff::config::CompareConfig::default();
-//! let b = Traversal { cloud: &before, views: &[], tracks: None, core: None };
-//! let a = Traversal { cloud: &after, views: &[], tracks: None, core: None };
+//! let b = Traversal { cloud: &before, views: &[], tracks: None, core: None, tau_ss: None };
+//! let a = Traversal { cloud: &after, views: &[], tracks: None, core: None, tau_ss: None };
 //! let result = compare_clouds(&b, &a, &cfg)?;
 //! let changes = result.to_change_set(&before, &after);
 //! # Ok::<(), citydiff::compare::CompareError>(())
@@ -108,6 +108,10 @@ pub struct Traversal<'a> {
     pub tracks: Option<&'a [Vec<u32>]>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
+    /// τ_ss for this epoch, fixed by the caller; `None` = from `tau_ss_mode` over this cloud's
+    /// track lengths. The tile pipeline sets it from the whole epoch's histogram in
+    /// percentile mode, so that τ_ss, like everything else, does not depend on the tiling.
+    pub tau_ss: Option<u32>,
 }
 
 /// Points counted after each stage, for one epoch's changes.
@@ -387,9 +391,10 @@ fn prepare(
     let (stable, tau_ss) = if !cfg.dual_threshold {
         ((0..kept.len()).collect(), None)
     } else if let Some(track) = &t.cloud.track_len {
-        let tau = match cfg.tau_ss_mode {
-            TauSsMode::Fixed => cfg.tau_ss,
-            TauSsMode::Percentile => percentile_u32(track, cfg.tau_ss_percentile),
+        let tau = match (t.tau_ss, cfg.tau_ss_mode) {
+            (Some(tau), _) => tau,
+            (None, TauSsMode::Fixed) => cfg.tau_ss,
+            (None, TauSsMode::Percentile) => percentile_u32(track, cfg.tau_ss_percentile),
         };
         (
             (0..kept.len()).filter(|&j| track[kept[j]] >= tau).collect(),
@@ -434,13 +439,23 @@ fn prepare(
 pub fn percentile_u32(values: &[u32], p: f64) -> u32 {
     let mut hist: Vec<u64> = Vec::new();
     for &v in values {
-        let v = v as usize;
-        if v >= hist.len() {
-            hist.resize(v + 1, 0);
-        }
-        hist[v] += 1;
+        add_to_histogram(&mut hist, v);
     }
-    let n = values.len() as u64;
+    histogram_percentile(&hist, p)
+}
+
+/// Counts `v` in `hist` (`hist[v]` = how many values equal `v`).
+pub fn add_to_histogram(hist: &mut Vec<u64>, v: u32) {
+    let v = v as usize;
+    if v >= hist.len() {
+        hist.resize(v + 1, 0);
+    }
+    hist[v] += 1;
+}
+
+/// The `p`-th percentile (0-100, nearest rank) of the values counted in `hist`; 0 when empty.
+pub fn histogram_percentile(hist: &[u64], p: f64) -> u32 {
+    let n: u64 = hist.iter().sum();
     if n == 0 {
         return 0;
     }
@@ -775,12 +790,14 @@ mod tests {
             views: &[],
             tracks: None,
             core: None,
+            tau_ss: None,
         };
         let a = Traversal {
             cloud: &after,
             views: &[],
             tracks: None,
             core: None,
+            tau_ss: None,
         };
         let res = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
         assert!(
@@ -809,6 +826,7 @@ mod tests {
         let core: Vec<bool> = (0..after.len()).map(|i| i % 2 == 0).collect();
         let a = Traversal {
             core: Some(&core),
+            tau_ss: None,
             ..a
         };
         let res2 = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
@@ -822,6 +840,7 @@ mod tests {
         let short = vec![true; 3];
         let bad = Traversal {
             core: Some(&short),
+            tau_ss: None,
             ..a
         };
         assert!(compare_clouds(&b, &bad, &CompareConfig::default()).is_err());

@@ -66,6 +66,15 @@ pub enum PipelineError {
     },
     #[error("a worker thread of the {0} stage stopped unexpectedly")]
     Worker(&'static str),
+    #[error("tile {0} is not in the store (`citydiff inspect STORE` lists the tiles)")]
+    NoTile(TileId),
+    #[error("tile {0} has points in one epoch only: nothing to compare")]
+    OneEpoch(TileId),
+    #[error("{path}: {source}")]
+    Dir {
+        path: PathBuf,
+        source: std::io::Error,
+    },
 }
 
 /// Which tiles a process handles: tile `k` of the Morton order belongs to shard `k % count`.
@@ -287,6 +296,12 @@ impl StageOptions {
     }
 
     /// Runs `f` in this run's rayon pool (or the global one).
+    /// Runs `f` inside this stage's thread pool (the whole pool: for one-off work such as
+    /// [`compare_debug`]).
+    pub fn install_pool<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+        self.install(f)
+    }
+
     fn install<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
         match &self.pool {
             Some(p) => p.install(f),
@@ -632,12 +647,211 @@ pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, 
 }
 
 /// One tile compared: its record and its owned changed points.
+/// Each epoch's τ_ss in percentile mode (`compare.tau_ss_mode = "percentile"`): the
+/// percentile of the track lengths of every point of the epoch (the core points of every
+/// tile, so each point counts once), the same for every tile, shard and tiling. `None` in
+/// fixed mode, without dual thresholding, or for an epoch without track lengths (each tile
+/// then decides, see [`crate::compare`]).
+pub fn epoch_tau_ss(store: &Store, cfg: &Config) -> [Option<u32>; 2] {
+    use crate::compare::{add_to_histogram, histogram_percentile};
+    use crate::config::TauSsMode;
+    let c = &cfg.compare;
+    let mut out = [None, None];
+    if !(c.dual_threshold && c.tau_ss_mode == TauSsMode::Percentile) {
+        return out;
+    }
+    for epoch in Epoch::ALL {
+        let mut hist: Vec<u64> = Vec::new();
+        let mut all_tracked = true;
+        for &id in store.tiles() {
+            if store.tile_entry(epoch, id).is_none() {
+                continue;
+            }
+            // A tile that cannot be read fails in its own comparison (reported there); the
+            // percentile is taken over the others.
+            let Ok(view) = store.tile(epoch, id) else {
+                continue;
+            };
+            match view.track_len() {
+                Some(t) => {
+                    for &v in &t[view.core_range()] {
+                        add_to_histogram(&mut hist, v);
+                    }
+                }
+                None => all_tracked = false,
+            }
+        }
+        if all_tracked && !hist.is_empty() {
+            out[epoch.index()] = Some(histogram_percentile(&hist, c.tau_ss_percentile));
+        }
+    }
+    tracing::info!(before = ?out[0], after = ?out[1], "tau_ss from the epochs' track lengths");
+    out
+}
+
+/// One tile compared: its buffered clouds (the after one warped), core flags and the result.
+struct TileComparison {
+    before: Cloud,
+    core_before: Vec<bool>,
+    after: Cloud,
+    core_after: Vec<bool>,
+    warps_used: usize,
+    result: crate::compare::CompareResult,
+}
+
+/// Loads tile `id` of both epochs, warps the after points and cameras by the blended field of
+/// the registered neighbourhood, and compares; `None` when an epoch has no points there.
+fn compare_tile(
+    store: &Store,
+    run: &RunDir,
+    id: TileId,
+    cfg: &Config,
+    tau_ss: [Option<u32>; 2],
+) -> Result<Option<TileComparison>, PipelineError> {
+    let b = tile_points(store, Epoch::Before, id)?;
+    let a = tile_points(store, Epoch::After, id)?;
+    let (Some((before, core_before)), Some((mut after, core_after))) = (b, a) else {
+        return Ok(None);
+    };
+    let warps = neighbour_warps(store, run, id)?;
+    let warps_used = warps.len();
+    let field = WarpField::new(warps);
+    for p in &mut after.xyz {
+        *p = field.apply(*p);
+    }
+    let views_b = tile_views(store, Epoch::Before, id)?;
+    let views_a = warp_views(&tile_views(store, Epoch::After, id)?, &|c| field.apply(c));
+    let tb = Traversal {
+        cloud: &before,
+        views: &views_b,
+        tracks: None,
+        core: Some(&core_before),
+        tau_ss: tau_ss[0],
+    };
+    let ta = Traversal {
+        cloud: &after,
+        views: &views_a,
+        tracks: None,
+        core: Some(&core_after),
+        tau_ss: tau_ss[1],
+    };
+    let result = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
+        path: run.changes_path(id),
+        msg: e.to_string(),
+    })?;
+    Ok(Some(TileComparison {
+        before,
+        core_before,
+        after,
+        core_after,
+        warps_used,
+        result,
+    }))
+}
+
+/// The comparison of one tile, stage by stage, for debugging: every point of the buffered
+/// tile of each epoch (after points warped) with its core flag, ground and stable flags, the
+/// last stage it passed (see [`crate::compare::EpochResult::stage`]), its response and its
+/// label, written to `RUN/debug/tile_IX_IY_{before,after}.ply`. Needs the registration of the
+/// tile's neighbourhood; writes no tile result.
+pub fn compare_debug(
+    store: &Store,
+    run: &RunDir,
+    id: TileId,
+    cfg: &Config,
+) -> Result<Vec<PathBuf>, PipelineError> {
+    use crate::cloud::{ScalarField, ScalarType};
+    use crate::io::ply::{write_ply, PlyProperty, PlySource};
+    if !store.has_tile(id) {
+        return Err(PipelineError::NoTile(id));
+    }
+    for n in neighbourhood(store, id) {
+        read_required::<RegisterRecord>(run.warp_path(n), "compare", "register", n)?;
+    }
+    let tau_ss = epoch_tau_ss(store, cfg);
+    let t = compare_tile(store, run, id, cfg, tau_ss)?.ok_or(PipelineError::OneEpoch(id))?;
+    let dir = run.root.join("debug");
+    std::fs::create_dir_all(&dir).map_err(|e| PipelineError::Dir {
+        path: dir.clone(),
+        source: e,
+    })?;
+    let mut written = Vec::new();
+    for (name, cloud, core, res) in [
+        ("before", &t.before, &t.core_before, &t.result.before),
+        ("after", &t.after, &t.core_after, &t.result.after),
+    ] {
+        let mut c = Cloud::default();
+        c.xyz.clone_from(&cloud.xyz);
+        c.point_id.clone_from(&cloud.point_id);
+        let field = |name: &str, ty: ScalarType, values: Vec<f64>| ScalarField {
+            name: name.into(),
+            ty,
+            values,
+        };
+        let flag = |v: &[bool]| v.iter().map(|&b| f64::from(u8::from(b))).collect();
+        c.extra = vec![
+            field("core", ScalarType::U8, flag(core)),
+            field("ground", ScalarType::U8, flag(&res.ground)),
+            field("stable", ScalarType::U8, flag(&res.stable)),
+            field(
+                "stage",
+                ScalarType::U8,
+                res.stage.iter().map(|&s| f64::from(s)).collect(),
+            ),
+            field(
+                "response",
+                ScalarType::F32,
+                res.response_m.iter().map(|&r| f64::from(r)).collect(),
+            ),
+            field(
+                "change",
+                ScalarType::U8,
+                res.label
+                    .iter()
+                    .map(|l| match l {
+                        None => 0.0,
+                        Some(k) => f64::from(k.code()),
+                    })
+                    .collect(),
+            ),
+        ];
+        let mut props = vec![
+            PlyProperty::new("x", ScalarType::F64, PlySource::X),
+            PlyProperty::new("y", ScalarType::F64, PlySource::Y),
+            PlyProperty::new("z", ScalarType::F64, PlySource::Z),
+            PlyProperty::new("point_id", ScalarType::U32, PlySource::PointId),
+        ];
+        for f in &c.extra {
+            props.push(PlyProperty::new(
+                &f.name,
+                f.ty,
+                PlySource::Extra(f.name.clone()),
+            ));
+        }
+        let path = dir.join(format!("tile_{}_{}_{name}.ply", id.ix, id.iy));
+        let mut comments = vec![format!(
+            "citydiff compare --debug-tile {id}: stage 0 not stable, 1 responded, 2 above tau_cd, \
+             3 not isolated, 4 in view, 5 free space seen; change 1 disappeared, 2 appeared"
+        )];
+        comments.extend(store.crs().and_then(crate::io::ply::crs_comment));
+        write_ply(&path, &c, &props, &comments)?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
 struct Compared {
     rec: CompareRecord,
     changes: ChangeSet,
 }
 
-fn compare_one(store: &Store, run: &RunDir, id: TileId, cfg: &Config) -> Compared {
+fn compare_one(
+    store: &Store,
+    run: &RunDir,
+    id: TileId,
+    cfg: &Config,
+    tau_ss: [Option<u32>; 2],
+) -> Compared {
     let start = Instant::now();
     let mut rec = CompareRecord {
         tile: id,
@@ -653,43 +867,18 @@ fn compare_one(store: &Store, run: &RunDir, id: TileId, cfg: &Config) -> Compare
     };
     let mut changes = ChangeSet::default();
     let result = (|| -> Result<bool, PipelineError> {
-        let b = tile_points(store, Epoch::Before, id)?;
-        let a = tile_points(store, Epoch::After, id)?;
-        let (Some((before, core_b)), Some((mut after, core_a))) = (b, a) else {
+        let Some(t) = compare_tile(store, run, id, cfg, tau_ss)? else {
             return Ok(false);
         };
-        let warps = neighbour_warps(store, run, id)?;
-        rec.warps_used = warps.len();
-        if warps.is_empty() {
+        rec.warps_used = t.warps_used;
+        if t.warps_used == 0 {
             rec.warnings
                 .push("no registered neighbour: compared without registration".into());
         }
-        let field = WarpField::new(warps);
-        for p in &mut after.xyz {
-            *p = field.apply(*p);
-        }
-        let views_b = tile_views(store, Epoch::Before, id)?;
-        let views_a = warp_views(&tile_views(store, Epoch::After, id)?, &|c| field.apply(c));
-        let tb = Traversal {
-            cloud: &before,
-            views: &views_b,
-            tracks: None,
-            core: Some(&core_b),
-        };
-        let ta = Traversal {
-            cloud: &after,
-            views: &views_a,
-            tracks: None,
-            core: Some(&core_a),
-        };
-        let res = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
-            path: run.changes_path(id),
-            msg: e.to_string(),
-        })?;
-        changes = res.to_change_set(&before, &after);
-        rec.before_counts = Some((&res.before.counts).into());
-        rec.after_counts = Some((&res.after.counts).into());
-        rec.warnings.extend(res.warnings);
+        changes = t.result.to_change_set(&t.before, &t.after);
+        rec.before_counts = Some((&t.result.before.counts).into());
+        rec.after_counts = Some((&t.result.after.counts).into());
+        rec.warnings.extend(t.result.warnings);
         Ok(true)
     })();
     match result {
@@ -752,6 +941,7 @@ pub fn compare_store(
             });
         }
     }
+    let tau_ss = epoch_tau_ss(store, cfg);
     let results = run_tiles(
         "compare",
         &tiles,
@@ -761,7 +951,7 @@ pub fn compare_store(
             let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| r.tile == id)?;
             (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
         },
-        &|id| compare_one(store, run, id, cfg),
+        &|id| compare_one(store, run, id, cfg, tau_ss),
         &mut |id, c| {
             // The points first, then the record that says the tile is done.
             if let Some(dir) = run.changes_path(id).parent() {
