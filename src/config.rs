@@ -176,6 +176,11 @@ pub struct CompareConfig {
     pub normal_check: bool,
     /// Nearest neighbours searched for a normal-compatible match, bounded.
     pub normal_candidates: usize,
+    /// The gate's answer when no candidate is compatible (`tools/ablation.sh`: on the
+    /// synthetic SfM cities `nearest` scores mIoU 0.771 / 0.703 business / residential against
+    /// 0.761 / 0.677 for `farthest`; on the LiDAR test `farthest` keeps the planted vehicles,
+    /// recall 0.66-0.86 against 0.44-0.48).
+    pub normal_gate_fallback: GateFallback,
     /// Apply the kNN mean filter to the response.
     pub mean_filter: bool,
     /// Remove isolated changed points.
@@ -199,6 +204,19 @@ pub struct CompareConfig {
     pub free_space_margin_m: f64,
     /// Rays through a point's voxel needed as evidence of absence.
     pub free_space_min_rays: u32,
+}
+
+/// What the normal gate answers for a point none of whose candidates has a compatible normal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GateFallback {
+    /// `nearest` for clouds with track lengths (SfM, whose sparse triangulated points give
+    /// noisy normals), `farthest` for the others (LiDAR, whose normals are reliable).
+    Auto,
+    /// The nearest candidate's distance: an unmatched normal is taken for noise.
+    Nearest,
+    /// The farthest candidate's distance: the nearest compatible point is at least that far.
+    Farthest,
 }
 
 /// How τ_ss, the track length of the stable subset, is chosen.
@@ -301,6 +319,7 @@ impl Default for CompareConfig {
             dual_threshold: true,
             normal_check: true,
             normal_candidates: 16,
+            normal_gate_fallback: GateFallback::Auto,
             mean_filter: true,
             isolated_removal: true,
             repopulate: true,
@@ -403,6 +422,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.dual_threshold", "stable subset against the full cloud (paper); false = full against full"),
     ("compare.normal_check", "gate the response by the normal angle (paper)"),
     ("compare.normal_candidates", "nearest neighbours searched for a normal-compatible match"),
+    (
+        "compare.normal_gate_fallback",
+        "no compatible candidate: \"nearest\" or \"farthest\" candidate's distance; \"auto\" = nearest with track lengths (SfM), farthest without (LiDAR)",
+    ),
     ("compare.mean_filter", "apply the kNN mean filter (paper)"),
     ("compare.isolated_removal", "remove isolated changed points (paper)"),
     ("compare.repopulate", "grow changes back with the full cloud (paper)"),

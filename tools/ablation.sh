@@ -84,8 +84,8 @@ spacing)
   header "tau_ss over image spacing, $STYLE seed $SEED (\`tools/ablation.sh spacing $SEED $STYLE\`)"
   for sp in 0.6 1.2 2.4; do
     c=$(city "$sp")
-    row "sp$sp-fixed7" "$c" "$FAST"
-    row "sp$sp-fixed5" "$c" "$FAST[compare]\ntau_ss = 5\n"
+    row "sp$sp-fixed7" "$c" "$FAST[compare]\ntau_ss_mode = \"fixed\"\ntau_ss = 7\n"
+    row "sp$sp-fixed5" "$c" "$FAST[compare]\ntau_ss_mode = \"fixed\"\ntau_ss = 5\n"
     row "sp$sp-p50" "$c" "$FAST[compare]\ntau_ss_mode = \"percentile\"\ntau_ss_percentile = 50.0\n"
     row "sp$sp-p30" "$c" "$FAST[compare]\ntau_ss_mode = \"percentile\"\ntau_ss_percentile = 30.0\n"
   done

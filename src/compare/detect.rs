@@ -20,9 +20,10 @@ pub struct Reference<'a> {
 /// C(x) = min(δ_cd, distance to the nearest point of `reference` whose normal is within the
 /// angle of x's normal), metres. The search looks at the `candidates` nearest reference
 /// points and takes the first compatible one; none compatible gives the distance of the
-/// farthest candidate (the nearest compatible point is at least that far; δ_cd would make a
+/// nearest candidate when `fallback_nearest` (the mismatch is taken for normal noise), else
+/// of the farthest (the nearest compatible point is at least that far). δ_cd would make a
 /// full-strength change of every point with scattered normals around it, foliage or a noisy
-/// facade edge, however close the other epoch's points are). `normals = None` switches the
+/// facade edge, however close the other epoch's points are. `normals = None` switches the
 /// gate off (plain nearest neighbour).
 pub fn response(
     queries: &[[f64; 3]],
@@ -31,6 +32,7 @@ pub fn response(
     delta_cd_m: f64,
     normal_angle_deg: f64,
     candidates: usize,
+    fallback_nearest: bool,
 ) -> Vec<f32> {
     let cos_max = normal_angle_deg.to_radians().cos() as f32;
     let delta_sq = delta_cd_m * delta_cd_m;
@@ -50,8 +52,13 @@ pub fn response(
                         .is_none_or(|qn| compatible(qn[i], reference.normal[j], cos_max))
             });
             // None compatible: the bound the search proves (see the doc).
+            let fallback = if fallback_nearest {
+                nb.first()
+            } else {
+                nb.last()
+            };
             let d = hit
-                .or(nb.last())
+                .or(fallback)
                 .map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt());
             d.min(delta_cd_m) as f32
         })
@@ -205,14 +212,22 @@ mod tests {
         // with a vertical normal at the same place must find the plane instead (farther).
         let q = [[9.5, 5.0, 3.0], [9.5, 5.0, 3.0]];
         let qn = [[1.0f32, 0.0, 0.0], [0.0, 0.0, 1.0]];
-        let c = response(&q, Some(&qn), &reference, 10.0, 40.0, 16);
+        let c = response(&q, Some(&qn), &reference, 10.0, 40.0, 16, false);
         assert!((c[0] - 0.5).abs() < 1e-6, "{c:?}");
         assert!((c[1] - 9.25f32.sqrt()).abs() < 1e-4, "{c:?}");
         // No gate: the nearest point.
-        let c = response(&q, None, &reference, 10.0, 40.0, 16);
+        let c = response(&q, None, &reference, 10.0, 40.0, 16, false);
         assert!((c[1] - 0.5).abs() < 1e-6);
         // Clamp at δ_cd.
-        let far = response(&[[100.0, 0.0, 0.0]], None, &reference, 10.0, 40.0, 16);
+        let far = response(
+            &[[100.0, 0.0, 0.0]],
+            None,
+            &reference,
+            10.0,
+            40.0,
+            16,
+            false,
+        );
         assert_eq!(far[0], 10.0);
     }
 
@@ -227,16 +242,21 @@ mod tests {
             tree: &tree,
             normal: &rn,
         };
-        let c = response(
-            &[[0.0; 3]],
-            Some(&[[0.0, 0.0, 1.0]]),
-            &reference,
-            10.0,
-            40.0,
-            4,
-        );
+        let gate = |nearest: bool| {
+            response(
+                &[[0.0; 3]],
+                Some(&[[0.0, 0.0, 1.0]]),
+                &reference,
+                10.0,
+                40.0,
+                4,
+                nearest,
+            )[0]
+        };
         // The 4th nearest is at hypot(0.15, 0.2) = 0.25 m: a lower bound, far below τ_cd.
-        assert!((c[0] - 0.25).abs() < 1e-6, "{c:?}");
+        assert!((gate(false) - 0.25).abs() < 1e-6);
+        // The nearest fallback: hypot(0.05, 0.2).
+        assert!((gate(true) - 0.0425f32.sqrt()).abs() < 1e-6);
     }
 
     #[test]

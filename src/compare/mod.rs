@@ -67,7 +67,7 @@ use serde::Serialize;
 
 use crate::camera::Camera;
 use crate::cloud::Cloud;
-use crate::config::{CompareConfig, TauSsMode};
+use crate::config::{CompareConfig, GateFallback, TauSsMode};
 use crate::eval::{ChangeKind, ChangePoint, ChangeSet, Epoch};
 use crate::sfm::Pose;
 
@@ -499,6 +499,11 @@ fn direction(
         tree: &pr.tree,
         normal: &pr.normal,
     };
+    let fallback_nearest = match cfg.normal_gate_fallback {
+        GateFallback::Auto => q.cloud.track_len.is_some(),
+        GateFallback::Nearest => true,
+        GateFallback::Farthest => false,
+    };
     let raw = detect::response(
         &s_xyz,
         cfg.normal_check.then_some(&s_normal[..]),
@@ -506,6 +511,7 @@ fn direction(
         cfg.delta_cd_m,
         cfg.normal_angle_deg,
         cfg.normal_candidates,
+        fallback_nearest,
     );
     let filtered = if cfg.mean_filter && cfg.mean_filter_k > 0 {
         let s_tree = LocalTree::new(&s_xyz, origin);
@@ -609,6 +615,7 @@ fn direction(
                 cfg.delta_cd_m,
                 cfg.normal_angle_deg,
                 cfg.normal_candidates,
+                fallback_nearest,
             )
         };
         let eligible = |idx: &[usize]| -> Vec<bool> {
