@@ -946,20 +946,16 @@ fn stream_epoch(
         let (txs, rxs): (Vec<_>, Vec<_>) = (0..parts)
             .map(|_| crossbeam::channel::bounded::<Msg>(1))
             .unzip();
-        let (back_tx, back_rx) = crossbeam::channel::bounded::<Arc<Chunk>>(2 * parts + 2);
+        // Chunks come back for reuse from whichever placer lets go of them last (so their
+        // buffers, several MiB each, are not freed and faulted in again for every chunk).
+        let (back_tx, back_rx) = crossbeam::channel::bounded::<Chunk>(2 * parts + 2);
         let (schema_r, path_r) = (&schema, &path);
         s.spawn(move || {
             let mut reader = reader;
             let mut first_index = 0u64;
             loop {
                 // A recycled chunk, once every placer has let go of it.
-                let mut buf = Chunk::default();
-                while let Ok(a) = back_rx.try_recv() {
-                    if let Ok(c) = Arc::try_unwrap(a) {
-                        buf = c;
-                        break;
-                    }
-                }
+                let mut buf = back_rx.try_recv().unwrap_or_default();
                 let read = reader
                     .read_chunk(&mut buf.cloud, chunk_points)
                     .map_err(|source| StoreError::Input { epoch, source })
@@ -996,7 +992,9 @@ fn stream_epoch(
                 for msg in rx.iter() {
                     let Ok(chunk) = msg else { break };
                     placer.place_chunk(&chunk, stager)?;
-                    let _ = back.try_send(chunk);
+                    if let Some(c) = Arc::into_inner(chunk) {
+                        let _ = back.try_send(c);
+                    }
                 }
                 Ok(())
             }));
@@ -1023,7 +1021,9 @@ fn stream_epoch(
                     points: count,
                     total,
                 });
-                let _ = back_tx.try_send(chunk);
+                if let Some(c) = Arc::into_inner(chunk) {
+                    let _ = back_tx.try_send(c);
+                }
             }
         }
         // Closing this placer's queue stops the reader, which closes the others'.
