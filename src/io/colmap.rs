@@ -824,7 +824,15 @@ struct BinSource {
     start: usize,
     end: usize,
     buf_offset: u64,
+    /// Set once [`Self::skip`] has sought past the buffer (a scan over records whose bulk is
+    /// skipped, such as the keypoints of `images.bin`): refills then read only
+    /// [`SPARSE_READ_BYTES`] (or what is needed), not a whole buffer of bytes that the next
+    /// skip would throw away.
+    sparse: bool,
 }
+
+/// Bytes a refill reads in sparse mode (see [`BinSource::sparse`]).
+const SPARSE_READ_BYTES: usize = 4096;
 
 impl BinSource {
     fn open(path: &Path) -> Result<Self, IoError> {
@@ -847,6 +855,7 @@ impl BinSource {
             start: 0,
             end: 0,
             buf_offset: 0,
+            sparse: false,
         })
     }
 
@@ -888,9 +897,14 @@ impl BinSource {
             if self.buf.len() < n {
                 self.buf.resize(n, 0);
             }
+            let limit = if self.sparse {
+                n.max(SPARSE_READ_BYTES).min(self.buf.len())
+            } else {
+                self.buf.len()
+            };
             while self.end < n {
                 let got = loop {
-                    match self.file.read(&mut self.buf[self.end..]) {
+                    match self.file.read(&mut self.buf[self.end..limit]) {
                         Ok(k) => break k,
                         Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                         Err(source) => {
@@ -953,6 +967,7 @@ impl BinSource {
         self.buf_offset = target;
         self.start = 0;
         self.end = 0;
+        self.sparse = true;
         Ok(())
     }
 

@@ -255,9 +255,15 @@ pub struct Frustum {
 impl Frustum {
     /// The view of `pose` through `camera`, cut at `range` (CRS units).
     pub fn new(camera: &Camera, pose: &Pose, range: f64) -> Self {
+        Frustum::with_fov(field_of_view(camera), pose, range)
+    }
+
+    /// The view of `pose` through a camera whose [`field_of_view`] is `fov` (it depends on
+    /// the intrinsics only, so an index over many images computes it once per camera).
+    fn with_fov(fov: Option<[f64; 4]>, pose: &Pose, range: f64) -> Self {
         Frustum {
             pose: *pose,
-            fov: field_of_view(camera),
+            fov,
             range,
         }
     }
@@ -362,11 +368,17 @@ pub fn index_images(
 ) -> BTreeMap<TileId, Vec<u32>> {
     let mut index: BTreeMap<TileId, Vec<u32>> = BTreeMap::new();
     let range = range_m / grid.unit_m;
+    // The field of view of each camera, once (its border is unprojected through the camera
+    // model, a Newton solve per sample with distortion): not once per image.
+    let fovs: BTreeMap<u32, Option<[f64; 4]>> = cameras
+        .iter()
+        .map(|(&id, c)| (id, field_of_view(c)))
+        .collect();
     for (i, image) in images.iter().enumerate() {
-        let Some(camera) = cameras.get(&image.camera_id) else {
+        let Some(&fov) = fovs.get(&image.camera_id) else {
             continue;
         };
-        let f = Frustum::new(camera, &image.pose, range);
+        let f = Frustum::with_fov(fov, &image.pose, range);
         for t in grid.tiles_overlapping(&f.bounds()) {
             if let Some(b) = tiles.get(&t) {
                 if f.meets(b) {
