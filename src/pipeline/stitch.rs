@@ -25,6 +25,9 @@
 //! loaded (the maps and `after_registered.ply` stream tile by tile too).
 
 use std::collections::{BTreeMap, HashMap};
+use std::hash::BuildHasherDefault;
+
+use crate::compare::visibility::VoxelHasher;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -124,9 +127,12 @@ fn linked(p: &ChangePoint, q: &ChangePoint, r2: f64) -> bool {
     q.change == p.change && (0..3).map(|k| (p.xyz[k] - q.xyz[k]).powi(2)).sum::<f64>() <= r2
 }
 
-/// A hash grid of points (indices into a slice), cell side `link_m`.
-fn hash_grid(points: &[ChangePoint], link_m: f64) -> HashMap<(i64, i64, i64), Vec<u32>> {
-    let mut grid: HashMap<(i64, i64, i64), Vec<u32>> = HashMap::new();
+/// Changed points (indices into a slice) by cell of side `link_m`, with a fast deterministic
+/// hasher (the default SipHash was an eighth of stitch's time).
+type CellGrid = HashMap<(i64, i64, i64), Vec<u32>, BuildHasherDefault<VoxelHasher>>;
+
+fn hash_grid(points: &[ChangePoint], link_m: f64) -> CellGrid {
+    let mut grid = CellGrid::default();
     for (i, p) in points.iter().enumerate() {
         grid.entry(cell(p.xyz, link_m)).or_default().push(i as u32);
     }
@@ -134,12 +140,7 @@ fn hash_grid(points: &[ChangePoint], link_m: f64) -> HashMap<(i64, i64, i64), Ve
 }
 
 /// Calls `f` with every point of `grid` in the 27 cells around `p`.
-fn near(
-    grid: &HashMap<(i64, i64, i64), Vec<u32>>,
-    p: [f64; 3],
-    link_m: f64,
-    mut f: impl FnMut(u32),
-) {
+fn near(grid: &CellGrid, p: [f64; 3], link_m: f64, mut f: impl FnMut(u32)) {
     let c = cell(p, link_m);
     for dx in -1..=1 {
         for dy in -1..=1 {
@@ -154,18 +155,73 @@ fn near(
 
 /// The connected components of `points` (same change type, within `link_m`): each point's
 /// component, numbered in order of each component's first point, and their count.
+///
+/// On a grid of cells of side `link_m / √3` (with a hair of margin), two points of one type
+/// in the same cell are always linked, so a cell is joined at once; cells up to two apart
+/// are then joined by the first linked pair found, and not searched at all once they are in
+/// one component. The components are those of the link graph, whatever the search order.
 pub fn components(points: &[ChangePoint], link_m: f64) -> (Vec<u32>, usize) {
     let n = points.len();
-    let grid = hash_grid(points, link_m);
+    let side = link_m / 3f64.sqrt() * (1.0 - 1e-9);
+    let key = |p: &ChangePoint| {
+        let c = cell(p.xyz, side);
+        (p.change.code(), c.0, c.1, c.2)
+    };
+    let mut cells: HashMap<(u8, i64, i64, i64), Vec<u32>, BuildHasherDefault<VoxelHasher>> =
+        HashMap::default();
+    let mut order: Vec<(u8, i64, i64, i64)> = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        let k = key(p);
+        let list = cells.entry(k).or_default();
+        if list.is_empty() {
+            order.push(k);
+        }
+        list.push(i as u32);
+    }
     let mut dsu = Dsu((0..n as u32).collect());
     let r2 = link_m * link_m;
-    for (i, p) in points.iter().enumerate() {
-        near(&grid, p.xyz, link_m, |j| {
-            if (j as usize) > i && linked(p, &points[j as usize], r2) {
-                dsu.union(i as u32, j);
-            }
-        });
+    for k in &order {
+        let list = &cells[k];
+        for &j in &list[1..] {
+            dsu.union(list[0], j);
+        }
     }
+    for k in &order {
+        let a = &cells[k];
+        for dx in -2i64..=2 {
+            for dy in -2i64..=2 {
+                for dz in -2i64..=2 {
+                    // Each pair of cells once, and only those whose boxes come within link_m.
+                    if (dx, dy, dz) <= (0, 0, 0) {
+                        continue;
+                    }
+                    let gap = |d: i64| (side * (d.abs() - 1).max(0) as f64).powi(2);
+                    if gap(dx) + gap(dy) + gap(dz) > r2 {
+                        continue;
+                    }
+                    let Some(b) = cells.get(&(k.0, k.1 + dx, k.2 + dy, k.3 + dz)) else {
+                        continue;
+                    };
+                    if dsu.find(a[0]) == dsu.find(b[0]) {
+                        continue;
+                    }
+                    'pairs: for &i in a {
+                        for &j in b {
+                            if linked(&points[i as usize], &points[j as usize], r2) {
+                                dsu.union(i, j);
+                                break 'pairs;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    numbered(&mut dsu, n)
+}
+
+/// Each point's component in the order of each component's first point, and their count.
+fn numbered(dsu: &mut Dsu, n: usize) -> (Vec<u32>, usize) {
     let mut number = vec![u32::MAX; n];
     let mut count = 0u32;
     let comp = (0..n as u32)
@@ -179,6 +235,24 @@ pub fn components(points: &[ChangePoint], link_m: f64) -> (Vec<u32>, usize) {
         })
         .collect();
     (comp, count as usize)
+}
+
+/// The same components by the plain search (every pair of points in neighbouring cells of
+/// side `link_m`), for the test of [`components`].
+#[cfg(test)]
+fn components_plain(points: &[ChangePoint], link_m: f64) -> (Vec<u32>, usize) {
+    let n = points.len();
+    let grid = hash_grid(points, link_m);
+    let mut dsu = Dsu((0..n as u32).collect());
+    let r2 = link_m * link_m;
+    for (i, p) in points.iter().enumerate() {
+        near(&grid, p.xyz, link_m, |j| {
+            if (j as usize) > i && linked(p, &points[j as usize], r2) {
+                dsu.union(i as u32, j);
+            }
+        });
+    }
+    numbered(&mut dsu, n)
 }
 
 /// A region's summary while the layer is read, in layer order.
@@ -320,7 +394,7 @@ pub struct ChangeLayer {
 struct Strip {
     points: Vec<ChangePoint>,
     node: Vec<u32>,
-    grid: HashMap<(i64, i64, i64), Vec<u32>>,
+    grid: CellGrid,
     /// Partners after this tile in Morton order that are still to be read.
     left: usize,
 }
@@ -428,7 +502,7 @@ impl ChangeLayer {
                 let mut strip = Strip {
                     points: Vec::new(),
                     node: Vec::new(),
-                    grid: HashMap::new(),
+                    grid: CellGrid::default(),
                     left: later.len(),
                 };
                 for (i, p) in set.points.iter().enumerate() {
@@ -793,6 +867,51 @@ mod tests {
                 .collect();
             if q.len() == whole.len() {
                 assert_eq!(q, whole);
+            }
+        }
+    }
+
+    #[test]
+    fn grid_components_equal_the_plain_search() {
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..6 {
+            // Clusters of varying density, two change types, on UTM-sized coordinates.
+            let spread = [2.0, 5.0, 20.0, 60.0, 3.0, 150.0][case];
+            let pts: Vec<ChangePoint> = (0..3000)
+                .map(|i| {
+                    let c = (i % 7) as f64 * 9.0;
+                    ChangePoint {
+                        xyz: [
+                            370_000.0 + c + rnd() * spread,
+                            143_000.0 + c + rnd() * spread,
+                            10.0 + rnd() * spread * 0.2,
+                        ],
+                        epoch: crate::eval::Epoch::Before,
+                        point_id: i,
+                        change: if rnd() < 0.5 {
+                            ChangeKind::Disappeared
+                        } else {
+                            ChangeKind::Appeared
+                        },
+                        response_m: 3.0,
+                        region: -1,
+                    }
+                })
+                .collect();
+            for link in [0.5, 1.5] {
+                let a = components(&pts, link);
+                assert_eq!(a, components_plain(&pts, link), "case {case}, link {link}");
+                assert!(
+                    a.1 > 1 && a.1 < pts.len(),
+                    "case {case}: {} components",
+                    a.1
+                );
             }
         }
     }

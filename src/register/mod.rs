@@ -146,10 +146,69 @@ impl TileWarp {
 
 /// The city's warp: the tiles' warps blended with partition-of-unity weights, so a point's
 /// displacement does not depend on which tile saw it and is continuous across seams.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Build it with [`WarpField::new`] (or deserialise it) and do not change `tiles` afterwards:
+/// the lookup index is built from them on first use.
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct WarpField {
     pub version: u32,
     pub tiles: Vec<TileWarp>,
+    /// Which tiles' buffered extents meet each cell of a coarse grid, built on first use: a
+    /// point looks only at the few tiles that can weigh on it, not at every tile of the city.
+    #[serde(skip)]
+    index: std::sync::OnceLock<FieldIndex>,
+}
+
+/// Tiles by coarse grid cell (the cell as large as the largest buffered tile, so a tile meets
+/// at most four cells); tile indices ascending, so sums run in the same order as over all
+/// tiles and give the same bits.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct FieldIndex {
+    cell_m: f64,
+    cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+}
+
+impl FieldIndex {
+    fn build(tiles: &[TileWarp]) -> Self {
+        let cell_m = tiles
+            .iter()
+            .map(|t| {
+                let (lo, hi) = t.tile.buffered();
+                (hi[0] - lo[0]).max(hi[1] - lo[1])
+            })
+            .fold(0.0f64, f64::max);
+        let mut index = FieldIndex {
+            cell_m,
+            cells: Default::default(),
+        };
+        if !(cell_m.is_finite() && cell_m > 0.0) {
+            return index;
+        }
+        for (i, t) in tiles.iter().enumerate() {
+            let (lo, hi) = t.tile.buffered();
+            let (x0, y0) = index.cell([lo[0], lo[1], 0.0]);
+            let (x1, y1) = index.cell([hi[0], hi[1], 0.0]);
+            for cx in x0..=x1 {
+                for cy in y0..=y1 {
+                    index.cells.entry((cx, cy)).or_default().push(i as u32);
+                }
+            }
+        }
+        index
+    }
+
+    fn cell(&self, p: [f64; 3]) -> (i64, i64) {
+        (
+            (p[0] / self.cell_m).floor() as i64,
+            (p[1] / self.cell_m).floor() as i64,
+        )
+    }
+}
+
+impl PartialEq for WarpField {
+    /// The warps; the lookup index is a cache.
+    fn eq(&self, other: &Self) -> bool {
+        self.version == other.version && self.tiles == other.tiles
+    }
 }
 
 impl WarpField {
@@ -157,6 +216,7 @@ impl WarpField {
         WarpField {
             version: WARP_FORMAT_VERSION,
             tiles,
+            index: std::sync::OnceLock::new(),
         }
     }
 
@@ -165,7 +225,18 @@ impl WarpField {
     pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
         let mut acc = [0.0; 3];
         let mut wsum = 0.0;
-        for t in &self.tiles {
+        let index = self.index.get_or_init(|| FieldIndex::build(&self.tiles));
+        let near: &[u32] = if index.cell_m > 0.0 {
+            index
+                .cells
+                .get(&index.cell(p))
+                .map_or(&[], |v| v.as_slice())
+        } else {
+            &[]
+        };
+        // A tile weighs on p only strictly inside its buffered extent, which lies in the
+        // cells the index lists it under.
+        for t in near.iter().map(|&i| &self.tiles[i as usize]) {
             let w = t.tile.blend_weight(p);
             if w > 0.0 {
                 let d = t.displacement(p);
