@@ -893,7 +893,7 @@ fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow:
     if let Some(t) = &a.debug_tile {
         anyhow::ensure!(!register, "--debug-tile is an option of `compare`");
         let id = parse_tile_id(t)?;
-        for path in opts.install_pool(|| pipeline::compare_debug(&store, &run, id, config))? {
+        for path in opts.install(|| pipeline::compare_debug(&store, &run, id, config))? {
             println!("{}", path.display());
         }
         return Ok(0);
@@ -974,9 +974,9 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
         let comments: Vec<String> = info
             .crs
             .as_ref()
-            .and_then(|c| c.epsg)
-            .map(|e| vec![format!("crs EPSG:{e}")])
-            .unwrap_or_default();
+            .and_then(crate::io::ply::crs_comment)
+            .into_iter()
+            .collect();
         let mut w = PlyWriter::create(&a.output, &default_properties(&info.schema), &comments)?;
         while reader.read_chunk(&mut chunk, config.input.chunk_points)? > 0 {
             w.write_chunk(&chunk)?;

@@ -71,6 +71,24 @@ impl Aabb {
         x >= self.min[0] && x <= self.max[0] && y >= self.min[1] && y <= self.max[1]
     }
 
+    /// Whether `p` lies in the box (bounds included).
+    pub fn contains(&self, p: [f64; 3]) -> bool {
+        (0..3).all(|k| p[k] >= self.min[k] && p[k] <= self.max[k])
+    }
+
+    /// Whether two boxes overlap (touching counts).
+    pub fn intersects(&self, o: &Aabb) -> bool {
+        (0..3).all(|k| self.min[k] <= o.max[k] && o.min[k] <= self.max[k])
+    }
+
+    /// The box grown by `d` on every side.
+    pub fn grown(&self, d: f64) -> Aabb {
+        Aabb {
+            min: [self.min[0] - d, self.min[1] - d, self.min[2] - d],
+            max: [self.max[0] + d, self.max[1] + d, self.max[2] + d],
+        }
+    }
+
     /// Whether the xy footprints of two boxes overlap.
     pub fn intersects_xy(&self, o: &Aabb) -> bool {
         self.min[0] <= o.max[0]

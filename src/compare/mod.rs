@@ -21,7 +21,8 @@
 //!    cloud, and disappeared points the other way round;
 //! 4. the response C(x) = min(δ_cd, distance to the nearest normal-compatible point of the
 //!    other cloud) ([`detect::response`]; when none of the `normal_candidates` nearest is
-//!    compatible, the farthest candidate's distance, the bound the search proves);
+//!    compatible, `normal_gate_fallback` picks the nearest candidate's distance for SfM
+//!    clouds, the farthest, the bound the search proves, for LiDAR);
 //! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
 //!    (2 m). A changed vehicle's stable subset holds tens of points within 2 m of each other,
@@ -618,8 +619,15 @@ fn direction(
                 fallback_nearest,
             )
         };
+        // The responses the fill computes, kept for the points it labels.
+        let reached = std::sync::Mutex::new(vec![f32::NAN; pq.kept_xyz.len()]);
         let eligible = |idx: &[usize]| -> Vec<bool> {
             let own = own_response(idx);
+            let mut cache = reached.lock().unwrap_or_else(|e| e.into_inner());
+            for (&j, &c) in idx.iter().zip(&own) {
+                cache[j] = c;
+            }
+            drop(cache);
             let far: Vec<usize> = (0..idx.len())
                 .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
                 .collect();
@@ -643,10 +651,20 @@ fn direction(
         let grown: Vec<usize> = (0..on.len())
             .filter(|&j| on[j] && label[pq.kept[j]].is_none())
             .collect();
-        for (&j, c) in grown.iter().zip(own_response(&grown)) {
-            let i = pq.kept[j];
-            label[i] = Some(kind);
-            response_m[i] = c;
+        // Every grown point was asked about by the fill (seeds are labelled already); its
+        // response is the one computed then.
+        let mut reached = reached.into_inner().unwrap_or_else(|e| e.into_inner());
+        let missing: Vec<usize> = grown
+            .iter()
+            .copied()
+            .filter(|&j| reached[j].is_nan())
+            .collect();
+        for (&j, c) in missing.iter().zip(own_response(&missing)) {
+            reached[j] = c;
+        }
+        for &j in &grown {
+            label[pq.kept[j]] = Some(kind);
+            response_m[pq.kept[j]] = reached[j];
         }
     } else if cfg.repopulate && !seeds.is_empty() {
         let seed_xyz: Vec<[f64; 3]> = seeds.iter().map(|&sj| s_xyz[sj]).collect();

@@ -70,11 +70,6 @@ pub enum PipelineError {
     NoTile(TileId),
     #[error("tile {0} has points in one epoch only: nothing to compare")]
     OneEpoch(TileId),
-    #[error("{path}: {source}")]
-    Dir {
-        path: PathBuf,
-        source: std::io::Error,
-    },
 }
 
 /// Which tiles a process handles: tile `k` of the Morton order belongs to shard `k % count`.
@@ -296,13 +291,7 @@ impl StageOptions {
     }
 
     /// Runs `f` in this run's rayon pool (or the global one).
-    /// Runs `f` inside this stage's thread pool (the whole pool: for one-off work such as
-    /// [`compare_debug`]).
-    pub fn install_pool<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
-        self.install(f)
-    }
-
-    fn install<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+    pub(crate) fn install<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
         match &self.pool {
             Some(p) => p.install(f),
             None => f(),
@@ -646,7 +635,6 @@ pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, 
         .collect())
 }
 
-/// One tile compared: its record and its owned changed points.
 /// Each epoch's τ_ss in percentile mode (`compare.tau_ss_mode = "percentile"`): the
 /// percentile of the track lengths of every point of the epoch (the core points of every
 /// tile, so each point counts once), the same for every tile, shard and tiling. `None` in
@@ -765,15 +753,12 @@ pub fn compare_debug(
     if !store.has_tile(id) {
         return Err(PipelineError::NoTile(id));
     }
-    for n in neighbourhood(store, id) {
-        read_required::<RegisterRecord>(run.warp_path(n), "compare", "register", n)?;
-    }
     let tau_ss = epoch_tau_ss(store, cfg);
     let t = compare_tile(store, run, id, cfg, tau_ss)?.ok_or(PipelineError::OneEpoch(id))?;
     let dir = run.root.join("debug");
-    std::fs::create_dir_all(&dir).map_err(|e| PipelineError::Dir {
+    std::fs::create_dir_all(&dir).map_err(|source| IoError::Write {
         path: dir.clone(),
-        source: e,
+        source,
     })?;
     let mut written = Vec::new();
     for (name, cloud, core, res) in [
@@ -840,6 +825,7 @@ pub fn compare_debug(
     Ok(written)
 }
 
+/// One tile compared: its record and its owned changed points.
 struct Compared {
     rec: CompareRecord,
     changes: ChangeSet,

@@ -399,22 +399,6 @@ struct Strip {
     left: usize,
 }
 
-/// `b` grown by `d` on every side.
-fn grown(b: &Aabb, d: f64) -> Aabb {
-    Aabb {
-        min: [b.min[0] - d, b.min[1] - d, b.min[2] - d],
-        max: [b.max[0] + d, b.max[1] + d, b.max[2] + d],
-    }
-}
-
-fn contains(b: &Aabb, p: [f64; 3]) -> bool {
-    (0..3).all(|k| p[k] >= b.min[k] && p[k] <= b.max[k])
-}
-
-fn intersects(a: &Aabb, b: &Aabb) -> bool {
-    (0..3).all(|k| a.min[k] <= b.max[k] && b.min[k] <= a.max[k])
-}
-
 impl ChangeLayer {
     /// Reads the changed points of the tiles of `store` whose comparison succeeded
     /// (`compared`, Morton order) and finds the regions; see the module docs.
@@ -477,9 +461,9 @@ impl ChangeLayer {
                 let Some(strip) = strips[b].as_mut() else {
                     continue;
                 };
-                let zone = layer.tiles[b].bounds.map(|bb| grown(&bb, link_m));
+                let zone = layer.tiles[b].bounds.map(|bb| bb.grown(link_m));
                 for (i, p) in set.points.iter().enumerate() {
-                    if !zone.is_some_and(|z| contains(&z, p.xyz)) {
+                    if !zone.is_some_and(|z| z.contains(p.xyz)) {
                         continue;
                     }
                     near(&strip.grid, p.xyz, link_m, |j| {
@@ -496,7 +480,7 @@ impl ChangeLayer {
             let later: Vec<Aabb> = partners[a]
                 .iter()
                 .filter(|&&c| c > a)
-                .filter_map(|&c| layer.tiles[c].bounds.map(|bc| grown(&bc, link_m)))
+                .filter_map(|&c| layer.tiles[c].bounds.map(|bc| bc.grown(link_m)))
                 .collect();
             if !later.is_empty() {
                 let mut strip = Strip {
@@ -506,7 +490,7 @@ impl ChangeLayer {
                     left: later.len(),
                 };
                 for (i, p) in set.points.iter().enumerate() {
-                    if later.iter().any(|z| contains(z, p.xyz)) {
+                    if later.iter().any(|z| z.contains(p.xyz)) {
                         strip.points.push(*p);
                         strip.node.push(base[a] + comp[i]);
                     }
@@ -563,7 +547,7 @@ impl ChangeLayer {
     /// link distance meet), ascending.
     fn partners(&self, store: &Store) -> Vec<Vec<usize>> {
         let grid = store.grid();
-        let zone = |t: &LayerTile| t.bounds.map(|b| grown(&b, self.link_m));
+        let zone = |t: &LayerTile| t.bounds.map(|b| b.grown(self.link_m));
         let mut cells: BTreeMap<TileId, Vec<usize>> = BTreeMap::new();
         for (k, t) in self.tiles.iter().enumerate() {
             if let Some(z) = zone(t) {
@@ -585,7 +569,7 @@ impl ChangeLayer {
                     .filter_map(|c| cells.get(c))
                     .flatten()
                     .copied()
-                    .filter(|&o| o != k && self.tiles[o].bounds.is_some_and(|b| intersects(&z, &b)))
+                    .filter(|&o| o != k && self.tiles[o].bounds.is_some_and(|b| z.intersects(&b)))
                     .collect();
                 out.sort_unstable();
                 out.dedup();
