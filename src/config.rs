@@ -32,7 +32,7 @@ pub enum ConfigError {
     #[error("config {origin}: {field} = {value}: {msg}")]
     Invalid {
         origin: String,
-        field: &'static str,
+        field: String,
         value: String,
         msg: String,
     },
@@ -481,10 +481,10 @@ impl Config {
 
     /// Checks ranges that the types cannot express.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
-        let bad = |field: &'static str, value: String, msg: &str| {
+        let bad = |field: &str, value: String, msg: &str| {
             Err(ConfigError::Invalid {
                 origin: origin.into(),
-                field,
+                field: field.into(),
                 value,
                 msg: msg.into(),
             })
@@ -569,6 +569,12 @@ impl Config {
                 c.normal_k.to_string(),
                 "must be at least 3 (a plane needs 3 points)",
             );
+        }
+        // The comparison's own checks of the rest of its section.
+        if let Err(crate::compare::CompareError::Config { field, value, msg }) =
+            crate::compare::check_config(c)
+        {
+            return bad(&format!("compare.{field}"), value, &msg);
         }
         if self.input.chunk_points == 0 {
             return bad("input.chunk_points", "0".into(), "must be positive");

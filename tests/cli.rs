@@ -147,6 +147,16 @@ fn new_pipeline_keys_are_checked() {
             "[pipeline]\nregion_link_m = -1.0\n",
             "pipeline.region_link_m",
         ),
+        (
+            "variation.toml",
+            "[compare]\nnormal_max_variation = 0.0\n",
+            "compare.normal_max_variation",
+        ),
+        (
+            "fallback.toml",
+            "[compare]\nnormal_gate_fallback = \"sideways\"\n",
+            "normal_gate_fallback",
+        ),
     ] {
         let p = dir.path().join(name);
         std::fs::write(&p, text).unwrap();

@@ -537,4 +537,13 @@ fn the_debug_export_of_a_tile_matches_its_result() {
     ]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("not in the store"));
+    let bad = citydiff(&[
+        "compare",
+        "--out",
+        r.to_str().unwrap(),
+        "--debug-tile",
+        "foo",
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected IX_IY"));
 }

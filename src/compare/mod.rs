@@ -261,7 +261,9 @@ pub fn compare_clouds(
     })
 }
 
-fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
+/// Checks the comparison's parameters; [`crate::config::Config::validate`] runs it when a
+/// configuration is loaded, so a bad value is refused before any tile is compared.
+pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
     let bad = |field: &'static str, value: String, msg: &str| {
         Err(CompareError::Config {
             field,
