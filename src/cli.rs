@@ -233,6 +233,14 @@ pub struct ReconstructArgs {
     /// Mapper.abs_pose_min_num_inliers.
     #[arg(long, default_value_t = 15)]
     pub abs_pose_min_num_inliers: u32,
+    /// Times the mapper may run (new random seed each time) while fewer than
+    /// --min-inlier-fraction of the positioned images are registered and fit their positions
+    /// (a bent model); the attempt with most such images is kept.
+    #[arg(long, default_value_t = 5)]
+    pub mapping_attempts: u32,
+    /// See --mapping-attempts.
+    #[arg(long, default_value_t = 0.8)]
+    pub min_inlier_fraction: f64,
     /// How the model is geo-registered to the GNSS positions.
     #[arg(long, value_enum, default_value = "auto")]
     pub georef: GeorefArg,
@@ -708,6 +716,8 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
     o.init_min_tri_angle_deg = a.init_min_tri_angle_deg;
     o.init_min_num_inliers = a.init_min_num_inliers;
     o.abs_pose_min_num_inliers = a.abs_pose_min_num_inliers;
+    o.mapping_attempts = a.mapping_attempts;
+    o.min_inlier_fraction = a.min_inlier_fraction;
     o.georef.method = match a.georef {
         GeorefArg::Auto => GeorefMethod::Auto,
         GeorefArg::Positions => GeorefMethod::Positions,

@@ -77,10 +77,13 @@ fn lund_photos_register_and_fit_exif_gps() {
     );
     assert!(report.camera.focal_fixed);
     // Phone-GPS accuracy (the reference model fits with a mean of about 4 m). COLMAP's
-    // mapper is not deterministic with threads: runs misplace an odd image (04.jpg 200 m off
-    // in one run) or bend the first few photos of the walk away (01-06.jpg in a CI run, 6 of
-    // 29). The robust fit names those outliers; at most a quarter of the images may be, and
-    // the accuracy must hold for the rest.
+    // matching is not deterministic with threads, and the mapper, given one database, bends
+    // the walk for some random seeds: 18-25.jpg off in a CI run (8 of 29, scale 20.9 m/unit
+    // instead of 15.9); on one kept database seeds 1, 3 and 8 of 0-8 left 22-25.jpg out.
+    // reconstruct maps again (seeds 0, 1, ...) while under 80% of the images fit, up to 5
+    // times; the robust fit names the remaining outliers; at most a quarter of the images may
+    // be, and the accuracy must hold for the rest.
+    assert!((1..=5).contains(&report.mapping_attempts));
     let g = &report.georef;
     eprintln!("outliers {:?}", g.outlier_images);
     let outliers = g.pairs - g.inliers;
@@ -210,7 +213,209 @@ fn bad_options_and_inputs_are_refused_before_colmap_runs() {
         ),
         "{e}"
     );
+    for (attempts, fraction, field) in [
+        (0, 0.8, "mapping_attempts"),
+        (3, 1.5, "min_inlier_fraction"),
+    ] {
+        let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
+        opts.mapping_attempts = attempts;
+        opts.min_inlier_fraction = fraction;
+        let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
+        assert!(
+            matches!(e, ReconstructError::BadOption { name, .. } if name == field),
+            "{e}"
+        );
+    }
     let opts = ReconstructOptions::new(out.path().join("no-such-dir"), out.path().to_path_buf());
     let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
     assert!(e.to_string().contains("no-such-dir"), "{e}");
+}
+
+/// A stand-in for COLMAP (a shell script): `help` prints a 3.8 banner, features and matching
+/// do nothing, and `mapper --random_seed=S` copies `models/seed_S` (if there is one) to
+/// `OUTPUT/0`, so each mapping attempt's outcome is fixed by the test.
+fn fake_colmap(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let models = dir.join("models");
+    let script = format!(
+        r#"#!/bin/sh
+cmd="$1"; shift
+case "$cmd" in
+  help) echo "COLMAP 3.8 -- Structure-from-Motion and Multi-View Stereo"
+        echo "              (Commit Unknown on Unknown without CUDA)" ;;
+  mapper)
+    out=""; seed=0
+    for a in "$@"; do
+      case "$a" in
+        --output_path=*) out="${{a#--output_path=}}" ;;
+        --random_seed=*) seed="${{a#--random_seed=}}" ;;
+      esac
+    done
+    echo "Finding good initial image pair"
+    if [ -d "{models}/seed_$seed" ]; then cp -r "{models}/seed_$seed" "$out/0"; fi ;;
+  *) ;;
+esac
+exit 0
+"#,
+        models = models.display()
+    );
+    let path = dir.join("colmap");
+    std::fs::write(&path, script).unwrap();
+    std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).unwrap();
+    path
+}
+
+/// A model of the Lund photos whose cameras sit at their EXIF GPS positions (UTM 33N) in a
+/// COLMAP-like frame (scale 1/16, `y` down), the ones in `bent` pushed 60 m sideways.
+fn lund_model(bent: &[usize]) -> citydiff::sfm::SfmModel {
+    use citydiff::camera::{Camera, CameraModel};
+    use citydiff::sfm::{Image, Observation, Point3D, Pose, SfmModel, TrackElement};
+    let to_utm = Transformer::new(
+        &Crs::parse("EPSG:4326").unwrap(),
+        &Crs::parse("EPSG:32633").unwrap(),
+    )
+    .unwrap();
+    let mut names: Vec<String> = std::fs::read_dir(fixtures())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".jpg"))
+        .collect();
+    names.sort();
+    let world: Vec<[f64; 3]> = names
+        .iter()
+        .map(|n| {
+            let gps = poses::read_exif(&fixtures().join(n)).unwrap().unwrap().gps;
+            to_utm.transform_point(gps.unwrap()).unwrap()
+        })
+        .collect();
+    let c = world[0];
+    let mut model = SfmModel::default();
+    model.cameras.insert(
+        1,
+        Camera {
+            id: 1,
+            model: CameraModel::SimpleRadial,
+            width: 1024,
+            height: 768,
+            params: vec![970.0, 512.0, 384.0, 0.0],
+        },
+    );
+    let n = names.len();
+    for (i, (name, w)) in names.iter().zip(&world).enumerate() {
+        let side_m = if bent.contains(&(i + 1)) { 60.0 } else { 0.0 };
+        // world (east, north, up) -> model (east, -up, north) / 16: a proper rotation.
+        let centre = [
+            (w[0] - c[0] + side_m) / 16.0,
+            -(w[2] - c[2]) / 16.0,
+            (w[1] - c[1]) / 16.0,
+        ];
+        let mut points2d = Vec::new();
+        if i + 1 < n {
+            points2d.push(Observation {
+                xy: [500.0, 380.0],
+                point3d_id: Some(i as u64 + 1),
+            });
+        }
+        if i > 0 {
+            points2d.push(Observation {
+                xy: [520.0, 390.0],
+                point3d_id: Some(i as u64),
+            });
+        }
+        model.images.insert(
+            i as u32 + 1,
+            Image {
+                id: i as u32 + 1,
+                pose: Pose::from_center_and_rotation(centre, nalgebra::Rotation3::identity()),
+                camera_id: 1,
+                name: name.clone(),
+                points2d,
+            },
+        );
+    }
+    for i in 0..n - 1 {
+        let a = &model.images[&(i as u32 + 1)];
+        let ca = a.pose.center();
+        model.points.push(Point3D {
+            id: i as u64 + 1,
+            xyz: [ca[0], ca[1], ca[2] + 1.0],
+            rgb: [128; 3],
+            error: 0.5,
+            track: vec![
+                TrackElement {
+                    image_id: i as u32 + 1,
+                    point2d_idx: 0,
+                },
+                TrackElement {
+                    image_id: i as u32 + 2,
+                    point2d_idx: u32::from(i + 2 < n),
+                },
+            ],
+        });
+    }
+    model
+}
+
+/// A bent model (seed 0) and no model (seed 1) are mapped again; the straight one (seed 2) is
+/// kept. With two attempts allowed, the better of the two bad ones is kept, with a warning.
+#[test]
+fn bent_models_are_mapped_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let colmap_bin = fake_colmap(tmp.path());
+    colmap::write_model_binary(
+        &lund_model(&[18, 19, 20, 21, 22, 23, 24, 25]),
+        &tmp.path().join("models/seed_0"),
+    )
+    .unwrap();
+    colmap::write_model_binary(&lund_model(&[]), &tmp.path().join("models/seed_2")).unwrap();
+    let run = |attempts: u32| {
+        let out = tmp.path().join(format!("out{attempts}"));
+        let mut opts = ReconstructOptions::new(fixtures(), out);
+        opts.colmap_bin = Some(colmap_bin.clone());
+        opts.sensor_width_mm = Some(4.54);
+        opts.max_match_distance_m = 250.0;
+        opts.mapping_attempts = attempts;
+        let mut lines = Vec::new();
+        let report = reconstruct(&opts, &mut |l| lines.push(l.to_string()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        (report, lines)
+    };
+    let (report, lines) = run(5);
+    assert_eq!(report.mapping_attempts, 3, "{lines:#?}");
+    assert_eq!(
+        report.georef.inliers, 29,
+        "{:?}",
+        report.georef.outlier_images
+    );
+    assert!(
+        report.georef.residual_max_m < 0.01,
+        "{}",
+        report.georef.residual_max_m
+    );
+    assert!((report.georef.transform.scale - 16.0).abs() < 1e-6);
+    assert!(
+        report.warnings.iter().all(|w| !w.contains("bent")),
+        "{:?}",
+        report.warnings
+    );
+    assert_eq!(
+        lines.iter().filter(|l| l.contains("mapping again")).count(),
+        2,
+        "{lines:#?}"
+    );
+
+    let (report, _) = run(2);
+    assert_eq!(report.mapping_attempts, 2);
+    let mut outliers = report.georef.outlier_images.clone();
+    outliers.sort();
+    let expected: Vec<String> = (18..=25).map(|i| format!("{i:02}.jpg")).collect();
+    assert_eq!(outliers, expected);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("21 of 29") && w.contains("bent")),
+        "{:?}",
+        report.warnings
+    );
 }

@@ -120,6 +120,12 @@ pub struct ReconstructOptions {
     pub abs_pose_min_num_inliers: u32,
     /// Fewer registered images than this fraction is an error (the model is still written).
     pub min_registered_fraction: f64,
+    /// Times the mapper may run (random seeds 0, 1, ...) while fewer than
+    /// `min_inlier_fraction` of the images with a position are registered and agree with the
+    /// geo-registration (a bent model); the attempt with most agreeing images is kept.
+    pub mapping_attempts: u32,
+    /// See `mapping_attempts`.
+    pub min_inlier_fraction: f64,
     pub georef: GeorefOptions,
 }
 
@@ -150,6 +156,8 @@ impl ReconstructOptions {
             init_min_num_inliers: 50,
             abs_pose_min_num_inliers: 15,
             min_registered_fraction: 0.5,
+            mapping_attempts: 5,
+            min_inlier_fraction: 0.8,
             georef: GeorefOptions::default(),
         }
     }
@@ -288,14 +296,6 @@ pub fn reconstruct(
     ] {
         remove_file_if_exists(&stale)?;
     }
-    let sparse = work.join("sparse");
-    if sparse.is_dir() {
-        std::fs::remove_dir_all(&sparse).map_err(|source| IoError::Write {
-            path: sparse.clone(),
-            source,
-        })?;
-    }
-    create_dir(&sparse)?;
     let mut log = ColmapLog::create(&work.join("colmap.log"))?;
     let threads = opts.num_threads.map_or(-1, |n| n as i64).to_string();
     let gpu_flag = if gpu { "1" } else { "0" }.to_string();
@@ -401,90 +401,149 @@ pub fn reconstruct(
     )?;
     let t_matching = t.elapsed().as_secs_f64();
 
-    // 3. Mapping.
+    // 3. Mapping, and 4. geo-registration of each attempt. COLMAP's mapper is not
+    // deterministic with threads (its worker threads seed their own random generators), and
+    // a forward-moving sequence sometimes comes out bent: a stretch of the walk that no
+    // similarity puts on its GNSS fixes. Such a model is mapped again, up to
+    // `mapping_attempts` times, and the attempt whose fit agrees with most fixes is kept.
     let focal_fixed = camera.params.is_some() && !opts.refine_focal_length;
-    let t = Instant::now();
-    progress("mapping: incremental mapper");
-    let mapped = colmap_bin.run(
-        "mapper",
-        &[
-            arg("--database_path", &db),
-            arg("--image_path", &opts.images_dir),
-            arg("--output_path", &sparse),
-            format!("--Mapper.num_threads={threads}"),
-            format!(
-                "--Mapper.init_min_tri_angle={}",
-                opts.init_min_tri_angle_deg
-            ),
-            format!(
-                "--Mapper.init_min_num_inliers={}",
-                opts.init_min_num_inliers
-            ),
-            format!(
-                "--Mapper.abs_pose_min_num_inliers={}",
-                opts.abs_pose_min_num_inliers
-            ),
-            format!(
-                "--Mapper.ba_refine_focal_length={}",
-                if focal_fixed { 0 } else { 1 }
-            ),
-            "--Mapper.ba_refine_principal_point=0".into(),
-        ],
-        &mut log,
-        progress,
-    )?;
-    let t_mapping = t.elapsed().as_secs_f64();
-    let (models_found, best) = largest_model(&sparse)?;
-    let report_path = opts.out_dir.join(REPORT_FILE);
-    let min_registered =
-        ((opts.min_registered_fraction * images.len() as f64).ceil() as usize).max(MIN_IMAGES);
-    let Some(mut model) = best else {
-        if mapped.no_initial_pair_seen && !mapped.initialised {
-            return Err(ReconstructError::NoInitialPair {
-                images: images.len(),
-                pairs: pairs.len(),
-                advice: MAPPER_ADVICE,
-                log: log.path.clone(),
-            });
-        }
-        return Err(ReconstructError::TooFewRegistered {
-            registered: mapped.max_registered,
-            total: images.len(),
-            min: min_registered,
-            advice: MAPPER_ADVICE,
-            see: log.path.clone(),
-        });
-    };
-    progress(&format!(
-        "mapping: {} of {} images registered, {} points",
-        model.images.len(),
-        images.len(),
-        model.points.len()
-    ));
-
-    // 4. Geo-registration.
-    let t = Instant::now();
     let by_name: HashMap<&str, usize> = images
         .iter()
         .enumerate()
         .map(|(i, im)| (im.name.as_str(), i))
         .collect();
-    let mut names = Vec::new();
-    let mut src = Vec::new();
-    let mut dst = Vec::new();
-    for img in model.images.values() {
-        if let Some(p) = by_name
-            .get(img.name.as_str())
-            .and_then(|&i| images[i].position)
-        {
-            names.push(img.name.clone());
-            src.push(img.pose.center());
-            dst.push(p);
+    let report_path = opts.out_dir.join(REPORT_FILE);
+    let min_registered =
+        ((opts.min_registered_fraction * images.len() as f64).ceil() as usize).max(MIN_IMAGES);
+    let (mut t_mapping, mut t_georef) = (0.0, 0.0);
+    let mut best: Option<MappedModel> = None;
+    let mut last_failure: Option<ReconstructError> = None;
+    let mut attempts = 0;
+    for attempt in 0..opts.mapping_attempts {
+        attempts = attempt + 1;
+        let sparse = work.join(if attempt == 0 {
+            "sparse".to_string()
+        } else {
+            format!("sparse_{attempt}")
+        });
+        fresh_dir(&sparse)?;
+        let t = Instant::now();
+        progress(&format!(
+            "mapping: incremental mapper (attempt {} of {})",
+            attempt + 1,
+            opts.mapping_attempts
+        ));
+        let mapped = colmap_bin.run(
+            "mapper",
+            &[
+                arg("--database_path", &db),
+                arg("--image_path", &opts.images_dir),
+                arg("--output_path", &sparse),
+                format!("--random_seed={attempt}"),
+                format!("--Mapper.num_threads={threads}"),
+                format!(
+                    "--Mapper.init_min_tri_angle={}",
+                    opts.init_min_tri_angle_deg
+                ),
+                format!(
+                    "--Mapper.init_min_num_inliers={}",
+                    opts.init_min_num_inliers
+                ),
+                format!(
+                    "--Mapper.abs_pose_min_num_inliers={}",
+                    opts.abs_pose_min_num_inliers
+                ),
+                format!(
+                    "--Mapper.ba_refine_focal_length={}",
+                    if focal_fixed { 0 } else { 1 }
+                ),
+                "--Mapper.ba_refine_principal_point=0".into(),
+            ],
+            &mut log,
+            progress,
+        )?;
+        t_mapping += t.elapsed().as_secs_f64();
+        let (models_found, model) = largest_model(&sparse)?;
+        let Some(model) = model else {
+            last_failure = Some(if mapped.no_initial_pair_seen && !mapped.initialised {
+                ReconstructError::NoInitialPair {
+                    images: images.len(),
+                    pairs: pairs.len(),
+                    advice: MAPPER_ADVICE,
+                    log: log.path.clone(),
+                }
+            } else {
+                ReconstructError::TooFewRegistered {
+                    registered: mapped.max_registered,
+                    total: images.len(),
+                    min: min_registered,
+                    advice: MAPPER_ADVICE,
+                    see: log.path.clone(),
+                }
+            });
+            if attempt + 1 < opts.mapping_attempts {
+                progress("mapping: no model; mapping again");
+            }
+            continue;
+        };
+        progress(&format!(
+            "mapping: {} of {} images registered, {} points",
+            model.images.len(),
+            images.len(),
+            model.points.len()
+        ));
+        let t = Instant::now();
+        let fitted = MappedModel::fit(model, models_found, &by_name, &images, &opts.georef);
+        t_georef += t.elapsed().as_secs_f64();
+        let candidate = match fitted {
+            Ok(c) => c,
+            Err(e) => {
+                if attempt + 1 < opts.mapping_attempts {
+                    progress(&format!("georef: {e}; mapping again"));
+                }
+                last_failure = Some(e.into());
+                continue;
+            }
+        };
+        let agreeing = candidate.inliers();
+        let good = agreeing as f64 >= opts.min_inlier_fraction * with_pos as f64;
+        if best.as_ref().is_none_or(|b| candidate.better_than(b)) {
+            best = Some(candidate);
+        }
+        if good {
+            break;
+        }
+        if attempt + 1 < opts.mapping_attempts {
+            progress(&format!(
+                "georef: only {agreeing} of {with_pos} positioned images registered and fit \
+                 their positions (under {:.0}%: a bent model); mapping again",
+                100.0 * opts.min_inlier_fraction
+            ));
         }
     }
-    let poses_reg: Vec<_> = model.images.values().map(|i| i.pose).collect();
-    let up = georef::camera_up(&poses_reg);
-    let fit = georef::fit_similarity(&src, &dst, up, &opts.georef)?;
+    let Some(MappedModel {
+        mut model,
+        models_found,
+        names,
+        src,
+        dst,
+        fit,
+    }) = best
+    else {
+        return Err(last_failure.unwrap_or(ReconstructError::BadOption {
+            name: "mapping_attempts",
+            msg: "must be at least 1".into(),
+        }));
+    };
+    let agreeing = fit.inliers.iter().filter(|b| **b).count();
+    if (agreeing as f64) < opts.min_inlier_fraction * with_pos as f64 {
+        warnings.push(format!(
+            "only {agreeing} of {with_pos} images with a position are registered and fit it \
+             after {attempts} mapping attempt(s): the model is likely bent; check \
+             georef.per_image and the positions, or raise --mapping-attempts"
+        ));
+    }
+    let t = Instant::now();
     fit.transform.apply_to_model(&mut model);
     let per_image: Vec<ImageResidual> = names
         .iter()
@@ -524,7 +583,7 @@ pub fn reconstruct(
         inlier_residual_mean_m: inl_mean,
         per_image,
     };
-    let t_georef = t.elapsed().as_secs_f64();
+    t_georef += t.elapsed().as_secs_f64();
 
     // 5. Output.
     let model_dir = opts.out_dir.join("model");
@@ -556,6 +615,7 @@ pub fn reconstruct(
             .filter(|i| !registered.contains(i.name.as_str()))
             .map(|i| i.name.clone())
             .collect(),
+        mapping_attempts: attempts,
         models_found,
         points: summary.points,
         observations: summary.observations,
@@ -649,6 +709,12 @@ fn check_options(o: &ReconstructOptions) -> Result<(), ReconstructError> {
     }
     if !(o.init_min_tri_angle_deg.is_finite() && o.init_min_tri_angle_deg > 0.0) {
         return bad("init_min_tri_angle_deg", "must be positive");
+    }
+    if o.mapping_attempts == 0 {
+        return bad("mapping_attempts", "must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&o.min_inlier_fraction) {
+        return bad("min_inlier_fraction", "must be in [0, 1]");
     }
     if !o.images_dir.is_dir() {
         return Err(IoError::Open {
@@ -970,6 +1036,79 @@ pub fn sequential_pairs(
     out.into_iter().collect()
 }
 
+/// One mapping attempt's model with its geo-registration fit (still in model units).
+struct MappedModel {
+    model: SfmModel,
+    models_found: usize,
+    /// Registered images with a position, and per image its model centre and world position.
+    names: Vec<String>,
+    src: Vec<[f64; 3]>,
+    dst: Vec<[f64; 3]>,
+    fit: georef::GeorefFit,
+}
+
+impl MappedModel {
+    /// Fits the similarity from the registered cameras to their positions.
+    fn fit(
+        model: SfmModel,
+        models_found: usize,
+        by_name: &HashMap<&str, usize>,
+        images: &[InputImage],
+        opts: &GeorefOptions,
+    ) -> Result<Self, GeorefError> {
+        let mut names = Vec::new();
+        let mut src = Vec::new();
+        let mut dst = Vec::new();
+        for img in model.images.values() {
+            if let Some(p) = by_name
+                .get(img.name.as_str())
+                .and_then(|&i| images[i].position)
+            {
+                names.push(img.name.clone());
+                src.push(img.pose.center());
+                dst.push(p);
+            }
+        }
+        let poses: Vec<_> = model.images.values().map(|i| i.pose).collect();
+        let up = georef::camera_up(&poses);
+        let fit = georef::fit_similarity(&src, &dst, up, opts)?;
+        Ok(MappedModel {
+            model,
+            models_found,
+            names,
+            src,
+            dst,
+            fit,
+        })
+    }
+
+    fn inliers(&self) -> usize {
+        self.fit.inliers.iter().filter(|b| **b).count()
+    }
+
+    fn inlier_residual_mean_m(&self) -> f64 {
+        let (sum, n) = self
+            .fit
+            .residuals_m
+            .iter()
+            .zip(&self.fit.inliers)
+            .filter(|(_, i)| **i)
+            .fold((0.0, 0usize), |(s, n), (r, _)| (s + r, n + 1));
+        sum / n.max(1) as f64
+    }
+
+    /// More positions agreeing with the fit, then more registered images, then a closer fit.
+    fn better_than(&self, other: &MappedModel) -> bool {
+        let key = |m: &MappedModel| (m.inliers(), m.model.images.len());
+        match key(self).cmp(&key(other)) {
+            std::cmp::Ordering::Equal => {
+                self.inlier_residual_mean_m() < other.inlier_residual_mean_m()
+            }
+            o => o.is_gt(),
+        }
+    }
+}
+
 /// Reads the models in `sparse/0`, `sparse/1`, ... and keeps the one with most images.
 fn largest_model(sparse: &Path) -> Result<(usize, Option<SfmModel>), ReconstructError> {
     let mut dirs: BTreeMap<u32, PathBuf> = BTreeMap::new();
@@ -1020,6 +1159,17 @@ fn create_dir(p: &Path) -> Result<(), IoError> {
         path: p.into(),
         source,
     })
+}
+
+/// `p` as a new empty folder (what an earlier run left there is removed).
+fn fresh_dir(p: &Path) -> Result<(), IoError> {
+    if p.is_dir() {
+        std::fs::remove_dir_all(p).map_err(|source| IoError::Write {
+            path: p.into(),
+            source,
+        })?;
+    }
+    create_dir(p)
 }
 
 fn remove_file_if_exists(p: &Path) -> Result<(), IoError> {

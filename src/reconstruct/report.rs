@@ -30,7 +30,9 @@ pub struct ReconstructReport {
     pub images_registered: usize,
     /// Images COLMAP did not register, by name.
     pub unregistered_images: Vec<String>,
-    /// Models the mapper made; the largest is kept.
+    /// Times the mapper ran (a bent model is mapped again, see `mapping_attempts`).
+    pub mapping_attempts: u32,
+    /// Models the kept mapper run made; the largest is kept.
     pub models_found: usize,
     pub points: usize,
     /// Track elements over all points.
@@ -179,12 +181,14 @@ impl fmt::Display for ReconstructReport {
         )?;
         writeln!(
             f,
-            "images:      {} registered of {} ({} with a position from {}), {} model(s)",
+            "images:      {} registered of {} ({} with a position from {}), {} model(s), \
+             mapping attempt(s) {}",
             self.images_registered,
             self.images_total,
             self.images_with_position,
             self.position_source,
-            self.models_found
+            self.models_found,
+            self.mapping_attempts
         )?;
         if !self.unregistered_images.is_empty() {
             writeln!(f, "unregistered: {}", self.unregistered_images.join(", "))?;
