@@ -17,6 +17,9 @@ pub struct Reference<'a> {
     pub normal: &'a [[f32; 3]],
 }
 
+/// Candidates [`response`] looks at before it asks for all of them.
+const FEW_CANDIDATES: usize = 4;
+
 /// C(x) = min(δ_cd, distance to the nearest point of `reference` whose normal is within the
 /// angle of x's normal), metres. The search looks at the `candidates` nearest reference
 /// points and takes the first compatible one; none compatible gives the distance of the
@@ -40,17 +43,33 @@ pub fn response(
         .par_iter()
         .enumerate()
         .map(|(i, &q)| {
-            let k = if query_normals.is_some() {
-                candidates.max(1)
-            } else {
-                1
+            // Most points match their nearest neighbour: one cheap query settles them (its
+            // distance is the least there is, whichever of equally near points it names).
+            let Some((j, d_sq)) = reference.tree.nearest_one(q) else {
+                return delta_cd_m as f32;
             };
-            let nb = reference.tree.nearest(q, k);
-            let hit = nb.iter().find(|&&(j, d_sq)| {
-                d_sq > delta_sq
-                    || query_normals
-                        .is_none_or(|qn| compatible(qn[i], reference.normal[j], cos_max))
-            });
+            let qn = match query_normals {
+                Some(qn)
+                    if d_sq <= delta_sq && !compatible(qn[i], reference.normal[j], cos_max) =>
+                {
+                    qn
+                }
+                _ => return d_sq.sqrt().min(delta_cd_m) as f32,
+            };
+            // Then a few candidates, then all of them: the first match of a short list is
+            // the first match of the long one (every point nearer than the short list's last
+            // is in it; ties give the same distance).
+            let matches = |&&(j, d_sq): &&(usize, f64)| {
+                d_sq > delta_sq || compatible(qn[i], reference.normal[j], cos_max)
+            };
+            let few = FEW_CANDIDATES.min(candidates);
+            if few > 1 && few < candidates {
+                if let Some(&(_, d_sq)) = reference.tree.nearest(q, few).iter().find(matches) {
+                    return d_sq.sqrt().min(delta_cd_m) as f32;
+                }
+            }
+            let nb = reference.tree.nearest(q, candidates.max(1));
+            let hit = nb.iter().find(matches);
             // None compatible: the bound the search proves (see the doc).
             let fallback = if fallback_nearest {
                 nb.first()
@@ -132,16 +151,15 @@ pub fn repopulate(
 /// the labelled flags, seeds included.
 pub fn grow_gated(
     full: &[[f64; 3]],
+    tree: &LocalTree,
     seeds: &[usize],
     eligible: &(dyn Fn(&[usize]) -> Vec<bool> + Sync),
     radius_m: f64,
     max_hops: u32,
-    origin: [f64; 3],
 ) -> Vec<bool> {
     const UNKNOWN: u8 = 0;
     const ON: u8 = 1;
     const REJECTED: u8 = 2;
-    let tree = LocalTree::new(full, origin);
     let mut state = vec![UNKNOWN; full.len()];
     let mut frontier: Vec<usize> = Vec::new();
     for &s in seeds {
@@ -155,8 +173,9 @@ pub fn grow_gated(
         hops += 1;
         let found: Vec<Vec<usize>> = frontier
             .par_iter()
-            .map(|&i| tree.within(full[i], radius_m))
+            .map(|&i| tree.within_unsorted(full[i], radius_m))
             .collect();
+        // Sorted and deduplicated here, so the order of each search does not matter.
         let mut cand: Vec<usize> = found
             .into_iter()
             .flatten()

@@ -54,6 +54,25 @@ impl LocalTree {
         out
     }
 
+    /// The nearest point to `q` as `(index, squared distance)`. Among equally near points
+    /// it is any one (the tree's choice): callers may rely on the distance only.
+    pub fn nearest_one(&self, q: [f64; 3]) -> Option<(usize, f64)> {
+        let tree = self.tree.as_ref()?;
+        let n = tree.nearest_one::<SquaredEuclidean>(&sub(q, self.origin));
+        Some((n.item as usize, n.distance))
+    }
+
+    /// Whether `pred` holds for some point within `radius_m` of `q`. The points are tried in
+    /// no particular order, which the answer does not depend on.
+    pub fn any_within(&self, q: [f64; 3], radius_m: f64, pred: impl Fn(usize) -> bool) -> bool {
+        let Some(tree) = &self.tree else {
+            return false;
+        };
+        tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
+            .into_iter()
+            .any(|n| pred(n.item as usize))
+    }
+
     /// Every point within `radius_m` of `q`, as indices, sorted.
     pub fn within(&self, q: [f64; 3], radius_m: f64) -> Vec<usize> {
         let Some(tree) = &self.tree else {
@@ -66,6 +85,17 @@ impl LocalTree {
             .collect();
         out.sort_unstable();
         out
+    }
+
+    /// Every point within `radius_m` of `q`, as indices, in no particular order.
+    pub fn within_unsorted(&self, q: [f64; 3], radius_m: f64) -> Vec<usize> {
+        let Some(tree) = &self.tree else {
+            return Vec::new();
+        };
+        tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
+            .into_iter()
+            .map(|n| n.item as usize)
+            .collect()
     }
 
     /// Number of points within `radius_m` of `q`.

@@ -644,11 +644,11 @@ fn direction(
         let seed_kept: Vec<usize> = seeds.iter().map(|&sj| pq.stable[sj]).collect();
         let on = detect::grow_gated(
             &pq.kept_xyz,
+            &pq.tree,
             &seed_kept,
             &eligible,
             cfg.repopulate_radius_m,
             cfg.repopulate_max_hops,
-            origin,
         );
         let grown: Vec<usize> = (0..on.len())
             .filter(|&j| on[j] && label[pq.kept[j]].is_none())

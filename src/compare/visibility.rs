@@ -21,6 +21,9 @@ use rayon::prelude::*;
 use super::knn::{sub, LocalTree};
 use super::View;
 
+/// Cameras [`in_view`] tries before it searches the whole range.
+const NEAR_VIEWS_FIRST: usize = 8;
+
 /// The paper's field-of-view check: for each point, whether some view has it in front of
 /// the camera, inside the image, within `range_m` of the camera centre.
 pub fn in_view(points: &[[f64; 3]], views: &[View], range_m: f64, origin: [f64; 3]) -> Vec<bool> {
@@ -29,12 +32,22 @@ pub fn in_view(points: &[[f64; 3]], views: &[View], range_m: f64, origin: [f64; 
     points
         .par_iter()
         .map(|&p| {
-            tree.within(p, range_m).into_iter().any(|i| {
+            let sees = |i: usize| {
                 let v = &views[i];
                 v.camera
                     .project(v.pose.cam_from_world(p))
                     .is_some_and(|px| v.camera.in_image(px))
-            })
+            };
+            // The nearest cameras first (one of them sees most points); then every camera
+            // in range, unsorted: the answer does not depend on the order.
+            let near = tree.nearest(p, NEAR_VIEWS_FIRST);
+            let range_sq = range_m * range_m;
+            if near.iter().any(|&(i, d_sq)| d_sq <= range_sq && sees(i)) {
+                return true;
+            }
+            let all_tried =
+                near.len() < NEAR_VIEWS_FIRST || near.last().is_some_and(|&(_, d)| d > range_sq);
+            !all_tried && tree.any_within(p, range_m, sees)
         })
         .collect()
 }
