@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use super::knn::LocalTree;
-use super::normals::compatible;
+use super::normals::{compatible, NormalCache};
 
 /// The reference side of the response: the other epoch's points, their tree and normals.
 pub struct Reference<'a> {
@@ -13,8 +13,15 @@ pub struct Reference<'a> {
     pub xyz: &'a [[f64; 3]],
     /// Tree over `xyz`.
     pub tree: &'a LocalTree,
-    /// Unoriented normals of `xyz`, zero where degenerate.
-    pub normal: &'a [[f32; 3]],
+    /// Unoriented normals of `xyz`, zero where degenerate, computed as the gate asks.
+    pub normals: &'a NormalCache,
+}
+
+impl Reference<'_> {
+    /// The normal of reference point `j`.
+    pub fn normal(&self, j: usize) -> [f32; 3] {
+        self.normals.get(self.xyz, self.tree, j)
+    }
 }
 
 /// Candidates [`response`] looks at before it asks for all of them.
@@ -50,7 +57,7 @@ pub fn response(
             };
             let qn = match query_normals {
                 Some(qn)
-                    if d_sq <= delta_sq && !compatible(qn[i], reference.normal[j], cos_max) =>
+                    if d_sq <= delta_sq && !compatible(qn[i], reference.normal(j), cos_max) =>
                 {
                     qn
                 }
@@ -60,7 +67,7 @@ pub fn response(
             // the first match of the long one (every point nearer than the short list's last
             // is in it; ties give the same distance).
             let matches = |&&(j, d_sq): &&(usize, f64)| {
-                d_sq > delta_sq || compatible(qn[i], reference.normal[j], cos_max)
+                d_sq > delta_sq || compatible(qn[i], reference.normal(j), cos_max)
             };
             let few = FEW_CANDIDATES.min(candidates);
             if few > 1 && few < candidates {
@@ -225,7 +232,7 @@ mod tests {
         let reference = Reference {
             xyz: &r,
             tree: &tree,
-            normal: &rn,
+            normals: &NormalCache::from_values(&rn),
         };
         // A query 0.5 m in front of the wall with a horizontal normal matches the wall; one
         // with a vertical normal at the same place must find the plane instead (farther).
@@ -259,7 +266,7 @@ mod tests {
         let reference = Reference {
             xyz: &r,
             tree: &tree,
-            normal: &rn,
+            normals: &NormalCache::from_values(&rn),
         };
         let gate = |nearest: bool| {
             response(

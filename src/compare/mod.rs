@@ -74,6 +74,7 @@ use crate::sfm::Pose;
 
 use detect::Reference;
 use knn::LocalTree;
+use normals::NormalCache;
 
 /// Errors of the comparison.
 #[derive(Debug, thiserror::Error)]
@@ -120,6 +121,7 @@ pub struct Traversal<'a> {
 pub struct StageCounts {
     pub points: usize,
     pub ground: usize,
+    /// Stable points whose normal is degenerate (zero).
     pub degenerate_normals: usize,
     pub stable: usize,
     pub tau_ss: Option<u32>,
@@ -206,11 +208,11 @@ struct Prepared {
     kept: Vec<usize>,
     kept_xyz: Vec<[f64; 3]>,
     tree: LocalTree,
-    normal: Vec<[f32; 3]>,
+    /// Normals of `kept_xyz` (computed as they are read).
+    normals: NormalCache,
     /// Indices into `kept` of the stable subset.
     stable: Vec<usize>,
     tau_ss: Option<u32>,
-    degenerate: usize,
 }
 
 /// Compares `before` with `after` (both in the before frame). See the module doc.
@@ -385,12 +387,7 @@ fn prepare(
     let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
     let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
     let tree = LocalTree::new(&kept_xyz, origin);
-    let (normal, degen) = if cfg.normal_check {
-        normals::pca_normals(&kept_xyz, &tree, cfg.normal_k, cfg.normal_max_variation)
-    } else {
-        (vec![[0.0; 3]; kept.len()], vec![false; kept.len()])
-    };
-    let degenerate = degen.iter().filter(|&&d| d).count();
+    let normals = NormalCache::new(kept.len(), cfg.normal_k, cfg.normal_max_variation);
     let (stable, tau_ss) = if !cfg.dual_threshold {
         ((0..kept.len()).collect(), None)
     } else if let Some(track) = &t.cloud.track_len {
@@ -431,10 +428,9 @@ fn prepare(
         kept,
         kept_xyz,
         tree,
-        normal,
+        normals,
         stable,
         tau_ss,
-        degenerate,
     }
 }
 
@@ -489,18 +485,25 @@ fn direction(
     let mut counts = StageCounts {
         points: n,
         ground: pq.ground.iter().filter(|&&g| g).count(),
-        degenerate_normals: pq.degenerate,
         stable: pq.stable.len(),
         tau_ss: pq.tau_ss,
         ..StageCounts::default()
     };
     // Stable subset of the query epoch (indices into kept).
     let s_xyz: Vec<[f64; 3]> = pq.stable.iter().map(|&j| pq.kept_xyz[j]).collect();
-    let s_normal: Vec<[f32; 3]> = pq.stable.iter().map(|&j| pq.normal[j]).collect();
+    let s_normal: Vec<[f32; 3]> = if cfg.normal_check {
+        pq.stable
+            .par_iter()
+            .map(|&j| pq.normals.get(&pq.kept_xyz, &pq.tree, j))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    counts.degenerate_normals = s_normal.iter().filter(|n| **n == [0.0; 3]).count();
     let reference = Reference {
         xyz: &pr.kept_xyz,
         tree: &pr.tree,
-        normal: &pr.normal,
+        normals: &pr.normals,
     };
     let fallback_nearest = match cfg.normal_gate_fallback {
         GateFallback::Auto => q.cloud.track_len.is_some(),
@@ -608,9 +611,11 @@ fn direction(
         // the surfaces that traversal never saw. Both are computed only for reached points.
         let own_response = |idx: &[usize]| -> Vec<f32> {
             let xyz: Vec<[f64; 3]> = idx.iter().map(|&j| pq.kept_xyz[j]).collect();
-            let normals: Option<Vec<[f32; 3]>> = cfg
-                .normal_check
-                .then(|| idx.iter().map(|&j| pq.normal[j]).collect());
+            let normals: Option<Vec<[f32; 3]>> = cfg.normal_check.then(|| {
+                idx.iter()
+                    .map(|&j| pq.normals.get(&pq.kept_xyz, &pq.tree, j))
+                    .collect()
+            });
             detect::response(
                 &xyz,
                 normals.as_deref(),

@@ -11,6 +11,8 @@
 //! in airborne LiDAR, where a fitted plane's normal is noise and gating on it would turn
 //! every sparse canopy into a change.
 
+use std::sync::OnceLock;
+
 use rayon::prelude::*;
 
 use super::knn::LocalTree;
@@ -29,15 +31,62 @@ pub fn pca_normals(
 ) -> (Vec<[f32; 3]>, Vec<bool>) {
     points
         .par_iter()
-        .map(|&p| {
-            let nb = tree.nearest(p, k.max(3));
-            let pts: Vec<[f64; 3]> = nb.iter().map(|&(i, _)| points[i]).collect();
-            match plane_normal_within(&pts, max_variation) {
-                Some(n) => ([n[0] as f32, n[1] as f32, n[2] as f32], false),
-                None => ([0.0; 3], true),
-            }
+        .enumerate()
+        .map(|(i, _)| {
+            let n = normal_at(points, tree, i, k, max_variation);
+            (n, n == [0.0; 3])
         })
         .unzip()
+}
+
+/// The normal of `points[i]` from its `k` nearest neighbours in `tree`, zero where degenerate.
+fn normal_at(
+    points: &[[f64; 3]],
+    tree: &LocalTree,
+    i: usize,
+    k: usize,
+    max_variation: f64,
+) -> [f32; 3] {
+    let nb = tree.nearest(points[i], k.max(3));
+    let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
+    plane_normal_within(&pts, max_variation)
+        .map_or([0.0; 3], |n| [n[0] as f32, n[1] as f32, n[2] as f32])
+}
+
+/// A cloud's normals, each computed the first time it is asked for (once, whichever thread
+/// asks) and then kept: a comparison reads the normals of its stable points and of the other
+/// epoch's points near them, often a fraction of the cloud. Every normal is the one
+/// [`pca_normals`] gives.
+pub struct NormalCache {
+    cache: Vec<OnceLock<[f32; 3]>>,
+    k: usize,
+    max_variation: f64,
+}
+
+impl NormalCache {
+    /// Nothing computed yet, for a cloud of `len` points.
+    pub fn new(len: usize, k: usize, max_variation: f64) -> Self {
+        NormalCache {
+            cache: (0..len).map(|_| OnceLock::new()).collect(),
+            k,
+            max_variation,
+        }
+    }
+
+    /// Normals given outright (tests, or normals that come with the data).
+    pub fn from_values(values: &[[f32; 3]]) -> Self {
+        NormalCache {
+            cache: values.iter().map(|&v| OnceLock::from(v)).collect(),
+            k: 0,
+            max_variation: 1.0,
+        }
+    }
+
+    /// The normal of `points[i]` (zero where degenerate); `points` and `tree` must be the
+    /// cloud and tree the cache was made for.
+    pub fn get(&self, points: &[[f64; 3]], tree: &LocalTree, i: usize) -> [f32; 3] {
+        *self.cache[i].get_or_init(|| normal_at(points, tree, i, self.k, self.max_variation))
+    }
 }
 
 /// The PCA normal of a point set, `None` when degenerate (fewer than 3 points, collinear or
@@ -169,6 +218,22 @@ mod tests {
             let dot: f64 = (0..3).map(|a| n[a] as f64 * want[a]).sum();
             assert!(dot.abs() > 0.9999, "normal {n:?}");
         }
+        // The cache gives the same normals, read in any order, from any thread.
+        let mut cloud = pts.clone();
+        cloud.extend((0..30).map(|i| [370_010.0, 143_010.0, 15.0 + i as f64 * 0.1]));
+        let tree = LocalTree::new(&cloud, cloud[0]);
+        let (all, _) = pca_normals(&cloud, &tree, 10, 0.1);
+        let cache = NormalCache::new(cloud.len(), 10, 0.1);
+        let order: Vec<usize> = (0..cloud.len()).rev().collect();
+        let got: Vec<[f32; 3]> = order
+            .par_iter()
+            .map(|&i| cache.get(&cloud, &tree, i))
+            .collect();
+        for (&i, g) in order.iter().zip(&got) {
+            assert_eq!(*g, all[i], "point {i}");
+            assert_eq!(cache.get(&cloud, &tree, i), all[i]);
+        }
+        assert!(all[all.len() - 1] == [0.0; 3], "the line's end is degenerate");
     }
 
     #[test]
