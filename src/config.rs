@@ -140,6 +140,10 @@ pub struct CompareConfig {
     pub isolated_radius_m: f64,
     /// Changed neighbours needed within `isolated_radius_m` to keep a changed point.
     pub isolated_min_neighbors: usize,
+    /// Where the stable points are sparse, the isolated test's radius grows to this many
+    /// times the distance of a point's `isolated_min_neighbors`-th nearest stable point
+    /// (0: always `isolated_radius_m`, as the paper).
+    pub isolated_spacing_factor: f64,
     /// Keep a changed point only if a camera of the other traversal sees its place.
     pub fov_check: bool,
     /// Largest camera-to-point distance of the field-of-view check, metres. About the depth to
@@ -305,6 +309,7 @@ impl Default for CompareConfig {
             remove_ground: true,
             isolated_radius_m: 2.0,
             isolated_min_neighbors: 3,
+            isolated_spacing_factor: 1.0,
             fov_check: true,
             fov_range_m: 50.0,
             repopulate_radius_m: 1.5,
@@ -408,6 +413,11 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.remove_ground", "remove ground points before comparing"),
     ("compare.isolated_radius_m", "radius of the isolated-point test, metres"),
     ("compare.isolated_min_neighbors", "changed neighbours needed within isolated_radius_m"),
+    (
+        "compare.isolated_spacing_factor",
+        "in sparse areas the isolated radius is this many times the distance of the \
+         isolated_min_neighbors-th nearest stable point (0 = the fixed radius, as the paper)",
+    ),
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check, metres"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),

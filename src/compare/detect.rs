@@ -106,12 +106,23 @@ pub fn mean_filter(xyz: &[[f64; 3]], tree: &LocalTree, values: &[f32], k: usize)
         .collect()
 }
 
+/// The radius of [`remove_isolated`]'s test for each point.
+pub struct IsolatedRadius<'a> {
+    /// The radius where points are dense, metres (the paper's fixed radius).
+    pub min_m: f64,
+    /// Where the stable points are sparser, the radius grows to this many times the distance
+    /// of a point's `min_neighbors`-th nearest stable point (0: the fixed `min_m`).
+    pub spacing_factor: f64,
+    /// Tree over all the points the flags belong to (needed when `spacing_factor > 0`).
+    pub stable_tree: Option<&'a LocalTree>,
+}
+
 /// Isolated-point removal: of the flagged points, keeps those with at least `min_neighbors`
-/// other flagged points within `radius_m`. Returns the new flags.
+/// other flagged points within their radius (see [`IsolatedRadius`]). Returns the new flags.
 pub fn remove_isolated(
     xyz: &[[f64; 3]],
     flags: &[bool],
-    radius_m: f64,
+    radius: &IsolatedRadius<'_>,
     min_neighbors: usize,
     origin: [f64; 3],
 ) -> Vec<bool> {
@@ -120,7 +131,18 @@ pub fn remove_isolated(
     let tree = LocalTree::new(&pts, origin);
     let keep: Vec<bool> = pts
         .par_iter()
-        .map(|&p| tree.count_within(p, radius_m).saturating_sub(1) >= min_neighbors)
+        .map(|&p| {
+            let r_m = match radius.stable_tree {
+                Some(all) if radius.spacing_factor > 0.0 => all
+                    .nearest(p, min_neighbors + 1)
+                    .last()
+                    .map_or(radius.min_m, |&(_, d_sq)| {
+                        (radius.spacing_factor * d_sq.sqrt()).max(radius.min_m)
+                    }),
+                _ => radius.min_m,
+            };
+            tree.count_within(p, r_m).saturating_sub(1) >= min_neighbors
+        })
         .collect();
     let mut out = vec![false; xyz.len()];
     for (&i, &k) in idx.iter().zip(&keep) {
@@ -299,7 +321,12 @@ mod tests {
         for i in [2, 3, 4, 5, 15] {
             flags[i] = true;
         }
-        let kept = remove_isolated(&pts, &flags, 2.0, 2, [0.0; 3]);
+        let fixed = IsolatedRadius {
+            min_m: 2.0,
+            spacing_factor: 0.0,
+            stable_tree: None,
+        };
+        let kept = remove_isolated(&pts, &flags, &fixed, 2, [0.0; 3]);
         assert_eq!(
             (0..20).filter(|&i| kept[i]).collect::<Vec<_>>(),
             vec![2, 3, 4, 5],
@@ -308,5 +335,30 @@ mod tests {
         let seeds = vec![[3.0, 0.0, 0.0]];
         let rep = repopulate(&pts, &seeds, 1.5, [0.0; 3]);
         assert_eq!(rep.iter().filter(|s| s.is_some()).count(), 3);
+    }
+
+    /// A sparsely seen object (points 3 m apart, all changed) is not noise once the radius
+    /// follows the spacing; a lone changed point among sparse unchanged ones still is.
+    #[test]
+    fn isolated_radius_follows_sparse_spacing() {
+        // A row of 30 points 3 m apart; 10..16 changed, and 25 alone.
+        let pts: Vec<[f64; 3]> = (0..30).map(|i| [3.0 * i as f64, 0.0, 0.0]).collect();
+        let flags: Vec<bool> = (0..30).map(|i| (10..16).contains(&i) || i == 25).collect();
+        let tree = LocalTree::new(&pts, [0.0; 3]);
+        let kept_ids = |factor: f64| {
+            let radius = IsolatedRadius {
+                min_m: 2.0,
+                spacing_factor: factor,
+                stable_tree: Some(&tree),
+            };
+            let kept = remove_isolated(&pts, &flags, &radius, 2, [0.0; 3]);
+            (0..30).filter(|&i| kept[i]).collect::<Vec<_>>()
+        };
+        assert!(kept_ids(0.0).is_empty(), "a fixed 2 m sees no neighbours 3 m away");
+        // Radius 1 x 3 m (the 2nd nearest other point): 11..14 have two changed points
+        // within it; the run's ends have one (and one unchanged), 25 none.
+        assert_eq!(kept_ids(1.0), vec![11, 12, 13, 14]);
+        // Twice the spacing reaches the ends' second changed neighbour, not 25's.
+        assert_eq!(kept_ids(2.0), vec![10, 11, 12, 13, 14, 15]);
     }
 }

@@ -25,8 +25,13 @@
 //!    clouds, the farthest, the bound the search proves, for LiDAR);
 //! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
-//!    (2 m). A changed vehicle's stable subset holds tens of points within 2 m of each other,
-//!    while SfM's outliers and the fringe of a response bump come in ones and twos;
+//!    (2 m), or, where the stable points are sparser than that, within
+//!    `isolated_spacing_factor` (1) times the distance of its `isolated_min_neighbors`-th
+//!    nearest stable point: a point is isolated when its changed neighbours are rarer than its
+//!    neighbours are. A changed vehicle's stable subset holds tens of points within 2 m of each
+//!    other, while SfM's outliers and the fringe of a response bump come in ones and twos; a
+//!    sparsely seen vehicle, crane lattice or far facade has its few points metres apart,
+//!    and a fixed 2 m would call every one of them isolated;
 //! 7. the field-of-view check ([`visibility::in_view`]) and, beyond the paper, the
 //!    free-space check ([`visibility::free_space_hits`]);
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
@@ -313,6 +318,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             return bad(field, v.to_string(), "must be a positive number of metres");
         }
     }
+    if !(cfg.isolated_spacing_factor >= 0.0 && cfg.isolated_spacing_factor.is_finite()) {
+        return bad(
+            "isolated_spacing_factor",
+            cfg.isolated_spacing_factor.to_string(),
+            "must be a finite number >= 0 (0: the fixed isolated_radius_m)",
+        );
+    }
     if cfg.normal_candidates == 0 || cfg.normal_candidates > 1024 {
         return bad(
             "normal_candidates",
@@ -519,19 +531,25 @@ fn direction(
         cfg.normal_candidates,
         fallback_nearest,
     );
-    let filtered = if cfg.mean_filter && cfg.mean_filter_k > 0 {
-        let s_tree = LocalTree::new(&s_xyz, origin);
-        detect::mean_filter(&s_xyz, &s_tree, &raw, cfg.mean_filter_k)
-    } else {
-        raw
+    let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
+    let adaptive_isolated = cfg.isolated_removal && cfg.isolated_spacing_factor > 0.0;
+    let s_tree = (use_mean_filter || adaptive_isolated).then(|| LocalTree::new(&s_xyz, origin));
+    let filtered = match &s_tree {
+        Some(t) if use_mean_filter => detect::mean_filter(&s_xyz, t, &raw, cfg.mean_filter_k),
+        _ => raw,
     };
     let mut flags: Vec<bool> = filtered.iter().map(|&c| c as f64 > cfg.tau_cd_m).collect();
     counts.above_threshold = flags.iter().filter(|&&f| f).count();
     if cfg.isolated_removal {
+        let radius = detect::IsolatedRadius {
+            min_m: cfg.isolated_radius_m,
+            spacing_factor: cfg.isolated_spacing_factor,
+            stable_tree: s_tree.as_ref(),
+        };
         flags = detect::remove_isolated(
             &s_xyz,
             &flags,
-            cfg.isolated_radius_m,
+            &radius,
             cfg.isolated_min_neighbors,
             origin,
         );
