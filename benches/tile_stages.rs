@@ -82,6 +82,7 @@ fn bench_tiles(c: &mut Criterion) {
                 tracks: None,
                 core: Some(&core_b),
                 tau_ss: None,
+                stable_min_neighbors: None,
             };
             let ta = Traversal {
                 cloud: &after,
@@ -89,6 +90,7 @@ fn bench_tiles(c: &mut Criterion) {
                 tracks: None,
                 core: Some(&core_a),
                 tau_ss: None,
+                stable_min_neighbors: None,
             };
             compare_clouds(&tb, &ta, &cfg.compare).unwrap()
         })

@@ -97,6 +97,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         tracks: Some(&tracks_b),
         core: None,
         tau_ss: None,
+        stable_min_neighbors: None,
     };
     let a = Traversal {
         cloud: &after,
@@ -104,6 +105,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         tracks: Some(&tracks_a),
         core: None,
         tau_ss: None,
+        stable_min_neighbors: None,
     };
     let res = compare_clouds(&b, &a, &cfg)?;
     let t_cmp = t1.elapsed().as_secs_f64();

@@ -87,6 +87,7 @@ fn traversal<'a>(e: &'a Epoch, core: Option<&'a [bool]>) -> Traversal<'a> {
         tracks: Some(&e.tracks),
         core,
         tau_ss: None,
+        stable_min_neighbors: None,
     }
 }
 
@@ -142,68 +143,141 @@ fn tiny_city_end_to_end_and_tiling() {
         "ground precision {precision:.3} recall {recall:.3}"
     );
 
-    // Tiling: two tiles split at the median x, each with a 30 m buffer as context, labelling
+    // Tiling: two tiles split at the lower quartile of x, each with a 30 m buffer as context, labelling
     // its core only. The free-space rays of a tile come from its own points only, so that
     // check is tile-independent only with a buffer of fov_range_m; it is off here.
     let cfg = CompareConfig {
         free_space_check: false,
         ..CompareConfig::default()
     };
-    let whole = compare_clouds(&traversal(&before, None), &traversal(&after, None), &cfg).unwrap();
+    tiling_matches_whole(&before, &after, &cfg);
+    // The same clouds without track lengths (as LiDAR comes): the stable subset by local
+    // density, its threshold taken over the epoch from the tiles' core points.
+    let strip = |e: &Epoch| Epoch {
+        cloud: {
+            let mut c = e.cloud.clone();
+            c.track_len = None;
+            c
+        },
+        views: e.views.clone(),
+        tracks: e.tracks.clone(),
+        truth: e.truth.clone(),
+    };
+    // A radius at which the counts vary over the city (at 0.5 m nearly every count is 1-3).
+    let cfg = CompareConfig {
+        stable_density_radius_m: 2.5,
+        ..cfg
+    };
+    tiling_matches_whole(&strip(&before), &strip(&after), &cfg);
+}
+
+/// Labels of two tiles (split at the lower quartile of x, 30 m buffers, each labelling its core) equal
+/// the labels of one comparison of everything, for every point farther than the buffer from
+/// the data's edge.
+fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
+    use citydiff::compare::{add_density_histogram, histogram_percentile};
+    let density = before.cloud.track_len.is_none();
+    let min_neighbors = |hist: &[u64]| {
+        density.then(|| histogram_percentile(hist, 100.0 * cfg.stable_density_quantile))
+    };
+    let whole_min: [Option<u32>; 2] = [before, after].map(|e| {
+        let mut h = Vec::new();
+        add_density_histogram(&e.cloud, &vec![true; e.cloud.len()], cfg, &mut h);
+        min_neighbors(&h)
+    });
+    let whole = compare_clouds(
+        &Traversal {
+            stable_min_neighbors: whole_min[0],
+            ..traversal(before, None)
+        },
+        &Traversal {
+            stable_min_neighbors: whole_min[1],
+            ..traversal(after, None)
+        },
+        cfg,
+    )
+    .unwrap();
     let mut xs: Vec<f64> = before.cloud.xyz.iter().map(|p| p[0]).collect();
     xs.sort_by(f64::total_cmp);
-    let cut = xs[xs.len() / 2];
+    let cut = xs[xs.len() / 4];
     let buffer_m = 30.0;
     let mut merged: [Vec<Option<citydiff::eval::ChangeKind>>; 2] = [
         vec![None; before.cloud.len()],
         vec![None; after.cloud.len()],
     ];
-    for side in [0, 1] {
-        let in_core = |x: f64| if side == 0 { x < cut } else { x >= cut };
-        let in_buf = |x: f64| {
-            if side == 0 {
-                x < cut + buffer_m
-            } else {
-                x >= cut - buffer_m
-            }
-        };
-        let sub = |e: &Epoch| {
-            let idx: Vec<usize> = (0..e.cloud.len())
-                .filter(|&i| in_buf(e.cloud.xyz[i][0]))
-                .collect();
-            let mut c = Cloud::with_schema(&e.cloud.schema(), idx.len());
-            for &i in &idx {
-                c.push_from(&e.cloud, i);
-            }
-            let tracks: Vec<Vec<u32>> = idx.iter().map(|&i| e.tracks[i].clone()).collect();
-            let core: Vec<bool> = idx.iter().map(|&i| in_core(e.cloud.xyz[i][0])).collect();
-            (idx, c, tracks, core)
-        };
-        let (ib, cb, trb, coreb) = sub(&before);
-        let (ia, ca, tra, corea) = sub(&after);
-        let tb = Traversal {
-            cloud: &cb,
-            views: &before.views,
-            tracks: Some(&trb),
-            core: Some(&coreb),
-            tau_ss: None,
-        };
-        let ta = Traversal {
-            cloud: &ca,
-            views: &after.views,
-            tracks: Some(&tra),
-            core: Some(&corea),
-            tau_ss: None,
-        };
-        let r = compare_clouds(&tb, &ta, &cfg).unwrap();
-        for (k, &i) in ib.iter().enumerate() {
-            if coreb[k] {
-                merged[0][i] = r.before.label[k];
-            }
+    struct Tile {
+        idx: Vec<usize>,
+        cloud: Cloud,
+        tracks: Vec<Vec<u32>>,
+        core: Vec<bool>,
+    }
+    let tiles: Vec<[Tile; 2]> = [0, 1]
+        .map(|side| {
+            let in_core = |x: f64| if side == 0 { x < cut } else { x >= cut };
+            let in_buf = |x: f64| {
+                if side == 0 {
+                    x < cut + buffer_m
+                } else {
+                    x >= cut - buffer_m
+                }
+            };
+            [before, after].map(|e| {
+                let idx: Vec<usize> = (0..e.cloud.len())
+                    .filter(|&i| in_buf(e.cloud.xyz[i][0]))
+                    .collect();
+                let mut c = Cloud::with_schema(&e.cloud.schema(), idx.len());
+                for &i in &idx {
+                    c.push_from(&e.cloud, i);
+                }
+                let tracks: Vec<Vec<u32>> = idx.iter().map(|&i| e.tracks[i].clone()).collect();
+                let core: Vec<bool> = idx.iter().map(|&i| in_core(e.cloud.xyz[i][0])).collect();
+                Tile {
+                    idx,
+                    cloud: c,
+                    tracks,
+                    core,
+                }
+            })
+        })
+        .into();
+    // The epoch's density threshold from the tiles, as the pipeline takes it.
+    let tiled_min: [Option<u32>; 2] = [0, 1].map(|e| {
+        let mut h = Vec::new();
+        for t in &tiles {
+            add_density_histogram(&t[e].cloud, &t[e].core, cfg, &mut h);
         }
-        for (k, &i) in ia.iter().enumerate() {
-            if corea[k] {
-                merged[1][i] = r.after.label[k];
+        min_neighbors(&h)
+    });
+    assert_eq!(tiled_min, whole_min, "density thresholds");
+    if density {
+        // The test must be able to fail: some tile's own quantile differs from the epoch's.
+        let differs = tiles.iter().any(|t| {
+            (0..2).any(|k| {
+                let mut h = Vec::new();
+                add_density_histogram(&t[k].cloud, &vec![true; t[k].cloud.len()], cfg, &mut h);
+                min_neighbors(&h) != tiled_min[k]
+            })
+        });
+        assert!(
+            differs,
+            "every tile's own density quantile equals the epoch's"
+        );
+    }
+    for t in &tiles {
+        let [tb, ta] = [(0, before), (1, after)].map(|(k, e)| Traversal {
+            cloud: &t[k].cloud,
+            views: &e.views,
+            tracks: Some(&t[k].tracks),
+            core: Some(&t[k].core),
+            tau_ss: None,
+            stable_min_neighbors: tiled_min[k],
+        });
+        let r = compare_clouds(&tb, &ta, cfg).unwrap();
+        for (k, labels) in [&r.before.label, &r.after.label].into_iter().enumerate() {
+            for (j, &i) in t[k].idx.iter().enumerate() {
+                if t[k].core[j] {
+                    merged[k][i] = labels[j];
+                }
             }
         }
     }
@@ -231,8 +305,8 @@ fn tiny_city_end_to_end_and_tiling() {
     };
     let mut checked = 0;
     for (e, w, m) in [
-        (&before, &whole.before.label, &merged[0]),
-        (&after, &whole.after.label, &merged[1]),
+        (before, &whole.before.label, &merged[0]),
+        (after, &whole.after.label, &merged[1]),
     ] {
         for i in 0..e.cloud.len() {
             if interior(e.cloud.xyz[i]) {

@@ -354,7 +354,10 @@ mod tests {
             let kept = remove_isolated(&pts, &flags, &radius, 2, [0.0; 3]);
             (0..30).filter(|&i| kept[i]).collect::<Vec<_>>()
         };
-        assert!(kept_ids(0.0).is_empty(), "a fixed 2 m sees no neighbours 3 m away");
+        assert!(
+            kept_ids(0.0).is_empty(),
+            "a fixed 2 m sees no neighbours 3 m away"
+        );
         // Radius 1 x 3 m (the 2nd nearest other point): 11..14 have two changed points
         // within it; the run's ends have one (and one unchanged), 25 none.
         assert_eq!(kept_ids(1.0), vec![11, 12, 13, 14]);

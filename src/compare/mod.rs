@@ -115,6 +115,11 @@ pub struct Traversal<'a> {
     pub tracks: Option<&'a [Vec<u32>]>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
+    /// For a cloud without track lengths, the neighbour count (within
+    /// `stable_density_radius_m`) a point needs to be stable, taken over the whole epoch
+    /// (see [`add_density_histogram`]); `None`: the `stable_density_quantile` of this call's
+    /// points, which depends on the tile.
+    pub stable_min_neighbors: Option<u32>,
     /// τ_ss for this epoch, fixed by the caller; `None` = from `tau_ss_mode` over this cloud's
     /// track lengths. The tile pipeline sets it from the whole epoch's histogram in
     /// percentile mode, so that τ_ss, like everything else, does not depend on the tiling.
@@ -374,28 +379,7 @@ fn prepare(
     name: &str,
 ) -> Prepared {
     let xyz = &t.cloud.xyz;
-    let ground = if cfg.remove_ground {
-        ground::classify_ground(
-            xyz,
-            &ground::GroundParams {
-                cell_m: cfg.ground_cell_m,
-                window_m: cfg.ground_window_m,
-                height_m: cfg.ground_height_m,
-            },
-        )
-    } else {
-        vec![false; xyz.len()]
-    };
-    let mut ground = ground;
-    if cfg.remove_ground && cfg.ground_max_tilt_deg < 90.0 {
-        ground::refine_by_normals(
-            xyz,
-            &mut ground,
-            cfg.normal_k,
-            cfg.ground_max_tilt_deg,
-            origin,
-        );
-    }
+    let ground = ground_flags(xyz, cfg, origin);
     let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
     let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
     let tree = LocalTree::new(&kept_xyz, origin);
@@ -417,19 +401,14 @@ fn prepare(
             "{name}: no track lengths; stable subset by local density (radius {} m, quantile {})",
             cfg.stable_density_radius_m, cfg.stable_density_quantile
         ));
-        let counts: Vec<usize> = kept_xyz
-            .par_iter()
-            .map(|&p| tree.count_within(p, cfg.stable_density_radius_m))
-            .collect();
-        let mut sorted = counts.clone();
-        sorted.sort_unstable();
-        let thr = sorted
-            .get(
-                ((sorted.len().saturating_sub(1)) as f64 * cfg.stable_density_quantile).round()
-                    as usize,
-            )
-            .copied()
-            .unwrap_or(0);
+        let counts = density_counts(&kept_xyz, &tree, cfg.stable_density_radius_m);
+        let thr = t.stable_min_neighbors.unwrap_or_else(|| {
+            let mut hist = Vec::new();
+            for &c in &counts {
+                add_to_histogram(&mut hist, c);
+            }
+            histogram_percentile(&hist, 100.0 * cfg.stable_density_quantile)
+        });
         (
             (0..kept.len()).filter(|&j| counts[j] >= thr).collect(),
             None,
@@ -443,6 +422,69 @@ fn prepare(
         normals,
         stable,
         tau_ss,
+    }
+}
+
+/// Ground flags of `xyz` (all false when ground removal is off): the grid classifier, then
+/// the normal refinement.
+fn ground_flags(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> Vec<bool> {
+    if !cfg.remove_ground {
+        return vec![false; xyz.len()];
+    }
+    let mut ground = ground::classify_ground(
+        xyz,
+        &ground::GroundParams {
+            cell_m: cfg.ground_cell_m,
+            window_m: cfg.ground_window_m,
+            height_m: cfg.ground_height_m,
+        },
+    );
+    if cfg.ground_max_tilt_deg < 90.0 {
+        ground::refine_by_normals(
+            xyz,
+            &mut ground,
+            cfg.normal_k,
+            cfg.ground_max_tilt_deg,
+            origin,
+        );
+    }
+    ground
+}
+
+/// Per point of `xyz`, how many points of `tree` (over `xyz`, itself included) lie within
+/// `radius_m`: the local density that stands in for track lengths.
+fn density_counts(xyz: &[[f64; 3]], tree: &LocalTree, radius_m: f64) -> Vec<u32> {
+    xyz.par_iter()
+        .map(|&p| tree.count_within(p, radius_m).min(u32::MAX as usize) as u32)
+        .collect()
+}
+
+/// The local densities (see `stable_density_radius_m`) of the non-ground points of `cloud`
+/// that `core` marks, counted into `hist` (`hist[c]` = points with `c` neighbours): what
+/// [`Traversal::stable_min_neighbors`] is taken from over a whole epoch, tile by tile. With
+/// a buffer at least the ground window and the density radius, a point's count does not
+/// depend on the tile it is counted in.
+pub fn add_density_histogram(
+    cloud: &Cloud,
+    core: &[bool],
+    cfg: &CompareConfig,
+    hist: &mut Vec<u64>,
+) {
+    let Some(b) = cloud.bounds() else {
+        return;
+    };
+    let origin = [b.min[0].floor(), b.min[1].floor(), b.min[2].floor()];
+    let ground = ground_flags(&cloud.xyz, cfg, origin);
+    let kept: Vec<usize> = (0..cloud.len()).filter(|&i| !ground[i]).collect();
+    let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| cloud.xyz[i]).collect();
+    let tree = LocalTree::new(&kept_xyz, origin);
+    let core_kept: Vec<[f64; 3]> = kept
+        .iter()
+        .filter(|&&i| core.get(i).copied().unwrap_or(true))
+        .map(|&i| cloud.xyz[i])
+        .collect();
+    for c in density_counts(&core_kept, &tree, cfg.stable_density_radius_m) {
+        add_to_histogram(hist, c);
     }
 }
 
@@ -546,13 +588,8 @@ fn direction(
             spacing_factor: cfg.isolated_spacing_factor,
             stable_tree: s_tree.as_ref(),
         };
-        flags = detect::remove_isolated(
-            &s_xyz,
-            &flags,
-            &radius,
-            cfg.isolated_min_neighbors,
-            origin,
-        );
+        flags =
+            detect::remove_isolated(&s_xyz, &flags, &radius, cfg.isolated_min_neighbors, origin);
     }
     counts.after_isolated = flags.iter().filter(|&&f| f).count();
     let cand: Vec<usize> = (0..s_xyz.len()).filter(|&i| flags[i]).collect();
@@ -841,6 +878,7 @@ mod tests {
             tracks: None,
             core: None,
             tau_ss: None,
+            stable_min_neighbors: None,
         };
         let a = Traversal {
             cloud: &after,
@@ -848,6 +886,7 @@ mod tests {
             tracks: None,
             core: None,
             tau_ss: None,
+            stable_min_neighbors: None,
         };
         let res = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
         assert!(

@@ -233,7 +233,10 @@ mod tests {
             assert_eq!(*g, all[i], "point {i}");
             assert_eq!(cache.get(&cloud, &tree, i), all[i]);
         }
-        assert!(all[all.len() - 1] == [0.0; 3], "the line's end is degenerate");
+        assert!(
+            all[all.len() - 1] == [0.0; 3],
+            "the line's end is degenerate"
+        );
     }
 
     #[test]

@@ -635,26 +635,37 @@ pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, 
         .collect())
 }
 
-/// Each epoch's τ_ss in percentile mode (`compare.tau_ss_mode = "percentile"`): the
-/// percentile of the track lengths of every point of the epoch (the core points of every
-/// tile, so each point counts once), the same for every tile, shard and tiling. `None` in
-/// fixed mode, without dual thresholding, or for an epoch without track lengths (each tile
-/// then decides, see [`crate::compare`]).
-pub fn epoch_tau_ss(store: &Store, cfg: &Config) -> [Option<u32>; 2] {
-    use crate::compare::{add_to_histogram, histogram_percentile};
+/// What makes a point of each epoch stable, taken over the whole epoch so that it does not
+/// depend on the tiling: τ_ss from the core points' track lengths (percentile mode), or, for
+/// an epoch without track lengths (LiDAR), the neighbour count from the core non-ground points'
+/// densities, counted tile by tile with the buffer as context (stored positions: the after
+/// epoch before its warp, which moves points by centimetres relative to each other).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EpochStable {
+    pub tau_ss: Option<u32>,
+    pub min_neighbors: Option<u32>,
+}
+
+/// [`EpochStable`] of both epochs of `store`.
+pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
+    use crate::compare::{add_density_histogram, add_to_histogram, histogram_percentile};
     use crate::config::TauSsMode;
+    use rayon::prelude::*;
     let c = &cfg.compare;
-    let mut out = [None, None];
-    if !(c.dual_threshold && c.tau_ss_mode == TauSsMode::Percentile) {
+    let mut out = [EpochStable::default(); 2];
+    if !c.dual_threshold {
         return out;
     }
     for epoch in Epoch::ALL {
+        let tiles: Vec<TileId> = store
+            .tiles()
+            .iter()
+            .copied()
+            .filter(|&id| store.tile_entry(epoch, id).is_some())
+            .collect();
         let mut hist: Vec<u64> = Vec::new();
         let mut all_tracked = true;
-        for &id in store.tiles() {
-            if store.tile_entry(epoch, id).is_none() {
-                continue;
-            }
+        for &id in &tiles {
             // A tile that cannot be read fails in its own comparison (reported there); the
             // percentile is taken over the others.
             let Ok(view) = store.tile(epoch, id) else {
@@ -669,11 +680,49 @@ pub fn epoch_tau_ss(store: &Store, cfg: &Config) -> [Option<u32>; 2] {
                 None => all_tracked = false,
             }
         }
-        if all_tracked && !hist.is_empty() {
-            out[epoch.index()] = Some(histogram_percentile(&hist, c.tau_ss_percentile));
+        let e = epoch.index();
+        if all_tracked {
+            if c.tau_ss_mode == TauSsMode::Percentile && !hist.is_empty() {
+                out[e].tau_ss = Some(histogram_percentile(&hist, c.tau_ss_percentile));
+            }
+            continue;
+        }
+        // Densities, tile by tile (a few tiles at a time, each a buffered cloud in memory);
+        // the histograms are summed, so the order does not matter.
+        let density = tiles
+            .par_iter()
+            .map(|&id| {
+                let mut h = Vec::new();
+                if let Ok(view) = store.tile(epoch, id) {
+                    let cloud = view.to_cloud();
+                    let core: Vec<bool> = (0..view.len())
+                        .map(|i| view.membership_of(i).is_core())
+                        .collect();
+                    add_density_histogram(&cloud, &core, c, &mut h);
+                }
+                h
+            })
+            .reduce(Vec::new, |mut a, b| {
+                if b.len() > a.len() {
+                    a.resize(b.len(), 0);
+                }
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            });
+        if density.iter().any(|&n| n > 0) {
+            out[e].min_neighbors = Some(histogram_percentile(
+                &density,
+                100.0 * c.stable_density_quantile,
+            ));
         }
     }
-    tracing::info!(before = ?out[0], after = ?out[1], "tau_ss from the epochs' track lengths");
+    tracing::info!(
+        before = ?out[0],
+        after = ?out[1],
+        "stable subsets from the whole epochs (tau_ss, density)"
+    );
     out
 }
 
@@ -694,7 +743,7 @@ fn compare_tile(
     run: &RunDir,
     id: TileId,
     cfg: &Config,
-    tau_ss: [Option<u32>; 2],
+    stable: [EpochStable; 2],
 ) -> Result<Option<TileComparison>, PipelineError> {
     let b = tile_points(store, Epoch::Before, id)?;
     let a = tile_points(store, Epoch::After, id)?;
@@ -714,14 +763,16 @@ fn compare_tile(
         views: &views_b,
         tracks: None,
         core: Some(&core_before),
-        tau_ss: tau_ss[0],
+        tau_ss: stable[0].tau_ss,
+        stable_min_neighbors: stable[0].min_neighbors,
     };
     let ta = Traversal {
         cloud: &after,
         views: &views_a,
         tracks: None,
         core: Some(&core_after),
-        tau_ss: tau_ss[1],
+        tau_ss: stable[1].tau_ss,
+        stable_min_neighbors: stable[1].min_neighbors,
     };
     let result = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
         path: run.changes_path(id),
@@ -753,8 +804,8 @@ pub fn compare_debug(
     if !store.has_tile(id) {
         return Err(PipelineError::NoTile(id));
     }
-    let tau_ss = epoch_tau_ss(store, cfg);
-    let t = compare_tile(store, run, id, cfg, tau_ss)?.ok_or(PipelineError::OneEpoch(id))?;
+    let stable = epoch_stable(store, cfg);
+    let t = compare_tile(store, run, id, cfg, stable)?.ok_or(PipelineError::OneEpoch(id))?;
     let dir = run.root.join("debug");
     std::fs::create_dir_all(&dir).map_err(|source| IoError::Write {
         path: dir.clone(),
@@ -836,7 +887,7 @@ fn compare_one(
     run: &RunDir,
     id: TileId,
     cfg: &Config,
-    tau_ss: [Option<u32>; 2],
+    stable: [EpochStable; 2],
 ) -> Compared {
     let start = Instant::now();
     let mut rec = CompareRecord {
@@ -853,7 +904,7 @@ fn compare_one(
     };
     let mut changes = ChangeSet::default();
     let result = (|| -> Result<bool, PipelineError> {
-        let Some(t) = compare_tile(store, run, id, cfg, tau_ss)? else {
+        let Some(t) = compare_tile(store, run, id, cfg, stable)? else {
             return Ok(false);
         };
         rec.warps_used = t.warps_used;
@@ -927,7 +978,7 @@ pub fn compare_store(
             });
         }
     }
-    let tau_ss = epoch_tau_ss(store, cfg);
+    let stable = epoch_stable(store, cfg);
     let results = run_tiles(
         "compare",
         &tiles,
@@ -937,7 +988,7 @@ pub fn compare_store(
             let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| r.tile == id)?;
             (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
         },
-        &|id| compare_one(store, run, id, cfg, tau_ss),
+        &|id| compare_one(store, run, id, cfg, stable),
         &mut |id, c| {
             // The points first, then the record that says the tile is done.
             if let Some(dir) = run.changes_path(id).parent() {
