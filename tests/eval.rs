@@ -259,6 +259,10 @@ fn point_metrics_on_ten_point_truth() {
     assert_eq!(obj.objects.len(), 2);
     assert!(r.image.is_none() && r.registration.is_none());
     assert!(r.warnings.iter().any(|w| w.contains("pairs.json")));
+    assert!(
+        r.points_observable.is_none(),
+        "the truth has no other_seen column"
+    );
 
     // The report serialises and prints.
     let json = serde_json::to_value(&r).unwrap();
@@ -274,6 +278,73 @@ fn point_metrics_on_ten_point_truth() {
     let table = r.to_string();
     assert!(
         table.contains("IoU change") && table.contains("0.600") && table.contains("building"),
+        "{table}"
+    );
+}
+
+/// With the `other_seen` column, the observable scores leave out the changed points whose
+/// place the other drive never looked at: here the after vehicle (points 1, 2) and one point
+/// of the before building (4, the one missed).
+#[test]
+fn observable_scores_leave_out_unseen_places() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("city");
+    ten_point_truth(&root);
+    let t = root.join("truth");
+    for (name, unseen) in [
+        ("points_before.csv", &[4u64][..]),
+        ("points_after.csv", &[1, 2]),
+    ] {
+        let path = t.join(name);
+        let text = fs::read_to_string(&path).unwrap();
+        let mut out = String::new();
+        for (i, line) in text.lines().enumerate() {
+            let seen = if i == 0 {
+                "other_seen".to_string()
+            } else {
+                let id: u64 = line.split(',').next().unwrap().parse().unwrap();
+                u8::from(!unseen.contains(&id)).to_string()
+            };
+            out += &format!("{line},{seen}\n");
+        }
+        fs::write(&path, out).unwrap();
+    }
+    let result = tmp.path().join("result");
+    let z = [E0, N0, 0.0];
+    use ChangeKind::*;
+    use Epoch::*;
+    write_result(
+        &result,
+        vec![
+            cp(Before, 1, Disappeared, z),
+            cp(Before, 2, Disappeared, z),
+            cp(Before, 3, Disappeared, z),
+            cp(Before, 5, Disappeared, z),
+        ],
+    );
+    let r = evaluate(&root, &result, &EvalOptions::default()).unwrap();
+    // All points: before TP 3, FP 1, FN 1; after FN 2.
+    assert_eq!(r.points.epochs[0].scores.confusion.fn_, 1);
+    assert_eq!(r.points.epochs[1].changed, 2);
+    let q = r.points_observable.as_ref().expect("observable scores");
+    let b = q.epochs[0].scores.confusion;
+    assert_eq!((b.tp, b.fp, b.fn_, b.tn), (3, 1, 0, 4), "point 4 left out");
+    assert_eq!(q.epochs[0].points, 8);
+    let a = q.epochs[1].scores.confusion;
+    assert_eq!(
+        (a.tp, a.fp, a.fn_, a.tn),
+        (0, 0, 0, 2),
+        "the vehicle left out"
+    );
+    approx(q.f1_disappeared, 6.0 / 7.0);
+    // Objects: the building (3 of its 3 seen points) found; the vehicle unseen, left out
+    // (not counted "without points"); the crane still has no points.
+    let o = &q.objects.overall;
+    assert_eq!((o.changed, o.found, o.without_points), (1, 1, 1));
+    let table = r.to_string();
+    assert!(
+        table.contains("observable changes only")
+            && table.contains("1 and 2 changed points left out"),
         "{table}"
     );
 }

@@ -51,6 +51,7 @@ struct TruthRow {
     ground: bool,
     changed: bool,
     xyz: [f64; 3],
+    other_seen: bool,
 }
 
 fn read_truth(path: &Path) -> Vec<TruthRow> {
@@ -58,12 +59,12 @@ fn read_truth(path: &Path) -> Vec<TruthRow> {
     let mut lines = text.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z"
+        "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen"
     );
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            assert_eq!(f.len(), 8, "{l}");
+            assert_eq!(f.len(), 9, "{l}");
             TruthRow {
                 id: f[0].parse().unwrap(),
                 object: f[1].parse().unwrap(),
@@ -75,6 +76,11 @@ fn read_truth(path: &Path) -> Vec<TruthRow> {
                     f[6].parse().unwrap(),
                     f[7].parse().unwrap(),
                 ],
+                other_seen: match f[8] {
+                    "0" => false,
+                    "1" => true,
+                    v => panic!("other_seen {v:?} in {l}"),
+                },
             }
         })
         .collect()
@@ -223,10 +229,19 @@ fn truth_is_consistent_with_objects_and_epochs() {
             }
             if r.changed {
                 *changed_by_kind.entry(r.kind.clone()).or_default() += 1;
+            } else {
+                assert!(r.other_seen, "unchanged point {} marked unseen", r.id);
             }
         }
         let total_changed: u64 = changed_by_kind.values().sum();
         assert!(total_changed > 0, "{epoch}: no changed points");
+        // The other drive looked at most changed places, not at all (the traversals differ
+        // in coverage and camera tilt).
+        let unseen = rows.iter().filter(|r| r.changed && !r.other_seen).count() as u64;
+        assert!(
+            unseen > 0 && unseen * 2 < total_changed,
+            "{epoch}: {unseen} of {total_changed} changed points unseen by the other drive"
+        );
         for (k, n) in &changed_by_kind {
             assert_eq!(summary.epochs[e].changed_points_by_kind[k], *n);
         }

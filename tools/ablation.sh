@@ -76,6 +76,7 @@ ablation)
     row "no-$step" "$c" "$FAST[compare]\n$step = false\n"
   done
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"
+  row paper-isolated-radius "$c" "$FAST[compare]\nisolated_spacing_factor = 0.0\n"
   row no-ground-removal "$c" "$FAST[compare]\nremove_ground = false\n"
   baseline c2c "$c"
   baseline oracle "$c"

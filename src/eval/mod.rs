@@ -187,6 +187,10 @@ pub struct EvalReport {
     pub options: EvalOptions,
     pub predictions: PredictionStats,
     pub points: PointReport,
+    /// The same scores with the changed points whose place the other traversal never
+    /// looked at left out (no two-drive method can know of them); `None` when the truth
+    /// does not say (`other_seen` column absent).
+    pub points_observable: Option<PointReport>,
     /// `None` when the truth has no masks.
     pub image: Option<ImageReport>,
     /// `None` when the result has no `after_registered.ply`.
@@ -281,7 +285,18 @@ fn evaluate_changes(
         changes,
         opts.object_found_fraction,
         &changes_path.display().to_string(),
+        false,
     );
+    let points_observable = truth.epochs.iter().all(|e| e.has_other_seen).then(|| {
+        points::score_points(
+            truth,
+            changes,
+            opts.object_found_fraction,
+            &changes_path.display().to_string(),
+            true,
+        )
+        .0
+    });
     let image = match truth.read_pairs()? {
         Some(pairs) => Some(image::score_images(truth, &pairs, changes, opts)?),
         None => {
@@ -328,6 +343,7 @@ fn evaluate_changes(
         options: *opts,
         predictions,
         points,
+        points_observable,
         image,
         registration,
         warnings,
@@ -434,6 +450,36 @@ impl fmt::Display for EvalReport {
             c.without_points
         )?;
         writeln!(f)?;
+        if let Some(q) = &self.points_observable {
+            writeln!(
+                f,
+                "observable changes only (the other drive looked at the place; {} and {} changed points left out)",
+                p.epochs[0].changed - q.epochs[0].changed,
+                p.epochs[1].changed - q.epochs[1].changed
+            )?;
+            writeln!(
+                f,
+                "  mIoU {}   F1 disappeared {}   F1 appeared {}",
+                S(q.miou),
+                S(q.f1_disappeared),
+                S(q.f1_appeared)
+            )?;
+            let found: Vec<String> = q
+                .objects
+                .per_kind
+                .iter()
+                .filter(|k| k.counts.changed > 0)
+                .map(|k| format!("{} {}/{}", k.kind.name(), k.counts.found, k.counts.changed))
+                .collect();
+            writeln!(
+                f,
+                "  objects found {}/{} ({})",
+                q.objects.overall.found,
+                q.objects.overall.changed,
+                found.join(", ")
+            )?;
+            writeln!(f)?;
+        }
         match &self.image {
             Some(im) => {
                 writeln!(

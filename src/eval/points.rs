@@ -241,6 +241,7 @@ pub(crate) fn score_points(
     changes: &ChangeSet,
     found_fraction: f64,
     result_name: &str,
+    observable_only: bool,
 ) -> (PointReport, PredictionStats, Vec<String>) {
     let mut stats = PredictionStats {
         total: changes.len() as u64,
@@ -306,6 +307,9 @@ pub(crate) fn score_points(
                 }
                 continue;
             }
+            if observable_only && t.changed[i] && !t.other_seen[i] {
+                continue;
+            }
             points += 1;
             changed += u64::from(t.changed[i]);
             flagged += u64::from(f & FLAGGED != 0);
@@ -334,7 +338,7 @@ pub(crate) fn score_points(
         .confusion
         .merged(&after.scores.confusion)
         .scores();
-    let objects = score_objects(truth, &flags, found_fraction);
+    let objects = score_objects(truth, &flags, found_fraction, observable_only);
     let report = PointReport {
         f1_disappeared: before.f1_own_change,
         f1_appeared: after.f1_own_change,
@@ -352,15 +356,28 @@ pub fn reaches_fraction(flagged: u64, points: u64, fraction: f64) -> bool {
     points > 0 && flagged as f64 >= fraction * points as f64 * (1.0 - 1e-12)
 }
 
-fn score_objects(truth: &Truth, flags: &[Vec<u8>; 2], found_fraction: f64) -> ObjectReport {
+/// The changed objects found; with `observable_only`, of each object only the points whose
+/// place the other traversal looked at count, and an object with none is left out.
+fn score_objects(
+    truth: &Truth,
+    flags: &[Vec<u8>; 2],
+    found_fraction: f64,
+    observable_only: bool,
+) -> ObjectReport {
     use std::collections::BTreeMap;
     // (epoch, object id) -> (kind of its first point, points, flagged)
     let mut per_object: BTreeMap<(Epoch, i64), (ObjectKind, u64, u64)> = BTreeMap::new();
+    // Objects with points but none observable (not "without points").
+    let mut unobservable: Vec<i64> = Vec::new();
     for epoch in Epoch::BOTH {
         let e = epoch.index();
         let t = &truth.epochs[e];
         for (i, &f) in flags[e].iter().enumerate() {
             if t.ground[i] || !t.changed[i] || t.kind[i] == ObjectKind::Ground {
+                continue;
+            }
+            if observable_only && !t.other_seen[i] {
+                unobservable.push(t.object_id[i]);
                 continue;
             }
             let entry = per_object
@@ -401,6 +418,7 @@ fn score_objects(truth: &Truth, flags: &[Vec<u8>; 2], found_fraction: f64) -> Ob
             found,
         });
     }
+    seen_ids.extend(unobservable);
     seen_ids.sort_unstable();
     for o in truth.objects.iter().filter(|o| o.changed) {
         if seen_ids.binary_search(&o.id).is_err() {

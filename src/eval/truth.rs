@@ -51,6 +51,11 @@ pub struct EpochTruth {
     pub changed: Vec<bool>,
     /// Position without the misalignment, world metres.
     pub true_xyz: Vec<[f64; 3]>,
+    /// For a changed point, whether the other traversal looked at its place (the optional
+    /// `other_seen` column; all true without it).
+    pub other_seen: Vec<bool>,
+    /// Whether the file has the `other_seen` column.
+    pub has_other_seen: bool,
 }
 
 impl EpochTruth {
@@ -126,6 +131,7 @@ impl EpochTruth {
                 ),
             ));
         }
+        let seen_col = names.iter().position(|n| *n == "other_seen");
         let ncols = names.len();
         // For each column of the file, the slot of `COLS` it fills, if any.
         let mut slot_of: Vec<Option<usize>> = vec![None; ncols];
@@ -135,6 +141,7 @@ impl EpochTruth {
 
         let mut t = EpochTruth {
             path: path.into(),
+            has_other_seen: seen_col.is_some(),
             ..Default::default()
         };
         loop {
@@ -153,10 +160,14 @@ impl EpochTruth {
                 )
             })?;
             let mut fields = [""; 8];
+            let mut seen_field = "1";
             let mut n = 0usize;
             for s in text.split(',') {
                 if let Some(Some(k)) = slot_of.get(n) {
                     fields[*k] = s.trim();
+                }
+                if Some(n) == seen_col {
+                    seen_field = s.trim();
                 }
                 n += 1;
             }
@@ -182,6 +193,11 @@ impl EpochTruth {
             };
             let ground = flag(3, "ground")?;
             let changed = flag(4, "changed")?;
+            let other_seen = match seen_field {
+                "0" => false,
+                "1" => true,
+                v => return Err(csv(line_no, format!("other_seen {v:?} is neither 0 nor 1"))),
+            };
             let mut xyz = [0.0f64; 3];
             for (j, v) in xyz.iter_mut().enumerate() {
                 let s = get(5 + j);
@@ -210,6 +226,7 @@ impl EpochTruth {
             t.ground.push(ground);
             t.changed.push(changed);
             t.true_xyz.push(xyz);
+            t.other_seen.push(other_seen);
         }
         Ok(t)
     }
@@ -376,6 +393,20 @@ mod tests {
         assert_eq!(t.true_xyz[0], [370000.5, 143000.25, 12.0]);
         assert_eq!(t.index_of(3), Some(1));
         assert_eq!(t.index_of(2), None);
+        assert!(!t.has_other_seen);
+        assert_eq!(
+            t.other_seen,
+            vec![true, true],
+            "without the column every place is seen"
+        );
+        let t = parse(b"point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen\n1,7,building,0,1,1,2,3,0\n2,8,tree,0,1,1,2,3,1\n").unwrap();
+        assert!(t.has_other_seen);
+        assert_eq!(t.other_seen, vec![false, true]);
+        let msg = err_text(b"point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen\n1,7,building,0,1,1,2,3,x\n");
+        assert!(
+            msg.contains("line 2") && msg.contains("other_seen"),
+            "{msg}"
+        );
         let t = parse(b"true_z,true_y,true_x,changed,ground,kind,object_id,point3d_id,extra\n3,2,1,0,0,tree,5,9,x\n")
             .unwrap();
         assert_eq!(

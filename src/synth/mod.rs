@@ -19,9 +19,10 @@
 //!   easting 370 000 m, northing 143 000 m). The after model is drifted, points and cameras
 //!   together.
 //! - `truth/points_before.csv`, `truth/points_after.csv`:
-//!   `point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z`, one row per
+//!   `point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen`, one row per
 //!   `POINT3D_ID`, sorted. `changed` is 1 for points on an object of that epoch only;
-//!   `true_*` is the stored position with the drift removed (noise kept).
+//!   `true_*` is the stored position with the drift removed (noise kept); `other_seen` is 0
+//!   for a changed point whose place the other traversal never looked at ([`observe`]).
 //! - `truth/objects.json`: every object with id, kind, epochs (`both`/`before`/`after`),
 //!   changed flag, change (`demolished`, `built`, `removed`, `added`, `moved_from`,
 //!   `moved_to`, `planted`, `cut`, `placed`, `put_up`, `taken_down`, or `none`) and world
@@ -44,6 +45,7 @@
 pub mod drift;
 pub(crate) mod grid;
 pub(crate) mod masks;
+pub(crate) mod observe;
 pub(crate) mod rng;
 pub(crate) mod scene;
 pub(crate) mod sfm;
@@ -378,12 +380,13 @@ pub fn generate(
     let dirs = OutDirs::prepare(out)?;
 
     let mut epochs = Vec::new();
+    let mut epoch_rows: Vec<Vec<TruthRow>> = Vec::new();
+    let grids = Epoch::BOTH.map(|epoch| Grid::build(&scene, epoch));
     for epoch in Epoch::BOTH {
         let trav = &travs[epoch.index()];
-        let grid = Grid::build(&scene, epoch);
         let sampler = Sampler {
             scene: &scene,
-            grid: &grid,
+            grid: &grids[epoch.index()],
             trav,
             cameras: &cameras,
             drift: &drift,
@@ -416,11 +419,18 @@ pub fn generate(
             ModelFormat::Text => crate::io::colmap::write_model_text(&model, dir)?,
         }
         write::write_text(&dir.join("crs.txt"), &format!("{CRS}\n"))?;
+        epoch_rows.push(rows);
+        epochs.push(summary);
+    }
+    // Whether the other drive looked at each changed point's place; then the truth files.
+    for epoch in Epoch::BOTH {
+        let other = 1 - epoch.index();
+        let rows = &mut epoch_rows[epoch.index()];
+        observe::mark_other_seen(rows, &scene, &world, &travs[other], &grids[other], &cameras);
         write::write_truth_csv(
             &dirs.truth.join(format!("points_{}.csv", epoch.name())),
-            &rows,
+            rows,
         )?;
-        epochs.push(summary);
     }
 
     let pairs = write_masks(&scene, &travs, &cameras, params, &dirs, progress)?;
@@ -587,6 +597,8 @@ impl Assembler {
                     ground: obj.kind == ObjectKind::Ground,
                     changed: obj.changed(),
                     true_xyz: r.xyz_true,
+                    object_index: r.object,
+                    other_seen: true,
                 });
                 self.points.push(Point3D {
                     id,

@@ -332,6 +332,13 @@ impl WorldFrame {
         ]
     }
 
+    /// The inverse of [`Self::local_to_world`].
+    pub(crate) fn world_to_local(&self, p: [f64; 3]) -> [f64; 3] {
+        let (s, c) = self.bearing_rad.sin_cos();
+        let (dx, dy) = (p[0] - self.origin[0], p[1] - self.origin[1]);
+        [c * dx + s * dy, -s * dx + c * dy, p[2] - self.origin[2]]
+    }
+
     /// `world_from_local` rotation.
     pub(crate) fn rotation(&self) -> Rotation3<f64> {
         Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), self.bearing_rad)

@@ -739,7 +739,7 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// Whether a pixel lies inside the image with `border` pixels to spare.
-fn inside(cam: &Camera, px: [f64; 2], border: f64) -> bool {
+pub(crate) fn inside(cam: &Camera, px: [f64; 2], border: f64) -> bool {
     px[0] >= border
         && px[1] >= border
         && px[0] <= cam.width as f64 - border

@@ -21,11 +21,16 @@ pub(crate) struct TruthRow {
     pub ground: bool,
     pub changed: bool,
     pub true_xyz: [f64; 3],
+    /// Index of the object in the scene (not written).
+    pub object_index: u32,
+    /// For a changed point: whether the other traversal looked at its place (see
+    /// [`super::observe`]); true for the others.
+    pub other_seen: bool,
 }
 
 /// Header of the truth CSV files.
 pub(crate) const TRUTH_HEADER: &str =
-    "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z";
+    "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen";
 
 /// Writes a truth CSV (rows must already be sorted by `point3d_id`).
 pub(crate) fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), SynthError> {
@@ -34,7 +39,7 @@ pub(crate) fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), Synt
         for r in rows {
             writeln!(
                 w,
-                "{},{},{},{},{},{:.4},{:.4},{:.4}",
+                "{},{},{},{},{},{:.4},{:.4},{:.4},{}",
                 r.point3d_id,
                 r.object_id,
                 r.kind,
@@ -42,7 +47,8 @@ pub(crate) fn write_truth_csv(path: &Path, rows: &[TruthRow]) -> Result<(), Synt
                 u8::from(r.changed),
                 r.true_xyz[0],
                 r.true_xyz[1],
-                r.true_xyz[2]
+                r.true_xyz[2],
+                u8::from(r.other_seen)
             )?;
         }
         Ok(())
@@ -113,6 +119,8 @@ mod tests {
                 ground: false,
                 changed: true,
                 true_xyz: [370_000.123_45, 143_000.5, 20.0],
+                object_index: 3,
+                other_seen: false,
             },
             TruthRow {
                 point3d_id: 2,
@@ -121,15 +129,17 @@ mod tests {
                 ground: true,
                 changed: false,
                 true_xyz: [1.0, 2.0, 3.0],
+                object_index: 0,
+                other_seen: true,
             },
         ];
         write_truth_csv(&p, &rows).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
         assert_eq!(
             text,
-            "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z\n\
-             1,7,building,0,1,370000.1235,143000.5000,20.0000\n\
-             2,1,ground,1,0,1.0000,2.0000,3.0000\n"
+            "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen\n\
+             1,7,building,0,1,370000.1235,143000.5000,20.0000,0\n\
+             2,1,ground,1,0,1.0000,2.0000,3.0000,1\n"
         );
     }
 
