@@ -318,7 +318,7 @@ impl Default for CompareConfig {
             ground_height_m: 0.25,
             ground_max_tilt_deg: 50.0,
             tau_ss_mode: TauSsMode::Percentile,
-            tau_ss_percentile: 50.0,
+            tau_ss_percentile: 35.0,
             stable_density_radius_m: 0.5,
             stable_density_quantile: 0.5,
             dual_threshold: true,

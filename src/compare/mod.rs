@@ -48,15 +48,23 @@
 //!
 //! Tiles: `core` masks say which points a tile owns; all points serve as context, only owned
 //! points are labelled. A tiled run equals the one-tile run for points farther than the
-//! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss is computed per call, so
-//! a tiled run should compute it once over the whole epoch and pass it as `tau_ss`).
+//! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
+//! threshold of clouds without tracks, are computed per call, so a tiled run computes them
+//! once over the whole epoch and passes them as `tau_ss` and `stable_min_neighbors`).
 //!
 //! ```no_run
 //! use citydiff::compare::{compare_clouds, Traversal};
 //! # let (before, after) = (citydiff::cloud::Cloud::default(), citydiff::cloud::Cloud::default());
 //! let cfg = citydiff::config::CompareConfig::default();
-//! let b = Traversal { cloud: &before, views: &[], tracks: None, core: None, tau_ss: None };
-//! let a = Traversal { cloud: &after, views: &[], tracks: None, core: None, tau_ss: None };
+//! let t = |cloud| Traversal {
+//!     cloud,
+//!     views: &[],
+//!     tracks: None,
+//!     core: None,
+//!     tau_ss: None,
+//!     stable_min_neighbors: None,
+//! };
+//! let (b, a) = (t(&before), t(&after));
 //! let result = compare_clouds(&b, &a, &cfg)?;
 //! let changes = result.to_change_set(&before, &after);
 //! # Ok::<(), citydiff::compare::CompareError>(())
