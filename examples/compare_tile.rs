@@ -1,0 +1,80 @@
+//! Times the comparison of the most populated tile of a tile store and prints a digest of
+//! its outputs, for speed work: run it before and after a change (alternately, on a quiet
+//! machine) and the digest says whether the labels, responses and stages stayed the same.
+//!
+//! The tile's after points are compared as stored (unwarped) with the default configuration,
+//! as `benches/tile_stages.rs` does; the store is any `RUN/store` (e.g. from
+//! `tools/detect_bench.sh`, `target/bench-detect/run/store`).
+//!
+//! ```text
+//! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS]
+//! ```
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{anyhow, Context};
+use citydiff::compare::{compare_clouds, Traversal};
+use citydiff::config::Config;
+use citydiff::pipeline::tile_views;
+use citydiff::store::{Epoch, Store};
+use xxhash_rust::xxh3::Xxh3;
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let dir = PathBuf::from(args.next().context("usage: compare_tile STORE [REPEATS]")?);
+    let repeats: usize = args.next().map_or(Ok(3), |s| s.parse()).context("REPEATS")?;
+    let store = Store::open(&dir)?;
+    let id = *store
+        .tiles()
+        .iter()
+        .filter(|&&t| store.tile_entry(Epoch::After, t).is_some())
+        .max_by_key(|&&t| store.tile(Epoch::Before, t).map_or(0, |v| v.len()))
+        .ok_or_else(|| anyhow!("{}: no tile has both epochs", dir.display()))?;
+    let load = |epoch| -> anyhow::Result<_> {
+        let view = store.tile(epoch, id)?;
+        let core: Vec<bool> = (0..view.len())
+            .map(|i| view.membership_of(i).is_core())
+            .collect();
+        Ok((view.to_cloud(), core, tile_views(&store, epoch, id)?))
+    };
+    let (before, core_b, views_b) = load(Epoch::Before)?;
+    let (after, core_a, views_a) = load(Epoch::After)?;
+    let cfg = Config::default();
+    let n = before.len() + after.len();
+    println!("tile {id:?}: {} + {} points", before.len(), after.len());
+    for _ in 0..repeats {
+        let t = |cloud, views, core| Traversal {
+            cloud,
+            views,
+            tracks: None,
+            core: Some(core),
+            tau_ss: None,
+            stable_min_neighbors: None,
+        };
+        let start = Instant::now();
+        let r = compare_clouds(
+            &t(&before, &views_b, &core_b),
+            &t(&after, &views_a, &core_a),
+            &cfg.compare,
+        )?;
+        let s = start.elapsed().as_secs_f64();
+        let mut h = Xxh3::new();
+        for e in [&r.before, &r.after] {
+            for l in &e.label {
+                h.update(&[l.map_or(0, |k| k as u8 + 1)]);
+            }
+            for x in &e.response_m {
+                h.update(&x.to_bits().to_le_bytes());
+            }
+            h.update(&e.stage);
+        }
+        println!(
+            "{s:.2} s, {:.3} M points/s, {} labelled, digest {:016x}",
+            n as f64 / s / 1e6,
+            r.before.counts.labelled + r.after.counts.labelled,
+            h.digest()
+        );
+    }
+    Ok(())
+}
