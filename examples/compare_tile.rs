@@ -23,7 +23,10 @@ use xxhash_rust::xxh3::Xxh3;
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let dir = PathBuf::from(args.next().context("usage: compare_tile STORE [REPEATS]")?);
-    let repeats: usize = args.next().map_or(Ok(3), |s| s.parse()).context("REPEATS")?;
+    let repeats: usize = args
+        .next()
+        .map_or(Ok(3), |s| s.parse())
+        .context("REPEATS")?;
     let store = Store::open(&dir)?;
     let id = *store
         .tiles()
