@@ -200,7 +200,11 @@ pub struct CompareConfig {
     /// Most hops of the gated flood fill (its reach is this times `repopulate_radius_m`; the
     /// tile buffer must cover it for tiles to agree).
     pub repopulate_max_hops: u32,
-    /// Keep a change only where rays of the other traversal pass through its place.
+    /// Keep a change only where rays of the other traversal pass through its place. Off by
+    /// default: with the oracle registration on the synthetic cities it lowers mIoU (0.771 to
+    /// 0.743: disappeared cranes and upper facades get no ray through them), and the tile
+    /// store keeps no per-point image lists, so `detect` cannot run it (the API can, given
+    /// `Traversal::tracks`).
     pub free_space_check: bool,
     /// Voxel side of the free-space ray traversal, metres.
     pub free_space_voxel_m: f64,
@@ -331,7 +335,7 @@ impl Default for CompareConfig {
             repopulate_ground: false,
             repopulate_gated: true,
             repopulate_max_hops: 10,
-            free_space_check: true,
+            free_space_check: false,
             free_space_voxel_m: 1.0,
             free_space_margin_m: 1.0,
             free_space_min_rays: 1,
@@ -445,7 +449,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "compare.repopulate_max_hops",
         "most hops of the gated fill (reach = hops x repopulate_radius_m)",
     ),
-    ("compare.free_space_check", "keep a change only where rays of the other traversal cross its place"),
+    ("compare.free_space_check", "keep a change only where rays of the other traversal cross its place (needs per-point image lists: not in detect; off, it lowered mIoU on the synthetic cities)"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
     ("compare.free_space_margin_m", "length of each ray left out before its point, metres"),
     ("compare.free_space_min_rays", "rays through a point's voxel needed as evidence of absence"),
