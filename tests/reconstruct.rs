@@ -368,8 +368,9 @@ fn bent_models_are_mapped_again() {
     )
     .unwrap();
     colmap::write_model_binary(&lund_model(&[]), &tmp.path().join("models/seed_2")).unwrap();
+    // Both runs write into one folder (the second finds the first one's attempts there).
     let run = |attempts: u32| {
-        let out = tmp.path().join(format!("out{attempts}"));
+        let out = tmp.path().join("out2");
         let mut opts = ReconstructOptions::new(fixtures(), out);
         opts.colmap_bin = Some(colmap_bin.clone());
         opts.sensor_width_mm = Some(4.54);
@@ -417,5 +418,12 @@ fn bent_models_are_mapped_again() {
             .any(|w| w.contains("21 of 29") && w.contains("bent")),
         "{:?}",
         report.warnings
+    );
+    // The second run went into the first one's folder: its third attempt's folder is gone.
+    let work = tmp.path().join("out2/colmap");
+    assert!(work.join("sparse_1").is_dir());
+    assert!(
+        !work.join("sparse_2").exists(),
+        "a stale attempt folder is left"
     );
 }

@@ -401,11 +401,13 @@ pub fn reconstruct(
     )?;
     let t_matching = t.elapsed().as_secs_f64();
 
-    // 3. Mapping, and 4. geo-registration of each attempt. COLMAP's mapper is not
-    // deterministic with threads (its worker threads seed their own random generators), and
-    // a forward-moving sequence sometimes comes out bent: a stretch of the walk that no
-    // similarity puts on its GNSS fixes. Such a model is mapped again, up to
-    // `mapping_attempts` times, and the attempt whose fit agrees with most fixes is kept.
+    // 3. Mapping, and 4. geo-registration of each attempt. For some random seeds COLMAP's
+    // mapper bends a forward-moving sequence: a stretch of the walk that no similarity puts
+    // on its GNSS fixes (on one Lund database seeds 1, 3 and 8 of 0-8 did; each seed gives
+    // the same model every time, while the threaded matching varies from run to run). Such a
+    // model is mapped again with the next seed, up to `mapping_attempts` times, and the
+    // attempt whose fit agrees with most fixes is kept. Folders of an earlier run's extra
+    // attempts are removed first.
     let focal_fixed = camera.params.is_some() && !opts.refine_focal_length;
     let by_name: HashMap<&str, usize> = images
         .iter()
@@ -419,6 +421,15 @@ pub fn reconstruct(
     let mut best: Option<MappedModel> = None;
     let mut last_failure: Option<ReconstructError> = None;
     let mut attempts = 0;
+    for stale in std::fs::read_dir(&work).into_iter().flatten().flatten() {
+        let name = stale.file_name();
+        if name.to_str().is_some_and(|n| n.starts_with("sparse_")) && stale.path().is_dir() {
+            std::fs::remove_dir_all(stale.path()).map_err(|source| IoError::Write {
+                path: stale.path(),
+                source,
+            })?;
+        }
+    }
     for attempt in 0..opts.mapping_attempts {
         attempts = attempt + 1;
         let sparse = work.join(if attempt == 0 {
