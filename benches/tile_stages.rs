@@ -81,16 +81,14 @@ fn bench_tiles(c: &mut Criterion) {
                 views: &vb,
                 tracks: None,
                 core: Some(&core_b),
-                tau_ss: None,
-                stable_min_neighbors: None,
+                stable: Default::default(),
             };
             let ta = Traversal {
                 cloud: &after,
                 views: &va,
                 tracks: None,
                 core: Some(&core_a),
-                tau_ss: None,
-                stable_min_neighbors: None,
+                stable: Default::default(),
             };
             compare_clouds(&tb, &ta, &cfg.compare).unwrap()
         })

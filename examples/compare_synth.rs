@@ -96,16 +96,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         views: &views_b,
         tracks: Some(&tracks_b),
         core: None,
-        tau_ss: None,
-        stable_min_neighbors: None,
+        stable: Default::default(),
     };
     let a = Traversal {
         cloud: &after,
         views: &views_a,
         tracks: Some(&tracks_a),
         core: None,
-        tau_ss: None,
-        stable_min_neighbors: None,
+        stable: Default::default(),
     };
     let res = compare_clouds(&b, &a, &cfg)?;
     let t_cmp = t1.elapsed().as_secs_f64();

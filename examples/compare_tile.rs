@@ -52,8 +52,7 @@ fn main() -> anyhow::Result<()> {
             views,
             tracks: None,
             core: Some(core),
-            tau_ss: None,
-            stable_min_neighbors: None,
+            stable: Default::default(),
         };
         let start = Instant::now();
         let r = compare_clouds(

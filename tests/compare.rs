@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use citydiff::cloud::{Cloud, Schema};
-use citydiff::compare::{compare_clouds, warp_views, Traversal, View};
+use citydiff::compare::{compare_clouds, warp_views, EpochStable, Traversal, View};
 use citydiff::config::CompareConfig;
 use citydiff::eval::truth::EpochTruth;
 use citydiff::sfm::SfmModel;
@@ -86,8 +86,7 @@ fn traversal<'a>(e: &'a Epoch, core: Option<&'a [bool]>) -> Traversal<'a> {
         views: &e.views,
         tracks: Some(&e.tracks),
         core,
-        tau_ss: None,
-        stable_min_neighbors: None,
+        stable: Default::default(),
     }
 }
 
@@ -187,11 +186,17 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
     });
     let whole = compare_clouds(
         &Traversal {
-            stable_min_neighbors: whole_min[0],
+            stable: EpochStable {
+                tau_ss: None,
+                min_neighbors: whole_min[0],
+            },
             ..traversal(before, None)
         },
         &Traversal {
-            stable_min_neighbors: whole_min[1],
+            stable: EpochStable {
+                tau_ss: None,
+                min_neighbors: whole_min[1],
+            },
             ..traversal(after, None)
         },
         cfg,
@@ -269,8 +274,10 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
             views: &e.views,
             tracks: Some(&t[k].tracks),
             core: Some(&t[k].core),
-            tau_ss: None,
-            stable_min_neighbors: tiled_min[k],
+            stable: EpochStable {
+                tau_ss: None,
+                min_neighbors: tiled_min[k],
+            },
         });
         let r = compare_clouds(&tb, &ta, cfg).unwrap();
         for (k, labels) in [&r.before.label, &r.after.label].into_iter().enumerate() {

@@ -6,7 +6,7 @@
 use std::num::NonZeroUsize;
 
 use kiddo::immutable::float::kdtree::ImmutableKdTree;
-use kiddo::SquaredEuclidean;
+use kiddo::{NearestNeighbour, SquaredEuclidean};
 
 /// A kd-tree over a subset of a cloud's points, in a local frame.
 pub struct LocalTree {
@@ -65,34 +65,19 @@ impl LocalTree {
     /// Whether `pred` holds for some point within `radius_m` of `q`. The points are tried in
     /// no particular order, which the answer does not depend on.
     pub fn any_within(&self, q: [f64; 3], radius_m: f64, pred: impl Fn(usize) -> bool) -> bool {
-        let Some(tree) = &self.tree else {
-            return false;
-        };
-        tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
-            .into_iter()
-            .any(|n| pred(n.item as usize))
+        self.within_unsorted(q, radius_m).into_iter().any(pred)
     }
 
     /// Every point within `radius_m` of `q`, as indices, sorted.
     pub fn within(&self, q: [f64; 3], radius_m: f64) -> Vec<usize> {
-        let Some(tree) = &self.tree else {
-            return Vec::new();
-        };
-        let mut out: Vec<usize> = tree
-            .within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
-            .into_iter()
-            .map(|n| n.item as usize)
-            .collect();
+        let mut out = self.within_unsorted(q, radius_m);
         out.sort_unstable();
         out
     }
 
     /// Every point within `radius_m` of `q`, as indices, in no particular order.
     pub fn within_unsorted(&self, q: [f64; 3], radius_m: f64) -> Vec<usize> {
-        let Some(tree) = &self.tree else {
-            return Vec::new();
-        };
-        tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
+        self.raw_within(q, radius_m)
             .into_iter()
             .map(|n| n.item as usize)
             .collect()
@@ -100,11 +85,14 @@ impl LocalTree {
 
     /// Number of points within `radius_m` of `q`.
     pub fn count_within(&self, q: [f64; 3], radius_m: f64) -> usize {
-        let Some(tree) = &self.tree else {
-            return 0;
-        };
-        tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
-            .len()
+        self.raw_within(q, radius_m).len()
+    }
+
+    /// kiddo's answer for the points within `radius_m` of `q` (unsorted).
+    fn raw_within(&self, q: [f64; 3], radius_m: f64) -> Vec<NearestNeighbour<f64, u64>> {
+        self.tree.as_ref().map_or_else(Vec::new, |tree| {
+            tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
+        })
     }
 }
 

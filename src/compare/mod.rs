@@ -50,7 +50,7 @@
 //! points are labelled. A tiled run equals the one-tile run for points farther than the
 //! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
 //! threshold of clouds without tracks, are computed per call, so a tiled run computes them
-//! once over the whole epoch and passes them as `tau_ss` and `stable_min_neighbors`).
+//! once over the whole epoch and passes them as [`Traversal::stable`]).
 //!
 //! ```no_run
 //! use citydiff::compare::{compare_clouds, Traversal};
@@ -61,8 +61,7 @@
 //!     views: &[],
 //!     tracks: None,
 //!     core: None,
-//!     tau_ss: None,
-//!     stable_min_neighbors: None,
+//!     stable: Default::default(),
 //! };
 //! let (b, a) = (t(&before), t(&after));
 //! let result = compare_clouds(&b, &a, &cfg)?;
@@ -123,15 +122,21 @@ pub struct Traversal<'a> {
     pub tracks: Option<&'a [Vec<u32>]>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
-    /// For a cloud without track lengths, the neighbour count (within
-    /// `stable_density_radius_m`) a point needs to be stable, taken over the whole epoch
-    /// (see [`add_density_histogram`]); `None`: the `stable_density_quantile` of this call's
-    /// points, which depends on the tile.
-    pub stable_min_neighbors: Option<u32>,
-    /// τ_ss for this epoch, fixed by the caller; `None` = from `tau_ss_mode` over this cloud's
-    /// track lengths. The tile pipeline sets it from the whole epoch's histogram in
-    /// percentile mode, so that τ_ss, like everything else, does not depend on the tiling.
+    /// Thresholds of the stable subset fixed by the caller, taken over the whole epoch so
+    /// that they do not depend on the tiling; the default takes them from this call's points.
+    pub stable: EpochStable,
+}
+
+/// The thresholds that make a point of an epoch stable (dual thresholding), as the tile
+/// pipeline takes them over the whole epoch ([`crate::pipeline::epoch_stable`]). `None`: from
+/// this call's points, which depends on the tile.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EpochStable {
+    /// τ_ss for a cloud with track lengths (overrides `tau_ss_mode`).
     pub tau_ss: Option<u32>,
+    /// For a cloud without track lengths, the neighbour count (within
+    /// `stable_density_radius_m`) a point needs (see [`add_density_histogram`]).
+    pub min_neighbors: Option<u32>,
 }
 
 /// Points counted after each stage, for one epoch's changes.
@@ -233,6 +238,22 @@ struct Prepared {
     tau_ss: Option<u32>,
 }
 
+impl Prepared {
+    /// This epoch as the other one's reference.
+    fn reference(&self) -> Reference<'_> {
+        Reference {
+            xyz: &self.kept_xyz,
+            tree: &self.tree,
+            normals: &self.normals,
+        }
+    }
+
+    /// The normal of kept point `j`.
+    fn normal(&self, j: usize) -> [f32; 3] {
+        self.normals.get(&self.kept_xyz, &self.tree, j)
+    }
+}
+
 /// Compares `before` with `after` (both in the before frame). See the module doc.
 pub fn compare_clouds(
     before: &Traversal<'_>,
@@ -242,15 +263,9 @@ pub fn compare_clouds(
     check_config(cfg)?;
     check_input("before", before)?;
     check_input("after", after)?;
-    // A whole-number origin: positions minus it are exact in f64 (both are multiples of the
-    // positions' ulp), so distances, and their ties, do not depend on which tile computes them.
-    let origin = before
-        .cloud
-        .bounds()
-        .or_else(|| after.cloud.bounds())
-        .map_or([0.0; 3], |b| {
-            [b.min[0].floor(), b.min[1].floor(), b.min[2].floor()]
-        });
+    let origin = local_origin(before.cloud)
+        .or_else(|| local_origin(after.cloud))
+        .unwrap_or([0.0; 3]);
     let mut warnings = Vec::new();
     let pb = prepare(before, cfg, origin, &mut warnings, "before");
     let pa = prepare(after, cfg, origin, &mut warnings, "after");
@@ -386,16 +401,17 @@ fn prepare(
     warnings: &mut Vec<String>,
     name: &str,
 ) -> Prepared {
-    let xyz = &t.cloud.xyz;
-    let ground = ground_flags(xyz, cfg, origin);
-    let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
-    let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
-    let tree = LocalTree::new(&kept_xyz, origin);
+    let NonGround {
+        ground,
+        kept,
+        kept_xyz,
+        tree,
+    } = non_ground(&t.cloud.xyz, cfg, origin);
     let normals = NormalCache::new(kept.len(), cfg.normal_k, cfg.normal_max_variation);
     let (stable, tau_ss) = if !cfg.dual_threshold {
         ((0..kept.len()).collect(), None)
     } else if let Some(track) = &t.cloud.track_len {
-        let tau = match (t.tau_ss, cfg.tau_ss_mode) {
+        let tau = match (t.stable.tau_ss, cfg.tau_ss_mode) {
             (Some(tau), _) => tau,
             (None, TauSsMode::Fixed) => cfg.tau_ss,
             (None, TauSsMode::Percentile) => percentile_u32(track, cfg.tau_ss_percentile),
@@ -410,13 +426,10 @@ fn prepare(
             cfg.stable_density_radius_m, cfg.stable_density_quantile
         ));
         let counts = density_counts(&kept_xyz, &tree, cfg.stable_density_radius_m);
-        let thr = t.stable_min_neighbors.unwrap_or_else(|| {
-            let mut hist = Vec::new();
-            for &c in &counts {
-                add_to_histogram(&mut hist, c);
-            }
-            histogram_percentile(&hist, 100.0 * cfg.stable_density_quantile)
-        });
+        let thr = t
+            .stable
+            .min_neighbors
+            .unwrap_or_else(|| percentile_u32(&counts, 100.0 * cfg.stable_density_quantile));
         (
             (0..kept.len()).filter(|&j| counts[j] >= thr).collect(),
             None,
@@ -433,30 +446,57 @@ fn prepare(
     }
 }
 
-/// Ground flags of `xyz` (all false when ground removal is off): the grid classifier, then
-/// the normal refinement.
-fn ground_flags(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> Vec<bool> {
-    if !cfg.remove_ground {
-        return vec![false; xyz.len()];
-    }
-    let mut ground = ground::classify_ground(
-        xyz,
-        &ground::GroundParams {
-            cell_m: cfg.ground_cell_m,
-            window_m: cfg.ground_window_m,
-            height_m: cfg.ground_height_m,
-        },
-    );
-    if cfg.ground_max_tilt_deg < 90.0 {
-        ground::refine_by_normals(
+/// A whole-number origin near the cloud (the floor of its bounds' minimum): positions minus it
+/// are exact in f64 (both are multiples of the positions' ulp), so distances, and their ties,
+/// do not depend on which tile computes them. `None` for an empty cloud.
+fn local_origin(cloud: &Cloud) -> Option<[f64; 3]> {
+    cloud
+        .bounds()
+        .map(|b| [b.min[0].floor(), b.min[1].floor(), b.min[2].floor()])
+}
+
+/// A cloud with its ground split off: the points the comparison works on.
+struct NonGround {
+    /// Per point of the cloud.
+    ground: Vec<bool>,
+    /// Indices of the non-ground points, their positions and a tree over them.
+    kept: Vec<usize>,
+    kept_xyz: Vec<[f64; 3]>,
+    tree: LocalTree,
+}
+
+/// Ground removal (all points kept when it is off): the grid classifier, then the normal
+/// refinement.
+fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGround {
+    let mut ground = vec![false; xyz.len()];
+    if cfg.remove_ground {
+        ground = ground::classify_ground(
             xyz,
-            &mut ground,
-            cfg.normal_k,
-            cfg.ground_max_tilt_deg,
-            origin,
+            &ground::GroundParams {
+                cell_m: cfg.ground_cell_m,
+                window_m: cfg.ground_window_m,
+                height_m: cfg.ground_height_m,
+            },
         );
+        if cfg.ground_max_tilt_deg < 90.0 {
+            ground::refine_by_normals(
+                xyz,
+                &mut ground,
+                cfg.normal_k,
+                cfg.ground_max_tilt_deg,
+                origin,
+            );
+        }
     }
-    ground
+    let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
+    let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
+    let tree = LocalTree::new(&kept_xyz, origin);
+    NonGround {
+        ground,
+        kept,
+        kept_xyz,
+        tree,
+    }
 }
 
 /// Per point of `xyz`, how many points of `tree` (over `xyz`, itself included) lie within
@@ -469,7 +509,7 @@ fn density_counts(xyz: &[[f64; 3]], tree: &LocalTree, radius_m: f64) -> Vec<u32>
 
 /// The local densities (see `stable_density_radius_m`) of the non-ground points of `cloud`
 /// that `core` marks, counted into `hist` (`hist[c]` = points with `c` neighbours): what
-/// [`Traversal::stable_min_neighbors`] is taken from over a whole epoch, tile by tile. With
+/// [`EpochStable::min_neighbors`] is taken from over a whole epoch, tile by tile. With
 /// a buffer at least the ground window and the density radius, a point's count does not
 /// depend on the tile it is counted in.
 pub fn add_density_histogram(
@@ -478,18 +518,20 @@ pub fn add_density_histogram(
     cfg: &CompareConfig,
     hist: &mut Vec<u64>,
 ) {
-    let Some(b) = cloud.bounds() else {
+    let Some(origin) = local_origin(cloud) else {
         return;
     };
-    let origin = [b.min[0].floor(), b.min[1].floor(), b.min[2].floor()];
-    let ground = ground_flags(&cloud.xyz, cfg, origin);
-    let kept: Vec<usize> = (0..cloud.len()).filter(|&i| !ground[i]).collect();
-    let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| cloud.xyz[i]).collect();
-    let tree = LocalTree::new(&kept_xyz, origin);
+    let NonGround {
+        kept,
+        kept_xyz,
+        tree,
+        ..
+    } = non_ground(&cloud.xyz, cfg, origin);
     let core_kept: Vec<[f64; 3]> = kept
         .iter()
-        .filter(|&&i| core.get(i).copied().unwrap_or(true))
-        .map(|&i| cloud.xyz[i])
+        .zip(&kept_xyz)
+        .filter(|(&i, _)| core.get(i).copied().unwrap_or(true))
+        .map(|(_, &p)| p)
         .collect();
     for c in density_counts(&core_kept, &tree, cfg.stable_density_radius_m) {
         add_to_histogram(hist, c);
@@ -554,19 +596,12 @@ fn direction(
     // Stable subset of the query epoch (indices into kept).
     let s_xyz: Vec<[f64; 3]> = pq.stable.iter().map(|&j| pq.kept_xyz[j]).collect();
     let s_normal: Vec<[f32; 3]> = if cfg.normal_check {
-        pq.stable
-            .par_iter()
-            .map(|&j| pq.normals.get(&pq.kept_xyz, &pq.tree, j))
-            .collect()
+        pq.stable.par_iter().map(|&j| pq.normal(j)).collect()
     } else {
         Vec::new()
     };
     counts.degenerate_normals = s_normal.iter().filter(|n| **n == [0.0; 3]).count();
-    let reference = Reference {
-        xyz: &pr.kept_xyz,
-        tree: &pr.tree,
-        normals: &pr.normals,
-    };
+    let reference = pr.reference();
     let fallback_nearest = match cfg.normal_gate_fallback {
         GateFallback::Auto => q.cloud.track_len.is_some(),
         GateFallback::Nearest => true,
@@ -674,11 +709,9 @@ fn direction(
         // the surfaces that traversal never saw. Both are computed only for reached points.
         let own_response = |idx: &[usize]| -> Vec<f32> {
             let xyz: Vec<[f64; 3]> = idx.iter().map(|&j| pq.kept_xyz[j]).collect();
-            let normals: Option<Vec<[f32; 3]>> = cfg.normal_check.then(|| {
-                idx.iter()
-                    .map(|&j| pq.normals.get(&pq.kept_xyz, &pq.tree, j))
-                    .collect()
-            });
+            let normals: Option<Vec<[f32; 3]>> = cfg
+                .normal_check
+                .then(|| idx.iter().map(|&j| pq.normal(j)).collect());
             detect::response(
                 &xyz,
                 normals.as_deref(),
@@ -723,15 +756,8 @@ fn direction(
             .collect();
         // Every grown point was asked about by the fill (seeds are labelled already); its
         // response is the one computed then.
-        let mut reached = reached.into_inner().unwrap_or_else(|e| e.into_inner());
-        let missing: Vec<usize> = grown
-            .iter()
-            .copied()
-            .filter(|&j| reached[j].is_nan())
-            .collect();
-        for (&j, c) in missing.iter().zip(own_response(&missing)) {
-            reached[j] = c;
-        }
+        let reached = reached.into_inner().unwrap_or_else(|e| e.into_inner());
+        debug_assert!(grown.iter().all(|&j| !reached[j].is_nan()));
         for &j in &grown {
             label[pq.kept[j]] = Some(kind);
             response_m[pq.kept[j]] = reached[j];
@@ -885,16 +911,14 @@ mod tests {
             views: &[],
             tracks: None,
             core: None,
-            tau_ss: None,
-            stable_min_neighbors: None,
+            stable: EpochStable::default(),
         };
         let a = Traversal {
             cloud: &after,
             views: &[],
             tracks: None,
             core: None,
-            tau_ss: None,
-            stable_min_neighbors: None,
+            stable: EpochStable::default(),
         };
         let res = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
         assert!(
@@ -923,7 +947,6 @@ mod tests {
         let core: Vec<bool> = (0..after.len()).map(|i| i % 2 == 0).collect();
         let a = Traversal {
             core: Some(&core),
-            tau_ss: None,
             ..a
         };
         let res2 = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
@@ -937,7 +960,6 @@ mod tests {
         let short = vec![true; 3];
         let bad = Traversal {
             core: Some(&short),
-            tau_ss: None,
             ..a
         };
         assert!(compare_clouds(&b, &bad, &CompareConfig::default()).is_err());

@@ -29,10 +29,9 @@ pub fn pca_normals(
     k: usize,
     max_variation: f64,
 ) -> (Vec<[f32; 3]>, Vec<bool>) {
-    points
-        .par_iter()
-        .enumerate()
-        .map(|(i, _)| {
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
             let n = normal_at(points, tree, i, k, max_variation);
             (n, n == [0.0; 3])
         })

@@ -280,23 +280,12 @@ fn evaluate_changes(
     opts: &EvalOptions,
 ) -> Result<EvalReport, EvalError> {
     let changes_path = result_dir.join(CHANGES_FILE);
-    let (points, predictions, mut warnings) = points::score_points(
+    let (points, points_observable, predictions, mut warnings) = points::score_points(
         truth,
         changes,
         opts.object_found_fraction,
         &changes_path.display().to_string(),
-        false,
     );
-    let points_observable = truth.epochs.iter().all(|e| e.has_other_seen).then(|| {
-        points::score_points(
-            truth,
-            changes,
-            opts.object_found_fraction,
-            &changes_path.display().to_string(),
-            true,
-        )
-        .0
-    });
     let image = match truth.read_pairs()? {
         Some(pairs) => Some(image::score_images(truth, &pairs, changes, opts)?),
         None => {

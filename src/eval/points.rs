@@ -234,15 +234,20 @@ pub struct PredictionStats {
 const FLAGGED: u8 = 1;
 const OWN_CODE: u8 = 2;
 
-/// Scores `changes` against `truth`; returns the report, the prediction statistics and
-/// warnings (naming `result_name` and the first offending vertex).
+/// Scores `changes` against `truth`; returns the report, the report of the observable changes
+/// only (when the truth marks them, see [`super::truth::EpochTruth::other_seen`]), the prediction
+/// statistics and warnings (naming `result_name` and the first offending vertex).
 pub(crate) fn score_points(
     truth: &Truth,
     changes: &ChangeSet,
     found_fraction: f64,
     result_name: &str,
-    observable_only: bool,
-) -> (PointReport, PredictionStats, Vec<String>) {
+) -> (
+    PointReport,
+    Option<PointReport>,
+    PredictionStats,
+    Vec<String>,
+) {
     let mut stats = PredictionStats {
         total: changes.len() as u64,
         ..Default::default()
@@ -294,20 +299,36 @@ pub(crate) fn score_points(
         ));
     }
 
-    let mut score_epoch = |epoch: Epoch| {
+    for (t, f) in truth.epochs.iter().zip(&flags) {
+        stats.on_ground += (0..t.len())
+            .filter(|&i| t.ground[i] && f[i] & FLAGGED != 0)
+            .count() as u64;
+    }
+    let all = report_from_flags(truth, &flags, found_fraction, false);
+    let observable = truth
+        .epochs
+        .iter()
+        .all(|e| e.has_other_seen)
+        .then(|| report_from_flags(truth, &flags, found_fraction, true));
+    (all, observable, stats, warnings)
+}
+
+/// The point and object scores of `flags`; with `observable_only`, the changed points whose
+/// place the other traversal never looked at are left out.
+fn report_from_flags(
+    truth: &Truth,
+    flags: &[Vec<u8>; 2],
+    found_fraction: f64,
+    observable_only: bool,
+) -> PointReport {
+    let score_epoch = |epoch: Epoch| {
         let e = epoch.index();
         let t = &truth.epochs[e];
         let mut conf = Confusion::default();
         let mut own_conf = Confusion::default();
         let (mut points, mut changed, mut flagged) = (0u64, 0u64, 0u64);
         for (i, &f) in flags[e].iter().enumerate() {
-            if t.ground[i] {
-                if f & FLAGGED != 0 {
-                    stats.on_ground += 1;
-                }
-                continue;
-            }
-            if observable_only && t.changed[i] && !t.other_seen[i] {
+            if t.ground[i] || (observable_only && t.changed[i] && !t.other_seen[i]) {
                 continue;
             }
             points += 1;
@@ -338,16 +359,15 @@ pub(crate) fn score_points(
         .confusion
         .merged(&after.scores.confusion)
         .scores();
-    let objects = score_objects(truth, &flags, found_fraction, observable_only);
-    let report = PointReport {
+    let objects = score_objects(truth, flags, found_fraction, observable_only);
+    PointReport {
         f1_disappeared: before.f1_own_change,
         f1_appeared: after.f1_own_change,
         epochs: [before, after],
         miou,
         overall,
         objects,
-    };
-    (report, stats, warnings)
+    }
 }
 
 /// Whether `flagged` of `points` reaches `fraction` (with a tolerance for the rounding of

@@ -131,11 +131,13 @@ impl EpochTruth {
                 ),
             ));
         }
+        // The optional column, in the slot after `COLS`; "1" where the file lacks it.
+        const SEEN: usize = COLS.len();
         let seen_col = names.iter().position(|n| *n == "other_seen");
         let ncols = names.len();
         // For each column of the file, the slot of `COLS` it fills, if any.
         let mut slot_of: Vec<Option<usize>> = vec![None; ncols];
-        for (k, &c) in col.iter().enumerate() {
+        for (k, &c) in col.iter().chain(&seen_col).enumerate() {
             slot_of[c] = Some(k);
         }
 
@@ -159,15 +161,12 @@ impl EpochTruth {
                     format!("not UTF-8 at byte {} of the line", e.valid_up_to()),
                 )
             })?;
-            let mut fields = [""; 8];
-            let mut seen_field = "1";
+            let mut fields = [""; SEEN + 1];
+            fields[SEEN] = "1";
             let mut n = 0usize;
             for s in text.split(',') {
                 if let Some(Some(k)) = slot_of.get(n) {
                     fields[*k] = s.trim();
-                }
-                if Some(n) == seen_col {
-                    seen_field = s.trim();
                 }
                 n += 1;
             }
@@ -193,11 +192,7 @@ impl EpochTruth {
             };
             let ground = flag(3, "ground")?;
             let changed = flag(4, "changed")?;
-            let other_seen = match seen_field {
-                "0" => false,
-                "1" => true,
-                v => return Err(csv(line_no, format!("other_seen {v:?} is neither 0 nor 1"))),
-            };
+            let other_seen = flag(SEEN, "other_seen")?;
             let mut xyz = [0.0f64; 3];
             for (j, v) in xyz.iter_mut().enumerate() {
                 let s = get(5 + j);

@@ -34,7 +34,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::Cloud;
-use crate::compare::{compare_clouds, warp_views, StageCounts, Traversal, View};
+use crate::compare::{compare_clouds, warp_views, EpochStable, StageCounts, Traversal, View};
 use crate::config::Config;
 use crate::eval::ChangeSet;
 use crate::io::IoError;
@@ -640,13 +640,6 @@ pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, 
 /// an epoch without track lengths (LiDAR), the neighbour count from the core non-ground points'
 /// densities, counted tile by tile with the buffer as context (stored positions: the after
 /// epoch before its warp, which moves points by centimetres relative to each other).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct EpochStable {
-    pub tau_ss: Option<u32>,
-    pub min_neighbors: Option<u32>,
-}
-
-/// [`EpochStable`] of both epochs of `store`.
 pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     use crate::compare::{add_density_histogram, add_to_histogram, histogram_percentile};
     use crate::config::TauSsMode;
@@ -656,6 +649,7 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     if !c.dual_threshold {
         return out;
     }
+    let percentile = c.tau_ss_mode == TauSsMode::Percentile;
     for epoch in Epoch::ALL {
         let tiles: Vec<TileId> = store
             .tiles()
@@ -672,17 +666,18 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
                 continue;
             };
             match view.track_len() {
-                Some(t) => {
+                Some(t) if percentile => {
                     for &v in &t[view.core_range()] {
                         add_to_histogram(&mut hist, v);
                     }
                 }
+                Some(_) => {}
                 None => all_tracked = false,
             }
         }
         let e = epoch.index();
         if all_tracked {
-            if c.tau_ss_mode == TauSsMode::Percentile && !hist.is_empty() {
+            if !hist.is_empty() {
                 out[e].tau_ss = Some(histogram_percentile(&hist, c.tau_ss_percentile));
             }
             continue;
@@ -763,16 +758,14 @@ fn compare_tile(
         views: &views_b,
         tracks: None,
         core: Some(&core_before),
-        tau_ss: stable[0].tau_ss,
-        stable_min_neighbors: stable[0].min_neighbors,
+        stable: stable[0],
     };
     let ta = Traversal {
         cloud: &after,
         views: &views_a,
         tracks: None,
         core: Some(&core_after),
-        tau_ss: stable[1].tau_ss,
-        stable_min_neighbors: stable[1].min_neighbors,
+        stable: stable[1],
     };
     let result = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
         path: run.changes_path(id),

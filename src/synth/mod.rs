@@ -22,7 +22,7 @@
 //!   `point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen`, one row per
 //!   `POINT3D_ID`, sorted. `changed` is 1 for points on an object of that epoch only;
 //!   `true_*` is the stored position with the drift removed (noise kept); `other_seen` is 0
-//!   for a changed point whose place the other traversal never looked at ([`observe`]).
+//!   for a changed point whose place the other traversal never looked at (module `observe`).
 //! - `truth/objects.json`: every object with id, kind, epochs (`both`/`before`/`after`),
 //!   changed flag, change (`demolished`, `built`, `removed`, `added`, `moved_from`,
 //!   `moved_to`, `planted`, `cut`, `placed`, `put_up`, `taken_down`, or `none`) and world
