@@ -163,12 +163,16 @@ pub struct CompareConfig {
     pub ground_height_m: f64,
     /// Largest tilt of a ground point's normal from vertical, degrees; 90 = no normal test.
     pub ground_max_tilt_deg: f64,
-    /// How the stable subset's track length is chosen. Default: the median of the epoch's
-    /// track lengths, not Table I's fixed 7, which suits only the paper's 0.6 m image spacing
+    /// How the stable subset's track length is chosen. Default: the `tau_ss_percentile`-th
+    /// percentile of the epoch's track lengths, not Table I's fixed 7, which suits only the
+    /// paper's 0.6 m image spacing
     /// (`tools/ablation.sh spacing`: at 1.2 and 2.4 m spacing a fixed 7 leaves almost no
     /// stable points, mIoU 0.66 and 0.51 against 0.75 and 0.73 for the median).
     pub tau_ss_mode: TauSsMode,
-    /// Percentile of the track-length histogram used as τ_ss when `tau_ss_mode = "percentile"`.
+    /// Percentile of the track-length histogram used as τ_ss when `tau_ss_mode = "percentile"`
+    /// (35: over five synthetic cities 84% of the changed vehicles are found against 77% at
+    /// the median, for 0.01 of mIoU; `tools/ablation.sh spacing` shows the trade at every
+    /// image spacing).
     pub tau_ss_percentile: f64,
     /// Radius of the local-density test that replaces track lengths for LiDAR, metres.
     pub stable_density_radius_m: f64,

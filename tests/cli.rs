@@ -157,6 +157,11 @@ fn new_pipeline_keys_are_checked() {
             "[compare]\nnormal_gate_fallback = \"sideways\"\n",
             "normal_gate_fallback",
         ),
+        (
+            "spacing.toml",
+            "[compare]\nisolated_spacing_factor = -1.0\n",
+            "compare.isolated_spacing_factor",
+        ),
     ] {
         let p = dir.path().join(name);
         std::fs::write(&p, text).unwrap();
@@ -290,4 +295,29 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
         std::fs::read_to_string(foreign.join("keep.txt")).unwrap(),
         "user data"
     );
+}
+
+#[test]
+fn reconstruct_refuses_bad_mapping_options_before_colmap_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let images = fixture("lund-images");
+    for (flag, value, key) in [
+        ("--mapping-attempts", "0", "mapping_attempts"),
+        ("--min-inlier-fraction", "2", "min_inlier_fraction"),
+    ] {
+        let o = citydiff(&[
+            "reconstruct",
+            "--images",
+            &images,
+            "--out",
+            out.to_str().unwrap(),
+            flag,
+            value,
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(key), "{err}");
+        assert!(!out.exists(), "nothing written for a refused option");
+    }
 }
