@@ -41,6 +41,9 @@ fn main() {
                         o.memory_budget_bytes = parse_bytes(it.next().expect("size")).unwrap()
                     }
                     "--force" => o.force = true,
+                    "--chunk-points" => {
+                        o.chunk_points = it.next().expect("points").parse().expect("a number")
+                    }
                     f => panic!("unknown flag {f}"),
                 }
             }
@@ -83,7 +86,7 @@ fn main() {
             }
         }
         _ => {
-            eprintln!("usage: ingest gen ply|colmap OUT N [SEED] [SHIFT_M] | run BEFORE AFTER STORE [--budget SIZE] [--force]");
+            eprintln!("usage: ingest gen ply|colmap OUT N [SEED] [SHIFT_M] | run BEFORE AFTER STORE [--budget SIZE] [--chunk-points N] [--force]");
             std::process::exit(2);
         }
     }

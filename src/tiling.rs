@@ -466,8 +466,14 @@ impl Grid {
 /// `floor(u)` as a tile index, `None` outside the `i32` range (or for NaN).
 #[inline]
 fn index(u: f64) -> Option<i32> {
-    let f = u.floor();
-    (f >= f64::from(i32::MIN) && f <= f64::from(i32::MAX)).then_some(f as i32)
+    // floor(u) is in the i32 range exactly when u is in [i32::MIN, i32::MAX + 1); NaN is not.
+    // Truncation and a correction instead of `floor`, which is a call into libm on the
+    // baseline x86-64 target (ingest places every point).
+    if u.is_nan() || u < f64::from(i32::MIN) || u >= f64::from(i32::MAX) + 1.0 {
+        return None;
+    }
+    let t = u as i64;
+    Some((t - i64::from((t as f64) > u)) as i32)
 }
 
 /// Whether grid coordinate `u` lies in the buffered range of index `i`:
@@ -580,6 +586,49 @@ pub fn morton_order(tiles: &mut [TileId]) {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The reference for [`index`]: `floor` and the range check on its result.
+    fn index_by_floor(u: f64) -> Option<i32> {
+        let f = u.floor();
+        (f >= f64::from(i32::MIN) && f <= f64::from(i32::MAX)).then_some(f as i32)
+    }
+
+    #[test]
+    fn index_is_floor_at_the_edges() {
+        let max = f64::from(i32::MAX);
+        let min = f64::from(i32::MIN);
+        for u in [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            1.0 - f64::EPSILON / 2.0,
+            -f64::MIN_POSITIVE,
+            max,
+            max + 0.5,
+            max + 1.0,
+            min,
+            min - 0.5,
+            min - 1.0,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            1e300,
+            -1e300,
+        ] {
+            assert_eq!(index(u), index_by_floor(u), "{u:e}");
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn index_matches_floor(bits in any::<u64>(), v in -3e9f64..3e9) {
+            let u = f64::from_bits(bits);
+            prop_assert_eq!(index(u), index_by_floor(u));
+            prop_assert_eq!(index(v), index_by_floor(v));
+        }
+    }
 
     #[test]
     fn membership_codes_round_trip() {

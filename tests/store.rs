@@ -363,7 +363,17 @@ fn one_thread_and_two_give_identical_bytes_with_spilling() {
         !f1.keys().any(|k| k.to_string_lossy().contains("spill")),
         "spill files left"
     );
-    // A store built with spilling holds the same points as one without.
+    // A store built with spilling is the store built without, to the byte (the first epoch's
+    // tiles are written before the second is read, from blocks and spill files alike).
+    let unlimited = dir.path().join("s0");
+    let r0 = run(&pb, &pa, &opts(&unlimited)).unwrap();
+    assert_eq!(r0.spill_events, 0, "{r0}");
+    let f0 = files(&unlimited);
+    assert_eq!(f0.keys().collect::<Vec<_>>(), f1.keys().collect::<Vec<_>>());
+    for (k, v) in &f0 {
+        assert!(v == &f1[k], "{} differs with spilling", k.display());
+    }
+    // And it holds the same points as the input.
     let store = Store::open(&dir.path().join("s1")).unwrap();
     let b = io::read_all(&pb, &Default::default()).unwrap().1;
     check_store_against(&store, Epoch::Before, &b);
@@ -636,6 +646,50 @@ fn crs_rules() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("not a projected CRS"), "{e}");
+}
+
+/// The first epoch's tiles are written before the second epoch is read, except those where it
+/// has buffer points only: they wait for the second epoch, and are kept where it owns points
+/// and dropped where it does not.
+#[test]
+fn first_epoch_buffer_only_tiles_wait_for_the_second() {
+    let dir = tempfile::tempdir().unwrap();
+    // 50 m tiles with 10 m buffers: the before points lie in tile (10000, 80000), those from
+    // x = 500 040 in the buffer of (10001, 80000), those from y = 4 000 040 in the buffers of
+    // (10000, 80001) and (10001, 80001). The after points are owned by (10001, 80000) and lie
+    // in no buffer.
+    let b = synth_cloud(3_000, 3, [500_012.0, 4_000_012.0, 10.0], 37.0);
+    let a = synth_cloud(3_000, 4, [500_062.0, 4_000_012.0, 10.0], 26.0);
+    let (pb, pa) = (dir.path().join("b.ply"), dir.path().join("a.ply"));
+    write_ply(&pb, &b, Some("EPSG:32631"));
+    write_ply(&pa, &a, Some("EPSG:32631"));
+    let s = dir.path().join("s");
+    let r = run(&pb, &pa, &opts(&s)).unwrap();
+    assert_eq!(r.buffer_only_tiles_dropped, 2, "{r}");
+    let store = Store::open(&s).unwrap();
+    let mut ids: Vec<TileId> = store.tiles().to_vec();
+    ids.sort_by_key(|t| (t.iy, t.ix));
+    assert_eq!(
+        ids,
+        vec![TileId::new(10000, 80000), TileId::new(10001, 80000)]
+    );
+    let kept = store
+        .tile(Epoch::Before, TileId::new(10001, 80000))
+        .unwrap();
+    assert!(
+        kept.core_len() == 0 && kept.len() > 100,
+        "{} points",
+        kept.len()
+    );
+    assert!(
+        store
+            .tile(Epoch::After, TileId::new(10001, 80000))
+            .unwrap()
+            .core_len()
+            > 0
+    );
+    check_store_against(&store, Epoch::Before, &b);
+    check_store_against(&store, Epoch::After, &a);
 }
 
 #[test]

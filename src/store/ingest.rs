@@ -10,14 +10,23 @@
 //! streams rather than scattered. Records go into 256 KiB blocks from a pool whose size is
 //! fixed by the memory budget; when a placer's pool is used up, the tiles holding the most
 //! blocks are spilled (appended to per-tile spill files) and their blocks reused. A finalise
-//! pass (rayon over tiles) then streams each tile's spilled records (through read-only
+//! pass (rayon over tiles) streams each tile's spilled records (through read-only
 //! memory-mapped windows) and in-memory records into its columnar file, writing each column's
-//! core and buffer parts at their places and hashing them on the way.
+//! core and buffer parts at their places and hashing them on the way. It runs once the first
+//! epoch is read, for the tiles that epoch owns points in (they are in the store whatever the
+//! second epoch brings), and hands their emptied blocks back to the pool for the second epoch;
+//! then once more for the rest (the second epoch's tiles, and the first epoch's buffer-only
+//! tiles, which are kept only where the second epoch owns points).
+//!
+//! A placer gathers the points it has copies of from the chunk's columns in input order,
+//! snapped to the store's position grid ([`Proto`]), before it writes records tile by tile:
+//! the tile-by-tile gather then reads its own cache instead of the reader thread's lines.
 //!
 //! # Memory
 //!
 //! What ingest allocates is bounded by the budget whatever the input size: the block pool
-//! (60 % of a 256 MiB budget, 73 % of 2 GiB), at most five chunks in flight between the reader
+//! (60 % of a 256 MiB budget, 73 % of 2 GiB; one epoch's records at a time, since the first
+//! epoch's blocks are reused for the second), at most five chunks in flight between the reader
 //! and the placers (an eighth of the budget), and about 8 MiB per finalise thread (a mapped
 //! spill window and the column buffers). The rest is headroom for the readers' own buffers,
 //! the camera poses and the program. Spilled bytes live in the page cache, which the kernel
@@ -87,8 +96,53 @@ const SPILL_WINDOW_BYTES: u64 = (REC as u64) * 65536 * 2;
 /// offsets of such positions from a tile origin on the same grid are exact in `f32`, so a point
 /// reads back at the same world position from every tile that holds it (its owner and the
 /// neighbours whose buffer it is in), and tiled results agree with untiled ones to the bit.
+#[inline]
 pub fn quantise(v: f64, steps_per_unit: f64) -> f64 {
-    (v * steps_per_unit).round() / steps_per_unit
+    round_half_away(v * steps_per_unit) / steps_per_unit
+}
+
+/// `t.round()` (half away from zero, sign of zero kept) without the call into libm that the
+/// baseline x86-64 target makes for it: ingest rounds three coordinates of every record.
+#[inline]
+fn round_half_away(t: f64) -> f64 {
+    // From 2^52 on every f64 is an integer (and NaN / infinities go this way too).
+    if t.is_nan() || t.abs() >= 4_503_599_627_370_496.0 {
+        return t.round();
+    }
+    let i = t as i64;
+    // Exact: t and i have the same sign and differ by less than one.
+    let f = t - i as f64;
+    let r = i + i64::from(f >= 0.5) - i64::from(f <= -0.5);
+    (r as f64).copysign(t)
+}
+
+/// [`quantise`] for one `steps_per_unit`, multiplying by the inverse when that is a power of
+/// two (the grid's own steps are): dividing by a power of two is multiplying by its inverse,
+/// to the bit, and a multiplication is several times cheaper.
+#[derive(Clone, Copy)]
+struct Snap {
+    steps_per_unit: f64,
+    inverse: Option<f64>,
+}
+
+impl Snap {
+    fn new(steps_per_unit: f64) -> Self {
+        let power_of_two = steps_per_unit.is_normal()
+            && steps_per_unit.to_bits() & ((1u64 << 52) - 1) == 0
+            && (1.0 / steps_per_unit).is_normal();
+        Snap {
+            steps_per_unit,
+            inverse: power_of_two.then(|| 1.0 / steps_per_unit),
+        }
+    }
+
+    #[inline]
+    fn apply(self, v: f64) -> f64 {
+        match self.inverse {
+            Some(inv) => round_half_away(v * self.steps_per_unit) * inv,
+            None => quantise(v, self.steps_per_unit),
+        }
+    }
 }
 
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
@@ -603,10 +657,51 @@ fn build(
         .collect();
 
     let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
+    // The first epoch's tiles that own points, finalised before the second epoch is read.
+    let mut early: BTreeMap<TileId, TileEntry> = BTreeMap::new();
+    let epochs_in = readers.len();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
         let count = stream_epoch(reader, epoch, grid, &mut stagers, chunk_points, progress)?;
+        if k + 1 < epochs_in {
+            // A tile that owns points of this epoch is in the store whatever the next epoch
+            // brings, and its file depends only on its own records: write it now and hand its
+            // blocks to the next epoch, which then reuses memory already mapped (and a budget
+            // holds one epoch at a time). Buffer-only tiles wait: they are dropped unless the
+            // next epoch owns points there.
+            let columns = Columns::from_schema(&info.schema);
+            let mut jobs = Vec::new();
+            for (home, stager) in stagers.iter_mut().enumerate() {
+                let (now, later): (Vec<TileStage>, Vec<TileStage>) =
+                    stager.tiles.drain(..).partition(|t| t.core > 0);
+                stager.tiles = later;
+                jobs.extend(now.into_iter().map(|t| {
+                    let job = Job {
+                        epoch,
+                        id: t.id,
+                        stage: Some(t),
+                    };
+                    (home, job)
+                }));
+            }
+            jobs.sort_by_key(|(_, j)| (j.id.iy, j.id.ix));
+            let total = jobs.len();
+            let done = std::sync::atomic::AtomicUsize::new(0);
+            let written: Vec<(usize, TileEntry, Vec<Vec<u8>>)> = jobs
+                .into_par_iter()
+                .map_init(Scratch::new, |scratch, (home, job)| {
+                    let (e, blocks) = finalise_tile(tmp, grid, columns, job, scratch)?;
+                    let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                    progress(&IngestProgress::Finalised { done: d, total });
+                    Ok((home, e, blocks))
+                })
+                .collect::<Result<Vec<_>, StoreError>>()?;
+            for (home, e, blocks) in written {
+                stagers[home].free.extend(blocks);
+                early.insert(e.id, e);
+            }
+        }
         infos.push((source, info, count));
     }
     let spilled_bytes = stagers.iter().map(|s| s.spilled_bytes).sum();
@@ -617,6 +712,9 @@ fn build(
 
     // Group the staged tiles; drop those that own nothing in either epoch.
     let mut by_tile: BTreeMap<TileId, [Option<TileStage>; 2]> = BTreeMap::new();
+    for id in early.keys() {
+        by_tile.insert(*id, [None, None]);
+    }
     for stager in &mut stagers {
         for t in stager.tiles.drain(..) {
             let (e, id) = (t.epoch.index(), t.id);
@@ -626,7 +724,7 @@ fn build(
     }
     drop(stagers);
     let before_n = by_tile.len();
-    by_tile.retain(|_, s| s.iter().flatten().any(|t| t.core > 0));
+    by_tile.retain(|id, s| early.contains_key(id) || s.iter().flatten().any(|t| t.core > 0));
     let dropped = before_n - by_tile.len();
     let mut order: Vec<TileId> = by_tile.keys().copied().collect();
     morton_order(&mut order);
@@ -634,45 +732,58 @@ fn build(
         Columns::from_schema(&infos[0].1.schema),
         Columns::from_schema(&infos[1].1.schema),
     ];
-    let mut jobs: Vec<Job> = Vec::with_capacity(order.len() * 2);
-    for id in &order {
+    // Every (tile, epoch) not written yet, with its place in the per-epoch lists.
+    let mut jobs: Vec<(usize, Job)> = Vec::with_capacity(order.len() * 2);
+    for (i, id) in order.iter().enumerate() {
         let Some(stages) = by_tile.remove(id) else {
             continue;
         };
         for (e, s) in stages.into_iter().enumerate() {
-            jobs.push(Job {
-                epoch: Epoch::ALL[e],
-                id: *id,
-                stage: s,
-            });
+            if e == 0 && early.contains_key(id) {
+                continue;
+            }
+            jobs.push((
+                i,
+                Job {
+                    epoch: Epoch::ALL[e],
+                    id: *id,
+                    stage: s,
+                },
+            ));
         }
     }
     let total = jobs.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let entries: Vec<TileEntry> = jobs
+    let entries: Vec<(usize, Epoch, TileEntry)> = jobs
         .into_par_iter()
-        .map_init(Scratch::new, |scratch, job| {
-            let e = finalise_tile(tmp, grid, columns[job.epoch.index()], job, scratch)?;
+        .map_init(Scratch::new, |scratch, (i, job)| {
+            let epoch = job.epoch;
+            // The blocks are not needed any more: they go back to the allocator here.
+            let (e, _blocks) = finalise_tile(tmp, grid, columns[epoch.index()], job, scratch)?;
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(&IngestProgress::Finalised { done: d, total });
-            Ok(e)
+            Ok((i, epoch, e))
         })
         .collect::<Result<Vec<_>, StoreError>>()?;
     let _ = std::fs::remove_dir_all(tmp.join("spill"));
 
-    // Per-epoch manifests and reports.
+    // Per-epoch manifests and reports: each epoch's entries in tile order.
     let mut epochs = Vec::new();
     let mut reports = Vec::new();
     let mut warnings = Vec::new();
-    let mut iter = entries.into_iter();
-    let mut per_epoch: [Vec<TileEntry>; 2] = [Vec::new(), Vec::new()];
-    for _ in &order {
-        for list in per_epoch.iter_mut() {
-            if let Some(e) = iter.next() {
-                list.push(e);
-            }
-        }
+    let mut per_epoch: [Vec<Option<TileEntry>>; 2] =
+        [vec![None; order.len()], vec![None; order.len()]];
+    for (i, id) in order.iter().enumerate() {
+        per_epoch[0][i] = early.remove(id);
     }
+    for (i, epoch, e) in entries {
+        per_epoch[epoch.index()][i] = Some(e);
+    }
+    let mut per_epoch: [Vec<TileEntry>; 2] = per_epoch.map(|list| {
+        list.into_iter()
+            .map(|e| e.expect("one entry per tile"))
+            .collect()
+    });
     let store_bytes: u64 = per_epoch.iter().flatten().map(|t| t.byte_size).sum();
     // Each tile's box for the camera index: its buffered rectangle, z over both epochs' points.
     let mut boxes = BTreeMap::new();
@@ -1095,12 +1206,32 @@ impl Chunk {
 /// Which placer stages tile `t`: a checkerboard for two placers.
 #[inline]
 fn part_of(t: TileId, parts: usize) -> usize {
-    (i64::from(t.ix) + 7 * i64::from(t.iy)).rem_euclid(parts as i64) as usize
+    let k = i64::from(t.ix) + 7 * i64::from(t.iy);
+    if parts.is_power_of_two() {
+        // The same as rem_euclid, without a division per copy.
+        (k & (parts as i64 - 1)) as usize
+    } else {
+        k.rem_euclid(parts as i64) as usize
+    }
 }
 
 /// Points placed at once: their columns (about 40 bytes a point) stay in the L2 cache while
 /// their records are gathered tile by tile.
 const SUB_CHUNK: usize = 16 << 10;
+/// A point of a sub-chunk with a copy for this placer, gathered from the chunk's columns in
+/// input order (a sequential read the hardware prefetches) with its position already on the
+/// store's position grid, so that the tile-by-tile gather of pass 3 reads this core's cache
+/// rather than the lines the reader thread wrote, and buffer copies are not snapped again.
+#[derive(Clone, Copy, Default)]
+struct Proto {
+    xyz: [f64; 3],
+    point_id: u64,
+    track: u32,
+    intensity: u16,
+    color: [u8; 3],
+    class: u8,
+}
+
 /// Side of a lookup block, tiles (a power of two).
 const LOOKUP_SIDE: i32 = 64;
 const NO_SLOT: u32 = u32::MAX;
@@ -1126,11 +1257,36 @@ impl Lookup {
         }
     }
 
-    #[inline]
+    /// The slot of tile `id`: two indexings when its block is in the cache and the tile has
+    /// a slot already, [`Lookup::slot_slow`] otherwise.
+    #[inline(always)]
     fn slot(&mut self, id: TileId, epoch: Epoch, grid: &Grid, stager: &mut Stager) -> u32 {
         let key = (id.ix >> 6, id.iy >> 6);
-        let at = ((id.iy & (LOOKUP_SIDE - 1)) * LOOKUP_SIDE + (id.ix & (LOOKUP_SIDE - 1))) as usize;
-        let c = (key.0 as usize ^ (key.1 as usize).wrapping_mul(5)) & (LOOKUP_CACHE - 1);
+        let c = Self::cache_line(key);
+        if self.cache[c].0 == key {
+            let s = self.blocks[self.cache[c].1][Self::at(id)];
+            if s != NO_SLOT {
+                return s;
+            }
+        }
+        self.slot_slow(id, epoch, grid, stager)
+    }
+
+    #[inline(always)]
+    fn cache_line(key: (i32, i32)) -> usize {
+        (key.0 as usize ^ (key.1 as usize).wrapping_mul(5)) & (LOOKUP_CACHE - 1)
+    }
+
+    #[inline(always)]
+    fn at(id: TileId) -> usize {
+        ((id.iy & (LOOKUP_SIDE - 1)) * LOOKUP_SIDE + (id.ix & (LOOKUP_SIDE - 1))) as usize
+    }
+
+    #[cold]
+    #[inline(never)]
+    fn slot_slow(&mut self, id: TileId, epoch: Epoch, grid: &Grid, stager: &mut Stager) -> u32 {
+        let key = (id.ix >> 6, id.iy >> 6);
+        let c = Self::cache_line(key);
         let b = if self.cache[c].0 == key {
             self.cache[c].1
         } else {
@@ -1143,6 +1299,7 @@ impl Lookup {
             self.cache[c] = (key, b);
             b
         };
+        let at = Self::at(id);
         let s = self.blocks[b][at];
         if s != NO_SLOT {
             return s;
@@ -1170,6 +1327,8 @@ struct Placer<'a> {
     touched: Vec<(u32, u32)>,
     /// The chunk's copy keys grouped by slot, input order within a slot.
     sorted: Vec<u32>,
+    /// The sub-chunk's points with a copy here; copy keys index this.
+    protos: Vec<Proto>,
 }
 
 impl<'a> Placer<'a> {
@@ -1185,6 +1344,7 @@ impl<'a> Placer<'a> {
             counts: Vec::new(),
             touched: Vec::new(),
             sorted: Vec::new(),
+            protos: Vec::new(),
         }
     }
 
@@ -1206,13 +1366,20 @@ impl<'a> Placer<'a> {
         range: std::ops::Range<usize>,
         stager: &mut Stager,
     ) -> Result<(), StoreError> {
-        // Pass 1: where each point goes (this placer's tiles only).
+        // Pass 1: where each point goes (this placer's tiles only), and the points that go
+        // somewhere here, snapped ([`Proto`]).
         self.copy_slot.clear();
         self.copy_key.clear();
+        self.protos.clear();
+        let cloud = &chunk.cloud;
+        let (color, track) = (cloud.color.as_deref(), cloud.track_len.as_deref());
+        let (intensity, class) = (cloud.intensity.as_deref(), cloud.classification.as_deref());
+        let snap = Snap::new(stager.steps_per_unit);
         for i in range {
             let placement = chunk.codes[i].expand();
             let owner = placement.owner;
-            let key = (i as u32) << 4;
+            let key = (self.protos.len() as u32) << 4;
+            let copies = self.copy_key.len();
             if part_of(owner, self.parts) == self.part {
                 self.copy_slot
                     .push(self.lookup.slot(owner, self.epoch, self.grid, stager));
@@ -1230,6 +1397,17 @@ impl<'a> Placer<'a> {
                 self.copy_slot
                     .push(self.lookup.slot(n, self.epoch, self.grid, stager));
                 self.copy_key.push(key | u32::from(code));
+            }
+            if self.copy_key.len() > copies {
+                let p = cloud.xyz[i];
+                self.protos.push(Proto {
+                    xyz: [snap.apply(p[0]), snap.apply(p[1]), snap.apply(p[2])],
+                    point_id: cloud.point_id[i],
+                    track: track.map_or(0, |v| v[i]),
+                    intensity: intensity.map_or(0, |v| v[i]),
+                    color: color.map_or([0; 3], |v| v[i]),
+                    class: class.map_or(0, |v| v[i]),
+                });
             }
         }
         // Pass 2: group the copies by tile (a counting sort of small keys), so that pass 3
@@ -1264,7 +1442,7 @@ impl<'a> Placer<'a> {
             stager.push_run(
                 slot,
                 &self.sorted[start as usize..end as usize],
-                &chunk.cloud,
+                &self.protos,
             )?;
         }
         Ok(())
@@ -1277,8 +1455,6 @@ struct TileStage {
     id: TileId,
     /// The core's min corner, the x, y origin of local positions.
     origin: [f64; 2],
-    /// Positions are rounded to multiples of 1 / this ([`quantise`]).
-    steps_per_unit: f64,
     /// The block being filled.
     cur: Vec<u8>,
     /// Full blocks, oldest first.
@@ -1337,7 +1513,6 @@ impl Stager {
             epoch,
             id,
             origin: grid.core_min(id).map(|v| quantise(v, self.steps_per_unit)),
-            steps_per_unit: self.steps_per_unit,
             cur: Vec::new(),
             blocks: Vec::new(),
             spilled: 0,
@@ -1348,13 +1523,9 @@ impl Stager {
         s
     }
 
-    /// Appends the records of the points `keys` (`index << 4 | membership code`) of `chunk`
+    /// Appends the records of the points `keys` (`index << 4 | membership code`) of `protos`
     /// to tile `slot`.
-    fn push_run(&mut self, slot: u32, keys: &[u32], chunk: &Cloud) -> Result<(), StoreError> {
-        let color = chunk.color.as_deref();
-        let track = chunk.track_len.as_deref();
-        let intensity = chunk.intensity.as_deref();
-        let class = chunk.classification.as_deref();
+    fn push_run(&mut self, slot: u32, keys: &[u32], protos: &[Proto]) -> Result<(), StoreError> {
         let mut keys = keys;
         while !keys.is_empty() {
             let t = &mut self.tiles[slot as usize];
@@ -1371,35 +1542,25 @@ impl Stager {
             let k = room.min(keys.len());
             let (run, rest) = keys.split_at(k);
             keys = rest;
-            let start = t.cur.len();
-            t.cur.resize(start + k * REC, 0);
             let [ox, oy] = t.origin;
             let mut zmin = t.zmin;
             let mut core = 0u64;
-            for (r, &key) in t.cur[start..].chunks_exact_mut(REC).zip(run) {
-                let i = (key >> 4) as usize;
+            for &key in run {
+                let p = &protos[(key >> 4) as usize];
                 let code = (key & 15) as u8;
-                let p = chunk.xyz[i];
-                let q = t.steps_per_unit;
-                let p = [quantise(p[0], q), quantise(p[1], q), quantise(p[2], q)];
-                r[0..4].copy_from_slice(&((p[0] - ox) as f32).to_le_bytes());
-                r[4..8].copy_from_slice(&((p[1] - oy) as f32).to_le_bytes());
-                r[8..16].copy_from_slice(&p[2].to_le_bytes());
-                r[16..24].copy_from_slice(&chunk.point_id[i].to_le_bytes());
-                if let Some(v) = track {
-                    r[24..28].copy_from_slice(&v[i].to_le_bytes());
-                }
-                if let Some(v) = intensity {
-                    r[28..30].copy_from_slice(&v[i].to_le_bytes());
-                }
-                if let Some(v) = color {
-                    r[30..33].copy_from_slice(&v[i]);
-                }
-                if let Some(v) = class {
-                    r[33] = v[i];
-                }
+                // Built on the stack and appended whole (the block has room for it).
+                let mut r = [0u8; REC];
+                r[0..4].copy_from_slice(&((p.xyz[0] - ox) as f32).to_le_bytes());
+                r[4..8].copy_from_slice(&((p.xyz[1] - oy) as f32).to_le_bytes());
+                r[8..16].copy_from_slice(&p.xyz[2].to_le_bytes());
+                r[16..24].copy_from_slice(&p.point_id.to_le_bytes());
+                r[24..28].copy_from_slice(&p.track.to_le_bytes());
+                r[28..30].copy_from_slice(&p.intensity.to_le_bytes());
+                r[30..33].copy_from_slice(&p.color);
+                r[33] = p.class;
                 r[34] = code;
-                zmin = zmin.min(p[2]);
+                t.cur.extend_from_slice(&r);
+                zmin = zmin.min(p.xyz[2]);
                 core += u64::from(code == Membership::CORE_CODE);
             }
             t.zmin = zmin;
@@ -1518,7 +1679,7 @@ fn finalise_tile(
     columns: Columns,
     job: Job,
     scratch: &mut Scratch,
-) -> Result<TileEntry, StoreError> {
+) -> Result<(TileEntry, Vec<Vec<u8>>), StoreError> {
     let Job { epoch, id, stage } = job;
     let (core, buffer, zmin) = stage
         .as_ref()
@@ -1619,7 +1780,20 @@ fn finalise_tile(
             emit(b, &mut scratch.out, &mut parts).map_err(werr)?;
         }
     }
-    drop(stage); // the tile's blocks go back to the allocator now
+    // The tile's blocks, emptied, for the caller to reuse or drop.
+    let blocks: Vec<Vec<u8>> = stage
+        .map(|s| {
+            s.blocks
+                .into_iter()
+                .chain(std::iter::once(s.cur))
+                .filter(|b| b.capacity() > 0)
+                .map(|mut b| {
+                    b.clear();
+                    b
+                })
+                .collect()
+        })
+        .unwrap_or_default();
     for (k, out) in scratch.out.iter_mut().enumerate() {
         flush(k, out, &mut parts).map_err(werr)?;
     }
@@ -1653,7 +1827,7 @@ fn finalise_tile(
         b.max[2] = zmax;
         b
     };
-    Ok(TileEntry {
+    let entry = TileEntry {
         id,
         core_count: core,
         buffer_count: buffer,
@@ -1664,5 +1838,71 @@ fn finalise_tile(
         byte_size: file_len,
         checksum: format::checksum_text(Header::checksum(&head)),
         cameras: None,
-    })
+    };
+    Ok((entry, blocks))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Values where rounding is easy to get wrong: halves, the largest double below a half,
+    /// signed zeros, the 2^52 / 2^53 boundaries, NaN and infinities.
+    #[test]
+    fn round_half_away_is_round() {
+        let half_below = 0.5 - f64::EPSILON / 4.0;
+        let mut vals = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            -2.5,
+            half_below,
+            -half_below,
+            1.0 - f64::EPSILON / 2.0,
+            4_503_599_627_370_495.5,
+            -4_503_599_627_370_495.5,
+            4_503_599_627_370_496.0,
+            9_007_199_254_740_993.0,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::MAX,
+            f64::MIN_POSITIVE,
+            -f64::MIN_POSITIVE,
+        ];
+        for k in -2000..2000 {
+            vals.push(f64::from(k) / 8.0);
+            vals.push(f64::from(k) * 0.1 + 1e-9);
+        }
+        for v in vals {
+            assert_eq!(round_half_away(v).to_bits(), v.round().to_bits(), "{v:e}");
+        }
+        assert!(round_half_away(f64::NAN).is_nan());
+    }
+
+    proptest! {
+        #[test]
+        fn round_half_away_matches_std(bits in any::<u64>()) {
+            let v = f64::from_bits(bits);
+            prop_assume!(!v.is_nan());
+            prop_assert_eq!(round_half_away(v).to_bits(), v.round().to_bits());
+        }
+
+        #[test]
+        fn round_half_away_matches_std_at_utm_scale(v in -1e8f64..1e8, q in 1.0f64..200_000.0) {
+            let t = v * q;
+            prop_assert_eq!(round_half_away(t).to_bits(), t.round().to_bits());
+        }
+
+        #[test]
+        fn part_of_is_rem_euclid(ix in -100_000i32..100_000, iy in -100_000i32..100_000, parts in 1usize..=4) {
+            let t = TileId::new(ix, iy);
+            let want = (i64::from(ix) + 7 * i64::from(iy)).rem_euclid(parts as i64) as usize;
+            prop_assert_eq!(part_of(t, parts), want);
+        }
+    }
 }
