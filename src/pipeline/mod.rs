@@ -26,7 +26,6 @@ pub mod html;
 pub mod outputs;
 pub mod stitch;
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
@@ -445,11 +444,23 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), PipelineError>
             source,
         })?;
     }
-    let text = serde_json::to_vec_pretty(value).map_err(|e| PipelineError::Result {
-        path: path.into(),
-        msg: e.to_string(),
-    })?;
-    crate::io::write_atomic(path, |w| w.write_all(&text)).map_err(PipelineError::Io)
+    // Streamed into the file: report.json lists every region (19 MB for a 3 km² city).
+    let mut failed: Option<String> = None;
+    crate::io::write_atomic(path, |w| {
+        serde_json::to_writer_pretty(w, value).map_err(|e| {
+            if !e.is_io() {
+                failed = Some(e.to_string());
+            }
+            std::io::Error::from(e)
+        })
+    })
+    .map_err(|e| match failed.take() {
+        Some(msg) => PipelineError::Result {
+            path: path.into(),
+            msg,
+        },
+        None => PipelineError::Io(e),
+    })
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineError> {
@@ -1085,6 +1096,13 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     write_json(&path, &marker)
 }
 
+/// The most records `detect`'s ingest stages in memory before it spills, bytes: about what one
+/// tile of the later stages needs, so that the run's peak is set by the tile stages and does
+/// not grow with the city (a 3 km² city: 301 -> 157 MiB, with the ingest stage's time the same,
+/// 1.2 s, since spilled records stay in the page cache). `citydiff ingest` alone uses what the
+/// budget gives, for throughput.
+pub const DETECT_STAGING_BYTES: u64 = 64 << 20;
+
 /// Ingest (or reuse the store of an earlier, interrupted run), register, compare and stitch;
 /// see the module docs. `progress` gets ingest and stage events.
 pub fn detect(
@@ -1102,6 +1120,8 @@ pub fn detect(
     if !store_dir.join(crate::store::MANIFEST).is_file() {
         let mut io = ingest_opts.clone();
         io.store = store_dir.clone();
+        let cap = io.staging_limit_bytes.unwrap_or(u64::MAX);
+        io.staging_limit_bytes = Some(cap.min(DETECT_STAGING_BYTES));
         crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress)?;
     }
     let store = Store::open(&store_dir)?;

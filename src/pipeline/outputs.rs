@@ -66,13 +66,20 @@ pub fn write_layers(
     out.push(las);
 
     let geojson = dir.join("changes.geojson");
-    let text = regions_geojson(&layer.regions, store.crs(), warnings).map_err(|msg| {
-        PipelineError::Result {
+    let mut failed: Option<String> = None;
+    crate::io::write_atomic(&geojson, |w| {
+        write_regions_geojson(w, &layer.regions, store.crs(), warnings).map_err(|msg| {
+            failed = Some(msg.clone());
+            std::io::Error::other(msg)
+        })
+    })
+    .map_err(|e| match failed.take() {
+        Some(msg) => PipelineError::Result {
             path: geojson.clone(),
             msg,
-        }
+        },
+        None => PipelineError::Io(e),
     })?;
-    crate::io::write_atomic(&geojson, |w| w.write_all(text.as_bytes()))?;
     out.push(geojson);
 
     let warp = dir.join("warp_field.json");
@@ -123,12 +130,15 @@ fn changes_cloud(set: &ChangeSet) -> Cloud {
 
 /// The regions as a GeoJSON FeatureCollection: EPSG:4326 longitude/latitude (RFC 7946) when
 /// the CRS is known, with the projected CRS named in `crs_projected`; the inputs' own
-/// coordinates (with a warning) when it is not.
-pub fn regions_geojson(
+/// coordinates (with a warning) when it is not. Written feature by feature, so memory holds
+/// one feature's text at a time, not the collection's (a 3 km² city has 16k regions: the
+/// whole document as a JSON tree took 140 MB).
+pub fn write_regions_geojson(
+    w: &mut impl std::io::Write,
     regions: &[Region],
     crs: Option<&Crs>,
     warnings: &mut Vec<String>,
-) -> Result<String, String> {
+) -> Result<(), String> {
     let to_geo = match crs {
         Some(c) if !c.is_geographic() => Some(
             Transformer::new(c, &Crs::from_epsg(4326))
@@ -136,53 +146,101 @@ pub fn regions_geojson(
         ),
         _ => None,
     };
+    if crs.is_none() {
+        warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
+    }
+    let doc = GeoJson {
+        regions,
+        to_geo: to_geo.as_ref(),
+        crs_name: crs.map(|c| c.to_string()),
+    };
+    serde_json::to_writer_pretty(w, &doc).map_err(|e| e.to_string())
+}
+
+/// [`write_regions_geojson`] into a string.
+pub fn regions_geojson(
+    regions: &[Region],
+    crs: Option<&Crs>,
+    warnings: &mut Vec<String>,
+) -> Result<String, String> {
+    let mut out = Vec::new();
+    write_regions_geojson(&mut out, regions, crs, warnings)?;
+    String::from_utf8(out).map_err(|e| e.to_string())
+}
+
+/// The FeatureCollection; its keys in the order a JSON object of them prints in.
+struct GeoJson<'a> {
+    regions: &'a [Region],
+    to_geo: Option<&'a Transformer>,
+    crs_name: Option<String>,
+}
+
+impl Serialize for GeoJson<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let coordinates = if self.to_geo.is_some() {
+            "EPSG:4326 longitude, latitude"
+        } else {
+            "input coordinates"
+        };
+        let mut m = s.serialize_map(Some(5))?;
+        m.serialize_entry("coordinates", coordinates)?;
+        m.serialize_entry("crs_projected", &self.crs_name)?;
+        m.serialize_entry("features", &Features(self))?;
+        m.serialize_entry("name", "citydiff changes")?;
+        m.serialize_entry("type", "FeatureCollection")?;
+        m.end()
+    }
+}
+
+/// The features, each built as it is written.
+struct Features<'a>(&'a GeoJson<'a>);
+
+impl Serialize for Features<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::{Error, SerializeSeq};
+        let mut seq = s.serialize_seq(Some(self.0.regions.len()))?;
+        for r in self.0.regions {
+            seq.serialize_element(&feature(r, self.0.to_geo).map_err(S::Error::custom)?)?;
+        }
+        seq.end()
+    }
+}
+
+/// One region as a GeoJSON Feature.
+fn feature(r: &Region, to_geo: Option<&Transformer>) -> Result<serde_json::Value, String> {
     let tr = |p: [f64; 3]| -> Result<[f64; 3], String> {
-        match &to_geo {
+        match to_geo {
             Some(t) => t.transform_point(p).map_err(|e| format!("{p:?}: {e}")),
             None => Ok(p),
         }
     };
-    let mut features = Vec::with_capacity(regions.len());
-    for r in regions {
-        let z = 0.5 * (r.z_min + r.z_max);
-        let ring: Result<Vec<serde_json::Value>, String> = r
-            .footprint
-            .iter()
-            .map(|q| tr([q[0], q[1], z]).map(|g| serde_json::json!([g[0], g[1]])))
-            .collect();
-        let c = tr(r.centroid)?;
-        features.push(serde_json::json!({
-            "type": "Feature",
+    let z = 0.5 * (r.z_min + r.z_max);
+    let ring: Vec<serde_json::Value> = r
+        .footprint
+        .iter()
+        .map(|q| tr([q[0], q[1], z]).map(|g| serde_json::json!([g[0], g[1]])))
+        .collect::<Result<_, String>>()?;
+    let c = tr(r.centroid)?;
+    Ok(serde_json::json!({
+        "type": "Feature",
+        "id": r.id,
+        "properties": {
             "id": r.id,
-            "properties": {
-                "id": r.id,
-                "change": r.change.name(),
-                "points": r.points,
-                "area_m2": r.area_m2,
-                "z_min": r.z_min,
-                "z_max": r.z_max,
-                "centroid_x": r.centroid[0],
-                "centroid_y": r.centroid[1],
-                "centroid_z": r.centroid[2],
-                "centroid_lon": to_geo.as_ref().map(|_| c[0]),
-                "centroid_lat": to_geo.as_ref().map(|_| c[1]),
-                "tiles": r.tiles.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
-            },
-            "geometry": {"type": "Polygon", "coordinates": [ring?]},
-        }));
-    }
-    let crs_name = crs.map(|c| c.to_string());
-    if crs.is_none() {
-        warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
-    }
-    let doc = serde_json::json!({
-        "type": "FeatureCollection",
-        "name": "citydiff changes",
-        "crs_projected": crs_name,
-        "coordinates": if to_geo.is_some() { "EPSG:4326 longitude, latitude" } else { "input coordinates" },
-        "features": features,
-    });
-    serde_json::to_string_pretty(&doc).map_err(|e| e.to_string())
+            "change": r.change.name(),
+            "points": r.points,
+            "area_m2": r.area_m2,
+            "z_min": r.z_min,
+            "z_max": r.z_max,
+            "centroid_x": r.centroid[0],
+            "centroid_y": r.centroid[1],
+            "centroid_z": r.centroid[2],
+            "centroid_lon": to_geo.map(|_| c[0]),
+            "centroid_lat": to_geo.map(|_| c[1]),
+            "tiles": r.tiles.iter().map(|t| t.to_string()).collect::<Vec<_>>(),
+        },
+        "geometry": {"type": "Polygon", "coordinates": [ring]},
+    }))
 }
 
 /// Streams every after tile's core points, moved by `field`, into one PLY.
