@@ -1102,6 +1102,10 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
 /// 1.2 s, since spilled records stay in the page cache). `citydiff ingest` alone uses what the
 /// budget gives, for throughput.
 pub const DETECT_STAGING_BYTES: u64 = 64 << 20;
+/// The largest chunk `detect`'s ingest reads at once, points: with up to five chunks in
+/// flight, 262144-point chunks held 60 MB, as much as the staged records (ingest's throughput
+/// is the same from 65536 points up).
+pub const DETECT_CHUNK_POINTS: usize = 65536;
 
 /// Ingest (or reuse the store of an earlier, interrupted run), register, compare and stitch;
 /// see the module docs. `progress` gets ingest and stage events.
@@ -1122,6 +1126,7 @@ pub fn detect(
         io.store = store_dir.clone();
         let cap = io.staging_limit_bytes.unwrap_or(u64::MAX);
         io.staging_limit_bytes = Some(cap.min(DETECT_STAGING_BYTES));
+        io.chunk_points = io.chunk_points.min(DETECT_CHUNK_POINTS);
         crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress)?;
     }
     let store = Store::open(&store_dir)?;
