@@ -9,6 +9,36 @@
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// `mi_option_purge_delay` in mimalloc 3's `mi_option_e` (include/mimalloc.h of the
+/// libmimalloc-sys the lock file pins; the crate names no constant for it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+/// mimalloc 3's default purge delay, milliseconds (its src/options.c): the option is only
+/// changed when it reads back as this, so that a renumbered enum in another mimalloc leaves
+/// that mimalloc's defaults alone.
+const MI_DEFAULT_PURGE_DELAY_MS: std::os::raw::c_long = 1000;
+
+/// Freed memory goes back to the OS at once instead of after mimalloc's delay. With the
+/// delay, pages freed by one stage's workers stayed resident into the next stage, so that
+/// `detect`'s peak was the compare stage's retained pages plus stitch's working set and grew
+/// with the city (synthetic cities, `--memory-budget 1GiB`, 2 threads: 0.35 km² 92-105 MB,
+/// 2.9 km² 124-132 MB); purging at once: 56 and 64 MB, same outputs, for about 5% more time
+/// (the bench district: 44-45 s -> 47-49 s, runs alternated; a 10 ms delay kept 70 MB of the
+/// large city). `MIMALLOC_PURGE_DELAY` in the environment still wins.
+fn purge_freed_memory_at_once() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+        return;
+    }
+    // SAFETY: mi_option_get and mi_option_set take any option index (mimalloc ignores
+    // out-of-range ones), touch only mimalloc's option table, and are called here before
+    // `cli::run` starts any thread.
+    unsafe {
+        if libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) == MI_DEFAULT_PURGE_DELAY_MS {
+            libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 0);
+        }
+    }
+}
+
 fn main() -> std::process::ExitCode {
+    purge_freed_memory_at_once();
     citydiff::cli::run()
 }

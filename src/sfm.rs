@@ -117,6 +117,26 @@ pub struct Image {
     pub points2d: Vec<Observation>,
 }
 
+/// An image without its name and keypoints: what the tile store keeps (64 bytes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImagePose {
+    /// COLMAP's `IMAGE_ID`.
+    pub id: u32,
+    /// COLMAP's `CAMERA_ID`.
+    pub camera_id: u32,
+    pub pose: Pose,
+}
+
+impl From<&Image> for ImagePose {
+    fn from(i: &Image) -> Self {
+        ImagePose {
+            id: i.id,
+            camera_id: i.camera_id,
+            pose: i.pose,
+        }
+    }
+}
+
 /// One element of a 3-D point's track: the image and the index of its 2-D keypoint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TrackElement {

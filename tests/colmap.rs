@@ -872,3 +872,67 @@ fn full_lund_binary_and_text_agree() {
     let cut = colmap::read_model(&lund_bin()).unwrap();
     assert_eq!(s.track_hist, cut.track_length_histogram());
 }
+
+/// The tile store's reader of cameras and poses gives the model's images as poses, sorted by
+/// id, from both encodings, and refuses what the whole-model reader refuses in images (a
+/// duplicate id, a bad keypoint: text keypoints are still parsed), naming the line.
+#[test]
+fn pose_reader_gives_the_models_images_and_refuses_the_same() {
+    use citydiff::sfm::ImagePose;
+    for dir in [lund_bin(), lund_txt(), maupertuis()] {
+        let m = colmap::read_model(&dir).unwrap();
+        let (cameras, poses) = colmap::read_cameras_and_poses(&dir).unwrap();
+        assert_eq!(cameras, m.cameras, "{}", dir.display());
+        let want: Vec<ImagePose> = m.images.values().map(ImagePose::from).collect();
+        assert!(!want.is_empty());
+        assert_eq!(poses, want, "{}", dir.display());
+    }
+    // Data lines of images.txt alternate: an image, then its keypoints.
+    let data_lines = |s: &str| -> Vec<usize> {
+        s.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim_start().starts_with('#'))
+            .map(|(k, _)| k)
+            .collect()
+    };
+    // The second image given the first one's id.
+    let d = copy_model(&lund_txt());
+    let path = d.path().join("images.txt");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let rows = data_lines(&text);
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let first_id = lines[rows[0]].split_whitespace().next().unwrap().to_string();
+    let second = &mut lines[rows[2]];
+    let rest = second.split_once(' ').unwrap().1.to_string();
+    *second = format!("{first_id} {rest}");
+    std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    let place = format!("line {}", rows[2] + 1);
+    let whole = colmap::read_model(d.path()).map(|_| ()).unwrap_err().to_string();
+    let poses = colmap::read_cameras_and_poses(d.path())
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    for e in [&whole, &poses] {
+        assert!(
+            e.contains("images.txt") && e.contains(&place) && e.contains("duplicate image id"),
+            "want images.txt, {place}, duplicate image id in: {e}"
+        );
+    }
+    // A keypoint whose X is not a number.
+    let d = copy_model(&lund_txt());
+    let path = d.path().join("images.txt");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let rows = data_lines(&text);
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    lines[rows[1]] = format!("1.5x {}", lines[rows[1]].split_once(' ').unwrap().1);
+    std::fs::write(&path, lines.join("\n") + "\n").unwrap();
+    let e = colmap::read_cameras_and_poses(d.path())
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
+    let place = format!("line {}", rows[1] + 1);
+    assert!(
+        e.contains("images.txt") && e.contains(&place) && e.contains("bad X of keypoint 0"),
+        "want images.txt, {place}, bad X in: {e}"
+    );
+}

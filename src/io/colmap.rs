@@ -61,7 +61,7 @@ use serde::Serialize;
 use super::{write_atomic, CloudInfo, Format, IoError, Location, PointReader};
 use crate::camera::{Camera, CameraModel};
 use crate::cloud::{Aabb, Cloud, ScalarField, ScalarType, Schema};
-use crate::sfm::{Image, Observation, Point3D, Pose, SfmModel, TrackElement};
+use crate::sfm::{Image, ImagePose, Observation, Point3D, Pose, SfmModel, TrackElement};
 
 // File names of a model, binary then text.
 const CAMERAS_BIN: &str = "cameras.bin";
@@ -127,7 +127,7 @@ pub fn read_model(dir: &Path) -> Result<SfmModel, IoError> {
 /// Reads `cameras.bin`, `images.bin` and `points3D.bin` from `dir`.
 pub fn read_model_binary(dir: &Path) -> Result<SfmModel, IoError> {
     let cameras = read_cameras_binary(&dir.join(CAMERAS_BIN))?;
-    let images = read_images_binary(&dir.join(IMAGES_BIN), &cameras, true)?;
+    let images = read_images(&dir.join(IMAGES_BIN), &cameras, true)?;
     let table = ImageTable::from_images(&images);
     let points = read_points_binary(&dir.join(POINTS_BIN), &table)?;
     Ok(SfmModel {
@@ -140,7 +140,7 @@ pub fn read_model_binary(dir: &Path) -> Result<SfmModel, IoError> {
 /// Reads `cameras.txt`, `images.txt` and `points3D.txt` from `dir`.
 pub fn read_model_text(dir: &Path) -> Result<SfmModel, IoError> {
     let cameras = read_cameras_text(&dir.join(CAMERAS_TXT))?;
-    let images = read_images_text(&dir.join(IMAGES_TXT), &cameras)?;
+    let images = read_images(&dir.join(IMAGES_TXT), &cameras, false)?;
     let table = ImageTable::from_images(&images);
     let points = read_points_text(&dir.join(POINTS_TXT), &table)?;
     Ok(SfmModel {
@@ -174,25 +174,36 @@ pub fn write_model_text(model: &SfmModel, dir: &Path) -> Result<(), IoError> {
 }
 
 /// Reads the cameras and the images' poses of the model in `dir` (binary if `cameras.bin` and
-/// `images.bin` exist, else text), without keypoints: every image's `points2d` is empty and
-/// `points3D` is not read. Binary keypoints are skipped without being decoded, so memory is
-/// proportional to the number of images, not keypoints (text keypoints are parsed one image at
-/// a time and dropped). Used by the tile store, which needs the poses of city-sized models.
-#[allow(clippy::type_complexity)]
+/// `images.bin` exist, else text), sorted by image id; `points3D` is not read. Only the poses
+/// are kept (64 bytes an image, not the names and keypoints: a 142k-image model's map of
+/// images took three times that), binary keypoints are skipped undecoded and text ones parsed
+/// one image at a time, so memory is proportional to the number of images. Used by the tile
+/// store, which needs the poses of city-sized models.
 pub fn read_cameras_and_poses(
     dir: &Path,
-) -> Result<(BTreeMap<u32, Camera>, BTreeMap<u32, Image>), IoError> {
-    if dir.join(CAMERAS_BIN).is_file() && dir.join(IMAGES_BIN).is_file() {
-        let cameras = read_cameras_binary(&dir.join(CAMERAS_BIN))?;
-        let images = read_images_binary(&dir.join(IMAGES_BIN), &cameras, false)?;
-        return Ok((cameras, images));
+) -> Result<(BTreeMap<u32, Camera>, Vec<ImagePose>), IoError> {
+    let binary = dir.join(CAMERAS_BIN).is_file() && dir.join(IMAGES_BIN).is_file();
+    let cameras = if binary {
+        read_cameras_binary(&dir.join(CAMERAS_BIN))?
+    } else {
+        read_cameras_text(&dir.join(CAMERAS_TXT))?
+    };
+    let mut poses = Vec::new();
+    let mut seen = HashSet::new();
+    let mut sink = |image: Image| {
+        if !seen.insert(image.id) {
+            return Err(format!("duplicate image id {}", image.id));
+        }
+        poses.push(ImagePose::from(&image));
+        Ok(())
+    };
+    if binary {
+        read_images_binary(&dir.join(IMAGES_BIN), &cameras, false, &mut sink)?;
+    } else {
+        read_images_text(&dir.join(IMAGES_TXT), &cameras, false, &mut sink)?;
     }
-    let cameras = read_cameras_text(&dir.join(CAMERAS_TXT))?;
-    let mut images = read_images_text(&dir.join(IMAGES_TXT), &cameras)?;
-    for image in images.values_mut() {
-        image.points2d = Vec::new();
-    }
-    Ok((cameras, images))
+    poses.sort_unstable_by_key(|p| p.id);
+    Ok((cameras, poses))
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1165,11 +1176,11 @@ fn read_images_binary(
     path: &Path,
     cameras: &BTreeMap<u32, Camera>,
     keep_keypoints: bool,
-) -> Result<BTreeMap<u32, Image>, IoError> {
+    sink: &mut ImageSink<'_>,
+) -> Result<(), IoError> {
     let mut src = BinSource::open(path)?;
     let count = src.u64("image count")?;
     src.check_count(count, IMAGE_MIN, "images")?;
-    let mut images = BTreeMap::new();
     for i in 0..count {
         let head = read_image_head(&mut src, i)?;
         if !cameras.contains_key(&head.camera_id) {
@@ -1223,12 +1234,9 @@ fn read_images_binary(
             name: head.name,
             points2d,
         };
-        if images.insert(head.id, image).is_some() {
-            return Err(src.parse_err(head.at, format!("duplicate image id {}", head.id)));
-        }
+        sink(image).map_err(|msg| src.parse_err(head.at, msg))?;
     }
-    src.expect_end("the last image")?;
-    Ok(images)
+    src.expect_end("the last image")
 }
 
 fn read_points_binary(path: &Path, images: &ImageTable) -> Result<Vec<Point3D>, IoError> {
@@ -1508,12 +1516,17 @@ fn read_cameras_text(path: &Path) -> Result<BTreeMap<u32, Camera>, IoError> {
     Ok(cameras)
 }
 
+/// Reads `images.txt`; without `keep_keypoints` every keypoint line is still parsed and
+/// checked, into one reused buffer, but not kept (a city's keypoints outweigh its poses by
+/// three orders of magnitude).
 fn read_images_text(
     path: &Path,
     cameras: &BTreeMap<u32, Camera>,
-) -> Result<BTreeMap<u32, Image>, IoError> {
+    keep_keypoints: bool,
+    sink: &mut ImageSink<'_>,
+) -> Result<(), IoError> {
     let mut lines = TextLines::open(path)?;
-    let mut images = BTreeMap::new();
+    let mut scratch = Vec::new();
     loop {
         let (mut image, image_line) = {
             let Some(line) = lines.next_data_line()? else {
@@ -1559,17 +1572,46 @@ fn read_images_text(
         // The keypoint line follows directly (empty for none); at the end of the file it may
         // be missing, as COLMAP allows.
         if let Some(line) = lines.next_line()? {
-            parse_keypoints(line.text, &mut image.points2d)
+            let out = if keep_keypoints {
+                &mut image.points2d
+            } else {
+                scratch.clear();
+                &mut scratch
+            };
+            parse_keypoints(line.text, out)
                 .map_err(|m| line.err(format!("image {}: {m}", image.id)))?;
         }
+        sink(image).map_err(|msg| IoError::Parse {
+            path: path.into(),
+            at: Location::Line(image_line),
+            msg,
+        })?;
+    }
+    Ok(())
+}
+
+/// Where the image readers put each image they parse; `Err(msg)` stops the read with `msg`
+/// at that image's position in the file.
+type ImageSink<'a> = dyn FnMut(Image) -> Result<(), String> + 'a;
+
+/// Reads `images.bin` (`binary`) or `images.txt` into a map by id, refusing duplicate ids.
+fn read_images(
+    path: &Path,
+    cameras: &BTreeMap<u32, Camera>,
+    binary: bool,
+) -> Result<BTreeMap<u32, Image>, IoError> {
+    let mut images = BTreeMap::new();
+    let mut sink = |image: Image| {
         let id = image.id;
-        if images.insert(id, image).is_some() {
-            return Err(IoError::Parse {
-                path: path.into(),
-                at: Location::Line(image_line),
-                msg: format!("duplicate image id {id}"),
-            });
+        match images.insert(id, image) {
+            Some(_) => Err(format!("duplicate image id {id}")),
+            None => Ok(()),
         }
+    };
+    if binary {
+        read_images_binary(path, cameras, true, &mut sink)?;
+    } else {
+        read_images_text(path, cameras, true, &mut sink)?;
     }
     Ok(images)
 }

@@ -1096,12 +1096,12 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     write_json(&path, &marker)
 }
 
-/// The most records `detect`'s ingest stages in memory before it spills, bytes: about what one
+/// The most records `detect`'s ingest stages in memory before it spills, bytes: below what one
 /// tile of the later stages needs, so that the run's peak is set by the tile stages and does
-/// not grow with the city (a 3 km² city: 301 -> 157 MiB, with the ingest stage's time the same,
-/// 1.2 s, since spilled records stay in the page cache). `citydiff ingest` alone uses what the
-/// budget gives, for throughput.
-pub const DETECT_STAGING_BYTES: u64 = 64 << 20;
+/// not grow with the city (a 2.9 km² city's ingest inside detect peaks at 44 MB, its compare
+/// stage at 58; ingest's time is the same as with 64 MiB, 1.4 s, since spilled records stay in
+/// the page cache). `citydiff ingest` alone uses what the budget gives, for throughput.
+pub const DETECT_STAGING_BYTES: u64 = 16 << 20;
 /// The largest chunk `detect`'s ingest reads at once, points: with up to five chunks in
 /// flight, 262144-point chunks held 60 MB, as much as the staged records (ingest's throughput
 /// is the same from 65536 points up).

@@ -654,6 +654,9 @@ fn convex_hull_open(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
         hull.push(q);
     }
     hull.pop();
+    // Kept per region for the whole city: without this each hull kept twice its input's
+    // capacity (39 MB of a 2.9 km² city's stitch).
+    hull.shrink_to_fit();
     hull
 }
 

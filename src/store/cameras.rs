@@ -40,7 +40,8 @@ use nalgebra::{Matrix3, Rotation3, Vector3};
 use crate::camera::{Camera, CameraModel};
 use crate::cloud::Aabb;
 use crate::crs::{Crs, CrsError, Transformer};
-use crate::sfm::{Image, Pose};
+pub use crate::sfm::ImagePose;
+use crate::sfm::Pose;
 use crate::tiling::{Grid, TileId};
 
 use super::format::FORMAT_VERSION;
@@ -56,26 +57,6 @@ const IMAGE_LEN: usize = 64;
 
 /// Samples per image edge when bounding the field of view.
 const EDGE_SAMPLES: usize = 8;
-
-/// One image as the store keeps it: its id, its camera and its pose.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ImagePose {
-    /// COLMAP's `IMAGE_ID`.
-    pub id: u32,
-    /// COLMAP's `CAMERA_ID`.
-    pub camera_id: u32,
-    pub pose: Pose,
-}
-
-impl From<&Image> for ImagePose {
-    fn from(i: &Image) -> Self {
-        ImagePose {
-            id: i.id,
-            camera_id: i.camera_id,
-            pose: i.pose,
-        }
-    }
-}
 
 /// The images of one epoch that may see one tile, with their cameras.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -412,13 +393,9 @@ pub fn tile_cameras(
 /// Moves image poses from CRS `from` to `to`: the centre is transformed, and the orientation
 /// is rebuilt from the transformed right and forward axes (one CRS unit long), so that grid
 /// convergence between the two projections is accounted for.
-pub fn reproject_images(
-    images: &mut BTreeMap<u32, Image>,
-    from: &Crs,
-    to: &Crs,
-) -> Result<(), CrsError> {
+pub fn reproject_images(images: &mut [ImagePose], from: &Crs, to: &Crs) -> Result<(), CrsError> {
     let t = Transformer::new(from, to)?;
-    for image in images.values_mut() {
+    for image in images.iter_mut() {
         let pose = image.pose;
         let c = pose.center();
         let right = pose.world_from_cam([1.0, 0.0, 0.0]);

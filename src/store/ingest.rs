@@ -59,7 +59,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
-use super::cameras::{index_images, reproject_images, tile_cameras, ImagePose, CAMERAS_EXT};
+use super::cameras::{index_images, reproject_images, tile_cameras, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
@@ -1002,13 +1002,11 @@ fn store_cameras(
     tiles: &mut [TileEntry],
 ) -> Result<CamerasEntry, StoreError> {
     let input = |source| StoreError::Input { epoch, source };
-    let (cameras, mut images) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
+    let (cameras, mut poses) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
     if let (Some(from), Some(to)) = (from, to) {
-        reproject_images(&mut images, from, to).map_err(|e| input(e.into()))?;
+        reproject_images(&mut poses, from, to).map_err(|e| input(e.into()))?;
     }
-    let ni = images.len();
-    let poses: Vec<ImagePose> = images.values().map(ImagePose::from).collect();
-    drop(images);
+    let ni = poses.len();
     let index = index_images(&cameras, &poses, grid, boxes, range_m);
     let rel = format!("{}/cameras", epoch.dir_name());
     let dir = tmp.join(&rel);
