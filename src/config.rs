@@ -39,7 +39,7 @@ pub enum ConfigError {
 }
 
 /// The whole configuration.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     pub input: InputConfig,
@@ -365,19 +365,6 @@ impl Default for PipelineConfig {
             channel_capacity: 4,
             region_link_m: 1.5,
             write_registered: true,
-        }
-    }
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config {
-            input: InputConfig::default(),
-            tiling: TilingConfig::default(),
-            register: RegisterConfig::default(),
-            compare: CompareConfig::default(),
-            eval: EvalConfig::default(),
-            pipeline: PipelineConfig::default(),
         }
     }
 }

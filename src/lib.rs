@@ -3,6 +3,11 @@
 //! See `ARCHITECTURE.md` for the data flow. Modules, in data-flow order:
 //! [`io`] (readers and writers), [`cloud`] and [`sfm`]/[`camera`] (the data model),
 //! [`crs`] (coordinate systems), [`config`] (parameters), [`cli`] (the command line).
+
+// `!(x > 0.0)` is how the crate refuses NaN together with the out-of-range values; the
+// `partial_cmp` spelling clippy suggests hides that.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod camera;
 pub mod cli;
 pub mod cloud;

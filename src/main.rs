@@ -12,24 +12,32 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// `mi_option_purge_delay` in mimalloc 3's `mi_option_e` (include/mimalloc.h of the
 /// libmimalloc-sys the lock file pins; the crate names no constant for it).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-/// mimalloc 3's default purge delay, milliseconds (its src/options.c): the option is only
-/// changed when it reads back as this, so that a renumbered enum in another mimalloc leaves
-/// that mimalloc's defaults alone.
+/// mimalloc 3's default purge delay, milliseconds (its src/options.c; the comment in its
+/// mimalloc.h still says 10, v2's value): the option is only changed when it reads back as
+/// this, so that a renumbered enum or another major version keeps its own defaults.
 const MI_DEFAULT_PURGE_DELAY_MS: std::os::raw::c_long = 1000;
 
 /// Freed memory goes back to the OS at once instead of after mimalloc's delay. With the
 /// delay, pages freed by one stage's workers stayed resident into the next stage, so that
 /// `detect`'s peak was the compare stage's retained pages plus stitch's working set and grew
 /// with the city (synthetic cities, `--memory-budget 1GiB`, 2 threads: 0.35 km² 92-105 MB,
-/// 2.9 km² 124-132 MB); purging at once: 56 and 64 MB, same outputs, for about 5% more time
+/// 2.9 km² 124-132 MB); purging at once: 56 and 64 MB (49-54 and 58-61 with the smaller pose
+/// and hull buffers of the same change), same outputs, for about 5% more time
 /// (the bench district: 44-45 s -> 47-49 s, runs alternated; a 10 ms delay kept 70 MB of the
-/// large city). `MIMALLOC_PURGE_DELAY` in the environment still wins.
+/// large city). The environment still wins: mimalloc reads `MIMALLOC_PURGE_DELAY` (or its
+/// old name `MIMALLOC_RESET_DELAY`, in any case) when the process loads.
 fn purge_freed_memory_at_once() {
-    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_some() {
+    let named = |k: &std::ffi::OsStr| {
+        k.to_str().is_some_and(|k| {
+            k.eq_ignore_ascii_case("MIMALLOC_PURGE_DELAY")
+                || k.eq_ignore_ascii_case("MIMALLOC_RESET_DELAY")
+        })
+    };
+    if std::env::vars_os().any(|(k, _)| named(&k)) {
         return;
     }
-    // SAFETY: mi_option_get and mi_option_set take any option index (mimalloc ignores
-    // out-of-range ones), touch only mimalloc's option table, and are called here before
+    // SAFETY: mi_option_get and mi_option_set touch only mimalloc's static option table, 15 is
+    // inside mimalloc 3's option range (47 options), and they are called here before
     // `cli::run` starts any thread.
     unsafe {
         if libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) == MI_DEFAULT_PURGE_DELAY_MS {

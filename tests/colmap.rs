@@ -906,7 +906,7 @@ fn pose_reader_gives_the_models_images_and_refuses_the_same() {
     let rest = second.split_once(' ').unwrap().1.to_string();
     *second = format!("{first_id} {rest}");
     std::fs::write(&path, lines.join("\n") + "\n").unwrap();
-    let place = format!("line {}", rows[2] + 1);
+    let place = format!("at line {} of", rows[2] + 1);
     let whole = colmap::read_model(d.path()).map(|_| ()).unwrap_err().to_string();
     let poses = colmap::read_cameras_and_poses(d.path())
         .map(|_| ())
@@ -930,7 +930,7 @@ fn pose_reader_gives_the_models_images_and_refuses_the_same() {
         .map(|_| ())
         .unwrap_err()
         .to_string();
-    let place = format!("line {}", rows[1] + 1);
+    let place = format!("at line {} of", rows[1] + 1);
     assert!(
         e.contains("images.txt") && e.contains(&place) && e.contains("bad X of keypoint 0"),
         "want images.txt, {place}, bad X in: {e}"

@@ -4,8 +4,9 @@
 # Generates two epochs (the second shifted by 1 m) of N points each as binary PLY and as COLMAP
 # binary models (with 1000 cameras), then ingests each pair into a tile store under
 # /usr/bin/time -v with a memory budget several times smaller than the input, and prints the
-# ingest report, peak RSS and throughput. Until `citydiff ingest` is wired this runs the
-# release build of examples/ingest.rs; set CITYDIFF_BIN to a citydiff binary to use its CLI.
+# ingest report, peak RSS and throughput. By default it runs the release build of
+# examples/ingest.rs (the library's ingest with the system allocator); set
+# CITYDIFF_BIN=target/release/citydiff to time the command line (mimalloc, see src/main.rs).
 #
 #   tools/ingest_bench.sh                       # 30M points per epoch, 256 MiB, in /tmp
 #   N=10000000 BUDGET=128MiB DIR=/dev/shm/cdb tools/ingest_bench.sh ply

@@ -203,6 +203,7 @@ pub fn read_cameras_and_poses(
         read_images_text(&dir.join(IMAGES_TXT), &cameras, false, &mut sink)?;
     }
     poses.sort_unstable_by_key(|p| p.id);
+    poses.shrink_to_fit();
     Ok((cameras, poses))
 }
 
@@ -282,7 +283,7 @@ pub fn summarize(model: &SfmModel) -> ModelSummary {
                 .images
                 .get(&t.image_id)
                 .and_then(|i| i.points2d.get(t.point2d_idx as usize));
-            obs.map_or(true, |o| o.point3d_id != Some(*id))
+            obs.is_none_or(|o| o.point3d_id != Some(*id))
         })
         .count() as u64;
     let (err_sum, err_n) = model

@@ -633,6 +633,7 @@ fn convex_hull_open(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
     p.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
     p.dedup();
     if p.len() < 3 {
+        p.shrink_to_fit();
         return p;
     }
     let ccw = |a: [f64; 2], b: [f64; 2], c: [f64; 2]| {

@@ -244,7 +244,7 @@ pub fn fit_similarity(
             .map(|&i| residual_sq(&s, &src[i], &dst[i]))
             .collect();
         let med = median(&mut r2);
-        if best.as_ref().map_or(true, |(m, _)| med < *m) {
+        if best.as_ref().is_none_or(|(m, _)| med < *m) {
             best = Some((med, s));
         }
     }

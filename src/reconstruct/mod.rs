@@ -250,7 +250,7 @@ pub fn reconstruct(
     let mut warnings = Vec::new();
     if colmap_bin
         .version_number()
-        .is_some_and(|v| v < (3, 6) || v >= (3, 12))
+        .is_some_and(|v| !((3, 6)..(3, 12)).contains(&v))
     {
         warnings.push(format!(
             "COLMAP {} is untested (citydiff is tested with 3.8)",
@@ -1139,7 +1139,7 @@ fn largest_model(sparse: &Path) -> Result<(usize, Option<SfmModel>), Reconstruct
         let m = colmap::read_model(dir)?;
         if best
             .as_ref()
-            .map_or(true, |b| m.images.len() > b.images.len())
+            .is_none_or(|b| m.images.len() > b.images.len())
         {
             best = Some(m);
         }

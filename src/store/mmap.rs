@@ -1,4 +1,5 @@
-//! Read-only memory maps of tile files: the only `unsafe` code of citydiff.
+//! Read-only memory maps of tile files: the only `unsafe` code of the library (the binary's
+//! `main` has one more, an allocator option; see ARCHITECTURE.md).
 //!
 //! [`crate::store::Store::tile`] maps a tile file here, then checks its header, size and
 //! checksums before any column is viewed. Columns are viewed through `bytemuck`'s checked
