@@ -20,10 +20,10 @@ const MI_DEFAULT_PURGE_DELAY_MS: std::os::raw::c_long = 1000;
 /// Freed memory goes back to the OS at once instead of after mimalloc's delay. With the
 /// delay, pages freed by one stage's workers stayed resident into the next stage, so that
 /// `detect`'s peak was the compare stage's retained pages plus stitch's working set and grew
-/// with the city (synthetic cities, `--memory-budget 1GiB`, 2 threads: 0.35 km² 92-105 MB,
-/// 2.9 km² 124-132 MB); purging at once: 56 and 64 MB (49-54 and 58-61 with the smaller pose
+/// with the city (synthetic cities, `--memory-budget 1GiB`, 2 threads: 0.35 km² 92-105 MiB,
+/// 2.9 km² 124-132 MiB); purging at once: 56 and 64 MiB (49-54 and 58-61 with the smaller pose
 /// and hull buffers of the same change), same outputs, for about 5% more time
-/// (the bench district: 44-45 s -> 47-49 s, runs alternated; a 10 ms delay kept 70 MB of the
+/// (the bench district: 44-45 s -> 47-49 s, runs alternated; a 10 ms delay kept 70 MiB of the
 /// large city). The environment still wins: mimalloc reads `MIMALLOC_PURGE_DELAY` (or its
 /// old name `MIMALLOC_RESET_DELAY`, in any case) when the process loads.
 fn purge_freed_memory_at_once() {

@@ -1098,7 +1098,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
 
 /// The most records `detect`'s ingest stages in memory before it spills, bytes: below what one
 /// tile of the later stages needs, so that the run's peak is set by the tile stages and does
-/// not grow with the city (a 2.9 km² city's ingest inside detect peaks at 44 MB, its compare
+/// not grow with the city (a 2.9 km² city's ingest inside detect peaks at 44 MiB, its compare
 /// stage at 58; ingest's time is the same as with 64 MiB, 1.4 s, since spilled records stay in
 /// the page cache). `citydiff ingest` alone uses what the budget gives, for throughput.
 pub const DETECT_STAGING_BYTES: u64 = 16 << 20;

@@ -656,7 +656,7 @@ fn convex_hull_open(pts: &[[f64; 2]]) -> Vec<[f64; 2]> {
     }
     hull.pop();
     // Kept per region for the whole city: without this each hull kept twice its input's
-    // capacity (39 MB of a 2.9 km² city's stitch).
+    // capacity (39 MB (heaptrack) of a 2.9 km² city's stitch).
     hull.shrink_to_fit();
     hull
 }
