@@ -901,13 +901,20 @@ fn pose_reader_gives_the_models_images_and_refuses_the_same() {
     let text = std::fs::read_to_string(&path).unwrap();
     let rows = data_lines(&text);
     let mut lines: Vec<String> = text.lines().map(String::from).collect();
-    let first_id = lines[rows[0]].split_whitespace().next().unwrap().to_string();
+    let first_id = lines[rows[0]]
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .to_string();
     let second = &mut lines[rows[2]];
     let rest = second.split_once(' ').unwrap().1.to_string();
     *second = format!("{first_id} {rest}");
     std::fs::write(&path, lines.join("\n") + "\n").unwrap();
     let place = format!("at line {} of", rows[2] + 1);
-    let whole = colmap::read_model(d.path()).map(|_| ()).unwrap_err().to_string();
+    let whole = colmap::read_model(d.path())
+        .map(|_| ())
+        .unwrap_err()
+        .to_string();
     let poses = colmap::read_cameras_and_poses(d.path())
         .map(|_| ())
         .unwrap_err()

@@ -103,6 +103,14 @@ fn opts(store: &Path) -> IngestOptions {
     o
 }
 
+/// `b` and `a` as PLY files `b.ply` and `a.ply` in `dir`, both in UTM 31N.
+fn write_pair(dir: &Path, b: &Cloud, a: &Cloud) -> (PathBuf, PathBuf) {
+    let (pb, pa) = (dir.join("b.ply"), dir.join("a.ply"));
+    write_ply(&pb, b, Some("EPSG:32631"));
+    write_ply(&pa, a, Some("EPSG:32631"));
+    (pb, pa)
+}
+
 fn run(before: &Path, after: &Path, o: &IngestOptions) -> Result<IngestReport, StoreError> {
     ingest(before, after, o, &|_| {})
 }
@@ -660,9 +668,7 @@ fn first_epoch_buffer_only_tiles_wait_for_the_second() {
     // in no buffer.
     let b = synth_cloud(3_000, 3, [500_012.0, 4_000_012.0, 10.0], 37.0);
     let a = synth_cloud(3_000, 4, [500_062.0, 4_000_012.0, 10.0], 26.0);
-    let (pb, pa) = (dir.path().join("b.ply"), dir.path().join("a.ply"));
-    write_ply(&pb, &b, Some("EPSG:32631"));
-    write_ply(&pa, &a, Some("EPSG:32631"));
+    let (pb, pa) = write_pair(dir.path(), &b, &a);
     let s = dir.path().join("s");
     let r = run(&pb, &pa, &opts(&s)).unwrap();
     assert_eq!(r.buffer_only_tiles_dropped, 2, "{r}");
@@ -697,9 +703,7 @@ fn non_overlapping_and_one_epoch_tiles_are_reported() {
     let dir = tempfile::tempdir().unwrap();
     let b = synth_cloud(2_000, 8, [500_000.0, 4_000_000.0, 0.0], 60.0);
     let a = synth_cloud(2_000, 9, [502_000.0, 4_000_000.0, 0.0], 60.0);
-    let (pb, pa) = (dir.path().join("b.ply"), dir.path().join("a.ply"));
-    write_ply(&pb, &b, Some("EPSG:32631"));
-    write_ply(&pa, &a, Some("EPSG:32631"));
+    let (pb, pa) = write_pair(dir.path(), &b, &a);
     let s = dir.path().join("s");
     let r = run(&pb, &pa, &opts(&s)).unwrap();
     assert!(

@@ -197,11 +197,8 @@ pub fn read_cameras_and_poses(
         poses.push(ImagePose::from(&image));
         Ok(())
     };
-    if binary {
-        read_images_binary(&dir.join(IMAGES_BIN), &cameras, false, &mut sink)?;
-    } else {
-        read_images_text(&dir.join(IMAGES_TXT), &cameras, false, &mut sink)?;
-    }
+    let path = dir.join(if binary { IMAGES_BIN } else { IMAGES_TXT });
+    for_each_image(&path, &cameras, binary, false, &mut sink)?;
     poses.sort_unstable_by_key(|p| p.id);
     poses.shrink_to_fit();
     Ok((cameras, poses))
@@ -1595,6 +1592,22 @@ fn read_images_text(
 /// at that image's position in the file.
 type ImageSink<'a> = dyn FnMut(Image) -> Result<(), String> + 'a;
 
+/// Passes each image of `images.bin` (`binary`) or `images.txt` to `sink`, with its
+/// keypoints if `keep_keypoints`.
+fn for_each_image(
+    path: &Path,
+    cameras: &BTreeMap<u32, Camera>,
+    binary: bool,
+    keep_keypoints: bool,
+    sink: &mut ImageSink<'_>,
+) -> Result<(), IoError> {
+    if binary {
+        read_images_binary(path, cameras, keep_keypoints, sink)
+    } else {
+        read_images_text(path, cameras, keep_keypoints, sink)
+    }
+}
+
 /// Reads `images.bin` (`binary`) or `images.txt` into a map by id, refusing duplicate ids.
 fn read_images(
     path: &Path,
@@ -1609,11 +1622,7 @@ fn read_images(
             None => Ok(()),
         }
     };
-    if binary {
-        read_images_binary(path, cameras, true, &mut sink)?;
-    } else {
-        read_images_text(path, cameras, true, &mut sink)?;
-    }
+    for_each_image(path, cameras, binary, true, &mut sink)?;
     Ok(images)
 }
 

@@ -444,7 +444,8 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), PipelineError>
             source,
         })?;
     }
-    // Streamed into the file: report.json lists every region (19 MB for a 3 km² city).
+    // Streamed into the file: report.json and changes.geojson list every region (report.json:
+    // 19 MB for a 3 km² city).
     let mut failed: Option<String> = None;
     crate::io::write_atomic(path, |w| {
         serde_json::to_writer_pretty(w, value).map_err(|e| {

@@ -66,20 +66,13 @@ pub fn write_layers(
     out.push(las);
 
     let geojson = dir.join("changes.geojson");
-    let mut failed: Option<String> = None;
-    crate::io::write_atomic(&geojson, |w| {
-        write_regions_geojson(w, &layer.regions, store.crs(), warnings).map_err(|msg| {
-            failed = Some(msg.clone());
-            std::io::Error::other(msg)
-        })
-    })
-    .map_err(|e| match failed.take() {
-        Some(msg) => PipelineError::Result {
+    let doc = GeoJson::new(&layer.regions, store.crs(), warnings).map_err(|msg| {
+        PipelineError::Result {
             path: geojson.clone(),
             msg,
-        },
-        None => PipelineError::Io(e),
+        }
     })?;
+    super::write_json(&geojson, &doc)?;
     out.push(geojson);
 
     let warp = dir.join("warp_field.json");
@@ -130,49 +123,38 @@ fn changes_cloud(set: &ChangeSet) -> Cloud {
 
 /// The regions as a GeoJSON FeatureCollection: EPSG:4326 longitude/latitude (RFC 7946) when
 /// the CRS is known, with the projected CRS named in `crs_projected`; the inputs' own
-/// coordinates (with a warning) when it is not. Written feature by feature, so memory holds
-/// one feature's text at a time, not the collection's (a 3 km² city has 16k regions: the
-/// whole document as a JSON tree took 140 MB).
-pub fn write_regions_geojson(
-    w: &mut impl std::io::Write,
-    regions: &[Region],
-    crs: Option<&Crs>,
-    warnings: &mut Vec<String>,
-) -> Result<(), String> {
-    let to_geo = match crs {
-        Some(c) if !c.is_geographic() => Some(
-            Transformer::new(c, &Crs::from_epsg(4326))
-                .map_err(|e| format!("cannot transform {c} to EPSG:4326: {e}"))?,
-        ),
-        _ => None,
-    };
-    if crs.is_none() {
-        warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
-    }
-    let doc = GeoJson {
-        regions,
-        to_geo: to_geo.as_ref(),
-        crs_name: crs.map(|c| c.to_string()),
-    };
-    serde_json::to_writer_pretty(w, &doc).map_err(|e| e.to_string())
-}
-
-/// [`write_regions_geojson`] into a string.
-pub fn regions_geojson(
-    regions: &[Region],
-    crs: Option<&Crs>,
-    warnings: &mut Vec<String>,
-) -> Result<String, String> {
-    let mut out = Vec::new();
-    write_regions_geojson(&mut out, regions, crs, warnings)?;
-    String::from_utf8(out).map_err(|e| e.to_string())
-}
-
-/// The FeatureCollection; its keys in the order a JSON object of them prints in.
+/// coordinates (with a warning) when it is not. It serialises feature by feature, each built
+/// as it is written, so memory holds one feature's text at a time, not the collection's (a
+/// 3 km² city has 16k regions: the whole document as a JSON tree took 140 MB). Its keys are
+/// in the order a JSON object of them prints in.
 struct GeoJson<'a> {
     regions: &'a [Region],
-    to_geo: Option<&'a Transformer>,
+    to_geo: Option<Transformer>,
     crs_name: Option<String>,
+}
+
+impl<'a> GeoJson<'a> {
+    fn new(
+        regions: &'a [Region],
+        crs: Option<&Crs>,
+        warnings: &mut Vec<String>,
+    ) -> Result<Self, String> {
+        let to_geo = match crs {
+            Some(c) if !c.is_geographic() => Some(
+                Transformer::new(c, &Crs::from_epsg(4326))
+                    .map_err(|e| format!("cannot transform {c} to EPSG:4326: {e}"))?,
+            ),
+            _ => None,
+        };
+        if crs.is_none() {
+            warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
+        }
+        Ok(GeoJson {
+            regions,
+            to_geo,
+            crs_name: crs.map(|c| c.to_string()),
+        })
+    }
 }
 
 impl Serialize for GeoJson<'_> {
@@ -193,7 +175,7 @@ impl Serialize for GeoJson<'_> {
     }
 }
 
-/// The features, each built as it is written.
+/// The features of a [`GeoJson`].
 struct Features<'a>(&'a GeoJson<'a>);
 
 impl Serialize for Features<'_> {
@@ -201,7 +183,7 @@ impl Serialize for Features<'_> {
         use serde::ser::{Error, SerializeSeq};
         let mut seq = s.serialize_seq(Some(self.0.regions.len()))?;
         for r in self.0.regions {
-            seq.serialize_element(&feature(r, self.0.to_geo).map_err(S::Error::custom)?)?;
+            seq.serialize_element(&feature(r, self.0.to_geo.as_ref()).map_err(S::Error::custom)?)?;
         }
         seq.end()
     }

@@ -686,18 +686,8 @@ fn build(
                 }));
             }
             jobs.sort_by_key(|(_, j)| (j.id.iy, j.id.ix));
-            let total = jobs.len();
-            let done = std::sync::atomic::AtomicUsize::new(0);
-            let written: Vec<(usize, TileEntry, Vec<Vec<u8>>)> = jobs
-                .into_par_iter()
-                .map_init(Scratch::new, |scratch, (home, job)| {
-                    let (e, blocks) = finalise_tile(tmp, grid, columns, job, scratch)?;
-                    let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                    progress(&IngestProgress::Finalised { done: d, total });
-                    Ok((home, e, blocks))
-                })
-                .collect::<Result<Vec<_>, StoreError>>()?;
-            for (home, e, blocks) in written {
+            let written = finalise_all(tmp, grid, |_| columns, jobs, progress)?;
+            for (home, _, e, blocks) in written {
                 stagers[home].free.extend(blocks);
                 early.insert(e.id, e);
             }
@@ -752,19 +742,7 @@ fn build(
             ));
         }
     }
-    let total = jobs.len();
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let entries: Vec<(usize, Epoch, TileEntry)> = jobs
-        .into_par_iter()
-        .map_init(Scratch::new, |scratch, (i, job)| {
-            let epoch = job.epoch;
-            // The blocks are not needed any more: they go back to the allocator here.
-            let (e, _blocks) = finalise_tile(tmp, grid, columns[epoch.index()], job, scratch)?;
-            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-            progress(&IngestProgress::Finalised { done: d, total });
-            Ok((i, epoch, e))
-        })
-        .collect::<Result<Vec<_>, StoreError>>()?;
+    let entries = finalise_all(tmp, grid, |e| columns[e.index()], jobs, progress)?;
     let _ = std::fs::remove_dir_all(tmp.join("spill"));
 
     // Per-epoch manifests and reports: each epoch's entries in tile order.
@@ -776,7 +754,8 @@ fn build(
     for (i, id) in order.iter().enumerate() {
         per_epoch[0][i] = early.remove(id);
     }
-    for (i, epoch, e) in entries {
+    // The blocks are not needed any more: they go back to the allocator here.
+    for (i, epoch, e, _blocks) in entries {
         per_epoch[epoch.index()][i] = Some(e);
     }
     let mut per_epoch: [Vec<TileEntry>; 2] = per_epoch.map(|list| {
@@ -1669,6 +1648,30 @@ fn write_at(file: &File, buf: &[u8], at: u64) -> std::io::Result<()> {
         f.seek(std::io::SeekFrom::Start(at))?;
         f.write_all(buf)
     }
+}
+
+/// Finalises `jobs` on the rayon pool (each tagged with a `T` that comes back with its
+/// entry, its epoch and its emptied blocks), reporting each one done; `columns` gives an
+/// epoch's columns.
+#[allow(clippy::type_complexity)]
+fn finalise_all<T: Send>(
+    tmp: &Path,
+    grid: &Grid,
+    columns: impl Fn(Epoch) -> Columns + Sync,
+    jobs: Vec<(T, Job)>,
+    progress: &(dyn Fn(&IngestProgress) + Sync),
+) -> Result<Vec<(T, Epoch, TileEntry, Vec<Vec<u8>>)>, StoreError> {
+    let total = jobs.len();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    jobs.into_par_iter()
+        .map_init(Scratch::new, |scratch, (tag, job)| {
+            let epoch = job.epoch;
+            let (e, blocks) = finalise_tile(tmp, grid, columns(epoch), job, scratch)?;
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            progress(&IngestProgress::Finalised { done: d, total });
+            Ok((tag, epoch, e, blocks))
+        })
+        .collect()
 }
 
 fn finalise_tile(
