@@ -151,6 +151,31 @@ pub struct CompareConfig {
     /// frustum of the other traversal was still not reconstructable there, so its absence is
     /// no evidence of a change (50 m; 100 m flagged far facades of streets driven once).
     pub fov_range_m: f64,
+    /// Largest angle between a camera's viewing ray and the point's surface normal for the
+    /// field-of-view check to count that camera, degrees; 90 = no angle test (the paper).
+    pub fov_max_incidence_deg: f64,
+    /// Cameras of the other traversal that must see a changed point's place (the paper: 1).
+    pub fov_min_views: usize,
+    /// Count a camera only if its line of sight to the place crosses none of the other
+    /// epoch's (non-ground) points: the far side of a building, or a facade behind a tree,
+    /// is inside the frustum of a camera on the near side, yet that camera never saw it
+    /// (beyond the paper; on the synthetic cities business 1, 2 and residential 1, 2 mean
+    /// mIoU 0.731 -> 0.758, changed objects found 531 -> 527).
+    pub fov_occlusion: bool,
+    /// Voxel side of the occlusion test, metres. Street-level SfM leaves gaps of a metre or
+    /// more in a facade, which a finer grid lets lines of sight slip through: on the
+    /// synthetic cities business 1, 2 and residential 1, 2 (an unlimited reach), mean mIoU
+    /// 0.757 / 0.767 / 0.775 at 1.5 / 2 / 3 m, changed objects found 525 / 523 / 501 (531
+    /// without the test).
+    pub fov_occlusion_voxel_m: f64,
+    /// Length at the end of a line of sight the occlusion test ignores, metres (the place's
+    /// own surroundings, where registration leaves the other epoch's surface).
+    pub fov_occlusion_margin_m: f64,
+    /// Length before the place over which the occlusion test looks for occluders, metres.
+    /// Its reach plus the gated fill's must fit in the tile buffer, for the labels not to
+    /// depend on the tiling (15 + 15 m in the default 30 m buffer; an unlimited reach gave
+    /// mean mIoU 0.767 instead of 0.758 on the four cities, but depends on the tiling).
+    pub fov_occlusion_reach_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
     /// stable subset leaves on a vehicle or a facade).
@@ -320,6 +345,12 @@ impl Default for CompareConfig {
             isolated_spacing_factor: 1.0,
             fov_check: true,
             fov_range_m: 50.0,
+            fov_max_incidence_deg: 90.0,
+            fov_min_views: 1,
+            fov_occlusion: true,
+            fov_occlusion_voxel_m: 2.0,
+            fov_occlusion_margin_m: 1.0,
+            fov_occlusion_reach_m: 15.0,
             repopulate_radius_m: 1.5,
             ground_cell_m: 1.0,
             ground_window_m: 5.0,
@@ -415,6 +446,12 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ),
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check, metres"),
+    ("compare.fov_max_incidence_deg", "largest angle between a camera's ray and the point's surface normal for the field-of-view check, degrees; 90 = no test (paper)"),
+    ("compare.fov_min_views", "cameras of the other traversal that must see a changed point (paper: 1)"),
+    ("compare.fov_occlusion", "count a camera only if its line of sight to the point crosses none of the other epoch's non-ground points"),
+    ("compare.fov_occlusion_voxel_m", "voxel side of the occlusion test, metres"),
+    ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
+    ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),

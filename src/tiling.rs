@@ -521,6 +521,11 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
     let c = &cfg.compare;
     let r = &cfg.register;
     let reg = r.delta_reg_m2.max(0.0).sqrt();
+    let fill_m = if c.repopulate && c.repopulate_gated {
+        c.repopulate_radius_m * f64::from(c.repopulate_max_hops)
+    } else {
+        0.0
+    };
     vec![
         Radius {
             name: "compare.delta_cd_m".into(),
@@ -536,8 +541,12 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
         },
         Radius {
             name: "compare.repopulate_radius_m x repopulate_max_hops + delta_cd_m (the gated fill's reach and its seeds' context)".into(),
-            radius_m: if c.repopulate && c.repopulate_gated {
-                c.repopulate_radius_m * f64::from(c.repopulate_max_hops) + c.delta_cd_m
+            radius_m: fill_m + c.delta_cd_m,
+        },
+        Radius {
+            name: "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_reach_m (the gated fill's reach and the occlusion test of its points)".into(),
+            radius_m: if c.fov_check && c.fov_occlusion {
+                fill_m + c.fov_occlusion_reach_m
             } else {
                 0.0
             },

@@ -46,46 +46,53 @@ pub fn response(
 ) -> Vec<f32> {
     let cos_max = normal_angle_deg.to_radians().cos() as f32;
     let delta_sq = delta_cd_m * delta_cd_m;
+    let tree = reference.tree;
+    // Every search stops at δ_cd: a point farther than that is a match (the response is δ_cd
+    // whatever its normal), so a list cut short by the bound ends in a match.
+    let all = candidates.max(1).min(tree.len());
     queries
         .par_iter()
         .enumerate()
         .map(|(i, &q)| {
             // Most points match their nearest neighbour: one cheap query settles them (its
             // distance is the least there is, whichever of equally near points it names).
-            let Some((j, d_sq)) = reference.tree.nearest_one(q) else {
+            let Some((j, d_sq)) =
+                tree.with_nearest_within(q, 1, delta_sq, |nb| nb.first().copied())
+            else {
                 return delta_cd_m as f32;
             };
             let qn = match query_normals {
-                Some(qn)
-                    if d_sq <= delta_sq && !compatible(qn[i], reference.normal(j), cos_max) =>
-                {
-                    qn
-                }
+                Some(qn) if !compatible(qn[i], reference.normal(j), cos_max) => qn[i],
                 _ => return d_sq.sqrt().min(delta_cd_m) as f32,
             };
             // Then a few candidates, then all of them: the first match of a short list is
             // the first match of the long one (every point nearer than the short list's last
             // is in it; ties give the same distance).
-            let matches = |&&(j, d_sq): &&(usize, f64)| {
-                d_sq > delta_sq || compatible(qn[i], reference.normal(j), cos_max)
+            let first_match = |nb: &[(usize, f64)], k: usize| {
+                nb.iter()
+                    .find(|&&(j, _)| compatible(qn, reference.normal(j), cos_max))
+                    .map(|&(_, d_sq)| d_sq.sqrt())
+                    .or((nb.len() < k).then_some(delta_cd_m))
             };
-            let few = FEW_CANDIDATES.min(candidates);
-            if few > 1 && few < candidates {
-                if let Some(&(_, d_sq)) = reference.tree.nearest(q, few).iter().find(matches) {
-                    return d_sq.sqrt().min(delta_cd_m) as f32;
+            let few = FEW_CANDIDATES.min(all);
+            if few > 1 && few < all {
+                if let Some(d) =
+                    tree.with_nearest_within(q, few, delta_sq, |nb| first_match(nb, few))
+                {
+                    return d.min(delta_cd_m) as f32;
                 }
             }
-            let nb = reference.tree.nearest(q, candidates.max(1));
-            let hit = nb.iter().find(matches);
-            // None compatible: the bound the search proves (see the doc).
-            let fallback = if fallback_nearest {
-                nb.first()
-            } else {
-                nb.last()
-            };
-            let d = hit
-                .or(fallback)
-                .map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt());
+            let d = tree.with_nearest_within(q, all, delta_sq, |nb| {
+                first_match(nb, all).unwrap_or_else(|| {
+                    // None compatible: the bound the search proves (see the doc).
+                    let fallback = if fallback_nearest {
+                        nb.first()
+                    } else {
+                        nb.last()
+                    };
+                    fallback.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt())
+                })
+            });
             d.min(delta_cd_m) as f32
         })
         .collect()
@@ -96,12 +103,13 @@ pub fn response(
 pub fn mean_filter(xyz: &[[f64; 3]], tree: &LocalTree, values: &[f32], k: usize) -> Vec<f32> {
     xyz.par_iter()
         .map(|&p| {
-            let nb = tree.nearest(p, k + 1);
-            if nb.is_empty() {
-                return 0.0;
-            }
-            let sum: f64 = nb.iter().map(|&(j, _)| values[j] as f64).sum();
-            (sum / nb.len() as f64) as f32
+            tree.with_nearest(p, k + 1, |nb| {
+                if nb.is_empty() {
+                    return 0.0;
+                }
+                let sum: f64 = nb.iter().map(|&(j, _)| values[j] as f64).sum();
+                (sum / nb.len() as f64) as f32
+            })
         })
         .collect()
 }

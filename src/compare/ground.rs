@@ -73,9 +73,8 @@ pub fn refine_by_normals(
     let verdict: Vec<bool> = cand
         .par_iter()
         .map(|&i| {
-            let nb = tree.nearest(points[i], k.max(3));
-            let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
-            super::normals::plane_normal(&pts).is_none_or(|n| n[2].abs() >= cos_min)
+            super::normals::neighbourhood_normal(points, &tree, points[i], k, 1.0)
+                .is_none_or(|n| n[2].abs() >= cos_min)
         })
         .collect();
     for (&i, v) in cand.iter().zip(verdict) {

@@ -2,70 +2,167 @@
 //! (the tile's corner) so that f64 coordinates of ~10^5-10^6 m keep their sub-millimetre
 //! precision in the squared distances, and every query returns neighbours sorted by distance
 //! then index, so results are deterministic.
+//!
+//! The comparison asks a few million small questions per tile (the 1-16 nearest points,
+//! the points within a couple of metres), so the tree is built for them rather than taken
+//! from kiddo, which the registration and the baselines use: the `k` best are kept in a
+//! sorted array on the stack instead of a heap per query, a query visits the nearer side
+//! first and prunes the farther by its box distance, and the k-th place is decided by
+//! (distance, index), exactly: the answer is the `k` smallest pairs, whatever the tree's
+//! shape, so a point's neighbours do not depend on the tile that holds it.
+//!
+//! Box distances are summed in the same order, from the same differences, as point
+//! distances, so a box's bound never rounds above the distance of a point inside it and no
+//! tie is pruned away.
 
-use std::num::NonZeroUsize;
-
-use kiddo::immutable::float::kdtree::ImmutableKdTree;
-use kiddo::{NearestNeighbour, SquaredEuclidean};
+/// Most points in a leaf.
+const LEAF_MAX: usize = 16;
+/// `k` up to which the best candidates live on the stack.
+const INLINE_K: usize = 32;
+/// `Node::dim` of a leaf.
+const LEAF: u8 = 3;
 
 /// A kd-tree over a subset of a cloud's points, in a local frame.
 pub struct LocalTree {
-    tree: Option<ImmutableKdTree<f64, u64, 3, 32>>,
     origin: [f64; 3],
-    len: usize,
+    /// Positions relative to `origin`, in leaf order.
+    rel: Vec<[f64; 3]>,
+    /// The index (in the points the tree was built from) of each entry of `rel`.
+    ids: Vec<u32>,
+    /// Nodes in preorder: an inner node's left child follows it.
+    nodes: Vec<Node>,
+}
+
+#[derive(Clone, Copy)]
+struct Node {
+    /// The tight bounding box of the node's points (local frame).
+    lo: [f64; 3],
+    hi: [f64; 3],
+    /// Leaf: first entry; inner: the right child's index.
+    a: u32,
+    /// Leaf: one past the last entry.
+    b: u32,
+    /// Whether the node is a leaf ([`LEAF`]) or inner (the split axis).
+    dim: u8,
 }
 
 impl LocalTree {
     /// Builds a tree over `points` (world coordinates), relative to `origin`. The item of
     /// each point is its index in `points`.
+    ///
+    /// # Panics
+    /// With more than `u32::MAX` points (a tile holds far fewer).
     pub fn new(points: &[[f64; 3]], origin: [f64; 3]) -> Self {
-        let rel: Vec<[f64; 3]> = points.iter().map(|p| sub(*p, origin)).collect();
+        assert!(
+            u32::try_from(points.len()).is_ok(),
+            "a local tree holds at most u32::MAX points"
+        );
+        let rel_in: Vec<[f64; 3]> = points.iter().map(|p| sub(*p, origin)).collect();
+        let mut ids: Vec<u32> = (0..points.len() as u32).collect();
+        let mut nodes = Vec::with_capacity(2 * points.len() / LEAF_MAX + 1);
+        if !ids.is_empty() {
+            build(&rel_in, &mut ids, 0, &mut nodes);
+        }
+        let rel = ids.iter().map(|&i| rel_in[i as usize]).collect();
         LocalTree {
-            tree: (!rel.is_empty()).then(|| ImmutableKdTree::new_from_slice(&rel)),
             origin,
-            len: points.len(),
+            rel,
+            ids,
+            nodes,
         }
     }
 
     /// Number of points in the tree.
     pub fn len(&self) -> usize {
-        self.len
+        self.ids.len()
     }
 
     /// Whether the tree is empty.
     pub fn is_empty(&self) -> bool {
-        self.len == 0
+        self.ids.is_empty()
     }
 
     /// The `k` nearest points to `q` (world coordinates) as `(index, squared distance)`,
     /// nearest first, ties broken by index.
     pub fn nearest(&self, q: [f64; 3], k: usize) -> Vec<(usize, f64)> {
-        let (Some(tree), Some(k)) = (&self.tree, NonZeroUsize::new(k.min(self.len))) else {
-            return Vec::new();
-        };
-        let mut out: Vec<(usize, f64)> = tree
-            // Unsorted (a binary heap inside kiddo, far cheaper to fill than its sorted
-            // vector): sorted below, with ties broken by index.
-            .nearest_n_within::<SquaredEuclidean>(&sub(q, self.origin), f64::INFINITY, k, false)
-            .into_iter()
-            .map(|n| (n.item as usize, n.distance))
-            .collect();
-        out.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
-        out
+        self.with_nearest(q, k, <[_]>::to_vec)
     }
 
-    /// The nearest point to `q` as `(index, squared distance)`. Among equally near points
-    /// it is any one (the tree's choice): callers may rely on the distance only.
+    /// `f` of the `k` nearest points to `q`, as [`nearest`](Self::nearest) gives them,
+    /// without allocating (for `k` up to 32).
+    pub fn with_nearest<R>(
+        &self,
+        q: [f64; 3],
+        k: usize,
+        f: impl FnOnce(&[(usize, f64)]) -> R,
+    ) -> R {
+        self.with_nearest_within(q, k, f64::INFINITY, f)
+    }
+
+    /// `f` of the `k` nearest points to `q` whose squared distance is at most `max_dist_sq`
+    /// (fewer where fewer are that near), nearest first, ties broken by index: the
+    /// beginning of [`nearest`](Self::nearest)'s answer, found without looking farther.
+    pub fn with_nearest_within<R>(
+        &self,
+        q: [f64; 3],
+        k: usize,
+        max_dist_sq: f64,
+        f: impl FnOnce(&[(usize, f64)]) -> R,
+    ) -> R {
+        self.with_nearest_rel(&sub(q, self.origin), k, max_dist_sq, f)
+    }
+
+    /// [`with_nearest_within`](Self::with_nearest_within) for `q` in the local frame.
+    fn with_nearest_rel<R>(
+        &self,
+        q: &[f64; 3],
+        k: usize,
+        max_dist_sq: f64,
+        f: impl FnOnce(&[(usize, f64)]) -> R,
+    ) -> R {
+        let k = k.min(self.len());
+        if k == 0 || !(max_dist_sq >= 0.0) {
+            return f(&[]);
+        }
+        let mut inline = [(0usize, 0.0f64); INLINE_K];
+        let mut heap = Vec::new();
+        let buf = if k <= INLINE_K {
+            &mut inline[..k]
+        } else {
+            heap.resize(k, (0usize, 0.0f64));
+            &mut heap[..]
+        };
+        let mut best = Best {
+            buf,
+            len: 0,
+            bound: max_dist_sq,
+        };
+        if self.box_dist_sq(0, q) <= max_dist_sq {
+            self.knn(0, q, &mut best);
+        }
+        f(&best.buf[..best.len])
+    }
+
+    /// The nearest point to `q` as `(index, squared distance)`; of equally near points, the
+    /// lowest index.
     pub fn nearest_one(&self, q: [f64; 3]) -> Option<(usize, f64)> {
-        let tree = self.tree.as_ref()?;
-        let n = tree.nearest_one::<SquaredEuclidean>(&sub(q, self.origin));
-        Some((n.item as usize, n.distance))
+        self.with_nearest(q, 1, |nb| nb.first().copied())
     }
 
     /// Whether `pred` holds for some point within `radius_m` of `q`. The points are tried in
     /// no particular order, which the answer does not depend on.
-    pub fn any_within(&self, q: [f64; 3], radius_m: f64, pred: impl Fn(usize) -> bool) -> bool {
-        self.within_unsorted(q, radius_m).into_iter().any(pred)
+    pub fn any_within(
+        &self,
+        q: [f64; 3],
+        radius_m: f64,
+        mut pred: impl FnMut(usize) -> bool,
+    ) -> bool {
+        let mut found = false;
+        self.visit_within(q, radius_m, &mut |i| {
+            found = pred(i);
+            found
+        });
+        found
     }
 
     /// Every point within `radius_m` of `q`, as indices, sorted.
@@ -77,26 +174,288 @@ impl LocalTree {
 
     /// Every point within `radius_m` of `q`, as indices, in no particular order.
     pub fn within_unsorted(&self, q: [f64; 3], radius_m: f64) -> Vec<usize> {
-        self.raw_within(q, radius_m)
-            .into_iter()
-            .map(|n| n.item as usize)
-            .collect()
+        let mut out = Vec::new();
+        self.visit_within(q, radius_m, &mut |i| {
+            out.push(i);
+            false
+        });
+        out
     }
 
     /// Number of points within `radius_m` of `q`.
     pub fn count_within(&self, q: [f64; 3], radius_m: f64) -> usize {
-        self.raw_within(q, radius_m).len()
+        let mut n = 0;
+        self.visit_within(q, radius_m, &mut |_| {
+            n += 1;
+            false
+        });
+        n
     }
 
-    /// kiddo's answer for the points within `radius_m` of `q` (unsorted).
-    fn raw_within(&self, q: [f64; 3], radius_m: f64) -> Vec<NearestNeighbour<f64, u64>> {
-        self.tree.as_ref().map_or_else(Vec::new, |tree| {
-            tree.within_unsorted::<SquaredEuclidean>(&sub(q, self.origin), radius_m * radius_m)
-        })
+    /// Calls `visit` with each point within `radius_m` of `q` (squared distance at most
+    /// `radius_m²`) until it returns true.
+    fn visit_within(&self, q: [f64; 3], radius_m: f64, visit: &mut dyn FnMut(usize) -> bool) {
+        if self.is_empty() || !(radius_m >= 0.0) {
+            return;
+        }
+        let q = sub(q, self.origin);
+        let r_sq = radius_m * radius_m;
+        if self.box_dist_sq(0, &q) <= r_sq {
+            self.within_rec(0, &q, r_sq, visit);
+        }
     }
+
+    /// The k-nearest search below `node`.
+    fn knn(&self, node: usize, q: &[f64; 3], best: &mut Best<'_>) {
+        let n = &self.nodes[node];
+        if n.dim == LEAF {
+            let (a, b) = (n.a as usize, n.b as usize);
+            let mut worst = best.worst();
+            for (p, &id) in self.rel[a..b].iter().zip(&self.ids[a..b]) {
+                let d_sq = dist_sq(q, p);
+                if d_sq <= worst {
+                    best.offer(id as usize, d_sq);
+                    worst = best.worst();
+                }
+            }
+            return;
+        }
+        let (l, r) = (node + 1, n.a as usize);
+        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
+        let ((near, d_near), (far, d_far)) = if dr < dl {
+            ((r, dr), (l, dl))
+        } else {
+            ((l, dl), (r, dr))
+        };
+        if d_near <= best.worst() {
+            self.knn(near, q, best);
+            if d_far <= best.worst() {
+                self.knn(far, q, best);
+            }
+        }
+    }
+
+    /// Squared distance from `q` to the box of `node`, summed x, y, z from the same
+    /// differences as [`dist_sq`], so it never rounds above a contained point's distance.
+    #[inline]
+    fn box_dist_sq(&self, node: usize, q: &[f64; 3]) -> f64 {
+        let n = &self.nodes[node];
+        // Branch-free: at most one of the two differences is positive.
+        let axis = |d: usize| (n.lo[d] - q[d]).max(q[d] - n.hi[d]).max(0.0);
+        let (dx, dy, dz) = (axis(0), axis(1), axis(2));
+        dx * dx + dy * dy + dz * dz
+    }
+
+    /// The radius search below `node`; returns true once `visit` has.
+    fn within_rec(
+        &self,
+        node: usize,
+        q: &[f64; 3],
+        r_sq: f64,
+        visit: &mut dyn FnMut(usize) -> bool,
+    ) -> bool {
+        let n = &self.nodes[node];
+        if n.dim == LEAF {
+            for e in n.a as usize..n.b as usize {
+                if dist_sq(q, &self.rel[e]) <= r_sq && visit(self.ids[e] as usize) {
+                    return true;
+                }
+            }
+            return false;
+        }
+        let (l, r) = (node + 1, n.a as usize);
+        (self.box_dist_sq(l, q) <= r_sq && self.within_rec(l, q, r_sq, visit))
+            || (self.box_dist_sq(r, q) <= r_sq && self.within_rec(r, q, r_sq, visit))
+    }
+}
+
+/// The `k` best `(index, squared distance)` so far, sorted by (distance, index).
+struct Best<'a> {
+    buf: &'a mut [(usize, f64)],
+    len: usize,
+    /// The largest squared distance taken at all.
+    bound: f64,
+}
+
+impl Best<'_> {
+    /// The distance a candidate must not exceed to be kept (the bound until full).
+    #[inline]
+    fn worst(&self) -> f64 {
+        if self.len < self.buf.len() {
+            self.bound
+        } else {
+            self.buf[self.len - 1].1
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, i: usize, d_sq: f64) {
+        let before = |a: &(usize, f64)| d_sq < a.1 || (d_sq == a.1 && i < a.0);
+        let k = self.buf.len();
+        if d_sq > self.bound || (self.len == k && !before(&self.buf[k - 1])) {
+            return;
+        }
+        let mut pos = self.len.min(k - 1);
+        while pos > 0 && before(&self.buf[pos - 1]) {
+            self.buf[pos] = self.buf[pos - 1];
+            pos -= 1;
+        }
+        self.buf[pos] = (i, d_sq);
+        self.len = (self.len + 1).min(k);
+    }
+}
+
+/// Builds the subtree over `ids` (entries `start..` of the final order) into `nodes`.
+fn build(rel: &[[f64; 3]], ids: &mut [u32], start: usize, nodes: &mut Vec<Node>) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &i in ids.iter() {
+        let p = rel[i as usize];
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    let dim = (0..3)
+        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
+        .unwrap_or(0);
+    // A leaf when small, or when all the points coincide (however many).
+    if ids.len() <= LEAF_MAX || !(hi[dim] > lo[dim]) {
+        nodes.push(Node {
+            lo,
+            hi,
+            a: start as u32,
+            b: (start + ids.len()) as u32,
+            dim: LEAF,
+        });
+        return;
+    }
+    let mid = ids.len() / 2;
+    ids.select_nth_unstable_by(mid, |&a, &b| {
+        rel[a as usize][dim]
+            .total_cmp(&rel[b as usize][dim])
+            .then(a.cmp(&b))
+    });
+    let me = nodes.len();
+    nodes.push(Node {
+        lo,
+        hi,
+        a: 0,
+        b: 0,
+        dim: dim as u8,
+    });
+    let (left, right) = ids.split_at_mut(mid);
+    build(rel, left, start, nodes);
+    nodes[me].a = nodes.len() as u32;
+    build(rel, right, start + mid, nodes);
+}
+
+/// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).
+#[inline]
+fn dist_sq(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    dx * dx + dy * dy + dz * dz
 }
 
 /// `a - b`.
 pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A deterministic cloud with many exact ties (points on a 0.25 m lattice, some twice).
+    fn lattice_cloud(n: usize, seed: u64) -> Vec<[f64; 3]> {
+        let mut s = seed;
+        let mut next = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let mut pts: Vec<[f64; 3]> = (0..n)
+            .map(|_| {
+                [
+                    1000.0 + (next() * 80.0).floor() * 0.25,
+                    2000.0 + (next() * 40.0).floor() * 0.25,
+                    (next() * 20.0).floor() * 0.25,
+                ]
+            })
+            .collect();
+        let dup: Vec<[f64; 3]> = pts.iter().step_by(7).copied().collect();
+        pts.extend(dup);
+        pts
+    }
+
+    fn brute_nearest(pts: &[[f64; 3]], o: [f64; 3], q: [f64; 3], k: usize) -> Vec<(usize, f64)> {
+        let q = sub(q, o);
+        let mut all: Vec<(usize, f64)> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (i, dist_sq(&q, &sub(*p, o))))
+            .collect();
+        all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+        all.truncate(k);
+        all
+    }
+
+    #[test]
+    fn nearest_is_the_k_smallest_distance_index_pairs() {
+        let pts = lattice_cloud(3000, 7);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        assert_eq!(tree.len(), pts.len());
+        for (t, &q) in pts.iter().step_by(37).enumerate() {
+            // Queries on points (many ties) and off the lattice.
+            let q = if t % 2 == 0 {
+                q
+            } else {
+                [q[0] + 0.1, q[1] - 0.05, q[2] + 0.125]
+            };
+            for k in [1, 4, 8, 16, 40] {
+                assert_eq!(tree.nearest(q, k), brute_nearest(&pts, o, q, k), "k {k}");
+            }
+            assert_eq!(
+                tree.nearest_one(q),
+                brute_nearest(&pts, o, q, 1).first().copied()
+            );
+        }
+    }
+
+    #[test]
+    fn radius_queries_match_brute_force() {
+        let pts = lattice_cloud(2000, 11);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        for &q in pts.iter().step_by(53) {
+            for r in [0.0, 0.25, 0.5, 1.3] {
+                let want: Vec<usize> = (0..pts.len())
+                    .filter(|&i| dist_sq(&sub(q, o), &sub(pts[i], o)) <= r * r)
+                    .collect();
+                assert_eq!(tree.within(q, r), want);
+                assert_eq!(tree.count_within(q, r), want.len());
+                let last = want.last().copied();
+                assert_eq!(tree.any_within(q, r, |i| Some(i) == last), last.is_some());
+            }
+        }
+    }
+
+    #[test]
+    fn empty_and_coincident_clouds() {
+        let empty = LocalTree::new(&[], [0.0; 3]);
+        assert!(empty.is_empty());
+        assert!(empty.nearest([1.0; 3], 3).is_empty());
+        assert_eq!(empty.nearest_one([1.0; 3]), None);
+        assert_eq!(empty.count_within([0.0; 3], 5.0), 0);
+        let same = vec![[5.0, 5.0, 5.0]; 100];
+        let tree = LocalTree::new(&same, [0.0; 3]);
+        assert_eq!(
+            tree.nearest([5.0, 5.0, 6.0], 3),
+            vec![(0, 1.0), (1, 1.0), (2, 1.0)]
+        );
+        assert_eq!(tree.count_within([5.0; 3], 0.0), 100);
+        assert_eq!(tree.count_within([5.0; 3], f64::NAN), 0);
+    }
 }

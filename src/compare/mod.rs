@@ -236,6 +236,8 @@ struct Prepared {
     /// Indices into `kept` of the stable subset.
     stable: Vec<usize>,
     tau_ss: Option<u32>,
+    /// The voxels of `kept_xyz`, for the other epoch's occlusion test.
+    occupancy: Option<visibility::Occupancy>,
 }
 
 impl Prepared {
@@ -339,6 +341,7 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
     for (field, v) in [
         ("ground_cell_m", cfg.ground_cell_m),
         ("free_space_voxel_m", cfg.free_space_voxel_m),
+        ("fov_occlusion_voxel_m", cfg.fov_occlusion_voxel_m),
         ("isolated_radius_m", cfg.isolated_radius_m),
         ("stable_density_radius_m", cfg.stable_density_radius_m),
     ] {
@@ -351,6 +354,34 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "isolated_spacing_factor",
             cfg.isolated_spacing_factor.to_string(),
             "must be a finite number >= 0 (0: the fixed isolated_radius_m)",
+        );
+    }
+    if !(cfg.fov_occlusion_reach_m >= 0.0 && cfg.fov_occlusion_reach_m.is_finite()) {
+        return bad(
+            "fov_occlusion_reach_m",
+            cfg.fov_occlusion_reach_m.to_string(),
+            "must be a finite number of metres >= 0",
+        );
+    }
+    if !(cfg.fov_occlusion_margin_m >= 0.0 && cfg.fov_occlusion_margin_m.is_finite()) {
+        return bad(
+            "fov_occlusion_margin_m",
+            cfg.fov_occlusion_margin_m.to_string(),
+            "must be a finite number of metres >= 0",
+        );
+    }
+    if !(cfg.fov_max_incidence_deg > 0.0 && cfg.fov_max_incidence_deg <= 90.0) {
+        return bad(
+            "fov_max_incidence_deg",
+            cfg.fov_max_incidence_deg.to_string(),
+            "must be in (0, 90] degrees (90: no angle test)",
+        );
+    }
+    if cfg.fov_min_views == 0 || cfg.fov_min_views > 1024 {
+        return bad(
+            "fov_min_views",
+            cfg.fov_min_views.to_string(),
+            "must be in 1..=1024",
         );
     }
     if cfg.normal_candidates == 0 || cfg.normal_candidates > 1024 {
@@ -435,6 +466,14 @@ fn prepare(
             None,
         )
     };
+    let occupancy = (cfg.fov_check && cfg.fov_occlusion).then(|| {
+        visibility::Occupancy::new(
+            &kept_xyz,
+            cfg.fov_occlusion_voxel_m,
+            cfg.fov_occlusion_margin_m,
+            cfg.fov_occlusion_reach_m,
+        )
+    });
     Prepared {
         ground,
         kept,
@@ -443,6 +482,7 @@ fn prepare(
         normals,
         stable,
         tau_ss,
+        occupancy,
     }
 }
 
@@ -665,7 +705,25 @@ fn direction(
             None
         }
     };
-    let (fov_seen, keep) = check_visibility(&cand_xyz, r, rays.as_deref(), cfg, origin);
+    let cand_normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0).then(|| {
+        cand.iter()
+            .map(|&i| {
+                s_normal
+                    .get(i)
+                    .copied()
+                    .unwrap_or_else(|| pq.normal(pq.stable[i]))
+            })
+            .collect()
+    });
+    let (fov_seen, keep) = check_visibility(
+        &cand_xyz,
+        cand_normals.as_deref(),
+        r,
+        pr.occupancy.as_ref(),
+        rays.as_deref(),
+        cfg,
+        origin,
+    );
     counts.after_fov = fov_seen
         .as_ref()
         .map_or(cand.len(), |f| f.iter().filter(|&&k| k).count());
@@ -735,7 +793,17 @@ fn direction(
                 .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
                 .collect();
             let far_xyz: Vec<[f64; 3]> = far.iter().map(|&k| pq.kept_xyz[idx[k]]).collect();
-            let (_, seen) = check_visibility(&far_xyz, r, None, cfg, origin);
+            let far_normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
+                .then(|| far.iter().map(|&k| pq.normal(idx[k])).collect());
+            let (_, seen) = check_visibility(
+                &far_xyz,
+                far_normals.as_deref(),
+                r,
+                pr.occupancy.as_ref(),
+                None,
+                cfg,
+                origin,
+            );
             let mut ok = vec![false; idx.len()];
             for (&k, s) in far.iter().zip(seen) {
                 ok[k] = s;
@@ -809,7 +877,9 @@ fn direction(
 /// free space when `rays` are given).
 fn check_visibility(
     points: &[[f64; 3]],
+    normals: Option<&[[f32; 3]]>,
     r: &Traversal<'_>,
+    occupancy: Option<&visibility::Occupancy>,
     rays: Option<&[([f64; 3], [f64; 3])]>,
     cfg: &CompareConfig,
     origin: [f64; 3],
@@ -817,7 +887,12 @@ fn check_visibility(
     let mut keep = vec![true; points.len()];
     let mut fov = None;
     if cfg.fov_check && !r.views.is_empty() {
-        let seen = visibility::in_view(points, r.views, cfg.fov_range_m, origin);
+        let test = visibility::ViewTest {
+            range_m: cfg.fov_range_m,
+            max_incidence_deg: cfg.fov_max_incidence_deg,
+            min_views: cfg.fov_min_views,
+        };
+        let seen = visibility::in_view(points, normals, r.views, &test, occupancy, origin);
         keep.clone_from(&seen);
         fov = Some(seen);
     }

@@ -46,10 +46,32 @@ fn normal_at(
     k: usize,
     max_variation: f64,
 ) -> [f32; 3] {
-    let nb = tree.nearest(points[i], k.max(3));
-    let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
-    plane_normal_within(&pts, max_variation)
+    neighbourhood_normal(points, tree, points[i], k, max_variation)
         .map_or([0.0; 3], |n| [n[0] as f32, n[1] as f32, n[2] as f32])
+}
+
+/// The PCA normal ([`plane_normal_within`]) of the `k` (at least 3) nearest points of `tree`
+/// (a tree over `points`) to `q`.
+pub fn neighbourhood_normal(
+    points: &[[f64; 3]],
+    tree: &LocalTree,
+    q: [f64; 3],
+    k: usize,
+    max_variation: f64,
+) -> Option<[f64; 3]> {
+    const ON_STACK: usize = 32;
+    tree.with_nearest(q, k.max(3), |nb| {
+        if nb.len() <= ON_STACK {
+            let mut pts = [[0.0; 3]; ON_STACK];
+            for (p, &(j, _)) in pts.iter_mut().zip(nb) {
+                *p = points[j];
+            }
+            plane_normal_within(&pts[..nb.len()], max_variation)
+        } else {
+            let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
+            plane_normal_within(&pts, max_variation)
+        }
+    })
 }
 
 /// A cloud's normals, each computed the first time it is asked for (once, whichever thread

@@ -24,30 +24,82 @@ use super::View;
 /// Cameras [`in_view`] tries before it searches the whole range.
 const NEAR_VIEWS_FIRST: usize = 8;
 
-/// The paper's field-of-view check: for each point, whether some view has it in front of
-/// the camera, inside the image, within `range_m` of the camera centre.
-pub fn in_view(points: &[[f64; 3]], views: &[View], range_m: f64, origin: [f64; 3]) -> Vec<bool> {
+/// What a camera must satisfy to count as seeing a point in [`in_view`].
+#[derive(Debug, Clone, Copy)]
+pub struct ViewTest {
+    /// Largest camera-to-point distance, metres.
+    pub range_m: f64,
+    /// Largest angle between the viewing ray and the point's (unoriented) surface normal,
+    /// degrees; 90 or more: no test. Points with a degenerate normal are not tested.
+    pub max_incidence_deg: f64,
+    /// Cameras that must see the point (the paper: 1).
+    pub min_views: usize,
+}
+
+/// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
+/// it: for each point, whether at least `test.min_views` views have it in front of the
+/// camera, inside the image, within `test.range_m` of the camera centre and, where
+/// `normals` gives the point's surface normal, at most `test.max_incidence_deg` from it. A
+/// surface seen only at a grazing angle, or by a single image, is one SfM does not
+/// reconstruct, so its absence from the other epoch is no evidence of a change.
+pub fn in_view(
+    points: &[[f64; 3]],
+    normals: Option<&[[f32; 3]]>,
+    views: &[View],
+    test: &ViewTest,
+    occupancy: Option<&Occupancy>,
+    origin: [f64; 3],
+) -> Vec<bool> {
     let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
     let tree = LocalTree::new(&centres, origin);
-    points
-        .par_iter()
-        .map(|&p| {
-            let sees = |i: usize| {
-                let v = &views[i];
-                v.camera
-                    .project(v.pose.cam_from_world(p))
-                    .is_some_and(|px| v.camera.in_image(px))
+    let cos_min = test.max_incidence_deg.to_radians().cos();
+    let incidence = test.max_incidence_deg < 90.0;
+    let need = test.min_views.max(1);
+    let range_sq = test.range_m * test.range_m;
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let p = points[i];
+            let n = normals.map(|n| n[i]).filter(|n| *n != [0.0; 3]);
+            let sees = |c: usize| {
+                let v = &views[c];
+                let facing = !incidence
+                    || n.is_none_or(|n| {
+                        let d = sub(centres[c], p);
+                        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                        let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
+                        len > 0.0 && dot.abs() >= cos_min * len
+                    });
+                facing
+                    && v.camera
+                        .project(v.pose.cam_from_world(p))
+                        .is_some_and(|px| v.camera.in_image(px))
+                    && occupancy.is_none_or(|o| !o.blocked(centres[c], p))
             };
-            // The nearest cameras first (one of them sees most points); then every camera
-            // in range, unsorted: the answer does not depend on the order.
-            let near = tree.nearest(p, NEAR_VIEWS_FIRST);
-            let range_sq = range_m * range_m;
-            if near.iter().any(|&(i, d_sq)| d_sq <= range_sq && sees(i)) {
+            // The nearest cameras first (they see most points); then every camera in range,
+            // unsorted: the count does not depend on the order.
+            let (near_seen, all_tried) = tree.with_nearest(p, NEAR_VIEWS_FIRST, |near| {
+                let seen = near
+                    .iter()
+                    .filter(|&&(c, d_sq)| d_sq <= range_sq && sees(c))
+                    .count();
+                let all = near.len() < NEAR_VIEWS_FIRST
+                    || near.last().is_some_and(|&(_, d)| d > range_sq);
+                (seen, all)
+            });
+            if near_seen >= need {
                 return true;
             }
-            let all_tried =
-                near.len() < NEAR_VIEWS_FIRST || near.last().is_some_and(|&(_, d)| d > range_sq);
-            !all_tried && tree.any_within(p, range_m, sees)
+            if all_tried {
+                return false;
+            }
+            let mut seen = 0;
+            tree.any_within(p, test.range_m, |c| {
+                if sees(c) {
+                    seen += 1;
+                }
+                seen >= need
+            })
         })
         .collect()
 }
@@ -92,14 +144,7 @@ pub fn free_space_hits(
     origin: [f64; 3],
 ) -> Vec<u32> {
     let v = params.voxel_m.max(1e-3);
-    let key = |p: [f64; 3]| {
-        let r = sub(p, origin);
-        [
-            (r[0] / v).floor() as i64,
-            (r[1] / v).floor() as i64,
-            (r[2] / v).floor() as i64,
-        ]
-    };
+    let key = |p: [f64; 3]| voxel_key(sub(p, origin), v);
     let mut map = VoxelMap::default();
     let mut voxel_of = Vec::with_capacity(candidates.len());
     for &c in candidates {
@@ -193,6 +238,25 @@ fn walk_ray(
     if t0 > t1 {
         return;
     }
+    walk_voxels(from, dir, t0, t1, v, |cell| {
+        if let Some(&slot) = map.get(&cell) {
+            acc[slot] = acc[slot].saturating_add(1);
+        }
+        false
+    });
+}
+
+/// Visits the voxels (side `v`, in the frame of `from`) that the segment `from + t dir`, `t0 <= t <=
+/// t1`, passes through, in order (Amanatides & Woo), until `visit` returns true; returns
+/// whether it did. `dir` is a unit vector.
+fn walk_voxels(
+    from: [f64; 3],
+    dir: [f64; 3],
+    t0: f64,
+    t1: f64,
+    v: f64,
+    mut visit: impl FnMut([i64; 3]) -> bool,
+) -> bool {
     let start = [
         from[0] + dir[0] * t0,
         from[1] + dir[1] * t0,
@@ -219,8 +283,8 @@ fn walk_ray(
     }
     let max_steps = ((t1 - t0) / v * 3.0) as usize + 3;
     for _ in 0..max_steps {
-        if let Some(&slot) = map.get(&cell) {
-            acc[slot] = acc[slot].saturating_add(1);
+        if visit(cell) {
+            return true;
         }
         let a = if t_max[0] < t_max[1] {
             if t_max[0] < t_max[2] {
@@ -239,6 +303,65 @@ fn walk_ray(
         cell[a] += step[a];
         t_max[a] += t_delta[a];
     }
+    false
+}
+
+/// The voxels that hold the other epoch's (non-ground) points: what a camera's line of sight
+/// to a place must not cross for that camera to count as seeing the place. A facade on the
+/// far side of a building, or behind another, lies inside the frustum of a camera on the
+/// near side, yet that camera never saw it; without this the field-of-view check keeps the
+/// facade's points as changes wherever the other drive passed only on the near side.
+pub struct Occupancy {
+    voxel_m: f64,
+    margin_m: f64,
+    reach_m: f64,
+    cells: HashMap<[i64; 3], (), BuildHasherDefault<VoxelHasher>>,
+}
+
+impl Occupancy {
+    /// The voxels (side `voxel_m`) of `points`; a line of sight is tested over its part
+    /// between `reach_m` and `margin_m` before the place: the margin is the place's own
+    /// surroundings, where registration leaves the other epoch's surface, and a reach no
+    /// longer than the tile buffer keeps the answer independent of the tiling (every point
+    /// within the buffer of a tile's core is in the tile). The voxels are those of one grid
+    /// in world coordinates, whatever the tile, for the same reason.
+    pub fn new(points: &[[f64; 3]], voxel_m: f64, margin_m: f64, reach_m: f64) -> Self {
+        let voxel_m = voxel_m.max(1e-3);
+        let mut cells = HashMap::with_capacity_and_hasher(points.len() / 4, Default::default());
+        for &p in points {
+            cells.insert(voxel_key(p, voxel_m), ());
+        }
+        Occupancy {
+            voxel_m,
+            margin_m,
+            reach_m,
+            cells,
+        }
+    }
+
+    /// Whether the segment from `eye` to `place` (world), within its last `reach_m` but
+    /// not its last `margin_m`, passes through an occupied voxel.
+    pub fn blocked(&self, eye: [f64; 3], place: [f64; 3]) -> bool {
+        let d = sub(place, eye);
+        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if !(len.is_finite() && len > self.margin_m) {
+            return false;
+        }
+        let dir = [d[0] / len, d[1] / len, d[2] / len];
+        let t0 = (len - self.reach_m).max(0.0);
+        walk_voxels(eye, dir, t0, len - self.margin_m, self.voxel_m, |cell| {
+            self.cells.contains_key(&cell)
+        })
+    }
+}
+
+/// The voxel (side `v`) of a position.
+fn voxel_key(r: [f64; 3], v: f64) -> [i64; 3] {
+    [
+        (r[0] / v).floor() as i64,
+        (r[1] / v).floor() as i64,
+        (r[2] / v).floor() as i64,
+    ]
 }
 
 #[cfg(test)]
@@ -266,8 +389,74 @@ mod tests {
             [30.0, 0.0, 10.0], // outside the image (u = 1820)
             [0.0, 0.0, 150.0], // beyond range
         ];
-        let seen = in_view(&pts, &[view], 100.0, [0.0; 3]);
+        let paper = ViewTest {
+            range_m: 100.0,
+            max_incidence_deg: 90.0,
+            min_views: 1,
+        };
+        let seen = in_view(&pts, None, &[view.clone()], &paper, None, [0.0; 3]);
         assert_eq!(seen, vec![true, false, false, false]);
+        // The viewing angle: a wall facing the camera is seen, one seen edge-on (its normal
+        // across the ray) is not; a degenerate normal is not tested.
+        let ahead = [[0.0, 0.0, 10.0]; 3];
+        let normals = [[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0; 3]];
+        let angle = ViewTest {
+            max_incidence_deg: 75.0,
+            ..paper
+        };
+        let seen = in_view(
+            &ahead,
+            Some(&normals),
+            &[view.clone()],
+            &angle,
+            None,
+            [0.0; 3],
+        );
+        assert_eq!(seen, vec![true, false, true]);
+        // The number of views: one camera does not make two.
+        let two = ViewTest {
+            min_views: 2,
+            ..paper
+        };
+        assert_eq!(
+            in_view(&ahead, None, &[view.clone()], &two, None, [0.0; 3]),
+            vec![false; 3]
+        );
+        let beside = View {
+            pose: Pose {
+                tvec: [-1.0, 0.0, 0.0],
+                ..Pose::identity()
+            },
+            ..view.clone()
+        };
+        assert_eq!(
+            in_view(&ahead, None, &[view.clone(), beside], &two, None, [0.0; 3]),
+            vec![true; 3]
+        );
+    }
+
+    #[test]
+    fn lines_of_sight_through_occupied_voxels_are_blocked() {
+        // A wall at x = 10 (y, z in 0..4); the eye at x = 0.
+        let wall: Vec<[f64; 3]> = (0..40)
+            .flat_map(|i| (0..40).map(move |j| [10.0, i as f64 * 0.1, j as f64 * 0.1]))
+            .collect();
+        let occ = Occupancy::new(&wall, 0.5, 1.0, 100.0);
+        let eye = [0.0, 2.0, 2.0];
+        assert!(occ.blocked(eye, [15.0, 2.0, 2.0]), "behind the wall");
+        let near = Occupancy::new(&wall, 0.5, 1.0, 4.0);
+        assert!(near.blocked(eye, [13.0, 2.0, 2.0]), "the wall within reach");
+        assert!(
+            !near.blocked(eye, [15.0, 2.0, 2.0]),
+            "the wall beyond reach"
+        );
+        assert!(!occ.blocked(eye, [8.0, 2.0, 2.0]), "in front of the wall");
+        assert!(
+            !occ.blocked(eye, [10.5, 2.0, 2.0]),
+            "the wall's own place (margin)"
+        );
+        assert!(!occ.blocked(eye, [15.0, 9.0, 2.0]), "beside the wall");
+        assert!(!occ.blocked(eye, [0.5, 2.0, 2.0]), "nearer than the margin");
     }
 
     #[test]
