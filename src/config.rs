@@ -165,8 +165,8 @@ pub struct CompareConfig {
     /// Voxel side of the occlusion test, metres. Street-level SfM leaves gaps of a metre or
     /// more in a facade, which a finer grid lets lines of sight slip through: on the
     /// synthetic cities business 1, 2 and residential 1, 2 (an unlimited reach), mean mIoU
-    /// 0.757 / 0.767 / 0.775 at 1.5 / 2 / 3 m, changed objects found 525 / 523 / 501 (531
-    /// without the test).
+    /// 0.743 / 0.757 / 0.767 at 1 / 1.5 / 2 m, changed objects found 530 / 525 / 523 (531
+    /// without the test); 3 m lost 3 and 9 more objects on business 2 and residential 2.
     pub fov_occlusion_voxel_m: f64,
     /// Length at the end of a line of sight the occlusion test ignores, metres (the place's
     /// own surroundings, where registration leaves the other epoch's surface).
