@@ -160,7 +160,8 @@ pub struct CompareConfig {
     /// epoch's (non-ground) points: the far side of a building, or a facade behind a tree,
     /// is inside the frustum of a camera on the near side, yet that camera never saw it
     /// (beyond the paper; on the synthetic cities business 1, 2 and residential 1, 2 mean
-    /// mIoU 0.731 -> 0.758, changed objects found 531 -> 527).
+    /// mIoU 0.731 -> 0.755, changed objects found 531 -> 528). Needs `remove_ground` (the
+    /// ground would block every low line of sight); skipped with a warning without it.
     pub fov_occlusion: bool,
     /// Voxel side of the occlusion test, metres. Street-level SfM leaves gaps of a metre or
     /// more in a facade, which a finer grid lets lines of sight slip through: on the
@@ -172,9 +173,10 @@ pub struct CompareConfig {
     /// own surroundings, where registration leaves the other epoch's surface).
     pub fov_occlusion_margin_m: f64,
     /// Length before the place over which the occlusion test looks for occluders, metres.
-    /// Its reach plus the gated fill's must fit in the tile buffer, for the labels not to
-    /// depend on the tiling (15 + 15 m in the default 30 m buffer; an unlimited reach gave
-    /// mean mIoU 0.767 instead of 0.758 on the four cities, but depends on the tiling).
+    /// Its reach plus the gated fill's plus a voxel diagonal must fit in the tile buffer, for
+    /// the labels not to depend on the tiling (15 + 11 + 3.5 m in the default 30 m buffer;
+    /// on the four cities a 15 m reach gave mean mIoU 0.757, an unlimited one 0.767, against
+    /// 0.755 at 11 m, but both need a wider buffer).
     pub fov_occlusion_reach_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
@@ -350,7 +352,7 @@ impl Default for CompareConfig {
             fov_occlusion: true,
             fov_occlusion_voxel_m: 2.0,
             fov_occlusion_margin_m: 1.0,
-            fov_occlusion_reach_m: 15.0,
+            fov_occlusion_reach_m: 11.0,
             repopulate_radius_m: 1.5,
             ground_cell_m: 1.0,
             ground_window_m: 5.0,

@@ -514,6 +514,9 @@ pub struct Radius {
 /// * `compare.delta_cd_m`: the comparison's nearest-neighbour clamp;
 /// * `compare.isolated_radius_m`: the isolated-point filter;
 /// * `compare.repopulate_radius_m`: growing changes back with the full cloud;
+/// * the gated fill's reach (`repopulate_radius_m x repopulate_max_hops`) plus `delta_cd_m`
+///   for the response of the points it reaches, and plus the occlusion test's reach and a
+///   voxel diagonal for their field-of-view check;
 /// * `sqrt(register.delta_reg_m2)`: the registration's Chamfer clamp;
 /// * the registration context, `register.max_rigid_offset_m + sqrt(register.delta_reg_m2)`:
 ///   a point may move by the largest rigid offset and still needs its clamp neighbourhood.
@@ -544,9 +547,9 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
             radius_m: fill_m + c.delta_cd_m,
         },
         Radius {
-            name: "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_reach_m (the gated fill's reach and the occlusion test of its points)".into(),
-            radius_m: if c.fov_check && c.fov_occlusion {
-                fill_m + c.fov_occlusion_reach_m
+            name: "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_reach_m + fov_occlusion_voxel_m x sqrt(3) (the gated fill's reach and the voxels of its points' occlusion test)".into(),
+            radius_m: if c.fov_check && c.fov_occlusion && c.remove_ground {
+                fill_m + c.fov_occlusion_reach_m + c.fov_occlusion_voxel_m * 3f64.sqrt()
             } else {
                 0.0
             },

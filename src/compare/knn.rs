@@ -149,8 +149,9 @@ impl LocalTree {
         self.with_nearest(q, 1, |nb| nb.first().copied())
     }
 
-    /// Whether `pred` holds for some point within `radius_m` of `q`. The points are tried in
-    /// no particular order, which the answer does not depend on.
+    /// Whether `pred` holds for some point within `radius_m` of `q`; it stops at the first
+    /// point `pred` accepts. The points are tried in no particular order: the answer does
+    /// not depend on it when `pred`'s answer for a point does not depend on the calls before.
     pub fn any_within(
         &self,
         q: [f64; 3],

@@ -466,7 +466,12 @@ fn prepare(
             None,
         )
     };
-    let occupancy = (cfg.fov_check && cfg.fov_occlusion).then(|| {
+    if cfg.fov_check && cfg.fov_occlusion && !cfg.remove_ground {
+        warnings.push(format!(
+            "{name}: the occlusion test of the field-of-view check needs ground removal (the ground would block every low line of sight); skipped"
+        ));
+    }
+    let occupancy = (cfg.fov_check && cfg.fov_occlusion && cfg.remove_ground).then(|| {
         visibility::Occupancy::new(
             &kept_xyz,
             cfg.fov_occlusion_voxel_m,

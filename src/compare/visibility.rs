@@ -30,7 +30,7 @@ pub struct ViewTest {
     /// Largest camera-to-point distance, metres.
     pub range_m: f64,
     /// Largest angle between the viewing ray and the point's (unoriented) surface normal,
-    /// degrees; 90 or more: no test. Points with a degenerate normal are not tested.
+    /// degrees; 90: no test. Points with a degenerate normal are not tested.
     pub max_incidence_deg: f64,
     /// Cameras that must see the point (the paper: 1).
     pub min_views: usize,
@@ -261,7 +261,8 @@ fn walk_ray(
 
 /// Visits the voxels (side `v`, in the frame of `from`) that the segment `from + t dir`, `t0 <= t <=
 /// t1`, passes through, in order (Amanatides & Woo), until `visit` returns true; returns
-/// whether it did. `dir` is a unit vector.
+/// whether it did. `dir` is a unit vector. The voxel at `t0` is always visited, even when
+/// `t0 > t1`: callers clip first.
 fn walk_voxels(
     from: [f64; 3],
     dir: [f64; 3],
@@ -319,8 +320,8 @@ fn walk_voxels(
     false
 }
 
-/// The voxels that hold the other epoch's (non-ground) points: what a camera's line of sight
-/// to a place must not cross for that camera to count as seeing the place. A facade on the
+/// The voxels that hold the other epoch's non-ground points: what a camera's line of sight
+/// to a place must not cross, near the place, for that camera to count as seeing it. A facade on the
 /// far side of a building, or behind another, lies inside the frustum of a camera on the
 /// near side, yet that camera never saw it; without this the field-of-view check keeps the
 /// facade's points as changes wherever the other drive passed only on the near side.
@@ -333,11 +334,14 @@ pub struct Occupancy {
 
 impl Occupancy {
     /// The voxels (side `voxel_m`) of `points`; a line of sight is tested over its part
-    /// between `reach_m` and `margin_m` before the place: the margin is the place's own
-    /// surroundings, where registration leaves the other epoch's surface, and a reach no
-    /// longer than the tile buffer keeps the answer independent of the tiling (every point
-    /// within the buffer of a tile's core is in the tile). The voxels are those of one grid
-    /// in world coordinates, whatever the tile, for the same reason.
+    /// between `reach_m` and `margin_m` before the place (none when the reach is shorter
+    /// than the margin). The margin spares the place's own surroundings, where registration
+    /// leaves the other epoch's surface; it is measured along the line, and the voxel where
+    /// the tested part ends may reach up to a voxel diagonal nearer the place. The voxels
+    /// tested hold points up to `reach_m` plus a voxel diagonal from the place, which the
+    /// tile buffer must cover for the answer not to depend on the tiling
+    /// (`tiling::neighbourhood_radii`); the grid is one grid in world coordinates, whatever
+    /// the tile, for the same reason.
     pub fn new(points: &[[f64; 3]], voxel_m: f64, margin_m: f64, reach_m: f64) -> Self {
         let voxel_m = voxel_m.max(1e-3);
         let mut cells = HashMap::with_capacity_and_hasher(points.len() / 4, Default::default());
@@ -361,8 +365,11 @@ impl Occupancy {
             return false;
         }
         let dir = [d[0] / len, d[1] / len, d[2] / len];
-        let t0 = (len - self.reach_m).max(0.0);
-        walk_voxels(eye, dir, t0, len - self.margin_m, self.voxel_m, |cell| {
+        let (t0, t1) = ((len - self.reach_m).max(0.0), len - self.margin_m);
+        if t0 > t1 {
+            return false;
+        }
+        walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| {
             self.cells.contains_key(&cell)
         })
     }
@@ -463,6 +470,10 @@ mod tests {
             !near.blocked(eye, [15.0, 2.0, 2.0]),
             "the wall beyond reach"
         );
+        // A reach shorter than the margin tests nothing, not even the place's own voxel.
+        let none = Occupancy::new(&wall, 0.5, 1.0, 0.5);
+        assert!(!none.blocked(eye, [10.1, 2.0, 2.0]));
+        assert!(!none.blocked(eye, [15.0, 2.0, 2.0]));
         assert!(!occ.blocked(eye, [8.0, 2.0, 2.0]), "in front of the wall");
         assert!(
             !occ.blocked(eye, [10.5, 2.0, 2.0]),
