@@ -380,6 +380,14 @@ impl Default for CompareConfig {
     }
 }
 
+impl CompareConfig {
+    /// Whether the field-of-view check runs its occlusion test (it needs ground removal:
+    /// the ground would block every low line of sight).
+    pub fn occlusion_on(&self) -> bool {
+        self.fov_check && self.fov_occlusion && self.remove_ground
+    }
+}
+
 impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {

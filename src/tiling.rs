@@ -548,7 +548,7 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
         },
         Radius {
             name: "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_reach_m + fov_occlusion_voxel_m x sqrt(3) (the gated fill's reach and the voxels of its points' occlusion test)".into(),
-            radius_m: if c.fov_check && c.fov_occlusion && c.remove_ground {
+            radius_m: if c.occlusion_on() {
                 fill_m + c.fov_occlusion_reach_m + c.fov_occlusion_voxel_m * 3f64.sqrt()
             } else {
                 0.0

@@ -356,19 +356,17 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be a finite number >= 0 (0: the fixed isolated_radius_m)",
         );
     }
-    if !(cfg.fov_occlusion_reach_m >= 0.0 && cfg.fov_occlusion_reach_m.is_finite()) {
-        return bad(
-            "fov_occlusion_reach_m",
-            cfg.fov_occlusion_reach_m.to_string(),
-            "must be a finite number of metres >= 0",
-        );
-    }
-    if !(cfg.fov_occlusion_margin_m >= 0.0 && cfg.fov_occlusion_margin_m.is_finite()) {
-        return bad(
-            "fov_occlusion_margin_m",
-            cfg.fov_occlusion_margin_m.to_string(),
-            "must be a finite number of metres >= 0",
-        );
+    for (field, v) in [
+        ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
+        ("fov_occlusion_margin_m", cfg.fov_occlusion_margin_m),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return bad(
+                field,
+                v.to_string(),
+                "must be a finite number of metres >= 0",
+            );
+        }
     }
     if !(cfg.fov_max_incidence_deg > 0.0 && cfg.fov_max_incidence_deg <= 90.0) {
         return bad(
@@ -471,7 +469,7 @@ fn prepare(
             "{name}: the occlusion test of the field-of-view check needs ground removal (the ground would block every low line of sight); skipped"
         ));
     }
-    let occupancy = (cfg.fov_check && cfg.fov_occlusion && cfg.remove_ground).then(|| {
+    let occupancy = cfg.occlusion_on().then(|| {
         visibility::Occupancy::new(
             &kept_xyz,
             cfg.fov_occlusion_voxel_m,
@@ -681,7 +679,6 @@ fn direction(
     }
     counts.after_isolated = flags.iter().filter(|&&f| f).count();
     let cand: Vec<usize> = (0..s_xyz.len()).filter(|&i| flags[i]).collect();
-    let cand_xyz: Vec<[f64; 3]> = cand.iter().map(|&i| s_xyz[i]).collect();
     if cfg.fov_check && r.views.is_empty() {
         warnings.push(format!(
             "{}: the other traversal has no cameras; field-of-view check skipped",
@@ -710,25 +707,8 @@ fn direction(
             None
         }
     };
-    let cand_normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0).then(|| {
-        cand.iter()
-            .map(|&i| {
-                s_normal
-                    .get(i)
-                    .copied()
-                    .unwrap_or_else(|| pq.normal(pq.stable[i]))
-            })
-            .collect()
-    });
-    let (fov_seen, keep) = check_visibility(
-        &cand_xyz,
-        cand_normals.as_deref(),
-        r,
-        pr.occupancy.as_ref(),
-        rays.as_deref(),
-        cfg,
-        origin,
-    );
+    let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
+    let (fov_seen, keep) = check_visibility(&cand_kept, pq, r, pr, rays.as_deref(), cfg, origin);
     counts.after_fov = fov_seen
         .as_ref()
         .map_or(cand.len(), |f| f.iter().filter(|&&k| k).count());
@@ -797,18 +777,8 @@ fn direction(
             let far: Vec<usize> = (0..idx.len())
                 .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
                 .collect();
-            let far_xyz: Vec<[f64; 3]> = far.iter().map(|&k| pq.kept_xyz[idx[k]]).collect();
-            let far_normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
-                .then(|| far.iter().map(|&k| pq.normal(idx[k])).collect());
-            let (_, seen) = check_visibility(
-                &far_xyz,
-                far_normals.as_deref(),
-                r,
-                pr.occupancy.as_ref(),
-                None,
-                cfg,
-                origin,
-            );
+            let far_kept: Vec<usize> = far.iter().map(|&k| idx[k]).collect();
+            let (_, seen) = check_visibility(&far_kept, pq, r, pr, None, cfg, origin);
             let mut ok = vec![false; idx.len()];
             for (&k, s) in far.iter().zip(seen) {
                 ok[k] = s;
@@ -877,18 +847,20 @@ fn direction(
     }
 }
 
-/// The visibility checks of the other traversal `r` for `points`: the field-of-view flags
-/// (`None` when the check is off or impossible) and the final keep flags (field of view, then
-/// free space when `rays` are given).
+/// The visibility checks of the other traversal `r` (prepared as `pr`) for the points
+/// `kept` (indices into `pq.kept_xyz`): the field-of-view flags (`None` when the check is off
+/// or impossible) and the final keep flags (field of view, then free space when `rays` are
+/// given).
 fn check_visibility(
-    points: &[[f64; 3]],
-    normals: Option<&[[f32; 3]]>,
+    kept: &[usize],
+    pq: &Prepared,
     r: &Traversal<'_>,
-    occupancy: Option<&visibility::Occupancy>,
+    pr: &Prepared,
     rays: Option<&[([f64; 3], [f64; 3])]>,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
+    let points: Vec<[f64; 3]> = kept.iter().map(|&j| pq.kept_xyz[j]).collect();
     let mut keep = vec![true; points.len()];
     let mut fov = None;
     if cfg.fov_check && !r.views.is_empty() {
@@ -897,7 +869,16 @@ fn check_visibility(
             max_incidence_deg: cfg.fov_max_incidence_deg,
             min_views: cfg.fov_min_views,
         };
-        let seen = visibility::in_view(points, normals, r.views, &test, occupancy, origin);
+        let normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
+            .then(|| kept.iter().map(|&j| pq.normal(j)).collect());
+        let seen = visibility::in_view(
+            &points,
+            normals.as_deref(),
+            r.views,
+            &test,
+            pr.occupancy.as_ref(),
+            origin,
+        );
         keep.clone_from(&seen);
         fov = Some(seen);
     }

@@ -61,16 +61,18 @@ pub fn neighbourhood_normal(
 ) -> Option<[f64; 3]> {
     const ON_STACK: usize = 32;
     tree.with_nearest(q, k.max(3), |nb| {
-        if nb.len() <= ON_STACK {
-            let mut pts = [[0.0; 3]; ON_STACK];
-            for (p, &(j, _)) in pts.iter_mut().zip(nb) {
-                *p = points[j];
-            }
-            plane_normal_within(&pts[..nb.len()], max_variation)
+        let mut stack = [[0.0; 3]; ON_STACK];
+        let mut heap = Vec::new();
+        let pts = if nb.len() <= ON_STACK {
+            &mut stack[..nb.len()]
         } else {
-            let pts: Vec<[f64; 3]> = nb.iter().map(|&(j, _)| points[j]).collect();
-            plane_normal_within(&pts, max_variation)
+            heap.resize(nb.len(), [0.0; 3]);
+            &mut heap[..]
+        };
+        for (p, &(j, _)) in pts.iter_mut().zip(nb) {
+            *p = points[j];
         }
+        plane_normal_within(pts, max_variation)
     })
 }
 

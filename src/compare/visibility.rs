@@ -13,7 +13,7 @@
 //! bounded by the candidates of the tile, not by the rays; each ray is walked voxel by voxel
 //! (Amanatides & Woo) in parallel with per-worker counters summed at the end (deterministic).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::hash::{BuildHasherDefault, Hasher};
 
 use rayon::prelude::*;
@@ -66,7 +66,7 @@ pub fn in_view(
                 let facing = !incidence
                     || n.is_none_or(|n| {
                         let d = sub(centres[c], p);
-                        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                        let len = length(d);
                         let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
                         len > 0.0 && dot.abs() >= cos_min * len
                     });
@@ -77,7 +77,8 @@ pub fn in_view(
                     && occupancy.is_none_or(|o| !o.blocked(centres[c], p))
             };
             // The nearest cameras first (they see most points); then every camera in range,
-            // unsorted: the count does not depend on the order.
+            // unsorted: the count does not depend on the order. (Skipping the nearest ones in
+            // the second pass saves nothing measurable: most points stop in the first.)
             let (near_seen, all_tried) = tree.with_nearest(p, NEAR_VIEWS_FIRST, |near| {
                 let seen = near
                     .iter()
@@ -229,7 +230,7 @@ fn walk_ray(
     acc: &mut [u32],
 ) {
     let d = sub(to, from);
-    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let len = length(d);
     if !(len.is_finite() && len > params.margin_m && len <= params.max_range_m) {
         return;
     }
@@ -329,7 +330,7 @@ pub struct Occupancy {
     voxel_m: f64,
     margin_m: f64,
     reach_m: f64,
-    cells: HashMap<[i64; 3], (), BuildHasherDefault<VoxelHasher>>,
+    cells: HashSet<[i64; 3], BuildHasherDefault<VoxelHasher>>,
 }
 
 impl Occupancy {
@@ -344,10 +345,7 @@ impl Occupancy {
     /// the tile, for the same reason.
     pub fn new(points: &[[f64; 3]], voxel_m: f64, margin_m: f64, reach_m: f64) -> Self {
         let voxel_m = voxel_m.max(1e-3);
-        let mut cells = HashMap::with_capacity_and_hasher(points.len() / 4, Default::default());
-        for &p in points {
-            cells.insert(voxel_key(p, voxel_m), ());
-        }
+        let cells = points.iter().map(|&p| voxel_key(p, voxel_m)).collect();
         Occupancy {
             voxel_m,
             margin_m,
@@ -360,7 +358,7 @@ impl Occupancy {
     /// not its last `margin_m`, passes through an occupied voxel.
     pub fn blocked(&self, eye: [f64; 3], place: [f64; 3]) -> bool {
         let d = sub(place, eye);
-        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let len = length(d);
         if !(len.is_finite() && len > self.margin_m) {
             return false;
         }
@@ -370,9 +368,14 @@ impl Occupancy {
             return false;
         }
         walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| {
-            self.cells.contains_key(&cell)
+            self.cells.contains(&cell)
         })
     }
+}
+
+/// The Euclidean length of `d`.
+fn length(d: [f64; 3]) -> f64 {
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
 }
 
 /// The voxel (side `v`) of a position.
