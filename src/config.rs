@@ -780,6 +780,23 @@ mod tests {
                 "[compare]\nnormal_angle_deg = 120.0\n",
                 "compare.normal_angle_deg",
             ),
+            (
+                "[compare]\nfov_occlusion_voxel_m = 0.0\n",
+                "compare.fov_occlusion_voxel_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_reach_m = -1.0\n",
+                "compare.fov_occlusion_reach_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_margin_m = nan\n",
+                "compare.fov_occlusion_margin_m",
+            ),
+            (
+                "[compare]\nfov_max_incidence_deg = 95.0\n",
+                "compare.fov_max_incidence_deg",
+            ),
+            ("[compare]\nfov_min_views = 0\n", "compare.fov_min_views"),
             ("[input]\ncrs = \"EPSG:nonsense\"\n", "input.crs"),
         ] {
             let err = Config::from_toml_str(text, "t.toml")

@@ -695,6 +695,13 @@ mod tests {
             msg.contains("repopulate_max_hops") && msg.contains("--buffer-m"),
             "{msg}"
         );
+        // The occlusion test's reach, with the fill's and a voxel diagonal, must fit too.
+        let mut long_reach = cfg.clone();
+        long_reach.compare.fov_occlusion_reach_m = 20.0;
+        let msg = Grid::from_config(&long_reach, 1.0).unwrap_err().to_string();
+        assert!(msg.contains("fov_occlusion_reach_m"), "{msg}");
+        long_reach.compare.fov_occlusion = false;
+        assert!(Grid::from_config(&long_reach, 1.0).is_ok());
         // The registration context is the largest radius when the rigid offset is large.
         let mut cfg2 = cfg.clone();
         cfg2.register.max_rigid_offset_m = 30.0;

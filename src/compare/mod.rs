@@ -1024,5 +1024,16 @@ mod tests {
             ..a
         };
         assert!(compare_clouds(&b, &bad, &CompareConfig::default()).is_err());
+        // Without ground removal the occlusion test is skipped, and says so.
+        let no_ground = CompareConfig {
+            remove_ground: false,
+            ..CompareConfig::default()
+        };
+        assert!(!no_ground.occlusion_on() && CompareConfig::default().occlusion_on());
+        let res3 = compare_clouds(&b, &a, &no_ground).unwrap();
+        assert!(res3
+            .warnings
+            .iter()
+            .any(|w| w.contains("occlusion test") && w.contains("ground removal")));
     }
 }
