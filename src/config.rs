@@ -231,11 +231,11 @@ pub struct CompareConfig {
     /// Most hops of the gated flood fill (its reach is this times `repopulate_radius_m`; the
     /// tile buffer must cover it for tiles to agree).
     pub repopulate_max_hops: u32,
-    /// Keep a change only where rays of the other traversal pass through its place. Off by
-    /// default: with the oracle registration on the synthetic cities it lowers mIoU (0.771 to
-    /// 0.743: disappeared cranes and upper facades get no ray through them), and the tile
-    /// store keeps no per-point image lists, so `detect` cannot run it (the API can, given
-    /// `Traversal::tracks`).
+    /// Keep a change only where the other traversal gives evidence of absence: a ray from one
+    /// of its cameras to a point it reconstructed (the COLMAP track says which cameras saw
+    /// which point) passes through the change's place. Changes whose response reaches
+    /// `free_space_keep_response_m` need no such ray. Needs the tracks in the store: ingest
+    /// keeps them when this is on. Inputs without tracks (LiDAR, PLY) skip it with a warning.
     pub free_space_check: bool,
     /// Voxel side of the free-space ray traversal, metres.
     pub free_space_voxel_m: f64,
@@ -243,6 +243,14 @@ pub struct CompareConfig {
     pub free_space_margin_m: f64,
     /// Rays through a point's voxel needed as evidence of absence.
     pub free_space_min_rays: u32,
+    /// A change whose filtered response reaches this many metres is kept without free-space
+    /// evidence: nothing of the other traversal lies near it, so it is no gap in a surface
+    /// the other drive reconstructed partly (a demolished building, a crane, with nothing
+    /// behind them for a ray to reach). Above `delta_cd_m`, every change needs the evidence.
+    pub free_space_keep_response_m: f64,
+    /// Only the last this many metres of each ray (before its margin) count; bounded so that
+    /// the tile buffer holds every ray that can reach a tile's core.
+    pub free_space_reach_m: f64,
 }
 
 /// What the normal gate answers for a point none of whose candidates has a compatible normal.
@@ -372,10 +380,12 @@ impl Default for CompareConfig {
             repopulate_ground: false,
             repopulate_gated: true,
             repopulate_max_hops: 10,
-            free_space_check: false,
+            free_space_check: true,
             free_space_voxel_m: 1.0,
             free_space_margin_m: 1.0,
             free_space_min_rays: 1,
+            free_space_keep_response_m: 8.0,
+            free_space_reach_m: 12.0,
         }
     }
 }
@@ -487,10 +497,12 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "compare.repopulate_max_hops",
         "most hops of the gated fill (reach = hops x repopulate_radius_m)",
     ),
-    ("compare.free_space_check", "keep a change only where rays of the other traversal cross its place (needs per-point image lists: not in detect; off, it lowered mIoU on the synthetic cities)"),
+    ("compare.free_space_check", "keep a change only where rays of the other traversal (its cameras to the points their tracks saw) cross its place; ingest keeps the COLMAP tracks when on"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
     ("compare.free_space_margin_m", "length of each ray left out before its point, metres"),
     ("compare.free_space_min_rays", "rays through a point's voxel needed as evidence of absence"),
+    ("compare.free_space_keep_response_m", "a change whose filtered response reaches this needs no ray through it (nothing of the other traversal near), metres"),
+    ("compare.free_space_reach_m", "only the last this many metres of each ray count (with the fill's reach, within tiling.buffer_m), metres"),
     ("eval.range_m", "changed points farther than this from the camera are not projected, metres (paper: 100)"),
     ("eval.disc_radius_px", "radius of the disc drawn per projected point, pixels (paper: 20)"),
     ("eval.object_found_fraction", "fraction of an object's points flagged for it to count as found"),
@@ -797,6 +809,14 @@ mod tests {
                 "compare.fov_max_incidence_deg",
             ),
             ("[compare]\nfov_min_views = 0\n", "compare.fov_min_views"),
+            (
+                "[compare]\nfree_space_reach_m = -2.0\n",
+                "compare.free_space_reach_m",
+            ),
+            (
+                "[compare]\nfree_space_keep_response_m = nan\n",
+                "compare.free_space_keep_response_m",
+            ),
             ("[input]\ncrs = \"EPSG:nonsense\"\n", "input.crs"),
         ] {
             let err = Config::from_toml_str(text, "t.toml")

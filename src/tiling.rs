@@ -555,6 +555,14 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
             },
         },
         Radius {
+            name: "compare.repopulate_radius_m x repopulate_max_hops + free_space_reach_m + free_space_voxel_m x sqrt(3) (the gated fill's reach and the rays of its seeds' free-space check)".into(),
+            radius_m: if c.free_space_check {
+                fill_m + c.free_space_reach_m + c.free_space_voxel_m * 3f64.sqrt()
+            } else {
+                0.0
+            },
+        },
+        Radius {
             name: "sqrt(register.delta_reg_m2)".into(),
             radius_m: reg,
         },

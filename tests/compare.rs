@@ -143,12 +143,10 @@ fn tiny_city_end_to_end_and_tiling() {
     );
 
     // Tiling: two tiles split at the lower quartile of x, each with a 30 m buffer as context, labelling
-    // its core only. The free-space rays of a tile come from its own points only, so that
-    // check is tile-independent only with a buffer of fov_range_m; it is off here.
-    let cfg = CompareConfig {
-        free_space_check: false,
-        ..CompareConfig::default()
-    };
+    // its core only. The free-space check is on: a tile's rays come from its own points only,
+    // and only their last free_space_reach_m counts, which the buffer holds.
+    let cfg = CompareConfig::default();
+    assert!(cfg.free_space_check);
     tiling_matches_whole(&before, &after, &cfg);
     // The same clouds without track lengths (as LiDAR comes): the stable subset by local
     // density, its threshold taken over the epoch from the tiles' core points.

@@ -374,7 +374,9 @@ fn one_thread_and_two_give_identical_bytes_with_spilling() {
     // A store built with spilling is the store built without, to the byte (the first epoch's
     // tiles are written before the second is read, from blocks and spill files alike).
     let unlimited = dir.path().join("s0");
-    let r0 = run(&pb, &pa, &opts(&unlimited)).unwrap();
+    let mut o0 = opts(&unlimited);
+    o0.memory_budget_bytes = 256 << 20; // and larger chunks
+    let r0 = run(&pb, &pa, &o0).unwrap();
     assert_eq!(r0.spill_events, 0, "{r0}");
     let f0 = files(&unlimited);
     assert_eq!(f0.keys().collect::<Vec<_>>(), f1.keys().collect::<Vec<_>>());
@@ -958,6 +960,79 @@ fn regenerate_montpellier_fixture() {
         io::las::write_las(&dst, &thin, info.crs.as_ref(), &Default::default()).unwrap();
         println!("{} -> {} points", dst.display(), thin.len());
     }
+}
+
+#[test]
+fn colmap_tracks_are_kept_for_the_free_space_check() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("s");
+    let mut o = opts(&s);
+    o.tile_size_m = 5.0;
+    o.buffer_m = 1.0;
+    o.keep_tracks = true;
+    // Binary before, text after: both readers give the same tracks.
+    run(&fixture("colmap-lund/bin"), &fixture("colmap-lund/txt"), &o).unwrap();
+    let store = Store::open(&s).unwrap();
+    let model = io::colmap::read_model(&fixture("colmap-lund/bin")).unwrap();
+    let want: HashMap<u64, Vec<u32>> = model
+        .points
+        .iter()
+        .map(|p| (p.id, p.track.iter().map(|t| t.image_id).collect()))
+        .collect();
+    let mut checked = 0;
+    for epoch in Epoch::ALL {
+        let file = store.tracks(epoch).unwrap().expect("a track file");
+        for &t in store.tiles() {
+            let view = store.tile(epoch, t).unwrap();
+            let (off, len) = (view.track_offset().unwrap(), view.track_len().unwrap());
+            for (i, id) in view.point_id().iter().enumerate() {
+                assert_eq!(
+                    file.track(off[i], len[i]).unwrap(),
+                    &want[id][..],
+                    "point {id}"
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 2 * model.points.len(), "{checked}");
+    // Without the check, no tracks are kept.
+    let plain = dir.path().join("plain");
+    let mut o2 = opts(&plain);
+    o2.tile_size_m = 5.0;
+    o2.buffer_m = 1.0;
+    o2.keep_tracks = false;
+    run(
+        &fixture("colmap-lund/bin"),
+        &fixture("colmap-lund/bin"),
+        &o2,
+    )
+    .unwrap();
+    let store2 = Store::open(&plain).unwrap();
+    assert!(store2.tracks(Epoch::After).unwrap().is_none());
+    assert!(!plain.join("after/tracks.cdk").exists());
+    let t = store2.tiles()[0];
+    assert!(store2
+        .tile(Epoch::After, t)
+        .unwrap()
+        .track_offset()
+        .is_none());
+    // A damaged track file is refused when it is first read, naming it; a truncated one at
+    // open.
+    let path = s.join("after/tracks.cdk");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&path, &bytes).unwrap();
+    let e = Store::open(&s)
+        .unwrap()
+        .tracks(Epoch::After)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("tracks.cdk") && e.contains("checksum"), "{e}");
+    std::fs::write(&path, &bytes[..last]).unwrap();
+    let e = Store::open(&s).unwrap_err().to_string();
+    assert!(e.contains("tracks.cdk"), "{e}");
 }
 
 #[test]

@@ -359,6 +359,9 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
         ("fov_occlusion_margin_m", cfg.fov_occlusion_margin_m),
+        ("free_space_margin_m", cfg.free_space_margin_m),
+        ("free_space_reach_m", cfg.free_space_reach_m),
+        ("free_space_keep_response_m", cfg.free_space_keep_response_m),
     ] {
         if !(v >= 0.0 && v.is_finite()) {
             return bad(
@@ -685,7 +688,7 @@ fn direction(
             kind_name(kind)
         ));
     }
-    let rays: Option<Vec<([f64; 3], [f64; 3])>> = match r.tracks {
+    let rays: Option<Vec<visibility::Ray>> = match r.tracks {
         Some(tracks) if cfg.free_space_check && !r.views.is_empty() => {
             let centres: Vec<[f64; 3]> = r.views.iter().map(|v| v.pose.center()).collect();
             Some(
@@ -700,7 +703,7 @@ fn direction(
         _ => {
             if cfg.free_space_check {
                 warnings.push(format!(
-                    "{}: no camera-to-point rays for the other traversal (per-point image lists are not in the tile store, or it has no cameras); free-space check skipped",
+                    "{}: no camera-to-point rays for the other traversal (it has no tracks: not a COLMAP model, or a store ingested with compare.free_space_check off); free-space check skipped",
                     kind_name(kind)
                 ));
             }
@@ -708,7 +711,22 @@ fn direction(
         }
     };
     let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
-    let (fov_seen, keep) = check_visibility(&cand_kept, pq, r, pr, rays.as_deref(), cfg, origin);
+    let free_space = rays.as_deref().map(|rays| {
+        let exempt: Vec<bool> = cand
+            .iter()
+            .map(|&j| filtered[j] as f64 >= cfg.free_space_keep_response_m)
+            .collect();
+        (rays, exempt)
+    });
+    let (fov_seen, keep) = check_visibility(
+        &cand_kept,
+        pq,
+        r,
+        pr,
+        free_space.as_ref().map(|(r, e)| (*r, &e[..])),
+        cfg,
+        origin,
+    );
     counts.after_fov = fov_seen
         .as_ref()
         .map_or(cand.len(), |f| f.iter().filter(|&&k| k).count());
@@ -849,14 +867,14 @@ fn direction(
 
 /// The visibility checks of the other traversal `r` (prepared as `pr`) for the points
 /// `kept` (indices into `pq.kept_xyz`): the field-of-view flags (`None` when the check is off
-/// or impossible) and the final keep flags (field of view, then free space when `rays` are
-/// given).
+/// or impossible) and the final keep flags (field of view, then free space when `free_space`
+/// gives the rays and, per point, whether it is exempt from that check).
 fn check_visibility(
     kept: &[usize],
     pq: &Prepared,
     r: &Traversal<'_>,
     pr: &Prepared,
-    rays: Option<&[([f64; 3], [f64; 3])]>,
+    free_space: Option<(&[visibility::Ray], &[bool])>,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
@@ -882,8 +900,10 @@ fn check_visibility(
         keep.clone_from(&seen);
         fov = Some(seen);
     }
-    if let Some(rays) = rays {
-        let live: Vec<usize> = (0..points.len()).filter(|&i| keep[i]).collect();
+    if let Some((rays, exempt)) = free_space {
+        let live: Vec<usize> = (0..points.len())
+            .filter(|&i| keep[i] && !exempt[i])
+            .collect();
         let live_xyz: Vec<[f64; 3]> = live.iter().map(|&i| points[i]).collect();
         let hits = visibility::free_space_hits(
             &live_xyz,
@@ -892,6 +912,7 @@ fn check_visibility(
                 voxel_m: cfg.free_space_voxel_m,
                 margin_m: cfg.free_space_margin_m,
                 max_range_m: cfg.fov_range_m,
+                reach_m: cfg.free_space_reach_m,
             },
             origin,
         );

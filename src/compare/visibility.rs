@@ -138,6 +138,9 @@ impl Hasher for VoxelHasher {
 
 type VoxelMap = HashMap<[i64; 3], usize, BuildHasherDefault<VoxelHasher>>;
 
+/// A camera-to-point ray: the camera centre, then the point it reconstructed.
+pub type Ray = ([f64; 3], [f64; 3]);
+
 /// Parameters of [`free_space_hits`].
 #[derive(Debug, Clone, Copy)]
 pub struct FreeSpaceParams {
@@ -147,13 +150,17 @@ pub struct FreeSpaceParams {
     pub margin_m: f64,
     /// Rays longer than this are not walked, metres.
     pub max_range_m: f64,
+    /// Only the last `reach_m` of each ray (before its margin) is walked, metres: a tile then
+    /// needs the rays of points within that distance of its core only, so the check does
+    /// not depend on the tiling.
+    pub reach_m: f64,
 }
 
 /// For each of `candidates`, the number of rays `(from, to)` that pass through its voxel and
 /// end at least `margin_m` beyond it. Rays are given as camera centre and point positions.
 pub fn free_space_hits(
     candidates: &[[f64; 3]],
-    rays: &[([f64; 3], [f64; 3])],
+    rays: &[Ray],
     params: &FreeSpaceParams,
     origin: [f64; 3],
 ) -> Vec<u32> {
@@ -235,8 +242,8 @@ fn walk_ray(
         return;
     }
     let dir = [d[0] / len, d[1] / len, d[2] / len];
-    // Clip [0, len - margin] to the candidates' box (slab test).
-    let (mut t0, mut t1) = (0.0f64, len - params.margin_m);
+    // Clip [len - reach, len - margin] to the candidates' box (slab test).
+    let (mut t0, mut t1) = ((len - params.reach_m).max(0.0), len - params.margin_m);
     for a in 0..3 {
         if dir[a].abs() < 1e-12 {
             if from[a] < box_lo[a] || from[a] > box_hi[a] {
@@ -497,10 +504,28 @@ mod tests {
             voxel_m: 0.5,
             margin_m: 1.0,
             max_range_m: 100.0,
+            reach_m: 100.0,
         };
         let hits = free_space_hits(&cands, &rays, &p, [0.0; 3]);
         // Both rays cross the first voxel; the second candidate lies inside the margin; the
         // third is off the rays.
         assert_eq!(hits, vec![2, 0, 0]);
+        // Only the last `reach_m` of a ray counts: the first candidate is 5 m before the ends.
+        let short = FreeSpaceParams { reach_m: 4.0, ..p };
+        assert_eq!(
+            free_space_hits(&cands, &rays, &short, [0.0; 3]),
+            vec![0, 0, 0]
+        );
+        let enough = FreeSpaceParams { reach_m: 5.5, ..p };
+        assert_eq!(
+            free_space_hits(&cands, &rays, &enough, [0.0; 3]),
+            vec![2, 0, 0]
+        );
+        // A reach shorter than the margin walks nothing.
+        let none = FreeSpaceParams { reach_m: 0.5, ..p };
+        assert_eq!(
+            free_space_hits(&cands, &rays, &none, [0.0; 3]),
+            vec![0, 0, 0]
+        );
     }
 }

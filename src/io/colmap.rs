@@ -514,6 +514,28 @@ impl PointReader for ColmapPointReader {
     }
 
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {
+        self.read_points(buf, None, max_points)
+    }
+}
+
+impl ColmapPointReader {
+    /// [`PointReader::read_chunk`], also appending every point's track to `images`: the
+    /// `IMAGE_ID` of each track element, in file order (`track_len` of them per point).
+    pub fn read_chunk_with_tracks(
+        &mut self,
+        buf: &mut Cloud,
+        images: &mut Vec<u32>,
+        max_points: usize,
+    ) -> Result<usize, IoError> {
+        self.read_points(buf, Some(images), max_points)
+    }
+
+    fn read_points(
+        &mut self,
+        buf: &mut Cloud,
+        track_images: Option<&mut Vec<u32>>,
+        max_points: usize,
+    ) -> Result<usize, IoError> {
         buf.reset_to(&self.info.schema);
         if buf.extra.is_empty() {
             // `reset_to` gives the schema's columns; this only guards the invariant.
@@ -525,16 +547,29 @@ impl PointReader for ColmapPointReader {
         }
         let n = match &mut self.source {
             PointSource::Binary { src, left } => {
-                let n =
-                    read_points_chunk_binary(src, left, &self.images, self.index, buf, max_points)?;
+                let n = read_points_chunk_binary(
+                    src,
+                    left,
+                    &self.images,
+                    self.index,
+                    buf,
+                    track_images,
+                    max_points,
+                )?;
                 if *left == 0 {
                     src.expect_end("the last point")?;
                 }
                 n
             }
-            PointSource::Text { lines, track } => {
-                read_points_chunk_text(lines, track, &self.images, self.index, buf, max_points)?
-            }
+            PointSource::Text { lines, track } => read_points_chunk_text(
+                lines,
+                track,
+                &self.images,
+                self.index,
+                buf,
+                track_images,
+                max_points,
+            )?,
         };
         self.index += n as u64;
         Ok(n)
@@ -548,6 +583,7 @@ fn read_points_chunk_binary(
     images: &ImageTable,
     first_index: u64,
     buf: &mut Cloud,
+    mut track_images: Option<&mut Vec<u32>>,
     max_points: usize,
 ) -> Result<usize, IoError> {
     let want = usize::try_from(*left).unwrap_or(usize::MAX).min(max_points);
@@ -605,6 +641,10 @@ fn read_points_chunk_binary(
                     }
                 }
             }
+            if let Some(ids) = track_images.as_deref_mut() {
+                let track = &record[POINT_HEAD..];
+                ids.extend(track.chunks_exact(TRACK_EL).map(|el| le_u32(el, 0)));
+            }
             buf.xyz.push(xyz);
             buf.point_id.push(le_u64(head, 0));
             color.push([head[32], head[33], head[34]]);
@@ -653,6 +693,7 @@ fn read_points_chunk_text(
     images: &ImageTable,
     first_index: u64,
     buf: &mut Cloud,
+    mut track_images: Option<&mut Vec<u32>>,
     max_points: usize,
 ) -> Result<usize, IoError> {
     let mut n = 0;
@@ -679,6 +720,9 @@ fn read_points_chunk_text(
                     images,
                 ));
             }
+        }
+        if let Some(ids) = track_images.as_deref_mut() {
+            ids.extend(track.iter().map(|t| t.image_id));
         }
         buf.xyz.push(xyz);
         buf.point_id.push(id);

@@ -631,20 +631,70 @@ fn neighbour_warps(
 
 /// The views of `epoch` that may see tile `id` (read from the tile's camera file).
 pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, StoreError> {
+    Ok(tile_views_with_ids(store, epoch, id)?.0)
+}
+
+/// [`tile_views`] with each view's `IMAGE_ID`.
+fn tile_views_with_ids(
+    store: &Store,
+    epoch: Epoch,
+    id: TileId,
+) -> Result<(Vec<View>, Vec<u32>), StoreError> {
     if store.tile_entry(epoch, id).is_none() {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), Vec::new()));
     }
     let seen = store.cameras_seeing(epoch, id)?;
     Ok(seen
         .images
         .iter()
         .filter_map(|img| {
-            seen.camera_of(img).map(|c| View {
-                camera: c.clone(),
-                pose: img.pose,
+            seen.camera_of(img).map(|c| {
+                let view = View {
+                    camera: c.clone(),
+                    pose: img.pose,
+                };
+                (view, img.id)
             })
         })
-        .collect())
+        .unzip())
+}
+
+/// Each point's track in tile `id` of `epoch` (in tile order) as indices into the tile's views
+/// (`image_ids`, in id order): the images of its track that see the tile. `None` when the
+/// epoch was ingested without its tracks.
+fn tile_tracks(
+    store: &Store,
+    epoch: Epoch,
+    id: TileId,
+    image_ids: &[u32],
+) -> Result<Option<Vec<Vec<u32>>>, StoreError> {
+    let Some(file) = store.tracks(epoch)? else {
+        return Ok(None);
+    };
+    let view = store.tile(epoch, id)?;
+    let (Some(offsets), Some(lens)) = (view.track_offset(), view.track_len()) else {
+        return Ok(None);
+    };
+    let mut out = Vec::with_capacity(offsets.len());
+    for (i, (&off, &len)) in offsets.iter().zip(lens).enumerate() {
+        let ids = file
+            .track(off, len)
+            .ok_or_else(|| StoreError::CorruptTile {
+                path: store.tile_path(epoch, id),
+                msg: format!(
+                "point {i}: its track ({len} ids from {off}) lies outside the epoch's track file"
+            ),
+                fix: "re-run the ingest".into(),
+            })?;
+        let mut t: Vec<u32> = ids
+            .iter()
+            .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32))
+            .collect();
+        t.sort_unstable();
+        t.dedup();
+        out.push(t);
+    }
+    Ok(Some(out))
 }
 
 /// What makes a point of each epoch stable, taken over the whole epoch so that it does not
@@ -763,19 +813,28 @@ fn compare_tile(
     for p in &mut after.xyz {
         *p = field.apply(*p);
     }
-    let views_b = tile_views(store, Epoch::Before, id)?;
-    let views_a = warp_views(&tile_views(store, Epoch::After, id)?, &|c| field.apply(c));
+    let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
+    let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
+    let views_a = warp_views(&views_a, &|c| field.apply(c));
+    let (tracks_b, tracks_a) = if cfg.compare.free_space_check {
+        (
+            tile_tracks(store, Epoch::Before, id, &ids_b)?,
+            tile_tracks(store, Epoch::After, id, &ids_a)?,
+        )
+    } else {
+        (None, None)
+    };
     let tb = Traversal {
         cloud: &before,
         views: &views_b,
-        tracks: None,
+        tracks: tracks_b.as_deref(),
         core: Some(&core_before),
         stable: stable[0],
     };
     let ta = Traversal {
         cloud: &after,
         views: &views_a,
-        tracks: None,
+        tracks: tracks_a.as_deref(),
         core: Some(&core_after),
         stable: stable[1],
     };

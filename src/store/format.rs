@@ -8,24 +8,26 @@
 //! |---|---|
 //! | 0..8 | magic `CDIFTILE` |
 //! | 8..12 | format version, `u32` ([`FORMAT_VERSION`]) |
-//! | 12..16 | header length, `u32` (256) |
+//! | 12..16 | header length, `u32` (320) |
 //! | 16 | epoch, 0 before, 1 after |
-//! | 17 | optional columns present, bit 0 colour, 1 track length, 2 intensity, 3 class |
+//! | 17 | optional columns present, bit 0 colour, 1 track length, 2 intensity, 3 class, 4 track offset |
 //! | 18..20 | reserved, 0 |
 //! | 20..28 | tile index `ix`, `iy`, `i32` each |
 //! | 28..32 | reserved, 0 |
 //! | 32..40 | point count `n`, `u64` |
 //! | 40..48 | core point count, `u64` (core points come first, then buffer points) |
 //! | 48..72 | origin x, y, z, `f64` each (positions are `f32` offsets from it) |
-//! | 72..184 | seven column slots, (offset `u64`, byte length `u64`), in the order below |
-//! | 184..240 | seven column digests, `u64` each (see below) |
-//! | 240..248 | reserved, 0 |
-//! | 248..256 | header checksum: XXH3-64 of bytes 0..248 |
+//! | 72..200 | eight column slots, (offset `u64`, byte length `u64`), in the order below |
+//! | 200..264 | eight column digests, `u64` each (see below) |
+//! | 264..312 | reserved, 0 |
+//! | 312..320 | header checksum: XXH3-64 of bytes 0..312 |
 //!
 //! Columns, in file order: positions `[f32; 3]` (12 bytes a point), point id `u64`,
 //! membership `u8` ([`crate::tiling::Membership::code`]), colour `[u8; 3]`, track length `u32`,
-//! intensity `u16`, classification `u8`. An absent optional column has length 0 and digest 0.
-//! The file ends at the end of the last column.
+//! intensity `u16`, classification `u8`, track offset `u64` (where the point's track, its
+//! `track_len` image ids, starts in the epoch's track file, in ids: see
+//! [`crate::store::tracks`]). An absent optional column has length 0 and digest 0. The file
+//! ends at the end of the last column.
 //!
 //! A column's digest is the XXH3-64 of the 16 bytes `xxh3(core part) ‖ xxh3(buffer part)`
 //! (each little-endian), so that the writer can hash both parts while streaming them to their
@@ -42,11 +44,15 @@ compile_error!(
 /// Magic bytes at the start of every tile file.
 pub const MAGIC: &[u8; 8] = b"CDIFTILE";
 /// Version of the tile file layout and of the manifest.
-pub const FORMAT_VERSION: u32 = 2;
+pub const FORMAT_VERSION: u32 = 3;
 /// Bytes of the header.
-pub const HEADER_LEN: usize = 256;
+pub const HEADER_LEN: usize = 320;
 /// Number of column slots.
-pub const COLUMNS: usize = 7;
+pub const COLUMNS: usize = 8;
+/// Where the column digests start in the header.
+const DIGESTS_AT: usize = 72 + 16 * COLUMNS;
+/// Where the header checksum sits (the last 8 bytes).
+const CHECKSUM_AT: usize = HEADER_LEN - 8;
 /// Alignment of every column's start, bytes.
 pub const COLUMN_ALIGN: u64 = 8;
 
@@ -60,6 +66,7 @@ pub enum Column {
     TrackLen = 4,
     Intensity = 5,
     Classification = 6,
+    TrackOffset = 7,
 }
 
 impl Column {
@@ -71,6 +78,7 @@ impl Column {
         Column::TrackLen,
         Column::Intensity,
         Column::Classification,
+        Column::TrackOffset,
     ];
 
     /// Bytes per point.
@@ -83,6 +91,7 @@ impl Column {
             Column::TrackLen => 4,
             Column::Intensity => 2,
             Column::Classification => 1,
+            Column::TrackOffset => 8,
         }
     }
 
@@ -95,6 +104,7 @@ impl Column {
             Column::TrackLen => "track_len",
             Column::Intensity => "intensity",
             Column::Classification => "classification",
+            Column::TrackOffset => "track_offset",
         }
     }
 
@@ -105,6 +115,7 @@ impl Column {
             Column::TrackLen => Some(2),
             Column::Intensity => Some(4),
             Column::Classification => Some(8),
+            Column::TrackOffset => Some(16),
             _ => None,
         }
     }
@@ -117,15 +128,20 @@ pub struct Columns {
     pub track_len: bool,
     pub intensity: bool,
     pub classification: bool,
+    /// Offsets into the epoch's track file (COLMAP inputs only).
+    #[serde(default)]
+    pub track_offset: bool,
 }
 
 impl Columns {
-    pub fn from_schema(s: &crate::cloud::Schema) -> Self {
+    /// The columns of `s`; `tracks` says whether the epoch keeps its tracks.
+    pub fn from_schema(s: &crate::cloud::Schema, tracks: bool) -> Self {
         Columns {
             color: s.color,
             track_len: s.track_len,
             intensity: s.intensity,
             classification: s.classification,
+            track_offset: tracks && s.track_len,
         }
     }
 
@@ -134,14 +150,16 @@ impl Columns {
             | u8::from(self.track_len) << 1
             | u8::from(self.intensity) << 2
             | u8::from(self.classification) << 3
+            | u8::from(self.track_offset) << 4
     }
 
     fn from_bits(b: u8) -> Option<Self> {
-        (b & !0x0f == 0).then_some(Columns {
+        (b & !0x1f == 0).then_some(Columns {
             color: b & 1 != 0,
             track_len: b & 2 != 0,
             intensity: b & 4 != 0,
             classification: b & 8 != 0,
+            track_offset: b & 16 != 0,
         })
     }
 
@@ -200,7 +218,7 @@ pub fn column_digest(core: u64, buffer: u64) -> u64 {
 }
 
 impl Header {
-    /// The header's 256 bytes, checksum included.
+    /// The header's 320 bytes, checksum included.
     pub fn encode(&self) -> [u8; HEADER_LEN] {
         let mut h = [0u8; HEADER_LEN];
         h[0..8].copy_from_slice(MAGIC);
@@ -221,17 +239,17 @@ impl Header {
             h[at + 8..at + 16].copy_from_slice(&len.to_le_bytes());
         }
         for (k, d) in self.digests.iter().enumerate() {
-            let at = 184 + 8 * k;
+            let at = DIGESTS_AT + 8 * k;
             h[at..at + 8].copy_from_slice(&d.to_le_bytes());
         }
-        let sum = xxh3_64(&h[..248]);
-        h[248..256].copy_from_slice(&sum.to_le_bytes());
+        let sum = xxh3_64(&h[..CHECKSUM_AT]);
+        h[CHECKSUM_AT..HEADER_LEN].copy_from_slice(&sum.to_le_bytes());
         h
     }
 
     /// The checksum of an encoded header (what the manifest records).
     pub fn checksum(encoded: &[u8; HEADER_LEN]) -> u64 {
-        le_u64(encoded, 248)
+        le_u64(encoded, CHECKSUM_AT)
     }
 
     /// Parses and checks a header: magic, version, length, checksum, flags, and that the
@@ -258,11 +276,11 @@ impl Header {
                 le_u32(h, 12)
             ));
         }
-        let sum = xxh3_64(&h[..248]);
-        if sum != le_u64(h, 248) {
+        let sum = xxh3_64(&h[..CHECKSUM_AT]);
+        if sum != le_u64(h, CHECKSUM_AT) {
             return Err(format!(
                 "header checksum mismatch (stored {:016x}, computed {sum:016x})",
-                le_u64(h, 248)
+                le_u64(h, CHECKSUM_AT)
             ));
         }
         let epoch = h[16];
@@ -274,7 +292,7 @@ impl Header {
         let mut digests = [0u64; COLUMNS];
         for k in 0..COLUMNS {
             slots[k] = (le_u64(h, 72 + 16 * k), le_u64(h, 80 + 16 * k));
-            digests[k] = le_u64(h, 184 + 8 * k);
+            digests[k] = le_u64(h, DIGESTS_AT + 8 * k);
         }
         let points = le_u64(h, 32);
         let core_points = le_u64(h, 40);
@@ -356,6 +374,7 @@ mod tests {
             track_len: false,
             intensity: true,
             classification: true,
+            track_offset: true,
         };
         let (slots, _) = layout(points, columns).unwrap();
         Header {
@@ -368,7 +387,7 @@ mod tests {
             core_points: points / 2,
             origin: [500_000.0, 4_000_000.0, 12.0],
             slots,
-            digests: [1, 2, 3, 4, 0, 6, 7],
+            digests: [1, 2, 3, 4, 0, 6, 7, 8],
         }
     }
 
@@ -384,7 +403,8 @@ mod tests {
                 assert_eq!(*len, 0);
             }
         }
-        assert_eq!(h.slots[0], (256, 12 * 1001));
+        assert_eq!(h.slots[0], (320, 12 * 1001));
+        assert_eq!(h.slots[7].1, 8 * 1001);
     }
 
     #[test]

@@ -61,6 +61,7 @@ use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
 use super::cameras::{index_images, reproject_images, tile_cameras, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
+use super::tracks::{self, TrackTally};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
     MANIFEST,
@@ -76,15 +77,16 @@ use crate::tiling::{
 /// The smallest memory budget ingest accepts.
 pub const MIN_BUDGET_BYTES: u64 = 64 << 20;
 /// Bytes of one staged point record.
-const REC: usize = 36;
+const REC: usize = 44;
 /// Records per staging block (about 256 KiB).
-const BLOCK_RECORDS: usize = 7281;
+const BLOCK_RECORDS: usize = 5957;
 const BLOCK_BYTES: usize = REC * BLOCK_RECORDS;
 /// Memory set aside for the program, the readers' buffers and the camera poses.
 const BASE_BYTES: u64 = 24 << 20;
 /// Scratch of one finalise thread: a mapped spill window and the column buffers.
 const FINALISE_FLUSH_BYTES: usize = 128 << 10;
-const FINALISE_THREAD_BYTES: u64 = SPILL_WINDOW_BYTES + 14 * 2 * FINALISE_FLUSH_BYTES as u64;
+const FINALISE_THREAD_BYTES: u64 =
+    SPILL_WINDOW_BYTES + 2 * format::COLUMNS as u64 * 2 * FINALISE_FLUSH_BYTES as u64;
 /// Chunks alive at once between the reader and the placers.
 const CHUNKS_IN_FLIGHT: u64 = 5;
 /// Most placer threads (each stages the tiles of one class of a checkerboard).
@@ -179,6 +181,9 @@ pub struct IngestOptions {
     /// Caps the block pool below what the budget gives, bytes (to leave room for other work,
     /// or to exercise spilling in tests). `None`: what the budget gives.
     pub staging_limit_bytes: Option<u64>,
+    /// Keep the tracks of COLMAP inputs (which images saw each point; see
+    /// [`super::tracks`]): what the free-space check needs (`compare.free_space_check`).
+    pub keep_tracks: bool,
 }
 
 impl IngestOptions {
@@ -211,6 +216,7 @@ impl IngestOptions {
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.fov_range_m,
             staging_limit_bytes: None,
+            keep_tracks: cfg.compare.free_space_check,
         })
     }
 
@@ -232,6 +238,7 @@ impl IngestOptions {
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.fov_range_m,
             staging_limit_bytes: None,
+            keep_tracks: cfg.compare.free_space_check,
         }
     }
 }
@@ -657,20 +664,43 @@ fn build(
         .collect();
 
     let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
+    let mut track_files: [Option<FileEntry>; 2] = [None, None];
+    let mut keep_tracks = [false; 2];
     // The first epoch's tiles that own points, finalised before the second epoch is read.
     let mut early: BTreeMap<TileId, TileEntry> = BTreeMap::new();
     let epochs_in = readers.len();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
-        let count = stream_epoch(reader, epoch, grid, &mut stagers, chunk_points, progress)?;
+        let is_model = matches!(info.format, Format::ColmapBinary | Format::ColmapText);
+        let keep = opts.keep_tracks && is_model && info.schema.track_len;
+        let (count, tally) = stream_epoch(
+            reader,
+            epoch,
+            grid,
+            &mut stagers,
+            chunk_points,
+            keep,
+            progress,
+        )?;
+        if let Some(tally) = tally {
+            let path = tmp.join(epoch.dir_name()).join(tracks::TRACKS_FILE);
+            let (byte_size, sum) =
+                tracks::write_tracks(epoch, &info.path, &path, &tally, chunk_points)?;
+            track_files[k] = Some(FileEntry {
+                name: tracks::TRACKS_FILE.into(),
+                byte_size,
+                checksum: format::checksum_text(sum),
+            });
+        }
+        keep_tracks[k] = keep;
         if k + 1 < epochs_in {
             // A tile that owns points of this epoch is in the store whatever the next epoch
             // brings, and its file depends only on its own records: write it now and hand its
             // blocks to the next epoch, which then reuses memory already mapped (and a budget
             // holds one epoch at a time). Buffer-only tiles wait: they are dropped unless the
             // next epoch owns points there.
-            let columns = Columns::from_schema(&info.schema);
+            let columns = Columns::from_schema(&info.schema, keep);
             let mut jobs = Vec::new();
             for (home, stager) in stagers.iter_mut().enumerate() {
                 let (now, later): (Vec<TileStage>, Vec<TileStage>) =
@@ -719,8 +749,8 @@ fn build(
     let mut order: Vec<TileId> = by_tile.keys().copied().collect();
     morton_order(&mut order);
     let columns: [Columns; 2] = [
-        Columns::from_schema(&infos[0].1.schema),
-        Columns::from_schema(&infos[1].1.schema),
+        Columns::from_schema(&infos[0].1.schema, keep_tracks[0]),
+        Columns::from_schema(&infos[1].1.schema, keep_tracks[1]),
     ];
     // Every (tile, epoch) not written yet, with its place in the per-epoch lists.
     let mut jobs: Vec<(usize, Job)> = Vec::with_capacity(order.len() * 2);
@@ -864,6 +894,7 @@ fn build(
             columns: columns[k],
             dropped_attributes: dropped_attrs,
             cameras,
+            tracks: track_files[k].take(),
             tiles,
         });
     }
@@ -1022,13 +1053,14 @@ fn stream_epoch(
     grid: &Grid,
     stagers: &mut [Stager],
     chunk_points: usize,
+    keep_tracks: bool,
     progress: &(dyn Fn(&IngestProgress) + Sync),
-) -> Result<u64, StoreError> {
+) -> Result<(u64, Option<TrackTally>), StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     let path = reader.info().path.clone();
     let parts = stagers.len();
-    std::thread::scope(|s| -> Result<u64, StoreError> {
+    std::thread::scope(|s| -> Result<(u64, Option<TrackTally>), StoreError> {
         // Bounded both ways: each placer's queue holds one chunk, and chunks are recycled.
         type Msg = Result<Arc<Chunk>, StoreError>;
         let (txs, rxs): (Vec<_>, Vec<_>) = (0..parts)
@@ -1038,9 +1070,11 @@ fn stream_epoch(
         // buffers, several MiB each, are not freed and faulted in again for every chunk).
         let (back_tx, back_rx) = crossbeam::channel::bounded::<Chunk>(2 * parts + 2);
         let (schema_r, path_r) = (&schema, &path);
-        s.spawn(move || {
+        let reading = s.spawn(move || {
             let mut reader = reader;
             let mut first_index = 0u64;
+            // Each point's track offset is the number of track elements before it.
+            let mut tally = keep_tracks.then(TrackTally::default);
             loop {
                 // A recycled chunk, once every placer has let go of it.
                 let mut buf = back_rx.try_recv().unwrap_or_default();
@@ -1049,6 +1083,13 @@ fn stream_epoch(
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
                         buf.place(grid, epoch, schema_r, path_r, first_index)?;
+                        match &mut tally {
+                            Some(t) => {
+                                let lens = buf.cloud.track_len.as_deref().unwrap_or(&[]);
+                                t.add(&buf.cloud.point_id, lens, &mut buf.track_offset);
+                            }
+                            None => buf.track_offset.clear(),
+                        }
                         Ok(n)
                     });
                 match read {
@@ -1068,6 +1109,7 @@ fn stream_epoch(
                     }
                 }
             }
+            tally
         });
         let mut rxs = rxs.into_iter();
         let rx0 = rxs.next();
@@ -1128,7 +1170,14 @@ fn stream_epoch(
                 result = r;
             }
         }
-        result.map(|()| count)
+        let tally = reading.join().map_err(|_| {
+            StoreError::io(
+                "read",
+                &path,
+                std::io::Error::other("the reader thread panicked"),
+            )
+        })?;
+        result.map(|()| (count, tally))
     })
 }
 
@@ -1137,6 +1186,8 @@ fn stream_epoch(
 struct Chunk {
     cloud: Cloud,
     codes: Vec<PlacementCode>,
+    /// Each point's track offset ([`super::tracks`]), when the epoch keeps its tracks.
+    track_offset: Vec<u64>,
 }
 
 impl Chunk {
@@ -1203,6 +1254,7 @@ const SUB_CHUNK: usize = 16 << 10;
 struct Proto {
     xyz: [f64; 3],
     point_id: u64,
+    track_offset: u64,
     track: u32,
     intensity: u16,
     color: [u8; 3],
@@ -1380,6 +1432,7 @@ impl<'a> Placer<'a> {
                 self.protos.push(Proto {
                     xyz: [snap.apply(p[0]), snap.apply(p[1]), snap.apply(p[2])],
                     point_id: cloud.point_id[i],
+                    track_offset: chunk.track_offset.get(i).copied().unwrap_or(0),
                     track: track.map_or(0, |v| v[i]),
                     intensity: intensity.map_or(0, |v| v[i]),
                     color: color.map_or([0; 3], |v| v[i]),
@@ -1536,6 +1589,7 @@ impl Stager {
                 r[30..33].copy_from_slice(&p.color);
                 r[33] = p.class;
                 r[34] = code;
+                r[36..44].copy_from_slice(&p.track_offset.to_le_bytes());
                 t.cur.extend_from_slice(&r);
                 zmin = zmin.min(p.xyz[2]);
                 core += u64::from(code == Membership::CORE_CODE);
@@ -1752,6 +1806,9 @@ fn finalise_tile(
             }
             if present[6] {
                 out[12 + k].push(r[33]);
+            }
+            if present[7] {
+                out[14 + k].extend_from_slice(&r[36..44]);
             }
         }
         for (k, o) in out.iter_mut().enumerate() {
