@@ -15,14 +15,14 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use citydiff::cloud::{Cloud, Schema};
-use citydiff::compare::{compare_clouds, warp_views, CompareResult, Traversal, View};
+use citydiff::compare::{compare_clouds, warp_views, CompareResult, Tracks, Traversal, View};
 use citydiff::config::Config;
 use citydiff::eval::truth::EpochTruth;
 use citydiff::sfm::SfmModel;
 use citydiff::synth::drift::DriftField;
 
 /// A model as the comparison's inputs: points, views and tracks (indices into the views).
-fn to_traversal_parts(model: &SfmModel) -> (Cloud, Vec<View>, Vec<Vec<u32>>) {
+fn to_traversal_parts(model: &SfmModel) -> (Cloud, Vec<View>, Tracks) {
     let mut index: HashMap<u32, u32> = HashMap::new();
     let mut views = Vec::with_capacity(model.images.len());
     for (id, img) in &model.images {
@@ -39,20 +39,17 @@ fn to_traversal_parts(model: &SfmModel) -> (Cloud, Vec<View>, Vec<Vec<u32>>) {
         ..Schema::default()
     };
     let mut cloud = Cloud::with_schema(&schema, model.points.len());
-    let mut tracks = Vec::with_capacity(model.points.len());
+    let mut tracks = Tracks::default();
     for p in &model.points {
         cloud.push_xyz(p.xyz, p.id);
-        let mut t: Vec<u32> = p
-            .track
-            .iter()
-            .filter_map(|e| index.get(&e.image_id).copied())
-            .collect();
-        t.sort_unstable();
-        t.dedup();
         if let Some(tl) = cloud.track_len.as_mut() {
             tl.push(p.track.len() as u32);
         }
-        tracks.push(t);
+        tracks.push(
+            p.track
+                .iter()
+                .filter_map(|e| index.get(&e.image_id).copied()),
+        );
     }
     (cloud, views, tracks)
 }

@@ -2,8 +2,9 @@
 //! its outputs, for speed work: run it before and after a change (alternately, on a quiet
 //! machine) and the digest says whether the labels, responses and stages stayed the same.
 //!
-//! The tile's after points are compared as stored (unwarped) with the default configuration,
-//! as `benches/tile_stages.rs` does; the store is any `RUN/store` (e.g. from
+//! The tile's after points are compared as stored (unwarped) with the default configuration
+//! (with the tracks, where the store has them, for the free-space check), as
+//! `benches/tile_stages.rs` does; the store is any `RUN/store` (e.g. from
 //! `tools/detect_bench.sh`, `target/bench-detect/run/store`).
 //!
 //! ```text
@@ -16,7 +17,7 @@ use std::time::Instant;
 use anyhow::{anyhow, Context};
 use citydiff::compare::{compare_clouds, Traversal};
 use citydiff::config::Config;
-use citydiff::pipeline::tile_views;
+use citydiff::pipeline::{tile_tracks, tile_views_with_ids};
 use citydiff::store::{Epoch, Store};
 use xxhash_rust::xxh3::Xxh3;
 
@@ -39,25 +40,27 @@ fn main() -> anyhow::Result<()> {
         let core: Vec<bool> = (0..view.len())
             .map(|i| view.membership_of(i).is_core())
             .collect();
-        Ok((view.to_cloud(), core, tile_views(&store, epoch, id)?))
+        let (views, ids) = tile_views_with_ids(&store, epoch, id)?;
+        let tracks = tile_tracks(&store, epoch, id, &ids)?;
+        Ok((view.to_cloud(), core, views, tracks))
     };
-    let (before, core_b, views_b) = load(Epoch::Before)?;
-    let (after, core_a, views_a) = load(Epoch::After)?;
+    let (before, core_b, views_b, tracks_b) = load(Epoch::Before)?;
+    let (after, core_a, views_a, tracks_a) = load(Epoch::After)?;
     let cfg = Config::default();
     let n = before.len() + after.len();
     println!("tile {id:?}: {} + {} points", before.len(), after.len());
     for _ in 0..repeats {
-        let t = |cloud, views, core| Traversal {
+        let t = |cloud, views, tracks, core| Traversal {
             cloud,
             views,
-            tracks: None,
+            tracks,
             core: Some(core),
             stable: Default::default(),
         };
         let start = Instant::now();
         let r = compare_clouds(
-            &t(&before, &views_b, &core_b),
-            &t(&after, &views_a, &core_a),
+            &t(&before, &views_b, tracks_b.as_ref(), &core_b),
+            &t(&after, &views_a, tracks_a.as_ref(), &core_a),
             &cfg.compare,
         )?;
         let s = start.elapsed().as_secs_f64();

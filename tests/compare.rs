@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use citydiff::cloud::{Cloud, Schema};
-use citydiff::compare::{compare_clouds, warp_views, EpochStable, Traversal, View};
+use citydiff::compare::{compare_clouds, warp_views, EpochStable, Tracks, Traversal, View};
 use citydiff::config::CompareConfig;
 use citydiff::eval::truth::EpochTruth;
 use citydiff::sfm::SfmModel;
@@ -15,7 +15,7 @@ use citydiff::synth::{generate, SynthParams};
 struct Epoch {
     cloud: Cloud,
     views: Vec<View>,
-    tracks: Vec<Vec<u32>>,
+    tracks: Tracks,
     truth: EpochTruth,
 }
 
@@ -37,14 +37,11 @@ fn load(model: &SfmModel, truth: EpochTruth) -> Epoch {
         },
         model.points.len(),
     );
-    let mut tracks = Vec::new();
+    let mut tracks = Tracks::default();
     for p in &model.points {
         cloud.push_xyz(p.xyz, p.id);
         cloud.track_len.as_mut().unwrap().push(p.track.len() as u32);
-        let mut t: Vec<u32> = p.track.iter().map(|e| index[&e.image_id]).collect();
-        t.sort_unstable();
-        t.dedup();
-        tracks.push(t);
+        tracks.push(p.track.iter().map(|e| index[&e.image_id]));
     }
     Epoch {
         cloud,
@@ -211,7 +208,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
     struct Tile {
         idx: Vec<usize>,
         cloud: Cloud,
-        tracks: Vec<Vec<u32>>,
+        tracks: Tracks,
         core: Vec<bool>,
     }
     let tiles: Vec<[Tile; 2]> = [0, 1]
@@ -232,7 +229,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
                 for &i in &idx {
                     c.push_from(&e.cloud, i);
                 }
-                let tracks: Vec<Vec<u32>> = idx.iter().map(|&i| e.tracks[i].clone()).collect();
+                let tracks = Tracks::from_lists(idx.iter().map(|&i| e.tracks.of(i).to_vec()));
                 let core: Vec<bool> = idx.iter().map(|&i| in_core(e.cloud.xyz[i][0])).collect();
                 Tile {
                     idx,

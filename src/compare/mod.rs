@@ -119,12 +119,90 @@ pub struct Traversal<'a> {
     pub views: &'a [View],
     /// Per point of `cloud`, the indices into `views` of the images that saw it (COLMAP
     /// tracks); `None` when unknown (the free-space check is then skipped).
-    pub tracks: Option<&'a [Vec<u32>]>,
+    pub tracks: Option<&'a Tracks>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
     /// Thresholds of the stable subset fixed by the caller, taken over the whole epoch so
     /// that they do not depend on the tiling; the default takes them from this call's points.
     pub stable: EpochStable,
+}
+
+/// Per point, the views that saw it (a COLMAP track, as indices into a traversal's views,
+/// sorted, without repeats), all in one flat list: a tile of a million points holds its
+/// tracks in two vectors rather than a million.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tracks {
+    /// Where each point's views start in `views`; one more entry than points.
+    starts: Vec<u64>,
+    views: Vec<u32>,
+}
+
+impl Default for Tracks {
+    fn default() -> Self {
+        Tracks {
+            starts: vec![0],
+            views: Vec::new(),
+        }
+    }
+}
+
+impl Tracks {
+    /// Empty, with room for `points` points and `views` views in all.
+    pub fn with_capacity(points: usize, views: usize) -> Self {
+        let mut starts = Vec::with_capacity(points + 1);
+        starts.push(0);
+        Tracks {
+            starts,
+            views: Vec::with_capacity(views),
+        }
+    }
+
+    /// Appends the next point's track (sorted and deduplicated here).
+    pub fn push(&mut self, views: impl IntoIterator<Item = u32>) {
+        let at = self.views.len();
+        self.views.extend(views);
+        self.views[at..].sort_unstable();
+        let mut w = at;
+        for r in at..self.views.len() {
+            if w == at || self.views[r] != self.views[w - 1] {
+                self.views[w] = self.views[r];
+                w += 1;
+            }
+        }
+        self.views.truncate(w);
+        self.starts.push(w as u64);
+    }
+
+    /// The tracks of a list of points, one list of views each.
+    pub fn from_lists<I: IntoIterator<Item = u32>>(lists: impl IntoIterator<Item = I>) -> Self {
+        let mut t = Tracks::default();
+        for l in lists {
+            t.push(l);
+        }
+        t
+    }
+
+    /// Points.
+    pub fn len(&self) -> usize {
+        self.starts.len() - 1
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The views that saw point `i`.
+    ///
+    /// # Panics
+    /// If `i >= self.len()`.
+    pub fn of(&self, i: usize) -> &[u32] {
+        &self.views[self.starts[i] as usize..self.starts[i + 1] as usize]
+    }
+
+    /// The largest view index, `None` without any.
+    fn max_view(&self) -> Option<u32> {
+        self.views.iter().copied().max()
+    }
 }
 
 /// The thresholds that make a point of an epoch stable (dual thresholding), as the tile
@@ -409,8 +487,9 @@ fn check_input(epoch: &'static str, t: &Traversal<'_>) -> Result<(), CompareErro
             return bad(format!("{} tracks for {n} points", tr.len()));
         }
         if let Some(i) = tr
-            .iter()
-            .position(|tr| tr.iter().any(|&v| v as usize >= t.views.len()))
+            .max_view()
+            .filter(|&v| v as usize >= t.views.len())
+            .and_then(|_| (0..n).find(|&i| tr.of(i).iter().any(|&v| v as usize >= t.views.len())))
         {
             return bad(format!(
                 "track of point {i} names a view beyond the {} views",
@@ -688,17 +767,15 @@ fn direction(
             kind_name(kind)
         ));
     }
-    let rays: Option<Vec<visibility::Ray>> = match r.tracks {
+    let centres: Vec<[f64; 3]>;
+    let rays: Option<visibility::RaySet<'_>> = match r.tracks {
         Some(tracks) if cfg.free_space_check && !r.views.is_empty() => {
-            let centres: Vec<[f64; 3]> = r.views.iter().map(|v| v.pose.center()).collect();
-            Some(
-                tracks
-                    .iter()
-                    .zip(&r.cloud.xyz)
-                    .flat_map(|(tr, &p)| tr.iter().map(move |&v| (v, p)))
-                    .map(|(v, p)| (centres[v as usize], p))
-                    .collect(),
-            )
+            centres = r.views.iter().map(|v| v.pose.center()).collect();
+            Some(visibility::RaySet {
+                centres: &centres,
+                points: &r.cloud.xyz,
+                tracks,
+            })
         }
         _ => {
             if cfg.free_space_check {
@@ -711,7 +788,7 @@ fn direction(
         }
     };
     let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
-    let free_space = rays.as_deref().map(|rays| {
+    let free_space = rays.as_ref().map(|rays| {
         let exempt: Vec<bool> = cand
             .iter()
             .map(|&j| filtered[j] as f64 >= cfg.free_space_keep_response_m)
@@ -874,7 +951,7 @@ fn check_visibility(
     pq: &Prepared,
     r: &Traversal<'_>,
     pr: &Prepared,
-    free_space: Option<(&[visibility::Ray], &[bool])>,
+    free_space: Option<(&visibility::RaySet<'_>, &[bool])>,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
@@ -933,6 +1010,17 @@ fn kind_name(k: ChangeKind) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tracks_are_sorted_sets_in_one_list() {
+        let t = Tracks::from_lists([vec![5u32, 2, 5, 9], vec![], vec![3, 3]]);
+        assert_eq!(t.len(), 3);
+        assert_eq!(t.of(0), &[2, 5, 9]);
+        assert!(t.of(1).is_empty());
+        assert_eq!(t.of(2), &[3]);
+        assert_eq!(t.max_view(), Some(9));
+        assert!(Tracks::default().is_empty());
+    }
 
     #[test]
     fn percentile_of_track_lengths() {

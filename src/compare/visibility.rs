@@ -137,9 +137,31 @@ impl Hasher for VoxelHasher {
 }
 
 type VoxelMap = HashMap<[i64; 3], usize, BuildHasherDefault<VoxelHasher>>;
+type VoxelSet = HashSet<[i64; 3], BuildHasherDefault<VoxelHasher>>;
 
-/// A camera-to-point ray: the camera centre, then the point it reconstructed.
-pub type Ray = ([f64; 3], [f64; 3]);
+/// Voxel sides per side of the coarse cells a ray is walked through first: only a ray that
+/// crosses a coarse cell holding a candidate voxel is walked voxel by voxel.
+const COARSE_FACTOR: i64 = 4;
+
+/// The candidate voxels of [`free_space_hits`]: each voxel's slot, and the coarse cells
+/// (`COARSE_FACTOR` voxels a side, on the same grid) that hold them.
+struct Targets {
+    voxel_m: f64,
+    slots: VoxelMap,
+    coarse: VoxelSet,
+}
+
+/// The camera-to-point rays of a traversal, not materialised: from the centre of each view
+/// in a point's track to the point.
+#[derive(Debug, Clone, Copy)]
+pub struct RaySet<'a> {
+    /// Camera centres, per view.
+    pub centres: &'a [[f64; 3]],
+    /// The reconstructed points.
+    pub points: &'a [[f64; 3]],
+    /// Per point, the views that saw it.
+    pub tracks: &'a super::Tracks,
+}
 
 /// Parameters of [`free_space_hits`].
 #[derive(Debug, Clone, Copy)]
@@ -156,11 +178,13 @@ pub struct FreeSpaceParams {
     pub reach_m: f64,
 }
 
-/// For each of `candidates`, the number of rays `(from, to)` that pass through its voxel and
-/// end at least `margin_m` beyond it. Rays are given as camera centre and point positions.
+/// For each of `candidates`, the number of rays of `rays` that pass through its voxel and
+/// end at least `margin_m` beyond it. Only the rays of points within `reach_m` and a voxel
+/// diagonal of some candidate can do so; the others are not walked (a coarse grid of the
+/// candidates says which), so the cost follows the points near the candidates.
 pub fn free_space_hits(
     candidates: &[[f64; 3]],
-    rays: &[Ray],
+    rays: &RaySet<'_>,
     params: &FreeSpaceParams,
     origin: [f64; 3],
 ) -> Vec<u32> {
@@ -177,10 +201,18 @@ pub fn free_space_hits(
     if nvox == 0 {
         return vec![0; candidates.len()];
     }
+    let targets = Targets {
+        voxel_m: v,
+        coarse: map
+            .keys()
+            .map(|k| k.map(|c| c.div_euclid(COARSE_FACTOR)))
+            .collect(),
+        slots: map,
+    };
     // Bounding box of the candidate voxels: rays are clipped to it before walking.
     let mut lo = [i64::MAX; 3];
     let mut hi = [i64::MIN; 3];
-    for k in map.keys() {
+    for k in targets.slots.keys() {
         for a in 0..3 {
             lo[a] = lo[a].min(k[a]);
             hi[a] = hi[a].max(k[a]);
@@ -192,22 +224,41 @@ pub fn free_space_hits(
         (hi[1] + 1) as f64 * v,
         (hi[2] + 1) as f64 * v,
     ];
-    let counts = rays
-        .par_chunks(4096)
+    // Coarse cells as wide as a ray's walked part can reach from its point to a candidate:
+    // a point whose 27 surrounding cells hold no candidate has no ray to walk.
+    let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
+    let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
+    let near_cells: VoxelSet = candidates.iter().map(|&c| coarse_key(c)).collect();
+    let near = |p: [f64; 3]| {
+        let k = coarse_key(p);
+        (-1..=1).any(|dx| {
+            (-1..=1).any(|dy| {
+                (-1..=1).any(|dz| near_cells.contains(&[k[0] + dx, k[1] + dy, k[2] + dz]))
+            })
+        })
+    };
+    let n = rays.points.len().min(rays.tracks.len());
+    let counts = (0..n)
+        .into_par_iter()
+        .with_min_len(4096)
         .fold(
             || vec![0u32; nvox],
-            |mut acc, chunk| {
-                for &(from, to) in chunk {
-                    walk_ray(
-                        sub(from, origin),
-                        sub(to, origin),
-                        v,
-                        params,
-                        box_lo,
-                        box_hi,
-                        &map,
-                        &mut acc,
-                    );
+            |mut acc, i| {
+                let to = rays.points[i];
+                if near(to) {
+                    for &view in rays.tracks.of(i) {
+                        let Some(&from) = rays.centres.get(view as usize) else {
+                            continue;
+                        };
+                        walk_ray(
+                            sub(from, origin),
+                            sub(to, origin),
+                            params,
+                            (box_lo, box_hi),
+                            &targets,
+                            &mut acc,
+                        );
+                    }
                 }
                 acc
             },
@@ -224,18 +275,18 @@ pub fn free_space_hits(
     voxel_of.iter().map(|&s| counts[s]).collect()
 }
 
-/// Walks one ray (local frame) through the voxel grid, counting the voxels present in `map`.
-#[allow(clippy::too_many_arguments)]
+/// Walks one ray (local frame) through the voxel grid, counting the candidate voxels it
+/// crosses; first through the coarse cells, and voxel by voxel only if it crosses one that
+/// holds a candidate. `bounds` is the candidates' box.
 fn walk_ray(
     from: [f64; 3],
     to: [f64; 3],
-    v: f64,
     params: &FreeSpaceParams,
-    box_lo: [f64; 3],
-    box_hi: [f64; 3],
-    map: &VoxelMap,
+    (box_lo, box_hi): ([f64; 3], [f64; 3]),
+    targets: &Targets,
     acc: &mut [u32],
 ) {
+    let v = targets.voxel_m;
     let d = sub(to, from);
     let len = length(d);
     if !(len.is_finite() && len > params.margin_m && len <= params.max_range_m) {
@@ -259,8 +310,14 @@ fn walk_ray(
     if t0 > t1 {
         return;
     }
+    let coarse_m = v * COARSE_FACTOR as f64;
+    if !walk_voxels(from, dir, t0, t1, coarse_m, |cell| {
+        targets.coarse.contains(&cell)
+    }) {
+        return;
+    }
     walk_voxels(from, dir, t0, t1, v, |cell| {
-        if let Some(&slot) = map.get(&cell) {
+        if let Some(&slot) = targets.slots.get(&cell) {
             acc[slot] = acc[slot].saturating_add(1);
         }
         false
@@ -496,10 +553,12 @@ mod tests {
     #[test]
     fn rays_count_voxels_they_cross() {
         let cands = [[5.2, 0.2, 0.2], [9.7, 0.2, 0.2], [5.2, 3.0, 0.2]];
-        let rays = [
-            ([0.2, 0.2, 0.2], [10.2, 0.2, 0.2]),
-            ([0.2, 0.2, 0.2], [10.2, 0.25, 0.2]),
-        ];
+        let tracks = super::super::Tracks::from_lists([vec![0u32], vec![0], vec![]]);
+        let rays = RaySet {
+            centres: &[[0.2, 0.2, 0.2]],
+            points: &[[10.2, 0.2, 0.2], [10.2, 0.25, 0.2], [3.0, 3.0, 3.0]],
+            tracks: &tracks,
+        };
         let p = FreeSpaceParams {
             voxel_m: 0.5,
             margin_m: 1.0,

@@ -33,7 +33,9 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::Cloud;
-use crate::compare::{compare_clouds, warp_views, EpochStable, StageCounts, Traversal, View};
+use crate::compare::{
+    compare_clouds, warp_views, EpochStable, StageCounts, Tracks, Traversal, View,
+};
 use crate::config::Config;
 use crate::eval::ChangeSet;
 use crate::io::IoError;
@@ -635,7 +637,7 @@ pub fn tile_views(store: &Store, epoch: Epoch, id: TileId) -> Result<Vec<View>, 
 }
 
 /// [`tile_views`] with each view's `IMAGE_ID`.
-fn tile_views_with_ids(
+pub fn tile_views_with_ids(
     store: &Store,
     epoch: Epoch,
     id: TileId,
@@ -662,12 +664,12 @@ fn tile_views_with_ids(
 /// Each point's track in tile `id` of `epoch` (in tile order) as indices into the tile's views
 /// (`image_ids`, in id order): the images of its track that see the tile. `None` when the
 /// epoch was ingested without its tracks.
-fn tile_tracks(
+pub fn tile_tracks(
     store: &Store,
     epoch: Epoch,
     id: TileId,
     image_ids: &[u32],
-) -> Result<Option<Vec<Vec<u32>>>, StoreError> {
+) -> Result<Option<Tracks>, StoreError> {
     let Some(file) = store.tracks(epoch)? else {
         return Ok(None);
     };
@@ -675,7 +677,8 @@ fn tile_tracks(
     let (Some(offsets), Some(lens)) = (view.track_offset(), view.track_len()) else {
         return Ok(None);
     };
-    let mut out = Vec::with_capacity(offsets.len());
+    let total: u64 = lens.iter().map(|&l| u64::from(l)).sum();
+    let mut out = Tracks::with_capacity(offsets.len(), usize::try_from(total).unwrap_or(0));
     for (i, (&off, &len)) in offsets.iter().zip(lens).enumerate() {
         let ids = file
             .track(off, len)
@@ -686,13 +689,10 @@ fn tile_tracks(
             ),
                 fix: "re-run the ingest".into(),
             })?;
-        let mut t: Vec<u32> = ids
-            .iter()
-            .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32))
-            .collect();
-        t.sort_unstable();
-        t.dedup();
-        out.push(t);
+        out.push(
+            ids.iter()
+                .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32)),
+        );
     }
     Ok(Some(out))
 }
@@ -827,14 +827,14 @@ fn compare_tile(
     let tb = Traversal {
         cloud: &before,
         views: &views_b,
-        tracks: tracks_b.as_deref(),
+        tracks: tracks_b.as_ref(),
         core: Some(&core_before),
         stable: stable[0],
     };
     let ta = Traversal {
         cloud: &after,
         views: &views_a,
-        tracks: tracks_a.as_deref(),
+        tracks: tracks_a.as_ref(),
         core: Some(&core_after),
         stable: stable[1],
     };
