@@ -173,6 +173,7 @@ fn sample_cloud(n: usize) -> Cloud {
         color: true,
         normal: true,
         track_len: true,
+        track_images: false,
         intensity: true,
         classification: true,
         gps_time: true,

@@ -480,6 +480,7 @@ fn full_cloud(n: usize) -> Cloud {
         color: true,
         normal: true,
         track_len: true,
+        track_images: false,
         intensity: true,
         classification: true,
         gps_time: true,

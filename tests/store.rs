@@ -964,39 +964,45 @@ fn regenerate_montpellier_fixture() {
 
 #[test]
 fn colmap_tracks_are_kept_for_the_free_space_check() {
+    use citydiff::cloud::{track_sample, NO_IMAGE};
     let dir = tempfile::tempdir().unwrap();
     let s = dir.path().join("s");
     let mut o = opts(&s);
     o.tile_size_m = 5.0;
     o.buffer_m = 1.0;
     o.keep_tracks = true;
-    // Binary before, text after: both readers give the same tracks.
+    // Binary before, text after: both readers give the same track images.
     run(&fixture("colmap-lund/bin"), &fixture("colmap-lund/txt"), &o).unwrap();
     let store = Store::open(&s).unwrap();
     let model = io::colmap::read_model(&fixture("colmap-lund/bin")).unwrap();
-    let want: HashMap<u64, Vec<u32>> = model
+    let mut scratch = Vec::new();
+    let want: HashMap<u64, [u32; 4]> = model
         .points
         .iter()
-        .map(|p| (p.id, p.track.iter().map(|t| t.image_id).collect()))
+        .map(|p| {
+            let s = track_sample(p.track.iter().map(|t| t.image_id), &mut scratch);
+            (p.id, s)
+        })
         .collect();
-    let mut checked = 0;
+    let (mut checked, mut long) = (0, 0);
     for epoch in Epoch::ALL {
-        let file = store.tracks(epoch).unwrap().expect("a track file");
         for &t in store.tiles() {
             let view = store.tile(epoch, t).unwrap();
-            let (off, len) = (view.track_offset().unwrap(), view.track_len().unwrap());
+            let images = view.track_images().expect("a track_images column");
             for (i, id) in view.point_id().iter().enumerate() {
-                assert_eq!(
-                    file.track(off[i], len[i]).unwrap(),
-                    &want[id][..],
-                    "point {id}"
-                );
+                assert_eq!(images[i], want[id], "point {id}");
+                let track = &model.points.iter().find(|p| p.id == *id).unwrap().track;
+                for im in images[i].iter().filter(|&&im| im != NO_IMAGE) {
+                    assert!(track.iter().any(|t| t.image_id == *im));
+                }
+                long += usize::from(images[i][3] != NO_IMAGE);
                 checked += 1;
             }
         }
     }
     assert!(checked >= 2 * model.points.len(), "{checked}");
-    // Without the check, no tracks are kept.
+    assert!(long > 0, "no track of four images or more");
+    // Without the check, the column is not kept.
     let plain = dir.path().join("plain");
     let mut o2 = opts(&plain);
     o2.tile_size_m = 5.0;
@@ -1009,30 +1015,24 @@ fn colmap_tracks_are_kept_for_the_free_space_check() {
     )
     .unwrap();
     let store2 = Store::open(&plain).unwrap();
-    assert!(store2.tracks(Epoch::After).unwrap().is_none());
-    assert!(!plain.join("after/tracks.cdk").exists());
     let t = store2.tiles()[0];
     assert!(store2
         .tile(Epoch::After, t)
         .unwrap()
-        .track_offset()
+        .track_images()
         .is_none());
-    // A damaged track file is refused when it is first read, naming it; a truncated one at
-    // open.
-    let path = s.join("after/tracks.cdk");
-    let mut bytes = std::fs::read(&path).unwrap();
-    let last = bytes.len() - 1;
-    bytes[last] ^= 1;
-    std::fs::write(&path, &bytes).unwrap();
-    let e = Store::open(&s)
+    assert!(
+        std::fs::metadata(
+            plain
+                .join("after")
+                .join(format!("tile_{}_{}.cdt", t.ix, t.iy))
+        )
         .unwrap()
-        .tracks(Epoch::After)
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("tracks.cdk") && e.contains("checksum"), "{e}");
-    std::fs::write(&path, &bytes[..last]).unwrap();
-    let e = Store::open(&s).unwrap_err().to_string();
-    assert!(e.contains("tracks.cdk"), "{e}");
+        .len()
+            < std::fs::metadata(s.join("after").join(format!("tile_{}_{}.cdt", t.ix, t.iy)))
+                .unwrap()
+                .len()
+    );
 }
 
 #[test]

@@ -60,7 +60,7 @@ use serde::Serialize;
 
 use super::{write_atomic, CloudInfo, Format, IoError, Location, PointReader};
 use crate::camera::{Camera, CameraModel};
-use crate::cloud::{Aabb, Cloud, ScalarField, ScalarType, Schema};
+use crate::cloud::{track_sample, Aabb, Cloud, ScalarField, ScalarType, Schema};
 use crate::sfm::{Image, ImagePose, Observation, Point3D, Pose, SfmModel, TrackElement};
 
 // File names of a model, binary then text.
@@ -499,6 +499,7 @@ fn point_schema() -> Schema {
     Schema {
         color: true,
         track_len: true,
+        track_images: true,
         extra: vec![("error".into(), ScalarType::F64)],
         ..Default::default()
     }
@@ -514,28 +515,6 @@ impl PointReader for ColmapPointReader {
     }
 
     fn read_chunk(&mut self, buf: &mut Cloud, max_points: usize) -> Result<usize, IoError> {
-        self.read_points(buf, None, max_points)
-    }
-}
-
-impl ColmapPointReader {
-    /// [`PointReader::read_chunk`], also appending every point's track to `images`: the
-    /// `IMAGE_ID` of each track element, in file order (`track_len` of them per point).
-    pub fn read_chunk_with_tracks(
-        &mut self,
-        buf: &mut Cloud,
-        images: &mut Vec<u32>,
-        max_points: usize,
-    ) -> Result<usize, IoError> {
-        self.read_points(buf, Some(images), max_points)
-    }
-
-    fn read_points(
-        &mut self,
-        buf: &mut Cloud,
-        track_images: Option<&mut Vec<u32>>,
-        max_points: usize,
-    ) -> Result<usize, IoError> {
         buf.reset_to(&self.info.schema);
         if buf.extra.is_empty() {
             // `reset_to` gives the schema's columns; this only guards the invariant.
@@ -547,29 +526,16 @@ impl ColmapPointReader {
         }
         let n = match &mut self.source {
             PointSource::Binary { src, left } => {
-                let n = read_points_chunk_binary(
-                    src,
-                    left,
-                    &self.images,
-                    self.index,
-                    buf,
-                    track_images,
-                    max_points,
-                )?;
+                let n =
+                    read_points_chunk_binary(src, left, &self.images, self.index, buf, max_points)?;
                 if *left == 0 {
                     src.expect_end("the last point")?;
                 }
                 n
             }
-            PointSource::Text { lines, track } => read_points_chunk_text(
-                lines,
-                track,
-                &self.images,
-                self.index,
-                buf,
-                track_images,
-                max_points,
-            )?,
+            PointSource::Text { lines, track } => {
+                read_points_chunk_text(lines, track, &self.images, self.index, buf, max_points)?
+            }
         };
         self.index += n as u64;
         Ok(n)
@@ -583,10 +549,12 @@ fn read_points_chunk_binary(
     images: &ImageTable,
     first_index: u64,
     buf: &mut Cloud,
-    mut track_images: Option<&mut Vec<u32>>,
     max_points: usize,
 ) -> Result<usize, IoError> {
     let want = usize::try_from(*left).unwrap_or(usize::MAX).min(max_points);
+    let mut scratch = Vec::new();
+    let images_of = buf.track_images.get_or_insert_with(Vec::new);
+    images_of.reserve(want);
     buf.xyz.reserve(want);
     buf.point_id.reserve(want);
     let color = buf.color.get_or_insert_with(Vec::new);
@@ -641,10 +609,11 @@ fn read_points_chunk_binary(
                     }
                 }
             }
-            if let Some(ids) = track_images.as_deref_mut() {
-                let track = &record[POINT_HEAD..];
-                ids.extend(track.chunks_exact(TRACK_EL).map(|el| le_u32(el, 0)));
-            }
+            let track = &record[POINT_HEAD..];
+            images_of.push(track_sample(
+                track.chunks_exact(TRACK_EL).map(|el| le_u32(el, 0)),
+                &mut scratch,
+            ));
             buf.xyz.push(xyz);
             buf.point_id.push(le_u64(head, 0));
             color.push([head[32], head[33], head[34]]);
@@ -693,10 +662,10 @@ fn read_points_chunk_text(
     images: &ImageTable,
     first_index: u64,
     buf: &mut Cloud,
-    mut track_images: Option<&mut Vec<u32>>,
     max_points: usize,
 ) -> Result<usize, IoError> {
     let mut n = 0;
+    let mut scratch = Vec::new();
     while n < max_points {
         let Some(line) = lines.next_data_line()? else {
             break;
@@ -721,9 +690,9 @@ fn read_points_chunk_text(
                 ));
             }
         }
-        if let Some(ids) = track_images.as_deref_mut() {
-            ids.extend(track.iter().map(|t| t.image_id));
-        }
+        buf.track_images
+            .get_or_insert_with(Vec::new)
+            .push(track_sample(track.iter().map(|t| t.image_id), &mut scratch));
         buf.xyz.push(xyz);
         buf.point_id.push(id);
         buf.color.get_or_insert_with(Vec::new).push(rgb);

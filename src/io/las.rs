@@ -964,6 +964,7 @@ impl LasReader {
             color,
             normal,
             track_len,
+            track_images: _,
             intensity,
             classification,
             gps_time,

@@ -32,7 +32,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::cloud::Cloud;
+use crate::cloud::{Cloud, TRACK_SAMPLE};
 use crate::compare::{
     compare_clouds, warp_views, EpochStable, StageCounts, Tracks, Traversal, View,
 };
@@ -662,33 +662,24 @@ pub fn tile_views_with_ids(
 }
 
 /// Each point's track in tile `id` of `epoch` (in tile order) as indices into the tile's views
-/// (`image_ids`, in id order): the images of its track that see the tile. `None` when the
-/// epoch was ingested without its tracks.
+/// (`image_ids`, in id order): those of its stored track images (up to four, see
+/// [`crate::cloud::track_sample`]) that see the tile. `None` when the epoch was ingested
+/// without them.
 pub fn tile_tracks(
     store: &Store,
     epoch: Epoch,
     id: TileId,
     image_ids: &[u32],
 ) -> Result<Option<Tracks>, StoreError> {
-    let Some(file) = store.tracks(epoch)? else {
+    if store.tile_entry(epoch, id).is_none() {
         return Ok(None);
-    };
+    }
     let view = store.tile(epoch, id)?;
-    let (Some(offsets), Some(lens)) = (view.track_offset(), view.track_len()) else {
+    let Some(images) = view.track_images() else {
         return Ok(None);
     };
-    let total: u64 = lens.iter().map(|&l| u64::from(l)).sum();
-    let mut out = Tracks::with_capacity(offsets.len(), usize::try_from(total).unwrap_or(0));
-    for (i, (&off, &len)) in offsets.iter().zip(lens).enumerate() {
-        let ids = file
-            .track(off, len)
-            .ok_or_else(|| StoreError::CorruptTile {
-                path: store.tile_path(epoch, id),
-                msg: format!(
-                "point {i}: its track ({len} ids from {off}) lies outside the epoch's track file"
-            ),
-                fix: "re-run the ingest".into(),
-            })?;
+    let mut out = Tracks::with_capacity(images.len(), images.len() * TRACK_SAMPLE);
+    for ids in images {
         out.push(
             ids.iter()
                 .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32)),

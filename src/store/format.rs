@@ -10,7 +10,7 @@
 //! | 8..12 | format version, `u32` ([`FORMAT_VERSION`]) |
 //! | 12..16 | header length, `u32` (320) |
 //! | 16 | epoch, 0 before, 1 after |
-//! | 17 | optional columns present, bit 0 colour, 1 track length, 2 intensity, 3 class, 4 track offset |
+//! | 17 | optional columns present, bit 0 colour, 1 track length, 2 intensity, 3 class, 4 track images |
 //! | 18..20 | reserved, 0 |
 //! | 20..28 | tile index `ix`, `iy`, `i32` each |
 //! | 28..32 | reserved, 0 |
@@ -24,10 +24,10 @@
 //!
 //! Columns, in file order: positions `[f32; 3]` (12 bytes a point), point id `u64`,
 //! membership `u8` ([`crate::tiling::Membership::code`]), colour `[u8; 3]`, track length `u32`,
-//! intensity `u16`, classification `u8`, track offset `u64` (where the point's track, its
-//! `track_len` image ids, starts in the epoch's track file, in ids: see
-//! [`crate::store::tracks`]). An absent optional column has length 0 and digest 0. The file
-//! ends at the end of the last column.
+//! intensity `u16`, classification `u8`, track images `[u32; 4]` (up to four `IMAGE_ID`s of
+//! the point's COLMAP track, spread over it, [`crate::cloud::NO_IMAGE`] in the unused places:
+//! see [`crate::cloud::track_sample`]). An absent optional column has length 0 and digest 0.
+//! The file ends at the end of the last column.
 //!
 //! A column's digest is the XXH3-64 of the 16 bytes `xxh3(core part) ‖ xxh3(buffer part)`
 //! (each little-endian), so that the writer can hash both parts while streaming them to their
@@ -66,7 +66,7 @@ pub enum Column {
     TrackLen = 4,
     Intensity = 5,
     Classification = 6,
-    TrackOffset = 7,
+    TrackImages = 7,
 }
 
 impl Column {
@@ -78,7 +78,7 @@ impl Column {
         Column::TrackLen,
         Column::Intensity,
         Column::Classification,
-        Column::TrackOffset,
+        Column::TrackImages,
     ];
 
     /// Bytes per point.
@@ -91,7 +91,7 @@ impl Column {
             Column::TrackLen => 4,
             Column::Intensity => 2,
             Column::Classification => 1,
-            Column::TrackOffset => 8,
+            Column::TrackImages => 4 * crate::cloud::TRACK_SAMPLE as u64,
         }
     }
 
@@ -104,7 +104,7 @@ impl Column {
             Column::TrackLen => "track_len",
             Column::Intensity => "intensity",
             Column::Classification => "classification",
-            Column::TrackOffset => "track_offset",
+            Column::TrackImages => "track_images",
         }
     }
 
@@ -115,7 +115,7 @@ impl Column {
             Column::TrackLen => Some(2),
             Column::Intensity => Some(4),
             Column::Classification => Some(8),
-            Column::TrackOffset => Some(16),
+            Column::TrackImages => Some(16),
             _ => None,
         }
     }
@@ -128,20 +128,20 @@ pub struct Columns {
     pub track_len: bool,
     pub intensity: bool,
     pub classification: bool,
-    /// Offsets into the epoch's track file (COLMAP inputs only).
+    /// Image ids of each point's track (COLMAP inputs ingested for the free-space check).
     #[serde(default)]
-    pub track_offset: bool,
+    pub track_images: bool,
 }
 
 impl Columns {
-    /// The columns of `s`; `tracks` says whether the epoch keeps its tracks.
+    /// The columns of `s`; `tracks` says whether the epoch keeps its track images.
     pub fn from_schema(s: &crate::cloud::Schema, tracks: bool) -> Self {
         Columns {
             color: s.color,
             track_len: s.track_len,
             intensity: s.intensity,
             classification: s.classification,
-            track_offset: tracks && s.track_len,
+            track_images: tracks && s.track_images,
         }
     }
 
@@ -150,7 +150,7 @@ impl Columns {
             | u8::from(self.track_len) << 1
             | u8::from(self.intensity) << 2
             | u8::from(self.classification) << 3
-            | u8::from(self.track_offset) << 4
+            | u8::from(self.track_images) << 4
     }
 
     fn from_bits(b: u8) -> Option<Self> {
@@ -159,7 +159,7 @@ impl Columns {
             track_len: b & 2 != 0,
             intensity: b & 4 != 0,
             classification: b & 8 != 0,
-            track_offset: b & 16 != 0,
+            track_images: b & 16 != 0,
         })
     }
 
@@ -374,7 +374,7 @@ mod tests {
             track_len: false,
             intensity: true,
             classification: true,
-            track_offset: true,
+            track_images: true,
         };
         let (slots, _) = layout(points, columns).unwrap();
         Header {
@@ -404,7 +404,7 @@ mod tests {
             }
         }
         assert_eq!(h.slots[0], (320, 12 * 1001));
-        assert_eq!(h.slots[7].1, 8 * 1001);
+        assert_eq!(h.slots[7].1, 16 * 1001);
     }
 
     #[test]

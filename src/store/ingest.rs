@@ -61,12 +61,11 @@ use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
 use super::cameras::{index_images, reproject_images, tile_cameras, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
-use super::tracks::{self, TrackTally};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
     MANIFEST,
 };
-use crate::cloud::{Aabb, Cloud, Schema};
+use crate::cloud::{Aabb, Cloud, Schema, NO_IMAGE, TRACK_SAMPLE};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
@@ -77,9 +76,9 @@ use crate::tiling::{
 /// The smallest memory budget ingest accepts.
 pub const MIN_BUDGET_BYTES: u64 = 64 << 20;
 /// Bytes of one staged point record.
-const REC: usize = 44;
+const REC: usize = 52;
 /// Records per staging block (about 256 KiB).
-const BLOCK_RECORDS: usize = 5957;
+const BLOCK_RECORDS: usize = 5041;
 const BLOCK_BYTES: usize = REC * BLOCK_RECORDS;
 /// Memory set aside for the program, the readers' buffers and the camera poses.
 const BASE_BYTES: u64 = 24 << 20;
@@ -181,8 +180,8 @@ pub struct IngestOptions {
     /// Caps the block pool below what the budget gives, bytes (to leave room for other work,
     /// or to exercise spilling in tests). `None`: what the budget gives.
     pub staging_limit_bytes: Option<u64>,
-    /// Keep the tracks of COLMAP inputs (which images saw each point; see
-    /// [`super::tracks`]): what the free-space check needs (`compare.free_space_check`).
+    /// Keep up to four image ids of each COLMAP point's track (the tiles' `track_images`
+    /// column): what the free-space check needs (`compare.free_space_check`).
     pub keep_tracks: bool,
 }
 
@@ -620,6 +619,7 @@ fn chunk_bytes_per_point(s: &Schema) -> u64 {
         + 3 * u64::from(s.color)
         + 12 * u64::from(s.normal)
         + 4 * u64::from(s.track_len)
+        + 4 * TRACK_SAMPLE as u64 * u64::from(s.track_images)
         + 2 * u64::from(s.intensity)
         + u64::from(s.classification)
         + 8 * u64::from(s.gps_time)
@@ -664,7 +664,6 @@ fn build(
         .collect();
 
     let mut infos: Vec<(PathBuf, CloudInfo, u64)> = Vec::new();
-    let mut track_files: [Option<FileEntry>; 2] = [None, None];
     let mut keep_tracks = [false; 2];
     // The first epoch's tiles that own points, finalised before the second epoch is read.
     let mut early: BTreeMap<TileId, TileEntry> = BTreeMap::new();
@@ -672,27 +671,8 @@ fn build(
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
-        let is_model = matches!(info.format, Format::ColmapBinary | Format::ColmapText);
-        let keep = opts.keep_tracks && is_model && info.schema.track_len;
-        let (count, tally) = stream_epoch(
-            reader,
-            epoch,
-            grid,
-            &mut stagers,
-            chunk_points,
-            keep,
-            progress,
-        )?;
-        if let Some(tally) = tally {
-            let path = tmp.join(epoch.dir_name()).join(tracks::TRACKS_FILE);
-            let (byte_size, sum) =
-                tracks::write_tracks(epoch, &info.path, &path, &tally, chunk_points)?;
-            track_files[k] = Some(FileEntry {
-                name: tracks::TRACKS_FILE.into(),
-                byte_size,
-                checksum: format::checksum_text(sum),
-            });
-        }
+        let keep = opts.keep_tracks && info.schema.track_images;
+        let count = stream_epoch(reader, epoch, grid, &mut stagers, chunk_points, progress)?;
         keep_tracks[k] = keep;
         if k + 1 < epochs_in {
             // A tile that owns points of this epoch is in the store whatever the next epoch
@@ -894,7 +874,6 @@ fn build(
             columns: columns[k],
             dropped_attributes: dropped_attrs,
             cameras,
-            tracks: track_files[k].take(),
             tiles,
         });
     }
@@ -1053,14 +1032,13 @@ fn stream_epoch(
     grid: &Grid,
     stagers: &mut [Stager],
     chunk_points: usize,
-    keep_tracks: bool,
     progress: &(dyn Fn(&IngestProgress) + Sync),
-) -> Result<(u64, Option<TrackTally>), StoreError> {
+) -> Result<u64, StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     let path = reader.info().path.clone();
     let parts = stagers.len();
-    std::thread::scope(|s| -> Result<(u64, Option<TrackTally>), StoreError> {
+    std::thread::scope(|s| -> Result<u64, StoreError> {
         // Bounded both ways: each placer's queue holds one chunk, and chunks are recycled.
         type Msg = Result<Arc<Chunk>, StoreError>;
         let (txs, rxs): (Vec<_>, Vec<_>) = (0..parts)
@@ -1070,11 +1048,9 @@ fn stream_epoch(
         // buffers, several MiB each, are not freed and faulted in again for every chunk).
         let (back_tx, back_rx) = crossbeam::channel::bounded::<Chunk>(2 * parts + 2);
         let (schema_r, path_r) = (&schema, &path);
-        let reading = s.spawn(move || {
+        s.spawn(move || {
             let mut reader = reader;
             let mut first_index = 0u64;
-            // Each point's track offset is the number of track elements before it.
-            let mut tally = keep_tracks.then(TrackTally::default);
             loop {
                 // A recycled chunk, once every placer has let go of it.
                 let mut buf = back_rx.try_recv().unwrap_or_default();
@@ -1083,13 +1059,6 @@ fn stream_epoch(
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
                         buf.place(grid, epoch, schema_r, path_r, first_index)?;
-                        match &mut tally {
-                            Some(t) => {
-                                let lens = buf.cloud.track_len.as_deref().unwrap_or(&[]);
-                                t.add(&buf.cloud.point_id, lens, &mut buf.track_offset);
-                            }
-                            None => buf.track_offset.clear(),
-                        }
                         Ok(n)
                     });
                 match read {
@@ -1109,7 +1078,6 @@ fn stream_epoch(
                     }
                 }
             }
-            tally
         });
         let mut rxs = rxs.into_iter();
         let rx0 = rxs.next();
@@ -1170,14 +1138,7 @@ fn stream_epoch(
                 result = r;
             }
         }
-        let tally = reading.join().map_err(|_| {
-            StoreError::io(
-                "read",
-                &path,
-                std::io::Error::other("the reader thread panicked"),
-            )
-        })?;
-        result.map(|()| (count, tally))
+        result.map(|()| count)
     })
 }
 
@@ -1186,8 +1147,6 @@ fn stream_epoch(
 struct Chunk {
     cloud: Cloud,
     codes: Vec<PlacementCode>,
-    /// Each point's track offset ([`super::tracks`]), when the epoch keeps its tracks.
-    track_offset: Vec<u64>,
 }
 
 impl Chunk {
@@ -1254,7 +1213,7 @@ const SUB_CHUNK: usize = 16 << 10;
 struct Proto {
     xyz: [f64; 3],
     point_id: u64,
-    track_offset: u64,
+    track_images: [u32; TRACK_SAMPLE],
     track: u32,
     intensity: u16,
     color: [u8; 3],
@@ -1402,6 +1361,7 @@ impl<'a> Placer<'a> {
         self.protos.clear();
         let cloud = &chunk.cloud;
         let (color, track) = (cloud.color.as_deref(), cloud.track_len.as_deref());
+        let images = cloud.track_images.as_deref();
         let (intensity, class) = (cloud.intensity.as_deref(), cloud.classification.as_deref());
         let snap = Snap::new(stager.steps_per_unit);
         for i in range {
@@ -1432,7 +1392,7 @@ impl<'a> Placer<'a> {
                 self.protos.push(Proto {
                     xyz: [snap.apply(p[0]), snap.apply(p[1]), snap.apply(p[2])],
                     point_id: cloud.point_id[i],
-                    track_offset: chunk.track_offset.get(i).copied().unwrap_or(0),
+                    track_images: images.map_or([NO_IMAGE; TRACK_SAMPLE], |v| v[i]),
                     track: track.map_or(0, |v| v[i]),
                     intensity: intensity.map_or(0, |v| v[i]),
                     color: color.map_or([0; 3], |v| v[i]),
@@ -1589,7 +1549,9 @@ impl Stager {
                 r[30..33].copy_from_slice(&p.color);
                 r[33] = p.class;
                 r[34] = code;
-                r[36..44].copy_from_slice(&p.track_offset.to_le_bytes());
+                for (k, id) in p.track_images.iter().enumerate() {
+                    r[36 + 4 * k..40 + 4 * k].copy_from_slice(&id.to_le_bytes());
+                }
                 t.cur.extend_from_slice(&r);
                 zmin = zmin.min(p.xyz[2]);
                 core += u64::from(code == Membership::CORE_CODE);
@@ -1808,7 +1770,7 @@ fn finalise_tile(
                 out[12 + k].push(r[33]);
             }
             if present[7] {
-                out[14 + k].extend_from_slice(&r[36..44]);
+                out[14 + k].extend_from_slice(&r[36..52]);
             }
         }
         for (k, o) in out.iter_mut().enumerate() {

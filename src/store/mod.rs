@@ -13,8 +13,6 @@
 //! STORE/before/tile_IX_IY.cdt  one columnar file per tile (see [`format`])
 //! STORE/before/cameras/tile_IX_IY.cdc  per tile, the cameras and poses of the images that
 //!                              may see it (COLMAP inputs only; see [`cameras`])
-//! STORE/before/tracks.cdk      every point's track image ids (COLMAP inputs ingested for
-//!                              the free-space check; see [`tracks`])
 //! STORE/after/...
 //! ```
 //!
@@ -63,7 +61,6 @@ pub mod format;
 pub mod ingest;
 pub mod inspect;
 mod mmap;
-pub mod tracks;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -79,7 +76,7 @@ pub use format::Columns;
 pub use ingest::{ingest, IngestOptions, IngestProgress, IngestReport};
 pub use inspect::{density_png, inspect_store, DensityMap, StoreSummary};
 
-use crate::cloud::{Aabb, Cloud, Schema};
+use crate::cloud::{Aabb, Cloud, Schema, TRACK_SAMPLE};
 use crate::crs::Crs;
 use crate::io::IoError;
 use crate::tiling::{morton_order, Grid, Membership, TileId, TilingError};
@@ -183,12 +180,6 @@ pub enum StoreError {
         msg: String,
         fix: String,
     },
-    #[error("corrupt track file {path}: {msg}: {fix}")]
-    CorruptTracks {
-        path: PathBuf,
-        msg: String,
-        fix: String,
-    },
     #[error("corrupt camera file {path}: {msg}: {fix}")]
     CorruptCameras {
         path: PathBuf,
@@ -274,10 +265,6 @@ pub struct EpochManifest {
     pub dropped_attributes: Vec<String>,
     /// The epoch's cameras, for COLMAP inputs.
     pub cameras: Option<CamerasEntry>,
-    /// The epoch's track file ([`tracks`]), for COLMAP inputs ingested for the free-space
-    /// check.
-    #[serde(default)]
-    pub tracks: Option<FileEntry>,
     /// Every tile of the store, in Morton order.
     pub tiles: Vec<TileEntry>,
 }
@@ -337,8 +324,6 @@ pub struct Store {
     tiles: Vec<TileId>,
     /// Per epoch: tile -> index into the epoch's `tiles`.
     entries: [BTreeMap<TileId, usize>; 2],
-    /// Per epoch: the track file, mapped and verified on first use.
-    tracks: [std::sync::OnceLock<Result<tracks::TrackFile, String>>; 2],
 }
 
 impl Store {
@@ -428,14 +413,6 @@ impl Store {
         }
         let mut entries: [BTreeMap<TileId, usize>; 2] = [BTreeMap::new(), BTreeMap::new()];
         for e in &manifest.epochs {
-            if let Some(f) = &e.tracks {
-                let file = dir.join(e.epoch.dir_name()).join(&f.name);
-                check_size(&file, f.byte_size).map_err(|msg| StoreError::CorruptTracks {
-                    path: file,
-                    msg,
-                    fix: fix_text(dir, Some(&manifest)),
-                })?;
-            }
             for (i, t) in e.tiles.iter().enumerate() {
                 if t.file != tile_file_name(t.id) {
                     return Err(corrupt(format!(
@@ -497,27 +474,7 @@ impl Store {
             crs,
             tiles,
             entries,
-            tracks: Default::default(),
         })
-    }
-
-    /// The track file of `epoch` ([`tracks`]), `None` when the epoch was ingested without
-    /// its tracks. Mapped, and its checksum verified, the first time it is asked for.
-    pub fn tracks(&self, epoch: Epoch) -> Result<Option<&tracks::TrackFile>, StoreError> {
-        let Some(entry) = &self.manifest.epochs[epoch.index()].tracks else {
-            return Ok(None);
-        };
-        let path = self.dir.join(epoch.dir_name()).join(&entry.name);
-        let opened = self.tracks[epoch.index()]
-            .get_or_init(|| tracks::TrackFile::open(&path, entry.byte_size, &entry.checksum));
-        match opened {
-            Ok(t) => Ok(Some(t)),
-            Err(msg) => Err(StoreError::CorruptTracks {
-                path,
-                msg: msg.clone(),
-                fix: self.fix(),
-            }),
-        }
     }
 
     fn fix(&self) -> String {
@@ -652,7 +609,10 @@ impl Store {
             && bytemuck::try_cast_slice::<u8, u64>(view.column(Column::PointId)).is_ok()
             && bytemuck::try_cast_slice::<u8, u32>(view.column(Column::TrackLen)).is_ok()
             && bytemuck::try_cast_slice::<u8, u16>(view.column(Column::Intensity)).is_ok()
-            && bytemuck::try_cast_slice::<u8, u64>(view.column(Column::TrackOffset)).is_ok()
+            && bytemuck::try_cast_slice::<u8, [u32; TRACK_SAMPLE]>(
+                view.column(Column::TrackImages),
+            )
+            .is_ok()
             && view.header.columns.has(Column::Position);
         if !ok {
             return Err(corrupt("columns are misaligned".into()));
@@ -862,13 +822,13 @@ impl TileView {
             .then(|| bytemuck::try_cast_slice(self.column(Column::TrackLen)).unwrap_or(&[]))
     }
 
-    /// Where each point's track starts in the epoch's track file, in ids
-    /// ([`tracks::TrackFile::track`]); present for epochs ingested with their tracks.
-    pub fn track_offset(&self) -> Option<&[u64]> {
+    /// Up to four `IMAGE_ID`s of each point's track ([`crate::cloud::track_sample`]);
+    /// present for COLMAP epochs ingested for the free-space check.
+    pub fn track_images(&self) -> Option<&[[u32; TRACK_SAMPLE]]> {
         self.header
             .columns
-            .track_offset
-            .then(|| bytemuck::try_cast_slice(self.column(Column::TrackOffset)).unwrap_or(&[]))
+            .track_images
+            .then(|| bytemuck::try_cast_slice(self.column(Column::TrackImages)).unwrap_or(&[]))
     }
 
     pub fn intensity(&self) -> Option<&[u16]> {
