@@ -382,7 +382,7 @@ impl Default for CompareConfig {
             repopulate_max_hops: 10,
             free_space_check: true,
             free_space_voxel_m: 1.0,
-            free_space_margin_m: 1.0,
+            free_space_margin_m: 2.0,
             free_space_min_rays: 1,
             free_space_keep_response_m: 8.0,
             free_space_reach_m: 12.0,
