@@ -11,7 +11,7 @@
 
 use citydiff::compare::{compare_clouds, Traversal};
 use citydiff::config::{Config, Optimizer};
-use citydiff::pipeline::{tile_spec, tile_views};
+use citydiff::pipeline::{tile_spec, tile_tracks, tile_views_with_ids};
 use citydiff::register::register_tile;
 use citydiff::store::{ingest, Epoch, IngestOptions, Store};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
@@ -71,22 +71,25 @@ fn bench_tiles(c: &mut Criterion) {
         let v = store.tile(Epoch::After, id).unwrap();
         (0..v.len()).map(|i| v.membership_of(i).is_core()).collect()
     };
-    // Cameras as detect gives them (the after ones unmoved: the bench has no warp).
-    let vb = tile_views(&store, Epoch::Before, id).unwrap();
-    let va = tile_views(&store, Epoch::After, id).unwrap();
+    // Cameras and tracks as detect gives them (the after cameras unmoved: the bench has no
+    // warp), so the free-space check runs as in detect.
+    let (vb, ids_b) = tile_views_with_ids(&store, Epoch::Before, id).unwrap();
+    let (va, ids_a) = tile_views_with_ids(&store, Epoch::After, id).unwrap();
+    let tracks_b = tile_tracks(&store, Epoch::Before, id, &ids_b).unwrap();
+    let tracks_a = tile_tracks(&store, Epoch::After, id, &ids_a).unwrap();
     g.bench_function("compare", |b| {
         b.iter(|| {
             let tb = Traversal {
                 cloud: &before,
                 views: &vb,
-                tracks: None,
+                tracks: tracks_b.as_ref(),
                 core: Some(&core_b),
                 stable: Default::default(),
             };
             let ta = Traversal {
                 cloud: &after,
                 views: &va,
-                tracks: None,
+                tracks: tracks_a.as_ref(),
                 core: Some(&core_a),
                 stable: Default::default(),
             };
