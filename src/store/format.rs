@@ -1,4 +1,4 @@
-//! The tile file layout: a fixed 256-byte header, then one column after another.
+//! The tile file layout: a fixed 320-byte header, then one column after another.
 //!
 //! Written by [`crate::store::ingest`] (finalise pass), read by [`crate::store::TileView`]
 //! through a read-only memory map. Everything is little-endian; columns start at multiples of
