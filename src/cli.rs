@@ -241,6 +241,10 @@ pub struct ReconstructArgs {
     /// See --mapping-attempts.
     #[arg(long, default_value_t = 0.8)]
     pub min_inlier_fraction: f64,
+    /// An attempt whose agreeing images lie farther than this from their positions on
+    /// average is also taken for bent and mapped again (metres).
+    #[arg(long, default_value_t = 8.0)]
+    pub max_fit_residual_m: f64,
     /// How the model is geo-registered to the GNSS positions.
     #[arg(long, value_enum, default_value = "auto")]
     pub georef: GeorefArg,
@@ -718,6 +722,7 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
     o.abs_pose_min_num_inliers = a.abs_pose_min_num_inliers;
     o.mapping_attempts = a.mapping_attempts;
     o.min_inlier_fraction = a.min_inlier_fraction;
+    o.max_fit_residual_m = a.max_fit_residual_m;
     o.georef.method = match a.georef {
         GeorefArg::Auto => GeorefMethod::Auto,
         GeorefArg::Positions => GeorefMethod::Positions,

@@ -268,6 +268,11 @@ exit 0
 /// A model of the Lund photos whose cameras sit at their EXIF GPS positions (UTM 33N) in a
 /// COLMAP-like frame (scale 1/16, `y` down), the ones in `bent` pushed 60 m sideways.
 fn lund_model(bent: &[usize]) -> citydiff::sfm::SfmModel {
+    lund_model_with(|i, _| if bent.contains(&(i + 1)) { 60.0 } else { 0.0 })
+}
+
+/// [`lund_model`] with image `i` of `n` pushed `side_m(i, n)` metres east.
+fn lund_model_with(side_m: impl Fn(usize, usize) -> f64) -> citydiff::sfm::SfmModel {
     use citydiff::camera::{Camera, CameraModel};
     use citydiff::sfm::{Image, Observation, Point3D, Pose, SfmModel, TrackElement};
     let to_utm = Transformer::new(
@@ -302,7 +307,7 @@ fn lund_model(bent: &[usize]) -> citydiff::sfm::SfmModel {
     );
     let n = names.len();
     for (i, (name, w)) in names.iter().zip(&world).enumerate() {
-        let side_m = if bent.contains(&(i + 1)) { 60.0 } else { 0.0 };
+        let side_m = side_m(i, n);
         // world (east, north, up) -> model (east, -up, north) / 16: a proper rotation.
         let centre = [
             (w[0] - c[0] + side_m) / 16.0,
@@ -354,6 +359,56 @@ fn lund_model(bent: &[usize]) -> citydiff::sfm::SfmModel {
         });
     }
     model
+}
+
+/// A model bent smoothly along the whole walk (seed 0: every image fits loosely, none stands
+/// out) is mapped again; the straight one (seed 1) is kept. With one attempt, the bent one is
+/// kept with a warning.
+#[test]
+fn smoothly_bent_models_are_mapped_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let colmap_bin = fake_colmap(tmp.path());
+    let arch = |i: usize, n: usize| 60.0 * (std::f64::consts::PI * i as f64 / (n - 1) as f64).sin();
+    colmap::write_model_binary(&lund_model_with(arch), &tmp.path().join("models/seed_0")).unwrap();
+    colmap::write_model_binary(&lund_model(&[]), &tmp.path().join("models/seed_1")).unwrap();
+    let run = |attempts: u32, out: &str| {
+        let mut opts = ReconstructOptions::new(fixtures(), tmp.path().join(out));
+        opts.colmap_bin = Some(colmap_bin.clone());
+        opts.sensor_width_mm = Some(4.54);
+        opts.max_match_distance_m = 250.0;
+        opts.mapping_attempts = attempts;
+        let mut lines = Vec::new();
+        let report = reconstruct(&opts, &mut |l| lines.push(l.to_string()))
+            .unwrap_or_else(|e| panic!("{e}"));
+        (report, lines)
+    };
+    let (report, lines) = run(1, "one");
+    let g = &report.georef;
+    assert!(
+        g.inlier_residual_mean_m > 8.0,
+        "{}",
+        g.inlier_residual_mean_m
+    );
+    assert!(
+        g.inliers as f64 >= 0.8 * 29.0,
+        "the arch must not show as outliers: {} inliers",
+        g.inliers
+    );
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("on average") && w.contains("bent")),
+        "{:?} {lines:#?}",
+        report.warnings
+    );
+    let (report, lines) = run(5, "five");
+    assert_eq!(report.mapping_attempts, 2, "{lines:#?}");
+    assert!(report.georef.residual_max_m < 0.01);
+    assert!(report.warnings.iter().all(|w| !w.contains("bent")));
+    assert!(lines
+        .iter()
+        .any(|l| l.contains("on average") && l.contains("mapping again")));
 }
 
 /// A bent model (seed 0) and no model (seed 1) are mapped again; the straight one (seed 2) is

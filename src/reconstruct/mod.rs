@@ -126,6 +126,11 @@ pub struct ReconstructOptions {
     pub mapping_attempts: u32,
     /// See `mapping_attempts`.
     pub min_inlier_fraction: f64,
+    /// An attempt whose fit leaves its agreeing images farther than this from their
+    /// positions on average (metres) is also taken for bent and mapped again: a model bent
+    /// smoothly along the whole drive fits every position loosely, so no image stands out as
+    /// an outlier. Consumer GNSS is good to a few metres.
+    pub max_fit_residual_m: f64,
     pub georef: GeorefOptions,
 }
 
@@ -158,6 +163,7 @@ impl ReconstructOptions {
             min_registered_fraction: 0.5,
             mapping_attempts: 5,
             min_inlier_fraction: 0.8,
+            max_fit_residual_m: 8.0,
             georef: GeorefOptions::default(),
         }
     }
@@ -517,19 +523,32 @@ pub fn reconstruct(
             }
         };
         let agreeing = candidate.inliers();
-        let good = agreeing as f64 >= opts.min_inlier_fraction * with_pos as f64;
-        if best.as_ref().is_none_or(|b| candidate.better_than(b)) {
+        let enough = agreeing as f64 >= opts.min_inlier_fraction * with_pos as f64;
+        let residual_m = candidate.inlier_residual_mean_m();
+        let close = residual_m <= opts.max_fit_residual_m;
+        if best
+            .as_ref()
+            .is_none_or(|b| candidate.better_than(b, opts.max_fit_residual_m))
+        {
             best = Some(candidate);
         }
-        if good {
+        if enough && close {
             break;
         }
         if attempt + 1 < opts.mapping_attempts {
-            progress(&format!(
-                "georef: only {agreeing} of {with_pos} positioned images registered and fit \
-                 their positions (under {:.0}%: a bent model); mapping again",
-                100.0 * opts.min_inlier_fraction
-            ));
+            progress(&if enough {
+                format!(
+                    "georef: the images fit their positions to {residual_m:.1} m on average \
+                     (over {:.1} m: a bent model); mapping again",
+                    opts.max_fit_residual_m
+                )
+            } else {
+                format!(
+                    "georef: only {agreeing} of {with_pos} positioned images registered and fit \
+                     their positions (under {:.0}%: a bent model); mapping again",
+                    100.0 * opts.min_inlier_fraction
+                )
+            });
         }
     }
     let Some(MappedModel {
@@ -552,6 +571,21 @@ pub fn reconstruct(
             "only {agreeing} of {with_pos} images with a position are registered and fit it \
              after {attempts} mapping attempt(s): the model is likely bent; check \
              georef.per_image and the positions, or raise --mapping-attempts"
+        ));
+    }
+    let (sum_m, fitting) = fit
+        .residuals_m
+        .iter()
+        .zip(&fit.inliers)
+        .filter(|(_, i)| **i)
+        .fold((0.0, 0usize), |(s, n), (r, _)| (s + r, n + 1));
+    let residual_m = sum_m / fitting.max(1) as f64;
+    if residual_m > opts.max_fit_residual_m {
+        warnings.push(format!(
+            "the images fit their positions to {residual_m:.1} m on average after {attempts} \
+             mapping attempt(s) (over {:.1} m): the model is likely bent; check \
+             georef.per_image and the positions, or raise --mapping-attempts",
+            opts.max_fit_residual_m
         ));
     }
     let t = Instant::now();
@@ -726,6 +760,9 @@ fn check_options(o: &ReconstructOptions) -> Result<(), ReconstructError> {
     }
     if !(0.0..=1.0).contains(&o.min_inlier_fraction) {
         return bad("min_inlier_fraction", "must be in [0, 1]");
+    }
+    if !(o.max_fit_residual_m > 0.0) {
+        return bad("max_fit_residual_m", "must be a positive number of metres");
     }
     if !o.images_dir.is_dir() {
         return Err(IoError::Open {
@@ -1108,9 +1145,16 @@ impl MappedModel {
         sum / n.max(1) as f64
     }
 
-    /// More positions agreeing with the fit, then more registered images, then a closer fit.
-    fn better_than(&self, other: &MappedModel) -> bool {
-        let key = |m: &MappedModel| (m.inliers(), m.model.images.len());
+    /// A fit within `max_residual_m` on average, then more positions agreeing with the fit,
+    /// then more registered images, then a closer fit.
+    fn better_than(&self, other: &MappedModel, max_residual_m: f64) -> bool {
+        let key = |m: &MappedModel| {
+            (
+                m.inlier_residual_mean_m() <= max_residual_m,
+                m.inliers(),
+                m.model.images.len(),
+            )
+        };
         match key(self).cmp(&key(other)) {
             std::cmp::Ordering::Equal => {
                 self.inlier_residual_mean_m() < other.inlier_residual_mean_m()
