@@ -271,6 +271,27 @@ fn lund_model(bent: &[usize]) -> citydiff::sfm::SfmModel {
     lund_model_with(|i, _| if bent.contains(&(i + 1)) { 60.0 } else { 0.0 })
 }
 
+/// `reconstruct` of the Lund photos into `out` with the fake COLMAP `colmap_bin`, allowing
+/// `attempts` mapping attempts: the report and the progress lines.
+fn run_fake(
+    colmap_bin: &Path,
+    out: &Path,
+    attempts: u32,
+) -> (
+    citydiff::reconstruct::report::ReconstructReport,
+    Vec<String>,
+) {
+    let mut opts = ReconstructOptions::new(fixtures(), out.to_path_buf());
+    opts.colmap_bin = Some(colmap_bin.to_path_buf());
+    opts.sensor_width_mm = Some(4.54);
+    opts.max_match_distance_m = 250.0;
+    opts.mapping_attempts = attempts;
+    let mut lines = Vec::new();
+    let report =
+        reconstruct(&opts, &mut |l| lines.push(l.to_string())).unwrap_or_else(|e| panic!("{e}"));
+    (report, lines)
+}
+
 /// [`lund_model`] with image `i` of `n` pushed `side_m(i, n)` metres east.
 fn lund_model_with(side_m: impl Fn(usize, usize) -> f64) -> citydiff::sfm::SfmModel {
     use citydiff::camera::{Camera, CameraModel};
@@ -371,17 +392,7 @@ fn smoothly_bent_models_are_mapped_again() {
     let arch = |i: usize, n: usize| 60.0 * (std::f64::consts::PI * i as f64 / (n - 1) as f64).sin();
     colmap::write_model_binary(&lund_model_with(arch), &tmp.path().join("models/seed_0")).unwrap();
     colmap::write_model_binary(&lund_model(&[]), &tmp.path().join("models/seed_1")).unwrap();
-    let run = |attempts: u32, out: &str| {
-        let mut opts = ReconstructOptions::new(fixtures(), tmp.path().join(out));
-        opts.colmap_bin = Some(colmap_bin.clone());
-        opts.sensor_width_mm = Some(4.54);
-        opts.max_match_distance_m = 250.0;
-        opts.mapping_attempts = attempts;
-        let mut lines = Vec::new();
-        let report = reconstruct(&opts, &mut |l| lines.push(l.to_string()))
-            .unwrap_or_else(|e| panic!("{e}"));
-        (report, lines)
-    };
+    let run = |attempts: u32, out: &str| run_fake(&colmap_bin, &tmp.path().join(out), attempts);
     let (report, lines) = run(1, "one");
     let g = &report.georef;
     assert!(
@@ -424,18 +435,7 @@ fn bent_models_are_mapped_again() {
     .unwrap();
     colmap::write_model_binary(&lund_model(&[]), &tmp.path().join("models/seed_2")).unwrap();
     // Both runs write into one folder (the second finds the first one's attempts there).
-    let run = |attempts: u32| {
-        let out = tmp.path().join("out2");
-        let mut opts = ReconstructOptions::new(fixtures(), out);
-        opts.colmap_bin = Some(colmap_bin.clone());
-        opts.sensor_width_mm = Some(4.54);
-        opts.max_match_distance_m = 250.0;
-        opts.mapping_attempts = attempts;
-        let mut lines = Vec::new();
-        let report = reconstruct(&opts, &mut |l| lines.push(l.to_string()))
-            .unwrap_or_else(|e| panic!("{e}"));
-        (report, lines)
-    };
+    let run = |attempts: u32| run_fake(&colmap_bin, &tmp.path().join("out2"), attempts);
     let (report, lines) = run(5);
     assert_eq!(report.mapping_attempts, 3, "{lines:#?}");
     assert_eq!(
