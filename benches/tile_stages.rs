@@ -75,8 +75,8 @@ fn bench_tiles(c: &mut Criterion) {
     // warp), so the free-space check runs as in detect.
     let (vb, ids_b) = tile_views_with_ids(&store, Epoch::Before, id).unwrap();
     let (va, ids_a) = tile_views_with_ids(&store, Epoch::After, id).unwrap();
-    let tracks_b = tile_tracks(&store, Epoch::Before, id, &ids_b).unwrap();
-    let tracks_a = tile_tracks(&store, Epoch::After, id, &ids_a).unwrap();
+    let tracks_b = tile_tracks(&before, &ids_b);
+    let tracks_a = tile_tracks(&after, &ids_a);
     g.bench_function("compare", |b| {
         b.iter(|| {
             let tb = Traversal {

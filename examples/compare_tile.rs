@@ -41,8 +41,9 @@ fn main() -> anyhow::Result<()> {
             .map(|i| view.membership_of(i).is_core())
             .collect();
         let (views, ids) = tile_views_with_ids(&store, epoch, id)?;
-        let tracks = tile_tracks(&store, epoch, id, &ids)?;
-        Ok((view.to_cloud(), core, views, tracks))
+        let cloud = view.to_cloud();
+        let tracks = tile_tracks(&cloud, &ids);
+        Ok((cloud, core, views, tracks))
     };
     let (before, core_b, views_b, tracks_b) = load(Epoch::Before)?;
     let (after, core_a, views_a, tracks_a) = load(Epoch::After)?;

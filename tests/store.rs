@@ -103,6 +103,15 @@ fn opts(store: &Path) -> IngestOptions {
     o
 }
 
+/// [`opts`] for the Lund COLMAP fixture, whose model units span a few dozen: 5-unit tiles,
+/// 1-unit buffers.
+fn lund_opts(store: &Path) -> IngestOptions {
+    let mut o = opts(store);
+    o.tile_size_m = 5.0;
+    o.buffer_m = 1.0;
+    o
+}
+
 /// `b` and `a` as PLY files `b.ply` and `a.ply` in `dir`, both in UTM 31N.
 fn write_pair(dir: &Path, b: &Cloud, a: &Cloud) -> (PathBuf, PathBuf) {
     let (pb, pa) = (dir.join("b.ply"), dir.join("a.ply"));
@@ -771,9 +780,7 @@ fn inspect_and_density_map() {
 fn colmap_inputs_bring_their_cameras() {
     let dir = tempfile::tempdir().unwrap();
     let s = dir.path().join("s");
-    let mut o = opts(&s);
-    o.tile_size_m = 5.0;
-    o.buffer_m = 1.0;
+    let o = lund_opts(&s);
     let r = run(&fixture("colmap-lund/bin"), &fixture("colmap-lund/txt"), &o).unwrap();
     assert_eq!((r.epochs[0].cameras, r.epochs[0].images), (1, 29), "{r}");
     assert_eq!(r.epochs[1].images, 29);
@@ -967,9 +974,7 @@ fn colmap_tracks_are_kept_for_the_free_space_check() {
     use citydiff::cloud::{track_sample, NO_IMAGE};
     let dir = tempfile::tempdir().unwrap();
     let s = dir.path().join("s");
-    let mut o = opts(&s);
-    o.tile_size_m = 5.0;
-    o.buffer_m = 1.0;
+    let mut o = lund_opts(&s);
     o.keep_tracks = true;
     // Binary before, text after: both readers give the same track images.
     run(&fixture("colmap-lund/bin"), &fixture("colmap-lund/txt"), &o).unwrap();
@@ -989,6 +994,8 @@ fn colmap_tracks_are_kept_for_the_free_space_check() {
         for &t in store.tiles() {
             let view = store.tile(epoch, t).unwrap();
             let images = view.track_images().expect("a track_images column");
+            // The comparison takes them from the tile's cloud.
+            assert_eq!(view.to_cloud().track_images.as_deref(), Some(images));
             for (i, id) in view.point_id().iter().enumerate() {
                 assert_eq!(images[i], want[id], "point {id}");
                 let track = &model.points.iter().find(|p| p.id == *id).unwrap().track;
@@ -1004,9 +1011,7 @@ fn colmap_tracks_are_kept_for_the_free_space_check() {
     assert!(long > 0, "no track of four images or more");
     // Without the check, the column is not kept.
     let plain = dir.path().join("plain");
-    let mut o2 = opts(&plain);
-    o2.tile_size_m = 5.0;
-    o2.buffer_m = 1.0;
+    let mut o2 = lund_opts(&plain);
     o2.keep_tracks = false;
     run(
         &fixture("colmap-lund/bin"),
@@ -1046,9 +1051,7 @@ fn colmap_points_without_poses_are_ingested_with_a_warning() {
     )
     .unwrap();
     let s = dir.path().join("s");
-    let mut o = opts(&s);
-    o.tile_size_m = 5.0;
-    o.buffer_m = 1.0;
+    let o = lund_opts(&s);
     let r = run(&model, &fixture("colmap-lund/bin"), &o).unwrap();
     assert_eq!(r.epochs[0].images, 0);
     assert_eq!(r.epochs[1].images, 29);

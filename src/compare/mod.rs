@@ -198,11 +198,6 @@ impl Tracks {
     pub fn of(&self, i: usize) -> &[u32] {
         &self.views[self.starts[i] as usize..self.starts[i + 1] as usize]
     }
-
-    /// The largest view index, `None` without any.
-    fn max_view(&self) -> Option<u32> {
-        self.views.iter().copied().max()
-    }
 }
 
 /// The thresholds that make a point of an epoch stable (dual thresholding), as the tile
@@ -486,11 +481,7 @@ fn check_input(epoch: &'static str, t: &Traversal<'_>) -> Result<(), CompareErro
         if tr.len() != n {
             return bad(format!("{} tracks for {n} points", tr.len()));
         }
-        if let Some(i) = tr
-            .max_view()
-            .filter(|&v| v as usize >= t.views.len())
-            .and_then(|_| (0..n).find(|&i| tr.of(i).iter().any(|&v| v as usize >= t.views.len())))
-        {
+        if let Some(i) = (0..n).find(|&i| tr.of(i).iter().any(|&v| v as usize >= t.views.len())) {
             return bad(format!(
                 "track of point {i} names a view beyond the {} views",
                 t.views.len()
@@ -788,19 +779,13 @@ fn direction(
         }
     };
     let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
-    let free_space = rays.as_ref().map(|rays| {
-        let exempt: Vec<bool> = cand
-            .iter()
-            .map(|&j| filtered[j] as f64 >= cfg.free_space_keep_response_m)
-            .collect();
-        (rays, exempt)
-    });
+    let cand_response: Vec<f32> = cand.iter().map(|&j| filtered[j]).collect();
     let (fov_seen, keep) = check_visibility(
         &cand_kept,
         pq,
         r,
         pr,
-        free_space.as_ref().map(|(r, e)| (*r, &e[..])),
+        rays.as_ref().map(|rays| (rays, &cand_response[..])),
         cfg,
         origin,
     );
@@ -945,13 +930,14 @@ fn direction(
 /// The visibility checks of the other traversal `r` (prepared as `pr`) for the points
 /// `kept` (indices into `pq.kept_xyz`): the field-of-view flags (`None` when the check is off
 /// or impossible) and the final keep flags (field of view, then free space when `free_space`
-/// gives the rays and, per point, whether it is exempt from that check).
+/// gives the rays and each point's response: a response of `free_space_keep_response_m` or
+/// more needs no ray).
 fn check_visibility(
     kept: &[usize],
     pq: &Prepared,
     r: &Traversal<'_>,
     pr: &Prepared,
-    free_space: Option<(&visibility::RaySet<'_>, &[bool])>,
+    free_space: Option<(&visibility::RaySet<'_>, &[f32])>,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
@@ -977,9 +963,9 @@ fn check_visibility(
         keep.clone_from(&seen);
         fov = Some(seen);
     }
-    if let Some((rays, exempt)) = free_space {
+    if let Some((rays, response)) = free_space {
         let live: Vec<usize> = (0..points.len())
-            .filter(|&i| keep[i] && !exempt[i])
+            .filter(|&i| keep[i] && f64::from(response[i]) < cfg.free_space_keep_response_m)
             .collect();
         let live_xyz: Vec<[f64; 3]> = live.iter().map(|&i| points[i]).collect();
         let hits = visibility::free_space_hits(
@@ -1018,7 +1004,6 @@ mod tests {
         assert_eq!(t.of(0), &[2, 5, 9]);
         assert!(t.of(1).is_empty());
         assert_eq!(t.of(2), &[3]);
-        assert_eq!(t.max_view(), Some(9));
         assert!(Tracks::default().is_empty());
     }
 

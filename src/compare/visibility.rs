@@ -287,14 +287,13 @@ fn walk_ray(
     acc: &mut [u32],
 ) {
     let v = targets.voxel_m;
-    let d = sub(to, from);
-    let len = length(d);
-    if !(len.is_finite() && len > params.margin_m && len <= params.max_range_m) {
+    let Some((dir, len, mut t0, mut t1)) = tail(from, to, params.reach_m, params.margin_m) else {
+        return;
+    };
+    if len > params.max_range_m {
         return;
     }
-    let dir = [d[0] / len, d[1] / len, d[2] / len];
-    // Clip [len - reach, len - margin] to the candidates' box (slab test).
-    let (mut t0, mut t1) = ((len - params.reach_m).max(0.0), len - params.margin_m);
+    // Clip the tail to the candidates' box (slab test).
     for a in 0..3 {
         if dir[a].abs() < 1e-12 {
             if from[a] < box_lo[a] || from[a] > box_hi[a] {
@@ -394,7 +393,7 @@ pub struct Occupancy {
     voxel_m: f64,
     margin_m: f64,
     reach_m: f64,
-    cells: HashSet<[i64; 3], BuildHasherDefault<VoxelHasher>>,
+    cells: VoxelSet,
 }
 
 impl Occupancy {
@@ -421,20 +420,31 @@ impl Occupancy {
     /// Whether the segment from `eye` to `place` (world), within its last `reach_m` but
     /// not its last `margin_m`, passes through an occupied voxel.
     pub fn blocked(&self, eye: [f64; 3], place: [f64; 3]) -> bool {
-        let d = sub(place, eye);
-        let len = length(d);
-        if !(len.is_finite() && len > self.margin_m) {
-            return false;
-        }
-        let dir = [d[0] / len, d[1] / len, d[2] / len];
-        let (t0, t1) = ((len - self.reach_m).max(0.0), len - self.margin_m);
-        if t0 > t1 {
-            return false;
-        }
-        walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| {
-            self.cells.contains(&cell)
+        tail(eye, place, self.reach_m, self.margin_m).is_some_and(|(dir, _, t0, t1)| {
+            walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| {
+                self.cells.contains(&cell)
+            })
         })
     }
+}
+
+/// The part of the segment `from` -> `to` that the visibility tests walk: its last `reach_m`
+/// but not its last `margin_m`, as the unit direction, the segment's length and the distances
+/// `t0 <= t1` from `from`; `None` when that part is empty (the reach shorter than the margin,
+/// or the segment not longer than the margin).
+fn tail(
+    from: [f64; 3],
+    to: [f64; 3],
+    reach_m: f64,
+    margin_m: f64,
+) -> Option<([f64; 3], f64, f64, f64)> {
+    let d = sub(to, from);
+    let len = length(d);
+    if !(len.is_finite() && len > margin_m) {
+        return None;
+    }
+    let (t0, t1) = ((len - reach_m).max(0.0), len - margin_m);
+    (t0 <= t1).then(|| ([d[0] / len, d[1] / len, d[2] / len], len, t0, t1))
 }
 
 /// The Euclidean length of `d`.

@@ -661,23 +661,12 @@ pub fn tile_views_with_ids(
         .unzip())
 }
 
-/// Each point's track in tile `id` of `epoch` (in tile order) as indices into the tile's views
-/// (`image_ids`, in id order): those of its stored track images (up to four, see
-/// [`crate::cloud::track_sample`]) that see the tile. `None` when the epoch was ingested
-/// without them.
-pub fn tile_tracks(
-    store: &Store,
-    epoch: Epoch,
-    id: TileId,
-    image_ids: &[u32],
-) -> Result<Option<Tracks>, StoreError> {
-    if store.tile_entry(epoch, id).is_none() {
-        return Ok(None);
-    }
-    let view = store.tile(epoch, id)?;
-    let Some(images) = view.track_images() else {
-        return Ok(None);
-    };
+/// Each point's track as indices into a tile's views (`image_ids`, the views' `IMAGE_ID`s in
+/// id order, from [`tile_views_with_ids`]): those of its stored track images (up to four, see
+/// [`crate::cloud::track_sample`]) that see the tile. `None` for a cloud without track images
+/// (an epoch ingested without them).
+pub fn tile_tracks(cloud: &Cloud, image_ids: &[u32]) -> Option<Tracks> {
+    let images = cloud.track_images.as_deref()?;
     let mut out = Tracks::with_capacity(images.len(), images.len() * TRACK_SAMPLE);
     for ids in images {
         out.push(
@@ -685,7 +674,7 @@ pub fn tile_tracks(
                 .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32)),
         );
     }
-    Ok(Some(out))
+    Some(out)
 }
 
 /// What makes a point of each epoch stable, taken over the whole epoch so that it does not
@@ -795,7 +784,7 @@ fn compare_tile(
 ) -> Result<Option<TileComparison>, PipelineError> {
     let b = tile_points(store, Epoch::Before, id)?;
     let a = tile_points(store, Epoch::After, id)?;
-    let (Some((before, core_before)), Some((mut after, core_after))) = (b, a) else {
+    let (Some((mut before, core_before)), Some((mut after, core_after))) = (b, a) else {
         return Ok(None);
     };
     let warps = neighbour_warps(store, run, id)?;
@@ -807,14 +796,14 @@ fn compare_tile(
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));
+    // The tracks as view indices; the clouds need not keep their copy of the image ids.
     let (tracks_b, tracks_a) = if cfg.compare.free_space_check {
-        (
-            tile_tracks(store, Epoch::Before, id, &ids_b)?,
-            tile_tracks(store, Epoch::After, id, &ids_a)?,
-        )
+        (tile_tracks(&before, &ids_b), tile_tracks(&after, &ids_a))
     } else {
         (None, None)
     };
+    before.track_images = None;
+    after.track_images = None;
     let tb = Traversal {
         cloud: &before,
         views: &views_b,

@@ -193,6 +193,19 @@ pub struct GeorefFit {
     pub roll_correction_deg: f64,
 }
 
+impl GeorefFit {
+    /// The mean residual of the pairs used in the fit, world units.
+    pub fn inlier_residual_mean_m(&self) -> f64 {
+        let (sum, n) = self
+            .residuals_m
+            .iter()
+            .zip(&self.inliers)
+            .filter(|(_, i)| **i)
+            .fold((0.0, 0usize), |(s, n), (r, _)| (s + r, n + 1));
+        sum / n.max(1) as f64
+    }
+}
+
 /// Mean "up" direction of a model's cameras: the image `-y` axis in model coordinates,
 /// averaged and normalised; `None` for no poses, or when they point every which way
 /// (mean length under 0.3).

@@ -573,13 +573,7 @@ pub fn reconstruct(
              georef.per_image and the positions, or raise --mapping-attempts"
         ));
     }
-    let (sum_m, fitting) = fit
-        .residuals_m
-        .iter()
-        .zip(&fit.inliers)
-        .filter(|(_, i)| **i)
-        .fold((0.0, 0usize), |(s, n), (r, _)| (s + r, n + 1));
-    let residual_m = sum_m / fitting.max(1) as f64;
+    let residual_m = fit.inlier_residual_mean_m();
     if residual_m > opts.max_fit_residual_m {
         warnings.push(format!(
             "the images fit their positions to {residual_m:.1} m on average after {attempts} \
@@ -1135,14 +1129,7 @@ impl MappedModel {
     }
 
     fn inlier_residual_mean_m(&self) -> f64 {
-        let (sum, n) = self
-            .fit
-            .residuals_m
-            .iter()
-            .zip(&self.fit.inliers)
-            .filter(|(_, i)| **i)
-            .fold((0.0, 0usize), |(s, n), (r, _)| (s + r, n + 1));
-        sum / n.max(1) as f64
+        self.fit.inlier_residual_mean_m()
     }
 
     /// A fit within `max_residual_m` on average, then more positions agreeing with the fit,

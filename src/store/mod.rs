@@ -853,6 +853,7 @@ impl TileView {
             track_len: c.track_len,
             intensity: c.intensity,
             classification: c.classification,
+            track_images: c.track_images,
             ..Default::default()
         }
     }
@@ -881,6 +882,9 @@ impl TileView {
             dst.extend_from_slice(&src[range.clone()]);
         }
         if let (Some(dst), Some(src)) = (&mut c.classification, self.classification()) {
+            dst.extend_from_slice(&src[range.clone()]);
+        }
+        if let (Some(dst), Some(src)) = (&mut c.track_images, self.track_images()) {
             dst.extend_from_slice(&src[range]);
         }
         c
