@@ -814,6 +814,10 @@ mod tests {
                 "compare.free_space_reach_m",
             ),
             (
+                "[compare]\nfree_space_margin_m = -1.0\n",
+                "compare.free_space_margin_m",
+            ),
+            (
                 "[compare]\nfree_space_keep_response_m = nan\n",
                 "compare.free_space_keep_response_m",
             ),

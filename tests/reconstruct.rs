@@ -213,13 +213,16 @@ fn bad_options_and_inputs_are_refused_before_colmap_runs() {
         ),
         "{e}"
     );
-    for (attempts, fraction, field) in [
-        (0, 0.8, "mapping_attempts"),
-        (3, 1.5, "min_inlier_fraction"),
+    for (attempts, fraction, residual_m, field) in [
+        (0, 0.8, 8.0, "mapping_attempts"),
+        (3, 1.5, 8.0, "min_inlier_fraction"),
+        (3, 0.8, 0.0, "max_fit_residual_m"),
+        (3, 0.8, f64::NAN, "max_fit_residual_m"),
     ] {
         let mut opts = ReconstructOptions::new(fixtures(), out.path().to_path_buf());
         opts.mapping_attempts = attempts;
         opts.min_inlier_fraction = fraction;
+        opts.max_fit_residual_m = residual_m;
         let e = reconstruct(&opts, &mut |_| {}).unwrap_err();
         assert!(
             matches!(e, ReconstructError::BadOption { name, .. } if name == field),
