@@ -145,6 +145,13 @@ fn tiny_city_end_to_end_and_tiling() {
     let cfg = CompareConfig::default();
     assert!(cfg.free_space_check);
     tiling_matches_whole(&before, &after, &cfg);
+    // A voxel side that does not divide the tiles' whole-metre origins: the free-space grid
+    // is still one grid.
+    let odd_voxel = CompareConfig {
+        free_space_voxel_m: 0.75,
+        ..cfg.clone()
+    };
+    tiling_matches_whole(&before, &after, &odd_voxel);
     // The same clouds without track lengths (as LiDAR comes): the stable subset by local
     // density, its threshold taken over the epoch from the tiles' core points.
     let strip = |e: &Epoch| Epoch {

@@ -189,6 +189,9 @@ pub fn free_space_hits(
     origin: [f64; 3],
 ) -> Vec<u32> {
     let v = params.voxel_m.max(1e-3);
+    // The voxels are counted from a multiple of the voxel side, so that every tile walks the
+    // same world grid whatever its own origin (the occupancy grid is world-aligned too).
+    let origin = origin.map(|o| (o / v).floor() * v);
     let key = |p: [f64; 3]| voxel_key(sub(p, origin), v);
     let mut map = VoxelMap::default();
     let mut voxel_of = Vec::with_capacity(candidates.len());
