@@ -77,8 +77,9 @@ ablation)
   done
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"
   row paper-isolated-radius "$c" "$FAST[compare]\nisolated_spacing_factor = 0.0\n"
+  row no-facing-test "$c" "$FAST[compare]\nfov_max_facing_deg = 180.0\n"
   row no-free-space "$c" "$FAST[compare]\nfree_space_check = false\n"
-  row paper-fov-check "$c" "$FAST[compare]\nfov_occlusion = false\nfree_space_check = false\n"
+  row paper-fov-check "$c" "$FAST[compare]\nfov_occlusion = false\nfree_space_check = false\nfov_max_facing_deg = 180.0\n"
   row no-ground-removal "$c" "$FAST[compare]\nremove_ground = false\n"
   baseline c2c "$c"
   baseline oracle "$c"

@@ -451,6 +451,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in (0, 90] degrees (90: no angle test)",
         );
     }
+    if !(cfg.fov_max_facing_deg > 0.0 && cfg.fov_max_facing_deg <= 180.0) {
+        return bad(
+            "fov_max_facing_deg",
+            cfg.fov_max_facing_deg.to_string(),
+            "must be in (0, 180] degrees (180: no test)",
+        );
+    }
     if cfg.fov_min_views == 0 || cfg.fov_min_views > 1024 {
         return bad(
             "fov_min_views",
@@ -758,6 +765,13 @@ fn direction(
             kind_name(kind)
         ));
     }
+    if cfg.fov_check && cfg.fov_max_facing_deg < 180.0 && q.tracks.is_none() && !r.views.is_empty()
+    {
+        warnings.push(format!(
+            "{}: no tracks for the changed points' own traversal (not a COLMAP model, or a store ingested without them); facing test of the field-of-view check skipped",
+            kind_name(kind)
+        ));
+    }
     let centres: Vec<[f64; 3]>;
     let rays: Option<visibility::RaySet<'_>> = match r.tracks {
         Some(tracks) if cfg.free_space_check && !r.views.is_empty() => {
@@ -782,10 +796,12 @@ fn direction(
     let cand_response: Vec<f32> = cand.iter().map(|&j| filtered[j]).collect();
     let (fov_seen, keep) = check_visibility(
         &cand_kept,
+        q,
         pq,
         r,
         pr,
-        rays.as_ref().map(|rays| (rays, &cand_response[..])),
+        rays.as_ref(),
+        Some(&cand_response),
         cfg,
         origin,
     );
@@ -858,7 +874,7 @@ fn direction(
                 .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
                 .collect();
             let far_kept: Vec<usize> = far.iter().map(|&k| idx[k]).collect();
-            let (_, seen) = check_visibility(&far_kept, pq, r, pr, None, cfg, origin);
+            let (_, seen) = check_visibility(&far_kept, q, pq, r, pr, None, None, cfg, origin);
             let mut ok = vec![false; idx.len()];
             for (&k, s) in far.iter().zip(seen) {
                 ok[k] = s;
@@ -927,45 +943,64 @@ fn direction(
     }
 }
 
-/// The visibility checks of the other traversal `r` (prepared as `pr`) for the points
-/// `kept` (indices into `pq.kept_xyz`): the field-of-view flags (`None` when the check is off
-/// or impossible) and the final keep flags (field of view, then free space when `free_space`
-/// gives the rays and each point's response: a response of `free_space_keep_response_m` or
-/// more needs no ray).
+/// The visibility checks of the other traversal `r` (prepared as `pr`) for the points `kept`
+/// (indices into `pq.kept_xyz` of the query traversal `q`): the field-of-view flags (`None`
+/// when the check is off or impossible) and the final keep flags.
+///
+/// Where `response` gives the points' responses, a point whose response reaches
+/// `free_space_keep_response_m` (nothing of `r` near) must also be in view of a camera in
+/// front of its surface (`fov_max_facing_deg`), and where `rays` are given, a point below that
+/// response must have a ray of `r` through its place (the free-space check).
+#[allow(clippy::too_many_arguments)]
 fn check_visibility(
     kept: &[usize],
+    q: &Traversal<'_>,
     pq: &Prepared,
     r: &Traversal<'_>,
     pr: &Prepared,
-    free_space: Option<(&visibility::RaySet<'_>, &[f32])>,
+    rays: Option<&visibility::RaySet<'_>>,
+    response: Option<&[f32]>,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
     let points: Vec<[f64; 3]> = kept.iter().map(|&j| pq.kept_xyz[j]).collect();
     let mut keep = vec![true; points.len()];
     let mut fov = None;
-    if cfg.fov_check && !r.views.is_empty() {
-        let test = visibility::ViewTest {
-            range_m: cfg.fov_range_m,
-            max_incidence_deg: cfg.fov_max_incidence_deg,
-            min_views: cfg.fov_min_views,
-        };
+    let view_check = cfg.fov_check && !r.views.is_empty();
+    let test = visibility::ViewTest {
+        range_m: cfg.fov_range_m,
+        max_incidence_deg: cfg.fov_max_incidence_deg,
+        min_views: cfg.fov_min_views,
+        max_facing_deg: cfg.fov_max_facing_deg,
+    };
+    let in_view = |sel: &[usize], outward: Option<&[[f32; 3]]>| {
+        let sel_kept: Vec<usize> = sel.iter().map(|&i| kept[i]).collect();
+        let xyz: Vec<[f64; 3]> = sel.iter().map(|&i| points[i]).collect();
         let normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
-            .then(|| kept.iter().map(|&j| pq.normal(j)).collect());
-        let seen = visibility::in_view(
-            &points,
+            .then(|| sel_kept.iter().map(|&j| pq.normal(j)).collect());
+        visibility::in_view(
+            &xyz,
             normals.as_deref(),
+            outward,
             r.views,
             &test,
             pr.occupancy.as_ref(),
             origin,
-        );
+        )
+    };
+    if view_check {
+        let all: Vec<usize> = (0..points.len()).collect();
+        let seen = in_view(&all, None);
         keep.clone_from(&seen);
         fov = Some(seen);
     }
-    if let Some((rays, response)) = free_space {
+    let Some(response) = response else {
+        return (fov, keep);
+    };
+    let exempt = |i: usize| f64::from(response[i]) >= cfg.free_space_keep_response_m;
+    if let Some(rays) = rays {
         let live: Vec<usize> = (0..points.len())
-            .filter(|&i| keep[i] && f64::from(response[i]) < cfg.free_space_keep_response_m)
+            .filter(|&i| keep[i] && !exempt(i))
             .collect();
         let live_xyz: Vec<[f64; 3]> = live.iter().map(|&i| points[i]).collect();
         let hits = visibility::free_space_hits(
@@ -983,7 +1018,61 @@ fn check_visibility(
             keep[i] = h >= cfg.free_space_min_rays;
         }
     }
+    if let (true, true, Some(tracks)) = (view_check, cfg.fov_max_facing_deg < 180.0, q.tracks) {
+        let far: Vec<usize> = (0..points.len())
+            .filter(|&i| keep[i] && exempt(i))
+            .collect();
+        let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
+        let outward = outward_normals(&far_kept, q, tracks, pq);
+        for (&i, s) in far.iter().zip(in_view(&far, Some(&outward))) {
+            keep[i] = s;
+        }
+    }
     (fov, keep)
+}
+
+/// The normals of the points `kept` (indices into `pq.kept_xyz`) of the query traversal `q`,
+/// each turned towards the cameras of its own track (the side of the surface they saw); zero
+/// where the normal is degenerate or the track says nothing (no views, or cameras on both
+/// sides in balance).
+fn outward_normals(
+    kept: &[usize],
+    q: &Traversal<'_>,
+    tracks: &Tracks,
+    pq: &Prepared,
+) -> Vec<[f32; 3]> {
+    kept.iter()
+        .map(|&j| {
+            let n = pq.normal(j);
+            if n == [0.0; 3] {
+                return n;
+            }
+            let p = pq.kept_xyz[j];
+            let side: f64 = tracks
+                .of(pq.kept[j])
+                .iter()
+                .filter_map(|&v| q.views.get(v as usize))
+                .map(|v| {
+                    let d = knn::sub(v.pose.center(), p);
+                    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                    let dot =
+                        d[0] * f64::from(n[0]) + d[1] * f64::from(n[1]) + d[2] * f64::from(n[2]);
+                    if len > 0.0 {
+                        dot / len
+                    } else {
+                        0.0
+                    }
+                })
+                .sum();
+            if side > 0.0 {
+                n
+            } else if side < 0.0 {
+                [-n[0], -n[1], -n[2]]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect()
 }
 
 fn kind_name(k: ChangeKind) -> &'static str {
@@ -1005,6 +1094,108 @@ mod tests {
         assert!(t.of(1).is_empty());
         assert_eq!(t.of(2), &[3]);
         assert!(Tracks::default().is_empty());
+    }
+
+    /// A wall that appeared 9 m from anything of the before epoch (so no ray has to confirm
+    /// it), seen by the after drive from its front: kept when a before camera stood in front
+    /// of it too, dropped when the only before camera looked at its back (through the
+    /// building it would belong to), kept again with the facing test off.
+    #[test]
+    fn facing_test_needs_a_camera_in_front_of_a_far_change() {
+        use crate::camera::CameraModel;
+        use crate::cloud::Schema;
+        use nalgebra::{Matrix3, Rotation3};
+        let camera = Camera {
+            id: 1,
+            model: CameraModel::Pinhole,
+            width: 640,
+            height: 480,
+            params: vec![500.0, 500.0, 320.0, 240.0],
+        };
+        // Looking along +y or -y, image y down.
+        let north = Rotation3::from_matrix_unchecked(Matrix3::new(
+            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0,
+        ));
+        let south = Rotation3::from_matrix_unchecked(Matrix3::new(
+            -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, -1.0, 0.0,
+        ));
+        let view = |c: [f64; 3], r: Rotation3<f64>| View {
+            camera: camera.clone(),
+            pose: Pose::from_center_and_rotation(c, r),
+        };
+        // Both epochs: a strip of street (y 0..3) and a wall at y = 25.
+        let mut common = Vec::new();
+        for i in 0..60 {
+            for j in 0..7 {
+                common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
+            }
+            for k in 0..12 {
+                common.push([i as f64 * 0.5, 25.0, 15.0 + k as f64 * 0.5]);
+            }
+        }
+        let cloud = |pts: &[[f64; 3]]| {
+            let mut c = Cloud::with_schema(
+                &Schema {
+                    track_len: true,
+                    ..Schema::default()
+                },
+                pts.len(),
+            );
+            for (i, &p) in pts.iter().enumerate() {
+                c.push_xyz(p, i as u64);
+                c.track_len.as_mut().unwrap().push(2);
+            }
+            c
+        };
+        let before = cloud(&common);
+        let mut after_pts = common.clone();
+        let n0 = after_pts.len();
+        for i in 0..41 {
+            for k in 0..21 {
+                after_pts.push([10.0 + i as f64 * 0.25, 12.0, 15.0 + k as f64 * 0.25]);
+            }
+        }
+        let after = cloud(&after_pts);
+        // The after drive at y = 2, looking north at the new wall's front.
+        let views_a = [
+            view([13.0, 2.0, 16.5], north),
+            view([17.0, 2.0, 16.5], north),
+        ];
+        let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1]));
+        let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32]));
+        let appeared = |views_b: &[View], cfg: &CompareConfig| {
+            let b = Traversal {
+                cloud: &before,
+                views: views_b,
+                tracks: Some(&tracks_b),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let a = Traversal {
+                cloud: &after,
+                views: &views_a,
+                tracks: Some(&tracks_a),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let res = compare_clouds(&b, &a, cfg).unwrap();
+            assert!(res.after.label[..n0].iter().all(|l| l.is_none()));
+            res.after.label[n0..]
+                .iter()
+                .filter(|l| **l == Some(ChangeKind::Appeared))
+                .count()
+        };
+        let cfg = CompareConfig::default();
+        let wall = after.len() - n0;
+        let in_front = [view([15.0, 0.0, 16.5], north)];
+        let behind = [view([15.0, 22.0, 16.5], south)];
+        assert!(appeared(&in_front, &cfg) > wall * 8 / 10);
+        assert_eq!(appeared(&behind, &cfg), 0);
+        let off = CompareConfig {
+            fov_max_facing_deg: 180.0,
+            ..cfg
+        };
+        assert!(appeared(&behind, &off) > wall * 8 / 10);
     }
 
     #[test]

@@ -34,6 +34,9 @@ pub struct ViewTest {
     pub max_incidence_deg: f64,
     /// Cameras that must see the point (the paper: 1).
     pub min_views: usize,
+    /// Largest angle between the point's outward normal (where [`in_view`] is given one) and
+    /// the direction to the camera, degrees; 180: no test.
+    pub max_facing_deg: f64,
 }
 
 /// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
@@ -42,9 +45,15 @@ pub struct ViewTest {
 /// `normals` gives the point's surface normal, at most `test.max_incidence_deg` from it. A
 /// surface seen only at a grazing angle, or by a single image, is one SfM does not
 /// reconstruct, so its absence from the other epoch is no evidence of a change.
+///
+/// Where `outward` gives a point's normal turned towards the cameras that reconstructed it
+/// (zero: unknown), a camera behind that surface, farther than `test.max_facing_deg` from the
+/// normal, does not count either: it would look at the back of a facade, through the
+/// building.
 pub fn in_view(
     points: &[[f64; 3]],
     normals: Option<&[[f32; 3]]>,
+    outward: Option<&[[f32; 3]]>,
     views: &[View],
     test: &ViewTest,
     occupancy: Option<&Occupancy>,
@@ -54,6 +63,7 @@ pub fn in_view(
     let tree = LocalTree::new(&centres, origin);
     let cos_min = test.max_incidence_deg.to_radians().cos();
     let incidence = test.max_incidence_deg < 90.0;
+    let cos_facing = test.max_facing_deg.to_radians().cos();
     let need = test.min_views.max(1);
     let range_sq = test.range_m * test.range_m;
     (0..points.len())
@@ -61,16 +71,22 @@ pub fn in_view(
         .map(|i| {
             let p = points[i];
             let n = normals.map(|n| n[i]).filter(|n| *n != [0.0; 3]);
+            let out = outward
+                .map(|o| o[i])
+                .filter(|o| *o != [0.0; 3] && test.max_facing_deg < 180.0);
             let sees = |c: usize| {
                 let v = &views[c];
-                let facing = !incidence
-                    || n.is_none_or(|n| {
-                        let d = sub(centres[c], p);
-                        let len = length(d);
-                        let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
-                        len > 0.0 && dot.abs() >= cos_min * len
-                    });
-                facing
+                let d = sub(centres[c], p);
+                let cos_to = |n: [f32; 3]| {
+                    let len = length(d);
+                    let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
+                    (len > 0.0).then(|| dot / len)
+                };
+                let grazing_ok =
+                    !incidence || n.is_none_or(|n| cos_to(n).is_some_and(|c| c.abs() >= cos_min));
+                let front_ok = out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
+                grazing_ok
+                    && front_ok
                     && v.camera
                         .project(v.pose.cam_from_world(p))
                         .is_some_and(|px| v.camera.in_image(px))
@@ -493,8 +509,9 @@ mod tests {
             range_m: 100.0,
             max_incidence_deg: 90.0,
             min_views: 1,
+            max_facing_deg: 180.0,
         };
-        let seen = in_view(&pts, None, &[view.clone()], &paper, None, [0.0; 3]);
+        let seen = in_view(&pts, None, None, &[view.clone()], &paper, None, [0.0; 3]);
         assert_eq!(seen, vec![true, false, false, false]);
         // The viewing angle: a wall facing the camera is seen, one seen edge-on (its normal
         // across the ray) is not; a degenerate normal is not tested.
@@ -507,6 +524,7 @@ mod tests {
         let seen = in_view(
             &ahead,
             Some(&normals),
+            None,
             &[view.clone()],
             &angle,
             None,
@@ -519,7 +537,7 @@ mod tests {
             ..paper
         };
         assert_eq!(
-            in_view(&ahead, None, &[view.clone()], &two, None, [0.0; 3]),
+            in_view(&ahead, None, None, &[view.clone()], &two, None, [0.0; 3]),
             vec![false; 3]
         );
         let beside = View {
@@ -530,9 +548,40 @@ mod tests {
             ..view.clone()
         };
         assert_eq!(
-            in_view(&ahead, None, &[view.clone(), beside], &two, None, [0.0; 3]),
+            in_view(
+                &ahead,
+                None,
+                None,
+                &[view.clone(), beside],
+                &two,
+                None,
+                [0.0; 3]
+            ),
             vec![true; 3]
         );
+        // The facing test: a surface whose own cameras saw it from +z (outward normal +z)
+        // lies with its back to this camera at the origin; one seen from -z faces it, one
+        // tilted 80 degrees away still has the camera in front of its plane, and an unknown
+        // side (zero) is not tested.
+        let tilted = [0.0, (80f32).to_radians().sin(), -(80f32).to_radians().cos()];
+        let sides = [[0.0; 3], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0], tilted];
+        let ahead = [[0.0, 0.0, 10.0]; 4];
+        let front = ViewTest {
+            max_facing_deg: 90.0,
+            ..paper
+        };
+        let one = [view.clone()];
+        let seen =
+            |test: &ViewTest| in_view(&ahead, None, Some(&sides), &one, test, None, [0.0; 3]);
+        assert_eq!(seen(&front), vec![true, true, false, true]);
+        assert_eq!(
+            seen(&ViewTest {
+                max_facing_deg: 60.0,
+                ..paper
+            }),
+            vec![true, true, false, false]
+        );
+        assert_eq!(seen(&paper), vec![true; 4]);
     }
 
     #[test]

@@ -797,7 +797,7 @@ fn compare_tile(
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));
     // The tracks as view indices; the clouds need not keep their copy of the image ids.
-    let (tracks_b, tracks_a) = if cfg.compare.free_space_check {
+    let (tracks_b, tracks_a) = if cfg.compare.needs_tracks() {
         (tile_tracks(&before, &ids_b), tile_tracks(&after, &ids_a))
     } else {
         (None, None)

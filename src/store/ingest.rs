@@ -181,7 +181,8 @@ pub struct IngestOptions {
     /// or to exercise spilling in tests). `None`: what the budget gives.
     pub staging_limit_bytes: Option<u64>,
     /// Keep up to four image ids of each COLMAP point's track (the tiles' `track_images`
-    /// column): what the free-space check needs (`compare.free_space_check`).
+    /// column): what the free-space check and the facing test need
+    /// ([`CompareConfig::needs_tracks`](crate::config::CompareConfig::needs_tracks)).
     pub keep_tracks: bool,
 }
 
@@ -215,7 +216,7 @@ impl IngestOptions {
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.fov_range_m,
             staging_limit_bytes: None,
-            keep_tracks: cfg.compare.free_space_check,
+            keep_tracks: cfg.compare.needs_tracks(),
         })
     }
 
@@ -237,7 +238,7 @@ impl IngestOptions {
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.fov_range_m,
             staging_limit_bytes: None,
-            keep_tracks: cfg.compare.free_space_check,
+            keep_tracks: cfg.compare.needs_tracks(),
         }
     }
 }
