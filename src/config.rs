@@ -242,6 +242,12 @@ pub struct CompareConfig {
     /// Most hops of the gated flood fill (its reach is this times `repopulate_radius_m`; the
     /// tile buffer must cover it for tiles to agree).
     pub repopulate_max_hops: u32,
+    /// Largest camera-to-point distance of the field-of-view check for the points the gated
+    /// fill reaches, metres (`fov_range_m` holds for the changes it grows from). A reached
+    /// point touches a confirmed change, so a farther view of its place is enough: on the
+    /// synthetic cities business 1, 2 and residential 1, 2, mean mIoU 0.814 / 0.820 / 0.822 /
+    /// 0.820 at 50 / 65 / 80 / 120 m, changed objects found 510 / 516 / 517 / 517.
+    pub repopulate_fov_range_m: f64,
     /// Keep a change only where the other traversal gives evidence of absence: a ray from one
     /// of its cameras to a point it reconstructed (the COLMAP track says which cameras saw
     /// which point) passes through the change's place. Changes whose response reaches
@@ -394,6 +400,7 @@ impl Default for CompareConfig {
             repopulate_ground: false,
             repopulate_gated: true,
             repopulate_max_hops: 10,
+            repopulate_fov_range_m: 80.0,
             free_space_check: true,
             free_space_voxel_m: 1.0,
             free_space_margin_m: 2.0,
@@ -409,6 +416,16 @@ impl CompareConfig {
     /// the ground would block every low line of sight).
     pub fn occlusion_on(&self) -> bool {
         self.fov_check && self.fov_occlusion && self.remove_ground
+    }
+
+    /// The largest camera-to-point distance any field-of-view check uses: how far from a
+    /// tile the store's camera index must look.
+    pub fn camera_range_m(&self) -> f64 {
+        if self.repopulate && self.repopulate_gated {
+            self.fov_range_m.max(self.repopulate_fov_range_m)
+        } else {
+            self.fov_range_m
+        }
     }
 
     /// Whether the comparison reads the COLMAP tracks: the free-space check walks their rays
@@ -517,6 +534,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     (
         "compare.repopulate_max_hops",
         "most hops of the gated fill (reach = hops x repopulate_radius_m)",
+    ),
+    (
+        "compare.repopulate_fov_range_m",
+        "largest camera-to-point distance of the field-of-view check for the points the gated fill reaches, metres",
     ),
     ("compare.free_space_check", "keep a change only where rays of the other traversal (its cameras to the points their tracks saw) cross its place; ingest keeps the COLMAP tracks when on"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
@@ -830,6 +851,10 @@ mod tests {
                 "compare.fov_max_incidence_deg",
             ),
             ("[compare]\nfov_min_views = 0\n", "compare.fov_min_views"),
+            (
+                "[compare]\nrepopulate_fov_range_m = 0.0\n",
+                "compare.repopulate_fov_range_m",
+            ),
             (
                 "[compare]\nfov_max_facing_deg = 0.0\n",
                 "compare.fov_max_facing_deg",

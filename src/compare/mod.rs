@@ -429,6 +429,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be a finite number >= 0 (0: the fixed isolated_radius_m)",
         );
     }
+    if !(cfg.repopulate_fov_range_m > 0.0 && cfg.repopulate_fov_range_m.is_finite()) {
+        return bad(
+            "repopulate_fov_range_m",
+            cfg.repopulate_fov_range_m.to_string(),
+            "must be a finite number of metres > 0",
+        );
+    }
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
         ("fov_occlusion_margin_m", cfg.fov_occlusion_margin_m),
@@ -802,6 +809,7 @@ fn direction(
         pr,
         rays.as_ref(),
         Some(&cand_response),
+        cfg.fov_range_m,
         cfg,
         origin,
     );
@@ -874,7 +882,18 @@ fn direction(
                 .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
                 .collect();
             let far_kept: Vec<usize> = far.iter().map(|&k| idx[k]).collect();
-            let (_, seen) = check_visibility(&far_kept, q, pq, r, pr, None, None, cfg, origin);
+            let (_, seen) = check_visibility(
+                &far_kept,
+                q,
+                pq,
+                r,
+                pr,
+                None,
+                None,
+                cfg.repopulate_fov_range_m,
+                cfg,
+                origin,
+            );
             let mut ok = vec![false; idx.len()];
             for (&k, s) in far.iter().zip(seen) {
                 ok[k] = s;
@@ -960,6 +979,7 @@ fn check_visibility(
     pr: &Prepared,
     rays: Option<&visibility::RaySet<'_>>,
     response: Option<&[f32]>,
+    range_m: f64,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
@@ -968,7 +988,7 @@ fn check_visibility(
     let mut fov = None;
     let view_check = cfg.fov_check && !r.views.is_empty();
     let test = visibility::ViewTest {
-        range_m: cfg.fov_range_m,
+        range_m,
         max_incidence_deg: cfg.fov_max_incidence_deg,
         min_views: cfg.fov_min_views,
         max_facing_deg: cfg.fov_max_facing_deg,

@@ -960,6 +960,15 @@ fn compare_one(
         rec.before_counts = Some((&t.result.before.counts).into());
         rec.after_counts = Some((&t.result.after.counts).into());
         rec.warnings.extend(t.result.warnings);
+        let (indexed_m, needed_m) = (
+            store.manifest().camera_range_m,
+            cfg.compare.camera_range_m(),
+        );
+        if indexed_m < needed_m {
+            rec.warnings.push(format!(
+                "the store indexes cameras within {indexed_m} m of a tile, the field-of-view check looks {needed_m} m far: farther cameras are not tried (ingest again with this configuration to use them)"
+            ));
+        }
         Ok(true)
     })();
     match result {

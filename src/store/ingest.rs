@@ -172,7 +172,8 @@ pub struct IngestOptions {
     pub force: bool,
     /// Largest chunk read at once, points (made smaller for small budgets).
     pub chunk_points: usize,
-    /// Range of the camera index, metres (the field-of-view check's range).
+    /// Range of the camera index, metres (the field-of-view check's longest range,
+    /// [`CompareConfig::camera_range_m`](crate::config::CompareConfig::camera_range_m)).
     pub camera_range_m: f64,
     /// Step of the position grid, CRS units (`tiling.position_step`); 0 = automatic
     /// ([`Grid::position_steps_per_unit`]).
@@ -214,7 +215,7 @@ impl IngestOptions {
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
             force: false,
             chunk_points: cfg.input.chunk_points,
-            camera_range_m: cfg.compare.fov_range_m,
+            camera_range_m: cfg.compare.camera_range_m(),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         })
@@ -236,7 +237,7 @@ impl IngestOptions {
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
             force: false,
             chunk_points: cfg.input.chunk_points,
-            camera_range_m: cfg.compare.fov_range_m,
+            camera_range_m: cfg.compare.camera_range_m(),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         }
