@@ -149,7 +149,10 @@ pub struct CompareConfig {
     /// Largest camera-to-point distance of the field-of-view check, metres. About the depth to
     /// which street-level SfM still triangulates surfaces: beyond it, a place inside some
     /// frustum of the other traversal was still not reconstructable there, so its absence is
-    /// no evidence of a change (50 m; 100 m flagged far facades of streets driven once).
+    /// no evidence of a change (100 m flagged far facades of streets driven once). On the
+    /// synthetic cities business 1, 2 and residential 1, 2: mean mIoU 0.821 / 0.822 / 0.819 /
+    /// 0.805 at 45 / 50 / 55 / 60 m, changed objects found 501 / 517 / 528 / 537; 55 m is the
+    /// first range that finds every crane.
     pub fov_range_m: f64,
     /// Largest angle between a camera's viewing ray and the point's surface normal for the
     /// field-of-view check to count that camera, degrees; 90 = no angle test (the paper).
@@ -373,7 +376,7 @@ impl Default for CompareConfig {
             isolated_min_neighbors: 3,
             isolated_spacing_factor: 1.0,
             fov_check: true,
-            fov_range_m: 50.0,
+            fov_range_m: 55.0,
             fov_max_incidence_deg: 90.0,
             fov_min_views: 1,
             fov_max_facing_deg: 90.0,
