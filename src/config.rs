@@ -168,7 +168,10 @@ pub struct CompareConfig {
     /// its frustum holds, and an unreconstructed facade has nothing of the other epoch near
     /// it either. 90: the camera must be in front of the surface's plane. On the synthetic
     /// cities business 1, 2 and residential 1, 2: mean mIoU 0.795 -> 0.814, objects found
-    /// unchanged (510). Needs tracks (COLMAP inputs); skipped with a warning without them.
+    /// unchanged (510). Runs with or without `free_space_check`. Needs tracks (COLMAP inputs);
+    /// skipped with a warning without them. A point's side comes from its track's cameras
+    /// within [`camera_range_m`](Self::camera_range_m) (which every tile holding the point
+    /// lists; 55 m instead of 80 m lowered the mean mIoU to 0.814).
     pub fov_max_facing_deg: f64,
     /// Count a camera only if its line of sight to the place crosses none of the other
     /// epoch's (non-ground) points: the far side of a building, or a facade behind a tree,
@@ -431,10 +434,15 @@ impl CompareConfig {
         }
     }
 
+    /// Whether the field-of-view check runs its facing test (`fov_max_facing_deg`).
+    pub fn facing_on(&self) -> bool {
+        self.fov_check && self.fov_max_facing_deg < 180.0
+    }
+
     /// Whether the comparison reads the COLMAP tracks: the free-space check walks their rays
-    /// and the facing test of the field-of-view check orients normals by them.
+    /// and the facing test orients normals by them.
     pub fn needs_tracks(&self) -> bool {
-        self.free_space_check || (self.fov_check && self.fov_max_facing_deg < 180.0)
+        self.free_space_check || self.facing_on()
     }
 }
 
@@ -505,7 +513,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
          isolated_min_neighbors-th nearest stable point (0 = the fixed radius, as the paper)",
     ),
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
-    ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check, metres"),
+    ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check for the changes (the points the gated fill reaches: repopulate_fov_range_m), and of a free-space ray, metres"),
     ("compare.fov_max_incidence_deg", "largest angle between a camera's ray and the point's surface normal for the field-of-view check, degrees; 90 = no test (paper)"),
     ("compare.fov_min_views", "cameras of the other traversal that must see a changed point (paper: 1)"),
     ("compare.fov_max_facing_deg", "for a change with nothing of the other traversal within free_space_keep_response_m: largest angle between its outward normal (turned towards its own track's cameras) and the direction to a camera of the other traversal, degrees; 180 = no test (paper)"),
@@ -542,11 +550,11 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "compare.repopulate_fov_range_m",
         "largest camera-to-point distance of the field-of-view check for the points the gated fill reaches, metres",
     ),
-    ("compare.free_space_check", "keep a change only where rays of the other traversal (its cameras to the points their tracks saw) cross its place; ingest keeps the COLMAP tracks when on"),
+    ("compare.free_space_check", "keep a change only where rays of the other traversal (its cameras to the points their tracks saw) cross its place; ingest keeps the COLMAP tracks when on (or when the facing test is)"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
     ("compare.free_space_margin_m", "length of each ray left out before its point, metres"),
     ("compare.free_space_min_rays", "rays through a point's voxel needed as evidence of absence"),
-    ("compare.free_space_keep_response_m", "a change whose filtered response reaches this needs no ray through it (nothing of the other traversal near), metres"),
+    ("compare.free_space_keep_response_m", "a change whose filtered response reaches this needs no ray through it (nothing of the other traversal near) but must pass the facing test, metres"),
     ("compare.free_space_reach_m", "only the last this many metres of each ray count (with the fill's reach, within tiling.buffer_m), metres"),
     ("eval.range_m", "changed points farther than this from the camera are not projected, metres (paper: 100)"),
     ("eval.disc_radius_px", "radius of the disc drawn per projected point, pixels (paper: 20)"),
@@ -771,6 +779,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn tracks_and_camera_range_follow_the_checks_that_use_them() {
+        let c = CompareConfig::default();
+        assert!(c.needs_tracks() && c.facing_on());
+        assert_eq!(c.camera_range_m(), 80.0);
+        // The facing test alone still needs the tracks; neither test, none.
+        let facing_only = CompareConfig {
+            free_space_check: false,
+            ..c.clone()
+        };
+        assert!(facing_only.needs_tracks());
+        let neither = CompareConfig {
+            fov_max_facing_deg: 180.0,
+            ..facing_only
+        };
+        assert!(!neither.needs_tracks() && !neither.facing_on());
+        // Without the gated fill the index reaches the changes' range only.
+        let paper_fill = CompareConfig {
+            repopulate_gated: false,
+            ..c
+        };
+        assert_eq!(paper_fill.camera_range_m(), paper_fill.fov_range_m);
+    }
+
+    #[test]
     fn default_toml_matches_dump() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/default.toml");
         let on_disk = std::fs::read_to_string(&path).unwrap();
@@ -858,6 +890,7 @@ mod tests {
                 "[compare]\nrepopulate_fov_range_m = 0.0\n",
                 "compare.repopulate_fov_range_m",
             ),
+            ("[compare]\nfov_range_m = nan\n", "compare.fov_range_m"),
             (
                 "[compare]\nfov_max_facing_deg = 0.0\n",
                 "compare.fov_max_facing_deg",

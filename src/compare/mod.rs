@@ -33,11 +33,16 @@
 //!    sparsely seen vehicle, crane lattice or far facade has its few points metres apart,
 //!    and a fixed 2 m would call every one of them isolated;
 //! 7. the field-of-view check ([`visibility::in_view`]) and, beyond the paper, the
-//!    free-space check ([`visibility::free_space_hits`]);
+//!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
+//!    traversal through its place, unless nothing of that traversal lies within
+//!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
+//!    its surface (the facing test, `fov_max_facing_deg`);
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
 //!    flood fill: from the kept points through the full non-ground points whose *own*
-//!    response exceeds τ_cd and that pass the same visibility checks as the seeds, in hops
+//!    response exceeds τ_cd and that a camera of the other traversal sees (the field-of-view
+//!    check with occlusion, within `repopulate_fov_range_m`; no ray or facing test: they cost
+//!    cranes and demolished facades, whose middles no ray crosses), in hops
 //!    of `repopulate_radius_m`. 1.5 m is a few times the spacing of the full SfM cloud at
 //!    street range, so the hops cross the holes the stable subset (about a third of the
 //!    points at τ_ss = 7) leaves; the gate stops the fill at the unchanged surfaces an object
@@ -118,7 +123,8 @@ pub struct Traversal<'a> {
     /// (the field-of-view and free-space checks are then skipped with a warning).
     pub views: &'a [View],
     /// Per point of `cloud`, the indices into `views` of the images that saw it (COLMAP
-    /// tracks); `None` when unknown (the free-space check is then skipped).
+    /// tracks); `None` when unknown (the free-space check and the facing test are then
+    /// skipped).
     pub tracks: Option<&'a Tracks>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
@@ -224,6 +230,7 @@ pub struct StageCounts {
     pub above_threshold: usize,
     pub after_isolated: usize,
     pub after_fov: usize,
+    /// Candidates left after every visibility test: the free-space check and the facing test.
     pub after_free_space: usize,
     pub labelled: usize,
 }
@@ -241,7 +248,8 @@ pub struct EpochResult {
     /// Per point: member of the stable subset.
     pub stable: Vec<bool>,
     /// Per point: the last stage a stable point passed, for debugging and ablations:
-    /// 0 not stable, 1 responded, 2 above τ_cd, 3 not isolated, 4 in view, 5 free space seen.
+    /// 0 not stable, 1 responded, 2 above τ_cd, 3 not isolated, 4 in view, 5 kept by the
+    /// free-space check and the facing test (when either runs).
     pub stage: Vec<u8>,
     pub counts: StageCounts,
 }
@@ -429,12 +437,17 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be a finite number >= 0 (0: the fixed isolated_radius_m)",
         );
     }
-    if !(cfg.repopulate_fov_range_m > 0.0 && cfg.repopulate_fov_range_m.is_finite()) {
-        return bad(
-            "repopulate_fov_range_m",
-            cfg.repopulate_fov_range_m.to_string(),
-            "must be a finite number of metres > 0",
-        );
+    for (field, v) in [
+        ("fov_range_m", cfg.fov_range_m),
+        ("repopulate_fov_range_m", cfg.repopulate_fov_range_m),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return bad(
+                field,
+                v.to_string(),
+                "must be a finite number of metres > 0",
+            );
+        }
     }
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
@@ -772,8 +785,7 @@ fn direction(
             kind_name(kind)
         ));
     }
-    if cfg.fov_check && cfg.fov_max_facing_deg < 180.0 && q.tracks.is_none() && !r.views.is_empty()
-    {
+    if cfg.facing_on() && (q.tracks.is_none() || q.views.is_empty()) && !r.views.is_empty() {
         warnings.push(format!(
             "{}: no tracks for the changed points' own traversal (not a COLMAP model, or a store ingested without them); facing test of the field-of-view check skipped",
             kind_name(kind)
@@ -792,7 +804,7 @@ fn direction(
         _ => {
             if cfg.free_space_check {
                 warnings.push(format!(
-                    "{}: no camera-to-point rays for the other traversal (it has no tracks: not a COLMAP model, or a store ingested with compare.free_space_check off); free-space check skipped",
+                    "{}: no camera-to-point rays for the other traversal (it has no tracks: not a COLMAP model, or a store ingested with compare.free_space_check off and fov_max_facing_deg = 180); free-space check skipped",
                     kind_name(kind)
                 ));
             }
@@ -841,7 +853,7 @@ fn direction(
         .filter(|&i| keep[i])
         .map(|i| cand[i])
         .collect();
-    if cfg.free_space_check {
+    if cfg.free_space_check || cfg.facing_on() {
         for &j in &seeds {
             stage[pq.kept[pq.stable[j]]] = 5;
         }
@@ -851,8 +863,9 @@ fn direction(
     }
     if cfg.repopulate && cfg.repopulate_gated && !seeds.is_empty() {
         // A point the fill reaches must itself be far from the other epoch (its own response
-        // over the full non-ground cloud, no filter) and, like the seeds, pass the visibility
-        // checks, or the fill runs from a seed at the edge of the other traversal's view into
+        // over the full non-ground cloud, no filter) and, like the seeds, be in view of the
+        // other traversal (the field-of-view check, farther: it touches a confirmed change), or
+        // the fill runs from a seed at the edge of the other traversal's view into
         // the surfaces that traversal never saw. Both are computed only for reached points.
         let own_response = |idx: &[usize]| -> Vec<f32> {
             let xyz: Vec<[f64; 3]> = idx.iter().map(|&j| pq.kept_xyz[j]).collect();
@@ -1038,12 +1051,12 @@ fn check_visibility(
             keep[i] = h >= cfg.free_space_min_rays;
         }
     }
-    if let (true, true, Some(tracks)) = (view_check, cfg.fov_max_facing_deg < 180.0, q.tracks) {
+    if let (true, true, Some(tracks)) = (view_check, cfg.facing_on(), q.tracks) {
         let far: Vec<usize> = (0..points.len())
             .filter(|&i| keep[i] && exempt(i))
             .collect();
         let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
-        let outward = outward_normals(&far_kept, q, tracks, pq);
+        let outward = outward_normals(&far_kept, q, tracks, pq, cfg.camera_range_m());
         for (&i, s) in far.iter().zip(in_view(&far, Some(&outward))) {
             keep[i] = s;
         }
@@ -1052,14 +1065,15 @@ fn check_visibility(
 }
 
 /// The normals of the points `kept` (indices into `pq.kept_xyz`) of the query traversal `q`,
-/// each turned towards the cameras of its own track (the side of the surface they saw); zero
-/// where the normal is degenerate or the track says nothing (no views, or cameras on both
-/// sides in balance).
+/// each turned towards the cameras of its own track within `max_dist_m` (the side of the
+/// surface they saw); zero where the normal is degenerate or the track says nothing (no
+/// views, or cameras on both sides in balance).
 fn outward_normals(
     kept: &[usize],
     q: &Traversal<'_>,
     tracks: &Tracks,
     pq: &Prepared,
+    max_dist_m: f64,
 ) -> Vec<[f32; 3]> {
     kept.iter()
         .map(|&j| {
@@ -1068,6 +1082,9 @@ fn outward_normals(
                 return n;
             }
             let p = pq.kept_xyz[j];
+            // Only the track's cameras within `max_dist_m`: every tile whose box holds the
+            // point lists those (the store indexes cameras to `camera_range_m`), so the side
+            // does not depend on the tile.
             let side: f64 = tracks
                 .of(pq.kept[j])
                 .iter()
@@ -1077,7 +1094,7 @@ fn outward_normals(
                     let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
                     let dot =
                         d[0] * f64::from(n[0]) + d[1] * f64::from(n[1]) + d[2] * f64::from(n[2]);
-                    if len > 0.0 {
+                    if len > 0.0 && len <= max_dist_m {
                         dot / len
                     } else {
                         0.0
@@ -1116,10 +1133,12 @@ mod tests {
         assert!(Tracks::default().is_empty());
     }
 
-    /// A wall that appeared 9 m from anything of the before epoch (so no ray has to confirm
-    /// it), seen by the after drive from its front: kept when a before camera stood in front
-    /// of it too, dropped when the only before camera looked at its back (through the
-    /// building it would belong to), kept again with the facing test off.
+    /// Two walls that appeared 9 m from anything of the before epoch (so no ray has to
+    /// confirm them), 16 m apart (beyond the fill's reach): the after drive saw the first from
+    /// the south and the second from the north. Before cameras north of both walls stand in
+    /// front of the second and behind the first, which is dropped (they would look through
+    /// the building it belongs to); cameras south of both, the other way round; with the
+    /// facing test off both walls are kept.
     #[test]
     fn facing_test_needs_a_camera_in_front_of_a_far_change() {
         use crate::camera::CameraModel;
@@ -1145,7 +1164,7 @@ mod tests {
         };
         // Both epochs: a strip of street (y 0..3) and a wall at y = 25.
         let mut common = Vec::new();
-        for i in 0..60 {
+        for i in 0..100 {
             for j in 0..7 {
                 common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
             }
@@ -1168,21 +1187,31 @@ mod tests {
             c
         };
         let before = cloud(&common);
-        let mut after_pts = common.clone();
-        let n0 = after_pts.len();
-        for i in 0..41 {
-            for k in 0..21 {
-                after_pts.push([10.0 + i as f64 * 0.25, 12.0, 15.0 + k as f64 * 0.25]);
-            }
-        }
-        let after = cloud(&after_pts);
-        // The after drive at y = 2, looking north at the new wall's front.
+        // After: views 0, 1 at y = 2 looking north, 2, 3 at y = 22 looking south; the common
+        // points seen by 0, 1, the first wall (x 10..20) by 0, 1, the second (x 36..44) by
+        // 2, 3.
         let views_a = [
             view([13.0, 2.0, 16.5], north),
             view([17.0, 2.0, 16.5], north),
+            view([38.0, 22.0, 16.5], south),
+            view([42.0, 22.0, 16.5], south),
         ];
-        let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1]));
+        let mut after_pts = common.clone();
+        let mut lists = vec![vec![0u32, 1]; common.len()];
+        let n0 = after_pts.len();
+        for (x0, seen_by) in [(10.0, [0u32, 1]), (36.0, [2, 3])] {
+            for i in 0..33 {
+                for k in 0..21 {
+                    after_pts.push([x0 + i as f64 * 0.25, 12.0, 15.0 + k as f64 * 0.25]);
+                    lists.push(seen_by.to_vec());
+                }
+            }
+        }
+        let wall_n = 33 * 21;
+        let after = cloud(&after_pts);
+        let tracks_a = Tracks::from_lists(lists);
         let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32]));
+        // Appeared points of the first and of the second wall.
         let appeared = |views_b: &[View], cfg: &CompareConfig| {
             let b = Traversal {
                 cloud: &before,
@@ -1200,22 +1229,34 @@ mod tests {
             };
             let res = compare_clouds(&b, &a, cfg).unwrap();
             assert!(res.after.label[..n0].iter().all(|l| l.is_none()));
-            res.after.label[n0..]
-                .iter()
-                .filter(|l| **l == Some(ChangeKind::Appeared))
-                .count()
+            let count = |r: std::ops::Range<usize>| {
+                res.after.label[r]
+                    .iter()
+                    .filter(|l| **l == Some(ChangeKind::Appeared))
+                    .count()
+            };
+            (count(n0..n0 + wall_n), count(n0 + wall_n..n0 + 2 * wall_n))
         };
         let cfg = CompareConfig::default();
-        let wall = after.len() - n0;
-        let in_front = [view([15.0, 0.0, 16.5], north)];
-        let behind = [view([15.0, 22.0, 16.5], south)];
-        assert!(appeared(&in_front, &cfg) > wall * 8 / 10);
-        assert_eq!(appeared(&behind, &cfg), 0);
+        let most = wall_n * 8 / 10;
+        let from_north = [
+            view([15.0, 22.0, 16.5], south),
+            view([40.0, 22.0, 16.5], south),
+        ];
+        let from_south = [
+            view([15.0, 0.0, 16.5], north),
+            view([40.0, 0.0, 16.5], north),
+        ];
+        let (first, second) = appeared(&from_north, &cfg);
+        assert!(first == 0 && second > most, "{first} {second}");
+        let (first, second) = appeared(&from_south, &cfg);
+        assert!(first > most && second == 0, "{first} {second}");
         let off = CompareConfig {
             fov_max_facing_deg: 180.0,
             ..cfg
         };
-        assert!(appeared(&behind, &off) > wall * 8 / 10);
+        let (first, second) = appeared(&from_north, &off);
+        assert!(first > most && second > most, "{first} {second}");
     }
 
     #[test]

@@ -911,7 +911,7 @@ pub fn compare_debug(
         let path = dir.join(format!("tile_{}_{}_{name}.ply", id.ix, id.iy));
         let mut comments = vec![format!(
             "citydiff compare --debug-tile {id}: stage 0 not stable, 1 responded, 2 above tau_cd, \
-             3 not isolated, 4 in view, 5 free space seen; change 1 disappeared, 2 appeared"
+             3 not isolated, 4 in view, 5 free space or facing kept; change 1 disappeared, 2 appeared"
         )];
         comments.extend(store.crs().and_then(crate::io::ply::crs_comment));
         write_ply(&path, &c, &props, &comments)?;
@@ -964,7 +964,7 @@ fn compare_one(
             store.manifest().camera_range_m,
             cfg.compare.camera_range_m(),
         );
-        if indexed_m < needed_m {
+        if cfg.compare.fov_check && indexed_m < needed_m {
             rec.warnings.push(format!(
                 "the store indexes cameras within {indexed_m} m of a tile, the field-of-view check looks {needed_m} m far: farther cameras are not tried (ingest again with this configuration to use them)"
             ));
