@@ -1006,32 +1006,38 @@ fn check_visibility(
         min_views: cfg.fov_min_views,
         max_facing_deg: cfg.fov_max_facing_deg,
     };
-    let in_view = |sel: &[usize], outward: Option<&[[f32; 3]]>| {
-        let sel_kept: Vec<usize> = sel.iter().map(|&i| kept[i]).collect();
-        let xyz: Vec<[f64; 3]> = sel.iter().map(|&i| points[i]).collect();
+    let exempt =
+        |i: usize| response.is_some_and(|r| f64::from(r[i]) >= cfg.free_space_keep_response_m);
+    if view_check {
         let normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
-            .then(|| sel_kept.iter().map(|&j| pq.normal(j)).collect());
-        visibility::in_view(
-            &xyz,
+            .then(|| kept.iter().map(|&j| pq.normal(j)).collect());
+        // The facing test, for the exempt points only (zero: no test), in the same pass.
+        let outward = match q.tracks {
+            Some(tracks) if cfg.facing_on() && response.is_some() => {
+                let far: Vec<usize> = (0..points.len()).filter(|&i| exempt(i)).collect();
+                let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
+                let mut outward = vec![[0.0f32; 3]; points.len()];
+                let sides = outward_normals(&far_kept, q, tracks, pq, cfg.camera_range_m());
+                for (&i, o) in far.iter().zip(sides) {
+                    outward[i] = o;
+                }
+                Some(outward)
+            }
+            _ => None,
+        };
+        let seen = visibility::seen_by(
+            &points,
             normals.as_deref(),
-            outward,
+            outward.as_deref(),
             r.views,
             &test,
             pr.occupancy.as_ref(),
             origin,
-        )
-    };
-    if view_check {
-        let all: Vec<usize> = (0..points.len()).collect();
-        let seen = in_view(&all, None);
-        keep.clone_from(&seen);
-        fov = Some(seen);
+        );
+        keep = seen.iter().map(|s| s.front).collect();
+        fov = Some(seen.iter().map(|s| s.any).collect());
     }
-    let Some(response) = response else {
-        return (fov, keep);
-    };
-    let exempt = |i: usize| f64::from(response[i]) >= cfg.free_space_keep_response_m;
-    if let Some(rays) = rays {
+    if let (Some(rays), Some(_)) = (rays, response) {
         let live: Vec<usize> = (0..points.len())
             .filter(|&i| keep[i] && !exempt(i))
             .collect();
@@ -1049,16 +1055,6 @@ fn check_visibility(
         );
         for (&i, h) in live.iter().zip(hits) {
             keep[i] = h >= cfg.free_space_min_rays;
-        }
-    }
-    if let (true, true, Some(tracks)) = (view_check, cfg.facing_on(), q.tracks) {
-        let far: Vec<usize> = (0..points.len())
-            .filter(|&i| keep[i] && exempt(i))
-            .collect();
-        let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
-        let outward = outward_normals(&far_kept, q, tracks, pq, cfg.camera_range_m());
-        for (&i, s) in far.iter().zip(in_view(&far, Some(&outward))) {
-            keep[i] = s;
         }
     }
     (fov, keep)

@@ -59,6 +59,32 @@ pub fn in_view(
     occupancy: Option<&Occupancy>,
     origin: [f64; 3],
 ) -> Vec<bool> {
+    seen_by(points, normals, outward, views, test, occupancy, origin)
+        .into_iter()
+        .map(|s| s.front)
+        .collect()
+}
+
+/// What [`seen_by`] finds for one point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Seen {
+    /// Enough cameras see it, whichever side of its surface they stand on.
+    pub any: bool,
+    /// Enough of them also stand in front of its surface (the same as `any` where `outward`
+    /// gives no normal).
+    pub front: bool,
+}
+
+/// [`in_view`]'s test with and without the facing test, in one pass over the cameras.
+pub fn seen_by(
+    points: &[[f64; 3]],
+    normals: Option<&[[f32; 3]]>,
+    outward: Option<&[[f32; 3]]>,
+    views: &[View],
+    test: &ViewTest,
+    occupancy: Option<&Occupancy>,
+    origin: [f64; 3],
+) -> Vec<Seen> {
     let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
     let tree = LocalTree::new(&centres, origin);
     let cos_min = test.max_incidence_deg.to_radians().cos();
@@ -74,6 +100,7 @@ pub fn in_view(
             let out = outward
                 .map(|o| o[i])
                 .filter(|o| *o != [0.0; 3] && test.max_facing_deg < 180.0);
+            // Whether camera `c` sees the point, and whether it also stands in front.
             let sees = |c: usize| {
                 let v = &views[c];
                 let d = sub(centres[c], p);
@@ -84,39 +111,43 @@ pub fn in_view(
                 };
                 let grazing_ok =
                     !incidence || n.is_none_or(|n| cos_to(n).is_some_and(|c| c.abs() >= cos_min));
-                let front_ok = out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
-                grazing_ok
-                    && front_ok
+                let seen = grazing_ok
                     && v.camera
                         .project(v.pose.cam_from_world(p))
                         .is_some_and(|px| v.camera.in_image(px))
-                    && occupancy.is_none_or(|o| !o.blocked(centres[c], p))
+                    && occupancy.is_none_or(|o| !o.blocked(centres[c], p));
+                let front = seen && out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
+                (seen, front)
+            };
+            // Counts of cameras that see it, and that see it from the front; true once both
+            // are enough.
+            let add = |count: &mut (usize, usize), c: usize| {
+                let (s, f) = sees(c);
+                count.0 += usize::from(s);
+                count.1 += usize::from(f);
+                count.0 >= need && count.1 >= need
             };
             // The nearest cameras first (they see most points); then every camera in range,
-            // unsorted: the count does not depend on the order. (Skipping the nearest ones in
+            // unsorted: the counts do not depend on the order. (Skipping the nearest ones in
             // the second pass saves nothing measurable: most points stop in the first.)
-            let (near_seen, all_tried) = tree.with_nearest(p, NEAR_VIEWS_FIRST, |near| {
-                let seen = near
-                    .iter()
-                    .filter(|&&(c, d_sq)| d_sq <= range_sq && sees(c))
-                    .count();
-                let all = near.len() < NEAR_VIEWS_FIRST
-                    || near.last().is_some_and(|&(_, d)| d > range_sq);
-                (seen, all)
-            });
-            if near_seen >= need {
-                return true;
-            }
-            if all_tried {
-                return false;
-            }
-            let mut seen = 0;
-            tree.any_within(p, test.range_m, |c| {
-                if sees(c) {
-                    seen += 1;
+            let mut count = (0, 0);
+            let all_tried = tree.with_nearest(p, NEAR_VIEWS_FIRST, |near| {
+                for &(c, d_sq) in near {
+                    if d_sq <= range_sq && add(&mut count, c) {
+                        break;
+                    }
                 }
-                seen >= need
-            })
+                near.len() < NEAR_VIEWS_FIRST || near.last().is_some_and(|&(_, d)| d > range_sq)
+            });
+            let done = count.0 >= need && count.1 >= need;
+            if !done && !all_tried {
+                count = (0, 0);
+                tree.any_within(p, test.range_m, |c| add(&mut count, c));
+            }
+            Seen {
+                any: count.0 >= need,
+                front: count.1 >= need,
+            }
         })
         .collect()
 }

@@ -191,8 +191,8 @@ impl IngestOptions {
     /// Options from a configuration: `[tiling]`, the radii of `[compare]` and `[register]`,
     /// `input.crs`, `input.chunk_points`, `pipeline.memory_budget_bytes`, the camera range
     /// (`CompareConfig::camera_range_m`) and whether tracks are kept
-    /// (`CompareConfig::needs_tracks`). The grid and buffer are checked here (in metres) and again once
-    /// the CRS unit is known.
+    /// (`CompareConfig::needs_tracks`). The grid and buffer are checked here (in metres) and
+    /// again once the CRS unit is known.
     pub fn from_config(cfg: &Config, store: &Path) -> Result<Self, StoreError> {
         let t = &cfg.tiling;
         let radii = neighbourhood_radii(cfg);
