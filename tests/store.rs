@@ -847,6 +847,57 @@ fn colmap_inputs_bring_their_cameras() {
     assert!(e.contains(".cdc") && e.contains("bytes"), "{e}");
 }
 
+/// The image ids of `epoch` that `store` lists for each tile.
+fn image_ids(store: &Store, epoch: Epoch) -> Vec<std::collections::BTreeSet<u32>> {
+    store
+        .tiles()
+        .iter()
+        .map(|&t| {
+            let seeing = store.cameras_seeing(epoch, t).unwrap();
+            seeing.images.iter().map(|im| im.id).collect()
+        })
+        .collect()
+}
+
+#[test]
+fn after_camera_index_looks_past_the_warp() {
+    // The same model in both epochs: with no pad the two indexes are equal; with one, the
+    // after epoch's lists every image the before epoch's does, and more (a camera the warp
+    // may bring within range of a tile).
+    let dir = tempfile::tempdir().unwrap();
+    let model = fixture("colmap-lund/bin");
+    let index = |pad: f64, name: &str| {
+        let mut o = lund_opts(&dir.path().join(name));
+        o.camera_range_m = 0.5;
+        o.after_camera_pad_m = pad;
+        run(&model, &model, &o).unwrap();
+        let store = Store::open(&dir.path().join(name)).unwrap();
+        (
+            image_ids(&store, Epoch::Before),
+            image_ids(&store, Epoch::After),
+        )
+    };
+    let (before, after) = index(0.0, "none");
+    assert_eq!(before, after);
+    let (before_p, after_p) = index(20.0, "pad");
+    assert_eq!(before_p, before, "the before index does not move");
+    assert!(before_p.iter().zip(&after_p).all(|(b, a)| b.is_subset(a)));
+    let more: usize = before_p
+        .iter()
+        .zip(&after_p)
+        .map(|(b, a)| a.len() - b.len())
+        .sum();
+    assert!(more > 0, "{before_p:?} {after_p:?}");
+    // The configuration's pad: the pre-alignment's reach plus the clamp's distance.
+    let cfg = citydiff::config::Config::default();
+    assert_eq!(
+        IngestOptions::from_config(&cfg, dir.path())
+            .unwrap()
+            .after_camera_pad_m,
+        cfg.register.max_rigid_offset_m + cfg.register.delta_reg_m2.sqrt()
+    );
+}
+
 #[test]
 fn buffer_is_checked_against_the_stage_radii() {
     let dir = tempfile::tempdir().unwrap();

@@ -175,6 +175,11 @@ pub struct IngestOptions {
     /// Range of the camera index, metres (the field-of-view check's longest range,
     /// [`CompareConfig::camera_range_m`](crate::config::CompareConfig::camera_range_m)).
     pub camera_range_m: f64,
+    /// How far the registration may move the after traversal's cameras, metres: the after
+    /// epoch's camera index looks this much beyond each tile's box, so that a camera the
+    /// warp brings within range is listed (the pre-alignment's largest offset plus the
+    /// distance of the Chamfer clamp, [`warp_reach_m`]).
+    pub after_camera_pad_m: f64,
     /// Step of the position grid, CRS units (`tiling.position_step`); 0 = automatic
     /// ([`Grid::position_steps_per_unit`]).
     pub position_step: f64,
@@ -217,6 +222,7 @@ impl IngestOptions {
             force: false,
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.camera_range_m(),
+            after_camera_pad_m: warp_reach_m(cfg),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         })
@@ -239,10 +245,18 @@ impl IngestOptions {
             force: false,
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.camera_range_m(),
+            after_camera_pad_m: warp_reach_m(&cfg),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         }
     }
+}
+
+/// How far the registration of `cfg` may move an after point or camera, metres: the rigid
+/// pre-alignment's largest offset plus the distance at which the Chamfer loss is clamped
+/// (the RBF warp is fitted to matches within it).
+pub fn warp_reach_m(cfg: &Config) -> f64 {
+    cfg.register.max_rigid_offset_m + cfg.register.delta_reg_m2.sqrt()
 }
 
 /// Progress events, for a progress bar. Called from the calling thread while reading and
@@ -813,6 +827,25 @@ fn build(
                 info.path.display()
             ));
         }
+        // The after cameras move with the warp: their index looks beyond each box by as far.
+        let after_boxes: BTreeMap<TileId, Aabb>;
+        let epoch_boxes = if epoch == Epoch::After && opts.after_camera_pad_m > 0.0 {
+            let pad = opts.after_camera_pad_m / grid.unit_m;
+            after_boxes = boxes
+                .iter()
+                .map(|(&id, b)| {
+                    let mut b = *b;
+                    for d in 0..3 {
+                        b.min[d] -= pad;
+                        b.max[d] += pad;
+                    }
+                    (id, b)
+                })
+                .collect();
+            &after_boxes
+        } else {
+            &boxes
+        };
         let cameras = if is_model && has_poses {
             Some(store_cameras(
                 tmp,
@@ -820,7 +853,7 @@ fn build(
                 &info.path,
                 (reprojected[k].as_ref(), crs),
                 grid,
-                &boxes,
+                epoch_boxes,
                 opts.camera_range_m,
                 &mut tiles,
             )?)
