@@ -127,7 +127,9 @@ pub struct CompareConfig {
     pub mean_filter_k: usize,
     /// Minimum filtered response for a change, τ_cd, metres.
     pub tau_cd_m: f64,
-    /// Largest angle between the normals of matched points, degrees.
+    /// Largest angle between the normals of matched points, degrees: 60, not Table I's 40
+    /// (SfM normals of street-level captures are noisy; over eight synthetic cities 60 gives
+    /// the higher mIoU on every one, for about as many objects found).
     pub normal_angle_deg: f64,
     /// Neighbours for PCA normals.
     pub normal_k: usize,
@@ -371,7 +373,7 @@ impl Default for CompareConfig {
             delta_cd_m: 10.0,
             mean_filter_k: 7,
             tau_cd_m: 2.0,
-            normal_angle_deg: 40.0,
+            normal_angle_deg: 60.0,
             normal_k: 10,
             normal_max_variation: 0.1,
             remove_ground: true,
@@ -498,7 +500,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
     ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7)"),
     ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
-    ("compare.normal_angle_deg", "largest angle between matched normals, degrees (paper: 40)"),
+    ("compare.normal_angle_deg", "largest angle between matched normals, degrees (Table I: 40)"),
     ("compare.normal_k", "neighbours for PCA normals"),
     (
         "compare.normal_max_variation",
@@ -845,7 +847,8 @@ mod tests {
         assert_eq!(c.compare.delta_cd_m, 10.0);
         assert_eq!(c.compare.mean_filter_k, 7);
         assert_eq!(c.compare.tau_cd_m, 2.0);
-        assert_eq!(c.compare.normal_angle_deg, 40.0);
+        // One of the README's exceptions to Table I (40 there).
+        assert_eq!(c.compare.normal_angle_deg, 60.0);
         assert_eq!(c.eval.range_m, 100.0);
         assert_eq!(c.eval.disc_radius_px, 20.0);
     }

@@ -75,6 +75,7 @@ ablation)
   for step in dual_threshold normal_check mean_filter isolated_removal fov_check repopulate; do
     row "no-$step" "$c" "$FAST[compare]\n$step = false\n"
   done
+  row paper-normal-angle "$c" "$FAST[compare]\nnormal_angle_deg = 40.0\n"
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"
   row paper-isolated-radius "$c" "$FAST[compare]\nisolated_spacing_factor = 0.0\n"
   row no-facing-test "$c" "$FAST[compare]\nfov_max_facing_deg = 180.0\n"
