@@ -419,6 +419,17 @@ impl Default for CompareConfig {
     }
 }
 
+impl RegisterConfig {
+    /// How far the registration moves a point from where it was matched, metres, as a
+    /// margin: the pre-alignment's largest offset plus the distance of the Chamfer clamp
+    /// (the warp is fitted to matches within it). Not a strict bound (ICP's vertical offset
+    /// and the RBF fit are not capped), but what the tile buffer and the after epoch's
+    /// camera index leave room for.
+    pub fn reach_m(&self) -> f64 {
+        self.max_rigid_offset_m + self.delta_reg_m2.max(0.0).sqrt()
+    }
+}
+
 impl CompareConfig {
     /// Whether the field-of-view check runs its occlusion test (it needs ground removal:
     /// the ground would block every low line of sight).
@@ -637,6 +648,13 @@ impl Config {
                 "register.delta_reg_m2",
                 r.delta_reg_m2.to_string(),
                 "must be positive",
+            );
+        }
+        if !(r.max_rigid_offset_m >= 0.0 && r.max_rigid_offset_m.is_finite()) {
+            return bad(
+                "register.max_rigid_offset_m",
+                r.max_rigid_offset_m.to_string(),
+                "must be at least 0 and finite",
             );
         }
         if !(r.lambda_reg >= 0.0) {
@@ -867,6 +885,10 @@ mod tests {
         for (text, field) in [
             ("[tiling]\nbuffer_m = 80.0\n", "tiling.buffer_m"),
             ("[register]\nbasis_points = 35\n", "register.basis_points"),
+            (
+                "[register]\nmax_rigid_offset_m = -1.0\n",
+                "register.max_rigid_offset_m",
+            ),
             ("[compare]\ntau_cd_m = -1.0\n", "compare.tau_cd_m"),
             (
                 "[compare]\nnormal_angle_deg = 120.0\n",

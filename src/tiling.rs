@@ -568,7 +568,7 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
         },
         Radius {
             name: "register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the registration context)".into(),
-            radius_m: r.max_rigid_offset_m + reg,
+            radius_m: r.reach_m(),
         },
     ]
 }

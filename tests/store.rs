@@ -888,14 +888,21 @@ fn after_camera_index_looks_past_the_warp() {
         .map(|(b, a)| a.len() - b.len())
         .sum();
     assert!(more > 0, "{before_p:?} {after_p:?}");
-    // The configuration's pad: the pre-alignment's reach plus the clamp's distance.
+    // The configuration's pad: the pre-alignment's 5 m plus the clamp's sqrt(10 m²), kept
+    // in the manifest.
     let cfg = citydiff::config::Config::default();
-    assert_eq!(
-        IngestOptions::from_config(&cfg, dir.path())
-            .unwrap()
-            .after_camera_pad_m,
-        cfg.register.max_rigid_offset_m + cfg.register.delta_reg_m2.sqrt()
-    );
+    let o = IngestOptions::from_config(&cfg, dir.path()).unwrap();
+    assert_eq!(o.after_camera_pad_m, 5.0 + 10f64.sqrt());
+    let pad = Store::open(&dir.path().join("pad")).unwrap();
+    assert_eq!(pad.manifest().after_camera_pad_m, 20.0);
+    // A store written before the pad was recorded reads as no pad.
+    let path = dir.path().join("pad/manifest.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    json.as_object_mut().unwrap().remove("after_camera_pad_m");
+    std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap()).unwrap();
+    let old = Store::open(&dir.path().join("pad")).unwrap();
+    assert_eq!(old.manifest().after_camera_pad_m, 0.0);
 }
 
 #[test]

@@ -969,6 +969,15 @@ fn compare_one(
                 "the store indexes cameras within {indexed_m} m of a tile, the field-of-view check looks {needed_m} m far: farther cameras are not tried (ingest again with this configuration to use them)"
             ));
         }
+        let (pad_m, reach_m) = (store.manifest().after_camera_pad_m, cfg.register.reach_m());
+        if cfg.compare.fov_check
+            && cfg.register.optimizer != crate::config::Optimizer::None
+            && pad_m < reach_m
+        {
+            rec.warnings.push(format!(
+                "the store's after camera index looks {pad_m} m past each tile, the registration may move a camera {reach_m} m: cameras it brings within range from farther are not tried (ingest again with this configuration to use them)"
+            ));
+        }
         Ok(true)
     })();
     match result {

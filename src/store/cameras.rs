@@ -27,7 +27,9 @@
 //! An image's view is the pyramid of its camera's field of view (the image border unprojected
 //! through the camera model, distortion included, and bounded by the extreme rays), cut at
 //! `range_m` along the viewing axis. A tile is seen when that pyramid meets the tile's buffered
-//! box (xy of the buffered bounds, z of the points of both epochs). The box test is the usual
+//! box (xy of the buffered bounds, z of the points of both epochs; for the after epoch, whose
+//! cameras the registration's warp moves later, the box grown by the ingest's
+//! `after_camera_pad_m` on every side). The box test is the usual
 //! conservative frustum-culling test (a box is rejected only when all its corners lie outside
 //! one face), so an image that sees a tile is never left out; one that just misses it near a
 //! corner may be listed. Cameras whose field of view cannot be bounded by a pyramid (wider than

@@ -175,10 +175,10 @@ pub struct IngestOptions {
     /// Range of the camera index, metres (the field-of-view check's longest range,
     /// [`CompareConfig::camera_range_m`](crate::config::CompareConfig::camera_range_m)).
     pub camera_range_m: f64,
-    /// How far the registration may move the after traversal's cameras, metres: the after
-    /// epoch's camera index looks this much beyond each tile's box, so that a camera the
-    /// warp brings within range is listed (the pre-alignment's largest offset plus the
-    /// distance of the Chamfer clamp, [`warp_reach_m`]).
+    /// How far past each tile's box the after epoch's camera index looks, metres: the
+    /// comparison moves the after cameras by the registration's warp, so a camera the warp
+    /// brings within range of a tile is listed (the registration's margin,
+    /// [`RegisterConfig::reach_m`](crate::config::RegisterConfig::reach_m)).
     pub after_camera_pad_m: f64,
     /// Step of the position grid, CRS units (`tiling.position_step`); 0 = automatic
     /// ([`Grid::position_steps_per_unit`]).
@@ -195,7 +195,8 @@ pub struct IngestOptions {
 impl IngestOptions {
     /// Options from a configuration: `[tiling]`, the radii of `[compare]` and `[register]`,
     /// `input.crs`, `input.chunk_points`, `pipeline.memory_budget_bytes`, the camera range
-    /// (`CompareConfig::camera_range_m`) and whether tracks are kept
+    /// (`CompareConfig::camera_range_m`), the after cameras' pad (`RegisterConfig::reach_m`)
+    /// and whether tracks are kept
     /// (`CompareConfig::needs_tracks`). The grid and buffer are checked here (in metres) and
     /// again once the CRS unit is known.
     pub fn from_config(cfg: &Config, store: &Path) -> Result<Self, StoreError> {
@@ -222,7 +223,7 @@ impl IngestOptions {
             force: false,
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.camera_range_m(),
-            after_camera_pad_m: warp_reach_m(cfg),
+            after_camera_pad_m: cfg.register.reach_m(),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         })
@@ -245,18 +246,11 @@ impl IngestOptions {
             force: false,
             chunk_points: cfg.input.chunk_points,
             camera_range_m: cfg.compare.camera_range_m(),
-            after_camera_pad_m: warp_reach_m(&cfg),
+            after_camera_pad_m: cfg.register.reach_m(),
             staging_limit_bytes: None,
             keep_tracks: cfg.compare.needs_tracks(),
         }
     }
-}
-
-/// How far the registration of `cfg` may move an after point or camera, metres: the rigid
-/// pre-alignment's largest offset plus the distance at which the Chamfer loss is clamped
-/// (the RBF warp is fitted to matches within it).
-pub fn warp_reach_m(cfg: &Config) -> f64 {
-    cfg.register.max_rigid_offset_m + cfg.register.delta_reg_m2.sqrt()
 }
 
 /// Progress events, for a progress bar. Called from the calling thread while reading and
@@ -966,6 +960,7 @@ fn build(
         crs_name: crs.map(|c| c.to_string()),
         grid: *grid,
         camera_range_m: opts.camera_range_m,
+        after_camera_pad_m: opts.after_camera_pad_m,
         epochs,
         warnings: warnings.clone(),
     };

@@ -238,6 +238,10 @@ pub struct Manifest {
     pub grid: Grid,
     /// Range of the camera index, metres.
     pub camera_range_m: f64,
+    /// How far past each tile's box the after epoch's camera index looks, metres (for the
+    /// registration's warp of the cameras; 0 in stores written before it was recorded).
+    #[serde(default)]
+    pub after_camera_pad_m: f64,
     /// Before, then after.
     pub epochs: Vec<EpochManifest>,
     /// What ingest warned about (also in its report).
@@ -637,7 +641,8 @@ impl Store {
     }
 
     /// The images of `epoch` whose view (within the manifest's `camera_range_m`) may meet
-    /// the buffered box of `tile` (see [`cameras`] for the test), with their cameras: read
+    /// the buffered box of `tile` (for the after epoch, the box grown by the manifest's
+    /// `after_camera_pad_m`) (see [`cameras`] for the test), with their cameras: read
     /// from the tile's camera file after checking its size and checksum. Empty for epochs
     /// without cameras.
     pub fn cameras_seeing(&self, epoch: Epoch, tile: TileId) -> Result<TileCameras, StoreError> {
