@@ -30,6 +30,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::{Cloud, TRACK_SAMPLE};
@@ -685,7 +686,6 @@ pub fn tile_tracks(cloud: &Cloud, image_ids: &[u32]) -> Option<Tracks> {
 pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     use crate::compare::{add_density_histogram, add_to_histogram, histogram_percentile};
     use crate::config::TauSsMode;
-    use rayon::prelude::*;
     let c = &cfg.compare;
     let mut out = [EpochStable::default(); 2];
     if !c.dual_threshold {
@@ -790,9 +790,8 @@ fn compare_tile(
     let warps = neighbour_warps(store, run, id)?;
     let warps_used = warps.len();
     let field = WarpField::new(warps);
-    for p in &mut after.xyz {
-        *p = field.apply(*p);
-    }
+    // Each point on its own: the same bits in any order.
+    after.xyz.par_iter_mut().for_each(|p| *p = field.apply(*p));
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));

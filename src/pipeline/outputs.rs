@@ -10,6 +10,7 @@
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::stitch::{ChangeLayer, Region, StitchOptions, StitchReport};
@@ -245,9 +246,8 @@ fn write_registered(
             }
         };
         let mut cloud = view.to_cloud_range(view.core_range());
-        for p in &mut cloud.xyz {
-            *p = field.apply(*p);
-        }
+        // Each point on its own: the same bits in any order.
+        cloud.xyz.par_iter_mut().for_each(|p| *p = field.apply(*p));
         if writer.is_none() {
             writer = Some(PlyWriter::create(
                 path,
