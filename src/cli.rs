@@ -427,10 +427,24 @@ pub fn run() -> ExitCode {
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("citydiff: error: {e:#}");
+            eprintln!("citydiff: error: {}", error_text(&e));
             ExitCode::from(EXIT_FATAL)
         }
     }
+}
+
+/// An error and its causes, joined by `: `, leaving out a cause the text already holds (the
+/// library's messages mostly name their source themselves).
+fn error_text(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.contains(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    out
 }
 
 /// `tracing` events to stderr: warnings and errors always, then info, debug and trace with

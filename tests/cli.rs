@@ -321,3 +321,73 @@ fn reconstruct_refuses_bad_mapping_options_before_colmap_runs() {
         assert!(!out.exists(), "nothing written for a refused option");
     }
 }
+
+#[test]
+fn detect_refuses_epochs_that_share_no_tile() {
+    // Two small clouds 100 km apart in the same CRS (a CRS mix-up, say): comparing them would
+    // call every point a change, so the pipeline refuses, naming both inputs and their spans.
+    let dir = tempfile::tempdir().unwrap();
+    let ply = |name: &str, x0: f64| {
+        let mut text = String::from(
+            "ply\nformat ascii 1.0\ncomment crs EPSG:32631\nelement vertex 400\nproperty double x\nproperty double y\nproperty double z\nend_header\n",
+        );
+        for i in 0..400 {
+            let (u, v) = (f64::from(i % 20), f64::from(i / 20));
+            text.push_str(&format!(
+                "{} {} {}\n",
+                x0 + 2.0 * u,
+                5_000_000.0 + 2.0 * v,
+                u * 0.1
+            ));
+        }
+        let path = dir.path().join(name);
+        std::fs::write(&path, text).unwrap();
+        path.to_string_lossy().into_owned()
+    };
+    let (b, a) = (ply("b.ply", 500_000.0), ply("a.ply", 600_000.0));
+    let out_dir = dir.path().join("run");
+    let out = citydiff(&[
+        "detect",
+        "--before",
+        &b,
+        "--after",
+        &a,
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("share no tile") && err.contains("b.ply") && err.contains("a.ply"),
+        "{err}"
+    );
+    assert!(err.contains("x 500000.0..500038.0"), "{err}");
+    assert!(!out_dir.join("changes.ply").exists());
+}
+
+#[test]
+fn an_error_names_its_cause_once() {
+    // The library's messages name their source themselves; the chain adds it only where not.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nan.ply");
+    std::fs::write(
+        &path,
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\nproperty double z\nend_header\n1 2 3\nnan 2 3\n",
+    )
+    .unwrap();
+    let p = path.to_str().unwrap();
+    let out_dir = dir.path().join("run");
+    let out = citydiff(&[
+        "detect",
+        "--before",
+        p,
+        "--after",
+        p,
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("non-finite coordinate").count(), 1, "{err}");
+    assert!(err.contains("nan.ply") && err.contains("point 1"), "{err}");
+}

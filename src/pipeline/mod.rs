@@ -72,6 +72,13 @@ pub enum PipelineError {
     NoTile(TileId),
     #[error("tile {0} has points in one epoch only: nothing to compare")]
     OneEpoch(TileId),
+    #[error("the epochs share no tile: before ({before}) spans {before_span}, after ({after}) spans {after_span}; every point would be a change (check their CRSs: `--crs`, or each input's own)")]
+    NoOverlap {
+        before: PathBuf,
+        after: PathBuf,
+        before_span: String,
+        after_span: String,
+    },
 }
 
 /// Which tiles a process handles: tile `k` of the Morton order belongs to shard `k % count`.
@@ -570,6 +577,7 @@ pub fn register_store(
     opts: &StageOptions,
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<RegisterRecord>), PipelineError> {
+    check_overlap(store)?;
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     let results = run_tiles(
@@ -1016,6 +1024,44 @@ fn compare_one(
     Compared { rec, changes }
 }
 
+/// Refuses a store whose epochs both hold points but share no tile's core: no place both
+/// drives saw, so a comparison would call every point a change (mostly a CRS mix-up).
+pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
+    let m = store.manifest();
+    let (b, a) = (&m.epochs[0], &m.epochs[1]);
+    let points = |e: &crate::store::EpochManifest| e.tiles.iter().any(|t| t.core_count > 0);
+    let owned_before: std::collections::BTreeSet<TileId> = b
+        .tiles
+        .iter()
+        .filter(|t| t.core_count > 0)
+        .map(|t| t.id)
+        .collect();
+    let shared = a
+        .tiles
+        .iter()
+        .any(|t| t.core_count > 0 && owned_before.contains(&t.id));
+    if shared || !points(b) || !points(a) {
+        return Ok(());
+    }
+    let span = |e: &crate::store::EpochManifest| {
+        let bounds = e
+            .tiles
+            .iter()
+            .filter_map(|t| t.point_bounds)
+            .fold(crate::cloud::Aabb::empty(), |acc, x| acc.union(&x));
+        format!(
+            "x {:.1}..{:.1}, y {:.1}..{:.1}",
+            bounds.min[0], bounds.max[0], bounds.min[1], bounds.max[1]
+        )
+    };
+    Err(PipelineError::NoOverlap {
+        before: b.source.clone(),
+        after: a.source.clone(),
+        before_span: span(b),
+        after_span: span(a),
+    })
+}
+
 /// Compares every tile of `opts.shard` that has no result yet. Needs the registration
 /// results of the tile's neighbours (of every shard).
 pub fn compare_store(
@@ -1025,6 +1071,7 @@ pub fn compare_store(
     opts: &StageOptions,
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<CompareRecord>), PipelineError> {
+    check_overlap(store)?;
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     // A missing neighbour warp is a usage error (a shard not registered yet), not a tile
