@@ -10,6 +10,19 @@ fn citydiff(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `citydiff detect --before BEFORE --after AFTER --out OUT`.
+fn detect(before: &str, after: &str, out: &Path) -> Output {
+    citydiff(&[
+        "detect",
+        "--before",
+        before,
+        "--after",
+        after,
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 fn fixture(rel: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
@@ -86,15 +99,7 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
     let las = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
-    let out = citydiff(&[
-        "detect",
-        "--before",
-        &las,
-        "--after",
-        &las,
-        "--out",
-        foreign.to_str().unwrap(),
-    ]);
+    let out = detect(&las, &las, &foreign);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a citydiff run folder"));
     assert_eq!(
@@ -346,15 +351,7 @@ fn detect_refuses_epochs_that_share_no_tile() {
     };
     let (b, a) = (ply("b.ply", 500_000.0), ply("a.ply", 600_000.0));
     let out_dir = dir.path().join("run");
-    let out = citydiff(&[
-        "detect",
-        "--before",
-        &b,
-        "--after",
-        &a,
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
+    let out = detect(&b, &a, &out_dir);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -377,15 +374,7 @@ fn an_error_names_its_cause_once() {
     .unwrap();
     let p = path.to_str().unwrap();
     let out_dir = dir.path().join("run");
-    let out = citydiff(&[
-        "detect",
-        "--before",
-        p,
-        "--after",
-        p,
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
+    let out = detect(p, p, &out_dir);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.matches("non-finite coordinate").count(), 1, "{err}");
