@@ -32,7 +32,7 @@
 //!    other, while SfM's outliers and the fringe of a response bump come in ones and twos; a
 //!    sparsely seen vehicle, crane lattice or far facade has its few points metres apart,
 //!    and a fixed 2 m would call every one of them isolated;
-//! 7. the field-of-view check ([`visibility::in_view`]) and, beyond the paper, the
+//! 7. the field-of-view check ([`visibility::seen_by`]) and, beyond the paper, the
 //!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
 //!    traversal through its place, unless nothing of that traversal lies within
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of

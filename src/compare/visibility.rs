@@ -21,10 +21,10 @@ use rayon::prelude::*;
 use super::knn::{sub, LocalTree};
 use super::View;
 
-/// Cameras [`in_view`] tries before it searches the whole range.
+/// Cameras [`seen_by`] tries before it searches the whole range.
 const NEAR_VIEWS_FIRST: usize = 8;
 
-/// What a camera must satisfy to count as seeing a point in [`in_view`].
+/// What a camera must satisfy to count as seeing a point in [`seen_by`].
 #[derive(Debug, Clone, Copy)]
 pub struct ViewTest {
     /// Largest camera-to-point distance, metres.
@@ -34,9 +34,19 @@ pub struct ViewTest {
     pub max_incidence_deg: f64,
     /// Cameras that must see the point (the paper: 1).
     pub min_views: usize,
-    /// Largest angle between the point's outward normal (where [`in_view`] is given one) and
+    /// Largest angle between the point's outward normal (where [`seen_by`] is given one) and
     /// the direction to the camera, degrees; 180: no test.
     pub max_facing_deg: f64,
+}
+
+/// What [`seen_by`] finds for one point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Seen {
+    /// Enough cameras see it, whichever side of its surface they stand on.
+    pub any: bool,
+    /// Enough of them also stand in front of its surface (the same as `any` where `outward`
+    /// gives no normal).
+    pub front: bool,
 }
 
 /// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
@@ -50,32 +60,9 @@ pub struct ViewTest {
 /// (zero: unknown), a camera behind that surface, farther than `test.max_facing_deg` from the
 /// normal, does not count either: it would look at the back of a facade, through the
 /// building.
-pub fn in_view(
-    points: &[[f64; 3]],
-    normals: Option<&[[f32; 3]]>,
-    outward: Option<&[[f32; 3]]>,
-    views: &[View],
-    test: &ViewTest,
-    occupancy: Option<&Occupancy>,
-    origin: [f64; 3],
-) -> Vec<bool> {
-    seen_by(points, normals, outward, views, test, occupancy, origin)
-        .into_iter()
-        .map(|s| s.front)
-        .collect()
-}
-
-/// What [`seen_by`] finds for one point.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Seen {
-    /// Enough cameras see it, whichever side of its surface they stand on.
-    pub any: bool,
-    /// Enough of them also stand in front of its surface (the same as `any` where `outward`
-    /// gives no normal).
-    pub front: bool,
-}
-
-/// [`in_view`]'s test with and without the facing test, in one pass over the cameras.
+///
+/// Returns, per point, whether enough cameras see it at all ([`Seen::any`]) and whether
+/// enough of them also pass the facing test ([`Seen::front`]), in one pass over the cameras.
 pub fn seen_by(
     points: &[[f64; 3]],
     normals: Option<&[[f32; 3]]>,
@@ -517,6 +504,11 @@ mod tests {
     use crate::camera::{Camera, CameraModel};
     use crate::sfm::Pose;
 
+    /// Per point, whether [`seen_by`] counts it seen with the facing test.
+    fn front_of(seen: Vec<Seen>) -> Vec<bool> {
+        seen.into_iter().map(|s| s.front).collect()
+    }
+
     #[test]
     fn fov_check_with_a_pinhole() {
         // Camera at the origin looking along +z, 640x480, f = 500.
@@ -542,7 +534,15 @@ mod tests {
             min_views: 1,
             max_facing_deg: 180.0,
         };
-        let seen = in_view(&pts, None, None, &[view.clone()], &paper, None, [0.0; 3]);
+        let seen = front_of(seen_by(
+            &pts,
+            None,
+            None,
+            &[view.clone()],
+            &paper,
+            None,
+            [0.0; 3],
+        ));
         assert_eq!(seen, vec![true, false, false, false]);
         // The viewing angle: a wall facing the camera is seen, one seen edge-on (its normal
         // across the ray) is not; a degenerate normal is not tested.
@@ -552,7 +552,7 @@ mod tests {
             max_incidence_deg: 75.0,
             ..paper
         };
-        let seen = in_view(
+        let seen = front_of(seen_by(
             &ahead,
             Some(&normals),
             None,
@@ -560,7 +560,7 @@ mod tests {
             &angle,
             None,
             [0.0; 3],
-        );
+        ));
         assert_eq!(seen, vec![true, false, true]);
         // The number of views: one camera does not make two.
         let two = ViewTest {
@@ -568,7 +568,15 @@ mod tests {
             ..paper
         };
         assert_eq!(
-            in_view(&ahead, None, None, &[view.clone()], &two, None, [0.0; 3]),
+            front_of(seen_by(
+                &ahead,
+                None,
+                None,
+                &[view.clone()],
+                &two,
+                None,
+                [0.0; 3]
+            )),
             vec![false; 3]
         );
         let beside = View {
@@ -579,7 +587,7 @@ mod tests {
             ..view.clone()
         };
         assert_eq!(
-            in_view(
+            front_of(seen_by(
                 &ahead,
                 None,
                 None,
@@ -587,7 +595,7 @@ mod tests {
                 &two,
                 None,
                 [0.0; 3]
-            ),
+            )),
             vec![true; 3]
         );
         // The facing test: a surface whose own cameras saw it from +z (outward normal +z)
@@ -602,8 +610,17 @@ mod tests {
             ..paper
         };
         let one = [view.clone()];
-        let seen =
-            |test: &ViewTest| in_view(&ahead, None, Some(&sides), &one, test, None, [0.0; 3]);
+        let seen = |test: &ViewTest| {
+            front_of(seen_by(
+                &ahead,
+                None,
+                Some(&sides),
+                &one,
+                test,
+                None,
+                [0.0; 3],
+            ))
+        };
         assert_eq!(seen(&front), vec![true, true, false, true]);
         assert_eq!(
             seen(&ViewTest {

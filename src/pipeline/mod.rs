@@ -798,8 +798,7 @@ fn compare_tile(
     let warps = neighbour_warps(store, run, id)?;
     let warps_used = warps.len();
     let field = WarpField::new(warps);
-    // Each point on its own: the same bits in any order.
-    after.xyz.par_iter_mut().for_each(|p| *p = field.apply(*p));
+    field.apply_all(&mut after.xyz);
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));

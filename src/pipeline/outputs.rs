@@ -10,7 +10,6 @@
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
-use rayon::prelude::*;
 use serde::Serialize;
 
 use super::stitch::{ChangeLayer, Region, StitchOptions, StitchReport};
@@ -246,8 +245,7 @@ fn write_registered(
             }
         };
         let mut cloud = view.to_cloud_range(view.core_range());
-        // Each point on its own: the same bits in any order.
-        cloud.xyz.par_iter_mut().for_each(|p| *p = field.apply(*p));
+        field.apply_all(&mut cloud.xyz);
         if writer.is_none() {
             writer = Some(PlyWriter::create(
                 path,

@@ -261,6 +261,13 @@ impl WarpField {
         let d = self.displacement(p);
         [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
     }
+
+    /// Every point of `xyz` moved by the field, in parallel (each point on its own: the same
+    /// bits in any order).
+    pub fn apply_all(&self, xyz: &mut [[f64; 3]]) {
+        use rayon::prelude::*;
+        xyz.par_iter_mut().for_each(|p| *p = self.apply(*p));
+    }
 }
 
 /// Deterministic budget subsample: the `budget` points of smallest hash of their point id

@@ -825,17 +825,7 @@ fn build(
         let after_boxes: BTreeMap<TileId, Aabb>;
         let epoch_boxes = if epoch == Epoch::After && opts.after_camera_pad_m > 0.0 {
             let pad = opts.after_camera_pad_m / grid.unit_m;
-            after_boxes = boxes
-                .iter()
-                .map(|(&id, b)| {
-                    let mut b = *b;
-                    for d in 0..3 {
-                        b.min[d] -= pad;
-                        b.max[d] += pad;
-                    }
-                    (id, b)
-                })
-                .collect();
+            after_boxes = boxes.iter().map(|(&id, b)| (id, b.grown(pad))).collect();
             &after_boxes
         } else {
             &boxes
