@@ -65,15 +65,14 @@ fn main() -> anyhow::Result<()> {
             &cfg.compare,
         )?;
         let s = start.elapsed().as_secs_f64();
+        // The tile's own points only: the comparison skips the buffer points no core label
+        // depends on.
         let mut h = Xxh3::new();
-        for e in [&r.before, &r.after] {
-            for l in &e.label {
-                h.update(&[l.map_or(0, |k| k as u8 + 1)]);
+        for (e, core) in [(&r.before, &core_b), (&r.after, &core_a)] {
+            for i in (0..core.len()).filter(|&i| core[i]) {
+                h.update(&[e.label[i].map_or(0, |k| k as u8 + 1), e.stage[i]]);
+                h.update(&e.response_m[i].to_bits().to_le_bytes());
             }
-            for x in &e.response_m {
-                h.update(&x.to_bits().to_le_bytes());
-            }
-            h.update(&e.stage);
         }
         println!(
             "{s:.2} s, {:.3} M points/s, {} labelled, digest {:016x}",

@@ -447,6 +447,17 @@ impl CompareConfig {
         }
     }
 
+    /// How far repopulation carries a change, metres: the gated fill's hops times their
+    /// radius, the paper's single pass's radius, or 0 without repopulation. A point farther
+    /// than that from a tile's core seeds no label of the core.
+    pub fn labels_reach_m(&self) -> f64 {
+        match (self.repopulate, self.repopulate_gated) {
+            (false, _) => 0.0,
+            (true, true) => self.repopulate_radius_m * f64::from(self.repopulate_max_hops),
+            (true, false) => self.repopulate_radius_m,
+        }
+    }
+
     /// Whether the field-of-view check runs its facing test (`fov_max_facing_deg`).
     pub fn facing_on(&self) -> bool {
         self.fov_check && self.fov_max_facing_deg < 180.0

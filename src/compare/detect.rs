@@ -2,6 +2,8 @@
 //! over positions in one local frame: the response with the normal gate, the kNN mean
 //! filter, the threshold with isolated-point removal, and repopulation.
 
+use std::sync::OnceLock;
+
 use rayon::prelude::*;
 
 use super::knn::LocalTree;
@@ -24,139 +26,216 @@ impl Reference<'_> {
     }
 }
 
-/// Candidates [`response`] looks at before it asks for all of them.
+/// Candidates [`ResponseSearch::at`] looks at before it asks for all of them.
 const FEW_CANDIDATES: usize = 4;
 
-/// C(x) = min(δ_cd, distance to the nearest point of `reference` whose normal is within the
-/// angle of x's normal), metres. The search looks at the `candidates` nearest reference
-/// points and takes the first compatible one; none compatible gives the distance of the
-/// nearest candidate when `fallback_nearest` (the mismatch is taken for normal noise), else
-/// of the farthest (the nearest compatible point is at least that far). δ_cd would make a
-/// full-strength change of every point with scattered normals around it, foliage or a noisy
-/// facade edge, however close the other epoch's points are. `normals = None` switches the
-/// gate off (plain nearest neighbour).
+/// C(x) = min(δ_cd, distance to the nearest point of the reference whose normal is within
+/// the angle of x's normal), metres, for one point x at a time. The search looks at the
+/// `candidates` nearest reference points and takes the first compatible one; none compatible
+/// gives the distance of the nearest candidate when `fallback_nearest` (the mismatch is taken
+/// for normal noise), else of the farthest (the nearest compatible point is at least that
+/// far). δ_cd would make a full-strength change of every point with scattered normals around
+/// it, foliage or a noisy facade edge, however close the other epoch's points are.
+pub struct ResponseSearch<'a> {
+    reference: &'a Reference<'a>,
+    delta_cd_m: f64,
+    delta_sq: f64,
+    cos_max: f32,
+    /// Candidates searched, at most the reference's size.
+    all: usize,
+    fallback_nearest: bool,
+}
+
+impl<'a> ResponseSearch<'a> {
+    pub fn new(
+        reference: &'a Reference<'a>,
+        delta_cd_m: f64,
+        normal_angle_deg: f64,
+        candidates: usize,
+        fallback_nearest: bool,
+    ) -> Self {
+        ResponseSearch {
+            reference,
+            delta_cd_m,
+            delta_sq: delta_cd_m * delta_cd_m,
+            cos_max: normal_angle_deg.to_radians().cos() as f32,
+            all: candidates.max(1).min(reference.tree.len()),
+            fallback_nearest,
+        }
+    }
+
+    /// The response of the point `q` with the unoriented normal `normal` (zero: degenerate;
+    /// `None` switches the gate off: plain nearest neighbour).
+    pub fn at(&self, q: [f64; 3], normal: Option<[f32; 3]>) -> f32 {
+        let (tree, delta_cd_m, delta_sq) = (self.reference.tree, self.delta_cd_m, self.delta_sq);
+        let compatible_with = |qn, j| compatible(qn, self.reference.normal(j), self.cos_max);
+        // Every search stops at δ_cd: a point farther than that is a match (the response is
+        // δ_cd whatever its normal), so a list cut short by the bound ends in a match. Most
+        // points match their nearest neighbour: one cheap query settles them (its distance is
+        // the least there is, whichever of equally near points it names).
+        let Some((j, d_sq)) = tree.with_nearest_within(q, 1, delta_sq, |nb| nb.first().copied())
+        else {
+            return delta_cd_m as f32;
+        };
+        let qn = match normal {
+            Some(qn) if !compatible_with(qn, j) => qn,
+            _ => return d_sq.sqrt().min(delta_cd_m) as f32,
+        };
+        // Then a few candidates, then all of them: the first match of a short list is the
+        // first match of the long one (every point nearer than the short list's last is in
+        // it; ties give the same distance).
+        let first_match = |nb: &[(usize, f64)], k: usize| {
+            nb.iter()
+                .find(|&&(j, _)| compatible_with(qn, j))
+                .map(|&(_, d_sq)| d_sq.sqrt())
+                .or((nb.len() < k).then_some(delta_cd_m))
+        };
+        let all = self.all;
+        let few = FEW_CANDIDATES.min(all);
+        if few > 1 && few < all {
+            if let Some(d) = tree.with_nearest_within(q, few, delta_sq, |nb| first_match(nb, few)) {
+                return d.min(delta_cd_m) as f32;
+            }
+        }
+        let d = tree.with_nearest_within(q, all, delta_sq, |nb| {
+            first_match(nb, all).unwrap_or_else(|| {
+                // None compatible: the bound the search proves (see the type's doc).
+                let fallback = if self.fallback_nearest {
+                    nb.first()
+                } else {
+                    nb.last()
+                };
+                fallback.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt())
+            })
+        });
+        d.min(delta_cd_m) as f32
+    }
+}
+
+/// [`ResponseSearch::at`] of every query, in parallel (`query_normals = None`: no gate).
 pub fn response(
     queries: &[[f64; 3]],
     query_normals: Option<&[[f32; 3]]>,
-    reference: &Reference<'_>,
-    delta_cd_m: f64,
-    normal_angle_deg: f64,
-    candidates: usize,
-    fallback_nearest: bool,
+    search: &ResponseSearch<'_>,
 ) -> Vec<f32> {
-    let cos_max = normal_angle_deg.to_radians().cos() as f32;
-    let delta_sq = delta_cd_m * delta_cd_m;
-    let tree = reference.tree;
-    // Every search stops at δ_cd: a point farther than that is a match (the response is δ_cd
-    // whatever its normal), so a list cut short by the bound ends in a match.
-    let all = candidates.max(1).min(tree.len());
     queries
         .par_iter()
         .enumerate()
-        .map(|(i, &q)| {
-            // Most points match their nearest neighbour: one cheap query settles them (its
-            // distance is the least there is, whichever of equally near points it names).
-            let Some((j, d_sq)) =
-                tree.with_nearest_within(q, 1, delta_sq, |nb| nb.first().copied())
-            else {
-                return delta_cd_m as f32;
-            };
-            let qn = match query_normals {
-                Some(qn) if !compatible(qn[i], reference.normal(j), cos_max) => qn[i],
-                _ => return d_sq.sqrt().min(delta_cd_m) as f32,
-            };
-            // Then a few candidates, then all of them: the first match of a short list is
-            // the first match of the long one (every point nearer than the short list's last
-            // is in it; ties give the same distance).
-            let first_match = |nb: &[(usize, f64)], k: usize| {
-                nb.iter()
-                    .find(|&&(j, _)| compatible(qn, reference.normal(j), cos_max))
-                    .map(|&(_, d_sq)| d_sq.sqrt())
-                    .or((nb.len() < k).then_some(delta_cd_m))
-            };
-            let few = FEW_CANDIDATES.min(all);
-            if few > 1 && few < all {
-                if let Some(d) =
-                    tree.with_nearest_within(q, few, delta_sq, |nb| first_match(nb, few))
-                {
-                    return d.min(delta_cd_m) as f32;
-                }
-            }
-            let d = tree.with_nearest_within(q, all, delta_sq, |nb| {
-                first_match(nb, all).unwrap_or_else(|| {
-                    // None compatible: the bound the search proves (see the doc).
-                    let fallback = if fallback_nearest {
-                        nb.first()
-                    } else {
-                        nb.last()
-                    };
-                    fallback.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt())
-                })
-            });
-            d.min(delta_cd_m) as f32
-        })
+        .map(|(i, &q)| search.at(q, query_normals.map(|n| n[i])))
         .collect()
 }
 
-/// kNN mean filter: each value replaced by the mean over its point and its `k` nearest
-/// neighbours (`tree` over `xyz`, the same points the values belong to).
-pub fn mean_filter(xyz: &[[f64; 3]], tree: &LocalTree, values: &[f32], k: usize) -> Vec<f32> {
-    xyz.par_iter()
-        .map(|&p| {
-            tree.with_nearest(p, k + 1, |nb| {
+/// The filtered response of a point set (the stable subset of one epoch): the kNN mean filter
+/// over each point and its `k` nearest neighbours of the raw response, or the raw response
+/// when the filter is off. Every value is computed once, when first asked for (from any
+/// thread): a tile's labels depend on the points near its core only, so the buffer's far side
+/// is never computed. Each value is a function of the point set alone, so it is the same
+/// whichever points are asked about, in whatever order.
+pub struct Filtered<'a> {
+    xyz: &'a [[f64; 3]],
+    /// Tree over `xyz`.
+    tree: &'a LocalTree,
+    /// Neighbours of the mean filter; `None`: no filter.
+    mean_filter_k: Option<usize>,
+    raw_of: &'a (dyn Fn(usize) -> f32 + Sync),
+    raw: Vec<OnceLock<f32>>,
+    /// Empty when there is no filter.
+    filtered: Vec<OnceLock<f32>>,
+}
+
+impl<'a> Filtered<'a> {
+    /// Nothing computed yet; `raw_of(i)` is the raw response of `xyz[i]`.
+    pub fn new(
+        xyz: &'a [[f64; 3]],
+        tree: &'a LocalTree,
+        mean_filter_k: Option<usize>,
+        raw_of: &'a (dyn Fn(usize) -> f32 + Sync),
+    ) -> Self {
+        let cells = |n: usize| (0..n).map(|_| OnceLock::new()).collect();
+        Filtered {
+            xyz,
+            tree,
+            mean_filter_k,
+            raw_of,
+            raw: cells(xyz.len()),
+            filtered: cells(if mean_filter_k.is_some() {
+                xyz.len()
+            } else {
+                0
+            }),
+        }
+    }
+
+    fn raw(&self, i: usize) -> f32 {
+        *self.raw[i].get_or_init(|| (self.raw_of)(i))
+    }
+
+    /// The filtered response of point `i`.
+    pub fn get(&self, i: usize) -> f32 {
+        let Some(k) = self.mean_filter_k else {
+            return self.raw(i);
+        };
+        *self.filtered[i].get_or_init(|| {
+            self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
                 if nb.is_empty() {
                     return 0.0;
                 }
-                let sum: f64 = nb.iter().map(|&(j, _)| values[j] as f64).sum();
+                let sum: f64 = nb.iter().map(|&(j, _)| f64::from(self.raw(j))).sum();
                 (sum / nb.len() as f64) as f32
             })
         })
-        .collect()
+    }
+
+    /// The filtered response of point `i` if it has been asked for.
+    pub fn computed(&self, i: usize) -> Option<f32> {
+        match self.mean_filter_k {
+            Some(_) => self.filtered[i].get().copied(),
+            None => self.raw[i].get().copied(),
+        }
+    }
 }
 
-/// The radius of [`remove_isolated`]'s test for each point.
+/// The radius of the isolated-point test for each point.
 pub struct IsolatedRadius<'a> {
     /// The radius where points are dense, metres (the paper's fixed radius).
     pub min_m: f64,
     /// Where the stable points are sparser, the radius grows to this many times the distance
-    /// of a point's `min_neighbors`-th nearest stable point (0: the fixed `min_m`).
+    /// of a point's `min_neighbors`-th nearest other stable point (0: the fixed `min_m`).
     pub spacing_factor: f64,
-    /// Tree over all the points the flags belong to (needed when `spacing_factor > 0`).
-    pub stable_tree: Option<&'a LocalTree>,
+    /// Tree over all the points the flags belong to.
+    pub stable_tree: &'a LocalTree,
 }
 
-/// Isolated-point removal: of the flagged points, keeps those with at least `min_neighbors`
-/// other flagged points within their radius (see [`IsolatedRadius`]). Returns the new flags.
-pub fn remove_isolated(
-    xyz: &[[f64; 3]],
-    flags: &[bool],
-    radius: &IsolatedRadius<'_>,
-    min_neighbors: usize,
-    origin: [f64; 3],
-) -> Vec<bool> {
-    let idx: Vec<usize> = (0..xyz.len()).filter(|&i| flags[i]).collect();
-    let pts: Vec<[f64; 3]> = idx.iter().map(|&i| xyz[i]).collect();
-    let tree = LocalTree::new(&pts, origin);
-    let keep: Vec<bool> = pts
-        .par_iter()
-        .map(|&p| {
-            let r_m = match radius.stable_tree {
-                Some(all) if radius.spacing_factor > 0.0 => all
-                    .nearest(p, min_neighbors + 1)
-                    .last()
-                    .map_or(radius.min_m, |&(_, d_sq)| {
-                        (radius.spacing_factor * d_sq.sqrt()).max(radius.min_m)
-                    }),
-                _ => radius.min_m,
-            };
-            tree.count_within(p, r_m).saturating_sub(1) >= min_neighbors
-        })
-        .collect();
-    let mut out = vec![false; xyz.len()];
-    for (&i, &k) in idx.iter().zip(&keep) {
-        out[i] = k;
+impl IsolatedRadius<'_> {
+    /// The radius of the test at `p`, a point of the tree, metres.
+    pub fn at(&self, p: [f64; 3], min_neighbors: usize) -> f64 {
+        if self.spacing_factor > 0.0 {
+            self.stable_tree
+                .with_nearest(p, min_neighbors + 1, |nb| nb.last().copied())
+                .map_or(self.min_m, |(_, d_sq)| {
+                    (self.spacing_factor * d_sq.sqrt()).max(self.min_m)
+                })
+        } else {
+            self.min_m
+        }
     }
-    out
+
+    /// The isolated-point test of the flagged point `p` of the tree: whether at least
+    /// `min_neighbors` other points of the tree that `flagged` accepts lie within its radius.
+    /// It stops as soon as it has found them (the answer does not depend on the order).
+    pub fn has_company(
+        &self,
+        p: [f64; 3],
+        flagged: impl Fn(usize) -> bool,
+        min_neighbors: usize,
+    ) -> bool {
+        let mut count = 0;
+        self.stable_tree
+            .any_within(p, self.at(p, min_neighbors), |j| {
+                count += usize::from(flagged(j));
+                count > min_neighbors
+            })
+    }
 }
 
 /// Repopulation: every point of `full` within `radius_m` of a seed takes the value of its
@@ -184,13 +263,18 @@ pub fn repopulate(
 /// points within `max_hops` hops of a seed, so it does not depend on the visiting order, and
 /// its reach is bounded, so a tile's buffer can hold it). `eligible` is asked, once per point
 /// and in sorted batches, only about the points the fill reaches (the test, a response and a
-/// visibility check, is the costly part, and changes touch a small part of a cloud). Returns
-/// the labelled flags, seeds included.
+/// visibility check, is the costly part, and changes touch a small part of a cloud).
+///
+/// `useful(j, h)` says whether point `j`, first reached at hop `h`, can still matter to the
+/// caller (a tile's core lies within `(max_hops - h) x radius_m` of it); points it refuses are
+/// neither asked about nor grown through. Returns the labelled flags, seeds included; exact
+/// for the points `useful` keeps in reach.
 pub fn grow_gated(
     full: &[[f64; 3]],
     tree: &LocalTree,
     seeds: &[usize],
     eligible: &(dyn Fn(&[usize]) -> Vec<bool> + Sync),
+    useful: &(dyn Fn(usize, u32) -> bool + Sync),
     radius_m: f64,
     max_hops: u32,
 ) -> Vec<bool> {
@@ -216,7 +300,7 @@ pub fn grow_gated(
         let mut cand: Vec<usize> = found
             .into_iter()
             .flatten()
-            .filter(|&j| state[j] == UNKNOWN)
+            .filter(|&j| state[j] == UNKNOWN && useful(j, hops))
             .collect();
         cand.sort_unstable();
         cand.dedup();
@@ -268,23 +352,15 @@ mod tests {
         // with a vertical normal at the same place must find the plane instead (farther).
         let q = [[9.5, 5.0, 3.0], [9.5, 5.0, 3.0]];
         let qn = [[1.0f32, 0.0, 0.0], [0.0, 0.0, 1.0]];
-        let c = response(&q, Some(&qn), &reference, 10.0, 40.0, 16, false);
+        let search = ResponseSearch::new(&reference, 10.0, 40.0, 16, false);
+        let c = response(&q, Some(&qn), &search);
         assert!((c[0] - 0.5).abs() < 1e-6, "{c:?}");
         assert!((c[1] - 9.25f32.sqrt()).abs() < 1e-4, "{c:?}");
         // No gate: the nearest point.
-        let c = response(&q, None, &reference, 10.0, 40.0, 16, false);
+        let c = response(&q, None, &search);
         assert!((c[1] - 0.5).abs() < 1e-6);
         // Clamp at δ_cd.
-        let far = response(
-            &[[100.0, 0.0, 0.0]],
-            None,
-            &reference,
-            10.0,
-            40.0,
-            16,
-            false,
-        );
-        assert_eq!(far[0], 10.0);
+        assert_eq!(search.at([100.0, 0.0, 0.0], None), 10.0);
     }
 
     #[test]
@@ -299,15 +375,8 @@ mod tests {
             normals: &NormalCache::from_values(&rn),
         };
         let gate = |nearest: bool| {
-            response(
-                &[[0.0; 3]],
-                Some(&[[0.0, 0.0, 1.0]]),
-                &reference,
-                10.0,
-                40.0,
-                4,
-                nearest,
-            )[0]
+            ResponseSearch::new(&reference, 10.0, 40.0, 4, nearest)
+                .at([0.0; 3], Some([0.0, 0.0, 1.0]))
         };
         // The 4th nearest is at hypot(0.15, 0.2) = 0.25 m: a lower bound, far below τ_cd.
         assert!((gate(false) - 0.25).abs() < 1e-6);
@@ -315,16 +384,34 @@ mod tests {
         assert!((gate(true) - 0.0425f32.sqrt()).abs() < 1e-6);
     }
 
+    /// The flagged points that pass the isolated-point test.
+    fn with_company(
+        pts: &[[f64; 3]],
+        flags: &[bool],
+        radius: &IsolatedRadius<'_>,
+        min_neighbors: usize,
+    ) -> Vec<usize> {
+        (0..pts.len())
+            .filter(|&i| flags[i] && radius.has_company(pts[i], |j| flags[j], min_neighbors))
+            .collect()
+    }
+
     #[test]
     fn mean_filter_and_isolated_removal() {
         let pts: Vec<[f64; 3]> = (0..20).map(|i| [i as f64, 0.0, 0.0]).collect();
         let tree = LocalTree::new(&pts, [0.0; 3]);
-        let mut v = vec![0.0f32; 20];
+        let mut v = [0.0f32; 20];
         v[10] = 8.0;
-        let f = mean_filter(&pts, &tree, &v, 7);
-        // The spike is averaged over itself and 7 neighbours.
-        assert!((f[10] - 1.0).abs() < 1e-6, "{f:?}");
-        assert_eq!(f[0], 0.0);
+        let raw_of = |i: usize| v[i];
+        let f = Filtered::new(&pts, &tree, Some(7), &raw_of);
+        // The spike is averaged over itself and 7 neighbours; only what was asked for is
+        // computed.
+        assert!((f.get(10) - 1.0).abs() < 1e-6);
+        assert_eq!(f.computed(10), Some(f.get(10)));
+        assert_eq!(f.computed(0), None);
+        assert_eq!(f.get(0), 0.0);
+        let unfiltered = Filtered::new(&pts, &tree, None, &raw_of);
+        assert_eq!(unfiltered.get(10), 8.0);
         let mut flags = vec![false; 20];
         for i in [2, 3, 4, 5, 15] {
             flags[i] = true;
@@ -332,17 +419,55 @@ mod tests {
         let fixed = IsolatedRadius {
             min_m: 2.0,
             spacing_factor: 0.0,
-            stable_tree: None,
+            stable_tree: &tree,
         };
-        let kept = remove_isolated(&pts, &flags, &fixed, 2, [0.0; 3]);
         assert_eq!(
-            (0..20).filter(|&i| kept[i]).collect::<Vec<_>>(),
+            with_company(&pts, &flags, &fixed, 2),
             vec![2, 3, 4, 5],
             "15 is alone"
         );
         let seeds = vec![[3.0, 0.0, 0.0]];
         let rep = repopulate(&pts, &seeds, 1.5, [0.0; 3]);
         assert_eq!(rep.iter().filter(|s| s.is_some()).count(), 3);
+    }
+
+    /// The fill grows hop by hop through eligible points only, and `useful` prunes what
+    /// cannot reach the caller's points without changing what can.
+    #[test]
+    fn gated_fill_is_exact_where_it_is_useful() {
+        // A row of points 1 m apart; 7 is not eligible (the end of the change).
+        let pts: Vec<[f64; 3]> = (0..30).map(|i| [i as f64, 0.0, 0.0]).collect();
+        let tree = LocalTree::new(&pts, [0.0; 3]);
+        let asked = std::sync::Mutex::new(Vec::new());
+        let eligible = |idx: &[usize]| {
+            asked.lock().unwrap().extend_from_slice(idx);
+            idx.iter().map(|&j| j != 7).collect()
+        };
+        let on = |useful: &(dyn Fn(usize, u32) -> bool + Sync)| {
+            let on = grow_gated(&pts, &tree, &[5], &eligible, useful, 1.0, 4);
+            (0..30).filter(|&j| on[j]).collect::<Vec<_>>()
+        };
+        assert_eq!(on(&|_, _| true), vec![1, 2, 3, 4, 5, 6]);
+        let mut all_asked = std::mem::take(&mut *asked.lock().unwrap());
+        all_asked.sort_unstable();
+        assert_eq!(
+            all_asked,
+            vec![1, 2, 3, 4, 6, 7],
+            "8 lies beyond the rejected 7"
+        );
+        // Owned points 0..=1: a point reached at hop h matters within 4 - h hops of them.
+        let useful = |j: usize, h: u32| j as f64 <= 1.0 + f64::from(4 - h);
+        let pruned = on(&useful);
+        assert_eq!(
+            &pruned[..2],
+            &[1, 2],
+            "the owned points are labelled as before"
+        );
+        assert!(!pruned.contains(&6), "6 cannot reach them in the hops left");
+        assert!(
+            asked.lock().unwrap().iter().all(|&j| j <= 4),
+            "nothing beyond reach asked"
+        );
     }
 
     /// A sparsely seen object (points 3 m apart, all changed) is not noise once the radius
@@ -357,10 +482,9 @@ mod tests {
             let radius = IsolatedRadius {
                 min_m: 2.0,
                 spacing_factor: factor,
-                stable_tree: Some(&tree),
+                stable_tree: &tree,
             };
-            let kept = remove_isolated(&pts, &flags, &radius, 2, [0.0; 3]);
-            (0..30).filter(|&i| kept[i]).collect::<Vec<_>>()
+            with_company(&pts, &flags, &radius, 2)
         };
         assert!(
             kept_ids(0.0).is_empty(),

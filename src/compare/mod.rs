@@ -52,7 +52,11 @@
 //!    paper's literal reading) is set.
 //!
 //! Tiles: `core` masks say which points a tile owns; all points serve as context, only owned
-//! points are labelled. A tiled run equals the one-tile run for points farther than the
+//! points are labelled, and only the stable points whose labels can reach an owned point
+//! (within [`CompareConfig::labels_reach_m`] of the owned points' box, the fill's reach) are
+//! candidates: their filtered responses, and the ones their mean filter and isolated-point
+//! test read, are computed as asked for ([`detect::Filtered`]), so a buffer's far side costs
+//! its ground classification and trees only. A tiled run equals the one-tile run for points farther than the
 //! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
 //! threshold of clouds without tracks, are computed per call, so a tiled run computes them
 //! once over the whole epoch and passes them as [`Traversal::stable`]).
@@ -218,7 +222,8 @@ pub struct EpochStable {
     pub min_neighbors: Option<u32>,
 }
 
-/// Points counted after each stage, for one epoch's changes.
+/// Points counted after each stage, for one epoch's changes: of the points the call owns
+/// (a tile's core), so that tiles add up to the city.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct StageCounts {
     pub points: usize,
@@ -241,15 +246,17 @@ pub struct EpochResult {
     /// Per point: the change (disappeared for before, appeared for after), `None` for
     /// unchanged or not owned.
     pub label: Vec<Option<ChangeKind>>,
-    /// Per point: the filtered response, metres; NaN where not computed.
+    /// Per point: the filtered response, metres; NaN where not computed (not stable, or a
+    /// buffer point no owned label depends on).
     pub response_m: Vec<f32>,
     /// Per point: classified as ground.
     pub ground: Vec<bool>,
     /// Per point: member of the stable subset.
     pub stable: Vec<bool>,
     /// Per point: the last stage a stable point passed, for debugging and ablations:
-    /// 0 not stable, 1 responded, 2 above τ_cd, 3 not isolated, 4 in view, 5 kept by the
-    /// free-space check and the facing test (when either runs).
+    /// 0 not stable or not compared (see `response_m`), 1 responded, 2 above τ_cd, 3 not
+    /// isolated, 4 in view, 5 kept by the free-space check and the facing test (when either
+    /// runs).
     pub stage: Vec<u8>,
     pub counts: StageCounts,
 }
@@ -729,56 +736,72 @@ fn direction(
     warnings: &mut Vec<String>,
 ) -> EpochResult {
     let n = q.cloud.len();
-    let mut counts = StageCounts {
-        points: n,
-        ground: pq.ground.iter().filter(|&&g| g).count(),
-        stable: pq.stable.len(),
-        tau_ss: pq.tau_ss,
-        ..StageCounts::default()
-    };
+    // The points this call labels, and how far from them a point can still change a label.
+    let owned = Owned::new(q.cloud, q.core);
+    let labels_reach_m = cfg.labels_reach_m();
     // Stable subset of the query epoch (indices into kept).
     let s_xyz: Vec<[f64; 3]> = pq.stable.iter().map(|&j| pq.kept_xyz[j]).collect();
-    let s_normal: Vec<[f32; 3]> = if cfg.normal_check {
-        pq.stable.par_iter().map(|&j| pq.normal(j)).collect()
-    } else {
-        Vec::new()
-    };
-    counts.degenerate_normals = s_normal.iter().filter(|n| **n == [0.0; 3]).count();
     let reference = pr.reference();
     let fallback_nearest = match cfg.normal_gate_fallback {
         GateFallback::Auto => q.cloud.track_len.is_some(),
         GateFallback::Nearest => true,
         GateFallback::Farthest => false,
     };
-    let raw = detect::response(
-        &s_xyz,
-        cfg.normal_check.then_some(&s_normal[..]),
+    let search = detect::ResponseSearch::new(
         &reference,
         cfg.delta_cd_m,
         cfg.normal_angle_deg,
         cfg.normal_candidates,
         fallback_nearest,
     );
+    let raw_of = |j: usize| search.at(s_xyz[j], cfg.normal_check.then(|| pq.normal(pq.stable[j])));
     let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
-    let adaptive_isolated = cfg.isolated_removal && cfg.isolated_spacing_factor > 0.0;
-    let s_tree = (use_mean_filter || adaptive_isolated).then(|| LocalTree::new(&s_xyz, origin));
-    let filtered = match &s_tree {
-        Some(t) if use_mean_filter => detect::mean_filter(&s_xyz, t, &raw, cfg.mean_filter_k),
-        _ => raw,
-    };
-    let mut flags: Vec<bool> = filtered.iter().map(|&c| c as f64 > cfg.tau_cd_m).collect();
-    counts.above_threshold = flags.iter().filter(|&&f| f).count();
-    if cfg.isolated_removal {
+    let s_tree = LocalTree::new(
+        if use_mean_filter || cfg.isolated_removal {
+            &s_xyz
+        } else {
+            &[]
+        },
+        origin,
+    );
+    // The filtered responses, computed as the stages below ask for them: a seed of the fill
+    // (a candidate within the fill's reach of the core), its isolated-point test and its mean
+    // filter need the stable points within a few metres of it, not the buffer's far side.
+    let filtered = detect::Filtered::new(
+        &s_xyz,
+        &s_tree,
+        use_mean_filter.then_some(cfg.mean_filter_k),
+        &raw_of,
+    );
+    let above = |j: usize| filtered.get(j) as f64 > cfg.tau_cd_m;
+    let near: Vec<usize> = (0..s_xyz.len())
+        .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
+        .collect();
+    let flagged: Vec<usize> = near
+        .par_iter()
+        .map(|&j| above(j).then_some(j))
+        .collect::<Vec<_>>()
+        .into_iter()
+        .flatten()
+        .collect();
+    let cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
             min_m: cfg.isolated_radius_m,
             spacing_factor: cfg.isolated_spacing_factor,
-            stable_tree: s_tree.as_ref(),
+            stable_tree: &s_tree,
         };
-        flags =
-            detect::remove_isolated(&s_xyz, &flags, &radius, cfg.isolated_min_neighbors, origin);
-    }
-    counts.after_isolated = flags.iter().filter(|&&f| f).count();
-    let cand: Vec<usize> = (0..s_xyz.len()).filter(|&i| flags[i]).collect();
+        let company: Vec<bool> = flagged
+            .par_iter()
+            .map(|&j| radius.has_company(s_xyz[j], above, cfg.isolated_min_neighbors))
+            .collect();
+        flagged
+            .iter()
+            .zip(company)
+            .filter_map(|(&j, c)| c.then_some(j))
+            .collect()
+    } else {
+        flagged.clone()
+    };
     if cfg.fov_check && r.views.is_empty() {
         warnings.push(format!(
             "{}: the other traversal has no cameras; field-of-view check skipped",
@@ -812,7 +835,7 @@ fn direction(
         }
     };
     let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
-    let cand_response: Vec<f32> = cand.iter().map(|&j| filtered[j]).collect();
+    let cand_response: Vec<f32> = cand.iter().map(|&j| filtered.get(j)).collect();
     let (fov_seen, keep) = check_visibility(
         &cand_kept,
         q,
@@ -825,19 +848,15 @@ fn direction(
         cfg,
         origin,
     );
-    counts.after_fov = fov_seen
-        .as_ref()
-        .map_or(cand.len(), |f| f.iter().filter(|&&k| k).count());
-    counts.after_free_space = keep.iter().filter(|&&k| k).count();
     // Labels: the kept stable points, then repopulation from the full cloud.
     let mut label: Vec<Option<ChangeKind>> = vec![None; n];
     let mut response_m = vec![f32::NAN; n];
-    for (j, &si) in pq.stable.iter().enumerate() {
-        response_m[pq.kept[si]] = filtered[j];
-    }
     let mut stage = vec![0u8; n];
     for (j, &si) in pq.stable.iter().enumerate() {
-        stage[pq.kept[si]] = 1 + u8::from(filtered[j] as f64 > cfg.tau_cd_m);
+        if let Some(c) = filtered.computed(j) {
+            response_m[pq.kept[si]] = c;
+            stage[pq.kept[si]] = 1 + u8::from(c as f64 > cfg.tau_cd_m);
+        }
     }
     for &j in &cand {
         stage[pq.kept[pq.stable[j]]] = 3;
@@ -872,15 +891,7 @@ fn direction(
             let normals: Option<Vec<[f32; 3]>> = cfg
                 .normal_check
                 .then(|| idx.iter().map(|&j| pq.normal(j)).collect());
-            detect::response(
-                &xyz,
-                normals.as_deref(),
-                &reference,
-                cfg.delta_cd_m,
-                cfg.normal_angle_deg,
-                cfg.normal_candidates,
-                fallback_nearest,
-            )
+            detect::response(&xyz, normals.as_deref(), &search)
         };
         // The responses the fill computes, kept for the points it labels.
         let reached = std::sync::Mutex::new(vec![f32::NAN; pq.kept_xyz.len()]);
@@ -914,11 +925,17 @@ fn direction(
             ok
         };
         let seed_kept: Vec<usize> = seeds.iter().map(|&sj| pq.stable[sj]).collect();
+        // A point first reached at hop h matters only if the core is within the hops left.
+        let useful = |j: usize, h: u32| {
+            let left = cfg.repopulate_max_hops.saturating_sub(h);
+            owned.within(pq.kept_xyz[j], f64::from(left) * cfg.repopulate_radius_m)
+        };
         let on = detect::grow_gated(
             &pq.kept_xyz,
             &pq.tree,
             &seed_kept,
             &eligible,
+            &useful,
             cfg.repopulate_radius_m,
             cfg.repopulate_max_hops,
         );
@@ -941,12 +958,12 @@ fn direction(
             pq.kept.clone()
         };
         let pool_xyz: Vec<[f64; 3]> = pool.iter().map(|&i| q.cloud.xyz[i]).collect();
-        let near = detect::repopulate(&pool_xyz, &seed_xyz, cfg.repopulate_radius_m, origin);
-        for (&i, s) in pool.iter().zip(near) {
+        let nearest = detect::repopulate(&pool_xyz, &seed_xyz, cfg.repopulate_radius_m, origin);
+        for (&i, s) in pool.iter().zip(nearest) {
             if let Some(s) = s {
                 if label[i].is_none() {
                     label[i] = Some(kind);
-                    response_m[i] = filtered[seeds[s]];
+                    response_m[i] = filtered.get(seeds[s]);
                 }
             }
         }
@@ -958,20 +975,87 @@ fn direction(
             }
         }
     }
-    counts.labelled = label.iter().filter(|l| l.is_some()).count();
+    let mut stable = vec![false; n];
+    for &j in &pq.stable {
+        stable[pq.kept[j]] = true;
+    }
+    // The counts, of the owned points only (a tile's buffer belongs to its neighbours).
+    let owned_cand = |pass: &dyn Fn(usize) -> bool| {
+        (0..cand.len())
+            .filter(|&c| owned.owns(pq.kept[pq.stable[cand[c]]]) && pass(c))
+            .count()
+    };
+    let counts = StageCounts {
+        points: (0..n).filter(|&i| owned.owns(i)).count(),
+        ground: (0..n).filter(|&i| owned.owns(i) && pq.ground[i]).count(),
+        degenerate_normals: if cfg.normal_check {
+            pq.stable
+                .iter()
+                .filter(|&&j| owned.owns(pq.kept[j]) && pq.normal(j) == [0.0; 3])
+                .count()
+        } else {
+            0
+        },
+        stable: (0..n).filter(|&i| owned.owns(i) && stable[i]).count(),
+        tau_ss: pq.tau_ss,
+        above_threshold: (0..n).filter(|&i| owned.owns(i) && stage[i] >= 2).count(),
+        after_isolated: owned_cand(&|_| true),
+        after_fov: owned_cand(&|c| fov_seen.as_ref().is_none_or(|f| f[c])),
+        after_free_space: owned_cand(&|c| keep[c]),
+        labelled: label.iter().filter(|l| l.is_some()).count(),
+    };
     EpochResult {
         label,
         response_m,
         ground: pq.ground.clone(),
-        stable: {
-            let mut s = vec![false; n];
-            for &j in &pq.stable {
-                s[pq.kept[j]] = true;
-            }
-            s
-        },
+        stable,
         stage,
         counts,
+    }
+}
+
+/// The points a call labels (its tile's core) and the box around them: a point farther from
+/// the box than a stage's reach cannot change an owned label, so the stages skip it.
+struct Owned<'a> {
+    core: Option<&'a [bool]>,
+    /// The bounds of the owned points; `None` when it owns none.
+    bounds: Option<([f64; 3], [f64; 3])>,
+}
+
+impl<'a> Owned<'a> {
+    fn new(cloud: &Cloud, core: Option<&'a [bool]>) -> Self {
+        let mut bounds: Option<([f64; 3], [f64; 3])> = None;
+        for (i, p) in cloud.xyz.iter().enumerate() {
+            if core.is_none_or(|c| c[i]) {
+                let (lo, hi) = bounds.get_or_insert((*p, *p));
+                for d in 0..3 {
+                    lo[d] = lo[d].min(p[d]);
+                    hi[d] = hi[d].max(p[d]);
+                }
+            }
+        }
+        Owned { core, bounds }
+    }
+
+    /// Whether point `i` is owned.
+    fn owns(&self, i: usize) -> bool {
+        self.core.is_none_or(|c| c[i])
+    }
+
+    /// Whether `p` lies within `reach_m` of the owned points' box (always, when every point is
+    /// owned). A millimetre of slack keeps rounding on the safe side.
+    fn within(&self, p: [f64; 3], reach_m: f64) -> bool {
+        if self.core.is_none() {
+            return true;
+        }
+        let Some((lo, hi)) = self.bounds else {
+            return false;
+        };
+        let d_sq: f64 = (0..3)
+            .map(|d| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0).powi(2))
+            .sum();
+        let r = reach_m + 1e-3;
+        d_sq <= r * r
     }
 }
 
