@@ -19,6 +19,7 @@ use super::loss::{nearest_all, ChamferProblem};
 use super::warp::RbfWarp;
 use kiddo::ImmutableKdTree;
 use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
 use std::time::Instant;
 
 /// Outer (re-matching) iterations per coarse-to-fine level.
@@ -121,25 +122,127 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
     t
 }
 
-fn phis(warp: &RbfWarp, x: [f64; 3], out: &mut Vec<(usize, f64)>) {
-    out.clear();
-    for k in 0..warp.len() {
-        let p = warp.phi(k, x);
-        if p > PHI_MIN {
-            out.push((k, p));
+/// The bases' values at a set of points for one level of the solver: within a level the
+/// centres and widths are fixed and the points (the pre-aligned after points) do not move,
+/// so each point's `φ_k(x)` are the same at every iteration. Kept as each point's non-zero
+/// values in increasing `k` (the terms [`RbfWarp::displacement`] sums, in its order, so the
+/// warped points are the same to the bit), computed once per level instead of twice per
+/// iteration; or, when the table would exceed [`MAX_TABLE_BYTES`] (a very fine grid),
+/// computed as needed.
+struct Bases<'a> {
+    /// The level's centres and widths (its weights unused).
+    shape: RbfWarp,
+    pts: &'a [[f64; 3]],
+    /// `None`: too large, computed as needed.
+    table: Option<Table>,
+}
+
+/// Each point's `(k, φ_k)` in one list: point `j`'s from `starts[j]` to `starts[j + 1]`.
+struct Table {
+    starts: Vec<usize>,
+    k: Vec<u32>,
+    phi: Vec<f64>,
+}
+
+/// Largest [`Bases`] table, bytes: a 20 000-point budget with 36 bases takes 8.6 MB.
+const MAX_TABLE_BYTES: usize = 128 << 20;
+
+impl<'a> Bases<'a> {
+    fn new(warp: &RbfWarp, pts: &'a [[f64; 3]]) -> Self {
+        let shape = RbfWarp::zero(warp.centers.clone(), warp.sigmas.clone());
+        let warp = &shape;
+        let worst = pts.len().saturating_mul(warp.len()).saturating_mul(12);
+        let table = (worst <= MAX_TABLE_BYTES).then(|| {
+            let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>)> = pts
+                .par_chunks(1024)
+                .map(|chunk| {
+                    let (mut lens, mut ks, mut phis) = (Vec::new(), Vec::new(), Vec::new());
+                    for &x in chunk {
+                        let before = ks.len();
+                        for k in 0..warp.len() {
+                            let p = warp.phi(k, x);
+                            if p != 0.0 {
+                                ks.push(k as u32);
+                                phis.push(p);
+                            }
+                        }
+                        lens.push(ks.len() - before);
+                    }
+                    (lens, ks, phis)
+                })
+                .collect();
+            let mut t = Table {
+                starts: vec![0],
+                k: Vec::new(),
+                phi: Vec::new(),
+            };
+            for (lens, ks, phis) in parts {
+                for n in lens {
+                    t.starts.push(t.starts[t.starts.len() - 1] + n);
+                }
+                t.k.extend(ks);
+                t.phi.extend(phis);
+            }
+            t
+        });
+        Bases { shape, pts, table }
+    }
+
+    /// Calls `f(k, φ_k)` for each non-zero basis value at point `j`, in increasing `k`.
+    #[inline]
+    fn each(&self, j: usize, mut f: impl FnMut(usize, f64)) {
+        match &self.table {
+            Some(t) => {
+                for e in t.starts[j]..t.starts[j + 1] {
+                    f(t.k[e] as usize, t.phi[e]);
+                }
+            }
+            None => {
+                let x = self.pts[j];
+                for k in 0..self.shape.len() {
+                    let p = self.shape.phi(k, x);
+                    if p != 0.0 {
+                        f(k, p);
+                    }
+                }
+            }
         }
+    }
+
+    /// The displacement of point `j` by the weights `w`: `RbfWarp::displacement` of these
+    /// centres and widths.
+    fn displacement(&self, j: usize, w: &[[f64; 3]]) -> [f64; 3] {
+        let mut d = [0.0; 3];
+        self.each(j, |k, p| {
+            for (dd, w) in d.iter_mut().zip(w[k]) {
+                *dd += p * w;
+            }
+        });
+        d
+    }
+
+    /// Point `j` moved by the weights `w`: `RbfWarp::apply`.
+    fn warped(&self, j: usize, w: &[[f64; 3]]) -> [f64; 3] {
+        let (x, d) = (self.pts[j], self.displacement(j, w));
+        [x[0] + d[0], x[1] + d[1], x[2] + d[2]]
+    }
+
+    /// Every point moved by the weights `w`.
+    fn warped_all(&self, w: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        (0..self.pts.len())
+            .into_par_iter()
+            .map(|j| self.warped(j, w))
+            .collect()
     }
 }
 
-/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` over `pairs` of (after index, residual, weight),
-/// accumulated in parallel (upper triangle, mirrored at the end).
+/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` over `pairs` of (point index into `bases`,
+/// residual, weight), accumulated in parallel (upper triangle, mirrored at the end).
 fn normal_equations(
-    warp: &RbfWarp,
-    after: &[[f64; 3]],
+    bases: &Bases<'_>,
     pairs: &[(usize, [f64; 3], f64)],
 ) -> (DMatrix<f64>, [DVector<f64>; 3]) {
-    use rayon::prelude::*;
-    let k = warp.len();
+    let k = bases.shape.len();
     // Fixed chunks summed in order: the same sums whatever the thread count (determinism).
     let chunk = 2048;
     let parts: Vec<(Vec<f64>, Vec<f64>)> = pairs
@@ -149,7 +252,12 @@ fn normal_equations(
             let mut r = vec![0.0; 3 * k];
             let mut phi = Vec::with_capacity(k);
             for &(j, res, w) in ps {
-                phis(warp, after[j], &mut phi);
+                phi.clear();
+                bases.each(j, |kk, p| {
+                    if p > PHI_MIN {
+                        phi.push((kk, p));
+                    }
+                });
                 for (ii, &(ka, pa)) in phi.iter().enumerate() {
                     let wp = w * pa;
                     let row = &mut a[ka * k..ka * k + k];
@@ -172,7 +280,7 @@ fn normal_equations(
             (a, r)
         },
     );
-    // phis lists bases in increasing index, so only a[k][l] with l >= k is filled.
+    // The bases come in increasing index, so only a[k][l] with l >= k is filled.
     let m = DMatrix::from_fn(
         k,
         k,
@@ -203,11 +311,13 @@ fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &
 }
 
 /// Least-squares weights of `warp` reproducing displacements `disp` at `pts`.
-fn refit(warp: &mut RbfWarp, pts: &[[f64; 3]], disp: &[[f64; 3]]) {
+/// Least-squares weights of `warp` (whose centres and widths `bases` holds) reproducing
+/// displacements `disp` at the points of `bases`.
+fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
     let k = warp.len();
     let pairs: Vec<(usize, [f64; 3], f64)> =
         disp.iter().enumerate().map(|(j, d)| (j, *d, 1.0)).collect();
-    let (a, rhs) = normal_equations(warp, pts, &pairs);
+    let (a, rhs) = normal_equations(bases, &pairs);
     solve(warp, a, rhs, &vec![0.0; k]);
 }
 
@@ -229,14 +339,19 @@ pub fn optimise_fast(
         vec![LEVEL_SIGMA_SPACINGS[0] * spacing_m; k],
     );
     let mut step = 0;
+    let mut bases = Bases::new(&warp, &prob.after);
     for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
         if level > 0 {
-            let disp: Vec<[f64; 3]> = prob.after.iter().map(|&a| warp.displacement(a)).collect();
+            let disp: Vec<[f64; 3]> = (0..prob.after.len())
+                .into_par_iter()
+                .map(|j| bases.displacement(j, &warp.weights))
+                .collect();
             warp.sigmas = vec![sp * spacing_m; k];
-            refit(&mut warp, &prob.after, &disp);
+            bases = Bases::new(&warp, &prob.after);
+            refit(&mut warp, &bases, &disp);
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
-            let warped = prob.warped_after(&warp);
+            let warped = bases.warped_all(&warp.weights);
             let wtree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&warped);
             let a2b = nearest_all(prob.before_tree(), &warped);
             let b2a = nearest_all(&wtree, &prob.before);
@@ -266,7 +381,7 @@ pub fn optimise_fast(
                     pairs.push((j, [b[0] - x[0], b[1] - x[1], b[2] - x[2]], 1.0 / nb));
                 }
             }
-            let (a, rhs) = normal_equations(&warp, &prob.after, &pairs);
+            let (a, rhs) = normal_equations(&bases, &pairs);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)
                 .map(|i| {
@@ -284,4 +399,56 @@ pub fn optimise_fast(
         loss: prob.evaluate(&warp, None).total(),
     });
     (warp, hist)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The level's table gives the warp's own displacements to the bit, and so does the
+    /// on-the-fly path a very fine grid takes.
+    #[test]
+    fn basis_table_matches_the_warp_bit_for_bit() {
+        let centers: Vec<[f64; 2]> = (0..16)
+            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
+            .collect();
+        let mut warp = RbfWarp::zero(centers, vec![30.0; 16]);
+        for (k, w) in warp.weights.iter_mut().enumerate() {
+            *w = [
+                0.1 * k as f64,
+                -0.37 + 0.05 * k as f64,
+                0.013 * (k * k) as f64,
+            ];
+        }
+        let pts: Vec<[f64; 3]> = (0..3000)
+            .map(|i| {
+                let t = i as f64;
+                [
+                    (t * 0.37) % 160.0 - 40.0,
+                    (t * 0.91) % 150.0 - 30.0,
+                    t % 7.0,
+                ]
+            })
+            .collect();
+        let table = Bases::new(&warp, &pts);
+        assert!(table.table.is_some());
+        let fly = Bases {
+            table: None,
+            ..Bases::new(&warp, &pts)
+        };
+        let want: Vec<[f64; 3]> = pts.iter().map(|&p| warp.apply(p)).collect();
+        assert_eq!(table.warped_all(&warp.weights), want);
+        assert_eq!(fly.warped_all(&warp.weights), want);
+        for j in (0..pts.len()).step_by(97) {
+            assert_eq!(
+                table.displacement(j, &warp.weights),
+                warp.displacement(pts[j])
+            );
+        }
+        // Far points have no basis within the cut-off: no terms.
+        let far = [[1e4, 1e4, 0.0]];
+        let t = Bases::new(&warp, &far);
+        assert_eq!(t.table.as_ref().map(|t| t.k.len()), Some(0));
+        assert_eq!(t.warped(0, &warp.weights), far[0]);
+    }
 }
