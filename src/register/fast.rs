@@ -144,14 +144,19 @@ struct Table {
     phi: Vec<f64>,
 }
 
-/// Largest [`Bases`] table, bytes: a 20 000-point budget with 36 bases takes 8.6 MB.
+/// Largest [`Bases`] table, bytes, while it is built: a 20 000-point budget with 36 bases
+/// takes 8.8 MB, twice that while built.
 const MAX_TABLE_BYTES: usize = 128 << 20;
 
 impl<'a> Bases<'a> {
     fn new(warp: &RbfWarp, pts: &'a [[f64; 3]]) -> Self {
         let shape = RbfWarp::zero(warp.centers.clone(), warp.sigmas.clone());
         let warp = &shape;
-        let worst = pts.len().saturating_mul(warp.len()).saturating_mul(12);
+        // 12 bytes a term and 8 a point, twice while the chunks are joined.
+        let worst = pts
+            .len()
+            .saturating_mul(warp.len().saturating_mul(12).saturating_add(8))
+            .saturating_mul(2);
         let table = (worst <= MAX_TABLE_BYTES).then(|| {
             let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>)> = pts
                 .par_chunks(1024)
@@ -310,7 +315,6 @@ fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &
     }
 }
 
-/// Least-squares weights of `warp` reproducing displacements `disp` at `pts`.
 /// Least-squares weights of `warp` (whose centres and widths `bases` holds) reproducing
 /// displacements `disp` at the points of `bases`.
 fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
