@@ -1034,7 +1034,9 @@ fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;
-    let report = pipeline::stitch(&store, &run, config, &Default::default())?;
+    // In a pool of `pipeline.threads`, as the other stages.
+    let opts = pipeline::StageOptions::new(pipeline::Shard::ALL, config.pipeline.threads)?;
+    let report = opts.install(|| pipeline::stitch(&store, &run, config, &Default::default()))?;
     println!(
         "stitch: {} tiles; {} disappeared and {} appeared points in {} regions",
         report.tiles, report.disappeared_points, report.appeared_points, report.regions
