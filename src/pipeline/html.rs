@@ -10,6 +10,8 @@ use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;
 
+use rayon::prelude::*;
+
 use super::outputs::RunReport;
 use super::stitch::{ChangeLayer, Region};
 use super::PipelineError;
@@ -136,15 +138,21 @@ fn counts(
                 continue;
             }
         };
-        for i in view.core_range() {
-            let mut p = view.position(i);
-            if let Some(f) = field {
-                p = f.apply(p);
-            }
-            if let Some((px, py)) = c.pixel(p[0], p[1]) {
-                let k = (py * c.w + px) as usize;
-                counts[k] = counts[k].saturating_add(1);
-            }
+        // The warp is most of the cost: the tile's pixels in parallel, then counted (integer
+        // sums: the same in any order).
+        let pixels: Vec<Option<(u32, u32)>> = view
+            .core_range()
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|i| {
+                let p = view.position(i);
+                let p = field.map_or(p, |f| f.apply(p));
+                c.pixel(p[0], p[1])
+            })
+            .collect();
+        for (px, py) in pixels.into_iter().flatten() {
+            let k = (py * c.w + px) as usize;
+            counts[k] = counts[k].saturating_add(1);
         }
     }
     counts
