@@ -124,70 +124,38 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
 
 /// The bases' values at a set of points for one level of the solver: within a level the
 /// centres and widths are fixed and the points (the pre-aligned after points) do not move,
-/// so each point's `φ_k(x)` are the same at every iteration. Kept as each point's non-zero
-/// values in increasing `k` (the terms [`RbfWarp::displacement`] sums, in its order, so the
-/// warped points are the same to the bit), computed once per level instead of twice per
-/// iteration; or, when the table would exceed [`MAX_TABLE_BYTES`] (a very fine grid),
-/// computed as needed.
+/// so each point's `φ_k(x)` are the same at every iteration. Kept as one row of `K` values per
+/// point (zero beyond the cut-off; the rows are dense at the solver's widths, where every
+/// basis of a tile reaches every point), whose non-zero terms, in increasing `k`, are those
+/// [`RbfWarp::displacement`] sums in its order, so the warped points are the same to the bit.
+/// Computed once per level instead of twice per iteration, or as needed when the table would
+/// exceed [`MAX_TABLE_BYTES`] (a very fine grid).
 struct Bases<'a> {
     /// The level's centres and widths (its weights unused).
     shape: RbfWarp,
     pts: &'a [[f64; 3]],
-    /// `None`: too large, computed as needed.
-    table: Option<Table>,
+    /// `pts.len()` rows of `shape.len()` values; `None`: too large, computed as needed.
+    table: Option<Vec<f64>>,
 }
 
-/// Each point's `(k, φ_k)` in one list: point `j`'s from `starts[j]` to `starts[j + 1]`.
-struct Table {
-    starts: Vec<usize>,
-    k: Vec<u32>,
-    phi: Vec<f64>,
-}
-
-/// Largest [`Bases`] table, bytes, while it is built: a 20 000-point budget with 36 bases
-/// takes 8.8 MB, twice that while built.
+/// Largest [`Bases`] table, bytes: the default 20 000-point budget with 36 bases takes 5.8 MB.
 const MAX_TABLE_BYTES: usize = 128 << 20;
 
 impl<'a> Bases<'a> {
     fn new(warp: &RbfWarp, pts: &'a [[f64; 3]]) -> Self {
         let shape = RbfWarp::zero(warp.centers.clone(), warp.sigmas.clone());
-        let warp = &shape;
-        // 12 bytes a term and 8 a point, twice while the chunks are joined.
-        let worst = pts
-            .len()
-            .saturating_mul(warp.len().saturating_mul(12).saturating_add(8))
-            .saturating_mul(2);
-        let table = (worst <= MAX_TABLE_BYTES).then(|| {
-            let parts: Vec<(Vec<usize>, Vec<u32>, Vec<f64>)> = pts
-                .par_chunks(1024)
-                .map(|chunk| {
-                    let (mut lens, mut ks, mut phis) = (Vec::new(), Vec::new(), Vec::new());
-                    for &x in chunk {
-                        let before = ks.len();
-                        for k in 0..warp.len() {
-                            let p = warp.phi(k, x);
-                            if p != 0.0 {
-                                ks.push(k as u32);
-                                phis.push(p);
-                            }
-                        }
-                        lens.push(ks.len() - before);
+        let k = shape.len();
+        let bytes = pts.len().saturating_mul(k).saturating_mul(8);
+        let table = (k > 0 && bytes <= MAX_TABLE_BYTES).then(|| {
+            let mut t = vec![0.0; pts.len() * k];
+            t.par_chunks_mut(k)
+                .zip(pts.par_iter())
+                .with_min_len(256)
+                .for_each(|(row, &x)| {
+                    for (kk, v) in row.iter_mut().enumerate() {
+                        *v = shape.phi(kk, x);
                     }
-                    (lens, ks, phis)
-                })
-                .collect();
-            let mut t = Table {
-                starts: vec![0],
-                k: Vec::new(),
-                phi: Vec::new(),
-            };
-            for (lens, ks, phis) in parts {
-                for n in lens {
-                    t.starts.push(t.starts[t.starts.len() - 1] + n);
-                }
-                t.k.extend(ks);
-                t.phi.extend(phis);
-            }
+                });
             t
         });
         Bases { shape, pts, table }
@@ -198,8 +166,11 @@ impl<'a> Bases<'a> {
     fn each(&self, j: usize, mut f: impl FnMut(usize, f64)) {
         match &self.table {
             Some(t) => {
-                for e in t.starts[j]..t.starts[j + 1] {
-                    f(t.k[e] as usize, t.phi[e]);
+                let k = self.shape.len();
+                for (kk, &p) in t[j * k..(j + 1) * k].iter().enumerate() {
+                    if p != 0.0 {
+                        f(kk, p);
+                    }
                 }
             }
             None => {
@@ -351,6 +322,7 @@ pub fn optimise_fast(
                 .map(|j| bases.displacement(j, &warp.weights))
                 .collect();
             warp.sigmas = vec![sp * spacing_m; k];
+            drop(bases);
             bases = Bases::new(&warp, &prob.after);
             refit(&mut warp, &bases, &disp);
         }
@@ -452,7 +424,10 @@ mod tests {
         // Far points have no basis within the cut-off: no terms.
         let far = [[1e4, 1e4, 0.0]];
         let t = Bases::new(&warp, &far);
-        assert_eq!(t.table.as_ref().map(|t| t.k.len()), Some(0));
+        assert!(t
+            .table
+            .as_ref()
+            .is_some_and(|t| t.iter().all(|&p| p == 0.0)));
         assert_eq!(t.warped(0, &warp.weights), far[0]);
     }
 }
