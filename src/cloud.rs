@@ -81,6 +81,19 @@ impl Aabb {
         (0..3).all(|k| self.min[k] <= o.max[k] && o.min[k] <= self.max[k])
     }
 
+    /// The squared Euclidean distance from `p` to the box (0 inside; infinite for an empty
+    /// box).
+    pub fn dist_sq(&self, p: [f64; 3]) -> f64 {
+        (0..3)
+            .map(|k| {
+                (self.min[k] - p[k])
+                    .max(p[k] - self.max[k])
+                    .max(0.0)
+                    .powi(2)
+            })
+            .sum()
+    }
+
     /// The box grown by `d` on every side.
     pub fn grown(&self, d: f64) -> Aabb {
         Aabb {
@@ -458,6 +471,18 @@ mod tests {
         b.clear();
         assert!(b.is_empty() && b.is_consistent());
         assert_eq!(b.schema(), schema);
+    }
+
+    #[test]
+    fn distance_to_a_box() {
+        let b = Aabb {
+            min: [0.0, 0.0, 0.0],
+            max: [2.0, 1.0, 1.0],
+        };
+        assert_eq!(b.dist_sq([1.0, 0.5, 0.5]), 0.0);
+        assert_eq!(b.dist_sq([5.0, 0.5, 0.5]), 9.0);
+        assert_eq!(b.dist_sq([-3.0, 5.0, 1.0]), 25.0);
+        assert_eq!(Aabb::empty().dist_sq([0.0; 3]), f64::INFINITY);
     }
 
     #[test]

@@ -451,10 +451,19 @@ impl CompareConfig {
     /// radius, the paper's single pass's radius, or 0 without repopulation. A point farther
     /// than that from a tile's core seeds no label of the core.
     pub fn labels_reach_m(&self) -> f64 {
-        match (self.repopulate, self.repopulate_gated) {
-            (false, _) => 0.0,
-            (true, true) => self.repopulate_radius_m * f64::from(self.repopulate_max_hops),
-            (true, false) => self.repopulate_radius_m,
+        if self.repopulate && !self.repopulate_gated {
+            self.repopulate_radius_m
+        } else {
+            self.fill_reach_m()
+        }
+    }
+
+    /// The gated fill's reach, metres: its hops times their radius (0 when it does not run).
+    pub fn fill_reach_m(&self) -> f64 {
+        if self.repopulate && self.repopulate_gated {
+            self.repopulate_radius_m * f64::from(self.repopulate_max_hops)
+        } else {
+            0.0
         }
     }
 

@@ -524,11 +524,7 @@ pub fn neighbourhood_radii(cfg: &Config) -> Vec<Radius> {
     let c = &cfg.compare;
     let r = &cfg.register;
     let reg = r.delta_reg_m2.max(0.0).sqrt();
-    let fill_m = if c.repopulate && c.repopulate_gated {
-        c.repopulate_radius_m * f64::from(c.repopulate_max_hops)
-    } else {
-        0.0
-    };
+    let fill_m = c.fill_reach_m();
     vec![
         Radius {
             name: "compare.delta_cd_m".into(),

@@ -88,7 +88,7 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::camera::Camera;
-use crate::cloud::Cloud;
+use crate::cloud::{Aabb, Cloud};
 use crate::config::{CompareConfig, GateFallback, TauSsMode};
 use crate::eval::{ChangeKind, ChangePoint, ChangeSet, Epoch};
 use crate::sfm::Pose;
@@ -777,30 +777,19 @@ fn direction(
     let near: Vec<usize> = (0..s_xyz.len())
         .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
         .collect();
-    let flagged: Vec<usize> = near
-        .par_iter()
-        .map(|&j| above(j).then_some(j))
-        .collect::<Vec<_>>()
-        .into_iter()
-        .flatten()
-        .collect();
+    let flagged: Vec<usize> = near.into_par_iter().filter(|&j| above(j)).collect();
     let cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
             min_m: cfg.isolated_radius_m,
             spacing_factor: cfg.isolated_spacing_factor,
             stable_tree: &s_tree,
         };
-        let company: Vec<bool> = flagged
-            .par_iter()
-            .map(|&j| radius.has_company(s_xyz[j], above, cfg.isolated_min_neighbors))
-            .collect();
         flagged
-            .iter()
-            .zip(company)
-            .filter_map(|(&j, c)| c.then_some(j))
+            .into_par_iter()
+            .filter(|&j| radius.has_company(s_xyz[j], above, cfg.isolated_min_neighbors))
             .collect()
     } else {
-        flagged.clone()
+        flagged
     };
     if cfg.fov_check && r.views.is_empty() {
         warnings.push(format!(
@@ -1018,20 +1007,16 @@ fn direction(
 /// the box than a stage's reach cannot change an owned label, so the stages skip it.
 struct Owned<'a> {
     core: Option<&'a [bool]>,
-    /// The bounds of the owned points; `None` when it owns none.
-    bounds: Option<([f64; 3], [f64; 3])>,
+    /// The bounds of the owned points (empty when it owns none).
+    bounds: Aabb,
 }
 
 impl<'a> Owned<'a> {
     fn new(cloud: &Cloud, core: Option<&'a [bool]>) -> Self {
-        let mut bounds: Option<([f64; 3], [f64; 3])> = None;
-        for (i, p) in cloud.xyz.iter().enumerate() {
+        let mut bounds = Aabb::empty();
+        for (i, &p) in cloud.xyz.iter().enumerate() {
             if core.is_none_or(|c| c[i]) {
-                let (lo, hi) = bounds.get_or_insert((*p, *p));
-                for d in 0..3 {
-                    lo[d] = lo[d].min(p[d]);
-                    hi[d] = hi[d].max(p[d]);
-                }
+                bounds.extend(p);
             }
         }
         Owned { core, bounds }
@@ -1043,19 +1028,10 @@ impl<'a> Owned<'a> {
     }
 
     /// Whether `p` lies within `reach_m` of the owned points' box (always, when every point is
-    /// owned). A millimetre of slack keeps rounding on the safe side.
+    /// owned; never, when none is). A millimetre of slack keeps rounding on the safe side.
     fn within(&self, p: [f64; 3], reach_m: f64) -> bool {
-        if self.core.is_none() {
-            return true;
-        }
-        let Some((lo, hi)) = self.bounds else {
-            return false;
-        };
-        let d_sq: f64 = (0..3)
-            .map(|d| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0).powi(2))
-            .sum();
         let r = reach_m + 1e-3;
-        d_sq <= r * r
+        self.core.is_none() || self.bounds.dist_sq(p) <= r * r
     }
 }
 

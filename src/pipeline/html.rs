@@ -10,8 +10,6 @@ use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;
 
-use rayon::prelude::*;
-
 use super::outputs::RunReport;
 use super::stitch::{ChangeLayer, Region};
 use super::PipelineError;
@@ -138,19 +136,12 @@ fn counts(
                 continue;
             }
         };
-        // The warp is most of the cost: the tile's pixels in parallel, then counted (integer
-        // sums: the same in any order).
-        let pixels: Vec<Option<(u32, u32)>> = view
-            .core_range()
-            .into_par_iter()
-            .with_min_len(4096)
-            .map(|i| {
-                let p = view.position(i);
-                let p = field.map_or(p, |f| f.apply(p));
-                c.pixel(p[0], p[1])
-            })
-            .collect();
-        for (px, py) in pixels.into_iter().flatten() {
+        // The warp is most of the cost: the tile's points warped in parallel, then counted.
+        let mut xyz: Vec<[f64; 3]> = view.core_range().map(|i| view.position(i)).collect();
+        if let Some(f) = field {
+            f.apply_all(&mut xyz);
+        }
+        for (px, py) in xyz.iter().filter_map(|p| c.pixel(p[0], p[1])) {
             let k = (py * c.w + px) as usize;
             counts[k] = counts[k].saturating_add(1);
         }
