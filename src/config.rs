@@ -911,6 +911,14 @@ mod tests {
             ),
             ("[compare]\ntau_cd_m = -1.0\n", "compare.tau_cd_m"),
             (
+                "[compare]\nrepopulate_radius_m = -1.0\n",
+                "compare.repopulate_radius_m",
+            ),
+            (
+                "[compare]\nrepopulate_radius_m = nan\n",
+                "compare.repopulate_radius_m",
+            ),
+            (
                 "[compare]\nnormal_angle_deg = 120.0\n",
                 "compare.normal_angle_deg",
             ),

@@ -431,6 +431,7 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
         ("free_space_voxel_m", cfg.free_space_voxel_m),
         ("fov_occlusion_voxel_m", cfg.fov_occlusion_voxel_m),
         ("isolated_radius_m", cfg.isolated_radius_m),
+        ("repopulate_radius_m", cfg.repopulate_radius_m),
         ("stable_density_radius_m", cfg.stable_density_radius_m),
     ] {
         if !(v > 0.0 && v.is_finite()) {
