@@ -34,6 +34,23 @@ pub struct Pose {
     pub tvec: [f64; 3],
 }
 
+/// A [`Pose`] ready to map many points: [`PreparedPose::cam_from_world`] gives what
+/// [`Pose::cam_from_world`] gives, bit for bit, without normalising the quaternion per point.
+#[derive(Debug, Clone, Copy)]
+pub struct PreparedPose {
+    rotation: UnitQuaternion<f64>,
+    tvec: Vector3<f64>,
+}
+
+impl PreparedPose {
+    /// Maps a world point into the camera frame.
+    #[inline]
+    pub fn cam_from_world(&self, p: [f64; 3]) -> [f64; 3] {
+        let v = self.rotation * Vector3::from(p) + self.tvec;
+        [v.x, v.y, v.z]
+    }
+}
+
 impl Pose {
     /// The identity pose (camera at the origin looking along +z).
     pub fn identity() -> Self {
@@ -62,8 +79,15 @@ impl Pose {
 
     /// Maps a world point into the camera frame.
     pub fn cam_from_world(&self, p: [f64; 3]) -> [f64; 3] {
-        let v = self.rotation() * Vector3::from(p) + Vector3::from(self.tvec);
-        [v.x, v.y, v.z]
+        self.prepared().cam_from_world(p)
+    }
+
+    /// The pose with its rotation normalised once, for mapping many points.
+    pub fn prepared(&self) -> PreparedPose {
+        PreparedPose {
+            rotation: self.rotation(),
+            tvec: Vector3::from(self.tvec),
+        }
     }
 
     /// Maps a camera-frame point into the world.

@@ -21,6 +21,9 @@
 
 use rayon::prelude::*;
 use std::collections::HashMap;
+use std::hash::BuildHasherDefault;
+
+use super::visibility::VoxelHasher;
 
 /// Parameters of [`classify_ground`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,7 +89,115 @@ pub fn refine_by_normals(
 pub struct GroundSurface {
     cell_m: f64,
     origin: [f64; 2],
-    opened: HashMap<(i64, i64), f64>,
+    opened: Cells,
+}
+
+/// One value per occupied grid cell: a dense array over the occupied cells' bounding box
+/// where that box holds at most a few times as many cells as are occupied (a tile), else a
+/// hash map (scattered clouds, whose box would be mostly empty), so memory stays within a
+/// few times the cells' number either way.
+enum Cells {
+    /// Row-major over the box; NaN marks a cell without a value.
+    Dense(CellBox, Vec<f64>),
+    Sparse(HashMap<(i64, i64), f64, BuildHasherDefault<VoxelHasher>>),
+}
+
+/// A box of grid cells: the first cell and the number along x and y.
+#[derive(Clone, Copy)]
+struct CellBox {
+    x0: i64,
+    y0: i64,
+    nx: i64,
+    ny: i64,
+}
+
+impl CellBox {
+    /// The row-major index of cell `(x, y)`, `None` outside the box.
+    #[inline]
+    fn index(&self, (x, y): (i64, i64)) -> Option<usize> {
+        let (dx, dy) = (x.wrapping_sub(self.x0), y.wrapping_sub(self.y0));
+        (x >= self.x0 && y >= self.y0 && dx < self.nx && dy < self.ny)
+            .then(|| (dy * self.nx + dx) as usize)
+    }
+
+    fn len(&self) -> usize {
+        (self.nx * self.ny) as usize
+    }
+}
+
+impl Cells {
+    /// Room for `cells` (sorted, without repeats), no value set yet.
+    fn for_cells(cells: &[(i64, i64)]) -> Cells {
+        const DENSE_SLACK: usize = 8;
+        const DENSE_FLOOR: usize = 1 << 16;
+        let (mut x0, mut x1) = (i64::MAX, i64::MIN);
+        let (mut y0, mut y1) = (i64::MAX, i64::MIN);
+        for &(x, y) in cells {
+            x0 = x0.min(x);
+            x1 = x1.max(x);
+            y0 = y0.min(y);
+            y1 = y1.max(y);
+        }
+        let side = |lo: i64, hi: i64| {
+            hi.checked_sub(lo)
+                .and_then(|d| d.checked_add(1))
+                .and_then(|d| usize::try_from(d).ok())
+        };
+        let area = match (side(x0, x1), side(y0, y1)) {
+            (Some(nx), Some(ny)) => nx.checked_mul(ny),
+            _ => None,
+        };
+        match area {
+            Some(a) if !cells.is_empty() && a <= DENSE_SLACK * cells.len() + DENSE_FLOOR => {
+                let b = CellBox {
+                    x0,
+                    y0,
+                    nx: x1 - x0 + 1,
+                    ny: y1 - y0 + 1,
+                };
+                Cells::Dense(b, vec![f64::NAN; b.len()])
+            }
+            _ => Cells::Sparse(HashMap::with_capacity_and_hasher(
+                cells.len(),
+                Default::default(),
+            )),
+        }
+    }
+
+    /// `values[i]` for `cells[i]`, in a grid of the same shape as `self`.
+    fn like(&self, cells: &[(i64, i64)], values: Vec<f64>) -> Cells {
+        let mut out = match self {
+            Cells::Dense(b, _) => Cells::Dense(*b, vec![f64::NAN; b.len()]),
+            Cells::Sparse(m) => Cells::Sparse(HashMap::with_capacity_and_hasher(
+                m.len(),
+                Default::default(),
+            )),
+        };
+        for (&c, v) in cells.iter().zip(values) {
+            out.set(c, v);
+        }
+        out
+    }
+
+    #[inline]
+    fn get(&self, c: (i64, i64)) -> Option<f64> {
+        match self {
+            Cells::Dense(b, values) => b.index(c).map(|i| values[i]).filter(|v| !v.is_nan()),
+            Cells::Sparse(m) => m.get(&c).copied(),
+        }
+    }
+
+    /// Sets the value of `c`, which must lie in the grid's box when dense.
+    fn set(&mut self, c: (i64, i64), v: f64) {
+        match self {
+            Cells::Dense(b, values) => {
+                values[b.index(c).expect("a cell of the grid's box")] = v;
+            }
+            Cells::Sparse(m) => {
+                m.insert(c, v);
+            }
+        }
+    }
 }
 
 impl GroundSurface {
@@ -101,18 +212,24 @@ impl GroundSurface {
                 ((p[1] - origin[1]) / cell_m).floor() as i64,
             )
         };
-        let mut minima: HashMap<(i64, i64), f64> = HashMap::new();
-        for p in points.iter().filter(|p| p.iter().all(|c| c.is_finite())) {
-            let e = minima.entry(key(p)).or_insert(f64::INFINITY);
-            *e = e.min(p[2]);
+        let finite: Vec<&[f64; 3]> = points
+            .iter()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .collect();
+        let mut cells: Vec<(i64, i64)> = finite.iter().map(|p| key(p)).collect();
+        cells.sort_unstable();
+        cells.dedup();
+        let mut minima = Cells::for_cells(&cells);
+        for p in finite {
+            let c = key(p);
+            let m = minima.get(c).unwrap_or(f64::INFINITY);
+            minima.set(c, m.min(p[2]));
         }
         let r = (params.window_m / cell_m).round().max(0.0) as i64;
-        let mut cells: Vec<(i64, i64)> = minima.keys().copied().collect();
-        cells.sort_unstable();
-        let filter = |src: &HashMap<(i64, i64), f64>, take_min: bool| -> HashMap<(i64, i64), f64> {
+        let filter = |src: &Cells, take_min: bool| -> Cells {
             // Separable: rows then columns (exact for min/max over a square window).
-            let pass = |src: &HashMap<(i64, i64), f64>, dx: i64, dy: i64| {
-                cells
+            let pass = |src: &Cells, dx: i64, dy: i64| {
+                let values: Vec<f64> = cells
                     .par_iter()
                     .map(|&(cx, cy)| {
                         let mut v = if take_min {
@@ -121,15 +238,16 @@ impl GroundSurface {
                             f64::NEG_INFINITY
                         };
                         for t in -r..=r {
-                            if let Some(&z) = src.get(&(cx + t * dx, cy + t * dy)) {
+                            if let Some(z) = src.get((cx + t * dx, cy + t * dy)) {
                                 if z.is_finite() {
                                     v = if take_min { v.min(z) } else { v.max(z) };
                                 }
                             }
                         }
-                        ((cx, cy), v)
+                        v
                     })
-                    .collect::<HashMap<_, _>>()
+                    .collect();
+                src.like(&cells, values)
             };
             let rows = pass(src, 1, 0);
             pass(&rows, 0, 1)
@@ -137,9 +255,9 @@ impl GroundSurface {
         let eroded = filter(&minima, true);
         let mut opened = filter(&eroded, false);
         // The opening never rises above the data: clamp to each cell's own minimum.
-        for (k, v) in opened.iter_mut() {
-            if let Some(&m) = minima.get(k) {
-                *v = v.min(m);
+        for &c in &cells {
+            if let (Some(v), Some(m)) = (opened.get(c), minima.get(c)) {
+                opened.set(c, v.min(m));
             }
         }
         GroundSurface {
@@ -161,7 +279,7 @@ impl GroundSurface {
         let mut n = 0;
         for dy in -1..=1 {
             for dx in -1..=1 {
-                if let Some(&z) = self.opened.get(&(cx + dx, cy + dy)) {
+                if let Some(z) = self.opened.get((cx + dx, cy + dy)) {
                     let u = (cx + dx) as f64 + 0.5 - fx;
                     let v = (cy + dy) as f64 + 0.5 - fy;
                     let row = [1.0, u, v];
@@ -262,5 +380,44 @@ mod tests {
         assert!(recall > 0.99, "recall {recall}");
         assert!(precision > 0.98, "precision {precision} ({fp} false)");
         assert_eq!(car_kept, car, "every car point, sills included, is kept");
+    }
+
+    /// The dense grid of a tile and the hash map of a scattered cloud give the same surface:
+    /// one far outlier sends the same points down the hash-map path.
+    #[test]
+    fn dense_and_sparse_cells_fit_the_same_surface() {
+        let mut pts = Vec::new();
+        let mut h = 99u64;
+        let mut next = || {
+            h = h
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (h >> 33) as f64 / (1u64 << 31) as f64
+        };
+        for _ in 0..4000 {
+            let (x, y) = (500_000.0 + next() * 60.0, 4_000_000.0 + next() * 40.0);
+            // A bumpy ground with a few raised blocks.
+            let block = if (x as i64 / 7) % 3 == 0 { 1.5 } else { 0.0 };
+            pts.push([x, y, 20.0 + 0.02 * (x - 500_000.0) + block * next()]);
+        }
+        let params = GroundParams::default();
+        let dense = GroundSurface::fit(&pts, &params);
+        assert!(matches!(dense.opened, Cells::Dense(..)));
+        let mut scattered = pts.clone();
+        scattered.push([9_000_000.0, -3_000_000.0, 5.0]);
+        let sparse = GroundSurface::fit(&scattered, &params);
+        assert!(matches!(sparse.opened, Cells::Sparse(_)));
+        for p in &pts {
+            let (a, b) = (dense.height_at(p[0], p[1]), sparse.height_at(p[0], p[1]));
+            assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits), "at {p:?}");
+            assert!(a.is_some());
+        }
+        assert_eq!(dense.height_at(0.0, 0.0), None);
+        assert_eq!(
+            sparse
+                .height_at(9_000_000.5, -2_999_999.5)
+                .map(f64::to_bits),
+            Some(5.0f64.to_bits())
+        );
     }
 }

@@ -57,13 +57,22 @@ impl LocalTree {
             u32::try_from(points.len()).is_ok(),
             "a local tree holds at most u32::MAX points"
         );
-        let rel_in: Vec<[f64; 3]> = points.iter().map(|p| sub(*p, origin)).collect();
-        let mut ids: Vec<u32> = (0..points.len() as u32).collect();
+        // The points travel with their ids while the tree is built: the partitions then read
+        // their keys in order rather than through an index.
+        let mut entries: Vec<Entry> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Entry {
+                p: sub(*p, origin),
+                id: i as u32,
+            })
+            .collect();
         let mut nodes = Vec::with_capacity(2 * points.len() / LEAF_MAX + 1);
-        if !ids.is_empty() {
-            build(&rel_in, &mut ids, 0, &mut nodes);
+        if !entries.is_empty() {
+            build(&mut entries, 0, &mut nodes);
         }
-        let rel = ids.iter().map(|&i| rel_in[i as usize]).collect();
+        let rel = entries.iter().map(|e| e.p).collect();
+        let ids = entries.iter().map(|e| e.id).collect();
         LocalTree {
             origin,
             rel,
@@ -306,36 +315,40 @@ impl Best<'_> {
     }
 }
 
-/// Builds the subtree over `ids` (entries `start..` of the final order) into `nodes`.
-fn build(rel: &[[f64; 3]], ids: &mut [u32], start: usize, nodes: &mut Vec<Node>) {
+/// A point (local frame) and its index, as the build moves them.
+#[derive(Clone, Copy)]
+struct Entry {
+    p: [f64; 3],
+    id: u32,
+}
+
+/// Builds the subtree over `entries` (entries `start..` of the final order) into `nodes`.
+fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
-    for &i in ids.iter() {
-        let p = rel[i as usize];
+    for e in entries.iter() {
         for d in 0..3 {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
+            lo[d] = lo[d].min(e.p[d]);
+            hi[d] = hi[d].max(e.p[d]);
         }
     }
     let dim = (0..3)
         .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
         .unwrap_or(0);
     // A leaf when small, or when all the points coincide (however many).
-    if ids.len() <= LEAF_MAX || !(hi[dim] > lo[dim]) {
+    if entries.len() <= LEAF_MAX || !(hi[dim] > lo[dim]) {
         nodes.push(Node {
             lo,
             hi,
             a: start as u32,
-            b: (start + ids.len()) as u32,
+            b: (start + entries.len()) as u32,
             dim: LEAF,
         });
         return;
     }
-    let mid = ids.len() / 2;
-    ids.select_nth_unstable_by(mid, |&a, &b| {
-        rel[a as usize][dim]
-            .total_cmp(&rel[b as usize][dim])
-            .then(a.cmp(&b))
+    let mid = entries.len() / 2;
+    entries.select_nth_unstable_by(mid, |a, b| {
+        a.p[dim].total_cmp(&b.p[dim]).then(a.id.cmp(&b.id))
     });
     let me = nodes.len();
     nodes.push(Node {
@@ -345,10 +358,10 @@ fn build(rel: &[[f64; 3]], ids: &mut [u32], start: usize, nodes: &mut Vec<Node>)
         b: 0,
         dim: dim as u8,
     });
-    let (left, right) = ids.split_at_mut(mid);
-    build(rel, left, start, nodes);
+    let (left, right) = entries.split_at_mut(mid);
+    build(left, start, nodes);
     nodes[me].a = nodes.len() as u32;
-    build(rel, right, start + mid, nodes);
+    build(right, start + mid, nodes);
 }
 
 /// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).

@@ -20,6 +20,7 @@ use rayon::prelude::*;
 
 use super::knn::{sub, LocalTree};
 use super::View;
+use crate::sfm::PreparedPose;
 
 /// Cameras [`seen_by`] tries before it searches the whole range.
 const NEAR_VIEWS_FIRST: usize = 8;
@@ -73,6 +74,7 @@ pub fn seen_by(
     origin: [f64; 3],
 ) -> Vec<Seen> {
     let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
+    let poses: Vec<PreparedPose> = views.iter().map(|v| v.pose.prepared()).collect();
     let tree = LocalTree::new(&centres, origin);
     let cos_min = test.max_incidence_deg.to_radians().cos();
     let incidence = test.max_incidence_deg < 90.0;
@@ -100,7 +102,7 @@ pub fn seen_by(
                     !incidence || n.is_none_or(|n| cos_to(n).is_some_and(|c| c.abs() >= cos_min));
                 let seen = grazing_ok
                     && v.camera
-                        .project(v.pose.cam_from_world(p))
+                        .project(poses[c].cam_from_world(p))
                         .is_some_and(|px| v.camera.in_image(px))
                     && occupancy.is_none_or(|o| !o.blocked(centres[c], p));
                 let front = seen && out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
@@ -182,7 +184,7 @@ const COARSE_FACTOR: i64 = 4;
 struct Targets {
     voxel_m: f64,
     slots: VoxelMap,
-    coarse: VoxelSet,
+    coarse: VoxelBits,
 }
 
 /// The camera-to-point rays of a traversal, not materialised: from the centre of each view
@@ -240,10 +242,9 @@ pub fn free_space_hits(
     }
     let targets = Targets {
         voxel_m: v,
-        coarse: map
-            .keys()
-            .map(|k| k.map(|c| c.div_euclid(COARSE_FACTOR)))
-            .collect(),
+        coarse: VoxelBits::new(&map.keys().copied().collect::<Vec<_>>(), |k| {
+            k.map(|c| c.div_euclid(COARSE_FACTOR))
+        }),
         slots: map,
     };
     // Bounding box of the candidate voxels: rays are clipped to it before walking.
@@ -265,7 +266,7 @@ pub fn free_space_hits(
     // a point whose 27 surrounding cells hold no candidate has no ray to walk.
     let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
     let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
-    let near_cells: VoxelSet = candidates.iter().map(|&c| coarse_key(c)).collect();
+    let near_cells = VoxelBits::new(candidates, |&c| coarse_key(c));
     let near = |p: [f64; 3]| {
         let k = coarse_key(p);
         (-1..=1).any(|dx| {
@@ -430,7 +431,77 @@ pub struct Occupancy {
     voxel_m: f64,
     margin_m: f64,
     reach_m: f64,
-    cells: VoxelSet,
+    cells: VoxelBits,
+}
+
+/// A set of voxels: a bitset over the voxels' bounding box where that box is small (a
+/// tile's: a few hundred thousand voxels, tens of kilobytes), else a hash set, so memory
+/// stays within a few bits per point either way.
+enum VoxelBits {
+    Dense {
+        lo: [i64; 3],
+        dims: [i64; 3],
+        bits: Vec<u64>,
+    },
+    Sparse(VoxelSet),
+}
+
+impl VoxelBits {
+    /// The voxels `key` gives for `items`.
+    fn new<T>(items: &[T], key: impl Fn(&T) -> [i64; 3]) -> Self {
+        const BITS_PER_ITEM: u128 = 64;
+        const BITS_FLOOR: u128 = 1 << 23;
+        let mut lo = [i64::MAX; 3];
+        let mut hi = [i64::MIN; 3];
+        for it in items {
+            let k = key(it);
+            for a in 0..3 {
+                lo[a] = lo[a].min(k[a]);
+                hi[a] = hi[a].max(k[a]);
+            }
+        }
+        let dims = std::array::from_fn(|a| i128::from(hi[a]) - i128::from(lo[a]) + 1);
+        let volume = dims.iter().try_fold(1u128, |v, &d| {
+            u128::try_from(d).ok().and_then(|d| v.checked_mul(d))
+        });
+        match volume {
+            Some(vol)
+                if !items.is_empty() && vol <= BITS_PER_ITEM * items.len() as u128 + BITS_FLOOR =>
+            {
+                let dims = dims.map(|d| d as i64);
+                let mut bits = vec![0u64; (vol as usize).div_ceil(64)];
+                for it in items {
+                    let i = Self::index(&lo, &dims, &key(it)).expect("inside the box");
+                    bits[i / 64] |= 1 << (i % 64);
+                }
+                VoxelBits::Dense { lo, dims, bits }
+            }
+            _ => VoxelBits::Sparse(items.iter().map(key).collect()),
+        }
+    }
+
+    #[inline]
+    fn index(lo: &[i64; 3], dims: &[i64; 3], c: &[i64; 3]) -> Option<usize> {
+        let mut at = [0i64; 3];
+        for a in 0..3 {
+            let d = c[a].checked_sub(lo[a])?;
+            if d < 0 || d >= dims[a] {
+                return None;
+            }
+            at[a] = d;
+        }
+        Some(((at[2] * dims[1] + at[1]) * dims[0] + at[0]) as usize)
+    }
+
+    #[inline]
+    fn contains(&self, c: &[i64; 3]) -> bool {
+        match self {
+            VoxelBits::Dense { lo, dims, bits } => {
+                Self::index(lo, dims, c).is_some_and(|i| bits[i / 64] >> (i % 64) & 1 == 1)
+            }
+            VoxelBits::Sparse(set) => set.contains(c),
+        }
+    }
 }
 
 impl Occupancy {
@@ -445,7 +516,7 @@ impl Occupancy {
     /// the tile, for the same reason.
     pub fn new(points: &[[f64; 3]], voxel_m: f64, margin_m: f64, reach_m: f64) -> Self {
         let voxel_m = voxel_m.max(1e-3);
-        let cells = points.iter().map(|&p| voxel_key(p, voxel_m)).collect();
+        let cells = VoxelBits::new(points, |&p| voxel_key(p, voxel_m));
         Occupancy {
             voxel_m,
             margin_m,
@@ -630,6 +701,33 @@ mod tests {
             vec![true, true, false, false]
         );
         assert_eq!(seen(&paper), vec![true; 4]);
+    }
+
+    /// The bitset of a small box and the hash set of a scattered one hold the same voxels.
+    #[test]
+    fn voxel_bits_dense_and_sparse_agree() {
+        let keys: Vec<[i64; 3]> = (0..500i64)
+            .map(|i| [i % 17 - 8, (i * 7) % 23 - 3, (i * 13) % 5])
+            .collect();
+        let dense = VoxelBits::new(&keys, |k| *k);
+        assert!(matches!(dense, VoxelBits::Dense { .. }));
+        let mut far = keys.clone();
+        far.push([i64::MAX, 0, i64::MIN]);
+        let sparse = VoxelBits::new(&far, |k| *k);
+        assert!(matches!(sparse, VoxelBits::Sparse(_)));
+        let set: HashSet<[i64; 3]> = keys.iter().copied().collect();
+        for x in -10..10 {
+            for y in -5..22 {
+                for z in -1..7 {
+                    let c = [x, y, z];
+                    assert_eq!(dense.contains(&c), set.contains(&c), "{c:?}");
+                    assert_eq!(sparse.contains(&c), set.contains(&c), "{c:?}");
+                }
+            }
+        }
+        assert!(!dense.contains(&[i64::MAX, 0, i64::MIN]));
+        assert!(sparse.contains(&[i64::MAX, 0, i64::MIN]));
+        assert!(!VoxelBits::new(&[] as &[[i64; 3]], |k| *k).contains(&[0, 0, 0]));
     }
 
     #[test]
