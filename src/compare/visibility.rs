@@ -24,6 +24,10 @@ use crate::sfm::PreparedPose;
 
 /// Cameras [`seen_by`] tries before it searches the whole range.
 const NEAR_VIEWS_FIRST: usize = 8;
+/// How far behind a camera (along its viewing axis) [`seen_by`] refuses a point without
+/// projecting it, metres: well above the rounding of either depth, well below any distance
+/// that matters.
+const BEHIND_M: f64 = 1e-3;
 
 /// What a camera must satisfy to count as seeing a point in [`seen_by`].
 #[derive(Debug, Clone, Copy)]
@@ -75,6 +79,7 @@ pub fn seen_by(
 ) -> Vec<Seen> {
     let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
     let poses: Vec<PreparedPose> = views.iter().map(|v| v.pose.prepared()).collect();
+    let axes: Vec<[f64; 3]> = views.iter().map(|v| v.pose.viewing_direction()).collect();
     let tree = LocalTree::new(&centres, origin);
     let cos_min = test.max_incidence_deg.to_radians().cos();
     let incidence = test.max_incidence_deg < 90.0;
@@ -93,6 +98,13 @@ pub fn seen_by(
             let sees = |c: usize| {
                 let v = &views[c];
                 let d = sub(centres[c], p);
+                // A point clearly behind the camera (its depth along the viewing axis below
+                // -1 mm; the projection's own depth differs from this one by rounding, far
+                // below that) is refused here, before the projection would refuse it.
+                let a = axes[c];
+                if d[0] * a[0] + d[1] * a[1] + d[2] * a[2] > BEHIND_M {
+                    return (false, false);
+                }
                 let cos_to = |n: [f32; 3]| {
                     let len = length(d);
                     let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;

@@ -213,27 +213,41 @@ impl<'a> Bases<'a> {
 }
 
 /// Normal equations `Σ w φ φᵀ`, `Σ w φ r` over `pairs` of (point index into `bases`,
-/// residual, weight), accumulated in parallel (upper triangle, mirrored at the end).
+/// residual, weight). The pairs of one after point share its basis values, so they are
+/// first gathered per point (total weight and weighted residual, in the pairs' order) and
+/// each point adds its `φ φᵀ` once; the points are then accumulated in parallel, in fixed
+/// chunks summed in order (upper triangle, mirrored at the end).
 fn normal_equations(
     bases: &Bases<'_>,
     pairs: &[(usize, [f64; 3], f64)],
 ) -> (DMatrix<f64>, [DVector<f64>; 3]) {
     let k = bases.shape.len();
+    let n = bases.pts.len();
+    let mut weight = vec![0.0f64; n];
+    let mut wres = vec![[0.0f64; 3]; n];
+    for &(j, res, w) in pairs {
+        weight[j] += w;
+        for d in 0..3 {
+            wres[j][d] += w * res[d];
+        }
+    }
+    let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
     // Fixed chunks summed in order: the same sums whatever the thread count (determinism).
-    let chunk = 2048;
-    let parts: Vec<(Vec<f64>, Vec<f64>)> = pairs
+    let chunk = 1024;
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = matched
         .par_chunks(chunk)
-        .map(|ps| {
+        .map(|js| {
             let mut a = vec![0.0; k * k];
             let mut r = vec![0.0; 3 * k];
             let mut phi = Vec::with_capacity(k);
-            for &(j, res, w) in ps {
+            for &j in js {
                 phi.clear();
                 bases.each(j, |kk, p| {
                     if p > PHI_MIN {
                         phi.push((kk, p));
                     }
                 });
+                let (w, wr) = (weight[j], wres[j]);
                 for (ii, &(ka, pa)) in phi.iter().enumerate() {
                     let wp = w * pa;
                     let row = &mut a[ka * k..ka * k + k];
@@ -241,7 +255,7 @@ fn normal_equations(
                         row[kb] += wp * pb;
                     }
                     for d in 0..3 {
-                        r[3 * ka + d] += wp * res[d];
+                        r[3 * ka + d] += pa * wr[d];
                     }
                 }
             }
