@@ -34,7 +34,7 @@ use direct::{HistoryPoint, WarpParams};
 use loss::ChamferProblem;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
-use warp::RbfWarp;
+use warp::{GridFactors, RbfWarp};
 
 /// Version of the serialised [`WarpField`] / [`TileWarp`] layout.
 pub const WARP_FORMAT_VERSION: u32 = 1;
@@ -133,13 +133,21 @@ pub struct TileWarp {
 impl TileWarp {
     /// This tile's displacement at world `p`, metres.
     pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
+        self.displacement_with(None, p)
+    }
+
+    /// [`displacement`](Self::displacement), through `grid` (this warp's factors) if given.
+    fn displacement_with(&self, grid: Option<&GridFactors>, p: [f64; 3]) -> [f64; 3] {
         let t = self.rigid_offset_m;
         let local = [
             p[0] - self.origin[0] + t[0],
             p[1] - self.origin[1] + t[1],
             p[2] - self.origin[2] + t[2],
         ];
-        let d = self.warp.displacement(local);
+        let d = match grid {
+            Some(g) => g.displacement(&self.warp, local),
+            None => self.warp.displacement(local),
+        };
         [t[0] + d[0], t[1] + d[1], t[2] + d[2]]
     }
 }
@@ -165,6 +173,8 @@ pub struct WarpField {
 struct FieldIndex {
     cell_m: f64,
     cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+    /// Per tile, its warp's factors where it has a grid's (see [`GridFactors`]).
+    grids: Vec<Option<GridFactors>>,
 }
 
 impl FieldIndex {
@@ -179,6 +189,7 @@ impl FieldIndex {
         let mut index = FieldIndex {
             cell_m,
             cells: Default::default(),
+            grids: tiles.iter().map(|t| GridFactors::of(&t.warp)).collect(),
         };
         if !(cell_m.is_finite() && cell_m > 0.0) {
             return index;
@@ -236,10 +247,11 @@ impl WarpField {
         };
         // A tile weighs on p only strictly inside its buffered extent, which lies in the
         // cells the index lists it under.
-        for t in near.iter().map(|&i| &self.tiles[i as usize]) {
+        for &i in near {
+            let (t, grid) = (&self.tiles[i as usize], index.grids[i as usize].as_ref());
             let w = t.tile.blend_weight(p);
             if w > 0.0 {
-                let d = t.displacement(p);
+                let d = t.displacement_with(grid, p);
                 for k in 0..3 {
                     acc[k] += w * d[k];
                 }
@@ -251,8 +263,9 @@ impl WarpField {
         }
         self.tiles
             .iter()
-            .min_by(|a, b| a.tile.core_dist2(p).total_cmp(&b.tile.core_dist2(p)))
-            .map(|t| t.displacement(p))
+            .zip(&index.grids)
+            .min_by(|a, b| a.0.tile.core_dist2(p).total_cmp(&b.0.tile.core_dist2(p)))
+            .map(|(t, grid)| t.displacement_with(grid.as_ref(), p))
             .unwrap_or([0.0; 3])
     }
 

@@ -67,6 +67,89 @@ impl WarpGrad {
 /// Basis values below this are skipped (exp(-30) ≈ 1e-13 of a weight: far below a millimetre).
 const PHI_CUTOFF_T: f64 = 30.0;
 
+/// Most distinct centre lines along x (or y) of a [`GridFactors`].
+const MAX_GRID_LINES: usize = 32;
+
+/// A warp's bases factored along x and y, for warps whose centres share a few x and y lines
+/// and one width (the fast solver's grids): `exp(-(dx² + dy²)/σ²) = exp(-dx²/σ²)
+/// exp(-dy²/σ²)`, so a 6 x 6 grid costs 12 exponentials per point instead of 36. The
+/// displacement agrees with [`RbfWarp::displacement`] to rounding, not bit for bit; the
+/// field ([`super::WarpField`]) evaluates every tile through it alike, so a point's warp
+/// still does not depend on who asks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridFactors {
+    xs: Vec<f64>,
+    ys: Vec<f64>,
+    /// Per basis, its x and y line.
+    at: Vec<(u8, u8)>,
+    sigma_sq: f64,
+}
+
+impl GridFactors {
+    /// The factors of `warp`; `None` when its widths differ, or its centres share too few
+    /// lines for factoring to save work.
+    pub fn of(warp: &RbfWarp) -> Option<Self> {
+        let s = *warp.sigmas.first()?;
+        if warp.sigmas.iter().any(|v| v.to_bits() != s.to_bits()) || !(s > 0.0) {
+            return None;
+        }
+        let line = |lines: &mut Vec<f64>, v: f64| -> Option<u8> {
+            match lines.iter().position(|l| l.to_bits() == v.to_bits()) {
+                Some(i) => Some(i as u8),
+                None if lines.len() < MAX_GRID_LINES => {
+                    lines.push(v);
+                    Some((lines.len() - 1) as u8)
+                }
+                None => None,
+            }
+        };
+        let (mut xs, mut ys) = (Vec::new(), Vec::new());
+        let at = warp
+            .centers
+            .iter()
+            .map(|c| Some((line(&mut xs, c[0])?, line(&mut ys, c[1])?)))
+            .collect::<Option<Vec<_>>>()?;
+        (xs.len() + ys.len() < warp.len()).then_some(GridFactors {
+            xs,
+            ys,
+            at,
+            sigma_sq: s * s,
+        })
+    }
+
+    /// `warp`'s displacement at tile-local `x` (`warp` must be the one these factors are of).
+    pub fn displacement(&self, warp: &RbfWarp, x: [f64; 3]) -> [f64; 3] {
+        let factors = |lines: &[f64], v: f64| {
+            let mut t = [0.0f64; MAX_GRID_LINES];
+            let mut e = [0.0f64; MAX_GRID_LINES];
+            for (i, &c) in lines.iter().enumerate() {
+                let d = v - c;
+                t[i] = d * d / self.sigma_sq;
+                if t[i] <= PHI_CUTOFF_T {
+                    e[i] = (-t[i]).exp();
+                }
+            }
+            (t, e)
+        };
+        let (tx, ex) = factors(&self.xs, x[0]);
+        let (ty, ey) = factors(&self.ys, x[1]);
+        let mut d = [0.0; 3];
+        for (&(i, j), w) in self.at.iter().zip(&warp.weights) {
+            let (i, j) = (i as usize, j as usize);
+            if tx[i] + ty[j] > PHI_CUTOFF_T {
+                continue;
+            }
+            let p = ex[i] * ey[j];
+            if p != 0.0 {
+                for (dd, w) in d.iter_mut().zip(w) {
+                    *dd += p * w;
+                }
+            }
+        }
+        d
+    }
+}
+
 impl RbfWarp {
     /// The zero warp with the given centres and widths.
     pub fn zero(centers: Vec<[f64; 2]>, sigmas: Vec<f64>) -> Self {
@@ -259,5 +342,42 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The factored evaluation of a grid warp agrees with the direct one to rounding; a warp
+    /// of free centres and widths is not factored.
+    #[test]
+    fn grid_factors_match_the_direct_sum() {
+        let mut centers = Vec::new();
+        for j in 0..6 {
+            for i in 0..6 {
+                centers.push([12.5 + 25.0 * i as f64, 12.5 + 25.0 * j as f64]);
+            }
+        }
+        let k = centers.len();
+        let mut w = RbfWarp::zero(centers, vec![31.0; k]);
+        for (n, wk) in w.weights.iter_mut().enumerate() {
+            *wk = [
+                (n as f64 * 0.37).sin(),
+                (n as f64 * 0.11).cos(),
+                0.01 * n as f64 - 0.2,
+            ];
+        }
+        let g = GridFactors::of(&w).expect("a 6 x 6 grid is factored");
+        for a in 0..40 {
+            let x = [-40.0 + 6.1 * a as f64, 180.0 - 5.3 * a as f64, 2.0];
+            let (d, e) = (w.displacement(x), g.displacement(&w, x));
+            for c in 0..3 {
+                assert!((d[c] - e[c]).abs() <= 1e-12, "{x:?}: {d:?} vs {e:?}");
+            }
+        }
+        let mut free = w.clone();
+        free.sigmas[3] = 30.0;
+        assert_eq!(GridFactors::of(&free), None);
+        free = w.clone();
+        for (n, c) in free.centers.iter_mut().enumerate() {
+            c[0] += 0.001 * n as f64;
+        }
+        assert_eq!(GridFactors::of(&free), None);
     }
 }
