@@ -93,9 +93,9 @@ pub struct GroundSurface {
 }
 
 /// One value per occupied grid cell: a dense array over the occupied cells' bounding box
-/// where that box holds at most a few times as many cells as are occupied (a tile), else a
-/// hash map (scattered clouds, whose box would be mostly empty), so memory stays within a
-/// few times the cells' number either way.
+/// where that box is small against the number of points (a tile), else a hash map
+/// (scattered clouds, whose box would be mostly empty), so memory stays within a few times
+/// the points' own either way.
 enum Cells {
     /// Row-major over the box; NaN marks a cell without a value.
     Dense(CellBox, Vec<f64>),
@@ -115,8 +115,8 @@ impl CellBox {
     /// The row-major index of cell `(x, y)`, `None` outside the box.
     #[inline]
     fn index(&self, (x, y): (i64, i64)) -> Option<usize> {
-        let (dx, dy) = (x.wrapping_sub(self.x0), y.wrapping_sub(self.y0));
-        (x >= self.x0 && y >= self.y0 && dx < self.nx && dy < self.ny)
+        let (dx, dy) = (x.checked_sub(self.x0)?, y.checked_sub(self.y0)?);
+        ((0..self.nx).contains(&dx) && (0..self.ny).contains(&dy))
             .then(|| (dy * self.nx + dx) as usize)
     }
 
@@ -126,18 +126,12 @@ impl CellBox {
 }
 
 impl Cells {
-    /// Room for `cells` (sorted, without repeats), no value set yet.
-    fn for_cells(cells: &[(i64, i64)]) -> Cells {
-        const DENSE_SLACK: usize = 8;
+    /// Room for the cells of `points` finite points whose cells span `x0..=x1`, `y0..=y1`, no
+    /// value set yet: dense when the box holds at most twice as many cells as points (plus
+    /// 65,536), so it never takes more than a few times the points' own memory.
+    fn for_box(x0: i64, x1: i64, y0: i64, y1: i64, points: usize) -> Cells {
+        const DENSE_PER_POINT: usize = 2;
         const DENSE_FLOOR: usize = 1 << 16;
-        let (mut x0, mut x1) = (i64::MAX, i64::MIN);
-        let (mut y0, mut y1) = (i64::MAX, i64::MIN);
-        for &(x, y) in cells {
-            x0 = x0.min(x);
-            x1 = x1.max(x);
-            y0 = y0.min(y);
-            y1 = y1.max(y);
-        }
         let side = |lo: i64, hi: i64| {
             hi.checked_sub(lo)
                 .and_then(|d| d.checked_add(1))
@@ -148,7 +142,7 @@ impl Cells {
             _ => None,
         };
         match area {
-            Some(a) if !cells.is_empty() && a <= DENSE_SLACK * cells.len() + DENSE_FLOOR => {
+            Some(a) if points > 0 && a <= DENSE_PER_POINT * points + DENSE_FLOOR => {
                 let b = CellBox {
                     x0,
                     y0,
@@ -157,11 +151,24 @@ impl Cells {
                 };
                 Cells::Dense(b, vec![f64::NAN; b.len()])
             }
-            _ => Cells::Sparse(HashMap::with_capacity_and_hasher(
-                cells.len(),
-                Default::default(),
-            )),
+            _ => Cells::Sparse(HashMap::default()),
         }
+    }
+
+    /// The cells that hold a value, sorted.
+    fn occupied(&self) -> Vec<(i64, i64)> {
+        let mut cells: Vec<(i64, i64)> = match self {
+            Cells::Dense(b, values) => (0..b.len())
+                .filter(|&i| !values[i].is_nan())
+                .map(|i| {
+                    let i = i as i64;
+                    (b.x0 + i % b.nx, b.y0 + i / b.nx)
+                })
+                .collect(),
+            Cells::Sparse(m) => m.keys().copied().collect(),
+        };
+        cells.sort_unstable();
+        cells
     }
 
     /// `values[i]` for `cells[i]`, in a grid of the same shape as `self`.
@@ -212,19 +219,22 @@ impl GroundSurface {
                 ((p[1] - origin[1]) / cell_m).floor() as i64,
             )
         };
-        let finite: Vec<&[f64; 3]> = points
-            .iter()
-            .filter(|p| p.iter().all(|c| c.is_finite()))
-            .collect();
-        let mut cells: Vec<(i64, i64)> = finite.iter().map(|p| key(p)).collect();
-        cells.sort_unstable();
-        cells.dedup();
-        let mut minima = Cells::for_cells(&cells);
-        for p in finite {
+        let finite = |p: &&[f64; 3]| p.iter().all(|c| c.is_finite());
+        // The occupied cells' box first, then each cell's lowest z, in the points' order.
+        let (mut x0, mut x1, mut y0, mut y1) = (i64::MAX, i64::MIN, i64::MAX, i64::MIN);
+        let mut n = 0;
+        for p in points.iter().filter(finite) {
+            let (x, y) = key(p);
+            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+            n += 1;
+        }
+        let mut minima = Cells::for_box(x0, x1, y0, y1, n);
+        for p in points.iter().filter(finite) {
             let c = key(p);
             let m = minima.get(c).unwrap_or(f64::INFINITY);
             minima.set(c, m.min(p[2]));
         }
+        let cells = minima.occupied();
         let r = (params.window_m / cell_m).round().max(0.0) as i64;
         let filter = |src: &Cells, take_min: bool| -> Cells {
             // Separable: rows then columns (exact for min/max over a square window).
@@ -268,10 +278,14 @@ impl GroundSurface {
     }
 
     /// Ground height under (x, y): a least-squares plane through the opened minima of the
-    /// 3x3 cells around the point, evaluated at it; `None` far from any data.
+    /// 3x3 cells around the point, evaluated at it; `None` far from any data or at a
+    /// non-finite position.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
         let fx = (x - self.origin[0]) / self.cell_m;
         let fy = (y - self.origin[1]) / self.cell_m;
+        if !(fx.is_finite() && fy.is_finite()) {
+            return None;
+        }
         let (cx, cy) = (fx.floor() as i64, fy.floor() as i64);
         // Plane z = a + b u + c v in cell-centre coordinates relative to the point.
         let mut s = [[0.0f64; 3]; 3];
@@ -279,9 +293,12 @@ impl GroundSurface {
         let mut n = 0;
         for dy in -1..=1 {
             for dx in -1..=1 {
-                if let Some(z) = self.opened.get((cx + dx, cy + dy)) {
-                    let u = (cx + dx) as f64 + 0.5 - fx;
-                    let v = (cy + dy) as f64 + 0.5 - fy;
+                let (Some(nx), Some(ny)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
+                    continue;
+                };
+                if let Some(z) = self.opened.get((nx, ny)) {
+                    let u = nx as f64 + 0.5 - fx;
+                    let v = ny as f64 + 0.5 - fy;
                     let row = [1.0, u, v];
                     for a in 0..3 {
                         for b in 0..3 {
@@ -413,6 +430,29 @@ mod tests {
             assert!(a.is_some());
         }
         assert_eq!(dense.height_at(0.0, 0.0), None);
+        // Far and non-finite queries find no cell (and do not overflow the cell arithmetic).
+        for q in [1e300, -1e300, f64::INFINITY, f64::NEG_INFINITY, f64::NAN] {
+            for s in [&dense, &sparse] {
+                assert_eq!(s.height_at(q, 4_000_010.0), None);
+                assert_eq!(s.height_at(500_010.0, q), None);
+            }
+        }
+        let local: Vec<[f64; 3]> = pts.iter().map(|p| [p[0] - 500_030.0, p[1], p[2]]).collect();
+        let flags = classify_ground(
+            &[
+                local.as_slice(),
+                &[[f64::INFINITY, 4_000_010.0, 0.0], [1e300, 4e6, 1.0]],
+            ]
+            .concat(),
+            &params,
+        );
+        let local_dense = GroundSurface::fit(&local, &params);
+        assert!(matches!(local_dense.opened, Cells::Dense(..)));
+        for q in [1e300, -1e300, f64::INFINITY, f64::NAN] {
+            assert_eq!(local_dense.height_at(q, 4_000_010.0), None);
+        }
+        // The infinite point has no ground under it; the lone far one is its own ground.
+        assert_eq!(flags[local.len()..], [false, true]);
         assert_eq!(
             sparse
                 .height_at(9_000_000.5, -2_999_999.5)

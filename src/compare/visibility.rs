@@ -447,8 +447,8 @@ pub struct Occupancy {
 }
 
 /// A set of voxels: a bitset over the voxels' bounding box where that box is small (a
-/// tile's: a few hundred thousand voxels, tens of kilobytes), else a hash set, so memory
-/// stays within a few bits per point either way.
+/// tile's: a few hundred thousand voxels, tens of kilobytes; at most 64 bits per item plus
+/// 1 MiB), else a hash set (scattered clouds, whose box would be mostly empty).
 enum VoxelBits {
     Dense {
         lo: [i64; 3],

@@ -131,7 +131,9 @@ pub struct TileWarp {
 }
 
 impl TileWarp {
-    /// This tile's displacement at world `p`, metres.
+    /// This tile's displacement at world `p`, metres, by the direct sum over its bases
+    /// ([`RbfWarp::displacement`]). [`WarpField`] evaluates a grid warp through its
+    /// [`GridFactors`] instead, which agree with this to rounding, not bit for bit.
     pub fn displacement(&self, p: [f64; 3]) -> [f64; 3] {
         self.displacement_with(None, p)
     }

@@ -232,6 +232,25 @@ fn blended_field_is_continuous_across_a_seam() {
     // Exactly at the seam both tiles weigh the same; far inside a core only that tile counts.
     let a = f.tiles[0].displacement([75.0, 75.0, 0.0]);
     assert_eq!(f.displacement([75.0, 75.0, 0.0]), a);
+    // A grid warp (the fast solver's shape) goes through its factors: the same to rounding.
+    let mut grid = mk(0.0, [0.0; 3]);
+    grid.warp = RbfWarp::zero(
+        (0..9)
+            .map(|i| [25.0 + 50.0 * (i % 3) as f64, 25.0 + 50.0 * (i / 3) as f64])
+            .collect(),
+        vec![45.0; 9],
+    );
+    for (i, w) in grid.warp.weights.iter_mut().enumerate() {
+        *w = [0.1 * i as f64, -0.05 * i as f64, 0.3];
+    }
+    let g = WarpField::new(vec![grid]);
+    for p in [[75.0, 75.0, 0.0], [10.0, 140.0, 3.0], [-500.0, 80.0, 1.0]] {
+        let (d, e) = (g.displacement(p), g.tiles[0].displacement(p));
+        assert!(
+            (0..3).all(|k| (d[k] - e[k]).abs() <= 1e-12),
+            "{p:?}: {d:?} vs {e:?}"
+        );
+    }
 }
 
 #[test]

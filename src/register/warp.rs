@@ -86,9 +86,13 @@ pub struct GridFactors {
 }
 
 impl GridFactors {
-    /// The factors of `warp`; `None` when its widths differ, or its centres share too few
-    /// lines for factoring to save work.
+    /// The factors of `warp`; `None` when its widths differ or are not positive, when it has
+    /// more than 32 distinct centre lines along x or y, when its centres share too few lines
+    /// for factoring to save work, or when it has not one weight and width per centre.
     pub fn of(warp: &RbfWarp) -> Option<Self> {
+        if warp.weights.len() != warp.len() || warp.sigmas.len() != warp.len() {
+            return None;
+        }
         let s = *warp.sigmas.first()?;
         if warp.sigmas.iter().any(|v| v.to_bits() != s.to_bits()) || !(s > 0.0) {
             return None;
@@ -117,8 +121,12 @@ impl GridFactors {
         })
     }
 
-    /// `warp`'s displacement at tile-local `x` (`warp` must be the one these factors are of).
+    /// `warp`'s displacement at tile-local `x` (`warp` must be the one these factors are of);
+    /// a non-finite `x` goes through the direct sum, which gives what it gives there.
     pub fn displacement(&self, warp: &RbfWarp, x: [f64; 3]) -> [f64; 3] {
+        if !(x[0].is_finite() && x[1].is_finite()) {
+            return warp.displacement(x);
+        }
         let factors = |lines: &[f64], v: f64| {
             let mut t = [0.0f64; MAX_GRID_LINES];
             let mut e = [0.0f64; MAX_GRID_LINES];
@@ -378,6 +386,12 @@ mod tests {
         for (n, c) in free.centers.iter_mut().enumerate() {
             c[0] += 0.001 * n as f64;
         }
+        assert_eq!(GridFactors::of(&free), None);
+        let nan = [f64::NAN, 10.0, 0.0];
+        assert!(g.displacement(&w, nan).iter().all(|v| v.is_nan()));
+        assert!(w.displacement(nan).iter().all(|v| v.is_nan()));
+        free = w.clone();
+        free.weights.pop();
         assert_eq!(GridFactors::of(&free), None);
     }
 }
