@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
+use super::keybox::KeyBox;
 use super::visibility::VoxelHasher;
 
 /// Parameters of [`classify_ground`].
@@ -97,73 +98,28 @@ pub struct GroundSurface {
 /// (scattered clouds, whose box would be mostly empty), so memory stays within a few times
 /// the points' own either way.
 enum Cells {
-    /// Row-major over the box; NaN marks a cell without a value.
-    Dense(CellBox, Vec<f64>),
-    Sparse(HashMap<(i64, i64), f64, BuildHasherDefault<VoxelHasher>>),
-}
-
-/// A box of grid cells: the first cell and the number along x and y.
-#[derive(Clone, Copy)]
-struct CellBox {
-    x0: i64,
-    y0: i64,
-    nx: i64,
-    ny: i64,
-}
-
-impl CellBox {
-    /// The row-major index of cell `(x, y)`, `None` outside the box.
-    #[inline]
-    fn index(&self, (x, y): (i64, i64)) -> Option<usize> {
-        let (dx, dy) = (x.checked_sub(self.x0)?, y.checked_sub(self.y0)?);
-        ((0..self.nx).contains(&dx) && (0..self.ny).contains(&dy))
-            .then(|| (dy * self.nx + dx) as usize)
-    }
-
-    fn len(&self) -> usize {
-        (self.nx * self.ny) as usize
-    }
+    /// Over the box; NaN marks a cell without a value.
+    Dense(KeyBox<2>, Vec<f64>),
+    Sparse(HashMap<[i64; 2], f64, BuildHasherDefault<VoxelHasher>>),
 }
 
 impl Cells {
-    /// Room for the cells of `points` finite points whose cells span `x0..=x1`, `y0..=y1`, no
-    /// value set yet: dense when the box holds at most twice as many cells as points (plus
-    /// 65,536), so it never takes more than a few times the points' own memory.
-    fn for_box(x0: i64, x1: i64, y0: i64, y1: i64, points: usize) -> Cells {
-        const DENSE_PER_POINT: usize = 2;
-        const DENSE_FLOOR: usize = 1 << 16;
-        let side = |lo: i64, hi: i64| {
-            hi.checked_sub(lo)
-                .and_then(|d| d.checked_add(1))
-                .and_then(|d| usize::try_from(d).ok())
-        };
-        let area = match (side(x0, x1), side(y0, y1)) {
-            (Some(nx), Some(ny)) => nx.checked_mul(ny),
-            _ => None,
-        };
-        match area {
-            Some(a) if points > 0 && a <= DENSE_PER_POINT * points + DENSE_FLOOR => {
-                let b = CellBox {
-                    x0,
-                    y0,
-                    nx: x1 - x0 + 1,
-                    ny: y1 - y0 + 1,
-                };
-                Cells::Dense(b, vec![f64::NAN; b.len()])
-            }
-            _ => Cells::Sparse(HashMap::default()),
+    /// Room for `cells` (one per finite point, repeats allowed), no value set yet: dense
+    /// when their box holds at most twice as many cells as there are points (plus 65,536),
+    /// so it never takes more than a few times the points' own memory.
+    fn for_cells(cells: impl IntoIterator<Item = [i64; 2]>) -> Cells {
+        match KeyBox::fitting(cells, 2, 1 << 16) {
+            Some(b) => Cells::Dense(b, vec![f64::NAN; b.len()]),
+            None => Cells::Sparse(HashMap::default()),
         }
     }
 
     /// The cells that hold a value, sorted.
-    fn occupied(&self) -> Vec<(i64, i64)> {
-        let mut cells: Vec<(i64, i64)> = match self {
+    fn occupied(&self) -> Vec<[i64; 2]> {
+        let mut cells: Vec<[i64; 2]> = match self {
             Cells::Dense(b, values) => (0..b.len())
                 .filter(|&i| !values[i].is_nan())
-                .map(|i| {
-                    let i = i as i64;
-                    (b.x0 + i % b.nx, b.y0 + i / b.nx)
-                })
+                .map(|i| b.key(i))
                 .collect(),
             Cells::Sparse(m) => m.keys().copied().collect(),
         };
@@ -172,7 +128,7 @@ impl Cells {
     }
 
     /// `values[i]` for `cells[i]`, in a grid of the same shape as `self`.
-    fn like(&self, cells: &[(i64, i64)], values: Vec<f64>) -> Cells {
+    fn like(&self, cells: &[[i64; 2]], values: Vec<f64>) -> Cells {
         let mut out = match self {
             Cells::Dense(b, _) => Cells::Dense(*b, vec![f64::NAN; b.len()]),
             Cells::Sparse(m) => Cells::Sparse(HashMap::with_capacity_and_hasher(
@@ -187,18 +143,18 @@ impl Cells {
     }
 
     #[inline]
-    fn get(&self, c: (i64, i64)) -> Option<f64> {
+    fn get(&self, c: [i64; 2]) -> Option<f64> {
         match self {
-            Cells::Dense(b, values) => b.index(c).map(|i| values[i]).filter(|v| !v.is_nan()),
+            Cells::Dense(b, values) => b.index(&c).map(|i| values[i]).filter(|v| !v.is_nan()),
             Cells::Sparse(m) => m.get(&c).copied(),
         }
     }
 
     /// Sets the value of `c`, which must lie in the grid's box when dense.
-    fn set(&mut self, c: (i64, i64), v: f64) {
+    fn set(&mut self, c: [i64; 2], v: f64) {
         match self {
             Cells::Dense(b, values) => {
-                values[b.index(c).expect("a cell of the grid's box")] = v;
+                values[b.index(&c).expect("a cell of the grid's box")] = v;
             }
             Cells::Sparse(m) => {
                 m.insert(c, v);
@@ -214,21 +170,14 @@ impl GroundSurface {
         // Cells at world multiples of cell_m, so that overlapping tiles bin alike.
         let origin = [0.0; 2];
         let key = |p: &[f64; 3]| {
-            (
+            [
                 ((p[0] - origin[0]) / cell_m).floor() as i64,
                 ((p[1] - origin[1]) / cell_m).floor() as i64,
-            )
+            ]
         };
         let finite = |p: &&[f64; 3]| p.iter().all(|c| c.is_finite());
         // The occupied cells' box first, then each cell's lowest z, in the points' order.
-        let (mut x0, mut x1, mut y0, mut y1) = (i64::MAX, i64::MIN, i64::MAX, i64::MIN);
-        let mut n = 0;
-        for p in points.iter().filter(finite) {
-            let (x, y) = key(p);
-            (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
-            n += 1;
-        }
-        let mut minima = Cells::for_box(x0, x1, y0, y1, n);
+        let mut minima = Cells::for_cells(points.iter().filter(finite).map(key));
         for p in points.iter().filter(finite) {
             let c = key(p);
             let m = minima.get(c).unwrap_or(f64::INFINITY);
@@ -241,14 +190,15 @@ impl GroundSurface {
             let pass = |src: &Cells, dx: i64, dy: i64| {
                 let values: Vec<f64> = cells
                     .par_iter()
-                    .map(|&(cx, cy)| {
+                    .map(|&[cx, cy]| {
                         let mut v = if take_min {
                             f64::INFINITY
                         } else {
                             f64::NEG_INFINITY
                         };
                         for t in -r..=r {
-                            if let Some(z) = src.get((cx + t * dx, cy + t * dy)) {
+                            let at = cx.checked_add(t * dx).zip(cy.checked_add(t * dy));
+                            if let Some(z) = at.and_then(|(x, y)| src.get([x, y])) {
                                 if z.is_finite() {
                                     v = if take_min { v.min(z) } else { v.max(z) };
                                 }
@@ -296,7 +246,7 @@ impl GroundSurface {
                 let (Some(nx), Some(ny)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
                     continue;
                 };
-                if let Some(z) = self.opened.get((nx, ny)) {
+                if let Some(z) = self.opened.get([nx, ny]) {
                     let u = nx as f64 + 0.5 - fx;
                     let v = ny as f64 + 0.5 - fy;
                     let row = [1.0, u, v];
@@ -403,19 +353,14 @@ mod tests {
     /// one far outlier sends the same points down the hash-map path.
     #[test]
     fn dense_and_sparse_cells_fit_the_same_surface() {
+        use crate::synth::rng::hash_unit;
         let mut pts = Vec::new();
-        let mut h = 99u64;
-        let mut next = || {
-            h = h
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (h >> 33) as f64 / (1u64 << 31) as f64
-        };
-        for _ in 0..4000 {
-            let (x, y) = (500_000.0 + next() * 60.0, 4_000_000.0 + next() * 40.0);
+        for i in 0..4000 {
+            let u = |axis| hash_unit(99, i, axis, 0);
+            let (x, y) = (500_000.0 + u(0) * 60.0, 4_000_000.0 + u(1) * 40.0);
             // A bumpy ground with a few raised blocks.
             let block = if (x as i64 / 7) % 3 == 0 { 1.5 } else { 0.0 };
-            pts.push([x, y, 20.0 + 0.02 * (x - 500_000.0) + block * next()]);
+            pts.push([x, y, 20.0 + 0.02 * (x - 500_000.0) + block * u(2)]);
         }
         let params = GroundParams::default();
         let dense = GroundSurface::fit(&pts, &params);

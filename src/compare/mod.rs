@@ -80,6 +80,7 @@
 
 pub mod detect;
 pub mod ground;
+mod keybox;
 pub mod knn;
 pub mod normals;
 pub mod visibility;

@@ -18,6 +18,7 @@ use std::hash::{BuildHasherDefault, Hasher};
 
 use rayon::prelude::*;
 
+use super::keybox::KeyBox;
 use super::knn::{sub, LocalTree};
 use super::View;
 use crate::sfm::PreparedPose;
@@ -254,9 +255,7 @@ pub fn free_space_hits(
     }
     let targets = Targets {
         voxel_m: v,
-        coarse: VoxelBits::new(&map.keys().copied().collect::<Vec<_>>(), |k| {
-            k.map(|c| c.div_euclid(COARSE_FACTOR))
-        }),
+        coarse: VoxelBits::new(map.keys().map(|k| k.map(|c| c.div_euclid(COARSE_FACTOR)))),
         slots: map,
     };
     // Bounding box of the candidate voxels: rays are clipped to it before walking.
@@ -278,7 +277,7 @@ pub fn free_space_hits(
     // a point whose 27 surrounding cells hold no candidate has no ray to walk.
     let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
     let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
-    let near_cells = VoxelBits::new(candidates, |&c| coarse_key(c));
+    let near_cells = VoxelBits::new(candidates.iter().map(|&c| coarse_key(c)));
     let near = |p: [f64; 3]| {
         let k = coarse_key(p);
         (-1..=1).any(|dx| {
@@ -447,70 +446,37 @@ pub struct Occupancy {
 }
 
 /// A set of voxels: a bitset over the voxels' bounding box where that box is small (a
-/// tile's: a few hundred thousand voxels, tens of kilobytes; at most 64 bits per item plus
-/// 1 MiB), else a hash set (scattered clouds, whose box would be mostly empty).
+/// tile's: a few hundred thousand voxels, tens of kilobytes; at most 64 bits per key plus
+/// 1 MiB, see [`KeyBox`]), else a hash set (scattered clouds, whose box would be mostly empty).
 enum VoxelBits {
-    Dense {
-        lo: [i64; 3],
-        dims: [i64; 3],
-        bits: Vec<u64>,
-    },
+    Dense(KeyBox<3>, Vec<u64>),
     Sparse(VoxelSet),
 }
 
 impl VoxelBits {
-    /// The voxels `key` gives for `items`.
-    fn new<T>(items: &[T], key: impl Fn(&T) -> [i64; 3]) -> Self {
-        const BITS_PER_ITEM: u128 = 64;
+    /// The set of `keys` (walked twice: once for their box, once to fill it).
+    fn new(keys: impl Iterator<Item = [i64; 3]> + Clone) -> Self {
+        const BITS_PER_KEY: u128 = 64;
         const BITS_FLOOR: u128 = 1 << 23;
-        let mut lo = [i64::MAX; 3];
-        let mut hi = [i64::MIN; 3];
-        for it in items {
-            let k = key(it);
-            for a in 0..3 {
-                lo[a] = lo[a].min(k[a]);
-                hi[a] = hi[a].max(k[a]);
-            }
-        }
-        let dims = std::array::from_fn(|a| i128::from(hi[a]) - i128::from(lo[a]) + 1);
-        let volume = dims.iter().try_fold(1u128, |v, &d| {
-            u128::try_from(d).ok().and_then(|d| v.checked_mul(d))
-        });
-        match volume {
-            Some(vol)
-                if !items.is_empty() && vol <= BITS_PER_ITEM * items.len() as u128 + BITS_FLOOR =>
-            {
-                let dims = dims.map(|d| d as i64);
-                let mut bits = vec![0u64; (vol as usize).div_ceil(64)];
-                for it in items {
-                    let i = Self::index(&lo, &dims, &key(it)).expect("inside the box");
+        match KeyBox::fitting(keys.clone(), BITS_PER_KEY, BITS_FLOOR) {
+            Some(b) => {
+                let mut bits = vec![0u64; b.len().div_ceil(64)];
+                for k in keys {
+                    let i = b.index(&k).expect("inside the box");
                     bits[i / 64] |= 1 << (i % 64);
                 }
-                VoxelBits::Dense { lo, dims, bits }
+                VoxelBits::Dense(b, bits)
             }
-            _ => VoxelBits::Sparse(items.iter().map(key).collect()),
+            None => VoxelBits::Sparse(keys.collect()),
         }
-    }
-
-    #[inline]
-    fn index(lo: &[i64; 3], dims: &[i64; 3], c: &[i64; 3]) -> Option<usize> {
-        let mut at = [0i64; 3];
-        for a in 0..3 {
-            let d = c[a].checked_sub(lo[a])?;
-            if d < 0 || d >= dims[a] {
-                return None;
-            }
-            at[a] = d;
-        }
-        Some(((at[2] * dims[1] + at[1]) * dims[0] + at[0]) as usize)
     }
 
     #[inline]
     fn contains(&self, c: &[i64; 3]) -> bool {
         match self {
-            VoxelBits::Dense { lo, dims, bits } => {
-                Self::index(lo, dims, c).is_some_and(|i| bits[i / 64] >> (i % 64) & 1 == 1)
-            }
+            VoxelBits::Dense(b, bits) => b
+                .index(c)
+                .is_some_and(|i| bits[i / 64] >> (i % 64) & 1 == 1),
             VoxelBits::Sparse(set) => set.contains(c),
         }
     }
@@ -528,7 +494,7 @@ impl Occupancy {
     /// the tile, for the same reason.
     pub fn new(points: &[[f64; 3]], voxel_m: f64, margin_m: f64, reach_m: f64) -> Self {
         let voxel_m = voxel_m.max(1e-3);
-        let cells = VoxelBits::new(points, |&p| voxel_key(p, voxel_m));
+        let cells = VoxelBits::new(points.iter().map(|&p| voxel_key(p, voxel_m)));
         Occupancy {
             voxel_m,
             margin_m,
@@ -721,11 +687,11 @@ mod tests {
         let keys: Vec<[i64; 3]> = (0..500i64)
             .map(|i| [i % 17 - 8, (i * 7) % 23 - 3, (i * 13) % 5])
             .collect();
-        let dense = VoxelBits::new(&keys, |k| *k);
-        assert!(matches!(dense, VoxelBits::Dense { .. }));
+        let dense = VoxelBits::new(keys.iter().copied());
+        assert!(matches!(dense, VoxelBits::Dense(..)));
         let mut far = keys.clone();
         far.push([i64::MAX, 0, i64::MIN]);
-        let sparse = VoxelBits::new(&far, |k| *k);
+        let sparse = VoxelBits::new(far.iter().copied());
         assert!(matches!(sparse, VoxelBits::Sparse(_)));
         let set: HashSet<[i64; 3]> = keys.iter().copied().collect();
         for x in -10..10 {
@@ -739,7 +705,7 @@ mod tests {
         }
         assert!(!dense.contains(&[i64::MAX, 0, i64::MIN]));
         assert!(sparse.contains(&[i64::MAX, 0, i64::MIN]));
-        assert!(!VoxelBits::new(&[] as &[[i64; 3]], |k| *k).contains(&[0, 0, 0]));
+        assert!(!VoxelBits::new(std::iter::empty()).contains(&[0, 0, 0]));
     }
 
     #[test]

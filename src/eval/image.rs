@@ -189,12 +189,13 @@ pub fn render_changes(
     let c = image.pose.center();
     let range2 = opts.range_m * opts.range_m;
     let mut drawn = 0;
+    let pose = image.pose.prepared();
     for p in changes.points.iter().filter(|p| p.change == kind) {
         let d = [p.xyz[0] - c[0], p.xyz[1] - c[1], p.xyz[2] - c[2]];
         if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] > range2 {
             continue;
         }
-        let pc = image.pose.cam_from_world(p.xyz);
+        let pc = pose.cam_from_world(p.xyz);
         if pc[2] <= 0.0 {
             continue;
         }

@@ -212,25 +212,37 @@ impl<'a> Bases<'a> {
     }
 }
 
-/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` over `pairs` of (point index into `bases`,
-/// residual, weight). The pairs of one after point share its basis values, so they are
-/// first gathered per point (total weight and weighted residual, in the pairs' order) and
-/// each point adds its `φ φᵀ` once; the points are then accumulated in parallel, in fixed
-/// chunks summed in order (upper triangle, mirrored at the end).
-fn normal_equations(
-    bases: &Bases<'_>,
-    pairs: &[(usize, [f64; 3], f64)],
-) -> (DMatrix<f64>, [DVector<f64>; 3]) {
-    let k = bases.shape.len();
-    let n = bases.pts.len();
-    let mut weight = vec![0.0f64; n];
-    let mut wres = vec![[0.0f64; 3]; n];
-    for &(j, res, w) in pairs {
-        weight[j] += w;
-        for d in 0..3 {
-            wres[j][d] += w * res[d];
+/// The matched pairs of one iteration gathered per after point: the pairs of a point share
+/// its basis values, so it adds its `φ φᵀ` to the normal equations once, with its total
+/// weight, and its weighted residuals `Σ w (b - x)` (summed in the pairs' order).
+struct Matches {
+    weight: Vec<f64>,
+    wres: Vec<[f64; 3]>,
+}
+
+impl Matches {
+    fn new(points: usize) -> Self {
+        Matches {
+            weight: vec![0.0; points],
+            wres: vec![[0.0; 3]; points],
         }
     }
+
+    /// A pair of after point `j` at `x` and a before point at `b`, of weight `w`.
+    fn add(&mut self, j: usize, x: [f64; 3], b: [f64; 3], w: f64) {
+        self.weight[j] += w;
+        for d in 0..3 {
+            self.wres[j][d] += w * (b[d] - x[d]);
+        }
+    }
+}
+
+/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` of `m`, the matched after points accumulated in
+/// parallel, in fixed chunks summed in order (upper triangle, mirrored at the end).
+fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f64>; 3]) {
+    let k = bases.shape.len();
+    let (weight, wres) = (&m.weight, &m.wres);
+    let n = weight.len().min(bases.pts.len());
     let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
     // Fixed chunks summed in order: the same sums whatever the thread count (determinism).
     let chunk = 1024;
@@ -304,9 +316,11 @@ fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &
 /// displacements `disp` at the points of `bases`.
 fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
     let k = warp.len();
-    let pairs: Vec<(usize, [f64; 3], f64)> =
-        disp.iter().enumerate().map(|(j, d)| (j, *d, 1.0)).collect();
-    let (a, rhs) = normal_equations(bases, &pairs);
+    let matches = Matches {
+        weight: vec![1.0; disp.len()],
+        wres: disp.to_vec(),
+    };
+    let (a, rhs) = normal_equations(bases, &matches);
     solve(warp, a, rhs, &vec![0.0; k]);
 }
 
@@ -358,20 +372,18 @@ pub fn optimise_fast(
             let thr = (prob.delta_m2 * INLIER_SHRINK.powi(step as i32))
                 .max(INLIER_MIN_M2.min(prob.delta_m2));
             step += 1;
-            let mut pairs = Vec::with_capacity(a2b.len() + b2a.len());
+            let mut matches = Matches::new(prob.after.len());
             for (j, &(i, d2)) in a2b.iter().enumerate() {
                 if d2 < thr {
-                    let (x, b) = (prob.after[j], prob.before[i]);
-                    pairs.push((j, [b[0] - x[0], b[1] - x[1], b[2] - x[2]], 1.0 / na));
+                    matches.add(j, prob.after[j], prob.before[i], 1.0 / na);
                 }
             }
             for (i, &(j, d2)) in b2a.iter().enumerate() {
                 if d2 < thr {
-                    let (x, b) = (prob.after[j], prob.before[i]);
-                    pairs.push((j, [b[0] - x[0], b[1] - x[1], b[2] - x[2]], 1.0 / nb));
+                    matches.add(j, prob.after[j], prob.before[i], 1.0 / nb);
                 }
             }
-            let (a, rhs) = normal_equations(&bases, &pairs);
+            let (a, rhs) = normal_equations(&bases, &matches);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)
                 .map(|i| {
