@@ -64,20 +64,20 @@ pub fn classify_ground(points: &[[f64; 3]], params: &GroundParams) -> Vec<bool> 
 /// over its `k` nearest neighbours (in all of `points`) is within `max_tilt_deg` of
 /// vertical, or its neighbourhood is degenerate. This takes the foot of facades, walls and
 /// vehicle sides (vertical surfaces that reach into the height band) out of the ground.
+/// `tree` is a tree over `points`.
 pub fn refine_by_normals(
     points: &[[f64; 3]],
+    tree: &super::knn::LocalTree,
     flags: &mut [bool],
     k: usize,
     max_tilt_deg: f64,
-    origin: [f64; 3],
 ) {
-    let tree = super::knn::LocalTree::new(points, origin);
     let cos_min = max_tilt_deg.to_radians().cos();
     let cand: Vec<usize> = (0..points.len()).filter(|&i| flags[i]).collect();
     let verdict: Vec<bool> = cand
         .par_iter()
         .map(|&i| {
-            super::normals::neighbourhood_normal(points, &tree, points[i], k, 1.0)
+            super::normals::neighbourhood_normal(points, tree, points[i], k, 1.0)
                 .is_none_or(|n| n[2].abs() >= cos_min)
         })
         .collect();

@@ -81,6 +81,65 @@ impl LocalTree {
         }
     }
 
+    /// The tree over the points `keep` accepts (`keep(i)` for point `i` of this tree), each
+    /// taking as its item its rank among them: the tree [`new`](Self::new) would build over
+    /// those points in their order, up to shape, in one pass over this one rather than a
+    /// build. The answers are the same as that tree's (they never depend on the shape); the
+    /// leaves keep this tree's splits, with fewer points, and one that loses every point
+    /// stays, empty, with an empty box.
+    pub fn subset(&self, keep: impl Fn(usize) -> bool) -> LocalTree {
+        // The rank of each kept point among the kept ones, by index.
+        let mut rank = vec![u32::MAX; self.len()];
+        let mut n = 0u32;
+        for (i, r) in rank.iter_mut().enumerate() {
+            if keep(i) {
+                *r = n;
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return LocalTree::new(&[], self.origin);
+        }
+        let mut rel = Vec::with_capacity(n as usize);
+        let mut ids = Vec::with_capacity(n as usize);
+        let mut nodes = self.nodes.clone();
+        // Leaves in preorder are leaves in entry order: keep their kept entries, in order.
+        for node in nodes.iter_mut().filter(|n| n.dim == LEAF) {
+            let start = ids.len();
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for e in node.a as usize..node.b as usize {
+                let r = rank[self.ids[e] as usize];
+                if r != u32::MAX {
+                    let p = self.rel[e];
+                    for d in 0..3 {
+                        lo[d] = lo[d].min(p[d]);
+                        hi[d] = hi[d].max(p[d]);
+                    }
+                    rel.push(p);
+                    ids.push(r);
+                }
+            }
+            (node.lo, node.hi) = (lo, hi);
+            (node.a, node.b) = (start as u32, ids.len() as u32);
+        }
+        // Inner boxes from their children's, children first (they follow their parent).
+        for i in (0..nodes.len()).rev() {
+            if nodes[i].dim != LEAF {
+                let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
+                for d in 0..3 {
+                    nodes[i].lo[d] = l.lo[d].min(r.lo[d]);
+                    nodes[i].hi[d] = l.hi[d].max(r.hi[d]);
+                }
+            }
+        }
+        LocalTree {
+            origin: self.origin,
+            rel,
+            ids,
+            nodes,
+        }
+    }
+
     /// Number of points in the tree.
     pub fn len(&self) -> usize {
         self.ids.len()
@@ -89,6 +148,12 @@ impl LocalTree {
     /// Whether the tree is empty.
     pub fn is_empty(&self) -> bool {
         self.ids.is_empty()
+    }
+
+    /// The indices of the tree's points in leaf order: neighbours in space are mostly
+    /// neighbours in this list, so queries taken in this order reuse the cache.
+    pub fn leaf_order(&self) -> impl ExactSizeIterator<Item = usize> + '_ {
+        self.ids.iter().map(|&i| i as usize)
     }
 
     /// The `k` nearest points to `q` (world coordinates) as `(index, squared distance)`,
@@ -359,9 +424,44 @@ fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
         dim: dim as u8,
     });
     let (left, right) = entries.split_at_mut(mid);
-    build(left, start, nodes);
-    nodes[me].a = nodes.len() as u32;
-    build(right, start + mid, nodes);
+    if left.len() + right.len() >= PARALLEL_BUILD_MIN {
+        // The two halves on two threads, each into its own list, then joined in preorder:
+        // the same nodes as one thread builds (the partitions do not depend on the thread).
+        let (l, r) = rayon::join(
+            || {
+                let mut l = Vec::new();
+                build(left, start, &mut l);
+                l
+            },
+            || {
+                let mut r = Vec::new();
+                build(right, start + mid, &mut r);
+                r
+            },
+        );
+        append_subtree(nodes, l);
+        nodes[me].a = nodes.len() as u32;
+        append_subtree(nodes, r);
+    } else {
+        build(left, start, nodes);
+        nodes[me].a = nodes.len() as u32;
+        build(right, start + mid, nodes);
+    }
+}
+
+/// Points from which a subtree's halves are built in parallel.
+const PARALLEL_BUILD_MIN: usize = 1 << 15;
+
+/// Appends the nodes of a subtree built into a list of its own: its inner nodes' child
+/// indices move by where it starts (a leaf's entry range is already absolute).
+fn append_subtree(nodes: &mut Vec<Node>, sub: Vec<Node>) {
+    let offset = nodes.len() as u32;
+    nodes.extend(sub.into_iter().map(|mut n| {
+        if n.dim != LEAF {
+            n.a += offset;
+        }
+        n
+    }));
 }
 
 /// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).
@@ -452,6 +552,44 @@ mod tests {
                 assert_eq!(tree.count_within(q, r), want.len());
                 let last = want.last().copied();
                 assert_eq!(tree.any_within(q, r, |i| Some(i) == last), last.is_some());
+            }
+        }
+    }
+
+    #[test]
+    fn a_subset_answers_as_a_tree_built_over_it() {
+        let pts = lattice_cloud(3000, 5);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        // Every third point, a block of them (whole leaves emptied), none, all.
+        let picks: [&dyn Fn(usize) -> bool; 4] = [
+            &|i| i % 3 != 1,
+            &|i| pts[i][0] > 1010.0,
+            &|_| false,
+            &|_| true,
+        ];
+        for keep in picks {
+            let sub_pts: Vec<[f64; 3]> = (0..pts.len())
+                .filter(|&i| keep(i))
+                .map(|i| pts[i])
+                .collect();
+            let sub = tree.subset(keep);
+            assert_eq!(sub.len(), sub_pts.len());
+            let built = LocalTree::new(&sub_pts, o);
+            for (t, &q) in pts.iter().step_by(29).enumerate() {
+                let q = if t % 2 == 0 {
+                    q
+                } else {
+                    [q[0] - 0.1, q[1] + 0.05, q[2] + 0.125]
+                };
+                for k in [1, 8, 10] {
+                    let want = brute_nearest(&sub_pts, o, q, k);
+                    assert_eq!(sub.nearest(q, k), want, "k {k}");
+                    assert_eq!(built.nearest(q, k), want, "k {k}");
+                }
+                for r in [0.25, 1.3] {
+                    assert_eq!(sub.within(q, r), built.within(q, r));
+                }
             }
         }
     }

@@ -357,29 +357,46 @@ pub fn compare_clouds(
     let origin = local_origin(before.cloud)
         .or_else(|| local_origin(after.cloud))
         .unwrap_or([0.0; 3]);
-    let mut warnings = Vec::new();
-    let pb = prepare(before, cfg, origin, &mut warnings, "before");
-    let pa = prepare(after, cfg, origin, &mut warnings, "after");
-    let res_before = direction(
-        before,
-        &pb,
-        after,
-        &pa,
-        cfg,
-        origin,
-        ChangeKind::Disappeared,
-        &mut warnings,
+    // The two epochs side by side: their tree builds and ground fits are partly sequential.
+    let ((pb, mut warnings), (pa, wa)) = rayon::join(
+        || prepare(before, cfg, origin, "before"),
+        || prepare(after, cfg, origin, "after"),
     );
-    let res_after = direction(
-        after,
-        &pa,
-        before,
-        &pb,
-        cfg,
-        origin,
-        ChangeKind::Appeared,
-        &mut warnings,
+    warnings.extend(wa);
+    // The two directions side by side too (each is partly sequential); they share the
+    // epochs' lazily computed normals, which do not depend on who asks first.
+    let ((res_before, wb), (res_after, wa)) = rayon::join(
+        || {
+            let mut w = Vec::new();
+            let r = direction(
+                before,
+                &pb,
+                after,
+                &pa,
+                cfg,
+                origin,
+                ChangeKind::Disappeared,
+                &mut w,
+            );
+            (r, w)
+        },
+        || {
+            let mut w = Vec::new();
+            let r = direction(
+                after,
+                &pa,
+                before,
+                &pb,
+                cfg,
+                origin,
+                ChangeKind::Appeared,
+                &mut w,
+            );
+            (r, w)
+        },
     );
+    warnings.extend(wb);
+    warnings.extend(wa);
     Ok(CompareResult {
         before: res_before,
         after: res_after,
@@ -532,13 +549,14 @@ fn check_input(epoch: &'static str, t: &Traversal<'_>) -> Result<(), CompareErro
     Ok(())
 }
 
+/// One epoch's side of the comparison, and the warnings it gives.
 fn prepare(
     t: &Traversal<'_>,
     cfg: &CompareConfig,
     origin: [f64; 3],
-    warnings: &mut Vec<String>,
     name: &str,
-) -> Prepared {
+) -> (Prepared, Vec<String>) {
+    let mut warnings = Vec::new();
     let NonGround {
         ground,
         kept,
@@ -586,7 +604,7 @@ fn prepare(
             cfg.fov_occlusion_reach_m,
         )
     });
-    Prepared {
+    let prepared = Prepared {
         ground,
         kept,
         kept_xyz,
@@ -595,7 +613,8 @@ fn prepare(
         stable,
         tau_ss,
         occupancy,
-    }
+    };
+    (prepared, warnings)
 }
 
 /// A whole-number origin near the cloud (the floor of its bounds' minimum): positions minus it
@@ -621,6 +640,9 @@ struct NonGround {
 /// refinement.
 fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGround {
     let mut ground = vec![false; xyz.len()];
+    // The normal refinement's tree over every point; the tree over the kept ones is cut from
+    // it (or built, when there is none).
+    let mut all_tree = None;
     if cfg.remove_ground {
         ground = ground::classify_ground(
             xyz,
@@ -631,18 +653,22 @@ fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGro
             },
         );
         if cfg.ground_max_tilt_deg < 90.0 {
+            let tree = all_tree.insert(LocalTree::new(xyz, origin));
             ground::refine_by_normals(
                 xyz,
+                tree,
                 &mut ground,
                 cfg.normal_k,
                 cfg.ground_max_tilt_deg,
-                origin,
             );
         }
     }
     let kept: Vec<usize> = (0..xyz.len()).filter(|&i| !ground[i]).collect();
     let kept_xyz: Vec<[f64; 3]> = kept.iter().map(|&i| xyz[i]).collect();
-    let tree = LocalTree::new(&kept_xyz, origin);
+    let tree = match all_tree {
+        Some(all) => all.subset(|i| !ground[i]),
+        None => LocalTree::new(&kept_xyz, origin),
+    };
     NonGround {
         ground,
         kept,
@@ -758,14 +784,16 @@ fn direction(
     );
     let raw_of = |j: usize| search.at(s_xyz[j], cfg.normal_check.then(|| pq.normal(pq.stable[j])));
     let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
-    let s_tree = LocalTree::new(
-        if use_mean_filter || cfg.isolated_removal {
-            &s_xyz
-        } else {
-            &[]
-        },
-        origin,
-    );
+    // Cut from the kept points' tree (the stable points are a subset, in order).
+    let s_tree = if use_mean_filter || cfg.isolated_removal {
+        let mut is_stable = vec![false; pq.kept_xyz.len()];
+        for &j in &pq.stable {
+            is_stable[j] = true;
+        }
+        pq.tree.subset(|j| is_stable[j])
+    } else {
+        LocalTree::new(&[], origin)
+    };
     // The filtered responses, computed as the stages below ask for them: a seed of the fill
     // (a candidate within the fill's reach of the core), its isolated-point test and its mean
     // filter need the stable points within a few metres of it, not the buffer's far side.
@@ -776,10 +804,20 @@ fn direction(
         &raw_of,
     );
     let above = |j: usize| filtered.get(j) as f64 > cfg.tau_cd_m;
-    let near: Vec<usize> = (0..s_xyz.len())
-        .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
-        .collect();
-    let flagged: Vec<usize> = near.into_par_iter().filter(|&j| above(j)).collect();
+    // Asked in the tree's leaf order, where there is a tree: neighbouring queries share their
+    // tree paths in the cache. The flagged points are then put back in index order.
+    let near: Vec<usize> = if s_tree.len() == s_xyz.len() {
+        s_tree
+            .leaf_order()
+            .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
+            .collect()
+    } else {
+        (0..s_xyz.len())
+            .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
+            .collect()
+    };
+    let mut flagged: Vec<usize> = near.into_par_iter().filter(|&j| above(j)).collect();
+    flagged.sort_unstable();
     let cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
             min_m: cfg.isolated_radius_m,
