@@ -248,7 +248,9 @@ pub struct EpochResult {
     /// unchanged or not owned.
     pub label: Vec<Option<ChangeKind>>,
     /// Per point: the filtered response, metres; NaN where not computed (not stable, or a
-    /// buffer point no owned label depends on).
+    /// buffer point farther from the core than the labels' reach,
+    /// [`CompareConfig::labels_reach_m`]), except that a point the gated fill labels carries
+    /// its own response.
     pub response_m: Vec<f32>,
     /// Per point: classified as ground.
     pub ground: Vec<bool>,
@@ -816,7 +818,7 @@ fn direction(
             .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
             .collect()
     };
-    let mut flagged: Vec<usize> = near.into_par_iter().filter(|&j| above(j)).collect();
+    let mut flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
     flagged.sort_unstable();
     let cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
@@ -881,11 +883,14 @@ fn direction(
     let mut label: Vec<Option<ChangeKind>> = vec![None; n];
     let mut response_m = vec![f32::NAN; n];
     let mut stage = vec![0u8; n];
-    for (j, &si) in pq.stable.iter().enumerate() {
-        if let Some(c) = filtered.computed(j) {
-            response_m[pq.kept[si]] = c;
-            stage[pq.kept[si]] = 1 + u8::from(c as f64 > cfg.tau_cd_m);
-        }
+    // The responses of the points asked about (within the labels' reach of the core), and
+    // only those: which of the others a filter or an isolated-point test read depends on the
+    // order a tree visits them in.
+    for &j in &near {
+        let c = filtered.get(j);
+        let i = pq.kept[pq.stable[j]];
+        response_m[i] = c;
+        stage[i] = 1 + u8::from(c as f64 > cfg.tau_cd_m);
     }
     for &j in &cand {
         stage[pq.kept[pq.stable[j]]] = 3;
@@ -1458,6 +1463,43 @@ mod tests {
                 res2.after.label[i],
                 if core[i] { res.after.label[i] } else { None }
             );
+        }
+        // A tile's responses are reported for its stable points within the labels' reach
+        // of its core, and only for them, however many others its stages read: here the
+        // reach's edge (15 m beyond the core's x = 370,000.5) cuts through the block, whose
+        // isolated-point tests read neighbours on both sides of it (all of them: the test
+        // never finds enough company to stop early).
+        let cfg = CompareConfig {
+            isolated_min_neighbors: 100_000,
+            ..CompareConfig::default()
+        };
+        let west = |c: &Cloud| -> Vec<bool> { c.xyz.iter().map(|p| p[0] <= 370_000.5).collect() };
+        let (core_b, core_a) = (west(&before), west(&after));
+        let res4 = compare_clouds(
+            &Traversal {
+                core: Some(&core_b),
+                ..b
+            },
+            &Traversal {
+                core: Some(&core_a),
+                ..a
+            },
+            &cfg,
+        )
+        .unwrap();
+        for (cloud, core, r) in [
+            (&before, &core_b, &res4.before),
+            (&after, &core_a, &res4.after),
+        ] {
+            let owned = Owned::new(cloud, Some(core));
+            let mut beyond = 0;
+            for i in (0..cloud.len()).filter(|&i| r.stable[i]) {
+                let near = owned.within(cloud.xyz[i], cfg.labels_reach_m());
+                beyond += usize::from(!near);
+                assert_eq!(r.response_m[i].is_finite(), near, "point {i}");
+                assert_eq!(r.stage[i] > 0, near, "point {i}");
+            }
+            assert!(beyond > 0);
         }
         // Bad input is an error, not a panic.
         let short = vec![true; 3];

@@ -868,10 +868,9 @@ fn compare_tile(
 /// tile of each epoch (after points warped) with its core flag, ground and stable flags, the
 /// last stage it passed (see [`crate::compare::EpochResult::stage`]), its response and its
 /// label, written to `RUN/debug/tile_IX_IY_{before,after}.ply`. The core points carry every
-/// stage; a buffer point carries what the core's labels needed of it (the stages of a
-/// candidate within the fill's reach of the core, the response only of a neighbour a
-/// candidate's filter or isolated-point test read, nothing beyond). Needs the registration
-/// of the tile's neighbourhood; writes no tile result.
+/// stage, and so do the buffer points within the labels' reach of the core (the fill's);
+/// the buffer beyond carries nothing. Needs the registration of the tile's neighbourhood;
+/// writes no tile result.
 pub fn compare_debug(
     store: &Store,
     run: &RunDir,
