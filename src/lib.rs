@@ -17,6 +17,7 @@ pub mod crs;
 pub mod eval;
 pub mod inspect;
 pub mod io;
+pub mod knn;
 pub mod pipeline;
 pub mod reconstruct;
 pub mod register;

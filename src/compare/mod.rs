@@ -81,7 +81,7 @@
 pub mod detect;
 pub mod ground;
 mod keybox;
-pub mod knn;
+pub use crate::knn;
 pub mod normals;
 pub mod visibility;
 

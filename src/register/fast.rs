@@ -15,9 +15,8 @@
 //! translation-only ICP in 3-D with a shrinking inlier radius.
 
 use super::direct::HistoryPoint;
-use super::loss::{nearest_all, ChamferProblem};
+use super::loss::{local_tree, nearest_all_within, ChamferProblem};
 use super::warp::RbfWarp;
-use kiddo::ImmutableKdTree;
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use std::time::Instant;
@@ -60,7 +59,7 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
             .iter()
             .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
             .collect();
-        nearest_all(tree, &q)
+        nearest_all_within(tree, &q, |_| clamp)
             .iter()
             .map(|&(_, d2)| d2.min(clamp))
             .sum::<f64>()
@@ -88,7 +87,7 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
             .iter()
             .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
             .collect();
-        let nn = nearest_all(tree, &q);
+        let nn = nearest_all_within(tree, &q, |_| radius2);
         let mut sum = [0.0; 3];
         let mut cnt = 0usize;
         for (qi, &(i, d2)) in q.iter().zip(&nn) {
@@ -251,20 +250,30 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
         .map(|js| {
             let mut a = vec![0.0; k * k];
             let mut r = vec![0.0; 3 * k];
-            let mut phi = Vec::with_capacity(k);
+            // The point's basis values over all bases, zero where left out, and the bases
+            // kept: a row's update runs over the bases after it, densely (a vector loop),
+            // adding exact zeros where a basis is left out, so the sums are those of the
+            // kept pairs alone (they are positive: no -0 to turn into +0).
+            let mut phi = vec![0.0f64; k];
+            let mut kept = Vec::with_capacity(k);
             for &j in js {
-                phi.clear();
+                for &kk in &kept {
+                    phi[kk] = 0.0;
+                }
+                kept.clear();
                 bases.each(j, |kk, p| {
                     if p > PHI_MIN {
-                        phi.push((kk, p));
+                        phi[kk] = p;
+                        kept.push(kk);
                     }
                 });
                 let (w, wr) = (weight[j], wres[j]);
-                for (ii, &(ka, pa)) in phi.iter().enumerate() {
+                for &ka in &kept {
+                    let pa = phi[ka];
                     let wp = w * pa;
-                    let row = &mut a[ka * k..ka * k + k];
-                    for &(kb, pb) in &phi[ii..] {
-                        row[kb] += wp * pb;
+                    let row = &mut a[ka * k + ka..ka * k + k];
+                    for (x, &pb) in row.iter_mut().zip(&phi[ka..]) {
+                        *x += wp * pb;
                     }
                     for d in 0..3 {
                         r[3 * ka + d] += pa * wr[d];
@@ -343,6 +352,9 @@ pub fn optimise_fast(
     );
     let mut step = 0;
     let mut bases = Bases::new(&warp, &prob.after);
+    // The matches of the last iterate.
+    let mut last_a2b: Vec<(usize, f64)> = Vec::new();
+    let mut last_b2a: Vec<(usize, f64)> = Vec::new();
     for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
         if level > 0 {
             let disp: Vec<[f64; 3]> = (0..prob.after.len())
@@ -356,9 +368,27 @@ pub fn optimise_fast(
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
-            let wtree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&warped);
-            let a2b = nearest_all(prob.before_tree(), &warped);
-            let b2a = nearest_all(&wtree, &prob.before);
+            let wtree = local_tree(&warped);
+            // Each search starts from the clamp, or from the distance to the point matched
+            // at the last iterate where that is nearer (the warp moved the points a little):
+            // the same nearest point, found with fewer visits.
+            let bound = |tree: &crate::knn::LocalTree,
+                         q: [f64; 3],
+                         last: Option<&(usize, f64)>,
+                         points: &[[f64; 3]]| {
+                match last {
+                    Some(&(i, d2)) if d2.is_finite() => {
+                        tree.dist_sq_between(q, points[i]).min(prob.delta_m2)
+                    }
+                    _ => prob.delta_m2,
+                }
+            };
+            let a2b = nearest_all_within(prob.before_tree(), &warped, |j| {
+                bound(prob.before_tree(), warped[j], last_a2b.get(j), &prob.before)
+            });
+            let b2a = nearest_all_within(&wtree, &prob.before, |i| {
+                bound(&wtree, prob.before[i], last_b2a.get(i), &warped)
+            });
             // The loss at this iterate, from the same matches.
             let clamped =
                 |v: &[(usize, f64)]| v.iter().map(|m| m.1.min(prob.delta_m2)).sum::<f64>();
@@ -383,6 +413,7 @@ pub fn optimise_fast(
                     matches.add(j, prob.after[j], prob.before[i], 1.0 / nb);
                 }
             }
+            (last_a2b, last_b2a) = (a2b, b2a);
             let (a, rhs) = normal_equations(&bases, &matches);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)

@@ -4,14 +4,16 @@
 //! `L = mean_j min(‖T(a_j) - NN_B(T(a_j))‖², δ) + mean_i min(‖b_i - NN_T(b_i)‖², δ)
 //!      + λ (1/K) Σ_k ‖w_k‖ / σ_k²`
 //!
-//! Nearest neighbours come from kiddo kd-trees: the before tree is built once per
+//! Nearest neighbours come from [`crate::knn::LocalTree`]s: the before tree is built once per
 //! [`ChamferProblem`], the warped-after tree at every evaluation (the warp moves the points).
+//! A pair farther apart than the clamp contributes the clamp whichever point it is, so every
+//! search stops at the clamp's distance (or nearer, where a bound is known).
 //! Gradients are exact for fixed matches: a pair whose squared distance is clamped contributes
 //! nothing, every other pair contributes `2 (y - b)` to its warped after point, which is
 //! back-propagated through the warp. Everything is in tile-local metres.
 
 use super::warp::{RbfWarp, WarpGrad};
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use crate::knn::LocalTree;
 use rayon::prelude::*;
 
 /// One tile's two point sets, with the before tree built once.
@@ -20,7 +22,7 @@ pub struct ChamferProblem {
     pub before: Vec<[f64; 3]>,
     /// After points (unwarped), tile-local metres.
     pub after: Vec<[f64; 3]>,
-    before_tree: ImmutableKdTree<f64, 3>,
+    before_tree: LocalTree,
     /// Clamp δ_reg of each squared distance, m².
     pub delta_m2: f64,
     /// Regulariser weight λ_reg.
@@ -45,24 +47,34 @@ impl LossParts {
     }
 }
 
-/// Nearest neighbour of every query in `tree` (index, squared distance).
-pub(crate) fn nearest_all(
-    tree: &ImmutableKdTree<f64, 3>,
+/// The nearest point of `tree` to every query, `(index, squared distance)`, among those at
+/// most `bound_sq(j)` from query `j` (the lowest index of equally near ones); `(0, ∞)` where
+/// none is that near. The tree is in the queries' frame (tile-local metres, origin zero), so
+/// the distances are those of the coordinates as they are.
+pub(crate) fn nearest_all_within(
+    tree: &LocalTree,
     queries: &[[f64; 3]],
+    bound_sq: impl Fn(usize) -> f64 + Sync,
 ) -> Vec<(usize, f64)> {
     queries
         .par_iter()
-        .map(|q| {
-            let n = tree.nearest_one::<SquaredEuclidean>(q);
-            (n.item as usize, n.distance)
+        .enumerate()
+        .map(|(j, &q)| {
+            tree.with_nearest_within(q, 1, bound_sq(j), |nb| nb.first().copied())
+                .unwrap_or((0, f64::INFINITY))
         })
         .collect()
+}
+
+/// A tree over tile-local points.
+pub(crate) fn local_tree(points: &[[f64; 3]]) -> LocalTree {
+    LocalTree::new(points, [0.0; 3])
 }
 
 impl ChamferProblem {
     /// Builds the before tree. Both sets must be non-empty (checked by the caller).
     pub fn new(before: Vec<[f64; 3]>, after: Vec<[f64; 3]>, delta_m2: f64, lambda: f64) -> Self {
-        let before_tree = ImmutableKdTree::new_from_slice(&before);
+        let before_tree = local_tree(&before);
         ChamferProblem {
             before,
             after,
@@ -73,7 +85,7 @@ impl ChamferProblem {
     }
 
     /// The before tree (tile-local).
-    pub fn before_tree(&self) -> &ImmutableKdTree<f64, 3> {
+    pub fn before_tree(&self) -> &LocalTree {
         &self.before_tree
     }
 
@@ -108,13 +120,13 @@ impl ChamferProblem {
     /// The loss of `warp`, adding its exact gradient into `grad` when given.
     pub fn evaluate(&self, warp: &RbfWarp, grad: Option<&mut WarpGrad>) -> LossParts {
         let warped = self.warped_after(warp);
-        let warped_tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&warped);
+        let warped_tree = local_tree(&warped);
         let na = warped.len().max(1) as f64;
         let nb = self.before.len().max(1) as f64;
         let delta = self.delta_m2;
         // ∂L/∂y_j for every warped after point.
         let mut dy = vec![[0.0f64; 3]; warped.len()];
-        let a2b = nearest_all(&self.before_tree, &warped);
+        let a2b = nearest_all_within(&self.before_tree, &warped, |_| delta);
         let mut after_to_before = 0.0;
         for (j, &(i, d2)) in a2b.iter().enumerate() {
             if d2 < delta {
@@ -127,7 +139,7 @@ impl ChamferProblem {
                 after_to_before += delta;
             }
         }
-        let b2a = nearest_all(&warped_tree, &self.before);
+        let b2a = nearest_all_within(&warped_tree, &self.before, |_| delta);
         let mut before_to_after = 0.0;
         for (i, &(j, d2)) in b2a.iter().enumerate() {
             if d2 < delta {

@@ -1,15 +1,17 @@
-//! Local kd-trees for the comparison stages: positions are taken relative to a local origin
-//! (the tile's corner) so that f64 coordinates of ~10^5-10^6 m keep their sub-millimetre
-//! precision in the squared distances, and every query returns neighbours sorted by distance
-//! then index, so results are deterministic.
+//! Local kd-trees for the registration and comparison stages: positions are taken relative
+//! to a local origin (the tile's corner) so that f64 coordinates of ~10^5-10^6 m keep their
+//! sub-millimetre precision in the squared distances, and every query returns neighbours
+//! sorted by distance then index, so results are deterministic.
 //!
-//! The comparison asks a few million small questions per tile (the 1-16 nearest points,
+//! A tile's registration asks for the nearest point of every point of each side at every
+//! iteration, and its comparison a few million small questions (the 1-16 nearest points,
 //! the points within a couple of metres), so the tree is built for them rather than taken
-//! from kiddo, which the registration and the baselines use: the `k` best are kept in a
-//! sorted array on the stack instead of a heap per query, a query visits the nearer side
-//! first and prunes the farther by its box distance, and the k-th place is decided by
-//! (distance, index), exactly: the answer is the `k` smallest pairs, whatever the tree's
-//! shape, so a point's neighbours do not depend on the tile that holds it.
+//! from kiddo, which the baselines use: the `k` best are kept in a sorted array on the stack
+//! instead of a heap per query, a query visits the nearer side first and prunes the farther
+//! by its box distance, a search may start from a known bound (an earlier match), and the
+//! k-th place is decided by (distance, index), exactly: the answer is the `k` smallest
+//! pairs, whatever the tree's shape, so a point's neighbours do not depend on the tile that
+//! holds it.
 //!
 //! Box distances are summed in the same order, from the same differences, as point
 //! distances, so a box's bound never rounds above the distance of a point inside it and no
@@ -215,6 +217,13 @@ impl LocalTree {
             self.knn(0, q, &mut best);
         }
         f(&best.buf[..best.len])
+    }
+
+    /// The squared distance from `q` to `p` (world coordinates) as the tree computes it for a
+    /// point `p` of its own: a bound for [`with_nearest_within`](Self::with_nearest_within)
+    /// that the point itself meets.
+    pub fn dist_sq_between(&self, q: [f64; 3], p: [f64; 3]) -> f64 {
+        dist_sq(&sub(q, self.origin), &sub(p, self.origin))
     }
 
     /// The nearest point to `q` as `(index, squared distance)`; of equally near points, the
@@ -590,6 +599,23 @@ mod tests {
                 for r in [0.25, 1.3] {
                     assert_eq!(sub.within(q, r), built.within(q, r));
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn a_search_bounded_by_a_known_point_finds_the_nearest() {
+        let pts = lattice_cloud(2000, 3);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        for (t, &q) in pts.iter().step_by(17).enumerate() {
+            let q = [q[0] + 0.07, q[1] - 0.03 * (t % 3) as f64, q[2] + 0.125];
+            let want = tree.nearest_one(q);
+            // The bound of any point of the tree, near or far, the nearest itself included.
+            for hint in [t * 7 % pts.len(), want.map_or(0, |w| w.0)] {
+                let bound = tree.dist_sq_between(q, pts[hint]);
+                let got = tree.with_nearest_within(q, 1, bound, |nb| nb.first().copied());
+                assert_eq!(got, want, "hint {hint}");
             }
         }
     }
