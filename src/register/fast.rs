@@ -251,9 +251,10 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
             let mut a = vec![0.0; k * k];
             let mut r = vec![0.0; 3 * k];
             // The point's basis values over all bases, zero where left out, and the bases
-            // kept: a row's update runs over the bases after it, densely (a vector loop),
-            // adding exact zeros where a basis is left out, so the sums are those of the
-            // kept pairs alone (they are positive: no -0 to turn into +0).
+            // kept. A row's update runs over the bases after it densely (a vector loop) where
+            // at least half of them are kept, adding exact zeros for the others, so the sums
+            // are those of the kept pairs alone (they are positive: no -0 to turn into +0);
+            // over the kept ones only where they are few (many narrow bases).
             let mut phi = vec![0.0f64; k];
             let mut kept = Vec::with_capacity(k);
             for &j in js {
@@ -268,12 +269,18 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
                     }
                 });
                 let (w, wr) = (weight[j], wres[j]);
-                for &ka in &kept {
+                for (ii, &ka) in kept.iter().enumerate() {
                     let pa = phi[ka];
                     let wp = w * pa;
-                    let row = &mut a[ka * k + ka..ka * k + k];
-                    for (x, &pb) in row.iter_mut().zip(&phi[ka..]) {
-                        *x += wp * pb;
+                    let row = &mut a[ka * k..ka * k + k];
+                    if 2 * (kept.len() - ii) >= k - ka {
+                        for (x, &pb) in row[ka..].iter_mut().zip(&phi[ka..]) {
+                            *x += wp * pb;
+                        }
+                    } else {
+                        for &kb in &kept[ii..] {
+                            row[kb] += wp * phi[kb];
+                        }
                     }
                     for d in 0..3 {
                         r[3 * ka + d] += pa * wr[d];
@@ -299,6 +306,24 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
     );
     let rhs = [0, 1, 2].map(|d| DVector::from_fn(k, |i, _| r[3 * i + d]));
     (m, rhs)
+}
+
+/// The bound a search for the nearest point of `tree` (over `points`) to `q` may start from:
+/// the clamp `delta_m2`, or the distance to `last` (the point matched at the last iterate,
+/// now wherever `points` has it) where that is nearer. The point is in the tree, so the
+/// search meets the bound and finds what an unbounded one finds wherever it is nearer than
+/// the clamp.
+fn warm_bound(
+    tree: &crate::knn::LocalTree,
+    q: [f64; 3],
+    last: Option<&(usize, f64)>,
+    points: &[[f64; 3]],
+    delta_m2: f64,
+) -> f64 {
+    match last {
+        Some(&(i, d2)) if d2.is_finite() => tree.dist_sq_between(q, points[i]).min(delta_m2),
+        _ => delta_m2,
+    }
 }
 
 /// Basis values below this are left out of the normal equations.
@@ -372,22 +397,18 @@ pub fn optimise_fast(
             // Each search starts from the clamp, or from the distance to the point matched
             // at the last iterate where that is nearer (the warp moved the points a little):
             // the same nearest point, found with fewer visits.
-            let bound = |tree: &crate::knn::LocalTree,
-                         q: [f64; 3],
-                         last: Option<&(usize, f64)>,
-                         points: &[[f64; 3]]| {
-                match last {
-                    Some(&(i, d2)) if d2.is_finite() => {
-                        tree.dist_sq_between(q, points[i]).min(prob.delta_m2)
-                    }
-                    _ => prob.delta_m2,
-                }
-            };
+            let delta = prob.delta_m2;
             let a2b = nearest_all_within(prob.before_tree(), &warped, |j| {
-                bound(prob.before_tree(), warped[j], last_a2b.get(j), &prob.before)
+                warm_bound(
+                    prob.before_tree(),
+                    warped[j],
+                    last_a2b.get(j),
+                    &prob.before,
+                    delta,
+                )
             });
             let b2a = nearest_all_within(&wtree, &prob.before, |i| {
-                bound(&wtree, prob.before[i], last_b2a.get(i), &warped)
+                warm_bound(&wtree, prob.before[i], last_b2a.get(i), &warped, delta)
             });
             // The loss at this iterate, from the same matches.
             let clamped =
@@ -437,6 +458,49 @@ pub fn optimise_fast(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A search from the last iterate's match finds what an unbounded one finds, for every
+    /// point whose nearest point is nearer than the clamp; from no match, the clamp.
+    #[test]
+    fn warm_bounds_give_the_unbounded_matches() {
+        let grid = |dx: f64, dz: f64| -> Vec<[f64; 3]> {
+            (0..900)
+                .map(|i| {
+                    let t = i as f64;
+                    [
+                        (i % 30) as f64 * 0.5 + dx,
+                        (i / 30) as f64 * 0.5,
+                        (t * 0.37) % 1.5 + dz,
+                    ]
+                })
+                .collect()
+        };
+        let before = grid(0.0, 0.0);
+        let tree = super::super::loss::local_tree(&before);
+        let delta = 4.0;
+        // Matches of one iterate, then the points moved by a second one (and far ones).
+        let first = grid(0.13, 0.05);
+        let last = nearest_all_within(&tree, &first, |_| delta);
+        let mut moved = grid(0.31, -0.12);
+        moved[7] = [500.0, 500.0, 500.0];
+        let warm = nearest_all_within(&tree, &moved, |j| {
+            warm_bound(&tree, moved[j], last.get(j), &before, delta)
+        });
+        let cold = nearest_all_within(&tree, &moved, |_| f64::INFINITY);
+        for j in 0..moved.len() {
+            if cold[j].1 <= delta {
+                assert_eq!(warm[j], cold[j], "point {j}");
+            } else {
+                assert_eq!(warm[j], (0, f64::INFINITY), "point {j}");
+            }
+        }
+        assert_eq!(warm[7], (0, f64::INFINITY));
+        assert_eq!(warm_bound(&tree, moved[0], None, &before, delta), delta);
+        assert_eq!(
+            warm_bound(&tree, moved[0], Some(&(0, f64::INFINITY)), &before, delta),
+            delta
+        );
+    }
 
     /// The level's table gives the warp's own displacements to the bit, and so does the
     /// on-the-fly path a very fine grid takes.
