@@ -108,36 +108,49 @@ impl LocalTree {
         // Leaves in preorder are leaves in entry order: keep their kept entries, in order.
         for node in nodes.iter_mut().filter(|n| n.dim == LEAF) {
             let start = ids.len();
-            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
             for e in node.a as usize..node.b as usize {
                 let r = rank[self.ids[e] as usize];
                 if r != u32::MAX {
-                    let p = self.rel[e];
-                    for d in 0..3 {
-                        lo[d] = lo[d].min(p[d]);
-                        hi[d] = hi[d].max(p[d]);
-                    }
-                    rel.push(p);
+                    rel.push(self.rel[e]);
                     ids.push(r);
                 }
             }
-            (node.lo, node.hi) = (lo, hi);
             (node.a, node.b) = (start as u32, ids.len() as u32);
         }
-        // Inner boxes from their children's, children first (they follow their parent).
-        for i in (0..nodes.len()).rev() {
-            if nodes[i].dim != LEAF {
-                let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
-                for d in 0..3 {
-                    nodes[i].lo[d] = l.lo[d].min(r.lo[d]);
-                    nodes[i].hi[d] = l.hi[d].max(r.hi[d]);
-                }
-            }
-        }
+        refit_boxes(&mut nodes, &rel);
         LocalTree {
             origin: self.origin,
             rel,
             ids,
+            nodes,
+        }
+    }
+
+    /// This tree's shape over moved points: point `i` now at `points[i]` (world; one per
+    /// point of the tree). Every leaf keeps its points and every box is refitted to their new
+    /// places, in one pass rather than a build. The answers are those of a tree built over
+    /// `points` (they never depend on the shape); the searches visit more nodes the farther
+    /// the points moved apart from their old neighbours.
+    ///
+    /// # Panics
+    /// When `points` has another length than the tree.
+    pub fn moved(&self, points: &[[f64; 3]]) -> LocalTree {
+        assert_eq!(
+            points.len(),
+            self.len(),
+            "one position per point of the tree"
+        );
+        let rel: Vec<[f64; 3]> = self
+            .ids
+            .iter()
+            .map(|&id| sub(points[id as usize], self.origin))
+            .collect();
+        let mut nodes = self.nodes.clone();
+        refit_boxes(&mut nodes, &rel);
+        LocalTree {
+            origin: self.origin,
+            rel,
+            ids: self.ids.clone(),
             nodes,
         }
     }
@@ -473,6 +486,33 @@ fn append_subtree(nodes: &mut Vec<Node>, sub: Vec<Node>) {
     }));
 }
 
+/// Sets every box of `nodes` (a tree's, in preorder, its leaves over entry ranges of `rel`)
+/// to the tight box of its points; a leaf without points gets an empty box (infinite bounds:
+/// every distance to it is +inf).
+fn refit_boxes(nodes: &mut [Node], rel: &[[f64; 3]]) {
+    // Children first: they follow their parent.
+    for i in (0..nodes.len()).rev() {
+        let (lo, hi) = if nodes[i].dim == LEAF {
+            let mut lo = [f64::INFINITY; 3];
+            let mut hi = [f64::NEG_INFINITY; 3];
+            for p in &rel[nodes[i].a as usize..nodes[i].b as usize] {
+                for d in 0..3 {
+                    lo[d] = lo[d].min(p[d]);
+                    hi[d] = hi[d].max(p[d]);
+                }
+            }
+            (lo, hi)
+        } else {
+            let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
+            (
+                std::array::from_fn(|d| l.lo[d].min(r.lo[d])),
+                std::array::from_fn(|d| l.hi[d].max(r.hi[d])),
+            )
+        };
+        (nodes[i].lo, nodes[i].hi) = (lo, hi);
+    }
+}
+
 /// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).
 #[inline]
 fn dist_sq(a: &[f64; 3], b: &[f64; 3]) -> f64 {
@@ -617,6 +657,49 @@ mod tests {
                 let got = tree.with_nearest_within(q, 1, bound, |nb| nb.first().copied());
                 assert_eq!(got, want, "hint {hint}");
             }
+        }
+    }
+
+    #[test]
+    fn a_moved_tree_answers_as_a_tree_built_over_the_new_places() {
+        let pts = lattice_cloud(2500, 9);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        // A smooth warp, then points scattered far from their old neighbours.
+        let bent: Vec<[f64; 3]> = pts
+            .iter()
+            .map(|p| {
+                [
+                    p[0] + 0.3 * (p[1] * 0.1).sin(),
+                    p[1] - 0.2,
+                    p[2] + 0.01 * (p[0] % 1.0),
+                ]
+            })
+            .collect();
+        let scattered: Vec<[f64; 3]> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                if i % 5 == 0 {
+                    [p[0] + 7.0, p[1], p[2] - 3.0]
+                } else {
+                    *p
+                }
+            })
+            .collect();
+        for new_pts in [&bent, &scattered] {
+            let moved = tree.moved(new_pts);
+            let built = LocalTree::new(new_pts, o);
+            for &q in new_pts.iter().step_by(31) {
+                for k in [1, 10] {
+                    assert_eq!(moved.nearest(q, k), brute_nearest(new_pts, o, q, k));
+                    assert_eq!(moved.nearest(q, k), built.nearest(q, k));
+                }
+                assert_eq!(moved.within(q, 0.6), built.within(q, 0.6));
+            }
+            // Moved back, it answers as the first tree.
+            let back = moved.moved(&pts);
+            assert_eq!(back.nearest(pts[3], 4), tree.nearest(pts[3], 4));
         }
     }
 

@@ -380,6 +380,7 @@ pub fn optimise_fast(
     // The matches of the last iterate.
     let mut last_a2b: Vec<(usize, f64)> = Vec::new();
     let mut last_b2a: Vec<(usize, f64)> = Vec::new();
+    let mut last_wtree: Option<crate::knn::LocalTree> = None;
     for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
         if level > 0 {
             let disp: Vec<[f64; 3]> = (0..prob.after.len())
@@ -393,7 +394,12 @@ pub fn optimise_fast(
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
-            let wtree = local_tree(&warped);
+            // The last iterate's tree over the after points, moved with them (a refit, not a
+            // build: the warp moves neighbours together).
+            let wtree = match &last_wtree {
+                Some(t) => crate::knn::LocalTree::moved(t, &warped),
+                None => local_tree(&warped),
+            };
             // Each search starts from the clamp, or from the distance to the point matched
             // at the last iterate where that is nearer (the warp moved the points a little):
             // the same nearest point, found with fewer visits.
@@ -435,6 +441,7 @@ pub fn optimise_fast(
                 }
             }
             (last_a2b, last_b2a) = (a2b, b2a);
+            last_wtree = Some(wtree);
             let (a, rhs) = normal_equations(&bases, &matches);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)
