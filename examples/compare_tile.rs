@@ -5,25 +5,39 @@
 //! The tile's after points are compared as stored (unwarped) with the default configuration
 //! (with the tracks, where the store has them, for the free-space check), as
 //! `benches/tile_stages.rs` does; the store is any `RUN/store` (e.g. from
-//! `tools/detect_bench.sh`, `target/bench-detect/run/store`).
+//! `tools/detect_bench.sh`, `target/bench-detect/run/store`). With `--run RUN` (a run whose
+//! `register` stage has finished, e.g. `target/bench-detect/run`), the after points and
+//! cameras are first moved by the run's warp field, as `compare` moves them: the comparison
+//! the pipeline makes, with its far fewer changes. The warp is applied before the clock
+//! starts, and the digest then differs from the unwarped one.
 //!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS]
+//! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS] [--run RUN]
 //! ```
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{anyhow, Context};
-use citydiff::compare::{compare_clouds, Traversal};
+use citydiff::compare::{compare_clouds, warp_views, Traversal};
 use citydiff::config::Config;
-use citydiff::pipeline::{tile_tracks, tile_views_with_ids};
+use citydiff::pipeline::{tile_tracks, tile_views_with_ids, tile_warp_field, RunDir};
 use citydiff::store::{Epoch, Store};
 use xxhash_rust::xxh3::Xxh3;
 
 fn main() -> anyhow::Result<()> {
-    let mut args = std::env::args().skip(1);
-    let dir = PathBuf::from(args.next().context("usage: compare_tile STORE [REPEATS]")?);
+    let usage = "usage: compare_tile STORE [REPEATS] [--run RUN]";
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let run = match args.iter().position(|a| a == "--run") {
+        Some(i) => {
+            let path = args.get(i + 1).context(usage)?.clone();
+            args.drain(i..i + 2);
+            Some(RunDir::new(&PathBuf::from(path)))
+        }
+        None => None,
+    };
+    let mut args = args.into_iter();
+    let dir = PathBuf::from(args.next().context(usage)?);
     let repeats: usize = args
         .next()
         .map_or(Ok(3), |s| s.parse())
@@ -46,7 +60,13 @@ fn main() -> anyhow::Result<()> {
         Ok((cloud, core, views, tracks))
     };
     let (before, core_b, views_b, tracks_b) = load(Epoch::Before)?;
-    let (after, core_a, views_a, tracks_a) = load(Epoch::After)?;
+    let (mut after, core_a, mut views_a, tracks_a) = load(Epoch::After)?;
+    if let Some(run) = &run {
+        let (field, warps) = tile_warp_field(&store, run, id)?;
+        field.apply_all(&mut after.xyz);
+        views_a = warp_views(&views_a, &|c| field.apply(c));
+        println!("after points and cameras warped by {warps} registered warps");
+    }
     let cfg = Config::default();
     let n = before.len() + after.len();
     println!("tile {id:?}: {} + {} points", before.len(), after.len());
