@@ -236,6 +236,65 @@ fn three_shards_and_stitch_equal_one_detect() {
     assert_same_outputs(&run, &c.reference);
 }
 
+/// The maps' PNGs in a report page, in order.
+fn report_maps(run: &Path) -> Vec<String> {
+    let html = std::fs::read_to_string(run.join("report.html")).unwrap();
+    html.split("data:image/png;base64,")
+        .skip(1)
+        .map(|s| s.split('"').next().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn the_after_map_is_the_same_with_or_without_the_registered_cloud() {
+    // With after_registered.ply written, stitch counts the after map in that pass (the field
+    // evaluated once per point); without it, the map counts its own warped points.
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    std::fs::create_dir_all(run.join("tiles")).unwrap();
+    for stage in ["register", "compare"] {
+        let (from, to) = (
+            c.reference.join("tiles").join(stage),
+            run.join("tiles").join(stage),
+        );
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(&from).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+    let cfg = dir.path().join("no_registered.toml");
+    std::fs::write(
+        &cfg,
+        "[register]\noptimizer = \"fast\"\n[pipeline]\nwrite_registered = false\n",
+    )
+    .unwrap();
+    let store = c.reference.join("store");
+    ok(
+        citydiff(&[
+            "--config",
+            cfg.to_str().unwrap(),
+            "stitch",
+            "--out",
+            run.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+        ]),
+        "stitch without after_registered.ply",
+    );
+    assert!(!run.join("after_registered.ply").exists());
+    let (own, shared) = (report_maps(&run), report_maps(&c.reference));
+    assert_eq!(own.len(), 4);
+    assert!(own == shared, "the maps differ");
+    for f in DATA_FILES.iter().filter(|&&f| f != "after_registered.ply") {
+        assert!(
+            std::fs::read(run.join(f)).unwrap() == std::fs::read(c.reference.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+}
+
 #[test]
 fn a_killed_run_resumes_to_identical_outputs() {
     let c = city();

@@ -17,6 +17,7 @@ use crate::cloud::Aabb;
 use crate::eval::ChangeKind;
 use crate::register::WarpField;
 use crate::store::{Epoch, Store};
+use crate::tiling::TileId;
 
 /// Longest side of a map, pixels.
 pub const MAP_PX: u32 = 900;
@@ -72,6 +73,14 @@ impl Canvas {
         let py = ((self.y1 - y) / self.m_per_px).floor();
         (px >= 0.0 && py >= 0.0 && px < f64::from(self.w) && py < f64::from(self.h))
             .then_some((px as u32, py as u32))
+    }
+
+    /// Adds each point of `xyz` to the count of its pixel.
+    fn count(&self, counts: &mut [u32], xyz: &[[f64; 3]]) {
+        for (px, py) in xyz.iter().filter_map(|p| self.pixel(p[0], p[1])) {
+            let k = (py * self.w + px) as usize;
+            counts[k] = counts[k].saturating_add(1);
+        }
     }
 
     fn set(&mut self, px: u32, py: u32, c: [u8; 3]) {
@@ -132,7 +141,7 @@ fn counts(
         let view = match store.tile(epoch, id) {
             Ok(v) => v,
             Err(e) => {
-                warnings.push(format!("the {epoch} map lacks tile {id}: {e}"));
+                warnings.push(map_lacks(epoch, id, &e.to_string()));
                 continue;
             }
         };
@@ -141,21 +150,46 @@ fn counts(
         if let Some(f) = field {
             f.apply_all(&mut xyz);
         }
-        for (px, py) in xyz.iter().filter_map(|p| c.pixel(p[0], p[1])) {
-            let k = (py * c.w + px) as usize;
-            counts[k] = counts[k].saturating_add(1);
-        }
+        c.count(&mut counts, &xyz);
     }
     counts
 }
 
-/// Renders the four maps.
-pub fn render_maps(
-    store: &Store,
-    layer: &ChangeLayer,
-    field: &WarpField,
-    warnings: &mut Vec<String>,
-) -> Result<Maps, PipelineError> {
+fn map_lacks(epoch: Epoch, id: TileId, err: &str) -> String {
+    format!("the {epoch} map lacks tile {id}: {err}")
+}
+
+/// The after map's counts gathered from another pass over the warped after tiles (the one
+/// that writes `after_registered.ply`), so the field is evaluated once per point: fed every
+/// after tile of the store in order, it holds what [`render_maps`] would count itself.
+pub struct AfterCounts {
+    canvas: Canvas,
+    counts: Vec<u32>,
+    warnings: Vec<String>,
+}
+
+impl AfterCounts {
+    pub fn new(store: &Store) -> Self {
+        let canvas = Canvas::new(&map_bounds(store));
+        let counts = vec![0u32; (canvas.w * canvas.h) as usize];
+        AfterCounts {
+            canvas,
+            counts,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// After tile `id`'s core points, warped (or why the tile could not be read).
+    pub fn add(&mut self, id: TileId, xyz: Result<&[[f64; 3]], String>) {
+        match xyz {
+            Ok(xyz) => self.canvas.count(&mut self.counts, xyz),
+            Err(e) => self.warnings.push(map_lacks(Epoch::After, id, &e)),
+        }
+    }
+}
+
+/// The world rectangle the maps cover: the tiles' cores.
+fn map_bounds(store: &Store) -> Aabb {
     let mut bounds = Aabb::empty();
     for &id in store.tiles() {
         let b = store.grid().core_bounds(id);
@@ -168,6 +202,18 @@ pub fn render_maps(
             max: [1.0; 3],
         };
     }
+    bounds
+}
+
+/// Renders the four maps; the after map from `after` where another pass counted it.
+pub fn render_maps(
+    store: &Store,
+    layer: &ChangeLayer,
+    field: &WarpField,
+    after: Option<AfterCounts>,
+    warnings: &mut Vec<String>,
+) -> Result<Maps, PipelineError> {
+    let bounds = map_bounds(store);
     let err = |msg: String| PipelineError::Result {
         path: "report.html".into(),
         msg,
@@ -175,9 +221,15 @@ pub fn render_maps(
     let mut before = Canvas::new(&bounds);
     let cb = counts(store, Epoch::Before, None, &before, warnings);
     before.density(&cb);
-    let mut after = Canvas::new(&bounds);
-    let ca = counts(store, Epoch::After, Some(field), &after, warnings);
-    after.density(&ca);
+    let mut after_map = Canvas::new(&bounds);
+    let ca = match after {
+        Some(a) => {
+            warnings.extend(a.warnings);
+            a.counts
+        }
+        None => counts(store, Epoch::After, Some(field), &after_map, warnings),
+    };
+    after_map.density(&ca);
     let mut changes = Canvas::new(&bounds);
     changes.density(&cb);
     // Each point a 2x2 pixel dot, appeared on top of disappeared: marks per pixel, streamed
@@ -257,7 +309,7 @@ pub fn render_maps(
     }
     Ok(Maps {
         before: before.png().map_err(err)?,
-        after: after.png().map_err(err)?,
+        after: after_map.png().map_err(err)?,
         changes: changes.png().map_err(err)?,
         warp: warp.png().map_err(err)?,
         m_per_px: before.m_per_px,

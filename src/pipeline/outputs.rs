@@ -26,8 +26,14 @@ use crate::register::WarpField;
 use crate::store::{Epoch, Store};
 use crate::tiling::TileId;
 
+/// What is shown each after tile's warped core points as the registered after cloud is
+/// written: the points, or why the tile could not be read.
+pub type AfterTileSink<'a> = dyn FnMut(TileId, Result<&[[f64; 3]], String>) + 'a;
+
 /// Writes the change layer, the warp field and (if configured) the registered after cloud
-/// into `dir`; returns the paths written.
+/// into `dir`; returns the paths written. When the registered after cloud is written,
+/// `on_after_tile` gets each after tile's warped core points (or why the tile could not be
+/// read), in the store's tile order.
 pub fn write_layers(
     store: &Store,
     dir: &Path,
@@ -35,6 +41,7 @@ pub fn write_layers(
     field: &WarpField,
     cfg: &Config,
     warnings: &mut Vec<String>,
+    on_after_tile: &mut AfterTileSink<'_>,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     let mut out = Vec::new();
     // Both point files stream the layer tile by tile.
@@ -85,7 +92,7 @@ pub fn write_layers(
 
     if cfg.pipeline.write_registered {
         let path = dir.join("after_registered.ply");
-        write_registered(store, field, &path, warnings)?;
+        write_registered(store, field, &path, warnings, on_after_tile)?;
         out.push(path);
     }
     Ok(out)
@@ -225,12 +232,14 @@ fn feature(r: &Region, to_geo: Option<&Transformer>) -> Result<serde_json::Value
     }))
 }
 
-/// Streams every after tile's core points, moved by `field`, into one PLY.
+/// Streams every after tile's core points, moved by `field`, into one PLY, and shows each
+/// tile's to `on_tile`.
 fn write_registered(
     store: &Store,
     field: &WarpField,
     path: &Path,
     warnings: &mut Vec<String>,
+    on_tile: &mut AfterTileSink<'_>,
 ) -> Result<(), PipelineError> {
     let mut writer: Option<PlyWriter> = None;
     for &id in store.tiles() {
@@ -241,11 +250,13 @@ fn write_registered(
             Ok(v) => v,
             Err(e) => {
                 warnings.push(format!("after_registered.ply lacks tile {id}: {e}"));
+                on_tile(id, Err(e.to_string()));
                 continue;
             }
         };
         let mut cloud = view.to_cloud_range(view.core_range());
         field.apply_all(&mut cloud.xyz);
+        on_tile(id, Ok(&cloud.xyz));
         if writer.is_none() {
             writer = Some(PlyWriter::create(
                 path,

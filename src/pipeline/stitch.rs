@@ -742,9 +742,21 @@ pub fn stitch(
         .extend(tile_warnings(records.iter().map(|r| &r.warnings[..])));
 
     let root = &run.root;
-    let written = outputs::write_layers(store, root, &layer, &field, cfg, &mut report.warnings)?;
+    // The after map is counted from the registered after cloud's pass where there is one: the
+    // field evaluated once per point, not twice.
+    let mut after_counts = html::AfterCounts::new(store);
+    let written = outputs::write_layers(
+        store,
+        root,
+        &layer,
+        &field,
+        cfg,
+        &mut report.warnings,
+        &mut |id, xyz| after_counts.add(id, xyz),
+    )?;
     report.outputs.extend(written);
-    let maps = html::render_maps(store, &layer, &field, &mut report.warnings)?;
+    let after_counts = cfg.pipeline.write_registered.then_some(after_counts);
+    let maps = html::render_maps(store, &layer, &field, after_counts, &mut report.warnings)?;
     report.elapsed_s = start.elapsed().as_secs_f64();
     let mut timings = opts.timings.clone();
     timings.push(("stitch".into(), report.elapsed_s));
