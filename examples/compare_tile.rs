@@ -6,10 +6,12 @@
 //! (with the tracks, where the store has them, for the free-space check), as
 //! `benches/tile_stages.rs` does; the store is any `RUN/store` (e.g. from
 //! `tools/detect_bench.sh`, `target/bench-detect/run/store`). With `--run RUN` (a run whose
-//! `register` stage has finished, e.g. `target/bench-detect/run`), the after points and
-//! cameras are first moved by the run's warp field, as `compare` moves them: the comparison
-//! the pipeline makes, with its far fewer changes. The warp is applied before the clock
-//! starts, and the digest then differs from the unwarped one.
+//! `register` stage has finished over STORE, e.g. `target/bench-detect/run`), the after
+//! points and cameras are first moved by the run's warp field and the stable subsets take
+//! their thresholds over the whole epochs, as `compare` does (still with the default
+//! configuration: the same comparison as the run's when that run used the defaults), with
+//! far fewer changes than unwarped. Both are done before the clock starts, and the digest
+//! then differs from the unwarped one.
 //!
 //! ```text
 //! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS] [--run RUN]
@@ -19,9 +21,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{anyhow, Context};
-use citydiff::compare::{compare_clouds, warp_views, Traversal};
+use citydiff::compare::{compare_clouds, warp_views, EpochStable, Traversal};
 use citydiff::config::Config;
-use citydiff::pipeline::{tile_tracks, tile_views_with_ids, tile_warp_field, RunDir};
+use citydiff::pipeline::{epoch_stable, tile_tracks, tile_views_with_ids, tile_warp_field, RunDir};
 use citydiff::store::{Epoch, Store};
 use xxhash_rust::xxh3::Xxh3;
 
@@ -61,27 +63,36 @@ fn main() -> anyhow::Result<()> {
     };
     let (before, core_b, views_b, tracks_b) = load(Epoch::Before)?;
     let (mut after, core_a, mut views_a, tracks_a) = load(Epoch::After)?;
+    let cfg = Config::default();
+    let mut stable = [EpochStable::default(); 2];
     if let Some(run) = &run {
+        if std::fs::canonicalize(run.store()).ok() != std::fs::canonicalize(&dir).ok() {
+            eprintln!(
+                "note: {} is not the store of {}: its warps are applied to this one",
+                dir.display(),
+                run.root.display()
+            );
+        }
         let (field, warps) = tile_warp_field(&store, run, id)?;
         field.apply_all(&mut after.xyz);
         views_a = warp_views(&views_a, &|c| field.apply(c));
+        stable = epoch_stable(&store, &cfg);
         println!("after points and cameras warped by {warps} registered warps");
     }
-    let cfg = Config::default();
     let n = before.len() + after.len();
     println!("tile {id:?}: {} + {} points", before.len(), after.len());
     for _ in 0..repeats {
-        let t = |cloud, views, tracks, core| Traversal {
+        let t = |cloud, views, tracks, core, stable| Traversal {
             cloud,
             views,
             tracks,
             core: Some(core),
-            stable: Default::default(),
+            stable,
         };
         let start = Instant::now();
         let r = compare_clouds(
-            &t(&before, &views_b, tracks_b.as_ref(), &core_b),
-            &t(&after, &views_a, tracks_a.as_ref(), &core_a),
+            &t(&before, &views_b, tracks_b.as_ref(), &core_b, stable[0]),
+            &t(&after, &views_a, tracks_a.as_ref(), &core_a, stable[1]),
             &cfg.compare,
         )?;
         let s = start.elapsed().as_secs_f64();

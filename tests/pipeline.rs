@@ -252,18 +252,7 @@ fn the_after_map_is_the_same_with_or_without_the_registered_cloud() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    std::fs::create_dir_all(run.join("tiles")).unwrap();
-    for stage in ["register", "compare"] {
-        let (from, to) = (
-            c.reference.join("tiles").join(stage),
-            run.join("tiles").join(stage),
-        );
-        std::fs::create_dir_all(&to).unwrap();
-        for e in std::fs::read_dir(&from).unwrap() {
-            let e = e.unwrap();
-            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-        }
-    }
+    copy_dir(&c.reference.join("tiles"), &run.join("tiles"));
     let cfg = dir.path().join("no_registered.toml");
     std::fs::write(
         &cfg,
@@ -271,18 +260,7 @@ fn the_after_map_is_the_same_with_or_without_the_registered_cloud() {
     )
     .unwrap();
     let store = c.reference.join("store");
-    ok(
-        citydiff(&[
-            "--config",
-            cfg.to_str().unwrap(),
-            "stitch",
-            "--out",
-            run.to_str().unwrap(),
-            "--store",
-            store.to_str().unwrap(),
-        ]),
-        "stitch without after_registered.ply",
-    );
+    stitch(&cfg, &run, &store, "stitch without after_registered.ply");
     assert!(!run.join("after_registered.ply").exists());
     let (own, shared) = (report_maps(&run), report_maps(&c.reference));
     assert_eq!(own.len(), 4);
@@ -292,6 +270,97 @@ fn the_after_map_is_the_same_with_or_without_the_registered_cloud() {
             std::fs::read(run.join(f)).unwrap() == std::fs::read(c.reference.join(f)).unwrap(),
             "{f} differs"
         );
+    }
+
+    // An after tile that cannot be read: both ways warn that the after map lacks it, in the
+    // same place among the warnings; with the file on, after_registered.ply's own warning too.
+    let bad_store = dir.path().join("store");
+    copy_dir(&store, &bad_store);
+    corrupt_middle_tile(&bad_store.join("after"));
+    let warnings_of = |config: &Path, name: &str| -> Vec<String> {
+        let out = dir.path().join(name);
+        copy_dir(&run.join("tiles"), &out.join("tiles"));
+        stitch(config, &out, &bad_store, name);
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        report["summary"]["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|w| w.as_str().unwrap().to_string())
+            .collect()
+    };
+    let with_file = warnings_of(&c.config, "bad_with_file");
+    let without = warnings_of(&cfg, "bad_without_file");
+    let lacks = |w: &[String], what: &str| w.iter().filter(|w| w.starts_with(what)).count();
+    assert_eq!(
+        lacks(&with_file, "the after map lacks tile"),
+        1,
+        "{with_file:?}"
+    );
+    assert_eq!(
+        lacks(&with_file, "after_registered.ply lacks tile"),
+        1,
+        "{with_file:?}"
+    );
+    assert_eq!(
+        lacks(&without, "after_registered.ply lacks tile"),
+        0,
+        "{without:?}"
+    );
+    let others: Vec<String> = with_file
+        .into_iter()
+        .filter(|w| !w.starts_with("after_registered.ply lacks tile"))
+        .collect();
+    assert_eq!(others, without);
+}
+
+/// `citydiff --config CONFIG stitch --out OUT --store STORE`, which must succeed.
+fn stitch(config: &Path, out: &Path, store: &Path, what: &str) {
+    ok(
+        citydiff(&[
+            "--config",
+            config.to_str().unwrap(),
+            "stitch",
+            "--out",
+            out.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+        ]),
+        what,
+    );
+}
+
+/// Flips bytes in the middle of the middle tile file of a store's epoch folder (its checksums
+/// no longer match); returns its path.
+fn corrupt_middle_tile(epoch_dir: &Path) -> PathBuf {
+    let mut tiles: Vec<PathBuf> = std::fs::read_dir(epoch_dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(".cdt"))
+        .collect();
+    tiles.sort();
+    let victim = tiles[tiles.len() / 2].clone();
+    let mut bytes = std::fs::read(&victim).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&victim, bytes).unwrap();
+    victim
+}
+
+/// Copies folder `from` (files and folders) to `to`.
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), &target).unwrap();
+        }
     }
 }
 
@@ -440,21 +509,7 @@ fn a_corrupt_tile_fails_alone_with_exit_1() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     ok(ingest(c, &out.join("store")), "ingest");
-    // Flip bytes in the middle of one after tile (its checksums no longer match).
-    let after = out.join("store/after");
-    let mut tiles: Vec<PathBuf> = std::fs::read_dir(&after)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().ends_with(".cdt"))
-        .collect();
-    tiles.sort();
-    let victim = tiles[tiles.len() / 2].clone();
-    let mut bytes = std::fs::read(&victim).unwrap();
-    let mid = bytes.len() / 2;
-    for b in &mut bytes[mid..mid + 64] {
-        *b ^= 0x5a;
-    }
-    std::fs::write(&victim, bytes).unwrap();
+    let victim = corrupt_middle_tile(&out.join("store/after"));
     let res = detect(c, &out, &[]);
     assert_eq!(
         res.status.code(),

@@ -7,22 +7,32 @@
 #
 # With no config the runs use the fast registration (`[register] optimizer = "fast"`, as the
 # notes' tables do); a config given replaces that, so put the optimizer in it. Cities are made
-# once under $DIR/cities and reused; runs go to $DIR/<config name>/<city>. About 4 s per city
+# once under $DIR/cities and reused; runs go to $DIR/runs/<config name>/<city>. About 4 s per city
 # on 2 cores once the cities exist (the eight in about 35 s).
 set -euo pipefail
+# Config paths as given, from the caller's folder.
+configs=()
+for c in "$@"; do
+  [ -f "$c" ] || { echo "cities.sh: no config file $c" >&2; exit 2; }
+  configs+=("$(realpath -- "$c")")
+done
+DIR=$(realpath -m -- "${DIR:-$(dirname "$0")/../target/cities}")
 cd "$(dirname "$0")/.."
-DIR=${DIR:-target/cities}
 cargo build --release -q
-BIN=$(pwd)/target/release/citydiff
+BIN=${CARGO_TARGET_DIR:-$(pwd)/target}/release/citydiff
 mkdir -p "$DIR/cities"
-configs=("$@")
 if [ ${#configs[@]} -eq 0 ]; then
   printf '[register]\noptimizer = "fast"\n' > "$DIR/fast.toml"
   configs=("$DIR/fast.toml")
 fi
 
-# The number in the line of `eval`'s text report that starts with $2 (field $3, from the end).
-field() { grep -m1 "^ *$2" "$1" | awk -v n="$3" '{print $(NF - n)}'; }
+# Field $3 (counted from the end) of the first line of `eval`'s text report $1 that starts
+# with $2; a missing line stops the script with the report shown.
+field() {
+  local line
+  line=$(grep -m1 "^ *$2" "$1") || { cat "$1" >&2; echo "cities.sh: no '$2' in $1" >&2; exit 1; }
+  awk -v n="$3" '{print $(NF - n)}' <<< "$line"
+}
 
 echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings |"
 echo "|---|---|---|---|---|---|---|---|"
@@ -34,17 +44,26 @@ for cfg in "${configs[@]}"; do
       tag=${style:0:1}$seed
       city=$DIR/cities/$tag
       [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" > /dev/null
-      run=$DIR/$name/$tag
+      run=$DIR/runs/$name/$tag
       rm -rf "$run"
       mkdir -p "$(dirname "$run")"
-      "$BIN" --config "$cfg" detect --before "$city/before" --after "$city/after" --out "$run" > /dev/null
-      "$BIN" eval --truth "$city" --result "$run" > "$run.eval.txt" 2>&1
+      "$BIN" --config "$cfg" detect --before "$city/before" --after "$city/after" --out "$run" \
+        > "$run.detect.txt" 2>&1 || { cat "$run.detect.txt" >&2; exit 1; }
+      "$BIN" eval --truth "$city" --result "$run" > "$run.eval.txt" 2>&1 \
+        || { cat "$run.eval.txt" >&2; exit 1; }
       e=$run.eval.txt
+      # One field per assignment, so that a missing one stops the script (set -e).
       miou=$(field "$e" "mIoU over both epochs" 0)
-      objects="$(field "$e" "all " 2)/$(field "$e" "all " 3)"
-      cranes="$(field "$e" "crane " 2)/$(field "$e" "crane " 3)"
-      buildings="$(field "$e" "building " 2)/$(field "$e" "building " 3)"
-      echo "| $name | $tag | $miou | $(field "$e" "F1 disappeared / appeared" 1) | $(field "$e" "F1 disappeared / appeared" 0) | $objects | $cranes | $buildings |"
+      f1_d=$(field "$e" "F1 disappeared / appeared" 1)
+      f1_a=$(field "$e" "F1 disappeared / appeared" 0)
+      row="| $name | $tag | $miou | $f1_d | $f1_a"
+      for kind in "all " "crane " "building "; do
+        found=$(field "$e" "$kind" 2)
+        changed=$(field "$e" "$kind" 3)
+        row="$row | $found/$changed"
+      done
+      echo "$row |"
+      [[ $miou =~ ^[0-9.]+$ ]] || { echo "cities.sh: no mIoU in $e" >&2; exit 1; }
       sum=$(awk -v a="$sum" -v b="$miou" 'BEGIN {print a + b}')
     done
   done

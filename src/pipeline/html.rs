@@ -4,7 +4,9 @@
 //! the table of regions and the timings.
 //!
 //! Sits at the end of [`super::stitch`]. The maps are rasterised tile by tile from the store
-//! into fixed-size images, so memory does not grow with the city.
+//! into fixed-size images, so memory does not grow with the city; the after map's counts come
+//! from `after_registered.ply`'s pass over the warped tiles when that file is written
+//! ([`AfterCounts`]), so the warp field is evaluated once per after point.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -16,7 +18,7 @@ use super::PipelineError;
 use crate::cloud::Aabb;
 use crate::eval::ChangeKind;
 use crate::register::WarpField;
-use crate::store::{Epoch, Store};
+use crate::store::{Epoch, Store, StoreError};
 use crate::tiling::TileId;
 
 /// Longest side of a map, pixels.
@@ -141,7 +143,7 @@ fn counts(
         let view = match store.tile(epoch, id) {
             Ok(v) => v,
             Err(e) => {
-                warnings.push(map_lacks(epoch, id, &e.to_string()));
+                warnings.push(map_lacks(epoch, id, &e));
                 continue;
             }
         };
@@ -155,7 +157,8 @@ fn counts(
     counts
 }
 
-fn map_lacks(epoch: Epoch, id: TileId, err: &str) -> String {
+/// The warning for a tile a map could not read.
+fn map_lacks(epoch: Epoch, id: TileId, err: &StoreError) -> String {
     format!("the {epoch} map lacks tile {id}: {err}")
 }
 
@@ -169,6 +172,7 @@ pub struct AfterCounts {
 }
 
 impl AfterCounts {
+    /// Nothing counted yet, on the canvas [`render_maps`] draws the maps of `store` on.
     pub fn new(store: &Store) -> Self {
         let canvas = Canvas::new(&map_bounds(store));
         let counts = vec![0u32; (canvas.w * canvas.h) as usize];
@@ -180,10 +184,10 @@ impl AfterCounts {
     }
 
     /// After tile `id`'s core points, warped (or why the tile could not be read).
-    pub fn add(&mut self, id: TileId, xyz: Result<&[[f64; 3]], String>) {
+    pub fn add(&mut self, id: TileId, xyz: Result<&[[f64; 3]], &StoreError>) {
         match xyz {
             Ok(xyz) => self.canvas.count(&mut self.counts, xyz),
-            Err(e) => self.warnings.push(map_lacks(Epoch::After, id, &e)),
+            Err(e) => self.warnings.push(map_lacks(Epoch::After, id, e)),
         }
     }
 }
@@ -221,13 +225,17 @@ pub fn render_maps(
     let mut before = Canvas::new(&bounds);
     let cb = counts(store, Epoch::Before, None, &before, warnings);
     before.density(&cb);
-    let mut after_map = Canvas::new(&bounds);
-    let ca = match after {
+    // The counted canvas itself where another pass counted (the same bounds, by construction).
+    let (mut after_map, ca) = match after {
         Some(a) => {
             warnings.extend(a.warnings);
-            a.counts
+            (a.canvas, a.counts)
         }
-        None => counts(store, Epoch::After, Some(field), &after_map, warnings),
+        None => {
+            let c = Canvas::new(&bounds);
+            let n = counts(store, Epoch::After, Some(field), &c, warnings);
+            (c, n)
+        }
     };
     after_map.density(&ca);
     let mut changes = Canvas::new(&bounds);

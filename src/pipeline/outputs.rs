@@ -23,12 +23,12 @@ use crate::eval::ChangeSet;
 use crate::io::las::{write_las_chunks, LasLayerInfo};
 use crate::io::ply::{default_properties, PlyWriter};
 use crate::register::WarpField;
-use crate::store::{Epoch, Store};
+use crate::store::{Epoch, Store, StoreError};
 use crate::tiling::TileId;
 
-/// What is shown each after tile's warped core points as the registered after cloud is
-/// written: the points, or why the tile could not be read.
-pub type AfterTileSink<'a> = dyn FnMut(TileId, Result<&[[f64; 3]], String>) + 'a;
+/// Receives each after tile's warped core points (or the error reading the tile) as
+/// `after_registered.ply` is written.
+pub type AfterTileSink<'a> = dyn FnMut(TileId, Result<&[[f64; 3]], &StoreError>) + 'a;
 
 /// Writes the change layer, the warp field and (if configured) the registered after cloud
 /// into `dir`; returns the paths written. When the registered after cloud is written,
@@ -232,8 +232,8 @@ fn feature(r: &Region, to_geo: Option<&Transformer>) -> Result<serde_json::Value
     }))
 }
 
-/// Streams every after tile's core points, moved by `field`, into one PLY, and shows each
-/// tile's to `on_tile`.
+/// Streams every after tile's core points, moved by `field`, into one PLY, passing each
+/// tile's warped points (or its read error) to `on_tile`.
 fn write_registered(
     store: &Store,
     field: &WarpField,
@@ -250,7 +250,7 @@ fn write_registered(
             Ok(v) => v,
             Err(e) => {
                 warnings.push(format!("after_registered.ply lacks tile {id}: {e}"));
-                on_tile(id, Err(e.to_string()));
+                on_tile(id, Err(&e));
                 continue;
             }
         };

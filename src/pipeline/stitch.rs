@@ -744,7 +744,10 @@ pub fn stitch(
     let root = &run.root;
     // The after map is counted from the registered after cloud's pass where there is one: the
     // field evaluated once per point, not twice.
-    let mut after_counts = html::AfterCounts::new(store);
+    let mut after_counts = cfg
+        .pipeline
+        .write_registered
+        .then(|| html::AfterCounts::new(store));
     let written = outputs::write_layers(
         store,
         root,
@@ -752,10 +755,13 @@ pub fn stitch(
         &field,
         cfg,
         &mut report.warnings,
-        &mut |id, xyz| after_counts.add(id, xyz),
+        &mut |id, xyz| {
+            if let Some(a) = after_counts.as_mut() {
+                a.add(id, xyz);
+            }
+        },
     )?;
     report.outputs.extend(written);
-    let after_counts = cfg.pipeline.write_registered.then_some(after_counts);
     let maps = html::render_maps(store, &layer, &field, after_counts, &mut report.warnings)?;
     report.elapsed_s = start.elapsed().as_secs_f64();
     let mut timings = opts.timings.clone();
