@@ -73,11 +73,14 @@ fn main() -> anyhow::Result<()> {
                 run.root.display()
             );
         }
-        let (field, warps) = tile_warp_field(&store, run, id)?;
+        let field = tile_warp_field(&store, run, id)?;
         field.apply_all(&mut after.xyz);
         views_a = warp_views(&views_a, &|c| field.apply(c));
         stable = epoch_stable(&store, &cfg);
-        println!("after points and cameras warped by {warps} registered warps");
+        println!(
+            "after points and cameras warped by {} registered warps",
+            field.tiles.len()
+        );
     }
     let n = before.len() + after.len();
     println!("tile {id:?}: {} + {} points", before.len(), after.len());

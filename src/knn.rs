@@ -411,14 +411,7 @@ struct Entry {
 
 /// Builds the subtree over `entries` (entries `start..` of the final order) into `nodes`.
 fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for e in entries.iter() {
-        for d in 0..3 {
-            lo[d] = lo[d].min(e.p[d]);
-            hi[d] = hi[d].max(e.p[d]);
-        }
-    }
+    let (lo, hi) = tight_box(entries.iter().map(|e| &e.p));
     let dim = (0..3)
         .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
         .unwrap_or(0);
@@ -493,15 +486,7 @@ fn refit_boxes(nodes: &mut [Node], rel: &[[f64; 3]]) {
     // Children first: they follow their parent.
     for i in (0..nodes.len()).rev() {
         let (lo, hi) = if nodes[i].dim == LEAF {
-            let mut lo = [f64::INFINITY; 3];
-            let mut hi = [f64::NEG_INFINITY; 3];
-            for p in &rel[nodes[i].a as usize..nodes[i].b as usize] {
-                for d in 0..3 {
-                    lo[d] = lo[d].min(p[d]);
-                    hi[d] = hi[d].max(p[d]);
-                }
-            }
-            (lo, hi)
+            tight_box(&rel[nodes[i].a as usize..nodes[i].b as usize])
         } else {
             let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
             (
@@ -511,6 +496,19 @@ fn refit_boxes(nodes: &mut [Node], rel: &[[f64; 3]]) {
         };
         (nodes[i].lo, nodes[i].hi) = (lo, hi);
     }
+}
+
+/// The tight box `(lo, hi)` of `points`; of none, the empty box (infinite bounds).
+fn tight_box<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    (lo, hi)
 }
 
 /// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).

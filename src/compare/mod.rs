@@ -367,35 +367,14 @@ pub fn compare_clouds(
     warnings.extend(wa);
     // The two directions side by side too (each is partly sequential); they share the
     // epochs' lazily computed normals, which do not depend on who asks first.
+    let run = |q, pq, r, pr, kind| {
+        let mut w = Vec::new();
+        let res = direction(q, pq, r, pr, cfg, origin, kind, &mut w);
+        (res, w)
+    };
     let ((res_before, wb), (res_after, wa)) = rayon::join(
-        || {
-            let mut w = Vec::new();
-            let r = direction(
-                before,
-                &pb,
-                after,
-                &pa,
-                cfg,
-                origin,
-                ChangeKind::Disappeared,
-                &mut w,
-            );
-            (r, w)
-        },
-        || {
-            let mut w = Vec::new();
-            let r = direction(
-                after,
-                &pa,
-                before,
-                &pb,
-                cfg,
-                origin,
-                ChangeKind::Appeared,
-                &mut w,
-            );
-            (r, w)
-        },
+        || run(before, &pb, after, &pa, ChangeKind::Disappeared),
+        || run(after, &pa, before, &pb, ChangeKind::Appeared),
     );
     warnings.extend(wb);
     warnings.extend(wa);
@@ -786,16 +765,13 @@ fn direction(
     );
     let raw_of = |j: usize| search.at(s_xyz[j], cfg.normal_check.then(|| pq.normal(pq.stable[j])));
     let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
-    // Cut from the kept points' tree (the stable points are a subset, in order).
-    let s_tree = if use_mean_filter || cfg.isolated_removal {
-        let mut is_stable = vec![false; pq.kept_xyz.len()];
-        for &j in &pq.stable {
-            is_stable[j] = true;
-        }
-        pq.tree.subset(|j| is_stable[j])
-    } else {
-        LocalTree::new(&[], origin)
-    };
+    // Cut from the kept points' tree (the stable points are a subset, in order): the mean
+    // filter and the isolated-point test search it, and its leaf order orders the queries.
+    let mut is_stable = vec![false; pq.kept_xyz.len()];
+    for &j in &pq.stable {
+        is_stable[j] = true;
+    }
+    let s_tree = pq.tree.subset(|j| is_stable[j]);
     // The filtered responses, computed as the stages below ask for them: a seed of the fill
     // (a candidate within the fill's reach of the core), its isolated-point test and its mean
     // filter need the stable points within a few metres of it, not the buffer's far side.
@@ -806,18 +782,12 @@ fn direction(
         &raw_of,
     );
     let above = |j: usize| filtered.get(j) as f64 > cfg.tau_cd_m;
-    // Asked in the tree's leaf order, where there is a tree: neighbouring queries share their
-    // tree paths in the cache. The flagged points are then put back in index order.
-    let near: Vec<usize> = if s_tree.len() == s_xyz.len() {
-        s_tree
-            .leaf_order()
-            .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
-            .collect()
-    } else {
-        (0..s_xyz.len())
-            .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
-            .collect()
-    };
+    // Asked in the tree's leaf order: neighbouring queries share their tree paths in the
+    // cache. The flagged points are then put back in index order.
+    let near: Vec<usize> = s_tree
+        .leaf_order()
+        .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
+        .collect();
     let mut flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
     flagged.sort_unstable();
     let cand: Vec<usize> = if cfg.isolated_removal {

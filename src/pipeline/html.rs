@@ -6,7 +6,7 @@
 //! Sits at the end of [`super::stitch`]. The maps are rasterised tile by tile from the store
 //! into fixed-size images, so memory does not grow with the city; the after map's counts come
 //! from `after_registered.ply`'s pass over the warped tiles when that file is written
-//! ([`AfterCounts`]), so the warp field is evaluated once per after point.
+//! ([`PixelCounts`]), so the warp field is evaluated once per after point.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -77,14 +77,6 @@ impl Canvas {
             .then_some((px as u32, py as u32))
     }
 
-    /// Adds each point of `xyz` to the count of its pixel.
-    fn count(&self, counts: &mut [u32], xyz: &[[f64; 3]]) {
-        for (px, py) in xyz.iter().filter_map(|p| self.pixel(p[0], p[1])) {
-            let k = (py * self.w + px) as usize;
-            counts[k] = counts[k].saturating_add(1);
-        }
-    }
-
     fn set(&mut self, px: u32, py: u32, c: [u8; 3]) {
         let i = ((py * self.w + px) * 3) as usize;
         self.rgb[i..i + 3].copy_from_slice(&c);
@@ -127,68 +119,70 @@ impl Canvas {
     }
 }
 
-/// Point counts per pixel of one epoch's core points (the after epoch moved by `field`).
-fn counts(
-    store: &Store,
-    epoch: Epoch,
-    field: Option<&WarpField>,
-    c: &Canvas,
-    warnings: &mut Vec<String>,
-) -> Vec<u32> {
-    let mut counts = vec![0u32; (c.w * c.h) as usize];
-    for &id in store.tiles() {
-        if store.tile_entry(epoch, id).is_none() {
-            continue;
-        }
-        let view = match store.tile(epoch, id) {
-            Ok(v) => v,
-            Err(e) => {
-                warnings.push(map_lacks(epoch, id, &e));
-                continue;
-            }
-        };
-        // The warp is most of the cost: the tile's points warped in parallel, then counted.
-        let mut xyz: Vec<[f64; 3]> = view.core_range().map(|i| view.position(i)).collect();
-        if let Some(f) = field {
-            f.apply_all(&mut xyz);
-        }
-        c.count(&mut counts, &xyz);
-    }
-    counts
-}
-
 /// The warning for a tile a map could not read.
 fn map_lacks(epoch: Epoch, id: TileId, err: &StoreError) -> String {
     format!("the {epoch} map lacks tile {id}: {err}")
 }
 
-/// The after map's counts gathered from another pass over the warped after tiles (the one
-/// that writes `after_registered.ply`), so the field is evaluated once per point: fed every
-/// after tile of the store in order, it holds what [`render_maps`] would count itself.
-pub struct AfterCounts {
+/// Point counts per pixel of one epoch's map, gathered tile by tile, with a warning for each
+/// tile that could not be read. [`render_maps`] counts the before epoch itself and the after
+/// epoch too unless it is handed the counts another pass over the warped after tiles made
+/// (the one that writes `after_registered.ply`, so the field is evaluated once per point).
+pub struct PixelCounts {
+    epoch: Epoch,
     canvas: Canvas,
     counts: Vec<u32>,
     warnings: Vec<String>,
 }
 
-impl AfterCounts {
+impl PixelCounts {
     /// Nothing counted yet, on the canvas [`render_maps`] draws the maps of `store` on.
-    pub fn new(store: &Store) -> Self {
+    pub fn new(store: &Store, epoch: Epoch) -> Self {
         let canvas = Canvas::new(&map_bounds(store));
         let counts = vec![0u32; (canvas.w * canvas.h) as usize];
-        AfterCounts {
+        PixelCounts {
+            epoch,
             canvas,
             counts,
             warnings: Vec::new(),
         }
     }
 
-    /// After tile `id`'s core points, warped (or why the tile could not be read).
+    /// Tile `id`'s core points, as they are drawn (the after epoch warped), or why the tile
+    /// could not be read.
     pub fn add(&mut self, id: TileId, xyz: Result<&[[f64; 3]], &StoreError>) {
         match xyz {
-            Ok(xyz) => self.canvas.count(&mut self.counts, xyz),
-            Err(e) => self.warnings.push(map_lacks(Epoch::After, id, e)),
+            Ok(xyz) => {
+                for (px, py) in xyz.iter().filter_map(|p| self.canvas.pixel(p[0], p[1])) {
+                    let k = (py * self.canvas.w + px) as usize;
+                    self.counts[k] = self.counts[k].saturating_add(1);
+                }
+            }
+            Err(e) => self.warnings.push(map_lacks(self.epoch, id, e)),
         }
+    }
+
+    /// Every tile of `epoch`, its core points moved by `field` where given.
+    fn of_epoch(store: &Store, epoch: Epoch, field: Option<&WarpField>) -> Self {
+        let mut c = PixelCounts::new(store, epoch);
+        for &id in store.tiles() {
+            if store.tile_entry(epoch, id).is_none() {
+                continue;
+            }
+            match store.tile(epoch, id) {
+                Ok(view) => {
+                    // The warp is most of the cost: the tile's points warped in parallel.
+                    let mut xyz: Vec<[f64; 3]> =
+                        view.core_range().map(|i| view.position(i)).collect();
+                    if let Some(f) = field {
+                        f.apply_all(&mut xyz);
+                    }
+                    c.add(id, Ok(&xyz));
+                }
+                Err(e) => c.add(id, Err(&e)),
+            }
+        }
+        c
     }
 }
 
@@ -209,12 +203,13 @@ fn map_bounds(store: &Store) -> Aabb {
     bounds
 }
 
-/// Renders the four maps; the after map from `after` where another pass counted it.
+/// Renders the four maps; the after map from `after` where another pass counted it (the
+/// after epoch's counts, made with [`PixelCounts::new`] for this store).
 pub fn render_maps(
     store: &Store,
     layer: &ChangeLayer,
     field: &WarpField,
-    after: Option<AfterCounts>,
+    after: Option<PixelCounts>,
     warnings: &mut Vec<String>,
 ) -> Result<Maps, PipelineError> {
     let bounds = map_bounds(store);
@@ -222,22 +217,16 @@ pub fn render_maps(
         path: "report.html".into(),
         msg,
     };
-    let mut before = Canvas::new(&bounds);
-    let cb = counts(store, Epoch::Before, None, &before, warnings);
+    let before_counts = PixelCounts::of_epoch(store, Epoch::Before, None);
+    let after_counts =
+        after.unwrap_or_else(|| PixelCounts::of_epoch(store, Epoch::After, Some(field)));
+    warnings.extend(before_counts.warnings);
+    warnings.extend(after_counts.warnings);
+    let cb = before_counts.counts;
+    let mut before = before_counts.canvas;
     before.density(&cb);
-    // The counted canvas itself where another pass counted (the same bounds, by construction).
-    let (mut after_map, ca) = match after {
-        Some(a) => {
-            warnings.extend(a.warnings);
-            (a.canvas, a.counts)
-        }
-        None => {
-            let c = Canvas::new(&bounds);
-            let n = counts(store, Epoch::After, Some(field), &c, warnings);
-            (c, n)
-        }
-    };
-    after_map.density(&ca);
+    let mut after_map = after_counts.canvas;
+    after_map.density(&after_counts.counts);
     let mut changes = Canvas::new(&bounds);
     changes.density(&cb);
     // Each point a 2x2 pixel dot, appeared on top of disappeared: marks per pixel, streamed

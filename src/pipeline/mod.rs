@@ -667,16 +667,14 @@ fn neighbour_warps(
 }
 
 /// The warp field `compare` moves tile `id`'s after points and cameras by: the blend of the
-/// registered warps of the tile and its neighbours (every one on disk in `run`), with how
-/// many warps it holds (zero: the identity, no registered neighbour).
+/// registered warps of the tile and its neighbours (every one on disk in `run`; none: the
+/// identity, no registered neighbour).
 pub fn tile_warp_field(
     store: &Store,
     run: &RunDir,
     id: TileId,
-) -> Result<(WarpField, usize), PipelineError> {
-    let warps = neighbour_warps(store, run, id)?;
-    let n = warps.len();
-    Ok((WarpField::new(warps), n))
+) -> Result<WarpField, PipelineError> {
+    Ok(WarpField::new(neighbour_warps(store, run, id)?))
 }
 
 /// The views of `epoch` that may see tile `id` (read from the tile's camera file).
@@ -834,7 +832,8 @@ fn compare_tile(
     let (Some((mut before, core_before)), Some((mut after, core_after))) = (b, a) else {
         return Ok(None);
     };
-    let (field, warps_used) = tile_warp_field(store, run, id)?;
+    let field = tile_warp_field(store, run, id)?;
+    let warps_used = field.tiles.len();
     field.apply_all(&mut after.xyz);
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;

@@ -747,7 +747,7 @@ pub fn stitch(
     let mut after_counts = cfg
         .pipeline
         .write_registered
-        .then(|| html::AfterCounts::new(store));
+        .then(|| html::PixelCounts::new(store, crate::store::Epoch::After));
     let written = outputs::write_layers(
         store,
         root,

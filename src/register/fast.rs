@@ -397,7 +397,7 @@ pub fn optimise_fast(
             // The last iterate's tree over the after points, moved with them (a refit, not a
             // build: the warp moves neighbours together).
             let wtree = match &last_wtree {
-                Some(t) => crate::knn::LocalTree::moved(t, &warped),
+                Some(t) => t.moved(&warped),
                 None => local_tree(&warped),
             };
             // Each search starts from the clamp, or from the distance to the point matched
