@@ -282,6 +282,102 @@ fn point_metrics_on_ten_point_truth() {
     );
 }
 
+/// False alarms are counted by the truth's kind, and apart those on an unchanged object of
+/// which the other epoch has no point (tree 500 here: unchanged, but only the before drive
+/// reconstructed it). Changed and ground points are not false alarms.
+#[test]
+fn false_alarms_by_kind_and_on_objects_the_other_epoch_lacks() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("city");
+    let t = root.join("truth");
+    let p = |i: u64| [E0 + i as f64, N0, 5.0];
+    let before: Vec<Row> = vec![
+        (1, 500, "tree", false, false, p(1)),
+        (2, 500, "tree", false, false, p(2)),
+        (3, 500, "tree", false, false, p(3)),
+        (4, 200, "building", false, false, p(4)),
+        (5, 200, "building", false, false, p(5)),
+        (6, 100, "vehicle", false, true, p(6)),
+        (7, 0, "ground", true, false, p(7)),
+    ];
+    write_truth_csv(&t.join("points_before.csv"), &before);
+    let after: Vec<Row> = vec![
+        (1, 200, "building", false, false, p(1)),
+        (2, 200, "building", false, false, p(2)),
+    ];
+    write_truth_csv(&t.join("points_after.csv"), &after);
+    write_objects(
+        &t,
+        &[
+            (0, "ground", "both", false),
+            (100, "vehicle", "before", true),
+            (200, "building", "both", false),
+            (500, "tree", "both", false),
+        ],
+    );
+    let result = tmp.path().join("result");
+    let z = [E0, N0, 0.0];
+    use ChangeKind::*;
+    use Epoch::*;
+    write_result(
+        &result,
+        vec![
+            cp(Before, 1, Disappeared, z),
+            cp(Before, 2, Disappeared, z),
+            cp(Before, 4, Disappeared, z),
+            cp(Before, 6, Disappeared, z), // a true change
+            cp(Before, 7, Disappeared, z), // ground: left out
+            cp(After, 2, Appeared, z),
+        ],
+    );
+    let r = evaluate(&root, &result, &EvalOptions::default()).unwrap();
+    let alarms = |e: usize, kind: &str| {
+        let a = r.points.epochs[e]
+            .false_alarms
+            .iter()
+            .find(|a| a.kind.name() == kind)
+            .unwrap();
+        (a.points, a.flagged, a.flagged_other_epoch_empty)
+    };
+    assert_eq!(alarms(0, "tree"), (3, 2, 2));
+    assert_eq!(alarms(0, "building"), (2, 1, 0));
+    assert_eq!(alarms(0, "vehicle"), (0, 0, 0));
+    assert_eq!(alarms(0, "ground"), (0, 0, 0));
+    assert_eq!(alarms(1, "building"), (2, 1, 0));
+    assert_eq!(alarms(1, "tree"), (0, 0, 0));
+    // The same counts as the confusion's false positives.
+    let fp: u64 = r.points.epochs[0]
+        .false_alarms
+        .iter()
+        .map(|a| a.flagged)
+        .sum();
+    assert_eq!(fp, r.points.epochs[0].scores.confusion.fp);
+    let json = serde_json::to_value(&r).unwrap();
+    let tree = json["points"]["epochs"][0]["false_alarms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["kind"] == "tree")
+        .unwrap()
+        .clone();
+    assert_eq!(tree["flagged_other_epoch_empty"], 2);
+    let table = r.to_string();
+    let alarm_lines: Vec<&str> = table
+        .lines()
+        .skip_while(|l| !l.starts_with("false alarms"))
+        .skip(2)
+        .take_while(|l| !l.is_empty())
+        .collect();
+    let line = alarm_lines
+        .iter()
+        .find(|l| l.trim_start().starts_with("tree "))
+        .unwrap_or_else(|| panic!("{table}"));
+    let fields: Vec<&str> = line.split_whitespace().collect();
+    assert_eq!(fields, ["tree", "2", "3", "2", "0", "0", "0"], "{table}");
+    // Building, tree: kinds without unchanged points are not listed.
+    assert_eq!(alarm_lines.len(), 2, "{table}");
+}
+
 /// With the `other_seen` column, the observable scores leave out the changed points whose
 /// place the other drive never looked at: here the after vehicle (points 1, 2) and one point
 /// of the before building (4, the one missed).

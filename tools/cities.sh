@@ -4,6 +4,7 @@
 # `citydiff detect` + `citydiff eval`. Prints one markdown row per city and the mean mIoU.
 #
 #   tools/cities.sh [CONFIG.toml ...]     # each config layered over the defaults; default: none
+#   SEEDS="5 6 7" tools/cities.sh ...     # other seeds: cities no default was tuned on
 #
 # With no config the runs use the fast registration (`[register] optimizer = "fast"`, as the
 # notes' tables do); a config given replaces that, so put the optimizer in it. Cities are made
@@ -17,6 +18,12 @@ for c in "$@"; do
   configs+=("$(realpath -- "$c")")
 done
 DIR=$(realpath -m -- "${DIR:-$(dirname "$0")/../target/cities}")
+SEEDS=${SEEDS:-1 2 3 4}
+read -r -a seeds <<< "$SEEDS"
+for s in "${seeds[@]}"; do
+  [[ $s =~ ^[0-9]+$ ]] || { echo "cities.sh: SEEDS must be whole numbers, got '$s'" >&2; exit 2; }
+done
+[ ${#seeds[@]} -gt 0 ] || { echo "cities.sh: SEEDS is empty" >&2; exit 2; }
 cd "$(dirname "$0")/.."
 cargo build --release -q
 BIN=${CARGO_TARGET_DIR:-$(pwd)/target}/release/citydiff
@@ -40,7 +47,7 @@ for cfg in "${configs[@]}"; do
   name=$(basename "$cfg" .toml)
   sum=0
   for style in business residential; do
-    for seed in 1 2 3 4; do
+    for seed in "${seeds[@]}"; do
       tag=${style:0:1}$seed
       city=$DIR/cities/$tag
       [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" > /dev/null
@@ -67,5 +74,5 @@ for cfg in "${configs[@]}"; do
       sum=$(awk -v a="$sum" -v b="$miou" 'BEGIN {print a + b}')
     done
   done
-  echo "| $name | mean | $(awk -v s="$sum" 'BEGIN {printf "%.4f", s / 8}') | | | | | |"
+  echo "| $name | mean | $(awk -v s="$sum" -v n=$((2 * ${#seeds[@]})) 'BEGIN {printf "%.4f", s / n}') | | | | | |"
 done

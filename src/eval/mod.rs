@@ -439,6 +439,32 @@ impl fmt::Display for EvalReport {
             c.without_points
         )?;
         writeln!(f)?;
+        writeln!(
+            f,
+            "false alarms (unchanged points flagged; 'none there': on objects the other epoch has no point of)"
+        )?;
+        writeln!(
+            f,
+            "  kind          before  of points  none there      after  of points  none there"
+        )?;
+        let [b, a] = &p.epochs;
+        for (fb, fa) in b.false_alarms.iter().zip(&a.false_alarms) {
+            if fb.points + fa.points == 0 {
+                continue;
+            }
+            writeln!(
+                f,
+                "  {:<12} {:>7} {:>10} {:>11} {:>10} {:>10} {:>11}",
+                fb.kind.name(),
+                fb.flagged,
+                fb.points,
+                fb.flagged_other_epoch_empty,
+                fa.flagged,
+                fa.points,
+                fa.flagged_other_epoch_empty
+            )?;
+        }
+        writeln!(f)?;
         if let Some(q) = &self.points_observable {
             writeln!(
                 f,

@@ -135,6 +135,24 @@ pub struct EpochScores {
     /// F1 of the epoch's own change (disappeared for before, appeared for after), counting
     /// only flags with that change code.
     pub f1_own_change: Option<f64>,
+    /// The false positives by the truth's kind, in the order ground, building, tree,
+    /// vehicle, barrier, crane.
+    pub false_alarms: Vec<FalseAlarms>,
+}
+
+/// The unchanged non-ground points of one kind that a result flags: where its false
+/// positives come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct FalseAlarms {
+    pub kind: ObjectKind,
+    /// Unchanged non-ground truth points of the kind.
+    pub points: u64,
+    /// Of those, flagged.
+    pub flagged: u64,
+    /// Of the flagged, those on an object of which the other epoch has no point at all: an
+    /// unchanged object that one drive did not reconstruct, which no comparison of the two
+    /// clouds can tell from a new (or a removed) one.
+    pub flagged_other_epoch_empty: u64,
 }
 
 /// Counts of changed objects of one kind (or all kinds).
@@ -321,12 +339,28 @@ fn report_from_flags(
     found_fraction: f64,
     observable_only: bool,
 ) -> PointReport {
+    // The object ids with at least one point, per epoch.
+    let objects_of: Vec<std::collections::HashSet<i64>> = truth
+        .epochs
+        .iter()
+        .map(|t| t.object_id.iter().copied().collect())
+        .collect();
     let score_epoch = |epoch: Epoch| {
         let e = epoch.index();
         let t = &truth.epochs[e];
+        let other = &objects_of[1 - e];
         let mut conf = Confusion::default();
         let mut own_conf = Confusion::default();
         let (mut points, mut changed, mut flagged) = (0u64, 0u64, 0u64);
+        let mut false_alarms: Vec<FalseAlarms> = ObjectKind::ALL
+            .iter()
+            .map(|&kind| FalseAlarms {
+                kind,
+                points: 0,
+                flagged: 0,
+                flagged_other_epoch_empty: 0,
+            })
+            .collect();
         for (i, &f) in flags[e].iter().enumerate() {
             if t.ground[i] || (observable_only && t.changed[i] && !t.other_seen[i]) {
                 continue;
@@ -336,6 +370,15 @@ fn report_from_flags(
             flagged += u64::from(f & FLAGGED != 0);
             conf.add(t.changed[i], f & FLAGGED != 0);
             own_conf.add(t.changed[i], f & OWN_CODE != 0);
+            if !t.changed[i] {
+                if let Some(a) = false_alarms.iter_mut().find(|a| a.kind == t.kind[i]) {
+                    a.points += 1;
+                    if f & FLAGGED != 0 {
+                        a.flagged += 1;
+                        a.flagged_other_epoch_empty += u64::from(!other.contains(&t.object_id[i]));
+                    }
+                }
+            }
         }
         EpochScores {
             epoch,
@@ -344,6 +387,7 @@ fn report_from_flags(
             flagged,
             scores: conf.scores(),
             f1_own_change: own_conf.f1(),
+            false_alarms,
         }
     };
     let before = score_epoch(Epoch::Before);
