@@ -129,7 +129,8 @@ pub struct CompareConfig {
     pub tau_cd_m: f64,
     /// Largest angle between the normals of matched points, degrees: 60, not Table I's 40
     /// (SfM normals of street-level captures are noisy; over eight synthetic cities 60 gives
-    /// the higher mIoU on every one, for about as many objects found).
+    /// the higher mean mIoU, 0.851 against 0.848 with `normal_gate_margin_m` 1, for as many
+    /// objects found).
     pub normal_angle_deg: f64,
     /// Neighbours for PCA normals.
     pub normal_k: usize,
@@ -235,6 +236,18 @@ pub struct CompareConfig {
     /// 0.761 / 0.677 for `farthest`; on the LiDAR test `farthest` keeps the planted vehicles,
     /// recall 0.66-0.86 against 0.44-0.48).
     pub normal_gate_fallback: GateFallback,
+    /// For clouds with track lengths (SfM): the most a normal mismatch may raise a response
+    /// above the distance of the point's nearest neighbour, metres; `delta_cd_m` or more: no
+    /// bound (the paper's gate). SfM normals are noisy: a point 0.3 m from the other epoch
+    /// whose normals disagree is mostly noise, not a change 5 m away. Eight synthetic cities
+    /// (`tools/cities.sh`, seeds 1-4): mean mIoU 0.851 against 0.840 unbounded, 1,089 against
+    /// 1,097 objects found; seeds 5-7: 0.821 against 0.808 (0.5 m: 0.852, 1,078 objects;
+    /// 1.5 m: 0.847).
+    pub normal_gate_margin_m: f64,
+    /// The same bound for clouds without track lengths (LiDAR, whose normals are reliable):
+    /// unbounded by default; 1 m lowers the LiDAR test's planted-vehicle recall from
+    /// 0.66-0.81 to 0.55-0.62.
+    pub normal_gate_margin_lidar_m: f64,
     /// Apply the kNN mean filter to the response.
     pub mean_filter: bool,
     /// Remove isolated changed points.
@@ -402,6 +415,8 @@ impl Default for CompareConfig {
             normal_check: true,
             normal_candidates: 16,
             normal_gate_fallback: GateFallback::Auto,
+            normal_gate_margin_m: 1.0,
+            normal_gate_margin_lidar_m: 10.0,
             mean_filter: true,
             isolated_removal: true,
             repopulate: true,
@@ -569,6 +584,14 @@ const KEY_DOCS: &[(&str, &str)] = &[
     (
         "compare.normal_gate_fallback",
         "no compatible candidate: \"nearest\" or \"farthest\" candidate's distance; \"auto\" = nearest with track lengths (SfM), farthest without (LiDAR)",
+    ),
+    (
+        "compare.normal_gate_margin_m",
+        "clouds with track lengths (SfM): most a normal mismatch raises a response above the nearest point's distance, metres; delta_cd_m or more = no bound (paper)",
+    ),
+    (
+        "compare.normal_gate_margin_lidar_m",
+        "the same for clouds without track lengths (LiDAR, reliable normals); delta_cd_m or more = no bound",
     ),
     ("compare.mean_filter", "apply the kNN mean filter (paper)"),
     ("compare.isolated_removal", "remove isolated changed points (paper)"),

@@ -167,6 +167,16 @@ fn new_pipeline_keys_are_checked() {
             "[compare]\nisolated_spacing_factor = -1.0\n",
             "compare.isolated_spacing_factor",
         ),
+        (
+            "margin.toml",
+            "[compare]\nnormal_gate_margin_m = -0.5\n",
+            "normal_gate_margin_m",
+        ),
+        (
+            "margin_inf.toml",
+            "[compare]\nnormal_gate_margin_lidar_m = inf\n",
+            "normal_gate_margin_lidar_m",
+        ),
     ] {
         let p = dir.path().join(name);
         std::fs::write(&p, text).unwrap();

@@ -29,13 +29,30 @@ impl Reference<'_> {
 /// Candidates [`ResponseSearch::at`] looks at before it asks for all of them.
 const FEW_CANDIDATES: usize = 4;
 
+/// The normal gate of the response.
+#[derive(Debug, Clone, Copy)]
+pub struct Gate {
+    /// Largest angle between matched normals, degrees.
+    pub angle_deg: f64,
+    /// Nearest reference points searched for a compatible one.
+    pub candidates: usize,
+    /// With no compatible candidate, the nearest candidate's distance (else the farthest's).
+    pub fallback_nearest: bool,
+    /// The most the gate may raise a response above the nearest point's distance, metres
+    /// (δ_cd or more: no bound).
+    pub margin_m: f64,
+}
+
 /// C(x) = min(δ_cd, distance to the nearest point of the reference whose normal is within
 /// the angle of x's normal), metres, for one point x at a time. The search looks at the
-/// `candidates` nearest reference points and takes the first compatible one; none compatible
-/// gives the distance of the nearest candidate when `fallback_nearest` (the mismatch is taken
-/// for normal noise), else of the farthest (the nearest compatible point is at least that
-/// far). δ_cd would make a full-strength change of every point with scattered normals around
-/// it, foliage or a noisy facade edge, however close the other epoch's points are.
+/// gate's `candidates` nearest reference points and takes the first compatible one; none
+/// compatible gives the distance of the nearest candidate when `fallback_nearest` (the
+/// mismatch is taken for normal noise), else of the farthest (the nearest compatible point is
+/// at least that far). δ_cd would make a full-strength change of every point with scattered
+/// normals around it, foliage or a noisy facade edge, however close the other epoch's points
+/// are. Whatever the gate finds, the response is at most the nearest point's distance plus
+/// the gate's `margin_m`: a mismatch of normals with a point that near is evidence of a
+/// change only up to that margin.
 pub struct ResponseSearch<'a> {
     reference: &'a Reference<'a>,
     delta_cd_m: f64,
@@ -44,23 +61,19 @@ pub struct ResponseSearch<'a> {
     /// Candidates searched, at most the reference's size.
     all: usize,
     fallback_nearest: bool,
+    margin_m: f64,
 }
 
 impl<'a> ResponseSearch<'a> {
-    pub fn new(
-        reference: &'a Reference<'a>,
-        delta_cd_m: f64,
-        normal_angle_deg: f64,
-        candidates: usize,
-        fallback_nearest: bool,
-    ) -> Self {
+    pub fn new(reference: &'a Reference<'a>, delta_cd_m: f64, gate: Gate) -> Self {
         ResponseSearch {
             reference,
             delta_cd_m,
             delta_sq: delta_cd_m * delta_cd_m,
-            cos_max: normal_angle_deg.to_radians().cos() as f32,
-            all: candidates.max(1).min(reference.tree.len()),
-            fallback_nearest,
+            cos_max: gate.angle_deg.to_radians().cos() as f32,
+            all: gate.candidates.max(1).min(reference.tree.len()),
+            fallback_nearest: gate.fallback_nearest,
+            margin_m: gate.margin_m,
         }
     }
 
@@ -81,6 +94,8 @@ impl<'a> ResponseSearch<'a> {
             Some(qn) if !compatible_with(qn, j) => qn,
             _ => return d_sq.sqrt().min(delta_cd_m) as f32,
         };
+        // The gate's answer is bounded by the nearest distance plus the margin.
+        let delta_cd_m = delta_cd_m.min(d_sq.sqrt() + self.margin_m);
         // Then a few candidates, then all of them: the first match of a short list is the
         // first match of the long one (every point nearer than the short list's last is in
         // it; ties give the same distance).
@@ -352,10 +367,24 @@ mod tests {
         // with a vertical normal at the same place must find the plane instead (farther).
         let q = [[9.5, 5.0, 3.0], [9.5, 5.0, 3.0]];
         let qn = [[1.0f32, 0.0, 0.0], [0.0, 0.0, 1.0]];
-        let search = ResponseSearch::new(&reference, 10.0, 40.0, 16, false);
+        let gate = |margin_m: f64| Gate {
+            angle_deg: 40.0,
+            candidates: 16,
+            fallback_nearest: false,
+            margin_m,
+        };
+        let search = ResponseSearch::new(&reference, 10.0, gate(10.0));
         let c = response(&q, Some(&qn), &search);
         assert!((c[0] - 0.5).abs() < 1e-6, "{c:?}");
         assert!((c[1] - 9.25f32.sqrt()).abs() < 1e-4, "{c:?}");
+        // With a margin, the mismatch raises the response to the nearest distance (the wall,
+        // 0.5 m) plus the margin at most; a compatible match is not touched.
+        let bounded = ResponseSearch::new(&reference, 10.0, gate(1.0));
+        let c = response(&q, Some(&qn), &bounded);
+        assert!((c[0] - 0.5).abs() < 1e-6, "{c:?}");
+        assert!((c[1] - 1.5).abs() < 1e-6, "{c:?}");
+        let wide = ResponseSearch::new(&reference, 10.0, gate(3.0));
+        assert!((wide.at(q[1], Some(qn[1])) - 9.25f32.sqrt()).abs() < 1e-4);
         // No gate: the nearest point.
         let c = response(&q, None, &search);
         assert!((c[1] - 0.5).abs() < 1e-6);
@@ -375,8 +404,13 @@ mod tests {
             normals: &NormalCache::from_values(&rn),
         };
         let gate = |nearest: bool| {
-            ResponseSearch::new(&reference, 10.0, 40.0, 4, nearest)
-                .at([0.0; 3], Some([0.0, 0.0, 1.0]))
+            let gate = Gate {
+                angle_deg: 40.0,
+                candidates: 4,
+                fallback_nearest: nearest,
+                margin_m: 10.0,
+            };
+            ResponseSearch::new(&reference, 10.0, gate).at([0.0; 3], Some([0.0, 0.0, 1.0]))
         };
         // The 4th nearest is at hypot(0.15, 0.2) = 0.25 m: a lower bound, far below τ_cd.
         assert!((gate(false) - 0.25).abs() < 1e-6);

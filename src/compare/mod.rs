@@ -22,7 +22,9 @@
 //! 4. the response C(x) = min(δ_cd, distance to the nearest normal-compatible point of the
 //!    other cloud) ([`detect::response`]; when none of the `normal_candidates` nearest is
 //!    compatible, `normal_gate_fallback` picks the nearest candidate's distance for SfM
-//!    clouds, the farthest, the bound the search proves, for LiDAR);
+//!    clouds, the farthest, the bound the search proves, for LiDAR; a mismatch raises the
+//!    response at most `normal_gate_margin_m` (SfM, 1 m) above the nearest point's
+//!    distance, `normal_gate_margin_lidar_m` (no bound) for LiDAR);
 //! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
 //!    (2 m), or, where the stable points are sparser than that, within
@@ -492,6 +494,18 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in 1..=1024",
         );
     }
+    for (field, v) in [
+        ("normal_gate_margin_m", cfg.normal_gate_margin_m),
+        ("normal_gate_margin_lidar_m", cfg.normal_gate_margin_lidar_m),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return bad(
+                field,
+                v.to_string(),
+                "must be a finite number of metres, 0 or more (delta_cd_m or more: no bound)",
+            );
+        }
+    }
     if cfg.normal_candidates == 0 || cfg.normal_candidates > 1024 {
         return bad(
             "normal_candidates",
@@ -756,12 +770,21 @@ fn direction(
         GateFallback::Nearest => true,
         GateFallback::Farthest => false,
     };
+    // SfM normals are noisy, LiDAR normals reliable: how far a mismatch may raise a response.
+    let gate_margin_m = if q.cloud.track_len.is_some() {
+        cfg.normal_gate_margin_m
+    } else {
+        cfg.normal_gate_margin_lidar_m
+    };
     let search = detect::ResponseSearch::new(
         &reference,
         cfg.delta_cd_m,
-        cfg.normal_angle_deg,
-        cfg.normal_candidates,
-        fallback_nearest,
+        detect::Gate {
+            angle_deg: cfg.normal_angle_deg,
+            candidates: cfg.normal_candidates,
+            fallback_nearest,
+            margin_m: gate_margin_m,
+        },
     );
     let raw_of = |j: usize| search.at(s_xyz[j], cfg.normal_check.then(|| pq.normal(pq.stable[j])));
     let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
