@@ -237,16 +237,16 @@ pub struct CompareConfig {
     /// recall 0.66-0.86 against 0.44-0.48).
     pub normal_gate_fallback: GateFallback,
     /// For clouds with track lengths (SfM): the most a normal mismatch may raise a response
-    /// above the distance of the point's nearest neighbour, metres; `delta_cd_m` or more: no
-    /// bound (the paper's gate). SfM normals are noisy: a point 0.3 m from the other epoch
+    /// above the distance of the point's nearest neighbour, metres; `delta_cd_m` or more
+    /// (or `inf`): no bound (the paper's gate). SfM normals are noisy: a point 0.3 m from the other epoch
     /// whose normals disagree is mostly noise, not a change 5 m away. Eight synthetic cities
     /// (`tools/cities.sh`, seeds 1-4): mean mIoU 0.851 against 0.840 unbounded, 1,089 against
     /// 1,097 objects found; seeds 5-7: 0.821 against 0.808 (0.5 m: 0.852, 1,078 objects;
     /// 1.5 m: 0.847).
     pub normal_gate_margin_m: f64,
     /// The same bound for clouds without track lengths (LiDAR, whose normals are reliable):
-    /// unbounded by default; 1 m lowers the LiDAR test's planted-vehicle recall from
-    /// 0.66-0.81 to 0.55-0.62.
+    /// `inf`, none, by default (`null` in JSON reports); in one run of `tests/lidar.rs` 1 m
+    /// lowered the planted-vehicle recall from 0.66-0.81 to 0.55-0.62.
     pub normal_gate_margin_lidar_m: f64,
     /// Apply the kNN mean filter to the response.
     pub mean_filter: bool,
@@ -416,7 +416,7 @@ impl Default for CompareConfig {
             normal_candidates: 16,
             normal_gate_fallback: GateFallback::Auto,
             normal_gate_margin_m: 1.0,
-            normal_gate_margin_lidar_m: 10.0,
+            normal_gate_margin_lidar_m: f64::INFINITY,
             mean_filter: true,
             isolated_removal: true,
             repopulate: true,
@@ -587,11 +587,11 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ),
     (
         "compare.normal_gate_margin_m",
-        "clouds with track lengths (SfM): most a normal mismatch raises a response above the nearest point's distance, metres; delta_cd_m or more = no bound (paper)",
+        "clouds with track lengths (SfM): most a normal mismatch raises a response above the nearest point's distance, metres; delta_cd_m or more, or inf = no bound (paper)",
     ),
     (
         "compare.normal_gate_margin_lidar_m",
-        "the same for clouds without track lengths (LiDAR, reliable normals); delta_cd_m or more = no bound",
+        "the same for clouds without track lengths (LiDAR, reliable normals); inf (default) or delta_cd_m or more = no bound",
     ),
     ("compare.mean_filter", "apply the kNN mean filter (paper)"),
     ("compare.isolated_removal", "remove isolated changed points (paper)"),

@@ -170,12 +170,12 @@ fn new_pipeline_keys_are_checked() {
         (
             "margin.toml",
             "[compare]\nnormal_gate_margin_m = -0.5\n",
-            "normal_gate_margin_m",
+            "compare.normal_gate_margin_m",
         ),
         (
-            "margin_inf.toml",
-            "[compare]\nnormal_gate_margin_lidar_m = inf\n",
-            "normal_gate_margin_lidar_m",
+            "margin_nan.toml",
+            "[compare]\nnormal_gate_margin_lidar_m = nan\n",
+            "compare.normal_gate_margin_lidar_m",
         ),
     ] {
         let p = dir.path().join(name);

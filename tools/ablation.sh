@@ -76,7 +76,7 @@ ablation)
     row "no-$step" "$c" "$FAST[compare]\n$step = false\n"
   done
   row paper-normal-angle "$c" "$FAST[compare]\nnormal_angle_deg = 40.0\n"
-  row paper-normal-gate "$c" "$FAST[compare]\nnormal_gate_margin_m = 10.0\n"
+  row paper-normal-gate "$c" "$FAST[compare]\nnormal_gate_margin_m = inf\n"
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"
   row paper-isolated-radius "$c" "$FAST[compare]\nisolated_spacing_factor = 0.0\n"
   row no-facing-test "$c" "$FAST[compare]\nfov_max_facing_deg = 180.0\n"

@@ -18,11 +18,17 @@ for c in "$@"; do
   configs+=("$(realpath -- "$c")")
 done
 DIR=$(realpath -m -- "${DIR:-$(dirname "$0")/../target/cities}")
-SEEDS=${SEEDS:-1 2 3 4}
-read -r -a seeds <<< "$SEEDS"
-for s in "${seeds[@]}"; do
+# Seeds: whole numbers separated by blanks or newlines, each once (unset: 1 to 4).
+SEEDS=${SEEDS-1 2 3 4}
+seeds=()
+set -f # a seed is never a file pattern
+for s in $SEEDS; do
   [[ $s =~ ^[0-9]+$ ]] || { echo "cities.sh: SEEDS must be whole numbers, got '$s'" >&2; exit 2; }
+  s=$((10#$s))
+  [[ " ${seeds[*]-} " != *" $s "* ]] || { echo "cities.sh: seed $s given twice in SEEDS" >&2; exit 2; }
+  seeds+=("$s")
 done
+set +f
 [ ${#seeds[@]} -gt 0 ] || { echo "cities.sh: SEEDS is empty" >&2; exit 2; }
 cd "$(dirname "$0")/.."
 cargo build --release -q

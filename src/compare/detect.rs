@@ -65,7 +65,10 @@ pub struct ResponseSearch<'a> {
 }
 
 impl<'a> ResponseSearch<'a> {
+    /// `gate.margin_m` must be 0 or more (the configuration checks it; NaN would mean no
+    /// bound).
     pub fn new(reference: &'a Reference<'a>, delta_cd_m: f64, gate: Gate) -> Self {
+        debug_assert!(gate.margin_m >= 0.0, "normal gate margin {}", gate.margin_m);
         ResponseSearch {
             reference,
             delta_cd_m,
@@ -83,7 +86,8 @@ impl<'a> ResponseSearch<'a> {
         let (tree, delta_cd_m, delta_sq) = (self.reference.tree, self.delta_cd_m, self.delta_sq);
         let compatible_with = |qn, j| compatible(qn, self.reference.normal(j), self.cos_max);
         // Every search stops at δ_cd: a point farther than that is a match (the response is
-        // δ_cd whatever its normal), so a list cut short by the bound ends in a match. Most
+        // δ_cd, or the cap below, whatever its normal), so a list cut short by the search
+        // radius ends in a match. Most
         // points match their nearest neighbour: one cheap query settles them (its distance is
         // the least there is, whichever of equally near points it names).
         let Some((j, d_sq)) = tree.with_nearest_within(q, 1, delta_sq, |nb| nb.first().copied())
@@ -94,8 +98,9 @@ impl<'a> ResponseSearch<'a> {
             Some(qn) if !compatible_with(qn, j) => qn,
             _ => return d_sq.sqrt().min(delta_cd_m) as f32,
         };
-        // The gate's answer is bounded by the nearest distance plus the margin.
-        let delta_cd_m = delta_cd_m.min(d_sq.sqrt() + self.margin_m);
+        // The gate's answer: at most δ_cd, and at most the nearest distance plus the margin.
+        // The searches below still reach δ_cd (the nearest-candidate fallback needs them to).
+        let cap_m = delta_cd_m.min(d_sq.sqrt() + self.margin_m);
         // Then a few candidates, then all of them: the first match of a short list is the
         // first match of the long one (every point nearer than the short list's last is in
         // it; ties give the same distance).
@@ -103,13 +108,13 @@ impl<'a> ResponseSearch<'a> {
             nb.iter()
                 .find(|&&(j, _)| compatible_with(qn, j))
                 .map(|&(_, d_sq)| d_sq.sqrt())
-                .or((nb.len() < k).then_some(delta_cd_m))
+                .or((nb.len() < k).then_some(cap_m))
         };
         let all = self.all;
         let few = FEW_CANDIDATES.min(all);
         if few > 1 && few < all {
             if let Some(d) = tree.with_nearest_within(q, few, delta_sq, |nb| first_match(nb, few)) {
-                return d.min(delta_cd_m) as f32;
+                return d.min(cap_m) as f32;
             }
         }
         let d = tree.with_nearest_within(q, all, delta_sq, |nb| {
@@ -120,10 +125,10 @@ impl<'a> ResponseSearch<'a> {
                 } else {
                     nb.last()
                 };
-                fallback.map_or(delta_cd_m, |&(_, d_sq)| d_sq.sqrt())
+                fallback.map_or(cap_m, |&(_, d_sq)| d_sq.sqrt())
             })
         });
-        d.min(delta_cd_m) as f32
+        d.min(cap_m) as f32
     }
 }
 
@@ -393,6 +398,50 @@ mod tests {
     }
 
     #[test]
+    fn the_margin_bounds_a_match_among_the_first_candidates() {
+        // Nearest: a point 0.3 m above the query with a normal across its own; then three
+        // compatible points 2.5-2.7 m away (found among the first four candidates), then
+        // twenty far ones, so that the short list is searched before the long one.
+        let mut r = vec![
+            [0.0, 0.0, 0.3],
+            [2.5, 0.0, 0.0],
+            [0.0, 2.6, 0.0],
+            [0.0, -2.7, 0.0],
+        ];
+        let mut rn = vec![
+            [1.0f32, 0.0, 0.0],
+            [0.0, 0.0, 1.0],
+            [0.0, 0.0, 1.0],
+            [0.0, 0.0, 1.0],
+        ];
+        for i in 0..20 {
+            r.push([8.0 + 0.1 * i as f64, 0.0, 0.0]);
+            rn.push([0.0, 0.0, 1.0]);
+        }
+        let tree = LocalTree::new(&r, [0.0; 3]);
+        let reference = Reference {
+            xyz: &r,
+            tree: &tree,
+            normals: &NormalCache::from_values(&rn),
+        };
+        let at = |margin_m: f64| {
+            let gate = Gate {
+                angle_deg: 40.0,
+                candidates: 16,
+                fallback_nearest: true,
+                margin_m,
+            };
+            ResponseSearch::new(&reference, 10.0, gate).at([0.0; 3], Some([0.0, 0.0, 1.0]))
+        };
+        assert!((at(10.0) - 2.5).abs() < 1e-6);
+        assert!((at(1.0) - 1.3).abs() < 1e-6);
+        assert!(
+            (at(0.0) - 0.3).abs() < 1e-6,
+            "margin 0: the gate never raises"
+        );
+    }
+
+    #[test]
     fn no_compatible_candidate_gives_the_searched_distance_not_delta() {
         // Reference: 8 points within 0.3 m of the query, all with normals across its own.
         let r: Vec<[f64; 3]> = (0..8).map(|i| [0.1 * i as f64 - 0.35, 0.2, 0.0]).collect();
@@ -403,19 +452,22 @@ mod tests {
             tree: &tree,
             normals: &NormalCache::from_values(&rn),
         };
-        let gate = |nearest: bool| {
+        let gate = |nearest: bool, margin_m: f64| {
             let gate = Gate {
                 angle_deg: 40.0,
                 candidates: 4,
                 fallback_nearest: nearest,
-                margin_m: 10.0,
+                margin_m,
             };
             ResponseSearch::new(&reference, 10.0, gate).at([0.0; 3], Some([0.0, 0.0, 1.0]))
         };
         // The 4th nearest is at hypot(0.15, 0.2) = 0.25 m: a lower bound, far below τ_cd.
-        assert!((gate(false) - 0.25).abs() < 1e-6);
+        assert!((gate(false, 10.0) - 0.25).abs() < 1e-6);
         // The nearest fallback: hypot(0.05, 0.2).
-        assert!((gate(true) - 0.0425f32.sqrt()).abs() < 1e-6);
+        assert!((gate(true, 10.0) - 0.0425f32.sqrt()).abs() < 1e-6);
+        // The margin bounds the farthest fallback too: nearest + 0.01 m.
+        assert!((gate(false, 0.01) - (0.0425f32.sqrt() + 0.01)).abs() < 1e-6);
+        assert!((gate(true, 0.01) - 0.0425f32.sqrt()).abs() < 1e-6);
     }
 
     /// The flagged points that pass the isolated-point test.

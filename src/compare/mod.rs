@@ -498,11 +498,11 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
         ("normal_gate_margin_m", cfg.normal_gate_margin_m),
         ("normal_gate_margin_lidar_m", cfg.normal_gate_margin_lidar_m),
     ] {
-        if !(v >= 0.0 && v.is_finite()) {
+        if !(v >= 0.0) {
             return bad(
                 field,
                 v.to_string(),
-                "must be a finite number of metres, 0 or more (delta_cd_m or more: no bound)",
+                "must be 0 or more metres (delta_cd_m or more, or inf: no bound)",
             );
         }
     }
@@ -746,6 +746,26 @@ pub fn histogram_percentile(hist: &[u64], p: f64) -> u32 {
     (hist.len() - 1) as u32
 }
 
+/// The normal gate for a query cloud with or without track lengths: SfM clouds (with them)
+/// have noisy normals, LiDAR clouds (without) reliable ones, which sets the fallback
+/// (`normal_gate_fallback = "auto"`) and how far a mismatch may raise a response.
+fn gate_for(cfg: &CompareConfig, sfm: bool) -> detect::Gate {
+    detect::Gate {
+        angle_deg: cfg.normal_angle_deg,
+        candidates: cfg.normal_candidates,
+        fallback_nearest: match cfg.normal_gate_fallback {
+            GateFallback::Auto => sfm,
+            GateFallback::Nearest => true,
+            GateFallback::Farthest => false,
+        },
+        margin_m: if sfm {
+            cfg.normal_gate_margin_m
+        } else {
+            cfg.normal_gate_margin_lidar_m
+        },
+    }
+}
+
 /// One direction: the changes of `q` (query epoch) against `r` (reference epoch).
 #[allow(clippy::too_many_arguments)]
 fn direction(
@@ -765,26 +785,10 @@ fn direction(
     // Stable subset of the query epoch (indices into kept).
     let s_xyz: Vec<[f64; 3]> = pq.stable.iter().map(|&j| pq.kept_xyz[j]).collect();
     let reference = pr.reference();
-    let fallback_nearest = match cfg.normal_gate_fallback {
-        GateFallback::Auto => q.cloud.track_len.is_some(),
-        GateFallback::Nearest => true,
-        GateFallback::Farthest => false,
-    };
-    // SfM normals are noisy, LiDAR normals reliable: how far a mismatch may raise a response.
-    let gate_margin_m = if q.cloud.track_len.is_some() {
-        cfg.normal_gate_margin_m
-    } else {
-        cfg.normal_gate_margin_lidar_m
-    };
     let search = detect::ResponseSearch::new(
         &reference,
         cfg.delta_cd_m,
-        detect::Gate {
-            angle_deg: cfg.normal_angle_deg,
-            candidates: cfg.normal_candidates,
-            fallback_nearest,
-            margin_m: gate_margin_m,
-        },
+        gate_for(cfg, q.cloud.track_len.is_some()),
     );
     let raw_of = |j: usize| search.at(s_xyz[j], cfg.normal_check.then(|| pq.normal(pq.stable[j])));
     let use_mean_filter = cfg.mean_filter && cfg.mean_filter_k > 0;
@@ -1216,6 +1220,27 @@ fn kind_name(k: ChangeKind) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sfm_and_lidar_clouds_get_their_own_gate() {
+        let cfg = CompareConfig {
+            normal_gate_margin_m: 0.5,
+            normal_gate_margin_lidar_m: 7.0,
+            ..CompareConfig::default()
+        };
+        let (sfm, lidar) = (gate_for(&cfg, true), gate_for(&cfg, false));
+        assert_eq!((sfm.margin_m, sfm.fallback_nearest), (0.5, true));
+        assert_eq!((lidar.margin_m, lidar.fallback_nearest), (7.0, false));
+        let forced = CompareConfig {
+            normal_gate_fallback: GateFallback::Farthest,
+            ..cfg.clone()
+        };
+        assert!(!gate_for(&forced, true).fallback_nearest);
+        // The defaults: 1 m for SfM, no bound for LiDAR.
+        let d = CompareConfig::default();
+        assert_eq!(gate_for(&d, true).margin_m, 1.0);
+        assert!(gate_for(&d, false).margin_m >= d.delta_cd_m);
+    }
 
     #[test]
     fn tracks_are_sorted_sets_in_one_list() {

@@ -7,6 +7,8 @@
 //! [`super::EvalOptions::object_found_fraction`] of its (non-ground) points in the epoch it
 //! exists in are flagged. One pass over the predictions and one over the truth: linear.
 
+use std::collections::HashSet;
+
 use serde::Serialize;
 
 use super::changes::{ChangeSet, Epoch};
@@ -135,8 +137,10 @@ pub struct EpochScores {
     /// F1 of the epoch's own change (disappeared for before, appeared for after), counting
     /// only flags with that change code.
     pub f1_own_change: Option<f64>,
-    /// The false positives by the truth's kind, in the order ground, building, tree,
-    /// vehicle, barrier, crane.
+    /// The false positives by the kind of each point's truth row (not `objects.json`, which
+    /// the object scores read), in the order ground, building, tree, vehicle, barrier, crane.
+    /// The ground entry counts only points of ground kind not flagged as ground (none in
+    /// `synth`'s truth): ground points take no part in the scores.
     pub false_alarms: Vec<FalseAlarms>,
 }
 
@@ -322,12 +326,15 @@ pub(crate) fn score_points(
             .filter(|&i| t.ground[i] && f[i] & FLAGGED != 0)
             .count() as u64;
     }
-    let all = report_from_flags(truth, &flags, found_fraction, false);
+    // The object ids with at least one point, per epoch.
+    let objects_of: [HashSet<i64>; 2] =
+        [0, 1].map(|e| truth.epochs[e].object_id.iter().copied().collect());
+    let all = report_from_flags(truth, &flags, &objects_of, found_fraction, false);
     let observable = truth
         .epochs
         .iter()
         .all(|e| e.has_other_seen)
-        .then(|| report_from_flags(truth, &flags, found_fraction, true));
+        .then(|| report_from_flags(truth, &flags, &objects_of, found_fraction, true));
     (all, observable, stats, warnings)
 }
 
@@ -336,15 +343,10 @@ pub(crate) fn score_points(
 fn report_from_flags(
     truth: &Truth,
     flags: &[Vec<u8>; 2],
+    objects_of: &[HashSet<i64>; 2],
     found_fraction: f64,
     observable_only: bool,
 ) -> PointReport {
-    // The object ids with at least one point, per epoch.
-    let objects_of: Vec<std::collections::HashSet<i64>> = truth
-        .epochs
-        .iter()
-        .map(|t| t.object_id.iter().copied().collect())
-        .collect();
     let score_epoch = |epoch: Epoch| {
         let e = epoch.index();
         let t = &truth.epochs[e];
@@ -371,6 +373,7 @@ fn report_from_flags(
             conf.add(t.changed[i], f & FLAGGED != 0);
             own_conf.add(t.changed[i], f & OWN_CODE != 0);
             if !t.changed[i] {
+                // Six kinds: a scan is as quick as an index.
                 if let Some(a) = false_alarms.iter_mut().find(|a| a.kind == t.kind[i]) {
                     a.points += 1;
                     if f & FLAGGED != 0 {
