@@ -238,11 +238,11 @@ pub struct CompareConfig {
     pub normal_gate_fallback: GateFallback,
     /// For clouds with track lengths (SfM): the most a normal mismatch may raise a response
     /// above the distance of the point's nearest neighbour, metres; `delta_cd_m` or more
-    /// (or `inf`): no bound (the paper's gate). SfM normals are noisy: a point 0.3 m from the other epoch
-    /// whose normals disagree is mostly noise, not a change 5 m away. Eight synthetic cities
-    /// (`tools/cities.sh`, seeds 1-4): mean mIoU 0.851 against 0.840 unbounded, 1,089 against
-    /// 1,097 objects found; seeds 5-7: 0.821 against 0.808 (0.5 m: 0.852, 1,078 objects;
-    /// 1.5 m: 0.847).
+    /// (or `inf`): no bound (the paper's gate). SfM normals are noisy: a point 0.3 m from
+    /// the other epoch whose normals disagree is mostly noise, not a change 5 m away.
+    /// Eight synthetic cities (`tools/cities.sh`, seeds 1-4): mean mIoU 0.851 against 0.840
+    /// unbounded, 1,089 against 1,097 objects found; seeds 5-7: 0.821 against 0.808 (0.5 m:
+    /// 0.852, 1,078 objects; 1.5 m: 0.847).
     pub normal_gate_margin_m: f64,
     /// The same bound for clouds without track lengths (LiDAR, whose normals are reliable):
     /// `inf`, none, by default (`null` in JSON reports); in one run of `tests/lidar.rs` 1 m

@@ -52,6 +52,14 @@ fn write_objects(truth_dir: &Path, objects: &[(i64, &str, &str, bool)]) {
     .unwrap();
 }
 
+/// `root/truth/`: both epochs' point CSVs and objects.json.
+fn write_truth(root: &Path, before: &[Row], after: &[Row], objects: &[(i64, &str, &str, bool)]) {
+    let t = root.join("truth");
+    write_truth_csv(&t.join("points_before.csv"), before);
+    write_truth_csv(&t.join("points_after.csv"), after);
+    write_objects(&t, objects);
+}
+
 /// A COLMAP text model: one PINHOLE camera, two images at the origin that both observe
 /// every point.
 fn write_colmap_model(dir: &Path, points: &[(u64, [f64; 3])]) {
@@ -120,7 +128,6 @@ fn flags(set: &ChangeSet) -> Vec<(Epoch, u64, ChangeKind)> {
 /// building 200 that stays, 10 ground); after ids 1..=5 (1-2 on the added vehicle 300, 3-4 on
 /// building 200, 5 ground). Object 400, a crane put up, has no points.
 fn ten_point_truth(root: &Path) {
-    let t = root.join("truth");
     let p = |i: u64| [E0 + i as f64, N0, 5.0];
     let mut before: Vec<Row> = Vec::new();
     for id in 1..=4 {
@@ -130,7 +137,6 @@ fn ten_point_truth(root: &Path) {
         before.push((id, 200, "building", false, false, p(id)));
     }
     before.push((10, 0, "ground", true, false, p(10)));
-    write_truth_csv(&t.join("points_before.csv"), &before);
     let after: Vec<Row> = vec![
         (1, 300, "vehicle", false, true, p(1)),
         (2, 300, "vehicle", false, true, p(2)),
@@ -138,9 +144,10 @@ fn ten_point_truth(root: &Path) {
         (4, 200, "building", false, false, p(4)),
         (5, 0, "ground", true, false, p(5)),
     ];
-    write_truth_csv(&t.join("points_after.csv"), &after);
-    write_objects(
-        &t,
+    write_truth(
+        root,
+        &before,
+        &after,
         &[
             (0, "ground", "both", false),
             (100, "building", "before", true),
@@ -289,7 +296,6 @@ fn point_metrics_on_ten_point_truth() {
 fn false_alarms_by_kind_and_on_objects_the_other_epoch_lacks() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("city");
-    let t = root.join("truth");
     let p = |i: u64| [E0 + i as f64, N0, 5.0];
     let before: Vec<Row> = vec![
         (1, 500, "tree", false, false, p(1)),
@@ -300,14 +306,14 @@ fn false_alarms_by_kind_and_on_objects_the_other_epoch_lacks() {
         (6, 100, "vehicle", false, true, p(6)),
         (7, 0, "ground", true, false, p(7)),
     ];
-    write_truth_csv(&t.join("points_before.csv"), &before);
     let after: Vec<Row> = vec![
         (1, 200, "building", false, false, p(1)),
         (2, 200, "building", false, false, p(2)),
     ];
-    write_truth_csv(&t.join("points_after.csv"), &after);
-    write_objects(
-        &t,
+    write_truth(
+        &root,
+        &before,
+        &after,
         &[
             (0, "ground", "both", false),
             (100, "vehicle", "before", true),
@@ -451,7 +457,6 @@ fn observable_scores_leave_out_unseen_places() {
 fn object_found_threshold_edges() {
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("city");
-    let t = root.join("truth");
     let mut before: Vec<Row> = Vec::new();
     for id in 1..=10 {
         before.push((id, 1, "crane", false, true, [E0, N0, id as f64]));
@@ -459,10 +464,10 @@ fn object_found_threshold_edges() {
     for id in 11..=20 {
         before.push((id, 2, "barrier", false, true, [E0, N0, id as f64]));
     }
-    write_truth_csv(&t.join("points_before.csv"), &before);
-    write_truth_csv(&t.join("points_after.csv"), &[]);
-    write_objects(
-        &t,
+    write_truth(
+        &root,
+        &before,
+        &[],
         &[(1, "crane", "before", true), (2, "barrier", "before", true)],
     );
     let result = tmp.path().join("result");
@@ -531,13 +536,13 @@ fn write_mask(path: &Path, w: u32, h: u32, changed: impl Fn(u32, u32) -> bool) {
 }
 
 fn mask_truth(root: &Path, before_mask_height: u32) -> [f64; 3] {
-    let t = root.join("truth");
-    write_truth_csv(
-        &t.join("points_before.csv"),
+    write_truth(
+        root,
         &[(1, 100, "building", false, true, [E0, N0 + 10.0, 10.0])],
+        &[],
+        &[(100, "building", "before", true)],
     );
-    write_truth_csv(&t.join("points_after.csv"), &[]);
-    write_objects(&t, &[(100, "building", "before", true)]);
+    let t = root.join("truth");
     let c = [E0, N0, 10.0];
     let pose = north_pose(c);
     let cams = t.join("mask_cameras");
@@ -814,7 +819,6 @@ fn drift_city(root: &Path) {
         after_true.iter().map(|&(id, p)| (id, drift(p))).collect();
     write_colmap_model(&root.join("before"), &before);
     write_colmap_model(&root.join("after"), &after_stored);
-    let t = root.join("truth");
     let row = |&(id, p): &(u64, [f64; 3])| -> Row {
         match id {
             10..=14 | 1..=5 => (id, 1, "building", false, false, p),
@@ -823,16 +827,10 @@ fn drift_city(root: &Path) {
             _ => (id, 0, "ground", true, false, p),
         }
     };
-    write_truth_csv(
-        &t.join("points_before.csv"),
+    write_truth(
+        root,
         &before.iter().map(row).collect::<Vec<_>>(),
-    );
-    write_truth_csv(
-        &t.join("points_after.csv"),
         &after_true.iter().map(row).collect::<Vec<_>>(),
-    );
-    write_objects(
-        &t,
         &[
             (0, "ground", "both", false),
             (1, "building", "both", false),

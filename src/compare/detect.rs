@@ -87,9 +87,9 @@ impl<'a> ResponseSearch<'a> {
         let compatible_with = |qn, j| compatible(qn, self.reference.normal(j), self.cos_max);
         // Every search stops at δ_cd: a point farther than that is a match (the response is
         // δ_cd, or the cap below, whatever its normal), so a list cut short by the search
-        // radius ends in a match. Most
-        // points match their nearest neighbour: one cheap query settles them (its distance is
-        // the least there is, whichever of equally near points it names).
+        // radius ends in a match. Most points match their nearest neighbour: one cheap query
+        // settles them (its distance is the least there is, whichever of equally near points
+        // it names).
         let Some((j, d_sq)) = tree.with_nearest_within(q, 1, delta_sq, |nb| nb.first().copied())
         else {
             return delta_cd_m as f32;
