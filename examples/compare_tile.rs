@@ -13,23 +13,34 @@
 //! far fewer changes than unwarped. Both are done before the clock starts, and the digest
 //! then differs from the unwarped one.
 //!
+//! `--all-responses` computes every response ([`Responses::All`], as the debug export does)
+//! instead of the ones that decide a label: the same labels and stages, a digest of every
+//! response (the one the default run gave before the bounds skipped most of them).
+//!
 //! ```text
-//! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS] [--run RUN]
+//! RAYON_NUM_THREADS=2 cargo run --release --example compare_tile -- STORE [REPEATS] [--run RUN] [--all-responses]
 //! ```
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{anyhow, Context};
-use citydiff::compare::{compare_clouds, warp_views, EpochStable, Traversal};
+use citydiff::compare::{compare_clouds_with, warp_views, EpochStable, Responses, Traversal};
 use citydiff::config::Config;
 use citydiff::pipeline::{epoch_stable, tile_tracks, tile_views_with_ids, tile_warp_field, RunDir};
 use citydiff::store::{Epoch, Store};
 use xxhash_rust::xxh3::Xxh3;
 
 fn main() -> anyhow::Result<()> {
-    let usage = "usage: compare_tile STORE [REPEATS] [--run RUN]";
+    let usage = "usage: compare_tile STORE [REPEATS] [--run RUN] [--all-responses]";
     let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let responses = match args.iter().position(|a| a == "--all-responses") {
+        Some(i) => {
+            args.remove(i);
+            Responses::All
+        }
+        None => Responses::Decisive,
+    };
     let run = match args.iter().position(|a| a == "--run") {
         Some(i) => {
             let path = args.get(i + 1).context(usage)?.clone();
@@ -93,10 +104,11 @@ fn main() -> anyhow::Result<()> {
             stable,
         };
         let start = Instant::now();
-        let r = compare_clouds(
+        let r = compare_clouds_with(
             &t(&before, &views_b, tracks_b.as_ref(), &core_b, stable[0]),
             &t(&after, &views_a, tracks_a.as_ref(), &core_a, stable[1]),
             &cfg.compare,
+            responses,
         )?;
         let s = start.elapsed().as_secs_f64();
         // The tile's own points only: the comparison skips the buffer points no core label

@@ -5,7 +5,10 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use citydiff::cloud::{Cloud, Schema};
-use citydiff::compare::{compare_clouds, warp_views, EpochStable, Tracks, Traversal, View};
+use citydiff::compare::{
+    compare_clouds, compare_clouds_with, warp_views, EpochStable, Responses, Tracks, Traversal,
+    View,
+};
 use citydiff::config::CompareConfig;
 use citydiff::eval::truth::EpochTruth;
 use citydiff::sfm::SfmModel;
@@ -119,6 +122,44 @@ fn tiny_city_end_to_end_and_tiling() {
         ib > 0.3 && ia > 0.3,
         "IoU change before {ib:.3} after {ia:.3}"
     );
+    // Every response computed gives the same labels and stages, and the same response where
+    // the bounds left one; the bounds decide most points without theirs (measured: 66% of
+    // the stable before points asked about, 83% of the after ones).
+    let all = compare_clouds_with(
+        &traversal(&before, None),
+        &traversal(&after, None),
+        &cfg,
+        Responses::All,
+    )
+    .unwrap();
+    for (d, a) in [(&res.before, &all.before), (&res.after, &all.after)] {
+        assert_eq!(d.label, a.label);
+        assert_eq!(d.stage, a.stage);
+        let mut skipped = 0;
+        for i in 0..d.stage.len() {
+            if d.response_m[i].is_nan() {
+                // Only below the threshold, and only where the response was asked for.
+                skipped += usize::from(d.stage[i] > 0);
+                assert!(d.stage[i] <= 1 && d.label[i].is_none(), "point {i}");
+            } else {
+                assert_eq!(d.response_m[i], a.response_m[i], "point {i}");
+            }
+        }
+        let asked = d.stage.iter().filter(|&&s| s > 0).count();
+        assert!(
+            skipped * 2 > asked,
+            "{skipped} of {asked} responses skipped"
+        );
+        assert_eq!(
+            a.response_m.iter().filter(|r| r.is_finite()).count(),
+            a.stage.iter().filter(|&&s| s > 0).count()
+                + a.label
+                    .iter()
+                    .zip(&a.stage)
+                    .filter(|(l, &s)| l.is_some() && s == 0)
+                    .count()
+        );
+    }
     // Ground against truth (measured on the 2 x 2 cities: precision 0.96-0.98, recall 0.91-0.95).
     let (mut tp, mut fp, mut fn_) = (0usize, 0usize, 0usize);
     for (e, r) in [(&before, &res.before), (&after, &res.after)] {

@@ -80,6 +80,40 @@ impl<'a> ResponseSearch<'a> {
         }
     }
 
+    /// Bounds of [`at`](Self::at)`(q, normal)` for any normal, from the nearest reference
+    /// point alone (one cheap query, no normals): at least that point's distance (every
+    /// candidate the gate may take is as far or farther), at most that distance plus the
+    /// gate's margin (`gated`; without the gate the response is the lower bound), both
+    /// capped at δ_cd. Each is the value [`at`](Self::at) would round to f32 at the bound, so
+    /// `lo <= at(q, normal) <= hi` holds exactly.
+    pub fn bounds(&self, q: [f64; 3], gated: bool) -> (f32, f32) {
+        let nearest = self
+            .reference
+            .tree
+            .with_nearest_within(q, 1, self.delta_sq, |nb| nb.first().copied());
+        self.bounds_from(nearest, gated)
+    }
+
+    /// The bounds given the nearest reference point within δ_cd.
+    fn bounds_from(&self, nearest: Option<(usize, f64)>, gated: bool) -> (f32, f32) {
+        let delta_cd_m = self.delta_cd_m;
+        match nearest {
+            None => (delta_cd_m as f32, delta_cd_m as f32),
+            Some((_, d_sq)) => {
+                let d = d_sq.sqrt();
+                let lo = d.min(delta_cd_m) as f32;
+                let hi = if gated {
+                    // `at`'s answer is min(some candidate's distance or the cap, cap) with the
+                    // cap min(δ_cd, d + margin): never above the cap.
+                    delta_cd_m.min(d + self.margin_m) as f32
+                } else {
+                    lo
+                };
+                (lo, hi)
+            }
+        }
+    }
+
     /// The response of the point `q` with the unoriented normal `normal` (zero: degenerate;
     /// `None` switches the gate off: plain nearest neighbour).
     pub fn at(&self, q: [f64; 3], normal: Option<[f32; 3]>) -> f32 {
@@ -161,7 +195,15 @@ pub struct Filtered<'a> {
     raw: Vec<OnceLock<f32>>,
     /// Empty when there is no filter.
     filtered: Vec<OnceLock<f32>>,
+    /// Cheap bounds of the raw responses (see [`Filtered::with_bounds`]); `None`: none.
+    bounds_of: Option<&'a BoundsOf<'a>>,
+    bounds: Vec<OnceLock<(f32, f32)>>,
+    /// Whether the filtered response is above the threshold asked of [`Filtered::above`].
+    above: Vec<OnceLock<bool>>,
 }
+
+/// Bounds `(lo, hi)` of the raw response of a point (index).
+pub type BoundsOf<'a> = dyn Fn(usize) -> (f32, f32) + Sync + 'a;
 
 impl<'a> Filtered<'a> {
     /// Nothing computed yet; `raw_of(i)` is the raw response of `xyz[i]`.
@@ -183,7 +225,82 @@ impl<'a> Filtered<'a> {
             } else {
                 0
             }),
+            bounds_of: None,
+            bounds: Vec::new(),
+            above: Vec::new(),
         }
+    }
+
+    /// Gives [`above`](Self::above) cheap bounds of each raw response: `bounds_of(i)` is
+    /// `(lo, hi)` with `lo <= raw_of(i) <= hi` exactly (as f32). A point whose filtered
+    /// response the bounds alone place on one side of the threshold is decided without its
+    /// raw responses (most points of a tile: the costly part of a raw response is the
+    /// normals its gate compares, and the nearest point's distance bounds it).
+    pub fn with_bounds(mut self, bounds_of: &'a BoundsOf<'a>) -> Self {
+        let n = self.xyz.len();
+        self.bounds_of = Some(bounds_of);
+        self.bounds = (0..n).map(|_| OnceLock::new()).collect();
+        self.above = (0..n).map(|_| OnceLock::new()).collect();
+        self
+    }
+
+    /// Whether the filtered response of `i` is above `tau_m` (the same `tau_m` at every
+    /// call). With bounds, decided from them where they suffice, else from
+    /// [`get`](Self::get). The bounds' means are summed as [`get`](Self::get) sums the raw
+    /// responses, over the same neighbours in the same order, and every step rounds
+    /// monotonically, so each mean lies on its side of the filtered response and a decision
+    /// is the one [`get`](Self::get) gives. Only the bounds are read (never a raw response
+    /// another call may have computed first), so whether [`get`](Self::get) is called for
+    /// `i`, and what [`computed`](Self::computed) then says, does not depend on the order
+    /// of the calls.
+    pub fn above(&self, i: usize, tau_m: f64) -> bool {
+        let Some(bounds_of) = self.bounds_of else {
+            return f64::from(self.get(i)) > tau_m;
+        };
+        *self.above[i].get_or_init(|| {
+            let decided = match self.mean_filter_k {
+                None => {
+                    let (lo, hi) = self.bound(i, bounds_of);
+                    side(f64::from(lo), f64::from(hi), tau_m)
+                }
+                Some(k) => self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
+                    self.side_of_mean(nb, tau_m, bounds_of)
+                }),
+            };
+            decided.unwrap_or_else(|| f64::from(self.get(i)) > tau_m)
+        })
+    }
+
+    /// The bounds of point `i`'s raw response.
+    fn bound(&self, i: usize, bounds_of: &BoundsOf<'_>) -> (f32, f32) {
+        *self.bounds[i].get_or_init(|| bounds_of(i))
+    }
+
+    /// Which side of `tau_m` the mean of the raw responses of `nb` lies on, where their
+    /// bounds tell.
+    fn side_of_mean(
+        &self,
+        nb: &[(usize, f64)],
+        tau_m: f64,
+        bounds_of: &BoundsOf<'_>,
+    ) -> Option<bool> {
+        if nb.is_empty() {
+            return Some(0.0 > tau_m);
+        }
+        let lo: f64 = nb
+            .iter()
+            .map(|&(j, _)| f64::from(self.bound(j, bounds_of).0))
+            .sum();
+        let hi: f64 = nb
+            .iter()
+            .map(|&(j, _)| f64::from(self.bound(j, bounds_of).1))
+            .sum();
+        let n = nb.len() as f64;
+        side(
+            f64::from((lo / n) as f32),
+            f64::from((hi / n) as f32),
+            tau_m,
+        )
     }
 
     fn raw(&self, i: usize) -> f32 {
@@ -212,6 +329,17 @@ impl<'a> Filtered<'a> {
             Some(_) => self.filtered[i].get().copied(),
             None => self.raw[i].get().copied(),
         }
+    }
+}
+
+/// Which side of `tau_m` a value in `lo..=hi` lies on, where the bounds tell.
+fn side(lo: f64, hi: f64, tau_m: f64) -> Option<bool> {
+    if hi <= tau_m {
+        Some(false)
+    } else if lo > tau_m {
+        Some(true)
+    } else {
+        None
     }
 }
 
@@ -480,6 +608,132 @@ mod tests {
         (0..pts.len())
             .filter(|&i| flags[i] && radius.has_company(pts[i], |j| flags[j], min_neighbors))
             .collect()
+    }
+
+    /// A xorshift stream in [0, 1).
+    fn uniform(mut seed: u64) -> impl FnMut() -> f64 {
+        move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// The bounds of the nearest point hold every response the gate gives, for random
+    /// clouds, normals (degenerate ones among them), margins and fallbacks, and equal the
+    /// response without the gate.
+    #[test]
+    fn the_nearest_point_bounds_the_response() {
+        let mut rnd = uniform(0x9e37_79b9_7f4a_7c15);
+        let unit = |rnd: &mut dyn FnMut() -> f64| -> [f32; 3] {
+            if rnd() < 0.1 {
+                return [0.0; 3];
+            }
+            let v = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
+            let len = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+            [
+                (v[0] / len) as f32,
+                (v[1] / len) as f32,
+                (v[2] / len) as f32,
+            ]
+        };
+        let r: Vec<[f64; 3]> = (0..400)
+            .map(|_| [3.7e5 + 30.0 * rnd(), 1.4e5 + 30.0 * rnd(), 10.0 * rnd()])
+            .collect();
+        let rn: Vec<[f32; 3]> = (0..r.len()).map(|_| unit(&mut rnd)).collect();
+        let tree = LocalTree::new(&r, [3.7e5, 1.4e5, 0.0]);
+        let normals = NormalCache::from_values(&rn);
+        let reference = Reference {
+            xyz: &r,
+            tree: &tree,
+            normals: &normals,
+        };
+        let (mut tight, mut cases) = (0, 0);
+        for (margin_m, fallback_nearest) in [(0.0, true), (1.0, true), (1.0, false), (20.0, false)]
+        {
+            let gate = Gate {
+                angle_deg: 40.0,
+                candidates: 8,
+                fallback_nearest,
+                margin_m,
+            };
+            let search = ResponseSearch::new(&reference, 5.0, gate);
+            for _ in 0..500 {
+                // Inside the cloud and up to 15 m beyond it (farther than δ_cd from all).
+                let q = [
+                    3.7e5 - 15.0 + 60.0 * rnd(),
+                    1.4e5 + 30.0 * rnd(),
+                    10.0 * rnd(),
+                ];
+                let qn = unit(&mut rnd);
+                let (lo, hi) = search.bounds(q, true);
+                let c = search.at(q, Some(qn));
+                assert!(lo <= c && c <= hi, "{lo} <= {c} <= {hi} at {q:?}");
+                assert!(hi <= 5.0);
+                let (plo, phi) = search.bounds(q, false);
+                assert_eq!((plo, phi), (lo, lo));
+                assert_eq!(search.at(q, None), lo);
+                tight += usize::from(c == lo || c == hi);
+                cases += 1;
+            }
+        }
+        // Both ends are reached: the gate's answer is often the nearest distance, or the cap.
+        assert!(tight > cases / 2 && tight < cases, "{tight} of {cases}");
+    }
+
+    /// Decisions from bounds are the decisions of the filtered responses, and the points they
+    /// decide have no response computed.
+    #[test]
+    fn bounds_decide_as_the_filtered_response() {
+        let mut rnd = uniform(0x2545_f491_4f6c_dd1d);
+        let pts: Vec<[f64; 3]> = (0..600)
+            .map(|_| [40.0 * rnd(), 40.0 * rnd(), 5.0 * rnd()])
+            .collect();
+        let tree = LocalTree::new(&pts, [0.0; 3]);
+        // Raw responses around the threshold, bounds of random widths, some exact (zero
+        // width), some far above or below.
+        let raw: Vec<f32> = (0..pts.len()).map(|_| (4.0 * rnd()) as f32).collect();
+        let bounds: Vec<(f32, f32)> = raw
+            .iter()
+            .map(|&v| {
+                let w = if rnd() < 0.3 { 0.0 } else { 1.5 * rnd() };
+                (
+                    (v - w as f32 * rnd() as f32).max(0.0),
+                    v + w as f32 * rnd() as f32,
+                )
+            })
+            .collect();
+        let raw_of = |i: usize| raw[i];
+        let bounds_of = |i: usize| bounds[i];
+        for k in [None, Some(7)] {
+            let exact = Filtered::new(&pts, &tree, k, &raw_of);
+            let bounded = Filtered::new(&pts, &tree, k, &raw_of).with_bounds(&bounds_of);
+            let mut decided = 0;
+            for i in 0..pts.len() {
+                assert_eq!(
+                    bounded.above(i, 2.0),
+                    f64::from(exact.get(i)) > 2.0,
+                    "point {i} k {k:?}"
+                );
+                match bounded.computed(i) {
+                    Some(v) => assert_eq!(v, exact.get(i)),
+                    None => decided += 1,
+                }
+            }
+            assert!(
+                decided > 100 && decided < pts.len(),
+                "{decided} decided, k {k:?}"
+            );
+        }
+        // Exact bounds decide everything without a raw response.
+        let exact_bounds = |i: usize| (raw[i], raw[i]);
+        let never = |_: usize| -> f32 { panic!("a raw response was asked for") };
+        let f = Filtered::new(&pts, &tree, Some(7), &never).with_bounds(&exact_bounds);
+        let reference = Filtered::new(&pts, &tree, Some(7), &raw_of);
+        for i in 0..pts.len() {
+            assert_eq!(f.above(i, 2.0), f64::from(reference.get(i)) > 2.0);
+        }
     }
 
     #[test]

@@ -58,7 +58,12 @@
 //! (within [`CompareConfig::labels_reach_m`] of the owned points' box, the fill's reach) are
 //! candidates: their filtered responses, and the ones their mean filter and isolated-point
 //! test read, are computed as asked for ([`detect::Filtered`]), so a buffer's far side costs
-//! its ground classification and trees only. A tiled run equals the one-tile run for points farther than the
+//! its ground classification and trees only. Most points are decided without their exact
+//! response: the nearest point of the other epoch bounds a response (at least its distance,
+//! at most that plus the normal gate's margin), and a point whose mean of bounds is below
+//! τ_cd is unchanged without the normals the gate would compare
+//! ([`detect::Filtered::with_bounds`]; [`Responses::All`] computes every response, for the
+//! debug export). A tiled run equals the one-tile run for points farther than the
 //! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
 //! threshold of clouds without tracks, are computed per call, so a tiled run computes them
 //! once over the whole epoch and passes them as [`Traversal::stable`]).
@@ -231,8 +236,6 @@ pub struct EpochStable {
 pub struct StageCounts {
     pub points: usize,
     pub ground: usize,
-    /// Stable points whose normal is degenerate (zero).
-    pub degenerate_normals: usize,
     pub stable: usize,
     pub tau_ss: Option<u32>,
     pub above_threshold: usize,
@@ -249,10 +252,11 @@ pub struct EpochResult {
     /// Per point: the change (disappeared for before, appeared for after), `None` for
     /// unchanged or not owned.
     pub label: Vec<Option<ChangeKind>>,
-    /// Per point: the filtered response, metres; NaN where not computed (not stable, or a
+    /// Per point: the filtered response, metres; NaN where not computed (not stable, a
     /// buffer point farther from the core than the labels' reach,
-    /// [`CompareConfig::labels_reach_m`]), except that a point the gated fill labels carries
-    /// its own response.
+    /// [`CompareConfig::labels_reach_m`], or, with [`Responses::Decisive`], a point whose
+    /// bounds put it below τ_cd), except that a point the gated fill labels carries its own
+    /// response. Every labelled point has its response.
     pub response_m: Vec<f32>,
     /// Per point: classified as ground.
     pub ground: Vec<bool>,
@@ -349,11 +353,33 @@ impl Prepared {
     }
 }
 
+/// Which responses a comparison computes. The labels are the same either way.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Responses {
+    /// Only those that decide a label: a point whose bounds put it below τ_cd gets none
+    /// (NaN in [`EpochResult::response_m`]).
+    #[default]
+    Decisive,
+    /// The response of every stable point within the labels' reach (as the debug export
+    /// gives them).
+    All,
+}
+
 /// Compares `before` with `after` (both in the before frame). See the module doc.
 pub fn compare_clouds(
     before: &Traversal<'_>,
     after: &Traversal<'_>,
     cfg: &CompareConfig,
+) -> Result<CompareResult, CompareError> {
+    compare_clouds_with(before, after, cfg, Responses::Decisive)
+}
+
+/// [`compare_clouds`], computing the `responses` asked for.
+pub fn compare_clouds_with(
+    before: &Traversal<'_>,
+    after: &Traversal<'_>,
+    cfg: &CompareConfig,
+    responses: Responses,
 ) -> Result<CompareResult, CompareError> {
     check_config(cfg)?;
     check_input("before", before)?;
@@ -371,7 +397,7 @@ pub fn compare_clouds(
     // epochs' lazily computed normals, which do not depend on who asks first.
     let run = |q, pq, r, pr, kind| {
         let mut w = Vec::new();
-        let res = direction(q, pq, r, pr, cfg, origin, kind, &mut w);
+        let res = direction(q, pq, r, pr, cfg, origin, kind, responses, &mut w);
         (res, w)
     };
     let ((res_before, wb), (res_after, wa)) = rayon::join(
@@ -776,6 +802,7 @@ fn direction(
     cfg: &CompareConfig,
     origin: [f64; 3],
     kind: ChangeKind,
+    responses: Responses,
     warnings: &mut Vec<String>,
 ) -> EpochResult {
     let n = q.cloud.len();
@@ -808,7 +835,12 @@ fn direction(
         use_mean_filter.then_some(cfg.mean_filter_k),
         &raw_of,
     );
-    let above = |j: usize| filtered.get(j) as f64 > cfg.tau_cd_m;
+    let bounds_of = |j: usize| search.bounds(s_xyz[j], cfg.normal_check);
+    let filtered = match responses {
+        Responses::Decisive => filtered.with_bounds(&bounds_of),
+        Responses::All => filtered,
+    };
+    let above = |j: usize| filtered.above(j, cfg.tau_cd_m);
     // Asked in the tree's leaf order: neighbouring queries share their tree paths in the
     // cache. The flagged points are then put back in index order.
     let near: Vec<usize> = s_tree
@@ -882,12 +914,17 @@ fn direction(
     let mut stage = vec![0u8; n];
     // The responses of the points asked about (within the labels' reach of the core), and
     // only those: which of the others a filter or an isolated-point test read depends on the
-    // order a tree visits them in.
+    // order a tree visits them in. A point below τ_cd has one if its bounds did not decide
+    // it (all of them without bounds).
     for &j in &near {
-        let c = filtered.get(j);
         let i = pq.kept[pq.stable[j]];
-        response_m[i] = c;
-        stage[i] = 1 + u8::from(c as f64 > cfg.tau_cd_m);
+        let up = above(j);
+        response_m[i] = if up {
+            filtered.get(j)
+        } else {
+            filtered.computed(j).unwrap_or(f32::NAN)
+        };
+        stage[i] = 1 + u8::from(up);
     }
     for &j in &cand {
         stage[pq.kept[pq.stable[j]]] = 3;
@@ -917,12 +954,19 @@ fn direction(
         // other traversal (the field-of-view check, farther: it touches a confirmed change), or
         // the fill runs from a seed at the edge of the other traversal's view into
         // the surfaces that traversal never saw. Both are computed only for reached points.
+        // NaN for a point whose bounds put it at τ_cd or below (its normals are not needed).
         let own_response = |idx: &[usize]| -> Vec<f32> {
-            let xyz: Vec<[f64; 3]> = idx.iter().map(|&j| pq.kept_xyz[j]).collect();
-            let normals: Option<Vec<[f32; 3]>> = cfg
-                .normal_check
-                .then(|| idx.iter().map(|&j| pq.normal(j)).collect());
-            detect::response(&xyz, normals.as_deref(), &search)
+            idx.par_iter()
+                .map(|&j| {
+                    let p = pq.kept_xyz[j];
+                    let (_, hi) = search.bounds(p, cfg.normal_check);
+                    if f64::from(hi) <= cfg.tau_cd_m {
+                        f32::NAN
+                    } else {
+                        search.at(p, cfg.normal_check.then(|| pq.normal(j)))
+                    }
+                })
+                .collect()
         };
         // The responses the fill computes, kept for the points it labels.
         let reached = std::sync::Mutex::new(vec![f32::NAN; pq.kept_xyz.len()]);
@@ -1019,14 +1063,6 @@ fn direction(
     let counts = StageCounts {
         points: (0..n).filter(|&i| owned.owns(i)).count(),
         ground: (0..n).filter(|&i| owned.owns(i) && pq.ground[i]).count(),
-        degenerate_normals: if cfg.normal_check {
-            pq.stable
-                .iter()
-                .filter(|&&j| owned.owns(pq.kept[j]) && pq.normal(j) == [0.0; 3])
-                .count()
-        } else {
-            0
-        },
         stable: (0..n).filter(|&i| owned.owns(i) && stable[i]).count(),
         tau_ss: pq.tau_ss,
         above_threshold: (0..n).filter(|&i| owned.owns(i) && stage[i] >= 2).count(),

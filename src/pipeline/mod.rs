@@ -37,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::cloud::{Cloud, TRACK_SAMPLE};
 use crate::compare::{
-    compare_clouds, warp_views, EpochStable, StageCounts, Tracks, Traversal, View,
+    compare_clouds_with, warp_views, EpochStable, Responses, StageCounts, Tracks, Traversal, View,
 };
 use crate::config::Config;
 use crate::eval::ChangeSet;
@@ -826,6 +826,7 @@ fn compare_tile(
     id: TileId,
     cfg: &Config,
     stable: [EpochStable; 2],
+    responses: Responses,
 ) -> Result<Option<TileComparison>, PipelineError> {
     let b = tile_points(store, Epoch::Before, id)?;
     let a = tile_points(store, Epoch::After, id)?;
@@ -860,9 +861,11 @@ fn compare_tile(
         core: Some(&core_after),
         stable: stable[1],
     };
-    let result = compare_clouds(&tb, &ta, &cfg.compare).map_err(|e| PipelineError::Result {
-        path: run.changes_path(id),
-        msg: e.to_string(),
+    let result = compare_clouds_with(&tb, &ta, &cfg.compare, responses).map_err(|e| {
+        PipelineError::Result {
+            path: run.changes_path(id),
+            msg: e.to_string(),
+        }
     })?;
     Ok(Some(TileComparison {
         before,
@@ -893,7 +896,8 @@ pub fn compare_debug(
         return Err(PipelineError::NoTile(id));
     }
     let stable = epoch_stable(store, cfg);
-    let t = compare_tile(store, run, id, cfg, stable)?.ok_or(PipelineError::OneEpoch(id))?;
+    let t = compare_tile(store, run, id, cfg, stable, Responses::All)?
+        .ok_or(PipelineError::OneEpoch(id))?;
     let dir = run.root.join("debug");
     std::fs::create_dir_all(&dir).map_err(|source| IoError::Write {
         path: dir.clone(),
@@ -992,7 +996,7 @@ fn compare_one(
     };
     let mut changes = ChangeSet::default();
     let result = (|| -> Result<bool, PipelineError> {
-        let Some(t) = compare_tile(store, run, id, cfg, stable)? else {
+        let Some(t) = compare_tile(store, run, id, cfg, stable, Responses::Decisive)? else {
             return Ok(false);
         };
         rec.warps_used = t.warps_used;
