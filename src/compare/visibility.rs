@@ -274,18 +274,15 @@ pub fn free_space_hits(
         (hi[2] + 1) as f64 * v,
     ];
     // Coarse cells as wide as a ray's walked part can reach from its point to a candidate:
-    // a point whose 27 surrounding cells hold no candidate has no ray to walk.
+    // a point whose 27 surrounding cells hold no candidate has no ray to walk. The set holds
+    // the candidates' cells and their 26 neighbours, so that each point asks once.
     let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
     let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
-    let near_cells = VoxelBits::new(candidates.iter().map(|&c| coarse_key(c)));
-    let near = |p: [f64; 3]| {
-        let k = coarse_key(p);
-        (-1..=1).any(|dx| {
-            (-1..=1).any(|dy| {
-                (-1..=1).any(|dz| near_cells.contains(&[k[0] + dx, k[1] + dy, k[2] + dz]))
-            })
-        })
-    };
+    let candidate_cells: VoxelSet = candidates.iter().map(|&c| coarse_key(c)).collect();
+    let near_cells = VoxelBits::new(candidate_cells.iter().flat_map(|k| {
+        (0..27).map(move |o: i64| [k[0] + o % 3 - 1, k[1] + o / 3 % 3 - 1, k[2] + o / 9 - 1])
+    }));
+    let near = |p: [f64; 3]| near_cells.contains(&coarse_key(p));
     let n = rays.points.len().min(rays.tracks.len());
     let counts = (0..n)
         .into_par_iter()
