@@ -691,19 +691,33 @@ mod tests {
             .map(|_| [40.0 * rnd(), 40.0 * rnd(), 5.0 * rnd()])
             .collect();
         let tree = LocalTree::new(&pts, [0.0; 3]);
-        // Raw responses around the threshold, bounds of random widths, some exact (zero
-        // width), some far above or below.
-        let raw: Vec<f32> = (0..pts.len()).map(|_| (4.0 * rnd()) as f32).collect();
+        // Raw responses around the threshold (a tenth exactly at it), bounds of random
+        // widths, some exact (zero width), some with an end exactly at the threshold.
+        let raw: Vec<f32> = (0..pts.len())
+            .map(|_| {
+                if rnd() < 0.1 {
+                    2.0
+                } else {
+                    (4.0 * rnd()) as f32
+                }
+            })
+            .collect();
         let bounds: Vec<(f32, f32)> = raw
             .iter()
             .map(|&v| {
                 let w = if rnd() < 0.3 { 0.0 } else { 1.5 * rnd() };
-                (
+                let (lo, hi) = (
                     (v - w as f32 * rnd() as f32).max(0.0),
                     v + w as f32 * rnd() as f32,
-                )
+                );
+                match (rnd() * 10.0) as u32 {
+                    0 if v <= 2.0 => (lo, 2.0),
+                    1 if v >= 2.0 => (2.0, hi),
+                    _ => (lo, hi),
+                }
             })
             .collect();
+        assert!(bounds.iter().filter(|b| b.0 == 2.0 || b.1 == 2.0).count() > 50);
         let raw_of = |i: usize| raw[i];
         let bounds_of = |i: usize| bounds[i];
         for k in [None, Some(7)] {

@@ -20,7 +20,7 @@
 //!    least the `stable_density_quantile` of the cloud's counts) against the *full* before
 //!    cloud, and disappeared points the other way round;
 //! 4. the response C(x) = min(δ_cd, distance to the nearest normal-compatible point of the
-//!    other cloud) ([`detect::response`]; when none of the `normal_candidates` nearest is
+//!    other cloud) ([`detect::ResponseSearch::at`]; when none of the `normal_candidates` nearest is
 //!    compatible, `normal_gate_fallback` picks the nearest candidate's distance for SfM
 //!    clouds, the farthest, the bound the search proves, for LiDAR; a mismatch raises the
 //!    response at most `normal_gate_margin_m` (SfM, 1 m) above the nearest point's
@@ -58,10 +58,12 @@
 //! (within [`CompareConfig::labels_reach_m`] of the owned points' box, the fill's reach) are
 //! candidates: their filtered responses, and the ones their mean filter and isolated-point
 //! test read, are computed as asked for ([`detect::Filtered`]), so a buffer's far side costs
-//! its ground classification and trees only. Most points are decided without their exact
-//! response: the nearest point of the other epoch bounds a response (at least its distance,
-//! at most that plus the normal gate's margin), and a point whose mean of bounds is below
-//! τ_cd is unchanged without the normals the gate would compare
+//! its ground classification and trees only. For SfM clouds (a finite normal gate margin)
+//! most points are decided without their exact response: the nearest point of the other
+//! epoch bounds a response (at least its distance, at most that plus the margin), and a
+//! point whose mean of upper bounds is at or below τ_cd is unchanged without the normals the
+//! gate would compare (LiDAR's margin is unbounded: there the bounds settle only points
+//! above τ_cd)
 //! ([`detect::Filtered::with_bounds`]; [`Responses::All`] computes every response, for the
 //! debug export). A tiled run equals the one-tile run for points farther than the
 //! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
@@ -263,7 +265,8 @@ pub struct EpochResult {
     /// Per point: member of the stable subset.
     pub stable: Vec<bool>,
     /// Per point: the last stage a stable point passed, for debugging and ablations:
-    /// 0 not stable or not compared (see `response_m`), 1 responded, 2 above τ_cd, 3 not
+    /// 0 not stable or not compared (see `response_m`), 1 responded (at or below τ_cd; its
+    /// response may have been settled by bounds, NaN in `response_m`), 2 above τ_cd, 3 not
     /// isolated, 4 in view, 5 kept by the free-space check and the facing test (when either
     /// runs).
     pub stage: Vec<u8>,
@@ -1519,31 +1522,36 @@ mod tests {
             );
         }
         // A tile's responses are reported for its stable points within the labels' reach
-        // of its core, and only for them, however many others its stages read: here the
-        // reach's edge (15 m beyond the core's x = 370,000.5) cuts through the block, whose
-        // isolated-point tests read neighbours on both sides of it (all of them: the test
-        // never finds enough company to stop early).
+        // of its core, and only for them, however many others its stages read (all of them
+        // with `Responses::All`; by default those the bounds settle are not computed): here
+        // the reach's edge (15 m beyond the core's x = 370,000.5) cuts through the block,
+        // whose isolated-point tests read neighbours on both sides of it (all of them: the
+        // test never finds enough company to stop early).
         let cfg = CompareConfig {
             isolated_min_neighbors: 100_000,
             ..CompareConfig::default()
         };
         let west = |c: &Cloud| -> Vec<bool> { c.xyz.iter().map(|p| p[0] <= 370_000.5).collect() };
         let (core_b, core_a) = (west(&before), west(&after));
-        let res4 = compare_clouds(
-            &Traversal {
-                core: Some(&core_b),
-                ..b
-            },
-            &Traversal {
-                core: Some(&core_a),
-                ..a
-            },
-            &cfg,
-        )
-        .unwrap();
-        for (cloud, core, r) in [
-            (&before, &core_b, &res4.before),
-            (&after, &core_a, &res4.after),
+        let tiled = |responses| {
+            compare_clouds_with(
+                &Traversal {
+                    core: Some(&core_b),
+                    ..b
+                },
+                &Traversal {
+                    core: Some(&core_a),
+                    ..a
+                },
+                &cfg,
+                responses,
+            )
+            .unwrap()
+        };
+        let (all, decisive) = (tiled(Responses::All), tiled(Responses::Decisive));
+        for (cloud, core, r, d) in [
+            (&before, &core_b, &all.before, &decisive.before),
+            (&after, &core_a, &all.after, &decisive.after),
         ] {
             let owned = Owned::new(cloud, Some(core));
             let mut beyond = 0;
@@ -1552,6 +1560,8 @@ mod tests {
                 beyond += usize::from(!near);
                 assert_eq!(r.response_m[i].is_finite(), near, "point {i}");
                 assert_eq!(r.stage[i] > 0, near, "point {i}");
+                assert!(!d.response_m[i].is_finite() || near, "point {i}");
+                assert_eq!(d.stage[i], r.stage[i], "point {i}");
             }
             assert!(beyond > 0);
         }

@@ -279,8 +279,15 @@ pub fn free_space_hits(
     let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
     let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
     let candidate_cells: VoxelSet = candidates.iter().map(|&c| coarse_key(c)).collect();
+    // (A neighbour beyond the keys' range is no cell any point has.)
     let near_cells = VoxelBits::new(candidate_cells.iter().flat_map(|k| {
-        (0..27).map(move |o: i64| [k[0] + o % 3 - 1, k[1] + o / 3 % 3 - 1, k[2] + o / 9 - 1])
+        (0..27).filter_map(move |o: i64| {
+            Some([
+                k[0].checked_add(o % 3 - 1)?,
+                k[1].checked_add(o / 3 % 3 - 1)?,
+                k[2].checked_add(o / 9 - 1)?,
+            ])
+        })
     }));
     let near = |p: [f64; 3]| near_cells.contains(&coarse_key(p));
     let n = rays.points.len().min(rays.tracks.len());
