@@ -87,16 +87,11 @@ impl<'a> ResponseSearch<'a> {
     /// capped at δ_cd. Each is the value [`at`](Self::at) would round to f32 at the bound, so
     /// `lo <= at(q, normal) <= hi` holds exactly.
     pub fn bounds(&self, q: [f64; 3], gated: bool) -> (f32, f32) {
+        let delta_cd_m = self.delta_cd_m;
         let nearest = self
             .reference
             .tree
             .with_nearest_within(q, 1, self.delta_sq, |nb| nb.first().copied());
-        self.bounds_from(nearest, gated)
-    }
-
-    /// The bounds given the nearest reference point within δ_cd.
-    fn bounds_from(&self, nearest: Option<(usize, f64)>, gated: bool) -> (f32, f32) {
-        let delta_cd_m = self.delta_cd_m;
         match nearest {
             None => (delta_cd_m as f32, delta_cd_m as f32),
             Some((_, d_sq)) => {
@@ -166,19 +161,6 @@ impl<'a> ResponseSearch<'a> {
     }
 }
 
-/// [`ResponseSearch::at`] of every query, in parallel (`query_normals = None`: no gate).
-pub fn response(
-    queries: &[[f64; 3]],
-    query_normals: Option<&[[f32; 3]]>,
-    search: &ResponseSearch<'_>,
-) -> Vec<f32> {
-    queries
-        .par_iter()
-        .enumerate()
-        .map(|(i, &q)| search.at(q, query_normals.map(|n| n[i])))
-        .collect()
-}
-
 /// The filtered response of a point set (the stable subset of one epoch): the kNN mean filter
 /// over each point and its `k` nearest neighbours of the raw response, or the raw response
 /// when the filter is off. Every value is computed once, when first asked for (from any
@@ -245,29 +227,31 @@ impl<'a> Filtered<'a> {
     }
 
     /// Whether the filtered response of `i` is above `tau_m` (the same `tau_m` at every
-    /// call). With bounds, decided from them where they suffice, else from
-    /// [`get`](Self::get). The bounds' means are summed as [`get`](Self::get) sums the raw
-    /// responses, over the same neighbours in the same order, and every step rounds
-    /// monotonically, so each mean lies on its side of the filtered response and a decision
-    /// is the one [`get`](Self::get) gives. Only the bounds are read (never a raw response
-    /// another call may have computed first), so whether [`get`](Self::get) is called for
-    /// `i`, and what [`computed`](Self::computed) then says, does not depend on the order
-    /// of the calls.
+    /// call). With bounds, decided from them where they suffice, else from the filtered
+    /// response itself (computed then, as [`get`](Self::get) would). The bounds' means are
+    /// taken by the same `mean` as the raw responses', over the same neighbours, and it is
+    /// monotone, so each lies on its side of the filtered response and a decision is the one
+    /// [`get`](Self::get) gives. Only the bounds are read (never a raw response another call
+    /// may have computed first), so whether the filtered response of `i` is computed, and
+    /// what [`computed`](Self::computed) then says, does not depend on the order of the
+    /// calls.
     pub fn above(&self, i: usize, tau_m: f64) -> bool {
         let Some(bounds_of) = self.bounds_of else {
             return f64::from(self.get(i)) > tau_m;
         };
-        *self.above[i].get_or_init(|| {
-            let decided = match self.mean_filter_k {
-                None => {
-                    let (lo, hi) = self.bound(i, bounds_of);
-                    side(f64::from(lo), f64::from(hi), tau_m)
-                }
-                Some(k) => self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
-                    self.side_of_mean(nb, tau_m, bounds_of)
-                }),
-            };
-            decided.unwrap_or_else(|| f64::from(self.get(i)) > tau_m)
+        *self.above[i].get_or_init(|| match self.mean_filter_k {
+            None => {
+                let (lo, hi) = self.bound(i, bounds_of);
+                side(f64::from(lo), f64::from(hi), tau_m)
+                    .unwrap_or_else(|| f64::from(self.raw(i)) > tau_m)
+            }
+            // Undecided: the exact mean, over the neighbours just found.
+            Some(k) => self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
+                self.side_of_mean(nb, tau_m, bounds_of).unwrap_or_else(|| {
+                    let v = *self.filtered[i].get_or_init(|| mean(nb, |j| self.raw(j)));
+                    f64::from(v) > tau_m
+                })
+            }),
         })
     }
 
@@ -284,21 +268,9 @@ impl<'a> Filtered<'a> {
         tau_m: f64,
         bounds_of: &BoundsOf<'_>,
     ) -> Option<bool> {
-        if nb.is_empty() {
-            return Some(0.0 > tau_m);
-        }
-        let lo: f64 = nb
-            .iter()
-            .map(|&(j, _)| f64::from(self.bound(j, bounds_of).0))
-            .sum();
-        let hi: f64 = nb
-            .iter()
-            .map(|&(j, _)| f64::from(self.bound(j, bounds_of).1))
-            .sum();
-        let n = nb.len() as f64;
         side(
-            f64::from((lo / n) as f32),
-            f64::from((hi / n) as f32),
+            f64::from(mean(nb, |j| self.bound(j, bounds_of).0)),
+            f64::from(mean(nb, |j| self.bound(j, bounds_of).1)),
             tau_m,
         )
     }
@@ -313,13 +285,8 @@ impl<'a> Filtered<'a> {
             return self.raw(i);
         };
         *self.filtered[i].get_or_init(|| {
-            self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
-                if nb.is_empty() {
-                    return 0.0;
-                }
-                let sum: f64 = nb.iter().map(|&(j, _)| f64::from(self.raw(j))).sum();
-                (sum / nb.len() as f64) as f32
-            })
+            self.tree
+                .with_nearest(self.xyz[i], k + 1, |nb| mean(nb, |j| self.raw(j)))
         })
     }
 
@@ -330,6 +297,17 @@ impl<'a> Filtered<'a> {
             None => self.raw[i].get().copied(),
         }
     }
+}
+
+/// The mean filter: the mean of `value` over the neighbours `nb` (0 for none), summed in f64
+/// in their order and rounded to f32. Monotone in every value, so the means of bounds are
+/// bounds of the mean.
+fn mean(nb: &[(usize, f64)], value: impl Fn(usize) -> f32) -> f32 {
+    if nb.is_empty() {
+        return 0.0;
+    }
+    let sum: f64 = nb.iter().map(|&(j, _)| f64::from(value(j))).sum();
+    (sum / nb.len() as f64) as f32
 }
 
 /// Which side of `tau_m` a value in `lo..=hi` lies on, where the bounds tell.
@@ -470,6 +448,19 @@ pub fn grow_gated(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// [`ResponseSearch::at`] of every query (`query_normals = None`: no gate).
+    fn response(
+        queries: &[[f64; 3]],
+        query_normals: Option<&[[f32; 3]]>,
+        search: &ResponseSearch<'_>,
+    ) -> Vec<f32> {
+        queries
+            .iter()
+            .enumerate()
+            .map(|(i, &q)| search.at(q, query_normals.map(|n| n[i])))
+            .collect()
+    }
 
     fn plane(z: f64, n: usize, step: f64) -> Vec<[f64; 3]> {
         let mut v = Vec::new();
