@@ -302,6 +302,162 @@ impl LocalTree {
         }
     }
 
+    /// The tree's points in groups of neighbours: the largest subtrees of at most
+    /// `max_points` points (a leaf of more, all coincident, is one group too). Each group is
+    /// a run of [`leaf_order`](Self::leaf_order) with the tight box of its points.
+    pub fn groups(&self, max_points: usize) -> Groups {
+        let mut of_point = vec![0u32; self.len()];
+        let mut place = vec![0u8; self.len()];
+        let mut ranges = Vec::new();
+        if self.is_empty() {
+            return Groups {
+                of_point,
+                place,
+                ranges,
+            };
+        }
+        // The entry range of every node, children first (they follow their parent).
+        let mut span = vec![(0u32, 0u32); self.nodes.len()];
+        for i in (0..self.nodes.len()).rev() {
+            let n = &self.nodes[i];
+            span[i] = if n.dim == LEAF {
+                (n.a, n.b)
+            } else {
+                (span[i + 1].0, span[n.a as usize].1)
+            };
+        }
+        let mut stack = vec![0usize];
+        while let Some(i) = stack.pop() {
+            let n = &self.nodes[i];
+            let (a, b) = span[i];
+            if n.dim == LEAF || (b - a) as usize <= max_points {
+                if b > a {
+                    for (t, &id) in self.ids[a as usize..b as usize].iter().enumerate() {
+                        of_point[id as usize] = ranges.len() as u32;
+                        place[id as usize] = t.min(u8::MAX as usize) as u8;
+                    }
+                    ranges.push(GroupSpan {
+                        a,
+                        b,
+                        lo: n.lo,
+                        hi: n.hi,
+                    });
+                }
+            } else {
+                // Right pushed first: the left one is taken first, so groups are in
+                // leaf order.
+                stack.push(n.a as usize);
+                stack.push(i + 1);
+            }
+        }
+        Groups {
+            of_point,
+            place,
+            ranges,
+        }
+    }
+
+    /// Which points of group `g` of `groups` (from [`groups`](Self::groups) of this tree)
+    /// have none of the points `flagged` marks among their `k` nearest
+    /// ([`with_nearest`](Self::with_nearest) asked at their own position): a bitmask over
+    /// the group's points in leaf order. Each point's `k` nearest lie within its `k`-th
+    /// nearest point of the group, so the search asks `flagged` of the points within the
+    /// largest such distance of the group's box, and clears a point that no flagged one
+    /// is as near as that. Empty (0) when the group has fewer than `k` points or more than
+    /// 64, or when more than `max_flagged` of those points are flagged (it stops there).
+    ///
+    /// Distances are computed as the searches compute them and a box's distance never
+    /// rounds above the distance of a point inside it, so no neighbour is missed, ties
+    /// included.
+    pub fn clear_in_group(
+        &self,
+        groups: &Groups,
+        g: usize,
+        k: usize,
+        max_flagged: usize,
+        mut flagged: impl FnMut(usize) -> bool,
+    ) -> u64 {
+        let span = &groups.ranges[g];
+        let (a, b) = (span.a as usize, span.b as usize);
+        let n = b - a;
+        if k == 0 || n < k || n > 64 {
+            return 0;
+        }
+        let pts = &self.rel[a..b];
+        // Per point, the squared distance of its k-th nearest point of the group: the k
+        // least distances kept sorted, each new one inserted where it belongs.
+        let mut reach_sq = [0.0f64; 64];
+        let mut least = [0.0f64; 64];
+        for (p, r) in pts.iter().zip(&mut reach_sq) {
+            let mut len = 0;
+            for q in pts {
+                let d = dist_sq(p, q);
+                if len == k && d >= least[k - 1] {
+                    continue;
+                }
+                let mut at = len.min(k - 1);
+                while at > 0 && least[at - 1] > d {
+                    least[at] = least[at - 1];
+                    at -= 1;
+                }
+                least[at] = d;
+                len = (len + 1).min(k);
+            }
+            *r = least[k - 1];
+        }
+        let reach_max = reach_sq[..n].iter().copied().fold(0.0, f64::max);
+        let mut hits: Vec<[f64; 3]> = Vec::new();
+        let over = self.near_box_rec(0, &span.lo, &span.hi, reach_max, &mut |e| {
+            if flagged(self.ids[e] as usize) {
+                hits.push(self.rel[e]);
+            }
+            hits.len() > max_flagged
+        });
+        if over {
+            return 0;
+        }
+        let mut clear = 0u64;
+        for (t, (p, &r)) in pts.iter().zip(&reach_sq[..n]).enumerate() {
+            if hits.iter().all(|h| dist_sq(p, h) > r) {
+                clear |= 1 << t;
+            }
+        }
+        clear
+    }
+
+    /// Calls `visit` with the entry of each point whose squared distance to the box
+    /// `lo..=hi` is at most `r_sq`, below `node`, until it returns true; returns true once
+    /// it has.
+    fn near_box_rec(
+        &self,
+        node: usize,
+        lo: &[f64; 3],
+        hi: &[f64; 3],
+        r_sq: f64,
+        visit: &mut dyn FnMut(usize) -> bool,
+    ) -> bool {
+        let n = &self.nodes[node];
+        // From the same differences as a point's distance to the box: never above it.
+        let gap = |d: usize| (lo[d] - n.hi[d]).max(n.lo[d] - hi[d]).max(0.0);
+        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
+        if gx * gx + gy * gy + gz * gz > r_sq {
+            return false;
+        }
+        if n.dim == LEAF {
+            for e in n.a as usize..n.b as usize {
+                let p = &self.rel[e];
+                let axis = |d: usize| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0);
+                let (dx, dy, dz) = (axis(0), axis(1), axis(2));
+                if dx * dx + dy * dy + dz * dz <= r_sq && visit(e) {
+                    return true;
+                }
+            }
+            return false;
+        }
+        self.near_box_rec(node + 1, lo, hi, r_sq, visit)
+            || self.near_box_rec(n.a as usize, lo, hi, r_sq, visit)
+    }
+
     /// The k-nearest search below `node`.
     fn knn(&self, node: usize, q: &[f64; 3], best: &mut Best<'_>) {
         let n = &self.nodes[node];
@@ -363,6 +519,44 @@ impl LocalTree {
         let (l, r) = (node + 1, n.a as usize);
         (self.box_dist_sq(l, q) <= r_sq && self.within_rec(l, q, r_sq, visit))
             || (self.box_dist_sq(r, q) <= r_sq && self.within_rec(r, q, r_sq, visit))
+    }
+}
+
+/// A tree's points in groups of neighbours ([`LocalTree::groups`]).
+pub struct Groups {
+    /// The group of each point (by index), and its place in the group (saturated at 255).
+    of_point: Vec<u32>,
+    place: Vec<u8>,
+    ranges: Vec<GroupSpan>,
+}
+
+/// A group: its run of entries and the tight box of their points (local frame).
+struct GroupSpan {
+    a: u32,
+    b: u32,
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+impl Groups {
+    /// The group of point `i`.
+    pub fn of(&self, i: usize) -> usize {
+        self.of_point[i] as usize
+    }
+
+    /// The place of point `i` in its group (leaf order; saturated at 255).
+    pub fn place(&self, i: usize) -> usize {
+        self.place[i] as usize
+    }
+
+    /// Number of groups.
+    pub fn len(&self) -> usize {
+        self.ranges.len()
+    }
+
+    /// Whether there is none (an empty tree).
+    pub fn is_empty(&self) -> bool {
+        self.ranges.is_empty()
     }
 }
 
@@ -583,6 +777,81 @@ mod tests {
                 brute_nearest(&pts, o, q, 1).first().copied()
             );
         }
+    }
+
+    #[test]
+    fn groups_are_runs_of_the_leaf_order() {
+        let pts = lattice_cloud(3000, 11);
+        let tree = LocalTree::new(&pts, [1000.0, 2000.0, 0.0]).subset(|i| i % 3 != 0);
+        let groups = tree.groups(32);
+        let order: Vec<usize> = tree.leaf_order().collect();
+        // Every point in one group, groups in leaf order, places counting up from 0.
+        let mut last = (0, 0);
+        for (t, &i) in order.iter().enumerate() {
+            let (g, p) = (groups.of(i), groups.place(i));
+            if t > 0 {
+                assert!(
+                    (g == last.0 && p == last.1 + 1) || (g == last.0 + 1 && p == 0),
+                    "point {i}: group {g} place {p} after {last:?}"
+                );
+            }
+            last = (g, p);
+        }
+        assert_eq!(last.0 + 1, groups.len());
+        assert!(groups.len() * 32 >= tree.len() && groups.len() < tree.len() / 4);
+    }
+
+    #[test]
+    fn a_cleared_point_has_no_flagged_neighbour() {
+        let pts = lattice_cloud(4000, 13);
+        let o = [1000.0, 2000.0, 0.0];
+        let tree = LocalTree::new(&pts, o);
+        let groups = tree.groups(32);
+        // Flagged: the points within 1.5 m of a few spots, and a sprinkle (ties with
+        // unflagged copies of the same place among them).
+        let spots = [
+            [1005.0, 2003.0, 2.0],
+            [1012.0, 2008.0, 4.0],
+            [1018.5, 2001.0, 1.0],
+        ];
+        let flagged: Vec<bool> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                i % 11 == 0
+                    || spots.iter().any(|s| {
+                        let d = sub(*p, *s);
+                        d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= 2.25
+                    })
+            })
+            .collect();
+        for k in [1, 8, 12] {
+            let (mut cleared, mut clear_truly) = (0, 0);
+            for g in 0..groups.len() {
+                let clear = tree.clear_in_group(&groups, g, k, 64, |i| flagged[i]);
+                for (i, &p) in pts.iter().enumerate().filter(|&(i, _)| groups.of(i) == g) {
+                    let truly = brute_nearest(&pts, o, p, k)
+                        .iter()
+                        .all(|&(j, _)| !flagged[j]);
+                    clear_truly += usize::from(truly);
+                    if clear >> groups.place(i) & 1 == 1 {
+                        cleared += 1;
+                        assert!(truly, "point {i} (k {k}) cleared with a flagged neighbour");
+                    }
+                }
+            }
+            // The group's bound of each point's reach is loose at the group's edges, the
+            // more so the larger k and the more scattered the cloud, but for the mean
+            // filter's 8 a good part of the points with no flagged neighbour are found.
+            assert!(
+                cleared > 0 && (k != 8 || 3 * cleared > clear_truly),
+                "{cleared} of {clear_truly} points clear, k {k}"
+            );
+        }
+        // A cap on the flagged points found gives up rather than guess.
+        let g = groups.of(0);
+        assert_eq!(tree.clear_in_group(&groups, g, 8, 0, |_| true), 0);
+        assert_ne!(tree.clear_in_group(&groups, g, 8, 0, |_| false), 0);
     }
 
     #[test]

@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::knn::LocalTree;
+use super::knn::{Groups, LocalTree};
 use super::normals::{compatible, NormalCache};
 
 /// The reference side of the response: the other epoch's points, their tree and normals.
@@ -109,6 +109,36 @@ impl<'a> ResponseSearch<'a> {
         }
     }
 
+    /// Whether the upper bound of [`bounds`](Self::bounds)`(q, gated)` is at or below
+    /// `tau_m`: the same answer from a cheaper search, which stops at the first reference
+    /// point near enough to give it. The bound grows with the nearest point's distance, so
+    /// it is at or below `tau_m` exactly when some point within δ_cd gives a bound that is;
+    /// those lie within `tau_m` (less the margin, when gated) of `q`, and each found is
+    /// judged by the bound's own formula.
+    pub fn upper_at_most(&self, q: [f64; 3], gated: bool, tau_m: f64) -> bool {
+        let delta_cd_m = self.delta_cd_m;
+        // No bound exceeds δ_cd (as f32), nor the answer for no point within it.
+        if f64::from(delta_cd_m as f32) <= tau_m {
+            return true;
+        }
+        let margin_m = if gated { self.margin_m } else { 0.0 };
+        let upper = |d_sq: f64| {
+            let d = d_sq.sqrt();
+            if gated {
+                delta_cd_m.min(d + margin_m) as f32
+            } else {
+                d.min(delta_cd_m) as f32
+            }
+        };
+        // Generous for rounding: the formula decides each point found.
+        let reach_m = ((tau_m - margin_m).max(0.0) * (1.0 + 1e-6) + 1e-6).min(delta_cd_m);
+        let tree = self.reference.tree;
+        tree.any_within(q, reach_m, |j| {
+            let d_sq = tree.dist_sq_between(q, self.reference.xyz[j]);
+            d_sq <= self.delta_sq && f64::from(upper(d_sq)) <= tau_m
+        })
+    }
+
     /// The response of the point `q` with the unoriented normal `normal` (zero: degenerate;
     /// `None` switches the gate off: plain nearest neighbour).
     pub fn at(&self, q: [f64; 3], normal: Option<[f32; 3]>) -> f32 {
@@ -178,14 +208,44 @@ pub struct Filtered<'a> {
     /// Empty when there is no filter.
     filtered: Vec<OnceLock<f32>>,
     /// Cheap bounds of the raw responses (see [`Filtered::with_bounds`]); `None`: none.
-    bounds_of: Option<&'a BoundsOf<'a>>,
+    bounds_of: Option<&'a dyn RawBounds>,
     bounds: Vec<OnceLock<(f32, f32)>>,
+    /// Whether each upper bound is at or below the threshold (the groups' question).
+    upper_low: Vec<OnceLock<bool>>,
     /// Whether the filtered response is above the threshold asked of [`Filtered::above`].
     above: Vec<OnceLock<bool>>,
+    /// With bounds and the filter: the tree's points in groups of neighbours, and per group
+    /// the points whose filters average only upper bounds at or below the threshold (a
+    /// bitmask, see [`Filtered::above`]).
+    groups: Option<Groups>,
+    group_low: Vec<OnceLock<u64>>,
 }
 
-/// Bounds `(lo, hi)` of the raw response of a point (index).
-pub type BoundsOf<'a> = dyn Fn(usize) -> (f32, f32) + Sync + 'a;
+/// Upper bounds above the threshold near a group beyond which [`Filtered::above`] leaves
+/// its points to their own searches.
+const FILTER_GROUP_HIGH_MAX: usize = 16;
+
+/// Points of a group whose filters [`Filtered::above`] settles at once.
+const FILTER_GROUP_POINTS: usize = 32;
+
+/// Cheap bounds of the raw responses of a point set, for [`Filtered::with_bounds`]; any
+/// `Fn(usize) -> (f32, f32)` gives them.
+pub trait RawBounds: Sync {
+    /// `(lo, hi)` with `lo <= raw(i) <= hi` exactly (as f32).
+    fn bounds(&self, i: usize) -> (f32, f32);
+
+    /// Whether `hi` of [`bounds`](Self::bounds)`(i)` is at or below `tau_m`: the same
+    /// answer, from a cheaper search where there is one.
+    fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
+        f64::from(self.bounds(i).1) <= tau_m
+    }
+}
+
+impl<F: Fn(usize) -> (f32, f32) + Sync> RawBounds for F {
+    fn bounds(&self, i: usize) -> (f32, f32) {
+        self(i)
+    }
+}
 
 impl<'a> Filtered<'a> {
     /// Nothing computed yet; `raw_of(i)` is the raw response of `xyz[i]`.
@@ -209,7 +269,10 @@ impl<'a> Filtered<'a> {
             }),
             bounds_of: None,
             bounds: Vec::new(),
+            upper_low: Vec::new(),
             above: Vec::new(),
+            groups: None,
+            group_low: Vec::new(),
         }
     }
 
@@ -218,11 +281,17 @@ impl<'a> Filtered<'a> {
     /// response the bounds alone place on one side of the threshold is decided without its
     /// raw responses (most points of a tile: the costly part of a raw response is the
     /// normals its gate compares, and the nearest point's distance bounds it).
-    pub fn with_bounds(mut self, bounds_of: &'a BoundsOf<'a>) -> Self {
+    pub fn with_bounds(mut self, bounds_of: &'a dyn RawBounds) -> Self {
         let n = self.xyz.len();
         self.bounds_of = Some(bounds_of);
         self.bounds = (0..n).map(|_| OnceLock::new()).collect();
+        self.upper_low = (0..n).map(|_| OnceLock::new()).collect();
         self.above = (0..n).map(|_| OnceLock::new()).collect();
+        if self.mean_filter_k.is_some() {
+            let groups = self.tree.groups(FILTER_GROUP_POINTS);
+            self.group_low = (0..groups.len()).map(|_| OnceLock::new()).collect();
+            self.groups = Some(groups);
+        }
         self
     }
 
@@ -245,6 +314,9 @@ impl<'a> Filtered<'a> {
                 side(f64::from(lo), f64::from(hi), tau_m)
                     .unwrap_or_else(|| f64::from(self.raw(i)) > tau_m)
             }
+            // A group whose filters average upper bounds at or below tau_m only: each
+            // mean of them is at most their largest, so at or below tau_m too.
+            Some(_) if self.group_low(i, tau_m, bounds_of) => false,
             // Undecided: the exact mean, over the neighbours just found.
             Some(k) => self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
                 self.side_of_mean(nb, tau_m, bounds_of).unwrap_or_else(|| {
@@ -255,9 +327,26 @@ impl<'a> Filtered<'a> {
         })
     }
 
+    /// Whether every point the mean filter may take for `i` has an upper bound at or below
+    /// `tau_m`, as its group's search finds (see [`LocalTree::clear_in_group`]).
+    fn group_low(&self, i: usize, tau_m: f64, bounds_of: &dyn RawBounds) -> bool {
+        let (Some(groups), Some(k)) = (&self.groups, self.mean_filter_k) else {
+            return false;
+        };
+        let g = groups.of(i);
+        let clear = *self.group_low[g].get_or_init(|| {
+            self.tree
+                .clear_in_group(groups, g, k + 1, FILTER_GROUP_HIGH_MAX, |j| {
+                    !*self.upper_low[j].get_or_init(|| bounds_of.upper_at_most(j, tau_m))
+                })
+        });
+        let t = groups.place(i);
+        t < 64 && clear >> t & 1 == 1
+    }
+
     /// The bounds of point `i`'s raw response.
-    fn bound(&self, i: usize, bounds_of: &BoundsOf<'_>) -> (f32, f32) {
-        *self.bounds[i].get_or_init(|| bounds_of(i))
+    fn bound(&self, i: usize, bounds_of: &dyn RawBounds) -> (f32, f32) {
+        *self.bounds[i].get_or_init(|| bounds_of.bounds(i))
     }
 
     /// Which side of `tau_m` the mean of the raw responses of `nb` lies on, where their
@@ -266,7 +355,7 @@ impl<'a> Filtered<'a> {
         &self,
         nb: &[(usize, f64)],
         tau_m: f64,
-        bounds_of: &BoundsOf<'_>,
+        bounds_of: &dyn RawBounds,
     ) -> Option<bool> {
         side(
             f64::from(mean(nb, |j| self.bound(j, bounds_of).0)),
@@ -659,6 +748,23 @@ mod tests {
                 ];
                 let qn = unit(&mut rnd);
                 let (lo, hi) = search.bounds(q, true);
+                // The cheaper search answers as the bound, at its value and either side.
+                for gated in [true, false] {
+                    let hi = search.bounds(q, gated).1;
+                    for tau_m in [
+                        f64::from(hi),
+                        f64::from(hi).next_down(),
+                        f64::from(hi).next_up(),
+                        2.0,
+                        0.5,
+                    ] {
+                        assert_eq!(
+                            search.upper_at_most(q, gated, tau_m),
+                            f64::from(hi) <= tau_m,
+                            "hi {hi} tau {tau_m} gated {gated} at {q:?}"
+                        );
+                    }
+                }
                 let c = search.at(q, Some(qn));
                 assert!(lo <= c && c <= hi, "{lo} <= {c} <= {hi} at {q:?}");
                 assert!(hi <= 5.0);
@@ -739,6 +845,80 @@ mod tests {
         for i in 0..pts.len() {
             assert_eq!(f.above(i, 2.0), f64::from(reference.get(i)) > 2.0);
         }
+    }
+
+    /// Bounds that count the points they were asked for, with a cheaper upper test apart.
+    struct Counted<'a> {
+        bounds: &'a [(f32, f32)],
+        asked: std::sync::atomic::AtomicUsize,
+    }
+
+    impl RawBounds for Counted<'_> {
+        fn bounds(&self, i: usize) -> (f32, f32) {
+            self.asked
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            self.bounds[i]
+        }
+
+        fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
+            f64::from(self.bounds[i].1) <= tau_m
+        }
+    }
+
+    /// Where the responses are low but for a few blobs, the groups settle most points
+    /// before any bound of theirs is asked for, and decide as the exact filter.
+    #[test]
+    fn groups_settle_the_low_points_as_the_filter_would() {
+        let mut rnd = uniform(0x853c_49e6_748f_ea9b);
+        // A facade-like sheet, 0.2 m apart with jitter, and three blobs of change.
+        let pts: Vec<[f64; 3]> = (0..120)
+            .flat_map(|x| (0..60).map(move |z| (x, z)))
+            .map(|(x, z)| {
+                [
+                    0.2 * x as f64 + 0.05 * rnd(),
+                    0.05 * rnd(),
+                    0.2 * z as f64 + 0.05 * rnd(),
+                ]
+            })
+            .collect();
+        let tree = LocalTree::new(&pts, [0.0; 3]);
+        let blobs = [[5.0, 0.0, 4.0], [17.0, 0.0, 9.0], [21.0, 0.0, 2.0]];
+        let raw: Vec<f32> = pts
+            .iter()
+            .map(|p| {
+                let near = blobs.iter().any(|b| {
+                    let (dx, dz) = (p[0] - b[0], p[2] - b[2]);
+                    dx * dx + dz * dz <= 1.0
+                });
+                if near {
+                    3.0 + rnd() as f32
+                } else {
+                    (0.4 * rnd()) as f32
+                }
+            })
+            .collect();
+        // As the nearest point's bounds are: the raw response up to a metre more.
+        let bounds: Vec<(f32, f32)> = raw.iter().map(|&v| (v, v + 1.0)).collect();
+        let counted = Counted {
+            bounds: &bounds,
+            asked: 0.into(),
+        };
+        let raw_of = |i: usize| raw[i];
+        let exact = Filtered::new(&pts, &tree, Some(7), &raw_of);
+        let bounded = Filtered::new(&pts, &tree, Some(7), &raw_of).with_bounds(&counted);
+        let mut above = 0;
+        for i in 0..pts.len() {
+            let up = bounded.above(i, 2.0);
+            assert_eq!(up, f64::from(exact.get(i)) > 2.0, "point {i}");
+            above += usize::from(up);
+        }
+        let asked = counted.asked.into_inner();
+        assert!(above > 50, "{above} above");
+        assert!(
+            asked > above && asked < pts.len() / 3,
+            "bounds of {asked} of {} points asked for",
+            pts.len()
+        );
     }
 
     #[test]

@@ -65,7 +65,10 @@
 //! gate would compare (LiDAR's margin is unbounded: there the bounds settle only points
 //! above τ_cd)
 //! ([`detect::Filtered::with_bounds`]; [`Responses::All`] computes every response, for the
-//! debug export). A tiled run equals the one-tile run for points farther than the
+//! debug export). Most of those are settled in groups, without a search of their own: the
+//! points of a small subtree whose mean filter can only reach points with upper bounds at
+//! or below τ_cd ([`crate::knn::LocalTree::clear_in_group`]; whether an upper bound is, is one
+//! search for any point near enough, [`detect::ResponseSearch::upper_at_most`]). A tiled run equals the one-tile run for points farther than the
 //! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
 //! threshold of clouds without tracks, are computed per call, so a tiled run computes them
 //! once over the whole epoch and passes them as [`Traversal::stable`]).
@@ -838,7 +841,11 @@ fn direction(
         use_mean_filter.then_some(cfg.mean_filter_k),
         &raw_of,
     );
-    let bounds_of = |j: usize| search.bounds(s_xyz[j], cfg.normal_check);
+    let bounds_of = StableBounds {
+        search: &search,
+        xyz: &s_xyz,
+        gated: cfg.normal_check,
+    };
     let filtered = match responses {
         Responses::Decisive => filtered.with_bounds(&bounds_of),
         Responses::All => filtered,
@@ -962,8 +969,7 @@ fn direction(
             idx.par_iter()
                 .map(|&j| {
                     let p = pq.kept_xyz[j];
-                    let (_, hi) = search.bounds(p, cfg.normal_check);
-                    if f64::from(hi) <= cfg.tau_cd_m {
+                    if search.upper_at_most(p, cfg.normal_check, cfg.tau_cd_m) {
                         f32::NAN
                     } else {
                         search.at(p, cfg.normal_check.then(|| pq.normal(j)))
@@ -1081,6 +1087,23 @@ fn direction(
         stable,
         stage,
         counts,
+    }
+}
+
+/// The bounds of the stable points' responses, from the other epoch's nearest point.
+struct StableBounds<'a> {
+    search: &'a detect::ResponseSearch<'a>,
+    xyz: &'a [[f64; 3]],
+    gated: bool,
+}
+
+impl detect::RawBounds for StableBounds<'_> {
+    fn bounds(&self, i: usize) -> (f32, f32) {
+        self.search.bounds(self.xyz[i], self.gated)
+    }
+
+    fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
+        self.search.upper_at_most(self.xyz[i], self.gated, tau_m)
     }
 }
 
