@@ -123,8 +123,9 @@ fn tiny_city_end_to_end_and_tiling() {
         "IoU change before {ib:.3} after {ia:.3}"
     );
     // Every response computed gives the same labels and stages, and the same response where
-    // the bounds left one; the bounds decide most points without theirs (measured: 66% of
-    // the stable before points asked about, 83% of the after ones).
+    // the bounds left one; the bounds decide most points without theirs (measured: 83% of
+    // the stable before points asked about, 87% of the after ones), among them unlabelled
+    // points above tau_cd (60% and 42% of those: their free-space test read the bounds).
     let all = compare_clouds_with(
         &traversal(&before, None),
         &traversal(&after, None),
@@ -135,20 +136,22 @@ fn tiny_city_end_to_end_and_tiling() {
     for (d, a) in [(&res.before, &all.before), (&res.after, &all.after)] {
         assert_eq!(d.label, a.label);
         assert_eq!(d.stage, a.stage);
-        let mut skipped = 0;
+        let (mut skipped, mut skipped_above) = (0, 0);
         for i in 0..d.stage.len() {
             if d.response_m[i].is_nan() {
-                // Only below the threshold, and only where the response was asked for.
+                // Only for unlabelled points, and only where the response was asked for.
                 skipped += usize::from(d.stage[i] > 0);
-                assert!(d.stage[i] <= 1 && d.label[i].is_none(), "point {i}");
+                skipped_above += usize::from(d.stage[i] >= 2);
+                assert!(d.label[i].is_none(), "point {i}");
             } else {
                 assert_eq!(d.response_m[i], a.response_m[i], "point {i}");
             }
         }
         let asked = d.stage.iter().filter(|&&s| s > 0).count();
+        let above = d.stage.iter().filter(|&&s| s >= 2).count();
         assert!(
-            skipped * 2 > asked,
-            "{skipped} of {asked} responses skipped"
+            skipped * 2 > asked && skipped_above * 4 > above,
+            "{skipped} of {asked} responses skipped, {skipped_above} of the {above} above tau_cd"
         );
         assert_eq!(
             a.response_m.iter().filter(|r| r.is_finite()).count(),

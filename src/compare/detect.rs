@@ -214,6 +214,8 @@ pub struct Filtered<'a> {
     upper_low: Vec<OnceLock<bool>>,
     /// Whether the filtered response is above the threshold asked of [`Filtered::above`].
     above: Vec<OnceLock<bool>>,
+    /// With the filter: the means of the bounds over each point's neighbours, where asked.
+    mean_bounds: Vec<OnceLock<(f32, f32)>>,
     /// With bounds and the filter: the tree's points in groups of neighbours, and per group
     /// the points whose filters average only upper bounds at or below the threshold (a
     /// bitmask, see [`Filtered::above`]).
@@ -271,6 +273,7 @@ impl<'a> Filtered<'a> {
             bounds: Vec::new(),
             upper_low: Vec::new(),
             above: Vec::new(),
+            mean_bounds: Vec::new(),
             groups: None,
             group_low: Vec::new(),
         }
@@ -288,6 +291,7 @@ impl<'a> Filtered<'a> {
         self.upper_low = (0..n).map(|_| OnceLock::new()).collect();
         self.above = (0..n).map(|_| OnceLock::new()).collect();
         if self.mean_filter_k.is_some() {
+            self.mean_bounds = (0..n).map(|_| OnceLock::new()).collect();
             let groups = self.tree.groups(FILTER_GROUP_POINTS);
             self.group_low = (0..groups.len()).map(|_| OnceLock::new()).collect();
             self.groups = Some(groups);
@@ -319,12 +323,38 @@ impl<'a> Filtered<'a> {
             Some(_) if self.group_low(i, tau_m, bounds_of) => false,
             // Undecided: the exact mean, over the neighbours just found.
             Some(k) => self.tree.with_nearest(self.xyz[i], k + 1, |nb| {
-                self.side_of_mean(nb, tau_m, bounds_of).unwrap_or_else(|| {
+                let (lo, hi) =
+                    *self.mean_bounds[i].get_or_init(|| self.means_of_bounds(nb, bounds_of));
+                side(f64::from(lo), f64::from(hi), tau_m).unwrap_or_else(|| {
                     let v = *self.filtered[i].get_or_init(|| mean(nb, |j| self.raw(j)));
                     f64::from(v) > tau_m
                 })
             }),
         })
+    }
+
+    /// Whether the filtered response of `i` is `v_m` or more: from the means of its bounds
+    /// where they tell (those [`above`](Self::above) took, when it asked about `i`), else
+    /// from the filtered response itself (computed then). Like `above`, it reads only bounds
+    /// to decide, so what it computes does not depend on the order of the calls.
+    pub fn at_least(&self, i: usize, v_m: f64) -> bool {
+        let Some(bounds_of) = self.bounds_of else {
+            return f64::from(self.get(i)) >= v_m;
+        };
+        let (lo, hi) = match self.mean_filter_k {
+            None => self.bound(i, bounds_of),
+            Some(k) => *self.mean_bounds[i].get_or_init(|| {
+                self.tree
+                    .with_nearest(self.xyz[i], k + 1, |nb| self.means_of_bounds(nb, bounds_of))
+            }),
+        };
+        if f64::from(lo) >= v_m {
+            true
+        } else if f64::from(hi) < v_m {
+            false
+        } else {
+            f64::from(self.get(i)) >= v_m
+        }
     }
 
     /// Whether every point the mean filter may take for `i` has an upper bound at or below
@@ -349,18 +379,11 @@ impl<'a> Filtered<'a> {
         *self.bounds[i].get_or_init(|| bounds_of.bounds(i))
     }
 
-    /// Which side of `tau_m` the mean of the raw responses of `nb` lies on, where their
-    /// bounds tell.
-    fn side_of_mean(
-        &self,
-        nb: &[(usize, f64)],
-        tau_m: f64,
-        bounds_of: &dyn RawBounds,
-    ) -> Option<bool> {
-        side(
-            f64::from(mean(nb, |j| self.bound(j, bounds_of).0)),
-            f64::from(mean(nb, |j| self.bound(j, bounds_of).1)),
-            tau_m,
+    /// The means of the bounds of the raw responses of `nb`: bounds of their mean.
+    fn means_of_bounds(&self, nb: &[(usize, f64)], bounds_of: &dyn RawBounds) -> (f32, f32) {
+        (
+            mean(nb, |j| self.bound(j, bounds_of).0),
+            mean(nb, |j| self.bound(j, bounds_of).1),
         )
     }
 
@@ -836,6 +859,22 @@ mod tests {
                 decided > 100 && decided < pts.len(),
                 "{decided} decided, k {k:?}"
             );
+            // The free-space test's question, at the threshold, off it and at raw values.
+            let fresh = Filtered::new(&pts, &tree, k, &raw_of).with_bounds(&bounds_of);
+            let mut by_bounds = 0;
+            for i in 0..pts.len() {
+                let up = i % 2 == 0 && bounded.above(i, 2.0);
+                for v_m in [2.0, 3.0, f64::from(raw[i])] {
+                    let b = if up { &bounded } else { &fresh };
+                    assert_eq!(
+                        b.at_least(i, v_m),
+                        f64::from(exact.get(i)) >= v_m,
+                        "point {i} v {v_m} k {k:?}"
+                    );
+                }
+                by_bounds += usize::from(fresh.computed(i).is_none());
+            }
+            assert!(by_bounds > 50, "{by_bounds} decided by bounds, k {k:?}");
         }
         // Exact bounds decide everything without a raw response.
         let exact_bounds = |i: usize| (raw[i], raw[i]);

@@ -259,9 +259,10 @@ pub struct EpochResult {
     pub label: Vec<Option<ChangeKind>>,
     /// Per point: the filtered response, metres; NaN where not computed (not stable, a
     /// buffer point farther from the core than the labels' reach,
-    /// [`CompareConfig::labels_reach_m`], or, with [`Responses::Decisive`], a point whose
-    /// bounds put it below τ_cd), except that a point the gated fill labels carries its own
-    /// response. Every labelled point has its response.
+    /// [`CompareConfig::labels_reach_m`], or, with [`Responses::Decisive`], an unlabelled
+    /// point whose bounds decided its stages: below τ_cd, or above it and on one side of
+    /// `free_space_keep_response_m`), except that a point the gated fill labels carries its
+    /// own response. Every labelled point has its response.
     pub response_m: Vec<f32>,
     /// Per point: classified as ground.
     pub ground: Vec<bool>,
@@ -362,8 +363,8 @@ impl Prepared {
 /// Which responses a comparison computes. The labels are the same either way.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum Responses {
-    /// Only those that decide a label: a point whose bounds put it below τ_cd gets none
-    /// (NaN in [`EpochResult::response_m`]).
+    /// Those of the labelled points, and those a stage needed: a point whose bounds decided
+    /// its stages gets none unless labelled (NaN in [`EpochResult::response_m`]).
     #[default]
     Decisive,
     /// The response of every stable point within the labels' reach (as the debug export
@@ -905,7 +906,12 @@ fn direction(
         }
     };
     let cand_kept: Vec<usize> = cand.iter().map(|&i| pq.stable[i]).collect();
-    let cand_response: Vec<f32> = cand.iter().map(|&j| filtered.get(j)).collect();
+    // Which candidates have nothing of the other epoch near (mostly decided by the bounds
+    // their threshold test found; exact responses are computed only for the labelled).
+    let cand_far: Vec<bool> = cand
+        .par_iter()
+        .map(|&j| filtered.at_least(j, cfg.free_space_keep_response_m))
+        .collect();
     let (fov_seen, keep) = check_visibility(
         &cand_kept,
         q,
@@ -913,7 +919,7 @@ fn direction(
         r,
         pr,
         rays.as_ref(),
-        Some(&cand_response),
+        Some(&cand_far),
         cfg.fov_range_m,
         cfg,
         origin,
@@ -922,19 +928,27 @@ fn direction(
     let mut label: Vec<Option<ChangeKind>> = vec![None; n];
     let mut response_m = vec![f32::NAN; n];
     let mut stage = vec![0u8; n];
+    let seeds: Vec<usize> = (0..cand.len())
+        .filter(|&i| keep[i])
+        .map(|i| cand[i])
+        .collect();
+    let mut is_seed = vec![false; s_xyz.len()];
+    for &j in &seeds {
+        is_seed[j] = true;
+    }
     // The responses of the points asked about (within the labels' reach of the core), and
     // only those: which of the others a filter or an isolated-point test read depends on the
-    // order a tree visits them in. A point below τ_cd has one if its bounds did not decide
-    // it (all of them without bounds).
+    // order a tree visits them in. A seed's is computed (it is labelled); any other point has
+    // one where the stages computed it, that is where its bounds did not decide its
+    // threshold or free-space tests (every point without bounds).
     for &j in &near {
         let i = pq.kept[pq.stable[j]];
-        let up = above(j);
-        response_m[i] = if up {
+        response_m[i] = if is_seed[j] {
             filtered.get(j)
         } else {
             filtered.computed(j).unwrap_or(f32::NAN)
         };
-        stage[i] = 1 + u8::from(up);
+        stage[i] = 1 + u8::from(above(j));
     }
     for &j in &cand {
         stage[pq.kept[pq.stable[j]]] = 3;
@@ -946,10 +960,6 @@ fn direction(
             }
         }
     }
-    let seeds: Vec<usize> = (0..cand.len())
-        .filter(|&i| keep[i])
-        .map(|i| cand[i])
-        .collect();
     if cfg.free_space_check || cfg.facing_on() {
         for &j in &seeds {
             stage[pq.kept[pq.stable[j]]] = 5;
@@ -1143,10 +1153,10 @@ impl<'a> Owned<'a> {
 /// (indices into `pq.kept_xyz` of the query traversal `q`): the field-of-view flags (`None`
 /// when the check is off or impossible) and the final keep flags.
 ///
-/// Where `response` gives the points' responses, a point whose response reaches
-/// `free_space_keep_response_m` (nothing of `r` near) must also be in view of a camera in
-/// front of its surface (`fov_max_facing_deg`), and where `rays` are given, a point below that
-/// response must have a ray of `r` through its place (the free-space check).
+/// Where `far` says, per point, whether its response reaches `free_space_keep_response_m`
+/// (nothing of `r` near), such a point must also be in view of a camera in front of its
+/// surface (`fov_max_facing_deg`), and where `rays` are given, a point below that response
+/// must have a ray of `r` through its place (the free-space check).
 #[allow(clippy::too_many_arguments)]
 fn check_visibility(
     kept: &[usize],
@@ -1155,7 +1165,7 @@ fn check_visibility(
     r: &Traversal<'_>,
     pr: &Prepared,
     rays: Option<&visibility::RaySet<'_>>,
-    response: Option<&[f32]>,
+    far: Option<&[bool]>,
     range_m: f64,
     cfg: &CompareConfig,
     origin: [f64; 3],
@@ -1170,14 +1180,13 @@ fn check_visibility(
         min_views: cfg.fov_min_views,
         max_facing_deg: cfg.fov_max_facing_deg,
     };
-    let exempt =
-        |i: usize| response.is_some_and(|r| f64::from(r[i]) >= cfg.free_space_keep_response_m);
+    let exempt = |i: usize| far.is_some_and(|f| f[i]);
     if view_check {
         let normals: Option<Vec<[f32; 3]>> = (cfg.fov_max_incidence_deg < 90.0)
             .then(|| kept.iter().map(|&j| pq.normal(j)).collect());
         // The facing test, for the exempt points only (zero: no test), in the same pass.
         let outward = match q.tracks {
-            Some(tracks) if cfg.facing_on() && response.is_some() => {
+            Some(tracks) if cfg.facing_on() && far.is_some() => {
                 let far: Vec<usize> = (0..points.len()).filter(|&i| exempt(i)).collect();
                 let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
                 let mut outward = vec![[0.0f32; 3]; points.len()];
@@ -1201,7 +1210,7 @@ fn check_visibility(
         keep = seen.iter().map(|s| s.front).collect();
         fov = Some(seen.iter().map(|s| s.any).collect());
     }
-    if let (Some(rays), Some(_)) = (rays, response) {
+    if let (Some(rays), Some(_)) = (rays, far) {
         let live: Vec<usize> = (0..points.len())
             .filter(|&i| keep[i] && !exempt(i))
             .collect();
