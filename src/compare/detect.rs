@@ -862,9 +862,9 @@ mod tests {
             // The free-space test's question, at the threshold, off it and at raw values.
             let fresh = Filtered::new(&pts, &tree, k, &raw_of).with_bounds(&bounds_of);
             let mut by_bounds = 0;
-            for i in 0..pts.len() {
+            for (i, &v) in raw.iter().enumerate() {
                 let up = i % 2 == 0 && bounded.above(i, 2.0);
-                for v_m in [2.0, 3.0, f64::from(raw[i])] {
+                for v_m in [2.0, 3.0, f64::from(v)] {
                     let b = if up { &bounded } else { &fresh };
                     assert_eq!(
                         b.at_least(i, v_m),
