@@ -116,6 +116,20 @@ impl<'a> ResponseSearch<'a> {
     /// those lie within `tau_m` (less the margin, when gated) of `q`, and each found is
     /// judged by the bound's own formula.
     pub fn upper_at_most(&self, q: [f64; 3], gated: bool, tau_m: f64) -> bool {
+        self.upper_at_most_from(q, gated, tau_m, &mut None)
+    }
+
+    /// [`upper_at_most`](Self::upper_at_most), trying the reference point `hint` first
+    /// (the one that answered a query nearby), and leaving in it the point that answers this
+    /// one: a run of queries along a surface mostly shares it, and skips the search. The
+    /// answer does not depend on the hint.
+    pub fn upper_at_most_from(
+        &self,
+        q: [f64; 3],
+        gated: bool,
+        tau_m: f64,
+        hint: &mut Option<usize>,
+    ) -> bool {
         let delta_cd_m = self.delta_cd_m;
         // No bound exceeds δ_cd (as f32), nor the answer for no point within it.
         if f64::from(delta_cd_m as f32) <= tau_m {
@@ -130,12 +144,22 @@ impl<'a> ResponseSearch<'a> {
                 d.min(delta_cd_m) as f32
             }
         };
-        // Generous for rounding: the formula decides each point found.
-        let reach_m = ((tau_m - margin_m).max(0.0) * (1.0 + 1e-6) + 1e-6).min(delta_cd_m);
         let tree = self.reference.tree;
-        tree.any_within(q, reach_m, |j| {
+        let gives = |j: usize| {
             let d_sq = tree.dist_sq_between(q, self.reference.xyz[j]);
             d_sq <= self.delta_sq && f64::from(upper(d_sq)) <= tau_m
+        };
+        if hint.is_some_and(gives) {
+            return true;
+        }
+        // Generous for rounding: the formula decides each point found.
+        let reach_m = ((tau_m - margin_m).max(0.0) * (1.0 + 1e-6) + 1e-6).min(delta_cd_m);
+        tree.any_within(q, reach_m, |j| {
+            let yes = gives(j);
+            if yes {
+                *hint = Some(j);
+            }
+            yes
         })
     }
 
@@ -237,8 +261,10 @@ pub trait RawBounds: Sync {
     fn bounds(&self, i: usize) -> (f32, f32);
 
     /// Whether `hi` of [`bounds`](Self::bounds)`(i)` is at or below `tau_m`: the same
-    /// answer, from a cheaper search where there is one.
-    fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
+    /// answer, from a cheaper search where there is one. `hint` carries what one call may
+    /// tell the next about a nearby point (the answer must not depend on it).
+    fn upper_at_most(&self, i: usize, tau_m: f64, hint: &mut Option<usize>) -> bool {
+        let _ = hint;
         f64::from(self.bounds(i).1) <= tau_m
     }
 }
@@ -365,9 +391,12 @@ impl<'a> Filtered<'a> {
         };
         let g = groups.of(i);
         let clear = *self.group_low[g].get_or_init(|| {
+            // The points around a group are asked in leaf order: neighbours, mostly near
+            // the same point of the other epoch.
+            let mut hint = None;
             self.tree
                 .clear_in_group(groups, g, k + 1, FILTER_GROUP_HIGH_MAX, |j| {
-                    !*self.upper_low[j].get_or_init(|| bounds_of.upper_at_most(j, tau_m))
+                    !*self.upper_low[j].get_or_init(|| bounds_of.upper_at_most(j, tau_m, &mut hint))
                 })
         });
         let t = groups.place(i);
@@ -753,6 +782,7 @@ mod tests {
             normals: &normals,
         };
         let (mut tight, mut cases) = (0, 0);
+        let (mut hint, mut hinted) = (None, 0);
         for (margin_m, fallback_nearest) in [(0.0, true), (1.0, true), (1.0, false), (20.0, false)]
         {
             let gate = Gate {
@@ -786,6 +816,13 @@ mod tests {
                             f64::from(hi) <= tau_m,
                             "hi {hi} tau {tau_m} gated {gated} at {q:?}"
                         );
+                        // A hint left by an earlier query changes nothing.
+                        assert_eq!(
+                            search.upper_at_most_from(q, gated, tau_m, &mut hint),
+                            f64::from(hi) <= tau_m,
+                            "hinted: hi {hi} tau {tau_m} gated {gated} at {q:?}"
+                        );
+                        hinted += usize::from(hint.is_some());
                     }
                 }
                 let c = search.at(q, Some(qn));
@@ -800,6 +837,7 @@ mod tests {
         }
         // Both ends are reached: the gate's answer is often the nearest distance, or the cap.
         assert!(tight > cases / 2 && tight < cases, "{tight} of {cases}");
+        assert!(hinted > cases, "{hinted} hinted");
     }
 
     /// Decisions from bounds are the decisions of the filtered responses, and the points they
@@ -899,7 +937,7 @@ mod tests {
             self.bounds[i]
         }
 
-        fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
+        fn upper_at_most(&self, i: usize, tau_m: f64, _: &mut Option<usize>) -> bool {
             f64::from(self.bounds[i].1) <= tau_m
         }
     }

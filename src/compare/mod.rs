@@ -1112,8 +1112,9 @@ impl detect::RawBounds for StableBounds<'_> {
         self.search.bounds(self.xyz[i], self.gated)
     }
 
-    fn upper_at_most(&self, i: usize, tau_m: f64) -> bool {
-        self.search.upper_at_most(self.xyz[i], self.gated, tau_m)
+    fn upper_at_most(&self, i: usize, tau_m: f64, hint: &mut Option<usize>) -> bool {
+        self.search
+            .upper_at_most_from(self.xyz[i], self.gated, tau_m, hint)
     }
 }
 
