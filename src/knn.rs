@@ -385,7 +385,9 @@ impl LocalTree {
         }
         let pts = &self.rel[a..b];
         // Per point, the squared distance of its k-th nearest point of the group: the k
-        // least distances kept sorted, each new one inserted where it belongs.
+        // least distances kept sorted, each new one inserted where it belongs. (Distances
+        // only: `Best`, which also orders ties by index, costs 1.5% more instructions on a
+        // bench tile's comparison.)
         let mut reach_sq = [0.0f64; 64];
         let mut least = [0.0f64; 64];
         for (p, r) in pts.iter().zip(&mut reach_sq) {
@@ -445,10 +447,7 @@ impl LocalTree {
         }
         if n.dim == LEAF {
             for e in n.a as usize..n.b as usize {
-                let p = &self.rel[e];
-                let axis = |d: usize| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0);
-                let (dx, dy, dz) = (axis(0), axis(1), axis(2));
-                if dx * dx + dy * dy + dz * dz <= r_sq && visit(e) {
+                if point_box_dist_sq(lo, hi, &self.rel[e]) <= r_sq && visit(e) {
                     return true;
                 }
             }
@@ -493,10 +492,7 @@ impl LocalTree {
     #[inline]
     fn box_dist_sq(&self, node: usize, q: &[f64; 3]) -> f64 {
         let n = &self.nodes[node];
-        // Branch-free: at most one of the two differences is positive.
-        let axis = |d: usize| (n.lo[d] - q[d]).max(q[d] - n.hi[d]).max(0.0);
-        let (dx, dy, dz) = (axis(0), axis(1), axis(2));
-        dx * dx + dy * dy + dz * dz
+        point_box_dist_sq(&n.lo, &n.hi, q)
     }
 
     /// The radius search below `node`; returns true once `visit` has.
@@ -705,7 +701,17 @@ fn tight_box<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> ([f64; 3], [
     (lo, hi)
 }
 
-/// Squared distance, summed x, y, z (as [`LocalTree::box_dist_sq`]).
+/// Squared distance from `q` to the box `lo..=hi`, summed x, y, z from the same differences
+/// as [`dist_sq`], so it never rounds above the distance of a point inside the box.
+#[inline]
+fn point_box_dist_sq(lo: &[f64; 3], hi: &[f64; 3], q: &[f64; 3]) -> f64 {
+    // Branch-free: at most one of the two differences is positive.
+    let axis = |d: usize| (lo[d] - q[d]).max(q[d] - hi[d]).max(0.0);
+    let (dx, dy, dz) = (axis(0), axis(1), axis(2));
+    dx * dx + dy * dy + dz * dz
+}
+
+/// Squared distance, summed x, y, z (as [`point_box_dist_sq`]).
 #[inline]
 fn dist_sq(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);

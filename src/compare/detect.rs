@@ -87,26 +87,29 @@ impl<'a> ResponseSearch<'a> {
     /// capped at δ_cd. Each is the value [`at`](Self::at) would round to f32 at the bound, so
     /// `lo <= at(q, normal) <= hi` holds exactly.
     pub fn bounds(&self, q: [f64; 3], gated: bool) -> (f32, f32) {
-        let delta_cd_m = self.delta_cd_m;
         let nearest = self
             .reference
             .tree
             .with_nearest_within(q, 1, self.delta_sq, |nb| nb.first().copied());
         match nearest {
-            None => (delta_cd_m as f32, delta_cd_m as f32),
-            Some((_, d_sq)) => {
-                let d = d_sq.sqrt();
-                let lo = d.min(delta_cd_m) as f32;
-                let hi = if gated {
-                    // `at`'s answer is min(some candidate's distance or the cap, cap) with the
-                    // cap min(δ_cd, d + margin): never above the cap.
-                    delta_cd_m.min(d + self.margin_m) as f32
-                } else {
-                    lo
-                };
-                (lo, hi)
-            }
+            None => (self.delta_cd_m as f32, self.delta_cd_m as f32),
+            Some((_, d_sq)) => self.bounds_at(d_sq, gated),
         }
+    }
+
+    /// The bounds when the nearest reference point lies `d_sq` (squared, within δ_cd) away;
+    /// each grows with `d_sq`.
+    fn bounds_at(&self, d_sq: f64, gated: bool) -> (f32, f32) {
+        let d = d_sq.sqrt();
+        let lo = d.min(self.delta_cd_m) as f32;
+        let hi = if gated {
+            // `at`'s answer is min(some candidate's distance or the cap, cap) with the cap
+            // min(δ_cd, d + margin): never above the cap.
+            self.delta_cd_m.min(d + self.margin_m) as f32
+        } else {
+            lo
+        };
+        (lo, hi)
     }
 
     /// Whether the upper bound of [`bounds`](Self::bounds)`(q, gated)` is at or below
@@ -136,18 +139,10 @@ impl<'a> ResponseSearch<'a> {
             return true;
         }
         let margin_m = if gated { self.margin_m } else { 0.0 };
-        let upper = |d_sq: f64| {
-            let d = d_sq.sqrt();
-            if gated {
-                delta_cd_m.min(d + margin_m) as f32
-            } else {
-                d.min(delta_cd_m) as f32
-            }
-        };
         let tree = self.reference.tree;
         let gives = |j: usize| {
             let d_sq = tree.dist_sq_between(q, self.reference.xyz[j]);
-            d_sq <= self.delta_sq && f64::from(upper(d_sq)) <= tau_m
+            d_sq <= self.delta_sq && f64::from(self.bounds_at(d_sq, gated).1) <= tau_m
         };
         if hint.is_some_and(gives) {
             return true;
@@ -234,7 +229,8 @@ pub struct Filtered<'a> {
     /// Cheap bounds of the raw responses (see [`Filtered::with_bounds`]); `None`: none.
     bounds_of: Option<&'a dyn RawBounds>,
     bounds: Vec<OnceLock<(f32, f32)>>,
-    /// Whether each upper bound is at or below the threshold (the groups' question).
+    /// With the filter: whether each upper bound is at or below the threshold (the groups'
+    /// question).
     upper_low: Vec<OnceLock<bool>>,
     /// Whether the filtered response is above the threshold asked of [`Filtered::above`].
     above: Vec<OnceLock<bool>>,
@@ -314,9 +310,9 @@ impl<'a> Filtered<'a> {
         let n = self.xyz.len();
         self.bounds_of = Some(bounds_of);
         self.bounds = (0..n).map(|_| OnceLock::new()).collect();
-        self.upper_low = (0..n).map(|_| OnceLock::new()).collect();
         self.above = (0..n).map(|_| OnceLock::new()).collect();
         if self.mean_filter_k.is_some() {
+            self.upper_low = (0..n).map(|_| OnceLock::new()).collect();
             self.mean_bounds = (0..n).map(|_| OnceLock::new()).collect();
             let groups = self.tree.groups(FILTER_GROUP_POINTS);
             self.group_low = (0..groups.len()).map(|_| OnceLock::new()).collect();

@@ -932,18 +932,17 @@ fn direction(
         .filter(|&i| keep[i])
         .map(|i| cand[i])
         .collect();
-    let mut is_seed = vec![false; s_xyz.len()];
-    for &j in &seeds {
-        is_seed[j] = true;
+    for &sj in &seeds {
+        label[pq.kept[pq.stable[sj]]] = Some(kind);
     }
     // The responses of the points asked about (within the labels' reach of the core), and
     // only those: which of the others a filter or an isolated-point test read depends on the
-    // order a tree visits them in. A seed's is computed (it is labelled); any other point has
+    // order a tree visits them in. A labelled one (a seed) has it computed; any other has
     // one where the stages computed it, that is where its bounds did not decide its
     // threshold or free-space tests (every point without bounds).
     for &j in &near {
         let i = pq.kept[pq.stable[j]];
-        response_m[i] = if is_seed[j] {
+        response_m[i] = if label[i].is_some() {
             filtered.get(j)
         } else {
             filtered.computed(j).unwrap_or(f32::NAN)
@@ -964,9 +963,6 @@ fn direction(
         for &j in &seeds {
             stage[pq.kept[pq.stable[j]]] = 5;
         }
-    }
-    for &sj in &seeds {
-        label[pq.kept[pq.stable[sj]]] = Some(kind);
     }
     if cfg.repopulate && cfg.repopulate_gated && !seeds.is_empty() {
         // A point the fill reaches must itself be far from the other epoch (its own response
