@@ -50,13 +50,11 @@ impl Default for GroundParams {
 /// Ground flags of `points` (world coordinates; x, y in metres of a projected CRS).
 pub fn classify_ground(points: &[[f64; 3]], params: &GroundParams) -> Vec<bool> {
     let surface = GroundSurface::fit(points, params);
-    points
-        .par_iter()
-        .map(|p| {
-            surface
-                .height_at(p[0], p[1])
-                .is_some_and(|g| p[2] - g <= params.height_m)
-        })
+    surface
+        .heights(points)
+        .into_iter()
+        .zip(points)
+        .map(|(g, p)| g.is_some_and(|g| p[2] - g <= params.height_m))
         .collect()
 }
 
@@ -97,19 +95,32 @@ pub struct GroundSurface {
 /// where that box is small against the number of points (a tile), else a hash map
 /// (scattered clouds, whose box would be mostly empty), so memory stays within a few times
 /// the points' own either way.
-enum Cells {
-    /// Over the box; NaN marks a cell without a value.
-    Dense(KeyBox<2>, Vec<f64>),
-    Sparse(HashMap<[i64; 2], f64, BuildHasherDefault<VoxelHasher>>),
+enum Cells<T: Slot = f64> {
+    /// Over the box; [`Slot::EMPTY`] marks a cell without a value.
+    Dense(KeyBox<2>, Vec<T>),
+    Sparse(HashMap<[i64; 2], T, BuildHasherDefault<VoxelHasher>>),
 }
 
-impl Cells {
+/// A value a dense [`Cells`] holds, with the one that marks an empty cell.
+trait Slot: Copy {
+    const EMPTY: Self;
+    fn is_empty(&self) -> bool;
+}
+
+impl Slot for f64 {
+    const EMPTY: f64 = f64::NAN;
+    fn is_empty(&self) -> bool {
+        self.is_nan()
+    }
+}
+
+impl<T: Slot> Cells<T> {
     /// Room for `cells` (one per finite point, repeats allowed), no value set yet: dense
     /// when their box holds at most twice as many cells as there are points (plus 65,536),
     /// so it never takes more than a few times the points' own memory.
-    fn for_cells(cells: impl IntoIterator<Item = [i64; 2]>) -> Cells {
+    fn for_cells(cells: impl IntoIterator<Item = [i64; 2]>) -> Self {
         match KeyBox::fitting(cells, 2, 1 << 16) {
-            Some(b) => Cells::Dense(b, vec![f64::NAN; b.len()]),
+            Some(b) => Cells::Dense(b, vec![T::EMPTY; b.len()]),
             None => Cells::Sparse(HashMap::default()),
         }
     }
@@ -118,7 +129,7 @@ impl Cells {
     fn occupied(&self) -> Vec<[i64; 2]> {
         let mut cells: Vec<[i64; 2]> = match self {
             Cells::Dense(b, values) => (0..b.len())
-                .filter(|&i| !values[i].is_nan())
+                .filter(|&i| !values[i].is_empty())
                 .map(|i| b.key(i))
                 .collect(),
             Cells::Sparse(m) => m.keys().copied().collect(),
@@ -128,9 +139,9 @@ impl Cells {
     }
 
     /// `values[i]` for `cells[i]`, in a grid of the same shape as `self`.
-    fn like(&self, cells: &[[i64; 2]], values: Vec<f64>) -> Cells {
+    fn like<U: Slot>(&self, cells: &[[i64; 2]], values: Vec<U>) -> Cells<U> {
         let mut out = match self {
-            Cells::Dense(b, _) => Cells::Dense(*b, vec![f64::NAN; b.len()]),
+            Cells::Dense(b, _) => Cells::Dense(*b, vec![U::EMPTY; b.len()]),
             Cells::Sparse(m) => Cells::Sparse(HashMap::with_capacity_and_hasher(
                 m.len(),
                 Default::default(),
@@ -143,15 +154,15 @@ impl Cells {
     }
 
     #[inline]
-    fn get(&self, c: [i64; 2]) -> Option<f64> {
+    fn get(&self, c: [i64; 2]) -> Option<T> {
         match self {
-            Cells::Dense(b, values) => b.index(&c).map(|i| values[i]).filter(|v| !v.is_nan()),
+            Cells::Dense(b, values) => b.index(&c).map(|i| values[i]).filter(|v| !v.is_empty()),
             Cells::Sparse(m) => m.get(&c).copied(),
         }
     }
 
     /// Sets the value of `c`, which must lie in the grid's box when dense.
-    fn set(&mut self, c: [i64; 2], v: f64) {
+    fn set(&mut self, c: [i64; 2], v: T) {
         match self {
             Cells::Dense(b, values) => {
                 values[b.index(&c).expect("a cell of the grid's box")] = v;
@@ -160,6 +171,39 @@ impl Cells {
                 m.insert(c, v);
             }
         }
+    }
+}
+
+/// The smoothed surface over one cell: `z = a + b u + c v` at offsets `(u, v)` from the
+/// cell's centre, in cells, bounded to `mean ± 2` cells (the mean of the neighbourhood's
+/// minima) so that an ill-conditioned fit cannot run away.
+#[derive(Debug, Clone, Copy)]
+struct Plane {
+    a: f64,
+    b: f64,
+    c: f64,
+    mean: f64,
+    /// How far the plane may stray from the mean, metres (0: the mean itself).
+    reach_m: f64,
+}
+
+impl Slot for Plane {
+    const EMPTY: Plane = Plane {
+        a: f64::NAN,
+        b: 0.0,
+        c: 0.0,
+        mean: f64::NAN,
+        reach_m: 0.0,
+    };
+    fn is_empty(&self) -> bool {
+        self.mean.is_nan()
+    }
+}
+
+impl Plane {
+    #[inline]
+    fn at(&self, u: f64, v: f64) -> f64 {
+        (self.a + self.b * u + self.c * v).clamp(self.mean - self.reach_m, self.mean + self.reach_m)
     }
 }
 
@@ -228,53 +272,122 @@ impl GroundSurface {
     }
 
     /// Ground height under (x, y): a least-squares plane through the opened minima of the
-    /// 3x3 cells around the point, evaluated at it; `None` far from any data or at a
-    /// non-finite position.
+    /// 3x3 cells around the point's cell, evaluated at the point; `None` far from any data
+    /// or at a non-finite position.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
+        let (cell, [u, v]) = self.cell_of(x, y)?;
+        Some(self.plane(cell)?.at(u, v))
+    }
+
+    /// The cell under (x, y) and the offset of the point from its centre, in cells.
+    #[inline]
+    fn cell_of(&self, x: f64, y: f64) -> Option<([i64; 2], [f64; 2])> {
         let fx = (x - self.origin[0]) / self.cell_m;
         let fy = (y - self.origin[1]) / self.cell_m;
         if !(fx.is_finite() && fy.is_finite()) {
             return None;
         }
-        let (cx, cy) = (fx.floor() as i64, fy.floor() as i64);
-        // Plane z = a + b u + c v in cell-centre coordinates relative to the point.
-        let mut s = [[0.0f64; 3]; 3];
+        let (cx, cy) = (fx.floor(), fy.floor());
+        Some(([cx as i64, cy as i64], [fx - cx - 0.5, fy - cy - 0.5]))
+    }
+
+    /// The plane (see [`Plane`]) fitted over the opened minima of the 3x3 cells around
+    /// `cell`; `None` when none of them holds one. Fewer than four cells give their mean
+    /// (up to three centres of a 3x3 block may lie on a line; four never do).
+    fn plane(&self, [cx, cy]: [i64; 2]) -> Option<Plane> {
+        // The normal equations in integer cell offsets: their matrix is exact, and so is
+        // the determinant (never zero from four cells on; tested all the same).
+        let mut s = [[0i64; 3]; 3];
         let mut t = [0.0f64; 3];
-        let mut n = 0;
-        for dy in -1..=1 {
-            for dx in -1..=1 {
+        for dy in -1..=1i64 {
+            for dx in -1..=1i64 {
                 let (Some(nx), Some(ny)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
                     continue;
                 };
                 if let Some(z) = self.opened.get([nx, ny]) {
-                    let u = nx as f64 + 0.5 - fx;
-                    let v = ny as f64 + 0.5 - fy;
-                    let row = [1.0, u, v];
+                    let row = [1, dx, dy];
                     for a in 0..3 {
                         for b in 0..3 {
                             s[a][b] += row[a] * row[b];
                         }
-                        t[a] += row[a] * z;
+                        t[a] += row[a] as f64 * z;
                     }
-                    n += 1;
                 }
             }
         }
+        let n = s[0][0];
         if n == 0 {
             return None;
         }
-        let m = nalgebra::Matrix3::from_fn(|a, b| s[a][b]);
-        if n >= 4 {
-            if let Some(sol) = m.lu().solve(&nalgebra::Vector3::from(t)) {
-                if sol[0].is_finite() {
-                    // The plane's value at the point, bounded by the neighbourhood's range
-                    // so that an ill-conditioned fit cannot run away.
-                    let mean = t[0] / s[0][0];
-                    return Some(sol[0].clamp(mean - 2.0 * self.cell_m, mean + 2.0 * self.cell_m));
-                }
-            }
+        let mean = t[0] / n as f64;
+        let flat = Plane {
+            a: mean,
+            b: 0.0,
+            c: 0.0,
+            mean,
+            reach_m: 0.0,
+        };
+        // The adjugate (integer) over the determinant solves the symmetric system.
+        let cof = |r: [usize; 2], c: [usize; 2]| {
+            s[r[0]][c[0]] * s[r[1]][c[1]] - s[r[0]][c[1]] * s[r[1]][c[0]]
+        };
+        let adj = [
+            [
+                cof([1, 2], [1, 2]),
+                -cof([0, 2], [1, 2]),
+                cof([0, 1], [1, 2]),
+            ],
+            [
+                -cof([1, 2], [0, 2]),
+                cof([0, 2], [0, 2]),
+                -cof([0, 1], [0, 2]),
+            ],
+            [
+                cof([1, 2], [0, 1]),
+                -cof([0, 2], [0, 1]),
+                cof([0, 1], [0, 1]),
+            ],
+        ];
+        let det = s[0][0] * adj[0][0] + s[0][1] * adj[1][0] + s[0][2] * adj[2][0];
+        if n < 4 || det == 0 {
+            return Some(flat);
         }
-        Some(t[0] / s[0][0])
+        let sol: [f64; 3] = std::array::from_fn(|r| {
+            (adj[r][0] as f64 * t[0] + adj[r][1] as f64 * t[1] + adj[r][2] as f64 * t[2])
+                / det as f64
+        });
+        if !sol.iter().all(|v| v.is_finite()) {
+            return Some(flat);
+        }
+        Some(Plane {
+            a: sol[0],
+            b: sol[1],
+            c: sol[2],
+            mean,
+            reach_m: 2.0 * self.cell_m,
+        })
+    }
+
+    /// [`height_at`](Self::height_at) of every point, each cell's plane fitted once.
+    fn heights(&self, points: &[[f64; 3]]) -> Vec<Option<f64>> {
+        let cells = self.opened.occupied();
+        let planes: Vec<Plane> = cells
+            .par_iter()
+            .map(|&c| self.plane(c).expect("an occupied cell has a plane"))
+            .collect();
+        let planes = self.opened.like(&cells, planes);
+        points
+            .par_iter()
+            .map(|p| {
+                let (cell, [u, v]) = self.cell_of(p[0], p[1])?;
+                // A point off the occupied cells (one that took no part in the fit) finds
+                // its plane the long way.
+                match planes.get(cell) {
+                    Some(plane) => Some(plane.at(u, v)),
+                    None => Some(self.plane(cell)?.at(u, v)),
+                }
+            })
+            .collect()
     }
 }
 
@@ -347,6 +460,51 @@ mod tests {
         assert!(recall > 0.99, "recall {recall}");
         assert!(precision > 0.98, "precision {precision} ({fp} false)");
         assert_eq!(car_kept, car, "every car point, sills included, is kept");
+    }
+
+    /// A sloping plane is its own surface, whatever the point's place in its cell, and the
+    /// per-cell planes of `heights` give exactly what `height_at` gives; a strip one cell
+    /// wide (collinear centres) takes the mean of its cells.
+    #[test]
+    fn planes_reproduce_a_slope_and_match_height_at() {
+        let g = |x: f64, y: f64| 12.0 + 0.04 * (x - 600_000.0) - 0.03 * (y - 5_000_000.0);
+        let mut pts = Vec::new();
+        for i in 0..120 {
+            for j in 0..120 {
+                let (x, y) = (600_000.0 + i as f64 * 0.25, 5_000_000.0 + j as f64 * 0.25);
+                pts.push([x, y, g(x, y)]);
+            }
+        }
+        let params = GroundParams {
+            window_m: 0.0,
+            ..GroundParams::default()
+        };
+        let surface = GroundSurface::fit(&pts, &params);
+        let heights = surface.heights(&pts);
+        for (p, h) in pts.iter().zip(&heights) {
+            let at = surface.height_at(p[0], p[1]);
+            assert_eq!(h.map(f64::to_bits), at.map(f64::to_bits), "at {p:?}");
+            // Each cell's minimum is its lowest corner's sample, a fixed offset below the
+            // plane through the centres: the fit recovers the slope itself exactly.
+            let inner = (600_001.0..600_029.0).contains(&p[0])
+                && (5_000_001.0..5_000_029.0).contains(&p[1]);
+            if inner {
+                let lowest = g(p[0].floor(), p[1].floor() + 0.75);
+                let centre = g(p[0].floor() + 0.5, p[1].floor() + 0.5);
+                let expect = g(p[0], p[1]) - (centre - lowest);
+                assert!(
+                    (at.unwrap() - expect).abs() < 1e-9,
+                    "at {p:?}: {at:?} vs {expect}"
+                );
+            }
+        }
+        // One row of cells: the centres are collinear, the height is the mean of three.
+        let strip: Vec<[f64; 3]> = (0..40)
+            .map(|i| [700_000.0 + i as f64 * 0.25, 10.5, (i / 4) as f64])
+            .collect();
+        let surface = GroundSurface::fit(&strip, &params);
+        assert_eq!(surface.height_at(700_004.5, 10.5), Some(4.0));
+        assert_eq!(surface.heights(&strip)[18], Some(4.0));
     }
 
     /// The dense grid of a tile and the hash map of a scattered cloud give the same surface:
