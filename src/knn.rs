@@ -72,6 +72,7 @@ impl LocalTree {
         let mut nodes = Vec::with_capacity(2 * points.len() / LEAF_MAX + 1);
         if !entries.is_empty() {
             build(&mut entries, 0, &mut nodes);
+            refit_inner_boxes(&mut nodes);
         }
         let rel = entries.iter().map(|e| e.p).collect();
         let ids = entries.iter().map(|e| e.id).collect();
@@ -600,13 +601,11 @@ struct Entry {
 }
 
 /// Builds the subtree over `entries` (entries `start..` of the final order) into `nodes`.
+/// A leaf gets its tight box here; an inner node's box is left empty for
+/// [`refit_inner_boxes`] to join from its children once the whole tree stands.
 fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
-    let (lo, hi) = tight_box(entries.iter().map(|e| &e.p));
-    let dim = (0..3)
-        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
-        .unwrap_or(0);
-    // A leaf when small, or when all the points coincide (however many).
-    if entries.len() <= LEAF_MAX || !(hi[dim] > lo[dim]) {
+    let leaf = |nodes: &mut Vec<Node>, entries: &[Entry]| {
+        let (lo, hi) = tight_box(entries.iter().map(|e| &e.p));
         nodes.push(Node {
             lo,
             hi,
@@ -614,16 +613,35 @@ fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
             b: (start + entries.len()) as u32,
             dim: LEAF,
         });
-        return;
+    };
+    if entries.len() <= LEAF_MAX {
+        return leaf(nodes, entries);
     }
+    // The split axis is the widest of a strided sample of the points: their spread picks
+    // the axis as well as all of them do, in a fraction of the reads. Only when the sample
+    // has no spread at all do all the points decide (a leaf when they coincide, however
+    // many).
+    let stride = (entries.len() / SPLIT_SAMPLE).max(1);
+    let widest = |(lo, hi): ([f64; 3], [f64; 3])| {
+        (0..3)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])).then(b.cmp(&a)))
+            .filter(|&d| hi[d] > lo[d])
+    };
+    let dim = match widest(tight_box(entries.iter().step_by(stride).map(|e| &e.p))) {
+        Some(d) => d,
+        None => match widest(tight_box(entries.iter().map(|e| &e.p))) {
+            Some(d) => d,
+            None => return leaf(nodes, entries),
+        },
+    };
     let mid = entries.len() / 2;
     entries.select_nth_unstable_by(mid, |a, b| {
         a.p[dim].total_cmp(&b.p[dim]).then(a.id.cmp(&b.id))
     });
     let me = nodes.len();
     nodes.push(Node {
-        lo,
-        hi,
+        lo: [f64::INFINITY; 3],
+        hi: [f64::NEG_INFINITY; 3],
         a: 0,
         b: 0,
         dim: dim as u8,
@@ -654,6 +672,21 @@ fn build(entries: &mut [Entry], start: usize, nodes: &mut Vec<Node>) {
     }
 }
 
+/// Points sampled (at most, about) to pick a node's split axis.
+const SPLIT_SAMPLE: usize = 64;
+
+/// Sets every inner node's box of `nodes` (in preorder) to the union of its children's.
+fn refit_inner_boxes(nodes: &mut [Node]) {
+    // Children first: they follow their parent.
+    for i in (0..nodes.len()).rev() {
+        if nodes[i].dim != LEAF {
+            let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
+            nodes[i].lo = std::array::from_fn(|d| l.lo[d].min(r.lo[d]));
+            nodes[i].hi = std::array::from_fn(|d| l.hi[d].max(r.hi[d]));
+        }
+    }
+}
+
 /// Points from which a subtree's halves are built in parallel.
 const PARALLEL_BUILD_MIN: usize = 1 << 15;
 
@@ -673,19 +706,10 @@ fn append_subtree(nodes: &mut Vec<Node>, sub: Vec<Node>) {
 /// to the tight box of its points; a leaf without points gets an empty box (infinite bounds:
 /// every distance to it is +inf).
 fn refit_boxes(nodes: &mut [Node], rel: &[[f64; 3]]) {
-    // Children first: they follow their parent.
-    for i in (0..nodes.len()).rev() {
-        let (lo, hi) = if nodes[i].dim == LEAF {
-            tight_box(&rel[nodes[i].a as usize..nodes[i].b as usize])
-        } else {
-            let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
-            (
-                std::array::from_fn(|d| l.lo[d].min(r.lo[d])),
-                std::array::from_fn(|d| l.hi[d].max(r.hi[d])),
-            )
-        };
-        (nodes[i].lo, nodes[i].hi) = (lo, hi);
+    for n in nodes.iter_mut().filter(|n| n.dim == LEAF) {
+        (n.lo, n.hi) = tight_box(&rel[n.a as usize..n.b as usize]);
     }
+    refit_inner_boxes(nodes);
 }
 
 /// The tight box `(lo, hi)` of `points`; of none, the empty box (infinite bounds).
