@@ -242,6 +242,30 @@ impl Camera {
         ray.iter().all(|c| c.is_finite()).then_some(ray)
     }
 
+    /// A bound on how far off the optical axis the camera sees: the tangent of the angle
+    /// between the axis and the ray of any pixel of the image, at most. It is the largest
+    /// over the rays of the image's border (the farthest ray of the image lies on it),
+    /// sampled every 1/16 of each side, with 2% to spare for the rays between samples.
+    /// A ray beyond it is outside the image, or reaches the image only past the fold of a
+    /// strong distortion, which no real pixel sees.
+    ///
+    /// `None` when a pixel of the border cannot be unprojected (a fold inside the image, a
+    /// fisheye past 90 degrees, a camera whose parameters do not match its model): no bound.
+    pub fn max_off_axis_tan(&self) -> Option<f64> {
+        const SAMPLES_PER_SIDE: usize = 16;
+        let (w, h) = (self.width as f64, self.height as f64);
+        let mut max_tan = 0.0f64;
+        for i in 0..=SAMPLES_PER_SIDE {
+            let t = i as f64 / SAMPLES_PER_SIDE as f64;
+            for px in [[t * w, 0.0], [t * w, h], [0.0, t * h], [w, t * h]] {
+                let ray = self.unproject(px)?;
+                max_tan = max_tan.max(ray[0].hypot(ray[1]) / ray[2]);
+            }
+        }
+        let bound = max_tan * 1.02;
+        (bound.is_finite() && bound > 0.0).then_some(bound)
+    }
+
     /// Whether `px` lies in the image, `[0, width] x [0, height]` (COLMAP's convention).
     pub fn in_image(&self, px: [f64; 2]) -> bool {
         px[0] >= 0.0 && px[0] <= self.width as f64 && px[1] >= 0.0 && px[1] <= self.height as f64
@@ -516,6 +540,55 @@ mod tests {
             height,
             params: params.to_vec(),
         }
+    }
+
+    /// Every pixel's ray lies within the off-axis bound; for the synthetic rig's cameras
+    /// (whose distortion has no fold) every ray beyond it projects outside the image.
+    #[test]
+    fn rays_of_the_image_lie_within_the_off_axis_bound() {
+        let mut cams = wide_angle_cameras();
+        cams.extend(crate::synth::traverse::rig_cameras());
+        for c in &cams {
+            let bound = c
+                .max_off_axis_tan()
+                .unwrap_or_else(|| panic!("{:?} has a bound", c.model));
+            let mut widest = 0.0f64;
+            for i in 0..=40 {
+                for j in 0..=40 {
+                    let px = [
+                        c.width as f64 * i as f64 / 40.0,
+                        c.height as f64 * j as f64 / 40.0,
+                    ];
+                    let ray = c.unproject(px).unwrap();
+                    let tan = ray[0].hypot(ray[1]) / ray[2];
+                    assert!(
+                        tan <= bound,
+                        "{:?}: pixel {px:?} at {tan} beyond {bound}",
+                        c.model
+                    );
+                    widest = widest.max(tan);
+                }
+            }
+            // The corners are on the grid: the bound is the corners' ray with its margin.
+            assert!(
+                bound <= widest * 1.03,
+                "{:?}: {bound} against {widest}",
+                c.model
+            );
+        }
+        for c in crate::synth::traverse::rig_cameras() {
+            let bound = c.max_off_axis_tan().unwrap();
+            for k in 0..2000 {
+                let angle = k as f64 * 0.0137;
+                let tan = bound * (1.0 + (k % 50) as f64 * 0.04);
+                let p = [tan * angle.cos(), tan * angle.sin(), 1.0];
+                let inside = c.project(p).is_some_and(|px| c.in_image(px));
+                assert!(!inside, "ray at {tan} (bound {bound}) lands in the image");
+            }
+        }
+        // No bound where the border cannot be unprojected.
+        let broken = cam(CameraModel::SimpleRadial, 100, 100, &[50.0, 50.0]);
+        assert_eq!(broken.max_off_axis_tan(), None);
     }
 
     /// A 2464 x 2056 wide-angle camera with realistic distortion for every model.

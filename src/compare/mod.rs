@@ -885,16 +885,14 @@ fn direction(
             kind_name(kind)
         ));
     }
-    let centres: Vec<[f64; 3]>;
+    // The other traversal's cameras, for every field-of-view check of this direction.
+    let r_views = visibility::ViewIndex::new(r.views, origin);
     let rays: Option<visibility::RaySet<'_>> = match r.tracks {
-        Some(tracks) if cfg.free_space_check && !r.views.is_empty() => {
-            centres = r.views.iter().map(|v| v.pose.center()).collect();
-            Some(visibility::RaySet {
-                centres: &centres,
-                points: &r.cloud.xyz,
-                tracks,
-            })
-        }
+        Some(tracks) if cfg.free_space_check && !r.views.is_empty() => Some(visibility::RaySet {
+            centres: r_views.centres(),
+            points: &r.cloud.xyz,
+            tracks,
+        }),
         _ => {
             if cfg.free_space_check {
                 warnings.push(format!(
@@ -916,7 +914,7 @@ fn direction(
         &cand_kept,
         q,
         pq,
-        r,
+        &r_views,
         pr,
         rays.as_ref(),
         Some(&cand_far),
@@ -1000,7 +998,7 @@ fn direction(
                 &far_kept,
                 q,
                 pq,
-                r,
+                &r_views,
                 pr,
                 None,
                 None,
@@ -1159,7 +1157,7 @@ fn check_visibility(
     kept: &[usize],
     q: &Traversal<'_>,
     pq: &Prepared,
-    r: &Traversal<'_>,
+    r_views: &visibility::ViewIndex<'_>,
     pr: &Prepared,
     rays: Option<&visibility::RaySet<'_>>,
     far: Option<&[bool]>,
@@ -1170,7 +1168,7 @@ fn check_visibility(
     let points: Vec<[f64; 3]> = kept.iter().map(|&j| pq.kept_xyz[j]).collect();
     let mut keep = vec![true; points.len()];
     let mut fov = None;
-    let view_check = cfg.fov_check && !r.views.is_empty();
+    let view_check = cfg.fov_check && !r_views.is_empty();
     let test = visibility::ViewTest {
         range_m,
         max_incidence_deg: cfg.fov_max_incidence_deg,
@@ -1199,10 +1197,9 @@ fn check_visibility(
             &points,
             normals.as_deref(),
             outward.as_deref(),
-            r.views,
+            r_views,
             &test,
             pr.occupancy.as_ref(),
-            origin,
         );
         keep = seen.iter().map(|s| s.front).collect();
         fov = Some(seen.iter().map(|s| s.any).collect());

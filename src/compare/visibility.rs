@@ -21,6 +21,7 @@ use rayon::prelude::*;
 use super::keybox::KeyBox;
 use super::knn::{sub, LocalTree};
 use super::View;
+use crate::camera::Camera;
 use crate::sfm::PreparedPose;
 
 /// Cameras [`seen_by`] tries before it searches the whole range.
@@ -55,6 +56,66 @@ pub struct Seen {
     pub front: bool,
 }
 
+/// A traversal's views as the field-of-view check reads them, worked out once per
+/// comparison direction rather than per check: each camera's centre, projection-ready pose,
+/// viewing axis and off-axis bound, and a tree over the centres.
+pub struct ViewIndex<'a> {
+    views: &'a [View],
+    centres: Vec<[f64; 3]>,
+    poses: Vec<PreparedPose>,
+    axes: Vec<[f64; 3]>,
+    /// Per view, the square of its camera's [`Camera::max_off_axis_tan`] (`None`: no bound).
+    off_axis_sq: Vec<Option<f64>>,
+    tree: LocalTree,
+}
+
+impl<'a> ViewIndex<'a> {
+    /// The index of `views`, its tree relative to `origin`.
+    pub fn new(views: &'a [View], origin: [f64; 3]) -> Self {
+        let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
+        let tree = LocalTree::new(&centres, origin);
+        ViewIndex {
+            views,
+            poses: views.iter().map(|v| v.pose.prepared()).collect(),
+            axes: views.iter().map(|v| v.pose.viewing_direction()).collect(),
+            off_axis_sq: off_axis_bounds_sq(views),
+            centres,
+            tree,
+        }
+    }
+
+    /// Whether there are no views.
+    pub fn is_empty(&self) -> bool {
+        self.views.is_empty()
+    }
+
+    /// The views' camera centres, in their order.
+    pub fn centres(&self) -> &[[f64; 3]] {
+        &self.centres
+    }
+}
+
+/// Per view, the square of its camera's [`Camera::max_off_axis_tan`], worked out once per
+/// distinct camera (views share their camera's id; a model with one camera per image has
+/// as many as views).
+fn off_axis_bounds_sq(views: &[View]) -> Vec<Option<f64>> {
+    let mut known: HashMap<u32, Vec<(&Camera, Option<f64>)>> = HashMap::new();
+    views
+        .iter()
+        .map(|v| {
+            let same_id = known.entry(v.camera.id).or_default();
+            match same_id.iter().find(|(c, _)| **c == v.camera) {
+                Some(&(_, b)) => b,
+                None => {
+                    let b = v.camera.max_off_axis_tan().map(|t| t * t);
+                    same_id.push((&v.camera, b));
+                    b
+                }
+            }
+        })
+        .collect()
+}
+
 /// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
 /// it: for each point, whether at least `test.min_views` views have it in front of the
 /// camera, inside the image, within `test.range_m` of the camera centre and, where
@@ -67,21 +128,29 @@ pub struct Seen {
 /// normal, does not count either: it would look at the back of a facade, through the
 /// building.
 ///
+/// A camera's field of view ends at the rays of its image's border (with
+/// [`Camera::max_off_axis_tan`]'s margin): a ray beyond them is refused before the
+/// projection, which would also refuse it, except past the fold of a strong distortion,
+/// where it would map a ray no pixel sees back into the image.
+///
 /// Returns, per point, whether enough cameras see it at all ([`Seen::any`]) and whether
 /// enough of them also pass the facing test ([`Seen::front`]), in one pass over the cameras.
 pub fn seen_by(
     points: &[[f64; 3]],
     normals: Option<&[[f32; 3]]>,
     outward: Option<&[[f32; 3]]>,
-    views: &[View],
+    index: &ViewIndex<'_>,
     test: &ViewTest,
     occupancy: Option<&Occupancy>,
-    origin: [f64; 3],
 ) -> Vec<Seen> {
-    let centres: Vec<[f64; 3]> = views.iter().map(|v| v.pose.center()).collect();
-    let poses: Vec<PreparedPose> = views.iter().map(|v| v.pose.prepared()).collect();
-    let axes: Vec<[f64; 3]> = views.iter().map(|v| v.pose.viewing_direction()).collect();
-    let tree = LocalTree::new(&centres, origin);
+    let ViewIndex {
+        views,
+        centres,
+        poses,
+        axes,
+        off_axis_sq,
+        tree,
+    } = index;
     let cos_min = test.max_incidence_deg.to_radians().cos();
     let incidence = test.max_incidence_deg < 90.0;
     let cos_facing = test.max_facing_deg.to_radians().cos();
@@ -103,7 +172,17 @@ pub fn seen_by(
                 // -1 mm; the projection's own depth differs from this one by rounding, far
                 // below that) is refused here, before the projection would refuse it.
                 let a = axes[c];
-                if d[0] * a[0] + d[1] * a[1] + d[2] * a[2] > BEHIND_M {
+                let along = d[0] * a[0] + d[1] * a[1] + d[2] * a[2];
+                if along > BEHIND_M {
+                    return (false, false);
+                }
+                // Nor is a point farther off the axis than any ray of the image (the bound
+                // has room for the rounding of this lateral distance): most cameras in range
+                // look elsewhere, and this costs less than the projection.
+                if off_axis_sq[c].is_some_and(|t_sq| {
+                    let lateral_sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - along * along;
+                    lateral_sq > t_sq * along * along
+                }) {
                     return (false, false);
                 }
                 let cos_to = |n: [f32; 3]| {
@@ -591,10 +670,9 @@ mod tests {
             &pts,
             None,
             None,
-            &[view.clone()],
+            &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
             &paper,
             None,
-            [0.0; 3],
         ));
         assert_eq!(seen, vec![true, false, false, false]);
         // The viewing angle: a wall facing the camera is seen, one seen edge-on (its normal
@@ -609,10 +687,9 @@ mod tests {
             &ahead,
             Some(&normals),
             None,
-            &[view.clone()],
+            &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
             &angle,
             None,
-            [0.0; 3],
         ));
         assert_eq!(seen, vec![true, false, true]);
         // The number of views: one camera does not make two.
@@ -625,10 +702,9 @@ mod tests {
                 &ahead,
                 None,
                 None,
-                &[view.clone()],
+                &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
                 &two,
                 None,
-                [0.0; 3]
             )),
             vec![false; 3]
         );
@@ -644,10 +720,9 @@ mod tests {
                 &ahead,
                 None,
                 None,
-                &[view.clone(), beside],
+                &ViewIndex::new(&[view.clone(), beside], [0.0; 3]),
                 &two,
                 None,
-                [0.0; 3]
             )),
             vec![true; 3]
         );
@@ -668,10 +743,9 @@ mod tests {
                 &ahead,
                 None,
                 Some(&sides),
-                &one,
+                &ViewIndex::new(&one, [0.0; 3]),
                 test,
                 None,
-                [0.0; 3],
             ))
         };
         assert_eq!(seen(&front), vec![true, true, false, true]);
@@ -683,6 +757,39 @@ mod tests {
             vec![true, true, false, false]
         );
         assert_eq!(seen(&paper), vec![true; 4]);
+    }
+
+    /// A strong barrel distortion folds rays far off the axis back into the image; the
+    /// check refuses them (no pixel sees them) and keeps the rays of the image.
+    #[test]
+    fn rays_past_the_fold_are_not_seen() {
+        let view = View {
+            camera: Camera {
+                id: 1,
+                model: CameraModel::SimpleRadial,
+                width: 640,
+                height: 480,
+                params: vec![500.0, 320.0, 240.0, -0.1],
+            },
+            pose: Pose::identity(),
+        };
+        // tan 3 off the axis: r (1 - 0.1 r^2) = 0.3, well inside the image once folded.
+        let folded = [30.0, 0.0, 10.0];
+        let px = view.camera.project(folded).unwrap();
+        assert!(
+            view.camera.in_image(px),
+            "the projection alone lets it in: {px:?}"
+        );
+        let pts = [folded, [5.0, 0.0, 10.0], [0.0, 0.0, 10.0]];
+        let test = ViewTest {
+            range_m: 100.0,
+            max_incidence_deg: 90.0,
+            min_views: 1,
+            max_facing_deg: 180.0,
+        };
+        let index = ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]);
+        let seen = front_of(seen_by(&pts, None, None, &index, &test, None));
+        assert_eq!(seen, vec![false, true, true]);
     }
 
     /// The bitset of a small box and the hash set of a scattered one hold the same voxels.
