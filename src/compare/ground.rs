@@ -23,7 +23,7 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
-use super::keybox::KeyBox;
+use super::keybox::{floor_i64, KeyBox};
 use super::visibility::VoxelHasher;
 
 /// Parameters of [`classify_ground`].
@@ -215,8 +215,8 @@ impl GroundSurface {
         let origin = [0.0; 2];
         let key = |p: &[f64; 3]| {
             [
-                ((p[0] - origin[0]) / cell_m).floor() as i64,
-                ((p[1] - origin[1]) / cell_m).floor() as i64,
+                floor_i64((p[0] - origin[0]) / cell_m),
+                floor_i64((p[1] - origin[1]) / cell_m),
             ]
         };
         let finite = |p: &&[f64; 3]| p.iter().all(|c| c.is_finite());

@@ -6,6 +6,20 @@
 //! way. The arithmetic is checked: keys near `i64::MIN`/`MAX` (saturated from far or
 //! infinite positions) fall outside the box, never wrap into it.
 
+/// `x.floor() as i64`, the key of the unit cell that holds `x`, for every `x` (NaN gives 0,
+/// values beyond the range saturate), without the library call that x86-64's baseline
+/// instruction set (no SSE4.1 rounding) makes of `floor`: a truncation and a compare.
+#[inline]
+pub(crate) fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    // Truncation rounds a negative non-integer up; below -2^63 it saturates at the minimum.
+    if (t as f64) > x {
+        t.saturating_sub(1)
+    } else {
+        t
+    }
+}
+
 /// The bounding box of some `N`-dimensional integer keys, indexed first axis fastest.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct KeyBox<const N: usize> {
@@ -74,6 +88,54 @@ impl<const N: usize> KeyBox<N> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn floor_i64_is_floor_as_i64() {
+        let mut values = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            -1.0 - f64::EPSILON,
+            1e-300,
+            -1e-300,
+            4_503_599_627_370_495.5,
+            -4_503_599_627_370_495.5,
+            9_007_199_254_740_993.0,
+            -9_007_199_254_740_993.0,
+            9.223_372_036_854_775e18,
+            -9.223_372_036_854_775e18,
+            9.3e18,
+            -9.3e18,
+            1e300,
+            -1e300,
+            f64::MAX,
+            f64::MIN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+        ];
+        values.extend([i64::MIN as f64, i64::MAX as f64, -(2f64.powi(63)) - 4096.0]);
+        let mut h = 7u64;
+        for _ in 0..100_000 {
+            h = h
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let x = f64::from_bits(h);
+            values.push(x);
+            values.push(((h >> 11) as f64 / (1u64 << 40) as f64 - 4096.0) * 3.7);
+        }
+        for x in values {
+            assert_eq!(
+                floor_i64(x),
+                x.floor() as i64,
+                "at {x:e} ({:#x})",
+                x.to_bits()
+            );
+        }
+    }
 
     #[test]
     fn indices_cover_the_box_once_and_refuse_the_rest() {

@@ -18,7 +18,7 @@ use std::hash::{BuildHasherDefault, Hasher};
 
 use rayon::prelude::*;
 
-use super::keybox::KeyBox;
+use super::keybox::{floor_i64, KeyBox};
 use super::knn::{sub, LocalTree};
 use super::View;
 use crate::camera::Camera;
@@ -473,9 +473,9 @@ fn walk_voxels(
         from[2] + dir[2] * t0,
     ];
     let mut cell = [
-        (start[0] / v).floor() as i64,
-        (start[1] / v).floor() as i64,
-        (start[2] / v).floor() as i64,
+        floor_i64(start[0] / v),
+        floor_i64(start[1] / v),
+        floor_i64(start[2] / v),
     ];
     let mut step = [0i64; 3];
     let mut t_max = [f64::INFINITY; 3];
@@ -624,9 +624,9 @@ fn length(d: [f64; 3]) -> f64 {
 /// The voxel (side `v`) of a position.
 fn voxel_key(r: [f64; 3], v: f64) -> [i64; 3] {
     [
-        (r[0] / v).floor() as i64,
-        (r[1] / v).floor() as i64,
-        (r[2] / v).floor() as i64,
+        floor_i64(r[0] / v),
+        floor_i64(r[1] / v),
+        floor_i64(r[2] / v),
     ]
 }
 
