@@ -352,23 +352,28 @@ pub fn free_space_hits(
         (hi[1] + 1) as f64 * v,
         (hi[2] + 1) as f64 * v,
     ];
-    // Coarse cells as wide as a ray's walked part can reach from its point to a candidate:
-    // a point whose 27 surrounding cells hold no candidate has no ray to walk. The set holds
-    // the candidates' cells and their 26 neighbours, so that each point asks once.
-    let coarse_m = (params.reach_m.min(params.max_range_m) + v * 3f64.sqrt()).max(v);
-    let coarse_key = |p: [f64; 3]| voxel_key(sub(p, origin), coarse_m);
-    let candidate_cells: VoxelSet = candidates.iter().map(|&c| coarse_key(c)).collect();
+    // A point's rays can reach a candidate only if the point lies within the walked part's
+    // length (plus a voxel diagonal) of it. Cells a third of that wide: a point is near when
+    // its cell comes within that distance of a candidate's cell, the cells within a ball of
+    // offsets around each candidate's (a fraction of the volume of the 27 cells of that
+    // width around it, which the test used before). The set holds those cells, so that each
+    // point asks once.
+    let reach_m = params.reach_m.min(params.max_range_m) + v * 3f64.sqrt();
+    let near_m = (reach_m / NEAR_CELLS_PER_REACH as f64).max(v);
+    let near_key = |p: [f64; 3]| voxel_key(sub(p, origin), near_m);
+    let candidate_cells: VoxelSet = candidates.iter().map(|&c| near_key(c)).collect();
+    let offsets = ball_offsets(near_m, reach_m);
     // (A neighbour beyond the keys' range is no cell any point has.)
     let near_cells = VoxelBits::new(candidate_cells.iter().flat_map(|k| {
-        (0..27).filter_map(move |o: i64| {
+        offsets.iter().filter_map(move |o| {
             Some([
-                k[0].checked_add(o % 3 - 1)?,
-                k[1].checked_add(o / 3 % 3 - 1)?,
-                k[2].checked_add(o / 9 - 1)?,
+                k[0].checked_add(o[0])?,
+                k[1].checked_add(o[1])?,
+                k[2].checked_add(o[2])?,
             ])
         })
     }));
-    let near = |p: [f64; 3]| near_cells.contains(&coarse_key(p));
+    let near = |p: [f64; 3]| near_cells.contains(&near_key(p));
     let n = rays.points.len().min(rays.tracks.len());
     let counts = (0..n)
         .into_par_iter()
@@ -405,6 +410,30 @@ pub fn free_space_hits(
             },
         );
     voxel_of.iter().map(|&s| counts[s]).collect()
+}
+
+/// Cells of [`free_space_hits`]' near test per walked length: a third.
+const NEAR_CELLS_PER_REACH: i64 = 3;
+
+/// The offsets (in cells of side `cell_m`) of the cells whose box comes within `reach_m` of
+/// the box of cell (0, 0, 0): those holding a point within `reach_m` of a point of it. The
+/// bound has a micrometre to spare for the rounding of the cell keys.
+fn ball_offsets(cell_m: f64, reach_m: f64) -> Vec<[i64; 3]> {
+    let span = (reach_m / cell_m).ceil() as i64 + 1;
+    let limit_sq = (reach_m + 1e-6) * (reach_m + 1e-6);
+    let gap = |o: i64| ((o.abs() - 1).max(0) as f64) * cell_m;
+    let mut out = Vec::new();
+    for x in -span..=span {
+        for y in -span..=span {
+            for z in -span..=span {
+                let (gx, gy, gz) = (gap(x), gap(y), gap(z));
+                if gx * gx + gy * gy + gz * gz <= limit_sq {
+                    out.push([x, y, z]);
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Walks one ray (local frame) through the voxel grid, counting the candidate voxels it
@@ -790,6 +819,38 @@ mod tests {
         let index = ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]);
         let seen = front_of(seen_by(&pts, None, None, &index, &test, None));
         assert_eq!(seen, vec![false, true, true]);
+    }
+
+    /// Two points within the reach lie in cells whose offset the ball holds, and the ball
+    /// holds well under the cube of offsets around it.
+    #[test]
+    fn ball_offsets_hold_every_pair_within_reach() {
+        use crate::synth::rng::hash_unit;
+        let (cell_m, reach_m) = (13.73 / 3.0, 13.73);
+        let offsets: HashSet<[i64; 3]> = ball_offsets(cell_m, reach_m).into_iter().collect();
+        assert!(
+            offsets.len() < 9 * 9 * 9 * 6 / 10,
+            "{} offsets",
+            offsets.len()
+        );
+        for i in 0..20_000 {
+            let u = |a| hash_unit(41, i, a, 0);
+            let p = [u(0) * 300.0 - 150.0, u(1) * 300.0 - 150.0, u(2) * 40.0];
+            // A direction and a length up to the reach (the last quarter at it exactly).
+            let d = [u(3) - 0.5, u(4) - 0.5, u(5) - 0.5];
+            let len = length(d);
+            let r = if i % 4 == 0 { reach_m } else { u(6) * reach_m };
+            let q = [0, 1, 2].map(|a| p[a] + d[a] / len * r);
+            if length(sub(q, p)) > reach_m {
+                continue;
+            }
+            let (kp, kq) = (voxel_key(p, cell_m), voxel_key(q, cell_m));
+            let o = [kq[0] - kp[0], kq[1] - kp[1], kq[2] - kp[2]];
+            assert!(
+                offsets.contains(&o),
+                "{p:?} and {q:?}: offset {o:?} missing"
+            );
+        }
     }
 
     /// The bitset of a small box and the hash set of a scattered one hold the same voxels.
