@@ -71,7 +71,8 @@ pub fn refine_by_normals(
     max_tilt_deg: f64,
 ) {
     let cos_min = max_tilt_deg.to_radians().cos();
-    let cand: Vec<usize> = (0..points.len()).filter(|&i| flags[i]).collect();
+    // In the tree's leaf order: neighbouring queries share their tree paths in the cache.
+    let cand: Vec<usize> = tree.leaf_order().filter(|&i| flags[i]).collect();
     let verdict: Vec<bool> = cand
         .par_iter()
         .map(|&i| {
