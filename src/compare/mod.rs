@@ -852,15 +852,14 @@ fn direction(
         Responses::All => filtered,
     };
     let above = |j: usize| filtered.above(j, cfg.tau_cd_m);
-    // Asked in the tree's leaf order: neighbouring queries share their tree paths in the
-    // cache. The flagged points are then put back in index order.
+    // Asked in the tree's leaf order, and so is the isolated-point test: neighbouring queries
+    // share their tree paths in the cache. The candidates are then put back in index order.
     let near: Vec<usize> = s_tree
         .leaf_order()
         .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
         .collect();
-    let mut flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
-    flagged.sort_unstable();
-    let cand: Vec<usize> = if cfg.isolated_removal {
+    let flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
+    let mut cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
             min_m: cfg.isolated_radius_m,
             spacing_factor: cfg.isolated_spacing_factor,
@@ -873,6 +872,7 @@ fn direction(
     } else {
         flagged
     };
+    cand.sort_unstable();
     if cfg.fov_check && r.views.is_empty() {
         warnings.push(format!(
             "{}: the other traversal has no cameras; field-of-view check skipped",
