@@ -95,7 +95,8 @@ pub struct GroundSurface {
 /// One value per occupied grid cell: a dense array over the occupied cells' bounding box
 /// where that box is small against the number of points (a tile), else a hash map
 /// (scattered clouds, whose box would be mostly empty), so memory stays within a few times
-/// the points' own either way.
+/// the points' own either way (a dense box holds at most two cells per point plus 65,536:
+/// 16 bytes per point of heights, 64 of planes, against a point's 24).
 enum Cells<T: Slot = f64> {
     /// Over the box; [`Slot::EMPTY`] marks a cell without a value.
     Dense(KeyBox<2>, Vec<T>),
@@ -177,15 +178,14 @@ impl<T: Slot> Cells<T> {
 
 /// The smoothed surface over one cell: `z = a + b u + c v` at offsets `(u, v)` from the
 /// cell's centre, in cells, bounded to `mean ± 2` cells (the mean of the neighbourhood's
-/// minima) so that an ill-conditioned fit cannot run away.
+/// minima) so that an ill-conditioned fit cannot run away. A neighbourhood too small for a
+/// plane has `b = c = 0` and `a = mean`: the mean itself.
 #[derive(Debug, Clone, Copy)]
 struct Plane {
     a: f64,
     b: f64,
     c: f64,
     mean: f64,
-    /// How far the plane may stray from the mean, metres (0: the mean itself).
-    reach_m: f64,
 }
 
 impl Slot for Plane {
@@ -194,7 +194,6 @@ impl Slot for Plane {
         b: 0.0,
         c: 0.0,
         mean: f64::NAN,
-        reach_m: 0.0,
     };
     fn is_empty(&self) -> bool {
         self.mean.is_nan()
@@ -202,9 +201,10 @@ impl Slot for Plane {
 }
 
 impl Plane {
+    /// The height at `(u, v)`; `reach_m` is the bound's half-width (two cells).
     #[inline]
-    fn at(&self, u: f64, v: f64) -> f64 {
-        (self.a + self.b * u + self.c * v).clamp(self.mean - self.reach_m, self.mean + self.reach_m)
+    fn at(&self, u: f64, v: f64, reach_m: f64) -> f64 {
+        (self.a + self.b * u + self.c * v).clamp(self.mean - reach_m, self.mean + reach_m)
     }
 }
 
@@ -277,7 +277,12 @@ impl GroundSurface {
     /// or at a non-finite position.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
         let (cell, [u, v]) = self.cell_of(x, y)?;
-        Some(self.plane(cell)?.at(u, v))
+        Some(self.plane(cell)?.at(u, v, self.reach_m()))
+    }
+
+    /// How far a cell's plane may stray from its neighbourhood's mean, metres: two cells.
+    fn reach_m(&self) -> f64 {
+        2.0 * self.cell_m
     }
 
     /// The cell under (x, y) and the offset of the point from its centre, in cells.
@@ -326,7 +331,6 @@ impl GroundSurface {
             b: 0.0,
             c: 0.0,
             mean,
-            reach_m: 0.0,
         };
         // The adjugate (integer) over the determinant solves the symmetric system.
         let cof = |r: [usize; 2], c: [usize; 2]| {
@@ -365,7 +369,6 @@ impl GroundSurface {
             b: sol[1],
             c: sol[2],
             mean,
-            reach_m: 2.0 * self.cell_m,
         })
     }
 
@@ -384,8 +387,8 @@ impl GroundSurface {
                 // A point off the occupied cells (one that took no part in the fit) finds
                 // its plane the long way.
                 match planes.get(cell) {
-                    Some(plane) => Some(plane.at(u, v)),
-                    None => Some(self.plane(cell)?.at(u, v)),
+                    Some(plane) => Some(plane.at(u, v, self.reach_m())),
+                    None => Some(self.plane(cell)?.at(u, v, self.reach_m())),
                 }
             })
             .collect()

@@ -308,8 +308,8 @@ pub struct FreeSpaceParams {
 
 /// For each of `candidates`, the number of rays of `rays` that pass through its voxel and
 /// end at least `margin_m` beyond it. Only the rays of points within `reach_m` and a voxel
-/// diagonal of some candidate can do so; the others are not walked (a coarse grid of the
-/// candidates says which), so the cost follows the points near the candidates.
+/// diagonal of some candidate can do so; the others are not walked (a grid of the cells near
+/// the candidates says which), so the cost follows the points near the candidates.
 pub fn free_space_hits(
     candidates: &[[f64; 3]],
     rays: &RaySet<'_>,
@@ -362,7 +362,11 @@ pub fn free_space_hits(
     let near_m = (reach_m / NEAR_CELLS_PER_REACH as f64).max(v);
     let near_key = |p: [f64; 3]| voxel_key(sub(p, origin), near_m);
     let candidate_cells: VoxelSet = candidates.iter().map(|&c| near_key(c)).collect();
-    let offsets = ball_offsets(near_m, reach_m);
+    let offsets = if near_m.is_finite() {
+        ball_offsets(near_m, reach_m)
+    } else {
+        Vec::new()
+    };
     // (A neighbour beyond the keys' range is no cell any point has.)
     let near_cells = VoxelBits::new(candidate_cells.iter().flat_map(|k| {
         offsets.iter().filter_map(move |o| {
@@ -373,7 +377,9 @@ pub fn free_space_hits(
             ])
         })
     }));
-    let near = |p: [f64; 3]| near_cells.contains(&near_key(p));
+    // (An unbounded reach, which the configuration refuses, makes every point near.)
+    let bounded = near_m.is_finite();
+    let near = |p: [f64; 3]| !bounded || near_cells.contains(&near_key(p));
     let n = rays.points.len().min(rays.tracks.len());
     let counts = (0..n)
         .into_par_iter()
