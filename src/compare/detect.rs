@@ -555,16 +555,23 @@ pub fn grow_gated(
     let mut hops = 0;
     while !frontier.is_empty() && hops < max_hops {
         hops += 1;
+        // Each search keeps only the points not reached yet (most of a dense neighbourhood
+        // was reached by the hop before).
         let found: Vec<Vec<usize>> = frontier
             .par_iter()
-            .map(|&i| tree.within_unsorted(full[i], radius_m))
+            .map(|&i| {
+                let mut out = Vec::new();
+                tree.any_within(full[i], radius_m, |j| {
+                    if state[j] == UNKNOWN && useful(j, hops) {
+                        out.push(j);
+                    }
+                    false
+                });
+                out
+            })
             .collect();
         // Sorted and deduplicated here, so the order of each search does not matter.
-        let mut cand: Vec<usize> = found
-            .into_iter()
-            .flatten()
-            .filter(|&j| state[j] == UNKNOWN && useful(j, hops))
-            .collect();
+        let mut cand: Vec<usize> = found.into_iter().flatten().collect();
         cand.sort_unstable();
         cand.dedup();
         let ok = eligible(&cand);
