@@ -85,11 +85,13 @@ pub fn refine_by_normals(
     }
 }
 
-/// The fitted ground surface: opened cell minima on a grid.
+/// The fitted ground surface: opened cell minima on a grid, and the plane of each occupied
+/// cell fitted over them.
 pub struct GroundSurface {
     cell_m: f64,
     origin: [f64; 2],
     opened: Cells,
+    planes: Cells<Plane>,
 }
 
 /// One value per occupied grid cell: a dense array over the occupied cells' bounding box
@@ -176,6 +178,84 @@ impl<T: Slot> Cells<T> {
     }
 }
 
+impl Cells {
+    /// The plane (see [`Plane`]) fitted over the values of the 3x3 cells around `cell` (the
+    /// opened minima, in a [`GroundSurface`]); `None` when none of them holds one. Fewer
+    /// than four cells give their mean (up to three centres of a 3x3 block may lie on a
+    /// line; four never do).
+    fn plane(&self, [cx, cy]: [i64; 2]) -> Option<Plane> {
+        // The normal equations in integer cell offsets: their matrix is exact, and so is
+        // the determinant (never zero from four cells on; tested all the same).
+        let mut s = [[0i64; 3]; 3];
+        let mut t = [0.0f64; 3];
+        for dy in -1..=1i64 {
+            for dx in -1..=1i64 {
+                let (Some(nx), Some(ny)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
+                    continue;
+                };
+                if let Some(z) = self.get([nx, ny]) {
+                    let row = [1, dx, dy];
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            s[a][b] += row[a] * row[b];
+                        }
+                        t[a] += row[a] as f64 * z;
+                    }
+                }
+            }
+        }
+        let n = s[0][0];
+        if n == 0 {
+            return None;
+        }
+        let mean = t[0] / n as f64;
+        let flat = Plane {
+            a: mean,
+            b: 0.0,
+            c: 0.0,
+            mean,
+        };
+        // The adjugate (integer) over the determinant solves the symmetric system.
+        let cof = |r: [usize; 2], c: [usize; 2]| {
+            s[r[0]][c[0]] * s[r[1]][c[1]] - s[r[0]][c[1]] * s[r[1]][c[0]]
+        };
+        let adj = [
+            [
+                cof([1, 2], [1, 2]),
+                -cof([0, 2], [1, 2]),
+                cof([0, 1], [1, 2]),
+            ],
+            [
+                -cof([1, 2], [0, 2]),
+                cof([0, 2], [0, 2]),
+                -cof([0, 1], [0, 2]),
+            ],
+            [
+                cof([1, 2], [0, 1]),
+                -cof([0, 2], [0, 1]),
+                cof([0, 1], [0, 1]),
+            ],
+        ];
+        let det = s[0][0] * adj[0][0] + s[0][1] * adj[1][0] + s[0][2] * adj[2][0];
+        if n < 4 || det == 0 {
+            return Some(flat);
+        }
+        let sol: [f64; 3] = std::array::from_fn(|r| {
+            (adj[r][0] as f64 * t[0] + adj[r][1] as f64 * t[1] + adj[r][2] as f64 * t[2])
+                / det as f64
+        });
+        if !sol.iter().all(|v| v.is_finite()) {
+            return Some(flat);
+        }
+        Some(Plane {
+            a: sol[0],
+            b: sol[1],
+            c: sol[2],
+            mean,
+        })
+    }
+}
+
 /// The smoothed surface over one cell: `z = a + b u + c v` at offsets `(u, v)` from the
 /// cell's centre, in cells, bounded to `mean ± 2` cells (the mean of the neighbourhood's
 /// minima) so that an ill-conditioned fit cannot run away. A neighbourhood too small for a
@@ -201,7 +281,7 @@ impl Slot for Plane {
 }
 
 impl Plane {
-    /// The height at `(u, v)`; `reach_m` is the bound's half-width (two cells).
+    /// The height at `(u, v)`; `reach_m` is the bound's half-width (two cells, metres).
     #[inline]
     fn at(&self, u: f64, v: f64, reach_m: f64) -> f64 {
         (self.a + self.b * u + self.c * v).clamp(self.mean - reach_m, self.mean + reach_m)
@@ -265,9 +345,15 @@ impl GroundSurface {
                 opened.set(c, v.min(m));
             }
         }
+        // Each occupied cell's plane, fitted once for all the points in it.
+        let planes: Vec<Plane> = cells
+            .par_iter()
+            .map(|&c| opened.plane(c).expect("an occupied cell has a plane"))
+            .collect();
         GroundSurface {
             cell_m,
             origin,
+            planes: opened.like(&cells, planes),
             opened,
         }
     }
@@ -277,12 +363,10 @@ impl GroundSurface {
     /// or at a non-finite position.
     pub fn height_at(&self, x: f64, y: f64) -> Option<f64> {
         let (cell, [u, v]) = self.cell_of(x, y)?;
-        Some(self.plane(cell)?.at(u, v, self.reach_m()))
-    }
-
-    /// How far a cell's plane may stray from its neighbourhood's mean, metres: two cells.
-    fn reach_m(&self) -> f64 {
-        2.0 * self.cell_m
+        // A place off the occupied cells (no point of the fit in it) finds its plane the
+        // long way.
+        let plane = self.planes.get(cell).or_else(|| self.opened.plane(cell))?;
+        Some(plane.at(u, v, 2.0 * self.cell_m))
     }
 
     /// The cell under (x, y) and the offset of the point from its centre, in cells.
@@ -297,100 +381,11 @@ impl GroundSurface {
         Some(([cx as i64, cy as i64], [fx - cx - 0.5, fy - cy - 0.5]))
     }
 
-    /// The plane (see [`Plane`]) fitted over the opened minima of the 3x3 cells around
-    /// `cell`; `None` when none of them holds one. Fewer than four cells give their mean
-    /// (up to three centres of a 3x3 block may lie on a line; four never do).
-    fn plane(&self, [cx, cy]: [i64; 2]) -> Option<Plane> {
-        // The normal equations in integer cell offsets: their matrix is exact, and so is
-        // the determinant (never zero from four cells on; tested all the same).
-        let mut s = [[0i64; 3]; 3];
-        let mut t = [0.0f64; 3];
-        for dy in -1..=1i64 {
-            for dx in -1..=1i64 {
-                let (Some(nx), Some(ny)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
-                    continue;
-                };
-                if let Some(z) = self.opened.get([nx, ny]) {
-                    let row = [1, dx, dy];
-                    for a in 0..3 {
-                        for b in 0..3 {
-                            s[a][b] += row[a] * row[b];
-                        }
-                        t[a] += row[a] as f64 * z;
-                    }
-                }
-            }
-        }
-        let n = s[0][0];
-        if n == 0 {
-            return None;
-        }
-        let mean = t[0] / n as f64;
-        let flat = Plane {
-            a: mean,
-            b: 0.0,
-            c: 0.0,
-            mean,
-        };
-        // The adjugate (integer) over the determinant solves the symmetric system.
-        let cof = |r: [usize; 2], c: [usize; 2]| {
-            s[r[0]][c[0]] * s[r[1]][c[1]] - s[r[0]][c[1]] * s[r[1]][c[0]]
-        };
-        let adj = [
-            [
-                cof([1, 2], [1, 2]),
-                -cof([0, 2], [1, 2]),
-                cof([0, 1], [1, 2]),
-            ],
-            [
-                -cof([1, 2], [0, 2]),
-                cof([0, 2], [0, 2]),
-                -cof([0, 1], [0, 2]),
-            ],
-            [
-                cof([1, 2], [0, 1]),
-                -cof([0, 2], [0, 1]),
-                cof([0, 1], [0, 1]),
-            ],
-        ];
-        let det = s[0][0] * adj[0][0] + s[0][1] * adj[1][0] + s[0][2] * adj[2][0];
-        if n < 4 || det == 0 {
-            return Some(flat);
-        }
-        let sol: [f64; 3] = std::array::from_fn(|r| {
-            (adj[r][0] as f64 * t[0] + adj[r][1] as f64 * t[1] + adj[r][2] as f64 * t[2])
-                / det as f64
-        });
-        if !sol.iter().all(|v| v.is_finite()) {
-            return Some(flat);
-        }
-        Some(Plane {
-            a: sol[0],
-            b: sol[1],
-            c: sol[2],
-            mean,
-        })
-    }
-
-    /// [`height_at`](Self::height_at) of every point, each cell's plane fitted once.
+    /// [`height_at`](Self::height_at) of every point.
     fn heights(&self, points: &[[f64; 3]]) -> Vec<Option<f64>> {
-        let cells = self.opened.occupied();
-        let planes: Vec<Plane> = cells
-            .par_iter()
-            .map(|&c| self.plane(c).expect("an occupied cell has a plane"))
-            .collect();
-        let planes = self.opened.like(&cells, planes);
         points
             .par_iter()
-            .map(|p| {
-                let (cell, [u, v]) = self.cell_of(p[0], p[1])?;
-                // A point off the occupied cells (one that took no part in the fit) finds
-                // its plane the long way.
-                match planes.get(cell) {
-                    Some(plane) => Some(plane.at(u, v, self.reach_m())),
-                    None => Some(self.plane(cell)?.at(u, v, self.reach_m())),
-                }
-            })
+            .map(|p| self.height_at(p[0], p[1]))
             .collect()
     }
 }
@@ -488,6 +483,13 @@ mod tests {
         for (p, h) in pts.iter().zip(&heights) {
             let at = surface.height_at(p[0], p[1]);
             assert_eq!(h.map(f64::to_bits), at.map(f64::to_bits), "at {p:?}");
+            // The cached plane is the one fitted on the spot.
+            let (cell, [u, v]) = surface.cell_of(p[0], p[1]).unwrap();
+            let direct = surface
+                .opened
+                .plane(cell)
+                .map(|pl| pl.at(u, v, 2.0 * surface.cell_m));
+            assert_eq!(direct.map(f64::to_bits), at.map(f64::to_bits), "at {p:?}");
             // Each cell's minimum is its lowest corner's sample, a fixed offset below the
             // plane through the centres: the fit recovers the slope itself exactly.
             let inner = (600_001.0..600_029.0).contains(&p[0])

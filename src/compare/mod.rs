@@ -67,11 +67,12 @@
 //! ([`detect::Filtered::with_bounds`]; [`Responses::All`] computes every response, for the
 //! debug export). Most of those are settled in groups, without a search of their own: the
 //! points of a small subtree whose mean filter can only reach points with upper bounds at
-//! or below τ_cd ([`crate::knn::LocalTree::clear_in_group`]; whether an upper bound is, is one
-//! search for any point near enough, [`detect::ResponseSearch::upper_at_most`]). A tiled run equals the one-tile run for points farther than the
-//! buffer from the data's edge when τ_ss is fixed (a percentile τ_ss, and the density
-//! threshold of clouds without tracks, are computed per call, so a tiled run computes them
-//! once over the whole epoch and passes them as [`Traversal::stable`]).
+//! or below τ_cd ([`crate::knn::LocalTree::clear_in_group`]; whether an upper bound is, is
+//! one search for any point near enough, [`detect::ResponseSearch::upper_at_most`]). A
+//! tiled run equals the one-tile run for points farther than the buffer from the data's
+//! edge when τ_ss is fixed (a percentile τ_ss, and the density threshold of clouds without
+//! tracks, are computed per call, so a tiled run computes them once over the whole epoch
+//! and passes them as [`Traversal::stable`]).
 //!
 //! ```no_run
 //! use citydiff::compare::{compare_clouds, Traversal};
@@ -1182,11 +1183,11 @@ fn check_visibility(
         // The facing test, for the exempt points only (zero: no test), in the same pass.
         let outward = match q.tracks {
             Some(tracks) if cfg.facing_on() && far.is_some() => {
-                let far: Vec<usize> = (0..points.len()).filter(|&i| exempt(i)).collect();
-                let far_kept: Vec<usize> = far.iter().map(|&i| kept[i]).collect();
+                let exempt_at: Vec<usize> = (0..points.len()).filter(|&i| exempt(i)).collect();
+                let exempt_kept: Vec<usize> = exempt_at.iter().map(|&i| kept[i]).collect();
                 let mut outward = vec![[0.0f32; 3]; points.len()];
-                let sides = outward_normals(&far_kept, q, tracks, pq, cfg.camera_range_m());
-                for (&i, o) in far.iter().zip(sides) {
+                let sides = outward_normals(&exempt_kept, q, tracks, pq, cfg.camera_range_m());
+                for (&i, o) in exempt_at.iter().zip(sides) {
                     outward[i] = o;
                 }
                 Some(outward)

@@ -362,7 +362,9 @@ pub fn free_space_hits(
     let near_m = (reach_m / NEAR_CELLS_PER_REACH as f64).max(v);
     let near_key = |p: [f64; 3]| voxel_key(sub(p, origin), near_m);
     let candidate_cells: VoxelSet = candidates.iter().map(|&c| near_key(c)).collect();
-    let offsets = if near_m.is_finite() {
+    // (An unbounded reach, which the configuration refuses, makes every point near.)
+    let bounded = near_m.is_finite();
+    let offsets = if bounded {
         ball_offsets(near_m, reach_m)
     } else {
         Vec::new()
@@ -377,8 +379,6 @@ pub fn free_space_hits(
             ])
         })
     }));
-    // (An unbounded reach, which the configuration refuses, makes every point near.)
-    let bounded = near_m.is_finite();
     let near = |p: [f64; 3]| !bounded || near_cells.contains(&near_key(p));
     let n = rays.points.len().min(rays.tracks.len());
     let counts = (0..n)
