@@ -944,6 +944,16 @@ mod tests {
             free_space_hits(&cands, &rays, &enough, [0.0; 3]),
             vec![2, 0, 0]
         );
+        // An unbounded reach and range (refused by the configuration) walk every ray whole.
+        let unbounded = FreeSpaceParams {
+            reach_m: f64::INFINITY,
+            max_range_m: f64::INFINITY,
+            ..p
+        };
+        assert_eq!(
+            free_space_hits(&cands, &rays, &unbounded, [0.0; 3]),
+            vec![2, 0, 0]
+        );
         // A reach shorter than the margin walks nothing.
         let none = FreeSpaceParams { reach_m: 0.5, ..p };
         assert_eq!(
