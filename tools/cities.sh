@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The eight synthetic cities the notes score every accuracy change on (issue 6, item 12):
 # business and residential, seeds 1 to 4, default size and drift, each through
-# `citydiff detect` + `citydiff eval`. Prints one markdown row per city and the mean mIoU.
+# `citydiff detect` + `citydiff eval`. Prints one markdown row per city (with whether it meets
+# every target of issue 6, item 12) and the mean mIoU with the number of cities that do.
 #
 #   tools/cities.sh [CONFIG.toml ...]     # each config layered over the defaults; default: none
 #   SEEDS="5 6 7" tools/cities.sh ...     # other seeds: cities no default was tuned on
@@ -47,11 +48,12 @@ field() {
   awk -v n="$3" '{print $(NF - n)}' <<< "$line"
 }
 
-echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings |"
-echo "|---|---|---|---|---|---|---|---|"
+echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings | vehicles | #6 targets |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
 for cfg in "${configs[@]}"; do
   name=$(basename "$cfg" .toml)
   sum=0
+  met=0
   for style in business residential; do
     for seed in "${seeds[@]}"; do
       tag=${style:0:1}$seed
@@ -69,16 +71,30 @@ for cfg in "${configs[@]}"; do
       miou=$(field "$e" "mIoU over both epochs" 0)
       f1_d=$(field "$e" "F1 disappeared / appeared" 1)
       f1_a=$(field "$e" "F1 disappeared / appeared" 0)
+      [[ $miou =~ ^[0-9.]+$ ]] || { echo "cities.sh: no mIoU in $e" >&2; exit 1; }
       row="| $name | $tag | $miou | $f1_d | $f1_a"
-      for kind in "all " "crane " "building "; do
+      # Issue 6's targets for one city: mIoU 0.85, both F1s 0.8, every changed crane and
+      # building found, 80% of the changed vehicles.
+      meets=yes
+      awk -v m="$miou" -v d="$f1_d" -v a="$f1_a" 'BEGIN {exit !(m >= 0.85 && d >= 0.8 && a >= 0.8)}' \
+        || meets=no
+      for kind in "all " "crane " "building " "vehicle "; do
         found=$(field "$e" "$kind" 2)
         changed=$(field "$e" "$kind" 3)
-        row="$row | $found/$changed"
+        cell="$found/$changed"
+        case $kind in
+          "crane " | "building ") [ "$found" = "$changed" ] || meets=no ;;
+          "vehicle ")
+            cell="$cell ($(awk -v f="$found" -v c="$changed" 'BEGIN {printf "%.0f%%", c ? 100 * f / c : 100}'))"
+            awk -v f="$found" -v c="$changed" 'BEGIN {exit !(f >= 0.8 * c)}' || meets=no
+            ;;
+        esac
+        row="$row | $cell"
       done
-      echo "$row |"
-      [[ $miou =~ ^[0-9.]+$ ]] || { echo "cities.sh: no mIoU in $e" >&2; exit 1; }
+      echo "$row | $meets |"
+      [ "$meets" = no ] || met=$((met + 1))
       sum=$(awk -v a="$sum" -v b="$miou" 'BEGIN {print a + b}')
     done
   done
-  echo "| $name | mean | $(awk -v s="$sum" -v n=$((2 * ${#seeds[@]})) 'BEGIN {printf "%.4f", s / n}') | | | | | |"
+  echo "| $name | mean | $(awk -v s="$sum" -v n=$((2 * ${#seeds[@]})) 'BEGIN {printf "%.4f", s / n}') | | | | | | | $met of $((2 * ${#seeds[@]})) |"
 done
