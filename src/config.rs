@@ -147,6 +147,15 @@ pub struct CompareConfig {
     /// times the distance of a point's `isolated_min_neighbors`-th nearest stable point
     /// (0: always `isolated_radius_m`, as the paper).
     pub isolated_spacing_factor: f64,
+    /// The points that keep a changed point company in the isolated-point test: `all`, every
+    /// non-ground point of its cloud whose own response (unfiltered) is above `tau_cd_m`, or
+    /// `stable`, only the changed points of the stable subset. The stable subset chooses the
+    /// points a change is found at; an SfM outlier is alone among all the points, not only
+    /// among the stable ones, while a small changed object (a car seen from afar) may have
+    /// one or two stable points among a few shorter-tracked ones. On the eight synthetic
+    /// cities (seeds 1 to 4) `all` finds 1,106 changed objects against 1,089, mean mIoU
+    /// 0.8520 against 0.8514; on seeds 5 to 7, 761 against 748, 0.8213 against 0.8210.
+    pub isolated_company: IsolatedCompany,
     /// Keep a changed point only if a camera of the other traversal sees its place.
     pub fov_check: bool,
     /// Largest camera-to-point distance of the field-of-view check, metres. About the depth to
@@ -306,6 +315,16 @@ pub enum GateFallback {
     Farthest,
 }
 
+/// The company of a changed point in the isolated-point test (`compare.isolated_company`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IsolatedCompany {
+    /// Every non-ground point of the cloud whose own (unfiltered) response is above τ_cd.
+    All,
+    /// The stable points whose filtered response is above τ_cd.
+    Stable,
+}
+
 /// How τ_ss, the track length of the stable subset, is chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -393,6 +412,7 @@ impl Default for CompareConfig {
             isolated_radius_m: 2.0,
             isolated_min_neighbors: 3,
             isolated_spacing_factor: 1.0,
+            isolated_company: IsolatedCompany::All,
             fov_check: true,
             fov_range_m: 55.0,
             fov_max_incidence_deg: 90.0,
@@ -559,6 +579,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "compare.isolated_spacing_factor",
         "in sparse areas the isolated radius is this many times the distance of the \
          isolated_min_neighbors-th nearest stable point (0 = the fixed radius, as the paper)",
+    ),
+    (
+        "compare.isolated_company",
+        "who keeps a changed point company in the isolated test: \"all\" (every non-ground point whose own response is above tau_cd_m) or \"stable\" (the changed stable points)",
     ),
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check for the changes (the points the gated fill reaches: repopulate_fov_range_m), and of a free-space ray, metres"),

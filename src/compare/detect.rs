@@ -499,6 +499,25 @@ impl IsolatedRadius<'_> {
                 count > min_neighbors
             })
     }
+
+    /// The same test with the company sought among the points of `tree` (the flagged point's
+    /// whole cloud, say) at the radius the stable points give: whether at least
+    /// `min_neighbors` points of `tree` that `company` accepts (it must refuse `p` itself)
+    /// lie within it. It stops as soon as it has found them.
+    pub fn has_company_among(
+        &self,
+        p: [f64; 3],
+        tree: &LocalTree,
+        company: impl Fn(usize) -> bool,
+        min_neighbors: usize,
+    ) -> bool {
+        let mut count = 0;
+        min_neighbors == 0
+            || tree.any_within(p, self.at(p, min_neighbors), |j| {
+                count += usize::from(company(j));
+                count >= min_neighbors
+            })
+    }
 }
 
 /// Repopulation: every point of `full` within `radius_m` of a seed takes the value of its
@@ -1100,5 +1119,39 @@ mod tests {
         assert_eq!(kept_ids(1.0), vec![11, 12, 13, 14]);
         // Twice the spacing reaches the ends' second changed neighbour, not 25's.
         assert_eq!(kept_ids(2.0), vec![10, 11, 12, 13, 14, 15]);
+    }
+
+    /// A small changed object with one stable point among four shorter-tracked ones has
+    /// company among all the points but none among the stable ones; a lone changed point has
+    /// none either way.
+    #[test]
+    fn company_among_all_points_keeps_small_objects() {
+        // 0..5: the object (within 1 m, all changed, only 0 stable); 5: a lone changed point
+        // 40 m away (stable); 6..26: unchanged points in a row 10 m off (every other stable).
+        let mut pts: Vec<[f64; 3]> = (0..5).map(|i| [0.2 * i as f64, 0.5, 0.0]).collect();
+        pts.push([40.0, 0.0, 0.0]);
+        pts.extend((0..20).map(|i| [2.0 * i as f64, 10.0, 0.0]));
+        let changed = |j: usize| j <= 5;
+        let stable: Vec<usize> = (0..pts.len())
+            .filter(|&j| j == 0 || j == 5 || (j >= 6 && j % 2 == 0))
+            .collect();
+        let full = LocalTree::new(&pts, [0.0; 3]);
+        let stable_pts: Vec<[f64; 3]> = stable.iter().map(|&j| pts[j]).collect();
+        let stable_tree = LocalTree::new(&stable_pts, [0.0; 3]);
+        let radius = IsolatedRadius {
+            min_m: 2.0,
+            spacing_factor: 0.0,
+            stable_tree: &stable_tree,
+        };
+        for (me, object) in [(0usize, true), (5, false)] {
+            assert!(!radius.has_company(pts[me], |k| changed(stable[k]), 3));
+            let among =
+                |min| radius.has_company_among(pts[me], &full, |k| k != me && changed(k), min);
+            assert_eq!(among(3), object, "point {me}");
+            // The object has four others: a fifth is not there.
+            assert_eq!(among(4), object);
+            assert!(!among(5));
+            assert!(among(0), "no company needed");
+        }
     }
 }

@@ -33,7 +33,10 @@
 //!    neighbours are. A changed vehicle's stable subset holds tens of points within 2 m of each
 //!    other, while SfM's outliers and the fringe of a response bump come in ones and twos; a
 //!    sparsely seen vehicle, crane lattice or far facade has its few points metres apart,
-//!    and a fixed 2 m would call every one of them isolated;
+//!    and a fixed 2 m would call every one of them isolated. The company is any non-ground
+//!    point of the same cloud whose own (unfiltered) response exceeds τ_cd
+//!    (`isolated_company = "all"`), not only a changed stable point (`"stable"`): an
+//!    outlier is alone among all the points, a small changed object is not;
 //! 7. the field-of-view check ([`visibility::seen_by`]) and, beyond the paper, the
 //!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
 //!    traversal through its place, unless nothing of that traversal lies within
@@ -98,12 +101,14 @@ pub use crate::knn;
 pub mod normals;
 pub mod visibility;
 
+use std::sync::OnceLock;
+
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::camera::Camera;
 use crate::cloud::{Aabb, Cloud};
-use crate::config::{CompareConfig, GateFallback, TauSsMode};
+use crate::config::{CompareConfig, GateFallback, IsolatedCompany, TauSsMode};
 use crate::eval::{ChangeKind, ChangePoint, ChangeSet, Epoch};
 use crate::sfm::Pose;
 
@@ -860,16 +865,46 @@ fn direction(
         .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
         .collect();
     let flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
+    // A kept point's own response: unfiltered, over the other epoch's full non-ground cloud,
+    // NaN where its bounds put it at τ_cd or below. Computed the first time the isolated-point
+    // test or the fill asks (once, whichever thread asks), for the few points near changes.
+    let own_responses: Vec<OnceLock<f32>> =
+        (0..pq.kept_xyz.len()).map(|_| OnceLock::new()).collect();
+    let own_response = |j: usize| {
+        *own_responses[j].get_or_init(|| {
+            let p = pq.kept_xyz[j];
+            if search.upper_at_most(p, cfg.normal_check, cfg.tau_cd_m) {
+                f32::NAN
+            } else {
+                search.at(p, cfg.normal_check.then(|| pq.normal(j)))
+            }
+        })
+    };
+    let own_above = |j: usize| f64::from(own_response(j)) > cfg.tau_cd_m;
     let mut cand: Vec<usize> = if cfg.isolated_removal {
         let radius = detect::IsolatedRadius {
             min_m: cfg.isolated_radius_m,
             spacing_factor: cfg.isolated_spacing_factor,
             stable_tree: &s_tree,
         };
-        flagged
-            .into_par_iter()
-            .filter(|&j| radius.has_company(s_xyz[j], above, cfg.isolated_min_neighbors))
-            .collect()
+        match cfg.isolated_company {
+            IsolatedCompany::Stable => flagged
+                .into_par_iter()
+                .filter(|&j| radius.has_company(s_xyz[j], above, cfg.isolated_min_neighbors))
+                .collect(),
+            IsolatedCompany::All => flagged
+                .into_par_iter()
+                .filter(|&j| {
+                    let me = pq.stable[j];
+                    radius.has_company_among(
+                        s_xyz[j],
+                        &pq.tree,
+                        |k| k != me && own_above(k),
+                        cfg.isolated_min_neighbors,
+                    )
+                })
+                .collect(),
+        }
     } else {
         flagged
     };
@@ -969,30 +1004,12 @@ fn direction(
         // other traversal (the field-of-view check, farther: it touches a confirmed change), or
         // the fill runs from a seed at the edge of the other traversal's view into
         // the surfaces that traversal never saw. Both are computed only for reached points.
-        // NaN for a point whose bounds put it at τ_cd or below (its normals are not needed).
-        let own_response = |idx: &[usize]| -> Vec<f32> {
-            idx.par_iter()
-                .map(|&j| {
-                    let p = pq.kept_xyz[j];
-                    if search.upper_at_most(p, cfg.normal_check, cfg.tau_cd_m) {
-                        f32::NAN
-                    } else {
-                        search.at(p, cfg.normal_check.then(|| pq.normal(j)))
-                    }
-                })
-                .collect()
-        };
-        // The responses the fill computes, kept for the points it labels.
-        let reached = std::sync::Mutex::new(vec![f32::NAN; pq.kept_xyz.len()]);
         let eligible = |idx: &[usize]| -> Vec<bool> {
-            let own = own_response(idx);
-            let mut cache = reached.lock().unwrap_or_else(|e| e.into_inner());
-            for (&j, &c) in idx.iter().zip(&own) {
-                cache[j] = c;
-            }
-            drop(cache);
-            let far: Vec<usize> = (0..idx.len())
-                .filter(|&k| own[k] as f64 > cfg.tau_cd_m)
+            let far: Vec<usize> = idx
+                .par_iter()
+                .enumerate()
+                .filter(|&(_, &j)| own_above(j))
+                .map(|(k, _)| k)
                 .collect();
             let far_kept: Vec<usize> = far.iter().map(|&k| idx[k]).collect();
             let (_, seen) = check_visibility(
@@ -1033,11 +1050,10 @@ fn direction(
             .collect();
         // Every grown point was asked about by the fill (seeds are labelled already); its
         // response is the one computed then.
-        let reached = reached.into_inner().unwrap_or_else(|e| e.into_inner());
-        debug_assert!(grown.iter().all(|&j| !reached[j].is_nan()));
         for &j in &grown {
+            debug_assert!(own_responses[j].get().is_some_and(|c| !c.is_nan()));
             label[pq.kept[j]] = Some(kind);
-            response_m[pq.kept[j]] = reached[j];
+            response_m[pq.kept[j]] = own_response(j);
         }
     } else if cfg.repopulate && !seeds.is_empty() {
         let seed_xyz: Vec<[f64; 3]> = seeds.iter().map(|&sj| s_xyz[sj]).collect();
