@@ -79,6 +79,7 @@ ablation)
   row paper-normal-gate "$c" "$FAST[compare]\nnormal_gate_margin_m = inf\n"
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"
   row paper-isolated-radius "$c" "$FAST[compare]\nisolated_spacing_factor = 0.0\n"
+  row stable-isolated-company "$c" "$FAST[compare]\nisolated_company = \"stable\"\n"
   row no-facing-test "$c" "$FAST[compare]\nfov_max_facing_deg = 180.0\n"
   row no-free-space "$c" "$FAST[compare]\nfree_space_check = false\n"
   row paper-fov-check "$c" "$FAST[compare]\nfov_occlusion = false\nfree_space_check = false\nfov_max_facing_deg = 180.0\n"
