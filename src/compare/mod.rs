@@ -41,7 +41,9 @@
 //!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
 //!    traversal through its place, unless nothing of that traversal lies within
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
-//!    its surface (the facing test, `fov_max_facing_deg`);
+//!    its surface (the facing test, `fov_max_facing_deg`) and, for an SfM cloud's point of
+//!    vegetation colour ([`visibility::is_vegetation_colour`]), within
+//!    `fov_vegetation_range_m` (40 m);
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
 //!    flood fill: from the kept points through the full non-ground points whose *own*
@@ -496,6 +498,14 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
                 "must be a finite number of metres > 0",
             );
         }
+    }
+    // (Infinite: no test.)
+    if !(cfg.fov_vegetation_range_m > 0.0) {
+        return bad(
+            "fov_vegetation_range_m",
+            cfg.fov_vegetation_range_m.to_string(),
+            "must be a number of metres > 0 (fov_range_m or more, or inf: no test)",
+        );
     }
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
@@ -1210,6 +1220,28 @@ fn check_visibility(
             }
             _ => None,
         };
+        // Beyond the paper: SfM does not reconstruct foliage from afar (its fine, moving,
+        // repetitive texture does not match), so a vegetation-coloured change of an SfM cloud
+        // that no ray has to confirm needs a camera of the other traversal within
+        // `fov_vegetation_range_m`; a whole unchanged tree the other drive passed 45 m away
+        // has no point of that drive near it either.
+        let vegetation_range =
+            q.cloud.track_len.is_some() && far.is_some() && cfg.fov_vegetation_range_m < range_m;
+        let ranges: Option<Vec<f64>> = match &q.cloud.color {
+            Some(color) if vegetation_range => Some(
+                kept.iter()
+                    .enumerate()
+                    .map(|(i, &j)| {
+                        if exempt(i) && visibility::is_vegetation_colour(color[pq.kept[j]]) {
+                            cfg.fov_vegetation_range_m
+                        } else {
+                            range_m
+                        }
+                    })
+                    .collect(),
+            ),
+            _ => None,
+        };
         let seen = visibility::seen_by(
             &points,
             normals.as_deref(),
@@ -1217,6 +1249,7 @@ fn check_visibility(
             r_views,
             &test,
             pr.occupancy.as_ref(),
+            ranges.as_deref(),
         );
         keep = seen.iter().map(|s| s.front).collect();
         fov = Some(seen.iter().map(|s| s.any).collect());
@@ -1340,10 +1373,24 @@ mod tests {
     /// front of the second and behind the first, which is dropped (they would look through
     /// the building it belongs to); cameras south of both, the other way round; with the
     /// facing test off both walls are kept.
-    #[test]
-    fn facing_test_needs_a_camera_in_front_of_a_far_change() {
+    /// Two walls that appeared 9 m and more from anything of the before epoch (so no ray has
+    /// to confirm them): the first (x 10..18) seen by after views 0, 1 from the south, the
+    /// second (x 36..44) by views 2, 3 from the north (or 4, 5 from the south); both on a
+    /// street strip (y 0..3) and before a wall (y = 25) that both epochs have.
+    struct Walls {
+        before: Cloud,
+        after: Cloud,
+        views_a: Vec<View>,
+        tracks_a: Tracks,
+        tracks_b: Tracks,
+        /// The common points, then each wall's.
+        common_n: usize,
+        wall_n: usize,
+    }
+
+    /// A pinhole camera at `c` looking north (+y) or south, image y down.
+    fn street_view(c: [f64; 3], north: bool) -> View {
         use crate::camera::CameraModel;
-        use crate::cloud::Schema;
         use nalgebra::{Matrix3, Rotation3};
         let camera = Camera {
             id: 1,
@@ -1352,83 +1399,106 @@ mod tests {
             height: 480,
             params: vec![500.0, 500.0, 320.0, 240.0],
         };
-        // Looking along +y or -y, image y down.
-        let north = Rotation3::from_matrix_unchecked(Matrix3::new(
-            1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0,
+        let s = if north { 1.0 } else { -1.0 };
+        let r = Rotation3::from_matrix_unchecked(Matrix3::new(
+            s, 0.0, 0.0, 0.0, 0.0, s, 0.0, -1.0, 0.0,
         ));
-        let south = Rotation3::from_matrix_unchecked(Matrix3::new(
-            -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, -1.0, 0.0,
-        ));
-        let view = |c: [f64; 3], r: Rotation3<f64>| View {
-            camera: camera.clone(),
+        View {
+            camera,
             pose: Pose::from_center_and_rotation(c, r),
-        };
-        // Both epochs: a strip of street (y 0..3) and a wall at y = 25.
-        let mut common = Vec::new();
-        for i in 0..100 {
-            for j in 0..7 {
-                common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
-            }
-            for k in 0..12 {
-                common.push([i as f64 * 0.5, 25.0, 15.0 + k as f64 * 0.5]);
-            }
         }
-        let cloud = |pts: &[[f64; 3]]| {
-            let mut c = Cloud::with_schema(
-                &Schema {
-                    track_len: true,
-                    ..Schema::default()
-                },
-                pts.len(),
-            );
-            for (i, &p) in pts.iter().enumerate() {
-                c.push_xyz(p, i as u64);
-                c.track_len.as_mut().unwrap().push(2);
-            }
-            c
-        };
-        let before = cloud(&common);
-        // After: views 0, 1 at y = 2 looking north, 2, 3 at y = 22 looking south; the common
-        // points seen by 0, 1, the first wall (x 10..20) by 0, 1, the second (x 36..44) by
-        // 2, 3.
-        let views_a = [
-            view([13.0, 2.0, 16.5], north),
-            view([17.0, 2.0, 16.5], north),
-            view([38.0, 22.0, 16.5], south),
-            view([42.0, 22.0, 16.5], south),
-        ];
-        let mut after_pts = common.clone();
-        let mut lists = vec![vec![0u32, 1]; common.len()];
-        let n0 = after_pts.len();
-        for (x0, seen_by) in [(10.0, [0u32, 1]), (36.0, [2, 3])] {
-            for i in 0..33 {
-                for k in 0..21 {
-                    after_pts.push([x0 + i as f64 * 0.25, 12.0, 15.0 + k as f64 * 0.25]);
-                    lists.push(seen_by.to_vec());
+    }
+
+    impl Walls {
+        /// The scene, the walls coloured `colours` (the rest grey), the second seen from the
+        /// south if `second_from_south`.
+        fn new(colours: [[u8; 3]; 2], second_from_south: bool) -> Self {
+            use crate::cloud::Schema;
+            let mut common = Vec::new();
+            for i in 0..100 {
+                for j in 0..7 {
+                    common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
+                }
+                for k in 0..12 {
+                    common.push([i as f64 * 0.5, 25.0, 15.0 + k as f64 * 0.5]);
                 }
             }
+            let cloud = |pts: &[[f64; 3]], colour: &dyn Fn(usize) -> [u8; 3]| {
+                let mut c = Cloud::with_schema(
+                    &Schema {
+                        track_len: true,
+                        color: true,
+                        ..Schema::default()
+                    },
+                    pts.len(),
+                );
+                for (i, &p) in pts.iter().enumerate() {
+                    c.push_xyz(p, i as u64);
+                    c.track_len.as_mut().unwrap().push(2);
+                    c.color.as_mut().unwrap().push(colour(i));
+                }
+                c
+            };
+            let grey = [128, 128, 128];
+            let before = cloud(&common, &|_| grey);
+            let views_a = vec![
+                street_view([13.0, 2.0, 16.5], true),
+                street_view([17.0, 2.0, 16.5], true),
+                street_view([38.0, 22.0, 16.5], false),
+                street_view([42.0, 22.0, 16.5], false),
+                street_view([38.0, 2.0, 16.5], true),
+                street_view([42.0, 2.0, 16.5], true),
+            ];
+            let mut after_pts = common.clone();
+            let mut lists = vec![vec![0u32, 1]; common.len()];
+            let common_n = after_pts.len();
+            let second = if second_from_south { [4u32, 5] } else { [2, 3] };
+            for (x0, seen_by) in [(10.0, [0u32, 1]), (36.0, second)] {
+                for i in 0..33 {
+                    for k in 0..21 {
+                        after_pts.push([x0 + i as f64 * 0.25, 12.0, 15.0 + k as f64 * 0.25]);
+                        lists.push(seen_by.to_vec());
+                    }
+                }
+            }
+            let wall_n = 33 * 21;
+            let after = cloud(&after_pts, &|i| {
+                if i < common_n {
+                    grey
+                } else {
+                    colours[(i - common_n) / wall_n]
+                }
+            });
+            Walls {
+                tracks_b: Tracks::from_lists((0..before.len()).map(|_| vec![0u32])),
+                tracks_a: Tracks::from_lists(lists),
+                before,
+                after,
+                views_a,
+                common_n,
+                wall_n,
+            }
         }
-        let wall_n = 33 * 21;
-        let after = cloud(&after_pts);
-        let tracks_a = Tracks::from_lists(lists);
-        let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32]));
-        // Appeared points of the first and of the second wall.
-        let appeared = |views_b: &[View], cfg: &CompareConfig| {
+
+        /// Appeared points of the first and of the second wall, the before epoch seen by
+        /// `views_b`.
+        fn appeared(&self, views_b: &[View], cfg: &CompareConfig) -> (usize, usize) {
             let b = Traversal {
-                cloud: &before,
+                cloud: &self.before,
                 views: views_b,
-                tracks: Some(&tracks_b),
+                tracks: Some(&self.tracks_b),
                 core: None,
                 stable: EpochStable::default(),
             };
             let a = Traversal {
-                cloud: &after,
-                views: &views_a,
-                tracks: Some(&tracks_a),
+                cloud: &self.after,
+                views: &self.views_a,
+                tracks: Some(&self.tracks_a),
                 core: None,
                 stable: EpochStable::default(),
             };
             let res = compare_clouds(&b, &a, cfg).unwrap();
+            let (n0, n) = (self.common_n, self.wall_n);
             assert!(res.after.label[..n0].iter().all(|l| l.is_none()));
             let count = |r: std::ops::Range<usize>| {
                 res.after.label[r]
@@ -1436,27 +1506,67 @@ mod tests {
                     .filter(|l| **l == Some(ChangeKind::Appeared))
                     .count()
             };
-            (count(n0..n0 + wall_n), count(n0 + wall_n..n0 + 2 * wall_n))
-        };
+            (count(n0..n0 + n), count(n0 + n..n0 + 2 * n))
+        }
+    }
+
+    #[test]
+    fn facing_test_needs_a_camera_in_front_of_a_far_change() {
+        let walls = Walls::new([[128, 128, 128]; 2], false);
         let cfg = CompareConfig::default();
-        let most = wall_n * 8 / 10;
+        let most = walls.wall_n * 8 / 10;
         let from_north = [
-            view([15.0, 22.0, 16.5], south),
-            view([40.0, 22.0, 16.5], south),
+            street_view([15.0, 22.0, 16.5], false),
+            street_view([40.0, 22.0, 16.5], false),
         ];
         let from_south = [
-            view([15.0, 0.0, 16.5], north),
-            view([40.0, 0.0, 16.5], north),
+            street_view([15.0, 0.0, 16.5], true),
+            street_view([40.0, 0.0, 16.5], true),
         ];
-        let (first, second) = appeared(&from_north, &cfg);
+        let (first, second) = walls.appeared(&from_north, &cfg);
         assert!(first == 0 && second > most, "{first} {second}");
-        let (first, second) = appeared(&from_south, &cfg);
+        let (first, second) = walls.appeared(&from_south, &cfg);
         assert!(first > most && second == 0, "{first} {second}");
         let off = CompareConfig {
             fov_max_facing_deg: 180.0,
             ..cfg
         };
-        let (first, second) = appeared(&from_north, &off);
+        let (first, second) = walls.appeared(&from_north, &off);
+        assert!(first > most && second > most, "{first} {second}");
+    }
+
+    /// A change no ray has to confirm counts a camera of the other drive within
+    /// `fov_range_m`, or within `fov_vegetation_range_m` where its colour is vegetation's.
+    #[test]
+    fn far_vegetation_changes_need_a_near_camera() {
+        // The first wall green (foliage's colour), the second grey; both seen from the
+        // south, where their faces are.
+        let walls = Walls::new([[70, 125, 50], [128, 128, 128]], true);
+        let cfg = CompareConfig::default();
+        let most = walls.wall_n * 8 / 10;
+        let at = |y: f64| {
+            [
+                street_view([14.0, y, 16.5], true),
+                street_view([40.0, y, 16.5], true),
+            ]
+        };
+        // 12 m away: both.
+        let (first, second) = walls.appeared(&at(0.0), &cfg);
+        assert!(first > most && second > most, "{first} {second}");
+        // 45 m away (within fov_range_m, beyond fov_vegetation_range_m): the grey wall only.
+        assert!(cfg.fov_vegetation_range_m < 45.0 && cfg.fov_range_m > 45.0);
+        let (first, second) = walls.appeared(&at(-33.0), &cfg);
+        assert!(first == 0 && second > most, "{first} {second}");
+        // Without the test, both again; and a cloud without colour is not tested.
+        let off = CompareConfig {
+            fov_vegetation_range_m: f64::INFINITY,
+            ..cfg
+        };
+        let (first, second) = walls.appeared(&at(-33.0), &off);
+        assert!(first > most && second > most, "{first} {second}");
+        let mut colourless = walls;
+        colourless.after.color = None;
+        let (first, second) = colourless.appeared(&at(-33.0), &cfg);
         assert!(first > most && second > most, "{first} {second}");
     }
 

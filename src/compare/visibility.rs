@@ -118,7 +118,8 @@ fn off_axis_bounds_sq(views: &[View]) -> Vec<Option<f64>> {
 
 /// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
 /// it: for each point, whether at least `test.min_views` views have it in front of the
-/// camera, inside the image, within `test.range_m` of the camera centre and, where
+/// camera, inside the image, within `test.range_m` of the camera centre (or the point's own
+/// range, where `ranges_m` gives one per point) and, where
 /// `normals` gives the point's surface normal, at most `test.max_incidence_deg` from it. A
 /// surface seen only at a grazing angle, or by a single image, is one SfM does not
 /// reconstruct, so its absence from the other epoch is no evidence of a change.
@@ -142,6 +143,7 @@ pub fn seen_by(
     index: &ViewIndex<'_>,
     test: &ViewTest,
     occupancy: Option<&Occupancy>,
+    ranges_m: Option<&[f64]>,
 ) -> Vec<Seen> {
     let ViewIndex {
         views,
@@ -155,11 +157,12 @@ pub fn seen_by(
     let incidence = test.max_incidence_deg < 90.0;
     let cos_facing = test.max_facing_deg.to_radians().cos();
     let need = test.min_views.max(1);
-    let range_sq = test.range_m * test.range_m;
     (0..points.len())
         .into_par_iter()
         .map(|i| {
             let p = points[i];
+            let range_m = ranges_m.map_or(test.range_m, |r| r[i]);
+            let range_sq = range_m * range_m;
             let n = normals.map(|n| n[i]).filter(|n| *n != [0.0; 3]);
             let out = outward
                 .map(|o| o[i])
@@ -223,7 +226,7 @@ pub fn seen_by(
             let done = count.0 >= need && count.1 >= need;
             if !done && !all_tried {
                 count = (0, 0);
-                tree.any_within(p, test.range_m, |c| add(&mut count, c));
+                tree.any_within(p, range_m, |c| add(&mut count, c));
             }
             Seen {
                 any: count.0 >= need,
@@ -231,6 +234,14 @@ pub fn seen_by(
             }
         })
         .collect()
+}
+
+/// Whether an RGB colour is vegetation's: its excess green minus excess red index (Meyer &
+/// Neto 2008, on chromatic coordinates: `3g - 2.4r - b > 0`) is positive. Foliage is; so are
+/// green cars, hoardings and yellow-greens; crane yellows, grey, brown and black are not.
+pub fn is_vegetation_colour(c: [u8; 3]) -> bool {
+    let [r, g, b] = c.map(f64::from);
+    3.0 * g - 2.4 * r - b > 0.0
 }
 
 /// A small, fast, deterministic hasher for voxel keys.
@@ -708,6 +719,7 @@ mod tests {
             &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
             &paper,
             None,
+            None,
         ));
         assert_eq!(seen, vec![true, false, false, false]);
         // The viewing angle: a wall facing the camera is seen, one seen edge-on (its normal
@@ -725,6 +737,7 @@ mod tests {
             &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
             &angle,
             None,
+            None,
         ));
         assert_eq!(seen, vec![true, false, true]);
         // The number of views: one camera does not make two.
@@ -739,6 +752,7 @@ mod tests {
                 None,
                 &ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]),
                 &two,
+                None,
                 None,
             )),
             vec![false; 3]
@@ -757,6 +771,7 @@ mod tests {
                 None,
                 &ViewIndex::new(&[view.clone(), beside], [0.0; 3]),
                 &two,
+                None,
                 None,
             )),
             vec![true; 3]
@@ -780,6 +795,7 @@ mod tests {
                 Some(&sides),
                 &ViewIndex::new(&one, [0.0; 3]),
                 test,
+                None,
                 None,
             ))
         };
@@ -823,7 +839,7 @@ mod tests {
             max_facing_deg: 180.0,
         };
         let index = ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]);
-        let seen = front_of(seen_by(&pts, None, None, &index, &test, None));
+        let seen = front_of(seen_by(&pts, None, None, &index, &test, None, None));
         assert_eq!(seen, vec![false, true, true]);
     }
 
@@ -960,5 +976,33 @@ mod tests {
             free_space_hits(&cands, &rays, &none, [0.0; 3]),
             vec![0, 0, 0]
         );
+    }
+
+    #[test]
+    fn vegetation_colours() {
+        // Foliage tones, a green car, a yellow-green: vegetation.
+        for c in [
+            [70, 125, 50],
+            [50, 100, 40],
+            [90, 150, 60],
+            [20, 120, 30],
+            [230, 200, 40],
+        ] {
+            assert!(is_vegetation_colour(c), "{c:?}");
+        }
+        // Crane yellows (excess green alone would call them vegetation), grey, white, black,
+        // bark, brick, sky; a yellow-green like (230, 200, 40) is vegetation.
+        for c in [
+            [229, 158, 0],
+            [255, 200, 0],
+            [128, 128, 128],
+            [255; 3],
+            [0; 3],
+            [95, 70, 50],
+            [150, 60, 40],
+            [120, 160, 230],
+        ] {
+            assert!(!is_vegetation_colour(c), "{c:?}");
+        }
     }
 }
