@@ -82,6 +82,7 @@ ablation)
   row stable-isolated-company "$c" "$FAST[compare]\nisolated_company = \"stable\"\n"
   row no-facing-test "$c" "$FAST[compare]\nfov_max_facing_deg = 180.0\n"
   row no-free-space "$c" "$FAST[compare]\nfree_space_check = false\n"
+  row no-vegetation-range "$c" "$FAST[compare]\nfov_vegetation_range_m = inf\n"
   row paper-fov-check "$c" "$FAST[compare]\nfov_occlusion = false\nfree_space_check = false\nfov_max_facing_deg = 180.0\n"
   row no-ground-removal "$c" "$FAST[compare]\nremove_ground = false\n"
   baseline c2c "$c"
