@@ -166,16 +166,17 @@ pub struct CompareConfig {
     /// 0.805 at 45 / 50 / 55 / 60 m, changed objects found 501 / 517 / 528 / 537; 55 m is the
     /// first range that finds every crane.
     pub fov_range_m: f64,
-    /// For a change of an SfM cloud with nothing of the other traversal within
-    /// `free_space_keep_response_m` (no ray has to confirm it) whose colour is vegetation's
-    /// (excess green minus excess red above 0): the largest distance of a camera of the other
-    /// traversal that counts in the field-of-view check, metres (at least `fov_range_m`: no
-    /// test). Street-level SfM reconstructs foliage only from near, so a whole tree the other
-    /// drive passed 45 m away has no point of it without having changed. On the eight
-    /// synthetic cities (seeds 1 to 4) mean mIoU 0.8520 -> 0.8564 (residential seed 2 0.791 ->
-    /// 0.809), 1,106 -> 1,102 changed objects found (green cars seen from afar); on seeds 5 to
-    /// 7, 0.8213 -> 0.8355, 761 -> 760. 20 and 30 m score the same, 50 m 0.8554 / 0.8320.
-    /// Clouds without colour, and LiDAR, skip it.
+    /// For a change of an SfM cloud whose colour is vegetation's (excess green minus excess
+    /// red above 0): the largest distance of a camera of the other traversal that counts in
+    /// the field-of-view check, metres (at least `fov_range_m`: no test). Street-level SfM
+    /// reconstructs foliage only from near, so a whole tree the other drive passed 45 m away
+    /// has no point of it without having changed, and a crown seen from there has holes. On
+    /// the eight synthetic cities (seeds 1 to 4) mean mIoU 0.8520 -> 0.8580 (residential seed
+    /// 2 0.791 -> 0.815), 1,106 -> 1,102 changed objects found (green cars seen from afar); on
+    /// seeds 5 to 7, 0.8213 -> 0.8382, 761 -> 759. Applied only to the changes no ray has to
+    /// confirm (nothing of the other traversal within `free_space_keep_response_m`): 0.8564
+    /// and 0.8355; 20 and 30 m scored as 40 there, 50 m 0.8554 / 0.8320. Clouds without
+    /// colour, and LiDAR, skip it.
     pub fov_vegetation_range_m: f64,
     /// Largest angle between a camera's viewing ray and the point's surface normal for the
     /// field-of-view check to count that camera, degrees; 90 = no angle test (the paper).
@@ -598,7 +599,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ),
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check for the changes (the points the gated fill reaches: repopulate_fov_range_m), and of a free-space ray, metres"),
-    ("compare.fov_vegetation_range_m", "for an SfM change of vegetation colour that no ray has to confirm (nothing of the other traversal within free_space_keep_response_m): the largest camera distance of the field-of-view check, metres; fov_range_m or more = no test"),
+    ("compare.fov_vegetation_range_m", "for an SfM change of vegetation colour (excess green minus excess red above 0): the largest camera distance of the field-of-view check, metres; fov_range_m or more = no test"),
     ("compare.fov_max_incidence_deg", "largest angle between a camera's ray and the point's surface normal for the field-of-view check, degrees; 90 = no test (paper)"),
     ("compare.fov_min_views", "cameras of the other traversal that must see a changed point (paper: 1)"),
     ("compare.fov_max_facing_deg", "for a change with nothing of the other traversal within free_space_keep_response_m: largest angle between its outward normal (turned towards its own track's cameras) and the direction to a camera of the other traversal, degrees; 180 = no test (paper)"),

@@ -41,8 +41,8 @@
 //!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
 //!    traversal through its place, unless nothing of that traversal lies within
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
-//!    its surface (the facing test, `fov_max_facing_deg`) and, for an SfM cloud's point of
-//!    vegetation colour ([`visibility::is_vegetation_colour`]), within
+//!    its surface (the facing test, `fov_max_facing_deg`); an SfM cloud's change of
+//!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within
 //!    `fov_vegetation_range_m` (40 m);
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
@@ -1222,17 +1222,16 @@ fn check_visibility(
         };
         // Beyond the paper: SfM does not reconstruct foliage from afar (its fine, moving,
         // repetitive texture does not match), so a vegetation-coloured change of an SfM cloud
-        // that no ray has to confirm needs a camera of the other traversal within
-        // `fov_vegetation_range_m`; a whole unchanged tree the other drive passed 45 m away
-        // has no point of that drive near it either.
+        // needs a camera of the other traversal within `fov_vegetation_range_m`: a whole
+        // unchanged tree the other drive passed 45 m away has no point of that drive near it,
+        // and a crown that drive saw from there has holes where it matched no feature.
         let vegetation_range =
             q.cloud.track_len.is_some() && far.is_some() && cfg.fov_vegetation_range_m < range_m;
         let ranges: Option<Vec<f64>> = match &q.cloud.color {
             Some(color) if vegetation_range => Some(
                 kept.iter()
-                    .enumerate()
-                    .map(|(i, &j)| {
-                        if exempt(i) && visibility::is_vegetation_colour(color[pq.kept[j]]) {
+                    .map(|&j| {
+                        if visibility::is_vegetation_colour(color[pq.kept[j]]) {
                             cfg.fov_vegetation_range_m
                         } else {
                             range_m
@@ -1535,8 +1534,9 @@ mod tests {
         assert!(first > most && second > most, "{first} {second}");
     }
 
-    /// A change no ray has to confirm counts a camera of the other drive within
-    /// `fov_range_m`, or within `fov_vegetation_range_m` where its colour is vegetation's.
+    /// A change counts a camera of the other drive within `fov_range_m`, or within
+    /// `fov_vegetation_range_m` where its colour is vegetation's (here changes no ray has to
+    /// confirm).
     #[test]
     fn far_vegetation_changes_need_a_near_camera() {
         // The first wall green (foliage's colour), the second grey; both seen from the
