@@ -492,12 +492,9 @@ impl IsolatedRadius<'_> {
         flagged: impl Fn(usize) -> bool,
         min_neighbors: usize,
     ) -> bool {
-        let mut count = 0;
-        self.stable_tree
-            .any_within(p, self.at(p, min_neighbors), |j| {
-                count += usize::from(flagged(j));
-                count > min_neighbors
-            })
+        // `p` is flagged and within its own radius: it counts itself.
+        let radius_m = self.at(p, min_neighbors);
+        at_least_within(self.stable_tree, p, radius_m, flagged, min_neighbors + 1)
     }
 
     /// The same test with the company sought among the points of `tree` (the flagged point's
@@ -511,13 +508,25 @@ impl IsolatedRadius<'_> {
         company: impl Fn(usize) -> bool,
         min_neighbors: usize,
     ) -> bool {
-        let mut count = 0;
         min_neighbors == 0
-            || tree.any_within(p, self.at(p, min_neighbors), |j| {
-                count += usize::from(company(j));
-                count >= min_neighbors
-            })
+            || at_least_within(tree, p, self.at(p, min_neighbors), company, min_neighbors)
     }
+}
+
+/// Whether at least `needed` points of `tree` within `radius_m` of `p` are accepted by `pred`;
+/// it stops as soon as it has found them.
+fn at_least_within(
+    tree: &LocalTree,
+    p: [f64; 3],
+    radius_m: f64,
+    pred: impl Fn(usize) -> bool,
+    needed: usize,
+) -> bool {
+    let mut count = 0;
+    tree.any_within(p, radius_m, |j| {
+        count += usize::from(pred(j));
+        count >= needed
+    })
 }
 
 /// Repopulation: every point of `full` within `radius_m` of a seed takes the value of its

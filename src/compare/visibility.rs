@@ -991,7 +991,7 @@ mod tests {
             assert!(is_vegetation_colour(c), "{c:?}");
         }
         // Crane yellows (excess green alone would call them vegetation), grey, white, black,
-        // bark, brick, sky; a yellow-green like (230, 200, 40) is vegetation.
+        // bark, brick, sky.
         for c in [
             [229, 158, 0],
             [255, 200, 0],
