@@ -1042,5 +1042,8 @@ mod tests {
         }
         let err = Config::from_toml_str("[compare]\ntau_ss = \"seven\"\n", "t.toml").unwrap_err();
         assert!(err.to_string().contains("tau_ss"), "{err}");
+        let err = Config::from_toml_str("[compare]\nisolated_company = \"some\"\n", "t.toml")
+            .unwrap_err();
+        assert!(err.to_string().contains("isolated_company"), "{err}");
     }
 }
