@@ -127,6 +127,22 @@ pub struct CompareConfig {
     pub mean_filter_k: usize,
     /// Minimum filtered response for a change, τ_cd, metres.
     pub tau_cd_m: f64,
+    /// Beyond the paper: the minimum filtered response, metres, of a vegetation-coloured
+    /// stable point of an SfM cloud (excess green minus excess red above 0) at least
+    /// `tau_cd_vegetation_min_height_m` above the fitted ground: a crown. SfM does not find
+    /// a crown's features twice (fine, moving texture), so each drive reconstructs other
+    /// parts of it, and the holes give responses of 2 to 4 m; a removed tree gives far more.
+    /// At or below `tau_cd_m`: no test. Clouds without colour, LiDAR and runs without ground
+    /// removal skip it. On the eight synthetic cities (seeds 1 to 4) mean mIoU 0.8580 ->
+    /// 0.8681 with 1,102 -> 1,098 objects found (no vehicle, building or crane lost); on
+    /// seeds 5 to 7 0.8382 -> 0.8468, 759 -> 757. 3.5 m: 0.8695 / 0.8497, one object fewer
+    /// in each.
+    pub tau_cd_vegetation_m: f64,
+    /// Height above the fitted ground, metres, from which `tau_cd_vegetation_m` applies:
+    /// above a van's roof (2.3 m), so green cars and barriers keep τ_cd. 3 m scores as 2.5;
+    /// without the height (0), 0.8622 with 1,071 objects, under 80% of the vehicles in three
+    /// residential cities.
+    pub tau_cd_vegetation_min_height_m: f64,
     /// Largest angle between the normals of matched points, degrees: 60, not Table I's 40
     /// (SfM normals of street-level captures are noisy; over eight synthetic cities 60 gives
     /// the higher mean mIoU, 0.851 against 0.848 with `normal_gate_margin_m` 1, for as many
@@ -417,6 +433,8 @@ impl Default for CompareConfig {
             delta_cd_m: 10.0,
             mean_filter_k: 7,
             tau_cd_m: 2.0,
+            tau_cd_vegetation_m: 3.0,
+            tau_cd_vegetation_min_height_m: 2.5,
             normal_angle_deg: 60.0,
             normal_k: 10,
             normal_max_variation: 0.1,
@@ -579,6 +597,8 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
     ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7)"),
     ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
+    ("compare.tau_cd_vegetation_m", "minimum filtered response for a change of an SfM cloud whose colour is vegetation's (excess green minus excess red above 0), at least tau_cd_vegetation_min_height_m above the ground (a crown), metres; tau_cd_m or less = no test"),
+    ("compare.tau_cd_vegetation_min_height_m", "height above the fitted ground from which tau_cd_vegetation_m applies, metres (lower: green cars and barriers keep tau_cd_m)"),
     ("compare.normal_angle_deg", "largest angle between matched normals, degrees (Table I: 40)"),
     ("compare.normal_k", "neighbours for PCA normals"),
     (
@@ -1012,6 +1032,18 @@ mod tests {
             (
                 "[compare]\nfov_vegetation_range_m = nan\n",
                 "compare.fov_vegetation_range_m",
+            ),
+            (
+                "[compare]\ntau_cd_vegetation_m = -1.0\n",
+                "compare.tau_cd_vegetation_m",
+            ),
+            (
+                "[compare]\ntau_cd_vegetation_m = inf\n",
+                "compare.tau_cd_vegetation_m",
+            ),
+            (
+                "[compare]\ntau_cd_vegetation_min_height_m = nan\n",
+                "compare.tau_cd_vegetation_min_height_m",
             ),
             (
                 "[compare]\nfov_max_facing_deg = 0.0\n",

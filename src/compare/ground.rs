@@ -49,13 +49,25 @@ impl Default for GroundParams {
 
 /// Ground flags of `points` (world coordinates; x, y in metres of a projected CRS).
 pub fn classify_ground(points: &[[f64; 3]], params: &GroundParams) -> Vec<bool> {
+    classify_ground_heights(points, params).0
+}
+
+/// [`classify_ground`]'s flags with each point's height above the fitted surface (NaN where
+/// the surface has no value).
+pub fn classify_ground_heights(
+    points: &[[f64; 3]],
+    params: &GroundParams,
+) -> (Vec<bool>, Vec<f32>) {
     let surface = GroundSurface::fit(points, params);
     surface
         .heights(points)
         .into_iter()
         .zip(points)
-        .map(|(g, p)| g.is_some_and(|g| p[2] - g <= params.height_m))
-        .collect()
+        .map(|(g, p)| match g {
+            Some(g) => (p[2] - g <= params.height_m, (p[2] - g) as f32),
+            None => (false, f32::NAN),
+        })
+        .unzip()
 }
 
 /// Second test of the ground candidates: a candidate stays ground only if its PCA normal

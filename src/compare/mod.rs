@@ -25,7 +25,10 @@
 //!    clouds, the farthest, the bound the search proves, for LiDAR; a mismatch raises the
 //!    response at most `normal_gate_margin_m` (SfM, 1 m) above the nearest point's
 //!    distance, `normal_gate_margin_lidar_m` (no bound) for LiDAR);
-//! 5. the kNN mean filter, 6. the threshold τ_cd and isolated-point removal: a changed point
+//! 5. the kNN mean filter, 6. the threshold τ_cd (beyond the paper, `tau_cd_vegetation_m`,
+//!    3 m, for a vegetation-coloured point of an SfM cloud at least
+//!    `tau_cd_vegetation_min_height_m` above the fitted ground: a crown, whose features SfM
+//!    does not find twice) and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
 //!    (2 m), or, where the stable points are sparser than that, within
 //!    `isolated_spacing_factor` (1) times the distance of its `isolated_min_neighbors`-th
@@ -277,10 +280,10 @@ pub struct EpochResult {
     /// Per point: member of the stable subset.
     pub stable: Vec<bool>,
     /// Per point: the last stage a stable point passed, for debugging and ablations:
-    /// 0 not stable or not compared (see `response_m`), 1 responded (at or below τ_cd; its
-    /// response may have been settled by bounds, NaN in `response_m`), 2 above τ_cd, 3 not
-    /// isolated, 4 in view, 5 kept by the free-space check and the facing test (when either
-    /// runs).
+    /// 0 not stable or not compared (see `response_m`), 1 responded (at or below its
+    /// threshold, τ_cd or a crown's; its response may have been settled by bounds, NaN in
+    /// `response_m`), 2 above it, 3 not isolated, 4 in view, 5 kept by the free-space check
+    /// and the facing test (when either runs).
     pub stage: Vec<u8>,
     pub counts: StageCounts,
 }
@@ -343,6 +346,8 @@ struct Prepared {
     kept: Vec<usize>,
     kept_xyz: Vec<[f64; 3]>,
     tree: LocalTree,
+    /// Heights of `kept_xyz` above the fitted ground (NaN where unknown).
+    height_m: Vec<f32>,
     /// Normals of `kept_xyz` (computed as they are read).
     normals: NormalCache,
     /// Indices into `kept` of the stable subset.
@@ -499,6 +504,20 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             );
         }
     }
+    if !(cfg.tau_cd_vegetation_m >= 0.0 && cfg.tau_cd_vegetation_m.is_finite()) {
+        return bad(
+            "tau_cd_vegetation_m",
+            cfg.tau_cd_vegetation_m.to_string(),
+            "must be a finite number of metres >= 0 (tau_cd_m or less: no test)",
+        );
+    }
+    if !cfg.tau_cd_vegetation_min_height_m.is_finite() {
+        return bad(
+            "tau_cd_vegetation_min_height_m",
+            cfg.tau_cd_vegetation_min_height_m.to_string(),
+            "must be a finite number of metres",
+        );
+    }
     // (Infinite: no test.)
     if !(cfg.fov_vegetation_range_m > 0.0) {
         return bad(
@@ -606,6 +625,7 @@ fn prepare(
         kept,
         kept_xyz,
         tree,
+        height_m,
     } = non_ground(&t.cloud.xyz, cfg, origin);
     let normals = NormalCache::new(kept.len(), cfg.normal_k, cfg.normal_max_variation);
     let (stable, tau_ss) = if !cfg.dual_threshold {
@@ -653,6 +673,7 @@ fn prepare(
         kept,
         kept_xyz,
         tree,
+        height_m,
         normals,
         stable,
         tau_ss,
@@ -678,17 +699,21 @@ struct NonGround {
     kept: Vec<usize>,
     kept_xyz: Vec<[f64; 3]>,
     tree: LocalTree,
+    /// Per kept point, its height above the fitted ground, metres (NaN where unknown or
+    /// ground removal is off).
+    height_m: Vec<f32>,
 }
 
 /// Ground removal (all points kept when it is off): the grid classifier, then the normal
 /// refinement.
 fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGround {
     let mut ground = vec![false; xyz.len()];
+    let mut heights = Vec::new();
     // The normal refinement's tree over every point; the tree over the kept ones is cut from
     // it (or built, when there is none).
     let mut all_tree = None;
     if cfg.remove_ground {
-        ground = ground::classify_ground(
+        (ground, heights) = ground::classify_ground_heights(
             xyz,
             &ground::GroundParams {
                 cell_m: cfg.ground_cell_m,
@@ -713,11 +738,16 @@ fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGro
         Some(all) => all.subset(|i| !ground[i]),
         None => LocalTree::new(&kept_xyz, origin),
     };
+    let height_m = kept
+        .iter()
+        .map(|&i| heights.get(i).copied().unwrap_or(f32::NAN))
+        .collect();
     NonGround {
         ground,
         kept,
         kept_xyz,
         tree,
+        height_m,
     }
 }
 
@@ -874,7 +904,28 @@ fn direction(
         .leaf_order()
         .filter(|&j| owned.within(s_xyz[j], labels_reach_m))
         .collect();
-    let flagged: Vec<usize> = near.par_iter().copied().filter(|&j| above(j)).collect();
+    // Beyond the paper: an SfM crown's features are not repeatable (fine, moving texture), so
+    // each drive reconstructs other parts of it and its holes give responses of a few metres;
+    // a vegetation-coloured stable point of an SfM cloud at least
+    // `tau_cd_vegetation_min_height_m` above the ground (a crown, not a green car or barrier)
+    // needs a filtered response of `tau_cd_vegetation_m`. The rest of the stages (the
+    // isolated-point company, the fill's gate) keep τ_cd.
+    let crown = |j: usize| {
+        let k = pq.stable[j];
+        q.cloud.track_len.is_some()
+            && pq.height_m[k] >= cfg.tau_cd_vegetation_min_height_m as f32
+            && q.cloud
+                .color
+                .as_ref()
+                .is_some_and(|c| visibility::is_vegetation_colour(c[pq.kept[k]]))
+    };
+    let changed = |j: usize| {
+        above(j)
+            && (cfg.tau_cd_vegetation_m <= cfg.tau_cd_m
+                || !crown(j)
+                || filtered.at_least(j, cfg.tau_cd_vegetation_m))
+    };
+    let flagged: Vec<usize> = near.par_iter().copied().filter(|&j| changed(j)).collect();
     // A kept point's own response: unfiltered, over the other epoch's full non-ground cloud,
     // NaN where its bounds put it at τ_cd or below. Computed the first time the isolated-point
     // test or the fill asks (once, whichever thread asks), for the few points near changes.
@@ -991,7 +1042,7 @@ fn direction(
         } else {
             filtered.computed(j).unwrap_or(f32::NAN)
         };
-        stage[i] = 1 + u8::from(above(j));
+        stage[i] = 1 + u8::from(changed(j));
     }
     for &j in &cand {
         stage[pq.kept[pq.stable[j]]] = 3;
@@ -1387,6 +1438,26 @@ mod tests {
         wall_n: usize,
     }
 
+    /// An SfM-like cloud of `pts` (ids in order), every point with track length `track` and
+    /// the colour `colour` gives it.
+    fn sfm_cloud(pts: &[[f64; 3]], track: u32, colour: &dyn Fn(usize) -> [u8; 3]) -> Cloud {
+        use crate::cloud::Schema;
+        let mut c = Cloud::with_schema(
+            &Schema {
+                track_len: true,
+                color: true,
+                ..Schema::default()
+            },
+            pts.len(),
+        );
+        for (i, &p) in pts.iter().enumerate() {
+            c.push_xyz(p, i as u64);
+            c.track_len.as_mut().unwrap().push(track);
+            c.color.as_mut().unwrap().push(colour(i));
+        }
+        c
+    }
+
     /// A pinhole camera at `c` looking north (+y) or south, image y down.
     fn street_view(c: [f64; 3], north: bool) -> View {
         use crate::camera::CameraModel;
@@ -1412,7 +1483,6 @@ mod tests {
         /// The scene, the walls coloured `colours` (the rest grey), the second seen from the
         /// south if `second_from_south`.
         fn new(colours: [[u8; 3]; 2], second_from_south: bool) -> Self {
-            use crate::cloud::Schema;
             let mut common = Vec::new();
             for i in 0..100 {
                 for j in 0..7 {
@@ -1422,22 +1492,8 @@ mod tests {
                     common.push([i as f64 * 0.5, 25.0, 15.0 + k as f64 * 0.5]);
                 }
             }
-            let cloud = |pts: &[[f64; 3]], colour: &dyn Fn(usize) -> [u8; 3]| {
-                let mut c = Cloud::with_schema(
-                    &Schema {
-                        track_len: true,
-                        color: true,
-                        ..Schema::default()
-                    },
-                    pts.len(),
-                );
-                for (i, &p) in pts.iter().enumerate() {
-                    c.push_xyz(p, i as u64);
-                    c.track_len.as_mut().unwrap().push(2);
-                    c.color.as_mut().unwrap().push(colour(i));
-                }
-                c
-            };
+            let cloud =
+                |pts: &[[f64; 3]], colour: &dyn Fn(usize) -> [u8; 3]| sfm_cloud(pts, 2, colour);
             let grey = [128, 128, 128];
             let before = cloud(&common, &|_| grey);
             let views_a = vec![
@@ -1568,6 +1624,102 @@ mod tests {
         colourless.after.color = None;
         let (first, second) = colourless.appeared(&at(-33.0), &cfg);
         assert!(first > most && second > most, "{first} {second}");
+    }
+
+    /// A vegetation-coloured change of an SfM cloud high above the ground (a crown) needs a
+    /// filtered response of `tau_cd_vegetation_m`; lower down (a green car), or grey, τ_cd.
+    #[test]
+    fn crowns_need_the_vegetation_threshold() {
+        // Both epochs: ground, and a backdrop wall at y = 14.6 that the before drive (at
+        // y = 2, looking north) saw through the places of the after epoch's patches.
+        let mut common = Vec::new();
+        for i in 0..100 {
+            for j in 0..40 {
+                common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
+            }
+            for k in 0..36 {
+                common.push([i as f64 * 0.5, 14.6, 15.25 + k as f64 * 0.25]);
+            }
+        }
+        // The after epoch only: 2 x 2 m patches at y = 12, 2.6 m in front of the backdrop
+        // (between τ_cd and tau_cd_vegetation_m): green at 4-6 m, grey at 4-6 m, green at
+        // 0.5-2.5 m above the ground.
+        let green = [70u8, 125, 50];
+        let grey = [128u8, 128, 128];
+        let patches = [(8.0, 19.0, green), (20.0, 19.0, grey), (32.0, 15.5, green)];
+        let n0 = common.len();
+        let per_patch = 9 * 9;
+        let mut after_pts = common.clone();
+        let mut colours = vec![grey; n0];
+        for &(x0, z0, c) in &patches {
+            for i in 0..9 {
+                for k in 0..9 {
+                    after_pts.push([x0 + i as f64 * 0.25, 12.0, z0 + k as f64 * 0.25]);
+                    colours.push(c);
+                }
+            }
+        }
+        let before = sfm_cloud(&common, 4, &|_| grey);
+        let after = sfm_cloud(&after_pts, 4, &|i| colours[i]);
+        let views: Vec<View> = [6.0, 18.0, 30.0, 42.0]
+            .iter()
+            .map(|&x| street_view([x, 2.0, 16.5], true))
+            .collect();
+        let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32, 1, 2, 3]));
+        let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
+        let flagged = |after: &Cloud, cfg: &CompareConfig| -> Vec<usize> {
+            let b = Traversal {
+                cloud: &before,
+                views: &views,
+                tracks: Some(&tracks_b),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let a = Traversal {
+                cloud: after,
+                views: &views,
+                tracks: Some(&tracks_a),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let res = compare_clouds(&b, &a, cfg).unwrap();
+            assert!(res.after.label[..n0].iter().all(|l| l.is_none()));
+            (0..patches.len())
+                .map(|p| {
+                    let r = n0 + p * per_patch..n0 + (p + 1) * per_patch;
+                    res.after.label[r]
+                        .iter()
+                        .filter(|l| **l == Some(ChangeKind::Appeared))
+                        .count()
+                })
+                .collect()
+        };
+        let cfg = CompareConfig::default();
+        assert!(cfg.tau_cd_m < 2.6 && cfg.tau_cd_vegetation_m > 2.6);
+        assert!(cfg.tau_cd_vegetation_min_height_m > 2.5 - 1.0);
+        assert!(cfg.tau_cd_vegetation_min_height_m < 4.0);
+        let most = per_patch * 8 / 10;
+        // The high green patch is not a change; the grey one and the low green one are.
+        let got = flagged(&after, &cfg);
+        assert!(got[0] == 0 && got[1] > most && got[2] > most, "{got:?}");
+        // Without the test (tau_cd_vegetation_m at τ_cd), or without colour, all three.
+        let off = CompareConfig {
+            tau_cd_vegetation_m: cfg.tau_cd_m,
+            ..cfg.clone()
+        };
+        let got = flagged(&after, &off);
+        assert!(got.iter().all(|&n| n > most), "{got:?}");
+        let mut colourless = after.clone();
+        colourless.color = None;
+        let got = flagged(&colourless, &cfg);
+        assert!(got.iter().all(|&n| n > most), "{got:?}");
+        // With the height from 0, the low green patch too is held to the higher threshold.
+        let any_height = CompareConfig {
+            tau_cd_vegetation_min_height_m: 0.0,
+            ..cfg
+        };
+        let got = flagged(&after, &any_height);
+        assert!(got[0] == 0 && got[1] > most && got[2] == 0, "{got:?}");
     }
 
     #[test]
