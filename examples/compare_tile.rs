@@ -84,7 +84,8 @@ fn main() -> anyhow::Result<()> {
                 run.root.display()
             );
         }
-        let field = tile_warp_field(&store, run, id)?;
+        // (The run's own configuration is not known here: its warps as they are.)
+        let field = tile_warp_field(&store, run, id, None)?;
         field.apply_all(&mut after.xyz);
         views_a = warp_views(&views_a, &|c| field.apply(c));
         stable = epoch_stable(&store, &cfg);

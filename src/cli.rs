@@ -366,7 +366,11 @@ pub struct EvalArgs {
     #[arg(long)]
     pub truth: PathBuf,
     /// The result folder holding changes.ply (from `citydiff detect`).
-    #[arg(long, required_unless_present = "baseline")]
+    #[arg(
+        long,
+        required_unless_present = "baseline",
+        conflicts_with = "baseline"
+    )]
     pub result: Option<PathBuf>,
     /// Score a baseline instead of a result: plain C2C, or C2C after undoing the true drift.
     #[arg(long, value_enum)]
@@ -405,6 +409,62 @@ impl BaselineKind {
     }
 }
 
+/// A baseline writes into a new or empty folder, or over an earlier baseline's (its
+/// `eval.json` says `"method": "baseline ..."`), never into a run or an input folder.
+fn check_baseline_dir(dir: &std::path::Path) -> anyhow::Result<()> {
+    if !dir.exists() {
+        return Ok(());
+    }
+    if !dir.is_dir() {
+        anyhow::bail!("{} exists and is not a folder", dir.display());
+    }
+    let empty = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .next()
+        .is_none();
+    if empty {
+        return Ok(());
+    }
+    let method = std::fs::read(dir.join(crate::eval::REPORT_FILE))
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .and_then(|v| v.get("method")?.as_str().map(str::to_owned));
+    if !method.is_some_and(|m| m.starts_with("baseline ")) {
+        anyhow::bail!(
+            "{} is not empty and holds no earlier baseline: refusing to write a baseline into it; \
+             give --out a new or empty folder",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuses to write a PNG over an existing file that is not a PNG (an input given by mistake),
+/// or over a folder; an earlier density map is replaced.
+fn check_png_target(path: &std::path::Path) -> anyhow::Result<()> {
+    use std::io::Read;
+    if path.is_dir() {
+        anyhow::bail!(
+            "{} is a folder; give a file name for the PNG",
+            path.display()
+        );
+    }
+    if path.exists() {
+        let mut head = [0u8; 8];
+        let is_png = std::fs::File::open(path)
+            .and_then(|mut f| f.read_exact(&mut head))
+            .is_ok()
+            && head == *b"\x89PNG\r\n\x1a\n";
+        if !is_png {
+            anyhow::bail!(
+                "{} exists and is not a PNG: refusing to replace it; choose another path",
+                path.display()
+            );
+        }
+    }
+    Ok(())
+}
+
 /// Runs a baseline on the synthetic city `truth` into `dir` (created), scores it and writes
 /// `dir/eval.json`.
 fn run_baseline_into(
@@ -413,6 +473,7 @@ fn run_baseline_into(
     dir: &std::path::Path,
     opts: &crate::eval::EvalOptions,
 ) -> anyhow::Result<crate::eval::EvalReport> {
+    check_baseline_dir(dir)?;
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let report = crate::eval::run_baseline(truth, kind.baseline(), dir, opts)?;
     report.write_json(&dir.join(crate::eval::REPORT_FILE))?;
@@ -479,6 +540,15 @@ fn install_panic_hook() {
             .map(|s| s.to_string())
             .or_else(|| info.payload().downcast_ref::<String>().cloned())
             .unwrap_or_default();
+        // `print!` panics when stdout cannot be written: a closed pipe (`| head`) ends the
+        // command quietly, as it would any Unix tool; another error (a full disk) is one.
+        if let Some(why) = msg.strip_prefix("failed printing to stdout: ") {
+            if why.contains("Broken pipe") {
+                std::process::exit(0);
+            }
+            eprintln!("citydiff: error: cannot write to stdout: {why}");
+            std::process::exit(2);
+        }
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
@@ -779,6 +849,9 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
             store::parse_bytes(b).map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
     }
     opts.force = a.force;
+    if let Some(png) = &a.density_png {
+        check_png_target(png)?;
+    }
     let progress = ingest_progress;
     let report = store::ingest(&a.before, &a.after, &opts, &progress)?;
     print!("{report}");
@@ -1079,6 +1152,7 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
                 .density_png
                 .clone()
                 .unwrap_or_else(|| a.path.join("density.png"));
+            check_png_target(&png)?;
             let s = crate::store::Store::open(&a.path)?;
             crate::store::density_png(&s, &png)?;
             println!("density map: {}", png.display());

@@ -312,6 +312,130 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
     );
 }
 
+/// Side outputs never replace what a user gave: a density map over a file that is not a PNG
+/// (checked before the store is made), a baseline into a folder that holds no earlier
+/// baseline; an earlier density map or baseline is replaced.
+#[test]
+fn side_outputs_never_replace_user_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let lund_src = Path::new(&fixture("colmap-lund/bin")).to_path_buf();
+    let lund = dir.path().join("lund");
+    std::fs::create_dir_all(&lund).unwrap();
+    for f in ["cameras.bin", "images.bin", "points3D.bin"] {
+        std::fs::copy(lund_src.join(f), lund.join(f)).unwrap();
+    }
+    let points = lund.join("points3D.bin");
+    let original = std::fs::read(&points).unwrap();
+    let lund_s = lund.to_str().unwrap();
+    let ingest = |store: &Path, png: &Path| {
+        citydiff(&[
+            "ingest",
+            "--before",
+            lund_s,
+            "--after",
+            lund_s,
+            "--store",
+            store.to_str().unwrap(),
+            "--density-png",
+            png.to_str().unwrap(),
+        ])
+    };
+    let store = dir.path().join("store");
+    let out = ingest(&store, &points);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not a PNG"));
+    assert_eq!(std::fs::read(&points).unwrap(), original);
+    assert!(!store.exists());
+    let png = dir.path().join("density.png");
+    assert!(ingest(&store, &png).status.success());
+    let inspect = citydiff(&[
+        "inspect",
+        store.to_str().unwrap(),
+        "--density-png",
+        png.to_str().unwrap(),
+    ]);
+    assert!(inspect.status.success(), "{inspect:?}");
+    let out = citydiff(&[
+        "inspect",
+        store.to_str().unwrap(),
+        "--density-png",
+        points.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(std::fs::read(&points).unwrap(), original);
+
+    let city = dir.path().join("city");
+    let synth = citydiff(&[
+        "synth",
+        "--out",
+        city.to_str().unwrap(),
+        "--area-km2",
+        "0.02",
+        "--seed",
+        "1",
+    ]);
+    assert!(synth.status.success(), "{synth:?}");
+    let mine = dir.path().join("mine");
+    std::fs::create_dir_all(&mine).unwrap();
+    std::fs::write(mine.join("changes.ply"), "user data").unwrap();
+    let baseline = |out: &Path| {
+        citydiff(&[
+            "eval",
+            "--truth",
+            city.to_str().unwrap(),
+            "--baseline",
+            "c2c",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let out = baseline(&mine);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("holds no earlier baseline"));
+    assert_eq!(
+        std::fs::read_to_string(mine.join("changes.ply")).unwrap(),
+        "user data"
+    );
+    let out = baseline(&city.join("before"));
+    assert_eq!(out.status.code(), Some(2));
+    let b = dir.path().join("b");
+    assert!(baseline(&b).status.success());
+    assert!(
+        baseline(&b).status.success(),
+        "an earlier baseline is replaced"
+    );
+}
+
+/// A stdout that cannot be written is an error with exit 2 (a full disk), not an internal
+/// error; a closed pipe ends the command quietly.
+#[test]
+#[cfg(target_os = "linux")]
+fn an_unwritable_stdout_is_a_clear_error() {
+    let full = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/full")
+        .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("dump-config")
+        .stdout(full)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("cannot write to stdout"), "{err}");
+    assert!(!err.contains("internal error"), "{err}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("dump-config")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "{out:?}");
+    assert!(out.stderr.is_empty(), "{out:?}");
+}
+
 #[test]
 fn reconstruct_refuses_bad_mapping_options_before_colmap_runs() {
     let dir = tempfile::tempdir().unwrap();

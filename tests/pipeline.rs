@@ -236,6 +236,63 @@ fn three_shards_and_stitch_equal_one_detect() {
     assert_same_outputs(&run, &c.reference);
 }
 
+/// The stage subcommands reuse a tile's result only if it was computed over the same store
+/// with the same configuration: compare recomputes under another `[compare]`, stitch and
+/// compare refuse results of another configuration (exit 2, naming the stage to run again),
+/// and the recomputed run equals a fresh `detect` with the new configuration.
+#[test]
+fn stage_commands_recompute_under_another_configuration() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    copy_dir(&c.reference, &run);
+    let run_s = run.to_str().unwrap();
+    let tau3 = dir.path().join("tau3.toml");
+    std::fs::write(
+        &tau3,
+        "[register]\noptimizer = \"fast\"\n[compare]\ntau_cd_m = 3.0\n",
+    )
+    .unwrap();
+    let tau3_s = tau3.to_str().unwrap();
+    let refused = citydiff(&["--config", tau3_s, "stitch", "--out", run_s]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("run `citydiff compare`"));
+    let out = ok(
+        citydiff(&["--config", tau3_s, "compare", "--out", run_s]),
+        "compare, tau 3",
+    );
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(text.contains(" 0 reused"), "{text}");
+    ok(
+        citydiff(&["--config", tau3_s, "stitch", "--out", run_s]),
+        "stitch, tau 3",
+    );
+    let fresh = dir.path().join("fresh");
+    ok(detect_with(c, &tau3, &fresh), "detect, tau 3");
+    assert_same_outputs(&run, &fresh);
+    let changed = |f: &str| {
+        std::fs::read(run.join(f)).unwrap() != std::fs::read(c.reference.join(f)).unwrap()
+    };
+    assert!(changed("changes.ply"));
+    // Warps of another [register]: compare refuses them.
+    let other_reg = dir.path().join("reg.toml");
+    std::fs::write(
+        &other_reg,
+        "[register]\noptimizer = \"fast\"\nlambda_reg = 0.5\n",
+    )
+    .unwrap();
+    let refused = citydiff(&[
+        "--config",
+        other_reg.to_str().unwrap(),
+        "compare",
+        "--out",
+        run_s,
+    ]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("run `citydiff register`"));
+}
+
 /// The maps' PNGs in a report page, in order.
 fn report_maps(run: &Path) -> Vec<String> {
     let html = std::fs::read_to_string(run.join("report.html")).unwrap();

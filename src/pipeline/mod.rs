@@ -175,6 +175,10 @@ pub enum TileState {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RegisterRecord {
     pub tile: TileId,
+    /// What the result was computed from ([`stage_key`]); a record under another key is
+    /// recomputed, never reused.
+    #[serde(default)]
+    pub key: String,
     pub state: TileState,
     pub message: Option<String>,
     /// The warp (its `elapsed_s` zeroed so that the file is reproducible).
@@ -188,6 +192,9 @@ pub struct RegisterRecord {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CompareRecord {
     pub tile: TileId,
+    /// What the result was computed from ([`stage_key`]).
+    #[serde(default)]
+    pub key: String,
     pub state: TileState,
     pub message: Option<String>,
     pub disappeared: usize,
@@ -513,6 +520,44 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineErr
 }
 
 /// A stored result that can be read, or `None` (absent or unreadable: recomputed).
+/// A stage whose per-tile results are stored in the run folder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    Register,
+    Compare,
+}
+
+/// What a stage's per-tile results are computed from besides the tile, as a hex XXH3-64
+/// digest: the store's manifest (its inputs, tiling and per-tile checksums) and the
+/// configuration sections of the stage and of the stages before it (`[register]`; for
+/// compare `[compare]` too). A stored result is reused only under the same key, so a run
+/// folder resumed with another configuration or over a re-ingested store recomputes its tiles
+/// instead of keeping another job's results; a stage that reads an earlier stage's results
+/// refuses them under another key.
+pub fn stage_key(store: &Store, cfg: &Config, stage: Stage) -> String {
+    let mut bytes = serde_json::to_vec(store.manifest()).unwrap_or_default();
+    bytes.extend(serde_json::to_vec(&cfg.register).unwrap_or_default());
+    if stage == Stage::Compare {
+        bytes.extend(serde_json::to_vec(&cfg.compare).unwrap_or_default());
+    }
+    format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes))
+}
+
+/// The stored result at `path`, read by a later stage, if it was computed under `key`; an
+/// error naming the stage to run again otherwise.
+fn check_key(path: &Path, found: &str, key: &str, stage: &str) -> Result<(), PipelineError> {
+    if found == key {
+        return Ok(());
+    }
+    Err(PipelineError::Result {
+        path: path.into(),
+        msg: format!(
+            "computed over another store or with another configuration; run `citydiff {stage}` \
+             on this run folder with this configuration first"
+        ),
+    })
+}
+
 fn existing<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
     if path.is_file() {
         read_json(path).ok()
@@ -540,6 +585,7 @@ fn register_one(store: &Store, id: TileId, cfg: &Config) -> RegisterRecord {
     let start = Instant::now();
     let mut rec = RegisterRecord {
         tile: id,
+        key: stage_key(store, cfg, Stage::Register),
         state: TileState::Ok,
         message: None,
         warp: None,
@@ -606,12 +652,15 @@ pub fn register_store(
     check_overlap(store)?;
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
+    let key = stage_key(store, cfg, Stage::Register);
     let results = run_tiles(
         "register",
         &tiles,
         opts,
         cfg.pipeline.channel_capacity,
-        &|id| existing::<RegisterRecord>(&run.warp_path(id)).filter(|r| r.tile == id),
+        &|id| {
+            existing::<RegisterRecord>(&run.warp_path(id)).filter(|r| r.tile == id && r.key == key)
+        },
         &|id| register_one(store, id, cfg),
         &mut |id, rec| write_json(&run.warp_path(id), &rec).map(|_| rec),
         progress,
@@ -657,10 +706,15 @@ fn neighbour_warps(
     store: &Store,
     run: &RunDir,
     id: TileId,
+    key: Option<&str>,
 ) -> Result<Vec<TileWarp>, PipelineError> {
     let mut warps = Vec::new();
     for n in neighbourhood(store, id) {
-        let rec: RegisterRecord = read_required(run.warp_path(n), "compare", "register", n)?;
+        let path = run.warp_path(n);
+        let rec: RegisterRecord = read_required(path.clone(), "compare", "register", n)?;
+        if let Some(key) = key {
+            check_key(&path, &rec.key, key, "register")?;
+        }
         warps.extend(rec.warp);
     }
     Ok(warps)
@@ -668,13 +722,22 @@ fn neighbour_warps(
 
 /// The warp field `compare` moves tile `id`'s after points and cameras by: the blend of the
 /// registered warps of the tile and its neighbours (every one on disk in `run`; none: the
-/// identity, no registered neighbour).
+/// identity, no registered neighbour). With `cfg`, each must have been registered over this
+/// store with its `[register]` (else an error: run register again); without, the warps are
+/// taken as they are (a tool replaying a run whose configuration it does not know).
 pub fn tile_warp_field(
     store: &Store,
     run: &RunDir,
     id: TileId,
+    cfg: Option<&Config>,
 ) -> Result<WarpField, PipelineError> {
-    Ok(WarpField::new(neighbour_warps(store, run, id)?))
+    let key = cfg.map(|c| stage_key(store, c, Stage::Register));
+    Ok(WarpField::new(neighbour_warps(
+        store,
+        run,
+        id,
+        key.as_deref(),
+    )?))
 }
 
 /// The views of `epoch` that may see tile `id` (read from the tile's camera file).
@@ -833,7 +896,7 @@ fn compare_tile(
     let (Some((mut before, core_before)), Some((mut after, core_after))) = (b, a) else {
         return Ok(None);
     };
-    let field = tile_warp_field(store, run, id)?;
+    let field = tile_warp_field(store, run, id, Some(cfg))?;
     let warps_used = field.tiles.len();
     field.apply_all(&mut after.xyz);
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
@@ -984,6 +1047,7 @@ fn compare_one(
     let start = Instant::now();
     let mut rec = CompareRecord {
         tile: id,
+        key: stage_key(store, cfg, Stage::Compare),
         state: TileState::Ok,
         message: None,
         disappeared: 0,
@@ -1115,26 +1179,31 @@ pub fn compare_store(
     check_overlap(store)?;
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
-    // A missing neighbour warp is a usage error (a shard not registered yet), not a tile
-    // failure: check before starting (existence only; the workers read them).
-    for &id in &tiles {
-        if let Some(n) = neighbourhood(store, id).find(|&n| !run.warp_path(n).is_file()) {
-            return Err(PipelineError::Missing {
-                stage: "compare",
-                what: "register",
-                tile: n,
-                path: run.warp_path(n),
-            });
-        }
+    // A missing neighbour warp, or one registered with another configuration or over another
+    // store, is a usage error (a shard not registered yet, or registered anew), not a tile
+    // failure: check before starting (the workers read them again).
+    let register_key = stage_key(store, cfg, Stage::Register);
+    let mut needed: Vec<TileId> = tiles
+        .iter()
+        .flat_map(|&id| neighbourhood(store, id))
+        .collect();
+    needed.sort_unstable();
+    needed.dedup();
+    for n in needed {
+        let path = run.warp_path(n);
+        let rec: RegisterRecord = read_required(path.clone(), "compare", "register", n)?;
+        check_key(&path, &rec.key, &register_key, "register")?;
     }
     let stable = epoch_stable(store, cfg);
+    let key = stage_key(store, cfg, Stage::Compare);
     let results = run_tiles(
         "compare",
         &tiles,
         opts,
         cfg.pipeline.channel_capacity,
         &|id| {
-            let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| r.tile == id)?;
+            let rec = existing::<CompareRecord>(&run.compare_path(id))
+                .filter(|r| r.tile == id && r.key == key)?;
             (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
         },
         &|id| compare_one(store, run, id, cfg, stable),

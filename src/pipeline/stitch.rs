@@ -34,8 +34,8 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::{
-    html, outputs, read_required, CompareRecord, PipelineError, RegisterRecord, RunDir,
-    StageSummary, TileState,
+    check_key, html, outputs, read_required, stage_key, CompareRecord, PipelineError,
+    RegisterRecord, RunDir, Stage, StageSummary, TileState,
 };
 use crate::cloud::Aabb;
 use crate::config::Config;
@@ -683,13 +683,20 @@ pub fn stitch(
     let mut compared: Vec<TileId> = Vec::new();
     let mut records: Vec<CompareRecord> = Vec::new();
     let mut reg_records: Vec<RegisterRecord> = Vec::new();
+    let compare_key = stage_key(store, cfg, Stage::Compare);
+    let register_key = stage_key(store, cfg, Stage::Register);
     for &id in store.tiles() {
-        let rec: CompareRecord = read_required(run.compare_path(id), "stitch", "compare", id)?;
+        let path = run.compare_path(id);
+        let rec: CompareRecord = read_required(path.clone(), "stitch", "compare", id)?;
+        check_key(&path, &rec.key, &compare_key, "compare")?;
         if rec.state == TileState::Ok {
             compared.push(id);
         }
         records.push(rec);
-        reg_records.push(read_required(run.warp_path(id), "stitch", "register", id)?);
+        let path = run.warp_path(id);
+        let reg: RegisterRecord = read_required(path.clone(), "stitch", "register", id)?;
+        check_key(&path, &reg.key, &register_key, "register")?;
+        reg_records.push(reg);
     }
     let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
     let regions = &layer.regions;
