@@ -1070,6 +1070,18 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let mut reader = crate::io::open(&a.input, &opts)?;
     let info = reader.info().clone();
+    // A folder or glob may take in the output itself (an earlier conversion beside the tiles).
+    if let Ok(out) = std::fs::canonicalize(&a.output) {
+        anyhow::ensure!(
+            !info
+                .files
+                .iter()
+                .any(|f| std::fs::canonicalize(f).is_ok_and(|f| f == out)),
+            "{}: the output is one of the input's files ({}); write it elsewhere",
+            a.output.display(),
+            a.input.display()
+        );
+    }
     let mut chunk = crate::cloud::Cloud::default();
     let n = if ext == "ply" {
         // Streamed: one chunk in memory at a time.

@@ -60,6 +60,14 @@ pub struct InputConfig {
     pub chunk_points: usize,
 }
 
+/// An `[x, y]` pair given as a TOML array of exactly two numbers (serde alone would take
+/// the first two of a longer one).
+fn two_numbers<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+    let v: Vec<f64> = serde::Deserialize::deserialize(d)?;
+    <[f64; 2]>::try_from(v.as_slice())
+        .map_err(|_| serde::de::Error::invalid_length(v.len(), &"an array of two numbers, [x, y]"))
+}
+
 /// The shared tile grid.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -70,6 +78,7 @@ pub struct TilingConfig {
     /// neighbourhood radius of the later stages.
     pub buffer_m: f64,
     /// Grid origin (x, y) in the projected CRS, metres.
+    #[serde(deserialize_with = "two_numbers")]
     pub origin_m: [f64; 2],
     /// Step of the store's position grid, CRS units: a power of two at most 1 (2^-16 =
     /// 0.0000152587890625); 0 = the finest step whose offsets are exact in `f32` for the
@@ -123,7 +132,7 @@ pub struct CompareConfig {
     pub tau_ss: u32,
     /// Clamp of the change response, δ_cd, metres.
     pub delta_cd_m: f64,
-    /// Neighbours of the kNN mean filter, k.
+    /// Neighbours of the kNN mean filter, k (0: no filter, as `mean_filter = false`).
     pub mean_filter_k: usize,
     /// Minimum filtered response for a change, τ_cd, metres.
     pub tau_cd_m: f64,
@@ -595,7 +604,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("register.max_rigid_offset_m", "largest rigid offset the pre-alignment searches, metres"),
     ("compare.tau_ss", "subsampling track length when tau_ss_mode = \"fixed\" (Table I: 7)"),
     ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
-    ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7)"),
+    ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7; 0: no filter, as mean_filter = false)"),
     ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
     ("compare.tau_cd_vegetation_m", "minimum filtered response for a change of an SfM cloud whose colour is vegetation's (excess green minus excess red above 0), at least tau_cd_vegetation_min_height_m above the ground (a crown), metres; tau_cd_m or less = no test"),
     ("compare.tau_cd_vegetation_min_height_m", "height above the fitted ground from which tau_cd_vegetation_m applies, metres (lower: green cars and barriers keep tau_cd_m)"),
@@ -814,6 +823,36 @@ impl Config {
         {
             return bad(&format!("compare.{field}"), value, &msg);
         }
+        if let Err(crate::eval::EvalError::Options { name, value, msg }) =
+            crate::eval::EvalOptions::from_config(self).validate()
+        {
+            // (tau_cd_m is compare's, checked above.)
+            return bad(&format!("eval.{name}"), value, msg);
+        }
+        if !self.tiling.origin_m.iter().all(|v| v.is_finite()) {
+            return bad(
+                "tiling.origin_m",
+                format!("{:?}", self.tiling.origin_m),
+                "must be two finite numbers of metres",
+            );
+        }
+        if self.pipeline.threads > crate::pipeline::MAX_THREADS {
+            return bad(
+                "pipeline.threads",
+                self.pipeline.threads.to_string(),
+                &format!(
+                    "must be 0 (every core) or at most {}",
+                    crate::pipeline::MAX_THREADS
+                ),
+            );
+        }
+        if self.pipeline.memory_budget_bytes == 0 {
+            return bad(
+                "pipeline.memory_budget_bytes",
+                "0".into(),
+                "must be positive, e.g. 2147483648 (2 GiB)",
+            );
+        }
         if self.input.chunk_points == 0 {
             return bad("input.chunk_points", "0".into(), "must be positive");
         }
@@ -982,9 +1021,39 @@ mod tests {
     }
 
     #[test]
+    fn an_origin_takes_exactly_two_numbers() {
+        for text in [
+            "[tiling]\norigin_m = [1.0, 2.0, 3.0]\n",
+            "[tiling]\norigin_m = [1.0]\n",
+        ] {
+            let err = Config::from_toml_str(text, "x.toml")
+                .unwrap_err()
+                .to_string();
+            assert!(
+                err.contains("origin_m") && err.contains("two numbers"),
+                "{err}"
+            );
+        }
+        let cfg = Config::from_toml_str("[tiling]\norigin_m = [1.0, 2.0]\n", "x.toml").unwrap();
+        assert_eq!(cfg.tiling.origin_m, [1.0, 2.0]);
+    }
+
+    #[test]
     fn invalid_values_are_named() {
         for (text, field) in [
             ("[tiling]\nbuffer_m = 80.0\n", "tiling.buffer_m"),
+            ("[tiling]\norigin_m = [nan, 0.0]\n", "tiling.origin_m"),
+            (
+                "[pipeline]\nmemory_budget_bytes = 0\n",
+                "pipeline.memory_budget_bytes",
+            ),
+            ("[eval]\nrange_m = -1.0\n", "eval.range_m"),
+            ("[pipeline]\nthreads = 5000\n", "pipeline.threads"),
+            ("[eval]\ndisc_radius_px = nan\n", "eval.disc_radius_px"),
+            (
+                "[compare]\nfree_space_min_rays = 0\n",
+                "compare.free_space_min_rays",
+            ),
             ("[register]\nbasis_points = 35\n", "register.basis_points"),
             (
                 "[register]\nmax_rigid_offset_m = -1.0\n",

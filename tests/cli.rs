@@ -23,6 +23,21 @@ fn detect(before: &str, after: &str, out: &Path) -> Output {
     ])
 }
 
+/// `citydiff detect --before SRC --after SRC --out OUT --threads N`.
+fn detect_threads(src: &str, out: &Path, threads: &str) -> Output {
+    citydiff(&[
+        "detect",
+        "--before",
+        src,
+        "--after",
+        src,
+        "--out",
+        out.to_str().unwrap(),
+        "--threads",
+        threads,
+    ])
+}
+
 fn fixture(rel: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
@@ -95,10 +110,16 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.ply"));
+    // Too many threads: refused before anything is written.
+    let las = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
+    let run = dir.path().join("threads");
+    let out = detect_threads(&las, &run, "5000");
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("at most 1024"));
+    assert!(!run.exists());
     let foreign = dir.path().join("foreign");
     std::fs::create_dir_all(&foreign).unwrap();
     std::fs::write(foreign.join("keep.txt"), "mine").unwrap();
-    let las = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
     let out = detect(&las, &las, &foreign);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a citydiff run folder"));
@@ -225,6 +246,12 @@ fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
         &["convert", &d("a.ply"), &d("a.ply"), "--force"],
         "same file",
     );
+    // A glob (or folder) that takes in the output is refused, the output kept.
+    fail(
+        &["convert", &d("*.ply"), &d("a.ply"), "--force"],
+        "one of the input's files",
+    );
+    assert_eq!(std::fs::read(d("a.ply")).unwrap(), before);
     assert!(!dir.path().join("b.ply").exists());
 }
 
@@ -493,6 +520,22 @@ fn detect_refuses_epochs_that_share_no_tile() {
         "{err}"
     );
     assert!(err.contains("x 500000.0..500038.0"), "{err}");
+    assert!(!out_dir.join("changes.ply").exists());
+    // An empty epoch likewise: refused, naming the epoch and its file.
+    let empty = dir.path().join("empty.ply");
+    std::fs::write(
+        &empty,
+        "ply\nformat ascii 1.0\ncomment crs EPSG:32631\nelement vertex 0\nproperty double x\nproperty double y\nproperty double z\nend_header\n",
+    )
+    .unwrap();
+    let out_dir = dir.path().join("run-empty");
+    let out = detect(&b, empty.to_str().unwrap(), &out_dir);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("after epoch") && err.contains("empty.ply") && err.contains("no points"),
+        "{err}"
+    );
     assert!(!out_dir.join("changes.ply").exists());
 }
 

@@ -555,6 +555,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in (0, 180] degrees (180: no test)",
         );
     }
+    if cfg.free_space_min_rays == 0 {
+        return bad(
+            "free_space_min_rays",
+            "0".into(),
+            "must be at least 1 (free_space_check = false turns the check off)",
+        );
+    }
     if cfg.fov_min_views == 0 || cfg.fov_min_views > 1024 {
         return bad(
             "fov_min_views",

@@ -81,6 +81,11 @@ pub enum PipelineError {
         before_span: String,
         after_span: String,
     },
+    #[error("the {epoch} epoch ({source_path}) has no points: every point of the other would be a change (an empty or wrong input?)")]
+    EmptyEpoch {
+        epoch: &'static str,
+        source_path: PathBuf,
+    },
 }
 
 /// Which tiles a process handles: tile `k` of the Morton order belongs to shard `k % count`.
@@ -283,6 +288,15 @@ impl Default for StageOptions {
 impl StageOptions {
     /// Options for `threads` workers (0 = all cores) on `shard`.
     pub fn new(shard: Shard, threads: usize) -> Result<Self, PipelineError> {
+        if threads > MAX_THREADS {
+            return Err(PipelineError::Option {
+                name: "--threads",
+                msg: format!(
+                    "{threads} is more than {MAX_THREADS}; give 0 (every core) or a number up to \
+                     the cores of the machine (more do not make a run faster)"
+                ),
+            });
+        }
         let mut o = StageOptions {
             shard,
             threads,
@@ -339,6 +353,10 @@ impl StageOptions {
         }
     }
 }
+
+/// The most worker threads a run takes (`--threads`, `pipeline.threads`): beyond the cores,
+/// threads only cost their start-up (a thousand made a four-tile run 20 times slower).
+pub const MAX_THREADS: usize = 1024;
 
 /// The grid's tile as the registration sees it.
 pub fn tile_spec(store: &Store, id: TileId) -> TileSpec {
@@ -1129,7 +1147,7 @@ fn compare_one(
     Compared { rec, changes }
 }
 
-/// Refuses a store whose epochs both hold points but share no tile's core: no place both
+/// Refuses a store with an empty epoch, or whose epochs share no tile's core: no place both
 /// drives saw, so a comparison would call every point a change (mostly a CRS mix-up).
 pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
     let m = store.manifest();
@@ -1145,7 +1163,15 @@ pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
         .tiles
         .iter()
         .any(|t| t.core_count > 0 && owned_before.contains(&t.id));
-    if shared || !points(b) || !points(a) {
+    for (e, name) in [(b, "before"), (a, "after")] {
+        if !points(e) {
+            return Err(PipelineError::EmptyEpoch {
+                epoch: name,
+                source_path: e.source.clone(),
+            });
+        }
+    }
+    if shared {
         return Ok(());
     }
     let span = |e: &crate::store::EpochManifest| {
@@ -1330,6 +1356,8 @@ pub fn detect(
     ingest_progress: &(dyn Fn(&crate::store::IngestProgress) + Sync),
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<DetectReport, PipelineError> {
+    // The thread pools first: a bad --threads is refused before anything is written.
+    let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     check_run_dir(opts, cfg)?;
     let run = RunDir::new(&opts.out);
     let mut timings = Vec::new();
@@ -1345,7 +1373,6 @@ pub fn detect(
     }
     let store = Store::open(&store_dir)?;
     timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
-    let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
     timings.push(("register".to_string(), reg.elapsed_s));
     let (cmp, _) = compare_store(&store, &run, cfg, &stage_opts, progress)?;
