@@ -1026,8 +1026,28 @@ fn bad_inputs_name_the_file() {
     let msg = eval_err(&root, &result);
     assert!(msg.contains("changes.ply"), "{msg}");
 
-    // Ids not in the truth: scored, with a warning naming the file and the vertex.
+    // Only ids the truth does not have: another city's result, refused.
     write_changes_ply(&changes, &sample_set()).unwrap();
+    let msg = eval_err(&root, &result);
+    assert!(
+        msg.contains("changes.ply") && msg.contains("another city"),
+        "{msg}"
+    );
+    // A few ids not in the truth among known ones: scored, with a warning naming the file
+    // and the vertex.
+    let known = |shift_m: f64| {
+        (1..=4u64).map(move |id| ChangePoint {
+            xyz: [E0 + id as f64 + shift_m, N0, 5.0],
+            epoch: Epoch::Before,
+            point_id: id,
+            change: ChangeKind::Disappeared,
+            response_m: 3.0,
+            region: -1,
+        })
+    };
+    let mut mixed = sample_set();
+    mixed.points.extend(known(0.5));
+    write_changes_ply(&changes, &mixed).unwrap();
     let r: EvalReport = evaluate(&root, &result, &EvalOptions::default()).unwrap();
     assert_eq!(r.predictions.unknown_ids, 3);
     assert!(
@@ -1036,6 +1056,16 @@ fn bad_inputs_name_the_file() {
             .any(|w| w.contains("changes.ply") && w.contains("vertex 0")),
         "{:?}",
         r.warnings
+    );
+    // Known ids far from the truth's points of those ids (at least 20 of them): refused.
+    let far = ChangeSet {
+        points: (0..5).flat_map(|_| known(300.0)).collect(),
+    };
+    write_changes_ply(&changes, &far).unwrap();
+    let msg = eval_err(&root, &result);
+    assert!(
+        msg.contains("median 300.0 m") && msg.contains("another city"),
+        "{msg}"
     );
 }
 

@@ -466,12 +466,18 @@ fn a_killed_run_resumes_to_identical_outputs() {
         assert_eq!(st["computed"], 0, "{st}");
     }
     assert_same_outputs(&out, &c.reference);
-    // Another configuration on the same folder is refused, the folder kept.
+    // Another configuration on the same folder is refused, naming what differs, the folder
+    // kept.
     let other = dir.path().join("other.toml");
     std::fs::write(&other, "[register]\noptimizer = \"none\"\n").unwrap();
     let refused = detect_with(c, &other, &out);
     assert_eq!(refused.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&refused.stderr).contains("another configuration"));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("another configuration"), "{err}");
+    assert!(
+        err.contains("register.optimizer was \"fast\", now \"none\""),
+        "{err}"
+    );
     assert_same_outputs(&out, &c.reference);
 }
 

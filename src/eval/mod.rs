@@ -271,6 +271,54 @@ pub fn run_baseline(
     evaluate_changes(&truth, truth_root, out_dir, &changes, &method, opts)
 }
 
+/// Median distance, metres, from a result's changed points to the truth's points of the same
+/// ids above which the result is taken for another city's: the misalignment the synthetic
+/// drift leaves is a few metres, another city's point of the same id lies anywhere.
+const OTHER_CITY_MEDIAN_M: f64 = 25.0;
+
+/// Refuses a result that is not of this truth's city: most of its ids unknown to the truth,
+/// or its points far from the truth's points of the same ids (two synthetic cities share id
+/// ranges and coordinates, so the ids alone do not tell).
+fn check_same_city(truth: &Truth, changes: &ChangeSet, path: &Path) -> Result<(), EvalError> {
+    let mut unknown = 0usize;
+    let mut dist_m = Vec::new();
+    for p in &changes.points {
+        let t = &truth.epochs[p.epoch.index()];
+        match t.index_of(p.point_id) {
+            Some(i) => {
+                let q = t.true_xyz[i];
+                let d_sq: f64 = (0..3).map(|a| (p.xyz[a] - q[a]).powi(2)).sum();
+                dist_m.push(d_sq.sqrt());
+            }
+            None => unknown += 1,
+        }
+    }
+    let n = changes.points.len();
+    if n > 0 && unknown * 2 > n {
+        return Err(EvalError::Inconsistent {
+            path: path.into(),
+            msg: format!(
+                "{unknown} of its {n} points have ids the truth does not have: a result of another city?"
+            ),
+        });
+    }
+    if dist_m.len() >= 20 {
+        let mid = dist_m.len() / 2;
+        let (_, median, _) = dist_m.select_nth_unstable_by(mid, f64::total_cmp);
+        if *median > OTHER_CITY_MEDIAN_M {
+            return Err(EvalError::Inconsistent {
+                path: path.into(),
+                msg: format!(
+                    "its points lie a median {:.1} m from the truth's points of the same ids \
+                     (a few metres are the drift): a result of another city?",
+                    *median
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 fn evaluate_changes(
     truth: &Truth,
     truth_root: &Path,
@@ -280,6 +328,7 @@ fn evaluate_changes(
     opts: &EvalOptions,
 ) -> Result<EvalReport, EvalError> {
     let changes_path = result_dir.join(CHANGES_FILE);
+    check_same_city(truth, changes, &changes_path)?;
     let (points, points_observable, predictions, mut warnings) = points::score_points(
         truth,
         changes,

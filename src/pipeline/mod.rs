@@ -1288,6 +1288,56 @@ struct RunMarker {
     config: String,
 }
 
+/// What differs between the run a folder holds and the one asked for, for the refusal to
+/// resume: the inputs, and the configuration keys (at most eight named, then a count).
+fn marker_differences(old: &RunMarker, new: &RunMarker) -> Vec<String> {
+    let mut out = Vec::new();
+    for (name, a, b) in [
+        ("before", &old.before, &new.before),
+        ("after", &old.after, &new.after),
+    ] {
+        if a != b {
+            out.push(format!("{name} was {}, now {}", a.display(), b.display()));
+        }
+    }
+    if old.config != new.config {
+        let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();
+        let mut keys = Vec::new();
+        match (parse(&old.config), parse(&new.config)) {
+            (Some(serde_json::Value::Object(a)), Some(serde_json::Value::Object(b))) => {
+                let null = serde_json::Value::Null;
+                for (section, bv) in &b {
+                    let av = a.get(section).unwrap_or(&null);
+                    match (av, bv) {
+                        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                            for (k, v) in y {
+                                let was = x.get(k).unwrap_or(&null);
+                                if was != v {
+                                    keys.push(format!("{section}.{k} was {was}, now {v}"));
+                                }
+                            }
+                        }
+                        _ if av != bv => keys.push(format!("{section} differs")),
+                        _ => {}
+                    }
+                }
+            }
+            _ => keys.push("the configuration differs".into()),
+        }
+        if keys.is_empty() {
+            // (Another version's configuration, with keys this one no longer has.)
+            keys.push(format!("the configuration of {}", old.created_by));
+        }
+        let more = keys.len().saturating_sub(8);
+        keys.truncate(8);
+        if more > 0 {
+            keys.push(format!("{more} more keys"));
+        }
+        out.extend(keys);
+    }
+    out
+}
+
 /// The marker file of a run folder.
 pub const RUN_MARKER: &str = "citydiff-run.json";
 
@@ -1307,12 +1357,15 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     let path = opts.out.join(RUN_MARKER);
     if path.is_file() {
         let old: RunMarker = read_json(&path)?;
-        if old.before != marker.before || old.after != marker.after || old.config != marker.config {
+        let differs = marker_differences(&old, &marker);
+        if !differs.is_empty() {
             return Err(PipelineError::Result {
                 path,
-                msg: "this folder holds a run of other inputs or another configuration; \
-                      choose another --out (or delete the folder to start over)"
-                    .into(),
+                msg: format!(
+                    "this folder holds a run of other inputs or another configuration ({}); \
+                     choose another --out (or delete the folder to start over)",
+                    differs.join("; ")
+                ),
             });
         }
         return Ok(());
