@@ -479,6 +479,13 @@ fn a_killed_run_resumes_to_identical_outputs() {
         "{err}"
     );
     assert_same_outputs(&out, &c.reference);
+    // A damaged marker is named as one, not as a tile result.
+    std::fs::write(out.join("citydiff-run.json"), "{").unwrap();
+    let refused = detect(c, &out, &[]);
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("unreadable run marker"), "{err}");
+    assert_same_outputs(&out, &c.reference);
 }
 
 /// Reads changes.ply as (epoch, point id, change) -> region, and the regions as sets.

@@ -229,6 +229,13 @@ fn empty_and_comment_only_files_are_empty() {
     }
 }
 
+/// A line of text that names no x column, and nothing after it, is not point text: the
+/// error says so at its line (it used to read as an empty file).
+#[test]
+fn a_line_of_text_is_not_an_empty_cloud() {
+    expect_line_err(b"hello world\n", "README.txt", 1, &["not a row of numbers"]);
+}
+
 #[test]
 fn through_io_open_by_extension() {
     let dir = tempfile::tempdir().unwrap();

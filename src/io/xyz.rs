@@ -300,6 +300,24 @@ impl XyzReader {
             break;
         }
         let Some((first_no, first_line)) = first else {
+            // A header naming an x column and nothing after it: no points. Another line of
+            // text and nothing after it: not point text at all (a README beside the tiles).
+            let names_x = |t: &str| {
+                Delim::detect(t)
+                    .split(t)
+                    .iter()
+                    .any(|f| clean_name(f).eq_ignore_ascii_case("x"))
+            };
+            if let Some((no, text)) = header.filter(|(_, t)| !names_x(t)) {
+                let shown: String = text.chars().take(60).collect();
+                return Err(perr(
+                    no,
+                    format!(
+                        "no point line: {shown:?} is not a row of numbers and no row of numbers \
+                         follows it (not XYZ text, or numbers with decimal commas?)"
+                    ),
+                ));
+            }
             return Err(IoError::Empty { path: path.into() });
         };
         let delim = Delim::detect(&first_line);

@@ -537,7 +537,6 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineErr
     })
 }
 
-/// A stored result that can be read, or `None` (absent or unreadable: recomputed).
 /// A stage whose per-tile results are stored in the run folder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
@@ -576,6 +575,7 @@ fn check_key(path: &Path, found: &str, key: &str, stage: &str) -> Result<(), Pip
     })
 }
 
+/// A stored result that can be read, or `None` (absent or unreadable: recomputed).
 fn existing<T: for<'de> Deserialize<'de>>(path: &Path) -> Option<T> {
     if path.is_file() {
         read_json(path).ok()
@@ -1356,7 +1356,19 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     };
     let path = opts.out.join(RUN_MARKER);
     if path.is_file() {
-        let old: RunMarker = read_json(&path)?;
+        let old: RunMarker =
+            serde_json::from_slice(&std::fs::read(&path).map_err(|source| IoError::Read {
+                path: path.clone(),
+                at: crate::io::Location::Byte(0),
+                source,
+            })?)
+            .map_err(|e| PipelineError::Result {
+                path: path.clone(),
+                msg: format!(
+                    "unreadable run marker ({e}): damaged, or written by another version; \
+                 choose another --out (or delete the folder to start over)"
+                ),
+            })?;
         let differs = marker_differences(&old, &marker);
         if !differs.is_empty() {
             return Err(PipelineError::Result {
