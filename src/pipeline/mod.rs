@@ -526,6 +526,16 @@ fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), PipelineError>
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineError> {
+    read_json_or(path, |e| {
+        format!("unreadable tile result ({e}); delete it to recompute the tile")
+    })
+}
+
+/// [`read_json`] with `damaged` saying what an unparsable file is and what to do.
+fn read_json_or<T: for<'de> Deserialize<'de>>(
+    path: &Path,
+    damaged: impl FnOnce(serde_json::Error) -> String,
+) -> Result<T, PipelineError> {
     let bytes = std::fs::read(path).map_err(|source| IoError::Read {
         path: path.into(),
         at: crate::io::Location::Byte(0),
@@ -533,7 +543,7 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, PipelineErr
     })?;
     serde_json::from_slice(&bytes).map_err(|e| PipelineError::Result {
         path: path.into(),
-        msg: format!("unreadable tile result ({e}); delete it to recompute the tile"),
+        msg: damaged(e),
     })
 }
 
@@ -552,7 +562,8 @@ pub enum Stage {
 /// instead of keeping another job's results; a stage that reads an earlier stage's results
 /// refuses them under another key.
 pub fn stage_key(store: &Store, cfg: &Config, stage: Stage) -> String {
-    let mut bytes = serde_json::to_vec(store.manifest()).unwrap_or_default();
+    // (Per tile, cheap: the manifest's digest is computed once, when the store is opened.)
+    let mut bytes = store.manifest_digest().to_le_bytes().to_vec();
     bytes.extend(serde_json::to_vec(&cfg.register).unwrap_or_default());
     if stage == Stage::Compare {
         bytes.extend(serde_json::to_vec(&cfg.compare).unwrap_or_default());
@@ -1356,19 +1367,12 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     };
     let path = opts.out.join(RUN_MARKER);
     if path.is_file() {
-        let old: RunMarker =
-            serde_json::from_slice(&std::fs::read(&path).map_err(|source| IoError::Read {
-                path: path.clone(),
-                at: crate::io::Location::Byte(0),
-                source,
-            })?)
-            .map_err(|e| PipelineError::Result {
-                path: path.clone(),
-                msg: format!(
-                    "unreadable run marker ({e}): damaged, or written by another version; \
+        let old: RunMarker = read_json_or(&path, |e| {
+            format!(
+                "unreadable run marker ({e}): damaged, or written by another version; \
                  choose another --out (or delete the folder to start over)"
-                ),
-            })?;
+            )
+        })?;
         let differs = marker_differences(&old, &marker);
         if !differs.is_empty() {
             return Err(PipelineError::Result {

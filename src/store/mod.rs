@@ -328,6 +328,9 @@ pub struct Store {
     tiles: Vec<TileId>,
     /// Per epoch: tile -> index into the epoch's `tiles`.
     entries: [BTreeMap<TileId, usize>; 2],
+    /// XXH3-64 of the manifest as JSON, computed once: what the per-tile results of a run
+    /// record of their store.
+    manifest_digest: u64,
 }
 
 impl Store {
@@ -472,12 +475,15 @@ impl Store {
         }
         let mut tiles: Vec<TileId> = entries[0].keys().copied().collect();
         morton_order(&mut tiles);
+        let manifest_digest =
+            xxhash_rust::xxh3::xxh3_64(&serde_json::to_vec(&manifest).unwrap_or_default());
         Ok(Store {
             dir: dir.to_path_buf(),
             manifest,
             crs,
             tiles,
             entries,
+            manifest_digest,
         })
     }
 
@@ -492,6 +498,11 @@ impl Store {
 
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
+    }
+
+    /// XXH3-64 of the manifest (its inputs, tiling and per-tile checksums) as JSON.
+    pub fn manifest_digest(&self) -> u64 {
+        self.manifest_digest
     }
 
     pub fn grid(&self) -> &Grid {
