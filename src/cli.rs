@@ -484,6 +484,10 @@ fn run_baseline_into(
 pub fn run() -> ExitCode {
     install_panic_hook();
     let cli = Cli::parse();
+    if let Some(msg) = repeated_config(std::env::args_os()) {
+        eprintln!("citydiff: error: {msg}");
+        return ExitCode::from(EXIT_FATAL);
+    }
     init_logging(cli.verbose);
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
@@ -492,6 +496,34 @@ pub fn run() -> ExitCode {
             ExitCode::from(EXIT_FATAL)
         }
     }
+}
+
+/// clap refuses `--config` twice at one level, but a global option given before and after
+/// the subcommand silently keeps the last one: refuse that too (the user meant one of them).
+fn repeated_config(args: impl Iterator<Item = std::ffi::OsString>) -> Option<String> {
+    let mut given = Vec::new();
+    let mut args = args.skip(1);
+    while let Some(a) = args.next() {
+        let Some(a) = a.to_str() else { continue };
+        if a == "--" {
+            break;
+        }
+        if a == "--config" {
+            given.push(
+                args.next()
+                    .map_or_else(String::new, |v| v.to_string_lossy().into()),
+            );
+        } else if let Some(v) = a.strip_prefix("--config=") {
+            given.push(v.to_string());
+        }
+    }
+    (given.len() > 1).then(|| {
+        format!(
+            "--config is given {} times ({}); give one configuration file",
+            given.len(),
+            given.join(", ")
+        )
+    })
 }
 
 /// An error and its causes, joined by `: `, leaving out a cause the text already holds (the

@@ -108,6 +108,34 @@ fn cases(dir: &Path) -> Vec<Case> {
         b"1 2 3\n\xff\xfe 2 3\n".to_vec(),
         "utf",
     ));
+    // Data past the header's count would be dropped silently: the count is wrong or the
+    // file damaged.
+    v.push(file(
+        "binary ply with more vertices than its header",
+        "more.ply",
+        ply_binary(5, &pts),
+        "60 more bytes follow",
+    ));
+    v.push(file(
+        "ascii ply with more vertices than its header",
+        "more-ascii.ply",
+        b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n\n4 5 6\n".to_vec(),
+        "announces 1 vertex (line 3), but more data follows them (a wrong count or a damaged file) at line 10",
+    ));
+    v.push(file(
+        "ascii pcd with more points than its header",
+        "more-ascii.pcd",
+        b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA ascii\n1 2 3\n4 5 6\n".to_vec(),
+        "announces 1 point (line 8), but more data follows them (a wrong count or a damaged file) at line 11",
+    ));
+    let mut pcd = b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 1\nHEIGHT 1\nPOINTS 1\nDATA binary\n".to_vec();
+    pcd.extend((0..6).flat_map(|i| (i as f32).to_le_bytes()));
+    v.push(file(
+        "binary pcd with more points than its header",
+        "more.pcd",
+        pcd,
+        "12 more bytes follow",
+    ));
     v.push(file(
         "pcd header lies",
         "lies.pcd",

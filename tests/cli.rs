@@ -433,6 +433,40 @@ fn side_outputs_never_replace_user_files() {
     );
 }
 
+/// `--config` before and after the subcommand is refused (clap kept the last one silently).
+#[test]
+fn two_configuration_files_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = dir.path().join("a.toml");
+    let b = dir.path().join("b.toml");
+    std::fs::write(&a, "[compare]\ntau_cd_m = 3.0\n").unwrap();
+    std::fs::write(&b, "[compare]\ntau_cd_m = 4.0\n").unwrap();
+    let (a, b) = (a.to_str().unwrap(), b.to_str().unwrap());
+    let b_eq = format!("--config={b}");
+    for args in [
+        vec!["--config", a, "dump-config", "--config", b],
+        vec!["--config", a, "dump-config", &b_eq],
+    ] {
+        let out = citydiff(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains("--config is given 2 times") && err.contains(a) && err.contains(b),
+            "{err}"
+        );
+        assert!(out.stdout.is_empty());
+    }
+    // One, on either side of the subcommand, is fine.
+    for args in [
+        vec!["--config", b, "dump-config"],
+        vec!["dump-config", "--config", b],
+    ] {
+        let out = citydiff(&args);
+        assert!(out.status.success(), "{args:?}");
+        assert!(String::from_utf8_lossy(&out.stdout).contains("tau_cd_m = 4.0"));
+    }
+}
+
 /// A stdout that cannot be written is an error with exit 2 (a full disk), not an internal
 /// error; a closed pipe ends the command quietly.
 #[test]

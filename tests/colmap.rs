@@ -642,6 +642,17 @@ fn bad_binary_cameras_and_images() {
         "byte",
         "announces 1099511627776 keypoints",
     );
+    // A duplicate image id, named by the streaming reader too (it used to report a track
+    // of points3D.bin naming a missing image).
+    let d = copy_model(&lund_bin());
+    edit(&d.path().join("images.bin"), |b| {
+        let nul = 8 + 64 + b[8 + 64..].iter().position(|&c| c == 0).unwrap();
+        let n = u64::from_le_bytes(b[nul + 1..nul + 9].try_into().unwrap()) as usize;
+        let second = nul + 9 + 24 * n;
+        let first_id: [u8; 4] = b[8..12].try_into().unwrap();
+        b[second..second + 4].copy_from_slice(&first_id);
+    });
+    assert_fails(d.path(), "images.bin", "byte 2343", "duplicate image id 1");
     // A name that is not UTF-8.
     let d = copy_model(&lund_bin());
     edit(&d.path().join("images.bin"), |b| b[8 + 64] = 0xff);

@@ -513,6 +513,54 @@ fn header_counts_that_lie() {
     });
     let r = open_and_read(&p);
     assert!(r.is_err() || r.unwrap() == 110_100);
+    // Counts smaller than the data: the points past them would be dropped silently.
+    let p = patched(dir.path(), "1.2-with-color.las", "count_less.las", |b| {
+        b[107..111].copy_from_slice(&1000u32.to_le_bytes())
+    });
+    expect_err(
+        &p,
+        &["announces 1000 points", "holds 1065", "65 would be ignored"],
+    );
+    let p = patched(dir.path(), "autzen-bmx-2010.las", "count14_less.las", |b| {
+        b[247..255].copy_from_slice(&800u64.to_le_bytes())
+    });
+    expect_err(&p, &["announces 800 points", "holds 829"]);
+    // LAS 1.4 legacy and 64-bit counts that disagree.
+    let p = patched(dir.path(), "autzen-bmx-2010.las", "count14_both.las", |b| {
+        b[107..111].copy_from_slice(&829u32.to_le_bytes());
+        b[247..255].copy_from_slice(&100u64.to_le_bytes())
+    });
+    expect_err(
+        &p,
+        &[
+            "legacy point count 829",
+            "64-bit count 100",
+            "number of point records",
+        ],
+    );
+    // The same counts agreeing are fine.
+    let p = patched(dir.path(), "autzen-bmx-2010.las", "count14_same.las", |b| {
+        b[107..111].copy_from_slice(&829u32.to_le_bytes())
+    });
+    assert_eq!(open_and_read(&p).unwrap(), 829);
+    // LAZ count that leaves a whole fixed-size chunk of 50,000 out (autzen_trim: 3 chunks).
+    let p = patched(dir.path(), "autzen_trim.laz", "count_less.laz", |b| {
+        b[107..111].copy_from_slice(&90_000u32.to_le_bytes())
+    });
+    expect_err(
+        &p,
+        &["announces 90000 points", "3 chunks hold at least 100001"],
+    );
+    // A damaged byte inside a chunk whose size the chunk table gives is corruption, not a
+    // cut-short file (the file is whole: its chunk table at the end was read).
+    let p = patched(dir.path(), "autzen_trim.laz", "damaged.laz", |b| {
+        b[51_031] = 0o126
+    });
+    let e = expect_err(
+        &p,
+        &["corrupt LAZ data in points 0..", "not a cut-short file"],
+    );
+    assert!(!matches!(e, IoError::Truncated { .. }), "{e}");
     // VLR count beyond the VLR area.
     let p = patched(dir.path(), "autzen_trim.laz", "vlrs.laz", |b| {
         b[100..104].copy_from_slice(&1000u32.to_le_bytes())
@@ -539,6 +587,11 @@ fn unsupported_versions_and_formats() {
     expect_err(&p, &["LAS version 2.2"]);
     let p = patched(dir.path(), "1.2-with-color.las", "fmt.las", |b| b[104] = 42);
     expect_err(&p, &["point data format 42"]);
+    // The byte as stored, not its low six bits (99 is 35 with a compression bit).
+    let p = patched(dir.path(), "1.2-with-color.las", "fmt99.las", |b| {
+        b[104] = 99
+    });
+    expect_err(&p, &["point data format byte 99", "compression bits 0x40"]);
     let p = patched(dir.path(), "1.2-with-color.las", "reclen.las", |b| {
         b[105..107].copy_from_slice(&20u16.to_le_bytes())
     });

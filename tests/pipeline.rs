@@ -448,13 +448,34 @@ fn a_killed_run_resumes_to_identical_outputs() {
         }
         std::thread::sleep(Duration::from_millis(5));
     }
+    let dead_pid = child.id();
     let _ = child.wait();
     if killed_mid_run {
         assert!(!out.join("changes.ply").exists(), "killed before the end");
     }
+    // Temporaries as a killed writer leaves them: one of the killed process (this machine,
+    // its process gone) is removed by the resumed run; a fresh one of another machine (a
+    // shard that may still be writing on a shared filesystem) is kept.
+    let host = citydiff::io::temp::host_tag();
+    std::fs::create_dir_all(out.join("tiles/compare")).unwrap();
+    std::fs::create_dir_all(out.join("tiles/register")).unwrap();
+    let dead = out.join(format!(
+        "tiles/register/.tile_0_0.json.tmp.{host}.{dead_pid}.0"
+    ));
+    let foreign = out.join("tiles/compare/.tile_0_0.ply.tmp.other-node.77.0");
+    std::fs::write(&dead, "{").unwrap();
+    std::fs::write(&foreign, "ply").unwrap();
     let again = ok(detect(c, &out, &["--threads", "1"]), "resumed detect");
     let _ = again;
     assert_same_outputs(&out, &c.reference);
+    if cfg!(target_os = "linux") {
+        assert!(!dead.exists(), "the killed writer's temporary is removed");
+    }
+    assert!(
+        foreign.exists(),
+        "another machine's fresh temporary is kept"
+    );
+    std::fs::remove_file(&foreign).unwrap();
     // A third run reuses every tile.
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();

@@ -567,6 +567,21 @@ fn force_semantics_and_inputs_untouched() {
             .all(|n| !n.contains(".tmp-") && !n.contains(".old-")),
         "{names:?}"
     );
+    // The folder of a killed ingest of this machine (its process gone) is removed by the next
+    // ingest; one of another machine, which may still be building, is kept.
+    let host = citydiff::io::temp::host_tag();
+    let killed = dir.path().join(format!("s.tmp-{host}-{}", u32::MAX - 7));
+    let foreign = dir.path().join("s.tmp-other-node-77");
+    for d in [&killed, &foreign] {
+        std::fs::create_dir_all(d.join("before")).unwrap();
+        std::fs::write(d.join("before/t.cdt"), b"x").unwrap();
+    }
+    run(&pb, &pb, &o).unwrap();
+    if cfg!(target_os = "linux") {
+        assert!(!killed.exists(), "the killed ingest's folder is removed");
+    }
+    assert!(foreign.is_dir(), "another machine's folder is kept");
+    std::fs::remove_dir_all(&foreign).unwrap();
     // A failed ingest with --force (NaN input) keeps the old store.
     let nan = dir.path().join("nan.ply");
     let mut c = synth_cloud(10, 5, [500_000.0, 4_000_000.0, 0.0], 10.0);

@@ -98,6 +98,41 @@ fn semicolons_with_decimal_commas_tabs_comments_and_crlf() {
     assert_eq!(c.normal.unwrap(), vec![[1.0, 0.0, 0.0]]);
 }
 
+/// Decimal commas inside space- or tab-separated numbers, and a byte-order mark before the
+/// header or the first row (both gave "no x column" before).
+#[test]
+fn decimal_commas_without_semicolons_and_a_byte_order_mark() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(dir.path(), "eu.xyz", "1,5 2,25 3\n4 5 -6,125\n");
+    let (info, c) = read(&p, None, 10).unwrap();
+    assert_eq!(c.xyz, vec![[1.5, 2.25, 3.0], [4.0, 5.0, -6.125]]);
+    assert!(
+        info.encoding.contains("space-separated"),
+        "{}",
+        info.encoding
+    );
+    let p = write(dir.path(), "eu.txt", "x\ty\tz\n1,5\t2,5\t3,5\n");
+    let (info, c) = read(&p, None, 10).unwrap();
+    assert_eq!(c.xyz, vec![[1.5, 2.5, 3.5]]);
+    assert!(info.encoding.contains("tab-separated"), "{}", info.encoding);
+    // Commas that separate fields stay separators.
+    let p = write(dir.path(), "us.csv", "1, 2, 3\n4,5,6\n");
+    assert_eq!(
+        read(&p, None, 10).unwrap().1.xyz,
+        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    );
+
+    let p = write(dir.path(), "bom.csv", b"\xef\xbb\xbfx,y,z\n1,2,3\n");
+    let (info, c) = read(&p, None, 10).unwrap();
+    assert_eq!(c.xyz, vec![[1.0, 2.0, 3.0]]);
+    assert!(info.encoding.contains("header"), "{}", info.encoding);
+    let p = write(dir.path(), "bom.xyz", b"\xef\xbb\xbf1 2 3\n4 5 6\n");
+    assert_eq!(
+        read(&p, None, 10).unwrap().1.xyz,
+        vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]
+    );
+}
+
 #[test]
 fn sixteen_bit_colour_is_detected_on_the_first_lines() {
     let dir = tempfile::tempdir().unwrap();

@@ -771,8 +771,12 @@ impl ImageTable {
         let count = src.u64("image count")?;
         src.check_count(count, IMAGE_MIN, "images")?;
         let mut pairs = Vec::with_capacity(count as usize);
+        let mut seen = HashSet::with_capacity(count as usize);
         for i in 0..count {
             let head = read_image_head(&mut src, i)?;
+            if !seen.insert(head.id) {
+                return Err(src.parse_err(head.at, format!("duplicate image id {}", head.id)));
+            }
             src.skip(head.keypoints * KEYPOINT as u64, "keypoints")?;
             pairs.push((head.id, head.keypoints));
         }
@@ -785,11 +789,15 @@ impl ImageTable {
     fn scan_text(path: &Path) -> Result<Self, IoError> {
         let mut lines = TextLines::open(path)?;
         let mut pairs = Vec::new();
+        let mut seen = HashSet::new();
         while let Some(line) = lines.next_data_line()? {
             let first = line.text.split_ascii_whitespace().next().unwrap_or("");
             let id: u32 = first
                 .parse()
                 .map_err(|_| line.err(format!("expected IMAGE_ID, got {first:?}")))?;
+            if !seen.insert(id) {
+                return Err(line.err(format!("duplicate image id {id}")));
+            }
             let n = match lines.next_line()? {
                 None => 0,
                 Some(pts) => {

@@ -188,6 +188,15 @@ impl Ctx<'_> {
     }
 }
 
+/// A number for a message: scientific notation when it would run to many digits.
+fn short_number(v: f64) -> String {
+    if v != 0.0 && !(1e-4..1e15).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    }
+}
+
 /// Reads exactly `buf.len()` bytes at `at`.
 fn read_at<R: Read + Seek>(
     r: &mut R,
@@ -266,7 +275,17 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
     let format = format_byte & 0x3F;
     let layout = Layout::of(format).ok_or_else(|| IoError::Unsupported {
         path: ctx.path.into(),
-        what: format!("LAS point data format {format}"),
+        // The top two bits flag LAZ compression; name the byte as stored when they are set,
+        // so that a format byte of 99 is not reported as format 35.
+        what: if compressed {
+            format!(
+                "LAS point data format byte {format_byte} (format {format} with the LAZ \
+                 compression bits {:#04x})",
+                format_byte & 0xC0
+            )
+        } else {
+            format!("LAS point data format {format}")
+        },
     })?;
     let record_len = usize::from(le_u16(b, 105));
     if record_len < layout.base_len {
@@ -283,9 +302,18 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
     let mut evlrs = None;
     if version.1 >= 4 {
         let count64 = le_u64(b, 247);
-        // LAS 1.4 R15: a non-zero legacy count wins (as for 1.0-1.3 readers).
+        // LAS 1.4 R15: the legacy count is 0 or equal to the 64-bit one. Two different
+        // non-zero counts leave no way to know which points are meant.
         if legacy_count == 0 {
             point_count = count64;
+        } else if count64 != 0 && count64 != legacy_count {
+            return Err(ctx.field(
+                "number of point records",
+                format!(
+                    "the legacy point count {legacy_count} and the 64-bit count {count64} \
+                     disagree (LAS 1.4 writers give both the same value or the legacy one 0)"
+                ),
+            ));
         }
         let (start, n) = (le_u64(b, 235), le_u32(b, 243));
         if start > 0 && n > 0 {
@@ -332,6 +360,24 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
             let hi = (max[k] - offset[k]) / scale[k];
             // Half a step of slack: writers round the bounds.
             if lo < f64::from(i32::MIN) - 1.0 || hi > f64::from(i32::MAX) + 1.0 {
+                // An offset far beyond the data's own magnitude, with a span that fits at
+                // this scale: the offset is what is wrong.
+                let magnitude = min[k].abs().max(max[k].abs()).max(1.0);
+                if offset[k].abs() > 1e3 * magnitude
+                    && (max[k] - min[k]) / scale[k] <= f64::from(u32::MAX)
+                {
+                    return Err(ctx.field(
+                        &format!("{} offset", axes[k]),
+                        format!(
+                            "offset {} puts the header bounds [{}, {}] outside 32-bit integers \
+                             at scale factor {:e}",
+                            short_number(offset[k]),
+                            min[k],
+                            max[k],
+                            scale[k]
+                        ),
+                    ));
+                }
                 return Err(ctx.field(
                     &format!("{} scale factor", axes[k]),
                     format!(
@@ -361,7 +407,31 @@ fn parse_header<R: Read + Seek>(r: &mut R, ctx: &Ctx, file_len: u64) -> Result<H
             .checked_mul(point_count)
             .and_then(|n| n.checked_add(offset_to_point_data));
         match end {
-            Some(end) if end <= file_len => {}
+            Some(end) if end <= file_len => {
+                // Records past the count would be dropped silently: a count that is wrong
+                // or a damaged header. The point block ends where the waveform packets or
+                // the EVLRs start (LAS 1.3 and 1.4), else at the end of the file.
+                let waveform = if version.1 >= 3 { le_u64(b, 227) } else { 0 };
+                let evlr = evlrs.map_or(0, |(start, _)| start);
+                let block_end = [waveform, evlr]
+                    .into_iter()
+                    .filter(|&s| s >= end && s <= file_len)
+                    .min()
+                    .unwrap_or(file_len);
+                let records = (block_end - offset_to_point_data) / record_len as u64;
+                if records > point_count {
+                    return Err(ctx.field(
+                        "number of point records",
+                        format!(
+                            "the header announces {point_count} points of {record_len} bytes \
+                             from byte {offset_to_point_data}, but the point block up to byte \
+                             {block_end} holds {records}: {} would be ignored (a wrong count \
+                             or a damaged header)",
+                            records - point_count
+                        ),
+                    ));
+                }
+            }
             _ => {
                 return Err(ctx.truncated(
                     file_len,
@@ -721,6 +791,9 @@ pub struct LasReader {
     color_shift: Option<bool>,
     /// Set when LAZ decoding failed; the decompressor cannot continue.
     failed: Option<String>,
+    /// Whether a LAZ chunk table checked every chunk's size against the file: the end of
+    /// the data inside a chunk is then damage, not a cut-short file.
+    laz_sized: bool,
 }
 
 impl LasReader {
@@ -812,8 +885,11 @@ impl LasReader {
         schema.normal = normals;
 
         // The point source.
+        let mut laz_sized = false;
         let source = if header.compressed {
-            Source::Laz(Box::new(open_laz(r, &ctx, &header, &vlrs, file_len)?))
+            let (d, sized) = open_laz(r, &ctx, &header, &vlrs, file_len)?;
+            laz_sized = sized;
+            Source::Laz(Box::new(d))
         } else {
             r.seek(SeekFrom::Start(header.offset_to_point_data))
                 .map_err(|e| ctx.read(header.offset_to_point_data, e))?;
@@ -854,6 +930,7 @@ impl LasReader {
             next_index: 0,
             color_shift: None,
             failed: None,
+            laz_sized,
         })
     }
 
@@ -911,6 +988,18 @@ impl LasReader {
                 let result = super::catch_quiet(|| d.decompress_many(raw));
                 let err = match result {
                     Ok(Ok(())) => None,
+                    Ok(Err(e))
+                        if e.kind() == std::io::ErrorKind::UnexpectedEof && self.laz_sized =>
+                    {
+                        Some(IoError::Las {
+                            path: path.clone(),
+                            msg: format!(
+                                "corrupt LAZ data in {points}: the decoder ran past the end of a \
+                                 chunk whose size the chunk table gives (damaged bytes, not a \
+                                 cut-short file)"
+                            ),
+                        })
+                    }
                     Ok(Err(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
                         Some(IoError::Truncated {
                             path: path.clone(),
@@ -1051,7 +1140,7 @@ fn open_laz(
     h: &Header,
     vlrs: &[Vlr],
     file_len: u64,
-) -> Result<laz::LasZipDecompressor<'static, BufReader<File>>, IoError> {
+) -> Result<(laz::LasZipDecompressor<'static, BufReader<File>>, bool), IoError> {
     let las_err = |msg: String| IoError::Las {
         path: ctx.path.into(),
         msg,
@@ -1113,8 +1202,21 @@ fn open_laz(
             }
             r.seek(SeekFrom::Start(data_start))
                 .map_err(|e| ctx.read(data_start, e))?;
-            let table = laz::laszip::ChunkTable::read_from(&mut r, &laz_vlr)
-                .map_err(|e| las_err(format!("bad LAZ chunk table at byte {table_at}: {e}")))?;
+            let table =
+                laz::laszip::ChunkTable::read_from(&mut r, &laz_vlr).map_err(|e| match e {
+                    laz::LasZipError::IoError(io)
+                        if io.kind() == std::io::ErrorKind::UnexpectedEof =>
+                    {
+                        ctx.truncated(
+                            file_len,
+                            format!(
+                                "the LAZ chunk table of {n_chunks} chunks from byte {table_at} \
+                                 is cut short"
+                            ),
+                        )
+                    }
+                    e => las_err(format!("bad LAZ chunk table at byte {table_at}: {e}")),
+                })?;
             let capacity: u64 = if laz_vlr.uses_variable_size_chunks() {
                 table.as_ref().iter().map(|e| e.point_count).sum()
             } else {
@@ -1130,6 +1232,25 @@ fn open_laz(
                 ));
             }
             check_layer_sizes(&mut r, ctx, &laz_vlr, data_start + 8, table.as_ref())?;
+            // Points past the count would be dropped silently. With fixed-size chunks only
+            // the last one may be partial, so a count that leaves a whole chunk out is wrong.
+            let at_least = if laz_vlr.uses_variable_size_chunks() {
+                capacity
+            } else {
+                (table.len() as u64).saturating_sub(1) * u64::from(laz_vlr.chunk_size()) + 1
+            };
+            if h.point_count < at_least {
+                return Err(ctx.field(
+                    "number of point records",
+                    format!(
+                        "header announces {} points but the LAZ chunk table's {} chunks hold at \
+                         least {at_least}: the rest would be ignored (a wrong count or a damaged \
+                         header)",
+                        h.point_count,
+                        table.len()
+                    ),
+                ));
+            }
             verified = true;
         }
     }
@@ -1156,8 +1277,9 @@ fn open_laz(
     }
     r.seek(SeekFrom::Start(data_start))
         .map_err(|e| ctx.read(data_start, e))?;
-    laz::LasZipDecompressor::new(r, laz_vlr)
-        .map_err(|e| las_err(format!("cannot start LAZ decompression: {e}")))
+    let d = laz::LasZipDecompressor::new(r, laz_vlr)
+        .map_err(|e| las_err(format!("cannot start LAZ decompression: {e}")))?;
+    Ok((d, verified))
 }
 
 /// How many u32 layer sizes each item of a layered (LAS 1.4, point formats 6-10) chunk

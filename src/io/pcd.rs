@@ -51,8 +51,8 @@ use std::io::BufReader;
 use std::path::Path;
 
 use super::ply::{
-    decode_columns, encode_token, finish_columns, line_error, read_full, BadValue, Column, Dest,
-    LineReader, BATCH_BYTES,
+    check_binary_tail, check_text_tail, decode_columns, encode_token, finish_columns, line_error,
+    read_full, BadValue, Column, Dest, LineReader, BATCH_BYTES,
 };
 use super::{CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType};
@@ -127,6 +127,9 @@ pub struct PcdReader {
     scratch: Vec<u8>,
     record_lines: Vec<u64>,
     keep: Vec<bool>,
+    /// For ascii data: what the header announces, for the check that nothing follows the
+    /// points (binary data is checked when the file is opened).
+    tail: Option<String>,
 }
 
 fn scalar_type(kind: char, size: usize) -> Option<ScalarType> {
@@ -490,6 +493,12 @@ impl PcdReader {
         }
         };
         let data_bytes = h.points as u128 * point_step as u128;
+        let declared = format!(
+            "the header announces {} {} (line {})",
+            h.points,
+            if h.points == 1 { "point" } else { "points" },
+            h.points_line
+        );
         let data = match h.kind {
             DataKind::Ascii => {
                 // One digit and one separator per value; the last newline may be missing.
@@ -503,6 +512,7 @@ impl PcdReader {
                 if data_bytes > remaining as u128 {
                     return Err(lie(data_bytes, ""));
                 }
+                check_binary_tail(path, data_start + data_bytes as u64, file_len, &declared)?;
                 Data::Binary {
                     reader: lines.into_inner(),
                     pos: data_start,
@@ -557,6 +567,12 @@ impl PcdReader {
                         format!("{compressed} compressed bytes cannot hold {uncompressed} bytes"),
                     ));
                 }
+                check_binary_tail(
+                    path,
+                    data_start + 8 + compressed,
+                    file_len,
+                    &format!("{declared} in a binary_compressed block of {compressed} bytes"),
+                )?;
                 if uncompressed > i32::MAX as u64 {
                     return Err(IoError::Unsupported {
                         path: path.into(),
@@ -636,6 +652,7 @@ impl PcdReader {
             scratch: Vec::new(),
             record_lines: Vec::new(),
             keep: Vec::new(),
+            tail: (h.kind == DataKind::Ascii).then_some(declared),
         })
     }
 
@@ -890,6 +907,9 @@ impl PointReader for PcdReader {
             self.emitted += (buf.len() - start) as u64;
         }
         if self.next >= self.points {
+            if let (Data::Ascii { lines }, Some(declared)) = (&mut self.data, self.tail.take()) {
+                check_text_tail(lines, &self.info.path, &declared)?;
+            }
             // Free the decompressed block once everything is out.
             if let Data::Compressed { block, .. } = &mut self.data {
                 *block = Vec::new();

@@ -61,7 +61,6 @@
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use super::{CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType, Schema};
@@ -548,6 +547,64 @@ pub(crate) fn line_error(e: LineError, path: &Path, line: u64) -> IoError {
     }
 }
 
+/// Refuses bytes after the end of the data a header declares (`end`): the count is wrong or
+/// the file is damaged, and reading on would silently drop points. A few bytes of whitespace
+/// (a newline some writers add after binary data) are not data. `declared` says what the
+/// header announces ("the header announces 10 vertices (line 3)").
+pub(crate) fn check_binary_tail(
+    path: &Path,
+    end: u64,
+    file_len: u64,
+    declared: &str,
+) -> Result<(), IoError> {
+    if end >= file_len {
+        return Ok(());
+    }
+    let extra = file_len - end;
+    if extra <= 4 {
+        let mut tail = vec![0u8; extra as usize];
+        let read = File::open(path)
+            .and_then(|mut f| f.seek(SeekFrom::Start(end)).map(|_| f))
+            .and_then(|mut f| f.read_exact(&mut tail));
+        if read.is_ok() && tail.iter().all(|b| b.is_ascii_whitespace()) {
+            return Ok(());
+        }
+    }
+    Err(IoError::Parse {
+        path: path.into(),
+        at: Location::Byte(end),
+        msg: format!(
+            "{declared}, but {extra} more bytes follow them (a wrong count or a damaged file)"
+        ),
+    })
+}
+
+/// The text counterpart of [`check_binary_tail`]: after the declared records only blank
+/// lines may follow.
+pub(crate) fn check_text_tail<R: BufRead>(
+    lines: &mut LineReader<R>,
+    path: &Path,
+    declared: &str,
+) -> Result<(), IoError> {
+    loop {
+        let no = lines.line() + 1;
+        match lines.next_line() {
+            Ok(None) => return Ok(()),
+            Ok(Some(l)) if l.iter().all(|b| b.is_ascii_whitespace()) => {}
+            Ok(Some(_)) => {
+                return Err(IoError::Parse {
+                    path: path.into(),
+                    at: Location::Line(no),
+                    msg: format!(
+                        "{declared}, but more data follows them (a wrong count or a damaged file)"
+                    ),
+                })
+            }
+            Err(e) => return Err(line_error(e, path, no)),
+        }
+    }
+}
+
 /// Parses a text value of type `ty` into its little-endian bytes (`out` is `ty.size()` long).
 /// Integer types also accept integral decimal text such as `255.0`.
 pub(crate) fn encode_token(tok: &str, ty: ScalarType, out: &mut [u8]) -> Result<(), String> {
@@ -1007,6 +1064,9 @@ pub struct PlyReader {
     count: u64,
     /// Vertices read so far.
     next: u64,
+    /// For ascii data whose vertices end the file: what the header announces, for the check
+    /// that nothing follows them (binary data is checked when the file is opened).
+    tail: Option<String>,
     has_point_id: bool,
     scratch: Vec<u8>,
     /// Line number of each record of an ascii batch, for error messages.
@@ -1051,6 +1111,14 @@ impl PlyReader {
         let record_size: usize = columns.iter().map(|c| c.ty.size()).sum();
         let count = vertex.count;
         let before = &header.elements[..vi];
+        // Only when the vertices are the last element can the file's end be checked against
+        // them (a mesh's faces follow its vertices).
+        let last = vi + 1 == header.elements.len();
+        let declared = format!(
+            "the header announces {count} {} (line {})",
+            if count == 1 { "vertex" } else { "vertices" },
+            vertex.line
+        );
 
         // A header that promises more than the file holds fails here, before any allocation.
         let lie = |need: u128| {
@@ -1111,6 +1179,9 @@ impl PlyReader {
                         ),
                     });
                 }
+                if last {
+                    check_binary_tail(path, pos + vertex_bytes as u64, file_len, &declared)?;
+                }
                 Data::Binary {
                     reader,
                     big_endian,
@@ -1138,6 +1209,7 @@ impl PlyReader {
             record_size,
             count,
             next: 0,
+            tail: last.then_some(declared),
             has_point_id,
             scratch: Vec::new(),
             record_lines: Vec::new(),
@@ -1436,6 +1508,11 @@ impl PointReader for PlyReader {
             }
             self.next += k as u64;
             done += k;
+        }
+        if self.next == self.count {
+            if let (Data::Ascii { lines }, Some(declared)) = (&mut self.data, self.tail.take()) {
+                check_text_tail(lines, &self.info.path, &declared)?;
+            }
         }
         Ok(done)
     }
@@ -1867,8 +1944,6 @@ pub struct PlyWriter {
     scratch: Vec<u8>,
 }
 
-static TMP_SEQ: AtomicU64 = AtomicU64::new(0);
-
 impl PlyWriter {
     /// Creates the temporary file beside `path` and writes the header.
     pub fn create(
@@ -1881,16 +1956,7 @@ impl PlyWriter {
             source,
         };
         let (header, slot) = header_text(props, comments, None).map_err(werr)?;
-        let dir = match path.parent() {
-            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let seq = TMP_SEQ.fetch_add(1, Ordering::Relaxed);
-        let tmp = dir.join(format!(".{name}.tmp.{}.{seq}", std::process::id()));
+        let tmp = super::temp::temp_path(path);
         let file = File::create(&tmp).map_err(werr)?;
         let mut w = PlyWriter {
             path: path.into(),

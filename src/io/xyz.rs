@@ -6,8 +6,10 @@
 //!
 //! # Layout
 //!
-//! * **Delimiter**, detected on the first data line: `;` if present (then a decimal comma is
-//!   accepted too), else `,`, else tab, else runs of spaces.
+//! * **Delimiter**, detected on the first data line: `;` if present, else `,`, else tab, else
+//!   runs of spaces. Commas inside whitespace-separated numbers (`1,5 2,5 3,5`, as exports in
+//!   a European locale write them) are decimal commas, not separators; a decimal comma is
+//!   accepted with every delimiter but `,`.
 //! * **Comments**: lines starting with `#` or `//`; blank lines are skipped.
 //! * **Columns**, in this order of precedence: the caller's `columns` spec; a header line (the
 //!   first non-comment line, when any of its fields is not a number, or a comment line just
@@ -65,13 +67,29 @@ impl Delim {
     fn detect(line: &str) -> Delim {
         if line.contains(';') {
             Delim::Semicolon
-        } else if line.contains(',') {
+        } else if line.contains(',') && !Self::decimal_commas(line) {
             Delim::Comma
         } else if line.contains('\t') {
             Delim::Tab
         } else {
             Delim::Space
         }
+    }
+
+    /// Whether the commas of `line` are decimal commas inside whitespace-separated numbers
+    /// ("1,5 2,5 3,5", as exports in a European locale write them), not field separators.
+    fn decimal_commas(line: &str) -> bool {
+        let mut n = 0;
+        let mut comma = false;
+        for t in line.split_ascii_whitespace() {
+            n += 1;
+            comma |= t.contains(',');
+            let one = t.matches(',').count() <= 1 && !t.starts_with(',') && !t.ends_with(',');
+            if !(one && t.replace(',', ".").parse::<f64>().is_ok()) {
+                return false;
+            }
+        }
+        n >= 2 && comma
     }
 
     fn describe(self) -> &'static str {
@@ -227,6 +245,8 @@ fn next_line<'a>(
         buf.pop();
     }
     match std::str::from_utf8(buf) {
+        // A byte-order mark (Windows editors write one) is not part of the first field.
+        Ok(s) if *line_no == 1 => Ok(Some(s.strip_prefix('\u{feff}').unwrap_or(s))),
         Ok(s) => Ok(Some(s)),
         Err(e) => Err(IoError::Parse {
             path: path.into(),
@@ -658,13 +678,11 @@ impl XyzReader {
     }
 }
 
-/// Parses a number; with `;` as delimiter a decimal comma is accepted too.
+/// Parses a number; unless `,` is the delimiter, a decimal comma is accepted too.
 fn parse_num(tok: &str, delim: Delim) -> Option<f64> {
     match tok.parse::<f64>() {
         Ok(v) => Some(v),
-        Err(_) if delim == Delim::Semicolon && tok.contains(',') => {
-            tok.replace(',', ".").parse().ok()
-        }
+        Err(_) if delim != Delim::Comma && tok.contains(',') => tok.replace(',', ".").parse().ok(),
         Err(_) => None,
     }
 }
@@ -745,6 +763,14 @@ mod tests {
         assert_eq!(Delim::Comma.split("1, 2 ,3"), vec!["1", "2", "3"]);
         assert_eq!(parse_num("1,5", Delim::Semicolon), Some(1.5));
         assert_eq!(parse_num("1,5", Delim::Comma), None);
+        // Decimal commas inside whitespace-separated numbers.
+        assert_eq!(Delim::detect("1,5 2,5 -3,25"), Delim::Space);
+        assert_eq!(Delim::detect("1,5\t2,5\t3"), Delim::Tab);
+        assert_eq!(parse_num("-3,25", Delim::Space), Some(-3.25));
+        // Commas that separate fields, with or without spaces after them.
+        assert_eq!(Delim::detect("1, 2, 3"), Delim::Comma);
+        assert_eq!(Delim::detect("1,2,3 label"), Delim::Comma);
+        assert_eq!(Delim::detect("1,2,3"), Delim::Comma);
     }
 
     #[test]

@@ -155,6 +155,19 @@ impl RunDir {
             .join("tiles/compare")
             .join(format!("tile_{}_{}.json", id.ix, id.iy))
     }
+    /// Removes what killed writers left in the run's folders: temporaries of tile results
+    /// and outputs (see [`crate::io::temp`]). Each stage calls it when it starts.
+    pub fn remove_leftovers(&self) {
+        for dir in [
+            self.root.clone(),
+            self.root.join("tiles/register"),
+            self.root.join("tiles/compare"),
+        ] {
+            for p in crate::io::temp::remove_leftovers(&dir) {
+                tracing::info!("removed {}, left by a killed writer", p.display());
+            }
+        }
+    }
     /// Per-tile changed points (the `changes.ply` format, region -1),
     /// `OUT/tiles/compare/tile_X_Y.ply`.
     pub fn changes_path(&self, id: TileId) -> PathBuf {
@@ -679,6 +692,7 @@ pub fn register_store(
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<RegisterRecord>), PipelineError> {
     check_overlap(store)?;
+    run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     let key = stage_key(store, cfg, Stage::Register);
@@ -1214,6 +1228,7 @@ pub fn compare_store(
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<CompareRecord>), PipelineError> {
     check_overlap(store)?;
+    run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     // A missing neighbour warp, or one registered with another configuration or over another

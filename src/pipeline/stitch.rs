@@ -679,6 +679,7 @@ pub fn stitch(
     cfg: &Config,
     opts: &StitchOptions,
 ) -> Result<StitchReport, PipelineError> {
+    run.remove_leftovers();
     let start = Instant::now();
     let mut compared: Vec<TileId> = Vec::new();
     let mut records: Vec<CompareRecord> = Vec::new();

@@ -34,8 +34,8 @@
 //!
 //! # Safety of data
 //!
-//! Everything is built in `STORE.tmp-<pid>` beside the store; the manifest is written last
-//! (atomically), then the folder is renamed into place. An existing store is refused unless
+//! Everything is built in `STORE.tmp-<host>-<pid>` beside the store; the manifest is written
+//! last (atomically), then the folder is renamed into place. An existing store is refused unless
 //! `force` (and a folder that is not a store is refused even then), and then replaced only
 //! once the new one is complete. Inputs are only read, and an input inside the store folder
 //! is refused. Tile files are not `fsync`ed one by one (that would cost the throughput); a
@@ -562,7 +562,37 @@ pub(crate) fn stale_temp_dirs(store: &Path) -> Vec<PathBuf> {
     v
 }
 
-/// Creates `STORE.tmp-<pid>` (replacing a leftover of the same pid).
+/// Removes the temporary folders beside `store` that ingests of this machine left when they
+/// were killed (their process is gone). Folders of other machines are kept: a live ingest
+/// does not touch its folder's own time, so age tells nothing.
+fn remove_dead_temp_dirs(store: &Path) {
+    let host = crate::io::temp::host_tag();
+    for dir in stale_temp_dirs(store) {
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let Some(writer) = name.strip_prefix(&temp_prefix(store)) else {
+            continue;
+        };
+        let Some((h, pid)) = writer.rsplit_once('-') else {
+            continue;
+        };
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        if h == host
+            && pid != std::process::id()
+            && crate::io::temp::process_gone(pid) == Some(true)
+        {
+            tracing::info!("removing {}, left by a killed ingest", dir.display());
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+}
+
+/// Creates `STORE.tmp-<host>-<pid>` (replacing a leftover of the same pid), after removing
+/// the folders of killed ingests of this machine.
 fn temp_dir_for(store: &Path) -> Result<PathBuf, StoreError> {
     if store.file_name().is_none() {
         return Err(StoreError::io(
@@ -580,7 +610,13 @@ fn temp_dir_for(store: &Path) -> Result<PathBuf, StoreError> {
     };
     std::fs::create_dir_all(&parent)
         .map_err(|e| StoreError::io("create the folder", &parent, e))?;
-    let tmp = parent.join(format!("{}{}", temp_prefix(store), std::process::id()));
+    remove_dead_temp_dirs(store);
+    let tmp = parent.join(format!(
+        "{}{}-{}",
+        temp_prefix(store),
+        crate::io::temp::host_tag(),
+        std::process::id()
+    ));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)
             .map_err(|e| StoreError::io("remove the stale folder", &tmp, e))?;

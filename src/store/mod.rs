@@ -16,8 +16,8 @@
 //! STORE/after/...
 //! ```
 //!
-//! The manifest is written last; ingest builds everything in `STORE.tmp-<pid>` beside the
-//! store and renames it into place on success, so a store is complete or absent. Every tile
+//! The manifest is written last; ingest builds everything in `STORE.tmp-<host>-<pid>` beside
+//! the store and renames it into place on success, so a store is complete or absent. Every tile
 //! file of both epochs exists for every tile of the store (an epoch without points there has
 //! an empty file), and [`Store::tiles`] lists them in Morton order ([`crate::tiling`]).
 //!
