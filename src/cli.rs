@@ -4,7 +4,7 @@
 //! are turned into messages here. Exit codes: 0 all good, 1 finished with failures (some tiles
 //! failed), 2 fatal (bad input, bad config, a subcommand not built yet).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
@@ -56,7 +56,7 @@ pub enum Command {
     /// Register the after epoch onto the before epoch, tile by tile (a shard of the tiles).
     Register(StageArgs),
     /// Compare the registered epochs tile by tile (a shard of the tiles).
-    Compare(StageArgs),
+    Compare(CompareArgs),
     /// Stitch per-tile results into one city-wide change layer and write the outputs.
     Stitch(StitchArgs),
     /// Run the whole job: ingest, register, compare, stitch, write outputs.
@@ -120,8 +120,14 @@ pub struct StageArgs {
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// compare only: export tile IX_IY stage by stage to OUT/debug/ (every point with its
-    /// flags, stage, response and label) instead of running the shard.
+}
+
+#[derive(Debug, Args)]
+pub struct CompareArgs {
+    #[command(flatten)]
+    pub stage: StageArgs,
+    /// Export tile IX_IY stage by stage to OUT/debug/ (every point with its flags, stage,
+    /// response and label) instead of running the shard.
     #[arg(long, value_name = "IX_IY")]
     pub debug_tile: Option<String>,
 }
@@ -169,7 +175,7 @@ pub struct IngestArgs {
 
 #[derive(Debug, Args)]
 pub struct ReconstructArgs {
-    /// Folder of the images of one traversal (JPEG/PNG; not searched recursively).
+    /// Folder of the images of one traversal (JPEG, PNG, TIFF or BMP; not searched recursively).
     #[arg(long)]
     pub images: PathBuf,
     /// Pose CSV: image name, time, latitude/longitude/height or easting/northing/height,
@@ -278,10 +284,11 @@ pub struct DemoArgs {
     /// Random seed of the synthetic city.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Registration optimiser. The demo uses the fast solver so that it runs in seconds; the
-    /// paper's PointNet (the `detect` default) takes minutes per tile.
-    #[arg(long, value_enum, default_value = "fast")]
-    pub optimizer: OptimizerArg,
+    /// Registration optimiser [default: the config file's `register.optimizer` when it sets
+    /// one, else fast]. The demo uses the fast solver so that it runs in seconds; the paper's
+    /// PointNet (the `detect` default) takes minutes per tile.
+    #[arg(long, value_enum)]
+    pub optimizer: Option<OptimizerArg>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -609,11 +616,17 @@ fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
         Command::Reconstruct(a) => reconstruct(a, cli.verbose),
         Command::Ingest(a) => ingest(a, &config),
         Command::Convert(a) => convert(a, &config),
-        Command::Register(a) => stage(a, &config, cli.verbose, true),
-        Command::Compare(a) => stage(a, &config, cli.verbose, false),
+        Command::Register(a) => stage(a, &config, cli.verbose, true, None),
+        Command::Compare(a) => stage(
+            &a.stage,
+            &config,
+            cli.verbose,
+            false,
+            a.debug_tile.as_deref(),
+        ),
         Command::Stitch(a) => stitch(a, &config),
         Command::Detect(a) => detect(a, &config, cli.verbose).map(|(code, _)| code),
-        Command::Demo(a) => demo(a, &config, cli.verbose),
+        Command::Demo(a) => demo(a, &config, cli.config.as_deref(), cli.verbose),
     }
 }
 
@@ -708,7 +721,24 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
 
 /// The README's first command: a small synthetic city, `detect` on it, and `eval`'s scores,
 /// beside the plain cloud-to-cloud baseline.
-fn demo(a: &DemoArgs, config: &Config, verbose: u8) -> anyhow::Result<u8> {
+/// Whether the configuration file at `path` sets `[register] optimizer` itself.
+fn file_sets_optimizer(path: &Path) -> bool {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| t.parse::<toml::Table>().ok())
+        .is_some_and(|t| {
+            t.get("register")
+                .and_then(|r| r.as_table())
+                .is_some_and(|r| r.contains_key("optimizer"))
+        })
+}
+
+fn demo(
+    a: &DemoArgs,
+    config: &Config,
+    config_path: Option<&Path>,
+    verbose: u8,
+) -> anyhow::Result<u8> {
     use crate::eval::EvalOptions;
     let out = &a.out;
     if out.exists() {
@@ -747,11 +777,18 @@ fn demo(a: &DemoArgs, config: &Config, verbose: u8) -> anyhow::Result<u8> {
         );
     }
     let mut cfg = config.clone();
-    cfg.register.optimizer = a.optimizer.optimizer();
+    cfg.register.optimizer = match a.optimizer {
+        Some(o) => o.optimizer(),
+        None if config_path.is_some_and(file_sets_optimizer) => config.register.optimizer,
+        None => crate::config::Optimizer::Fast,
+    };
     let result = out.join("result");
     eprintln!(
-        "demo: detect with the {:?} registration into {}",
-        cfg.register.optimizer,
+        "demo: detect with the {} registration into {}",
+        serde_json::to_value(cfg.register.optimizer)
+            .ok()
+            .and_then(|v| v.as_str().map(String::from))
+            .unwrap_or_default(),
         result.display()
     );
     let args = DetectArgs {
@@ -854,7 +891,9 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
             print!("{report}");
             Ok(0)
         }
-        Err(e @ ReconstructError::TooFewRegistered { .. }) => {
+        // A model of some of the images was written, with its report: a partial result.
+        // None registered leaves nothing: fatal.
+        Err(e @ ReconstructError::TooFewRegistered { registered, .. }) if registered > 0 => {
             eprintln!("citydiff: {e}");
             Ok(EXIT_PARTIAL)
         }
@@ -940,8 +979,8 @@ fn ingest_progress(p: &crate::store::IngestProgress) {
             points,
             total,
         } => match total {
-            Some(t) => eprint!("\r   ingest reading {epoch:?}: {points}/{t} points   "),
-            None => eprint!("\r   ingest reading {epoch:?}: {points} points   "),
+            Some(t) => eprint!("\r   ingest reading {epoch}: {points}/{t} points   "),
+            None => eprint!("\r   ingest reading {epoch}: {points} points   "),
         },
         IngestProgress::Finalised { done, total } => {
             eprint!("\r   ingest tiles {done}/{total}                 ");
@@ -1017,15 +1056,20 @@ fn detect(
     Ok((failures_exit(&failures), report))
 }
 
-fn stage(a: &StageArgs, config: &Config, verbose: u8, register: bool) -> anyhow::Result<u8> {
+fn stage(
+    a: &StageArgs,
+    config: &Config,
+    verbose: u8,
+    register: bool,
+    debug_tile: Option<&str>,
+) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir, Shard, StageOptions};
     let shard = Shard::parse(&a.shard)?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;
     let opts = StageOptions::new(shard, a.threads.unwrap_or(config.pipeline.threads))?;
-    if let Some(t) = &a.debug_tile {
-        anyhow::ensure!(!register, "--debug-tile is an option of `compare`");
+    if let Some(t) = debug_tile {
         let id = parse_tile_id(t)?;
         for path in opts.install(|| pipeline::compare_debug(&store, &run, id, config))? {
             println!("{}", path.display());
@@ -1211,4 +1255,25 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
         print!("{report}");
     }
     Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_file_sets_the_optimizer_only_when_it_names_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("c.toml");
+        for (text, sets) in [
+            ("[register]\noptimizer = \"pointnet\"\n", true),
+            ("[register]\nsteps = 10\n", false),
+            ("[compare]\noptimizer = 1\n", false),
+            ("not toml [", false),
+        ] {
+            std::fs::write(&p, text).unwrap();
+            assert_eq!(file_sets_optimizer(&p), sets, "{text}");
+        }
+        assert!(!file_sets_optimizer(&dir.path().join("missing.toml")));
+    }
 }

@@ -698,9 +698,30 @@ const KEY_DOCS: &[(&str, &str)] = &[
 impl Config {
     /// Parses a TOML document; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            path: origin.into(),
-            msg: e.to_string().trim_end().replace('\n', " "),
+        let cfg: Config = toml::from_str(text).map_err(|e| {
+            // "line L, column C: message" on one line (toml's own text draws the line and a
+            // caret over several, which a one-line error squashes out of place).
+            let at = e
+                .span()
+                .map(|span| {
+                    let before = &text[..span.start.min(text.len())];
+                    let line = before.matches('\n').count() + 1;
+                    let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+                    let shown: String = text
+                        .lines()
+                        .nth(line - 1)
+                        .unwrap_or("")
+                        .trim()
+                        .chars()
+                        .take(80)
+                        .collect();
+                    format!("line {line} ({shown:?}), column {column}: ")
+                })
+                .unwrap_or_default();
+            ConfigError::Parse {
+                path: origin.into(),
+                msg: format!("{at}{}", e.message().trim_end().replace('\n', " ")),
+            }
         })?;
         cfg.validate(origin)?;
         Ok(cfg)

@@ -93,6 +93,12 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
             "{sub}: {err}"
         );
     }
+    // --debug-tile is compare's alone.
+    let out = citydiff(&["register", "--out", d, "--debug-tile", "1_1"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--debug-tile"));
+    let help = String::from_utf8_lossy(&citydiff(&["register", "--help"]).stdout).into_owned();
+    assert!(!help.contains("--debug-tile"), "{help}");
     // A bad shard.
     let store = fixture("montpellier-lidarhd");
     let out = citydiff(&["register", "--out", d, "--store", &store, "--shard", "3/3"]);

@@ -140,6 +140,15 @@ fn detect_writes_every_output_and_finds_changes() {
     for f in DATA_FILES.iter().chain(&["report.json", "report.html"]) {
         assert!(r.join(f).is_file(), "{f} missing");
     }
+    // Every point output names the CRS (the PLYs in a `comment crs` line).
+    let crs_of = |f: &str| {
+        let reader = citydiff::io::open(&r.join(f), &Default::default()).unwrap();
+        reader.info().crs.clone().and_then(|c| c.epsg)
+    };
+    let las_crs = crs_of("changes.las");
+    assert!(las_crs.is_some());
+    assert_eq!(crs_of("changes.ply"), las_crs);
+    assert_eq!(crs_of("after_registered.ply"), las_crs);
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(r.join("report.json")).unwrap()).unwrap();
     let s = &report["summary"];

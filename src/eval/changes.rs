@@ -14,7 +14,8 @@
 //! | `region` | int | the changed region the point belongs to, -1 if none |
 //! | `red, green, blue` | uchar | blue (0,0,255) disappeared, red (255,0,0) appeared, as in the paper |
 //!
-//! The header is exactly [`changes_header`]`(n)`: no comments, `\n` line ends. The reader is
+//! The header is exactly [`changes_header`]`(n, crs)`: `\n` line ends, and no comment but
+//! `comment crs EPSG:NNNN` (or `comment crs WKT`) when the CRS is known. The reader is
 //! more tolerant: it takes any PLY the [`crate::io::ply`] reader understands (ascii or either
 //! endianness, any property types and order) as long as `point_id`, `epoch` and `change`
 //! are present; `response` and `region` default to NaN and -1.
@@ -168,11 +169,17 @@ impl ChangeSet {
     }
 }
 
-/// The exact header of a `changes.ply` with `n` vertices.
-pub fn changes_header(n: usize) -> String {
+/// The exact header of a `changes.ply` with `n` vertices, naming `crs` in a `comment crs`
+/// line (as every PLY citydiff writes; PLY readers skip comments) when it is known.
+pub fn changes_header(n: usize, crs: Option<&crate::crs::Crs>) -> String {
+    let comment = crs
+        .and_then(crate::io::ply::crs_comment)
+        .map(|c| format!("comment {c}\n"))
+        .unwrap_or_default();
     format!(
         "ply\n\
          format binary_little_endian 1.0\n\
+         {comment}\
          element vertex {n}\n\
          property double x\n\
          property double y\n\
@@ -194,7 +201,9 @@ pub fn changes_header(n: usize) -> String {
 /// Fails with [`IoError::Parse`] naming the point if a `point_id` does not fit in the format's
 /// `uint` or a coordinate is not finite; nothing is written then.
 pub fn write_changes_ply(path: &Path, set: &ChangeSet) -> Result<(), IoError> {
-    write_changes_ply_with(path, set.len(), |sink| set.points.iter().try_for_each(sink))
+    write_changes_ply_with(path, set.len(), None, |sink| {
+        set.points.iter().try_for_each(sink)
+    })
 }
 
 /// Writes the `count` points that `fill` hands to its sink, streaming: the bytes are those of
@@ -203,11 +212,12 @@ pub fn write_changes_ply(path: &Path, set: &ChangeSet) -> Result<(), IoError> {
 pub fn write_changes_ply_with<E: From<IoError>>(
     path: &Path,
     count: usize,
+    crs: Option<&crate::crs::Crs>,
     fill: impl FnOnce(&mut dyn FnMut(&ChangePoint) -> Result<(), IoError>) -> Result<(), E>,
 ) -> Result<(), E> {
     let mut failed: Option<E> = None;
     let written = io::write_atomic(path, |w| {
-        w.write_all(changes_header(count).as_bytes())?;
+        w.write_all(changes_header(count, crs).as_bytes())?;
         let mut rec = [0u8; CHANGES_VERTEX_BYTES];
         let mut i = 0usize;
         let mut sink = |p: &ChangePoint| -> Result<(), IoError> {

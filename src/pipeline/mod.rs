@@ -906,10 +906,15 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
             ));
         }
     }
+    let shown = |s: &EpochStable| match (s.tau_ss, s.min_neighbors) {
+        (Some(t), _) => format!("track length >= {t}"),
+        (None, Some(n)) => format!(">= {n} neighbours (local density)"),
+        (None, None) => "from each tile's own points".to_string(),
+    };
     tracing::info!(
-        before = ?out[0],
-        after = ?out[1],
-        "stable subsets from the whole epochs (tau_ss, density)"
+        before = %shown(&out[0]),
+        after = %shown(&out[1]),
+        "stable subsets from the whole epochs"
     );
     out
 }

@@ -46,7 +46,7 @@ pub fn write_layers(
     let mut out = Vec::new();
     // Both point files stream the layer tile by tile.
     let ply = dir.join("changes.ply");
-    crate::eval::write_changes_ply_with(&ply, layer.points, |sink| {
+    crate::eval::write_changes_ply_with(&ply, layer.points, store.crs(), |sink| {
         layer.for_each_tile(|_, set| {
             for p in &set.points {
                 sink(p)?;
@@ -258,10 +258,13 @@ fn write_registered(
         field.apply_all(&mut cloud.xyz);
         on_tile(id, Ok(&cloud.xyz));
         if writer.is_none() {
+            let mut comments =
+                vec!["citydiff: the after epoch warped onto the before epoch".into()];
+            comments.extend(store.crs().and_then(crate::io::ply::crs_comment));
             writer = Some(PlyWriter::create(
                 path,
                 &default_properties(&cloud.schema()),
-                &["citydiff: the after epoch warped onto the before epoch".into()],
+                &comments,
             )?);
         }
         if let Some(w) = writer.as_mut() {

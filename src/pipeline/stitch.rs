@@ -89,6 +89,9 @@ pub struct StitchReport {
     pub regions: usize,
     pub outputs: Vec<PathBuf>,
     pub warnings: Vec<String>,
+    /// The stitch's own time (the other stages' are in the report's timings); named
+    /// `stitch_elapsed_s` in `report.json`, whose summary this is.
+    #[serde(rename = "stitch_elapsed_s")]
     pub elapsed_s: f64,
 }
 
@@ -680,6 +683,11 @@ pub fn stitch(
     opts: &StitchOptions,
 ) -> Result<StitchReport, PipelineError> {
     run.remove_leftovers();
+    tracing::info!(
+        stage = "stitch",
+        tiles = store.tiles().len(),
+        "stage started"
+    );
     let start = Instant::now();
     let mut compared: Vec<TileId> = Vec::new();
     let mut records: Vec<CompareRecord> = Vec::new();

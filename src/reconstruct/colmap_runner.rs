@@ -355,8 +355,8 @@ pub fn diagnose(step: &str, tail: &VecDeque<String>) -> (String, String) {
 pub const MAPPER_ADVICE: &str =
     "fix the focal length (EXIF FocalLength with --sensor-width-mm, or \
 --focal-length-px) so it is not refined; relax the initialisation (--init-min-tri-angle-deg 2, \
---init-min-num-inliers 30); match more pairs (raise --max-match-distance-m); see \
-shared/data/lund-images/SOURCE.md for a forward-moving street sequence";
+--init-min-num-inliers 30); match more pairs (raise --max-match-distance-m); a forward-moving \
+street sequence that registers is the test fixture tests/fixtures/lund-images (PROVENANCE.md)";
 
 fn describe_status(s: ExitStatus) -> String {
     match s.code() {

@@ -410,6 +410,13 @@ pub fn ingest(
             return Err(StoreError::NotAStore { path: store });
         }
     }
+    tracing::info!(
+        stage = "ingest",
+        before = %before.display(),
+        after = %after.display(),
+        store = %store.display(),
+        "stage started"
+    );
     let (readers, store_crs, reprojected) = open_inputs(before, after, opts)?;
     let unit_m = store_crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;

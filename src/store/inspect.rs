@@ -93,6 +93,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
             (c.track_len, "track_len"),
             (c.intensity, "intensity"),
             (c.classification, "classification"),
+            (c.track_images, "track_images"),
         ] {
             if on {
                 columns.push(name.into());

@@ -346,7 +346,10 @@ impl Store {
                         " (but {} is left from an interrupted ingest: delete it and re-run `citydiff ingest`)",
                         t.display()
                     ),
-                    None => " (create one with `citydiff ingest --before SRC --after SRC --store DIR`)".into(),
+                    None => format!(
+                        " (create one with `citydiff ingest --before SRC --after SRC --store {}`)",
+                        dir.display()
+                    ),
                 },
             });
         }
