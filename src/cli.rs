@@ -719,8 +719,6 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
     Ok(0)
 }
 
-/// The README's first command: a small synthetic city, `detect` on it, and `eval`'s scores,
-/// beside the plain cloud-to-cloud baseline.
 /// Whether the configuration file at `path` sets `[register] optimizer` itself.
 fn file_sets_optimizer(path: &Path) -> bool {
     std::fs::read_to_string(path)
@@ -733,6 +731,8 @@ fn file_sets_optimizer(path: &Path) -> bool {
         })
 }
 
+/// The README's first command: a small synthetic city, `detect` on it, and `eval`'s scores,
+/// beside the plain cloud-to-cloud baseline.
 fn demo(
     a: &DemoArgs,
     config: &Config,
@@ -785,10 +785,7 @@ fn demo(
     let result = out.join("result");
     eprintln!(
         "demo: detect with the {} registration into {}",
-        serde_json::to_value(cfg.register.optimizer)
-            .ok()
-            .and_then(|v| v.as_str().map(String::from))
-            .unwrap_or_default(),
+        cfg.register.optimizer.name(),
         result.display()
     );
     let args = DetectArgs {

@@ -101,6 +101,18 @@ pub enum Optimizer {
     None,
 }
 
+impl Optimizer {
+    /// The name a configuration file gives it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Optimizer::Pointnet => "pointnet",
+            Optimizer::Direct => "direct",
+            Optimizer::Fast => "fast",
+            Optimizer::None => "none",
+        }
+    }
+}
+
 /// Non-rigid RBF registration (paper section IV-A).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -1039,6 +1051,18 @@ mod tests {
         assert!(msg.contains("tau_cdd_m") && msg.contains("x.toml"), "{msg}");
         let err = Config::from_toml_str("[nope]\n", "x.toml").unwrap_err();
         assert!(err.to_string().contains("nope"));
+    }
+
+    #[test]
+    fn optimizer_names_are_the_config_files() {
+        for o in [
+            Optimizer::Pointnet,
+            Optimizer::Direct,
+            Optimizer::Fast,
+            Optimizer::None,
+        ] {
+            assert_eq!(serde_json::to_value(o).unwrap(), o.name());
+        }
     }
 
     #[test]

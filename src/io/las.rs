@@ -885,15 +885,13 @@ impl LasReader {
         schema.normal = normals;
 
         // The point source.
-        let mut laz_sized = false;
-        let source = if header.compressed {
+        let (source, laz_sized) = if header.compressed {
             let (d, sized) = open_laz(r, &ctx, &header, &vlrs, file_len)?;
-            laz_sized = sized;
-            Source::Laz(Box::new(d))
+            (Source::Laz(Box::new(d)), sized)
         } else {
             r.seek(SeekFrom::Start(header.offset_to_point_data))
                 .map_err(|e| ctx.read(header.offset_to_point_data, e))?;
-            Source::Las(r)
+            (Source::Las(r), false)
         };
 
         let (major, minor) = header.version;

@@ -101,19 +101,24 @@ pub(crate) fn process_gone(pid: u32) -> Option<bool> {
     Some(!Path::new("/proc").join(pid.to_string()).exists())
 }
 
+/// Whether a writer named by `host` and `pid` is a process of this machine that is gone
+/// (never this process): its temporaries are leftovers at once. Ingest's temporary folders
+/// use the same rule.
+pub(crate) fn dead_writer_here(host: &str, pid: u32) -> bool {
+    host == host_tag() && pid != std::process::id() && process_gone(pid) == Some(true)
+}
+
 /// Whether the file `file_name`, last modified at `modified`, is a temporary left by a
 /// killed writer (see the module docs).
 pub fn is_leftover(file_name: &str, modified: Option<SystemTime>) -> bool {
     let Some((host, pid)) = writer_of(file_name) else {
         return false;
     };
-    if host == Some(host_tag()) {
-        if pid == std::process::id() {
-            return false;
-        }
-        if process_gone(pid) == Some(true) {
-            return true;
-        }
+    if host == Some(host_tag()) && pid == std::process::id() {
+        return false;
+    }
+    if host.is_some_and(|h| dead_writer_here(h, pid)) {
+        return true;
     }
     modified
         .and_then(|m| m.elapsed().ok())
@@ -130,7 +135,11 @@ pub fn remove_leftovers(dir: &Path) -> Vec<PathBuf> {
     let mut removed = Vec::new();
     for e in entries.flatten() {
         let name = e.file_name();
-        let Some(name) = name.to_str() else { continue };
+        // The name first: a folder of tile results is mostly not temporaries, and those
+        // need no stat.
+        let Some(name) = name.to_str().filter(|n| writer_of(n).is_some()) else {
+            continue;
+        };
         let Ok(meta) = e.metadata() else { continue };
         if meta.is_file()
             && is_leftover(name, meta.modified().ok())

@@ -84,8 +84,9 @@ impl Delim {
         for t in line.split_ascii_whitespace() {
             n += 1;
             comma |= t.contains(',');
-            let one = t.matches(',').count() <= 1 && !t.starts_with(',') && !t.ends_with(',');
-            if !(one && t.replace(',', ".").parse::<f64>().is_ok()) {
+            // ("1," and ",5" would parse, as 1. and .5: the commas of "1, 2" and "a ,5".)
+            let inner = !t.starts_with(',') && !t.ends_with(',');
+            if !(inner && parse_num(t, Delim::Space).is_some()) {
                 return false;
             }
         }

@@ -573,7 +573,6 @@ pub(crate) fn stale_temp_dirs(store: &Path) -> Vec<PathBuf> {
 /// were killed (their process is gone). Folders of other machines are kept: a live ingest
 /// does not touch its folder's own time, so age tells nothing.
 fn remove_dead_temp_dirs(store: &Path) {
-    let host = crate::io::temp::host_tag();
     for dir in stale_temp_dirs(store) {
         let name = dir
             .file_name()
@@ -588,10 +587,7 @@ fn remove_dead_temp_dirs(store: &Path) {
         let Ok(pid) = pid.parse::<u32>() else {
             continue;
         };
-        if h == host
-            && pid != std::process::id()
-            && crate::io::temp::process_gone(pid) == Some(true)
-        {
+        if crate::io::temp::dead_writer_here(h, pid) {
             tracing::info!("removing {}, left by a killed ingest", dir.display());
             let _ = std::fs::remove_dir_all(&dir);
         }
