@@ -597,3 +597,82 @@ fn an_error_names_its_cause_once() {
     assert_eq!(err.matches("non-finite coordinate").count(), 1, "{err}");
     assert!(err.contains("nan.ply") && err.contains("point 1"), "{err}");
 }
+
+/// The Slurm script of docs/cluster.md, run with stand-ins for `srun` and `sbatch` that log
+/// their arguments: the driver ingests and submits register, compare and stitch from the
+/// original script; each step runs its command; the driver without BEFORE stops with a
+/// message. (Its stitch job, having no array id, used to take the driver's branch again.)
+#[test]
+#[cfg(unix)]
+fn the_slurm_script_of_the_cluster_docs_runs_every_step() {
+    use std::os::unix::fs::PermissionsExt;
+    let doc =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/cluster.md"))
+            .unwrap();
+    let start = doc.find("```sh\n#!/bin/bash\n# citydiff.sbatch").unwrap() + "```sh\n".len();
+    let script = &doc[start..start + doc[start..].find("```").unwrap()];
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("citydiff.sbatch"), script).unwrap();
+    let bin = d.join("bin");
+    std::fs::create_dir(&bin).unwrap();
+    let log = d.join("log");
+    for (name, reply) in [("srun", ""), ("sbatch", "echo 7")] {
+        let p = bin.join(name);
+        std::fs::write(
+            &p,
+            format!(
+                "#!/bin/bash\necho \"{name} $*\" >> {}\n{reply}\n",
+                log.display()
+            ),
+        )
+        .unwrap();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+    let run = d.join("run");
+    std::fs::create_dir(&run).unwrap();
+    std::fs::write(run.join("citydiff.toml"), "").unwrap();
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let sbatch = |env: &[(&str, &str)]| {
+        let mut c = Command::new("bash");
+        c.arg(d.join("citydiff.sbatch"))
+            .env("PATH", &path)
+            .env("SLURM_SUBMIT_DIR", d)
+            .env("RUN", &run)
+            .env_remove("STEP")
+            .env_remove("BEFORE")
+            .env_remove("AFTER");
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    assert!(sbatch(&[("BEFORE", "b"), ("AFTER", "a")]).status.success());
+    let out = sbatch(&[
+        ("STEP", "compare"),
+        ("SLURM_ARRAY_TASK_ID", "3"),
+        ("SLURM_CPUS_PER_TASK", "8"),
+    ]);
+    assert!(out.status.success());
+    assert!(sbatch(&[("STEP", "stitch")]).status.success());
+    let logged = std::fs::read_to_string(&log).unwrap();
+    let run_s = run.display().to_string();
+    let script_s = d.join("citydiff.sbatch").display().to_string();
+    for want in [
+        format!("srun citydiff --config {run_s}/citydiff.toml ingest --before b --after a --store {run_s}/store"),
+        format!("--export=ALL,STEP=register {script_s}"),
+        format!("--dependency=afterok:7 --export=ALL,STEP=compare {script_s}"),
+        format!("--dependency=afterok:7 --export=ALL,STEP=stitch {script_s}"),
+        format!("compare --out {run_s} --shard 3/32 --threads 8"),
+        format!("srun citydiff --config {run_s}/citydiff.toml stitch --out {run_s}"),
+    ] {
+        assert!(logged.contains(&want), "{want:?} not in\n{logged}");
+    }
+    let out = sbatch(&[]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("set BEFORE"));
+}
