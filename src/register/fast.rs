@@ -37,6 +37,8 @@ pub const INLIER_MIN_M2: f64 = 1.0;
 
 /// Points of the after set used by the translation grid search.
 const RIGID_SEARCH_POINTS: usize = 3000;
+/// Searches of the grid search's score between two looks at the running sum.
+const SCORE_CHUNK: usize = 256;
 
 /// A deterministic stride subsample of at most `n` of `pts`.
 fn stride(pts: &[[f64; 3]], n: usize) -> Vec<[f64; 3]> {
@@ -54,17 +56,26 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
     }
     // Median z offset of xy-near pairs is unknown before xy is; score in 3-D with a clamp wide
     // enough for the z drift (the synthetic and real z drifts are well under 2 m).
-    let score = |t: [f64; 3], clamp: f64| -> f64 {
-        let q: Vec<[f64; 3]> = sample
-            .iter()
-            .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
-            .collect();
-        nearest_all_within(tree, &q, |_| clamp)
-            .iter()
-            .map(|&(_, d2)| d2.min(clamp))
-            .sum::<f64>()
+    // The sum runs over the sample in order, a chunk of searches at a time; it stops once it
+    // exceeds `stop_above` (the best score so far: the terms are not negative, so such an
+    // offset cannot win). The offsets that run to the end get the sum an unbroken one gives.
+    let score = |t: [f64; 3], clamp: f64, stop_above: f64| -> f64 {
+        let mut s = 0.0;
+        for chunk in sample.chunks(SCORE_CHUNK) {
+            let q: Vec<[f64; 3]> = chunk
+                .iter()
+                .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+                .collect();
+            for &(_, d2) in &nearest_all_within(tree, &q, |_| clamp) {
+                s += d2.min(clamp);
+            }
+            if s > stop_above {
+                break;
+            }
+        }
+        s
     };
-    let mut best = ([0.0; 3], score([0.0; 3], 1.0));
+    let mut best = ([0.0; 3], score([0.0; 3], 1.0, f64::INFINITY));
     let step_m = 1.0;
     let n = (max_offset_m / step_m).floor() as i64;
     for iy in -n..=n {
@@ -73,7 +84,7 @@ pub fn rigid_translation(prob: &ChamferProblem, max_offset_m: f64, delta_m2: f64
             if t[0].hypot(t[1]) > max_offset_m + 1e-9 {
                 continue;
             }
-            let s = score(t, 1.0);
+            let s = score(t, 1.0, best.1);
             if s < best.1 {
                 best = (t, s);
             }
@@ -326,6 +337,55 @@ fn warm_bound(
     }
 }
 
+/// The nearest-neighbour pairs of the last iterate, both ways, and the tree over its warped
+/// after points: each iterate's searches start from them ([`warm_bound`]) and its tree is
+/// theirs refitted.
+#[derive(Default)]
+struct Matcher {
+    /// Per after point: the nearest before point and the squared distance (`(0, ∞)` beyond
+    /// the clamp).
+    a2b: Vec<(usize, f64)>,
+    /// Per before point: the nearest warped after point and the squared distance.
+    b2a: Vec<(usize, f64)>,
+    wtree: Option<crate::knn::LocalTree>,
+}
+
+impl Matcher {
+    /// Matches the after points at `warped` (moved by `warp`) both ways and returns the loss
+    /// of that iterate, which is [`ChamferProblem::evaluate`]'s: the same nearest distances,
+    /// summed in the same order.
+    fn rematch(&mut self, prob: &ChamferProblem, warped: &[[f64; 3]], warp: &RbfWarp) -> f64 {
+        // The last iterate's tree over the after points, moved with them (a refit, not a
+        // build: the warp moves neighbours together).
+        let wtree = match &self.wtree {
+            Some(t) => t.moved(warped),
+            None => local_tree(warped),
+        };
+        // Each search starts from the clamp, or from the distance to the point matched at the
+        // last iterate where that is nearer (the warp moved the points a little): the same
+        // nearest point, found with fewer visits.
+        let delta = prob.delta_m2;
+        let a2b = nearest_all_within(prob.before_tree(), warped, |j| {
+            warm_bound(
+                prob.before_tree(),
+                warped[j],
+                self.a2b.get(j),
+                &prob.before,
+                delta,
+            )
+        });
+        let b2a = nearest_all_within(&wtree, &prob.before, |i| {
+            warm_bound(&wtree, prob.before[i], self.b2a.get(i), warped, delta)
+        });
+        let clamped = |v: &[(usize, f64)]| v.iter().map(|m| m.1.min(delta)).sum::<f64>();
+        let na = warped.len().max(1) as f64;
+        let nb = prob.before.len().max(1) as f64;
+        let loss = clamped(&a2b) / na + clamped(&b2a) / nb + prob.regulariser(warp, None);
+        (self.a2b, self.b2a, self.wtree) = (a2b, b2a, Some(wtree));
+        loss
+    }
+}
+
 /// Basis values below this are left out of the normal equations.
 const PHI_MIN: f64 = 1e-8;
 
@@ -377,10 +437,7 @@ pub fn optimise_fast(
     );
     let mut step = 0;
     let mut bases = Bases::new(&warp, &prob.after);
-    // The matches of the last iterate.
-    let mut last_a2b: Vec<(usize, f64)> = Vec::new();
-    let mut last_b2a: Vec<(usize, f64)> = Vec::new();
-    let mut last_wtree: Option<crate::knn::LocalTree> = None;
+    let mut matcher = Matcher::default();
     for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
         if level > 0 {
             let disp: Vec<[f64; 3]> = (0..prob.after.len())
@@ -394,32 +451,7 @@ pub fn optimise_fast(
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
-            // The last iterate's tree over the after points, moved with them (a refit, not a
-            // build: the warp moves neighbours together).
-            let wtree = match &last_wtree {
-                Some(t) => t.moved(&warped),
-                None => local_tree(&warped),
-            };
-            // Each search starts from the clamp, or from the distance to the point matched
-            // at the last iterate where that is nearer (the warp moved the points a little):
-            // the same nearest point, found with fewer visits.
-            let delta = prob.delta_m2;
-            let a2b = nearest_all_within(prob.before_tree(), &warped, |j| {
-                warm_bound(
-                    prob.before_tree(),
-                    warped[j],
-                    last_a2b.get(j),
-                    &prob.before,
-                    delta,
-                )
-            });
-            let b2a = nearest_all_within(&wtree, &prob.before, |i| {
-                warm_bound(&wtree, prob.before[i], last_b2a.get(i), &warped, delta)
-            });
-            // The loss at this iterate, from the same matches.
-            let clamped =
-                |v: &[(usize, f64)]| v.iter().map(|m| m.1.min(prob.delta_m2)).sum::<f64>();
-            let loss = clamped(&a2b) / na + clamped(&b2a) / nb + prob.regulariser(&warp, None);
+            let loss = matcher.rematch(prob, &warped, &warp);
             hist.push(HistoryPoint {
                 step,
                 wall_s: start.elapsed().as_secs_f64(),
@@ -430,18 +462,16 @@ pub fn optimise_fast(
                 .max(INLIER_MIN_M2.min(prob.delta_m2));
             step += 1;
             let mut matches = Matches::new(prob.after.len());
-            for (j, &(i, d2)) in a2b.iter().enumerate() {
+            for (j, &(i, d2)) in matcher.a2b.iter().enumerate() {
                 if d2 < thr {
                     matches.add(j, prob.after[j], prob.before[i], 1.0 / na);
                 }
             }
-            for (i, &(j, d2)) in b2a.iter().enumerate() {
+            for (i, &(j, d2)) in matcher.b2a.iter().enumerate() {
                 if d2 < thr {
                     matches.add(j, prob.after[j], prob.before[i], 1.0 / nb);
                 }
             }
-            (last_a2b, last_b2a) = (a2b, b2a);
-            last_wtree = Some(wtree);
             let (a, rhs) = normal_equations(&bases, &matches);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)
@@ -454,10 +484,14 @@ pub fn optimise_fast(
             solve(&mut warp, a, rhs, &rho);
         }
     }
+    // The final warp's loss, matched as the iterates are: the loss `ChamferProblem::evaluate`
+    // gives, without a cold search and a tree build.
+    let warped = bases.warped_all(&warp.weights);
+    let loss = matcher.rematch(prob, &warped, &warp);
     hist.push(HistoryPoint {
         step,
         wall_s: start.elapsed().as_secs_f64(),
-        loss: prob.evaluate(&warp, None).total(),
+        loss,
     });
     (warp, hist)
 }

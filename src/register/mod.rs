@@ -363,7 +363,6 @@ pub fn register_tile(
         .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
         .collect();
     let prob = ChamferProblem::new(before, moved, cfg.delta_reg_m2, cfg.lambda_reg);
-    let loss_rigid = prob.evaluate(&zero, None).total();
     let (warp, history) = match cfg.optimizer {
         Optimizer::None => (zero.clone(), Vec::new()),
         Optimizer::Fast => fast::optimise_fast(&prob, &params.grid, params.spacing_m),
@@ -373,6 +372,13 @@ pub fn register_tile(
             let half = 0.5 * (hi_l[0] - lo_l[0]).max(hi_l[1] - lo_l[1]);
             pointnet::optimise_pointnet(&prob, &params, cfg.steps, cfg.learning_rate, center, half)
         }
+    };
+    // The loss after the translation. The fast solver's first iterate is the zero warp, and
+    // its loss is this one, from the same searches; no translation leaves the first loss.
+    let loss_rigid = match (cfg.optimizer, history.first()) {
+        (Optimizer::Fast, Some(first)) => first.loss,
+        _ if t == [0.0; 3] => loss_initial,
+        _ => prob.evaluate(&zero, None).total(),
     };
     let loss_final = history.last().map(|h| h.loss).unwrap_or(loss_rigid);
     Ok(TileWarp {

@@ -96,19 +96,31 @@ fn fast_recovers_a_known_warp() {
         core_max: [o[0] + 120.0, o[1] + 120.0],
         buffer_m: 20.0,
     };
-    let tw = register_tile(
-        &cloud(&before),
-        &cloud(&after),
-        &tile,
-        &cfg(Optimizer::Fast),
-    )
-    .unwrap();
+    let tw_cfg = cfg(Optimizer::Fast);
+    let tw = register_tile(&cloud(&before), &cloud(&after), &tile, &tw_cfg).unwrap();
     assert!(
         tw.loss_final < tw.loss_initial,
         "{} vs {}",
         tw.loss_final,
         tw.loss_initial
     );
+    // The losses the solver reports come from its own searches (its first iterate, its last
+    // matching), and they are `ChamferProblem::evaluate`'s to the bit.
+    let origin = [o[0], o[1], 0.0];
+    let t = tw.rigid_offset_m;
+    let prob = ChamferProblem::new(
+        budget_points(&cloud(&before), &tile, origin, 16000),
+        budget_points(&cloud(&after), &tile, origin, 16000)
+            .iter()
+            .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
+            .collect(),
+        tw_cfg.delta_reg_m2,
+        tw_cfg.lambda_reg,
+    );
+    let zero = RbfWarp::zero(tw.warp.centers.clone(), tw.warp.sigmas.clone());
+    assert_eq!(tw.loss_rigid, prob.evaluate(&zero, None).total());
+    assert_eq!(tw.loss_final, prob.evaluate(&tw.warp, None).total());
+    assert!(tw.loss_final < tw.loss_rigid && tw.loss_rigid < tw.loss_initial);
     let field = WarpField::new(vec![tw]);
     let mut se = 0.0;
     let mut n = 0;
