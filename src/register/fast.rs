@@ -247,76 +247,80 @@ impl Matches {
     }
 }
 
-/// Normal equations `Σ w φ φᵀ`, `Σ w φ r` of `m`, the matched after points accumulated in
-/// parallel, in fixed chunks summed in order (upper triangle, mirrored at the end).
+/// Normal equations `Σ w φ φᵀ`, `Σ φ (w r)` of `m`: the after points taken in fixed chunks
+/// (in parallel) and the chunks' sums added in order, the same sums whatever the thread count.
+/// A chunk's sums are two matrix products ([`chunk_sums`]), read in place from the level's
+/// table, where an unmatched point has weight 0 and adds exact zeros. Without a table (a very
+/// fine grid) the chunks gather their matched points' values, those at or below [`PHI_MIN`]
+/// left out. The upper triangle is mirrored.
 fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f64>; 3]) {
     let k = bases.shape.len();
     let (weight, wres) = (&m.weight, &m.wres);
     let n = weight.len().min(bases.pts.len());
-    let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
-    // Fixed chunks summed in order: the same sums whatever the thread count (determinism).
-    let chunk = 1024;
-    let parts: Vec<(Vec<f64>, Vec<f64>)> = matched
-        .par_chunks(chunk)
-        .map(|js| {
-            let mut a = vec![0.0; k * k];
-            let mut r = vec![0.0; 3 * k];
-            // The point's basis values over all bases, zero where left out, and the bases
-            // kept. A row's update runs over the bases after it densely (a vector loop) where
-            // at least half of them are kept, adding exact zeros for the others, so the sums
-            // are those of the kept pairs alone (they are positive: no -0 to turn into +0);
-            // over the kept ones only where they are few (many narrow bases).
-            let mut phi = vec![0.0f64; k];
-            let mut kept = Vec::with_capacity(k);
-            for &j in js {
-                for &kk in &kept {
-                    phi[kk] = 0.0;
-                }
-                kept.clear();
-                bases.each(j, |kk, p| {
-                    if p > PHI_MIN {
-                        phi[kk] = p;
-                        kept.push(kk);
+    const CHUNK: usize = 1024;
+    let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = match &bases.table {
+        Some(t) if k > 0 => t[..n * k]
+            .par_chunks(CHUNK * k)
+            .enumerate()
+            .map(|(c, rows)| {
+                let js = c * CHUNK..c * CHUNK + rows.len() / k;
+                chunk_sums(rows, k, &weight[js.clone()], &wres[js])
+            })
+            .collect(),
+        _ => {
+            let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
+            matched
+                .par_chunks(CHUNK)
+                .map(|js| {
+                    let mut phi = vec![0.0; k * js.len()];
+                    for (c, &j) in js.iter().enumerate() {
+                        bases.each(j, |kk, p| {
+                            if p > PHI_MIN {
+                                phi[c * k + kk] = p;
+                            }
+                        });
                     }
-                });
-                let (w, wr) = (weight[j], wres[j]);
-                for (ii, &ka) in kept.iter().enumerate() {
-                    let pa = phi[ka];
-                    let wp = w * pa;
-                    let row = &mut a[ka * k..ka * k + k];
-                    if 2 * (kept.len() - ii) >= k - ka {
-                        for (x, &pb) in row[ka..].iter_mut().zip(&phi[ka..]) {
-                            *x += wp * pb;
-                        }
-                    } else {
-                        for &kb in &kept[ii..] {
-                            row[kb] += wp * phi[kb];
-                        }
-                    }
-                    for d in 0..3 {
-                        r[3 * ka + d] += pa * wr[d];
-                    }
-                }
-            }
-            (a, r)
-        })
-        .collect();
+                    let w: Vec<f64> = js.iter().map(|&j| weight[j]).collect();
+                    let r: Vec<[f64; 3]> = js.iter().map(|&j| wres[j]).collect();
+                    chunk_sums(&phi, k, &w, &r)
+                })
+                .collect()
+        }
+    };
     let (a, r) = parts.into_iter().fold(
-        (vec![0.0; k * k], vec![0.0; 3 * k]),
-        |(mut a, mut r), (b, q)| {
-            a.iter_mut().zip(&b).for_each(|(x, y)| *x += y);
-            r.iter_mut().zip(&q).for_each(|(x, y)| *x += y);
-            (a, r)
-        },
+        (DMatrix::<f64>::zeros(k, k), DMatrix::<f64>::zeros(k, 3)),
+        |(a, r), (b, q)| (a + b, r + q),
     );
-    // The bases come in increasing index, so only a[k][l] with l >= k is filled.
-    let m = DMatrix::from_fn(
-        k,
-        k,
-        |i, j| if j >= i { a[i * k + j] } else { a[j * k + i] },
-    );
-    let rhs = [0, 1, 2].map(|d| DVector::from_fn(k, |i, _| r[3 * i + d]));
+    let m = DMatrix::from_fn(k, k, |i, j| if j >= i { a[(i, j)] } else { a[(j, i)] });
+    let rhs = [0, 1, 2].map(|d| DVector::from_fn(k, |i, _| r[(i, d)]));
     (m, rhs)
+}
+
+/// One chunk's `(Φ W) Φᵀ` (k x k) and `Φ (W R)` (k x 3) on nalgebra's gemm (matrixmultiply's
+/// kernels), several times sooner than a rank-one update per point. `phi` holds `k` basis
+/// values per point, point after point (the column-major `Φ`, and the row-major `Φᵀ`);
+/// `weight` and `wres` are the points' total weights and weighted residuals.
+fn chunk_sums(
+    phi: &[f64],
+    k: usize,
+    weight: &[f64],
+    wres: &[[f64; 3]],
+) -> (DMatrix<f64>, DMatrix<f64>) {
+    use nalgebra::DMatrixView;
+    let len = weight.len();
+    let phi_m = DMatrixView::from_slice(&phi[..k * len], k, len);
+    let phi_t = DMatrixView::from_slice_with_strides(&phi[..k * len], len, k, k, 1);
+    let wr = DMatrixView::from_slice_with_strides(wres.as_flattened(), len, 3, 3, 1);
+    let mut scaled = Vec::with_capacity(k * len);
+    for (col, &w) in phi.chunks_exact(k).zip(weight) {
+        scaled.extend(col.iter().map(|&p| w * p));
+    }
+    let wphi = DMatrixView::from_slice(&scaled, k, len);
+    let mut a = DMatrix::<f64>::zeros(k, k);
+    a.gemm(1.0, &wphi, &phi_t, 0.0);
+    let mut r = DMatrix::<f64>::zeros(k, 3);
+    r.gemm(1.0, &phi_m, &wr, 0.0);
+    (a, r)
 }
 
 /// The bound a search for the nearest point of `tree` (over `points`) to `q` may start from:

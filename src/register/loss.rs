@@ -84,6 +84,12 @@ impl ChamferProblem {
         }
     }
 
+    /// The same problem with the after points replaced by `after` (the before points and
+    /// their tree kept).
+    pub fn with_after(self, after: Vec<[f64; 3]>) -> Self {
+        ChamferProblem { after, ..self }
+    }
+
     /// The before tree (tile-local).
     pub fn before_tree(&self) -> &LocalTree {
         &self.before_tree

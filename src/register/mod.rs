@@ -357,12 +357,12 @@ pub fn register_tile(
     } else {
         fast::rigid_translation(&prob0, cfg.max_rigid_offset_m, cfg.delta_reg_m2)
     };
-    let ChamferProblem { before, after, .. } = prob0;
-    let moved: Vec<[f64; 3]> = after
+    let moved: Vec<[f64; 3]> = prob0
+        .after
         .iter()
         .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
         .collect();
-    let prob = ChamferProblem::new(before, moved, cfg.delta_reg_m2, cfg.lambda_reg);
+    let prob = prob0.with_after(moved);
     let (warp, history) = match cfg.optimizer {
         Optimizer::None => (zero.clone(), Vec::new()),
         Optimizer::Fast => fast::optimise_fast(&prob, &params.grid, params.spacing_m),
