@@ -547,6 +547,86 @@ mod tests {
         );
     }
 
+    /// The normal equations from the table (in place, every point) and from gathered values
+    /// (no table, matched points only) are the sums of the pairs, to rounding, over several
+    /// chunks, and symmetric.
+    #[test]
+    fn normal_equations_are_the_sums_of_the_pairs() {
+        let centers: Vec<[f64; 2]> = (0..16)
+            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
+            .collect();
+        let warp = RbfWarp::zero(centers, vec![25.0; 16]);
+        let pts: Vec<[f64; 3]> = (0..3000)
+            .map(|i| {
+                let t = i as f64;
+                [
+                    (t * 0.37) % 120.0 - 20.0,
+                    (t * 0.91) % 110.0 - 15.0,
+                    t % 7.0,
+                ]
+            })
+            .collect();
+        // Every third point unmatched, the others with one or two pairs.
+        let mut m = Matches::new(pts.len());
+        for (j, &x) in pts.iter().enumerate().filter(|(j, _)| j % 3 != 0) {
+            let b = [
+                x[0] + (j % 5) as f64 - 2.0,
+                x[1] + 0.01 * j as f64,
+                -((j % 11) as f64),
+            ];
+            m.add(j, x, b, 0.5 + (j % 7) as f64);
+            if j % 2 == 0 {
+                m.add(j, x, [b[1], b[0], 1.0], 0.25);
+            }
+        }
+        let table = Bases::new(&warp, &pts);
+        let fly = Bases {
+            table: None,
+            ..Bases::new(&warp, &pts)
+        };
+        // The sums over every point, or (without a table) over the values above PHI_MIN.
+        let k = warp.len();
+        let want = |floor: f64| {
+            let mut want_a = vec![0.0; k * k];
+            let mut want_r = vec![0.0; k * 3];
+            for (j, &x) in pts.iter().enumerate() {
+                let phi: Vec<f64> = (0..k)
+                    .map(|kk| warp.phi(kk, x))
+                    .map(|p| if p > floor { p } else { 0.0 })
+                    .collect();
+                for a in 0..k {
+                    for b in 0..k {
+                        want_a[a * k + b] += m.weight[j] * phi[a] * phi[b];
+                    }
+                    for d in 0..3 {
+                        want_r[a * 3 + d] += phi[a] * m.wres[j][d];
+                    }
+                }
+            }
+            (want_a, want_r)
+        };
+        let mut dropped = 0;
+        for (bases, floor) in [(&table, 0.0), (&fly, PHI_MIN)] {
+            let (want_a, want_r) = want(floor);
+            let scale = want_a.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+            let scale_r = want_r.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+            let (a, r) = normal_equations(bases, &m);
+            for i in 0..k {
+                for j in 0..k {
+                    assert_eq!(a[(i, j)], a[(j, i)]);
+                    assert!((a[(i, j)] - want_a[i * k + j]).abs() <= 1e-12 * scale);
+                }
+                for d in 0..3 {
+                    let w = want_r[i * 3 + d];
+                    assert!((r[d][i] - w).abs() <= 1e-12 * scale_r, "{i} {d}");
+                }
+            }
+            dropped += usize::from(floor > 0.0 && want(0.0) != (want_a, want_r));
+        }
+        // The grid is wide enough for PHI_MIN to matter: the two paths differ.
+        assert_eq!(dropped, 1);
+    }
+
     /// The level's table gives the warp's own displacements to the bit, and so does the
     /// on-the-fly path a very fine grid takes.
     #[test]
