@@ -75,14 +75,33 @@ const MAX_GRID_LINES: usize = 32;
 /// exp(-dy²/σ²)`, so a 6 x 6 grid costs 12 exponentials per point instead of 36. The
 /// displacement agrees with [`RbfWarp::displacement`] to rounding, not bit for bit; the
 /// field ([`super::WarpField`]) evaluates every tile through it alike, so a point's warp
-/// still does not depend on who asks.
+/// still does not depend on who asks. Where the lines along an axis are evenly spaced (a
+/// grid's), that axis's factors take two exponentials instead of one per line
+/// ([`GridFactors::axis_factors`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridFactors {
     xs: Vec<f64>,
     ys: Vec<f64>,
+    /// Per axis, the spacing of its lines and `exp(-2 h²/σ²)` where they are evenly spaced in
+    /// increasing order (to 1e-12 of the spacing).
+    steps: [Option<(f64, f64)>; 2],
     /// Per basis, its x and y line.
     at: Vec<(u8, u8)>,
     sigma_sq: f64,
+}
+
+/// The spacing `h` of `lines` and `exp(-2 h²/σ²)`, where they are at least three, increasing
+/// and evenly spaced to 1e-12 of the spacing.
+fn even_step(lines: &[f64], sigma_sq: f64) -> Option<(f64, f64)> {
+    let (first, last) = (*lines.first()?, *lines.last()?);
+    let h = (last - first) / (lines.len().checked_sub(1)?) as f64;
+    let even = lines.len() >= 3
+        && h > 0.0
+        && h.is_finite()
+        && lines
+            .windows(2)
+            .all(|w| ((w[1] - w[0]) - h).abs() <= 1e-12 * h);
+    even.then(|| (h, (-2.0 * h * h / sigma_sq).exp()))
 }
 
 impl GridFactors {
@@ -113,12 +132,69 @@ impl GridFactors {
             .iter()
             .map(|c| Some((line(&mut xs, c[0])?, line(&mut ys, c[1])?)))
             .collect::<Option<Vec<_>>>()?;
-        (xs.len() + ys.len() < warp.len()).then_some(GridFactors {
+        let sigma_sq = s * s;
+        (xs.len() + ys.len() < warp.len()).then(|| GridFactors {
+            steps: [even_step(&xs, sigma_sq), even_step(&ys, sigma_sq)],
             xs,
             ys,
             at,
-            sigma_sq: s * s,
+            sigma_sq,
         })
+    }
+
+    /// Per line of an axis (`lines`, `step` from [`even_step`]) at coordinate `v`: `t =
+    /// (v - c)²/σ²` and `exp(-t)`, zero where `t` is beyond the cut-off. With evenly spaced
+    /// lines the exponentials come from the nearest line's, `exp(-t₀)`, times ratios: from
+    /// line i to i+1 `exp(-(t_{i+1} - t_i))`, whose exponent grows by `2h²/σ²` a line, so
+    /// each ratio is the last one times `q = exp(-2h²/σ²)`, outwards both ways (the two first
+    /// ratios multiply to `q`). Every factor is then at most 1 and the ratios lie in [q, 1]:
+    /// nothing overflows, and a factor is the direct one to a few units in the last place.
+    fn axis_factors(
+        &self,
+        lines: &[f64],
+        step: Option<(f64, f64)>,
+        v: f64,
+    ) -> ([f64; MAX_GRID_LINES], [f64; MAX_GRID_LINES]) {
+        let mut t = [0.0f64; MAX_GRID_LINES];
+        let mut e = [0.0f64; MAX_GRID_LINES];
+        for (i, &c) in lines.iter().enumerate() {
+            let d = v - c;
+            t[i] = d * d / self.sigma_sq;
+        }
+        let n = lines.len();
+        match step {
+            Some((h, q)) => {
+                let i0 = (0..n).min_by(|&a, &b| t[a].total_cmp(&t[b])).unwrap_or(0);
+                let mut f = f64::exp(-t[i0]);
+                let up0 = f64::exp(-h * (2.0 * (lines[i0] - v) + h) / self.sigma_sq);
+                e[i0] = f;
+                let mut r = up0;
+                for ei in e[i0 + 1..n].iter_mut() {
+                    f *= r;
+                    *ei = f;
+                    r *= q;
+                }
+                (f, r) = (e[i0], q / up0);
+                for ei in e[..i0].iter_mut().rev() {
+                    f *= r;
+                    *ei = f;
+                    r *= q;
+                }
+                for i in 0..n {
+                    if t[i] > PHI_CUTOFF_T {
+                        e[i] = 0.0;
+                    }
+                }
+            }
+            None => {
+                for i in 0..n {
+                    if t[i] <= PHI_CUTOFF_T {
+                        e[i] = (-t[i]).exp();
+                    }
+                }
+            }
+        }
+        (t, e)
     }
 
     /// `warp`'s displacement at tile-local `x` (`warp` must be the one these factors are of);
@@ -127,20 +203,8 @@ impl GridFactors {
         if !(x[0].is_finite() && x[1].is_finite()) {
             return warp.displacement(x);
         }
-        let factors = |lines: &[f64], v: f64| {
-            let mut t = [0.0f64; MAX_GRID_LINES];
-            let mut e = [0.0f64; MAX_GRID_LINES];
-            for (i, &c) in lines.iter().enumerate() {
-                let d = v - c;
-                t[i] = d * d / self.sigma_sq;
-                if t[i] <= PHI_CUTOFF_T {
-                    e[i] = (-t[i]).exp();
-                }
-            }
-            (t, e)
-        };
-        let (tx, ex) = factors(&self.xs, x[0]);
-        let (ty, ey) = factors(&self.ys, x[1]);
+        let (tx, ex) = self.axis_factors(&self.xs, self.steps[0], x[0]);
+        let (ty, ey) = self.axis_factors(&self.ys, self.steps[1], x[1]);
         let mut d = [0.0; 3];
         for (&(i, j), w) in self.at.iter().zip(&warp.weights) {
             let (i, j) = (i as usize, j as usize);
@@ -372,11 +436,25 @@ mod tests {
             ];
         }
         let g = GridFactors::of(&w).expect("a 6 x 6 grid is factored");
-        for a in 0..40 {
+        assert!(g.steps.iter().all(|s| s.is_some()), "evenly spaced lines");
+        // The same grid with its y lines unevenly spaced: the direct exponentials on y.
+        let mut uneven = w.clone();
+        for c in uneven.centers.iter_mut() {
+            c[1] = c[1] * c[1] / 150.0;
+        }
+        let gu = GridFactors::of(&uneven).expect("still factored");
+        assert!(gu.steps[0].is_some() && gu.steps[1].is_none());
+        // Inside, outside (where a line's factor is at the cut-off) and far outside the grid.
+        for a in 0..60 {
             let x = [-40.0 + 6.1 * a as f64, 180.0 - 5.3 * a as f64, 2.0];
-            let (d, e) = (w.displacement(x), g.displacement(&w, x));
-            for c in 0..3 {
-                assert!((d[c] - e[c]).abs() <= 1e-12, "{x:?}: {d:?} vs {e:?}");
+            let far = [x[0] * 3.0 - 100.0, 400.0 - x[1], 2.0];
+            for (warp, f) in [(&w, &g), (&uneven, &gu)] {
+                for p in [x, far] {
+                    let (d, e) = (warp.displacement(p), f.displacement(warp, p));
+                    for c in 0..3 {
+                        assert!((d[c] - e[c]).abs() <= 1e-12, "{p:?}: {d:?} vs {e:?}");
+                    }
+                }
             }
         }
         let mut free = w.clone();
