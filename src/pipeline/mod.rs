@@ -820,11 +820,33 @@ pub fn tile_views_with_ids(
 pub fn tile_tracks(cloud: &Cloud, image_ids: &[u32]) -> Option<Tracks> {
     let images = cloud.track_images.as_deref()?;
     let mut out = Tracks::with_capacity(images.len(), images.len() * TRACK_SAMPLE);
+    // COLMAP numbers images from 1 in capture order, so a tile's ids span a short range: a
+    // table from id to view index answers in one read; a sparse set of ids is searched.
+    let (first, last) = match (image_ids.first(), image_ids.last()) {
+        (Some(&a), Some(&b)) => (a, b),
+        _ => (0, 0),
+    };
+    let span = (last - first) as usize + 1;
+    let table: Option<Vec<u32>> = (!image_ids.is_empty() && span <= 16 * image_ids.len() + 1024)
+        .then(|| {
+            let mut t = vec![u32::MAX; span];
+            for (v, &im) in image_ids.iter().enumerate() {
+                t[(im - first) as usize] = v as u32;
+            }
+            t
+        });
+    let view_of = |im: u32| -> Option<u32> {
+        match &table {
+            Some(t) => im
+                .checked_sub(first)
+                .and_then(|o| t.get(o as usize))
+                .copied()
+                .filter(|&v| v != u32::MAX),
+            None => image_ids.binary_search(&im).ok().map(|v| v as u32),
+        }
+    };
     for ids in images {
-        out.push(
-            ids.iter()
-                .filter_map(|im| image_ids.binary_search(im).ok().map(|v| v as u32)),
-        );
+        out.push(ids.iter().filter_map(|&im| view_of(im)));
     }
     Some(out)
 }
@@ -1482,4 +1504,47 @@ pub fn detect(
         stitch,
         timings,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tile's tracks through the id table (ids in a short span) and through the search (a
+    /// sparse set) are the tracks of the ids the tile's views hold, as view indices.
+    #[test]
+    fn tile_tracks_map_image_ids_to_views() {
+        use crate::cloud::NO_IMAGE;
+        let mut cloud = Cloud::default();
+        let tracks = [
+            [3, 5, 9, NO_IMAGE],
+            [1, 2, 4, 700_000],
+            [NO_IMAGE; 4],
+            [2, 9, 12, 40],
+        ];
+        for (i, _) in tracks.iter().enumerate() {
+            cloud.push_xyz([i as f64, 0.0, 0.0], i as u64);
+        }
+        cloud.track_images = Some(tracks.to_vec());
+        let want = |ids: &[u32]| -> Vec<Vec<u32>> {
+            tracks
+                .iter()
+                .map(|t| {
+                    t.iter()
+                        .filter_map(|im| ids.iter().position(|i| i == im).map(|v| v as u32))
+                        .collect()
+                })
+                .collect()
+        };
+        for ids in [
+            vec![2u32, 3, 4, 9, 10],
+            vec![2, 9, 40, 700_000, 3_000_000_000],
+        ] {
+            let got = tile_tracks(&cloud, &ids).unwrap();
+            let lists: Vec<Vec<u32>> = (0..got.len()).map(|i| got.of(i).to_vec()).collect();
+            assert_eq!(lists, want(&ids), "{ids:?}");
+        }
+        let none = tile_tracks(&cloud, &[]).unwrap();
+        assert!((0..none.len()).all(|i| none.of(i).is_empty()));
+    }
 }
