@@ -257,9 +257,12 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
     let k = bases.shape.len();
     let (weight, wres) = (&m.weight, &m.wres);
     let n = weight.len().min(bases.pts.len());
+    if k == 0 {
+        return (DMatrix::zeros(0, 0), [0, 1, 2].map(|_| DVector::zeros(0)));
+    }
     const CHUNK: usize = 1024;
     let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = match &bases.table {
-        Some(t) if k > 0 => t[..n * k]
+        Some(t) => t[..n * k]
             .par_chunks(CHUNK * k)
             .enumerate()
             .map(|(c, rows)| {

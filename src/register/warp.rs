@@ -91,7 +91,7 @@ pub struct GridFactors {
 }
 
 /// The spacing `h` of `lines` and `exp(-2 h²/σ²)`, where they are at least three, increasing
-/// and evenly spaced to 1e-12 of the spacing.
+/// and evenly spaced to 1e-12 of the spacing, and that factor is a normal number.
 fn even_step(lines: &[f64], sigma_sq: f64) -> Option<(f64, f64)> {
     let (first, last) = (*lines.first()?, *lines.last()?);
     let h = (last - first) / (lines.len().checked_sub(1)?) as f64;
@@ -101,7 +101,9 @@ fn even_step(lines: &[f64], sigma_sq: f64) -> Option<(f64, f64)> {
         && lines
             .windows(2)
             .all(|w| ((w[1] - w[0]) - h).abs() <= 1e-12 * h);
-    even.then(|| (h, (-2.0 * h * h / sigma_sq).exp()))
+    let q = (-2.0 * h * h / sigma_sq).exp();
+    // Lines many widths apart would make q vanish (0 / 0 in the downward ratio).
+    (even && q >= f64::MIN_POSITIVE).then_some((h, q))
 }
 
 impl GridFactors {
@@ -444,6 +446,16 @@ mod tests {
         }
         let gu = GridFactors::of(&uneven).expect("still factored");
         assert!(gu.steps[0].is_some() && gu.steps[1].is_none());
+        // Lines 30 widths apart: no ratios (their factor vanishes), the direct exponentials.
+        let mut narrow = w.clone();
+        narrow.sigmas = vec![25.0 / 30.0; k];
+        let gn = GridFactors::of(&narrow).expect("factored");
+        assert_eq!(gn.steps, [None, None]);
+        let on_line = [12.5 + 50.0, 12.5 + 75.0, 0.0];
+        assert_eq!(
+            gn.displacement(&narrow, on_line),
+            narrow.displacement(on_line)
+        );
         // Inside, outside (where a line's factor is at the cut-off) and far outside the grid.
         for a in 0..60 {
             let x = [-40.0 + 6.1 * a as f64, 180.0 - 5.3 * a as f64, 2.0];
