@@ -822,19 +822,27 @@ pub fn tile_tracks(cloud: &Cloud, image_ids: &[u32]) -> Option<Tracks> {
     let mut out = Tracks::with_capacity(images.len(), images.len() * TRACK_SAMPLE);
     // COLMAP numbers images from 1 in capture order, so a tile's ids span a short range: a
     // table from id to view index answers in one read; a sparse set of ids is searched.
+    debug_assert!(
+        image_ids.windows(2).all(|w| w[0] < w[1]),
+        "ids in increasing order"
+    );
     let (first, last) = match (image_ids.first(), image_ids.last()) {
         (Some(&a), Some(&b)) => (a, b),
         _ => (0, 0),
     };
-    let span = (last - first) as usize + 1;
-    let table: Option<Vec<u32>> = (!image_ids.is_empty() && span <= 16 * image_ids.len() + 1024)
-        .then(|| {
-            let mut t = vec![u32::MAX; span];
-            for (v, &im) in image_ids.iter().enumerate() {
-                t[(im - first) as usize] = v as u32;
-            }
-            t
-        });
+    let span = u64::from(last.saturating_sub(first)) + 1;
+    let table: Option<Vec<u32>> =
+        (!image_ids.is_empty() && last >= first && span <= 16 * image_ids.len() as u64 + 1024)
+            .then(|| {
+                let span = span as usize;
+                let mut t = vec![u32::MAX; span];
+                for (v, &im) in image_ids.iter().enumerate() {
+                    if let Some(slot) = im.checked_sub(first).and_then(|o| t.get_mut(o as usize)) {
+                        *slot = v as u32;
+                    }
+                }
+                t
+            });
     let view_of = |im: u32| -> Option<u32> {
         match &table {
             Some(t) => im

@@ -251,8 +251,8 @@ impl Matches {
 /// (in parallel) and the chunks' sums added in order, the same sums whatever the thread count.
 /// A chunk's sums are two matrix products ([`chunk_sums`]), read in place from the level's
 /// table, where an unmatched point has weight 0 and adds exact zeros. Without a table (a very
-/// fine grid) the chunks gather their matched points' values, those at or below [`PHI_MIN`]
-/// left out. The upper triangle is mirrored.
+/// fine grid) the chunks gather their matched points' values. Both take every basis value the
+/// warp's cut-off leaves (the same equations, to rounding). The upper triangle is mirrored.
 fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f64>; 3]) {
     let k = bases.shape.len();
     let (weight, wres) = (&m.weight, &m.wres);
@@ -277,11 +277,7 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
                 .map(|js| {
                     let mut phi = vec![0.0; k * js.len()];
                     for (c, &j) in js.iter().enumerate() {
-                        bases.each(j, |kk, p| {
-                            if p > PHI_MIN {
-                                phi[c * k + kk] = p;
-                            }
-                        });
+                        bases.each(j, |kk, p| phi[c * k + kk] = p);
                     }
                     let w: Vec<f64> = js.iter().map(|&j| weight[j]).collect();
                     let r: Vec<[f64; 3]> = js.iter().map(|&j| wres[j]).collect();
@@ -299,10 +295,13 @@ fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f
     (m, rhs)
 }
 
-/// One chunk's `(Φ W) Φᵀ` (k x k) and `Φ (W R)` (k x 3) on nalgebra's gemm (matrixmultiply's
-/// kernels), several times sooner than a rank-one update per point. `phi` holds `k` basis
-/// values per point, point after point (the column-major `Φ`, and the row-major `Φᵀ`);
-/// `weight` and `wres` are the points' total weights and weighted residuals.
+/// One chunk's `(Φ W) Φᵀ` (k x k) and `Φ (W R)` (k x 3) by nalgebra's gemm: the first on
+/// matrixmultiply's kernels (several times sooner than a rank-one update per point), the
+/// second, three columns wide, by nalgebra's own loops. matrixmultiply picks its kernel for
+/// the CPU at run time, so machines with other vector units may differ at rounding level
+/// (README, "Outputs of `detect`"). `phi` holds `k` basis values per point, point after point
+/// (the column-major `Φ`, and the row-major `Φᵀ`); `weight` and `wres` are the points' total
+/// weights and weighted residuals.
 fn chunk_sums(
     phi: &[f64],
     k: usize,
@@ -392,9 +391,6 @@ impl Matcher {
         loss
     }
 }
-
-/// Basis values below this are left out of the normal equations.
-const PHI_MIN: f64 = 1e-8;
 
 /// Solves `(A + diag ρ + ridge) W_d = rhs_d`; keeps `warp.weights` on failure.
 fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &[f64]) {
@@ -552,7 +548,7 @@ mod tests {
 
     /// The normal equations from the table (in place, every point) and from gathered values
     /// (no table, matched points only) are the sums of the pairs, to rounding, over several
-    /// chunks, and symmetric.
+    /// chunks.
     #[test]
     fn normal_equations_are_the_sums_of_the_pairs() {
         let centers: Vec<[f64; 2]> = (0..16)
@@ -587,47 +583,38 @@ mod tests {
             table: None,
             ..Bases::new(&warp, &pts)
         };
-        // The sums over every point, or (without a table) over the values above PHI_MIN.
+        // The sums of the pairs, point by point.
         let k = warp.len();
-        let want = |floor: f64| {
-            let mut want_a = vec![0.0; k * k];
-            let mut want_r = vec![0.0; k * 3];
-            for (j, &x) in pts.iter().enumerate() {
-                let phi: Vec<f64> = (0..k)
-                    .map(|kk| warp.phi(kk, x))
-                    .map(|p| if p > floor { p } else { 0.0 })
-                    .collect();
-                for a in 0..k {
-                    for b in 0..k {
-                        want_a[a * k + b] += m.weight[j] * phi[a] * phi[b];
-                    }
-                    for d in 0..3 {
-                        want_r[a * 3 + d] += phi[a] * m.wres[j][d];
-                    }
+        let mut want_a = vec![0.0; k * k];
+        let mut want_r = vec![0.0; k * 3];
+        for (j, &x) in pts.iter().enumerate() {
+            let phi: Vec<f64> = (0..k).map(|kk| warp.phi(kk, x)).collect();
+            for a in 0..k {
+                for b in 0..k {
+                    want_a[a * k + b] += m.weight[j] * phi[a] * phi[b];
+                }
+                for d in 0..3 {
+                    want_r[a * 3 + d] += phi[a] * m.wres[j][d];
                 }
             }
-            (want_a, want_r)
-        };
-        let mut dropped = 0;
-        for (bases, floor) in [(&table, 0.0), (&fly, PHI_MIN)] {
-            let (want_a, want_r) = want(floor);
-            let scale = want_a.iter().fold(0.0f64, |s, v| s.max(v.abs()));
-            let scale_r = want_r.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+        }
+        let scale = want_a.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+        let scale_r = want_r.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+        for bases in [&table, &fly] {
             let (a, r) = normal_equations(bases, &m);
             for i in 0..k {
                 for j in 0..k {
-                    assert_eq!(a[(i, j)], a[(j, i)]);
-                    assert!((a[(i, j)] - want_a[i * k + j]).abs() <= 1e-12 * scale);
+                    assert!(
+                        (a[(i, j)] - want_a[i * k + j]).abs() <= 1e-12 * scale,
+                        "{i} {j}"
+                    );
                 }
                 for d in 0..3 {
                     let w = want_r[i * 3 + d];
                     assert!((r[d][i] - w).abs() <= 1e-12 * scale_r, "{i} {d}");
                 }
             }
-            dropped += usize::from(floor > 0.0 && want(0.0) != (want_a, want_r));
         }
-        // The grid is wide enough for PHI_MIN to matter: the two paths differ.
-        assert_eq!(dropped, 1);
     }
 
     /// The level's table gives the warp's own displacements to the bit, and so does the

@@ -109,8 +109,8 @@ fn fast_recovers_a_known_warp() {
     let origin = [o[0], o[1], 0.0];
     let t = tw.rigid_offset_m;
     let prob = ChamferProblem::new(
-        budget_points(&cloud(&before), &tile, origin, 16000),
-        budget_points(&cloud(&after), &tile, origin, 16000)
+        budget_points(&cloud(&before), &tile, origin, tw_cfg.point_budget),
+        budget_points(&cloud(&after), &tile, origin, tw_cfg.point_budget)
             .iter()
             .map(|p| [p[0] + t[0], p[1] + t[1], p[2] + t[2]])
             .collect(),

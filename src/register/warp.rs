@@ -83,7 +83,7 @@ pub struct GridFactors {
     xs: Vec<f64>,
     ys: Vec<f64>,
     /// Per axis, the spacing of its lines and `exp(-2 h²/σ²)` where they are evenly spaced in
-    /// increasing order (to 1e-12 of the spacing).
+    /// increasing order ([`even_step`]).
     steps: [Option<(f64, f64)>; 2],
     /// Per basis, its x and y line.
     at: Vec<(u8, u8)>,
@@ -91,16 +91,16 @@ pub struct GridFactors {
 }
 
 /// The spacing `h` of `lines` and `exp(-2 h²/σ²)`, where they are at least three, increasing
-/// and evenly spaced to 1e-12 of the spacing, and that factor is a normal number.
+/// and evenly spaced to rounding (64 units in the last place of the largest line), and that
+/// factor is a normal number.
 fn even_step(lines: &[f64], sigma_sq: f64) -> Option<(f64, f64)> {
     let (first, last) = (*lines.first()?, *lines.last()?);
     let h = (last - first) / (lines.len().checked_sub(1)?) as f64;
+    let slack = 64.0 * f64::EPSILON * first.abs().max(last.abs()).max(h);
     let even = lines.len() >= 3
         && h > 0.0
         && h.is_finite()
-        && lines
-            .windows(2)
-            .all(|w| ((w[1] - w[0]) - h).abs() <= 1e-12 * h);
+        && lines.windows(2).all(|w| ((w[1] - w[0]) - h).abs() <= slack);
     let q = (-2.0 * h * h / sigma_sq).exp();
     // Lines many widths apart would make q vanish (0 / 0 in the downward ratio).
     (even && q >= f64::MIN_POSITIVE).then_some((h, q))
@@ -149,8 +149,11 @@ impl GridFactors {
     /// lines the exponentials come from the nearest line's, `exp(-t₀)`, times ratios: from
     /// line i to i+1 `exp(-(t_{i+1} - t_i))`, whose exponent grows by `2h²/σ²` a line, so
     /// each ratio is the last one times `q = exp(-2h²/σ²)`, outwards both ways (the two first
-    /// ratios multiply to `q`). Every factor is then at most 1 and the ratios lie in [q, 1]:
-    /// nothing overflows, and a factor is the direct one to a few units in the last place.
+    /// ratios multiply to `q`). Within the grid (half a spacing around it) the ratios lie in
+    /// [q, 1]; beyond it the ratios that are used fall below q (the first one the other way may
+    /// overflow, and is not used). Every factor is at most 1, and agrees with the direct one to
+    /// rounding: the error grows with the square of the lines passed, about 10⁻¹⁵ of the factor
+    /// over a tile's six lines.
     fn axis_factors(
         &self,
         lines: &[f64],
@@ -439,6 +442,12 @@ mod tests {
         }
         let g = GridFactors::of(&w).expect("a 6 x 6 grid is factored");
         assert!(g.steps.iter().all(|s| s.is_some()), "evenly spaced lines");
+        // The fast solver's grid over a default buffered tile (tile-local, 150 m + 2 x 30 m)
+        // takes the ratios on both axes.
+        let params = crate::register::direct::WarpParams::grid([-30.0, -30.0], [180.0, 180.0], 6);
+        let fast = RbfWarp::zero(params.grid.clone(), vec![params.spacing_m; params.len()]);
+        let gf = GridFactors::of(&fast).expect("a grid");
+        assert!(gf.steps.iter().all(|s| s.is_some()), "{:?}", gf.steps);
         // The same grid with its y lines unevenly spaced: the direct exponentials on y.
         let mut uneven = w.clone();
         for c in uneven.centers.iter_mut() {
