@@ -826,27 +826,24 @@ pub fn tile_tracks(cloud: &Cloud, image_ids: &[u32]) -> Option<Tracks> {
         image_ids.windows(2).all(|w| w[0] < w[1]),
         "ids in increasing order"
     );
-    let (first, last) = match (image_ids.first(), image_ids.last()) {
-        (Some(&a), Some(&b)) => (a, b),
-        _ => (0, 0),
-    };
-    let span = u64::from(last.saturating_sub(first)) + 1;
-    let table: Option<Vec<u32>> =
-        (!image_ids.is_empty() && last >= first && span <= 16 * image_ids.len() as u64 + 1024)
-            .then(|| {
-                let span = span as usize;
-                let mut t = vec![u32::MAX; span];
-                for (v, &im) in image_ids.iter().enumerate() {
-                    if let Some(slot) = im.checked_sub(first).and_then(|o| t.get_mut(o as usize)) {
-                        *slot = v as u32;
-                    }
+    let table: Option<(u32, Vec<u32>)> = match (image_ids.first(), image_ids.last()) {
+        (Some(&first), Some(&last))
+            if last >= first && u64::from(last - first) < 16 * image_ids.len() as u64 + 1024 =>
+        {
+            let mut t = vec![u32::MAX; (last - first) as usize + 1];
+            for (v, &im) in image_ids.iter().enumerate() {
+                if let Some(slot) = im.checked_sub(first).and_then(|o| t.get_mut(o as usize)) {
+                    *slot = v as u32;
                 }
-                t
-            });
+            }
+            Some((first, t))
+        }
+        _ => None,
+    };
     let view_of = |im: u32| -> Option<u32> {
         match &table {
-            Some(t) => im
-                .checked_sub(first)
+            Some((first, t)) => im
+                .checked_sub(*first)
                 .and_then(|o| t.get(o as usize))
                 .copied()
                 .filter(|&v| v != u32::MAX),

@@ -546,6 +546,20 @@ mod tests {
         );
     }
 
+    /// 3000 points spread over `size` (x, y) from `from`, metres, z in [0, 7).
+    fn scattered(size: [f64; 2], from: [f64; 2]) -> Vec<[f64; 3]> {
+        (0..3000)
+            .map(|i| {
+                let t = i as f64;
+                [
+                    (t * 0.37) % size[0] + from[0],
+                    (t * 0.91) % size[1] + from[1],
+                    t % 7.0,
+                ]
+            })
+            .collect()
+    }
+
     /// The normal equations from the table (in place, every point) and from gathered values
     /// (no table, matched points only) are the sums of the pairs, to rounding, over several
     /// chunks.
@@ -555,16 +569,7 @@ mod tests {
             .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
             .collect();
         let warp = RbfWarp::zero(centers, vec![25.0; 16]);
-        let pts: Vec<[f64; 3]> = (0..3000)
-            .map(|i| {
-                let t = i as f64;
-                [
-                    (t * 0.37) % 120.0 - 20.0,
-                    (t * 0.91) % 110.0 - 15.0,
-                    t % 7.0,
-                ]
-            })
-            .collect();
+        let pts = scattered([120.0, 110.0], [-20.0, -15.0]);
         // Every third point unmatched, the others with one or two pairs.
         let mut m = Matches::new(pts.len());
         for (j, &x) in pts.iter().enumerate().filter(|(j, _)| j % 3 != 0) {
@@ -632,16 +637,7 @@ mod tests {
                 0.013 * (k * k) as f64,
             ];
         }
-        let pts: Vec<[f64; 3]> = (0..3000)
-            .map(|i| {
-                let t = i as f64;
-                [
-                    (t * 0.37) % 160.0 - 40.0,
-                    (t * 0.91) % 150.0 - 30.0,
-                    t % 7.0,
-                ]
-            })
-            .collect();
+        let pts = scattered([160.0, 150.0], [-40.0, -30.0]);
         let table = Bases::new(&warp, &pts);
         assert!(table.table.is_some());
         let fly = Bases {
