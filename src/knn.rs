@@ -7,7 +7,8 @@
 //! iteration, and its comparison a few million small questions (the 1-16 nearest points,
 //! the points within a couple of metres), so the tree is built for them rather than taken
 //! from kiddo, which the baselines use: the `k` best are kept in a sorted array on the stack
-//! instead of a heap per query, a query visits the nearer side first and prunes the farther
+//! instead of a heap per query (the single nearest, most searches, has a search of its own
+//! that keeps one pair), a query visits the nearer side first and prunes the farther
 //! by its box distance, a search may start from a known bound (an earlier match), and the
 //! k-th place is decided by (distance, index), exactly: the answer is the `k` smallest
 //! pairs, whatever the tree's shape, so a point's neighbours do not depend on the tile that
@@ -214,6 +215,22 @@ impl LocalTree {
         if k == 0 || !(max_dist_sq >= 0.0) {
             return f(&[]);
         }
+        if k == 1 {
+            // The single nearest (most searches): the same answer as the list's first,
+            // without its insertion.
+            let mut one = One {
+                id: usize::MAX,
+                d_sq: max_dist_sq,
+            };
+            if self.box_dist_sq(0, q) <= max_dist_sq {
+                self.nearest1(0, q, &mut one);
+            }
+            return if one.id == usize::MAX {
+                f(&[])
+            } else {
+                f(&[(one.id, one.d_sq)])
+            };
+        }
         let mut inline = [(0usize, 0.0f64); INLINE_K];
         let mut heap = Vec::new();
         let buf = if k <= INLINE_K {
@@ -292,7 +309,7 @@ impl LocalTree {
 
     /// Calls `visit` with each point within `radius_m` of `q` (squared distance at most
     /// `radius_m²`) until it returns true.
-    fn visit_within(&self, q: [f64; 3], radius_m: f64, visit: &mut dyn FnMut(usize) -> bool) {
+    fn visit_within(&self, q: [f64; 3], radius_m: f64, visit: &mut impl FnMut(usize) -> bool) {
         if self.is_empty() || !(radius_m >= 0.0) {
             return;
         }
@@ -437,11 +454,11 @@ impl LocalTree {
         lo: &[f64; 3],
         hi: &[f64; 3],
         r_sq: f64,
-        visit: &mut dyn FnMut(usize) -> bool,
+        visit: &mut impl FnMut(usize) -> bool,
     ) -> bool {
         let n = &self.nodes[node];
         // From the same differences as a point's distance to the box: never above it.
-        let gap = |d: usize| (lo[d] - n.hi[d]).max(n.lo[d] - hi[d]).max(0.0);
+        let gap = |d: usize| larger(larger(lo[d] - n.hi[d], n.lo[d] - hi[d]), 0.0);
         let (gx, gy, gz) = (gap(0), gap(1), gap(2));
         if gx * gx + gy * gy + gz * gz > r_sq {
             return false;
@@ -473,18 +490,49 @@ impl LocalTree {
             }
             return;
         }
-        let (l, r) = (node + 1, n.a as usize);
-        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
-        let ((near, d_near), (far, d_far)) = if dr < dl {
-            ((r, dr), (l, dl))
-        } else {
-            ((l, dl), (r, dr))
-        };
+        let ((near, d_near), (far, d_far)) = self.children_by_distance(node, q);
         if d_near <= best.worst() {
             self.knn(near, q, best);
             if d_far <= best.worst() {
                 self.knn(far, q, best);
             }
+        }
+    }
+
+    /// [`knn`](Self::knn) for one neighbour: `one` holds the best so far (none yet: id
+    /// `usize::MAX`, its distance the bound), taken as `Best` would take it: nearer, or as
+    /// near with a lower index.
+    fn nearest1(&self, node: usize, q: &[f64; 3], one: &mut One) {
+        let n = &self.nodes[node];
+        if n.dim == LEAF {
+            let (a, b) = (n.a as usize, n.b as usize);
+            for (p, &id) in self.rel[a..b].iter().zip(&self.ids[a..b]) {
+                let d_sq = dist_sq(q, p);
+                if d_sq < one.d_sq || (d_sq == one.d_sq && (id as usize) < one.id) {
+                    (one.id, one.d_sq) = (id as usize, d_sq);
+                }
+            }
+            return;
+        }
+        let ((near, d_near), (far, d_far)) = self.children_by_distance(node, q);
+        if d_near <= one.d_sq {
+            self.nearest1(near, q, one);
+            if d_far <= one.d_sq {
+                self.nearest1(far, q, one);
+            }
+        }
+    }
+
+    /// The children of inner node `node` with their box distances to `q`, the nearer first
+    /// (the left one on a tie).
+    #[inline]
+    fn children_by_distance(&self, node: usize, q: &[f64; 3]) -> ((usize, f64), (usize, f64)) {
+        let (l, r) = (node + 1, self.nodes[node].a as usize);
+        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
+        if dr < dl {
+            ((r, dr), (l, dl))
+        } else {
+            ((l, dl), (r, dr))
         }
     }
 
@@ -502,7 +550,7 @@ impl LocalTree {
         node: usize,
         q: &[f64; 3],
         r_sq: f64,
-        visit: &mut dyn FnMut(usize) -> bool,
+        visit: &mut impl FnMut(usize) -> bool,
     ) -> bool {
         let n = &self.nodes[node];
         if n.dim == LEAF {
@@ -555,6 +603,12 @@ impl Groups {
     pub fn is_empty(&self) -> bool {
         self.ranges.is_empty()
     }
+}
+
+/// The best `(index, squared distance)` so far of a single-nearest search.
+struct One {
+    id: usize,
+    d_sq: f64,
 }
 
 /// The `k` best `(index, squared distance)` so far, sorted by (distance, index).
@@ -681,8 +735,8 @@ fn refit_inner_boxes(nodes: &mut [Node]) {
     for i in (0..nodes.len()).rev() {
         if nodes[i].dim != LEAF {
             let (l, r) = (nodes[i + 1], nodes[nodes[i].a as usize]);
-            nodes[i].lo = std::array::from_fn(|d| l.lo[d].min(r.lo[d]));
-            nodes[i].hi = std::array::from_fn(|d| l.hi[d].max(r.hi[d]));
+            nodes[i].lo = std::array::from_fn(|d| smaller(l.lo[d], r.lo[d]));
+            nodes[i].hi = std::array::from_fn(|d| larger(l.hi[d], r.hi[d]));
         }
     }
 }
@@ -718,8 +772,9 @@ fn tight_box<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> ([f64; 3], [
     let mut hi = [f64::NEG_INFINITY; 3];
     for p in points {
         for d in 0..3 {
-            lo[d] = lo[d].min(p[d]);
-            hi[d] = hi[d].max(p[d]);
+            // (The box second: a NaN coordinate leaves it as it was, as `f64::min` did.)
+            lo[d] = smaller(p[d], lo[d]);
+            hi[d] = larger(p[d], hi[d]);
         }
     }
     (lo, hi)
@@ -730,9 +785,32 @@ fn tight_box<'a>(points: impl IntoIterator<Item = &'a [f64; 3]>) -> ([f64; 3], [
 #[inline]
 fn point_box_dist_sq(lo: &[f64; 3], hi: &[f64; 3], q: &[f64; 3]) -> f64 {
     // Branch-free: at most one of the two differences is positive.
-    let axis = |d: usize| (lo[d] - q[d]).max(q[d] - hi[d]).max(0.0);
+    let axis = |d: usize| larger(larger(lo[d] - q[d], q[d] - hi[d]), 0.0);
     let (dx, dy, dz) = (axis(0), axis(1), axis(2));
     dx * dx + dy * dy + dz * dz
+}
+
+/// The larger of `a` and `b`, `b` when either is NaN: one `maxsd`, where `f64::max`'s NaN
+/// rule (the other operand) costs a compare and a blend more. The same as `f64::max` for
+/// numbers; the box distances' `larger(.., 0.0)` keeps its answer for a NaN query (0).
+/// About 5-8% of the instructions of a search.
+#[inline]
+fn larger(a: f64, b: f64) -> f64 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// The smaller of `a` and `b` (`b` when either is NaN; see [`larger`]).
+#[inline]
+fn smaller(a: f64, b: f64) -> f64 {
+    if a < b {
+        a
+    } else {
+        b
+    }
 }
 
 /// Squared distance, summed x, y, z (as [`point_box_dist_sq`]).
@@ -953,6 +1031,14 @@ mod tests {
                 let bound = tree.dist_sq_between(q, pts[hint]);
                 let got = tree.with_nearest_within(q, 1, bound, |nb| nb.first().copied());
                 assert_eq!(got, want, "hint {hint}");
+            }
+            // Below the nearest point's distance there is none, for one neighbour as for
+            // more (the single-nearest search has a path of its own).
+            let (_, d_sq) = want.unwrap();
+            let below = d_sq * (1.0 - 1e-12);
+            for k in [1, 2] {
+                let n = tree.with_nearest_within(q, k, below, |nb| nb.len());
+                assert_eq!(n, 0, "k {k}");
             }
         }
     }
