@@ -7,9 +7,8 @@
 //! iteration, and its comparison a few million small questions (the 1-16 nearest points,
 //! the points within a couple of metres), so the tree is built for them rather than taken
 //! from kiddo, which the baselines use: the `k` best are kept in a sorted array on the stack
-//! instead of a heap per query (the single nearest, most searches, has a search of its own
-//! that keeps one pair), a query visits the nearer side first and prunes the farther
-//! by its box distance, a search may start from a known bound (an earlier match), and the
+//! instead of a heap per query (for the single nearest, most searches, one pair instead), a
+//! query visits the nearer side first and prunes the farther by its box distance, a search may start from a known bound (an earlier match), and the
 //! k-th place is decided by (distance, index), exactly: the answer is the `k` smallest
 //! pairs, whatever the tree's shape, so a point's neighbours do not depend on the tile that
 //! holds it.
@@ -216,14 +215,14 @@ impl LocalTree {
             return f(&[]);
         }
         if k == 1 {
-            // The single nearest (most searches): the same answer as the list's first,
-            // without its insertion.
+            // The single nearest (most searches): the same search keeping one pair, the
+            // same answer as the list's first without its insertion.
             let mut one = One {
                 id: usize::MAX,
                 d_sq: max_dist_sq,
             };
             if self.box_dist_sq(0, q) <= max_dist_sq {
-                self.nearest1(0, q, &mut one);
+                self.knn(0, q, &mut one);
             }
             return if one.id == usize::MAX {
                 f(&[])
@@ -476,7 +475,7 @@ impl LocalTree {
     }
 
     /// The k-nearest search below `node`.
-    fn knn(&self, node: usize, q: &[f64; 3], best: &mut Best<'_>) {
+    fn knn(&self, node: usize, q: &[f64; 3], best: &mut impl Keep) {
         let n = &self.nodes[node];
         if n.dim == LEAF {
             let (a, b) = (n.a as usize, n.b as usize);
@@ -490,49 +489,18 @@ impl LocalTree {
             }
             return;
         }
-        let ((near, d_near), (far, d_far)) = self.children_by_distance(node, q);
+        let (l, r) = (node + 1, n.a as usize);
+        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
+        let ((near, d_near), (far, d_far)) = if dr < dl {
+            ((r, dr), (l, dl))
+        } else {
+            ((l, dl), (r, dr))
+        };
         if d_near <= best.worst() {
             self.knn(near, q, best);
             if d_far <= best.worst() {
                 self.knn(far, q, best);
             }
-        }
-    }
-
-    /// [`knn`](Self::knn) for one neighbour: `one` holds the best so far (none yet: id
-    /// `usize::MAX`, its distance the bound), taken as `Best` would take it: nearer, or as
-    /// near with a lower index.
-    fn nearest1(&self, node: usize, q: &[f64; 3], one: &mut One) {
-        let n = &self.nodes[node];
-        if n.dim == LEAF {
-            let (a, b) = (n.a as usize, n.b as usize);
-            for (p, &id) in self.rel[a..b].iter().zip(&self.ids[a..b]) {
-                let d_sq = dist_sq(q, p);
-                if d_sq < one.d_sq || (d_sq == one.d_sq && (id as usize) < one.id) {
-                    (one.id, one.d_sq) = (id as usize, d_sq);
-                }
-            }
-            return;
-        }
-        let ((near, d_near), (far, d_far)) = self.children_by_distance(node, q);
-        if d_near <= one.d_sq {
-            self.nearest1(near, q, one);
-            if d_far <= one.d_sq {
-                self.nearest1(far, q, one);
-            }
-        }
-    }
-
-    /// The children of inner node `node` with their box distances to `q`, the nearer first
-    /// (the left one on a tie).
-    #[inline]
-    fn children_by_distance(&self, node: usize, q: &[f64; 3]) -> ((usize, f64), (usize, f64)) {
-        let (l, r) = (node + 1, self.nodes[node].a as usize);
-        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
-        if dr < dl {
-            ((r, dr), (l, dl))
-        } else {
-            ((l, dl), (r, dr))
         }
     }
 
@@ -605,10 +573,34 @@ impl Groups {
     }
 }
 
-/// The best `(index, squared distance)` so far of a single-nearest search.
+/// What a k-nearest search keeps of the points it is offered.
+trait Keep {
+    /// The distance a candidate must not exceed to be kept.
+    fn worst(&self) -> f64;
+    /// Offers point `i` at squared distance `d_sq` (at most [`worst`](Self::worst)).
+    fn offer(&mut self, i: usize, d_sq: f64);
+}
+
+/// The best `(index, squared distance)` so far of a single-nearest search (none yet: id
+/// `usize::MAX`, its distance the bound), taken as [`Best`] takes it for `k` = 1: nearer, or
+/// as near with a lower index, without its sorted array.
 struct One {
     id: usize,
     d_sq: f64,
+}
+
+impl Keep for One {
+    #[inline]
+    fn worst(&self) -> f64 {
+        self.d_sq
+    }
+
+    #[inline]
+    fn offer(&mut self, i: usize, d_sq: f64) {
+        if d_sq < self.d_sq || (d_sq == self.d_sq && i < self.id) {
+            (self.id, self.d_sq) = (i, d_sq);
+        }
+    }
 }
 
 /// The `k` best `(index, squared distance)` so far, sorted by (distance, index).
@@ -619,8 +611,8 @@ struct Best<'a> {
     bound: f64,
 }
 
-impl Best<'_> {
-    /// The distance a candidate must not exceed to be kept (the bound until full).
+impl Keep for Best<'_> {
+    /// The bound until full, then the k-th best distance.
     #[inline]
     fn worst(&self) -> f64 {
         if self.len < self.buf.len() {
