@@ -125,7 +125,7 @@ fn map_lacks(epoch: Epoch, id: TileId, err: &StoreError) -> String {
 }
 
 /// Point counts per pixel of one epoch's map, gathered tile by tile, with a warning for each
-/// tile that could not be read. [`render_maps`] counts the before epoch itself and the after
+/// tile that could not be read. [`MapCounts::new`] counts the before epoch and the after
 /// epoch too unless it is handed the counts another pass over the warped after tiles made
 /// (the one that writes `after_registered.ply`, so the field is evaluated once per point).
 pub struct PixelCounts {
@@ -203,13 +203,31 @@ fn map_bounds(store: &Store) -> Aabb {
     bounds
 }
 
-/// Renders the four maps; the after map from `after` where another pass counted it (the
-/// after epoch's counts, made with [`PixelCounts::new`] for this store).
+/// The point counts of the before and after maps. They need no change layer, so stitch
+/// counts them while it builds the layer.
+pub struct MapCounts {
+    before: PixelCounts,
+    after: PixelCounts,
+}
+
+impl MapCounts {
+    /// Counts the before epoch of `store`, and the after epoch moved by `field` unless
+    /// `after` holds its counts from another pass (made with [`PixelCounts::new`] for this
+    /// store).
+    pub fn new(store: &Store, field: &WarpField, after: Option<PixelCounts>) -> Self {
+        MapCounts {
+            before: PixelCounts::of_epoch(store, Epoch::Before, None),
+            after: after.unwrap_or_else(|| PixelCounts::of_epoch(store, Epoch::After, Some(field))),
+        }
+    }
+}
+
+/// Renders the four maps from the epochs' `counts`, the layer and the warp field.
 pub fn render_maps(
     store: &Store,
     layer: &ChangeLayer,
     field: &WarpField,
-    after: Option<PixelCounts>,
+    counts: MapCounts,
     warnings: &mut Vec<String>,
 ) -> Result<Maps, PipelineError> {
     let bounds = map_bounds(store);
@@ -217,9 +235,10 @@ pub fn render_maps(
         path: "report.html".into(),
         msg,
     };
-    let before_counts = PixelCounts::of_epoch(store, Epoch::Before, None);
-    let after_counts =
-        after.unwrap_or_else(|| PixelCounts::of_epoch(store, Epoch::After, Some(field)));
+    let MapCounts {
+        before: before_counts,
+        after: after_counts,
+    } = counts;
     warnings.extend(before_counts.warnings);
     warnings.extend(after_counts.warnings);
     let cb = before_counts.counts;

@@ -30,18 +30,14 @@ use crate::tiling::TileId;
 /// `after_registered.ply` is written.
 pub type AfterTileSink<'a> = dyn FnMut(TileId, Result<&[[f64; 3]], &StoreError>) + 'a;
 
-/// Writes the change layer, the warp field and (if configured) the registered after cloud
-/// into `dir`; returns the paths written. When the registered after cloud is written,
-/// `on_after_tile` gets each after tile's warped core points (or why the tile could not be
-/// read), in the store's tile order.
+/// Writes the change layer and the warp field into `dir`; returns the paths written. The
+/// registered after cloud needs no layer: [`write_registered`] writes it, alongside.
 pub fn write_layers(
     store: &Store,
     dir: &Path,
     layer: &ChangeLayer,
     field: &WarpField,
-    cfg: &Config,
     warnings: &mut Vec<String>,
-    on_after_tile: &mut AfterTileSink<'_>,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     let mut out = Vec::new();
     // Both point files stream the layer tile by tile.
@@ -89,12 +85,6 @@ pub fn write_layers(
     })?;
     crate::io::write_atomic(&warp, |w| w.write_all(&text))?;
     out.push(warp);
-
-    if cfg.pipeline.write_registered {
-        let path = dir.join("after_registered.ply");
-        write_registered(store, field, &path, warnings, on_after_tile)?;
-        out.push(path);
-    }
     Ok(out)
 }
 
@@ -232,9 +222,10 @@ fn feature(r: &Region, to_geo: Option<&Transformer>) -> Result<serde_json::Value
     }))
 }
 
-/// Streams every after tile's core points, moved by `field`, into one PLY, passing each
-/// tile's warped points (or its read error) to `on_tile`.
-fn write_registered(
+/// Streams every after tile's core points, moved by `field`, into one PLY at `path`
+/// (`after_registered.ply`), passing each tile's warped points (or its read error) to
+/// `on_tile`, in the store's tile order.
+pub fn write_registered(
     store: &Store,
     field: &WarpField,
     path: &Path,

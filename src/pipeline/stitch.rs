@@ -23,6 +23,12 @@
 //! Memory: one tile's changed points, the strips of the tiles whose neighbours are still to
 //! come, one `u32` per tile component, and the regions' summaries; the full clouds are never
 //! loaded (the maps and `after_registered.ply` stream tile by tile too).
+//!
+//! [`stitch`] runs the layer's pass (build, then the change files) beside a pass that needs
+//! no layer (`after_registered.ply` and the maps' point counts): the first is mostly
+//! sequential and the second mostly the warp, which is parallel, so the two fill the cores
+//! (the bench district's stitch on 2 cores: 5.3-5.9 s -> 4.0-4.3 s, the same bytes). That
+//! holds one more tile: an after tile beside the layer's.
 
 use std::collections::{BTreeMap, HashMap};
 use std::hash::BuildHasherDefault;
@@ -41,7 +47,7 @@ use crate::cloud::Aabb;
 use crate::config::Config;
 use crate::eval::{ChangeKind, ChangePoint, ChangeSet};
 use crate::register::WarpField;
-use crate::store::Store;
+use crate::store::{Epoch, Store};
 use crate::tiling::TileId;
 
 /// Half the side of the square each point adds to a region's footprint, metres.
@@ -707,9 +713,40 @@ pub fn stitch(
         check_key(&path, &reg.key, &register_key, "register")?;
         reg_records.push(reg);
     }
-    let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
-    let regions = &layer.regions;
     let field = WarpField::new(reg_records.iter().filter_map(|r| r.warp.clone()).collect());
+
+    let root = &run.root;
+    // Two passes side by side, each over the tiles in order: the change layer (its regions,
+    // then changes.ply, .las, .geojson and the warp field), and what needs no layer (the
+    // registered after cloud and the maps' point counts; the after map is counted in the
+    // registered cloud's pass where there is one, the field evaluated once per point). The
+    // first is mostly sequential, the second mostly the warp, in parallel. Errors and
+    // warnings come in the order of one pass after the other.
+    let mut layer_warnings = Vec::new();
+    let (layer, side) = rayon::join(
+        || -> Result<_, PipelineError> {
+            let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
+            let written = outputs::write_layers(store, root, &layer, &field, &mut layer_warnings)?;
+            Ok((layer, written))
+        },
+        || -> Result<_, PipelineError> {
+            let mut warnings = Vec::new();
+            let mut written = None;
+            let mut after_counts = None;
+            if cfg.pipeline.write_registered {
+                let path = root.join("after_registered.ply");
+                let counts = after_counts.insert(html::PixelCounts::new(store, Epoch::After));
+                outputs::write_registered(store, &field, &path, &mut warnings, &mut |id, xyz| {
+                    counts.add(id, xyz)
+                })?;
+                written = Some(path);
+            }
+            let counts = html::MapCounts::new(store, &field, after_counts);
+            Ok((written, counts, warnings))
+        },
+    );
+    let (layer, written) = layer?;
+    let regions = &layer.regions;
 
     let mut warnings: Vec<String> = store.manifest().warnings.clone();
     if store.crs().is_none() {
@@ -757,28 +794,12 @@ pub fn stitch(
         .warnings
         .extend(tile_warnings(records.iter().map(|r| &r.warnings[..])));
 
-    let root = &run.root;
-    // The after map is counted from the registered after cloud's pass where there is one: the
-    // field evaluated once per point, not twice.
-    let mut after_counts = cfg
-        .pipeline
-        .write_registered
-        .then(|| html::PixelCounts::new(store, crate::store::Epoch::After));
-    let written = outputs::write_layers(
-        store,
-        root,
-        &layer,
-        &field,
-        cfg,
-        &mut report.warnings,
-        &mut |id, xyz| {
-            if let Some(a) = after_counts.as_mut() {
-                a.add(id, xyz);
-            }
-        },
-    )?;
+    report.warnings.extend(layer_warnings);
     report.outputs.extend(written);
-    let maps = html::render_maps(store, &layer, &field, after_counts, &mut report.warnings)?;
+    let (registered, counts, side_warnings) = side?;
+    report.warnings.extend(side_warnings);
+    report.outputs.extend(registered);
+    let maps = html::render_maps(store, &layer, &field, counts, &mut report.warnings)?;
     report.elapsed_s = start.elapsed().as_secs_f64();
     let mut timings = opts.timings.clone();
     timings.push(("stitch".into(), report.elapsed_s));
