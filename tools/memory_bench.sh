@@ -7,12 +7,19 @@
 #
 # Environment: AREAS (km², default "0.3 3"), SEED (2), DENSITY (synth feature density factor,
 # default 1), RUNS (3), THREADS (2), BUDGET (1GiB), OPTIMIZER (fast), OUT (target/bench-memory),
-# KEEP_CITY=1 reuses OUT/city-AREA. Each run is a fresh `detect` (no reuse of tiles) under GNU
-# time; the peak is the process's maximum resident set (ru_maxrss), mapped tile pages included.
+# KEEP_CITY=1 reuses OUT/city-AREA, CONFIG (a config file used instead of the generated one,
+# e.g. for another tiling.tile_size_m; put the optimizer in it: OPTIMIZER is then ignored).
+# Each run is a fresh `detect` (no reuse of tiles) under GNU time; the peak is the process's
+# maximum resident set (ru_maxrss), mapped tile pages included.
 #
 # Prints one row per city (points, tiles, wall times, peaks) and the ratios of the largest city
 # to the smallest: peak (of the means) and time per point.
 set -euo pipefail
+# The config's path as given, from the caller's folder.
+if [ -n "${CONFIG:-}" ]; then
+  [ -f "$CONFIG" ] || { echo "memory: no config file $CONFIG" >&2; exit 2; }
+  CONFIG=$(realpath -- "$CONFIG")
+fi
 cd "$(dirname "$0")/.."
 
 AREAS=${AREAS:-0.3 3}
@@ -29,7 +36,11 @@ bin=$target_dir/release/citydiff
 cargo build --release --quiet
 mkdir -p "$OUT"
 cfg=$OUT/bench.toml
-printf '[register]\noptimizer = "%s"\n' "$OPTIMIZER" > "$cfg"
+if [ -n "${CONFIG:-}" ]; then
+  cp -- "$CONFIG" "$cfg"
+else
+  printf '[register]\noptimizer = "%s"\n' "$OPTIMIZER" > "$cfg"
+fi
 rows=$OUT/rows.txt
 : > "$rows"
 for area in $AREAS; do
