@@ -8,10 +8,10 @@
 //! the points within a couple of metres), so the tree is built for them rather than taken
 //! from kiddo, which the baselines use: the `k` best are kept in a sorted array on the stack
 //! instead of a heap per query (for the single nearest, most searches, one pair instead), a
-//! query visits the nearer side first and prunes the farther by its box distance, a search may start from a known bound (an earlier match), and the
-//! k-th place is decided by (distance, index), exactly: the answer is the `k` smallest
-//! pairs, whatever the tree's shape, so a point's neighbours do not depend on the tile that
-//! holds it.
+//! query visits the nearer side first and prunes the farther by its box distance, a search
+//! may start from a known bound (an earlier match), and the k-th place is decided by
+//! (distance, index), exactly: the answer is the `k` smallest pairs, whatever the tree's
+//! shape, so a point's neighbours do not depend on the tile that holds it.
 //!
 //! Box distances are summed in the same order, from the same differences, as point
 //! distances, so a box's bound never rounds above the distance of a point inside it and no
@@ -221,9 +221,7 @@ impl LocalTree {
                 id: usize::MAX,
                 d_sq: max_dist_sq,
             };
-            if self.box_dist_sq(0, q) <= max_dist_sq {
-                self.knn(0, q, &mut one);
-            }
+            self.search(q, max_dist_sq, &mut one);
             return if one.id == usize::MAX {
                 f(&[])
             } else {
@@ -243,10 +241,16 @@ impl LocalTree {
             len: 0,
             bound: max_dist_sq,
         };
-        if self.box_dist_sq(0, q) <= max_dist_sq {
-            self.knn(0, q, &mut best);
-        }
+        self.search(q, max_dist_sq, &mut best);
         f(&best.buf[..best.len])
+    }
+
+    /// Offers `keep` the points within `max_dist_sq` of `q` (local frame) that can be among
+    /// the best: the k-nearest search from the root, unless the whole tree lies farther.
+    fn search(&self, q: &[f64; 3], max_dist_sq: f64, keep: &mut impl Keep) {
+        if self.box_dist_sq(0, q) <= max_dist_sq {
+            self.knn(0, q, keep);
+        }
     }
 
     /// The squared distance from `q` to `p` (world coordinates) as the tree computes it for a

@@ -716,18 +716,15 @@ pub fn stitch(
     let field = WarpField::new(reg_records.iter().filter_map(|r| r.warp.clone()).collect());
 
     let root = &run.root;
-    // Two passes side by side, each over the tiles in order: the change layer (its regions,
-    // then changes.ply, .las, .geojson and the warp field), and what needs no layer (the
-    // registered after cloud and the maps' point counts; the after map is counted in the
-    // registered cloud's pass where there is one, the field evaluated once per point). The
-    // first is mostly sequential, the second mostly the warp, in parallel. Errors and
-    // warnings come in the order of one pass after the other.
-    let mut layer_warnings = Vec::new();
+    // The layer's pass beside the pass that needs no layer (see the module doc; the after map
+    // is counted in the registered cloud's pass where there is one, the field evaluated once
+    // per point). Errors and warnings are taken in the order of one pass after the other.
     let (layer, side) = rayon::join(
         || -> Result<_, PipelineError> {
+            let mut warnings = Vec::new();
             let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
-            let written = outputs::write_layers(store, root, &layer, &field, &mut layer_warnings)?;
-            Ok((layer, written))
+            let written = outputs::write_layers(store, root, &layer, &field, &mut warnings)?;
+            Ok((layer, written, warnings))
         },
         || -> Result<_, PipelineError> {
             let mut warnings = Vec::new();
@@ -745,7 +742,7 @@ pub fn stitch(
             Ok((written, counts, warnings))
         },
     );
-    let (layer, written) = layer?;
+    let (layer, written, layer_warnings) = layer?;
     let regions = &layer.regions;
 
     let mut warnings: Vec<String> = store.manifest().warnings.clone();
