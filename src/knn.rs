@@ -249,7 +249,7 @@ impl LocalTree {
     /// the best: the k-nearest search from the root, unless the whole tree lies farther.
     fn search(&self, q: &[f64; 3], max_dist_sq: f64, keep: &mut impl Keep) {
         if self.box_dist_sq(0, q) <= max_dist_sq {
-            self.knn(0, q, keep);
+            self.knn(q, keep);
         }
     }
 
@@ -319,7 +319,7 @@ impl LocalTree {
         let q = sub(q, self.origin);
         let r_sq = radius_m * radius_m;
         if self.box_dist_sq(0, &q) <= r_sq {
-            self.within_rec(0, &q, r_sq, visit);
+            self.radius_search(&q, r_sq, visit);
         }
     }
 
@@ -430,7 +430,7 @@ impl LocalTree {
         }
         let reach_max = reach_sq[..n].iter().copied().fold(0.0, f64::max);
         let mut hits: Vec<[f64; 3]> = Vec::new();
-        let over = self.near_box_rec(0, &span.lo, &span.hi, reach_max, &mut |e| {
+        let over = self.near_box(&span.lo, &span.hi, reach_max, &mut |e| {
             if flagged(self.ids[e] as usize) {
                 hits.push(self.rel[e]);
             }
@@ -449,61 +449,85 @@ impl LocalTree {
     }
 
     /// Calls `visit` with the entry of each point whose squared distance to the box
-    /// `lo..=hi` is at most `r_sq`, below `node`, until it returns true; returns true once
-    /// it has.
-    fn near_box_rec(
+    /// `lo..=hi` is at most `r_sq`, until it returns true; returns true once it has. The
+    /// subtrees are visited left before right, in a loop over a stack of the right children
+    /// still to visit ([`Pending`]) rather than by recursion.
+    fn near_box(
         &self,
-        node: usize,
         lo: &[f64; 3],
         hi: &[f64; 3],
         r_sq: f64,
         visit: &mut impl FnMut(usize) -> bool,
     ) -> bool {
-        let n = &self.nodes[node];
-        // From the same differences as a point's distance to the box: never above it.
-        let gap = |d: usize| larger(larger(lo[d] - n.hi[d], n.lo[d] - hi[d]), 0.0);
-        let (gx, gy, gz) = (gap(0), gap(1), gap(2));
-        if gx * gx + gy * gy + gz * gz > r_sq {
-            return false;
-        }
-        if n.dim == LEAF {
-            for e in n.a as usize..n.b as usize {
-                if point_box_dist_sq(lo, hi, &self.rel[e]) <= r_sq && visit(e) {
-                    return true;
+        let mut pending = Pending::new();
+        let mut node = 0;
+        loop {
+            let n = &self.nodes[node];
+            // From the same differences as a point's distance to the box: never above it.
+            let gap = |d: usize| larger(larger(lo[d] - n.hi[d], n.lo[d] - hi[d]), 0.0);
+            let (gx, gy, gz) = (gap(0), gap(1), gap(2));
+            if gx * gx + gy * gy + gz * gz <= r_sq {
+                if n.dim != LEAF {
+                    pending.push(n.a, ());
+                    node += 1;
+                    continue;
+                }
+                for e in n.a as usize..n.b as usize {
+                    if point_box_dist_sq(lo, hi, &self.rel[e]) <= r_sq && visit(e) {
+                        return true;
+                    }
                 }
             }
-            return false;
+            match pending.pop() {
+                Some((next, ())) => node = next as usize,
+                None => return false,
+            }
         }
-        self.near_box_rec(node + 1, lo, hi, r_sq, visit)
-            || self.near_box_rec(n.a as usize, lo, hi, r_sq, visit)
     }
 
-    /// The k-nearest search below `node`.
-    fn knn(&self, node: usize, q: &[f64; 3], best: &mut impl Keep) {
-        let n = &self.nodes[node];
-        if n.dim == LEAF {
-            let (a, b) = (n.a as usize, n.b as usize);
-            let mut worst = best.worst();
-            for (p, &id) in self.rel[a..b].iter().zip(&self.ids[a..b]) {
-                let d_sq = dist_sq(q, p);
-                if d_sq <= worst {
-                    best.offer(id as usize, d_sq);
-                    worst = best.worst();
+    /// The k-nearest search from the root: the nearer child first, then the farther one if
+    /// its box can still hold a point `best` keeps, in a loop over a stack of the farther
+    /// children still to try ([`Pending`], with their box distances) rather than by
+    /// recursion; the same nodes in the same order, so the same offers.
+    fn knn(&self, q: &[f64; 3], best: &mut impl Keep) {
+        let mut pending = Pending::new();
+        let mut node = 0;
+        loop {
+            let n = &self.nodes[node];
+            if n.dim == LEAF {
+                let (a, b) = (n.a as usize, n.b as usize);
+                let mut worst = best.worst();
+                for (p, &id) in self.rel[a..b].iter().zip(&self.ids[a..b]) {
+                    let d_sq = dist_sq(q, p);
+                    if d_sq <= worst {
+                        best.offer(id as usize, d_sq);
+                        worst = best.worst();
+                    }
+                }
+            } else {
+                let (l, r) = (node + 1, n.a as usize);
+                let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
+                let ((near, d_near), (far, d_far)) = if dr < dl {
+                    ((r, dr), (l, dl))
+                } else {
+                    ((l, dl), (r, dr))
+                };
+                if d_near <= best.worst() {
+                    pending.push(far as u32, d_far);
+                    node = near;
+                    continue;
                 }
             }
-            return;
-        }
-        let (l, r) = (node + 1, n.a as usize);
-        let (dl, dr) = (self.box_dist_sq(l, q), self.box_dist_sq(r, q));
-        let ((near, d_near), (far, d_far)) = if dr < dl {
-            ((r, dr), (l, dl))
-        } else {
-            ((l, dl), (r, dr))
-        };
-        if d_near <= best.worst() {
-            self.knn(near, q, best);
-            if d_far <= best.worst() {
-                self.knn(far, q, best);
+            // The deepest farther child whose box can still hold a kept point.
+            loop {
+                match pending.pop() {
+                    Some((far, d_far)) if d_far <= best.worst() => {
+                        node = far as usize;
+                        break;
+                    }
+                    Some(_) => {}
+                    None => return,
+                }
             }
         }
     }
@@ -516,26 +540,82 @@ impl LocalTree {
         point_box_dist_sq(&n.lo, &n.hi, q)
     }
 
-    /// The radius search below `node`; returns true once `visit` has.
-    fn within_rec(
+    /// The radius search from the root (whose box the caller has checked); returns true once
+    /// `visit` has. Left subtrees before right ones, in a loop over a stack of the right
+    /// children still to visit ([`Pending`]) rather than by recursion.
+    fn radius_search(
         &self,
-        node: usize,
         q: &[f64; 3],
         r_sq: f64,
         visit: &mut impl FnMut(usize) -> bool,
     ) -> bool {
-        let n = &self.nodes[node];
-        if n.dim == LEAF {
-            for e in n.a as usize..n.b as usize {
-                if dist_sq(q, &self.rel[e]) <= r_sq && visit(self.ids[e] as usize) {
-                    return true;
+        let mut pending = Pending::new();
+        let mut node = 0;
+        loop {
+            let n = &self.nodes[node];
+            if n.dim == LEAF {
+                for e in n.a as usize..n.b as usize {
+                    if dist_sq(q, &self.rel[e]) <= r_sq && visit(self.ids[e] as usize) {
+                        return true;
+                    }
+                }
+            } else {
+                let (l, r) = (node + 1, n.a as usize);
+                let go_left = self.box_dist_sq(l, q) <= r_sq;
+                if self.box_dist_sq(r, q) <= r_sq {
+                    if !go_left {
+                        node = r;
+                        continue;
+                    }
+                    pending.push(r as u32, ());
+                }
+                if go_left {
+                    node = l;
+                    continue;
                 }
             }
-            return false;
+            match pending.pop() {
+                Some((next, ())) => node = next as usize,
+                None => return false,
+            }
         }
-        let (l, r) = (node + 1, n.a as usize);
-        (self.box_dist_sq(l, q) <= r_sq && self.within_rec(l, q, r_sq, visit))
-            || (self.box_dist_sq(r, q) <= r_sq && self.within_rec(r, q, r_sq, visit))
+    }
+}
+
+/// Most inner nodes on a path from the root to a leaf, and so most subtrees a search has
+/// pending at once: a split halves its node's points (the median), and a node of at most
+/// [`LEAF_MAX`] points is a leaf, so a tree of at most `u32::MAX` points is at most 28 inner
+/// nodes deep ([`LocalTree::subset`] and [`LocalTree::moved`] keep the shape).
+const MAX_DEPTH: usize = 32;
+
+/// The subtrees a search has still to visit, the deepest last, each with what the search
+/// knows of it (`T`): a fixed array on the stack, one entry per level at most.
+struct Pending<T> {
+    items: [(u32, T); MAX_DEPTH],
+    len: usize,
+}
+
+impl<T: Copy + Default> Pending<T> {
+    #[inline]
+    fn new() -> Self {
+        Pending {
+            items: [(0, T::default()); MAX_DEPTH],
+            len: 0,
+        }
+    }
+
+    /// # Panics
+    /// Past [`MAX_DEPTH`] entries, which a tree's shape rules out.
+    #[inline]
+    fn push(&mut self, node: u32, what: T) {
+        self.items[self.len] = (node, what);
+        self.len += 1;
+    }
+
+    #[inline]
+    fn pop(&mut self) -> Option<(u32, T)> {
+        self.len = self.len.checked_sub(1)?;
+        Some(self.items[self.len])
     }
 }
 
