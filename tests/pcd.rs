@@ -434,6 +434,31 @@ fn infinite_coordinates_are_refused_by_open() {
     assert!(matches!(e, IoError::NonFinite { index: 1, .. }), "{e}");
 }
 
+/// NaN marks an invalid pixel of an organized cloud only: in an unorganized one (`HEIGHT 1`)
+/// a point with one NaN coordinate is refused by its index, not dropped.
+#[test]
+fn nan_coordinates_of_an_unorganized_cloud_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = vec![
+        vec![1.0, 2.0, 3.0],
+        vec![4.0, f64::NAN, 6.0],
+        vec![7.0, 8.0, 9.0],
+    ];
+    let pcd = Pcd::new(
+        vec![F("x", 4, 'F', 1), F("y", 4, 'F', 1), F("z", 4, 'F', 1)],
+        rows,
+    );
+    for data in [Data::Ascii, Data::Binary, Data::Compressed] {
+        let p = write(dir.path(), "nan.pcd", &pcd.encode(data));
+        let e = read_err(&p);
+        assert!(
+            matches!(e, IoError::NonFinite { index: 1, .. }),
+            "{data:?}: {e}"
+        );
+        assert!(e.to_string().contains("nan.pcd"), "{e}");
+    }
+}
+
 #[test]
 fn viewpoint_is_reported_not_applied_and_padding_skipped() {
     let dir = tempfile::tempdir().unwrap();

@@ -444,6 +444,51 @@ fn named_columns_and_point_ids() {
     assert!(!citydiff::io::ply::has_point_id(&p).unwrap());
 }
 
+/// A track length decides the stable subset, so one that no `u32` holds (negative, too large,
+/// NaN) is refused with the vertex and its place, in every encoding, instead of clamped.
+#[test]
+fn track_lengths_out_of_range_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let props = [
+        ("float", "x"),
+        ("float", "y"),
+        ("float", "z"),
+        ("int", "track_length"),
+    ];
+    for enc in [Enc::Ascii, Enc::Le, Enc::Be] {
+        let rows = [vec![1.0, 2.0, 3.0, 5.0], vec![4.0, 5.0, 6.0, -7.0]];
+        let p = write(dir.path(), "t.ply", &ply(enc, &props, &rows, 0, 0));
+        let e = open_err(&p).to_string();
+        assert!(
+            e.contains("track length -7 out of range") && e.contains("vertex 1"),
+            "{}: {e}",
+            enc.name()
+        );
+        assert!(e.contains("t.ply"), "{e}");
+        let place = if enc == Enc::Ascii { "line" } else { "byte" };
+        assert!(e.contains(place), "{}: {e}", enc.name());
+    }
+    let props = [
+        ("float", "x"),
+        ("float", "y"),
+        ("float", "z"),
+        ("double", "track_len"),
+    ];
+    for bad in [1e10, f64::NAN] {
+        let rows = [vec![1.0, 2.0, 3.0, bad]];
+        let p = write(dir.path(), "f.ply", &ply(Enc::Le, &props, &rows, 0, 0));
+        let e = open_err(&p).to_string();
+        assert!(e.contains("out of range 0..=4294967295"), "{bad}: {e}");
+    }
+    // Whole numbers as floats are rounded, as before.
+    let p = write(
+        dir.path(),
+        "ok.ply",
+        &ply(Enc::Le, &props, &[vec![1.0, 2.0, 3.0, 6.6]], 0, 0),
+    );
+    assert_eq!(read_direct(&p).1.track_len.as_deref(), Some(&[7u32][..]));
+}
+
 #[test]
 fn crs_comments_are_read() {
     let dir = tempfile::tempdir().unwrap();

@@ -890,12 +890,14 @@ impl PointReader for PcdReader {
                     decode_columns(&self.columns, buf, k, false, |_, c| (data, rs, c.offset))
                 }
             };
-            // PCD has no point-id destination, so decoding cannot refuse a value.
+            // PCD has no point-id or track-length destination, so decoding cannot refuse a
+            // value.
             debug_assert!(r.is_ok());
             self.next += k as u64;
-            // Drop invalid (NaN) points of organized clouds.
+            // Drop invalid (NaN) points of organized clouds. An unorganized cloud's NaN is
+            // no marker: it stays for `io::open`'s check, which refuses it by its point.
             let nan = |p: &[f64; 3]| p.iter().any(|v| v.is_nan());
-            if buf.xyz[start..].iter().any(nan) {
+            if self.height > 1 && buf.xyz[start..].iter().any(nan) {
                 self.keep.clear();
                 self.keep.extend(buf.xyz[start..].iter().map(|p| !nan(p)));
                 retain_from(buf, start, &self.keep);

@@ -19,7 +19,7 @@
 //! | colour | `red`/`green`/`blue`, `r`/`g`/`b`, `diffuse_red`/... (all three needed); `uchar` as is, `ushort` `>> 8`, `float`/`double` in 0..1 scaled by 255, other integers clamped to 0..255 |
 //! | normal | `nx`/`ny`/`nz`, `normal_x`/... (all three needed) |
 //! | intensity | `intensity`, `scalar_intensity` (rounded, clamped to 0..65535) |
-//! | track length | `track_len`, `track_length`, `track`, `num_observations`, `scalar_track_length` |
+//! | track length | `track_len`, `track_length`, `track`, `num_observations`, `scalar_track_length` (rounded; a value outside 0..4294967295 is an error naming the vertex) |
 //! | classification | `classification`, `class`, `scalar_classification` (clamped to 0..255) |
 //! | GPS time | `gps_time`, `scalar_gps_time` |
 //! | point id | `point_id` of an integer type; otherwise the 0-based vertex index |
@@ -322,13 +322,79 @@ fn grow(cloud: &mut Cloud, n: usize) {
     }
 }
 
-/// Where a value was refused while decoding a batch.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Where a value was refused while decoding a batch: a negative point id, or a track length
+/// that is not a whole number of images a `u32` holds (negative, NaN, too large). Intensity
+/// and classification are clamped instead (the module docs): they only travel to the
+/// outputs, while a track length decides the stable subset.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct BadValue {
     /// Index into the column list.
     pub column: usize,
     /// Record within the batch.
     pub record: usize,
+    /// The refused value, rounded as the column rounds it (NaN for a negative point id,
+    /// which the id path does not convert).
+    pub value: f64,
+}
+
+impl BadValue {
+    /// What is wrong, for an error message: "negative point_id at vertex 7", "track_length
+    /// -7 out of range 0..=4294967295 at point 3" (`record_word` names a record).
+    pub(crate) fn describe(&self, columns: &[Column], first: u64, record_word: &str) -> String {
+        let at = first + self.record as u64;
+        let Some(c) = columns.get(self.column) else {
+            return format!("bad value at {record_word} {at}");
+        };
+        if c.dest == Dest::TrackLen {
+            format!(
+                "track length {} out of range 0..={} at {record_word} {at} (property {})",
+                self.value,
+                u32::MAX,
+                c.name
+            )
+        } else {
+            format!("negative {} at {record_word} {at}", c.name)
+        }
+    }
+}
+
+/// The first value of a column outside `0..=max` (or NaN), as [`decode_columns`] takes them:
+/// `as` would clamp a value that does not fit without a word.
+struct RangeCheck {
+    max: f64,
+    next: usize,
+    bad: Option<(usize, f64)>,
+}
+
+impl RangeCheck {
+    fn new(max: f64) -> Self {
+        RangeCheck {
+            max,
+            next: 0,
+            bad: None,
+        }
+    }
+
+    /// `v`, noted when it is out of range.
+    #[inline(always)]
+    fn take(&mut self, v: f64) -> f64 {
+        if !(v >= 0.0 && v <= self.max) && self.bad.is_none() {
+            self.bad = Some((self.next, v));
+        }
+        self.next += 1;
+        v
+    }
+
+    fn result(self, column: usize) -> Result<(), BadValue> {
+        match self.bad {
+            None => Ok(()),
+            Some((record, value)) => Err(BadValue {
+                column,
+                record,
+                value,
+            }),
+        }
+    }
 }
 
 /// Appends `n` points to `cloud` (whose columns match the columns' schema).
@@ -398,9 +464,11 @@ pub(crate) fn decode_columns<'a>(
             }
             Dest::TrackLen => {
                 if let Some(col) = cloud.track_len.as_mut() {
+                    let mut check = RangeCheck::new(f64::from(u32::MAX));
                     each_f64(ty, be, data, stride, off, &mut col[start..], |d, v| {
-                        *d = rounded(ty, v) as u32
-                    })
+                        *d = check.take(rounded(ty, v)) as u32
+                    });
+                    check.result(ci)?;
                 }
             }
             Dest::Classification => {
@@ -438,7 +506,11 @@ pub(crate) fn decode_columns<'a>(
                     },
                 );
                 if let Some(record) = bad {
-                    return Err(BadValue { column: ci, record });
+                    return Err(BadValue {
+                        column: ci,
+                        record,
+                        value: f64::NAN,
+                    });
                 }
             }
             Dest::Extra(e) => {
@@ -1233,25 +1305,18 @@ impl PlyReader {
     }
 }
 
-/// The error for a refused point id.
-fn bad_id(
+/// The error for a refused value (a negative point id, an integer attribute out of range).
+fn bad_value(
     path: &Path,
     columns: &[Column],
     batch_start: u64,
     bad: BadValue,
     at: Location,
 ) -> IoError {
-    let name = columns
-        .get(bad.column)
-        .map(|c| c.name.as_str())
-        .unwrap_or("point_id");
     IoError::Parse {
         path: path.into(),
         at,
-        msg: format!(
-            "negative {name} at vertex {}",
-            batch_start + bad.record as u64
-        ),
+        msg: bad.describe(columns, batch_start, "vertex"),
     }
 }
 
@@ -1430,7 +1495,13 @@ impl PointReader for PlyReader {
                     if let Err(bad) = r {
                         let col_off = self.columns.get(bad.column).map_or(0, |c| c.offset);
                         let at = Location::Byte(at + (bad.record * rs + col_off) as u64);
-                        return Err(bad_id(&self.info.path, &self.columns, batch_start, bad, at));
+                        return Err(bad_value(
+                            &self.info.path,
+                            &self.columns,
+                            batch_start,
+                            bad,
+                            at,
+                        ));
                     }
                     *pos += bytes as u64;
                 }
@@ -1491,7 +1562,7 @@ impl PointReader for PlyReader {
                         decode_columns(&self.columns, buf, k, false, |_, c| (data, rs, c.offset));
                     if let Err(bad) = r {
                         let line = self.record_lines.get(bad.record).copied().unwrap_or(0);
-                        return Err(bad_id(
+                        return Err(bad_value(
                             &self.info.path,
                             &self.columns,
                             batch_start,
