@@ -731,6 +731,66 @@ fn file_sets_optimizer(path: &Path) -> bool {
         })
 }
 
+/// What `citydiff demo` writes into its `--out` folder: the city, the result and the
+/// baseline, and a marker that says the folder is the demo's.
+const DEMO_ENTRIES: [&str; 3] = ["city", "result", "baseline-c2c"];
+const DEMO_MARKER: &str = ".citydiff-demo";
+
+/// Makes `out` ready for a new demo: creates it, or empties an earlier demo's folder of the
+/// demo's own entries. A folder is the demo's when it holds the marker (written before
+/// anything else, so a demo killed while it replaced an older one still counts) or an
+/// earlier demo's `city/synth.json`, and nothing but the demo's entries: a file or folder
+/// anyone else put there makes it refused, never deleted.
+fn clear_demo_folder(out: &Path) -> anyhow::Result<()> {
+    if out.exists() {
+        let entries: Vec<std::ffi::OsString> = std::fs::read_dir(out)
+            .with_context(|| format!("cannot read {}", out.display()))?
+            .map(|e| e.map(|e| e.file_name()))
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("cannot read {}", out.display()))?;
+        let ours = out.join(DEMO_MARKER).is_file() || out.join("city/synth.json").is_file();
+        let foreign: Vec<String> = entries
+            .iter()
+            .filter(|n| {
+                !DEMO_ENTRIES
+                    .iter()
+                    .chain([&DEMO_MARKER])
+                    .any(|d| n.as_os_str() == std::ffi::OsStr::new(d))
+            })
+            .map(|n| n.to_string_lossy().into_owned())
+            .collect();
+        anyhow::ensure!(
+            entries.is_empty() || ours,
+            "{} exists and was not made by `citydiff demo`; choose another --out",
+            out.display()
+        );
+        anyhow::ensure!(
+            foreign.is_empty(),
+            "{} was made by `citydiff demo` but also holds {}, which the demo did not write; \
+             move them or choose another --out (the demo replaces only {})",
+            out.display(),
+            foreign.join(", "),
+            DEMO_ENTRIES.join(", ")
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::io::write_atomic(&out.join(DEMO_MARKER), |w| {
+        std::io::Write::write_all(
+            w,
+            b"made by `citydiff demo`: it replaces city, result and baseline-c2c here\n",
+        )
+    })?;
+    // The city last: while it stands, so does the older marker of ownership.
+    for name in DEMO_ENTRIES.iter().rev() {
+        let p = out.join(name);
+        if p.exists() {
+            std::fs::remove_dir_all(&p)
+                .with_context(|| format!("cannot replace {}", p.display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// The README's first command: a small synthetic city, `detect` on it, and `eval`'s scores,
 /// beside the plain cloud-to-cloud baseline.
 fn demo(
@@ -741,21 +801,7 @@ fn demo(
 ) -> anyhow::Result<u8> {
     use crate::eval::EvalOptions;
     let out = &a.out;
-    if out.exists() {
-        let ours = out.join("city").join("synth.json").is_file();
-        let empty = std::fs::read_dir(out)
-            .map(|mut d| d.next().is_none())
-            .unwrap_or(false);
-        anyhow::ensure!(
-            ours || empty,
-            "{} exists and was not made by `citydiff demo`; choose another --out",
-            out.display()
-        );
-        if ours {
-            std::fs::remove_dir_all(out)
-                .with_context(|| format!("cannot replace {}", out.display()))?;
-        }
-    }
+    clear_demo_folder(out)?;
     let city = out.join("city");
     let t0 = std::time::Instant::now();
     let params = crate::synth::SynthParams {
@@ -1062,6 +1108,7 @@ fn stage(
 ) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir, Shard, StageOptions};
     let shard = Shard::parse(&a.shard)?;
+    pipeline::check_stage_dir(&a.out)?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;
@@ -1189,6 +1236,7 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
 
 fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir};
+    pipeline::check_stage_dir(&a.out)?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;

@@ -754,6 +754,11 @@ impl Config {
 
     /// Checks ranges that the types cannot express.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        /// Most optimisation steps per tile (the direct and PointNet optimisers keep one
+        /// loss per step).
+        const MAX_REGISTER_STEPS: usize = 1_000_000;
+        /// Most tiles a channel between stages holds.
+        const MAX_CHANNEL_CAPACITY: usize = 1024;
         let bad = |field: &str, value: String, msg: &str| {
             Err(ConfigError::Invalid {
                 origin: origin.into(),
@@ -786,11 +791,11 @@ impl Config {
                 "must be a square number (a grid), e.g. 36",
             );
         }
-        if !(r.delta_reg_m2 > 0.0) {
+        if !(r.delta_reg_m2 > 0.0 && r.delta_reg_m2.is_finite()) {
             return bad(
                 "register.delta_reg_m2",
                 r.delta_reg_m2.to_string(),
-                "must be positive",
+                "must be a positive, finite number of square metres",
             );
         }
         if !(r.max_rigid_offset_m >= 0.0 && r.max_rigid_offset_m.is_finite()) {
@@ -800,11 +805,18 @@ impl Config {
                 "must be at least 0 and finite",
             );
         }
-        if !(r.lambda_reg >= 0.0) {
+        if !(r.lambda_reg >= 0.0 && r.lambda_reg.is_finite()) {
             return bad(
                 "register.lambda_reg",
                 r.lambda_reg.to_string(),
-                "must be at least 0",
+                "must be a finite number at least 0",
+            );
+        }
+        if r.steps > MAX_REGISTER_STEPS {
+            return bad(
+                "register.steps",
+                r.steps.to_string(),
+                &format!("must be at most {MAX_REGISTER_STEPS} (Table I's runs use 1500)"),
             );
         }
         if !(r.learning_rate > 0.0 && r.learning_rate.is_finite()) {
@@ -889,11 +901,16 @@ impl Config {
         if self.input.chunk_points == 0 {
             return bad("input.chunk_points", "0".into(), "must be positive");
         }
-        if self.pipeline.channel_capacity == 0 {
+        if self.pipeline.channel_capacity == 0
+            || self.pipeline.channel_capacity > MAX_CHANNEL_CAPACITY
+        {
             return bad(
                 "pipeline.channel_capacity",
-                "0".into(),
-                "must be positive (channels are bounded)",
+                self.pipeline.channel_capacity.to_string(),
+                &format!(
+                    "must be in 1..={MAX_CHANNEL_CAPACITY} tiles (channels are bounded: each \
+                     tile waiting in one holds its clouds in memory)"
+                ),
             );
         }
         let ps = self.tiling.position_step;
@@ -1094,6 +1111,24 @@ mod tests {
             ),
             ("[eval]\nrange_m = -1.0\n", "eval.range_m"),
             ("[pipeline]\nthreads = 5000\n", "pipeline.threads"),
+            // Values that would abort on an allocation or run for days.
+            (
+                "[pipeline]\nchannel_capacity = 100000000000\n",
+                "pipeline.channel_capacity",
+            ),
+            ("[register]\nsteps = 99999999999999999\n", "register.steps"),
+            ("[register]\nlambda_reg = inf\n", "register.lambda_reg"),
+            ("[register]\ndelta_reg_m2 = inf\n", "register.delta_reg_m2"),
+            ("[compare]\nnormal_k = 100000000\n", "compare.normal_k"),
+            (
+                "[compare]\nmean_filter_k = 100000000\n",
+                "compare.mean_filter_k",
+            ),
+            ("[compare]\nground_cell_m = 1e-9\n", "compare.ground_cell_m"),
+            (
+                "[compare]\nground_cell_m = 0.05\nground_window_m = 50.0\n",
+                "compare.ground_window_m",
+            ),
             ("[eval]\ndisc_radius_px = nan\n", "eval.disc_radius_px"),
             (
                 "[compare]\nfree_space_min_rays = 0\n",

@@ -343,6 +343,25 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
         std::fs::read_to_string(foreign.join("keep.txt")).unwrap(),
         "user data"
     );
+
+    // Nor is an earlier demo's folder that also holds files a user put there: the demo
+    // replaces only its own entries, and refuses rather than delete anything else.
+    let earlier = dir.path().join("earlier-demo");
+    std::fs::create_dir_all(earlier.join("city")).unwrap();
+    std::fs::write(earlier.join("city/synth.json"), "{}").unwrap();
+    std::fs::write(earlier.join("thesis.tex"), "user data").unwrap();
+    let out = citydiff(&["demo", "--out", earlier.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("thesis.tex") && err.contains("did not write"),
+        "{err}"
+    );
+    assert!(earlier.join("city/synth.json").is_file());
+    assert_eq!(
+        std::fs::read_to_string(earlier.join("thesis.tex")).unwrap(),
+        "user data"
+    );
 }
 
 /// Side outputs never replace what a user gave: a density map over a file that is not a PNG
@@ -675,4 +694,36 @@ fn the_slurm_script_of_the_cluster_docs_runs_every_step() {
     let out = sbatch(&[]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("set BEFORE"));
+}
+
+/// The stage subcommands write `tiles/` and the outputs into `--out`: a folder that exists
+/// and is not a run folder (a user's, an input's) is refused before anything is written.
+#[test]
+fn stage_subcommands_refuse_a_folder_that_is_not_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let user = dir.path().join("userdir");
+    std::fs::create_dir_all(&user).unwrap();
+    std::fs::write(user.join("report.html"), "my precious report").unwrap();
+    let store = dir.path().join("elsewhere/store");
+    for stage in ["register", "compare", "stitch"] {
+        let out = citydiff(&[
+            stage,
+            "--out",
+            user.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+        ]);
+        assert_eq!(out.status.code(), Some(2), "{stage}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("userdir") && err.contains("not a citydiff run folder"),
+            "{stage}: {err}"
+        );
+    }
+    let entries: Vec<_> = std::fs::read_dir(&user).unwrap().flatten().collect();
+    assert_eq!(entries.len(), 1);
+    assert_eq!(
+        std::fs::read_to_string(user.join("report.html")).unwrap(),
+        "my precious report"
+    );
 }

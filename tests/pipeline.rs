@@ -518,6 +518,66 @@ fn a_killed_run_resumes_to_identical_outputs() {
     assert_same_outputs(&out, &c.reference);
 }
 
+/// A resumed `detect` never reports another data set's changes as its inputs': a store
+/// re-ingested by hand from other inputs is refused, and so are inputs whose files changed
+/// since the run read them (same paths, other bytes), each naming what differs.
+#[test]
+fn a_resume_refuses_inputs_that_changed() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("inputs");
+    for e in ["before", "after"] {
+        copy_dir(&c.root.join(e), &inputs.join(e));
+    }
+    let (before, after) = (inputs.join("before"), inputs.join("after"));
+    let out = dir.path().join("run");
+    let args = |out: &Path| {
+        vec![
+            "--config".to_string(),
+            c.config.to_string_lossy().into_owned(),
+            "detect".into(),
+            "--before".into(),
+            before.to_string_lossy().into_owned(),
+            "--after".into(),
+            after.to_string_lossy().into_owned(),
+            "--out".into(),
+            out.to_string_lossy().into_owned(),
+        ]
+    };
+    ok(run_args(&args(&out)), "detect on the copied inputs");
+    // The store swapped for one of the city's own inputs (other paths).
+    let swapped = dir.path().join("swapped");
+    copy_dir(&out, &swapped);
+    ok(
+        run_args(&city_args(
+            c,
+            &c.config,
+            "ingest",
+            "--store",
+            &swapped.join("store"),
+            &["--force"],
+        )),
+        "ingest over the copy's store",
+    );
+    let refused = run_args(&args(&swapped));
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("was ingested from"), "{err}");
+    // The same paths with other bytes.
+    let points = after.join("points3D.bin");
+    let mut bytes = std::fs::read(&points).unwrap();
+    bytes.push(0);
+    std::fs::write(&points, bytes).unwrap();
+    let refused = run_args(&args(&out));
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("inputs changed") && err.contains("points3D.bin"),
+        "{err}"
+    );
+    assert_same_outputs(&out, &c.reference);
+}
+
 /// Reads changes.ply as (epoch, point id, change) -> region, and the regions as sets.
 fn layer(
     dir: &Path,

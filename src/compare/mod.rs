@@ -588,8 +588,52 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in 1..=1024",
         );
     }
+    // Every point searches this many neighbours (more than a few dozen is no longer a local
+    // plane or a local mean, and 10^8 would run for days).
+    if cfg.normal_k > MAX_NEIGHBOURS_K {
+        return bad(
+            "normal_k",
+            cfg.normal_k.to_string(),
+            &format!("must be in 3..={MAX_NEIGHBOURS_K}"),
+        );
+    }
+    if cfg.mean_filter_k > MAX_NEIGHBOURS_K {
+        return bad(
+            "mean_filter_k",
+            cfg.mean_filter_k.to_string(),
+            &format!("must be in 0..={MAX_NEIGHBOURS_K} (0: no filter)"),
+        );
+    }
+    // The ground grid is a dense box of cells over a tile (a 180 m tile at 5 cm: 13M cells),
+    // and its opening walks `ground_window_m / ground_cell_m` cells per cell and pass.
+    if cfg.ground_cell_m < MIN_GROUND_CELL_M {
+        return bad(
+            "ground_cell_m",
+            cfg.ground_cell_m.to_string(),
+            &format!("must be at least {MIN_GROUND_CELL_M} m"),
+        );
+    }
+    if !(cfg.ground_window_m >= 0.0
+        && cfg.ground_window_m / cfg.ground_cell_m <= MAX_GROUND_WINDOW_CELLS)
+    {
+        return bad(
+            "ground_window_m",
+            cfg.ground_window_m.to_string(),
+            &format!(
+                "must be at least 0 and at most {MAX_GROUND_WINDOW_CELLS} cells of ground_cell_m ({} m)",
+                MAX_GROUND_WINDOW_CELLS * cfg.ground_cell_m
+            ),
+        );
+    }
     Ok(())
 }
+
+/// Most neighbours of a normal (`normal_k`) or of the mean filter (`mean_filter_k`).
+pub const MAX_NEIGHBOURS_K: usize = 256;
+/// Finest cell of the ground classifier's grid, metres.
+pub const MIN_GROUND_CELL_M: f64 = 0.05;
+/// Widest half-width of the ground opening, in cells.
+pub const MAX_GROUND_WINDOW_CELLS: f64 = 200.0;
 
 fn check_input(epoch: &'static str, t: &Traversal<'_>) -> Result<(), CompareError> {
     let bad = |msg: String| Err(CompareError::Input { epoch, msg });

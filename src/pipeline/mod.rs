@@ -1344,6 +1344,102 @@ struct RunMarker {
     after: PathBuf,
     /// The effective configuration, as JSON.
     config: String,
+    /// The files behind the inputs as the run's ingest read them (empty until it has, and in
+    /// runs of older versions): a resume whose files changed since is refused.
+    #[serde(default)]
+    inputs: Vec<InputFile>,
+}
+
+/// One file behind an input, as it was when the run read it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+struct InputFile {
+    path: PathBuf,
+    bytes: u64,
+    /// Last modification, nanoseconds since the Unix epoch (0 where the filesystem keeps none).
+    modified_ns: u64,
+}
+
+impl InputFile {
+    fn stat(path: &Path) -> Result<InputFile, PipelineError> {
+        let meta = std::fs::metadata(path).map_err(|source| IoError::Read {
+            path: path.into(),
+            at: crate::io::Location::Byte(0),
+            source,
+        })?;
+        let modified_ns = meta
+            .modified()
+            .ok()
+            .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+            .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
+        Ok(InputFile {
+            path: path.into(),
+            bytes: meta.len(),
+            modified_ns,
+        })
+    }
+}
+
+/// Whether two input paths name the same input: equal as given, or as resolved.
+fn same_input(a: &Path, b: &Path) -> bool {
+    a == b
+        || matches!(
+            (std::fs::canonicalize(a), std::fs::canonicalize(b)),
+            (Ok(x), Ok(y)) if x == y
+        )
+}
+
+/// Refuses to go on with a store that is not this run's inputs' (re-ingested from others by
+/// hand), or whose input files changed since the run read them; records the files at the
+/// run's first pass through here. Without it, a resume would report the old inputs' changes
+/// as the new ones'.
+fn check_run_inputs(opts: &DetectOptions, store: &Store) -> Result<(), PipelineError> {
+    let manifest = store.manifest();
+    for (e, given) in manifest.epochs.iter().zip([&opts.before, &opts.after]) {
+        if !same_input(&e.source, given) {
+            return Err(PipelineError::Result {
+                path: store.dir().join(crate::store::MANIFEST),
+                msg: format!(
+                    "the store's {} epoch was ingested from {}, not from {}; choose another \
+                     --out (or delete the folder to start over)",
+                    e.epoch,
+                    e.source.display(),
+                    given.display()
+                ),
+            });
+        }
+    }
+    let files = manifest
+        .epochs
+        .iter()
+        .flat_map(|e| &e.files)
+        .map(|f| InputFile::stat(f))
+        .collect::<Result<Vec<_>, _>>()?;
+    let path = opts.out.join(RUN_MARKER);
+    let mut marker: RunMarker = read_json_or(&path, |e| format!("unreadable run marker ({e})"))?;
+    if marker.inputs.is_empty() {
+        marker.inputs = files;
+        return write_json(&path, &marker);
+    }
+    let changed: Vec<String> = files
+        .iter()
+        .filter(|f| !marker.inputs.contains(f))
+        .map(|f| f.path.display().to_string())
+        .collect();
+    if !changed.is_empty() || files.len() != marker.inputs.len() {
+        return Err(PipelineError::Result {
+            path,
+            msg: format!(
+                "the inputs changed since this run read them ({}); choose another --out (or \
+                 delete the folder to start over)",
+                if changed.is_empty() {
+                    "other files".to_string()
+                } else {
+                    changed.join(", ")
+                }
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// What differs between the run a folder holds and the one asked for, for the refusal to
@@ -1411,6 +1507,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
         before: opts.before.clone(),
         after: opts.after.clone(),
         config: serde_json::to_string(&same).unwrap_or_default(),
+        inputs: Vec::new(),
     };
     let path = opts.out.join(RUN_MARKER);
     if path.is_file() {
@@ -1452,6 +1549,40 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
     write_json(&path, &marker)
 }
 
+/// Refuses an `--out` of the stage subcommands (`register`, `compare`, `stitch`) that is not
+/// a run folder: one that exists and holds neither a run's marker, nor its `tiles` (what an
+/// earlier stage subcommand wrote), nor its `store`. They write `tiles/` and the outputs
+/// (`report.html`, `changes.ply`, ...) there, and must not do so into a folder of the user's
+/// or into an input folder. A new or empty folder is a run folder begun.
+pub fn check_stage_dir(out: &Path) -> Result<(), PipelineError> {
+    if !out.exists() {
+        return Ok(());
+    }
+    let refuse = |msg: &str| {
+        Err(PipelineError::Result {
+            path: out.to_path_buf(),
+            msg: msg.into(),
+        })
+    };
+    if !out.is_dir() {
+        return refuse("is not a folder; --out names a run folder");
+    }
+    let ours = out.join(RUN_MARKER).is_file()
+        || out.join("tiles").is_dir()
+        || out.join("store").join(crate::store::MANIFEST).is_file();
+    let empty = std::fs::read_dir(out)
+        .map(|mut d| d.next().is_none())
+        .unwrap_or(false);
+    if ours || empty {
+        Ok(())
+    } else {
+        refuse(
+            "exists and is not a citydiff run folder (no citydiff-run.json, tiles/ or store/); \
+             choose another --out",
+        )
+    }
+}
+
 /// The most records `detect`'s ingest stages in memory before it spills, bytes: below what one
 /// tile of the later stages needs, so that the run's peak is set by the tile stages and does
 /// not grow with the city (a 2.9 km² city's ingest inside detect peaks at 44 MiB, its compare
@@ -1488,6 +1619,7 @@ pub fn detect(
         crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress)?;
     }
     let store = Store::open(&store_dir)?;
+    check_run_inputs(opts, &store)?;
     timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
     let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
     timings.push(("register".to_string(), reg.elapsed_s));
