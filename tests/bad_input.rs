@@ -284,3 +284,59 @@ fn good_inputs_still_pass() {
         );
     }
 }
+
+/// A CRS the store could not give back (a WKT this crate cannot read, a vertical CRS alone)
+/// is refused by ingest, naming the input, instead of a store no command can open.
+#[test]
+fn ingest_refuses_a_crs_the_store_cannot_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let ply = |name: &str, crs: &str| {
+        let p = dir.path().join(name);
+        std::fs::write(
+            &p,
+            format!(
+                "ply\nformat ascii 1.0\ncomment crs {crs}\nelement vertex 2\nproperty float x\n\
+                 property float y\nproperty float z\nend_header\n1 2 3\n4 5 6\n"
+            ),
+        )
+        .unwrap();
+        p
+    };
+    let good = ply("good.ply", "EPSG:2154");
+    let junk = ply("junk.ply", "blah");
+    let mut bare = std::fs::read_to_string(&good).unwrap();
+    bare = bare.replace("comment crs EPSG:2154\n", "");
+    let no_crs = dir.path().join("bare.ply");
+    std::fs::write(&no_crs, bare).unwrap();
+    let ingest = |before: &Path, after: &Path, extra: &[&str]| {
+        let store = dir.path().join("store");
+        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .arg("ingest")
+            .arg("--before")
+            .arg(before)
+            .arg("--after")
+            .arg(after)
+            .arg("--store")
+            .arg(&store)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!store.exists(), "no store is left");
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, err) = ingest(&junk, &good, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("junk.ply") && err.contains("cannot be used"),
+        "{err}"
+    );
+    let (code, err) = ingest(&no_crs, &no_crs, &["--crs", "EPSG:5773"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("bare.ply") && err.contains("vertical CRS only"),
+        "{err}"
+    );
+}

@@ -444,6 +444,32 @@ fn named_columns_and_point_ids() {
     assert!(!citydiff::io::ply::has_point_id(&p).unwrap());
 }
 
+/// A compound CRS keeps its vertical component through the writer's comment and the reader
+/// (its z unit may be another than x and y's), and an unknown plain code is kept as a code.
+#[test]
+fn compound_crs_comments_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let crs = citydiff::crs::Crs::parse("EPSG:2991+6360").unwrap();
+    let comment = citydiff::io::ply::crs_comment(&crs).unwrap();
+    assert_eq!(comment, "crs EPSG:2991+6360");
+    let props = [("float", "x"), ("float", "y"), ("float", "z")];
+    let body = ply(Enc::Ascii, &props, &[vec![1.0, 2.0, 3.0]], 0, 0);
+    let text = String::from_utf8(body).unwrap();
+    for (line, vertical) in [("EPSG:2991+6360", Some(6360)), ("EPSG:2991", None)] {
+        let with = text.replacen("end_header", &format!("comment crs {line}\nend_header"), 1);
+        let p = write(dir.path(), "c.ply", with.as_bytes());
+        let got = read_direct(&p).0.crs.unwrap();
+        assert_eq!(got.epsg, Some(2991), "{line}");
+        assert_eq!(got.vertical_epsg, vertical, "{line}");
+        if vertical.is_some() {
+            assert!(
+                (got.vertical_unit_m - 1200.0 / 3937.0).abs() < 1e-12,
+                "{line}"
+            );
+        }
+    }
+}
+
 /// A track length decides the stable subset, so one that no `u32` holds (negative, too large,
 /// NaN) is refused with the vertex and its place, in every encoding, instead of clamped.
 #[test]

@@ -25,7 +25,8 @@
 //! | point id | `point_id` of an integer type; otherwise the 0-based vertex index |
 //!
 //! Every other vertex property (and a second property for a column already taken) is kept as
-//! a [`crate::cloud::ScalarField`] with its file type. A `comment crs EPSG:NNNN` or
+//! a [`crate::cloud::ScalarField`] with its file type. A `comment crs EPSG:NNNN`,
+//! `comment crs EPSG:H+V` (compound, with the vertical CRS that gives z's unit) or
 //! `comment crs <WKT>` header line gives [`CloudInfo::crs`].
 //!
 //! Binary records are decoded column by column straight from a large read buffer (one tight
@@ -830,6 +831,11 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
         .filter(|p| p.eq_ignore_ascii_case("epsg:"))
         .and(v.get(5..))
     {
+        // `EPSG:H+V` (a compound CRS, as the writer records one) and checked codes through
+        // the parser; a plain code the EPSG table does not know is kept as the code.
+        if let Ok(crs) = Crs::parse(v) {
+            return Ok(crs);
+        }
         let code: u32 = code
             .trim()
             .parse()
@@ -846,12 +852,15 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
     Ok(crs)
 }
 
-/// The header comment that records `crs` (`crs EPSG:NNNN`, or `crs <WKT>` on one line);
-/// `None` when the CRS has neither a code nor a WKT. Pass it in the `comments` of
-/// [`write_ply`] or [`PlyWriter::create`].
+/// The header comment that records `crs` (`crs EPSG:NNNN`, `crs EPSG:H+V` for a compound
+/// CRS with its vertical code, whose z unit may differ, or `crs <WKT>` on one line); `None`
+/// when the CRS has neither a code nor a WKT. Pass it in the `comments` of [`write_ply`] or
+/// [`PlyWriter::create`].
 pub fn crs_comment(crs: &Crs) -> Option<String> {
-    if let Some(code) = crs.epsg {
-        return Some(format!("crs EPSG:{code}"));
+    match (crs.epsg, crs.vertical_epsg) {
+        (Some(h), Some(v)) => return Some(format!("crs EPSG:{h}+{v}")),
+        (Some(h), None) => return Some(format!("crs EPSG:{h}")),
+        _ => {}
     }
     let wkt = crs.wkt.as_deref()?;
     let one_line: Vec<&str> = wkt.split_whitespace().collect();

@@ -470,6 +470,30 @@ fn open_inputs(
     let rb = io::open(before, &read).map_err(input(Epoch::Before))?;
     let ra = io::open(after, &read).map_err(input(Epoch::After))?;
     let (cb, ca) = (rb.info().crs.clone(), ra.info().crs.clone());
+    // The store records its CRS as text that `Store::open` parses again, and the other
+    // epoch is reprojected from its own: a CRS that text cannot give back (a WKT this crate
+    // cannot read, an unknown code, a vertical CRS alone) would leave a store no command
+    // opens, or points moved by a guess. Refused here, naming the input.
+    for (epoch, path, c) in [(Epoch::Before, before, &cb), (Epoch::After, after, &ca)] {
+        let Some(c) = c else { continue };
+        let refuse = |why: String| StoreError::Crs {
+            msg: format!(
+                "the {epoch} epoch's CRS ({c}, read from {}) {why}",
+                path.display()
+            ),
+        };
+        if c.kind == CrsKind::Vertical {
+            return Err(refuse(
+                "is a vertical CRS only: give the horizontal CRS, or both as EPSG:H+V".into(),
+            ));
+        }
+        if let Err(e) = Crs::parse(&crs_text(c)) {
+            return Err(refuse(format!(
+                "cannot be used ({e}); fix or remove the file's CRS record (--crs gives a CRS to \
+                 inputs without one)"
+            )));
+        }
+    }
     let (ra, crs, from) = match (&cb, &ca) {
         (None, None) => (ra, None, None),
         (Some(b), Some(a)) if b.same_as(a) => (ra, cb.clone(), None),
