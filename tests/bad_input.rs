@@ -339,4 +339,15 @@ fn ingest_refuses_a_crs_the_store_cannot_record() {
         err.contains("bare.ply") && err.contains("vertical CRS only"),
         "{err}"
     );
+    // A finite but absurd z (beyond what the store's offsets hold) is refused at ingest,
+    // by its point, as an absurd x or y is, not later by a tile stage.
+    let far = dir.path().join("far.ply");
+    let text = std::fs::read_to_string(&good).unwrap();
+    std::fs::write(&far, text.replace("4 5 6\n", "4 5 1e30\n")).unwrap();
+    let (code, err) = ingest(&good, &far, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("far.ply") && err.contains("point 1") && err.contains("z 1.000e30"),
+        "{err}"
+    );
 }

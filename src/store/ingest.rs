@@ -148,6 +148,8 @@ impl Snap {
 
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
 const MAX_Z_EXTENT: f64 = 4096.0;
+/// Largest |z| ingest takes, CRS units (10,000 km in metres).
+const MAX_ABS_Z: f64 = 1e7;
 
 /// What ingest is asked to do.
 #[derive(Debug, Clone)]
@@ -1260,14 +1262,25 @@ impl Chunk {
         self.codes.clear();
         self.codes.reserve(c.len());
         for (i, p) in c.xyz.iter().enumerate() {
-            let code = grid.place_code(p[0], p[1]).map_err(|e| StoreError::Input {
+            let refuse = |msg: String| StoreError::Input {
                 epoch,
                 source: io::IoError::Parse {
                     path: path.to_path_buf(),
                     at: io::Location::Field(format!("point {}", first_index + i as u64)),
-                    msg: e.to_string(),
+                    msg,
                 },
-            })?;
+            };
+            let code = grid
+                .place_code(p[0], p[1])
+                .map_err(|e| refuse(e.to_string()))?;
+            // x and y are bounded by the grid's index; z by this (a corrupt value, where
+            // the store's 32-bit offsets would turn it into infinity).
+            if !(p[2].abs() <= MAX_ABS_Z) {
+                return Err(refuse(format!(
+                    "z {:.3e} lies beyond ±{MAX_ABS_Z:e} units: no point of a city does",
+                    p[2]
+                )));
+            }
             self.codes.push(code);
         }
         Ok(())
