@@ -727,3 +727,42 @@ fn stage_subcommands_refuse_a_folder_that_is_not_a_run() {
         "my precious report"
     );
 }
+
+/// A new run whose inputs cannot be read leaves no run folder behind, so the corrected
+/// command is not refused as "a run of other inputs".
+#[test]
+fn a_failed_first_detect_leaves_no_run_marker() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let lund = fixture("colmap-lund/bin");
+    let missing = dir.path().join("nomatch/*.ply");
+    let out_s = out.to_str().unwrap();
+    let first = citydiff(&[
+        "detect",
+        "--before",
+        missing.to_str().unwrap(),
+        "--after",
+        &lund,
+        "--out",
+        out_s,
+    ]);
+    assert_eq!(first.status.code(), Some(2));
+    assert!(!out.exists(), "the failed run left {}", out.display());
+    // The corrected inputs (here: another missing one) are judged on their own.
+    let other = dir.path().join("other.ply");
+    let second = citydiff(&[
+        "detect",
+        "--before",
+        other.to_str().unwrap(),
+        "--after",
+        &lund,
+        "--out",
+        out_s,
+    ]);
+    assert_eq!(second.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains("other.ply") && !err.contains("other inputs"),
+        "{err}"
+    );
+}

@@ -1495,7 +1495,9 @@ fn marker_differences(old: &RunMarker, new: &RunMarker) -> Vec<String> {
 /// The marker file of a run folder.
 pub const RUN_MARKER: &str = "citydiff-run.json";
 
-fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError> {
+/// Checks that `opts.out` holds this run or none; writes the marker of a new run. Returns
+/// whether it did (a new run).
+fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineError> {
     // Threads, memory and channel sizes do not change results: a resumed run may differ there.
     let mut same = cfg.clone();
     same.pipeline.threads = 0;
@@ -1528,7 +1530,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
                 ),
             });
         }
-        return Ok(());
+        return Ok(false);
     }
     if opts.out.exists() {
         // Empty, or only what `citydiff ingest --store OUT/store` and the stage subcommands
@@ -1546,7 +1548,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<(), PipelineError
             });
         }
     }
-    write_json(&path, &marker)
+    write_json(&path, &marker).map(|()| true)
 }
 
 /// Refuses an `--out` of the stage subcommands (`register`, `compare`, `stitch`) that is not
@@ -1605,7 +1607,8 @@ pub fn detect(
 ) -> Result<DetectReport, PipelineError> {
     // The thread pools first: a bad --threads is refused before anything is written.
     let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
-    check_run_dir(opts, cfg)?;
+    let out_existed = opts.out.exists();
+    let new_run = check_run_dir(opts, cfg)?;
     let run = RunDir::new(&opts.out);
     let mut timings = Vec::new();
     let t = Instant::now();
@@ -1616,7 +1619,18 @@ pub fn detect(
         let cap = io.staging_limit_bytes.unwrap_or(u64::MAX);
         io.staging_limit_bytes = Some(cap.min(DETECT_STAGING_BYTES));
         io.chunk_points = io.chunk_points.min(DETECT_CHUNK_POINTS);
-        crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress)?;
+        if let Err(e) = crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress) {
+            // A new run that could not read its inputs leaves nothing behind (ingest
+            // removes its own folder): not its marker, which would refuse the corrected
+            // command as "a run of other inputs", nor the folder it made.
+            if new_run {
+                let _ = std::fs::remove_file(opts.out.join(RUN_MARKER));
+                if !out_existed {
+                    let _ = std::fs::remove_dir(&opts.out);
+                }
+            }
+            return Err(e.into());
+        }
     }
     let store = Store::open(&store_dir)?;
     check_run_inputs(opts, &store)?;
