@@ -446,6 +446,27 @@ fn check_baseline_dir(dir: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Refuses to write `eval.json` over a file that is not an earlier evaluation's (a report
+/// of `eval` names its `method`): `--out` may name any folder.
+fn check_eval_target(path: &std::path::Path) -> anyhow::Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let ours = std::fs::read(path)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+        .is_some_and(|v| {
+            v.get("method").is_some_and(|m| m.is_string()) && v.get("points").is_some()
+        });
+    anyhow::ensure!(
+        ours,
+        "{} exists and is not an earlier evaluation's report: refusing to replace it; give \
+         --out another folder",
+        path.display()
+    );
+    Ok(())
+}
+
 /// Refuses to write a PNG over an existing file that is not a PNG (an input given by mistake),
 /// or over a folder; an earlier density map is replaced.
 fn check_png_target(path: &std::path::Path) -> anyhow::Result<()> {
@@ -707,6 +728,7 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
         }
         (None, Some(result)) => {
             let out = a.out.clone().unwrap_or_else(|| result.clone());
+            check_eval_target(&out.join(eval::REPORT_FILE))?;
             let report = eval::evaluate(&a.truth, result, &opts)?;
             report.write_json(&out.join(eval::REPORT_FILE))?;
             (report, out)

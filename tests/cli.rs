@@ -456,6 +456,33 @@ fn side_outputs_never_replace_user_files() {
         baseline(&b).status.success(),
         "an earlier baseline is replaced"
     );
+    // Scoring a result into --out replaces an earlier evaluation's eval.json only.
+    let score = |out: &Path| {
+        citydiff(&[
+            "eval",
+            "--truth",
+            city.to_str().unwrap(),
+            "--result",
+            b.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    std::fs::write(mine.join("eval.json"), "mine").unwrap();
+    let out = score(&mine);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not an earlier evaluation"));
+    assert_eq!(
+        std::fs::read_to_string(mine.join("eval.json")).unwrap(),
+        "mine"
+    );
+    let scores = dir.path().join("scores");
+    std::fs::create_dir_all(&scores).unwrap();
+    assert!(score(&scores).status.success());
+    assert!(
+        score(&scores).status.success(),
+        "an earlier evaluation is replaced"
+    );
 }
 
 /// `--config` before and after the subcommand is refused (clap kept the last one silently).

@@ -326,6 +326,12 @@ fn the_after_map_is_the_same_with_or_without_the_registered_cloud() {
     )
     .unwrap();
     let store = c.reference.join("store");
+    // An earlier stitch's registered cloud (of another configuration) does not stay behind.
+    std::fs::copy(
+        c.reference.join("after_registered.ply"),
+        run.join("after_registered.ply"),
+    )
+    .unwrap();
     stitch(&cfg, &run, &store, "stitch without after_registered.ply");
     assert!(!run.join("after_registered.ply").exists());
     let (own, shared) = (report_maps(&run), report_maps(&c.reference));

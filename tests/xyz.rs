@@ -242,6 +242,8 @@ fn bad_inputs_name_line_and_column() {
         1,
         &["header names 3 columns"],
     );
+    // CR-only line ends (old Mac) are named, not read as one point of many columns.
+    expect_line_err(b"1 2 3\r4 5 6\r7 8 9\r", "m.xyz", 1, &["carriage return"]);
     let mut long = vec![b'1'; citydiff::io::xyz::MAX_LINE_BYTES + 10];
     long.push(b'\n');
     expect_line_err(&long, "l.xyz", 1, &["longer than"]);

@@ -245,6 +245,16 @@ fn next_line<'a>(
     while matches!(buf.last(), Some(b'\n' | b'\r')) {
         buf.pop();
     }
+    // Old Mac line ends (CR alone) would make the whole file one line of many columns.
+    if buf.contains(&b'\r') {
+        return Err(IoError::Parse {
+            path: path.into(),
+            at: Location::Line(*line_no),
+            msg: "a carriage return inside the line: are its line ends CR alone (old Mac)? \
+                  Convert them to LF or CRLF"
+                .into(),
+        });
+    }
     match std::str::from_utf8(buf) {
         // A byte-order mark (Windows editors write one) is not part of the first field.
         Ok(s) if *line_no == 1 => Ok(Some(s.strip_prefix('\u{feff}').unwrap_or(s))),

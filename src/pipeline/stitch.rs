@@ -737,6 +737,19 @@ pub fn stitch(
                     counts.add(id, xyz)
                 })?;
                 written = Some(path);
+            } else {
+                // An earlier stitch's, of another warp: no output of this run.
+                let stale = root.join("after_registered.ply");
+                match std::fs::remove_file(&stale) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(crate::io::IoError::Write {
+                            path: stale,
+                            source: e,
+                        }
+                        .into())
+                    }
+                    _ => {}
+                }
             }
             let counts = html::MapCounts::new(store, &field, after_counts);
             Ok((written, counts, warnings))
