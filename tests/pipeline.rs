@@ -569,6 +569,15 @@ fn a_resume_refuses_inputs_that_changed() {
     assert_eq!(refused.status.code(), Some(2));
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("was ingested from"), "{err}");
+    // A new run over a store ingested by hand from other inputs is refused the same way, and
+    // leaves no marker that would refuse the corrected command.
+    let by_hand = dir.path().join("by-hand");
+    ok(ingest(c, &by_hand.join("store")), "ingest by hand");
+    let refused = run_args(&args(&by_hand));
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("was ingested from"), "{err}");
+    assert!(!by_hand.join("citydiff-run.json").exists());
     // The same paths with other bytes.
     let points = after.join("points3D.bin");
     let mut bytes = std::fs::read(&points).unwrap();

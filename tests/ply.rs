@@ -468,6 +468,18 @@ fn compound_crs_comments_round_trip() {
             );
         }
     }
+    // A vertical code the EPSG table lacks: the writer records the horizontal code only, and
+    // a comment naming one still reads, as its horizontal code (as before the compound form).
+    let mut partly_known = crs.clone();
+    partly_known.vertical_epsg = Some(99_999);
+    assert_eq!(
+        citydiff::io::ply::crs_comment(&partly_known).unwrap(),
+        "crs EPSG:2991"
+    );
+    let with = text.replacen("end_header", "comment crs EPSG:2991+99999\nend_header", 1);
+    let p = write(dir.path(), "u.ply", with.as_bytes());
+    let got = read_direct(&p).0.crs.unwrap();
+    assert_eq!((got.epsg, got.vertical_epsg), (Some(2991), None));
 }
 
 /// A track length decides the stable subset, so one that no `u32` holds (negative, too large,

@@ -832,11 +832,13 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
         .and(v.get(5..))
     {
         // `EPSG:H+V` (a compound CRS, as the writer records one) and checked codes through
-        // the parser; a plain code the EPSG table does not know is kept as the code.
+        // the parser; a code the EPSG table does not know is kept as the horizontal code
+        // (of `H+V`, the vertical one is dropped, as before the compound form).
         if let Ok(crs) = Crs::parse(v) {
             return Ok(crs);
         }
-        let code: u32 = code
+        let horizontal = code.split_once('+').map_or(code, |(h, _)| h);
+        let code: u32 = horizontal
             .trim()
             .parse()
             .map_err(|_| format!("bad EPSG code in crs comment: {v:?}"))?;
@@ -857,10 +859,17 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
 /// when the CRS has neither a code nor a WKT. Pass it in the `comments` of [`write_ply`] or
 /// [`PlyWriter::create`].
 pub fn crs_comment(crs: &Crs) -> Option<String> {
-    match (crs.epsg, crs.vertical_epsg) {
-        (Some(h), Some(v)) => return Some(format!("crs EPSG:{h}+{v}")),
-        (Some(h), None) => return Some(format!("crs EPSG:{h}")),
-        _ => {}
+    if let Some(h) = crs.epsg {
+        // The compound form only where the reader can take it back (both codes known to
+        // the EPSG table); otherwise the horizontal code, as before.
+        let compound = crs
+            .vertical_epsg
+            .map(|v| format!("EPSG:{h}+{v}"))
+            .filter(|t| Crs::parse(t).is_ok());
+        return Some(format!(
+            "crs {}",
+            compound.unwrap_or_else(|| format!("EPSG:{h}"))
+        ));
     }
     let wkt = crs.wkt.as_deref()?;
     let one_line: Vec<&str> = wkt.split_whitespace().collect();

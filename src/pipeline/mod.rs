@@ -1412,7 +1412,15 @@ fn check_run_inputs(opts: &DetectOptions, store: &Store) -> Result<(), PipelineE
         .epochs
         .iter()
         .flat_map(|e| &e.files)
-        .map(|f| InputFile::stat(f))
+        .map(|f| {
+            InputFile::stat(f).map_err(|e| PipelineError::Result {
+                path: f.clone(),
+                msg: format!(
+                    "this run's input file is gone or unreadable ({e}); a resume checks that its \
+                     inputs did not change since ingest read them"
+                ),
+            })
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let path = opts.out.join(RUN_MARKER);
     let mut marker: RunMarker = read_json_or(&path, |e| format!("unreadable run marker ({e})"))?;
@@ -1609,6 +1617,18 @@ pub fn detect(
     let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let out_existed = opts.out.exists();
     let new_run = check_run_dir(opts, cfg)?;
+    // A new run that could not read its inputs, or whose store (ingested by hand) is not of
+    // them, leaves nothing of its own behind (ingest removes its own folder): not its
+    // marker, which would refuse the corrected command as "a run of other inputs", nor the
+    // folder it made.
+    let abandon = || {
+        if new_run {
+            let _ = std::fs::remove_file(opts.out.join(RUN_MARKER));
+            if !out_existed {
+                let _ = std::fs::remove_dir(&opts.out);
+            }
+        }
+    };
     let run = RunDir::new(&opts.out);
     let mut timings = Vec::new();
     let t = Instant::now();
@@ -1620,20 +1640,12 @@ pub fn detect(
         io.staging_limit_bytes = Some(cap.min(DETECT_STAGING_BYTES));
         io.chunk_points = io.chunk_points.min(DETECT_CHUNK_POINTS);
         if let Err(e) = crate::store::ingest(&opts.before, &opts.after, &io, ingest_progress) {
-            // A new run that could not read its inputs leaves nothing behind (ingest
-            // removes its own folder): not its marker, which would refuse the corrected
-            // command as "a run of other inputs", nor the folder it made.
-            if new_run {
-                let _ = std::fs::remove_file(opts.out.join(RUN_MARKER));
-                if !out_existed {
-                    let _ = std::fs::remove_dir(&opts.out);
-                }
-            }
+            abandon();
             return Err(e.into());
         }
     }
-    let store = Store::open(&store_dir)?;
-    check_run_inputs(opts, &store)?;
+    let store = Store::open(&store_dir).inspect_err(|_| abandon())?;
+    check_run_inputs(opts, &store).inspect_err(|_| abandon())?;
     timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
     let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
     timings.push(("register".to_string(), reg.elapsed_s));
