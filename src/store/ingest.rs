@@ -489,18 +489,19 @@ fn open_inputs(
                 "is a vertical CRS only: give the horizontal CRS, or both as EPSG:H+V".into(),
             ));
         }
-        // The after epoch's CRS is only reprojected from: its WKT, where it reads, will do.
+        // The after epoch's CRS is only reprojected from: its WKT, where it reads, will do
+        // (parsed only when the code form does not).
         let wkt_reads =
-            epoch == Epoch::After && c.wkt.as_deref().is_some_and(|w| Crs::parse(w).is_ok());
-        if let Err(e) =
-            Crs::parse(&crs_text(c))
-                .map(drop)
-                .or_else(|e| if wkt_reads { Ok(()) } else { Err(e) })
-        {
-            return Err(refuse(format!(
-                "cannot be used ({e}); fix or remove the file's CRS record (--crs gives a CRS to \
-                 inputs without one)"
-            )));
+            || epoch == Epoch::After && c.wkt.as_deref().is_some_and(|w| Crs::parse(w).is_ok());
+        match Crs::parse(&crs_text(c)) {
+            Err(_) if wkt_reads() => {}
+            Err(e) => {
+                return Err(refuse(format!(
+                    "cannot be used ({e}); fix or remove the file's CRS record (--crs gives a CRS \
+                     to inputs without one)"
+                )))
+            }
+            Ok(_) => {}
         }
     }
     let (ra, crs, from) = match (&cb, &ca) {
