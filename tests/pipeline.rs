@@ -300,6 +300,23 @@ fn stage_commands_recompute_under_another_configuration() {
     ]);
     assert_eq!(refused.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&refused.stderr).contains("run `citydiff register`"));
+    // A stitch under a configuration of another [tiling] reports the store's, which it used.
+    let tiling = dir.path().join("tiling.toml");
+    std::fs::write(
+        &tiling,
+        std::fs::read_to_string(&tau3).unwrap()
+            + "[tiling]\ntile_size_m = 100.0\nbuffer_m = 20.0\n",
+    )
+    .unwrap();
+    stitch(&tiling, &run, &run.join("store"), "stitch, another tiling");
+    assert_same_outputs(&run, &fresh);
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let t = &report["parameters"]["tiling"];
+    assert_eq!(
+        (t["tile_size_m"].as_f64(), t["buffer_m"].as_f64()),
+        (Some(150.0), Some(30.0))
+    );
 }
 
 /// The maps' PNGs in a report page, in order.

@@ -302,7 +302,9 @@ pub struct RunReport<'a> {
     pub crs: Option<String>,
     pub crs_name: Option<String>,
     pub input_points: Vec<(Epoch, u64)>,
-    pub parameters: &'a Config,
+    /// The configuration, with `[tiling]` the store's grid (the one used, whatever the
+    /// configuration given to a later stage says).
+    pub parameters: Config,
     /// Wall time per stage of this process, seconds.
     pub timings: Vec<(String, f64)>,
     pub stages: Vec<StageSummary>,
@@ -358,7 +360,21 @@ impl<'a> RunReport<'a> {
             crs: m.crs.clone(),
             crs_name: m.crs_name.clone(),
             input_points: m.epochs.iter().map(|e| (e.epoch, e.input_count)).collect(),
-            parameters: cfg,
+            parameters: {
+                let mut p = cfg.clone();
+                let g = &m.grid;
+                // Only where they differ: metres to units and back need not be exact.
+                if crate::tiling::Grid::from_config(cfg, g.unit_m)
+                    .ok()
+                    .as_ref()
+                    != Some(g)
+                {
+                    p.tiling.tile_size_m = g.tile_size * g.unit_m;
+                    p.tiling.buffer_m = g.buffer * g.unit_m;
+                    p.tiling.origin_m = [g.origin[0] * g.unit_m, g.origin[1] * g.unit_m];
+                }
+                p
+            },
             timings: timings.to_vec(),
             stages: opts.stages.clone(),
             summary,

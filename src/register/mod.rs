@@ -50,6 +50,15 @@ pub enum RegisterError {
     TooFewPoints { epoch: &'static str, count: usize },
     #[error("register: bad tile extent {0:?}")]
     BadTile(TileSpec),
+    /// The optimiser left a parameter or the loss non-finite (a learning rate far too large,
+    /// for instance); the tile fails rather than writing a warp nothing can apply.
+    #[error("register: the {optimizer} optimiser diverged ({what} is not finite){hint}")]
+    Diverged {
+        optimizer: &'static str,
+        what: &'static str,
+        /// What to change, with its leading separator; empty where no setting is to blame.
+        hint: String,
+    },
 }
 
 /// A tile's core bounds and buffer, world metres (xy).
@@ -381,6 +390,31 @@ pub fn register_tile(
         _ => prob.evaluate(&zero, None).total(),
     };
     let loss_final = history.last().map(|h| h.loss).unwrap_or(loss_rigid);
+    let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
+    let non_finite = if !finite(&[loss_rigid, loss_final]) {
+        Some("the loss")
+    } else if !(finite(&warp.sigmas)
+        && warp.centers.iter().all(|c| finite(c))
+        && warp.weights.iter().all(|w| finite(w)))
+    {
+        Some("a warp parameter")
+    } else {
+        None
+    };
+    if let Some(what) = non_finite {
+        let hint = match cfg.optimizer {
+            Optimizer::Direct | Optimizer::Pointnet => format!(
+                "; lower register.learning_rate (now {:e})",
+                cfg.learning_rate
+            ),
+            Optimizer::Fast | Optimizer::None => String::new(),
+        };
+        return Err(RegisterError::Diverged {
+            optimizer: cfg.optimizer.name(),
+            what,
+            hint,
+        });
+    }
     Ok(TileWarp {
         version: WARP_FORMAT_VERSION,
         tile: *tile,

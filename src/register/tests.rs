@@ -313,3 +313,42 @@ fn serde_round_trip_and_bad_tiles() {
         })
     ));
 }
+
+#[test]
+fn a_diverged_optimiser_is_an_error_not_a_warp() {
+    let o = [0.0, 0.0];
+    let before = town(o, 80.0, 3000, 1);
+    let after = town(o, 80.0, 3000, 2);
+    let tile = TileSpec {
+        core_min: o,
+        core_max: [60.0, 60.0],
+        buffer_m: 10.0,
+    };
+    let c = RegisterConfig {
+        learning_rate: 1e300,
+        steps: 20,
+        ..cfg(Optimizer::Direct)
+    };
+    let err = register_tile(&cloud(&before), &cloud(&after), &tile, &c).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            RegisterError::Diverged {
+                optimizer: "direct",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(
+        err.to_string()
+            .contains("register.learning_rate (now 1e300)"),
+        "{err}"
+    );
+    // The same tile at the paper's rate registers.
+    let c = RegisterConfig {
+        steps: 20,
+        ..cfg(Optimizer::Direct)
+    };
+    assert!(register_tile(&cloud(&before), &cloud(&after), &tile, &c).is_ok());
+}
