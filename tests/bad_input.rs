@@ -351,3 +351,74 @@ fn ingest_refuses_a_crs_the_store_cannot_record() {
         "{err}"
     );
 }
+
+/// `--crs` is for inputs without a CRS: where an input names its own, ingest reads it in that
+/// one and says so (in its output and the store's warnings) rather than dropping the flag
+/// silently.
+#[test]
+fn a_crs_flag_an_input_overrides_is_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let ply = |name: &str, header: &str| {
+        let p = dir.path().join(name);
+        let pts: String = (0..50)
+            .map(|i| format!("{} {} {}\n", i as f64 * 0.5, (i % 7) as f64, 1.0))
+            .collect();
+        std::fs::write(
+            &p,
+            format!(
+                "ply\nformat ascii 1.0\n{header}element vertex 50\nproperty float x\n\
+                 property float y\nproperty float z\nend_header\n{pts}"
+            ),
+        )
+        .unwrap();
+        p
+    };
+    let own = ply("own.ply", "comment crs EPSG:2154\n");
+    let bare = ply("bare.ply", "");
+    let ingest = |before: &Path, after: &Path, store: &str| {
+        let store = dir.path().join(store);
+        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .args(["ingest", "--crs", "EPSG:2154"])
+            .arg("--before")
+            .arg(before)
+            .arg("--after")
+            .arg(after)
+            .arg("--store")
+            .arg(&store)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(0), "{out:?}");
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        let manifest = std::fs::read_to_string(store.join("manifest.json")).unwrap();
+        (text, manifest)
+    };
+    // The same CRS as the flag: nothing to say.
+    let (text, manifest) = ingest(&own, &bare, "same");
+    assert!(
+        !text.contains("was not used") && !manifest.contains("was not used"),
+        "{text}"
+    );
+    // A flag of another CRS than the after file's (the before file has none and takes it).
+    let oregon = ply("oregon.ply", "");
+    let text = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args(["ingest", "--crs", "EPSG:2992"])
+        .arg("--before")
+        .arg(&oregon)
+        .arg("--after")
+        .arg(&own)
+        .arg("--store")
+        .arg(dir.path().join("other"))
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&text.stdout).into_owned() + &String::from_utf8_lossy(&text.stderr);
+    assert!(
+        text.contains("was not used for the after epoch") && text.contains("own.ply"),
+        "{text}"
+    );
+    assert!(
+        !text.contains("was not used for the before epoch"),
+        "{text}"
+    );
+}

@@ -419,7 +419,7 @@ pub fn ingest(
         store = %store.display(),
         "stage started"
     );
-    let (readers, store_crs, reprojected) = open_inputs(before, after, opts)?;
+    let (readers, store_crs, reprojected, notes) = open_inputs(before, after, opts)?;
     let unit_m = store_crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
     grid.validate_buffer(&opts.radii)?;
@@ -433,6 +433,7 @@ pub fn ingest(
             &grid,
             store_crs.as_ref(),
             &reprojected,
+            notes,
             opts,
             progress,
         )?;
@@ -448,8 +449,9 @@ pub fn ingest(
     Ok(report)
 }
 
-/// Opens both inputs with the CRS rules of [`ingest`]; returns the readers, the store's CRS
-/// and, per epoch, the CRS it was reprojected from.
+/// Opens both inputs with the CRS rules of [`ingest`]; returns the readers, the store's CRS,
+/// per epoch, the CRS it was reprojected from, and warnings for the store (a `--crs` that an
+/// input's own CRS overrides).
 #[allow(clippy::type_complexity)]
 fn open_inputs(
     before: &Path,
@@ -460,6 +462,7 @@ fn open_inputs(
         [(PathBuf, Box<dyn PointReader>); 2],
         Option<Crs>,
         [Option<Crs>; 2],
+        Vec<String>,
     ),
     StoreError,
 > {
@@ -472,6 +475,20 @@ fn open_inputs(
     let rb = io::open(before, &read).map_err(input(Epoch::Before))?;
     let ra = io::open(after, &read).map_err(input(Epoch::After))?;
     let (cb, ca) = (rb.info().crs.clone(), ra.info().crs.clone());
+    // `--crs` (input.crs) is for inputs without a CRS: one whose file names another is read
+    // in its own, and the user told so.
+    let mut notes = Vec::new();
+    if let Some(given) = &opts.crs {
+        for (epoch, path, c) in [(Epoch::Before, before, &cb), (Epoch::After, after, &ca)] {
+            if let Some(c) = c.as_ref().filter(|c| !c.same_as(given)) {
+                notes.push(format!(
+                    "--crs (input.crs) {given} was not used for the {epoch} epoch: {} carries \
+                     its own CRS, {c}",
+                    path.display()
+                ));
+            }
+        }
+    }
     // The store records its CRS as text that `Store::open` parses again, and the other
     // epoch is reprojected from its own: a CRS that text cannot give back (a WKT this crate
     // cannot read, an unknown code, a vertical CRS alone) would leave a store no command
@@ -547,6 +564,7 @@ fn open_inputs(
         [(before.to_path_buf(), rb), (after.to_path_buf(), ra)],
         crs,
         [None, from],
+        notes,
     ))
 }
 
@@ -717,6 +735,7 @@ fn build(
     grid: &Grid,
     crs: Option<&Crs>,
     reprojected: &[Option<Crs>; 2],
+    notes: Vec<String>,
     opts: &IngestOptions,
     progress: &(dyn Fn(&IngestProgress) + Sync),
 ) -> Result<(IngestReport, u64), StoreError> {
@@ -842,7 +861,7 @@ fn build(
     // Per-epoch manifests and reports: each epoch's entries in tile order.
     let mut epochs = Vec::new();
     let mut reports = Vec::new();
-    let mut warnings = Vec::new();
+    let mut warnings = notes;
     let mut per_epoch: [Vec<Option<TileEntry>>; 2] =
         [vec![None; order.len()], vec![None; order.len()]];
     for (i, id) in order.iter().enumerate() {
