@@ -62,12 +62,13 @@ pub enum TilingError {
     #[error("tile size {tile_size_m} m must be a positive, finite number of metres")]
     TileSize { tile_size_m: f64 },
     #[error(
-        "buffer {buffer_m} m must be at least 0 and below half a tile ({half_m} m): lower --buffer-m or raise --tile-size-m"
+        "buffer {buffer_m} m must be at least 0 and below half a tile ({half_m} m): lower tiling.buffer_m or raise tiling.tile_size_m (ingest: --buffer-m, --tile-size-m)"
     )]
     BufferTooLarge { buffer_m: f64, half_m: f64 },
     #[error(
         "buffer {buffer_m} m is below {name} = {radius_m} m, the largest neighbourhood radius of the later stages: \
-         raise --buffer-m to at least {radius_m} (and --tile-size-m above twice that) or lower {name}"
+         raise tiling.buffer_m to at least {radius_m} (and tiling.tile_size_m above twice that) \
+         or lower {name} (ingest: --buffer-m, --tile-size-m)"
     )]
     BufferTooSmall {
         buffer_m: f64,
@@ -76,7 +77,7 @@ pub enum TilingError {
     },
     #[error(
         "a buffered tile of {extent} CRS units is too large for millimetre positions in 32-bit floats \
-         (at most {MAX_BUFFERED_EXTENT}): lower --tile-size-m"
+         (at most {MAX_BUFFERED_EXTENT}): lower tiling.tile_size_m (ingest: --tile-size-m)"
     )]
     TooLarge { extent: f64 },
     #[error("grid origin {origin:?} and unit {unit_m} m must be finite (unit positive)")]

@@ -162,6 +162,48 @@ fn pts_count_line_and_intensity() {
     assert_eq!(c.color.unwrap()[1], [1, 2, 3]);
 }
 
+/// A PTS count line is checked: a file of fewer or more points than it declares is refused
+/// (truncated or corrupt), and a file of several scans, each after its own count line, reads.
+#[test]
+fn pts_counts_are_checked_and_scans_follow_each_other() {
+    let dir = tempfile::tempdir().unwrap();
+    let scans = "2\n1 2 3 0 10 20 30\n4 5 6 1 1 2 3\n\n1\n7 8 9 2 4 5 6\n";
+    let p = write(dir.path(), "scans.pts", scans);
+    for chunk in [1, 2, 10] {
+        let (_, c) = read(&p, None, chunk).unwrap();
+        assert_eq!(
+            c.xyz,
+            vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]]
+        );
+        assert_eq!(c.point_id, vec![0, 1, 2]);
+    }
+    let message = |text: &str| {
+        let p = write(dir.path(), "bad.pts", text);
+        match read(&p, None, 1) {
+            Err(IoError::Parse { path, at, msg }) => {
+                assert!(path.ends_with("bad.pts"));
+                (at, msg)
+            }
+            other => panic!("{text:?}: {other:?}"),
+        }
+    };
+    let (at, msg) = message("3\n1 2 3 0 10 20 30\n4 5 6 1 1 2 3\n");
+    assert_eq!(at, Location::Line(3));
+    assert!(
+        msg.contains("ends after 2 of the 3 points") && msg.contains("line 1"),
+        "{msg}"
+    );
+    let (at, msg) = message("1\n1 2 3 0 10 20 30\n4 5 6 1 1 2 3\n");
+    assert_eq!(at, Location::Line(3));
+    assert!(msg.contains("more points than the 1"), "{msg}");
+    let (at, msg) = message("2\n1 2 3 0 10 20 30\n1\n4 5 6 1 1 2 3\n");
+    assert_eq!(at, Location::Line(3));
+    assert!(msg.contains("after 1 of the 2 points"), "{msg}");
+    let (at, msg) = message(&format!("{}\n1 2 3 0 10 20 30\n", "9".repeat(300)));
+    assert_eq!(at, Location::Line(1));
+    assert!(msg.contains("is not a point count"), "{msg}");
+}
+
 #[test]
 fn column_spec_with_skips_ids_and_track_lengths() {
     let dir = tempfile::tempdir().unwrap();

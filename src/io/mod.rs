@@ -12,7 +12,7 @@
 //! | PLY ascii / binary LE / binary BE | yes | binary LE | [`ply`] |
 //! | LAS 1.0–1.4, LAZ | yes | yes (extra bytes) | [`las`] |
 //! | PCD ascii / binary / binary_compressed | yes | no | [`pcd`] |
-//! | XYZ / CSV text | yes | no | [`xyz`] |
+//! | XYZ / CSV / TXT / PTS text | yes | no | [`xyz`] |
 //!
 //! Writers write to a temporary file beside the target and rename it into place, so an output
 //! is either complete or absent ([`write_atomic`]).
@@ -115,7 +115,7 @@ pub enum IoError {
         source: std::io::Error,
     },
     #[error(
-        "unknown point cloud format (expected a COLMAP model folder, .ply, .las, .laz, .pcd, .xyz, .txt or .csv): {path}"
+        "unknown point cloud format (expected a COLMAP model folder, .ply, .las, .laz, .pcd, .xyz, .pts, .txt or .csv): {path}"
     )]
     UnknownFormat { path: PathBuf },
     #[error("no files match {pattern}")]

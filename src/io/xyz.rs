@@ -25,8 +25,10 @@
 //!   [`COLOR_SAMPLE_LINES`] data lines exceeds 255 the file is taken as 16-bit (as PDAL's text
 //!   writer produces) and every value is shifted right by 8; otherwise later values above 255
 //!   are clamped. Values above 65535 are errors.
-//! * **PTS**: a first line holding a single integer (the point count) is skipped, and in a
-//!   `.pts` file intensity in Leica's -2048..2047 range is mapped to 0..65535 (`(v + 2048) * 16`).
+//! * **PTS**: a first line holding a single integer is the point count of a scan; the scan
+//!   must hold exactly that many points (fewer: truncated; more: corrupt; both are errors), and
+//!   a file of several scans gives each its own count line. In a `.pts` file intensity in
+//!   Leica's -2048..2047 range is mapped to 0..65535 (`(v + 2048) * 16`).
 //!
 //! Errors name the file, the line and the column: a wrong number of fields, a field that is
 //! not a number, a value out of range for its column, a non-finite coordinate, non-UTF-8
@@ -212,6 +214,21 @@ pub struct XyzReader {
     next_id: u64,
     pts_intensity: bool,
     done: bool,
+    /// The scan whose count line was read last (PTS): its points are checked against it.
+    scan: Option<Scan>,
+}
+
+/// A count line and the points read after it so far.
+#[derive(Debug, Clone, Copy)]
+struct Scan {
+    line: u64,
+    declared: u64,
+    read: u64,
+}
+
+/// A line holding one unsigned integer alone: a PTS count line.
+fn is_count_line(t: &str) -> bool {
+    !t.is_empty() && t.bytes().all(|b| b.is_ascii_digit())
 }
 
 /// One line from the reader: `None` at the end of the file.
@@ -299,6 +316,7 @@ impl XyzReader {
         let mut header: Option<(u64, String)> = None;
         let mut first: Option<(u64, String)> = None;
         let mut seen_content = false;
+        let mut scan = None;
         while let Some(l) = next_line(&mut reader, &mut line, &mut line_no, path)? {
             let t = l.trim();
             if t.is_empty() {
@@ -313,12 +331,13 @@ impl XyzReader {
             let d = Delim::detect(t);
             let fields = d.split(t);
             let numeric = fields.iter().all(|f| parse_num(f, d).is_some());
-            if !seen_content
-                && fields.len() == 1
-                && numeric
-                && t.bytes().all(|b| b.is_ascii_digit())
-            {
+            if !seen_content && is_count_line(t) {
                 // PTS point count line.
+                scan = Some(Scan {
+                    line: line_no,
+                    declared: count_of(t).map_err(|m| perr(line_no, m))?,
+                    read: 0,
+                });
                 seen_content = true;
                 continue;
             }
@@ -528,7 +547,60 @@ impl XyzReader {
             next_id: 0,
             pts_intensity: is_pts,
             done,
+            scan,
         })
+    }
+
+    /// One data line (or, after a count line, the next scan's count line) onto `buf`.
+    fn take_line(&mut self, buf: &mut Cloud, text: &str, line_no: u64) -> Result<(), IoError> {
+        let err = |msg: String| IoError::Parse {
+            path: self.info.path.clone(),
+            at: Location::Line(line_no),
+            msg,
+        };
+        if let Some(scan) = self.scan.as_mut() {
+            if is_count_line(text) {
+                // A file of several scans (Leica PTS): each opens with its count line.
+                if scan.read != scan.declared {
+                    return Err(err(format!(
+                        "a count line after {} of the {} points that the count line of line {} declares",
+                        scan.read, scan.declared, scan.line
+                    )));
+                }
+                *scan = Scan {
+                    line: line_no,
+                    declared: count_of(text).map_err(err)?,
+                    read: 0,
+                };
+                return Ok(());
+            }
+            if scan.read == scan.declared {
+                return Err(err(format!(
+                    "more points than the {} that the count line of line {} declares",
+                    scan.declared, scan.line
+                )));
+            }
+            scan.read += 1;
+        }
+        self.push_line(buf, text, line_no)?;
+        self.next_id += 1;
+        Ok(())
+    }
+
+    /// At the end of the file: the last scan holds the points its count line declares.
+    fn check_end(&self) -> Result<(), IoError> {
+        match self.scan {
+            Some(scan) if scan.read != scan.declared => Err(IoError::Parse {
+                path: self.info.path.clone(),
+                at: Location::Line(self.line_no),
+                msg: format!(
+                    "the file ends after {} of the {} points that the count line of line {} \
+                     declares (truncated?)",
+                    scan.read, scan.declared, scan.line
+                ),
+            }),
+            _ => Ok(()),
+        }
     }
 
     /// Parses one data line onto `buf`.
@@ -689,6 +761,12 @@ impl XyzReader {
     }
 }
 
+/// The point count of a count line (digits only).
+fn count_of(t: &str) -> Result<u64, String> {
+    t.parse::<u64>()
+        .map_err(|_| format!("count line {} is not a point count", shorten(t)))
+}
+
 /// Parses a number; unless `,` is the delimiter, a decimal comma is accepted too.
 fn parse_num(tok: &str, delim: Delim) -> Option<f64> {
     match tok.parse::<f64>() {
@@ -723,8 +801,7 @@ impl PointReader for XyzReader {
             let Some((no, text)) = self.pending.pop_front() else {
                 break;
             };
-            self.push_line(buf, &text, no)?;
-            self.next_id += 1;
+            self.take_line(buf, &text, no)?;
         }
         while buf.len() < max_points && !self.done {
             let mut line = std::mem::take(&mut self.line);
@@ -744,17 +821,16 @@ impl PointReader for XyzReader {
                     if t.is_empty() || is_comment(t) {
                         Ok(())
                     } else {
-                        let r = self.push_line(buf, t, self.line_no);
-                        if r.is_ok() {
-                            self.next_id += 1;
-                        }
-                        r
+                        self.take_line(buf, t, self.line_no)
                     }
                 }
                 Err(e) => Err(e),
             };
             self.line = line;
             result?;
+        }
+        if self.done && self.pending.is_empty() {
+            self.check_end()?;
         }
         Ok(buf.len())
     }
