@@ -1057,3 +1057,51 @@ fn mutated_files_never_panic() {
     }
     assert!(outcomes[0] > 100 && outcomes[1] > 10, "{outcomes:?}");
 }
+
+/// Header lines with words their keyword does not take, malformed text instances of an element
+/// stored before the vertices, and a header whose faces alone overrun the file are refused,
+/// naming the line and what is wrong.
+#[test]
+fn header_junk_and_bad_elements_before_the_vertices_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let ascii = String::from_utf8(ply(Enc::Ascii, BASIC, &basic_rows(4), 2, 0)).unwrap();
+    let path = write(dir.path(), "good.ply", ascii.as_bytes());
+    assert_eq!(read_direct(&path).1.len(), 4);
+    let err = |name: &str, text: &str| {
+        let e = open_err(&write(dir.path(), name, text.as_bytes()));
+        let msg = e.to_string();
+        assert!(msg.contains(name), "{msg}");
+        msg
+    };
+    for (from, to, line) in [
+        ("format ascii 1.0", "format ascii 1.0 extra", 2),
+        ("element vertex 4", "element vertex 4 4", 7),
+        ("property float x", "property float x y", 8),
+        ("end_header", "end_header junk", 19),
+    ] {
+        let msg = err("junk.ply", &ascii.replacen(from, to, 1));
+        assert!(
+            msg.contains(&format!("line {line}")) && msg.contains("at the end of the"),
+            "{to}: {msg}"
+        );
+    }
+    // The faces stored before the vertices: each line must be a count and that many indices.
+    let body_at = ascii.find("end_header\n").unwrap() + "end_header\n".len();
+    let (head, body) = ascii.split_at(body_at);
+    let first_face = body.lines().next().unwrap().to_string();
+    for bad in ["3 0 1", "3 0 1 2 7", "3 0 x 2", "-1"] {
+        let text = format!("{head}{}", body.replacen(&first_face, bad, 1));
+        let msg = err("faces.ply", &text);
+        assert!(
+            msg.contains("line 20") && msg.contains("element face (line 5)"),
+            "{bad}: {msg}"
+        );
+    }
+    // A face count that overruns the file is blamed on the faces, not on the vertices alone.
+    let liar = ascii.replacen("element face 2", "element face 99999999", 1);
+    let msg = err("liar.ply", &liar);
+    assert!(
+        msg.contains("after 99999999 face (line 5)") && msg.contains("announces 4 vertices"),
+        "{msg}"
+    );
+}

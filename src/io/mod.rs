@@ -608,3 +608,15 @@ where
     }
     result.map_err(werr)
 }
+
+/// `s` cut to 40 bytes (at a character boundary) with `...`, for a message quoting input.
+pub(crate) fn shorten(s: &str) -> String {
+    if s.len() <= 40 {
+        return s.to_string();
+    }
+    let mut end = 37;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}...", &s[..end])
+}

@@ -63,7 +63,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use super::{CloudInfo, Format, IoError, Location, PointReader};
+use super::{shorten, CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType, Schema};
 use crate::crs::Crs;
 
@@ -920,6 +920,17 @@ fn parse_header<R: BufRead>(lines: &mut LineReader<R>, path: &Path) -> Result<He
             .map_err(|_| perr(no, "header line is not valid UTF-8".into()))?;
         let mut tok = text.split_ascii_whitespace();
         let Some(keyword) = tok.next() else { continue };
+        // A line of more words than its keyword takes is not one a reader can trust.
+        let end = |tok: &mut std::str::SplitAsciiWhitespace<'_>| match tok.next() {
+            None => Ok(()),
+            Some(w) => Err(perr(
+                no,
+                format!(
+                    "unexpected {:?} at the end of the {keyword} line",
+                    shorten(w)
+                ),
+            )),
+        };
         // `keyword` is the first ASCII-whitespace-separated token, so this slice is safe.
         let rest = |kw: &str| {
             let t = text.trim_start_matches(|c: char| c.is_ascii_whitespace());
@@ -945,6 +956,7 @@ fn parse_header<R: BufRead>(lines: &mut LineReader<R>, path: &Path) -> Result<He
                         ))
                     }
                 }
+                end(&mut tok)?;
                 encoding = Some(enc);
             }
             "comment" => {
@@ -968,6 +980,7 @@ fn parse_header<R: BufRead>(lines: &mut LineReader<R>, path: &Path) -> Result<He
                 let count: u64 = count
                     .parse()
                     .map_err(|_| perr(no, format!("bad element count {count:?}")))?;
+                end(&mut tok)?;
                 if name == "vertex" && elements.iter().any(|e| e.name == name) {
                     return Err(perr(no, "second vertex element".into()));
                 }
@@ -1000,6 +1013,7 @@ fn parse_header<R: BufRead>(lines: &mut LineReader<R>, path: &Path) -> Result<He
                 let Some(name) = tok.next() else {
                     return Err(perr(no, "property without a name".into()));
                 };
+                end(&mut tok)?;
                 if el.props.iter().any(|p| p.name == name) {
                     return Err(perr(no, format!("duplicate property {name:?}")));
                 }
@@ -1009,7 +1023,10 @@ fn parse_header<R: BufRead>(lines: &mut LineReader<R>, path: &Path) -> Result<He
                     line: no,
                 });
             }
-            "end_header" => break,
+            "end_header" => {
+                end(&mut tok)?;
+                break;
+            }
             other => return Err(perr(no, format!("unknown header keyword {other:?}"))),
         }
     }
@@ -1212,14 +1229,19 @@ impl PlyReader {
 
         // A header that promises more than the file holds fails here, before any allocation.
         let lie = |need: u128| {
+            let earlier: String = before
+                .iter()
+                .filter(|e| e.count > 0)
+                .map(|e| format!(" after {} {} (line {})", e.count, e.name, e.line))
+                .collect();
             IoError::Truncated {
-            path: path.into(),
-            at: Location::Byte(file_len),
-            what: format!(
-                "the header announces {count} vertices (line {}), which need at least {need} bytes, but only {remaining} bytes follow the header",
-                vertex.line
-            ),
-        }
+                path: path.into(),
+                at: Location::Byte(file_len),
+                what: format!(
+                    "{declared}{earlier}, which need at least {need} bytes, but only {remaining} \
+                     bytes follow the header"
+                ),
+            }
         };
         let need: u128 = match header.encoding {
             Encoding::Ascii => {
@@ -1356,6 +1378,11 @@ fn skip_ascii_element(
         match lines.next_line() {
             Ok(Some(l)) => {
                 if !l.iter().all(u8::is_ascii_whitespace) {
+                    check_ascii_instance(l, el).map_err(|msg| IoError::Parse {
+                        path: path.into(),
+                        at: Location::Line(no),
+                        msg: format!("element {} (line {}): {msg}", el.name, el.line),
+                    })?;
                     left -= 1;
                 }
             }
@@ -1375,6 +1402,50 @@ fn skip_ascii_element(
         }
     }
     Ok(())
+}
+
+/// Checks one text instance of `el` against its properties: a valid value per scalar, a
+/// count and that many items per list, and nothing after them.
+fn check_ascii_instance(line: &[u8], el: &ElementDecl) -> Result<(), String> {
+    let text = std::str::from_utf8(line).map_err(|_| "not valid UTF-8 text".to_string())?;
+    let mut tok = text.split_ascii_whitespace();
+    fn value<'a>(
+        tok: &mut std::str::SplitAsciiWhitespace<'a>,
+        ty: ScalarType,
+        name: &str,
+    ) -> Result<&'a str, String> {
+        let t = tok
+            .next()
+            .ok_or_else(|| format!("the line ends before property {name}"))?;
+        let mut scratch = [0u8; 8];
+        encode_token(t, ty, &mut scratch[..ty.size()])
+            .map_err(|m| format!("property {name}: {m}"))?;
+        Ok(t)
+    }
+    for p in &el.props {
+        match p.kind {
+            PropKind::Scalar(ty) => {
+                value(&mut tok, ty, &p.name)?;
+            }
+            PropKind::List { count, item } => {
+                let n: u64 = value(&mut tok, count, &p.name)?
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| *v >= 0.0)
+                    .map(|v| v as u64)
+                    .ok_or_else(|| {
+                        format!("property {name}: negative list count", name = p.name)
+                    })?;
+                for _ in 0..n {
+                    value(&mut tok, item, &p.name)?;
+                }
+            }
+        }
+    }
+    match tok.next() {
+        None => Ok(()),
+        Some(t) => Err(format!("{:?} after the last property", shorten(t))),
+    }
 }
 
 /// Walks past one binary element; list elements are read instance by instance.

@@ -47,7 +47,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
 
-use super::{CloudInfo, Format, IoError, Location, PointReader};
+use super::{shorten, CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType, Schema};
 
 /// Data lines sampled at open for the colour rule (at most 4 MiB of text).
@@ -774,17 +774,6 @@ fn parse_num(tok: &str, delim: Delim) -> Option<f64> {
         Err(_) if delim != Delim::Comma && tok.contains(',') => tok.replace(',', ".").parse().ok(),
         Err(_) => None,
     }
-}
-
-fn shorten(s: &str) -> String {
-    if s.len() <= 40 {
-        return s.to_string();
-    }
-    let mut end = 37;
-    while !s.is_char_boundary(end) {
-        end -= 1;
-    }
-    format!("{}...", &s[..end])
 }
 
 impl PointReader for XyzReader {
