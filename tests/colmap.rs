@@ -954,3 +954,41 @@ fn pose_reader_gives_the_models_images_and_refuses_the_same() {
         "want images.txt, {place}, bad X in: {e}"
     );
 }
+
+/// A text model cut after whole images is refused as a truncated `images.txt` (its header
+/// declares more), by the loader and the streaming reader, not blamed on the track in
+/// `points3D.txt` that names a lost image; a model folder without its points is refused by
+/// `io::open` as a model, not read as a folder of text tiles.
+#[test]
+fn truncated_images_and_a_model_without_points_are_named() {
+    let d = copy_model(&maupertuis());
+    let images = d.path().join("images.txt");
+    edit_text(&images, |s| {
+        // Keep the header and the first image's two lines.
+        s.split_inclusive('\n').take(6).collect()
+    });
+    assert_model_fails(
+        d.path(),
+        "images.txt",
+        "line 6",
+        "1 images where its header (line 4) declares 4",
+    );
+    let e = stream_all(d.path(), 100).unwrap_err().to_string();
+    assert!(e.contains("images.txt") && e.contains("truncated"), "{e}");
+    let cameras = d.path().join("cameras.txt");
+    edit_text(&cameras, |s| {
+        s.replace("# Number of cameras: 1", "# Number of cameras: 2")
+    });
+    assert_model_fails(d.path(), "cameras.txt", "declares 2", "1 cameras");
+
+    let d = copy_model(&maupertuis());
+    std::fs::remove_file(d.path().join("points3D.txt")).unwrap();
+    let e = match io::open(d.path(), &io::ReadOptions::default()) {
+        Ok(_) => panic!("a model without points opened"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        e.contains("points3D.txt") && e.contains("no points3D.bin or points3D.txt"),
+        "{e}"
+    );
+}

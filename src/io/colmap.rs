@@ -27,7 +27,10 @@
 //! naming an image that is not in `images` or a keypoint index past that image's keypoints,
 //! non-UTF-8 text and malformed lines. A 2-D observation naming a 3-D point that is not in
 //! `points3D` is *not* an error (COLMAP accepts it, and filtered exports produce it): it is
-//! counted in [`ModelSummary::dangling_observations`].
+//! counted in [`ModelSummary::dangling_observations`]. A `cameras.txt` or `images.txt` holding
+//! fewer records than its header's `# Number of ...: N` comment is truncated and refused as
+//! such (not blamed on the file naming what it lost); `points3D.txt` is not held to its
+//! header's count, which filtered exports leave as it was.
 //!
 //! [`ColmapPointReader`] checks the same things for the points it streams (with the image ids
 //! and keypoint counts gathered from `images` when it opens, without keeping the keypoints),
@@ -93,6 +96,22 @@ const NO_POINT3D: u64 = u64::MAX;
 /// Whether `dir` holds a COLMAP sparse model (`points3D.bin` or `points3D.txt`).
 pub fn is_model_dir(dir: &Path) -> bool {
     dir.join(POINTS_BIN).is_file() || dir.join(POINTS_TXT).is_file()
+}
+
+/// Whether `dir` holds any file of a COLMAP model (`cameras`, `images` or `points3D`, `.bin`
+/// or `.txt`): a folder [`crate::io::open`] reads as a model, refusing one whose points are
+/// missing, never as a folder of text tiles.
+pub fn has_model_files(dir: &Path) -> bool {
+    [
+        CAMERAS_BIN,
+        IMAGES_BIN,
+        POINTS_BIN,
+        CAMERAS_TXT,
+        IMAGES_TXT,
+        POINTS_TXT,
+    ]
+    .iter()
+    .any(|n| dir.join(n).is_file())
 }
 
 /// Reads the model in `dir`: binary if `cameras.bin`, `images.bin` and `points3D.bin` all
@@ -427,7 +446,8 @@ enum PointSource {
 }
 
 impl ColmapPointReader {
-    /// Opens the model folder `dir` (see [`is_model_dir`]).
+    /// Opens the model folder `dir` (see [`is_model_dir`]; a folder of [`has_model_files`]
+    /// without points is an error naming the missing file).
     pub fn open(dir: &Path) -> Result<Self, IoError> {
         let schema = point_schema();
         let existing = |names: [&str; 3]| -> Vec<PathBuf> {
@@ -466,6 +486,17 @@ impl ColmapPointReader {
             });
         }
         let txt = dir.join(POINTS_TXT);
+        if !txt.is_file() {
+            let binary = dir.join(CAMERAS_BIN).is_file() || dir.join(IMAGES_BIN).is_file();
+            return Err(IoError::Open {
+                path: if binary { bin } else { txt },
+                source: std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "this COLMAP model folder has no points3D.bin or points3D.txt (the 3-D \
+                     points are what citydiff reads)",
+                ),
+            });
+        }
         let images_path = dir.join(IMAGES_TXT);
         let images = if images_path.is_file() {
             ImageTable::scan_text(&images_path)?
@@ -812,6 +843,7 @@ impl ImageTable {
             };
             pairs.push((id, n));
         }
+        lines.check_declared(pairs.len() as u64, "images")?;
         Ok(Self::from_pairs(pairs))
     }
 
@@ -1343,6 +1375,8 @@ struct TextLines {
     no: u64,
     /// The line last read, untrimmed (its allocation is reused).
     line: String,
+    /// The first `# Number of ...: N` comment COLMAP writes in a header: its line and N.
+    declared: Option<(u64, u64)>,
 }
 
 /// One line of a [`TextLines`], trimmed.
@@ -1373,7 +1407,24 @@ impl TextLines {
             path: path.into(),
             no: 0,
             line: String::new(),
+            declared: None,
         })
+    }
+
+    /// Refuses a file that holds fewer records (`held`, of `what`: "cameras", "images") than
+    /// its header comment declares: COLMAP writes the count, and a file cut at a line's end
+    /// would otherwise be blamed on the file that names what it lost. More than declared is
+    /// accepted, and `points3D.txt` is not checked (filtered exports drop points and keep
+    /// the header; see the module docs).
+    fn check_declared(&self, held: u64, what: &str) -> Result<(), IoError> {
+        match self.declared {
+            Some((line, n)) if held < n => Err(IoError::Truncated {
+                path: self.path.clone(),
+                at: Location::Line(self.no),
+                what: format!("{held} {what} where its header (line {line}) declares {n}"),
+            }),
+            _ => Ok(()),
+        }
     }
 
     /// Reads the next line into `self.line`; `false` at the end of the file.
@@ -1430,6 +1481,9 @@ impl TextLines {
             if !(t.is_empty() || t.starts_with('#')) {
                 return Ok(Some(self.current()));
             }
+            if self.declared.is_none() {
+                self.declared = declared_count(t).map(|n| (self.no, n));
+            }
         }
     }
 }
@@ -1444,6 +1498,16 @@ fn is_blank(b: u8) -> bool {
 }
 
 /// Counts the lines of a text file that are neither blank nor `#` comments, quickly.
+/// N of a header comment `# Number of <things>: N[, ...]`, as COLMAP writes it.
+fn declared_count(comment: &str) -> Option<u64> {
+    let rest = comment
+        .strip_prefix('#')?
+        .trim_start()
+        .strip_prefix("Number of ")?;
+    let (_, n) = rest.split_once(':')?;
+    n.split(',').next()?.trim().parse().ok()
+}
+
 fn count_data_lines(path: &Path) -> Result<u64, IoError> {
     let mut file = File::open(path).map_err(|source| IoError::Open {
         path: path.into(),
@@ -1532,6 +1596,7 @@ fn read_cameras_text(path: &Path) -> Result<BTreeMap<u32, Camera>, IoError> {
             return Err(line.err(format!("duplicate camera id {id}")));
         }
     }
+    lines.check_declared(cameras.len() as u64, "cameras")?;
     Ok(cameras)
 }
 
@@ -1546,6 +1611,7 @@ fn read_images_text(
 ) -> Result<(), IoError> {
     let mut lines = TextLines::open(path)?;
     let mut scratch = Vec::new();
+    let mut held = 0u64;
     loop {
         let (mut image, image_line) = {
             let Some(line) = lines.next_data_line()? else {
@@ -1605,7 +1671,9 @@ fn read_images_text(
             at: Location::Line(image_line),
             msg,
         })?;
+        held += 1;
     }
+    lines.check_declared(held, "images")?;
     Ok(())
 }
 

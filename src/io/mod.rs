@@ -222,7 +222,7 @@ pub fn open(path: &Path, opts: &ReadOptions) -> Result<Box<dyn PointReader>, IoE
         let files = glob_files(&s)?;
         open_many(files, path.to_path_buf(), opts)?
     } else if path.is_dir() {
-        if colmap::is_model_dir(path) {
+        if colmap::has_model_files(path) {
             Box::new(colmap::ColmapPointReader::open(path)?)
         } else {
             let files = dir_files(path)?;
