@@ -419,24 +419,15 @@ pub fn ingest(
         store = %store.display(),
         "stage started"
     );
-    let (readers, store_crs, reprojected, notes) = open_inputs(before, after, opts)?;
-    let unit_m = store_crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
+    let inputs = open_inputs(before, after, opts)?;
+    let unit_m = inputs.crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
     grid.validate_buffer(&opts.radii)?;
-    refuse_inputs_in_store(&readers, &store)?;
+    refuse_inputs_in_store(&inputs.readers, &store)?;
 
     let tmp = temp_dir_for(&store)?;
     let result = (|| -> Result<(IngestReport, u64), StoreError> {
-        let built = build(
-            &tmp,
-            readers,
-            &grid,
-            store_crs.as_ref(),
-            &reprojected,
-            notes,
-            opts,
-            progress,
-        )?;
+        let built = build(&tmp, inputs, &grid, opts, progress)?;
         move_into_place(&tmp, &store)?;
         Ok(built)
     })();
@@ -449,23 +440,20 @@ pub fn ingest(
     Ok(report)
 }
 
-/// Opens both inputs with the CRS rules of [`ingest`]; returns the readers, the store's CRS,
-/// per epoch, the CRS it was reprojected from, and warnings for the store (a `--crs` that an
-/// input's own CRS overrides).
-#[allow(clippy::type_complexity)]
-fn open_inputs(
-    before: &Path,
-    after: &Path,
-    opts: &IngestOptions,
-) -> Result<
-    (
-        [(PathBuf, Box<dyn PointReader>); 2],
-        Option<Crs>,
-        [Option<Crs>; 2],
-        Vec<String>,
-    ),
-    StoreError,
-> {
+/// Both inputs, opened by [`open_inputs`].
+struct Opened {
+    /// Before, then after, with their paths.
+    readers: [(PathBuf, Box<dyn PointReader>); 2],
+    /// The store's CRS (the before epoch's).
+    crs: Option<Crs>,
+    /// Per epoch, the CRS it is reprojected from.
+    reprojected: [Option<Crs>; 2],
+    /// Warnings for the store (a `--crs` that an input's own CRS overrides).
+    notes: Vec<String>,
+}
+
+/// Opens both inputs with the CRS rules of [`ingest`].
+fn open_inputs(before: &Path, after: &Path, opts: &IngestOptions) -> Result<Opened, StoreError> {
     let read = ReadOptions {
         xyz_columns: opts.xyz_columns.clone(),
         crs: opts.crs.clone(),
@@ -560,12 +548,12 @@ fn open_inputs(
             });
         }
     }
-    Ok((
-        [(before.to_path_buf(), rb), (after.to_path_buf(), ra)],
+    Ok(Opened {
+        readers: [(before.to_path_buf(), rb), (after.to_path_buf(), ra)],
         crs,
-        [None, from],
+        reprojected: [None, from],
         notes,
-    ))
+    })
 }
 
 /// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
@@ -731,14 +719,18 @@ fn chunk_bytes_per_point(s: &Schema) -> u64 {
 /// Builds the whole store in `tmp`; returns the report and the number of input points.
 fn build(
     tmp: &Path,
-    readers: [(PathBuf, Box<dyn PointReader>); 2],
+    inputs: Opened,
     grid: &Grid,
-    crs: Option<&Crs>,
-    reprojected: &[Option<Crs>; 2],
-    notes: Vec<String>,
     opts: &IngestOptions,
     progress: &(dyn Fn(&IngestProgress) + Sync),
 ) -> Result<(IngestReport, u64), StoreError> {
+    let Opened {
+        readers,
+        crs,
+        reprojected,
+        notes,
+    } = inputs;
+    let crs = crs.as_ref();
     let threads = rayon::current_num_threads().max(1) as u64;
     let budget = opts.memory_budget_bytes;
     let bpp = readers
