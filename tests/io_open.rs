@@ -39,6 +39,9 @@ fn folder_and_glob_read_as_one_cloud_with_continuing_ids() {
     write_tile(dir.path(), "b.ply", &tile(370_100.0, 7), Some(&crs));
     write_tile(dir.path(), "a.ply", &tile(370_000.0, 5), Some(&crs));
     std::fs::write(dir.path().join("notes.md"), "not a cloud").unwrap();
+    // Hidden files (macOS's AppleDouble `._` twins, editors' swap files) are not tiles.
+    std::fs::write(dir.path().join("._a.ply"), b"\x00\x05\x16\x07 Mac OS X").unwrap();
+    std::fs::write(dir.path().join(".b.ply.swp"), b"b0VIM").unwrap();
 
     let (info, all) = io::read_all(dir.path(), &ReadOptions::default()).unwrap();
     assert_eq!(info.format, io::Format::Multi);

@@ -311,7 +311,13 @@ fn open_file(path: &Path, opts: &ReadOptions) -> Result<Box<dyn PointReader>, Io
 }
 
 fn glob_files(pattern: &str) -> Result<Vec<PathBuf>, IoError> {
-    let paths = glob::glob(pattern).map_err(|e| IoError::Parse {
+    // As a shell does, `*` does not match a leading dot: `._tile.las` (macOS metadata) and
+    // editors' hidden files are not tiles.
+    let options = glob::MatchOptions {
+        require_literal_leading_dot: true,
+        ..glob::MatchOptions::new()
+    };
+    let paths = glob::glob_with(pattern, options).map_err(|e| IoError::Parse {
         path: pattern.into(),
         at: Location::Byte(e.pos as u64),
         msg: format!("bad glob pattern: {}", e.msg),
@@ -329,6 +335,8 @@ fn glob_files(pattern: &str) -> Result<Vec<PathBuf>, IoError> {
     Ok(files)
 }
 
+/// The point cloud files of `dir`, by extension, sorted; hidden files (a leading dot, such as
+/// macOS's `._tile.las`) are skipped.
 fn dir_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
     let rd = std::fs::read_dir(dir).map_err(|source| IoError::Open {
         path: dir.into(),
@@ -336,13 +344,14 @@ fn dir_files(dir: &Path) -> Result<Vec<PathBuf>, IoError> {
     })?;
     let mut files: Vec<PathBuf> = rd
         .filter_map(Result::ok)
+        .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
         .map(|e| e.path())
         .filter(|p| p.is_file() && detect_format(p).is_ok())
         .collect();
     files.sort();
     if files.is_empty() {
         return Err(IoError::NoMatch {
-            pattern: format!("{}/*.{{ply,las,laz,pcd,xyz,csv,txt}}", dir.display()),
+            pattern: format!("{}/*.{{ply,las,laz,pcd,xyz,pts,csv,txt}}", dir.display()),
         });
     }
     Ok(files)
