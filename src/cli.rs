@@ -624,7 +624,44 @@ fn load_config(cli: &Cli) -> anyhow::Result<Config> {
     }
 }
 
+/// The paths a command records as text (in `citydiff-run.json`, the store's manifest,
+/// `report.json`), by flag: a path that is not UTF-8 is refused before any work, not when
+/// the report is written at the end.
+fn recorded_paths(c: &Command) -> Vec<(&'static str, &Path)> {
+    fn stage<'a>(out: &'a Path, store: &'a Option<PathBuf>) -> Vec<(&'static str, &'a Path)> {
+        let mut v = vec![("--out", out)];
+        v.extend(store.as_deref().map(|s| ("--store", s)));
+        v
+    }
+    match c {
+        Command::Detect(a) => vec![
+            ("--before", a.before.as_path()),
+            ("--after", a.after.as_path()),
+            ("--out", a.out.as_path()),
+        ],
+        Command::Ingest(a) => vec![
+            ("--before", a.before.as_path()),
+            ("--after", a.after.as_path()),
+            ("--store", a.store.as_path()),
+        ],
+        Command::Register(a) => stage(&a.out, &a.store),
+        Command::Compare(a) => stage(&a.stage.out, &a.stage.store),
+        Command::Stitch(a) => stage(&a.out, &a.store),
+        Command::Demo(a) => vec![("--out", a.out.as_path())],
+        _ => Vec::new(),
+    }
+}
+
 fn dispatch(cli: &Cli) -> anyhow::Result<u8> {
+    for (flag, path) in recorded_paths(&cli.command) {
+        if path.to_str().is_none() {
+            anyhow::bail!(
+                "{flag} {}: the path is not valid UTF-8, and the run records its paths as text; \
+                 rename it",
+                path.display()
+            );
+        }
+    }
     let config = load_config(cli)?;
     match &cli.command {
         Command::DumpConfig => {

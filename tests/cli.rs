@@ -793,3 +793,30 @@ fn a_failed_first_detect_leaves_no_run_marker() {
         "{err}"
     );
 }
+
+/// A path that is not UTF-8 is refused before any work by the commands that record their
+/// paths as text (it failed when report.json was written, after the whole run).
+#[cfg(unix)]
+#[test]
+fn paths_that_are_not_utf8_are_refused_up_front() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join(std::ffi::OsStr::from_bytes(b"run\xff"));
+    let lund = fixture("colmap-lund/bin");
+    for args in [
+        vec!["detect", "--before", &lund, "--after", &lund, "--out"],
+        vec!["ingest", "--before", &lund, "--after", &lund, "--store"],
+        vec!["stitch", "--out"],
+        vec!["demo", "--out"],
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .args(&args)
+            .arg(&bad)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains("not valid UTF-8"), "{args:?}: {err}");
+        assert!(!bad.exists(), "{args:?} made the folder");
+    }
+}
