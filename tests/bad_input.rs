@@ -10,6 +10,21 @@ fn fixture(rel: &str) -> PathBuf {
         .join(rel)
 }
 
+/// `citydiff ingest --before BEFORE --after AFTER --store STORE EXTRA..`.
+fn ingest_cmd(before: &Path, after: &Path, store: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("ingest")
+        .arg("--before")
+        .arg(before)
+        .arg("--after")
+        .arg(after)
+        .arg("--store")
+        .arg(store)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
 /// Copies a COLMAP text model into `dir` and applies `edit` to one of its files.
 fn colmap_txt_with(dir: &Path, file: &str, edit: impl Fn(String) -> String) -> PathBuf {
     let src = fixture("colmap-maupertuis");
@@ -310,17 +325,7 @@ fn ingest_refuses_a_crs_the_store_cannot_record() {
     std::fs::write(&no_crs, bare).unwrap();
     let ingest = |before: &Path, after: &Path, extra: &[&str]| {
         let store = dir.path().join("store");
-        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
-            .arg("ingest")
-            .arg("--before")
-            .arg(before)
-            .arg("--after")
-            .arg(after)
-            .arg("--store")
-            .arg(&store)
-            .args(extra)
-            .output()
-            .unwrap();
+        let out = ingest_cmd(before, after, &store, extra);
         assert!(!store.exists(), "no store is left");
         (
             out.status.code(),
@@ -375,18 +380,9 @@ fn a_crs_flag_an_input_overrides_is_a_warning() {
     };
     let own = ply("own.ply", "comment crs EPSG:2154\n");
     let bare = ply("bare.ply", "");
-    let ingest = |before: &Path, after: &Path, store: &str| {
+    let ingest = |before: &Path, after: &Path, store: &str, crs: &str| {
         let store = dir.path().join(store);
-        let out = Command::new(env!("CARGO_BIN_EXE_citydiff"))
-            .args(["ingest", "--crs", "EPSG:2154"])
-            .arg("--before")
-            .arg(before)
-            .arg("--after")
-            .arg(after)
-            .arg("--store")
-            .arg(&store)
-            .output()
-            .unwrap();
+        let out = ingest_cmd(before, after, &store, &["--crs", crs]);
         assert_eq!(out.status.code(), Some(0), "{out:?}");
         let text = String::from_utf8_lossy(&out.stdout).into_owned()
             + &String::from_utf8_lossy(&out.stderr);
@@ -394,25 +390,14 @@ fn a_crs_flag_an_input_overrides_is_a_warning() {
         (text, manifest)
     };
     // The same CRS as the flag: nothing to say.
-    let (text, manifest) = ingest(&own, &bare, "same");
+    let (text, manifest) = ingest(&own, &bare, "same", "EPSG:2154");
     assert!(
         !text.contains("was not used") && !manifest.contains("was not used"),
         "{text}"
     );
     // A flag of another CRS than the after file's (the before file has none and takes it).
     let oregon = ply("oregon.ply", "");
-    let text = Command::new(env!("CARGO_BIN_EXE_citydiff"))
-        .args(["ingest", "--crs", "EPSG:2992"])
-        .arg("--before")
-        .arg(&oregon)
-        .arg("--after")
-        .arg(&own)
-        .arg("--store")
-        .arg(dir.path().join("other"))
-        .output()
-        .unwrap();
-    let text =
-        String::from_utf8_lossy(&text.stdout).into_owned() + &String::from_utf8_lossy(&text.stderr);
+    let (text, manifest) = ingest(&oregon, &own, "other", "EPSG:2992");
     assert!(
         text.contains("was not used for the after epoch") && text.contains("own.ply"),
         "{text}"
@@ -420,5 +405,9 @@ fn a_crs_flag_an_input_overrides_is_a_warning() {
     assert!(
         !text.contains("was not used for the before epoch"),
         "{text}"
+    );
+    assert!(
+        manifest.contains("was not used for the after epoch"),
+        "{manifest}"
     );
 }
