@@ -543,6 +543,19 @@ fn header_counts_that_lie() {
         b[107..111].copy_from_slice(&829u32.to_le_bytes())
     });
     assert_eq!(open_and_read(&p).unwrap(), 829);
+    // A LASzip VLR whose chunk size is 0 (its u32 at byte 12 of the VLR's data, which follows
+    // the 54-byte VLR header of user "laszip encoded"): read as variable-size chunks, the
+    // table of fixed-size entries does not fit, and the message says why.
+    let p = patched(dir.path(), "autzen_trim.laz", "chunk0.laz", |b| {
+        let user = b.windows(14).position(|w| w == b"laszip encoded").unwrap();
+        let at = user - 2 + 54 + 12;
+        assert_eq!(
+            u32::from_le_bytes(b[at..at + 4].try_into().unwrap()),
+            50_000
+        );
+        b[at..at + 4].copy_from_slice(&0u32.to_le_bytes());
+    });
+    expect_err(&p, &["is cut short", "chunk size is 0", "variable-size"]);
     // LAZ count that leaves a whole fixed-size chunk of 50,000 out (autzen_trim: 3 chunks).
     let p = patched(dir.path(), "autzen_trim.laz", "count_less.laz", |b| {
         b[107..111].copy_from_slice(&90_000u32.to_le_bytes())

@@ -512,11 +512,17 @@ fn track_lengths_out_of_range_are_refused() {
         ("float", "z"),
         ("double", "track_len"),
     ];
-    for bad in [1e10, f64::NAN] {
+    for (bad, shown) in [
+        (1e10, "10000000000 "),
+        (f64::NAN, "NaN "),
+        (1e300, "1e300 "),
+    ] {
         let rows = [vec![1.0, 2.0, 3.0, bad]];
         let p = write(dir.path(), "f.ply", &ply(Enc::Le, &props, &rows, 0, 0));
         let e = open_err(&p).to_string();
         assert!(e.contains("out of range 0..=4294967295"), "{bad}: {e}");
+        // A huge value is shown in exponent form, not as 301 digits.
+        assert!(e.contains(&format!("track length {shown}")), "{bad}: {e}");
     }
     // Whole numbers as floats are rounded, as before.
     let p = write(
@@ -1103,5 +1109,100 @@ fn header_junk_and_bad_elements_before_the_vertices_are_refused() {
     assert!(
         msg.contains("after 99999999 face (line 5)") && msg.contains("announces 4 vertices"),
         "{msg}"
+    );
+}
+
+/// The elements stored after the vertices (a mesh's faces) are checked once the vertices are
+/// read: a file cut short in them, a malformed text face, or bytes after the last face are
+/// refused, where the points alone would have read as a whole cloud.
+#[test]
+fn elements_after_the_vertices_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = basic_rows(6);
+    for enc in [Enc::Ascii, Enc::Le, Enc::Be] {
+        let name = enc.name();
+        let good = ply(enc, BASIC, &rows, 0, 3);
+        let path = write(dir.path(), &format!("{name}.ply"), &good);
+        assert_eq!(read_direct(&path).1.len(), 6, "{name}");
+
+        // Cut inside the last face: the vertices are whole, the faces are not.
+        let cut = if enc == Enc::Ascii { 6 } else { 5 };
+        let p = write(
+            dir.path(),
+            &format!("cut-{name}.ply"),
+            &good[..good.len() - cut],
+        );
+        let e = open_err(&p);
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&format!("cut-{name}.ply")) && msg.contains("face"),
+            "{name}: {msg}"
+        );
+        assert!(
+            matches!(e, IoError::Truncated { .. } | IoError::Parse { .. }),
+            "{e}"
+        );
+
+        // More data after the last face.
+        let mut long = good.clone();
+        long.extend_from_slice(b"3 7 8 9 \n junk junk junk\n");
+        let e = open_err(&write(dir.path(), &format!("long-{name}.ply"), &long));
+        let msg = e.to_string();
+        assert!(
+            msg.contains("and 3 face (line") && msg.contains("more"),
+            "{name}: {msg}"
+        );
+    }
+    // A text face with an index missing, after the vertices: named by its line.
+    let ascii = String::from_utf8(ply(Enc::Ascii, BASIC, &rows, 0, 3)).unwrap();
+    let last_face = ascii.lines().last().unwrap().to_string();
+    let bad = ascii.replacen(&last_face, "3 0 1", 1);
+    let msg = open_err(&write(dir.path(), "bad-face.ply", bad.as_bytes())).to_string();
+    let line = ascii.lines().count();
+    assert!(
+        msg.contains(&format!("line {line}")) && msg.contains("element face"),
+        "{msg}"
+    );
+}
+
+/// An extra field named like a property the writer gives a standard column (a float
+/// `point_id` scalar field, as CloudCompare saves one; a LAS extra-bytes field `x`) is written
+/// under a name of its own, so the cloud converts instead of failing with a duplicate property.
+#[test]
+fn extras_named_like_standard_properties_are_renamed_on_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let props = [
+        ("float", "x"),
+        ("float", "y"),
+        ("float", "z"),
+        ("float", "point_id"),
+    ];
+    let rows = [vec![1.0, 2.0, 3.0, 7.5], vec![4.0, 5.0, 6.0, 8.5]];
+    let p = write(dir.path(), "cc.ply", &ply(Enc::Ascii, &props, &rows, 0, 0));
+    let (_, mut cloud) = read_direct(&p);
+    let names: Vec<&str> = cloud.extra.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(names, ["point_id"]);
+    cloud.extra.push(ScalarField {
+        name: "x".into(),
+        ty: ScalarType::F32,
+        values: vec![9.0, 10.0],
+    });
+    let out = dir.path().join("out.ply");
+    let written = default_properties(&cloud.schema());
+    let written_names: Vec<&str> = written.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(
+        written_names,
+        ["x", "y", "z", "point_id", "point_id_extra", "x_extra"]
+    );
+    write_ply(&out, &cloud, &written, &[]).unwrap();
+    let (_, back) = read_direct(&out);
+    assert_eq!(back.xyz, cloud.xyz);
+    assert_eq!(
+        back.extra_field("point_id_extra").map(|f| f.values.clone()),
+        Some(vec![7.5, 8.5])
+    );
+    assert_eq!(
+        back.extra_field("x_extra").map(|f| f.values.clone()),
+        Some(vec![9.0, 10.0])
     );
 }

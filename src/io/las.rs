@@ -1160,6 +1160,9 @@ fn open_laz(
     // The compressor type is the VLR's first u16: 0 none, 1 point-wise (no chunks), 2 and 3
     // chunked.
     let chunked = vlr.data.len() >= 2 && le_u16(&vlr.data, 0) >= 2;
+    // A chunk size of 0 on disk is read as variable-size chunks (as some writers mean it);
+    // a table that then does not fit says so.
+    let zero_chunk_size = chunked && vlr.data.len() >= 16 && le_u32(&vlr.data, 12) == 0;
     let mut verified = false;
     if chunked && h.point_count > 0 {
         // The chunk table offset is the first 8 bytes of the point data (or the file's last 8
@@ -1205,11 +1208,17 @@ fn open_laz(
                     laz::LasZipError::IoError(io)
                         if io.kind() == std::io::ErrorKind::UnexpectedEof =>
                     {
+                        let hint = if zero_chunk_size {
+                            " (the LASzip VLR's chunk size is 0, read as variable-size chunks \
+                             whose table entries are twice as long: a damaged VLR?)"
+                        } else {
+                            ""
+                        };
                         ctx.truncated(
                             file_len,
                             format!(
                                 "the LAZ chunk table of {n_chunks} chunks from byte {table_at} \
-                                 is cut short"
+                                 is cut short{hint}"
                             ),
                         )
                     }

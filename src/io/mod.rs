@@ -629,3 +629,13 @@ pub(crate) fn shorten(s: &str) -> String {
     }
     format!("{}...", &s[..end])
 }
+
+/// A value from the input as a message shows it: plain below 1e15 (`-7`, `2.5`), in
+/// exponent form above (`1e300`, where `{}` would print 301 digits).
+pub(crate) fn show_value(v: f64) -> String {
+    if v.is_finite() && v.abs() >= 1e15 {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}

@@ -9,7 +9,9 @@
 //! # Reading
 //!
 //! [`PlyReader`] streams the `vertex` element; every other element (faces, edges, a camera
-//! block) is skipped, before or after the vertices. Properties may come in any order and have
+//! block) is skipped, before or after the vertices, but still checked: a text instance must
+//! hold one valid value per property, a binary one must fit in the file, and a file cut short
+//! in its faces is refused as truncated once the vertices are read. Properties may come in any order and have
 //! any scalar type (`char`..`double` and `int8`..`float64`, plus the `int64`/`uint64`
 //! extension). Names map to the [`Cloud`] columns:
 //!
@@ -63,7 +65,7 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-use super::{shorten, CloudInfo, Format, IoError, Location, PointReader};
+use super::{shorten, show_value, CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Cloud, ScalarType, Schema};
 use crate::crs::Crs;
 
@@ -349,7 +351,7 @@ impl BadValue {
         if c.dest == Dest::TrackLen {
             format!(
                 "track length {} out of range 0..={} at {record_word} {at} (property {})",
-                self.value,
+                show_value(self.value),
                 u32::MAX,
                 c.name
             )
@@ -1171,8 +1173,11 @@ pub struct PlyReader {
     count: u64,
     /// Vertices read so far.
     next: u64,
-    /// For ascii data whose vertices end the file: what the header announces, for the check
-    /// that nothing follows them (binary data is checked when the file is opened).
+    /// Elements stored after the vertices (a mesh's faces), walked and checked once the
+    /// vertices are read.
+    after: Vec<ElementDecl>,
+    /// What the header announces, for the check at the end of the data that the file holds
+    /// no more and no less; taken when done.
     tail: Option<String>,
     has_point_id: bool,
     scratch: Vec<u8>,
@@ -1218,11 +1223,16 @@ impl PlyReader {
         let record_size: usize = columns.iter().map(|c| c.ty.size()).sum();
         let count = vertex.count;
         let before = &header.elements[..vi];
-        // Only when the vertices are the last element can the file's end be checked against
-        // them (a mesh's faces follow its vertices).
-        let last = vi + 1 == header.elements.len();
+        let after = &header.elements[vi + 1..];
+        // When the vertices are the last element, a binary file's end is checked against them
+        // at once; elements after them (a mesh's faces) are walked once the vertices are read.
+        let last = after.is_empty();
+        let later: String = after
+            .iter()
+            .map(|e| format!(" and {} {} (line {})", e.count, e.name, e.line))
+            .collect();
         let declared = format!(
-            "the header announces {count} {} (line {})",
+            "the header announces {count} {} (line {}){later}",
             if count == 1 { "vertex" } else { "vertices" },
             vertex.line
         );
@@ -1249,6 +1259,7 @@ impl PlyReader {
                 // (the last line may lack its newline).
                 let lines: u128 = before
                     .iter()
+                    .chain(after)
                     .filter(|e| !e.props.is_empty())
                     .map(|e| e.count as u128)
                     .sum();
@@ -1257,6 +1268,7 @@ impl PlyReader {
             _ => {
                 before
                     .iter()
+                    .chain(after)
                     .map(|e| e.count as u128 * e.min_size() as u128)
                     .sum::<u128>()
                     + count as u128 * record_size as u128
@@ -1321,7 +1333,8 @@ impl PlyReader {
             record_size,
             count,
             next: 0,
-            tail: last.then_some(declared),
+            after: after.to_vec(),
+            tail: Some(declared),
             has_point_id,
             scratch: Vec::new(),
             record_lines: Vec::new(),
@@ -1530,6 +1543,45 @@ fn skip_binary_element(
     Ok(())
 }
 
+impl PlyReader {
+    /// Once the vertices are read: walks the elements after them and checks that the file
+    /// ends where the header says (binary data whose vertices end the file was checked when
+    /// it was opened).
+    fn finish_elements(&mut self, declared: &str) -> Result<(), IoError> {
+        let path = &self.info.path;
+        match &mut self.data {
+            Data::Ascii { lines } => {
+                for el in &self.after {
+                    skip_ascii_element(lines, el, path)?;
+                }
+                check_text_tail(lines, path, declared)
+            }
+            Data::Binary {
+                reader,
+                big_endian,
+                pos,
+            } => {
+                if self.after.is_empty() {
+                    return Ok(());
+                }
+                let file_len = reader
+                    .get_ref()
+                    .metadata()
+                    .map_err(|source| IoError::Read {
+                        path: path.clone(),
+                        at: Location::Byte(*pos),
+                        source,
+                    })?
+                    .len();
+                for el in &self.after {
+                    skip_binary_element(reader, el, *big_endian, pos, file_len, path)?;
+                }
+                check_binary_tail(path, *pos, file_len, declared)
+            }
+        }
+    }
+}
+
 impl PointReader for PlyReader {
     fn info(&self) -> &CloudInfo {
         &self.info
@@ -1670,8 +1722,8 @@ impl PointReader for PlyReader {
             done += k;
         }
         if self.next == self.count {
-            if let (Data::Ascii { lines }, Some(declared)) = (&mut self.data, self.tail.take()) {
-                check_text_tail(lines, &self.info.path, &declared)?;
+            if let Some(declared) = self.tail.take() {
+                self.finish_elements(&declared)?;
             }
         }
         Ok(done)
@@ -1728,7 +1780,8 @@ impl PlyProperty {
 /// The property list that keeps every column of `schema`: `double x, y, z`, then `uchar
 /// red, green, blue`, `float nx, ny, nz`, `ushort intensity`, `uint track_len`, `uchar
 /// classification`, `double gps_time` where present, `uint point_id`, then the extra fields
-/// with their own types. [`PlyReader`] reads such a file back to the same cloud (point ids
+/// with their own types (one whose name a property before it has gets `_extra` appended).
+/// [`PlyReader`] reads such a file back to the same cloud (point ids
 /// must fit 32 bits; pass a `uint64` point_id property otherwise).
 pub fn default_properties(schema: &Schema) -> Vec<PlyProperty> {
     use PlySource as S;
@@ -1762,7 +1815,18 @@ pub fn default_properties(schema: &Schema) -> Vec<PlyProperty> {
     }
     v.push(PlyProperty::new("point_id", T::U32, S::PointId));
     for (name, ty) in &schema.extra {
-        v.push(PlyProperty::new(name, *ty, S::Extra(name.clone())));
+        // An extra field named like a property above (a float `point_id` scalar field, a
+        // LAS extra-bytes `x`) is written as `point_id_extra`: PLY names must be unique.
+        let mut written = name.clone();
+        let mut n = 1;
+        while v.iter().any(|p| p.name == written) {
+            written = match n {
+                1 => format!("{name}_extra"),
+                _ => format!("{name}_extra{n}"),
+            };
+            n += 1;
+        }
+        v.push(PlyProperty::new(&written, *ty, S::Extra(name.clone())));
     }
     v
 }
