@@ -93,12 +93,24 @@ fn writer_of(file_name: &str) -> Option<(Option<&str>, u32)> {
     (rest.ends_with(".tmp") && rest.len() > ".tmp".len() + 1).then_some((Some(host), pid))
 }
 
-/// Whether process `pid` of this machine is gone; `None` where that cannot be known.
+/// Whether process `pid` of this machine is gone; `None` where that cannot be known. A
+/// zombie (killed, but not yet reaped by a parent, as in a container whose PID 1 does not
+/// reap) writes nothing more, so it counts as gone: `/proc/PID/stat`'s state after the
+/// command's closing parenthesis is `Z` (or `X`, dead).
 pub(crate) fn process_gone(pid: u32) -> Option<bool> {
     if !Path::new("/proc/self").exists() {
         return None;
     }
-    Some(!Path::new("/proc").join(pid.to_string()).exists())
+    let dir = Path::new("/proc").join(pid.to_string());
+    if !dir.exists() {
+        return Some(true);
+    }
+    let stat = std::fs::read(dir.join("stat")).unwrap_or_default();
+    let state = stat
+        .iter()
+        .rposition(|&b| b == b')')
+        .and_then(|close| stat.get(close + 2));
+    Some(matches!(state, Some(b'Z' | b'X')))
 }
 
 /// Whether a writer named by `host` and `pid` is a process of this machine that is gone
@@ -210,6 +222,17 @@ mod tests {
             // One that lives (pid 1, or this process's parent).
             let alive = std::os::unix::process::parent_id();
             assert!(!is_leftover(&format!(".a.ply.tmp.{host}.{alive}.0"), now));
+            // A zombie: a child that has exited and is not yet reaped.
+            let mut child = std::process::Command::new("true").spawn().unwrap();
+            let zombie = child.id();
+            let start = std::time::Instant::now();
+            while process_gone(zombie) != Some(true) && start.elapsed().as_secs() < 20 {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            assert!(Path::new("/proc").join(zombie.to_string()).exists());
+            assert_eq!(process_gone(zombie), Some(true));
+            assert!(is_leftover(&format!(".a.ply.tmp.{host}.{zombie}.0"), now));
+            child.wait().unwrap();
         }
     }
 }
