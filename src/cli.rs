@@ -1167,7 +1167,7 @@ fn stage(
 ) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir, Shard, StageOptions};
     let shard = Shard::parse(&a.shard)?;
-    pipeline::check_stage_dir(&a.out)?;
+    pipeline::check_stage_dir(&a.out, a.store.as_deref())?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;
@@ -1295,7 +1295,7 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
 
 fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir};
-    pipeline::check_stage_dir(&a.out)?;
+    pipeline::check_stage_dir(&a.out, a.store.as_deref())?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
     let store = crate::store::Store::open(&store_dir)?;

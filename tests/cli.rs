@@ -753,6 +753,33 @@ fn stage_subcommands_refuse_a_folder_that_is_not_a_run() {
         std::fs::read_to_string(user.join("report.html")).unwrap(),
         "my precious report"
     );
+    // A folder that holds only the store the command is given is a run folder.
+    let run = dir.path().join("run");
+    let store2 = run.join("store2");
+    let lund = fixture("colmap-lund/bin");
+    let ingest = citydiff(&[
+        "ingest",
+        "--before",
+        &lund,
+        "--after",
+        &lund,
+        "--store",
+        store2.to_str().unwrap(),
+    ]);
+    assert!(ingest.status.success(), "{ingest:?}");
+    let fast = dir.path().join("fast.toml");
+    std::fs::write(&fast, "[register]\noptimizer = \"none\"\n").unwrap();
+    let out = citydiff(&[
+        "--config",
+        fast.to_str().unwrap(),
+        "register",
+        "--out",
+        run.to_str().unwrap(),
+        "--store",
+        store2.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(0), "{out:?}");
+    assert!(run.join("tiles").is_dir());
 }
 
 /// A new run whose inputs cannot be read leaves no run folder behind, so the corrected

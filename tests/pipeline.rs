@@ -595,6 +595,25 @@ fn a_resume_refuses_inputs_that_changed() {
     let err = String::from_utf8_lossy(&refused.stderr);
     assert!(err.contains("was ingested from"), "{err}");
     assert!(!by_hand.join("citydiff-run.json").exists());
+    // The same bytes with another modification time (a file replaced by a copy of the same
+    // size), then the time put back: the run resumes again.
+    let before_points = before.join("points3D.bin");
+    let file = std::fs::File::options()
+        .write(true)
+        .open(&before_points)
+        .unwrap();
+    let modified = file.metadata().unwrap().modified().unwrap();
+    file.set_modified(modified + std::time::Duration::from_secs(3600))
+        .unwrap();
+    let refused = run_args(&args(&out));
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains("inputs changed") && err.contains("before/points3D.bin"),
+        "{err}"
+    );
+    file.set_modified(modified).unwrap();
+    ok(run_args(&args(&out)), "the resume with the time put back");
     // The same paths with other bytes.
     let points = after.join("points3D.bin");
     let mut bytes = std::fs::read(&points).unwrap();

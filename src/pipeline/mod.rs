@@ -1563,8 +1563,9 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineErr
 /// a run folder: one that exists and holds neither a run's marker, nor its `tiles` (what an
 /// earlier stage subcommand wrote), nor its `store`. They write `tiles/` and the outputs
 /// (`report.html`, `changes.ply`, ...) there, and must not do so into a folder of the user's
-/// or into an input folder. A new or empty folder is a run folder begun.
-pub fn check_stage_dir(out: &Path) -> Result<(), PipelineError> {
+/// or into an input folder. A new or empty folder is a run folder begun, and so is one that
+/// holds the store the command is given (`--store RUN/store2`).
+pub fn check_stage_dir(out: &Path, store: Option<&Path>) -> Result<(), PipelineError> {
     if !out.exists() {
         return Ok(());
     }
@@ -1577,9 +1578,17 @@ pub fn check_stage_dir(out: &Path) -> Result<(), PipelineError> {
     if !out.is_dir() {
         return refuse("is not a folder; --out names a run folder");
     }
+    let holds_store = |store: &Path| {
+        store.join(crate::store::MANIFEST).is_file()
+            && match (store.canonicalize(), out.canonicalize()) {
+                (Ok(store), Ok(out)) => store.starts_with(out),
+                _ => false,
+            }
+    };
     let ours = out.join(RUN_MARKER).is_file()
         || out.join("tiles").is_dir()
-        || out.join("store").join(crate::store::MANIFEST).is_file();
+        || out.join("store").join(crate::store::MANIFEST).is_file()
+        || store.is_some_and(holds_store);
     let empty = std::fs::read_dir(out)
         .map(|mut d| d.next().is_none())
         .unwrap_or(false);
@@ -1587,8 +1596,8 @@ pub fn check_stage_dir(out: &Path) -> Result<(), PipelineError> {
         Ok(())
     } else {
         refuse(
-            "exists and is not a citydiff run folder (no citydiff-run.json, tiles/ or store/); \
-             choose another --out",
+            "exists and is not a citydiff run folder (no citydiff-run.json, tiles/, store/ or \
+             the --store given); choose another --out",
         )
     }
 }
