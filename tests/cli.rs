@@ -753,7 +753,7 @@ fn stage_subcommands_refuse_a_folder_that_is_not_a_run() {
         std::fs::read_to_string(user.join("report.html")).unwrap(),
         "my precious report"
     );
-    // A folder that holds only the store the command is given is a run folder.
+    // A folder that holds the store the command is given, right inside it, is a run folder.
     let run = dir.path().join("run");
     let store2 = run.join("store2");
     let lund = fixture("colmap-lund/bin");
@@ -769,6 +769,22 @@ fn stage_subcommands_refuse_a_folder_that_is_not_a_run() {
     assert!(ingest.status.success(), "{ingest:?}");
     let fast = dir.path().join("fast.toml");
     std::fs::write(&fast, "[register]\noptimizer = \"none\"\n").unwrap();
+    // Not a folder that holds it deeper down (a home folder), nor the store folder itself.
+    std::fs::write(dir.path().join("notes.txt"), "mine").unwrap();
+    for out in [dir.path(), store2.as_path()] {
+        let refused = citydiff(&[
+            "--config",
+            fast.to_str().unwrap(),
+            "register",
+            "--out",
+            out.to_str().unwrap(),
+            "--store",
+            store2.to_str().unwrap(),
+        ]);
+        assert_eq!(refused.status.code(), Some(2), "{}", out.display());
+        let err = String::from_utf8_lossy(&refused.stderr);
+        assert!(err.contains("not a citydiff run folder"), "{err}");
+    }
     let out = citydiff(&[
         "--config",
         fast.to_str().unwrap(),

@@ -1107,7 +1107,8 @@ fn header_junk_and_bad_elements_before_the_vertices_are_refused() {
     let liar = ascii.replacen("element face 2", "element face 99999999", 1);
     let msg = err("liar.ply", &liar);
     assert!(
-        msg.contains("after 99999999 face (line 5)") && msg.contains("announces 4 vertices"),
+        msg.contains("after 99999999 instances of element face (line 5)")
+            && msg.contains("announces 4 vertices"),
         "{msg}"
     );
 }
@@ -1149,7 +1150,7 @@ fn elements_after_the_vertices_are_checked() {
         let e = open_err(&write(dir.path(), &format!("long-{name}.ply"), &long));
         let msg = e.to_string();
         assert!(
-            msg.contains("and 3 face (line") && msg.contains("more"),
+            msg.contains("and 3 instances of element face (line") && msg.contains("more"),
             "{name}: {msg}"
         );
     }
@@ -1204,5 +1205,58 @@ fn extras_named_like_standard_properties_are_renamed_on_write() {
     assert_eq!(
         back.extra_field("x_extra").map(|f| f.values.clone()),
         Some(vec![9.0, 10.0])
+    );
+    // Extras `red`, `green`, `blue` of a cloud without colour (LAS extra bytes of point
+    // format 1) would read back as its colour; alone, `r` reads back as an extra and keeps
+    // its name; `track` of -1 would be refused as a track length.
+    let mut plain = Cloud::default();
+    plain.push_xyz([1.0, 2.0, 3.0], 0);
+    for (name, value) in [
+        ("red", 300.0),
+        ("green", 2.0),
+        ("blue", 3.0),
+        ("r", 4.0),
+        ("track", -1.0),
+    ] {
+        plain.extra.push(ScalarField {
+            name: name.into(),
+            ty: ScalarType::I16,
+            values: vec![value],
+        });
+    }
+    let written = default_properties(&plain.schema());
+    let written_names: Vec<&str> = written.iter().map(|p| p.name.as_str()).collect();
+    assert_eq!(
+        written_names,
+        [
+            "x",
+            "y",
+            "z",
+            "point_id",
+            "red_extra",
+            "green_extra",
+            "blue_extra",
+            "r",
+            "track_extra"
+        ]
+    );
+    let out = dir.path().join("plain.ply");
+    write_ply(&out, &plain, &written, &[]).unwrap();
+    let (_, back) = read_direct(&out);
+    assert!(back.color.is_none() && back.track_len.is_none());
+    let extras: Vec<(&str, f64)> = back
+        .extra
+        .iter()
+        .map(|f| (f.name.as_str(), f.values[0]))
+        .collect();
+    assert_eq!(
+        extras,
+        [
+            ("red_extra", 300.0),
+            ("green_extra", 2.0),
+            ("blue_extra", 3.0),
+            ("r", 4.0),
+            ("track_extra", -1.0)
+        ]
     );
 }

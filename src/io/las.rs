@@ -1163,6 +1163,12 @@ fn open_laz(
     // A chunk size of 0 on disk is read as variable-size chunks (as some writers mean it);
     // a table that then does not fit says so.
     let zero_chunk_size = chunked && vlr.data.len() >= 16 && le_u32(&vlr.data, 12) == 0;
+    let hint = if zero_chunk_size {
+        " (the LASzip VLR's chunk size is 0, read as variable-size chunks, whose table entries \
+         hold a point count too: a damaged VLR?)"
+    } else {
+        ""
+    };
     let mut verified = false;
     if chunked && h.point_count > 0 {
         // The chunk table offset is the first 8 bytes of the point data (or the file's last 8
@@ -1176,9 +1182,9 @@ fn open_laz(
         }
         if table_at <= data_start as i64 {
             if laz_vlr.uses_variable_size_chunks() {
-                return Err(las_err(
-                    "variable-size LAZ chunks but no chunk table".into(),
-                ));
+                return Err(las_err(format!(
+                    "variable-size LAZ chunks but no chunk table{hint}"
+                )));
             }
         } else {
             let table_at = table_at as u64;
@@ -1208,12 +1214,6 @@ fn open_laz(
                     laz::LasZipError::IoError(io)
                         if io.kind() == std::io::ErrorKind::UnexpectedEof =>
                     {
-                        let hint = if zero_chunk_size {
-                            " (the LASzip VLR's chunk size is 0, read as variable-size chunks \
-                             whose table entries are twice as long: a damaged VLR?)"
-                        } else {
-                            ""
-                        };
                         ctx.truncated(
                             file_len,
                             format!(
@@ -1222,7 +1222,7 @@ fn open_laz(
                             ),
                         )
                     }
-                    e => las_err(format!("bad LAZ chunk table at byte {table_at}: {e}")),
+                    e => las_err(format!("bad LAZ chunk table at byte {table_at}: {e}{hint}")),
                 })?;
             let capacity: u64 = if laz_vlr.uses_variable_size_chunks() {
                 table.as_ref().iter().map(|e| e.point_count).sum()
@@ -1233,7 +1233,8 @@ fn open_laz(
                 return Err(ctx.field(
                     "number of point records",
                     format!(
-                        "header announces {} points but the LAZ chunk table holds at most {capacity}",
+                        "header announces {} points but the LAZ chunk table holds at most \
+                         {capacity}{hint}",
                         h.point_count
                     ),
                 ));

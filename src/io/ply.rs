@@ -795,6 +795,16 @@ struct ElementDecl {
     line: u64,
 }
 
+/// "3 instances of element face", for a message.
+fn instances(e: &ElementDecl) -> String {
+    let word = if e.count == 1 {
+        "instance"
+    } else {
+        "instances"
+    };
+    format!("{} {word} of element {}", e.count, e.name)
+}
+
 impl ElementDecl {
     /// Record size if the element has no list property.
     fn fixed_size(&self) -> Option<u64> {
@@ -1067,6 +1077,23 @@ fn vertex_columns(el: &ElementDecl, path: &Path) -> Result<Vec<Column>, IoError>
         });
         offset += ty.size();
     }
+    assign_dests(&mut columns);
+    for (k, name) in ["x", "y", "z"].iter().enumerate() {
+        if !columns.iter().any(|c| c.dest == Dest::Coord(k)) {
+            return Err(IoError::Parse {
+                path: path.into(),
+                at: Location::Line(el.line),
+                msg: format!("ply header: the vertex element has no property {name}"),
+            });
+        }
+    }
+    Ok(columns)
+}
+
+/// Gives the columns whose names (case-insensitive) the module docs list their cloud
+/// column; the first property of a name wins, every other stays an extra. Columns must come
+/// in with `Dest::Extra`. The writer asks the same question of the names it writes.
+fn assign_dests(columns: &mut [Column]) {
     let lower: Vec<String> = columns
         .iter()
         .map(|c| c.name.to_ascii_lowercase())
@@ -1076,15 +1103,8 @@ fn vertex_columns(el: &ElementDecl, path: &Path) -> Result<Vec<Column>, IoError>
             .find(|&i| matches!(cols[i].dest, Dest::Extra(_)) && names.contains(&lower[i].as_str()))
     };
     for (k, name) in ["x", "y", "z"].iter().enumerate() {
-        match find(&[name], &columns) {
-            Some(i) => columns[i].dest = Dest::Coord(k),
-            None => {
-                return Err(IoError::Parse {
-                    path: path.into(),
-                    at: Location::Line(el.line),
-                    msg: format!("ply header: the vertex element has no property {name}"),
-                })
-            }
+        if let Some(i) = find(&[name], columns) {
+            columns[i].dest = Dest::Coord(k);
         }
     }
     type Triple<'a> = ([&'a [&'a str]; 3], fn(usize) -> Dest);
@@ -1107,7 +1127,7 @@ fn vertex_columns(el: &ElementDecl, path: &Path) -> Result<Vec<Column>, IoError>
         ),
     ];
     for (names, dest) in triples {
-        let found: Vec<Option<usize>> = names.iter().map(|n| find(n, &columns)).collect();
+        let found: Vec<Option<usize>> = names.iter().map(|n| find(n, columns)).collect();
         if let [Some(a), Some(b), Some(c)] = found[..] {
             for (k, i) in [a, b, c].into_iter().enumerate() {
                 columns[i].dest = dest(k);
@@ -1133,16 +1153,15 @@ fn vertex_columns(el: &ElementDecl, path: &Path) -> Result<Vec<Column>, IoError>
         (&["gps_time", "scalar_gps_time"], Dest::GpsTime),
     ];
     for (names, dest) in singles {
-        if let Some(i) = find(names, &columns) {
+        if let Some(i) = find(names, columns) {
             columns[i].dest = dest;
         }
     }
-    if let Some(i) = find(&["point_id"], &columns) {
+    if let Some(i) = find(&["point_id"], columns) {
         if !is_float(columns[i].ty) {
             columns[i].dest = Dest::PointId;
         }
     }
-    Ok(columns)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -1229,7 +1248,7 @@ impl PlyReader {
         let last = after.is_empty();
         let later: String = after
             .iter()
-            .map(|e| format!(" and {} {} (line {})", e.count, e.name, e.line))
+            .map(|e| format!(" and {} (line {})", instances(e), e.line))
             .collect();
         let declared = format!(
             "the header announces {count} {} (line {}){later}",
@@ -1242,7 +1261,7 @@ impl PlyReader {
             let earlier: String = before
                 .iter()
                 .filter(|e| e.count > 0)
-                .map(|e| format!(" after {} {} (line {})", e.count, e.name, e.line))
+                .map(|e| format!(" after {} (line {})", instances(e), e.line))
                 .collect();
             IoError::Truncated {
                 path: path.into(),
@@ -1815,20 +1834,54 @@ pub fn default_properties(schema: &Schema) -> Vec<PlyProperty> {
     }
     v.push(PlyProperty::new("point_id", T::U32, S::PointId));
     for (name, ty) in &schema.extra {
-        // An extra field named like a property above (a float `point_id` scalar field, a
-        // LAS extra-bytes `x`) is written as `point_id_extra`: PLY names must be unique.
-        let mut written = name.clone();
-        let mut n = 1;
-        while v.iter().any(|p| p.name == written) {
-            written = match n {
-                1 => format!("{name}_extra"),
-                _ => format!("{name}_extra{n}"),
-            };
-            n += 1;
-        }
+        // An extra field named like a property before it (a float `point_id` scalar field,
+        // a LAS extra-bytes `x`), or like one the reader would take for a column (`red`,
+        // `green`, `blue` on a cloud without colour), is written as `NAME_extra`: PLY names
+        // must be unique, and the file must read back to the same cloud.
+        let written = if v.iter().any(|p| p.name.eq_ignore_ascii_case(name)) {
+            free_extra_name(name, &v)
+        } else {
+            name.clone()
+        };
         v.push(PlyProperty::new(&written, *ty, S::Extra(name.clone())));
     }
-    v
+    // Extras the reader would give a column (a triple is taken only whole, so this is known
+    // only once all are listed) get their own names too; renaming can make another triple
+    // whole (`r` after `red`), hence the loop.
+    loop {
+        let mut columns: Vec<Column> = v
+            .iter()
+            .map(|p| Column {
+                name: p.name.clone(),
+                ty: p.ty,
+                offset: 0,
+                dest: Dest::Extra(0),
+            })
+            .collect();
+        assign_dests(&mut columns);
+        let taken: Vec<usize> = (0..v.len())
+            .filter(|&i| {
+                matches!(v[i].source, S::Extra(_)) && !matches!(columns[i].dest, Dest::Extra(_))
+            })
+            .collect();
+        if taken.is_empty() {
+            return v;
+        }
+        for i in taken {
+            v[i].name = free_extra_name(&v[i].name, &v);
+        }
+    }
+}
+
+/// `BASE_extra`, or `BASE_extra2`, ...: the first that no property of `v` has (in any case).
+fn free_extra_name(base: &str, v: &[PlyProperty]) -> String {
+    (1..)
+        .map(|n| match n {
+            1 => format!("{base}_extra"),
+            n => format!("{base}_extra{n}"),
+        })
+        .find(|name| !v.iter().any(|p| p.name.eq_ignore_ascii_case(name)))
+        .expect("some suffix is free")
 }
 
 fn invalid(msg: String) -> std::io::Error {

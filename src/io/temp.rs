@@ -105,7 +105,12 @@ pub(crate) fn process_gone(pid: u32) -> Option<bool> {
     if !dir.exists() {
         return Some(true);
     }
-    let stat = std::fs::read(dir.join("stat")).unwrap_or_default();
+    let stat = match std::fs::read(dir.join("stat")) {
+        Ok(stat) => stat,
+        // Reaped between the two looks.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Some(true),
+        Err(_) => return Some(false),
+    };
     let state = stat
         .iter()
         .rposition(|&b| b == b')')

@@ -1564,7 +1564,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineErr
 /// earlier stage subcommand wrote), nor its `store`. They write `tiles/` and the outputs
 /// (`report.html`, `changes.ply`, ...) there, and must not do so into a folder of the user's
 /// or into an input folder. A new or empty folder is a run folder begun, and so is one that
-/// holds the store the command is given (`--store RUN/store2`).
+/// holds the store the command is given right inside it (`--store RUN/store2`).
 pub fn check_stage_dir(out: &Path, store: Option<&Path>) -> Result<(), PipelineError> {
     if !out.exists() {
         return Ok(());
@@ -1578,10 +1578,12 @@ pub fn check_stage_dir(out: &Path, store: Option<&Path>) -> Result<(), PipelineE
     if !out.is_dir() {
         return refuse("is not a folder; --out names a run folder");
     }
+    // The store given is a folder right inside `out` (not `out` itself, nor deeper: a home
+    // folder holding a project's store somewhere is no run folder).
     let holds_store = |store: &Path| {
         store.join(crate::store::MANIFEST).is_file()
             && match (store.canonicalize(), out.canonicalize()) {
-                (Ok(store), Ok(out)) => store.starts_with(out),
+                (Ok(store), Ok(out)) => store.parent() == Some(out.as_path()),
                 _ => false,
             }
     };

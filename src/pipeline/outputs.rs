@@ -37,7 +37,6 @@ pub fn write_layers(
     dir: &Path,
     layer: &ChangeLayer,
     field: &WarpField,
-    warnings: &mut Vec<String>,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     let mut out = Vec::new();
     // Both point files stream the layer tile by tile.
@@ -69,11 +68,9 @@ pub fn write_layers(
     out.push(las);
 
     let geojson = dir.join("changes.geojson");
-    let doc = GeoJson::new(&layer.regions, store.crs(), warnings).map_err(|msg| {
-        PipelineError::Result {
-            path: geojson.clone(),
-            msg,
-        }
+    let doc = GeoJson::new(&layer.regions, store.crs()).map_err(|msg| PipelineError::Result {
+        path: geojson.clone(),
+        msg,
     })?;
     super::write_json(&geojson, &doc)?;
     out.push(geojson);
@@ -131,11 +128,7 @@ struct GeoJson<'a> {
 }
 
 impl<'a> GeoJson<'a> {
-    fn new(
-        regions: &'a [Region],
-        crs: Option<&Crs>,
-        warnings: &mut Vec<String>,
-    ) -> Result<Self, String> {
+    fn new(regions: &'a [Region], crs: Option<&Crs>) -> Result<Self, String> {
         let to_geo = match crs {
             Some(c) if !c.is_geographic() => Some(
                 Transformer::new(c, &Crs::from_epsg(4326))
@@ -143,9 +136,6 @@ impl<'a> GeoJson<'a> {
             ),
             _ => None,
         };
-        if crs.is_none() {
-            warnings.push("changes.geojson is in the inputs' coordinates (no CRS known)".into());
-        }
         Ok(GeoJson {
             regions,
             to_geo,

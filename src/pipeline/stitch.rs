@@ -721,10 +721,10 @@ pub fn stitch(
     // per point). Errors and warnings are taken in the order of one pass after the other.
     let (layer, side) = rayon::join(
         || -> Result<_, PipelineError> {
-            let mut warnings = Vec::new();
+            // (Without a CRS, the report's warning says where changes.geojson lies.)
             let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
-            let written = outputs::write_layers(store, root, &layer, &field, &mut warnings)?;
-            Ok((layer, written, warnings))
+            let written = outputs::write_layers(store, root, &layer, &field)?;
+            Ok((layer, written))
         },
         || -> Result<_, PipelineError> {
             let mut warnings = Vec::new();
@@ -755,7 +755,7 @@ pub fn stitch(
             Ok((written, counts, warnings))
         },
     );
-    let (layer, written, layer_warnings) = layer?;
+    let (layer, written) = layer?;
     let regions = &layer.regions;
 
     let mut warnings: Vec<String> = store.manifest().warnings.clone();
@@ -804,7 +804,6 @@ pub fn stitch(
         .warnings
         .extend(tile_warnings(records.iter().map(|r| &r.warnings[..])));
 
-    report.warnings.extend(layer_warnings);
     report.outputs.extend(written);
     let (registered, counts, side_warnings) = side?;
     report.warnings.extend(side_warnings);
