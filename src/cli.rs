@@ -467,9 +467,11 @@ fn check_eval_target(path: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Refuses to write a PNG over an existing file that is not a PNG (an input given by mistake),
-/// or over a folder; an earlier density map is replaced.
-fn check_png_target(path: &std::path::Path) -> anyhow::Result<()> {
+/// Refuses to write a density map over an existing file that is not an earlier density map
+/// (a user's picture or an input given by mistake), or over a folder. `in_store` is the
+/// default path inside the store, which holds only what citydiff wrote: there any PNG is
+/// replaced (maps written before they carried their mark included).
+fn check_png_target(path: &std::path::Path, in_store: bool) -> anyhow::Result<()> {
     use std::io::Read;
     if path.is_dir() {
         anyhow::bail!(
@@ -483,9 +485,11 @@ fn check_png_target(path: &std::path::Path) -> anyhow::Result<()> {
             .and_then(|mut f| f.read_exact(&mut head))
             .is_ok()
             && head == *b"\x89PNG\r\n\x1a\n";
-        if !is_png {
+        let ours = crate::store::is_density_png(path) || (in_store && is_png);
+        if !ours {
             anyhow::bail!(
-                "{} exists and is not a PNG: refusing to replace it; choose another path",
+                "{} exists and is not a density map citydiff wrote: refusing to replace it; \
+                 choose another path",
                 path.display()
             );
         }
@@ -1023,7 +1027,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     }
     opts.force = a.force;
     if let Some(png) = &a.density_png {
-        check_png_target(png)?;
+        check_png_target(png, false)?;
     }
     let progress = ingest_progress;
     let report = store::ingest(&a.before, &a.after, &opts, &progress)?;
@@ -1344,7 +1348,7 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
                 .density_png
                 .clone()
                 .unwrap_or_else(|| a.path.join("density.png"));
-            check_png_target(&png)?;
+            check_png_target(&png, a.density_png.is_none())?;
             let s = crate::store::Store::open(&a.path)?;
             crate::store::density_png(&s, &png)?;
             println!("density map: {}", png.display());

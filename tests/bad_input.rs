@@ -355,6 +355,22 @@ fn ingest_refuses_a_crs_the_store_cannot_record() {
         err.contains("far.ply") && err.contains("point 1") && err.contains("z 1.000e30"),
         "{err}"
     );
+    // A point id beyond the outputs' 32 bits (COLMAP's are 64-bit) is refused at ingest; it
+    // failed at stitch, after changes.ply and changes.las were written.
+    let ids = dir.path().join("ids.ply");
+    std::fs::write(
+        &ids,
+        "ply\nformat ascii 1.0\ncomment crs EPSG:2154\nelement vertex 2\nproperty float x\n\
+         property float y\nproperty float z\nproperty uint64 point_id\nend_header\n\
+         1 2 3 4294967295\n4 5 6 4294967297\n",
+    )
+    .unwrap();
+    let (code, err) = ingest(&good, &ids, &[]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("ids.ply") && err.contains("point 1") && err.contains("point id 4294967297"),
+        "{err}"
+    );
 }
 
 /// `--crs` is for inputs without a CRS: where an input names its own, ingest reads it in that

@@ -364,8 +364,8 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
     );
 }
 
-/// Side outputs never replace what a user gave: a density map over a file that is not a PNG
-/// (checked before the store is made), a baseline into a folder that holds no earlier
+/// Side outputs never replace what a user gave: a density map over a file that is not an
+/// earlier density map (a photo, an input; checked before the store is made), a baseline into a folder that holds no earlier
 /// baseline; an earlier density map or baseline is replaced.
 #[test]
 fn side_outputs_never_replace_user_files() {
@@ -395,8 +395,17 @@ fn side_outputs_never_replace_user_files() {
     let store = dir.path().join("store");
     let out = ingest(&store, &points);
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("is not a PNG"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not a density map"));
     assert_eq!(std::fs::read(&points).unwrap(), original);
+    assert!(!store.exists());
+    // Nor over a PNG of the user's (a photo), by ingest or by inspect.
+    let photo = dir.path().join("photo.png");
+    let photo_bytes =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/demo-changes.png")).unwrap();
+    std::fs::write(&photo, &photo_bytes).unwrap();
+    let out = ingest(&store, &photo);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is not a density map"));
     assert!(!store.exists());
     let png = dir.path().join("density.png");
     assert!(ingest(&store, &png).status.success());
@@ -415,6 +424,20 @@ fn side_outputs_never_replace_user_files() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert_eq!(std::fs::read(&points).unwrap(), original);
+    let out = citydiff(&[
+        "inspect",
+        store.to_str().unwrap(),
+        "--density-png",
+        photo.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert_eq!(std::fs::read(&photo).unwrap(), photo_bytes);
+    // The store's own density.png, made by inspect with no --density-png, is replaced.
+    for _ in 0..2 {
+        let out = citydiff(&["inspect", store.to_str().unwrap()]);
+        assert!(out.status.success(), "{out:?}");
+    }
+    assert!(citydiff::store::is_density_png(&store.join("density.png")));
 
     let city = dir.path().join("city");
     let synth = citydiff(&[

@@ -296,6 +296,33 @@ fn write_then_read_gives_the_same_cloud_las_and_laz() {
     }
 }
 
+/// A layer without points (a nightly run that found no change) is a readable LAS and LAZ:
+/// the las crate left the bounds it starts from, [inf, -inf], which readers refuse.
+#[test]
+fn a_cloud_without_points_writes_a_readable_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let crs = Crs::from_epsg(32633);
+    for name in ["empty.las", "empty.laz"] {
+        let path = dir.path().join(name);
+        write_las(
+            &path,
+            &Cloud::default(),
+            Some(&crs),
+            &LasWriteOptions::default(),
+        )
+        .unwrap();
+        let (info, back) = read_all(&path, 16).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(back.len(), 0, "{name}");
+        assert_eq!(info.point_count, Some(0), "{name}");
+        assert_eq!(info.crs.and_then(|c| c.epsg), Some(32633), "{name}");
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(bytes[179..227].iter().all(|b| *b == 0), "{name}: bounds");
+        // The las crate reads it too.
+        let oracle = las::Reader::from_path(&path).unwrap();
+        assert_eq!(oracle.header().number_of_points(), 0, "{name}");
+    }
+}
+
 #[test]
 fn minimal_cloud_round_trips_with_format_6_and_no_crs() {
     let dir = tempfile::tempdir().unwrap();

@@ -1715,9 +1715,21 @@ pub fn write_las_chunks<E: From<IoError>>(
         let Some((mut lw, _)) = lw.take() else {
             return Err(std::io::Error::other("no writer"));
         };
+        let empty = lw.header().number_of_points() == 0;
         lw.close().map_err(to_io)?;
         let mut inner = lw.into_inner().map_err(to_io)?;
-        inner.flush()
+        inner.flush()?;
+        if empty {
+            // The las crate leaves a file without points with the bounds it starts from,
+            // [inf, -inf], which readers (ours among them) refuse: a run that finds no change
+            // must still write a readable layer. The six bounds (max x, min x, ... min z,
+            // f64) lie at bytes 179..227 of the public header block in every LAS version.
+            let f = inner.get_mut();
+            f.seek(SeekFrom::Start(179))?;
+            f.write_all(&[0u8; 48])?;
+            f.flush()?;
+        }
+        Ok(())
     });
     if let Some(e) = failed {
         return Err(e);

@@ -219,6 +219,22 @@ impl fmt::Display for StoreSummary {
     }
 }
 
+/// The `Software` text of every PNG [`density_png`] writes: a file that has it is a density
+/// map, which a later `--density-png` may replace; any other file is the user's.
+pub const DENSITY_PNG_SOFTWARE: &str = "citydiff density map";
+
+/// Whether the file at `path` is a PNG that [`density_png`] wrote (its `tEXt` chunk, which
+/// comes before the image data, within the first kilobyte).
+pub fn is_density_png(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = Vec::with_capacity(1024);
+    let read = std::fs::File::open(path).and_then(|f| f.take(1024).read_to_end(&mut head));
+    let mark = format!("tEXtSoftware\0{DENSITY_PNG_SOFTWARE}");
+    read.is_ok()
+        && head.starts_with(b"\x89PNG\r\n\x1a\n")
+        && head.windows(mark.len()).any(|w| w == mark.as_bytes())
+}
+
 /// What [`density_png`] drew.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DensityMap {
@@ -322,6 +338,9 @@ pub fn density_png(store: &Store, path: &Path) -> Result<DensityMap, StoreError>
         let mut enc = png::Encoder::new(&mut encoded, wu, hu);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
+        // The mark by which a later run knows the file as a density map it may replace.
+        enc.add_text_chunk("Software".into(), DENSITY_PNG_SOFTWARE.into())
+            .map_err(|e| png_err(e.to_string()))?;
         let mut writer = enc.write_header().map_err(|e| png_err(e.to_string()))?;
         writer
             .write_image_data(&rgb)

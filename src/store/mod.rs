@@ -74,7 +74,9 @@ use xxhash_rust::xxh3::xxh3_64;
 pub use cameras::{ImagePose, TileCameras};
 pub use format::Columns;
 pub use ingest::{ingest, IngestOptions, IngestProgress, IngestReport};
-pub use inspect::{density_png, inspect_store, DensityMap, StoreSummary};
+pub use inspect::{
+    density_png, inspect_store, is_density_png, DensityMap, StoreSummary, DENSITY_PNG_SOFTWARE,
+};
 
 use crate::cloud::{Aabb, Cloud, Schema, TRACK_SAMPLE};
 use crate::crs::Crs;
