@@ -992,3 +992,43 @@ fn truncated_images_and_a_model_without_points_are_named() {
         "{e}"
     );
 }
+
+/// A folder whose points are of one encoding and whose cameras and images are only of the
+/// other is refused by every reader, as `inspect`'s whole-model read refused it; ingest read
+/// the text points with the binary poses, the tracks unchecked. Both encodings side by side
+/// (COLMAP's GUI can export both) read as the binary model.
+#[test]
+fn a_model_that_mixes_encodings_is_refused_by_every_reader() {
+    let d = copy_model(&lund_bin());
+    std::fs::remove_file(d.path().join("points3D.bin")).unwrap();
+    std::fs::copy(
+        lund_txt().join("points3D.txt"),
+        d.path().join("points3D.txt"),
+    )
+    .unwrap();
+    let stream = match stream_all(d.path(), 100) {
+        Ok(_) => panic!("a mixed model streamed"),
+        Err(e) => e.to_string(),
+    };
+    let poses = colmap::read_cameras_and_poses(d.path())
+        .unwrap_err()
+        .to_string();
+    for e in [&stream, &poses] {
+        assert!(
+            e.contains("mixes encodings")
+                && e.contains("points3D.txt with cameras.bin and images.bin"),
+            "{e}"
+        );
+    }
+    assert!(colmap::read_model(d.path()).is_err());
+    // Both encodings in one folder: the binary model.
+    let both = copy_model(&lund_bin());
+    for f in ["cameras.txt", "images.txt", "points3D.txt"] {
+        std::fs::copy(lund_txt().join(f), both.path().join(f)).unwrap();
+    }
+    let (info, cloud) = stream_all(both.path(), 100).unwrap();
+    assert_eq!(info.format, Format::ColmapBinary);
+    let (_, bin) = stream_all(&lund_bin(), 100).unwrap();
+    assert_eq!(cloud, bin);
+    assert!(colmap::read_cameras_and_poses(both.path()).is_ok());
+}

@@ -289,6 +289,35 @@ fn point_metrics_on_ten_point_truth() {
     );
 }
 
+/// A truth whose CSV holds other than the points `synth.json` records (cut at a line end,
+/// rows removed) is refused, naming the file; it scored a result against part of the city.
+#[test]
+fn a_truth_of_other_than_the_recorded_points_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("city");
+    ten_point_truth(&root);
+    // No synth.json (a hand-made truth): nothing to check against.
+    assert!(citydiff::eval::Truth::read(&root).is_ok());
+    let manifest = |before: u64, after: u64| {
+        let doc = serde_json::json!({"generator": "citydiff synth", "stats": {"epochs": [
+            {"epoch": "before", "points": before}, {"epoch": "after", "points": after}]}});
+        fs::write(root.join("synth.json"), doc.to_string()).unwrap();
+    };
+    manifest(10, 5);
+    assert!(citydiff::eval::Truth::read(&root).is_ok());
+    manifest(10, 6);
+    let msg = citydiff::eval::Truth::read(&root).unwrap_err().to_string();
+    assert!(
+        msg.contains("points_after.csv")
+            && msg.contains("holds 5 points")
+            && msg.contains("records 6"),
+        "{msg}"
+    );
+    manifest(11, 5);
+    let msg = citydiff::eval::Truth::read(&root).unwrap_err().to_string();
+    assert!(msg.contains("points_before.csv"), "{msg}");
+}
+
 /// False alarms are counted by the truth's kind, and apart those on an unchanged object of
 /// which the other epoch has no point (tree 500 here: unchanged, but only the before drive
 /// reconstructed it). Changed and ground points are not false alarms.
@@ -957,6 +986,50 @@ fn registration_errors_by_hand() {
         r.warnings.iter().any(|w| w.contains(REGISTERED_FILE)),
         "{:?}",
         r.warnings
+    );
+}
+
+/// An `after_registered.ply` of another city (a result folder put together from two runs)
+/// is refused, as a `changes.ply` of another city is: it reported a registration error of
+/// 100 m.
+#[test]
+fn a_registered_cloud_of_another_city_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("city");
+    let p = |i: u64| [E0 + i as f64, N0, 5.0];
+    let rows: Vec<Row> = (1..=30)
+        .map(|id| (id, 200, "building", false, false, p(id)))
+        .collect();
+    write_truth(
+        &root,
+        &rows,
+        &rows,
+        &[
+            (0, "ground", "both", false),
+            (200, "building", "both", false),
+        ],
+    );
+    let result = tmp.path().join("result");
+    write_result(&result, vec![]);
+    let registered = |offset_m: f64| {
+        let mut ply = format!(
+            "ply\nformat ascii 1.0\nelement vertex 30\nproperty double x\nproperty double y\n\
+             property double z\nproperty uint point_id\nend_header\n"
+        );
+        for id in 1..=30 {
+            let q = p(id);
+            ply.push_str(&format!("{} {} {} {id}\n", q[0] + offset_m, q[1], q[2]));
+        }
+        fs::write(result.join(REGISTERED_FILE), ply).unwrap();
+    };
+    registered(0.5);
+    let r = evaluate(&root, &result, &EvalOptions::default()).unwrap();
+    approx(r.registration.unwrap().registered.rms_m, 0.5);
+    registered(100.0);
+    let msg = eval_err(&root, &result);
+    assert!(
+        msg.contains(REGISTERED_FILE) && msg.contains("another city") && msg.contains("100.0 m"),
+        "{msg}"
     );
 }
 

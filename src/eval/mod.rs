@@ -349,6 +349,23 @@ fn evaluate_changes(
     let registration = if registered.is_file() {
         let after_truth = truth.epoch(Epoch::After);
         let reg = registration::position_errors(&registered, after_truth)?;
+        // As for changes.ply: a registered cloud of another city (a folder put together
+        // from two runs) would give a registration error of tens of metres.
+        let foreign = reg.unknown_ids > reg.points
+            || (reg.points >= 20 && reg.median_m.is_some_and(|m| m > OTHER_CITY_MEDIAN_M));
+        if foreign {
+            return Err(EvalError::Inconsistent {
+                path: registered,
+                msg: format!(
+                    "{} of its points have ids the truth lacks and the {} it shares lie a median \
+                     {:.1} m from the truth's (a few metres are the drift): a registered cloud \
+                     of another city?",
+                    reg.unknown_ids,
+                    reg.points,
+                    reg.median_m.unwrap_or(f64::NAN)
+                ),
+            });
+        }
         if reg.unknown_ids > 0 || reg.missing > 0 {
             warnings.push(format!(
                 "{}: {} points with ids not in the truth, {} non-ground after points absent",

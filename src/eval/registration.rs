@@ -30,6 +30,9 @@ pub struct ErrorStats {
     pub unknown_ids: u64,
     /// Non-ground truth points the file does not hold.
     pub missing: u64,
+    /// Median error, metres (`None` without points); tells a cloud of another city.
+    #[serde(skip)]
+    pub median_m: Option<f64>,
 }
 
 /// Registration error after and before registration.
@@ -47,6 +50,7 @@ pub fn position_errors(path: &Path, truth: &EpochTruth) -> Result<ErrorStats, Ev
     let mut seen = vec![false; truth.len()];
     let mut chunk = Cloud::default();
     let (mut sum_sq, mut max, mut points, mut unknown) = (0.0f64, 0.0f64, 0u64, 0u64);
+    let mut errors_m: Vec<f32> = Vec::new();
     while reader.read_chunk(&mut chunk, io::DEFAULT_CHUNK_POINTS)? > 0 {
         for (p, &id) in chunk.xyz.iter().zip(&chunk.point_id) {
             let Some(i) = truth.index_of(id) else {
@@ -61,11 +65,16 @@ pub fn position_errors(path: &Path, truth: &EpochTruth) -> Result<ErrorStats, Ev
             let d2 = (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2);
             sum_sq += d2;
             max = max.max(d2.sqrt());
+            errors_m.push(d2.sqrt() as f32);
             points += 1;
         }
     }
     let non_ground = truth.ground.iter().filter(|&&g| !g).count() as u64;
+    let mid = errors_m.len() / 2;
+    let median_m = (!errors_m.is_empty())
+        .then(|| f64::from(*errors_m.select_nth_unstable_by(mid, f32::total_cmp).1));
     Ok(ErrorStats {
+        median_m,
         points,
         rms_m: (points > 0).then(|| (sum_sq / points as f64).sqrt()),
         max_m: (points > 0).then_some(max),

@@ -299,6 +299,7 @@ impl Truth {
         }
         let before = EpochTruth::read_csv(&dir.join("points_before.csv"))?;
         let after = EpochTruth::read_csv(&dir.join("points_after.csv"))?;
+        check_counts(root, &dir, [&before, &after])?;
         let objects_path = dir.join("objects.json");
         let file: ObjectsFile = read_json(&objects_path)?;
         let mut objects = file.objects;
@@ -346,6 +347,38 @@ impl Truth {
 }
 
 /// Reads and parses a JSON file; errors name the file (and serde's line and column).
+/// The truth's point counts against those `synth.json` records (`stats.epochs[i].points`),
+/// where it records them: a CSV cut at a line end, or rows removed, would score a result
+/// against part of the city without a word.
+fn check_counts(root: &Path, dir: &Path, epochs: [&EpochTruth; 2]) -> Result<(), EvalError> {
+    let manifest = root.join("synth.json");
+    if !manifest.is_file() {
+        return Ok(());
+    }
+    let doc: serde_json::Value = read_json(&manifest)?;
+    for (i, (truth, name)) in epochs
+        .into_iter()
+        .zip(["points_before.csv", "points_after.csv"])
+        .enumerate()
+    {
+        let Some(recorded) = doc["stats"]["epochs"][i]["points"].as_u64() else {
+            continue;
+        };
+        if truth.len() as u64 != recorded {
+            return Err(EvalError::Inconsistent {
+                path: dir.join(name),
+                msg: format!(
+                    "the truth holds {} points where {} records {recorded} (a file cut short \
+                     or edited; run `citydiff synth` again)",
+                    truth.len(),
+                    manifest.display()
+                ),
+            });
+        }
+    }
+    Ok(())
+}
+
 pub(crate) fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, EvalError> {
     let f = File::open(path).map_err(|source| EvalError::Open {
         path: path.into(),

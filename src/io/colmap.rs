@@ -114,6 +114,45 @@ pub fn has_model_files(dir: &Path) -> bool {
     .any(|n| dir.join(n).is_file())
 }
 
+/// Refuses a model folder whose points are of one encoding while its cameras or images are
+/// only of the other (`points3D.txt` beside `cameras.bin` and `images.bin`): COLMAP writes a
+/// model in one encoding, and reading the points of one with the poses of the other would
+/// leave the tracks unchecked against the images. Points in `.bin` are the model's where both
+/// exist.
+pub fn check_one_encoding(dir: &Path) -> Result<(), IoError> {
+    let has = |n: &str| dir.join(n).is_file();
+    let (points, own, other) = if has(POINTS_BIN) {
+        (
+            POINTS_BIN,
+            [CAMERAS_BIN, IMAGES_BIN],
+            [CAMERAS_TXT, IMAGES_TXT],
+        )
+    } else if has(POINTS_TXT) {
+        (
+            POINTS_TXT,
+            [CAMERAS_TXT, IMAGES_TXT],
+            [CAMERAS_BIN, IMAGES_BIN],
+        )
+    } else {
+        return Ok(());
+    };
+    let foreign: Vec<&str> = (0..2)
+        .filter(|&k| !has(own[k]) && has(other[k]))
+        .map(|k| other[k])
+        .collect();
+    if foreign.is_empty() {
+        return Ok(());
+    }
+    Err(IoError::Unsupported {
+        path: dir.to_path_buf(),
+        what: format!(
+            "COLMAP model that mixes encodings ({points} with {}): a model is all .bin or all \
+             .txt (`colmap model_converter` writes either)",
+            foreign.join(" and ")
+        ),
+    })
+}
+
 /// Reads the model in `dir`: binary if `cameras.bin`, `images.bin` and `points3D.bin` all
 /// exist, otherwise text. Everything is validated (see the module docs).
 ///
@@ -201,6 +240,7 @@ pub fn write_model_text(model: &SfmModel, dir: &Path) -> Result<(), IoError> {
 pub fn read_cameras_and_poses(
     dir: &Path,
 ) -> Result<(BTreeMap<u32, Camera>, Vec<ImagePose>), IoError> {
+    check_one_encoding(dir)?;
     let binary = dir.join(CAMERAS_BIN).is_file() && dir.join(IMAGES_BIN).is_file();
     let cameras = if binary {
         read_cameras_binary(&dir.join(CAMERAS_BIN))?
@@ -449,6 +489,7 @@ impl ColmapPointReader {
     /// Opens the model folder `dir` (see [`is_model_dir`]; a folder of [`has_model_files`]
     /// without points is an error naming the missing file).
     pub fn open(dir: &Path) -> Result<Self, IoError> {
+        check_one_encoding(dir)?;
         let schema = point_schema();
         let existing = |names: [&str; 3]| -> Vec<PathBuf> {
             names
