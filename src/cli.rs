@@ -721,6 +721,18 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
     if let Some(s) = a.image_spacing_m {
         p.image_spacing_m = s;
     }
+    if a.out.is_symlink() && !a.out.exists() {
+        anyhow::bail!(
+            "--out {} is a link to nothing (a dangling symbolic link); choose another --out",
+            a.out.display()
+        );
+    }
+    if a.out.exists() && !a.out.is_dir() {
+        anyhow::bail!(
+            "--out {} is a file, not a folder; choose another --out",
+            a.out.display()
+        );
+    }
     if a.out.exists()
         && std::fs::read_dir(&a.out)
             .map(|mut d| d.next().is_some())
@@ -771,6 +783,9 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
             let out = a.out.clone().unwrap_or_else(|| result.clone());
             check_eval_target(&out.join(eval::REPORT_FILE))?;
             let report = eval::evaluate(&a.truth, result, &opts)?;
+            // A new --out folder is made, as for a baseline.
+            std::fs::create_dir_all(&out)
+                .with_context(|| format!("cannot create {}", out.display()))?;
             report.write_json(&out.join(eval::REPORT_FILE))?;
             (report, out)
         }
@@ -1253,6 +1268,7 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let mut reader = crate::io::open(&a.input, &opts)?;
     let info = reader.info().clone();
+    warn_crs_not_used(&opts, &info);
     // A folder or glob may take in the output itself (an earlier conversion beside the tiles).
     if let Ok(out) = std::fs::canonicalize(&a.output) {
         anyhow::ensure!(
@@ -1335,6 +1351,20 @@ fn read_options(
         force_crs: false,
         target_crs: None,
     })
+}
+
+/// `--crs` (input.crs) is for inputs without a CRS; says so on stderr where the input names
+/// another, in which it is read (as ingest and detect warn).
+fn warn_crs_not_used(opts: &crate::io::ReadOptions, info: &crate::io::CloudInfo) {
+    if let (Some(given), Some(own)) = (&opts.crs, &info.crs) {
+        if !own.same_as(given) {
+            eprintln!(
+                "citydiff: warning: --crs (input.crs) {given} was not used: {} carries its own \
+                 CRS, {own}",
+                info.path.display()
+            );
+        }
+    }
 }
 
 fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {

@@ -233,6 +233,16 @@ fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
             "{out}: {text}"
         );
     }
+    // --crs is for inputs without one: the LAZ's own EPSG:2154 is kept, and the user told.
+    let res = citydiff(&["convert", &laz, &d("own.ply"), "--crs", "EPSG:32633"]);
+    assert!(res.status.success(), "{res:?}");
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("--crs (input.crs) EPSG:32633") && err.contains("was not used"),
+        "{err}"
+    );
+    let back = citydiff(&["inspect", &d("own.ply")]);
+    assert!(String::from_utf8_lossy(&back.stdout).contains("2154"));
     let fail = |args: &[&str], needle: &str| {
         let res = citydiff(args);
         assert_eq!(res.status.code(), Some(2), "{args:?}");
@@ -506,6 +516,10 @@ fn side_outputs_never_replace_user_files() {
         score(&scores).status.success(),
         "an earlier evaluation is replaced"
     );
+    // A new folder, however deep, is made.
+    let deep = dir.path().join("new/deep/scores");
+    assert!(score(&deep).status.success());
+    assert!(deep.join("eval.json").is_file());
 }
 
 /// `--config` before and after the subcommand is refused (clap kept the last one silently).
@@ -885,4 +899,31 @@ fn paths_that_are_not_utf8_are_refused_up_front() {
         assert!(err.contains("not valid UTF-8"), "{args:?}: {err}");
         assert!(!bad.exists(), "{args:?} made the folder");
     }
+}
+
+/// `synth --out` must name a new or empty folder; a file, a dangling link and a folder with
+/// files are refused before anything is generated, each with its own reason.
+#[test]
+fn synth_refuses_an_out_that_is_not_a_new_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("notes.txt");
+    std::fs::write(&file, "mine").unwrap();
+    let full = dir.path().join("full");
+    std::fs::create_dir_all(&full).unwrap();
+    std::fs::write(full.join("a.txt"), "mine").unwrap();
+    let mut cases = vec![(file.clone(), "is a file"), (full.clone(), "is not empty")];
+    #[cfg(unix)]
+    {
+        let link = dir.path().join("dangling");
+        std::os::unix::fs::symlink(dir.path().join("nowhere"), &link).unwrap();
+        cases.push((link, "dangling"));
+    }
+    for (out, why) in cases {
+        let res = citydiff(&["synth", "--out", out.to_str().unwrap()]);
+        assert_eq!(res.status.code(), Some(2), "{}", out.display());
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(err.contains(why), "{}: {err}", out.display());
+    }
+    assert_eq!(std::fs::read_to_string(&file).unwrap(), "mine");
+    assert_eq!(std::fs::read_dir(&full).unwrap().count(), 1);
 }
