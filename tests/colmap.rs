@@ -1032,3 +1032,32 @@ fn a_model_that_mixes_encodings_is_refused_by_every_reader() {
     assert_eq!(cloud, bin);
     assert!(colmap::read_cameras_and_poses(both.path()).is_ok());
 }
+
+/// A duplicate POINT3D_ID is refused by the streaming reader (ingest, convert, detect), as
+/// the whole-model read (inspect) refused it; both encodings.
+#[test]
+fn a_duplicate_point_id_is_refused_when_streaming() {
+    let mut model = colmap::read_model(&lund_bin()).unwrap();
+    let first = model.points[0].id;
+    model.points[5].id = first;
+    for binary in [true, false] {
+        let d = tempfile::tempdir().unwrap();
+        if binary {
+            colmap::write_model_binary(&model, d.path()).unwrap();
+        } else {
+            colmap::write_model_text(&model, d.path()).unwrap();
+        }
+        let e = stream_all(d.path(), 3).unwrap_err().to_string();
+        let file = if binary {
+            "points3D.bin"
+        } else {
+            "points3D.txt"
+        };
+        assert!(
+            e.contains(file)
+                && e.contains("point 5")
+                && e.contains(&format!("point id {first} appears twice")),
+            "{e}"
+        );
+    }
+}

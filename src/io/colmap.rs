@@ -472,6 +472,34 @@ pub struct ColmapPointReader {
     images: ImageTable,
     /// Index of the next point.
     index: u64,
+    /// The point ids read so far, for the duplicate check the whole-model read makes.
+    seen: IdSet,
+}
+
+/// A bit per point id below [`IdSet::MAX_ID`] (32 MiB at most; COLMAP numbers its points
+/// from 1, so a model's ids lie below a few times its point count): a duplicate id is an
+/// error, as in [`read_model`]. Ids above are not checked (no COLMAP model has them).
+#[derive(Default)]
+struct IdSet {
+    words: Vec<u64>,
+}
+
+impl IdSet {
+    const MAX_ID: u64 = 1 << 28;
+
+    /// Adds `id`; false if it was there already.
+    fn insert(&mut self, id: u64) -> bool {
+        if id >= Self::MAX_ID {
+            return true;
+        }
+        let (word, bit) = ((id / 64) as usize, id % 64);
+        if word >= self.words.len() {
+            self.words.resize((word + 1).next_power_of_two(), 0);
+        }
+        let had = self.words[word] >> bit & 1 == 1;
+        self.words[word] |= 1 << bit;
+        !had
+    }
 }
 
 enum PointSource {
@@ -524,6 +552,7 @@ impl ColmapPointReader {
                 source: PointSource::Binary { src, left: count },
                 images,
                 index: 0,
+                seen: IdSet::default(),
             });
         }
         let txt = dir.join(POINTS_TXT);
@@ -563,6 +592,7 @@ impl ColmapPointReader {
             },
             images,
             index: 0,
+            seen: IdSet::default(),
         })
     }
 }
@@ -609,6 +639,17 @@ impl PointReader for ColmapPointReader {
                 read_points_chunk_text(lines, track, &self.images, self.index, buf, max_points)?
             }
         };
+        for (i, &id) in buf.point_id.iter().enumerate() {
+            if !self.seen.insert(id) {
+                // The points file is the last of the model's files.
+                let file = self.info.files.last().unwrap_or(&self.info.path);
+                return Err(IoError::Parse {
+                    path: file.clone(),
+                    at: Location::Field(format!("point {}", self.index + i as u64)),
+                    msg: format!("point id {id} appears twice (the model is damaged)"),
+                });
+            }
+        }
         self.index += n as u64;
         Ok(n)
     }
