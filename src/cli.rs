@@ -757,6 +757,23 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
             e.epoch, e.images, e.points, e.mean_track_length, changed, e.changed_points_by_kind
         );
     }
+    // Too few points to compare (a density far below 1): the city is of no use to detect.
+    for e in summary.epochs.iter().filter(|e| e.points < 100) {
+        eprintln!(
+            "citydiff: warning: the {} epoch has only {} points (--density {}): too few for \
+             detect to compare",
+            e.epoch, e.points, p.density
+        );
+    }
+    if let Some(asked) = a.area_km2 {
+        if summary.area_km2 > 1.5 * asked {
+            eprintln!(
+                "citydiff: warning: --area-km2 {asked} is less than the smallest city (one \
+                 block): the city is {:.3} km2",
+                summary.area_km2
+            );
+        }
+    }
     eprintln!(
         "synth: {:.2} km2 city ({} x {} blocks) written to {} in {:.1} s",
         summary.area_km2,
@@ -1281,6 +1298,35 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
             a.input.display()
         );
     }
+    // A geographic CRS (given with --crs to a file without one, most often) must find
+    // degrees: a projected cloud tagged EPSG:4326 would be written as nonsense.
+    let geographic = info
+        .crs
+        .as_ref()
+        .filter(|c| c.kind == crate::crs::CrsKind::Geographic);
+    let mut first = 0u64;
+    let mut check_degrees = |chunk: &crate::cloud::Cloud| -> anyhow::Result<()> {
+        if let Some(crs) = geographic {
+            if let Some(i) = chunk
+                .xyz
+                .iter()
+                .position(|p| !((-180.0..=360.0).contains(&p[0]) && p[1].abs() <= 90.0))
+            {
+                let p = chunk.xyz[i];
+                anyhow::bail!(
+                    "point {} of {} lies at x {}, y {}: not a longitude and latitude in \
+                     degrees, as its CRS {crs} would have them (a projected cloud? name its \
+                     CRS with --crs)",
+                    first + i as u64,
+                    a.input.display(),
+                    p[0],
+                    p[1]
+                );
+            }
+        }
+        first += chunk.len() as u64;
+        Ok(())
+    };
     let mut chunk = crate::cloud::Cloud::default();
     let n = if ext == "ply" {
         // Streamed: one chunk in memory at a time.
@@ -1292,12 +1338,14 @@ fn convert(a: &ConvertArgs, config: &Config) -> anyhow::Result<u8> {
             .collect();
         let mut w = PlyWriter::create(&a.output, &default_properties(&info.schema), &comments)?;
         while reader.read_chunk(&mut chunk, config.input.chunk_points)? > 0 {
+            check_degrees(&chunk)?;
             w.write_chunk(&chunk)?;
         }
         w.finish()?
     } else {
         let mut all = crate::cloud::Cloud::with_schema(&info.schema, 0);
         while reader.read_chunk(&mut chunk, config.input.chunk_points)? > 0 {
+            check_degrees(&chunk)?;
             all.append(&chunk);
         }
         crate::io::las::write_las(&a.output, &all, info.crs.as_ref(), &Default::default())?;

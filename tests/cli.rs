@@ -243,6 +243,26 @@ fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
     );
     let back = citydiff(&["inspect", &d("own.ply")]);
     assert!(String::from_utf8_lossy(&back.stdout).contains("2154"));
+    // A projected cloud tagged as degrees is refused, by its first point, and nothing written.
+    std::fs::write(d("proj.xyz"), "x y z\n10.5 45.2 3\n500000 4500000 3\n").unwrap();
+    for out in ["deg.las", "deg.ply"] {
+        let res = citydiff(&["convert", &d("proj.xyz"), &d(out), "--crs", "EPSG:4326"]);
+        assert_eq!(res.status.code(), Some(2), "{res:?}");
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert!(
+            err.contains("point 1 of") && err.contains("not a longitude and latitude"),
+            "{err}"
+        );
+        assert!(!dir.path().join(out).exists());
+    }
+    let ok = citydiff(&[
+        "convert",
+        &d("proj.xyz"),
+        &d("utm.las"),
+        "--crs",
+        "EPSG:32633",
+    ]);
+    assert!(ok.status.success(), "{ok:?}");
     let fail = |args: &[&str], needle: &str| {
         let res = citydiff(args);
         assert_eq!(res.status.code(), Some(2), "{args:?}");
@@ -926,4 +946,22 @@ fn synth_refuses_an_out_that_is_not_a_new_folder() {
     }
     assert_eq!(std::fs::read_to_string(&file).unwrap(), "mine");
     assert_eq!(std::fs::read_dir(&full).unwrap().count(), 1);
+    // An area below one block, and a density that leaves (almost) no points, are told.
+    let tiny = dir.path().join("tiny");
+    let res = citydiff(&[
+        "synth",
+        "--out",
+        tiny.to_str().unwrap(),
+        "--area-km2",
+        "0.0001",
+        "--density",
+        "0.0001",
+    ]);
+    assert!(res.status.success(), "{res:?}");
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("--area-km2 0.0001 is less than the smallest city")
+            && err.contains("the after epoch has only"),
+        "{err}"
+    );
 }
