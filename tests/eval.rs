@@ -1012,9 +1012,9 @@ fn a_registered_cloud_of_another_city_is_refused() {
     let result = tmp.path().join("result");
     write_result(&result, vec![]);
     let registered = |offset_m: f64| {
-        let mut ply = format!(
+        let mut ply = String::from(
             "ply\nformat ascii 1.0\nelement vertex 30\nproperty double x\nproperty double y\n\
-             property double z\nproperty uint point_id\nend_header\n"
+             property double z\nproperty uint point_id\nend_header\n",
         );
         for id in 1..=30 {
             let q = p(id);
