@@ -11,8 +11,8 @@
 //! [`PlyReader`] streams the `vertex` element; every other element (faces, edges, a camera
 //! block) is skipped, before or after the vertices, but still checked: a text instance must
 //! hold one valid value per property, a binary one must fit in the file, and a file cut short
-//! in its faces is refused as truncated once the vertices are read. Properties may come in any order and have
-//! any scalar type (`char`..`double` and `int8`..`float64`, plus the `int64`/`uint64`
+//! in its faces is refused as truncated once the vertices are read. Properties may come in any
+//! order and have any scalar type (`char`..`double` and `int8`..`float64`, plus the `int64`/`uint64`
 //! extension). Names map to the [`Cloud`] columns:
 //!
 //! | column | PLY property names |
@@ -1174,6 +1174,8 @@ enum Data {
         big_endian: bool,
         /// Byte offset of the next vertex record.
         pos: u64,
+        /// The file's length, for the walk of the elements after the vertices.
+        file_len: u64,
     },
     Ascii {
         lines: LineReader<BufReader<File>>,
@@ -1329,6 +1331,7 @@ impl PlyReader {
                     reader,
                     big_endian,
                     pos,
+                    file_len,
                 }
             }
         };
@@ -1579,23 +1582,15 @@ impl PlyReader {
                 reader,
                 big_endian,
                 pos,
+                file_len,
             } => {
                 if self.after.is_empty() {
                     return Ok(());
                 }
-                let file_len = reader
-                    .get_ref()
-                    .metadata()
-                    .map_err(|source| IoError::Read {
-                        path: path.clone(),
-                        at: Location::Byte(*pos),
-                        source,
-                    })?
-                    .len();
                 for el in &self.after {
-                    skip_binary_element(reader, el, *big_endian, pos, file_len, path)?;
+                    skip_binary_element(reader, el, *big_endian, pos, *file_len, path)?;
                 }
-                check_binary_tail(path, *pos, file_len, declared)
+                check_binary_tail(path, *pos, *file_len, declared)
             }
         }
     }
@@ -1629,6 +1624,7 @@ impl PointReader for PlyReader {
                     reader,
                     big_endian,
                     pos,
+                    ..
                 } => {
                     let data = &mut self.scratch[..bytes];
                     let got = read_full(reader, data).map_err(|source| IoError::Read {
@@ -1799,8 +1795,9 @@ impl PlyProperty {
 /// The property list that keeps every column of `schema`: `double x, y, z`, then `uchar
 /// red, green, blue`, `float nx, ny, nz`, `ushort intensity`, `uint track_len`, `uchar
 /// classification`, `double gps_time` where present, `uint point_id`, then the extra fields
-/// with their own types (one whose name a property before it has gets `_extra` appended).
-/// [`PlyReader`] reads such a file back to the same cloud (point ids
+/// with their own types (one whose name a property before it has, or that the reader would
+/// take for a column, gets `_extra` appended). [`PlyReader`] reads such a file back to the
+/// same cloud (point ids
 /// must fit 32 bits; pass a `uint64` point_id property otherwise).
 pub fn default_properties(schema: &Schema) -> Vec<PlyProperty> {
     use PlySource as S;

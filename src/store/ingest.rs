@@ -1280,7 +1280,7 @@ impl Chunk {
         }
         self.codes.clear();
         self.codes.reserve(c.len());
-        for (i, p) in c.xyz.iter().enumerate() {
+        for (i, (p, &id)) in c.xyz.iter().zip(&c.point_id).enumerate() {
             let refuse = |msg: String| StoreError::Input {
                 epoch,
                 source: io::IoError::Parse {
@@ -1300,24 +1300,16 @@ impl Chunk {
                     p[2]
                 )));
             }
+            // The outputs carry 32-bit point ids (changes.ply's public layout, the registered
+            // cloud): a larger one (COLMAP's ids are 64-bit) is refused here, not at stitch.
+            if id > u64::from(u32::MAX) {
+                return Err(refuse(format!(
+                    "point id {id} is beyond the 32-bit point ids (at most {}) of citydiff's \
+                     outputs",
+                    u32::MAX
+                )));
+            }
             self.codes.push(code);
-        }
-        // The outputs carry 32-bit point ids (changes.ply's public layout, the registered
-        // cloud): a larger one (COLMAP's ids are 64-bit) is refused here, not at stitch.
-        if let Some(i) = c.point_id.iter().position(|&id| id > u64::from(u32::MAX)) {
-            return Err(StoreError::Input {
-                epoch,
-                source: io::IoError::Parse {
-                    path: path.to_path_buf(),
-                    at: io::Location::Field(format!("point {}", first_index + i as u64)),
-                    msg: format!(
-                        "point id {} is beyond the 32-bit point ids (at most {}) of citydiff's \
-                         outputs",
-                        c.point_id[i],
-                        u32::MAX
-                    ),
-                },
-            });
         }
         Ok(())
     }
