@@ -146,7 +146,13 @@ pub struct CompareConfig {
     pub delta_cd_m: f64,
     /// Neighbours of the kNN mean filter, k (0: no filter, as `mean_filter = false`).
     pub mean_filter_k: usize,
-    /// Minimum filtered response for a change, τ_cd, metres.
+    /// Minimum filtered response for a change, τ_cd, metres: 1.75, not Table I's 2.0. Vehicles
+    /// parked bumper to bumper leave a removed one's points 1 to 2 m from its neighbours, so at
+    /// 2.0 m whole cars fall below the threshold; registration residuals (0.1 m RMS on the
+    /// synthetic cities) stay far under it. On the eight synthetic cities (seeds 1 to 4, with
+    /// `tau_cd_vegetation_m` 4) mean mIoU 0.8699 -> 0.8749 and 1,094 -> 1,120 objects found
+    /// (vehicles of residential seeds 2 and 3: 78% and 79% -> 82%); on seeds 5 to 7 0.8520 ->
+    /// 0.8552, 756 -> 767. 1.5 m: 0.8754 / 0.8537; 1.25 m: 0.8641 on seeds 1 to 4.
     pub tau_cd_m: f64,
     /// Beyond the paper: the minimum filtered response, metres, of a vegetation-coloured
     /// stable point of an SfM cloud (excess green minus excess red above 0) at least
@@ -154,10 +160,11 @@ pub struct CompareConfig {
     /// a crown's features twice (fine, moving texture), so each drive reconstructs other
     /// parts of it, and the holes give responses of 2 to 4 m; a removed tree gives far more.
     /// At or below `tau_cd_m`: no test. Clouds without colour, LiDAR and runs without ground
-    /// removal skip it. On the eight synthetic cities (seeds 1 to 4) mean mIoU 0.8580 ->
-    /// 0.8681 with 1,102 -> 1,098 objects found (no vehicle, building or crane lost); on
-    /// seeds 5 to 7 0.8382 -> 0.8468, 759 -> 757. 3.5 m: 0.8695 / 0.8497, one object fewer
-    /// in each.
+    /// removal skip it. On the eight synthetic cities (seeds 1 to 4, τ_cd 2.0) mean mIoU
+    /// 0.8580 -> 0.8681 at 3 m with 1,102 -> 1,098 objects found (no vehicle, building or crane
+    /// lost), 0.8699 at 4 m; on seeds 5 to 7 0.8382 -> 0.8468 at 3 m, 0.8520 at 4 m. With
+    /// τ_cd 1.75: 3.5 / 4 / 4.5 m give 0.8742 / 0.8749 / 0.8739 (seeds 1 to 4) and 0.8527 /
+    /// 0.8552 / 0.8557 (seeds 5 to 7).
     pub tau_cd_vegetation_m: f64,
     /// Height above the fitted ground, metres, from which `tau_cd_vegetation_m` applies:
     /// above a van's roof (2.3 m), so green cars and barriers keep τ_cd. 3 m scores as 2.5;
@@ -453,8 +460,8 @@ impl Default for CompareConfig {
             tau_ss: 7,
             delta_cd_m: 10.0,
             mean_filter_k: 7,
-            tau_cd_m: 2.0,
-            tau_cd_vegetation_m: 3.0,
+            tau_cd_m: 1.75,
+            tau_cd_vegetation_m: 4.0,
             tau_cd_vegetation_min_height_m: 2.5,
             normal_angle_deg: 60.0,
             normal_k: 10,
@@ -617,7 +624,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.tau_ss", "subsampling track length when tau_ss_mode = \"fixed\" (Table I: 7)"),
     ("compare.delta_cd_m", "clamp of the change response, metres (Table I: 10)"),
     ("compare.mean_filter_k", "neighbours of the kNN mean filter (Table I: 7; 0: no filter, as mean_filter = false)"),
-    ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0)"),
+    ("compare.tau_cd_m", "minimum filtered response for a change, metres (Table I: 2.0; 1.75 keeps the cars parked between others)"),
     ("compare.tau_cd_vegetation_m", "minimum filtered response for a change of an SfM cloud whose colour is vegetation's (excess green minus excess red above 0), at least tau_cd_vegetation_min_height_m above the ground (a crown), metres; tau_cd_m or less = no test"),
     ("compare.tau_cd_vegetation_min_height_m", "height above the fitted ground from which tau_cd_vegetation_m applies, metres (lower: green cars and barriers keep tau_cd_m)"),
     ("compare.normal_angle_deg", "largest angle between matched normals, degrees (Table I: 40)"),
@@ -1054,8 +1061,8 @@ mod tests {
         assert_eq!(c.compare.tau_ss, 7);
         assert_eq!(c.compare.delta_cd_m, 10.0);
         assert_eq!(c.compare.mean_filter_k, 7);
-        assert_eq!(c.compare.tau_cd_m, 2.0);
-        // One of the README's exceptions to Table I (40 there).
+        // Two of the README's exceptions to Table I (2.0 and 40 there).
+        assert_eq!(c.compare.tau_cd_m, 1.75);
         assert_eq!(c.compare.normal_angle_deg, 60.0);
         assert_eq!(c.eval.range_m, 100.0);
         assert_eq!(c.eval.disc_radius_px, 20.0);

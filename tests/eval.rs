@@ -875,7 +875,12 @@ fn c2c_baseline_flags_drift_and_changes() {
     let root = tmp.path().join("city");
     drift_city(&root);
     let out = tmp.path().join("c2c");
-    let r = run_baseline(&root, Baseline::C2c, &out, &EvalOptions::default()).unwrap();
+    // The city's distances are laid out around a threshold of 2 m (Table I's τ_cd).
+    let opts = EvalOptions {
+        tau_cd_m: 2.0,
+        ..EvalOptions::default()
+    };
+    let r = run_baseline(&root, Baseline::C2c, &out, &opts).unwrap();
     let set = read_changes_ply(&out.join(CHANGES_FILE)).unwrap();
     use ChangeKind::*;
     use Epoch::*;

@@ -75,6 +75,7 @@ ablation)
   for step in dual_threshold normal_check mean_filter isolated_removal fov_check repopulate; do
     row "no-$step" "$c" "$FAST[compare]\n$step = false\n"
   done
+  row paper-tau-cd "$c" "$FAST[compare]\ntau_cd_m = 2.0\n"
   row paper-normal-angle "$c" "$FAST[compare]\nnormal_angle_deg = 40.0\n"
   row paper-normal-gate "$c" "$FAST[compare]\nnormal_gate_margin_m = inf\n"
   row paper-repopulation "$c" "$FAST[compare]\nrepopulate_gated = false\n"

@@ -64,7 +64,7 @@ pub struct EvalOptions {
     pub range_m: f64,
     /// Radius of the disc drawn for each projected point, pixels.
     pub disc_radius_px: f64,
-    /// Change threshold τ_cd of the C2C baselines, metres.
+    /// Change threshold τ_cd of the C2C baselines, metres (default: the comparison's).
     pub tau_cd_m: f64,
     /// Fraction of an object's points that must be flagged for it to count as found.
     pub object_found_fraction: f64,
@@ -75,7 +75,7 @@ impl Default for EvalOptions {
         EvalOptions {
             range_m: 100.0,
             disc_radius_px: 20.0,
-            tau_cd_m: 2.0,
+            tau_cd_m: crate::config::CompareConfig::default().tau_cd_m,
             object_found_fraction: 0.3,
         }
     }
