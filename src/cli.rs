@@ -1404,14 +1404,8 @@ fn read_options(
 /// `--crs` (input.crs) is for inputs without a CRS; says so on stderr where the input names
 /// another, in which it is read (as ingest and detect warn).
 fn warn_crs_not_used(opts: &crate::io::ReadOptions, info: &crate::io::CloudInfo) {
-    if let (Some(given), Some(own)) = (&opts.crs, &info.crs) {
-        if !own.same_as(given) {
-            eprintln!(
-                "citydiff: warning: --crs (input.crs) {given} was not used: {} carries its own \
-                 CRS, {own}",
-                info.path.display()
-            );
-        }
+    if let Some(w) = info.crs_not_used(opts) {
+        eprintln!("citydiff: warning: {w}");
     }
 }
 
@@ -1435,6 +1429,9 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
     }
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let report = crate::inspect::inspect_path(&a.path, &opts, config.input.chunk_points)?;
+    for w in &report.warnings {
+        eprintln!("citydiff: warning: {w}");
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -33,6 +33,8 @@ pub struct InspectReport {
     pub classes: Vec<(u8, u64)>,
     /// The SfM model, for COLMAP inputs.
     pub model: Option<crate::io::colmap::ModelSummary>,
+    /// What the user should know (a `--crs` the input overrides with its own); also on stderr.
+    pub warnings: Vec<String>,
 }
 
 /// Inspects a file, a COLMAP model folder, a folder or a glob of tiles.
@@ -102,6 +104,7 @@ pub fn inspect_path(
             .map(|(k, n)| (k as u8, *n))
             .collect(),
         model,
+        warnings: info.crs_not_used(opts).into_iter().collect(),
     })
 }
 

@@ -243,6 +243,24 @@ fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
     );
     let back = citydiff(&["inspect", &d("own.ply")]);
     assert!(String::from_utf8_lossy(&back.stdout).contains("2154"));
+    // So does inspect, which reports the CRS the file carries, on stderr and in its JSON.
+    let back = citydiff(&["inspect", &d("own.ply"), "--crs", "EPSG:32633"]);
+    let err = String::from_utf8_lossy(&back.stderr);
+    assert!(
+        back.status.success() && err.contains("EPSG:32633") && err.contains("was not used"),
+        "{err}"
+    );
+    assert!(String::from_utf8_lossy(&back.stdout).contains("2154"));
+    let back = citydiff(&["inspect", &d("own.ply"), "--crs", "EPSG:32633", "--json"]);
+    let json: serde_json::Value = serde_json::from_slice(&back.stdout).unwrap();
+    assert!(
+        json["warnings"][0].as_str().unwrap().contains("own.ply"),
+        "{json}"
+    );
+    let back = citydiff(&["inspect", &d("own.ply"), "--crs", "EPSG:2154", "--json"]);
+    assert!(String::from_utf8_lossy(&back.stderr).is_empty());
+    let json: serde_json::Value = serde_json::from_slice(&back.stdout).unwrap();
+    assert_eq!(json["warnings"], serde_json::json!([]));
     // A projected cloud tagged as degrees is refused, by its first point, and nothing written.
     std::fs::write(d("proj.xyz"), "x y z\n10.5 45.2 3\n500000 4500000 3\n").unwrap();
     for out in ["deg.las", "deg.ply"] {

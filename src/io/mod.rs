@@ -182,6 +182,20 @@ pub struct CloudInfo {
     pub files: Vec<PathBuf>,
 }
 
+impl CloudInfo {
+    /// A warning where `opts` named a CRS (`--crs`, `input.crs`) that this input does not use
+    /// because it carries another of its own; `None` where it is used or none was named.
+    pub fn crs_not_used(&self, opts: &ReadOptions) -> Option<String> {
+        let (given, own) = (opts.crs.as_ref()?, self.crs.as_ref()?);
+        (!own.same_as(given)).then(|| {
+            format!(
+                "--crs (input.crs) {given} was not used: {} carries its own CRS, {own}",
+                self.path.display()
+            )
+        })
+    }
+}
+
 /// Options that change how inputs are read.
 #[derive(Debug, Clone, Default)]
 pub struct ReadOptions {
