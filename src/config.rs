@@ -356,6 +356,20 @@ pub struct CompareConfig {
     /// Only the last this many metres of each ray (before its margin) count; bounded so that
     /// the tile buffer holds every ray that can reach a tile's core.
     pub free_space_reach_m: f64,
+    /// Beyond the paper: a stable point whose filtered response reaches this but not τ_cd is
+    /// a change too where the other traversal saw through its place, by at least
+    /// `free_space_low_min_rays` rays (in view, not isolated at this threshold, not a crown).
+    /// A car parked between others keeps its points 1 to 2 m from its neighbours, yet the
+    /// other drive looked through its place at the kerb and the house behind it. On the eight
+    /// synthetic cities (seeds 1 to 4) mean mIoU 0.8749 -> 0.8776 and 1,120 -> 1,135 objects
+    /// found; on seeds 5 to 7 0.8552 -> 0.8568, 767 -> 775; no city lower. 1 m with 3 rays:
+    /// 0.8741 (cars next to parked ones); 1.5 m with 5: 0.8768; 1.25 m with 12: 0.8768. Off
+    /// by default (10 m; at τ_cd or above: no such change): at 1.25 m the response bounds
+    /// settle far fewer points (22% of those asked in `tests/compare.rs`'s tiny city instead
+    /// of over half), and the compare stage takes about 1.2x as long.
+    pub free_space_low_tau_m: f64,
+    /// Rays through its voxel a change under τ_cd needs (see `free_space_low_tau_m`).
+    pub free_space_low_min_rays: u32,
 }
 
 /// What the normal gate answers for a point none of whose candidates has a compatible normal.
@@ -509,6 +523,8 @@ impl Default for CompareConfig {
             free_space_min_rays: 1,
             free_space_keep_response_m: 8.0,
             free_space_reach_m: 12.0,
+            free_space_low_tau_m: 10.0,
+            free_space_low_min_rays: 5,
         }
     }
 }
@@ -698,6 +714,8 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.free_space_min_rays", "rays through a point's voxel needed as evidence of absence"),
     ("compare.free_space_keep_response_m", "a change whose filtered response reaches this needs no ray through it (nothing of the other traversal near) but must pass the facing test, metres"),
     ("compare.free_space_reach_m", "only the last this many metres of each ray count (with the fill's reach, within tiling.buffer_m), metres"),
+    ("compare.free_space_low_tau_m", "a filtered response of this or more, under tau_cd_m, is a change where free_space_low_min_rays rays of the other traversal pass through its place (not a crown), metres; tau_cd_m or more = no such change"),
+    ("compare.free_space_low_min_rays", "rays through its voxel a change under tau_cd_m needs"),
     ("eval.range_m", "changed points farther than this from the camera are not projected, metres (paper: 100)"),
     ("eval.disc_radius_px", "radius of the disc drawn per projected point, pixels (paper: 20)"),
     ("eval.object_found_fraction", "fraction of an object's points flagged for it to count as found"),

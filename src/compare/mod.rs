@@ -282,8 +282,9 @@ pub struct EpochResult {
     /// Per point: the last stage a stable point passed, for debugging and ablations:
     /// 0 not stable or not compared (see `response_m`), 1 responded (at or below its
     /// threshold, τ_cd or a crown's; its response may have been settled by bounds, NaN in
-    /// `response_m`), 2 above it, 3 not isolated, 4 in view, 5 kept by the free-space check
-    /// and the facing test (when either runs).
+    /// `response_m`), 2 above it, 3 not isolated (also a point under τ_cd but at
+    /// `free_space_low_tau_m` or more, which skips 2), 4 in view, 5 kept by the free-space
+    /// check and the facing test (when either runs).
     pub stage: Vec<u8>,
     pub counts: StageCounts,
 }
@@ -553,6 +554,20 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "fov_max_facing_deg",
             cfg.fov_max_facing_deg.to_string(),
             "must be in (0, 180] degrees (180: no test)",
+        );
+    }
+    if !(cfg.free_space_low_tau_m >= 0.0 && cfg.free_space_low_tau_m.is_finite()) {
+        return bad(
+            "free_space_low_tau_m",
+            cfg.free_space_low_tau_m.to_string(),
+            "must be a finite number of metres >= 0 (tau_cd_m or more: no such change)",
+        );
+    }
+    if cfg.free_space_low_min_rays == 0 {
+        return bad(
+            "free_space_low_min_rays",
+            "0".to_string(),
+            "must be at least 1 (free_space_low_tau_m = tau_cd_m turns the test off)",
         );
     }
     if cfg.free_space_min_rays == 0 {
@@ -1058,7 +1073,7 @@ fn direction(
         .par_iter()
         .map(|&j| filtered.at_least(j, cfg.free_space_keep_response_m))
         .collect();
-    let (fov_seen, keep) = check_visibility(
+    let (mut fov_seen, mut keep) = check_visibility(
         &cand_kept,
         q,
         pq,
@@ -1070,6 +1085,50 @@ fn direction(
         cfg,
         origin,
     );
+    // Beyond the paper: a point under τ_cd but above `free_space_low_tau_m` (a car parked
+    // between others, whose points lie 1 to 2 m from its neighbours) is a change where the
+    // other traversal saw through its place, by `free_space_low_min_rays` rays at least.
+    if cfg.free_space_low_tau_m < cfg.tau_cd_m && rays.is_some() && cfg.fov_check {
+        let low_tau_m = cfg.free_space_low_tau_m;
+        let above_low = |j: usize| filtered.at_least(j, low_tau_m);
+        let radius = detect::IsolatedRadius {
+            min_m: cfg.isolated_radius_m,
+            spacing_factor: cfg.isolated_spacing_factor,
+            stable_tree: &s_tree,
+        };
+        let mut low: Vec<usize> = near
+            .par_iter()
+            .copied()
+            .filter(|&j| !changed(j) && !crown(j) && above_low(j))
+            .filter(|&j| {
+                !cfg.isolated_removal
+                    || radius.has_company(s_xyz[j], above_low, cfg.isolated_min_neighbors)
+            })
+            .collect();
+        low.sort_unstable();
+        let low_kept: Vec<usize> = low.iter().map(|&i| pq.stable[i]).collect();
+        let low_cfg = CompareConfig {
+            free_space_min_rays: cfg.free_space_low_min_rays,
+            ..cfg.clone()
+        };
+        let (low_fov, low_keep) = check_visibility(
+            &low_kept,
+            q,
+            pq,
+            &r_views,
+            pr,
+            rays.as_ref(),
+            Some(&vec![false; low.len()]),
+            cfg.fov_range_m,
+            &low_cfg,
+            origin,
+        );
+        if let (Some(f), Some(lf)) = (fov_seen.as_mut(), low_fov) {
+            f.extend(lf);
+        }
+        keep.extend(low_keep);
+        cand.extend(low);
+    }
     // Labels: the kept stable points, then repopulation from the full cloud.
     let mut label: Vec<Option<ChangeKind>> = vec![None; n];
     let mut response_m = vec![f32::NAN; n];
@@ -1771,6 +1830,84 @@ mod tests {
         };
         let got = flagged(&after, &any_height);
         assert!(got[0] == 0 && got[1] > most && got[2] == 0, "{got:?}");
+    }
+
+    /// A place the other drive saw through is a change under τ_cd: a before patch (a car)
+    /// with an after patch 1.5 m behind it (its parked neighbour, within τ_cd) and a backdrop
+    /// wall both epochs have, which the after cameras' rays reach through the patch's place.
+    #[test]
+    fn free_space_finds_changes_under_tau_cd() {
+        let mut common = Vec::new();
+        for i in 0..100 {
+            for j in 0..40 {
+                common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
+            }
+            for k in 0..36 {
+                common.push([i as f64 * 0.5, 14.6, 15.25 + k as f64 * 0.25]);
+            }
+        }
+        let patch = |y: f64| -> Vec<[f64; 3]> {
+            (0..9)
+                .flat_map(|i| {
+                    (0..6).map(move |k| [20.0 + i as f64 * 0.25, y, 15.5 + k as f64 * 0.25])
+                })
+                .collect()
+        };
+        let n0 = common.len();
+        let mut before_pts = common.clone();
+        before_pts.extend(patch(10.0));
+        let mut after_pts = common;
+        after_pts.extend(patch(11.5));
+        let grey = [128u8, 128, 128];
+        let before = sfm_cloud(&before_pts, 4, &|_| grey);
+        let after = sfm_cloud(&after_pts, 4, &|_| grey);
+        let views: Vec<View> = [6.0, 18.0, 30.0, 42.0]
+            .iter()
+            .map(|&x| street_view([x, 2.0, 16.5], true))
+            .collect();
+        let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32, 1, 2, 3]));
+        let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
+        let disappeared = |cfg: &CompareConfig| -> usize {
+            let b = Traversal {
+                cloud: &before,
+                views: &views,
+                tracks: Some(&tracks_b),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let a = Traversal {
+                cloud: &after,
+                views: &views,
+                tracks: Some(&tracks_a),
+                core: None,
+                stable: EpochStable::default(),
+            };
+            let res = compare_clouds(&b, &a, cfg).unwrap();
+            assert!(res.before.label[..n0].iter().all(|l| l.is_none()));
+            res.before.label[n0..]
+                .iter()
+                .filter(|l| **l == Some(ChangeKind::Disappeared))
+                .count()
+        };
+        let cfg = CompareConfig {
+            free_space_low_tau_m: 1.25,
+            ..CompareConfig::default()
+        };
+        assert!(cfg.tau_cd_m > 1.5 && cfg.free_space_low_min_rays == 5);
+        let per_patch = 9 * 6;
+        let got = disappeared(&cfg);
+        assert!(got > per_patch * 8 / 10, "{got}");
+        // Without the test, or where too few rays pass, the patch is no change.
+        let off = CompareConfig {
+            free_space_low_tau_m: cfg.tau_cd_m,
+            ..cfg.clone()
+        };
+        assert_eq!(disappeared(&off), 0);
+        let strict = CompareConfig {
+            free_space_low_min_rays: 100_000,
+            ..cfg
+        };
+        assert_eq!(disappeared(&strict), 0);
     }
 
     #[test]

@@ -1097,7 +1097,8 @@ pub fn compare_debug(
         let path = dir.join(format!("tile_{}_{}_{name}.ply", id.ix, id.iy));
         let mut comments = vec![format!(
             "citydiff compare --debug-tile {id}: stage 0 not stable, 1 responded, 2 above tau_cd, \
-             3 not isolated, 4 in view, 5 free space or facing kept; change 1 disappeared, 2 appeared"
+             3 not isolated (also from under tau_cd, above free_space_low_tau_m), 4 in view, \
+             5 free space or facing kept; change 1 disappeared, 2 appeared"
         )];
         comments.extend(store.crs().and_then(crate::io::ply::crs_comment));
         write_ply(&path, &c, &props, &comments)?;
