@@ -1736,12 +1736,8 @@ mod tests {
         assert!(first > most && second > most, "{first} {second}");
     }
 
-    /// A vegetation-coloured change of an SfM cloud high above the ground (a crown) needs a
-    /// filtered response of `tau_cd_vegetation_m`; lower down (a green car), or grey, τ_cd.
-    #[test]
-    fn crowns_need_the_vegetation_threshold() {
-        // Both epochs: ground, and a backdrop wall at y = 14.6 that the before drive (at
-        // y = 2, looking north) saw through the places of the after epoch's patches.
+    /// Ground (x 0..50, y 0..20, z 15) and a backdrop wall at y = 14.6, both epochs' points.
+    fn ground_and_backdrop() -> Vec<[f64; 3]> {
         let mut common = Vec::new();
         for i in 0..100 {
             for j in 0..40 {
@@ -1751,6 +1747,24 @@ mod tests {
                 common.push([i as f64 * 0.5, 14.6, 15.25 + k as f64 * 0.25]);
             }
         }
+        common
+    }
+
+    /// Four views from the street at y = 2, looking north at [`ground_and_backdrop`].
+    fn four_street_views() -> Vec<View> {
+        [6.0, 18.0, 30.0, 42.0]
+            .iter()
+            .map(|&x| street_view([x, 2.0, 16.5], true))
+            .collect()
+    }
+
+    /// A vegetation-coloured change of an SfM cloud high above the ground (a crown) needs a
+    /// filtered response of `tau_cd_vegetation_m`; lower down (a green car), or grey, τ_cd.
+    #[test]
+    fn crowns_need_the_vegetation_threshold() {
+        // Both epochs: ground, and a backdrop wall at y = 14.6 that the before drive (at
+        // y = 2, looking north) saw through the places of the after epoch's patches.
+        let common = ground_and_backdrop();
         // The after epoch only: 2 x 2 m patches at y = 12, 2.6 m in front of the backdrop
         // (between τ_cd and tau_cd_vegetation_m): green at 4-6 m, grey at 4-6 m, green at
         // 0.5-2.5 m above the ground.
@@ -1771,10 +1785,7 @@ mod tests {
         }
         let before = sfm_cloud(&common, 4, &|_| grey);
         let after = sfm_cloud(&after_pts, 4, &|i| colours[i]);
-        let views: Vec<View> = [6.0, 18.0, 30.0, 42.0]
-            .iter()
-            .map(|&x| street_view([x, 2.0, 16.5], true))
-            .collect();
+        let views = four_street_views();
         let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32, 1, 2, 3]));
         let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
         let flagged = |after: &Cloud, cfg: &CompareConfig| -> Vec<usize> {
@@ -1837,15 +1848,7 @@ mod tests {
     /// wall both epochs have, which the after cameras' rays reach through the patch's place.
     #[test]
     fn free_space_finds_changes_under_tau_cd() {
-        let mut common = Vec::new();
-        for i in 0..100 {
-            for j in 0..40 {
-                common.push([i as f64 * 0.5, j as f64 * 0.5, 15.0]);
-            }
-            for k in 0..36 {
-                common.push([i as f64 * 0.5, 14.6, 15.25 + k as f64 * 0.25]);
-            }
-        }
+        let common = ground_and_backdrop();
         let patch = |y: f64| -> Vec<[f64; 3]> {
             (0..9)
                 .flat_map(|i| {
@@ -1861,10 +1864,7 @@ mod tests {
         let grey = [128u8, 128, 128];
         let before = sfm_cloud(&before_pts, 4, &|_| grey);
         let after = sfm_cloud(&after_pts, 4, &|_| grey);
-        let views: Vec<View> = [6.0, 18.0, 30.0, 42.0]
-            .iter()
-            .map(|&x| street_view([x, 2.0, 16.5], true))
-            .collect();
+        let views = four_street_views();
         let tracks_b = Tracks::from_lists((0..before.len()).map(|_| vec![0u32, 1, 2, 3]));
         let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
         let disappeared = |cfg: &CompareConfig| -> usize {
