@@ -1151,6 +1151,14 @@ mod tests {
             ),
             ("[compare]\nground_cell_m = 1e-9\n", "compare.ground_cell_m"),
             (
+                "[compare]\nfree_space_low_tau_m = nan\n",
+                "compare.free_space_low_tau_m",
+            ),
+            (
+                "[compare]\nfree_space_low_min_rays = 0\n",
+                "compare.free_space_low_min_rays",
+            ),
+            (
                 "[compare]\nground_cell_m = 0.05\nground_window_m = 50.0\n",
                 "compare.ground_window_m",
             ),
