@@ -222,6 +222,23 @@ pub struct CompareConfig {
     /// and 0.8355; 20 and 30 m scored as 40 there, 50 m 0.8554 / 0.8320. Clouds without
     /// colour, and LiDAR, skip it.
     pub fov_vegetation_range_m: f64,
+    /// For a change with nothing of the other traversal near it (a response of
+    /// `free_space_keep_response_m` or more, which no ray has to confirm) at least this high
+    /// above the fitted ground, metres: the field-of-view check reaches `fov_tall_range_m`.
+    /// A crane's jib or a roof line stands against the sky, and SfM reconstructs it from
+    /// farther than the street (the synthetic city's truth counts a crane as seen up to
+    /// 100 m, a building up to 80 m), so at `fov_range_m` a crane the other drive passed
+    /// 60-70 m away was never a change. On the eight synthetic cities (seeds 1 to 4) mean
+    /// mIoU 0.8749 -> 0.8781 with no city lower and b3's crane found (5 of 8 cities meet
+    /// issue 6's targets, against 4); seeds 5 to 7 0.8552 -> 0.8555, r7's second crane found
+    /// (3 of 6, against 2), b5 0.911 -> 0.901 (a tower's top). At 25 m: 0.8755, b1 0.871 ->
+    /// 0.859 (upper facades the other drive saw from afar and did not reconstruct); at 10 m
+    /// 0.8681.
+    pub fov_tall_min_height_m: f64,
+    /// The field-of-view check's range for the changes `fov_tall_min_height_m` describes,
+    /// metres (not of vegetation colour, which keeps `fov_vegetation_range_m`); `fov_range_m`
+    /// or less = no test.
+    pub fov_tall_range_m: f64,
     /// Largest angle between a camera's viewing ray and the point's surface normal for the
     /// field-of-view check to count that camera, degrees; 90 = no angle test (the paper).
     pub fov_max_incidence_deg: f64,
@@ -488,6 +505,8 @@ impl Default for CompareConfig {
             fov_check: true,
             fov_range_m: 55.0,
             fov_vegetation_range_m: 40.0,
+            fov_tall_min_height_m: 35.0,
+            fov_tall_range_m: 80.0,
             fov_max_incidence_deg: 90.0,
             fov_min_views: 1,
             fov_max_facing_deg: 90.0,
@@ -550,10 +569,11 @@ impl CompareConfig {
     /// The largest camera-to-point distance any field-of-view check uses: how far from a
     /// tile the store's camera index must look.
     pub fn camera_range_m(&self) -> f64 {
+        let checked = self.fov_range_m.max(self.fov_tall_range_m);
         if self.repopulate && self.repopulate_gated {
-            self.fov_range_m.max(self.repopulate_fov_range_m)
+            checked.max(self.repopulate_fov_range_m)
         } else {
-            self.fov_range_m
+            checked
         }
     }
 
@@ -664,6 +684,8 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_check", "keep a change only where a camera of the other traversal sees it"),
     ("compare.fov_range_m", "largest camera-to-point distance of the field-of-view check for the changes (the points the gated fill reaches: repopulate_fov_range_m), and of a free-space ray, metres"),
     ("compare.fov_vegetation_range_m", "for an SfM change of vegetation colour (excess green minus excess red above 0): the largest camera distance of the field-of-view check, metres; fov_range_m or more = no test"),
+    ("compare.fov_tall_min_height_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least this high above the fitted ground (a crane's jib, a roof line against the sky, which SfM reconstructs from afar), metres: its field-of-view check reaches fov_tall_range_m"),
+    ("compare.fov_tall_range_m", "the largest camera distance of the field-of-view check for the changes fov_tall_min_height_m describes (not of vegetation colour), metres; fov_range_m or less = no test"),
     ("compare.fov_max_incidence_deg", "largest angle between a camera's ray and the point's surface normal for the field-of-view check, degrees; 90 = no test (paper)"),
     ("compare.fov_min_views", "cameras of the other traversal that must see a changed point (paper: 1)"),
     ("compare.fov_max_facing_deg", "for a change with nothing of the other traversal within free_space_keep_response_m: largest angle between its outward normal (turned towards its own track's cameras) and the direction to a camera of the other traversal, degrees; 180 = no test (paper)"),
@@ -1029,12 +1051,18 @@ mod tests {
             ..facing_only
         };
         assert!(!neither.needs_tracks() && !neither.facing_on());
-        // Without the gated fill the index reaches the changes' range only.
+        // Without the gated fill the index reaches the changes' ranges only: the tall
+        // range, and without it fov_range_m.
         let paper_fill = CompareConfig {
             repopulate_gated: false,
             ..c
         };
-        assert_eq!(paper_fill.camera_range_m(), paper_fill.fov_range_m);
+        assert_eq!(paper_fill.camera_range_m(), paper_fill.fov_tall_range_m);
+        let no_tall = CompareConfig {
+            fov_tall_range_m: 30.0,
+            ..paper_fill
+        };
+        assert_eq!(no_tall.camera_range_m(), no_tall.fov_range_m);
     }
 
     #[test]
@@ -1214,6 +1242,18 @@ mod tests {
             (
                 "[compare]\nfov_vegetation_range_m = nan\n",
                 "compare.fov_vegetation_range_m",
+            ),
+            (
+                "[compare]\nfov_tall_min_height_m = nan\n",
+                "compare.fov_tall_min_height_m",
+            ),
+            (
+                "[compare]\nfov_tall_range_m = 0.0\n",
+                "compare.fov_tall_range_m",
+            ),
+            (
+                "[compare]\nfov_tall_range_m = inf\n",
+                "compare.fov_tall_range_m",
             ),
             (
                 "[compare]\ntau_cd_vegetation_m = -1.0\n",

@@ -46,7 +46,9 @@
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
 //!    its surface (the facing test, `fov_max_facing_deg`); an SfM cloud's change of
 //!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within
-//!    `fov_vegetation_range_m` (40 m);
+//!    `fov_vegetation_range_m` (40 m), and one of those with nothing of the other traversal
+//!    near that stands `fov_tall_min_height_m` (35 m) above the ground may have its camera as
+//!    far as `fov_tall_range_m` (80 m): a crane's jib is reconstructed from afar;
 //! 8. repopulation: the full cloud's points within `repopulate_radius_m` of a kept point take
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
 //!    flood fill: from the kept points through the full non-ground points whose *own*
@@ -525,6 +527,20 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "fov_vegetation_range_m",
             cfg.fov_vegetation_range_m.to_string(),
             "must be a number of metres > 0 (fov_range_m or more, or inf: no test)",
+        );
+    }
+    if !cfg.fov_tall_min_height_m.is_finite() {
+        return bad(
+            "fov_tall_min_height_m",
+            cfg.fov_tall_min_height_m.to_string(),
+            "must be a finite number of metres",
+        );
+    }
+    if !(cfg.fov_tall_range_m > 0.0 && cfg.fov_tall_range_m.is_finite()) {
+        return bad(
+            "fov_tall_range_m",
+            cfg.fov_tall_range_m.to_string(),
+            "must be a finite number of metres > 0 (fov_range_m or less: no test)",
         );
     }
     for (field, v) in [
@@ -1386,22 +1402,39 @@ fn check_visibility(
         // needs a camera of the other traversal within `fov_vegetation_range_m`: a whole
         // unchanged tree the other drive passed 45 m away has no point of that drive near it,
         // and a crown that drive saw from there has holes where it matched no feature.
-        let vegetation_range =
-            q.cloud.track_len.is_some() && far.is_some() && cfg.fov_vegetation_range_m < range_m;
-        let ranges: Option<Vec<f64>> = match &q.cloud.color {
-            Some(color) if vegetation_range => Some(
-                kept.iter()
-                    .map(|&j| {
-                        if visibility::is_vegetation_colour(color[pq.kept[j]]) {
-                            cfg.fov_vegetation_range_m
-                        } else {
-                            range_m
-                        }
-                    })
-                    .collect(),
-            ),
+        let vegetation_colour = match &q.cloud.color {
+            Some(color)
+                if q.cloud.track_len.is_some()
+                    && far.is_some()
+                    && cfg.fov_vegetation_range_m < range_m =>
+            {
+                Some(color)
+            }
             _ => None,
         };
+        // Beyond the paper, the other way: a change with nothing of the other traversal near
+        // it, high above the ground (a crane's jib, a roof line against the sky), is one SfM
+        // reconstructs from afar, so the other traversal's cameras count to
+        // `fov_tall_range_m`.
+        let tall = far.filter(|_| cfg.fov_tall_range_m > range_m);
+        let ranges: Option<Vec<f64>> = (vegetation_colour.is_some() || tall.is_some()).then(|| {
+            kept.iter()
+                .enumerate()
+                .map(|(i, &j)| {
+                    if vegetation_colour
+                        .is_some_and(|c| visibility::is_vegetation_colour(c[pq.kept[j]]))
+                    {
+                        cfg.fov_vegetation_range_m
+                    } else if tall.is_some_and(|f| f[i])
+                        && pq.height_m[j] >= cfg.fov_tall_min_height_m as f32
+                    {
+                        cfg.fov_tall_range_m
+                    } else {
+                        range_m
+                    }
+                })
+                .collect()
+        });
         let seen = visibility::seen_by(
             &points,
             normals.as_deref(),
@@ -1734,6 +1767,41 @@ mod tests {
         colourless.after.color = None;
         let (first, second) = colourless.appeared(&at(-33.0), &cfg);
         assert!(first > most && second > most, "{first} {second}");
+    }
+
+    /// A change no ray has to confirm counts a camera of the other drive up to
+    /// `fov_tall_range_m` where it stands `fov_tall_min_height_m` or more above the ground,
+    /// unless its colour is vegetation's.
+    #[test]
+    fn tall_changes_count_far_cameras() {
+        // The first wall green, the second grey, both faces to the south, 0 to 5 m above the
+        // ground; the before drive 57 m south of them (beyond fov_range_m, within the tall
+        // range).
+        let walls = Walls::new([[70, 125, 50], [128, 128, 128]], true);
+        let most = walls.wall_n * 8 / 10;
+        let far = [
+            street_view([14.0, -45.0, 16.5], true),
+            street_view([40.0, -45.0, 16.5], true),
+        ];
+        let cfg = CompareConfig::default();
+        assert!(cfg.fov_range_m < 57.0 && cfg.fov_tall_range_m > 58.0);
+        // By default the walls are too low for the tall range.
+        assert!(cfg.fov_tall_min_height_m > 6.0);
+        assert_eq!(walls.appeared(&far, &cfg), (0, 0));
+        // Counted as tall from the ground up: the grey wall is in view, the green one keeps
+        // the vegetation range.
+        let low = CompareConfig {
+            fov_tall_min_height_m: 0.0,
+            ..cfg.clone()
+        };
+        let (first, second) = walls.appeared(&far, &low);
+        assert!(first == 0 && second > most, "{first} {second}");
+        // A tall range no farther than fov_range_m is no test.
+        let off = CompareConfig {
+            fov_tall_range_m: cfg.fov_range_m,
+            ..low
+        };
+        assert_eq!(walls.appeared(&far, &off), (0, 0));
     }
 
     /// Ground (x 0..50, y 0..20, z 15) and a backdrop wall at y = 14.6, both epochs' points.
