@@ -2,7 +2,8 @@
 # The eight synthetic cities the notes score every accuracy change on (issue 6, item 12):
 # business and residential, seeds 1 to 4, default size and drift, each through
 # `citydiff detect` + `citydiff eval`. Prints one markdown row per city (with whether it meets
-# every target of issue 6, item 12) and the mean mIoU with the number of cities that do.
+# every target of issue 6, item 12, and whether it does over the changes the other drive looked
+# at, eval's "observable changes only") and the mean mIoU with the number of cities that do.
 #
 #   tools/cities.sh [CONFIG.toml ...]     # each config layered over the defaults; default: none
 #   SEEDS="5 6 7" tools/cities.sh ...     # other seeds: cities no default was tuned on
@@ -48,12 +49,13 @@ field() {
   awk -v n="$3" '{print $(NF - n)}' <<< "$line"
 }
 
-echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings | vehicles | #6 targets |"
-echo "|---|---|---|---|---|---|---|---|---|---|"
+echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings | vehicles | #6 targets | observable |"
+echo "|---|---|---|---|---|---|---|---|---|---|---|"
 for cfg in "${configs[@]}"; do
   name=$(basename "$cfg" .toml)
   sum=0
   met=0
+  obs_met=0
   for style in business residential; do
     for seed in "${seeds[@]}"; do
       tag=${style:0:1}$seed
@@ -91,10 +93,20 @@ for cfg in "${configs[@]}"; do
         esac
         row="$row | $cell"
       done
-      echo "$row | $meets |"
+      # The same targets over the changes the other drive looked at (eval's "observable
+      # changes only": no two-drive method can find the rest); "-" where the truth does not say.
+      obs=-
+      if grep -q '^observable changes only' "$e"; then
+        obs=$(sed -n '/^observable changes only/,/objects found/p' "$e" | tr '(),/' '    ' | awk '
+          /mIoU/ { for (i = 1; i < NF; i++) { if ($i == "mIoU") m = $(i + 1); if ($i == "disappeared") d = $(i + 1); if ($i == "appeared") a = $(i + 1) } }
+          /objects found/ { for (i = 1; i < NF; i++) { if ($i == "building" || $i == "crane") { if ($(i + 1) != $(i + 2)) bad = 1 } if ($i == "vehicle" && $(i + 1) < 0.8 * $(i + 2)) bad = 1 } }
+          END { print (m >= 0.85 && d >= 0.8 && a >= 0.8 && !bad) ? "yes" : "no" }')
+      fi
+      echo "$row | $meets | $obs |"
       [ "$meets" = no ] || met=$((met + 1))
+      [ "$obs" != yes ] || obs_met=$((obs_met + 1))
       sum=$(awk -v a="$sum" -v b="$miou" 'BEGIN {print a + b}')
     done
   done
-  echo "| $name | mean | $(awk -v s="$sum" -v n=$((2 * ${#seeds[@]})) 'BEGIN {printf "%.4f", s / n}') | | | | | | | $met of $((2 * ${#seeds[@]})) |"
+  echo "| $name | mean | $(awk -v s="$sum" -v n=$((2 * ${#seeds[@]})) 'BEGIN {printf "%.4f", s / n}') | | | | | | | $met of $((2 * ${#seeds[@]})) | $obs_met |"
 done
