@@ -351,6 +351,20 @@ pub struct CompareConfig {
     /// synthetic cities business 1, 2 and residential 1, 2, mean mIoU 0.814 / 0.820 / 0.822 /
     /// 0.820 at 50 / 65 / 80 / 120 m, changed objects found 510 / 516 / 517 / 517.
     pub repopulate_fov_range_m: f64,
+    /// The same for a reached point of vegetation colour at least
+    /// `tau_cd_vegetation_min_height_m` above the fitted ground (a crown; SfM clouds only),
+    /// metres; `repopulate_fov_range_m` or more (or inf) = no test. The holes of an unchanged
+    /// crown pass the fill's response gate, so from one seed on it (a point not of vegetation
+    /// colour, which `fov_vegetation_range_m` does not hold back) the fill ran through the
+    /// whole crown of a tree the other drive saw only from 40 to 80 m, where street-level SfM
+    /// reconstructs no foliage. Green cars and hedges stand lower and keep
+    /// `repopulate_fov_range_m`. On the eight synthetic cities (seeds 1 to 4) mean mIoU
+    /// 0.8781 -> 0.8799 with no city lower (residential 2 0.845 -> 0.856: 6 of 8 cities meet
+    /// issue 6's targets, against 5); on seeds 5 to 7 0.8555 -> 0.8575 (residential 5 0.842
+    /// -> 0.855: 4 of 6, against 3; business 7 0.820 -> 0.816, a felled tree's crown 40 to
+    /// 60 m from the other drive). At 40 m (`fov_vegetation_range_m`) 0.8808 and 0.8563
+    /// (business 7 0.808), at 45 m 0.8800 and 0.8562.
+    pub repopulate_crown_range_m: f64,
     /// Keep a change only where the other traversal gives evidence of absence: a ray from one
     /// of its cameras to a point it reconstructed (the COLMAP track says which cameras saw
     /// which point) passes through the change's place. Changes whose response reaches
@@ -536,6 +550,7 @@ impl Default for CompareConfig {
             repopulate_gated: true,
             repopulate_max_hops: 10,
             repopulate_fov_range_m: 80.0,
+            repopulate_crown_range_m: 50.0,
             free_space_check: true,
             free_space_voxel_m: 1.0,
             free_space_margin_m: 2.0,
@@ -729,6 +744,10 @@ const KEY_DOCS: &[(&str, &str)] = &[
     (
         "compare.repopulate_fov_range_m",
         "largest camera-to-point distance of the field-of-view check for the points the gated fill reaches, metres",
+    ),
+    (
+        "compare.repopulate_crown_range_m",
+        "the same for a reached point of vegetation colour at least tau_cd_vegetation_min_height_m above the fitted ground (a crown, SfM only), metres; repopulate_fov_range_m or more = no test",
     ),
     ("compare.free_space_check", "keep a change only where rays of the other traversal (its cameras to the points their tracks saw) cross its place; ingest keeps the COLMAP tracks when on (or when the facing test is)"),
     ("compare.free_space_voxel_m", "voxel side of the free-space ray traversal, metres"),
@@ -1238,6 +1257,14 @@ mod tests {
             (
                 "[compare]\nfov_vegetation_range_m = 0.0\n",
                 "compare.fov_vegetation_range_m",
+            ),
+            (
+                "[compare]\nrepopulate_crown_range_m = 0.0\n",
+                "compare.repopulate_crown_range_m",
+            ),
+            (
+                "[compare]\nrepopulate_crown_range_m = nan\n",
+                "compare.repopulate_crown_range_m",
             ),
             (
                 "[compare]\nfov_vegetation_range_m = nan\n",

@@ -53,7 +53,9 @@
 //!    its label (the paper's single pass, `repopulate_gated = false`), or by default a gated
 //!    flood fill: from the kept points through the full non-ground points whose *own*
 //!    response exceeds τ_cd and that a camera of the other traversal sees (the field-of-view
-//!    check with occlusion, within `repopulate_fov_range_m`; no ray or facing test: they cost
+//!    check with occlusion, within `repopulate_fov_range_m`, or `repopulate_crown_range_m` for
+//!    a point of vegetation colour `tau_cd_vegetation_min_height_m` up, whose holes in an
+//!    unchanged crown pass the response gate; no ray or facing test: they cost
 //!    cranes and demolished facades, whose middles no ray crosses), in hops
 //!    of `repopulate_radius_m`. 1.5 m is a few times the spacing of the full SfM cloud at
 //!    street range, so the hops cross the holes the stable subset (about a third of the
@@ -527,6 +529,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "fov_vegetation_range_m",
             cfg.fov_vegetation_range_m.to_string(),
             "must be a number of metres > 0 (fov_range_m or more, or inf: no test)",
+        );
+    }
+    if !(cfg.repopulate_crown_range_m > 0.0) {
+        return bad(
+            "repopulate_crown_range_m",
+            cfg.repopulate_crown_range_m.to_string(),
+            "must be a number of metres > 0 (repopulate_fov_range_m or more, or inf: no test)",
         );
     }
     if !cfg.fov_tall_min_height_m.is_finite() {
@@ -1097,7 +1106,7 @@ fn direction(
         pr,
         rays.as_ref(),
         Some(&cand_far),
-        cfg.fov_range_m,
+        FovRanges::changes(cfg),
         cfg,
         origin,
     );
@@ -1135,7 +1144,7 @@ fn direction(
             pr,
             rays.as_ref(),
             Some(&vec![false; low.len()]),
-            cfg.fov_range_m,
+            FovRanges::changes(cfg),
             &low_cfg,
             origin,
         );
@@ -1191,6 +1200,10 @@ fn direction(
         // other traversal (the field-of-view check, farther: it touches a confirmed change), or
         // the fill runs from a seed at the edge of the other traversal's view into
         // the surfaces that traversal never saw. Both are computed only for reached points.
+        // A crown point keeps the vegetation range (`repopulate_crown_range_m`): the holes
+        // of an unchanged crown pass the response gate, and its foliage was never
+        // reconstructed from afar, so from a seed on it the fill would run through the
+        // whole crown of a tree the other drive saw only from a distance.
         let eligible = |idx: &[usize]| -> Vec<bool> {
             let far: Vec<usize> = idx
                 .par_iter()
@@ -1207,7 +1220,7 @@ fn direction(
                 pr,
                 None,
                 None,
-                cfg.repopulate_fov_range_m,
+                FovRanges::fill(cfg),
                 cfg,
                 origin,
             );
@@ -1348,6 +1361,45 @@ impl<'a> Owned<'a> {
     }
 }
 
+/// The camera distances a field-of-view check counts, per kind of point (an SfM cloud's
+/// colour and the height above the fitted ground decide the kind).
+#[derive(Debug, Clone, Copy)]
+struct FovRanges {
+    /// For every point not named below.
+    base_m: f64,
+    /// For a point of vegetation colour (at least `vegetation_min_height_m` above the fitted
+    /// ground, where given) (`base_m` or more: no such range).
+    vegetation_m: f64,
+    vegetation_min_height_m: Option<f32>,
+    /// For an exempt (`far`) point at least `fov_tall_min_height_m` up, not of vegetation
+    /// colour (`base_m` or less: no such range).
+    tall_m: f64,
+}
+
+impl FovRanges {
+    /// The changes' check: `fov_range_m`, any vegetation-coloured point
+    /// `fov_vegetation_range_m`, the tall ones `fov_tall_range_m`.
+    fn changes(cfg: &CompareConfig) -> Self {
+        FovRanges {
+            base_m: cfg.fov_range_m,
+            vegetation_m: cfg.fov_vegetation_range_m,
+            vegetation_min_height_m: None,
+            tall_m: cfg.fov_tall_range_m,
+        }
+    }
+
+    /// The gated fill's check: `repopulate_fov_range_m`, a crown point (vegetation colour,
+    /// `tau_cd_vegetation_min_height_m` up) `repopulate_crown_range_m`.
+    fn fill(cfg: &CompareConfig) -> Self {
+        FovRanges {
+            base_m: cfg.repopulate_fov_range_m,
+            vegetation_m: cfg.repopulate_crown_range_m,
+            vegetation_min_height_m: Some(cfg.tau_cd_vegetation_min_height_m as f32),
+            tall_m: 0.0,
+        }
+    }
+}
+
 /// The visibility checks of the other traversal `r` (prepared as `pr`) for the points `kept`
 /// (indices into `pq.kept_xyz` of the query traversal `q`): the field-of-view flags (`None`
 /// when the check is off or impossible) and the final keep flags.
@@ -1365,10 +1417,11 @@ fn check_visibility(
     pr: &Prepared,
     rays: Option<&visibility::RaySet<'_>>,
     far: Option<&[bool]>,
-    range_m: f64,
+    ranges: FovRanges,
     cfg: &CompareConfig,
     origin: [f64; 3],
 ) -> (Option<Vec<bool>>, Vec<bool>) {
+    let range_m = ranges.base_m;
     let points: Vec<[f64; 3]> = kept.iter().map(|&j| pq.kept_xyz[j]).collect();
     let mut keep = vec![true; points.len()];
     let mut fov = None;
@@ -1403,11 +1456,7 @@ fn check_visibility(
         // unchanged tree the other drive passed 45 m away has no point of that drive near it,
         // and a crown that drive saw from there has holes where it matched no feature.
         let vegetation_colour = match &q.cloud.color {
-            Some(color)
-                if q.cloud.track_len.is_some()
-                    && far.is_some()
-                    && cfg.fov_vegetation_range_m < range_m =>
-            {
+            Some(color) if q.cloud.track_len.is_some() && ranges.vegetation_m < range_m => {
                 Some(color)
             }
             _ => None,
@@ -1416,19 +1465,22 @@ fn check_visibility(
         // it, high above the ground (a crane's jib, a roof line against the sky), is one SfM
         // reconstructs from afar, so the other traversal's cameras count to
         // `fov_tall_range_m`.
-        let tall = far.filter(|_| cfg.fov_tall_range_m > range_m);
+        let tall = far.filter(|_| ranges.tall_m > range_m);
         let ranges: Option<Vec<f64>> = (vegetation_colour.is_some() || tall.is_some()).then(|| {
             kept.iter()
                 .enumerate()
                 .map(|(i, &j)| {
-                    if vegetation_colour
-                        .is_some_and(|c| visibility::is_vegetation_colour(c[pq.kept[j]]))
-                    {
-                        cfg.fov_vegetation_range_m
+                    if vegetation_colour.is_some_and(|c| {
+                        ranges
+                            .vegetation_min_height_m
+                            .is_none_or(|h| pq.height_m[j] >= h)
+                            && visibility::is_vegetation_colour(c[pq.kept[j]])
+                    }) {
+                        ranges.vegetation_m
                     } else if tall.is_some_and(|f| f[i])
                         && pq.height_m[j] >= cfg.fov_tall_min_height_m as f32
                     {
-                        cfg.fov_tall_range_m
+                        ranges.tall_m
                     } else {
                         range_m
                     }
@@ -1681,6 +1733,15 @@ mod tests {
         /// Appeared points of the first and of the second wall, the before epoch seen by
         /// `views_b`.
         fn appeared(&self, views_b: &[View], cfg: &CompareConfig) -> (usize, usize) {
+            let flags = self.appeared_flags(views_b, cfg);
+            let n = self.wall_n;
+            let count = |w: &[bool]| w.iter().filter(|&&f| f).count();
+            (count(&flags[..n]), count(&flags[n..]))
+        }
+
+        /// Whether each point of the two walls (the first's, then the second's, each in
+        /// columns of 21 rows from the ground up) appeared.
+        fn appeared_flags(&self, views_b: &[View], cfg: &CompareConfig) -> Vec<bool> {
             let b = Traversal {
                 cloud: &self.before,
                 views: views_b,
@@ -1696,15 +1757,12 @@ mod tests {
                 stable: EpochStable::default(),
             };
             let res = compare_clouds(&b, &a, cfg).unwrap();
-            let (n0, n) = (self.common_n, self.wall_n);
+            let n0 = self.common_n;
             assert!(res.after.label[..n0].iter().all(|l| l.is_none()));
-            let count = |r: std::ops::Range<usize>| {
-                res.after.label[r]
-                    .iter()
-                    .filter(|l| **l == Some(ChangeKind::Appeared))
-                    .count()
-            };
-            (count(n0..n0 + n), count(n0 + n..n0 + 2 * n))
+            res.after.label[n0..]
+                .iter()
+                .map(|l| *l == Some(ChangeKind::Appeared))
+                .collect()
         }
     }
 
@@ -1802,6 +1860,79 @@ mod tests {
             ..low
         };
         assert_eq!(walls.appeared(&far, &off), (0, 0));
+    }
+
+    /// The gated fill counts a camera of the other drive up to `repopulate_crown_range_m` for
+    /// a point of vegetation colour `tau_cd_vegetation_min_height_m` or more above the ground
+    /// (a crown), and up to `repopulate_fov_range_m` for any other.
+    #[test]
+    fn the_fill_keeps_crowns_to_the_crown_range() {
+        // The first wall green but for a grey strip of its first 4 columns (x 10..11), which
+        // the before drive, 52.5 m south (within fov_range_m, beyond the vegetation and
+        // crown ranges), sees; the fill grows from the strip.
+        let green = [70u8, 125, 50];
+        let mut walls = Walls::new([green, [128, 128, 128]], true);
+        let rows = 21;
+        for p in 0..4 * rows {
+            walls.after.color.as_mut().unwrap()[walls.common_n + p] = [128, 128, 128];
+        }
+        let far = [
+            street_view([14.0, -40.5, 16.5], true),
+            street_view([40.0, -40.5, 16.5], true),
+        ];
+        let cfg = CompareConfig::default();
+        assert!(cfg.fov_range_m > 53.0 && cfg.repopulate_fov_range_m > 53.0);
+        assert!(cfg.repopulate_crown_range_m < 52.5 && cfg.fov_vegetation_range_m < 52.5);
+        // Rows 0.25 m apart from the wall's foot (z 15, the ground's height): rows 10 and up
+        // are 2.5 m or more above it.
+        let high_row = (cfg.tau_cd_vegetation_min_height_m / 0.25).ceil() as usize;
+        assert!((1..rows - 1).contains(&high_row));
+        let split = |flags: &[bool]| {
+            let (mut strip, mut low, mut high) = (0, 0, 0);
+            for (p, &f) in flags[..walls.wall_n].iter().enumerate() {
+                let (column, row) = (p / rows, p % rows);
+                if !f {
+                    continue;
+                }
+                if column < 4 {
+                    strip += 1;
+                } else if row < high_row {
+                    low += 1;
+                } else {
+                    high += 1;
+                }
+            }
+            (strip, low, high)
+        };
+        let low_n = 29 * high_row;
+        let high_n = 29 * (rows - high_row);
+        // The strip and the green below the crown height (a hedge, a green car) are grown;
+        // the green above it is not.
+        let (strip, low, high) = split(&walls.appeared_flags(&far, &cfg));
+        assert!(strip > 4 * rows * 8 / 10, "{strip}");
+        assert!(low > low_n * 8 / 10, "{low} of {low_n}");
+        assert_eq!(high, 0);
+        // A crown range of repopulate_fov_range_m or more is no test: the whole wall.
+        let off = CompareConfig {
+            repopulate_crown_range_m: f64::INFINITY,
+            ..cfg.clone()
+        };
+        let (strip, low, high) = split(&walls.appeared_flags(&far, &off));
+        assert!(strip > 4 * rows * 8 / 10, "{strip}");
+        assert!(
+            low > low_n * 8 / 10 && high > high_n * 8 / 10,
+            "{low} {high} of {high_n}"
+        );
+        // Within the crown range (the drive 42.5 m south): the whole wall too.
+        let near = [
+            street_view([14.0, -30.5, 16.5], true),
+            street_view([40.0, -30.5, 16.5], true),
+        ];
+        let (_, low, high) = split(&walls.appeared_flags(&near, &cfg));
+        assert!(
+            low > low_n * 8 / 10 && high > high_n * 8 / 10,
+            "{low} {high} of {high_n}"
+        );
     }
 
     /// Ground (x 0..50, y 0..20, z 15) and a backdrop wall at y = 14.6, both epochs' points.
