@@ -1200,10 +1200,11 @@ fn direction(
         // other traversal (the field-of-view check, farther: it touches a confirmed change), or
         // the fill runs from a seed at the edge of the other traversal's view into
         // the surfaces that traversal never saw. Both are computed only for reached points.
-        // A crown point keeps the vegetation range (`repopulate_crown_range_m`): the holes
-        // of an unchanged crown pass the response gate, and its foliage was never
-        // reconstructed from afar, so from a seed on it the fill would run through the
-        // whole crown of a tree the other drive saw only from a distance.
+        // A crown point (vegetation colour, `tau_cd_vegetation_min_height_m` up) needs its
+        // camera within `repopulate_crown_range_m`: the holes of an unchanged crown pass the
+        // response gate, and SfM reconstructs no foliage from afar, so from one seed on a
+        // tree the fill would run through the whole crown of a tree the other drive saw only
+        // from a distance.
         let eligible = |idx: &[usize]| -> Vec<bool> {
             let far: Vec<usize> = idx
                 .par_iter()
