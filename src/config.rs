@@ -354,11 +354,12 @@ pub struct CompareConfig {
     /// The same for a reached point of vegetation colour at least
     /// `tau_cd_vegetation_min_height_m` above the fitted ground (a crown; SfM clouds only),
     /// metres; `repopulate_fov_range_m` or more (or inf) = no test. The holes of an unchanged
-    /// crown pass the fill's response gate, so from one seed on it (a point not of vegetation
-    /// colour, which `fov_vegetation_range_m` does not hold back) the fill ran through the
-    /// whole crown of a tree the other drive saw only from 40 to 80 m, where street-level SfM
-    /// reconstructs no foliage. Green cars and hedges stand lower and keep
-    /// `repopulate_fov_range_m`. On the eight synthetic cities (seeds 1 to 4) mean mIoU
+    /// crown pass the fill's response gate, so from one seed on the tree (a point not of
+    /// vegetation colour, which `fov_vegetation_range_m` does not hold back) the fill ran
+    /// through its whole crown where the other drive saw it only from 50 to 80 m, and
+    /// street-level SfM reconstructs no foliage from there. Green cars and hedges stand lower
+    /// and keep `repopulate_fov_range_m`; without ground removal (no fitted ground) no point
+    /// counts as a crown. On the eight synthetic cities (seeds 1 to 4) mean mIoU
     /// 0.8781 -> 0.8799 with no city lower (residential 2 0.845 -> 0.856: 6 of 8 cities meet
     /// issue 6's targets, against 5); on seeds 5 to 7 0.8555 -> 0.8575 (residential 5 0.842
     /// -> 0.855: 4 of 6, against 3; business 7 0.820 -> 0.816, a felled tree's crown 40 to

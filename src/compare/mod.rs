@@ -26,7 +26,7 @@
 //!    response at most `normal_gate_margin_m` (SfM, 1 m) above the nearest point's
 //!    distance, `normal_gate_margin_lidar_m` (no bound) for LiDAR);
 //! 5. the kNN mean filter, 6. the threshold τ_cd (beyond the paper, `tau_cd_vegetation_m`,
-//!    3 m, for a vegetation-coloured point of an SfM cloud at least
+//!    4 m, for a vegetation-coloured point of an SfM cloud at least
 //!    `tau_cd_vegetation_min_height_m` above the fitted ground: a crown, whose features SfM
 //!    does not find twice) and isolated-point removal: a changed point
 //!    needs `isolated_min_neighbors` (3) other changed points within `isolated_radius_m`
@@ -54,7 +54,7 @@
 //!    flood fill: from the kept points through the full non-ground points whose *own*
 //!    response exceeds τ_cd and that a camera of the other traversal sees (the field-of-view
 //!    check with occlusion, within `repopulate_fov_range_m`, or `repopulate_crown_range_m` for
-//!    a point of vegetation colour `tau_cd_vegetation_min_height_m` up, whose holes in an
+//!    an SfM point of vegetation colour `tau_cd_vegetation_min_height_m` up, whose holes in an
 //!    unchanged crown pass the response gate; no ray or facing test: they cost
 //!    cranes and demolished facades, whose middles no ray crosses), in hops
 //!    of `repopulate_radius_m`. 1.5 m is a few times the spacing of the full SfM cloud at
@@ -1467,27 +1467,28 @@ fn check_visibility(
         // reconstructs from afar, so the other traversal's cameras count to
         // `fov_tall_range_m`.
         let tall = far.filter(|_| ranges.tall_m > range_m);
-        let ranges: Option<Vec<f64>> = (vegetation_colour.is_some() || tall.is_some()).then(|| {
-            kept.iter()
-                .enumerate()
-                .map(|(i, &j)| {
-                    if vegetation_colour.is_some_and(|c| {
-                        ranges
-                            .vegetation_min_height_m
-                            .is_none_or(|h| pq.height_m[j] >= h)
-                            && visibility::is_vegetation_colour(c[pq.kept[j]])
-                    }) {
-                        ranges.vegetation_m
-                    } else if tall.is_some_and(|f| f[i])
-                        && pq.height_m[j] >= cfg.fov_tall_min_height_m as f32
-                    {
-                        ranges.tall_m
-                    } else {
-                        range_m
-                    }
-                })
-                .collect()
-        });
+        let per_point_m: Option<Vec<f64>> =
+            (vegetation_colour.is_some() || tall.is_some()).then(|| {
+                kept.iter()
+                    .enumerate()
+                    .map(|(i, &j)| {
+                        if vegetation_colour.is_some_and(|c| {
+                            ranges
+                                .vegetation_min_height_m
+                                .is_none_or(|h| pq.height_m[j] >= h)
+                                && visibility::is_vegetation_colour(c[pq.kept[j]])
+                        }) {
+                            ranges.vegetation_m
+                        } else if tall.is_some_and(|f| f[i])
+                            && pq.height_m[j] >= cfg.fov_tall_min_height_m as f32
+                        {
+                            ranges.tall_m
+                        } else {
+                            range_m
+                        }
+                    })
+                    .collect()
+            });
         let seen = visibility::seen_by(
             &points,
             normals.as_deref(),
@@ -1495,7 +1496,7 @@ fn check_visibility(
             r_views,
             &test,
             pr.occupancy.as_ref(),
-            ranges.as_deref(),
+            per_point_m.as_deref(),
         );
         keep = seen.iter().map(|s| s.front).collect();
         fov = Some(seen.iter().map(|s| s.any).collect());
@@ -1868,14 +1869,19 @@ mod tests {
     /// (a crown), and up to `repopulate_fov_range_m` for any other.
     #[test]
     fn the_fill_keeps_crowns_to_the_crown_range() {
-        // The first wall green but for a grey strip of its first 4 columns (x 10..11), which
-        // the before drive, 52.5 m south (within fov_range_m, beyond the vegetation and
-        // crown ranges), sees; the fill grows from the strip.
+        // The first wall green but for grey strips of its first and last 4 of 33 columns
+        // (x 10..11, 17..18). The before drive, 52.5 m south (within fov_range_m, beyond the
+        // vegetation and crown ranges), sees them; the fill grows from the first strip. The
+        // last strip's track lengths are under τ_ss, so only the fill can label it.
         let green = [70u8, 125, 50];
         let mut walls = Walls::new([green, [128, 128, 128]], true);
         let rows = 21;
-        for p in 0..4 * rows {
+        let last = 29 * rows..33 * rows;
+        for p in (0..4 * rows).chain(last.clone()) {
             walls.after.color.as_mut().unwrap()[walls.common_n + p] = [128, 128, 128];
+        }
+        for p in last {
+            walls.after.track_len.as_mut().unwrap()[walls.common_n + p] = 1;
         }
         let far = [
             street_view([14.0, -40.5, 16.5], true),
@@ -1888,8 +1894,10 @@ mod tests {
         // are 2.5 m or more above it.
         let high_row = (cfg.tau_cd_vegetation_min_height_m / 0.25).ceil() as usize;
         assert!((1..rows - 1).contains(&high_row));
+        // Flagged points of the first strip, and of the green below and above the crown
+        // height; and of the last strip above it.
         let split = |flags: &[bool]| {
-            let (mut strip, mut low, mut high) = (0, 0, 0);
+            let (mut strip, mut low, mut high, mut grey_high) = (0, 0, 0, 0);
             for (p, &f) in flags[..walls.wall_n].iter().enumerate() {
                 let (column, row) = (p / rows, p % rows);
                 if !f {
@@ -1897,39 +1905,48 @@ mod tests {
                 }
                 if column < 4 {
                     strip += 1;
+                } else if column >= 29 {
+                    grey_high += usize::from(row >= high_row);
                 } else if row < high_row {
                     low += 1;
                 } else {
                     high += 1;
                 }
             }
-            (strip, low, high)
+            (strip, low, high, grey_high)
         };
-        let low_n = 29 * high_row;
-        let high_n = 29 * (rows - high_row);
-        // The strip and the green below the crown height (a hedge, a green car) are grown;
-        // the green above it is not.
-        let (strip, low, high) = split(&walls.appeared_flags(&far, &cfg));
+        let low_n = 25 * high_row;
+        let high_n = 25 * (rows - high_row);
+        let grey_high_n = 4 * (rows - high_row);
+        // The first strip, and the green below the crown height (a hedge, a green car), are
+        // grown; the green above it is not, while the grey above it (not vegetation) is.
+        let (strip, low, high, grey_high) = split(&walls.appeared_flags(&far, &cfg));
         assert!(strip > 4 * rows * 8 / 10, "{strip}");
         assert!(low > low_n * 8 / 10, "{low} of {low_n}");
         assert_eq!(high, 0);
+        assert!(
+            grey_high > grey_high_n * 8 / 10,
+            "{grey_high} of {grey_high_n}"
+        );
         // A crown range of repopulate_fov_range_m or more is no test: the whole wall.
         let off = CompareConfig {
             repopulate_crown_range_m: f64::INFINITY,
             ..cfg.clone()
         };
-        let (strip, low, high) = split(&walls.appeared_flags(&far, &off));
+        let (strip, low, high, _) = split(&walls.appeared_flags(&far, &off));
         assert!(strip > 4 * rows * 8 / 10, "{strip}");
         assert!(
             low > low_n * 8 / 10 && high > high_n * 8 / 10,
             "{low} {high} of {high_n}"
         );
-        // Within the crown range (the drive 42.5 m south): the whole wall too.
+        // Within the crown range (the drive 42.5 m south, beyond the vegetation range, so
+        // the green is grown, not seeded): the whole wall too.
+        assert!(cfg.fov_vegetation_range_m < 42.5 && cfg.repopulate_crown_range_m > 43.0);
         let near = [
             street_view([14.0, -30.5, 16.5], true),
             street_view([40.0, -30.5, 16.5], true),
         ];
-        let (_, low, high) = split(&walls.appeared_flags(&near, &cfg));
+        let (_, low, high, _) = split(&walls.appeared_flags(&near, &cfg));
         assert!(
             low > low_n * 8 / 10 && high > high_n * 8 / 10,
             "{low} {high} of {high_n}"
