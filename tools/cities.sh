@@ -49,6 +49,12 @@ field() {
   awk -v n="$3" '{print $(NF - n)}' <<< "$line"
 }
 
+# Issue 6's targets for one city: mIoU 0.85, both F1s 0.8, every changed crane and building
+# found, 80% of the changed vehicles (both columns use them).
+T_MIOU=0.85
+T_F1=0.8
+T_VEHICLES=0.8
+
 echo "| config | city | mIoU | F1 disappeared | F1 appeared | objects | cranes | buildings | vehicles | #6 targets | observable |"
 echo "|---|---|---|---|---|---|---|---|---|---|---|"
 for cfg in "${configs[@]}"; do
@@ -75,11 +81,9 @@ for cfg in "${configs[@]}"; do
       f1_a=$(field "$e" "F1 disappeared / appeared" 0)
       [[ $miou =~ ^[0-9.]+$ ]] || { echo "cities.sh: no mIoU in $e" >&2; exit 1; }
       row="| $name | $tag | $miou | $f1_d | $f1_a"
-      # Issue 6's targets for one city: mIoU 0.85, both F1s 0.8, every changed crane and
-      # building found, 80% of the changed vehicles.
       meets=yes
-      awk -v m="$miou" -v d="$f1_d" -v a="$f1_a" 'BEGIN {exit !(m >= 0.85 && d >= 0.8 && a >= 0.8)}' \
-        || meets=no
+      awk -v m="$miou" -v d="$f1_d" -v a="$f1_a" -v tm="$T_MIOU" -v tf="$T_F1" \
+        'BEGIN {exit !(m >= tm && d >= tf && a >= tf)}' || meets=no
       for kind in "all " "crane " "building " "vehicle "; do
         found=$(field "$e" "$kind" 2)
         changed=$(field "$e" "$kind" 3)
@@ -88,7 +92,7 @@ for cfg in "${configs[@]}"; do
           "crane " | "building ") [ "$found" = "$changed" ] || meets=no ;;
           "vehicle ")
             cell="$cell ($(awk -v f="$found" -v c="$changed" 'BEGIN {printf "%.0f%%", c ? 100 * f / c : 100}'))"
-            awk -v f="$found" -v c="$changed" 'BEGIN {exit !(f >= 0.8 * c)}' || meets=no
+            awk -v f="$found" -v c="$changed" -v tv="$T_VEHICLES" 'BEGIN {exit !(f >= tv * c)}' || meets=no
             ;;
         esac
         row="$row | $cell"
@@ -97,10 +101,11 @@ for cfg in "${configs[@]}"; do
       # changes only": no two-drive method can find the rest); "-" where the truth does not say.
       obs=-
       if grep -q '^observable changes only' "$e"; then
-        obs=$(sed -n '/^observable changes only/,/objects found/p' "$e" | tr '(),/' '    ' | awk '
+        obs=$(sed -n '/^observable changes only/,/objects found/p' "$e" | tr '(),/' '    ' |
+          awk -v tm="$T_MIOU" -v tf="$T_F1" -v tv="$T_VEHICLES" '
           /mIoU/ { for (i = 1; i < NF; i++) { if ($i == "mIoU") m = $(i + 1); if ($i == "disappeared") d = $(i + 1); if ($i == "appeared") a = $(i + 1) } }
-          /objects found/ { for (i = 1; i < NF; i++) { if ($i == "building" || $i == "crane") { if ($(i + 1) != $(i + 2)) bad = 1 } if ($i == "vehicle" && $(i + 1) < 0.8 * $(i + 2)) bad = 1 } }
-          END { print (m >= 0.85 && d >= 0.8 && a >= 0.8 && !bad) ? "yes" : "no" }')
+          /objects found/ { for (i = 1; i < NF; i++) { if ($i == "building" || $i == "crane") { if ($(i + 1) != $(i + 2)) bad = 1 } if ($i == "vehicle" && $(i + 1) < tv * $(i + 2)) bad = 1 } }
+          END { print (m >= tm && d >= tf && a >= tf && !bad) ? "yes" : "no" }')
       fi
       echo "$row | $meets | $obs |"
       [ "$meets" = no ] || met=$((met + 1))

@@ -523,20 +523,26 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be a finite number of metres",
         );
     }
-    // (Infinite: no test.)
-    if !(cfg.fov_vegetation_range_m > 0.0) {
-        return bad(
+    // The vegetation ranges: at least the range they shorten, or infinite, is no test.
+    for (field, v, shortened) in [
+        (
             "fov_vegetation_range_m",
-            cfg.fov_vegetation_range_m.to_string(),
-            "must be a number of metres > 0 (fov_range_m or more, or inf: no test)",
-        );
-    }
-    if !(cfg.repopulate_crown_range_m > 0.0) {
-        return bad(
+            cfg.fov_vegetation_range_m,
+            "fov_range_m",
+        ),
+        (
             "repopulate_crown_range_m",
-            cfg.repopulate_crown_range_m.to_string(),
-            "must be a number of metres > 0 (repopulate_fov_range_m or more, or inf: no test)",
-        );
+            cfg.repopulate_crown_range_m,
+            "repopulate_fov_range_m",
+        ),
+    ] {
+        if !(v > 0.0) {
+            return bad(
+                field,
+                v.to_string(),
+                &format!("must be a number of metres > 0 ({shortened} or more, or inf: no test)"),
+            );
+        }
     }
     if !cfg.fov_tall_min_height_m.is_finite() {
         return bad(
@@ -1372,9 +1378,10 @@ struct FovRanges {
     /// ground, where given) (`base_m` or more: no such range).
     vegetation_m: f64,
     vegetation_min_height_m: Option<f32>,
-    /// For an exempt (`far`) point at least `fov_tall_min_height_m` up, not of vegetation
-    /// colour (`base_m` or less: no such range).
+    /// For an exempt (`far`) point at least `tall_min_height_m` above the fitted ground, not
+    /// of vegetation colour (`base_m` or less: no such range).
     tall_m: f64,
+    tall_min_height_m: f32,
 }
 
 impl FovRanges {
@@ -1386,17 +1393,19 @@ impl FovRanges {
             vegetation_m: cfg.fov_vegetation_range_m,
             vegetation_min_height_m: None,
             tall_m: cfg.fov_tall_range_m,
+            tall_min_height_m: cfg.fov_tall_min_height_m as f32,
         }
     }
 
     /// The gated fill's check: `repopulate_fov_range_m`, a crown point (vegetation colour,
-    /// `tau_cd_vegetation_min_height_m` up) `repopulate_crown_range_m`.
+    /// `tau_cd_vegetation_min_height_m` up) `repopulate_crown_range_m`; no tall range.
     fn fill(cfg: &CompareConfig) -> Self {
         FovRanges {
             base_m: cfg.repopulate_fov_range_m,
             vegetation_m: cfg.repopulate_crown_range_m,
             vegetation_min_height_m: Some(cfg.tau_cd_vegetation_min_height_m as f32),
             tall_m: 0.0,
+            tall_min_height_m: f32::INFINITY,
         }
     }
 }
@@ -1480,7 +1489,7 @@ fn check_visibility(
                         }) {
                             ranges.vegetation_m
                         } else if tall.is_some_and(|f| f[i])
-                            && pq.height_m[j] >= cfg.fov_tall_min_height_m as f32
+                            && pq.height_m[j] >= ranges.tall_min_height_m
                         {
                             ranges.tall_m
                         } else {
