@@ -84,6 +84,7 @@ fn bench_tiles(c: &mut Criterion) {
                 views: &vb,
                 tracks: tracks_b.as_ref(),
                 core: Some(&core_b),
+                far_occluders: None,
                 stable: Default::default(),
             };
             let ta = Traversal {
@@ -91,6 +92,7 @@ fn bench_tiles(c: &mut Criterion) {
                 views: &va,
                 tracks: tracks_a.as_ref(),
                 core: Some(&core_a),
+                far_occluders: None,
                 stable: Default::default(),
             };
             compare_clouds(&tb, &ta, &cfg.compare).unwrap()

@@ -93,6 +93,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         views: &views_b,
         tracks: Some(&tracks_b),
         core: None,
+        far_occluders: None,
         stable: Default::default(),
     };
     let a = Traversal {
@@ -100,6 +101,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         views: &views_a,
         tracks: Some(&tracks_a),
         core: None,
+        far_occluders: None,
         stable: Default::default(),
     };
     let res = compare_clouds(&b, &a, &cfg)?;

@@ -102,6 +102,8 @@ fn main() -> anyhow::Result<()> {
             views,
             tracks,
             core: Some(core),
+            // The tile's own points (the pipeline adds its neighbours'): timing, not labels.
+            far_occluders: None,
             stable,
         };
         let start = Instant::now();

@@ -280,6 +280,20 @@ pub struct CompareConfig {
     /// on the four cities a 15 m reach gave mean mIoU 0.757, an unlimited one 0.767, against
     /// 0.755 at 11 m, but both need a wider buffer).
     pub fov_occlusion_reach_m: f64,
+    /// For a change with nothing of the other epoch within `free_space_keep_response_m` (no
+    /// ray test), standing at least 1 m above a camera: the length before it over which that
+    /// camera's line of sight must also cross no point of the other epoch, metres, ground
+    /// included (such a line climbs away from the street), which `compare` reads from the
+    /// neighbouring tiles beyond the buffer. An upper facade behind a tower's near face, or
+    /// an SfM point left inside the tower, lies deeper than `fov_occlusion_reach_m` behind
+    /// the facade the other drive saw. `fov_occlusion_reach_m` or less: no far test. The
+    /// reach plus the gated fill's, a voxel diagonal, `register.max_rigid_offset_m +
+    /// sqrt(register.delta_reg_m2)` and `tiling.buffer_m` must fit in a tile (in the default
+    /// 150 m tiles 15, 40, 3.5, 8.2 and 30 m), for the labels not to depend on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
+    /// (seeds 5-7: 0.8575 -> 0.8605); 25 m and 30 m gave less. Testing every point the
+    /// comparison checks, the fill's included, gave 0.8846 but lost two cranes the other
+    /// drive never saw (README).
+    pub fov_occlusion_far_reach_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
     /// stable subset leaves on a vehicle or a facade).
@@ -529,6 +543,7 @@ impl Default for CompareConfig {
             fov_occlusion_voxel_m: 2.0,
             fov_occlusion_margin_m: 1.0,
             fov_occlusion_reach_m: 11.0,
+            fov_occlusion_far_reach_m: 40.0,
             repopulate_radius_m: 1.5,
             ground_cell_m: 1.0,
             ground_window_m: 5.0,
@@ -580,6 +595,22 @@ impl CompareConfig {
     /// the ground would block every low line of sight).
     pub fn occlusion_on(&self) -> bool {
         self.fov_check && self.fov_occlusion && self.remove_ground
+    }
+
+    /// The occlusion test's far reach where it has one (`fov_occlusion_far_reach_m` beyond
+    /// `fov_occlusion_reach_m`, with the test on).
+    pub fn far_occlusion_reach_m(&self) -> Option<f64> {
+        (self.occlusion_on() && self.fov_occlusion_far_reach_m > self.fov_occlusion_reach_m)
+            .then_some(self.fov_occlusion_far_reach_m)
+    }
+
+    /// How far from the points a tile labels its far occlusion test reads the other epoch's
+    /// points, metres (0 without one): the gated fill's reach, the far reach and a voxel
+    /// diagonal.
+    pub fn far_occluders_reach_m(&self) -> f64 {
+        self.far_occlusion_reach_m().map_or(0.0, |far| {
+            self.fill_reach_m() + far + self.fov_occlusion_voxel_m * 3f64.sqrt()
+        })
     }
 
     /// The largest camera-to-point distance any field-of-view check uses: how far from a
@@ -709,6 +740,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_occlusion_voxel_m", "voxel side of the occlusion test, metres"),
     ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
     ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
+    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach and tiling.buffer_m, within tiling.tile_size_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),
@@ -775,6 +807,18 @@ const KEY_DOCS: &[(&str, &str)] = &[
 ];
 
 impl Config {
+    /// How far past a tile's core `compare` reads the neighbouring tiles' points, metres (0:
+    /// not at all): the far occlusion test's reach
+    /// ([`CompareConfig::far_occluders_reach_m`]) plus how far registration may move a
+    /// point ([`RegisterConfig::reach_m`]), since the after epoch's points are picked before
+    /// they are warped. With the buffer it must fit in a tile.
+    pub fn neighbour_reach_m(&self) -> f64 {
+        match self.compare.far_occluders_reach_m() {
+            r if r > 0.0 => r + self.register.reach_m(),
+            _ => 0.0,
+        }
+    }
+
     /// Parses a TOML document; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Config, ConfigError> {
         let cfg: Config = toml::from_str(text).map_err(|e| {
@@ -1244,6 +1288,14 @@ mod tests {
             (
                 "[compare]\nfov_occlusion_margin_m = nan\n",
                 "compare.fov_occlusion_margin_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_far_reach_m = nan\n",
+                "compare.fov_occlusion_far_reach_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_far_reach_m = inf\n",
+                "compare.fov_occlusion_far_reach_m",
             ),
             (
                 "[compare]\nfov_max_incidence_deg = 95.0\n",

@@ -76,6 +76,19 @@ pub enum TilingError {
         name: String,
     },
     #[error(
+        "tile size {tile_size_m} m is below {name} = {reach_m} m plus the buffer {buffer_m} m: \
+         the far occlusion test reads the points that far from a tile's core from its eight \
+         neighbours, whose warps must cover them; raise tiling.tile_size_m to at least \
+         {need_m} m or lower compare.fov_occlusion_far_reach_m (ingest: --tile-size-m)"
+    )]
+    TileTooSmall {
+        tile_size_m: f64,
+        buffer_m: f64,
+        reach_m: f64,
+        need_m: f64,
+        name: String,
+    },
+    #[error(
         "a buffered tile of {extent} CRS units is too large for millimetre positions in 32-bit floats \
          (at most {MAX_BUFFERED_EXTENT}): lower tiling.tile_size_m (ingest: --tile-size-m)"
     )]
@@ -273,6 +286,7 @@ impl Grid {
         let t = &cfg.tiling;
         let grid = Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, unit_m)?;
         grid.validate_buffer(&neighbourhood_radii(cfg))?;
+        grid.validate_tile_reach(cfg.neighbour_reach_m(), FAR_OCCLUDERS_REACH)?;
         Ok(grid)
     }
 
@@ -347,6 +361,24 @@ impl Grid {
             }),
             None => Ok(()),
         }
+    }
+
+    /// Checks that points `reach_m` (metres) past a tile's core lie in the cores of its eight
+    /// neighbours, and that the warps of those nine tiles are every warp that weighs on
+    /// them: `reach_m` plus the buffer at most a tile ([`TilingError::TileTooSmall`] names
+    /// `name`). A reach of 0 needs nothing.
+    pub fn validate_tile_reach(&self, reach_m: f64, name: &str) -> Result<(), TilingError> {
+        let need_m = reach_m + self.buffer_m();
+        if reach_m > 0.0 && !(need_m <= self.tile_size_m()) {
+            return Err(TilingError::TileTooSmall {
+                tile_size_m: self.tile_size_m(),
+                buffer_m: self.buffer_m(),
+                reach_m,
+                need_m,
+                name: name.into(),
+            });
+        }
+        Ok(())
     }
 
     /// `(x − ox) / s`, `(y − oy) / s`: a position in grid units.
@@ -501,6 +533,9 @@ fn side_range(u: f64, i: i32, b: f64) -> (i32, i32) {
     };
     (lo, hi)
 }
+
+/// What [`crate::config::Config::neighbour_reach_m`] adds up, for messages.
+pub const FAR_OCCLUDERS_REACH: &str = "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_far_reach_m + fov_occlusion_voxel_m x sqrt(3) + register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the gated fill's reach, the voxels of its points' far occlusion test, and how far registration may move a point)";
 
 /// A neighbourhood radius of a later stage, metres, with the configuration key(s) it comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -715,6 +750,22 @@ mod tests {
             .validate_buffer(&neighbourhood_radii(&cfg2))
             .unwrap_err();
         assert!(err.to_string().contains("registration context"), "{err}");
+    }
+
+    #[test]
+    fn the_far_occluders_reach_must_fit_in_a_tile() {
+        // 15 + 40 + 3.5 + 8.2 m past the core, plus the 30 m buffer: more than a 90 m tile.
+        let mut cfg = Config::default();
+        cfg.tiling.tile_size_m = 90.0;
+        let e = Grid::from_config(&cfg, 1.0).unwrap_err().to_string();
+        assert!(
+            e.contains("fov_occlusion_far_reach_m") && e.contains("tiling.tile_size_m"),
+            "{e}"
+        );
+        // Without the far test (or in the default 150 m tiles) it fits.
+        cfg.compare.fov_occlusion_far_reach_m = 11.0;
+        Grid::from_config(&cfg, 1.0).unwrap();
+        Grid::from_config(&Config::default(), 1.0).unwrap();
     }
 
     #[test]

@@ -86,6 +86,7 @@ fn traversal<'a>(e: &'a Epoch, core: Option<&'a [bool]>) -> Traversal<'a> {
         views: &e.views,
         tracks: Some(&e.tracks),
         core,
+        far_occluders: None,
         stable: Default::default(),
     }
 }
@@ -320,6 +321,8 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
             views: &e.views,
             tracks: Some(&t[k].tracks),
             core: Some(&t[k].core),
+            // Beyond the tile, what the pipeline reads from the neighbouring tiles.
+            far_occluders: Some(&e.cloud.xyz),
             stable: EpochStable {
                 tau_ss: None,
                 min_neighbors: tiled_min[k],

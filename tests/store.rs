@@ -99,6 +99,7 @@ fn opts(store: &Path) -> IngestOptions {
     o.tile_size_m = 50.0;
     o.buffer_m = 10.0;
     o.radii = Vec::new();
+    o.tile_reach_m = 0.0;
     o.memory_budget_bytes = 64 << 20;
     o
 }

@@ -44,7 +44,13 @@
 //!    free-space check ([`visibility::free_space_hits`]): a change needs a ray of the other
 //!    traversal through its place, unless nothing of that traversal lies within
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
-//!    its surface (the facing test, `fov_max_facing_deg`); an SfM cloud's change of
+//!    its surface (the facing test, `fov_max_facing_deg`) and, where the change stands 1 m
+//!    or more above that camera, along a line of sight that crosses no point of the other
+//!    traversal over its last `fov_occlusion_far_reach_m` (40 m, ground included; the
+//!    occlusion test's near part looks back `fov_occlusion_reach_m`, 11 m, through the
+//!    non-ground points): an upper facade behind a tower's near face, or an SfM point left
+//!    inside it, lies deeper than 11 m behind the surface the other drive saw, and with
+//!    nothing of that drive near it the facing test alone kept it; an SfM cloud's change of
 //!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within
 //!    `fov_vegetation_range_m` (40 m), and one of those with nothing of the other traversal
 //!    near that stands `fov_tall_min_height_m` (35 m) above the ground may have its camera as
@@ -95,6 +101,7 @@
 //!     views: &[],
 //!     tracks: None,
 //!     core: None,
+//!     far_occluders: None,
 //!     stable: Default::default(),
 //! };
 //! let (b, a) = (t(&before), t(&after));
@@ -160,6 +167,13 @@ pub struct Traversal<'a> {
     pub tracks: Option<&'a Tracks>,
     /// Per point, whether this call owns (labels) it; `None` = owns every point.
     pub core: Option<&'a [bool]>,
+    /// Points of the traversal beyond `cloud`, ground included, in its frame (the after
+    /// epoch warped), that the far part of the occlusion test looks for as well as `cloud`'s
+    /// own ([`CompareConfig::fov_occlusion_far_reach_m`]). For the labels not to depend on
+    /// the tiling, the two must hold every point within
+    /// [`CompareConfig::far_occluders_reach_m`] of the owned points; the pipeline reads
+    /// those beyond the tile buffer from the neighbouring tiles. `None`: `cloud`'s only.
+    pub far_occluders: Option<&'a [[f64; 3]]>,
     /// Thresholds of the stable subset fixed by the caller, taken over the whole epoch so
     /// that they do not depend on the tiling; the default takes them from this call's points.
     pub stable: EpochStable,
@@ -358,7 +372,8 @@ struct Prepared {
     /// Indices into `kept` of the stable subset.
     stable: Vec<usize>,
     tau_ss: Option<u32>,
-    /// The voxels of `kept_xyz`, for the other epoch's occlusion test.
+    /// The voxels of `kept_xyz`, for the other epoch's occlusion test (and of every point
+    /// with [`Traversal::far_occluders`], for its far part).
     occupancy: Option<visibility::Occupancy>,
 }
 
@@ -560,6 +575,7 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
     }
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
+        ("fov_occlusion_far_reach_m", cfg.fov_occlusion_far_reach_m),
         ("fov_occlusion_margin_m", cfg.fov_occlusion_margin_m),
         ("free_space_margin_m", cfg.free_space_margin_m),
         ("free_space_reach_m", cfg.free_space_reach_m),
@@ -758,12 +774,19 @@ fn prepare(
         ));
     }
     let occupancy = cfg.occlusion_on().then(|| {
-        visibility::Occupancy::new(
+        let near = visibility::Occupancy::new(
             &kept_xyz,
             cfg.fov_occlusion_voxel_m,
             cfg.fov_occlusion_margin_m,
             cfg.fov_occlusion_reach_m,
-        )
+        );
+        match cfg.far_occlusion_reach_m() {
+            Some(far_m) => near.with_far(
+                t.cloud.xyz.iter().chain(t.far_occluders.unwrap_or(&[])),
+                far_m,
+            ),
+            None => near,
+        }
     });
     let prepared = Prepared {
         ground,
@@ -1416,8 +1439,10 @@ impl FovRanges {
 ///
 /// Where `far` says, per point, whether its response reaches `free_space_keep_response_m`
 /// (nothing of `r` near), such a point must also be in view of a camera in front of its
-/// surface (`fov_max_facing_deg`), and where `rays` are given, a point below that response
-/// must have a ray of `r` through its place (the free-space check).
+/// surface (`fov_max_facing_deg`) whose line of sight passes the occlusion test's far part
+/// (`fov_occlusion_far_reach_m`), and where `rays` are given, a point below that response
+/// must have a ray of `r` through its place (the free-space check, which stands for both:
+/// a ray through the place reached it).
 #[allow(clippy::too_many_arguments)]
 fn check_visibility(
     kept: &[usize],
@@ -1504,7 +1529,10 @@ fn check_visibility(
             outward.as_deref(),
             r_views,
             &test,
-            pr.occupancy.as_ref(),
+            pr.occupancy.as_ref().map(|grid| visibility::Occlusion {
+                grid,
+                far_tested: far,
+            }),
             per_point_m.as_deref(),
         );
         keep = seen.iter().map(|s| s.front).collect();
@@ -1754,6 +1782,7 @@ mod tests {
         /// columns of 21 rows from the ground up) appeared.
         fn appeared_flags(&self, views_b: &[View], cfg: &CompareConfig) -> Vec<bool> {
             let b = Traversal {
+                far_occluders: None,
                 cloud: &self.before,
                 views: views_b,
                 tracks: Some(&self.tracks_b),
@@ -1761,6 +1790,7 @@ mod tests {
                 stable: EpochStable::default(),
             };
             let a = Traversal {
+                far_occluders: None,
                 cloud: &self.after,
                 views: &self.views_a,
                 tracks: Some(&self.tracks_a),
@@ -2016,6 +2046,7 @@ mod tests {
         let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
         let flagged = |after: &Cloud, cfg: &CompareConfig| -> Vec<usize> {
             let b = Traversal {
+                far_occluders: None,
                 cloud: &before,
                 views: &views,
                 tracks: Some(&tracks_b),
@@ -2023,6 +2054,7 @@ mod tests {
                 stable: EpochStable::default(),
             };
             let a = Traversal {
+                far_occluders: None,
                 cloud: after,
                 views: &views,
                 tracks: Some(&tracks_a),
@@ -2095,6 +2127,7 @@ mod tests {
         let tracks_a = Tracks::from_lists((0..after.len()).map(|_| vec![0u32, 1, 2, 3]));
         let disappeared = |cfg: &CompareConfig| -> usize {
             let b = Traversal {
+                far_occluders: None,
                 cloud: &before,
                 views: &views,
                 tracks: Some(&tracks_b),
@@ -2102,6 +2135,7 @@ mod tests {
                 stable: EpochStable::default(),
             };
             let a = Traversal {
+                far_occluders: None,
                 cloud: &after,
                 views: &views,
                 tracks: Some(&tracks_a),
@@ -2191,6 +2225,7 @@ mod tests {
             }
         }
         let b = Traversal {
+            far_occluders: None,
             cloud: &before,
             views: &[],
             tracks: None,
@@ -2198,6 +2233,7 @@ mod tests {
             stable: EpochStable::default(),
         };
         let a = Traversal {
+            far_occluders: None,
             cloud: &after,
             views: &[],
             tracks: None,

@@ -116,6 +116,14 @@ fn off_axis_bounds_sq(views: &[View]) -> Vec<Option<f64>> {
         .collect()
 }
 
+/// The occlusion test of [`seen_by`]: the other epoch's voxels, and per point whether the
+/// far part applies (`None`: to no point).
+#[derive(Clone, Copy)]
+pub struct Occlusion<'a> {
+    pub grid: &'a Occupancy,
+    pub far_tested: Option<&'a [bool]>,
+}
+
 /// The paper's field-of-view check, with a viewing-angle test and a number of views beyond
 /// it: for each point, whether at least `test.min_views` views have it in front of the
 /// camera, inside the image, within `test.range_m` of the camera centre (or the point's own
@@ -128,6 +136,11 @@ fn off_axis_bounds_sq(views: &[View]) -> Vec<Option<f64>> {
 /// (zero: unknown), a camera behind that surface, farther than `test.max_facing_deg` from the
 /// normal, does not count either: it would look at the back of a facade, through the
 /// building.
+///
+/// Where `occlusion` is given, a camera counts only if its line of sight to the point
+/// crosses none of its grid's voxels near the point ([`Occupancy::blocked`]), and, where its
+/// `far_tested` says so for the point, none of the far voxels farther back
+/// ([`Occupancy::with_far`]).
 ///
 /// A camera's field of view ends at the rays of its image's border (with
 /// [`Camera::max_off_axis_tan`]'s margin): a ray beyond them is refused before the
@@ -142,7 +155,7 @@ pub fn seen_by(
     outward: Option<&[[f32; 3]]>,
     index: &ViewIndex<'_>,
     test: &ViewTest,
-    occupancy: Option<&Occupancy>,
+    occlusion: Option<Occlusion<'_>>,
     ranges_m: Option<&[f64]>,
 ) -> Vec<Seen> {
     let ViewIndex {
@@ -162,6 +175,7 @@ pub fn seen_by(
         .map(|i| {
             let p = points[i];
             let range_m = ranges_m.map_or(test.range_m, |r| r[i]);
+            let far_test = occlusion.is_some_and(|o| o.far_tested.is_some_and(|f| f[i]));
             let range_sq = range_m * range_m;
             let n = normals.map(|n| n[i]).filter(|n| *n != [0.0; 3]);
             let out = outward
@@ -199,7 +213,7 @@ pub fn seen_by(
                     && v.camera
                         .project(poses[c].cam_from_world(p))
                         .is_some_and(|px| v.camera.in_image(px))
-                    && occupancy.is_none_or(|o| !o.blocked(centres[c], p));
+                    && occlusion.is_none_or(|o| !o.grid.blocked(centres[c], p, far_test));
                 let front = seen && out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
                 (seen, front)
             };
@@ -572,7 +586,21 @@ pub struct Occupancy {
     margin_m: f64,
     reach_m: f64,
     cells: VoxelBits,
+    /// The far part of a rising line of sight ([`Occupancy::with_far`]).
+    far: Option<FarOccupancy>,
 }
+
+/// The voxels of every point of the other epoch near a tile, ground included, and how far
+/// before the place a rising line of sight is tested against them.
+struct FarOccupancy {
+    reach_m: f64,
+    cells: VoxelBits,
+}
+
+/// How much higher than the camera a place must stand for its line of sight to be tested
+/// over the far reach, metres: such a line climbs away from the street, where parked
+/// vehicles, hedges and the ground's noise would block a long level one.
+pub const FAR_MIN_RISE_M: f64 = 1.0;
 
 /// A set of voxels: a bitset over the voxels' bounding box where that box is small (a
 /// tile's: a few hundred thousand voxels, tens of kilobytes; at most 64 bits per key plus
@@ -629,17 +657,49 @@ impl Occupancy {
             margin_m,
             reach_m,
             cells,
+            far: None,
         }
     }
 
+    /// Also tests a line of sight to a place at least [`FAR_MIN_RISE_M`] above the camera
+    /// (where [`seen_by`] asks for it) between `far_reach_m` and this grid's reach before
+    /// the place, against the voxels of `points` (every point of the other epoch there,
+    /// ground included: such a line climbs away from the street). An upper facade behind a
+    /// tower's near face, or an SfM point left inside the tower, lies more than the near
+    /// reach behind the surface the other drive saw; without this a camera looking at the
+    /// near facade counts as seeing it. The voxels
+    /// tested hold points up to `far_reach_m` plus a voxel diagonal from the place, which
+    /// `points` must hold wherever the answer is to be the same from tile to tile. No far
+    /// test where `far_reach_m` is not beyond the near reach.
+    pub fn with_far<'p>(
+        mut self,
+        points: impl Iterator<Item = &'p [f64; 3]> + Clone,
+        far_reach_m: f64,
+    ) -> Self {
+        let v = self.voxel_m;
+        self.far = (far_reach_m > self.reach_m).then(|| FarOccupancy {
+            reach_m: far_reach_m,
+            cells: VoxelBits::new(points.map(|&p| voxel_key(p, v))),
+        });
+        self
+    }
+
     /// Whether the segment from `eye` to `place` (world), within its last `reach_m` but
-    /// not its last `margin_m`, passes through an occupied voxel.
-    pub fn blocked(&self, eye: [f64; 3], place: [f64; 3]) -> bool {
-        tail(eye, place, self.reach_m, self.margin_m).is_some_and(|(dir, _, t0, t1)| {
-            walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| {
-                self.cells.contains(&cell)
+    /// not its last `margin_m`, passes through an occupied voxel; or, with `far_test` and a
+    /// place at least [`FAR_MIN_RISE_M`] above the eye, within its last far reach but not
+    /// its last `reach_m`, through a voxel of the far grid ([`Occupancy::with_far`]).
+    pub fn blocked(&self, eye: [f64; 3], place: [f64; 3], far_test: bool) -> bool {
+        let walk = |cells: &VoxelBits, reach_m: f64, margin_m: f64| {
+            tail(eye, place, reach_m, margin_m).is_some_and(|(dir, _, t0, t1)| {
+                walk_voxels(eye, dir, t0, t1, self.voxel_m, |cell| cells.contains(&cell))
             })
-        })
+        };
+        walk(&self.cells, self.reach_m, self.margin_m)
+            || self.far.as_ref().is_some_and(|far| {
+                far_test
+                    && place[2] - eye[2] >= FAR_MIN_RISE_M
+                    && walk(&far.cells, far.reach_m, self.reach_m.max(self.margin_m))
+            })
     }
 }
 
@@ -910,24 +970,104 @@ mod tests {
             .collect();
         let occ = Occupancy::new(&wall, 0.5, 1.0, 100.0);
         let eye = [0.0, 2.0, 2.0];
-        assert!(occ.blocked(eye, [15.0, 2.0, 2.0]), "behind the wall");
+        assert!(occ.blocked(eye, [15.0, 2.0, 2.0], true), "behind the wall");
         let near = Occupancy::new(&wall, 0.5, 1.0, 4.0);
-        assert!(near.blocked(eye, [13.0, 2.0, 2.0]), "the wall within reach");
         assert!(
-            !near.blocked(eye, [15.0, 2.0, 2.0]),
+            near.blocked(eye, [13.0, 2.0, 2.0], true),
+            "the wall within reach"
+        );
+        assert!(
+            !near.blocked(eye, [15.0, 2.0, 2.0], true),
             "the wall beyond reach"
         );
         // A reach shorter than the margin tests nothing, not even the place's own voxel.
         let none = Occupancy::new(&wall, 0.5, 1.0, 0.5);
-        assert!(!none.blocked(eye, [10.1, 2.0, 2.0]));
-        assert!(!none.blocked(eye, [15.0, 2.0, 2.0]));
-        assert!(!occ.blocked(eye, [8.0, 2.0, 2.0]), "in front of the wall");
+        assert!(!none.blocked(eye, [10.1, 2.0, 2.0], true));
+        assert!(!none.blocked(eye, [15.0, 2.0, 2.0], true));
         assert!(
-            !occ.blocked(eye, [10.5, 2.0, 2.0]),
+            !occ.blocked(eye, [8.0, 2.0, 2.0], true),
+            "in front of the wall"
+        );
+        assert!(
+            !occ.blocked(eye, [10.5, 2.0, 2.0], true),
             "the wall's own place (margin)"
         );
-        assert!(!occ.blocked(eye, [15.0, 9.0, 2.0]), "beside the wall");
-        assert!(!occ.blocked(eye, [0.5, 2.0, 2.0]), "nearer than the margin");
+        assert!(!occ.blocked(eye, [15.0, 9.0, 2.0], true), "beside the wall");
+        assert!(
+            !occ.blocked(eye, [0.5, 2.0, 2.0], true),
+            "nearer than the margin"
+        );
+    }
+
+    #[test]
+    fn the_far_part_blocks_rising_lines_of_the_points_asked_for() {
+        // A tall wall at x = 10 (y in 0..4, z in 0..30), seen by an eye at x = 0, z = 2; the
+        // near part looks back 4 m through no point, the far part 30 m through the wall.
+        let wall: Vec<[f64; 3]> = (0..40)
+            .flat_map(|i| (0..300).map(move |j| [10.0, i as f64 * 0.1, j as f64 * 0.1]))
+            .collect();
+        let eye = [0.0, 2.0, 2.0];
+        let high = [25.0, 2.0, 12.0]; // 15 m behind the wall, 10 m above the eye
+        let level = [25.0, 2.0, 2.5]; // as far behind, 0.5 m above the eye
+        let near = Occupancy::new(&[], 0.5, 1.0, 4.0);
+        assert!(!near.blocked(eye, high, true), "no near occluder");
+        let far = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 30.0);
+        assert!(
+            far.blocked(eye, high, true),
+            "the wall is within the far reach"
+        );
+        assert!(
+            !far.blocked(eye, high, false),
+            "the far part is asked for per point"
+        );
+        assert!(
+            !far.blocked(eye, level, true),
+            "a line that does not climb FAR_MIN_RISE_M is tested near only"
+        );
+        // Beyond the far reach, or with a far reach within the near one, nothing blocks.
+        let short = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 10.0);
+        assert!(
+            !short.blocked(eye, high, true),
+            "the wall beyond the far reach"
+        );
+        let off = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 4.0);
+        assert!(!off.blocked(eye, high, true), "no far test");
+        // seen_by applies it only to the points `far_tested` marks.
+        // Looking along +x: the camera's z is the world's x, its y (down) the world's -z.
+        let world_from_cam = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0,
+        ));
+        let view = View {
+            camera: Camera {
+                id: 1,
+                model: CameraModel::Pinhole,
+                width: 1000,
+                height: 1000,
+                params: vec![500.0, 500.0, 500.0, 500.0],
+            },
+            pose: Pose::from_center_and_rotation(eye, world_from_cam),
+        };
+        let index = ViewIndex::new(std::slice::from_ref(&view), [0.0; 3]);
+        let test = ViewTest {
+            range_m: 55.0,
+            max_incidence_deg: 90.0,
+            min_views: 1,
+            max_facing_deg: 180.0,
+        };
+        let pts = [high, high];
+        let seen = seen_by(
+            &pts,
+            None,
+            None,
+            &index,
+            &test,
+            Some(Occlusion {
+                grid: &far,
+                far_tested: Some(&[true, false]),
+            }),
+            None,
+        );
+        assert_eq!(front_of(seen), vec![false, true]);
     }
 
     #[test]

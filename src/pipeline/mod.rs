@@ -946,6 +946,47 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     out
 }
 
+/// The points of `epoch` that tile `id`'s far occlusion test needs beyond its own buffered
+/// ones ([`Traversal::far_occluders`]): those of its neighbours' cores within `reach_m`
+/// (metres, [`Config::neighbour_reach_m`]) of its core, as stored, moved by `field` where
+/// given, ground included. A point at the buffer's edge may come twice (there and in the
+/// tile's own points), which a set of voxels does not mind. The grid must hold the reach
+/// and the buffer in a tile ([`crate::tiling::Grid::validate_tile_reach`]): the nine tiles'
+/// cores then hold every point there, and `field` (the nine tiles' warps) moves each as its
+/// own tile does.
+fn far_occluders(
+    store: &Store,
+    epoch: Epoch,
+    id: TileId,
+    field: Option<&WarpField>,
+    reach_m: f64,
+) -> Result<Vec<[f64; 3]>, PipelineError> {
+    let grid = store.grid();
+    grid.validate_tile_reach(reach_m, crate::tiling::FAR_OCCLUDERS_REACH)
+        .map_err(|e| PipelineError::Store(StoreError::from(e)))?;
+    let reach = reach_m / grid.unit_m;
+    let (core, buffered) = (grid.core_bounds(id), grid.buffered_bounds(id));
+    // Inside the buffer by more than the positions' rounding (1 cm): among the tile's own.
+    let eps = 0.01 / grid.unit_m;
+    let wanted = |p: &[f64; 3]| {
+        let near = (0..2).all(|k| p[k] >= core.min[k] - reach && p[k] <= core.max[k] + reach);
+        let own = (0..2).all(|k| p[k] > buffered.min[k] + eps && p[k] < buffered.max[k] - eps);
+        near && !own
+    };
+    let mut ring = Vec::new();
+    for n in neighbourhood(store, id).filter(|&n| n != id) {
+        if store.tile_entry(epoch, n).is_none() {
+            continue;
+        }
+        let view = store.tile(epoch, n)?;
+        ring.extend(view.core_range().map(|i| view.position(i)).filter(wanted));
+    }
+    if let Some(f) = field {
+        f.apply_all(&mut ring);
+    }
+    Ok(ring)
+}
+
 /// One tile compared: its buffered clouds (the after one warped), core flags and the result.
 struct TileComparison {
     before: Cloud,
@@ -977,6 +1018,23 @@ fn compare_tile(
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));
+    // The far occlusion test's points beyond the tile (each epoch's occlude the other's
+    // changes).
+    let far_reach_m = cfg.neighbour_reach_m();
+    let (occ_b, occ_a) = if far_reach_m > 0.0 {
+        (
+            Some(far_occluders(store, Epoch::Before, id, None, far_reach_m)?),
+            Some(far_occluders(
+                store,
+                Epoch::After,
+                id,
+                Some(&field),
+                far_reach_m,
+            )?),
+        )
+    } else {
+        (None, None)
+    };
     // The tracks as view indices; the clouds need not keep their copy of the image ids.
     let (tracks_b, tracks_a) = if cfg.compare.needs_tracks() {
         (tile_tracks(&before, &ids_b), tile_tracks(&after, &ids_a))
@@ -990,6 +1048,7 @@ fn compare_tile(
         views: &views_b,
         tracks: tracks_b.as_ref(),
         core: Some(&core_before),
+        far_occluders: occ_b.as_deref(),
         stable: stable[0],
     };
     let ta = Traversal {
@@ -997,6 +1056,7 @@ fn compare_tile(
         views: &views_a,
         tracks: tracks_a.as_ref(),
         core: Some(&core_after),
+        far_occluders: occ_a.as_deref(),
         stable: stable[1],
     };
     let result = compare_clouds_with(&tb, &ta, &cfg.compare, responses).map_err(|e| {
@@ -1684,6 +1744,87 @@ pub fn detect(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The far occlusion test's points beyond a tile and the tile's own buffered points hold
+    /// every point of the epoch within the reach of the tile's core, and only points of the
+    /// neighbours' cores outside the buffer come from the neighbours.
+    #[test]
+    fn far_occluders_and_the_tile_hold_every_point_within_reach() {
+        use crate::io::ply;
+        let dir = tempfile::tempdir().unwrap();
+        // A jittered grid over 3 x 3 tiles of 50 m (10 m buffers), 0.7 m apart.
+        let mut cloud = Cloud::default();
+        let mut h = 1u64;
+        for i in 0..210 {
+            for j in 0..210 {
+                h = h
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let dz = (h >> 40) as f64 / (1u64 << 24) as f64;
+                let p = [
+                    1000.0 + i as f64 * 0.7,
+                    2000.0 + j as f64 * 0.7,
+                    10.0 + 5.0 * dz,
+                ];
+                cloud.push_xyz(p, (i * 210 + j) as u64);
+            }
+        }
+        let path = dir.path().join("c.ply");
+        ply::write_ply(
+            &path,
+            &cloud,
+            &ply::default_properties(&cloud.schema()),
+            &[],
+        )
+        .unwrap();
+        let mut opts = crate::store::IngestOptions::new(&dir.path().join("store"));
+        opts.tile_size_m = 50.0;
+        opts.buffer_m = 10.0;
+        opts.radii = Vec::new();
+        opts.tile_reach_m = 0.0;
+        crate::store::ingest(&path, &path, &opts, &|_| {}).unwrap();
+        let store = Store::open(&dir.path().join("store")).unwrap();
+        let grid = store.grid();
+        let id = grid.tile_of(1075.0, 2075.0).unwrap();
+        let reach_m = 25.0;
+        let ring = far_occluders(&store, Epoch::Before, id, None, reach_m).unwrap();
+        let view = store.tile(Epoch::Before, id).unwrap();
+        let own: Vec<[f64; 3]> = (0..view.len()).map(|i| view.position(i)).collect();
+        let key = |p: &[f64; 3]| p.map(f64::to_bits);
+        let got: std::collections::HashSet<_> = own.iter().chain(&ring).map(key).collect();
+        let core = grid.core_bounds(id);
+        let within = |p: &[f64; 3]| {
+            (0..2).all(|k| p[k] >= core.min[k] - reach_m && p[k] <= core.max[k] + reach_m)
+        };
+        // Every stored point within reach, from whichever tile's core holds it.
+        let mut want = 0;
+        for &n in store.tiles() {
+            let v = store.tile(Epoch::Before, n).unwrap();
+            for i in v.core_range() {
+                let p = v.position(i);
+                if within(&p) {
+                    want += 1;
+                    assert!(got.contains(&key(&p)), "point {p:?} of tile {n} missing");
+                }
+            }
+        }
+        assert!(
+            want > own.len() && !ring.is_empty(),
+            "{want} points within reach"
+        );
+        // The ring holds neighbours' core points beyond the buffer (a few at its edge twice).
+        let buffered = grid.buffered_bounds(id);
+        for p in &ring {
+            assert!(within(p), "{p:?} beyond the reach");
+            assert!(
+                (0..2).any(|k| p[k] <= buffered.min[k] + 0.011 || p[k] >= buffered.max[k] - 0.011),
+                "{p:?} inside the buffer"
+            );
+        }
+        // A reach that does not fit in the tiles is refused, naming the key.
+        let e = far_occluders(&store, Epoch::Before, id, None, 45.0).unwrap_err();
+        assert!(e.to_string().contains("fov_occlusion_far_reach_m"), "{e}");
+    }
 
     /// A tile's tracks through the id table (ids in a short span) and through the search (a
     /// sparse set) are the tracks of the ids the tile's views hold, as view indices.

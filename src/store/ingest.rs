@@ -71,6 +71,7 @@ use crate::crs::{Crs, CrsKind};
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
 use crate::tiling::{
     morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
+    FAR_OCCLUDERS_REACH,
 };
 
 /// The smallest memory budget ingest accepts.
@@ -164,6 +165,10 @@ pub struct IngestOptions {
     pub origin_m: [f64; 2],
     /// Neighbourhood radii the buffer must cover ([`neighbourhood_radii`]).
     pub radii: Vec<Radius>,
+    /// How far past a tile's core the later stages read the neighbouring tiles' points,
+    /// metres (`Config::neighbour_reach_m`; 0: not at all): with the buffer it
+    /// must fit in a tile ([`Grid::validate_tile_reach`]).
+    pub tile_reach_m: f64,
     /// CRS for inputs that carry none (`--crs`).
     pub crs: Option<Crs>,
     /// Column names for header-less XYZ text.
@@ -204,7 +209,10 @@ impl IngestOptions {
     pub fn from_config(cfg: &Config, store: &Path) -> Result<Self, StoreError> {
         let t = &cfg.tiling;
         let radii = neighbourhood_radii(cfg);
-        Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, 1.0)?.validate_buffer(&radii)?;
+        let tile_reach_m = cfg.neighbour_reach_m();
+        let grid = Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, 1.0)?;
+        grid.validate_buffer(&radii)?;
+        grid.validate_tile_reach(tile_reach_m, FAR_OCCLUDERS_REACH)?;
         let crs = if cfg.input.crs.is_empty() {
             None
         } else {
@@ -219,6 +227,7 @@ impl IngestOptions {
             origin_m: t.origin_m,
             position_step: t.position_step,
             radii,
+            tile_reach_m,
             crs,
             xyz_columns: None,
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
@@ -242,6 +251,7 @@ impl IngestOptions {
             origin_m: t.origin_m,
             position_step: t.position_step,
             radii: neighbourhood_radii(&cfg),
+            tile_reach_m: cfg.neighbour_reach_m(),
             crs: None,
             xyz_columns: None,
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
@@ -401,7 +411,9 @@ pub fn ingest(
             min_bytes: MIN_BUDGET_BYTES,
         });
     }
-    Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?.validate_buffer(&opts.radii)?;
+    let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?;
+    grid.validate_buffer(&opts.radii)?;
+    grid.validate_tile_reach(opts.tile_reach_m, FAR_OCCLUDERS_REACH)?;
     let store = opts.store.clone();
     if store.exists() {
         if !opts.force {
@@ -423,6 +435,7 @@ pub fn ingest(
     let unit_m = inputs.crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
     grid.validate_buffer(&opts.radii)?;
+    grid.validate_tile_reach(opts.tile_reach_m, FAR_OCCLUDERS_REACH)?;
     refuse_inputs_in_store(&inputs.readers, &store)?;
 
     let tmp = temp_dir_for(&store)?;
