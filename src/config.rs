@@ -288,8 +288,9 @@ pub struct CompareConfig {
     /// an SfM point left inside the tower, lies deeper than `fov_occlusion_reach_m` behind
     /// the facade the other drive saw. `fov_occlusion_reach_m` or less: no far test. The
     /// reach plus the gated fill's, a voxel diagonal, `register.max_rigid_offset_m +
-    /// sqrt(register.delta_reg_m2)` and `tiling.buffer_m` must fit in a tile (in the default
-    /// 150 m tiles 15, 40, 3.5, 8.2 and 30 m), for the labels not to depend on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
+    /// sqrt(register.delta_reg_m2)` (66.7 m) and `tiling.buffer_m` must fit in a tile, and
+    /// the 66.7 m in half a tile (the default tiles are 150 m), for the labels not to depend
+    /// on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
     /// (seeds 5-7: 0.8575 -> 0.8605); 25 m and 30 m gave less. Testing every point the
     /// comparison checks, the fill's included, gave 0.8846 but lost two cranes the other
     /// drive never saw (README).
@@ -740,7 +741,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_occlusion_voxel_m", "voxel side of the occlusion test, metres"),
     ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
     ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
-    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach and tiling.buffer_m, within tiling.tile_size_m)"),
+    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, register's reach and tiling.buffer_m, within tiling.tile_size_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),

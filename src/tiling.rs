@@ -76,10 +76,11 @@ pub enum TilingError {
         name: String,
     },
     #[error(
-        "tile size {tile_size_m} m is below {name} = {reach_m} m plus the buffer {buffer_m} m: \
-         the far occlusion test reads the points that far from a tile's core from its eight \
-         neighbours, whose warps must cover them; raise tiling.tile_size_m to at least \
-         {need_m} m or lower compare.fov_occlusion_far_reach_m (ingest: --tile-size-m)"
+        "tile size {tile_size_m} m is below {need_m:.1} m, the larger of twice {name} = {reach_m:.1} m \
+         and that plus the buffer {buffer_m} m: the far occlusion test reads the points that far \
+         from a tile's core from its eight neighbours, whose warps must be every warp that weighs \
+         on them; raise tiling.tile_size_m to at least {need_m:.1} m (ingest the inputs again: \
+         --tile-size-m) or lower compare.fov_occlusion_far_reach_m"
     )]
     TileTooSmall {
         tile_size_m: f64,
@@ -365,10 +366,12 @@ impl Grid {
 
     /// Checks that points `reach_m` (metres) past a tile's core lie in the cores of its eight
     /// neighbours, and that the warps of those nine tiles are every warp that weighs on
-    /// them: `reach_m` plus the buffer at most a tile ([`TilingError::TileTooSmall`] names
-    /// `name`). A reach of 0 needs nothing.
+    /// them: `reach_m` plus the buffer at most a tile, and `reach_m` at most half a tile
+    /// (where no warp weighs on a point, the field takes the nearest tile's, which must be
+    /// among the nine). [`TilingError::TileTooSmall`] names `name`. A reach of 0 needs
+    /// nothing.
     pub fn validate_tile_reach(&self, reach_m: f64, name: &str) -> Result<(), TilingError> {
-        let need_m = reach_m + self.buffer_m();
+        let need_m = (reach_m + self.buffer_m()).max(2.0 * reach_m);
         if reach_m > 0.0 && !(need_m <= self.tile_size_m()) {
             return Err(TilingError::TileTooSmall {
                 tile_size_m: self.tile_size_m(),

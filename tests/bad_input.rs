@@ -427,3 +427,51 @@ fn a_crs_flag_an_input_overrides_is_a_warning() {
         "{manifest}"
     );
 }
+
+/// The far occlusion test reads a tile's neighbours: tiles too small for it are refused, at
+/// ingest and when `compare` runs over a store cut without the test, naming the key.
+#[test]
+fn tiles_too_small_for_the_far_occlusion_test_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let las = fixture("las/1.2-with-color.las");
+    let key = "compare.fov_occlusion_far_reach_m";
+    let refused = ingest_cmd(&las, &las, &dir.path().join("s0"), &["--tile-size-m", "80"]);
+    assert_eq!(refused.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        err.contains(key) && err.contains("tiling.tile_size_m"),
+        "{err}"
+    );
+    // Without the far test the same tiles are fine; comparing with it is refused up front.
+    let off = dir.path().join("off.toml");
+    std::fs::write(&off, "[compare]\nfov_occlusion_far_reach_m = 11.0\n").unwrap();
+    let run = dir.path().join("run");
+    let ingested = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("--config")
+        .arg(&off)
+        .args(["ingest", "--tile-size-m", "80", "--before"])
+        .arg(&las)
+        .arg("--after")
+        .arg(&las)
+        .arg("--store")
+        .arg(run.join("store"))
+        .output()
+        .unwrap();
+    assert!(
+        ingested.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ingested.stderr)
+    );
+    let compared = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("compare")
+        .arg("--out")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert_eq!(compared.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&compared.stderr);
+    assert!(
+        err.contains(key) && !err.contains("no register result"),
+        "{err}"
+    );
+}

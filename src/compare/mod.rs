@@ -46,9 +46,9 @@
 //!    `free_space_keep_response_m`; then a camera of it must see the change from the front of
 //!    its surface (the facing test, `fov_max_facing_deg`) and, where the change stands 1 m
 //!    or more above that camera, along a line of sight that crosses no point of the other
-//!    traversal over its last `fov_occlusion_far_reach_m` (40 m, ground included; the
-//!    occlusion test's near part looks back `fov_occlusion_reach_m`, 11 m, through the
-//!    non-ground points): an upper facade behind a tower's near face, or an SfM point left
+//!    traversal from `fov_occlusion_reach_m` (11 m) to `fov_occlusion_far_reach_m` (40 m)
+//!    before it, ground included (the occlusion test's near part, the last 11 m, looks
+//!    through the non-ground points): an upper facade behind a tower's near face, or an SfM point left
 //!    inside it, lies deeper than 11 m behind the surface the other drive saw, and with
 //!    nothing of that drive near it the facing test alone kept it; an SfM cloud's change of
 //!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within

@@ -692,6 +692,8 @@ pub fn register_store(
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<RegisterRecord>), PipelineError> {
     check_overlap(store)?;
+    // Refused here already, not after registering every tile.
+    check_tile_reach(store, cfg)?;
     run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
@@ -949,8 +951,10 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
 /// The points of `epoch` that tile `id`'s far occlusion test needs beyond its own buffered
 /// ones ([`Traversal::far_occluders`]): those of its neighbours' cores within `reach_m`
 /// (metres, [`Config::neighbour_reach_m`]) of its core, as stored, moved by `field` where
-/// given, ground included. A point at the buffer's edge may come twice (there and in the
-/// tile's own points), which a set of voxels does not mind. The grid must hold the reach
+/// given, ground included. A point within a CRS unit of the buffer's edge may come twice
+/// (there and in the tile's own points), which a set of voxels does not mind. The after
+/// epoch's points are picked before the warp moves them: `neighbour_reach_m` leaves
+/// registration's `reach_m` for that, which is not a strict bound (as for the buffer). The grid must hold the reach
 /// and the buffer in a tile ([`crate::tiling::Grid::validate_tile_reach`]): the nine tiles'
 /// cores then hold every point there, and `field` (the nine tiles' warps) moves each as its
 /// own tile does.
@@ -966,8 +970,10 @@ fn far_occluders(
         .map_err(|e| PipelineError::Store(StoreError::from(e)))?;
     let reach = reach_m / grid.unit_m;
     let (core, buffered) = (grid.core_bounds(id), grid.buffered_bounds(id));
-    // Inside the buffer by more than the positions' rounding (1 cm): among the tile's own.
-    let eps = 0.01 / grid.unit_m;
+    // Inside the buffer by more than a stored position can differ from the one ingest
+    // placed the point by (half the position step, which is at most 1 CRS unit): among the
+    // tile's own points.
+    let eps = 1.0;
     let wanted = |p: &[f64; 3]| {
         let near = (0..2).all(|k| p[k] >= core.min[k] - reach && p[k] <= core.max[k] + reach);
         let own = (0..2).all(|k| p[k] > buffered.min[k] + eps && p[k] < buffered.max[k] - eps);
@@ -1267,6 +1273,16 @@ fn compare_one(
 
 /// Refuses a store with an empty epoch, or whose epochs share no tile's core: no place both
 /// drives saw, so a comparison would call every point a change (mostly a CRS mix-up).
+/// The far occlusion test reads the neighbouring tiles' points: a store cut in tiles too
+/// small for it ([`crate::tiling::Grid::validate_tile_reach`]) is a usage error, not a
+/// failure of every tile.
+fn check_tile_reach(store: &Store, cfg: &Config) -> Result<(), PipelineError> {
+    store
+        .grid()
+        .validate_tile_reach(cfg.neighbour_reach_m(), crate::tiling::FAR_OCCLUDERS_REACH)
+        .map_err(|e| PipelineError::Store(StoreError::from(e)))
+}
+
 pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
     let m = store.manifest();
     let (b, a) = (&m.epochs[0], &m.epochs[1]);
@@ -1321,6 +1337,7 @@ pub fn compare_store(
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<CompareRecord>), PipelineError> {
     check_overlap(store)?;
+    check_tile_reach(store, cfg)?;
     run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
@@ -1817,7 +1834,7 @@ mod tests {
         for p in &ring {
             assert!(within(p), "{p:?} beyond the reach");
             assert!(
-                (0..2).any(|k| p[k] <= buffered.min[k] + 0.011 || p[k] >= buffered.max[k] - 0.011),
+                (0..2).any(|k| p[k] <= buffered.min[k] + 1.0 || p[k] >= buffered.max[k] - 1.0),
                 "{p:?} inside the buffer"
             );
         }
