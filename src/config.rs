@@ -287,14 +287,31 @@ pub struct CompareConfig {
     /// neighbouring tiles beyond the buffer. An upper facade behind a tower's near face, or
     /// an SfM point left inside the tower, lies deeper than `fov_occlusion_reach_m` behind
     /// the facade the other drive saw. `fov_occlusion_reach_m` or less: no far test. The
-    /// reach plus the gated fill's, a voxel diagonal, `register.max_rigid_offset_m +
-    /// sqrt(register.delta_reg_m2)` (66.7 m) and `tiling.buffer_m` must fit in a tile, and
-    /// the 66.7 m in half a tile (the default tiles are 150 m), for the labels not to depend
-    /// on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
+    /// reach plus the gated fill's, a voxel diagonal, `fov_occlusion_far_gap_m`,
+    /// `register.max_rigid_offset_m + sqrt(register.delta_reg_m2)` (72.7 m) and
+    /// `tiling.buffer_m` must fit in a tile, and the 72.7 m in half a tile (the default tiles
+    /// are 150 m), for the labels not to depend on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
     /// (seeds 5-7: 0.8575 -> 0.8605); 25 m and 30 m gave less. Testing every point the
     /// comparison checks, the fill's included, gave 0.8846 but lost two cranes the other
     /// drive never saw (README).
     pub fov_occlusion_far_reach_m: f64,
+    /// Holes the far part of the occlusion test closes, metres: a run of empty voxels at
+    /// most this long between two occupied ones, along a grid axis or a horizontal diagonal,
+    /// counts as occupied (0, or less than `fov_occlusion_voxel_m`: none). SfM reconstructs a
+    /// facade the other drive saw from 50 m in points metres apart, and a line of sight
+    /// through the gaps between their 2 m voxels passed the facade: a tower's upper north
+    /// face, which the other drive saw only through the tower from the south street, stayed
+    /// a change (business seed 7: towers 41 and 23, 406 and 379 wrong points). Closing holes
+    /// does not grow a surface's outline, so a line past a corner still passes. The filled
+    /// voxels depend on voxels this much farther, which the neighbouring tiles' points must
+    /// cover: the reach grows by it. On the eight synthetic cities mean mIoU 0.8828 ->
+    /// 0.8860 with every object still found (seeds 5-7: 0.8605 -> 0.8673, b7 0.825 ->
+    /// 0.847, but b6 loses a crane the other drive never saw, 0 of its 153 points). Runs of
+    /// 1 and 2 voxels along every direction gave 0.8842 and 0.8846, 3 (the diagonals' 8.5 m
+    /// too) 0.8864, 4 0.8861, and 3 along the grid axes only 0.8852. A 2 m dilation of every
+    /// voxel instead gave 0.8839 but lost four cranes (lines past a site's trees and
+    /// buildings).
+    pub fov_occlusion_far_gap_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
     /// stable subset leaves on a vehicle or a facade).
@@ -545,6 +562,7 @@ impl Default for CompareConfig {
             fov_occlusion_margin_m: 1.0,
             fov_occlusion_reach_m: 11.0,
             fov_occlusion_far_reach_m: 40.0,
+            fov_occlusion_far_gap_m: 6.0,
             repopulate_radius_m: 1.5,
             ground_cell_m: 1.0,
             ground_window_m: 5.0,
@@ -610,8 +628,17 @@ impl CompareConfig {
     /// diagonal.
     pub fn far_occluders_reach_m(&self) -> f64 {
         self.far_occlusion_reach_m().map_or(0.0, |far| {
-            self.fill_reach_m() + far + self.fov_occlusion_voxel_m * 3f64.sqrt()
+            self.fill_reach_m() + far + self.fov_occlusion_voxel_m * 3f64.sqrt() + self.far_gap_m()
         })
+    }
+
+    /// The holes the far occlusion test closes, metres (0 when it closes none).
+    pub fn far_gap_m(&self) -> f64 {
+        if self.fov_occlusion_far_gap_m >= self.fov_occlusion_voxel_m {
+            self.fov_occlusion_far_gap_m
+        } else {
+            0.0
+        }
     }
 
     /// The largest camera-to-point distance any field-of-view check uses: how far from a
@@ -742,6 +769,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
     ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
     ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, register's reach and tiling.buffer_m, within tiling.tile_size_m)"),
+    ("compare.fov_occlusion_far_gap_m", "holes the far part of the occlusion test closes: a run of empty voxels at most this long between two occupied ones, along a grid axis or a horizontal diagonal, counts as occupied (a sparse SfM facade seen from afar), metres; under fov_occlusion_voxel_m = none (adds to the reach that must fit in tiling.tile_size_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),
@@ -1101,6 +1129,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_far_reach_counts_the_holes_the_far_grid_closes() {
+        let c = CompareConfig::default();
+        let base = c.fill_reach_m() + 40.0 + 2.0 * 3f64.sqrt();
+        assert!((c.far_occluders_reach_m() - (base + 6.0)).abs() < 1e-9);
+        // A gap under a voxel closes nothing and reaches no farther.
+        let small = CompareConfig {
+            fov_occlusion_far_gap_m: 1.5,
+            ..c.clone()
+        };
+        assert_eq!(small.far_gap_m(), 0.0);
+        assert!((small.far_occluders_reach_m() - base).abs() < 1e-9);
+        // Without the far test there is nothing to read.
+        let off = CompareConfig {
+            fov_occlusion_far_reach_m: c.fov_occlusion_reach_m,
+            ..c
+        };
+        assert_eq!(off.far_occluders_reach_m(), 0.0);
+        // The default tiles hold it: twice the reach with registration's, and that plus the
+        // buffer, within 150 m.
+        let cfg = Config::default();
+        let reach = cfg.neighbour_reach_m();
+        assert!(2.0 * reach <= cfg.tiling.tile_size_m && reach + cfg.tiling.buffer_m <= 150.0);
+    }
+
+    #[test]
     fn tracks_and_camera_range_follow_the_checks_that_use_them() {
         let c = CompareConfig::default();
         assert!(c.needs_tracks() && c.facing_on());
@@ -1297,6 +1350,14 @@ mod tests {
             (
                 "[compare]\nfov_occlusion_far_reach_m = inf\n",
                 "compare.fov_occlusion_far_reach_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_far_gap_m = nan\n",
+                "compare.fov_occlusion_far_gap_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_far_gap_m = -1.0\n",
+                "compare.fov_occlusion_far_gap_m",
             ),
             (
                 "[compare]\nfov_max_incidence_deg = 95.0\n",

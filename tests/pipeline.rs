@@ -656,29 +656,24 @@ fn layer(
     (points, regions)
 }
 
-#[test]
-fn the_tiled_layer_equals_the_one_tile_layer() {
-    // Without registration (the tiles' warps differ from one city-wide warp by design), the
-    // 150 m tiles must give exactly the points and regions of one tile holding the city.
+/// Runs `detect` on the city with 150 m tiles and with one tile holding it, both without
+/// registration (the tiles' warps differ from one city-wide warp by design) and with the TOML
+/// `extra` for `[compare]` (and `tiled` for the tiled run's `[tiling]`), and checks that the
+/// changed points and the regions are the same; returns the tiled run's report.
+fn assert_tiled_equals_one_tile(dir: &Path, compare: &str, tiled: &str) -> serde_json::Value {
     let c = city();
-    let dir = tempfile::tempdir().unwrap();
-    let tiled_cfg = dir.path().join("tiled.toml");
     // Both stores on one position grid (2^-12 m, the finest exact in f32 for the big tile):
     // stores with different grids hold positions that differ by rounding.
-    std::fs::write(
-        &tiled_cfg,
-        "[register]\noptimizer = \"none\"\n[tiling]\nposition_step = 0.000244140625\n",
-    )
-    .unwrap();
-    let one_cfg = dir.path().join("one.toml");
-    std::fs::write(
-        &one_cfg,
-        "[register]\noptimizer = \"none\"\n[tiling]\ntile_size_m = 4000.0\nposition_step = 0.000244140625\n",
-    )
-    .unwrap();
+    let common = format!(
+        "[register]\noptimizer = \"none\"\n[compare]\n{compare}[tiling]\nposition_step = 0.000244140625\n"
+    );
+    let tiled_cfg = dir.join("tiled.toml");
+    std::fs::write(&tiled_cfg, format!("{common}{tiled}")).unwrap();
+    let one_cfg = dir.join("one.toml");
+    std::fs::write(&one_cfg, format!("{common}tile_size_m = 4000.0\n")).unwrap();
     let mut runs = Vec::new();
     for (name, cfg) in [("tiled", &tiled_cfg), ("one", &one_cfg)] {
-        let out = dir.path().join(name);
+        let out = dir.join(name);
         ok(detect_with(c, cfg, &out), name);
         runs.push(out);
     }
@@ -702,9 +697,14 @@ fn the_tiled_layer_equals_the_one_tile_layer() {
         ra.len(),
         rb.len()
     );
+    serde_json::from_slice(&std::fs::read(runs[0].join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn the_tiled_layer_equals_the_one_tile_layer() {
+    let dir = tempfile::tempdir().unwrap();
+    let report = assert_tiled_equals_one_tile(dir.path(), "", "");
     // And regions do cross seams.
-    let report: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(runs[0].join("report.json")).unwrap()).unwrap();
     let crossing = report["regions"]
         .as_array()
         .unwrap()
@@ -712,6 +712,16 @@ fn the_tiled_layer_equals_the_one_tile_layer() {
         .filter(|r| r["tiles"].as_array().unwrap().len() > 1)
         .count();
     assert!(crossing > 0, "no region crosses a seam");
+}
+
+#[test]
+fn the_far_occlusion_test_reads_the_neighbouring_tiles() {
+    // Without repopulation a 15 m buffer covers every other radius, so most of the far
+    // occlusion test's lines of sight (11 to 40 m before a change) run past the buffer into
+    // the neighbouring tiles, whose points `compare` reads for it. Measured when this test
+    // was written: with those points left out the tiled run flags 3 points more.
+    let dir = tempfile::tempdir().unwrap();
+    assert_tiled_equals_one_tile(dir.path(), "repopulate = false\n", "buffer_m = 15.0\n");
 }
 
 #[test]

@@ -88,6 +88,7 @@ ablation)
   row no-tall-range "$c" "$FAST[compare]\nfov_tall_range_m = 55.0\n"
   row no-crown-fill-range "$c" "$FAST[compare]\nrepopulate_crown_range_m = inf\n"
   row no-far-occlusion "$c" "$FAST[compare]\nfov_occlusion_far_reach_m = 11.0\n"
+  row no-far-gap "$c" "$FAST[compare]\nfov_occlusion_far_gap_m = 0.0\n"
   row no-vegetation-threshold "$c" "$FAST[compare]\ntau_cd_vegetation_m = 0.0\n"
   row paper-fov-check "$c" "$FAST[compare]\nfov_occlusion = false\nfree_space_check = false\nfov_max_facing_deg = 180.0\n"
   row no-ground-removal "$c" "$FAST[compare]\nremove_ground = false\n"

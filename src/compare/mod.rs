@@ -47,10 +47,12 @@
 //!    its surface (the facing test, `fov_max_facing_deg`) and, where the change stands 1 m
 //!    or more above that camera, along a line of sight that crosses no point of the other
 //!    traversal from `fov_occlusion_reach_m` (11 m) to `fov_occlusion_far_reach_m` (40 m)
-//!    before it, ground included (the occlusion test's near part, the last 11 m, looks
+//!    before it, ground included, with the holes of up to `fov_occlusion_far_gap_m` (6 m)
+//!    between its voxels closed (the occlusion test's near part, the last 11 m, looks
 //!    through the non-ground points): an upper facade behind a tower's near face, or an SfM point left
 //!    inside it, lies deeper than 11 m behind the surface the other drive saw, and with
-//!    nothing of that drive near it the facing test alone kept it; an SfM cloud's change of
+//!    nothing of that drive near it the facing test alone kept it; a facade seen from afar
+//!    is reconstructed in points metres apart, and a line through the gaps passed it; an SfM cloud's change of
 //!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within
 //!    `fov_vegetation_range_m` (40 m), and one of those with nothing of the other traversal
 //!    near that stands `fov_tall_min_height_m` (35 m) above the ground may have its camera as
@@ -576,6 +578,7 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
     for (field, v) in [
         ("fov_occlusion_reach_m", cfg.fov_occlusion_reach_m),
         ("fov_occlusion_far_reach_m", cfg.fov_occlusion_far_reach_m),
+        ("fov_occlusion_far_gap_m", cfg.fov_occlusion_far_gap_m),
         ("fov_occlusion_margin_m", cfg.fov_occlusion_margin_m),
         ("free_space_margin_m", cfg.free_space_margin_m),
         ("free_space_reach_m", cfg.free_space_reach_m),
@@ -784,6 +787,7 @@ fn prepare(
             Some(far_m) => near.with_far(
                 t.cloud.xyz.iter().chain(t.far_occluders.unwrap_or(&[])),
                 far_m,
+                cfg.far_gap_m(),
             ),
             None => near,
         }

@@ -637,7 +637,65 @@ impl VoxelBits {
             VoxelBits::Sparse(set) => set.contains(c),
         }
     }
+
+    /// Every voxel of the set (in no fixed order).
+    fn members(&self) -> Vec<[i64; 3]> {
+        match self {
+            VoxelBits::Dense(b, bits) => {
+                let mut out = Vec::new();
+                for (w, &word) in bits.iter().enumerate() {
+                    let mut rest = word;
+                    while rest != 0 {
+                        let bit = rest.trailing_zeros() as usize;
+                        rest &= rest - 1;
+                        out.push(b.key(w * 64 + bit));
+                    }
+                }
+                out
+            }
+            VoxelBits::Sparse(set) => set.iter().copied().collect(),
+        }
+    }
+
+    /// Fills every run of empty voxels between two of the set's along a grid axis, or a
+    /// horizontal diagonal, that is at most `gap_m` long (a run of `n` voxels along a step of
+    /// length `s` is `n s` long); a `gap_m` under a voxel fills nothing. A filled voxel lies
+    /// between two members, so inside their box: the set's outline does not grow, only its
+    /// holes close.
+    fn close_gaps(&mut self, voxel_m: f64, gap_m: f64) {
+        let members = self.members();
+        let mut fills = Vec::new();
+        for axis in GAP_AXES {
+            let step_m = voxel_m * ((axis[0].abs() + axis[1].abs() + axis[2].abs()) as f64).sqrt();
+            // The longest run this axis fills (the epsilon keeps 6 m / 2 m at 3).
+            let most = (gap_m / step_m + 1e-9).floor().min(64.0) as i64;
+            if most < 1 {
+                continue;
+            }
+            let at = |k: &[i64; 3], t: i64| std::array::from_fn(|a| k[a] + t * axis[a]);
+            for k in &members {
+                // The next member along the axis, within the run's length past one voxel.
+                if let Some(m) = (1..=most + 1).find(|&m| self.contains(&at(k, m))) {
+                    fills.extend((1..m).map(|t| at(k, t)));
+                }
+            }
+        }
+        match self {
+            VoxelBits::Dense(b, bits) => {
+                for k in &fills {
+                    let i = b.index(k).expect("between two members, inside their box");
+                    bits[i / 64] |= 1 << (i % 64);
+                }
+            }
+            VoxelBits::Sparse(set) => set.extend(fills),
+        }
+    }
 }
+
+/// The directions along which [`VoxelBits::close_gaps`] closes holes: the three grid axes
+/// and the two horizontal diagonals (a wall that does not run along a grid axis leaves its
+/// holes along its own line).
+const GAP_AXES: [[i64; 3]; 5] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0]];
 
 impl Occupancy {
     /// The voxels (side `voxel_m`) of `points`; a line of sight is tested over its part
@@ -671,15 +729,26 @@ impl Occupancy {
     /// tested hold points up to `far_reach_m` plus a voxel diagonal from the place, which
     /// `points` must hold wherever the answer is to be the same from tile to tile. No far
     /// test where `far_reach_m` is not beyond the near reach.
+    ///
+    /// The far voxels also fill every hole of up to `gap_m` between two of them along a grid
+    /// axis or a horizontal diagonal ([`VoxelBits::close_gaps`]): SfM reconstructs a facade
+    /// seen from 50 m in points metres apart, and a line of sight through the gaps between
+    /// their voxels would pass the facade. The filled voxels depend on voxels up to `gap_m`
+    /// farther, which `points` must hold as well.
     pub fn with_far<'p>(
         mut self,
         points: impl Iterator<Item = &'p [f64; 3]> + Clone,
         far_reach_m: f64,
+        gap_m: f64,
     ) -> Self {
         let v = self.voxel_m;
-        self.far = (far_reach_m > self.reach_m).then(|| FarOccupancy {
-            reach_m: far_reach_m,
-            cells: VoxelBits::new(points.map(|&p| voxel_key(p, v))),
+        self.far = (far_reach_m > self.reach_m).then(|| {
+            let mut cells = VoxelBits::new(points.map(|&p| voxel_key(p, v)));
+            cells.close_gaps(v, gap_m);
+            FarOccupancy {
+                reach_m: far_reach_m,
+                cells,
+            }
         });
         self
     }
@@ -1000,6 +1069,90 @@ mod tests {
     }
 
     #[test]
+    fn closing_gaps_fills_short_holes_along_axes_and_diagonals_and_grows_no_outline() {
+        // Voxels of 2 m; a 6 m gap fills runs of up to 3 voxels along an axis (6 m) and 2
+        // along a horizontal diagonal (5.66 m; 3 would be 8.49 m).
+        let rows: Vec<[i64; 3]> = vec![
+            // Along x at y = 0: a run of 3 empty voxels (filled), then one of 4 (not).
+            [0, 0, 0],
+            [4, 0, 0],
+            [9, 0, 0],
+            // Along z at x = 20: a run of 1.
+            [20, 0, 0],
+            [20, 0, 2],
+            // Along the diagonal from (30, 0): runs of 2 (filled) and 3 (not).
+            [30, 0, 0],
+            [33, 3, 0],
+            [37, 7, 0],
+        ];
+        let want_filled: Vec<[i64; 3]> = vec![
+            [1, 0, 0],
+            [2, 0, 0],
+            [3, 0, 0],
+            [20, 0, 1],
+            [31, 1, 0],
+            [32, 2, 0],
+        ];
+        let dense = VoxelBits::new(rows.iter().copied());
+        assert!(matches!(dense, VoxelBits::Dense(..)));
+        let sparse = VoxelBits::Sparse(rows.iter().copied().collect());
+        for mut set in [dense, sparse] {
+            set.close_gaps(2.0, 6.0);
+            let mut got = set.members();
+            got.sort_unstable();
+            let mut want: Vec<[i64; 3]> = rows.iter().chain(&want_filled).copied().collect();
+            want.sort_unstable();
+            assert_eq!(
+                got, want,
+                "only the short runs between two members are filled"
+            );
+        }
+        // Under a voxel, nothing is filled.
+        let mut none = VoxelBits::new(rows.iter().copied());
+        none.close_gaps(2.0, 1.9);
+        assert_eq!(none.members().len(), rows.len());
+    }
+
+    #[test]
+    fn the_far_part_sees_no_line_through_a_short_hole_in_a_wall() {
+        // A wall in the plane x = 10.5 (y 0..20, z 0..30), its points 0.5 m apart, with a
+        // hole over y in 6..10 (two 2 m voxels) or 6..16 (five); an eye at x = 0 looks
+        // through the hole's middle at a place 19.5 m behind the wall, 18 m higher.
+        let wall = |hole: std::ops::Range<f64>| -> Vec<[f64; 3]> {
+            (0..40)
+                .flat_map(|i| (0..60).map(move |j| [10.5, i as f64 * 0.5, j as f64 * 0.5]))
+                .filter(|p| !hole.contains(&p[1]))
+                .collect()
+        };
+        let (eye, place) = ([0.0, 8.0, 2.0], [30.0, 8.0, 20.0]);
+        let occ = |points: &[[f64; 3]], gap_m: f64| {
+            Occupancy::new(&[], 2.0, 1.0, 4.0).with_far(points.iter(), 40.0, gap_m)
+        };
+        let small = wall(6.0..10.0);
+        assert!(
+            !occ(&small, 0.0).blocked(eye, place, true),
+            "the line passes the hole"
+        );
+        assert!(
+            occ(&small, 6.0).blocked(eye, place, true),
+            "a 4 m hole is closed"
+        );
+        let wide = wall(6.0..16.0);
+        let (eye_w, place_w) = ([0.0, 11.0, 2.0], [30.0, 11.0, 20.0]);
+        assert!(
+            !occ(&wide, 6.0).blocked(eye_w, place_w, true),
+            "a 10 m opening is no hole"
+        );
+        // Past the wall's end the line passes: closing does not grow the outline.
+        let (eye_e, place_e) = ([0.0, 21.0, 2.0], [30.0, 21.0, 20.0]);
+        assert!(
+            !occ(&small, 6.0).blocked(eye_e, place_e, true),
+            "beside the wall's end"
+        );
+        assert!(occ(&small, 6.0).blocked([0.0, 19.0, 2.0], [30.0, 19.0, 20.0], true));
+    }
+
+    #[test]
     fn the_far_part_blocks_rising_lines_of_the_points_asked_for() {
         // A tall wall at x = 10 (y in 0..4, z in 0..30), seen by an eye at x = 0, z = 2; the
         // near part looks back 4 m through no point, the far part 30 m through the wall.
@@ -1011,7 +1164,7 @@ mod tests {
         let level = [25.0, 2.0, 2.5]; // as far behind, 0.5 m above the eye
         let near = Occupancy::new(&[], 0.5, 1.0, 4.0);
         assert!(!near.blocked(eye, high, true), "no near occluder");
-        let far = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 30.0);
+        let far = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 30.0, 0.0);
         assert!(
             far.blocked(eye, high, true),
             "the wall is within the far reach"
@@ -1025,12 +1178,12 @@ mod tests {
             "a line that does not climb FAR_MIN_RISE_M is tested near only"
         );
         // Beyond the far reach, or with a far reach within the near one, nothing blocks.
-        let short = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 10.0);
+        let short = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 10.0, 0.0);
         assert!(
             !short.blocked(eye, high, true),
             "the wall beyond the far reach"
         );
-        let off = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 4.0);
+        let off = Occupancy::new(&[], 0.5, 1.0, 4.0).with_far(wall.iter(), 4.0, 0.0);
         assert!(!off.blocked(eye, high, true), "no far test");
         // seen_by applies it only to the points `far_tested` marks.
         // Looking along +x: the camera's z is the world's x, its y (down) the world's -z.
