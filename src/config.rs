@@ -288,10 +288,11 @@ pub struct CompareConfig {
     /// an SfM point left inside the tower, lies deeper than `fov_occlusion_reach_m` behind
     /// the facade the other drive saw. `fov_occlusion_reach_m` or less: no far test. The
     /// reach plus the gated fill's, a voxel diagonal, `fov_occlusion_far_gap_m`,
-    /// `register.max_rigid_offset_m + sqrt(register.delta_reg_m2)` (72.7 m) and
-    /// `tiling.buffer_m` must fit in a tile, and the 72.7 m in half a tile (the default tiles
-    /// are 150 m), for the labels not to depend on the tiling. On the eight synthetic cities mean mIoU 0.8799 -> 0.8828 with no city lower
-    /// (seeds 5-7: 0.8575 -> 0.8605); 25 m and 30 m gave less. Testing every point the
+    /// `register.max_rigid_offset_m + sqrt(register.delta_reg_m2)` (72.6 m) and
+    /// `tiling.buffer_m` must fit in a tile, and the 72.6 m in half a tile (the default tiles
+    /// are 150 m), for the labels not to depend on the tiling. On the eight synthetic cities
+    /// mean mIoU 0.8799 -> 0.8828 with no city lower (seeds 5-7: 0.8575 -> 0.8605); 25 m and
+    /// 30 m gave less. Testing every point the
     /// comparison checks, the fill's included, gave 0.8846 but lost two cranes the other
     /// drive never saw (README).
     pub fov_occlusion_far_reach_m: f64,
@@ -301,16 +302,21 @@ pub struct CompareConfig {
     /// facade the other drive saw from 50 m in points metres apart, and a line of sight
     /// through the gaps between their 2 m voxels passed the facade: a tower's upper north
     /// face, which the other drive saw only through the tower from the south street, stayed
-    /// a change (business seed 7: towers 41 and 23, 406 and 379 wrong points). Closing holes
-    /// does not grow a surface's outline, so a line past a corner still passes. The filled
-    /// voxels depend on voxels this much farther, which the neighbouring tiles' points must
-    /// cover: the reach grows by it. On the eight synthetic cities mean mIoU 0.8828 ->
+    /// a change (business seed 7: towers 43 and 41 kept 116 and 406 wrong points; none now).
+    /// A filled voxel lies on a line between two occupied ones, so a surface does not grow
+    /// past its edges (a line past a building's corner still passes), but inside corners and
+    /// the space up to 6 m between the ground and what stands over it (a crown, an awning)
+    /// are filled too. At most 64 voxels per direction. The filled voxels depend on voxels
+    /// this much farther, which the neighbouring tiles' points must cover: the reach grows by
+    /// it (8.5 m, 3 voxels along the diagonals too, would not fit twice in 150 m tiles). On the eight synthetic cities mean mIoU 0.8828 ->
     /// 0.8860 with every object still found (seeds 5-7: 0.8605 -> 0.8673, b7 0.825 ->
-    /// 0.847, but b6 loses a crane the other drive never saw, 0 of its 153 points). Runs of
-    /// 1 and 2 voxels along every direction gave 0.8842 and 0.8846, 3 (the diagonals' 8.5 m
-    /// too) 0.8864, 4 0.8861, and 3 along the grid axes only 0.8852. A 2 m dilation of every
-    /// voxel instead gave 0.8839 but lost four cranes (lines past a site's trees and
-    /// buildings).
+    /// 0.847, but b6 loses a crane the other drive never saw, 0 of its 153 points). With
+    /// tall points and vegetation-coloured occluders left out, runs of 1 and 2 voxels along
+    /// every direction gave 0.8842 and 0.8846; for every point, 3 (the diagonals' 8.5 m too,
+    /// which the default tiles cannot hold) 0.8864, 4 0.8861, 3 along the grid axes only
+    /// 0.8852, and without the vertical axis 0.8845 (seeds 5-7 0.8612: b7 back to 0.825, b6
+    /// keeps its crane). A 2 m dilation of every voxel instead gave 0.8839 but lost four
+    /// cranes (lines past a site's trees and buildings).
     pub fov_occlusion_far_gap_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the
@@ -624,8 +630,8 @@ impl CompareConfig {
     }
 
     /// How far from the points a tile labels its far occlusion test reads the other epoch's
-    /// points, metres (0 without one): the gated fill's reach, the far reach and a voxel
-    /// diagonal.
+    /// points, metres (0 without one): the gated fill's reach, the far reach, a voxel
+    /// diagonal and the holes the far grid closes.
     pub fn far_occluders_reach_m(&self) -> f64 {
         self.far_occlusion_reach_m().map_or(0.0, |far| {
             self.fill_reach_m() + far + self.fov_occlusion_voxel_m * 3f64.sqrt() + self.far_gap_m()
@@ -636,6 +642,7 @@ impl CompareConfig {
     pub fn far_gap_m(&self) -> f64 {
         if self.fov_occlusion_far_gap_m >= self.fov_occlusion_voxel_m {
             self.fov_occlusion_far_gap_m
+                .min(crate::compare::visibility::MAX_GAP_VOXELS as f64 * self.fov_occlusion_voxel_m)
         } else {
             0.0
         }
@@ -768,7 +775,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_occlusion_voxel_m", "voxel side of the occlusion test, metres"),
     ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
     ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
-    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, register's reach and tiling.buffer_m, within tiling.tile_size_m)"),
+    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, fov_occlusion_far_gap_m, register's reach and tiling.buffer_m, within tiling.tile_size_m)"),
     ("compare.fov_occlusion_far_gap_m", "holes the far part of the occlusion test closes: a run of empty voxels at most this long between two occupied ones, along a grid axis or a horizontal diagonal, counts as occupied (a sparse SfM facade seen from afar), metres; under fov_occlusion_voxel_m = none (adds to the reach that must fit in tiling.tile_size_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
@@ -1357,6 +1364,10 @@ mod tests {
             ),
             (
                 "[compare]\nfov_occlusion_far_gap_m = -1.0\n",
+                "compare.fov_occlusion_far_gap_m",
+            ),
+            (
+                "[compare]\nfov_occlusion_far_gap_m = inf\n",
                 "compare.fov_occlusion_far_gap_m",
             ),
             (

@@ -80,7 +80,7 @@ pub enum TilingError {
          and that plus the buffer {buffer_m} m: the far occlusion test reads the points that far \
          from a tile's core from its eight neighbours, whose warps must be every warp that weighs \
          on them; raise tiling.tile_size_m to at least {need_m:.1} m (ingest the inputs again: \
-         --tile-size-m) or lower compare.fov_occlusion_far_reach_m"
+         --tile-size-m) or lower compare.fov_occlusion_far_reach_m or fov_occlusion_far_gap_m"
     )]
     TileTooSmall {
         tile_size_m: f64,
@@ -538,7 +538,7 @@ fn side_range(u: f64, i: i32, b: f64) -> (i32, i32) {
 }
 
 /// What [`crate::config::Config::neighbour_reach_m`] adds up, for messages.
-pub const FAR_OCCLUDERS_REACH: &str = "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_far_reach_m + fov_occlusion_voxel_m x sqrt(3) + register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the gated fill's reach, the voxels of its points' far occlusion test, and how far registration may move a point)";
+pub const FAR_OCCLUDERS_REACH: &str = "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_far_reach_m + fov_occlusion_voxel_m x sqrt(3) + fov_occlusion_far_gap_m + register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the gated fill's reach, the voxels of its points' far occlusion test and the holes it closes, and how far registration may move a point)";
 
 /// A neighbourhood radius of a later stage, metres, with the configuration key(s) it comes from.
 #[derive(Debug, Clone, PartialEq)]
@@ -757,14 +757,20 @@ mod tests {
 
     #[test]
     fn the_far_occluders_reach_must_fit_in_a_tile() {
-        // 15 + 40 + 3.5 + 8.2 m past the core, plus the 30 m buffer: more than a 90 m tile.
+        // 15 + 40 + 3.5 + 6 + 8.2 m past the core, plus the 30 m buffer: more than a 90 m tile.
         let mut cfg = Config::default();
         cfg.tiling.tile_size_m = 90.0;
         let e = Grid::from_config(&cfg, 1.0).unwrap_err().to_string();
         assert!(
-            e.contains("fov_occlusion_far_reach_m") && e.contains("tiling.tile_size_m"),
+            e.contains("fov_occlusion_far_reach_m")
+                && e.contains("fov_occlusion_far_gap_m")
+                && e.contains("= 72.6 m")
+                && e.contains("tiling.tile_size_m"),
             "{e}"
         );
+        // Twice the reach (145.3 m) is the bound with the defaults: a 145 m tile is refused.
+        cfg.tiling.tile_size_m = 145.0;
+        Grid::from_config(&cfg, 1.0).unwrap_err();
         // Without the far test (or in the default 150 m tiles) it fits.
         cfg.compare.fov_occlusion_far_reach_m = 11.0;
         Grid::from_config(&cfg, 1.0).unwrap();

@@ -658,7 +658,7 @@ fn layer(
 
 /// Runs `detect` on the city with 150 m tiles and with one tile holding it, both without
 /// registration (the tiles' warps differ from one city-wide warp by design) and with the TOML
-/// `extra` for `[compare]` (and `tiled` for the tiled run's `[tiling]`), and checks that the
+/// `compare` for `[compare]` (and `tiled` for the tiled run's `[tiling]`), and checks that the
 /// changed points and the regions are the same; returns the tiled run's report.
 fn assert_tiled_equals_one_tile(dir: &Path, compare: &str, tiled: &str) -> serde_json::Value {
     let c = city();

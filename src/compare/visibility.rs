@@ -590,8 +590,9 @@ pub struct Occupancy {
     far: Option<FarOccupancy>,
 }
 
-/// The voxels of every point of the other epoch near a tile, ground included, and how far
-/// before the place a rising line of sight is tested against them.
+/// The voxels of every point of the other epoch near a tile, ground included, with their
+/// short holes closed ([`VoxelBits::close_gaps`]), and how far before the place a rising line
+/// of sight is tested against them.
 struct FarOccupancy {
     reach_m: f64,
     cells: VoxelBits,
@@ -659,24 +660,34 @@ impl VoxelBits {
 
     /// Fills every run of empty voxels between two of the set's along a grid axis, or a
     /// horizontal diagonal, that is at most `gap_m` long (a run of `n` voxels along a step of
-    /// length `s` is `n s` long); a `gap_m` under a voxel fills nothing. A filled voxel lies
-    /// between two members, so inside their box: the set's outline does not grow, only its
-    /// holes close.
+    /// length `s` is `n s` long; at most [`MAX_GAP_VOXELS`]); a `gap_m` under a step fills
+    /// nothing along it. A filled voxel lies on a line between two members, so inside their
+    /// box: a surface does not grow past its edges, but its holes and inside corners close.
     fn close_gaps(&mut self, voxel_m: f64, gap_m: f64) {
         let members = self.members();
         let mut fills = Vec::new();
         for axis in GAP_AXES {
             let step_m = voxel_m * ((axis[0].abs() + axis[1].abs() + axis[2].abs()) as f64).sqrt();
-            // The longest run this axis fills (the epsilon keeps 6 m / 2 m at 3).
-            let most = (gap_m / step_m + 1e-9).floor().min(64.0) as i64;
-            if most < 1 {
+            // The longest run this axis fills (the epsilon keeps a gap that is a whole number
+            // of steps, 0.6 m / 0.2 m, from rounding down); none for a NaN gap.
+            let steps = gap_m / step_m + 1e-9;
+            if !(steps >= 1.0) {
                 continue;
             }
-            let at = |k: &[i64; 3], t: i64| std::array::from_fn(|a| k[a] + t * axis[a]);
+            let most = steps.floor().min(MAX_GAP_VOXELS as f64) as i64;
+            // Keys far out (a coordinate near i64's range) have no neighbours to fill.
+            let at = |k: &[i64; 3], t: i64| -> Option<[i64; 3]> {
+                Some([
+                    k[0].checked_add(t * axis[0])?,
+                    k[1].checked_add(t * axis[1])?,
+                    k[2].checked_add(t * axis[2])?,
+                ])
+            };
             for k in &members {
                 // The next member along the axis, within the run's length past one voxel.
-                if let Some(m) = (1..=most + 1).find(|&m| self.contains(&at(k, m))) {
-                    fills.extend((1..m).map(|t| at(k, t)));
+                let next = (1..=most + 1).find(|&m| at(k, m).is_some_and(|c| self.contains(&c)));
+                if let Some(m) = next {
+                    fills.extend((1..m).filter_map(|t| at(k, t)));
                 }
             }
         }
@@ -696,6 +707,9 @@ impl VoxelBits {
 /// and the two horizontal diagonals (a wall that does not run along a grid axis leaves its
 /// holes along its own line).
 const GAP_AXES: [[i64; 3]; 5] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0]];
+
+/// The longest run of empty voxels [`VoxelBits::close_gaps`] fills along one direction.
+pub const MAX_GAP_VOXELS: u32 = 64;
 
 impl Occupancy {
     /// The voxels (side `voxel_m`) of `points`; a line of sight is tested over its part
@@ -1111,6 +1125,41 @@ mod tests {
         let mut none = VoxelBits::new(rows.iter().copied());
         none.close_gaps(2.0, 1.9);
         assert_eq!(none.members().len(), rows.len());
+    }
+
+    #[test]
+    fn a_closed_hole_needs_the_occluders_a_gap_beyond_the_far_reach() {
+        // Voxels of 2 m, far reach 20 m, holes up to 6 m (2 diagonal steps). The line of
+        // sight runs along +y at x = -19 and crosses voxel F = (-10, 0, 3) within the far
+        // reach; F is filled as the middle of a diagonal run between A = F - 2(1, 1) and
+        // B = F + (1, 1), neither of which the line crosses. A's point lies 23.9 m from the
+        // place (Chebyshev, horizontally): past the far reach plus a voxel diagonal (23.46 m),
+        // within that plus the gap, which is why `far_occluders_reach_m` adds the gap.
+        let (eye, place) = ([-19.0, -40.0, 2.0], [-19.0, 20.0, 10.0]);
+        let points = [[-23.0, -3.9, 7.0], [-17.0, 3.0, 7.0]];
+        let blocked = |pts: &[[f64; 3]], gap_m: f64| {
+            Occupancy::new(&[], 2.0, 1.0, 4.0)
+                .with_far(pts.iter(), 20.0, gap_m)
+                .blocked(eye, place, true)
+        };
+        assert!(blocked(&points, 6.0), "F is closed");
+        assert!(!blocked(&points, 0.0), "the line passes between A and B");
+        let within = |reach_m: f64| -> Vec<[f64; 3]> {
+            points
+                .iter()
+                .filter(|p| (p[0] - place[0]).abs().max((p[1] - place[1]).abs()) <= reach_m)
+                .copied()
+                .collect()
+        };
+        let base_m = 20.0 + 2.0 * 3f64.sqrt();
+        assert!(
+            blocked(&within(base_m + 6.0), 6.0),
+            "the reach with the gap holds A"
+        );
+        assert!(
+            !blocked(&within(base_m), 6.0),
+            "without the gap A is missed"
+        );
     }
 
     #[test]
