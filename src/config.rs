@@ -292,9 +292,8 @@ pub struct CompareConfig {
     /// `tiling.buffer_m` must fit in a tile, and the 72.6 m in half a tile (the default tiles
     /// are 150 m), for the labels not to depend on the tiling. On the eight synthetic cities
     /// mean mIoU 0.8799 -> 0.8828 with no city lower (seeds 5-7: 0.8575 -> 0.8605); 25 m and
-    /// 30 m gave less. Testing every point the
-    /// comparison checks, the fill's included, gave 0.8846 but lost two cranes the other
-    /// drive never saw (README).
+    /// 30 m gave less. Testing every point the comparison checks, the fill's included, gave
+    /// 0.8846 but lost two cranes the other drive never saw (README).
     pub fov_occlusion_far_reach_m: f64,
     /// Holes the far part of the occlusion test closes, metres: a run of empty voxels at
     /// most this long between two occupied ones, along a grid axis or a horizontal diagonal,
@@ -308,14 +307,14 @@ pub struct CompareConfig {
     /// the space up to 6 m between the ground and what stands over it (a crown, an awning)
     /// are filled too. At most 64 voxels per direction. The filled voxels depend on voxels
     /// this much farther, which the neighbouring tiles' points must cover: the reach grows by
-    /// it (8.5 m, 3 voxels along the diagonals too, would not fit twice in 150 m tiles). On the eight synthetic cities mean mIoU 0.8828 ->
-    /// 0.8860 with every object still found (seeds 5-7: 0.8605 -> 0.8673, b7 0.825 ->
-    /// 0.847, but b6 loses a crane the other drive never saw, 0 of its 153 points). With
-    /// tall points and vegetation-coloured occluders left out, runs of 1 and 2 voxels along
-    /// every direction gave 0.8842 and 0.8846; for every point, 3 (the diagonals' 8.5 m too,
-    /// which the default tiles cannot hold) 0.8864, 4 0.8861, 3 along the grid axes only
-    /// 0.8852, and without the vertical axis 0.8845 (seeds 5-7 0.8612: b7 back to 0.825, b6
-    /// keeps its crane). A 2 m dilation of every voxel instead gave 0.8839 but lost four
+    /// it (8.5 m, 3 voxels along the diagonals too, would not fit twice in 150 m tiles). On
+    /// the eight synthetic cities mean mIoU 0.8828 -> 0.8860 with every object still found
+    /// (seeds 5-7: 0.8605 -> 0.8673, b7 0.825 -> 0.847, but b6 loses a crane the other
+    /// drive never saw, 0 of its 153 points). With tall points and vegetation-coloured
+    /// occluders left out, runs of 1 and 2 voxels along every direction gave 0.8842 and
+    /// 0.8846; for every point, 3 (the diagonals' 8.5 m too, which the default tiles cannot
+    /// hold) 0.8864, 4 0.8861, 3 along the grid axes only 0.8852, and without the vertical
+    /// axis 0.8845 (seeds 5-7 0.8612: b7 back to 0.825, b6 keeps its crane). A 2 m dilation of every voxel instead gave 0.8839 but lost four
     /// cranes (lines past a site's trees and buildings).
     pub fov_occlusion_far_gap_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few

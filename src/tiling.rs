@@ -286,8 +286,7 @@ impl Grid {
     pub fn from_config(cfg: &Config, unit_m: f64) -> Result<Grid, TilingError> {
         let t = &cfg.tiling;
         let grid = Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, unit_m)?;
-        grid.validate_buffer(&neighbourhood_radii(cfg))?;
-        grid.validate_tile_reach(cfg.neighbour_reach_m(), FAR_OCCLUDERS_REACH)?;
+        grid.validate_reaches(&neighbourhood_radii(cfg), cfg.neighbour_reach_m())?;
         Ok(grid)
     }
 
@@ -364,13 +363,13 @@ impl Grid {
         }
     }
 
-    /// Checks that points `reach_m` (metres) past a tile's core lie in the cores of its eight
-    /// neighbours, and that the warps of those nine tiles are every warp that weighs on
-    /// them: `reach_m` plus the buffer at most a tile, and `reach_m` at most half a tile
-    /// (where no warp weighs on a point, the field takes the nearest tile's, which must be
-    /// among the nine). [`TilingError::TileTooSmall`] names `name`. A reach of 0 needs
-    /// nothing.
-    pub fn validate_tile_reach(&self, reach_m: f64, name: &str) -> Result<(), TilingError> {
+    /// Checks that points `reach_m` (metres, [`crate::config::Config::neighbour_reach_m`])
+    /// past a tile's core lie in the cores of its eight neighbours, and that the warps of
+    /// those nine tiles are every warp that weighs on them: `reach_m` plus the buffer at most
+    /// a tile, and `reach_m` at most half a tile (where no warp weighs on a point, the field
+    /// takes the nearest tile's, which must be among the nine). [`TilingError::TileTooSmall`]
+    /// names the keys the reach adds up. A reach of 0 needs nothing.
+    pub fn validate_tile_reach(&self, reach_m: f64) -> Result<(), TilingError> {
         let need_m = (reach_m + self.buffer_m()).max(2.0 * reach_m);
         if reach_m > 0.0 && !(need_m <= self.tile_size_m()) {
             return Err(TilingError::TileTooSmall {
@@ -378,10 +377,18 @@ impl Grid {
                 buffer_m: self.buffer_m(),
                 reach_m,
                 need_m,
-                name: name.into(),
+                name: FAR_OCCLUDERS_REACH.into(),
             });
         }
         Ok(())
+    }
+
+    /// Both checks of what the later stages read around a tile: the buffer covers `radii`
+    /// ([`Grid::validate_buffer`]) and the tiles hold `tile_reach_m`
+    /// ([`Grid::validate_tile_reach`]).
+    pub fn validate_reaches(&self, radii: &[Radius], tile_reach_m: f64) -> Result<(), TilingError> {
+        self.validate_buffer(radii)?;
+        self.validate_tile_reach(tile_reach_m)
     }
 
     /// `(x − ox) / s`, `(y − oy) / s`: a position in grid units.
@@ -538,7 +545,7 @@ fn side_range(u: f64, i: i32, b: f64) -> (i32, i32) {
 }
 
 /// What [`crate::config::Config::neighbour_reach_m`] adds up, for messages.
-pub const FAR_OCCLUDERS_REACH: &str = "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_far_reach_m + fov_occlusion_voxel_m x sqrt(3) + fov_occlusion_far_gap_m + register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the gated fill's reach, the voxels of its points' far occlusion test and the holes it closes, and how far registration may move a point)";
+const FAR_OCCLUDERS_REACH: &str = "compare.repopulate_radius_m x repopulate_max_hops + fov_occlusion_far_reach_m + fov_occlusion_voxel_m x sqrt(3) + fov_occlusion_far_gap_m + register.max_rigid_offset_m + sqrt(register.delta_reg_m2) (the gated fill's reach, the voxels of its points' far occlusion test and the holes it closes, and how far registration may move a point)";
 
 /// A neighbourhood radius of a later stage, metres, with the configuration key(s) it comes from.
 #[derive(Debug, Clone, PartialEq)]

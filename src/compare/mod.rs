@@ -49,11 +49,12 @@
 //!    traversal from `fov_occlusion_reach_m` (11 m) to `fov_occlusion_far_reach_m` (40 m)
 //!    before it, ground included, with the holes of up to `fov_occlusion_far_gap_m` (6 m)
 //!    between its voxels closed (the occlusion test's near part, the last 11 m, looks
-//!    through the non-ground points): an upper facade behind a tower's near face, or an SfM point left
-//!    inside it, lies deeper than 11 m behind the surface the other drive saw, and with
-//!    nothing of that drive near it the facing test alone kept it; a facade seen from afar
-//!    is reconstructed in points metres apart, and a line through the gaps passed it; an SfM cloud's change of
-//!    vegetation colour ([`visibility::is_vegetation_colour`]) needs its camera within
+//!    through the non-ground points): an upper facade behind a tower's near face, or an SfM
+//!    point left inside it, lies deeper than 11 m behind the surface the other drive saw,
+//!    and with nothing of that drive near it the facing test alone kept it; a facade seen
+//!    from afar is reconstructed in points metres apart, and a line through the gaps passed
+//!    it; an SfM cloud's change of vegetation colour
+//!    ([`visibility::is_vegetation_colour`]) needs its camera within
 //!    `fov_vegetation_range_m` (40 m), and one of those with nothing of the other traversal
 //!    near that stands `fov_tall_min_height_m` (35 m) above the ground may have its camera as
 //!    far as `fov_tall_range_m` (80 m): a crane's jib is reconstructed from afar;

@@ -739,10 +739,10 @@ impl Occupancy {
     /// ground included: such a line climbs away from the street). An upper facade behind a
     /// tower's near face, or an SfM point left inside the tower, lies more than the near
     /// reach behind the surface the other drive saw; without this a camera looking at the
-    /// near facade counts as seeing it. The voxels
-    /// tested hold points up to `far_reach_m` plus a voxel diagonal from the place, which
-    /// `points` must hold wherever the answer is to be the same from tile to tile. No far
-    /// test where `far_reach_m` is not beyond the near reach.
+    /// near facade counts as seeing it. The voxels tested hold points up to `far_reach_m`
+    /// plus a voxel diagonal from the place, which `points` must hold wherever the answer is
+    /// to be the same from tile to tile. No far test where `far_reach_m` is not beyond the
+    /// near reach.
     ///
     /// The far voxels also fill every hole of up to `gap_m` between two of them along a grid
     /// axis or a horizontal diagonal ([`VoxelBits::close_gaps`]): SfM reconstructs a facade

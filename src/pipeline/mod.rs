@@ -693,7 +693,7 @@ pub fn register_store(
 ) -> Result<(StageSummary, Vec<RegisterRecord>), PipelineError> {
     check_overlap(store)?;
     // Refused here already, not after registering every tile.
-    check_tile_reach(store, cfg)?;
+    check_tile_reach(store, cfg.neighbour_reach_m())?;
     run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
@@ -954,10 +954,10 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
 /// given, ground included. A point within a CRS unit of the buffer's edge may come twice
 /// (there and in the tile's own points), which a set of voxels does not mind. The after
 /// epoch's points are picked before the warp moves them: `neighbour_reach_m` leaves
-/// registration's `reach_m` for that, which is not a strict bound (as for the buffer). The grid must hold the reach
-/// and the buffer in a tile ([`crate::tiling::Grid::validate_tile_reach`]): the nine tiles'
-/// cores then hold every point there, and `field` (the nine tiles' warps) moves each as its
-/// own tile does.
+/// registration's `reach_m` for that, which is not a strict bound (as for the buffer). The
+/// grid must hold the reach and the buffer in a tile
+/// ([`crate::tiling::Grid::validate_tile_reach`]): the nine tiles' cores then hold every
+/// point there, and `field` (the nine tiles' warps) moves each as its own tile does.
 fn far_occluders(
     store: &Store,
     epoch: Epoch,
@@ -965,9 +965,8 @@ fn far_occluders(
     field: Option<&WarpField>,
     reach_m: f64,
 ) -> Result<Vec<[f64; 3]>, PipelineError> {
+    check_tile_reach(store, reach_m)?;
     let grid = store.grid();
-    grid.validate_tile_reach(reach_m, crate::tiling::FAR_OCCLUDERS_REACH)
-        .map_err(|e| PipelineError::Store(StoreError::from(e)))?;
     let reach = reach_m / grid.unit_m;
     let (core, buffered) = (grid.core_bounds(id), grid.buffered_bounds(id));
     // Inside the buffer by more than a stored position can differ from the one ingest
@@ -1271,18 +1270,18 @@ fn compare_one(
     Compared { rec, changes }
 }
 
-/// Refuses a store with an empty epoch, or whose epochs share no tile's core: no place both
-/// drives saw, so a comparison would call every point a change (mostly a CRS mix-up).
-/// The far occlusion test reads the neighbouring tiles' points: a store cut in tiles too
-/// small for it ([`crate::tiling::Grid::validate_tile_reach`]) is a usage error, not a
-/// failure of every tile.
-fn check_tile_reach(store: &Store, cfg: &Config) -> Result<(), PipelineError> {
+/// Refuses a store whose tiles are too small for the neighbouring tiles' points read
+/// `reach_m` past a core ([`Config::neighbour_reach_m`], for the far occlusion test;
+/// [`crate::tiling::Grid::validate_tile_reach`]): a usage error, not a failure of every tile.
+fn check_tile_reach(store: &Store, reach_m: f64) -> Result<(), PipelineError> {
     store
         .grid()
-        .validate_tile_reach(cfg.neighbour_reach_m(), crate::tiling::FAR_OCCLUDERS_REACH)
+        .validate_tile_reach(reach_m)
         .map_err(|e| PipelineError::Store(StoreError::from(e)))
 }
 
+/// Refuses a store with an empty epoch, or whose epochs share no tile's core: no place both
+/// drives saw, so a comparison would call every point a change (mostly a CRS mix-up).
 pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
     let m = store.manifest();
     let (b, a) = (&m.epochs[0], &m.epochs[1]);
@@ -1337,7 +1336,7 @@ pub fn compare_store(
     progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<(StageSummary, Vec<CompareRecord>), PipelineError> {
     check_overlap(store)?;
-    check_tile_reach(store, cfg)?;
+    check_tile_reach(store, cfg.neighbour_reach_m())?;
     run.remove_leftovers();
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);

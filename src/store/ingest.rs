@@ -71,7 +71,6 @@ use crate::crs::{Crs, CrsKind};
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
 use crate::tiling::{
     morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
-    FAR_OCCLUDERS_REACH,
 };
 
 /// The smallest memory budget ingest accepts.
@@ -210,9 +209,8 @@ impl IngestOptions {
         let t = &cfg.tiling;
         let radii = neighbourhood_radii(cfg);
         let tile_reach_m = cfg.neighbour_reach_m();
-        let grid = Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, 1.0)?;
-        grid.validate_buffer(&radii)?;
-        grid.validate_tile_reach(tile_reach_m, FAR_OCCLUDERS_REACH)?;
+        Grid::new(t.origin_m, t.tile_size_m, t.buffer_m, 1.0)?
+            .validate_reaches(&radii, tile_reach_m)?;
         let crs = if cfg.input.crs.is_empty() {
             None
         } else {
@@ -411,9 +409,8 @@ pub fn ingest(
             min_bytes: MIN_BUDGET_BYTES,
         });
     }
-    let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?;
-    grid.validate_buffer(&opts.radii)?;
-    grid.validate_tile_reach(opts.tile_reach_m, FAR_OCCLUDERS_REACH)?;
+    Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?
+        .validate_reaches(&opts.radii, opts.tile_reach_m)?;
     let store = opts.store.clone();
     if store.exists() {
         if !opts.force {
@@ -434,8 +431,7 @@ pub fn ingest(
     let inputs = open_inputs(before, after, opts)?;
     let unit_m = inputs.crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
-    grid.validate_buffer(&opts.radii)?;
-    grid.validate_tile_reach(opts.tile_reach_m, FAR_OCCLUDERS_REACH)?;
+    grid.validate_reaches(&opts.radii, opts.tile_reach_m)?;
     refuse_inputs_in_store(&inputs.readers, &store)?;
 
     let tmp = temp_dir_for(&store)?;
