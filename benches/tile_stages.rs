@@ -1,6 +1,7 @@
 //! Per-tile stage speed: registration (each optimiser but the PointNet, whose minutes per tile
-//! are measured by `examples/register_synth.rs`) and comparison of the most populated tile of a
-//! synthetic city, points per second (both epochs, buffer included).
+//! are measured by `examples/register_synth.rs`), the registered warp moving the after points
+//! (`warp_field_apply`, in after points per second) and comparison of the
+//! most populated tile of a synthetic city, points per second (both epochs, buffer included).
 //!
 //! The city: `citydiff synth` defaults (2 x 2 blocks, seed 1) times `CITYDIFF_BENCH_DENSITY`
 //! (default 1; 10 gives the end-to-end benchmark's density), ingested into 150 m tiles.
@@ -12,7 +13,7 @@
 use citydiff::compare::{compare_clouds, Traversal};
 use citydiff::config::{Config, Optimizer};
 use citydiff::pipeline::{tile_spec, tile_tracks, tile_views_with_ids};
-use citydiff::register::register_tile;
+use citydiff::register::{register_tile, WarpField};
 use citydiff::store::{ingest, Epoch, IngestOptions, Store};
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
@@ -63,6 +64,20 @@ fn bench_tiles(c: &mut Criterion) {
     g.bench_function("register_direct_100_steps", |b| {
         b.iter(|| register_tile(&before, &after, &spec, &rc).unwrap())
     });
+    // The tile's warp (fast solver) as a field, over the after points: the per-point cost
+    // of moving a cloud (compare's after tile and ring, stitch's after_registered.ply).
+    let mut fc = cfg.register.clone();
+    fc.optimizer = Optimizer::Fast;
+    let field = WarpField::new(vec![register_tile(&before, &after, &spec, &fc).unwrap()]);
+    g.throughput(Throughput::Elements(after.len() as u64));
+    g.bench_function("warp_field_apply", |b| {
+        b.iter(|| {
+            let mut xyz = after.xyz.clone();
+            field.apply_all(&mut xyz);
+            xyz
+        })
+    });
+    g.throughput(Throughput::Elements(n));
     let core_b: Vec<bool> = {
         let v = store.tile(Epoch::Before, id).unwrap();
         (0..v.len()).map(|i| v.membership_of(i).is_core()).collect()

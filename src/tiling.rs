@@ -45,6 +45,7 @@
 //! ```
 
 use std::fmt;
+use std::hash::Hasher;
 
 use serde::{Deserialize, Serialize};
 
@@ -642,6 +643,38 @@ pub fn morton_order(tiles: &mut [TileId]) {
         (morton_key(dx, dy), *t)
     };
     tiles.sort_by_key(key);
+}
+
+/// A small, fast, deterministic hasher for integer grid keys: voxels, ground cells, the
+/// warp field's and stitching's cells (std's SipHash spends more on them than the lookup).
+#[derive(Default)]
+pub struct VoxelHasher(u64);
+
+impl Hasher for VoxelHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        // Eight bytes at a time: a `[i64; 3]` key arrives here as one 24-byte slice.
+        let mut chunks = bytes.chunks_exact(8);
+        for c in &mut chunks {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(w));
+        }
+        for &b in chunks.remainder() {
+            self.write_u64(u64::from(b));
+        }
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_usize(&mut self, v: usize) {
+        self.write_u64(v as u64);
+    }
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@ use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
 use super::keybox::{floor_i64, KeyBox};
-use super::visibility::VoxelHasher;
+use crate::tiling::VoxelHasher;
 
 /// Parameters of [`classify_ground`].
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -14,7 +14,7 @@
 //! (Amanatides & Woo) in parallel with per-worker counters summed at the end (deterministic).
 
 use std::collections::{HashMap, HashSet};
-use std::hash::{BuildHasherDefault, Hasher};
+use std::hash::BuildHasherDefault;
 
 use rayon::prelude::*;
 
@@ -23,6 +23,7 @@ use super::knn::{sub, LocalTree};
 use super::View;
 use crate::camera::Camera;
 use crate::sfm::PreparedPose;
+use crate::tiling::VoxelHasher;
 
 /// Cameras [`seen_by`] tries before it searches the whole range.
 const NEAR_VIEWS_FIRST: usize = 8;
@@ -256,37 +257,6 @@ pub fn seen_by(
 pub fn is_vegetation_colour(c: [u8; 3]) -> bool {
     let [r, g, b] = c.map(f64::from);
     3.0 * g - 2.4 * r - b > 0.0
-}
-
-/// A small, fast, deterministic hasher for voxel keys.
-#[derive(Default)]
-pub struct VoxelHasher(u64);
-
-impl Hasher for VoxelHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        // Eight bytes at a time: a `[i64; 3]` key arrives here as one 24-byte slice.
-        let mut chunks = bytes.chunks_exact(8);
-        for c in &mut chunks {
-            let mut w = [0u8; 8];
-            w.copy_from_slice(c);
-            self.write_u64(u64::from_le_bytes(w));
-        }
-        for &b in chunks.remainder() {
-            self.write_u64(u64::from(b));
-        }
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-    }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
-    fn write_usize(&mut self, v: usize) {
-        self.write_u64(v as u64);
-    }
 }
 
 type VoxelMap = HashMap<[i64; 3], usize, BuildHasherDefault<VoxelHasher>>;

@@ -33,7 +33,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::hash::BuildHasherDefault;
 
-use crate::compare::visibility::VoxelHasher;
+use crate::tiling::VoxelHasher;
 use std::path::PathBuf;
 use std::time::Instant;
 

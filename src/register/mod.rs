@@ -177,13 +177,18 @@ pub struct WarpField {
     index: std::sync::OnceLock<FieldIndex>,
 }
 
-/// Tiles by coarse grid cell (the cell as large as the largest buffered tile, so a tile meets
-/// at most four cells); tile indices ascending, so sums run in the same order as over all
-/// tiles and give the same bits.
+/// Tiles by coarse grid cell (the cell half as large as the largest buffered tile, so a tile
+/// meets at most nine cells, and a cell the extents of about four tiles of a grid rather than
+/// nine, each of which a point there would weigh); tile indices ascending, so sums run in the
+/// same order as over all tiles and give the same bits.
 #[derive(Debug, Clone, Default, PartialEq)]
 struct FieldIndex {
     cell_m: f64,
-    cells: std::collections::HashMap<(i64, i64), Vec<u32>>,
+    cells: std::collections::HashMap<
+        (i64, i64),
+        Vec<u32>,
+        std::hash::BuildHasherDefault<crate::tiling::VoxelHasher>,
+    >,
     /// Per tile, its warp's factors where it has a grid's (see [`GridFactors`]).
     grids: Vec<Option<GridFactors>>,
 }
@@ -196,7 +201,8 @@ impl FieldIndex {
                 let (lo, hi) = t.tile.buffered();
                 (hi[0] - lo[0]).max(hi[1] - lo[1])
             })
-            .fold(0.0f64, f64::max);
+            .fold(0.0f64, f64::max)
+            / 2.0;
         let mut index = FieldIndex {
             cell_m,
             cells: Default::default(),
@@ -260,6 +266,11 @@ impl WarpField {
         // cells the index lists it under.
         for &i in near {
             let (t, grid) = (&self.tiles[i as usize], index.grids[i as usize].as_ref());
+            // Outside the open extent the weight is 0 (or NaN, for a NaN p): no smoothstep.
+            let (lo, hi) = t.tile.buffered();
+            if !(p[0] > lo[0] && p[0] < hi[0] && p[1] > lo[1] && p[1] < hi[1]) {
+                continue;
+            }
             let w = t.tile.blend_weight(p);
             if w > 0.0 {
                 let d = t.displacement_with(grid, p);

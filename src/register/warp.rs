@@ -154,19 +154,24 @@ impl GridFactors {
     /// overflow, and is not used). Every factor is at most 1, and agrees with the direct one to
     /// rounding: the error grows with the square of the lines passed, about 10⁻¹⁵ of the factor
     /// over a tile's six lines.
+    ///
+    /// Writes the first `lines.len()` entries of `t` and `e` (the callers' stack arrays,
+    /// filled in place: returning them by value copied half a kilobyte per call, a tenth of
+    /// the field's time).
     fn axis_factors(
         &self,
         lines: &[f64],
         step: Option<(f64, f64)>,
         v: f64,
-    ) -> ([f64; MAX_GRID_LINES], [f64; MAX_GRID_LINES]) {
-        let mut t = [0.0f64; MAX_GRID_LINES];
-        let mut e = [0.0f64; MAX_GRID_LINES];
+        t: &mut [f64; MAX_GRID_LINES],
+        e: &mut [f64; MAX_GRID_LINES],
+    ) {
+        let n = lines.len();
         for (i, &c) in lines.iter().enumerate() {
             let d = v - c;
             t[i] = d * d / self.sigma_sq;
+            e[i] = 0.0;
         }
-        let n = lines.len();
         match step {
             Some((h, q)) => {
                 let i0 = (0..n).min_by(|&a, &b| t[a].total_cmp(&t[b])).unwrap_or(0);
@@ -199,7 +204,6 @@ impl GridFactors {
                 }
             }
         }
-        (t, e)
     }
 
     /// `warp`'s displacement at tile-local `x` (`warp` must be the one these factors are of);
@@ -208,8 +212,10 @@ impl GridFactors {
         if !(x[0].is_finite() && x[1].is_finite()) {
             return warp.displacement(x);
         }
-        let (tx, ex) = self.axis_factors(&self.xs, self.steps[0], x[0]);
-        let (ty, ey) = self.axis_factors(&self.ys, self.steps[1], x[1]);
+        let (mut tx, mut ex) = ([0.0; MAX_GRID_LINES], [0.0; MAX_GRID_LINES]);
+        let (mut ty, mut ey) = ([0.0; MAX_GRID_LINES], [0.0; MAX_GRID_LINES]);
+        self.axis_factors(&self.xs, self.steps[0], x[0], &mut tx, &mut ex);
+        self.axis_factors(&self.ys, self.steps[1], x[1], &mut ty, &mut ey);
         let mut d = [0.0; 3];
         for (&(i, j), w) in self.at.iter().zip(&warp.weights) {
             let (i, j) = (i as usize, j as usize);
