@@ -473,10 +473,27 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     says(opened.tile(Epoch::Before, t).unwrap_err(), &f, "truncated");
     says(Store::open(&s).unwrap_err(), &f, "truncated");
 
-    // A flipped byte in a column: the column checksum; in the header: the header checksum.
+    // A flipped byte in a column: the column checksum, at every open of the store (a failed
+    // check does not count as done: the columns are checked until they pass once); in the
+    // header: the header checksum.
     let (s, f, t) = make("flip");
     let mut bytes = std::fs::read(&f).unwrap();
     let last = bytes.len() - 1;
+    bytes[last] ^= 0x10;
+    std::fs::write(&f, &bytes).unwrap();
+    let opened = Store::open(&s).unwrap();
+    for _ in 0..2 {
+        says(
+            opened.tile(Epoch::Before, t).unwrap_err(),
+            &f,
+            "checksum mismatch in column",
+        );
+    }
+    // Once the file is whole again, it opens (and stays checked for this store).
+    bytes[last] ^= 0x10;
+    std::fs::write(&f, &bytes).unwrap();
+    opened.tile(Epoch::Before, t).unwrap();
+    opened.tile(Epoch::Before, t).unwrap();
     bytes[last] ^= 0x10;
     std::fs::write(&f, &bytes).unwrap();
     says(

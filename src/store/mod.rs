@@ -37,7 +37,9 @@
 //!
 //! [`Store::open`] checks the manifest (format version, grid, CRS, every file present with its
 //! recorded size). [`Store::tile`] checks the tile's header, its size and every column's
-//! checksum against the header and the manifest before it hands out a view;
+//! checksum against the header and the manifest before it hands out a view (the columns the
+//! first time that open store hands out the tile, and again after any failed check; the
+//! header at every open);
 //! [`Store::cameras_seeing`] checks a tile's camera file against its recorded size and
 //! checksum before it decodes it. Opening a store reads only the manifest, so its memory does
 //! not grow with the number of points or images.
@@ -333,12 +335,19 @@ pub struct Store {
     /// XXH3-64 of the manifest as JSON, computed once: what the per-tile results of a run
     /// record of their store.
     manifest_digest: u64,
+    /// Per epoch, per manifest entry: whether [`Store::tile`] has checked that tile's columns
+    /// (digests and membership codes) since the store was opened. Later opens check the
+    /// header, its checksum and its agreement with the manifest again, not the columns: the
+    /// comparison opens each tile up to eighteen times (itself and as a neighbour of eight,
+    /// in both epochs), and hashing every column each time read the colours and tracks the
+    /// neighbours' positions do not need.
+    verified: [Vec<std::sync::atomic::AtomicBool>; 2],
 }
 
 impl Store {
     /// Opens the store in `dir` and verifies its manifest: format version, grid, CRS, that
     /// every tile and camera file exists with its recorded size. Contents are verified when
-    /// a tile is opened ([`Store::tile`], [`Store::cameras_seeing`]).
+    /// a tile is first opened ([`Store::tile`]; [`Store::cameras_seeing`] at every read).
     pub fn open(dir: &Path) -> Result<Store, StoreError> {
         if !dir.is_dir() {
             return Err(StoreError::NotFound {
@@ -482,6 +491,11 @@ impl Store {
         morton_order(&mut tiles);
         let manifest_digest =
             xxhash_rust::xxh3::xxh3_64(&serde_json::to_vec(&manifest).unwrap_or_default());
+        let verified = [0, 1].map(|e| {
+            (0..manifest.epochs[e].tiles.len())
+                .map(|_| std::sync::atomic::AtomicBool::new(false))
+                .collect()
+        });
         Ok(Store {
             dir: dir.to_path_buf(),
             manifest,
@@ -489,6 +503,7 @@ impl Store {
             tiles,
             entries,
             manifest_digest,
+            verified,
         })
     }
 
@@ -541,15 +556,20 @@ impl Store {
     }
 
     /// Maps a tile read-only, after checking its header, size and checksums against the
-    /// manifest.
+    /// manifest (the columns' digests the first time this store opens the tile).
     pub fn tile(&self, epoch: Epoch, id: TileId) -> Result<TileView, StoreError> {
-        let entry = self
-            .tile_entry(epoch, id)
-            .ok_or_else(|| StoreError::NoSuchTile {
-                store: self.dir.clone(),
-                epoch,
-                tile: id,
-            })?;
+        use std::sync::atomic::Ordering;
+        let no_tile = || StoreError::NoSuchTile {
+            store: self.dir.clone(),
+            epoch,
+            tile: id,
+        };
+        let slot = *self.entries[epoch.index()].get(&id).ok_or_else(no_tile)?;
+        let entry = self.manifest.epochs[epoch.index()]
+            .tiles
+            .get(slot)
+            .ok_or_else(no_tile)?;
+        let verified = &self.verified[epoch.index()][slot];
         let path = self.tile_path(epoch, id);
         let corrupt = |msg: String| StoreError::CorruptTile {
             path: path.clone(),
@@ -598,7 +618,8 @@ impl Store {
             )));
         }
         let core = header.core_points;
-        for col in Column::ALL {
+        let check_columns = !verified.load(Ordering::Relaxed);
+        for col in Column::ALL.into_iter().filter(|_| check_columns) {
             let (off, clen) = header.slots[col as usize];
             let (off, clen) = (off as usize, clen as usize);
             let digest = if !header.columns.has(col) {
@@ -637,13 +658,14 @@ impl Store {
         if !ok {
             return Err(corrupt("columns are misaligned".into()));
         }
-        if let Some(bad) = view
-            .membership()
-            .iter()
-            .position(|&m| Membership::from_code(m).is_none())
+        let invalid = |m: &u8| Membership::from_code(*m).is_none();
+        if let Some(bad) = check_columns
+            .then(|| view.membership().iter().position(invalid))
+            .flatten()
         {
             return Err(corrupt(format!("point {bad}: invalid membership code")));
         }
+        verified.store(true, Ordering::Relaxed);
         Ok(view)
     }
 
