@@ -489,13 +489,30 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
             "checksum mismatch in column",
         );
     }
-    // Once the file is whole again, it opens (and stays checked for this store).
+    // Once the file is whole again, it opens, and its columns count as checked for this
+    // store: a column byte flipped after that goes unseen by it (the price of not hashing a
+    // tile at each of its eighteen maps in a comparison) ...
     bytes[last] ^= 0x10;
     std::fs::write(&f, &bytes).unwrap();
     opened.tile(Epoch::Before, t).unwrap();
-    opened.tile(Epoch::Before, t).unwrap();
     bytes[last] ^= 0x10;
     std::fs::write(&f, &bytes).unwrap();
+    opened.tile(Epoch::Before, t).unwrap();
+    // ... until any check fails (the header's here): then the columns are checked again.
+    bytes[40] ^= 1;
+    std::fs::write(&f, &bytes).unwrap();
+    says(
+        opened.tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "header checksum",
+    );
+    bytes[40] ^= 1;
+    std::fs::write(&f, &bytes).unwrap();
+    says(
+        opened.tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "checksum mismatch in column",
+    );
     says(
         Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(),
         &f,

@@ -199,22 +199,19 @@ fn direct_lowers_the_loss() {
     );
 }
 
-#[test]
-fn blended_field_is_continuous_across_a_seam() {
-    let mk = |x0: f64, w: [f64; 3]| TileWarp {
+/// A registered 150 m tile (30 m buffer) with its core's min corner at `corner` (the origin)
+/// and the given rigid offset and warp.
+fn tile_warp(corner: [f64; 2], rigid_offset_m: [f64; 3], warp: RbfWarp) -> TileWarp {
+    TileWarp {
         version: WARP_FORMAT_VERSION,
         tile: TileSpec {
-            core_min: [x0, 0.0],
-            core_max: [x0 + 150.0, 150.0],
+            core_min: corner,
+            core_max: [corner[0] + 150.0, corner[1] + 150.0],
             buffer_m: 30.0,
         },
-        origin: [x0, 0.0, 0.0],
-        rigid_offset_m: [0.5 * w[0], 0.0, 0.1],
-        warp: RbfWarp {
-            centers: vec![[75.0, 75.0], [140.0, 20.0]],
-            sigmas: vec![60.0, 40.0],
-            weights: vec![w, [-w[1], w[0], 0.2]],
-        },
+        origin: [corner[0], corner[1], 0.0],
+        rigid_offset_m,
+        warp,
         loss_initial: 0.0,
         loss_rigid: 0.0,
         loss_final: 0.0,
@@ -222,6 +219,18 @@ fn blended_field_is_continuous_across_a_seam() {
         after_points: 0,
         elapsed_s: 0.0,
         history: vec![],
+    }
+}
+
+#[test]
+fn blended_field_is_continuous_across_a_seam() {
+    let mk = |x0: f64, w: [f64; 3]| {
+        let warp = RbfWarp {
+            centers: vec![[75.0, 75.0], [140.0, 20.0]],
+            sigmas: vec![60.0, 40.0],
+            weights: vec![w, [-w[1], w[0], 0.2]],
+        };
+        tile_warp([x0, 0.0], [0.5 * w[0], 0.0, 0.1], warp)
     };
     let f = WarpField::new(vec![
         mk(0.0, [1.0, -2.0, 0.3]),
@@ -263,6 +272,75 @@ fn blended_field_is_continuous_across_a_seam() {
             "{p:?}: {d:?} vs {e:?}"
         );
     }
+}
+
+/// The field's index (cells half a buffered tile wide, tiles skipped outside their open
+/// extent) changes which tiles a point asks, never the sum: over a 3 x 3 grid of grid warps,
+/// at points on the cell lines, on buffered and core edges and in between, the displacement
+/// has the bits of the plain sum over every tile, in tile order, of each positive weight.
+#[test]
+fn the_field_index_gives_the_bits_of_the_sum_over_every_tile() {
+    let mk = |ix: i32, iy: i32| {
+        let (x0, y0) = (150.0 * ix as f64, 150.0 * iy as f64);
+        let mut warp = RbfWarp::zero(
+            (0..36)
+                .map(|i| {
+                    let (a, b) = ((i % 6) as f64, (i / 6) as f64);
+                    [-12.5 + 35.0 * a, -12.5 + 35.0 * b]
+                })
+                .collect(),
+            vec![40.0; 36],
+        );
+        for (i, w) in warp.weights.iter_mut().enumerate() {
+            let s = (ix * 7 + iy * 3) as f64;
+            *w = [0.01 * i as f64 - s * 0.1, 0.3 - 0.02 * i as f64, 0.05 * s];
+        }
+        tile_warp([x0, y0], [0.2 * ix as f64, -0.3 * iy as f64, 0.1], warp)
+    };
+    let tiles: Vec<TileWarp> = (-1..=1)
+        .flat_map(|iy| (-1..=1).map(move |ix| (ix, iy)))
+        .map(|(ix, iy)| mk(ix, iy))
+        .collect();
+    let f = WarpField::new(tiles.clone());
+    let grids: Vec<Option<GridFactors>> = tiles.iter().map(|t| GridFactors::of(&t.warp)).collect();
+    assert!(grids.iter().all(Option::is_some));
+    let plain = |p: [f64; 3]| {
+        let (mut acc, mut wsum) = ([0.0; 3], 0.0);
+        for (t, g) in tiles.iter().zip(&grids) {
+            let w = t.tile.blend_weight(p);
+            if w > 0.0 {
+                let d = t.displacement_with(g.as_ref(), p);
+                for k in 0..3 {
+                    acc[k] += w * d[k];
+                }
+                wsum += w;
+            }
+        }
+        assert!(wsum > 0.0, "{p:?} is inside the grid");
+        [acc[0] / wsum, acc[1] / wsum, acc[2] / wsum]
+    };
+    // The index's cells are 105 m wide (half of 210): their lines, the buffered edges
+    // (core +- 30 m), the core edges, and points in between, along both axes.
+    let mut edges: Vec<f64> = vec![-105.0, 0.0, 105.0, 210.0];
+    for e in [-150.0, 0.0, 150.0, 300.0] {
+        edges.extend([e - 30.0, e, e + 30.0]);
+    }
+    let mut xs: Vec<f64> = edges
+        .iter()
+        .flat_map(|&e| [e - 0.5, e - 0.001, e, e + 0.001, e + 0.5])
+        .collect();
+    xs.extend((0..40).map(|i| -175.0 + 12.37 * i as f64));
+    xs.retain(|&x| x > -180.0 && x < 330.0);
+    let mut checked = 0;
+    for &x in &xs {
+        for &y in &xs {
+            let p = [x, y, 7.5];
+            let (got, want) = (f.displacement(p), plain(p));
+            assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "{p:?}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 2000);
 }
 
 #[test]

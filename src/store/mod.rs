@@ -37,9 +37,9 @@
 //!
 //! [`Store::open`] checks the manifest (format version, grid, CRS, every file present with its
 //! recorded size). [`Store::tile`] checks the tile's header, its size and every column's
-//! checksum against the header and the manifest before it hands out a view (the columns the
-//! first time that open store hands out the tile, and again after any failed check; the
-//! header at every open);
+//! checksum against the header and the manifest before it hands out a view (the header at
+//! every map; the columns, and their membership codes, until a map of that open store passes
+//! them, and again after any failed check);
 //! [`Store::cameras_seeing`] checks a tile's camera file against its recorded size and
 //! checksum before it decodes it. Opening a store reads only the manifest, so its memory does
 //! not grow with the number of points or images.
@@ -347,7 +347,8 @@ pub struct Store {
 impl Store {
     /// Opens the store in `dir` and verifies its manifest: format version, grid, CRS, that
     /// every tile and camera file exists with its recorded size. Contents are verified when
-    /// a tile is first opened ([`Store::tile`]; [`Store::cameras_seeing`] at every read).
+    /// a tile is mapped ([`Store::tile`]: its header every time, its columns until they
+    /// pass) and when its cameras are read ([`Store::cameras_seeing`], every time).
     pub fn open(dir: &Path) -> Result<Store, StoreError> {
         if !dir.is_dir() {
             return Err(StoreError::NotFound {
@@ -556,7 +557,8 @@ impl Store {
     }
 
     /// Maps a tile read-only, after checking its header, size and checksums against the
-    /// manifest (the columns' digests the first time this store opens the tile).
+    /// manifest: the header at every map, the columns' digests and membership codes until
+    /// a map passes them, and again after any failed check.
     pub fn tile(&self, epoch: Epoch, id: TileId) -> Result<TileView, StoreError> {
         use std::sync::atomic::Ordering;
         let no_tile = || StoreError::NoSuchTile {
@@ -571,10 +573,15 @@ impl Store {
             .ok_or_else(no_tile)?;
         let verified = &self.verified[epoch.index()][slot];
         let path = self.tile_path(epoch, id);
-        let corrupt = |msg: String| StoreError::CorruptTile {
-            path: path.clone(),
-            msg,
-            fix: self.fix(),
+        // Any failed check (the header's too: the file may have been replaced) has the
+        // columns checked again at the next map.
+        let corrupt = |msg: String| {
+            verified.store(false, Ordering::Relaxed);
+            StoreError::CorruptTile {
+                path: path.clone(),
+                msg,
+                fix: self.fix(),
+            }
         };
         let file = File::open(&path).map_err(|e| corrupt(format!("cannot open it ({e})")))?;
         let len = file
@@ -619,7 +626,10 @@ impl Store {
         }
         let core = header.core_points;
         let check_columns = !verified.load(Ordering::Relaxed);
-        for col in Column::ALL.into_iter().filter(|_| check_columns) {
+        for col in Column::ALL {
+            if !check_columns {
+                break;
+            }
             let (off, clen) = header.slots[col as usize];
             let (off, clen) = (off as usize, clen as usize);
             let digest = if !header.columns.has(col) {
@@ -658,12 +668,11 @@ impl Store {
         if !ok {
             return Err(corrupt("columns are misaligned".into()));
         }
-        let invalid = |m: &u8| Membership::from_code(*m).is_none();
-        if let Some(bad) = check_columns
-            .then(|| view.membership().iter().position(invalid))
-            .flatten()
-        {
-            return Err(corrupt(format!("point {bad}: invalid membership code")));
+        if check_columns {
+            let invalid = |m: &u8| Membership::from_code(*m).is_none();
+            if let Some(bad) = view.membership().iter().position(invalid) {
+                return Err(corrupt(format!("point {bad}: invalid membership code")));
+            }
         }
         verified.store(true, Ordering::Relaxed);
         Ok(view)
