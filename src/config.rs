@@ -314,8 +314,9 @@ pub struct CompareConfig {
     /// occluders left out, runs of 1 and 2 voxels along every direction gave 0.8842 and
     /// 0.8846; for every point, 3 (the diagonals' 8.5 m too, which the default tiles cannot
     /// hold) 0.8864, 4 0.8861, 3 along the grid axes only 0.8852, and without the vertical
-    /// axis 0.8845 (seeds 5-7 0.8612: b7 back to 0.825, b6 keeps its crane). A 2 m dilation of every voxel instead gave 0.8839 but lost four
-    /// cranes (lines past a site's trees and buildings).
+    /// axis 0.8845 (seeds 5-7 0.8612: b7 back to 0.825, b6 keeps its crane). A 2 m dilation
+    /// of every voxel instead gave 0.8839 but lost four cranes (lines past a site's trees and
+    /// buildings).
     pub fov_occlusion_far_gap_m: f64,
     /// Radius for growing changed points back with the full cloud, metres (1.5 m: a few
     /// times the full SfM cloud's spacing at street range, so the hops cross the holes the

@@ -88,9 +88,13 @@ impl TileSpec {
 
     /// Partition-of-unity weight of this tile at `p`: a smoothstep of the distance into the
     /// buffered extent over the buffer width, 1 from one buffer inside the buffered edge (the
-    /// core edge) inwards, 0 on and outside the buffered edge. Continuous everywhere.
+    /// core edge) inwards, 0 on and outside the buffered edge (and for a NaN `p`): those
+    /// return before the smoothstep. Continuous everywhere.
     pub fn blend_weight(&self, p: [f64; 3]) -> f64 {
         let (lo, hi) = self.buffered();
+        if !(p[0] > lo[0] && p[0] < hi[0] && p[1] > lo[1] && p[1] < hi[1]) {
+            return 0.0;
+        }
         let ramp = self.buffer_m.max(1e-6);
         let mut w = 1.0;
         for d in 0..2 {
@@ -266,11 +270,6 @@ impl WarpField {
         // cells the index lists it under.
         for &i in near {
             let (t, grid) = (&self.tiles[i as usize], index.grids[i as usize].as_ref());
-            // Outside the open extent the weight is 0 (or NaN, for a NaN p): no smoothstep.
-            let (lo, hi) = t.tile.buffered();
-            if !(p[0] > lo[0] && p[0] < hi[0] && p[1] > lo[1] && p[1] < hi[1]) {
-                continue;
-            }
             let w = t.tile.blend_weight(p);
             if w > 0.0 {
                 let d = t.displacement_with(grid, p);

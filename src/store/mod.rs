@@ -547,8 +547,13 @@ impl Store {
 
     /// The manifest entry of a tile.
     pub fn tile_entry(&self, epoch: Epoch, id: TileId) -> Option<&TileEntry> {
+        self.entry_slot(epoch, id).map(|(_, e)| e)
+    }
+
+    /// A tile's index among its epoch's manifest entries, and the entry.
+    fn entry_slot(&self, epoch: Epoch, id: TileId) -> Option<(usize, &TileEntry)> {
         let i = *self.entries[epoch.index()].get(&id)?;
-        self.manifest.epochs[epoch.index()].tiles.get(i)
+        Some((i, self.manifest.epochs[epoch.index()].tiles.get(i)?))
     }
 
     /// The path of a tile's file.
@@ -561,16 +566,13 @@ impl Store {
     /// a map passes them, and again after any failed check.
     pub fn tile(&self, epoch: Epoch, id: TileId) -> Result<TileView, StoreError> {
         use std::sync::atomic::Ordering;
-        let no_tile = || StoreError::NoSuchTile {
-            store: self.dir.clone(),
-            epoch,
-            tile: id,
-        };
-        let slot = *self.entries[epoch.index()].get(&id).ok_or_else(no_tile)?;
-        let entry = self.manifest.epochs[epoch.index()]
-            .tiles
-            .get(slot)
-            .ok_or_else(no_tile)?;
+        let (slot, entry) = self
+            .entry_slot(epoch, id)
+            .ok_or_else(|| StoreError::NoSuchTile {
+                store: self.dir.clone(),
+                epoch,
+                tile: id,
+            })?;
         let verified = &self.verified[epoch.index()][slot];
         let path = self.tile_path(epoch, id);
         // Any failed check (the header's too: the file may have been replaced) has the
@@ -624,30 +626,9 @@ impl Store {
                 entry.core_count + entry.buffer_count, entry.core_count
             )));
         }
-        let core = header.core_points;
         let check_columns = !verified.load(Ordering::Relaxed);
-        for col in Column::ALL {
-            if !check_columns {
-                break;
-            }
-            let (off, clen) = header.slots[col as usize];
-            let (off, clen) = (off as usize, clen as usize);
-            let digest = if !header.columns.has(col) {
-                0
-            } else {
-                let bytes = map
-                    .get(off..off + clen)
-                    .ok_or_else(|| corrupt(format!("column {} out of bounds", col.name())))?;
-                let split = (core * col.width()) as usize;
-                format::column_digest(xxh3_64(&bytes[..split]), xxh3_64(&bytes[split..]))
-            };
-            if digest != header.digests[col as usize] {
-                return Err(corrupt(format!(
-                    "checksum mismatch in column {} (bytes {off}..{})",
-                    col.name(),
-                    off + clen
-                )));
-            }
+        if check_columns {
+            column_digests(&map, &header).map_err(corrupt)?;
         }
         let view = TileView {
             map,
@@ -744,6 +725,32 @@ fn check_size(path: &Path, size: u64) -> Result<(), String> {
 /// The file name of a tile.
 pub fn tile_file_name(id: TileId) -> String {
     format!("tile_{}_{}.{TILE_EXT}", id.ix, id.iy)
+}
+
+/// Checks every column of a mapped tile against its digest in the header (the layout was
+/// checked by [`Header::decode`]); the message names the column that differs.
+fn column_digests(map: &[u8], header: &Header) -> Result<(), String> {
+    for col in Column::ALL {
+        let (off, clen) = header.slots[col as usize];
+        let (off, clen) = (off as usize, clen as usize);
+        let digest = if !header.columns.has(col) {
+            0
+        } else {
+            let bytes = map
+                .get(off..off + clen)
+                .ok_or_else(|| format!("column {} out of bounds", col.name()))?;
+            let split = (header.core_points * col.width()) as usize;
+            format::column_digest(xxh3_64(&bytes[..split]), xxh3_64(&bytes[split..]))
+        };
+        if digest != header.digests[col as usize] {
+            return Err(format!(
+                "checksum mismatch in column {} (bytes {off}..{})",
+                col.name(),
+                off + clen
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// A verified, read-only, zero-copy view of one tile of one epoch.
