@@ -24,7 +24,9 @@ const MI_DEFAULT_PURGE_DELAY_MS: std::os::raw::c_long = 1000;
 /// 2.9 km² 124-132 MiB); purging at once: 56 and 64 MiB (49-54 and 58-61 with the smaller pose
 /// and hull buffers of the same change), same outputs, for about 5% more time
 /// (the bench district: 44-45 s -> 47-49 s, runs alternated; a 10 ms delay kept 70 MiB of the
-/// large city). The environment still wins: mimalloc reads `MIMALLOC_PURGE_DELAY` (or its
+/// large city). It makes churn dear: a loop that frees and takes back megabytes every
+/// iteration has the kernel fault each page in again (the PointNet's training step spent 0.4 of
+/// its time so until it reused its buffers). The environment still wins: mimalloc reads `MIMALLOC_PURGE_DELAY` (or its
 /// old name `MIMALLOC_RESET_DELAY`, in any case) when the process loads.
 fn purge_freed_memory_at_once() {
     let named = |k: &std::ffi::OsStr| {

@@ -7,7 +7,7 @@
 //! zero θ offset is the grid and `s_k = ln(e - 1)` gives `σ_k = h`. `direct` runs Adam on θ.
 
 use super::adam::Adam;
-use super::loss::ChamferProblem;
+use super::loss::{ChamferProblem, Matcher};
 use super::warp::{RbfWarp, WarpGrad};
 use std::time::Instant;
 
@@ -144,10 +144,14 @@ pub fn optimise_direct(
     let mut theta = params.zero_theta();
     let mut adam = Adam::new(theta.len(), lr);
     let mut hist = Vec::with_capacity(steps + 1);
+    // Each step's searches start from the last step's match (the same loss, in fewer visits).
+    let mut matcher = Matcher::default();
     for step in 0..steps {
         let warp = params.to_warp(&theta);
         let mut g = WarpGrad::zeros(params.len());
-        let loss = prob.evaluate(&warp, Some(&mut g)).total();
+        let loss = prob
+            .evaluate_matched(&warp, Some(&mut g), &mut matcher)
+            .total();
         hist.push(HistoryPoint {
             step,
             wall_s: start.elapsed().as_secs_f64(),
@@ -160,7 +164,7 @@ pub fn optimise_direct(
     hist.push(HistoryPoint {
         step: steps,
         wall_s: start.elapsed().as_secs_f64(),
-        loss: prob.evaluate(&warp, None).total(),
+        loss: prob.evaluate_matched(&warp, None, &mut matcher).total(),
     });
     (warp, hist)
 }

@@ -15,7 +15,7 @@
 //! translation-only ICP in 3-D with a shrinking inlier radius.
 
 use super::direct::HistoryPoint;
-use super::loss::{local_tree, nearest_all_within, ChamferProblem};
+use super::loss::{nearest_all_within, ChamferProblem, Matcher};
 use super::warp::RbfWarp;
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -325,73 +325,6 @@ fn chunk_sums(
     (a, r)
 }
 
-/// The bound a search for the nearest point of `tree` (over `points`) to `q` may start from:
-/// the clamp `delta_m2`, or the distance to `last` (the point matched at the last iterate,
-/// now wherever `points` has it) where that is nearer. The point is in the tree, so the
-/// search meets the bound and finds what an unbounded one finds wherever it is nearer than
-/// the clamp.
-fn warm_bound(
-    tree: &crate::knn::LocalTree,
-    q: [f64; 3],
-    last: Option<&(usize, f64)>,
-    points: &[[f64; 3]],
-    delta_m2: f64,
-) -> f64 {
-    match last {
-        Some(&(i, d2)) if d2.is_finite() => tree.dist_sq_between(q, points[i]).min(delta_m2),
-        _ => delta_m2,
-    }
-}
-
-/// The nearest-neighbour pairs of the last iterate, both ways, and the tree over its warped
-/// after points: each iterate's searches start from them ([`warm_bound`]) and its tree is
-/// theirs refitted.
-#[derive(Default)]
-struct Matcher {
-    /// Per after point: the nearest before point and the squared distance (`(0, ∞)` beyond
-    /// the clamp).
-    a2b: Vec<(usize, f64)>,
-    /// Per before point: the nearest warped after point and the squared distance.
-    b2a: Vec<(usize, f64)>,
-    wtree: Option<crate::knn::LocalTree>,
-}
-
-impl Matcher {
-    /// Matches the after points at `warped` (moved by `warp`) both ways and returns the loss
-    /// of that iterate, which is [`ChamferProblem::evaluate`]'s: the same nearest distances,
-    /// summed in the same order.
-    fn rematch(&mut self, prob: &ChamferProblem, warped: &[[f64; 3]], warp: &RbfWarp) -> f64 {
-        // The last iterate's tree over the after points, moved with them (a refit, not a
-        // build: the warp moves neighbours together).
-        let wtree = match &self.wtree {
-            Some(t) => t.moved(warped),
-            None => local_tree(warped),
-        };
-        // Each search starts from the clamp, or from the distance to the point matched at the
-        // last iterate where that is nearer (the warp moved the points a little): the same
-        // nearest point, found with fewer visits.
-        let delta = prob.delta_m2;
-        let a2b = nearest_all_within(prob.before_tree(), warped, |j| {
-            warm_bound(
-                prob.before_tree(),
-                warped[j],
-                self.a2b.get(j),
-                &prob.before,
-                delta,
-            )
-        });
-        let b2a = nearest_all_within(&wtree, &prob.before, |i| {
-            warm_bound(&wtree, prob.before[i], self.b2a.get(i), warped, delta)
-        });
-        let clamped = |v: &[(usize, f64)]| v.iter().map(|m| m.1.min(delta)).sum::<f64>();
-        let na = warped.len().max(1) as f64;
-        let nb = prob.before.len().max(1) as f64;
-        let loss = clamped(&a2b) / na + clamped(&b2a) / nb + prob.regulariser(warp, None);
-        (self.a2b, self.b2a, self.wtree) = (a2b, b2a, Some(wtree));
-        loss
-    }
-}
-
 /// Solves `(A + diag ρ + ridge) W_d = rhs_d`; keeps `warp.weights` on failure.
 fn solve(warp: &mut RbfWarp, mut a: DMatrix<f64>, rhs: [DVector<f64>; 3], rho: &[f64]) {
     let k = warp.len();
@@ -419,6 +352,20 @@ fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
     };
     let (a, rhs) = normal_equations(bases, &matches);
     solve(warp, a, rhs, &vec![0.0; k]);
+}
+
+/// Matches the after points at `warped` (moved by `warp`) both ways, from the last iterate's
+/// match, and returns that iterate's loss: [`ChamferProblem::evaluate`]'s, the same nearest
+/// distances summed in the same order.
+fn matched_loss(
+    matcher: &mut Matcher,
+    prob: &ChamferProblem,
+    warped: &[[f64; 3]],
+    warp: &RbfWarp,
+) -> f64 {
+    matcher.rematch(prob, warped);
+    let [after_to_before, before_to_after] = matcher.clamped_means(prob.delta_m2);
+    after_to_before + before_to_after + prob.regulariser(warp, None)
 }
 
 /// Runs the fast solver on points already moved by the rigid pre-alignment. `centers` are the
@@ -454,7 +401,7 @@ pub fn optimise_fast(
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
-            let loss = matcher.rematch(prob, &warped, &warp);
+            let loss = matched_loss(&mut matcher, prob, &warped, &warp);
             hist.push(HistoryPoint {
                 step,
                 wall_s: start.elapsed().as_secs_f64(),
@@ -490,7 +437,7 @@ pub fn optimise_fast(
     // The final warp's loss, matched as the iterates are: the loss `ChamferProblem::evaluate`
     // gives, without a cold search and a tree build.
     let warped = bases.warped_all(&warp.weights);
-    let loss = matcher.rematch(prob, &warped, &warp);
+    let loss = matched_loss(&mut matcher, prob, &warped, &warp);
     hist.push(HistoryPoint {
         step,
         wall_s: start.elapsed().as_secs_f64(),
@@ -502,49 +449,6 @@ pub fn optimise_fast(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// A search from the last iterate's match finds what an unbounded one finds, for every
-    /// point whose nearest point is nearer than the clamp; from no match, the clamp.
-    #[test]
-    fn warm_bounds_give_the_unbounded_matches() {
-        let grid = |dx: f64, dz: f64| -> Vec<[f64; 3]> {
-            (0..900)
-                .map(|i| {
-                    let t = i as f64;
-                    [
-                        (i % 30) as f64 * 0.5 + dx,
-                        (i / 30) as f64 * 0.5,
-                        (t * 0.37) % 1.5 + dz,
-                    ]
-                })
-                .collect()
-        };
-        let before = grid(0.0, 0.0);
-        let tree = super::super::loss::local_tree(&before);
-        let delta = 4.0;
-        // Matches of one iterate, then the points moved by a second one (and far ones).
-        let first = grid(0.13, 0.05);
-        let last = nearest_all_within(&tree, &first, |_| delta);
-        let mut moved = grid(0.31, -0.12);
-        moved[7] = [500.0, 500.0, 500.0];
-        let warm = nearest_all_within(&tree, &moved, |j| {
-            warm_bound(&tree, moved[j], last.get(j), &before, delta)
-        });
-        let cold = nearest_all_within(&tree, &moved, |_| f64::INFINITY);
-        for j in 0..moved.len() {
-            if cold[j].1 <= delta {
-                assert_eq!(warm[j], cold[j], "point {j}");
-            } else {
-                assert_eq!(warm[j], (0, f64::INFINITY), "point {j}");
-            }
-        }
-        assert_eq!(warm[7], (0, f64::INFINITY));
-        assert_eq!(warm_bound(&tree, moved[0], None, &before, delta), delta);
-        assert_eq!(
-            warm_bound(&tree, moved[0], Some(&(0, f64::INFINITY)), &before, delta),
-            delta
-        );
-    }
 
     /// 3000 points spread over `size` (x, y) from `from`, metres, z in [0, 7).
     fn scattered(size: [f64; 2], from: [f64; 2]) -> Vec<[f64; 3]> {

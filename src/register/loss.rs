@@ -5,7 +5,9 @@
 //!      + λ (1/K) Σ_k ‖w_k‖ / σ_k²`
 //!
 //! Nearest neighbours come from [`crate::knn::LocalTree`]s: the before tree is built once per
-//! [`ChamferProblem`], the warped-after tree at every evaluation (the warp moves the points).
+//! [`ChamferProblem`], the warped-after tree at every evaluation (the warp moves the points), or,
+//! for an optimiser's sequence of iterates, refitted from the last one's by a `Matcher`,
+//! which also starts each search from the last iterate's match (the same pairs, to the bit).
 //! A pair farther apart than the clamp contributes the clamp whichever point it is, so every
 //! search stops at the clamp's distance (or nearer, where a bound is known).
 //! Gradients are exact for fixed matches: a pair whose squared distance is clamped contributes
@@ -125,14 +127,27 @@ impl ChamferProblem {
 
     /// The loss of `warp`, adding its exact gradient into `grad` when given.
     pub fn evaluate(&self, warp: &RbfWarp, grad: Option<&mut WarpGrad>) -> LossParts {
+        self.evaluate_matched(warp, grad, &mut Matcher::default())
+    }
+
+    /// [`evaluate`](Self::evaluate) with the searches started from `matcher`'s last match
+    /// and its tree refitted ([`Matcher::rematch`]): the same loss and gradient, to the bit,
+    /// in fewer visits, for an optimiser whose iterates move the points a little at a time.
+    /// `matcher` then holds this iterate's match.
+    pub(crate) fn evaluate_matched(
+        &self,
+        warp: &RbfWarp,
+        grad: Option<&mut WarpGrad>,
+        matcher: &mut Matcher,
+    ) -> LossParts {
         let warped = self.warped_after(warp);
-        let warped_tree = local_tree(&warped);
+        matcher.rematch(self, &warped);
+        let (a2b, b2a) = (&matcher.a2b, &matcher.b2a);
         let na = warped.len().max(1) as f64;
         let nb = self.before.len().max(1) as f64;
         let delta = self.delta_m2;
         // ∂L/∂y_j for every warped after point.
         let mut dy = vec![[0.0f64; 3]; warped.len()];
-        let a2b = nearest_all_within(&self.before_tree, &warped, |_| delta);
         let mut after_to_before = 0.0;
         for (j, &(i, d2)) in a2b.iter().enumerate() {
             if d2 < delta {
@@ -145,7 +160,6 @@ impl ChamferProblem {
                 after_to_before += delta;
             }
         }
-        let b2a = nearest_all_within(&warped_tree, &self.before, |_| delta);
         let mut before_to_after = 0.0;
         for (i, &(j, d2)) in b2a.iter().enumerate() {
             if d2 < delta {
@@ -190,6 +204,76 @@ impl ChamferProblem {
             None => parts.regulariser = self.regulariser(warp, None),
         }
         parts
+    }
+}
+
+/// The bound a search for the nearest point of `tree` (over `points`) to `q` may start from:
+/// the clamp `delta_m2`, or the distance to `last` (the point matched at the last iterate,
+/// now wherever `points` has it) where that is nearer. The point is in the tree, so the
+/// search meets the bound and finds what an unbounded one finds wherever it is nearer than
+/// the clamp (ties go to the lower index either way).
+fn warm_bound(
+    tree: &LocalTree,
+    q: [f64; 3],
+    last: Option<&(usize, f64)>,
+    points: &[[f64; 3]],
+    delta_m2: f64,
+) -> f64 {
+    match last {
+        Some(&(i, d2)) if d2.is_finite() => tree.dist_sq_between(q, points[i]).min(delta_m2),
+        _ => delta_m2,
+    }
+}
+
+/// The nearest-neighbour pairs of the last iterate, both ways, and the tree over its warped
+/// after points: each iterate's searches start from them ([`warm_bound`]) and its tree is
+/// theirs refitted. A new one (`default`) has none: its first match is a cold one.
+#[derive(Default)]
+pub(crate) struct Matcher {
+    /// Per after point: the nearest before point and the squared distance (`(0, ∞)` beyond
+    /// the clamp).
+    pub(crate) a2b: Vec<(usize, f64)>,
+    /// Per before point: the nearest warped after point and the squared distance.
+    pub(crate) b2a: Vec<(usize, f64)>,
+    wtree: Option<LocalTree>,
+}
+
+impl Matcher {
+    /// Matches the after points of `prob` at `warped` (moved by the current iterate) both
+    /// ways, within the clamp.
+    pub(crate) fn rematch(&mut self, prob: &ChamferProblem, warped: &[[f64; 3]]) {
+        // The last iterate's tree over the after points, moved with them (a refit, not a
+        // build: the warp moves neighbours together).
+        let wtree = match self.wtree.take() {
+            Some(t) if t.len() == warped.len() => t.moved(warped),
+            _ => local_tree(warped),
+        };
+        // Each search starts from the clamp, or from the distance to the point matched at the
+        // last iterate where that is nearer (the warp moved the points a little): the same
+        // nearest point, found with fewer visits.
+        let delta = prob.delta_m2;
+        let a2b = nearest_all_within(prob.before_tree(), warped, |j| {
+            warm_bound(
+                prob.before_tree(),
+                warped[j],
+                self.a2b.get(j),
+                &prob.before,
+                delta,
+            )
+        });
+        let b2a = nearest_all_within(&wtree, &prob.before, |i| {
+            warm_bound(&wtree, prob.before[i], self.b2a.get(i), warped, delta)
+        });
+        (self.a2b, self.b2a, self.wtree) = (a2b, b2a, Some(wtree));
+    }
+
+    /// The mean clamped squared distances of the last match, after → before and before →
+    /// after, m² ([`LossParts`]' first two).
+    pub(crate) fn clamped_means(&self, delta_m2: f64) -> [f64; 2] {
+        let mean = |v: &[(usize, f64)]| {
+            v.iter().map(|m| m.1.min(delta_m2)).sum::<f64>() / v.len().max(1) as f64
+        };
+        [mean(&self.a2b), mean(&self.b2a)]
     }
 }
 
@@ -287,5 +371,48 @@ mod tests {
         let warp = RbfWarp::zero(vec![[0.0, 0.0]], vec![10.0]);
         let p = prob.evaluate(&warp, None);
         assert_eq!(p.total(), 0.0);
+    }
+
+    /// A search from the last iterate's match finds what an unbounded one finds, for every
+    /// point whose nearest point is nearer than the clamp; from no match, the clamp.
+    #[test]
+    fn warm_bounds_give_the_unbounded_matches() {
+        let grid = |dx: f64, dz: f64| -> Vec<[f64; 3]> {
+            (0..900)
+                .map(|i| {
+                    let t = i as f64;
+                    [
+                        (i % 30) as f64 * 0.5 + dx,
+                        (i / 30) as f64 * 0.5,
+                        (t * 0.37) % 1.5 + dz,
+                    ]
+                })
+                .collect()
+        };
+        let before = grid(0.0, 0.0);
+        let tree = local_tree(&before);
+        let delta = 4.0;
+        // Matches of one iterate, then the points moved by a second one (and far ones).
+        let first = grid(0.13, 0.05);
+        let last = nearest_all_within(&tree, &first, |_| delta);
+        let mut moved = grid(0.31, -0.12);
+        moved[7] = [500.0, 500.0, 500.0];
+        let warm = nearest_all_within(&tree, &moved, |j| {
+            warm_bound(&tree, moved[j], last.get(j), &before, delta)
+        });
+        let cold = nearest_all_within(&tree, &moved, |_| f64::INFINITY);
+        for j in 0..moved.len() {
+            if cold[j].1 <= delta {
+                assert_eq!(warm[j], cold[j], "point {j}");
+            } else {
+                assert_eq!(warm[j], (0, f64::INFINITY), "point {j}");
+            }
+        }
+        assert_eq!(warm[7], (0, f64::INFINITY));
+        assert_eq!(warm_bound(&tree, moved[0], None, &before, delta), delta);
+        assert_eq!(
+            warm_bound(&tree, moved[0], Some(&(0, f64::INFINITY)), &before, delta),
+            delta
+        );
     }
 }

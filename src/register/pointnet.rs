@@ -13,7 +13,7 @@
 
 use super::adam::Adam;
 use super::direct::{HistoryPoint, WarpParams};
-use super::loss::ChamferProblem;
+use super::loss::{ChamferProblem, Matcher};
 use super::warp::WarpGrad;
 use std::time::Instant;
 
@@ -52,7 +52,8 @@ struct Linear {
 /// `C (m x n) = A (m x k) · B (k x n)` (+ C when `acc`), all row major; `ta`/`tb`: the slice
 /// holds the operand transposed. Runs on nalgebra's gemm (matrixmultiply's kernels for large
 /// sizes, without `unsafe` here): a row-major `r x c` slice is the column-major `c x r`
-/// transpose, so `Cᵀ = Bᵀ Aᵀ` is computed in nalgebra's layout.
+/// transpose, so `Cᵀ = Bᵀ Aᵀ` is computed in nalgebra's layout. A transposed operand is
+/// copied into `tmp` (column major), whose buffers a training step reuses.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -64,22 +65,39 @@ fn gemm(
     tb: bool,
     c: &mut [f64],
     acc: bool,
+    tmp: &mut [Vec<f64>; 2],
 ) {
     use nalgebra::{DMatrixView, DMatrixViewMut};
     let beta = if acc { 1.0 } else { 0.0 };
     let mut cv = DMatrixViewMut::from_slice(&mut c[..m * n], n, m);
-    // Bᵀ (n x k) and Aᵀ (k x m) in column-major.
-    let bt_view = (!tb).then(|| DMatrixView::from_slice(&b[..k * n], n, k));
-    let bt_owned = tb.then(|| DMatrixView::from_slice(&b[..k * n], k, n).transpose());
-    let at_view = (!ta).then(|| DMatrixView::from_slice(&a[..m * k], k, m));
-    let at_owned = ta.then(|| DMatrixView::from_slice(&a[..m * k], m, k).transpose());
-    match (&bt_view, &bt_owned, &at_view, &at_owned) {
-        (Some(l), _, Some(r), _) => cv.gemm(1.0, l, r, beta),
-        (Some(l), _, _, Some(r)) => cv.gemm(1.0, l, r, beta),
-        (_, Some(l), Some(r), _) => cv.gemm(1.0, l, r, beta),
-        (_, Some(l), _, Some(r)) => cv.gemm(1.0, l, r, beta),
-        _ => {}
+    let [tl, tr] = tmp;
+    // Bᵀ (n x k) and Aᵀ (k x m) in column-major: the slice itself, or its transpose.
+    let l = operand(&b[..k * n], n, k, tb, tl);
+    let r = operand(&a[..m * k], k, m, ta, tr);
+    cv.gemm(
+        1.0,
+        &DMatrixView::from_slice(l, n, k),
+        &DMatrixView::from_slice(r, k, m),
+        beta,
+    );
+}
+
+/// The column-major `rows x cols` operand of a row-major slice: the slice itself (a row-major
+/// `cols x rows` matrix is that operand), or, with `held` (the slice holds the operand row
+/// major), the operand copied column by column into `buf`.
+fn operand<'a>(
+    s: &'a [f64],
+    rows: usize,
+    cols: usize,
+    held: bool,
+    buf: &'a mut Vec<f64>,
+) -> &'a [f64] {
+    if !held {
+        return s;
     }
+    buf.clear();
+    buf.extend((0..cols).flat_map(|j| (0..rows).map(move |i| s[i * cols + j])));
+    buf
 }
 
 /// A PointNet with its weights in one flat vector (for Adam).
@@ -92,7 +110,9 @@ pub struct PointNet {
     pub params: Vec<f64>,
 }
 
-/// Activations kept by the forward pass for the backward pass.
+/// Activations kept by the forward pass for the backward pass. A training step refills the
+/// same tape ([`PointNet::forward_into`]), so its buffers are allocated once per tile.
+#[derive(Default)]
 struct Tape {
     /// Per-point activations, layer by layer (`n x width`, after ReLU), starting with the input.
     point_acts: Vec<Vec<f64>>,
@@ -100,6 +120,22 @@ struct Tape {
     argmax: Vec<usize>,
     /// FC activations, starting with the pooled vector (the last is the output).
     fc_acts: Vec<Vec<f64>>,
+}
+
+/// The backward pass's buffers, reused by every step of a tile ([`PointNet::backward_into`]):
+/// allocating and freeing megabytes per step cost as much as the step's arithmetic, most of it
+/// the kernel's, as the binary's allocator hands freed pages back at once (see `main.rs`).
+#[derive(Default)]
+struct Scratch {
+    /// The gradient of the layer's output and of its input, swapped layer by layer.
+    dy: Vec<f64>,
+    dx: Vec<f64>,
+    /// The argmax rows (sorted, distinct) and their activations, gathered per layer.
+    rows: Vec<usize>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    /// [`gemm`]'s transposed operands.
+    transposed: [Vec<f64>; 2],
 }
 
 impl PointNet {
@@ -149,36 +185,53 @@ impl PointNet {
         }
     }
 
-    fn dense(&self, l: &Linear, x: &[f64], rows: usize, relu: bool) -> Vec<f64> {
+    /// `y = x W + b` of layer `l` over `rows` rows (then ReLU), into `y`.
+    fn dense_into(&self, l: &Linear, x: &[f64], rows: usize, relu: bool, y: &mut Vec<f64>) {
         let w = &self.params[l.offset..l.offset + l.inp * l.out];
         let b = &self.params[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out];
-        let mut y = vec![0.0; rows * l.out];
-        for r in 0..rows {
-            y[r * l.out..(r + 1) * l.out].copy_from_slice(b);
+        y.clear();
+        for _ in 0..rows {
+            y.extend_from_slice(b);
         }
-        gemm(rows, l.inp, l.out, x, false, w, false, &mut y, true);
+        let mut none = Default::default();
+        gemm(rows, l.inp, l.out, x, false, w, false, y, true, &mut none);
         if relu {
-            for v in &mut y {
+            for v in y.iter_mut() {
                 *v = v.max(0.0);
             }
         }
-        y
     }
 
+    #[cfg(test)]
     fn forward_tape(&self, input: &[[f64; 3]]) -> Tape {
+        let mut tape = Tape::default();
+        self.forward_into(input, &mut tape);
+        tape
+    }
+
+    /// The forward pass over `input`, its activations written into `tape`.
+    fn forward_into(&self, input: &[[f64; 3]], tape: &mut Tape) {
         let n = input.len();
-        let mut acts = vec![input
-            .iter()
-            .flat_map(|p| p.iter().copied())
-            .collect::<Vec<f64>>()];
-        for l in &self.point {
-            let y = self.dense(l, acts.last().map(|v| v.as_slice()).unwrap_or(&[]), n, true);
-            acts.push(y);
+        let Tape {
+            point_acts: acts,
+            argmax,
+            fc_acts,
+        } = tape;
+        acts.resize_with(self.point.len() + 1, Vec::new);
+        acts[0].clear();
+        acts[0].extend(input.iter().flat_map(|p| p.iter().copied()));
+        for (i, l) in self.point.iter().enumerate() {
+            let (done, next) = acts.split_at_mut(i + 1);
+            self.dense_into(l, &done[i], n, true, &mut next[0]);
         }
         let c = self.sizes.point.last().copied().unwrap_or(0);
-        let h = acts.last().cloned().unwrap_or_default();
-        let mut pooled = vec![f64::NEG_INFINITY; c];
-        let mut argmax = vec![0; c];
+        let h = acts.last().map(Vec::as_slice).unwrap_or(&[]);
+        fc_acts.resize_with(self.fc.len() + 1, Vec::new);
+        let pooled = &mut fc_acts[0];
+        pooled.clear();
+        pooled.resize(c, f64::NEG_INFINITY);
+        argmax.clear();
+        argmax.resize(c, 0);
         for r in 0..n {
             for j in 0..c {
                 if h[r * c + j] > pooled[j] {
@@ -187,34 +240,42 @@ impl PointNet {
                 }
             }
         }
-        let mut fc_acts = vec![pooled];
         let last = self.fc.len().saturating_sub(1);
         for (i, l) in self.fc.iter().enumerate() {
-            let y = self.dense(
-                l,
-                fc_acts.last().map(|v| v.as_slice()).unwrap_or(&[]),
-                1,
-                i != last,
-            );
-            fc_acts.push(y);
-        }
-        Tape {
-            point_acts: acts,
-            argmax,
-            fc_acts,
+            let (done, next) = fc_acts.split_at_mut(i + 1);
+            self.dense_into(l, &done[i], 1, i != last, &mut next[0]);
         }
     }
 
     /// The network output for `input` (normalised points).
     pub fn forward(&self, input: &[[f64; 3]]) -> Vec<f64> {
-        self.forward_tape(input).fc_acts.pop().unwrap_or_default()
+        let mut tape = Tape::default();
+        self.forward_into(input, &mut tape);
+        tape.fc_acts.pop().unwrap_or_default()
     }
 
-    /// ∂L/∂params given ∂L/∂output, by back-propagation through the tape.
+    #[cfg(test)]
     fn backward(&self, tape: &Tape, dout: &[f64]) -> Vec<f64> {
-        let mut grad = vec![0.0; self.params.len()];
+        let mut grad = Vec::new();
+        self.backward_into(tape, dout, &mut grad, &mut Scratch::default());
+        grad
+    }
+
+    /// ∂L/∂params into `grad` given ∂L/∂output, by back-propagation through the tape.
+    fn backward_into(&self, tape: &Tape, dout: &[f64], grad: &mut Vec<f64>, s: &mut Scratch) {
+        let Scratch {
+            dy,
+            dx,
+            rows,
+            x: xs,
+            y: ys,
+            transposed: tmp,
+        } = s;
+        grad.clear();
+        grad.resize(self.params.len(), 0.0);
         let n = tape.point_acts[0].len() / 3;
-        let mut dy = dout.to_vec();
+        dy.clear();
+        dy.extend_from_slice(dout);
         for i in (0..self.fc.len()).rev() {
             let l = &self.fc[i];
             let x = &tape.fc_acts[i];
@@ -225,15 +286,17 @@ impl PointNet {
                 l.out,
                 x,
                 true,
-                &dy,
+                dy,
                 false,
                 &mut grad[l.offset..l.offset + l.inp * l.out],
                 false,
+                tmp,
             );
-            grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out].copy_from_slice(&dy);
+            grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out].copy_from_slice(dy);
             let w = &self.params[l.offset..l.offset + l.inp * l.out];
-            let mut dx = vec![0.0; l.inp];
-            gemm(1, l.out, l.inp, &dy, false, w, true, &mut dx, false);
+            dx.clear();
+            dx.resize(l.inp, 0.0);
+            gemm(1, l.out, l.inp, dy, false, w, true, dx, false, tmp);
             if i > 0 {
                 for (d, a) in dx.iter_mut().zip(x) {
                     if *a <= 0.0 {
@@ -241,48 +304,52 @@ impl PointNet {
                     }
                 }
             }
-            dy = dx;
+            std::mem::swap(dy, dx);
         }
         // Max-pool: the pooled gradient goes to the argmax row of each channel (pooled values
         // are ReLU outputs), so only those rows carry a gradient through the per-point MLP:
         // the backward pass runs on them alone (exact; a few hundred rows instead of n).
         let c = self.sizes.point.last().copied().unwrap_or(0);
-        let mut rows: Vec<usize> = tape.argmax.clone();
+        rows.clear();
+        rows.extend_from_slice(&tape.argmax);
         rows.sort_unstable();
         rows.dedup();
         let m = rows.len();
         let compact = |r: usize| rows.binary_search(&r).unwrap_or(0);
-        let mut dh = vec![0.0; m * c];
+        // From here on `dx` is the gradient of the current layer's output (dh), `dy` its input's.
+        let dh = dx;
+        dh.clear();
+        dh.resize(m * c, 0.0);
         for j in 0..c {
             dh[compact(tape.argmax[j]) * c + j] += dy[j];
         }
-        let gather = |acts: &[f64], width: usize| -> Vec<f64> {
-            let mut out = Vec::with_capacity(m * width);
-            for &r in &rows {
+        let gather = |acts: &[f64], width: usize, out: &mut Vec<f64>| {
+            out.clear();
+            for &r in rows.iter() {
                 out.extend_from_slice(&acts[r * width..(r + 1) * width]);
             }
-            out
         };
         debug_assert!(rows.last().is_none_or(|&r| r < n));
         for i in (0..self.point.len()).rev() {
             let l = &self.point[i];
-            let y = gather(&tape.point_acts[i + 1], l.out);
-            for (d, a) in dh.iter_mut().zip(&y) {
+            gather(&tape.point_acts[i + 1], l.out, ys);
+            for (d, a) in dh.iter_mut().zip(ys.iter()) {
                 if *a <= 0.0 {
                     *d = 0.0;
                 }
             }
-            let x = gather(&tape.point_acts[i], l.inp);
+            gather(&tape.point_acts[i], l.inp, xs);
             gemm(
                 l.inp,
                 m,
                 l.out,
-                &x,
+                xs,
                 true,
-                &dh,
+                dh,
                 false,
                 &mut grad[l.offset..l.offset + l.inp * l.out],
                 false,
+                tmp,
             );
             let gb = &mut grad[l.offset + l.inp * l.out..l.offset + l.inp * l.out + l.out];
             for r in 0..m {
@@ -292,12 +359,12 @@ impl PointNet {
             }
             if i > 0 {
                 let w = &self.params[l.offset..l.offset + l.inp * l.out];
-                let mut dx = vec![0.0; m * l.inp];
-                gemm(m, l.out, l.inp, &dh, false, w, true, &mut dx, false);
-                dh = dx;
+                dy.clear();
+                dy.resize(m * l.inp, 0.0);
+                gemm(m, l.out, l.inp, dh, false, w, true, dy, false, tmp);
+                std::mem::swap(dh, dy);
             }
         }
-        grad
     }
 }
 
@@ -338,26 +405,31 @@ pub fn optimise_pointnet(
     let mut hist = Vec::with_capacity(steps + 1);
     let theta_of =
         |out: &[f64]| -> Vec<f64> { theta0.iter().zip(out).map(|(a, b)| a + b).collect() };
+    let (mut tape, mut scratch, mut gw) = (Tape::default(), Scratch::default(), Vec::new());
+    // Each step's searches start from the last step's match (the same loss, in fewer visits).
+    let mut matcher = Matcher::default();
     for step in 0..steps {
-        let tape = net.forward_tape(&input);
+        net.forward_into(&input, &mut tape);
         let theta = theta_of(tape.fc_acts.last().map(|v| v.as_slice()).unwrap_or(&[]));
         let warp = params.to_warp(&theta);
         let mut g = WarpGrad::zeros(params.len());
-        let loss = prob.evaluate(&warp, Some(&mut g)).total();
+        let loss = prob
+            .evaluate_matched(&warp, Some(&mut g), &mut matcher)
+            .total();
         hist.push(HistoryPoint {
             step,
             wall_s: start.elapsed().as_secs_f64(),
             loss,
         });
         let dtheta = params.grad_to_theta(&theta, &g);
-        let gw = net.backward(&tape, &dtheta);
+        net.backward_into(&tape, &dtheta, &mut gw, &mut scratch);
         adam.step(&mut net.params, &gw);
     }
     let warp = params.to_warp(&theta_of(&net.forward(&input)));
     hist.push(HistoryPoint {
         step: steps,
         wall_s: start.elapsed().as_secs_f64(),
-        loss: prob.evaluate(&warp, None).total(),
+        loss: prob.evaluate_matched(&warp, None, &mut matcher).total(),
     });
     (warp, hist)
 }
@@ -413,6 +485,41 @@ mod tests {
             checked > n / 3,
             "too few non-zero gradients: {checked} of {n}"
         );
+    }
+
+    /// Every transposition `gemm` is asked for gives the plain product, and with `acc` adds it.
+    #[test]
+    fn gemm_gives_the_product_for_every_transposition() {
+        let mut tmp = Default::default();
+        for (m, k, n) in [(1, 4, 6), (7, 3, 5), (8, 9, 10), (1, 40, 20), (30, 12, 16)] {
+            for (ta, tb, acc) in [
+                (false, false, false),
+                (true, false, true),
+                (false, true, false),
+            ] {
+                let a: Vec<f64> = (0..m * k).map(|i| (i as f64 * 0.37).sin()).collect();
+                let b: Vec<f64> = (0..k * n).map(|i| (i as f64 * 0.91).cos()).collect();
+                let mut c = vec![0.5; m * n];
+                gemm(m, k, n, &a, ta, &b, tb, &mut c, acc, &mut tmp);
+                for i in 0..m {
+                    for j in 0..n {
+                        let dot: f64 = (0..k)
+                            .map(|q| {
+                                let av = if ta { a[q * m + i] } else { a[i * k + q] };
+                                let bv = if tb { b[j * k + q] } else { b[q * n + j] };
+                                av * bv
+                            })
+                            .sum();
+                        let want = dot + if acc { 0.5 } else { 0.0 };
+                        let got = c[i * n + j];
+                        assert!(
+                            (got - want).abs() < 1e-12,
+                            "{m}x{k}x{n} {ta} {tb}: {got} {want}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
