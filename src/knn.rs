@@ -25,6 +25,7 @@ const INLINE_K: usize = 32;
 const LEAF: u8 = 3;
 
 /// A kd-tree over a subset of a cloud's points, in a local frame.
+#[derive(Clone)]
 pub struct LocalTree {
     origin: [f64; 3],
     /// Positions relative to `origin`, in leaf order.
@@ -128,32 +129,23 @@ impl LocalTree {
     }
 
     /// This tree's shape over moved points: point `i` now at `points[i]` (world; one per
-    /// point of the tree). Every leaf keeps its points and every box is refitted to their new
-    /// places, in one pass rather than a build. The answers are those of a tree built over
-    /// `points` (they never depend on the shape); the searches visit more nodes the farther
-    /// the points moved apart from their old neighbours.
+    /// point of the tree), in place. Every leaf keeps its points and every box is refitted to
+    /// their new places, in one pass rather than a build, into the tree's own buffers. The
+    /// answers are those of a tree built over `points` (they never depend on the shape); the
+    /// searches visit more nodes the farther the points moved apart from their old neighbours.
     ///
     /// # Panics
     /// When `points` has another length than the tree.
-    pub fn moved(&self, points: &[[f64; 3]]) -> LocalTree {
+    pub fn move_to(&mut self, points: &[[f64; 3]]) {
         assert_eq!(
             points.len(),
             self.len(),
             "one position per point of the tree"
         );
-        let rel: Vec<[f64; 3]> = self
-            .ids
-            .iter()
-            .map(|&id| sub(points[id as usize], self.origin))
-            .collect();
-        let mut nodes = self.nodes.clone();
-        refit_boxes(&mut nodes, &rel);
-        LocalTree {
-            origin: self.origin,
-            rel,
-            ids: self.ids.clone(),
-            nodes,
+        for (r, &id) in self.rel.iter_mut().zip(&self.ids) {
+            *r = sub(points[id as usize], self.origin);
         }
+        refit_boxes(&mut self.nodes, &self.rel);
     }
 
     /// Number of points in the tree.
@@ -1147,7 +1139,8 @@ mod tests {
             })
             .collect();
         for new_pts in [&bent, &scattered] {
-            let moved = tree.moved(new_pts);
+            let mut moved = tree.clone();
+            moved.move_to(new_pts);
             let built = LocalTree::new(new_pts, o);
             for &q in new_pts.iter().step_by(31) {
                 for k in [1, 10] {
@@ -1157,7 +1150,8 @@ mod tests {
                 assert_eq!(moved.within(q, 0.6), built.within(q, 0.6));
             }
             // Moved back, it answers as the first tree.
-            let back = moved.moved(&pts);
+            let mut back = moved;
+            back.move_to(&pts);
             assert_eq!(back.nearest(pts[3], 4), tree.nearest(pts[3], 4));
         }
     }

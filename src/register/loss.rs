@@ -227,7 +227,8 @@ fn warm_bound(
 
 /// The nearest-neighbour pairs of the last iterate, both ways, and the tree over its warped
 /// after points: each iterate's searches start from them ([`warm_bound`]) and its tree is
-/// theirs refitted. A new one (`default`) has none: its first match is a cold one.
+/// theirs refitted. A new one (`default`) has none: its first match is a cold one. One
+/// matcher serves one [`ChamferProblem`] (its pairs index that problem's points).
 #[derive(Default)]
 pub(crate) struct Matcher {
     /// Per after point: the nearest before point and the squared distance (`(0, ∞)` beyond
@@ -245,7 +246,10 @@ impl Matcher {
         // The last iterate's tree over the after points, moved with them (a refit, not a
         // build: the warp moves neighbours together).
         let wtree = match self.wtree.take() {
-            Some(t) if t.len() == warped.len() => t.moved(warped),
+            Some(mut t) if t.len() == warped.len() => {
+                t.move_to(warped);
+                t
+            }
             _ => local_tree(warped),
         };
         // Each search starts from the clamp, or from the distance to the point matched at the
@@ -300,6 +304,57 @@ mod tests {
                 [x, y, z]
             })
             .collect()
+    }
+
+    /// One matcher over a run of iterates (small steps, a jump past the clamp and back, a
+    /// repeat) gives, at every one, the loss parts and the gradient of a cold evaluation to
+    /// the bit, with or without the gradient asked for.
+    #[test]
+    fn a_matcher_gives_the_cold_loss_and_gradient_at_every_iterate() {
+        let before = surface(500, 3);
+        let after: Vec<[f64; 3]> = surface(450, 4)
+            .iter()
+            .map(|p| [p[0] + 0.6, p[1] - 0.4, p[2] + 0.3])
+            .collect();
+        let prob = ChamferProblem::new(before, after, 2.0, 0.5);
+        let warp_at = |t: f64| RbfWarp {
+            centers: vec![[-5.0 + t, -5.0], [6.0, 4.0 - t], [0.0, 8.0]],
+            sigmas: vec![12.0, 9.0 + t, 15.0],
+            weights: vec![
+                [-0.6 * t, 0.4 * t, -0.3 * t],
+                [0.1 * t, -0.2, 0.3 * t],
+                [0.25, 0.05 * t, -0.1],
+            ],
+        };
+        let mut matcher = Matcher::default();
+        let mut changed = 0;
+        let mut last = None;
+        for (step, t) in [0.0, 0.1, 0.25, 0.5, 4.0, 0.6, 0.6, 1.0]
+            .into_iter()
+            .enumerate()
+        {
+            let warp = warp_at(t);
+            let (mut cold_g, mut warm_g) = (WarpGrad::zeros(3), WarpGrad::zeros(3));
+            let cold = prob.evaluate(&warp, Some(&mut cold_g));
+            let warm = if step % 3 == 2 {
+                prob.evaluate_matched(&warp, None, &mut matcher)
+            } else {
+                prob.evaluate_matched(&warp, Some(&mut warm_g), &mut matcher)
+            };
+            let bits = |p: LossParts| {
+                [p.after_to_before, p.before_to_after, p.regulariser].map(f64::to_bits)
+            };
+            assert_eq!(bits(warm), bits(cold), "loss at t = {t}");
+            if step % 3 != 2 {
+                assert_eq!(warm_g, cold_g, "gradient at t = {t}");
+            }
+            changed += usize::from(last.is_some_and(|l: LossParts| l != cold));
+            last = Some(cold);
+        }
+        assert!(
+            changed >= 5,
+            "the iterates moved the loss only {changed} times"
+        );
     }
 
     #[test]

@@ -110,8 +110,8 @@ pub struct PointNet {
     pub params: Vec<f64>,
 }
 
-/// Activations kept by the forward pass for the backward pass. A training step refills the
-/// same tape ([`PointNet::forward_into`]), so its buffers are allocated once per tile.
+/// Activations kept by the forward pass for the backward pass. Every training step refills the
+/// same tape ([`PointNet::forward_into`]), so a tile's steps allocate its buffers once.
 #[derive(Default)]
 struct Tape {
     /// Per-point activations, layer by layer (`n x width`, after ReLU), starting with the input.
@@ -123,11 +123,12 @@ struct Tape {
 }
 
 /// The backward pass's buffers, reused by every step of a tile ([`PointNet::backward_into`]):
-/// allocating and freeing megabytes per step cost as much as the step's arithmetic, most of it
-/// the kernel's, as the binary's allocator hands freed pages back at once (see `main.rs`).
+/// allocating and freeing megabytes per step took about 0.4 of a step's time, most of it the
+/// kernel's, as the binary's allocator hands freed pages back at once (see `main.rs`).
 #[derive(Default)]
 struct Scratch {
-    /// The gradient of the layer's output and of its input, swapped layer by layer.
+    /// Two gradients swapped layer by layer: a layer's output's and its input's (in the
+    /// fully connected part `dy` holds the output's, in the per-point part `dx`).
     dy: Vec<f64>,
     dx: Vec<f64>,
     /// The argmax rows (sorted, distinct) and their activations, gathered per layer.
@@ -520,6 +521,44 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A tape and scratch refilled by a second pass (other weights, another input size) give
+    /// the bits of a fresh pass.
+    #[test]
+    fn a_refilled_tape_and_scratch_give_a_fresh_pass() {
+        let sizes = PointNetSizes {
+            point: vec![3, 6, 5],
+            fc: vec![5, 4, 3],
+        };
+        let input = |n: usize, s: f64| -> Vec<[f64; 3]> {
+            (0..n)
+                .map(|i| {
+                    let t = i as f64 * s;
+                    [t.sin(), (0.7 * t).cos(), 0.2 * t - 1.0]
+                })
+                .collect()
+        };
+        let mut net = PointNet::new(sizes, 5);
+        for (i, p) in net.params.iter_mut().enumerate() {
+            *p += 0.1 * ((i as f64) * 0.53).cos();
+        }
+        let (mut tape, mut scratch, mut grad) = (Tape::default(), Scratch::default(), Vec::new());
+        net.forward_into(&input(9, 1.3), &mut tape);
+        net.backward_into(&tape, &[0.7, -1.1, 0.4], &mut grad, &mut scratch);
+        for p in net.params.iter_mut() {
+            *p *= -0.8;
+        }
+        let second = input(5, 0.9);
+        let dout = [-0.3, 0.5, 1.2];
+        net.forward_into(&second, &mut tape);
+        net.backward_into(&tape, &dout, &mut grad, &mut scratch);
+        let fresh = net.forward_tape(&second);
+        assert_eq!(tape.fc_acts, fresh.fc_acts);
+        assert_eq!(tape.point_acts, fresh.point_acts);
+        assert_eq!(tape.argmax, fresh.argmax);
+        assert_eq!(grad, net.backward(&fresh, &dout));
+        assert!(grad.iter().any(|g| *g != 0.0));
     }
 
     #[test]
