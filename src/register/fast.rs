@@ -354,20 +354,6 @@ fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
     solve(warp, a, rhs, &vec![0.0; k]);
 }
 
-/// Matches the after points at `warped` (moved by `warp`) both ways, from the last iterate's
-/// match, and returns that iterate's loss: [`ChamferProblem::evaluate`]'s, the same nearest
-/// distances summed in the same order.
-fn matched_loss(
-    matcher: &mut Matcher,
-    prob: &ChamferProblem,
-    warped: &[[f64; 3]],
-    warp: &RbfWarp,
-) -> f64 {
-    matcher.rematch(prob, warped);
-    let [after_to_before, before_to_after] = matcher.clamped_means(prob.delta_m2);
-    after_to_before + before_to_after + prob.regulariser(warp, None)
-}
-
 /// Runs the fast solver on points already moved by the rigid pre-alignment. `centers` are the
 /// grid centres, `spacing_m` the grid spacing. Returns the warp and one history point per
 /// outer iteration.
@@ -401,7 +387,9 @@ pub fn optimise_fast(
         }
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
-            let loss = matched_loss(&mut matcher, prob, &warped, &warp);
+            let loss = prob
+                .evaluate_warped(&warp, &warped, None, &mut matcher)
+                .total();
             hist.push(HistoryPoint {
                 step,
                 wall_s: start.elapsed().as_secs_f64(),
@@ -437,7 +425,9 @@ pub fn optimise_fast(
     // The final warp's loss, matched as the iterates are: the loss `ChamferProblem::evaluate`
     // gives, without a cold search and a tree build.
     let warped = bases.warped_all(&warp.weights);
-    let loss = matched_loss(&mut matcher, prob, &warped, &warp);
+    let loss = prob
+        .evaluate_warped(&warp, &warped, None, &mut matcher)
+        .total();
     hist.push(HistoryPoint {
         step,
         wall_s: start.elapsed().as_secs_f64(),

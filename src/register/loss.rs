@@ -140,8 +140,19 @@ impl ChamferProblem {
         grad: Option<&mut WarpGrad>,
         matcher: &mut Matcher,
     ) -> LossParts {
-        let warped = self.warped_after(warp);
-        matcher.rematch(self, &warped);
+        self.evaluate_warped(warp, &self.warped_after(warp), grad, matcher)
+    }
+
+    /// [`evaluate_matched`](Self::evaluate_matched) of `warp` whose after points the caller
+    /// has already moved (`warped`, to the bit what [`warped_after`](Self::warped_after) gives).
+    pub(crate) fn evaluate_warped(
+        &self,
+        warp: &RbfWarp,
+        warped: &[[f64; 3]],
+        grad: Option<&mut WarpGrad>,
+        matcher: &mut Matcher,
+    ) -> LossParts {
+        matcher.rematch(self, warped);
         let (a2b, b2a) = (&matcher.a2b, &matcher.b2a);
         let na = warped.len().max(1) as f64;
         let nb = self.before.len().max(1) as f64;
@@ -228,7 +239,7 @@ fn warm_bound(
 /// The nearest-neighbour pairs of the last iterate, both ways, and the tree over its warped
 /// after points: each iterate's searches start from them ([`warm_bound`]) and its tree is
 /// theirs refitted. A new one (`default`) has none: its first match is a cold one. One
-/// matcher serves one [`ChamferProblem`] (its pairs index that problem's points).
+/// matcher serves one [`ChamferProblem`] (its pairs and tree index that problem's points).
 #[derive(Default)]
 pub(crate) struct Matcher {
     /// Per after point: the nearest before point and the squared distance (`(0, ∞)` beyond
@@ -246,11 +257,11 @@ impl Matcher {
         // The last iterate's tree over the after points, moved with them (a refit, not a
         // build: the warp moves neighbours together).
         let wtree = match self.wtree.take() {
-            Some(mut t) if t.len() == warped.len() => {
+            Some(mut t) => {
                 t.move_to(warped);
                 t
             }
-            _ => local_tree(warped),
+            None => local_tree(warped),
         };
         // Each search starts from the clamp, or from the distance to the point matched at the
         // last iterate where that is nearer (the warp moved the points a little): the same
@@ -269,15 +280,6 @@ impl Matcher {
             warm_bound(&wtree, prob.before[i], self.b2a.get(i), warped, delta)
         });
         (self.a2b, self.b2a, self.wtree) = (a2b, b2a, Some(wtree));
-    }
-
-    /// The mean clamped squared distances of the last match, after → before and before →
-    /// after, m² ([`LossParts`]' first two).
-    pub(crate) fn clamped_means(&self, delta_m2: f64) -> [f64; 2] {
-        let mean = |v: &[(usize, f64)]| {
-            v.iter().map(|m| m.1.min(delta_m2)).sum::<f64>() / v.len().max(1) as f64
-        };
-        [mean(&self.a2b), mean(&self.b2a)]
     }
 }
 

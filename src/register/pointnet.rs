@@ -203,7 +203,7 @@ impl PointNet {
         }
     }
 
-    #[cfg(test)]
+    /// The forward pass over `input`, into a new tape.
     fn forward_tape(&self, input: &[[f64; 3]]) -> Tape {
         let mut tape = Tape::default();
         self.forward_into(input, &mut tape);
@@ -250,9 +250,7 @@ impl PointNet {
 
     /// The network output for `input` (normalised points).
     pub fn forward(&self, input: &[[f64; 3]]) -> Vec<f64> {
-        let mut tape = Tape::default();
-        self.forward_into(input, &mut tape);
-        tape.fc_acts.pop().unwrap_or_default()
+        self.forward_tape(input).fc_acts.pop().unwrap_or_default()
     }
 
     #[cfg(test)]
