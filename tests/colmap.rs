@@ -773,11 +773,14 @@ fn bad_text() {
 #[test]
 fn dangling_observations_are_counted_not_refused() {
     let d = copy_model(&maupertuis());
-    // Drop the first point: keypoints that named it now dangle, as in a filtered export.
+    // Drop the first point: keypoints that named it now dangle, as in a filtered export
+    // (which states its new count, as COLMAP's writers do).
     edit_text(&d.path().join("points3D.txt"), |s| {
         let mut lines: Vec<&str> = s.split('\n').collect();
         lines.remove(3);
-        lines.join("\n")
+        lines
+            .join("\n")
+            .replace("# Number of points: 1039,", "# Number of points: 1038,")
     });
     let model = colmap::read_model(d.path()).unwrap();
     assert_eq!(model.points.len(), 1038);
@@ -959,6 +962,42 @@ fn pose_reader_gives_the_models_images_and_refuses_the_same() {
 /// declares more), by the loader and the streaming reader, not blamed on the track in
 /// `points3D.txt` that names a lost image; a model folder without its points is refused by
 /// `io::open` as a model, not read as a folder of text tiles.
+/// A `points3D.txt` cut short (mid-line, or at a line's end) holds fewer points than its
+/// header declares: refused by the loader and the streaming reader, naming the file and both
+/// counts, rather than read as a smaller cloud whose lost points would come out as
+/// disappeared. The cut mid-line leaves a last line that parses (a point without a track).
+#[test]
+fn a_truncated_points_file_is_refused() {
+    let text = std::fs::read_to_string(lund_txt().join("points3D.txt")).unwrap();
+    let mid = text.len() / 2;
+    let at_line_end = text[..mid].rfind('\n').unwrap() + 1;
+    let mid_line = (at_line_end..text.len())
+        .find(|&i| {
+            // Just past a point's ERROR field: the cut leaves a line that parses.
+            text[at_line_end..i].split_ascii_whitespace().count() == 8 && text.as_bytes()[i] == b' '
+        })
+        .unwrap();
+    let whole_lines = text[..at_line_end]
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .count() as u64;
+    for (cut, held) in [(at_line_end, whole_lines), (mid_line, whole_lines + 1)] {
+        let d = copy_model(&lund_txt());
+        std::fs::write(d.path().join("points3D.txt"), &text[..cut]).unwrap();
+        let want = format!("{held} points where its header (line 3) declares 1655");
+        assert_model_fails(d.path(), "points3D.txt", "truncated", &want);
+        let e = stream_all(d.path(), 100).unwrap_err().to_string();
+        assert!(e.contains("points3D.txt") && e.contains(&want), "{e}");
+    }
+    // The whole file, and one declaring fewer than it holds, read.
+    let d = copy_model(&lund_txt());
+    assert_eq!(stream_all(d.path(), 100).unwrap().1.xyz.len(), 1655);
+    edit_text(&d.path().join("points3D.txt"), |s| {
+        s.replace("# Number of points: 1655,", "# Number of points: 1000,")
+    });
+    assert_eq!(colmap::read_model(d.path()).unwrap().points.len(), 1655);
+}
+
 #[test]
 fn truncated_images_and_a_model_without_points_are_named() {
     let d = copy_model(&maupertuis());

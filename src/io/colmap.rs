@@ -27,10 +27,12 @@
 //! naming an image that is not in `images` or a keypoint index past that image's keypoints,
 //! non-UTF-8 text and malformed lines. A 2-D observation naming a 3-D point that is not in
 //! `points3D` is *not* an error (COLMAP accepts it, and filtered exports produce it): it is
-//! counted in [`ModelSummary::dangling_observations`]. A `cameras.txt` or `images.txt` holding
-//! fewer records than its header's `# Number of ...: N` comment is truncated and refused as
-//! such (not blamed on the file naming what it lost); `points3D.txt` is not held to its
-//! header's count, which filtered exports leave as it was.
+//! counted in [`ModelSummary::dangling_observations`]. A text file holding fewer records than
+//! its header's `# Number of ...: N` comment is truncated and refused as such (not blamed on
+//! the file naming what it lost): a `points3D.txt` cut short by a full disk or an interrupted
+//! copy would otherwise be read as a smaller cloud, whose missing points come out as
+//! disappeared. A model filtered on purpose states its new count, as COLMAP's own writers
+//! (and its `read_write_model.py`) do; one that does not is refused with that advice.
 //!
 //! [`ColmapPointReader`] checks the same things for the points it streams (with the image ids
 //! and keypoint counts gathered from `images` when it opens, without keeping the keypoints),
@@ -781,6 +783,7 @@ fn read_points_chunk_text(
     let mut scratch = Vec::new();
     while n < max_points {
         let Some(line) = lines.next_data_line()? else {
+            lines.check_declared(first_index + n as u64, "points")?;
             break;
         };
         let (id, xyz, rgb, error) = parse_point_line(line.text, track).map_err(|m| line.err(m))?;
@@ -1493,17 +1496,19 @@ impl TextLines {
         })
     }
 
-    /// Refuses a file that holds fewer records (`held`, of `what`: "cameras", "images") than
-    /// its header comment declares: COLMAP writes the count, and a file cut at a line's end
-    /// would otherwise be blamed on the file that names what it lost. More than declared is
-    /// accepted, and `points3D.txt` is not checked (filtered exports drop points and keep
-    /// the header; see the module docs).
+    /// Refuses a file that holds fewer records (`held`, of `what`: "cameras", "images",
+    /// "points") than its header comment declares: COLMAP writes the count, and a file cut
+    /// at a line's end would otherwise be read as a smaller model, or blamed on the file
+    /// that names what it lost. More than declared is accepted (see the module docs).
     fn check_declared(&self, held: u64, what: &str) -> Result<(), IoError> {
         match self.declared {
             Some((line, n)) if held < n => Err(IoError::Truncated {
                 path: self.path.clone(),
                 at: Location::Line(self.no),
-                what: format!("{held} {what} where its header (line {line}) declares {n}"),
+                what: format!(
+                    "{held} {what} where its header (line {line}) declares {n}; if {what} were \
+                     removed on purpose, write their new count there"
+                ),
             }),
             _ => Ok(()),
         }
@@ -1897,6 +1902,7 @@ fn read_points_text(path: &Path, images: &ImageTable) -> Result<Vec<Point3D>, Io
             track: track.clone(),
         });
     }
+    lines.check_declared(points.len() as u64, "points")?;
     Ok(points)
 }
 
