@@ -23,9 +23,11 @@
 //!
 //! # Units
 //!
-//! All lengths of a [`Grid`] are in the CRS's horizontal unit (metres for metric CRSs);
-//! [`Grid::unit_m`] is the number of metres per unit and the constructors take metres. The
-//! neighbourhood radii of the later stages are in metres ([`neighbourhood_radii`]).
+//! All lengths of a [`Grid`] are in the unit of the positions it cuts; [`Grid::unit_m`] is the
+//! number of metres per unit and the constructors take metres. The store's positions are in
+//! metres whatever the CRS's unit ([`crate::store::UnitScale`]), so a store's grid has
+//! `unit_m` 1 (a store of an older citydiff with another is refused). The neighbourhood radii
+//! of the later stages are in metres ([`neighbourhood_radii`]).
 //!
 //! # Order
 //!

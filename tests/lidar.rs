@@ -299,30 +299,8 @@ fn planted_changes_on_real_lidar_are_found() {
         "{}",
         planted.demolished.len()
     );
-    let config = dir.join("fast.toml");
-    std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
     let out = dir.join("run");
-    let path = |p: PathBuf| p.to_string_lossy().into_owned();
-    let res = Command::new(env!("CARGO_BIN_EXE_citydiff"))
-        .args([
-            "--config".to_string(),
-            path(config),
-            "detect".into(),
-            "--before".into(),
-            path(dir.join("before.laz")),
-            "--after".into(),
-            path(dir.join("after.laz")),
-            "--out".into(),
-            path(out.clone()),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        res.status.success(),
-        "detect: {:?}\n{}",
-        res.status.code(),
-        String::from_utf8_lossy(&res.stderr)
-    );
+    detect_fast(&dir.join("before.laz"), &dir.join("after.laz"), &out);
     let report = std::fs::read_to_string(out.join("report.json")).unwrap();
     assert!(
         report.contains("no cameras"),
@@ -387,4 +365,151 @@ fn planted_changes_on_real_lidar_are_found() {
         false_pos * 10 <= total,
         "{false_pos} of {total} flagged points are false"
     );
+}
+
+/// Runs `citydiff detect` with the fast registration on two inputs into `out`.
+fn detect_fast(before: &Path, after: &Path, out: &Path) {
+    let config = out.with_extension("toml");
+    std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
+    let res = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .arg("--config")
+        .arg(&config)
+        .arg("detect")
+        .arg("--before")
+        .arg(before)
+        .arg("--after")
+        .arg(after)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(
+        res.status.success(),
+        "detect: {:?}\n{}",
+        res.status.code(),
+        String::from_utf8_lossy(&res.stderr)
+    );
+}
+
+/// Every distance and threshold is in metres whatever the CRS's unit: ingest converts the
+/// positions to metres and the outputs convert them back. The Autzen BMX pair (two real
+/// airborne epochs; x and y in metres, z in US survey feet) gives the changes the same pair
+/// gives with z in metres, and the pair in a CRS in international feet those of the pair in
+/// metres: the same points, labels, responses and regions (the region areas in m²), at the
+/// same places in each run's own units. (The metre twins hold the products ingest forms, so
+/// both runs compare the same bits.) Before the conversion, the z-in-feet run flagged 267
+/// points in 27 regions, the z-in-metres run 85 in 7.
+#[test]
+fn the_crs_unit_does_not_change_the_changes() {
+    use citydiff::crs::US_SURVEY_FOOT_M;
+    use citydiff::io::ply;
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/las");
+    let read = |name: &str| io::read_all(&fx.join(name), &io::ReadOptions::default()).unwrap();
+    let (info, _) = read("autzen-bmx-2010.las");
+    let crs = info.crs.expect("the fixture has a CRS");
+    assert!(
+        (crs.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-15,
+        "{crs:?}"
+    );
+    let epochs = [read("autzen-bmx-2010.las").1, read("autzen-bmx-2023.las").1];
+    let scaled = |c: &Cloud, s: [f64; 3], divide: bool| {
+        let mut c = c.clone();
+        for p in &mut c.xyz {
+            for k in 0..3 {
+                p[k] = if divide { p[k] / s[k] } else { p[k] * s[k] };
+            }
+        }
+        c
+    };
+    let ft = 0.3048;
+    let z_ft = [1.0, 1.0, US_SURVEY_FOOT_M];
+    // Metres, from the file's own heights in feet.
+    let metres: Vec<Cloud> = epochs.iter().map(|c| scaled(c, z_ft, false)).collect();
+    let in_feet: Vec<Cloud> = metres.iter().map(|c| scaled(c, [ft; 3], true)).collect();
+    let cases: [(&str, &[Cloud], [f64; 3], &str); 2] = [
+        ("EPSG:2991+6360", &epochs, z_ft, "EPSG:2991+5703"),
+        ("EPSG:2994", &in_feet, [ft; 3], "EPSG:2993"),
+    ];
+    let tmp = tempfile::tempdir().unwrap();
+    for (k, (crs_units, clouds, unit_m, crs_metres)) in cases.into_iter().enumerate() {
+        let write = |name: &str, c: &Cloud, crs: &str| {
+            let path = tmp.path().join(format!("{k}-{name}.ply"));
+            let props = ply::default_properties(&c.schema());
+            ply::write_ply(&path, c, &props, &[format!("crs {crs}")]).unwrap();
+            path
+        };
+        let mut runs = Vec::new();
+        for (tag, crs, clouds) in [
+            ("units", crs_units, clouds.to_vec()),
+            (
+                "metres",
+                crs_metres,
+                clouds.iter().map(|c| scaled(c, unit_m, false)).collect(),
+            ),
+        ] {
+            let (b, a) = (
+                write(&format!("{tag}-before"), &clouds[0], crs),
+                write(&format!("{tag}-after"), &clouds[1], crs),
+            );
+            let out = tmp.path().join(format!("{k}-{tag}"));
+            detect_fast(&b, &a, &out);
+            let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
+            let report: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+            runs.push((changes, report));
+        }
+        let ((u, ru), (m, rm)) = (&runs[0], &runs[1]);
+        eprintln!(
+            "case {crs_units}: {} and {} changed points, {} regions",
+            u.points.len(),
+            m.points.len(),
+            ru["regions"].as_array().unwrap().len()
+        );
+        assert!(
+            m.points.len() > 20,
+            "case {k}: {} changed points",
+            m.points.len()
+        );
+        assert_eq!(u.points.len(), m.points.len(), "case {crs_units}");
+        for (p, q) in u.points.iter().zip(&m.points) {
+            assert_eq!(
+                (
+                    p.epoch,
+                    p.point_id,
+                    p.change,
+                    p.region,
+                    p.response_m.to_bits()
+                ),
+                (
+                    q.epoch,
+                    q.point_id,
+                    q.change,
+                    q.region,
+                    q.response_m.to_bits()
+                ),
+                "case {crs_units}"
+            );
+            for ((got, m), unit) in p.xyz.iter().zip(q.xyz).zip(unit_m) {
+                let want = m / unit;
+                assert!(
+                    (got - want).abs() <= 1e-9 * want.abs().max(1.0),
+                    "{p:?} {q:?}"
+                );
+            }
+        }
+        let regions = |r: &serde_json::Value| r["regions"].as_array().unwrap().clone();
+        let (gu, gm) = (regions(ru), regions(rm));
+        assert_eq!(gu.len(), gm.len());
+        for (a, b) in gu.iter().zip(&gm) {
+            assert_eq!(
+                a["area_m2"], b["area_m2"],
+                "case {crs_units}: areas in m² either way"
+            );
+            let (za, zb) = (a["z_min"].as_f64().unwrap(), b["z_min"].as_f64().unwrap());
+            assert!(
+                (za - zb / unit_m[2]).abs() <= 1e-9 * za.abs().max(1.0),
+                "{za} {zb}"
+            );
+        }
+    }
 }

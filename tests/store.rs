@@ -1177,3 +1177,63 @@ fn colmap_points_without_poses_are_ingested_with_a_warning() {
         .is_empty());
     assert_eq!(r.epochs[0].core_points, 1655);
 }
+
+/// A store of an input in feet holds metres ([`citydiff::store::UnitScale`]): the Autzen BMX
+/// epoch (x and y in metres, z in US survey feet) is stored with z in metres, the manifest
+/// records the units, and the input's extent is reported in its own units. A store without
+/// that record (written before positions were converted) is refused, naming the file and
+/// how to rebuild it.
+#[test]
+fn a_store_holds_metres_and_refuses_one_in_feet() {
+    use citydiff::crs::US_SURVEY_FOOT_M;
+    let src = fixture("las").join("autzen-bmx-2010.las");
+    let input = io::read_all(&src, &Default::default()).unwrap().1;
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let report = ingest(&src, &src, &IngestOptions::new(&s), &|_| {}).unwrap();
+    let store = Store::open(&s).unwrap();
+    let units = store.units();
+    let [h, _, v] = units.metres_per_unit;
+    // (The file's WKT gives the foot to 15 digits.)
+    assert!(
+        h == 1.0 && (v - US_SURVEY_FOOT_M).abs() < 1e-14,
+        "{units:?}"
+    );
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &t in store.tiles() {
+        let v = store.tile(Epoch::Before, t).unwrap();
+        for i in v.core_range() {
+            lo = lo.min(v.position(i)[2]);
+            hi = hi.max(v.position(i)[2]);
+        }
+    }
+    let (zl, zh) = input
+        .xyz
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+            (l.min(p[2]), h.max(p[2]))
+        });
+    for (got, feet) in [(lo, zl), (hi, zh)] {
+        assert!(
+            (got - feet * US_SURVEY_FOOT_M).abs() < 1e-3,
+            "{got} m for {feet} ftUS"
+        );
+    }
+    let b = report.epochs[0].bounds.unwrap();
+    assert!(
+        (b.min[2] - zl).abs() < 1e-2 && (b.max[2] - zh).abs() < 1e-2,
+        "{b:?}"
+    );
+
+    let manifest = s.join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    assert!(m["metres_per_unit"].is_array(), "{}", m["metres_per_unit"]);
+    m.as_object_mut().unwrap().remove("metres_per_unit");
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let e = Store::open(&s).unwrap_err().to_string();
+    assert!(
+        e.contains("manifest.json") && e.contains("older citydiff") && e.contains("--force"),
+        "{e}"
+    );
+}

@@ -140,7 +140,8 @@ impl ChangeKind {
 /// One changed point of a result.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ChangePoint {
-    /// World position in the before frame, metres.
+    /// World position in the before frame: metres inside the pipeline, the CRS's units in
+    /// `changes.ply` (see [`crate::store::UnitScale`]).
     pub xyz: [f64; 3],
     pub epoch: Epoch,
     /// COLMAP `POINT3D_ID` or the 0-based input index; must fit in 32 bits to be written.

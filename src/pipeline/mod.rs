@@ -1112,7 +1112,9 @@ pub fn compare_debug(
         ("after", &t.after, &t.core_after, &t.result.after),
     ] {
         let mut c = Cloud::default();
-        c.xyz.clone_from(&cloud.xyz);
+        // In the CRS's units, as the CRS comment says (the stages work in metres).
+        let units = store.units();
+        c.xyz = cloud.xyz.iter().map(|&p| units.to_crs(p)).collect();
         c.point_id.clone_from(&cloud.point_id);
         let field = |name: &str, ty: ScalarType, values: Vec<f64>| ScalarField {
             name: name.into(),

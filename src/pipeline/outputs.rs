@@ -19,11 +19,11 @@ use super::{
 use crate::cloud::{Cloud, ScalarField, ScalarType};
 use crate::config::Config;
 use crate::crs::{Crs, Transformer};
-use crate::eval::ChangeSet;
+use crate::eval::{ChangePoint, ChangeSet};
 use crate::io::las::{write_las_chunks, LasLayerInfo};
 use crate::io::ply::{default_properties, PlyWriter};
 use crate::register::WarpField;
-use crate::store::{Epoch, Store, StoreError};
+use crate::store::{Epoch, Store, StoreError, UnitScale};
 use crate::tiling::TileId;
 
 /// Receives each after tile's warped core points (or the error reading the tile) as
@@ -39,12 +39,16 @@ pub fn write_layers(
     field: &WarpField,
 ) -> Result<Vec<PathBuf>, PipelineError> {
     let mut out = Vec::new();
-    // Both point files stream the layer tile by tile.
+    // Both point files stream the layer tile by tile, in the CRS's units.
+    let units = store.units();
     let ply = dir.join("changes.ply");
     crate::eval::write_changes_ply_with(&ply, layer.points, store.crs(), |sink| {
         layer.for_each_tile(|_, set| {
             for p in &set.points {
-                sink(p)?;
+                sink(&ChangePoint {
+                    xyz: units.to_crs(p.xyz),
+                    ..*p
+                })?;
             }
             Ok(())
         })
@@ -56,14 +60,14 @@ pub fn write_layers(
         bounds: layer.bounds,
         point_ids_sequential: layer.point_ids_sequential,
     };
-    let template = changes_cloud(&ChangeSet::default());
+    let template = changes_cloud(&ChangeSet::default(), units);
     write_las_chunks(
         &las,
         &template,
         info,
         store.crs(),
         &Default::default(),
-        |sink| layer.for_each_tile(|_, set| Ok(sink(&changes_cloud(set))?)),
+        |sink| layer.for_each_tile(|_, set| Ok(sink(&changes_cloud(set, units))?)),
     )?;
     out.push(las);
 
@@ -85,9 +89,9 @@ pub fn write_layers(
     Ok(out)
 }
 
-/// The change set as a cloud for LAS: colour, and extra bytes epoch, change, response, region
-/// and point_id.
-fn changes_cloud(set: &ChangeSet) -> Cloud {
+/// The change set as a cloud for LAS, in the CRS's units: colour, and extra bytes epoch,
+/// change, response, region and point_id.
+fn changes_cloud(set: &ChangeSet, units: UnitScale) -> Cloud {
     let n = set.len();
     let mut c = Cloud::default();
     let mut color = Vec::with_capacity(n);
@@ -103,7 +107,7 @@ fn changes_cloud(set: &ChangeSet) -> Cloud {
         field("region", ScalarType::I32),
     ];
     for p in &set.points {
-        c.push_xyz(p.xyz, p.point_id);
+        c.push_xyz(units.to_crs(p.xyz), p.point_id);
         color.push(p.change.color());
         fields[0].values.push(p.epoch as u8 as f64);
         fields[1].values.push(p.change.code() as f64);
@@ -238,6 +242,12 @@ pub fn write_registered(
         let mut cloud = view.to_cloud_range(view.core_range());
         field.apply_all(&mut cloud.xyz);
         on_tile(id, Ok(&cloud.xyz));
+        let units = store.units();
+        if !units.is_metres() {
+            for p in &mut cloud.xyz {
+                *p = units.to_crs(*p);
+            }
+        }
         if writer.is_none() {
             let mut comments =
                 vec!["citydiff: the after epoch warped onto the before epoch".into()];

@@ -60,7 +60,9 @@ pub struct Region {
     pub change: ChangeKind,
     pub points: usize,
     /// Convex hull of the points' footprints (each point a square of side
-    /// 2 × [`FOOTPRINT_HALF_M`]), counter-clockwise, closed (first = last), CRS units.
+    /// 2 × [`FOOTPRINT_HALF_M`]), counter-clockwise, closed (first = last): metres as
+    /// [`ChangeLayer::build`] gives it, CRS units after [`ChangeLayer::to_crs_units`] (as
+    /// the outputs give it).
     pub footprint: Vec<[f64; 2]>,
     /// Area of the footprint, m².
     pub area_m2: f64,
@@ -552,6 +554,28 @@ impl ChangeLayer {
         Ok(layer)
     }
 
+    /// Converts the regions and the bounds from the store's metres to the CRS's units
+    /// ([`crate::store::UnitScale`]), as the outputs give them; areas stay in m². The points
+    /// [`for_each_tile`](Self::for_each_tile) gives stay in metres (the writers convert them).
+    pub fn to_crs_units(&mut self, units: crate::store::UnitScale) {
+        if units.is_metres() {
+            return;
+        }
+        let [h, _, v] = units.metres_per_unit;
+        for r in &mut self.regions {
+            for q in &mut r.footprint {
+                *q = [q[0] / h, q[1] / h];
+            }
+            r.z_min /= v;
+            r.z_max /= v;
+            r.centroid = units.to_crs(r.centroid);
+        }
+        if let Some(b) = self.bounds.as_mut() {
+            b.min = units.to_crs(b.min);
+            b.max = units.to_crs(b.max);
+        }
+    }
+
     /// For each tile, the tiles whose points may link to its own (their bounds grown by the
     /// link distance meet), ascending.
     fn partners(&self, store: &Store) -> Vec<Vec<usize>> {
@@ -722,7 +746,8 @@ pub fn stitch(
     let (layer, side) = rayon::join(
         || -> Result<_, PipelineError> {
             // (Without a CRS, the report's warning says where changes.geojson lies.)
-            let layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
+            let mut layer = ChangeLayer::build(store, run, &compared, cfg.pipeline.region_link_m)?;
+            layer.to_crs_units(store.units());
             let written = outputs::write_layers(store, root, &layer, &field)?;
             Ok((layer, written))
         },

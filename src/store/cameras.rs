@@ -397,13 +397,26 @@ pub fn tile_cameras(
 /// convergence between the two projections is accounted for.
 pub fn reproject_images(images: &mut [ImagePose], from: &Crs, to: &Crs) -> Result<(), CrsError> {
     let t = Transformer::new(from, to)?;
+    move_images(images, |pts| t.transform(pts))
+}
+
+/// Each image's pose carried through `map` (a change of coordinates applied to points in
+/// place): its centre and the points one unit along its x and z axes are mapped, and the
+/// axes taken again from them (z orthogonalised against x). A similarity (a conformal
+/// projection over an image's metre, a change of unit) keeps every projection; an axis
+/// scaled on its own (heights in feet over a grid in metres) keeps the centre and bends the
+/// axes by what it does to their directions.
+pub fn move_images<E>(
+    images: &mut [ImagePose],
+    mut map: impl FnMut(&mut [[f64; 3]]) -> Result<(), E>,
+) -> Result<(), E> {
     for image in images.iter_mut() {
         let pose = image.pose;
         let c = pose.center();
         let right = pose.world_from_cam([1.0, 0.0, 0.0]);
         let ahead = pose.world_from_cam([0.0, 0.0, 1.0]);
         let mut pts = [c, right, ahead];
-        t.transform(&mut pts)?;
+        map(&mut pts)?;
         let c2 = Vector3::from(pts[0]);
         let x = (Vector3::from(pts[1]) - c2).normalize();
         let z0 = Vector3::from(pts[2]) - c2;

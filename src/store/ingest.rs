@@ -59,11 +59,11 @@ use rayon::prelude::*;
 use serde::Serialize;
 use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
-use super::cameras::{index_images, reproject_images, tile_cameras, CAMERAS_EXT};
+use super::cameras::{index_images, move_images, reproject_images, tile_cameras, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
-    MANIFEST,
+    UnitScale, MANIFEST,
 };
 use crate::cloud::{Aabb, Cloud, Schema, NO_IMAGE, TRACK_SAMPLE};
 use crate::config::Config;
@@ -148,7 +148,7 @@ impl Snap {
 
 /// z extent of a tile above which `f32` offsets lose the 0.25 mm bound.
 const MAX_Z_EXTENT: f64 = 4096.0;
-/// Largest |z| ingest takes, CRS units (10,000 km in metres).
+/// Largest |z| ingest takes, metres (10,000 km).
 const MAX_ABS_Z: f64 = 1e7;
 
 /// What ingest is asked to do.
@@ -186,7 +186,7 @@ pub struct IngestOptions {
     /// brings within range of a tile is listed (the registration's margin,
     /// [`RegisterConfig::reach_m`](crate::config::RegisterConfig::reach_m)).
     pub after_camera_pad_m: f64,
-    /// Step of the position grid, CRS units (`tiling.position_step`); 0 = automatic
+    /// Step of the position grid, metres (`tiling.position_step`); 0 = automatic
     /// ([`Grid::position_steps_per_unit`]).
     pub position_step: f64,
     /// Caps the block pool below what the budget gives, bytes (to leave room for other work,
@@ -294,7 +294,7 @@ pub struct EpochReport {
     pub cameras: usize,
     pub images: usize,
     pub dropped_attributes: Vec<String>,
-    /// xy extent of the input, `None` when empty.
+    /// Extent of the input, CRS units, `None` when empty.
     pub bounds: Option<Aabb>,
 }
 
@@ -429,8 +429,9 @@ pub fn ingest(
         "stage started"
     );
     let inputs = open_inputs(before, after, opts)?;
-    let unit_m = inputs.crs.as_ref().map_or(1.0, |c| c.horizontal_unit_m);
-    let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, unit_m)?;
+    // Positions are converted to metres as they are read (see [`UnitScale`]): the grid is
+    // in metres whatever the CRS's unit.
+    let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?;
     grid.validate_reaches(&opts.radii, opts.tile_reach_m)?;
     refuse_inputs_in_store(&inputs.readers, &store)?;
 
@@ -740,6 +741,7 @@ fn build(
         notes,
     } = inputs;
     let crs = crs.as_ref();
+    let units = UnitScale::of_crs(crs);
     let threads = rayon::current_num_threads().max(1) as u64;
     let budget = opts.memory_budget_bytes;
     let bpp = readers
@@ -776,7 +778,14 @@ fn build(
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
         let keep = opts.keep_tracks && info.schema.track_images;
-        let count = stream_epoch(reader, epoch, grid, &mut stagers, chunk_points, progress)?;
+        let count = stream_epoch(
+            reader,
+            epoch,
+            (grid, units),
+            &mut stagers,
+            chunk_points,
+            progress,
+        )?;
         keep_tracks[k] = keep;
         if k + 1 < epochs_in {
             // A tile that owns points of this epoch is in the store whatever the next epoch
@@ -929,7 +938,7 @@ fn build(
                 epoch,
                 &info.path,
                 (reprojected[k].as_ref(), crs),
-                grid,
+                (grid, units),
                 epoch_boxes,
                 opts.camera_range_m,
                 &mut tiles,
@@ -975,7 +984,10 @@ fn build(
             cameras: cameras.as_ref().map_or(0, |c| c.cameras),
             images: cameras.as_ref().map_or(0, |c| c.images),
             dropped_attributes: dropped_attrs.clone(),
-            bounds: (!bounds.is_empty()).then_some(bounds),
+            bounds: (!bounds.is_empty()).then(|| Aabb {
+                min: units.to_crs(bounds.min),
+                max: units.to_crs(bounds.max),
+            }),
         });
         epochs.push(EpochManifest {
             epoch,
@@ -1022,19 +1034,15 @@ fn build(
     }
     if crs.is_none() {
         warnings.push("the inputs have no CRS: the store's coordinates are the inputs' own".into());
-    } else if let Some(c) = crs {
-        if (c.horizontal_unit_m - 1.0).abs() > 1e-12 {
-            warnings.push(format!(
-                "the CRS unit is {} m: the grid was scaled to it, positions stay in CRS units",
-                c.horizontal_unit_m
-            ));
-        }
-        if (c.vertical_unit_m - c.horizontal_unit_m).abs() > 1e-12 {
-            warnings.push(format!(
-                "z is in units of {} m, x and y in units of {} m",
-                c.vertical_unit_m, c.horizontal_unit_m
-            ));
-        }
+    }
+    let units = UnitScale::of_crs(crs);
+    if !units.is_metres() {
+        let [h, _, v] = units.metres_per_unit;
+        tracing::info!(
+            horizontal_m = h,
+            vertical_m = v,
+            "positions converted to metres for the comparison (the outputs are in the CRS's units)"
+        );
     }
     let manifest = Manifest {
         format_version: FORMAT_VERSION,
@@ -1046,6 +1054,10 @@ fn build(
         after_camera_pad_m: opts.after_camera_pad_m,
         epochs,
         warnings: warnings.clone(),
+        metres_per_unit: (!units.is_metres()).then(|| {
+            let [h, _, v] = units.metres_per_unit;
+            [h, v]
+        }),
     };
     let json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| StoreError::io("serialise the manifest for", tmp, std::io::Error::other(e)))?;
@@ -1099,7 +1111,7 @@ fn store_cameras(
     epoch: Epoch,
     model_dir: &Path,
     (from, to): (Option<&Crs>, Option<&Crs>),
-    grid: &Grid,
+    (grid, units): (&Grid, UnitScale),
     boxes: &BTreeMap<TileId, Aabb>,
     range_m: f64,
     tiles: &mut [TileEntry],
@@ -1108,6 +1120,13 @@ fn store_cameras(
     let (cameras, mut poses) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
     if let (Some(from), Some(to)) = (from, to) {
         reproject_images(&mut poses, from, to).map_err(|e| input(e.into()))?;
+    }
+    if !units.is_metres() {
+        move_images(&mut poses, |pts| {
+            pts.iter_mut().for_each(|p| *p = units.to_metres(*p));
+            Ok::<(), std::convert::Infallible>(())
+        })
+        .unwrap_or_else(|never| match never {});
     }
     let ni = poses.len();
     let index = index_images(&cameras, &poses, grid, boxes, range_m);
@@ -1139,11 +1158,11 @@ fn store_cameras(
 /// Reads one epoch on a reader thread and stages its points with one placer per stager
 /// (this thread runs the first); returns the count. Every placer sees every chunk and stages
 /// the copies that go to its own tiles ([`part_of`]), so each tile gets its records in input
-/// order from one thread.
+/// order from one thread. Positions are converted to metres (`units`) before they are placed.
 fn stream_epoch(
     reader: Box<dyn PointReader>,
     epoch: Epoch,
-    grid: &Grid,
+    (grid, units): (&Grid, UnitScale),
     stagers: &mut [Stager],
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
@@ -1172,6 +1191,11 @@ fn stream_epoch(
                     .read_chunk(&mut buf.cloud, chunk_points)
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
+                        if !units.is_metres() {
+                            for p in &mut buf.cloud.xyz {
+                                *p = units.to_metres(*p);
+                            }
+                        }
                         buf.place(grid, epoch, schema_r, path_r, first_index)?;
                         Ok(n)
                     });

@@ -47,6 +47,9 @@ pub struct StoreSummary {
     pub format_version: u32,
     pub created_by: String,
     pub crs: Option<String>,
+    /// Metres per CRS unit (horizontal, vertical) by which the positions were converted to
+    /// metres; `None` for a metric CRS or none ([`super::UnitScale`]).
+    pub metres_per_unit: Option<[f64; 2]>,
     pub grid: Grid,
     pub epochs: Vec<EpochSummary>,
     /// Every tile, Morton order.
@@ -128,6 +131,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
         format_version: m.format_version,
         created_by: m.created_by.clone(),
         crs: m.crs_name.clone(),
+        metres_per_unit: m.metres_per_unit,
         grid: *store.grid(),
         epochs,
         tiles,
@@ -149,6 +153,12 @@ impl fmt::Display for StoreSummary {
             self.created_by
         )?;
         writeln!(f, "crs        {}", self.crs.as_deref().unwrap_or("none"))?;
+        if let Some([h, v]) = self.metres_per_unit {
+            writeln!(
+                f,
+                "units      positions in metres: x and y times {h} m, z times {v} m per CRS unit"
+            )?;
+        }
         writeln!(
             f,
             "grid       {} m tiles, {} m buffer, origin ({}, {}), {} tiles, {:.1} MiB",
@@ -241,7 +251,7 @@ pub struct DensityMap {
     pub path: PathBuf,
     pub width_px: u32,
     pub height_px: u32,
-    /// Ground size of a pixel, CRS units.
+    /// Ground size of a pixel, metres.
     pub pixel_size: f64,
     /// The most core points of one epoch in one pixel.
     pub max_count: u32,

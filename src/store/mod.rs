@@ -250,6 +250,60 @@ pub struct Manifest {
     pub epochs: Vec<EpochManifest>,
     /// What ingest warned about (also in its report).
     pub warnings: Vec<String>,
+    /// Metres per CRS unit of the horizontal and the vertical axes, by which ingest scaled
+    /// the positions ([`UnitScale`]); absent where both are 1 (a metric CRS, or none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub metres_per_unit: Option<[f64; 2]>,
+}
+
+/// How the store's positions relate to the CRS's coordinates. Every distance, radius and
+/// threshold of the configuration is in metres, so ingest converts positions to metres
+/// (x and y times the CRS's horizontal unit, z times its vertical unit: a State Plane CRS in
+/// feet, or NAVD88 heights in US survey feet over a metric grid) and every stage works in
+/// metres; the outputs convert back to the CRS's units ([`UnitScale::to_crs`]). For a metric
+/// CRS, or none, both are the identity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UnitScale {
+    /// Metres per CRS unit along x, y and z.
+    pub metres_per_unit: [f64; 3],
+}
+
+impl UnitScale {
+    /// Positions already in metres.
+    pub const METRES: UnitScale = UnitScale {
+        metres_per_unit: [1.0; 3],
+    };
+
+    /// The scale of positions in `crs` (metres where there is none).
+    pub fn of_crs(crs: Option<&Crs>) -> UnitScale {
+        crs.map_or(Self::METRES, |c| {
+            Self::from_units(c.horizontal_unit_m, c.vertical_unit_m)
+        })
+    }
+
+    /// Metres per horizontal and per vertical unit.
+    pub fn from_units(horizontal_m: f64, vertical_m: f64) -> UnitScale {
+        UnitScale {
+            metres_per_unit: [horizontal_m, horizontal_m, vertical_m],
+        }
+    }
+
+    /// Whether positions are in metres already (nothing to convert).
+    pub fn is_metres(&self) -> bool {
+        self.metres_per_unit == [1.0; 3]
+    }
+
+    /// A position in CRS units, in metres.
+    pub fn to_metres(&self, p: [f64; 3]) -> [f64; 3] {
+        let m = self.metres_per_unit;
+        [p[0] * m[0], p[1] * m[1], p[2] * m[2]]
+    }
+
+    /// A position in metres (the store's), in CRS units.
+    pub fn to_crs(&self, p: [f64; 3]) -> [f64; 3] {
+        let m = self.metres_per_unit;
+        [p[0] / m[0], p[1] / m[1], p[2] / m[2]]
+    }
 }
 
 /// One epoch of the manifest.
@@ -286,7 +340,7 @@ pub struct TileEntry {
     pub core_count: u64,
     /// Points copied from neighbours.
     pub buffer_count: u64,
-    /// The core rectangle in x, y (CRS units); z spans this epoch's points in the tile.
+    /// The core rectangle in x, y (metres); z spans this epoch's points in the tile.
     pub core_bounds: Aabb,
     /// The buffered rectangle in x, y; z as `core_bounds`.
     pub buffered_bounds: Aabb,
@@ -328,6 +382,8 @@ pub struct Store {
     dir: PathBuf,
     manifest: Manifest,
     crs: Option<Crs>,
+    /// How positions (metres) relate to the CRS's units.
+    units: UnitScale,
     /// Union of both epochs' tiles, Morton order.
     tiles: Vec<TileId>,
     /// Per epoch: tile -> index into the epoch's `tiles`.
@@ -425,6 +481,30 @@ impl Store {
             None => None,
             Some(s) => Some(Crs::parse(s).map_err(|e| corrupt(format!("crs: {e}")))?),
         };
+        let units = match manifest.metres_per_unit {
+            Some([h, v]) if [h, v].iter().all(|u| u.is_finite() && *u > 0.0) => {
+                UnitScale::from_units(h, v)
+            }
+            Some(u) => return Err(corrupt(format!("metres_per_unit {u:?} is not positive"))),
+            None => UnitScale::METRES,
+        };
+        // Before positions were converted to metres, ingest kept them in CRS units (and
+        // scaled the grid instead), so that thresholds in metres were applied to feet.
+        let stale = match &crs {
+            Some(c) => {
+                manifest.metres_per_unit.is_none() && !UnitScale::of_crs(Some(c)).is_metres()
+            }
+            None => false,
+        } || manifest.grid.unit_m != 1.0;
+        if stale {
+            return Err(StoreError::Manifest {
+                path: path.clone(),
+                msg: "its positions are in the CRS's units, not metres (a store of an older \
+                      citydiff, which compared feet against thresholds in metres)"
+                    .into(),
+                fix: fix_text(dir, Some(&manifest)),
+            });
+        }
         if manifest.epochs.len() != 2
             || manifest.epochs[0].epoch != Epoch::Before
             || manifest.epochs[1].epoch != Epoch::After
@@ -501,6 +581,7 @@ impl Store {
             dir: dir.to_path_buf(),
             manifest,
             crs,
+            units,
             tiles,
             entries,
             manifest_digest,
@@ -533,6 +614,11 @@ impl Store {
     /// The CRS of every position, `None` when the inputs had none.
     pub fn crs(&self) -> Option<&Crs> {
         self.crs.as_ref()
+    }
+
+    /// How the store's positions, in metres, convert to the CRS's units (for the outputs).
+    pub fn units(&self) -> UnitScale {
+        self.units
     }
 
     /// Every tile of the store (both epochs have all of them), in Morton order.
@@ -824,18 +910,18 @@ impl TileView {
         self.header.columns
     }
 
-    /// The position origin, CRS units: the core's min corner in x, y; the floor of the lowest
+    /// The position origin, metres ([`UnitScale`]): the core's min corner in x, y; the floor of the lowest
     /// point in z.
     pub fn origin(&self) -> [f64; 3] {
         self.header.origin
     }
 
-    /// Positions relative to [`TileView::origin`], CRS units.
+    /// Positions relative to [`TileView::origin`], metres.
     pub fn positions_local(&self) -> &[[f32; 3]] {
         bytemuck::try_cast_slice(self.column(Column::Position)).unwrap_or(&[])
     }
 
-    /// World position of point `i`, CRS units.
+    /// World position of point `i`, metres (the CRS's coordinates converted, [`UnitScale`]).
     ///
     /// # Panics
     /// If `i >= self.len()`.
