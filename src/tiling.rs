@@ -93,7 +93,7 @@ pub enum TilingError {
         name: String,
     },
     #[error(
-        "a buffered tile of {extent} CRS units is too large for millimetre positions in 32-bit floats \
+        "a buffered tile of {extent} m is too large for millimetre positions in 32-bit floats \
          (at most {MAX_BUFFERED_EXTENT}): lower tiling.tile_size_m (ingest: --tile-size-m)"
     )]
     TooLarge { extent: f64 },

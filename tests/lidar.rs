@@ -497,19 +497,58 @@ fn the_crs_unit_does_not_change_the_changes() {
                 );
             }
         }
+        // `got` in units is `metres` converted, to within `tol` (relative, at least 1).
+        let close = |got: f64, metres: f64, unit: f64, tol: f64| {
+            let want = metres / unit;
+            assert!(
+                (got - want).abs() <= tol * want.abs().max(1.0),
+                "case {crs_units}: {got} for {metres} m at {unit} m a unit"
+            );
+        };
         let regions = |r: &serde_json::Value| r["regions"].as_array().unwrap().clone();
         let (gu, gm) = (regions(ru), regions(rm));
         assert_eq!(gu.len(), gm.len());
+        let num = |v: &serde_json::Value| v.as_f64().unwrap();
         for (a, b) in gu.iter().zip(&gm) {
             assert_eq!(
                 a["area_m2"], b["area_m2"],
                 "case {crs_units}: areas in m² either way"
             );
-            let (za, zb) = (a["z_min"].as_f64().unwrap(), b["z_min"].as_f64().unwrap());
-            assert!(
-                (za - zb / unit_m[2]).abs() <= 1e-9 * za.abs().max(1.0),
-                "{za} {zb}"
+            for key in ["z_min", "z_max"] {
+                close(num(&a[key]), num(&b[key]), unit_m[2], 1e-9);
+            }
+            for (d, unit) in unit_m.iter().enumerate() {
+                close(num(&a["centroid"][d]), num(&b["centroid"][d]), *unit, 1e-9);
+            }
+            let (fa, fb) = (
+                a["footprint"].as_array().unwrap(),
+                b["footprint"].as_array().unwrap(),
             );
+            assert_eq!(fa.len(), fb.len());
+            for (qa, qb) in fa.iter().zip(fb) {
+                for d in 0..2 {
+                    close(num(&qa[d]), num(&qb[d]), unit_m[d], 1e-9);
+                }
+            }
+        }
+        // The LAS points (on the LAS grid of each run's units) and the registered cloud.
+        for (file, tol) in [("changes.las", 1e-6), ("after_registered.ply", 1e-12)] {
+            let read = |tag: &str| {
+                let path = tmp.path().join(format!("{k}-{tag}")).join(file);
+                io::read_all(&path, &io::ReadOptions::default()).unwrap().1
+            };
+            let (cu, cm) = (read("units"), read("metres"));
+            assert!(
+                cm.len() > 20 && cu.len() == cm.len(),
+                "{file}: {} {}",
+                cu.len(),
+                cm.len()
+            );
+            for (p, q) in cu.xyz.iter().zip(&cm.xyz) {
+                for d in 0..3 {
+                    close(p[d], q[d], unit_m[d], tol);
+                }
+            }
         }
     }
 }

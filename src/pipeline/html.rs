@@ -32,7 +32,7 @@ pub struct Maps {
     pub after: Vec<u8>,
     pub changes: Vec<u8>,
     pub warp: Vec<u8>,
-    /// World bounds of the maps and metres per pixel.
+    /// World bounds of the maps, CRS units (as the region table's), and metres per pixel.
     pub bounds: Aabb,
     pub m_per_px: f64,
     /// Mean displacement of the field over the tiles, metres (x, y, z).
@@ -329,7 +329,10 @@ pub fn render_maps(
         changes: changes.png().map_err(err)?,
         warp: warp.png().map_err(err)?,
         m_per_px: before.m_per_px,
-        bounds,
+        bounds: Aabb {
+            min: store.units().to_crs(bounds.min),
+            max: store.units().to_crs(bounds.max),
+        },
         max_displacement_m: max_d,
         mean_displacement_m: mean,
         arrow_scale: scale,

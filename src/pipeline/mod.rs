@@ -1315,6 +1315,12 @@ pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
             .iter()
             .filter_map(|t| t.point_bounds)
             .fold(crate::cloud::Aabb::empty(), |acc, x| acc.union(&x));
+        // In the CRS's units, as the inputs give them (the store holds metres).
+        let (lo, hi) = (
+            store.units().to_crs(bounds.min),
+            store.units().to_crs(bounds.max),
+        );
+        let bounds = crate::cloud::Aabb { min: lo, max: hi };
         format!(
             "x {:.1}..{:.1}, y {:.1}..{:.1}",
             bounds.min[0], bounds.max[0], bounds.min[1], bounds.max[1]

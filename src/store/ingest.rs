@@ -965,7 +965,7 @@ fn build(
             if let Some(b) = t.point_bounds {
                 if b.max[2] - b.min[2] > MAX_Z_EXTENT {
                     warnings.push(format!(
-                        "tile {} of the {epoch} epoch spans {:.0} units in z: positions there are coarser than 0.25 mm",
+                        "tile {} of the {epoch} epoch spans {:.0} m in z: positions there are coarser than 0.25 mm",
                         t.id,
                         b.max[2] - b.min[2]
                     ));
@@ -1054,10 +1054,7 @@ fn build(
         after_camera_pad_m: opts.after_camera_pad_m,
         epochs,
         warnings: warnings.clone(),
-        metres_per_unit: (!units.is_metres()).then(|| {
-            let [h, _, v] = units.metres_per_unit;
-            [h, v]
-        }),
+        metres_per_unit: Some([units.metres_per_unit[0], units.metres_per_unit[2]]),
     };
     let json = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| StoreError::io("serialise the manifest for", tmp, std::io::Error::other(e)))?;
@@ -1329,7 +1326,7 @@ impl Chunk {
             // the store's 32-bit offsets would turn it into infinity).
             if !(p[2].abs() <= MAX_ABS_Z) {
                 return Err(refuse(format!(
-                    "z {:.3e} lies beyond ±{MAX_ABS_Z:e} units: no point of a city does",
+                    "z {:.3e} lies beyond ±{MAX_ABS_Z:e} m: no point of a city does",
                     p[2]
                 )));
             }

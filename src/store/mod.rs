@@ -251,7 +251,8 @@ pub struct Manifest {
     /// What ingest warned about (also in its report).
     pub warnings: Vec<String>,
     /// Metres per CRS unit of the horizontal and the vertical axes, by which ingest scaled
-    /// the positions ([`UnitScale`]); absent where both are 1 (a metric CRS, or none).
+    /// the positions ([`UnitScale`]); absent in stores of citydiff before it converted them,
+    /// which kept CRS units (those are opened only where their CRS is metric).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub metres_per_unit: Option<[f64; 2]>,
 }
@@ -489,13 +490,11 @@ impl Store {
             None => UnitScale::METRES,
         };
         // Before positions were converted to metres, ingest kept them in CRS units (and
-        // scaled the grid instead), so that thresholds in metres were applied to feet.
-        let stale = match &crs {
-            Some(c) => {
-                manifest.metres_per_unit.is_none() && !UnitScale::of_crs(Some(c)).is_metres()
-            }
-            None => false,
-        } || manifest.grid.unit_m != 1.0;
+        // scaled the grid instead), so that thresholds in metres were applied to feet. The
+        // record says what ingest used (the CRS's text may not carry a vertical unit that a
+        // file's GeoTIFF keys gave); without it only a metric store opens.
+        let stale = manifest.grid.unit_m != 1.0
+            || (manifest.metres_per_unit.is_none() && !UnitScale::of_crs(crs.as_ref()).is_metres());
         if stale {
             return Err(StoreError::Manifest {
                 path: path.clone(),
