@@ -616,6 +616,17 @@ impl RegisterConfig {
 }
 
 impl CompareConfig {
+    /// The ground's steepest rise, metres per metre: the tangent of `ground_max_tilt_deg`
+    /// (infinite, no limit, at 90 degrees or more). The ground classifier lowers its surface
+    /// where it rises faster over twice `ground_window_m` ([`crate::compare::ground`]).
+    pub fn ground_max_slope(&self) -> f64 {
+        if self.ground_max_tilt_deg < 90.0 {
+            self.ground_max_tilt_deg.to_radians().tan()
+        } else {
+            f64::INFINITY
+        }
+    }
+
     /// Whether the field-of-view check runs its occlusion test (it needs ground removal:
     /// the ground would block every low line of sight).
     pub fn occlusion_on(&self) -> bool {
@@ -781,7 +792,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
     ("compare.ground_window_m", "half-width of the ground opening window, metres (wider objects stay)"),
     ("compare.ground_height_m", "largest height of a ground point above the ground surface, metres"),
-    ("compare.ground_max_tilt_deg", "largest tilt of a ground point's normal from vertical, degrees; 90 = off"),
+    ("compare.ground_max_tilt_deg", "largest tilt of a ground point's normal from vertical, and of the ground surface (over twice ground_window_m), degrees; 90 = off"),
     ("compare.tau_ss_mode", "\"percentile\": tau_ss_percentile of the whole epoch's track lengths (default; robust to image spacing) or \"fixed\": tau_ss (the paper)"),
     ("compare.tau_ss_percentile", "percentile of the track-length histogram used as tau_ss, 0-100"),
     ("compare.stable_density_radius_m", "radius of the density test replacing track lengths (LiDAR), metres"),

@@ -9,9 +9,15 @@
 //!    `(2r+1)^2`-cell window, empty cells ignored): anything narrower than the window
 //!    (vehicles, barriers, poles, people) vanishes from the surface, while a planar slope is
 //!    kept exactly (erosion lowers a ramp by the same amount that dilation raises it again);
-//! 3. smooths the opened surface by a least-squares plane over the `3x3` cell neighbourhood,
+//! 3. limits the opened surface's slope: each cell takes at most the height of any opened
+//!    cell within `slope_reach_m`, plus `max_slope` times their distance (a grey-scale
+//!    erosion by a cone). Terrain no steeper than `max_slope` is kept exactly; a flat roof
+//!    wider than the window whose surroundings hold no lower point (a data gap, a demolished
+//!    neighbour, an airborne scan's roofs beside a street) would otherwise pass the opening
+//!    as ground, and is lowered to the ground it stands on;
+//! 4. smooths that surface by a least-squares plane over the `3x3` cell neighbourhood,
 //!    evaluated at the point (so the surface is continuous across cell edges);
-//! 4. labels a point ground when it lies at most `height_m` above that surface.
+//! 5. labels a point ground when it lies at most `height_m` above that surface.
 //!
 //! The height threshold (0.25 m by default) lies below the sills of vehicles (~0.3 m) and
 //! the feet of barriers sit on the ground only over their first centimetres, so their lower
@@ -35,6 +41,10 @@ pub struct GroundParams {
     pub window_m: f64,
     /// Largest height above the fitted surface of a ground point, metres.
     pub height_m: f64,
+    /// Steepest rise of the ground, metres per metre (infinite: no limit).
+    pub max_slope: f64,
+    /// How far the slope limit looks for lower ground, metres (0: no limit).
+    pub slope_reach_m: f64,
 }
 
 impl Default for GroundParams {
@@ -43,6 +53,8 @@ impl Default for GroundParams {
             cell_m: 1.0,
             window_m: 5.0,
             height_m: 0.25,
+            max_slope: 50f64.to_radians().tan(),
+            slope_reach_m: 10.0,
         }
     }
 }
@@ -68,6 +80,59 @@ pub fn classify_ground_heights(
             None => (false, f32::NAN),
         })
         .unzip()
+}
+
+/// The opened surface with its slope limited ([`GroundParams::max_slope`] over
+/// [`GroundParams::slope_reach_m`]): each occupied cell takes the least, over the opened cells
+/// within the reach (itself included), of their height plus the slope times their distance
+/// (centre to centre). Where the terrain is no steeper than the slope the surface is
+/// unchanged, bit for bit.
+fn limit_slope(opened: Cells, cells: &[[i64; 2]], params: &GroundParams) -> Cells {
+    let reach = (params.slope_reach_m / params.cell_m.max(1e-3)).floor();
+    if !(params.max_slope.is_finite() && params.max_slope >= 0.0 && reach >= 1.0) {
+        return opened;
+    }
+    let r = reach.min(1024.0) as i64;
+    let rise_per_cell = params.max_slope * params.cell_m;
+    // The disc's offsets, nearest first, with what the slope allows over each.
+    let mut offsets: Vec<(i64, i64, f64)> = Vec::new();
+    for dy in -r..=r {
+        for dx in -r..=r {
+            let d_sq = dx * dx + dy * dy;
+            if d_sq > 0 && d_sq <= r * r {
+                offsets.push((dx, dy, rise_per_cell * (d_sq as f64).sqrt()));
+            }
+        }
+    }
+    offsets.sort_by(|a, b| a.2.total_cmp(&b.2).then((a.1, a.0).cmp(&(b.1, b.0))));
+    // No cell is lower than this: once the rise alone lifts it to a cell's value, no
+    // farther offset can lower that cell (a flat tile stops after a few cells).
+    let lowest = cells
+        .iter()
+        .filter_map(|&c| opened.get(c))
+        .fold(f64::INFINITY, f64::min);
+    let values: Vec<f64> = cells
+        .par_iter()
+        .map(|&[cx, cy]| {
+            let mut v = opened.get([cx, cy]).unwrap_or(f64::INFINITY);
+            for &(dx, dy, rise) in &offsets {
+                if lowest + rise >= v {
+                    break;
+                }
+                let (Some(x), Some(y)) = (cx.checked_add(dx), cy.checked_add(dy)) else {
+                    continue;
+                };
+                if let Some(z) = opened.get([x, y]) {
+                    // (A non-finite height never lowers the surface.)
+                    if z + rise < v {
+                        v = z + rise;
+                    }
+                }
+            }
+            v
+        })
+        .collect();
+    opened.like(cells, values)
 }
 
 /// Second test of the ground candidates: a candidate stays ground only if its PCA normal
@@ -357,6 +422,7 @@ impl GroundSurface {
                 opened.set(c, v.min(m));
             }
         }
+        let opened = limit_slope(opened, &cells, params);
         // Each occupied cell's plane, fitted once for all the points in it.
         let planes: Vec<Plane> = cells
             .par_iter()
@@ -580,5 +646,84 @@ mod tests {
                 .map(f64::to_bits),
             Some(5.0f64.to_bits())
         );
+    }
+
+    /// A strip of flat roof 12 m up and 4 m from a street, with a data gap around it (what
+    /// an airborne scan leaves of a block demolished with nothing scanned in its place):
+    /// the opening alone takes the roof, whose window holds no lower point, for ground; the
+    /// slope limit lowers the surface there to the street's plus the slope over the
+    /// distance, so the roof is not ground. The street stays ground, a ramp keeps its surface
+    /// bit for bit, and without the limit the roof is ground. (A roof
+    /// farther from lower ground than its height over the slope, 10 m here, stays ground:
+    /// the limit cannot tell it from a plateau.)
+    #[test]
+    fn a_roof_beside_a_data_gap_is_not_ground() {
+        let mut pts = Vec::new();
+        let (mut roof, mut street) = (Vec::new(), Vec::new());
+        for i in 0..120 {
+            for j in 0..120 {
+                let (x, y) = (370_000.0 + i as f64 * 0.5, 143_000.0 + j as f64 * 0.5);
+                let (u, v) = (x - 370_000.0, y - 143_000.0);
+                if u < 20.0 {
+                    // The street, z 15.
+                    street.push(pts.len());
+                    pts.push([x, y, 15.0]);
+                } else if u < 24.0 {
+                    // Nothing scanned between the street and the roof.
+                } else if u < 28.0 && v < 40.0 {
+                    // A 4 x 40 m roof, 12 m up; beyond it nothing.
+                    roof.push(pts.len());
+                    pts.push([x, y, 27.0]);
+                }
+            }
+        }
+        let limited = classify_ground(&pts, &GroundParams::default());
+        let plain = classify_ground(
+            &pts,
+            &GroundParams {
+                max_slope: f64::INFINITY,
+                ..GroundParams::default()
+            },
+        );
+        let share = |flags: &[bool], of: &[usize]| {
+            of.iter().filter(|&&i| flags[i]).count() as f64 / of.len() as f64
+        };
+        assert!(
+            share(&plain, &roof) > 0.9,
+            "without the limit the roof is ground"
+        );
+        assert_eq!(share(&limited, &roof), 0.0, "the roof is not ground");
+        assert!(
+            share(&limited, &street) > 0.99,
+            "{}",
+            share(&limited, &street)
+        );
+
+        // A 40 x 40 m plane rising at 15 degrees: the same surface, bit for bit, and ground.
+        let slope = 15f64.to_radians().tan();
+        let ramp: Vec<[f64; 3]> = (0..80 * 80)
+            .map(|k| {
+                let (u, v) = ((k % 80) as f64 * 0.5, (k / 80) as f64 * 0.5);
+                [370_000.0 + u, 143_000.0 + v, 15.0 + slope * u]
+            })
+            .collect();
+        let fit = |max_slope| {
+            let params = GroundParams {
+                max_slope,
+                ..GroundParams::default()
+            };
+            GroundSurface::fit(&ramp, &params).heights(&ramp)
+        };
+        let (with, without) = (fit(GroundParams::default().max_slope), fit(f64::INFINITY));
+        assert!(with
+            .iter()
+            .zip(&without)
+            .all(|(a, b)| a.map(f64::to_bits) == b.map(f64::to_bits)));
+        // (The opening lowers a slope within a window of the data's edge.)
+        let flags = classify_ground(&ramp, &GroundParams::default());
+        let inner = |p: &[f64; 3]| (6.0..34.0).contains(&(p[0] - 370_000.0));
+        let mut inner_ground = ramp.iter().zip(&flags).filter(|(p, _)| inner(p));
+        assert!(inner_ground.clone().count() > 3000);
+        assert!(inner_ground.all(|(_, &g)| g));
     }
 }

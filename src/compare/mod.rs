@@ -844,6 +844,8 @@ fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGro
                 cell_m: cfg.ground_cell_m,
                 window_m: cfg.ground_window_m,
                 height_m: cfg.ground_height_m,
+                max_slope: cfg.ground_max_slope(),
+                slope_reach_m: 2.0 * cfg.ground_window_m,
             },
         );
         if cfg.ground_max_tilt_deg < 90.0 {
