@@ -341,7 +341,9 @@ fn ingest_refuses_a_crs_the_store_cannot_record() {
     let (code, err) = ingest(&no_crs, &no_crs, &["--crs", "EPSG:5773"]);
     assert_eq!(code, Some(2), "{err}");
     assert!(
-        err.contains("bare.ply") && err.contains("vertical CRS only"),
+        err.contains("bare.ply")
+            && err.contains("given by --crs")
+            && err.contains("vertical CRS only"),
         "{err}"
     );
     // A finite but absurd z (beyond what the store's offsets hold) is refused at ingest,

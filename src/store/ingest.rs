@@ -493,11 +493,15 @@ fn open_inputs(before: &Path, after: &Path, opts: &IngestOptions) -> Result<Open
     // opens, or points moved by a guess. Refused here, naming the input.
     for (epoch, path, c) in [(Epoch::Before, before, &cb), (Epoch::After, after, &ca)] {
         let Some(c) = c else { continue };
+        // `--crs` fills in a CRS for inputs without one: name it where it is the one given.
+        let source = match &opts.crs {
+            Some(given) if c.same_as(given) => {
+                format!("given by --crs (input.crs) for {}", path.display())
+            }
+            _ => format!("read from {}", path.display()),
+        };
         let refuse = |why: String| StoreError::Crs {
-            msg: format!(
-                "the {epoch} epoch's CRS ({c}, read from {}) {why}",
-                path.display()
-            ),
+            msg: format!("the {epoch} epoch's CRS ({c}, {source}) {why}"),
         };
         if c.kind == CrsKind::Vertical {
             return Err(refuse(
