@@ -183,6 +183,11 @@ pub struct CompareConfig {
     pub normal_max_variation: f64,
     /// Remove ground points before comparing.
     pub remove_ground: bool,
+    /// Where an epoch's points carry an ASPRS classification with ground (class 2) in it
+    /// (classified LiDAR), its ground is that class instead of the geometric classifier's.
+    /// Off by default: a classification calls earthworks (the Autzen BMX track's mounds)
+    /// ground, which the geometric classifier leaves to be compared.
+    pub ground_from_class: bool,
     /// Radius of the isolated-point test, metres.
     pub isolated_radius_m: f64,
     /// Changed neighbours needed within `isolated_radius_m` to keep a changed point.
@@ -551,6 +556,7 @@ impl Default for CompareConfig {
             normal_k: 10,
             normal_max_variation: 0.1,
             remove_ground: true,
+            ground_from_class: false,
             isolated_radius_m: 2.0,
             isolated_min_neighbors: 3,
             isolated_spacing_factor: 1.0,
@@ -763,6 +769,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
         "surface variation above which a point has no normal (foliage, clutter); 0.34 = never",
     ),
     ("compare.remove_ground", "remove ground points before comparing"),
+    ("compare.ground_from_class", "where an epoch is classified with ground in it (ASPRS class 2, classified LiDAR), take its ground from that class instead of the geometric classifier (off: earthworks are class 2 too)"),
     ("compare.isolated_radius_m", "radius of the isolated-point test, metres"),
     ("compare.isolated_min_neighbors", "changed neighbours needed within isolated_radius_m"),
     (

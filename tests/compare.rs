@@ -228,7 +228,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
     };
     let whole_min: [Option<u32>; 2] = [before, after].map(|e| {
         let mut h = Vec::new();
-        add_density_histogram(&e.cloud, &vec![true; e.cloud.len()], cfg, &mut h);
+        add_density_histogram(&e.cloud, &vec![true; e.cloud.len()], cfg, None, &mut h);
         min_neighbors(&h)
     });
     let whole = compare_clouds(
@@ -236,6 +236,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
             stable: EpochStable {
                 tau_ss: None,
                 min_neighbors: whole_min[0],
+                ground_class: None,
             },
             ..traversal(before, None)
         },
@@ -243,6 +244,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
             stable: EpochStable {
                 tau_ss: None,
                 min_neighbors: whole_min[1],
+                ground_class: None,
             },
             ..traversal(after, None)
         },
@@ -296,7 +298,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
     let tiled_min: [Option<u32>; 2] = [0, 1].map(|e| {
         let mut h = Vec::new();
         for t in &tiles {
-            add_density_histogram(&t[e].cloud, &t[e].core, cfg, &mut h);
+            add_density_histogram(&t[e].cloud, &t[e].core, cfg, None, &mut h);
         }
         min_neighbors(&h)
     });
@@ -306,7 +308,13 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
         let differs = tiles.iter().any(|t| {
             (0..2).any(|k| {
                 let mut h = Vec::new();
-                add_density_histogram(&t[k].cloud, &vec![true; t[k].cloud.len()], cfg, &mut h);
+                add_density_histogram(
+                    &t[k].cloud,
+                    &vec![true; t[k].cloud.len()],
+                    cfg,
+                    None,
+                    &mut h,
+                );
                 min_neighbors(&h) != tiled_min[k]
             })
         });
@@ -326,6 +334,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
             stable: EpochStable {
                 tau_ss: None,
                 min_neighbors: tiled_min[k],
+                ground_class: None,
             },
         });
         let r = compare_clouds(&tb, &ta, cfg).unwrap();

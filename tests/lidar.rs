@@ -299,78 +299,100 @@ fn planted_changes_on_real_lidar_are_found() {
         "{}",
         planted.demolished.len()
     );
-    let out = dir.join("run");
-    detect_fast(&dir.join("before.laz"), &dir.join("after.laz"), &out);
-    let report = std::fs::read_to_string(out.join("report.json")).unwrap();
-    assert!(
-        report.contains("no cameras"),
-        "the report warns of the skipped FOV check"
-    );
-    assert!(
-        report.contains("local density"),
-        "the report names the stable subset used"
-    );
+    // The geometric ground classifier (the default), and the input's own ASPRS classes.
+    for (tag, extra) in [
+        ("run", ""),
+        ("run-class", "[compare]\nground_from_class = true\n"),
+    ] {
+        let out = dir.join(tag);
+        detect_fast_with(&dir.join("before.laz"), &dir.join("after.laz"), &out, extra);
+        let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+        assert_eq!(
+            report.contains("ground from the input's classification"),
+            !extra.is_empty(),
+            "{tag}: the report says where the ground came from"
+        );
+        let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+        assert!(
+            report.contains("no cameras"),
+            "the report warns of the skipped FOV check"
+        );
+        assert!(
+            report.contains("local density"),
+            "the report names the stable subset used"
+        );
 
-    let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
-    let flagged = |epoch: Epoch, kind: ChangeKind| -> BTreeSet<u64> {
-        changes
-            .points
-            .iter()
-            .filter(|p| p.epoch == epoch && p.change == kind)
-            .map(|p| p.point_id)
-            .collect()
-    };
-    let gone = flagged(Epoch::Before, ChangeKind::Disappeared);
-    let new = flagged(Epoch::After, ChangeKind::Appeared);
-    let recall = |truth: &BTreeSet<u64>, got: &BTreeSet<u64>| {
-        truth.intersection(got).count() as f64 / truth.len().max(1) as f64
-    };
-    let r_building = recall(&planted.demolished, &gone);
-    let r_block = recall(&planted.block, &new);
-    let r_vehicles: Vec<f64> = planted.vehicles.iter().map(|v| recall(v, &new)).collect();
-    // Unchanged points flagged anywhere away from the planted changes.
-    let mut false_pos = 0usize;
-    for p in &changes.points {
-        let planted_here = match p.epoch {
-            Epoch::Before => planted.demolished.contains(&p.point_id),
-            Epoch::After => {
-                planted.block.contains(&p.point_id)
-                    || planted.vehicles.iter().any(|v| v.contains(&p.point_id))
-            }
+        let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
+        let flagged = |epoch: Epoch, kind: ChangeKind| -> BTreeSet<u64> {
+            changes
+                .points
+                .iter()
+                .filter(|p| p.epoch == epoch && p.change == kind)
+                .map(|p| p.point_id)
+                .collect()
         };
-        if !planted_here && !planted.near_change.contains(&cell(p.xyz)) {
-            false_pos += 1;
+        let gone = flagged(Epoch::Before, ChangeKind::Disappeared);
+        let new = flagged(Epoch::After, ChangeKind::Appeared);
+        let recall = |truth: &BTreeSet<u64>, got: &BTreeSet<u64>| {
+            truth.intersection(got).count() as f64 / truth.len().max(1) as f64
+        };
+        let r_building = recall(&planted.demolished, &gone);
+        let r_block = recall(&planted.block, &new);
+        let r_vehicles: Vec<f64> = planted.vehicles.iter().map(|v| recall(v, &new)).collect();
+        // Unchanged points flagged anywhere away from the planted changes.
+        let mut false_pos = 0usize;
+        for p in &changes.points {
+            let planted_here = match p.epoch {
+                Epoch::Before => planted.demolished.contains(&p.point_id),
+                Epoch::After => {
+                    planted.block.contains(&p.point_id)
+                        || planted.vehicles.iter().any(|v| v.contains(&p.point_id))
+                }
+            };
+            if !planted_here && !planted.near_change.contains(&cell(p.xyz)) {
+                false_pos += 1;
+            }
         }
+        let total: usize = changes.points.len();
+        eprintln!(
+            "{tag}: demolished {} pts recall {r_building:.3}; block {} pts recall {r_block:.3}; vehicles {:?}; \
+             flagged {total}, false away from changes {false_pos}",
+            planted.demolished.len(),
+            planted.block.len(),
+            r_vehicles
+        );
+        // Measured (2026-12-18, fast registration): geometric ground: building 0.957, block
+        // 0.939, vehicles 0.84 / 0.75 / 0.89, 151 of 2504 flagged points false (in sparse
+        // canopies and clutter); the input's ground class: 0.955, 0.951, 1.0 / 0.95 / 1.0, 101
+        // of 2544.
+        assert!(
+            r_building >= 0.8,
+            "demolished building recall {r_building:.3}"
+        );
+        assert!(r_block >= 0.8, "new block recall {r_block:.3}");
+        for (k, r) in r_vehicles.iter().enumerate() {
+            assert!(*r >= 0.5, "vehicle {k} recall {r:.3}");
+        }
+        assert!(
+            false_pos * 10 <= total,
+            "{false_pos} of {total} flagged points are false"
+        );
     }
-    let total: usize = changes.points.len();
-    eprintln!(
-        "demolished {} pts recall {r_building:.3}; block {} pts recall {r_block:.3}; vehicles {:?}; \
-         flagged {total}, false away from changes {false_pos}",
-        planted.demolished.len(),
-        planted.block.len(),
-        r_vehicles
-    );
-    // Measured (compare.normal_max_variation 0.1): building 0.92, block 0.95, vehicles
-    // 0.66-0.86, 163 of 2447 flagged points false (in sparse canopies and clutter); without
-    // the surface-variation bound 545 of 2959.
-    assert!(
-        r_building >= 0.8,
-        "demolished building recall {r_building:.3}"
-    );
-    assert!(r_block >= 0.8, "new block recall {r_block:.3}");
-    for (k, r) in r_vehicles.iter().enumerate() {
-        assert!(*r >= 0.5, "vehicle {k} recall {r:.3}");
-    }
-    assert!(
-        false_pos * 10 <= total,
-        "{false_pos} of {total} flagged points are false"
-    );
 }
 
 /// Runs `citydiff detect` with the fast registration on two inputs into `out`.
 fn detect_fast(before: &Path, after: &Path, out: &Path) {
+    detect_fast_with(before, after, out, "");
+}
+
+/// [`detect_fast`] with more configuration (`extra`, TOML after the `[register]` section).
+fn detect_fast_with(before: &Path, after: &Path, out: &Path, extra: &str) {
     let config = out.with_extension("toml");
-    std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
+    std::fs::write(
+        &config,
+        format!("[register]\noptimizer = \"fast\"\n{extra}"),
+    )
+    .unwrap();
     let res = Command::new(env!("CARGO_BIN_EXE_citydiff"))
         .arg("--config")
         .arg(&config)

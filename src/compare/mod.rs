@@ -265,6 +265,22 @@ pub struct EpochStable {
     /// For a cloud without track lengths, the neighbour count (within
     /// `stable_density_radius_m`) a point needs (see [`add_density_histogram`]).
     pub min_neighbors: Option<u32>,
+    /// Whether the epoch's ground is its ASPRS ground class (`ground_from_class`, a
+    /// classified epoch with class 2 in it); `None`: decided from the cloud at hand.
+    pub ground_class: Option<bool>,
+}
+
+/// ASPRS class code of ground points.
+pub const ASPRS_GROUND: u8 = 2;
+
+/// Whether `cloud`'s ground is taken from its classification under `cfg`: it has one, and
+/// ground (class 2) is in it.
+pub fn has_ground_class(cloud: &Cloud, cfg: &CompareConfig) -> bool {
+    cfg.ground_from_class
+        && cloud
+            .classification
+            .as_ref()
+            .is_some_and(|c| c.contains(&ASPRS_GROUND))
 }
 
 /// Points counted after each stage, for one epoch's changes: of the points the call owns
@@ -743,7 +759,13 @@ fn prepare(
         kept_xyz,
         tree,
         height_m,
-    } = non_ground(&t.cloud.xyz, cfg, origin);
+        by_class,
+    } = non_ground(t.cloud, cfg, origin, t.stable.ground_class);
+    if by_class {
+        warnings.push(format!(
+            "{name}: ground from the input's classification (ASPRS class 2; compare.ground_from_class)"
+        ));
+    }
     let normals = NormalCache::new(kept.len(), cfg.normal_k, cfg.normal_max_variation);
     let (stable, tau_ss) = if !cfg.dual_threshold {
         ((0..kept.len()).collect(), None)
@@ -827,11 +849,26 @@ struct NonGround {
     /// Per kept point, its height above the fitted ground, metres (NaN where unknown or
     /// ground removal is off).
     height_m: Vec<f32>,
+    /// Whether the ground is the cloud's ASPRS ground class.
+    by_class: bool,
 }
 
 /// Ground removal (all points kept when it is off): the grid classifier, then the normal
 /// refinement.
-fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGround {
+/// The points that take part: all but the ground. The ground is the classifier's
+/// ([`ground`]), or, for an epoch whose ground comes from its classification (`ground_class`,
+/// else [`has_ground_class`] of `cloud`), its class-2 points; the classifier's surface still
+/// gives every point its height above the ground.
+fn non_ground(
+    cloud: &Cloud,
+    cfg: &CompareConfig,
+    origin: [f64; 3],
+    ground_class: Option<bool>,
+) -> NonGround {
+    let xyz = &cloud.xyz[..];
+    let by_class = cfg.remove_ground
+        && ground_class.unwrap_or_else(|| has_ground_class(cloud, cfg))
+        && cloud.classification.is_some();
     let mut ground = vec![false; xyz.len()];
     let mut heights = Vec::new();
     // The normal refinement's tree over every point; the tree over the kept ones is cut from
@@ -848,7 +885,9 @@ fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGro
                 slope_reach_m: 2.0 * cfg.ground_window_m,
             },
         );
-        if cfg.ground_max_tilt_deg < 90.0 {
+        if let (true, Some(class)) = (by_class, cloud.classification.as_deref()) {
+            ground = class.iter().map(|&c| c == ASPRS_GROUND).collect();
+        } else if cfg.ground_max_tilt_deg < 90.0 {
             let tree = all_tree.insert(LocalTree::new(xyz, origin));
             ground::refine_by_normals(
                 xyz,
@@ -875,6 +914,7 @@ fn non_ground(xyz: &[[f64; 3]], cfg: &CompareConfig, origin: [f64; 3]) -> NonGro
         kept_xyz,
         tree,
         height_m,
+        by_class,
     }
 }
 
@@ -895,6 +935,7 @@ pub fn add_density_histogram(
     cloud: &Cloud,
     core: &[bool],
     cfg: &CompareConfig,
+    ground_class: Option<bool>,
     hist: &mut Vec<u64>,
 ) {
     let Some(origin) = local_origin(cloud) else {
@@ -905,7 +946,7 @@ pub fn add_density_histogram(
         kept_xyz,
         tree,
         ..
-    } = non_ground(&cloud.xyz, cfg, origin);
+    } = non_ground(cloud, cfg, origin, ground_class);
     let core_kept: Vec<[f64; 3]> = kept
         .iter()
         .zip(&kept_xyz)

@@ -868,6 +868,31 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     use crate::config::TauSsMode;
     let c = &cfg.compare;
     let mut out = [EpochStable::default(); 2];
+    // Ground from the classification for the whole epoch or not at all: every tile has the
+    // column (ingest keeps it where the input has one) and some core point is ground.
+    for epoch in Epoch::ALL {
+        let mut any = false;
+        let mut all_classified = c.ground_from_class;
+        for &id in store.tiles() {
+            if !all_classified || any {
+                break;
+            }
+            if store.tile_entry(epoch, id).is_none() {
+                continue;
+            }
+            match store.tile(epoch, id) {
+                Ok(view) => match view.classification() {
+                    Some(class) => {
+                        any = class[view.core_range()].contains(&crate::compare::ASPRS_GROUND)
+                    }
+                    None => all_classified = false,
+                },
+                // Fails in its own comparison (reported there).
+                Err(_) => continue,
+            }
+        }
+        out[epoch.index()].ground_class = Some(all_classified && any);
+    }
     if !c.dual_threshold {
         return out;
     }
@@ -915,7 +940,7 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
                     let core: Vec<bool> = (0..view.len())
                         .map(|i| view.membership_of(i).is_core())
                         .collect();
-                    add_density_histogram(&cloud, &core, c, &mut h);
+                    add_density_histogram(&cloud, &core, c, out[e].ground_class, &mut h);
                 }
                 h
             })
