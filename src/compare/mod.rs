@@ -866,9 +866,10 @@ fn non_ground(
     ground_class: Option<bool>,
 ) -> NonGround {
     let xyz = &cloud.xyz[..];
-    let by_class = cfg.remove_ground
-        && ground_class.unwrap_or_else(|| has_ground_class(cloud, cfg))
-        && cloud.classification.is_some();
+    // The classes that give the ground, where they do.
+    let classes = cloud.classification.as_deref().filter(|_| {
+        cfg.remove_ground && ground_class.unwrap_or_else(|| has_ground_class(cloud, cfg))
+    });
     let mut ground = vec![false; xyz.len()];
     let mut heights = Vec::new();
     // The normal refinement's tree over every point; the tree over the kept ones is cut from
@@ -885,7 +886,7 @@ fn non_ground(
                 slope_reach_m: 2.0 * cfg.ground_window_m,
             },
         );
-        if let (true, Some(class)) = (by_class, cloud.classification.as_deref()) {
+        if let Some(class) = classes {
             ground = class.iter().map(|&c| c == ASPRS_GROUND).collect();
         } else if cfg.ground_max_tilt_deg < 90.0 {
             let tree = all_tree.insert(LocalTree::new(xyz, origin));
@@ -914,7 +915,7 @@ fn non_ground(
         kept_xyz,
         tree,
         height_m,
-        by_class,
+        by_class: classes.is_some(),
     }
 }
 

@@ -329,10 +329,7 @@ pub fn render_maps(
         changes: changes.png().map_err(err)?,
         warp: warp.png().map_err(err)?,
         m_per_px: before.m_per_px,
-        bounds: Aabb {
-            min: store.units().to_crs(bounds.min),
-            max: store.units().to_crs(bounds.max),
-        },
+        bounds: store.units().box_to_crs(&bounds),
         max_displacement_m: max_d,
         mean_displacement_m: mean,
         arrow_scale: scale,

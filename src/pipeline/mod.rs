@@ -868,30 +868,24 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     use crate::config::TauSsMode;
     let c = &cfg.compare;
     let mut out = [EpochStable::default(); 2];
-    // Ground from the classification for the whole epoch or not at all: every tile has the
-    // column (ingest keeps it where the input has one) and some core point is ground.
+    // Ground from the classification for the whole epoch or not at all: the epoch has the
+    // column (every tile of it, as ingest keeps it) and some core point is ground. A tile
+    // that cannot be read fails in its own comparison (reported there).
     for epoch in Epoch::ALL {
-        let mut any = false;
-        let mut all_classified = c.ground_from_class;
-        for &id in store.tiles() {
-            if !all_classified || any {
-                break;
-            }
-            if store.tile_entry(epoch, id).is_none() {
-                continue;
-            }
-            match store.tile(epoch, id) {
-                Ok(view) => match view.classification() {
-                    Some(class) => {
-                        any = class[view.core_range()].contains(&crate::compare::ASPRS_GROUND)
-                    }
-                    None => all_classified = false,
-                },
-                // Fails in its own comparison (reported there).
-                Err(_) => continue,
-            }
-        }
-        out[epoch.index()].ground_class = Some(all_classified && any);
+        let classified = c.ground_from_class
+            && store.manifest().epochs[epoch.index()]
+                .columns
+                .classification;
+        let any_ground = |id: TileId| {
+            store.tile_entry(epoch, id).is_some()
+                && store.tile(epoch, id).is_ok_and(|view| {
+                    view.classification().is_some_and(|class| {
+                        class[view.core_range()].contains(&crate::compare::ASPRS_GROUND)
+                    })
+                })
+        };
+        out[epoch.index()].ground_class =
+            Some(classified && store.tiles().iter().any(|&id| any_ground(id)));
     }
     if !c.dual_threshold {
         return out;
@@ -1138,8 +1132,8 @@ pub fn compare_debug(
     ] {
         let mut c = Cloud::default();
         // In the CRS's units, as the CRS comment says (the stages work in metres).
-        let units = store.units();
-        c.xyz = cloud.xyz.iter().map(|&p| units.to_crs(p)).collect();
+        c.xyz.clone_from(&cloud.xyz);
+        store.units().all_to_crs(&mut c.xyz);
         c.point_id.clone_from(&cloud.point_id);
         let field = |name: &str, ty: ScalarType, values: Vec<f64>| ScalarField {
             name: name.into(),
@@ -1341,11 +1335,7 @@ pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
             .filter_map(|t| t.point_bounds)
             .fold(crate::cloud::Aabb::empty(), |acc, x| acc.union(&x));
         // In the CRS's units, as the inputs give them (the store holds metres).
-        let (lo, hi) = (
-            store.units().to_crs(bounds.min),
-            store.units().to_crs(bounds.max),
-        );
-        let bounds = crate::cloud::Aabb { min: lo, max: hi };
+        let bounds = store.units().box_to_crs(&bounds);
         format!(
             "x {:.1}..{:.1}, y {:.1}..{:.1}",
             bounds.min[0], bounds.max[0], bounds.min[1], bounds.max[1]

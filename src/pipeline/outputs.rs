@@ -242,12 +242,7 @@ pub fn write_registered(
         let mut cloud = view.to_cloud_range(view.core_range());
         field.apply_all(&mut cloud.xyz);
         on_tile(id, Ok(&cloud.xyz));
-        let units = store.units();
-        if !units.is_metres() {
-            for p in &mut cloud.xyz {
-                *p = units.to_crs(*p);
-            }
-        }
+        store.units().all_to_crs(&mut cloud.xyz);
         if writer.is_none() {
             let mut comments =
                 vec!["citydiff: the after epoch warped onto the before epoch".into()];

@@ -570,10 +570,7 @@ impl ChangeLayer {
             r.z_max /= v;
             r.centroid = units.to_crs(r.centroid);
         }
-        if let Some(b) = self.bounds.as_mut() {
-            b.min = units.to_crs(b.min);
-            b.max = units.to_crs(b.max);
-        }
+        self.bounds = self.bounds.map(|b| units.box_to_crs(&b));
     }
 
     /// For each tile, the tiles whose points may link to its own (their bounds grown by the

@@ -988,10 +988,7 @@ fn build(
             cameras: cameras.as_ref().map_or(0, |c| c.cameras),
             images: cameras.as_ref().map_or(0, |c| c.images),
             dropped_attributes: dropped_attrs.clone(),
-            bounds: (!bounds.is_empty()).then(|| Aabb {
-                min: units.to_crs(bounds.min),
-                max: units.to_crs(bounds.max),
-            }),
+            bounds: (!bounds.is_empty()).then(|| units.box_to_crs(&bounds)),
         });
         epochs.push(EpochManifest {
             epoch,
@@ -1039,7 +1036,6 @@ fn build(
     if crs.is_none() {
         warnings.push("the inputs have no CRS: the store's coordinates are the inputs' own".into());
     }
-    let units = UnitScale::of_crs(crs);
     if !units.is_metres() {
         let [h, _, v] = units.metres_per_unit;
         tracing::info!(
@@ -1124,7 +1120,7 @@ fn store_cameras(
     }
     if !units.is_metres() {
         move_images(&mut poses, |pts| {
-            pts.iter_mut().for_each(|p| *p = units.to_metres(*p));
+            units.all_to_metres(pts);
             Ok::<(), std::convert::Infallible>(())
         })
         .unwrap_or_else(|never| match never {});
@@ -1192,11 +1188,7 @@ fn stream_epoch(
                     .read_chunk(&mut buf.cloud, chunk_points)
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
-                        if !units.is_metres() {
-                            for p in &mut buf.cloud.xyz {
-                                *p = units.to_metres(*p);
-                            }
-                        }
+                        units.all_to_metres(&mut buf.cloud.xyz);
                         buf.place(grid, epoch, schema_r, path_r, first_index)?;
                         Ok(n)
                     });

@@ -131,7 +131,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
         format_version: m.format_version,
         created_by: m.created_by.clone(),
         crs: m.crs_name.clone(),
-        metres_per_unit: m.metres_per_unit,
+        metres_per_unit: m.metres_per_unit.filter(|u| *u != [1.0, 1.0]),
         grid: *store.grid(),
         epochs,
         tiles,

@@ -305,6 +305,28 @@ impl UnitScale {
         let m = self.metres_per_unit;
         [p[0] / m[0], p[1] / m[1], p[2] / m[2]]
     }
+
+    /// Every position of `xyz`, in CRS units, converted to metres in place.
+    pub fn all_to_metres(&self, xyz: &mut [[f64; 3]]) {
+        if !self.is_metres() {
+            xyz.iter_mut().for_each(|p| *p = self.to_metres(*p));
+        }
+    }
+
+    /// Every position of `xyz`, in metres, converted to CRS units in place.
+    pub fn all_to_crs(&self, xyz: &mut [[f64; 3]]) {
+        if !self.is_metres() {
+            xyz.iter_mut().for_each(|p| *p = self.to_crs(*p));
+        }
+    }
+
+    /// A box in metres, in CRS units (the scale is positive: corners stay corners).
+    pub fn box_to_crs(&self, b: &Aabb) -> Aabb {
+        Aabb {
+            min: self.to_crs(b.min),
+            max: self.to_crs(b.max),
+        }
+    }
 }
 
 /// One epoch of the manifest.
