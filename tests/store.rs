@@ -1229,6 +1229,14 @@ fn a_store_holds_metres_and_refuses_one_in_feet() {
     let mut m: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
     assert!(m["metres_per_unit"].is_array(), "{}", m["metres_per_unit"]);
+    // A damaged record is refused, naming the field.
+    m["metres_per_unit"] = serde_json::json!([0.0, 1.0]);
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let e = Store::open(&s).unwrap_err().to_string();
+    assert!(
+        e.contains("manifest.json") && e.contains("metres_per_unit") && e.contains("not positive"),
+        "{e}"
+    );
     m.as_object_mut().unwrap().remove("metres_per_unit");
     std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
     let e = Store::open(&s).unwrap_err().to_string();
