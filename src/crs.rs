@@ -1127,6 +1127,20 @@ impl Crs {
         gt.to_crs()
     }
 
+    /// This CRS carrying the WKT it was first read from, and that WKT's name, so that a CRS
+    /// rebuilt from its EPSG code (a store's manifest) writes and shows what its input said
+    /// rather than the built-in table's text. Units and codes stay this CRS's; a WKT that does
+    /// not parse or names another EPSG code is ignored.
+    pub fn with_source_wkt(mut self, wkt: &str) -> Crs {
+        if let Ok(source) = Crs::from_wkt(wkt) {
+            if source.epsg.is_some() && source.epsg == self.epsg {
+                self.name = source.name.or(self.name);
+                self.wkt = source.wkt;
+            }
+        }
+        self
+    }
+
     /// The horizontal component's name, code or a short description, for messages.
     pub fn short_name(&self) -> String {
         self.to_string()

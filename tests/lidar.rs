@@ -321,6 +321,30 @@ fn planted_changes_on_real_lidar_are_found() {
             report.contains("local density"),
             "the report names the stable subset used"
         );
+        // The outputs carry the input's own CRS definition and name, not the built-in table's
+        // ("RGF93 v1 / Lambert-93" against the table's older "RGF93 / Lambert-93").
+        let crs_of = |p: &Path| {
+            io::open(p, &io::ReadOptions::default())
+                .unwrap()
+                .info()
+                .crs
+                .clone()
+        };
+        let input_crs = crs_of(&dir.join("before.laz")).expect("the input has a CRS");
+        let las_crs = crs_of(&out.join("changes.las")).expect("changes.las has a CRS");
+        assert!(input_crs.wkt.is_some(), "the fixture's CRS is a WKT");
+        assert_eq!(
+            las_crs.wkt, input_crs.wkt,
+            "changes.las carries the input's WKT"
+        );
+        let json = |name: &str| -> serde_json::Value {
+            serde_json::from_str(&std::fs::read_to_string(out.join(name)).unwrap()).unwrap()
+        };
+        assert_eq!(
+            json("changes.geojson")["crs_projected"],
+            json("report.json")["crs_name"],
+            "the GeoJSON and the report name the CRS alike"
+        );
 
         let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
         let flagged = |epoch: Epoch, kind: ChangeKind| -> BTreeSet<u64> {

@@ -1049,6 +1049,7 @@ fn build(
         created_by: format!("citydiff {}", env!("CARGO_PKG_VERSION")),
         crs: crs.map(crs_text),
         crs_name: crs.map(|c| c.to_string()),
+        crs_wkt: crs.and_then(source_wkt),
         grid: *grid,
         camera_range_m: opts.camera_range_m,
         after_camera_pad_m: opts.after_camera_pad_m,
@@ -1086,6 +1087,12 @@ fn build(
 
 /// A CRS as [`Crs::parse`] reads it back: the EPSG code(s) where known, else the WKT, else
 /// the PROJ.4 string.
+/// The WKT a CRS was read from, where the manifest's `crs` ([`crs_text`]) is its EPSG code
+/// and so does not hold it.
+fn source_wkt(c: &Crs) -> Option<String> {
+    c.epsg.and(c.wkt.clone())
+}
+
 pub(crate) fn crs_text(c: &Crs) -> String {
     match (c.epsg, c.vertical_epsg) {
         (Some(h), Some(v)) => format!("EPSG:{h}+{v}"),

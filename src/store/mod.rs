@@ -239,6 +239,11 @@ pub struct Manifest {
     pub crs: Option<String>,
     /// The CRS as people read it ([`Crs`]'s `Display`).
     pub crs_name: Option<String>,
+    /// The WKT the inputs gave, where `crs` is an EPSG code read from one: the outputs'
+    /// headers (`changes.las`) carry it and its name, as the inputs did, not the built-in
+    /// table's. Absent in stores written before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub crs_wkt: Option<String>,
     pub grid: Grid,
     /// Range of the camera index, metres.
     pub camera_range_m: f64,
@@ -503,6 +508,10 @@ impl Store {
         let crs = match &manifest.crs {
             None => None,
             Some(s) => Some(Crs::parse(s).map_err(|e| corrupt(format!("crs: {e}")))?),
+        };
+        let crs = match (crs, &manifest.crs_wkt) {
+            (Some(c), Some(w)) => Some(c.with_source_wkt(w)),
+            (c, _) => c,
         };
         let units = match manifest.metres_per_unit {
             Some([h, v]) if [h, v].iter().all(|u| u.is_finite() && *u > 0.0) => {
