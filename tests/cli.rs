@@ -681,7 +681,9 @@ fn detect_refuses_epochs_that_share_no_tile() {
         "{err}"
     );
     assert!(err.contains("x 500000.0..500038.0"), "{err}");
-    assert!(!out_dir.join("changes.ply").exists());
+    // The refused run leaves nothing behind (its store, marker and folder are removed), so
+    // the corrected command may take the same --out.
+    assert!(!out_dir.exists(), "the refused run's folder is removed");
     // An empty epoch likewise: refused, naming the epoch and its file.
     let empty = dir.path().join("empty.ply");
     std::fs::write(
@@ -697,7 +699,17 @@ fn detect_refuses_epochs_that_share_no_tile() {
         err.contains("after epoch") && err.contains("empty.ply") && err.contains("no points"),
         "{err}"
     );
-    assert!(!out_dir.join("changes.ply").exists());
+    assert!(!out_dir.exists(), "the refused run's folder is removed");
+    // A folder the user made stays (empty, as it was), and the same command may run again in it.
+    std::fs::create_dir(&out_dir).unwrap();
+    let again = detect(&b, empty.to_str().unwrap(), &out_dir);
+    assert_eq!(again.status.code(), Some(2));
+    assert!(out_dir.is_dir(), "the user's folder stays");
+    assert_eq!(
+        std::fs::read_dir(&out_dir).unwrap().count(),
+        0,
+        "and holds nothing of the run"
+    );
 }
 
 #[test]

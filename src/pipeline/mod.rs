@@ -1728,23 +1728,28 @@ pub fn detect(
     let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let out_existed = opts.out.exists();
     let new_run = check_run_dir(opts, cfg)?;
-    // A new run that could not read its inputs, or whose store (ingested by hand) is not of
-    // them, leaves nothing of its own behind (ingest removes its own folder): not its
-    // marker, which would refuse the corrected command as "a run of other inputs", nor the
-    // folder it made.
+    let run = RunDir::new(&opts.out);
+    let mut timings = Vec::new();
+    let t = Instant::now();
+    let store_dir = run.store();
+    let ingesting = !store_dir.join(crate::store::MANIFEST).is_file();
+    // A new run refused for its inputs (unreadable, empty, sharing no tile, or not those of
+    // a store ingested by hand) leaves nothing of its own behind: not its marker, which
+    // would refuse the corrected command as "a run of other inputs", nor the store it
+    // ingested itself (ingest removes its own folder when it fails), nor the folder it made.
+    // A store it did not ingest stays, as does a resumed run.
     let abandon = || {
         if new_run {
+            if ingesting {
+                let _ = std::fs::remove_dir_all(&store_dir);
+            }
             let _ = std::fs::remove_file(opts.out.join(RUN_MARKER));
             if !out_existed {
                 let _ = std::fs::remove_dir(&opts.out);
             }
         }
     };
-    let run = RunDir::new(&opts.out);
-    let mut timings = Vec::new();
-    let t = Instant::now();
-    let store_dir = run.store();
-    if !store_dir.join(crate::store::MANIFEST).is_file() {
+    if ingesting {
         let mut io = ingest_opts.clone();
         io.store = store_dir.clone();
         let cap = io.staging_limit_bytes.unwrap_or(u64::MAX);
@@ -1755,8 +1760,20 @@ pub fn detect(
             return Err(e.into());
         }
     }
-    let store = Store::open(&store_dir).inspect_err(|_| abandon())?;
-    check_run_inputs(opts, &store).inspect_err(|_| abandon())?;
+    let checked = Store::open(&store_dir)
+        .map_err(PipelineError::from)
+        .and_then(|store| {
+            check_run_inputs(opts, &store)?;
+            check_overlap(&store)?;
+            Ok(store)
+        });
+    let store = match checked {
+        Ok(store) => store,
+        Err(e) => {
+            abandon();
+            return Err(e);
+        }
+    };
     timings.push(("ingest".to_string(), t.elapsed().as_secs_f64()));
     let (reg, _) = register_store(&store, &run, cfg, &stage_opts, progress)?;
     timings.push(("register".to_string(), reg.elapsed_s));
