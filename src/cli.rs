@@ -12,6 +12,24 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::config::Config;
 
+/// `eprintln!` that ignores a failed write: with stderr closed (`2>&-`, or a pipe whose reader
+/// quit), a message cannot be shown, and the command goes on to its own exit code rather than
+/// panicking in the middle of a run.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($arg)*);
+    }};
+}
+
+/// `eprint!` that ignores a failed write (see [`say!`]).
+macro_rules! say_inline {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stderr(), $($arg)*);
+    }};
+}
+
 /// Exit code of a run that finished but with failures.
 pub const EXIT_PARTIAL: u8 = 1;
 /// Exit code of a fatal error.
@@ -120,6 +138,10 @@ pub struct StageArgs {
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Peak memory to stay under, e.g. 2GiB, 512MiB (default: config
+    /// pipeline.memory_budget_bytes): as many tiles at once as it holds.
+    #[arg(long)]
+    pub memory_budget: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -517,14 +539,14 @@ pub fn run() -> ExitCode {
     install_panic_hook();
     let cli = Cli::parse();
     if let Some(msg) = repeated_config(std::env::args_os()) {
-        eprintln!("citydiff: error: {msg}");
+        say!("citydiff: error: {msg}");
         return ExitCode::from(EXIT_FATAL);
     }
     init_logging(cli.verbose);
     match dispatch(&cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            eprintln!("citydiff: error: {}", error_text(&e));
+            say!("citydiff: error: {}", error_text(&e));
             ExitCode::from(EXIT_FATAL)
         }
     }
@@ -587,6 +609,8 @@ fn init_logging(verbose: u8) {
         .with_writer(std::io::stderr)
         .with_target(false)
         .with_ansi(false)
+        // (Its own report of a failed write goes to stderr too, and would panic there.)
+        .log_internal_errors(false)
         .try_init();
 }
 
@@ -610,14 +634,14 @@ fn install_panic_hook() {
             if why.contains("Broken pipe") {
                 std::process::exit(0);
             }
-            eprintln!("citydiff: error: cannot write to stdout: {why}");
+            say!("citydiff: error: cannot write to stdout: {why}");
             std::process::exit(2);
         }
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
             .unwrap_or_default();
-        eprintln!("citydiff: internal error{at}: {msg}\nplease report this with the command line that caused it");
+        say!("citydiff: internal error{at}: {msg}\nplease report this with the command line that caused it");
     }));
 }
 
@@ -746,35 +770,42 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
     let t0 = std::time::Instant::now();
     let mut progress = |line: &str| {
         if verbose > 0 {
-            eprintln!("synth: {line}");
+            say!("synth: {line}");
         }
     };
     let summary = crate::synth::generate(&p, &a.out, &mut progress)?;
     for e in &summary.epochs {
         let changed: u64 = e.changed_points_by_kind.values().sum();
-        eprintln!(
+        say!(
             "synth: {}: {} images, {} points (mean track length {:.2}), {} changed points {:?}",
-            e.epoch, e.images, e.points, e.mean_track_length, changed, e.changed_points_by_kind
+            e.epoch,
+            e.images,
+            e.points,
+            e.mean_track_length,
+            changed,
+            e.changed_points_by_kind
         );
     }
     // Too few points to compare (a density far below 1): the city is of no use to detect.
     for e in summary.epochs.iter().filter(|e| e.points < 100) {
-        eprintln!(
+        say!(
             "citydiff: warning: the {} epoch has only {} points (--density {}): too few for \
              detect to compare",
-            e.epoch, e.points, p.density
+            e.epoch,
+            e.points,
+            p.density
         );
     }
     if let Some(asked) = a.area_km2 {
         if summary.area_km2 > 1.5 * asked {
-            eprintln!(
+            say!(
                 "citydiff: warning: --area-km2 {asked} is less than the smallest city (one \
                  block): the city is {:.3} km2",
                 summary.area_km2
             );
         }
     }
-    eprintln!(
+    say!(
         "synth: {:.2} km2 city ({} x {} blocks) written to {} in {:.1} s",
         summary.area_km2,
         summary.blocks[0],
@@ -810,7 +841,7 @@ fn eval(a: &EvalArgs, config: &Config) -> anyhow::Result<u8> {
     };
     let json = out_dir.join(eval::REPORT_FILE);
     print!("{report}");
-    eprintln!("eval: scores written to {}", json.display());
+    say!("eval: scores written to {}", json.display());
     Ok(0)
 }
 
@@ -903,7 +934,7 @@ fn demo(
         seed: a.seed,
         ..crate::synth::SynthParams::default()
     };
-    eprintln!(
+    say!(
         "demo: generating a {}x{} block synthetic city (seed {}) in {}",
         params.blocks_x,
         params.blocks_y,
@@ -912,9 +943,11 @@ fn demo(
     );
     let summary = crate::synth::generate(&params, &city, &mut |_| {})?;
     for e in &summary.epochs {
-        eprintln!(
+        say!(
             "demo:   {}: {} images, {} points",
-            e.epoch, e.images, e.points
+            e.epoch,
+            e.images,
+            e.points
         );
     }
     let mut cfg = config.clone();
@@ -924,7 +957,7 @@ fn demo(
         None => crate::config::Optimizer::Fast,
     };
     let result = out.join("result");
-    eprintln!(
+    say!(
         "demo: detect with the {} registration into {}",
         cfg.register.optimizer.name(),
         result.display()
@@ -1021,7 +1054,7 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
     };
     let mut progress = |line: &str| {
         if verbose > 0 || std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            eprintln!("reconstruct: {line}");
+            say!("reconstruct: {line}");
         }
     };
     match crate::reconstruct::reconstruct(&o, &mut progress) {
@@ -1032,7 +1065,7 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
         // A model of some of the images was written, with its report: a partial result.
         // None registered leaves nothing: fatal.
         Err(e @ ReconstructError::TooFewRegistered { registered, .. }) if registered > 0 => {
-            eprintln!("citydiff: {e}");
+            say!("citydiff: {e}");
             Ok(EXIT_PARTIAL)
         }
         Err(e) => Err(e.into()),
@@ -1067,7 +1100,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     if let Some(png) = &a.density_png {
         let s = store::Store::open(&a.store)?;
         store::density_png(&s, png)?;
-        eprintln!("ingest: density map written to {}", png.display());
+        say!("ingest: density map written to {}", png.display());
     }
     Ok(0)
 }
@@ -1117,13 +1150,13 @@ fn ingest_progress(p: &crate::store::IngestProgress) {
             points,
             total,
         } => match total {
-            Some(t) => eprint!("\r   ingest reading {epoch}: {points}/{t} points   "),
-            None => eprint!("\r   ingest reading {epoch}: {points} points   "),
+            Some(t) => say_inline!("\r   ingest reading {epoch}: {points}/{t} points   "),
+            None => say_inline!("\r   ingest reading {epoch}: {points} points   "),
         },
         IngestProgress::Finalised { done, total } => {
-            eprint!("\r   ingest tiles {done}/{total}                 ");
+            say_inline!("\r   ingest tiles {done}/{total}                 ");
             if done == total {
-                eprintln!();
+                say!("");
             }
         }
     }
@@ -1132,7 +1165,7 @@ fn ingest_progress(p: &crate::store::IngestProgress) {
 /// Prints failures and maps them to the exit code.
 fn failures_exit(failures: &[String]) -> u8 {
     for f in failures {
-        eprintln!("citydiff: failed: {f}");
+        say!("citydiff: failed: {f}");
     }
     if failures.is_empty() {
         0
@@ -1181,7 +1214,7 @@ fn detect(
         .collect();
     println!("detect: {}", times.join(", "));
     for w in &s.warnings {
-        eprintln!("citydiff: warning: {w}");
+        say!("citydiff: warning: {w}");
     }
     println!("detect: report {}", a.out.join("report.html").display());
     let mut failures: Vec<String> = report
@@ -1203,6 +1236,17 @@ fn stage(
 ) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir, Shard, StageOptions};
     let shard = Shard::parse(&a.shard)?;
+    let mut budgeted;
+    let config = match &a.memory_budget {
+        Some(b) => {
+            budgeted = config.clone();
+            budgeted.pipeline.memory_budget_bytes = crate::store::parse_bytes(b)
+                .map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
+            budgeted.validate("command line")?;
+            &budgeted
+        }
+        None => config,
+    };
     pipeline::check_stage_dir(&a.out, a.store.as_deref())?;
     let run = RunDir::new(&a.out);
     let store_dir = a.store.clone().unwrap_or_else(|| run.store());
@@ -1234,6 +1278,9 @@ fn stage(
         summary.failed,
         summary.elapsed_s
     );
+    for w in &summary.warnings {
+        say!("citydiff: warning: {w}");
+    }
     Ok(failures_exit(&summary.failures))
 }
 
@@ -1375,7 +1422,7 @@ fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
         report.tiles, report.disappeared_points, report.appeared_points, report.regions
     );
     for w in &report.warnings {
-        eprintln!("citydiff: warning: {w}");
+        say!("citydiff: warning: {w}");
     }
     println!("stitch: report {}", a.out.join("report.html").display());
     Ok(failures_exit(&report.failures))
@@ -1405,7 +1452,7 @@ fn read_options(
 /// another, in which it is read (as ingest and detect warn).
 fn warn_crs_not_used(opts: &crate::io::ReadOptions, info: &crate::io::CloudInfo) {
     if let Some(w) = info.crs_not_used(opts) {
-        eprintln!("citydiff: warning: {w}");
+        say!("citydiff: warning: {w}");
     }
 }
 
@@ -1430,7 +1477,7 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let report = crate::inspect::inspect_path(&a.path, &opts, config.input.chunk_points)?;
     for w in &report.warnings {
-        eprintln!("citydiff: warning: {w}");
+        say!("citydiff: warning: {w}");
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);

@@ -624,6 +624,36 @@ fn an_unwritable_stdout_is_a_clear_error() {
     assert!(out.stderr.is_empty(), "{out:?}");
 }
 
+/// With stderr closed (its reader gone: `2>&1 | head -1`, say), the messages and logs are
+/// lost but the run is not: it finishes, writes its outputs and exits with its own code,
+/// rather than panicking at the first warning.
+#[test]
+fn a_closed_stderr_does_not_stop_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("fast.toml");
+    std::fs::write(&config, "[register]\noptimizer = \"fast\"\n").unwrap();
+    let laz = fixture("montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz");
+    let out = dir.path().join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_citydiff"))
+        .args(["-v", "--config", config.to_str().unwrap(), "detect"])
+        .args([
+            "--before",
+            &laz,
+            "--after",
+            &laz,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stderr.take());
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(0), "{status:?}");
+    assert!(out.join("changes.ply").is_file() && out.join("report.json").is_file());
+}
+
 #[test]
 fn reconstruct_refuses_bad_mapping_options_before_colmap_runs() {
     let dir = tempfile::tempdir().unwrap();

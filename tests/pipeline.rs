@@ -746,9 +746,115 @@ fn a_corrupt_tile_fails_alone_with_exit_1() {
     );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    assert!(report["summary"]["tiles_failed"].as_u64().unwrap() >= 1);
-    assert!(report["summary"]["tiles_ok"].as_u64().unwrap() >= 3);
+    let summary = &report["summary"];
+    assert!(summary["tiles_failed"].as_u64().unwrap() >= 1);
+    assert!(summary["tiles_ok"].as_u64().unwrap() >= 3);
     assert!(out.join("changes.ply").is_file());
+    // The victim's registration failed, so its comparison is a failure too (not a tile
+    // compared with its neighbours' warps alone), and the counts agree with the list.
+    let failures: Vec<&str> = summary["failures"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_str().unwrap())
+        .collect();
+    let compare_failures = failures.iter().filter(|f| f.contains(" compare: ")).count();
+    assert_eq!(
+        summary["tiles_failed"].as_u64().unwrap() as usize,
+        compare_failures,
+        "{failures:?}"
+    );
+    assert!(
+        failures
+            .iter()
+            .any(|f| f.contains(" compare: its registration failed")),
+        "{failures:?}"
+    );
+
+    // Repaired as the message says (the store ingested again), the same command resumes:
+    // the failed tiles are computed again, not reused, and the outputs are the reference's.
+    let force = city_args(
+        c,
+        &c.config,
+        "ingest",
+        "--store",
+        &out.join("store"),
+        &["--force"],
+    );
+    ok(run_args(&force), "ingest --force");
+    ok(detect(c, &out, &[]), "resumed detect");
+    assert_same_outputs(&out, &c.reference);
+
+    // A truncated tile file fails the tiles that read it too, not the whole run (exit 1,
+    // not 2), and the repair resumes to the same outputs.
+    let victim = out.join("store/before").join(victim.file_name().unwrap());
+    let len = std::fs::metadata(&victim).unwrap().len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&victim)
+        .unwrap()
+        .set_len(len / 2)
+        .unwrap();
+    for stage in ["register", "compare"] {
+        let tiles = out.join("tiles").join(stage);
+        std::fs::remove_dir_all(&tiles).unwrap();
+    }
+    let res = detect(c, &out, &[]);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert_eq!(res.status.code(), Some(1), "{err}");
+    assert!(err.contains("truncated"), "{err}");
+    ok(run_args(&force), "ingest --force");
+    ok(detect(c, &out, &[]), "resumed detect");
+    assert_same_outputs(&out, &c.reference);
+}
+
+/// Without the far occlusion test a tile reads no neighbour's file, so the neighbours of a
+/// tile whose registration failed are compared, with a warning, from the warps there are.
+/// Once that tile is registered again (its file repaired), they are compared again rather
+/// than reused: the outputs are those of a run that never failed.
+#[test]
+fn a_tile_registered_again_has_its_neighbours_compared_again() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("no-occlusion.toml");
+    std::fs::write(
+        &config,
+        "[register]\noptimizer = \"fast\"\n[compare]\nfov_occlusion = false\n",
+    )
+    .unwrap();
+    let reference = dir.path().join("reference");
+    ok(detect_with(c, &config, &reference), "reference detect");
+    let out = dir.path().join("run");
+    let ingest = |extra: &[&str]| {
+        let args = city_args(c, &config, "ingest", "--store", &out.join("store"), extra);
+        ok(run_args(&args), "ingest");
+    };
+    ingest(&[]);
+    corrupt_middle_tile(&out.join("store/after"));
+    let res = detect_with(c, &config, &out);
+    assert_eq!(
+        res.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let warned = std::fs::read_dir(out.join("tiles/compare"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .filter(|p| {
+            std::fs::read_to_string(p)
+                .unwrap()
+                .contains("its warp is missing from the blend")
+        })
+        .count();
+    assert!(
+        warned >= 1,
+        "a neighbour compared without the failed warp says so"
+    );
+    ingest(&["--force"]);
+    ok(detect_with(c, &config, &out), "resumed detect");
+    assert_same_outputs(&out, &reference);
 }
 
 /// Inputs without a CRS run in their own coordinates: the GeoJSON says so and the report
@@ -792,7 +898,11 @@ fn inputs_without_a_crs_run_in_their_own_coordinates() {
     assert!(String::from_utf8_lossy(&res.stderr).contains("no CRS known"));
     let gj: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("changes.geojson")).unwrap()).unwrap();
-    assert_eq!(gj["coordinates"], "input coordinates");
+    assert_eq!(gj["coordinate_system"], "input coordinates");
+    assert!(
+        gj.get("coordinates").is_none(),
+        "RFC 7946 7.1: no coordinates member on a FeatureCollection"
+    );
     assert!(gj["crs_projected"].is_null());
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();

@@ -460,7 +460,9 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
         assert!(msg.contains(what), "expected {what:?} in: {msg}");
     };
 
-    // Truncated tile: refused at open (size against the manifest) and by tile().
+    // Truncated tile: refused by tile() (size against the manifest), in a store opened before
+    // or after the cut; the store itself still opens, so that a run fails only the tiles that
+    // read the file.
     let (s, f, t) = make("trunc");
     let opened = Store::open(&s).unwrap();
     let len = std::fs::metadata(&f).unwrap().len();
@@ -471,7 +473,12 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
         .set_len(len - 7)
         .unwrap();
     says(opened.tile(Epoch::Before, t).unwrap_err(), &f, "truncated");
-    says(Store::open(&s).unwrap_err(), &f, "truncated");
+    let reopened = Store::open(&s).unwrap();
+    says(
+        reopened.tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "truncated",
+    );
 
     // A flipped byte in a column: the column checksum, at every open of the store (a failed
     // check does not count as done: the columns are checked until they pass once); in the
@@ -553,10 +560,14 @@ fn corrupt_stores_are_refused_with_the_file_and_the_fix() {
     std::fs::remove_file(s.join("manifest.json")).unwrap();
     says(Store::open(&s).unwrap_err(), &s, "no manifest.json");
 
-    // A missing tile file.
-    let (s, f, _) = make("missing");
+    // A missing tile file: refused when the tile is read.
+    let (s, f, t) = make("missing");
     std::fs::remove_file(&f).unwrap();
-    says(Store::open(&s).unwrap_err(), &f, "missing");
+    says(
+        Store::open(&s).unwrap().tile(Epoch::Before, t).unwrap_err(),
+        &f,
+        "cannot open",
+    );
 
     // An incomplete temporary folder of an interrupted ingest.
     let gone = dir.path().join("gone.store");
@@ -873,7 +884,7 @@ fn colmap_inputs_bring_their_cameras() {
             .unwrap()
             .1,
     );
-    // A damaged camera file is refused when it is read, a truncated one at open.
+    // A damaged or truncated camera file is refused when it is read.
     let t = *store
         .tiles()
         .iter()
@@ -893,7 +904,11 @@ fn colmap_inputs_bring_their_cameras() {
         "{e}"
     );
     std::fs::write(&cam, &bytes[..bytes.len() - 1]).unwrap();
-    let e = Store::open(&s).unwrap_err().to_string();
+    let e = Store::open(&s)
+        .unwrap()
+        .cameras_seeing(Epoch::After, t)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(".cdc") && e.contains("bytes"), "{e}");
 }
 

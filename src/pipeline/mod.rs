@@ -221,6 +221,12 @@ pub struct CompareRecord {
     pub after_counts: Option<StageCountsRecord>,
     /// Neighbour warps the field of this tile was blended from.
     pub warps_used: usize,
+    /// Digest of the registration results of the tile and its neighbours it was compared
+    /// with ([`Registrations::key_of`]): a result is reused only over the same ones, so a tile
+    /// registered again (a failed one, once its cause is fixed) has its neighbourhood compared
+    /// again. Empty in records written before it was recorded (recomputed).
+    #[serde(default)]
+    pub warps: String,
     pub warnings: Vec<String>,
     pub elapsed_s: f64,
 }
@@ -268,6 +274,8 @@ pub struct StageSummary {
     pub failed: usize,
     /// `tile: message` of each failed tile.
     pub failures: Vec<String>,
+    /// What the stage warned about (a memory budget its largest tile does not fit in).
+    pub warnings: Vec<String>,
     pub elapsed_s: f64,
 }
 
@@ -387,10 +395,12 @@ pub fn tile_spec(store: &Store, id: TileId) -> TileSpec {
 /// more than the tiles in flight. `skip(id)` gives that summary for a tile whose result
 /// exists already. The summaries come back in sequence (Morton) order, with whether each
 /// tile was reused.
+#[allow(clippy::too_many_arguments)]
 fn run_tiles<T: Send, R: Send>(
     stage: &'static str,
     tiles: &[TileId],
     opts: &StageOptions,
+    max_workers: usize,
     capacity: usize,
     skip: &(dyn Fn(TileId) -> Option<R> + Sync),
     work: &(dyn Fn(TileId) -> T + Sync),
@@ -407,7 +417,7 @@ fn run_tiles<T: Send, R: Send>(
     let (res_tx, res_rx) = crossbeam::channel::bounded::<(usize, TileId, Done<T, R>)>(capacity);
     let stop = AtomicBool::new(false);
     let mut out: Vec<Option<(TileId, R, bool)>> = (0..total).map(|_| None).collect();
-    let workers = opts.workers().min(total.max(1));
+    let workers = opts.workers().min(total.max(1)).min(max_workers.max(1));
     let pools = opts.worker_pools(workers)?;
     tracing::info!(stage, tiles = total, workers, capacity, "stage started");
     let mut failure: Option<PipelineError> = None;
@@ -683,6 +693,42 @@ fn register_one(store: &Store, id: TileId, cfg: &Config) -> RegisterRecord {
     rec
 }
 
+/// What a tile stage holds per point of a tile it works on (both epochs, buffers included),
+/// bytes: the comparison's clouds, trees, normals, responses and flags, the far occlusion
+/// test's ring and the mapped tile pages. Measured on the bench district (one worker, its
+/// largest tile 842k points: 211 MiB peak, 250 B a point with the process's own) and rounded
+/// up; registration holds less.
+pub const TILE_BYTES_PER_POINT: u64 = 300;
+
+/// How many tiles a stage works on at once under `pipeline.memory_budget_bytes`: as many as
+/// the budget holds of the shard's largest tile by [`TILE_BYTES_PER_POINT`] (at least one;
+/// the threads are shared among fewer tiles, so the cores stay busy), and a warning when even
+/// that one tile does not fit.
+fn budget_workers(store: &Store, tiles: &[TileId], cfg: &Config) -> (usize, Option<String>) {
+    let largest = tiles
+        .iter()
+        .map(|&id| {
+            [Epoch::Before, Epoch::After]
+                .iter()
+                .filter_map(|&e| store.tile_entry(e, id))
+                .map(|t| t.core_count + t.buffer_count)
+                .sum::<u64>()
+        })
+        .max()
+        .unwrap_or(0);
+    let per_tile = largest.saturating_mul(TILE_BYTES_PER_POINT).max(1);
+    let budget = cfg.pipeline.memory_budget_bytes;
+    let fits = usize::try_from(budget / per_tile).unwrap_or(usize::MAX);
+    let warning = (fits == 0).then(|| {
+        format!(
+            "the largest tile ({largest} points over both epochs) needs about {} MiB, more than the memory budget of {} MiB: one tile at a time, over the budget (smaller tiles, --tile-size-m, fit it)",
+            per_tile >> 20,
+            budget >> 20
+        )
+    });
+    (fits.max(1), warning)
+}
+
 /// Registers every tile of `opts.shard` that has no result yet; see the module docs.
 pub fn register_store(
     store: &Store,
@@ -698,24 +744,30 @@ pub fn register_store(
     let start = Instant::now();
     let tiles = shard_tiles(store, opts.shard);
     let key = stage_key(store, cfg, Stage::Register);
+    let (max_workers, budget_warning) = budget_workers(store, &tiles, cfg);
     let results = run_tiles(
         "register",
         &tiles,
         opts,
+        max_workers,
         cfg.pipeline.channel_capacity,
         &|id| {
-            existing::<RegisterRecord>(&run.warp_path(id)).filter(|r| r.tile == id && r.key == key)
+            // A failed tile is tried again (its cause, a damaged tile file, say, may be fixed:
+            // a store ingested anew over the same inputs has the same key).
+            existing::<RegisterRecord>(&run.warp_path(id))
+                .filter(|r| r.tile == id && r.key == key && r.state != TileState::Failed)
         },
         &|id| register_one(store, id, cfg),
         &mut |id, rec| write_json(&run.warp_path(id), &rec).map(|_| rec),
         progress,
     )?;
-    let summary = summarise(
+    let mut summary = summarise(
         "register",
         &results,
         |r| (r.state.clone(), r.message.clone()),
         start,
     );
+    summary.warnings.extend(budget_warning);
     Ok((summary, results.into_iter().map(|r| r.1).collect()))
 }
 
@@ -1205,6 +1257,7 @@ fn compare_one(
     id: TileId,
     cfg: &Config,
     stable: [EpochStable; 2],
+    regs: &Registrations,
 ) -> Compared {
     let start = Instant::now();
     let mut rec = CompareRecord {
@@ -1217,10 +1270,29 @@ fn compare_one(
         before_counts: None,
         after_counts: None,
         warps_used: 0,
+        warps: regs.key_of(store, id),
         warnings: Vec::new(),
         elapsed_s: 0.0,
     };
     let mut changes = ChangeSet::default();
+    // A tile whose own registration failed is not compared: its after points would be moved
+    // by its neighbours' warps alone, and the result would look like any other.
+    if let Some(msg) = regs.failed.get(&id) {
+        rec.state = TileState::Failed;
+        rec.message = Some(format!(
+            "its registration failed ({msg}); run `citydiff register` again once that is fixed"
+        ));
+        rec.elapsed_s = start.elapsed().as_secs_f64();
+        tracing::warn!(tile = %id, "compare failed: the tile's registration failed");
+        return Compared { rec, changes };
+    }
+    for n in neighbourhood(store, id).filter(|&n| n != id) {
+        if regs.failed.contains_key(&n) {
+            rec.warnings.push(format!(
+                "the registration of neighbour tile {n} failed: its warp is missing from the blend"
+            ));
+        }
+    }
     let result = (|| -> Result<bool, PipelineError> {
         let Some(t) = compare_tile(store, run, id, cfg, stable, Responses::Decisive)? else {
             return Ok(false);
@@ -1349,6 +1421,37 @@ pub fn check_overlap(store: &Store) -> Result<(), PipelineError> {
     })
 }
 
+/// The registration results a shard's comparisons read: a digest of each (its state and
+/// warp) and the message of each failed one.
+#[derive(Default)]
+struct Registrations {
+    digest: std::collections::BTreeMap<TileId, u64>,
+    failed: std::collections::BTreeMap<TileId, String>,
+}
+
+impl Registrations {
+    fn add(&mut self, rec: &RegisterRecord) {
+        let bytes = serde_json::to_vec(&(&rec.state, &rec.warp)).unwrap_or_default();
+        self.digest
+            .insert(rec.tile, xxhash_rust::xxh3::xxh3_64(&bytes));
+        if rec.state == TileState::Failed {
+            self.failed
+                .insert(rec.tile, rec.message.clone().unwrap_or_default());
+        }
+    }
+
+    /// The digest of the registrations of tile `id` and its neighbours, as hex.
+    fn key_of(&self, store: &Store, id: TileId) -> String {
+        let mut bytes = Vec::new();
+        for n in neighbourhood(store, id) {
+            bytes.extend(n.ix.to_le_bytes());
+            bytes.extend(n.iy.to_le_bytes());
+            bytes.extend(self.digest.get(&n).copied().unwrap_or(0).to_le_bytes());
+        }
+        format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes))
+    }
+}
+
 /// Compares every tile of `opts.shard` that has no result yet. Needs the registration
 /// results of the tile's neighbours (of every shard).
 pub fn compare_store(
@@ -1373,24 +1476,33 @@ pub fn compare_store(
         .collect();
     needed.sort_unstable();
     needed.dedup();
+    let mut regs = Registrations::default();
     for n in needed {
         let path = run.warp_path(n);
         let rec: RegisterRecord = read_required(path.clone(), "compare", "register", n)?;
         check_key(&path, &rec.key, &register_key, "register")?;
+        regs.add(&rec);
     }
     let stable = epoch_stable(store, cfg);
     let key = stage_key(store, cfg, Stage::Compare);
+    let (max_workers, budget_warning) = budget_workers(store, &tiles, cfg);
     let results = run_tiles(
         "compare",
         &tiles,
         opts,
+        max_workers,
         cfg.pipeline.channel_capacity,
         &|id| {
-            let rec = existing::<CompareRecord>(&run.compare_path(id))
-                .filter(|r| r.tile == id && r.key == key)?;
+            // Not a failed tile (tried again), nor one compared over other registrations.
+            let rec = existing::<CompareRecord>(&run.compare_path(id)).filter(|r| {
+                r.tile == id
+                    && r.key == key
+                    && r.state != TileState::Failed
+                    && r.warps == regs.key_of(store, id)
+            })?;
             (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
         },
-        &|id| compare_one(store, run, id, cfg, stable),
+        &|id| compare_one(store, run, id, cfg, stable, &regs),
         &mut |id, c| {
             // The points first, then the record that says the tile is done.
             if let Some(dir) = run.changes_path(id).parent() {
@@ -1407,12 +1519,13 @@ pub fn compare_store(
         },
         progress,
     )?;
-    let summary = summarise(
+    let mut summary = summarise(
         "compare",
         &results,
         |r| (r.state.clone(), r.message.clone()),
         start,
     );
+    summary.warnings.extend(budget_warning);
     Ok((summary, results.into_iter().map(|r| r.1).collect()))
 }
 
@@ -1801,14 +1914,10 @@ pub fn detect(
 mod tests {
     use super::*;
 
-    /// The far occlusion test's points beyond a tile and the tile's own buffered points hold
-    /// every point of the epoch within the reach of the tile's core, and only points of the
-    /// neighbours' cores outside the buffer come from the neighbours.
-    #[test]
-    fn far_occluders_and_the_tile_hold_every_point_within_reach() {
+    /// A store over a jittered grid of points 0.7 m apart covering 3 x 3 tiles of 50 m (10 m
+    /// buffers), the same cloud in both epochs, in `dir/store`.
+    fn grid_store(dir: &Path) -> Store {
         use crate::io::ply;
-        let dir = tempfile::tempdir().unwrap();
-        // A jittered grid over 3 x 3 tiles of 50 m (10 m buffers), 0.7 m apart.
         let mut cloud = Cloud::default();
         let mut h = 1u64;
         for i in 0..210 {
@@ -1825,7 +1934,7 @@ mod tests {
                 cloud.push_xyz(p, (i * 210 + j) as u64);
             }
         }
-        let path = dir.path().join("c.ply");
+        let path = dir.join("c.ply");
         ply::write_ply(
             &path,
             &cloud,
@@ -1833,13 +1942,60 @@ mod tests {
             &[],
         )
         .unwrap();
-        let mut opts = crate::store::IngestOptions::new(&dir.path().join("store"));
+        let mut opts = crate::store::IngestOptions::new(&dir.join("store"));
         opts.tile_size_m = 50.0;
         opts.buffer_m = 10.0;
         opts.radii = Vec::new();
         opts.tile_reach_m = 0.0;
         crate::store::ingest(&path, &path, &opts, &|_| {}).unwrap();
-        let store = Store::open(&dir.path().join("store")).unwrap();
+        Store::open(&dir.join("store")).unwrap()
+    }
+
+    /// The tile stages take as many tiles at once as the memory budget holds of the largest,
+    /// at least one, and warn when even that one does not fit.
+    #[test]
+    fn the_memory_budget_bounds_the_tiles_in_flight() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = grid_store(dir.path());
+        let tiles = store.tiles().to_vec();
+        let largest: u64 = tiles
+            .iter()
+            .map(|&id| {
+                [Epoch::Before, Epoch::After]
+                    .iter()
+                    .map(|&e| {
+                        let t = store.tile_entry(e, id).unwrap();
+                        t.core_count + t.buffer_count
+                    })
+                    .sum::<u64>()
+            })
+            .max()
+            .unwrap();
+        let per_tile = largest * TILE_BYTES_PER_POINT;
+        let mut cfg = Config::default();
+        for (budget, want) in [(per_tile * 5 / 2, 2), (per_tile, 1), (per_tile * 100, 100)] {
+            cfg.pipeline.memory_budget_bytes = budget;
+            let (workers, warning) = budget_workers(&store, &tiles, &cfg);
+            assert_eq!(workers, want, "budget {budget}, {per_tile} a tile");
+            assert!(warning.is_none(), "{warning:?}");
+        }
+        cfg.pipeline.memory_budget_bytes = per_tile - 1;
+        let (workers, warning) = budget_workers(&store, &tiles, &cfg);
+        assert_eq!(workers, 1);
+        let warning = warning.expect("a warning");
+        assert!(
+            warning.contains("memory budget") && warning.contains(&largest.to_string()),
+            "{warning}"
+        );
+    }
+
+    /// The far occlusion test's points beyond a tile and the tile's own buffered points hold
+    /// every point of the epoch within the reach of the tile's core, and only points of the
+    /// neighbours' cores outside the buffer come from the neighbours.
+    #[test]
+    fn far_occluders_and_the_tile_hold_every_point_within_reach() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = grid_store(dir.path());
         let grid = store.grid();
         let id = grid.tile_of(1075.0, 2075.0).unwrap();
         let reach_m = 25.0;

@@ -120,7 +120,9 @@ fn changes_cloud(set: &ChangeSet, units: UnitScale) -> Cloud {
 }
 
 /// The regions as a GeoJSON FeatureCollection: EPSG:4326 longitude/latitude (RFC 7946) when
-/// the CRS is known, with the projected CRS named in `crs_projected`; the inputs' own
+/// the CRS is known, with the projected CRS named in `crs_projected` (and the coordinates'
+/// system in `coordinate_system`: a FeatureCollection must not have a `coordinates` member,
+/// RFC 7946 section 7.1); the inputs' own
 /// coordinates (with a warning) when it is not. It serialises feature by feature, each built
 /// as it is written, so memory holds one feature's text at a time, not the collection's (a
 /// 3 km² city has 16k regions: the whole document as a JSON tree took 140 MB). Its keys are
@@ -157,7 +159,7 @@ impl Serialize for GeoJson<'_> {
             "input coordinates"
         };
         let mut m = s.serialize_map(Some(5))?;
-        m.serialize_entry("coordinates", coordinates)?;
+        m.serialize_entry("coordinate_system", coordinates)?;
         m.serialize_entry("crs_projected", &self.crs_name)?;
         m.serialize_entry("features", &Features(self))?;
         m.serialize_entry("name", "citydiff changes")?;

@@ -822,6 +822,11 @@ pub fn stitch(
             ));
         }
     }
+    for w in opts.stages.iter().flat_map(|st| &st.warnings) {
+        if !report.warnings.contains(w) {
+            report.warnings.push(w.clone());
+        }
+    }
     report
         .warnings
         .extend(tile_warnings(records.iter().map(|r| &r.warnings[..])));

@@ -35,8 +35,9 @@
 //!
 //! # Verification
 //!
-//! [`Store::open`] checks the manifest (format version, grid, CRS, every file present with its
-//! recorded size). [`Store::tile`] checks the tile's header, its size and every column's
+//! [`Store::open`] checks the manifest (format version, grid, CRS, the tiles it lists). The
+//! files are checked when they are read, so that a damaged or truncated one fails only the
+//! tiles that read it and the rest of a run goes on: [`Store::tile`] checks the tile's header, its size and every column's
 //! checksum against the header and the manifest before it hands out a view (the header at
 //! every map; the columns, and their membership codes, until a map of that open store passes
 //! them, and again after any failed check);
@@ -561,24 +562,11 @@ impl Store {
                         t.id, e.epoch
                     )));
                 }
-                let file = dir.join(e.epoch.dir_name()).join(&t.file);
-                check_size(&file, t.byte_size).map_err(|msg| StoreError::CorruptTile {
-                    path: file,
-                    msg,
-                    fix: fix_text(dir, Some(&manifest)),
-                })?;
+                // The files' sizes and checksums are checked when a tile is read
+                // ([`Store::tile`], [`Store::cameras_seeing`]): a damaged or truncated file
+                // fails the tiles that read it, and the rest of a run goes on.
                 match (&e.cameras, &t.cameras) {
-                    (None, None) => {}
-                    (Some(c), Some(f)) => {
-                        let file = dir.join(&c.dir).join(&f.name);
-                        check_size(&file, f.byte_size).map_err(|msg| {
-                            StoreError::CorruptCameras {
-                                path: file,
-                                msg,
-                                fix: fix_text(dir, Some(&manifest)),
-                            }
-                        })?;
-                    }
+                    (None, None) | (Some(_), Some(_)) => {}
                     (Some(_), None) | (None, Some(_)) => {
                         return Err(corrupt(format!(
                             "tile {} of the {} epoch {} a camera file, the epoch {}",
@@ -823,18 +811,6 @@ impl Store {
             )));
         }
         TileCameras::decode(&bytes).map_err(bad)
-    }
-}
-
-/// Checks that `path` exists with `size` bytes; the message says what is wrong.
-fn check_size(path: &Path, size: u64) -> Result<(), String> {
-    match std::fs::metadata(path) {
-        Ok(m) if m.len() == size => Ok(()),
-        Ok(m) => Err(format!(
-            "{} bytes, the manifest records {size} (truncated or overwritten)",
-            m.len()
-        )),
-        Err(err) => Err(format!("missing ({err})")),
     }
 }
 
