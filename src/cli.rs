@@ -133,7 +133,7 @@ pub struct StageArgs {
     #[arg(long)]
     pub store: Option<PathBuf>,
     /// Process shard I of N (0-based): every N-th tile of the Morton order, from the I-th.
-    #[arg(long, default_value = "0/1")]
+    #[arg(long, default_value = "0/1", allow_hyphen_values = true)]
     pub shard: String,
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]

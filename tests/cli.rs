@@ -101,9 +101,13 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
     assert!(!help.contains("--debug-tile"), "{help}");
     // A bad shard.
     let store = fixture("montpellier-lidarhd");
-    let out = citydiff(&["register", "--out", d, "--store", &store, "--shard", "3/3"]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--shard"));
+    for shard in ["3/3", "-1/4"] {
+        let out = citydiff(&["register", "--out", d, "--store", &store, "--shard", shard]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        // (A negative index is the shard's message, not clap's "unexpected argument".)
+        assert!(err.contains("--shard") && err.contains(shard), "{err}");
+    }
     // A missing input, and a foreign output folder that detect must not touch.
     let out = citydiff(&[
         "detect",
@@ -133,6 +137,16 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
         std::fs::read_to_string(foreign.join("keep.txt")).unwrap(),
         "mine"
     );
+    // A run folder of the stage subcommands (stitch's outputs beside tiles/): refused, saying
+    // which it is.
+    let staged = dir.path().join("staged");
+    std::fs::create_dir_all(staged.join("tiles")).unwrap();
+    std::fs::write(staged.join("report.json"), "{}").unwrap();
+    let out = detect(&las, &las, &staged);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("stage subcommands"), "{err}");
+    assert!(staged.join("report.json").is_file());
     assert_eq!(std::fs::read_dir(&foreign).unwrap().count(), 1);
 }
 

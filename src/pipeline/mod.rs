@@ -1763,9 +1763,18 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineErr
             })
             .unwrap_or(false);
         if !ours {
+            // The stage subcommands' run folder (`stitch` wrote its outputs beside the store and
+            // tiles) has no marker: `detect` cannot tell whether it holds these inputs.
+            let staged = opts.out.join("tiles").is_dir() || opts.out.join("store").is_dir();
             return Err(PipelineError::Result {
                 path: opts.out.clone(),
-                msg: "exists and is not a citydiff run folder; choose another --out".into(),
+                msg: if staged {
+                    "holds a run of the stage subcommands (ingest, register, compare, stitch), \
+                     which detect does not resume; run those again there, or choose another --out"
+                        .into()
+                } else {
+                    "exists and is not a citydiff run folder; choose another --out".into()
+                },
             });
         }
     }
