@@ -1087,8 +1087,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     cfg.validate("command line")?;
     let mut opts = IngestOptions::from_config(&cfg, &a.store)?;
     if let Some(b) = &a.memory_budget {
-        opts.memory_budget_bytes =
-            store::parse_bytes(b).map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
+        opts.memory_budget_bytes = memory_budget(b)?;
     }
     opts.force = a.force;
     if let Some(png) = &a.density_png {
@@ -1162,6 +1161,11 @@ fn ingest_progress(p: &crate::store::IngestProgress) {
     }
 }
 
+/// `--memory-budget`'s value in bytes (`2GiB`, `512MiB`, ...).
+fn memory_budget(b: &str) -> anyhow::Result<u64> {
+    crate::store::parse_bytes(b).map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))
+}
+
 /// Prints failures and maps them to the exit code.
 fn failures_exit(failures: &[String]) -> u8 {
     for f in failures {
@@ -1188,8 +1192,7 @@ fn detect(
         cfg.pipeline.threads = t;
     }
     if let Some(b) = &a.memory_budget {
-        cfg.pipeline.memory_budget_bytes = crate::store::parse_bytes(b)
-            .map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
+        cfg.pipeline.memory_budget_bytes = memory_budget(b)?;
     }
     cfg.validate("command line")?;
     let store_dir = pipeline::RunDir::new(&a.out).store();
@@ -1236,13 +1239,13 @@ fn stage(
 ) -> anyhow::Result<u8> {
     use crate::pipeline::{self, RunDir, Shard, StageOptions};
     let shard = Shard::parse(&a.shard)?;
-    let mut budgeted;
+    let budgeted;
     let config = match &a.memory_budget {
         Some(b) => {
-            budgeted = config.clone();
-            budgeted.pipeline.memory_budget_bytes = crate::store::parse_bytes(b)
-                .map_err(|e| anyhow::anyhow!("--memory-budget {b}: {e}"))?;
-            budgeted.validate("command line")?;
+            let mut c = config.clone();
+            c.pipeline.memory_budget_bytes = memory_budget(b)?;
+            c.validate("command line")?;
+            budgeted = c;
             &budgeted
         }
         None => config,

@@ -37,8 +37,8 @@
 //!
 //! [`Store::open`] checks the manifest (format version, grid, CRS, the tiles it lists). The
 //! files are checked when they are read, so that a damaged or truncated one fails only the
-//! tiles that read it and the rest of a run goes on: [`Store::tile`] checks the tile's header, its size and every column's
-//! checksum against the header and the manifest before it hands out a view (the header at
+//! tiles that read it and the rest of a run goes on: [`Store::tile`] checks the tile's
+//! header, its size and every column's checksum against the header and the manifest before it hands out a view (the header at
 //! every map; the columns, and their membership codes, until a map of that open store passes
 //! them, and again after any failed check);
 //! [`Store::cameras_seeing`] checks a tile's camera file against its recorded size and
@@ -508,11 +508,13 @@ impl Store {
             .map_err(|e| corrupt(format!("grid: {e}")))?;
         let crs = match &manifest.crs {
             None => None,
-            Some(s) => Some(Crs::parse(s).map_err(|e| corrupt(format!("crs: {e}")))?),
-        };
-        let crs = match (crs, &manifest.crs_wkt) {
-            (Some(c), Some(w)) => Some(c.with_source_wkt(w)),
-            (c, _) => c,
+            Some(s) => {
+                let c = Crs::parse(s).map_err(|e| corrupt(format!("crs: {e}")))?;
+                Some(match &manifest.crs_wkt {
+                    Some(w) => c.with_source_wkt(w),
+                    None => c,
+                })
+            }
         };
         let units = match manifest.metres_per_unit {
             Some([h, v]) if [h, v].iter().all(|u| u.is_finite() && *u > 0.0) => {
@@ -565,21 +567,18 @@ impl Store {
                 // The files' sizes and checksums are checked when a tile is read
                 // ([`Store::tile`], [`Store::cameras_seeing`]): a damaged or truncated file
                 // fails the tiles that read it, and the rest of a run goes on.
-                match (&e.cameras, &t.cameras) {
-                    (None, None) | (Some(_), Some(_)) => {}
-                    (Some(_), None) | (None, Some(_)) => {
-                        return Err(corrupt(format!(
-                            "tile {} of the {} epoch {} a camera file, the epoch {}",
-                            t.id,
-                            e.epoch,
-                            if t.cameras.is_some() { "has" } else { "lacks" },
-                            if e.cameras.is_some() {
-                                "has cameras"
-                            } else {
-                                "has none"
-                            }
-                        )))
-                    }
+                if t.cameras.is_some() != e.cameras.is_some() {
+                    return Err(corrupt(format!(
+                        "tile {} of the {} epoch {} a camera file, the epoch {}",
+                        t.id,
+                        e.epoch,
+                        if t.cameras.is_some() { "has" } else { "lacks" },
+                        if e.cameras.is_some() {
+                            "has cameras"
+                        } else {
+                            "has none"
+                        }
+                    )));
                 }
             }
         }
