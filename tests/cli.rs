@@ -101,6 +101,21 @@ fn pipeline_subcommands_refuse_bad_arguments_clearly() {
     assert!(!help.contains("--debug-tile"), "{help}");
     // A bad shard.
     let store = fixture("montpellier-lidarhd");
+    // A bad budget: named, whichever stage subcommand takes it.
+    for (sub, budget) in [("register", "abc"), ("compare", "0")] {
+        let out = citydiff(&[
+            sub,
+            "--out",
+            d,
+            "--store",
+            &store,
+            "--memory-budget",
+            budget,
+        ]);
+        assert_eq!(out.status.code(), Some(2), "{sub} {budget}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("memory") && err.contains("budget"), "{err}");
+    }
     for shard in ["3/3", "-1/4"] {
         let out = citydiff(&["register", "--out", d, "--store", &store, "--shard", shard]);
         assert_eq!(out.status.code(), Some(2));
