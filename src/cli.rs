@@ -1263,11 +1263,15 @@ fn stage(
         return Ok(0);
     }
     let mut progress = stage_progress(verbose);
-    let summary = if register {
-        pipeline::register_store(&store, &run, config, &opts, &mut progress)?.0
+    let (summary, stage) = if register {
+        let s = pipeline::register_store(&store, &run, config, &opts, &mut progress)?.0;
+        (s, pipeline::Stage::Register)
     } else {
-        pipeline::compare_store(&store, &run, config, &opts, &mut progress)?.0
+        let s = pipeline::compare_store(&store, &run, config, &opts, &mut progress)?.0;
+        (s, pipeline::Stage::Compare)
     };
+    // For the report of the `stitch` that runs later, in another process.
+    pipeline::save_shard_summary(&store, &run, config, stage, shard, &summary)?;
     println!(
         "{}: shard {}/{}: {} tiles ({} computed, {} reused; {} ok, {} skipped, {} failed) in {:.1} s",
         summary.stage,
@@ -1419,7 +1423,13 @@ fn stitch(a: &StitchArgs, config: &Config) -> anyhow::Result<u8> {
     let store = crate::store::Store::open(&store_dir)?;
     // In a pool of `pipeline.threads`, as the other stages.
     let opts = pipeline::StageOptions::new(pipeline::Shard::ALL, config.pipeline.threads)?;
-    let report = opts.install(|| pipeline::stitch(&store, &run, config, &Default::default()))?;
+    // The stage subcommands' summaries of their shards, for the report (each ran in its own
+    // process).
+    let sopts = pipeline::StitchOptions {
+        stages: pipeline::shard_summaries(&store, &run, config),
+        ..Default::default()
+    };
+    let report = opts.install(|| pipeline::stitch(&store, &run, config, &sopts))?;
     println!(
         "stitch: {} tiles; {} disappeared and {} appeared points in {} regions",
         report.tiles, report.disappeared_points, report.appeared_points, report.regions

@@ -243,6 +243,38 @@ fn three_shards_and_stitch_equal_one_detect() {
         "stitch",
     );
     assert_same_outputs(&run, &c.reference);
+    // The report holds what each shard's process did, as detect's holds its stages.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    let tiles = report["summary"]["tiles"].as_u64().unwrap();
+    let stages = report["stages"].as_array().unwrap();
+    let shards: Vec<String> = stages
+        .iter()
+        .map(|s| {
+            format!(
+                "{} {}",
+                s["stage"].as_str().unwrap(),
+                s["shard"].as_str().unwrap()
+            )
+        })
+        .collect();
+    assert_eq!(
+        shards,
+        [
+            "register 0/3",
+            "register 1/3",
+            "register 2/3",
+            "compare 0/3",
+            "compare 1/3",
+            "compare 2/3"
+        ]
+    );
+    for stage in ["register", "compare"] {
+        let of_stage = || stages.iter().filter(|s| s["stage"] == stage);
+        let sum = |field: &str| of_stage().map(|s| s[field].as_u64().unwrap()).sum::<u64>();
+        assert_eq!(sum("tiles"), tiles, "{stage}: {stages:?}");
+        assert_eq!(sum("ok") + sum("skipped") + sum("failed"), tiles, "{stage}");
+    }
 }
 
 /// The stage subcommands reuse a tile's result only if it was computed over the same store

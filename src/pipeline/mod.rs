@@ -168,6 +168,13 @@ impl RunDir {
             }
         }
     }
+    /// A stage subcommand's summary of its shard, `OUT/tiles/STAGE/shard_I_of_N.json`.
+    pub fn shard_summary_path(&self, stage: Stage, shard: Shard) -> PathBuf {
+        self.root
+            .join("tiles")
+            .join(stage.name())
+            .join(format!("shard_{}_of_{}.json", shard.index, shard.count))
+    }
     /// Per-tile changed points (the `changes.ply` format, region -1),
     /// `OUT/tiles/compare/tile_X_Y.ply`.
     pub fn changes_path(&self, id: TileId) -> PathBuf {
@@ -260,9 +267,13 @@ impl From<&StageCounts> for StageCountsRecord {
 }
 
 /// What a stage did in this process.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct StageSummary {
     pub stage: String,
+    /// The shard (`I/N`) of a stage subcommand's summary, read back by `stitch` from
+    /// [`RunDir::shard_summary_path`]; none in `detect`'s, which runs every tile.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<String>,
     /// Tiles of this shard.
     pub tiles: usize,
     /// Tiles computed now.
@@ -575,6 +586,98 @@ fn read_json_or<T: for<'de> Deserialize<'de>>(
 pub enum Stage {
     Register,
     Compare,
+}
+
+impl Stage {
+    /// Its subcommand, and the folder of its results under `OUT/tiles`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Register => "register",
+            Stage::Compare => "compare",
+        }
+    }
+}
+
+/// A shard's summary as a stage subcommand leaves it: the summary, and the key
+/// ([`stage_key`]) of the results it summarises.
+#[derive(Debug, Serialize, Deserialize)]
+struct ShardSummaryFile {
+    key: String,
+    summary: StageSummary,
+}
+
+/// Saves what a stage subcommand did on `shard` (its counts, failures, warnings and time) for
+/// the report that `stitch` writes in another process. The summaries of the stage's shards
+/// under another shard count (the run spread again) are removed: they no longer add up to
+/// the tiles.
+pub fn save_shard_summary(
+    store: &Store,
+    run: &RunDir,
+    cfg: &Config,
+    stage: Stage,
+    shard: Shard,
+    summary: &StageSummary,
+) -> Result<(), PipelineError> {
+    let path = run.shard_summary_path(stage, shard);
+    let file = ShardSummaryFile {
+        key: stage_key(store, cfg, stage),
+        summary: StageSummary {
+            shard: Some(format!("{}/{}", shard.index, shard.count)),
+            ..summary.clone()
+        },
+    };
+    write_json(&path, &file)?;
+    for (other, of) in shard_summary_files(run, stage) {
+        if of.count != shard.count {
+            let _ = std::fs::remove_file(&other);
+        }
+    }
+    Ok(())
+}
+
+/// The summary files of `stage` in `run`, with their shards, in shard order.
+fn shard_summary_files(run: &RunDir, stage: Stage) -> Vec<(PathBuf, Shard)> {
+    let dir = run.root.join("tiles").join(stage.name());
+    let mut files: Vec<(PathBuf, Shard)> = std::fs::read_dir(&dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let (i, n) = name
+                .strip_prefix("shard_")?
+                .strip_suffix(".json")?
+                .split_once("_of_")?;
+            let shard = Shard {
+                index: i.parse().ok()?,
+                count: n.parse().ok()?,
+            };
+            Some((e.path(), shard))
+        })
+        .collect();
+    files.sort_by_key(|(path, s)| (s.count, s.index, path.clone()));
+    files
+}
+
+/// The shard summaries the stage subcommands saved in `run` ([`save_shard_summary`]), register's
+/// then compare's, each in shard order: those of the results `stitch` reads (the same store and
+/// configuration); others, and unreadable ones, are left out with a log line.
+pub fn shard_summaries(store: &Store, run: &RunDir, cfg: &Config) -> Vec<StageSummary> {
+    let mut out = Vec::new();
+    for stage in [Stage::Register, Stage::Compare] {
+        let key = stage_key(store, cfg, stage);
+        for (path, _) in shard_summary_files(run, stage) {
+            match read_json_or::<ShardSummaryFile>(&path, |e| e.to_string()) {
+                Ok(f) if f.key == key => out.push(f.summary),
+                Ok(_) => tracing::info!(
+                    "{}: a summary of another store or configuration, left out of the report",
+                    path.display()
+                ),
+                Err(e) => tracing::warn!("{e}: left out of the report"),
+            }
+        }
+    }
+    out
 }
 
 /// What a stage's per-tile results are computed from besides the tile, as a hex XXH3-64
@@ -1996,6 +2099,70 @@ mod tests {
             warning.contains("memory budget") && warning.contains(&largest.to_string()),
             "{warning}"
         );
+    }
+
+    /// The shard summaries a stitch reads are those of the last spread of each stage, in shard
+    /// order, and only those of the results it reads (the store's, under its configuration).
+    #[test]
+    fn stitch_reads_the_summaries_of_the_last_spread_and_this_configuration() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = grid_store(dir.path());
+        let run = RunDir::new(&dir.path().join("run"));
+        let cfg = Config::default();
+        let summary = |stage: &str, tiles: usize| StageSummary {
+            stage: stage.into(),
+            tiles,
+            ..Default::default()
+        };
+        let shards = |n| (0..n).rev().map(move |index| Shard { index, count: n });
+        for shard in shards(3) {
+            let s = summary("register", shard.index + 1);
+            save_shard_summary(&store, &run, &cfg, Stage::Register, shard, &s).unwrap();
+            let s = summary("compare", 10 + shard.index);
+            save_shard_summary(&store, &run, &cfg, Stage::Compare, shard, &s).unwrap();
+        }
+        let got: Vec<_> = shard_summaries(&store, &run, &cfg)
+            .into_iter()
+            .map(|s| (s.stage, s.shard.unwrap(), s.tiles))
+            .collect();
+        let want = [
+            ("register", "0/3", 1),
+            ("register", "1/3", 2),
+            ("register", "2/3", 3),
+            ("compare", "0/3", 10),
+            ("compare", "1/3", 11),
+            ("compare", "2/3", 12),
+        ];
+        let want: Vec<_> = want
+            .iter()
+            .map(|&(st, sh, n)| (st.to_string(), sh.to_string(), n))
+            .collect();
+        assert_eq!(got, want);
+        // Compare spread again over 2 shards: its 3 summaries go, register's stay.
+        for shard in shards(2) {
+            let s = summary("compare", 20 + shard.index);
+            save_shard_summary(&store, &run, &cfg, Stage::Compare, shard, &s).unwrap();
+        }
+        let got: Vec<_> = shard_summaries(&store, &run, &cfg)
+            .into_iter()
+            .map(|s| (s.stage, s.shard.unwrap(), s.tiles))
+            .collect();
+        assert_eq!(got.len(), 5, "{got:?}");
+        assert_eq!(got[3], ("compare".into(), "0/2".into(), 20));
+        assert_eq!(got[4], ("compare".into(), "1/2".into(), 21));
+        // Under another [compare], compare's summaries are not of the results stitch reads.
+        let mut other = cfg.clone();
+        other.compare.tau_cd_m += 1.0;
+        let got = shard_summaries(&store, &run, &other);
+        assert_eq!(got.len(), 3);
+        assert!(got.iter().all(|s| s.stage == "register"));
+        // A damaged summary is left out, not an error.
+        std::fs::write(
+            run.shard_summary_path(Stage::Register, Shard { index: 0, count: 3 }),
+            "{",
+        )
+        .unwrap();
+        assert_eq!(shard_summaries(&store, &run, &cfg).len(), 4);
     }
 
     /// The far occlusion test's points beyond a tile and the tile's own buffered points hold
