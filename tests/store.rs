@@ -770,6 +770,83 @@ fn first_epoch_buffer_only_tiles_wait_for_the_second() {
     check_store_against(&store, Epoch::After, &a);
 }
 
+/// A folder of point files that overlap repeats the points of the overlap: ingest counts them
+/// and warns, naming the epoch; the same points in files that do not overlap give no warning.
+#[test]
+fn repeated_points_of_overlapping_files_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = synth_cloud(3_000, 11, [500_010.0, 4_000_010.0, 40.0], 120.0);
+    let part = |keep: &dyn Fn(f64) -> bool| {
+        let mut c = b.clone();
+        let idx: Vec<usize> = (0..b.len()).filter(|&i| keep(b.xyz[i][0])).collect();
+        c.xyz = idx.iter().map(|&i| b.xyz[i]).collect();
+        c.point_id = idx.iter().map(|&i| b.point_id[i]).collect();
+        c.color = b
+            .color
+            .as_ref()
+            .map(|v| idx.iter().map(|&i| v[i]).collect());
+        c.track_len = b
+            .track_len
+            .as_ref()
+            .map(|v| idx.iter().map(|&i| v[i]).collect());
+        c.intensity = b
+            .intensity
+            .as_ref()
+            .map(|v| idx.iter().map(|&i| v[i]).collect());
+        c.classification = b
+            .classification
+            .as_ref()
+            .map(|v| idx.iter().map(|&i| v[i]).collect());
+        c
+    };
+    let x0 = 500_010.0;
+    let overlap = b
+        .xyz
+        .iter()
+        .filter(|p| (x0 + 50.0..x0 + 70.0).contains(&p[0]))
+        .count() as u64;
+    assert!(overlap > 300, "{overlap}");
+    let a = synth_cloud(3_000, 12, [500_010.0, 4_000_010.0, 40.0], 120.0);
+    let pa = dir.path().join("a.ply");
+    write_ply(&pa, &a, Some("EPSG:32631"));
+    for (name, split_m, repeated) in [("overlapping", 20.0, overlap), ("apart", 0.0, 0)] {
+        let tiles = dir.path().join(name);
+        std::fs::create_dir(&tiles).unwrap();
+        write_ply(
+            &tiles.join("west.ply"),
+            &part(&|x| x < x0 + 50.0 + split_m),
+            Some("EPSG:32631"),
+        );
+        write_ply(
+            &tiles.join("east.ply"),
+            &part(&|x| x >= x0 + 50.0),
+            Some("EPSG:32631"),
+        );
+        let s = dir.path().join(format!("s_{name}"));
+        let r = run(&tiles, &pa, &opts(&s)).unwrap();
+        assert_eq!(r.epochs[0].input_count, b.len() as u64 + repeated, "{name}");
+        assert_eq!(r.epochs[0].repeated_points, repeated, "{name}");
+        assert_eq!(r.epochs[1].repeated_points, 0, "{name}");
+        let warned: Vec<&String> = r
+            .warnings
+            .iter()
+            .filter(|w| w.contains("repeats"))
+            .collect();
+        if repeated > 0 {
+            assert_eq!(warned.len(), 1, "{r}");
+            assert!(
+                warned[0].contains("before epoch")
+                    && warned[0].contains(&format!("repeats {repeated} points"))
+                    && warned[0].contains("input files that overlap"),
+                "{}",
+                warned[0]
+            );
+        } else {
+            assert!(warned.is_empty(), "{r}");
+        }
+    }
+}
+
 #[test]
 fn non_overlapping_and_one_epoch_tiles_are_reported() {
     let dir = tempfile::tempdir().unwrap();
@@ -847,6 +924,10 @@ fn colmap_inputs_bring_their_cameras() {
     assert_eq!(r.epochs[1].images, 29);
     assert_eq!(r.epochs[0].dropped_attributes, vec!["error".to_string()]);
     assert!(r.warnings.iter().any(|w| w.contains("no CRS")));
+    // COLMAP's repeated points (SIFT keypoints with several orientations; 70 in the text
+    // model, and one more pair meets in the store's positions) are counted, not warned about.
+    assert!(r.epochs.iter().all(|e| e.repeated_points >= 70), "{r:?}");
+    assert!(!r.warnings.iter().any(|w| w.contains("repeats")), "{r}");
     let store = Store::open(&s).unwrap();
     assert_eq!(store.camera_counts(Epoch::Before), (1, 29));
     let model = io::colmap::read_model(&fixture("colmap-lund/bin")).unwrap();

@@ -296,7 +296,20 @@ pub struct EpochReport {
     pub dropped_attributes: Vec<String>,
     /// Extent of the input, CRS units, `None` when empty.
     pub bounds: Option<Aabb>,
+    /// Points at exactly the position of another point of the epoch (each copy beyond the
+    /// first), as overlapping input files give; warned about from
+    /// [`REPEATED_WARN_FRACTION`] of the points.
+    pub repeated_points: u64,
 }
+
+/// The share of an epoch's points repeating another's position from which ingest warns about a
+/// point file (LAS/LAZ, PLY, PCD, XYZ): overlapping input files repeat whole strips, while the
+/// real LiDAR here repeats none (the six Montpellier LiDAR HD tiles, 406k points; Autzen 2010
+/// and 2023; PDAL's autzen_trim, 110k). A COLMAP model is not warned about: COLMAP repeats
+/// points where SIFT gave one keypoint several orientations (the same position, colour and
+/// error, on neighbouring keypoints of the same images: 70 of the Lund model's 1,655 points, 48
+/// of Maupertuis's 1,039), and the comparison's parameters are set on such clouds.
+pub const REPEATED_WARN_FRACTION: f64 = 1e-3;
 
 /// What ingest did.
 #[derive(Debug, Clone, Serialize)]
@@ -777,6 +790,8 @@ fn build(
     let mut keep_tracks = [false; 2];
     // The first epoch's tiles that own points, finalised before the second epoch is read.
     let mut early: BTreeMap<TileId, TileEntry> = BTreeMap::new();
+    // Per epoch, core points that repeat another's position exactly.
+    let mut repeated = [0u64; 2];
     let epochs_in = readers.len();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
@@ -814,9 +829,10 @@ fn build(
             }
             jobs.sort_by_key(|(_, j)| (j.id.iy, j.id.ix));
             let written = finalise_all(tmp, grid, |_| columns, jobs, progress)?;
-            for (home, _, e, blocks) in written {
-                stagers[home].free.extend(blocks);
-                early.insert(e.id, e);
+            for (home, _, f) in written {
+                stagers[home].free.extend(f.blocks);
+                repeated[0] += f.repeated;
+                early.insert(f.entry.id, f.entry);
             }
         }
         infos.push((source, info, count));
@@ -882,8 +898,9 @@ fn build(
         per_epoch[0][i] = early.remove(id);
     }
     // The blocks are not needed any more: they go back to the allocator here.
-    for (i, epoch, e, _blocks) in entries {
-        per_epoch[epoch.index()][i] = Some(e);
+    for (i, epoch, f) in entries {
+        repeated[epoch.index()] += f.repeated;
+        per_epoch[epoch.index()][i] = Some(f.entry);
     }
     let mut per_epoch: [Vec<TileEntry>; 2] = per_epoch.map(|list| {
         list.into_iter()
@@ -976,6 +993,15 @@ fn build(
                 }
             }
         }
+        let rep = repeated[k];
+        if !is_model && count > 0 && rep as f64 >= REPEATED_WARN_FRACTION * count as f64 {
+            warnings.push(format!(
+                "the {epoch} epoch ({}) repeats {rep} points at exactly the position of another ({:.2}% of its points{}): every copy counts in the comparison (local densities, the stable subset, the mean filter and the fill), so the changes may differ from those of the points taken once; remove the repeats from the input",
+                source.display(),
+                100.0 * rep as f64 / count as f64,
+                if info.files.len() > 1 { "; input files that overlap do this" } else { "" }
+            ));
+        }
         reports.push(EpochReport {
             epoch,
             source: source.clone(),
@@ -989,6 +1015,7 @@ fn build(
             images: cameras.as_ref().map_or(0, |c| c.images),
             dropped_attributes: dropped_attrs.clone(),
             bounds: (!bounds.is_empty()).then(|| units.box_to_crs(&bounds)),
+            repeated_points: rep,
         });
         epochs.push(EpochManifest {
             epoch,
@@ -1792,6 +1819,9 @@ struct Job {
 struct Scratch {
     /// Per column, core part then buffer part: bytes waiting to be written.
     out: Vec<Vec<u8>>,
+    /// A hash of each core point's position (8 bytes a point of the tile), for
+    /// [`repeated_positions`].
+    positions: Vec<u64>,
 }
 
 impl Scratch {
@@ -1800,8 +1830,17 @@ impl Scratch {
             out: (0..2 * format::COLUMNS)
                 .map(|_| Vec::with_capacity(FINALISE_FLUSH_BYTES + 16))
                 .collect(),
+            positions: Vec::new(),
         }
     }
+}
+
+/// How many of the points whose position hashes are `hashes` repeat an earlier one: the
+/// copies beyond the first of each position (a 64-bit hash: a collision among a tile's
+/// points is about as likely as one in 10^7 tiles of a million points).
+fn repeated_positions(hashes: &mut [u64]) -> u64 {
+    hashes.sort_unstable();
+    hashes.windows(2).filter(|w| w[0] == w[1]).count() as u64
 }
 
 /// A column part being written: where the next bytes go, and the hash so far.
@@ -1834,18 +1873,27 @@ fn finalise_all<T: Send>(
     columns: impl Fn(Epoch) -> Columns + Sync,
     jobs: Vec<(T, Job)>,
     progress: &(dyn Fn(&IngestProgress) + Sync),
-) -> Result<Vec<(T, Epoch, TileEntry, Vec<Vec<u8>>)>, StoreError> {
+) -> Result<Vec<(T, Epoch, Finalised)>, StoreError> {
     let total = jobs.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
     jobs.into_par_iter()
         .map_init(Scratch::new, |scratch, (tag, job)| {
             let epoch = job.epoch;
-            let (e, blocks) = finalise_tile(tmp, grid, columns(epoch), job, scratch)?;
+            let f = finalise_tile(tmp, grid, columns(epoch), job, scratch)?;
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(&IngestProgress::Finalised { done: d, total });
-            Ok((tag, epoch, e, blocks))
+            Ok((tag, epoch, f))
         })
         .collect()
+}
+
+/// A tile file written.
+struct Finalised {
+    entry: TileEntry,
+    /// The tile's staging blocks, emptied, for the caller to reuse or drop.
+    blocks: Vec<Vec<u8>>,
+    /// Core points at exactly the position of another core point of the tile.
+    repeated: u64,
 }
 
 fn finalise_tile(
@@ -1854,7 +1902,7 @@ fn finalise_tile(
     columns: Columns,
     job: Job,
     scratch: &mut Scratch,
-) -> Result<(TileEntry, Vec<Vec<u8>>), StoreError> {
+) -> Result<Finalised, StoreError> {
     let Job { epoch, id, stage } = job;
     let (core, buffer, zmin) = stage
         .as_ref()
@@ -1887,6 +1935,8 @@ fn finalise_tile(
     for o in scratch.out.iter_mut() {
         o.clear();
     }
+    let positions = &mut scratch.positions;
+    positions.clear();
     let present: [bool; format::COLUMNS] = Column::ALL.map(|c| columns.has(c));
     let flush = |k: usize, out: &mut Vec<u8>, parts: &mut [Part]| -> std::io::Result<()> {
         if !out.is_empty() {
@@ -1904,6 +1954,10 @@ fn finalise_tile(
     let mut emit = |recs: &[u8], out: &mut [Vec<u8>], parts: &mut [Part]| -> std::io::Result<()> {
         for r in recs.chunks_exact(REC) {
             let k = usize::from(r[34] != Membership::CORE_CODE);
+            if k == 0 {
+                // The tile-local x and y and the z: equal for points at the same position.
+                positions.push(xxhash_rust::xxh3::xxh3_64(&r[0..16]));
+            }
             let x = f32::from_le_bytes([r[0], r[1], r[2], r[3]]);
             let y = f32::from_le_bytes([r[4], r[5], r[6], r[7]]);
             let z = f64::from_le_bytes([r[8], r[9], r[10], r[11], r[12], r[13], r[14], r[15]]);
@@ -2017,7 +2071,12 @@ fn finalise_tile(
         checksum: format::checksum_text(Header::checksum(&head)),
         cameras: None,
     };
-    Ok((entry, blocks))
+    let repeated = repeated_positions(positions);
+    Ok(Finalised {
+        entry,
+        blocks,
+        repeated,
+    })
 }
 
 #[cfg(test)]
