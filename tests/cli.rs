@@ -1054,3 +1054,57 @@ fn synth_refuses_an_out_that_is_not_a_new_folder() {
         "{err}"
     );
 }
+
+/// The fix of a damaged store names the inputs as ingest was given them; relative ones that do
+/// not resolve from the folder the message is read in are said to be relative to ingest's.
+#[test]
+fn the_fix_of_a_damaged_store_says_where_relative_inputs_are() {
+    let dir = tempfile::tempdir().unwrap();
+    let inputs = dir.path().join("in");
+    std::fs::create_dir(&inputs).unwrap();
+    for (name, file) in [
+        ("b.laz", "test_data_77050_627760_LA93_IGN69.laz"),
+        ("a.laz", "test_data_77055_627760_LA93_IGN69.laz"),
+    ] {
+        std::fs::copy(
+            fixture(&format!("montpellier-lidarhd/{file}")),
+            inputs.join(name),
+        )
+        .unwrap();
+    }
+    let run_in = |cwd: &Path, args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_citydiff"))
+            .args(args)
+            .current_dir(cwd)
+            .output()
+            .unwrap()
+    };
+    let out = run_in(
+        &inputs,
+        &[
+            "ingest", "--before", "b.laz", "--after", "a.laz", "--store", "s",
+        ],
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A manifest damaged in a value that only its reading checks.
+    let manifest = inputs.join("s/manifest.json");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    json["metres_per_unit"] = serde_json::json!([-1.0, 1.0]);
+    std::fs::write(&manifest, serde_json::to_vec_pretty(&json).unwrap()).unwrap();
+    let note = "relative to the folder it ran in";
+    for (cwd, store, noted) in [(dir.path(), "in/s", true), (inputs.as_path(), "s", false)] {
+        let out = run_in(cwd, &["inspect", store]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains("--before b.laz --after a.laz") && err.contains("metres_per_unit"),
+            "{err}"
+        );
+        assert_eq!(err.contains(note), noted, "from {}: {err}", cwd.display());
+    }
+}

@@ -211,19 +211,33 @@ impl StoreError {
     }
 }
 
-/// How to rebuild a store, for error messages.
+/// How to rebuild a store, for error messages. The inputs are named as ingest was given them;
+/// relative ones that do not resolve from the current folder are said to be relative to the
+/// folder ingest ran in.
 fn fix_text(dir: &Path, manifest: Option<&Manifest>) -> String {
-    let src = |e: Epoch| {
-        manifest
-            .and_then(|m| m.epochs.get(e.index()))
-            .map(|s| s.source.display().to_string())
-            .unwrap_or_else(|| "SRC".into())
-    };
+    let sources: Vec<Option<&Path>> = Epoch::ALL
+        .iter()
+        .map(|e| {
+            manifest
+                .and_then(|m| m.epochs.get(e.index()))
+                .map(|s| s.source.as_path())
+        })
+        .collect();
+    let src = |k: usize| sources[k].map_or_else(|| "SRC".into(), |p| p.display().to_string());
+    let elsewhere = sources
+        .iter()
+        .flatten()
+        .any(|p| p.is_relative() && !p.exists());
     format!(
-        "re-run `citydiff ingest --before {} --after {} --store {} --force` to rebuild it",
-        src(Epoch::Before),
-        src(Epoch::After),
-        dir.display()
+        "re-run `citydiff ingest --before {} --after {} --store {} --force` to rebuild it{}",
+        src(0),
+        src(1),
+        dir.display(),
+        if elsewhere {
+            " (the inputs' paths as ingest was given them: relative to the folder it ran in)"
+        } else {
+            ""
+        }
     )
 }
 
