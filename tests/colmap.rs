@@ -998,6 +998,56 @@ fn a_truncated_points_file_is_refused() {
     assert_eq!(colmap::read_model(d.path()).unwrap().points.len(), 1655);
 }
 
+/// A `points3D.txt` cut inside its last line where what is left still parses and the declared
+/// count is met: refused by the loader and the streaming reader, by the header's mean track
+/// length (a cut after a whole track element) or by `images.txt` (a cut inside the last
+/// number, which names another keypoint). The whole file without its final newline reads, and
+/// so does a file that ends with a newline under a stale mean (a model filtered by hand).
+#[test]
+fn a_points_file_cut_inside_its_last_line_is_refused() {
+    let text = std::fs::read_to_string(lund_txt().join("points3D.txt")).unwrap();
+    let body = text.trim_end_matches('\n');
+    let last_start = body.rfind('\n').unwrap() + 1;
+    let last: Vec<&str> = body[last_start..].split(' ').collect();
+    assert!(
+        last.len() > 10 && last.last().unwrap().len() > 1,
+        "{last:?}"
+    );
+    let after_element = format!(
+        "{}{}",
+        &body[..last_start],
+        last[..last.len() - 2].join(" ")
+    );
+    let inside_number = body[..body.len() - 1].to_string();
+    for (cut, what) in [
+        (
+            after_element,
+            "6361 observations, where the header's mean track length",
+        ),
+        (inside_number, "is a keypoint that"),
+    ] {
+        let d = copy_model(&lund_txt());
+        std::fs::write(d.path().join("points3D.txt"), &cut).unwrap();
+        assert_model_fails(d.path(), "points3D.txt", "line 1658", what);
+        let e = stream_all(d.path(), 100).unwrap_err().to_string();
+        assert!(
+            e.contains("points3D.txt") && e.contains("truncated") && e.contains(what),
+            "{e}"
+        );
+    }
+    let d = copy_model(&lund_txt());
+    std::fs::write(d.path().join("points3D.txt"), body).unwrap();
+    assert_eq!(colmap::read_model(d.path()).unwrap().points.len(), 1655);
+    assert_eq!(stream_all(d.path(), 100).unwrap().1.xyz.len(), 1655);
+    let stale = text.replace(
+        "mean track length: 3.8441087613293052",
+        "mean track length: 9.5",
+    );
+    assert_ne!(stale, text);
+    std::fs::write(d.path().join("points3D.txt"), stale).unwrap();
+    assert_eq!(stream_all(d.path(), 100).unwrap().1.xyz.len(), 1655);
+}
+
 #[test]
 fn truncated_images_and_a_model_without_points_are_named() {
     let d = copy_model(&maupertuis());

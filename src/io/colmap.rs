@@ -32,7 +32,10 @@
 //! the file naming what it lost): a `points3D.txt` cut short by a full disk or an interrupted
 //! copy would otherwise be read as a smaller cloud, whose missing points come out as
 //! disappeared. A model filtered on purpose states its new count, as COLMAP's own writers
-//! (and its `read_write_model.py`) do; one that does not is refused with that advice.
+//! (and its `read_write_model.py`) do; one that does not is refused with that advice. A
+//! `points3D.txt` whose last line has no newline (COLMAP ends every line with one) is checked
+//! for a cut inside that line that still parses: against the header's mean track length and,
+//! for the last point's track, against `images.txt`.
 //!
 //! [`ColmapPointReader`] checks the same things for the points it streams (with the image ids
 //! and keypoint counts gathered from `images` when it opens, without keeping the keypoints),
@@ -512,6 +515,8 @@ enum PointSource {
     Text {
         lines: TextLines,
         track: Vec<TrackElement>,
+        tally: PointsTally,
+        images_txt: PathBuf,
     },
 }
 
@@ -591,6 +596,8 @@ impl ColmapPointReader {
             source: PointSource::Text {
                 lines: TextLines::open(&txt)?,
                 track: Vec::new(),
+                tally: PointsTally::default(),
+                images_txt: images_path,
             },
             images,
             index: 0,
@@ -637,9 +644,21 @@ impl PointReader for ColmapPointReader {
                 }
                 n
             }
-            PointSource::Text { lines, track } => {
-                read_points_chunk_text(lines, track, &self.images, self.index, buf, max_points)?
-            }
+            PointSource::Text {
+                lines,
+                track,
+                tally,
+                images_txt,
+            } => read_points_chunk_text(
+                lines,
+                track,
+                tally,
+                images_txt,
+                &self.images,
+                self.index,
+                buf,
+                max_points,
+            )?,
         };
         for (i, &id) in buf.point_id.iter().enumerate() {
             if !self.seen.insert(id) {
@@ -771,9 +790,12 @@ fn track_bytes(len: u64) -> Option<usize> {
 }
 
 /// Parses up to `max_points` text points into `buf`.
+#[allow(clippy::too_many_arguments)]
 fn read_points_chunk_text(
     lines: &mut TextLines,
     track: &mut Vec<TrackElement>,
+    tally: &mut PointsTally,
+    images_txt: &Path,
     images: &ImageTable,
     first_index: u64,
     buf: &mut Cloud,
@@ -784,9 +806,11 @@ fn read_points_chunk_text(
     while n < max_points {
         let Some(line) = lines.next_data_line()? else {
             lines.check_declared(first_index + n as u64, "points")?;
+            check_points_end(lines, tally, track, images_txt)?;
             break;
         };
         let (id, xyz, rgb, error) = parse_point_line(line.text, track).map_err(|m| line.err(m))?;
+        tally.add(id, track.len());
         if !xyz.iter().all(|v| v.is_finite()) {
             return Err(IoError::NonFinite {
                 path: line.path.to_path_buf(),
@@ -1462,6 +1486,10 @@ struct TextLines {
     line: String,
     /// The first `# Number of ...: N` comment COLMAP writes in a header: its line and N.
     declared: Option<(u64, u64)>,
+    /// The `mean track length: M` of that comment (`points3D.txt`): M as written.
+    declared_mean: Option<String>,
+    /// Whether the line last read ended with a newline (COLMAP ends every line with one).
+    newline: bool,
 }
 
 /// One line of a [`TextLines`], trimmed.
@@ -1493,6 +1521,8 @@ impl TextLines {
             no: 0,
             line: String::new(),
             declared: None,
+            declared_mean: None,
+            newline: true,
         })
     }
 
@@ -1529,6 +1559,7 @@ impl TextLines {
         if n == 0 {
             return Ok(false);
         }
+        self.newline = bytes.last() == Some(&b'\n');
         self.no += 1;
         self.line = String::from_utf8(bytes).map_err(|e| IoError::Parse {
             path: self.path.clone(),
@@ -1570,6 +1601,9 @@ impl TextLines {
             }
             if self.declared.is_none() {
                 self.declared = declared_count(t).map(|n| (self.no, n));
+                self.declared_mean = t
+                    .split_once("mean track length:")
+                    .map(|(_, m)| m.trim().to_string());
             }
         }
     }
@@ -1869,9 +1903,11 @@ fn read_points_text(path: &Path, images: &ImageTable) -> Result<Vec<Point3D>, Io
     let mut points = Vec::new();
     let mut ids = HashSet::new();
     let mut track = Vec::new();
+    let mut tally = PointsTally::default();
     while let Some(line) = lines.next_data_line()? {
         let (id, xyz, rgb, error) =
             parse_point_line(line.text, &mut track).map_err(|m| line.err(m))?;
+        tally.add(id, track.len());
         if !xyz.iter().all(|v| v.is_finite()) {
             return Err(IoError::NonFinite {
                 path: path.into(),
@@ -1903,7 +1939,127 @@ fn read_points_text(path: &Path, images: &ImageTable) -> Result<Vec<Point3D>, Io
         });
     }
     lines.check_declared(points.len() as u64, "points")?;
+    check_points_end(&lines, &tally, &track, &path.with_file_name(IMAGES_TXT))?;
     Ok(points)
+}
+
+/// The points of a `points3D.txt` read so far, for [`check_points_end`].
+#[derive(Debug, Default)]
+struct PointsTally {
+    points: u64,
+    observations: u64,
+    last_id: u64,
+}
+
+impl PointsTally {
+    fn add(&mut self, id: u64, track_len: usize) {
+        self.points += 1;
+        self.observations += track_len as u64;
+        self.last_id = id;
+    }
+}
+
+/// A `points3D.txt` whose last line has no newline may have been cut inside that line (COLMAP
+/// ends every line with one) where what is left still parses: a track cut after a whole
+/// element, or inside a number, with the declared count still met. Such an end is checked
+/// against the header's mean track length (where it is written precisely enough to tell one
+/// observation) and the last point's track against `images_txt` (each element's keypoint must
+/// name that point), and refused as truncated where either disagrees. A file that ends with a
+/// newline is not checked: a model filtered by hand may carry a stale mean.
+fn check_points_end(
+    lines: &TextLines,
+    tally: &PointsTally,
+    last_track: &[TrackElement],
+    images_txt: &Path,
+) -> Result<(), IoError> {
+    if lines.newline || tally.points == 0 {
+        return Ok(());
+    }
+    let id = tally.last_id;
+    let cut = |why: String| IoError::Truncated {
+        path: lines.path.clone(),
+        at: Location::Line(lines.no),
+        what: format!(
+            "its last line (point {id}) has no newline and {why}: the file is cut inside that \
+             line; if it was edited by hand, end it with a newline"
+        ),
+    };
+    if let Some(text) = &lines.declared_mean {
+        if let Some((mean, tol)) = mean_and_tolerance(text) {
+            let actual = tally.observations as f64 / tally.points as f64;
+            // The mean resolves one observation: a count that differs by one or more differs
+            // from it by more than its rounding.
+            let resolves = 1.0 / (tally.points as f64) > 2.0 * tol;
+            if resolves && (actual - mean).abs() > tol + 1e-12 * mean.abs() {
+                return Err(cut(format!(
+                    "the tracks hold {} observations, where the header's mean track length \
+                     {text} gives {:.0}",
+                    tally.observations,
+                    mean * tally.points as f64
+                )));
+            }
+        }
+    }
+    if images_txt.is_file() && !last_track.is_empty() {
+        let owners = keypoint_owners(images_txt, last_track)?;
+        for (t, owner) in last_track.iter().zip(owners) {
+            if owner != Some(id) {
+                let names = match owner {
+                    Some(other) => format!("point {other}"),
+                    None => "no point".into(),
+                };
+                return Err(cut(format!(
+                    "its track element (image {}, keypoint {}) is a keypoint that {} gives to {names}",
+                    t.image_id,
+                    t.point2d_idx,
+                    images_txt.display()
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A mean as written (`3.22907`) and half a unit of its last digit; `None` if it does not
+/// parse or is in exponent form.
+fn mean_and_tolerance(text: &str) -> Option<(f64, f64)> {
+    if text.contains(['e', 'E']) {
+        return None;
+    }
+    let mean: f64 = text.parse().ok()?;
+    let decimals = text.split_once('.').map_or(0, |(_, f)| f.len()) as i32;
+    (mean.is_finite() && mean >= 0.0).then(|| (mean, 0.5 * 10f64.powi(-decimals)))
+}
+
+/// For each element of `track`, the 3-D point `images_txt` gives its keypoint (`None` where it
+/// gives none: -1, a missing image or a keypoint past the image's).
+fn keypoint_owners(images_txt: &Path, track: &[TrackElement]) -> Result<Vec<Option<u64>>, IoError> {
+    let wanted: HashSet<u32> = track.iter().map(|t| t.image_id).collect();
+    let mut owners: BTreeMap<(u32, u32), u64> = BTreeMap::new();
+    let mut lines = TextLines::open(images_txt)?;
+    while let Some(line) = lines.next_data_line()? {
+        let first = line.text.split_ascii_whitespace().next().unwrap_or("");
+        let image: Option<u32> = first.parse().ok();
+        let Some(points) = lines.next_line()? else {
+            break;
+        };
+        let Some(image) = image.filter(|i| wanted.contains(i)) else {
+            continue;
+        };
+        let fields: Vec<&str> = points.text.split_ascii_whitespace().collect();
+        for t in track.iter().filter(|t| t.image_id == image) {
+            let at = 3 * t.point2d_idx as usize + 2;
+            if let Some(p) = fields.get(at).and_then(|f| f.parse::<i64>().ok()) {
+                if let Ok(p) = u64::try_from(p) {
+                    owners.insert((image, t.point2d_idx), p);
+                }
+            }
+        }
+    }
+    Ok(track
+        .iter()
+        .map(|t| owners.get(&(t.image_id, t.point2d_idx)).copied())
+        .collect())
 }
 
 // ---------------------------------------------------------------------------------------
