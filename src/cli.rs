@@ -1474,6 +1474,13 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
         let summary = crate::store::inspect_store(&a.path)?;
         if a.json {
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            // Asked for by name, the map is written beside the JSON (which stays alone on
+            // stdout).
+            if let Some(png) = &a.density_png {
+                check_png_target(png, false)?;
+                let s = crate::store::Store::open(&a.path)?;
+                crate::store::density_png(&s, png)?;
+            }
         } else {
             print!("{summary}");
             let png = a
@@ -1486,6 +1493,14 @@ fn inspect(a: &InspectArgs, config: &Config) -> anyhow::Result<u8> {
             println!("density map: {}", png.display());
         }
         return Ok(0);
+    }
+    if let Some(png) = &a.density_png {
+        anyhow::bail!(
+            "--density-png {}: the density map is drawn of a store (a folder `citydiff ingest` \
+             made), and {} is not one; ingest it first",
+            png.display(),
+            a.path.display()
+        );
     }
     let opts = read_options(a.crs.as_deref(), a.columns.as_deref(), config)?;
     let report = crate::inspect::inspect_path(&a.path, &opts, config.input.chunk_points)?;

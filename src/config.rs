@@ -1392,6 +1392,14 @@ mod tests {
                 "[compare]\nfov_max_incidence_deg = 95.0\n",
                 "compare.fov_max_incidence_deg",
             ),
+            (
+                "[compare]\nground_max_tilt_deg = -10.0\n",
+                "compare.ground_max_tilt_deg",
+            ),
+            (
+                "[compare]\nground_max_tilt_deg = 1000.0\n",
+                "compare.ground_max_tilt_deg",
+            ),
             ("[compare]\nfov_min_views = 0\n", "compare.fov_min_views"),
             (
                 "[compare]\nrepopulate_fov_range_m = 0.0\n",

@@ -1188,7 +1188,8 @@ impl Crs {
 
     /// A WKT1 string for this CRS, for writing it into a file header: the WKT it was read
     /// from, else the table's WKT for its EPSG code (with the vertical CRS appended as a
-    /// `COMPD_CS` where one is known by name).
+    /// `COMPD_CS` where one is known by name), else one built from its PROJ string
+    /// ([`Crs::proj4_wkt`]).
     pub fn to_wkt(&self) -> Option<String> {
         if let Some(w) = &self.wkt {
             return Some(w.clone());
@@ -1211,8 +1212,135 @@ impl Crs {
                      AXIS[\"Gravity-related height\",UP],AUTHORITY[\"EPSG\",\"{v}\"]]]"
                 ))
             }
-            (h, _) => h,
+            (h, None) => h.or_else(|| self.proj4_wkt()),
+            (None, Some(_)) => self.proj4_wkt(),
         }
+    }
+
+    /// A WKT1 (OGC) definition of a CRS known only by its PROJ string (`--crs "+proj=..."`
+    /// that matches no EPSG code), so that a LAS file, which takes a CRS as WKT, carries it:
+    /// geographic, or projected with one of the projections the parser reads back
+    /// (`tmerc`, `lcc`, `merc`, `aea`, `laea`, `sterea`, `cass`). `None` for others (polar
+    /// stereographic among them) and for a CRS with a WKT or an EPSG code.
+    fn proj4_wkt(&self) -> Option<String> {
+        if self.wkt.is_some() || self.epsg.is_some() {
+            return None;
+        }
+        let p = ProjParams::from_proj4(self.proj4.as_deref()?)?;
+        let (a, rf) = p.ellipsoid?;
+        let towgs84 = p.towgs84.as_ref().map_or(String::new(), |t| {
+            let t: Vec<String> = t.iter().map(|v| v.to_string()).collect();
+            format!(",TOWGS84[{}]", t.join(","))
+        });
+        let geogcs = format!(
+            "GEOGCS[\"unknown\",DATUM[\"unknown\",SPHEROID[\"unknown\",{a},{rf}]{towgs84}],\
+             PRIMEM[\"Greenwich\",{}],UNIT[\"degree\",0.0174532925199433]]",
+            p.pm_deg
+        );
+        if p.proj == "longlat" {
+            return Some(geogcs);
+        }
+        let deg = |v: Option<f64>| v.unwrap_or(0.0);
+        let unit = p.to_meter;
+        let (x0, y0) = (deg(p.x_0) / unit, deg(p.y_0) / unit);
+        let (method, params): (&str, Vec<(&str, f64)>) = match p.proj.as_str() {
+            "tmerc" => (
+                "Transverse_Mercator",
+                vec![
+                    ("latitude_of_origin", deg(p.lat_0)),
+                    ("central_meridian", deg(p.lon_0)),
+                    ("scale_factor", p.k.unwrap_or(1.0)),
+                ],
+            ),
+            "lcc" => match (p.lat_1, p.lat_2) {
+                (Some(l1), Some(l2)) if l1 != l2 => (
+                    "Lambert_Conformal_Conic_2SP",
+                    vec![
+                        ("standard_parallel_1", l1),
+                        ("standard_parallel_2", l2),
+                        ("latitude_of_origin", deg(p.lat_0)),
+                        ("central_meridian", deg(p.lon_0)),
+                    ],
+                ),
+                (l1, _) => (
+                    "Lambert_Conformal_Conic_1SP",
+                    vec![
+                        ("latitude_of_origin", l1.or(p.lat_0).unwrap_or(0.0)),
+                        ("central_meridian", deg(p.lon_0)),
+                        ("scale_factor", p.k.unwrap_or(1.0)),
+                    ],
+                ),
+            },
+            "merc" => match p.lat_ts {
+                Some(ts) => (
+                    "Mercator_2SP",
+                    vec![
+                        ("standard_parallel_1", ts),
+                        ("central_meridian", deg(p.lon_0)),
+                    ],
+                ),
+                None => (
+                    "Mercator_1SP",
+                    vec![
+                        ("central_meridian", deg(p.lon_0)),
+                        ("scale_factor", p.k.unwrap_or(1.0)),
+                    ],
+                ),
+            },
+            "aea" => (
+                "Albers_Conic_Equal_Area",
+                vec![
+                    ("standard_parallel_1", deg(p.lat_1)),
+                    ("standard_parallel_2", deg(p.lat_2)),
+                    ("latitude_of_center", deg(p.lat_0)),
+                    ("longitude_of_center", deg(p.lon_0)),
+                ],
+            ),
+            "laea" => (
+                "Lambert_Azimuthal_Equal_Area",
+                vec![
+                    ("latitude_of_center", deg(p.lat_0)),
+                    ("longitude_of_center", deg(p.lon_0)),
+                ],
+            ),
+            "sterea" => (
+                "Oblique_Stereographic",
+                vec![
+                    ("latitude_of_origin", deg(p.lat_0)),
+                    ("central_meridian", deg(p.lon_0)),
+                    ("scale_factor", p.k.unwrap_or(1.0)),
+                ],
+            ),
+            "cass" => (
+                "Cassini_Soldner",
+                vec![
+                    ("latitude_of_origin", deg(p.lat_0)),
+                    ("central_meridian", deg(p.lon_0)),
+                ],
+            ),
+            _ => return None,
+        };
+        let mut params: Vec<String> = params
+            .into_iter()
+            .map(|(k, v)| format!("PARAMETER[\"{k}\",{v}]"))
+            .collect();
+        params.push(format!("PARAMETER[\"false_easting\",{x0}]"));
+        params.push(format!("PARAMETER[\"false_northing\",{y0}]"));
+        let unit_name = if unit == 1.0 {
+            "metre"
+        } else if (unit - US_SURVEY_FOOT_M).abs() < 1e-15 {
+            "US survey foot"
+        } else if unit == 0.3048 {
+            "foot"
+        } else {
+            "unit"
+        };
+        // Named by its definition, as a viewer shows the name.
+        let name = self.proj4.as_deref().unwrap_or("unknown").replace('"', "");
+        Some(format!(
+            "PROJCS[\"{name}\",{geogcs},PROJECTION[\"{method}\"],{},UNIT[\"{unit_name}\",{unit}]]",
+            params.join(",")
+        ))
     }
 }
 
@@ -2082,6 +2210,50 @@ mod tests {
         assert!(wkt::parse("[1]").is_err());
         let deep = "A[".repeat(100) + &"]".repeat(100);
         assert!(wkt::parse(&deep).is_err());
+    }
+
+    #[test]
+    fn a_proj_string_without_an_epsg_code_gets_a_wkt_that_reads_back() {
+        for def in [
+            "+proj=lcc +lat_0=41.75 +lon_0=-120.5 +lat_1=43 +lat_2=45.5 +x_0=400000 +y_0=0 +ellps=GRS80 +units=us-ft +no_defs",
+            "+proj=lcc +lat_1=46.8 +lat_0=46.8 +lon_0=2.337 +k_0=0.99987742 +x_0=600000 +y_0=2200000 +a=6378249.2 +b=6356515 +towgs84=-168,-60,320,0,0,0,0 +units=m",
+            "+proj=tmerc +lat_0=0 +lon_0=9.5 +k=0.9999 +x_0=250000 +y_0=-5000 +ellps=bessel +units=m",
+            "+proj=merc +lon_0=10 +lat_ts=30 +x_0=0 +y_0=0 +ellps=WGS84 +units=m",
+            "+proj=aea +lat_1=40 +lat_2=60 +lat_0=35 +lon_0=12 +x_0=1000 +y_0=0 +ellps=GRS80 +units=m",
+            "+proj=laea +lat_0=50 +lon_0=15 +x_0=3000000 +y_0=2000000 +ellps=GRS80 +units=m",
+            "+proj=sterea +lat_0=46 +lon_0=25 +k=0.9998 +x_0=500000 +y_0=500000 +ellps=krass +units=m",
+            "+proj=cass +lat_0=31.7 +lon_0=35.2 +x_0=170251.555 +y_0=126867.909 +a=6378300.789 +b=6356566.435 +units=m",
+            "+proj=longlat +a=6378000 +rf=297 +no_defs",
+        ] {
+            let crs = Crs::from_proj4(def).unwrap();
+            assert!(crs.epsg.is_none(), "{def}: identified as {:?}", crs.epsg);
+            let wkt = crs.to_wkt().unwrap_or_else(|| panic!("{def}: no WKT"));
+            let back = Crs::from_wkt(&wkt).unwrap_or_else(|e| panic!("{def}: {wkt}: {e}"));
+            assert_eq!(back.kind, crs.kind, "{def}");
+            assert!(back.same_as(&crs), "{def}\n{wkt}\n{:?}\n{:?}", back.proj4, crs.proj4);
+            // The same positions through both.
+            if crs.kind == CrsKind::Projected {
+                let p = [[400_000.0 * crs.horizontal_unit_m.recip(), 100_000.0, 10.0]];
+                let a = crate::crs::Transformer::new(&crs, &Crs::parse("EPSG:4326").unwrap())
+                    .unwrap()
+                    .transform_point(p[0])
+                    .unwrap();
+                let b = crate::crs::Transformer::new(&back, &Crs::parse("EPSG:4326").unwrap())
+                    .unwrap()
+                    .transform_point(p[0])
+                    .unwrap();
+                assert!((a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9, "{def}: {a:?} {b:?}");
+            }
+        }
+        // Polar stereographic is not written (its WKT1 forms differ by variant).
+        let polar = Crs::from_proj4(
+            "+proj=stere +lat_0=90 +lat_ts=70 +lon_0=-45 +x_0=0 +y_0=0 +ellps=WGS84 +units=m",
+        );
+        if let Ok(polar) = polar {
+            if polar.epsg.is_none() {
+                assert!(polar.to_wkt().is_none());
+            }
+        }
     }
 
     #[test]

@@ -509,6 +509,29 @@ fn side_outputs_never_replace_user_files() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert_eq!(std::fs::read(&photo).unwrap(), photo_bytes);
+    // With --json the map named is written too, and the JSON stays alone on stdout; of a
+    // file (not a store) the map is refused, not silently skipped.
+    let json_png = dir.path().join("json-density.png");
+    let out = citydiff(&[
+        "inspect",
+        store.to_str().unwrap(),
+        "--json",
+        "--density-png",
+        json_png.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap();
+    assert!(citydiff::store::is_density_png(&json_png));
+    let file_png = dir.path().join("file-density.png");
+    let out = citydiff(&[
+        "inspect",
+        lund_s,
+        "--density-png",
+        file_png.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is drawn of a store"));
+    assert!(!file_png.exists());
     // The store's own density.png, made by inspect with no --density-png, is replaced.
     for _ in 0..2 {
         let out = citydiff(&["inspect", store.to_str().unwrap()]);

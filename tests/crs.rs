@@ -537,3 +537,52 @@ fn every_parsed_crs_is_the_same_as_itself() {
         assert!(c.same_as(&c), "{text}: {c:?}");
     }
 }
+
+/// A CRS given only as a PROJ string that matches no EPSG code (the US-feet Oregon Lambert of
+/// the Autzen data, written out) is kept by the files citydiff writes: LAS as WKT built from
+/// it, PLY as the string, and each reads back as the same CRS with its units.
+#[test]
+fn a_proj_string_crs_survives_las_and_ply() {
+    use citydiff::cloud::Cloud;
+    use citydiff::io::{self, las, ply};
+    let def = "+proj=lcc +lat_0=41.75 +lon_0=-120.5 +lat_1=43 +lat_2=45.5 +x_0=400000 +y_0=0 \
+               +ellps=GRS80 +units=us-ft +no_defs";
+    let crs = Crs::parse(def).unwrap();
+    assert!(crs.epsg.is_none());
+    assert!((crs.horizontal_unit_m - US_SURVEY_FOOT_M).abs() < 1e-15);
+    let mut cloud = Cloud::default();
+    for i in 0..10 {
+        cloud.push_xyz([4_240_000.0 + i as f64, 880_000.0, 420.0], i);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (las_path, ply_path) = (dir.path().join("a.las"), dir.path().join("a.ply"));
+    las::write_las(
+        &las_path,
+        &cloud,
+        Some(&crs),
+        &las::LasWriteOptions::default(),
+    )
+    .unwrap();
+    let comments: Vec<String> = ply::crs_comment(&crs).into_iter().collect();
+    assert_eq!(comments.len(), 1);
+    ply::write_ply(
+        &ply_path,
+        &cloud,
+        &ply::default_properties(&cloud.schema()),
+        &comments,
+    )
+    .unwrap();
+    for path in [&las_path, &ply_path] {
+        let back = io::open(path, &io::ReadOptions::default())
+            .unwrap()
+            .info()
+            .crs
+            .clone()
+            .unwrap_or_else(|| panic!("{}: no CRS", path.display()));
+        assert!(back.same_as(&crs), "{}: {back:?}", path.display());
+        assert!(
+            (back.vertical_unit_m - US_SURVEY_FOOT_M).abs() < 1e-15,
+            "{back:?}"
+        );
+    }
+}

@@ -293,6 +293,13 @@ fn write_then_read_gives_the_same_cloud_las_and_laz() {
             assert_eq!(p.color.unwrap().blue, 65535);
         }
         assert_eq!(oracle.header().number_of_points(), 70_000);
+        // LAS 1.4 (R15, 2.4): no legacy counts in a file of point format 6-10; the 64-bit
+        // count (byte 247) and the 15 counts by return (from byte 255) hold them.
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[107..131], &[0u8; 24], "legacy point counts");
+        let u64_at = |at: usize| u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap());
+        assert_eq!(u64_at(247), 70_000);
+        assert_eq!((0..15).map(|r| u64_at(255 + 8 * r)).sum::<u64>(), 70_000);
     }
 }
 

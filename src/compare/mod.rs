@@ -616,6 +616,13 @@ pub fn check_config(cfg: &CompareConfig) -> Result<(), CompareError> {
             "must be in (0, 90] degrees (90: no angle test)",
         );
     }
+    if !(cfg.ground_max_tilt_deg > 0.0 && cfg.ground_max_tilt_deg <= 90.0) {
+        return bad(
+            "ground_max_tilt_deg",
+            cfg.ground_max_tilt_deg.to_string(),
+            "must be in (0, 90] degrees (90: no tilt test)",
+        );
+    }
     if !(cfg.fov_max_facing_deg > 0.0 && cfg.fov_max_facing_deg <= 180.0) {
         return bad(
             "fov_max_facing_deg",
@@ -764,6 +771,15 @@ fn prepare(
     if by_class {
         warnings.push(format!(
             "{name}: ground from the input's classification (ASPRS class 2; compare.ground_from_class)"
+        ));
+    } else if cfg.ground_from_class && cfg.remove_ground {
+        warnings.push(format!(
+            "{name}: compare.ground_from_class is set, but the input has {}: ground by the geometric classifier",
+            if t.cloud.classification.is_some() {
+                "no ground point (ASPRS class 2) in its classification"
+            } else {
+                "no classification"
+            }
         ));
     }
     let normals = NormalCache::new(kept.len(), cfg.normal_k, cfg.normal_max_variation);
@@ -2387,5 +2403,38 @@ mod tests {
             .warnings
             .iter()
             .any(|w| w.contains("occlusion test") && w.contains("ground removal")));
+        // Ground from the classification, asked of clouds without one (or without its
+        // ground class): the classifier's ground, and a warning naming the setting.
+        let by_class = CompareConfig {
+            ground_from_class: true,
+            ..CompareConfig::default()
+        };
+        let res4 = compare_clouds(&b, &a, &by_class).unwrap();
+        // (`a` has the core mask here, as for `res2`.)
+        assert!(
+            res4.after.label == res2.after.label,
+            "the classifier's ground"
+        );
+        let warned = |r: &CompareResult, what: &str| {
+            r.warnings
+                .iter()
+                .filter(|w| w.contains("ground_from_class is set") && w.contains(what))
+                .count()
+        };
+        assert_eq!(warned(&res4, "no classification"), 2, "{:?}", res4.warnings);
+        assert_eq!(warned(&res, "ground_from_class"), 0);
+        let mut unclassed = before.clone();
+        unclassed.classification = Some(vec![1; unclassed.len()]);
+        let b5 = Traversal {
+            cloud: &unclassed,
+            ..b
+        };
+        let res5 = compare_clouds(&b5, &a, &by_class).unwrap();
+        assert_eq!(
+            warned(&res5, "no ground point (ASPRS class 2)"),
+            1,
+            "{:?}",
+            res5.warnings
+        );
     }
 }

@@ -1719,6 +1719,14 @@ pub fn write_las_chunks<E: From<IoError>>(
         lw.close().map_err(to_io)?;
         let mut inner = lw.into_inner().map_err(to_io)?;
         inner.flush()?;
+        // LAS 1.4 R15 (2.4): the legacy point count and counts by return must be 0 for point
+        // formats 6-10 (a file of them keeps no legacy compatibility); the las crate fills
+        // them in where the counts fit. The 64-bit counts (bytes 247..375) hold them. The
+        // legacy fields lie at bytes 107..131 of the public header block.
+        let f = inner.get_mut();
+        f.seek(SeekFrom::Start(107))?;
+        f.write_all(&[0u8; 24])?;
+        f.flush()?;
         if empty {
             // The las crate leaves a file without points with the bounds it starts from,
             // [inf, -inf], which readers (ours among them) refuse: a run that finds no change

@@ -28,8 +28,8 @@
 //!
 //! Every other vertex property (and a second property for a column already taken) is kept as
 //! a [`crate::cloud::ScalarField`] with its file type. A `comment crs EPSG:NNNN`,
-//! `comment crs EPSG:H+V` (compound, with the vertical CRS that gives z's unit) or
-//! `comment crs <WKT>` header line gives [`CloudInfo::crs`].
+//! `comment crs EPSG:H+V` (compound, with the vertical CRS that gives z's unit),
+//! `comment crs <WKT>` or `comment crs +proj=...` header line gives [`CloudInfo::crs`].
 //!
 //! Binary records are decoded column by column straight from a large read buffer (one tight
 //! loop per property), which is what makes the reader fast; ascii lines are parsed into the
@@ -835,7 +835,7 @@ struct Header {
     crs: Option<Crs>,
 }
 
-/// Reads a CRS from the text of a `comment crs ...` line (`EPSG:NNNN` or WKT).
+/// Reads a CRS from the text of a `comment crs ...` line (`EPSG:NNNN`, WKT or a PROJ string).
 fn crs_from_comment(value: &str) -> Result<Crs, String> {
     let v = value.trim();
     if let Some(code) = v
@@ -859,6 +859,11 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
     if v.is_empty() {
         return Err("empty crs comment".into());
     }
+    // WKT or a PROJ string, with its units, where the parser reads it; otherwise the text is
+    // kept as WKT to write back.
+    if let Ok(crs) = Crs::parse(v) {
+        return Ok(crs);
+    }
     // Built from `from_epsg` so that fields crs.rs may add keep their defaults.
     let mut crs = Crs::from_epsg(0);
     crs.epsg = None;
@@ -867,8 +872,8 @@ fn crs_from_comment(value: &str) -> Result<Crs, String> {
 }
 
 /// The header comment that records `crs` (`crs EPSG:NNNN`, `crs EPSG:H+V` for a compound
-/// CRS with its vertical code, whose z unit may differ, or `crs <WKT>` on one line); `None`
-/// when the CRS has neither a code nor a WKT. Pass it in the `comments` of [`write_ply`] or
+/// CRS with its vertical code, whose z unit may differ, `crs <WKT>` on one line, or the PROJ
+/// string of a CRS that has only one); `None` when the CRS has none of these. Pass it in the `comments` of [`write_ply`] or
 /// [`PlyWriter::create`].
 pub fn crs_comment(crs: &Crs) -> Option<String> {
     if let Some(h) = crs.epsg {
@@ -883,8 +888,9 @@ pub fn crs_comment(crs: &Crs) -> Option<String> {
             compound.unwrap_or_else(|| format!("EPSG:{h}"))
         ));
     }
-    let wkt = crs.wkt.as_deref()?;
-    let one_line: Vec<&str> = wkt.split_whitespace().collect();
+    // The WKT it was read from, else its PROJ string (as `--crs "+proj=..."` gave it).
+    let text = crs.wkt.as_deref().or(crs.proj4.as_deref())?;
+    let one_line: Vec<&str> = text.split_whitespace().collect();
     (!one_line.is_empty()).then(|| format!("crs {}", one_line.join(" ")))
 }
 
