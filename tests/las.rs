@@ -68,7 +68,54 @@ fn every_fixture_matches_the_las_crate() {
         let ret = cloud.extra_field("return_number").unwrap();
         let nret = cloud.extra_field("number_of_returns").unwrap();
         let psid = cloud.extra_field("point_source_id").unwrap();
+        let flag = |n: &str| {
+            cloud
+                .extra_field(n)
+                .unwrap_or_else(|| panic!("{name}: no {n}"))
+        };
+        let (class_flags, channel, scan_dir, edge, scan_angle, user_data) = (
+            flag("classification_flags"),
+            flag("scanner_channel"),
+            flag("scan_direction"),
+            flag("edge_of_flight_line"),
+            flag("scan_angle"),
+            flag("user_data"),
+        );
+        let extended = oracle.header().point_format().is_extended;
         for (i, p) in pts.iter().enumerate() {
+            // The flags and scan fields, as the las crate decodes them (the overlap bit only in
+            // formats 6-10, which have it).
+            let bits = u8::from(p.is_synthetic)
+                | u8::from(p.is_key_point) << 1
+                | u8::from(p.is_withheld) << 2
+                | u8::from(p.is_overlap && extended) << 3;
+            assert_eq!(class_flags.values[i], f64::from(bits), "{name} point {i}");
+            assert_eq!(
+                channel.values[i],
+                f64::from(p.scanner_channel),
+                "{name} point {i}"
+            );
+            let left_to_right = p.scan_direction == las::point::ScanDirection::LeftToRight;
+            assert_eq!(
+                scan_dir.values[i],
+                f64::from(u8::from(left_to_right)),
+                "{name}"
+            );
+            assert_eq!(
+                edge.values[i],
+                f64::from(u8::from(p.is_edge_of_flight_line))
+            );
+            assert!(
+                (scan_angle.values[i] - f64::from(p.scan_angle)).abs() < 1e-3,
+                "{name} point {i}: scan angle {} vs {}",
+                scan_angle.values[i],
+                p.scan_angle
+            );
+            assert_eq!(
+                user_data.values[i],
+                f64::from(p.user_data),
+                "{name} point {i}"
+            );
             assert_eq!(cloud.xyz[i], [p.x, p.y, p.z], "{name} point {i}");
             assert_eq!(cloud.point_id[i], i as u64);
             assert_eq!(cloud.intensity.as_ref().unwrap()[i], p.intensity);
@@ -243,7 +290,15 @@ fn assert_round_trip(orig: &Cloud, back: &Cloud, scale: f64) {
             .extra_field(&f.name)
             .unwrap_or_else(|| panic!("extra {} lost", f.name));
         assert_eq!(g.ty, f.ty, "{}", f.name);
-        assert_eq!(g.values, f.values, "{}", f.name);
+        if f.name == "scan_angle" {
+            // Formats 6-10 keep it in steps of 0.006°: a format 0-5 file's whole degrees
+            // (-17°) come back to the nearest step (-16.998°).
+            for (a, b) in f.values.iter().zip(&g.values) {
+                assert!((a - b).abs() <= 0.003 + 1e-6, "scan angle {a} vs {b}");
+            }
+        } else {
+            assert_eq!(g.values, f.values, "{}", f.name);
+        }
     }
 }
 

@@ -847,6 +847,64 @@ fn repeated_points_of_overlapping_files_are_reported() {
     }
 }
 
+/// Points a LAS file flags as withheld (to be taken as deleted) are left out of the store,
+/// counted and warned about; the rest are stored, and the store's counts add up.
+#[test]
+fn withheld_las_points_are_left_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = fixture("las/1.2-with-color.las");
+    let mut bytes = std::fs::read(&src).unwrap();
+    let u32_at = |b: &[u8], at: usize| u32::from_le_bytes(b[at..at + 4].try_into().unwrap());
+    let (start, record) = (
+        u32_at(&bytes, 96) as usize,
+        u16::from_le_bytes([bytes[105], bytes[106]]) as usize,
+    );
+    let total = u32_at(&bytes, 107) as u64;
+    assert!(
+        bytes[104] < 6,
+        "a legacy point format: the flags are the class byte's top bits"
+    );
+    // Every third point of the first 300 withheld (bit 7 of the class byte).
+    let flagged: Vec<usize> = (0..300).step_by(3).collect();
+    for &i in &flagged {
+        bytes[start + i * record + 15] |= 0x80;
+    }
+    let before = dir.path().join("withheld.las");
+    std::fs::write(&before, &bytes).unwrap();
+    let s = dir.path().join("s");
+    let mut o = opts(&s);
+    o.tile_size_m = 200.0;
+    o.buffer_m = 20.0;
+    let r = run(&before, &src, &o).unwrap();
+    let n = flagged.len() as u64;
+    assert_eq!(r.epochs[0].input_count, total);
+    assert_eq!(r.epochs[0].withheld_points, n, "{r}");
+    assert_eq!(r.epochs[0].core_points, total - n);
+    assert_eq!(
+        (r.epochs[1].withheld_points, r.epochs[1].core_points),
+        (0, total)
+    );
+    let warned: Vec<&String> = r
+        .warnings
+        .iter()
+        .filter(|w| w.contains("withheld"))
+        .collect();
+    assert_eq!(warned.len(), 1, "{r}");
+    assert!(warned[0].contains(&format!("{n} withheld points")) && warned[0].contains("before"));
+    // None of them is in the store, and its summary adds up without a warning.
+    let store = Store::open(&s).unwrap();
+    let ids: std::collections::BTreeSet<u64> =
+        copies(&store, Epoch::Before).iter().map(|c| c.id).collect();
+    assert!(flagged.iter().all(|&i| !ids.contains(&(i as u64))));
+    assert_eq!(ids.len() as u64, total - n);
+    let summary = inspect_store(&s).unwrap();
+    assert!(
+        !summary.warnings.iter().any(|w| w.contains("differ")),
+        "{:?}",
+        summary.warnings
+    );
+}
+
 #[test]
 fn non_overlapping_and_one_epoch_tiles_are_reported() {
     let dir = tempfile::tempdir().unwrap();

@@ -19,8 +19,9 @@
 //! * positions with scale and offset applied (`f64`, in the CRS's units);
 //! * intensity and classification (for formats 0–5 the 5-bit class, flags stripped);
 //! * GPS time (formats 1, 3–10) and colour (2, 3, 5, 7, 8, 10);
-//! * extras `return_number`, `number_of_returns` (U8) and `point_source_id` (U16), `nir`
-//!   (U16) for formats 8 and 10;
+//! * extras `return_number`, `number_of_returns` (U8) and `point_source_id` (U16), the
+//!   flags and scan fields of [`FLAG_FIELDS`] (the withheld flag among them), `nir` (U16) for
+//!   formats 8 and 10;
 //! * every field of the EXTRA_BYTES VLR as a [`ScalarField`] of its type (F64 where the
 //!   descriptor has a scale or offset); fields named `nx`/`ny`/`nz`, `track_len` and
 //!   `point_id` fill the normal, track length and point id columns instead (so files written
@@ -39,7 +40,8 @@
 //! [`write_las`] writes LAS 1.4 point format 6 (7 with colour), LAZ when the path ends in
 //! `.laz`, with every column the formats lack (normals, track length, non-sequential point
 //! ids, extra fields) as extra bytes described by an EXTRA_BYTES VLR, and the CRS as an OGC
-//! WKT VLR. The scale keeps 0.1 mm (0.0001 units; 1e-9 degrees for a geographic CRS) unless
+//! WKT VLR; the extras the reader gives for the record's own fields (returns, point source,
+//! [`FLAG_FIELDS`]) go back into those fields. The scale keeps 0.1 mm (0.0001 units; 1e-9 degrees for a geographic CRS) unless
 //! the extent needs a coarser one; the offset is the cloud's minimum rounded down.
 //!
 //! ```no_run
@@ -58,6 +60,38 @@ use std::path::Path;
 
 use super::{CloudInfo, Format, IoError, Location, PointReader};
 use crate::cloud::{Aabb, Cloud, ScalarField, ScalarType, Schema};
+
+/// The point record's flags and scan fields, read as extras of these names and written back
+/// into the record (so that `convert` keeps them): the classification flags (bit 0 synthetic,
+/// 1 key-point, 2 withheld, 3 overlap: [`WITHHELD_FLAG`]; formats 0-5 have the first three),
+/// the scanner channel (formats 6-10), the scan direction and edge-of-flight-line flags, the
+/// scan angle in degrees (formats 0-5: whole degrees; 6-10: steps of 0.006°) and the user
+/// data.
+pub const FLAG_FIELDS: [(&str, ScalarType); 6] = [
+    ("classification_flags", ScalarType::U8),
+    ("scanner_channel", ScalarType::U8),
+    ("scan_direction", ScalarType::U8),
+    ("edge_of_flight_line", ScalarType::U8),
+    ("scan_angle", ScalarType::F32),
+    ("user_data", ScalarType::U8),
+];
+
+/// The withheld bit of `classification_flags`: the point is to be taken as deleted (ingest
+/// leaves it out).
+pub const WITHHELD_FLAG: u8 = 0b0100;
+
+/// The unit of the scan angle of point formats 6-10, degrees.
+const SCAN_ANGLE_STEP_DEG: f64 = 0.006;
+
+/// A record's [`FLAG_FIELDS`].
+struct PointFlags {
+    class_flags: u8,
+    channel: u8,
+    scan_direction: u8,
+    edge: u8,
+    scan_angle_deg: f64,
+    user_data: u8,
+}
 use crate::crs::{Crs, CrsKind};
 
 /// Raw records decoded per refill of the internal buffer (and the sample for the colour rule).
@@ -839,6 +873,9 @@ impl LasReader {
         schema
             .extra
             .push(("point_source_id".into(), ScalarType::U16));
+        for (name, ty) in FLAG_FIELDS {
+            schema.extra.push((name.into(), ty));
+        }
         if header.layout.nir.is_some() {
             schema.extra.push(("nir".into(), ScalarType::U16));
         }
@@ -1085,6 +1122,38 @@ impl LasReader {
             extra[0].values.push(f64::from(ret));
             extra[1].values.push(f64::from(nret));
             extra[2].values.push(f64::from(psid));
+            let f = if l.legacy {
+                PointFlags {
+                    class_flags: rec[15] >> 5,
+                    channel: 0,
+                    scan_direction: (rec[14] >> 6) & 1,
+                    edge: rec[14] >> 7,
+                    scan_angle_deg: f64::from(rec[16] as i8),
+                    user_data: rec[17],
+                }
+            } else {
+                PointFlags {
+                    class_flags: rec[15] & 0x0F,
+                    channel: (rec[15] >> 4) & 0x03,
+                    scan_direction: (rec[15] >> 6) & 1,
+                    edge: rec[15] >> 7,
+                    scan_angle_deg: f64::from(le_u16(rec, 18) as i16) * SCAN_ANGLE_STEP_DEG,
+                    user_data: rec[17],
+                }
+            };
+            for (k, v) in [
+                f64::from(f.class_flags),
+                f64::from(f.channel),
+                f64::from(f.scan_direction),
+                f64::from(f.edge),
+                f.scan_angle_deg,
+                f64::from(f.user_data),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                extra[3 + k].values.push(v);
+            }
             if let (Some(v), Some(at)) = (gps_time.as_mut(), l.gps) {
                 v.push(le_f64(rec, at));
             }
@@ -1100,7 +1169,9 @@ impl LasReader {
                 v.push([c(0), c(1), c(2)]);
             }
             if let Some(at) = l.nir {
-                extra[3].values.push(f64::from(le_u16(rec, at)));
+                extra[3 + FLAG_FIELDS.len()]
+                    .values
+                    .push(f64::from(le_u16(rec, at)));
             }
             let mut nrm = [0f32; 3];
             for slot in &self.slots {
@@ -1580,7 +1651,8 @@ pub fn write_las_chunks<E: From<IoError>>(
         if !matches!(
             f.name.as_str(),
             "return_number" | "number_of_returns" | "point_source_id"
-        ) {
+        ) && !FLAG_FIELDS.iter().any(|(n, _)| *n == f.name)
+        {
             wanted.push((f.name.clone(), f.ty, Source2::Field(j)));
         }
     }
@@ -1694,13 +1766,23 @@ pub fn write_las_chunks<E: From<IoError>>(
                 std_u8("number_of_returns"),
                 std_u8("point_source_id"),
             );
+            let flags = FLAG_FIELDS.map(|(name, _)| std_u8(name));
             let n = chunk.len();
             let mut start = 0;
             while start < n {
                 let m = (n - start).min(RAW_CHUNK_POINTS);
                 let bytes = pd.resize_for(m);
                 encode_records(
-                    bytes, record_len, chunk, start, m, &scale, &offset, ret, nret, psid, &fields,
+                    bytes,
+                    record_len,
+                    chunk,
+                    start,
+                    m,
+                    &scale,
+                    &offset,
+                    [ret, nret, psid],
+                    &flags,
+                    &fields,
                 );
                 lw.write_points(pd)
                     .map_err(|e| werr(path, format!("las: {e}")))?;
@@ -1755,9 +1837,8 @@ fn encode_records(
     m: usize,
     scale: &[f64; 3],
     offset: &[f64; 3],
-    ret: Option<&ScalarField>,
-    nret: Option<&ScalarField>,
-    psid: Option<&ScalarField>,
+    [ret, nret, psid]: [Option<&ScalarField>; 3],
+    flags: &[Option<&ScalarField>; FLAG_FIELDS.len()],
     fields: &[OutField],
 ) {
     bytes.fill(0);
@@ -1780,6 +1861,13 @@ fn encode_records(
         if let Some(f) = psid {
             put_value(rec, 20, ScalarType::U16, f.values[i].clamp(0.0, 65535.0));
         }
+        let flag = |k: usize, max: f64| flags[k].map_or(0, |f| f.values[i].clamp(0.0, max) as u8);
+        rec[15] = flag(0, 15.0) | (flag(1, 3.0) << 4) | (flag(2, 1.0) << 6) | (flag(3, 1.0) << 7);
+        if let Some(f) = flags[4] {
+            let steps = (f.values[i] / SCAN_ANGLE_STEP_DEG).round();
+            rec[18..20].copy_from_slice(&(steps.clamp(-30_000.0, 30_000.0) as i16).to_le_bytes());
+        }
+        rec[17] = flag(5, 255.0);
         if let Some(v) = &cloud.gps_time {
             rec[22..30].copy_from_slice(&v[i].to_le_bytes());
         }

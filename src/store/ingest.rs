@@ -300,6 +300,8 @@ pub struct EpochReport {
     /// first), as overlapping input files give; warned about from
     /// [`REPEATED_WARN_FRACTION`] of the points.
     pub repeated_points: u64,
+    /// Points the input flags as withheld (LAS), left out of the store.
+    pub withheld_points: u64,
 }
 
 /// The share of an epoch's points repeating another's position from which ingest warns about a
@@ -790,14 +792,16 @@ fn build(
     let mut keep_tracks = [false; 2];
     // The first epoch's tiles that own points, finalised before the second epoch is read.
     let mut early: BTreeMap<TileId, TileEntry> = BTreeMap::new();
-    // Per epoch, core points that repeat another's position exactly.
+    // Per epoch, core points that repeat another's position exactly, and withheld points
+    // (left out).
     let mut repeated = [0u64; 2];
+    let mut withheld = [0u64; 2];
     let epochs_in = readers.len();
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let info = reader.info().clone();
         let keep = opts.keep_tracks && info.schema.track_images;
-        let count = stream_epoch(
+        let (count, withheld_here) = stream_epoch(
             reader,
             epoch,
             (grid, units),
@@ -806,6 +810,7 @@ fn build(
             progress,
         )?;
         keep_tracks[k] = keep;
+        withheld[k] = withheld_here;
         if k + 1 < epochs_in {
             // A tile that owns points of this epoch is in the store whatever the next epoch
             // brings, and its file depends only on its own records: write it now and hand its
@@ -994,6 +999,13 @@ fn build(
             }
         }
         let rep = repeated[k];
+        if withheld[k] > 0 {
+            warnings.push(format!(
+                "the {epoch} epoch ({}) has {} withheld points (LAS flag: to be taken as deleted); they are left out",
+                source.display(),
+                withheld[k]
+            ));
+        }
         if !is_model && count > 0 && rep as f64 >= REPEATED_WARN_FRACTION * count as f64 {
             warnings.push(format!(
                 "the {epoch} epoch ({}) repeats {rep} points at exactly the position of another ({:.2}% of its points{}): every copy counts in the comparison (local densities, the stable subset, the mean filter and the fill), so the changes may differ from those of the points taken once; remove the repeats from the input",
@@ -1016,6 +1028,7 @@ fn build(
             dropped_attributes: dropped_attrs.clone(),
             bounds: (!bounds.is_empty()).then(|| units.box_to_crs(&bounds)),
             repeated_points: rep,
+            withheld_points: withheld[k],
         });
         epochs.push(EpochManifest {
             epoch,
@@ -1024,6 +1037,7 @@ fn build(
             format: info.format.to_string(),
             reprojected_from: reprojected[k].as_ref().map(crs_text),
             input_count: count,
+            withheld_points: withheld[k],
             columns: columns[k],
             dropped_attributes: dropped_attrs,
             cameras,
@@ -1197,12 +1211,12 @@ fn stream_epoch(
     stagers: &mut [Stager],
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
-) -> Result<u64, StoreError> {
+) -> Result<(u64, u64), StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     let path = reader.info().path.clone();
     let parts = stagers.len();
-    std::thread::scope(|s| -> Result<u64, StoreError> {
+    std::thread::scope(|s| -> Result<(u64, u64), StoreError> {
         // Bounded both ways: each placer's queue holds one chunk, and chunks are recycled.
         type Msg = Result<Arc<Chunk>, StoreError>;
         let (txs, rxs): (Vec<_>, Vec<_>) = (0..parts)
@@ -1264,6 +1278,7 @@ fn stream_epoch(
         }
         let mut placer = Placer::new(epoch, grid, 0, parts);
         let mut count = 0u64;
+        let mut withheld = 0u64;
         let mut result = Ok(());
         if let (Some(stager), Some(rx)) = (first.first_mut(), rx0) {
             for msg in rx.iter() {
@@ -1279,6 +1294,7 @@ fn stream_epoch(
                     break;
                 }
                 count += chunk.cloud.len() as u64;
+                withheld += chunk.withheld.iter().filter(|&&w| w).count() as u64;
                 progress(&IngestProgress::Reading {
                     epoch,
                     points: count,
@@ -1303,7 +1319,7 @@ fn stream_epoch(
                 result = r;
             }
         }
-        result.map(|()| count)
+        result.map(|()| (count, withheld))
     })
 }
 
@@ -1312,6 +1328,9 @@ fn stream_epoch(
 struct Chunk {
     cloud: Cloud,
     codes: Vec<PlacementCode>,
+    /// Per point, whether it is withheld (a LAS flag: to be taken as deleted) and left out;
+    /// empty when the input has no such flag.
+    withheld: Vec<bool>,
 }
 
 impl Chunk {
@@ -1340,6 +1359,14 @@ impl Chunk {
         }
         self.codes.clear();
         self.codes.reserve(c.len());
+        self.withheld.clear();
+        if let Some(f) = c.extra_field(crate::io::las::FLAG_FIELDS[0].0) {
+            self.withheld.extend(
+                f.values
+                    .iter()
+                    .map(|&v| v as u8 & crate::io::las::WITHHELD_FLAG != 0),
+            );
+        }
         for (i, (p, &id)) in c.xyz.iter().zip(&c.point_id).enumerate() {
             let refuse = |msg: String| StoreError::Input {
                 epoch,
@@ -1550,6 +1577,9 @@ impl<'a> Placer<'a> {
         let (intensity, class) = (cloud.intensity.as_deref(), cloud.classification.as_deref());
         let snap = Snap::new(stager.steps_per_unit);
         for i in range {
+            if chunk.withheld.get(i) == Some(&true) {
+                continue;
+            }
             let placement = chunk.codes[i].expand();
             let owner = placement.owner;
             let key = (self.protos.len() as u32) << 4;

@@ -31,6 +31,8 @@ pub struct EpochSummary {
     pub source: PathBuf,
     pub format: String,
     pub input_count: u64,
+    /// Input points flagged withheld (LAS), left out of the store.
+    pub withheld_points: u64,
     pub core_points: u64,
     pub buffer_points: u64,
     pub tiles_with_points: usize,
@@ -108,6 +110,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
             source: em.source.clone(),
             format: em.format.clone(),
             input_count: em.input_count,
+            withheld_points: em.withheld_points,
             core_points: em.tiles.iter().map(|t| t.core_count).sum(),
             buffer_points: em.tiles.iter().map(|t| t.buffer_count).sum(),
             tiles_with_points: em.tiles.iter().filter(|t| t.core_count > 0).count(),
@@ -119,10 +122,10 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
     }
     let mut warnings = m.warnings.clone();
     for es in &epochs {
-        if es.core_points != es.input_count {
+        if es.core_points + es.withheld_points != es.input_count {
             warnings.push(format!(
-                "the {} epoch's core points ({}) differ from its input count ({})",
-                es.epoch, es.core_points, es.input_count
+                "the {} epoch's core points ({}) and withheld points ({}) differ from its input count ({})",
+                es.epoch, es.core_points, es.withheld_points, es.input_count
             ));
         }
     }

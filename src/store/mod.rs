@@ -364,6 +364,9 @@ pub struct EpochManifest {
     pub reprojected_from: Option<String>,
     /// Points read from the input.
     pub input_count: u64,
+    /// Of them, the points the input flags as withheld (LAS), which the store leaves out.
+    #[serde(default)]
+    pub withheld_points: u64,
     /// Optional columns present in the tiles.
     pub columns: Columns,
     /// Input attributes the store does not carry (normals, GPS time, extra fields).
