@@ -1036,6 +1036,22 @@ fn a_registered_cloud_of_another_city_is_refused() {
         msg.contains(REGISTERED_FILE) && msg.contains("another city") && msg.contains("100.0 m"),
         "{msg}"
     );
+    // Also where every id it shares is a ground point of the truth (which the registration
+    // error leaves out): a COLMAP model of another place, numbered from 1, whose run found
+    // no change, was scored.
+    let ground: Vec<Row> = (1..=30)
+        .map(|id| (id, 0, "ground", true, false, p(id)))
+        .collect();
+    write_truth(&root, &ground, &ground, &[(0, "ground", "both", false)]);
+    let msg = eval_err(&root, &result);
+    assert!(
+        msg.contains(REGISTERED_FILE)
+            && msg.contains("another city")
+            && msg.contains("the 30 it shares"),
+        "{msg}"
+    );
+    registered(0.5);
+    assert!(evaluate(&root, &result, &EvalOptions::default()).is_ok());
 }
 
 // ---------------------------------------------------------------------------------------

@@ -351,8 +351,8 @@ fn evaluate_changes(
         let reg = registration::position_errors(&registered, after_truth)?;
         // As for changes.ply: a registered cloud of another city (a folder put together
         // from two runs) would give a registration error of tens of metres.
-        let foreign = reg.unknown_ids > reg.points
-            || (reg.points >= 20 && reg.median_m.is_some_and(|m| m > OTHER_CITY_MEDIAN_M));
+        let foreign = reg.unknown_ids > reg.matched
+            || (reg.matched >= 20 && reg.median_m.is_some_and(|m| m > OTHER_CITY_MEDIAN_M));
         if foreign {
             return Err(EvalError::Inconsistent {
                 path: registered,
@@ -361,7 +361,7 @@ fn evaluate_changes(
                      {:.1} m from the truth's (a few metres are the drift): a registered cloud \
                      of another city?",
                     reg.unknown_ids,
-                    reg.points,
+                    reg.matched,
                     reg.median_m.unwrap_or(f64::NAN)
                 ),
             });

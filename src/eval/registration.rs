@@ -30,9 +30,13 @@ pub struct ErrorStats {
     pub unknown_ids: u64,
     /// Non-ground truth points the file does not hold.
     pub missing: u64,
-    /// Median error, metres (`None` without points); tells a cloud of another city.
+    /// Median error over every point whose id the truth has, ground included, metres
+    /// (`None` without such points); tells a cloud of another city.
     #[serde(skip)]
     pub median_m: Option<f64>,
+    /// Points whose id the truth has, ground included (what `median_m` is taken over).
+    #[serde(skip)]
+    pub matched: u64,
 }
 
 /// Registration error after and before registration.
@@ -57,15 +61,18 @@ pub fn position_errors(path: &Path, truth: &EpochTruth) -> Result<ErrorStats, Ev
                 unknown += 1;
                 continue;
             };
+            let t = truth.true_xyz[i];
+            let d2 = (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2);
+            // Ground included: a cloud of another model whose ids all fall on the truth's
+            // ground (COLMAP numbers its points from 1, as the synthetic city does) is still
+            // told by its distances.
+            errors_m.push(d2.sqrt() as f32);
             if truth.ground[i] || seen[i] {
                 continue;
             }
             seen[i] = true;
-            let t = truth.true_xyz[i];
-            let d2 = (p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2) + (p[2] - t[2]).powi(2);
             sum_sq += d2;
             max = max.max(d2.sqrt());
-            errors_m.push(d2.sqrt() as f32);
             points += 1;
         }
     }
@@ -75,6 +82,7 @@ pub fn position_errors(path: &Path, truth: &EpochTruth) -> Result<ErrorStats, Ev
         .then(|| f64::from(*errors_m.select_nth_unstable_by(mid, f32::total_cmp).1));
     Ok(ErrorStats {
         median_m,
+        matched: errors_m.len() as u64,
         points,
         rms_m: (points > 0).then(|| (sum_sq / points as f64).sqrt()),
         max_m: (points > 0).then_some(max),
