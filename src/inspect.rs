@@ -25,6 +25,8 @@ pub struct InspectReport {
     pub header_point_count: Option<u64>,
     pub bounds: Option<Aabb>,
     pub crs: Option<String>,
+    /// The units of `bounds` (the CRS's; the input's own without a CRS).
+    pub units: String,
     pub attributes: Vec<String>,
     /// `track_histogram[n]` = points seen by `n` images (SfM inputs only).
     pub track_histogram: Vec<u64>,
@@ -94,6 +96,7 @@ pub fn inspect_path(
         header_point_count: info.point_count.filter(|&n| n != count),
         bounds: (!bounds.is_empty()).then_some(bounds),
         crs: info.crs.as_ref().map(|c| c.to_string()),
+        units: units_text(info.crs.as_ref()),
         attributes: info.schema.attribute_names(),
         track_histogram: hist,
         mean_track_len,
@@ -149,6 +152,7 @@ impl fmt::Display for InspectReport {
                 .as_deref()
                 .unwrap_or("none (give one with --crs EPSG:NNNN)")
         )?;
+        writeln!(f, "units       {}", self.units)?;
         writeln!(f, "attributes  {}", self.attributes.join(", "))?;
         if !self.classes.is_empty() {
             let parts: Vec<String> = self
@@ -188,4 +192,29 @@ impl fmt::Display for InspectReport {
         }
         Ok(())
     }
+}
+
+/// What the positions of an input in `crs` are measured in, as `inspect` gives its bounds
+/// (and the outputs give positions back: `report.json`'s `units`).
+pub fn units_text(crs: Option<&crate::crs::Crs>) -> String {
+    let Some(c) = crs else {
+        return "the input's own (no CRS)".into();
+    };
+    let name = |m: f64| {
+        if m == 1.0 {
+            "metres".to_string()
+        } else if (m - crate::crs::US_SURVEY_FOOT_M).abs() < 1e-15 {
+            format!("US survey feet ({m} m)")
+        } else if m == 0.3048 {
+            "feet (0.3048 m)".to_string()
+        } else {
+            format!("units of {m} m")
+        }
+    };
+    let horizontal = if c.kind == crate::crs::CrsKind::Geographic {
+        "degrees".to_string()
+    } else {
+        name(c.horizontal_unit_m)
+    };
+    format!("x, y in {horizontal}; z in {}", name(c.vertical_unit_m))
 }

@@ -243,6 +243,28 @@ fn new_pipeline_keys_are_checked() {
     }
 }
 
+/// `inspect` on a file says what its bounds are measured in: the CRS's units (feet for
+/// PDAL's autzen_trim, Oregon's Lambert in international feet), the input's own without one.
+#[test]
+fn inspect_names_the_units_of_the_bounds() {
+    for (file, want) in [
+        (
+            "las/autzen_trim.laz",
+            "units       x, y in feet (0.3048 m); z in feet (0.3048 m)",
+        ),
+        (
+            "montpellier-lidarhd/test_data_77050_627760_LA93_IGN69.laz",
+            "units       x, y in metres; z in metres",
+        ),
+        ("colmap-lund/bin", "units       the input's own (no CRS)"),
+    ] {
+        let out = citydiff(&["inspect", &fixture(file)]);
+        assert!(out.status.success(), "{file}: {out:?}");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains(want), "{file}: {text}");
+    }
+}
+
 #[test]
 fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
     let dir = tempfile::tempdir().unwrap();

@@ -152,6 +152,9 @@ fn detect_writes_every_output_and_finds_changes() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(r.join("report.json")).unwrap()).unwrap();
     let s = &report["summary"];
+    assert_eq!(report["units"], "x, y in metres; z in metres");
+    let html = std::fs::read_to_string(r.join("report.html")).unwrap();
+    assert!(html.contains("in the CRS's units (x, y in metres; z in metres)"));
     assert_eq!(s["tiles_failed"], 0);
     assert!(s["tiles_ok"].as_u64().unwrap() >= 4, "{s}");
     assert!(s["disappeared_points"].as_u64().unwrap() > 500, "{s}");

@@ -472,7 +472,8 @@ pub fn write_report(
     order.sort_by(|a, b| b.points.cmp(&a.points).then(a.id.cmp(&b.id)));
     let _ = writeln!(
         h,
-        "<h2>Regions</h2><p>{} regions{}; all are in changes.geojson and report.json.</p>\n\
+        "<h2>Regions</h2><p>{} regions{}; all are in changes.geojson and report.json. Heights \
+         and centroids are in the CRS's units ({}), areas in m².</p>\n\
          <table><tr><th>id</th><th class=\"l\">change</th><th>points</th><th>area m²</th><th>z min</th><th>z max</th>\
          <th>centroid x</th><th>centroid y</th><th class=\"l\">tiles</th></tr>",
         regions.len(),
@@ -480,7 +481,8 @@ pub fn write_report(
             format!(", the {MAX_REGION_ROWS} largest shown")
         } else {
             String::new()
-        }
+        },
+        esc(&report.units)
     );
     for r in order.iter().take(MAX_REGION_ROWS) {
         let tiles: Vec<String> = r.tiles.iter().map(|t| t.to_string()).collect();

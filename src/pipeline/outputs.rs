@@ -298,6 +298,9 @@ pub struct RunReport<'a> {
     pub store: PathBuf,
     pub crs: Option<String>,
     pub crs_name: Option<String>,
+    /// What the outputs' positions, heights and centroids are in (the CRS's units; areas
+    /// are in m² whatever they are).
+    pub units: String,
     pub input_points: Vec<(Epoch, u64)>,
     /// The configuration, with `[tiling]` the store's grid (the one used, whatever the
     /// configuration given to a later stage says).
@@ -356,6 +359,7 @@ impl<'a> RunReport<'a> {
             store: store.dir().to_path_buf(),
             crs: m.crs.clone(),
             crs_name: m.crs_name.clone(),
+            units: crate::inspect::units_text(store.crs()),
             input_points: m.epochs.iter().map(|e| (e.epoch, e.input_count)).collect(),
             parameters: {
                 let mut p = cfg.clone();
