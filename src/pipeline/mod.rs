@@ -2121,10 +2121,13 @@ mod tests {
             let s = summary("compare", 10 + shard.index);
             save_shard_summary(&store, &run, &cfg, Stage::Compare, shard, &s).unwrap();
         }
-        let got: Vec<_> = shard_summaries(&store, &run, &cfg)
-            .into_iter()
-            .map(|s| (s.stage, s.shard.unwrap(), s.tiles))
-            .collect();
+        let listed = || -> Vec<(String, String, usize)> {
+            shard_summaries(&store, &run, &cfg)
+                .into_iter()
+                .map(|s| (s.stage, s.shard.unwrap(), s.tiles))
+                .collect()
+        };
+        let got = listed();
         let want = [
             ("register", "0/3", 1),
             ("register", "1/3", 2),
@@ -2143,10 +2146,7 @@ mod tests {
             let s = summary("compare", 20 + shard.index);
             save_shard_summary(&store, &run, &cfg, Stage::Compare, shard, &s).unwrap();
         }
-        let got: Vec<_> = shard_summaries(&store, &run, &cfg)
-            .into_iter()
-            .map(|s| (s.stage, s.shard.unwrap(), s.tiles))
-            .collect();
+        let got = listed();
         assert_eq!(got.len(), 5, "{got:?}");
         assert_eq!(got[3], ("compare".into(), "0/2".into(), 20));
         assert_eq!(got[4], ("compare".into(), "1/2".into(), 21));
