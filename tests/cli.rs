@@ -1153,3 +1153,33 @@ fn the_fix_of_a_damaged_store_says_where_relative_inputs_are() {
         assert_eq!(err.contains(note), noted, "from {}: {err}", cwd.display());
     }
 }
+
+/// More threads than twice the cores are warned about (they only cost their start-up); the
+/// run goes on (here to its refusal of inputs that do not exist).
+#[test]
+fn threads_far_beyond_the_cores_are_warned_about() {
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    for (threads, warned) in [(2 * cores + 1, true), (1, false)] {
+        let res = citydiff(&[
+            "detect",
+            "--before",
+            "/nonexistent/b.ply",
+            "--after",
+            "/nonexistent/a.ply",
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            &threads.to_string(),
+        ]);
+        assert_eq!(res.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&res.stderr);
+        assert_eq!(
+            err.contains("threads beyond the cores"),
+            warned,
+            "{threads}: {err}"
+        );
+        assert!(err.contains("/nonexistent/b.ply"), "{err}");
+    }
+}

@@ -329,6 +329,14 @@ impl StageOptions {
                 ),
             });
         }
+        let cores = std::thread::available_parallelism().map_or(1, usize::from);
+        if threads > 2 * cores {
+            tracing::warn!(
+                "--threads {threads} on {cores} cores: threads beyond the cores only cost their \
+                 start-up and memory (a thousand made a four-tile run 20 times slower); give 0 \
+                 for every core"
+            );
+        }
         let mut o = StageOptions {
             shard,
             threads,
