@@ -1226,6 +1226,18 @@ impl Crs {
         if self.wkt.is_some() || self.epsg.is_some() {
             return None;
         }
+        let wkt = self.proj4_wkt_unchecked()?;
+        // WKT1's forms hold fewer parameters than PROJ strings (a scale factor on a conic
+        // with two parallels, a latitude of origin apart from a single parallel, a scale on
+        // Mercator with a true-scale latitude): a WKT that reads back as another CRS is not
+        // written at all.
+        Crs::from_wkt(&wkt)
+            .is_ok_and(|back| back.same_as(self))
+            .then_some(wkt)
+    }
+
+    /// [`Crs::proj4_wkt`] before its read-back check.
+    fn proj4_wkt_unchecked(&self) -> Option<String> {
         let p = ProjParams::from_proj4(self.proj4.as_deref()?)?;
         let (a, rf) = p.ellipsoid?;
         let towgs84 = p.towgs84.as_ref().map_or(String::new(), |t| {
@@ -1237,7 +1249,7 @@ impl Crs {
              PRIMEM[\"Greenwich\",{}],UNIT[\"degree\",0.0174532925199433]]",
             p.pm_deg
         );
-        if p.proj == "longlat" {
+        if matches!(p.proj.as_str(), "longlat" | "latlong") {
             return Some(geogcs);
         }
         let deg = |v: Option<f64>| v.unwrap_or(0.0);
@@ -2224,6 +2236,7 @@ mod tests {
             "+proj=sterea +lat_0=46 +lon_0=25 +k=0.9998 +x_0=500000 +y_0=500000 +ellps=krass +units=m",
             "+proj=cass +lat_0=31.7 +lon_0=35.2 +x_0=170251.555 +y_0=126867.909 +a=6378300.789 +b=6356566.435 +units=m",
             "+proj=longlat +a=6378000 +rf=297 +no_defs",
+            "+proj=latlong +a=6378000 +rf=297 +no_defs",
         ] {
             let crs = Crs::from_proj4(def).unwrap();
             assert!(crs.epsg.is_none(), "{def}: identified as {:?}", crs.epsg);
@@ -2243,6 +2256,21 @@ mod tests {
                     .transform_point(p[0])
                     .unwrap();
                 assert!((a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9, "{def}: {a:?} {b:?}");
+            }
+        }
+        // What WKT1 cannot hold is not written as another CRS: no WKT at all (the review's
+        // cases: a 2SP conic with a scale factor moved points 505 m, a 1SP conic with its
+        // origin apart from its parallel 111 km).
+        for def in [
+            "+proj=lcc +lat_1=44 +lat_2=46 +lat_0=45 +lon_0=3 +k_0=0.99 +x_0=700000 +y_0=6600000 +ellps=GRS80 +units=m",
+            "+proj=lcc +lat_1=45 +lat_0=44 +lon_0=3 +k_0=0.9995 +x_0=700000 +y_0=6600000 +ellps=GRS80 +units=m",
+            "+proj=merc +lat_ts=10 +k=0.9 +lon_0=0 +x_0=0 +y_0=0 +ellps=WGS84 +units=m",
+        ] {
+            let crs = Crs::from_proj4(def).unwrap();
+            assert!(crs.epsg.is_none(), "{def}");
+            if let Some(wkt) = crs.to_wkt() {
+                let back = Crs::from_wkt(&wkt).unwrap();
+                assert!(back.same_as(&crs), "{def}: written as another CRS: {wkt}");
             }
         }
         // Polar stereographic is not written (its WKT1 forms differ by variant).

@@ -1183,3 +1183,30 @@ fn threads_far_beyond_the_cores_are_warned_about() {
         assert!(err.contains("/nonexistent/b.ply"), "{err}");
     }
 }
+
+/// A CRS that LAS cannot hold (a PROJ string whose WKT1 form would read back as another CRS)
+/// is said to be left out of the LAS file, not written as another CRS or dropped silently.
+#[test]
+fn a_crs_las_cannot_hold_is_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let xyz = dir.path().join("a.xyz");
+    std::fs::write(&xyz, "x y z\n700000 6600000 10\n700010 6600010 11\n").unwrap();
+    let las = dir.path().join("a.las");
+    let def = "+proj=lcc +lat_1=44 +lat_2=46 +lat_0=45 +lon_0=3 +k_0=0.99 +x_0=700000 \
+               +y_0=6600000 +ellps=GRS80 +units=m";
+    let out = citydiff(&[
+        "convert",
+        xyz.to_str().unwrap(),
+        las.to_str().unwrap(),
+        "--crs",
+        def,
+    ]);
+    assert!(out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("written without a CRS") && err.contains("a.las"),
+        "{err}"
+    );
+    let back = citydiff(&["inspect", las.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&back.stdout).contains("crs         none"));
+}

@@ -302,6 +302,46 @@ fn assert_round_trip(orig: &Cloud, back: &Cloud, scale: f64) {
     }
 }
 
+/// A column named like one of the record's fields but of another type (an F64
+/// `scan_direction` from another format) is kept as extra bytes under another name, not
+/// squeezed into the record's bit; a U8 one goes into the record.
+#[test]
+fn a_column_named_like_a_record_field_keeps_its_values() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cloud = Cloud::default();
+    let mut values = Vec::new();
+    for i in 0..20 {
+        cloud.push_xyz([1000.0 + i as f64, 2000.0, 10.0], i);
+        values.push(0.25 * i as f64);
+    }
+    cloud.extra.push(citydiff::cloud::ScalarField {
+        name: "scan_direction".into(),
+        ty: ScalarType::F64,
+        values: values.clone(),
+    });
+    cloud.extra.push(citydiff::cloud::ScalarField {
+        name: "user_data".into(),
+        ty: ScalarType::U8,
+        values: (0..20).map(|i| f64::from(200 + i)).collect(),
+    });
+    let path = dir.path().join("a.las");
+    write_las(&path, &cloud, None, &LasWriteOptions::default()).unwrap();
+    let (_, back) = read_all(&path, 1000).unwrap();
+    assert_eq!(back.extra_field("scan_direction_2").unwrap().values, values);
+    assert!(back
+        .extra_field("scan_direction")
+        .unwrap()
+        .values
+        .iter()
+        .all(|&v| v == 0.0));
+    let user = back.extra_field("user_data").unwrap();
+    assert_eq!(
+        user.values,
+        (0..20).map(|i| f64::from(200 + i)).collect::<Vec<_>>()
+    );
+    assert!(back.extra_field("user_data_2").is_none());
+}
+
 #[test]
 fn write_then_read_gives_the_same_cloud_las_and_laz() {
     let dir = tempfile::tempdir().unwrap();

@@ -903,6 +903,27 @@ fn withheld_las_points_are_left_out() {
         "{:?}",
         summary.warnings
     );
+    // The manifest records the count only where there is one: a store without withheld
+    // points keeps the manifest (and its digest, the stage keys) of earlier citydiffs.
+    let manifest = std::fs::read_to_string(s.join("manifest.json")).unwrap();
+    assert_eq!(manifest.matches("withheld_points").count(), 1);
+    // A column of that name in another format is not the LAS flag: nothing is left out.
+    let ply = dir.path().join("flags.ply");
+    let mut text = String::from(
+        "ply\nformat ascii 1.0\nelement vertex 50\nproperty double x\nproperty double y\n\
+         property double z\nproperty uchar classification_flags\nend_header\n",
+    );
+    for i in 0..50 {
+        text += &format!("{} {} 1.0 4\n", 500_000.0 + i as f64, 4_000_000.0);
+    }
+    std::fs::write(&ply, text).unwrap();
+    let s2 = dir.path().join("s2");
+    let r = run(&ply, &ply, &opts(&s2)).unwrap();
+    assert_eq!(
+        (r.epochs[0].withheld_points, r.epochs[0].core_points),
+        (0, 50)
+    );
+    assert!(!r.warnings.iter().any(|w| w.contains("withheld")), "{r}");
 }
 
 #[test]

@@ -80,6 +80,13 @@ pub const FLAG_FIELDS: [(&str, ScalarType); 6] = [
 /// leaves it out).
 pub const WITHHELD_FLAG: u8 = 0b0100;
 
+/// Whether `f` is one of [`FLAG_FIELDS`], with its type: the writer puts it back into the
+/// record. A field of that name and another type (a column of another format that happens to
+/// share the name) stays an extra-bytes field.
+fn is_flag_field(f: &ScalarField) -> bool {
+    FLAG_FIELDS.iter().any(|&(n, ty)| n == f.name && ty == f.ty)
+}
+
 /// The unit of the scan angle of point formats 6-10, degrees.
 const SCAN_ANGLE_STEP_DEG: f64 = 0.006;
 
@@ -1651,7 +1658,7 @@ pub fn write_las_chunks<E: From<IoError>>(
         if !matches!(
             f.name.as_str(),
             "return_number" | "number_of_returns" | "point_source_id"
-        ) && !FLAG_FIELDS.iter().any(|(n, _)| *n == f.name)
+        ) && !is_flag_field(f)
         {
             wanted.push((f.name.clone(), f.ty, Source2::Field(j)));
         }
@@ -1662,7 +1669,16 @@ pub fn write_las_chunks<E: From<IoError>>(
         let base: String = name.chars().take(24).collect();
         let mut name = field_name(&name);
         let mut k = 2;
-        while fields.iter().any(|f| f.name == name) {
+        // Not the name of a field the reader gives from the record itself (a column of that
+        // name and another type, kept here, would read back beside it).
+        let standard = |n: &str| {
+            FLAG_FIELDS.iter().any(|(f, _)| *f == n)
+                || matches!(
+                    n,
+                    "return_number" | "number_of_returns" | "point_source_id" | "nir"
+                )
+        };
+        while fields.iter().any(|f| f.name == name) || standard(&name) {
             name = field_name(&format!("{base}_{k}"));
             k += 1;
         }
@@ -1715,6 +1731,13 @@ pub fn write_las_chunks<E: From<IoError>>(
     let mut header = builder
         .into_header()
         .map_err(|e| E::from(werr(path, format!("las header: {e}"))))?;
+    if let Some(c) = crs.filter(|c| c.to_wkt().is_none()) {
+        tracing::warn!(
+            "{}: the CRS {c} has no WKT form that reads back as itself (LAS keeps a CRS as \
+             WKT): the file is written without a CRS; give its EPSG code or WKT",
+            path.display()
+        );
+    }
     if let Some(wkt) = crs.and_then(Crs::to_wkt) {
         let mut bytes = wkt.into_bytes();
         bytes.push(0);
@@ -1766,7 +1789,7 @@ pub fn write_las_chunks<E: From<IoError>>(
                 std_u8("number_of_returns"),
                 std_u8("point_source_id"),
             );
-            let flags = FLAG_FIELDS.map(|(name, _)| std_u8(name));
+            let flags = FLAG_FIELDS.map(|(name, _)| std_u8(name).filter(|f| is_flag_field(f)));
             let n = chunk.len();
             let mut start = 0;
             while start < n {

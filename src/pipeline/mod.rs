@@ -615,9 +615,9 @@ struct ShardSummaryFile {
 }
 
 /// Saves what a stage subcommand did on `shard` (its counts, failures, warnings and time) for
-/// the report that `stitch` writes in another process. The summaries of the stage's shards
-/// under another shard count (the run spread again) are removed: they no longer add up to
-/// the tiles.
+/// the report that `stitch` writes in another process ([`shard_summaries`] picks the latest
+/// spread; summaries of another shard count are left in place, not removed, since a process of
+/// another spread may be writing them at the same time).
 pub fn save_shard_summary(
     store: &Store,
     run: &RunDir,
@@ -634,13 +634,7 @@ pub fn save_shard_summary(
             ..summary.clone()
         },
     };
-    write_json(&path, &file)?;
-    for (other, of) in shard_summary_files(run, stage) {
-        if of.count != shard.count {
-            let _ = std::fs::remove_file(&other);
-        }
-    }
-    Ok(())
+    write_json(&path, &file)
 }
 
 /// The summary files of `stage` in `run`, with their shards, in shard order.
@@ -669,14 +663,23 @@ fn shard_summary_files(run: &RunDir, stage: Stage) -> Vec<(PathBuf, Shard)> {
 
 /// The shard summaries the stage subcommands saved in `run` ([`save_shard_summary`]), register's
 /// then compare's, each in shard order: those of the results `stitch` reads (the same store and
-/// configuration); others, and unreadable ones, are left out with a log line.
+/// configuration; others, and unreadable ones, are left out with a log line), of the stage's
+/// latest spread (the shard count of the most recently written summary: a stage spread again
+/// over another count leaves the old spread's files). A shard of that spread without a
+/// summary (its process did not finish) is named in a warning of the stage's last summary.
 pub fn shard_summaries(store: &Store, run: &RunDir, cfg: &Config) -> Vec<StageSummary> {
     let mut out = Vec::new();
     for stage in [Stage::Register, Stage::Compare] {
         let key = stage_key(store, cfg, stage);
-        for (path, _) in shard_summary_files(run, stage) {
+        let mut found: Vec<(Shard, std::time::SystemTime, StageSummary)> = Vec::new();
+        for (path, shard) in shard_summary_files(run, stage) {
             match read_json_or::<ShardSummaryFile>(&path, |e| e.to_string()) {
-                Ok(f) if f.key == key => out.push(f.summary),
+                Ok(f) if f.key == key => {
+                    let written = std::fs::metadata(&path)
+                        .and_then(|m| m.modified())
+                        .unwrap_or(std::time::UNIX_EPOCH);
+                    found.push((shard, written, f.summary));
+                }
                 Ok(_) => tracing::info!(
                     "{}: a summary of another store or configuration, left out of the report",
                     path.display()
@@ -684,6 +687,33 @@ pub fn shard_summaries(store: &Store, run: &RunDir, cfg: &Config) -> Vec<StageSu
                 Err(e) => tracing::warn!("{e}: left out of the report"),
             }
         }
+        let Some(count) = found
+            .iter()
+            .max_by_key(|(s, t, _)| (*t, s.count))
+            .map(|(s, _, _)| s.count)
+        else {
+            continue;
+        };
+        let mut listed: Vec<StageSummary> = Vec::new();
+        let mut missing = Vec::new();
+        for index in 0..count {
+            match found
+                .iter()
+                .position(|(s, _, _)| s.count == count && s.index == index)
+            {
+                Some(k) => listed.push(found.swap_remove(k).2),
+                None => missing.push(format!("{index}/{count}")),
+            }
+        }
+        if let (Some(last), false) = (listed.last_mut(), missing.is_empty()) {
+            last.warnings.push(format!(
+                "{}: no summary of shard {} (its process did not finish, or has not run): the \
+                 stage's counts here leave its tiles out",
+                stage.name(),
+                missing.join(", ")
+            ));
+        }
+        out.extend(listed);
     }
     out
 }
@@ -2149,7 +2179,14 @@ mod tests {
             .map(|&(st, sh, n)| (st.to_string(), sh.to_string(), n))
             .collect();
         assert_eq!(got, want);
-        // Compare spread again over 2 shards: its 3 summaries go, register's stay.
+        // Compare spread again over 2 shards, later: its latest spread is listed, register's
+        // stays. (The first spread's files are dated an hour back: file times may be coarse.)
+        let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+        for index in 0..3 {
+            let path = run.shard_summary_path(Stage::Compare, Shard { index, count: 3 });
+            let f = std::fs::File::options().write(true).open(path).unwrap();
+            f.set_modified(hour_ago).unwrap();
+        }
         for shard in shards(2) {
             let s = summary("compare", 20 + shard.index);
             save_shard_summary(&store, &run, &cfg, Stage::Compare, shard, &s).unwrap();
@@ -2158,19 +2195,35 @@ mod tests {
         assert_eq!(got.len(), 5, "{got:?}");
         assert_eq!(got[3], ("compare".into(), "0/2".into(), 20));
         assert_eq!(got[4], ("compare".into(), "1/2".into(), 21));
+        // A shard of the latest spread without a summary is named.
+        std::fs::remove_file(run.shard_summary_path(Stage::Compare, Shard { index: 0, count: 2 }))
+            .unwrap();
+        let all = shard_summaries(&store, &run, &cfg);
+        assert_eq!(all.len(), 4);
+        let last = all.last().unwrap();
+        assert_eq!(last.shard.as_deref(), Some("1/2"));
+        assert!(
+            last.warnings
+                .iter()
+                .any(|w| w.contains("no summary of shard 0/2")),
+            "{:?}",
+            last.warnings
+        );
         // Under another [compare], compare's summaries are not of the results stitch reads.
         let mut other = cfg.clone();
         other.compare.tau_cd_m += 1.0;
         let got = shard_summaries(&store, &run, &other);
         assert_eq!(got.len(), 3);
         assert!(got.iter().all(|s| s.stage == "register"));
-        // A damaged summary is left out, not an error.
+        // A damaged summary is left out, not an error (and its shard is named as missing).
         std::fs::write(
             run.shard_summary_path(Stage::Register, Shard { index: 0, count: 3 }),
             "{",
         )
         .unwrap();
-        assert_eq!(shard_summaries(&store, &run, &cfg).len(), 4);
+        let got = shard_summaries(&store, &run, &cfg);
+        assert_eq!(got.len(), 3);
+        assert!(got[1].warnings.iter().any(|w| w.contains("shard 0/3")));
     }
 
     /// The far occlusion test's points beyond a tile and the tile's own buffered points hold

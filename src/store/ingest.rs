@@ -1001,16 +1001,18 @@ fn build(
         let rep = repeated[k];
         if withheld[k] > 0 {
             warnings.push(format!(
-                "the {epoch} epoch ({}) has {} withheld points (LAS flag: to be taken as deleted); they are left out",
+                "the {epoch} epoch ({}) has {} withheld points (LAS flag: to be taken as deleted); they are left out{}",
                 source.display(),
-                withheld[k]
+                withheld[k],
+                if withheld[k] == count { ", and no point is left" } else { "" }
             ));
         }
-        if !is_model && count > 0 && rep as f64 >= REPEATED_WARN_FRACTION * count as f64 {
+        let kept = count - withheld[k];
+        if !is_model && kept > 0 && rep as f64 >= REPEATED_WARN_FRACTION * kept as f64 {
             warnings.push(format!(
                 "the {epoch} epoch ({}) repeats {rep} points at exactly the position of another ({:.2}% of its points{}): every copy counts in the comparison (local densities, the stable subset, the mean filter and the fill), so the changes may differ from those of the points taken once; remove the repeats from the input",
                 source.display(),
-                100.0 * rep as f64 / count as f64,
+                100.0 * rep as f64 / kept as f64,
                 if info.files.len() > 1 { "; input files that overlap do this" } else { "" }
             ));
         }
@@ -1214,6 +1216,16 @@ fn stream_epoch(
 ) -> Result<(u64, u64), StoreError> {
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
+    // LAS or LAZ, or a folder or glob of them (files of one cloud share their columns).
+    let is_las = |p: &Path| {
+        p.extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("las") || e.eq_ignore_ascii_case("laz"))
+    };
+    let las_flags = match reader.info().format {
+        io::Format::Las | io::Format::Laz => true,
+        io::Format::Multi => reader.info().files.iter().all(|f| is_las(f)),
+        _ => false,
+    };
     let path = reader.info().path.clone();
     let parts = stagers.len();
     std::thread::scope(|s| -> Result<(u64, u64), StoreError> {
@@ -1237,7 +1249,7 @@ fn stream_epoch(
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
                         units.all_to_metres(&mut buf.cloud.xyz);
-                        buf.place(grid, epoch, schema_r, path_r, first_index)?;
+                        buf.place(grid, epoch, schema_r, path_r, first_index, las_flags)?;
                         Ok(n)
                     });
                 match read {
@@ -1335,6 +1347,7 @@ struct Chunk {
 
 impl Chunk {
     /// Checks the chunk's columns and places its points.
+    #[allow(clippy::too_many_arguments)]
     fn place(
         &mut self,
         grid: &Grid,
@@ -1342,6 +1355,7 @@ impl Chunk {
         schema: &Schema,
         path: &Path,
         first_index: u64,
+        las_flags: bool,
     ) -> Result<(), StoreError> {
         let bad = |msg: String| StoreError::Input {
             epoch,
@@ -1360,7 +1374,11 @@ impl Chunk {
         self.codes.clear();
         self.codes.reserve(c.len());
         self.withheld.clear();
-        if let Some(f) = c.extra_field(crate::io::las::FLAG_FIELDS[0].0) {
+        // The LAS reader's flags only: a column of another format may share the name.
+        if let Some(f) = c
+            .extra_field(crate::io::las::FLAG_FIELDS[0].0)
+            .filter(|_| las_flags)
+        {
             self.withheld.extend(
                 f.values
                     .iter()

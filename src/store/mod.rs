@@ -211,6 +211,10 @@ impl StoreError {
     }
 }
 
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
 /// How to rebuild a store, for error messages. The inputs are named as ingest was given them;
 /// relative ones that do not resolve from the current folder are said to be relative to the
 /// folder ingest ran in.
@@ -365,7 +369,9 @@ pub struct EpochManifest {
     /// Points read from the input.
     pub input_count: u64,
     /// Of them, the points the input flags as withheld (LAS), which the store leaves out.
-    #[serde(default)]
+    /// Not written when 0, so that the manifest of a store without any (every store of an
+    /// earlier citydiff) keeps its bytes, and its digest the stage keys of its runs.
+    #[serde(default, skip_serializing_if = "is_zero")]
     pub withheld_points: u64,
     /// Optional columns present in the tiles.
     pub columns: Columns,
