@@ -1198,13 +1198,7 @@ impl Crs {
         match (horiz, self.vertical_epsg) {
             (Some(h), Some(v)) => {
                 let (vname, unit) = vertical_crs(v)?;
-                let (uname, ucode) = if (unit - 1.0).abs() < 1e-12 {
-                    ("metre", 9001)
-                } else if (unit - US_SURVEY_FOOT_M).abs() < 1e-12 {
-                    ("US survey foot", 9003)
-                } else {
-                    ("foot", 9002)
-                };
+                let (uname, ucode) = linear_unit(unit).unwrap_or(("foot", 9002));
                 let name = self.name.clone().unwrap_or_default().replace('"', "");
                 Some(format!(
                     "COMPD_CS[\"{name}\",{h},VERT_CS[\"{vname}\",VERT_DATUM[\"unknown\",2005],\
@@ -1252,15 +1246,15 @@ impl Crs {
         if matches!(p.proj.as_str(), "longlat" | "latlong") {
             return Some(geogcs);
         }
-        let deg = |v: Option<f64>| v.unwrap_or(0.0);
+        let or0 = |v: Option<f64>| v.unwrap_or(0.0);
         let unit = p.to_meter;
-        let (x0, y0) = (deg(p.x_0) / unit, deg(p.y_0) / unit);
+        let (x0, y0) = (or0(p.x_0) / unit, or0(p.y_0) / unit);
         let (method, params): (&str, Vec<(&str, f64)>) = match p.proj.as_str() {
             "tmerc" => (
                 "Transverse_Mercator",
                 vec![
-                    ("latitude_of_origin", deg(p.lat_0)),
-                    ("central_meridian", deg(p.lon_0)),
+                    ("latitude_of_origin", or0(p.lat_0)),
+                    ("central_meridian", or0(p.lon_0)),
                     ("scale_factor", p.k.unwrap_or(1.0)),
                 ],
             ),
@@ -1270,15 +1264,15 @@ impl Crs {
                     vec![
                         ("standard_parallel_1", l1),
                         ("standard_parallel_2", l2),
-                        ("latitude_of_origin", deg(p.lat_0)),
-                        ("central_meridian", deg(p.lon_0)),
+                        ("latitude_of_origin", or0(p.lat_0)),
+                        ("central_meridian", or0(p.lon_0)),
                     ],
                 ),
                 (l1, _) => (
                     "Lambert_Conformal_Conic_1SP",
                     vec![
                         ("latitude_of_origin", l1.or(p.lat_0).unwrap_or(0.0)),
-                        ("central_meridian", deg(p.lon_0)),
+                        ("central_meridian", or0(p.lon_0)),
                         ("scale_factor", p.k.unwrap_or(1.0)),
                     ],
                 ),
@@ -1288,13 +1282,13 @@ impl Crs {
                     "Mercator_2SP",
                     vec![
                         ("standard_parallel_1", ts),
-                        ("central_meridian", deg(p.lon_0)),
+                        ("central_meridian", or0(p.lon_0)),
                     ],
                 ),
                 None => (
                     "Mercator_1SP",
                     vec![
-                        ("central_meridian", deg(p.lon_0)),
+                        ("central_meridian", or0(p.lon_0)),
                         ("scale_factor", p.k.unwrap_or(1.0)),
                     ],
                 ),
@@ -1302,32 +1296,32 @@ impl Crs {
             "aea" => (
                 "Albers_Conic_Equal_Area",
                 vec![
-                    ("standard_parallel_1", deg(p.lat_1)),
-                    ("standard_parallel_2", deg(p.lat_2)),
-                    ("latitude_of_center", deg(p.lat_0)),
-                    ("longitude_of_center", deg(p.lon_0)),
+                    ("standard_parallel_1", or0(p.lat_1)),
+                    ("standard_parallel_2", or0(p.lat_2)),
+                    ("latitude_of_center", or0(p.lat_0)),
+                    ("longitude_of_center", or0(p.lon_0)),
                 ],
             ),
             "laea" => (
                 "Lambert_Azimuthal_Equal_Area",
                 vec![
-                    ("latitude_of_center", deg(p.lat_0)),
-                    ("longitude_of_center", deg(p.lon_0)),
+                    ("latitude_of_center", or0(p.lat_0)),
+                    ("longitude_of_center", or0(p.lon_0)),
                 ],
             ),
             "sterea" => (
                 "Oblique_Stereographic",
                 vec![
-                    ("latitude_of_origin", deg(p.lat_0)),
-                    ("central_meridian", deg(p.lon_0)),
+                    ("latitude_of_origin", or0(p.lat_0)),
+                    ("central_meridian", or0(p.lon_0)),
                     ("scale_factor", p.k.unwrap_or(1.0)),
                 ],
             ),
             "cass" => (
                 "Cassini_Soldner",
                 vec![
-                    ("latitude_of_origin", deg(p.lat_0)),
-                    ("central_meridian", deg(p.lon_0)),
+                    ("latitude_of_origin", or0(p.lat_0)),
+                    ("central_meridian", or0(p.lon_0)),
                 ],
             ),
             _ => return None,
@@ -1338,15 +1332,7 @@ impl Crs {
             .collect();
         params.push(format!("PARAMETER[\"false_easting\",{x0}]"));
         params.push(format!("PARAMETER[\"false_northing\",{y0}]"));
-        let unit_name = if unit == 1.0 {
-            "metre"
-        } else if (unit - US_SURVEY_FOOT_M).abs() < 1e-15 {
-            "US survey foot"
-        } else if unit == 0.3048 {
-            "foot"
-        } else {
-            "unit"
-        };
+        let unit_name = linear_unit(unit).map_or("unit", |(name, _)| name);
         // Named by its definition, as a viewer shows the name.
         let name = self.proj4.as_deref().unwrap_or("unknown").replace('"', "");
         Some(format!(
@@ -1650,6 +1636,20 @@ fn wkt_params(node: &wkt::Node, kind: CrsKind) -> Option<ProjParams> {
 // ---------------------------------------------------------------------------------------------
 // GeoTIFF keys
 // ---------------------------------------------------------------------------------------------
+
+/// The WKT name and EPSG code of a linear unit of `m` metres: metre, US survey foot or
+/// (international) foot; `None` for another.
+fn linear_unit(m: f64) -> Option<(&'static str, u32)> {
+    if (m - 1.0).abs() < 1e-12 {
+        Some(("metre", 9001))
+    } else if (m - US_SURVEY_FOOT_M).abs() < 1e-12 {
+        Some(("US survey foot", 9003))
+    } else if (m - 0.3048).abs() < 1e-12 {
+        Some(("foot", 9002))
+    } else {
+        None
+    }
+}
 
 /// A parsed GeoKeyDirectory.
 struct GeoKeys<'a> {

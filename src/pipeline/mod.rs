@@ -143,16 +143,18 @@ impl RunDir {
     pub fn store(&self) -> PathBuf {
         self.root.join("store")
     }
+    /// A stage's results, `OUT/tiles/STAGE` (its tile records and shard summaries).
+    pub fn stage_dir(&self, stage: Stage) -> PathBuf {
+        self.root.join("tiles").join(stage.name())
+    }
     /// Per-tile registration results, `OUT/tiles/register/tile_X_Y.json`.
     pub fn warp_path(&self, id: TileId) -> PathBuf {
-        self.root
-            .join("tiles/register")
+        self.stage_dir(Stage::Register)
             .join(format!("tile_{}_{}.json", id.ix, id.iy))
     }
     /// Per-tile comparison status, `OUT/tiles/compare/tile_X_Y.json`.
     pub fn compare_path(&self, id: TileId) -> PathBuf {
-        self.root
-            .join("tiles/compare")
+        self.stage_dir(Stage::Compare)
             .join(format!("tile_{}_{}.json", id.ix, id.iy))
     }
     /// Removes what killed writers left in the run's folders: temporaries of tile results
@@ -160,8 +162,8 @@ impl RunDir {
     pub fn remove_leftovers(&self) {
         for dir in [
             self.root.clone(),
-            self.root.join("tiles/register"),
-            self.root.join("tiles/compare"),
+            self.stage_dir(Stage::Register),
+            self.stage_dir(Stage::Compare),
         ] {
             for p in crate::io::temp::remove_leftovers(&dir) {
                 tracing::info!("removed {}, left by a killed writer", p.display());
@@ -170,16 +172,13 @@ impl RunDir {
     }
     /// A stage subcommand's summary of its shard, `OUT/tiles/STAGE/shard_I_of_N.json`.
     pub fn shard_summary_path(&self, stage: Stage, shard: Shard) -> PathBuf {
-        self.root
-            .join("tiles")
-            .join(stage.name())
+        self.stage_dir(stage)
             .join(format!("shard_{}_of_{}.json", shard.index, shard.count))
     }
     /// Per-tile changed points (the `changes.ply` format, region -1),
     /// `OUT/tiles/compare/tile_X_Y.ply`.
     pub fn changes_path(&self, id: TileId) -> PathBuf {
-        self.root
-            .join("tiles/compare")
+        self.stage_dir(Stage::Compare)
             .join(format!("tile_{}_{}.ply", id.ix, id.iy))
     }
 }
@@ -639,7 +638,7 @@ pub fn save_shard_summary(
 
 /// The summary files of `stage` in `run`, with their shards, in shard order.
 fn shard_summary_files(run: &RunDir, stage: Stage) -> Vec<(PathBuf, Shard)> {
-    let dir = run.root.join("tiles").join(stage.name());
+    let dir = run.stage_dir(stage);
     let mut files: Vec<(PathBuf, Shard)> = std::fs::read_dir(&dir)
         .into_iter()
         .flatten()

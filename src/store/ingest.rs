@@ -1217,14 +1217,14 @@ fn stream_epoch(
     let total = reader.info().point_count;
     let schema = reader.info().schema.clone();
     // LAS or LAZ, or a folder or glob of them (files of one cloud share their columns).
-    let is_las = |p: &Path| {
-        p.extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("las") || e.eq_ignore_ascii_case("laz"))
-    };
+    let is_las = |f: io::Format| matches!(f, io::Format::Las | io::Format::Laz);
     let las_flags = match reader.info().format {
-        io::Format::Las | io::Format::Laz => true,
-        io::Format::Multi => reader.info().files.iter().all(|f| is_las(f)),
-        _ => false,
+        io::Format::Multi => reader
+            .info()
+            .files
+            .iter()
+            .all(|f| io::detect_format(f).is_ok_and(is_las)),
+        f => is_las(f),
     };
     let path = reader.info().path.clone();
     let parts = stagers.len();
