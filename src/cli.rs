@@ -99,6 +99,16 @@ pub struct DetectArgs {
     /// CRS of inputs that carry none, e.g. EPSG:32648.
     #[arg(long)]
     pub crs: Option<String>,
+    /// Column names for header-less XYZ text inputs, e.g. x,y,z,intensity (default: guessed
+    /// from the number of columns).
+    #[arg(long, value_delimiter = ',')]
+    pub columns: Option<Vec<String>>,
+    /// Side of a tile's core, metres (default: config tiling.tile_size_m).
+    #[arg(long)]
+    pub tile_size_m: Option<f64>,
+    /// Buffer around each core, metres (default: config tiling.buffer_m).
+    #[arg(long)]
+    pub buffer_m: Option<f64>,
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -184,6 +194,10 @@ pub struct IngestArgs {
     /// CRS of inputs that carry none, e.g. EPSG:32648.
     #[arg(long)]
     pub crs: Option<String>,
+    /// Column names for header-less XYZ text inputs, e.g. x,y,z,intensity (default: guessed
+    /// from the number of columns).
+    #[arg(long, value_delimiter = ',')]
+    pub columns: Option<Vec<String>>,
     /// Peak memory to stay under, e.g. 2GiB, 512MiB.
     #[arg(long)]
     pub memory_budget: Option<String>,
@@ -967,6 +981,9 @@ fn demo(
         after: city.join("after"),
         out: result.clone(),
         crs: None,
+        columns: None,
+        tile_size_m: None,
+        buffer_m: None,
         threads: None,
         memory_budget: None,
     };
@@ -1089,6 +1106,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     if let Some(b) = &a.memory_budget {
         opts.memory_budget_bytes = memory_budget(b)?;
     }
+    opts.xyz_columns.clone_from(&a.columns);
     opts.force = a.force;
     if let Some(png) = &a.density_png {
         check_png_target(png, false)?;
@@ -1188,6 +1206,12 @@ fn detect(
     if let Some(c) = &a.crs {
         cfg.input.crs = c.clone();
     }
+    if let Some(t) = a.tile_size_m {
+        cfg.tiling.tile_size_m = t;
+    }
+    if let Some(b) = a.buffer_m {
+        cfg.tiling.buffer_m = b;
+    }
     if let Some(t) = a.threads {
         cfg.pipeline.threads = t;
     }
@@ -1196,7 +1220,8 @@ fn detect(
     }
     cfg.validate("command line")?;
     let store_dir = pipeline::RunDir::new(&a.out).store();
-    let ingest_opts = crate::store::IngestOptions::from_config(&cfg, &store_dir)?;
+    let mut ingest_opts = crate::store::IngestOptions::from_config(&cfg, &store_dir)?;
+    ingest_opts.xyz_columns.clone_from(&a.columns);
     let opts = DetectOptions {
         before: a.before.clone(),
         after: a.after.clone(),

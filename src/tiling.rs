@@ -65,13 +65,13 @@ pub enum TilingError {
     #[error("tile size {tile_size_m} m must be a positive, finite number of metres")]
     TileSize { tile_size_m: f64 },
     #[error(
-        "buffer {buffer_m} m must be at least 0 and below half a tile ({half_m} m): lower tiling.buffer_m or raise tiling.tile_size_m (ingest: --buffer-m, --tile-size-m)"
+        "buffer {buffer_m} m must be at least 0 and below half a tile ({half_m} m): lower tiling.buffer_m or raise tiling.tile_size_m (ingest and detect: --buffer-m, --tile-size-m)"
     )]
     BufferTooLarge { buffer_m: f64, half_m: f64 },
     #[error(
         "buffer {buffer_m} m is below {name} = {radius_m} m, the largest neighbourhood radius of the later stages: \
          raise tiling.buffer_m to at least {radius_m} (and tiling.tile_size_m above twice that) \
-         or lower {name} (ingest: --buffer-m, --tile-size-m)"
+         or lower {name} (ingest and detect: --buffer-m, --tile-size-m)"
     )]
     BufferTooSmall {
         buffer_m: f64,

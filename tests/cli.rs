@@ -38,6 +38,16 @@ fn detect_threads(src: &str, out: &Path, threads: &str) -> Output {
     ])
 }
 
+/// The stdout of a run that must succeed (its stderr in the failure).
+fn stdout_of(out: Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 fn fixture(rel: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
@@ -364,12 +374,7 @@ fn convert_writes_ply_and_las_and_refuses_bad_arguments() {
 #[test]
 fn inspect_lund_bin_and_txt_agree() {
     let strip = |out: Output| -> Vec<String> {
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout)
+        stdout_of(out)
             .lines()
             // Paths and the encoding name differ; everything else must not.
             .filter(|l| !l.contains("fixtures/colmap-lund") && !l.starts_with("format"))
@@ -1209,4 +1214,117 @@ fn a_crs_las_cannot_hold_is_warned_about() {
     );
     let back = citydiff(&["inspect", las.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&back.stdout).contains("crs         none"));
+}
+
+#[test]
+fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
+    // A header-less x y z nx ny nz file (Open3D's layout): six columns, which without
+    // --columns read as x y z r g b, its normals taken for a colour.
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    let mut text = String::new();
+    for i in 0..900 {
+        let (u, v) = (f64::from(i % 30), f64::from(i / 30));
+        text.push_str(&format!(
+            "{} {} {} 0.0 0.0 1.0\n",
+            500_000.0 + 2.0 * u,
+            5_000_000.0 + 2.0 * v,
+            0.1 * u
+        ));
+    }
+    std::fs::write(d("a.xyz"), text).unwrap();
+    let store_line = |store: &str, what: &str| {
+        stdout_of(citydiff(&["inspect", store]))
+            .lines()
+            .find(|l| l.starts_with(what))
+            .unwrap_or_default()
+            .to_string()
+    };
+    let ingest = |store: &str, columns: &[&str]| {
+        let xyz = d("a.xyz");
+        let mut args = vec![
+            "ingest",
+            "--before",
+            &xyz,
+            "--after",
+            &xyz,
+            "--store",
+            store,
+            "--crs",
+            "EPSG:32631",
+        ];
+        args.extend_from_slice(columns);
+        stdout_of(citydiff(&args));
+    };
+    ingest(&d("guessed"), &[]);
+    assert!(store_line(&d("guessed"), "before").contains("color"));
+    ingest(&d("named"), &["--columns", "x,y,z,nx,ny,nz"]);
+    let named = store_line(&d("named"), "before");
+    assert!(
+        !named.contains("color") && named.contains("not stored: normal"),
+        "{named}"
+    );
+
+    // detect takes the columns and the tiling too, and a resume with other ones is refused.
+    let run = d("run");
+    let xyz = d("a.xyz");
+    // (The fast registration: the paper's PointNet takes seconds even here.)
+    std::fs::write(d("fast.toml"), "[register]\noptimizer = \"fast\"\n").unwrap();
+    let fast = d("fast.toml");
+    // detect with these columns and tile size (35 m buffers).
+    let detect_with = |columns: &str, tile_m: &str| {
+        let args = [
+            "--config",
+            &fast,
+            "detect",
+            "--before",
+            &xyz,
+            "--after",
+            &xyz,
+            "--out",
+            &run,
+            "--crs",
+            "EPSG:32631",
+            "--columns",
+            columns,
+            "--tile-size-m",
+            tile_m,
+            "--buffer-m",
+            "35",
+        ];
+        citydiff(&args)
+    };
+    let first = detect_with("x,y,z,nx,ny,nz", "200");
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let store = format!("{run}/store");
+    assert!(
+        store_line(&store, "grid").starts_with("grid       200 m tiles, 35 m buffer"),
+        "{}",
+        store_line(&store, "grid")
+    );
+    assert!(store_line(&store, "before").contains("not stored: normal"));
+    let again = detect_with("x,y,z,nx,ny,nz", "200");
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    let other = detect_with("x,y,z,_,_,_", "200");
+    assert_eq!(other.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(
+        err.contains("--columns was x,y,z,nx,ny,nz, now x,y,z,_,_,_"),
+        "{err}"
+    );
+    let retiled = detect_with("x,y,z,nx,ny,nz", "250");
+    assert_eq!(retiled.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&retiled.stderr);
+    assert!(
+        err.contains("tiling.tile_size_m was 200.0, now 250.0"),
+        "{err}"
+    );
 }

@@ -664,13 +664,15 @@ fn a_resume_refuses_inputs_that_changed() {
     assert_same_outputs(&out, &c.reference);
 }
 
-/// Reads changes.ply as (epoch, point id, change) -> region, and the regions as sets.
-fn layer(
-    dir: &Path,
-) -> (
+/// A change layer's points as (epoch, point id, change), and its regions as sets of
+/// (epoch, point id).
+type LayerSets = (
     std::collections::BTreeSet<(u8, u64, u8)>,
     std::collections::BTreeSet<Vec<(u8, u64)>>,
-) {
+);
+
+/// Reads changes.ply as (epoch, point id, change) -> region, and the regions as sets.
+fn layer(dir: &Path) -> LayerSets {
     let set = citydiff::eval::read_changes_ply(&dir.join("changes.ply")).unwrap();
     let mut points = std::collections::BTreeSet::new();
     let mut regions: std::collections::BTreeMap<i32, Vec<(u8, u64)>> = Default::default();

@@ -161,9 +161,9 @@ fn lund_photos_register_and_fit_exif_gps() {
     // The points lie around the street, not scattered by a wrong scale.
     let b = inspected.bounds.unwrap();
     let centre = to_utm.transform_point([13.1949, 55.6989, 35.0]).unwrap();
-    for k in 0..2 {
+    for (k, &c) in centre.iter().enumerate().take(2) {
         assert!(
-            b.min[k] > centre[k] - 2000.0 && b.max[k] < centre[k] + 2000.0,
+            b.min[k] > c - 2000.0 && b.max[k] < c + 2000.0,
             "bounds {b:?}"
         );
     }

@@ -2335,10 +2335,10 @@ mod tests {
             ..a
         };
         let res2 = compare_clouds(&b, &a, &CompareConfig::default()).unwrap();
-        for i in 0..after.len() {
+        for (i, &c) in core.iter().enumerate() {
             assert_eq!(
                 res2.after.label[i],
-                if core[i] { res.after.label[i] } else { None }
+                if c { res.after.label[i] } else { None }
             );
         }
         // A tile's responses are reported for its stable points within the labels' reach

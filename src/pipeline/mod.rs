@@ -861,7 +861,7 @@ fn budget_workers(store: &Store, tiles: &[TileId], cfg: &Config) -> (usize, Opti
     let fits = usize::try_from(budget / per_tile).unwrap_or(usize::MAX);
     let warning = (fits == 0).then(|| {
         format!(
-            "the largest tile ({largest} points over both epochs) needs about {} MiB, more than the memory budget of {} MiB: one tile at a time, over the budget (smaller tiles, --tile-size-m, fit it)",
+            "the largest tile ({largest} points over both epochs) needs about {} MiB, more than the memory budget of {} MiB: one tile at a time, over the budget (smaller tiles fit it: --tile-size-m of detect or ingest)",
             per_tile >> 20,
             budget >> 20
         )
@@ -1697,6 +1697,10 @@ struct RunMarker {
     after: PathBuf,
     /// The effective configuration, as JSON.
     config: String,
+    /// The column names given for header-less XYZ inputs (`--columns`), where given: a
+    /// resume read with others would mix two readings of the same files.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    xyz_columns: Option<Vec<String>>,
     /// The files behind the inputs as the run's ingest read them (empty until it has, and in
     /// runs of older versions): a resume whose files changed since is refused.
     #[serde(default)]
@@ -1815,6 +1819,17 @@ fn marker_differences(old: &RunMarker, new: &RunMarker) -> Vec<String> {
             out.push(format!("{name} was {}, now {}", a.display(), b.display()));
         }
     }
+    if old.xyz_columns != new.xyz_columns {
+        let show = |c: &Option<Vec<String>>| match c {
+            Some(c) => c.join(","),
+            None => "not given".into(),
+        };
+        out.push(format!(
+            "--columns was {}, now {}",
+            show(&old.xyz_columns),
+            show(&new.xyz_columns)
+        ));
+    }
     if old.config != new.config {
         let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();
         let mut keys = Vec::new();
@@ -1858,7 +1873,11 @@ pub const RUN_MARKER: &str = "citydiff-run.json";
 
 /// Checks that `opts.out` holds this run or none; writes the marker of a new run. Returns
 /// whether it did (a new run).
-fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineError> {
+fn check_run_dir(
+    opts: &DetectOptions,
+    cfg: &Config,
+    xyz_columns: Option<&[String]>,
+) -> Result<bool, PipelineError> {
     // Threads, memory and channel sizes do not change results: a resumed run may differ there.
     let mut same = cfg.clone();
     same.pipeline.threads = 0;
@@ -1870,6 +1889,7 @@ fn check_run_dir(opts: &DetectOptions, cfg: &Config) -> Result<bool, PipelineErr
         before: opts.before.clone(),
         after: opts.after.clone(),
         config: serde_json::to_string(&same).unwrap_or_default(),
+        xyz_columns: xyz_columns.map(<[String]>::to_vec),
         inputs: Vec::new(),
     };
     let path = opts.out.join(RUN_MARKER);
@@ -1989,7 +2009,7 @@ pub fn detect(
     // The thread pools first: a bad --threads is refused before anything is written.
     let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let out_existed = opts.out.exists();
-    let new_run = check_run_dir(opts, cfg)?;
+    let new_run = check_run_dir(opts, cfg, ingest_opts.xyz_columns.as_deref())?;
     let run = RunDir::new(&opts.out);
     let mut timings = Vec::new();
     let t = Instant::now();

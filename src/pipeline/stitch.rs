@@ -515,14 +515,14 @@ impl ChangeLayer {
         // components in order of their first point.
         let mut id_of_root = vec![u32::MAX; dsu.0.len()];
         let mut n_regions = 0u32;
-        for a in 0..layer.tiles.len() {
-            for c in 0..layer.tiles[a].region_of.len() {
-                let root = dsu.find(base[a] + c as u32) as usize;
+        for (tile, &first) in layer.tiles.iter_mut().zip(&base) {
+            for (c, region) in tile.region_of.iter_mut().enumerate() {
+                let root = dsu.find(first + c as u32) as usize;
                 if id_of_root[root] == u32::MAX {
                     id_of_root[root] = n_regions;
                     n_regions += 1;
                 }
-                layer.tiles[a].region_of[c] = id_of_root[root];
+                *region = id_of_root[root];
             }
         }
         drop(dsu);

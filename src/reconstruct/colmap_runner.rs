@@ -151,7 +151,7 @@ impl Colmap {
         log.flush();
         out.elapsed_s = start.elapsed().as_secs_f64();
         out.status = Some(status);
-        if !status.success() && !(sub == "mapper" && out.mapper_made_nothing()) {
+        if !(status.success() || (sub == "mapper" && out.mapper_made_nothing())) {
             let (reason, advice) = diagnose(sub, &out.tail);
             return Err(ReconstructError::ColmapFailed {
                 step: sub.to_string(),
