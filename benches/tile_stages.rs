@@ -1,4 +1,4 @@
-//! Per-tile stage speed: registration (each optimiser but the PointNet, whose minutes per tile
+//! Per-tile stage speed: registration (each optimiser but the PointNet, whose half a minute per tile
 //! are measured by `examples/register_synth.rs`), the registered warp moving the after points
 //! (`warp_field_apply`, in after points per second) and comparison of the
 //! most populated tile of a synthetic city, points per second (both epochs, buffer included).

@@ -1,5 +1,7 @@
-//! A small driver of the tile store ingest for the bounded-memory run, until `citydiff ingest`
-//! is wired: `tools/ingest_bench.sh` runs it under `/usr/bin/time -v`.
+//! A small driver of the tile store ingest for the bounded-memory run (the library's ingest
+//! under the system allocator; `citydiff ingest` runs the same ingest under mimalloc):
+//! `tools/ingest_bench.sh` generates its inputs with it and runs it, or with `CITYDIFF_BIN`
+//! the command line, under `/usr/bin/time -v`.
 //!
 //! ```text
 //! cargo run --release --example ingest -- gen ply OUT.ply N [SEED] [SHIFT_M]

@@ -1,8 +1,8 @@
 //! The command line: argument parsing (clap derive) and dispatch to the library's stages.
 //!
-//! This is the only module besides `main` that uses `anyhow`: library errors are typed and
+//! This is the only module of the library that uses `anyhow`: library errors are typed and
 //! are turned into messages here. Exit codes: 0 all good, 1 finished with failures (some tiles
-//! failed), 2 fatal (bad input, bad config, a subcommand not built yet).
+//! failed), 2 fatal (bad arguments, input or config).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -322,7 +322,7 @@ pub struct DemoArgs {
     pub seed: u64,
     /// Registration optimiser [default: the config file's `register.optimizer` when it sets
     /// one, else fast]. The demo uses the fast solver so that it runs in seconds; the paper's
-    /// PointNet (the `detect` default) takes minutes per tile.
+    /// PointNet (the `detect` default) takes about half a minute per tile.
     #[arg(long, value_enum)]
     pub optimizer: Option<OptimizerArg>,
 }
@@ -418,7 +418,8 @@ pub struct EvalArgs {
     /// Score a baseline instead of a result: plain C2C, or C2C after undoing the true drift.
     #[arg(long, value_enum)]
     pub baseline: Option<BaselineKind>,
-    /// Where a baseline writes its changes.ply and eval.json (default: TRUTH/baseline-KIND).
+    /// Where eval.json goes (default: the --result folder), and for a baseline also its
+    /// changes.ply and after_registered.ply (default: TRUTH/baseline-KIND).
     #[arg(long)]
     pub out: Option<PathBuf>,
 }

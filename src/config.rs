@@ -1,4 +1,11 @@
-//! Configuration: every parameter of every stage, with its unit and default.
+//! Configuration: the parameters of ingest to stitch and of eval, with their units and
+//! defaults (reconstruct, synth and demo take theirs as command-line flags).
+//!
+//! Where it sits: [`crate::cli`] loads it before any stage runs, and the stages read their
+//! sections: ingest ([`crate::store`]) `[input]` and `[tiling]` (and, from the later sections,
+//! the reaches the tiles must hold and the camera index's range), the tile pipeline
+//! ([`crate::pipeline`]) `[register]`, `[compare]` and `[pipeline]`, and `citydiff eval`
+//! `[eval]`.
 //!
 //! Layers, lowest first: the defaults here (`Default` is their one source, taken from the
 //! paper's Table I where it gives a value), a TOML file (`--config F`), then command-line
@@ -80,7 +87,7 @@ pub struct TilingConfig {
     /// Grid origin (x, y) in the projected CRS, metres.
     #[serde(deserialize_with = "two_numbers")]
     pub origin_m: [f64; 2],
-    /// Step of the store's position grid, CRS units: a power of two at most 1 (2^-16 =
+    /// Step of the store's position grid, metres: a power of two at most 1 (2^-16 =
     /// 0.0000152587890625); 0 = the finest step whose offsets are exact in `f32` for the
     /// buffered tile size. Two stores agree point for point only when they share it.
     pub position_step: f64,
@@ -743,7 +750,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("tiling.origin_m", "grid origin (x, y) in the projected CRS, metres"),
     (
         "tiling.position_step",
-        "store position grid step, CRS units, a power of two <= 1; 0 = finest exact in f32",
+        "store position grid step, metres, a power of two <= 1; 0 = finest exact in f32",
     ),
     ("register.basis_points", "Gaussian RBF basis points per tile, K (Table I: 36)"),
     ("register.delta_reg_m2", "clamp of the squared Chamfer distance, square metres (Table I: 10)"),
@@ -793,7 +800,7 @@ const KEY_DOCS: &[(&str, &str)] = &[
     ("compare.fov_occlusion_voxel_m", "voxel side of the occlusion test, metres"),
     ("compare.fov_occlusion_margin_m", "length at the end of a line of sight the occlusion test ignores, metres"),
     ("compare.fov_occlusion_reach_m", "length before the point over which the occlusion test looks for occluders, metres (with the fill's reach, within tiling.buffer_m)"),
-    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, fov_occlusion_far_gap_m, register's reach and tiling.buffer_m, within tiling.tile_size_m)"),
+    ("compare.fov_occlusion_far_reach_m", "for a change with nothing of the other traversal within free_space_keep_response_m, at least 1 m above a camera: length before it over which that camera's line of sight must also cross no point of the other epoch (ground included, read from the neighbouring tiles), metres; fov_occlusion_reach_m or less = no far test (with the fill's reach, a voxel diagonal, fov_occlusion_far_gap_m and register's reach, 72.6 m by default: twice that, and that plus tiling.buffer_m, within tiling.tile_size_m)"),
     ("compare.fov_occlusion_far_gap_m", "holes the far part of the occlusion test closes: a run of empty voxels at most this long between two occupied ones, along a grid axis or a horizontal diagonal, counts as occupied (a sparse SfM facade seen from afar), metres; under fov_occlusion_voxel_m = none (adds to the reach that must fit in tiling.tile_size_m)"),
     ("compare.repopulate_radius_m", "radius for growing changes back with the full cloud, metres"),
     ("compare.ground_cell_m", "cell of the ground classifier's grid of minima, metres"),
@@ -865,7 +872,8 @@ impl Config {
     /// not at all): the far occlusion test's reach
     /// ([`CompareConfig::far_occluders_reach_m`]) plus how far registration may move a
     /// point ([`RegisterConfig::reach_m`]), since the after epoch's points are picked before
-    /// they are warped. With the buffer it must fit in a tile.
+    /// they are warped. With the buffer it must fit in a tile, and twice over too
+    /// ([`crate::tiling::Grid::validate_tile_reach`]).
     pub fn neighbour_reach_m(&self) -> f64 {
         match self.compare.far_occluders_reach_m() {
             r if r > 0.0 => r + self.register.reach_m(),

@@ -1,8 +1,22 @@
 //! citydiff: city-scale scene change detection from two point clouds (Yew & Lee, ICRA 2021).
 //!
 //! See `ARCHITECTURE.md` for the data flow. Modules, in data-flow order:
-//! [`io`] (readers and writers), [`cloud`] and [`sfm`]/[`camera`] (the data model),
-//! [`crs`] (coordinate systems), [`config`] (parameters), [`cli`] (the command line).
+//! - [`reconstruct`]: images and GNSS poses to a geo-registered COLMAP model (optional);
+//! - [`io`]: the readers (streams of chunks) and writers of every format;
+//! - [`cloud`]: the columnar point chunk every stage works on;
+//! - [`sfm`]: the SfM model (poses, images, tracks);
+//! - [`camera`]: COLMAP's camera models, projection and unprojection;
+//! - [`crs`]: coordinate systems and reprojection;
+//! - [`tiling`]: the shared tile grid and the Morton order;
+//! - [`store`]: ingest into the memory-mapped tile store, and its reading;
+//! - [`knn`]: the kd-tree of registration and comparison;
+//! - [`register`]: per-tile non-rigid registration and the blended warp field;
+//! - [`compare`]: per-tile change detection on the registered epochs;
+//! - [`pipeline`]: the tile stages over the store, then stitching and the outputs;
+//! - [`eval`]: scores of a change result against the synthetic truth.
+//!
+//! Beside the flow: [`synth`] (the synthetic city that [`eval`] scores against), [`inspect`]
+//! (`citydiff inspect`), [`config`] (the parameters), [`cli`] (the command line).
 
 // `!(x > 0.0)` is how the crate refuses NaN together with the out-of-range values; the
 // `partial_cmp` spelling clippy suggests hides that.

@@ -3,7 +3,7 @@
 //! corrupt tile failing alone.
 //!
 //! One 2 x 2 block city (seed 5, about 0.13 km², 11 tiles of 150 m) is generated once per
-//! test binary; registration uses the `fast` optimiser (the PointNet takes minutes per tile).
+//! test binary; registration uses the `fast` optimiser (the PointNet takes about half a minute per tile).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

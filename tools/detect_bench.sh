@@ -7,7 +7,7 @@
 #
 # Environment: AREA (km2, default 0.3), DENSITY (synth feature density factor, default 10: about
 # 3.2M points per epoch at 0.3 km2), SEED (1), OPTIMIZER (fast; pointnet is the paper's and
-# takes minutes per tile), THREADS (0 = all cores), BUDGET (memory budget, default 1GiB),
+# takes about half a minute per tile), THREADS (0 = all cores), BUDGET (memory budget, default 1GiB),
 # OUT (target/bench-detect), SKIP_CC=1 skips CloudCompare, KEEP_CITY=1 reuses OUT/city.
 # CloudCompare comes from Debian's `cloudcompare` package (installed here when missing and
 # apt-get can); it runs headless with QT_QPA_PLATFORM=offscreen.

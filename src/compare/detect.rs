@@ -1,6 +1,11 @@
 //! The per-point stages of the paper's change detection (section IV-B), each a small function
 //! over positions in one local frame: the response with the normal gate, the kNN mean
 //! filter, the threshold with isolated-point removal, and repopulation.
+//!
+//! Where it sits: stages 4 to 6 and 8 of [`super::compare_clouds`]. It takes the non-ground
+//! points (after [`super::ground`]) and their normals ([`super::normals`]); the changes it
+//! keeps go through the visibility checks ([`super::visibility`], stage 7), and repopulation
+//! grows the survivors back.
 
 use std::sync::OnceLock;
 

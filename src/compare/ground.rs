@@ -1,5 +1,10 @@
 //! Ground classification (issue 6, item 1): ground points take no part in the comparison.
 //!
+//! Where it sits: stage 1 of [`super::compare_clouds`], on each epoch first: the points it
+//! keeps go on to the normals and the response. Its fitted surface also gives each kept
+//! point its height above the ground, which the crown threshold, the tall changes' range
+//! and the fill's crown range read.
+//!
 //! Street-level SfM and mobile LiDAR see the ground around every object, so the ground is the
 //! lower envelope of the cloud once objects narrower than a window are taken out. The
 //! classifier:

@@ -1,5 +1,10 @@
 //! Unoriented PCA normals (paper section IV-B: the normal gate of the response).
 //!
+//! Where it sits: stage 2 of [`super::compare_clouds`], computed lazily per non-ground point
+//! as later stages ask: the response's normal gate (stage 4, [`super::detect`]) and the
+//! field-of-view check's incidence and facing tests (stage 7, [`super::visibility`]). The
+//! ground's normal refinement ([`super::ground`], stage 1) uses [`neighbourhood_normal`].
+//!
 //! Unit of work: one point and its `k` nearest neighbours (itself included) in the same
 //! cloud. The normal is the eigenvector of the smallest eigenvalue of the neighbourhood's
 //! covariance; its sign is arbitrary (the gate compares `|n1 · n2|`). A neighbourhood is

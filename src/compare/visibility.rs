@@ -1,6 +1,11 @@
 //! Visibility stages: the paper's field-of-view check and, beyond the paper, evidence of
 //! absence by free-space ray traversal.
 //!
+//! Where it sits: stage 7 of [`super::compare_clouds`] (after the threshold and the
+//! isolated-point test of [`super::detect`], before repopulation) and the visibility gate of
+//! stage 8's fill. The other traversal's cameras come warped by the registration
+//! ([`super::warp_views`]), its rays from the COLMAP tracks (the store's `track_images`).
+//!
 //! *Field of view* (paper): a changed point of epoch A is kept only if some camera of epoch B
 //! has it in front, inside the image and within range. It has no notion of occlusion: a
 //! facade seen only from a street that B skipped still falls inside some frustum of a

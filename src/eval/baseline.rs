@@ -1,5 +1,9 @@
 //! The baselines the method must clear (issue 3): plain cloud-to-cloud (C2C) distance.
 //!
+//! Where it sits: `citydiff eval --baseline` ([`super::run_baseline`]): after the truth is
+//! read ([`super::truth`]) it computes a change set from the synthetic city's own models,
+//! which is written as `changes.ply` ([`super::changes`]) and scored like a result.
+//!
 //! `c2c`: every point of the before cloud whose nearest neighbour in the after cloud is
 //! farther than τ_cd is disappeared, and every after point farther than τ_cd from the before
 //! cloud is appeared. Full clouds, no registration, no ground removal. `oracle`: the same with

@@ -6,7 +6,7 @@
 //!
 //! | property | type | meaning |
 //! |---|---|---|
-//! | `x, y, z` | double | world position in the *before* frame (after points are warped), metres |
+//! | `x, y, z` | double | world position in the *before* frame (after points are warped), in the CRS's units (`changes.ply`; a tile's `tiles/compare/*.ply` in the store's metres) |
 //! | `epoch` | uchar | 0 before, 1 after |
 //! | `point_id` | uint | COLMAP `POINT3D_ID`, otherwise the 0-based index of the point in its input |
 //! | `change` | uchar | 1 disappeared, 2 appeared |

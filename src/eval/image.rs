@@ -1,5 +1,9 @@
 //! Image-level scores: the authors' released protocol (paper section V-B).
 //!
+//! Where it sits: part of `citydiff eval` ([`super::evaluate`]), after the truth
+//! ([`super::truth`]) and the result's `changes.ply` ([`super::changes`]) are read, beside
+//! [`super::points`] and [`super::registration`].
+//!
 //! For each pair of `truth/masks/pairs.json`, with the true poses of `truth/mask_cameras/`:
 //! the result's disappeared points are drawn into the before image and its appeared points
 //! into the after image. A point is drawn when it lies within

@@ -1,6 +1,10 @@
 //! Point-level scores: the result's `(epoch, point_id)` flags against the truth CSVs, on
 //! non-ground points only, and the changed objects found.
 //!
+//! Where it sits: part of `citydiff eval` ([`super::evaluate`]), after the truth
+//! ([`super::truth`]) and the result's `changes.ply` ([`super::changes`]) are read, beside
+//! [`super::image`] and [`super::registration`].
+//!
 //! A truth point is *changed* when its `changed` column is 1; it is *predicted* changed when
 //! `changes.ply` holds its `(epoch, point_id)`. Per epoch this gives one confusion matrix of
 //! the changed class. An object counts as *found* when at least

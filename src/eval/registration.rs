@@ -2,6 +2,10 @@
 //! is from the true positions, over the after cloud's non-ground points, beside the same
 //! figure before registration (the stored after model against the truth) for reference.
 //!
+//! Where it sits: part of `citydiff eval` ([`super::evaluate`]), after the truth is read
+//! ([`super::truth`]), beside [`super::points`] and [`super::image`]; it reads the result
+//! folder's `after_registered.ply` (from `detect`'s stitch, or a baseline's).
+//!
 //! The error of a point is `|registered - true|` (metres), `true` being the truth CSV's
 //! `true_x, true_y, true_z`: the stored position with the misalignment removed.
 

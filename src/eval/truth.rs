@@ -3,8 +3,8 @@
 //!
 //! The layout is the contract between `citydiff synth` and `citydiff eval` (see the README):
 //! `points_{before,after}.csv` with the header
-//! `point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z`, one row per `POINT3D_ID`
-//! of that epoch's model, sorted by id. Columns are found by name, so extra columns or
+//! `point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen` (`other_seen`
+//! optional: 1 where absent), one row per `POINT3D_ID` of that epoch's model, sorted by id. Columns are found by name, so extra columns or
 //! another order are accepted; every error names the file and the 1-based line.
 
 use std::fs::File;

@@ -9,7 +9,8 @@
 //!
 //! Every stage is a bounded channel pipeline ([`run_tiles`]): one producer sends the tiles in
 //! Morton order with a sequence number into a `crossbeam` channel of `channel_capacity` slots,
-//! `threads` workers (fewer when there are fewer tiles) load a tile from the memory-mapped
+//! `threads` workers (fewer when there are fewer tiles, or when the memory budget holds fewer
+//! of the largest tile: `budget_workers`) load a tile from the memory-mapped
 //! store, work on it (rayon inside, in a pool of the worker's own of `threads / workers`
 //! threads) and send the result into a second bounded channel, and the calling thread writes
 //! each result atomically and hands it back in sequence order. A full channel blocks its

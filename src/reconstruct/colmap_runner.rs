@@ -1,6 +1,10 @@
 //! Driving the `colmap` binary: finding it, running its subcommands headless, and reading
 //! what it prints.
 //!
+//! Where it sits: the COLMAP step of [`super::reconstruct`], between the pose reading
+//! ([`super::poses`], whose positions choose the image pairs) and the geo-registration of
+//! the model COLMAP maps ([`super::georef`]).
+//!
 //! [`Colmap::locate`] finds the binary (an explicit path, `$CITYDIFF_COLMAP`, or `colmap` on
 //! `PATH`) and checks that it runs, reading its version and whether it was built with CUDA.
 //! [`Colmap::run`] runs one subcommand (`feature_extractor`, `matches_importer`, `mapper`)

@@ -1,5 +1,8 @@
 //! Adam (Kingma & Ba) on a flat parameter vector: the optimiser of the paper's `pointnet` and
 //! `direct` registration (Table I: learning rate 5e-4, default betas).
+//!
+//! Where it sits: inside [`super::register_tile`], [`super::direct::optimise_direct`] steps θ
+//! with it and [`super::pointnet::optimise_pointnet`] the network's weights.
 
 /// Adam state for `n` parameters.
 #[derive(Debug, Clone)]

@@ -1,5 +1,9 @@
 //! The paper's parameterisation of the warp and its `direct` baseline optimiser.
 //!
+//! Where it sits: [`super::register_tile`] takes every tile's basis grid from
+//! [`WarpParams::grid`], whatever the optimiser, and runs [`optimise_direct`] for
+//! `optimizer = "direct"`; the `pointnet` optimiser ([`super::pointnet`]) outputs the same θ.
+//!
 //! The network (and here the direct optimiser) outputs a raw vector θ of 6K numbers per
 //! tile: centre offsets `o_k` (2K) from a uniform √K x √K grid over the tile, raw widths `s_k`
 //! (K, through softplus) and weights `w_k` (3K, metres, no activation):

@@ -1,6 +1,9 @@
 //! The `fast` solver: a rigid translation pre-alignment, then iteratively re-matched linear
 //! least squares on the RBF weights, coarse to fine.
 //!
+//! Where it sits: [`super::register_tile`] calls [`rigid_translation`] to pre-align every tile
+//! (for every optimiser but `none`), and [`optimise_fast`] for `optimizer = "fast"`.
+//!
 //! With the centres and widths fixed, `T(x) = x + Φ(x) W` is linear in W, so for fixed nearest
 //! neighbour pairs the clamped Chamfer loss (pairs within the clamp) plus an IRLS linearisation
 //! of the regulariser `λ/K Σ ‖w_k‖/σ_k²` is a K x K linear system shared by the three

@@ -1,6 +1,10 @@
 //! The registration loss (paper section IV-A, Table I): clamped bidirectional squared Chamfer
 //! distance between the before points and the warped after points, plus the warp regulariser.
 //!
+//! Where it sits: [`super::register_tile`] builds one [`ChamferProblem`] per tile from the
+//! budgeted points of both epochs; the rigid search and every optimiser
+//! ([`super::fast`], [`super::direct`], [`super::pointnet`]) evaluate it.
+//!
 //! `L = mean_j min(‖T(a_j) - NN_B(T(a_j))‖², δ) + mean_i min(‖b_i - NN_T(b_i)‖², δ)
 //!      + λ (1/K) Σ_k ‖w_k‖ / σ_k²`
 //!

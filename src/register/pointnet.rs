@@ -2,6 +2,9 @@
 //! outputs the warp parameters θ (6K numbers, see [`super::direct::WarpParams`]); its weights
 //! are trained per tile with Adam (lr 5e-4) on the registration loss.
 //!
+//! Where it sits: [`super::register_tile`] runs [`optimise_pointnet`] for
+//! `optimizer = "pointnet"` (the default), after the rigid pre-alignment ([`super::fast`]).
+//!
 //! Architecture (defaults, [`PointNetSizes::paper`]): a shared per-point MLP 3-64-128-512 with
 //! ReLU after every layer, a max-pool over the points, then fully connected 512-256-6K (ReLU on
 //! the hidden layer, none on the output). The output is added to the zero-warp θ, and the last

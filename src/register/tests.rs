@@ -1,4 +1,7 @@
 //! Tests of tile registration and the blended field.
+//!
+//! They exercise [`super::register_tile`], the stage-4 entry the pipeline calls per tile, and
+//! the [`super::WarpField`] that compare and stitch evaluate.
 
 use super::*;
 

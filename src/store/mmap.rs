@@ -1,9 +1,10 @@
-//! Read-only memory maps of tile files: the only `unsafe` code of the library (the binary's
-//! `main` has one more, an allocator option; see ARCHITECTURE.md).
+//! Read-only memory maps of tile files and of ingest's spill files: the only `unsafe` code of
+//! the library (the binary's `main` has one more, an allocator option; see ARCHITECTURE.md).
 //!
 //! [`crate::store::Store::tile`] maps a tile file here, then checks its header, size and
 //! checksums before any column is viewed. Columns are viewed through `bytemuck`'s checked
-//! casts, so no other code needs `unsafe`.
+//! casts, so no other code needs `unsafe`. Ingest's finalise pass maps windows of its spill
+//! files here too ([`map_window`]); those carry no checksums.
 #![allow(unsafe_code)]
 
 use std::fs::File;

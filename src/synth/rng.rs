@@ -1,5 +1,9 @@
 //! Seeded random streams of the synthetic city.
 //!
+//! Where it sits: under every generator of [`crate::synth`] (scene, traversals, drift, SfM
+//! sampling, masks), so it fixes the synthetic city that `citydiff eval` later scores
+//! against; outside `synth` only tests use it.
+//!
 //! Every random choice of [`crate::synth`] draws from a [`SynthRng`] made from the run's seed,
 //! a *purpose* tag (layout, traversal, drift, sampling of one epoch, masks) and an item index
 //! (an object, a ground tile, a street). Each item has its own stream, so work can be split
