@@ -104,10 +104,10 @@ pub struct DetectArgs {
     #[arg(long, value_delimiter = ',')]
     pub columns: Option<Vec<String>>,
     /// Side of a tile's core, metres (default: config tiling.tile_size_m).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub tile_size_m: Option<f64>,
     /// Buffer around each core, metres (default: config tiling.buffer_m).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub buffer_m: Option<f64>,
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
@@ -186,10 +186,10 @@ pub struct IngestArgs {
     #[arg(long)]
     pub store: PathBuf,
     /// Side of a tile's core, metres (default: config tiling.tile_size_m).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub tile_size_m: Option<f64>,
     /// Buffer around each core, metres (default: config tiling.buffer_m).
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     pub buffer_m: Option<f64>,
     /// CRS of inputs that carry none, e.g. EPSG:32648.
     #[arg(long)]

@@ -435,6 +435,22 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
     ]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("buffer_m"));
+    // A negative size is the size's refusal, not clap's "unexpected argument".
+    let out = citydiff(&[
+        "ingest",
+        "--before",
+        &lund,
+        "--after",
+        &lund,
+        "--store",
+        store.to_str().unwrap(),
+        "--tile-size-m",
+        "-5",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("tiling.tile_size_m = -5"), "{err}");
+    assert!(!store.exists());
 
     // A folder the demo did not make is never replaced.
     let foreign = dir.path().join("mine");
