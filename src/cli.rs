@@ -103,6 +103,14 @@ pub struct DetectArgs {
     /// from the number of columns).
     #[arg(long, value_delimiter = ',')]
     pub columns: Option<Vec<String>>,
+    /// The before epoch's sensor trajectory, for an input without cameras (LiDAR): CSV with
+    /// a header naming x, y, z and heading_deg, in the input's CRS; the field-of-view check
+    /// then runs for it.
+    #[arg(long)]
+    pub before_trajectory: Option<PathBuf>,
+    /// The after epoch's sensor trajectory (as --before-trajectory).
+    #[arg(long)]
+    pub after_trajectory: Option<PathBuf>,
     /// Side of a tile's core, metres (default: config tiling.tile_size_m).
     #[arg(long, allow_hyphen_values = true)]
     pub tile_size_m: Option<f64>,
@@ -198,6 +206,14 @@ pub struct IngestArgs {
     /// from the number of columns).
     #[arg(long, value_delimiter = ',')]
     pub columns: Option<Vec<String>>,
+    /// The before epoch's sensor trajectory, for an input without cameras (LiDAR): CSV with
+    /// a header naming x, y, z and heading_deg, in the input's CRS; the field-of-view check
+    /// then runs for it.
+    #[arg(long)]
+    pub before_trajectory: Option<PathBuf>,
+    /// The after epoch's sensor trajectory (as --before-trajectory).
+    #[arg(long)]
+    pub after_trajectory: Option<PathBuf>,
     /// Peak memory to stay under, e.g. 2GiB, 512MiB.
     #[arg(long)]
     pub memory_budget: Option<String>,
@@ -983,6 +999,8 @@ fn demo(
         out: result.clone(),
         crs: None,
         columns: None,
+        before_trajectory: None,
+        after_trajectory: None,
         tile_size_m: None,
         buffer_m: None,
         threads: None,
@@ -1108,6 +1126,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
         opts.memory_budget_bytes = memory_budget(b)?;
     }
     opts.xyz_columns.clone_from(&a.columns);
+    opts.trajectories = [a.before_trajectory.clone(), a.after_trajectory.clone()];
     opts.force = a.force;
     if let Some(png) = &a.density_png {
         check_png_target(png, false)?;
@@ -1223,6 +1242,7 @@ fn detect(
     let store_dir = pipeline::RunDir::new(&a.out).store();
     let mut ingest_opts = crate::store::IngestOptions::from_config(&cfg, &store_dir)?;
     ingest_opts.xyz_columns.clone_from(&a.columns);
+    ingest_opts.trajectories = [a.before_trajectory.clone(), a.after_trajectory.clone()];
     let opts = DetectOptions {
         before: a.before.clone(),
         after: a.after.clone(),

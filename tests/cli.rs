@@ -48,6 +48,33 @@ fn stdout_of(out: Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// A grid of 900 points 2 m apart near (500000, 5000000), metres of UTM zone 31N, as XYZ
+/// text: `header` first (may be empty), then `x y z` and `suffix` on each line.
+fn write_grid_xyz(path: &Path, header: &str, suffix: &str) {
+    let mut text = String::from(header);
+    for i in 0..900 {
+        let (u, v) = (f64::from(i % 30), f64::from(i / 30));
+        let (x, y, z) = (500_000.0 + 2.0 * u, 5_000_000.0 + 2.0 * v, 0.1 * u);
+        text.push_str(&format!("{x} {y} {z}{suffix}\n"));
+    }
+    std::fs::write(path, text).unwrap();
+}
+
+/// `citydiff ingest` or `detect` (`verb`, `place` its --store or --out) of `xyz` as both
+/// epochs in EPSG:32631, with `extra` arguments; detect with the fast registration (the
+/// paper's PointNet takes seconds even here), from a config written beside `place`.
+fn run_xyz(verb: &str, xyz: &str, place: &str, extra: &[&str]) -> Output {
+    let fast = format!("{place}.fast.toml");
+    std::fs::write(&fast, "[register]\noptimizer = \"fast\"\n").unwrap();
+    let flag = if verb == "ingest" { "--store" } else { "--out" };
+    let mut args = vec![
+        "--config", &fast, verb, "--before", xyz, "--after", xyz, flag, place,
+    ];
+    args.extend_from_slice(&["--crs", "EPSG:32631"]);
+    args.extend_from_slice(extra);
+    citydiff(&args)
+}
+
 fn fixture(rel: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
@@ -1238,17 +1265,8 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
     // --columns read as x y z r g b, its normals taken for a colour.
     let dir = tempfile::tempdir().unwrap();
     let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
-    let mut text = String::new();
-    for i in 0..900 {
-        let (u, v) = (f64::from(i % 30), f64::from(i / 30));
-        text.push_str(&format!(
-            "{} {} {} 0.0 0.0 1.0\n",
-            500_000.0 + 2.0 * u,
-            5_000_000.0 + 2.0 * v,
-            0.1 * u
-        ));
-    }
-    std::fs::write(d("a.xyz"), text).unwrap();
+    let xyz = d("a.xyz");
+    write_grid_xyz(Path::new(&xyz), "", " 0.0 0.0 1.0");
     let store_line = |store: &str, what: &str| {
         stdout_of(citydiff(&["inspect", store]))
             .lines()
@@ -1256,25 +1274,14 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
             .unwrap_or_default()
             .to_string()
     };
-    let ingest = |store: &str, columns: &[&str]| {
-        let xyz = d("a.xyz");
-        let mut args = vec![
-            "ingest",
-            "--before",
-            &xyz,
-            "--after",
-            &xyz,
-            "--store",
-            store,
-            "--crs",
-            "EPSG:32631",
-        ];
-        args.extend_from_slice(columns);
-        stdout_of(citydiff(&args));
-    };
-    ingest(&d("guessed"), &[]);
+    stdout_of(run_xyz("ingest", &xyz, &d("guessed"), &[]));
     assert!(store_line(&d("guessed"), "before").contains("color"));
-    ingest(&d("named"), &["--columns", "x,y,z,nx,ny,nz"]);
+    stdout_of(run_xyz(
+        "ingest",
+        &xyz,
+        &d("named"),
+        &["--columns", "x,y,z,nx,ny,nz"],
+    ));
     let named = store_line(&d("named"), "before");
     assert!(
         !named.contains("color") && named.contains("not stored: normal"),
@@ -1283,32 +1290,20 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
 
     // detect takes the columns and the tiling too, and a resume with other ones is refused.
     let run = d("run");
-    let xyz = d("a.xyz");
-    // (The fast registration: the paper's PointNet takes seconds even here.)
-    std::fs::write(d("fast.toml"), "[register]\noptimizer = \"fast\"\n").unwrap();
-    let fast = d("fast.toml");
-    // detect with these columns and tile size (35 m buffers).
     let detect_with = |columns: &str, tile_m: &str| {
-        let args = [
-            "--config",
-            &fast,
+        run_xyz(
             "detect",
-            "--before",
             &xyz,
-            "--after",
-            &xyz,
-            "--out",
             &run,
-            "--crs",
-            "EPSG:32631",
-            "--columns",
-            columns,
-            "--tile-size-m",
-            tile_m,
-            "--buffer-m",
-            "35",
-        ];
-        citydiff(&args)
+            &[
+                "--columns",
+                columns,
+                "--tile-size-m",
+                tile_m,
+                "--buffer-m",
+                "35",
+            ],
+        )
     };
     let first = detect_with("x,y,z,nx,ny,nz", "200");
     assert!(
@@ -1341,6 +1336,75 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
     let err = String::from_utf8_lossy(&retiled.stderr);
     assert!(
         err.contains("tiling.tile_size_m was 200.0, now 250.0"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_trajectory_is_checked_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    write_grid_xyz(&dir.path().join("a.xyz"), "x y z\n", "");
+    std::fs::write(
+        d("bad.csv"),
+        "x,y,z,heading_deg\n500000,5000000,2,0\n500010,five,2,0\n",
+    )
+    .unwrap();
+    std::fs::write(
+        d("t.csv"),
+        "x,y,z,heading_deg\n500020,5000020,2,0\n500030,5000020,2,0\n",
+    )
+    .unwrap();
+    std::fs::write(d("t2.csv"), "x,y,z\n500020,5000030,2\n").unwrap();
+    let (xyz, store) = (d("a.xyz"), d("store"));
+    let ingest = |extra: &[&str]| run_xyz("ingest", &xyz, &store, extra);
+    let out = ingest(&["--before-trajectory", &d("bad.csv")]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("before epoch") && err.contains("bad.csv") && err.contains("line 3"),
+        "{err}"
+    );
+    assert!(!Path::new(&store).exists(), "no store is left");
+    // A COLMAP model's images are its cameras.
+    let lund = fixture("colmap-lund/txt");
+    let out = citydiff(&[
+        "ingest",
+        "--before",
+        &lund,
+        "--after",
+        &lund,
+        "--store",
+        &store,
+        "--after-trajectory",
+        &d("t.csv"),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("whose images are its cameras"), "{err}");
+    // A store with views from the trajectory (four a kept position).
+    let out = stdout_of(ingest(&["--after-trajectory", &d("t.csv")]));
+    assert!(out.contains("1 cameras, 8 images"), "{out}");
+
+    // detect records the trajectories: another one, or the same file changed, is refused.
+    let run = d("run");
+    let detect_with =
+        |trajectory: &str| run_xyz("detect", &xyz, &run, &["--before-trajectory", trajectory]);
+    stdout_of(detect_with(&d("t.csv")));
+    stdout_of(detect_with(&d("t.csv")));
+    let other = detect_with(&d("t2.csv"));
+    assert_eq!(other.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(
+        err.contains("--before-trajectory was") && err.contains("t2.csv"),
+        "{err}"
+    );
+    std::fs::write(d("t.csv"), "x,y,z\n500020,5000020,2\n").unwrap();
+    let changed = detect_with(&d("t.csv"));
+    assert_eq!(changed.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&changed.stderr);
+    assert!(
+        err.contains("the inputs changed") && err.contains("t.csv"),
         "{err}"
     );
 }

@@ -237,6 +237,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
                 tau_ss: None,
                 min_neighbors: whole_min[0],
                 ground_class: None,
+                has_views: None,
             },
             ..traversal(before, None)
         },
@@ -245,6 +246,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
                 tau_ss: None,
                 min_neighbors: whole_min[1],
                 ground_class: None,
+                has_views: None,
             },
             ..traversal(after, None)
         },
@@ -335,6 +337,7 @@ fn tiling_matches_whole(before: &Epoch, after: &Epoch, cfg: &CompareConfig) {
                 tau_ss: None,
                 min_neighbors: tiled_min[k],
                 ground_class: None,
+                has_views: None,
             },
         });
         let r = compare_clouds(&tb, &ta, cfg).unwrap();

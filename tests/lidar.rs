@@ -289,6 +289,22 @@ fn make_epochs(dir: &Path) -> Planted {
     }
 }
 
+/// The point ids of `epoch` that the run in `out` labels `kind`.
+fn flagged(out: &Path, epoch: Epoch, kind: ChangeKind) -> BTreeSet<u64> {
+    read_changes_ply(&out.join("changes.ply"))
+        .unwrap()
+        .points
+        .iter()
+        .filter(|p| p.epoch == epoch && p.change == kind)
+        .map(|p| p.point_id)
+        .collect()
+}
+
+/// The share of `truth` in `got`.
+fn recall(truth: &BTreeSet<u64>, got: &BTreeSet<u64>) -> f64 {
+    truth.intersection(got).count() as f64 / truth.len().max(1) as f64
+}
+
 #[test]
 fn planted_changes_on_real_lidar_are_found() {
     let tmp = tempfile::tempdir().unwrap();
@@ -347,19 +363,8 @@ fn planted_changes_on_real_lidar_are_found() {
         );
 
         let changes = read_changes_ply(&out.join("changes.ply")).unwrap();
-        let flagged = |epoch: Epoch, kind: ChangeKind| -> BTreeSet<u64> {
-            changes
-                .points
-                .iter()
-                .filter(|p| p.epoch == epoch && p.change == kind)
-                .map(|p| p.point_id)
-                .collect()
-        };
-        let gone = flagged(Epoch::Before, ChangeKind::Disappeared);
-        let new = flagged(Epoch::After, ChangeKind::Appeared);
-        let recall = |truth: &BTreeSet<u64>, got: &BTreeSet<u64>| {
-            truth.intersection(got).count() as f64 / truth.len().max(1) as f64
-        };
+        let gone = flagged(&out, Epoch::Before, ChangeKind::Disappeared);
+        let new = flagged(&out, Epoch::After, ChangeKind::Appeared);
         let r_building = recall(&planted.demolished, &gone);
         let r_block = recall(&planted.block, &new);
         let r_vehicles: Vec<f64> = planted.vehicles.iter().map(|v| recall(v, &new)).collect();
@@ -411,6 +416,11 @@ fn detect_fast(before: &Path, after: &Path, out: &Path) {
 
 /// [`detect_fast`] with more configuration (`extra`, TOML after the `[register]` section).
 fn detect_fast_with(before: &Path, after: &Path, out: &Path, extra: &str) {
+    detect_fast_full(before, after, out, extra, &[]);
+}
+
+/// [`detect_fast_with`], with more command-line arguments (`args`) as well.
+fn detect_fast_full(before: &Path, after: &Path, out: &Path, extra: &str, args: &[String]) {
     let config = out.with_extension("toml");
     std::fs::write(
         &config,
@@ -427,6 +437,7 @@ fn detect_fast_with(before: &Path, after: &Path, out: &Path, extra: &str) {
         .arg(after)
         .arg("--out")
         .arg(out)
+        .args(args)
         .output()
         .unwrap();
     assert!(
@@ -597,4 +608,128 @@ fn the_crs_unit_does_not_change_the_changes() {
             }
         }
     }
+}
+
+/// The field-of-view check on LiDAR through trajectory files (issue 6, item 7: inputs without
+/// cameras take a trajectory of sensor positions): with each epoch's sensor passing near the
+/// other epoch's changes the planted changes are found as without the check; with the before
+/// sensor a kilometre away, nothing it could have seen appeared, so the block and the
+/// vehicles are not flagged, while the demolished building, near the after sensor, still is.
+#[test]
+fn a_trajectory_gives_lidar_the_field_of_view_check() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let planted = make_epochs(dir);
+    let read = |name: &str| {
+        io::read_all(&dir.join(name), &io::ReadOptions::default())
+            .unwrap()
+            .1
+    };
+    let (before, after) = (read("before.laz"), read("after.laz"));
+    let centre = |cloud: &Cloud, ids: &BTreeSet<u64>| {
+        let pts: Vec<[f64; 3]> = (0..cloud.len())
+            .filter(|&i| ids.contains(&cloud.point_id[i]))
+            .map(|i| cloud.xyz[i])
+            .collect();
+        assert!(!pts.is_empty());
+        let n = pts.len() as f64;
+        let mut c = [0.0; 3];
+        for p in &pts {
+            for k in 0..3 {
+                c[k] += p[k] / n;
+            }
+        }
+        c
+    };
+    // Sensor positions on a circle around a place: 25 m out and 12 m up, looking across it.
+    let ring = |c: [f64; 3], dx: f64| -> Vec<[f64; 3]> {
+        (0..16)
+            .map(|k| {
+                let a = f64::from(k) * std::f64::consts::TAU / 16.0;
+                [
+                    c[0] + dx + 25.0 * a.cos(),
+                    c[1] + 25.0 * a.sin(),
+                    c[2] + 12.0,
+                ]
+            })
+            .collect()
+    };
+    let write = |name: &str, rings: Vec<Vec<[f64; 3]>>| {
+        let mut text = String::from("time,x,y,z,heading_deg\n");
+        for (k, p) in rings.iter().flatten().enumerate() {
+            text.push_str(&format!("{k},{},{},{},{}\n", p[0], p[1], p[2], 10 * k));
+        }
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let roof = centre(&before, &planted.demolished);
+    let sites: Vec<[f64; 3]> = std::iter::once(&planted.block)
+        .chain(&planted.vehicles)
+        .map(|ids| centre(&after, ids))
+        .collect();
+    let after_near = write("after_sensor.csv", vec![ring(roof, 0.0)]);
+    let before_near = write(
+        "before_sensor.csv",
+        sites.iter().map(|&c| ring(c, 0.0)).collect(),
+    );
+    let before_far = write(
+        "before_far.csv",
+        sites.iter().map(|&c| ring(c, 1000.0)).collect(),
+    );
+    let recalls = |out: &Path| {
+        let (gone, new) = (
+            flagged(out, Epoch::Before, ChangeKind::Disappeared),
+            flagged(out, Epoch::After, ChangeKind::Appeared),
+        );
+        let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+        assert!(
+            !report.contains("the other traversal has no cameras"),
+            "the field-of-view check ran both ways"
+        );
+        (
+            recall(&planted.demolished, &gone),
+            recall(&planted.block, &new),
+            planted
+                .vehicles
+                .iter()
+                .map(|v| recall(v, &new))
+                .collect::<Vec<f64>>(),
+            new.len(),
+        )
+    };
+    let run = |tag: &str, before_t: &Path| {
+        let out = dir.join(tag);
+        let traj = [
+            format!("--before-trajectory={}", before_t.display()),
+            format!("--after-trajectory={}", after_near.display()),
+        ];
+        detect_fast_full(
+            &dir.join("before.laz"),
+            &dir.join("after.laz"),
+            &out,
+            "",
+            &traj,
+        );
+        let r = recalls(&out);
+        eprintln!(
+            "{tag}: demolished {:.3}, block {:.3}, vehicles {:?}, appeared {}",
+            r.0, r.1, r.2, r.3
+        );
+        r
+    };
+    let (building, block, vehicles, _) = run("near", &before_near);
+    assert!(building >= 0.8, "demolished building recall {building:.3}");
+    assert!(block >= 0.8, "new block recall {block:.3}");
+    for (k, r) in vehicles.iter().enumerate() {
+        assert!(*r >= 0.5, "vehicle {k} recall {r:.3}");
+    }
+    let (building, block, vehicles, appeared) = run("far", &before_far);
+    assert!(building >= 0.8, "demolished building recall {building:.3}");
+    assert_eq!(block, 0.0, "no before sensor saw the block's place");
+    assert!(vehicles.iter().all(|&r| r == 0.0), "{vehicles:?}");
+    assert_eq!(appeared, 0, "nothing the before sensor could see appeared");
+    // The store names the trajectories it took its views from.
+    let manifest = std::fs::read_to_string(dir.join("far/store/manifest.json")).unwrap();
+    assert!(manifest.contains("before_far.csv") && manifest.contains("after_sensor.csv"));
 }

@@ -162,7 +162,8 @@ pub struct Traversal<'a> {
     /// The points, in the before frame (the after cloud warped).
     pub cloud: &'a Cloud,
     /// The images of the traversal, in the before frame; empty for inputs without cameras
-    /// (the field-of-view and free-space checks are then skipped with a warning).
+    /// (the field-of-view and free-space checks are then skipped with a warning, unless
+    /// [`EpochStable::has_views`] says the epoch has cameras elsewhere).
     pub views: &'a [View],
     /// Per point of `cloud`, the indices into `views` of the images that saw it (COLMAP
     /// tracks); `None` when unknown (the free-space check and the facing test are then
@@ -255,9 +256,9 @@ impl Tracks {
     }
 }
 
-/// The thresholds that make a point of an epoch stable (dual thresholding), as the tile
-/// pipeline takes them over the whole epoch ([`crate::pipeline::epoch_stable`]). `None`: from
-/// this call's points, which depends on the tile.
+/// What the tile pipeline decides over a whole epoch ([`crate::pipeline::epoch_stable`]):
+/// the thresholds that make a point stable (dual thresholding), where its ground comes from,
+/// whether it has cameras. `None`: from this call's points, which depends on the tile.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct EpochStable {
     /// τ_ss for a cloud with track lengths (overrides `tau_ss_mode`).
@@ -268,6 +269,11 @@ pub struct EpochStable {
     /// Whether the epoch's ground is its ASPRS ground class (`ground_from_class`, a
     /// classified epoch with class 2 in it); `None`: decided from the cloud at hand.
     pub ground_class: Option<bool>,
+    /// Whether the epoch has cameras (a COLMAP model's images, a trajectory's views), near
+    /// this call's points or not: where it has, a change of the other epoch that none of
+    /// them sees fails the field-of-view check rather than skipping it. `None`: whether
+    /// [`Traversal::views`] holds any.
+    pub has_views: Option<bool>,
 }
 
 /// ASPRS class code of ground points.
@@ -1155,7 +1161,8 @@ fn direction(
         flagged
     };
     cand.sort_unstable();
-    if cfg.fov_check && r.views.is_empty() {
+    let r_has_views = r.stable.has_views.unwrap_or(!r.views.is_empty());
+    if cfg.fov_check && !r_has_views {
         warnings.push(format!(
             "{}: the other traversal has no cameras; field-of-view check skipped",
             kind_name(kind)
@@ -1168,9 +1175,9 @@ fn direction(
         ));
     }
     // The other traversal's cameras, for every field-of-view check of this direction.
-    let r_views = visibility::ViewIndex::new(r.views, origin);
+    let r_views = visibility::ViewIndex::new(r.views, origin).with_epoch_views(r_has_views);
     let rays: Option<visibility::RaySet<'_>> = match r.tracks {
-        Some(tracks) if cfg.free_space_check && !r.views.is_empty() => Some(visibility::RaySet {
+        Some(tracks) if cfg.free_space_check && r_has_views => Some(visibility::RaySet {
             centres: r_views.centres(),
             points: &r.cloud.xyz,
             tracks,
@@ -1525,7 +1532,7 @@ fn check_visibility(
     let points: Vec<[f64; 3]> = kept.iter().map(|&j| pq.kept_xyz[j]).collect();
     let mut keep = vec![true; points.len()];
     let mut fov = None;
-    let view_check = cfg.fov_check && !r_views.is_empty();
+    let view_check = cfg.fov_check && r_views.epoch_has_views();
     let test = visibility::ViewTest {
         range_m,
         max_incidence_deg: cfg.fov_max_incidence_deg,

@@ -73,6 +73,8 @@ pub struct ViewIndex<'a> {
     /// Per view, the square of its camera's [`Camera::max_off_axis_tan`] (`None`: no bound).
     off_axis_sq: Vec<Option<f64>>,
     tree: LocalTree,
+    /// Whether the traversal has cameras, here or elsewhere ([`ViewIndex::with_epoch_views`]).
+    epoch_has_views: bool,
 }
 
 impl<'a> ViewIndex<'a> {
@@ -85,9 +87,24 @@ impl<'a> ViewIndex<'a> {
             poses: views.iter().map(|v| v.pose.prepared()).collect(),
             axes: views.iter().map(|v| v.pose.viewing_direction()).collect(),
             off_axis_sq: off_axis_bounds_sq(views),
+            epoch_has_views: !views.is_empty(),
             centres,
             tree,
         }
+    }
+
+    /// The index, for a traversal that has cameras (`has`) whether or not any of them is
+    /// among these views (a tile no camera of it comes near): the field-of-view check then
+    /// runs, and finds nothing in view.
+    pub fn with_epoch_views(mut self, has: bool) -> Self {
+        self.epoch_has_views = has || !self.views.is_empty();
+        self
+    }
+
+    /// Whether the traversal has cameras, here or elsewhere: whether the field-of-view check
+    /// runs against these views.
+    pub fn epoch_has_views(&self) -> bool {
+        self.epoch_has_views
     }
 
     /// Whether there are no views.
@@ -171,6 +188,7 @@ pub fn seen_by(
         axes,
         off_axis_sq,
         tree,
+        ..
     } = index;
     let cos_min = test.max_incidence_deg.to_radians().cos();
     let incidence = test.max_incidence_deg < 90.0;

@@ -34,6 +34,7 @@ pub mod las;
 pub mod pcd;
 pub mod ply;
 pub mod temp;
+pub mod trajectory;
 pub mod xyz;
 
 use std::fmt;

@@ -1061,6 +1061,10 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
     use crate::config::TauSsMode;
     let c = &cfg.compare;
     let mut out = [EpochStable::default(); 2];
+    for epoch in Epoch::ALL {
+        out[epoch.index()].has_views =
+            Some(store.manifest().epochs[epoch.index()].cameras.is_some());
+    }
     // Ground from the classification for the whole epoch or not at all: the epoch has the
     // column (every tile of it, as ingest keeps it) and some core point is ground. A tile
     // that cannot be read fails in its own comparison (reported there).
@@ -1702,10 +1706,19 @@ struct RunMarker {
     /// resume read with others would mix two readings of the same files.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     xyz_columns: Option<Vec<String>>,
+    /// The trajectory files given for the epochs (`--before-trajectory`,
+    /// `--after-trajectory`), where given.
+    #[serde(default, skip_serializing_if = "no_trajectory")]
+    trajectories: [Option<PathBuf>; 2],
     /// The files behind the inputs as the run's ingest read them (empty until it has, and in
     /// runs of older versions): a resume whose files changed since is refused.
     #[serde(default)]
     inputs: Vec<InputFile>,
+}
+
+/// Whether neither epoch was given a trajectory (the run marker then leaves them out).
+fn no_trajectory(t: &[Option<PathBuf>; 2]) -> bool {
+    t.iter().all(Option::is_none)
 }
 
 /// One file behind an input, as it was when the run read it.
@@ -1766,10 +1779,15 @@ fn check_run_inputs(opts: &DetectOptions, store: &Store) -> Result<(), PipelineE
             });
         }
     }
+    // (A trajectory is an input too.)
     let files = manifest
         .epochs
         .iter()
-        .flat_map(|e| &e.files)
+        .flat_map(|e| {
+            e.files
+                .iter()
+                .chain(e.cameras.as_ref().and_then(|c| c.trajectory.as_ref()))
+        })
         .map(|f| {
             InputFile::stat(f).map_err(|e| PipelineError::Result {
                 path: f.clone(),
@@ -1818,6 +1836,19 @@ fn marker_differences(old: &RunMarker, new: &RunMarker) -> Vec<String> {
     ] {
         if a != b {
             out.push(format!("{name} was {}, now {}", a.display(), b.display()));
+        }
+    }
+    for (k, name) in ["--before-trajectory", "--after-trajectory"]
+        .iter()
+        .enumerate()
+    {
+        let (a, b) = (&old.trajectories[k], &new.trajectories[k]);
+        if a != b {
+            let show = |t: &Option<PathBuf>| {
+                t.as_ref()
+                    .map_or_else(|| "not given".into(), |p| p.display().to_string())
+            };
+            out.push(format!("{name} was {}, now {}", show(a), show(b)));
         }
     }
     if old.xyz_columns != new.xyz_columns {
@@ -1877,7 +1908,7 @@ pub const RUN_MARKER: &str = "citydiff-run.json";
 fn check_run_dir(
     opts: &DetectOptions,
     cfg: &Config,
-    xyz_columns: Option<&[String]>,
+    ingest: &crate::store::IngestOptions,
 ) -> Result<bool, PipelineError> {
     // Threads, memory and channel sizes do not change results: a resumed run may differ there.
     let mut same = cfg.clone();
@@ -1890,7 +1921,8 @@ fn check_run_dir(
         before: opts.before.clone(),
         after: opts.after.clone(),
         config: serde_json::to_string(&same).unwrap_or_default(),
-        xyz_columns: xyz_columns.map(<[String]>::to_vec),
+        xyz_columns: ingest.xyz_columns.clone(),
+        trajectories: ingest.trajectories.clone(),
         inputs: Vec::new(),
     };
     let path = opts.out.join(RUN_MARKER);
@@ -2010,7 +2042,7 @@ pub fn detect(
     // The thread pools first: a bad --threads is refused before anything is written.
     let stage_opts = StageOptions::new(Shard::ALL, opts.threads)?;
     let out_existed = opts.out.exists();
-    let new_run = check_run_dir(opts, cfg, ingest_opts.xyz_columns.as_deref())?;
+    let new_run = check_run_dir(opts, cfg, ingest_opts)?;
     let run = RunDir::new(&opts.out);
     let mut timings = Vec::new();
     let t = Instant::now();

@@ -65,10 +65,13 @@ use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
     UnitScale, MANIFEST,
 };
+use crate::camera::Camera;
 use crate::cloud::{Aabb, Cloud, Schema, NO_IMAGE, TRACK_SAMPLE};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
+use crate::io::trajectory::TrajectoryPoint;
 use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
+use crate::sfm::ImagePose;
 use crate::tiling::{
     morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
 };
@@ -172,6 +175,9 @@ pub struct IngestOptions {
     pub crs: Option<Crs>,
     /// Column names for header-less XYZ text.
     pub xyz_columns: Option<Vec<String>>,
+    /// Per epoch (before, after), a trajectory file giving the cameras of an input that has
+    /// none (`io::trajectory`).
+    pub trajectories: [Option<PathBuf>; 2],
     /// Peak memory to stay under, bytes.
     pub memory_budget_bytes: u64,
     /// Replace an existing store.
@@ -228,6 +234,7 @@ impl IngestOptions {
             tile_reach_m,
             crs,
             xyz_columns: None,
+            trajectories: [None, None],
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
             force: false,
             chunk_points: cfg.input.chunk_points,
@@ -252,6 +259,7 @@ impl IngestOptions {
             tile_reach_m: cfg.neighbour_reach_m(),
             crs: None,
             xyz_columns: None,
+            trajectories: [None, None],
             memory_budget_bytes: cfg.pipeline.memory_budget_bytes,
             force: false,
             chunk_points: cfg.input.chunk_points,
@@ -475,6 +483,8 @@ struct Opened {
     reprojected: [Option<Crs>; 2],
     /// Warnings for the store (a `--crs` that an input's own CRS overrides).
     notes: Vec<String>,
+    /// Per epoch, its trajectory's positions where one was given.
+    trajectories: [Option<Vec<TrajectoryPoint>>; 2],
 }
 
 /// Opens both inputs with the CRS rules of [`ingest`].
@@ -577,12 +587,43 @@ fn open_inputs(before: &Path, after: &Path, opts: &IngestOptions) -> Result<Open
             });
         }
     }
+    let readers = [(before.to_path_buf(), rb), (after.to_path_buf(), ra)];
+    let trajectories = read_trajectories(&readers, &opts.trajectories)?;
     Ok(Opened {
-        readers: [(before.to_path_buf(), rb), (after.to_path_buf(), ra)],
+        readers,
         crs,
         reprojected: [None, from],
         notes,
+        trajectories,
     })
+}
+
+/// The trajectories given for the epochs, read (before any point is), for inputs that are
+/// not COLMAP models: a model's images are its cameras.
+fn read_trajectories(
+    readers: &[(PathBuf, Box<dyn PointReader>); 2],
+    paths: &[Option<PathBuf>; 2],
+) -> Result<[Option<Vec<TrajectoryPoint>>; 2], StoreError> {
+    let mut out = [None, None];
+    for (k, epoch) in Epoch::ALL.into_iter().enumerate() {
+        let Some(path) = &paths[k] else { continue };
+        let input = |source| StoreError::Input { epoch, source };
+        let (source, reader) = &readers[k];
+        if matches!(
+            reader.info().format,
+            Format::ColmapBinary | Format::ColmapText
+        ) {
+            return Err(input(io::IoError::Unsupported {
+                path: path.clone(),
+                what: format!(
+                    "trajectory for the COLMAP model {}, whose images are its cameras",
+                    source.display()
+                ),
+            }));
+        }
+        out[k] = Some(io::trajectory::read_trajectory(path).map_err(input)?);
+    }
+    Ok(out)
 }
 
 /// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
@@ -758,6 +799,7 @@ fn build(
         crs,
         reprojected,
         notes,
+        mut trajectories,
     } = inputs;
     let crs = crs.as_ref();
     let units = UnitScale::of_crs(crs);
@@ -958,19 +1000,30 @@ fn build(
         } else {
             &boxes
         };
-        let cameras = if is_model && has_poses {
-            Some(store_cameras(
+        let views = match trajectories[k].take() {
+            Some(points) => Some((
+                io::trajectory::trajectory_views(&points),
+                opts.trajectories[k].clone(),
+            )),
+            None if is_model && has_poses => Some((
+                io::colmap::read_cameras_and_poses(&info.path)
+                    .map_err(|source| StoreError::Input { epoch, source })?,
+                None,
+            )),
+            None => None,
+        };
+        let cameras = match views {
+            Some(((cameras, poses), trajectory)) => Some(store_cameras(
                 tmp,
                 epoch,
-                &info.path,
+                (cameras, poses, trajectory),
                 (reprojected[k].as_ref(), crs),
                 (grid, units),
                 epoch_boxes,
                 opts.camera_range_m,
                 &mut tiles,
-            )?)
-        } else {
-            None
+            )?),
+            None => None,
         };
         let s = &info.schema;
         let mut dropped_attrs: Vec<String> = Vec::new();
@@ -1148,15 +1201,16 @@ pub(crate) fn crs_text(c: &Crs) -> String {
     }
 }
 
-/// Reads the cameras and poses of a COLMAP input, reprojects them like its points, and
-/// writes for each of `tiles` the images that may see it (`boxes`: each tile's box, see
-/// [`super::cameras`]) into the store, recording each file in its tile entry. Holds the
-/// compact poses of the epoch (64 bytes an image) and four bytes per (image, tile) pair.
+/// Reprojects the cameras and poses of an epoch (a COLMAP input's, or a trajectory's
+/// virtual views with the trajectory's path) like its points, and writes for each of `tiles`
+/// the images that may see it (`boxes`: each tile's box, see [`super::cameras`]) into the
+/// store, recording each file in its tile entry. Holds the compact poses of the epoch (64
+/// bytes an image) and four bytes per (image, tile) pair.
 #[allow(clippy::too_many_arguments)]
 fn store_cameras(
     tmp: &Path,
     epoch: Epoch,
-    model_dir: &Path,
+    (cameras, mut poses, trajectory): (BTreeMap<u32, Camera>, Vec<ImagePose>, Option<PathBuf>),
     (from, to): (Option<&Crs>, Option<&Crs>),
     (grid, units): (&Grid, UnitScale),
     boxes: &BTreeMap<TileId, Aabb>,
@@ -1164,7 +1218,6 @@ fn store_cameras(
     tiles: &mut [TileEntry],
 ) -> Result<CamerasEntry, StoreError> {
     let input = |source| StoreError::Input { epoch, source };
-    let (cameras, mut poses) = io::colmap::read_cameras_and_poses(model_dir).map_err(input)?;
     if let (Some(from), Some(to)) = (from, to) {
         reproject_images(&mut poses, from, to).map_err(|e| input(e.into()))?;
     }
@@ -1196,6 +1249,7 @@ fn store_cameras(
         dir: rel,
         cameras: cameras.len(),
         images: ni,
+        trajectory,
     })
 }
 

@@ -414,9 +414,14 @@ pub struct TileEntry {
 pub struct CamerasEntry {
     /// Folder inside the store, e.g. `before/cameras`.
     pub dir: String,
-    /// Cameras and registered images of the input.
+    /// Cameras and registered images of the input (of a trajectory: one camera, four
+    /// virtual views a kept position).
     pub cameras: usize,
     pub images: usize,
+    /// The trajectory file the views come from, for an input without cameras. Not written
+    /// when `None`, so an earlier store keeps its manifest's bytes and digest.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<PathBuf>,
 }
 
 /// A file with its size and checksum (XXH3-64 of the whole file).

@@ -1,0 +1,332 @@
+//! Trajectory files (issue 6, item 7): the sensor positions, with headings, of a traversal
+//! whose input has no cameras (mobile LiDAR, a cloud exported without its images). Ingest
+//! reads one per such epoch (`--before-trajectory`, `--after-trajectory`) into virtual views
+//! and stores them per tile exactly as a COLMAP model's images (`store::cameras`), so the
+//! comparison's field-of-view check, with its occlusion test, runs on LiDAR as on SfM.
+//!
+//! The file is CSV text with a header naming its columns, in any order: `x`, `y`, `z` (or
+//! `easting`, `northing`, `elevation`/`height`/`altitude`), in the epoch's CRS and units;
+//! `heading_deg` (or `heading`, `yaw_deg`, `yaw`), the direction of travel in degrees
+//! clockwise from the grid's +y (north), optional; any other column (`time`, `pitch`, ...)
+//! is ignored. Fields are separated by commas, semicolons, tabs or spaces; `#` starts a
+//! comment line.
+//!
+//! The sensor is taken to see all around: each kept position gives [`VIEWS_PER_POSE`]
+//! square pinhole views of [`VIEW_FOV_DEG`] turned a quarter apart from the heading, level,
+//! so it sees at least 36° above and below the horizon all around (46° along a view's axis;
+//! a mobile scanner's vertical field is often narrower, and the check then errs towards
+//! keeping changes). Positions closer than
+//! [`MIN_SPACING`] units (a metre in a metric CRS) to the last kept one are skipped, so the
+//! views grow with the route's length, not with the sampling rate (a 100 Hz INS). A
+//! trajectory has no tracks, so the free-space check and the facing test still skip such an
+//! epoch, with their warning.
+
+use std::collections::BTreeMap;
+use std::io::BufRead;
+use std::path::Path;
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
+use super::{IoError, Location};
+use crate::camera::{Camera, CameraModel};
+use crate::sfm::{ImagePose, Pose};
+
+/// Virtual views per trajectory position, a quarter turn apart.
+pub const VIEWS_PER_POSE: usize = 4;
+/// Horizontal and vertical field of each virtual view, degrees (a quarter turn and a degree
+/// of overlap on each side).
+pub const VIEW_FOV_DEG: f64 = 92.0;
+/// Side of a virtual view's image, pixels.
+const IMAGE_PX: u64 = 1000;
+/// Least distance between two kept positions, in the file's units.
+pub const MIN_SPACING: f64 = 1.0;
+/// Most positions kept (a 10,000 km route at the spacing): a bound on the views' memory.
+pub const MAX_POSITIONS: usize = 10_000_000;
+
+/// One kept position of a trajectory.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectoryPoint {
+    /// Sensor position, in the file's CRS and units.
+    pub position: [f64; 3],
+    /// Direction of travel, degrees clockwise from +y.
+    pub heading_deg: f64,
+}
+
+/// Reads a trajectory file: its positions, thinned to [`MIN_SPACING`]. Errors name the file
+/// and the line: no header, a missing x, y or z column, a field that is not a finite
+/// number, a short line, no position at all.
+pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
+    let file = std::fs::File::open(path).map_err(|source| IoError::Open {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let parse_err = |line: u64, msg: String| IoError::Parse {
+        path: path.to_path_buf(),
+        at: Location::Line(line),
+        msg,
+    };
+    let mut columns: Option<Columns> = None;
+    let mut out: Vec<TrajectoryPoint> = Vec::new();
+    let reader = std::io::BufReader::new(file);
+    for (i, line) in reader.split(b'\n').enumerate() {
+        let no = i as u64 + 1;
+        let bytes = line.map_err(|source| IoError::Read {
+            path: path.to_path_buf(),
+            at: Location::Line(no),
+            source,
+        })?;
+        let text = std::str::from_utf8(&bytes)
+            .map_err(|_| parse_err(no, "not UTF-8 text".into()))?
+            .trim_start_matches('\u{feff}')
+            .trim();
+        if text.is_empty() || text.starts_with('#') {
+            continue;
+        }
+        let fields: Vec<&str> = text
+            .split([',', ';', '\t', ' '])
+            .filter(|f| !f.is_empty())
+            .collect();
+        let Some(cols) = &columns else {
+            columns = Some(Columns::from_header(&fields).map_err(|m| parse_err(no, m))?);
+            continue;
+        };
+        if fields.len() < cols.needed {
+            return Err(parse_err(
+                no,
+                format!(
+                    "{} fields, but the header names {} columns",
+                    fields.len(),
+                    cols.needed
+                ),
+            ));
+        }
+        let number = |k: usize, name: &str| -> Result<f64, IoError> {
+            let f = fields[k];
+            match f.parse::<f64>() {
+                Ok(v) if v.is_finite() => Ok(v),
+                _ => Err(parse_err(
+                    no,
+                    format!("{name} is {f:?}, not a finite number"),
+                )),
+            }
+        };
+        let position = [
+            number(cols.xyz[0], "x")?,
+            number(cols.xyz[1], "y")?,
+            number(cols.xyz[2], "z")?,
+        ];
+        let heading_deg = match cols.heading {
+            Some(k) => number(k, "heading_deg")?,
+            None => 0.0,
+        };
+        let far_enough = out.last().is_none_or(|last| {
+            let d: f64 = (0..3)
+                .map(|a| (position[a] - last.position[a]).powi(2))
+                .sum();
+            d >= MIN_SPACING * MIN_SPACING
+        });
+        if far_enough {
+            if out.len() == MAX_POSITIONS {
+                return Err(parse_err(
+                    no,
+                    format!("more than {MAX_POSITIONS} positions {MIN_SPACING} apart"),
+                ));
+            }
+            out.push(TrajectoryPoint {
+                position,
+                heading_deg,
+            });
+        }
+    }
+    if columns.is_none() {
+        return Err(IoError::Parse {
+            path: path.to_path_buf(),
+            at: Location::Line(1),
+            msg: "no header line (a trajectory names its columns: x,y,z,heading_deg)".into(),
+        });
+    }
+    if out.is_empty() {
+        return Err(IoError::Empty {
+            path: path.to_path_buf(),
+        });
+    }
+    Ok(out)
+}
+
+/// Where a trajectory's columns are.
+struct Columns {
+    xyz: [usize; 3],
+    heading: Option<usize>,
+    /// Fields a data line must have: one past the last column read.
+    needed: usize,
+}
+
+impl Columns {
+    fn from_header(fields: &[&str]) -> Result<Self, String> {
+        let find = |names: &[&str]| {
+            fields
+                .iter()
+                .position(|f| names.iter().any(|n| f.eq_ignore_ascii_case(n)))
+        };
+        let axis = |names: &[&str], what: &str| {
+            find(names).ok_or_else(|| {
+                format!(
+                    "the header ({}) has no {what} column (a trajectory names its columns: x,y,z,heading_deg)",
+                    fields.join(",")
+                )
+            })
+        };
+        let xyz = [
+            axis(&["x", "easting", "east"], "x")?,
+            axis(&["y", "northing", "north"], "y")?,
+            axis(&["z", "elevation", "height", "altitude"], "z")?,
+        ];
+        let heading = find(&["heading_deg", "heading", "yaw_deg", "yaw"]);
+        let needed = xyz
+            .iter()
+            .chain(heading.as_ref())
+            .max()
+            .map_or(0, |m| m + 1);
+        Ok(Columns {
+            xyz,
+            heading,
+            needed,
+        })
+    }
+}
+
+/// The virtual views of `points`: one camera (a square pinhole of [`VIEW_FOV_DEG`]) and
+/// [`VIEWS_PER_POSE`] level images per position, turned a quarter apart from its heading;
+/// image ids from 1 in file order.
+pub fn trajectory_views(points: &[TrajectoryPoint]) -> (BTreeMap<u32, Camera>, Vec<ImagePose>) {
+    let half = IMAGE_PX as f64 / 2.0;
+    let f = half / (VIEW_FOV_DEG.to_radians() / 2.0).tan();
+    let camera = Camera {
+        id: 1,
+        model: CameraModel::SimplePinhole,
+        width: IMAGE_PX,
+        height: IMAGE_PX,
+        params: vec![f, half, half],
+    };
+    let mut poses = Vec::with_capacity(points.len() * VIEWS_PER_POSE);
+    for p in points {
+        for k in 0..VIEWS_PER_POSE {
+            let yaw = (p.heading_deg + 360.0 * k as f64 / VIEWS_PER_POSE as f64).to_radians();
+            // Camera axes in the world: x right, y down, z ahead (COLMAP's).
+            let ahead = Vector3::new(yaw.sin(), yaw.cos(), 0.0);
+            let right = Vector3::new(yaw.cos(), -yaw.sin(), 0.0);
+            let down = Vector3::new(0.0, 0.0, -1.0);
+            let world_from_cam =
+                Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, ahead]));
+            poses.push(ImagePose {
+                id: (poses.len() + 1) as u32,
+                camera_id: camera.id,
+                pose: Pose::from_center_and_rotation(p.position, world_from_cam),
+            });
+        }
+    }
+    (BTreeMap::from([(camera.id, camera)]), poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn reads_named_columns_in_any_order_and_thins_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write(
+            dir.path(),
+            "t.csv",
+            "# an INS export\ntime,heading_deg,x,y,z\n0.00,90,500000,5000000,2\n0.01,90,500000.1,5000000,2\n0.02,91,500001.2,5000000,2\n\n0.03,92,500002.4,5000000,2.1\n",
+        );
+        let t = read_trajectory(&p).unwrap();
+        assert_eq!(t.len(), 3, "the 0.1 m step is skipped: {t:?}");
+        assert_eq!(t[1].position, [500001.2, 5000000.0, 2.0]);
+        assert_eq!(t[1].heading_deg, 91.0);
+        // Whitespace or semicolons, other names, no heading.
+        let p = write(
+            dir.path(),
+            "t.txt",
+            "Easting Northing Height\n1 2 3\n4 5 6\n",
+        );
+        let t = read_trajectory(&p).unwrap();
+        assert_eq!(t.len(), 2);
+        assert_eq!(t[0].heading_deg, 0.0);
+        let p = write(dir.path(), "t2.txt", "x;y;z;yaw\n1;2;3;45\n");
+        assert_eq!(read_trajectory(&p).unwrap()[0].heading_deg, 45.0);
+    }
+
+    #[test]
+    fn bad_files_name_the_line_and_the_field() {
+        let dir = tempfile::tempdir().unwrap();
+        for (text, want) in [
+            ("", "no header line"),
+            ("x,y,heading\n1,2,3\n", "no z column"),
+            ("x,y,z\n1,2,3\n4,nan,6\n", "line 3"),
+            (
+                "x,y,z\n1,2,3\n4,five,6\n",
+                "y is \"five\", not a finite number",
+            ),
+            (
+                "x,y,z,heading\n1,2,3\n",
+                "3 fields, but the header names 4 columns",
+            ),
+            ("x,y,z\n", "empty file"),
+        ] {
+            let p = write(dir.path(), "bad.csv", text);
+            let err = read_trajectory(&p).unwrap_err().to_string();
+            assert!(
+                err.contains(want) && err.contains("bad.csv"),
+                "{text:?}: {err}"
+            );
+        }
+        let err = read_trajectory(&dir.path().join("missing.csv")).unwrap_err();
+        assert!(err.to_string().contains("missing.csv"), "{err}");
+    }
+
+    #[test]
+    fn the_views_see_all_around_and_level() {
+        let t = [TrajectoryPoint {
+            position: [100.0, 200.0, 2.0],
+            heading_deg: 30.0,
+        }];
+        let (cameras, poses) = trajectory_views(&t);
+        assert_eq!(poses.len(), VIEWS_PER_POSE);
+        let cam = &cameras[&1];
+        // Every direction around, level or up to 35° above or below, is in some view; the
+        // way ahead (30° from +y) is the first view's axis.
+        let seen = |p: [f64; 3]| {
+            poses.iter().any(|v| {
+                let c = v.pose.cam_from_world(p);
+                c[2] > 0.0 && cam.project(c).is_some_and(|px| cam.in_image(px))
+            })
+        };
+        for deg in (0..360).step_by(5) {
+            let a = f64::from(deg).to_radians();
+            for dz in [-7.0, 0.0, 7.0] {
+                let p = [100.0 + 10.0 * a.sin(), 200.0 + 10.0 * a.cos(), 2.0 + dz];
+                assert!(seen(p), "{deg}° {dz}");
+            }
+            // Straight up is not.
+            assert!(!seen([100.0 + 0.1 * a.sin(), 200.0, 50.0]));
+        }
+        let axis = poses[0].pose.viewing_direction();
+        let want = [30f64.to_radians().sin(), 30f64.to_radians().cos(), 0.0];
+        assert!(
+            (0..3).all(|k| (axis[k] - want[k]).abs() < 1e-12),
+            "{axis:?}"
+        );
+        let c = poses[0].pose.center();
+        assert!(
+            (0..3).all(|k| (c[k] - [100.0, 200.0, 2.0][k]).abs() < 1e-9),
+            "{c:?}"
+        );
+    }
+}
