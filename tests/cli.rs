@@ -62,9 +62,9 @@ fn write_grid_xyz(path: &Path, header: &str, suffix: &str) {
 
 /// `citydiff ingest` or `detect` (`verb`, `place` its --store or --out) of `xyz` as both
 /// epochs in EPSG:32631, with `extra` arguments; detect with the fast registration (the
-/// paper's PointNet takes seconds even here), from a config written beside `place`.
+/// paper's PointNet takes seconds even here), from a config written beside `xyz`.
 fn run_xyz(verb: &str, xyz: &str, place: &str, extra: &[&str]) -> Output {
-    let fast = format!("{place}.fast.toml");
+    let fast = format!("{xyz}.fast.toml");
     std::fs::write(&fast, "[register]\noptimizer = \"fast\"\n").unwrap();
     let flag = if verb == "ingest" { "--store" } else { "--out" };
     let mut args = vec![
@@ -1384,7 +1384,30 @@ fn a_trajectory_is_checked_and_recorded() {
     assert!(err.contains("whose images are its cameras"), "{err}");
     // A store with views from the trajectory (four a kept position).
     let out = stdout_of(ingest(&["--after-trajectory", &d("t.csv")]));
-    assert!(out.contains("1 cameras, 8 images"), "{out}");
+    assert!(
+        out.contains(&format!("12 views from the trajectory {}", d("t.csv"))),
+        "{out}"
+    );
+
+    // A store ingested by hand without the trajectory detect is given is refused.
+    let hand = d("hand");
+    stdout_of(run_xyz("ingest", &xyz, &format!("{hand}/store"), &[]));
+    let out = run_xyz("detect", &xyz, &hand, &["--before-trajectory", &d("t.csv")]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("ingested without a trajectory, not with the trajectory"),
+        "{err}"
+    );
+    // ingest --force refuses to replace a store that holds the trajectory.
+    std::fs::copy(d("t.csv"), format!("{store}/t.csv")).unwrap();
+    let inside = format!("{store}/t.csv");
+    let out = ingest(&["--force", "--before-trajectory", &inside]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        Path::new(&inside).is_file(),
+        "the trajectory is still there"
+    );
 
     // detect records the trajectories: another one, or the same file changed, is refused.
     let run = d("run");

@@ -677,6 +677,16 @@ fn a_trajectory_gives_lidar_the_field_of_view_check() {
         "before_far.csv",
         sites.iter().map(|&c| ring(c, 1000.0)).collect(),
     );
+    // 60 to 110 m from each site: within the store's camera index (80 m), beyond the
+    // check's range (fov_range_m, 55 m).
+    let dist = |a: [f64; 3], b: [f64; 3]| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt();
+    let beside: Vec<[f64; 3]> = sites
+        .iter()
+        .flat_map(|&c| ring(c, 85.0))
+        .filter(|&p| sites.iter().all(|&s| dist(p, s) > 60.0))
+        .collect();
+    assert!(beside.len() >= 16, "{} positions", beside.len());
+    let before_beside = write("before_beside.csv", vec![beside]);
     let recalls = |out: &Path| {
         let (gone, new) = (
             flagged(out, Epoch::Before, ChangeKind::Disappeared),
@@ -724,6 +734,13 @@ fn a_trajectory_gives_lidar_the_field_of_view_check() {
     for (k, r) in vehicles.iter().enumerate() {
         assert!(*r >= 0.5, "vehicle {k} recall {r:.3}");
     }
+    let (building, block, vehicles, _) = run("beside", &before_beside);
+    assert!(building >= 0.8, "demolished building recall {building:.3}");
+    assert_eq!(
+        block, 0.0,
+        "every before sensor is beyond the check's range of the block"
+    );
+    assert!(vehicles.iter().all(|&r| r == 0.0), "{vehicles:?}");
     let (building, block, vehicles, appeared) = run("far", &before_far);
     assert!(building >= 0.8, "demolished building recall {building:.3}");
     assert_eq!(block, 0.0, "no before sensor saw the block's place");

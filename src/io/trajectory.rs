@@ -8,18 +8,20 @@
 //! `easting`, `northing`, `elevation`/`height`/`altitude`), in the epoch's CRS and units;
 //! `heading_deg` (or `heading`, `yaw_deg`, `yaw`), the direction of travel in degrees
 //! clockwise from the grid's +y (north), optional; any other column (`time`, `pitch`, ...)
-//! is ignored. Fields are separated by commas, semicolons, tabs or spaces; `#` starts a
-//! comment line.
+//! is ignored. The header's separator (a comma, else a semicolon, else runs of spaces and
+//! tabs) separates every line's fields; an empty field is an error where a column is read;
+//! names may be quoted; `#` starts a comment line.
 //!
-//! The sensor is taken to see all around: each kept position gives [`VIEWS_PER_POSE`]
-//! square pinhole views of [`VIEW_FOV_DEG`] turned a quarter apart from the heading, level,
-//! so it sees at least 36° above and below the horizon all around (46° along a view's axis;
-//! a mobile scanner's vertical field is often narrower, and the check then errs towards
-//! keeping changes). Positions closer than
-//! [`MIN_SPACING`] units (a metre in a metric CRS) to the last kept one are skipped, so the
-//! views grow with the route's length, not with the sampling rate (a 100 Hz INS). A
-//! trajectory has no tracks, so the free-space check and the facing test still skip such an
-//! epoch, with their warning.
+//! The sensor is taken to see in every direction: each kept position gives
+//! [`VIEWS_PER_POSE`] square pinhole views of [`VIEW_FOV_DEG`], the faces of a cube (four
+//! level ones a quarter turn apart from the heading, one up, one down). A scanner's field is
+//! narrower, so the check errs towards keeping changes; what it keeps out is what no
+//! position came within `fov_range_m` of, or saw only through the other epoch's points (the
+//! occlusion test). Positions closer than [`MIN_SPACING`] units of the file (a metre in a
+//! metric CRS, a foot in one in feet) to the last kept one are skipped, so the views grow
+//! with the route's length, not with the sampling rate (a 100 Hz INS). A trajectory has no
+//! tracks, so the free-space check and the facing test still skip such an epoch, with their
+//! warning.
 
 use std::collections::BTreeMap;
 use std::io::BufRead;
@@ -31,8 +33,8 @@ use super::{IoError, Location};
 use crate::camera::{Camera, CameraModel};
 use crate::sfm::{ImagePose, Pose};
 
-/// Virtual views per trajectory position, a quarter turn apart.
-pub const VIEWS_PER_POSE: usize = 4;
+/// Virtual views per trajectory position: a cube's faces.
+pub const VIEWS_PER_POSE: usize = 6;
 /// Horizontal and vertical field of each virtual view, degrees (a quarter turn and a degree
 /// of overlap on each side).
 pub const VIEW_FOV_DEG: f64 = 92.0;
@@ -40,8 +42,9 @@ pub const VIEW_FOV_DEG: f64 = 92.0;
 const IMAGE_PX: u64 = 1000;
 /// Least distance between two kept positions, in the file's units.
 pub const MIN_SPACING: f64 = 1.0;
-/// Most positions kept (a 10,000 km route at the spacing): a bound on the views' memory.
-pub const MAX_POSITIONS: usize = 10_000_000;
+/// Most positions kept (a 1,000 km route at the spacing): a bound on the views' memory,
+/// 64 bytes a view while ingest indexes them (under 400 MB).
+pub const MAX_POSITIONS: usize = 1_000_000;
 
 /// One kept position of a trajectory.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -82,14 +85,13 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
         if text.is_empty() || text.starts_with('#') {
             continue;
         }
-        let fields: Vec<&str> = text
-            .split([',', ';', '\t', ' '])
-            .filter(|f| !f.is_empty())
-            .collect();
         let Some(cols) = &columns else {
-            columns = Some(Columns::from_header(&fields).map_err(|m| parse_err(no, m))?);
+            let sep = Separator::of_header(text);
+            let names = sep.split(text).map(unquote).collect::<Vec<_>>();
+            columns = Some(Columns::from_header(&names, sep).map_err(|m| parse_err(no, m))?);
             continue;
         };
+        let fields: Vec<&str> = cols.separator.split(text).collect();
         if fields.len() < cols.needed {
             return Err(parse_err(
                 no,
@@ -101,7 +103,7 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
             ));
         }
         let number = |k: usize, name: &str| -> Result<f64, IoError> {
-            let f = fields[k];
+            let f = fields[k].trim();
             match f.parse::<f64>() {
                 Ok(v) if v.is_finite() => Ok(v),
                 _ => Err(parse_err(
@@ -146,11 +148,47 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
         });
     }
     if out.is_empty() {
-        return Err(IoError::Empty {
+        return Err(IoError::Parse {
             path: path.to_path_buf(),
+            at: Location::Line(1),
+            msg: "no position after the header".into(),
         });
     }
     Ok(out)
+}
+
+/// How a trajectory's fields are separated: by its header's separator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Separator {
+    Char(char),
+    /// Runs of spaces or tabs.
+    Blanks,
+}
+
+impl Separator {
+    /// A comma, else a semicolon, where the header has one; else blanks.
+    fn of_header(header: &str) -> Self {
+        [',', ';']
+            .into_iter()
+            .find(|&c| header.contains(c))
+            .map_or(Separator::Blanks, Separator::Char)
+    }
+
+    /// The fields of `line`; with a separator character, empty ones too.
+    fn split(self, line: &str) -> Box<dyn Iterator<Item = &str> + '_> {
+        match self {
+            Separator::Char(c) => Box::new(line.split(c)),
+            Separator::Blanks => Box::new(line.split([' ', '\t']).filter(|f| !f.is_empty())),
+        }
+    }
+}
+
+/// A header name without its blanks and double quotes.
+fn unquote(name: &str) -> &str {
+    let name = name.trim();
+    name.strip_prefix('"')
+        .and_then(|n| n.strip_suffix('"'))
+        .unwrap_or(name)
 }
 
 /// Where a trajectory's columns are.
@@ -159,17 +197,28 @@ struct Columns {
     heading: Option<usize>,
     /// Fields a data line must have: one past the last column read.
     needed: usize,
+    separator: Separator,
 }
 
 impl Columns {
-    fn from_header(fields: &[&str]) -> Result<Self, String> {
-        let find = |names: &[&str]| {
-            fields
+    fn from_header(fields: &[&str], separator: Separator) -> Result<Self, String> {
+        // The column a role takes; two columns for one role are refused.
+        let find = |names: &[&str]| -> Result<Option<usize>, String> {
+            let mut at = fields
                 .iter()
-                .position(|f| names.iter().any(|n| f.eq_ignore_ascii_case(n)))
+                .enumerate()
+                .filter(|(_, f)| names.iter().any(|n| f.eq_ignore_ascii_case(n)));
+            match (at.next(), at.next()) {
+                (Some((i, _)), None) => Ok(Some(i)),
+                (None, _) => Ok(None),
+                (Some((_, a)), Some((_, b))) => Err(format!(
+                    "the header ({}) names two columns for one role: {a} and {b}",
+                    fields.join(",")
+                )),
+            }
         };
         let axis = |names: &[&str], what: &str| {
-            find(names).ok_or_else(|| {
+            find(names)?.ok_or_else(|| {
                 format!(
                     "the header ({}) has no {what} column (a trajectory names its columns: x,y,z,heading_deg)",
                     fields.join(",")
@@ -181,7 +230,7 @@ impl Columns {
             axis(&["y", "northing", "north"], "y")?,
             axis(&["z", "elevation", "height", "altitude"], "z")?,
         ];
-        let heading = find(&["heading_deg", "heading", "yaw_deg", "yaw"]);
+        let heading = find(&["heading_deg", "heading", "yaw_deg", "yaw"])?;
         let needed = xyz
             .iter()
             .chain(heading.as_ref())
@@ -191,13 +240,14 @@ impl Columns {
             xyz,
             heading,
             needed,
+            separator,
         })
     }
 }
 
 /// The virtual views of `points`: one camera (a square pinhole of [`VIEW_FOV_DEG`]) and
-/// [`VIEWS_PER_POSE`] level images per position, turned a quarter apart from its heading;
-/// image ids from 1 in file order.
+/// [`VIEWS_PER_POSE`] images per position, a cube's faces (four level ones turned a quarter
+/// apart from its heading, then up and down); image ids from 1 in file order.
 pub fn trajectory_views(points: &[TrajectoryPoint]) -> (BTreeMap<u32, Camera>, Vec<ImagePose>) {
     let half = IMAGE_PX as f64 / 2.0;
     let f = half / (VIEW_FOV_DEG.to_radians() / 2.0).tan();
@@ -210,14 +260,23 @@ pub fn trajectory_views(points: &[TrajectoryPoint]) -> (BTreeMap<u32, Camera>, V
     };
     let mut poses = Vec::with_capacity(points.len() * VIEWS_PER_POSE);
     for p in points {
-        for k in 0..VIEWS_PER_POSE {
-            let yaw = (p.heading_deg + 360.0 * k as f64 / VIEWS_PER_POSE as f64).to_radians();
-            // Camera axes in the world: x right, y down, z ahead (COLMAP's).
-            let ahead = Vector3::new(yaw.sin(), yaw.cos(), 0.0);
-            let right = Vector3::new(yaw.cos(), -yaw.sin(), 0.0);
-            let down = Vector3::new(0.0, 0.0, -1.0);
-            let world_from_cam =
-                Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, ahead]));
+        let yaw = p.heading_deg.to_radians();
+        let ahead = Vector3::new(yaw.sin(), yaw.cos(), 0.0);
+        let right = Vector3::new(yaw.cos(), -yaw.sin(), 0.0);
+        let up = Vector3::new(0.0, 0.0, 1.0);
+        // Camera axes in the world (x right, y down, z ahead: COLMAP's): the level faces
+        // ahead, right, behind, left, then up and down (the top of their images behind and
+        // ahead). Each is a rotation: z = x × y.
+        let faces = [
+            [right, -up, ahead],
+            [-ahead, -up, right],
+            [-right, -up, -ahead],
+            [ahead, -up, -right],
+            [right, ahead, up],
+            [right, -ahead, -up],
+        ];
+        for axes in faces {
+            let world_from_cam = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&axes));
             poses.push(ImagePose {
                 id: (poses.len() + 1) as u32,
                 camera_id: camera.id,
@@ -250,17 +309,25 @@ mod tests {
         assert_eq!(t.len(), 3, "the 0.1 m step is skipped: {t:?}");
         assert_eq!(t[1].position, [500001.2, 5000000.0, 2.0]);
         assert_eq!(t[1].heading_deg, 91.0);
-        // Whitespace or semicolons, other names, no heading.
+        // Blanks, other names, no heading.
         let p = write(
             dir.path(),
             "t.txt",
-            "Easting Northing Height\n1 2 3\n4 5 6\n",
+            "Easting  Northing\tHeight\n1 2 3\n4 5 6\n",
         );
         let t = read_trajectory(&p).unwrap();
         assert_eq!(t.len(), 2);
         assert_eq!(t[0].heading_deg, 0.0);
         let p = write(dir.path(), "t2.txt", "x;y;z;yaw\n1;2;3;45\n");
         assert_eq!(read_trajectory(&p).unwrap()[0].heading_deg, 45.0);
+        // The header's separator splits the lines: a label with a space stays one field;
+        // quoted names and CRLF line ends are read.
+        let p = write(
+            dir.path(),
+            "t3.csv",
+            "\"label\",\"x\",\"y\",\"z\"\r\npass 1,10,20,2\r\n",
+        );
+        assert_eq!(read_trajectory(&p).unwrap()[0].position, [10.0, 20.0, 2.0]);
     }
 
     #[test]
@@ -274,11 +341,18 @@ mod tests {
                 "x,y,z\n1,2,3\n4,five,6\n",
                 "y is \"five\", not a finite number",
             ),
+            ("x,y,z,heading\n1,2,3\n", "3 fields, but the header names 4"),
+            ("x,y,z\n", "no position after the header"),
+            // An empty field is not skipped (the next one would take its place).
             (
-                "x,y,z,heading\n1,2,3\n",
-                "3 fields, but the header names 4 columns",
+                "x,y,z,heading,pitch\n10,10,,45,0\n",
+                "z is \"\", not a finite number",
             ),
-            ("x,y,z\n", "empty file"),
+            ("x,x,y,z\n1,2,3,4\n", "two columns for one role: x and x"),
+            (
+                "x,y,z,easting\n1,2,3,4\n",
+                "two columns for one role: x and easting",
+            ),
         ] {
             let p = write(dir.path(), "bad.csv", text);
             let err = read_trajectory(&p).unwrap_err().to_string();
@@ -292,7 +366,7 @@ mod tests {
     }
 
     #[test]
-    fn the_views_see_all_around_and_level() {
+    fn the_views_are_a_cube_around_the_sensor() {
         let t = [TrajectoryPoint {
             position: [100.0, 200.0, 2.0],
             heading_deg: 30.0,
@@ -300,8 +374,35 @@ mod tests {
         let (cameras, poses) = trajectory_views(&t);
         assert_eq!(poses.len(), VIEWS_PER_POSE);
         let cam = &cameras[&1];
-        // Every direction around, level or up to 35° above or below, is in some view; the
-        // way ahead (30° from +y) is the first view's axis.
+        // Each face looks along its axis: ahead (30° from +y), right, behind, left, up, down.
+        let (s, c) = (30f64.to_radians().sin(), 30f64.to_radians().cos());
+        let want = [
+            [s, c, 0.0],
+            [c, -s, 0.0],
+            [-s, -c, 0.0],
+            [-c, s, 0.0],
+            [0.0, 0.0, 1.0],
+            [0.0, 0.0, -1.0],
+        ];
+        for (v, w) in poses.iter().zip(want) {
+            let axis = v.pose.viewing_direction();
+            assert!(
+                (0..3).all(|k| (axis[k] - w[k]).abs() < 1e-12),
+                "{axis:?} {w:?}"
+            );
+            let centre = v.pose.center();
+            assert!((0..3).all(|k| (centre[k] - t[0].position[k]).abs() < 1e-9));
+            // A right-handed camera frame: the image's x and y axes and the view's axis.
+            let x = sub(v.pose.world_from_cam([1.0, 0.0, 0.0]), centre);
+            let y = sub(v.pose.world_from_cam([0.0, 1.0, 0.0]), centre);
+            let z = [
+                x[1] * y[2] - x[2] * y[1],
+                x[2] * y[0] - x[0] * y[2],
+                x[0] * y[1] - x[1] * y[0],
+            ];
+            assert!((0..3).all(|k| (z[k] - w[k]).abs() < 1e-9), "{z:?} {w:?}");
+        }
+        // Every direction is in some view.
         let seen = |p: [f64; 3]| {
             poses.iter().any(|v| {
                 let c = v.pose.cam_from_world(p);
@@ -310,23 +411,15 @@ mod tests {
         };
         for deg in (0..360).step_by(5) {
             let a = f64::from(deg).to_radians();
-            for dz in [-7.0, 0.0, 7.0] {
+            for dz in [-40.0, -12.0, -7.0, 0.0, 7.0, 12.0, 40.0] {
                 let p = [100.0 + 10.0 * a.sin(), 200.0 + 10.0 * a.cos(), 2.0 + dz];
                 assert!(seen(p), "{deg}° {dz}");
             }
-            // Straight up is not.
-            assert!(!seen([100.0 + 0.1 * a.sin(), 200.0, 50.0]));
         }
-        let axis = poses[0].pose.viewing_direction();
-        let want = [30f64.to_radians().sin(), 30f64.to_radians().cos(), 0.0];
-        assert!(
-            (0..3).all(|k| (axis[k] - want[k]).abs() < 1e-12),
-            "{axis:?}"
-        );
-        let c = poses[0].pose.center();
-        assert!(
-            (0..3).all(|k| (c[k] - [100.0, 200.0, 2.0][k]).abs() < 1e-9),
-            "{c:?}"
-        );
+        assert!(seen([100.0, 200.0, 50.0]) && seen([100.0, 200.0, -50.0]));
+    }
+
+    fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+        [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
     }
 }

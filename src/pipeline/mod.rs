@@ -1763,8 +1763,33 @@ fn same_input(a: &Path, b: &Path) -> bool {
 /// hand), or whose input files changed since the run read them; records the files at the
 /// run's first pass through here. Without it, a resume would report the old inputs' changes
 /// as the new ones'.
-fn check_run_inputs(opts: &DetectOptions, store: &Store) -> Result<(), PipelineError> {
+fn check_run_inputs(
+    opts: &DetectOptions,
+    store: &Store,
+    trajectories: &[Option<PathBuf>; 2],
+) -> Result<(), PipelineError> {
     let manifest = store.manifest();
+    // A store ingested by hand: the trajectories asked for must be those it took.
+    for (e, asked) in manifest.epochs.iter().zip(trajectories) {
+        let has = e.cameras.as_ref().and_then(|c| c.trajectory.as_ref());
+        if let Some(asked) = asked {
+            if !has.is_some_and(|h| same_input(h, asked)) {
+                return Err(PipelineError::Result {
+                    path: store.dir().join(crate::store::MANIFEST),
+                    msg: format!(
+                        "the store's {} epoch was ingested {}, not with the trajectory {}; \
+                         choose another --out (or ingest again with it)",
+                        e.epoch,
+                        has.map_or_else(
+                            || "without a trajectory".to_string(),
+                            |h| format!("with the trajectory {}", h.display())
+                        ),
+                        asked.display()
+                    ),
+                });
+            }
+        }
+    }
     for (e, given) in manifest.epochs.iter().zip([&opts.before, &opts.after]) {
         if !same_input(&e.source, given) {
             return Err(PipelineError::Result {
@@ -2078,7 +2103,7 @@ pub fn detect(
     let checked = Store::open(&store_dir)
         .map_err(PipelineError::from)
         .and_then(|store| {
-            check_run_inputs(opts, &store)?;
+            check_run_inputs(opts, &store, &ingest_opts.trajectories)?;
             check_overlap(&store)?;
             Ok(store)
         });

@@ -301,6 +301,9 @@ pub struct EpochReport {
     pub reprojected_from: Option<String>,
     pub cameras: usize,
     pub images: usize,
+    /// The trajectory file the epoch's views come from (an input without cameras).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<PathBuf>,
     pub dropped_attributes: Vec<String>,
     /// Extent of the input, CRS units, `None` when empty.
     pub bounds: Option<Aabb>,
@@ -377,7 +380,10 @@ impl fmt::Display for IngestReport {
                     .map(|c| format!(", reprojected from {c}"))
                     .unwrap_or_default(),
                 if e.images > 0 {
-                    format!(", {} cameras, {} images", e.cameras, e.images)
+                    format!(
+                        ", {}",
+                        super::views_text(e.cameras, e.images, e.trajectory.as_deref())
+                    )
                 } else {
                     String::new()
                 }
@@ -456,7 +462,7 @@ pub fn ingest(
     // in metres whatever the CRS's unit.
     let grid = Grid::new(opts.origin_m, opts.tile_size_m, opts.buffer_m, 1.0)?;
     grid.validate_reaches(&opts.radii, opts.tile_reach_m)?;
-    refuse_inputs_in_store(&inputs.readers, &store)?;
+    refuse_inputs_in_store(&inputs.readers, &opts.trajectories, &store)?;
 
     let tmp = temp_dir_for(&store)?;
     let result = (|| -> Result<(IngestReport, u64), StoreError> {
@@ -598,8 +604,15 @@ fn open_inputs(before: &Path, after: &Path, opts: &IngestOptions) -> Result<Open
     })
 }
 
+/// Whether the COLMAP model folder `dir` has its cameras and images files.
+fn model_has_poses(dir: &Path) -> bool {
+    ["bin", "txt"].iter().any(|e| {
+        dir.join(format!("cameras.{e}")).is_file() && dir.join(format!("images.{e}")).is_file()
+    })
+}
+
 /// The trajectories given for the epochs, read (before any point is), for inputs that are
-/// not COLMAP models: a model's images are its cameras.
+/// not COLMAP models with cameras: a model's images are its cameras.
 fn read_trajectories(
     readers: &[(PathBuf, Box<dyn PointReader>); 2],
     paths: &[Option<PathBuf>; 2],
@@ -609,10 +622,10 @@ fn read_trajectories(
         let Some(path) = &paths[k] else { continue };
         let input = |source| StoreError::Input { epoch, source };
         let (source, reader) = &readers[k];
-        if matches!(
-            reader.info().format,
-            Format::ColmapBinary | Format::ColmapText
-        ) {
+        let info = reader.info();
+        if matches!(info.format, Format::ColmapBinary | Format::ColmapText)
+            && model_has_poses(&info.path)
+        {
             return Err(input(io::IoError::Unsupported {
                 path: path.clone(),
                 what: format!(
@@ -629,14 +642,16 @@ fn read_trajectories(
 /// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
 fn refuse_inputs_in_store(
     readers: &[(PathBuf, Box<dyn PointReader>); 2],
+    trajectories: &[Option<PathBuf>; 2],
     store: &Path,
 ) -> Result<(), StoreError> {
     let Ok(store_c) = store.canonicalize() else {
         return Ok(()); // the store does not exist yet: nothing of it can be replaced
     };
-    for (source, r) in readers {
+    for ((source, r), trajectory) in readers.iter().zip(trajectories) {
         let mut paths = r.info().files.clone();
         paths.push(source.clone());
+        paths.extend(trajectory.clone());
         for p in paths {
             if let Ok(c) = p.canonicalize() {
                 if c.starts_with(&store_c) {
@@ -981,10 +996,7 @@ fn build(
             .filter_map(|t| t.point_bounds)
             .fold(Aabb::empty(), |a, b| a.union(&b));
         let is_model = matches!(info.format, Format::ColmapBinary | Format::ColmapText);
-        let has_poses = ["bin", "txt"].iter().any(|e| {
-            info.path.join(format!("cameras.{e}")).is_file()
-                && info.path.join(format!("images.{e}")).is_file()
-        });
+        let has_poses = model_has_poses(&info.path);
         if is_model && !has_poses {
             warnings.push(format!(
                 "the {epoch} model {} has no cameras and images files: the store has no cameras for it",
@@ -1080,6 +1092,7 @@ fn build(
             reprojected_from: reprojected[k].as_ref().map(|c| c.to_string()),
             cameras: cameras.as_ref().map_or(0, |c| c.cameras),
             images: cameras.as_ref().map_or(0, |c| c.images),
+            trajectory: cameras.as_ref().and_then(|c| c.trajectory.clone()),
             dropped_attributes: dropped_attrs.clone(),
             bounds: (!bounds.is_empty()).then(|| units.box_to_crs(&bounds)),
             repeated_points: rep,

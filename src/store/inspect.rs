@@ -38,6 +38,9 @@ pub struct EpochSummary {
     pub tiles_with_points: usize,
     pub cameras: usize,
     pub images: usize,
+    /// The trajectory file the epoch's views come from (an input without cameras).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub trajectory: Option<PathBuf>,
     pub columns: Vec<String>,
     pub dropped_attributes: Vec<String>,
 }
@@ -116,6 +119,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
             tiles_with_points: em.tiles.iter().filter(|t| t.core_count > 0).count(),
             cameras: n_cameras,
             images: n_images,
+            trajectory: em.cameras.as_ref().and_then(|c| c.trajectory.clone()),
             columns,
             dropped_attributes: em.dropped_attributes.clone(),
         });
@@ -185,7 +189,7 @@ impl fmt::Display for StoreSummary {
                 e.format,
                 e.columns.join(", "),
                 if e.images > 0 {
-                    format!("; {} cameras, {} images", e.cameras, e.images)
+                    format!("; {}", super::views_text(e.cameras, e.images, e.trajectory.as_deref()))
                 } else {
                     String::new()
                 },

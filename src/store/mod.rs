@@ -245,6 +245,15 @@ fn fix_text(dir: &Path, manifest: Option<&Manifest>) -> String {
     )
 }
 
+/// An epoch's cameras as ingest and inspect show them: `C cameras, I images`, or for a
+/// trajectory's `I views from the trajectory PATH`.
+fn views_text(cameras: usize, images: usize, trajectory: Option<&Path>) -> String {
+    match trajectory {
+        Some(t) => format!("{images} views from the trajectory {}", t.display()),
+        None => format!("{cameras} cameras, {images} images"),
+    }
+}
+
 /// The store's manifest (`manifest.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
