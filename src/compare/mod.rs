@@ -1168,7 +1168,7 @@ fn direction(
             kind_name(kind)
         ));
     }
-    if cfg.facing_on() && (q.tracks.is_none() || q.views.is_empty()) && !r.views.is_empty() {
+    if cfg.facing_on() && (q.tracks.is_none() || q.views.is_empty()) && r_has_views {
         warnings.push(format!(
             "{}: no tracks for the changed points' own traversal (not a COLMAP model, or a store ingested without them); facing test of the field-of-view check skipped",
             kind_name(kind)
