@@ -99,24 +99,10 @@ pub struct DetectArgs {
     /// CRS of inputs that carry none, e.g. EPSG:32648.
     #[arg(long)]
     pub crs: Option<String>,
-    /// Column names for header-less XYZ text inputs, e.g. x,y,z,intensity (default: guessed
-    /// from the number of columns).
-    #[arg(long, value_delimiter = ',')]
-    pub columns: Option<Vec<String>>,
-    /// The before epoch's sensor trajectory, for an input without cameras (LiDAR): CSV with
-    /// a header naming x, y, z and heading_deg, in the input's CRS; the field-of-view check
-    /// then runs for it.
-    #[arg(long)]
-    pub before_trajectory: Option<PathBuf>,
-    /// The after epoch's sensor trajectory (as --before-trajectory).
-    #[arg(long)]
-    pub after_trajectory: Option<PathBuf>,
-    /// Side of a tile's core, metres (default: config tiling.tile_size_m).
-    #[arg(long, allow_hyphen_values = true)]
-    pub tile_size_m: Option<f64>,
-    /// Buffer around each core, metres (default: config tiling.buffer_m).
-    #[arg(long, allow_hyphen_values = true)]
-    pub buffer_m: Option<f64>,
+    #[command(flatten)]
+    pub input: InputArgs,
+    #[command(flatten)]
+    pub tiling: TilingArgs,
     /// Worker threads (default: config pipeline.threads; 0 = all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -182,26 +168,9 @@ pub struct StitchArgs {
     pub store: Option<PathBuf>,
 }
 
-#[derive(Debug, Args)]
-pub struct IngestArgs {
-    /// The before epoch: a COLMAP model folder, LAS/LAZ, PLY, PCD, XYZ, a folder or a glob.
-    #[arg(long)]
-    pub before: PathBuf,
-    /// The after epoch (reprojected into the before epoch's CRS when they differ).
-    #[arg(long)]
-    pub after: PathBuf,
-    /// The store folder to create.
-    #[arg(long)]
-    pub store: PathBuf,
-    /// Side of a tile's core, metres (default: config tiling.tile_size_m).
-    #[arg(long, allow_hyphen_values = true)]
-    pub tile_size_m: Option<f64>,
-    /// Buffer around each core, metres (default: config tiling.buffer_m).
-    #[arg(long, allow_hyphen_values = true)]
-    pub buffer_m: Option<f64>,
-    /// CRS of inputs that carry none, e.g. EPSG:32648.
-    #[arg(long)]
-    pub crs: Option<String>,
+/// How `ingest` and `detect` read their inputs, beyond the files.
+#[derive(Debug, Default, Args)]
+pub struct InputArgs {
     /// Column names for header-less XYZ text inputs, e.g. x,y,z,intensity (default: guessed
     /// from the number of columns).
     #[arg(long, value_delimiter = ',')]
@@ -214,6 +183,60 @@ pub struct IngestArgs {
     /// The after epoch's sensor trajectory (as --before-trajectory).
     #[arg(long)]
     pub after_trajectory: Option<PathBuf>,
+}
+
+impl InputArgs {
+    /// These flags into ingest's options.
+    fn apply(&self, opts: &mut crate::store::IngestOptions) {
+        opts.xyz_columns.clone_from(&self.columns);
+        opts.trajectories = [
+            self.before_trajectory.clone(),
+            self.after_trajectory.clone(),
+        ];
+    }
+}
+
+/// The tile grid of `ingest` and `detect`, over the configuration's `[tiling]`.
+#[derive(Debug, Default, Args)]
+pub struct TilingArgs {
+    /// Side of a tile's core, metres (default: config tiling.tile_size_m).
+    #[arg(long, allow_hyphen_values = true)]
+    pub tile_size_m: Option<f64>,
+    /// Buffer around each core, metres (default: config tiling.buffer_m).
+    #[arg(long, allow_hyphen_values = true)]
+    pub buffer_m: Option<f64>,
+}
+
+impl TilingArgs {
+    /// These flags over `cfg`'s `[tiling]`.
+    fn apply(&self, cfg: &mut Config) {
+        if let Some(t) = self.tile_size_m {
+            cfg.tiling.tile_size_m = t;
+        }
+        if let Some(b) = self.buffer_m {
+            cfg.tiling.buffer_m = b;
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct IngestArgs {
+    /// The before epoch: a COLMAP model folder, LAS/LAZ, PLY, PCD, XYZ, a folder or a glob.
+    #[arg(long)]
+    pub before: PathBuf,
+    /// The after epoch (reprojected into the before epoch's CRS when they differ).
+    #[arg(long)]
+    pub after: PathBuf,
+    /// The store folder to create.
+    #[arg(long)]
+    pub store: PathBuf,
+    #[command(flatten)]
+    pub tiling: TilingArgs,
+    /// CRS of inputs that carry none, e.g. EPSG:32648.
+    #[arg(long)]
+    pub crs: Option<String>,
+    #[command(flatten)]
+    pub input: InputArgs,
     /// Peak memory to stay under, e.g. 2GiB, 512MiB.
     #[arg(long)]
     pub memory_budget: Option<String>,
@@ -998,11 +1021,8 @@ fn demo(
         after: city.join("after"),
         out: result.clone(),
         crs: None,
-        columns: None,
-        before_trajectory: None,
-        after_trajectory: None,
-        tile_size_m: None,
-        buffer_m: None,
+        input: InputArgs::default(),
+        tiling: TilingArgs::default(),
         threads: None,
         memory_budget: None,
     };
@@ -1111,12 +1131,7 @@ fn reconstruct(a: &ReconstructArgs, verbose: u8) -> anyhow::Result<u8> {
 fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     use crate::store::{self, IngestOptions};
     let mut cfg = config.clone();
-    if let Some(t) = a.tile_size_m {
-        cfg.tiling.tile_size_m = t;
-    }
-    if let Some(b) = a.buffer_m {
-        cfg.tiling.buffer_m = b;
-    }
+    a.tiling.apply(&mut cfg);
     if let Some(c) = &a.crs {
         cfg.input.crs = c.clone();
     }
@@ -1125,8 +1140,7 @@ fn ingest(a: &IngestArgs, config: &Config) -> anyhow::Result<u8> {
     if let Some(b) = &a.memory_budget {
         opts.memory_budget_bytes = memory_budget(b)?;
     }
-    opts.xyz_columns.clone_from(&a.columns);
-    opts.trajectories = [a.before_trajectory.clone(), a.after_trajectory.clone()];
+    a.input.apply(&mut opts);
     opts.force = a.force;
     if let Some(png) = &a.density_png {
         check_png_target(png, false)?;
@@ -1226,12 +1240,7 @@ fn detect(
     if let Some(c) = &a.crs {
         cfg.input.crs = c.clone();
     }
-    if let Some(t) = a.tile_size_m {
-        cfg.tiling.tile_size_m = t;
-    }
-    if let Some(b) = a.buffer_m {
-        cfg.tiling.buffer_m = b;
-    }
+    a.tiling.apply(&mut cfg);
     if let Some(t) = a.threads {
         cfg.pipeline.threads = t;
     }
@@ -1241,8 +1250,7 @@ fn detect(
     cfg.validate("command line")?;
     let store_dir = pipeline::RunDir::new(&a.out).store();
     let mut ingest_opts = crate::store::IngestOptions::from_config(&cfg, &store_dir)?;
-    ingest_opts.xyz_columns.clone_from(&a.columns);
-    ingest_opts.trajectories = [a.before_trajectory.clone(), a.after_trajectory.clone()];
+    a.input.apply(&mut ingest_opts);
     let opts = DetectOptions {
         before: a.before.clone(),
         after: a.after.clone(),

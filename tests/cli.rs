@@ -433,51 +433,28 @@ fn ingest_and_demo_refuse_bad_arguments_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let store = dir.path().join("store");
     let lund = fixture("colmap-lund/bin");
-    let out = citydiff(&[
-        "ingest",
-        "--before",
-        &lund,
-        "--after",
-        &lund,
-        "--store",
-        store.to_str().unwrap(),
-        "--memory-budget",
-        "lots",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--memory-budget lots"), "{err}");
-    assert!(!store.exists());
-
-    let out = citydiff(&[
-        "ingest",
-        "--before",
-        &lund,
-        "--after",
-        &lund,
-        "--store",
-        store.to_str().unwrap(),
-        "--buffer-m",
-        "500",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("buffer_m"));
-    // A negative size is the size's refusal, not clap's "unexpected argument".
-    let out = citydiff(&[
-        "ingest",
-        "--before",
-        &lund,
-        "--after",
-        &lund,
-        "--store",
-        store.to_str().unwrap(),
-        "--tile-size-m",
-        "-5",
-    ]);
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("tiling.tile_size_m = -5"), "{err}");
-    assert!(!store.exists());
+    // (A negative size gets the size's refusal, not clap's "unexpected argument".)
+    for (flag, value, want) in [
+        ("--memory-budget", "lots", "--memory-budget lots"),
+        ("--buffer-m", "500", "buffer_m"),
+        ("--tile-size-m", "-5", "tiling.tile_size_m = -5"),
+    ] {
+        let out = citydiff(&[
+            "ingest",
+            "--before",
+            &lund,
+            "--after",
+            &lund,
+            "--store",
+            store.to_str().unwrap(),
+            flag,
+            value,
+        ]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{flag} {value}: {err}");
+        assert!(!store.exists());
+    }
 
     // A folder the demo did not make is never replaced.
     let foreign = dir.path().join("mine");

@@ -149,6 +149,13 @@ pub enum Format {
     Multi,
 }
 
+impl Format {
+    /// Whether this is a COLMAP model folder (binary or text).
+    pub fn is_colmap(self) -> bool {
+        matches!(self, Format::ColmapBinary | Format::ColmapText)
+    }
+}
+
 impl fmt::Display for Format {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let s = match self {
@@ -247,7 +254,7 @@ pub fn open(path: &Path, opts: &ReadOptions) -> Result<Box<dyn PointReader>, IoE
         open_file(path, opts)?
     };
     let mut info = inner.info().clone();
-    if info.crs.is_none() && matches!(info.format, Format::ColmapBinary | Format::ColmapText) {
+    if info.crs.is_none() && info.format.is_colmap() {
         info.crs = read_crs_sidecar(path)?;
     }
     apply_crs_options(&mut info, opts);

@@ -87,11 +87,11 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
         }
         let Some(cols) = &columns else {
             let sep = Separator::of_header(text);
-            let names = sep.split(text).map(unquote).collect::<Vec<_>>();
+            let names: Vec<&str> = sep.split(text).into_iter().map(unquote).collect();
             columns = Some(Columns::from_header(&names, sep).map_err(|m| parse_err(no, m))?);
             continue;
         };
-        let fields: Vec<&str> = cols.separator.split(text).collect();
+        let fields = cols.separator.split(text);
         if fields.len() < cols.needed {
             return Err(parse_err(
                 no,
@@ -175,10 +175,10 @@ impl Separator {
     }
 
     /// The fields of `line`; with a separator character, empty ones too.
-    fn split(self, line: &str) -> Box<dyn Iterator<Item = &str> + '_> {
+    fn split(self, line: &str) -> Vec<&str> {
         match self {
-            Separator::Char(c) => Box::new(line.split(c)),
-            Separator::Blanks => Box::new(line.split([' ', '\t']).filter(|f| !f.is_empty())),
+            Separator::Char(c) => line.split(c).collect(),
+            Separator::Blanks => line.split([' ', '\t']).filter(|f| !f.is_empty()).collect(),
         }
     }
 }

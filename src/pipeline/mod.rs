@@ -1863,29 +1863,31 @@ fn marker_differences(old: &RunMarker, new: &RunMarker) -> Vec<String> {
             out.push(format!("{name} was {}, now {}", a.display(), b.display()));
         }
     }
-    for (k, name) in ["--before-trajectory", "--after-trajectory"]
-        .iter()
-        .enumerate()
-    {
-        let (a, b) = (&old.trajectories[k], &new.trajectories[k]);
-        if a != b {
-            let show = |t: &Option<PathBuf>| {
-                t.as_ref()
-                    .map_or_else(|| "not given".into(), |p| p.display().to_string())
-            };
-            out.push(format!("{name} was {}, now {}", show(a), show(b)));
+    // The flags the marker records beside the configuration, as they were given.
+    let given = |v: Option<String>| v.unwrap_or_else(|| "not given".into());
+    let path = |t: &Option<PathBuf>| given(t.as_ref().map(|p| p.display().to_string()));
+    let columns = |c: &Option<Vec<String>>| given(c.as_ref().map(|c| c.join(",")));
+    let flags = [
+        (
+            "--before-trajectory",
+            path(&old.trajectories[0]),
+            path(&new.trajectories[0]),
+        ),
+        (
+            "--after-trajectory",
+            path(&old.trajectories[1]),
+            path(&new.trajectories[1]),
+        ),
+        (
+            "--columns",
+            columns(&old.xyz_columns),
+            columns(&new.xyz_columns),
+        ),
+    ];
+    for (name, was, now) in flags {
+        if was != now {
+            out.push(format!("{name} was {was}, now {now}"));
         }
-    }
-    if old.xyz_columns != new.xyz_columns {
-        let show = |c: &Option<Vec<String>>| match c {
-            Some(c) => c.join(","),
-            None => "not given".into(),
-        };
-        out.push(format!(
-            "--columns was {}, now {}",
-            show(&old.xyz_columns),
-            show(&new.xyz_columns)
-        ));
     }
     if old.config != new.config {
         let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s).ok();

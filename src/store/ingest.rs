@@ -70,7 +70,7 @@ use crate::cloud::{Aabb, Cloud, Schema, NO_IMAGE, TRACK_SAMPLE};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
 use crate::io::trajectory::TrajectoryPoint;
-use crate::io::{self, CloudInfo, Format, PointReader, ReadOptions};
+use crate::io::{self, CloudInfo, PointReader, ReadOptions};
 use crate::sfm::ImagePose;
 use crate::tiling::{
     morton_order, neighbourhood_radii, Grid, Membership, PlacementCode, Radius, TileId,
@@ -623,9 +623,7 @@ fn read_trajectories(
         let input = |source| StoreError::Input { epoch, source };
         let (source, reader) = &readers[k];
         let info = reader.info();
-        if matches!(info.format, Format::ColmapBinary | Format::ColmapText)
-            && model_has_poses(&info.path)
-        {
+        if info.format.is_colmap() && model_has_poses(&info.path) {
             return Err(input(io::IoError::Unsupported {
                 path: path.clone(),
                 what: format!(
@@ -995,7 +993,7 @@ fn build(
             .iter()
             .filter_map(|t| t.point_bounds)
             .fold(Aabb::empty(), |a, b| a.union(&b));
-        let is_model = matches!(info.format, Format::ColmapBinary | Format::ColmapText);
+        let is_model = info.format.is_colmap();
         let has_poses = model_has_poses(&info.path);
         if is_model && !has_poses {
             warnings.push(format!(
@@ -1012,31 +1010,33 @@ fn build(
         } else {
             &boxes
         };
+        // The epoch's cameras: a trajectory's views, or a COLMAP model's images.
         let views = match trajectories[k].take() {
-            Some(points) => Some((
-                io::trajectory::trajectory_views(&points),
-                opts.trajectories[k].clone(),
-            )),
-            None if is_model && has_poses => Some((
-                io::colmap::read_cameras_and_poses(&info.path)
-                    .map_err(|source| StoreError::Input { epoch, source })?,
-                None,
-            )),
+            Some(points) => {
+                let (cameras, poses) = io::trajectory::trajectory_views(&points);
+                Some((cameras, poses, opts.trajectories[k].clone()))
+            }
+            None if is_model && has_poses => {
+                let (cameras, poses) = io::colmap::read_cameras_and_poses(&info.path)
+                    .map_err(|source| StoreError::Input { epoch, source })?;
+                Some((cameras, poses, None))
+            }
             None => None,
         };
-        let cameras = match views {
-            Some(((cameras, poses), trajectory)) => Some(store_cameras(
-                tmp,
-                epoch,
-                (cameras, poses, trajectory),
-                (reprojected[k].as_ref(), crs),
-                (grid, units),
-                epoch_boxes,
-                opts.camera_range_m,
-                &mut tiles,
-            )?),
-            None => None,
-        };
+        let cameras = views
+            .map(|v| {
+                store_cameras(
+                    tmp,
+                    epoch,
+                    v,
+                    (reprojected[k].as_ref(), crs),
+                    (grid, units),
+                    epoch_boxes,
+                    opts.camera_range_m,
+                    &mut tiles,
+                )
+            })
+            .transpose()?;
         let s = &info.schema;
         let mut dropped_attrs: Vec<String> = Vec::new();
         if s.normal {

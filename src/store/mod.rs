@@ -423,7 +423,7 @@ pub struct TileEntry {
 pub struct CamerasEntry {
     /// Folder inside the store, e.g. `before/cameras`.
     pub dir: String,
-    /// Cameras and registered images of the input (of a trajectory: one camera, four
+    /// Cameras and registered images of the input (of a trajectory: one camera, six
     /// virtual views a kept position).
     pub cameras: usize,
     pub images: usize,
