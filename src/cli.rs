@@ -176,8 +176,9 @@ pub struct InputArgs {
     #[arg(long, value_delimiter = ',')]
     pub columns: Option<Vec<String>>,
     /// The before epoch's sensor trajectory, for an input without cameras (LiDAR): CSV with
-    /// a header naming x, y, z and heading_deg, in the input's CRS; the field-of-view check
-    /// then runs for it.
+    /// a header naming x, y, z and, optionally, heading_deg and time (the points' GPS time
+    /// base), in the input's CRS; the field-of-view check then runs for it, and the
+    /// free-space check on its rays from sensor to return.
     #[arg(long)]
     pub before_trajectory: Option<PathBuf>,
     /// The after epoch's sensor trajectory (as --before-trajectory).
@@ -434,6 +435,11 @@ pub struct SynthArgs {
     /// Write COLMAP text models instead of binary.
     #[arg(long)]
     pub text: bool,
+    /// Also write each epoch as a LiDAR-like input in OUT/lidar: its points without tracks,
+    /// with GPS times (before.ply, after.ply), and its drive's trajectory with times
+    /// (before_trajectory.csv, after_trajectory.csv), for `detect --before-trajectory ...`.
+    #[arg(long)]
+    pub lidar_copy: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -779,6 +785,7 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
             SynthStyle::Residential => Style::Residential,
         },
         area_km2: a.area_km2,
+        lidar_copy: a.lidar_copy,
         model_format: if a.text {
             ModelFormat::Text
         } else {

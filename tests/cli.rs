@@ -1317,6 +1317,89 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
     );
 }
 
+/// A trajectory gives each return its sensor (`store::sensors`): by GPS time where both have
+/// times, else the nearest position; ingest says which and how many, refuses times in
+/// another base, and warns about returns outside the trajectory's times.
+#[test]
+fn a_trajectory_gives_each_return_its_sensor() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    // 900 points, GPS times 100 to 108.99 s.
+    let mut text = String::from("x y z gps_time\n");
+    for i in 0..900 {
+        let (u, v) = (f64::from(i % 30), f64::from(i / 30));
+        let t = 100.0 + 0.01 * f64::from(i);
+        text.push_str(&format!(
+            "{} {} 0 {t}\n",
+            500_000.0 + 2.0 * u,
+            5_000_000.0 + 2.0 * v
+        ));
+    }
+    std::fs::write(d("timed.xyz"), text).unwrap();
+    write_grid_xyz(&dir.path().join("plain.xyz"), "x y z\n", "");
+    let trajectory = |name: &str, times: [f64; 2]| {
+        let mut t = String::from("time,x,y,z\n");
+        for k in 0..=10 {
+            let time = times[0] + (times[1] - times[0]) * f64::from(k) / 10.0;
+            t.push_str(&format!(
+                "{time},{},5000030,2\n",
+                500_000.0 + 6.0 * f64::from(k)
+            ));
+        }
+        std::fs::write(d(name), t).unwrap();
+        d(name)
+    };
+    let whole = trajectory("whole.csv", [99.0, 110.0]);
+    let half = trajectory("half.csv", [100.0, 103.955]);
+    let elsewhen = trajectory("elsewhen.csv", [1.0e9, 1.0e9 + 10.0]);
+    std::fs::write(
+        d("untimed.csv"),
+        "x,y,z\n500000,5000030,2\n500030,5000030,2\n",
+    )
+    .unwrap();
+    let ingest = |xyz: &str, store: &str, t: &str| {
+        run_xyz("ingest", &d(xyz), &d(store), &["--before-trajectory", t])
+    };
+    let out = stdout_of(ingest("timed.xyz", "s1", &whole));
+    assert!(
+        out.contains("rays to 900 returns matched by GPS time"),
+        "{out}"
+    );
+    let out = stdout_of(ingest("timed.xyz", "s2", &d("untimed.csv")));
+    assert!(
+        out.contains("rays to 900 returns matched to the nearest position"),
+        "{out}"
+    );
+    let out = stdout_of(ingest("plain.xyz", "s3", &whole));
+    assert!(
+        out.contains("rays to 900 returns matched to the nearest position")
+            && out.contains("has times, but the before epoch")
+            && out.contains("has no GPS time"),
+        "{out}"
+    );
+    // Times 100 to 103.955 s: the 494 returns after 104.055 s (the slack) have no sensor.
+    let out = stdout_of(ingest("timed.xyz", "s4", &half));
+    assert!(
+        out.contains("rays to 406 returns matched by GPS time (494 without a sensor)")
+            && out.contains("494 of the 900 returns of the before epoch"),
+        "{out}"
+    );
+    let manifest = std::fs::read_to_string(dir.path().join("s4/manifest.json")).unwrap();
+    assert!(
+        manifest.contains("\"matched_by\": \"gps_time\""),
+        "{manifest}"
+    );
+    // Times in another base: refused, the trajectory named.
+    let out = ingest("timed.xyz", "s5", &elsewhen);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("elsewhen.csv") && err.contains("no return of") && err.contains("time base"),
+        "{err}"
+    );
+    assert!(!dir.path().join("s5").exists(), "no store is left");
+}
+
 #[test]
 fn a_trajectory_is_checked_and_recorded() {
     let dir = tempfile::tempdir().unwrap();

@@ -612,7 +612,9 @@ fn the_crs_unit_does_not_change_the_changes() {
 
 /// The field-of-view check on LiDAR through trajectory files (issue 6, item 7: inputs without
 /// cameras take a trajectory of sensor positions): with each epoch's sensor passing near the
-/// other epoch's changes the planted changes are found as without the check; with the before
+/// other epoch's changes the planted changes are found (a little less than without the check:
+/// the trajectories have no times, so each return's ray starts at its nearest made-up sensor,
+/// not where the aircraft was, and the free-space check drops what those rays miss); with the before
 /// sensor a kilometre away, nothing it could have seen appeared, so the block and the
 /// vehicles are not flagged, while the demolished building, near the after sensor, still is.
 #[test]
@@ -655,9 +657,9 @@ fn a_trajectory_gives_lidar_the_field_of_view_check() {
             .collect()
     };
     let write = |name: &str, rings: Vec<Vec<[f64; 3]>>| {
-        let mut text = String::from("time,x,y,z,heading_deg\n");
+        let mut text = String::from("x,y,z,heading_deg\n");
         for (k, p) in rings.iter().flatten().enumerate() {
-            text.push_str(&format!("{k},{},{},{},{}\n", p[0], p[1], p[2], 10 * k));
+            text.push_str(&format!("{},{},{},{}\n", p[0], p[1], p[2], 10 * k));
         }
         let path = dir.join(name);
         std::fs::write(&path, text).unwrap();

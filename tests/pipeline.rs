@@ -2,8 +2,8 @@
 //! counts, sharding, resuming a killed run, the tiled layer against the one-tile layer, and a
 //! corrupt tile failing alone.
 //!
-//! One 2 x 2 block city (seed 5, about 0.13 km², 11 tiles of 150 m) is generated once per
-//! test binary; registration uses the `fast` optimiser (the PointNet takes about half a minute per tile).
+//! One 2 x 2 block city (seed 5, about 0.13 km², 11 tiles of 150 m, with its LiDAR-like
+//! copy) is generated once per test binary; registration uses the `fast` optimiser (the PointNet takes about half a minute per tile).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -51,7 +51,14 @@ fn city() -> &'static City {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("city");
         ok(
-            citydiff(&["synth", "--out", root.to_str().unwrap(), "--seed", "5"]),
+            citydiff(&[
+                "synth",
+                "--out",
+                root.to_str().unwrap(),
+                "--seed",
+                "5",
+                "--lidar-copy",
+            ]),
             "synth",
         );
         let config = dir.path().join("fast.toml");
@@ -1028,4 +1035,78 @@ fn the_debug_export_of_a_tile_matches_its_result() {
     ]);
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected IX_IY"));
+}
+
+/// The city's LiDAR-like copy (points without tracks, with GPS times, and the drives'
+/// trajectories, from `synth --lidar-copy`): the trajectories' views give the field-of-view
+/// check, and their rays to the returns, matched by GPS time, the free-space check
+/// (`store::sensors`). Each step lifts the scores, as on the SfM input.
+#[test]
+fn lidar_gets_the_free_space_check_from_its_trajectory() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let lidar = c.root.join("lidar");
+    let p = |name: &str| lidar.join(name).to_string_lossy().into_owned();
+    let fov_only = dir.path().join("fov_only.toml");
+    std::fs::write(
+        &fov_only,
+        "[register]\noptimizer = \"fast\"\n[compare]\nfree_space_check = false\n",
+    )
+    .unwrap();
+    let run = |tag: &str, config: &Path, trajectories: bool| {
+        let out = dir.path().join(tag);
+        let (before, after) = (p("before.ply"), p("after.ply"));
+        let mut args = vec![
+            "--config",
+            config.to_str().unwrap(),
+            "detect",
+            "--before",
+            &before,
+            "--after",
+            &after,
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        let (tb, ta) = (p("before_trajectory.csv"), p("after_trajectory.csv"));
+        if trajectories {
+            args.extend(["--before-trajectory", &tb, "--after-trajectory", &ta]);
+        }
+        ok(citydiff(&args), tag);
+        let truth = c.root.to_string_lossy().into_owned();
+        ok(
+            citydiff(&["eval", "--truth", &truth, "--result", out.to_str().unwrap()]),
+            "eval",
+        );
+        let eval: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
+        let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+        let miou = eval["points"]["miou"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("no mIoU in {}", out.join("eval.json").display()));
+        eprintln!("{tag}: mIoU {miou:.3}");
+        (miou, report)
+    };
+    let (none, report) = run("none", &c.config, false);
+    assert!(report.contains("the other traversal has no cameras; field-of-view check skipped"));
+    let (fov, report) = run("fov_only", &fov_only, true);
+    assert!(!report.contains("field-of-view check skipped"), "{report}");
+    let (rays, report) = run("rays", &c.config, true);
+    assert!(
+        !report.contains("free-space check skipped") && !report.contains("facing test"),
+        "the free-space check and the facing test ran: {report}"
+    );
+    assert!(
+        fov > none,
+        "field-of-view check: {fov:.3} against {none:.3}"
+    );
+    assert!(
+        rays > fov + 0.03,
+        "free-space check: {rays:.3} against {fov:.3}"
+    );
+    let store = std::fs::read_to_string(dir.path().join("rays/store/manifest.json")).unwrap();
+    assert_eq!(
+        store.matches("\"matched_by\": \"gps_time\"").count(),
+        2,
+        "{store}"
+    );
 }

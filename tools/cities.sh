@@ -7,6 +7,11 @@
 #
 #   tools/cities.sh [CONFIG.toml ...]     # each config layered over the defaults; default: none
 #   SEEDS="5 6 7" tools/cities.sh ...     # other seeds: cities no default was tuned on
+#   INPUT=lidar tools/cities.sh ...       # each city's LiDAR-like copy (synth --lidar-copy): its
+#                                         # points without tracks, with GPS times, and the drives'
+#                                         # trajectories (free-space rays matched by GPS time)
+#   INPUT=lidar-no-trajectory ...         # the same points without the trajectories (no
+#                                         # field-of-view check)
 #
 # With no config the runs use the fast registration (`[register] optimizer = "fast"`, as the
 # notes' tables do); a config given replaces that, so put the optimizer in it. Cities are made
@@ -32,10 +37,16 @@ for s in $SEEDS; do
 done
 set +f
 [ ${#seeds[@]} -gt 0 ] || { echo "cities.sh: SEEDS is empty" >&2; exit 2; }
+INPUT=${INPUT:-colmap}
+case $INPUT in
+  colmap) cities=cities; runs=runs ;;
+  lidar | lidar-no-trajectory) cities=cities-lidar; runs=runs-$INPUT ;;
+  *) echo "cities.sh: INPUT must be colmap, lidar or lidar-no-trajectory, got '$INPUT'" >&2; exit 2 ;;
+esac
 cd "$(dirname "$0")/.."
 cargo build --release -q
 BIN=${CARGO_TARGET_DIR:-$(pwd)/target}/release/citydiff
-mkdir -p "$DIR/cities"
+mkdir -p "$DIR/$cities"
 if [ ${#configs[@]} -eq 0 ]; then
   printf '[register]\noptimizer = "fast"\n' > "$DIR/fast.toml"
   configs=("$DIR/fast.toml")
@@ -65,12 +76,19 @@ for cfg in "${configs[@]}"; do
   for style in business residential; do
     for seed in "${seeds[@]}"; do
       tag=${style:0:1}$seed
-      city=$DIR/cities/$tag
-      [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" > /dev/null
-      run=$DIR/runs/$name/$tag
+      city=$DIR/$cities/$tag
+      if [ "$INPUT" = colmap ]; then
+        [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" > /dev/null
+        inputs=(--before "$city/before" --after "$city/after")
+      else
+        [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" --lidar-copy > /dev/null
+        inputs=(--before "$city/lidar/before.ply" --after "$city/lidar/after.ply")
+        [ "$INPUT" = lidar-no-trajectory ] || inputs+=(--before-trajectory "$city/lidar/before_trajectory.csv" --after-trajectory "$city/lidar/after_trajectory.csv")
+      fi
+      run=$DIR/$runs/$name/$tag
       rm -rf "$run"
       mkdir -p "$(dirname "$run")"
-      "$BIN" --config "$cfg" detect --before "$city/before" --after "$city/after" --out "$run" \
+      "$BIN" --config "$cfg" detect "${inputs[@]}" --out "$run" \
         > "$run.detect.txt" 2>&1 || { cat "$run.detect.txt" >&2; exit 1; }
       "$BIN" eval --truth "$city" --result "$run" > "$run.eval.txt" 2>&1 \
         || { cat "$run.eval.txt" >&2; exit 1; }

@@ -7,8 +7,9 @@
 //! The file is CSV text with a header naming its columns, in any order: `x`, `y`, `z` (or
 //! `easting`, `northing`, `elevation`/`height`/`altitude`), in the epoch's CRS and units;
 //! `heading_deg` (or `heading`, `yaw_deg`, `yaw`), the direction of travel in degrees
-//! clockwise from the grid's +y (north), optional; any other column (`time`, `pitch`, ...)
-//! is ignored. The header's separator (a comma, else a semicolon, else runs of spaces and
+//! clockwise from the grid's +y (north), optional; `time` (or `gps_time`, `time_s`,
+//! `timestamp`), seconds in the time base of the points' GPS time, optional, never
+//! decreasing; any other column (`pitch`, ...) is ignored. The header's separator (a comma, else a semicolon, else runs of spaces and
 //! tabs) separates every line's fields; an empty field is an error where a column is read;
 //! names may be quoted; `#` starts a comment line.
 //!
@@ -19,9 +20,15 @@
 //! position came within `fov_range_m` of, or saw only through the other epoch's points (the
 //! occlusion test). Positions closer than [`MIN_SPACING`] units of the file (a metre in a
 //! metric CRS, a foot in one in feet) to the last kept one are skipped, so the views grow
-//! with the route's length, not with the sampling rate (a 100 Hz INS). A trajectory has no
-//! tracks, so the free-space check and the facing test still skip such an epoch, with their
-//! warning.
+//! with the route's length, not with the sampling rate (a 100 Hz INS).
+//!
+//! A trajectory also gives each return the sensor position it was captured from, its
+//! one-view track (`store::sensors`), so the free-space check walks LiDAR's rays from sensor
+//! to return as it walks SfM's from camera to point, and the facing test turns normals
+//! towards their own sensor: with a `time` column and points that carry GPS time, the kept
+//! position whose time span holds the return's time (exact to the thinning); without, the
+//! nearest kept position (right for a profiler scanning across the direction of travel, an
+//! approximation for others).
 
 use std::collections::BTreeMap;
 use std::io::BufRead;
@@ -53,12 +60,31 @@ pub struct TrajectoryPoint {
     pub position: [f64; 3],
     /// Direction of travel, degrees clockwise from +y.
     pub heading_deg: f64,
+    /// Time of the first line this position stands for, seconds (the lines skipped after it
+    /// lie within [`MIN_SPACING`] of it); `None` without a time column.
+    pub time_s: Option<f64>,
+}
+
+/// A trajectory file's kept positions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    /// The positions, in the file's order, at least [`MIN_SPACING`] apart in turn.
+    pub points: Vec<TrajectoryPoint>,
+    /// Time of the file's last line, seconds; `None` without a time column.
+    pub end_time_s: Option<f64>,
+}
+
+impl Trajectory {
+    /// Whether the file gives times.
+    pub fn has_times(&self) -> bool {
+        self.end_time_s.is_some()
+    }
 }
 
 /// Reads a trajectory file: its positions, thinned to [`MIN_SPACING`]. Errors name the file
 /// and the line: no header, a missing x, y or z column, a field that is not a finite
-/// number, a short line, no position at all.
-pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
+/// number, a short line, a time earlier than the line before, no position at all.
+pub fn read_trajectory(path: &Path) -> Result<Trajectory, IoError> {
     let file = std::fs::File::open(path).map_err(|source| IoError::Open {
         path: path.to_path_buf(),
         source,
@@ -70,6 +96,7 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
     };
     let mut columns: Option<Columns> = None;
     let mut out: Vec<TrajectoryPoint> = Vec::new();
+    let mut last_time_s: Option<f64> = None;
     let reader = std::io::BufReader::new(file);
     for (i, line) in reader.split(b'\n').enumerate() {
         let no = i as u64 + 1;
@@ -121,6 +148,16 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
             Some(k) => number(k, "heading_deg")?,
             None => 0.0,
         };
+        let time_s = cols.time.map(|k| number(k, "time")).transpose()?;
+        if let (Some(t), Some(before)) = (time_s, last_time_s) {
+            if t < before {
+                return Err(parse_err(
+                    no,
+                    format!("time {t} is earlier than the line before's ({before}): a trajectory's times do not decrease"),
+                ));
+            }
+        }
+        last_time_s = time_s;
         let far_enough = out.last().is_none_or(|last| {
             let d: f64 = (0..3)
                 .map(|a| (position[a] - last.position[a]).powi(2))
@@ -137,6 +174,7 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
             out.push(TrajectoryPoint {
                 position,
                 heading_deg,
+                time_s,
             });
         }
     }
@@ -154,7 +192,10 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPoint>, IoError> {
             msg: "no position after the header".into(),
         });
     }
-    Ok(out)
+    Ok(Trajectory {
+        points: out,
+        end_time_s: last_time_s,
+    })
 }
 
 /// How a trajectory's fields are separated: by its header's separator.
@@ -195,6 +236,7 @@ fn unquote(name: &str) -> &str {
 struct Columns {
     xyz: [usize; 3],
     heading: Option<usize>,
+    time: Option<usize>,
     /// Fields a data line must have: one past the last column read.
     needed: usize,
     separator: Separator,
@@ -231,18 +273,27 @@ impl Columns {
             axis(&["z", "elevation", "height", "altitude"], "z")?,
         ];
         let heading = find(&["heading_deg", "heading", "yaw_deg", "yaw"])?;
+        let time = find(&["time", "gps_time", "time_s", "timestamp"])?;
         let needed = xyz
             .iter()
             .chain(heading.as_ref())
+            .chain(time.as_ref())
             .max()
             .map_or(0, |m| m + 1);
         Ok(Columns {
             xyz,
             heading,
+            time,
             needed,
             separator,
         })
     }
+}
+
+/// The `IMAGE_ID` of the first view of kept position `i` ([`trajectory_views`]): the one
+/// a return captured from there has for its track.
+pub fn sensor_image_id(i: usize) -> u32 {
+    (i * VIEWS_PER_POSE + 1) as u32
 }
 
 /// The virtual views of `points`: one camera (a square pinhole of [`VIEW_FOV_DEG`]) and
@@ -306,9 +357,16 @@ mod tests {
             "# an INS export\ntime,heading_deg,x,y,z\n0.00,90,500000,5000000,2\n0.01,90,500000.1,5000000,2\n0.02,91,500001.2,5000000,2\n\n0.03,92,500002.4,5000000,2.1\n",
         );
         let t = read_trajectory(&p).unwrap();
+        assert_eq!(t.end_time_s, Some(0.03));
+        let t = t.points;
         assert_eq!(t.len(), 3, "the 0.1 m step is skipped: {t:?}");
         assert_eq!(t[1].position, [500001.2, 5000000.0, 2.0]);
         assert_eq!(t[1].heading_deg, 91.0);
+        // A kept position's time is its first line's.
+        assert_eq!(
+            t.iter().map(|p| p.time_s).collect::<Vec<_>>(),
+            [Some(0.0), Some(0.02), Some(0.03)]
+        );
         // Blanks, other names, no heading.
         let p = write(
             dir.path(),
@@ -316,10 +374,13 @@ mod tests {
             "Easting  Northing\tHeight\n1 2 3\n4 5 6\n",
         );
         let t = read_trajectory(&p).unwrap();
-        assert_eq!(t.len(), 2);
-        assert_eq!(t[0].heading_deg, 0.0);
-        let p = write(dir.path(), "t2.txt", "x;y;z;yaw\n1;2;3;45\n");
-        assert_eq!(read_trajectory(&p).unwrap()[0].heading_deg, 45.0);
+        assert!(!t.has_times());
+        assert_eq!(t.points.len(), 2);
+        assert_eq!(t.points[0].heading_deg, 0.0);
+        assert_eq!(t.points[0].time_s, None);
+        let p = write(dir.path(), "t2.txt", "x;y;z;yaw;GPS_Time\n1;2;3;45;7.5\n");
+        let t = read_trajectory(&p).unwrap();
+        assert_eq!((t.points[0].heading_deg, t.end_time_s), (45.0, Some(7.5)));
         // The header's separator splits the lines: a label with a space stays one field;
         // quoted names and CRLF line ends are read.
         let p = write(
@@ -327,7 +388,10 @@ mod tests {
             "t3.csv",
             "\"label\",\"x\",\"y\",\"z\"\r\npass 1,10,20,2\r\n",
         );
-        assert_eq!(read_trajectory(&p).unwrap()[0].position, [10.0, 20.0, 2.0]);
+        assert_eq!(
+            read_trajectory(&p).unwrap().points[0].position,
+            [10.0, 20.0, 2.0]
+        );
     }
 
     #[test]
@@ -350,6 +414,12 @@ mod tests {
             ),
             ("x,x,y,z\n1,2,3,4\n", "two columns for one role: x and x"),
             (
+                "x,y,z,time\n1,2,3,10\n5,2,3,9.5\n",
+                "time 9.5 is earlier than the line before's (10): a trajectory's times do not decrease at line 3",
+            ),
+            ("x,y,z,time\n1,2,3,\n", "time is \"\", not a finite number"),
+            ("time,t,x,y,z,gps_time\n", "two columns for one role: time and gps_time"),
+            (
                 "x,y,z,easting\n1,2,3,4\n",
                 "two columns for one role: x and easting",
             ),
@@ -370,6 +440,7 @@ mod tests {
         let t = [TrajectoryPoint {
             position: [100.0, 200.0, 2.0],
             heading_deg: 30.0,
+            time_s: None,
         }];
         let (cameras, poses) = trajectory_views(&t);
         assert_eq!(poses.len(), VIEWS_PER_POSE);

@@ -61,6 +61,7 @@ use xxhash_rust::xxh3::{xxh3_64, Xxh3};
 
 use super::cameras::{index_images, move_images, reproject_images, tile_cameras, CAMERAS_EXT};
 use super::format::{self, column_digest, layout, Column, Columns, Header, FORMAT_VERSION};
+use super::sensors::{MatchBy, SensorRays, Sensors};
 use super::{
     tile_file_name, CamerasEntry, Epoch, EpochManifest, FileEntry, Manifest, StoreError, TileEntry,
     UnitScale, MANIFEST,
@@ -69,7 +70,7 @@ use crate::camera::Camera;
 use crate::cloud::{Aabb, Cloud, Schema, NO_IMAGE, TRACK_SAMPLE};
 use crate::config::Config;
 use crate::crs::{Crs, CrsKind};
-use crate::io::trajectory::TrajectoryPoint;
+use crate::io::trajectory::Trajectory;
 use crate::io::{self, CloudInfo, PointReader, ReadOptions};
 use crate::sfm::ImagePose;
 use crate::tiling::{
@@ -304,6 +305,9 @@ pub struct EpochReport {
     /// The trajectory file the epoch's views come from (an input without cameras).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trajectory: Option<PathBuf>,
+    /// How the trajectory's positions were matched to the returns ([`super::sensors`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor_rays: Option<SensorRays>,
     pub dropped_attributes: Vec<String>,
     /// Extent of the input, CRS units, `None` when empty.
     pub bounds: Option<Aabb>,
@@ -382,7 +386,12 @@ impl fmt::Display for IngestReport {
                 if e.images > 0 {
                     format!(
                         ", {}",
-                        super::views_text(e.cameras, e.images, e.trajectory.as_deref())
+                        super::views_text(
+                            e.cameras,
+                            e.images,
+                            e.trajectory.as_deref(),
+                            e.sensor_rays.as_ref()
+                        )
                     )
                 } else {
                     String::new()
@@ -490,7 +499,7 @@ struct Opened {
     /// Warnings for the store (a `--crs` that an input's own CRS overrides).
     notes: Vec<String>,
     /// Per epoch, its trajectory's positions where one was given.
-    trajectories: [Option<Vec<TrajectoryPoint>>; 2],
+    trajectories: [Option<Trajectory>; 2],
 }
 
 /// Opens both inputs with the CRS rules of [`ingest`].
@@ -616,7 +625,7 @@ fn model_has_poses(dir: &Path) -> bool {
 fn read_trajectories(
     readers: &[(PathBuf, Box<dyn PointReader>); 2],
     paths: &[Option<PathBuf>; 2],
-) -> Result<[Option<Vec<TrajectoryPoint>>; 2], StoreError> {
+) -> Result<[Option<Trajectory>; 2], StoreError> {
     let mut out = [None, None];
     for (k, epoch) in Epoch::ALL.into_iter().enumerate() {
         let Some(path) = &paths[k] else { continue };
@@ -635,6 +644,79 @@ fn read_trajectories(
         out[k] = Some(io::trajectory::read_trajectory(path).map_err(input)?);
     }
     Ok(out)
+}
+
+/// Per epoch with a trajectory, the matcher of its returns to the trajectory's positions,
+/// converted into the store's frame as its points are (reprojected, then to metres).
+fn sensors_of(
+    trajectories: &[Option<Trajectory>; 2],
+    readers: &[(PathBuf, Box<dyn PointReader>); 2],
+    (reprojected, crs): (&[Option<Crs>; 2], Option<&Crs>),
+    units: UnitScale,
+) -> Result<[Option<Sensors>; 2], StoreError> {
+    let mut out = [None, None];
+    for (k, epoch) in Epoch::ALL.into_iter().enumerate() {
+        let Some(t) = &trajectories[k] else { continue };
+        let mut centres: Vec<[f64; 3]> = t.points.iter().map(|p| p.position).collect();
+        if let (Some(from), Some(to)) = (reprojected[k].as_ref(), crs) {
+            crate::crs::Transformer::new(from, to)
+                .and_then(|tr| tr.transform(&mut centres))
+                .map_err(|e| StoreError::Input {
+                    epoch,
+                    source: e.into(),
+                })?;
+        }
+        units.all_to_metres(&mut centres);
+        let points_have_time = readers[k].1.info().schema.gps_time;
+        out[k] = Some(Sensors::new(t, &centres, points_have_time));
+    }
+    Ok(out)
+}
+
+/// After an epoch's `count` returns were matched to its trajectory: an error where matching
+/// by GPS time found no return within the trajectory's times (another time base, or another
+/// drive's file), a warning where some returns found none, or where the trajectory's times
+/// could not be used.
+fn check_sensor_rays(
+    s: &Sensors,
+    epoch: Epoch,
+    trajectory: &Path,
+    source: &Path,
+    count: u64,
+    warnings: &mut Vec<String>,
+) -> Result<(), StoreError> {
+    let found = s.found();
+    let span = |r: Option<[f64; 2]>| r.map_or("none".to_string(), |[a, b]| format!("{a} to {b} s"));
+    match found.matched_by {
+        MatchBy::GpsTime if found.matched == 0 && count > 0 => {
+            return Err(StoreError::Input {
+                epoch,
+                source: io::IoError::Mismatch {
+                    path: trajectory.to_path_buf(),
+                    msg: format!(
+                        "no return of {} has a GPS time within the trajectory's times ({}; the returns': {}): are both in one time base (GPS week seconds, or adjusted standard GPS time)?",
+                        source.display(),
+                        span(s.time_span_s()),
+                        span(found.return_times_s)
+                    ),
+                },
+            });
+        }
+        MatchBy::GpsTime if found.unmatched > 0 => warnings.push(format!(
+            "{} of the {count} returns of the {epoch} epoch ({}) have GPS times outside the trajectory {}'s ({}): they have no sensor, and give the free-space check no ray",
+            found.unmatched,
+            source.display(),
+            trajectory.display(),
+            span(s.time_span_s())
+        )),
+        MatchBy::NearestPosition if s.trajectory_has_times() => warnings.push(format!(
+            "the trajectory {} has times, but the {epoch} epoch ({}) has no GPS time: each return's sensor is its nearest position",
+            trajectory.display(),
+            source.display()
+        )),
+        _ => {}
+    }
+    Ok(())
 }
 
 /// Refuses a store folder that holds one of the inputs' files (a `--force` would delete it).
@@ -811,16 +893,26 @@ fn build(
         readers,
         crs,
         reprojected,
-        notes,
+        mut notes,
         mut trajectories,
     } = inputs;
     let crs = crs.as_ref();
     let units = UnitScale::of_crs(crs);
+    // Each return's sensor position, for an epoch with a trajectory, where the comparison
+    // reads tracks: the chunks then carry tracks too.
+    let sensors: [Option<Sensors>; 2] = match opts.keep_tracks {
+        true => sensors_of(&trajectories, &readers, (&reprojected, crs), units)?,
+        false => [None, None],
+    };
+    let schema_of = |k: usize| {
+        let mut schema = readers[k].1.info().schema.clone();
+        schema.track_images |= sensors[k].is_some();
+        schema
+    };
     let threads = rayon::current_num_threads().max(1) as u64;
     let budget = opts.memory_budget_bytes;
-    let bpp = readers
-        .iter()
-        .map(|(_, r)| chunk_bytes_per_point(&r.info().schema))
+    let bpp = (0..readers.len())
+        .map(|k| chunk_bytes_per_point(&schema_of(k)))
         .max()
         .unwrap_or(64);
     let chunk_points = (budget / 8 / CHUNKS_IN_FLIGHT / bpp)
@@ -852,18 +944,25 @@ fn build(
     let mut repeated = [0u64; 2];
     let mut withheld = [0u64; 2];
     let epochs_in = readers.len();
+    let schemas = [schema_of(0), schema_of(1)];
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
-        let info = reader.info().clone();
+        let mut info = reader.info().clone();
+        info.schema = schemas[k].clone();
         let keep = opts.keep_tracks && info.schema.track_images;
         let (count, withheld_here) = stream_epoch(
             reader,
             epoch,
             (grid, units),
+            sensors[k].as_ref(),
             &mut stagers,
             chunk_points,
             progress,
         )?;
+        if let Some(s) = &sensors[k] {
+            let path = opts.trajectories[k].as_deref().unwrap_or(Path::new(""));
+            check_sensor_rays(s, epoch, path, &source, count, &mut notes)?;
+        }
         keep_tracks[k] = keep;
         withheld[k] = withheld_here;
         if k + 1 < epochs_in {
@@ -1012,8 +1111,8 @@ fn build(
         };
         // The epoch's cameras: a trajectory's views, or a COLMAP model's images.
         let views = match trajectories[k].take() {
-            Some(points) => {
-                let (cameras, poses) = io::trajectory::trajectory_views(&points);
+            Some(t) => {
+                let (cameras, poses) = io::trajectory::trajectory_views(&t.points);
                 Some((cameras, poses, opts.trajectories[k].clone()))
             }
             None if is_model && has_poses => {
@@ -1036,7 +1135,11 @@ fn build(
                     &mut tiles,
                 )
             })
-            .transpose()?;
+            .transpose()?
+            .map(|c| CamerasEntry {
+                sensor_rays: sensors[k].as_ref().map(Sensors::found),
+                ..c
+            });
         let s = &info.schema;
         let mut dropped_attrs: Vec<String> = Vec::new();
         if s.normal {
@@ -1093,6 +1196,7 @@ fn build(
             cameras: cameras.as_ref().map_or(0, |c| c.cameras),
             images: cameras.as_ref().map_or(0, |c| c.images),
             trajectory: cameras.as_ref().and_then(|c| c.trajectory.clone()),
+            sensor_rays: cameras.as_ref().and_then(|c| c.sensor_rays),
             dropped_attributes: dropped_attrs.clone(),
             bounds: (!bounds.is_empty()).then(|| units.box_to_crs(&bounds)),
             repeated_points: rep,
@@ -1263,6 +1367,7 @@ fn store_cameras(
         cameras: cameras.len(),
         images: ni,
         trajectory,
+        sensor_rays: None,
     })
 }
 
@@ -1273,16 +1378,19 @@ fn store_cameras(
 /// (this thread runs the first); returns the count. Every placer sees every chunk and stages
 /// the copies that go to its own tiles ([`part_of`]), so each tile gets its records in input
 /// order from one thread. Positions are converted to metres (`units`) before they are placed.
+#[allow(clippy::too_many_arguments)]
 fn stream_epoch(
     reader: Box<dyn PointReader>,
     epoch: Epoch,
     (grid, units): (&Grid, UnitScale),
+    sensors: Option<&Sensors>,
     stagers: &mut [Stager],
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
 ) -> Result<(u64, u64), StoreError> {
     let total = reader.info().point_count;
-    let schema = reader.info().schema.clone();
+    let mut schema = reader.info().schema.clone();
+    schema.track_images |= sensors.is_some();
     // LAS or LAZ, or a folder or glob of them (files of one cloud share their columns).
     let is_las = |f: io::Format| matches!(f, io::Format::Las | io::Format::Laz);
     let las_flags = match reader.info().format {
@@ -1310,12 +1418,20 @@ fn stream_epoch(
             let mut first_index = 0u64;
             loop {
                 // A recycled chunk, once every placer has let go of it.
-                let mut buf = back_rx.try_recv().unwrap_or_default();
+                let mut buf: Chunk = back_rx.try_recv().unwrap_or_default();
+                // The sensors' tracks are not the reader's column: kept aside for reuse.
+                let spare = match sensors {
+                    Some(_) => buf.cloud.track_images.take(),
+                    None => None,
+                };
                 let read = reader
                     .read_chunk(&mut buf.cloud, chunk_points)
                     .map_err(|source| StoreError::Input { epoch, source })
                     .and_then(|n| {
                         units.all_to_metres(&mut buf.cloud.xyz);
+                        if let Some(s) = sensors {
+                            s.tag(&mut buf.cloud, spare.unwrap_or_default());
+                        }
                         buf.place(grid, epoch, schema_r, path_r, first_index, las_flags)?;
                         Ok(n)
                     });

@@ -41,6 +41,9 @@ pub struct EpochSummary {
     /// The trajectory file the epoch's views come from (an input without cameras).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub trajectory: Option<PathBuf>,
+    /// How the trajectory's positions were matched to the returns, where they were.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sensor_rays: Option<super::sensors::SensorRays>,
     pub columns: Vec<String>,
     pub dropped_attributes: Vec<String>,
 }
@@ -120,6 +123,7 @@ pub fn inspect_store(dir: &Path) -> Result<StoreSummary, StoreError> {
             cameras: n_cameras,
             images: n_images,
             trajectory: em.cameras.as_ref().and_then(|c| c.trajectory.clone()),
+            sensor_rays: em.cameras.as_ref().and_then(|c| c.sensor_rays),
             columns,
             dropped_attributes: em.dropped_attributes.clone(),
         });
@@ -189,7 +193,7 @@ impl fmt::Display for StoreSummary {
                 e.format,
                 e.columns.join(", "),
                 if e.images > 0 {
-                    format!("; {}", super::views_text(e.cameras, e.images, e.trajectory.as_deref()))
+                    format!("; {}", super::views_text(e.cameras, e.images, e.trajectory.as_deref(), e.sensor_rays.as_ref()))
                 } else {
                     String::new()
                 },

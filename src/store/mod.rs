@@ -64,6 +64,7 @@ pub mod format;
 pub mod ingest;
 pub mod inspect;
 mod mmap;
+pub mod sensors;
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -246,10 +247,28 @@ fn fix_text(dir: &Path, manifest: Option<&Manifest>) -> String {
 }
 
 /// An epoch's cameras as ingest and inspect show them: `C cameras, I images`, or for a
-/// trajectory's `I views from the trajectory PATH`.
-fn views_text(cameras: usize, images: usize, trajectory: Option<&Path>) -> String {
+/// trajectory's `I views from the trajectory PATH`, with its rays to the returns where they
+/// were matched ([`sensors`]).
+fn views_text(
+    cameras: usize,
+    images: usize,
+    trajectory: Option<&Path>,
+    rays: Option<&sensors::SensorRays>,
+) -> String {
+    let rays = rays.map_or(String::new(), |r| {
+        format!(
+            ", rays to {} returns matched {}{}",
+            r.matched,
+            r.matched_by.describe(),
+            if r.unmatched > 0 {
+                format!(" ({} without a sensor)", r.unmatched)
+            } else {
+                String::new()
+            }
+        )
+    });
     match trajectory {
-        Some(t) => format!("{images} views from the trajectory {}", t.display()),
+        Some(t) => format!("{images} views from the trajectory {}{rays}", t.display()),
         None => format!("{cameras} cameras, {images} images"),
     }
 }
@@ -431,6 +450,11 @@ pub struct CamerasEntry {
     /// when `None`, so an earlier store keeps its manifest's bytes and digest.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trajectory: Option<PathBuf>,
+    /// How the trajectory's positions were matched to the returns, which then carry them
+    /// as their tracks ([`sensors`]); `None` (not written) where they were not (an earlier
+    /// store, or a comparison that reads no tracks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sensor_rays: Option<sensors::SensorRays>,
 }
 
 /// A file with its size and checksum (XXH3-64 of the whole file).

@@ -144,6 +144,11 @@ pub struct SynthParams {
     pub origin_m: [f64; 3],
     /// Bearing of the street grid (counter-clockwise from east), degrees.
     pub grid_bearing_deg: f64,
+    /// Also write each epoch as a LiDAR-like input ([`LIDAR_DIR`]): its points without
+    /// tracks, with a GPS time, and its drive's trajectory with times (see
+    /// [`write_lidar_copy`]). Not written in `synth.json` when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub lidar_copy: bool,
 }
 
 impl Default for SynthParams {
@@ -167,6 +172,7 @@ impl Default for SynthParams {
             coverage_differences: true,
             origin_m: [370_000.0, 143_000.0, 15.0],
             grid_bearing_deg: 23.0,
+            lidar_copy: false,
         }
     }
 }
@@ -419,6 +425,9 @@ pub fn generate(
             ModelFormat::Text => crate::io::colmap::write_model_text(&model, dir)?,
         }
         write::write_text(&dir.join("crs.txt"), &format!("{CRS}\n"))?;
+        if params.lidar_copy {
+            write_lidar_copy(&model, epoch, &out.join(LIDAR_DIR))?;
+        }
         epoch_rows.push(rows);
         epochs.push(summary);
     }
@@ -483,6 +492,60 @@ pub fn generate(
     )?;
     progress("done");
     Ok(summary)
+}
+
+/// The folder of [`SynthParams::lidar_copy`]'s files, inside the output folder.
+pub const LIDAR_DIR: &str = "lidar";
+
+/// GPS time of image 1 of a LiDAR copy, seconds, and the time from one image to the next.
+const LIDAR_T0_S: f64 = 1000.0;
+const LIDAR_IMAGE_DT_S: f64 = 0.05;
+
+/// Writes an epoch's model as a LiDAR-like input, to test the comparison's path for clouds
+/// without tracks on a city with ground truth: `EPOCH.ply` (the points as the model has them,
+/// colour and `point_id` kept, so `eval` scores it, but no track length and no track) and
+/// `EPOCH_trajectory.csv` (`time,x,y,z`: each image's centre, images in id order
+/// [`LIDAR_IMAGE_DT_S`] apart from [`LIDAR_T0_S`]). Each point's `gps_time` is the time of
+/// the first image of its track, so ingest matches it by time to the position it was first
+/// seen from (`store::sensors`). The points are SfM's, not a scanner's: sparser and noisier
+/// than LiDAR, on the surfaces the cameras saw.
+fn write_lidar_copy(model: &SfmModel, epoch: Epoch, dir: &Path) -> Result<(), SynthError> {
+    std::fs::create_dir_all(dir).map_err(|source| SynthError::CreateDir {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    let time_of = |image_id: u32| LIDAR_T0_S + f64::from(image_id - 1) * LIDAR_IMAGE_DT_S;
+    let (mut color, mut gps_time) = (Vec::new(), Vec::new());
+    let mut cloud = crate::cloud::Cloud::default();
+    for p in &model.points {
+        let Some(first) = p.track.iter().map(|t| t.image_id).min() else {
+            continue;
+        };
+        cloud.push_xyz(p.xyz, p.id);
+        color.push(p.rgb);
+        gps_time.push(time_of(first));
+    }
+    cloud.color = Some(color);
+    cloud.gps_time = Some(gps_time);
+    let crs = crate::crs::Crs::parse(CRS).map_err(|e| SynthError::InvalidParams {
+        field: "crs",
+        msg: e.to_string(),
+    })?;
+    let props = crate::io::ply::default_properties(&cloud.schema());
+    let comments: Vec<String> = crate::io::ply::crs_comment(&crs).into_iter().collect();
+    crate::io::ply::write_ply(
+        &dir.join(format!("{}.ply", epoch.name())),
+        &cloud,
+        &props,
+        &comments,
+    )?;
+    // No heading: a trajectory's views see all around whatever it is.
+    let mut text = String::from("time,x,y,z\n");
+    for im in model.images.values() {
+        let c = im.pose.center();
+        text.push_str(&format!("{},{},{},{}\n", time_of(im.id), c[0], c[1], c[2]));
+    }
+    write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)
 }
 
 /// The output folders, created, with stale generated files removed.
