@@ -265,7 +265,7 @@ pub struct CompareConfig {
     /// its frustum holds, and an unreconstructed facade has nothing of the other epoch near
     /// it either. 90: the camera must be in front of the surface's plane. On the synthetic
     /// cities business 1, 2 and residential 1, 2: mean mIoU 0.795 -> 0.814, objects found
-    /// unchanged (510). Runs with or without `free_space_check`. Needs tracks (COLMAP inputs);
+    /// unchanged (510). Runs with or without `free_space_check`. Needs tracks (COLMAP inputs, or LiDAR with a trajectory);
     /// skipped with a warning without them. A point's side comes from its track's cameras
     /// within [`camera_range_m`](Self::camera_range_m) (which every tile holding the point
     /// lists; 55 m instead of 80 m lowered the mean mIoU to 0.814).
@@ -420,7 +420,9 @@ pub struct CompareConfig {
     /// of its cameras to a point it reconstructed (the COLMAP track says which cameras saw
     /// which point) passes through the change's place. Changes whose response reaches
     /// `free_space_keep_response_m` need no such ray. Needs the tracks in the store: ingest
-    /// keeps them when this is on. Inputs without tracks (LiDAR, PLY) skip it with a warning.
+    /// keeps them when this is on. For LiDAR the rays run from the sensor positions of its
+    /// trajectory to the returns (`store::sensors`); inputs without tracks or a trajectory
+    /// skip it with a warning.
     pub free_space_check: bool,
     /// Voxel side of the free-space ray traversal, metres.
     pub free_space_voxel_m: f64,

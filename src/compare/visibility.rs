@@ -4,7 +4,8 @@
 //! Where it sits: stage 7 of [`super::compare_clouds`] (after the threshold and the
 //! isolated-point test of [`super::detect`], before repopulation) and the visibility gate of
 //! stage 8's fill. The other traversal's cameras come warped by the registration
-//! ([`super::warp_views`]), its rays from the COLMAP tracks (the store's `track_images`).
+//! ([`super::warp_views`]), its rays from the COLMAP tracks, or from a LiDAR epoch's sensor
+//! positions (`store::sensors`), both in the store's `track_images`.
 //!
 //! *Field of view* (paper): a changed point of epoch A is kept only if some camera of epoch B
 //! has it in front, inside the image and within range. It has no notion of occlusion: a

@@ -290,10 +290,12 @@ impl Columns {
     }
 }
 
-/// The `IMAGE_ID` of the first view of kept position `i` ([`trajectory_views`]): the one
-/// a return captured from there has for its track.
-pub fn sensor_image_id(i: usize) -> u32 {
-    (i * VIEWS_PER_POSE + 1) as u32
+/// The `IMAGE_ID` of view `face` (0 to 5, in [`trajectory_views`]'s order) of kept position
+/// `i`: a return captured from there has for its track the face it lies in, whose frustum
+/// meets the return's tile, so the tile's cameras hold it.
+pub fn sensor_image_id(i: usize, face: usize) -> u32 {
+    debug_assert!(i < MAX_POSITIONS && face < VIEWS_PER_POSE);
+    (i * VIEWS_PER_POSE + face + 1) as u32
 }
 
 /// The virtual views of `points`: one camera (a square pinhole of [`VIEW_FOV_DEG`]) and

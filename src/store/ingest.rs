@@ -657,18 +657,11 @@ fn sensors_of(
     let mut out = [None, None];
     for (k, epoch) in Epoch::ALL.into_iter().enumerate() {
         let Some(t) = &trajectories[k] else { continue };
-        let mut centres: Vec<[f64; 3]> = t.points.iter().map(|p| p.position).collect();
-        if let (Some(from), Some(to)) = (reprojected[k].as_ref(), crs) {
-            crate::crs::Transformer::new(from, to)
-                .and_then(|tr| tr.transform(&mut centres))
-                .map_err(|e| StoreError::Input {
-                    epoch,
-                    source: e.into(),
-                })?;
-        }
-        units.all_to_metres(&mut centres);
+        // The views as the store will hold them (store_cameras converts its own copy).
+        let (_, mut poses) = io::trajectory::trajectory_views(&t.points);
+        convert_poses(&mut poses, epoch, (reprojected[k].as_ref(), crs), units)?;
         let points_have_time = readers[k].1.info().schema.gps_time;
-        out[k] = Some(Sensors::new(t, &centres, points_have_time));
+        out[k] = Some(Sensors::new(t, &poses, points_have_time));
     }
     Ok(out)
 }
@@ -1334,17 +1327,7 @@ fn store_cameras(
     range_m: f64,
     tiles: &mut [TileEntry],
 ) -> Result<CamerasEntry, StoreError> {
-    let input = |source| StoreError::Input { epoch, source };
-    if let (Some(from), Some(to)) = (from, to) {
-        reproject_images(&mut poses, from, to).map_err(|e| input(e.into()))?;
-    }
-    if !units.is_metres() {
-        move_images(&mut poses, |pts| {
-            units.all_to_metres(pts);
-            Ok::<(), std::convert::Infallible>(())
-        })
-        .unwrap_or_else(|never| match never {});
-    }
+    convert_poses(&mut poses, epoch, (from, to), units)?;
     let ni = poses.len();
     let index = index_images(&cameras, &poses, grid, boxes, range_m);
     let rel = format!("{}/cameras", epoch.dir_name());
@@ -1371,6 +1354,30 @@ fn store_cameras(
     })
 }
 
+/// An epoch's poses from its input's frame into the store's: reprojected (`from` -> `to`,
+/// where both are given), then to metres, as its points are.
+fn convert_poses(
+    poses: &mut [ImagePose],
+    epoch: Epoch,
+    (from, to): (Option<&Crs>, Option<&Crs>),
+    units: UnitScale,
+) -> Result<(), StoreError> {
+    if let (Some(from), Some(to)) = (from, to) {
+        reproject_images(poses, from, to).map_err(|e| StoreError::Input {
+            epoch,
+            source: e.into(),
+        })?;
+    }
+    if !units.is_metres() {
+        move_images(poses, |pts| {
+            units.all_to_metres(pts);
+            Ok::<(), std::convert::Infallible>(())
+        })
+        .unwrap_or_else(|never| match never {});
+    }
+    Ok(())
+}
+
 // ---------------------------------------------------------------------------------------
 // Placing points
 
@@ -1390,6 +1397,9 @@ fn stream_epoch(
 ) -> Result<(u64, u64), StoreError> {
     let total = reader.info().point_count;
     let mut schema = reader.info().schema.clone();
+    // A COLMAP model without camera files has its own track column (whose ids name no
+    // view): the sensors' tracks replace it in place.
+    let reader_has_tracks = schema.track_images;
     schema.track_images |= sensors.is_some();
     // LAS or LAZ, or a folder or glob of them (files of one cloud share their columns).
     let is_las = |f: io::Format| matches!(f, io::Format::Las | io::Format::Laz);
@@ -1421,8 +1431,8 @@ fn stream_epoch(
                 let mut buf: Chunk = back_rx.try_recv().unwrap_or_default();
                 // The sensors' tracks are not the reader's column: kept aside for reuse.
                 let spare = match sensors {
-                    Some(_) => buf.cloud.track_images.take(),
-                    None => None,
+                    Some(_) if !reader_has_tracks => buf.cloud.track_images.take(),
+                    _ => None,
                 };
                 let read = reader
                     .read_chunk(&mut buf.cloud, chunk_points)

@@ -1,7 +1,9 @@
 //! The sensor position each LiDAR return was captured from: ingest's step between reading
 //! an epoch that has a trajectory ([`crate::io::trajectory`]) and placing its points in
-//! tiles. Each return gets a one-view track, the first virtual view of its position
-//! ([`crate::io::trajectory::sensor_image_id`]), kept in the tiles' `track_images` column
+//! tiles. Each return gets a one-view track, the virtual view of its position that it lies
+//! in (the cube face whose axis is nearest the direction to it; its frustum meets the
+//! return's tile, so the tile's cameras hold it: [`crate::io::trajectory::sensor_image_id`]),
+//! kept in the tiles' `track_images` column
 //! like a COLMAP point's track sample. The comparison then treats LiDAR as it treats SfM:
 //! the free-space check walks the other epoch's sensor-to-return rays through a change's
 //! place (issue 6, item 7: "for LiDAR, sensor positions to returns"), and the facing test
@@ -17,8 +19,8 @@
 //!   mobile-mapping head) stood; a spinning scanner that also sees ahead and behind saw those
 //!   returns from a little earlier or later, so its rays are approximated.
 //!
-//! Positions and returns are compared in the store's frame (metres, the store's CRS): the
-//! caller converts the positions as it converts the points.
+//! Positions, faces and returns are compared in the store's frame (metres, the store's CRS):
+//! the caller converts the views as ingest stores them.
 
 use std::sync::Mutex;
 
@@ -26,8 +28,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::cloud::{Cloud, NO_IMAGE, TRACK_SAMPLE};
-use crate::io::trajectory::{sensor_image_id, Trajectory};
+use crate::io::trajectory::{sensor_image_id, Trajectory, VIEWS_PER_POSE};
 use crate::knn::LocalTree;
+use crate::sfm::ImagePose;
 
 /// How far outside the trajectory's times a return's time may be and still take its first
 /// or last position, seconds: an INS log that starts or stops a moment after the scanner.
@@ -73,6 +76,9 @@ pub struct Sensors {
     times_s: Vec<f64>,
     /// The trajectory's last time (by GPS time).
     end_time_s: f64,
+    /// Per kept position, its centre and the viewing axes of its faces (store frame).
+    centres: Vec<[f64; 3]>,
+    axes: Vec<[[f32; 3]; VIEWS_PER_POSE]>,
     /// Over the positions in the store's frame (nearest position).
     tree: Option<LocalTree>,
     trajectory_has_times: bool,
@@ -80,18 +86,28 @@ pub struct Sensors {
 }
 
 impl Sensors {
-    /// The matcher of `trajectory`, whose kept positions are at `centres` in the store's
-    /// frame (one per position, in order); by GPS time when the trajectory has times and
-    /// `points_have_time`.
+    /// The matcher of `trajectory`, whose virtual views are `views` in the store's frame
+    /// ([`crate::io::trajectory::trajectory_views`]'s, converted as ingest stores them); by
+    /// GPS time when the trajectory has times and `points_have_time`.
     ///
     /// # Panics
-    /// If `centres` is not one per position.
-    pub fn new(trajectory: &Trajectory, centres: &[[f64; 3]], points_have_time: bool) -> Self {
+    /// If `views` is not [`VIEWS_PER_POSE`] a position.
+    pub fn new(trajectory: &Trajectory, views: &[ImagePose], points_have_time: bool) -> Self {
         assert_eq!(
-            centres.len(),
-            trajectory.points.len(),
-            "one centre a position"
+            views.len(),
+            VIEWS_PER_POSE * trajectory.points.len(),
+            "six views a position"
         );
+        let centres: Vec<[f64; 3]> = views
+            .chunks(VIEWS_PER_POSE)
+            .map(|faces| faces[0].pose.center())
+            .collect();
+        let axes = views
+            .chunks(VIEWS_PER_POSE)
+            .map(|faces| {
+                std::array::from_fn(|f| faces[f].pose.viewing_direction().map(|v| v as f32))
+            })
+            .collect();
         let by_time = points_have_time && trajectory.has_times();
         let by = if by_time {
             MatchBy::GpsTime
@@ -109,12 +125,14 @@ impl Sensors {
         };
         let tree = (!by_time).then(|| {
             let origin = centres.first().map_or([0.0; 3], |c| c.map(f64::floor));
-            LocalTree::new(centres, origin)
+            LocalTree::new(&centres, origin)
         });
         Sensors {
             by,
             times_s,
             end_time_s: trajectory.end_time_s.unwrap_or(f64::NAN),
+            centres,
+            axes,
             tree,
             trajectory_has_times: trajectory.has_times(),
             found: Mutex::new(SensorRays {
@@ -163,7 +181,7 @@ impl Sensors {
             .map(|(i, &p)| {
                 let mut track = [NO_IMAGE; TRACK_SAMPLE];
                 if let Some(k) = self.position_of(p, times.map(|t| t[i])) {
-                    track[0] = sensor_image_id(k);
+                    track[0] = sensor_image_id(k, self.face_of(k, p));
                 }
                 track
             })
@@ -191,6 +209,22 @@ impl Sensors {
         cloud.track_images = Some(spare);
     }
 
+    /// The face of position `k` that `p` lies in: the one whose axis is nearest the
+    /// direction to it (the first of equals).
+    pub fn face_of(&self, k: usize, p: [f64; 3]) -> usize {
+        let c = self.centres[k];
+        let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+        let dot =
+            |a: &[f32; 3]| d[0] * f64::from(a[0]) + d[1] * f64::from(a[1]) + d[2] * f64::from(a[2]);
+        let mut best = 0;
+        for f in 1..VIEWS_PER_POSE {
+            if dot(&self.axes[k][f]) > dot(&self.axes[k][best]) {
+                best = f;
+            }
+        }
+        best
+    }
+
     /// What the matching found so far.
     pub fn found(&self) -> SensorRays {
         *self.found.lock().unwrap_or_else(|e| e.into_inner())
@@ -208,7 +242,7 @@ impl Sensors {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::trajectory::TrajectoryPoint;
+    use crate::io::trajectory::{trajectory_views, TrajectoryPoint};
 
     fn trajectory(times: bool) -> Trajectory {
         let points = (0..4)
@@ -227,8 +261,8 @@ mod tests {
     #[test]
     fn returns_take_the_position_of_their_time_or_the_nearest() {
         let t = trajectory(true);
-        let centres: Vec<[f64; 3]> = t.points.iter().map(|p| p.position).collect();
-        let s = Sensors::new(&t, &centres, true);
+        let views = trajectory_views(&t.points).1;
+        let s = Sensors::new(&t, &views, true);
         assert_eq!(s.matched_by(), MatchBy::GpsTime);
         // The time decides, not the place.
         let at = |time: f64| s.position_of([0.0, 0.0, 0.0], Some(time));
@@ -244,8 +278,8 @@ mod tests {
         assert_eq!(s.time_span_s(), Some([100.0, 103.5]));
         // Without GPS time in the points, or times in the file: the nearest position.
         for s in [
-            Sensors::new(&t, &centres, false),
-            Sensors::new(&trajectory(false), &centres, true),
+            Sensors::new(&t, &views, false),
+            Sensors::new(&trajectory(false), &views, true),
         ] {
             assert_eq!(s.matched_by(), MatchBy::NearestPosition);
             assert_eq!(s.position_of([14.0, 30.0, 0.0], Some(100.0)), Some(1));
@@ -255,10 +289,31 @@ mod tests {
     }
 
     #[test]
+    fn a_return_takes_the_face_it_lies_in() {
+        let t = trajectory(false);
+        let (cameras, views) = trajectory_views(&t.points);
+        let s = Sensors::new(&t, &views, false);
+        let cam = &cameras[&1];
+        for deg in (0..360).step_by(7) {
+            for dz in [-30.0, -3.0, 0.0, 4.0, 30.0] {
+                let a = f64::from(deg).to_radians();
+                let p = [20.0 + 12.0 * a.sin(), 12.0 * a.cos(), 2.0 + dz];
+                let f = s.face_of(2, p);
+                let v = &views[(sensor_image_id(2, f) - 1) as usize];
+                let c = v.pose.cam_from_world(p);
+                assert!(
+                    c[2] > 0.0 && cam.project(c).is_some_and(|px| cam.in_image(px)),
+                    "{deg}° {dz}: face {f}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn tagging_gives_one_view_tracks_and_counts_them() {
         let t = trajectory(true);
-        let centres: Vec<[f64; 3]> = t.points.iter().map(|p| p.position).collect();
-        let s = Sensors::new(&t, &centres, true);
+        let views = trajectory_views(&t.points).1;
+        let s = Sensors::new(&t, &views, true);
         let mut cloud = Cloud::default();
         for i in 0..3 {
             cloud.push_xyz([i as f64, 0.0, 0.0], i as u64);
@@ -268,9 +323,9 @@ mod tests {
         let tracks = cloud.track_images.as_ref().unwrap();
         assert_eq!(
             tracks[0],
-            [sensor_image_id(0), NO_IMAGE, NO_IMAGE, NO_IMAGE]
+            [sensor_image_id(0, 5), NO_IMAGE, NO_IMAGE, NO_IMAGE]
         );
-        assert_eq!(tracks[1][0], sensor_image_id(2));
+        assert_eq!(tracks[1][0], sensor_image_id(2, 2));
         assert_eq!(tracks[2], [NO_IMAGE; TRACK_SAMPLE]);
         let found = s.found();
         assert_eq!((found.matched, found.unmatched), (2, 1));

@@ -514,7 +514,8 @@ fn write_lidar_copy(model: &SfmModel, epoch: Epoch, dir: &Path) -> Result<(), Sy
         path: dir.to_path_buf(),
         source,
     })?;
-    let time_of = |image_id: u32| LIDAR_T0_S + f64::from(image_id - 1) * LIDAR_IMAGE_DT_S;
+    let time_of =
+        |image_id: u32| LIDAR_T0_S + f64::from(image_id.saturating_sub(1)) * LIDAR_IMAGE_DT_S;
     let (mut color, mut gps_time) = (Vec::new(), Vec::new());
     let mut cloud = crate::cloud::Cloud::default();
     for p in &model.points {
