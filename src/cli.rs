@@ -440,6 +440,11 @@ pub struct SynthArgs {
     /// (before_trajectory.csv, after_trajectory.csv), for `detect --before-trajectory ...`.
     #[arg(long)]
     pub lidar_copy: bool,
+    /// Also scan the city with a mobile LiDAR profiler on the same drives, into
+    /// OUT/lidar_scan: before.ply, after.ply (with GPS times), their trajectories with times,
+    /// and its own truth/ (`eval --truth OUT/lidar_scan`).
+    #[arg(long)]
+    pub lidar_scan: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -786,6 +791,7 @@ fn synth(a: &SynthArgs, verbose: u8) -> anyhow::Result<u8> {
         },
         area_km2: a.area_km2,
         lidar_copy: a.lidar_copy,
+        lidar_scan: a.lidar_scan,
         model_format: if a.text {
             ModelFormat::Text
         } else {

@@ -390,10 +390,10 @@ fn planted_changes_on_real_lidar_are_found() {
             planted.block.len(),
             r_vehicles
         );
-        // Measured (2026-12-18, fast registration): geometric ground: building 0.957, block
-        // 0.939, vehicles 0.84 / 0.75 / 0.89, 151 of 2504 flagged points false (in sparse
-        // canopies and clutter); the input's ground class: 0.955, 0.951, 1.0 / 0.95 / 1.0, 101
-        // of 2544.
+        // Measured (2026-12-18, fast registration on the non-ground points): geometric ground:
+        // building 0.958, block 0.939, vehicles 0.80 / 0.75 / 0.89, 145 of 2495 flagged points
+        // false (in sparse canopies and clutter); the input's ground class: 0.955, 0.954,
+        // 0.99 / 0.94 / 1.0, 103 of 2544.
         assert!(
             r_building >= 0.8,
             "demolished building recall {r_building:.3}"

@@ -3,7 +3,7 @@
 //! corrupt tile failing alone.
 //!
 //! One 2 x 2 block city (seed 5, about 0.13 km², 11 tiles of 150 m, with its LiDAR-like
-//! copy) is generated once per test binary; registration uses the `fast` optimiser (the PointNet takes about half a minute per tile).
+//! copy and its LiDAR scan) is generated once per test binary; registration uses the `fast` optimiser (the PointNet takes about half a minute per tile).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -58,6 +58,7 @@ fn city() -> &'static City {
                 "--seed",
                 "5",
                 "--lidar-copy",
+                "--lidar-scan",
             ]),
             "synth",
         );
@@ -1108,5 +1109,83 @@ fn lidar_gets_the_free_space_check_from_its_trajectory() {
         store.matches("\"matched_by\": \"gps_time\"").count(),
         2,
         "{store}"
+    );
+}
+
+/// The city scanned by a mobile LiDAR profiler (`synth --lidar-scan`, its own truth). Two
+/// defects this guards against: the ground refinement took the road under the scanner out of
+/// the ground (its neighbourhoods are lines, `compare::normals::LINEAR_RATIO`), and the
+/// registration, matching that dense ground's scan lines, moved the after scan farther from
+/// the truth than no registration at all (`compare::without_ground`).
+#[test]
+fn a_lidar_scan_keeps_its_ground_and_is_registered_closer() {
+    let c = city();
+    let dir = tempfile::tempdir().unwrap();
+    let scan = c.root.join("lidar_scan");
+    let p = |name: &str| scan.join(name).to_string_lossy().into_owned();
+    let none = dir.path().join("none.toml");
+    std::fs::write(&none, "[register]\noptimizer = \"none\"\n").unwrap();
+    let run = |tag: &str, config: &Path| {
+        let out = dir.path().join(tag);
+        let (b, a, tb, ta) = (
+            p("before.ply"),
+            p("after.ply"),
+            p("before_trajectory.csv"),
+            p("after_trajectory.csv"),
+        );
+        ok(
+            citydiff(&[
+                "--config",
+                config.to_str().unwrap(),
+                "detect",
+                "--before",
+                &b,
+                "--after",
+                &a,
+                "--before-trajectory",
+                &tb,
+                "--after-trajectory",
+                &ta,
+                "--out",
+                out.to_str().unwrap(),
+            ]),
+            tag,
+        );
+        ok(
+            citydiff(&["eval", "--truth", &p(""), "--result", out.to_str().unwrap()]),
+            "eval",
+        );
+        let eval: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        let reg = &eval["registration"]["registered"];
+        assert_eq!(reg["unknown_ids"], 0, "every return has its truth row");
+        assert_eq!(reg["missing"], 0);
+        let ground: u64 = report["tiles"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|t| t["before_counts"]["ground"].as_u64())
+            .sum();
+        let rms_m = reg["rms_m"].as_f64().unwrap();
+        eprintln!("{tag}: registration RMS {rms_m:.3} m, {ground} before ground points");
+        (rms_m, ground)
+    };
+    let truth_ground = std::fs::read_to_string(scan.join("truth/points_before.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(3) == Some("1"))
+        .count() as u64;
+    let (drift_m, _) = run("none", &none);
+    let (rms_m, ground) = run("fast", &c.config);
+    assert!(
+        ground as f64 >= 0.95 * truth_ground as f64,
+        "{ground} of {truth_ground} ground returns classified ground"
+    );
+    assert!(
+        rms_m < 0.75 * drift_m,
+        "registered RMS {rms_m:.3} m against {drift_m:.3} m unregistered"
     );
 }

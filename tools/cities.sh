@@ -12,6 +12,8 @@
 #                                         # trajectories (free-space rays matched by GPS time)
 #   INPUT=lidar-no-trajectory ...         # the same points without the trajectories (no
 #                                         # field-of-view check)
+#   INPUT=lidar-scan ...                  # each city scanned by a mobile LiDAR profiler on the
+#                                         # same drives (synth --lidar-scan), with its own truth
 #
 # With no config the runs use the fast registration (`[register] optimizer = "fast"`, as the
 # notes' tables do); a config given replaces that, so put the optimizer in it. Cities are made
@@ -41,7 +43,8 @@ INPUT=${INPUT:-colmap}
 case $INPUT in
   colmap) cities=cities; runs=runs ;;
   lidar | lidar-no-trajectory) cities=cities-lidar; runs=runs-$INPUT ;;
-  *) echo "cities.sh: INPUT must be colmap, lidar or lidar-no-trajectory, got '$INPUT'" >&2; exit 2 ;;
+  lidar-scan) cities=cities-lidar-scan; runs=runs-$INPUT ;;
+  *) echo "cities.sh: INPUT must be colmap, lidar, lidar-no-trajectory or lidar-scan, got '$INPUT'" >&2; exit 2 ;;
 esac
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -77,9 +80,14 @@ for cfg in "${configs[@]}"; do
     for seed in "${seeds[@]}"; do
       tag=${style:0:1}$seed
       city=$DIR/$cities/$tag
+      truth=$city
       if [ "$INPUT" = colmap ]; then
         [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" > /dev/null
         inputs=(--before "$city/before" --after "$city/after")
+      elif [ "$INPUT" = lidar-scan ]; then
+        [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" --lidar-scan > /dev/null
+        truth=$city/lidar_scan
+        inputs=(--before "$truth/before.ply" --after "$truth/after.ply" --before-trajectory "$truth/before_trajectory.csv" --after-trajectory "$truth/after_trajectory.csv")
       else
         [ -e "$city/synth.json" ] || "$BIN" synth --out "$city" --seed "$seed" --style "$style" --lidar-copy > /dev/null
         inputs=(--before "$city/lidar/before.ply" --after "$city/lidar/after.ply")
@@ -90,7 +98,7 @@ for cfg in "${configs[@]}"; do
       mkdir -p "$(dirname "$run")"
       "$BIN" --config "$cfg" detect "${inputs[@]}" --out "$run" \
         > "$run.detect.txt" 2>&1 || { cat "$run.detect.txt" >&2; exit 1; }
-      "$BIN" eval --truth "$city" --result "$run" > "$run.eval.txt" 2>&1 \
+      "$BIN" eval --truth "$truth" --result "$run" > "$run.eval.txt" 2>&1 \
         || { cat "$run.eval.txt" >&2; exit 1; }
       e=$run.eval.txt
       # One field per assignment, so that a missing one stops the script (set -e).

@@ -941,6 +941,21 @@ fn non_ground(
     }
 }
 
+/// The points of `cloud` that ground removal keeps (positions and ids only; all of them when
+/// it is off): what registration matches for a cloud without track lengths (LiDAR), whose
+/// dense ground, a plane sampled in the scanner's pattern (lines across the road), gives the
+/// Chamfer loss nothing to align in x and y but that pattern, and outweighs the facades that
+/// do.
+pub fn without_ground(cloud: &Cloud, cfg: &CompareConfig) -> Cloud {
+    let origin = local_origin(cloud).unwrap_or([0.0; 3]);
+    let ng = non_ground(cloud, cfg, origin, None);
+    let mut out = Cloud::default();
+    for (&i, &p) in ng.kept.iter().zip(&ng.kept_xyz) {
+        out.push_xyz(p, cloud.point_id[i]);
+    }
+    out
+}
+
 /// Per point of `xyz`, how many points of `tree` (over `xyz`, itself included) lie within
 /// `radius_m`: the local density that stands in for track lengths.
 fn density_counts(xyz: &[[f64; 3]], tree: &LocalTree, radius_m: f64) -> Vec<u32> {

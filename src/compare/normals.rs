@@ -22,8 +22,16 @@ use rayon::prelude::*;
 
 use super::knn::LocalTree;
 
-/// Ratio of the middle to the largest eigenvalue below which a neighbourhood counts as a line.
-pub const LINEAR_RATIO: f64 = 1e-3;
+/// Ratio of the middle to the largest eigenvalue below which a neighbourhood counts as a line
+/// (its second axis under 14% of its first). A mobile LiDAR profiler samples the road in lines
+/// across it, 4 cm apart under the scanner and a metre or more between profiles, so the k
+/// nearest neighbours of a return near the vehicle lie on one line, with the range noise as
+/// their only second axis (a ratio of about 0.007 at 1 cm of noise): taken for a plane, its
+/// normal is the scan plane's, level, and the ground refinement took half the road out of the
+/// ground (99,655 of 190,154 ground returns kept on the scanned synthetic city business 1,
+/// against 188,384 at this ratio; 1e-3 before). On the 24 SfM cities (seeds 1-12) the mean
+/// mIoU is 0.8728 against 0.8730 at 1e-3, the same cities meeting the targets.
+pub const LINEAR_RATIO: f64 = 0.02;
 
 /// Normals of `points`, each from its `k` nearest neighbours in `tree` (a tree over the same
 /// `points`), degenerate above the surface variation `max_variation` (1/3 or more: never).
@@ -333,7 +341,9 @@ mod tests {
                 );
             }
             let got = plane_normal(&pts);
-            if flat == 0.0 || flat == 1e-3 {
+            // A plane has a normal unless its points happen to lie along a line (twelve
+            // random points of a 10 x 3 patch, now and then).
+            if (flat == 0.0 || flat == 1e-3) && want[1] >= 1.01 * LINEAR_RATIO * want[2] {
                 let n = got.expect("a plane has a normal");
                 let axis = rot * nalgebra::Vector3::z();
                 let dot = (n[0] * axis[0] + n[1] * axis[1] + n[2] * axis[2]).abs();

@@ -799,6 +799,15 @@ fn register_one(store: &Store, id: TileId, cfg: &Config) -> RegisterRecord {
             rec.message = Some("only one epoch has points here".into());
         }
         Ok(Some((before, after))) => {
+            let lidar = before.track_len.is_none() && after.track_len.is_none();
+            let (before, after) = if lidar && cfg.compare.remove_ground {
+                (
+                    crate::compare::without_ground(&before, &cfg.compare),
+                    crate::compare::without_ground(&after, &cfg.compare),
+                )
+            } else {
+                (before, after)
+            };
             match register_tile(&before, &after, &tile_spec(store, id), &cfg.register) {
                 Ok(mut w) => {
                     w.elapsed_s = 0.0;

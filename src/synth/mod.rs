@@ -44,6 +44,7 @@
 
 pub mod drift;
 pub(crate) mod grid;
+pub mod lidar;
 pub(crate) mod masks;
 pub(crate) mod observe;
 pub(crate) mod rng;
@@ -149,6 +150,10 @@ pub struct SynthParams {
     /// [`write_lidar_copy`]). Not written in `synth.json` when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub lidar_copy: bool,
+    /// Also scan the city with a mobile LiDAR on the same drives, with its own truth
+    /// ([`lidar`], in [`lidar::SCAN_DIR`]). Not written in `synth.json` when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub lidar_scan: bool,
 }
 
 impl Default for SynthParams {
@@ -173,6 +178,7 @@ impl Default for SynthParams {
             origin_m: [370_000.0, 143_000.0, 15.0],
             grid_bearing_deg: 23.0,
             lidar_copy: false,
+            lidar_scan: false,
         }
     }
 }
@@ -442,6 +448,11 @@ pub fn generate(
         )?;
     }
 
+    if params.lidar_scan {
+        write_lidar_scan(
+            &scene, &grids, &travs, &world, &drift, params, out, progress,
+        )?;
+    }
     let pairs = write_masks(&scene, &travs, &cameras, params, &dirs, progress)?;
     write_objects(&scene, &world, &dirs.truth.join("objects.json"))?;
     write::write_json(&dirs.truth.join("drift.json"), &drift)?;
@@ -549,6 +560,83 @@ fn write_lidar_copy(model: &SfmModel, epoch: Epoch, dir: &Path) -> Result<(), Sy
     write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)
 }
 
+/// Scans both epochs ([`lidar::scan`]) and writes the scans, their trajectories and their
+/// truth into `out/`[`lidar::SCAN_DIR`].
+#[allow(clippy::too_many_arguments)]
+fn write_lidar_scan(
+    scene: &Scene,
+    grids: &[Grid; 2],
+    travs: &[Traversal; 2],
+    world: &WorldFrame,
+    drift: &DriftField,
+    params: &SynthParams,
+    out: &Path,
+    progress: &mut dyn FnMut(&str),
+) -> Result<(), SynthError> {
+    let dir = out.join(lidar::SCAN_DIR);
+    let truth = dir.join("truth");
+    std::fs::create_dir_all(&truth).map_err(|source| SynthError::CreateDir {
+        path: truth.clone(),
+        source,
+    })?;
+    let mut scans: Vec<lidar::Scan> = Epoch::BOTH
+        .iter()
+        .map(|e| {
+            lidar::scan(
+                scene,
+                &grids[e.index()],
+                &travs[e.index()],
+                world,
+                drift,
+                params.seed,
+            )
+        })
+        .collect();
+    let cameras = rig_cameras();
+    let crs = crate::crs::Crs::parse(CRS).map_err(|e| SynthError::InvalidParams {
+        field: "crs",
+        msg: e.to_string(),
+    })?;
+    let comments: Vec<String> = crate::io::ply::crs_comment(&crs).into_iter().collect();
+    for epoch in Epoch::BOTH {
+        let other = 1 - epoch.index();
+        let scan = &mut scans[epoch.index()];
+        observe::mark_other_seen(
+            &mut scan.rows,
+            scene,
+            world,
+            &travs[other],
+            &grids[other],
+            &cameras,
+        );
+        let props = crate::io::ply::default_properties(&scan.cloud.schema());
+        crate::io::ply::write_ply(
+            &dir.join(format!("{}.ply", epoch.name())),
+            &scan.cloud,
+            &props,
+            &comments,
+        )?;
+        let mut text = String::from("time,x,y,z\n");
+        for (t, c) in &scan.trajectory {
+            text.push_str(&format!("{t},{},{},{}\n", c[0], c[1], c[2]));
+        }
+        write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)?;
+        write::write_truth_csv(
+            &truth.join(format!("points_{}.csv", epoch.name())),
+            &scan.rows,
+        )?;
+        progress(&format!(
+            "{} LiDAR scan: {} returns, {} profiles",
+            epoch.name(),
+            scan.cloud.len(),
+            scan.trajectory.len()
+        ));
+    }
+    write_objects(scene, world, &truth.join("objects.json"))?;
+    write::write_json(&truth.join("drift.json"), drift)?;
+    Ok(())
+}
+
 /// The output folders, created, with stale generated files removed.
 struct OutDirs {
     model: [PathBuf; 2],
@@ -653,17 +741,8 @@ impl Assembler {
                         point3d_id: Some(id),
                     });
                 }
-                let obj = &scene.objects[r.object as usize];
-                self.rows.push(TruthRow {
-                    point3d_id: id,
-                    object_id: obj.id,
-                    kind: obj.kind.name(),
-                    ground: obj.kind == ObjectKind::Ground,
-                    changed: obj.changed(),
-                    true_xyz: r.xyz_true,
-                    object_index: r.object,
-                    other_seen: true,
-                });
+                self.rows
+                    .push(TruthRow::of(id, scene, r.object, r.xyz_true));
                 self.points.push(Point3D {
                     id,
                     xyz: r.xyz_stored,

@@ -28,6 +28,29 @@ pub(crate) struct TruthRow {
     pub other_seen: bool,
 }
 
+impl TruthRow {
+    /// The row of point `id` on object `object_index` of `scene`, at `true_xyz` (world);
+    /// observed by the other drive until [`super::observe`] says otherwise.
+    pub(crate) fn of(
+        id: u64,
+        scene: &super::scene::Scene,
+        object_index: u32,
+        true_xyz: [f64; 3],
+    ) -> Self {
+        let obj = &scene.objects[object_index as usize];
+        TruthRow {
+            point3d_id: id,
+            object_id: obj.id,
+            kind: obj.kind.name(),
+            ground: obj.kind == super::scene::ObjectKind::Ground,
+            changed: obj.changed(),
+            true_xyz,
+            object_index,
+            other_seen: true,
+        }
+    }
+}
+
 /// Header of the truth CSV files.
 pub(crate) const TRUTH_HEADER: &str =
     "point3d_id,object_id,kind,ground,changed,true_x,true_y,true_z,other_seen";
