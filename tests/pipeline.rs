@@ -1038,6 +1038,52 @@ fn the_debug_export_of_a_tile_matches_its_result() {
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected IX_IY"));
 }
 
+/// `detect` with `config` on the LiDAR-like input in `inputs` (`before.ply`, `after.ply`
+/// and, with `trajectories`, their `*_trajectory.csv`, as `synth --lidar-copy` and
+/// `--lidar-scan` write them) into `out`, then `eval` against `truth`; its `eval.json` and
+/// `report.json`.
+fn detect_lidar(
+    inputs: &Path,
+    config: &Path,
+    out: &Path,
+    trajectories: bool,
+    truth: &Path,
+) -> (serde_json::Value, String) {
+    let p = |name: &str| inputs.join(name).to_string_lossy().into_owned();
+    let (before, after) = (p("before.ply"), p("after.ply"));
+    let (tb, ta) = (p("before_trajectory.csv"), p("after_trajectory.csv"));
+    let mut args = vec![
+        "--config",
+        config.to_str().unwrap(),
+        "detect",
+        "--before",
+        &before,
+        "--after",
+        &after,
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    if trajectories {
+        args.extend(["--before-trajectory", &tb, "--after-trajectory", &ta]);
+    }
+    ok(citydiff(&args), "detect");
+    ok(
+        citydiff(&[
+            "eval",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--result",
+            out.to_str().unwrap(),
+        ]),
+        "eval",
+    );
+    let eval = serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
+    (
+        eval,
+        std::fs::read_to_string(out.join("report.json")).unwrap(),
+    )
+}
+
 /// The city's LiDAR-like copy (points without tracks, with GPS times, and the drives'
 /// trajectories, from `synth --lidar-copy`): the trajectories' views give the field-of-view
 /// check, and their rays to the returns, matched by GPS time, the free-space check
@@ -1046,8 +1092,6 @@ fn the_debug_export_of_a_tile_matches_its_result() {
 fn lidar_gets_the_free_space_check_from_its_trajectory() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
-    let lidar = c.root.join("lidar");
-    let p = |name: &str| lidar.join(name).to_string_lossy().into_owned();
     let fov_only = dir.path().join("fov_only.toml");
     std::fs::write(
         &fov_only,
@@ -1056,31 +1100,8 @@ fn lidar_gets_the_free_space_check_from_its_trajectory() {
     .unwrap();
     let run = |tag: &str, config: &Path, trajectories: bool| {
         let out = dir.path().join(tag);
-        let (before, after) = (p("before.ply"), p("after.ply"));
-        let mut args = vec![
-            "--config",
-            config.to_str().unwrap(),
-            "detect",
-            "--before",
-            &before,
-            "--after",
-            &after,
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        let (tb, ta) = (p("before_trajectory.csv"), p("after_trajectory.csv"));
-        if trajectories {
-            args.extend(["--before-trajectory", &tb, "--after-trajectory", &ta]);
-        }
-        ok(citydiff(&args), tag);
-        let truth = c.root.to_string_lossy().into_owned();
-        ok(
-            citydiff(&["eval", "--truth", &truth, "--result", out.to_str().unwrap()]),
-            "eval",
-        );
-        let eval: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
-        let report = std::fs::read_to_string(out.join("report.json")).unwrap();
+        let (eval, report) =
+            detect_lidar(&c.root.join("lidar"), config, &out, trajectories, &c.root);
         let miou = eval["points"]["miou"]
             .as_f64()
             .unwrap_or_else(|| panic!("no mIoU in {}", out.join("eval.json").display()));
@@ -1122,43 +1143,11 @@ fn a_lidar_scan_keeps_its_ground_and_is_registered_closer() {
     let c = city();
     let dir = tempfile::tempdir().unwrap();
     let scan = c.root.join("lidar_scan");
-    let p = |name: &str| scan.join(name).to_string_lossy().into_owned();
     let none = dir.path().join("none.toml");
     std::fs::write(&none, "[register]\noptimizer = \"none\"\n").unwrap();
     let run = |tag: &str, config: &Path| {
-        let out = dir.path().join(tag);
-        let (b, a, tb, ta) = (
-            p("before.ply"),
-            p("after.ply"),
-            p("before_trajectory.csv"),
-            p("after_trajectory.csv"),
-        );
-        ok(
-            citydiff(&[
-                "--config",
-                config.to_str().unwrap(),
-                "detect",
-                "--before",
-                &b,
-                "--after",
-                &a,
-                "--before-trajectory",
-                &tb,
-                "--after-trajectory",
-                &ta,
-                "--out",
-                out.to_str().unwrap(),
-            ]),
-            tag,
-        );
-        ok(
-            citydiff(&["eval", "--truth", &p(""), "--result", out.to_str().unwrap()]),
-            "eval",
-        );
-        let eval: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
-        let report: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        let (eval, report) = detect_lidar(&scan, config, &dir.path().join(tag), true, &scan);
+        let report: serde_json::Value = serde_json::from_str(&report).unwrap();
         let reg = &eval["registration"]["registered"];
         assert_eq!(reg["unknown_ids"], 0, "every return has its truth row");
         assert_eq!(reg["missing"], 0);

@@ -50,7 +50,8 @@ const IMAGE_PX: u64 = 1000;
 /// Least distance between two kept positions, in the file's units.
 pub const MIN_SPACING: f64 = 1.0;
 /// Most positions kept (a 1,000 km route at the spacing): a bound on the views' memory,
-/// 64 bytes a view while ingest indexes them (under 400 MB).
+/// 64 bytes a view, held by ingest from before the points are read until the epoch's cameras
+/// are indexed (under 400 MB), and the sensor matcher's 100 bytes a position.
 pub const MAX_POSITIONS: usize = 1_000_000;
 
 /// One kept position of a trajectory.

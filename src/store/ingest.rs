@@ -646,24 +646,39 @@ fn read_trajectories(
     Ok(out)
 }
 
-/// Per epoch with a trajectory, the matcher of its returns to the trajectory's positions,
-/// converted into the store's frame as its points are (reprojected, then to metres).
-fn sensors_of(
-    trajectories: &[Option<Trajectory>; 2],
+/// An epoch's cameras and poses, in the store's frame.
+type Views = (BTreeMap<u32, Camera>, Vec<ImagePose>);
+/// Per epoch, its trajectory's views and its sensor matcher ([`trajectory_views`]).
+type TrajectoryViews = ([Option<Views>; 2], [Option<Sensors>; 2]);
+
+/// Per epoch with a trajectory, its virtual views converted into the store's frame as its
+/// points are (reprojected, then to metres), and, with `sensors`, the matcher of its returns
+/// to the views' positions. The views are held until the epoch's cameras are stored (at most
+/// [`io::trajectory::MAX_POSITIONS`] positions).
+fn trajectory_views(
+    trajectories: [Option<Trajectory>; 2],
     readers: &[(PathBuf, Box<dyn PointReader>); 2],
     (reprojected, crs): (&[Option<Crs>; 2], Option<&Crs>),
     units: UnitScale,
-) -> Result<[Option<Sensors>; 2], StoreError> {
-    let mut out = [None, None];
-    for (k, epoch) in Epoch::ALL.into_iter().enumerate() {
-        let Some(t) = &trajectories[k] else { continue };
-        // The views as the store will hold them (store_cameras converts its own copy).
-        let (_, mut poses) = io::trajectory::trajectory_views(&t.points);
-        convert_poses(&mut poses, epoch, (reprojected[k].as_ref(), crs), units)?;
-        let points_have_time = readers[k].1.info().schema.gps_time;
-        out[k] = Some(Sensors::new(t, &poses, points_have_time));
+    sensors: bool,
+) -> Result<TrajectoryViews, StoreError> {
+    let (mut views, mut matchers) = ([None, None], [None, None]);
+    for (k, t) in trajectories.into_iter().enumerate() {
+        let Some(t) = t else { continue };
+        let (cameras, mut poses) = io::trajectory::trajectory_views(&t.points);
+        convert_poses(
+            &mut poses,
+            Epoch::ALL[k],
+            (reprojected[k].as_ref(), crs),
+            units,
+        )?;
+        if sensors {
+            let points_have_time = readers[k].1.info().schema.gps_time;
+            matchers[k] = Some(Sensors::new(&t, &poses, points_have_time));
+        }
+        views[k] = Some((cameras, poses));
     }
-    Ok(out)
+    Ok((views, matchers))
 }
 
 /// After an epoch's `count` returns were matched to its trajectory: an error where matching
@@ -887,25 +902,29 @@ fn build(
         crs,
         reprojected,
         mut notes,
-        mut trajectories,
+        trajectories,
     } = inputs;
     let crs = crs.as_ref();
     let units = UnitScale::of_crs(crs);
     // Each return's sensor position, for an epoch with a trajectory, where the comparison
     // reads tracks: the chunks then carry tracks too.
-    let sensors: [Option<Sensors>; 2] = match opts.keep_tracks {
-        true => sensors_of(&trajectories, &readers, (&reprojected, crs), units)?,
-        false => [None, None],
-    };
-    let schema_of = |k: usize| {
+    let (mut traj_views, sensors) = trajectory_views(
+        trajectories,
+        &readers,
+        (&reprojected, crs),
+        units,
+        opts.keep_tracks,
+    )?;
+    let schemas: [Schema; 2] = std::array::from_fn(|k| {
         let mut schema = readers[k].1.info().schema.clone();
         schema.track_images |= sensors[k].is_some();
         schema
-    };
+    });
     let threads = rayon::current_num_threads().max(1) as u64;
     let budget = opts.memory_budget_bytes;
-    let bpp = (0..readers.len())
-        .map(|k| chunk_bytes_per_point(&schema_of(k)))
+    let bpp = schemas
+        .iter()
+        .map(chunk_bytes_per_point)
         .max()
         .unwrap_or(64);
     let chunk_points = (budget / 8 / CHUNKS_IN_FLIGHT / bpp)
@@ -937,7 +956,6 @@ fn build(
     let mut repeated = [0u64; 2];
     let mut withheld = [0u64; 2];
     let epochs_in = readers.len();
-    let schemas = [schema_of(0), schema_of(1)];
     for (k, (source, reader)) in readers.into_iter().enumerate() {
         let epoch = Epoch::ALL[k];
         let mut info = reader.info().clone();
@@ -947,13 +965,12 @@ fn build(
             reader,
             epoch,
             (grid, units),
-            sensors[k].as_ref(),
+            (&info.schema, sensors[k].as_ref()),
             &mut stagers,
             chunk_points,
             progress,
         )?;
-        if let Some(s) = &sensors[k] {
-            let path = opts.trajectories[k].as_deref().unwrap_or(Path::new(""));
+        if let (Some(s), Some(path)) = (&sensors[k], &opts.trajectories[k]) {
             check_sensor_rays(s, epoch, path, &source, count, &mut notes)?;
         }
         keep_tracks[k] = keep;
@@ -1103,14 +1120,12 @@ fn build(
             &boxes
         };
         // The epoch's cameras: a trajectory's views, or a COLMAP model's images.
-        let views = match trajectories[k].take() {
-            Some(t) => {
-                let (cameras, poses) = io::trajectory::trajectory_views(&t.points);
-                Some((cameras, poses, opts.trajectories[k].clone()))
-            }
+        let views = match traj_views[k].take() {
+            Some((cameras, poses)) => Some((cameras, poses, opts.trajectories[k].clone())),
             None if is_model && has_poses => {
-                let (cameras, poses) = io::colmap::read_cameras_and_poses(&info.path)
+                let (cameras, mut poses) = io::colmap::read_cameras_and_poses(&info.path)
                     .map_err(|source| StoreError::Input { epoch, source })?;
+                convert_poses(&mut poses, epoch, (reprojected[k].as_ref(), crs), units)?;
                 Some((cameras, poses, None))
             }
             None => None,
@@ -1121,8 +1136,7 @@ fn build(
                     tmp,
                     epoch,
                     v,
-                    (reprojected[k].as_ref(), crs),
-                    (grid, units),
+                    grid,
                     epoch_boxes,
                     opts.camera_range_m,
                     &mut tiles,
@@ -1311,8 +1325,8 @@ pub(crate) fn crs_text(c: &Crs) -> String {
     }
 }
 
-/// Reprojects the cameras and poses of an epoch (a COLMAP input's, or a trajectory's
-/// virtual views with the trajectory's path) like its points, and writes for each of `tiles`
+/// Writes the cameras and poses of an epoch (a COLMAP input's, or a trajectory's virtual
+/// views with the trajectory's path), in the store's frame ([`convert_poses`]), for each of `tiles`
 /// the images that may see it (`boxes`: each tile's box, see [`super::cameras`]) into the
 /// store, recording each file in its tile entry. Holds the compact poses of the epoch (64
 /// bytes an image) and four bytes per (image, tile) pair.
@@ -1320,14 +1334,12 @@ pub(crate) fn crs_text(c: &Crs) -> String {
 fn store_cameras(
     tmp: &Path,
     epoch: Epoch,
-    (cameras, mut poses, trajectory): (BTreeMap<u32, Camera>, Vec<ImagePose>, Option<PathBuf>),
-    (from, to): (Option<&Crs>, Option<&Crs>),
-    (grid, units): (&Grid, UnitScale),
+    (cameras, poses, trajectory): (BTreeMap<u32, Camera>, Vec<ImagePose>, Option<PathBuf>),
+    grid: &Grid,
     boxes: &BTreeMap<TileId, Aabb>,
     range_m: f64,
     tiles: &mut [TileEntry],
 ) -> Result<CamerasEntry, StoreError> {
-    convert_poses(&mut poses, epoch, (from, to), units)?;
     let ni = poses.len();
     let index = index_images(&cameras, &poses, grid, boxes, range_m);
     let rel = format!("{}/cameras", epoch.dir_name());
@@ -1384,23 +1396,21 @@ fn convert_poses(
 /// Reads one epoch on a reader thread and stages its points with one placer per stager
 /// (this thread runs the first); returns the count. Every placer sees every chunk and stages
 /// the copies that go to its own tiles ([`part_of`]), so each tile gets its records in input
-/// order from one thread. Positions are converted to metres (`units`) before they are placed.
-#[allow(clippy::too_many_arguments)]
+/// order from one thread. Positions are converted to metres (`units`) before they are placed,
+/// and, with `sensors`, given their tracks; `schema` is the chunks' columns then.
 fn stream_epoch(
     reader: Box<dyn PointReader>,
     epoch: Epoch,
     (grid, units): (&Grid, UnitScale),
-    sensors: Option<&Sensors>,
+    (schema, sensors): (&Schema, Option<&Sensors>),
     stagers: &mut [Stager],
     chunk_points: usize,
     progress: &(dyn Fn(&IngestProgress) + Sync),
 ) -> Result<(u64, u64), StoreError> {
     let total = reader.info().point_count;
-    let mut schema = reader.info().schema.clone();
     // A COLMAP model without camera files has its own track column (whose ids name no
     // view): the sensors' tracks replace it in place.
-    let reader_has_tracks = schema.track_images;
-    schema.track_images |= sensors.is_some();
+    let reader_has_tracks = reader.info().schema.track_images;
     // LAS or LAZ, or a folder or glob of them (files of one cloud share their columns).
     let is_las = |f: io::Format| matches!(f, io::Format::Las | io::Format::Laz);
     let las_flags = match reader.info().format {
@@ -1422,7 +1432,7 @@ fn stream_epoch(
         // Chunks come back for reuse from whichever placer lets go of them last (so their
         // buffers, several MiB each, are not freed and faulted in again for every chunk).
         let (back_tx, back_rx) = crossbeam::channel::bounded::<Chunk>(2 * parts + 2);
-        let (schema_r, path_r) = (&schema, &path);
+        let (schema_r, path_r) = (schema, &path);
         s.spawn(move || {
             let mut reader = reader;
             let mut first_index = 0u64;

@@ -25,6 +25,7 @@ use super::rng::{Purpose, SynthRng};
 use super::scene::{Epoch, ObjectKind, Scene, WorldFrame};
 use super::traverse::{normalize, Traversal};
 use super::write::TruthRow;
+use super::SynthError;
 use crate::cloud::Cloud;
 
 /// The scan's folder inside the synth output.
@@ -51,6 +52,32 @@ pub(crate) struct Scan {
     pub rows: Vec<TruthRow>,
     /// Per profile: its GPS time and the scanner's stored position.
     pub trajectory: Vec<(f64, [f64; 3])>,
+}
+
+/// Writes one epoch as a LiDAR-like input into `dir`: `EPOCH.ply` (every column of `cloud`,
+/// with the city's CRS) and `EPOCH_trajectory.csv` (`time,x,y,z`, one line per position of
+/// `trajectory`, GPS time and stored position).
+pub(crate) fn write_input(
+    dir: &std::path::Path,
+    epoch: Epoch,
+    cloud: &Cloud,
+    trajectory: impl IntoIterator<Item = (f64, [f64; 3])>,
+) -> Result<(), SynthError> {
+    std::fs::create_dir_all(dir).map_err(|source| SynthError::CreateDir {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    crate::io::ply::write_ply(
+        &dir.join(format!("{}.ply", epoch.name())),
+        cloud,
+        &crate::io::ply::default_properties(&cloud.schema()),
+        &[format!("crs {}", super::CRS)],
+    )?;
+    let mut text = String::from("time,x,y,z\n");
+    for (t, c) in trajectory {
+        text.push_str(&format!("{t},{},{},{}\n", c[0], c[1], c[2]));
+    }
+    super::write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)
 }
 
 /// The ground rectangles of the epoch's ground objects, by cell.

@@ -521,10 +521,6 @@ const LIDAR_IMAGE_DT_S: f64 = 0.05;
 /// seen from (`store::sensors`). The points are SfM's, not a scanner's: sparser and noisier
 /// than LiDAR, on the surfaces the cameras saw.
 fn write_lidar_copy(model: &SfmModel, epoch: Epoch, dir: &Path) -> Result<(), SynthError> {
-    std::fs::create_dir_all(dir).map_err(|source| SynthError::CreateDir {
-        path: dir.to_path_buf(),
-        source,
-    })?;
     let time_of =
         |image_id: u32| LIDAR_T0_S + f64::from(image_id.saturating_sub(1)) * LIDAR_IMAGE_DT_S;
     let (mut color, mut gps_time) = (Vec::new(), Vec::new());
@@ -539,25 +535,12 @@ fn write_lidar_copy(model: &SfmModel, epoch: Epoch, dir: &Path) -> Result<(), Sy
     }
     cloud.color = Some(color);
     cloud.gps_time = Some(gps_time);
-    let crs = crate::crs::Crs::parse(CRS).map_err(|e| SynthError::InvalidParams {
-        field: "crs",
-        msg: e.to_string(),
-    })?;
-    let props = crate::io::ply::default_properties(&cloud.schema());
-    let comments: Vec<String> = crate::io::ply::crs_comment(&crs).into_iter().collect();
-    crate::io::ply::write_ply(
-        &dir.join(format!("{}.ply", epoch.name())),
-        &cloud,
-        &props,
-        &comments,
-    )?;
     // No heading: a trajectory's views see all around whatever it is.
-    let mut text = String::from("time,x,y,z\n");
-    for im in model.images.values() {
-        let c = im.pose.center();
-        text.push_str(&format!("{},{},{},{}\n", time_of(im.id), c[0], c[1], c[2]));
-    }
-    write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)
+    let trajectory = model
+        .images
+        .values()
+        .map(|im| (time_of(im.id), im.pose.center()));
+    lidar::write_input(dir, epoch, &cloud, trajectory)
 }
 
 /// Scans both epochs ([`lidar::scan`]) and writes the scans, their trajectories and their
@@ -593,11 +576,6 @@ fn write_lidar_scan(
         })
         .collect();
     let cameras = rig_cameras();
-    let crs = crate::crs::Crs::parse(CRS).map_err(|e| SynthError::InvalidParams {
-        field: "crs",
-        msg: e.to_string(),
-    })?;
-    let comments: Vec<String> = crate::io::ply::crs_comment(&crs).into_iter().collect();
     for epoch in Epoch::BOTH {
         let other = 1 - epoch.index();
         let scan = &mut scans[epoch.index()];
@@ -609,18 +587,7 @@ fn write_lidar_scan(
             &grids[other],
             &cameras,
         );
-        let props = crate::io::ply::default_properties(&scan.cloud.schema());
-        crate::io::ply::write_ply(
-            &dir.join(format!("{}.ply", epoch.name())),
-            &scan.cloud,
-            &props,
-            &comments,
-        )?;
-        let mut text = String::from("time,x,y,z\n");
-        for (t, c) in &scan.trajectory {
-            text.push_str(&format!("{t},{},{},{}\n", c[0], c[1], c[2]));
-        }
-        write::write_text(&dir.join(format!("{}_trajectory.csv", epoch.name())), &text)?;
+        lidar::write_input(&dir, epoch, &scan.cloud, scan.trajectory.iter().copied())?;
         write::write_truth_csv(
             &truth.join(format!("points_{}.csv", epoch.name())),
             &scan.rows,
