@@ -206,7 +206,17 @@ pub fn seen_by(
             let out = outward
                 .map(|o| o[i])
                 .filter(|o| *o != [0.0; 3] && test.max_facing_deg < 180.0);
-            // Whether camera `c` sees the point, and whether it also stands in front.
+            let cos_to = |d: [f64; 3], n: [f32; 3]| {
+                let len = length(d);
+                let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
+                (len > 0.0).then(|| dot / len)
+            };
+            // Whether camera `c` stands in front of the point's surface (true where there is
+            // no facing test for it).
+            let faces = |c: usize| {
+                out.is_none_or(|o| cos_to(sub(centres[c], p), o).is_some_and(|c| c >= cos_facing))
+            };
+            // Whether camera `c` sees the point, whichever side of its surface it stands on.
             let sees = |c: usize| {
                 let v = &views[c];
                 let d = sub(centres[c], p);
@@ -216,7 +226,7 @@ pub fn seen_by(
                 let a = axes[c];
                 let along = d[0] * a[0] + d[1] * a[1] + d[2] * a[2];
                 if along > BEHIND_M {
-                    return (false, false);
+                    return false;
                 }
                 // Nor is a point farther off the axis than any ray of the image (the bound
                 // has room for the rounding of this lateral distance): most cameras in range
@@ -225,29 +235,29 @@ pub fn seen_by(
                     let lateral_sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - along * along;
                     lateral_sq > t_sq * along * along
                 }) {
-                    return (false, false);
+                    return false;
                 }
-                let cos_to = |n: [f32; 3]| {
-                    let len = length(d);
-                    let dot = d[0] * n[0] as f64 + d[1] * n[1] as f64 + d[2] * n[2] as f64;
-                    (len > 0.0).then(|| dot / len)
-                };
-                let grazing_ok =
-                    !incidence || n.is_none_or(|n| cos_to(n).is_some_and(|c| c.abs() >= cos_min));
-                let seen = grazing_ok
+                let grazing_ok = !incidence
+                    || n.is_none_or(|n| cos_to(d, n).is_some_and(|c| c.abs() >= cos_min));
+                grazing_ok
                     && v.camera
                         .project(poses[c].cam_from_world(p))
                         .is_some_and(|px| v.camera.in_image(px))
-                    && occlusion.is_none_or(|o| !o.grid.blocked(centres[c], p, far_test));
-                let front = seen && out.is_none_or(|o| cos_to(o).is_some_and(|c| c >= cos_facing));
-                (seen, front)
+                    && occlusion.is_none_or(|o| !o.grid.blocked(centres[c], p, far_test))
             };
             // Counts of cameras that see it, and that see it from the front; true once both
             // are enough.
             let add = |count: &mut (usize, usize), c: usize| {
-                let (s, f) = sees(c);
+                let f = faces(c);
+                // A camera behind the surface adds to the first count only: once that has
+                // enough, it is not projected, nor its line of sight walked (a facade's
+                // candidates that the cameras across the street see all have enough there).
+                if count.0 >= need && !f {
+                    return false;
+                }
+                let s = sees(c);
                 count.0 += usize::from(s);
-                count.1 += usize::from(f);
+                count.1 += usize::from(s && f);
                 count.0 >= need && count.1 >= need
             };
             // The nearest cameras first (they see most points); then every camera in range,
@@ -290,11 +300,13 @@ type VoxelSet = HashSet<[i64; 3], BuildHasherDefault<VoxelHasher>>;
 /// crosses a coarse cell holding a candidate voxel is walked voxel by voxel.
 const COARSE_FACTOR: i64 = 4;
 
-/// The candidate voxels of [`free_space_hits`]: each voxel's slot, and the coarse cells
-/// (`COARSE_FACTOR` voxels a side, on the same grid) that hold them.
+/// The candidate voxels of [`free_space_hits`]: each voxel's slot, the same voxels as a set
+/// (a bit test before the slot's lookup: most voxels a ray crosses hold no candidate), and
+/// the coarse cells (`COARSE_FACTOR` voxels a side, on the same grid) that hold them.
 struct Targets {
     voxel_m: f64,
     slots: VoxelMap,
+    voxels: VoxelBits,
     coarse: VoxelBits,
 }
 
@@ -354,6 +366,7 @@ pub fn free_space_hits(
     let targets = Targets {
         voxel_m: v,
         coarse: VoxelBits::new(map.keys().map(|k| k.map(|c| c.div_euclid(COARSE_FACTOR)))),
+        voxels: VoxelBits::new(map.keys().copied()),
         slots: map,
     };
     // Bounding box of the candidate voxels: rays are clipped to it before walking.
@@ -502,8 +515,10 @@ fn walk_ray(
         return;
     }
     walk_voxels(from, dir, t0, t1, v, |cell| {
-        if let Some(&slot) = targets.slots.get(&cell) {
-            acc[slot] = acc[slot].saturating_add(1);
+        if targets.voxels.contains(&cell) {
+            if let Some(&slot) = targets.slots.get(&cell) {
+                acc[slot] = acc[slot].saturating_add(1);
+            }
         }
         false
     });
