@@ -1319,7 +1319,7 @@ fn ingest_and_detect_take_the_columns_of_headerless_text_and_the_tiling() {
 
 /// A trajectory gives each return its sensor (`store::sensors`): by GPS time where both have
 /// times, else the nearest position; ingest says which and how many, refuses times in
-/// another base, and warns about returns outside the trajectory's times.
+/// another base, and warns about returns outside the trajectory's times or without one.
 #[test]
 fn a_trajectory_gives_each_return_its_sensor() {
     let dir = tempfile::tempdir().unwrap();
@@ -1382,6 +1382,27 @@ fn a_trajectory_gives_each_return_its_sensor() {
     assert!(
         out.contains("rays to 406 returns matched by GPS time (494 without a sensor)")
             && out.contains("494 of the 900 returns of the before epoch"),
+        "{out}"
+    );
+    // Returns without a finite GPS time (a PLY, LAS or PCD file carries them as they are)
+    // have no sensor either, and are counted apart: every 100th here.
+    let mut ply = String::from(
+        "ply\nformat ascii 1.0\nelement vertex 900\nproperty double x\nproperty double y\n\
+         property double z\nproperty double gps_time\nend_header\n",
+    );
+    let timed = std::fs::read_to_string(d("timed.xyz")).unwrap();
+    for (i, line) in timed.lines().skip(1).enumerate() {
+        let f: Vec<&str> = line.split(' ').collect();
+        let t = if i % 100 == 0 { "nan" } else { f[3] };
+        ply.push_str(&format!("{} {} {} {t}\n", f[0], f[1], f[2]));
+    }
+    std::fs::write(d("some_nan.ply"), ply).unwrap();
+    let out = stdout_of(ingest("some_nan.ply", "s6", &half));
+    assert!(
+        out.contains("rays to 401 returns matched by GPS time (499 without a sensor)")
+            && out.contains("499 of the 900 returns of the before epoch")
+            && out.contains("490 have GPS times outside the trajectory")
+            && out.contains("9 have no finite GPS time"),
         "{out}"
     );
     let manifest = std::fs::read_to_string(dir.path().join("s4/manifest.json")).unwrap();

@@ -274,6 +274,12 @@ fn bad_inputs_name_line_and_column() {
     );
     expect_line_err(b"1 2 3\n4 5 6\n7 \xff 9\n", "e.xyz", 3, &["UTF-8"]);
     expect_line_err(b"1 2 nan\n", "f.xyz", 1, &["non-finite"]);
+    expect_line_err(
+        b"x y z gps_time\n1 2 3 inf\n",
+        "n.xyz",
+        2,
+        &["column 4", "GPS time inf is not a finite number"],
+    );
     expect_line_err(b"x,y,elev_wrong\n1,2,3\n", "g.csv", 2, &["no z column"]);
     expect_line_err(b"x,y,z,x\n1,2,3,4\n", "h.csv", 2, &["appears twice"]);
     expect_line_err(b"x,y,z,r\n1,2,3,4\n", "i.csv", 2, &["r, g and b"]);

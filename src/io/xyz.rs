@@ -637,7 +637,13 @@ impl XyzReader {
                     ))
                 })?;
                 let range = |lo: f64, hi: f64, what: &str| {
-                    if v.is_finite() && v >= lo && v <= hi {
+                    if !v.is_finite() {
+                        Err(err(format!(
+                            "column {} ({:?}): {what} {v} is not a finite number",
+                            at + 1,
+                            self.names[at]
+                        )))
+                    } else if v >= lo && v <= hi {
                         Ok(v)
                     } else {
                         Err(err(format!(

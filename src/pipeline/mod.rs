@@ -719,21 +719,33 @@ pub fn shard_summaries(store: &Store, run: &RunDir, cfg: &Config) -> Vec<StageSu
 }
 
 /// What a stage's per-tile results are computed from besides the tile, as a hex XXH3-64
-/// digest: the store's manifest (its inputs, tiling and per-tile checksums) and the
-/// configuration sections of the stage and of the stages before it (`[register]`; for
-/// compare `[compare]` too). A stored result is reused only under the same key, so a run
-/// folder resumed with another configuration or over a re-ingested store recomputes its tiles
-/// instead of keeping another job's results; a stage that reads an earlier stage's results
-/// refuses them under another key.
+/// digest: the version of citydiff that computes them ([`RESULTS_BY`]), the store's manifest
+/// (its inputs, tiling and per-tile checksums) and the configuration sections of the stage
+/// and of the stages before it (`[register]`; for compare `[compare]` too). A stored result
+/// is reused only under the same key, so a run folder resumed with another configuration,
+/// over a re-ingested store or by another version of citydiff (whose stages may compute
+/// other results from the same inputs) recomputes its tiles instead of keeping another job's
+/// results; a stage that reads an earlier stage's results refuses them under another key.
 pub fn stage_key(store: &Store, cfg: &Config, stage: Stage) -> String {
+    stage_key_by(RESULTS_BY, store, cfg, stage)
+}
+
+/// [`stage_key`] of results computed by `by`.
+fn stage_key_by(by: &str, store: &Store, cfg: &Config, stage: Stage) -> String {
     // (Per tile, cheap: the manifest's digest is computed once, when the store is opened.)
-    let mut bytes = store.manifest_digest().to_le_bytes().to_vec();
+    let mut bytes = by.as_bytes().to_vec();
+    bytes.extend(store.manifest_digest().to_le_bytes());
     bytes.extend(serde_json::to_vec(&cfg.register).unwrap_or_default());
     if stage == Stage::Compare {
         bytes.extend(serde_json::to_vec(&cfg.compare).unwrap_or_default());
     }
     format!("{:016x}", xxhash_rust::xxh3::xxh3_64(&bytes))
 }
+
+/// The version whose per-tile results [`stage_key`] keys: a store stays readable across
+/// versions (its format has its own version), the tile results of one are not reused by
+/// another.
+pub const RESULTS_BY: &str = concat!("citydiff ", env!("CARGO_PKG_VERSION"));
 
 /// The stored result at `path`, read by a later stage, if it was computed under `key`; an
 /// error naming the stage to run again otherwise.
@@ -1953,7 +1965,7 @@ fn check_run_dir(
     same.pipeline.channel_capacity = 0;
     same.input.chunk_points = 0;
     let marker = RunMarker {
-        created_by: format!("citydiff {}", env!("CARGO_PKG_VERSION")),
+        created_by: RESULTS_BY.into(),
         before: opts.before.clone(),
         after: opts.after.clone(),
         config: serde_json::to_string(&same).unwrap_or_default(),
@@ -2187,6 +2199,24 @@ mod tests {
         opts.tile_reach_m = 0.0;
         crate::store::ingest(&path, &path, &opts, &|_| {}).unwrap();
         Store::open(&dir.join("store")).unwrap()
+    }
+
+    /// A stage's key changes with the version that computes its results, the configuration
+    /// of the stages it follows and its own (compare: `[compare]`; register: not).
+    #[test]
+    fn stage_keys_follow_the_version_and_the_configuration() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = grid_store(dir.path());
+        let cfg = Config::default();
+        let mut other = cfg.clone();
+        other.compare.tau_cd_m += 0.5;
+        for stage in [Stage::Register, Stage::Compare] {
+            let key = stage_key(&store, &cfg, stage);
+            assert_eq!(key, stage_key_by(RESULTS_BY, &store, &cfg, stage));
+            assert_ne!(key, stage_key_by("citydiff 0.0.0", &store, &cfg, stage));
+            let same_cfg = stage_key(&store, &other, stage) == key;
+            assert_eq!(same_cfg, stage == Stage::Register, "{stage:?}");
+        }
     }
 
     /// The tile stages take as many tiles at once as the memory budget holds of the largest,

@@ -710,13 +710,29 @@ fn check_sensor_rays(
                 },
             });
         }
-        MatchBy::GpsTime if found.unmatched > 0 => warnings.push(format!(
-            "{} of the {count} returns of the {epoch} epoch ({}) have GPS times outside the trajectory {}'s ({}): they have no sensor, and give the free-space check no ray",
-            found.unmatched,
-            source.display(),
-            trajectory.display(),
-            span(s.time_span_s())
-        )),
+        MatchBy::GpsTime if found.unmatched > 0 => {
+            let outside = found.unmatched - found.without_time.min(found.unmatched);
+            let mut why = Vec::new();
+            if outside > 0 {
+                why.push(format!(
+                    "{outside} have GPS times outside the trajectory {}'s ({})",
+                    trajectory.display(),
+                    span(s.time_span_s())
+                ));
+            }
+            if found.without_time > 0 {
+                why.push(format!(
+                    "{} have no finite GPS time (NaN or infinite)",
+                    found.without_time
+                ));
+            }
+            warnings.push(format!(
+                "{} of the {count} returns of the {epoch} epoch ({}) have no sensor, and give the free-space check no ray: {}",
+                found.unmatched,
+                source.display(),
+                why.join("; ")
+            ))
+        }
         MatchBy::NearestPosition if s.trajectory_has_times() => warnings.push(format!(
             "the trajectory {} has times, but the {epoch} epoch ({}) has no GPS time: each return's sensor is its nearest position",
             trajectory.display(),

@@ -13,7 +13,9 @@
 //! - **GPS time**, where the trajectory has a `time` column and the points carry GPS time:
 //!   the kept position whose span of time holds the return's (the lines skipped after a
 //!   kept position lie within a metre of it, so this is exact to the thinning). A return
-//!   more than [`TIME_SLACK_S`] outside the trajectory's times has no sensor (no ray).
+//!   more than [`TIME_SLACK_S`] outside the trajectory's times, or without a finite GPS time
+//!   (LAS, PLY and PCD files carry a NaN as it is), has no sensor (no ray); ingest counts
+//!   both apart ([`SensorRays`]) and warns.
 //! - **Nearest position** otherwise: the kept position nearest the return in 3-D. That is
 //!   where a profiler (a scanner sweeping a plane across the direction of travel, the usual
 //!   mobile-mapping head) stood; a spinning scanner that also sees ahead and behind saw those
@@ -62,8 +64,13 @@ pub struct SensorRays {
     pub matched_by: MatchBy,
     /// Returns given a sensor position.
     pub matched: u64,
-    /// Returns without one (by GPS time: outside the trajectory's times).
+    /// Returns without one (by GPS time: outside the trajectory's times, or without a
+    /// finite GPS time).
     pub unmatched: u64,
+    /// Of those, the returns without a finite GPS time (by GPS time; 0 in the manifests of
+    /// stores ingested before it was counted).
+    #[serde(default)]
+    pub without_time: u64,
     /// The least and greatest GPS time of the returns (by GPS time; `None` otherwise or
     /// without returns).
     pub return_times_s: Option<[f64; 2]>,
@@ -139,6 +146,7 @@ impl Sensors {
                 matched_by: by,
                 matched: 0,
                 unmatched: 0,
+                without_time: 0,
                 return_times_s: None,
             }),
         }
@@ -187,6 +195,11 @@ impl Sensors {
             })
             .collect_into_vec(&mut spare);
         let matched = spare.iter().filter(|t| t[0] != NO_IMAGE).count() as u64;
+        let without_time = match (self.by, times) {
+            (MatchBy::GpsTime, Some(t)) => t.iter().filter(|v| !v.is_finite()).count() as u64,
+            (MatchBy::GpsTime, None) => spare.len() as u64,
+            _ => 0,
+        };
         let range = match (self.by, times) {
             (MatchBy::GpsTime, Some(t)) => t
                 .iter()
@@ -199,6 +212,7 @@ impl Sensors {
         let mut found = self.found.lock().unwrap_or_else(|e| e.into_inner());
         found.matched += matched;
         found.unmatched += spare.len() as u64 - matched;
+        found.without_time += without_time;
         if let Some([lo, hi]) = range {
             found.return_times_s = Some(
                 found
