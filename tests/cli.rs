@@ -1512,3 +1512,69 @@ fn a_trajectory_is_checked_and_recorded() {
         "{err}"
     );
 }
+
+/// A store whose trajectories were not matched to the returns (ingested with a configuration
+/// that reads no tracks, or by an earlier version) warns in every compared tile's record when
+/// a comparison that reads tracks runs over it; a store with the rays does not.
+#[test]
+fn a_store_without_sensor_rays_warns_the_comparison() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n).to_string_lossy().into_owned();
+    write_grid_xyz(&dir.path().join("a.xyz"), "x y z\n", "");
+    std::fs::write(d("t.csv"), "x,y,z\n500020,5000030,2\n500040,5000030,2\n").unwrap();
+    let plain = d("plain.toml");
+    std::fs::write(&plain, "[register]\noptimizer = \"none\"\n").unwrap();
+    let no_tracks = d("no_tracks.toml");
+    std::fs::write(
+        &no_tracks,
+        "[register]\noptimizer = \"none\"\n[compare]\nfree_space_check = false\nfov_max_facing_deg = 180.0\n",
+    )
+    .unwrap();
+    let warned = |ingest_cfg: &str, run: &str| -> Vec<String> {
+        let (xyz, t, store) = (d("a.xyz"), d("t.csv"), format!("{}/store", d(run)));
+        stdout_of(citydiff(&[
+            "--config",
+            ingest_cfg,
+            "ingest",
+            "--before",
+            &xyz,
+            "--after",
+            &xyz,
+            "--store",
+            &store,
+            "--crs",
+            "EPSG:32631",
+            "--before-trajectory",
+            &t,
+            "--after-trajectory",
+            &t,
+        ]));
+        for stage in ["register", "compare"] {
+            stdout_of(citydiff(&["--config", &plain, stage, "--out", &d(run)]));
+        }
+        let mut found = Vec::new();
+        for e in std::fs::read_dir(dir.path().join(run).join("tiles/compare")).unwrap() {
+            let path = e.unwrap().path();
+            if path.extension().is_some_and(|x| x == "json") {
+                let text = std::fs::read_to_string(&path).unwrap();
+                found.extend(
+                    text.split('"')
+                        .filter(|s| s.contains("carry no sensor positions"))
+                        .map(String::from),
+                );
+            }
+        }
+        found
+    };
+    let without = warned(&no_tracks, "run_without");
+    assert!(
+        without
+            .iter()
+            .any(|w| w.starts_with("the store's before returns"))
+            && without
+                .iter()
+                .any(|w| w.starts_with("the store's after returns")),
+        "{without:?}"
+    );
+    assert!(warned(&plain, "run_with").is_empty());
+}

@@ -1481,6 +1481,20 @@ fn compare_one(
                 "the store indexes cameras within {indexed_m} m of a tile, the field-of-view check looks {needed_m} m far: farther cameras are not tried (ingest again with this configuration to use them)"
             ));
         }
+        if cfg.compare.needs_tracks() {
+            for e in &store.manifest().epochs {
+                let unmatched = e
+                    .cameras
+                    .as_ref()
+                    .is_some_and(|c| c.trajectory.is_some() && c.sensor_rays.is_none());
+                if unmatched {
+                    rec.warnings.push(format!(
+                        "the store's {} returns carry no sensor positions (ingested before citydiff matched returns to their sensors, or with a configuration that reads no tracks): the free-space check and the facing test have no rays of that epoch, so the other epoch's changes are checked against its field of view alone (ingest again with this configuration to give them rays)",
+                        e.epoch
+                    ));
+                }
+            }
+        }
         let (pad_m, reach_m) = (store.manifest().after_camera_pad_m, cfg.register.reach_m());
         if cfg.compare.fov_check
             && cfg.register.optimizer != crate::config::Optimizer::None
