@@ -1405,6 +1405,25 @@ fn a_trajectory_gives_each_return_its_sensor() {
             && out.contains("9 have no finite GPS time"),
         "{out}"
     );
+    // None with a finite time: refused, saying so rather than asking about the time base.
+    let all_nan: String = std::fs::read_to_string(d("some_nan.ply"))
+        .unwrap()
+        .lines()
+        .map(|l| match l.rsplit_once(' ') {
+            Some((head, _)) if !l.contains("property") && l.starts_with('5') => {
+                format!("{head} nan\n")
+            }
+            _ => format!("{l}\n"),
+        })
+        .collect();
+    std::fs::write(d("all_nan.ply"), all_nan).unwrap();
+    let out = ingest("all_nan.ply", "s7", &whole);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("has a finite GPS time (all 900 are NaN or infinite)"),
+        "{err}"
+    );
     let manifest = std::fs::read_to_string(dir.path().join("s4/manifest.json")).unwrap();
     assert!(
         manifest.contains("\"matched_by\": \"gps_time\""),
@@ -1515,7 +1534,9 @@ fn a_trajectory_is_checked_and_recorded() {
 
 /// A store whose trajectories were not matched to the returns (ingested with a configuration
 /// that reads no tracks, or by an earlier version) warns in every compared tile's record when
-/// a comparison that reads tracks runs over it; a store with the rays does not.
+/// a comparison that reads tracks runs over it, both ways: no rays of the other epoch for the
+/// free-space check, no tracks of the changes' own for the facing test. A store with the rays
+/// does not.
 #[test]
 fn a_store_without_sensor_rays_warns_the_comparison() {
     let dir = tempfile::tempdir().unwrap();
@@ -1559,7 +1580,7 @@ fn a_store_without_sensor_rays_warns_the_comparison() {
                 let text = std::fs::read_to_string(&path).unwrap();
                 found.extend(
                     text.split('"')
-                        .filter(|s| s.contains("carry no sensor positions"))
+                        .filter(|s| s.contains("check skipped"))
                         .map(String::from),
                 );
             }
@@ -1567,14 +1588,21 @@ fn a_store_without_sensor_rays_warns_the_comparison() {
         found
     };
     let without = warned(&no_tracks, "run_without");
-    assert!(
-        without
-            .iter()
-            .any(|w| w.starts_with("the store's before returns"))
-            && without
-                .iter()
-                .any(|w| w.starts_with("the store's after returns")),
-        "{without:?}"
-    );
+    for (kind, check) in [
+        ("disappeared", "free-space check skipped"),
+        ("appeared", "free-space check skipped"),
+        (
+            "disappeared",
+            "facing test of the field-of-view check skipped",
+        ),
+        ("appeared", "facing test of the field-of-view check skipped"),
+    ] {
+        assert!(
+            without.iter().any(|w| w.starts_with(kind)
+                && w.ends_with(check)
+                && w.contains("before it matched")),
+            "{kind}, {check}: {without:?}"
+        );
+    }
     assert!(warned(&plain, "run_with").is_empty());
 }

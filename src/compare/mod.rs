@@ -1185,7 +1185,7 @@ fn direction(
     }
     if cfg.facing_on() && (q.tracks.is_none() || q.views.is_empty()) && r_has_views {
         warnings.push(format!(
-            "{}: no tracks for the changed points' own traversal (neither a COLMAP model nor LiDAR with a trajectory, or a store ingested without them); facing test of the field-of-view check skipped",
+            "{}: no tracks for the changed points' own traversal (neither a COLMAP model nor LiDAR with a trajectory, or a store ingested without them: with compare.free_space_check off and fov_max_facing_deg = 180, or LiDAR by a citydiff before it matched returns to their sensors); facing test of the field-of-view check skipped",
             kind_name(kind)
         ));
     }
@@ -1200,7 +1200,7 @@ fn direction(
         _ => {
             if cfg.free_space_check {
                 warnings.push(format!(
-                    "{}: no camera-to-point rays for the other traversal (it has no tracks: neither a COLMAP model nor LiDAR with a trajectory, or a store ingested with compare.free_space_check off and fov_max_facing_deg = 180); free-space check skipped",
+                    "{}: no camera-to-point rays for the other traversal (it has no tracks: neither a COLMAP model nor LiDAR with a trajectory, or a store ingested with compare.free_space_check off and fov_max_facing_deg = 180, or LiDAR by a citydiff before it matched returns to their sensors); free-space check skipped",
                     kind_name(kind)
                 ));
             }

@@ -662,8 +662,8 @@ fn shard_summary_files(run: &RunDir, stage: Stage) -> Vec<(PathBuf, Shard)> {
 }
 
 /// The shard summaries the stage subcommands saved in `run` ([`save_shard_summary`]), register's
-/// then compare's, each in shard order: those of the results `stitch` reads (the same store and
-/// configuration; others, and unreadable ones, are left out with a log line), of the stage's
+/// then compare's, each in shard order: those of the results `stitch` reads (the same store,
+/// configuration and version; others, and unreadable ones, are left out with a log line), of the stage's
 /// latest spread (the shard count of the most recently written summary: a stage spread again
 /// over another count leaves the old spread's files). A shard of that spread without a
 /// summary (its process did not finish) is named in a warning of the stage's last summary.
@@ -681,7 +681,7 @@ pub fn shard_summaries(store: &Store, run: &RunDir, cfg: &Config) -> Vec<StageSu
                     found.push((shard, written, f.summary));
                 }
                 Ok(_) => tracing::info!(
-                    "{}: a summary of another store or configuration, left out of the report",
+                    "{}: a summary of another store, configuration or citydiff version, left out of the report",
                     path.display()
                 ),
                 Err(e) => tracing::warn!("{e}: left out of the report"),
@@ -756,7 +756,7 @@ fn check_key(path: &Path, found: &str, key: &str, stage: &str) -> Result<(), Pip
     Err(PipelineError::Result {
         path: path.into(),
         msg: format!(
-            "computed over another store or with another configuration; run `citydiff {stage}` \
+            "computed over another store, with another configuration or by another citydiff version; run `citydiff {stage}` \
              on this run folder with this configuration first"
         ),
     })
@@ -1480,20 +1480,6 @@ fn compare_one(
             rec.warnings.push(format!(
                 "the store indexes cameras within {indexed_m} m of a tile, the field-of-view check looks {needed_m} m far: farther cameras are not tried (ingest again with this configuration to use them)"
             ));
-        }
-        if cfg.compare.needs_tracks() {
-            for e in &store.manifest().epochs {
-                let unmatched = e
-                    .cameras
-                    .as_ref()
-                    .is_some_and(|c| c.trajectory.is_some() && c.sensor_rays.is_none());
-                if unmatched {
-                    rec.warnings.push(format!(
-                        "the store's {} returns carry no sensor positions (ingested before citydiff matched returns to their sensors, or with a configuration that reads no tracks): the free-space check and the facing test have no rays of that epoch, so the other epoch's changes are checked against its field of view alone (ingest again with this configuration to give them rays)",
-                        e.epoch
-                    ));
-                }
-            }
         }
         let (pad_m, reach_m) = (store.manifest().after_camera_pad_m, cfg.register.reach_m());
         if cfg.compare.fov_check

@@ -701,12 +701,20 @@ fn check_sensor_rays(
                 epoch,
                 source: io::IoError::Mismatch {
                     path: trajectory.to_path_buf(),
-                    msg: format!(
-                        "no return of {} has a GPS time within the trajectory's times ({}; the returns': {}): are both in one time base (GPS week seconds, or adjusted standard GPS time)?",
-                        source.display(),
-                        span(s.time_span_s()),
-                        span(found.return_times_s)
-                    ),
+                    msg: if found.without_time == count {
+                        format!(
+                            "no return of {} has a finite GPS time (all {count} are NaN or infinite): the trajectory's times ({}) match none of them",
+                            source.display(),
+                            span(s.time_span_s())
+                        )
+                    } else {
+                        format!(
+                            "no return of {} has a GPS time within the trajectory's times ({}; the returns': {}): are both in one time base (GPS week seconds, or adjusted standard GPS time)?",
+                            source.display(),
+                            span(s.time_span_s()),
+                            span(found.return_times_s)
+                        )
+                    },
                 },
             });
         }

@@ -67,9 +67,9 @@ pub struct SensorRays {
     /// Returns without one (by GPS time: outside the trajectory's times, or without a
     /// finite GPS time).
     pub unmatched: u64,
-    /// Of those, the returns without a finite GPS time (by GPS time; 0 in the manifests of
-    /// stores ingested before it was counted).
-    #[serde(default)]
+    /// Of those, the returns without a finite GPS time (by GPS time; not written when 0, and
+    /// 0 in the manifests of stores ingested before it was counted).
+    #[serde(default, skip_serializing_if = "super::is_zero")]
     pub without_time: u64,
     /// The least and greatest GPS time of the returns (by GPS time; `None` otherwise or
     /// without returns).
