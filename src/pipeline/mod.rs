@@ -744,7 +744,8 @@ fn stage_key_by(by: &str, store: &Store, cfg: &Config, stage: Stage) -> String {
 
 /// The version whose per-tile results [`stage_key`] keys: a store stays readable across
 /// versions (its format has its own version), the tile results of one are not reused by
-/// another.
+/// another. It is the crate's version, so it tells releases apart, not two builds of one
+/// version: a change to what a stage computes is released under a new version.
 pub const RESULTS_BY: &str = concat!("citydiff ", env!("CARGO_PKG_VERSION"));
 
 /// The stored result at `path`, read by a later stage, if it was computed under `key`; an
