@@ -1189,7 +1189,7 @@ impl Crs {
     /// A WKT1 string for this CRS, for writing it into a file header: the WKT it was read
     /// from, else the table's WKT for its EPSG code (with the vertical CRS appended as a
     /// `COMPD_CS` where one is known by name), else one built from its PROJ string
-    /// ([`Crs::proj4_wkt`]).
+    /// (`Crs::proj4_wkt`).
     pub fn to_wkt(&self) -> Option<String> {
         if let Some(w) = &self.wkt {
             return Some(w.clone());

@@ -1,7 +1,7 @@
 //! The shared tile grid: which tile owns a point, which neighbours hold a copy of it, and the
 //! order tiles are visited in.
 //!
-//! Ingest ([`crate::store::ingest`]) cuts both epochs on one [`Grid`]; every later stage
+//! Ingest ([`crate::store::ingest()`]) cuts both epochs on one [`Grid`]; every later stage
 //! (registration, comparison, stitching) works on one tile at a time and keeps only the results
 //! for the tile's *core* points. This follows the PDAL splitter (core bounds and buffered bounds
 //! kept apart, a buffer of half a tile or more rejected) and the lidR catalog (every point tagged

@@ -717,7 +717,7 @@ impl VoxelBits {
 /// holes along its own line).
 const GAP_AXES: [[i64; 3]; 5] = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, -1, 0]];
 
-/// The longest run of empty voxels [`VoxelBits::close_gaps`] fills along one direction.
+/// The longest run of empty voxels `VoxelBits::close_gaps` fills along one direction.
 pub const MAX_GAP_VOXELS: u32 = 64;
 
 impl Occupancy {
@@ -754,7 +754,7 @@ impl Occupancy {
     /// near reach.
     ///
     /// The far voxels also fill every hole of up to `gap_m` between two of them along a grid
-    /// axis or a horizontal diagonal ([`VoxelBits::close_gaps`]): SfM reconstructs a facade
+    /// axis or a horizontal diagonal (`VoxelBits::close_gaps`): SfM reconstructs a facade
     /// seen from 50 m in points metres apart, and a line of sight through the gaps between
     /// their voxels would pass the facade. The filled voxels depend on voxels up to `gap_m`
     /// farther, which `points` must hold as well.

@@ -609,7 +609,7 @@ pub(crate) fn catch_quiet<R>(f: impl FnOnce() -> R) -> std::thread::Result<R> {
     r
 }
 
-/// Whether the current thread is inside [`catch_quiet`] (for the CLI's panic hook).
+/// Whether the current thread is inside `catch_quiet` (for the CLI's panic hook).
 pub fn panic_is_expected() -> bool {
     PANIC_EXPECTED.with(|p| p.get())
 }

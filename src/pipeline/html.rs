@@ -3,7 +3,7 @@
 //! disappeared, red appeared, over the before cloud in grey) and the warp field as arrows,
 //! the table of regions and the timings.
 //!
-//! Sits at the end of [`super::stitch`]. The maps are rasterised tile by tile from the store
+//! Sits at the end of [`super::stitch()`]. The maps are rasterised tile by tile from the store
 //! into fixed-size images, so memory does not grow with the city; the after map's counts come
 //! from `after_registered.ply`'s pass over the warped tiles when that file is written
 //! ([`PixelCounts`]), so the warp field is evaluated once per after point.

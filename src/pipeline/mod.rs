@@ -4,10 +4,10 @@
 //! Sits after ingest ([`crate::store`]) and drives the per-tile stages: [`register_store`] runs
 //! [`crate::register::register_tile`] on every tile, [`compare_store`] warps each tile's after
 //! points by the blended field of the tile's own and its eight neighbours' warps and runs
-//! [`crate::compare::compare_clouds`], and [`stitch`] joins the per-tile results into regions
+//! [`crate::compare::compare_clouds`], and [`stitch()`] joins the per-tile results into regions
 //! and writes the outputs ([`outputs`], [`html`]). [`detect`] runs all of it.
 //!
-//! Every stage is a bounded channel pipeline ([`run_tiles`]): one producer sends the tiles in
+//! Every stage is a bounded channel pipeline (`run_tiles`): one producer sends the tiles in
 //! Morton order with a sequence number into a `crossbeam` channel of `channel_capacity` slots,
 //! `threads` workers (fewer when there are fewer tiles, or when the memory budget holds fewer
 //! of the largest tile: `budget_workers`) load a tile from the memory-mapped
@@ -229,7 +229,7 @@ pub struct CompareRecord {
     /// Neighbour warps the field of this tile was blended from.
     pub warps_used: usize,
     /// Digest of the registration results of the tile and its neighbours it was compared
-    /// with ([`Registrations::key_of`]): a result is reused only over the same ones, so a tile
+    /// with (`Registrations::key_of`): a result is reused only over the same ones, so a tile
     /// registered again (a failed one, once its cause is fixed) has its neighbourhood compared
     /// again. Empty in records written before it was recorded (recomputed).
     #[serde(default)]

@@ -2,7 +2,7 @@
 //! as `changes.ply`, `changes.las` and `changes.geojson`, the warp field, the registered
 //! after cloud, and `report.json`.
 //!
-//! Sits at the end of [`super::stitch`]. Every file is written atomically
+//! Sits at the end of [`super::stitch()`]. Every file is written atomically
 //! ([`crate::io::write_atomic`], or the streaming PLY writer's rename), so a folder holds
 //! complete files or none. The data files are byte-identical for the same inputs and config;
 //! `report.json` differs only in its timings.

@@ -77,7 +77,7 @@ const MAX_GRID_LINES: usize = 32;
 /// field ([`super::WarpField`]) evaluates every tile through it alike, so a point's warp
 /// still does not depend on who asks. Where the lines along an axis are evenly spaced (a
 /// grid's), that axis's factors take two exponentials instead of one per line
-/// ([`GridFactors::axis_factors`]).
+/// (`GridFactors::axis_factors`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridFactors {
     xs: Vec<f64>,

@@ -1,6 +1,6 @@
 //! The tile file layout: a fixed 320-byte header, then one column after another.
 //!
-//! Written by [`crate::store::ingest`] (finalise pass), read by [`crate::store::TileView`]
+//! Written by [`mod@crate::store::ingest`] (finalise pass), read by [`crate::store::TileView`]
 //! through a read-only memory map. Everything is little-endian; columns start at multiples of
 //! 8 bytes, so a mapped column can be viewed as `&[u64]`, `&[[f32; 3]]`, ... without copying.
 //!

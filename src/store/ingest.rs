@@ -19,7 +19,7 @@
 //! tiles, which are kept only where the second epoch owns points).
 //!
 //! A placer gathers the points it has copies of from the chunk's columns in input order,
-//! snapped to the store's position grid ([`Proto`]), before it writes records tile by tile:
+//! snapped to the store's position grid (`Proto`), before it writes records tile by tile:
 //! the tile-by-tile gather then reads its own cache instead of the reader thread's lines.
 //!
 //! # Memory

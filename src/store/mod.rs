@@ -429,7 +429,7 @@ pub struct TileEntry {
     /// File name inside the epoch's folder.
     pub file: String,
     pub byte_size: u64,
-    /// The header checksum, `xxh3:` and 16 hex digits (see [`format`]).
+    /// The header checksum, `xxh3:` and 16 hex digits (see [`mod@format`]).
     pub checksum: String,
     /// The camera file of the tile (inside the epoch's [`CamerasEntry::dir`]), for epochs
     /// with cameras.

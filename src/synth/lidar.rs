@@ -3,11 +3,11 @@
 //! density stable subset, ground removal on dense ground, the trajectory's field-of-view and
 //! free-space checks) on a city where every changed point is known.
 //!
-//! Where it sits: beside the SfM sampler ([`super::sfm`]), on the same scene, drives and
+//! Where it sits: beside the SfM sampler (`synth::sfm`), on the same scene, drives and
 //! drift. The vehicle of each drive carries a profiler at its cameras' height, between them:
 //! every [`FRAMES_PER_PROFILE`] frames it sweeps the plane across the direction of travel, a
 //! ray every [`STEP_DEG`], each to the first primitive or the ground within [`RANGE_M`]
-//! ([`super::grid::Grid::first_hit`]), with [`RANGE_NOISE_M`] of range noise. The after
+//! (`synth::grid::Grid::first_hit`), with [`RANGE_NOISE_M`] of range noise. The after
 //! epoch's returns and positions are drifted as its SfM points and cameras are. Each return
 //! carries the GPS time of its profile, and the trajectory the profiles' positions and times,
 //! so ingest matches returns to positions by time (`store::sensors`).

@@ -147,7 +147,7 @@ pub struct SynthParams {
     pub grid_bearing_deg: f64,
     /// Also write each epoch as a LiDAR-like input ([`LIDAR_DIR`]): its points without
     /// tracks, with a GPS time, and its drive's trajectory with times (see
-    /// [`write_lidar_copy`]). Not written in `synth.json` when off.
+    /// `write_lidar_copy`). Not written in `synth.json` when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub lidar_copy: bool,
     /// Also scan the city with a mobile LiDAR on the same drives, with its own truth
