@@ -37,6 +37,20 @@ fn ok(out: Output, what: &str) -> Output {
     out
 }
 
+/// `citydiff eval --truth TRUTH --result RESULT`, which must succeed.
+fn eval(truth: &Path, result: &Path) -> Output {
+    ok(
+        citydiff(&[
+            "eval",
+            "--truth",
+            truth.to_str().unwrap(),
+            "--result",
+            result.to_str().unwrap(),
+        ]),
+        "eval",
+    )
+}
+
 struct City {
     _dir: tempfile::TempDir,
     root: PathBuf,
@@ -184,16 +198,7 @@ fn detect_writes_every_output_and_finds_changes() {
     let html = std::fs::read_to_string(r.join("report.html")).unwrap();
     assert_eq!(html.matches("data:image/png;base64,").count(), 4);
     // And eval scores it well above the plain cloud-to-cloud baseline.
-    let out = ok(
-        citydiff(&[
-            "eval",
-            "--truth",
-            c.root.to_str().unwrap(),
-            "--result",
-            r.to_str().unwrap(),
-        ]),
-        "eval",
-    );
+    let out = eval(&c.root, r);
     let text = String::from_utf8_lossy(&out.stdout);
     let miou: f64 = text
         .lines()
@@ -1067,16 +1072,7 @@ fn detect_lidar(
         args.extend(["--before-trajectory", &tb, "--after-trajectory", &ta]);
     }
     ok(citydiff(&args), "detect");
-    ok(
-        citydiff(&[
-            "eval",
-            "--truth",
-            truth.to_str().unwrap(),
-            "--result",
-            out.to_str().unwrap(),
-        ]),
-        "eval",
-    );
+    eval(truth, out);
     let eval = serde_json::from_slice(&std::fs::read(out.join("eval.json")).unwrap()).unwrap();
     (
         eval,

@@ -719,7 +719,7 @@ fn check_sensor_rays(
             });
         }
         MatchBy::GpsTime if found.unmatched > 0 => {
-            let outside = found.unmatched - found.without_time.min(found.unmatched);
+            let outside = found.unmatched.saturating_sub(found.without_time);
             let mut why = Vec::new();
             if outside > 0 {
                 why.push(format!(

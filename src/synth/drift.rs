@@ -88,8 +88,14 @@ impl DriftField {
         d
     }
 
-    /// The true position of an after-epoch position: the inverse of
-    /// `p -> p + displacement(p)`, by fixed-point iteration.
+    /// The after-epoch position of a true world position: `p + displacement(p)`.
+    pub fn apply(&self, true_xyz: [f64; 3]) -> [f64; 3] {
+        let d = self.displacement(true_xyz);
+        [true_xyz[0] + d[0], true_xyz[1] + d[1], true_xyz[2] + d[2]]
+    }
+
+    /// The true position of an after-epoch position: the inverse of [`apply`](Self::apply),
+    /// by fixed-point iteration.
     pub fn undo(&self, after_xyz: [f64; 3]) -> [f64; 3] {
         let mut p = after_xyz;
         for _ in 0..UNDO_ITERATIONS {

@@ -135,13 +135,9 @@ pub(crate) fn scan(
         Epoch::Before => Purpose::SampleBefore,
         Epoch::After => Purpose::SampleAfter,
     };
-    let stored = |p: [f64; 3]| {
-        if trav.epoch == Epoch::After {
-            let d = drift.displacement(p);
-            [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
-        } else {
-            p
-        }
+    let stored = |p: [f64; 3]| match trav.epoch {
+        Epoch::After => drift.apply(p),
+        Epoch::Before => p,
     };
     let mut out = Scan {
         cloud: Cloud {
@@ -177,20 +173,17 @@ pub(crate) fn scan(
                 let ground_t = (d[2] < -1e-9)
                     .then(|| -o[2] / d[2])
                     .filter(|&t| t <= RANGE_M);
-                let (t, object) = match (prim_hit, ground_t) {
-                    (Some(h), Some(g)) if g < h.t => {
-                        match ground.object_at(o[0] + g * d[0], o[1] + g * d[1]) {
-                            Some(obj) => (g, obj),
-                            None => continue,
-                        }
+                // The nearer of the primitive and the ground (the primitive on a tie).
+                let hit = match (prim_hit, ground_t) {
+                    (Some(h), g) if g.is_none_or(|g| g >= h.t) => {
+                        Some((h.t, scene.prims[h.prim as usize].object))
                     }
-                    (Some(h), _) => (h.t, scene.prims[h.prim as usize].object),
-                    (None, Some(g)) => match ground.object_at(o[0] + g * d[0], o[1] + g * d[1]) {
-                        Some(obj) => (g, obj),
-                        None => continue,
-                    },
-                    (None, None) => continue,
+                    (_, Some(g)) => ground
+                        .object_at(o[0] + g * d[0], o[1] + g * d[1])
+                        .map(|obj| (g, obj)),
+                    _ => None, // nothing within range
                 };
+                let Some((t, object)) = hit else { continue };
                 let t = t + rng.normal_clipped(RANGE_NOISE_M);
                 let local = [o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]];
                 let xyz_true = world.local_to_world(local);

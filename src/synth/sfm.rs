@@ -697,8 +697,7 @@ impl<'a> Sampler<'a> {
         }
         let xyz_true = self.world.local_to_world(q);
         let xyz_stored = if self.trav.epoch == Epoch::After {
-            let d = self.drift.displacement(xyz_true);
-            [xyz_true[0] + d[0], xyz_true[1] + d[1], xyz_true[2] + d[2]]
+            self.drift.apply(xyz_true)
         } else {
             xyz_true
         };

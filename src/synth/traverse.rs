@@ -325,13 +325,9 @@ pub(crate) fn drifted_pose(
     center: [f64; 3],
     world_from_cam: Rotation3<f64>,
 ) -> Pose {
-    let d = drift.displacement(center);
     let w = drift.rotation_at(center);
     let turn = Rotation3::new(Vector3::new(w[0], w[1], w[2]));
-    Pose::from_center_and_rotation(
-        [center[0] + d[0], center[1] + d[1], center[2] + d[2]],
-        turn * world_from_cam,
-    )
+    Pose::from_center_and_rotation(drift.apply(center), turn * world_from_cam)
 }
 
 pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
