@@ -17,7 +17,8 @@
 //! sender, so at most `threads + 2 * channel_capacity` tiles are in flight whatever the city's
 //! size.
 //! Registration finishes for all tiles (of a shard) before comparison starts, so a tile is
-//! only compared once the warps of its neighbours exist.
+//! only compared once the warps of its neighbours exist. The compare workers share each
+//! tile's after core, warped once (`warped`), within what the memory budget leaves.
 //!
 //! Per-tile results live in `OUT/tiles/` (see [`RunDir`]); a tile whose result file exists is
 //! not computed again, which makes a killed run resumable, and `--shard I/N` picks every N-th
@@ -28,6 +29,7 @@
 pub mod html;
 pub mod outputs;
 pub mod stitch;
+mod warped;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -46,6 +48,7 @@ use crate::io::IoError;
 use crate::register::{register_tile, TileSpec, TileWarp, WarpField};
 use crate::store::{Epoch, Store, StoreError};
 use crate::tiling::TileId;
+use warped::WarpedCores;
 
 pub use stitch::{stitch, Region, StitchOptions, StitchReport};
 
@@ -868,6 +871,22 @@ pub const TILE_BYTES_PER_POINT: u64 = 300;
 /// the threads are shared among fewer tiles, so the cores stay busy), and a warning when even
 /// that one tile does not fit.
 fn budget_workers(store: &Store, tiles: &[TileId], cfg: &Config) -> (usize, Option<String>) {
+    let (largest, per_tile) = largest_tile(store, tiles);
+    let budget = cfg.pipeline.memory_budget_bytes;
+    let fits = usize::try_from(budget / per_tile).unwrap_or(usize::MAX);
+    let warning = (fits == 0).then(|| {
+        format!(
+            "the largest tile ({largest} points over both epochs) needs about {} MiB, more than the memory budget of {} MiB: one tile at a time, over the budget (smaller tiles fit it: --tile-size-m of detect or ingest)",
+            per_tile >> 20,
+            budget >> 20
+        )
+    });
+    (fits.max(1), warning)
+}
+
+/// The points of the largest of `tiles` over both epochs (core and buffer), and the bytes
+/// a worker needs for it by [`TILE_BYTES_PER_POINT`] (at least 1).
+fn largest_tile(store: &Store, tiles: &[TileId]) -> (u64, u64) {
     let largest = tiles
         .iter()
         .map(|&id| {
@@ -879,17 +898,7 @@ fn budget_workers(store: &Store, tiles: &[TileId], cfg: &Config) -> (usize, Opti
         })
         .max()
         .unwrap_or(0);
-    let per_tile = largest.saturating_mul(TILE_BYTES_PER_POINT).max(1);
-    let budget = cfg.pipeline.memory_budget_bytes;
-    let fits = usize::try_from(budget / per_tile).unwrap_or(usize::MAX);
-    let warning = (fits == 0).then(|| {
-        format!(
-            "the largest tile ({largest} points over both epochs) needs about {} MiB, more than the memory budget of {} MiB: one tile at a time, over the budget (smaller tiles fit it: --tile-size-m of detect or ingest)",
-            per_tile >> 20,
-            budget >> 20
-        )
-    });
-    (fits.max(1), warning)
+    (largest, largest.saturating_mul(TILE_BYTES_PER_POINT).max(1))
 }
 
 /// Registers every tile of `opts.shard` that has no result yet; see the module docs.
@@ -1195,13 +1204,18 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
 /// registration's `reach_m` for that, which is not a strict bound (as for the buffer). The
 /// grid must hold the reach and the buffer in a tile
 /// ([`crate::tiling::Grid::validate_tile_reach`]): the nine tiles' cores then hold every
-/// point there, and `field` (the nine tiles' warps) moves each as its own tile does.
+/// point there, and `field` (the nine tiles' warps) moves each as its own tile does. That is
+/// why a neighbour's core warped by its own field (`shared`, for the after epoch) gives the
+/// same points, bit for bit: the tiles whose buffers hold such a point, the only ones that
+/// weigh on it while one of them is registered, are in both neighbourhoods, in the same
+/// order.
 fn far_occluders(
     store: &Store,
     epoch: Epoch,
     id: TileId,
     field: Option<&WarpField>,
     reach_m: f64,
+    shared: Option<&SharedCores<'_>>,
 ) -> Result<Vec<[f64; 3]>, PipelineError> {
     check_tile_reach(store, reach_m)?;
     let grid = store.grid();
@@ -1222,12 +1236,76 @@ fn far_occluders(
             continue;
         }
         let view = store.tile(epoch, n)?;
-        ring.extend(view.core_range().map(|i| view.position(i)).filter(wanted));
-    }
-    if let Some(f) = field {
-        f.apply_all(&mut ring);
+        let warped = match (field, shared) {
+            (Some(_), Some(s)) => s.core(n, None).filter(|w| w.len() == view.core_len()),
+            _ => None,
+        };
+        let picked = view.core_range().filter(|&i| wanted(&view.position(i)));
+        match warped {
+            Some(w) => ring.extend(picked.map(|i| w[i])),
+            None => {
+                let start = ring.len();
+                ring.extend(picked.map(|i| view.position(i)));
+                if let Some(f) = field {
+                    f.apply_all(&mut ring[start..]);
+                }
+            }
+        }
     }
     Ok(ring)
+}
+
+/// How many tiles' warped after cores the compare workers share at most
+/// ([`SharedCores`]). In Morton order a tile's core is read by tiles up to about half the
+/// grid's width later, so the cores still to be read grow with the city (19 at most for a
+/// 6 x 5 grid, 39 for 12 x 13, 91 for 30 x 30); a fixed number keeps the peak memory
+/// independent of the city. With 16, a 6 x 5 grid warps 1.2 cores a tile, 12 x 13 1.8 and
+/// 30 x 30 2.2 (without sharing: its own core and buffer, about 2 cores' points, and about
+/// 1.9 in its neighbours' rings).
+const SHARED_CORES: u64 = 16;
+
+/// What the compare workers share: the after epoch's cores warped once each
+/// ([`warped`]), for the tiles with a registered warp. For a tile without one, a field
+/// moves its core points by the nearest tile it holds where no registered buffer holds them,
+/// which depends on the field: each asker warps those itself.
+struct SharedCores<'a> {
+    store: &'a Store,
+    run: &'a RunDir,
+    cfg: &'a Config,
+    registered: std::collections::BTreeSet<TileId>,
+    cache: WarpedCores,
+}
+
+impl SharedCores<'_> {
+    /// Tile `n`'s after core, warped by `n`'s own field (`own`, where the caller is `n`'s
+    /// comparison; else read from the run), in core order; `None` where `n` has no registered
+    /// warp, where its core or field cannot be read (the caller then warps the points itself,
+    /// to the same bits, or meets the error itself), or, for another tile's caller, where the
+    /// cache would not keep it (that caller warps only the few points it needs).
+    fn core(&self, n: TileId, own: Option<&WarpField>) -> Option<std::sync::Arc<Vec<[f64; 3]>>> {
+        let entry = self.store.tile_entry(Epoch::After, n)?;
+        if !self.registered.contains(&n)
+            || (own.is_none() && !self.cache.keeps(n, entry.core_count))
+        {
+            return None;
+        }
+        self.cache
+            .get_or_compute(n, || -> Result<_, PipelineError> {
+                let read;
+                let field = match own {
+                    Some(f) => f,
+                    None => {
+                        read = tile_warp_field(self.store, self.run, n, Some(self.cfg))?;
+                        &read
+                    }
+                };
+                let view = self.store.tile(Epoch::After, n)?;
+                let mut xyz: Vec<[f64; 3]> = view.core_range().map(|i| view.position(i)).collect();
+                field.apply_all(&mut xyz);
+                Ok(xyz)
+            })
+            .ok()
+    }
 }
 
 /// One tile compared: its buffered clouds (the after one warped), core flags and the result.
@@ -1249,6 +1327,7 @@ fn compare_tile(
     cfg: &Config,
     stable: [EpochStable; 2],
     responses: Responses,
+    shared: Option<&SharedCores<'_>>,
 ) -> Result<Option<TileComparison>, PipelineError> {
     let b = tile_points(store, Epoch::Before, id)?;
     let a = tile_points(store, Epoch::After, id)?;
@@ -1257,7 +1336,15 @@ fn compare_tile(
     };
     let field = tile_warp_field(store, run, id, Some(cfg))?;
     let warps_used = field.tiles.len();
-    field.apply_all(&mut after.xyz);
+    // The core (stored first) as the shared cores hold it, the buffer copies by this field.
+    let core_len = core_after.iter().take_while(|&&c| c).count();
+    match shared.and_then(|s| s.core(id, Some(&field))) {
+        Some(w) if w.len() == core_len && !core_after[core_len..].contains(&true) => {
+            after.xyz[..core_len].copy_from_slice(&w);
+            field.apply_all(&mut after.xyz[core_len..]);
+        }
+        _ => field.apply_all(&mut after.xyz),
+    }
     let (views_b, ids_b) = tile_views_with_ids(store, Epoch::Before, id)?;
     let (views_a, ids_a) = tile_views_with_ids(store, Epoch::After, id)?;
     let views_a = warp_views(&views_a, &|c| field.apply(c));
@@ -1266,13 +1353,21 @@ fn compare_tile(
     let far_reach_m = cfg.neighbour_reach_m();
     let (occ_b, occ_a) = if far_reach_m > 0.0 {
         (
-            Some(far_occluders(store, Epoch::Before, id, None, far_reach_m)?),
+            Some(far_occluders(
+                store,
+                Epoch::Before,
+                id,
+                None,
+                far_reach_m,
+                None,
+            )?),
             Some(far_occluders(
                 store,
                 Epoch::After,
                 id,
                 Some(&field),
                 far_reach_m,
+                shared,
             )?),
         )
     } else {
@@ -1337,7 +1432,7 @@ pub fn compare_debug(
         return Err(PipelineError::NoTile(id));
     }
     let stable = epoch_stable(store, cfg);
-    let t = compare_tile(store, run, id, cfg, stable, Responses::All)?
+    let t = compare_tile(store, run, id, cfg, stable, Responses::All, None)?
         .ok_or(PipelineError::OneEpoch(id))?;
     let dir = run.root.join("debug");
     std::fs::create_dir_all(&dir).map_err(|source| IoError::Write {
@@ -1425,6 +1520,7 @@ fn compare_one(
     cfg: &Config,
     stable: [EpochStable; 2],
     regs: &Registrations,
+    shared: &SharedCores<'_>,
 ) -> Compared {
     let start = Instant::now();
     let mut rec = CompareRecord {
@@ -1461,7 +1557,16 @@ fn compare_one(
         }
     }
     let result = (|| -> Result<bool, PipelineError> {
-        let Some(t) = compare_tile(store, run, id, cfg, stable, Responses::Decisive)? else {
+        let Some(t) = compare_tile(
+            store,
+            run,
+            id,
+            cfg,
+            stable,
+            Responses::Decisive,
+            Some(shared),
+        )?
+        else {
             return Ok(false);
         };
         rec.warps_used = t.warps_used;
@@ -1644,15 +1749,43 @@ pub fn compare_store(
     needed.sort_unstable();
     needed.dedup();
     let mut regs = Registrations::default();
+    let mut registered = std::collections::BTreeSet::new();
     for n in needed {
         let path = run.warp_path(n);
         let rec: RegisterRecord = read_required(path.clone(), "compare", "register", n)?;
         check_key(&path, &rec.key, &register_key, "register")?;
         regs.add(&rec);
+        if rec.warp.is_some() {
+            registered.insert(n);
+        }
     }
     let stable = epoch_stable(store, cfg);
     let key = stage_key(store, cfg, Stage::Compare);
     let (max_workers, budget_warning) = budget_workers(store, &tiles, cfg);
+    // The shared warped cores: room for SHARED_CORES of the largest, within what the budget
+    // leaves beyond the tiles in flight.
+    let workers = opts
+        .workers()
+        .min(tiles.len().max(1))
+        .min(max_workers.max(1));
+    let largest_core = tiles
+        .iter()
+        .filter_map(|&id| store.tile_entry(Epoch::After, id))
+        .map(|t| t.core_count)
+        .max()
+        .unwrap_or(0);
+    let cache_bytes = cfg
+        .pipeline
+        .memory_budget_bytes
+        .saturating_sub((workers as u64).saturating_mul(largest_tile(store, &tiles).1))
+        .min(SHARED_CORES.saturating_mul(largest_core.saturating_mul(warped::BYTES_PER_POINT)));
+    let shared = SharedCores {
+        store,
+        run,
+        cfg,
+        registered,
+        cache: WarpedCores::new(cache_bytes, &tiles, |t| neighbourhood(store, t)),
+    };
     let results = run_tiles(
         "compare",
         &tiles,
@@ -1667,9 +1800,18 @@ pub fn compare_store(
                     && r.state != TileState::Failed
                     && r.warps == regs.key_of(store, id)
             })?;
-            (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec)
+            let reused =
+                (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec);
+            if reused.is_some() {
+                shared.cache.done(neighbourhood(store, id));
+            }
+            reused
         },
-        &|id| compare_one(store, run, id, cfg, stable, &regs),
+        &|id| {
+            let c = compare_one(store, run, id, cfg, stable, &regs, &shared);
+            shared.cache.done(neighbourhood(store, id));
+            c
+        },
         &mut |id, c| {
             // The points first, then the record that says the tile is done.
             if let Some(dir) = run.changes_path(id).parent() {
@@ -1686,6 +1828,14 @@ pub fn compare_store(
         },
         progress,
     )?;
+    let counts = shared.cache.counts();
+    tracing::info!(
+        warped = counts.computed,
+        reused = counts.reused,
+        peak_mib = counts.peak_bytes >> 20,
+        cap_mib = cache_bytes >> 20,
+        "shared warped after cores"
+    );
     let mut summary = summarise(
         "compare",
         &results,
@@ -2355,7 +2505,7 @@ mod tests {
         let grid = store.grid();
         let id = grid.tile_of(1075.0, 2075.0).unwrap();
         let reach_m = 25.0;
-        let ring = far_occluders(&store, Epoch::Before, id, None, reach_m).unwrap();
+        let ring = far_occluders(&store, Epoch::Before, id, None, reach_m, None).unwrap();
         let view = store.tile(Epoch::Before, id).unwrap();
         let own: Vec<[f64; 3]> = (0..view.len()).map(|i| view.position(i)).collect();
         let key = |p: &[f64; 3]| p.map(f64::to_bits);
@@ -2390,8 +2540,97 @@ mod tests {
             );
         }
         // A reach that does not fit in the tiles is refused, naming the key.
-        let e = far_occluders(&store, Epoch::Before, id, None, 45.0).unwrap_err();
+        let e = far_occluders(&store, Epoch::Before, id, None, 45.0, None).unwrap_err();
         assert!(e.to_string().contains("fov_occlusion_far_reach_m"), "{e}");
+    }
+
+    /// The compare stage's shared warped cores move a neighbour's points of the far ring,
+    /// and the tile's own core, to the bits the tile's own field moves them to; a second
+    /// asker reads them from the cache.
+    #[test]
+    fn shared_warped_cores_give_the_bits_of_the_tiles_own_field() {
+        use crate::register::{warp::RbfWarp, WARP_FORMAT_VERSION};
+        let dir = tempfile::tempdir().unwrap();
+        let store = grid_store(dir.path());
+        let run = RunDir::new(&dir.path().join("run"));
+        let cfg = Config::default();
+        let key = stage_key(&store, &cfg, Stage::Register);
+        // Another smooth warp per tile, centres on a 3 x 3 grid (the field's factored path).
+        for (k, &n) in store.tiles().iter().enumerate() {
+            let tile = tile_spec(&store, n);
+            let centers: Vec<[f64; 2]> = (0..9)
+                .map(|i| [(i % 3) as f64 * 25.0 - 5.0, (i / 3) as f64 * 25.0 - 5.0])
+                .collect();
+            let s = 0.1 * (k + 1) as f64;
+            let weights = (0..9)
+                .map(|i| [s * (i as f64 - 4.0), -s, 0.05 * i as f64])
+                .collect();
+            let warp = TileWarp {
+                version: WARP_FORMAT_VERSION,
+                origin: [tile.core_min[0], tile.core_min[1], 0.0],
+                tile,
+                rigid_offset_m: [0.3, -0.2, 0.1 * k as f64],
+                warp: RbfWarp {
+                    centers,
+                    sigmas: vec![20.0; 9],
+                    weights,
+                },
+                loss_initial: 0.0,
+                loss_rigid: 0.0,
+                loss_final: 0.0,
+                before_points: 0,
+                after_points: 0,
+                elapsed_s: 0.0,
+                history: vec![],
+            };
+            let rec = RegisterRecord {
+                tile: n,
+                key: key.clone(),
+                state: TileState::Ok,
+                message: None,
+                warp: Some(warp),
+                elapsed_s: 0.0,
+            };
+            write_json(&run.warp_path(n), &rec).unwrap();
+        }
+        let id = store.grid().tile_of(1075.0, 2075.0).unwrap();
+        let field = tile_warp_field(&store, &run, id, Some(&cfg)).unwrap();
+        assert_eq!(field.tiles.len(), 9);
+        let shared = SharedCores {
+            store: &store,
+            run: &run,
+            cfg: &cfg,
+            registered: store.tiles().iter().copied().collect(),
+            cache: WarpedCores::new(u64::MAX, store.tiles(), |t| neighbourhood(&store, t)),
+        };
+        let bits =
+            |v: &[[f64; 3]]| -> Vec<[u64; 3]> { v.iter().map(|p| p.map(f64::to_bits)).collect() };
+        let ring = |field, shared| {
+            bits(&far_occluders(&store, Epoch::After, id, field, 25.0, shared).unwrap())
+        };
+        let plain = ring(Some(&field), None);
+        assert!(!plain.is_empty() && plain != ring(None, None));
+        assert_eq!(ring(Some(&field), Some(&shared)), plain);
+        assert_eq!(shared.cache.counts().computed, 8);
+        assert_eq!(ring(Some(&field), Some(&shared)), plain);
+        assert_eq!(shared.cache.counts().reused, 8);
+        // The tile's own core, and a neighbour's as its own field moves it.
+        for n in neighbourhood(&store, id) {
+            let view = store.tile(Epoch::After, n).unwrap();
+            let mut want: Vec<[f64; 3]> = view.core_range().map(|i| view.position(i)).collect();
+            tile_warp_field(&store, &run, n, Some(&cfg))
+                .unwrap()
+                .apply_all(&mut want);
+            let own = (n == id).then_some(&field);
+            assert_eq!(bits(&shared.core(n, own).unwrap()), bits(&want), "tile {n}");
+        }
+        // A tile without a registered warp is not shared.
+        let none = SharedCores {
+            registered: Default::default(),
+            cache: WarpedCores::new(u64::MAX, store.tiles(), |t| neighbourhood(&store, t)),
+            ..shared
+        };
+        assert!(none.core(id, Some(&field)).is_none());
     }
 
     /// A tile's tracks through the id table (ids in a short span) and through the search (a
