@@ -1208,7 +1208,8 @@ pub fn epoch_stable(store: &Store, cfg: &Config) -> [EpochStable; 2] {
 /// why a neighbour's core warped by its own field (`shared`, for the after epoch) gives the
 /// same points, bit for bit: the tiles whose buffers hold such a point, the only ones that
 /// weigh on it while one of them is registered, are in both neighbourhoods, in the same
-/// order.
+/// order. So with `shared`, `field` moves only the points of neighbours it does not share
+/// (`field` must be tile `id`'s own).
 fn far_occluders(
     store: &Store,
     epoch: Epoch,
@@ -1336,6 +1337,9 @@ fn compare_tile(
     };
     let field = tile_warp_field(store, run, id, Some(cfg))?;
     let warps_used = field.tiles.len();
+    // Without the far test no other tile reads this core: nothing to share.
+    let far_reach_m = cfg.neighbour_reach_m();
+    let shared = shared.filter(|_| far_reach_m > 0.0);
     // The core (stored first) as the shared cores hold it, the buffer copies by this field.
     let core_len = core_after.iter().take_while(|&&c| c).count();
     match shared.and_then(|s| s.core(id, Some(&field))) {
@@ -1350,7 +1354,6 @@ fn compare_tile(
     let views_a = warp_views(&views_a, &|c| field.apply(c));
     // The far occlusion test's points beyond the tile (each epoch's occlude the other's
     // changes).
-    let far_reach_m = cfg.neighbour_reach_m();
     let (occ_b, occ_a) = if far_reach_m > 0.0 {
         (
             Some(far_occluders(
@@ -1763,7 +1766,7 @@ pub fn compare_store(
     let key = stage_key(store, cfg, Stage::Compare);
     let (max_workers, budget_warning) = budget_workers(store, &tiles, cfg);
     // The shared warped cores: room for SHARED_CORES of the largest, within what the budget
-    // leaves beyond the tiles in flight.
+    // leaves beyond the workers' tiles.
     let workers = opts
         .workers()
         .min(tiles.len().max(1))
@@ -1778,7 +1781,13 @@ pub fn compare_store(
         .pipeline
         .memory_budget_bytes
         .saturating_sub((workers as u64).saturating_mul(largest_tile(store, &tiles).1))
-        .min(SHARED_CORES.saturating_mul(largest_core.saturating_mul(warped::BYTES_PER_POINT)));
+        .min(SHARED_CORES.saturating_mul(largest_core.saturating_mul(warped::BYTES_PER_POINT)))
+        // Without the far test no tile reads another's core (compare_tile).
+        .min(if cfg.neighbour_reach_m() > 0.0 {
+            u64::MAX
+        } else {
+            0
+        });
     let shared = SharedCores {
         store,
         run,
@@ -2318,11 +2327,16 @@ mod tests {
     /// A store over a jittered grid of points 0.7 m apart covering 3 x 3 tiles of 50 m (10 m
     /// buffers), the same cloud in both epochs, in `dir/store`.
     fn grid_store(dir: &Path) -> Store {
+        grid_store_of(dir, 210)
+    }
+
+    /// [`grid_store`] over `side` x `side` points (0.7 m apart; 210: 3 x 3 tiles, 358: 5 x 5).
+    fn grid_store_of(dir: &Path, side: usize) -> Store {
         use crate::io::ply;
         let mut cloud = Cloud::default();
         let mut h = 1u64;
-        for i in 0..210 {
-            for j in 0..210 {
+        for i in 0..side {
+            for j in 0..side {
                 h = h
                     .wrapping_mul(6364136223846793005)
                     .wrapping_add(1442695040888963407);
@@ -2332,7 +2346,7 @@ mod tests {
                     2000.0 + j as f64 * 0.7,
                     10.0 + 5.0 * dz,
                 ];
-                cloud.push_xyz(p, (i * 210 + j) as u64);
+                cloud.push_xyz(p, (i * side + j) as u64);
             }
         }
         let path = dir.join("c.ply");
@@ -2545,16 +2559,21 @@ mod tests {
     }
 
     /// The compare stage's shared warped cores move a neighbour's points of the far ring,
-    /// and the tile's own core, to the bits the tile's own field moves them to; a second
-    /// asker reads them from the cache.
+    /// and the tile's own core, to the bits the tile's own field moves them to, on a 5 x 5
+    /// grid (the neighbours' fields hold tiles the middle one's does not) with tiles that
+    /// have no warp (a neighbour, whose points the asker warps itself, and two beyond); a
+    /// second asker reads them from the cache.
     #[test]
     fn shared_warped_cores_give_the_bits_of_the_tiles_own_field() {
         use crate::register::{warp::RbfWarp, WARP_FORMAT_VERSION};
         let dir = tempfile::tempdir().unwrap();
-        let store = grid_store(dir.path());
+        let store = grid_store_of(dir.path(), 358);
+        assert_eq!(store.tiles().len(), 25);
         let run = RunDir::new(&dir.path().join("run"));
         let cfg = Config::default();
         let key = stage_key(&store, &cfg, Stage::Register);
+        let id = store.grid().tile_of(1125.0, 2125.0).unwrap();
+        let unregistered = [id.offset(1, 1), id.offset(-2, 0), id.offset(2, -1)];
         // Another smooth warp per tile, centres on a 3 x 3 grid (the field's factored path).
         for (k, &n) in store.tiles().iter().enumerate() {
             let tile = tile_spec(&store, n);
@@ -2588,19 +2607,24 @@ mod tests {
                 key: key.clone(),
                 state: TileState::Ok,
                 message: None,
-                warp: Some(warp),
+                warp: (!unregistered.contains(&n)).then_some(warp),
                 elapsed_s: 0.0,
             };
             write_json(&run.warp_path(n), &rec).unwrap();
         }
-        let id = store.grid().tile_of(1075.0, 2075.0).unwrap();
         let field = tile_warp_field(&store, &run, id, Some(&cfg)).unwrap();
-        assert_eq!(field.tiles.len(), 9);
+        assert_eq!(field.tiles.len(), 8);
+        let registered: std::collections::BTreeSet<TileId> = store
+            .tiles()
+            .iter()
+            .copied()
+            .filter(|n| !unregistered.contains(n))
+            .collect();
         let shared = SharedCores {
             store: &store,
             run: &run,
             cfg: &cfg,
-            registered: store.tiles().iter().copied().collect(),
+            registered,
             cache: WarpedCores::new(u64::MAX, store.tiles(), |t| neighbourhood(&store, t)),
         };
         let bits =
@@ -2611,11 +2635,11 @@ mod tests {
         let plain = ring(Some(&field), None);
         assert!(!plain.is_empty() && plain != ring(None, None));
         assert_eq!(ring(Some(&field), Some(&shared)), plain);
-        assert_eq!(shared.cache.counts().computed, 8);
+        assert_eq!(shared.cache.counts().computed, 7);
         assert_eq!(ring(Some(&field), Some(&shared)), plain);
-        assert_eq!(shared.cache.counts().reused, 8);
-        // The tile's own core, and a neighbour's as its own field moves it.
-        for n in neighbourhood(&store, id) {
+        assert_eq!(shared.cache.counts().reused, 7);
+        // The tile's own core, and a registered neighbour's as its own field moves it.
+        for n in neighbourhood(&store, id).filter(|n| !unregistered.contains(n)) {
             let view = store.tile(Epoch::After, n).unwrap();
             let mut want: Vec<[f64; 3]> = view.core_range().map(|i| view.position(i)).collect();
             tile_warp_field(&store, &run, n, Some(&cfg))
@@ -2625,6 +2649,7 @@ mod tests {
             assert_eq!(bits(&shared.core(n, own).unwrap()), bits(&want), "tile {n}");
         }
         // A tile without a registered warp is not shared.
+        assert!(shared.core(unregistered[0], None).is_none());
         let none = SharedCores {
             registered: Default::default(),
             cache: WarpedCores::new(u64::MAX, store.tiles(), |t| neighbourhood(&store, t)),

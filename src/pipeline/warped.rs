@@ -107,14 +107,14 @@ impl WarpedCores {
             }
         }
         let xyz = Arc::new(compute()?);
-        let size = xyz.len() as u64 * BYTES_PER_POINT;
+        let size_bytes = xyz.len() as u64 * BYTES_PER_POINT;
         let mut inner = self.lock();
         inner.counts.computed += 1;
         let needed = inner.users.get(&id).is_some_and(|&u| u > 0);
-        if !needed || size > self.cap_bytes || inner.entries.contains_key(&id) {
+        if !needed || size_bytes > self.cap_bytes || inner.entries.contains_key(&id) {
             return Ok(xyz);
         }
-        while inner.bytes + size > self.cap_bytes {
+        while inner.bytes.saturating_add(size_bytes) > self.cap_bytes {
             let Some(oldest) = inner
                 .entries
                 .iter()
@@ -127,7 +127,7 @@ impl WarpedCores {
         }
         inner.clock += 1;
         let last_use = inner.clock;
-        inner.bytes += size;
+        inner.bytes += size_bytes;
         inner.counts.peak_bytes = inner.counts.peak_bytes.max(inner.bytes);
         inner.entries.insert(
             id,
@@ -270,5 +270,6 @@ mod tests {
         assert_eq!(big.bytes(), 0);
         // An error is passed on and nothing is kept.
         assert!(big.get_or_compute(t(1), || Err::<Vec<_>, _>(7)).is_err());
+        assert_eq!((big.bytes(), big.counts().computed), (0, 1));
     }
 }
