@@ -1899,6 +1899,8 @@ pub struct Transformer {
 enum Engine {
     /// Same horizontal CRS: only z units change.
     Identity,
+    // Built only without the `proj` feature (which swaps the engine for PROJ).
+    #[cfg_attr(feature = "proj", allow(dead_code))]
     Rust(Box<RustEngine>),
     #[cfg(feature = "proj")]
     Proj(proj_engine::ProjEngine),
@@ -2017,6 +2019,7 @@ impl Transformer {
 }
 
 /// The pure-Rust PROJ.4 definition of a CRS, or why there is none.
+#[cfg_attr(feature = "proj", allow(dead_code))]
 fn rust_definition(crs: &Crs) -> Result<&str, CrsError> {
     if let Some(p) = &crs.proj4 {
         return Ok(p);
@@ -2030,6 +2033,7 @@ fn rust_definition(crs: &Crs) -> Result<&str, CrsError> {
 }
 
 impl RustEngine {
+    #[cfg_attr(feature = "proj", allow(dead_code))]
     fn new(from: &Crs, to: &Crs) -> Result<Self, CrsError> {
         let engine_err = |msg: String| CrsError::Engine {
             from: from.to_string(),
