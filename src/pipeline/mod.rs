@@ -365,6 +365,12 @@ impl StageOptions {
         }
     }
 
+    /// The workers a stage of `tiles` tiles runs, at most `max_workers` (the budget's,
+    /// [`budget_workers`]): one per thread, at most one per tile, at least one.
+    fn stage_workers(&self, tiles: usize, max_workers: usize) -> usize {
+        self.workers().min(tiles.max(1)).min(max_workers.max(1))
+    }
+
     /// One rayon pool per tile worker, `threads / workers` threads each (at least one): a
     /// worker's tile runs in its own pool. In one shared pool a thread that waits for a
     /// parallel loop of its tile takes up another tile's job meanwhile, so a tile's wall time
@@ -439,7 +445,7 @@ fn run_tiles<T: Send, R: Send>(
     let (res_tx, res_rx) = crossbeam::channel::bounded::<(usize, TileId, Done<T, R>)>(capacity);
     let stop = AtomicBool::new(false);
     let mut out: Vec<Option<(TileId, R, bool)>> = (0..total).map(|_| None).collect();
-    let workers = opts.workers().min(total.max(1)).min(max_workers.max(1));
+    let workers = opts.stage_workers(total, max_workers);
     let pools = opts.worker_pools(workers)?;
     tracing::info!(stage, tiles = total, workers, capacity, "stage started");
     let mut failure: Option<PipelineError> = None;
@@ -1337,9 +1343,7 @@ fn compare_tile(
     };
     let field = tile_warp_field(store, run, id, Some(cfg))?;
     let warps_used = field.tiles.len();
-    // Without the far test no other tile reads this core: nothing to share.
     let far_reach_m = cfg.neighbour_reach_m();
-    let shared = shared.filter(|_| far_reach_m > 0.0);
     // The core (stored first) as the shared cores hold it, the buffer copies by this field.
     let core_len = core_after.iter().take_while(|&&c| c).count();
     match shared.and_then(|s| s.core(id, Some(&field))) {
@@ -1523,7 +1527,7 @@ fn compare_one(
     cfg: &Config,
     stable: [EpochStable; 2],
     regs: &Registrations,
-    shared: &SharedCores<'_>,
+    shared: Option<&SharedCores<'_>>,
 ) -> Compared {
     let start = Instant::now();
     let mut rec = CompareRecord {
@@ -1560,15 +1564,7 @@ fn compare_one(
         }
     }
     let result = (|| -> Result<bool, PipelineError> {
-        let Some(t) = compare_tile(
-            store,
-            run,
-            id,
-            cfg,
-            stable,
-            Responses::Decisive,
-            Some(shared),
-        )?
+        let Some(t) = compare_tile(store, run, id, cfg, stable, Responses::Decisive, shared)?
         else {
             return Ok(false);
         };
@@ -1765,12 +1761,10 @@ pub fn compare_store(
     let stable = epoch_stable(store, cfg);
     let key = stage_key(store, cfg, Stage::Compare);
     let (max_workers, budget_warning) = budget_workers(store, &tiles, cfg);
-    // The shared warped cores: room for SHARED_CORES of the largest, within what the budget
-    // leaves beyond the workers' tiles.
-    let workers = opts
-        .workers()
-        .min(tiles.len().max(1))
-        .min(max_workers.max(1));
+    // The shared warped cores (none without the far test: no tile reads another's core):
+    // room for SHARED_CORES of the largest, within what the budget leaves beyond the
+    // workers' tiles.
+    let workers = opts.stage_workers(tiles.len(), max_workers);
     let largest_core = tiles
         .iter()
         .filter_map(|&id| store.tile_entry(Epoch::After, id))
@@ -1781,19 +1775,19 @@ pub fn compare_store(
         .pipeline
         .memory_budget_bytes
         .saturating_sub((workers as u64).saturating_mul(largest_tile(store, &tiles).1))
-        .min(SHARED_CORES.saturating_mul(largest_core.saturating_mul(warped::BYTES_PER_POINT)))
-        // Without the far test no tile reads another's core (compare_tile).
-        .min(if cfg.neighbour_reach_m() > 0.0 {
-            u64::MAX
-        } else {
-            0
-        });
-    let shared = SharedCores {
+        .min(SHARED_CORES.saturating_mul(largest_core.saturating_mul(warped::BYTES_PER_POINT)));
+    let shared = (cfg.neighbour_reach_m() > 0.0).then(|| SharedCores {
         store,
         run,
         cfg,
         registered,
         cache: WarpedCores::new(cache_bytes, &tiles, |t| neighbourhood(store, t)),
+    });
+    let shared = shared.as_ref();
+    let done = |id| {
+        if let Some(s) = shared {
+            s.cache.done(neighbourhood(store, id));
+        }
     };
     let results = run_tiles(
         "compare",
@@ -1812,13 +1806,13 @@ pub fn compare_store(
             let reused =
                 (rec.state != TileState::Ok || run.changes_path(id).is_file()).then_some(rec);
             if reused.is_some() {
-                shared.cache.done(neighbourhood(store, id));
+                done(id);
             }
             reused
         },
         &|id| {
-            let c = compare_one(store, run, id, cfg, stable, &regs, &shared);
-            shared.cache.done(neighbourhood(store, id));
+            let c = compare_one(store, run, id, cfg, stable, &regs, shared);
+            done(id);
             c
         },
         &mut |id, c| {
@@ -1837,14 +1831,16 @@ pub fn compare_store(
         },
         progress,
     )?;
-    let counts = shared.cache.counts();
-    tracing::info!(
-        warped = counts.computed,
-        reused = counts.reused,
-        peak_mib = counts.peak_bytes >> 20,
-        cap_mib = cache_bytes >> 20,
-        "shared warped after cores"
-    );
+    if let Some(s) = shared {
+        let counts = s.cache.counts();
+        tracing::info!(
+            warped = counts.computed,
+            reused = counts.reused,
+            peak_mib = counts.peak_bytes >> 20,
+            cap_mib = cache_bytes >> 20,
+            "shared warped after cores"
+        );
+    }
     let mut summary = summarise(
         "compare",
         &results,
@@ -2565,7 +2561,7 @@ mod tests {
     /// second asker reads them from the cache.
     #[test]
     fn shared_warped_cores_give_the_bits_of_the_tiles_own_field() {
-        use crate::register::{warp::RbfWarp, WARP_FORMAT_VERSION};
+        use crate::register::warp::RbfWarp;
         let dir = tempfile::tempdir().unwrap();
         let store = grid_store_of(dir.path(), 358);
         assert_eq!(store.tiles().len(), 25);
@@ -2584,24 +2580,15 @@ mod tests {
             let weights = (0..9)
                 .map(|i| [s * (i as f64 - 4.0), -s, 0.05 * i as f64])
                 .collect();
-            let warp = TileWarp {
-                version: WARP_FORMAT_VERSION,
-                origin: [tile.core_min[0], tile.core_min[1], 0.0],
+            let warp = TileWarp::unfitted(
                 tile,
-                rigid_offset_m: [0.3, -0.2, 0.1 * k as f64],
-                warp: RbfWarp {
+                [0.3, -0.2, 0.1 * k as f64],
+                RbfWarp {
                     centers,
                     sigmas: vec![20.0; 9],
                     weights,
                 },
-                loss_initial: 0.0,
-                loss_rigid: 0.0,
-                loss_final: 0.0,
-                before_points: 0,
-                after_points: 0,
-                elapsed_s: 0.0,
-                history: vec![],
-            };
+            );
             let rec = RegisterRecord {
                 tile: n,
                 key: key.clone(),

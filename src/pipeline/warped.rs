@@ -110,8 +110,7 @@ impl WarpedCores {
         let size_bytes = xyz.len() as u64 * BYTES_PER_POINT;
         let mut inner = self.lock();
         inner.counts.computed += 1;
-        let needed = inner.users.get(&id).is_some_and(|&u| u > 0);
-        if !needed || size_bytes > self.cap_bytes || inner.entries.contains_key(&id) {
+        if inner.entries.contains_key(&id) || !inner.would_keep(id, size_bytes, self.cap_bytes) {
             return Ok(xyz);
         }
         while inner.bytes.saturating_add(size_bytes) > self.cap_bytes {
@@ -143,8 +142,7 @@ impl WarpedCores {
     pub(crate) fn keeps(&self, id: TileId, points: u64) -> bool {
         let inner = self.lock();
         inner.entries.contains_key(&id)
-            || (inner.users.get(&id).is_some_and(|&u| u > 0)
-                && points.saturating_mul(BYTES_PER_POINT) <= self.cap_bytes)
+            || inner.would_keep(id, points.saturating_mul(BYTES_PER_POINT), self.cap_bytes)
     }
 
     /// Tile `t` of the stage is done (compared, or its result reused): the cores of
@@ -180,6 +178,12 @@ impl WarpedCores {
 }
 
 impl Inner {
+    /// Whether a core of `size_bytes` for tile `id` is worth keeping under `cap_bytes`: some
+    /// tile still needs it and it fits at all.
+    fn would_keep(&self, id: TileId, size_bytes: u64, cap_bytes: u64) -> bool {
+        self.users.get(&id).is_some_and(|&u| u > 0) && size_bytes <= cap_bytes
+    }
+
     fn remove(&mut self, id: TileId) {
         if let Some(e) = self.entries.remove(&id) {
             self.bytes -= e.xyz.len() as u64 * BYTES_PER_POINT;

@@ -144,6 +144,26 @@ pub struct TileWarp {
 }
 
 impl TileWarp {
+    /// A registered `tile` with the given rigid offset and warp, its origin the core's min
+    /// corner, and no losses, counts or history (tests that need a warp, not a fit).
+    #[cfg(test)]
+    pub(crate) fn unfitted(tile: TileSpec, rigid_offset_m: [f64; 3], warp: RbfWarp) -> Self {
+        TileWarp {
+            version: WARP_FORMAT_VERSION,
+            origin: [tile.core_min[0], tile.core_min[1], 0.0],
+            tile,
+            rigid_offset_m,
+            warp,
+            loss_initial: 0.0,
+            loss_rigid: 0.0,
+            loss_final: 0.0,
+            before_points: 0,
+            after_points: 0,
+            elapsed_s: 0.0,
+            history: vec![],
+        }
+    }
+
     /// This tile's displacement at world `p`, metres, by the direct sum over its bases
     /// ([`RbfWarp::displacement`]). [`WarpField`] evaluates a grid warp through its
     /// [`GridFactors`] instead, which agree with this to rounding, not bit for bit.

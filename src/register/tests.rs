@@ -205,24 +205,12 @@ fn direct_lowers_the_loss() {
 /// A registered 150 m tile (30 m buffer) with its core's min corner at `corner` (the origin)
 /// and the given rigid offset and warp.
 fn tile_warp(corner: [f64; 2], rigid_offset_m: [f64; 3], warp: RbfWarp) -> TileWarp {
-    TileWarp {
-        version: WARP_FORMAT_VERSION,
-        tile: TileSpec {
-            core_min: corner,
-            core_max: [corner[0] + 150.0, corner[1] + 150.0],
-            buffer_m: 30.0,
-        },
-        origin: [corner[0], corner[1], 0.0],
-        rigid_offset_m,
-        warp,
-        loss_initial: 0.0,
-        loss_rigid: 0.0,
-        loss_final: 0.0,
-        before_points: 0,
-        after_points: 0,
-        elapsed_s: 0.0,
-        history: vec![],
-    }
+    let tile = TileSpec {
+        core_min: corner,
+        core_max: [corner[0] + 150.0, corner[1] + 150.0],
+        buffer_m: 30.0,
+    };
+    TileWarp::unfitted(tile, rigid_offset_m, warp)
 }
 
 #[test]
