@@ -9,9 +9,10 @@
 //! of the regulariser `λ/K Σ ‖w_k‖/σ_k²` is a K x K linear system shared by the three
 //! coordinates (Gauss-Newton is exact here). Each outer iteration re-finds the nearest
 //! neighbours of the warped points (robust re-matching: pairs beyond the clamp δ_reg drop out)
-//! and solves again. Coarse to fine: the first level uses widths twice the grid spacing, the
-//! last the grid spacing itself; each level starts from a least-squares refit of the previous
-//! level's displacement.
+//! and solves again, until the points settle ([`CONVERGED_RMS_M`]) or
+//! [`ITERATIONS_PER_LEVEL`] have run. Coarse to fine: the first level uses widths twice the
+//! grid spacing, the last the grid spacing itself; each level starts from a least-squares
+//! refit of the previous level's displacement.
 //!
 //! The translation pre-alignment handles offsets beyond the clamp: a grid search of xy
 //! translations within `max_rigid_offset_m` scoring a tight clamped distance, then
@@ -24,8 +25,19 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use std::time::Instant;
 
-/// Outer (re-matching) iterations per coarse-to-fine level.
+/// Most outer (re-matching) iterations per coarse-to-fine level.
 pub const ITERATIONS_PER_LEVEL: usize = 8;
+
+/// A level stops early once an iteration moved the warped after points by less than this,
+/// RMS over the points, metres, and the inlier radius has shrunk to its floor
+/// ([`INLIER_MIN_M2`]; at the defaults the coarse level reaches it on its 8th iteration, so
+/// it runs at least 7). On the bench district (`tools/detect_bench.sh`, 26 tiles) the fine
+/// level's iterations move the points by 35, 14, 8, 5, 4, 4 and 3 mm RMS (medians over the
+/// tiles), against the comparison's 2 m threshold: the tiles run 1 to 4 of its 8 (3 in the
+/// middle) and 7 or 8 of the coarse level's, the register stage takes 0.74-0.79 of the time,
+/// and the registration's error is 0.090 m RMS against 0.092 m for all of them (eval). Over
+/// the 24 cities of `tools/cities.sh` (seeds 1-12) the mean mIoU is 0.8729 against 0.8728.
+pub const CONVERGED_RMS_M: f64 = 0.01;
 /// Width of each level's bases in grid spacings, coarse to fine.
 pub const LEVEL_SIGMA_SPACINGS: [f64; 2] = [2.0, 1.0];
 
@@ -225,6 +237,20 @@ impl<'a> Bases<'a> {
     }
 }
 
+/// The RMS distance between the points of `a` and `b` (the same points at two iterates),
+/// metres, summed in order (the same bits for any thread count); 0 for none.
+fn rms_moved_m(a: &[[f64; 3]], b: &[[f64; 3]]) -> f64 {
+    if a.is_empty() {
+        return 0.0;
+    }
+    let sum_sq: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(p, q)| (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2))
+        .sum();
+    (sum_sq / a.len() as f64).sqrt()
+}
+
 /// The matched pairs of one iteration gathered per after point: the pairs of a point share
 /// its basis values, so it adds its `φ φᵀ` to the normal equations once, with its total
 /// weight, and its weighted residuals `Σ w (b - x)` (summed in the pairs' order).
@@ -388,8 +414,20 @@ pub fn optimise_fast(
             bases = Bases::new(&warp, &prob.after);
             refit(&mut warp, &bases, &disp);
         }
+        let mut last: Option<Vec<[f64; 3]>> = None;
+        let level_start = step;
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
+            // Robust re-matching: the inlier radius shrinks from the clamp to INLIER_MIN_M2.
+            let floor = INLIER_MIN_M2.min(prob.delta_m2);
+            let thr = (prob.delta_m2 * INLIER_SHRINK.powi(step as i32)).max(floor);
+            if thr <= floor
+                && last
+                    .as_ref()
+                    .is_some_and(|l| rms_moved_m(l, &warped) < CONVERGED_RMS_M)
+            {
+                break;
+            }
             let loss = prob
                 .evaluate_warped(&warp, &warped, None, &mut matcher)
                 .total();
@@ -398,9 +436,6 @@ pub fn optimise_fast(
                 wall_s: start.elapsed().as_secs_f64(),
                 loss,
             });
-            // Robust re-matching: the inlier radius shrinks from the clamp to INLIER_MIN_M2.
-            let thr = (prob.delta_m2 * INLIER_SHRINK.powi(step as i32))
-                .max(INLIER_MIN_M2.min(prob.delta_m2));
             step += 1;
             let mut matches = Matches::new(prob.after.len());
             for (j, &(i, d2)) in matcher.a2b.iter().enumerate() {
@@ -423,7 +458,13 @@ pub fn optimise_fast(
                 })
                 .collect();
             solve(&mut warp, a, rhs, &rho);
+            last = Some(warped);
         }
+        tracing::debug!(
+            level,
+            iterations = step - level_start,
+            "fast solver level done"
+        );
     }
     // The final warp's loss, matched as the iterates are: the loss `ChamferProblem::evaluate`
     // gives, without a cold search and a tree build.
@@ -558,5 +599,53 @@ mod tests {
             .as_ref()
             .is_some_and(|t| t.iter().all(|&p| p == 0.0)));
         assert_eq!(t.warped(0, &warp.weights), far[0]);
+    }
+
+    /// A level stops once an iteration moves the points by less than
+    /// [`CONVERGED_RMS_M`], but only where the inlier radius is at its floor: the coarse
+    /// level runs until it is, the fine one stops early on a smooth drift, and the warp
+    /// found takes the after points back onto the before ones.
+    #[test]
+    fn the_fine_level_stops_once_the_points_settle() {
+        let centers: Vec<[f64; 2]> = (0..16)
+            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
+            .collect();
+        let before = scattered([100.0, 100.0], [-12.5, -12.5]);
+        // A smooth drift of up to 0.5 m.
+        let drift = |p: [f64; 3]| [0.3 + 0.002 * p[1], -0.2 + 0.002 * p[0], 0.1];
+        let after: Vec<[f64; 3]> = before
+            .iter()
+            .map(|&p| {
+                let d = drift(p);
+                [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
+            })
+            .collect();
+        let prob = ChamferProblem::new(before.clone(), after.clone(), 10.0, 0.01);
+        let (warp, hist) = optimise_fast(&prob, &centers, 25.0);
+        // One entry per iteration run and one for the final warp.
+        let iterations = hist.len() - 1;
+        assert!(
+            iterations > ITERATIONS_PER_LEVEL && iterations < 2 * ITERATIONS_PER_LEVEL,
+            "{iterations} iterations"
+        );
+        assert!(hist.windows(2).all(|w| w[1].step == w[0].step + 1));
+        let err = |pts: &[[f64; 3]]| {
+            let sum_sq: f64 = pts
+                .iter()
+                .zip(&before)
+                .map(|(p, b)| (0..3).map(|d| (p[d] - b[d]).powi(2)).sum::<f64>())
+                .sum();
+            (sum_sq / pts.len() as f64).sqrt()
+        };
+        let warped: Vec<[f64; 3]> = after.iter().map(|&p| warp.apply(p)).collect();
+        assert!(err(&after) > 0.4, "{}", err(&after));
+        assert!(
+            err(&warped) < 0.2 * err(&after),
+            "{} -> {}",
+            err(&after),
+            err(&warped)
+        );
+        assert_eq!(rms_moved_m(&after, &after), 0.0);
+        assert_eq!(rms_moved_m(&[], &[]), 0.0);
     }
 }
