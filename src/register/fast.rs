@@ -276,72 +276,115 @@ impl Matches {
     }
 }
 
+/// The sums `Σ w φ φᵀ` of a level's last iterate (before the mirroring) and the point weights
+/// they were summed from: the next iterate's normal matrix adds only the points whose weight
+/// changed (a few percent once the matching settles: 17% to 8% of a bench tile's points an
+/// iteration in the coarse level, 6% to 1% in the fine one), instead of every point again.
+struct NormalSums {
+    weight: Vec<f64>,
+    a: DMatrix<f64>,
+}
+
+/// Points of the after set in one chunk of the normal equations.
+const CHUNK: usize = 1024;
+
 /// Normal equations `Σ w φ φᵀ`, `Σ φ (w r)` of `m`: the after points taken in fixed chunks
 /// (in parallel) and the chunks' sums added in order, the same sums whatever the thread count.
-/// A chunk's sums are two matrix products ([`chunk_sums`]), read in place from the level's
-/// table, where an unmatched point has weight 0 and adds exact zeros. Without a table (a very
-/// fine grid) the chunks gather their matched points' values. Both take every basis value the
-/// warp's cut-off leaves (the same equations, to rounding). The upper triangle is mirrored.
-fn normal_equations(bases: &Bases<'_>, m: &Matches) -> (DMatrix<f64>, [DVector<f64>; 3]) {
+/// A chunk's sums are matrix products ([`chunk_normal`], [`chunk_rhs`]), read in place from
+/// the level's table, where an unmatched point has weight 0 and adds exact zeros. Without a
+/// table (a very fine grid) the chunks gather their matched points' values. Both take every
+/// basis value the warp's cut-off leaves (the same equations, to rounding). With `last` (the
+/// same level's last iterate, and a table) the normal matrix is `last`'s plus the changes of
+/// the points whose weight changed, gathered in chunks in point order; the right-hand side is
+/// always summed whole. The upper triangle is mirrored. Returns the sums for the next iterate
+/// too.
+fn normal_equations(
+    bases: &Bases<'_>,
+    m: &Matches,
+    last: Option<NormalSums>,
+) -> (DMatrix<f64>, [DVector<f64>; 3], NormalSums) {
     let k = bases.shape.len();
     let (weight, wres) = (&m.weight, &m.wres);
     let n = weight.len().min(bases.pts.len());
-    if k == 0 {
-        return (DMatrix::zeros(0, 0), [0, 1, 2].map(|_| DVector::zeros(0)));
-    }
-    const CHUNK: usize = 1024;
-    let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = match &bases.table {
-        Some(t) => t[..n * k]
-            .par_chunks(CHUNK * k)
-            .enumerate()
-            .map(|(c, rows)| {
-                let js = c * CHUNK..c * CHUNK + rows.len() / k;
-                chunk_sums(rows, k, &weight[js.clone()], &wres[js])
-            })
-            .collect(),
-        _ => {
-            let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
-            matched
+    let zeros = |cols| DMatrix::<f64>::zeros(k, cols);
+    let add_in_order =
+        |parts: Vec<DMatrix<f64>>, from: DMatrix<f64>| parts.into_iter().fold(from, |a, b| a + b);
+    let (a, r) = match (&bases.table, last) {
+        _ if k == 0 => (zeros(0), zeros(3)),
+        (Some(t), Some(last)) if last.weight.len() == n => {
+            let r = t[..n * k]
+                .par_chunks(CHUNK * k)
+                .enumerate()
+                .map(|(c, rows)| chunk_rhs(rows, k, &wres[c * CHUNK..c * CHUNK + rows.len() / k]))
+                .collect();
+            let changed: Vec<usize> = (0..n).filter(|&j| weight[j] != last.weight[j]).collect();
+            let a = changed
                 .par_chunks(CHUNK)
                 .map(|js| {
-                    let mut phi = vec![0.0; k * js.len()];
-                    for (c, &j) in js.iter().enumerate() {
-                        bases.each(j, |kk, p| phi[c * k + kk] = p);
-                    }
+                    let dw: Vec<f64> = js.iter().map(|&j| weight[j] - last.weight[j]).collect();
+                    chunk_normal(&gather(bases, js), k, &dw)
+                })
+                .collect();
+            (add_in_order(a, last.a), add_in_order(r, zeros(3)))
+        }
+        (Some(t), _) => {
+            let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = t[..n * k]
+                .par_chunks(CHUNK * k)
+                .enumerate()
+                .map(|(c, rows)| {
+                    let js = c * CHUNK..c * CHUNK + rows.len() / k;
+                    (
+                        chunk_normal(rows, k, &weight[js.clone()]),
+                        chunk_rhs(rows, k, &wres[js]),
+                    )
+                })
+                .collect();
+            let (a, r): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+            (add_in_order(a, zeros(k)), add_in_order(r, zeros(3)))
+        }
+        (None, _) => {
+            let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
+            let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = matched
+                .par_chunks(CHUNK)
+                .map(|js| {
+                    let phi = gather(bases, js);
                     let w: Vec<f64> = js.iter().map(|&j| weight[j]).collect();
                     let r: Vec<[f64; 3]> = js.iter().map(|&j| wres[j]).collect();
-                    chunk_sums(&phi, k, &w, &r)
+                    (chunk_normal(&phi, k, &w), chunk_rhs(&phi, k, &r))
                 })
-                .collect()
+                .collect();
+            let (a, r): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
+            (add_in_order(a, zeros(k)), add_in_order(r, zeros(3)))
         }
     };
-    let (a, r) = parts.into_iter().fold(
-        (DMatrix::<f64>::zeros(k, k), DMatrix::<f64>::zeros(k, 3)),
-        |(a, r), (b, q)| (a + b, r + q),
-    );
-    let m = DMatrix::from_fn(k, k, |i, j| if j >= i { a[(i, j)] } else { a[(j, i)] });
+    let mirrored = DMatrix::from_fn(k, k, |i, j| if j >= i { a[(i, j)] } else { a[(j, i)] });
     let rhs = [0, 1, 2].map(|d| DVector::from_fn(k, |i, _| r[(i, d)]));
-    (m, rhs)
+    let sums = NormalSums {
+        weight: weight[..n].to_vec(),
+        a,
+    };
+    (mirrored, rhs, sums)
 }
 
-/// One chunk's `(Φ W) Φᵀ` (k x k) and `Φ (W R)` (k x 3) by nalgebra's gemm: the first on
-/// matrixmultiply's kernels (several times sooner than a rank-one update per point), the
-/// second, three columns wide, by nalgebra's own loops. matrixmultiply picks its kernel for
-/// the CPU at run time, so machines with other vector units may differ at rounding level
-/// (README, "Outputs of `detect`"). `phi` holds `k` basis values per point, point after point
-/// (the column-major `Φ`, and the row-major `Φᵀ`); `weight` and `wres` are the points' total
-/// weights and weighted residuals.
-fn chunk_sums(
-    phi: &[f64],
-    k: usize,
-    weight: &[f64],
-    wres: &[[f64; 3]],
-) -> (DMatrix<f64>, DMatrix<f64>) {
+/// The basis values of the points `js` of `bases`, `k` per point, point after point.
+fn gather(bases: &Bases<'_>, js: &[usize]) -> Vec<f64> {
+    let k = bases.shape.len();
+    let mut phi = vec![0.0; k * js.len()];
+    for (c, &j) in js.iter().enumerate() {
+        bases.each(j, |kk, p| phi[c * k + kk] = p);
+    }
+    phi
+}
+
+/// One chunk's `(Φ W) Φᵀ` (k x k) by nalgebra's gemm, on matrixmultiply's kernels (several
+/// times sooner than a rank-one update per point). matrixmultiply picks its kernel for the
+/// CPU at run time, so machines with other vector units may differ at rounding level (README,
+/// "Outputs of `detect`"). `phi` holds `k` basis values per point, point after point (the
+/// column-major `Φ`, and the row-major `Φᵀ`); `weight` holds the points' total weights.
+fn chunk_normal(phi: &[f64], k: usize, weight: &[f64]) -> DMatrix<f64> {
     use nalgebra::DMatrixView;
     let len = weight.len();
-    let phi_m = DMatrixView::from_slice(&phi[..k * len], k, len);
     let phi_t = DMatrixView::from_slice_with_strides(&phi[..k * len], len, k, k, 1);
-    let wr = DMatrixView::from_slice_with_strides(wres.as_flattened(), len, 3, 3, 1);
     let mut scaled = Vec::with_capacity(k * len);
     for (col, &w) in phi.chunks_exact(k).zip(weight) {
         scaled.extend(col.iter().map(|&p| w * p));
@@ -349,9 +392,19 @@ fn chunk_sums(
     let wphi = DMatrixView::from_slice(&scaled, k, len);
     let mut a = DMatrix::<f64>::zeros(k, k);
     a.gemm(1.0, &wphi, &phi_t, 0.0);
+    a
+}
+
+/// One chunk's `Φ (W R)` (k x 3), three columns wide, by nalgebra's own loops; `phi` as for
+/// [`chunk_normal`], `wres` the points' weighted residuals.
+fn chunk_rhs(phi: &[f64], k: usize, wres: &[[f64; 3]]) -> DMatrix<f64> {
+    use nalgebra::DMatrixView;
+    let len = wres.len();
+    let phi_m = DMatrixView::from_slice(&phi[..k * len], k, len);
+    let wr = DMatrixView::from_slice_with_strides(wres.as_flattened(), len, 3, 3, 1);
     let mut r = DMatrix::<f64>::zeros(k, 3);
     r.gemm(1.0, &phi_m, &wr, 0.0);
-    (a, r)
+    r
 }
 
 /// Solves `(A + diag ρ + ridge) W_d = rhs_d`; keeps `warp.weights` on failure.
@@ -379,7 +432,7 @@ fn refit(warp: &mut RbfWarp, bases: &Bases<'_>, disp: &[[f64; 3]]) {
         weight: vec![1.0; disp.len()],
         wres: disp.to_vec(),
     };
-    let (a, rhs) = normal_equations(bases, &matches);
+    let (a, rhs, _) = normal_equations(bases, &matches, None);
     solve(warp, a, rhs, &vec![0.0; k]);
 }
 
@@ -415,6 +468,7 @@ pub fn optimise_fast(
             refit(&mut warp, &bases, &disp);
         }
         let mut last: Option<Vec<[f64; 3]>> = None;
+        let mut sums: Option<NormalSums> = None;
         let level_start = step;
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
@@ -448,7 +502,8 @@ pub fn optimise_fast(
                     matches.add(j, prob.after[j], prob.before[i], 1.0 / nb);
                 }
             }
-            let (a, rhs) = normal_equations(&bases, &matches);
+            let (a, rhs, next) = normal_equations(&bases, &matches, sums.take());
+            sums = Some(next);
             // IRLS of λ/K ‖w‖/σ²: ρ_k = λ / (2 K σ_k² max(‖w_k‖, 1 cm)).
             let rho: Vec<f64> = (0..k)
                 .map(|i| {
@@ -484,6 +539,13 @@ pub fn optimise_fast(
 mod tests {
     use super::*;
 
+    /// 16 basis centres, 25 m apart from the origin.
+    fn grid_4x4() -> Vec<[f64; 2]> {
+        (0..16)
+            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
+            .collect()
+    }
+
     /// 3000 points spread over `size` (x, y) from `from`, metres, z in [0, 7).
     fn scattered(size: [f64; 2], from: [f64; 2]) -> Vec<[f64; 3]> {
         (0..3000)
@@ -503,9 +565,7 @@ mod tests {
     /// chunks.
     #[test]
     fn normal_equations_are_the_sums_of_the_pairs() {
-        let centers: Vec<[f64; 2]> = (0..16)
-            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
-            .collect();
+        let centers = grid_4x4();
         let warp = RbfWarp::zero(centers, vec![25.0; 16]);
         let pts = scattered([120.0, 110.0], [-20.0, -15.0]);
         // Every third point unmatched, the others with one or two pairs.
@@ -544,7 +604,7 @@ mod tests {
         let scale = want_a.iter().fold(0.0f64, |s, v| s.max(v.abs()));
         let scale_r = want_r.iter().fold(0.0f64, |s, v| s.max(v.abs()));
         for bases in [&table, &fly] {
-            let (a, r) = normal_equations(bases, &m);
+            let (a, r, _) = normal_equations(bases, &m, None);
             for i in 0..k {
                 for j in 0..k {
                     assert!(
@@ -560,13 +620,61 @@ mod tests {
         }
     }
 
+    /// The next iterate's normal matrix, the last one's plus the points whose weight changed
+    /// (some more, some less, some now unmatched, some matched anew), is the full sum to
+    /// rounding; the right-hand side is the new one's; a point set of another size, or no
+    /// table, sums whole.
+    #[test]
+    fn the_next_normal_matrix_adds_only_the_changed_weights() {
+        let centers = grid_4x4();
+        let warp = RbfWarp::zero(centers, vec![25.0; 16]);
+        let pts = scattered([120.0, 110.0], [-20.0, -15.0]);
+        let matches = |shift: usize| {
+            let mut m = Matches::new(pts.len());
+            for (j, &x) in pts.iter().enumerate().filter(|(j, _)| (j + shift) % 5 != 0) {
+                let b = [
+                    x[0] + 0.3,
+                    x[1] - 0.1 * (j % 3) as f64,
+                    x[2] + 0.01 * j as f64,
+                ];
+                m.add(j, x, b, 1.0 + ((j * (shift + 1)) % 4) as f64);
+            }
+            m
+        };
+        let (first, second) = (matches(0), matches(2));
+        let changed = (0..pts.len())
+            .filter(|&j| first.weight[j] != second.weight[j])
+            .count();
+        assert!(changed > 100 && changed < pts.len(), "{changed} changed");
+        let table = Bases::new(&warp, &pts);
+        let fly = Bases {
+            table: None,
+            ..Bases::new(&warp, &pts)
+        };
+        let (_, _, sums) = normal_equations(&table, &first, None);
+        let (a, r, next) = normal_equations(&table, &second, Some(sums));
+        let (want_a, want_r, _) = normal_equations(&table, &second, None);
+        let scale = want_a.iter().fold(0.0f64, |s, v| s.max(v.abs()));
+        assert!((&a - &want_a).amax() <= 1e-12 * scale);
+        assert_eq!(r, want_r);
+        assert_eq!(next.weight, second.weight);
+        // Without a table the sums are whole again, whatever `last` holds.
+        let (_, _, sums) = normal_equations(&fly, &first, None);
+        let (a, _, _) = normal_equations(&fly, &second, Some(sums));
+        assert!((&a - &want_a).amax() <= 1e-12 * scale);
+        let stale = NormalSums {
+            weight: vec![0.0; 3],
+            a: DMatrix::from_element(16, 16, 1e9),
+        };
+        let (a, _, _) = normal_equations(&table, &second, Some(stale));
+        assert_eq!(a, want_a);
+    }
+
     /// The level's table gives the warp's own displacements to the bit, and so does the
     /// on-the-fly path a very fine grid takes.
     #[test]
     fn basis_table_matches_the_warp_bit_for_bit() {
-        let centers: Vec<[f64; 2]> = (0..16)
-            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
-            .collect();
+        let centers = grid_4x4();
         let mut warp = RbfWarp::zero(centers, vec![30.0; 16]);
         for (k, w) in warp.weights.iter_mut().enumerate() {
             *w = [
@@ -607,9 +715,7 @@ mod tests {
     /// found takes the after points back onto the before ones.
     #[test]
     fn the_fine_level_stops_once_the_points_settle() {
-        let centers: Vec<[f64; 2]> = (0..16)
-            .map(|i| [(i % 4) as f64 * 25.0, (i / 4) as f64 * 25.0])
-            .collect();
+        let centers = grid_4x4();
         let before = scattered([100.0, 100.0], [-12.5, -12.5]);
         // A smooth drift of up to 0.5 m.
         let drift = |p: [f64; 3]| [0.3 + 0.002 * p[1], -0.2 + 0.002 * p[0], 0.1];
