@@ -309,40 +309,38 @@ fn normal_equations(
     let zeros = |cols| DMatrix::<f64>::zeros(k, cols);
     let add_in_order =
         |parts: Vec<DMatrix<f64>>, from: DMatrix<f64>| parts.into_iter().fold(from, |a, b| a + b);
-    let (a, r) = match (&bases.table, last) {
+    let (a, r) = match &bases.table {
         _ if k == 0 => (zeros(0), zeros(3)),
-        (Some(t), Some(last)) if last.weight.len() == n => {
-            let r = t[..n * k]
-                .par_chunks(CHUNK * k)
-                .enumerate()
-                .map(|(c, rows)| chunk_rhs(rows, k, &wres[c * CHUNK..c * CHUNK + rows.len() / k]))
+        Some(t) => {
+            let rows = || t[..n * k].par_chunks(CHUNK * k).enumerate();
+            let span = |c: usize, rows: &[f64]| c * CHUNK..c * CHUNK + rows.len() / k;
+            let a = match last.filter(|l| l.weight.len() == n) {
+                Some(last) => {
+                    let changed: Vec<usize> =
+                        (0..n).filter(|&j| weight[j] != last.weight[j]).collect();
+                    let parts = changed
+                        .par_chunks(CHUNK)
+                        .map(|js| {
+                            let dw: Vec<f64> =
+                                js.iter().map(|&j| weight[j] - last.weight[j]).collect();
+                            chunk_normal(&gather(bases, js), k, &dw)
+                        })
+                        .collect();
+                    add_in_order(parts, last.a)
+                }
+                None => {
+                    let parts = rows()
+                        .map(|(c, rows)| chunk_normal(rows, k, &weight[span(c, rows)]))
+                        .collect();
+                    add_in_order(parts, zeros(k))
+                }
+            };
+            let r = rows()
+                .map(|(c, rows)| chunk_rhs(rows, k, &wres[span(c, rows)]))
                 .collect();
-            let changed: Vec<usize> = (0..n).filter(|&j| weight[j] != last.weight[j]).collect();
-            let a = changed
-                .par_chunks(CHUNK)
-                .map(|js| {
-                    let dw: Vec<f64> = js.iter().map(|&j| weight[j] - last.weight[j]).collect();
-                    chunk_normal(&gather(bases, js), k, &dw)
-                })
-                .collect();
-            (add_in_order(a, last.a), add_in_order(r, zeros(3)))
+            (a, add_in_order(r, zeros(3)))
         }
-        (Some(t), _) => {
-            let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = t[..n * k]
-                .par_chunks(CHUNK * k)
-                .enumerate()
-                .map(|(c, rows)| {
-                    let js = c * CHUNK..c * CHUNK + rows.len() / k;
-                    (
-                        chunk_normal(rows, k, &weight[js.clone()]),
-                        chunk_rhs(rows, k, &wres[js]),
-                    )
-                })
-                .collect();
-            let (a, r): (Vec<_>, Vec<_>) = parts.into_iter().unzip();
-            (add_in_order(a, zeros(k)), add_in_order(r, zeros(3)))
-        }
-        (None, _) => {
+        None => {
             let matched: Vec<usize> = (0..n).filter(|&j| weight[j] != 0.0).collect();
             let parts: Vec<(DMatrix<f64>, DMatrix<f64>)> = matched
                 .par_chunks(CHUNK)
@@ -456,6 +454,7 @@ pub fn optimise_fast(
     let mut step = 0;
     let mut bases = Bases::new(&warp, &prob.after);
     let mut matcher = Matcher::default();
+    let floor = INLIER_MIN_M2.min(prob.delta_m2);
     for (level, &sp) in LEVEL_SIGMA_SPACINGS.iter().enumerate() {
         if level > 0 {
             let disp: Vec<[f64; 3]> = (0..prob.after.len())
@@ -473,7 +472,6 @@ pub fn optimise_fast(
         for _ in 0..ITERATIONS_PER_LEVEL {
             let warped = bases.warped_all(&warp.weights);
             // Robust re-matching: the inlier radius shrinks from the clamp to INLIER_MIN_M2.
-            let floor = INLIER_MIN_M2.min(prob.delta_m2);
             let thr = (prob.delta_m2 * INLIER_SHRINK.powi(step as i32)).max(floor);
             if thr <= floor
                 && last
